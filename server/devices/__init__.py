@@ -1,0 +1,1 @@
+"""Device ports (typed Protocols) and their adapters: simulators and real drivers."""

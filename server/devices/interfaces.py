@@ -1,0 +1,175 @@
+"""Device ports: the typed interfaces the servo loop and the API talk to.
+
+The loop never knows whether a driver is simulated: every adapter (simulator, replay, real
+SDK) implements these Protocols. Units at this boundary: mm, degrees, seconds, µm for voxels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+
+class DeviceError(RuntimeError):
+    """A device refused a command or failed; the loop stops on it rather than guessing."""
+
+
+class DeviceTimeout(DeviceError):
+    """A device did not answer in time."""
+
+
+class HexapodLimitError(DeviceError):
+    """A move would leave the workspace or exceed a velocity limit; the platform did not move."""
+
+
+class HexapodFaultError(DeviceError):
+    """The hexapod is in a fault state (after a stop, a limit violation or a hardware error)
+    and refuses moves until ``clear_fault()``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Volume:
+    """One C-scan."""
+
+    data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]
+    """Log-scaled intensity, shape (nx, ny, nz): x = fast scan axis, y = slow scan, z = depth."""
+    voxel_size_um: tuple[float, float, float]
+    """Voxel pitch along x, y, z in µm. Voxel (i, j, k) spans [i, i+1) x pitch from the
+    ``oct`` frame's origin, the volume's first voxel corner."""
+    acquired_at: dt.datetime
+    """Acquisition time (UTC)."""
+    metadata: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Device settings and provenance (preset, seed, driver name, …); JSON-serialisable."""
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        nx, ny, nz = self.data.shape
+        return (nx, ny, nz)
+
+    @property
+    def fov_mm(self) -> tuple[float, float, float]:
+        """Field of view (extent of the grid) in mm."""
+        return tuple(n * s / 1000.0 for n, s in zip(self.shape, self.voxel_size_um, strict=True))  # type: ignore[return-value]
+
+
+@runtime_checkable
+class OctScanner(Protocol):
+    """An OCT scanner that acquires C-scans in its fixed ``oct`` frame."""
+
+    name: str
+    """Driver name, e.g. ``"simulated"`` or ``"thorlabs-spectralradar"``."""
+    simulated: bool
+    """True for a simulator or replay: the console says so."""
+
+    @property
+    def connected(self) -> bool: ...
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(nx, ny, nz) of the volumes it acquires."""
+        ...
+
+    @property
+    def voxel_size_um(self) -> tuple[float, float, float]: ...
+
+    def acquire(self) -> Volume:
+        """Acquire one C-scan (blocking). Raises DeviceError / DeviceTimeout."""
+        ...
+
+
+AxisName = Literal["X", "Y", "Z", "U", "V", "W"]
+
+
+@dataclasses.dataclass(frozen=True)
+class HexapodLimits:
+    """Workspace and velocity limits of a hexapod, in its own coordinates.
+
+    ``q = (X, Y, Z, U, V, W)``: X, Y, Z in mm, U, V, W in degrees (PI's GCS axes)."""
+
+    q_min: tuple[float, float, float, float, float, float]
+    """Lower travel limit per axis (mm, mm, mm, deg, deg, deg)."""
+    q_max: tuple[float, float, float, float, float, float]
+    """Upper travel limit per axis."""
+    max_speed_mm_s: float
+    """Largest linear speed of the pivot point."""
+    max_speed_deg_s: float
+    """Largest angular speed (norm of ω)."""
+
+    def contains(self, q: npt.ArrayLike) -> bool:
+        """True when q lies within the travel limits."""
+        qa = np.asarray(q, dtype=np.float64)
+        return bool(np.all(qa >= np.asarray(self.q_min)) and np.all(qa <= np.asarray(self.q_max)))
+
+
+@runtime_checkable
+class Hexapod(Protocol):
+    """A 6-DoF platform. The sample is fixed on its moving platform.
+
+    Relative moves are given as the displacement of the *pivot point* and a rotation about it,
+    both in the ``base`` frame; the platform pose is ``T_base_platform``."""
+
+    name: str
+    simulated: bool
+
+    @property
+    def connected(self) -> bool: ...
+
+    @property
+    def limits(self) -> HexapodLimits: ...
+
+    @property
+    def pivot_mm(self) -> npt.NDArray[np.float64]:
+        """Pivot point in platform coordinates (moves with the platform)."""
+        ...
+
+    @property
+    def fault(self) -> str | None:
+        """None when ready, else why it is faulted."""
+        ...
+
+    def q(self) -> npt.NDArray[np.float64]:
+        """Current axis positions (X, Y, Z mm, U, V, W deg), as the controller reports them."""
+        ...
+
+    def T_base_platform(self) -> npt.NDArray[np.float64]:
+        """Current platform pose from the reported axis positions (4x4, mm)."""
+        ...
+
+    def pivot_in_base_mm(self) -> npt.NDArray[np.float64]:
+        """Where the pivot point is now, in the base frame."""
+        ...
+
+    def move_relative(
+        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> None:
+        """Displace the pivot by ``translation_mm`` and rotate the platform by the θu vector
+        ``rotation_deg`` about the pivot, both in the base frame. Blocks until done.
+        Raises HexapodLimitError (and does not move) if the target leaves the workspace."""
+        ...
+
+    def move_twist(
+        self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float
+    ) -> None:
+        """Apply the pivot twist (v, ω) in the base frame for ``dt_s`` seconds. Raises
+        HexapodLimitError (and does not move) if it exceeds a velocity or workspace limit."""
+        ...
+
+    def move_absolute(self, q: npt.ArrayLike) -> None:
+        """Move to axis positions q. Raises HexapodLimitError outside the workspace."""
+        ...
+
+    def q_after_relative(
+        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> npt.NDArray[np.float64]:
+        """The axis positions a relative move would reach (no motion); for clipping."""
+        ...
+
+    def stop(self) -> None:
+        """Halt now. Any move in progress ends; the hexapod stays faulted until cleared."""
+        ...
+
+    def clear_fault(self) -> None: ...
