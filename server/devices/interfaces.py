@@ -143,17 +143,13 @@ class Hexapod(Protocol):
         """Where the pivot point is now, in the base frame."""
         ...
 
-    def move_relative(
-        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
-    ) -> None:
+    def move_relative(self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike) -> None:
         """Displace the pivot by ``translation_mm`` and rotate the platform by the θu vector
         ``rotation_deg`` about the pivot, both in the base frame. Blocks until done.
         Raises HexapodLimitError (and does not move) if the target leaves the workspace."""
         ...
 
-    def move_twist(
-        self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float
-    ) -> None:
+    def move_twist(self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float) -> None:
         """Apply the pivot twist (v, ω) in the base frame for ``dt_s`` seconds. Raises
         HexapodLimitError (and does not move) if it exceeds a velocity or workspace limit."""
         ...

@@ -1,0 +1,352 @@
+"""A simulated 6-DoF hexapod with a PI SpaceFAB SF-3000 BS-like profile.
+
+Axis positions ``q = (X, Y, Z mm, U, V, W deg)`` (PI's GCS axes). The platform pose is
+
+    T_base_platform(q) = Trans(X, Y, Z) · Trans(r) · R(U, V, W) · Trans(-r)
+
+with ``r`` the pivot point in platform coordinates and
+``R = Rotation.from_euler("xyz", [U, V, W], degrees=True)``, i.e. rotations about the fixed
+base axes x, then y, then z (R = Rz(W) Ry(V) Rx(U)), about the pivot. So (X, Y, Z) is the
+pivot's displacement from home, and home (q = 0) is the identity: at home the platform frame
+coincides with the base frame.
+
+The REPORTED pose (``q()``, ``T_base_platform()``) is the encoder value: every target is
+quantised to the resolution. The TRUE pose (``true_q()``, ``true_T_base_platform()``; the
+simulator's ground truth only) adds a repeatability error drawn at each arrival.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.transform import Rotation
+
+from server.devices.interfaces import (
+    DeviceError,
+    HexapodFaultError,
+    HexapodLimitError,
+    HexapodLimits,
+)
+from server.servo.geometry import FloatArray, make_T, rotation_from_theta_u
+
+AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
+_UNITS: tuple[str, ...] = ("mm", "mm", "mm", "°", "°", "°")
+STOPPED_BY_OPERATOR = "stopped by operator"
+
+
+@dataclasses.dataclass(frozen=True)
+class HexapodProfile:
+    """Travel, resolution, repeatability and speed of a hexapod.
+
+    The default is a PI SpaceFAB SF-3000 BS as the paper describes it (III-B), except for
+    the rotation range: the datasheet's ±10° cannot reach the paper's initial errors (up to
+    23.6° about z, 14.2° about y once written as U, V, W), so this profile allows ±18° for
+    U and V and ±30° for W (about 1.25 times the largest need of table2.json)."""
+
+    name: str = "PI SpaceFAB SF-3000 BS (simulated)"
+    """Shown by the console."""
+    travel_mm: tuple[float, float, float] = (50.0, 100.0, 12.7)
+    """Full travel of X, Y, Z, centred on home (so ±25, ±50, ±6.35 mm)."""
+    rotation_range_deg: tuple[float, float, float] = (36.0, 36.0, 60.0)
+    """Full range of U, V, W, centred on home (so ±18, ±18, ±30°)."""
+    resolution_mm: float = 0.0002
+    """Smallest step of X, Y, Z (0.2 µm)."""
+    resolution_deg: float = 0.0005
+    """Smallest step of U, V, W."""
+    repeatability_mm: float = 0.0005
+    """Half-width of the uniform arrival error of X, Y, Z (±0.5 µm)."""
+    repeatability_deg: float = 0.0011
+    """Half-width of the uniform arrival error of U, V, W (±0.0011°)."""
+    max_speed_mm_s: float = 10.0
+    """Top speed of each of X, Y, Z, and of the pivot in a twist."""
+    max_speed_deg_s: float = 10.0
+    """Top speed of each of U, V, W, and the norm of ω in a twist."""
+    pivot_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Default pivot in platform coordinates: the platform's top centre."""
+
+    @property
+    def limits(self) -> HexapodLimits:
+        half = np.concatenate([self.travel_mm, self.rotation_range_deg]) / 2.0
+        return HexapodLimits(
+            q_min=tuple(float(v) for v in -half),  # type: ignore[arg-type]
+            q_max=tuple(float(v) for v in half),  # type: ignore[arg-type]
+            max_speed_mm_s=self.max_speed_mm_s,
+            max_speed_deg_s=self.max_speed_deg_s,
+        )
+
+    @property
+    def resolution(self) -> FloatArray:
+        """Per-axis step (mm, mm, mm, deg, deg, deg)."""
+        return np.repeat([self.resolution_mm, self.resolution_deg], 3)
+
+    @property
+    def repeatability(self) -> FloatArray:
+        """Per-axis half-width of the arrival error."""
+        return np.repeat([self.repeatability_mm, self.repeatability_deg], 3)
+
+    @property
+    def max_speed(self) -> FloatArray:
+        """Per-axis top speed (mm/s, mm/s, mm/s, deg/s, deg/s, deg/s)."""
+        return np.repeat([self.max_speed_mm_s, self.max_speed_deg_s], 3)
+
+
+SF3000_BS = HexapodProfile()
+
+
+def T_from_q(q: npt.ArrayLike, *, pivot_mm: npt.ArrayLike = (0.0, 0.0, 0.0)) -> FloatArray:
+    """``T_base_platform`` of axis positions q = (X, Y, Z mm, U, V, W deg)."""
+    qa = np.asarray(q, dtype=np.float64)
+    r = np.asarray(pivot_mm, dtype=np.float64)
+    R = Rotation.from_euler("xyz", qa[3:], degrees=True).as_matrix()
+    return make_T(R, qa[:3] + r - R @ r)
+
+
+def q_from_T(
+    T_base_platform: npt.ArrayLike, *, pivot_mm: npt.ArrayLike = (0.0, 0.0, 0.0)
+) -> FloatArray:
+    """The inverse of ``T_from_q`` (unique for |V| < 90°)."""
+    T = np.asarray(T_base_platform, dtype=np.float64)
+    r = np.asarray(pivot_mm, dtype=np.float64)
+    R = T[:3, :3]
+    uvw = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    return np.concatenate([T[:3, 3] - r + R @ r, uvw])
+
+
+class SimulatedHexapod:
+    """The ``Hexapod`` Protocol in simulation: quantised targets, repeatability error, finite
+    speed, faults on limits and stops. Thread-safe.
+
+    With ``realtime=True`` a move takes its duration (it sleeps in slices of ``slice_s`` and
+    a ``stop()`` from another thread halts it within one slice, at an interpolated pose);
+    either way ``clock_s`` adds up the simulated time the moves took."""
+
+    simulated = True
+
+    def __init__(
+        self,
+        *,
+        profile: HexapodProfile = SF3000_BS,
+        seed: int | None = 0,
+        repeatability: bool = True,
+        realtime: bool = False,
+        slice_s: float = 0.01,
+        name: str = "simulated",
+    ) -> None:
+        self.name = name
+        self.profile = profile
+        self.realtime = realtime
+        self.slice_s = slice_s
+        self._repeatable_error = repeatability
+        self._rng = np.random.default_rng(seed)
+        self._res = profile.resolution
+        self._limits = profile.limits
+        self._pivot = np.array(profile.pivot_mm, dtype=np.float64)
+        self._counts = np.zeros(6, dtype=np.int64)
+        """Encoder counts: the reported q is counts x resolution."""
+        self._true_offset = np.zeros(6)
+        """True minus reported q (repeatability error of the last arrival)."""
+        self._fault: str | None = None
+        self._clock_s = 0.0
+        self._moving = False
+        self._lock = threading.Lock()  # guards the state above
+        self._motion = threading.Lock()  # one move at a time
+        self._stop = threading.Event()
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        return True
+
+    @property
+    def limits(self) -> HexapodLimits:
+        return self._limits
+
+    @property
+    def pivot_mm(self) -> FloatArray:
+        with self._lock:
+            return self._pivot.copy()
+
+    @property
+    def fault(self) -> str | None:
+        with self._lock:
+            return self._fault
+
+    @property
+    def clock_s(self) -> float:
+        """Simulated time spent moving since construction (s)."""
+        with self._lock:
+            return self._clock_s
+
+    @property
+    def moving(self) -> bool:
+        with self._lock:
+            return self._moving
+
+    def q(self) -> FloatArray:
+        with self._lock:
+            return self._counts * self._res
+
+    def T_base_platform(self) -> FloatArray:
+        with self._lock:
+            return T_from_q(self._counts * self._res, pivot_mm=self._pivot)
+
+    def pivot_in_base_mm(self) -> FloatArray:
+        with self._lock:
+            return self._counts[:3] * self._res[:3] + self._pivot
+
+    def true_q(self) -> FloatArray:
+        """Ground truth (simulator only): the axis positions the platform really has."""
+        with self._lock:
+            return self._counts * self._res + self._true_offset
+
+    def true_T_base_platform(self) -> FloatArray:
+        """Ground truth (simulator only): the platform's real pose."""
+        with self._lock:
+            return T_from_q(self._counts * self._res + self._true_offset, pivot_mm=self._pivot)
+
+    # -- moves ------------------------------------------------------------------------------
+    def q_after_relative(
+        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> FloatArray:
+        with self._lock:
+            return self._quantised(self._relative_target(translation_mm, rotation_deg)) * self._res
+
+    def move_relative(self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike) -> None:
+        with self._motion:
+            with self._lock:
+                target = self._relative_target(translation_mm, rotation_deg)
+            self._execute(self._quantised(target))
+
+    def move_twist(self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float) -> None:
+        v, w = _vector3(v_mm_s, "v_mm_s"), _vector3(omega_deg_s, "omega_deg_s")
+        if not (np.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"dt_s must be a positive number of seconds, got {dt_s}")
+        for label, value, top, unit in (
+            ("linear", np.linalg.norm(v), self.profile.max_speed_mm_s, "mm/s"),
+            ("angular", np.linalg.norm(w), self.profile.max_speed_deg_s, "°/s"),
+        ):
+            if value > top * (1.0 + 1e-9):
+                self._refuse(f"{label} speed {value:.4g} {unit} exceeds the limit {top:g} {unit}")
+        # A constant twist for dt_s: the pivot moves by v dt and turns by exp(ω dt) about it.
+        self.move_relative(translation_mm=v * dt_s, rotation_deg=w * dt_s)
+
+    def move_absolute(self, q: npt.ArrayLike) -> None:
+        qa = np.asarray(q, dtype=np.float64)
+        if qa.shape != (6,) or not np.all(np.isfinite(qa)):
+            raise ValueError(f"q must be 6 finite numbers (X, Y, Z mm, U, V, W deg), got {q!r}")
+        with self._motion:
+            self._execute(self._quantised(qa))
+
+    def stop(self) -> None:
+        with self._lock:
+            self._fault = STOPPED_BY_OPERATOR
+            self._stop.set()
+
+    def clear_fault(self) -> None:
+        with self._lock:
+            self._fault = None
+            self._stop.clear()
+
+    def set_pivot(self, pivot_mm: npt.ArrayLike) -> None:
+        """Move the pivot (platform coordinates). As PI's SPI command, only while U = V = W = 0,
+        so that the platform does not move."""
+        r = _vector3(pivot_mm, "pivot_mm")
+        with self._lock:
+            if np.any(self._counts[3:] != 0):
+                raise DeviceError("the pivot can only be changed while U = V = W = 0")
+            T_true = T_from_q(self._counts * self._res + self._true_offset, pivot_mm=self._pivot)
+            self._pivot = r
+            self._true_offset = q_from_T(T_true, pivot_mm=r) - self._counts * self._res
+
+    # -- internals --------------------------------------------------------------------------
+    def _relative_target(
+        self, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> FloatArray:
+        """Axis positions after displacing the pivot by t and turning by θu about it (base
+        frame), from the reported pose; call with the lock held."""
+        t = _vector3(translation_mm, "translation_mm")
+        theta_u_deg = _vector3(rotation_deg, "rotation_deg")
+        q0 = self._counts * self._res
+        T0 = T_from_q(q0, pivot_mm=self._pivot)
+        p = q0[:3] + self._pivot  # the pivot in the base frame
+        R = rotation_from_theta_u(np.deg2rad(theta_u_deg))
+        T_move = make_T(R, p + t - R @ p)  # Trans(p + t) · R · Trans(-p)
+        return q_from_T(T_move @ T0, pivot_mm=self._pivot)
+
+    def _quantised(self, q: FloatArray) -> npt.NDArray[np.int64]:
+        return np.rint(q / self._res).astype(np.int64)
+
+    def _refuse(self, why: str) -> None:
+        """Fault, then raise HexapodLimitError; the platform has not moved."""
+        message = f"{why}; the hexapod did not move and is faulted until clear_fault()"
+        with self._lock:
+            self._fault = message
+        raise HexapodLimitError(message)
+
+    def _execute(self, target: npt.NDArray[np.int64]) -> None:
+        """Move to ``target`` counts; call with the motion lock held."""
+        with self._lock:
+            if self._fault is not None:
+                raise HexapodFaultError(f"hexapod is faulted ({self._fault}); clear_fault() first")
+            start = self._counts.copy()
+        q_target = target * self._res
+        lo, hi = np.asarray(self._limits.q_min), np.asarray(self._limits.q_max)
+        outside = [k for k in range(6) if not lo[k] - 1e-9 <= q_target[k] <= hi[k] + 1e-9]
+        if outside:
+            self._refuse(
+                "; ".join(
+                    f"axis {AXES[k]} target {q_target[k]:.4f} {_UNITS[k]} is outside its range "
+                    f"[{lo[k]:g}, {hi[k]:g}] {_UNITS[k]}"
+                    for k in outside
+                )
+            )
+        if np.array_equal(target, start):
+            return  # below the resolution: nothing moves
+        # The slowest axis sets the duration; all axes arrive together (linear in q).
+        duration_s = float(np.max(np.abs(target - start) * self._res / self.profile.max_speed))
+        offset = (
+            self._rng.uniform(-1.0, 1.0, 6) * self.profile.repeatability
+            if self._repeatable_error
+            else np.zeros(6)
+        )
+        if self.realtime:
+            self._run_realtime(start, target, offset, duration_s)
+        with self._lock:
+            self._counts, self._true_offset = target.copy(), offset
+            self._clock_s += duration_s
+
+    def _run_realtime(
+        self,
+        start: npt.NDArray[np.int64],
+        target: npt.NDArray[np.int64],
+        offset: FloatArray,
+        duration_s: float,
+    ) -> None:
+        with self._lock:
+            self._moving = True
+        t0 = time.monotonic()
+        try:
+            while (elapsed := time.monotonic() - t0) < duration_s:
+                stopped = self._stop.wait(min(self.slice_s, duration_s - elapsed))
+                elapsed = min(time.monotonic() - t0, duration_s)
+                here = np.rint(start + (target - start) * (elapsed / duration_s)).astype(np.int64)
+                with self._lock:
+                    self._counts, self._true_offset = here, offset
+                    if stopped:
+                        self._clock_s += elapsed
+                if stopped:
+                    raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
+        finally:
+            with self._lock:
+                self._moving = False
+
+
+def _vector3(value: npt.ArrayLike, label: str) -> FloatArray:
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{label} must be 3 finite numbers, got {value!r}")
+    return v

@@ -1,0 +1,412 @@
+"""Sample models for the simulator: procedural meshes of the paper's samples and user meshes.
+
+Every model is a triangle mesh in mm, in its own ``mesh`` frame: the canonical pose, with z
+pointing DOWN as in the ``oct`` frame, seen from -z (its visible top is its smallest z).
+The canonical pose puts the sample frame (the PCA frame of the visible surface, as the OCT
+would see it) at about the identity: long axis e1 along +x, e2 along +y, e3 along +z (into
+the sample), origin at the visible surface's centroid. ``T_mesh_sample`` stores that frame
+exactly as recomputed on the canonical mesh (close to, not equal to, the identity: the ray
+grid resamples the surface). A placement then puts the mesh at
+``T_oct_mesh = T_oct_sample @ invert_T(T_mesh_sample)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from server.servo.geometry import FloatArray, apply_T, invert_T, make_T
+from server.servo.pca import pca_frame
+
+SampleName = Literal["branch", "fly", "ant", "degraded-fly"]
+SAMPLE_NAMES: tuple[str, ...] = ("branch", "fly", "ant", "degraded-fly")
+SAMPLE_KINDS: dict[str, str] = {
+    "branch": "plant",
+    "fly": "chitin",
+    "ant": "chitin",
+    "degraded-fly": "chitin",
+}
+MESH_EXTENSIONS: tuple[str, ...] = (".stl", ".ply", ".obj")
+#: The paper's field of view (x, y, z) in mm; a sample mesh must fit it.
+FOV_MM: tuple[float, float, float] = (8.0, 9.0, 3.54)
+#: Lateral pitch of the ray grid that defines the visible surface (the paper's 20 µm).
+DEFAULT_PITCH_MM = 0.02
+#: Fewest visible points a user mesh must show at the default pitch (PCA needs a surface).
+MIN_VISIBLE_POINTS = 200
+
+
+class SampleMeshError(ValueError):
+    """A sample mesh cannot be used (missing, unreadable, empty, broken or the wrong size)."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampleModel:
+    """A rigid sample: its mesh in the canonical pose and its PCA (sample) frame."""
+
+    name: str
+    """``branch``, ``fly``, ``ant``, ``degraded-fly`` or a user's name."""
+    kind: str
+    """Optical kind (``plant``, ``chitin``, ``tissue``): the OCT simulator maps it to a material."""
+    mesh: o3d.geometry.TriangleMesh
+    """mm, in the mesh frame (canonical pose, z down). Shared by the cache: never modify it
+    in place; ``mesh_at`` returns a transformed copy."""
+    T_mesh_sample: FloatArray
+    """4x4: the sample (PCA) frame of the canonical visible surface, in the mesh frame."""
+
+    def T_frame_mesh(self, T_frame_sample: npt.ArrayLike) -> FloatArray:
+        """Where the mesh must be for the sample frame to be at ``T_frame_sample``."""
+        return np.asarray(T_frame_sample, dtype=np.float64) @ invert_T(self.T_mesh_sample)
+
+    def mesh_at(self, T_frame_mesh: npt.ArrayLike) -> o3d.geometry.TriangleMesh:
+        """A copy of the mesh mapped by ``T_frame_mesh`` (normals recomputed)."""
+        return _transformed(self.mesh, np.asarray(T_frame_mesh, dtype=np.float64))
+
+    def visible_points(
+        self, T_view_sample: npt.ArrayLike, *, pitch_mm: float = DEFAULT_PITCH_MM
+    ) -> FloatArray:
+        """The visible surface, in the view frame, with the sample frame at ``T_view_sample``."""
+        return visible_surface_points(
+            self.mesh, T_view_mesh=self.T_frame_mesh(T_view_sample), pitch_mm=pitch_mm
+        )
+
+
+def visible_surface_points(
+    mesh: o3d.geometry.TriangleMesh,
+    *,
+    T_view_mesh: npt.ArrayLike | None = None,
+    pitch_mm: float = DEFAULT_PITCH_MM,
+) -> FloatArray:
+    """What an OCT would see: (n, 3) first hits of rays cast along +z from above (the -z side),
+    one per cell of a regular xy grid in the view frame (cell centres at (i + ½) pitch, as the
+    A-scans of a volume whose origin is the view frame's), in view coordinates (mm)."""
+    if not pitch_mm > 0:
+        raise ValueError(f"pitch_mm must be positive, got {pitch_mm}")
+    T = np.eye(4) if T_view_mesh is None else np.asarray(T_view_mesh, dtype=np.float64)
+    V = apply_T(T, np.asarray(mesh.vertices))
+    F = np.asarray(mesh.triangles)
+    if len(V) == 0 or len(F) == 0:
+        return np.zeros((0, 3))
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    i0, j0 = np.floor(lo[:2] / pitch_mm - 0.5).astype(int)
+    i1, j1 = np.ceil(hi[:2] / pitch_mm - 0.5).astype(int)
+    n_rays = (i1 - i0 + 1) * (j1 - j0 + 1)
+    if n_rays > 50_000_000:
+        raise ValueError(f"{n_rays} rays at a {pitch_mm} mm pitch: the mesh is far too large")
+    xs = (np.arange(i0, i1 + 1) + 0.5) * pitch_mm
+    ys = (np.arange(j0, j1 + 1) + 0.5) * pitch_mm
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    z0 = lo[2] - 1.0
+    rays = np.zeros((gx.size, 6), dtype=np.float32)
+    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = gx.ravel(), gy.ravel(), z0, 1.0
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit)
+    return np.column_stack([gx.ravel()[hit], gy.ravel()[hit], z0 + t_hit[hit]])
+
+
+def visible_margin_mm(
+    model: SampleModel,
+    *,
+    T_oct_sample: npt.ArrayLike,
+    fov_mm: tuple[float, float, float] = FOV_MM,
+    pitch_mm: float = DEFAULT_PITCH_MM,
+) -> float:
+    """Smallest distance (mm) from the visible surface to a face of the field of view with
+    the sample frame at ``T_oct_sample``; negative when part of it is outside."""
+    P = model.visible_points(T_oct_sample, pitch_mm=pitch_mm)
+    if len(P) == 0:
+        return -np.inf
+    return float(min(P.min(), np.min(np.asarray(fov_mm) - P.max(axis=0))))
+
+
+def procedural_sample(name: str) -> SampleModel:
+    """The procedural model of one of the paper's samples (cached: treat it as read-only).
+    Accepts table2.json's spelling too (``"degraded fly"``)."""
+    key = name.strip().lower().replace(" ", "-").replace("_", "-")
+    if key not in SAMPLE_NAMES:
+        raise ValueError(f"unknown sample {name!r}; choose one of {', '.join(SAMPLE_NAMES)}")
+    return _procedural(key)
+
+
+@functools.cache
+def _procedural(name: str) -> SampleModel:
+    if name in ("fly", "degraded-fly"):
+        parts = _fly_parts()
+        intact = _merge(parts.values())
+        G, canonical, T_mesh_sample = _canonicalise(intact)
+        if name == "degraded-fly":
+            # The same rigid body with its legs and antennae gone (paper, test 10): same
+            # coordinates, same sample frame as the intact fly.
+            kept = [m for part, m in parts.items() if part not in ("legs", "antennae")]
+            canonical = _transformed(_merge(kept), G)
+    else:
+        raw = _branch() if name == "branch" else _ant()
+        _, canonical, T_mesh_sample = _canonicalise(raw)
+    return _model(name, SAMPLE_KINDS[name], canonical, T_mesh_sample)
+
+
+def load_sample_mesh(path: str | Path, *, name: str, kind: str = "tissue") -> SampleModel:
+    """A user's sample mesh (STL, PLY or OBJ, in mm), centred and canonicalised like the
+    procedural ones. Raises SampleMeshError with the reason when it cannot be used."""
+    p = Path(path)
+    if p.suffix.lower() not in MESH_EXTENSIONS:
+        raise SampleMeshError(
+            f"{p.name}: unknown mesh format {p.suffix or '(no extension)'!r}; "
+            f"use one of {', '.join(MESH_EXTENSIONS)}"
+        )
+    if not p.is_file():
+        raise SampleMeshError(f"{p}: no such file")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(p))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    # Open3D returns an empty mesh rather than raising on a file it cannot parse.
+    if len(V) == 0:
+        raise SampleMeshError(f"{p.name}: could not read a mesh (unreadable or broken file)")
+    if len(F) == 0:
+        raise SampleMeshError(f"{p.name}: the mesh has no triangles (is it a point cloud?)")
+    if not np.all(np.isfinite(V)):
+        raise SampleMeshError(
+            f"{p.name}: {int(np.sum(~np.isfinite(V).all(axis=1)))} vertices are "
+            "not finite (NaN or infinite coordinates)"
+        )
+    if F.min() < 0 or F.max() >= len(V):
+        raise SampleMeshError(f"{p.name}: triangles refer to vertices that do not exist")
+    mesh.remove_duplicated_vertices()
+    mesh.remove_degenerate_triangles()
+    mesh.remove_unreferenced_vertices()
+    if len(mesh.triangles) == 0:
+        raise SampleMeshError(f"{p.name}: every triangle is degenerate (zero area)")
+    _check_fits(mesh, label=p.name)
+    try:
+        _, canonical, T_mesh_sample = _canonicalise(mesh)
+    except _TooFewPoints as exc:
+        raise SampleMeshError(f"{p.name}: {exc}") from None
+    return _model(name, kind, canonical, T_mesh_sample)
+
+
+# -- procedural shapes (mesh frame before canonicalisation: z down, so "up" is -z) ------------
+
+
+def _ellipsoid(
+    center: npt.ArrayLike, radii: npt.ArrayLike, *, yaw_deg: float = 0.0, res: int = 16
+) -> o3d.geometry.TriangleMesh:
+    """An ellipsoid: a unit sphere scaled by ``radii``, turned by ``yaw_deg`` about z."""
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=res)
+    R = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    return _transformed(m, make_T(R @ np.diag(radii), center))
+
+
+def _tube(p0: npt.ArrayLike, p1: npt.ArrayLike, r0: float, r1: float) -> o3d.geometry.TriangleMesh:
+    """A capped truncated cone from p0 (radius r0) to p1 (radius r1)."""
+    a, b = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    m = o3d.geometry.TriangleMesh.create_cylinder(radius=1.0, height=1.0, resolution=10)
+    V = np.asarray(m.vertices).copy()
+    s = V[:, 2] + 0.5  # 0 at p0, 1 at p1
+    V[:, :2] *= (r0 + s * (r1 - r0))[:, None]
+    V[:, 2] = s * np.linalg.norm(b - a)
+    R = Rotation.align_vectors([b - a], [[0.0, 0.0, 1.0]])[0].as_matrix()
+    m.vertices = o3d.utility.Vector3dVector(V)
+    return _transformed(m, make_T(R, a))
+
+
+def _limb(points: npt.ArrayLike, radii: npt.ArrayLike) -> list[o3d.geometry.TriangleMesh]:
+    """A jointed limb (leg, antenna, stem): tubes along a polyline, a ball at each joint."""
+    P, r = np.asarray(points, dtype=np.float64), np.asarray(radii, dtype=np.float64)
+    parts = [_tube(P[k], P[k + 1], r[k], r[k + 1]) for k in range(len(P) - 1)]
+    parts += [_ellipsoid(P[k], [r[k]] * 3, res=8) for k in range(1, len(P) - 1)]
+    return parts
+
+
+def _merge(parts: Iterable[o3d.geometry.TriangleMesh]) -> o3d.geometry.TriangleMesh:
+    out = o3d.geometry.TriangleMesh()
+    for m in parts:
+        out += m
+    out.compute_vertex_normals()
+    return out
+
+
+def _branch() -> o3d.geometry.TriangleMesh:
+    """A piece of grape cane: a tapered stem bent in its plane, with a node near one end
+    that carries a bud on one side and a cut side shoot on the other. Its cross-section is
+    flattened (as a cane that dried on a slide): a round one would make its roll about the
+    long axis invisible to PCA."""
+    x = np.linspace(-1.5, 1.5, 9)
+    stem = np.column_stack([x, 0.12 * (x / 1.5) ** 2, np.zeros_like(x)])
+    parts = _limb(stem, np.linspace(0.3, 0.21, 9))
+    parts.append(_ellipsoid([-0.85, 0.0, 0.0], [0.22, 0.36, 0.34]))  # node (knot)
+    parts.append(_ellipsoid([-0.9, 0.36, 0.0], [0.14, 0.2, 0.15], yaw_deg=-25))  # bud
+    parts += _limb([[-0.8, -0.1, 0.0], [-0.45, -0.85, 0.0]], [0.17, 0.14])  # side shoot
+    return _transformed(_merge(parts), np.diag([1.0, 1.0, 0.7, 1.0]))
+
+
+def _fly_parts() -> dict[str, o3d.geometry.TriangleMesh]:
+    """A fly's parts: head, eyes, thorax, abdomen, two wings spread unequally, six legs in an
+    asymmetric posture hanging below the body, two antennae."""
+    body = [
+        _ellipsoid([1.12, 0.0, -0.02], [0.21, 0.31, 0.23]),  # head
+        _ellipsoid([1.15, 0.2, -0.05], [0.15, 0.13, 0.18]),  # compound eyes
+        _ellipsoid([1.15, -0.2, -0.05], [0.15, 0.13, 0.18]),
+        _ellipsoid([0.6, 0.0, -0.03], [0.38, 0.31, 0.27]),  # thorax
+        _ellipsoid([-0.43, 0.0, 0.0], [0.75, 0.34, 0.2]),  # abdomen
+    ]
+    wings = []
+    # One wing folded back over the abdomen, the other spread: as a fly often dries, and it
+    # keeps the left-right skewness, hence the sign of e2, well defined.
+    for side, spread_deg in ((1.0, 8.0), (-1.0, 30.0)):
+        yaw = side * (180.0 - spread_deg)
+        d = np.array([np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw)), 0.0])
+        root = np.array([0.55, side * 0.15, -0.25])
+        wings.append(_ellipsoid(root + 0.92 * d, [0.95, 0.22, 0.012], yaw_deg=yaw))
+    legs = []
+    for k, (x0, fwd) in enumerate(((0.75, 0.35), (0.6, 0.0), (0.45, -0.35))):
+        for side in (1.0, -1.0):
+            # The legs sit askew, splayed wider on the side of the wider-spread wing.
+            splay = (0.6, 0.7, 0.6)[k] if side > 0 else (1.2, 1.1, 1.25)[k]
+            hip = [x0, side * 0.12, 0.16]
+            knee = [x0 + 0.3 * fwd * splay, side * 0.45 * splay, 0.2]
+            foot = [x0 + 0.55 * fwd * splay, side * 0.7 * splay, 0.38]
+            legs += _limb([hip, knee, foot], [0.055, 0.05, 0.04])
+    antennae = []
+    for side, tip in ((1.0, [1.47, 0.16, -0.14]), (-1.0, [1.45, -0.1, -0.1])):
+        antennae += _limb([[1.29, side * 0.05, -0.1], tip], [0.04, 0.03])
+    return {
+        "body": _merge(body),
+        "wings": _merge(wings),
+        "legs": _merge(legs),
+        "antennae": _merge(antennae),
+    }
+
+
+def _ant() -> o3d.geometry.TriangleMesh:
+    """An ant: head with mandibles, thorax, petiole, gaster, six legs drawn in (as a dead ant's),
+    elbowed antennae. Legs and antennae are 70-140 µm thick: thinner ones would alias on the
+    A-scan grid and make the PCA frame jitter."""
+    parts = [
+        _ellipsoid([0.95, 0.0, 0.0], [0.24, 0.22, 0.17]),  # head
+        _ellipsoid([0.38, 0.0, -0.02], [0.34, 0.15, 0.16]),  # thorax (mesosoma)
+        _ellipsoid([-0.07, 0.0, 0.0], [0.07, 0.07, 0.11]),  # petiole node
+        _ellipsoid([-0.68, 0.0, 0.02], [0.55, 0.42, 0.28]),  # gaster
+    ]
+    parts += _limb([[0.05, 0.0, 0.02], [-0.18, 0.0, 0.02]], [0.05, 0.06])  # waist
+    for side in (1.0, -1.0):
+        parts += _limb(
+            [[1.17, side * 0.1, 0.04], [1.33, side * 0.07, 0.05], [1.38, -side * 0.03, 0.05]],
+            [0.06, 0.05, 0.035],
+        )  # mandibles
+    for k, (x0, fwd) in enumerate(((0.6, 0.5), (0.4, 0.0), (0.2, -0.6))):
+        for side in (1.0, -1.0):
+            splay = 1.0 + 0.5 * side * (k - 1)  # askew: fore legs out on one side
+            hip = [x0, side * 0.1, 0.1]
+            knee = [x0 + 0.35 * fwd * splay, side * 0.3 * splay, 0.08]
+            ankle = [x0 + 0.7 * fwd * splay, side * 0.54 * splay, 0.14]
+            foot = [x0 + 0.85 * fwd * splay, side * 0.63 * splay, 0.18]
+            parts += _limb([hip, knee, ankle, foot], [0.07, 0.065, 0.055, 0.045])
+    for side, tip in ((1.0, [1.55, 0.55, -0.1]), (-1.0, [1.62, -0.4, -0.08])):
+        elbow = [1.35, side * 0.3, -0.2]
+        parts += _limb([[1.1, side * 0.1, -0.12], elbow, tip], [0.05, 0.045, 0.04])
+    return _merge(parts)
+
+
+# -- canonical pose -------------------------------------------------------------------------
+
+
+class _TooFewPoints(ValueError):
+    pass
+
+
+def _canonicalise(
+    mesh: o3d.geometry.TriangleMesh, *, iterations: int = 6
+) -> tuple[FloatArray, o3d.geometry.TriangleMesh, FloatArray]:
+    """(G, G·mesh, T_mesh_sample): the affine map G (a rigid motion, times a mirror where
+    needed) that puts the mesh's sample frame at about the identity, keeping its visible
+    side up, and the sample frame recomputed on the result."""
+    G = np.eye(4)
+    current = mesh
+    frame = _frame(current)
+    if frame[2, 2] < 0:
+        # e3 = e1 x e2 points up, out of the visible surface: turning it down would hide that
+        # surface. Which way e3 points is intrinsic to the body (e1, e2 follow its skewness),
+        # so mirror it instead: y -> -y flips e3 and keeps the visible side up.
+        G = np.diag([1.0, -1.0, 1.0, 1.0])
+        current = _transformed(mesh, G)
+        frame = _frame(current)
+    best = (np.inf, G, current, frame)
+    for _ in range(iterations):
+        G = invert_T(frame) @ G
+        current = _transformed(mesh, G)
+        frame = _frame(current)
+        # The ray grid resamples the surface after each step, so the fixed point is only
+        # approximate: keep the iterate closest to the identity.
+        residual = np.abs(frame[:3, 3]).max() + np.abs(frame[:3, :3] - np.eye(3)).max()
+        if residual < best[0]:
+            best = (residual, G, current, frame)
+        if residual < 1e-4:
+            break
+    return best[1], best[2], best[3]
+
+
+def _frame(mesh: o3d.geometry.TriangleMesh) -> FloatArray:
+    P = visible_surface_points(mesh)
+    if len(P) < MIN_VISIBLE_POINTS:
+        raise _TooFewPoints(
+            f"only {len(P)} visible points at a {DEFAULT_PITCH_MM} mm pitch: the mesh is "
+            f"too small (extent {_extent_text(mesh)} mm; is it in metres rather than mm?)"
+        )
+    return pca_frame(P).T_oct_sample
+
+
+def _check_fits(mesh: o3d.geometry.TriangleMesh, *, label: str) -> None:
+    # Extents along the vertices' principal axes, sorted, against the sorted FOV: a sample
+    # may be turned to fit, and nothing here is canonical yet.
+    extent = _extents(mesh)
+    if np.any(extent > np.sort(FOV_MM)[::-1]):
+        raise SampleMeshError(
+            f"{label}: the mesh measures {_extent_text(mesh)} mm and cannot fit the "
+            f"{' x '.join(f'{v:g}' for v in FOV_MM)} mm field of view (is it in mm? a mesh in "
+            "µm is 1000 times too big)"
+        )
+
+
+def _extents(mesh: o3d.geometry.TriangleMesh) -> FloatArray:
+    """Extents (mm) along the principal axes of the vertices, largest first."""
+    V = np.asarray(mesh.vertices)
+    Q = V - V.mean(axis=0)
+    _, axes = np.linalg.eigh(Q.T @ Q)
+    return np.sort(np.ptp(Q @ axes, axis=0))[::-1]
+
+
+def _extent_text(mesh: o3d.geometry.TriangleMesh) -> str:
+    return " x ".join(f"{v:.3g}" for v in _extents(mesh))
+
+
+def _transformed(mesh: o3d.geometry.TriangleMesh, A: FloatArray) -> o3d.geometry.TriangleMesh:
+    """A copy of the mesh mapped by the affine A; a mirror (det < 0) also flips the winding
+    so that the normals still point out."""
+    F = np.asarray(mesh.triangles)
+    if np.linalg.det(A[:3, :3]) < 0:
+        F = F[:, [0, 2, 1]]
+    out = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(apply_T(A, np.asarray(mesh.vertices))),
+        o3d.utility.Vector3iVector(np.ascontiguousarray(F)),
+    )
+    out.compute_vertex_normals()
+    return out
+
+
+def _model(
+    name: str, kind: str, mesh: o3d.geometry.TriangleMesh, T_mesh_sample: FloatArray
+) -> SampleModel:
+    T = np.array(T_mesh_sample, dtype=np.float64)
+    T.flags.writeable = False
+    mesh.compute_vertex_normals()
+    mesh.compute_triangle_normals()
+    return SampleModel(name=name, kind=kind, mesh=mesh, T_mesh_sample=T)
