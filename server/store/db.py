@@ -1,0 +1,173 @@
+"""Opening the sessions database: engine, sessions, and Alembic migrations on open.
+
+``open_database(data_dir)`` gives an embedded SQLite file ``<data_dir>/octservo.sqlite3``
+(WAL journal, foreign keys enforced); any SQLAlchemy URL works instead, e.g.
+``postgresql+psycopg://user@host/octservo`` for a lab with several rigs. Opening always runs
+``alembic upgrade head``, so a new data dir gets the schema and an older one is migrated.
+
+Alembic is configured in code (no ``alembic.ini``). To write a new revision after changing
+the models::
+
+    from alembic import command
+    from server.store.db import alembic_config
+    command.revision(alembic_config("sqlite:///scratch.sqlite3"), autogenerate=True,
+                     message="what changed")
+
+(upgrade the scratch database to head first, so autogenerate sees only the change).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import orm
+from sqlalchemy.orm import Session
+from sqlalchemy.pool import StaticPool
+
+from server.store.audit import add_audit, commit
+from server.store.models import JobState, ServoJob, utcnow
+
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+DB_FILENAME = "octservo.sqlite3"
+#: How long a SQLite writer waits for another one (a servo loop and a request, say).
+SQLITE_BUSY_TIMEOUT_S = 30.0
+
+
+def default_url(data_dir: Path) -> str:
+    return f"sqlite:///{(Path(data_dir) / DB_FILENAME).resolve().as_posix()}"
+
+
+def alembic_config(url: str | None = None, *, connection: sa.Connection | None = None) -> Config:
+    """An Alembic configuration for this package's migrations, without an ini file."""
+    cfg = Config()
+    cfg.set_main_option("script_location", MIGRATIONS_DIR.as_posix())
+    cfg.set_main_option("path_separator", "os")
+    if url is not None:
+        # ConfigParser interpolation: a '%' in a password must be doubled.
+        cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    if connection is not None:
+        cfg.attributes["connection"] = connection
+    return cfg
+
+
+def _is_memory_sqlite(url: sa.URL) -> bool:
+    return url.get_backend_name() == "sqlite" and url.database in (None, "", ":memory:")
+
+
+def _sqlite_on_connect(dbapi_connection: Any, _record: Any) -> None:
+    if not isinstance(dbapi_connection, sqlite3.Connection):
+        return
+    cur = dbapi_connection.cursor()
+    try:
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute(f"PRAGMA busy_timeout={int(SQLITE_BUSY_TIMEOUT_S * 1000)}")
+        # WAL: readers (the console) never block the writer (a servo job's trace).
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+    finally:
+        cur.close()
+
+
+def create_engine(url: str, *, echo: bool = False) -> sa.Engine:
+    """A SQLAlchemy engine; SQLite gets foreign keys, WAL and a busy timeout on every connect."""
+    parsed = sa.make_url(url)
+    kwargs: dict[str, Any] = {"echo": echo}
+    if _is_memory_sqlite(parsed):
+        # One shared connection, else every connection would see its own empty database.
+        kwargs |= {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
+    elif parsed.get_backend_name() != "sqlite":
+        kwargs["pool_pre_ping"] = True
+    engine = sa.create_engine(parsed, **kwargs)
+    if parsed.get_backend_name() == "sqlite":
+        sa.event.listen(engine, "connect", _sqlite_on_connect)
+    return engine
+
+
+def upgrade(engine: sa.Engine, revision: str = "head") -> None:
+    """Run the Alembic migrations up to ``revision`` on ``engine``'s database."""
+    with engine.begin() as connection:
+        command.upgrade(alembic_config(connection=connection), revision)
+
+
+def current_revision(engine: sa.Engine) -> str | None:
+    with engine.connect() as connection:
+        return MigrationContext.configure(connection).get_current_revision()
+
+
+def head_revision() -> str | None:
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+@dataclasses.dataclass
+class Database:
+    """An open sessions database: ``with db.session() as s: ...``."""
+
+    url: str
+    """SQLAlchemy URL."""
+    data_dir: Path | None = None
+    """Root of the bulk files, when opened through ``open_database``."""
+    migrate: bool = True
+    """Run ``alembic upgrade head`` on open."""
+    echo: bool = False
+    engine: sa.Engine = dataclasses.field(init=False)
+    sessionmaker: orm.sessionmaker[Session] = dataclasses.field(init=False)
+
+    def __post_init__(self) -> None:
+        self.engine = create_engine(self.url, echo=self.echo)
+        # expire_on_commit=False: the repository returns objects the API serialises after commit.
+        self.sessionmaker = orm.sessionmaker(self.engine, expire_on_commit=False)
+        if self.migrate:
+            upgrade(self.engine)
+
+    def session(self) -> Session:
+        return self.sessionmaker()
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def __enter__(self) -> Database:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_database(data_dir: Path, url: str | None = None, *, echo: bool = False) -> Database:
+    """Open (creating and migrating as needed) the store rooted at ``data_dir``.
+
+    ``url`` None means the embedded SQLite file in ``data_dir``."""
+    data_dir = Path(data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    return Database(url or default_url(data_dir), data_dir=data_dir, echo=echo)
+
+
+def mark_interrupted_jobs(session: Session, *, actor: str = "system") -> int:
+    """On server start: jobs an earlier process left queued or running become ``interrupted``.
+
+    Returns how many; each is audited. Commits."""
+    jobs = session.scalars(
+        sa.select(ServoJob).where(ServoJob.state.in_([JobState.QUEUED, JobState.RUNNING]))
+    ).all()
+    now = utcnow()
+    for job in jobs:
+        was = job.state
+        job.state = JobState.INTERRUPTED
+        job.reason = f"the server stopped while the job was {was.value}"
+        job.ended_at = now
+        add_audit(
+            session,
+            actor=actor,
+            action="job.interrupt",
+            target=f"job/{job.id}",
+            detail={"was": was},
+        )
+    commit(session)
+    return len(jobs)

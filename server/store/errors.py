@@ -1,0 +1,27 @@
+"""Errors of the sessions store; the API maps them to HTTP problems (404, 409, 500)."""
+
+from __future__ import annotations
+
+
+class StoreError(Exception):
+    """Base of the store's own errors."""
+
+
+class NotFoundError(StoreError, LookupError):
+    """No such row."""
+
+
+class ConflictError(StoreError, ValueError):
+    """The request conflicts with what is stored (a duplicate, an object still in use, …)."""
+
+
+class JobStateError(ConflictError):
+    """A servo job cannot go from its current state to the one asked for."""
+
+
+class ImmutableBiopsyError(StoreError, RuntimeError):
+    """Something tried to change a stored biopsy; biopsies are never overwritten."""
+
+
+class StoreIntegrityError(StoreError, RuntimeError):
+    """A stored file is missing or no longer matches the SHA-256 recorded for it."""

@@ -1,0 +1,204 @@
+"""Servo jobs and their per-iteration traces."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy.typing as npt
+import sqlalchemy as sa
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.store.audit import add_audit, commit, flush, page
+from server.store.errors import ConflictError, JobStateError, NotFoundError
+from server.store.jsonable import float_list, to_jsonable
+from server.store.models import Biopsy, BiopsyRole, JobState, ServoJob, TraceRow, utcnow
+
+# Allowed job transitions; a terminal state never changes again.
+_NEXT_STATES: dict[JobState, frozenset[JobState]] = {
+    JobState.QUEUED: frozenset(
+        {JobState.RUNNING, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
+    ),
+    JobState.RUNNING: frozenset(
+        {JobState.CONVERGED, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
+    ),
+}
+
+
+def create_job(
+    session: Session, *, reference_biopsy: Biopsy, params: Mapping[str, Any] | Any, created_by: str
+) -> ServoJob:
+    """A queued servo job to reposition to ``reference_biopsy``'s pose. ``params`` is a
+    mapping or a dataclass (the loop's ServoParams)."""
+    if reference_biopsy.role is not BiopsyRole.REFERENCE:
+        raise ValueError(f"biopsy {reference_biopsy.id} is a follow-up, not a reference")
+    job = ServoJob(
+        reference_biopsy_id=reference_biopsy.id,
+        params=to_jsonable(params),
+        state=JobState.QUEUED,
+        iteration=0,
+        created_at=utcnow(),
+        created_by=created_by,
+    )
+    session.add(job)
+    flush(session)
+    add_audit(
+        session,
+        actor=created_by,
+        action="job.create",
+        target=f"job/{job.id}",
+        detail={"reference_biopsy_id": reference_biopsy.id},
+    )
+    commit(session)
+    return job
+
+
+def get_job(session: Session, job_id: int) -> ServoJob | None:
+    return session.get(ServoJob, job_id)
+
+
+def list_jobs(
+    session: Session,
+    *,
+    state: JobState | str | None = None,
+    reference_biopsy: Biopsy | None = None,
+    offset: int = 0,
+    limit: int = 100,
+) -> list[ServoJob]:
+    """Jobs, newest first."""
+    offset, limit = page(offset, limit)
+    q = sa.select(ServoJob).order_by(ServoJob.id.desc()).offset(offset).limit(limit)
+    if state is not None:
+        q = q.where(ServoJob.state == JobState(state))
+    if reference_biopsy is not None:
+        q = q.where(ServoJob.reference_biopsy_id == reference_biopsy.id)
+    return list(session.scalars(q))
+
+
+def update_job_state(
+    session: Session,
+    job: ServoJob,
+    *,
+    state: JobState | str,
+    reason: str | None = None,
+    error: npt.ArrayLike | None = None,
+    iteration: int | None = None,
+    followup_biopsy: Biopsy | None = None,
+    actor: str = "system",
+) -> ServoJob:
+    """Move ``job`` to ``state`` (queued → running → converged/failed/stopped/interrupted).
+
+    The change is a compare-and-set on the state read from the database, so two writers (the
+    loop ending a job, a request stopping it) cannot both win: the loser gets JobStateError.
+    Sets ``started_at`` on running and ``ended_at`` on a terminal state. Commits."""
+    new = JobState(state)
+    # Re-read: the caller's object may be stale or belong to another session (the loop's).
+    job_id = job.id
+    fresh = session.get(ServoJob, job_id, populate_existing=True)
+    if fresh is None:
+        raise NotFoundError(f"no job {job_id}")
+    job = fresh
+    current = job.state
+    if new not in _NEXT_STATES.get(current, frozenset()):
+        raise JobStateError(f"job {job.id} is {current.value}; it cannot become {new.value}")
+    now = utcnow()
+    values: dict[str, Any] = {"state": new}
+    if reason is not None:
+        values["reason"] = reason
+    if error is not None:
+        values["error"] = float_list(error, shape=(6,), name="error")
+    if iteration is not None:
+        values["iteration"] = int(iteration)
+    if followup_biopsy is not None:
+        values["followup_biopsy_id"] = followup_biopsy.id
+    if new is JobState.RUNNING:
+        values["started_at"] = now
+    if new.terminal:
+        values["ended_at"] = now
+    result = session.execute(
+        sa.update(ServoJob)
+        .where(ServoJob.id == job.id, ServoJob.state == current)
+        .values(**values)
+        .execution_options(synchronize_session=False)
+    )
+    if result.rowcount != 1:  # type: ignore[attr-defined]
+        session.rollback()
+        raise JobStateError(f"job {job.id} changed state concurrently; it is no longer {current}")
+    add_audit(
+        session,
+        actor=actor,
+        action=f"job.{new.value}",
+        target=f"job/{job.id}",
+        detail={"from": current.value, "reason": reason},
+    )
+    commit(session)
+    session.refresh(job)
+    return job
+
+
+_TRACE_COLUMNS = ("iteration", "time_s", "T_oct_sample", "error", "v_c", "robot_q", "n_points")
+
+
+def _record_dict(record: Any) -> dict[str, Any]:
+    if isinstance(record, Mapping):
+        return dict(record)
+    if dataclasses.is_dataclass(record) and not isinstance(record, type):
+        return {f.name: getattr(record, f.name) for f in dataclasses.fields(record)}
+    raise TypeError(f"a trace record is a mapping or a dataclass, not {type(record).__name__}")
+
+
+def append_trace(session: Session, job: ServoJob, records: Iterable[Any]) -> list[TraceRow]:
+    """Store iteration records (the loop's ``IterationRecord``s or mappings with the same
+    fields; ``timings_s`` or ``timings``) and advance the job's ``iteration`` and ``error`` to
+    the latest. Fields beyond the trace columns go to ``extra``. Commits."""
+    rows: list[TraceRow] = []
+    for record in records:
+        d = _record_dict(record)
+        missing = [k for k in _TRACE_COLUMNS if k not in d]
+        if missing:
+            raise ValueError(f"trace record lacks {missing}")
+        timings = d.pop("timings_s", None) or d.pop("timings", None) or {}
+        rows.append(
+            TraceRow(
+                job_id=job.id,
+                iteration=int(d.pop("iteration")),
+                time_s=float(d.pop("time_s")),
+                T_oct_sample=float_list(d.pop("T_oct_sample"), shape=(4, 4), name="T_oct_sample"),
+                error=float_list(d.pop("error"), shape=(6,), name="error"),
+                v_c=float_list(d.pop("v_c"), shape=(6,), name="v_c"),
+                robot_q=float_list(d.pop("robot_q"), shape=(6,), name="robot_q"),
+                n_points=int(d.pop("n_points")),
+                timings=to_jsonable(timings),
+                extra=to_jsonable(d),
+            )
+        )
+    if not rows:
+        return rows
+    last = max(rows, key=lambda r: r.iteration)
+    try:
+        session.add_all(rows)
+        session.flush()
+        # A conditional UPDATE, not an attribute change: ``job`` may belong to another session.
+        session.execute(
+            sa.update(ServoJob)
+            .where(ServoJob.id == job.id, ServoJob.iteration <= last.iteration + 1)
+            .values(iteration=last.iteration + 1, error=last.error)
+            .execution_options(synchronize_session=False)
+        )
+        commit(session)
+    except IntegrityError:
+        session.rollback()
+        raise ConflictError(f"job {job.id} already has some of these iterations") from None
+    return rows
+
+
+def get_trace(session: Session, job: ServoJob, *, since_iteration: int = -1) -> list[TraceRow]:
+    """The job's trace rows with iteration > ``since_iteration``, in order."""
+    q = (
+        sa.select(TraceRow)
+        .where(TraceRow.job_id == job.id, TraceRow.iteration > since_iteration)
+        .order_by(TraceRow.iteration)
+    )
+    return list(session.scalars(q))
