@@ -19,7 +19,9 @@ from server.servo.geometry import FloatArray, make_T
 #: Consecutive-eigenvalue ratio under which two axes count as a near tie (unobservable).
 DEFAULT_MIN_EIGEN_RATIO = 1.05
 #: |standardised third moment| under which an axis's sign is decided by the reference frame.
-DEFAULT_MIN_SKEWNESS = 0.05
+#: Conservative: a servo starts within tens of degrees of its reference, where the closest
+#: sign is right, while a weak moment can change sign with the view (the ant's does).
+DEFAULT_MIN_SKEWNESS = 0.3
 
 
 @dataclasses.dataclass(frozen=True)

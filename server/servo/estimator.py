@@ -1,0 +1,245 @@
+"""Pose of the sample from one C-scan: surface → segmentation → PCA (→ ICP), timed per stage
+(SPEC §2; paper, section II-B).
+
+``method="pca"`` is the paper's: ``T_oct_sample`` is the PCA frame of the segmented cloud
+(eqs. 1-8) with the deterministic axis order and signs of ``pca_frame``; where a sign is
+ill-conditioned, the one closest to the previous estimate (else the reference) wins.
+``method="pca+icp"`` (ours, SPEC §2.5) refines it by ICP of the current cloud onto the
+reference cloud: ``T_oct_sample = inv(T_icp) · T_oct_sample_ref``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from server.devices.interfaces import Volume
+from server.servo.geometry import FloatArray, invert_T
+from server.servo.icp import IcpParams, ReferenceModel, refine_pose
+from server.servo.pca import DEFAULT_MIN_EIGEN_RATIO, pca_frame
+from server.servo.segmentation import Segmentation, SegmentationParams, segment
+from server.servo.surface import extract_surface
+
+Method = Literal["pca", "pca+icp"]
+PlaneHint = tuple[npt.ArrayLike, npt.ArrayLike]
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseQuality:
+    """How far a pose estimate can be trusted."""
+
+    n_points: int
+    """Points in the segmented cloud."""
+    eigenvalues_mm2: FloatArray
+    """(3,) covariance eigenvalues, decreasing (NaN when there are too few points)."""
+    eigen_ratios: FloatArray
+    """(λ1/λ2, λ2/λ3)."""
+    degenerate: bool
+    """A near tie of eigenvalues: two PCA axes are unobservable (or too few points)."""
+    touches_fov_border: bool
+    """The cloud is cut off by the field of view (lateral border or top of the depth range):
+    the centroid is biased, the loop must not trust it."""
+    icp_fitness: float | None
+    """Share of the current cloud matched in the reference (None for ``method="pca"``)."""
+    icp_rmse_mm: float | None
+    """RMS distance of the ICP matches."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """The sample's pose in one C-scan."""
+
+    T_oct_sample: FloatArray
+    """4x4 (mm). All NaN when the cloud has fewer than 4 points: check ``quality.n_points``."""
+    quality: PoseQuality
+    points_mm: FloatArray
+    """The segmented cloud (n, 3), oct frame."""
+    method: str
+    timings_s: dict[str, float]
+    """Seconds per stage: "surface", "segment", "pca", "icp", "total"."""
+    T_oct_pca: FloatArray | None = None
+    """The PCA frame of this cloud (equal to ``T_oct_sample`` for ``method="pca"``)."""
+    icp_init: str | None = None
+    """Which ICP initialisation won ("pca", "previous", "pca-tracked", "pca-flip-x", …)."""
+
+
+def make_reference(
+    volume_or_points: Volume | npt.ArrayLike,
+    *,
+    params: SegmentationParams,
+    platform_plane_hint: PlaneHint | None = None,
+    T_oct_sample: npt.ArrayLike | None = None,
+    icp_params: IcpParams | None = None,
+) -> ReferenceModel:
+    """The reference model from the reference biopsy: its volume (segmented with ``params``)
+    or its already segmented (n, 3) cloud. ``T_oct_sample``: the stored reference pose, if
+    any (default: the cloud's PCA frame); the loop's s* must be this same frame."""
+    if isinstance(volume_or_points, Volume):
+        seg = _segment(volume_or_points, params, platform_plane_hint)
+        points = seg.points_mm
+    else:
+        points = np.asarray(volume_or_points, dtype=np.float64)
+    return ReferenceModel(points, T_oct_sample=T_oct_sample, params=icp_params)
+
+
+def _segment(volume: Volume, params: SegmentationParams, hint: PlaneHint | None) -> Segmentation:
+    surface = extract_surface(
+        volume.data,
+        volume.voxel_size_um,
+        threshold=params.threshold,
+        run_length=params.run_length,
+        strong_threshold=params.strong_threshold,
+    )
+    return segment(surface, params=params, platform_plane_hint=hint)
+
+
+class PoseEstimator:
+    """Volume → ``PoseEstimate``. One per reference (it holds the reference model)."""
+
+    def __init__(
+        self,
+        *,
+        method: Method = "pca+icp",
+        params: SegmentationParams,
+        reference: ReferenceModel | None = None,
+        min_eigen_ratio: float = DEFAULT_MIN_EIGEN_RATIO,
+    ) -> None:
+        if method not in ("pca", "pca+icp"):
+            raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
+        if method == "pca+icp" and reference is None:
+            raise ValueError("method 'pca+icp' needs a reference model (make_reference)")
+        self.method: Method = method
+        self.params = params
+        self.reference = reference
+        self.min_eigen_ratio = min_eigen_ratio
+        # The last estimate this estimator returned: when the caller passes it back as the
+        # previous one, its PCA-to-object offset carries the new PCA frame into the
+        # reference's convention, following the motion since (see icp.initialisations).
+        self._last: PoseEstimate | None = None
+
+    def estimate(
+        self,
+        volume: Volume,
+        *,
+        platform_plane_hint: PlaneHint | None = None,
+        previous_T_oct_sample: npt.ArrayLike | None = None,
+    ) -> PoseEstimate:
+        """The sample's pose in ``volume``. ``platform_plane_hint``: (point, unit normal) of
+        the platform's top in the oct frame, from the hand-eye estimate and the robot's
+        pose; ``previous_T_oct_sample``: the last good estimate (ideally moved forward by
+        the commanded motion), which a disagreeing PCA initialisation cannot override."""
+        t0 = time.perf_counter()
+        p = self.params
+        surface = extract_surface(
+            volume.data,
+            volume.voxel_size_um,
+            threshold=p.threshold,
+            run_length=p.run_length,
+            strong_threshold=p.strong_threshold,
+        )
+        t1 = time.perf_counter()
+        seg = segment(surface, params=p, platform_plane_hint=platform_plane_hint)
+        t2 = time.perf_counter()
+        return self.estimate_points(
+            seg.points_mm,
+            touches_fov_border=seg.touches_fov_border,
+            previous_T_oct_sample=previous_T_oct_sample,
+            timings={"surface": t1 - t0, "segment": t2 - t1},
+            t_start=t0,
+        )
+
+    def estimate_points(
+        self,
+        points_mm: npt.ArrayLike,
+        *,
+        touches_fov_border: bool = False,
+        previous_T_oct_sample: npt.ArrayLike | None = None,
+        timings: dict[str, float] | None = None,
+        t_start: float | None = None,
+    ) -> PoseEstimate:
+        """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages)."""
+        t0 = time.perf_counter() if t_start is None else t_start
+        timings = {} if timings is None else timings
+        t1 = time.perf_counter()
+        P = np.asarray(points_mm, dtype=np.float64)
+        prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
+        if len(P) < 4:
+            nan = np.full(3, np.nan)
+            quality = PoseQuality(
+                n_points=len(P),
+                eigenvalues_mm2=nan,
+                eigen_ratios=nan[:2],
+                degenerate=True,
+                touches_fov_border=touches_fov_border,
+                icp_fitness=None,
+                icp_rmse_mm=None,
+            )
+            timings.update(pca=0.0, icp=0.0, total=time.perf_counter() - t0)
+            return PoseEstimate(np.full((4, 4), np.nan), quality, P, self.method, timings)
+
+        if prev is not None:
+            # Tracking: between two iterations the sample turns by a few degrees at most, so
+            # the sign closest to the last estimate is right even where a third moment is
+            # strong but changes sign with the view (the ant's does); the loop's jump check
+            # catches what is left. The moments sign the first estimate and the reference.
+            frame = pca_frame(P, R_reference=prev[:3, :3], min_skewness=math.inf)
+        else:
+            R_ref = None if self.reference is None else self.reference.T_oct_sample[:3, :3]
+            frame = pca_frame(P, R_reference=R_ref)
+        T = frame.T_oct_sample
+        t2 = time.perf_counter()
+        timings["pca"] = t2 - t1
+
+        fitness = rmse = None
+        init = None
+        if self.method == "pca+icp":
+            assert self.reference is not None
+            T, res = refine_pose(
+                self.reference, P, T_pca=T, T_previous=prev, **self._memory(T, prev)
+            )
+            fitness, rmse, init = res.fitness, res.inlier_rmse_mm, res.init
+        t3 = time.perf_counter()
+        timings["icp"] = t3 - t2
+        timings["total"] = t3 - t0
+        quality = PoseQuality(
+            n_points=len(P),
+            eigenvalues_mm2=frame.eigenvalues_mm2,
+            eigen_ratios=frame.eigen_ratios,
+            degenerate=frame.degenerate(self.min_eigen_ratio),
+            touches_fov_border=touches_fov_border,
+            icp_fitness=fitness,
+            icp_rmse_mm=rmse,
+        )
+        out = PoseEstimate(
+            T_oct_sample=T,
+            quality=quality,
+            points_mm=P,
+            method=self.method,
+            timings_s=timings,
+            T_oct_pca=frame.T_oct_sample,
+            icp_init=init,
+        )
+        self._last = out
+        return out
+
+    def _memory(self, T_pca: FloatArray, prev: FloatArray | None) -> dict[str, FloatArray]:
+        """Initialisations from the last estimate, when ``prev`` is that very estimate: the
+        new PCA frame carried into the reference's convention by the last PCA-to-object
+        offset ("T_tracked"), and the previous pose moved by the centroid's displacement
+        ("T_shifted"). Both follow the motion since, which ``prev`` alone does not."""
+        last = self._last
+        if prev is None or last is None or last.T_oct_pca is None:
+            return {}
+        if not np.allclose(prev, last.T_oct_sample, atol=1e-9):
+            return {}
+        shifted = prev.copy()
+        shifted[:3, 3] += T_pca[:3, 3] - last.T_oct_pca[:3, 3]
+        return {
+            "T_tracked": T_pca @ (invert_T(last.T_oct_pca) @ last.T_oct_sample),
+            "T_shifted": shifted,
+        }

@@ -1,0 +1,317 @@
+"""ICP refinement of the pose against the reference cloud (SPEC §2.5, our addition).
+
+Point-to-plane ICP (Open3D) with a Tukey robust kernel, coarse to fine, of the CURRENT cloud
+(source) onto the REFERENCE cloud (target). That direction matters when the sample has lost
+parts since the reference (the paper's test 10, the degraded fly): every current point still
+has a true match in the reference, not the other way round. The reference's downsampled
+cloud, its normals and a KD-tree are built once (``ReferenceModel``).
+
+``T_ref_cur`` maps current points onto the reference; with the reference's object frame
+``T_oct_sample_ref``, the current pose is ``T_oct_sample = inv(T_ref_cur) · T_oct_sample_ref``.
+
+Accuracy (measured on ray-cast clouds of an asymmetric blob, re-sampled on the grid after
+the motion): the coarse scales run on voxel-downsampled clouds, all points (small clouds
+with partial overlap diverge otherwise); the finest on the current cloud at full density
+(voxel averaging of the source biases the result by ~0.02°), with faces steeper than
+``max_incidence_deg`` left out of both clouds (the rim, where the visible extent and the
+normals differ between two scans, biases it by ~0.05°). A scale that loses every match
+(divergence) is undone.
+
+Initialisation (``refine_pose``): the PCA frame of the current cloud can flip (a sign or
+an axis swap) when the sample has changed, so a PCA initialisation whose rotation disagrees
+with the previous estimate's is never used; without a previous estimate, the PCA frame's
+sign flips are tried too. All candidates run the coarse scales; the best fit goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from server.servo.geometry import FloatArray, invert_T, make_T, theta_u
+from server.servo.pca import pca_frame
+
+_reg = o3d.pipelines.registration
+
+
+@dataclasses.dataclass(frozen=True)
+class IcpParams:
+    """Parameters of the multi-scale ICP."""
+
+    voxel_mm: float = 0.05
+    """Voxel size of the downsampled clouds (the reference; the current at coarse scales)."""
+    normal_radius_mm: float = 0.15
+    """Neighbourhood radius of the normals (at most 30 neighbours)."""
+    max_correspondence_mm: tuple[float, ...] = (0.5, 0.2, 0.08)
+    """Correspondence distance of each scale, coarse to fine; the last one is "fine"."""
+    max_iterations: tuple[int, ...] = (30, 30, 50)
+    """Iterations per scale."""
+    tukey_fraction: float = 0.5
+    """Tukey's k at each scale = this x the scale's correspondence distance."""
+    max_incidence_deg: float = 45.0
+    """Points whose normal leaves the scanner's axis by more are left out (steep faces, rim)
+    unless that would leave fewer than ``min_kept_fraction`` of them."""
+    min_kept_fraction: float = 0.3
+    """Share of the points the steepness filter keeps at least (the flattest ones)."""
+    max_fine_points: int = 20000
+    """The finest scale's current cloud is subsampled (every k-th point) beyond this."""
+    max_init_disagreement_deg: float = 30.0
+    """A PCA initialisation whose rotation leaves the previous estimate's by more is rejected:
+    a flipped or swapped PCA frame is off by 90-180°, while the loop's own steps (it passes
+    the previous estimate as it was, before its last move) reach ~20° early in a trial. No
+    translation test: a flip never moves the centroid, the robot's steps do."""
+    flip_candidates: bool = True
+    """Without a previous estimate, also try the PCA frame's sign flips (180° about each axis)."""
+
+    def __post_init__(self) -> None:
+        if len(self.max_correspondence_mm) != len(self.max_iterations) or not self.max_iterations:
+            raise ValueError("one iteration count per correspondence distance, at least one")
+
+
+@dataclasses.dataclass(frozen=True)
+class IcpResult:
+    """One ICP registration of the current cloud onto the reference."""
+
+    T_ref_cur: FloatArray
+    """4x4: maps current points (oct frame, now) onto the reference cloud (oct frame, then)."""
+    fitness: float
+    """Share of the current points used with a match within the finest distance."""
+    inlier_rmse_mm: float
+    """RMS point-to-point distance of those matches."""
+    init: str
+    """Which initialisation won: "pca", "previous", "pca-tracked", "pca-flip-x", …"""
+    candidates: int = 1
+    """Initialisations tried."""
+
+
+def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_mm, np.float64)))
+    return pc.voxel_down_sample(voxel_mm) if voxel_mm > 0 else pc
+
+
+def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
+    pc.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=30)
+    )
+    # Towards the scanner (-z): not needed by point-to-plane, but by viewers.
+    pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
+    return pc
+
+
+def _not_steep(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
+    """The points (with normals) of faces no steeper than ``max_incidence_deg``."""
+    cos_z = np.abs(np.asarray(pc.normals)[:, 2])
+    limit = math.cos(math.radians(params.max_incidence_deg))
+    if np.mean(cos_z >= limit) < params.min_kept_fraction:
+        limit = float(np.quantile(cos_z, 1.0 - params.min_kept_fraction))
+    return pc.select_by_index(np.flatnonzero(cos_z >= limit))
+
+
+class ReferenceModel:
+    """The reference biopsy's cloud, prepared once for ICP against it."""
+
+    def __init__(
+        self,
+        points_mm: npt.ArrayLike,
+        *,
+        T_oct_sample: npt.ArrayLike | None = None,
+        params: IcpParams | None = None,
+    ) -> None:
+        """``points_mm``: the segmented reference cloud (oct frame); ``T_oct_sample``: its
+        object frame (the stored reference pose; default: its PCA frame)."""
+        self.params = params or IcpParams()
+        self.points_mm = np.asarray(points_mm, dtype=np.float64)
+        if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
+            raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
+        self.T_oct_sample = (
+            pca_frame(self.points_mm).T_oct_sample
+            if T_oct_sample is None
+            else np.asarray(T_oct_sample, dtype=np.float64)
+        )
+        self.cloud_coarse = _with_normals(
+            _cloud(self.points_mm, voxel_mm=self.params.voxel_mm), self.params
+        )
+        """The coarse scales' ICP target: downsampled, with normals."""
+        self.cloud = _not_steep(self.cloud_coarse, self.params)
+        """The finest scale's target: the same, steep faces left out."""
+        self.kdtree = cKDTree(np.asarray(self.cloud_coarse.points))
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points_mm)
+
+    def distances_mm(self, points_mm: npt.ArrayLike) -> FloatArray:
+        """Distance of each point to the nearest point of the downsampled reference."""
+        d, _ = self.kdtree.query(np.asarray(points_mm, dtype=np.float64), k=1)
+        return np.asarray(d, dtype=np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceClouds:
+    """The current cloud prepared for ICP."""
+
+    coarse: o3d.geometry.PointCloud
+    """Downsampled, all of it: the coarse scales need every constraint to stay stable."""
+    fine: o3d.geometry.PointCloud
+    """Full density (up to ``max_fine_points``), steep faces left out: for accuracy."""
+
+    @staticmethod
+    def of(points_mm: npt.ArrayLike, params: IcpParams) -> SourceClouds:
+        P = np.asarray(points_mm, dtype=np.float64)
+        fine = (
+            P
+            if len(P) <= params.max_fine_points
+            else P[:: math.ceil(len(P) / params.max_fine_points)]
+        )
+        return SourceClouds(
+            coarse=_cloud(P, voxel_mm=params.voxel_mm),
+            fine=_not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params),
+        )
+
+
+def _icp(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    stages: list[tuple[float, int]],
+    params: IcpParams,
+) -> tuple[FloatArray, float, float]:
+    fitness = rmse = 0.0
+    for dist, iters in stages:
+        estimation = _reg.TransformationEstimationPointToPlane(
+            _reg.TukeyLoss(k=params.tukey_fraction * dist)
+        )
+        criteria = _reg.ICPConvergenceCriteria(
+            relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
+        )
+        res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+        fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+        if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
+            break
+        T = np.asarray(res.transformation, dtype=np.float64).copy()
+    return T, fitness, rmse
+
+
+def register(
+    reference: ReferenceModel,
+    source: SourceClouds | npt.ArrayLike,
+    *,
+    T_init: npt.ArrayLike,
+    init: str = "given",
+    scales: Literal["all", "coarse", "fine"] = "all",
+) -> IcpResult:
+    """Multi-scale point-to-plane ICP (Tukey kernel) of the current cloud (points, or
+    ``SourceClouds``) onto the reference, from ``T_init`` (current → reference). The
+    coarse scales use the downsampled current cloud, the finest the full-density one."""
+    p = reference.params
+    src = source if isinstance(source, SourceClouds) else SourceClouds.of(source, p)
+    stages = list(zip(p.max_correspondence_mm, p.max_iterations, strict=True))
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    fitness = rmse = 0.0
+    if scales != "fine" and len(stages) > 1:
+        T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
+    if scales != "coarse":
+        T, fitness, rmse = _icp(reference.cloud, src.fine, T, stages[-1:], p)
+    return IcpResult(T_ref_cur=T, fitness=fitness, inlier_rmse_mm=rmse, init=init)
+
+
+def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
+    """(rotation angle in degrees, translation distance in mm) between two poses."""
+    A = np.asarray(T_a, dtype=np.float64)
+    B = np.asarray(T_b, dtype=np.float64)
+    angle = float(np.rad2deg(np.linalg.norm(theta_u(A[:3, :3].T @ B[:3, :3]))))
+    return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+
+
+def initialisations(
+    reference: ReferenceModel,
+    *,
+    T_pca: npt.ArrayLike,
+    T_previous: npt.ArrayLike | None = None,
+    T_tracked: npt.ArrayLike | None = None,
+    T_shifted: npt.ArrayLike | None = None,
+) -> list[tuple[str, FloatArray]]:
+    """Candidate ``T_init`` (current → reference), most trusted first; ICP's fit decides.
+
+    Without a previous estimate: the PCA frame and, if enabled, its three sign flips. With
+    one: it; ``T_shifted`` (it, moved by the centroid's displacement since); and the PCA
+    frame and ``T_tracked`` (the PCA frame carried into the reference's convention by the
+    last iteration's offset, so it follows the motion) only where their rotation agrees
+    with the previous estimate's: a flipped PCA frame is rejected."""
+    p = reference.params
+    T_ref = reference.T_oct_sample
+
+    def init(T: npt.ArrayLike) -> FloatArray:
+        return T_ref @ invert_T(np.asarray(T, dtype=np.float64))
+
+    T_pca = np.asarray(T_pca, dtype=np.float64)
+    if T_previous is None:
+        out = [("pca", init(T_pca))]
+        if p.flip_candidates:
+            for k, axis in enumerate("xyz"):
+                flip = np.diag([-1.0, -1.0, -1.0])
+                flip[k, k] = 1.0  # 180° about the PCA frame's axis k
+                out.append((f"pca-flip-{axis}", init(T_pca @ make_T(flip))))
+        return out
+    T_prev = np.asarray(T_previous, dtype=np.float64)
+    out = []
+    # Most trusted first (a tie in fit goes to the earlier): those that follow the motion.
+    if T_tracked is not None and disagreement(T_tracked, T_prev)[0] <= p.max_init_disagreement_deg:
+        out.append(("pca-tracked", init(T_tracked)))
+    if T_shifted is not None:
+        out.append(("previous-shifted", init(T_shifted)))
+    if disagreement(T_pca, T_prev)[0] <= p.max_init_disagreement_deg:
+        out.append(("pca", init(T_pca)))
+    out.append(("previous", init(T_prev)))
+    # Near the goal they all coincide: one ICP run is enough for those that do.
+    distinct: list[tuple[str, FloatArray]] = []
+    for name, T in out:
+        if all(_apart(T, other) for _, other in distinct):
+            distinct.append((name, T))
+    return distinct
+
+
+def _apart(T_a: FloatArray, T_b: FloatArray) -> bool:
+    """Two initialisations that ICP could take to different minima (0.2°, 10 µm apart)."""
+    angle, dist = disagreement(T_a, T_b)
+    return angle > 0.2 or dist > 0.01
+
+
+def _better(a: IcpResult, b: IcpResult) -> bool:
+    """a fits better than b: clearly more matched points, else a smaller residual."""
+    if abs(a.fitness - b.fitness) > 0.02:
+        return a.fitness > b.fitness
+    return a.inlier_rmse_mm < b.inlier_rmse_mm
+
+
+def refine_pose(
+    reference: ReferenceModel,
+    points_mm: npt.ArrayLike,
+    *,
+    T_pca: npt.ArrayLike,
+    T_previous: npt.ArrayLike | None = None,
+    T_tracked: npt.ArrayLike | None = None,
+    T_shifted: npt.ArrayLike | None = None,
+) -> tuple[FloatArray, IcpResult]:
+    """The current pose ``T_oct_sample`` by ICP onto the reference, from the best of the
+    initialisations (see ``initialisations``) after the coarse scales; also the winning
+    ICP result."""
+    source = SourceClouds.of(points_mm, reference.params)
+    candidates = initialisations(
+        reference, T_pca=T_pca, T_previous=T_previous, T_tracked=T_tracked, T_shifted=T_shifted
+    )
+    best: IcpResult | None = None
+    for name, T_init in candidates:
+        res = register(reference, source, T_init=T_init, init=name, scales="coarse")
+        if best is None or _better(res, best):
+            best = res
+    assert best is not None
+    final = register(reference, source, T_init=best.T_ref_cur, init=best.init, scales="fine")
+    final = dataclasses.replace(final, candidates=len(candidates))
+    return invert_T(final.T_ref_cur) @ reference.T_oct_sample, final

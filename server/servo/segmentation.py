@@ -1,0 +1,384 @@
+"""Segmentation of the surface map: keep the sample, drop the holder, speckle and debris
+(SPEC §2.3; the paper used PCL).
+
+The surface is a depth image on the A-scan grid, so this is cheap 2D image work:
+
+1. speckle outliers: pixels whose depth leaves the local 3x3 median by more than a
+   tolerance (a sorting network of min/max, ~20x faster than ``ndimage.median_filter``);
+2. the sample holder: the platform's plane, known approximately from the robot's pose (the
+   hint: from the hand-eye estimate and the hexapod's reported pose, off by ~1° and
+   ~0.2 mm), refined by an iteratively trimmed least-squares fit of the points near it; or,
+   without a hint, found by RANSAC when one plane holds a large share of the points, spans
+   the field of view and has nothing beyond it. Points within a margin above the plane and
+   all beyond it (holes, shadows, noise below the plate) go;
+3. debris (dust, fibres, tape edges): a morphological opening, then connected components;
+   the largest is the sample, with every other component of at least a fraction of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from server.servo.geometry import FloatArray
+from server.servo.surface import SurfaceMap
+
+BoolArray = npt.NDArray[np.bool_]
+#: Depth given to missing pixels in the median: a window mostly over holes is an outlier.
+_MISSING_DEPTH_MM = 1.0e6
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentationParams:
+    """Surface and segmentation parameters of one sample type, stored with the reference."""
+
+    threshold: int = 90
+    """Surface threshold, in the volume's (log-compressed) intensity units: above the
+    noise's upper tail (~60-75), below the weakest surface worth keeping."""
+    run_length: int = 2
+    """Consecutive samples above ``threshold`` that make a surface (speckle robustness; a
+    thin return such as the platform's spans only ~2 samples at the coarse presets)."""
+    strong_threshold: int | None = 200
+    """One sample above this is a surface too (thin, strong returns such as the platform)."""
+    median_window_px: int = 3
+    """Window of the outlier median filter (odd; 3 uses the fast sorting network)."""
+    outlier_tolerance_mm: float = 0.05
+    """A pixel whose depth leaves its local median by more is a speckle outlier."""
+    platform_margin_mm: float = 0.1
+    """Points less than this above the platform's plane (and all below it) are removed: the
+    plate, dust and fibres lying on it, tape (~60 µm proud of it)."""
+    plane_search_mm: float = 0.5
+    """Half-width of the band around the hinted plane whose points refine it."""
+    plane_tolerance_mm: float = 0.02
+    """Smallest trimming band of the plane fit, and RANSAC's inlier distance."""
+    plane_min_fraction: float = 0.2
+    """Without a hint: a plane is the holder only if it holds this share of the points."""
+    opening_um: float = 100.0
+    """Structures of the kept mask narrower than about this go (a binary opening by a square
+    of this side, in whole pixels): fibres, bridges, and thin parts such as an insect's legs,
+    whose visibility changes from scan to scan and would bias the PCA (~3° on the fly)."""
+    min_component_mm2: float = 0.01
+    """Components smaller than this are debris."""
+    keep_fraction: float = 0.2
+    """Components of at least this fraction of the largest are kept (a sample in parts)."""
+    top_margin_vox: int = 1
+    """A kept surface this close to the top of the depth range counts as cut off there."""
+
+    def __post_init__(self) -> None:
+        if self.median_window_px < 1 or self.median_window_px % 2 == 0:
+            raise ValueError("median_window_px must be an odd number >= 1")
+        if self.run_length < 1:
+            raise ValueError("run_length must be >= 1")
+        if self.strong_threshold is not None and self.strong_threshold <= self.threshold:
+            raise ValueError("strong_threshold must exceed threshold")
+        if not 0.0 < self.keep_fraction <= 1.0:
+            raise ValueError("keep_fraction must be in (0, 1]")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form (stored with the reference biopsy)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SegmentationParams:
+        """Inverse of ``to_dict``; unknown keys are an error (a typo would go unnoticed)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown segmentation parameters: {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+
+@dataclasses.dataclass(frozen=True)
+class Plane:
+    """A plane in the ``oct`` frame."""
+
+    point_mm: FloatArray
+    """(3,) a point on it."""
+    normal: FloatArray
+    """(3,) unit normal pointing to the scanner's side (negative oct z): "above"."""
+
+    def height(self, points_mm: npt.ArrayLike) -> FloatArray:
+        """Signed distance (mm) above the plane."""
+        return (np.asarray(points_mm, dtype=np.float64) - self.point_mm) @ self.normal
+
+    @staticmethod
+    def oriented(point_mm: npt.ArrayLike, normal: npt.ArrayLike) -> Plane:
+        n = np.asarray(normal, dtype=np.float64)
+        n = n / np.linalg.norm(n)
+        return Plane(np.asarray(point_mm, dtype=np.float64).copy(), -n if n[2] > 0 else n)
+
+
+@dataclasses.dataclass(frozen=True)
+class Segmentation:
+    """The sample's part of a surface map."""
+
+    mask: BoolArray
+    """(nx, ny) kept A-scans."""
+    points_mm: FloatArray
+    """(n, 3) kept surface points in the ``oct`` frame."""
+    ij: npt.NDArray[np.intp]
+    """(n, 2) their grid indices."""
+    platform: Plane | None
+    """The refined (or fitted) platform plane; None where none was known or found."""
+    touches_fov_border: bool
+    """The kept mask touches the grid's border or the top of the depth range: the cloud is
+    cut off there and its centroid biased."""
+    n_components: int
+    """Components kept."""
+    timings_s: dict[str, float]
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points_mm)
+
+
+def segment(
+    surface_map: SurfaceMap,
+    *,
+    params: SegmentationParams,
+    platform_plane_hint: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+) -> Segmentation:
+    """Keep the sample's surface points. ``platform_plane_hint``: (a point, a unit normal)
+    of the platform's top in the ``oct`` frame, either sign of the normal."""
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    valid = surface_map.valid
+    dx_mm, dy_mm = (s / 1000.0 for s in surface_map.voxel_size_um[:2])
+    x_mm, y_mm = surface_map.xy_mm()
+    # float32 is plenty for a depth (nm) and halves the filter's memory traffic.
+    depth = np.where(valid, surface_map.depth_mm, _MISSING_DEPTH_MM).astype(np.float32)
+    med = median_filter(depth, params.median_window_px)
+    keep = valid & (np.abs(depth - med) <= params.outlier_tolerance_mm)
+    t = _lap(timings, "median", t)
+
+    grid = _Grid(x_mm, y_mm, depth)
+    plane: Plane | None = None
+    if platform_plane_hint is not None:
+        plane = refine_plane(
+            grid,
+            keep,
+            Plane.oriented(*platform_plane_hint),
+            search_mm=params.plane_search_mm,
+            min_band_mm=params.plane_tolerance_mm,
+        )
+    elif keep.sum() >= 3:
+        plane = fit_platform_plane(
+            grid,
+            keep,
+            tolerance_mm=params.plane_tolerance_mm,
+            min_fraction=params.plane_min_fraction,
+        )
+    if plane is not None:
+        keep &= grid.height(plane) >= params.platform_margin_mm
+    t = _lap(timings, "platform", t)
+
+    pitch_um = 500.0 * (dx_mm + dy_mm)
+    opening_iterations = max(0, round((params.opening_um / pitch_um - 1.0) / 2.0))
+    if opening_iterations > 0:
+        keep = binary_opening(keep, opening_iterations)
+    labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
+    n_kept = 0
+    if n > 0:
+        sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+        min_px = max(params.min_component_mm2 / (dx_mm * dy_mm), params.keep_fraction * sizes.max())
+        good = np.concatenate([[False], sizes >= min_px])
+        keep = good[labels]
+        n_kept = int(good.sum())
+    t = _lap(timings, "components", t)
+
+    points, ij = surface_map.points(keep)
+    border = bool(keep[0].any() or keep[-1].any() or keep[:, 0].any() or keep[:, -1].any())
+    top = bool(np.any(surface_map.k_index[keep] <= params.top_margin_vox))
+    _lap(timings, "points", t)
+    return Segmentation(
+        mask=keep,
+        points_mm=points,
+        ij=ij,
+        platform=plane,
+        touches_fov_border=border or top,
+        n_components=n_kept,
+        timings_s=timings,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grid:
+    """The depth map's points without building an (n, 3) array for all of them."""
+
+    x_mm: FloatArray
+    y_mm: FloatArray
+    depth_mm: npt.NDArray[np.floating]
+
+    def height(self, plane: Plane) -> FloatArray:
+        """(nx, ny) signed height above ``plane``."""
+        n, p = plane.normal, plane.point_mm
+        hx = (self.x_mm - p[0]) * n[0]
+        hy = (self.y_mm - p[1]) * n[1]
+        return (self.depth_mm - p[2]) * n[2] + (hx[:, None] + hy[None, :])
+
+    def points(self, flat_index: npt.NDArray[np.intp]) -> FloatArray:
+        i, j = np.divmod(flat_index, len(self.y_mm))
+        return np.column_stack([self.x_mm[i], self.y_mm[j], self.depth_mm.ravel()[flat_index]])
+
+    def sample(self, mask: BoolArray, max_points: int) -> FloatArray:
+        """Points of ``mask``, regularly subsampled to at most ``max_points``."""
+        idx = np.flatnonzero(mask)
+        if len(idx) > max_points:  # a regular subsample is as good for 3 parameters
+            idx = idx[:: len(idx) // max_points + 1]
+        return self.points(idx)
+
+
+def _lap(timings: dict[str, float], name: str, t0: float) -> float:
+    now = time.perf_counter()
+    timings[name] = now - t0
+    return now
+
+
+# -- median filter --------------------------------------------------------------------------
+def median_filter(image: npt.NDArray[np.floating], size: int) -> npt.NDArray[np.floating]:
+    """Median over a size x size window (edges: nearest). 3 x 3 uses a sorting network."""
+    if size == 1:
+        return image
+    if size != 3:
+        return ndimage.median_filter(image, size=size, mode="nearest")
+    p = np.pad(image, 1, mode="edge")
+    nx, ny = image.shape
+    return _median9([p[a : a + nx, b : b + ny] for a in range(3) for b in range(3)])
+
+
+def _median9(v: list[npt.NDArray[np.floating]]) -> npt.NDArray[np.floating]:
+    """Median of 9 arrays, elementwise (the 19-exchange network of Paeth's opt_med9)."""
+    v = [np.ascontiguousarray(a) for a in v]
+
+    def s(a: int, b: int) -> None:
+        lo = np.minimum(v[a], v[b])
+        np.maximum(v[a], v[b], out=v[b])
+        v[a] = lo
+
+    for a, b in (
+        (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8),
+        (0, 3), (5, 8), (4, 7), (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2),
+    ):  # fmt: skip
+        s(a, b)
+    return v[4]
+
+
+def _box3(mask: BoolArray, *, erode: bool) -> BoolArray:
+    """3x3 erosion (AND) or dilation (OR), separably; the grid's edge is replicated, so an
+    erosion does not eat a mask that touches the border (that is flagged, not hidden)."""
+    op = np.logical_and if erode else np.logical_or
+    p = np.pad(mask, 1, mode="edge")
+    rows = op(op(p[:-2], p[1:-1]), p[2:])
+    return op(op(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
+
+
+def binary_opening(mask: BoolArray, iterations: int = 1) -> BoolArray:
+    """Opening by a 3x3 square, ``iterations`` times eroded then dilated (as scipy's, about
+    20x faster on these grids)."""
+    out = mask
+    for _ in range(iterations):
+        out = _box3(out, erode=True)
+    for _ in range(iterations):
+        out = _box3(out, erode=False)
+    return out
+
+
+# -- platform plane -------------------------------------------------------------------------
+def _tls_plane(points: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Total least-squares plane: centroid and the covariance's smallest eigenvector."""
+    c = points.mean(axis=0)
+    q = points - c
+    _, vecs = np.linalg.eigh(q.T @ q)
+    return c, vecs[:, 0]
+
+
+def refine_plane(
+    grid: _Grid,
+    mask: BoolArray,
+    hint: Plane,
+    *,
+    search_mm: float,
+    min_band_mm: float,
+    iterations: int = 8,
+    min_points: int = 30,
+    max_fit_points: int = 8000,
+) -> Plane:
+    """The platform plane refined from the points (of ``mask``) near the hint: the band's
+    median offset first (robust to the hint's ~0.2 mm: the platform dominates the band),
+    then total least squares iteratively trimmed to 3 robust sigmas (no less than
+    ``min_band_mm``). With too few points near it: the hint itself."""
+    h = grid.height(hint)
+    P = grid.sample(mask & (np.abs(h) <= search_mm), max_fit_points)
+    if len(P) < min_points:
+        return hint
+    offset = float(np.median(hint.height(P)))
+    plane = Plane(hint.point_mm + offset * hint.normal, hint.normal)
+    band = search_mm / 2
+    for _ in range(iterations):
+        sel = np.abs(plane.height(P)) <= band
+        if sel.sum() < min_points:
+            break
+        c, n = _tls_plane(P[sel])
+        plane = Plane.oriented(c, n)
+        sigma = 1.4826 * float(np.median(np.abs(plane.height(P[sel]))))
+        new_band = max(3.0 * sigma, min_band_mm)
+        if new_band >= band * 0.98:
+            break
+        band = new_band
+    return plane
+
+
+def fit_platform_plane(
+    grid: _Grid,
+    mask: BoolArray,
+    *,
+    tolerance_mm: float,
+    min_fraction: float,
+    max_beyond_fraction: float = 0.05,
+    min_extent_fraction: float = 0.8,
+    n_hypotheses: int = 128,
+    n_sample: int = 2000,
+    seed: int = 0,
+) -> Plane | None:
+    """Without a hint: the dominant plane by RANSAC on a subsample, accepted only if it holds
+    ``min_fraction`` of the points, almost nothing lies beyond it (the holder is the deepest
+    surface) and it spans ``min_extent_fraction`` of the field of view in x or y (the plate
+    is larger than the field of view; a sample's flat top is an island in it), then refined."""
+    rng = np.random.default_rng(seed)
+    idx = np.flatnonzero(mask)
+    S = grid.points(idx[rng.choice(len(idx), size=min(n_sample, len(idx)), replace=False)])
+    tri = S[rng.integers(0, len(S), size=(n_hypotheses, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    if not ok.any():
+        return None
+    tri, n = tri[ok], n[ok] / norm[ok, None]
+    n[n[:, 2] > 0] *= -1  # towards the scanner
+    r = S @ n.T - np.einsum("hk,hk->h", n, tri[:, 0])  # (points, hypotheses): heights
+    is_in = np.abs(r) <= tolerance_mm
+    inliers = is_in.sum(axis=0)
+    beyond = (r < -3.0 * tolerance_mm).sum(axis=0)
+    inliers[beyond > max_beyond_fraction * len(S)] = 0
+    spans = np.zeros(len(inliers), bool)
+    for axis, coords in ((0, grid.x_mm), (1, grid.y_mm)):
+        fov = coords[-1] - coords[0]
+        c = S[:, axis, None]
+        extent = np.where(is_in, c, -np.inf).max(axis=0) - np.where(is_in, c, np.inf).min(axis=0)
+        spans |= extent >= min_extent_fraction * fov
+    inliers[~spans] = 0
+    best = int(np.argmax(inliers))
+    if inliers[best] < min_fraction * len(S):
+        return None
+    return refine_plane(
+        grid,
+        mask,
+        Plane(tri[best, 0], n[best]),
+        search_mm=3 * tolerance_mm,
+        min_band_mm=tolerance_mm,
+    )

@@ -1,0 +1,231 @@
+"""Surface of a C-scan: per A-scan, the first depth where the signal passes a threshold
+(SPEC §2.2; the Thorlabs "threshold tool" of the paper, section II-B).
+
+Robust to speckle: a detection needs ``run_length`` consecutive samples above the threshold
+(isolated bright noise voxels above the surface do not count), or a single sample above
+``strong_threshold`` (thin, strong returns such as the metal platform, which may span fewer
+samples than the run at coarse presets). The depth is refined below the voxel by
+interpolating the threshold crossing between the last sample below and the first above, so
+that the pose is not quantised to the voxel pitch.
+
+Speed (a full 400 x 450 x 1024 volume is 184 MB; one pass over it costs ~13 ms): A-scans are
+processed in chunks that stay in the L2 cache, on a small thread pool (numpy releases the
+GIL). Per chunk there is one comparison pass and one ``argmax`` pass; the run test is then
+checked at the first candidate only, and the full run logic runs again just on the few
+A-scans whose first candidate was an isolated bright voxel.
+"""
+
+from __future__ import annotations
+
+import atexit
+import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import numpy.typing as npt
+
+from server.servo.geometry import FloatArray
+
+IntArray = npt.NDArray[np.intp]
+
+#: A-scans per chunk: 512 x 1024 samples keep the chunk and its mask within ~1 MB.
+_CHUNK_VOXELS = 1 << 19
+_POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A module-wide pool, grown when a caller asks for more threads."""
+    global _POOL, _POOL_SIZE
+    if _POOL is None or workers > _POOL_SIZE:
+        if _POOL is not None:
+            _POOL.shutdown(wait=False)
+        else:
+            atexit.register(lambda: _POOL is not None and _POOL.shutdown(wait=False))
+        _POOL, _POOL_SIZE = ThreadPoolExecutor(workers, thread_name_prefix="surface"), workers
+    return _POOL
+
+
+def default_workers() -> int:
+    """Threads for surface extraction: the usable cores, at most 4 (memory-bound beyond)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceMap:
+    """The surface seen in one C-scan, on the A-scan grid."""
+
+    depth_mm: FloatArray
+    """(nx, ny) z of the surface in the ``oct`` frame (mm, sub-voxel), NaN where nothing."""
+    intensity: npt.NDArray[np.uint16]
+    """(nx, ny) the largest sample of the detected run (0 where nothing)."""
+    k_index: npt.NDArray[np.int32]
+    """(nx, ny) index of the first sample of the detection, -1 where nothing."""
+    voxel_size_um: tuple[float, float, float]
+    """Voxel pitch (x, y, z) of the volume, µm."""
+    n_depth: int
+    """nz: samples per A-scan."""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        nx, ny = self.depth_mm.shape
+        return (nx, ny)
+
+    @property
+    def valid(self) -> npt.NDArray[np.bool_]:
+        """Where the A-scan hit something."""
+        return self.k_index >= 0
+
+    def xy_mm(self) -> tuple[FloatArray, FloatArray]:
+        """(nx,) and (ny,) x and y of the A-scan centres (mm): voxel i spans [i, i+1)·pitch."""
+        nx, ny = self.shape
+        return (
+            (np.arange(nx) + 0.5) * (self.voxel_size_um[0] / 1000.0),
+            (np.arange(ny) + 0.5) * (self.voxel_size_um[1] / 1000.0),
+        )
+
+    def points(self, mask: npt.NDArray[np.bool_] | None = None) -> tuple[FloatArray, IntArray]:
+        """(n, 3) surface points in mm in the ``oct`` frame and their (n, 2) (i, j) indices,
+        for the valid A-scans (within ``mask`` if given), in row-major (i, j) order."""
+        sel = self.valid if mask is None else (mask & self.valid)
+        ij = np.argwhere(sel)
+        x, y = self.xy_mm()
+        pts = np.column_stack([x[ij[:, 0]], y[ij[:, 1]], self.depth_mm[ij[:, 0], ij[:, 1]]])
+        return pts, ij
+
+
+def extract_surface(
+    volume_data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16],
+    voxel_size_um: tuple[float, float, float],
+    *,
+    threshold: int,
+    run_length: int = 3,
+    strong_threshold: int | None = None,
+    workers: int | None = None,
+) -> SurfaceMap:
+    """First surface along each A-scan of a (nx, ny, nz) volume.
+
+    A detection at sample k: samples k .. k + run_length - 1 all exceed ``threshold``, or
+    sample k exceeds ``strong_threshold``. The depth is the threshold crossing, interpolated
+    linearly between the centres of samples k - 1 and k (sample k's centre is (k + 0.5)·dz);
+    a detection at k = 0 (the surface at or above the top of the depth range) gets z = 0."""
+    data = np.asarray(volume_data)
+    if data.ndim != 3:
+        raise ValueError(f"a volume is (nx, ny, nz), got shape {data.shape}")
+    if run_length < 1:
+        raise ValueError(f"run_length must be >= 1, got {run_length}")
+    if strong_threshold is not None and strong_threshold <= threshold:
+        raise ValueError("strong_threshold must exceed threshold")
+    nx, ny, nz = data.shape
+    flat = np.ascontiguousarray(data).reshape(nx * ny, nz)
+    n = nx * ny
+    # Per A-scan: the first sample above the threshold and a window of samples around it
+    # (k-1 .. k+run-1), gathered while the chunk is in cache; the rest is vectorised after.
+    k_first = np.empty(n, np.intp)
+    window = np.empty((n, run_length + 1), flat.dtype)
+    offsets = np.arange(-1, run_length)
+    rows = max(1, _CHUNK_VOXELS // nz)
+    starts = list(range(0, n, rows))
+
+    def job(first: int, step: int) -> None:
+        buf = np.empty((rows, nz), np.bool_)
+        for s in starts[first::step]:
+            e = min(s + rows, n)
+            block = flat[s:e]
+            above = buf[: e - s]
+            np.greater(block, threshold, out=above)
+            k = above.argmax(axis=1)
+            k_first[s:e] = k
+            idx = (np.arange(e - s) * nz + k)[:, None] + offsets
+            window[s:e] = block.reshape(-1).take(idx, mode="clip")
+
+    nw = min(workers or default_workers(), len(starts))
+    if nw <= 1:
+        job(0, 1)
+    else:
+        for f in [_pool(nw).submit(job, w, nw) for w in range(nw)]:
+            f.result()
+    k_out, pos_out, peak_out = _detect(
+        flat, k_first, window, threshold=threshold, run=run_length, strong=strong_threshold
+    )
+    dz_mm = voxel_size_um[2] / 1000.0
+    depth = np.where(k_out >= 0, pos_out * dz_mm, np.nan)
+    return SurfaceMap(
+        depth_mm=depth.reshape(nx, ny),
+        intensity=peak_out.reshape(nx, ny),
+        k_index=k_out.reshape(nx, ny),
+        voxel_size_um=(float(voxel_size_um[0]), float(voxel_size_um[1]), float(voxel_size_um[2])),
+        n_depth=nz,
+    )
+
+
+def _detections(
+    block: npt.NDArray[np.integer], above: npt.NDArray[np.bool_], run: int, strong: int | None
+) -> npt.NDArray[np.bool_]:
+    """Full detection mask of a few A-scans: a run of ``run`` samples above, or one strong."""
+    nz = block.shape[1]
+    det = np.zeros_like(above)
+    m = nz - run + 1
+    if m > 0:
+        det[:, :m] = above[:, :m]
+        for d in range(1, run):
+            det[:, :m] &= above[:, d : d + m]
+    if strong is not None:
+        det |= block > strong
+    return det
+
+
+def _clean_edges(k: IntArray, window: npt.NDArray[np.integer], nz: int) -> None:
+    """Zero the window's samples that fall outside their A-scan (k = 0 or near the end:
+    the chunk-wide gather read the neighbouring A-scans there), in place."""
+    run = window.shape[1] - 1
+    edge = np.flatnonzero((k == 0) | (k > nz - run))
+    if edge.size:
+        pos = k[edge, None] + np.arange(-1, run)
+        window[edge] = np.where((pos >= 0) & (pos < nz), window[edge], 0)
+
+
+def _detect(
+    flat: npt.NDArray[np.integer],
+    k: IntArray,
+    window: npt.NDArray[np.integer],
+    *,
+    threshold: int,
+    run: int,
+    strong: int | None,
+) -> tuple[npt.NDArray[np.int32], FloatArray, npt.NDArray[np.uint16]]:
+    """From each A-scan's first sample above the threshold (k) and the window around it
+    (samples k-1 .. k+run-1): the detection's first sample (-1: none), its sub-voxel
+    position (voxels), its peak."""
+    nz = flat.shape[1]
+    _clean_edges(k, window, nz)
+    w = window
+    hit = w[:, 1] > threshold
+    # A detection can't start before the first candidate: test the run there only.
+    ok = w[:, 1:].min(axis=1) > threshold
+    if strong is not None:
+        ok |= w[:, 1] > strong
+    retry = np.flatnonzero(hit & ~ok)
+    if retry.size:  # the candidate was an isolated bright sample: the full test, on these only
+        block = flat[retry]
+        det = _detections(block, block > threshold, run, strong)
+        k2 = det.argmax(axis=1)
+        r = np.arange(retry.size)
+        ok[retry] = det[r, k2]
+        k[retry] = k2
+        w2 = block[r[:, None], np.clip(k2[:, None] + np.arange(-1, run), 0, nz - 1)]
+        _clean_edges(k2, w2, nz)
+        w[retry] = w2
+    v0, v1 = w[:, 0].astype(np.float64), w[:, 1].astype(np.float64)
+    # The crossing of threshold + 0.5 (integer samples: "> t" is ">= t + 1"), between the
+    # centres of samples k-1 and k, (k - 0.5) and (k + 0.5).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.clip((threshold + 0.5 - v0) / (v1 - v0), 0.0, 1.0)
+    pos = np.where(k > 0, k - 0.5 + np.nan_to_num(frac, nan=1.0), 0.0)
+    peak = np.where(ok, w[:, 1:].max(axis=1), 0).astype(np.uint16)
+    return np.where(ok, k, -1).astype(np.int32), pos, peak
