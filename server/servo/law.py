@@ -239,7 +239,10 @@ def limited_pivot_motion(
 @dataclasses.dataclass
 class ConvergenceTracker:
     """Stop criteria on the error sequence: converged when ``|t - t*|`` and ``|θu|`` stay
-    under their tolerances for ``k`` consecutive updates; diverging when the translation or
+    under their tolerances for ``k`` consecutive updates — each of them (``criterion="each"``)
+    or their mean (``"mean"``: for estimates whose noise exceeds the tolerance, e.g. the roll
+    of a narrow sample, while the pose itself, which the loop keeps averaging, is well within
+    it); diverging when the translation or
     the rotation error norm has grown, each time by more than its epsilon, for ``k_grow``
     consecutive updates (the epsilons keep µm-level measurement noise from counting).
     Max iterations and device faults are the loop's business."""
@@ -250,6 +253,8 @@ class ConvergenceTracker:
     """Tolerance on |θu| (deg)."""
     k: int = 3
     """Consecutive in-tolerance updates needed to call it converged."""
+    criterion: Literal["each", "mean"] = "each"
+    """Whether each of the last ``k`` errors, or their mean, must be within tolerance."""
     k_grow: int = 5
     """Consecutive growing updates that call it diverging."""
     grow_eps_mm: float = 0.005
@@ -262,6 +267,7 @@ class ConvergenceTracker:
     """Current run of consecutive updates where an error norm grew."""
     _last: tuple[float, float] | None = dataclasses.field(default=None, init=False, repr=False)
     _growth: list[int] = dataclasses.field(default_factory=lambda: [0, 0], init=False, repr=False)
+    _window: list[FloatArray] = dataclasses.field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not (self.tol_t_mm > 0 and self.tol_r_deg > 0):
@@ -276,13 +282,27 @@ class ConvergenceTracker:
         self.growth_count = 0
         self._last = None
         self._growth = [0, 0]
+        self._window = []
+
+    @staticmethod
+    def _norms(e: FloatArray) -> tuple[float, float]:
+        return float(np.linalg.norm(e[:3])), math.degrees(float(np.linalg.norm(e[3:])))
+
+    def _within(self, norms: tuple[float, float]) -> bool:
+        return norms[0] <= self.tol_t_mm and norms[1] <= self.tol_r_deg
 
     def update(self, e: npt.ArrayLike) -> ServoStatus:
         """Feed one error ``e`` (6,) in mm and rad; returns the status after it."""
         e = as_feature_error(e)
-        norms = (float(np.linalg.norm(e[:3])), math.degrees(float(np.linalg.norm(e[3:]))))
-        inside = norms[0] <= self.tol_t_mm and norms[1] <= self.tol_r_deg
-        self.in_tolerance_count = self.in_tolerance_count + 1 if inside else 0
+        norms = self._norms(e)
+        if self.criterion == "each":
+            inside = self._within(norms)
+            self.in_tolerance_count = self.in_tolerance_count + 1 if inside else 0
+        else:
+            self._window = [*self._window[-(self.k - 1) :], e] if self.k > 1 else [e]
+            mean = self._norms(np.mean(self._window, axis=0))
+            full = len(self._window) == self.k
+            self.in_tolerance_count = self.k if full and self._within(mean) else 0
         if self._last is not None:
             for i, eps in enumerate((self.grow_eps_mm, self.grow_eps_deg)):
                 self._growth[i] = self._growth[i] + 1 if norms[i] > self._last[i] + eps else 0

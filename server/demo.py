@@ -1,0 +1,301 @@
+"""`octservo demo`: the paper's trials (TABLE II) in simulation, headless.
+
+For each trial: take the reference C-scan with the sample's frame at the trial's
+``reference_pose``; put the sample back (a new placement) with its frame at ``initial_pose``;
+run the loop with the trial's gains; report the final feature error (what the paper reports,
+measured by the OCT itself) and the final TRUE error from the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from server.devices.rig import CalibrationError, SimulatedRig
+from server.devices.samples import SampleModel, load_sample_mesh, procedural_sample
+from server.servo.estimator import PoseEstimator, make_reference
+from server.servo.geometry import pose_error
+from server.servo.loop import Method, Reference, ServoLoop, ServoParams, platform_plane_hint
+from server.servo.segmentation import SegmentationParams
+
+Six = tuple[float, float, float, float, float, float]
+
+
+class Trial(BaseModel):
+    """One row of a trials file (table2.json's schema)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    test: int
+    sample: str = Field(description="a procedural sample name or a mesh file (mm)")
+    repositioned_sample: str | None = Field(
+        default=None, description="the sample put back, when it changed since the reference"
+    )
+    lambda_t: float = Field(gt=0)
+    lambda_r: float = Field(gt=0)
+    initial_pose: Six
+    reference_pose: Six | None = None
+    initial_error: Six | None = None
+    final_error: Six | None = None
+
+    @field_validator("initial_pose", "reference_pose", "initial_error", "final_error")
+    @classmethod
+    def _finite(cls, v: Six | None) -> Six | None:
+        if v is not None and not all(math.isfinite(x) for x in v):
+            raise ValueError("poses must be finite numbers")
+        return v
+
+    def reference(self) -> Six:
+        """Where the reference was taken: given, or initial_pose + initial_error (as printed)."""
+        if self.reference_pose is not None:
+            return self.reference_pose
+        if self.initial_error is None:
+            raise ValueError(f"trial {self.test}: give reference_pose or initial_error")
+        return tuple(a + b for a, b in zip(self.initial_pose, self.initial_error, strict=True))  # type: ignore[return-value]
+
+    def samples(self) -> tuple[str, str]:
+        """(reference sample, repositioned sample). The paper's test 10 ("degraded fly")
+        compares an intact fly's reference with the degraded fly put back."""
+        if self.repositioned_sample is not None:
+            return self.sample, self.repositioned_sample
+        if self.sample.replace(" ", "-") == "degraded-fly":
+            return "fly", "degraded-fly"
+        return self.sample, self.sample
+
+
+class TrialsFile(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    trials: list[Trial]
+
+
+def load_trials(path: str | Path | None = None) -> list[Trial]:
+    """Trials from a file of table2.json's schema; the paper's own when path is None."""
+    if path is None:
+        text = resources.files("server.data").joinpath("table2.json").read_text()
+        source = "table2.json"
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise ValueError(f"cannot read trials file {p}: {exc.strerror}") from None
+        source = str(p)
+    try:
+        return TrialsFile.model_validate_json(text).trials
+    except ValidationError as exc:
+        raise ValueError(f"{source} is not a valid trials file:\n{exc}") from None
+
+
+def _sample(name: str, base_dir: Path | None) -> SampleModel:
+    key = name.replace(" ", "-")
+    if Path(name).suffix.lower() in {".stl", ".ply", ".obj"}:
+        path = Path(name) if base_dir is None or Path(name).is_absolute() else base_dir / name
+        return load_sample_mesh(path, name=path.stem)
+    return procedural_sample(key)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialResult:
+    test: int
+    sample: str
+    method: str
+    converged: bool
+    state: str
+    reason: str
+    iterations: int
+    initial_error: list[float]
+    """Feature error at the first iteration (paper's sign: reference − current; mm, deg)."""
+    final_feature_error: list[float]
+    """Last feature error, as the OCT measures it (what the paper reports)."""
+    final_true_error: list[float]
+    """Ground truth: reference pose − reached pose of the sample's true frame."""
+    paper_initial_error: list[float] | None
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def run_trial(
+    trial: Trial,
+    *,
+    method: Method = "pca+icp",
+    preset: str = "half",
+    calibration_error: CalibrationError = CalibrationError(1.0, 0.2, seed=7),
+    seed: int = 0,
+    base_dir: Path | None = None,
+    max_iterations: int = 100,
+) -> TrialResult:
+    """One trial in a fresh simulated rig."""
+    ref_name, rep_name = trial.samples()
+    rig = SimulatedRig(
+        preset=preset,
+        sample=_sample(ref_name, base_dir),
+        seed=seed + 1000 * trial.test,
+        calibration_error=calibration_error,
+    )
+    rig.place_sample_at_pose(trial.reference())
+    params = SegmentationParams()
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference_volume = rig.scanner.acquire()
+    T_ref_true = rig.true_T_oct_sample()
+    model = make_reference(reference_volume, params=params, platform_plane_hint=hint)
+    estimator = PoseEstimator(method=method, params=params, reference=model)
+    reference = Reference(
+        T_oct_sample=model.T_oct_sample, estimator=estimator, n_points=len(model.points_mm)
+    )
+
+    repositioned = _sample(rep_name, base_dir) if rep_name != ref_name else None
+    rig.place_sample_at_pose(trial.initial_pose, sample=repositioned)
+    servo = ServoParams(
+        method=method,
+        lambda_t=trial.lambda_t,
+        lambda_r=trial.lambda_r,
+        max_iterations=max_iterations,
+        acquire_followup=False,
+    )
+    loop = ServoLoop(
+        scanner=rig.scanner,
+        hexapod=rig.hexapod,
+        T_oct_base_estimate=rig.calibration,
+        reference=reference,
+        params=servo,
+    )
+    result = loop.run()
+    nan6 = [math.nan] * 6
+    return TrialResult(
+        test=trial.test,
+        sample=trial.sample,
+        method=method,
+        converged=result.state == "converged",
+        state=result.state,
+        reason=result.reason,
+        iterations=result.iterations,
+        initial_error=result.records[0].error.tolist() if result.records else nan6,
+        final_feature_error=(
+            result.final_error.tolist() if result.final_error is not None else nan6
+        ),
+        final_true_error=pose_error(T_ref_true, rig.true_T_oct_sample()).tolist(),
+        paper_initial_error=list(trial.initial_error) if trial.initial_error else None,
+        wall_s=result.wall_s,
+    )
+
+
+def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """Overall mean ± std of the per-trial means of absolute components (as the paper)."""
+
+    def per_trial(key: str, part: slice) -> np.ndarray:
+        return np.array([np.mean(np.abs(getattr(r, key)[part])) for r in results])
+
+    t_true, r_true = (
+        per_trial("final_true_error", slice(0, 3)),
+        per_trial("final_true_error", slice(3, 6)),
+    )
+    t_feat, r_feat = (
+        per_trial("final_feature_error", slice(0, 3)),
+        per_trial("final_feature_error", slice(3, 6)),
+    )
+    return {
+        "true_t_mean_mm": float(np.mean(t_true)),
+        "true_t_std_mm": float(np.std(t_true)),
+        "true_r_mean_deg": float(np.mean(r_true)),
+        "true_r_std_deg": float(np.std(r_true)),
+        "feature_t_mean_mm": float(np.mean(t_feat)),
+        "feature_r_mean_deg": float(np.mean(r_feat)),
+        "converged": int(sum(r.converged for r in results)),
+        "trials": len(results),
+        "max_iterations": int(max((r.iterations for r in results), default=0)),
+    }
+
+
+def _fmt6(v: Sequence[float]) -> str:
+    t = " ".join(f"{x:8.4f}" for x in v[:3])
+    r = " ".join(f"{x:7.3f}" for x in v[3:])
+    return f"{t} | {r}"
+
+
+def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str:
+    """A table in the form of TABLE II, feature and true errors side by side."""
+    lines = [
+        "test sample        method   rows: t_x t_y t_z (mm) | θu_x θu_y θu_z (deg)"
+        "            |t| mean    |θu| mean  it   wall  result",
+    ]
+    for r in results:
+        for label, vec in (
+            ("initial error", r.initial_error),
+            ("final feature error", r.final_feature_error),
+            ("final TRUE error", r.final_true_error),
+        ):
+            tm = np.mean(np.abs(vec[:3]))
+            rm = np.mean(np.abs(vec[3:]))
+            tail = ""
+            if label == "final TRUE error":
+                tail = f" {r.iterations:3d} {r.wall_s:6.1f}s  {r.state}"
+                if not r.converged:
+                    tail += f" ({r.reason})"
+            lines.append(
+                f"{r.test:4d} {r.sample:13s} {r.method:8s} {label:20s} {_fmt6(vec)}"
+                f"  {tm:9.4f} mm {rm:8.3f}°{tail}"
+            )
+    s = summary
+    lines.append(
+        f"mean ± std of {s['trials']} trials: TRUE {s['true_t_mean_mm']:.4f} ± "
+        f"{s['true_t_std_mm']:.4f} mm, {s['true_r_mean_deg']:.3f} ± {s['true_r_std_deg']:.3f}°;"
+        f" feature {s['feature_t_mean_mm']:.4f} mm, {s['feature_r_mean_deg']:.3f}°;"
+        f" converged {s['converged']}/{s['trials']} (paper: 0.0516 ± 0.03 mm, 0.406 ± 0.162°)"
+    )
+    return "\n".join(lines)
+
+
+def run_demo(
+    *,
+    trials: Sequence[Trial],
+    methods: Sequence[Method],
+    preset: str,
+    calibration_error: CalibrationError,
+    base_dir: Path | None = None,
+    progress: Callable[[TrialResult], None] | None = None,
+) -> dict[str, Any]:
+    """Runs every trial with every method; returns the JSON document of ``--json``."""
+    out: dict[str, Any] = {"preset": preset, "methods": {}}
+    for method in methods:
+        results = []
+        for trial in trials:
+            r = run_trial(
+                trial,
+                method=method,
+                preset=preset,
+                calibration_error=calibration_error,
+                base_dir=base_dir,
+            )
+            results.append(r)
+            if progress is not None:
+                progress(r)
+        out["methods"][method] = {
+            "trials": [r.to_json() for r in results],
+            "summary": summarize(results),
+            "table": format_table(results, summarize(results)),
+        }
+    if len(methods) == 1:  # the issue's flat form for a single method
+        only = out["methods"][methods[0]]
+        out["trials"], out["summary"] = only["trials"], only["summary"]
+    return out
+
+
+def write_json(path: str | Path, document: dict[str, Any]) -> None:
+    """Atomic write: a reader never sees half a file."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    doc = {k: v for k, v in document.items()}
+    for m in doc.get("methods", {}).values():
+        m.pop("table", None)
+    tmp.write_text(json.dumps(doc, indent=1, allow_nan=True))
+    tmp.replace(p)

@@ -1,0 +1,161 @@
+"""The simulated rig: an OCT scanner above a hexapod that holds the sample.
+
+It owns the scanner, the hexapod, the sample, its placement on the platform and the TRUE
+hand-eye transform ``T_oct_base``. The controller never sees the truth: it gets
+``calibration`` (a perturbed ``T_oct_base``, as after an imperfect hand-eye calibration) and
+the hexapod's reported pose. ``true_T_oct_sample()`` is the ground truth, for tests and
+benchmarks only.
+
+Geometry of the default rig: the base frame has z up; the OCT looks down, so
+``T_oct_base`` is a 180° turn about x (oct y = -base y, oct z = -base z) with the platform's
+top centre (the hexapod's home pivot) under the middle of the field of view at 3.0 mm depth,
+plus a small mounting misalignment. The sample does not lie on the platform's surface: like
+the paper's insects it sits on a mount (a pin or a wax pedestal hidden beneath it), so the
+platform shows up as clutter below it, or not at all when it is out of the depth range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.transform import Rotation
+
+from server.devices.hexapod_sim import SimulatedHexapod
+from server.devices.oct_sim import MATERIALS, OctPhysics, SimBody, SimulatedOct, make_platform_body
+from server.devices.presets import PRESETS, ScanPreset, get_preset
+from server.devices.samples import SampleModel, procedural_sample
+from server.servo.geometry import FloatArray, invert_T, make_T, pose_to_T
+
+#: Depth (mm) of the platform's top surface below the OCT frame's origin, hexapod at home.
+PLATFORM_DEPTH_MM = 3.0
+
+
+def default_T_oct_base() -> FloatArray:
+    """The true hand-eye transform of the default simulated rig."""
+    R_flip = Rotation.from_euler("x", 180.0, degrees=True)
+    # A realistic mounting error of the scanner head: 1.5° about its axis, 0.3° of tilt.
+    R_mount = Rotation.from_euler("zyx", [1.5, 0.3, -0.2], degrees=True)
+    fov = PRESETS["full"].fov_mm
+    return make_T((R_mount * R_flip).as_matrix(), [fov[0] / 2, fov[1] / 2, PLATFORM_DEPTH_MM])
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationError:
+    """How far the controller's hand-eye estimate is from the truth."""
+
+    rotation_deg: float = 0.0
+    """Angle of the rotation error (about a random axis)."""
+    translation_mm: float = 0.0
+    """Length of the translation error (in a random direction)."""
+    seed: int = 0
+    """Draws the axis and the direction."""
+
+    def perturb(self, T_oct_base: npt.ArrayLike) -> FloatArray:
+        rng = np.random.default_rng(self.seed)
+        axis = rng.normal(size=3)
+        direction = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        direction /= np.linalg.norm(direction)
+        R_err = Rotation.from_rotvec(np.deg2rad(self.rotation_deg) * axis).as_matrix()
+        return make_T(R_err, self.translation_mm * direction) @ np.asarray(T_oct_base, float)
+
+
+class SimulatedRig:
+    """Scanner + hexapod + sample + placement, with the ground truth kept apart."""
+
+    def __init__(
+        self,
+        *,
+        preset: str | ScanPreset = "quarter",
+        sample: str | SampleModel = "fly",
+        seed: int | None = 0,
+        calibration_error: CalibrationError = CalibrationError(),
+        repeatability: bool = True,
+        realtime: bool = False,
+        physics: OctPhysics | None = None,
+        T_oct_base: npt.ArrayLike | None = None,
+    ) -> None:
+        self.preset = get_preset(preset) if isinstance(preset, str) else preset
+        self.T_oct_base_true = (
+            default_T_oct_base() if T_oct_base is None else np.asarray(T_oct_base, dtype=np.float64)
+        )
+        self.calibration_error = calibration_error
+        self.calibration: FloatArray = calibration_error.perturb(self.T_oct_base_true)
+        """The controller's estimate of ``T_oct_base`` (hand-eye calibration)."""
+        self.hexapod = SimulatedHexapod(
+            seed=None if seed is None else seed + 1, repeatability=repeatability, realtime=realtime
+        )
+        self.platform_body = make_platform_body(seed=0 if seed is None else seed)
+        self.scanner = SimulatedOct(
+            self, preset=self.preset, physics=physics or OctPhysics(), seed=seed
+        )
+        self._sample: SampleModel = procedural_sample("fly")
+        self._sample_body: SimBody = self._body_for(self._sample)
+        self.T_platform_mesh: FloatArray = np.eye(4)
+        """Placement: where the sample's mesh sits on the platform (what a person did)."""
+        self.set_sample(sample)
+        fov = self.preset.fov_mm
+        self.place_sample(T_oct_sample=make_T(t=[fov[0] / 2, fov[1] / 2, 1.0]))
+
+    # -- the scene, for the OCT simulator ---------------------------------------------------
+    def bodies_in_oct(self) -> list[tuple[SimBody, FloatArray]]:
+        T_oct_platform = self.true_T_oct_platform()
+        return [
+            (self.platform_body, T_oct_platform),
+            (self._sample_body, T_oct_platform @ self.T_platform_mesh),
+        ]
+
+    # -- the sample and its placement -------------------------------------------------------
+    @property
+    def sample(self) -> SampleModel:
+        return self._sample
+
+    def set_sample(self, sample: str | SampleModel) -> None:
+        """Swap the sample on the mount, keeping its placement."""
+        self._sample = procedural_sample(sample) if isinstance(sample, str) else sample
+        self._sample_body = self._body_for(self._sample)
+
+    @staticmethod
+    def _body_for(sample: SampleModel) -> SimBody:
+        material = MATERIALS.get(sample.kind, MATERIALS["tissue"])
+        return SimBody(name=sample.name, mesh=sample.mesh, material=material)
+
+    def place_sample(
+        self, *, T_oct_sample: npt.ArrayLike, sample: str | SampleModel | None = None
+    ) -> FloatArray:
+        """A person puts the sample back so that its frame is at ``T_oct_sample`` with the
+        hexapod where it is now. Returns the true pose that was set."""
+        if sample is not None:
+            self.set_sample(sample)
+        T_oct_mesh = np.asarray(T_oct_sample, dtype=np.float64) @ invert_T(
+            self._sample.T_mesh_sample
+        )
+        self.T_platform_mesh = invert_T(self.true_T_oct_platform()) @ T_oct_mesh
+        return self.true_T_oct_sample()
+
+    def place_sample_at_pose(
+        self, pose: npt.ArrayLike, *, sample: str | SampleModel | None = None
+    ) -> FloatArray:
+        """``place_sample`` with table2.json's 6-vector (t mm, θu deg)."""
+        return self.place_sample(T_oct_sample=pose_to_T(pose), sample=sample)
+
+    def place_sample_randomly(
+        self, *, seed: int | None = None, sample: str | SampleModel | None = None
+    ) -> FloatArray:
+        """A random placement within the ranges of the paper's trials (centroid 2–6 x 2–7 x
+        0.6–1.6 mm, rotation up to 20°), so the whole sample stays in view."""
+        rng = np.random.default_rng(seed)
+        t = rng.uniform([2.5, 2.5, 0.7], [5.5, 6.5, 1.5])
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        rotvec_deg = axis * rng.uniform(0.0, 20.0)
+        return self.place_sample_at_pose(np.concatenate([t, rotvec_deg]), sample=sample)
+
+    # -- ground truth (tests and benchmarks only) -------------------------------------------
+    def true_T_oct_platform(self) -> FloatArray:
+        return self.T_oct_base_true @ self.hexapod.true_T_base_platform()
+
+    def true_T_oct_sample(self) -> FloatArray:
+        return self.true_T_oct_platform() @ self.T_platform_mesh @ self._sample.T_mesh_sample

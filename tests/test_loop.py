@@ -1,0 +1,167 @@
+"""The servo loop's logic on a kinematic rig: an estimator that reads the ground truth, so
+these tests isolate the loop (convergence, stop, faults, limits) from the imaging."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import threading
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from server.devices.hexapod_sim import SimulatedHexapod
+from server.devices.interfaces import DeviceError, Volume
+from server.devices.rig import CalibrationError, default_T_oct_base
+from server.servo.estimator import PoseEstimate, PoseQuality
+from server.servo.geometry import invert_T, pose_error, pose_to_T
+from server.servo.loop import Reference, ServoLoop, ServoParams
+
+TRIALS = json.loads(resources.files("server.data").joinpath("table2.json").read_text())["trials"]
+
+
+class KinematicRig:
+    """Hexapod + a sample rigidly on it; the 'scanner' returns an empty volume and the
+    'estimator' the true pose (optionally with a fault injected)."""
+
+    name = "kinematic"
+    simulated = True
+    connected = True
+    shape = (2, 2, 2)
+    voxel_size_um = (20.0, 20.0, 3.46)
+
+    def __init__(self, initial_pose: list[float]) -> None:
+        self.hexapod = SimulatedHexapod(seed=3)
+        self.T_oct_base = default_T_oct_base()
+        T_oct_platform = self.T_oct_base @ self.hexapod.true_T_base_platform()
+        self.T_platform_sample = invert_T(T_oct_platform) @ pose_to_T(initial_pose)
+        self.n_points = 5000
+        self.touches_border = False
+        self.fail_acquire_at: int | None = None
+        self.acquired = 0
+
+    def true_T_oct_sample(self) -> np.ndarray:
+        return self.T_oct_base @ self.hexapod.true_T_base_platform() @ self.T_platform_sample
+
+    def acquire(self) -> Volume:
+        self.acquired += 1
+        if self.fail_acquire_at is not None and self.acquired >= self.fail_acquire_at:
+            raise DeviceError("scanner timed out")
+        return Volume(np.zeros(self.shape, np.uint8), self.voxel_size_um, dt.datetime.now(dt.UTC))
+
+    # the estimator's interface
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+        quality = PoseQuality(
+            n_points=self.n_points,
+            eigenvalues_mm2=np.array([3.0, 1.0, 0.1]),
+            eigen_ratios=np.array([3.0, 10.0]),
+            degenerate=False,
+            touches_fov_border=self.touches_border,
+            icp_fitness=None,
+            icp_rmse_mm=None,
+        )
+        return PoseEstimate(
+            T_oct_sample=self.true_T_oct_sample(),
+            quality=quality,
+            points_mm=np.zeros((0, 3)),
+            method="truth",
+            timings_s={"total": 0.0},
+        )
+
+
+def make_loop(rig: KinematicRig, reference_pose, *, calib=CalibrationError(1.0, 0.2, 7), **kw):
+    return ServoLoop(
+        scanner=rig,  # type: ignore[arg-type]
+        hexapod=rig.hexapod,
+        T_oct_base_estimate=calib.perturb(rig.T_oct_base),
+        reference=Reference(T_oct_sample=pose_to_T(reference_pose), estimator=rig),  # type: ignore[arg-type]
+        params=ServoParams(acquire_followup=False, **kw),
+    )
+
+
+@pytest.mark.parametrize(
+    "trial", [TRIALS[2], TRIALS[5], TRIALS[9]], ids=lambda t: f"test{t['test']}"
+)
+def test_converges_from_table2_initial_error_with_calibration_error(trial) -> None:
+    rig = KinematicRig(trial["initial_pose"])
+    loop = make_loop(
+        rig, trial["reference_pose"], lambda_t=trial["lambda_t"], lambda_r=trial["lambda_r"]
+    )
+    result = loop.run()
+    assert result.state == "converged", result.reason
+    assert result.iterations <= 60
+    true_error = pose_error(pose_to_T(trial["reference_pose"]), rig.true_T_oct_sample())
+    # The truth-reading estimator leaves only the tolerance and the hexapod's repeatability.
+    assert np.all(np.abs(true_error[:3]) < 0.003)
+    assert np.all(np.abs(true_error[3:]) < 0.03)
+    # The first iteration reports the trial's initial error with the paper's sign (its
+    # rotation part is θu(R* Rᵀ), not the difference of two θu vectors, so only t compares).
+    np.testing.assert_allclose(result.records[0].error[:3], trial["initial_error"][:3], atol=1e-6)
+
+
+def test_stop_from_another_thread_halts_within_one_step() -> None:
+    trial = TRIALS[2]
+    rig = KinematicRig(trial["initial_pose"])
+    loop = make_loop(rig, trial["reference_pose"])
+    q_at_stop: list[np.ndarray] = []
+
+    def on_record(record) -> None:
+        if record.iteration == 2:
+            threading.Thread(target=loop.stop, args=("LIMS asked to stop",)).start()
+            q_at_stop.append(rig.hexapod.q().copy())
+
+    loop.subscribe(on_record)
+    result = loop.run()
+    assert result.state == "stopped"
+    assert result.reason == "LIMS asked to stop"
+    assert result.iterations <= 4
+    # An orderly stop leaves the robot usable; nothing moved after the stop was seen.
+    assert rig.hexapod.fault is None
+    assert len(q_at_stop) == 1
+
+
+def test_emergency_stop_leaves_hexapod_faulted() -> None:
+    trial = TRIALS[0]
+    rig = KinematicRig(trial["initial_pose"])
+    loop = make_loop(rig, trial["reference_pose"])
+    loop.subscribe(lambda r: r.iteration == 1 and loop.stop("emergency stop", emergency=True))
+    result = loop.run()
+    assert result.state == "stopped"
+    assert rig.hexapod.fault is not None
+
+
+@pytest.mark.parametrize(
+    ("setup", "reason"),
+    [
+        (lambda rig: setattr(rig, "n_points", 10), "too few points"),
+        (lambda rig: setattr(rig, "touches_border", True), "border"),
+        (lambda rig: setattr(rig, "fail_acquire_at", 3), "scanner timed out"),
+    ],
+)
+def test_faults_stop_the_loop(setup, reason) -> None:
+    trial = TRIALS[0]
+    rig = KinematicRig(trial["initial_pose"])
+    setup(rig)
+    q0 = rig.hexapod.q().copy()
+    result = make_loop(rig, trial["reference_pose"]).run()
+    assert result.state == "failed"
+    assert reason in result.reason
+    if rig.fail_acquire_at is None:
+        np.testing.assert_array_equal(rig.hexapod.q(), q0)  # it never moved on a bad estimate
+
+
+def test_target_outside_workspace_fails_without_faulting_the_robot() -> None:
+    # A reference 15 mm below the current pose: the hexapod's Z travel is ±6.35 mm.
+    start = [4.0, 4.5, 1.0, 0.0, 0.0, 0.0]
+    rig = KinematicRig(start)
+    result = make_loop(rig, [4.0, 4.5, 16.0, 0.0, 0.0, 0.0], calib=CalibrationError()).run()
+    assert result.state == "failed"
+    assert "workspace" in result.reason
+    assert rig.hexapod.fault is None  # clipped by the controller, never refused by the robot
+    assert rig.hexapod.limits.contains(rig.hexapod.q())
+
+
+def test_unstable_control_step_is_refused() -> None:
+    with pytest.raises(ValueError, match="unstable"):
+        ServoParams(lambda_t=3.0, control_step_s=0.7).dt_s()
