@@ -81,7 +81,9 @@ def make_reference(
     any (default: the cloud's PCA frame); the loop's s* must be this same frame."""
     if isinstance(volume_or_points, Volume):
         seg = _segment(volume_or_points, params, platform_plane_hint)
-        points = seg.points_mm
+        points = seg.points_mm if seg.detail_points_mm is None else seg.detail_points_mm
+        if T_oct_sample is None and len(seg.points_mm) >= 4:  # s*: PCA of the opened cloud
+            T_oct_sample = pca_frame(seg.points_mm).T_oct_sample
     else:
         points = np.asarray(volume_or_points, dtype=np.float64)
     return ReferenceModel(points, T_oct_sample=T_oct_sample, params=icp_params)
@@ -147,6 +149,7 @@ class PoseEstimator:
         t2 = time.perf_counter()
         return self.estimate_points(
             seg.points_mm,
+            icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
             previous_T_oct_sample=previous_T_oct_sample,
             timings={"surface": t1 - t0, "segment": t2 - t1},
@@ -157,12 +160,14 @@ class PoseEstimator:
         self,
         points_mm: npt.ArrayLike,
         *,
+        icp_points_mm: npt.ArrayLike | None = None,
         touches_fov_border: bool = False,
         previous_T_oct_sample: npt.ArrayLike | None = None,
         timings: dict[str, float] | None = None,
         t_start: float | None = None,
     ) -> PoseEstimate:
-        """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages)."""
+        """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages);
+        ``icp_points_mm``: the cloud with its detail for ICP (default: the same)."""
         t0 = time.perf_counter() if t_start is None else t_start
         timings = {} if timings is None else timings
         t1 = time.perf_counter()
@@ -199,6 +204,8 @@ class PoseEstimator:
         init = None
         if self.method == "pca+icp":
             assert self.reference is not None
+            if icp_points_mm is not None:
+                P = np.asarray(icp_points_mm, dtype=np.float64)
             T, res = refine_pose(
                 self.reference, P, T_pca=T, T_previous=prev, **self._memory(T, prev)
             )
@@ -207,7 +214,7 @@ class PoseEstimator:
         timings["icp"] = t3 - t2
         timings["total"] = t3 - t0
         quality = PoseQuality(
-            n_points=len(P),
+            n_points=frame.n_points,
             eigenvalues_mm2=frame.eigenvalues_mm2,
             eigen_ratios=frame.eigen_ratios,
             degenerate=frame.degenerate(self.min_eigen_ratio),

@@ -58,7 +58,7 @@ class SegmentationParams:
     """Smallest trimming band of the plane fit, and RANSAC's inlier distance."""
     plane_min_fraction: float = 0.2
     """Without a hint: a plane is the holder only if it holds this share of the points."""
-    opening_um: float = 100.0
+    opening_um: float = 160.0
     """Structures of the kept mask narrower than about this go (a binary opening by a square
     of this side, in whole pixels): fibres, bridges, and thin parts such as an insect's legs,
     whose visibility changes from scan to scan and would bias the PCA (~3° on the fly)."""
@@ -131,6 +131,11 @@ class Segmentation:
     n_components: int
     """Components kept."""
     timings_s: dict[str, float]
+    detail_mask: BoolArray | None = None
+    """``mask`` with the thin parts the opening took off the kept components put back (legs,
+    antennae): flickering, they unsettle PCA, but ICP's robust fit gains from the detail."""
+    detail_points_mm: FloatArray | None = None
+    """(m, 3) the points of ``detail_mask``."""
 
     @property
     def n_points(self) -> int:
@@ -179,6 +184,7 @@ def segment(
 
     pitch_um = 500.0 * (dx_mm + dy_mm)
     opening_iterations = max(0, round((params.opening_um / pitch_um - 1.0) / 2.0))
+    before_opening = keep
     if opening_iterations > 0:
         keep = binary_opening(keep, opening_iterations)
     labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
@@ -192,6 +198,11 @@ def segment(
     t = _lap(timings, "components", t)
 
     points, ij = surface_map.points(keep)
+    detail_mask, detail_points = keep, points
+    if opening_iterations > 0:  # reconstruction within the opening's reach of what was kept
+        reach = ndimage.binary_dilation(keep, iterations=opening_iterations + 1)
+        detail_mask = before_opening & reach
+        detail_points, _ = surface_map.points(detail_mask)
     border = bool(keep[0].any() or keep[-1].any() or keep[:, 0].any() or keep[:, -1].any())
     top = bool(np.any(surface_map.k_index[keep] <= params.top_margin_vox))
     _lap(timings, "points", t)
@@ -203,6 +214,8 @@ def segment(
         touches_fov_border=border or top,
         n_components=n_kept,
         timings_s=timings,
+        detail_mask=detail_mask,
+        detail_points_mm=detail_points,
     )
 
 

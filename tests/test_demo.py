@@ -1,0 +1,121 @@
+"""Closed loop on the simulated rig through the real imaging pipeline, and `octservo demo`."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from server.cli import main
+from server.demo import Trial, load_trials, run_demo, run_trial
+from server.devices.rig import CalibrationError
+
+TRIALS = {t.test: t for t in load_trials()}
+
+
+@pytest.mark.parametrize("method", ["pca+icp", "pca"])
+def test_closed_loop_converges_from_a_table2_initial_error(method: str) -> None:
+    """Test 3 (the branch, the paper's largest translation error), quarter preset, 1° / 0.2 mm
+    hand-eye error, hexapod repeatability on: converges, and lands on the true pose."""
+    r = run_trial(TRIALS[3], method=method, preset="quarter")
+    assert r.state == "converged", r.reason
+    assert r.iterations <= 60
+    t_err = np.abs(r.final_true_error[:3])
+    r_err = np.abs(r.final_true_error[3:])
+    np.testing.assert_allclose(r.initial_error[:3], TRIALS[3].initial_error[:3], atol=0.05)
+    if method == "pca+icp":
+        assert t_err.mean() < 0.005 and r_err.mean() < 0.05, r.final_true_error
+    else:  # the paper's method: at least as good as its real rig (0.052 mm, 0.41°)
+        assert t_err.mean() < 0.052 and r_err.mean() < 0.41, r.final_true_error
+
+
+def test_trials_file_may_name_a_mesh_and_a_changed_sample(tmp_path) -> None:
+    """A lab's own trial: a mesh file (mm) as the sample, no reference_pose (from the error)."""
+    import open3d as o3d
+
+    from server.devices.samples import procedural_sample
+
+    mesh_path = tmp_path / "stem.ply"
+    o3d.io.write_triangle_mesh(str(mesh_path), procedural_sample("branch").mesh)
+    doc = {
+        "trials": [
+            {
+                "test": 1,
+                "sample": "stem.ply",
+                "lambda_t": 3,
+                "lambda_r": 0.52,
+                "initial_pose": [4.0, 4.5, 1.0, 2.0, 0.0, 5.0],
+                "initial_error": [0.4, -0.3, 0.1, 0.0, 0.0, -4.0],
+            }
+        ]
+    }
+    path = tmp_path / "trials.json"
+    path.write_text(json.dumps(doc))
+    out = tmp_path / "out.json"
+    code = main(["demo", "--trials-file", str(path), "--preset", "quarter", "--json", str(out)])
+    result = json.loads(out.read_text())
+    assert code == 0, result
+    (trial,) = result["trials"]
+    assert trial["sample"] == "stem.ply" and trial["converged"]
+    assert set(result["summary"]) >= {
+        "true_t_mean_mm",
+        "true_t_std_mm",
+        "true_r_mean_deg",
+        "true_r_std_deg",
+        "feature_t_mean_mm",
+        "feature_r_mean_deg",
+        "converged",
+    }
+    assert len(trial["final_true_error"]) == 6 and all(map(math.isfinite, trial["initial_error"]))
+
+
+def test_bad_trials_file_is_a_clear_error(tmp_path, capsys) -> None:
+    path = tmp_path / "bad.json"
+    path.write_text('{"trials": [{"test": 1, "sample": "fly", "lambda_t": -3}]}')
+    assert main(["demo", "--trials-file", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "not a valid trials file" in err and "lambda_t" in err
+    assert main(["demo", "--trials", "42", "--preset", "quarter"]) == 2
+    assert "no trial [42]" in capsys.readouterr().err
+
+
+def test_reference_pose_defaults_to_initial_pose_plus_error() -> None:
+    t = Trial(
+        test=1,
+        sample="fly",
+        lambda_t=1,
+        lambda_r=1,
+        initial_pose=[1, 2, 3, 4, 5, 6],
+        initial_error=[0.5, 0, 0, 0, 0, -1],
+    )
+    assert t.reference() == (1.5, 2, 3, 4, 5, 5)
+    assert TRIALS[10].samples() == ("fly", "degraded-fly")
+
+
+def test_bench_sim_writes_json(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "sim", "--preset", "quarter", "--runs", "2", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["preset"] == "quarter" and doc["shape"] == [100, 113, 256] and doc["runs"] == 2
+    assert doc["median_s"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["pca+icp", "pca"])
+def test_full_demo_meets_the_targets(method: str) -> None:
+    """All ten trials of TABLE II at the half preset (the README's figures)."""
+    doc = run_demo(
+        trials=list(TRIALS.values()),
+        methods=[method],
+        preset="half",
+        calibration_error=CalibrationError(1.0, 0.2, seed=7),
+    )
+    s = doc["summary"]
+    assert s["converged"] == 10, doc["methods"][method]["table"]
+    assert s["max_iterations"] <= 60
+    if method == "pca+icp":
+        assert s["true_t_mean_mm"] <= 0.005 and s["true_r_mean_deg"] <= 0.05
+    else:
+        assert s["true_t_mean_mm"] <= 0.052 and s["true_r_mean_deg"] <= 0.41
