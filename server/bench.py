@@ -70,3 +70,46 @@ class _Scene:
 
     def bodies_in_oct(self) -> Sequence[tuple[SimBody, FloatArray]]:
         return self._bodies
+
+
+def bench_pose(
+    *, preset: str = "full", runs: int = 10, sample: str = "fly", seed: int = 0
+) -> dict[str, Any]:
+    """Time the pose pipeline per stage on simulated C-scans of ``sample`` on the default rig
+    (the paper's first trial's pose, 1° / 0.2 mm hand-eye error): the paper's ``pca`` and our
+    ``pca+icp`` (against a reference taken 0.2 mm and 2° away). Medians in seconds."""
+    from server.devices.rig import CalibrationError, SimulatedRig
+    from server.servo.estimator import PoseEstimator, make_reference
+    from server.servo.loop import platform_plane_hint
+    from server.servo.segmentation import SegmentationParams
+
+    rig = SimulatedRig(
+        preset=preset, sample=sample, seed=seed, calibration_error=CalibrationError(1.0, 0.2)
+    )
+    params = SegmentationParams()
+    pose = np.array([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
+    rig.place_sample_at_pose(pose + [0.2, 0.0, 0.0, 0.0, 0.0, 2.0])
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
+    rig.place_sample_at_pose(pose)
+    out: dict[str, Any] = {"preset": preset, "sample": sample, "runs": runs, "methods": {}}
+    for method in ("pca", "pca+icp"):
+        estimator = PoseEstimator(method=method, params=params, reference=reference)
+        stages: dict[str, list[float]] = {}
+        previous = None
+        for i in range(runs + 1):
+            volume = rig.scanner.acquire()
+            est = estimator.estimate(
+                volume, platform_plane_hint=hint, previous_T_oct_sample=previous
+            )
+            previous = est.T_oct_sample
+            del volume
+            if i == 0:
+                continue  # warm-up (thread pools, first-touch memory)
+            for name, value in est.timings_s.items():
+                stages.setdefault(name, []).append(value)
+        out["methods"][method] = {
+            "median_s": {k: statistics.median(v) for k, v in stages.items()},
+            "n_points": est.quality.n_points,
+        }
+    return out
