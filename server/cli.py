@@ -1,0 +1,188 @@
+"""The `octservo` command line: serve, token, demo, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from server.devices.presets import PRESETS
+
+METHODS = ("pca", "pca+icp")
+
+
+def _parse_trials(spec: str) -> list[int] | None:
+    if spec == "paper":
+        return None
+    try:
+        return [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--trials takes 'paper' or test numbers like 1,2,10, not {spec!r}"
+        ) from None
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.api.app import ADMIN_TOKEN_FILE, Settings, bootstrap_admin_token, create_app
+
+    settings = Settings(
+        data_dir=Path(args.data_dir),
+        preset=args.preset,
+        host=args.host,
+        port=args.port,
+        viser_port=args.viser_port,
+    )
+    secret = bootstrap_admin_token(settings)
+    url = f"http://{args.host}:{args.port}/"
+    if secret is not None:
+        # Printed once, on a new data dir: the only time the admin token is shown.
+        print(f"octservo console: log in at {url}?token={secret}", flush=True)
+        print(f"(the admin token is kept in {settings.data_dir / ADMIN_TOKEN_FILE})", flush=True)
+    else:
+        print(
+            f"octservo console on {url} (simulated devices); the admin token is in "
+            f"{settings.data_dir / ADMIN_TOKEN_FILE}",
+            flush=True,
+        )
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def _cmd_token(args: argparse.Namespace) -> int:
+    from server.store import open_database
+    from server.store import repository as repo
+
+    with open_database(Path(args.data_dir)) as db, db.session() as session:
+        secret = repo.create_token(
+            session, name=args.name or args.role, role=args.role, actor="octservo-cli"
+        )
+    print(secret)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from server.demo import load_trials, run_demo, write_json
+    from server.devices.rig import CalibrationError
+
+    try:
+        trials = load_trials(args.trials_file)
+    except ValueError as exc:
+        print(f"octservo demo: {exc}", file=sys.stderr)
+        return 2
+    wanted = args.trials
+    if wanted is not None:
+        known = {t.test for t in trials}
+        missing = sorted(set(wanted) - known)
+        if missing:
+            print(
+                f"octservo demo: no trial {missing} in the file (it has {sorted(known)})",
+                file=sys.stderr,
+            )
+            return 2
+        trials = [t for t in trials if t.test in wanted]
+    methods = list(METHODS) if args.method == "both" else [args.method]
+    base_dir = Path(args.trials_file).parent if args.trials_file else None
+
+    def progress(r: object) -> None:
+        print(
+            f"  test {r.test:2d} {r.method:8s} {r.state:9s} {r.iterations:3d} it"  # type: ignore[attr-defined]
+            f" {r.wall_s:6.1f} s",  # type: ignore[attr-defined]
+            file=sys.stderr,
+            flush=True,
+        )
+
+    doc = run_demo(
+        trials=trials,
+        methods=methods,
+        preset=args.preset,
+        calibration_error=CalibrationError(args.calib_error_deg, args.calib_error_mm, seed=7),
+        base_dir=base_dir,
+        progress=progress,
+    )
+    for method in methods:
+        print(f"\n== method {method}, preset {args.preset} ==")
+        print(doc["methods"][method]["table"])
+    if args.json:
+        write_json(args.json, doc)
+    all_converged = all(
+        m["summary"]["converged"] == m["summary"]["trials"] for m in doc["methods"].values()
+    )
+    return 0 if all_converged else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from server import bench
+
+    if args.what == "sim":
+        result = bench.bench_sim(preset=args.preset, runs=args.runs, seed=0)
+    elif args.what == "pose":
+        result = bench.bench_pose(preset=args.preset, runs=args.runs)
+    else:  # pragma: no cover - argparse restricts the choices
+        raise AssertionError(args.what)
+    print(json.dumps(result, indent=1))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="octservo",
+        description="Reposition a sample under an OCT scanner at an earlier biopsy's pose.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    presets = sorted(PRESETS)
+
+    s = sub.add_parser("serve", help="start the console (simulated devices by default)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--viser-port", type=int, default=8080)
+    s.add_argument("--data-dir", default="sessions")
+    s.add_argument("--preset", choices=presets, default="half")
+    s.set_defaults(func=_cmd_serve)
+
+    t = sub.add_parser("token", help="manage API tokens")
+    tsub = t.add_subparsers(dest="token_command", required=True)
+    tc = tsub.add_parser("create", help="issue a new token and print it (shown only once)")
+    tc.add_argument("--role", choices=["admin", "operator", "lims", "viewer"], required=True)
+    tc.add_argument("--name", default=None, help="who or what uses it (default: the role)")
+    tc.add_argument("--data-dir", default="sessions")
+    tc.set_defaults(func=_cmd_token)
+
+    d = sub.add_parser("demo", help="run the paper's trials (TABLE II) in simulation")
+    d.add_argument(
+        "--trials",
+        type=_parse_trials,
+        default="paper",
+        help="'paper' (all) or test numbers: 1,2,10",
+    )
+    d.add_argument("--trials-file", default=None, help="a file of table2.json's schema")
+    d.add_argument("--method", choices=[*METHODS, "both"], default="pca+icp")
+    d.add_argument("--preset", choices=presets, default="half")
+    d.add_argument("--calib-error-deg", type=float, default=1.0)
+    d.add_argument("--calib-error-mm", type=float, default=0.2)
+    d.add_argument("--json", default=None, metavar="PATH")
+    d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="benchmarks")
+    b.add_argument(
+        "what", choices=["sim", "pose"], help="sim: the OCT simulator; pose: the pipeline"
+    )
+    b.add_argument("--preset", choices=presets, default="full")
+    b.add_argument("--runs", type=int, default=5)
+    b.add_argument("--json", default=None, metavar="PATH")
+    b.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
