@@ -88,7 +88,7 @@ def bench_pose(
     )
     params = SegmentationParams()
     pose = np.array([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
-    rig.place_sample_at_pose(pose + [0.2, 0.0, 0.0, 0.0, 0.0, 2.0])
+    rig.place_sample_at_pose(pose + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 2.0]))
     hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
     reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
     rig.place_sample_at_pose(pose)
