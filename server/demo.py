@@ -21,10 +21,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from server.devices.rig import CalibrationError, SimulatedRig
 from server.devices.samples import SampleModel, load_sample_mesh, procedural_sample
-from server.servo.estimator import PoseEstimator, make_reference
 from server.servo.geometry import pose_error
-from server.servo.loop import Method, Reference, ServoLoop, ServoParams, platform_plane_hint
+from server.servo.loop import Method, ServoLoop, ServoParams, platform_plane_hint
 from server.servo.segmentation import SegmentationParams
+from server.servo.session import build_reference
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -143,14 +143,11 @@ def run_trial(
         calibration_error=calibration_error,
     )
     rig.place_sample_at_pose(trial.reference())
-    params = SegmentationParams()
     hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
     reference_volume = rig.scanner.acquire()
     T_ref_true = rig.true_T_oct_sample()
-    model = make_reference(reference_volume, params=params, platform_plane_hint=hint)
-    estimator = PoseEstimator(method=method, params=params, reference=model)
-    reference = Reference(
-        T_oct_sample=model.T_oct_sample, estimator=estimator, n_points=len(model.points_mm)
+    reference = build_reference(
+        reference_volume, method=method, params=SegmentationParams(), platform_plane_hint=hint
     )
 
     repositioned = _sample(rep_name, base_dir) if rep_name != ref_name else None

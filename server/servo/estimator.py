@@ -172,6 +172,8 @@ class PoseEstimator:
         timings = {} if timings is None else timings
         t1 = time.perf_counter()
         P = np.asarray(points_mm, dtype=np.float64)
+        # The cloud kept (stored with a biopsy, registered by ICP): with its detail if given.
+        cloud = P if icp_points_mm is None else np.asarray(icp_points_mm, dtype=np.float64)
         prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
         if len(P) < 4:
             nan = np.full(3, np.nan)
@@ -204,10 +206,8 @@ class PoseEstimator:
         init = None
         if self.method == "pca+icp":
             assert self.reference is not None
-            if icp_points_mm is not None:
-                P = np.asarray(icp_points_mm, dtype=np.float64)
             T, res = refine_pose(
-                self.reference, P, T_pca=T, T_previous=prev, **self._memory(T, prev)
+                self.reference, cloud, T_pca=T, T_previous=prev, **self._memory(T, prev)
             )
             fitness, rmse, init = res.fitness, res.inlier_rmse_mm, res.init
         t3 = time.perf_counter()
@@ -225,7 +225,7 @@ class PoseEstimator:
         out = PoseEstimate(
             T_oct_sample=T,
             quality=quality,
-            points_mm=P,
+            points_mm=cloud,
             method=self.method,
             timings_s=timings,
             T_oct_pca=frame.T_oct_sample,

@@ -1,0 +1,113 @@
+"""Taking a reference and preparing a repositioning: the steps `octservo demo` and the
+server share, so both run the very same pipeline.
+
+A reference C-scan is estimated with the paper's PCA (there is no reference yet to refine
+against); the stored reference then gives the loop its target ``s*`` (its ``T_oct_sample``)
+and, for ``method="pca+icp"``, the cloud that ICP registers onto.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from server.devices.interfaces import Hexapod, OctScanner, Volume
+from server.servo.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
+from server.servo.geometry import FloatArray
+from server.servo.loop import Method, Reference, platform_plane_hint
+from server.servo.segmentation import SegmentationParams
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceAcquisition:
+    """One reference C-scan and what the pipeline saw in it."""
+
+    volume: Volume
+    estimate: PoseEstimate
+    """The PCA estimate of the volume (``estimate.points_mm`` is the segmented cloud)."""
+    robot_q: FloatArray
+    """Hexapod axes at acquisition (X, Y, Z mm, U, V, W deg)."""
+
+
+def acquire_reference(
+    *,
+    scanner: OctScanner,
+    hexapod: Hexapod,
+    T_oct_base_estimate: npt.ArrayLike,
+    params: SegmentationParams,
+) -> ReferenceAcquisition:
+    """Acquire a C-scan now and estimate the sample's pose in it (PCA, eqs. 1-8). The platform
+    plane hint comes from the controller's hand-eye estimate, never the simulator's truth."""
+    q = np.asarray(hexapod.q(), dtype=np.float64)
+    hint = platform_plane_hint(T_oct_base_estimate, hexapod.T_base_platform())
+    volume = scanner.acquire()
+    estimate = PoseEstimator(method="pca", params=params).estimate(volume, platform_plane_hint=hint)
+    return ReferenceAcquisition(volume=volume, estimate=estimate, robot_q=q)
+
+
+def reference_problem(estimate: PoseEstimate, *, min_points: int) -> str | None:
+    """Why a C-scan cannot serve as a reference (a sentence for the operator), or None."""
+    q = estimate.quality
+    if q.n_points < min_points:
+        return (
+            f"only {q.n_points} surface points were segmented (at least {min_points} are "
+            "needed): check that the sample is in the field of view and the segmentation "
+            "threshold suits it"
+        )
+    if q.touches_fov_border:
+        return "the sample touches the field of view's border: move it into the middle first"
+    return None
+
+
+class ObservedEstimator(PoseEstimator):
+    """A ``PoseEstimator`` that hands each estimate to a callback, so that a viewer can show
+    the cloud of the iteration the loop reports (its records carry no points)."""
+
+    def __init__(
+        self, *, on_estimate: Callable[[PoseEstimate], None] | None = None, **kwargs: object
+    ) -> None:
+        super().__init__(**kwargs)  # type: ignore[arg-type]
+        self.on_estimate = on_estimate
+        self.last: PoseEstimate | None = None
+
+    def estimate(
+        self,
+        volume: Volume,
+        *,
+        platform_plane_hint: PlaneHint | None = None,
+        previous_T_oct_sample: npt.ArrayLike | None = None,
+    ) -> PoseEstimate:
+        out = super().estimate(
+            volume,
+            platform_plane_hint=platform_plane_hint,
+            previous_T_oct_sample=previous_T_oct_sample,
+        )
+        self.last = out
+        if self.on_estimate is not None:
+            self.on_estimate(out)
+        return out
+
+
+def build_reference(
+    reference: Volume | npt.ArrayLike,
+    *,
+    method: Method,
+    params: SegmentationParams,
+    platform_plane_hint: PlaneHint | None = None,
+    T_oct_sample: npt.ArrayLike | None = None,
+    on_estimate: Callable[[PoseEstimate], None] | None = None,
+) -> Reference:
+    """The loop's target from a reference: its volume (segmented with ``params``) or its stored
+    (n, 3) cloud, and its stored pose (default: the cloud's PCA frame)."""
+    model = make_reference(
+        reference, params=params, platform_plane_hint=platform_plane_hint, T_oct_sample=T_oct_sample
+    )
+    estimator = ObservedEstimator(
+        method=method, params=params, reference=model, on_estimate=on_estimate
+    )
+    return Reference(
+        T_oct_sample=model.T_oct_sample, estimator=estimator, n_points=len(model.points_mm)
+    )
