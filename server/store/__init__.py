@@ -7,6 +7,7 @@ binary PLY (``clouds``), both written atomically with their SHA-256 recorded (``
 
 from __future__ import annotations
 
+from server.store import idempotency  # noqa: F401  (its model belongs to Base.metadata)
 from server.store.db import Database, mark_interrupted_jobs, open_database
 from server.store.errors import (
     ConflictError,
