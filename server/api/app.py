@@ -1,0 +1,174 @@
+"""The FastAPI application factory (`octservo serve`).
+
+The lifespan opens the sessions store, marks jobs an earlier process left running as
+``interrupted``, connects the rig (simulated by default) and starts the viser scene; on
+shutdown it stops a running job cleanly (``stopped``) before closing everything.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
+
+from server.api.auth import install_log_redaction
+from server.api.deps import AppContext
+from server.api.devices import MeshLibrary, connect_rig
+from server.api.events import Broadcaster
+from server.api.jobs import JobRunner
+from server.api.metrics import Metrics
+from server.api.middleware import BodyLimitMiddleware, IdempotencyMiddleware
+from server.api.problems import PROBLEM_JSON, UnhandledErrorMiddleware, install_problem_handlers
+from server.api.routers import admin, biopsies, jobs, patients, robot, sim, system
+from server.api.scene import LiveScene
+from server.api.settings import VERSION, Settings
+from server.store import repository as repo
+from server.store.db import mark_interrupted_jobs, open_database
+from server.store.files import atomic_write_bytes
+from server.store.models import TokenRole
+
+__all__ = ["ADMIN_TOKEN_FILE", "Settings", "bootstrap_admin_token", "create_app"]
+
+log = logging.getLogger("octservo.api")
+ADMIN_TOKEN_FILE = "admin-token"
+
+
+def bootstrap_admin_token(settings: Settings) -> str | None:
+    """On a data dir without tokens: issue an admin token, keep it in
+    ``<data-dir>/admin-token`` (mode 0600) and return it (to print once); else None."""
+    data_dir = Path(settings.data_dir)
+    with open_database(data_dir, settings.database_url) as db, db.session() as session:
+        if repo.list_tokens(session, include_revoked=True):
+            return None
+        secret = repo.create_token(session, name="admin", role=TokenRole.ADMIN, actor="octservo")
+    path = data_dir / ADMIN_TOKEN_FILE
+    old_umask = os.umask(0o077)  # the file never exists with wider permissions
+    try:
+        atomic_write_bytes(path, (secret + "\n").encode(), overwrite=True)
+    finally:
+        os.umask(old_umask)
+    os.chmod(path, 0o600)
+    return secret
+
+
+def _start(settings: Settings, loop: asyncio.AbstractEventLoop) -> AppContext:
+    db = open_database(settings.data_dir, settings.database_url)
+    with db.session() as session:
+        n = mark_interrupted_jobs(session, actor="octservo")
+    if n:
+        log.warning("%d servo job(s) left running by an earlier process are now interrupted", n)
+    rig = connect_rig(settings)
+    scene = None
+    if settings.viser_port is not None:
+        scene = LiveScene(
+            port=settings.viser_port,
+            fov_mm=rig.preset.fov_mm,
+            max_points=settings.max_scene_points,
+        )
+        scene.show_platform(rig.T_oct_base_estimate @ rig.hexapod.T_base_platform())
+    events = Broadcaster(loop)
+    metrics = Metrics(db)
+    runner = JobRunner(
+        db=db, rig=rig, data_dir=settings.data_dir, events=events, metrics=metrics, scene=scene
+    )
+    return AppContext(
+        settings=settings,
+        db=db,
+        rig=rig,
+        events=events,
+        metrics=metrics,
+        runner=runner,
+        meshes=MeshLibrary(Path(settings.data_dir) / "meshes"),
+        scene=scene,
+    )
+
+
+def _stop(ctx: AppContext) -> None:
+    try:
+        ctx.runner.shutdown(timeout_s=ctx.settings.shutdown_timeout_s)
+    finally:
+        if ctx.scene is not None:
+            ctx.scene.close()
+        ctx.db.close()
+
+
+def _problem_openapi(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI document, with every 4xx/5xx answering ``application/problem+json``."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    schema = get_openapi(
+        title=app.title,
+        version=app.version,
+        description=app.description,
+        routes=app.routes,
+        tags=app.openapi_tags,
+    )
+    ref = {"$ref": "#/components/schemas/Problem"}
+    for path_item in schema.get("paths", {}).values():
+        for operation in path_item.values():
+            for code, response in operation.get("responses", {}).items():
+                if code.isdigit() and int(code) >= 400:
+                    response["content"] = {PROBLEM_JSON: {"schema": ref}}
+                    if code == "422":
+                        response["description"] = "Validation error"
+    components = schema.get("components", {}).get("schemas", {})
+    for unused in ("HTTPValidationError", "ValidationError"):
+        components.pop(unused, None)
+    app.openapi_schema = schema
+    return schema
+
+
+DESCRIPTION = """\
+Repositions a biological sample under an OCT scanner at the 6-DoF pose of an earlier 3D
+optical biopsy (PCA-based visual servoing). Lengths in mm, angles in degrees; poses are
+`T_a_b` 4x4 matrices or table2.json's 6-vector (t mm, θu deg). Errors are RFC 9457
+`application/problem+json`. Send `Authorization: Bearer <token>`; roles viewer < lims <
+operator < admin. POSTs honour `Idempotency-Key`."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        install_log_redaction()  # after uvicorn configured its loggers
+        loop = asyncio.get_running_loop()
+        ctx = await run_in_threadpool(_start, settings, loop)
+        app.state.ctx = ctx
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(_stop, ctx)
+
+    app = FastAPI(
+        title="octservo",
+        version=VERSION,
+        description=DESCRIPTION,
+        docs_url=None,
+        redoc_url=None,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    install_problem_handlers(app)
+    # Added innermost first: errors → body limit → idempotency → routes.
+    app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        default_bytes=settings.max_json_bytes,
+        limits={"/api/v1/sim/meshes": settings.max_upload_bytes},
+    )
+    app.add_middleware(UnhandledErrorMiddleware)
+    for module in (system, robot, patients, biopsies, jobs, sim, admin):
+        app.include_router(module.router)
+    app.mount(system.SWAGGER_URL, StaticFiles(directory=system.SWAGGER_DIR), name="swagger-ui")
+    app.openapi = lambda: _problem_openapi(app)  # type: ignore[method-assign]
+    return app

@@ -1,0 +1,81 @@
+"""A follow-up biopsy against its reference: what changed in the tissue.
+
+The residual pose is the paper's-sign error between the two stored poses (reference −
+follow-up). The per-point distances go from each follow-up point to its nearest reference
+point (a KD-tree, mm): both clouds are in the same fixed ``oct`` frame, so once the sample
+is back in place a distance is a change of the surface — tissue that grew, shrank or is
+missing (a reference point far from every follow-up point does not show here: the reverse
+direction is the reference's own comparison).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from server.servo.geometry import FloatArray, pose_error
+
+#: A point within this distance of the reference counts as unchanged (the paper's 20 µm
+#: lateral pitch).
+UNCHANGED_MM = 0.020
+HISTOGRAM_BINS = 20
+# Viridis anchors (dark blue: unchanged → yellow: far), interpolated linearly.
+_VIRIDIS = np.array(
+    [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=float
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudComparison:
+    residual_error: FloatArray
+    """Reference − follow-up pose: t (mm) then θu (deg)."""
+    distances_mm: FloatArray
+    """(n,) nearest-reference distance of each follow-up point."""
+
+    def stats(self) -> dict[str, object]:
+        d = self.distances_mm
+        if len(d) == 0:
+            raise ValueError("the follow-up cloud is empty")
+        top = max(float(np.max(d)), 1e-9)
+        counts, edges = np.histogram(d, bins=HISTOGRAM_BINS, range=(0.0, top))
+        return {
+            "n_points": len(d),
+            "mean_mm": float(np.mean(d)),
+            "median_mm": float(np.median(d)),
+            "p95_mm": float(np.percentile(d, 95)),
+            "max_mm": float(np.max(d)),
+            "within_20um_fraction": float(np.mean(d <= UNCHANGED_MM)),
+            "histogram_edges_mm": edges.tolist(),
+            "histogram_counts": counts.astype(int).tolist(),
+        }
+
+
+def compare_clouds(
+    *,
+    followup_points_mm: npt.ArrayLike,
+    reference_points_mm: npt.ArrayLike,
+    T_oct_followup: npt.ArrayLike,
+    T_oct_reference: npt.ArrayLike,
+) -> CloudComparison:
+    ref = np.asarray(reference_points_mm, dtype=np.float64)
+    fu = np.asarray(followup_points_mm, dtype=np.float64)
+    if len(ref) == 0 or len(fu) == 0:
+        raise ValueError("both clouds need points")
+    d, _ = cKDTree(ref).query(fu, k=1)
+    return CloudComparison(
+        residual_error=pose_error(T_oct_reference, T_oct_followup),
+        distances_mm=np.asarray(d, dtype=np.float64),
+    )
+
+
+def distance_colors(distances_mm: npt.ArrayLike, *, scale_mm: float) -> npt.NDArray[np.uint8]:
+    """(n, 3) RGB: viridis from 0 (unchanged) to ``scale_mm`` and beyond (far)."""
+    d = np.asarray(distances_mm, dtype=np.float64)
+    x = np.clip(d / max(scale_mm, 1e-9), 0.0, 1.0) * (len(_VIRIDIS) - 1)
+    i = np.minimum(x.astype(int), len(_VIRIDIS) - 2)
+    f = (x - i)[:, None]
+    rgb = _VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f
+    return np.round(rgb).astype(np.uint8)

@@ -1,0 +1,234 @@
+"""Request guards around the routes: body size limits (413) and Idempotency-Key on POSTs.
+
+``BodyLimitMiddleware`` reads a request body whole, up to its route's limit, before any
+route sees it (a huge array or upload is refused before it is parsed) and leaves it in the
+scope for ``IdempotencyMiddleware``, which needs its hash.
+
+Idempotency (draft-ietf-httpapi-idempotency-key-header): the same key from the same token
+with the same request (method, path, body) gets the first response again — status, body,
+``Location`` — marked ``Idempotent-Replayed: true``; the same key with another request is a
+422. Only successful (2xx) responses are kept: a failed request changed nothing, so its
+retry runs again. Keys live in the database (they outlive a restart, the moment a LIMS is
+most likely to retry) for ``Settings.idempotency_ttl_s``. ``POST /api/v1/tokens`` is exempt:
+its response holds a secret that must never be stored.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+from typing import Any
+
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers
+from starlette.requests import cookie_parser
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server.api.auth import COOKIE_NAME
+from server.api.problems import problem_response
+from server.store import idempotency as idem
+from server.store.tokens import hash_token
+
+BODY_SCOPE_KEY = "octservo.body"
+_METHODS_WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+#: Response headers worth replaying (the rest describe the connection, not the resource).
+_REPLAYED_HEADERS = frozenset({"location", "content-type"})
+IDEMPOTENCY_EXEMPT = frozenset({"/api/v1/tokens"})
+MAX_KEY_LENGTH = 255
+
+
+def _replay_receive(body: bytes, receive: Receive) -> Receive:
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()  # later messages (http.disconnect) come from the client
+
+    return replay
+
+
+class BodyLimitMiddleware:
+    """Buffers request bodies up to a limit per path prefix; larger ones get a 413 problem."""
+
+    def __init__(
+        self, app: ASGIApp, *, default_bytes: int, limits: dict[str, int] | None = None
+    ) -> None:
+        self.app = app
+        self.default_bytes = default_bytes
+        self.limits = dict(limits or {})
+
+    def _limit(self, path: str) -> int:
+        for prefix, limit in self.limits.items():
+            if path.startswith(prefix):
+                return limit
+        return self.default_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] not in _METHODS_WITH_BODY:
+            await self.app(scope, receive, send)
+            return
+        limit = self._limit(scope["path"])
+        too_large = problem_response(
+            scope["path"],
+            413,
+            f"the request body is larger than the {limit} bytes this route accepts",
+            kind="too-large",
+        )
+        length = Headers(scope=scope).get("content-length")
+        if length is not None and length.isdigit() and int(length) > limit:
+            await too_large(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                await too_large(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        scope[BODY_SCOPE_KEY] = body
+        await self.app(scope, _replay_receive(body, receive), send)
+
+
+def _request_digest(body: bytes, content_type: str) -> str:
+    # A JSON body is compared by content, not by bytes (key order, spacing).
+    if content_type.startswith("application/json"):
+        with contextlib.suppress(ValueError):
+            body = json.dumps(json.loads(body), sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(body).hexdigest()
+
+
+def _secret(headers: Headers) -> str | None:
+    auth = headers.get("authorization", "")
+    scheme, _, credentials = auth.partition(" ")
+    if scheme.lower() == "bearer" and credentials.strip():
+        return credentials.strip()
+    return cookie_parser(headers.get("cookie", "")).get(COOKIE_NAME) or None
+
+
+class IdempotencyMiddleware:
+    """Honours ``Idempotency-Key`` on POST requests (see the module docstring)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        headers = Headers(scope=scope)
+        key = headers.get("idempotency-key")
+        if key is None or scope["path"] in IDEMPOTENCY_EXEMPT:
+            await self.app(scope, receive, send)
+            return
+        path = scope["path"]
+        if not 1 <= len(key) <= MAX_KEY_LENGTH or not key.isascii() or not key.isprintable():
+            bad = problem_response(
+                path,
+                400,
+                f"an Idempotency-Key is 1-{MAX_KEY_LENGTH} printable ASCII characters",
+                kind="bad-idempotency-key",
+            )
+            await bad(scope, receive, send)
+            return
+        secret = _secret(headers)
+        if secret is None:  # unauthenticated: the route answers 401, nothing to remember
+            await self.app(scope, receive, send)
+            return
+        ctx = scope["app"].state.ctx
+        db, ttl_s = ctx.db, ctx.settings.idempotency_ttl_s
+        digest = _request_digest(scope.get(BODY_SCOPE_KEY, b""), headers.get("content-type", ""))
+        query = scope.get("query_string", b"").decode("latin-1")
+        target = f"{path}?{query}" if query else path
+
+        def claim() -> idem.Claim:
+            with db.session() as session:
+                return idem.claim_key(
+                    session,
+                    token_hash=hash_token(secret),
+                    key=key,
+                    method="POST",
+                    path=target,
+                    request_sha256=digest,
+                    ttl_s=ttl_s,
+                )
+
+        result = await run_in_threadpool(claim)
+        if result.mismatch:
+            await problem_response(
+                path,
+                422,
+                "this Idempotency-Key was first used with a different request; "
+                "use a new key for a new request",
+                kind="idempotency-key-reused",
+            )(scope, receive, send)
+            return
+        if result.in_progress:
+            await problem_response(
+                path,
+                409,
+                "the first request with this Idempotency-Key is still running; retry later",
+                kind="idempotency-key-in-progress",
+            )(scope, receive, send)
+            return
+        if result.response is not None:
+            await self._replay(result.response, send)
+            return
+        assert result.record_id is not None
+        await self._run_and_record(scope, receive, send, db, result.record_id)
+
+    @staticmethod
+    async def _replay(stored: idem.StoredResponse, send: Send) -> None:
+        raw = [(k.encode("latin-1"), v.encode("latin-1")) for k, v in stored.headers]
+        raw += [
+            (b"content-length", str(len(stored.body)).encode()),
+            (b"idempotent-replayed", b"true"),
+        ]
+        await send({"type": "http.response.start", "status": stored.status_code, "headers": raw})
+        await send({"type": "http.response.body", "body": stored.body})
+
+    async def _run_and_record(
+        self, scope: Scope, receive: Receive, send: Send, db: Any, record_id: int
+    ) -> None:
+        status = 0
+        kept: list[tuple[str, str]] = []
+        body: list[bytes] = []
+
+        async def capture(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+                for k, v in message.get("headers", []):
+                    name = k.decode("latin-1").lower()
+                    if name in _REPLAYED_HEADERS:
+                        kept.append((name, v.decode("latin-1")))
+            elif message["type"] == "http.response.body":
+                body.append(message.get("body", b""))
+            await send(message)
+
+        def finish() -> None:
+            with db.session() as session:
+                if 200 <= status < 300:
+                    response = idem.StoredResponse(status, kept, b"".join(body))
+                    idem.complete_key(session, record_id, response)
+                else:
+                    idem.release_key(session, record_id)
+
+        try:
+            await self.app(scope, receive, capture)
+        except BaseException:
+            status = 0
+            await run_in_threadpool(finish)
+            raise
+        await run_in_threadpool(finish)

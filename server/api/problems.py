@@ -1,0 +1,249 @@
+"""Errors as RFC 9457 problem details (``application/problem+json``).
+
+Every 4xx and 5xx the API answers is a problem: ``type`` (a URN naming the kind of problem),
+``title`` (the HTTP reason phrase), ``status``, ``detail`` (what went wrong and what to do),
+``instance`` (the request path); validation problems add ``errors``, one per offending field.
+An unexpected exception is logged with its traceback and answered with a bare 500 problem:
+no internals reach the client.
+"""
+
+from __future__ import annotations
+
+import http
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import JSONResponse, Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server.store.errors import (
+    ConflictError,
+    ImmutableBiopsyError,
+    NotFoundError,
+    StoreIntegrityError,
+)
+
+log = logging.getLogger("octservo.api")
+
+PROBLEM_JSON = "application/problem+json"
+TYPE_PREFIX = "urn:octservo:problem:"
+
+
+class FieldError(BaseModel):
+    """One offending field of a request."""
+
+    field: str = Field(description="where: 'body.translation_mm.0', 'query.limit', …")
+    message: str
+    type: str = Field(description="pydantic's error type, e.g. 'greater_than'")
+
+
+class Problem(BaseModel):
+    """An RFC 9457 problem document."""
+
+    type: str = Field(default="about:blank", description="URI naming the kind of problem")
+    title: str
+    status: int
+    detail: str
+    instance: str | None = None
+    errors: list[FieldError] | None = None
+
+
+class ProblemError(Exception):
+    """Raise anywhere in a request to answer with a problem."""
+
+    def __init__(
+        self,
+        status: int,
+        detail: str,
+        *,
+        kind: str | None = None,
+        headers: Mapping[str, str] | None = None,
+        errors: Sequence[FieldError] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.kind = kind
+        self.headers = dict(headers or {})
+        self.errors = list(errors) if errors is not None else None
+
+
+def not_found(what: str, ident: object) -> ProblemError:
+    return ProblemError(404, f"there is no {what} {ident}", kind="not-found")
+
+
+def conflict(detail: str, *, kind: str = "conflict") -> ProblemError:
+    return ProblemError(409, detail, kind=kind)
+
+
+def unprocessable(detail: str, *, kind: str = "invalid-request") -> ProblemError:
+    return ProblemError(422, detail, kind=kind)
+
+
+def _title(status: int) -> str:
+    try:
+        return http.HTTPStatus(status).phrase
+    except ValueError:
+        return "Error"
+
+
+def problem_response(
+    request_path: str | None,
+    status: int,
+    detail: str,
+    *,
+    kind: str | None = None,
+    headers: Mapping[str, str] | None = None,
+    errors: Sequence[FieldError] | None = None,
+) -> JSONResponse:
+    body = Problem(
+        type=TYPE_PREFIX + kind if kind else "about:blank",
+        title=_title(status),
+        status=status,
+        detail=detail,
+        instance=request_path,
+        errors=list(errors) if errors is not None else None,
+    )
+    return JSONResponse(
+        body.model_dump(exclude_none=True),
+        status_code=status,
+        headers=dict(headers or {}),
+        media_type=PROBLEM_JSON,
+    )
+
+
+def _field_errors(exc: RequestValidationError) -> list[FieldError]:
+    # Never echo the input back: it may be huge (or a secret pasted in the wrong field).
+    return [
+        FieldError(
+            field=".".join(str(p) for p in e.get("loc", ())) or "request",
+            message=str(e.get("msg", "invalid")),
+            type=str(e.get("type", "value_error")),
+        )
+        for e in exc.errors()
+    ]
+
+
+async def _on_problem(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ProblemError)
+    return problem_response(
+        request.url.path,
+        exc.status,
+        exc.detail,
+        kind=exc.kind,
+        headers=exc.headers,
+        errors=exc.errors,
+    )
+
+
+async def _on_validation(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    errors = _field_errors(exc)
+    if any(e.type == "json_invalid" for e in errors):
+        return problem_response(
+            request.url.path,
+            400,
+            "the request body is not valid JSON (NaN and Infinity are not JSON either)",
+            kind="malformed-json",
+            errors=errors,
+        )
+    fields = ", ".join(dict.fromkeys(e.field for e in errors))
+    return problem_response(
+        request.url.path,
+        422,
+        f"invalid request: check {fields}",
+        kind="validation",
+        errors=errors,
+    )
+
+
+async def _on_http(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    detail = exc.detail if isinstance(exc.detail, str) else _title(exc.status_code)
+    if exc.status_code == 404 and detail == "Not Found":
+        detail = f"there is no resource at {request.url.path}"
+    elif exc.status_code == 405:
+        detail = f"{request.method} is not allowed on {request.url.path}"
+    return problem_response(
+        request.url.path, exc.status_code, detail, headers=getattr(exc, "headers", None)
+    )
+
+
+async def _on_not_found(request: Request, exc: Exception) -> Response:
+    return problem_response(request.url.path, 404, str(exc), kind="not-found")
+
+
+async def _on_conflict(request: Request, exc: Exception) -> Response:
+    return problem_response(request.url.path, 409, str(exc), kind="conflict")
+
+
+async def _on_integrity(request: Request, exc: Exception) -> Response:
+    log.error("stored data failed its integrity check: %s", exc)
+    return problem_response(
+        request.url.path,
+        500,
+        "a stored file is missing or does not match its recorded SHA-256; "
+        "the administrator must restore it from a backup",
+        kind="integrity",
+    )
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ProblemError, _on_problem)
+    app.add_exception_handler(RequestValidationError, _on_validation)
+    app.add_exception_handler(StarletteHTTPException, _on_http)
+    app.add_exception_handler(NotFoundError, _on_not_found)
+    app.add_exception_handler(ConflictError, _on_conflict)
+    app.add_exception_handler(ImmutableBiopsyError, _on_conflict)
+    app.add_exception_handler(StoreIntegrityError, _on_integrity)
+
+
+class UnhandledErrorMiddleware:
+    """The outermost guard: an exception nothing else handled is logged with its traceback
+    and answered with a 500 problem that says nothing about the internals."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            log.exception("unhandled error in %s %s", scope.get("method"), scope.get("path"))
+            if started:
+                raise
+            response = problem_response(
+                scope.get("path"),
+                500,
+                "the server failed to handle this request; it has been logged",
+                kind="internal",
+            )
+            await response(scope, receive, send)
+
+
+def openapi_problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """``responses=`` for a route: these statuses answer with a Problem."""
+    return {
+        s: {
+            "description": _title(s),
+            "model": Problem,
+            "content": {PROBLEM_JSON: {}},
+        }
+        for s in statuses
+    }

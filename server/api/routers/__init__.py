@@ -1,0 +1,1 @@
+"""One router per resource (the "bigger applications" layout of FastAPI)."""

@@ -1,0 +1,298 @@
+"""Biopsies: acquiring a reference, metadata, downloads, slices, comparison, deletion."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Query, Response, status
+from fastapi.responses import FileResponse
+from starlette.background import BackgroundTask
+
+from server.api import schemas
+from server.api.auth import Admin, Operator, Viewer
+from server.api.comparison import UNCHANGED_MM, compare_clouds, distance_colors
+from server.api.deps import (
+    Ctx,
+    DbSession,
+    Id,
+    Paging,
+    count,
+    load_biopsy,
+    load_sample,
+    sample_segmentation,
+)
+from server.api.devices import RigBusyError
+from server.api.jobs import device_settings
+from server.api.problems import ProblemError, conflict, openapi_problem_responses
+from server.api.slices import SliceAxis, render_slice
+from server.devices.interfaces import DeviceError
+from server.servo.geometry import T_to_pose
+from server.servo.session import acquire_reference, reference_problem
+from server.store import repository as repo
+from server.store.clouds import encode_ply
+from server.store.models import Biopsy, BiopsyRole
+
+router = APIRouter(
+    prefix="/api/v1", tags=["biopsies"], responses=openapi_problem_responses(401, 403, 404, 422)
+)
+#: Fewest segmented points a reference must have (the servo loop's default too).
+MIN_REFERENCE_POINTS = 200
+PNG = {200: {"content": {"image/png": {}}, "description": "a PNG image"}}
+BINARY = "application/octet-stream"
+
+
+def biopsy_out(b: Biopsy) -> schemas.Biopsy:
+    return schemas.Biopsy(
+        id=b.id,
+        sample_id=b.sample_id,
+        role=b.role,
+        reference_biopsy_id=b.reference_biopsy_id,
+        acquired_at=b.acquired_at,
+        acquired_by=b.acquired_by,
+        T_oct_sample=b.T_oct_sample,
+        pose=T_to_pose(np.asarray(b.T_oct_sample)).tolist(),
+        robot_q=b.robot_q,
+        n_points=b.n_points,
+        quality=b.quality,
+        device_settings=b.device_settings,
+        volume_sha256=b.volume_sha256,
+        cloud_sha256=b.cloud_sha256,
+    )
+
+
+@router.post(
+    "/samples/{sample_id}/biopsies",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.Biopsy,
+    responses=openapi_problem_responses(409, 503),
+)
+def acquire_reference_biopsy(
+    sample_id: Id, ctx: Ctx, session: DbSession, user: Operator, response: Response
+) -> schemas.Biopsy:
+    """Acquire a reference biopsy of the sample now: a C-scan, its segmented cloud and PCA
+    pose (409 while a servo job runs or when the sample is not fully in view). Role: operator."""
+    sample = load_sample(session, sample_id)
+    params = sample_segmentation(sample)
+    rig = ctx.rig
+    try:
+        rig.try_claim("a reference acquisition")
+    except RigBusyError as exc:
+        raise conflict(str(exc), kind="rig-busy") from None
+    try:
+        acq = acquire_reference(
+            scanner=rig.scanner,
+            hexapod=rig.hexapod,
+            T_oct_base_estimate=rig.T_oct_base_estimate,
+            params=params,
+        )
+    except DeviceError as exc:
+        raise ProblemError(503, f"the scanner failed: {exc}", kind="device") from None
+    except ValueError as exc:
+        raise ProblemError(
+            422, f"the sample's segmentation parameters do not work here: {exc}", kind="segment"
+        ) from None
+    finally:
+        rig.release()
+    why = reference_problem(acq.estimate, min_points=MIN_REFERENCE_POINTS)
+    if why is not None:
+        raise conflict(why, kind="sample-not-in-view")
+    biopsy = repo.create_biopsy(
+        session,
+        sample=sample,
+        role=BiopsyRole.REFERENCE,
+        volume=acq.volume,
+        cloud_points=acq.estimate.points_mm,
+        T_oct_sample=acq.estimate.T_oct_sample,
+        robot_q=acq.robot_q,
+        quality=acq.estimate.quality,
+        device_settings=device_settings(rig, method="pca", segmentation_params=params.to_dict()),
+        acquired_by=user.actor,
+        data_dir=ctx.data_dir,
+    )
+    ctx.metrics.acquisitions.inc()
+    if ctx.scene is not None:
+        ctx.scene.show_reference(acq.estimate.points_mm, acq.estimate.T_oct_sample)
+    response.headers["Location"] = f"/api/v1/biopsies/{biopsy.id}"
+    return biopsy_out(biopsy)
+
+
+@router.get("/samples/{sample_id}/biopsies", response_model=schemas.Page[schemas.Biopsy])
+def list_biopsies(
+    sample_id: Id,
+    session: DbSession,
+    user: Viewer,
+    paging: Paging,
+    role: BiopsyRole | None = None,
+) -> dict[str, object]:
+    """A sample's biopsies, optionally of one role. Role: viewer."""
+    sample = load_sample(session, sample_id)
+    items = repo.list_biopsies(
+        session, sample=sample, role=role, offset=paging.offset, limit=paging.limit
+    )
+    where = [Biopsy.sample_id == sample.id] + ([Biopsy.role == role] if role else [])
+    return {
+        "items": [biopsy_out(b) for b in items],
+        "total": count(session, Biopsy, *where),
+        "offset": paging.offset,
+        "limit": paging.limit,
+    }
+
+
+@router.get("/biopsies/{biopsy_id}", response_model=schemas.Biopsy)
+def get_biopsy(biopsy_id: Id, session: DbSession, user: Viewer) -> schemas.Biopsy:
+    """A biopsy's metadata. Role: viewer."""
+    return biopsy_out(load_biopsy(session, biopsy_id))
+
+
+def _zip_tree(root: Path) -> Path:
+    # Stored, not deflated: the chunks are Blosc-compressed already.
+    fd, name = tempfile.mkstemp(prefix="octservo-volume-", suffix=".zip")
+    os.close(fd)
+    try:
+        with zipfile.ZipFile(name, "w", compression=zipfile.ZIP_STORED) as z:
+            for path in sorted(root.rglob("*")):
+                if path.is_file():
+                    z.write(path, path.relative_to(root).as_posix())
+    except BaseException:
+        os.unlink(name)
+        raise
+    return Path(name)
+
+
+@router.get(
+    "/biopsies/{biopsy_id}/volume",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/zip": {}}, "description": "OME-Zarr, zipped"}},
+)
+def download_volume(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Viewer) -> FileResponse:
+    """The C-scan as a zipped OME-Zarr (NGFF 0.4; open it with
+    ``zarr.open_group(zarr.storage.ZipStore(path, mode="r"))``, napari or Fiji: its voxel
+    size is in the multiscales metadata). Role: viewer."""
+    biopsy = load_biopsy(session, biopsy_id)
+    root = repo.biopsy_file(biopsy, ctx.data_dir, "volume")
+    archive = _zip_tree(root)
+    return FileResponse(
+        archive,
+        media_type="application/zip",
+        filename=f"biopsy-{biopsy.id}.ome.zarr.zip",
+        background=BackgroundTask(os.unlink, archive),
+    )
+
+
+@router.get(
+    "/biopsies/{biopsy_id}/cloud.ply",
+    response_class=FileResponse,
+    responses={200: {"content": {BINARY: {}}, "description": "binary PLY, mm, oct frame"}},
+)
+def download_cloud(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Viewer) -> FileResponse:
+    """The segmented surface cloud as binary PLY (mm, oct frame). Role: viewer."""
+    biopsy = load_biopsy(session, biopsy_id)
+    path = repo.biopsy_file(biopsy, ctx.data_dir, "cloud")
+    return FileResponse(path, media_type=BINARY, filename=f"biopsy-{biopsy.id}.ply")
+
+
+@router.get("/biopsies/{biopsy_id}/slices", response_class=Response, responses=PNG)
+def get_slice(
+    biopsy_id: Id,
+    ctx: Ctx,
+    session: DbSession,
+    user: Viewer,
+    axis: SliceAxis = "y",
+    index: Annotated[int | None, Query(ge=0, le=100_000)] = None,
+) -> Response:
+    """A B-scan (``axis=y``: along the fast axis at slow index ``index``; ``axis=x``: along the
+    slow axis) or the en-face plane at depth ``index`` (``axis=enface``), as a PNG at
+    physical aspect with a scale bar; ``index`` defaults to the middle. Role: viewer."""
+    biopsy = load_biopsy(session, biopsy_id)
+    volume = repo.open_biopsy_volume(biopsy, ctx.data_dir)
+    try:
+        png = render_slice(volume, axis=axis, index=index)
+    except ValueError as exc:
+        raise ProblemError(422, str(exc), kind="validation") from None
+    return Response(png, media_type="image/png")
+
+
+@router.get(
+    "/biopsies/{biopsy_id}/comparison",
+    response_model=schemas.Comparison,
+    responses={
+        200: {"content": {BINARY: {}}, "description": "JSON, or PLY with format=ply"},
+        **openapi_problem_responses(409),
+    },
+)
+def get_comparison(
+    biopsy_id: Id,
+    ctx: Ctx,
+    session: DbSession,
+    user: Viewer,
+    format: Literal["json", "ply"] = "json",
+) -> object:
+    """A follow-up against its reference: the residual pose (reference − follow-up, the
+    paper's sign) and the distance of each follow-up point to the reference cloud (summary
+    statistics; ``format=ply`` gives the cloud coloured by distance, viridis from 0 to the
+    95th percentile). 409 for a reference biopsy. Role: viewer."""
+    biopsy = load_biopsy(session, biopsy_id)
+    if biopsy.role is not BiopsyRole.FOLLOW_UP or biopsy.reference_biopsy_id is None:
+        raise conflict(
+            f"biopsy {biopsy.id} is a reference; compare one of its follow-ups instead",
+            kind="not-a-follow-up",
+        )
+    reference = load_biopsy(session, biopsy.reference_biopsy_id)
+    fu_cloud = repo.open_biopsy_cloud(biopsy, ctx.data_dir)
+    ref_cloud = repo.open_biopsy_cloud(reference, ctx.data_dir)
+    try:
+        result = compare_clouds(
+            followup_points_mm=fu_cloud.points_mm,
+            reference_points_mm=ref_cloud.points_mm,
+            T_oct_followup=biopsy.T_oct_sample,
+            T_oct_reference=reference.T_oct_sample,
+        )
+    except ValueError as exc:
+        raise conflict(f"cannot compare: {exc}", kind="empty-cloud") from None
+    stats = result.stats()
+    if format == "ply":
+        scale = max(float(stats["p95_mm"]), UNCHANGED_MM)  # type: ignore[arg-type]
+        colors = distance_colors(result.distances_mm, scale_mm=scale)
+        ply = encode_ply(
+            fu_cloud.points_mm,
+            intensity=result.distances_mm.astype(np.float32),
+            colors=colors,
+            comments=(
+                f"octservo comparison of follow-up {biopsy.id} with reference {reference.id}",
+                f"units mm, frame oct; intensity = distance (mm); colour scale 0-{scale:.4f} mm",
+            ),
+        )
+        return Response(
+            ply,
+            media_type=BINARY,
+            headers={"Content-Disposition": f'attachment; filename="comparison-{biopsy.id}.ply"'},
+        )
+    e = result.residual_error
+    return schemas.Comparison(
+        biopsy_id=biopsy.id,
+        reference_biopsy_id=reference.id,
+        residual_error=e.tolist(),
+        residual_translation_mm=float(np.linalg.norm(e[:3])),
+        residual_rotation_deg=float(np.linalg.norm(e[3:])),
+        distances=schemas.DistanceStats(**stats),  # type: ignore[arg-type]
+        cloud_url=f"/api/v1/biopsies/{biopsy.id}/comparison?format=ply",
+    )
+
+
+@router.delete(
+    "/biopsies/{biopsy_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    response_class=Response,
+    responses=openapi_problem_responses(409),
+)
+def delete_biopsy(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Admin) -> Response:
+    """Delete a biopsy, its files and the finished jobs that repositioned to it (409 while a
+    follow-up refers to it or a job on it has not ended). Role: admin."""
+    biopsy = load_biopsy(session, biopsy_id)
+    repo.delete_biopsy(session, biopsy=biopsy, data_dir=ctx.data_dir, admin=True, actor=user.actor)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,289 @@
+"""Servo jobs: start a repositioning, follow it (state, trace, events), stop it."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import io
+from collections.abc import AsyncIterator
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Header, Response, status
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+from starlette.concurrency import run_in_threadpool
+
+from server.api import schemas
+from server.api.auth import Lims, Viewer
+from server.api.deps import (
+    Ctx,
+    DbSession,
+    Id,
+    Paging,
+    count,
+    load_biopsy,
+    load_job,
+    sample_segmentation,
+)
+from server.api.devices import RigBusyError
+from server.api.events import read_stored_events
+from server.api.problems import conflict, openapi_problem_responses
+from server.servo.session import build_reference
+from server.store import repository as repo
+from server.store.models import BiopsyRole, JobState, ServoJob
+
+router = APIRouter(
+    prefix="/api/v1", tags=["servo jobs"], responses=openapi_problem_responses(401, 403, 404, 422)
+)
+#: How long ``POST …/stop`` waits for the loop to end (one control step is at most ~2 s).
+STOP_WAIT_S = 30.0
+
+
+def job_out(job: ServoJob) -> schemas.Job:
+    return schemas.Job(
+        id=job.id,
+        state=job.state,
+        reason=job.reason,
+        iteration=job.iteration,
+        error=job.error,
+        biopsy_id=job.reference_biopsy_id,
+        followup_biopsy_id=job.followup_biopsy_id,
+        params=job.params,
+        created_at=job.created_at,
+        started_at=job.started_at,
+        ended_at=job.ended_at,
+        created_by=job.created_by,
+    )
+
+
+@router.post(
+    "/biopsies/{biopsy_id}/reposition",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=schemas.Job,
+    responses=openapi_problem_responses(409),
+)
+def reposition(
+    biopsy_id: Id,
+    ctx: Ctx,
+    session: DbSession,
+    user: Lims,
+    response: Response,
+    body: schemas.RepositionRequest | None = None,
+) -> schemas.Job:
+    """Start a servo job that puts the sample back at this reference biopsy's pose: 202 and
+    the job's ``Location``; follow it at ``…/events``. The defaults are the paper's gains and
+    our tolerances. 409 while the rig is busy or the hexapod is faulted. Role: lims."""
+    body = body or schemas.RepositionRequest()
+    biopsy = load_biopsy(session, biopsy_id)
+    if biopsy.role is not BiopsyRole.REFERENCE:
+        raise conflict(
+            f"biopsy {biopsy.id} is a follow-up; reposition to its reference "
+            f"{biopsy.reference_biopsy_id}",
+            kind="not-a-reference",
+        )
+    rig = ctx.rig
+    fault = rig.hexapod.fault
+    if fault is not None:
+        raise conflict(
+            f"the hexapod is faulted ({fault}); an operator must clear the fault first "
+            "(POST /api/v1/robot/clear-fault)",
+            kind="hexapod-fault",
+        )
+    params = body.to_params()
+    try:
+        rig.try_claim("a servo job (starting)")
+    except RigBusyError as exc:
+        raise conflict(str(exc), kind="rig-busy") from None
+    job: ServoJob | None = None
+    try:
+        cloud = repo.open_biopsy_cloud(biopsy, ctx.data_dir)
+        reference = build_reference(
+            cloud.points_mm,
+            method=params.method,
+            params=sample_segmentation(biopsy.sample, reference=biopsy),
+            T_oct_sample=biopsy.T_oct_sample,
+        )
+        job = repo.create_job(
+            session, reference_biopsy=biopsy, params=params, created_by=user.actor
+        )
+        ctx.runner.start(
+            job=job,
+            reference=reference,
+            reference_points_mm=cloud.points_mm,
+            params=params,
+            actor=user.actor,
+        )
+    except BaseException:
+        rig.release()
+        if job is not None:  # stored but never started: it must not stay queued
+            repo.update_job_state(
+                session, job, state=JobState.FAILED, reason="the job could not be started"
+            )
+        raise
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    return job_out(job)
+
+
+@router.get("/jobs", response_model=schemas.Page[schemas.Job])
+def list_jobs(
+    session: DbSession, user: Viewer, paging: Paging, state: JobState | None = None
+) -> dict[str, object]:
+    """Servo jobs, newest first, optionally in one state. Role: viewer."""
+    items = repo.list_jobs(session, state=state, offset=paging.offset, limit=paging.limit)
+    where = [] if state is None else [ServoJob.state == state]
+    return {
+        "items": [job_out(j) for j in items],
+        "total": count(session, ServoJob, *where),
+        "offset": paging.offset,
+        "limit": paging.limit,
+    }
+
+
+@router.get("/jobs/{job_id}", response_model=schemas.Job)
+def get_job(job_id: Id, session: DbSession, user: Viewer) -> schemas.Job:
+    """A job's state, iteration count and latest error. Role: viewer."""
+    return job_out(load_job(session, job_id))
+
+
+_CSV_AXES = ("x", "y", "z")
+
+
+def _csv(rows: list[Any]) -> str:
+    stages = sorted({k for r in rows for k in r.timings})
+    header = (
+        ["iteration", "time_s", "n_points"]
+        + [f"e_t{a}_mm" for a in _CSV_AXES]
+        + [f"e_r{a}_deg" for a in _CSV_AXES]
+        + [f"v_{a}_mm_s" for a in _CSV_AXES]
+        + [f"w_{a}_deg_s" for a in _CSV_AXES]
+        + ["q_X_mm", "q_Y_mm", "q_Z_mm", "q_U_deg", "q_V_deg", "q_W_deg"]
+        + [f"T_{i}{j}" for i in range(3) for j in range(4)]
+        + [f"{s}_s" for s in stages]
+    )
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        T = np.asarray(r.T_oct_sample)[:3].ravel().tolist()
+        timings = [r.timings.get(s, "") for s in stages]
+        w.writerow([r.iteration, r.time_s, r.n_points, *r.error, *r.v_c, *r.robot_q, *T, *timings])
+    return out.getvalue()
+
+
+@router.get(
+    "/jobs/{job_id}/trace",
+    response_model=schemas.Trace,
+    responses={200: {"content": {"text/csv": {}}, "description": "JSON, or CSV with format=csv"}},
+)
+def get_trace(
+    job_id: Id, session: DbSession, user: Viewer, format: Literal["json", "csv"] = "json"
+) -> object:
+    """The per-iteration trace (time, pose, error, v_c, robot pose, points, stage timings) as
+    JSON or CSV. Role: viewer."""
+    job = load_job(session, job_id)
+    rows = repo.get_trace(session, job)
+    if format == "csv":
+        return Response(
+            _csv(rows),
+            media_type="text/csv",
+            headers={"Content-Disposition": f'attachment; filename="job-{job.id}-trace.csv"'},
+        )
+    return schemas.Trace(
+        job_id=job.id,
+        rows=[
+            schemas.TraceRow(
+                iteration=r.iteration,
+                time_s=r.time_s,
+                T_oct_sample=r.T_oct_sample,
+                error=r.error,
+                v_c=r.v_c,
+                robot_q=r.robot_q,
+                n_points=r.n_points,
+                timings_s=r.timings,
+                extra=r.extra,
+            )
+            for r in rows
+        ],
+    )
+
+
+def _existing_job(job_id: Id, ctx: Ctx) -> int:
+    # Its own short session: the stream may last minutes and must not hold a transaction.
+    with ctx.db.session() as session:
+        return load_job(session, job_id).id
+
+
+@router.get(
+    "/jobs/{job_id}/events",
+    response_class=EventSourceResponse,
+    responses={200: {"content": {"text/event-stream": {}}, "description": "SSE"}},
+)
+async def job_events(
+    user: Viewer,  # first: authentication before the job lookup (no probing of ids)
+    job_id: Annotated[int, Depends(_existing_job)],
+    ctx: Ctx,
+    last_event_id: Annotated[int | None, Header(ge=0, le=10**9)] = None,
+) -> AsyncIterator[ServerSentEvent]:
+    """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop
+    iteration, with increasing ids; send ``Last-Event-ID`` to resume after one. The stream of
+    an ended job replays and ends. Role: viewer."""
+    after = last_event_id or 0
+    sub = ctx.events.subscribe(job_id)  # before reading the store: nothing falls between
+    try:
+        try:
+            job, stored = await run_in_threadpool(read_stored_events, ctx.db, job_id, after=after)
+        except LookupError:
+            yield ServerSentEvent(event="error", data={"detail": f"there is no job {job_id}"})
+            return
+        sent = after
+        for ev in stored:
+            yield ServerSentEvent(id=str(ev.id), event=ev.event, data=ev.data)
+            sent = ev.id
+            if ev.terminal:
+                return
+        if job.state.terminal:
+            return
+        while True:
+            ev = await sub.queue.get()
+            if ev.id <= sent:
+                continue
+            yield ServerSentEvent(id=str(ev.id), event=ev.event, data=ev.data)
+            sent = ev.id
+            if ev.terminal or sub.overflowed:
+                return
+    finally:
+        ctx.events.unsubscribe(job_id, sub)
+
+
+@router.post(
+    "/jobs/{job_id}/stop", response_model=schemas.Job, responses=openapi_problem_responses(409)
+)
+async def stop_job(job_id: Id, ctx: Ctx, user: Lims) -> schemas.Job:
+    """Stop a running job: the robot halts within one control step and the job ends
+    ``stopped``; answers once it has. 409 when the job has already ended. Role: lims."""
+
+    def read() -> ServoJob:
+        with ctx.db.session() as s:
+            return load_job(s, job_id)
+
+    job = await run_in_threadpool(read)
+    if job.state.terminal:
+        raise conflict(f"job {job_id} has already ended ({job.state.value})", kind="job-ended")
+    reason = f"stopped by {user.actor}"
+    if ctx.runner.stop(job_id, reason=reason):
+
+        def audit() -> None:
+            with ctx.db.session() as s:
+                repo.audit(s, actor=user.actor, action="job.stop", target=f"job/{job_id}")
+
+        await run_in_threadpool(audit)
+        await asyncio.to_thread(ctx.runner.wait, job_id, STOP_WAIT_S)
+    else:  # queued or running in the store, but no loop runs it here: end it in the store
+
+        def end() -> None:
+            with ctx.db.session() as s:
+                j = load_job(s, job_id)
+                repo.update_job_state(s, j, state=JobState.STOPPED, reason=reason, actor=user.actor)
+
+        await run_in_threadpool(end)
+    return job_out(await run_in_threadpool(read))

@@ -1,0 +1,175 @@
+"""Simulator controls: put the sample back at a pose, upload sample meshes (404 on real
+devices)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, File, Form, Response, UploadFile, status
+
+from server.api import schemas
+from server.api.auth import Operator, Viewer
+from server.api.deps import Ctx
+from server.api.devices import MESH_KINDS, RigBusyError
+from server.api.problems import ProblemError, conflict, not_found, openapi_problem_responses
+from server.devices.rig import SimulatedRig
+from server.devices.samples import SampleMeshError, SampleModel, visible_margin_mm
+from server.servo.geometry import T_to_pose, pose_to_T
+from server.store import repository as repo
+
+router = APIRouter(
+    prefix="/api/v1/sim",
+    tags=["simulator"],
+    responses=openapi_problem_responses(401, 403, 404, 422),
+)
+
+
+def _sim(ctx: Ctx) -> SimulatedRig:
+    if ctx.rig.sim is None:
+        raise ProblemError(
+            404, "the rig runs real devices: there is no simulator to control", kind="no-simulator"
+        )
+    return ctx.rig.sim
+
+
+def _mesh_out(model: SampleModel, *, procedural: bool) -> schemas.Mesh:
+    V = np.asarray(model.mesh.vertices)
+    return schemas.Mesh(
+        name=model.name,
+        kind=model.kind,
+        procedural=procedural,
+        n_vertices=len(V),
+        n_triangles=len(model.mesh.triangles),
+        extent_mm=(V.max(axis=0) - V.min(axis=0)).tolist() if len(V) else [0.0, 0.0, 0.0],
+    )
+
+
+def _model(ctx: Ctx, name: str) -> SampleModel:
+    try:
+        return ctx.meshes.get(name)
+    except KeyError:
+        raise ProblemError(
+            422,
+            f"unknown sample {name!r}; choose one of {', '.join(ctx.meshes.names())} "
+            "or upload a mesh (POST /api/v1/sim/meshes)",
+            kind="unknown-sample",
+        ) from None
+    except SampleMeshError as exc:
+        raise ProblemError(422, str(exc), kind="bad-mesh") from None
+
+
+@router.post(
+    "/placement", response_model=schemas.Placement, responses=openapi_problem_responses(409)
+)
+def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> schemas.Placement:
+    """A person puts the sample back: its frame at ``translation_mm``/``rotation_deg`` in the
+    oct frame (table2.json's pose), or at a random pose (``random``, ``seed``). Answers with
+    the true pose set. 422 when the sample would leave the field of view, 409 while the rig
+    is busy. Role: operator."""
+    sim = _sim(ctx)
+    model = _model(ctx, body.sample) if body.sample is not None else sim.sample
+    try:
+        ctx.rig.try_claim("a sample placement")
+    except RigBusyError as exc:
+        raise conflict(str(exc), kind="rig-busy") from None
+    try:
+        previous = (sim.sample, sim.T_platform_mesh.copy())
+        if body.random:
+            T = sim.place_sample_randomly(seed=body.seed, sample=model)
+        else:
+            assert body.translation_mm is not None
+            assert body.rotation_deg is not None
+            pose = [*body.translation_mm, *body.rotation_deg]
+            T = sim.place_sample(T_oct_sample=pose_to_T(pose), sample=model)
+        margin = visible_margin_mm(model, T_oct_sample=T, fov_mm=ctx.rig.preset.fov_mm)
+        if margin < 0:
+            sim.set_sample(previous[0])
+            sim.T_platform_mesh = previous[1]
+            raise ProblemError(
+                422,
+                f"the sample would leave the field of view by {-margin:.3f} mm; "
+                "choose a pose closer to the middle (the FOV is "
+                f"{' x '.join(f'{v:.2f}' for v in ctx.rig.preset.fov_mm)} mm)",
+                kind="out-of-view",
+            )
+    finally:
+        ctx.rig.release()
+    pose6 = T_to_pose(T)
+    with ctx.db.session() as s:
+        repo.audit(
+            s,
+            actor=user.actor,
+            action="sim.placement",
+            target="rig/0",
+            detail={"sample": model.name, "pose": pose6, "random": body.random, "seed": body.seed},
+        )
+    return schemas.Placement(
+        sample=model.name,
+        translation_mm=pose6[:3].tolist(),
+        rotation_deg=pose6[3:].tolist(),
+        T_oct_sample=T.tolist(),
+        visible_margin_mm=margin,
+    )
+
+
+@router.post(
+    "/meshes",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.Mesh,
+    responses=openapi_problem_responses(409, 413),
+)
+def upload_mesh(
+    ctx: Ctx,
+    user: Operator,
+    response: Response,
+    file: Annotated[UploadFile, File(description="STL, PLY or OBJ, in mm")],
+    name: Annotated[str, Form(min_length=1, max_length=64)],
+    kind: Annotated[str, Form(description=f"one of {', '.join(MESH_KINDS)}")] = "tissue",
+) -> schemas.Mesh:
+    """Upload a sample mesh (STL, PLY or OBJ, in mm, fitting the 8 x 9 x 3.5 mm field of view)
+    for later placements. 422 with the reason when it cannot be used. Role: operator."""
+    _sim(ctx)
+    data = file.file.read()
+    try:
+        model = ctx.meshes.add(name=name, filename=file.filename or "", data=data, kind=kind)
+    except FileExistsError as exc:
+        raise conflict(str(exc), kind="mesh-exists") from None
+    except (SampleMeshError, ValueError) as exc:
+        raise ProblemError(422, str(exc), kind="bad-mesh") from None
+    with ctx.db.session() as s:
+        repo.audit(
+            s,
+            actor=user.actor,
+            action="sim.mesh.upload",
+            target=f"mesh/{model.name}",
+            detail={"filename": file.filename, "bytes": len(data), "kind": kind},
+        )
+    response.headers["Location"] = f"/api/v1/sim/meshes/{model.name}"
+    return _mesh_out(model, procedural=False)
+
+
+@router.get("/meshes", response_model=list[schemas.Mesh])
+def list_meshes(ctx: Ctx, user: Viewer) -> list[schemas.Mesh]:
+    """The samples a placement can use: the procedural ones and the uploaded meshes.
+    Role: viewer."""
+    _sim(ctx)
+    out = []
+    for name in ctx.meshes.names():
+        try:
+            model = ctx.meshes.get(name)
+        except (KeyError, SampleMeshError):
+            continue
+        out.append(_mesh_out(model, procedural=name in ctx.meshes.procedural_names))
+    return out
+
+
+@router.get("/meshes/{name}", response_model=schemas.Mesh)
+def get_mesh(name: str, ctx: Ctx, user: Viewer) -> schemas.Mesh:
+    """One sample model. Role: viewer."""
+    _sim(ctx)
+    try:
+        model = ctx.meshes.get(name)
+    except (KeyError, SampleMeshError):
+        raise not_found("sample mesh", repr(name)) from None
+    return _mesh_out(model, procedural=name in ctx.meshes.procedural_names)

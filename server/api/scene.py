@@ -1,0 +1,145 @@
+"""The live 3D scene (viser, on its own port, bound to loopback): the reference cloud and the
+live cloud in two colours, the reference and current sample frames, the OCT field of view
+and the platform, all in the ``oct`` frame (mm; z points down into the sample).
+
+Everything shown comes from what the controller knows (its estimates, its hand-eye
+calibration and the hexapod's reported pose), never from the simulator's ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+import numpy.typing as npt
+import viser
+from scipy.spatial.transform import Rotation
+
+from server.servo.geometry import FloatArray
+
+log = logging.getLogger("octservo.api")
+
+REFERENCE_RGB = (40, 140, 255)
+LIVE_RGB = (255, 120, 30)
+PLATFORM_SIZE_MM = (40.0, 40.0, 5.0)
+"""The platform plate (its top is the platform frame's plane z = 0)."""
+
+
+def _wxyz(T: FloatArray) -> npt.NDArray[np.float64]:
+    return Rotation.from_matrix(T[:3, :3]).as_quat(scalar_first=True)
+
+
+def downsample(points: npt.ArrayLike, max_points: int) -> npt.NDArray[np.float32]:
+    """Every k-th point, so that at most ``max_points`` remain (cheap and deterministic)."""
+    P = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    if len(P) > max_points:
+        P = P[:: int(np.ceil(len(P) / max_points))]
+    return P
+
+
+class LiveScene:
+    """A viser server and the handles of what it shows. Thread-safe (the job's worker thread
+    updates it while requests may replace the reference)."""
+
+    def __init__(
+        self,
+        *,
+        port: int,
+        fov_mm: tuple[float, float, float],
+        max_points: int = 20_000,
+        host: str = "127.0.0.1",
+    ) -> None:
+        self.server = viser.ViserServer(host=host, port=port, label="octservo", verbose=False)
+        self.max_points = max_points
+        self._lock = threading.Lock()
+        self.updates = 0
+        """Live updates shown so far (for tests and diagnostics)."""
+        scene = self.server.scene
+        scene.set_up_direction("-z")  # the oct frame's z points down, into the sample
+        fov = np.asarray(fov_mm, dtype=np.float64)
+        scene.add_box(
+            "/oct/fov",
+            color=(200, 200, 200),
+            dimensions=tuple(fov),
+            wireframe=True,
+            position=tuple(fov / 2),
+        )
+        scene.add_frame("/oct/frame", axes_length=1.0, axes_radius=0.02)
+        self._platform = scene.add_box(
+            "/platform",
+            color=(90, 90, 100),
+            dimensions=PLATFORM_SIZE_MM,
+            opacity=0.35,
+            visible=False,
+        )
+        self._reference = scene.add_point_cloud(
+            "/reference/cloud",
+            np.zeros((1, 3), np.float32),
+            colors=REFERENCE_RGB,
+            point_size=0.02,
+            visible=False,
+        )
+        self._reference_frame = scene.add_frame(
+            "/reference/frame", axes_length=1.0, axes_radius=0.03, visible=False
+        )
+        self._live = scene.add_point_cloud(
+            "/live/cloud",
+            np.zeros((1, 3), np.float32),
+            colors=LIVE_RGB,
+            point_size=0.02,
+            visible=False,
+        )
+        self._live_frame = scene.add_frame(
+            "/live/frame", axes_length=0.8, axes_radius=0.02, visible=False
+        )
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    def show_reference(self, points_mm: npt.ArrayLike, T_oct_sample: npt.ArrayLike) -> None:
+        T = np.asarray(T_oct_sample, dtype=np.float64)
+        with self._lock:
+            self._reference.points = downsample(points_mm, self.max_points)
+            self._reference.visible = True
+            self._reference_frame.wxyz = _wxyz(T)
+            self._reference_frame.position = T[:3, 3]
+            self._reference_frame.visible = True
+
+    def show_platform(self, T_oct_platform: npt.ArrayLike) -> None:
+        T = np.asarray(T_oct_platform, dtype=np.float64)
+        # The plate's centre lies half its thickness below its top (platform -z).
+        centre = T[:3, 3] - T[:3, 2] * PLATFORM_SIZE_MM[2] / 2
+        with self._lock:
+            self._platform.wxyz = _wxyz(T)
+            self._platform.position = centre
+            self._platform.visible = True
+
+    def show_live(
+        self,
+        points_mm: npt.ArrayLike,
+        T_oct_sample: npt.ArrayLike,
+        *,
+        T_oct_platform: npt.ArrayLike | None = None,
+    ) -> None:
+        """One iteration: the current cloud and frame (and the platform where it now is)."""
+        T = np.asarray(T_oct_sample, dtype=np.float64)
+        pts = downsample(points_mm, self.max_points)
+        with self._lock:
+            if len(pts):
+                self._live.points = pts
+                self._live.visible = True
+            if np.all(np.isfinite(T)):
+                self._live_frame.wxyz = _wxyz(T)
+                self._live_frame.position = T[:3, 3]
+                self._live_frame.visible = True
+            self.updates += 1
+        if T_oct_platform is not None:
+            self.show_platform(T_oct_platform)
+
+    def close(self) -> None:
+        try:
+            self.server.stop()
+        except Exception:  # stopping is best effort at shutdown
+            log.warning("the viser server did not stop cleanly", exc_info=True)

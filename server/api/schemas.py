@@ -1,0 +1,354 @@
+"""Request and response models of the REST API (pydantic 2).
+
+Units are in the field names (mm, deg, s, µm). Requests refuse unknown fields and
+NaN/Infinity; ranges are validated here so that a bad request is a 422 that names the field,
+never an error deep in the servo loop.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+
+from server.api.segmentation_schema import SegmentationParamsIn
+from server.servo.law import AdaptiveGain
+from server.servo.loop import ServoParams
+from server.store.models import BiopsyRole, JobState, TokenRole
+
+T = TypeVar("T")
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
+Matrix4 = list[list[float]]
+Name = Annotated[
+    str, StringConstraints(strip_whitespace=True, min_length=1, max_length=100, pattern=r"^\S")
+]
+
+
+class Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Response(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Page(Response, Generic[T]):
+    """One page of a list."""
+
+    items: list[T]
+    total: int = Field(description="items in the whole list")
+    offset: int
+    limit: int
+
+
+class Health(Response):
+    status: str
+    version: str
+
+
+# -- patients and samples ------------------------------------------------------------------
+
+
+class PatientCreate(Request):
+    external_id: Annotated[
+        str,
+        StringConstraints(
+            strip_whitespace=True, min_length=1, max_length=128, pattern=r"^[\x21-\x7e]+$"
+        ),
+    ] = Field(description="the LIMS's pseudonymous patient id (printable ASCII, no spaces)")
+
+
+class Patient(Response):
+    id: int
+    external_id: str
+    created_at: dt.datetime
+
+
+class SampleCreate(Request):
+    label: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=200)]
+    kind: Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=100)] = (
+        Field(description="tissue type")
+    )
+    segmentation_params: SegmentationParamsIn | None = Field(  # type: ignore[valid-type]
+        default=None, description="surface and segmentation parameters (defaults if omitted)"
+    )
+
+
+class Sample(Response):
+    id: int
+    patient_id: int
+    label: str
+    kind: str
+    segmentation_params: dict[str, Any]
+    created_at: dt.datetime
+
+
+# -- biopsies ------------------------------------------------------------------------------
+
+
+class Biopsy(Response):
+    id: int
+    sample_id: int
+    role: BiopsyRole
+    reference_biopsy_id: int | None = Field(description="for a follow-up: its reference")
+    acquired_at: dt.datetime
+    acquired_by: str
+    T_oct_sample: Matrix4 = Field(description="sample pose in the oct frame, 4x4, mm")
+    pose: list[float] = Field(
+        description="the same pose as table2.json's 6-vector: t (mm) then θu (deg)"
+    )
+    robot_q: list[float] = Field(description="hexapod axes X, Y, Z (mm), U, V, W (deg)")
+    n_points: int
+    quality: dict[str, Any]
+    device_settings: dict[str, Any]
+    volume_sha256: str
+    cloud_sha256: str
+
+
+class DistanceStats(Response):
+    n_points: int
+    mean_mm: float
+    median_mm: float
+    p95_mm: float
+    max_mm: float
+    within_20um_fraction: float = Field(description="share of points within 20 µm")
+    histogram_edges_mm: list[float]
+    histogram_counts: list[int]
+
+
+class Comparison(Response):
+    """A follow-up biopsy against its reference."""
+
+    biopsy_id: int
+    reference_biopsy_id: int
+    residual_error: list[float] = Field(
+        description="reference − follow-up pose, the paper's sign: t (mm) then θu (deg)"
+    )
+    residual_translation_mm: float
+    residual_rotation_deg: float
+    distances: DistanceStats = Field(
+        description="distance of each follow-up point to the nearest reference point"
+    )
+    cloud_url: str = Field(description="the follow-up cloud coloured by distance (PLY)")
+
+
+# -- servo jobs ------------------------------------------------------------------------------
+
+
+class AdaptiveGainIn(Request):
+    """ViSP's adaptive gain λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞."""
+
+    lambda_0: Annotated[float, Field(gt=0, le=100)]
+    lambda_inf: Annotated[float, Field(gt=0, le=100)]
+    lambda_dot_0: Annotated[float, Field(gt=0, le=1e4)]
+
+    def to_gain(self) -> AdaptiveGain:
+        return AdaptiveGain(self.lambda_0, self.lambda_inf, self.lambda_dot_0)
+
+
+Gain = Annotated[float, Field(gt=0, le=100)] | AdaptiveGainIn
+
+
+class RepositionRequest(Request):
+    """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
+
+    method: Literal["pca", "pca+icp"] = "pca+icp"
+    lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
+    lambda_r: Gain = Field(default=0.52, description="rotation gain λr (1/s)")
+    control_step_s: Annotated[float, Field(gt=0, le=60)] | None = Field(
+        default=None, description="Δt; default 1/max(λt, λr). Needs λΔt < 2"
+    )
+    tol_t_mm: Annotated[float, Field(gt=0, le=10)] = 0.002
+    tol_r_deg: Annotated[float, Field(gt=0, le=45)] = 0.02
+    k_converged: Annotated[int, Field(ge=1, le=100)] = 3
+    k_diverging: Annotated[int, Field(ge=1, le=100)] = 5
+    max_iterations: Annotated[int, Field(ge=1, le=1000)] = 100
+    min_points: Annotated[int, Field(ge=4, le=10_000_000)] = 200
+
+    @model_validator(mode="after")
+    def _stable(self) -> RepositionRequest:
+        for name in ("lambda_t", "lambda_r"):
+            g = getattr(self, name)
+            if isinstance(g, AdaptiveGainIn) and not g.lambda_0 >= g.lambda_inf:
+                raise ValueError(f"{name}: an adaptive gain needs lambda_0 >= lambda_inf")
+        self.to_params().dt_s()  # raises ValueError when λΔt >= 2
+        return self
+
+    def to_params(self) -> ServoParams:
+        def gain(g: float | AdaptiveGainIn) -> Any:
+            return g.to_gain() if isinstance(g, AdaptiveGainIn) else float(g)
+
+        return ServoParams(
+            method=self.method,
+            lambda_t=gain(self.lambda_t),
+            lambda_r=gain(self.lambda_r),
+            control_step_s=self.control_step_s,
+            tol_t_mm=self.tol_t_mm,
+            tol_r_deg=self.tol_r_deg,
+            k_converged=self.k_converged,
+            k_diverging=self.k_diverging,
+            max_iterations=self.max_iterations,
+            min_points=self.min_points,
+            acquire_followup=True,
+        )
+
+
+class Job(Response):
+    id: int
+    state: JobState
+    reason: str | None
+    iteration: int = Field(description="iterations done")
+    error: list[float] | None = Field(
+        description="latest feature error, reference − current: t (mm) then θu (deg)"
+    )
+    biopsy_id: int = Field(description="the reference biopsy it repositions to")
+    followup_biopsy_id: int | None
+    params: dict[str, Any]
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    created_by: str
+
+
+class TraceRow(Response):
+    iteration: int
+    time_s: float
+    T_oct_sample: Matrix4
+    error: list[float]
+    v_c: list[float] = Field(description="equivalent scanner twist: mm/s then deg/s")
+    robot_q: list[float]
+    n_points: int
+    timings_s: dict[str, float]
+    extra: dict[str, Any]
+
+
+class Trace(Response):
+    job_id: int
+    rows: list[TraceRow]
+
+
+# -- robot, devices, simulator ---------------------------------------------------------------
+
+
+class DeviceStatus(Response):
+    name: str
+    simulated: bool
+    connected: bool
+    fault: str | None
+
+
+class ScanGrid(Response):
+    preset: str
+    shape: tuple[int, int, int]
+    voxel_size_um: tuple[float, float, float]
+    fov_mm: tuple[float, float, float]
+
+
+class RobotPose(Response):
+    q: list[float] = Field(description="X, Y, Z (mm), U, V, W (deg)")
+    T_base_platform: Matrix4
+    pivot_in_base_mm: list[float]
+
+
+class Devices(Response):
+    scanner: DeviceStatus
+    hexapod: DeviceStatus
+    grid: ScanGrid
+    robot: RobotPose
+    busy: str | None = Field(description="what holds the rig now, if anything")
+    sample: str | None = Field(description="simulator only: the sample on the mount")
+
+
+class RobotStop(Response):
+    fault: str | None
+    stopped_job_id: int | None
+
+
+class PlacementRequest(Request):
+    """Where a person puts the sample back: a given pose or a random one."""
+
+    sample: Annotated[str, StringConstraints(min_length=1, max_length=64)] | None = Field(
+        default=None, description="a procedural sample or an uploaded mesh; default: keep it"
+    )
+    translation_mm: (
+        tuple[
+            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False)],
+            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False)],
+            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False)],
+        ]
+        | None
+    ) = Field(default=None, description="sample frame origin in the oct frame")
+    rotation_deg: (
+        tuple[
+            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)],
+            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)],
+            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)],
+        ]
+        | None
+    ) = Field(default=None, description="θu of the sample frame in the oct frame")
+    random: bool = False
+    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
+
+    @model_validator(mode="after")
+    def _one_mode(self) -> PlacementRequest:
+        given = self.translation_mm is not None or self.rotation_deg is not None
+        if self.random == given:
+            raise ValueError(
+                "give either translation_mm and rotation_deg, or random: true (with a seed)"
+            )
+        if given and (self.translation_mm is None or self.rotation_deg is None):
+            raise ValueError("give both translation_mm and rotation_deg")
+        if self.rotation_deg is not None and math.hypot(*self.rotation_deg) >= 180:
+            raise ValueError("|rotation_deg| must be under 180°")
+        return self
+
+
+class Placement(Response):
+    sample: str
+    translation_mm: list[float] = Field(description="true sample frame origin, oct frame")
+    rotation_deg: list[float] = Field(description="true θu of the sample frame, oct frame")
+    T_oct_sample: Matrix4
+    visible_margin_mm: float = Field(description="distance of the surface to the FOV's faces")
+
+
+class Mesh(Response):
+    name: str
+    kind: str
+    procedural: bool
+    n_vertices: int
+    n_triangles: int
+    extent_mm: list[float]
+
+
+# -- tokens and audit ------------------------------------------------------------------------
+
+
+class TokenCreate(Request):
+    name: Name
+    role: TokenRole
+
+
+class Token(Response):
+    id: int
+    name: str
+    role: TokenRole
+    created_at: dt.datetime
+    revoked_at: dt.datetime | None
+
+
+class TokenCreated(Token):
+    token: str = Field(description="the secret: shown once, only its hash is stored")
+
+
+class AuditEvent(Response):
+    id: int
+    at: dt.datetime
+    actor: str
+    action: str
+    target: str
+    detail: dict[str, Any]

@@ -1,0 +1,58 @@
+"""How `octservo serve` was started: one frozen object the app factory reads."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+from pathlib import Path
+
+from server.devices.rig import CalibrationError
+
+MiB = 1 << 20
+
+
+def _version() -> str:
+    # From the installed metadata rather than ``server.__version__``: a stale editable install
+    # can leave ``server`` a namespace package whose ``__init__`` never runs.
+    try:
+        return importlib.metadata.version("octservo")
+    except importlib.metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+VERSION = _version()
+#: The demo's default: a hand-eye calibration 1° and 0.2 mm off.
+DEFAULT_CALIBRATION_ERROR = CalibrationError(1.0, 0.2, seed=7)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Configuration of one server process (one rig)."""
+
+    data_dir: Path = Path("sessions")
+    """Root of the sessions store (database, biopsies, uploaded meshes, admin token)."""
+    database_url: str | None = None
+    """SQLAlchemy URL; None: the embedded SQLite file in ``data_dir``."""
+    preset: str = "half"
+    """The simulated scanner's grid (``full``, ``half``, ``quarter``)."""
+    sample: str = "fly"
+    """The sample the simulated rig starts with."""
+    seed: int | None = 0
+    """Seed of the simulated rig (scanner noise, hexapod repeatability)."""
+    calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR
+    """How far the controller's hand-eye estimate is from the simulator's truth."""
+    host: str = "127.0.0.1"
+    """Where the API listens (for the login URL)."""
+    port: int = 8000
+    viser_port: int | None = 8080
+    """Port of the viser scene, bound to 127.0.0.1; 0 picks a free one, None disables it."""
+    max_json_bytes: int = 1 * MiB
+    """Largest request body of a JSON route (a pose is a few hundred bytes)."""
+    max_upload_bytes: int = 64 * MiB
+    """Largest sample mesh upload."""
+    idempotency_ttl_s: float = 24 * 3600.0
+    """How long a POST's Idempotency-Key is remembered."""
+    max_scene_points: int = 20_000
+    """The live cloud shown in the viser scene is downsampled to at most this many points."""
+    shutdown_timeout_s: float = 30.0
+    """How long a shutdown waits for a stopped job's thread to end."""

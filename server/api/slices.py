@@ -1,0 +1,82 @@
+"""B-scan and en-face images of a C-scan, at physical aspect, with a scale bar (PNG).
+
+``axis`` names the axis the slice is perpendicular to: ``y`` is a B-scan along the fast
+axis (x across, depth down) at slow-scan index ``index``; ``x`` is one along the slow axis
+(y across, depth down); ``enface`` is the plane at depth index ``index`` (x across, y down).
+Pixels are square in mm: the image is resampled to the finest pitch of its two axes, capped
+so that its longer side stays within ``MAX_SIDE_PX``.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Literal
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+from server.devices.interfaces import Volume
+
+SliceAxis = Literal["x", "y", "enface"]
+MAX_SIDE_PX = 1600
+_NICE_MM = (0.05, 0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 5.0)
+
+
+def axis_length(volume: Volume, axis: SliceAxis) -> int:
+    """Valid indices of ``axis`` are 0 … axis_length - 1."""
+    nx, ny, nz = volume.shape
+    return {"x": nx, "y": ny, "enface": nz}[axis]
+
+
+def _plane(volume: Volume, axis: SliceAxis, index: int) -> tuple[np.ndarray, float, float]:
+    """(image rows x cols, row pitch mm, column pitch mm)."""
+    dx, dy, dz = (v / 1000.0 for v in volume.voxel_size_um)
+    d = volume.data
+    if axis == "y":
+        return d[:, index, :].T, dz, dx
+    if axis == "x":
+        return d[index, :, :].T, dz, dy
+    return d[:, :, index].T, dy, dx
+
+
+def _to_uint8(a: np.ndarray) -> np.ndarray:
+    if a.dtype == np.uint8:
+        return a
+    return (a.astype(np.float64) * (255.0 / np.iinfo(a.dtype).max)).astype(np.uint8)
+
+
+def render_slice(volume: Volume, *, axis: SliceAxis, index: int | None = None) -> bytes:
+    """The PNG of one slice (``index`` default: the middle). ValueError out of range."""
+    n = axis_length(volume, axis)
+    index = n // 2 if index is None else index
+    if not 0 <= index < n:
+        raise ValueError(f"index must be in 0..{n - 1} for axis {axis!r}")
+    plane, row_mm, col_mm = _plane(volume, axis, index)
+    rows, cols = plane.shape
+    height_mm, width_mm = rows * row_mm, cols * col_mm
+    pitch_mm = max(min(row_mm, col_mm), max(height_mm, width_mm) / MAX_SIDE_PX)
+    size = (max(1, round(width_mm / pitch_mm)), max(1, round(height_mm / pitch_mm)))
+    image = Image.fromarray(np.ascontiguousarray(_to_uint8(plane)), mode="L")
+    image = image.resize(size, Image.Resampling.BILINEAR).convert("RGB")
+    _scale_bar(image, pitch_mm=pitch_mm)
+    out = io.BytesIO()
+    image.save(out, format="PNG", optimize=False)
+    return out.getvalue()
+
+
+def _scale_bar(image: Image.Image, *, pitch_mm: float) -> None:
+    """A white bar of a round length (about a fifth of the width) at the bottom right."""
+    w, h = image.size
+    target = w * pitch_mm / 5
+    length_mm = max((v for v in _NICE_MM if v <= target), default=_NICE_MM[0])
+    bar_px = max(1, round(length_mm / pitch_mm))
+    draw = ImageDraw.Draw(image)
+    margin = max(4, h // 40)
+    thickness = max(2, h // 100)
+    x1, y1 = w - margin, h - margin
+    x0 = max(0, x1 - bar_px)
+    draw.rectangle([x0, y1 - thickness, x1, y1], fill=(255, 255, 255))
+    label = f"{length_mm * 1000:.0f} µm" if length_mm < 1 else f"{length_mm:g} mm"
+    font = ImageFont.load_default()
+    tw = draw.textlength(label, font=font)
+    draw.text((max(0, x1 - tw), y1 - thickness - 14), label, fill=(255, 255, 255), font=font)
