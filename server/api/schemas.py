@@ -154,6 +154,9 @@ class AdaptiveGainIn(Request):
 Gain = Annotated[float, Field(gt=0, le=100)] | AdaptiveGainIn
 
 
+_SERVO_DEFAULTS = ServoParams()
+
+
 class RepositionRequest(Request):
     """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
 
@@ -163,12 +166,20 @@ class RepositionRequest(Request):
     control_step_s: Annotated[float, Field(gt=0, le=60)] | None = Field(
         default=None, description="Δt; default 1/max(λt, λr). Needs λΔt < 2"
     )
-    tol_t_mm: Annotated[float, Field(gt=0, le=10)] = 0.002
-    tol_r_deg: Annotated[float, Field(gt=0, le=45)] = 0.02
-    k_converged: Annotated[int, Field(ge=1, le=100)] = 3
-    k_diverging: Annotated[int, Field(ge=1, le=100)] = 5
-    max_iterations: Annotated[int, Field(ge=1, le=1000)] = 100
-    min_points: Annotated[int, Field(ge=4, le=10_000_000)] = 200
+    tol_t_mm: Annotated[float, Field(gt=0, le=10)] | None = Field(
+        default=None, description="|t − t*| tolerance; default 0.002 (pca+icp), 0.01 (pca)"
+    )
+    tol_r_deg: Annotated[float, Field(gt=0, le=45)] | None = Field(
+        default=None, description="|θu| tolerance; default 0.02 (pca+icp), 0.1 (pca)"
+    )
+    k_converged: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_converged
+    convergence: Literal["each", "mean"] = Field(
+        default=_SERVO_DEFAULTS.convergence,
+        description="each of the last k_converged errors within tolerance, or their mean",
+    )
+    k_diverging: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_diverging
+    max_iterations: Annotated[int, Field(ge=1, le=1000)] = _SERVO_DEFAULTS.max_iterations
+    min_points: Annotated[int, Field(ge=4, le=10_000_000)] = _SERVO_DEFAULTS.min_points
 
     @model_validator(mode="after")
     def _stable(self) -> RepositionRequest:
@@ -191,6 +202,7 @@ class RepositionRequest(Request):
             tol_t_mm=self.tol_t_mm,
             tol_r_deg=self.tol_r_deg,
             k_converged=self.k_converged,
+            convergence=self.convergence,
             k_diverging=self.k_diverging,
             max_iterations=self.max_iterations,
             min_points=self.min_points,
