@@ -89,7 +89,14 @@ def make_reference(
     return ReferenceModel(points, T_oct_sample=T_oct_sample, params=icp_params)
 
 
-def _segment(volume: Volume, params: SegmentationParams, hint: PlaneHint | None) -> Segmentation:
+def _segment(
+    volume: Volume,
+    params: SegmentationParams,
+    hint: PlaneHint | None,
+    timings: dict[str, float] | None = None,
+) -> Segmentation:
+    """Surface extraction then segmentation; their durations go into ``timings``."""
+    t0 = time.perf_counter()
     surface = extract_surface(
         volume.data,
         volume.voxel_size_um,
@@ -97,7 +104,11 @@ def _segment(volume: Volume, params: SegmentationParams, hint: PlaneHint | None)
         run_length=params.run_length,
         strong_threshold=params.strong_threshold,
     )
-    return segment(surface, params=params, platform_plane_hint=hint)
+    t1 = time.perf_counter()
+    seg = segment(surface, params=params, platform_plane_hint=hint)
+    if timings is not None:
+        timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
+    return seg
 
 
 class PoseEstimator:
@@ -136,23 +147,14 @@ class PoseEstimator:
         pose; ``previous_T_oct_sample``: the last good estimate (ideally moved forward by
         the commanded motion), which a disagreeing PCA initialisation cannot override."""
         t0 = time.perf_counter()
-        p = self.params
-        surface = extract_surface(
-            volume.data,
-            volume.voxel_size_um,
-            threshold=p.threshold,
-            run_length=p.run_length,
-            strong_threshold=p.strong_threshold,
-        )
-        t1 = time.perf_counter()
-        seg = segment(surface, params=p, platform_plane_hint=platform_plane_hint)
-        t2 = time.perf_counter()
+        timings: dict[str, float] = {}
+        seg = _segment(volume, self.params, platform_plane_hint, timings)
         return self.estimate_points(
             seg.points_mm,
             icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
             previous_T_oct_sample=previous_T_oct_sample,
-            timings={"surface": t1 - t0, "segment": t2 - t1},
+            timings=timings,
             t_start=t0,
         )
 

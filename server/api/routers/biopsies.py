@@ -32,6 +32,7 @@ from server.api.problems import ProblemError, conflict, openapi_problem_response
 from server.api.slices import SliceAxis, render_slice
 from server.devices.interfaces import DeviceError
 from server.servo.geometry import T_to_pose
+from server.servo.loop import ServoParams
 from server.servo.session import acquire_reference, reference_problem
 from server.store import repository as repo
 from server.store.clouds import encode_ply
@@ -40,8 +41,9 @@ from server.store.models import Biopsy, BiopsyRole
 router = APIRouter(
     prefix="/api/v1", tags=["biopsies"], responses=openapi_problem_responses(401, 403, 404, 422)
 )
-#: Fewest segmented points a reference must have (the servo loop's default too).
-MIN_REFERENCE_POINTS = 200
+#: Fewest segmented points a reference must have: four times the loop's floor, so that its
+#: "fewer than 25 % of the reference's points" rule has room.
+MIN_REFERENCE_POINTS = 4 * ServoParams().min_points
 PNG = {200: {"content": {"image/png": {}}, "description": "a PNG image"}}
 BINARY = "application/octet-stream"
 
