@@ -50,6 +50,18 @@ def add_audit(
     return event
 
 
+def insert_audited(
+    session: Session, row: Any, *, actor: str, action: str, kind: str, detail: Any = None
+) -> Any:
+    """Insert ``row``, record ``actor`` doing ``action`` on ``<kind>/<its new id>`` and commit,
+    all in one transaction. Returns the row."""
+    session.add(row)
+    flush(session)
+    add_audit(session, actor=actor, action=action, target=f"{kind}/{row.id}", detail=detail)
+    commit(session)
+    return row
+
+
 def audit(
     session: Session,
     *,

@@ -11,7 +11,7 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from server.store.audit import add_audit, commit, flush, page
+from server.store.audit import add_audit, commit, insert_audited, page
 from server.store.errors import ConflictError, JobStateError, NotFoundError
 from server.store.jsonable import float_list, to_jsonable
 from server.store.models import Biopsy, BiopsyRole, JobState, ServoJob, TraceRow, utcnow
@@ -42,16 +42,14 @@ def create_job(
         created_at=utcnow(),
         created_by=created_by,
     )
-    session.add(job)
-    flush(session)
-    add_audit(
+    insert_audited(
         session,
+        job,
         actor=created_by,
         action="job.create",
-        target=f"job/{job.id}",
+        kind="job",
         detail={"reference_biopsy_id": reference_biopsy.id},
     )
-    commit(session)
     return job
 
 

@@ -22,7 +22,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.devices.interfaces import Volume
-from server.store.audit import add_audit, audit, commit, flush, list_audit, page
+from server.store.audit import add_audit, audit, commit, insert_audited, list_audit, page
 from server.store.clouds import PointCloud, read_ply, write_ply
 from server.store.errors import ConflictError
 from server.store.files import remove_path, verify
@@ -132,16 +132,14 @@ def create_sample(
         segmentation_params=to_jsonable(segmentation_params or {}),
         created_at=utcnow(),
     )
-    session.add(sample)
-    flush(session)
-    add_audit(
+    insert_audited(
         session,
+        sample,
         actor=actor,
         action="sample.create",
-        target=f"sample/{sample.id}",
+        kind="sample",
         detail={"patient_id": patient.id},
     )
-    commit(session)
     return sample
 
 

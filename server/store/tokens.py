@@ -9,7 +9,7 @@ import secrets
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.store.audit import add_audit, commit, flush
+from server.store.audit import add_audit, commit, insert_audited
 from server.store.errors import NotFoundError
 from server.store.models import ApiToken, TokenRole, utcnow
 
@@ -31,16 +31,14 @@ def create_token(
     role = TokenRole(role)
     secret = new_token_secret()
     token = ApiToken(name=name, role=role, token_hash=hash_token(secret), created_at=utcnow())
-    session.add(token)
-    flush(session)
-    add_audit(
+    insert_audited(
         session,
+        token,
         actor=actor,
         action="token.create",
-        target=f"token/{token.id}",
+        kind="token",
         detail={"name": name, "role": role.value},
     )
-    commit(session)
     return secret
 
 
