@@ -56,6 +56,9 @@ class Api:
 
     def request(self, method: str, path: str, *, role: str | None = "admin", **kw: Any) -> Any:
         headers = self.headers(role, kw.pop("headers", None))
+        # Only the bearer header authenticates here: a session cookie that an earlier answer
+        # set (POST /api/v1/session, /?token=) must not leak into the next request.
+        self.client.cookies.clear()
         return self.client.request(method, path, headers=headers, **kw)
 
     def get(self, path: str, **kw: Any) -> Any:

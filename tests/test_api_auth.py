@@ -53,6 +53,11 @@ REQUIRED: dict[tuple[str, str], str | None] = {
     ("DELETE", "/api/v1/tokens/{token_id}"): "admin",
     ("GET", "/api/v1/audit"): "admin",
     ("GET", "/metrics"): "viewer",
+    ("GET", "/api/v1/session"): "viewer",
+    ("POST", "/api/v1/session"): "viewer",
+    ("DELETE", "/api/v1/session"): None,
+    ("GET", "/api/v1/biopsies/{biopsy_id}/grid"): "viewer",
+    ("POST", "/api/v1/scene/followup"): "lims",
 }
 PROTECTED = sorted((k, v) for k, v in REQUIRED.items() if v is not None)
 

@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from server.api.auth import install_log_redaction
+from server.api.console import install_console
 from server.api.deps import AppContext
 from server.api.devices import MeshLibrary, connect_rig
 from server.api.events import Broadcaster
@@ -170,5 +171,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (system, robot, patients, biopsies, jobs, sim, admin):
         app.include_router(module.router)
     app.mount(system.SWAGGER_URL, StaticFiles(directory=system.SWAGGER_DIR), name="swagger-ui")
+    install_console(app)
     app.openapi = lambda: _problem_openapi(app)  # type: ignore[method-assign]
     return app

@@ -10,6 +10,9 @@ so that its longer side stays within ``MAX_SIDE_PX``.
 from __future__ import annotations
 
 import io
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from typing import Literal
 
 import numpy as np
@@ -74,9 +77,61 @@ def _scale_bar(image: Image.Image, *, pitch_mm: float) -> None:
     margin = max(4, h // 40)
     thickness = max(2, h // 100)
     x1, y1 = w - margin, h - margin
-    x0 = max(0, x1 - bar_px)
-    draw.rectangle([x0, y1 - thickness, x1, y1], fill=(255, 255, 255))
+    x0 = max(0, x1 - bar_px + 1)  # PIL's rectangle includes both corners: bar_px wide
+    draw.rectangle([x0, y1 - thickness + 1, x1, y1], fill=(255, 255, 255))
     label = f"{length_mm * 1000:.0f} µm" if length_mm < 1 else f"{length_mm:g} mm"
     font = ImageFont.load_default()
     tw = draw.textlength(label, font=font)
     draw.text((max(0, x1 - tw), y1 - thickness - 14), label, fill=(255, 255, 255), font=font)
+
+
+class SliceCache:
+    """Rendered slices by (volume, axis, index), least recently used first out, and the last
+    few volumes read, so that a slider does not reread and rehash a C-scan per image. Key a
+    volume by what identifies its bytes (data dir, biopsy id, SHA-256): biopsies are
+    immutable, so an entry never goes stale; ``forget`` drops a deleted one at once."""
+
+    def __init__(self, *, max_images: int = 512, max_volumes: int = 2) -> None:
+        self._images: OrderedDict[Hashable, bytes] = OrderedDict()
+        self._volumes: OrderedDict[Hashable, Volume] = OrderedDict()
+        self._max = (max_images, max_volumes)
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _get(store: OrderedDict, key: Hashable, limit: int, make: Callable[[], object]) -> object:
+        if key in store:
+            store.move_to_end(key)
+            return store[key]
+        value = make()
+        store[key] = value
+        while len(store) > limit:
+            store.popitem(last=False)
+        return value
+
+    def png(
+        self,
+        volume_key: Hashable,
+        *,
+        axis: SliceAxis,
+        index: int | None,
+        load: Callable[[], Volume],
+    ) -> bytes:
+        """The slice's PNG; ``load`` reads the volume when neither it nor the image is cached."""
+        with self._lock:
+            key = (volume_key, axis, index)
+            if key in self._images:
+                self._images.move_to_end(key)
+                return self._images[key]
+            volume = self._get(self._volumes, volume_key, self._max[1], load)
+            return self._get(  # type: ignore[return-value]
+                self._images,
+                key,
+                self._max[0],
+                lambda: render_slice(volume, axis=axis, index=index),  # type: ignore[arg-type]
+            )
+
+    def forget(self, volume_key: Hashable) -> None:
+        with self._lock:
+            self._volumes.pop(volume_key, None)
+            for key in [k for k in self._images if k[0] == volume_key]:  # type: ignore[index]
+                del self._images[key]

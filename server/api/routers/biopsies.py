@@ -29,7 +29,7 @@ from server.api.deps import (
 from server.api.devices import RigBusyError
 from server.api.jobs import device_settings
 from server.api.problems import ProblemError, conflict, openapi_problem_responses
-from server.api.slices import SliceAxis, render_slice
+from server.api.slices import SliceAxis, SliceCache
 from server.devices.interfaces import DeviceError
 from server.servo.geometry import T_to_pose
 from server.servo.loop import ServoParams
@@ -45,6 +45,14 @@ router = APIRouter(
 #: "fewer than 25 % of the reference's points" rule has room.
 MIN_REFERENCE_POINTS = 4 * ServoParams().min_points
 PNG = {200: {"content": {"image/png": {}}, "description": "a PNG image"}}
+#: Rendered slices (biopsies are immutable, so entries never go stale).
+SLICES = SliceCache()
+
+
+def _volume_key(data_dir: object, biopsy: Biopsy) -> tuple[str, int, str | None]:
+    return (str(data_dir), biopsy.id, biopsy.volume_sha256)
+
+
 BINARY = "application/octet-stream"
 
 
@@ -211,12 +219,19 @@ def get_slice(
     slow axis) or the en-face plane at depth ``index`` (``axis=enface``), as a PNG at
     physical aspect with a scale bar; ``index`` defaults to the middle. Role: viewer."""
     biopsy = load_biopsy(session, biopsy_id)
-    volume = repo.open_biopsy_volume(biopsy, ctx.data_dir)
     try:
-        png = render_slice(volume, axis=axis, index=index)
+        png = SLICES.png(
+            _volume_key(ctx.data_dir, biopsy),
+            axis=axis,
+            index=index,
+            load=lambda: repo.open_biopsy_volume(biopsy, ctx.data_dir),
+        )
     except ValueError as exc:
         raise ProblemError(422, str(exc), kind="validation") from None
-    return Response(png, media_type="image/png")
+    # A biopsy never changes: the browser may keep the image.
+    return Response(
+        png, media_type="image/png", headers={"Cache-Control": "private, max-age=86400"}
+    )
 
 
 @router.get(
@@ -296,5 +311,6 @@ def delete_biopsy(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Admin) -> R
     """Delete a biopsy, its files and the finished jobs that repositioned to it (409 while a
     follow-up refers to it or a job on it has not ended). Role: admin."""
     biopsy = load_biopsy(session, biopsy_id)
+    SLICES.forget(_volume_key(ctx.data_dir, biopsy))
     repo.delete_biopsy(session, biopsy=biopsy, data_dir=ctx.data_dir, admin=True, actor=user.actor)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

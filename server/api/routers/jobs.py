@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import io
 from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
@@ -90,6 +91,8 @@ def reposition(
             kind="hexapod-fault",
         )
     params = body.to_params()
+    tol_t_mm, tol_r_deg = params.tolerances()  # stored as in force, not as "default"
+    params = dataclasses.replace(params, tol_t_mm=tol_t_mm, tol_r_deg=tol_r_deg)
     try:
         rig.try_claim("a servo job (starting)")
     except RigBusyError as exc:

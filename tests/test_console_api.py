@@ -1,0 +1,185 @@
+"""The console's own routes and files: the session (who am I, cookie login and logout), a
+biopsy's grid, the follow-up cloud in the 3D scene; the console's files under /console/.
+Without a token, the console's data, the API and /viewer/ all refuse."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from http.cookies import SimpleCookie
+
+import numpy as np
+import pytest
+from api_testkit import (
+    NEAR_POSE,
+    ROLES,
+    Api,
+    assert_problem,
+    follow_events,
+    issue_tokens,
+    make_settings,
+    place,
+    register_and_acquire,
+)
+from console_testkit import console_app
+from fastapi.testclient import TestClient
+
+from server.api.auth import COOKIE_NAME
+from server.api.routers.console import FOLLOWUP_NODE
+from server.devices.presets import get_preset
+
+#: The console's routes and the lowest role of each (None: no token needed).
+CONSOLE_ROUTES: dict[tuple[str, str], str | None] = {
+    ("GET", "/api/v1/session"): "viewer",
+    ("POST", "/api/v1/session"): "viewer",
+    ("DELETE", "/api/v1/session"): None,
+    ("GET", "/api/v1/biopsies/{biopsy_id}/grid"): "viewer",
+    ("POST", "/api/v1/scene/followup"): "lims",
+}
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
+    """An app with the console and the viser scene, one repositioning done."""
+    settings = make_settings(tmp_path_factory.mktemp("console-api"), viser_port=0)
+    tokens = issue_tokens(settings)
+    with TestClient(console_app(settings)) as client:
+        api = Api(client=client, tokens=tokens)
+        ids = register_and_acquire(api, external_id="PAT-CONSOLE")
+        place(api, NEAR_POSE)
+        job = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json={})
+        assert job.status_code == 202, job.text
+        events = follow_events(api, job.json()["id"])
+        api.ids = ids | {"followup": events[-1]["data"]["followup_biopsy_id"]}  # type: ignore[attr-defined]
+        yield api
+
+
+def test_the_console_routes_are_documented(api: Api) -> None:
+    paths = api.client.get("/openapi.json").json()["paths"]
+    documented = {(m.upper(), p) for p, ops in paths.items() for m in ops}
+    assert set(CONSOLE_ROUTES) <= documented
+    assert not any(p.startswith("/viewer") for p in paths)  # the proxy is not API
+
+
+@pytest.mark.parametrize(
+    ("route", "role"),
+    sorted((k, v) for k, v in CONSOLE_ROUTES.items() if v is not None),
+    ids=lambda v: " ".join(v) if isinstance(v, tuple) else str(v),
+)
+def test_console_routes_refuse_missing_wrong_and_weak_tokens(
+    api: Api, route: tuple[str, str], role: str
+) -> None:
+    method, path = route
+    url = path.replace("{biopsy_id}", str(api.ids["biopsy"]))  # type: ignore[attr-defined]
+    body = {"json": {"biopsy_id": None}} if method == "POST" and "scene" in path else {}
+    api.client.cookies.clear()
+    assert_problem(api.request(method, url, role=None, **body), 401)
+    r = api.client.request(method, url, headers={"Authorization": "Bearer nope"}, **body)
+    assert_problem(r, 401)
+    rank = ROLES.index(role)
+    if rank > 0:
+        assert_problem(api.request(method, url, role=ROLES[rank - 1], **body), 403)
+    assert api.request(method, url, role=role, **body).status_code < 400
+
+
+def test_session_says_who_and_logs_the_browser_in_and_out(api: Api) -> None:
+    client = api.client
+    client.cookies.clear()
+    for role in ROLES:
+        me = api.get("/api/v1/session", role=role).json()
+        assert me["role"] == role
+        assert me["name"] == f"{role}-test"
+        assert api.tokens[role] not in str(me)
+    r = api.post("/api/v1/session", role="operator")
+    assert r.status_code == 204
+    cookie = SimpleCookie(r.headers["set-cookie"])[COOKIE_NAME]
+    assert cookie.value == api.tokens["operator"]
+    assert cookie["httponly"] is True
+    assert cookie["samesite"].lower() == "strict"
+    assert not cookie["max-age"] and not cookie["expires"]  # a session cookie
+    assert r.headers["cache-control"] == "no-store"
+    # The cookie alone now speaks for the browser: the API, the console's data, the viewer.
+    client.cookies.set(COOKIE_NAME, api.tokens["operator"])
+    assert client.get("/api/v1/session").json()["role"] == "operator"
+    assert client.get("/api/v1/devices").status_code == 200
+    assert client.get("/viewer/").status_code == 200
+    r = client.delete("/api/v1/session")
+    assert r.status_code == 204
+    assert 'octservo_token=""' in r.headers["set-cookie"] or "Max-Age=0" in r.headers["set-cookie"]
+    client.cookies.clear()
+    assert_problem(client.get("/api/v1/session"), 401)
+    assert_problem(api.post("/api/v1/session", role=None), 401)
+
+
+def test_without_a_token_the_console_api_and_viewer_refuse(api: Api) -> None:
+    client = api.client
+    client.cookies.clear()
+    # The page itself is only a login form: everything it would show needs a token.
+    page = client.get("/")
+    assert page.status_code == 200
+    assert "Content-Security-Policy" in page.text
+    for path in (
+        "/api/v1/session",
+        "/api/v1/devices",
+        "/api/v1/patients",
+        "/api/v1/jobs",
+        f"/api/v1/biopsies/{api.ids['biopsy']}/slices",  # type: ignore[attr-defined]
+        "/viewer/",
+    ):
+        assert_problem(client.get(path), 401)
+    assert_problem(client.get("/?token=not-a-token", follow_redirects=False), 401)
+
+
+def test_console_files_are_served_by_the_app(api: Api) -> None:
+    client = api.client
+    for path in ("/console/js/main.js", "/console/console.css", "/console/js/charts.js"):
+        r = client.get(path)
+        assert r.status_code == 200, path
+        assert r.headers["cache-control"] == "no-cache"
+    assert (
+        client.get("/console/js/main.js")
+        .headers["content-type"]
+        .startswith(("text/javascript", "application/javascript"))
+    )
+    assert client.get("/console/../server/api/app.py").status_code == 404
+    assert client.get("/console/js/nothing.js").status_code == 404
+
+
+def test_grid_gives_the_slice_ranges(api: Api) -> None:
+    bid = api.ids["biopsy"]  # type: ignore[attr-defined]
+    grid = api.get(f"/api/v1/biopsies/{bid}/grid", role="viewer").json()
+    preset = get_preset("quarter")
+    assert tuple(grid["shape"]) == preset.shape
+    np.testing.assert_allclose(grid["voxel_size_um"], preset.voxel_size_um)
+    np.testing.assert_allclose(grid["fov_mm"], preset.fov_mm)
+    nx, ny, nz = grid["shape"]
+    for axis, n in (("x", nx), ("y", ny), ("enface", nz)):
+        ok = api.get(f"/api/v1/biopsies/{bid}/slices?axis={axis}&index={n - 1}", role="viewer")
+        assert ok.status_code == 200
+        assert_problem(
+            api.get(f"/api/v1/biopsies/{bid}/slices?axis={axis}&index={n}", role="viewer"), 422
+        )
+    assert_problem(api.get("/api/v1/biopsies/999999/grid", role="viewer"), 404)
+
+
+def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
+    scene = api.ctx.scene
+    fu, ref = api.ids["followup"], api.ids["biopsy"]  # type: ignore[attr-defined]
+    assert_problem(api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": ref}), 409)
+    assert_problem(api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": 999999}), 404)
+    r = api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": fu})
+    assert r.status_code == 204, r.text
+    from server.api.routers.console import _followup_handles
+
+    handle = _followup_handles[scene]
+    assert handle.name == FOLLOWUP_NODE
+    assert handle.visible
+    colors = np.asarray(handle.colors)
+    points = np.asarray(handle.points)
+    assert colors.shape == points.shape and colors.dtype == np.uint8
+    n_points = api.get(f"/api/v1/biopsies/{fu}", role="viewer").json()["n_points"]
+    assert len(points) == min(n_points, scene.max_points)
+    # Back in place: nearly every point is unchanged, i.e. the dark end of viridis.
+    assert np.median(colors[:, 2]) > np.median(colors[:, 1])
+    r = api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": None})
+    assert r.status_code == 204
+    assert not handle.visible

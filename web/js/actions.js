@@ -1,0 +1,225 @@
+// Actions on the rig: acquire a reference biopsy, (simulator) put the sample back at a
+// random or given pose, reposition to the chosen reference with gains and tolerances (the
+// API's own defaults, read from its OpenAPI schema, filled in).
+
+import { post } from "./api.js";
+import { field, fill, h } from "./dom.js";
+import { allows, num } from "./format.js";
+
+// The reposition form: [name, caption, unit, input attributes]; defaults come from the API.
+const REPOSITION_FIELDS = [
+  ["lambda_t", "Translation gain λt", "1/s", { step: "any", min: "0.001", max: "100" }],
+  ["lambda_r", "Rotation gain λr", "1/s", { step: "any", min: "0.001", max: "100" }],
+  ["control_step_s", "Control step Δt", "s", { step: "any", min: "0.001" }],
+  ["tol_t_mm", "Translation tolerance", "mm", { step: "any", min: "0.0001", max: "10" }],
+  ["tol_r_deg", "Rotation tolerance", "°", { step: "any", min: "0.0001", max: "45" }],
+  ["k_converged", "Iterations within tolerance", "", { step: "1", min: "1", max: "100" }],
+  ["k_diverging", "Growing iterations to fail", "", { step: "1", min: "1", max: "100" }],
+  ["max_iterations", "Most iterations", "", { step: "1", min: "1", max: "1000" }],
+];
+
+function needs(app, role) {
+  return allows(app.session.role, role) ? "" : `needs the ${role} role`;
+}
+
+export class ActionsPanel {
+  constructor(parent, app, { onJobStarted, onAcquired }) {
+    this.app = app;
+    this.onJobStarted = onJobStarted;
+    this.onAcquired = onAcquired;
+    this.sel = {};
+    this.devices = null;
+    this.context = h("p", { class: "context" }, "Choose a sample.");
+    this.message = h("p", { class: "error", role: "alert" });
+    this.acquireButton = h("button", { class: "primary", onclick: () => this.acquire() },
+      "Acquire reference");
+    this.root = h("section", { class: "panel actions" }, h("h2", {}, "Actions"), this.context,
+      h("div", { class: "action" }, h("h3", {}, "Reference biopsy"),
+        h("p", { class: "muted" }, "A C-scan of the sample where it lies now, kept as the pose to return to."),
+        this.acquireButton),
+      this.placementForm(), this.repositionForm(), this.message);
+    parent.append(this.root);
+    this.update();
+  }
+
+  placementForm() {
+    this.mode = h("select", { name: "mode", onchange: () => this.update() },
+      h("option", { value: "random" }, "at a random pose"),
+      h("option", { value: "given" }, "at a given pose"));
+    this.seed = h("input", { name: "seed", type: "number", min: "0", step: "1",
+      placeholder: "any" });
+    this.poseInputs = ["tx", "ty", "tz", "rx", "ry", "rz"].map((n, i) => h("input", {
+      name: n, type: "number", step: "any", oninput: (e) => { e.target.dataset.touched = "1"; },
+      "aria-label":
+        i < 3 ? `t${"xyz"[i]} (mm)` : `θu${"xyz"[i - 3]} (°)` }));
+    this.given = h("div", { class: "pose-inputs" },
+      h("span", { class: "caption" }, "t (mm)"), this.poseInputs.slice(0, 3),
+      h("span", { class: "caption" }, "θu (°)"), this.poseInputs.slice(3));
+    this.seedField = field("Seed", this.seed, "a number repeats a pose");
+    this.placeButton = h("button", { type: "submit" }, "Put the sample back");
+    this.placement = h("form", { class: "action", onsubmit: (e) => this.place(e) },
+      h("h3", {}, "Simulator: put the sample back"),
+      h("p", { class: "muted" }, "As a person would after taking the sample away: ",
+        "its frame in the OCT frame (mm, θu in degrees)."),
+      h("div", { class: "row" }, field("Where", this.mode), this.seedField), this.given,
+      this.placeButton);
+    return this.placement;
+  }
+
+  repositionForm() {
+    this.inputs = {};
+    this.method = h("select", { name: "method" },
+      h("option", { value: "pca+icp" }, "PCA + ICP refinement"),
+      h("option", { value: "pca" }, "PCA (the paper's method)"));
+    this.hints = {};
+    const fields = REPOSITION_FIELDS.map(([name, caption, unit, attrs]) => {
+      const input = h("input", { name, type: "number", ...attrs,
+        oninput: (e) => { e.target.dataset.touched = "1"; } });
+      this.inputs[name] = input;
+      this.hints[name] = h("span", { class: "hint" });
+      return h("label", { class: "field" },
+        h("span", { class: "caption" }, unit ? `${caption} (${unit})` : caption), input,
+        this.hints[name]);
+    });
+    this.repositionButton = h("button", { type: "submit", class: "primary" }, "Reposition");
+    return h("form", { class: "action", onsubmit: (e) => this.reposition(e) },
+      h("h3", {}, "Reposition to the reference"),
+      h("div", { class: "form-grid" }, field("Pose method", this.method), fields),
+      h("p", { class: "muted small" }, "Filled in: the API's defaults (the paper's gains). ",
+        "An empty field takes the default its note gives."), this.repositionButton);
+  }
+
+  /** Fill the reposition form with the API's defaults (OpenAPI: RepositionRequest). */
+  async loadDefaults() {
+    try {
+      const props = await this.app.repositionSchema();
+      for (const [name, input] of Object.entries(this.inputs)) {
+        const d = props[name]?.default;
+        if (input.dataset.touched) continue; // never overwrite what the user typed
+        const none = d === null || d === undefined;
+        input.value = none ? "" : String(d);
+        input.placeholder = none ? "default" : "";
+        // Where the default depends on other fields, the API's description says how.
+        this.hints[name].textContent = none ? (props[name]?.description ?? "") : "";
+      }
+      if (props.method?.default) this.method.value = props.method.default;
+      this.defaultsLoaded = true;
+      this.root.dataset.ready = "1";
+      this.update();
+    } catch (exc) {
+      this.message.textContent = `Could not read the API's defaults: ${exc.message}`;
+    }
+  }
+
+  setSelection(sel) {
+    this.sel = sel;
+    const parts = [];
+    if (sel.patient) parts.push(`patient ${sel.patient.external_id}`);
+    if (sel.sample) parts.push(`sample “${sel.sample.label}”`);
+    if (sel.reference) parts.push(`reference biopsy ${sel.reference.id}`);
+    fill(this.context, parts.length ? `For ${parts.join(" › ")}.` : "Choose a sample.");
+    if (sel.reference) { // a given pose starts near the reference: a small offset from it
+      this.poseInputs.forEach((input, i) => {
+        if (!input.dataset.touched) input.value = num(sel.reference.pose[i] + (i < 3 ? 0.3 : 2), 3);
+      });
+    }
+    this.update();
+  }
+
+  setDevices(devices) {
+    const first = !this.devices;
+    this.devices = devices;
+    if (first && !this.sel.reference) { // a given pose starts in the middle of the view
+      const [fx, fy, fz] = devices.grid.fov_mm;
+      this.poseInputs.forEach((input, i) => {
+        if (!input.dataset.touched) input.value = num([fx / 2, fy / 2, fz / 3, 0, 0, 0][i], 3);
+      });
+    }
+    this.update();
+  }
+
+  update() {
+    const busy = this.devices?.busy ?? null;
+    const sim = this.devices ? this.devices.scanner.simulated : true;
+    const faulted = Boolean(this.devices?.hexapod.fault);
+    const gate = (button, why) => {
+      button.disabled = Boolean(why);
+      button.title = why || "";
+    };
+    gate(this.acquireButton, needs(this.app, "operator") || (!this.sel.sample && "choose a sample")
+      || (busy && `the rig is busy: ${busy}`));
+    gate(this.placeButton, needs(this.app, "operator") || (busy && `the rig is busy: ${busy}`));
+    gate(this.repositionButton, needs(this.app, "lims") ||
+      (!this.defaultsLoaded && "reading the API's defaults") ||
+      (!this.sel.reference && "choose a reference biopsy") || (busy && `the rig is busy: ${busy}`)
+      || (faulted && "the hexapod is faulted: clear the fault first"));
+    this.placement.hidden = !sim;
+    this.given.hidden = this.mode.value !== "given";
+    this.seedField.hidden = this.mode.value !== "random";
+  }
+
+  async busyWith(button, text, work) {
+    const label = button.textContent;
+    button.disabled = true;
+    button.textContent = text;
+    this.message.textContent = "";
+    try {
+      await work();
+    } catch (exc) {
+      this.message.textContent = exc.message;
+    } finally {
+      button.textContent = label;
+      this.app.refreshDevices();
+      this.update();
+    }
+  }
+
+  acquire() {
+    return this.busyWith(this.acquireButton, "Acquiring…", async () => {
+      try {
+        const b = await post(`samples/${this.sel.sample.id}/biopsies`);
+        this.app.toast(`Reference biopsy ${b.id} acquired: ${b.n_points} surface points.`, "ok");
+        await this.onAcquired(b);
+      } catch (exc) {
+        throw new Error(`Could not acquire a reference: ${exc.message}`);
+      }
+    });
+  }
+
+  place(e) {
+    e.preventDefault();
+    const body = this.mode.value === "random"
+      ? { random: true, ...(this.seed.value !== "" ? { seed: Number(this.seed.value) } : {}) }
+      : { translation_mm: this.poseInputs.slice(0, 3).map((i) => Number(i.value)),
+        rotation_deg: this.poseInputs.slice(3).map((i) => Number(i.value)) };
+    return this.busyWith(this.placeButton, "Placing…", async () => {
+      try {
+        const p = await post("sim/placement", body);
+        this.app.toast(`Sample put back at t = (${p.translation_mm.map((v) => num(v, 2)).join(", ")}) mm,` +
+          ` θu = (${p.rotation_deg.map((v) => num(v, 1)).join(", ")})°.`, "ok");
+      } catch (exc) {
+        throw new Error(`Could not put the sample back: ${exc.message}`);
+      }
+    });
+  }
+
+  reposition(e) {
+    e.preventDefault();
+    const body = { method: this.method.value };
+    for (const [name, input] of Object.entries(this.inputs)) {
+      if (input.value !== "") body[name] = Number(input.value);
+    }
+    return this.busyWith(this.repositionButton, "Starting…", async () => {
+      try {
+        const job = await post(`biopsies/${this.sel.reference.id}/reposition`, body);
+        this.onJobStarted(job);
+      } catch (exc) {
+        throw new Error(`Could not start the repositioning: ${exc.message}`);
+      }
+    });
+  }
+
+  dispose() {
+    this.root.remove();
+  }
+}

@@ -1,0 +1,72 @@
+// Numbers with their units, times and job states in words.
+
+const ROLE_ORDER = ["viewer", "lims", "operator", "admin"];
+
+/** Does a token of role `have` include role `need`? (viewer < lims < operator < admin) */
+export function allows(have, need) {
+  return ROLE_ORDER.indexOf(have) >= ROLE_ORDER.indexOf(need);
+}
+
+export function num(x, digits = 3) {
+  if (x === null || x === undefined || !Number.isFinite(x)) return "–";
+  return x.toFixed(digits);
+}
+
+/** A length given in mm: in µm below 1 mm, else in mm. */
+export function length(mm) {
+  if (!Number.isFinite(mm)) return "–";
+  return Math.abs(mm) < 1 ? `${(mm * 1000).toFixed(1)} µm` : `${mm.toFixed(3)} mm`;
+}
+
+export function degrees(deg, digits = 3) {
+  return Number.isFinite(deg) ? `${deg.toFixed(digits)}°` : "–";
+}
+
+/** "2024-05-01 14:03:22" in the browser's time zone. */
+export function when(iso) {
+  if (!iso) return "–";
+  const d = new Date(iso);
+  const p = (v) => String(v).padStart(2, "0");
+  return `${d.getFullYear()}-${p(d.getMonth() + 1)}-${p(d.getDate())} ` +
+    `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
+}
+
+export const TERMINAL = new Set(["converged", "failed", "stopped", "interrupted"]);
+
+/** A job's state (and the reason it ended) as a sentence. */
+export function stateWords(state, reason) {
+  const tail = reason ? `: ${reason}` : "";
+  switch (state) {
+    case "queued": return "Queued: waiting to start";
+    case "running": return "Running: repositioning the sample";
+    case "converged": return `Converged${tail || ": within tolerance"}`;
+    case "failed": return `Failed${tail}`;
+    case "stopped": return `Stopped${tail}`;
+    case "interrupted": return `Interrupted${tail || ": the server restarted while it ran"}`;
+    default: return state ?? "–";
+  }
+}
+
+/** Mean ± std (population, as the paper's TABLE II) of |v_i|. */
+export function meanStdAbs(values) {
+  const a = values.map(Math.abs);
+  const mean = a.reduce((s, v) => s + v, 0) / a.length;
+  const std = Math.sqrt(a.reduce((s, v) => s + (v - mean) ** 2, 0) / a.length);
+  return [mean, std];
+}
+
+/** A biopsy's quality figures in a few words. */
+export function qualityWords(q) {
+  if (!q) return "–";
+  const parts = [`${q.n_points ?? "?"} points`];
+  if (Array.isArray(q.eigen_ratios)) {
+    parts.push(`PCA ratios ${q.eigen_ratios.map((r) => num(r, 2)).join(" / ")}`);
+  }
+  if (q.icp_fitness !== null && q.icp_fitness !== undefined) {
+    parts.push(`ICP fit ${(100 * q.icp_fitness).toFixed(0)} %` +
+      (Number.isFinite(q.icp_rmse_mm) ? ` (RMS ${length(q.icp_rmse_mm)})` : ""));
+  }
+  if (q.degenerate) parts.push("warning: degenerate PCA axes");
+  if (q.touches_fov_border) parts.push("warning: touches the field of view's border");
+  return parts.join(" · ");
+}

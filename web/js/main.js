@@ -1,0 +1,190 @@
+// The console's entry: sign in (the login URL `octservo serve` prints, or a pasted token),
+// the header, the always-visible emergency stop, the devices poll and the page routes:
+//   #/              operate the rig (lims and up)     #/monitor        watch (any role)
+//   #/jobs/ID       one servo job                     #/biopsies/ID    the biopsy viewer
+
+import { ApiError, del, get, logIn, onUnauthorized, post } from "./api.js";
+import { mountBiopsy } from "./biopsy.js";
+import { fill, h } from "./dom.js";
+import { allows } from "./format.js";
+import { JobView } from "./jobview.js";
+import { mountMonitor } from "./monitor.js";
+import { mountConsole } from "./operate.js";
+
+const DEVICES_POLL_MS = 2500;
+const TOAST_MS = 6000;
+
+const main = document.getElementById("main");
+const header = document.getElementById("header");
+const estop = document.getElementById("estop");
+const toasts = document.getElementById("toasts");
+
+const app = {
+  session: null,
+  devices: null,
+  listeners: new Set(),
+  allows(role) {
+    return Boolean(this.session) && allows(this.session.role, role);
+  },
+  onDevices(fn) {
+    this.listeners.add(fn);
+    if (this.devices) fn(this.devices, null);
+    return () => this.listeners.delete(fn);
+  },
+  async refreshDevices() {
+    try {
+      this.devices = await get("devices");
+      this.listeners.forEach((fn) => fn(this.devices, null));
+    } catch (exc) {
+      this.listeners.forEach((fn) => fn(null, exc));
+    }
+  },
+  /** The properties of the API's RepositionRequest (defaults, descriptions), read once. */
+  repositionSchema() {
+    this.schema ??= get("/openapi.json").then((s) => s.components.schemas.RepositionRequest.properties);
+    this.schema.catch(() => { this.schema = null; });
+    return this.schema;
+  },
+  toast(text, kind = "info") {
+    const el = h("div", { class: `toast ${kind}`, role: kind === "error" ? "alert" : "status" }, text);
+    toasts.append(el);
+    setTimeout(() => el.remove(), TOAST_MS);
+  },
+};
+
+let unmount = null;
+let poll = null;
+
+function mountJob(container, _app, { id }) {
+  const view = new JobView(container, { session: app.session });
+  get(`jobs/${id}`).then((job) => view.show(job)).catch((exc) => app.toast(exc.message, "error"));
+  return () => view.dispose();
+}
+
+function route() {
+  unmount?.();
+  main.replaceChildren();
+  const hash = location.hash.replace(/^#/, "") || "/";
+  let m;
+  if ((m = hash.match(/^\/jobs\/(\d+)$/))) unmount = mountJob(main, app, { id: Number(m[1]) });
+  else if ((m = hash.match(/^\/biopsies\/(\d+)$/))) unmount = mountBiopsy(main, app, { id: Number(m[1]) });
+  else if (hash === "/monitor" || !app.allows("lims")) unmount = mountMonitor(main, app);
+  else unmount = mountConsole(main, app);
+  document.querySelectorAll("nav a").forEach((a) => {
+    a.setAttribute("aria-current", String(a.getAttribute("href") === `#${hash}`));
+  });
+}
+
+function renderHeader() {
+  const s = app.session;
+  fill(header,
+    h("div", { class: "brand" }, h("strong", {}, "octservo"),
+      h("span", { class: "muted" }, " · OCT sample repositioning")),
+    h("nav", {}, app.allows("lims") ? h("a", { href: "#/" }, "Console") : null,
+      h("a", { href: "#/monitor" }, "Monitor"), h("a", { href: "/docs" }, "API docs")),
+    h("div", { class: "who" }, h("span", { class: "rig-kind", id: "rig-kind" }),
+      h("span", {}, `${s.name} (${s.role})`),
+      h("button", { class: "quiet", onclick: signOut }, "Sign out")));
+}
+
+function updateRigKind(d) {
+  const el = document.getElementById("rig-kind");
+  if (el && d) {
+    const sim = d.scanner.simulated || d.hexapod.simulated;
+    el.textContent = sim ? "SIMULATED devices" : "real devices";
+    el.className = `rig-kind ${sim ? "sim" : "real"}`;
+  }
+}
+
+function showLogin(reason) {
+  unmount?.();
+  unmount = null;
+  clearInterval(poll);
+  app.session = null;
+  setEstop();
+  fill(header, h("div", { class: "brand" }, h("strong", {}, "octservo")));
+  const token = h("input", { type: "password", name: "token", required: true, autocomplete: "off",
+    "aria-label": "token", placeholder: "paste your token" });
+  const error = h("p", { class: "error", role: "alert" }, reason ?? "");
+  const form = h("form", { class: "panel login", onsubmit: async (e) => {
+    e.preventDefault();
+    error.textContent = "";
+    try {
+      await logIn(token.value.trim());
+      await start();
+    } catch (exc) {
+      error.textContent = exc instanceof ApiError && exc.status === 401
+        ? "This token is unknown or revoked; ask an admin for a new one." : exc.message;
+    }
+  } },
+  h("h1", {}, "Sign in"),
+  h("p", {}, "Open the login URL that ", h("code", {}, "octservo serve"), " printed, or paste a token ",
+    "(an admin issues them: ", h("code", {}, "octservo token create --role operator"), ")."),
+  h("label", { class: "field" }, h("span", { class: "caption" }, "Token"), token),
+  h("button", { type: "submit", class: "primary" }, "Sign in"), error);
+  fill(main, form);
+  token.focus();
+}
+
+async function signOut() {
+  try {
+    await del("session");
+  } finally {
+    showLogin("Signed out.");
+  }
+}
+
+function setEstop() {
+  const ok = app.allows("operator");
+  estop.disabled = !ok;
+  estop.title = !app.session ? "sign in first" : ok ? "halts the robot now and ends any job"
+    : "needs the operator role";
+}
+
+estop.addEventListener("click", async () => {
+  try {
+    const r = await post("robot/stop");
+    app.toast(`Emergency stop: the robot is halted${r.stopped_job_id ? ` and job ${r.stopped_job_id} stopped` : ""}.` +
+      " The hexapod stays faulted until an operator clears the fault.", "warn");
+  } catch (exc) {
+    app.toast(`The emergency stop failed: ${exc.message}`, "error");
+  }
+  app.refreshDevices();
+});
+
+async function start() {
+  app.session = await get("session");
+  document.body.dataset.role = app.session.role;
+  renderHeader();
+  setEstop();
+  app.onDevices(updateRigKind);
+  await app.refreshDevices();
+  clearInterval(poll);
+  poll = setInterval(() => { if (!document.hidden) app.refreshDevices(); }, DEVICES_POLL_MS);
+  route();
+}
+
+onUnauthorized(() => {
+  if (app.session) showLogin("Your session has ended: sign in again.");
+});
+window.addEventListener("hashchange", () => { if (app.session) route(); });
+
+(async () => {
+  // A token in the address bar (the server's /?token=… normally takes it itself): take it,
+  // then drop it from the address bar and the history.
+  const params = new URLSearchParams(location.search);
+  const token = params.get("token");
+  if (token) {
+    history.replaceState(null, "", location.pathname + location.hash);
+    try {
+      await logIn(token);
+    } catch {
+      // start() below shows the login
+    }
+  }
+  try {
+    await start();
+  } catch (exc) {
+    showLogin(exc instanceof ApiError && exc.status === 401 ? "" : exc.message);
+  }
+})();
