@@ -142,3 +142,34 @@ def test_other_bscan_and_en_face_follow_their_own_voxel_pitch(slices: tuple[Api,
     r = api.get(f"/api/v1/biopsies/{bid}/slices?axis=enface&index={SHAPE[2]}", role="viewer")
     assert r.status_code == 422
     assert f"0..{SHAPE[2] - 1}" in r.json()["detail"]
+
+
+def test_slice_cache_reads_a_volume_once_and_forgets_a_deleted_one() -> None:
+    import datetime as dt
+
+    import numpy as np
+
+    from server.api.slices import SliceCache, render_slice
+    from server.devices.interfaces import Volume
+
+    volume = Volume(
+        np.random.default_rng(0).integers(0, 255, (20, 30, 40), dtype=np.uint8),
+        (20.0, 20.0, 5.0),
+        dt.datetime.now(dt.UTC),
+    )
+    loads: list[int] = []
+
+    def load() -> Volume:
+        loads.append(1)
+        return volume
+
+    cache = SliceCache(max_images=8, max_volumes=1)
+    key = ("data", 1, "sha")
+    first = cache.png(key, axis="y", index=3, load=load)
+    assert first == render_slice(volume, axis="y", index=3)
+    assert cache.png(key, axis="y", index=3, load=load) is first  # the image itself
+    cache.png(key, axis="x", index=5, load=load)  # another image, same volume
+    assert len(loads) == 1
+    cache.forget(key)
+    cache.png(key, axis="y", index=3, load=load)
+    assert len(loads) == 2
