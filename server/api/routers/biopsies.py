@@ -11,11 +11,12 @@ from typing import Annotated, Literal
 import numpy as np
 from fastapi import APIRouter, Query, Response, status
 from fastapi.responses import FileResponse
+from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
 from server.api import schemas
 from server.api.auth import Admin, Operator, Viewer
-from server.api.comparison import UNCHANGED_MM, compare_clouds, distance_colors
+from server.api.comparison import UNCHANGED_MM, CloudComparison, compare_clouds, distance_colors
 from server.api.deps import (
     Ctx,
     DbSession,
@@ -35,7 +36,7 @@ from server.servo.geometry import T_to_pose
 from server.servo.loop import ServoParams
 from server.servo.session import acquire_reference, reference_problem
 from server.store import repository as repo
-from server.store.clouds import encode_ply
+from server.store.clouds import PointCloud, encode_ply
 from server.store.models import Biopsy, BiopsyRole
 
 router = APIRouter(
@@ -234,6 +235,32 @@ def get_slice(
     )
 
 
+def compare_followup(
+    session: Session, data_dir: Path, biopsy_id: int
+) -> tuple[Biopsy, Biopsy, PointCloud, CloudComparison]:
+    """(follow-up, its reference, the follow-up's cloud, their comparison); 409 problems for a
+    reference biopsy or an empty cloud. Shared by the comparison route and the 3D view."""
+    biopsy = load_biopsy(session, biopsy_id)
+    if biopsy.role is not BiopsyRole.FOLLOW_UP or biopsy.reference_biopsy_id is None:
+        raise conflict(
+            f"biopsy {biopsy.id} is a reference; compare one of its follow-ups instead",
+            kind="not-a-follow-up",
+        )
+    reference = load_biopsy(session, biopsy.reference_biopsy_id)
+    fu_cloud = repo.open_biopsy_cloud(biopsy, data_dir)
+    ref_cloud = repo.open_biopsy_cloud(reference, data_dir)
+    try:
+        result = compare_clouds(
+            followup_points_mm=fu_cloud.points_mm,
+            reference_points_mm=ref_cloud.points_mm,
+            T_oct_followup=biopsy.T_oct_sample,
+            T_oct_reference=reference.T_oct_sample,
+        )
+    except ValueError as exc:
+        raise conflict(f"cannot compare: {exc}", kind="empty-cloud") from None
+    return biopsy, reference, fu_cloud, result
+
+
 @router.get(
     "/biopsies/{biopsy_id}/comparison",
     response_model=schemas.Comparison,
@@ -253,24 +280,7 @@ def get_comparison(
     paper's sign) and the distance of each follow-up point to the reference cloud (summary
     statistics; ``format=ply`` gives the cloud coloured by distance, viridis from 0 to the
     95th percentile). 409 for a reference biopsy. Role: viewer."""
-    biopsy = load_biopsy(session, biopsy_id)
-    if biopsy.role is not BiopsyRole.FOLLOW_UP or biopsy.reference_biopsy_id is None:
-        raise conflict(
-            f"biopsy {biopsy.id} is a reference; compare one of its follow-ups instead",
-            kind="not-a-follow-up",
-        )
-    reference = load_biopsy(session, biopsy.reference_biopsy_id)
-    fu_cloud = repo.open_biopsy_cloud(biopsy, ctx.data_dir)
-    ref_cloud = repo.open_biopsy_cloud(reference, ctx.data_dir)
-    try:
-        result = compare_clouds(
-            followup_points_mm=fu_cloud.points_mm,
-            reference_points_mm=ref_cloud.points_mm,
-            T_oct_followup=biopsy.T_oct_sample,
-            T_oct_reference=reference.T_oct_sample,
-        )
-    except ValueError as exc:
-        raise conflict(f"cannot compare: {exc}", kind="empty-cloud") from None
+    biopsy, reference, fu_cloud, result = compare_followup(session, ctx.data_dir, biopsy_id)
     stats = result.stats()
     if format == "ply":
         scale = max(float(stats["p95_mm"]), UNCHANGED_MM)  # type: ignore[arg-type]

@@ -16,12 +16,12 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api import schemas
 from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
-from server.api.comparison import UNCHANGED_MM, compare_clouds, distance_colors
+from server.api.comparison import UNCHANGED_MM, distance_colors
 from server.api.deps import Ctx, DbSession, Id, load_biopsy
-from server.api.problems import ProblemError, conflict, openapi_problem_responses
+from server.api.problems import ProblemError, openapi_problem_responses
+from server.api.routers.biopsies import compare_followup
 from server.api.scene import LiveScene, downsample
 from server.store import repository as repo
-from server.store.models import BiopsyRole
 
 router = APIRouter(
     prefix="/api/v1", tags=["console"], responses=openapi_problem_responses(401, 403, 422)
@@ -137,21 +137,7 @@ async def show_followup(body: FollowupShown, ctx: Ctx, user: Lims) -> Response:
 
 def _coloured_followup(ctx: Ctx, biopsy_id: int) -> tuple[np.ndarray, np.ndarray]:
     with ctx.db.session() as session:
-        biopsy = load_biopsy(session, biopsy_id)
-        if biopsy.role is not BiopsyRole.FOLLOW_UP or biopsy.reference_biopsy_id is None:
-            raise conflict(f"biopsy {biopsy.id} is a reference, not a follow-up", kind="reference")
-        reference = load_biopsy(session, biopsy.reference_biopsy_id)
-        fu = repo.open_biopsy_cloud(biopsy, ctx.data_dir)
-        ref = repo.open_biopsy_cloud(reference, ctx.data_dir)
-        try:
-            result = compare_clouds(
-                followup_points_mm=fu.points_mm,
-                reference_points_mm=ref.points_mm,
-                T_oct_followup=biopsy.T_oct_sample,
-                T_oct_reference=reference.T_oct_sample,
-            )
-        except ValueError as exc:
-            raise conflict(f"cannot compare: {exc}", kind="empty-cloud") from None
+        _, _, fu, result = compare_followup(session, ctx.data_dir, biopsy_id)
     d = result.distances_mm
     scale = max(float(np.percentile(d, 95)), UNCHANGED_MM)
     colors = distance_colors(d, scale_mm=scale)
