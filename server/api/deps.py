@@ -73,6 +73,11 @@ def page_params(
 Paging = Annotated[PageParams, Depends(page_params)]
 
 
+def page_of(items: Any, *, total: int, paging: Any) -> dict[str, Any]:
+    """A list route's answer (``schemas.Page``): this page's items, the total, the window."""
+    return {"items": items, "total": total, "offset": paging.offset, "limit": paging.limit}
+
+
 def count(session: Session, model: type[Any], *where: Any) -> int:
     """Rows of ``model`` matching ``where`` (the ``total`` of a page)."""
     q = sa.select(sa.func.count()).select_from(model)

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query, Response, status
 
 from server.api import schemas
 from server.api.auth import Admin
-from server.api.deps import DbSession, Id, Paging, count
+from server.api.deps import DbSession, Id, Paging, count, page_of
 from server.api.problems import not_found, openapi_problem_responses
 from server.store import repository as repo
 from server.store.errors import NotFoundError
@@ -47,12 +47,11 @@ def list_tokens(
     """Tokens (never their secrets). Role: admin."""
     tokens = repo.list_tokens(session, include_revoked=include_revoked)
     where = [] if include_revoked else [ApiToken.revoked_at.is_(None)]
-    return {
-        "items": tokens[paging.offset : paging.offset + paging.limit],
-        "total": count(session, ApiToken, *where),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(
+        tokens[paging.offset : paging.offset + paging.limit],
+        total=count(session, ApiToken, *where),
+        paging=paging,
+    )
 
 
 @router.get(
@@ -91,9 +90,4 @@ def list_audit(
     """The audit trail (who did what, when), newest first. Role: admin."""
     items = repo.list_audit(session, target=target, offset=paging.offset, limit=paging.limit)
     where = [] if target is None else [AuditEvent.target == target]
-    return {
-        "items": items,
-        "total": count(session, AuditEvent, *where),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(items, total=count(session, AuditEvent, *where), paging=paging)

@@ -25,6 +25,7 @@ from server.api.deps import (
     count,
     load_biopsy,
     load_sample,
+    page_of,
     sample_segmentation,
 )
 from server.api.devices import RigBusyError
@@ -146,12 +147,9 @@ def list_biopsies(
         session, sample=sample, role=role, offset=paging.offset, limit=paging.limit
     )
     where = [Biopsy.sample_id == sample.id] + ([Biopsy.role == role] if role else [])
-    return {
-        "items": [biopsy_out(b) for b in items],
-        "total": count(session, Biopsy, *where),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(
+        [biopsy_out(b) for b in items], total=count(session, Biopsy, *where), paging=paging
+    )
 
 
 @router.get("/biopsies/{biopsy_id}", response_model=schemas.Biopsy)

@@ -24,6 +24,7 @@ from server.api.deps import (
     count,
     load_biopsy,
     load_job,
+    page_of,
     sample_segmentation,
 )
 from server.api.devices import RigBusyError
@@ -134,12 +135,9 @@ def list_jobs(
     """Servo jobs, newest first, optionally in one state. Role: viewer."""
     items = repo.list_jobs(session, state=state, offset=paging.offset, limit=paging.limit)
     where = [] if state is None else [ServoJob.state == state]
-    return {
-        "items": [job_out(j) for j in items],
-        "total": count(session, ServoJob, *where),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(
+        [job_out(j) for j in items], total=count(session, ServoJob, *where), paging=paging
+    )
 
 
 @router.get("/jobs/{job_id}", response_model=schemas.Job)

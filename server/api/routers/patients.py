@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query, Response, status
 
 from server.api import schemas
 from server.api.auth import Lims
-from server.api.deps import DbSession, Id, Paging, count, load_patient, load_sample
+from server.api.deps import DbSession, Id, Paging, count, load_patient, load_sample, page_of
 from server.api.problems import openapi_problem_responses
 from server.api.segmentation_schema import SegmentationParamsIn
 from server.store import repository as repo
@@ -48,12 +48,7 @@ def list_patients(
         session, external_id=external_id, offset=paging.offset, limit=paging.limit
     )
     where = [] if external_id is None else [Patient.external_id == external_id]
-    return {
-        "items": items,
-        "total": count(session, Patient, *where),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(items, total=count(session, Patient, *where), paging=paging)
 
 
 @router.get(
@@ -106,12 +101,11 @@ def list_samples(
     """A patient's samples. Role: lims."""
     patient = load_patient(session, patient_id)
     samples = patient.samples
-    return {
-        "items": samples[paging.offset : paging.offset + paging.limit],
-        "total": count(session, Sample, Sample.patient_id == patient.id),
-        "offset": paging.offset,
-        "limit": paging.limit,
-    }
+    return page_of(
+        samples[paging.offset : paging.offset + paging.limit],
+        total=count(session, Sample, Sample.patient_id == patient.id),
+        paging=paging,
+    )
 
 
 @router.get(
