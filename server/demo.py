@@ -12,13 +12,13 @@ import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from server.data import table2_text
 from server.devices.rig import CalibrationError, SimulatedRig
 from server.devices.samples import SampleModel, load_sample_mesh, procedural_sample
 from server.servo.geometry import pose_error
@@ -79,7 +79,7 @@ class TrialsFile(BaseModel):
 def load_trials(path: str | Path | None = None) -> list[Trial]:
     """Trials from a file of table2.json's schema; the paper's own when path is None."""
     if path is None:
-        text = resources.files("server.data").joinpath("table2.json").read_text()
+        text = table2_text()
         source = "table2.json"
     else:
         p = Path(path)

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from server.data import paper_trials
 from server.devices.hexapod_sim import (
     AXES,
     SF3000_BS,
@@ -24,11 +23,6 @@ from server.devices.hexapod_sim import (
 )
 from server.devices.interfaces import DeviceError, Hexapod, HexapodFaultError, HexapodLimitError
 from server.servo.geometry import apply_T, invert_T, theta_u
-
-ROOT = Path(__file__).resolve().parents[1]
-TRIALS_FILE = ROOT / "server" / "data" / "table2.json"
-if not TRIALS_FILE.exists():
-    TRIALS_FILE = ROOT.parent / "shared" / "reference" / "table2.json"
 
 RES = SF3000_BS.resolution
 
@@ -267,9 +261,7 @@ def test_set_pivot_keeps_the_platform_still() -> None:
 
 
 def _trials() -> list[dict]:
-    if not TRIALS_FILE.exists():
-        pytest.skip("table2.json is not available")
-    return json.loads(TRIALS_FILE.read_text())["trials"]
+    return paper_trials()
 
 
 def test_workspace_covers_every_initial_error_of_the_paper() -> None:

@@ -4,13 +4,12 @@ these tests isolate the loop (convergence, stop, faults, limits) from the imagin
 from __future__ import annotations
 
 import datetime as dt
-import json
 import threading
-from importlib import resources
 
 import numpy as np
 import pytest
 
+from server.data import paper_trials
 from server.devices.hexapod_sim import SimulatedHexapod
 from server.devices.interfaces import DeviceError, Volume
 from server.devices.rig import CalibrationError, default_T_oct_base
@@ -18,7 +17,7 @@ from server.servo.estimator import PoseEstimate, PoseQuality
 from server.servo.geometry import invert_T, pose_error, pose_to_T
 from server.servo.loop import Reference, ServoLoop, ServoParams
 
-TRIALS = json.loads(resources.files("server.data").joinpath("table2.json").read_text())["trials"]
+TRIALS = paper_trials()
 
 
 class KinematicRig:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from server.data import paper_trials
 from server.devices.samples import (
     FOV_MM,
     SAMPLE_NAMES,
@@ -24,11 +24,6 @@ from server.devices.samples import (
 from server.servo.geometry import T_to_pose, invert_T, is_rotation, make_T, pose_to_T
 from server.servo.pca import pca_frame
 
-ROOT = Path(__file__).resolve().parents[1]
-# The paper's trials: the copy packaged with the server, else the shared reference.
-TRIALS_FILE = ROOT / "server" / "data" / "table2.json"
-if not TRIALS_FILE.exists():
-    TRIALS_FILE = ROOT.parent / "shared" / "reference" / "table2.json"
 MARGIN_MM = 0.05
 POINT_CLOUD_PLY = (
     "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
@@ -37,9 +32,7 @@ POINT_CLOUD_PLY = (
 
 
 def _trials() -> list[dict]:
-    if not TRIALS_FILE.exists():
-        pytest.skip("table2.json is not available")
-    return json.loads(TRIALS_FILE.read_text())["trials"]
+    return paper_trials()
 
 
 def _signed_volume_mm3(mesh: o3d.geometry.TriangleMesh) -> float:
