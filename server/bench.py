@@ -94,7 +94,9 @@ class _PoseScene:
     """The numba kernels' compile (or cache load), reported apart: never in a run."""
 
     @classmethod
-    def make(cls, *, preset: str, sample: str, seed: int, realism: str) -> _PoseScene:
+    def make(
+        cls, *, preset: str, sample: str, seed: int, realism: str, icp_params: Any = None
+    ) -> _PoseScene:
         from server.devices.sim.rig import CalibrationError, SimulatedRig
         from server.servo import segmentation_fast, surface_fast
         from server.servo.estimator import make_reference
@@ -113,7 +115,9 @@ class _PoseScene:
         pose = np.array([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
         rig.place_sample_at_pose(pose + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 2.0]))
         hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-        reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
+        reference = make_reference(
+            rig.scanner.acquire(), params=params, platform_plane_hint=hint, icp_params=icp_params
+        )
         rig.place_sample_at_pose(pose)
         return cls(rig=rig, params=params, hint=hint, reference=reference, jit_s=jit_s)
 
@@ -171,15 +175,27 @@ def bench_pipeline(
     realism: str = "rig",
     sample: str = "fly",
     seed: int = 0,
+    icp_params: Any = None,
 ) -> dict[str, Any]:
     """Per full C-scan: the pose pipeline's compute (``method``) against one ``numpy`` pass
     (``volume.max()``) over the same volume, measured in the same run, with the stages and
     the process's peak RSS (issue 11's ratio targets: surface + segmentation within 2.5x a
-    pass, ``pca+icp`` within 4x)."""
+    pass, ``pca+icp`` within 4x).
+
+    What the figure is: the sample held still, each estimate warm-started from the last one
+    (``previous_T_oct_sample``, as the servo loop passes it); the first, cold one (no
+    previous estimate: ``pca+icp`` tries the PCA frame and its flips) is a warm-up, not
+    counted, and ``cold_median_ms`` times that case apart. ``patterns``: the compute per
+    pattern the fast strategy scans against that pattern's acquisition time (issue 11: at
+    most 25 %), held still and stepped between scans as the loop does (``moving_ms``: the
+    previous estimate is then one move old). ``icp_params``: the reference's ICP parameters
+    (``IcpParams(fast=False)``: the full ICP path, for comparison)."""
     from server.bench_live import machine_info, peak_rss_mb
     from server.servo.estimator import PoseEstimator
 
-    scene = _PoseScene.make(preset=preset, sample=sample, seed=seed, realism=realism)
+    scene = _PoseScene.make(
+        preset=preset, sample=sample, seed=seed, realism=realism, icp_params=icp_params
+    )
     rig, params, hint, reference, jit_s = (
         scene.rig,
         scene.params,
@@ -208,6 +224,12 @@ def bench_pipeline(
         passes.append(numpy_pass)
         for name, value in est.timings_s.items():
             stages.setdefault(name, []).append(value)
+    n_points = est.quality.n_points
+    cold: list[float] = []
+    for _ in range(min(runs, 3)):
+        volume = rig.scanner.acquire()
+        cold.append(estimator.estimate(volume, platform_plane_hint=hint).timings_s["total"])
+        del volume
     median_ms = statistics.median(totals) * 1000.0
     pass_ms = statistics.median(passes) * 1000.0
     return {
@@ -221,11 +243,73 @@ def bench_pipeline(
         "numpy_pass_ms": round(pass_ms, 2),
         "ratio_to_numpy_pass": round(median_ms / pass_ms, 2),
         "stages_ms": {k: round(statistics.median(v) * 1000.0, 2) for k, v in stages.items()},
+        "cold_median_ms": round(statistics.median(cold) * 1000.0, 2),
+        "patterns": _pattern_compute(scene, method=method, runs=runs),
         "peak_rss_mb": round(peak_rss_mb(), 1),
-        "n_points": est.quality.n_points,
+        "n_points": n_points,
         "jit_warmup_s": round(jit_s, 2),
         "machine": machine_info(),
     }
+
+
+def _pattern_compute(scene: _PoseScene, *, method: str, runs: int) -> list[dict[str, Any]]:
+    """Compute per estimate on each pattern the fast strategy scans (its coarse one and the
+    reference's), held still and stepped between scans (±0.2 mm, ±1°, alternately, the
+    previous estimate one move old as in the loop), against the pattern's acquisition time."""
+    from server.servo.estimator import PoseEstimator
+    from server.servo.strategy import FastPlan
+
+    rig, scanner = scene.rig, scene.rig.scanner
+    own = scanner.patterns[0]
+    plan = FastPlan(
+        patterns=scanner.patterns, reference_pattern=own, tol_t_mm=0.005, tol_r_deg=0.05
+    )
+    out = []
+    for pattern in [p for p in (plan.coarse, own) if p is not None]:
+        figures: dict[str, float] = {}
+        for case in ("held", "moving"):
+            estimator = PoseEstimator(method=method, params=scene.params, reference=scene.reference)  # type: ignore[arg-type]
+            times: list[float] = []
+            previous = None
+            sign = 0.0
+            for i in range(min(runs, 5) + 1):
+                if case == "moving" and i > 0:
+                    sign = 1.0 if sign <= 0.0 else -1.0
+                    _step(rig, sign)
+                volume = scanner.acquire_pattern(pattern)
+                est = estimator.estimate(
+                    volume, platform_plane_hint=_plane_hint(rig), previous_T_oct_sample=previous
+                )
+                previous = est.T_oct_sample
+                del volume
+                if i > 0:
+                    times.append(est.timings_s["total"])
+            if sign > 0.0:
+                _step(rig, -1.0)  # back where it started
+            figures[case] = statistics.median(times)
+        acq_s = scanner.timing.acquisition_s(pattern.shape)
+        worst = max(figures.values())
+        out.append(
+            {
+                "pattern": pattern.name,
+                "shape": list(pattern.shape),
+                "acquisition_s": round(acq_s, 3),
+                "held_ms": round(figures["held"] * 1000.0, 2),
+                "moving_ms": round(figures["moving"] * 1000.0, 2),
+                "pct_of_acquisition": round(100.0 * worst / acq_s, 1),
+            }
+        )
+    return out
+
+
+def _step(rig: Any, sign: float) -> None:
+    rig.hexapod.move_relative(translation_mm=[0.2 * sign, 0.0, 0.0], rotation_deg=[0, 0, sign])
+
+
+def _plane_hint(rig: Any) -> Any:
+    from server.servo.loop import platform_plane_hint
+
+    return platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
 
 
 def bench_static_noise(

@@ -87,6 +87,33 @@ class IcpParams:
     Off by default for now (issue 9): it is measured with the adaptive threshold, and both
     wait for that threshold to hold still within a run."""
     scale: ScaleFitParams = dataclasses.field(default_factory=ScaleFitParams)
+    fast: bool = True
+    """The fast path (issue 11; the same pose as the full path, see tests/test_icp_speed.py):
+    in the steady state the finest scale alone (``fine_first_*``); else a coarse scale stops
+    once ``step_chunk`` iterations move the pose by less than ``coarse_step_*``, and a
+    candidate whose start lies within ``same_basin_*`` of an earlier one's coarse result is
+    not run. False: the full path (every scale to its iteration count or Open3D's 1e-9
+    criteria, every candidate): the oracle."""
+    step_chunk: int = 3
+    """Iterations between two step checks (each Open3D call rebuilds the target's KD-tree)."""
+    coarse_step_deg: float = 0.02
+    """A coarse scale stops once a chunk moves the pose by less than this and
+    ``coarse_step_mm``: there they end in a limit cycle of ~0.006° and ~0.7 µm a step (a
+    point flickering in and out of a match), 1e-9 criteria never stop them, and the finest
+    scale converges from a few µm off to the same minimum."""
+    coarse_step_mm: float = 0.002
+    same_basin_deg: float = 1.0
+    """A coarse scale at 0.5 mm from 1° and 0.1 mm away lands where the earlier one did: the
+    warm-start candidates (previous, shifted, tracked, PCA) differ by ~0.5° and ~50 µm."""
+    same_basin_mm: float = 0.1
+    fine_first_deg: float = 0.5
+    """With a previous estimate and every candidate within ``same_basin_*`` of the first (the
+    steady state: the sample held or moved as commanded), the finest scale runs straight
+    from the first, without the coarse scales, if it moves the pose by at most this and
+    ``fine_first_mm`` (else the coarse scales run as usual): the coarse scales' voxel
+    averaging and steep faces put their result a few µm and ~0.03° off the finest scale's
+    minimum, which the finest scale then walks back over as many iterations."""
+    fine_first_mm: float = 0.05
 
     def __post_init__(self) -> None:
         if len(self.max_correspondence_mm) != len(self.max_iterations) or not self.max_iterations:
@@ -106,7 +133,10 @@ class IcpResult:
     init: str
     """Which initialisation won: "pca", "previous", "pca-tracked", "pca-flip-x", …"""
     candidates: int = 1
-    """Initialisations tried."""
+    """Initialisations considered."""
+    candidates_run: int = 1
+    """Those whose coarse scales ran (the fast path skips one that starts where an earlier
+    one ended; 0: the finest scale straight from the first, in the steady state)."""
     scale_change_pct: float | None = None
     """The current sample's size against the reference, % (negative: shrunk); None without
     the scale fit."""
@@ -243,6 +273,43 @@ def _icp(
     return T, fitness, rmse
 
 
+def _icp_stepped(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    stages: list[tuple[float, int]],
+    params: IcpParams,
+    *,
+    step_deg: float,
+    step_mm: float,
+) -> tuple[FloatArray, float, float]:
+    """``_icp``, each scale stopped once a chunk of iterations moves the pose by less than
+    the step tolerance: at 1e-9 Open3D's criteria rarely stop a coarse scale, where one
+    point flickering in and out of the match distance changes the fitness every iteration
+    while the pose has long stopped moving."""
+    fitness = rmse = 0.0
+    for dist, iters in stages:
+        estimation = _reg.TransformationEstimationPointToPlane(
+            _reg.TukeyLoss(k=params.tukey_fraction * dist)
+        )
+        done = 0
+        while done < iters:
+            n = min(params.step_chunk, iters - done)
+            criteria = _reg.ICPConvergenceCriteria(
+                relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=n
+            )
+            res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+            fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+            if fitness <= 0.0:  # diverged: keep the last sane transform (as ``_icp``)
+                return T, fitness, rmse
+            T_new = np.asarray(res.transformation, dtype=np.float64).copy()
+            angle_deg, moved_mm = disagreement(T, T_new)
+            T, done = T_new, done + n
+            if angle_deg < step_deg and moved_mm < step_mm:
+                break
+    return T, fitness, rmse
+
+
 def register(
     reference: ReferenceModel,
     source: SourceClouds | npt.ArrayLike,
@@ -260,7 +327,13 @@ def register(
     T = np.asarray(T_init, dtype=np.float64).copy()
     fitness = rmse = 0.0
     if scales != "fine" and len(stages) > 1:
-        T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
+        if p.fast:
+            T, fitness, rmse = _icp_stepped(
+                reference.cloud_coarse, src.coarse, T, stages[:-1], p,
+                step_deg=p.coarse_step_deg, step_mm=p.coarse_step_mm,
+            )  # fmt: skip
+        else:
+            T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
     if scales != "coarse":
         T, fitness, rmse = _icp(reference.cloud, src.fine, T, stages[-1:], p)
     return IcpResult(T_ref_cur=T, fitness=fitness, inlier_rmse_mm=rmse, init=init)
@@ -328,6 +401,11 @@ def _apart(T_a: FloatArray, T_b: FloatArray) -> bool:
     return angle > 0.2 or dist > 0.01
 
 
+def _same_basin(T_init: FloatArray, T_done: FloatArray, params: IcpParams) -> bool:
+    angle_deg, dist_mm = disagreement(T_init, T_done)
+    return angle_deg <= params.same_basin_deg and dist_mm <= params.same_basin_mm
+
+
 def _better(a: IcpResult, b: IcpResult) -> bool:
     """a fits better than b: clearly more matched points, else a smaller residual."""
     if abs(a.fitness - b.fitness) > 0.02:
@@ -351,14 +429,29 @@ def refine_pose(
     candidates = initialisations(
         reference, T_pca=T_pca, T_previous=T_previous, T_tracked=T_tracked, T_shifted=T_shifted
     )
+    p = reference.params
+    if p.fast and T_previous is not None:
+        name, T_first = candidates[0]
+        if all(_same_basin(T, T_first, p) for _, T in candidates[1:]):
+            res = register(reference, source, T_init=T_first, init=name, scales="fine")
+            angle_deg, moved_mm = disagreement(T_first, res.T_ref_cur)
+            if res.fitness > 0.0 and angle_deg <= p.fine_first_deg and moved_mm <= p.fine_first_mm:
+                res = dataclasses.replace(res, candidates=len(candidates), candidates_run=0)
+                if p.scale_fit:
+                    res = _with_scale(reference, source, res)
+                return invert_T(res.T_ref_cur) @ reference.T_oct_sample, res
     best: IcpResult | None = None
+    done: list[FloatArray] = []
     for name, T_init in candidates:
+        if p.fast and any(_same_basin(T_init, T, p) for T in done):
+            continue  # it would land where an earlier one did (the first wins such a tie)
         res = register(reference, source, T_init=T_init, init=name, scales="coarse")
+        done.append(res.T_ref_cur)
         if best is None or _better(res, best):
             best = res
     assert best is not None
     final = register(reference, source, T_init=best.T_ref_cur, init=best.init, scales="fine")
-    final = dataclasses.replace(final, candidates=len(candidates))
+    final = dataclasses.replace(final, candidates=len(candidates), candidates_run=len(done))
     if reference.params.scale_fit:
         final = _with_scale(reference, source, final)
     return invert_T(final.T_ref_cur) @ reference.T_oct_sample, final
