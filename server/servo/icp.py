@@ -95,7 +95,8 @@ class IcpParams:
     not run. False: the full path (every scale to its iteration count or Open3D's 1e-9
     criteria, every candidate): the oracle."""
     step_chunk: int = 3
-    """Iterations between two step checks (each Open3D call rebuilds the target's KD-tree)."""
+    """Iterations before the first step check, doubled after each (every Open3D call
+    rebuilds the target's KD-tree)."""
     coarse_step_deg: float = 0.02
     """A coarse scale stops once a chunk moves the pose by less than this and
     ``coarse_step_mm``: there they end in a limit cycle of ~0.006° and ~0.7 µm a step (a
@@ -292,9 +293,10 @@ def _icp_stepped(
         estimation = _reg.TransformationEstimationPointToPlane(
             _reg.TukeyLoss(k=params.tukey_fraction * dist)
         )
-        done = 0
+        done, chunk = 0, params.step_chunk
         while done < iters:
-            n = min(params.step_chunk, iters - done)
+            n = min(chunk, iters - done)
+            chunk *= 2  # few calls where it does not settle (a flipped candidate wanders)
             criteria = _reg.ICPConvergenceCriteria(
                 relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=n
             )
