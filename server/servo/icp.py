@@ -103,10 +103,13 @@ class IcpParams:
     point flickering in and out of a match), 1e-9 criteria never stop them, and the finest
     scale converges from a few µm off to the same minimum."""
     coarse_step_mm: float = 0.002
-    same_basin_deg: float = 1.0
-    """A coarse scale at 0.5 mm from 1° and 0.1 mm away lands where the earlier one did: the
-    warm-start candidates (previous, shifted, tracked, PCA) differ by ~0.5° and ~50 µm."""
-    same_basin_mm: float = 0.1
+    same_basin_deg: float = 2.0
+    """A candidate that starts this close (and ``same_basin_mm``) to where an earlier one's
+    coarse scales ended lands there too: on the simulated rig's scans (the fly, held and
+    stepped, full and coarse patterns) all 186 pairs of warm-start candidates up to 6° and
+    1 mm apart ended within 0.06° and 7 µm of each other, which the finest scale takes to
+    the same minimum (flipped PCA frames are 90-180° off)."""
+    same_basin_mm: float = 0.25
     fine_first_deg: float = 0.5
     """With a previous estimate and every candidate within ``same_basin_*`` of the first (the
     steady state: the sample held or moved as commanded), the finest scale runs straight
