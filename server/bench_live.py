@@ -96,10 +96,15 @@ class LiveApp:
 
 
 @contextlib.contextmanager
-def live_app(data_dir: Path, *, preset: str, seed: int) -> Iterator[LiveApp]:
+def live_app(
+    data_dir: Path, *, preset: str, seed: int, realism: str = "ideal"
+) -> Iterator[LiveApp]:
     """``create_app`` over ``data_dir`` (simulated rig, no viser) on a free loopback port,
     served by uvicorn in a thread, with a token per role issued in the store first (as
-    ``octservo token create`` would); shut down, lifespan and all, on exit."""
+    ``octservo token create`` would); shut down, lifespan and all, on exit. ``realism``:
+    ``ideal``, where the soak's verdicts and the API benchmark's figures were measured (the
+    soak repositions with the paper's defaults, which at ``rig`` stall above their 0.02°
+    on the quarter grid), not ``serve``'s default ``rig``."""
     import uvicorn
 
     from server.api.app import create_app
@@ -110,7 +115,9 @@ def live_app(data_dir: Path, *, preset: str, seed: int) -> Iterator[LiveApp]:
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))  # handed to uvicorn bound: no race for a free port
     port = int(sock.getsockname()[1])
-    settings = Settings(data_dir=data_dir, preset=preset, seed=seed, viser_port=None, port=port)
+    settings = Settings(
+        data_dir=data_dir, preset=preset, realism=realism, seed=seed, viser_port=None, port=port
+    )
     with open_database(data_dir) as db, db.session() as s:
         tokens = {
             r: repo.create_token(s, name=f"soak-{r}", role=r, actor="octservo-bench") for r in ROLES

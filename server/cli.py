@@ -66,7 +66,7 @@ def _serve_settings(args: argparse.Namespace) -> tuple[Settings | None, str | No
         host=args.host,
         port=args.port,
         viser_port=None if args.no_viser else args.viser_port,
-        realism=args.realism or "ideal",
+        realism=args.realism or "rig",
         rig=rig,
         database_url=args.database_url or None,
         store_url=args.store_url or None,
@@ -393,8 +393,8 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
         "--realism",
         choices=REALISMS,
         default=None,
-        help="without --rig: the simulated scanner's realism level (default ideal; rig: "
-        "lateral PSF, speckle, saturation, …)",
+        help="without --rig: the simulated scanner's realism level (default rig: lateral PSF, "
+        "speckle, saturation, vibration, drift; ideal: the first simulator's clean surface)",
     )
     s.add_argument("--data-dir", default="sessions")
     s.add_argument(

@@ -1,5 +1,10 @@
 """Helpers of the API tests: an app on a quarter-preset simulated rig over a real SQLite file,
-a token per role, the LIMS steps, and a Server-Sent Events reader."""
+a token per role, the LIMS steps, and a Server-Sent Events reader.
+
+The rig is at ``ideal`` realism, not ``serve``'s default ``rig``: these tests drive the paper's
+strategy at its default tolerances (0.02°), tuned on the ideal scanner, at the quarter grid,
+where at ``rig`` its loop stalls above them (0.07° measured). A test of the product's default
+passes ``realism="rig"`` (test_serve_defaults.py)."""
 
 from __future__ import annotations
 
@@ -25,7 +30,12 @@ NEAR_POSE = (4.3, 4.2, 1.1, 2.0, -1.0, 13.0)
 
 
 def make_settings(data_dir: Path, **overrides: Any) -> Settings:
-    kw: dict[str, Any] = {"preset": "quarter", "viser_port": None, "seed": 0} | overrides
+    kw: dict[str, Any] = {
+        "preset": "quarter",
+        "realism": "ideal",  # see the module docstring
+        "viser_port": None,
+        "seed": 0,
+    } | overrides
     return Settings(data_dir=data_dir, **kw)
 
 

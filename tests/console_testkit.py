@@ -1,5 +1,6 @@
 """Helpers of the console tests: the app on a real uvicorn server in a thread (loopback, a
-free port, the quarter preset, the viser scene on a free loopback port) and Debian's
+free port, the quarter preset at ``ideal`` realism as ``api_testkit.make_settings`` pins it,
+the viser scene on a free loopback port) and Debian's
 headless Chromium driven by Playwright, with every request the page makes recorded."""
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 """A real ``octservo serve`` in a subprocess, for the fault-injection suites: the CLI as a user
 starts it (``python -m server.cli serve`` from this checkout), on loopback, free ports, a
-temporary data dir, the quarter preset; one token per role; its log kept for the assertions.
+temporary data dir, the quarter preset at ``ideal`` realism (``--realism ideal``: the suites'
+repositionings use the paper's strategy at tolerances tuned on the ideal scanner; ``serve``'s
+own default is ``rig``); one token per role; its log kept for the assertions.
 
 The subprocess runs this checkout's ``server`` package (``-m`` from the repository root), so
 that a worktree tests its own code, not whatever an editable install points at."""
@@ -109,7 +111,8 @@ def stop_process(process: subprocess.Popen[bytes], *, timeout_s: float = 30.0) -
 def served(
     data_dir: Path,
     *,
-    preset: str = "quarter",
+    preset: str | None = "quarter",
+    realism: str | None = "ideal",
     viser: bool = False,
     extra_args: Sequence[str] = (),
     env: dict[str, str] | None = None,
@@ -119,7 +122,9 @@ def served(
 ) -> Iterator[Served]:
     """Start ``octservo serve`` on free loopback ports over ``data_dir``; stop it after.
     ``rig_file``: serve that rig (``--rig FILE``, which then says the preset: ``preset`` is
-    not passed). ``database_url``: the tokens go there (pass ``--database-url`` in
+    not passed, nor ``realism``). ``preset``, ``realism``: None leaves ``serve``'s default
+    (``half``, ``rig``).
+    ``database_url``: the tokens go there (pass ``--database-url`` in
     ``extra_args`` or ``OCTSERVO_DATABASE_URL`` in ``env`` for the server)."""
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
@@ -130,11 +135,19 @@ def served(
         # In the store before the server starts, as `octservo token create` would.
         with open_database(data_dir, database_url) as db, db.session() as s:
             tokens = {r: repo.create_token(s, name=f"{r}-faults", role=r) for r in ROLES}
+    rig_args = (
+        ["--rig", str(rig_file)]
+        if rig_file is not None
+        else [
+            *(["--preset", preset] if preset is not None else []),
+            *(["--realism", realism] if realism is not None else []),
+        ]
+    )
     args = [
         sys.executable, "-m", "server.cli", "serve",
         "--host", "127.0.0.1", "--port", str(port),
         "--data-dir", str(data_dir),
-        *(["--rig", str(rig_file)] if rig_file is not None else ["--preset", preset]),
+        *rig_args,
         *(["--viser-port", str(viser_port)] if viser_port is not None else ["--no-viser"]),
         *extra_args,
     ]  # fmt: skip

@@ -35,9 +35,12 @@ EXAMPLES = ROOT / "examples"
 
 
 def _quarter_copy(tmp_path: Path, name: str, **changes: Any) -> Path:
-    """An example rig file on the quarter grid (quick C-scans), with ``changes`` per table."""
+    """An example rig file on the quarter grid (quick C-scans) at ``ideal`` realism (the
+    repositionings here use the paper's strategy at tolerances tuned on it, as api_testkit's),
+    with ``changes`` per table."""
     doc = tomllib.loads((EXAMPLES / name).read_text())
     doc["scanner"]["preset"] = "quarter"
+    doc["scanner"]["sim"]["realism"] = "ideal"
     for table, values in changes.items():
         doc.setdefault(table, {}).update(values)
     path = tmp_path / name

@@ -44,8 +44,10 @@ class Settings:
     """The simulated scanner's grid (``full``, ``half``, ``quarter``)."""
     sample: str = "fly"
     """The sample the simulated rig starts with."""
-    realism: str = "ideal"
-    """The simulated scanner's realism level (``ideal`` or ``rig``, SPEC §4)."""
+    realism: str = "rig"
+    """The simulated scanner's realism level (SPEC §4): ``rig``, the hardest (speckle, lateral
+    PSF, saturation, vibration, drift, the rig clock), or ``ideal``, kept for tests tuned on
+    the first simulator."""
     seed: int | None = 0
     """Seed of the simulated rig (scanner noise, hexapod repeatability)."""
     calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR

@@ -50,7 +50,7 @@ def add_calibrate(sub: Any) -> None:
     c.add_argument(
         "--preset", choices=sorted(PRESETS), default=None, help="without --rig: the scan grid"
     )
-    c.add_argument("--realism", choices=REALISMS, default=None, help="without --rig: realism")
+    c.add_argument("--realism", choices=REALISMS, default=None, help="without --rig: realism (rig)")
     c.add_argument("--sample", default=None, help="without --rig: the simulated sample (fly)")
     c.set_defaults(func=cmd_calibrate)
 
@@ -83,7 +83,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:
         config = sim_rig_config(
             preset=args.preset or "half",
-            realism=args.realism or "ideal",
+            realism=args.realism or "rig",
             sample=args.sample or "fly",
         )
     try:

@@ -90,7 +90,7 @@ class RigSection(_Strict):
 class SimScannerConfig(_Strict):
     """The simulated rig (``server.devices.sim.rig.SimulatedRig``)."""
 
-    realism: Realism = "ideal"
+    realism: Realism = "rig"
     sample: str = Field(default="fly", min_length=1, max_length=64)
     seed: int | None = 0
     calibration_error_deg: float = Field(default=1.0, ge=0, lt=30)
@@ -351,7 +351,7 @@ def sim_rig_config(
     rig_id: str = SIM_RIG_ID,
     preset: str = "half",
     sample: str = "fly",
-    realism: str = "ideal",
+    realism: str = "rig",
     seed: int | None = 0,
     calibration_error_deg: float = 1.0,
     calibration_error_mm: float = 0.2,
