@@ -5,7 +5,9 @@ without the SDK. ``install()`` puts it into ``sys.modules`` as ``pyspectralradar
 Its "device" renders a volume whose dB value encodes each voxel's position,
 ``db(z, x, y) = 1 + 0.01·z + 0.1·x + 1·y`` (bounded to stay inside 0–70 dB on small grids),
 returned by ``RealData.to_numpy()`` indexed ``[z, x, y]`` as the SDK does, so a test can check
-the driver's reordering. It records the calls it got in ``CALLS``.
+the driver's reordering. It records the calls it got in ``CALLS``. Its probe and device report
+the properties the driver reads (``STATE``: scan range, fly-back time, line rate), or, with
+``STATE["properties"] = False``, raise as an SDK without them would.
 """
 
 from __future__ import annotations
@@ -18,7 +20,16 @@ from typing import Any
 import numpy as np
 
 CALLS: list[tuple[str, Any]] = []
-STATE: dict[str, Any] = {"depth_pixels": 16, "fail_start": False, "fail_open": False}
+DEFAULT_STATE: dict[str, Any] = {
+    "depth_pixels": 16,
+    "fail_start": False,
+    "fail_open": False,
+    "properties": True,
+    "range_max_mm": (10.0, 10.0),
+    "flyback_s": 2e-4,
+    "line_rate_hz": 48_000.0,
+}
+STATE: dict[str, Any] = dict(DEFAULT_STATE)
 
 
 def db_value(z: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -43,6 +54,35 @@ class AcquisitionOrder(enum.Enum):
 class ScanPattern:
     def __init__(self, range_x: float, n_x: int, range_y: float, n_y: int) -> None:
         self.range_x, self.n_x, self.range_y, self.n_y = range_x, n_x, range_y, n_y
+        self.shift_mm = (0.0, 0.0)
+
+    def shift(self, shift_x: float, shift_y: float) -> None:
+        """Relative to where it is (C: ``shiftScanPattern``)."""
+        CALLS.append(("shift", (shift_x, shift_y)))
+        self.shift_mm = (self.shift_mm[0] + shift_x, self.shift_mm[1] + shift_y)
+
+
+def _reported(key: str, index: int | None = None) -> float:
+    if not STATE["properties"]:
+        raise RuntimeError("fake: property not available")
+    value = STATE[key]
+    return float(value if index is None else value[index])
+
+
+class _ProbeProperties:
+    def get_range_max_x(self) -> float:
+        return _reported("range_max_mm", 0)
+
+    def get_range_max_y(self) -> float:
+        return _reported("range_max_mm", 1)
+
+    def get_flyback_time_sec(self) -> float:
+        return _reported("flyback_s")
+
+
+class _DeviceProperties:
+    def get_line_rate_hz(self) -> float:
+        return _reported("line_rate_hz")
 
 
 class _ScanPatternFactory:
@@ -63,6 +103,7 @@ class _ScanPatternFactory:
 
 class _Probe:
     scan_pattern = _ScanPatternFactory()
+    properties = _ProbeProperties()
 
 
 class _ProbeFactory:
@@ -112,6 +153,7 @@ class _Acquisition:
 class _Device:
     def __init__(self) -> None:
         self.acquisition = _Acquisition()
+        self.properties = _DeviceProperties()
 
 
 class _Processing:
@@ -148,7 +190,8 @@ class OCTSystem:
 def install(monkeypatch: Any) -> pytypes.ModuleType:
     """Register this module as ``pyspectralradar`` (and ``.types``) for one test."""
     CALLS.clear()
-    STATE.update(depth_pixels=16, fail_start=False, fail_open=False)
+    STATE.clear()
+    STATE.update(DEFAULT_STATE)
     types_mod = pytypes.ModuleType("pyspectralradar.types")
     for cls in (AcqType, ApodizationType, AcquisitionOrder):
         setattr(types_mod, cls.__name__, cls)

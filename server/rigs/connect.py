@@ -139,7 +139,12 @@ def _scanner(
             from server.devices.thorlabs.spectralradar import ThorlabsScanner
 
             index = config.scanner.thorlabs.device_index if config.scanner.thorlabs else 0
-            scanner = ThorlabsScanner(fov_mm=preset.fov_mm, shape=preset.shape, device_index=index)
+            scanner = ThorlabsScanner(
+                fov_mm=preset.fov_mm,
+                shape=preset.shape,
+                pattern_name=preset.name,
+                device_index=index,
+            )
             closers.append(scanner.close)
             scanner.connect()  # now: a scanner that is not there is said at start-up
         else:  # pragma: no cover - the config restricts the drivers
