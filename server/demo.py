@@ -59,6 +59,16 @@ class Trial(BaseModel):
     reference_pose: Six | None = None
     initial_error: Six | None = None
     final_error: Six | None = None
+    tol_t_mm: float | None = Field(
+        default=None,
+        gt=0,
+        description="this trial's |t| tolerance (mm; default: the method's; --tol-t-mm wins)",
+    )
+    tol_r_deg: float | None = Field(
+        default=None,
+        gt=0,
+        description="this trial's |θu| tolerance (deg; default: the method's; --tol-r-deg wins)",
+    )
 
     @field_validator("change", mode="before")
     @classmethod
@@ -234,8 +244,8 @@ def run_trial(
         lambda_t=trial.lambda_t,
         lambda_r=trial.lambda_r,
         max_iterations=max_iterations,
-        tol_t_mm=tol_t_mm,
-        tol_r_deg=tol_r_deg,
+        tol_t_mm=trial.tol_t_mm if tol_t_mm is None else tol_t_mm,
+        tol_r_deg=trial.tol_r_deg if tol_r_deg is None else tol_r_deg,
         acquire_followup=False,
         strategy=strategy,
     )
@@ -327,6 +337,13 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
             sum(r.converged and not r.false_converged for r in results)
         ),
         "trials": len(results),
+        # The worst true error of a converged trial: the figure an accuracy bound is read off.
+        "converged_max_true_t_um": _stat(
+            np.max, [1000 * np.linalg.norm(r.final_true_error[:3]) for r in results if r.converged]
+        ),
+        "converged_max_true_r_deg": _stat(
+            np.max, [np.linalg.norm(r.final_true_error[3:]) for r in results if r.converged]
+        ),
         "max_iterations": int(max((r.iterations for r in results), default=0)),
         "median_rig_time_s": _stat(np.median, [r.rig_time_s for r in results]),
         "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),

@@ -300,3 +300,51 @@ def test_threshold_keeps_still_within_a_series_and_follows_a_real_floor_change()
     assert t_b == t_a
     t_loud = detect_surface(loud.data, HALF, params=PARAMS, previous_threshold=t_a).threshold
     assert t_loud is not None and t_loud > t_a + 20
+
+
+def test_a_first_estimate_of_a_cut_fly_is_found_by_global_registration() -> None:
+    """The fly put back with 20 % cut off its abdomen's end (``--trials changed`` test 6), a
+    first estimate (no previous one): its PCA frame comes out ~160° and ~0.6 mm off, which
+    no sign flip and no coarse scale corrects (fitness 0.58 without the fallback); the
+    global start (FPFH + RANSAC) finds it."""
+    from server.data import changed_trials
+    from server.demo import Trial
+    from server.devices.sim.rig import CalibrationError, SimulatedRig
+    from server.devices.sim.samples import procedural_sample
+    from server.geometry.transforms import pose_error
+    from server.servo.estimator import make_reference
+    from server.servo.loop import platform_plane_hint
+
+    trial = Trial.model_validate(next(t for t in changed_trials() if t["test"] == 6))
+    rig = SimulatedRig(
+        preset="half",
+        sample=procedural_sample("fly"),
+        seed=6000,
+        calibration_error=CalibrationError(1.0, 0.2, seed=7),
+        realism="rig",
+    )
+    rig.place_sample_at_pose(trial.reference())
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    ref_volume, T_ref_true = rig.scanner.acquire(), rig.true_T_oct_sample()
+    rig.place_sample_at_pose(trial.reference(), change=trial.change)  # true error: 0
+    volume = rig.scanner.acquire()
+    for min_fitness, found in ((0.8, True), (0.0, False)):
+        model = make_reference(
+            ref_volume,
+            params=SegmentationParams(),
+            platform_plane_hint=hint,
+            icp_params=IcpParams(min_init_fitness=min_fitness),
+        )
+        e = PoseEstimator(params=SegmentationParams(), reference=model).estimate(
+            volume, platform_plane_hint=hint
+        )
+        err = pose_error(T_ref_true, rig.true_T_oct_sample()) - pose_error(
+            model.T_oct_sample, e.T_oct_sample
+        )
+        dt_um, dr_deg = 1000.0 * np.linalg.norm(err[:3]), np.linalg.norm(err[3:])
+        if found:
+            assert e.icp_init == "global", e.icp_init
+            assert dt_um < 5.0 and dr_deg < 0.05, (dt_um, dr_deg)
+            assert e.quality.changed  # and it says the sample lost a part
+        else:
+            assert dr_deg > 10.0, (dt_um, dr_deg)

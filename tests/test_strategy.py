@@ -75,11 +75,12 @@ def test_a_growing_error_fails_as_diverging_noise_does_not() -> None:
     assert "diverging" not in states
 
 
-def test_untrusted_estimates_take_the_requests_gains() -> None:
+def test_untrusted_estimates_take_the_requests_gains_and_changed_samples_a_damped_step() -> None:
     p = plan(min_fitness=0.8)
     assert p.step_fraction(icp_fitness=0.95, changed=False) == 1.0
     assert p.step_fraction(icp_fitness=0.5, changed=False) is None
-    assert p.step_fraction(icp_fitness=0.95, changed=True) is None
+    assert p.step_fraction(icp_fitness=0.95, changed=True) == 0.5
+    assert p.step_fraction(icp_fitness=0.5, changed=True) is None
 
 
 def test_step_fraction_beyond_dead_beat_is_refused() -> None:

@@ -81,7 +81,14 @@ class IcpParams:
     translation test: a flip never moves the centroid, the robot's steps do."""
     flip_candidates: bool = True
     """Without a previous estimate, also try the PCA frame's sign flips (180° about each axis)."""
-    scale_fit: bool = False
+    min_init_fitness: float = 0.8
+    """Without a previous estimate, a fine fit below this fitness also tries a global
+    registration (``global_init``): a sample that lost a part moves its PCA frame beyond what
+    the coarse scales correct (the fly cut at its abdomen's end: its PCA frame came out 162°
+    and 0.6 mm off, no sign flip fitted better than 0.58; the global start fits 0.999)."""
+    fpfh_radius_mm: float = 0.4
+    """Neighbourhood radius of the FPFH features the global registration matches."""
+    scale_fit: bool = True
     """After the rigid scales, a trimmed similarity fit (``icp_scale``): the pose from its
     rigid part about the matched material, the size change reported, not slid into the pose.
     Off by default for now (issue 9): it is measured with the adaptive threshold, and both
@@ -322,6 +329,41 @@ def initialisations(
     return distinct
 
 
+def global_init(reference: ReferenceModel, source: SourceClouds) -> FloatArray:
+    """``T_ref_cur`` from FPFH features matched by RANSAC on the coarse clouds (Open3D's
+    global registration, seeded: the same clouds give the same start): independent of the
+    PCA frame, for a first estimate whose PCA start fitted badly. ~0.1 s on the half
+    preset."""
+    p = reference.params
+    o3d.utility.random.seed(0)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=p.fpfh_radius_mm, max_nn=100)
+    clouds = []
+    for pc in (source.coarse, reference.cloud_coarse):
+        pc = o3d.geometry.PointCloud(pc)
+        if not pc.has_normals():
+            pc = _with_normals(pc, p)
+        pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))  # the beam's
+        clouds.append((pc, _reg.compute_fpfh_feature(pc, search)))
+    (src, f_src), (dst, f_dst) = clouds
+    distance_mm = 2.0 * p.voxel_mm
+    result = _reg.registration_ransac_based_on_feature_matching(
+        src,
+        dst,
+        f_src,
+        f_dst,
+        True,
+        distance_mm,
+        _reg.TransformationEstimationPointToPoint(False),
+        3,
+        [
+            _reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            _reg.CorrespondenceCheckerBasedOnDistance(distance_mm),
+        ],
+        _reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    return np.asarray(result.transformation, dtype=np.float64)
+
+
 def _apart(T_a: FloatArray, T_b: FloatArray) -> bool:
     """Two initialisations that ICP could take to different minima (0.2°, 10 µm apart)."""
     angle, dist = disagreement(T_a, T_b)
@@ -358,6 +400,13 @@ def refine_pose(
             best = res
     assert best is not None
     final = register(reference, source, T_init=best.T_ref_cur, init=best.init, scales="fine")
+    if T_previous is None and final.fitness < reference.params.min_init_fitness:
+        T_global = global_init(reference, source)
+        res = register(reference, source, T_init=T_global, init="global", scales="coarse")
+        res = register(reference, source, T_init=res.T_ref_cur, init=res.init, scales="fine")
+        if _better(res, final):
+            final = res
+        candidates = [*candidates, ("global", T_global)]
     final = dataclasses.replace(final, candidates=len(candidates))
     if reference.params.scale_fit:
         final = _with_scale(reference, source, final)
@@ -387,7 +436,8 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
         match_distance_mm=sp.match_distance_mm,
     )
     T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
-    if fit.scale_observable and abs(fit.scale - 1.0) > sp.min_applied_scale_change:
+    measurable = fit.scale_observable and matched >= sp.min_matched_for_scale
+    if measurable and abs(fit.scale - 1.0) > sp.min_applied_scale_change:
         c = fit.matched_centroid_mm
         scaled = o3d.geometry.PointCloud(source.fine)
         scaled.scale(fit.scale, center=c)
@@ -406,7 +456,7 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
         fitness=fitness,
         inlier_rmse_mm=rmse,
         T_fit_ref_cur=T @ S,
-        scale_change_pct=fit.scale_change_pct if fit.scale_observable else None,
+        scale_change_pct=fit.scale_change_pct if measurable else None,
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )

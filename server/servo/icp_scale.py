@@ -62,6 +62,13 @@ class ScaleFitParams:
     and no scale is reported. 0.08 mm: the branch (0.05 mm) is fitted rigidly, since its
     scale estimate scatters scan to scan and shook the translation at the quarter preset; the
     fly (0.10-0.12 mm) and the ant (0.18 mm) keep their scale fit."""
+    min_matched_for_scale: float = 0.9
+    """A size is measured only on a sample whose reference surface is found again to at least
+    this share (``estimator.CHANGED_MIN_MATCHED``): where a part is missing, the trimmed fit
+    trades the cut's edge against a scale, and applied scan after scan its scale (and the
+    rotation re-fitted through it) scattered by 0.2-0.4° in a servo run (the branch and the
+    ant cut by 20 %, ``rig`` realism, half preset), where the rigid fit scattered by < 0.1°.
+    There the fit stays rigid and no scale is reported."""
     min_applied_scale_change: float = 0.005
     """A fitted |s - 1| below this is reported but not applied to the pose: an unchanged
     sample's scale scatters by ~0.1 % scan to scan, and re-fitting the pose through that

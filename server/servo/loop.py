@@ -34,7 +34,7 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.geometry.transforms import FloatArray, apply_T, pose_error
 from server.servo.convergence import remedy
-from server.servo.estimator import PoseEstimate, PoseEstimator
+from server.servo.estimator import PoseEstimate, PoseEstimator, change_words
 from server.servo.law import (
     ConvergenceTracker,
     camera_twist_from_sample_twist,
@@ -398,10 +398,12 @@ class ServoLoop:
                     return end("failed", verdict.words(p.max_rejections))
                 continue
             why = tracker.why if plan is None else plan.why
+            changed = change_words(q)  # a verdict on a changed sample says so (issue 9)
             if status == "converged":
-                return end("converged", why)
+                return end("converged", why if changed is None else f"{why}; {changed}")
             if status != "running":
-                return end("failed", f"{why}; {remedy(status, method=p.method)}")
+                fix = remedy(status, method=p.method)
+                return end("failed", f"{why}; {fix}" + ("" if changed is None else f"; {changed}"))
             if scale == 0.0:
                 return end("failed", self._blocked_words(estimate.T_oct_sample, v_o, omega_o))
         return end("failed", f"not converged after {p.max_iterations} iterations")

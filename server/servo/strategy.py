@@ -11,7 +11,8 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    (PCA frames and ICP on physical points do not depend on the grid).
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
-   ``min_fitness``, the sample not flagged changed); otherwise the request's gains. The step
+   ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
+   otherwise the request's gains. The step
    is still saturated by the hexapod's speed, the rig's largest step and the envelope.
 3. **Verdict.** Converged only when ``n_verify`` consecutive accepted estimates *on the
    reference's pattern* have error norms within tolerance (each, not a mean): a coarse scan
@@ -50,6 +51,12 @@ class FastParams:
 
     step_fraction: float = 1.0
     """λΔt while the estimate is trusted (1: dead-beat; ≤ 1 keeps the rig's margin)."""
+    changed_step_fraction: float = 0.5
+    """λΔt while the sample is flagged changed (and the fit good): a damped step, which
+    averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
+    0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
+    ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
+    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled"."""
     coarse_t_mm: float = 0.01
     """The coarse pattern while the translation error norm is above this …"""
     coarse_r_deg: float = 0.1
@@ -79,8 +86,9 @@ class FastParams:
     this (the segmentation's opening and the ICP's matches need a few A-scans per feature)."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.step_fraction <= 1.0:
-            raise ValueError(f"step_fraction must be in (0, 1], not {self.step_fraction}")
+        for name in ("step_fraction", "changed_step_fraction"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
         if self.n_verify < 1 or self.max_verify < self.n_verify:
             raise ValueError("need 1 <= n_verify <= max_verify")
 
@@ -129,11 +137,11 @@ class FastPlan:
         return self._next
 
     def step_fraction(self, *, icp_fitness: float | None, changed: bool) -> float | None:
-        """λΔt for this step: the strategy's while the estimate is trusted, else None (the
-        request's own gains)."""
-        if changed or (icp_fitness is not None and icp_fitness < self.params.min_fitness):
+        """λΔt for this step: the strategy's while the estimate is trusted, a damped one for
+        a sample flagged changed, else None (the request's own gains: a poor fit)."""
+        if icp_fitness is not None and icp_fitness < self.params.min_fitness:
             return None
-        return self.params.step_fraction
+        return self.params.changed_step_fraction if changed else self.params.step_fraction
 
     def update(
         self, error: npt.ArrayLike, *, pattern: ScanPreset, step_scale: float = 1.0
