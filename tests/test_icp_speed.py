@@ -137,3 +137,19 @@ def test_the_fast_path_on_the_rigs_scans() -> None:
         angle_deg, dist_mm = disagreement(got["fast"].T_oct_sample, got["full"].T_oct_sample)
         assert dist_mm * 1000.0 < MAX_UM and angle_deg < MAX_DEG, (i, dist_mm * 1e3, angle_deg)
         previous = {name: e.T_oct_sample for name, e in got.items()}
+
+
+def test_the_pipeline_bench_reports_compute_per_pattern() -> None:
+    """``bench pipeline``'s per-pattern figures: each pattern the fast strategy scans, its
+    compute held and stepped against its own acquisition time; the cold estimate apart."""
+    from server.bench import bench_pipeline
+
+    doc = bench_pipeline(preset="half", method="pca+icp", runs=1)
+    names = [p["pattern"] for p in doc["patterns"]]
+    assert names == ["half/2", "half"]  # the coarse one (≤ 85 µm pitch), then the reference's
+    for p in doc["patterns"]:
+        assert p["acquisition_s"] > 0 and p["held_ms"] > 0 and p["moving_ms"] > 0
+        worst_s = max(p["held_ms"], p["moving_ms"]) / 1000.0
+        assert p["pct_of_acquisition"] == pytest.approx(100 * worst_s / p["acquisition_s"], 0.05)
+    assert doc["patterns"][0]["acquisition_s"] < doc["patterns"][1]["acquisition_s"] / 3
+    assert doc["cold_median_ms"] > 0
