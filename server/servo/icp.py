@@ -96,10 +96,10 @@ class IcpParams:
     scale: ScaleFitParams = dataclasses.field(default_factory=ScaleFitParams)
     fast: bool = True
     """The fast path (issue 11; the same pose as the full path, see tests/test_icp_speed.py):
-    in the steady state the finest scale alone (``fine_first_*``); else a coarse scale stops
-    once ``step_chunk`` iterations move the pose by less than ``coarse_step_*``, and a
-    candidate whose start lies within ``same_basin_*`` of an earlier one's coarse result is
-    not run. False: the full path (every scale to its iteration count or Open3D's 1e-9
+    in the steady state the finest scale straight from the warm start (``fine_first_*``);
+    else a coarse scale stops once its iterations stop moving the pose (``coarse_step_*``),
+    and a candidate that starts within ``same_basin_*`` of an earlier one's coarse result
+    is not run. False: the full path (every scale to its iteration count or Open3D's 1e-9
     criteria, every candidate): the oracle."""
     step_chunk: int = 3
     """Iterations before the first step check, doubled after each (every Open3D call
@@ -118,13 +118,18 @@ class IcpParams:
     the same minimum (flipped PCA frames are 90-180° off)."""
     same_basin_mm: float = 0.25
     fine_first_deg: float = 0.5
-    """With a previous estimate and every candidate within ``same_basin_*`` of the first (the
-    steady state: the sample held or moved as commanded), the finest scale runs straight
-    from the first, without the coarse scales, if it moves the pose by at most this and
-    ``fine_first_mm`` (else the coarse scales run as usual): the coarse scales' voxel
-    averaging and steep faces put their result a few µm and ~0.03° off the finest scale's
-    minimum, which the finest scale then walks back over as many iterations."""
+    """With a previous estimate (the steady state: the sample held, or moved as commanded),
+    the finest scale runs straight from the first candidate, without the coarse scales, and
+    is kept if it moves the pose by at most this and ``fine_first_mm`` and no other
+    candidate leads elsewhere (``_fine_first``): the coarse scales' voxel averaging and steep
+    faces put their result a few µm and ~0.03° off the finest scale's minimum, which the
+    finest scale then walks back over as many iterations."""
     fine_first_mm: float = 0.05
+    same_end_deg: float = 0.2
+    """Another candidate whose coarse scales end this close (and ``same_end_mm``) to the
+    shortcut's result found the same minimum (their limit cycles and the coarse scales' bias
+    are ~0.06° and ~7 µm)."""
+    same_end_mm: float = 0.02
 
     def __post_init__(self) -> None:
         if len(self.max_correspondence_mm) != len(self.max_iterations) or not self.max_iterations:
@@ -477,22 +482,21 @@ def refine_pose(
         reference, T_pca=T_pca, T_previous=T_previous, T_tracked=T_tracked, T_shifted=T_shifted
     )
     p = reference.params
+    coarse: dict[str, IcpResult] = {}
     if p.fast and T_previous is not None:
-        name, T_first = candidates[0]
-        if all(_same_basin(T, T_first, p) for _, T in candidates[1:]):
-            res = register(reference, source, T_init=T_first, init=name, scales="fine")
-            angle_deg, moved_mm = disagreement(T_first, res.T_ref_cur)
-            if res.fitness > 0.0 and angle_deg <= p.fine_first_deg and moved_mm <= p.fine_first_mm:
-                res = dataclasses.replace(res, candidates=len(candidates), candidates_run=0)
-                if p.scale_fit:
-                    res = _with_scale(reference, source, res)
-                return invert_T(res.T_ref_cur) @ reference.T_oct_sample, res
+        quick = _fine_first(reference, source, candidates, coarse)
+        if quick is not None:
+            if p.scale_fit:
+                quick = _with_scale(reference, source, quick)
+            return invert_T(quick.T_ref_cur) @ reference.T_oct_sample, quick
     best: IcpResult | None = None
     done: list[FloatArray] = []
     for name, T_init in candidates:
-        if p.fast and any(_same_basin(T_init, T, p) for T in done):
-            continue  # it would land where an earlier one did (the first wins such a tie)
-        res = register(reference, source, T_init=T_init, init=name, scales="coarse")
+        res = coarse.get(name)
+        if res is None:
+            if p.fast and any(_same_basin(T_init, T, p) for T in done):
+                continue  # it would land where an earlier one did (the first wins such a tie)
+            res = register(reference, source, T_init=T_init, init=name, scales="coarse")
         done.append(res.T_ref_cur)
         if best is None or _better(res, best):
             best = res
@@ -511,6 +515,35 @@ def refine_pose(
     if reference.params.scale_fit:
         final = _with_scale(reference, source, final)
     return invert_T(final.T_ref_cur) @ reference.T_oct_sample, final
+
+
+def _fine_first(
+    reference: ReferenceModel,
+    source: SourceClouds,
+    candidates: list[tuple[str, FloatArray]],
+    coarse: dict[str, IcpResult],
+) -> IcpResult | None:
+    """The steady state's shortcut (``fine_first_*``): the finest scale straight from the
+    first candidate, kept if it moved little and each other candidate either starts within
+    ``same_basin_*`` of where it ended or, through the coarse scales, ends within
+    ``same_end_*`` of it. None otherwise: the usual comparison then reuses the coarse
+    results left in ``coarse``. (From the first only: started elsewhere, say the shifted
+    previous estimate where a coarse scan's tracked PCA frame is 1-3° off, the finest scale
+    can end at a neighbouring minimum, 0.01° from the full path's on a coarse scan.)"""
+    p = reference.params
+    name, T_first = candidates[0]
+    res = register(reference, source, T_init=T_first, init=name, scales="fine")
+    angle_deg, moved_mm = disagreement(T_first, res.T_ref_cur)
+    if res.fitness <= 0.0 or angle_deg > p.fine_first_deg or moved_mm > p.fine_first_mm:
+        return None
+    for other, T_init in candidates[1:]:
+        if _same_basin(T_init, res.T_ref_cur, p):
+            continue
+        coarse[other] = register(reference, source, T_init=T_init, init=other, scales="coarse")
+        angle_deg, moved_mm = disagreement(coarse[other].T_ref_cur, res.T_ref_cur)
+        if angle_deg > p.same_end_deg or moved_mm > p.same_end_mm:
+            return None  # another minimum: all of them compared as usual
+    return dataclasses.replace(res, candidates=len(candidates), candidates_run=len(coarse))
 
 
 def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> IcpResult:
