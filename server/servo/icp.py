@@ -125,6 +125,10 @@ class IcpParams:
     faces put their result a few µm and ~0.03° off the finest scale's minimum, which the
     finest scale then walks back over as many iterations."""
     fine_first_mm: float = 0.05
+    fine_first_max_residual_mm: float = 0.004
+    """The shortcut is not tried where the first candidate's ``start_residual_mm`` is above
+    this (a saving only: it would move beyond ``fine_first_*``): on the rig's scans 1-2.5 µm
+    where it held, 6-16 µm where it did not (a coarse scan's tracked PCA frame, 1-3° off)."""
     same_end_deg: float = 0.2
     """Another candidate whose coarse scales end this close (and ``same_end_mm``) to the
     shortcut's result found the same minimum (their limit cycles and the coarse scales' bias
@@ -227,6 +231,7 @@ class ReferenceModel:
         """The finest scale's target: at ``fine_target_voxel_mm`` (all points by default),
         with normals, steep faces left out."""
         self.kdtree = cKDTree(np.asarray(self.cloud_coarse.points))
+        self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))
         """The finest target's KD-tree (the scale fit's correspondences)."""
         core = self.points_mm if core_points_mm is None else core_points_mm
@@ -236,6 +241,17 @@ class ReferenceModel:
     @property
     def n_points(self) -> int:
         return len(self.points_mm)
+
+    def start_residual_mm(self, points_mm: FloatArray, *, cap_mm: float = 0.2) -> float:
+        """Median point-to-plane distance of current points (moved by a candidate start) to
+        the downsampled reference, each at most ``cap_mm`` (as is one with no match within
+        it): how far off a start is, across the surface, for one KD-tree query."""
+        d, j = self.kdtree.query(points_mm, k=1, distance_upper_bound=cap_mm)
+        ok = np.isfinite(d)
+        r = np.full(len(points_mm), cap_mm)
+        X, idx = points_mm[ok], j[ok]
+        r[ok] = np.abs(np.einsum("ij,ij->i", X - self.kdtree.data[idx], self._coarse_normals[idx]))
+        return float(np.median(r)) if len(r) else cap_mm
 
     def distances_mm(self, points_mm: npt.ArrayLike) -> FloatArray:
         """Distance of each point to the nearest point of the downsampled reference."""
@@ -532,6 +548,9 @@ def _fine_first(
     can end at a neighbouring minimum, 0.01° from the full path's on a coarse scan.)"""
     p = reference.params
     name, T_first = candidates[0]
+    start_mm = reference.start_residual_mm(apply_T(T_first, np.asarray(source.coarse.points)))
+    if start_mm > p.fine_first_max_residual_mm:
+        return None  # too far off for the finest scale alone: spare the attempt
     res = register(reference, source, T_init=T_first, init=name, scales="fine")
     angle_deg, moved_mm = disagreement(T_first, res.T_ref_cur)
     if res.fitness <= 0.0 or angle_deg > p.fine_first_deg or moved_mm > p.fine_first_mm:
