@@ -71,24 +71,26 @@ class PoseQuality:
 
 def change_words(quality: PoseQuality) -> str | None:
     """What a verdict on a sample flagged ``changed`` must say beside it (None when not
-    flagged): a changed sample's rigid pose is defined less well than an unchanged one's
-    (measured at ``rig`` realism: up to ~17 µm and ~0.2° between the best rigid fit of its
-    material and what the OCT's view of it gives), so a verdict within a tolerance tighter
-    than that does not place its material as well as it says."""
+    flagged): a changed sample's rigid pose is defined less well than an unchanged one's.
+    Measured at ``rig`` realism (``octservo demo --trials changed``, fast, pca+icp): a cut,
+    shrunk, scaled or eroded sample ended up to 20 µm and 0.23° from the best rigid fit of its
+    material, a sample deformed by 10 µm rms up to 0.7° (the best rigid fits of all its
+    material and of what the OCT sees of it already differ by 0.26°), so a verdict within a
+    tighter tolerance does not place its material as well as it says."""
     if not quality.changed:
         return None
     what = []
     scale = quality.scale_change_pct
     if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
-        what.append(f"its size changed by {scale:+.1f} %")
+        what.append(f"its size reads {scale:+.1f} %")
     m = quality.matched_reference_fraction
     if m is not None and m < CHANGED_MIN_MATCHED:
         what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
     return (
-        f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): "
-        "its pose is defined to no better than ~20 µm and ~0.2° (how far the best rigid fit "
-        "of a changed sample's material and the OCT's view of it differ), whatever the "
-        "tolerance: compare the volumes with that in mind"
+        f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): its "
+        "rigid pose is defined to no better than ~20 µm and ~0.2° (a deformed sample's to "
+        "~0.7°: no rigid pose puts all its material back), whatever the tolerance; compare "
+        "the volumes with that in mind"
     )
 
 
