@@ -50,6 +50,8 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
         assert job.status_code == 202, job.text
         events = follow_events(api, job.json()["id"])
         api.ids = ids | {"followup": events[-1]["data"]["followup_biopsy_id"]}  # type: ignore[attr-defined]
+        api.ids["job"] = job.json()["id"]  # type: ignore[attr-defined]
+        api.events = events  # type: ignore[attr-defined]
         yield api
 
 
@@ -185,3 +187,19 @@ def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
     r = api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": None})
     assert r.status_code == 204
     assert not handle.visible
+
+
+def test_an_iterations_point_counts_are_a_biopsys(api: Api) -> None:
+    """Trace, events and CSV: n_points the surface points kept (a biopsy's count, the cloud
+    it would store), n_pca_points the PCA's share of them (a biopsy's quality.n_pca_points)."""
+    job = api.ids["job"]  # type: ignore[attr-defined]
+    rows = api.get(f"/api/v1/jobs/{job}/trace", role="viewer").json()["rows"]
+    counts = [(r["n_points"], r["n_pca_points"]) for r in rows]
+    assert counts and all(0 < pca <= kept for kept, pca in counts)
+    assert any(pca < kept for kept, pca in counts)  # the detail kept for ICP adds points
+    live = [e["data"] for e in api.events if e["event"] == "iteration"]  # type: ignore[attr-defined]
+    assert [(d["n_points"], d["n_pca_points"]) for d in live] == counts
+    csv = api.get(f"/api/v1/jobs/{job}/trace?format=csv", role="viewer").text.splitlines()
+    head = csv[0].split(",")
+    at = head.index("n_points"), head.index("n_pca_points")
+    assert [tuple(int(line.split(",")[i]) for i in at) for line in csv[1:]] == counts

@@ -65,6 +65,7 @@ def iteration_event(row: TraceRow) -> JobEvent:
             "v_c": row.v_c,
             "robot_q": row.robot_q,
             "n_points": row.n_points,
+            "n_pca_points": row.extra.get("n_pca_points"),
             "timings_s": row.timings,
             "step_scale": row.extra.get("step_scale"),
         },

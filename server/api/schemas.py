@@ -432,8 +432,14 @@ class TraceRow(Response):
     v_c: list[float] = Field(description="equivalent scanner twist: mm/s then deg/s")
     robot_q: list[float]
     n_points: int = Field(
-        description="points the iteration's PCA estimate used (a biopsy's n_points counts "
-        "its stored cloud, which adds the detail kept for ICP)"
+        description="surface points kept from the iteration's C-scan: the same count as a "
+        "biopsy's n_points (the cloud it stores)"
+    )
+    n_pca_points: int | None = Field(
+        default=None,
+        description="of n_points, those the PCA estimate used (the detail kept for ICP left "
+        "out), as a biopsy's quality.n_pca_points; None: a trace stored before this was "
+        "recorded, whose n_points is then this PCA count",
     )
     timings_s: dict[str, float]
     extra: dict[str, Any]

@@ -85,6 +85,7 @@ class IterationRecord:
     robot_q: FloatArray
     """Hexapod axis positions before the move (X Y Z mm, U V W deg)."""
     n_points: int
+    """Surface points kept from this C-scan (the cloud a biopsy would store: its n_points)."""
     touches_fov_border: bool
     timings_s: dict[str, float]
     """Stage timings: acquire, the estimator's stages, control, move."""
@@ -115,6 +116,8 @@ class IterationRecord:
     bringing_in: bool = False
     """The sample touched the field of view's border: a translation toward the reference
     brought it in (``fast``), not judged for convergence."""
+    n_pca_points: int | None = None
+    """Of ``n_points``, those the PCA estimate used (without the detail kept for ICP)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -370,7 +373,8 @@ class ServoLoop:
                 move_rotation_deg=move_r,
                 step_scale=scale,
                 robot_q=q_before,
-                n_points=q.n_points,
+                n_points=len(estimate.points_mm),
+                n_pca_points=q.n_points,
                 touches_fov_border=q.touches_fov_border,
                 timings_s=timings,
                 innovation_mm=verdict.innovation_mm,

@@ -147,7 +147,8 @@ export class JobView {
     const T = r.T_oct_sample;
     if (T.every((row) => row.every(Number.isFinite))) this.path.push([T[0][3], T[1][3], T[2][3]]);
     this.progress.textContent = `iteration ${r.iteration + 1} · ${num(r.time_s, 1)} s · ` +
-      `this iteration's C-scan: ${r.n_points} surface points`;
+      `this iteration's C-scan: ${r.n_points} surface points` +
+      (r.n_pca_points != null ? ` (${r.n_pca_points} of them for the PCA)` : "");
     this.root.dataset.iterations = String(this.rows.length);
     if (!this.tablePending) { // the table follows the run, once per frame at most
       this.tablePending = true;

@@ -195,7 +195,7 @@ _CSV_AXES = ("x", "y", "z")
 def _csv(rows: list[Any]) -> str:
     stages = sorted({k for r in rows for k in r.timings})
     header = (
-        ["iteration", "time_s", "rig_time_s", "n_points"]
+        ["iteration", "time_s", "rig_time_s", "n_points", "n_pca_points"]
         + [f"e_t{a}_mm" for a in _CSV_AXES]
         + [f"e_r{a}_deg" for a in _CSV_AXES]
         + [f"v_{a}_mm_s" for a in _CSV_AXES]
@@ -211,8 +211,9 @@ def _csv(rows: list[Any]) -> str:
         T = np.asarray(r.T_oct_sample)[:3].ravel().tolist()
         timings = [r.timings.get(s, "") for s in stages]
         rig_s = r.extra.get("rig_time_s", "")
+        counts = [r.n_points, r.extra.get("n_pca_points", "")]
         w.writerow(
-            [r.iteration, r.time_s, rig_s, r.n_points, *r.error, *r.v_c, *r.robot_q, *T, *timings]
+            [r.iteration, r.time_s, rig_s, *counts, *r.error, *r.v_c, *r.robot_q, *T, *timings]
         )
     return out.getvalue()
 
@@ -252,6 +253,7 @@ def get_job_trace(
                 v_c=r.v_c,
                 robot_q=r.robot_q,
                 n_points=r.n_points,
+                n_pca_points=r.extra.get("n_pca_points"),
                 timings_s=r.timings,
                 extra=r.extra,
             )
