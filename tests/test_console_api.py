@@ -4,6 +4,7 @@ Without a token, the console's data, the API and /viewer/ all refuse."""
 
 from __future__ import annotations
 
+import io
 from collections.abc import Iterator
 from http.cookies import SimpleCookie
 
@@ -22,6 +23,7 @@ from api_testkit import (
 )
 from console_testkit import console_app
 from fastapi.testclient import TestClient
+from PIL import Image
 
 from server.api.auth import COOKIE_NAME
 from server.api.routers.console import FOLLOWUP_NODE
@@ -33,6 +35,8 @@ CONSOLE_ROUTES: dict[tuple[str, str], str | None] = {
     ("POST", "/api/v1/session"): "viewer",
     ("DELETE", "/api/v1/session"): None,
     ("GET", "/api/v1/biopsies/{biopsy_id}/grid"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/slices"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/map"): "viewer",
     ("POST", "/api/v1/scene/followup"): "lims",
 }
 
@@ -71,7 +75,8 @@ def test_console_routes_refuse_missing_wrong_and_weak_tokens(
     api: Api, route: tuple[str, str], role: str
 ) -> None:
     method, path = route
-    url = path.replace("{biopsy_id}", str(api.ids["biopsy"]))  # type: ignore[attr-defined]
+    which = "followup" if "/comparison/" in path else "biopsy"  # a reference answers 409
+    url = path.replace("{biopsy_id}", str(api.ids[which]))  # type: ignore[attr-defined]
     body = {"json": {"biopsy_id": None}} if method == "POST" and "scene" in path else {}
     api.client.cookies.clear()
     assert_problem(api.request(method, url, role=None, **body), 401)
@@ -163,6 +168,46 @@ def test_grid_gives_the_slice_ranges(api: Api) -> None:
             api.get(f"/api/v1/biopsies/{bid}/slices?axis={axis}&index={n}", role="viewer"), 422
         )
     assert_problem(api.get("/api/v1/biopsies/999999/grid", role="viewer"), 404)
+    # The counts' dB scale, as the simulated scanner recorded it, and what its 0 dB is.
+    scale = grid["intensity"]
+    assert scale["db_window"] == [-10.0, 60.0] and scale["max_count"] == 255
+    assert scale["db_per_count"] == pytest.approx(70 / 255)
+    assert "noise floor" in scale["zero_db"] and scale["noise_floor_db"] is not None
+
+
+def test_comparison_images_on_the_references_pixels(api: Api) -> None:
+    fu, ref = api.ids["followup"], api.ids["biopsy"]  # type: ignore[attr-defined]
+    c = api.get(f"/api/v1/biopsies/{fu}/comparison", role="viewer").json()
+    assert c["colour_scale_mm"] == pytest.approx(max(c["distances"]["p95_mm"], 0.020))
+    for axis, index in (("y", 50), ("x", 10), ("enface", 120), ("surface", None)):
+        q = f"axis={axis}" + ("" if index is None else f"&index={index}")
+        ref_png = api.get(f"/api/v1/biopsies/{ref}/slices?{q}", role="viewer")
+        size = Image.open(io.BytesIO(ref_png.content)).size
+        for view in ("overlay", "difference", "followup"):
+            r = api.get(f"/api/v1/biopsies/{fu}/comparison/slices?{q}&view={view}", role="viewer")
+            assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+            assert Image.open(io.BytesIO(r.content)).size == size, (axis, view)
+    overlay = np.asarray(
+        Image.open(
+            io.BytesIO(
+                api.get(
+                    f"/api/v1/biopsies/{fu}/comparison/slices?axis=surface", role="viewer"
+                ).content
+            )
+        ).convert("RGB")
+    )
+    assert (overlay[..., 1] != overlay[..., 0]).any()  # green is the follow-up's, not a copy
+    assert_problem(api.get(f"/api/v1/biopsies/{ref}/comparison/slices", role="viewer"), 409)
+    assert_problem(
+        api.get(f"/api/v1/biopsies/{fu}/comparison/slices?axis=enface&index=9999", role="viewer"),
+        422,
+    )
+    assert_problem(api.get(f"/api/v1/biopsies/{fu}/comparison/slices?view=x", role="viewer"), 422)
+    m = api.get(f"/api/v1/biopsies/{fu}/comparison/map", role="viewer")
+    assert m.status_code == 200 and m.headers["content-type"] == "image/png"
+    nx, ny, _ = get_preset("quarter").shape
+    assert Image.open(io.BytesIO(m.content)).size == (nx, ny)  # x across, y down, 80 µm
+    assert_problem(api.get(f"/api/v1/biopsies/{ref}/comparison/map", role="viewer"), 409)
 
 
 def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:

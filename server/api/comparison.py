@@ -95,6 +95,14 @@ def change_map(estimate: PoseEstimate, reference: ReferenceModel) -> CloudCompar
     )
 
 
+def colour_scale_mm(distances_mm: npt.ArrayLike) -> float:
+    """The distance drawn in the top colour (yellow), everywhere a follow-up is coloured by
+    distance (the PLY, the 3D view, the viewer's map and its legend): the 95th percentile,
+    at least ``UNCHANGED_MM`` (so that an unchanged sample stays dark)."""
+    d = np.asarray(distances_mm, dtype=np.float64)
+    return max(float(np.percentile(d, 95)) if len(d) else 0.0, UNCHANGED_MM)
+
+
 def distance_colors(distances_mm: npt.ArrayLike, *, scale_mm: float) -> npt.NDArray[np.uint8]:
     """(n, 3) RGB: viridis from 0 (unchanged) to ``scale_mm`` and beyond (far)."""
     d = np.asarray(distances_mm, dtype=np.float64)

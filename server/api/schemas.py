@@ -299,6 +299,11 @@ class Comparison(Response):
     distances: DistanceStats = Field(
         description="distance of each follow-up point to the nearest reference point"
     )
+    colour_scale_mm: float = Field(
+        description="the distance drawn yellow, the top of the viridis scale (dark blue: 0) "
+        "wherever the follow-up is coloured by distance: the PLY, the 3D view, the viewer's "
+        "map; the 95th percentile of the distances, at least 0.020 mm"
+    )
     cloud_url: str = Field(description="the follow-up cloud coloured by distance (PLY)")
 
 

@@ -34,7 +34,7 @@ def axis_length(volume: Volume, axis: SliceAxis) -> int:
     return {"x": nx, "y": ny, "enface": nz, "surface": 1}[axis]
 
 
-def _plane(volume: Volume, axis: SliceAxis, index: int) -> tuple[np.ndarray, float, float]:
+def slice_plane(volume: Volume, axis: SliceAxis, index: int) -> tuple[np.ndarray, float, float]:
     """(image rows x cols, row pitch mm, column pitch mm)."""
     dx, dy, dz = (v / 1000.0 for v in volume.voxel_size_um)
     d = volume.data
@@ -47,7 +47,7 @@ def _plane(volume: Volume, axis: SliceAxis, index: int) -> tuple[np.ndarray, flo
     return d[:, :, index].T, dy, dx
 
 
-def _to_uint8(a: np.ndarray) -> np.ndarray:
+def to_uint8(a: np.ndarray) -> np.ndarray:
     if a.dtype == np.uint8:
         return a
     return (a.astype(np.float64) * (255.0 / np.iinfo(a.dtype).max)).astype(np.uint8)
@@ -55,16 +55,28 @@ def _to_uint8(a: np.ndarray) -> np.ndarray:
 
 def render_slice(volume: Volume, *, axis: SliceAxis, index: int | None = None) -> bytes:
     """The PNG of one slice (``index`` default: the middle). ValueError out of range."""
-    n = axis_length(volume, axis)
+    index = slice_index(volume.shape, axis, index)
+    plane, row_mm, col_mm = slice_plane(volume, axis, index)
+    return plane_png(to_uint8(plane), row_mm=row_mm, col_mm=col_mm)
+
+
+def slice_index(volume_shape: tuple[int, int, int], axis: SliceAxis, index: int | None) -> int:
+    """``index`` checked against the axis (default: the middle); ValueError out of range."""
+    n = {"x": volume_shape[0], "y": volume_shape[1], "enface": volume_shape[2], "surface": 1}[axis]
     index = n // 2 if index is None or axis == "surface" else index
     if not 0 <= index < n:
         raise ValueError(f"index must be in 0..{n - 1} for axis {axis!r}")
-    plane, row_mm, col_mm = _plane(volume, axis, index)
-    rows, cols = plane.shape
+    return index
+
+
+def plane_png(plane: np.ndarray, *, row_mm: float, col_mm: float) -> bytes:
+    """A (rows, cols) grey or (rows, cols, 3) RGB uint8 image of pixels ``row_mm`` x ``col_mm``
+    as a PNG at physical aspect with a scale bar."""
+    rows, cols = plane.shape[:2]
     height_mm, width_mm = rows * row_mm, cols * col_mm
     pitch_mm = max(min(row_mm, col_mm), max(height_mm, width_mm) / MAX_SIDE_PX)
     size = (max(1, round(width_mm / pitch_mm)), max(1, round(height_mm / pitch_mm)))
-    image = Image.fromarray(np.ascontiguousarray(_to_uint8(plane)), mode="L")
+    image = Image.fromarray(np.ascontiguousarray(plane), mode="L" if plane.ndim == 2 else "RGB")
     image = image.resize(size, Image.Resampling.BILINEAR).convert("RGB")
     _scale_bar(image, pitch_mm=pitch_mm)
     out = io.BytesIO()
@@ -127,17 +139,31 @@ class SliceCache:
         load: Callable[[], Volume],
     ) -> bytes:
         """The slice's PNG; ``load`` reads the volume when neither it nor the image is cached."""
+        return self.image(
+            (volume_key, axis, index),
+            volumes={volume_key: load},
+            render=lambda v: render_slice(v[volume_key], axis=axis, index=index),
+        )
+
+    def image(
+        self,
+        key: tuple[Hashable, ...],
+        *,
+        volumes: dict[Hashable, Callable[[], Volume]],
+        render: Callable[[dict[Hashable, Volume]], bytes],
+    ) -> bytes:
+        """Any image of cached volumes: ``key`` (its first item a volume key, for ``forget``)
+        names it; ``render`` gets the volumes that ``volumes`` loads when not cached."""
         with self._lock:
-            key = (volume_key, axis, index)
             if key in self._images:
                 self._images.move_to_end(key)
                 return self._images[key]
-            volume = self._get(self._volumes, volume_key, self._max[1], load)
+            loaded = {k: self._get(self._volumes, k, self._max[1], f) for k, f in volumes.items()}
             return self._get(  # type: ignore[return-value]
                 self._images,
                 key,
                 self._max[0],
-                lambda: render_slice(volume, axis=axis, index=index),  # type: ignore[arg-type]
+                lambda: render(loaded),  # type: ignore[arg-type]
             )
 
     def forget(self, volume_key: Hashable) -> None:

@@ -17,7 +17,12 @@ from starlette.concurrency import iterate_in_threadpool
 
 from server.api import schemas
 from server.api.auth import Admin, Operator, Viewer
-from server.api.comparison import UNCHANGED_MM, CloudComparison, compare_clouds, distance_colors
+from server.api.comparison import (
+    CloudComparison,
+    colour_scale_mm,
+    compare_clouds,
+    distance_colors,
+)
 from server.api.deps import (
     AppContext,
     Bulk,
@@ -459,7 +464,7 @@ def get_biopsy_comparison(
     biopsy, reference, fu_cloud, result = compare_rows(ctx.data_dir, *rows)
     stats = result.stats()
     if format == "ply":
-        scale = max(float(stats["p95_mm"]), UNCHANGED_MM)  # type: ignore[arg-type]
+        scale = colour_scale_mm(result.distances_mm)
         colors = distance_colors(result.distances_mm, scale_mm=scale)
         ply = encode_ply(
             fu_cloud.points_mm,
@@ -483,6 +488,7 @@ def get_biopsy_comparison(
         residual_translation_mm=float(np.linalg.norm(e[:3])),
         residual_rotation_deg=float(np.linalg.norm(e[3:])),
         distances=schemas.DistanceStats(**stats),  # type: ignore[arg-type]
+        colour_scale_mm=colour_scale_mm(result.distances_mm),
         cloud_url=f"/api/v1/biopsies/{biopsy.id}/comparison?format=ply",
     )
 

@@ -1,6 +1,8 @@
 """What the browser console needs beyond the REST API: its session (who am I, a cookie
-login for what the browser opens itself), a biopsy's grid (for the slice slider) and the
-follow-up cloud in the 3D scene, coloured by its distance to the reference."""
+login for what the browser opens itself), a biopsy's grid (for the slice slider, with the
+counts' dB scale), a follow-up laid on its reference by the residual pose (overlay,
+difference) and its distance map, and the follow-up cloud in the 3D scene, coloured by its
+distance to the reference."""
 
 from __future__ import annotations
 
@@ -9,19 +11,29 @@ from typing import Annotated, Any
 
 import numpy as np
 import zarr
-from fastapi import APIRouter, Depends, Response, status
+from fastapi import APIRouter, Depends, Query, Request, Response, status
 from fastapi.security import HTTPAuthorizationCredentials
 from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from server.api import schemas
+from server.api.aligned import CompareView, T_fu_ref, compare_png, distance_map_png
 from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
-from server.api.comparison import UNCHANGED_MM, distance_colors
+from server.api.comparison import colour_scale_mm, distance_colors
 from server.api.deps import Ctx, DbSession, Id, load_biopsy
+from server.api.openapi_doc import binary_content, negotiated_media_type
 from server.api.problems import ProblemError, openapi_problem_responses
-from server.api.routers.biopsies import compare_followup
+from server.api.routers.biopsies import (
+    SLICES,
+    _volume_key,
+    compare_followup,
+    compare_rows,
+    followup_rows,
+)
 from server.api.scene import LiveScene, downsample
+from server.api.slices import SliceAxis
 from server.store import repository as repo
+from server.store.volumes import DATASET_PATH
 
 router = APIRouter(
     prefix="/api/v1", tags=["console"], responses=openapi_problem_responses(401, 403, 422)
@@ -41,12 +53,30 @@ class Session(schemas.Response):
     role: str = Field(description="viewer, lims, operator or admin")
 
 
+class IntensityScale(schemas.Response):
+    """What a voxel's count means: log-compressed intensity, linear in dB over a window."""
+
+    db_window: tuple[float, float] = Field(
+        description="dB at count 0 and at the largest count (dB = lo + count · db_per_count)"
+    )
+    db_per_count: float
+    max_count: int = Field(description="the largest count (255 for uint8, 65535 for uint16)")
+    zero_db: str = Field(description="what 0 dB is relative to")
+    noise_floor_db: float | None = Field(
+        description="the noise floor's mean on this scale, where the scanner recorded it"
+    )
+
+
 class Grid(schemas.Response):
     """A biopsy's C-scan grid: valid slice indices are 0 … shape[axis] - 1."""
 
     shape: tuple[int, int, int] = Field(description="(nx, ny, nz) voxels")
     voxel_size_um: tuple[float, float, float]
     fov_mm: tuple[float, float, float]
+    intensity: IntensityScale | None = Field(
+        description="the counts' dB scale as the scanner recorded it; null: it recorded none "
+        "(the counts are log-scaled, but their dB are unknown)"
+    )
 
 
 class FollowupShown(schemas.Request):
@@ -96,11 +126,42 @@ def get_biopsy_grid(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Viewer) -
     the ranges of ``…/slices?axis=…&index=…``. Role: viewer."""
     biopsy = load_biopsy(session, biopsy_id)
     path = repo.biopsy_file(biopsy, ctx.data_dir, "volume", check=False)
-    attrs = dict(zarr.open_group(path, mode="r", zarr_format=2).attrs)["octservo"]
+    group = zarr.open_group(path, mode="r", zarr_format=2)
+    attrs = dict(group.attrs)["octservo"]
     shape = tuple(int(v) for v in attrs["shape_xyz"])
     voxel = tuple(float(v) for v in attrs["voxel_size_um"])
     fov = tuple(n * s / 1000.0 for n, s in zip(shape, voxel, strict=True))
-    return Grid(shape=shape, voxel_size_um=voxel, fov_mm=fov)  # type: ignore[arg-type]
+    max_count = int(np.iinfo(group[DATASET_PATH].dtype).max)  # the array's header only
+    return Grid(
+        shape=shape,  # type: ignore[arg-type]
+        voxel_size_um=voxel,  # type: ignore[arg-type]
+        fov_mm=fov,  # type: ignore[arg-type]
+        intensity=intensity_scale(attrs.get("metadata") or {}, max_count=max_count),
+    )
+
+
+def intensity_scale(metadata: dict[str, Any], *, max_count: int) -> IntensityScale | None:
+    """The dB scale a scanner recorded with a volume (``db_window``, and what its 0 dB is:
+    the simulator names its noise floor; a Thorlabs device or file its SDK's dB scale); None
+    where it recorded none (no number is made up)."""
+    window = metadata.get("db_window")
+    try:
+        lo, hi = (float(v) for v in window)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        return None
+    if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+        return None
+    floor = metadata.get("noise_floor_db")
+    zero = metadata.get("db_reference") or (
+        "the scanner's own dB scale (as its SDK reports intensity; not a calibrated level)"
+    )
+    return IntensityScale(
+        db_window=(lo, hi),
+        db_per_count=(hi - lo) / max_count,
+        max_count=max_count,
+        zero_db=str(zero),
+        noise_floor_db=float(floor) if isinstance(floor, int | float) else None,
+    )
 
 
 @router.post(
@@ -139,8 +200,94 @@ def _coloured_followup(ctx: Ctx, biopsy_id: int) -> tuple[np.ndarray, np.ndarray
     with ctx.db.session() as session:
         _, _, fu, result = compare_followup(session, ctx.data_dir, biopsy_id)
     d = result.distances_mm
-    scale = max(float(np.percentile(d, 95)), UNCHANGED_MM)
+    scale = colour_scale_mm(d)
     colors = distance_colors(d, scale_mm=scale)
     n = ctx.scene.max_points if ctx.scene is not None else len(d)
     # Same length, so the same stride: point i keeps its colour i.
     return downsample(fu.points_mm, n), downsample(colors, n).astype(np.uint8)
+
+
+_PNG = {200: binary_content("image/png", "a PNG image"), **openapi_problem_responses(404, 409)}
+
+
+@router.get("/biopsies/{biopsy_id}/comparison/slices", response_class=Response, responses=_PNG)
+def get_comparison_slice(
+    biopsy_id: Id,
+    request: Request,
+    ctx: Ctx,
+    user: Viewer,
+    axis: SliceAxis = "y",
+    index: Annotated[int | None, Query(ge=0, le=100_000)] = None,
+    view: CompareView = "overlay",
+) -> Response:
+    """A follow-up on its reference's slice (``axis``, ``index`` as ``…/slices`` of the
+    reference), the follow-up resampled through the residual pose (the final estimate's
+    error, as ``…/comparison`` states it) so that each pixel shows the same tissue in both:
+    ``view=overlay`` (reference magenta, follow-up green, grey where they agree),
+    ``difference`` (follow-up − reference, ±20 dB: green brighter now, magenta dimmer; both
+    smoothed over ~3 voxels) or ``followup`` (the aligned follow-up alone). PNG at physical
+    aspect with a scale bar. 409 for a reference biopsy. Role: viewer."""
+    with ctx.db.session() as session:
+        biopsy, reference = followup_rows(session, biopsy_id)
+    T = T_fu_ref(biopsy.T_oct_sample, reference.T_oct_sample)
+    fu_key, ref_key = _volume_key(ctx.data_dir, biopsy), _volume_key(ctx.data_dir, reference)
+    try:
+        png = SLICES.image(
+            (fu_key, "aligned", ref_key, axis, None if axis == "surface" else index, view),
+            volumes={
+                ref_key: lambda: repo.open_biopsy_volume(reference, ctx.data_dir),
+                fu_key: lambda: repo.open_biopsy_volume(biopsy, ctx.data_dir),
+            },
+            render=lambda v: compare_png(
+                v[fu_key],
+                v[ref_key],
+                T_fu_ref=T,
+                axis=axis,
+                index=index,
+                view=view,
+                db_per_count=_db_per_count(v[ref_key]),
+            ),
+        )
+    except ValueError as exc:
+        raise ProblemError(422, str(exc), kind="validation") from None
+    return Response(
+        png,
+        media_type=negotiated_media_type(request, "image/png"),
+        headers={"Cache-Control": "private, max-age=86400"},  # both biopsies are immutable
+    )
+
+
+def _db_per_count(volume: Any) -> float | None:
+    scale = intensity_scale(volume.metadata, max_count=int(np.iinfo(volume.data.dtype).max))
+    return None if scale is None else scale.db_per_count
+
+
+@router.get("/biopsies/{biopsy_id}/comparison/map", response_class=Response, responses=_PNG)
+def get_distance_map(biopsy_id: Id, request: Request, ctx: Ctx, user: Viewer) -> Response:
+    """A follow-up seen from above, each surface point's A-scan in the colour of its
+    distance to the reference (viridis: dark blue 0, yellow ``colour_scale_mm`` of
+    ``…/comparison`` and beyond), over its surface view dimmed; PNG with a scale bar. 409
+    for a reference biopsy. Role: viewer."""
+    with ctx.db.session() as session:
+        rows = followup_rows(session, biopsy_id)
+    biopsy, _, cloud, result = compare_rows(ctx.data_dir, *rows)
+    key = _volume_key(ctx.data_dir, biopsy)
+    d = result.distances_mm
+    settings = biopsy.device_settings or {}
+    png = SLICES.image(
+        (key, "distance-map"),
+        volumes={key: lambda: repo.open_biopsy_volume(biopsy, ctx.data_dir)},
+        render=lambda v: distance_map_png(
+            cloud.points_mm,
+            d,
+            followup=v[key],
+            shape_xyz=tuple(settings["shape_xyz"]),  # type: ignore[arg-type]
+            voxel_size_um=tuple(settings["voxel_size_um"]),  # type: ignore[arg-type]
+            colors=distance_colors(d, scale_mm=colour_scale_mm(d)),
+        ),
+    )
+    return Response(
+        png,
+        media_type=negotiated_media_type(request, "image/png"),
+        headers={"Cache-Control": "private, max-age=86400"},
+    )

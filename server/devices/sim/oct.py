@@ -51,6 +51,9 @@ _BodyCast = tuple[
 ]
 #: Largest linear volume ``acquire_linear`` builds (float32 voxels), to protect memory.
 MAX_LINEAR_VOXELS = 1 << 26
+#: What 0 dB of a volume's ``db_window`` is: the model's intensities are in units of the noise
+#: floor's mean, which sits at ``noise_floor_db`` (0, moved by a ``rig`` session's floor).
+DB_REFERENCE = "the simulated scanner's nominal noise floor (its mean)"
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -219,6 +222,7 @@ class SimulatedOct:
             self._synth.background(rows, noise_at)
             self._render(rows, hits, noise_at, speckle_at, np.arange(nx * ny))
             extra = {} if self._rig is None else self._rig.metadata()
+        physics = self._display_physics
         return Volume(
             data=rows.reshape(nx, ny, nz),
             voxel_size_um=self._preset.voxel_size_um,
@@ -232,6 +236,10 @@ class SimulatedOct:
                 "acquisition_s": self.acquisition_s,
                 "bodies": list(hits.body_names),
                 "realism": self.realism,
+                # Counts are dB on this window (count 0 → lo, 255 → hi): the viewer's dB scale.
+                "db_window": [physics.display_min_db, physics.display_max_db],
+                "db_reference": DB_REFERENCE,
+                "noise_floor_db": physics.noise_floor_db,
                 **extra,
             },
         )
