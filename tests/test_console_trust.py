@@ -315,7 +315,45 @@ def test_viewer_opens_on_the_surface_with_a_depth_axis_and_an_overlay(
     ref = page.locator("img.slice-img[data-role=reference]")
     ref.and_(page.locator("[data-loaded]")).wait_for()
     assert ref.get_attribute("data-axis") == "surface"  # the surface seen from above
-    page.locator("figure.overlay-fig[data-composed]").wait_for()  # reference vs follow-up
+
+    # The grey level's dB scale beside each image: the simulator's window, 0 dB named.
+    db = page.locator("figure.slice .scale-db").first
+    assert db.get_attribute("data-db") == "-10.0,60.0" or db.get_attribute("data-db") == "-10,60"
+    ticks = db.locator(".tick").all_inner_texts()
+    assert ticks[0] == "-10" and ticks[-1] == "60" and "0" in ticks
+    words = db.inner_text()
+    assert "dB" in words and "0 dB: the simulated scanner's nominal noise floor" in words
+
+    # The follow-up on the reference, aligned by the residual pose the page states.
+    fu = job["followup_biopsy_id"]
+    overlay = page.locator("figure.overlay-fig")
+    overlay.and_(page.locator("[data-composed]")).wait_for()
+    assert f"/biopsies/{fu}/comparison/slices?axis=surface&view=overlay" in (
+        overlay.get_attribute("data-composed") or ""
+    )
+    with server.client("viewer") as c:
+        cmp = c.get(f"/api/v1/biopsies/{fu}/comparison").json()
+    pose = overlay.locator("p.alignment")
+    pose.get_by_text("Aligned by the residual pose").wait_for()
+    stated = [float(v) for v in (pose.get_attribute("data-pose") or "").split(",")]
+    np.testing.assert_allclose(stated, cmp["residual_error"])
+    t_um = ", ".join(f"{1000 * x:.1f}" for x in cmp["residual_error"][:3])
+    assert f"t = ({t_um}) µm" in pose.inner_text().replace("−", "-")
+    overlay.get_by_label("Compare").select_option("difference")
+    page.wait_for_selector("figure.overlay-fig[data-composed*='view=difference']")
+    diff = overlay.locator(".scale-diff")
+    assert diff.locator(".tick").all_inner_texts() == ["−20", "−10", "0", "+10", "+20"]
+    assert "Follow-up − reference (dB" in diff.inner_text()
+
+    # The distance-coloured follow-up with its legend in µm (the comparison's colour scale).
+    dist = page.locator("figure.distance-fig")
+    dist.and_(page.locator("[data-loaded]")).wait_for()
+    legend = dist.locator(".scale-viridis")
+    top_um = 1000 * cmp["colour_scale_mm"]
+    assert float(legend.get_attribute("data-scale-um") or 0) == pytest.approx(top_um)
+    assert legend.locator(".tick").all_inner_texts()[0] in ("0", "0.0")
+    assert "Distance to the reference (µm)" in legend.inner_text()
+    assert f"yellow {top_um:.1f} µm or more" in legend.inner_text()
 
     # En face at a depth: it opens at the reference's surface, not mid-depth (speckle).
     with server.client("viewer") as c:

@@ -1,6 +1,8 @@
 // The biopsy viewer: a reference and its follow-up side by side, the same slice of both at
 // one slider's position (B-scans x–z or y–z, or en face), rendered by the server at their
-// physical aspect with a µm scale bar; and how far the follow-up's surface moved.
+// physical aspect with a µm scale bar and the grey level's dB scale beside them; the
+// follow-up laid on the reference by the residual pose (overlay or difference, the pose
+// stated); its surface coloured by the distance to the reference, with the legend in µm.
 
 import { get } from "./api.js";
 import { facts, field, fill, h } from "./dom.js";
@@ -63,18 +65,25 @@ export function mountBiopsy(container, app, { id }) {
       followups.length ? followups.map((b) => h("option", { value: String(b.id) },
         `follow-up ${b.id} (${when(b.acquired_at)})`)) : h("option", {}, "no follow-up yet"));
     if (followup) pick.value = String(followup.id);
-    const figRef = figure("Reference", reference);
-    const figFu = followup ? figure("Follow-up", followup) : null;
+    const figRef = figure("Reference", reference, refGrid);
+    const figFu = followup ? figure("Follow-up", followup, await gridOf(followup)) : null;
     const empty = h("figure", { class: "slice" }, h("figcaption", {}, "Follow-up"),
       h("p", { class: "muted" }, "No follow-up of this reference yet: reposition to it first."));
     const stats = h("div", { class: "comparison" });
     const pair = h("div", { class: "pair" }, figRef.el, figFu ? figFu.el : empty);
-    const overlay = overlayFigure();
-    fill(root, h("h2", {}, `Biopsy viewer: reference ${reference.id}` +
-      (followup ? ` and follow-up ${followup.id}` : "")),
-    h("div", { class: "row controls" }, field("View", axis), field("Follow-up", pick),
-      h("label", { class: "field grow" }, h("span", { class: "caption" }, "Position"), slider, where)),
-    pair, overlay.el, stats, message);
+    const overlay = compareFigure(refGrid);
+    const distance = distanceFigure();
+    const heading = h("h2", {});
+    const title = () => {
+      heading.textContent = `Biopsy viewer: reference ${reference.id}` +
+        (followup ? ` and follow-up ${followup.id}` : "");
+    };
+    title();
+    fill(root, heading,
+      h("div", { class: "row controls" }, field("View", axis), field("Follow-up", pick),
+        h("label", { class: "field grow" }, h("span", { class: "caption" }, "Position"), slider, where)),
+      pair, h("div", { class: "pair compare-pair" }, overlay.el, distance.el), stats, message);
+    overlay.onChange(() => show());
     let fuView = figFu;
 
     function setRange() {
@@ -89,7 +98,7 @@ export function mountBiopsy(container, app, { id }) {
 
     async function show() {
       await showSlices();
-      if (followup && fuView) overlay.compose(figRef.img, fuView.img);
+      if (followup) overlay.show(followup, axis.value, Number(figRef.img.dataset.index ?? 0));
     }
 
     async function showSlices() {
@@ -119,6 +128,8 @@ export function mountBiopsy(container, app, { id }) {
       if (!followup) return;
       try {
         const c = await get(`biopsies/${followup.id}/comparison`, { signal });
+        overlay.setPose(c);
+        distance.show(followup, c);
         const e = c.residual_error;
         fill(stats, h("h3", {}, `What changed: follow-up ${followup.id} against reference ${reference.id}`),
           facts([
@@ -139,10 +150,11 @@ export function mountBiopsy(container, app, { id }) {
       clearTimeout(timer);
       timer = setTimeout(show, DEBOUNCE_MS);
     });
-    pick.addEventListener("change", () => {
+    pick.addEventListener("change", async () => {
       followup = followups.find((b) => String(b.id) === pick.value) ?? null;
       if (!followup) return;
-      const next = figure("Follow-up", followup);
+      title();
+      const next = figure("Follow-up", followup, await gridOf(followup));
       pair.replaceChild(next.el, pair.lastChild);
       fuView = next;
       show();
@@ -160,8 +172,44 @@ export function mountBiopsy(container, app, { id }) {
   };
 }
 
-/** One biopsy's slice, with who took it and when. */
-function figure(role, b) {
+/**
+ * A horizontal scale bar: `cls` (its gradient, in the style sheet), ticks [[fraction, text]],
+ * a title under it.
+ */
+function scaleBar(cls, ticks, title, dataset = {}) {
+  return h("div", { class: `scale ${cls}`, dataset },
+    h("div", { class: "scale-ramp" }),
+    h("div", { class: "scale-ticks" }, ticks.map(([at, text]) => {
+      const tick = h("span", { class: "tick" }, text);
+      tick.style.left = `${100 * at}%`; // CSSOM, which the page's CSP allows
+      return tick;
+    })),
+    h("p", { class: "scale-title muted small" }, title));
+}
+
+/** The grey level's dB scale of a biopsy's counts (its grid's `intensity`), or why none. */
+function intensityScale(intensity) {
+  if (!intensity) {
+    return h("p", { class: "muted small intensity-note", dataset: { db: "none" } },
+      "Grey level: log-scaled OCT intensity (black: weakest, white: brightest); this scanner " +
+      "recorded no dB scale, so none is given. The bar at the bottom right is to scale.");
+  }
+  const [lo, hi] = intensity.db_window;
+  const ticks = [];
+  for (let db = Math.ceil(lo / 10) * 10; db <= hi + 1e-9; db += 10) {
+    ticks.push([(db - lo) / (hi - lo), `${num(db, 0)}`]);
+  }
+  const floor = intensity.noise_floor_db;
+  return scaleBar("scale-db", ticks,
+    `Grey level: OCT intensity in dB (log-compressed, ${num(intensity.db_per_count, 3)} dB per ` +
+    `grey level; black ${num(lo, 0)} dB, white ${num(hi, 0)} dB). 0 dB: ${intensity.zero_db}` +
+    (floor !== null && floor !== undefined ? `; this scan's noise floor at ${num(floor, 1)} dB.` : ".") +
+    " The bar at the bottom right of the image is to scale.",
+    { db: `${lo},${hi}` });
+}
+
+/** One biopsy's slice, with who took it and when, and its grey level's dB scale. */
+function figure(role, b, grid) {
   const depthAxis = h("div", { class: "depth-axis", hidden: true, "aria-label": "depth axis" });
   const img = h("img", { class: "slice-img", alt: `${role} biopsy ${b.id}: slice`,
     dataset: { biopsy: String(b.id), role: role.toLowerCase() } });
@@ -172,9 +220,7 @@ function figure(role, b) {
     h("figcaption", {}, h("strong", {}, `${role} ${b.id}`),
       ` · ${when(b.acquired_at)} · by ${b.acquired_by}`,
       h("span", { class: "muted small block" }, qualityWords(b))),
-    h("div", { class: "slice-frame" }, img, depthAxis), status,
-    h("p", { class: "muted small intensity-note" }, "Grey level: log-scaled OCT intensity " +
-      "(black: the noise floor, white: the brightest returns); the bar at the bottom right is to scale."));
+    h("div", { class: "slice-frame" }, img, depthAxis), status, intensityScale(grid.intensity));
   return {
     el,
     img,
@@ -204,40 +250,99 @@ function figure(role, b) {
   };
 }
 
+const COMPARE_VIEWS = {
+  overlay: "Overlay: reference magenta, follow-up green",
+  difference: "Difference: follow-up − reference",
+  followup: "The follow-up alone, on the reference's pixels",
+};
+
 /**
- * Reference and follow-up in one image, the same slice of both (the grids share the oct
- * frame, and after a repositioning the residual pose is µm and hundredths of a degree):
- * reference in magenta, follow-up in green, grey where they agree.
+ * The follow-up laid on the reference (the server resamples it through the residual pose,
+ * the final estimate's error, so that each pixel is the same tissue in both), the same slice
+ * as the reference's: overlay, difference or the aligned follow-up, with its legend and the
+ * pose it was aligned by.
  */
-function overlayFigure() {
-  const canvas = h("canvas", { class: "overlay", "aria-label": "overlay of the reference and the follow-up" });
+function compareFigure(refGrid) {
+  const mode = h("select", { name: "compare" },
+    Object.entries(COMPARE_VIEWS).map(([value, label]) => h("option", { value }, label)));
+  const img = h("img", { class: "slice-img compare-img",
+    alt: "the follow-up laid on the reference by the residual pose" });
+  const pose = h("p", { class: "small alignment" }, "Reading the residual pose…");
+  const legend = h("div", { class: "compare-legend" });
   const el = h("figure", { class: "slice overlay-fig", hidden: true },
-    h("figcaption", {}, h("strong", {}, "Overlay"), " · reference in magenta, follow-up in green; ",
-      "grey where both agree"), canvas);
-  const loaded = (img) => (img.complete && img.naturalWidth > 0 ? Promise.resolve()
-    : new Promise((resolve) => { img.addEventListener("load", resolve, { once: true }); }));
+    h("figcaption", {}, h("strong", {}, "Follow-up on the reference"), " · aligned by the residual pose"),
+    field("Compare", mode), img, legend, pose);
+  img.addEventListener("load", () => { el.dataset.composed = img.dataset.src; });
+  const unit = refGrid.intensity ? "dB" : "grey levels";
+  const span = refGrid.intensity ? 20 : 64; // the server's DIFFERENCE_RANGE_DB / _COUNTS
+  function setLegend() {
+    if (mode.value === "difference") {
+      fill(legend, scaleBar("scale-diff", [[0, `−${span}`], [0.25, `−${span / 2}`], [0.5, "0"],
+        [0.75, `+${span / 2}`], [1, `+${span}`]],
+      `Follow-up − reference (${unit}; both smoothed over ~3 voxels to damp speckle): green ` +
+        "brighter in the follow-up, magenta brighter in the reference, black where they agree."));
+    } else if (mode.value === "overlay") {
+      fill(legend, h("ul", { class: "legend" },
+        h("li", {}, h("span", { class: "swatch swatch-ref-magenta" }), "reference only"),
+        h("li", {}, h("span", { class: "swatch swatch-fu-green" }), "follow-up only"),
+        h("li", {}, h("span", { class: "swatch swatch-both" }), "both (grey: they agree)")));
+    } else {
+      fill(legend, refGrid.intensity ? intensityScale(refGrid.intensity) : null);
+    }
+    el.dataset.view = mode.value;
+  }
+  setLegend();
+  let changed = () => {};
+  mode.addEventListener("change", () => { setLegend(); changed(); });
   return {
     el,
-    async compose(a, b) {
-      const want = `${a.dataset.src}|${b.dataset.src}`;
-      el.dataset.want = want;
-      await Promise.all([loaded(a), loaded(b)]);
-      if (el.dataset.want !== want) return; // a newer slice was asked for meanwhile
-      const w = a.naturalWidth;
-      const hgt = a.naturalHeight;
-      canvas.width = w;
-      canvas.height = hgt;
-      const ctx = canvas.getContext("2d", { willReadFrequently: true });
-      ctx.drawImage(a, 0, 0, w, hgt);
-      const ra = ctx.getImageData(0, 0, w, hgt);
-      ctx.drawImage(b, 0, 0, w, hgt); // resampled onto the reference's pixels
-      const rb = ctx.getImageData(0, 0, w, hgt);
-      for (let i = 0; i < ra.data.length; i += 4) {
-        ra.data[i + 1] = rb.data[i]; // G: follow-up; R and B: reference
-      }
-      ctx.putImageData(ra, 0, 0);
+    onChange(fn) { changed = fn; },
+    /** The residual pose the server aligned by, in words (from …/comparison). */
+    setPose(c) {
+      const e = c.residual_error;
+      fill(pose, h("strong", {}, "Aligned by the residual pose "),
+        "(the final estimate's error, reference − follow-up): ",
+        `t = (${e.slice(0, 3).map((x) => num(1000 * x, 1)).join(", ")}) µm, ` +
+        `θu = (${e.slice(3).map((x) => num(x, 3)).join(", ")})°; |t| ${micrometres(c.residual_translation_mm)}, ` +
+        `|θu| ${degrees(c.residual_rotation_deg)}. The follow-up is resampled through it onto the ` +
+        "reference's pixels, so that what differs is the tissue, not the pose.");
+      pose.dataset.pose = e.join(",");
+    },
+    show(followup, axis, index) {
+      const src = `/api/v1/biopsies/${followup.id}/comparison/slices?axis=${axis}` +
+        `${axis === "surface" ? "" : `&index=${index}`}&view=${mode.value}`;
       el.hidden = false;
-      el.dataset.composed = want;
+      if (img.dataset.src === src) return;
+      img.dataset.src = src;
+      img.src = src;
+    },
+  };
+}
+
+/** The follow-up from above, coloured by its distance to the reference, with its legend. */
+function distanceFigure() {
+  const img = h("img", { class: "slice-img distance-img",
+    alt: "the follow-up's surface coloured by its distance to the reference" });
+  const legend = h("div", { class: "distance-legend" });
+  const el = h("figure", { class: "slice distance-fig", hidden: true },
+    h("figcaption", {}, h("strong", {}, "What moved"), " · the follow-up's surface from above, " +
+      "each point coloured by its distance to the reference"), img, legend);
+  img.addEventListener("load", () => { el.dataset.loaded = img.dataset.src; });
+  return {
+    el,
+    show(followup, c) {
+      const top = 1000 * c.colour_scale_mm; // µm
+      const ticks = [0, 0.25, 0.5, 0.75, 1].map((f) => [f, num(f * top, top < 40 ? 1 : 0)]);
+      fill(legend, scaleBar("scale-viridis", ticks,
+        `Distance to the reference (µm): dark blue unchanged, yellow ${num(top, 1)} µm or more ` +
+        "(the 95th percentile; the same colours as the 3D view and the PLY). Grey: the surface " +
+        "where no point was kept.", { scaleUm: String(top) }));
+      const src = `/api/v1/biopsies/${followup.id}/comparison/map`;
+      el.hidden = false;
+      if (img.dataset.src !== src) {
+        img.dataset.src = src;
+        img.src = src;
+      }
     },
   };
 }

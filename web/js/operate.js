@@ -8,7 +8,7 @@ import { h } from "./dom.js";
 import { TERMINAL } from "./format.js";
 import { JobView } from "./jobview.js";
 import { RecordsPanel } from "./records.js";
-import { scenePanel } from "./scene.js";
+import { scenePanel, setFollowupLegend } from "./scene.js";
 
 export function mountConsole(container, app) {
   const left = h("div", { class: "col-left" });
@@ -28,6 +28,7 @@ export function mountConsole(container, app) {
     if (!app.allows("lims")) return;
     try {
       await post("scene/followup", { biopsy_id: biopsyId });
+      setFollowupLegend(scene, biopsyId ? await get(`biopsies/${biopsyId}/comparison`) : null);
     } catch {
       // the 3D view may be off (503): the plots and tables still tell the story
     }

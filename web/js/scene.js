@@ -2,12 +2,26 @@
 // cookie admits it), in an iframe, its camera framed by the server.
 
 import { h } from "./dom.js";
+import { num } from "./format.js";
 
 const LEGEND = [
   ["swatch-reference", "reference cloud"],
   ["swatch-live", "live cloud"],
   ["swatch-followup", "follow-up, by distance to the reference (dark: unchanged → yellow: far)"],
 ];
+const FOLLOWUP = 2;
+
+/** The follow-up's legend in µm (its comparison's colour scale), or hidden (null). */
+export function setFollowupLegend(panel, comparison) {
+  const li = panel?.querySelector("li[data-legend=followup]");
+  if (!li) return;
+  li.hidden = !comparison;
+  if (!comparison) return;
+  const top = 1000 * comparison.colour_scale_mm;
+  li.lastChild.textContent = `follow-up ${comparison.biopsy_id}, by distance to reference ` +
+    `${comparison.reference_biopsy_id}: dark blue 0 µm (unchanged) → yellow ${num(top, 1)} µm or more`;
+  li.dataset.scaleUm = String(top);
+}
 
 /** A panel with the scene. */
 export function scenePanel() {
@@ -25,8 +39,9 @@ export function scenePanel() {
     }
   });
   return h("section", { class: "panel scene-panel" }, h("h2", {}, "3D view"), frame,
-    h("ul", { class: "legend" }, LEGEND.map(([cls, text]) =>
-      h("li", {}, h("span", { class: `swatch ${cls}` }), text))),
+    h("ul", { class: "legend" }, LEGEND.map(([cls, text], i) =>
+      h("li", { dataset: { legend: cls.replace("swatch-", "") }, hidden: i === FOLLOWUP },
+        h("span", { class: `swatch ${cls}` }), text))),
     h("p", { class: "muted small" }, "Also shown: the OCT field of view (box), the reference and ",
       "current sample frames (axes) and the platform. Drag to turn, scroll to zoom."),
     note);
