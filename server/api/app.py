@@ -50,6 +50,7 @@ from server.api.routers import (
     system,
 )
 from server.api.scene import LiveScene
+from server.api.scene_seed import show_newest_reference
 from server.api.settings import VERSION, Settings
 from server.api.storage_faults import install_storage_fault_handlers
 from server.store import repository as repo
@@ -122,6 +123,8 @@ def _start(settings: Settings, loop: asyncio.AbstractEventLoop, rig: Rig | None)
             max_points=settings.max_scene_points,
         )
         scene.show_platform(rig.T_oct_base_estimate @ rig.hexapod.T_base_platform())
+        # A cloud before the first acquisition: the rig's newest reference, framed.
+        show_newest_reference(scene, db=db, data_dir=data_dir, rig_id=rig.rig_id)
     events = Broadcaster(loop)
     metrics = Metrics(db, rig_id=rig.rig_id, rig_file=rig.config_path)
     metrics.watch(hexapod=rig.hexapod, scanner=rig.scanner, writer=writer)
