@@ -197,3 +197,19 @@ def start_slow_job(server: LiveServer, biopsy_id: int) -> dict[str, Any]:
         r = c.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
         assert r.status_code == 202, r.text
         return r.json()  # type: ignore[no-any-return]
+
+
+def run_job(server: LiveServer, biopsy_id: int, pose: tuple[float, ...], **body: Any) -> dict:
+    """Put the sample back at ``pose`` (simulator), reposition to the biopsy with ``body``
+    and wait (bounded) for the job's end; its row."""
+    with server.client("operator") as c:
+        place = {"translation_mm": list(pose[:3]), "rotation_deg": list(pose[3:])}
+        assert c.post("/api/v1/sim/placement", json=place).status_code == 200
+        r = c.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
+        assert r.status_code == 202, r.text
+        for _ in range(1200):
+            job = c.get(f"/api/v1/jobs/{r.json()['id']}").json()
+            if job["state"] not in ("queued", "running"):
+                return job  # type: ignore[no-any-return]
+            time.sleep(0.05)
+    raise AssertionError("the job did not end")

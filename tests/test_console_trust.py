@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 import pytest
 from api_testkit import NEAR_POSE, prepare_reference
-from console_testkit import Browser, LiveServer, choose_reference, chromium, live_server
+from console_testkit import (
+    Browser,
+    LiveServer,
+    choose_reference,
+    chromium,
+    live_server,
+    run_job,
+)
 
 W, H = 1366, 768
 
@@ -64,22 +71,6 @@ def confirm(page: Any, name: str) -> str:
     text = dialog.inner_text()
     dialog.get_by_role("button", name=name).click()
     return text  # type: ignore[no-any-return]
-
-
-def run_job(server: LiveServer, biopsy_id: int, pose: tuple[float, ...], **body: Any) -> dict:
-    import time
-
-    with server.client("operator") as c:
-        place = {"translation_mm": list(pose[:3]), "rotation_deg": list(pose[3:])}
-        assert c.post("/api/v1/sim/placement", json=place).status_code == 200
-        r = c.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
-        assert r.status_code == 202, r.text
-        for _ in range(1200):
-            job = c.get(f"/api/v1/jobs/{r.json()['id']}").json()
-            if job["state"] not in ("queued", "running"):
-                return job  # type: ignore[no-any-return]
-            time.sleep(0.05)
-    raise AssertionError("the job did not end")
 
 
 def test_estop_slot_and_fault_banner_on_every_page(server: LiveServer, browser: Browser) -> None:

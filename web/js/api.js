@@ -95,9 +95,11 @@ function parseBlock(block) {
 /**
  * Follow a job's event stream until it ends: onEvent({id, event, data}) per event. A dropped
  * connection is resumed after the last id received (Last-Event-ID), a few times, before it
- * gives up. Resolves when the server closes the stream after a terminal state.
+ * gives up; onDrop(attempt, retries) before each new try, onOpen() once a stream answers.
+ * Resolves when the server closes the stream after a terminal state.
  */
-export async function followEvents(path, { onEvent, signal, isDone = () => false, retries = 5 }) {
+export async function followEvents(path, { onEvent, signal, isDone = () => false, retries = 5,
+  onDrop = () => {}, onOpen = () => {} }) {
   let lastId = null;
   for (let attempt = 0; ; attempt++) {
     const idBefore = lastId;
@@ -105,6 +107,7 @@ export async function followEvents(path, { onEvent, signal, isDone = () => false
     if (lastId !== null) headers["Last-Event-ID"] = String(lastId);
     try {
       const response = await request("GET", path, { headers, signal, raw: true });
+      onOpen();
       const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
       let buffer = "";
       for (;;) {
@@ -128,6 +131,7 @@ export async function followEvents(path, { onEvent, signal, isDone = () => false
     }
     if (signal?.aborted) return;
     if (lastId !== idBefore) attempt = 0; // it made progress: a fresh budget of retries
+    onDrop(attempt + 1, retries); // said on screen: a live view must not freeze in silence
     await new Promise((resolve) => setTimeout(resolve, Math.min(4000, 250 * 2 ** attempt)));
   }
 }

@@ -7,6 +7,7 @@ import { COLORS, LineChart, PathChart } from "./charts.js";
 import { h, fill } from "./dom.js";
 import { allows, criterionWords, degrees, meanStdAbs, micrometres, num, stateWords, TERMINAL,
   when } from "./format.js";
+import { confirmMove } from "./dialog.js";
 import { remedyBox } from "./remedy.js";
 
 const AXES = ["x", "y", "z"];
@@ -58,8 +59,9 @@ export class JobView {
       disabled: true }, "Stop this job");
     this.links = h("span", { class: "links" });
     this.message = h("p", { class: "error", role: "alert" });
+    this.stream = h("div", { class: "stream-state", role: "status" });
     const head = h("div", { class: "job-head" }, this.title, this.stateEl, this.criterion,
-      this.remedy,
+      this.remedy, this.stream,
       h("div", { class: "row" }, this.readOnly ? null : this.stopButton, this.links),
       this.progress, this.message);
     const fig8 = h("div", { class: "grid-2" });
@@ -119,14 +121,57 @@ export class JobView {
         trace.rows.forEach((r) => this.addRow(r));
         await this.finish();
       } else {
-        await followEvents(`jobs/${job.id}/events`, {
-          signal: this.abort.signal,
-          isDone: () => TERMINAL.has(this.job.state),
-          onEvent: (ev) => this.onEvent(ev),
-        });
+        await this.follow();
       }
     } catch (exc) {
       if (exc.name !== "AbortError") this.message.textContent = exc.message;
+    }
+  }
+
+  /** Follow the live stream; say when it dropped, and offer to reconnect once it gave up. */
+  async follow() {
+    const job = this.job;
+    fill(this.stream);
+    try {
+      await followEvents(`jobs/${job.id}/events`, {
+        signal: this.abort.signal,
+        isDone: () => TERMINAL.has(this.job.state),
+        onEvent: (ev) => this.onEvent(ev),
+        onOpen: () => {
+          if (this.stream.dataset.stream === "dropped") {
+            this.stream.dataset.stream = "resumed";
+            fill(this.stream, h("p", { class: "muted small" }, "Live updates resumed."));
+          }
+        },
+        onDrop: (attempt, retries) => {
+          this.stream.dataset.stream = "dropped";
+          fill(this.stream, h("p", { class: "warn-line" }, h("strong", {}, "Live updates lost: "),
+            `the job's event stream dropped; reconnecting (try ${attempt} of ${retries})… The job ` +
+            "itself goes on on the server; its plots resume where they stopped."));
+        },
+      });
+    } catch (exc) {
+      if (exc.name === "AbortError") return;
+      this.stream.dataset.stream = "lost";
+      fill(this.stream, remedyBox(this.app, {
+        text: `live updates stopped: ${exc.message}`,
+        heading: "Not connected",
+        retry: { label: "Reconnect", run: () => this.reconnect() },
+      }));
+    }
+  }
+
+  /** After a lost stream: read the job again, then its trace or its stream. */
+  async reconnect() {
+    fill(this.stream, h("p", { class: "muted small" }, "Reconnecting…"));
+    try {
+      const job = await get(`jobs/${this.job.id}`, { signal: this.abort.signal });
+      await this.show(job);
+    } catch (exc) {
+      if (exc.name !== "AbortError") {
+        fill(this.stream, remedyBox(this.app, { text: `live updates stopped: ${exc.message}`,
+          heading: "Not connected", retry: { label: "Reconnect", run: () => this.reconnect() } }));
+      }
     }
   }
 
@@ -237,10 +282,20 @@ export class JobView {
     }
     const retry = this.onRetry && allows(this.session.role, "lims") ? {
       label: "Try again with the same settings",
-      run: () => {
+      run: async () => {
         const body = Object.fromEntries(REQUEST_FIELDS.filter((f) => job.params[f] !== undefined &&
           job.params[f] !== null).map((f) => [f, job.params[f]]));
-        this.onRetry(job.biopsy_id, body);
+        const go = await confirmMove({
+          title: `Reposition to reference ${job.biopsy_id} again?`,
+          lines: [`A new job with job ${job.id}'s settings: the robot moves the sample step by ` +
+            "step toward the reference's pose. The emergency stop (top right) halts it at any time."],
+          pairs: [["Method", String(job.params.method ?? "–")],
+            ["Tolerance", job.params.tol_t_mm == null ? "the method's default"
+              : `${micrometres(job.params.tol_t_mm)}, ${degrees(job.params.tol_r_deg)}`],
+            ["Most iterations", String(job.params.max_iterations ?? "–")]],
+          confirm: "Reposition again",
+        });
+        if (go) this.onRetry(job.biopsy_id, body);
       },
     } : null;
     fill(this.remedy, remedyBox(this.app, { text: job.reason ?? stateWords(job.state),

@@ -7,6 +7,9 @@ import { h } from "./dom.js";
 import { clearFault, homeRobot, moveBlocked } from "./robot.js";
 
 const RULES = [
+  { id: "connection", match: /does not answer|stream dropped|failed to fetch|network/i,
+    todo: "Check that octservo is running and that this computer reaches it, then reconnect " +
+      "(a running job goes on on the server meanwhile).", actions: ["retry"] },
   { id: "workspace", match: /outside-workspace|hexapod's workspace|travel limit/i,
     todo: "Home the robot, re-mount the sample closer to where its reference was taken " +
       "(simulator: put the sample back), then reposition again.", actions: ["home"] },
@@ -21,7 +24,7 @@ const RULES = [
   { id: "not-in-view", match: /sample-not-in-view|not fully in view|surface points were segmented/i,
     todo: "Put the sample fully inside the field of view (simulator: put the sample back), then " +
       "acquire again.", actions: [] },
-  { id: "servo", match: /stopped decreasing|oscillat|diverg|growing|too noisy|max(imum)? iterations/i,
+  { id: "servo", match: /stopped decreasing|oscillat|diverg|growing|too noisy|max(imum)? iterations|not converged after/i,
     todo: "Start again: with a larger tolerance, method PCA + ICP, or lower gains.",
     actions: ["retry"] },
   { id: "device", match: /:device$|not connected|did not answer|scanner failed/i,
