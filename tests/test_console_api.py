@@ -248,3 +248,20 @@ def test_an_iterations_point_counts_are_a_biopsys(api: Api) -> None:
     head = csv[0].split(",")
     at = head.index("n_points"), head.index("n_pca_points")
     assert [tuple(int(line.split(",")[i]) for i in at) for line in csv[1:]] == counts
+
+
+def test_the_db_scale_is_what_the_scanner_recorded_and_nothing_made_up() -> None:
+    from server.api.routers.console import intensity_scale
+
+    assert intensity_scale({}, max_count=255) is None  # no window recorded: no dB given
+    assert intensity_scale({"db_window": [5.0, 5.0]}, max_count=255) is None
+    thorlabs = intensity_scale({"db_window": [0.0, 70.0]}, max_count=65535)
+    assert thorlabs is not None and thorlabs.db_per_count == pytest.approx(70 / 65535)
+    assert "scanner's own dB scale" in thorlabs.zero_db and thorlabs.noise_floor_db is None
+    sim = {"db_window": [-10, 60], "db_reference": "the noise floor", "noise_floor_db": 1.5}
+    scale = intensity_scale(sim, max_count=255)
+    assert scale is not None and (scale.zero_db, scale.noise_floor_db) == ("the noise floor", 1.5)
+    # Replayed from a file: the file's window, and the device's 0 dB no longer claimed.
+    replayed = intensity_scale(sim | {"source_format": "thorlabs-oct"}, max_count=255)
+    assert replayed is not None and "file's own dB scale" in replayed.zero_db
+    assert replayed.noise_floor_db is None

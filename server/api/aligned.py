@@ -95,9 +95,7 @@ def aligned_plane(
     pts = _plane_points_mm(reference, axis, index)
     q = apply_T(T, pts.reshape(-1, 3)) / _pitch_mm(followup) - 0.5
     data = np.asarray(followup.data)
-    out = ndimage.map_coordinates(
-        data, q.T, order=1, mode="constant", cval=0.0, output=np.float32
-    )
+    out = ndimage.map_coordinates(data, q.T, order=1, mode="constant", cval=0.0, output=np.float32)
     return out.reshape(pts.shape[:2])
 
 

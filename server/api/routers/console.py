@@ -151,10 +151,15 @@ def intensity_scale(metadata: dict[str, Any], *, max_count: int) -> IntensitySca
         return None
     if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
         return None
-    floor = metadata.get("noise_floor_db")
-    zero = metadata.get("db_reference") or (
-        "the scanner's own dB scale (as its SDK reports intensity; not a calibrated level)"
-    )
+    floor, zero = metadata.get("noise_floor_db"), metadata.get("db_reference")
+    if metadata.get("source_format"):
+        # Read from a file: the window is the file's dB scale, whose 0 dB need not be the
+        # recording device's (a simulated volume written at 0-70 dB keeps its counts).
+        floor = zero = None
+        zero_default = "the file's own dB scale (as it stored intensity; not a calibrated level)"
+    else:
+        zero_default = "the scanner's own dB scale (as its SDK reports it; not a calibrated level)"
+    zero = zero or zero_default
     return IntensityScale(
         db_window=(lo, hi),
         db_per_count=(hi - lo) / max_count,
