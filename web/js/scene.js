@@ -42,7 +42,9 @@ export function scenePanel() {
     h("ul", { class: "legend" }, LEGEND.map(([cls, text], i) =>
       h("li", { dataset: { legend: cls.replace("swatch-", "") }, hidden: i === FOLLOWUP },
         h("span", { class: `swatch ${cls}` }), text))),
-    h("p", { class: "muted small" }, "Also shown: the OCT field of view (box), the reference and ",
-      "current sample frames (axes) and the platform. Drag to turn, scroll to zoom."),
+    h("p", { class: "muted small" }, "The reference cloud is the running job's, else the rig's ",
+      "newest reference (none before the first is acquired). Also shown: the OCT field of view ",
+      "(box), the reference and current sample frames (axes) and the platform. Drag to turn, ",
+      "scroll to zoom; Reset View frames the reference."),
     note);
 }
