@@ -4,6 +4,7 @@ Without a token, the console's data, the API and /viewer/ all refuse."""
 
 from __future__ import annotations
 
+import io
 from collections.abc import Iterator
 from http.cookies import SimpleCookie
 
@@ -22,6 +23,7 @@ from api_testkit import (
 )
 from console_testkit import console_app
 from fastapi.testclient import TestClient
+from PIL import Image
 
 from server.api.auth import COOKIE_NAME
 from server.api.routers.console import FOLLOWUP_NODE
@@ -33,6 +35,8 @@ CONSOLE_ROUTES: dict[tuple[str, str], str | None] = {
     ("POST", "/api/v1/session"): "viewer",
     ("DELETE", "/api/v1/session"): None,
     ("GET", "/api/v1/biopsies/{biopsy_id}/grid"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/slices"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/map"): "viewer",
     ("POST", "/api/v1/scene/followup"): "lims",
 }
 
@@ -50,6 +54,8 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
         assert job.status_code == 202, job.text
         events = follow_events(api, job.json()["id"])
         api.ids = ids | {"followup": events[-1]["data"]["followup_biopsy_id"]}  # type: ignore[attr-defined]
+        api.ids["job"] = job.json()["id"]  # type: ignore[attr-defined]
+        api.events = events  # type: ignore[attr-defined]
         yield api
 
 
@@ -69,7 +75,8 @@ def test_console_routes_refuse_missing_wrong_and_weak_tokens(
     api: Api, route: tuple[str, str], role: str
 ) -> None:
     method, path = route
-    url = path.replace("{biopsy_id}", str(api.ids["biopsy"]))  # type: ignore[attr-defined]
+    which = "followup" if "/comparison/" in path else "biopsy"  # a reference answers 409
+    url = path.replace("{biopsy_id}", str(api.ids[which]))  # type: ignore[attr-defined]
     body = {"json": {"biopsy_id": None}} if method == "POST" and "scene" in path else {}
     api.client.cookies.clear()
     assert_problem(api.request(method, url, role=None, **body), 401)
@@ -161,6 +168,46 @@ def test_grid_gives_the_slice_ranges(api: Api) -> None:
             api.get(f"/api/v1/biopsies/{bid}/slices?axis={axis}&index={n}", role="viewer"), 422
         )
     assert_problem(api.get("/api/v1/biopsies/999999/grid", role="viewer"), 404)
+    # The counts' dB scale, as the simulated scanner recorded it, and what its 0 dB is.
+    scale = grid["intensity"]
+    assert scale["db_window"] == [-10.0, 60.0] and scale["max_count"] == 255
+    assert scale["db_per_count"] == pytest.approx(70 / 255)
+    assert "noise floor" in scale["zero_db"] and scale["noise_floor_db"] is not None
+
+
+def test_comparison_images_on_the_references_pixels(api: Api) -> None:
+    fu, ref = api.ids["followup"], api.ids["biopsy"]  # type: ignore[attr-defined]
+    c = api.get(f"/api/v1/biopsies/{fu}/comparison", role="viewer").json()
+    assert c["colour_scale_mm"] == pytest.approx(max(c["distances"]["p95_mm"], 0.020))
+    for axis, index in (("y", 50), ("x", 10), ("enface", 120), ("surface", None)):
+        q = f"axis={axis}" + ("" if index is None else f"&index={index}")
+        ref_png = api.get(f"/api/v1/biopsies/{ref}/slices?{q}", role="viewer")
+        size = Image.open(io.BytesIO(ref_png.content)).size
+        for view in ("overlay", "difference", "followup"):
+            r = api.get(f"/api/v1/biopsies/{fu}/comparison/slices?{q}&view={view}", role="viewer")
+            assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+            assert Image.open(io.BytesIO(r.content)).size == size, (axis, view)
+    overlay = np.asarray(
+        Image.open(
+            io.BytesIO(
+                api.get(
+                    f"/api/v1/biopsies/{fu}/comparison/slices?axis=surface", role="viewer"
+                ).content
+            )
+        ).convert("RGB")
+    )
+    assert (overlay[..., 1] != overlay[..., 0]).any()  # green is the follow-up's, not a copy
+    assert_problem(api.get(f"/api/v1/biopsies/{ref}/comparison/slices", role="viewer"), 409)
+    assert_problem(
+        api.get(f"/api/v1/biopsies/{fu}/comparison/slices?axis=enface&index=9999", role="viewer"),
+        422,
+    )
+    assert_problem(api.get(f"/api/v1/biopsies/{fu}/comparison/slices?view=x", role="viewer"), 422)
+    m = api.get(f"/api/v1/biopsies/{fu}/comparison/map", role="viewer")
+    assert m.status_code == 200 and m.headers["content-type"] == "image/png"
+    nx, ny, _ = get_preset("quarter").shape
+    assert Image.open(io.BytesIO(m.content)).size == (nx, ny)  # x across, y down, 80 µm
+    assert_problem(api.get(f"/api/v1/biopsies/{ref}/comparison/map", role="viewer"), 409)
 
 
 def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
@@ -185,3 +232,36 @@ def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
     r = api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": None})
     assert r.status_code == 204
     assert not handle.visible
+
+
+def test_an_iterations_point_counts_are_a_biopsys(api: Api) -> None:
+    """Trace, events and CSV: n_points the surface points kept (a biopsy's count, the cloud
+    it would store), n_pca_points the PCA's share of them (a biopsy's quality.n_pca_points)."""
+    job = api.ids["job"]  # type: ignore[attr-defined]
+    rows = api.get(f"/api/v1/jobs/{job}/trace", role="viewer").json()["rows"]
+    counts = [(r["n_points"], r["n_pca_points"]) for r in rows]
+    assert counts and all(0 < pca <= kept for kept, pca in counts)
+    assert any(pca < kept for kept, pca in counts)  # the detail kept for ICP adds points
+    live = [e["data"] for e in api.events if e["event"] == "iteration"]  # type: ignore[attr-defined]
+    assert [(d["n_points"], d["n_pca_points"]) for d in live] == counts
+    csv = api.get(f"/api/v1/jobs/{job}/trace?format=csv", role="viewer").text.splitlines()
+    head = csv[0].split(",")
+    at = head.index("n_points"), head.index("n_pca_points")
+    assert [tuple(int(line.split(",")[i]) for i in at) for line in csv[1:]] == counts
+
+
+def test_the_db_scale_is_what_the_scanner_recorded_and_nothing_made_up() -> None:
+    from server.api.routers.console import intensity_scale
+
+    assert intensity_scale({}, max_count=255) is None  # no window recorded: no dB given
+    assert intensity_scale({"db_window": [5.0, 5.0]}, max_count=255) is None
+    thorlabs = intensity_scale({"db_window": [0.0, 70.0]}, max_count=65535)
+    assert thorlabs is not None and thorlabs.db_per_count == pytest.approx(70 / 65535)
+    assert "scanner's own dB scale" in thorlabs.zero_db and thorlabs.noise_floor_db is None
+    sim = {"db_window": [-10, 60], "db_reference": "the noise floor", "noise_floor_db": 1.5}
+    scale = intensity_scale(sim, max_count=255)
+    assert scale is not None and (scale.zero_db, scale.noise_floor_db) == ("the noise floor", 1.5)
+    # Replayed from a file: the file's window, and the device's 0 dB no longer claimed.
+    replayed = intensity_scale(sim | {"source_format": "thorlabs-oct"}, max_count=255)
+    assert replayed is not None and "file's own dB scale" in replayed.zero_db
+    assert replayed.noise_floor_db is None
