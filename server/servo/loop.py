@@ -294,8 +294,11 @@ class ServoLoop:
                 # The reference's share, on a grid with fewer A-scans: as many fewer points.
                 share = ascans(pattern) / ascans(self._own_pattern)
                 need = max(p.min_points, int(min_points * share))
-            if q.n_points < need:
-                return end("failed", f"too few points: {q.n_points} < {need} (sample lost?)")
+            # Like with like: the reference's n_points counts its kept cloud (with the detail
+            # for ICP), so the current scan's kept cloud is what is compared, not its PCA share.
+            n_kept = len(estimate.points_mm)
+            if n_kept < need:
+                return end("failed", f"too few points: {n_kept} < {need} (sample lost?)")
             bringing_in = False
             if q.touches_fov_border:
                 if plan is None:
