@@ -64,7 +64,7 @@ class KinematicRig:
         return PoseEstimate(
             T_oct_sample=self.true_T_oct_sample(),
             quality=quality,
-            points_mm=np.zeros((0, 3)),
+            points_mm=np.zeros((self.n_points, 3)),  # the kept cloud the loop counts
             method="truth",
             timings_s={"total": 0.0},
         )
