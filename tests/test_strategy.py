@@ -47,14 +47,42 @@ def test_coarse_scans_never_earn_the_verdict() -> None:
         assert p.update(np.zeros(6), pattern=COARSE) == "running"
 
 
-def test_verdict_needs_consecutive_reference_scans_within_tolerance() -> None:
-    p = plan(n_verify=2)
+def test_verdict_needs_consecutive_reference_scans_within_tolerance_without_holding() -> None:
+    p = plan(n_verify=2, hold_to_verify=False)
     p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)  # near: the reference's pattern next
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"
     assert p.update([0.003, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"  # breaks the series
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "converged"
     assert "2 consecutive scans" in p.why and "full" in p.why
+    assert not p.hold
+
+
+def test_held_scans_at_rest_give_the_verdict_by_their_mean() -> None:
+    """Near the goal the platform holds still: two scans of one pose whose mean is within
+    tolerance make the verdict though one alone is not (noise about a pose within it)."""
+    p = plan(n_verify=2, max_held=3)
+    p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
+    assert p.update([0.0025, 0, 0, 0, 0, 0.03], pattern=FULL) == "running"  # 1.5 tol: held
+    assert p.hold and p.held_mean_error() is None
+    assert p.update([0.001, 0, 0, 0, 0, 0.005], pattern=FULL) == "converged"  # mean 0.0175°
+    assert "mean of 2 scans" in p.why and "at rest" in p.why
+
+
+def test_held_scans_that_miss_step_by_their_mean_and_far_ones_are_not_held() -> None:
+    p = plan(n_verify=2, max_held=3)
+    p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
+    far = [0.0, 0, 0, 0, 0, 0.08]  # 4 tolerances: stepped by at once
+    assert p.update(far, pattern=FULL, feature_error=far) == "running"
+    assert not p.hold and p.held_mean_error() is None
+    errors = ([0, 0, 0, 0, 0, 0.03], [0, 0, 0, 0, 0, 0.045], [0, 0, 0, 0, 0, 0.03])
+    for k, e in enumerate(errors):  # each within 3x, their mean (0.035°) not within
+        assert p.update(e, pattern=FULL, feature_error=np.asarray(e) * 2) == "running"
+        assert p.hold == (k < 2)
+    np.testing.assert_allclose(p.held_mean_error(), [0, 0, 0, 0, 0, 0.07])  # feature errors'
+    # After the step: a new series (the scans before the move measured another pose).
+    assert p.update([0, 0, 0, 0, 0, 0.025], pattern=FULL) == "running" and p.hold
+    assert p.update([0, 0, 0, 0, 0, 0.01], pattern=FULL) == "converged"
 
 
 def test_noise_above_tolerance_at_the_reference_pattern_fails_as_stalled() -> None:

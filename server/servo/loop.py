@@ -324,17 +324,25 @@ class ServoLoop:
                     lambda_t = lambda_r = f / self.dt_s  # λΔt = f
             v_o, omega_o = sample_twist(e, lambda_t=lambda_t, lambda_r=lambda_r)
             status = "running"
+            hold = False  # the fast plan's verification: the platform stays still for a scan
             if verdict.accepted and not bringing_in:
                 last_error = error
                 if plan is not None:
                     status = plan.update(
-                        error, pattern=pattern or self._own_pattern, step_scale=last_scale
+                        error,
+                        pattern=pattern or self._own_pattern,
+                        step_scale=last_scale,
+                        feature_error=e,
                     )
+                    hold = plan.hold
+                    e_held = plan.held_mean_error()  # a hold ended: step by the held scans' mean
+                    if e_held is not None:
+                        v_o, omega_o = sample_twist(e_held, lambda_t=lambda_t, lambda_r=lambda_r)
                 else:
                     status = tracker.update(e, step_scale=last_scale)
             done = status != "running" or self._stop.is_set() or not verdict.accepted
             move_t, move_r, scale = np.zeros(3), np.zeros(3), 0.0
-            if not done:
+            if not done and not hold:
                 move_t, move_r, scale = self._step(estimate.T_oct_sample, v_o, omega_o)
             if bringing_in:
                 gate.forget()
@@ -411,7 +419,7 @@ class ServoLoop:
             if status != "running":
                 fix = remedy(status, method=p.method)
                 return end("failed", f"{why}; {fix}" + ("" if changed is None else f"; {changed}"))
-            if scale == 0.0:
+            if scale == 0.0 and not hold:
                 return end("failed", self._blocked_words(estimate.T_oct_sample, v_o, omega_o))
         return end("failed", f"not converged after {p.max_iterations} iterations")
 

@@ -40,6 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.presets import ScanPreset
+from server.geometry.transforms import FloatArray
 
 Strategy = Literal["paper", "fast"]
 FastStatus = Literal["running", "converged", "stalled", "diverging"]
@@ -64,7 +65,23 @@ class FastParams:
     tolerance: the coarse pattern's estimate is good to about 0.01–0.02° (pca+icp, rig
     realism, 80 µm pitch), so the first full scan usually starts the verdict's series."""
     n_verify: int = 2
-    """Consecutive reference-pattern estimates within tolerance that make the verdict."""
+    """Reference-pattern estimates that make the verdict: with ``hold_to_verify``, at least
+    this many scans of the platform at rest whose mean error is within tolerance; without,
+    this many consecutive ones each within it."""
+    hold_to_verify: bool = True
+    """Near the goal, hold the platform still between reference-pattern scans (up to
+    ``max_held``) and judge and step by their mean: scans of one still pose measure the same
+    error, their mean has 1/√k of one scan's noise, and the step it commands leaves as much
+    less error. A dead-beat step after every scan instead passes each scan's noise into the
+    pose and the next scan adds its own (twice a scan's variance): for the ant at the half
+    preset (its roll scatters by 0.07° a scan, static) a verdict at 0.05° came in ~half the
+    runs; held, ~9 in 10 in a model with the measured noise, in fewer scans."""
+    max_held: int = 3
+    """Scans at rest after which the platform steps by their mean (when they did not earn
+    the verdict)."""
+    hold_within: float = 3.0
+    """A scan beyond this many tolerances is not held: the platform steps by it at once
+    (the error is real, or the scan an outlier that the mean must not absorb)."""
     max_verify: int = 8
     """Reference-pattern scans near the goal (within the coarse thresholds) without a verdict
     after which the job fails."""
@@ -91,6 +108,8 @@ class FastParams:
                 raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
         if self.n_verify < 1 or self.max_verify < self.n_verify:
             raise ValueError("need 1 <= n_verify <= max_verify")
+        if self.hold_to_verify and not self.n_verify <= self.max_held <= self.max_verify:
+            raise ValueError("need n_verify <= max_held <= max_verify")
 
 
 def ascans(pattern: ScanPreset) -> int:
@@ -125,11 +144,20 @@ class FastPlan:
         """On the reference's pattern, earning the verdict (after the coarse scans)."""
         self._within = 0
         self._verify_scans = 0
+        # Reference-pattern scans count toward ``max_verify`` once the verification began:
+        # after the coarse scans; without a coarse pattern (the reference's is scanned from
+        # the start) from the first scan near the goal, so the approach does not use them up.
+        self._near_seen = self.coarse is not None
         self._grow = 0
         self._last: tuple[str, float] | None = None
         self._coarse_best = math.inf
         self._grow_from = math.inf
         self._coarse_idle = 0
+        self._held: list[tuple[FloatArray, FloatArray]] = []
+        """(pose error, feature error) of the scans since the platform last moved."""
+        self._step: FloatArray | None = None
+        self.hold = False
+        """After the last ``update``: keep the platform still for the next scan."""
         self.why = ""
 
     def pattern(self) -> ScanPreset:
@@ -143,14 +171,28 @@ class FastPlan:
             return None
         return self.params.changed_step_fraction if changed else self.params.step_fraction
 
+    def held_mean_error(self) -> FloatArray | None:
+        """The feature error the step after the last ``update`` follows when that update ended
+        a hold: the mean over the scans held at rest; None: the scan's own."""
+        return self._step
+
     def update(
-        self, error: npt.ArrayLike, *, pattern: ScanPreset, step_scale: float = 1.0
+        self,
+        error: npt.ArrayLike,
+        *,
+        pattern: ScanPreset,
+        step_scale: float = 1.0,
+        feature_error: npt.ArrayLike | None = None,
     ) -> FastStatus:
         """Judge an accepted estimate's error (t mm x3, θu deg x3) taken on ``pattern``, and
-        choose the next pattern. ``step_scale``: the factor the step before it was shortened
-        by (speed, largest step, envelope): a shortened step cannot halve the error, so it
-        does not count against the coarse pattern's patience."""
+        choose the next pattern and whether to hold (``hold``). ``step_scale``: the factor the
+        step before it was shortened by (speed, largest step, envelope): a shortened step
+        cannot halve the error, so it does not count against the coarse pattern's patience.
+        ``feature_error``: the control's error of the same scan (the law's e), averaged with
+        the pose error over the scans held at rest."""
         e = np.asarray(error, dtype=np.float64)
+        e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
+        self.hold, self._step = False, None
         t_mm, r_deg = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
         norm = max(t_mm / self.tol[0], r_deg / self.tol[1])  # in tolerances
         on_reference = pattern == self.reference_pattern
@@ -170,25 +212,38 @@ class FastPlan:
             )
             return "diverging"
         if on_reference and self._verifying:
-            self._verify_scans += 1
-            self._within = self._within + 1 if norm <= 1.0 else 0
-            if self._within >= self.params.n_verify:
-                self.why = (
-                    f"{self._within} consecutive scans on the reference's pattern "
-                    f"({pattern.name}) within {self.tol[0] * 1000:g} µm and {self.tol[1]:g}° "
-                    f"(last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
-                )
-                return "converged"
+            self._near_seen = self._near_seen or not far
+            self._verify_scans += 1 if self._near_seen else 0
+            if self.params.hold_to_verify:
+                status = self._judge_held(e, e_feature, norm, pattern)
+                if status is not None:
+                    return status
+            else:
+                self._within = self._within + 1 if norm <= 1.0 else 0
+                if self._within >= self.params.n_verify:
+                    self.why = (
+                        f"{self._within} consecutive scans on the reference's pattern "
+                        f"({pattern.name}) within {self.tol[0] * 1000:g} µm and "
+                        f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
+                    )
+                    return "converged"
             if self._verify_scans >= self.params.max_verify:
+                criterion = (
+                    f"a mean of {self.params.n_verify}-{self.params.max_held} scans at rest"
+                    if self.params.hold_to_verify
+                    else f"{self.params.n_verify} in a row"
+                )
                 self.why = (
                     f"{self._verify_scans} scans on the reference's pattern without "
-                    f"{self.params.n_verify} in a row within {self.tol[0] * 1000:g} µm and "
+                    f"{criterion} within {self.tol[0] * 1000:g} µm and "
                     f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
                     "at this pattern is noisier than the tolerance"
                 )
+                self.hold = False
                 return "stalled"
         else:
             self._within = 0  # consecutive: a coarse scan between breaks the series
+            self._held.clear()
         if pattern == self.coarse:
             if norm < 0.5 * self._coarse_best:
                 self._coarse_best, self._coarse_idle = norm, 0
@@ -204,3 +259,30 @@ class FastPlan:
             self._verifying = not far or self.coarse is None or coarse_done
         self._next = self.reference_pattern if self._verifying else self.coarse  # type: ignore[assignment]
         return "running"
+
+    def _judge_held(
+        self, e: FloatArray, e_feature: FloatArray, norm: float, pattern: ScanPreset
+    ) -> FastStatus | None:
+        """The verdict from the scans held at rest (this one added), and whether to hold on;
+        None: not converged yet."""
+        if norm > self.params.hold_within:
+            self._held.clear()  # far: step by this scan at once
+            return None
+        self._held.append((e, e_feature))
+        mean = np.mean([h[0] for h in self._held], axis=0)
+        t_mm, r_deg = float(np.linalg.norm(mean[:3])), float(np.linalg.norm(mean[3:]))
+        n = len(self._held)
+        if n >= self.params.n_verify and max(t_mm / self.tol[0], r_deg / self.tol[1]) <= 1.0:
+            self.why = (
+                f"the mean of {n} scans on the reference's pattern ({pattern.name}) with the "
+                f"platform at rest within {self.tol[0] * 1000:g} µm and {self.tol[1]:g}° "
+                f"({t_mm * 1000:.1f} µm, {r_deg:.3f}°; each within "
+                f"{self.params.hold_within:g}x the tolerance)"
+            )
+            return "converged"
+        if n >= self.params.max_held:
+            self._step = np.mean([h[1] for h in self._held], axis=0)
+            self._held.clear()
+        else:
+            self.hold = True
+        return None

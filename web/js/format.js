@@ -29,8 +29,13 @@ export function criterionWords(p) {
   const tol = `|t| ≤ ${micrometres(p.tol_t_mm)} and |θu| ≤ ${degrees(p.tol_r_deg)}`;
   if (p.strategy === "fast") {
     const n = p.fast?.n_verify ?? 2;
-    return `${n} consecutive scans on the reference's full pattern with error norms within ` +
-      `${tol} (coarse scans while far never count)`;
+    if (p.fast?.hold_to_verify === false) {
+      return `${n} consecutive scans on the reference's full pattern with error norms within ` +
+        `${tol} (coarse scans while far never count)`;
+    }
+    const m = p.fast?.max_held ?? 3;
+    return `the mean error of ${n}–${m} scans on the reference's full pattern, the platform ` +
+      `held still between them, within ${tol} (coarse scans while far never count)`;
   }
   return p.convergence === "mean"
     ? `the mean of the last ${k} error norms within ${tol}, and the last one too`
