@@ -95,12 +95,15 @@ class IcpParams:
     wait for that threshold to hold still within a run."""
     scale: ScaleFitParams = dataclasses.field(default_factory=ScaleFitParams)
     fast: bool = True
-    """The fast path (issue 11; the same pose as the full path, see tests/test_icp_speed.py):
-    in the steady state the finest scale straight from the warm start (``fine_first_*``);
-    else a coarse scale stops once its iterations stop moving the pose (``coarse_step_*``),
-    and a candidate that starts within ``same_basin_*`` of an earlier one's coarse result
-    is not run. False: the full path (every scale to its iteration count or Open3D's 1e-9
-    criteria, every candidate): the oracle."""
+    """The fast path (issue 11). The same pose as the full path: identical on the clouds of
+    tests/test_icp_speed.py; on the rig's scans of the fly (full preset, 64 estimates held
+    and stepped) within 0.06 µm and 0.004° (a coarse scan's: 0.2 µm, 0.014°), under their
+    scan-to-scan noise (0.007°; 0.03°): the finest scale started elsewhere can stop at a
+    neighbouring minimum. In the steady state, the finest scale straight from the warm
+    start (``fine_first_*``); else a coarse scale stops once its iterations stop moving the
+    pose (``coarse_step_*``), and a candidate that starts within ``same_basin_*`` of an
+    earlier one's coarse result is not run. False: the full path (every scale to its
+    iteration count or Open3D's 1e-9 criteria, every candidate): the oracle."""
     step_chunk: int = 3
     """Iterations before the first step check, doubled after each (every Open3D call
     rebuilds the target's KD-tree)."""
