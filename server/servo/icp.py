@@ -27,6 +27,12 @@ Initialisation (``refine_pose``): the PCA frame of the current cloud can flip (a
 an axis swap) when the sample has changed, so a PCA initialisation whose rotation disagrees
 with the previous estimate's is never used; without a previous estimate, the PCA frame's
 sign flips are tried too. All candidates run the coarse scales; the best fit goes on.
+
+Speed (issue 11, ``IcpParams.fast``; ``fast=False`` keeps the path above as the oracle): with
+a previous estimate the finest scale runs straight from the first candidate when it starts
+close (the steady state); the coarse scales stop once they no longer move the pose (they
+end in a limit cycle that Open3D's criteria never stop), and a candidate that starts where
+an earlier one's coarse scales ended is not run again.
 """
 
 from __future__ import annotations
