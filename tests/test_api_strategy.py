@@ -23,7 +23,7 @@ def test_a_fast_repositioning_converges_on_the_references_pattern(tmp_path: Path
         events = follow_events(api, job_id)
         final = events[-1]["data"]
         assert final["state"] == "converged", final
-        assert "the platform at rest" in final["reason"], final["reason"]
+        assert "consecutive scans on the reference's pattern (half)" in final["reason"]
         job = api.get(f"/api/v1/jobs/{job_id}", role="viewer").json()
         assert job["params"]["strategy"] == "fast"
         assert (job["params"]["tol_t_mm"], job["params"]["tol_r_deg"]) == (0.005, 0.05)

@@ -145,11 +145,10 @@ def test_operator_repositions_and_stops_in_the_browser(
         page.wait_for_selector("section.job[data-state=converged]", timeout=60_000)
     assert shown.value.status == 204
     state = page.locator("section.job .state")
-    # The console asks for the fast strategy: the verdict from full scans at rest.
-    assert state.inner_text().startswith("Converged: the mean of "), state.inner_text()
-    assert "with the platform at rest" in state.inner_text()
+    # The console asks for the fast strategy: the verdict from full scans in a row.
+    assert state.inner_text().startswith("Converged: 2 consecutive scans on the reference's")
     assert (
-        "Criterion: converged means the mean error of 2–3 scans on the reference's full pattern"
+        "Criterion: converged means 2 consecutive scans"
         in page.locator("section.job .criterion").inner_text()
     )
     n = int(job_attr(page, "iterations") or 0)

@@ -48,7 +48,7 @@ def test_coarse_scans_never_earn_the_verdict() -> None:
 
 
 def test_verdict_needs_consecutive_reference_scans_within_tolerance_without_holding() -> None:
-    p = plan(n_verify=2, hold_to_verify=False)
+    p = plan(n_verify=2)  # the default: no holding
     p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)  # near: the reference's pattern next
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"
     assert p.update([0.003, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"  # breaks the series
@@ -61,7 +61,7 @@ def test_verdict_needs_consecutive_reference_scans_within_tolerance_without_hold
 def test_held_scans_at_rest_give_the_verdict_by_their_mean() -> None:
     """Near the goal the platform holds still: two scans of one pose whose mean is within
     tolerance make the verdict though one alone is not (noise about a pose within it)."""
-    p = plan(n_verify=2, max_held=3)
+    p = plan(n_verify=2, max_held=3, hold_to_verify=True)
     p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
     assert p.update([0.0025, 0, 0, 0, 0, 0.03], pattern=FULL) == "running"  # 1.5 tol: held
     assert p.hold and p.held_mean_error() is None
@@ -70,7 +70,7 @@ def test_held_scans_at_rest_give_the_verdict_by_their_mean() -> None:
 
 
 def test_held_scans_that_miss_step_by_their_mean_and_far_ones_are_not_held() -> None:
-    p = plan(n_verify=2, max_held=3)
+    p = plan(n_verify=2, max_held=3, hold_to_verify=True)
     p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
     far = [0.0, 0, 0, 0, 0, 0.08]  # 4 tolerances: stepped by at once
     assert p.update(far, pattern=FULL, feature_error=far) == "running"
@@ -186,6 +186,26 @@ def test_fast_converges_in_far_fewer_scans_with_the_verdict_on_full_scans(trial)
     # A full scan is 16x a coarse one: the full scans are what a pathologist waits for.
     assert scans.count("full") <= len(paper_scans) / 3, (scans, len(paper_scans))
     assert [r.pattern for r in fast.records] == scans
+
+
+def test_a_loop_that_holds_to_verify_keeps_the_platform_still_and_judges_the_mean() -> None:
+    """hold_to_verify in the loop: the scans that end in the verdict are taken with the
+    platform still (no move between them, no 'blocked' failure for the zero step), and the
+    verdict is their mean's; the truth is then within 3x the tolerance."""
+    trial = TRIALS[2]
+    noise = {"full": (0.0015, 0.015), "full/4": (0.01, 0.1)}  # ~ the tolerance at full
+    rig = PatternKinematicRig(trial["initial_pose"], noise=noise)
+    loop = make_loop(
+        rig, trial["reference_pose"], strategy="fast", fast=FastParams(hold_to_verify=True)
+    )
+    result = loop.run()
+    assert result.state == "converged", result.reason
+    assert "at rest" in result.reason
+    held = [r for r in result.records if r.pattern == "full" and r.step_scale == 0.0]
+    assert len(held) >= 2 and result.records[-1].step_scale == 0.0
+    assert all(not r.move_translation_mm.any() for r in held)
+    true = pose_error(pose_to_T(trial["reference_pose"]), rig.true_T_oct_sample())
+    assert np.linalg.norm(true[:3]) < 3 * TOL[0] and np.linalg.norm(true[3:]) < 3 * TOL[1]
 
 
 def test_fast_never_converges_on_a_reference_pattern_noisier_than_the_tolerance() -> None:

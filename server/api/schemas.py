@@ -369,9 +369,8 @@ class RepositionRequest(Request):
         default="paper",
         description="paper: the paper's law and gains, a scan of the reference's grid every "
         "iteration, the verdict on the mean of the last k_converged norms; fast: coarse scans "
-        "while far, dead-beat steps while the estimate is trusted, the verdict from the mean of "
-        "2-3 scans on the reference's grid with the platform held still between them (pca+icp's "
-        "default tolerance 5 µm / 0.05°; "
+        "while far, dead-beat steps while the estimate is trusted, the verdict from two "
+        "consecutive scans on the reference's grid (pca+icp's default tolerance 5 µm / 0.05°; "
         "the gains serve only while the estimate is not trusted): several times less rig "
         "time. The console asks for fast",
     )

@@ -68,14 +68,18 @@ class FastParams:
     """Reference-pattern estimates that make the verdict: with ``hold_to_verify``, at least
     this many scans of the platform at rest whose mean error is within tolerance; without,
     this many consecutive ones each within it."""
-    hold_to_verify: bool = True
+    hold_to_verify: bool = False
     """Near the goal, hold the platform still between reference-pattern scans (up to
     ``max_held``) and judge and step by their mean: scans of one still pose measure the same
-    error, their mean has 1/√k of one scan's noise, and the step it commands leaves as much
-    less error. A dead-beat step after every scan instead passes each scan's noise into the
-    pose and the next scan adds its own (twice a scan's variance): for the ant at the half
-    preset (its roll scatters by 0.07° a scan, static) a verdict at 0.05° came in ~half the
-    runs; held, ~9 in 10 in a model with the measured noise, in fewer scans."""
+    error, their mean has 1/√k of one scan's noise. In a model with the ant's roll scatter
+    (0.07° a scan, half preset) it raised the runs that earn a 0.05° verdict within eight
+    scans from 0.47 to 0.89. Measured, it did not pay: the paper's trials at ``rig``, fast,
+    pca+icp, 9/10 with it and without at both presets (the ant that fails scatters by ~0.1°
+    a scan at rest in the loop, beyond what three scans average away), the changed set 11/12
+    against 12/12 (half), and at the full preset its verdicts came at poses 0.003-0.036° off
+    against 0.001-0.009° without, median rig time 13.9 s against 12.2 s: holding keeps the
+    pose the coarse scans left, while a dead-beat step after each full scan corrects it
+    with the full pattern's estimate. Off by default; a request may ask for it."""
     max_held: int = 3
     """Scans at rest after which the platform steps by their mean (when they did not earn
     the verdict)."""

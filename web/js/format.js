@@ -29,7 +29,7 @@ export function criterionWords(p) {
   const tol = `|t| ≤ ${micrometres(p.tol_t_mm)} and |θu| ≤ ${degrees(p.tol_r_deg)}`;
   if (p.strategy === "fast") {
     const n = p.fast?.n_verify ?? 2;
-    if (p.fast?.hold_to_verify === false) {
+    if (p.fast?.hold_to_verify !== true) {
       return `${n} consecutive scans on the reference's full pattern with error norms within ` +
         `${tol} (coarse scans while far never count)`;
     }
