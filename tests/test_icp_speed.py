@@ -13,7 +13,8 @@ import synth  # tests/synth.py (pytest puts tests/ on the path)
 
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import invert_T
-from server.servo.icp import IcpParams, IcpResult, ReferenceModel, disagreement, refine_pose
+from server.servo.icp import IcpParams, IcpResult, ReferenceModel, disagreement
+from server.servo.icp_pose import refine_pose
 
 MAX_UM, MAX_DEG = 0.3, 0.003
 

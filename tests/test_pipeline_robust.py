@@ -15,7 +15,8 @@ from server.devices.presets import PRESETS
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import make_T
 from server.servo.estimator import PoseEstimator
-from server.servo.icp import IcpParams, ReferenceModel, refine_pose
+from server.servo.icp import IcpParams, ReferenceModel
+from server.servo.icp_pose import refine_pose
 from server.servo.segmentation import SegmentationParams, detect_surface
 from server.servo.surface import extract_surface, noise_floor
 from tests import synth

@@ -18,7 +18,8 @@ from server.devices.presets import PRESETS
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import apply_T, invert_T, make_T
 from server.servo.estimator import PoseEstimator, make_reference
-from server.servo.icp import IcpParams, ReferenceModel, initialisations, refine_pose, register
+from server.servo.icp import IcpParams, ReferenceModel, register
+from server.servo.icp_pose import initialisations, refine_pose
 from server.servo.segmentation import (
     Plane,
     SegmentationParams,

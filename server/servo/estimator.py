@@ -21,7 +21,8 @@ import numpy.typing as npt
 from server.devices.interfaces import Volume
 from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
-from server.servo.icp import IcpParams, IcpResult, ReferenceModel, refine_pose
+from server.servo.icp import IcpParams, IcpResult, ReferenceModel
+from server.servo.icp_pose import refine_pose
 from server.servo.segmentation import (
     Segmentation,
     SegmentationParams,
@@ -195,7 +196,7 @@ class PoseEstimator:
         self.min_eigen_ratio = min_eigen_ratio
         # The last estimate this estimator returned: when the caller passes it back as the
         # previous one, its PCA-to-object offset carries the new PCA frame into the
-        # reference's convention, following the motion since (see icp.initialisations).
+        # reference's convention, following the motion since (see icp_pose.initialisations).
         self._last: PoseEstimate | None = None
         # The surface threshold of the last volume: kept while the noise floor stays put.
         self._threshold: int | None = None
