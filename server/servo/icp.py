@@ -33,9 +33,12 @@ from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, theta_u
+from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
 
 _reg = o3d.pipelines.registration
+_NORMAL_MAX_NN = 30
+"""Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +66,12 @@ class IcpParams:
     unless that would leave fewer than ``min_kept_fraction`` of them."""
     min_kept_fraction: float = 0.3
     """Share of the points the steepness filter keeps at least (the flattest ones)."""
+    source_normals: Literal["grid", "open3d"] = "grid"
+    """How the current cloud's normals (the steepness filter's only use of them: point-to-plane
+    ICP uses the reference's) are found: "grid", Open3D's neighbourhood (``normal_radius_mm``,
+    30 nearest) walked on the A-scan grid the cloud comes off (``icp_normals``, ~3x faster;
+    the same kept points on the rig's scans), or Open3D's own ``estimate_normals``, the oracle
+    and the fallback for a cloud off a grid."""
     max_fine_points: int = 20000
     """The finest scale's current cloud is subsampled (every k-th point) beyond this."""
     max_init_disagreement_deg: float = 30.0
@@ -172,7 +181,7 @@ def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCl
 
 def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
     pc.estimate_normals(
-        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=30)
+        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
     )
     # Towards the scanner (-z): not needed by point-to-plane, but by viewers.
     pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
@@ -181,11 +190,15 @@ def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometr
 
 def _not_steep(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
     """The points (with normals) of faces no steeper than ``max_incidence_deg``."""
-    cos_z = np.abs(np.asarray(pc.normals)[:, 2])
+    return pc.select_by_index(_flat_enough(np.abs(np.asarray(pc.normals)[:, 2]), params))
+
+
+def _flat_enough(cos_z: FloatArray, params: IcpParams) -> npt.NDArray[np.intp]:
+    """Indices of the points whose normal's |cos| to the z axis passes ``_not_steep``."""
     limit = math.cos(math.radians(params.max_incidence_deg))
     if np.mean(cos_z >= limit) < params.min_kept_fraction:
         limit = float(np.quantile(cos_z, 1.0 - params.min_kept_fraction))
-    return pc.select_by_index(np.flatnonzero(cos_z >= limit))
+    return np.flatnonzero(cos_z >= limit)
 
 
 class ReferenceModel:
@@ -260,7 +273,8 @@ class SourceClouds:
     coarse: o3d.geometry.PointCloud
     """Downsampled, all of it: the coarse scales need every constraint to stay stable."""
     fine: o3d.geometry.PointCloud
-    """Full density (up to ``max_fine_points``), steep faces left out: for accuracy."""
+    """Full density (up to ``max_fine_points``), steep faces left out: for accuracy. Without
+    normals where they came from the grid (``IcpParams.source_normals``)."""
 
     @staticmethod
     def of(points_mm: npt.ArrayLike, params: IcpParams) -> SourceClouds:
@@ -270,10 +284,14 @@ class SourceClouds:
             if len(P) <= params.max_fine_points
             else P[:: math.ceil(len(P) / params.max_fine_points)]
         )
-        return SourceClouds(
-            coarse=_cloud(P, voxel_mm=params.voxel_mm),
-            fine=_not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params),
-        )
+        cos_z = None
+        if params.source_normals == "grid":  # a subsample (every k-th) is on the grid too
+            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+        if cos_z is None:
+            fine_pc = _not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params)
+        else:
+            fine_pc = _cloud(fine[_flat_enough(cos_z, params)], voxel_mm=0.0)
+        return SourceClouds(coarse=_cloud(P, voxel_mm=params.voxel_mm), fine=fine_pc)
 
 
 def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:

@@ -46,7 +46,13 @@ class ScaleFitParams:
     """Correspondences beyond this many robust sigmas of the point-to-plane residual go."""
     min_sigma_mm: float = 0.002
     """Floor of that sigma (a noise-free cloud would otherwise trim itself to nothing)."""
-    max_iterations: int = 15
+    max_iterations: int = 8
+    """Gauss-Newton iterations at most. The correspondence distance reaches its final value at
+    the fourth; on the rig's scans the trimmed set then flickers and the fit ends in a limit
+    cycle (~0.003 % in scale a step) that the step criteria below never stop: 8 instead of
+    15 moved the reported scale by at most 0.006 % on the fly's (full preset, held and
+    stepped, full and coarse patterns; its scan-to-scan scatter is ~0.03 %), halving the
+    fit's time; clean clouds converge in 5-9 (a 5 % shrinkage: within 0.0001 % at 8)."""
     max_points: int = 8000
     """The current cloud is subsampled (every k-th point) beyond this."""
     match_distance_mm: float = 0.1
@@ -125,41 +131,49 @@ def fit_similarity(
         X = X[:: math.ceil(len(X) / p.max_points)]
     T0 = np.asarray(T_init, dtype=np.float64)
     R, t, s = T0[:3, :3].copy(), T0[:3, 3].copy(), 1.0
-    keep = np.zeros(len(X), bool)
+    kept = np.zeros(0, np.intp)  # the last iteration's trimmed correspondences
     rmse = math.nan
     sensitivity, observable = math.nan, False
     dist = p.start_distance_mm
+    n_par = 6
+    J = np.empty((len(X), 7))
     it = 0
     for it in range(1, p.max_iterations + 1):
-        Y = s * (X @ R.T) + t
+        Y = X @ (s * R).T + t
         d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
-        near = np.isfinite(d)
-        if near.sum() < 10:
+        near = np.flatnonzero(np.isfinite(d))
+        if len(near) < 10:
             break
         jn = j[near]
-        n = N[jn]
-        r = np.einsum("ij,ij->i", Y[near] - Q[jn], n)
+        y, n = Y[near], N[jn]
+        r = np.einsum("ij,ij->i", y - Q[jn], n)
         if it == 1:  # the scale's observability, decided once from the geometry (untrimmed)
-            sensitivity = _scale_sensitivity(Y[near], n)
+            sensitivity = _scale_sensitivity(y, n)
             observable = sensitivity >= p.min_scale_sensitivity_mm
-        sigma = max(1.4826 * float(np.median(np.abs(r))), p.min_sigma_mm)
-        ok = np.abs(r) <= p.trim_sigmas * sigma
-        keep = np.zeros(len(X), bool)
-        keep[np.flatnonzero(near)[ok]] = True
-        y, n, r = Y[near][ok], n[ok], r[ok]
+            n_par = 7 if observable else 6
+        abs_r = np.abs(r)
+        sigma = max(1.4826 * float(np.median(abs_r)), p.min_sigma_mm)
+        ok = np.flatnonzero(abs_r <= p.trim_sigmas * sigma)
+        kept = near[ok]
+        y, n, r = y[ok], n[ok], r[ok]
         rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
         if len(r) < 10:
             break
         w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2  # Tukey within the trim
-        c = np.average(y, axis=0, weights=w)
+        c = (w @ y) / w.sum()
         u = y - c
-        J = np.column_stack([np.cross(u, n), n, np.einsum("ij,ij->i", u, n)])
-        A = J.T @ (J * w[:, None])
-        b = -J.T @ (w * r)
-        n_par = 7 if observable else 6
+        Jm = J[: len(r)]  # [u x n, n, u . n], filled in place
+        Jm[:, 0] = u[:, 1] * n[:, 2] - u[:, 2] * n[:, 1]
+        Jm[:, 1] = u[:, 2] * n[:, 0] - u[:, 0] * n[:, 2]
+        Jm[:, 2] = u[:, 0] * n[:, 1] - u[:, 1] * n[:, 0]
+        Jm[:, 3:6] = n
+        Jm[:, 6] = np.einsum("ij,ij->i", u, n)
+        Jw = Jm[:, :n_par].T * w
+        A = Jw @ Jm[:, :n_par]
+        b = -(Jw @ r)
         try:
             delta = np.zeros(7)
-            delta[:n_par] = np.linalg.solve(A[:n_par, :n_par] + 1e-12 * np.eye(n_par), b[:n_par])
+            delta[:n_par] = np.linalg.solve(A + 1e-12 * np.eye(n_par), b)
         except np.linalg.LinAlgError:
             break
         omega, v, ds = delta[:3], delta[3:6], float(delta[6])
@@ -170,6 +184,8 @@ def fit_similarity(
         small = np.linalg.norm(omega) < 1e-6 and np.linalg.norm(v) < 1e-5 and abs(ds) < 1e-6
         if small and dist <= p.final_distance_mm:
             break
+    keep = np.zeros(len(X), bool)
+    keep[kept] = True
     if not keep.any() or abs(s - 1.0) > p.max_scale_change:
         share = float(keep.mean()) if len(X) else 0.0
         return ScaleFit(T0.copy(), T0.copy(), 1.0, share, rmse, it, False, sensitivity)
