@@ -128,3 +128,47 @@ def test_the_scale_fits_cap_reports_the_longer_fits_scale(pct: float) -> None:
     assert short.scale_change_pct == pytest.approx(long.scale_change_pct, abs=0.05)
     assert long.scale_change_pct == pytest.approx(pct, abs=0.3)  # and it measures the size
     assert short.overlap_fraction == pytest.approx(long.overlap_fraction, abs=0.01)
+
+
+def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> None:
+    """The simulated rig's scans (quarter preset, ``rig`` realism), held: the finest scale
+    from the warm start ends in a cycle of a few iterations (a point flickering in and out of
+    its match) that Open3D's criteria never stop; stopped once periodic (``_periodic``) it
+    gives the 50th iteration's transform, not a neighbouring phase of the cycle."""
+    from server.devices.sim.rig import SimulatedRig
+    from server.servo.estimator import PoseEstimator, make_reference
+    from server.servo.icp import _icp, _reg, _run
+    from server.servo.icp_pose import initialisations
+    from server.servo.loop import platform_plane_hint
+    from server.servo.segmentation import SegmentationParams
+
+    rig = SimulatedRig(preset="quarter", sample="fly", seed=3, realism="rig")
+    rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
+    params = SegmentationParams()
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
+    p = reference.params
+    single = IcpParams(cycle_chunk=0)
+    estimator = PoseEstimator(method="pca+icp", params=params, reference=reference)
+    previous = None
+    cycles = 0
+    dist, iters = p.max_correspondence_mm[-1], p.max_iterations[-1]
+    estimation = _reg.TransformationEstimationPointToPlane(
+        _reg.TukeyLoss(k=p.tukey_fraction * dist)
+    )
+    for _ in range(6):
+        e = estimator.estimate(
+            rig.scanner.acquire(), platform_plane_hint=hint, previous_T_oct_sample=previous
+        )
+        if previous is not None:
+            src = SourceClouds.of(e.points_mm, p)
+            assert e.T_oct_pca is not None
+            T0 = initialisations(reference, T_pca=e.T_oct_pca, T_previous=previous)[0][1]
+            T_one, _, _ = _icp(reference.cloud, src.fine, T0, [(dist, iters)], single)
+            T_cut, _, _ = _icp(reference.cloud, src.fine, T0, [(dist, iters)], p)
+            angle_deg, moved_mm = disagreement(T_one, T_cut)
+            assert angle_deg < 1e-5 and moved_mm < 1e-5, (angle_deg, moved_mm)
+            T_before, _, _ = _run(reference.cloud, src.fine, T0, dist, iters - 1, estimation)
+            cycles += disagreement(T_before, T_one)[0] > 1e-4  # a cycle, not a fixed point
+        previous = e.T_oct_sample
+    assert cycles >= 1  # the test saw a cycle's phase matter

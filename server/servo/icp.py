@@ -32,7 +32,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
-from server.geometry.transforms import FloatArray, theta_u
+from server.geometry.transforms import FloatArray
+from server.servo import icp_normals
 from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
 
@@ -104,6 +105,14 @@ class IcpParams:
     pose (``coarse_step_*``), and a candidate that starts within ``same_basin_*`` of an
     earlier one's coarse result is not run. False: the full path (every scale to its
     iteration count or Open3D's 1e-9 criteria, every candidate): the oracle."""
+    cycle_chunk: int = 6
+    """The fast path's scales run by ``_icp`` (the finest) stop once they are periodic with a
+    period dividing this (``_periodic``): on the rig's scans the finest scale reaches a fixed
+    point or a cycle of 2 or 3 iterations (a point flickering in and out of its match) by its
+    7th-12th iteration, which Open3D's criteria stop only for a fixed point, so half the
+    estimates ran all 50. 0: one Open3D call per scale."""
+    cycle_min_first: int = 12
+    """The first call's iterations at least (all fixed points and cycles above began by it)."""
     step_chunk: int = 3
     """Iterations before the first step check, doubled after each (every Open3D call
     rebuilds the target's KD-tree)."""
@@ -217,6 +226,8 @@ class ReferenceModel:
         ``core_points_mm``: its part without the thin detail (the opened cloud; default: all
         of it), whose share found again tells a changed sample (legs flicker in and out)."""
         self.params = params or IcpParams()
+        if self.params.source_normals == "grid":
+            icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
@@ -298,7 +309,11 @@ def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
     """(rotation angle in degrees, translation distance in mm) between two poses."""
     A = np.asarray(T_a, dtype=np.float64)
     B = np.asarray(T_b, dtype=np.float64)
-    angle = float(np.rad2deg(np.linalg.norm(theta_u(A[:3, :3].T @ B[:3, :3]))))
+    # |θu| of A^T B in closed form: its skew part is 2 sin θ u, its trace 1 + 2 cos θ (exact
+    # at small angles, unlike an arccos; scipy's Rotation was ~0.2 ms a call, ~10 a pose).
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (A[:3, :3].T @ B[:3, :3]).tolist()
+    s = math.sqrt((r21 - r12) ** 2 + (r02 - r20) ** 2 + (r10 - r01) ** 2)
+    angle = math.degrees(math.atan2(s, r00 + r11 + r22 - 1.0))
     return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
 
 
@@ -314,15 +329,66 @@ def _icp(
         estimation = _reg.TransformationEstimationPointToPlane(
             _reg.TukeyLoss(k=params.tukey_fraction * dist)
         )
-        criteria = _reg.ICPConvergenceCriteria(
-            relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
-        )
-        res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
-        fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+        if params.fast and params.cycle_chunk > 0:
+            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, estimation, params)
+        else:
+            T_new, fitness, rmse = _run(target, source, T, dist, iters, estimation)
         if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
             break
-        T = np.asarray(res.transformation, dtype=np.float64).copy()
+        T = T_new
     return T, fitness, rmse
+
+
+def _run(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    dist: float,
+    iters: int,
+    estimation: _reg.TransformationEstimation,
+) -> tuple[FloatArray, float, float]:
+    """One Open3D call: ``iters`` iterations at most, or until the fitness and the residual
+    stop changing (by 1e-9)."""
+    criteria = _reg.ICPConvergenceCriteria(
+        relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
+    )
+    res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+    T_new = np.asarray(res.transformation, dtype=np.float64).copy()
+    return T_new, float(res.fitness), float(res.inlier_rmse)
+
+
+def _periodic(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    dist: float,
+    iters: int,
+    estimation: _reg.TransformationEstimation,
+    params: IcpParams,
+) -> tuple[FloatArray, float, float]:
+    """``_run``'s result in fewer iterations where the scale ends periodic (``cycle_chunk``):
+    ICP's state is its transform alone, so once ``cycle_chunk`` more iterations bring it
+    back to where it was (and its fitness and residual), it cycles with a period dividing
+    that, and the transform after ``iters`` is the one it has at any iteration a multiple
+    of that chunk before: the first call's length is such that one is. A scale that
+    converges stops in the first call, as ``_run``, and the second ends where it began."""
+    chunk = params.cycle_chunk
+    if iters < params.cycle_min_first + chunk:
+        return _run(target, source, T, dist, iters, estimation)
+    first = iters - chunk * ((iters - params.cycle_min_first) // chunk)
+    T_a, fitness, rmse = _run(target, source, T, dist, first, estimation)
+    done = first
+    while done < iters and fitness > 0.0:
+        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, estimation)
+        angle_deg, moved_mm = disagreement(T_a, T_b)
+        # Back within 1e-5° and 10 nm: a cycle's return (to rounding), or a fixed point's
+        # creep (Open3D's criteria stop on the fitness and the residual, while another call
+        # from there still moves the transform by ~1e-6°, decaying).
+        back = angle_deg < 1e-5 and moved_mm < 1e-5
+        if back and abs(fit_b - fitness) < 1e-9 and abs(rmse_b - rmse) < 1e-9:
+            break  # periodic: T_a is the transform after ``iters``
+        T_a, fitness, rmse, done = T_b, fit_b, rmse_b, done + chunk
+    return T_a, fitness, rmse
 
 
 def _icp_stepped(
