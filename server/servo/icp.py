@@ -17,6 +17,10 @@ with partial overlap diverge otherwise); the finest on the current cloud at full
 normals differ between two scans, biases it by ~0.05°). A scale that loses every match
 (divergence) is undone.
 
+Steady-state cost (issue 11): the current cloud's normals, which only the steepness filter
+uses, come from its A-scan grid (``icp_normals``, ``IcpParams.source_normals``); the finest
+scale stops once periodic (``_periodic``, ``IcpParams.cycle_chunk``).
+
 The pose from the candidates, the global start and the scale fit: ``icp_pose``.
 """
 
