@@ -37,6 +37,8 @@ REQUIRED: dict[tuple[str, str], str | None] = {
     ("GET", "/api/v1/biopsies/{biopsy_id}/cloud.ply"): "viewer",
     ("GET", "/api/v1/biopsies/{biopsy_id}/slices"): "viewer",
     ("GET", "/api/v1/biopsies/{biopsy_id}/comparison"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/map"): "viewer",
+    ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/slices"): "viewer",
     ("DELETE", "/api/v1/biopsies/{biopsy_id}"): "admin",
     ("POST", "/api/v1/biopsies/{biopsy_id}/reposition"): "lims",
     ("GET", "/api/v1/jobs"): "viewer",
