@@ -122,7 +122,9 @@ class AppContext:
         return self.settings.data_dir
 
 
-def get_ctx(request: Request) -> AppContext:
+async def get_ctx(request: Request) -> AppContext:
+    # async: FastAPI runs a plain ``def`` dependency in a worker thread, a hop (and a GIL
+    # hand-over) on every request for an attribute read.
     return request.app.state.ctx  # type: ignore[no-any-return]
 
 
@@ -175,7 +177,7 @@ class PageParams:
     limit: int
 
 
-def page_params(
+async def page_params(  # async: no worker thread for it (see get_ctx)
     offset: Annotated[int, Query(ge=0, le=10**9, description="items to skip")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000, description="items per page")] = 100,
 ) -> PageParams:

@@ -19,9 +19,13 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import logging
 from collections import defaultdict
 from typing import Any, Literal
+
+import pydantic_core
+from fastapi.sse import ServerSentEvent
 
 from server.store.models import JobState, ServoJob, TraceRow
 from server.store.repository import get_trace
@@ -49,6 +53,14 @@ class JobEvent:
     @property
     def terminal(self) -> bool:
         return self.event == "state" and JobState(self.data["state"]).terminal
+
+    @functools.cached_property
+    def sse(self) -> ServerSentEvent:
+        """The event on the wire, its data serialised once for every stream that sends it
+        (FastAPI would encode ``data`` again for each client: 20 clients, 20 encodings). Not
+        finite numbers are sent as null, as FastAPI sends them."""
+        data = pydantic_core.to_json(self.data, inf_nan_mode="null").decode()
+        return ServerSentEvent(id=str(self.id), event=self.event, raw_data=data)
 
 
 def iteration_event(row: TraceRow) -> JobEvent:

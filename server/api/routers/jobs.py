@@ -304,7 +304,7 @@ async def stream_job_events(
             return
         sent = after
         for ev in stored:
-            yield ServerSentEvent(id=str(ev.id), event=ev.event, data=ev.data)
+            yield ev.sse
             sent = ev.id
             if ev.terminal:
                 return
@@ -314,7 +314,7 @@ async def stream_job_events(
             ev = await sub.queue.get()
             if ev.id <= sent:
                 continue
-            yield ServerSentEvent(id=str(ev.id), event=ev.event, data=ev.data)
+            yield ev.sse
             sent = ev.id
             if ev.terminal or sub.overflowed:
                 return
