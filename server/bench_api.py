@@ -1,16 +1,32 @@
 """``octservo bench api``: does the server stay fast while it is watched?
 
-One repositioning runs on the simulated rig (slow gains, so that it keeps iterating); first
-alone (the baseline), then while another process (``server.bench_api_load``) follows it with
-SSE clients and polls ``GET /api/v1/jobs/{id}`` at a fixed rate. Reported: the requests'
-latency percentiles, SSE events dropped (gaps in the event ids a client received), the loop's
-median period with and without the load, and the server's resident memory (the bench process:
-the app runs in it, on a real uvicorn server on loopback; the load runs in its own process).
+One repositioning runs on the simulated rig (slow gains, so that it keeps iterating), alone
+(baseline phases) and while another process (``server.bench_api_load``) follows it with SSE
+clients and polls ``GET /api/v1/jobs/{id}`` at a fixed rate (load phases). Reported: the
+requests' latency percentiles, SSE events dropped (gaps in the event ids a client received),
+the loop's median period with and without the load, and the server's resident memory (the
+bench process: the app runs in it, on a real uvicorn server on loopback; the load runs in its
+own process).
+
+The loop's period is the wall time between consecutive iterations (their ``time_s``, the
+loop's ``perf_counter``; not the rig clock), of the iterations whose events arrived within a
+phase. Phases alternate, ``B L B L … L B`` (``rounds`` load phases, each between two
+baseline phases), and each load phase is compared with the mean of the two baselines beside
+it: on a shared machine other work comes and goes over a run, and one baseline followed by
+one load phase would measure that drift as much as the load. The change reported is the
+median over the rounds, with each round's figure beside it (their spread is the measure's
+noise). Each load phase is a fresh load process whose SSE clients follow the live events
+(they resume from the newest event id, as a console reconnecting would); the CPU it and the
+server's event loop spent are reported too, and the servo thread's own CPU per iteration,
+so that a slower loop can be told apart: more work in the loop's thread, or waits (for the
+GIL, or for a core taken by the load on a small machine).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -42,6 +58,8 @@ class _Monitor:
     def __init__(self, url: str, token: str, job_id: int) -> None:
         self.rows: list[tuple[int, float, float, float]] = []
         """(iteration, the loop's ``time_s``, RSS MB and ``time.monotonic()`` at arrival)."""
+        self.last_id = 0
+        """The newest event id received (where a load phase's clients resume)."""
         self.terminal: dict[str, Any] | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(
@@ -66,6 +84,8 @@ class _Monitor:
                 ):
                     self.terminal = ev["data"]
                     return
+                if ev["id"] is not None:
+                    self.last_id = max(self.last_id, int(ev["id"]))
                 if self._stop.is_set():
                     return
 
@@ -93,10 +113,62 @@ class _Monitor:
         self._thread.join(10.0)
 
 
-def _load(url: str, token: str, job_id: int, *, sse: int, rps: float, seconds: float) -> Any:
+def _thread_cpu_s(native_id: int | None) -> float | None:
+    """A thread of this process's CPU seconds (user + system; Linux), else None."""
+    if native_id is None:
+        return None
+    try:
+        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _thread_id(prefix: str) -> int | None:
+    return next((t.native_id for t in threading.enumerate() if t.name.startswith(prefix)), None)
+
+
+@dataclasses.dataclass
+class _Phase:
+    """One phase: its window (monotonic), and the CPU seconds of the threads that matter."""
+
+    kind: str
+    start: float
+    end: float
+    servo_cpu_s: float | None
+    loop_cpu_s: float | None
+    load: dict[str, Any] | None = None
+
+
+class _Phases:
+    """Runs the phases and keeps what each measured."""
+
+    def __init__(self, monitor: _Monitor, *, servo: int | None, event_loop: int | None) -> None:
+        self.monitor = monitor
+        self._servo, self._event_loop = servo, event_loop
+        self.done: list[_Phase] = []
+
+    def run(self, kind: str, body: Callable[[], dict[str, Any] | None]) -> None:
+        cpu0 = _thread_cpu_s(self._servo), _thread_cpu_s(self._event_loop)
+        start = time.monotonic()
+        load = body()
+        end = time.monotonic()
+        cpu1 = _thread_cpu_s(self._servo), _thread_cpu_s(self._event_loop)
+        if load is not None:  # the load's own window: after its start-up, before its exit
+            start, end = load["started_monotonic"], load["ended_monotonic"]
+        servo, loop = (
+            None if a is None or b is None else b - a for a, b in zip(cpu0, cpu1, strict=True)
+        )
+        self.done.append(_Phase(kind, start, end, servo, loop, load))
+
+
+def _load(
+    url: str, token: str, job_id: int, *, sse: int, rps: float, seconds: float, after_id: int
+) -> Any:
     cmd = [
         sys.executable, "-m", "server.bench_api_load", "--url", url, "--job-id", str(job_id),
         "--sse-clients", str(sse), "--rps", str(rps), "--duration-s", str(seconds),
+        "--after-id", str(after_id),
     ]  # fmt: skip
     proc = subprocess.run(
         cmd, input=token + "\n", capture_output=True, text=True, timeout=seconds + 120
@@ -113,12 +185,17 @@ def run_bench_api(
     rps: float = 50.0,
     baseline_s: float = 20.0,
     load_s: float = 30.0,
+    rounds: int = 3,
     iterations: int = 0,
     seed: int = 0,
     progress: Callable[[str], None] = lambda _m: None,
 ) -> dict[str, Any]:
-    """Run the benchmark; see the module docstring. ``iterations`` > 0 keeps the job running
-    to that many iterations afterwards and reports the RSS growth over them."""
+    """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
+    alone and under the load in all, in ``rounds + 1`` baseline and ``rounds`` load phases.
+    ``iterations`` > 0 keeps the job running to that many iterations afterwards and reports
+    the RSS growth over them."""
+    if rounds < 1:
+        raise ValueError("rounds must be at least 1")
     with (
         tempfile.TemporaryDirectory(prefix="octservo-bench-api-") as tmp,
         live_app(Path(tmp) / "data", preset=preset, seed=seed) as live,
@@ -136,13 +213,32 @@ def run_bench_api(
             try:
                 warm = 5
                 monitor.wait_iterations(warm, timeout_s=300)
-                progress(f"warm after {warm} iterations; baseline {baseline_s:.0f} s")
-                base_start = time.monotonic()
-                time.sleep(baseline_s)
-                base_end = time.monotonic()
-                progress(f"load {load_s:.0f} s")
+                phases = _Phases(
+                    monitor,
+                    servo=_thread_id(f"servo-job-{job_id}"),
+                    event_loop=_thread_id("soak-uvicorn"),
+                )
+                base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
                 token = live.tokens["viewer"]
-                load = _load(live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_s)
+
+                def base() -> None:
+                    time.sleep(base_each)
+
+                def load() -> dict[str, Any]:
+                    return _load(
+                        live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_each,
+                        after_id=monitor.last_id,
+                    )  # fmt: skip
+
+                progress(
+                    f"warm after {warm} iterations; {rounds} rounds of {base_each:.1f} s alone "
+                    f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
+                )
+                for i in range(rounds):
+                    phases.run("baseline", base)
+                    progress(f"round {i + 1}: load")
+                    phases.run("load", load)
+                phases.run("baseline", base)
                 if iterations:
                     monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
                 operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
@@ -155,12 +251,33 @@ def run_bench_api(
         preset=preset,
         sse_clients=sse_clients,
         rps=rps,
-        load=load,
-        base_ms=monitor.periods_ms(base_start, base_end),
-        loaded_ms=monitor.periods_ms(load["started_monotonic"], load["ended_monotonic"]),
+        phases=phases,
         rss=[m for _, _, m, _ in monitor.rows],
         final_iteration=monitor.iterations,
     )
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def _pct(a: float, b: float) -> float:
+    return (a / b - 1.0) * 100.0
+
+
+def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str, Any]:
+    """The servo thread's CPU per iteration and the event loop's share of a core."""
+    mine = [p for p in phases if p.kind == kind]
+    n = sum(len(monitor.periods_ms(p.start, p.end)) for p in mine)
+    seconds = sum(p.end - p.start for p in mine)
+    servo = [p.servo_cpu_s for p in mine]
+    loop = [p.loop_cpu_s for p in mine]
+    servo_ms = None if None in servo or not n else sum(servo) * 1000.0 / n  # type: ignore[arg-type]
+    loop_pct = None if None in loop or not seconds else sum(loop) * 100.0 / seconds  # type: ignore[arg-type]
+    return {
+        f"servo_cpu_ms_per_iteration_{kind}": None if servo_ms is None else round(servo_ms, 1),
+        f"event_loop_cpu_pct_{kind}": None if loop_pct is None else round(loop_pct, 1),
+    }
 
 
 def _report(
@@ -168,36 +285,60 @@ def _report(
     preset: str,
     sse_clients: int,
     rps: float,
-    load: dict[str, Any],
-    base_ms: list[float],
-    loaded_ms: list[float],
+    phases: _Phases,
     rss: list[float],
     final_iteration: int,
 ) -> dict[str, Any]:
-    lat = np.asarray(load["latencies_ms"], dtype=float)
+    done, monitor = phases.done, phases.monitor
+    loads = [p.load for p in done if p.load is not None]
+    lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
     pct = {f"p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)}
-    dropped = int(sum(s["gaps"] for s in load["streams"]))
-    base_med = float(np.median(base_ms)) if base_ms else float("nan")
-    loaded_med = float(np.median(loaded_ms)) if loaded_ms else float("nan")
-    change = (loaded_med / base_med - 1.0) * 100.0
+    streams = [s for d in loads for s in d["streams"]]
+    dropped = int(sum(s["gaps"] for s in streams))
+    statuses: dict[str, int] = {}
+    for d in loads:
+        for code, k in d["statuses"].items():
+            statuses[code] = statuses.get(code, 0) + k
+    periods = [monitor.periods_ms(p.start, p.end) for p in done]
+    base_ms = [
+        ms for p, per in zip(done, periods, strict=True) if p.kind == "baseline" for ms in per
+    ]
+    loaded_ms = [ms for p, per in zip(done, periods, strict=True) if p.kind == "load" for ms in per]
+    # Each load phase (odd index) against the mean of the baselines on either side.
+    rounds_pct = [
+        _pct(_median(periods[i]), (_median(periods[i - 1]) + _median(periods[i + 1])) / 2.0)
+        for i in range(1, len(done) - 1, 2)
+    ]
+    change = _median(rounds_pct)
     after_warm = rss[min(50, len(rss) - 1)] if rss else float("nan")
+    load_cpu = sum(d.get("cpu_s", 0.0) for d in loads)
+    load_seconds = sum(d["ended_monotonic"] - d["started_monotonic"] for d in loads)
     doc: dict[str, Any] = {
         "bench": "api",
         "preset": preset,
         "sse_clients": sse_clients,
         "requests_per_s": rps,
-        "requests": load["requests"],
-        "statuses": load["statuses"],
+        "requests": int(lat.size),
+        "statuses": statuses,
         **pct,
         "max_ms": round(float(lat.max()), 2),
-        "sse_events_received": int(sum(s["events"] for s in load["streams"])),
+        "sse_events_received": int(sum(s["events"] for s in streams)),
         "sse_events_dropped": dropped,
-        "sse_reconnects": int(sum(s["reconnects"] for s in load["streams"])),
-        "loop_period_baseline_ms": round(base_med, 2),
-        "loop_period_loaded_ms": round(loaded_med, 2),
+        "sse_reconnects": int(sum(s["reconnects"] for s in streams)),
+        "loop_period_baseline_ms": round(_median(base_ms), 2),
+        "loop_period_loaded_ms": round(_median(loaded_ms), 2),
         "loop_period_change_pct": round(change, 2),
+        "loop_period_change_pct_rounds": [round(c, 2) for c in rounds_pct],
+        "loop_period_change_pct_pooled": round(_pct(_median(loaded_ms), _median(base_ms)), 2),
+        "loop_period_phases_ms": [
+            {"phase": p.kind, "median_ms": round(_median(per), 1), "iterations": len(per)}
+            for p, per in zip(done, periods, strict=True)
+        ],
         "loop_iterations_baseline": len(base_ms),
         "loop_iterations_loaded": len(loaded_ms),
+        **_cpu_fields(done, monitor, "baseline"),
+        **_cpu_fields(done, monitor, "load"),
+        "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
         "iterations": final_iteration,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "rss_growth_mb": round(rss[-1] - after_warm, 1) if rss else None,

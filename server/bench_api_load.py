@@ -3,15 +3,18 @@ so that it does not share the server's interpreter: SSE clients following one jo
 stream of ``GET /api/v1/jobs/{id}`` requests. It prints one JSON document on stdout.
 
 Each SSE client counts the events it got and the gaps in their ids (ids of one job are
-consecutive: see ``server.api.events``); a reconnect resumes with ``Last-Event-ID`` and counts
-too. The GETs are open-loop: request ``i`` is due at ``t0 + i / rps`` whatever the earlier ones
-took, so a slow server shows up as latency, not as a lower rate.
+consecutive: see ``server.api.events``); it starts after ``--after-id`` (0: from the job's
+first event) and a reconnect resumes with ``Last-Event-ID`` and counts too. The GETs are
+open-loop: request ``i`` is due at ``t0 + i / rps`` whatever the earlier ones took, so a slow
+server shows up as latency, not as a lower rate. The process reports the CPU it spent within
+its window (``cpu_s``): on a small machine the load takes a share of the cores too.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import threading
 import time
@@ -24,10 +27,10 @@ from server.bench_live import parse_sse
 
 
 def _sse_client(
-    url: str, token: str, job_id: int, *, stop: threading.Event, out: dict[str, Any]
+    url: str, token: str, job_id: int, *, after_id: int, stop: threading.Event, out: dict[str, Any]
 ) -> None:
     """Follow the job's events until ``stop`` or its terminal event; record ids and gaps."""
-    last_id = 0
+    last_id = after_id
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url, headers=headers, timeout=httpx.Timeout(10.0, read=5.0)) as c:
         while not stop.is_set():
@@ -54,8 +57,20 @@ def _sse_client(
             time.sleep(0.05)
 
 
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def run_load(
-    *, url: str, token: str, job_id: int, sse_clients: int, rps: float, duration_s: float
+    *,
+    url: str,
+    token: str,
+    job_id: int,
+    sse_clients: int,
+    rps: float,
+    duration_s: float,
+    after_id: int = 0,
 ) -> dict[str, Any]:
     stop = threading.Event()
     streams = [
@@ -64,7 +79,9 @@ def run_load(
     ]
     threads = [
         threading.Thread(
-            target=_sse_client, args=(url, token, job_id), kwargs={"stop": stop, "out": s}
+            target=_sse_client,
+            args=(url, token, job_id),
+            kwargs={"after_id": after_id, "stop": stop, "out": s},
         )
         for s in streams
     ]
@@ -93,6 +110,7 @@ def run_load(
             statuses[code] = statuses.get(code, 0) + 1
 
     started_mono = time.monotonic()  # CLOCK_MONOTONIC: the same clock in the server's process
+    cpu0 = _cpu_s()
     t0 = time.perf_counter()
     n = int(duration_s * rps)
     with ThreadPoolExecutor(max_workers=16) as pool:
@@ -104,6 +122,7 @@ def run_load(
             pool.submit(one, due)
     sent_s = time.perf_counter() - t0
     ended_mono = time.monotonic()
+    cpu_s = _cpu_s() - cpu0
     stop.set()
     for t in threads:
         t.join(15.0)
@@ -113,6 +132,7 @@ def run_load(
         "sent_s": round(sent_s, 3),
         "started_monotonic": started_mono,
         "ended_monotonic": ended_mono,
+        "cpu_s": round(cpu_s, 3),
         "statuses": statuses,
         "latencies_ms": latencies_ms,
         "streams": streams,
@@ -126,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sse-clients", type=int, default=20)
     p.add_argument("--rps", type=float, default=50.0)
     p.add_argument("--duration-s", type=float, default=30.0)
+    p.add_argument("--after-id", type=int, default=0, help="SSE: resume after this event id")
     args = p.parse_args(argv)
     token = sys.stdin.readline().strip()  # not on the command line: ps shows that to everyone
     doc = run_load(
@@ -135,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         sse_clients=args.sse_clients,
         rps=args.rps,
         duration_s=args.duration_s,
+        after_id=args.after_id,
     )
     json.dump(doc, sys.stdout)
     return 0

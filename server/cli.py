@@ -341,6 +341,7 @@ def _cmd_bench_api(args: argparse.Namespace) -> int:
         rps=args.rps,
         baseline_s=args.baseline_s,
         load_s=args.load_s,
+        rounds=args.load_phases,
         iterations=args.iterations,
         seed=args.seed,
         progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
@@ -541,8 +542,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--sse-clients", type=_positive_int, default=20, help="api: SSE followers")
     b.add_argument("--rps", type=float, default=50.0, help="api: GET /jobs/{id} per second")
-    b.add_argument("--baseline-s", type=float, default=20.0, help="api: the job alone")
+    b.add_argument("--baseline-s", type=float, default=20.0, help="api: the job alone, in all")
     b.add_argument("--load-s", type=float, default=30.0, help="api: the job under the load")
+    b.add_argument(
+        "--load-phases",
+        type=_positive_int,
+        default=3,
+        help="api: load phases, each between two baseline phases (the seconds split evenly)",
+    )
     b.add_argument(
         "--iterations",
         type=int,

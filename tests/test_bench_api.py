@@ -1,7 +1,8 @@
 """``octservo bench api`` end to end, small: a quarter-preset job watched by two SSE clients
 and polled at 10 requests/s from another process. Latency is not asserted (a benchmark's
 figure, see the README); what must hold on any machine is asserted: every request answered
-200, no SSE event lost, both phases measured, the report's fields there."""
+200, no SSE event lost, every phase measured (baseline and load alternating, each load phase
+between two baselines), the report's fields there."""
 
 from __future__ import annotations
 
@@ -15,6 +16,11 @@ def test_bench_api_reports_latency_drops_and_loop_period() -> None:
     # Each client saw about the iterations that ran while it listened (an event per iteration).
     assert doc["sse_events_received"] >= 2 * doc["loop_iterations_loaded"]
     assert doc["loop_iterations_baseline"] > 0 and doc["loop_iterations_loaded"] > 0
+    kinds = [p["phase"] for p in doc["loop_period_phases_ms"]]
+    assert kinds == ["baseline", "load"] * 3 + ["baseline"]
+    assert all(p["iterations"] > 0 for p in doc["loop_period_phases_ms"])
+    assert len(doc["loop_period_change_pct_rounds"]) == 3
+    assert doc["load_process_cpu_pct"] > 0
     assert 0 < doc["p50_ms"] <= doc["p90_ms"] <= doc["p99_ms"] <= doc["max_ms"]
     for key in ("p99_ms", "loop_period_change_pct", "peak_rss_mb", "ok"):
         assert key in doc
