@@ -29,6 +29,7 @@ from server.api.console import install_console
 from server.api.deps import AppContext
 from server.api.devices import MeshLibrary, Rig, connect_rig
 from server.api.events import Broadcaster
+from server.api.job_reads import HeldJobReads
 from server.api.jobs import JobRunner
 from server.api.metrics import Metrics
 from server.api.middleware import (
@@ -215,7 +216,9 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
     install_problem_handlers(app)
     install_storage_fault_handlers(app)
     # Added innermost first: headers → errors → header limits → same origin → body limit →
-    # idempotency → routes (whose first dependency checks the body).
+    # idempotency → held jobs' reads (GET /jobs/{id} while the runner holds it) → routes
+    # (whose first dependency checks the body).
+    app.add_middleware(HeldJobReads)
     app.add_middleware(IdempotencyMiddleware)
     app.add_middleware(
         BodyLimitMiddleware,
