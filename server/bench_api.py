@@ -52,15 +52,30 @@ OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 SLOW_GAINS = {"lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
 
 
+@dataclasses.dataclass(frozen=True)
+class _Row:
+    """An iteration as the monitor saw it."""
+
+    iteration: int
+    time_s: float
+    """The loop's ``time_s`` (its wall clock since it started)."""
+    rss_mb: float
+    arrived: float
+    """``time.monotonic()`` at the event's arrival."""
+    servo_cpu_s: float | None
+    loop_cpu_s: float | None
+
+
 class _Monitor:
-    """Follows the job's events in this process: each iteration's loop time and our RSS."""
+    """Follows the job's events in this process: each iteration's loop time, our RSS and the
+    CPU seconds of the servo loop's thread and of the event loop's at the event's arrival."""
 
     def __init__(self, url: str, token: str, job_id: int) -> None:
-        self.rows: list[tuple[int, float, float, float]] = []
-        """(iteration, the loop's ``time_s``, RSS MB and ``time.monotonic()`` at arrival)."""
+        self.rows: list[_Row] = []
         self.last_id = 0
         """The newest event id received (where a load phase's clients resume)."""
         self.terminal: dict[str, Any] | None = None
+        self._threads = _thread_id(f"servo-job-{job_id}"), _thread_id("soak-uvicorn")
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._run, args=(url, token, job_id), name="bench-api-monitor", daemon=True
@@ -69,6 +84,7 @@ class _Monitor:
 
     def _run(self, url: str, token: str, job_id: int) -> None:
         headers = {"Authorization": f"Bearer {token}"}
+        servo, event_loop = self._threads
         with (
             httpx.Client(base_url=url, headers=headers, timeout=httpx.Timeout(10, read=60)) as c,
             c.stream("GET", f"/api/v1/jobs/{job_id}/events") as r,
@@ -76,7 +92,14 @@ class _Monitor:
             for ev in parse_sse(r.iter_lines()):
                 if ev["event"] == "iteration":
                     d = ev["data"]
-                    row = (int(d["iteration"]), float(d["time_s"]), rss_mb(), time.monotonic())
+                    row = _Row(
+                        iteration=int(d["iteration"]),
+                        time_s=float(d["time_s"]),
+                        rss_mb=rss_mb(),
+                        arrived=time.monotonic(),
+                        servo_cpu_s=_thread_cpu_s(servo),
+                        loop_cpu_s=_thread_cpu_s(event_loop),
+                    )
                     self.rows.append(row)
                 elif ev["event"] == "state" and ev["data"].get("state") not in (
                     "queued",
@@ -91,7 +114,7 @@ class _Monitor:
 
     @property
     def iterations(self) -> int:
-        return self.rows[-1][0] if self.rows else 0
+        return self.rows[-1].iteration if self.rows else 0
 
     def wait_iterations(self, n: int, *, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -102,11 +125,19 @@ class _Monitor:
                 raise RuntimeError(f"the job reached {self.iterations} of {n} iterations")
             time.sleep(0.05)
 
+    def inside(self, start_mono: float, end_mono: float) -> list[tuple[_Row, _Row]]:
+        """The iterations whose events arrived between the two times, each with the one
+        before it."""
+        by_iteration = {r.iteration: r for r in self.rows}
+        return [
+            (by_iteration[r.iteration - 1], r)
+            for r in self.rows
+            if start_mono <= r.arrived <= end_mono and r.iteration - 1 in by_iteration
+        ]
+
     def periods_ms(self, start_mono: float, end_mono: float) -> list[float]:
         """Loop periods of the iterations whose events arrived between the two times."""
-        t = {it: ts for it, ts, _, _ in self.rows}
-        inside = [it for it, _, _, at in self.rows if start_mono <= at <= end_mono]
-        return [(t[i] - t[i - 1]) * 1000.0 for i in inside if i - 1 in t]
+        return [(b.time_s - a.time_s) * 1000.0 for a, b in self.inside(start_mono, end_mono)]
 
     def close(self) -> None:
         self._stop.set()
@@ -130,36 +161,22 @@ def _thread_id(prefix: str) -> int | None:
 
 @dataclasses.dataclass
 class _Phase:
-    """One phase: its window (monotonic), and the CPU seconds of the threads that matter."""
+    """One phase and its window (monotonic; a load phase's: after its start-up, before its
+    exit)."""
 
     kind: str
     start: float
     end: float
-    servo_cpu_s: float | None
-    loop_cpu_s: float | None
     load: dict[str, Any] | None = None
 
 
-class _Phases:
-    """Runs the phases and keeps what each measured."""
-
-    def __init__(self, monitor: _Monitor, *, servo: int | None, event_loop: int | None) -> None:
-        self.monitor = monitor
-        self._servo, self._event_loop = servo, event_loop
-        self.done: list[_Phase] = []
-
-    def run(self, kind: str, body: Callable[[], dict[str, Any] | None]) -> None:
-        cpu0 = _thread_cpu_s(self._servo), _thread_cpu_s(self._event_loop)
-        start = time.monotonic()
-        load = body()
-        end = time.monotonic()
-        cpu1 = _thread_cpu_s(self._servo), _thread_cpu_s(self._event_loop)
-        if load is not None:  # the load's own window: after its start-up, before its exit
-            start, end = load["started_monotonic"], load["ended_monotonic"]
-        servo, loop = (
-            None if a is None or b is None else b - a for a, b in zip(cpu0, cpu1, strict=True)
-        )
-        self.done.append(_Phase(kind, start, end, servo, loop, load))
+def _run_phase(kind: str, body: Callable[[], dict[str, Any] | None]) -> _Phase:
+    start = time.monotonic()
+    load = body()
+    end = time.monotonic()
+    if load is not None:
+        start, end = load["started_monotonic"], load["ended_monotonic"]
+    return _Phase(kind, start, end, load)
 
 
 def _load(
@@ -213,11 +230,7 @@ def run_bench_api(
             try:
                 warm = 5
                 monitor.wait_iterations(warm, timeout_s=300)
-                phases = _Phases(
-                    monitor,
-                    servo=_thread_id(f"servo-job-{job_id}"),
-                    event_loop=_thread_id("soak-uvicorn"),
-                )
+                phases: list[_Phase] = []
                 base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
                 token = live.tokens["viewer"]
 
@@ -235,10 +248,10 @@ def run_bench_api(
                     f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
                 )
                 for i in range(rounds):
-                    phases.run("baseline", base)
+                    phases.append(_run_phase("baseline", base))
                     progress(f"round {i + 1}: load")
-                    phases.run("load", load)
-                phases.run("baseline", base)
+                    phases.append(_run_phase("load", load))
+                phases.append(_run_phase("baseline", base))
                 if iterations:
                     monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
                 operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
@@ -252,8 +265,7 @@ def run_bench_api(
         sse_clients=sse_clients,
         rps=rps,
         phases=phases,
-        rss=[m for _, _, m, _ in monitor.rows],
-        final_iteration=monitor.iterations,
+        monitor=monitor,
     )
 
 
@@ -266,17 +278,23 @@ def _pct(a: float, b: float) -> float:
 
 
 def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str, Any]:
-    """The servo thread's CPU per iteration and the event loop's share of a core."""
-    mine = [p for p in phases if p.kind == kind]
-    n = sum(len(monitor.periods_ms(p.start, p.end)) for p in mine)
-    seconds = sum(p.end - p.start for p in mine)
-    servo = [p.servo_cpu_s for p in mine]
-    loop = [p.loop_cpu_s for p in mine]
-    servo_ms = None if None in servo or not n else sum(servo) * 1000.0 / n  # type: ignore[arg-type]
-    loop_pct = None if None in loop or not seconds else sum(loop) * 100.0 / seconds  # type: ignore[arg-type]
+    """The servo thread's CPU per iteration (the mean: the clock ticks are 10 ms) and the event
+    loop's share of a core, over the iterations of the phases of ``kind``."""
+    pairs = [ab for p in phases if p.kind == kind for ab in monitor.inside(p.start, p.end)]
+    servo = [
+        (b.servo_cpu_s - a.servo_cpu_s) * 1000.0
+        for a, b in pairs
+        if a.servo_cpu_s is not None and b.servo_cpu_s is not None
+    ]
+    loop = [
+        (b.loop_cpu_s - a.loop_cpu_s, b.arrived - a.arrived)
+        for a, b in pairs
+        if a.loop_cpu_s is not None and b.loop_cpu_s is not None
+    ]
+    loop_s, seconds = sum(c for c, _ in loop), sum(t for _, t in loop)
     return {
-        f"servo_cpu_ms_per_iteration_{kind}": None if servo_ms is None else round(servo_ms, 1),
-        f"event_loop_cpu_pct_{kind}": None if loop_pct is None else round(loop_pct, 1),
+        f"servo_cpu_ms_per_iteration_{kind}": round(float(np.mean(servo)), 1) if servo else None,
+        f"event_loop_cpu_pct_{kind}": round(loop_s * 100.0 / seconds, 1) if seconds else None,
     }
 
 
@@ -285,11 +303,11 @@ def _report(
     preset: str,
     sse_clients: int,
     rps: float,
-    phases: _Phases,
-    rss: list[float],
-    final_iteration: int,
+    phases: list[_Phase],
+    monitor: _Monitor,
 ) -> dict[str, Any]:
-    done, monitor = phases.done, phases.monitor
+    done = phases
+    rss = [r.rss_mb for r in monitor.rows]
     loads = [p.load for p in done if p.load is not None]
     lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
     pct = {f"p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)}
@@ -339,7 +357,7 @@ def _report(
         **_cpu_fields(done, monitor, "baseline"),
         **_cpu_fields(done, monitor, "load"),
         "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
-        "iterations": final_iteration,
+        "iterations": monitor.iterations,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "rss_growth_mb": round(rss[-1] - after_warm, 1) if rss else None,
         "machine": machine_info(),
