@@ -47,14 +47,42 @@ def test_coarse_scans_never_earn_the_verdict() -> None:
         assert p.update(np.zeros(6), pattern=COARSE) == "running"
 
 
-def test_verdict_needs_consecutive_reference_scans_within_tolerance() -> None:
-    p = plan(n_verify=2)
+def test_verdict_needs_consecutive_reference_scans_within_tolerance_without_holding() -> None:
+    p = plan(n_verify=2)  # the default: no holding
     p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)  # near: the reference's pattern next
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"
     assert p.update([0.003, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"  # breaks the series
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "running"
     assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "converged"
     assert "2 consecutive scans" in p.why and "full" in p.why
+    assert not p.hold
+
+
+def test_held_scans_at_rest_give_the_verdict_by_their_mean() -> None:
+    """Near the goal the platform holds still: two scans of one pose whose mean is within
+    tolerance make the verdict though one alone is not (noise about a pose within it)."""
+    p = plan(n_verify=2, max_held=3, hold_to_verify=True)
+    p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
+    assert p.update([0.0025, 0, 0, 0, 0, 0.03], pattern=FULL) == "running"  # 1.5 tol: held
+    assert p.hold and p.held_mean_error() is None
+    assert p.update([0.001, 0, 0, 0, 0, 0.005], pattern=FULL) == "converged"  # mean 0.0175°
+    assert "mean of 2 scans" in p.why and "at rest" in p.why
+
+
+def test_held_scans_that_miss_step_by_their_mean_and_far_ones_are_not_held() -> None:
+    p = plan(n_verify=2, max_held=3, hold_to_verify=True)
+    p.update([0.001, 0, 0, 0, 0, 0.01], pattern=COARSE)
+    far = [0.0, 0, 0, 0, 0, 0.08]  # 4 tolerances: stepped by at once
+    assert p.update(far, pattern=FULL, feature_error=far) == "running"
+    assert not p.hold and p.held_mean_error() is None
+    errors = ([0, 0, 0, 0, 0, 0.03], [0, 0, 0, 0, 0, 0.045], [0, 0, 0, 0, 0, 0.03])
+    for k, e in enumerate(errors):  # each within 3x, their mean (0.035°) not within
+        assert p.update(e, pattern=FULL, feature_error=np.asarray(e) * 2) == "running"
+        assert p.hold == (k < 2)
+    np.testing.assert_allclose(p.held_mean_error(), [0, 0, 0, 0, 0, 0.07])  # feature errors'
+    # After the step: a new series (the scans before the move measured another pose).
+    assert p.update([0, 0, 0, 0, 0, 0.025], pattern=FULL) == "running" and p.hold
+    assert p.update([0, 0, 0, 0, 0, 0.01], pattern=FULL) == "converged"
 
 
 def test_noise_above_tolerance_at_the_reference_pattern_fails_as_stalled() -> None:
@@ -75,11 +103,12 @@ def test_a_growing_error_fails_as_diverging_noise_does_not() -> None:
     assert "diverging" not in states
 
 
-def test_untrusted_estimates_take_the_requests_gains() -> None:
+def test_untrusted_estimates_take_the_requests_gains_and_changed_samples_a_damped_step() -> None:
     p = plan(min_fitness=0.8)
     assert p.step_fraction(icp_fitness=0.95, changed=False) == 1.0
     assert p.step_fraction(icp_fitness=0.5, changed=False) is None
-    assert p.step_fraction(icp_fitness=0.95, changed=True) is None
+    assert p.step_fraction(icp_fitness=0.95, changed=True) == 0.5
+    assert p.step_fraction(icp_fitness=0.5, changed=True) is None
 
 
 def test_step_fraction_beyond_dead_beat_is_refused() -> None:
@@ -157,6 +186,26 @@ def test_fast_converges_in_far_fewer_scans_with_the_verdict_on_full_scans(trial)
     # A full scan is 16x a coarse one: the full scans are what a pathologist waits for.
     assert scans.count("full") <= len(paper_scans) / 3, (scans, len(paper_scans))
     assert [r.pattern for r in fast.records] == scans
+
+
+def test_a_loop_that_holds_to_verify_keeps_the_platform_still_and_judges_the_mean() -> None:
+    """hold_to_verify in the loop: the scans that end in the verdict are taken with the
+    platform still (no move between them, no 'blocked' failure for the zero step), and the
+    verdict is their mean's; the truth is then within 3x the tolerance."""
+    trial = TRIALS[2]
+    noise = {"full": (0.0015, 0.015), "full/4": (0.01, 0.1)}  # ~ the tolerance at full
+    rig = PatternKinematicRig(trial["initial_pose"], noise=noise)
+    loop = make_loop(
+        rig, trial["reference_pose"], strategy="fast", fast=FastParams(hold_to_verify=True)
+    )
+    result = loop.run()
+    assert result.state == "converged", result.reason
+    assert "at rest" in result.reason
+    held = [r for r in result.records if r.pattern == "full" and r.step_scale == 0.0]
+    assert len(held) >= 2 and result.records[-1].step_scale == 0.0
+    assert all(not r.move_translation_mm.any() for r in held)
+    true = pose_error(pose_to_T(trial["reference_pose"]), rig.true_T_oct_sample())
+    assert np.linalg.norm(true[:3]) < 3 * TOL[0] and np.linalg.norm(true[3:]) < 3 * TOL[1]
 
 
 def test_fast_never_converges_on_a_reference_pattern_noisier_than_the_tolerance() -> None:

@@ -21,7 +21,8 @@ import numpy.typing as npt
 from server.devices.interfaces import Volume
 from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
-from server.servo.icp import IcpParams, IcpResult, ReferenceModel, refine_pose
+from server.servo.icp import IcpParams, IcpResult, ReferenceModel
+from server.servo.icp_pose import refine_pose
 from server.servo.segmentation import (
     Segmentation,
     SegmentationParams,
@@ -67,6 +68,31 @@ class PoseQuality:
     reference surface matched, or a size change beyond ``CHANGED_MAX_SCALE_PCT`` (always
     False for ``pca``, which cannot tell). Meaningful once the sample is back in place: early
     in a trial the view itself still differs from the reference's."""
+
+
+def change_words(quality: PoseQuality) -> str | None:
+    """What a verdict on a sample flagged ``changed`` must say beside it (None when not
+    flagged): a changed sample's rigid pose is defined less well than an unchanged one's.
+    Measured at ``rig`` realism (``octservo demo --trials changed``, fast, pca+icp): a cut,
+    shrunk, scaled or eroded sample ended up to 20 µm and 0.23° from the best rigid fit of its
+    material, a sample deformed by 10 µm rms up to 0.7° (the best rigid fits of all its
+    material and of what the OCT sees of it already differ by 0.26°), so a verdict within a
+    tighter tolerance does not place its material as well as it says."""
+    if not quality.changed:
+        return None
+    what = []
+    scale = quality.scale_change_pct
+    if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
+        what.append(f"its size reads {scale:+.1f} %")
+    m = quality.matched_reference_fraction
+    if m is not None and m < CHANGED_MIN_MATCHED:
+        what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
+    return (
+        f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): its "
+        "rigid pose is defined to no better than ~20 µm and ~0.2° (a deformed sample's to "
+        "~0.7°: no rigid pose puts all its material back), whatever the tolerance; compare "
+        "the volumes with that in mind"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,7 +196,7 @@ class PoseEstimator:
         self.min_eigen_ratio = min_eigen_ratio
         # The last estimate this estimator returned: when the caller passes it back as the
         # previous one, its PCA-to-object offset carries the new PCA frame into the
-        # reference's convention, following the motion since (see icp.initialisations).
+        # reference's convention, following the motion since (see icp_pose.initialisations).
         self._last: PoseEstimate | None = None
         # The surface threshold of the last volume: kept while the noise floor stays put.
         self._threshold: int | None = None

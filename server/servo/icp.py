@@ -17,16 +17,7 @@ with partial overlap diverge otherwise); the finest on the current cloud at full
 normals differ between two scans, biases it by ~0.05°). A scale that loses every match
 (divergence) is undone.
 
-Changed tissue (issue 9): after the finest scale, a trimmed similarity fit (``icp_scale``)
-measures a size change where the view can tell one; the finest scale then runs again on the
-current cloud scaled by it about its matched material's centroid, so a shrinkage is reported
-(``scale_change_pct``) rather than slid into the pose. The share of the reference's core
-matched after the fit tells a sample that lost parts.
-
-Initialisation (``refine_pose``): the PCA frame of the current cloud can flip (a sign or
-an axis swap) when the sample has changed, so a PCA initialisation whose rotation disagrees
-with the previous estimate's is never used; without a previous estimate, the PCA frame's
-sign flips are tried too. All candidates run the coarse scales; the best fit goes on.
+The pose from the candidates, the global start and the scale fit: ``icp_pose``.
 """
 
 from __future__ import annotations
@@ -41,8 +32,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
-from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, theta_u
-from server.servo.icp_scale import ScaleFitParams, fit_similarity, matched_fraction
+from server.geometry.transforms import FloatArray, theta_u
+from server.servo.icp_scale import ScaleFitParams
 
 _reg = o3d.pipelines.registration
 
@@ -81,12 +72,62 @@ class IcpParams:
     translation test: a flip never moves the centroid, the robot's steps do."""
     flip_candidates: bool = True
     """Without a previous estimate, also try the PCA frame's sign flips (180° about each axis)."""
-    scale_fit: bool = False
+    min_init_fitness: float = 0.8
+    """Without a previous estimate, a fine fit below this fitness also tries a global
+    registration (``global_init``): a sample that lost a part moves its PCA frame beyond what
+    the coarse scales correct (the fly cut at its abdomen's end: its PCA frame came out 162°
+    and 0.6 mm off, no sign flip fitted better than 0.58; the global start fits 0.999)."""
+    fpfh_radius_mm: float = 0.4
+    """Neighbourhood radius of the FPFH features the global registration matches."""
+    scale_fit: bool = True
     """After the rigid scales, a trimmed similarity fit (``icp_scale``): the pose from its
     rigid part about the matched material, the size change reported, not slid into the pose.
     Off by default for now (issue 9): it is measured with the adaptive threshold, and both
     wait for that threshold to hold still within a run."""
     scale: ScaleFitParams = dataclasses.field(default_factory=ScaleFitParams)
+    fast: bool = True
+    """The fast path (issue 11). The same pose as the full path: identical on the clouds of
+    tests/test_icp_speed.py; on the rig's scans of the fly (full preset, 64 estimates held
+    and stepped) within 0.06 µm and 0.004° (a coarse scan's: 0.2 µm, 0.014°), under their
+    scan-to-scan noise (0.007°; 0.03°): the finest scale started elsewhere can stop at a
+    neighbouring minimum. In the steady state, the finest scale straight from the warm
+    start (``fine_first_*``); else a coarse scale stops once its iterations stop moving the
+    pose (``coarse_step_*``), and a candidate that starts within ``same_basin_*`` of an
+    earlier one's coarse result is not run. False: the full path (every scale to its
+    iteration count or Open3D's 1e-9 criteria, every candidate): the oracle."""
+    step_chunk: int = 3
+    """Iterations before the first step check, doubled after each (every Open3D call
+    rebuilds the target's KD-tree)."""
+    coarse_step_deg: float = 0.02
+    """A coarse scale stops once a chunk moves the pose by less than this and
+    ``coarse_step_mm``: there they end in a limit cycle of ~0.006° and ~0.7 µm a step (a
+    point flickering in and out of a match), 1e-9 criteria never stop them, and the finest
+    scale converges from a few µm off to the same minimum."""
+    coarse_step_mm: float = 0.002
+    same_basin_deg: float = 2.0
+    """A candidate that starts this close (and ``same_basin_mm``) to where an earlier one's
+    coarse scales ended lands there too: on the simulated rig's scans (the fly, held and
+    stepped, full and coarse patterns) all 186 pairs of warm-start candidates up to 6° and
+    1 mm apart ended within 0.06° and 7 µm of each other, which the finest scale takes to
+    the same minimum (flipped PCA frames are 90-180° off)."""
+    same_basin_mm: float = 0.25
+    fine_first_deg: float = 0.5
+    """With a previous estimate (the steady state: the sample held, or moved as commanded),
+    the finest scale runs straight from the first candidate, without the coarse scales, and
+    is kept if it moves the pose by at most this and ``fine_first_mm`` and no other
+    candidate leads elsewhere (``_fine_first``): the coarse scales' voxel averaging and steep
+    faces put their result a few µm and ~0.03° off the finest scale's minimum, which the
+    finest scale then walks back over as many iterations."""
+    fine_first_mm: float = 0.05
+    fine_first_max_residual_mm: float = 0.004
+    """The shortcut is not tried where the first candidate's ``start_residual_mm`` is above
+    this (a saving only: it would move beyond ``fine_first_*``): on the rig's scans 1-2.5 µm
+    where it held, 6-16 µm where it did not (a coarse scan's tracked PCA frame, 1-3° off)."""
+    same_end_deg: float = 0.2
+    """Another candidate whose coarse scales end this close (and ``same_end_mm``) to the
+    shortcut's result found the same minimum (their limit cycles and the coarse scales' bias
+    are ~0.06° and ~7 µm)."""
+    same_end_mm: float = 0.02
 
     def __post_init__(self) -> None:
         if len(self.max_correspondence_mm) != len(self.max_iterations) or not self.max_iterations:
@@ -106,7 +147,10 @@ class IcpResult:
     init: str
     """Which initialisation won: "pca", "previous", "pca-tracked", "pca-flip-x", …"""
     candidates: int = 1
-    """Initialisations tried."""
+    """Initialisations considered."""
+    candidates_run: int = 1
+    """Those whose coarse scales ran (the fast path skips one that starts where an earlier
+    one ended; 0: the finest scale straight from the first, in the steady state)."""
     scale_change_pct: float | None = None
     """The current sample's size against the reference, % (negative: shrunk); None without
     the scale fit."""
@@ -181,6 +225,7 @@ class ReferenceModel:
         """The finest scale's target: at ``fine_target_voxel_mm`` (all points by default),
         with normals, steep faces left out."""
         self.kdtree = cKDTree(np.asarray(self.cloud_coarse.points))
+        self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))
         """The finest target's KD-tree (the scale fit's correspondences)."""
         core = self.points_mm if core_points_mm is None else core_points_mm
@@ -190,6 +235,17 @@ class ReferenceModel:
     @property
     def n_points(self) -> int:
         return len(self.points_mm)
+
+    def start_residual_mm(self, points_mm: FloatArray, *, cap_mm: float = 0.2) -> float:
+        """Median point-to-plane distance of current points (moved by a candidate start) to
+        the downsampled reference, each at most ``cap_mm`` (as is one with no match within
+        it): how far off a start is, across the surface, for one KD-tree query."""
+        d, j = self.kdtree.query(points_mm, k=1, distance_upper_bound=cap_mm)
+        ok = np.isfinite(d)
+        r = np.full(len(points_mm), cap_mm)
+        X, idx = points_mm[ok], j[ok]
+        r[ok] = np.abs(np.einsum("ij,ij->i", X - self.kdtree.data[idx], self._coarse_normals[idx]))
+        return float(np.median(r)) if len(r) else cap_mm
 
     def distances_mm(self, points_mm: npt.ArrayLike) -> FloatArray:
         """Distance of each point to the nearest point of the downsampled reference."""
@@ -220,6 +276,14 @@ class SourceClouds:
         )
 
 
+def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
+    """(rotation angle in degrees, translation distance in mm) between two poses."""
+    A = np.asarray(T_a, dtype=np.float64)
+    B = np.asarray(T_b, dtype=np.float64)
+    angle = float(np.rad2deg(np.linalg.norm(theta_u(A[:3, :3].T @ B[:3, :3]))))
+    return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+
+
 def _icp(
     target: o3d.geometry.PointCloud,
     source: o3d.geometry.PointCloud,
@@ -243,6 +307,44 @@ def _icp(
     return T, fitness, rmse
 
 
+def _icp_stepped(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    stages: list[tuple[float, int]],
+    params: IcpParams,
+    *,
+    step_deg: float,
+    step_mm: float,
+) -> tuple[FloatArray, float, float]:
+    """``_icp``, each scale stopped once a chunk of iterations moves the pose by less than
+    the step tolerance: at 1e-9 Open3D's criteria rarely stop a coarse scale, where one
+    point flickering in and out of the match distance changes the fitness every iteration
+    while the pose has long stopped moving."""
+    fitness = rmse = 0.0
+    for dist, iters in stages:
+        estimation = _reg.TransformationEstimationPointToPlane(
+            _reg.TukeyLoss(k=params.tukey_fraction * dist)
+        )
+        done, chunk = 0, params.step_chunk
+        while done < iters:
+            n = min(chunk, iters - done)
+            chunk *= 2  # few calls where it does not settle (a flipped candidate wanders)
+            criteria = _reg.ICPConvergenceCriteria(
+                relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=n
+            )
+            res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+            fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+            if fitness <= 0.0:  # diverged: keep the last sane transform (as ``_icp``)
+                return T, fitness, rmse
+            T_new = np.asarray(res.transformation, dtype=np.float64).copy()
+            angle_deg, moved_mm = disagreement(T, T_new)
+            T, done = T_new, done + n
+            if angle_deg < step_deg and moved_mm < step_mm:
+                break
+    return T, fitness, rmse
+
+
 def register(
     reference: ReferenceModel,
     source: SourceClouds | npt.ArrayLike,
@@ -260,153 +362,13 @@ def register(
     T = np.asarray(T_init, dtype=np.float64).copy()
     fitness = rmse = 0.0
     if scales != "fine" and len(stages) > 1:
-        T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
+        if p.fast:
+            T, fitness, rmse = _icp_stepped(
+                reference.cloud_coarse, src.coarse, T, stages[:-1], p,
+                step_deg=p.coarse_step_deg, step_mm=p.coarse_step_mm,
+            )  # fmt: skip
+        else:
+            T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
     if scales != "coarse":
         T, fitness, rmse = _icp(reference.cloud, src.fine, T, stages[-1:], p)
     return IcpResult(T_ref_cur=T, fitness=fitness, inlier_rmse_mm=rmse, init=init)
-
-
-def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
-    """(rotation angle in degrees, translation distance in mm) between two poses."""
-    A = np.asarray(T_a, dtype=np.float64)
-    B = np.asarray(T_b, dtype=np.float64)
-    angle = float(np.rad2deg(np.linalg.norm(theta_u(A[:3, :3].T @ B[:3, :3]))))
-    return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
-
-
-def initialisations(
-    reference: ReferenceModel,
-    *,
-    T_pca: npt.ArrayLike,
-    T_previous: npt.ArrayLike | None = None,
-    T_tracked: npt.ArrayLike | None = None,
-    T_shifted: npt.ArrayLike | None = None,
-) -> list[tuple[str, FloatArray]]:
-    """Candidate ``T_init`` (current → reference), most trusted first; ICP's fit decides.
-
-    Without a previous estimate: the PCA frame and, if enabled, its three sign flips. With
-    one: it; ``T_shifted`` (it, moved by the centroid's displacement since); and the PCA
-    frame and ``T_tracked`` (the PCA frame carried into the reference's convention by the
-    last iteration's offset, so it follows the motion) only where their rotation agrees
-    with the previous estimate's: a flipped PCA frame is rejected."""
-    p = reference.params
-    T_ref = reference.T_oct_sample
-
-    def init(T: npt.ArrayLike) -> FloatArray:
-        return T_ref @ invert_T(np.asarray(T, dtype=np.float64))
-
-    T_pca = np.asarray(T_pca, dtype=np.float64)
-    if T_previous is None:
-        out = [("pca", init(T_pca))]
-        if p.flip_candidates:
-            for k, axis in enumerate("xyz"):
-                flip = np.diag([-1.0, -1.0, -1.0])
-                flip[k, k] = 1.0  # 180° about the PCA frame's axis k
-                out.append((f"pca-flip-{axis}", init(T_pca @ make_T(flip))))
-        return out
-    T_prev = np.asarray(T_previous, dtype=np.float64)
-    out = []
-    # Most trusted first (a tie in fit goes to the earlier): those that follow the motion.
-    if T_tracked is not None and disagreement(T_tracked, T_prev)[0] <= p.max_init_disagreement_deg:
-        out.append(("pca-tracked", init(T_tracked)))
-    if T_shifted is not None:
-        out.append(("previous-shifted", init(T_shifted)))
-    if disagreement(T_pca, T_prev)[0] <= p.max_init_disagreement_deg:
-        out.append(("pca", init(T_pca)))
-    out.append(("previous", init(T_prev)))
-    # Near the goal they all coincide: one ICP run is enough for those that do.
-    distinct: list[tuple[str, FloatArray]] = []
-    for name, T in out:
-        if all(_apart(T, other) for _, other in distinct):
-            distinct.append((name, T))
-    return distinct
-
-
-def _apart(T_a: FloatArray, T_b: FloatArray) -> bool:
-    """Two initialisations that ICP could take to different minima (0.2°, 10 µm apart)."""
-    angle, dist = disagreement(T_a, T_b)
-    return angle > 0.2 or dist > 0.01
-
-
-def _better(a: IcpResult, b: IcpResult) -> bool:
-    """a fits better than b: clearly more matched points, else a smaller residual."""
-    if abs(a.fitness - b.fitness) > 0.02:
-        return a.fitness > b.fitness
-    return a.inlier_rmse_mm < b.inlier_rmse_mm
-
-
-def refine_pose(
-    reference: ReferenceModel,
-    points_mm: npt.ArrayLike,
-    *,
-    T_pca: npt.ArrayLike,
-    T_previous: npt.ArrayLike | None = None,
-    T_tracked: npt.ArrayLike | None = None,
-    T_shifted: npt.ArrayLike | None = None,
-) -> tuple[FloatArray, IcpResult]:
-    """The current pose ``T_oct_sample`` by ICP onto the reference, from the best of the
-    initialisations (see ``initialisations``) after the coarse scales; also the winning
-    ICP result."""
-    source = SourceClouds.of(points_mm, reference.params)
-    candidates = initialisations(
-        reference, T_pca=T_pca, T_previous=T_previous, T_tracked=T_tracked, T_shifted=T_shifted
-    )
-    best: IcpResult | None = None
-    for name, T_init in candidates:
-        res = register(reference, source, T_init=T_init, init=name, scales="coarse")
-        if best is None or _better(res, best):
-            best = res
-    assert best is not None
-    final = register(reference, source, T_init=best.T_ref_cur, init=best.init, scales="fine")
-    final = dataclasses.replace(final, candidates=len(candidates))
-    if reference.params.scale_fit:
-        final = _with_scale(reference, source, final)
-    return invert_T(final.T_ref_cur) @ reference.T_oct_sample, final
-
-
-def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> IcpResult:
-    """The rigid result refined for a size change: the trimmed similarity fit on the coarse
-    clouds (all of them: the steep ends and sides carry the size), then, where the view can
-    tell a size, the finest rigid scale again on the current cloud scaled by it about its
-    matched material's centroid (which that scaling leaves in place, so the rigid result is
-    the pose of that material). Also its size change, overlap and the share of the
-    reference's core matched after it."""
-    p = reference.params
-    sp = p.scale
-    fit = fit_similarity(
-        np.asarray(reference.cloud_coarse.points),
-        np.asarray(reference.cloud_coarse.normals),
-        reference.kdtree,
-        np.asarray(source.coarse.points),
-        T_init=rigid.T_ref_cur,
-        params=sp,
-    )
-    matched = matched_fraction(
-        reference.core_mm,
-        apply_T(fit.T_similarity, np.asarray(source.coarse.points)),
-        match_distance_mm=sp.match_distance_mm,
-    )
-    T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
-    if fit.scale_observable and abs(fit.scale - 1.0) > sp.min_applied_scale_change:
-        c = fit.matched_centroid_mm
-        scaled = o3d.geometry.PointCloud(source.fine)
-        scaled.scale(fit.scale, center=c)
-        # x_ref = s R x + t = R (c + s (x - c)) + t - R (1 - s) c: the rigid start for it.
-        T0 = fit.T_similarity.copy()
-        T0[:3, :3] /= fit.scale
-        T0[:3, 3] -= T0[:3, :3] @ ((1.0 - fit.scale) * c)
-        stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-        T_fine, f_fine, r_fine = _icp(reference.cloud, scaled, T0, stage, p)
-        if f_fine > 0.0:
-            T, fitness, rmse = T_fine, f_fine, r_fine
-            S = make_T(fit.scale * np.eye(3), (1.0 - fit.scale) * c)
-    return dataclasses.replace(
-        rigid,
-        T_ref_cur=T,
-        fitness=fitness,
-        inlier_rmse_mm=rmse,
-        T_fit_ref_cur=T @ S,
-        scale_change_pct=fit.scale_change_pct if fit.scale_observable else None,
-        overlap_fraction=fit.overlap_fraction,
-        matched_reference_fraction=matched,
-    )

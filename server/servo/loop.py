@@ -34,7 +34,7 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.geometry.transforms import FloatArray, apply_T, pose_error
 from server.servo.convergence import remedy
-from server.servo.estimator import PoseEstimate, PoseEstimator
+from server.servo.estimator import PoseEstimate, PoseEstimator, change_words
 from server.servo.law import (
     ConvergenceTracker,
     camera_twist_from_sample_twist,
@@ -85,6 +85,7 @@ class IterationRecord:
     robot_q: FloatArray
     """Hexapod axis positions before the move (X Y Z mm, U V W deg)."""
     n_points: int
+    """Surface points kept from this C-scan (the cloud a biopsy would store: its n_points)."""
     touches_fov_border: bool
     timings_s: dict[str, float]
     """Stage timings: acquire, the estimator's stages, control, move."""
@@ -115,6 +116,8 @@ class IterationRecord:
     bringing_in: bool = False
     """The sample touched the field of view's border: a translation toward the reference
     brought it in (``fast``), not judged for convergence."""
+    n_pca_points: int | None = None
+    """Of ``n_points``, those the PCA estimate used (without the detail kept for ICP)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,8 +294,11 @@ class ServoLoop:
                 # The reference's share, on a grid with fewer A-scans: as many fewer points.
                 share = ascans(pattern) / ascans(self._own_pattern)
                 need = max(p.min_points, int(min_points * share))
-            if q.n_points < need:
-                return end("failed", f"too few points: {q.n_points} < {need} (sample lost?)")
+            # Like with like: the reference's n_points counts its kept cloud (with the detail
+            # for ICP), so the current scan's kept cloud is what is compared, not its PCA share.
+            n_kept = len(estimate.points_mm)
+            if n_kept < need:
+                return end("failed", f"too few points: {n_kept} < {need} (sample lost?)")
             bringing_in = False
             if q.touches_fov_border:
                 if plan is None:
@@ -318,17 +324,25 @@ class ServoLoop:
                     lambda_t = lambda_r = f / self.dt_s  # λΔt = f
             v_o, omega_o = sample_twist(e, lambda_t=lambda_t, lambda_r=lambda_r)
             status = "running"
+            hold = False  # the fast plan's verification: the platform stays still for a scan
             if verdict.accepted and not bringing_in:
                 last_error = error
                 if plan is not None:
                     status = plan.update(
-                        error, pattern=pattern or self._own_pattern, step_scale=last_scale
+                        error,
+                        pattern=pattern or self._own_pattern,
+                        step_scale=last_scale,
+                        feature_error=e,
                     )
+                    hold = plan.hold
+                    e_held = plan.held_mean_error()  # a hold ended: step by the held scans' mean
+                    if e_held is not None:
+                        v_o, omega_o = sample_twist(e_held, lambda_t=lambda_t, lambda_r=lambda_r)
                 else:
                     status = tracker.update(e, step_scale=last_scale)
             done = status != "running" or self._stop.is_set() or not verdict.accepted
             move_t, move_r, scale = np.zeros(3), np.zeros(3), 0.0
-            if not done:
+            if not done and not hold:
                 move_t, move_r, scale = self._step(estimate.T_oct_sample, v_o, omega_o)
             if bringing_in:
                 gate.forget()
@@ -370,7 +384,8 @@ class ServoLoop:
                 move_rotation_deg=move_r,
                 step_scale=scale,
                 robot_q=q_before,
-                n_points=q.n_points,
+                n_points=len(estimate.points_mm),
+                n_pca_points=q.n_points,
                 touches_fov_border=q.touches_fov_border,
                 timings_s=timings,
                 innovation_mm=verdict.innovation_mm,
@@ -398,11 +413,13 @@ class ServoLoop:
                     return end("failed", verdict.words(p.max_rejections))
                 continue
             why = tracker.why if plan is None else plan.why
+            changed = change_words(q)  # a verdict on a changed sample says so (issue 9)
             if status == "converged":
-                return end("converged", why)
+                return end("converged", why if changed is None else f"{why}; {changed}")
             if status != "running":
-                return end("failed", f"{why}; {remedy(status, method=p.method)}")
-            if scale == 0.0:
+                fix = remedy(status, method=p.method)
+                return end("failed", f"{why}; {fix}" + ("" if changed is None else f"; {changed}"))
+            if scale == 0.0 and not hold:
                 return end("failed", self._blocked_words(estimate.T_oct_sample, v_o, omega_o))
         return end("failed", f"not converged after {p.max_iterations} iterations")
 
