@@ -195,7 +195,8 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
         # The servo loop's thread holds the GIL between numpy calls; the event loop's thread
         # waits for it a switch interval at a time (5 ms by default), several times a request.
         # 0.5 ms: GET /jobs/{id} at 50/s beside 20 SSE clients and a full-preset job, p99 80 ms
-        # -> 20 ms on the 2-core machine (octservo bench api), the loop's period unchanged.
+        # -> 20 ms on the 2-core machine (octservo bench api); the loop's period under that
+        # load moved by +6-18 % in either setting there (2 ms measured alike: not resolvable).
         interval = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
