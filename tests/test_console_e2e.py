@@ -182,7 +182,7 @@ def test_operator_repositions_and_stops_in_the_browser(
         img.evaluate("el => [el.naturalWidth, el.naturalHeight, el.complete]") for img in (ref, fu)
     ]
     assert sizes[0] == sizes[1] and sizes[0][0] > sizes[0][1] > 0
-    page.get_by_text("Unchanged (within 20 µm)").wait_for()
+    page.get_by_text("Unchanged: that distance within 20 µm").wait_for()
     screenshot(page, shots, "console_viewer.png")
 
     # A second run, slow on purpose: stop it by hand once the plots are filling.

@@ -113,6 +113,7 @@ def test_emergency_stop_halts_a_run_until_the_fault_is_cleared(
     reposition = page.get_by_role("button", name="Reposition", exact=True)
     assert reposition.is_disabled()
     clear.click()
+    page.locator("dialog.confirm[open]").get_by_role("button", name="Clear the fault").click()
     page.get_by_text("The hexapod fault is cleared").wait_for()
     page.wait_for_function("() => !document.querySelector('.devices .bad')")
     assert reposition.is_enabled()

@@ -92,6 +92,8 @@ def test_estop_slot_and_fault_banner_on_every_page(server: LiveServer, browser: 
     text = banner.inner_text()
     assert "HEXAPOD FAULT" in text and "an operator or admin may" in text
     assert "clear the fault" in text
+    said = banner.locator("span").first.inner_text()  # the hexapod's phrase, as a sentence
+    assert said[0].isupper() and said.startswith("Stopped by operator."), said
 
     # The monitoring page, as a viewer: the same banner, the button refused with a reason.
     page.get_by_role("button", name="Sign out").click()
@@ -109,7 +111,13 @@ def test_estop_slot_and_fault_banner_on_every_page(server: LiveServer, browser: 
     page.get_by_role("button", name="Sign out").click()
     page.get_by_label("token").fill(server.tokens["operator"])
     page.get_by_role("button", name="Sign in").click()
+    # Clearing lets the robot move again: confirmed first, and a cancel leaves the fault.
     page.locator(".banner-clear").click()
+    assert "accepts moves again" in confirm(page, "Cancel")
+    page.wait_for_timeout(300)
+    assert server.ctx.rig.hexapod.fault is not None
+    page.locator(".banner-clear").click()
+    assert "Stopped by operator." in confirm(page, "Clear the fault")
     page.wait_for_selector(".banner[data-state=clear]", state="attached")
     assert server.ctx.rig.hexapod.fault is None
 

@@ -300,7 +300,7 @@ class Comparison(Response):
         description="distance of each follow-up point to the nearest reference point"
     )
     colour_scale_mm: float = Field(
-        description="the distance drawn yellow, the top of the viridis scale (dark blue: 0) "
+        description="the distance drawn yellow, the top of the viridis scale (purple: 0) "
         "wherever the follow-up is coloured by distance: the PLY, the 3D view, the viewer's "
         "map; the 95th percentile of the distances, at least 0.020 mm"
     )
@@ -333,6 +333,27 @@ Gain = Annotated[float, Field(ge=MIN_GAIN, le=100)] | AdaptiveGainIn
 _SERVO_DEFAULTS = ServoParams()
 
 
+def _tolerance_defaults(which: int) -> dict[str, dict[str, float]]:
+    """The tolerance a null ``tol_t_mm`` (0) or ``tol_r_deg`` (1) takes, by strategy then
+    method: ``ServoParams.tolerances()``'s own, so the document (and the console's hints,
+    which read it) never drift from what a job runs with."""
+    return {
+        strategy: {
+            method: ServoParams(method=method, strategy=strategy).tolerances()[which]
+            for method in ("pca+icp", "pca")
+        }
+        for strategy in ("paper", "fast")
+    }
+
+
+def _tolerance_words(what: str, which: int) -> str:
+    by = "; ".join(
+        f"{strategy}: {', '.join(f'{v:g} ({m})' for m, v in methods.items())}"
+        for strategy, methods in _tolerance_defaults(which).items()
+    )
+    return f"{what}; null: the strategy's and method's default ({by}; x-default-by-strategy)"
+
+
 class RepositionRequest(Request):
     """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
 
@@ -345,10 +366,14 @@ class RepositionRequest(Request):
         "(1.80 for a 2° calibration error bound; 2 would be the bare bound of a perfect one)",
     )
     tol_t_mm: Annotated[float, Field(ge=0.0002, le=10)] | None = Field(
-        default=None, description="|t − t*| tolerance; default 0.002 (pca+icp), 0.02 (pca)"
+        default=None,
+        description=_tolerance_words("|t − t*| tolerance (mm)", 0),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(0)},
     )
     tol_r_deg: Annotated[float, Field(ge=0.0005, le=45)] | None = Field(
-        default=None, description="|θu| tolerance; default 0.02 (pca+icp), 0.3 (pca)"
+        default=None,
+        description=_tolerance_words("|θu| tolerance (deg)", 1),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
     )
     k_converged: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_converged
     convergence: Literal["each", "mean"] = Field(

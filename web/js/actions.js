@@ -12,14 +12,15 @@ const POSE_CAPTIONS = ["t x (mm)", "t y (mm)", "t z (mm)", "θu x (°)", "θu y 
 const poseWords = (t, r, dt = 3, dr = 2) => `t = (${t.map((v) => num(v, dt)).join(", ")}) mm, ` +
   `θu = (${r.map((v) => num(v, dr)).join(", ")})°`;
 
-// The reposition form: [name, caption, unit, input attributes, shown per API unit]; defaults
-// come from the API. The translation tolerance is shown in µm, as every error on the page.
+// The reposition form: [name, caption, unit, input attributes, shown per API unit, digits];
+// defaults come from the API. The translation tolerance is shown in µm, as every error on
+// the page.
 const REPOSITION_FIELDS = [
   ["lambda_t", "Translation gain λt", "1/s", { step: "any", min: "0.001", max: "100" }],
   ["lambda_r", "Rotation gain λr", "1/s", { step: "any", min: "0.001", max: "100" }],
   ["control_step_s", "Control step Δt", "s", { step: "any", min: "0.001" }],
-  ["tol_t_mm", "Translation tolerance", "µm", { step: "any", min: "0.2", max: "10000" }, 1000],
-  ["tol_r_deg", "Rotation tolerance", "°", { step: "any", min: "0.0001", max: "45" }],
+  ["tol_t_mm", "Translation tolerance", "µm", { step: "any", min: "0.2", max: "10000" }, 1000, 1],
+  ["tol_r_deg", "Rotation tolerance", "°", { step: "any", min: "0.0001", max: "45" }, 1, 3],
   ["k_converged", "Iterations within tolerance", "", { step: "1", min: "1", max: "100" }],
   ["k_diverging", "Growing iterations to fail", "", { step: "1", min: "1", max: "100" }],
   ["max_iterations", "Most iterations", "", { step: "1", min: "1", max: "1000" }],
@@ -75,24 +76,29 @@ export class ActionsPanel {
 
   repositionForm() {
     this.inputs = {};
-    this.method = h("select", { name: "method" },
+    this.method = h("select", { name: "method", onchange: () => this.renderHints() },
       h("option", { value: "pca+icp" }, "PCA + ICP refinement"),
       h("option", { value: "pca" }, "PCA (the paper's method)"));
     // The console asks for the fast strategy (issue 11): coarse scans while far, dead-beat
     // steps, the verdict from full scans; the paper's stays one choice away.
-    this.strategy = h("select", { name: "strategy" },
+    this.strategy = h("select", { name: "strategy", onchange: () => this.renderHints() },
       h("option", { value: "fast" }, "Fast: coarse scans while far, verdict on full scans"),
       h("option", { value: "paper" }, "The paper's: its gains, a full scan every step"));
     this.hints = {};
     this.scales = Object.fromEntries(REPOSITION_FIELDS.map(([name, , , , k]) => [name, k ?? 1]));
+    this.units = Object.fromEntries(REPOSITION_FIELDS.map(([name, , unit, , , d]) =>
+      [name, [unit, d ?? 3]]));
     const fields = REPOSITION_FIELDS.map(([name, caption, unit, attrs]) => {
       const input = h("input", { name, type: "number", ...attrs,
         oninput: (e) => { e.target.dataset.touched = "1"; } });
       this.inputs[name] = input;
-      this.hints[name] = h("span", { class: "hint" });
-      return h("label", { class: "field" },
-        h("span", { class: "caption" }, unit ? `${caption} (${unit})` : caption), input,
-        this.hints[name]);
+      // The note describes the field (aria-describedby), it is not part of its name.
+      this.hints[name] = h("span", { class: "hint", id: `hint-${name}` });
+      input.setAttribute("id", `field-${name}`);
+      input.setAttribute("aria-describedby", `hint-${name}`);
+      return h("div", { class: "field" },
+        h("label", { class: "caption", for: `field-${name}` },
+          unit ? `${caption} (${unit})` : caption), input, this.hints[name]);
     });
     this.repositionButton = h("button", { type: "submit", class: "primary" }, "Reposition");
     return h("form", { class: "action", onsubmit: (e) => this.reposition(e) },
@@ -107,21 +113,51 @@ export class ActionsPanel {
   async loadDefaults() {
     try {
       const props = await this.app.repositionSchema();
+      this.props = props;
       for (const [name, input] of Object.entries(this.inputs)) {
         const d = props[name]?.default;
         if (input.dataset.touched) continue; // never overwrite what the user typed
         const none = d === null || d === undefined;
         input.value = none ? "" : String(d * this.scales[name]);
         input.placeholder = none ? "default" : "";
-        // Where the default depends on other fields, the API's description says how.
-        this.hints[name].textContent = none ? (props[name]?.description ?? "") : "";
       }
       if (props.method?.default) this.method.value = props.method.default;
+      this.renderHints();
       this.defaultsLoaded = true;
       this.root.dataset.ready = "1";
       this.update();
     } catch (exc) {
       this.message.textContent = `Could not read the API's defaults: ${exc.message}`;
+    }
+  }
+
+  /**
+   * The note under each field without a fixed default: the default that applies to the
+   * chosen strategy and method (the API's x-default-by-strategy), in the field's unit; else
+   * the API's description of how it is derived.
+   */
+  renderHints() {
+    const props = this.props;
+    if (!props) return;
+    const strategy = this.strategy.value;
+    const method = this.method.value;
+    for (const [name, hint] of Object.entries(this.hints)) {
+      const p = props[name] ?? {};
+      if (p.default !== null && p.default !== undefined) {
+        fill(hint);
+        continue;
+      }
+      const d = p["x-default-by-strategy"]?.[strategy]?.[method];
+      if (Number.isFinite(d)) {
+        const [unit, digits] = this.units[name];
+        const value = `${num(d * this.scales[name], digits)}${unit === "°" ? "" : " "}${unit}`;
+        fill(hint, `empty: ${value}, the default with the ` +
+          `${strategy === "paper" ? "paper's" : strategy} strategy and ${method}`);
+        hint.dataset.default = String(d * this.scales[name]);
+      } else {
+        fill(hint, p.description ?? "");
+        delete hint.dataset.default;
+      }
     }
   }
 

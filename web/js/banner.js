@@ -4,7 +4,7 @@
 // and its button.
 
 import { fill, h } from "./dom.js";
-import { num } from "./format.js";
+import { num, sentence } from "./format.js";
 import { clearFault, homeRobot, moveBlocked } from "./robot.js";
 
 const WHO = "an operator or admin may";
@@ -30,7 +30,7 @@ export function mountBanner(el, app) {
     }
     if (d?.hexapod.fault) {
       const why = app.allows("operator") ? "" : "needs the operator role (an operator or admin may)";
-      lines.push(line("fault", "HEXAPOD FAULT", `${d.hexapod.fault}. The robot will not move and no job can run.`,
+      lines.push(line("fault", "HEXAPOD FAULT", `${sentence(d.hexapod.fault)} The robot will not move and no job can run.`,
         `To clear: check that nothing is in the way, then clear the fault — ${who(app)}.`,
         h("button", { type: "button", class: "primary banner-clear", disabled: Boolean(why), title: why,
           onclick: () => clearFault(app) }, "Clear the hexapod fault")));

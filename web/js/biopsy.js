@@ -29,8 +29,9 @@ export function mountBiopsy(container, app, { id }) {
   const abort = new AbortController();
   const signal = abort.signal;
   const message = h("p", { class: "error", role: "alert" });
-  const root = h("section", { class: "panel viewer" }, h("h2", {}, `Biopsy ${id}`),
-    h("p", { class: "muted" }, "Loading…"), message);
+  const loading = h("p", { class: "muted" }, "Loading…");
+  const root = h("section", { class: "panel viewer" }, h("h2", {}, `Biopsy ${id}`), loading,
+    message);
   container.append(root);
   let timer = null;
 
@@ -44,7 +45,10 @@ export function mountBiopsy(container, app, { id }) {
       const chosen = biopsy.role === "reference" ? followups[0] ?? null : biopsy;
       await render(reference, followups, chosen);
     } catch (exc) {
-      if (exc.name !== "AbortError") message.textContent = exc.message;
+      if (exc.name !== "AbortError") {
+        loading.remove(); // it is not loading any more: the message says why
+        message.textContent = exc.message;
+      }
     }
   })();
 
@@ -70,7 +74,9 @@ export function mountBiopsy(container, app, { id }) {
     const empty = h("figure", { class: "slice" }, h("figcaption", {}, "Follow-up"),
       h("p", { class: "muted" }, "No follow-up of this reference yet: reposition to it first."));
     const stats = h("div", { class: "comparison" });
-    const pair = h("div", { class: "pair" }, figRef.el, figFu ? figFu.el : empty);
+    // "slices": the two figures share their rows (caption, image, …), so that a caption
+    // that wraps on one side does not push its image below the other's.
+    const pair = h("div", { class: "pair slices" }, figRef.el, figFu ? figFu.el : empty);
     const overlay = compareFigure(refGrid);
     const distance = distanceFigure();
     const heading = h("h2", {});
@@ -133,12 +139,15 @@ export function mountBiopsy(container, app, { id }) {
         const e = c.residual_error;
         fill(stats, h("h3", {}, `What changed: follow-up ${followup.id} against reference ${reference.id}`),
           facts([
-            ["Residual error (reference − follow-up, estimates)",
+            // Each figure says what it is of: the follow-up's own C-scan (taken after the job's
+            // last iteration, so not the job's "last |t|"), and which statistic.
+            ["Residual error of the follow-up scan (reference − follow-up pose, estimates)",
               `t = (${e.slice(0, 3).map((x) => num(1000 * x, 1)).join(", ")}) µm, θu = (${e.slice(3).map((x) => num(x, 3)).join(", ")})°`],
-            ["Residual |t|, |θu|", `${micrometres(c.residual_translation_mm)}, ${degrees(c.residual_rotation_deg)}`],
-            ["Surface distance to the reference", `mean ${micrometres(c.distances.mean_mm)} · median ` +
-              `${micrometres(c.distances.median_mm)} · 95 % ${micrometres(c.distances.p95_mm)} · max ${micrometres(c.distances.max_mm)}`],
-            ["Unchanged (within 20 µm)", `${num(100 * c.distances.within_20um_fraction, 1)} % of the follow-up's ${followup.n_points} surface points`],
+            ["Residual norms of the follow-up scan |t|, |θu|", `${micrometres(c.residual_translation_mm)}, ${degrees(c.residual_rotation_deg)}`],
+            ["Distance of each follow-up surface point to the nearest reference point (where the scanner saw both, no re-alignment)",
+              `mean ${micrometres(c.distances.mean_mm)} · median ` +
+              `${micrometres(c.distances.median_mm)} · 95th percentile ${micrometres(c.distances.p95_mm)} · max ${micrometres(c.distances.max_mm)}`],
+            ["Unchanged: that distance within 20 µm", `${num(100 * c.distances.within_20um_fraction, 1)} % of the follow-up's ${followup.n_points} surface points`],
           ]));
       } catch (exc) {
         if (exc.name !== "AbortError") fill(stats, h("p", { class: "error" }, exc.message));
@@ -208,9 +217,31 @@ function intensityScale(intensity) {
     { db: `${lo},${hi}` });
 }
 
+/** A depth axis in mm beside a B-scan (depth runs down the image); `set(null)` hides it. */
+function depthScale() {
+  const el = h("div", { class: "depth-axis", hidden: true, "aria-label": "depth axis" });
+  return {
+    el,
+    set(depthMm) {
+      el.hidden = !depthMm;
+      if (!depthMm || el.dataset.depth === String(depthMm)) return;
+      el.dataset.depth = String(depthMm);
+      const step = depthMm > 2.5 ? 0.5 : 0.25;
+      const ticks = [];
+      for (let z = 0; z <= depthMm + 1e-9; z += step) ticks.push(z);
+      fill(el, h("span", { class: "depth-title" }, "depth (mm)"),
+        ticks.map((z) => {
+          const tick = h("span", { class: "tick" }, num(z, 2));
+          tick.style.top = `${(100 * z) / depthMm}%`; // CSSOM, which the page's CSP allows
+          return tick;
+        }));
+    },
+  };
+}
+
 /** One biopsy's slice, with who took it and when, and its grey level's dB scale. */
 function figure(role, b, grid) {
-  const depthAxis = h("div", { class: "depth-axis", hidden: true, "aria-label": "depth axis" });
+  const depth = depthScale();
   const img = h("img", { class: "slice-img", alt: `${role} biopsy ${b.id}: slice`,
     dataset: { biopsy: String(b.id), role: role.toLowerCase() } });
   const status = h("p", { class: "muted small" });
@@ -220,24 +251,13 @@ function figure(role, b, grid) {
     h("figcaption", {}, h("strong", {}, `${role} ${b.id}`),
       ` · ${when(b.acquired_at)} · by ${b.acquired_by}`,
       h("span", { class: "muted small block" }, qualityWords(b))),
-    h("div", { class: "slice-frame" }, img, depthAxis), status, intensityScale(grid.intensity));
+    h("div", { class: "slice-frame" }, img, depth.el), status, intensityScale(grid.intensity));
   return {
     el,
     img,
     /** A depth axis in mm beside a B-scan (depth runs down the image), none en face. */
     setDepth(depthMm) {
-      depthAxis.hidden = !depthMm;
-      if (!depthMm || depthAxis.dataset.depth === String(depthMm)) return;
-      depthAxis.dataset.depth = String(depthMm);
-      const step = depthMm > 2.5 ? 0.5 : 0.25;
-      const ticks = [];
-      for (let z = 0; z <= depthMm + 1e-9; z += step) ticks.push(z);
-      fill(depthAxis, h("span", { class: "depth-title" }, "depth (mm)"),
-        ticks.map((z) => {
-          const tick = h("span", { class: "tick" }, num(z, 2));
-          tick.style.top = `${(100 * z) / depthMm}%`; // CSSOM, which the page's CSP allows
-          return tick;
-        }));
+      depth.set(depthMm);
     },
     show(axis, index) {
       const src = `/api/v1/biopsies/${b.id}/slices?axis=${axis}&index=${index}`;
@@ -269,9 +289,10 @@ function compareFigure(refGrid) {
     alt: "the follow-up laid on the reference by the residual pose" });
   const pose = h("p", { class: "small alignment" }, "Reading the residual pose…");
   const legend = h("div", { class: "compare-legend" });
+  const depth = depthScale(); // on the reference's pixels: the reference's depth
   const el = h("figure", { class: "slice overlay-fig", hidden: true },
     h("figcaption", {}, h("strong", {}, "Follow-up on the reference"), " · aligned by the residual pose"),
-    field("Compare", mode), img, legend, pose);
+    field("Compare", mode), h("div", { class: "slice-frame" }, img, depth.el), legend, pose);
   img.addEventListener("load", () => { el.dataset.composed = img.dataset.src; });
   const unit = refGrid.intensity ? "dB" : "grey levels";
   const span = refGrid.intensity ? 20 : 64; // the server's DIFFERENCE_RANGE_DB / _COUNTS
@@ -312,11 +333,24 @@ function compareFigure(refGrid) {
       const src = `/api/v1/biopsies/${followup.id}/comparison/slices?axis=${axis}` +
         `${axis === "surface" ? "" : `&index=${index}`}&view=${mode.value}`;
       el.hidden = false;
+      depth.set(VIEWS[axis]?.depth ? refGrid.fov_mm[2] : null);
       if (img.dataset.src === src) return;
       img.dataset.src = src;
       img.src = src;
     },
   };
+}
+
+/** Did the 95th percentile set the colour scale (else the API's floor did)? */
+const scaleByP95 = (c) => Math.abs(c.colour_scale_mm - c.distances.p95_mm) <= 1e-9;
+
+/** Which rule gave the colour scale's top (the API's: the 95th percentile, at least a floor). */
+export function scaleRule(c) {
+  const p95 = micrometres(c.distances.p95_mm);
+  return scaleByP95(c)
+    ? `Yellow starts at the 95th percentile of the distances (${p95}).`
+    : `Yellow starts at the scale's floor, ${micrometres(c.colour_scale_mm)}: the 95th ` +
+      `percentile of the distances (${p95}) is below it, so small distances stay dark.`;
 }
 
 /** The follow-up from above, coloured by its distance to the reference, with its legend. */
@@ -334,9 +368,10 @@ function distanceFigure() {
       const top = 1000 * c.colour_scale_mm; // µm
       const ticks = [0, 0.25, 0.5, 0.75, 1].map((f) => [f, num(f * top, top < 40 ? 1 : 0)]);
       fill(legend, scaleBar("scale-viridis", ticks,
-        `Distance to the reference (µm): dark blue unchanged, yellow ${num(top, 1)} µm or more ` +
-        "(the 95th percentile; the same colours as the 3D view and the PLY). Grey: the surface " +
-        "where no point was kept.", { scaleUm: String(top) }));
+        `Distance to the reference (µm): purple 0 µm (unchanged), through blue and green, to ` +
+        `yellow ${num(top, 1)} µm or more. ${scaleRule(c)} The same colours as the 3D view and ` +
+        "the PLY. Grey: the surface where no point was kept.",
+        { scaleUm: String(top), rule: scaleByP95(c) ? "p95" : "floor" }));
       const src = `/api/v1/biopsies/${followup.id}/comparison/map`;
       el.hidden = false;
       if (img.dataset.src !== src) {

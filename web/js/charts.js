@@ -96,6 +96,7 @@ export class LineChart extends CanvasChart {
     this.xs.push(x);
     values.forEach((v, i) => this.ys[i].push(v));
     this.canvas.dataset.points = String(this.xs.length);
+    this.canvas.dataset.lastX = String(x); // the iteration it ends at (tests: one numbering)
     this.redraw();
   }
 

@@ -12,6 +12,13 @@ export function num(x, digits = 3) {
   return x.toFixed(digits);
 }
 
+/** A server's phrase as a sentence: its first letter capitalised, one full stop at its end. */
+export function sentence(text) {
+  const s = String(text ?? "").trim();
+  if (!s) return "";
+  return s[0].toUpperCase() + s.slice(1) + (/[.!?]$/.test(s) ? "" : ".");
+}
+
 /** An error or a distance given in mm, always in µm (one unit for errors on every screen). */
 export function micrometres(mm, digits = 1) {
   return Number.isFinite(mm) ? `${(mm * 1000).toFixed(digits)} µm` : "–";
@@ -95,8 +102,11 @@ export function qualityWords(b) {
   if (q.degenerate) parts.push("warning: its shape is too symmetric for a sure orientation");
   else if (Array.isArray(q.eigen_ratios)) parts.push("shape gives a clear orientation");
   if (q.icp_fitness !== null && q.icp_fitness !== undefined) {
-    parts.push(`${(100 * q.icp_fitness).toFixed(0)} % of its surface matched the reference` +
-      (Number.isFinite(q.icp_rmse_mm) ? ` (RMS ${micrometres(q.icp_rmse_mm)})` : ""));
+    // ICP's fit statistic (after ICP aligned it, within ICP's match distance): not the
+    // viewer's "unchanged within 20 µm", which compares the points where they were scanned.
+    parts.push(`ICP fit to the reference: ${(100 * q.icp_fitness).toFixed(0)} % of its points ` +
+      "matched once aligned" +
+      (Number.isFinite(q.icp_rmse_mm) ? `, RMS ${micrometres(q.icp_rmse_mm)} over those` : ""));
   }
   if (q.touches_fov_border) parts.push("warning: touches the field of view's border");
   return parts.join(" · ");

@@ -191,9 +191,14 @@ export class JobView {
     this.angular.push(r.iteration, r.v_c.slice(3, 6));
     const T = r.T_oct_sample;
     if (T.every((row) => row.every(Number.isFinite))) this.path.push([T[0][3], T[1][3], T[2][3]]);
-    this.progress.textContent = `iteration ${r.iteration + 1} · ${num(r.time_s, 1)} s · ` +
+    // The iteration as the charts' x axis and the trace number it (the API's, from 0); the
+    // time a person waits is the rig's (scans, moves), the loop's compute only in brackets.
+    const rig = Number.isFinite(r.rig_time_s) ? `rig time ${num(r.rig_time_s, 1)} s ` +
+      `(compute ${num(r.time_s, 1)} s)` : `compute time ${num(r.time_s, 1)} s (rig time not recorded)`;
+    this.progress.textContent = `iteration ${r.iteration} · ${rig} since the start · ` +
       `this iteration's C-scan: ${r.n_points} surface points` +
       (r.n_pca_points != null ? ` (${r.n_pca_points} of them for the PCA)` : "");
+    this.progress.dataset.iteration = String(r.iteration);
     this.root.dataset.iterations = String(this.rows.length);
     if (!this.tablePending) { // the table follows the run, once per frame at most
       this.tablePending = true;
@@ -255,7 +260,9 @@ export class JobView {
     let measured = "";
     if (last.length) {
       const [t, r] = last[last.length - 1];
-      measured = `last |t| = ${micrometres(t)}, |θu| = ${degrees(r)}`;
+      // The loop's own last scan (not the follow-up biopsy's, which the viewer compares).
+      measured = `the loop's last scan (iteration ${this.rows[this.rows.length - 1].iteration}): ` +
+        `|t| = ${micrometres(t)}, |θu| = ${degrees(r)}`;
       if (p.strategy !== "fast" && p.convergence === "mean" && last.length > 1) {
         const mean = (i) => last.reduce((s, n) => s + n[i], 0) / last.length;
         measured += `; mean of the last ${last.length}: |t| = ${micrometres(mean(0))}, ` +
@@ -332,8 +339,8 @@ export class JobView {
     ];
     const um = (v) => (v ? v.slice(0, 3).map((x) => x * 1000) : null);
     const head = h("tr", {}, h("th", {}, "error"),
-      AXES.map((a) => h("th", {}, `t${a} (µm)`)), h("th", {}, "|t| mean ± std (µm)"),
-      AXES.map((a) => h("th", {}, `θu${a} (°)`)), h("th", {}, "|θu| mean ± std (°)"));
+      AXES.map((a) => h("th", {}, `t${a} (µm)`)), h("th", {}, "mean ± std of |tx|, |ty|, |tz| (µm)"),
+      AXES.map((a) => h("th", {}, `θu${a} (°)`)), h("th", {}, "mean ± std of |θux|, |θuy|, |θuz| (°)"));
     const body = errors.map(([name, v]) => h("tr", { dataset: { row: name } },
       h("th", { scope: "row" }, name),
       [0, 1, 2].map((i) => h("td", {}, v ? num(um(v)[i], 1) : "–")),
@@ -342,7 +349,9 @@ export class JobView {
       h("td", {}, v ? meanStdAbs(v.slice(3)).map((x) => num(x, 3)).join(" ± ") : "")));
     const p = job?.params ?? {};
     const caption = h("caption", {}, job ? [
-      "e = reference − current. ",
+      "e = reference − current, from the loop's scans (initial: its first, final: its last; " +
+        "the follow-up biopsy is a scan of its own). Mean ± std: of the three components' " +
+        "absolute values, as the paper's TABLE II (not the norm |t|). ",
       `${p.method ?? ""} · ${gainWords("λt", p.lambda_t)}, ${gainWords("λr", p.lambda_r)} · `,
       p.tol_t_mm === null || p.tol_t_mm === undefined ? "the method's default tolerances · "
         : `tolerance ${micrometres(p.tol_t_mm)}, ${degrees(p.tol_r_deg)} · `,

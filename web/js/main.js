@@ -14,6 +14,7 @@ import { mountConsole } from "./operate.js";
 
 const DEVICES_POLL_MS = 2500;
 const TOAST_MS = 6000;
+const MAX_TOASTS = 3; // the newest; the notification strip never grows past a few lines
 
 const main = document.getElementById("main");
 const header = document.getElementById("header");
@@ -49,8 +50,12 @@ const app = {
     return this.schema;
   },
   toast(text, kind = "info") {
-    const el = h("div", { class: `toast ${kind}`, role: kind === "error" ? "alert" : "status" }, text);
+    // A line in the top bar's notification strip (in the page's flow, over no data); a click
+    // dismisses it.
+    const el = h("div", { class: `toast ${kind}`, role: kind === "error" ? "alert" : "status",
+      title: "click to dismiss", onclick: () => el.remove() }, text);
     toasts.append(el);
+    while (toasts.childElementCount > MAX_TOASTS) toasts.firstElementChild.remove();
     setTimeout(() => el.remove(), TOAST_MS);
   },
 };

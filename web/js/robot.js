@@ -4,7 +4,7 @@
 
 import { post } from "./api.js";
 import { confirmMove } from "./dialog.js";
-import { num } from "./format.js";
+import { num, sentence } from "./format.js";
 
 export const AXES = ["X", "Y", "Z", "U", "V", "W"];
 const unitOf = (i) => (i < 3 ? "mm" : "°");
@@ -32,7 +32,17 @@ async function act(app, work, ok, failed) {
   }
 }
 
-export function clearFault(app) {
+/** Clearing a fault lets the robot move again: confirmed like a move. */
+export async function clearFault(app) {
+  const go = await confirmMove({
+    title: "Clear the hexapod fault?",
+    lines: ["The hexapod accepts moves again: a repositioning may start and the robot may be " +
+      "homed or jogged.", "Check first that nothing is in the way of the platform and that " +
+      "what stopped it (an emergency stop, a collision) is dealt with."],
+    pairs: app.devices?.hexapod.fault ? [["Fault", sentence(app.devices.hexapod.fault)]] : null,
+    confirm: "Clear the fault",
+  });
+  if (!go) return null;
   return act(app, () => post("robot/clear-fault"),
     "The hexapod fault is cleared: it may move again.", "Could not clear the fault");
 }

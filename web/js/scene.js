@@ -7,7 +7,7 @@ import { num } from "./format.js";
 const LEGEND = [
   ["swatch-reference", "reference cloud"],
   ["swatch-live", "live cloud"],
-  ["swatch-followup", "follow-up, by distance to the reference (dark: unchanged → yellow: far)"],
+  ["swatch-followup", "follow-up, by distance to the reference (purple: unchanged → yellow: far)"],
 ];
 const FOLLOWUP = 2;
 
@@ -19,7 +19,7 @@ export function setFollowupLegend(panel, comparison) {
   if (!comparison) return;
   const top = 1000 * comparison.colour_scale_mm;
   li.lastChild.textContent = `follow-up ${comparison.biopsy_id}, by distance to reference ` +
-    `${comparison.reference_biopsy_id}: dark blue 0 µm (unchanged) → yellow ${num(top, 1)} µm or more`;
+    `${comparison.reference_biopsy_id}: purple 0 µm (unchanged) → yellow ${num(top, 1)} µm or more`;
   li.dataset.scaleUm = String(top);
 }
 
