@@ -114,7 +114,8 @@ def test_reposition_ranges_are_validated(api: Api, body: dict, field: str) -> No
 
 
 def test_an_unstable_control_step_is_refused(api: Api) -> None:
-    """λΔt ≥ 2 makes the discrete loop unstable (SPEC §3)."""
+    """λΔt ≥ 2 makes the discrete loop unstable (SPEC §3); it is refused as any λΔt beyond
+    the rig's bound (1.8 for its 2° calibration error bound) is, not with a bare 2."""
     bid = api.ids["biopsy"]  # type: ignore[attr-defined]
     r = api.post(
         f"/api/v1/biopsies/{bid}/reposition",
@@ -122,7 +123,8 @@ def test_an_unstable_control_step_is_refused(api: Api) -> None:
         json={"lambda_t": 3.0, "control_step_s": 0.7},
     )
     problem = assert_problem(r, 422)
-    assert "2" in problem["errors"][0]["message"]
+    assert problem["type"].endswith("unstable-gains")
+    assert "1.8" in problem["detail"]
     ok = {"lambda_t": 3.0, "lambda_r": 0.52, "control_step_s": 0.5, "max_iterations": 1}
     r = api.post(f"/api/v1/biopsies/{bid}/reposition", role="lims", json=ok)
     assert r.status_code == 202

@@ -21,6 +21,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from server.api import validation_words
 from server.store.errors import (
     ConflictError,
     ImmutableBiopsyError,
@@ -136,11 +137,12 @@ def problem_response(
 
 
 def _field_errors(exc: RequestValidationError) -> list[FieldError]:
-    # Never echo the input back: it may be huge (or a secret pasted in the wrong field).
+    # In words (``validation_words``): the field without pydantic's union branch names, what
+    # it must be, and only a number echoed back (a string may be huge, or a misplaced secret).
     return [
         FieldError(
-            field=".".join(str(p) for p in e.get("loc", ())) or "request",
-            message=str(e.get("msg", "invalid")),
+            field=validation_words.field_of(e.get("loc", ())),
+            message=validation_words.words(e),
             type=str(e.get("type", "value_error")),
         )
         for e in exc.errors()
@@ -170,11 +172,10 @@ async def _on_validation(request: Request, exc: Exception) -> Response:
             kind="malformed-json",
             errors=errors,
         )
-    fields = ", ".join(dict.fromkeys(e.field for e in errors))
     return problem_response(
         request.url.path,
         422,
-        f"invalid request: check {fields}",
+        validation_words.detail([(e.field, e.message) for e in errors]),
         kind="validation",
         errors=errors,
     )

@@ -16,8 +16,10 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
     StringConstraints,
+    Tag,
     model_validator,
 )
 
@@ -327,7 +329,36 @@ class AdaptiveGainIn(Request):
         return AdaptiveGain(self.lambda_0, self.lambda_inf, self.lambda_dot_0)
 
 
-Gain = Annotated[float, Field(ge=MIN_GAIN, le=100)] | AdaptiveGainIn
+def _gain_form(value: Any) -> str | None:
+    """Which form of a gain ``value`` is: a number, an adaptive gain object, or neither (then
+    the one error says both forms, not pydantic's name of each branch)."""
+    if isinstance(value, dict | AdaptiveGainIn):
+        return "an adaptive gain"
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):  # "3": pydantic's lax number parsing, as before
+        try:
+            float(value)
+        except ValueError:
+            return None
+        return "a number"
+    return None
+
+
+#: The branches' tags (``a number``, ``an adaptive gain``) are not field names: a problem's
+#: ``errors`` leave them out of the field (``server.api.validation_words``).
+Gain = Annotated[
+    Annotated[Annotated[float, Field(ge=MIN_GAIN, le=100)], Tag("a number")]
+    | Annotated[AdaptiveGainIn, Tag("an adaptive gain")],
+    Discriminator(
+        _gain_form,
+        custom_error_type="gain_type",
+        custom_error_message=f"must be a number from {MIN_GAIN:g} to 100 (1/s), or an adaptive "
+        "gain object {lambda_0, lambda_inf, lambda_dot_0}",
+    ),
+]
 
 
 _SERVO_DEFAULTS = ServoParams()
@@ -381,7 +412,8 @@ class RepositionRequest(Request):
             g = getattr(self, name)
             if isinstance(g, AdaptiveGainIn) and not g.lambda_0 >= g.lambda_inf:
                 raise ValueError(f"{name}: an adaptive gain needs lambda_0 >= lambda_inf")
-        self.to_params().dt_s()  # raises ValueError when λΔt >= 2
+        # λΔt is checked by the route against the rig's stability bound (``unstable-gains``):
+        # a bare bound of 2 here would answer the same mistake with a different number.
         return self
 
     def to_params(self) -> ServoParams:
@@ -519,7 +551,11 @@ class Devices(Response):
 
 class RobotStop(Response):
     fault: str | None
-    stopped_job_id: int | None
+    stopped_job_id: int | None = Field(
+        description="the servo job this emergency stop ended; None when none was running "
+        "(one that had just ended by itself is named in the message, not here)"
+    )
+    message: str = Field(description="what happened, in words, and what to do next")
 
 
 class PlacementRequest(Request):
