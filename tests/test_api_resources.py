@@ -120,7 +120,11 @@ def test_emergency_stop_ends_the_job_and_faults_the_robot(api: Api) -> None:
 
 def test_emergency_stop_without_a_job_still_faults(api: Api) -> None:
     r = api.post("/api/v1/robot/stop", role="operator")
-    assert r.json() == {"fault": r.json()["fault"], "stopped_job_id": None}
+    assert r.json() == {
+        "fault": r.json()["fault"],
+        "stopped_job_id": None,
+        "message": r.json()["message"],
+    }
     assert r.json()["fault"] is not None
     assert api.post("/api/v1/robot/clear-fault", role="operator").json()["fault"] is None
 

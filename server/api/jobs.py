@@ -77,6 +77,18 @@ class ActiveJob:
     """Why the loop was stopped because the store refused its records (the job fails)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class EmergencyStop:
+    """What an emergency stop did besides halting the robot."""
+
+    stopped_job_id: int | None = None
+    """The job it ended (it was running when the stop reached its loop)."""
+    ended_job_id: int | None = None
+    """A job whose own end came first (converged, failed or stopped just before)."""
+    ended_state: str | None = None
+    """How that job had ended."""
+
+
 class JobRunner:
     """Starts, stops and finishes servo jobs on one rig."""
 
@@ -195,15 +207,18 @@ class JobRunner:
         active.loop.stop(reason, emergency=emergency)
         return True
 
-    def emergency_stop(self, *, reason: str) -> int | None:
-        """Halt the robot now and end any job; the hexapod stays faulted until cleared.
-        Returns the id of the job it ended, if any. Quick and thread-safe (event loop)."""
+    def emergency_stop(self, *, reason: str) -> EmergencyStop:
+        """Halt the robot now and end any running job; the hexapod stays faulted until
+        cleared. Says which job it ended, or which one had ended by itself just before (its
+        loop's end came first; the job is still being recorded). Quick and thread-safe (event
+        loop)."""
         self.rig.hexapod.stop()
         active = self.active
         if active is None:
-            return None
-        active.loop.stop(reason, emergency=True)
-        return active.job_id
+            return EmergencyStop()
+        if active.loop.stop(reason, emergency=True):
+            return EmergencyStop(stopped_job_id=active.job_id)
+        return EmergencyStop(ended_job_id=active.job_id, ended_state=active.loop.state)
 
     def wait(self, job_id: int, timeout_s: float) -> bool:
         """Block until job ``job_id`` is no longer running here (True) or the timeout."""

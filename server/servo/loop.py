@@ -195,18 +195,21 @@ class ServoLoop:
         """Call ``callback(record)`` after every iteration (from the loop's thread)."""
         self._subscribers.append(callback)
 
-    def stop(self, reason: str = "stopped by operator", *, emergency: bool = False) -> None:
+    def stop(self, reason: str = "stopped by operator", *, emergency: bool = False) -> bool:
         """Ask the loop to end. The robot halts now (a move in progress is cut short); after
         an emergency stop the hexapod stays faulted until an operator clears it. An orderly
         stop of a loop that has already ended leaves the robot alone (the store writer's
-        failure callback can come after the end); an emergency stop always halts it."""
+        failure callback can come after the end); an emergency stop always halts it.
+        Returns whether the stop reached the loop before its end (False: the loop had already
+        ended, ``state`` says how; the stop did not end it)."""
         with self._ending:
+            ended = self.state not in ("queued", "running")
             self._stop_reason = reason
             self._emergency = self._emergency or emergency
             self._stop.set()
-            ended = self.state not in ("queued", "running")
             if emergency or not ended:
                 self.hexapod.stop()
+            return not ended
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> ServoResult:
@@ -243,6 +246,10 @@ class ServoLoop:
 
         def end(state: JobState, reason: str) -> ServoResult:
             with self._ending:
+                if self._emergency and state == "converged":
+                    # An emergency stop reached the loop before this end (between the last
+                    # look at the flag and here): it was told it stopped the job, so it has.
+                    state, reason = "stopped", self._stop_reason
                 self.state = state
                 if self._stop.is_set() and not self._emergency:
                     # An orderly stop (whatever the loop ended with: it may have come just as

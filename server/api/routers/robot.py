@@ -14,6 +14,7 @@ from server.api import schemas
 from server.api.auth import Operator, OperatorNow, Principal, Viewer
 from server.api.deps import Ctx, DbSession, Id, load_biopsy
 from server.api.devices import Rig, RigBusyError
+from server.api.jobs import EmergencyStop
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.devices.interfaces import DeviceError, HexapodLimitError, HexapodLimits
 from server.geometry.transforms import FloatArray
@@ -66,8 +67,12 @@ async def emergency_stop(ctx: Ctx, user: OperatorNow) -> schemas.RobotStop:
     robot is halted, whatever else the server is doing: no database connection and no worker
     thread stand in its way (the audit is written after). Role: operator."""
     # On the event loop: quick, thread-safe calls (a flag and the hexapod's halt).
-    job_id = ctx.runner.emergency_stop(reason=f"emergency stop by {user.actor}")
+    done = ctx.runner.emergency_stop(reason=f"emergency stop by {user.actor}")
     fault = ctx.rig.hexapod.fault
+    message = _stop_message(done, fault=fault)
+    detail: dict[str, object] = {"stopped_job_id": done.stopped_job_id}
+    if done.ended_job_id is not None:
+        detail |= {"ended_job_id": done.ended_job_id, "ended_state": done.ended_state}
 
     def audit(session: Session) -> None:
         repo.audit(
@@ -75,12 +80,32 @@ async def emergency_stop(ctx: Ctx, user: OperatorNow) -> schemas.RobotStop:
             actor=user.actor,
             action="robot.stop",
             target="rig/0",
-            detail={"stopped_job_id": job_id},
+            detail=detail | {"message": message},
             rig_id=ctx.rig.rig_id,
         )
 
     ctx.writer.submit(audit, what="the emergency stop's audit", give_up_after_s=AUDIT_RETRY_S)
-    return schemas.RobotStop(fault=fault, stopped_job_id=job_id)
+    return schemas.RobotStop(fault=fault, stopped_job_id=done.stopped_job_id, message=message)
+
+
+def _stop_message(done: EmergencyStop, *, fault: str | None) -> str:
+    """What an emergency stop did, as it happened: a job whose end won the race is not said
+    to have been stopped by it."""
+    if done.stopped_job_id is not None:
+        what = (
+            f"the robot is halted and job {done.stopped_job_id} stopped (it ends 'stopped' "
+            "within one control step)"
+        )
+    elif done.ended_job_id is not None:
+        what = (
+            f"no job was running (job {done.ended_job_id} had just {done.ended_state}); "
+            "the robot is halted"
+        )
+    else:
+        what = "no job was running; the robot is halted"
+    if fault is not None:
+        what += "; it stays faulted until an operator clears it (POST /api/v1/robot/clear-fault)"
+    return what
 
 
 @router.post("/robot/clear-fault", response_model=schemas.RobotStop)
@@ -98,7 +123,13 @@ def clear_robot_fault(ctx: Ctx, user: Operator) -> schemas.RobotStop:
             detail={"was": was},
             rig_id=ctx.rig.rig_id,
         )
-    return schemas.RobotStop(fault=ctx.rig.hexapod.fault, stopped_job_id=None)
+    fault = ctx.rig.hexapod.fault
+    message = (
+        "the fault is cleared: the robot may move again"
+        if fault is None
+        else f"the hexapod is still faulted ({fault})"
+    )
+    return schemas.RobotStop(fault=fault, stopped_job_id=None, message=message)
 
 
 _AXES = ("X", "Y", "Z", "U", "V", "W")
