@@ -386,9 +386,20 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
         "describes (those three flags are then refused: the file says them).",
     )
     s.add_argument("--rig", default=None, metavar="FILE", help="a rig file (examples/*.toml)")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--viser-port", type=int, default=8080, help="0 picks a free port")
+    # %(default)s, not ArgumentDefaultsHelpFormatter: that would print the environment's
+    # --database-url, password and all.
+    s.add_argument(
+        "--host", default="127.0.0.1", help="the address to listen on (default: %(default)s)"
+    )
+    s.add_argument(
+        "--port", type=int, default=8000, help="the API's and console's port (default: %(default)s)"
+    )
+    s.add_argument(
+        "--viser-port",
+        type=int,
+        default=8080,
+        help="the 3D view's port; 0 picks a free one (default: %(default)s)",
+    )
     s.add_argument("--no-viser", action="store_true", help="serve without the 3D view")
     s.add_argument(
         "--realism",
@@ -397,7 +408,12 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
         help="without --rig: the simulated scanner's realism level (default rig: lateral PSF, "
         "speckle, saturation, vibration, drift; ideal: the first simulator's clean surface)",
     )
-    s.add_argument("--data-dir", default="sessions")
+    s.add_argument(
+        "--data-dir",
+        default="sessions",
+        help="where the SQLite database, the biopsy files and the admin token are kept "
+        "(default: %(default)s, in the current directory)",
+    )
     s.add_argument(
         "--preset", choices=presets, default=None, help="without --rig: the scan grid (half)"
     )
