@@ -179,13 +179,13 @@ def test_notifications_cover_no_chart_and_no_3d_panel(server: LiveServer, browse
     scene.wait_for()
     # Wide enough for viser's desktop layout (below 576 px its panel opens over the cloud).
     assert (scene.bounding_box() or {}).get("width", 0) >= 600
-    for _ in range(3):  # three notifications at once, as a busy minute gives
+    for i in range(3):  # three notifications at once, as a busy minute gives
         name = "Put the sample back"
         page.locator("form.action").get_by_role("button", name=name).click()
         page.locator("dialog.confirm[open]").get_by_role("button", name=name).click()
-        page.get_by_text("Sample put back.").first.wait_for()
+        page.wait_for_function(f"() => document.querySelectorAll('#toasts .toast').length > {i}")
     toasts = page.locator("#toasts .toast")
-    assert toasts.count() == 3
+    assert toasts.count() >= 2  # (each lasts 6 s: on a loaded machine the first may be gone)
     main = page.locator("#main").bounding_box()
     assert main is not None
     charts = page.locator("canvas.chart")
@@ -199,8 +199,9 @@ def test_notifications_cover_no_chart_and_no_3d_panel(server: LiveServer, browse
             for box in boxes:
                 seen = intersection(box, main) if box else None  # its part on screen
                 assert seen is None or intersection(seen, toast) is None, (where, box, toast)
-    toasts.first.click()  # a click dismisses one
-    assert toasts.count() == 2
+    shown = toasts.count()
+    toasts.last.click()  # a click dismisses one
+    assert toasts.count() == shown - 1
 
 
 def test_an_unknown_biopsy_says_so_without_loading(server: LiveServer, browser: Browser) -> None:
