@@ -20,14 +20,9 @@ export function onUnauthorized(fn) {
 }
 
 function describe(status, body) {
-  if (body && typeof body === "object" && body.detail) {
-    const fields = (body.errors ?? []).map((e) => {
-      const where = String(e.field ?? "").replace(/^body\.?/, "");
-      const what = String(e.message ?? "").replace(/^Value error, /, "");
-      return where ? `${where}: ${what}` : what;
-    });
-    return fields.length ? `${body.detail} (${fields.join("; ")})` : body.detail;
-  }
+  // A problem's detail says what happened and what to do (a validation problem's names its
+  // fields, limits and values itself: its errors[] would only repeat them).
+  if (body && typeof body === "object" && body.detail) return body.detail;
   return `the server answered ${status}`;
 }
 
