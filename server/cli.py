@@ -341,6 +341,7 @@ def _cmd_bench_api(args: argparse.Namespace) -> int:
         rps=args.rps,
         baseline_s=args.baseline_s,
         load_s=args.load_s,
+        rounds=args.load_phases,
         iterations=args.iterations,
         seed=args.seed,
         progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
@@ -385,9 +386,20 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
         "describes (those three flags are then refused: the file says them).",
     )
     s.add_argument("--rig", default=None, metavar="FILE", help="a rig file (examples/*.toml)")
-    s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--viser-port", type=int, default=8080, help="0 picks a free port")
+    # %(default)s, not ArgumentDefaultsHelpFormatter: that would print the environment's
+    # --database-url, password and all.
+    s.add_argument(
+        "--host", default="127.0.0.1", help="the address to listen on (default: %(default)s)"
+    )
+    s.add_argument(
+        "--port", type=int, default=8000, help="the API's and console's port (default: %(default)s)"
+    )
+    s.add_argument(
+        "--viser-port",
+        type=int,
+        default=8080,
+        help="the 3D view's port; 0 picks a free one (default: %(default)s)",
+    )
     s.add_argument("--no-viser", action="store_true", help="serve without the 3D view")
     s.add_argument(
         "--realism",
@@ -396,7 +408,12 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
         help="without --rig: the simulated scanner's realism level (default rig: lateral PSF, "
         "speckle, saturation, vibration, drift; ideal: the first simulator's clean surface)",
     )
-    s.add_argument("--data-dir", default="sessions")
+    s.add_argument(
+        "--data-dir",
+        default="sessions",
+        help="where the SQLite database, the biopsy files and the admin token are kept "
+        "(default: %(default)s, in the current directory)",
+    )
     s.add_argument(
         "--preset", choices=presets, default=None, help="without --rig: the scan grid (half)"
     )
@@ -541,8 +558,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--sse-clients", type=_positive_int, default=20, help="api: SSE followers")
     b.add_argument("--rps", type=float, default=50.0, help="api: GET /jobs/{id} per second")
-    b.add_argument("--baseline-s", type=float, default=20.0, help="api: the job alone")
+    b.add_argument("--baseline-s", type=float, default=20.0, help="api: the job alone, in all")
     b.add_argument("--load-s", type=float, default=30.0, help="api: the job under the load")
+    b.add_argument(
+        "--load-phases",
+        type=_positive_int,
+        default=3,
+        help="api: load phases, each between two baseline phases (the seconds split evenly)",
+    )
     b.add_argument(
         "--iterations",
         type=int,

@@ -29,6 +29,7 @@ from server.api.console import install_console
 from server.api.deps import AppContext
 from server.api.devices import MeshLibrary, Rig, connect_rig
 from server.api.events import Broadcaster
+from server.api.job_reads import HeldJobReads
 from server.api.jobs import JobRunner
 from server.api.metrics import Metrics
 from server.api.middleware import (
@@ -194,7 +195,8 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
         # The servo loop's thread holds the GIL between numpy calls; the event loop's thread
         # waits for it a switch interval at a time (5 ms by default), several times a request.
         # 0.5 ms: GET /jobs/{id} at 50/s beside 20 SSE clients and a full-preset job, p99 80 ms
-        # -> 20 ms on the 2-core machine (octservo bench api), the loop's period unchanged.
+        # -> 20 ms on the 2-core machine (octservo bench api); the loop's period under that
+        # load moved by +6-18 % in either setting there (2 ms measured alike: not resolvable).
         interval = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         try:
@@ -218,7 +220,9 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
     install_problem_handlers(app)
     install_storage_fault_handlers(app)
     # Added innermost first: headers → errors → header limits → same origin → body limit →
-    # idempotency → routes (whose first dependency checks the body).
+    # idempotency → held jobs' reads (GET /jobs/{id} while the runner holds it) → routes
+    # (whose first dependency checks the body).
+    app.add_middleware(HeldJobReads)
     app.add_middleware(IdempotencyMiddleware)
     app.add_middleware(
         BodyLimitMiddleware,

@@ -16,8 +16,10 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
+    Discriminator,
     Field,
     StringConstraints,
+    Tag,
     model_validator,
 )
 
@@ -300,7 +302,7 @@ class Comparison(Response):
         description="distance of each follow-up point to the nearest reference point"
     )
     colour_scale_mm: float = Field(
-        description="the distance drawn yellow, the top of the viridis scale (dark blue: 0) "
+        description="the distance drawn yellow, the top of the viridis scale (purple: 0) "
         "wherever the follow-up is coloured by distance: the PLY, the 3D view, the viewer's "
         "map; the 95th percentile of the distances, at least 0.020 mm"
     )
@@ -327,10 +329,60 @@ class AdaptiveGainIn(Request):
         return AdaptiveGain(self.lambda_0, self.lambda_inf, self.lambda_dot_0)
 
 
-Gain = Annotated[float, Field(ge=MIN_GAIN, le=100)] | AdaptiveGainIn
+def _gain_form(value: Any) -> str | None:
+    """Which form of a gain ``value`` is: a number, an adaptive gain object, or neither (then
+    the one error says both forms, not pydantic's name of each branch)."""
+    if isinstance(value, dict | AdaptiveGainIn):
+        return "an adaptive gain"
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, str):  # "3": pydantic's lax number parsing, as before
+        try:
+            float(value)
+        except ValueError:
+            return None
+        return "a number"
+    return None
+
+
+#: The branches' tags (``a number``, ``an adaptive gain``) are not field names: a problem's
+#: ``errors`` leave them out of the field (``server.api.validation_words``).
+Gain = Annotated[
+    Annotated[Annotated[float, Field(ge=MIN_GAIN, le=100)], Tag("a number")]
+    | Annotated[AdaptiveGainIn, Tag("an adaptive gain")],
+    Discriminator(
+        _gain_form,
+        custom_error_type="gain_type",
+        custom_error_message=f"must be a number from {MIN_GAIN:g} to 100 (1/s), or an adaptive "
+        "gain object {lambda_0, lambda_inf, lambda_dot_0}",
+    ),
+]
 
 
 _SERVO_DEFAULTS = ServoParams()
+
+
+def _tolerance_defaults(which: int) -> dict[str, dict[str, float]]:
+    """The tolerance a null ``tol_t_mm`` (0) or ``tol_r_deg`` (1) takes, by strategy then
+    method: ``ServoParams.tolerances()``'s own, so the document (and the console's hints,
+    which read it) never drift from what a job runs with."""
+    return {
+        strategy: {
+            method: ServoParams(method=method, strategy=strategy).tolerances()[which]
+            for method in ("pca+icp", "pca")
+        }
+        for strategy in ("paper", "fast")
+    }
+
+
+def _tolerance_words(what: str, which: int) -> str:
+    by = "; ".join(
+        f"{strategy}: {', '.join(f'{v:g} ({m})' for m, v in methods.items())}"
+        for strategy, methods in _tolerance_defaults(which).items()
+    )
+    return f"{what}; null: the strategy's and method's default ({by}; x-default-by-strategy)"
 
 
 class RepositionRequest(Request):
@@ -345,10 +397,14 @@ class RepositionRequest(Request):
         "(1.80 for a 2° calibration error bound; 2 would be the bare bound of a perfect one)",
     )
     tol_t_mm: Annotated[float, Field(ge=0.0002, le=10)] | None = Field(
-        default=None, description="|t − t*| tolerance; default 0.002 (pca+icp), 0.02 (pca)"
+        default=None,
+        description=_tolerance_words("|t − t*| tolerance (mm)", 0),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(0)},
     )
     tol_r_deg: Annotated[float, Field(ge=0.0005, le=45)] | None = Field(
-        default=None, description="|θu| tolerance; default 0.02 (pca+icp), 0.3 (pca)"
+        default=None,
+        description=_tolerance_words("|θu| tolerance (deg)", 1),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
     )
     k_converged: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_converged
     convergence: Literal["each", "mean"] = Field(
@@ -381,7 +437,8 @@ class RepositionRequest(Request):
             g = getattr(self, name)
             if isinstance(g, AdaptiveGainIn) and not g.lambda_0 >= g.lambda_inf:
                 raise ValueError(f"{name}: an adaptive gain needs lambda_0 >= lambda_inf")
-        self.to_params().dt_s()  # raises ValueError when λΔt >= 2
+        # λΔt is checked by the route against the rig's stability bound (``unstable-gains``):
+        # a bare bound of 2 here would answer the same mistake with a different number.
         return self
 
     def to_params(self) -> ServoParams:
@@ -519,7 +576,11 @@ class Devices(Response):
 
 class RobotStop(Response):
     fault: str | None
-    stopped_job_id: int | None
+    stopped_job_id: int | None = Field(
+        description="the servo job this emergency stop ended; None when none was running "
+        "(one that had just ended by itself is named in the message, not here)"
+    )
+    message: str = Field(description="what happened, in words, and what to do next")
 
 
 class PlacementRequest(Request):
