@@ -36,3 +36,17 @@ def get_preset(name: str) -> ScanPreset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+
+
+def lateral_pattern(preset: ScanPreset, factor: int) -> ScanPreset:
+    """``preset``'s field of view with ``factor`` times fewer A-scans along x and y (rounded),
+    the same depth sampling; named ``"<preset>/<factor>"``: the coarser patterns a scanner
+    offers the fast strategy (the simulator's and the Thorlabs adapter's alike)."""
+    nx, ny, nz = preset.shape
+    fov = preset.fov_mm
+    mx, my = max(1, round(nx / factor)), max(1, round(ny / factor))
+    return ScanPreset(
+        f"{preset.name}/{factor}",
+        (mx, my, nz),
+        (fov[0] * 1000.0 / mx, fov[1] * 1000.0 / my, preset.voxel_size_um[2]),
+    )

@@ -32,7 +32,7 @@ import open3d as o3d
 
 from server.devices.clock import SimulatedClock
 from server.devices.interfaces import DeviceError, RigClock, Volume
-from server.devices.presets import PRESETS, ScanPreset
+from server.devices.presets import PRESETS, ScanPreset, lateral_pattern
 from server.devices.sim.ascan import F32, AscanSynth, BufferPool, compress
 from server.devices.sim.oct_model import MATERIALS, TELESTO_II, Material, OctPhysics, ScanTiming
 from server.devices.sim.platform_model import REGION_DUST, REGION_TAPE, platform_mesh
@@ -477,19 +477,6 @@ class SimulatedOct:
         if points:
             p_body = rays[..., :3] + np.where(np.isfinite(t), t, 0.0)[..., None] * rays[..., 3:]
         return (slice(i0, i1), slice(j0, j1)), t, prim, normals, p_body
-
-
-def lateral_pattern(preset: ScanPreset, factor: int) -> ScanPreset:
-    """``preset``'s field of view with ``factor`` times fewer A-scans along x and y (rounded),
-    the same depth sampling; named ``"<preset>/<factor>"``."""
-    nx, ny, nz = preset.shape
-    fov = preset.fov_mm
-    mx, my = max(1, round(nx / factor)), max(1, round(ny / factor))
-    return ScanPreset(
-        f"{preset.name}/{factor}",
-        (mx, my, nz),
-        (fov[0] * 1000.0 / mx, fov[1] * 1000.0 / my, preset.voxel_size_um[2]),
-    )
 
 
 def make_platform_body(*, seed: int = 0) -> SimBody:

@@ -24,7 +24,7 @@ import dataclasses
 import math
 from typing import Any
 
-from server.devices.presets import ScanPreset
+from server.devices.presets import ScanPreset, lateral_pattern
 from server.devices.sim.oct_model import TELESTO_II, ScanTiming
 
 #: How much coarser per lateral axis the loop's extra grids are (as the simulator's).
@@ -62,25 +62,11 @@ class RegionPattern(ScanPreset):
         )
 
 
-def coarser_grid(preset: ScanPreset, factor: int) -> ScanPreset:
-    """``preset``'s field with ``factor`` times fewer A-scans per lateral axis (rounded), the
-    same depth sampling, named ``"<preset>/<factor>"``: the simulator's ``lateral_pattern``
-    (not imported: the simulator's module loads Open3D, which a real rig need not)."""
-    nx, ny, nz = preset.shape
-    fov = preset.fov_mm
-    mx, my = max(1, round(nx / factor)), max(1, round(ny / factor))
-    return ScanPreset(
-        f"{preset.name}/{factor}",
-        (mx, my, nz),
-        (fov[0] * 1000.0 / mx, fov[1] * 1000.0 / my, preset.voxel_size_um[2]),
-    )
-
-
 def loop_patterns(preset: ScanPreset) -> tuple[ScanPreset, ...]:
     """The configured grid first, then the coarser ones (one per distinct grid)."""
     out = [preset]
     for factor in COARSER_FACTORS:
-        p = coarser_grid(preset, factor)
+        p = lateral_pattern(preset, factor)
         if all(p.shape != q.shape for q in out):
             out.append(p)
     return tuple(out)
