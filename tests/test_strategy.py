@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from server.devices.interfaces import PatternScanner, Volume, scan_patterns
-from server.devices.presets import PRESETS, ScanPreset
-from server.devices.presets import lateral_pattern
+from server.devices.presets import PRESETS, ScanPreset, lateral_pattern
 from server.devices.sim.oct_model import TELESTO_II
 from server.devices.sim.rig import SimulatedRig
 from server.geometry.transforms import T_to_pose, pose_error, pose_to_T
