@@ -3,6 +3,7 @@ these tests isolate the loop (convergence, stop, faults, limits) from the imagin
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import threading
 
@@ -186,3 +187,29 @@ def test_an_orderly_stop_after_the_end_leaves_the_robot_alone_an_emergency_one_d
     assert rig.hexapod.fault is None
     loop.stop("emergency stop", emergency=True)
     assert rig.hexapod.fault is not None
+
+
+def test_a_verdict_on_a_sample_flagged_changed_says_so() -> None:
+    """Issue 9: a sample the estimate flags as changed (here: 16 % of the reference's surface
+    not found again, a size read 3 % smaller) converges with the change in its reason; an
+    unchanged one's reason has none of it."""
+    from server.servo.estimator import change_words
+
+    class ChangedRig(KinematicRig):
+        def estimate(self, volume, **kw):
+            e = super().estimate(volume, **kw)
+            q = dataclasses.replace(
+                e.quality, changed=True, matched_reference_fraction=0.84, scale_change_pct=-3.1
+            )
+            return dataclasses.replace(e, quality=q)
+
+    trial = TRIALS[2]
+    for rig_type, flagged in ((KinematicRig, False), (ChangedRig, True)):
+        rig = rig_type(trial["initial_pose"])
+        result = make_loop(rig, trial["reference_pose"], strategy="fast").run()
+        assert result.state == "converged", result.reason
+        assert ("the sample changed since its reference" in result.reason) == flagged
+    assert "16 % of the reference's surface is not found again" in result.reason
+    assert "its size reads -3.1 %" in result.reason
+    q = rig.estimate(rig.acquire()).quality
+    assert change_words(dataclasses.replace(q, changed=False)) is None

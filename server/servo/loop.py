@@ -391,7 +391,7 @@ class ServoLoop:
                 move_rotation_deg=move_r,
                 step_scale=scale,
                 robot_q=q_before,
-                n_points=len(estimate.points_mm),
+                n_points=n_kept,
                 n_pca_points=q.n_points,
                 touches_fov_border=q.touches_fov_border,
                 timings_s=timings,
@@ -419,13 +419,13 @@ class ServoLoop:
                 if verdict.hard or verdict.give_up:
                     return end("failed", verdict.words(p.max_rejections))
                 continue
-            why = tracker.why if plan is None else plan.why
-            changed = change_words(q)  # a verdict on a changed sample says so (issue 9)
-            if status == "converged":
-                return end("converged", why if changed is None else f"{why}; {changed}")
             if status != "running":
-                fix = remedy(status, method=p.method)
-                return end("failed", f"{why}; {fix}" + ("" if changed is None else f"; {changed}"))
+                why = tracker.why if plan is None else plan.why
+                if status != "converged":
+                    why = f"{why}; {remedy(status, method=p.method)}"
+                changed = change_words(q)  # a verdict on a changed sample says so (issue 9)
+                why = why if changed is None else f"{why}; {changed}"
+                return end("converged" if status == "converged" else "failed", why)
             if scale == 0.0 and not hold:
                 return end("failed", self._blocked_words(estimate.T_oct_sample, v_o, omega_o))
         return end("failed", f"not converged after {p.max_iterations} iterations")
