@@ -197,8 +197,7 @@ class FastPlan:
         e = np.asarray(error, dtype=np.float64)
         e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
         self.hold, self._step = False, None
-        t_mm, r_deg = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
-        norm = max(t_mm / self.tol[0], r_deg / self.tol[1])  # in tolerances
+        t_mm, r_deg, norm = self._norms(e)
         on_reference = pattern == self.reference_pattern
         far = t_mm > self.params.coarse_t_mm or r_deg > self.params.coarse_r_deg
         if self._last is not None and self._last[0] == pattern.name and norm > self._last[1]:
@@ -264,6 +263,11 @@ class FastPlan:
         self._next = self.reference_pattern if self._verifying else self.coarse  # type: ignore[assignment]
         return "running"
 
+    def _norms(self, error: FloatArray) -> tuple[float, float, float]:
+        """(|t| mm, |θu| deg, the larger of the two in tolerances) of a pose error."""
+        t_mm, r_deg = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
+        return t_mm, r_deg, max(t_mm / self.tol[0], r_deg / self.tol[1])
+
     def _judge_held(
         self, e: FloatArray, e_feature: FloatArray, norm: float, pattern: ScanPreset
     ) -> FastStatus | None:
@@ -273,10 +277,9 @@ class FastPlan:
             self._held.clear()  # far: step by this scan at once
             return None
         self._held.append((e, e_feature))
-        mean = np.mean([h[0] for h in self._held], axis=0)
-        t_mm, r_deg = float(np.linalg.norm(mean[:3])), float(np.linalg.norm(mean[3:]))
+        t_mm, r_deg, mean_norm = self._norms(np.mean([h[0] for h in self._held], axis=0))
         n = len(self._held)
-        if n >= self.params.n_verify and max(t_mm / self.tol[0], r_deg / self.tol[1]) <= 1.0:
+        if n >= self.params.n_verify and mean_norm <= 1.0:
             self.why = (
                 f"the mean of {n} scans on the reference's pattern ({pattern.name}) with the "
                 f"platform at rest within {self.tol[0] * 1000:g} µm and {self.tol[1]:g}° "
