@@ -372,3 +372,27 @@ def test_viewer_opens_on_the_surface_with_a_depth_axis_and_an_overlay(
     ticks = axis.locator(".tick").all_inner_texts()
     assert "depth (mm)" in axis.inner_text() and ticks[0] == "0.00"
     assert float(ticks[-1]) <= nz * dz_mm
+
+
+def test_a_patient_registered_before_the_list_arrives_stays_listed_and_chosen(
+    server: LiveServer, browser: Browser
+) -> None:
+    """The patient list's first answer held back until a patient is registered (a loaded
+    server's slow GET): the late, older list neither hides nor unchooses the new patient."""
+    prepare_reference(server, external_id="PAT-SLOW-0001")
+    with server.client("operator") as c:  # the list as it was before the registration
+        before = c.get("/api/v1/patients?limit=1000").text
+    assert "PAT-SLOW-0001" in before
+    page = browser.page
+    held: list[Any] = []
+    page.route("**/api/v1/patients?limit=1000", held.append)  # answered later, by hand
+    page.goto(server.login_url("operator"))
+    page.get_by_label("LIMS patient id").fill("PAT-SLOW-0002")
+    page.get_by_role("button", name="Register the patient").click()
+    page.get_by_role("button", name="PAT-SLOW-0002").wait_for()
+    page.get_by_role("heading", name="Samples of PAT-SLOW-0002").wait_for()
+    assert len(held) == 1
+    held[0].fulfill(status=200, content_type="application/json", body=before)
+    page.get_by_role("button", name="PAT-SLOW-0001").wait_for()
+    assert page.get_by_role("button", name="PAT-SLOW-0002").get_attribute("aria-pressed") == "true"
+    assert page.get_by_role("heading", name="Samples of PAT-SLOW-0002").is_visible()

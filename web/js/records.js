@@ -91,10 +91,15 @@ export class RecordsPanel {
   async load() {
     try {
       // Newest first, as the API lists them; the user's own last pick in this tab comes back.
-      this.patients = (await get("patients?limit=1000")).items.sort((a, b) => b.id - a.id);
-      const mine = remembered();
-      const keep = this.patients.find((p) => p.id === (this.sel.patient?.id ?? mine.patient));
+      const listed = (await get("patients?limit=1000")).items;
+      // A patient registered while the list was on its way stays: the list may predate it.
+      const ids = new Set(listed.map((p) => p.id));
+      this.patients = [...listed, ...this.patients.filter((p) => !ids.has(p.id))]
+        .sort((a, b) => b.id - a.id);
       this.renderPatients();
+      if (this.sel.patient) return; // the user chose while the list loaded: their choice stands
+      const mine = remembered();
+      const keep = this.patients.find((p) => p.id === mine.patient);
       if (keep) await this.selectPatient(keep, { sample: mine.sample, reference: mine.reference });
       else this.changed();
     } catch (exc) {
@@ -119,13 +124,15 @@ export class RecordsPanel {
     this.sel = { patient, sample: null, reference: null };
     this.renderPatients();
     this.sampleHead.textContent = `Samples of ${patient.external_id}`;
+    let samples;
     try {
-      this.samples = (await get(`patients/${patient.id}/samples?limit=1000`)).items
-        .sort((a, b) => b.id - a.id);
+      samples = (await get(`patients/${patient.id}/samples?limit=1000`)).items;
     } catch (exc) {
       this.message.textContent = `Could not read the samples: ${exc.message}`;
       return;
     }
+    if (this.sel.patient !== patient) return; // another patient chosen meanwhile: an old answer
+    this.samples = samples.sort((a, b) => b.id - a.id);
     this.renderSamples();
     const keep = this.samples.find((s) => s.id === sample);
     if (keep) await this.selectSample(keep, { reference });
@@ -175,14 +182,17 @@ export class RecordsPanel {
   /** Re-read the selected sample's biopsies (after an acquisition or a repositioning);
    * `reference` (an id) is chosen when given, else the one chosen before stays chosen. */
   async reloadBiopsies({ reference = null } = {}) {
-    if (!this.sel.sample) return;
+    const sample = this.sel.sample;
+    if (!sample) return;
+    let biopsies;
     try {
-      this.biopsies = (await get(`samples/${this.sel.sample.id}/biopsies?limit=1000`)).items
-        .sort((a, b) => b.id - a.id);
+      biopsies = (await get(`samples/${sample.id}/biopsies?limit=1000`)).items;
     } catch (exc) {
       this.message.textContent = exc.message;
       return;
     }
+    if (this.sel.sample !== sample) return; // another sample chosen meanwhile: an old answer
+    this.biopsies = biopsies.sort((a, b) => b.id - a.id);
     const refs = this.biopsies.filter((b) => b.role === "reference");
     const want = reference ?? this.sel.reference?.id;
     this.sel.reference = refs.find((b) => b.id === want) ?? null;
