@@ -62,12 +62,15 @@ class Volume:
     data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16]
     """Log-scaled intensity, shape (nx, ny, nz): x = fast scan axis, y = slow scan, z = depth."""
     voxel_size_um: tuple[float, float, float]
-    """Voxel pitch along x, y, z in µm. Voxel (i, j, k) spans [i, i+1) x pitch from the
-    ``oct`` frame's origin, the volume's first voxel corner."""
+    """Voxel pitch along x, y, z in µm. Voxel (i, j, k) spans [i, i+1) x pitch from
+    ``origin_mm``, the volume's first voxel corner."""
     acquired_at: dt.datetime
     """Acquisition time (UTC)."""
     metadata: dict[str, Any] = dataclasses.field(default_factory=dict)
     """Device settings and provenance (preset, seed, driver name, …); JSON-serialisable."""
+    origin_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The first voxel corner in the ``oct`` frame (mm): the frame's origin for the configured
+    grid and its coarser ones, elsewhere for a region of interest (``RegionPattern``)."""
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -120,6 +123,12 @@ class PatternScanner(OctScanner, Protocol):
         """Acquire one C-scan on ``pattern``'s grid (one of ``patterns``); raises ValueError
         for another, DeviceError / DeviceTimeout as ``acquire``."""
         ...
+
+
+def takes_regions(scanner: OctScanner) -> bool:
+    """Whether ``scanner``'s ``acquire_pattern`` also takes a ``RegionPattern``: a window of
+    its configured grid (the simulator), or any region its probe reaches (Thorlabs)."""
+    return isinstance(scanner, PatternScanner) and bool(getattr(scanner, "takes_regions", False))
 
 
 def scan_patterns(scanner: OctScanner) -> tuple[ScanPreset, ...]:

@@ -153,10 +153,31 @@ def _segment(
         volume.data, volume.voxel_size_um, params=params, previous_threshold=previous_threshold
     )
     t1 = time.perf_counter()
+    origin = np.asarray(volume.origin_mm, dtype=np.float64)
+    moved = bool(origin.any())  # a region of interest: its voxels count from its own corner
+    if moved and hint is not None:
+        hint = (np.asarray(hint[0], dtype=np.float64) - origin, hint[1])
     seg = segment(surface, params=params, platform_plane_hint=hint)
+    if moved:
+        seg = _moved(seg, origin)
     if timings is not None:
         timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
     return seg, surface.threshold
+
+
+def _moved(seg: Segmentation, origin_mm: FloatArray) -> Segmentation:
+    """A region's segmentation in the oct frame: its points and plane moved by the region's
+    corner (its masks and grid indices stay the region's)."""
+    detail = seg.detail_points_mm
+    plane = seg.platform
+    return dataclasses.replace(
+        seg,
+        points_mm=seg.points_mm + origin_mm,
+        detail_points_mm=None if detail is None else detail + origin_mm,
+        platform=None
+        if plane is None
+        else dataclasses.replace(plane, point_mm=plane.point_mm + origin_mm),
+    )
 
 
 def _change_quality(res: IcpResult | None) -> dict[str, float | bool | None]:

@@ -32,7 +32,7 @@ import open3d as o3d
 
 from server.devices.clock import SimulatedClock
 from server.devices.interfaces import DeviceError, RigClock, Volume
-from server.devices.presets import PRESETS, ScanPreset, lateral_pattern
+from server.devices.presets import PRESETS, ScanPreset, lateral_pattern, window_of
 from server.devices.sim.ascan import F32, AscanSynth, BufferPool, compress
 from server.devices.sim.oct_model import MATERIALS, TELESTO_II, Material, OctPhysics, ScanTiming
 from server.devices.sim.platform_model import REGION_DUST, REGION_TAPE, platform_mesh
@@ -114,6 +114,9 @@ class SimulatedOct:
 
     name: str = "simulated"
     simulated: bool = True
+    takes_regions: bool = True
+    """``acquire_pattern`` takes a ``RegionPattern`` that is a window of its grid
+    (``presets.grid_window``)."""
 
     def __init__(
         self,
@@ -149,6 +152,8 @@ class SimulatedOct:
         self._x_mm = (np.arange(nx) + 0.5) * dx
         self._y_mm = (np.arange(ny) + 0.5) * dy
         self._pitch_mm = np.array([dx, dy])
+        self._window = np.zeros(2, dtype=int)
+        """The first A-scan's (i, j) on the grid this one is a window of (a region's)."""
         table_rng = np.random.default_rng(np.random.SeedSequence(self._entropy, spawn_key=(0,)))
         # A table a quarter of the volume's size is plenty (each sample serves ≤ 4 A-scans,
         # at random other depths) and keeps small presets cheap to set up.
@@ -215,18 +220,26 @@ class SimulatedOct:
     def acquire(self) -> Volume:
         """Render one C-scan of the scene as it is now (blocking)."""
         with self._lock:
-            hits, rng, index = self._begin()
-            nx, ny, nz = self._preset.shape
-            noise_at, speckle_at = self._synth.draw_offsets(rng, nx * ny)
-            rows = self._pool.get()
-            self._synth.background(rows, noise_at)
-            self._render(rows, hits, noise_at, speckle_at, np.arange(nx * ny))
-            extra = {} if self._rig is None else self._rig.metadata()
+            return self._acquire_locked()
+
+    def _acquire_locked(self) -> Volume:
+        hits, rng, index = self._begin()
+        nx, ny, nz = self._preset.shape
+        noise_at, speckle_at = self._synth.draw_offsets(rng, nx * ny)
+        rows = self._pool.get()
+        self._synth.background(rows, noise_at)
+        self._render(rows, hits, noise_at, speckle_at, np.arange(nx * ny))
+        extra = {} if self._rig is None else self._rig.metadata()
         physics = self._display_physics
+        origin = (
+            float(self._window[0] * self._pitch_mm[0]),
+            float(self._window[1] * self._pitch_mm[1]),
+        )
         return Volume(
             data=rows.reshape(nx, ny, nz),
             voxel_size_um=self._preset.voxel_size_um,
             acquired_at=dt.datetime.now(dt.UTC),
+            origin_mm=(*origin, 0.0),
             metadata={
                 "driver": self.name,
                 "simulated": True,
@@ -240,6 +253,7 @@ class SimulatedOct:
                 "db_window": [physics.display_min_db, physics.display_max_db],
                 "db_reference": DB_REFERENCE,
                 "noise_floor_db": physics.noise_floor_db,
+                "origin_mm": [*origin, 0.0],
                 **extra,
             },
         )
@@ -254,20 +268,32 @@ class SimulatedOct:
         return (self._preset, *(lateral_pattern(self._preset, k) for k in (2, 4)))
 
     def acquire_pattern(self, pattern: ScanPreset) -> Volume:
-        """One C-scan on a coarser grid: the same scene, the same rig clock (advanced by that
-        grid's acquisition time), the same session (noise floor, brightness, drift: the same
-        seed), its own noise draws."""
+        """One C-scan on a coarser grid, or on a window of its own (a ``RegionPattern`` from
+        ``presets.grid_window``): the same scene, the same rig clock (advanced by that grid's
+        acquisition time), the same session (noise floor, brightness, drift: the same seed),
+        its own noise draws. A window's A-scans are the grid's own, with their own PSF (so a
+        still sample shows the same speckle in both)."""
         if pattern == self._preset:
             return self.acquire()
-        if pattern not in self.patterns:
+        window = window_of(pattern, self._preset)
+        if window is None and pattern not in self.patterns:
             names = ", ".join(p.name for p in self.patterns)
-            raise ValueError(f"this scanner takes the patterns {names}, not {pattern.name!r}")
+            raise ValueError(
+                f"this scanner takes the patterns {names} or a window of {self._preset.name} "
+                f"(presets.grid_window), not {pattern.name!r}"
+            )
+        key = pattern.name if window is None else f"window {pattern.shape[0]}x{pattern.shape[1]}"
         with self._lock:
-            child = self._patterns.get(pattern.name)
+            child = self._patterns.get(key)
             if child is None:
+                grid = (
+                    pattern
+                    if window is None
+                    else ScanPreset(key, pattern.shape, pattern.voxel_size_um)
+                )
                 child = SimulatedOct(
                     self._scene_source,
-                    preset=pattern,
+                    preset=grid,
                     physics=self._physics,
                     seed=self._entropy,  # the same session (its draws derive from it)
                     timing=self.timing,
@@ -275,10 +301,26 @@ class SimulatedOct:
                     realism=self.realism,
                     rig_realism=self._rig_realism,
                 )
-                self._patterns[pattern.name] = child
+                self._patterns[key] = child
         if not self._connected:
             raise DeviceError("simulated OCT is closed")
-        return child.acquire()
+        if window is None:
+            return child.acquire()
+        return child._acquire_window(window, self._rig)
+
+    def _acquire_window(self, window: tuple[int, int], parent: RigScan | None) -> Volume:
+        """One C-scan of this grid placed at A-scan ``window`` of its parent's, whose sub-rays'
+        PSF offsets (``parent``'s, the whole grid's) it takes."""
+        nx, ny, _ = self._preset.shape
+        (i0, j0), (dx, dy) = window, self._pitch_mm
+        with self._lock:
+            self._window = np.array(window, dtype=int)
+            self._x_mm = (np.arange(i0, i0 + nx) + 0.5) * dx
+            self._y_mm = (np.arange(j0, j0 + ny) + 0.5) * dy
+            if self._rig is not None and parent is not None:
+                cut = parent.offsets_mm[:, i0 : i0 + nx, j0 : j0 + ny]
+                self._rig.use_offsets(cut, reach_mm=parent.reach_mm)
+            return self._acquire_locked()
 
     # --- for tests and benchmarks -----------------------------------------------------------
 
@@ -450,8 +492,9 @@ class SimulatedOct:
         xy = apply_T(T_oct_body, corners)[:, :2]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         nx, ny, _ = self._preset.shape
-        i0, j0 = np.maximum(np.floor(lo / self._pitch_mm - 0.5).astype(int), 0)
-        i1, j1 = np.minimum(np.ceil(hi / self._pitch_mm - 0.5).astype(int) + 1, (nx, ny))
+        g = self._window  # this grid's first A-scan on the whole field's
+        i0, j0 = np.maximum(np.floor(lo / self._pitch_mm - 0.5).astype(int) - g, 0)
+        i1, j1 = np.minimum(np.ceil(hi / self._pitch_mm - 0.5).astype(int) + 1 - g, (nx, ny))
         if i0 >= i1 or j0 >= j1:
             return None
         T_body_oct = invert_T(T_oct_body)

@@ -70,6 +70,14 @@ class RigScan:
         self._surface = np.zeros(0)
         self._streak: dict[type, npt.NDArray[Any]] = {}
 
+    def use_offsets(self, offsets_mm: npt.NDArray[np.float32], *, reach_mm: float) -> None:
+        """Take these sub-ray offsets (sub_rays, nx, ny, 2) and the PSF's reach for the next
+        acquisitions: a window's, cut from the whole grid's (its A-scans are the grid's)."""
+        if offsets_mm.shape != self.offsets_mm.shape:
+            raise ValueError(f"offsets of shape {self.offsets_mm.shape}, got {offsets_mm.shape}")
+        self.offsets_mm = np.ascontiguousarray(offsets_mm)
+        self.reach_mm = reach_mm
+
     def drift_mm(self, rig_time_s: float) -> npt.NDArray[np.float64]:
         """The thermal drift at ``rig_time_s`` (oct frame, mm): part of the true pose."""
         speed = self.realism.drift_um_per_min / 60.0 / 1000.0

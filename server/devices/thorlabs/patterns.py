@@ -20,46 +20,16 @@ per B-scan; the measured time is recorded beside this one.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
-from server.devices.presets import ScanPreset, lateral_pattern
+from server.devices.presets import RegionPattern, ScanPreset, lateral_pattern
 from server.devices.sim.oct_model import TELESTO_II, ScanTiming
 
 #: How much coarser per lateral axis the loop's extra grids are (as the simulator's).
 COARSER_FACTORS = (2, 4)
 #: Slack on the probe's reach (mm): a region exactly at the edge of the range is inside.
 REACH_SLACK_MM = 1e-9
-
-
-@dataclasses.dataclass(frozen=True)
-class RegionPattern(ScanPreset):
-    """A grid over a region of interest, or a field wider than the configured one: ``shape``
-    x ``voxel_size_um`` wide, its first voxel corner at ``origin_mm`` (x, y) in the oct frame.
-    It may reach beyond the configured field, as far as the probe's scan range allows."""
-
-    origin_mm: tuple[float, float] = (0.0, 0.0)
-
-    @classmethod
-    def over(
-        cls,
-        *,
-        name: str,
-        origin_mm: tuple[float, float],
-        size_mm: tuple[float, float],
-        ascans: tuple[int, int],
-        like: ScanPreset,
-    ) -> RegionPattern:
-        """``ascans`` (nx, ny) over ``size_mm`` (x, y) from ``origin_mm``, with ``like``'s
-        depth sampling."""
-        (sx, sy), (nx, ny) = size_mm, ascans
-        if not (nx >= 1 and ny >= 1 and sx > 0 and sy > 0):
-            raise ValueError(f"a region has a positive size and A-scans, got {size_mm}, {ascans}")
-        nz, dz = like.shape[2], like.voxel_size_um[2]
-        return cls(
-            name, (nx, ny, nz), (sx * 1000.0 / nx, sy * 1000.0 / ny, dz), origin_mm=origin_mm
-        )
 
 
 def loop_patterns(preset: ScanPreset) -> tuple[ScanPreset, ...]:

@@ -88,6 +88,8 @@ class ThorlabsScanner:
 
     name: str = "thorlabs-spectralradar"
     simulated: bool = False
+    takes_regions: bool = True
+    """``acquire_pattern`` takes a ``RegionPattern`` within the probe's range."""
 
     def __init__(
         self,
@@ -281,6 +283,7 @@ class ThorlabsScanner:
             data=np.ascontiguousarray(data),
             voxel_size_um=pattern.voxel_size_um,
             acquired_at=dt.datetime.now(dt.UTC),
+            origin_mm=(origin[0], origin[1], 0.0),
             metadata={
                 "driver": self.name,
                 "simulated": False,

@@ -1,0 +1,107 @@
+"""Regions of interest (issue 11, point 1): a window of the scanner's own grid, scanned in a
+fraction of the full pattern's time; the pose pipeline reads it in the oct frame; the fast
+strategy verifies on windows and gives its verdict on a full scan."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from server.devices.interfaces import takes_regions
+from server.devices.presets import PRESETS, RegionPattern, grid_window, lateral_pattern, window_of
+from server.devices.sim.oct_model import TELESTO_II
+from server.devices.sim.realism import RigRealism
+from server.devices.sim.rig import SimulatedRig
+
+HALF = PRESETS["half"]
+STILL = RigRealism(vibration_um=0.0, drift_um_per_min=0.0)  # one scene for every scan
+
+
+def test_a_grid_window_is_the_grids_own_a_scans_clipped_to_the_field() -> None:
+    w = grid_window(HALF, lo_mm=(1.01, 2.0), hi_mm=(3.0, 3.05))
+    assert isinstance(w, RegionPattern)
+    assert w.voxel_size_um == HALF.voxel_size_um and w.shape[2] == HALF.shape[2]
+    assert w.origin_mm == pytest.approx((1.0, 2.0))  # snapped down to the 40 µm grid
+    assert w.shape[:2] == (50, 27)  # 1.00 … 3.00 and 2.00 … 3.08 mm
+    assert window_of(w, HALF) == (25, 50)
+    clipped = grid_window(HALF, lo_mm=(-1.0, 8.5), hi_mm=(0.5, 12.0))
+    assert clipped.origin_mm == pytest.approx((0.0, 8.48))
+    assert window_of(clipped, HALF) == (0, 212) and clipped.shape[:2] == (13, 13)
+    # Not windows of the half grid: another pitch, an origin off its nodes, beyond the field.
+    assert window_of(grid_window(PRESETS["full"], lo_mm=(1, 1), hi_mm=(2, 2)), HALF) is None
+    assert window_of(dataclasses.replace(w, origin_mm=(1.01, 2.0)), HALF) is None
+    assert window_of(dataclasses.replace(w, origin_mm=(7.0, 2.0)), HALF) is None
+    assert window_of(HALF, HALF) == (0, 0) and window_of(lateral_pattern(HALF, 2), HALF) is None
+
+
+@pytest.mark.parametrize("realism", ["ideal", "rig"])
+def test_a_window_sees_what_the_full_scan_sees_there_in_its_share_of_the_time(realism) -> None:
+    rig = SimulatedRig(preset="half", realism=realism, seed=4, rig_realism=STILL)
+    assert takes_regions(rig.scanner)
+    full = rig.scanner.acquire()
+    hits_full = rig.scanner.last_hits
+    w = grid_window(HALF, lo_mm=(2.0, 2.5), hi_mm=(6.0, 6.5))
+    i0, j0 = window_of(w, HALF)
+    t0 = rig.clock.now_s()
+    roi = rig.scanner.acquire_pattern(w)
+    assert rig.clock.now_s() - t0 == pytest.approx(TELESTO_II.acquisition_s(w.shape))
+    assert roi.shape == w.shape and roi.origin_mm == pytest.approx((*w.origin_mm, 0.0))
+    assert full.origin_mm == (0.0, 0.0, 0.0)
+    hits = rig.scanner._patterns[f"window {w.shape[0]}x{w.shape[1]}"].last_hits
+    nx, ny, _ = w.shape
+    cut = hits_full.depth_mm[i0 : i0 + nx, j0 : j0 + ny]
+    assert np.isfinite(cut).sum() > 1000  # the sample is in it
+    # The same surface at the same A-scans (the rig's PSF and speckle too; to float32's ray
+    # casting, 0.1 µm): only the noise draws differ.
+    np.testing.assert_array_equal(np.isfinite(hits.depth_mm), np.isfinite(cut))
+    np.testing.assert_allclose(hits.depth_mm, cut, rtol=0, atol=1e-4, equal_nan=True)
+    # A second window elsewhere, of the same size: its own place.
+    w2 = dataclasses.replace(w, name="moved", origin_mm=(0.4, 0.8))
+    rig.scanner.acquire_pattern(w2)
+    hits2 = rig.scanner._patterns[f"window {w.shape[0]}x{w.shape[1]}"].last_hits
+    cut2 = hits_full.depth_mm[10 : 10 + nx, 20 : 20 + ny]
+    np.testing.assert_allclose(hits2.depth_mm, cut2, rtol=0, atol=1e-4, equal_nan=True)
+
+
+def test_the_simulator_refuses_a_region_off_its_grid_saying_what_it_takes() -> None:
+    rig = SimulatedRig(preset="half", realism="ideal", seed=4)
+    off = RegionPattern("off", (10, 10, 512), (40.0, 40.0, 6.92), origin_mm=(1.01, 1.0))
+    with pytest.raises(ValueError, match="window of half"):
+        rig.scanner.acquire_pattern(off)
+
+
+def test_the_pose_from_a_window_is_the_pose_from_the_full_scan_in_the_oct_frame() -> None:
+    from server.servo.estimator import PoseEstimator, make_reference
+    from server.servo.loop import platform_plane_hint
+    from server.servo.segmentation import SegmentationParams
+
+    rig = SimulatedRig(preset="half", realism="rig", seed=4, rig_realism=STILL, sample="fly")
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    params = SegmentationParams()
+    reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
+    estimator = PoseEstimator(method="pca+icp", params=params, reference=reference)
+    at_reference = reference.T_oct_sample
+    full = estimator.estimate(
+        rig.scanner.acquire(), platform_plane_hint=hint, previous_T_oct_sample=at_reference
+    )
+    lo, hi = full.points_mm.min(axis=0), full.points_mm.max(axis=0)
+    w = grid_window(HALF, lo_mm=tuple(lo[:2] - 0.3), hi_mm=tuple(hi[:2] + 0.3))
+    assert w.shape[0] * w.shape[1] < 0.3 * HALF.shape[0] * HALF.shape[1]
+    roi = estimator.estimate(
+        rig.scanner.acquire_pattern(w),
+        platform_plane_hint=hint,
+        previous_T_oct_sample=at_reference,
+    )
+    assert not roi.quality.touches_fov_border and not full.quality.touches_fov_border
+    assert abs(len(roi.points_mm) - len(full.points_mm)) < 0.02 * len(full.points_mm)
+    np.testing.assert_allclose(roi.points_mm.mean(axis=0), full.points_mm.mean(axis=0), atol=2e-3)
+    dt_mm = np.linalg.norm(roi.T_oct_sample[:3, 3] - full.T_oct_sample[:3, 3])
+    R = roi.T_oct_sample[:3, :3].T @ full.T_oct_sample[:3, :3]
+    angle_deg = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    assert dt_mm < 0.002 and angle_deg < 0.05, (dt_mm, angle_deg)
+    # A window that cuts the sample: the cloud touches its border, and the loop is told.
+    cut = grid_window(HALF, lo_mm=tuple(lo[:2] + 0.3), hi_mm=tuple(hi[:2] + 0.3))
+    part = estimator.estimate(rig.scanner.acquire_pattern(cut), platform_plane_hint=hint)
+    assert part.quality.touches_fov_border
