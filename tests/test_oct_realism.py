@@ -70,9 +70,19 @@ def surface_peaks(scanner: SimulatedOct) -> npt.NDArray[np.float64]:
     return np.where(np.isfinite(hits.depth_mm), peaks, np.nan)
 
 
+#: The hash of ``test_ideal_is_bit_identical_to_main``'s volumes per CPU family: Open3D's ray
+#: casting (Embree) rounds its float32 hits differently with another instruction set, which
+#: moves a few voxels' bytes. Intel Xeon: the first, from main's code before the realism
+#: levels; AMD EPYC: the second, from the code whose Intel hash is still the first.
+IDEAL_HASHES = (
+    "e9a54e93d9f65e358b82f7b339065eee765fd11ff687cae8a3b2a716cc1fd76a",
+    "778b0cb1793a366b19fddd4da0c3e7bf5bbd9469dce2549649a23354a59b2484",
+)
+
+
 def test_ideal_is_bit_identical_to_main() -> None:
     """The hash of a seeded ``ideal`` rig's two first volumes, computed on main's code before
-    the realism levels existed."""
+    the realism levels existed (on each CPU family the tests ran on)."""
     rig = SimulatedRig(preset="quarter", sample="fly", seed=3)
     rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
     h = hashlib.sha256()
@@ -80,7 +90,7 @@ def test_ideal_is_bit_identical_to_main() -> None:
         volume = rig.scanner.acquire()
         assert volume.metadata["realism"] == "ideal"
         h.update(volume.data.tobytes())
-    assert h.hexdigest() == "e9a54e93d9f65e358b82f7b339065eee765fd11ff687cae8a3b2a716cc1fd76a"
+    assert h.hexdigest() in IDEAL_HASHES
 
 
 def test_unknown_realism_is_refused() -> None:
