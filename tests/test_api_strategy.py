@@ -23,13 +23,18 @@ def test_a_fast_repositioning_converges_on_the_references_pattern(tmp_path: Path
         events = follow_events(api, job_id)
         final = events[-1]["data"]
         assert final["state"] == "converged", final
-        assert "consecutive scans on the reference's pattern (half)" in final["reason"]
+        # The simulator takes windows: the one before the verdict's full scan was one.
+        assert (
+            "consecutive scans on the reference's pattern (half; the one before on a window of it)"
+            in final["reason"]
+        )
         job = api.get(f"/api/v1/jobs/{job_id}", role="viewer").json()
         assert job["params"]["strategy"] == "fast"
         assert (job["params"]["tol_t_mm"], job["params"]["tol_r_deg"]) == (0.005, 0.05)
         trace = api.get(f"/api/v1/jobs/{job_id}/trace", role="viewer").json()["rows"]
         patterns = [row["extra"]["pattern"] for row in trace]
-        assert patterns[0] == "half/2" and patterns[-2:] == ["half", "half"]
+        assert patterns[0] == "half/2" and patterns[-1] == "half"
+        assert patterns[-2].startswith("half@")  # a window of the half grid: "half@i0,j0"
 
 
 def test_the_api_default_stays_the_papers(tmp_path: Path) -> None:

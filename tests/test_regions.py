@@ -105,3 +105,166 @@ def test_the_pose_from_a_window_is_the_pose_from_the_full_scan_in_the_oct_frame(
     cut = grid_window(HALF, lo_mm=tuple(lo[:2] + 0.3), hi_mm=tuple(hi[:2] + 0.3))
     part = estimator.estimate(rig.scanner.acquire_pattern(cut), platform_plane_hint=hint)
     assert part.quality.touches_fov_border
+
+
+# -- the fast plan with windows, pure ---------------------------------------------------------
+FULL = PRESETS["full"]
+COARSE = lateral_pattern(FULL, 4)
+NEAR = [0.001, 0, 0, 0, 0, 0.01]  # within 5 µm / 0.05°
+OFF = [0.008, 0, 0, 0, 0, 0.01]  # near, not within
+SAMPLE = np.array([[3.0, 4.0, 1.0], [4.2, 4.9, 1.1]])  # a cloud's lateral extent, oct frame
+
+
+def windowed_plan(**kw):
+    from server.servo.strategy import FastParams, FastPlan
+
+    return FastPlan(
+        patterns=(FULL, COARSE),
+        reference_pattern=FULL,
+        tol_t_mm=0.005,
+        tol_r_deg=0.05,
+        params=FastParams(**kw),
+        regions=True,
+    )
+
+
+def test_near_the_goal_the_plan_scans_windows_and_the_verdicts_last_scan_is_full() -> None:
+    p = windowed_plan()
+    assert p.pattern() == COARSE
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=COARSE) == "running"
+    w = p.pattern()
+    assert p.is_window(w) and not p.is_window(FULL) and not p.is_window(COARSE)
+    assert w.origin_mm == pytest.approx((2.6, 3.6))  # the cloud and 0.4 mm around it
+    assert w.shape[:2] == (100, 85)  # 2.0 x 1.7 mm of 20 µm A-scans: 5 % of the full grid's
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=w) == "running"
+    assert p.pattern() == FULL  # the series' last scan: the full pattern
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=FULL) == "converged"
+    assert "(full; the one before on a window of it)" in p.why
+
+
+def test_windows_alone_never_earn_the_verdict_and_a_full_scan_off_restarts_them() -> None:
+    p = windowed_plan(max_verify=50)
+    p.see(SAMPLE)
+    p.update(NEAR, pattern=COARSE)
+    w = p.pattern()
+    for _ in range(10):  # off on every window: the series never reaches its full scan
+        p.see(SAMPLE)
+        assert p.update(OFF, pattern=w) == "running" and p.pattern() == w
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=w) == "running" and p.pattern() == FULL
+    p.see(SAMPLE)
+    assert p.update(OFF, pattern=FULL) == "running"  # the full scan disagrees: windows again
+    assert p.pattern() == w
+    # A window that cut the sample off: no measurement, the full pattern next, and no
+    # window again in this run.
+    p.see(SAMPLE)
+    p.update(NEAR, pattern=p.pattern())  # a window within: the full pattern next
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=FULL) == "converged"
+    p = windowed_plan()
+    p.see(SAMPLE)
+    p.update(NEAR, pattern=COARSE)
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=p.pattern()) == "running"  # a window, within
+    assert p.pattern() == FULL
+    p.see(SAMPLE)
+    assert p.update(OFF, pattern=FULL) == "running"  # off: a window next …
+    assert p.is_window(p.pattern())
+    p.window_cut()  # … which cut the sample off (the loop does not judge it)
+    assert p.pattern() == FULL
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=FULL) == "running"
+    assert p.pattern() == FULL  # no window again in this run
+    p.see(SAMPLE)
+    assert p.update(NEAR, pattern=FULL) == "converged"
+    q = windowed_plan()
+    q.see(SAMPLE)
+    q.update(NEAR, pattern=COARSE)
+    q.window_cut()
+    for _ in range(3):
+        q.see(SAMPLE)
+        q.update(OFF, pattern=FULL)
+        assert q.pattern() == FULL
+
+
+def test_no_window_where_it_would_not_pay_or_the_scanner_takes_none() -> None:
+    wide = np.array([[0.2, 0.3, 1.0], [7.5, 8.6, 1.0]])  # nearly the whole field
+    p = windowed_plan()
+    p.see(wide)
+    p.update(NEAR, pattern=COARSE)
+    assert p.pattern() == FULL
+    from server.servo.strategy import FastPlan
+
+    q = FastPlan(patterns=(FULL, COARSE), reference_pattern=FULL, tol_t_mm=0.005, tol_r_deg=0.05)
+    q.see(SAMPLE)
+    q.update(NEAR, pattern=COARSE)
+    assert q.pattern() == FULL
+    r = windowed_plan(regions=False)
+    r.see(SAMPLE)
+    r.update(NEAR, pattern=COARSE)
+    assert r.pattern() == FULL
+
+
+# -- the loop on the simulated rig ------------------------------------------------------------
+def reposition(fast_params, *, test: int = 4):
+    """A paper trial's placement at the half preset, ``rig`` realism, fast, pca+icp."""
+    from server.demo import load_trials
+    from server.geometry.transforms import pose_error
+    from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
+    from server.servo.segmentation import SegmentationParams
+    from server.servo.session import build_reference
+
+    trial = next(t for t in load_trials() if t.test == test)
+    rig = SimulatedRig(preset="half", realism="rig", seed=1000 * test, sample=trial.sample)
+    rig.place_sample_at_pose(trial.reference())
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference = build_reference(
+        rig.scanner.acquire(),
+        method="pca+icp",
+        params=SegmentationParams(),
+        platform_plane_hint=hint,
+    )
+    T_ref_true = rig.true_T_oct_sample()
+    rig.place_sample_at_pose(trial.initial_pose)
+    params = ServoParams(method="pca+icp", strategy="fast", fast=fast_params)
+    loop = ServoLoop(
+        scanner=rig.scanner,
+        hexapod=rig.hexapod,
+        T_oct_base_estimate=rig.calibration,
+        reference=reference,
+        params=params,
+    )
+    result = loop.run()
+    return result, pose_error(T_ref_true, rig.true_T_oct_sample())
+
+
+def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time() -> None:
+    from server.servo.strategy import FastParams
+
+    result, true = reposition(FastParams())
+    assert result.state == "converged", result.reason
+    assert np.linalg.norm(true[:3]) < 0.015 and np.linalg.norm(true[3:]) < 0.15  # 3x tol
+    patterns = [r.pattern for r in result.records]
+    assert patterns[-1] == "half" and any(p.startswith("half@") for p in patterns), patterns
+    windows = [r for r in result.records if r.pattern.startswith("half@")]
+    assert all(r.n_points > 0.9 * result.records[-1].n_points for r in windows)
+    # Without windows the same run takes the full pattern where it took windows.
+    plain, true_plain = reposition(FastParams(regions=False))
+    assert plain.state == "converged", plain.reason
+    assert all(r.pattern in ("half", "half/2", "half/4") for r in plain.records)
+    assert result.rig_time_s < plain.rig_time_s
+
+
+def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() -> None:
+    from server.servo.strategy import FastParams
+
+    result, _ = reposition(FastParams(region_margin_mm=-0.15))  # inside the cloud: a cut
+    cut = [r for r in result.records if r.pattern.startswith("half@")]
+    assert len(cut) == 1 and cut[0].rejected and cut[0].touches_fov_border
+    assert not cut[0].move_translation_mm.any()  # not servoed to
+    after = result.records[result.records.index(cut[0]) + 1 :]
+    assert after and all(r.pattern == "half" for r in after)
+    assert result.state == "converged", result.reason

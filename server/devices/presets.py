@@ -94,10 +94,11 @@ def grid_window(
     noise does."""
     nx, ny, _ = preset.shape
     dx, dy, _ = (v / 1000.0 for v in preset.voxel_size_um)
-    i0 = min(max(math.floor(lo_mm[0] / dx), 0), nx - 1)
-    j0 = min(max(math.floor(lo_mm[1] / dy), 0), ny - 1)
-    i1 = max(min(math.ceil(hi_mm[0] / dx), nx), i0 + 1)
-    j1 = max(min(math.ceil(hi_mm[1] / dy), ny), j0 + 1)
+    eps = 1e-9  # a bound on a node (2.6 mm / 0.02 mm = 130.00000000000003) is that node
+    i0 = min(max(math.floor(lo_mm[0] / dx + eps), 0), nx - 1)
+    j0 = min(max(math.floor(lo_mm[1] / dy + eps), 0), ny - 1)
+    i1 = max(min(math.ceil(hi_mm[0] / dx - eps), nx), i0 + 1)
+    j1 = max(min(math.ceil(hi_mm[1] / dy - eps), ny), j0 + 1)
     return RegionPattern(
         f"{preset.name}@{i0},{j0}",
         (i1 - i0, j1 - j0, preset.shape[2]),

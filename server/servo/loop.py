@@ -30,6 +30,7 @@ from server.devices.interfaces import (
     RigClock,
     Volume,
     scan_patterns,
+    takes_regions,
 )
 from server.devices.presets import ScanPreset
 from server.geometry.transforms import FloatArray, apply_T, pose_error
@@ -297,7 +298,8 @@ class ServoLoop:
             timings.update({f"estimate.{k}": v for k, v in estimate.timings_s.items()})
             q = estimate.quality
             need = min_points
-            if pattern is not None and pattern != self._own_pattern:
+            window = plan is not None and plan.is_window(pattern)
+            if pattern is not None and pattern != self._own_pattern and not window:
                 # The reference's share, on a grid with fewer A-scans: as many fewer points.
                 share = ascans(pattern) / ascans(self._own_pattern)
                 need = max(p.min_points, int(min_points * share))
@@ -306,8 +308,12 @@ class ServoLoop:
             n_kept = len(estimate.points_mm)
             if n_kept < need:
                 return end("failed", f"too few points: {n_kept} < {need} (sample lost?)")
-            bringing_in = False
-            if q.touches_fov_border:
+            bringing_in = retake = False
+            if q.touches_fov_border and window:
+                assert plan is not None
+                retake = True  # the window cut the sample off: the full pattern next, no step
+                plan.window_cut()
+            elif q.touches_fov_border:
                 if plan is None:
                     return end("failed", "the sample touches the field of view's border")
                 # Far from the reference, a cut-off cloud is brought into view; near it, the
@@ -316,7 +322,13 @@ class ServoLoop:
                 bringing_in = float(np.linalg.norm(offset_mm)) > plan.params.bring_in_beyond_mm
 
             t_ctl = time.perf_counter()
-            verdict = gate.judge(estimate.T_oct_sample) if not bringing_in else _BRING_IN
+            verdict = (
+                _RETAKE
+                if retake
+                else _BRING_IN
+                if bringing_in
+                else gate.judge(estimate.T_oct_sample)
+            )
             e = feature_error(estimate.T_oct_sample, self.reference.T_oct_sample)
             error = pose_error(self.reference.T_oct_sample, estimate.T_oct_sample)
             lambda_t, lambda_r = p.lambda_t, p.lambda_r
@@ -335,6 +347,7 @@ class ServoLoop:
             if verdict.accepted and not bringing_in:
                 last_error = error
                 if plan is not None:
+                    plan.see(estimate.points_mm)  # where the next window goes
                     status = plan.update(
                         error,
                         pattern=pattern or self._own_pattern,
@@ -451,6 +464,7 @@ class ServoLoop:
             tol_t_mm=tol_t_mm,
             tol_r_deg=tol_r_deg,
             params=self.params.fast,
+            regions=takes_regions(self.scanner),
         )
 
     def _estimate(self, volume: Volume, previous: FloatArray | None) -> PoseEstimate:
@@ -538,6 +552,8 @@ class ServoLoop:
 _BRING_IN = GateVerdict(
     accepted=True, innovation_mm=0.0, innovation_deg=0.0, bound_mm=math.inf, bound_deg=math.inf
 )
+#: A window's cloud cut off by the window's border: not used, taken again on the full pattern.
+_RETAKE = dataclasses.replace(_BRING_IN, accepted=False)
 
 
 def _compute_s(timings: dict[str, float]) -> float:

@@ -8,17 +8,22 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
 1. **Pattern.** While the error is above ``coarse_t_mm``/``coarse_r_deg`` a scan takes the
    coarsest pattern the scanner offers (4x fewer A-scans per axis: 16x less time); then the
    reference's pattern. The pose of a coarser cloud is estimated against the same reference
-   (PCA frames and ICP on physical points do not depend on the grid).
+   (PCA frames and ICP on physical points do not depend on the grid). Where the scanner
+   takes regions (``regions``), the reference's pattern is scanned near the goal as a
+   *window* of its own grid around the last cloud (``region_margin_mm``): the same A-scans
+   over the sample, a fraction of the full scan's time.
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
    ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
    otherwise the request's gains. The step
    is still saturated by the hexapod's speed, the rig's largest step and the envelope.
 3. **Verdict.** Converged only when ``n_verify`` consecutive accepted estimates *on the
-   reference's pattern* have error norms within tolerance (each, not a mean): a coarse scan
-   never earns a verdict. Failed when the reference pattern has been scanned ``max_verify``
-   times without that (the estimate noise at that pattern exceeds the tolerance), or when
-   the error norm grows ``k_grow`` scans in a row on one pattern, to 3x.
+   reference's grid* have error norms within tolerance (each, not a mean), **the last one a
+   full scan of the reference's pattern**: a coarse scan never earns a verdict, nor do
+   windows alone (the full field shows what a window would not: a sample that moved on its
+   mount, a part beyond the window). Failed when the reference's grid has been scanned
+   ``max_verify`` times without that (the estimate noise at that resolution exceeds the
+   tolerance), or when the error norm grows ``k_grow`` scans in a row on one pattern, to 3x.
 
 **Stability** (SPEC §3's argument with λΔt = f). With the calibration's rotation error δ
 the per-step error map is ``e ← (I − f R_δ) e``; its spectral radius is
@@ -39,7 +44,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from server.devices.presets import ScanPreset
+from server.devices.presets import RegionPattern, ScanPreset, grid_window, window_of
 from server.geometry.transforms import FloatArray
 
 Strategy = Literal["paper", "fast"]
@@ -102,6 +107,16 @@ class FastParams:
     """A cloud that touches the field of view's border farther than this from the reference's
     centroid is brought into view by a translation; nearer, the view is the reference's own
     (whose cloud may touch the border as well) and the estimate is used as it is."""
+    regions: bool = True
+    """Near the goal, scan windows of the reference's grid around the sample where the scanner
+    takes regions (``interfaces.takes_regions``); the verdict's last scan stays a full one."""
+    region_margin_mm: float = 0.4
+    """A window covers the last cloud's lateral extent and this much around it: ten times the
+    largest step it is taken after (within the coarse thresholds: 10 µm and 0.1°, at most
+    ~5 µm of motion at the sample's ends), room for a cut-off part to show."""
+    region_max_share: float = 0.5
+    """A window with more than this share of the full pattern's A-scans is not worth it: the
+    full pattern is scanned."""
     max_coarse_pitch_um: float = 85.0
     """The coarse pattern is the one with the fewest A-scans whose lateral pitch stays within
     this (the segmentation's opening and the ICP's matches need a few A-scans per feature)."""
@@ -132,7 +147,9 @@ class FastPlan:
         tol_t_mm: float,
         tol_r_deg: float,
         params: FastParams = FastParams(),
+        regions: bool = False,
     ) -> None:
+        """``regions``: the scanner takes windows of the reference's grid (``RegionPattern``)."""
         others = [
             p
             for p in patterns
@@ -147,6 +164,7 @@ class FastPlan:
         self._verifying = self.coarse is None
         """On the reference's pattern, earning the verdict (after the coarse scans)."""
         self._within = 0
+        self._windows_in_series = 0
         self._verify_scans = 0
         # Reference-pattern scans count toward ``max_verify`` once the verification began:
         # after the coarse scans; without a coarse pattern (the reference's is scanned from
@@ -159,6 +177,9 @@ class FastPlan:
         self._coarse_idle = 0
         self._held: list[tuple[FloatArray, FloatArray]] = []
         """(pose error, feature error) of the scans since the platform last moved."""
+        self._regions = regions and params.regions and not params.hold_to_verify
+        self._window: RegionPattern | None = None
+        """The window around the last cloud (None: none worth it, or the last one cut it)."""
         self._step: FloatArray | None = None
         self.hold = False
         """After the last ``update``: keep the platform still for the next scan."""
@@ -167,6 +188,36 @@ class FastPlan:
     def pattern(self) -> ScanPreset:
         """The pattern of the next acquisition."""
         return self._next
+
+    def see(self, points_mm: npt.ArrayLike) -> None:
+        """The cloud of the last accepted estimate (oct frame): where the next window goes."""
+        if not self._regions:
+            return
+        P = np.asarray(points_mm, dtype=np.float64)
+        if len(P) == 0:
+            self._window = None
+            return
+        m = self.params.region_margin_mm
+        lo, hi = P[:, :2].min(axis=0) - m, P[:, :2].max(axis=0) + m
+        w = grid_window(self.reference_pattern, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
+        worth = ascans(w) <= self.params.region_max_share * ascans(self.reference_pattern)
+        self._window = w if worth else None
+
+    def is_window(self, pattern: ScanPreset | None) -> bool:
+        """Whether ``pattern`` is a window of the reference's grid (not the grid itself)."""
+        return (
+            isinstance(pattern, RegionPattern)
+            and window_of(pattern, self.reference_pattern) is not None
+        )
+
+    def window_cut(self) -> None:
+        """The last window's cloud touched its border (the sample reaches beyond it): its
+        estimate is not used (no measurement: the verdict's series goes on), the next scan
+        is the full pattern, and no window is taken again in this run (the same margin
+        around the same cloud would cut it again)."""
+        self._window, self._regions = None, False
+        if self._next != self.coarse:
+            self._next = self.reference_pattern
 
     def step_fraction(self, *, icp_fitness: float | None, changed: bool) -> float | None:
         """λΔt for this step: the strategy's while the estimate is trusted, a damped one for
@@ -198,19 +249,22 @@ class FastPlan:
         e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
         self.hold, self._step = False, None
         t_mm, r_deg, norm = self._norms(e)
-        on_reference = pattern == self.reference_pattern
+        full = pattern == self.reference_pattern
+        on_reference = full or self.is_window(pattern)  # the reference's grid
         far = t_mm > self.params.coarse_t_mm or r_deg > self.params.coarse_r_deg
-        if self._last is not None and self._last[0] == pattern.name and norm > self._last[1]:
+        # One resolution, one series: a window and the full pattern are the reference's grid.
+        grid = self.reference_pattern.name if on_reference else pattern.name
+        if self._last is not None and self._last[0] == grid and norm > self._last[1]:
             self._grow += 1
         else:
             self._grow, self._grow_from = 0, norm
-        self._last = (pattern.name, norm)
+        self._last = (grid, norm)
         # Growing for k scans in a row *and* to 3x where the growth began: noise alone grows
         # four times in a row once in 120 runs, and hardly triples a settled error; a real
         # divergence (|1 - λΔt e^{iδ}| > 1) grows geometrically.
         if self._grow >= self.params.k_grow and norm > 3.0 * self._grow_from:
             self.why = (
-                f"the error grew {self._grow} scans in a row on the {pattern.name} pattern "
+                f"the error grew {self._grow} scans in a row on the {grid} pattern "
                 f"({t_mm * 1000:.1f} µm, {r_deg:.3f}° now)"
             )
             return "diverging"
@@ -223,21 +277,34 @@ class FastPlan:
                     return status
             else:
                 self._within = self._within + 1 if norm <= 1.0 else 0
-                if self._within >= self.params.n_verify:
+                if self._within >= self.params.n_verify and full:
+                    windows = self._windows_in_series
                     self.why = (
                         f"{self._within} consecutive scans on the reference's pattern "
-                        f"({pattern.name}) within {self.tol[0] * 1000:g} µm and "
+                        f"({pattern.name}"
+                        + (
+                            ""
+                            if not windows
+                            else "; the one before on a window of it"
+                            if windows == 1
+                            else f"; the {windows} before on windows of it"
+                        )
+                        + f") within {self.tol[0] * 1000:g} µm and "
                         f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
                     )
                     return "converged"
+                self._windows_in_series = (
+                    self._windows_in_series + (not full) if self._within else 0
+                )
             if self._verify_scans >= self.params.max_verify:
                 criterion = (
                     f"a mean of {self.params.n_verify}-{self.params.max_held} scans at rest"
                     if self.params.hold_to_verify
                     else f"{self.params.n_verify} in a row"
                 )
+                grid = "grid (full scans and windows)" if self._regions else "pattern"
                 self.why = (
-                    f"{self._verify_scans} scans on the reference's pattern without "
+                    f"{self._verify_scans} scans on the reference's {grid} without "
                     f"{criterion} within {self.tol[0] * 1000:g} µm and "
                     f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
                     "at this pattern is noisier than the tolerance"
@@ -245,7 +312,7 @@ class FastPlan:
                 self.hold = False
                 return "stalled"
         else:
-            self._within = 0  # consecutive: a coarse scan between breaks the series
+            self._within = self._windows_in_series = 0  # a coarse scan breaks the series
             self._held.clear()
         if pattern == self.coarse:
             if norm < 0.5 * self._coarse_best:
@@ -260,8 +327,18 @@ class FastPlan:
         else:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
             self._verifying = not far or self.coarse is None or coarse_done
-        self._next = self.reference_pattern if self._verifying else self.coarse  # type: ignore[assignment]
+        self._next = self._next_pattern()
         return "running"
+
+    def _next_pattern(self) -> ScanPreset:
+        """The coarse pattern while far; near the goal the reference's, as a window while the
+        verdict's series still needs more than its last (full) scan."""
+        if not self._verifying:
+            return self.coarse  # type: ignore[return-value]
+        last_of_series = self._within >= self.params.n_verify - 1
+        if self._window is None or last_of_series:
+            return self.reference_pattern
+        return self._window
 
     def _norms(self, error: FloatArray) -> tuple[float, float, float]:
         """(|t| mm, |θu| deg, the larger of the two in tolerances) of a pose error."""

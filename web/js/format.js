@@ -37,8 +37,11 @@ export function criterionWords(p) {
   if (p.strategy === "fast") {
     const n = p.fast?.n_verify ?? 2;
     if (p.fast?.hold_to_verify !== true) {
-      return `${n} consecutive scans on the reference's full pattern with error norms within ` +
-        `${tol} (coarse scans while far never count)`;
+      const windows = p.fast?.regions === false ? "" : ", those before it on the full " +
+        "pattern or on a window of it around the sample (where the scanner takes one)";
+      return `${n} consecutive scans at the reference's resolution with error norms within ` +
+        `${tol}, the last a full scan of its pattern${windows} (coarse scans while far never ` +
+        "count)";
     }
     const m = p.fast?.max_held ?? 3;
     return `the mean error of ${n}–${m} scans on the reference's full pattern, the platform ` +
