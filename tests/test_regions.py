@@ -252,7 +252,7 @@ def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time()
     windows = [r for r in result.records if r.pattern.startswith("half@")]
     assert all(r.n_points > 0.9 * result.records[-1].n_points for r in windows)
     # Without windows the same run takes the full pattern where it took windows.
-    plain, true_plain = reposition(FastParams(regions=False))
+    plain, _ = reposition(FastParams(regions=False))
     assert plain.state == "converged", plain.reason
     assert all(r.pattern in ("half", "half/2", "half/4") for r in plain.records)
     assert result.rig_time_s < plain.rig_time_s
