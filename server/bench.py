@@ -253,19 +253,25 @@ def bench_pipeline(
 
 
 def _pattern_compute(scene: _PoseScene, *, method: str, runs: int) -> list[dict[str, Any]]:
-    """Compute per estimate on each pattern the fast strategy scans (its coarse one and the
-    reference's), held still and stepped between scans (±0.2 mm, ±1°, alternately, the
-    previous estimate one move old as in the loop), against the pattern's acquisition time."""
+    """Compute per estimate on each pattern the fast strategy scans (its coarse one, the
+    reference's and a window of it around the sample), held still and stepped between scans
+    (±0.2 mm, ±1°, alternately, the previous estimate one move old as in the loop), against
+    the pattern's acquisition time."""
     from server.servo.estimator import PoseEstimator
     from server.servo.strategy import FastPlan
 
     rig, scanner = scene.rig, scene.rig.scanner
     own = scanner.patterns[0]
     plan = FastPlan(
-        patterns=scanner.patterns, reference_pattern=own, tol_t_mm=0.005, tol_r_deg=0.05
+        patterns=scanner.patterns,
+        reference_pattern=own,
+        tol_t_mm=0.005,
+        tol_r_deg=0.05,
+        regions=True,
     )
     out = []
-    for pattern in [p for p in (plan.coarse, own) if p is not None]:
+    patterns = [p for p in (plan.coarse, own) if p is not None]
+    for pattern in patterns:
         figures: dict[str, float] = {}
         for case in ("held", "moving"):
             estimator = PoseEstimator(method=method, params=scene.params, reference=scene.reference)  # type: ignore[arg-type]
@@ -287,6 +293,10 @@ def _pattern_compute(scene: _PoseScene, *, method: str, runs: int) -> list[dict[
             if sign > 0.0:
                 _step(rig, -1.0)  # back where it started
             figures[case] = statistics.median(times)
+        if pattern == own:
+            plan.see(est.points_mm)  # the window the plan takes around the sample, last
+            if plan.window is not None:
+                patterns.append(plan.window)
         acq_s = scanner.timing.acquisition_s(pattern.shape)
         worst = max(figures.values())
         out.append(

@@ -147,7 +147,9 @@ def test_the_pipeline_bench_reports_compute_per_pattern() -> None:
 
     doc = bench_pipeline(preset="half", method="pca+icp", runs=1)
     names = [p["pattern"] for p in doc["patterns"]]
-    assert names == ["half/2", "half"]  # the coarse one (≤ 85 µm pitch), then the reference's
+    # The coarse one (≤ 85 µm pitch), the reference's, a window of it around the sample.
+    assert names[:2] == ["half/2", "half"] and names[2].startswith("half@") and len(names) == 3
+    assert doc["patterns"][2]["acquisition_s"] < doc["patterns"][1]["acquisition_s"] / 3
     for p in doc["patterns"]:
         assert p["acquisition_s"] > 0 and p["held_ms"] > 0 and p["moving_ms"] > 0
         worst_s = max(p["held_ms"], p["moving_ms"]) / 1000.0

@@ -203,6 +203,11 @@ class FastPlan:
         worth = ascans(w) <= self.params.region_max_share * ascans(self.reference_pattern)
         self._window = w if worth else None
 
+    @property
+    def window(self) -> RegionPattern | None:
+        """The window the plan takes next near the goal (None: the full pattern)."""
+        return self._window if self._regions else None
+
     def is_window(self, pattern: ScanPreset | None) -> bool:
         """Whether ``pattern`` is a window of the reference's grid (not the grid itself)."""
         return (
