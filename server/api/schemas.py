@@ -504,7 +504,12 @@ class TraceRow(Response):
         "recorded, whose n_points is then this PCA count",
     )
     timings_s: dict[str, float]
-    extra: dict[str, Any]
+    extra: dict[str, Any] = Field(
+        description="the iteration's other figures (ICP fitness, overlap, scale change, …); "
+        "'pattern' (fast strategy) names the scan's pattern: the reference's grid ('full'), a "
+        "coarser one ('full/4': 4x fewer A-scans per axis) or a window of the grid around the "
+        "sample ('full@i0,j0': from A-scan i0, j0)"
+    )
 
 
 class Trace(Response):
