@@ -201,7 +201,29 @@ class TrialResult:
         return dataclasses.asdict(self) | {"false_converged": self.false_converged}
 
 
-def run_trial(
+@dataclasses.dataclass(frozen=True)
+class TrialRig:
+    """A trial's simulated rig: its reference taken at the trial's reference pose, the sample
+    (changed, if the trial says so) put back at its initial pose."""
+
+    rig: SimulatedRig
+    reference: Any
+    """The loop's target (``session.Reference``)."""
+    T_ref_true: Any
+    """The sample's true pose when the reference was taken (4x4)."""
+
+    def loop(self, params: ServoParams) -> ServoLoop:
+        """The servo loop that repositions it."""
+        return ServoLoop(
+            scanner=self.rig.scanner,
+            hexapod=self.rig.hexapod,
+            T_oct_base_estimate=self.rig.calibration,
+            reference=self.reference,
+            params=params,
+        )
+
+
+def trial_rig(
     trial: Trial,
     *,
     method: Method = "pca+icp",
@@ -209,14 +231,9 @@ def run_trial(
     calibration_error: CalibrationError = CalibrationError(1.0, 0.2, seed=7),
     seed: int = 0,
     base_dir: Path | None = None,
-    max_iterations: int = 100,
-    tol_t_mm: float | None = None,
-    tol_r_deg: float | None = None,
     realism: Realism = "ideal",
-    strategy: Strategy = "paper",
-) -> TrialResult:
-    """One trial in a fresh simulated rig (tolerances None: the method's defaults) at the
-    scanner realism ``realism``, with the servo ``strategy``."""
+) -> TrialRig:
+    """A fresh simulated rig set up for ``trial`` (seeded by ``seed`` and the trial's number)."""
     ref_name, rep_name = trial.samples()
     ref_model = _sample(ref_name, base_dir)
     rig = SimulatedRig(
@@ -233,11 +250,40 @@ def run_trial(
     reference = build_reference(
         reference_volume, method=method, params=SegmentationParams(), platform_plane_hint=hint
     )
-
     repositioned = (
         _sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None
     )
     rig.place_sample_at_pose(trial.initial_pose, sample=repositioned, change=trial.change)
+    return TrialRig(rig=rig, reference=reference, T_ref_true=T_ref_true)
+
+
+def run_trial(
+    trial: Trial,
+    *,
+    method: Method = "pca+icp",
+    preset: str = "half",
+    calibration_error: CalibrationError = CalibrationError(1.0, 0.2, seed=7),
+    seed: int = 0,
+    base_dir: Path | None = None,
+    max_iterations: int = 100,
+    tol_t_mm: float | None = None,
+    tol_r_deg: float | None = None,
+    realism: Realism = "ideal",
+    strategy: Strategy = "paper",
+) -> TrialResult:
+    """One trial in a fresh simulated rig (tolerances None: the method's defaults) at the
+    scanner realism ``realism``, with the servo ``strategy``."""
+    setup = trial_rig(
+        trial,
+        method=method,
+        preset=preset,
+        calibration_error=calibration_error,
+        seed=seed,
+        base_dir=base_dir,
+        realism=realism,
+    )
+    rig, T_ref_true = setup.rig, setup.T_ref_true
+    ref_name, rep_name = trial.samples()
     change = rig.sample.change
     servo = ServoParams(
         method=method,
@@ -249,13 +295,7 @@ def run_trial(
         acquire_followup=False,
         strategy=strategy,
     )
-    loop = ServoLoop(
-        scanner=rig.scanner,
-        hexapod=rig.hexapod,
-        T_oct_base_estimate=rig.calibration,
-        reference=reference,
-        params=servo,
-    )
+    loop = setup.loop(servo)
     result = loop.run()
     nan6 = [math.nan] * 6
     return TrialResult(

@@ -211,34 +211,15 @@ def test_no_window_where_it_would_not_pay_or_the_scanner_takes_none() -> None:
 # -- the loop on the simulated rig ------------------------------------------------------------
 def reposition(fast_params, *, test: int = 4):
     """A paper trial's placement at the half preset, ``rig`` realism, fast, pca+icp."""
-    from server.demo import load_trials
+    from server.demo import load_trials, trial_rig
     from server.geometry.transforms import pose_error
-    from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-    from server.servo.segmentation import SegmentationParams
-    from server.servo.session import build_reference
+    from server.servo.loop import ServoParams
 
     trial = next(t for t in load_trials() if t.test == test)
-    rig = SimulatedRig(preset="half", realism="rig", seed=1000 * test, sample=trial.sample)
-    rig.place_sample_at_pose(trial.reference())
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference = build_reference(
-        rig.scanner.acquire(),
-        method="pca+icp",
-        params=SegmentationParams(),
-        platform_plane_hint=hint,
-    )
-    T_ref_true = rig.true_T_oct_sample()
-    rig.place_sample_at_pose(trial.initial_pose)
+    setup = trial_rig(trial, preset="half", realism="rig")
     params = ServoParams(method="pca+icp", strategy="fast", fast=fast_params)
-    loop = ServoLoop(
-        scanner=rig.scanner,
-        hexapod=rig.hexapod,
-        T_oct_base_estimate=rig.calibration,
-        reference=reference,
-        params=params,
-    )
-    result = loop.run()
-    return result, pose_error(T_ref_true, rig.true_T_oct_sample())
+    result = setup.loop(params).run()
+    return result, pose_error(setup.T_ref_true, setup.rig.true_T_oct_sample())
 
 
 def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time() -> None:
