@@ -212,14 +212,15 @@ class TrialRig:
     T_ref_true: Any
     """The sample's true pose when the reference was taken (4x4)."""
 
-    def loop(self, params: ServoParams) -> ServoLoop:
-        """The servo loop that repositions it."""
+    def loop(self, params: ServoParams, *, clock: Any = None) -> ServoLoop:
+        """The servo loop that repositions it (``clock``: the loop's, default the rig's)."""
         return ServoLoop(
             scanner=self.rig.scanner,
             hexapod=self.rig.hexapod,
             T_oct_base_estimate=self.rig.calibration,
             reference=self.reference,
             params=params,
+            clock=clock,
         )
 
 

@@ -218,8 +218,22 @@ def reposition(fast_params, *, test: int = 4):
     trial = next(t for t in load_trials() if t.test == test)
     setup = trial_rig(trial, preset="half", realism="rig")
     params = ServoParams(method="pca+icp", strategy="fast", fast=fast_params)
-    result = setup.loop(params).run()
+    result = setup.loop(params, clock=FixedCompute(setup.rig.clock)).run()
     return result, pose_error(setup.T_ref_true, setup.rig.true_T_oct_sample())
+
+
+class FixedCompute:
+    """The rig's clock, with the loop's compute counted as 30 ms an iteration whatever this
+    machine took: the drift, and with it the run, the same on a loaded machine."""
+
+    def __init__(self, clock) -> None:
+        self.clock = clock
+
+    def now_s(self) -> float:
+        return self.clock.now_s()
+
+    def advance(self, seconds: float) -> None:
+        self.clock.advance(0.03)
 
 
 def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time() -> None:

@@ -219,6 +219,12 @@ class PoseEstimator:
         # previous one, its PCA-to-object offset carries the new PCA frame into the
         # reference's convention, following the motion since (see icp_pose.initialisations).
         self._last: PoseEstimate | None = None
+        # The lateral pitch of the grid the last estimate's cloud came off, and this one's:
+        # the PCA-to-object offset holds only between clouds of one grid (the ant's PCA frame
+        # on a 4x coarser grid turned ~1° from the full one's, and carried over, that start
+        # led ICP to a minimum 1.27° off on the first full scan).
+        self._last_grid: tuple[float, float] | None = None
+        self._grid: tuple[float, float] | None = None
         # The surface threshold of the last volume: kept while the noise floor stays put.
         self._threshold: int | None = None
 
@@ -235,6 +241,7 @@ class PoseEstimator:
         the commanded motion), which a disagreeing PCA initialisation cannot override."""
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
+        self._grid = (volume.voxel_size_um[0], volume.voxel_size_um[1])
         seg, self._threshold = _segment(
             volume, self.params, platform_plane_hint, timings, self._threshold
         )
@@ -325,16 +332,19 @@ class PoseEstimator:
             icp_init=init,
             T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
         )
-        self._last = out
+        self._last, self._last_grid = out, self._grid
         return out
 
     def _memory(self, T_pca: FloatArray, prev: FloatArray | None) -> dict[str, FloatArray]:
         """Initialisations from the last estimate, when ``prev`` is that very estimate: the
         new PCA frame carried into the reference's convention by the last PCA-to-object
         offset ("T_tracked"), and the previous pose moved by the centroid's displacement
-        ("T_shifted"). Both follow the motion since, which ``prev`` alone does not."""
+        ("T_shifted"). Both follow the motion since, which ``prev`` alone does not; neither
+        holds across grids (the PCA frame and centroid of a cloud move with its sampling)."""
         last = self._last
         if prev is None or last is None or last.T_oct_pca is None:
+            return {}
+        if self._grid != self._last_grid:
             return {}
         if not np.allclose(prev, last.T_oct_sample, atol=1e-9):
             return {}

@@ -324,14 +324,19 @@ class FastPlan:
                 self._coarse_best, self._coarse_idle = norm, 0
             elif step_scale >= 1.0:
                 self._coarse_idle += 1
+        # Beyond 10x the coarse thresholds the sample is far: coarse scans (again, if it moved
+        # on the mount). Within them a window of the reference's grid takes over from the
+        # coarse pattern at once, where there is one: it costs about as little, and its full
+        # resolution ends the coarse estimate's scatter (the ant's: 0.5-1° on 80 µm A-scans,
+        # which dead-beat steps passed on whole); its 0.4 mm margin holds the steps from there.
+        lost = t_mm > 10 * self.params.coarse_t_mm or r_deg > 10 * self.params.coarse_r_deg
         if self._verifying:
-            # Back to coarse scans only when the sample is far again (it moved on the mount).
-            lost = t_mm > 10 * self.params.coarse_t_mm or r_deg > 10 * self.params.coarse_r_deg
             if lost and self.coarse is not None:
                 self._verifying, self._coarse_best, self._coarse_idle = False, math.inf, 0
         else:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
-            self._verifying = not far or self.coarse is None or coarse_done
+            windowed = self._window is not None and not lost
+            self._verifying = not far or self.coarse is None or coarse_done or windowed
         self._next = self._next_pattern()
         return "running"
 
