@@ -9,9 +9,11 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    coarsest pattern the scanner offers (4x fewer A-scans per axis: 16x less time); then the
    reference's pattern. The pose of a coarser cloud is estimated against the same reference
    (PCA frames and ICP on physical points do not depend on the grid). Where the scanner
-   takes regions (``regions``), the reference's pattern is scanned near the goal as a
-   *window* of its own grid around the last cloud (``region_margin_mm``): the same A-scans
-   over the sample, a fraction of the full scan's time.
+   takes regions (``regions``), the reference's pattern is scanned as a *window* of its own
+   grid around the last cloud (``region_margin_mm``: the same A-scans over the sample, a
+   fraction of the full scan's time), and windows take over from the coarse pattern as soon
+   as the error is within 10x the coarse thresholds (0.1 mm, 1°): a window costs about what
+   a coarse scan does, at the reference's resolution.
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
    ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
