@@ -110,6 +110,29 @@ def test_untrusted_estimates_take_the_requests_gains_and_changed_samples_a_dampe
     assert p.step_fraction(icp_fitness=0.5, changed=True) is None
 
 
+def test_near_the_goal_the_step_is_damped_far_from_it_dead_beat() -> None:
+    """After a scan on the reference's grid within 3 tolerances (2 µm / 0.02° here: 6 µm,
+    0.06°) the next step is damped, whatever that scan reads; otherwise dead-beat."""
+    p = plan()
+    near, off = [0.004, 0, 0, 0, 0, 0.01], [0.008, 0, 0, 0, 0, 0.01]
+
+    def f(changed: bool = False, fitness: float = 0.95) -> float | None:
+        return p.step_fraction(icp_fitness=fitness, changed=changed)
+
+    p.update(near, pattern=COARSE)  # near on the coarse pattern: the reference's grid next
+    assert f() == 1.0
+    p.update(near, pattern=FULL)
+    assert f() == 0.5 and f(changed=True) == 0.5 and f(fitness=0.5) is None
+    p.update(off, pattern=FULL)
+    assert f() == 1.0 and f(changed=True) == 0.5
+    dead_beat = plan(near_step_fraction=1.0)
+    dead_beat.update(near, pattern=COARSE)
+    dead_beat.update(near, pattern=FULL)
+    assert dead_beat.step_fraction(icp_fitness=0.95, changed=False) == 1.0
+    with pytest.raises(ValueError, match="near_step_fraction"):
+        FastParams(near_step_fraction=0.0)
+
+
 def test_step_fraction_beyond_dead_beat_is_refused() -> None:
     with pytest.raises(ValueError, match="step_fraction"):
         FastParams(step_fraction=1.5)

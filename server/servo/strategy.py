@@ -65,6 +65,18 @@ class FastParams:
     0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
     ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
     still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled"."""
+    near_step_fraction: float = 0.5
+    """λΔt for the step after a scan on the reference's grid within ``near_within``
+    tolerances (the next scan's error is then mostly its noise): a damped step averages the
+    estimate's scatter over the last scans (its variance x f/(2-f): a third at 0.5) instead
+    of passing it on whole, as dead-beat does. Measured on the ants (full preset, ``rig``,
+    fast, tests 8 and 9, five seeds each): 7/10 converged (9/10 in a variant that also
+    damped after a near coarse scan), none beyond 3x the tolerance, against 3/10
+    dead-beat; the branch and flies (tests 1, 4, 10, three seeds) 9/9 either way. Farther
+    from the goal dead-beat stays: it contracts a real error 28x a step. 0.3 was worse
+    (6/10: the damped steps used up the verification's scans)."""
+    near_within: float = 3.0
+    """Tolerances (the larger of the two ratios) within which ``near_step_fraction`` holds."""
     coarse_t_mm: float = 0.01
     """The coarse pattern while the translation error norm is above this …"""
     coarse_r_deg: float = 0.1
@@ -124,7 +136,7 @@ class FastParams:
     this (the segmentation's opening and the ICP's matches need a few A-scans per feature)."""
 
     def __post_init__(self) -> None:
-        for name in ("step_fraction", "changed_step_fraction"):
+        for name in ("step_fraction", "changed_step_fraction", "near_step_fraction"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
         if self.n_verify < 1 or self.max_verify < self.n_verify:
@@ -166,6 +178,8 @@ class FastPlan:
         self._verifying = self.coarse is None
         """On the reference's pattern, earning the verdict (after the coarse scans)."""
         self._within = 0
+        self._near = False
+        """The last scan judged was on the reference's grid within ``near_within``."""
         self._windows_in_series = 0
         self._verify_scans = 0
         # Reference-pattern scans count toward ``max_verify`` once the verification began:
@@ -227,11 +241,17 @@ class FastPlan:
             self._next = self.reference_pattern
 
     def step_fraction(self, *, icp_fitness: float | None, changed: bool) -> float | None:
-        """λΔt for this step: the strategy's while the estimate is trusted, a damped one for
-        a sample flagged changed, else None (the request's own gains: a poor fit)."""
+        """λΔt for the step after the scan about to be judged: the strategy's while the
+        estimate is trusted, a damped one for a sample flagged changed or near the goal (the
+        scan before within ``near_within`` tolerances on the reference's grid: then this
+        scan's error, however large it reads, is mostly its noise), else None (the request's
+        own gains: a poor fit)."""
         if icp_fitness is not None and icp_fitness < self.params.min_fitness:
             return None
-        return self.params.changed_step_fraction if changed else self.params.step_fraction
+        f = self.params.changed_step_fraction if changed else self.params.step_fraction
+        if self._near:
+            f = min(f, self.params.near_step_fraction)
+        return f
 
     def held_mean_error(self) -> FloatArray | None:
         """The feature error the step after the last ``update`` follows when that update ended
@@ -258,6 +278,7 @@ class FastPlan:
         t_mm, r_deg, norm = self._norms(e)
         full = pattern == self.reference_pattern
         on_reference = full or self.is_window(pattern)  # the reference's grid
+        self._near = on_reference and self._verifying and norm <= self.params.near_within
         far = t_mm > self.params.coarse_t_mm or r_deg > self.params.coarse_r_deg
         # One resolution, one series: a window and the full pattern are the reference's grid.
         grid = self.reference_pattern.name if on_reference else pattern.name
