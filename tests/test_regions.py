@@ -176,18 +176,18 @@ def test_windows_alone_never_earn_the_verdict_and_a_full_scan_off_restarts_them(
     p.window_cut()  # … which cut the sample off (the loop does not judge it)
     assert p.pattern() == FULL
     p.see(SAMPLE)
+    assert p.update(OFF, pattern=FULL) == "running"
+    assert p.is_window(p.pattern())  # placed by the full scan's cloud
+    p.window_cut()  # a second cut: no window again in this run
+    assert p.pattern() == FULL
+    for _ in range(3):
+        p.see(SAMPLE)
+        p.update(OFF, pattern=FULL)
+        assert p.pattern() == FULL
+    p.see(SAMPLE)
     assert p.update(NEAR, pattern=FULL) == "running"
-    assert p.pattern() == FULL  # no window again in this run
     p.see(SAMPLE)
     assert p.update(NEAR, pattern=FULL) == "converged"
-    q = windowed_plan()
-    q.see(SAMPLE)
-    q.update(NEAR, pattern=COARSE)
-    q.window_cut()
-    for _ in range(3):
-        q.see(SAMPLE)
-        q.update(OFF, pattern=FULL)
-        assert q.pattern() == FULL
 
 
 def test_no_window_where_it_would_not_pay_or_the_scanner_takes_none() -> None:
@@ -258,8 +258,11 @@ def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() 
 
     result, _ = reposition(FastParams(region_margin_mm=-0.15))  # inside the cloud: a cut
     cut = [r for r in result.records if r.pattern.startswith("half@")]
-    assert len(cut) == 1 and cut[0].rejected and cut[0].touches_fov_border
-    assert not cut[0].move_translation_mm.any()  # not servoed to
-    after = result.records[result.records.index(cut[0]) + 1 :]
+    assert len(cut) == 2  # then no window again (max_window_cuts)
+    for r in cut:
+        assert r.rejected and r.touches_fov_border
+        assert not r.move_translation_mm.any()  # not servoed to
+        assert result.records[result.records.index(r) + 1].pattern == "half"
+    after = result.records[result.records.index(cut[-1]) + 1 :]
     assert after and all(r.pattern == "half" for r in after)
     assert result.state == "converged", result.reason

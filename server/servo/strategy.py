@@ -128,6 +128,8 @@ class FastParams:
     """A window covers the last cloud's lateral extent and this much around it: ten times the
     largest step it is taken after (within the coarse thresholds: 10 µm and 0.1°, at most
     ~5 µm of motion at the sample's ends), room for a cut-off part to show."""
+    max_window_cuts: int = 2
+    """Windows whose cloud touched their border after which the run takes none again."""
     region_max_share: float = 0.5
     """A window with more than this share of the full pattern's A-scans is not worth it: the
     full pattern is scanned."""
@@ -194,6 +196,7 @@ class FastPlan:
         self._held: list[tuple[FloatArray, FloatArray]] = []
         """(pose error, feature error) of the scans since the platform last moved."""
         self._regions = regions and params.regions and not params.hold_to_verify
+        self._cuts = 0
         self._window: RegionPattern | None = None
         """The window around the last cloud (None: none worth it, or the last one cut it)."""
         self._step: FloatArray | None = None
@@ -233,10 +236,13 @@ class FastPlan:
 
     def window_cut(self) -> None:
         """The last window's cloud touched its border (the sample reaches beyond it): its
-        estimate is not used (no measurement: the verdict's series goes on), the next scan
-        is the full pattern, and no window is taken again in this run (the same margin
-        around the same cloud would cut it again)."""
-        self._window, self._regions = None, False
+        estimate is not used (no measurement: the verdict's series goes on) and the next scan
+        is the full pattern, whose cloud, all of the sample at its resolution, places the
+        next window (a coarse cloud misses thin parts: the degraded fly's window from one
+        was cut). After ``max_window_cuts`` no window is taken again in the run."""
+        self._window = None
+        self._cuts += 1
+        self._regions = self._regions and self._cuts < self.params.max_window_cuts
         if self._next != self.coarse:
             self._next = self.reference_pattern
 
