@@ -137,7 +137,8 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
     gives the 50th iteration's transform, not a neighbouring phase of the cycle."""
     from server.devices.sim.rig import SimulatedRig
     from server.servo.estimator import PoseEstimator, make_reference
-    from server.servo.icp import _icp, _reg, _run
+    from server.servo.icp import _icp, _run
+    from server.servo.icp_fine import LatticeTarget
     from server.servo.icp_pose import initialisations
     from server.servo.loop import platform_plane_hint
     from server.servo.segmentation import SegmentationParams
@@ -153,9 +154,7 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
     previous = None
     cycles = 0
     dist, iters = p.max_correspondence_mm[-1], p.max_iterations[-1]
-    estimation = _reg.TransformationEstimationPointToPlane(
-        _reg.TukeyLoss(k=p.tukey_fraction * dist)
-    )
+    assert isinstance(reference.fine_target, LatticeTarget)
     for _ in range(6):
         e = estimator.estimate(
             rig.scanner.acquire(), platform_plane_hint=hint, previous_T_oct_sample=previous
@@ -164,11 +163,17 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
             src = SourceClouds.of(e.points_mm, p)
             assert e.T_oct_pca is not None
             T0 = initialisations(reference, T_pca=e.T_oct_pca, T_previous=previous)[0][1]
-            T_one, _, _ = _icp(reference.cloud, src.fine, T0, [(dist, iters)], single)
-            T_cut, _, _ = _icp(reference.cloud, src.fine, T0, [(dist, iters)], p)
-            angle_deg, moved_mm = disagreement(T_one, T_cut)
-            assert angle_deg < 1e-5 and moved_mm < 1e-5, (angle_deg, moved_mm)
-            T_before, _, _ = _run(reference.cloud, src.fine, T0, dist, iters - 1, estimation)
+            ends = []
+            # Open3D's cloud, and the fast path's kernel onto the grid (``icp_fine``).
+            for target in (reference.cloud, reference.fine_target):
+                T_one, _, _ = _icp(target, src.fine, T0, [(dist, iters)], single)
+                T_cut, _, _ = _icp(target, src.fine, T0, [(dist, iters)], p)
+                angle_deg, moved_mm = disagreement(T_one, T_cut)
+                assert angle_deg < 1e-5 and moved_mm < 1e-5, (angle_deg, moved_mm)
+                ends.append(T_cut)
+            angle_deg, moved_mm = disagreement(*ends)  # the kernel: Open3D's, to rounding
+            assert angle_deg < 1e-9 and moved_mm < 1e-10, (angle_deg, moved_mm)
+            T_before, _, _ = _run(reference.cloud, src.fine, T0, dist, iters - 1, p)
             cycles += disagreement(T_before, T_one)[0] > 1e-4  # a cycle, not a fixed point
         previous = e.T_oct_sample
     assert cycles >= 1  # the test saw a cycle's phase matter

@@ -19,7 +19,10 @@ normals differ between two scans, biases it by ~0.05°). A scale that loses ever
 
 Steady-state cost (issue 11): the current cloud's normals, which only the steepness filter
 uses, come from its A-scan grid (``icp_normals``, ``IcpParams.source_normals``); the finest
-scale stops once periodic (``_periodic``, ``IcpParams.cycle_chunk``).
+scale stops once periodic (``_periodic``, ``IcpParams.cycle_chunk``) and runs as a numba
+kernel onto the reference indexed by its A-scan grid (``icp_fine``: Open3D's algorithm
+without its KD-tree rebuilt per call and its radius search per point; Open3D stays the full
+path's and a reference off a grid's).
 
 The pose from the candidates, the global start and the scale fit: ``icp_pose``.
 """
@@ -37,7 +40,8 @@ from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray
-from server.servo import icp_normals
+from server.servo import icp_fine, icp_normals
+from server.servo.icp_fine import LatticeTarget
 from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
 
@@ -232,6 +236,8 @@ class ReferenceModel:
         self.params = params or IcpParams()
         if self.params.source_normals == "grid":
             icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
+        if self.params.fast:
+            icp_fine.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
@@ -256,6 +262,16 @@ class ReferenceModel:
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))
         """The finest target's KD-tree (the scale fit's correspondences)."""
+        lattice = (
+            LatticeTarget.of(np.asarray(self.cloud.points), np.asarray(self.cloud.normals))
+            if self.params.fast
+            else None
+        )
+        self.fine_target: o3d.geometry.PointCloud | LatticeTarget = (
+            self.cloud if lattice is None else lattice
+        )
+        """What the finest scale registers onto: the fast path's grid-indexed copy of
+        ``cloud`` (``icp_fine``), else (the full path, a reference off a grid) ``cloud``."""
         core = self.points_mm if core_points_mm is None else core_points_mm
         self.core_mm = np.asarray(_cloud(core, voxel_mm=self.params.voxel_mm).points)
         """The core cloud, downsampled: what ``matched_reference_fraction`` counts."""
@@ -321,8 +337,12 @@ def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
     return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
 
 
+Target = o3d.geometry.PointCloud | LatticeTarget
+"""An ICP target: an Open3D cloud with normals, or the grid-indexed reference (``icp_fine``)."""
+
+
 def _icp(
-    target: o3d.geometry.PointCloud,
+    target: Target,
     source: o3d.geometry.PointCloud,
     T: FloatArray,
     stages: list[tuple[float, int]],
@@ -330,13 +350,10 @@ def _icp(
 ) -> tuple[FloatArray, float, float]:
     fitness = rmse = 0.0
     for dist, iters in stages:
-        estimation = _reg.TransformationEstimationPointToPlane(
-            _reg.TukeyLoss(k=params.tukey_fraction * dist)
-        )
         if params.fast and params.cycle_chunk > 0:
-            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, estimation, params)
+            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, params)
         else:
-            T_new, fitness, rmse = _run(target, source, T, dist, iters, estimation)
+            T_new, fitness, rmse = _run(target, source, T, dist, iters, params)
         if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
             break
         T = T_new
@@ -344,15 +361,21 @@ def _icp(
 
 
 def _run(
-    target: o3d.geometry.PointCloud,
+    target: Target,
     source: o3d.geometry.PointCloud,
     T: FloatArray,
     dist: float,
     iters: int,
-    estimation: _reg.TransformationEstimation,
+    params: IcpParams,
 ) -> tuple[FloatArray, float, float]:
-    """One Open3D call: ``iters`` iterations at most, or until the fitness and the residual
-    stop changing (by 1e-9)."""
+    """One Open3D call (or its kernel onto a ``LatticeTarget``): ``iters`` iterations at
+    most, or until the fitness and the residual stop changing (by 1e-9)."""
+    k = params.tukey_fraction * dist
+    if isinstance(target, LatticeTarget):
+        return target.register(
+            np.asarray(source.points), T, dist_mm=dist, iterations=iters, tukey_k=k
+        )
+    estimation = _reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=k))
     criteria = _reg.ICPConvergenceCriteria(
         relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
     )
@@ -362,12 +385,11 @@ def _run(
 
 
 def _periodic(
-    target: o3d.geometry.PointCloud,
+    target: Target,
     source: o3d.geometry.PointCloud,
     T: FloatArray,
     dist: float,
     iters: int,
-    estimation: _reg.TransformationEstimation,
     params: IcpParams,
 ) -> tuple[FloatArray, float, float]:
     """``_run``'s result in fewer iterations where the scale ends periodic (``cycle_chunk``):
@@ -378,12 +400,12 @@ def _periodic(
     converges stops in the first call, as ``_run``, and the second ends where it began."""
     chunk = params.cycle_chunk
     if iters < params.cycle_min_first + chunk:
-        return _run(target, source, T, dist, iters, estimation)
+        return _run(target, source, T, dist, iters, params)
     first = iters - chunk * ((iters - params.cycle_min_first) // chunk)
-    T_a, fitness, rmse = _run(target, source, T, dist, first, estimation)
+    T_a, fitness, rmse = _run(target, source, T, dist, first, params)
     done = first
     while done < iters and fitness > 0.0:
-        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, estimation)
+        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, params)
         angle_deg, moved_mm = disagreement(T_a, T_b)
         # Back within 1e-5° and 10 nm: a cycle's return (to rounding), or a fixed point's
         # creep (Open3D's criteria stop on the fitness and the residual, while another call
@@ -458,5 +480,5 @@ def register(
         else:
             T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
     if scales != "coarse":
-        T, fitness, rmse = _icp(reference.cloud, src.fine, T, stages[-1:], p)
+        T, fitness, rmse = _icp(reference.fine_target, src.fine, T, stages[-1:], p)
     return IcpResult(T_ref_cur=T, fitness=fitness, inlier_rmse_mm=rmse, init=init)

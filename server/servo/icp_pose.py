@@ -262,7 +262,7 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
         T0[:3, :3] /= fit.scale
         T0[:3, 3] -= T0[:3, :3] @ ((1.0 - fit.scale) * c)
         stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-        T_fine, f_fine, r_fine = _icp(reference.cloud, scaled, T0, stage, p)
+        T_fine, f_fine, r_fine = _icp(reference.fine_target, scaled, T0, stage, p)
         if f_fine > 0.0:
             T, fitness, rmse = T_fine, f_fine, r_fine
             S = make_T(fit.scale * np.eye(3), (1.0 - fit.scale) * c)
