@@ -40,10 +40,11 @@ from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray
-from server.servo import icp_fine, icp_normals
+from server.servo import icp_fine, icp_normals, nearest
 from server.servo.icp_fine import LatticeTarget
 from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
+from server.servo.nearest import CellIndex
 
 _reg = o3d.pipelines.registration
 _NORMAL_MAX_NN = 30
@@ -238,6 +239,7 @@ class ReferenceModel:
             icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
         if self.params.fast:
             icp_fine.warm_up()
+            nearest.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
@@ -259,6 +261,11 @@ class ReferenceModel:
         """The finest scale's target: at ``fine_target_voxel_mm`` (all points by default),
         with normals, steep faces left out."""
         self.kdtree = cKDTree(np.asarray(self.cloud_coarse.points))
+        self.coarse_index: cKDTree | CellIndex = self.kdtree
+        """The coarse cloud's nearest-point queries (the start residual, the scale fit): the
+        fast path's cell grid (``nearest``, the same answers), else ``kdtree``."""
+        if self.params.fast and nearest.available and self.params.voxel_mm > 0:
+            self.coarse_index = CellIndex(self.kdtree.data, self.params.voxel_mm)
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))
         """The finest target's KD-tree (the scale fit's correspondences)."""
@@ -284,11 +291,12 @@ class ReferenceModel:
         """Median point-to-plane distance of current points (moved by a candidate start) to
         the downsampled reference, each at most ``cap_mm`` (as is one with no match within
         it): how far off a start is, across the surface, for one KD-tree query."""
-        d, j = self.kdtree.query(points_mm, k=1, distance_upper_bound=cap_mm)
+        index = self.coarse_index
+        d, j = index.query(points_mm, k=1, distance_upper_bound=cap_mm)
         ok = np.isfinite(d)
         r = np.full(len(points_mm), cap_mm)
         X, idx = points_mm[ok], j[ok]
-        r[ok] = np.abs(np.einsum("ij,ij->i", X - self.kdtree.data[idx], self._coarse_normals[idx]))
+        r[ok] = np.abs(np.einsum("ij,ij->i", X - index.data[idx], self._coarse_normals[idx]))
         return float(np.median(r)) if len(r) else cap_mm
 
     def distances_mm(self, points_mm: npt.ArrayLike) -> FloatArray:

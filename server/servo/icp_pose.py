@@ -241,7 +241,7 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
     fit = fit_similarity(
         np.asarray(reference.cloud_coarse.points),
         np.asarray(reference.cloud_coarse.normals),
-        reference.kdtree,
+        reference.coarse_index,
         np.asarray(source.coarse.points),
         T_init=rigid.T_ref_cur,
         params=sp,

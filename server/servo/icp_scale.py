@@ -31,6 +31,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from server.geometry.transforms import FloatArray, make_T
+from server.servo.nearest import CellIndex
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,15 +115,15 @@ class ScaleFit:
 def fit_similarity(
     target_points_mm: npt.ArrayLike,
     target_normals: npt.ArrayLike,
-    target_tree: cKDTree,
+    target_tree: cKDTree | CellIndex,
     source_points_mm: npt.ArrayLike,
     *,
     T_init: npt.ArrayLike,
     params: ScaleFitParams | None = None,
 ) -> ScaleFit:
     """Trimmed point-to-plane similarity fit of ``source_points_mm`` (current, oct frame)
-    onto the target (reference points, their unit normals and KD-tree), from the rigid
-    ``T_init`` (current → reference)."""
+    onto the target (reference points, their unit normals and KD-tree, or its ``CellIndex``:
+    the same matches), from the rigid ``T_init`` (current → reference)."""
     p = params or ScaleFitParams()
     Q = np.asarray(target_points_mm, dtype=np.float64)
     N = np.asarray(target_normals, dtype=np.float64)

@@ -1,0 +1,67 @@
+"""``nearest.CellIndex`` against ``cKDTree``, its oracle: the same nearest point and distance
+within the bound (none beyond it), on a voxel-downsampled surface and on scattered points,
+for queries on, near and far off the cloud; and the scale fit through it unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import synth  # tests/synth.py (pytest puts tests/ on the path)
+from scipy.spatial import cKDTree
+
+from server.servo import nearest
+from server.servo.icp import ReferenceModel, SourceClouds
+from server.servo.icp_scale import fit_similarity
+from server.servo.nearest import CellIndex
+
+pytestmark = pytest.mark.skipif(not nearest.available, reason="numba missing")
+
+
+@pytest.mark.parametrize("cloud", ["surface", "scattered"])
+@pytest.mark.parametrize("bound", [0.01, 0.05, 0.2, 3.0])
+def test_the_same_answers_as_ckdtree(cloud: str, bound: float) -> None:
+    rng = np.random.default_rng(7)
+    if cloud == "surface":
+        ref = ReferenceModel(synth.blob_cloud())
+        P = np.asarray(ref.cloud_coarse.points)
+    else:
+        P = rng.uniform(-1.0, 1.0, (500, 3)) * [2.0, 1.0, 0.3]
+    Y = np.vstack(
+        [
+            P + rng.normal(0.0, 0.02, P.shape),  # near the cloud
+            rng.uniform(-3.0, 3.0, (300, 3)),  # anywhere around it
+            [[1e6, 0.0, 0.0], [-50.0, 20.0, 4.0]],  # far off it
+        ]
+    )
+    d_kd, j_kd = cKDTree(P).query(Y, k=1, distance_upper_bound=bound)
+    d, j = CellIndex(P, 0.05).query(Y, k=1, distance_upper_bound=bound)
+    assert np.array_equal(j, j_kd)
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_kd))
+    ok = np.isfinite(d)
+    assert np.allclose(d[ok], d_kd[ok], rtol=1e-15, atol=0.0)
+    assert 0 < ok.sum() < len(Y) or bound == 3.0
+
+
+def test_a_wide_cloud_gets_larger_cells() -> None:
+    P = np.array([[0.0, 0.0, 0.0], [100.0, 100.0, 100.0], [50.0, 50.0, 50.0]])
+    index = CellIndex(P, 0.001)
+    assert index.cell_mm > 0.001 and int(np.prod(index.dims)) <= nearest._MAX_CELLS
+    d, j = index.query([[49.0, 50.0, 50.0]], distance_upper_bound=2.0)
+    assert j[0] == 2 and d[0] == pytest.approx(1.0)
+
+
+def test_the_scale_fit_through_it_is_unchanged() -> None:
+    ref = ReferenceModel(synth.blob_cloud())
+    assert isinstance(ref.coarse_index, CellIndex)
+    a = np.radians(0.5)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    cur = synth.blob_cloud(T) * 0.98  # shrunk by 2 %, turned
+    src = SourceClouds.of(cur, ref.params)
+    Q, N = np.asarray(ref.cloud_coarse.points), np.asarray(ref.cloud_coarse.normals)
+    X = np.asarray(src.coarse.points)
+    fits = [
+        fit_similarity(Q, N, index, X, T_init=np.eye(4)) for index in (ref.kdtree, ref.coarse_index)
+    ]
+    assert np.array_equal(fits[0].T_similarity, fits[1].T_similarity)
+    assert fits[0].scale == fits[1].scale and fits[0].overlap_fraction == fits[1].overlap_fraction
