@@ -65,3 +65,16 @@ def test_the_scale_fit_through_it_is_unchanged() -> None:
     ]
     assert np.array_equal(fits[0].T_similarity, fits[1].T_similarity)
     assert fits[0].scale == fits[1].scale and fits[0].overlap_fraction == fits[1].overlap_fraction
+
+
+def test_the_matched_fraction_is_the_kd_trees() -> None:
+    from server.servo.icp_scale import matched_fraction
+
+    rng = np.random.default_rng(3)
+    ref = ReferenceModel(synth.blob_cloud())
+    cur = np.asarray(ref.cloud_coarse.points)[::2] + rng.normal(0.0, 0.03, (1, 3))
+    for dist in (0.02, 0.05, 0.1):
+        d, _ = cKDTree(cur).query(ref.core_mm, k=1, distance_upper_bound=dist)
+        expected = float(np.mean(np.isfinite(d)))
+        assert 0.0 < expected < 1.0
+        assert matched_fraction(ref.core_mm, cur, match_distance_mm=dist) == expected

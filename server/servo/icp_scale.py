@@ -31,6 +31,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from server.geometry.transforms import FloatArray, make_T
+from server.servo import nearest
 from server.servo.nearest import CellIndex
 
 
@@ -233,7 +234,10 @@ def matched_fraction(
     cur = np.asarray(fitted_current_points_mm, dtype=np.float64)
     if len(ref) == 0 or len(cur) == 0:
         return 0.0
-    d, _ = cKDTree(cur).query(ref, k=1, distance_upper_bound=match_distance_mm)
+    # A cell grid is built and queried in half the time of a KD-tree (``nearest``): the
+    # same points within the distance.
+    index = CellIndex(cur, match_distance_mm) if nearest.available else cKDTree(cur)
+    d, _ = index.query(ref, k=1, distance_upper_bound=match_distance_mm)
     return float(np.mean(np.isfinite(d)))
 
 
