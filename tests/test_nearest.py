@@ -78,3 +78,28 @@ def test_the_matched_fraction_is_the_kd_trees() -> None:
         expected = float(np.mean(np.isfinite(d)))
         assert 0.0 < expected < 1.0
         assert matched_fraction(ref.core_mm, cur, match_distance_mm=dist) == expected
+
+
+@pytest.mark.parametrize("shrink", [1.0, 0.97, 1.03])
+def test_the_scale_fits_one_pass_equations_are_numpys(shrink: float) -> None:
+    """``icp_scale_fast`` against ``icp_scale._equations`` (numpy), through the whole fit."""
+    ref = ReferenceModel(synth.blob_cloud())
+    a = np.radians(0.4)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    cur = synth.blob_cloud(T)
+    c = cur.mean(axis=0)
+    cur = c + shrink * (cur - c) + np.random.default_rng(5).normal(0.0, 0.0015, cur.shape)
+    X = np.asarray(SourceClouds.of(cur, ref.params).coarse.points)
+    Q, N = np.asarray(ref.cloud_coarse.points), np.asarray(ref.cloud_coarse.normals)
+    plain, fast = (
+        fit_similarity(Q, N, ref.coarse_index, X, T_init=np.eye(4), fast=f) for f in (False, True)
+    )
+    assert fast.iterations == plain.iterations and fast.overlap_fraction == plain.overlap_fraction
+    assert fast.scale_observable == plain.scale_observable
+    assert fast.scale == pytest.approx(plain.scale, abs=1e-12)
+    np.testing.assert_allclose(fast.T_similarity, plain.T_similarity, rtol=0.0, atol=1e-12)
+    assert fast.rmse_mm == pytest.approx(plain.rmse_mm, rel=1e-9)
+    assert fast.scale_sensitivity_mm == pytest.approx(plain.scale_sensitivity_mm, rel=1e-9)
+    if shrink != 1.0 and plain.scale_observable:
+        assert plain.scale_change_pct == pytest.approx(100.0 * (shrink - 1.0), abs=0.5)

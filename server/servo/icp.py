@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray
-from server.servo import icp_fine, icp_normals, nearest
+from server.servo import icp_fine, icp_normals, icp_scale_fast, nearest
 from server.servo.icp_fine import LatticeTarget
 from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
@@ -240,6 +240,7 @@ class ReferenceModel:
         if self.params.fast:
             icp_fine.warm_up()
             nearest.warm_up()
+            icp_scale_fast.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")

@@ -245,6 +245,7 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
         np.asarray(source.coarse.points),
         T_init=rigid.T_ref_cur,
         params=sp,
+        fast=p.fast,
     )
     matched = matched_fraction(
         reference.core_mm,

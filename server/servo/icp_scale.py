@@ -31,7 +31,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from server.geometry.transforms import FloatArray, make_T
-from server.servo import nearest
+from server.servo import icp_scale_fast, nearest
 from server.servo.nearest import CellIndex
 
 
@@ -121,10 +121,13 @@ def fit_similarity(
     *,
     T_init: npt.ArrayLike,
     params: ScaleFitParams | None = None,
+    fast: bool = True,
 ) -> ScaleFit:
     """Trimmed point-to-plane similarity fit of ``source_points_mm`` (current, oct frame)
     onto the target (reference points, their unit normals and KD-tree, or its ``CellIndex``:
-    the same matches), from the rigid ``T_init`` (current → reference)."""
+    the same matches), from the rigid ``T_init`` (current → reference). ``fast``: each
+    iteration's equations in one numba pass (``icp_scale_fast``; the same fit to rounding),
+    else numpy's (its oracle)."""
     p = params or ScaleFitParams()
     Q = np.asarray(target_points_mm, dtype=np.float64)
     N = np.asarray(target_normals, dtype=np.float64)
@@ -138,41 +141,22 @@ def fit_similarity(
     sensitivity, observable = math.nan, False
     dist = p.start_distance_mm
     n_par = 6
-    J = np.empty((len(X), 7))
+    equations = icp_scale_fast.equations if fast and icp_scale_fast.available else _equations
     it = 0
     for it in range(1, p.max_iterations + 1):
         Y = X @ (s * R).T + t
         d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
-        near = np.flatnonzero(np.isfinite(d))
-        if len(near) < 10:
-            break
-        jn = j[near]
-        y, n = Y[near], N[jn]
-        r = np.einsum("ij,ij->i", y - Q[jn], n)
+        eq = equations(Y, d, j, Q, N, first=it == 1, n_par=n_par, params=p)
+        if eq is None:
+            break  # fewer than 10 matches
         if it == 1:  # the scale's observability, decided once from the geometry (untrimmed)
-            sensitivity = _scale_sensitivity(y, n)
+            sensitivity = eq.sensitivity
             observable = sensitivity >= p.min_scale_sensitivity_mm
             n_par = 7 if observable else 6
-        abs_r = np.abs(r)
-        sigma = max(1.4826 * float(np.median(abs_r)), p.min_sigma_mm)
-        ok = np.flatnonzero(abs_r <= p.trim_sigmas * sigma)
-        kept = near[ok]
-        y, n, r = y[ok], n[ok], r[ok]
-        rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
-        if len(r) < 10:
-            break
-        w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2  # Tukey within the trim
-        c = (w @ y) / w.sum()
-        u = y - c
-        Jm = J[: len(r)]  # [u x n, n, u . n], filled in place
-        Jm[:, 0] = u[:, 1] * n[:, 2] - u[:, 2] * n[:, 1]
-        Jm[:, 1] = u[:, 2] * n[:, 0] - u[:, 0] * n[:, 2]
-        Jm[:, 2] = u[:, 0] * n[:, 1] - u[:, 1] * n[:, 0]
-        Jm[:, 3:6] = n
-        Jm[:, 6] = np.einsum("ij,ij->i", u, n)
-        Jw = Jm[:, :n_par].T * w
-        A = Jw @ Jm[:, :n_par]
-        b = -(Jw @ r)
+        kept, rmse = eq.kept, eq.rmse
+        if eq.A is None:
+            break  # fewer than 10 kept
+        A, b, c = eq.A, eq.b, eq.c
         try:
             delta = np.zeros(7)
             delta[:n_par] = np.linalg.solve(A + 1e-12 * np.eye(n_par), b)
@@ -208,18 +192,86 @@ def fit_similarity(
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Equations:
+    """One Gauss-Newton iteration's trimmed correspondences and normal equations."""
+
+    kept: npt.NDArray[np.intp]
+    """Indices of the source points kept by the trimming."""
+    rmse: float
+    """RMS point-to-plane residual of those (NaN: none)."""
+    A: FloatArray | None
+    """(n_par, n_par) the weighted normal equations' matrix; None: fewer than 10 kept."""
+    b: FloatArray
+    c: FloatArray
+    """(3,) the kept points' Tukey-weighted centroid, the rotation's and scale's centre."""
+    sensitivity: float
+    """``_scale_sensitivity`` of the untrimmed matches (first iteration only; else NaN)."""
+
+
+def _equations(
+    Y: FloatArray,
+    d: FloatArray,
+    j: npt.NDArray[np.intp],
+    Q: FloatArray,
+    N: FloatArray,
+    *,
+    first: bool,
+    n_par: int,
+    params: ScaleFitParams,
+) -> Equations | None:
+    """The iteration's equations from the moved source ``Y`` and its nearest target points
+    (``d``, ``j``: ``query``'s) in numpy, ``icp_scale_fast``'s oracle; None: fewer than 10
+    matches. ``first``: the scale's observability decides ``n_par`` here."""
+    p = params
+    near = np.flatnonzero(np.isfinite(d))
+    if len(near) < 10:
+        return None
+    jn = j[near]
+    y, n = Y[near], N[jn]
+    r = np.einsum("ij,ij->i", y - Q[jn], n)
+    sensitivity = math.nan
+    if first:
+        sensitivity = _scale_sensitivity(y, n)
+        n_par = 7 if sensitivity >= p.min_scale_sensitivity_mm else 6
+    abs_r = np.abs(r)
+    sigma = max(1.4826 * float(np.median(abs_r)), p.min_sigma_mm)
+    ok = np.flatnonzero(abs_r <= p.trim_sigmas * sigma)
+    kept = near[ok]
+    y, n, r = y[ok], n[ok], r[ok]
+    rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
+    if len(r) < 10:
+        return Equations(kept, rmse, None, np.zeros(0), np.zeros(3), sensitivity)
+    w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2  # Tukey within the trim
+    c = (w @ y) / w.sum()
+    u = y - c
+    Jm = np.empty((len(r), 7))  # [u x n, n, u . n]
+    Jm[:, 0] = u[:, 1] * n[:, 2] - u[:, 2] * n[:, 1]
+    Jm[:, 1] = u[:, 2] * n[:, 0] - u[:, 0] * n[:, 2]
+    Jm[:, 2] = u[:, 0] * n[:, 1] - u[:, 1] * n[:, 0]
+    Jm[:, 3:6] = n
+    Jm[:, 6] = np.einsum("ij,ij->i", u, n)
+    Jw = Jm[:, :n_par].T * w
+    return Equations(kept, rmse, Jw @ Jm[:, :n_par], -(Jw @ r), c, sensitivity)
+
+
 def _scale_sensitivity(y: FloatArray, n: FloatArray) -> float:
     """RMS normal displacement (mm) of a unit scale change of points ``y`` (normals ``n``)
     once the best rigid motion has compensated it: the scale's Schur complement in the
     unweighted normal equations, per point."""
     u = y - y.mean(axis=0)
     J = np.column_stack([np.cross(u, n), n, np.einsum("ij,ij->i", u, n)])
-    A = J.T @ J
+    return _schur_sensitivity(J.T @ J, len(J))
+
+
+def _schur_sensitivity(A: FloatArray, count: int) -> float:
+    """``_scale_sensitivity`` from the unweighted normal equations' matrix (7x7) of
+    ``count`` points."""
     try:
         schur = A[6, 6] - A[6, :6] @ np.linalg.solve(A[:6, :6], A[:6, 6])
     except np.linalg.LinAlgError:
         return 0.0
-    return math.sqrt(max(float(schur), 0.0) / max(len(J), 1))
+    return math.sqrt(max(float(schur), 0.0) / max(count, 1))
 
 
 def matched_fraction(
