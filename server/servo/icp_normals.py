@@ -85,12 +85,14 @@ def incidence_cos(
     def part(lo: int, hi: int) -> None:
         _incidence(*args, np.empty(max_nn), np.empty(max_nn, np.int64), out, lo, hi)
 
-    n_parts = workers if len(P) >= _MIN_PARALLEL else 1
-    if n_parts <= 1:
+    if workers <= 1 or len(P) < _MIN_PARALLEL:
         part(0, len(P))
-    else:  # nogil: the halves run side by side on the surface stage's pool
+    else:  # nogil: the parts run side by side on the surface stage's pool
+        # A few parts per thread: where another process holds a core, the free thread takes
+        # the parts left instead of waiting for its half (each point's answer is its own).
+        n_parts = min(4 * workers, len(P) // (_MIN_PARALLEL // 4))
         bounds = np.linspace(0, len(P), n_parts + 1).astype(int)
-        futures = [_pool(n_parts).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
+        futures = [_pool(workers).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
         for f in futures:
             f.result()
     return out
