@@ -69,8 +69,11 @@ def pca_frame(
     eigenvalues, V = eigenvalues[order], V[:, order]
 
     proj = Q @ V[:, :2]
-    m2 = np.mean(proj**2, axis=0)
-    skew = np.mean(proj**3, axis=0) / np.maximum(m2, 1e-300) ** 1.5
+    # Cubes as products: numpy's ``**3`` calls pow per element, 0.6 ms of this function's
+    # 1.3 on a full scan's cloud (the same moments to an ulp or so; ``**2`` is a product).
+    sq = proj * proj
+    m2 = np.mean(sq, axis=0)
+    skew = np.mean(sq * proj, axis=0) / np.maximum(m2, 1e-300) ** 1.5
     from_ref = [False, False]
     Rref = None if R_reference is None else np.asarray(R_reference, dtype=np.float64)
     for k in range(2):
@@ -83,7 +86,8 @@ def pca_frame(
         skew[k] *= sign
     V[:, 2] = np.cross(V[:, 0], V[:, 1])
     proj3 = Q @ V[:, 2]
-    skew3 = np.mean(proj3**3) / max(float(np.mean(proj3**2)), 1e-300) ** 1.5
+    sq3 = proj3 * proj3
+    skew3 = np.mean(sq3 * proj3) / max(float(np.mean(sq3)), 1e-300) ** 1.5
     return PcaFrame(
         T_oct_sample=make_T(V, centroid),
         eigenvalues_mm2=eigenvalues,
