@@ -109,6 +109,26 @@ def test_random_volumes(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
         both(data, voxel, **kw)
 
 
+@pytest.mark.parametrize("threshold", [30, 90, 127, 128, 200, 254])
+def test_the_word_search_on_long_a_scans(threshold: int) -> None:
+    """A-scans of whole blocks and words (``_first_above_words``), and of a block and a tail
+    (264 samples), onsets anywhere in them, thresholds either side of 128."""
+    rng = np.random.default_rng(threshold)
+    for nz in (128, 264, 1024):
+        data = rng.integers(0, max(threshold - 5, 1), size=(9, 7, nz)).astype(np.uint8)
+        flat = data.reshape(-1, nz)
+        for a in range(len(flat)):
+            k0 = int(rng.integers(0, nz))
+            m = min(4, nz - k0)
+            flat[a, k0 : k0 + m] = rng.integers(threshold + 1, 256, m)
+        flat[0] = 0  # no onset at all
+        flat[1, -1] = min(threshold + 1, 255)  # the last sample only
+        assert surface_fast._words(flat, threshold)[1]  # the word path runs
+        kw: dict[str, Any] = dict(threshold=threshold, run_length=2, depth="peak")
+        both(data, (20.0, 20.0, 3.46), **kw)
+        both(data, (20.0, 20.0, 3.46), **{**kw, "run_length": 1, "depth": "crossing"})
+
+
 @pytest.mark.parametrize(
     ("preset", "realism", "sample"),
     [
