@@ -251,7 +251,8 @@ def segment(
     dx_mm, dy_mm = (s / 1000.0 for s in surface_map.voxel_size_um[:2])
     x_mm, y_mm = surface_map.xy_mm()
     # float32 is plenty for a depth (nm) and halves the filter's memory traffic.
-    depth = np.where(valid, surface_map.depth_mm, _MISSING_DEPTH_MM).astype(np.float32)
+    depth = surface_map.depth_mm.astype(np.float32)  # in place: see surface.extract_surface
+    np.copyto(depth, np.float32(_MISSING_DEPTH_MM), where=~valid)
     if fast and params.median_window_px == 3:
         med = segmentation_fast.median3(depth)
     else:
