@@ -320,7 +320,20 @@ def _kernel(
             out[a, 1] = _crossing(row, k, threshold)
 
 
+def _unpack(out: Any, k: Any, pos: Any, peak: Any, rejected: Any) -> None:
+    """``out``'s columns into the result's arrays in one pass (five numpy passes took 0.5 ms
+    on a full grid, in fresh arrays alive at once): the code as the first sample (-1: none,
+    rejected or not), the position, the peak value, whether rejected."""
+    for a in range(out.shape[0]):
+        code = int(out[a, 0])
+        k[a] = max(code, -1)
+        rejected[a] = code == -2
+        pos[a] = out[a, 1]
+        peak[a] = int(out[a, 2])
+
+
 if available:
+    _unpack = _jit(_unpack)
     _block_max = _jit(_block_max)
     _first_above = _jit(_first_above)
     _above_mask = _jit(_above_mask)
@@ -392,9 +405,12 @@ def detect(
         step = max(_MIN_SLICE, -(-n // (4 * workers)))
         for f in [pool.submit(part, lo, min(lo + step, n)) for lo in range(0, n, step)]:
             f.result()
-    code = out[:, 0].astype(np.int32)
-    rejected = code == -2
-    return np.maximum(code, -1), out[:, 1].copy(), out[:, 2].astype(np.uint16), rejected
+    k = np.empty(n, np.int32)
+    pos = np.empty(n, np.float64)
+    peak_value = np.empty(n, np.uint16)
+    rejected = np.empty(n, np.bool_)
+    _unpack(out, k, pos, peak_value, rejected)
+    return k, pos, peak_value, rejected
 
 
 def _words(flat: Any, threshold: int) -> tuple[Any, bool, Any, bool]:
