@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.servo import segmentation, segmentation_fast, surface, surface_fast
+from server.servo import segmentation, segmentation_fast, surface, surface_fast, surface_onset
 from server.servo.loop import platform_plane_hint
 from server.servo.segmentation import (
     Segmentation,
@@ -123,7 +123,7 @@ def test_the_word_search_on_long_a_scans(threshold: int) -> None:
             flat[a, k0 : k0 + m] = rng.integers(threshold + 1, 256, m)
         flat[0] = 0  # no onset at all
         flat[1, -1] = min(threshold + 1, 255)  # the last sample only
-        assert surface_fast._words(flat, threshold)[1]  # the word path runs
+        assert surface_onset.words_of(flat, threshold)[1]  # the word path runs
         kw: dict[str, Any] = dict(threshold=threshold, run_length=2, depth="peak")
         both(data, (20.0, 20.0, 3.46), **kw)
         both(data, (20.0, 20.0, 3.46), **{**kw, "run_length": 1, "depth": "crossing"})
@@ -325,3 +325,27 @@ def test_the_plain_median_of_a_one_row_image() -> None:
     expected = ndimage.median_filter(image, size=3, mode="nearest")
     np.testing.assert_array_equal(median_filter(image, 3), expected)
     np.testing.assert_array_equal(segmentation_fast.median3(image), expected)
+
+
+def test_surface_map_points_fast_is_the_plain(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(11)
+    for shape in [(1, 1), (1, 9), (7, 1), (23, 17)]:
+        k = rng.integers(-1, 50, size=shape).astype(np.int32)
+        depth = np.where(k >= 0, rng.random(shape), np.nan)
+        sm = SurfaceMap(
+            depth_mm=depth,
+            intensity=np.zeros(shape, np.uint16),
+            k_index=k,
+            voxel_size_um=(20.0, 15.0, 3.46),
+            n_depth=64,
+            threshold=90,
+            rejected=np.zeros(shape, bool),
+        )
+        for mask in (None, rng.random(shape) < 0.5, np.zeros(shape, bool)):
+            fast = sm.points(mask)
+            monkeypatch.setattr(surface, "DEFAULT_IMPLEMENTATION", "plain")
+            plain = sm.points(mask)
+            monkeypatch.undo()
+            for a, b in zip(fast, plain, strict=True):
+                assert a.dtype == b.dtype and a.shape == b.shape
+                np.testing.assert_array_equal(a, b)

@@ -135,7 +135,32 @@ def _box3_cols(src: Any, dst: Any, erode: bool) -> None:
             d[ny - 1] = s[max(ny - 2, 0)] | s[ny - 1]
 
 
+def count_points(mask: Any, k: Any) -> int:
+    """A-scans within ``mask`` (2D booleans) with a surface (``k`` >= 0)."""
+    n = 0
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            n += mask[i, j] and k[i, j] >= 0
+    return n
+
+
+def mask_points(mask: Any, k: Any, depth: Any, x: Any, y: Any, pts: Any, ij: Any) -> None:
+    """``SurfaceMap.points``: (x, y, depth) and (i, j) of those A-scans, row-major."""
+    n = 0
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            if mask[i, j] and k[i, j] >= 0:
+                pts[n, 0] = x[i]
+                pts[n, 1] = y[j]
+                pts[n, 2] = depth[i, j]
+                ij[n, 0] = i
+                ij[n, 1] = j
+                n += 1
+
+
 if available:
+    count_points = _jit(count_points)
+    mask_points = _jit(mask_points)
     _s = _jit(_s)
     _median3 = _jit(_median3)
     _dilate_cross = _jit(_dilate_cross)
@@ -192,4 +217,8 @@ def warm_up() -> float:
         dilate_cross(np.zeros((3, 3), np.bool_), 1)
         box3(np.zeros((3, 3), np.bool_), erode=True)
         plane_height(np.zeros((3, 3), np.float32), np.zeros(3), np.zeros(3), 0.0, 1.0)
+        mask, k = np.ones((2, 2), np.bool_), np.zeros((2, 2), np.int32)
+        count_points(mask, k)
+        pts, ij = np.empty((4, 3)), np.empty((4, 2), np.intp)
+        mask_points(mask, k, np.zeros((2, 2)), np.zeros(2), np.zeros(2), pts, ij)
     return time.perf_counter() - t0

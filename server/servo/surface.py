@@ -36,7 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.geometry.transforms import FloatArray
-from server.servo import surface_fast
+from server.servo import segmentation_fast, surface_fast
 
 IntArray = npt.NDArray[np.intp]
 DepthMode = Literal["crossing", "peak"]
@@ -119,9 +119,20 @@ class SurfaceMap:
     def points(self, mask: npt.NDArray[np.bool_] | None = None) -> tuple[FloatArray, IntArray]:
         """(n, 3) surface points in mm in the ``oct`` frame and their (n, 2) (i, j) indices,
         for the valid A-scans (within ``mask`` if given), in row-major (i, j) order."""
+        x, y = self.xy_mm()
+        if segmentation_fast.available and DEFAULT_IMPLEMENTATION == "fast":
+            # One pass instead of argwhere's and the gathers' (the same points, in order).
+            m = np.ones(self.shape, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+            k = np.ascontiguousarray(self.k_index)
+            depth = np.ascontiguousarray(self.depth_mm, dtype=np.float64)
+            m = np.ascontiguousarray(m)
+            n = segmentation_fast.count_points(m, k)
+            pts = np.empty((n, 3), np.float64)
+            ij = np.empty((n, 2), np.intp)
+            segmentation_fast.mask_points(m, k, depth, x, y, pts, ij)
+            return pts, ij
         sel = self.valid if mask is None else (mask & self.valid)
         ij = np.argwhere(sel)
-        x, y = self.xy_mm()
         pts = np.column_stack([x[ij[:, 0]], y[ij[:, 1]], self.depth_mm[ij[:, 0], ij[:, 1]]])
         return pts, ij
 

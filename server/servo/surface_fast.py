@@ -10,6 +10,9 @@ branch-free max that LLVM vectorises), the run / strong test from there, the pea
 parabola in bytes, the clipped-peak run and the saturation and streak tests, exactly as the
 plain code decides them (it stays the oracle: ``tests/test_surface_fast.py``).
 
+The onset search itself, and the numba decoration all the servo's kernels share:
+``surface_onset``.
+
 Why numba and not more numpy: the work per A-scan is data-dependent (where the first run
 starts, whether the candidate is a lone voxel, whether the peak is clipped), which numpy can
 only express as whole-volume masks and gathers; a loop per A-scan touches each byte once.
@@ -27,104 +30,23 @@ the kernels and says how long it took, so that a benchmark keeps it out of its r
 
 from __future__ import annotations
 
-import sys
 import time
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-try:
-    import numba
-    from numba.cpython.unsafe.numbers import trailing_zeros
-except ImportError:  # pragma: no cover - numba is a core dependency
-    numba = None
+from server.servo.surface_onset import (  # _jit, available: the other kernels' too
+    _first_above,
+    _first_above_words,
+    _jit,
+    available,
+    words_of,
+)
 
-#: Samples per step of the search for the first sample above the threshold, then per step
-#: within the block that holds it: a max over a block vectorises; a byte loop with an early
-#: exit does not (128 / 16 measured best of 32..256 on a full rig volume).
-_BLOCK = 128
-_SUB_BLOCK = 16
 #: Fewest A-scans per slice handed to a thread (a call costs a few microseconds).
 _MIN_SLICE = 2048
-
-available = numba is not None
-#: Bytes' low seven bits, high bits, ones (``_above_mask``'s lanes).
-_LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
-_HIGH = np.uint64(0x8080808080808080)
-_ONES = np.uint64(0x0101010101010101)
-
-
-def _jit(func: Callable[..., Any]) -> Any:
-    """``njit(nogil, cache)`` without numba's reference counting (``_nrt=False``: the kernels
-    allocate nothing, and the incref / decref of each A-scan's view cost as much as the scan
-    itself, measured: a full rig volume in 33 ms instead of 21 on one thread), and without
-    the cache where none is possible (numba raises at decoration when no cache directory is
-    writable: the package's own, ``NUMBA_CACHE_DIR`` or ``~/.cache/numba``)."""
-    assert numba is not None
-    try:
-        return numba.njit(nogil=True, cache=True, _nrt=False)(func)
-    except RuntimeError:  # no writable cache location: compile per process
-        return numba.njit(nogil=True, _nrt=False)(func)
-
-
-def _block_max(row: Any, p: int, size: int) -> Any:
-    """The largest of samples p .. p+size-1 (a counted loop over a slice: LLVM vectorises it,
-    which it does not for a loop with an early exit, nor for an index that may be negative)."""
-    blk = row[p : p + size]
-    m = blk[0]
-    for q in range(blk.shape[0]):
-        m = max(m, blk[q])
-    return m
-
-
-def _first_above(row: Any, start: int, threshold: int) -> int:
-    """The first sample at or after ``start`` above ``threshold``, -1: none: by blocks of
-    ``_BLOCK``, then ``_SUB_BLOCK``, then one by one (measured on a full rig volume, one
-    thread: 14 ms, against 130 ms for the byte loop)."""
-    nz = row.shape[0]
-    p = start
-    while p + _BLOCK <= nz:
-        if _block_max(row, p, _BLOCK) > threshold:
-            break
-        p += _BLOCK
-    while p + _SUB_BLOCK <= nz:
-        if _block_max(row, p, _SUB_BLOCK) > threshold:
-            break
-        p += _SUB_BLOCK
-    while p < nz:
-        if row[p] > threshold:
-            return p
-        p += 1
-    return -1
-
-
-def _above_mask(word: Any, add: Any, high: bool) -> Any:
-    """The high bit of each of the 8 bytes of ``word`` that is above the threshold t, none
-    else (no carry crosses a byte: a low-7-bit value plus at most 127): t < 128: ``add`` =
-    (127 - t) per byte, the sum's high bit set iff the low bits exceed t, or the byte's own
-    (>= 128 > t); t >= 128: ``add`` = (255 - t), the high bit needed as well."""
-    m = (word & _LOW7) + add
-    return (m & word & _HIGH) if high else ((m | word) & _HIGH)
-
-
-def _first_above_words(row: Any, words: Any, threshold: int, add: Any, high: bool) -> int:
-    """``_first_above(row, 0, threshold)`` for a uint8 A-scan that ``words`` views as
-    little-endian uint64: the block by its max (vectorised), then the first word with a byte
-    above and that byte by its trailing zeros, instead of sub-block maxima and a byte loop
-    (on a full rig volume, one thread: ~11 ms instead of ~13.5)."""
-    nz = row.shape[0]
-    p = 0
-    while p + _BLOCK <= nz:
-        if _block_max(row, p, _BLOCK) > threshold:
-            for q in range(p >> 3, (p + _BLOCK) >> 3):
-                m = _above_mask(words[q], add, high)
-                if m != 0:
-                    return 8 * q + int(trailing_zeros(m)) // 8
-        p += _BLOCK
-    return _first_above(row, p, threshold)  # the tail, shorter than a block
 
 
 def _detection(row: Any, kf: int, threshold: int, run: int, strong: int) -> int:
@@ -334,10 +256,6 @@ def _unpack(out: Any, k: Any, pos: Any, peak: Any, rejected: Any) -> None:
 
 if available:
     _unpack = _jit(_unpack)
-    _block_max = _jit(_block_max)
-    _first_above = _jit(_first_above)
-    _above_mask = _jit(_above_mask)
-    _first_above_words = _jit(_first_above_words)
     _detection = _jit(_detection)
     _crossing = _jit(_crossing)
     _peak = _jit(_peak)
@@ -390,7 +308,7 @@ def detect(
         int(window),
         int(clipped_min_run),
         int(chunk_rows),
-        *_words(flat, int(threshold)),
+        *words_of(flat, int(threshold)),
         out,
     )
 
@@ -411,23 +329,6 @@ def detect(
     rejected = np.empty(n, np.bool_)
     _unpack(out, k, pos, peak_value, rejected)
     return k, pos, peak_value, rejected
-
-
-def _words(flat: Any, threshold: int) -> tuple[Any, bool, Any, bool]:
-    """``_kernel``'s (words, use_words, add, high): the volume's bytes as uint64 words where
-    that is possible (uint8, A-scans of whole words, little-endian), else none."""
-    ok = (
-        flat.dtype == np.uint8
-        and flat.shape[1] % 8 == 0
-        and flat.flags.c_contiguous
-        and sys.byteorder == "little"
-        and 0 <= threshold <= 255
-    )
-    if not ok:
-        return np.zeros((1, 1), np.uint64), False, np.uint64(0), False
-    high = threshold >= 128
-    add = np.uint64((255 if high else 127) - threshold) * _ONES
-    return flat.view(np.uint64), True, add, high
 
 
 def warm_up() -> float:
