@@ -34,12 +34,13 @@ def test_the_same_answers_as_ckdtree(cloud: str, bound: float) -> None:
         ]
     )
     d_kd, j_kd = cKDTree(P).query(Y, k=1, distance_upper_bound=bound)
-    d, j = CellIndex(P, 0.05).query(Y, k=1, distance_upper_bound=bound)
-    assert np.array_equal(j, j_kd)
-    assert np.array_equal(np.isfinite(d), np.isfinite(d_kd))
-    ok = np.isfinite(d)
-    assert np.allclose(d[ok], d_kd[ok], rtol=1e-15, atol=0.0)
-    assert 0 < ok.sum() < len(Y) or bound == 3.0
+    for index in (CellIndex(P, 0.05), CellIndex(P, 0.035, columns=True)):
+        d, j = index.query(Y, k=1, distance_upper_bound=bound)
+        assert np.array_equal(j, j_kd)
+        assert np.array_equal(np.isfinite(d), np.isfinite(d_kd))
+        ok = np.isfinite(d)
+        assert np.allclose(d[ok], d_kd[ok], rtol=1e-15, atol=0.0)
+        assert 0 < ok.sum() < len(Y) or bound == 3.0
 
 
 def test_a_wide_cloud_gets_larger_cells() -> None:

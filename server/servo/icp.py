@@ -266,7 +266,10 @@ class ReferenceModel:
         """The coarse cloud's nearest-point queries (the start residual, the scale fit): the
         fast path's cell grid (``nearest``, the same answers), else ``kdtree``."""
         if self.params.fast and nearest.available and self.params.voxel_mm > 0:
-            self.coarse_index = CellIndex(self.kdtree.data, self.params.voxel_mm)
+            # Columns of 0.7 voxel: measured fastest of 0.7-2 voxels (a point or so each).
+            self.coarse_index = CellIndex(
+                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True
+            )
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))
         """The finest target's KD-tree (the scale fit's correspondences)."""

@@ -288,7 +288,9 @@ def matched_fraction(
         return 0.0
     # A cell grid is built and queried in half the time of a KD-tree (``nearest``): the
     # same points within the distance.
-    index = CellIndex(cur, match_distance_mm) if nearest.available else cKDTree(cur)
+    index = (
+        CellIndex(cur, match_distance_mm / 2.0, columns=True) if nearest.available else cKDTree(cur)
+    )
     d, _ = index.query(ref, k=1, distance_upper_bound=match_distance_mm)
     return float(np.mean(np.isfinite(d)))
 

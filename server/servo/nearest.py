@@ -32,17 +32,23 @@ _MAX_CELLS = 1 << 21
 
 class CellIndex:
     """A cloud's points bucketed by cells of ``cell_mm`` (a duck of ``cKDTree`` for
-    ``query(points, k=1, distance_upper_bound=...)`` and ``data``)."""
+    ``query(points, k=1, distance_upper_bound=...)`` and ``data``). ``columns``: by (x, y)
+    columns of every depth instead, for a surface seen from above (a point or two a column):
+    9 columns visited where 27 cells were, the planar distance bounding the 3D one (twice as
+    fast on the ICP stage's clouds, measured)."""
 
-    def __init__(self, points_mm: npt.ArrayLike, cell_mm: float) -> None:
+    def __init__(self, points_mm: npt.ArrayLike, cell_mm: float, *, columns: bool = False) -> None:
         self.data = np.ascontiguousarray(points_mm, dtype=np.float64)
         if self.data.ndim != 2 or self.data.shape[1] != 3 or len(self.data) == 0:
             raise ValueError(f"a cloud is (n >= 1, 3), got {self.data.shape}")
         lo = self.data.min(axis=0)
         extent = self.data.max(axis=0) - lo
+        if columns:  # one cell deep: (x, y) columns, whatever the depth (a surface's points)
+            extent[2] = 0.0
         cell = float(cell_mm)
         while np.prod(np.floor(extent / cell) + 1.0) > _MAX_CELLS:
             cell *= 2.0
+        self.columns = columns
         self.cell_mm = cell
         self.origin = lo
         self.dims = (np.floor(extent / cell) + 1.0).astype(np.int64)
@@ -60,7 +66,8 @@ class CellIndex:
         got = self._offsets.get(bound_mm)
         if got is None:
             r = math.ceil(bound_mm / self.cell_mm) + 1
-            o = np.stack(np.mgrid[-r : r + 1, -r : r + 1, -r : r + 1], axis=-1).reshape(-1, 3)
+            rz = 0 if self.columns else r
+            o = np.stack(np.mgrid[-r : r + 1, -r : r + 1, -rz : rz + 1], axis=-1).reshape(-1, 3)
             lb2 = ((np.maximum(np.abs(o) - 1, 0) * self.cell_mm) ** 2).sum(axis=1)
             keep = np.argsort(lb2, kind="stable")
             keep = keep[lb2[keep] < bound_mm**2]
@@ -81,7 +88,7 @@ class CellIndex:
         j = np.empty(len(Y), np.int64)
         _query(
             Y, self.data, self.order, self.starts, self.origin, self.dims, self.cell_mm,
-            offsets, lb2, float(distance_upper_bound) ** 2, d, j,
+            offsets, lb2, float(distance_upper_bound) ** 2, self.columns, d, j,
         )  # fmt: skip
         return d, j
 
@@ -97,6 +104,7 @@ def _query(
     offsets: IntArray,
     lb2: FloatArray,
     r2: float,
+    columns: bool,
     d_out: FloatArray,
     j_out: IntArray,
 ) -> None:
@@ -112,6 +120,8 @@ def _query(
         if not (abs(u0) < 1e9 and abs(u1) < 1e9 and abs(u2) < 1e9):
             continue  # far off the cloud, or not finite
         c0, c1, c2 = math.floor(u0), math.floor(u1), math.floor(u2)
+        if columns:
+            c2 = 0  # the column holds every depth: its planar distance bounds the 3D one
         best = r2
         bq = -1
         for o in range(lb2.shape[0]):
