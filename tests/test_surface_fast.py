@@ -293,6 +293,12 @@ def test_segmentation_kernels_on_random_images() -> None:
                 segmentation_fast.dilate_cross(mask, iterations),
                 ndimage.binary_dilation(mask, iterations=iterations),
             )
+        for density in (0.1, 0.3, 0.5, 0.7, 1.0):
+            m = rng.random(shape) < density
+            labels, n = segmentation_fast.label8(m)
+            expected, n_expected = ndimage.label(m, structure=np.ones((3, 3), bool))
+            assert n == n_expected
+            np.testing.assert_array_equal(labels, expected)  # scipy's numbering too
 
 
 def test_peak_windows_past_the_a_scans_end(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -292,7 +292,10 @@ def segment(
         for _ in range(params.close_holes_px):
             shape = _box3(_box3(shape, erode=False), erode=True)
         keep = binary_opening(shape | keep, opening_iterations) & keep
-    labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
+    if fast:
+        labels, n = segmentation_fast.label8(keep)
+    else:
+        labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
     n_kept = 0
     if n > 0:
         sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
