@@ -251,7 +251,8 @@ def segment(
     dx_mm, dy_mm = (s / 1000.0 for s in surface_map.voxel_size_um[:2])
     x_mm, y_mm = surface_map.xy_mm()
     # float32 is plenty for a depth (nm) and halves the filter's memory traffic.
-    depth = np.where(valid, surface_map.depth_mm, _MISSING_DEPTH_MM).astype(np.float32)
+    depth = surface_map.depth_mm.astype(np.float32)  # in place: see surface.extract_surface
+    np.copyto(depth, np.float32(_MISSING_DEPTH_MM), where=~valid)
     if fast and params.median_window_px == 3:
         med = segmentation_fast.median3(depth)
     else:
@@ -291,7 +292,10 @@ def segment(
         for _ in range(params.close_holes_px):
             shape = _box3(_box3(shape, erode=False), erode=True)
         keep = binary_opening(shape | keep, opening_iterations) & keep
-    labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
+    if fast:
+        labels, n = segmentation_fast.label8(keep)
+    else:
+        labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
     n_kept = 0
     if n > 0:
         sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]

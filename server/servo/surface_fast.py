@@ -10,6 +10,9 @@ branch-free max that LLVM vectorises), the run / strong test from there, the pea
 parabola in bytes, the clipped-peak run and the saturation and streak tests, exactly as the
 plain code decides them (it stays the oracle: ``tests/test_surface_fast.py``).
 
+The onset search itself, and the numba decoration all the servo's kernels share:
+``surface_onset``.
+
 Why numba and not more numpy: the work per A-scan is data-dependent (where the first run
 starts, whether the candidate is a lone voxel, whether the peak is clipped), which numpy can
 only express as whole-volume masks and gathers; a loop per A-scan touches each byte once.
@@ -28,71 +31,22 @@ the kernels and says how long it took, so that a benchmark keeps it out of its r
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a core dependency
-    numba = None
+from server.servo.surface_onset import (  # _jit, available: the other kernels' too
+    _first_above,
+    _first_above_words,
+    _jit,
+    available,
+    words_of,
+)
 
-#: Samples per step of the search for the first sample above the threshold, then per step
-#: within the block that holds it: a max over a block vectorises; a byte loop with an early
-#: exit does not (128 / 16 measured best of 32..256 on a full rig volume).
-_BLOCK = 128
-_SUB_BLOCK = 16
 #: Fewest A-scans per slice handed to a thread (a call costs a few microseconds).
 _MIN_SLICE = 2048
-
-available = numba is not None
-
-
-def _jit(func: Callable[..., Any]) -> Any:
-    """``njit(nogil, cache)`` without numba's reference counting (``_nrt=False``: the kernels
-    allocate nothing, and the incref / decref of each A-scan's view cost as much as the scan
-    itself, measured: a full rig volume in 33 ms instead of 21 on one thread), and without
-    the cache where none is possible (numba raises at decoration when no cache directory is
-    writable: the package's own, ``NUMBA_CACHE_DIR`` or ``~/.cache/numba``)."""
-    assert numba is not None
-    try:
-        return numba.njit(nogil=True, cache=True, _nrt=False)(func)
-    except RuntimeError:  # no writable cache location: compile per process
-        return numba.njit(nogil=True, _nrt=False)(func)
-
-
-def _block_max(row: Any, p: int, size: int) -> Any:
-    """The largest of samples p .. p+size-1 (a counted loop over a slice: LLVM vectorises it,
-    which it does not for a loop with an early exit, nor for an index that may be negative)."""
-    blk = row[p : p + size]
-    m = blk[0]
-    for q in range(blk.shape[0]):
-        m = max(m, blk[q])
-    return m
-
-
-def _first_above(row: Any, start: int, threshold: int) -> int:
-    """The first sample at or after ``start`` above ``threshold``, -1: none: by blocks of
-    ``_BLOCK``, then ``_SUB_BLOCK``, then one by one (measured on a full rig volume, one
-    thread: 14 ms, against 130 ms for the byte loop)."""
-    nz = row.shape[0]
-    p = start
-    while p + _BLOCK <= nz:
-        if _block_max(row, p, _BLOCK) > threshold:
-            break
-        p += _BLOCK
-    while p + _SUB_BLOCK <= nz:
-        if _block_max(row, p, _SUB_BLOCK) > threshold:
-            break
-        p += _SUB_BLOCK
-    while p < nz:
-        if row[p] > threshold:
-            return p
-        p += 1
-    return -1
 
 
 def _detection(row: Any, kf: int, threshold: int, run: int, strong: int) -> int:
@@ -227,6 +181,10 @@ def _kernel(
     window: int,
     clipped_min_run: int,
     chunk_rows: int,
+    words: Any,
+    use_words: bool,
+    add: Any,
+    high: bool,
     out: Any,
     w: Any,
 ) -> None:
@@ -239,7 +197,10 @@ def _kernel(
         out[a, 1] = 0.0
         out[a, 2] = 0.0
         row = flat[a]
-        kf = _first_above(row, 0, threshold)
+        if use_words:
+            kf = _first_above_words(row, words[a], threshold, add, high)
+        else:
+            kf = _first_above(row, 0, threshold)
         if kf < 0:
             continue
         k = _detection(row, kf, threshold, run, strong)
@@ -281,9 +242,20 @@ def _kernel(
             out[a, 1] = _crossing(row, k, threshold)
 
 
+def _unpack(out: Any, k: Any, pos: Any, peak: Any, rejected: Any) -> None:
+    """``out``'s columns into the result's arrays in one pass (five numpy passes took 0.5 ms
+    on a full grid, in fresh arrays alive at once): the code as the first sample (-1: none,
+    rejected or not), the position, the peak value, whether rejected."""
+    for a in range(out.shape[0]):
+        code = int(out[a, 0])
+        k[a] = max(code, -1)
+        rejected[a] = code == -2
+        pos[a] = out[a, 1]
+        peak[a] = int(out[a, 2])
+
+
 if available:
-    _block_max = _jit(_block_max)
-    _first_above = _jit(_first_above)
+    _unpack = _jit(_unpack)
     _detection = _jit(_detection)
     _crossing = _jit(_crossing)
     _peak = _jit(_peak)
@@ -336,6 +308,7 @@ def detect(
         int(window),
         int(clipped_min_run),
         int(chunk_rows),
+        *words_of(flat, int(threshold)),
         out,
     )
 
@@ -350,9 +323,12 @@ def detect(
         step = max(_MIN_SLICE, -(-n // (4 * workers)))
         for f in [pool.submit(part, lo, min(lo + step, n)) for lo in range(0, n, step)]:
             f.result()
-    code = out[:, 0].astype(np.int32)
-    rejected = code == -2
-    return np.maximum(code, -1), out[:, 1].copy(), out[:, 2].astype(np.uint16), rejected
+    k = np.empty(n, np.int32)
+    pos = np.empty(n, np.float64)
+    peak_value = np.empty(n, np.uint16)
+    rejected = np.empty(n, np.bool_)
+    _unpack(out, k, pos, peak_value, rejected)
+    return k, pos, peak_value, rejected
 
 
 def warm_up() -> float:
