@@ -359,3 +359,43 @@ def test_a_delete_whose_commit_fails_puts_the_files_back(
         assert api.delete(f"/api/v1/biopsies/{ids['biopsy']}").status_code == 204
         assert list(folder.iterdir()) == []
         assert (tmp_path / ".octservo-reserve").exists()  # made again once space was freed
+
+
+def test_a_closed_writer_never_writes_after_its_time() -> None:
+    """``close(timeout_s)`` while a write is retried with its delay grown past that time: the
+    write is not attempted once the time is up (it stays listed as not done), so a write
+    never lands after its process let go of the store (CI once saw the end of a job written
+    by the old server's thread after the test had mended the database)."""
+    import threading
+    import time
+
+    from server.store.writer import StoreWriter
+
+    mended = threading.Event()
+    attempts: list[float] = []
+
+    def write(session) -> None:
+        attempts.append(time.monotonic())
+        if not mended.is_set():
+            raise OSError(28, "No space left on device")
+
+    class Session:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc) -> None:
+            return None
+
+    writer = StoreWriter(lambda: Session())  # type: ignore[arg-type]
+    done = threading.Event()
+    writer.submit(write, what="the end of job 1", on_written=done.set)
+    while len(attempts) < 6:  # the retry delay has doubled to ~1.6 s
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    writer.close(timeout_s=0.2)
+    closed_s = time.monotonic() - t0
+    mended.set()
+    time.sleep(2.5)  # past the longest retry delay (2 s)
+    assert not done.is_set() and all(a <= t0 + 0.2 + 0.05 for a in attempts), (attempts, t0)
+    assert closed_s < 1.0
+    assert writer.backlog() == 1  # listed as not done

@@ -144,8 +144,14 @@ class StoreWriter:
                 if self._closing:
                     return None
                 self._cond.wait()
+            if self._past_deadline():
+                return None  # closing and out of time: what is left stays listed, not done
             self._busy = True
             return self._tasks[0]
+
+    def _past_deadline(self) -> bool:
+        """Closing, and its time to write is up (call with ``_cond`` held)."""
+        return self._deadline is not None and time.monotonic() >= self._deadline
 
     def _done(self) -> None:
         with self._cond:
@@ -165,16 +171,23 @@ class StoreWriter:
 
     def _run(self) -> None:
         while (task := self._next()) is not None:
-            self._process(task)
+            if not self._process(task):
+                with self._cond:  # closed before it was written: it stays listed
+                    self._busy = False
+                    self._cond.notify_all()
+                return
             self._done()
 
-    def _process(self, task: _Task) -> None:
+    def _process(self, task: _Task) -> bool:
+        """Write ``task``, retrying; False when the writer closed before it could (past
+        ``close``'s time: no attempt after it, so a write never lands after its process
+        let go of the store: a test's or the next start's view of it is the last word)."""
         first_failure: float | None = None
         warned = False
         delay_s = RETRY_FIRST_S
         while True:
             if task.cancelled:
-                return
+                return True
             try:
                 self._attempt(task)
             except Exception as exc:
@@ -195,11 +208,16 @@ class StoreWriter:
                         task.on_failing(exc)
                     except Exception:
                         log.exception("the failure callback of %s failed", task.what)
-                if self._give_up(task, first_failure, now):
+                if task.give_up_after_s is not None and now - first_failure >= task.give_up_after_s:
                     log.error("gave up writing %s: %r", task.what, exc)
-                    return
+                    return True
                 with self._cond:
+                    if self._deadline is not None:  # closing: wait no longer than its time
+                        delay_s = min(delay_s, max(self._deadline - now, 0.0))
                     self._cond.wait(delay_s)  # a close() wakes it early
+                    if self._past_deadline():
+                        log.error("gave up writing %s: the store writer closed", task.what)
+                        return False
                 delay_s = min(2 * delay_s, RETRY_MAX_S)
                 continue
             if first_failure is not None:
@@ -210,10 +228,4 @@ class StoreWriter:
                     task.on_written()
                 except Exception:
                     log.exception("the callback of %s failed", task.what)
-            return
-
-    def _give_up(self, task: _Task, first_failure: float, now: float) -> bool:
-        if task.give_up_after_s is not None and now - first_failure >= task.give_up_after_s:
             return True
-        with self._cond:
-            return self._deadline is not None and now >= self._deadline
