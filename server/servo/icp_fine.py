@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from server.servo.icp_normals import _lattice
+from server.servo.icp_normals import grid_nodes
 from server.servo.surface_fast import _jit, available
 
 FloatArray = npt.NDArray[np.float64]
@@ -59,17 +59,10 @@ class LatticeTarget:
         P = np.ascontiguousarray(points_mm, dtype=np.float64)
         if not available or P.ndim != 2 or len(P) < 3:
             return None
-        gx, gy = _lattice(P[:, 0]), _lattice(P[:, 1])
-        if gx is None or gy is None:
+        grid = grid_nodes(P)
+        if grid is None:
             return None
-        (i, dx), (j, dy) = gx, gy
-        nx, ny = int(i.max()) + 1, int(j.max()) + 1
-        if nx * ny > 64 * len(P):
-            return None  # too sparse a grid for an image of indices
-        node = np.full((nx, ny), -1, np.int64)
-        node[i, j] = np.arange(len(P))
-        if int(np.count_nonzero(node >= 0)) != len(P):
-            return None  # two points on one node
+        node, i, j, dx, dy = grid
         origin = (float(P[i == 0, 0][0]), float(P[j == 0, 1][0]))
         return LatticeTarget(
             P, np.ascontiguousarray(normals, dtype=np.float64), node, origin, (dx, dy)

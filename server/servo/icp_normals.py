@@ -41,6 +41,26 @@ def _lattice(v: FloatArray) -> tuple[npt.NDArray[np.intp], float] | None:
     return k.astype(np.intp), step
 
 
+def grid_nodes(
+    P: FloatArray,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.intp], npt.NDArray[np.intp], float, float] | None:
+    """A cloud's (x, y) lattice as an image of point indices: (node, i, j, dx, dy) with
+    ``node[i[k], j[k]] == k`` and -1 where no point is; None where the points are not one per
+    node of a regular grid (or the grid is far too sparse for an image)."""
+    gx, gy = _lattice(P[:, 0]), _lattice(P[:, 1])
+    if gx is None or gy is None:
+        return None
+    (i, dx), (j, dy) = gx, gy
+    nx, ny = int(i.max()) + 1, int(j.max()) + 1
+    if nx * ny > 64 * len(P):
+        return None  # too sparse a grid for an image of indices
+    node = np.full((nx, ny), -1, np.int64)
+    node[i, j] = np.arange(len(P))
+    if int(np.count_nonzero(node >= 0)) != len(P):
+        return None  # two points on one node: not a height map
+    return node, i, j, dx, dy
+
+
 def incidence_cos(
     points_mm: FloatArray, *, radius_mm: float, max_nn: int, workers: int | None = None
 ) -> FloatArray | None:
@@ -53,17 +73,10 @@ def incidence_cos(
     P = np.ascontiguousarray(points_mm, dtype=np.float64)
     if not available or len(P) < 3 or max_nn < 1:
         return None
-    gx, gy = _lattice(P[:, 0]), _lattice(P[:, 1])
-    if gx is None or gy is None:
+    grid = grid_nodes(P)
+    if grid is None:
         return None
-    (i, dx), (j, dy) = gx, gy
-    nx, ny = int(i.max()) + 1, int(j.max()) + 1
-    if nx * ny > 64 * len(P):
-        return None  # too sparse a grid for an image of indices
-    node = np.full((nx, ny), -1, np.int64)
-    node[i, j] = np.arange(len(P))
-    if int(np.count_nonzero(node >= 0)) != len(P):
-        return None  # two points on one node: not a height map
+    node, i, j, dx, dy = grid
     ri, rj = int(radius_mm / dx) + 1, int(radius_mm / dy) + 1
     di, dj = np.mgrid[-ri : ri + 1, -rj : rj + 1]
     d2 = (di * dx) ** 2 + (dj * dy) ** 2
