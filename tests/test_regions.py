@@ -266,3 +266,9 @@ def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() 
     after = result.records[result.records.index(cut[-1]) + 1 :]
     assert after and all(r.pattern == "half" for r in after)
     assert result.state == "converged", result.reason
+    # Windows that hold a sliver of the sample (too few points for it): taken again too.
+    sliver, _ = reposition(FastParams(region_margin_mm=-0.7))
+    assert sliver.state == "converged", sliver.reason
+    cut = [r for r in sliver.records if r.pattern.startswith("half@")]
+    assert len(cut) == 2 and all(r.rejected for r in cut)
+    assert max(r.n_points for r in cut) < 0.25 * sliver.records[-1].n_points  # < min_points

@@ -306,10 +306,13 @@ class ServoLoop:
             # Like with like: the reference's n_points counts its kept cloud (with the detail
             # for ICP), so the current scan's kept cloud is what is compared, not its PCA share.
             n_kept = len(estimate.points_mm)
-            if n_kept < need:
+            # A window that cut the sample off or missed it: its fault, not the sample's (the
+            # full pattern, next, tells).
+            cut_off = window and (q.touches_fov_border or n_kept < need)
+            if n_kept < need and not cut_off:
                 return end("failed", f"too few points: {n_kept} < {need} (sample lost?)")
             bringing_in = retake = False
-            if q.touches_fov_border and window:
+            if cut_off:
                 assert plan is not None
                 retake = True  # the window cut the sample off: the full pattern next, no step
                 plan.window_cut()

@@ -122,12 +122,13 @@ class FastParams:
     centroid is brought into view by a translation; nearer, the view is the reference's own
     (whose cloud may touch the border as well) and the estimate is used as it is."""
     regions: bool = True
-    """Near the goal, scan windows of the reference's grid around the sample where the scanner
-    takes regions (``interfaces.takes_regions``); the verdict's last scan stays a full one."""
+    """Within 10x the coarse thresholds, scan windows of the reference's grid around the
+    sample where the scanner takes regions (``interfaces.takes_regions``); the verdict's last
+    scan stays a full one."""
     region_margin_mm: float = 0.4
-    """A window covers the last cloud's lateral extent and this much around it: ten times the
-    largest step it is taken after (within the coarse thresholds: 10 µm and 0.1°, at most
-    ~5 µm of motion at the sample's ends), room for a cut-off part to show."""
+    """A window covers the last cloud's lateral extent and this much around it: three times
+    the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
+    the centre is 26 µm), room for a part the last cloud missed to show."""
     max_window_cuts: int = 2
     """Windows whose cloud touched their border after which the run takes none again."""
     region_max_share: float = 0.5
@@ -336,9 +337,9 @@ class FastPlan:
                     if self.params.hold_to_verify
                     else f"{self.params.n_verify} in a row"
                 )
-                grid = "grid (full scans and windows)" if self._regions else "pattern"
+                scanned = "grid (full scans and windows)" if self._regions else "pattern"
                 self.why = (
-                    f"{self._verify_scans} scans on the reference's {grid} without "
+                    f"{self._verify_scans} scans on the reference's {scanned} without "
                     f"{criterion} within {self.tol[0] * 1000:g} µm and "
                     f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
                     "at this pattern is noisier than the tolerance"
