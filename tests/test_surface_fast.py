@@ -288,6 +288,23 @@ def test_segmentation_kernels_on_random_images() -> None:
         with plain:
             plain_h = grid.height(plane)
         np.testing.assert_array_equal(fast_h, plain_h)  # bit for bit
+        valid = image < 1.0e5
+        keep = segmentation_fast.median_keep(image, valid, 0.5)
+        np.testing.assert_array_equal(
+            keep, valid & (np.abs(image - median_filter(image, 3)) <= 0.5)
+        )
+        depth64 = image.astype(np.float64) + 1e-9
+        expected_depth = depth64.astype(np.float32)
+        np.copyto(expected_depth, np.float32(1.0e6), where=~mask)
+        np.testing.assert_array_equal(
+            segmentation_fast.depth_image(depth64, mask, 1.0e6), expected_depth
+        )
+        for half_mm, max_points in ((0.5, 1000), (1.5, 1000), (1.5, 7), (1.5, 1)):
+            with plain:
+                expected_band = grid.band(mask, plane, half_mm, max_points)
+            got_band = grid.band(mask, plane, half_mm, max_points)
+            np.testing.assert_array_equal(got_band, expected_band)  # the same points, in order
+            assert len(got_band) <= max_points
         for iterations in (1, 2, 5):
             np.testing.assert_array_equal(
                 segmentation_fast.dilate_cross(mask, iterations),
@@ -299,6 +316,41 @@ def test_segmentation_kernels_on_random_images() -> None:
             expected, n_expected = ndimage.label(m, structure=np.ones((3, 3), bool))
             assert n == n_expected
             np.testing.assert_array_equal(labels, expected)  # scipy's numbering too
+            _, sizes = segmentation_fast.label8_sizes(m)
+            expected_sizes = np.bincount(expected.ravel(), minlength=n + 1)
+            expected_sizes[0] = 0
+            np.testing.assert_array_equal(sizes, expected_sizes)
+            good = rng.random(n + 1) < 0.5
+            np.testing.assert_array_equal(
+                segmentation_fast.select_labels(labels, good), good[labels]
+            )
+
+
+def test_the_plane_refinement_fits_as_the_plain_one() -> None:
+    """The fast refinement (its band's points and trimmed fits as kernels) lands on the plain
+    one's plane: a tilted plate with a sample on it and outliers, hinted ~0.2 mm and ~1° off."""
+    rng = np.random.default_rng(3)
+    nx, ny = 120, 90
+    x_mm, y_mm = np.arange(nx) * 0.02 + 0.01, np.arange(ny) * 0.02 + 0.01
+    X, Y = np.meshgrid(x_mm, y_mm, indexing="ij")
+    depth = 1.5 + 0.03 * X - 0.02 * Y + rng.normal(scale=0.003, size=X.shape)
+    bump = (X - 1.2) ** 2 + (Y - 0.9) ** 2 < 0.16
+    depth[bump] -= 0.3  # the sample, proud of the plate
+    outliers = rng.random(X.shape) < 0.02
+    depth[outliers] += rng.normal(scale=0.1, size=int(outliers.sum()))
+    grid = segmentation._Grid(x_mm, y_mm, depth.astype(np.float32))
+    mask = rng.random(X.shape) < 0.9
+    true_normal = np.array([0.03, -0.02, -1.0]) / np.linalg.norm([0.03, -0.02, -1.0])
+    hint = segmentation.Plane.oriented(
+        np.array([1.0, 1.0, 1.5 + 0.03 - 0.02 + 0.2]), true_normal + np.array([0.015, 0.0, 0.0])
+    )
+    kw: dict[str, Any] = {"search_mm": 0.5, "min_band_mm": 0.02}
+    fast = segmentation.refine_plane(grid, mask, hint, **kw)
+    with _plain_segmentation():
+        plain = segmentation.refine_plane(grid, mask, hint, **kw)
+    np.testing.assert_allclose(fast.normal, plain.normal, atol=1e-12)
+    np.testing.assert_allclose(fast.height(plain.point_mm), 0.0, atol=1e-12)
+    assert float(np.degrees(np.arccos(abs(fast.normal @ true_normal)))) < 0.2  # it did refine
 
 
 def test_peak_windows_past_the_a_scans_end(monkeypatch: pytest.MonkeyPatch) -> None:

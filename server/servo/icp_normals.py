@@ -222,7 +222,7 @@ def _cos_z(P: FloatArray, idx: npt.NDArray[np.int64], cnt: int) -> float:
 
 
 if available:
-    _cos_z = _jit(_cos_z)
+    _cos_z = _jit(_cos_z, inline=True)
     _incidence = _jit(_incidence)
 
 

@@ -251,13 +251,16 @@ def segment(
     dx_mm, dy_mm = (s / 1000.0 for s in surface_map.voxel_size_um[:2])
     x_mm, y_mm = surface_map.xy_mm()
     # float32 is plenty for a depth (nm) and halves the filter's memory traffic.
-    depth = surface_map.depth_mm.astype(np.float32)  # in place: see surface.extract_surface
-    np.copyto(depth, np.float32(_MISSING_DEPTH_MM), where=~valid)
-    if fast and params.median_window_px == 3:
-        med = segmentation_fast.median3(depth)
+    if fast:
+        depth = segmentation_fast.depth_image(surface_map.depth_mm, valid, _MISSING_DEPTH_MM)
+    else:
+        depth = surface_map.depth_mm.astype(np.float32)  # in place: see surface.extract_surface
+        np.copyto(depth, np.float32(_MISSING_DEPTH_MM), where=~valid)
+    if fast and params.median_window_px == 3:  # one pass, no median image
+        keep = segmentation_fast.median_keep(depth, valid, params.outlier_tolerance_mm)
     else:
         med = median_filter(depth, params.median_window_px)
-    keep = valid & (np.abs(depth - med) <= params.outlier_tolerance_mm)
+        keep = valid & (np.abs(depth - med) <= params.outlier_tolerance_mm)
     t = _lap(timings, "median", t)
 
     grid = _Grid(x_mm, y_mm, depth)
@@ -292,16 +295,18 @@ def segment(
         for _ in range(params.close_holes_px):
             shape = _box3(_box3(shape, erode=False), erode=True)
         keep = binary_opening(shape | keep, opening_iterations) & keep
-    if fast:
-        labels, n = segmentation_fast.label8(keep)
+    if fast:  # the sizes counted while labelling, the selection without a fancy index
+        labels, all_sizes = segmentation_fast.label8_sizes(keep)
+        n = len(all_sizes) - 1
     else:
         labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
+        all_sizes = np.bincount(labels.ravel(), minlength=n + 1)
     n_kept = 0
     if n > 0:
-        sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+        sizes = all_sizes[1:]
         min_px = max(params.min_component_mm2 / (dx_mm * dy_mm), params.keep_fraction * sizes.max())
         good = np.concatenate([[False], sizes >= min_px])
-        keep = good[labels]
+        keep = segmentation_fast.select_labels(labels, good) if fast else good[labels]
         n_kept = int(good.sum())
     t = _lap(timings, "components", t)
 
@@ -350,6 +355,25 @@ class _Grid:
     def points(self, flat_index: npt.NDArray[np.intp]) -> FloatArray:
         i, j = np.divmod(flat_index, len(self.y_mm))
         return np.column_stack([self.x_mm[i], self.y_mm[j], self.depth_mm.ravel()[flat_index]])
+
+    def band(self, mask: BoolArray, plane: Plane, half_mm: float, max_points: int) -> FloatArray:
+        """Points of ``mask`` within ``half_mm`` of ``plane``, regularly subsampled to at most
+        ``max_points``."""
+        if _fast():  # two passes over the grid instead of six and a full-grid index
+            n, p = plane.normal, plane.point_mm
+            return segmentation_fast.band_points(
+                self.depth_mm,
+                mask,
+                (self.x_mm - p[0]) * n[0],
+                (self.y_mm - p[1]) * n[1],
+                p[2],
+                n[2],
+                half_mm=half_mm,
+                max_points=max_points,
+                x=self.x_mm,
+                y=self.y_mm,
+            )
+        return self.sample(mask & (np.abs(self.height(plane)) <= half_mm), max_points)
 
     def sample(self, mask: BoolArray, max_points: int) -> FloatArray:
         """Points of ``mask``, regularly subsampled to at most ``max_points``."""
@@ -431,6 +455,28 @@ def _tls_plane(points: FloatArray) -> tuple[FloatArray, FloatArray]:
     return c, vecs[:, 0]
 
 
+def _trimmed_fit(
+    P: FloatArray, plane: Plane, band_mm: float, min_points: int
+) -> tuple[Plane, float] | None:
+    """The TLS plane of the points within ``band_mm`` of ``plane`` and the robust sigma of
+    their heights above it; None with fewer than ``min_points`` there."""
+    if _fast():  # two passes over the points (numpy's axis-0 mean alone took 0.15 ms)
+        n, c, scatter = segmentation_fast.trimmed_plane(P, plane.point_mm, plane.normal, band_mm)
+        if n < min_points:
+            return None
+        new = Plane.oriented(c, np.linalg.eigh(scatter)[1][:, 0])
+        h = segmentation_fast.abs_heights(
+            P, plane.point_mm, plane.normal, band_mm, new.point_mm, new.normal, n
+        )
+        return new, 1.4826 * float(np.median(h))
+    sel = np.abs(plane.height(P)) <= band_mm
+    if sel.sum() < min_points:
+        return None
+    c, normal = _tls_plane(P[sel])
+    new = Plane.oriented(c, normal)
+    return new, 1.4826 * float(np.median(np.abs(new.height(P[sel]))))
+
+
 def refine_plane(
     grid: _Grid,
     mask: BoolArray,
@@ -446,20 +492,17 @@ def refine_plane(
     median offset first (robust to the hint's ~0.2 mm: the platform dominates the band),
     then total least squares iteratively trimmed to 3 robust sigmas (no less than
     ``min_band_mm``). With too few points near it: the hint itself."""
-    h = grid.height(hint)
-    P = grid.sample(mask & (np.abs(h) <= search_mm), max_fit_points)
+    P = grid.band(mask, hint, search_mm, max_fit_points)
     if len(P) < min_points:
         return hint
     offset = float(np.median(hint.height(P)))
     plane = Plane(hint.point_mm + offset * hint.normal, hint.normal)
     band = search_mm / 2
     for _ in range(iterations):
-        sel = np.abs(plane.height(P)) <= band
-        if sel.sum() < min_points:
+        fit = _trimmed_fit(P, plane, band, min_points)
+        if fit is None:
             break
-        c, n = _tls_plane(P[sel])
-        plane = Plane.oriented(c, n)
-        sigma = 1.4826 * float(np.median(np.abs(plane.height(P[sel]))))
+        plane, sigma = fit
         new_band = max(3.0 * sigma, min_band_mm)
         if new_band >= band * 0.98:
             break

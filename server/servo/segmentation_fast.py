@@ -66,6 +66,50 @@ def _median3(p: Any, out: Any) -> None:
             o[j] = v4
 
 
+def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
+    """``valid & (|image - median3| <= tolerance)`` for the edge-padded image ``p``: the
+    median as ``_median3`` has it, the comparison in the image's own precision (numpy's,
+    with ``tolerance`` of the image's dtype)."""
+    nx, ny = out.shape
+    for i in range(nx):
+        r0 = p[i]
+        r1 = p[i + 1]
+        r2 = p[i + 2]
+        for j in range(ny):
+            v0, v1, v2 = r0[j], r0[j + 1], r0[j + 2]
+            v3, v4, v5 = r1[j], r1[j + 1], r1[j + 2]
+            v6, v7, v8 = r2[j], r2[j + 1], r2[j + 2]
+            centre = v4
+            v1, v2 = _s(v1, v2)
+            v4, v5 = _s(v4, v5)
+            v7, v8 = _s(v7, v8)
+            v0, v1 = _s(v0, v1)
+            v3, v4 = _s(v3, v4)
+            v6, v7 = _s(v6, v7)
+            v1, v2 = _s(v1, v2)
+            v4, v5 = _s(v4, v5)
+            v7, v8 = _s(v7, v8)
+            v0, v3 = _s(v0, v3)
+            v5, v8 = _s(v5, v8)
+            v4, v7 = _s(v4, v7)
+            v3, v6 = _s(v3, v6)
+            v1, v4 = _s(v1, v4)
+            v2, v5 = _s(v2, v5)
+            v4, v7 = _s(v4, v7)
+            v4, v2 = _s(v4, v2)
+            v6, v4 = _s(v6, v4)
+            v4, v2 = _s(v4, v2)
+            out[i, j] = valid[i, j] & (abs(centre - v4) <= tolerance)
+
+
+def _depth_image(depth: Any, valid: Any, missing: Any, out: Any) -> None:
+    """``depth`` as float32 with ``missing`` where not ``valid`` (``astype`` then ``copyto``
+    with a negated mask: 0.7 ms on the full grid; this one pass ~0.1)."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = np.float32(depth[i, j]) if valid[i, j] else missing
+
+
 def _dilate_cross(src: Any, dst: Any) -> None:
     """One step of ``scipy.ndimage.binary_dilation``'s default: the 4-neighbour cross,
     nothing beyond the grid (its border value 0), ``src`` into ``dst`` (both uint8 views of
@@ -135,12 +179,108 @@ def _box3_cols(src: Any, dst: Any, erode: bool) -> None:
             d[ny - 1] = s[max(ny - 2, 0)] | s[ny - 1]
 
 
+def _band_height(depth: Any, hx: Any, hy: Any, p2: float, n2: float, i: int, j: int) -> Any:
+    """``_plane_height``'s value at (i, j), the same operations."""
+    return (np.float64(depth[i, j]) - p2) * n2 + (hx[i] + hy[j])
+
+
+def _band_count(depth: Any, mask: Any, hx: Any, hy: Any, p2: float, n2: float, half: float) -> int:
+    """Pixels of ``mask`` whose height above the plane is within ``half`` either side."""
+    n = 0
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):  # branch-free: the loop vectorises
+            n += mask[i, j] & (abs(_band_height(depth, hx, hy, p2, n2, i, j)) <= half)
+    return n
+
+
+def _band_points(
+    depth: Any,
+    mask: Any,
+    hx: Any,
+    hy: Any,
+    p2: float,
+    n2: float,
+    half: float,
+    step: int,
+    x: Any,
+    y: Any,
+    out: Any,
+) -> int:
+    """Every ``step``-th of those pixels in row-major order as (x, y, depth) into ``out``;
+    how many."""
+    left = 0  # pixels to pass before the next one taken (a countdown: no division)
+    m = 0
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            if mask[i, j] & (abs(_band_height(depth, hx, hy, p2, n2, i, j)) <= half):
+                if left == 0:
+                    out[m, 0] = x[i]
+                    out[m, 1] = y[j]
+                    out[m, 2] = depth[i, j]
+                    m += 1
+                    left = step
+                left -= 1
+    return m
+
+
+def _point_height(P: Any, k: int, p: Any, nrm: Any) -> Any:
+    """Point k's signed height above the plane (``p``, ``nrm``)."""
+    return (P[k, 0] - p[0]) * nrm[0] + (P[k, 1] - p[1]) * nrm[1] + (P[k, 2] - p[2]) * nrm[2]
+
+
+def _plane_fit(P: Any, p: Any, nrm: Any, band: float, c: Any, cov: Any) -> int:
+    """The points within ``band`` of the plane: their centroid into ``c`` and their centred
+    scatter matrix into ``cov`` (two passes: no raw moments to cancel); how many."""
+    count = 0
+    s0 = s1 = s2 = 0.0
+    for k in range(P.shape[0]):
+        if abs(_point_height(P, k, p, nrm)) <= band:
+            count += 1
+            s0 += P[k, 0]
+            s1 += P[k, 1]
+            s2 += P[k, 2]
+    for a in range(3):
+        for b in range(3):
+            cov[a, b] = 0.0
+    if count == 0:
+        return 0
+    c[0] = s0 / count
+    c[1] = s1 / count
+    c[2] = s2 / count
+    for k in range(P.shape[0]):
+        if abs(_point_height(P, k, p, nrm)) <= band:
+            q0 = P[k, 0] - c[0]
+            q1 = P[k, 1] - c[1]
+            q2 = P[k, 2] - c[2]
+            cov[0, 0] += q0 * q0
+            cov[0, 1] += q0 * q1
+            cov[0, 2] += q0 * q2
+            cov[1, 1] += q1 * q1
+            cov[1, 2] += q1 * q2
+            cov[2, 2] += q2 * q2
+    cov[1, 0] = cov[0, 1]
+    cov[2, 0] = cov[0, 2]
+    cov[2, 1] = cov[1, 2]
+    return count
+
+
+def _abs_heights(P: Any, p: Any, nrm: Any, band: float, p_new: Any, n_new: Any, out: Any) -> int:
+    """|height| above the new plane of the points within ``band`` of the old one, into
+    ``out``; how many."""
+    m = 0
+    for k in range(P.shape[0]):
+        if abs(_point_height(P, k, p, nrm)) <= band:
+            out[m] = abs(_point_height(P, k, p_new, n_new))
+            m += 1
+    return m
+
+
 def count_points(mask: Any, k: Any) -> int:
     """A-scans within ``mask`` (2D booleans) with a surface (``k`` >= 0)."""
     n = 0
     for i in range(mask.shape[0]):
         for j in range(mask.shape[1]):
-            n += mask[i, j] and k[i, j] >= 0
+            n += mask[i, j] & (k[i, j] >= 0)  # branch-free: the loop vectorises
     return n
 
 
@@ -177,10 +317,11 @@ def _union(parent: Any, a: int, b: int) -> int:
     return rb
 
 
-def _label8(mask: Any, lab: Any, parent: Any, remap: Any) -> int:
+def _label8(mask: Any, lab: Any, parent: Any, remap: Any, sizes: Any) -> int:
     """``scipy.ndimage.label`` with the 3x3 structure (8-connectivity) into ``lab`` (zeros):
     provisional labels joined by union-find in one raster pass, then each component numbered
-    in the raster order of its first pixel, as scipy numbers them; the count. The scan's
+    in the raster order of its first pixel, as scipy numbers them, its pixels counted into
+    ``sizes`` (zeros, index 0 unused); the count. The scan's
     decision tree (Wu et al.): a labelled pixel above already joins the left, upper-left and
     upper-right ones (each touched it or a pixel beside it when it was scanned), so only
     the upper-right one and the left or upper-left one can still need a union."""
@@ -215,19 +356,36 @@ def _label8(mask: Any, lab: Any, parent: Any, remap: Any) -> int:
                     n += 1
                     remap[r] = n
                 lab[i, j] = remap[r]
+                sizes[remap[r]] += 1
     return n
 
 
+def _select_labels(lab: Any, good: Any, out: Any) -> None:
+    """``out = good[lab]`` (booleans per label) without numpy's fancy-index machinery."""
+    for i in range(lab.shape[0]):
+        for j in range(lab.shape[1]):
+            out[i, j] = good[lab[i, j]]
+
+
 if available:
-    _find = _jit(_find)
-    _union = _jit(_union)
+    _find = _jit(_find, inline=True)
+    _union = _jit(_union, inline=True)
     _label8 = _jit(_label8)
     count_points = _jit(count_points)
     mask_points = _jit(mask_points)
-    _s = _jit(_s)
+    _s = _jit(_s, inline=True)
     _median3 = _jit(_median3)
+    _median_keep = _jit(_median_keep)
+    _depth_image = _jit(_depth_image)
+    _select_labels = _jit(_select_labels)
     _dilate_cross = _jit(_dilate_cross)
     _plane_height = _jit(_plane_height)
+    _band_height = _jit(_band_height, inline=True)
+    _point_height = _jit(_point_height, inline=True)
+    _band_count = _jit(_band_count)
+    _band_points = _jit(_band_points)
+    _plane_fit = _jit(_plane_fit)
+    _abs_heights = _jit(_abs_heights)
     _box3_rows = _jit(_box3_rows)
     _box3_cols = _jit(_box3_cols)
 
@@ -236,6 +394,25 @@ def median3(image: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
     """3x3 median of a 2D image (the edge replicated)."""
     out = np.empty_like(image)
     _median3(np.pad(image, 1, mode="edge"), out)
+    return out
+
+
+def depth_image(
+    depth_mm: npt.NDArray[np.floating], valid: BoolArray, missing_mm: float
+) -> npt.NDArray[np.float32]:
+    """The depth map as float32, ``missing_mm`` where there is no surface."""
+    out = np.empty(depth_mm.shape, np.float32)
+    _depth_image(
+        np.ascontiguousarray(depth_mm), np.ascontiguousarray(valid), np.float32(missing_mm), out
+    )
+    return out
+
+
+def median_keep(image: npt.NDArray[np.floating], valid: BoolArray, tolerance: float) -> BoolArray:
+    """``valid & (np.abs(image - median3(image)) <= tolerance)`` in one pass."""
+    out = np.empty(image.shape, np.bool_)
+    tol = image.dtype.type(tolerance)  # numpy compares a float32 image with a float32 scalar
+    _median_keep(np.pad(image, 1, mode="edge"), np.ascontiguousarray(valid), tol, out)
     return out
 
 
@@ -262,6 +439,68 @@ def plane_height(
     return out
 
 
+def band_points(
+    depth: npt.NDArray[np.floating],
+    mask: BoolArray,
+    hx: npt.NDArray[np.float64],
+    hy: npt.NDArray[np.float64],
+    p2: float,
+    n2: float,
+    *,
+    half_mm: float,
+    max_points: int,
+    x: npt.NDArray[np.float64],
+    y: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """(m, 3) points of ``mask`` within ``half_mm`` of the plane (``plane_height``'s terms),
+    every k-th in row-major order so that at most ``max_points`` remain (``_Grid.sample``'s
+    subsample): two passes over the grid, no full-grid temporaries."""
+    d = np.ascontiguousarray(depth)
+    m = np.ascontiguousarray(mask, dtype=np.bool_)
+    n = _band_count(d, m, hx, hy, float(p2), float(n2), float(half_mm))
+    step = n // max_points + 1 if n > max_points else 1
+    out = np.empty((-(-n // step), 3), np.float64)
+    got = _band_points(d, m, hx, hy, float(p2), float(n2), float(half_mm), step, x, y, out)
+    return out[:got]
+
+
+def trimmed_plane(
+    points: npt.NDArray[np.float64],
+    point_mm: npt.NDArray[np.float64],
+    normal: npt.NDArray[np.float64],
+    band_mm: float,
+) -> tuple[int, npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The points within ``band_mm`` of the plane: how many, their centroid, their centred
+    scatter matrix (3, 3)."""
+    c = np.empty(3)
+    cov = np.empty((3, 3))
+    n = _plane_fit(np.ascontiguousarray(points), point_mm, normal, float(band_mm), c, cov)
+    return n, c, cov
+
+
+def abs_heights(
+    points: npt.NDArray[np.float64],
+    point_mm: npt.NDArray[np.float64],
+    normal: npt.NDArray[np.float64],
+    band_mm: float,
+    new_point_mm: npt.NDArray[np.float64],
+    new_normal: npt.NDArray[np.float64],
+    count: int,
+) -> npt.NDArray[np.float64]:
+    """|height| above the new plane of the ``count`` points within ``band_mm`` of the old."""
+    out = np.empty(count)
+    got = _abs_heights(
+        np.ascontiguousarray(points),
+        point_mm,
+        normal,
+        float(band_mm),
+        new_point_mm,
+        new_normal,
+        out,
+    )
+    return out[:got]
+
+
 def box3(mask: BoolArray, *, erode: bool) -> BoolArray:
     """3x3 erosion (all) or dilation (any), the grid's edge replicated."""
     src = np.ascontiguousarray(mask, dtype=np.bool_)
@@ -275,10 +514,25 @@ def box3(mask: BoolArray, *, erode: bool) -> BoolArray:
 def label8(mask: BoolArray) -> tuple[npt.NDArray[np.int32], int]:
     """``ndimage.label(mask, structure=np.ones((3, 3)))``: the same labels and count (its
     1.1 ms on the full grid; this ~0.3)."""
+    lab, sizes = label8_sizes(mask)
+    return lab, len(sizes) - 1
+
+
+def label8_sizes(mask: BoolArray) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int64]]:
+    """``label8``'s labels and each component's pixel count (``np.bincount`` of the labels,
+    index 0 for the background set to 0), counted in the same pass."""
     m = np.ascontiguousarray(mask, dtype=np.bool_)
     lab = np.zeros(m.shape, np.int32)
-    n = _label8(m, lab, np.empty(m.size + 1, np.int32), np.zeros(m.size + 1, np.int32))
-    return lab, n
+    sizes = np.zeros(m.size + 1, np.int64)
+    n = _label8(m, lab, np.empty(m.size + 1, np.int32), np.zeros(m.size + 1, np.int32), sizes)
+    return lab, sizes[: n + 1]
+
+
+def select_labels(labels: npt.NDArray[np.int32], good: BoolArray) -> BoolArray:
+    """``good[labels]``: the pixels of the labels marked good."""
+    out = np.empty(labels.shape, np.bool_)
+    _select_labels(np.ascontiguousarray(labels), np.ascontiguousarray(good, dtype=np.bool_), out)
+    return out
 
 
 def warm_up() -> float:
@@ -286,9 +540,19 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     if available:
         median3(np.zeros((3, 3), np.float32))
+        median_keep(np.zeros((3, 3), np.float32), np.ones((3, 3), np.bool_), 0.05)
+        depth_image(np.zeros((3, 3)), np.ones((3, 3), np.bool_), 1.0e6)
+        select_labels(label8(np.ones((3, 3), np.bool_))[0], np.ones(2, np.bool_))
         dilate_cross(np.zeros((3, 3), np.bool_), 1)
         box3(np.zeros((3, 3), np.bool_), erode=True)
         plane_height(np.zeros((3, 3), np.float32), np.zeros(3), np.zeros(3), 0.0, 1.0)
+        z = np.zeros(3)
+        P = band_points(
+            np.zeros((3, 3), np.float32), np.ones((3, 3), np.bool_), z, z, 0.0, 1.0,
+            half_mm=1.0, max_points=4, x=z, y=z,
+        )  # fmt: skip
+        n, c, _ = trimmed_plane(P, z, np.array([0.0, 0.0, 1.0]), 1.0)
+        abs_heights(P, z, np.array([0.0, 0.0, 1.0]), 1.0, c, np.array([0.0, 0.0, 1.0]), n)
         mask, k = np.ones((2, 2), np.bool_), np.zeros((2, 2), np.int32)
         label8(mask)
         count_points(mask, k)

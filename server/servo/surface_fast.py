@@ -141,12 +141,14 @@ def _streak(row: Any, probes: Any, i: int, threshold: int, limit: float) -> bool
     return count > limit
 
 
-def _clipped_run(row: Any, top: int, min_run: int, window: int) -> tuple[int, float]:
+def _clipped_run(row: Any, top: int, min_run: int, window: int, start: int) -> tuple[int, float]:
     """``surface._clipped_peak`` for one A-scan: the first run of ``min_run`` samples at
-    ``top`` (-1: none) and its centre, the run counted over at most ``window`` samples."""
+    ``top`` (-1: none) and its centre, the run counted over at most ``window`` samples; none
+    starts before ``start`` (the first sample above the threshold, where the top is above it:
+    every sample before is below the top)."""
     nz = row.shape[0]
     count = 0
-    for p in range(nz):
+    for p in range(start, nz):
         if row[p] >= top:
             count += 1
             if count >= min_run:
@@ -218,7 +220,9 @@ def _kernel(
             rej = _streak(row, probes, probe_from[kf], threshold, streak_limit)
         if rej:
             if clipped_min_run > 0:
-                first, centre = _clipped_run(row, top, clipped_min_run, window)
+                first, centre = _clipped_run(
+                    row, top, clipped_min_run, window, kf if top > threshold else 0
+                )
                 if first >= 0:
                     out[a, 0] = first
                     out[a, 1] = centre
@@ -256,11 +260,11 @@ def _unpack(out: Any, k: Any, pos: Any, peak: Any, rejected: Any) -> None:
 
 if available:
     _unpack = _jit(_unpack)
-    _detection = _jit(_detection)
-    _crossing = _jit(_crossing)
-    _peak = _jit(_peak)
-    _streak = _jit(_streak)
-    _clipped_run = _jit(_clipped_run)
+    _detection = _jit(_detection, inline=True)
+    _crossing = _jit(_crossing, inline=True)
+    _peak = _jit(_peak, inline=True)
+    _streak = _jit(_streak, inline=True)
+    _clipped_run = _jit(_clipped_run, inline=True)
     _kernel = _jit(_kernel)
 
 

@@ -34,17 +34,21 @@ _ONES = np.uint64(0x0101010101010101)
 available = numba is not None
 
 
-def _jit(func: Callable[..., Any]) -> Any:
+def _jit(func: Callable[..., Any], *, inline: bool = False) -> Any:
     """``njit(nogil, cache)`` without numba's reference counting (``_nrt=False``: the kernels
     allocate nothing, and the incref / decref of each A-scan's view cost as much as the scan
     itself, measured: a full rig volume in 33 ms instead of 21 on one thread), and without
     the cache where none is possible (numba raises at decoration when no cache directory is
-    writable: the package's own, ``NUMBA_CACHE_DIR`` or ``~/.cache/numba``)."""
+    writable: the package's own, ``NUMBA_CACHE_DIR`` or ``~/.cache/numba``). ``inline``: a
+    helper that other kernels call is inlined into them in numba's IR (a call per A-scan
+    passes each array view's whole struct: the surface kernel took 11 % more CPU time with
+    its helpers called, measured on a full rig volume, one thread)."""
     assert numba is not None
+    how = "always" if inline else "never"
     try:
-        return numba.njit(nogil=True, cache=True, _nrt=False)(func)
+        return numba.njit(nogil=True, cache=True, _nrt=False, inline=how)(func)
     except RuntimeError:  # no writable cache location: compile per process
-        return numba.njit(nogil=True, _nrt=False)(func)
+        return numba.njit(nogil=True, _nrt=False, inline=how)(func)
 
 
 def _block_max(row: Any, p: int, size: int) -> Any:
@@ -105,10 +109,10 @@ def _first_above_words(row: Any, words: Any, threshold: int, add: Any, high: boo
 
 
 if available:
-    _block_max = _jit(_block_max)
-    _first_above = _jit(_first_above)
-    _above_mask = _jit(_above_mask)
-    _first_above_words = _jit(_first_above_words)
+    _block_max = _jit(_block_max, inline=True)
+    _first_above = _jit(_first_above, inline=True)
+    _above_mask = _jit(_above_mask, inline=True)
+    _first_above_words = _jit(_first_above_words, inline=True)
 
 
 def words_of(flat: Any, threshold: int) -> tuple[Any, bool, Any, bool]:
