@@ -13,7 +13,14 @@ import numpy as np
 import pytest
 
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.servo import segmentation, segmentation_fast, surface, surface_fast, surface_onset
+from server.servo import (
+    platform_plane,
+    segmentation,
+    segmentation_fast,
+    surface,
+    surface_fast,
+    surface_onset,
+)
 from server.servo.loop import platform_plane_hint
 from server.servo.segmentation import (
     Segmentation,
@@ -282,7 +289,7 @@ def test_segmentation_kernels_on_random_images() -> None:
                     segmentation._box3(mask, erode=erode),
                 )
         x_mm, y_mm = np.arange(shape[0]) * 0.02, np.arange(shape[1]) * 0.02
-        grid = segmentation._Grid(x_mm, y_mm, image)
+        grid = platform_plane.DepthGrid(x_mm, y_mm, image)
         plane = segmentation.Plane.oriented(rng.normal(size=3), rng.normal(size=3))
         fast_h = grid.height(plane)
         with plain:
@@ -338,7 +345,7 @@ def test_the_plane_refinement_fits_as_the_plain_one() -> None:
     depth[bump] -= 0.3  # the sample, proud of the plate
     outliers = rng.random(X.shape) < 0.02
     depth[outliers] += rng.normal(scale=0.1, size=int(outliers.sum()))
-    grid = segmentation._Grid(x_mm, y_mm, depth.astype(np.float32))
+    grid = platform_plane.DepthGrid(x_mm, y_mm, depth.astype(np.float32))
     mask = rng.random(X.shape) < 0.9
     true_normal = np.array([0.03, -0.02, -1.0]) / np.linalg.norm([0.03, -0.02, -1.0])
     hint = segmentation.Plane.oriented(
