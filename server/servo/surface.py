@@ -274,7 +274,9 @@ def extract_surface(
             chunk_rows=rows,
             workers=nw,
             pool=_pool(nw) if nw > 1 else None,
+            dz_mm=voxel_size_um[2] / 1000.0,
         )
+        depth = pos_out  # in mm already, NaN where nothing
     else:
         k_out, pos_out, peak_out, rejected = _extract_plain(
             flat,
@@ -291,12 +293,11 @@ def extract_surface(
             probes=probes,
             rows=rows,
         )
-    dz_mm = voxel_size_um[2] / 1000.0
-    # Not np.where(k >= 0, pos * dz, nan): with two fresh 1.4 MB arrays alive at once,
-    # glibc hands the memory back and takes it again, page by page (2.3 ms here, under a
-    # virtual machine's page faults, against 0.1 ms for the same values in place).
-    depth = pos_out * dz_mm
-    np.copyto(depth, np.nan, where=k_out < 0)
+        # Not np.where(k >= 0, pos * dz, nan): with two fresh 1.4 MB arrays alive at once,
+        # glibc hands the memory back and takes it again, page by page (2.3 ms here, under a
+        # virtual machine's page faults, against 0.1 ms for the same values in place).
+        depth = pos_out * (voxel_size_um[2] / 1000.0)
+        np.copyto(depth, np.nan, where=k_out < 0)
     return SurfaceMap(
         depth_mm=depth.reshape(nx, ny),
         intensity=peak_out.reshape(nx, ny),

@@ -187,17 +187,24 @@ def _kernel(
     use_words: bool,
     add: Any,
     high: bool,
-    out: Any,
+    dz_mm: float,
+    k_out: Any,
+    depth_out: Any,
+    peak_out: Any,
+    rejected_out: Any,
     w: Any,
 ) -> None:
-    """A-scans ``lo`` .. ``hi`` - 1 of ``flat`` (n, nz) into ``out`` (n, 3): the detection's
-    first sample (-1: none, -2: rejected), its position (voxels), its peak. One output array:
-    storing into four (k, position, peak, rejected) cost a third more time (measured)."""
+    """A-scans ``lo`` .. ``hi`` - 1 of ``flat`` (n, nz) into the result's arrays: the
+    detection's first sample (-1: none), its depth (mm; NaN: none), its peak, whether it was
+    rejected, straight into them (one (n, 3) array unpacked afterwards had been faster while
+    the helpers were called, not inlined)."""
     n, nz = flat.shape
+    nan = np.nan
     for a in range(lo, hi):
-        out[a, 0] = -1.0
-        out[a, 1] = 0.0
-        out[a, 2] = 0.0
+        k_out[a] = -1
+        depth_out[a] = nan
+        peak_out[a] = 0
+        rejected_out[a] = False
         row = flat[a]
         if use_words:
             kf = _first_above_words(row, words[a], threshold, add, high)
@@ -224,42 +231,29 @@ def _kernel(
                     row, top, clipped_min_run, window, kf if top > threshold else 0
                 )
                 if first >= 0:
-                    out[a, 0] = first
-                    out[a, 1] = centre
-                    out[a, 2] = top
+                    k_out[a] = first
+                    depth_out[a] = centre * dz_mm
+                    peak_out[a] = top
                     continue
-            out[a, 0] = -2.0
+            rejected_out[a] = True
             continue
         value = row[k]
         for q in range(k + 1, min(k + run, nz)):
             value = max(value, row[q])
-        out[a, 0] = k
-        out[a, 2] = value
+        k_out[a] = k
+        peak_out[a] = value
         if k == 0:
-            out[a, 1] = 0.0
+            depth_out[a] = 0.0
         elif peak:
             chunk_end = a * nz + nz + window  # far enough: the window ends in the A-scan
             if k + window > nz:  # it reads past the A-scan's end: where the plain chunk ends
                 chunk_end = min((a // chunk_rows + 1) * chunk_rows, n) * nz
-            out[a, 1] = _peak(flat1, a, nz, k, k != kf, chunk_end, top, reach, w)
+            depth_out[a] = _peak(flat1, a, nz, k, k != kf, chunk_end, top, reach, w) * dz_mm
         else:
-            out[a, 1] = _crossing(row, k, threshold)
-
-
-def _unpack(out: Any, k: Any, pos: Any, peak: Any, rejected: Any) -> None:
-    """``out``'s columns into the result's arrays in one pass (five numpy passes took 0.5 ms
-    on a full grid, in fresh arrays alive at once): the code as the first sample (-1: none,
-    rejected or not), the position, the peak value, whether rejected."""
-    for a in range(out.shape[0]):
-        code = int(out[a, 0])
-        k[a] = max(code, -1)
-        rejected[a] = code == -2
-        pos[a] = out[a, 1]
-        peak[a] = int(out[a, 2])
+            depth_out[a] = _crossing(row, k, threshold) * dz_mm
 
 
 if available:
-    _unpack = _jit(_unpack)
     _detection = _jit(_detection, inline=True)
     _crossing = _jit(_crossing, inline=True)
     _peak = _jit(_peak, inline=True)
@@ -285,15 +279,20 @@ def detect(
     chunk_rows: int,
     workers: int,
     pool: ThreadPoolExecutor | None,
+    dz_mm: float = 1.0,
 ) -> tuple[
     npt.NDArray[np.int32], npt.NDArray[np.float64], npt.NDArray[np.uint16], npt.NDArray[np.bool_]
 ]:
     """Per A-scan of a C-contiguous (n, nz) volume: the detection's first sample (-1: none),
-    its position in voxels, its peak, whether it was rejected (``clipped_min_run`` > 0: a
+    its depth (its position in voxels times ``dz_mm``; NaN: none), its peak, whether it was
+    rejected (``clipped_min_run`` > 0: a
     rejected A-scan keeps a clipped peak's run of at least that many top samples); the
     arguments as ``surface.extract_surface`` derives them. ``workers`` > 1 needs ``pool``."""
     n = flat.shape[0]
-    out = np.empty((n, 3), np.float64)
+    k = np.empty(n, np.int32)
+    depth = np.empty(n, np.float64)
+    peak_value = np.empty(n, np.uint16)
+    rejected = np.empty(n, np.bool_)
     limit = -1.0 if streak_fraction is None else float(streak_fraction) * len(probes)
     probes = np.ascontiguousarray(probes, dtype=np.intp)  # ascending (np.unique's)
     args = (
@@ -313,7 +312,11 @@ def detect(
         int(clipped_min_run),
         int(chunk_rows),
         *words_of(flat, int(threshold)),
-        out,
+        float(dz_mm),
+        k,
+        depth,
+        peak_value,
+        rejected,
     )
 
     def part(lo: int, hi: int) -> None:
@@ -327,12 +330,7 @@ def detect(
         step = max(_MIN_SLICE, -(-n // (4 * workers)))
         for f in [pool.submit(part, lo, min(lo + step, n)) for lo in range(0, n, step)]:
             f.result()
-    k = np.empty(n, np.int32)
-    pos = np.empty(n, np.float64)
-    peak_value = np.empty(n, np.uint16)
-    rejected = np.empty(n, np.bool_)
-    _unpack(out, k, pos, peak_value, rejected)
-    return k, pos, peak_value, rejected
+    return k, depth, peak_value, rejected
 
 
 def warm_up() -> float:
