@@ -205,17 +205,20 @@ def run_bench_api(
     rounds: int = 3,
     iterations: int = 0,
     seed: int = 0,
+    realtime: bool = False,
     progress: Callable[[str], None] = lambda _m: None,
 ) -> dict[str, Any]:
     """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
     alone and under the load in all, in ``rounds + 1`` baseline and ``rounds`` load phases.
     ``iterations`` > 0 keeps the job running to that many iterations afterwards and reports
-    the RSS growth over them."""
+    the RSS growth over them. ``realtime``: the simulated rig takes its scans' and moves' time
+    in real time, as a real rig (its loop then waits on the rig, not on the CPU); else it runs
+    as fast as the simulator renders, which competes with the load for the cores."""
     if rounds < 1:
         raise ValueError("rounds must be at least 1")
     with (
         tempfile.TemporaryDirectory(prefix="octservo-bench-api-") as tmp,
-        live_app(Path(tmp) / "data", preset=preset, seed=seed) as live,
+        live_app(Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime) as live,
     ):
         clients = {r: live.client(r) for r in live.tokens}
         try:
@@ -262,6 +265,7 @@ def run_bench_api(
                 c.close()
     return _report(
         preset=preset,
+        realtime=realtime,
         sse_clients=sse_clients,
         rps=rps,
         phases=phases,
@@ -301,6 +305,7 @@ def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str,
 def _report(
     *,
     preset: str,
+    realtime: bool,
     sse_clients: int,
     rps: float,
     phases: list[_Phase],
@@ -334,6 +339,7 @@ def _report(
     doc: dict[str, Any] = {
         "bench": "api",
         "preset": preset,
+        "realtime": realtime,
         "sse_clients": sse_clients,
         "requests_per_s": rps,
         "requests": int(lat.size),

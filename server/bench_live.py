@@ -97,14 +97,15 @@ class LiveApp:
 
 @contextlib.contextmanager
 def live_app(
-    data_dir: Path, *, preset: str, seed: int, realism: str = "ideal"
+    data_dir: Path, *, preset: str, seed: int, realism: str = "ideal", realtime: bool = False
 ) -> Iterator[LiveApp]:
     """``create_app`` over ``data_dir`` (simulated rig, no viser) on a free loopback port,
     served by uvicorn in a thread, with a token per role issued in the store first (as
     ``octservo token create`` would); shut down, lifespan and all, on exit. ``realism``:
     ``ideal``, where the soak's verdicts and the API benchmark's figures were measured (the
     soak repositions with the paper's defaults, which at ``rig`` stall above their 0.02°
-    on the quarter grid), not ``serve``'s default ``rig``."""
+    on the quarter grid), not ``serve``'s default ``rig``. ``realtime``: the simulated rig
+    paced as a real one (``Settings.realtime``)."""
     import uvicorn
 
     from server.api.app import create_app
@@ -116,7 +117,13 @@ def live_app(
     sock.bind(("127.0.0.1", 0))  # handed to uvicorn bound: no race for a free port
     port = int(sock.getsockname()[1])
     settings = Settings(
-        data_dir=data_dir, preset=preset, realism=realism, seed=seed, viser_port=None, port=port
+        data_dir=data_dir,
+        preset=preset,
+        realism=realism,
+        seed=seed,
+        viser_port=None,
+        port=port,
+        realtime=realtime,
     )
     with open_database(data_dir) as db, db.session() as s:
         tokens = {

@@ -38,7 +38,12 @@ def _parse_trials(spec: str) -> list[int] | str:
 
 #: ``serve`` flags that describe the simulated rig: with ``--rig`` the file says these, and
 #: giving one too is refused (two sources for one setting; edit the file instead).
-SIM_FLAGS = {"preset": "--preset", "realism": "--realism", "sample": "--sample"}
+SIM_FLAGS = {
+    "preset": "--preset",
+    "realism": "--realism",
+    "sample": "--sample",
+    "realtime": "--realtime",
+}
 
 
 def _serve_settings(args: argparse.Namespace) -> tuple[Settings | None, str | None]:
@@ -53,7 +58,7 @@ def _serve_settings(args: argparse.Namespace) -> tuple[Settings | None, str | No
             return None, (
                 f"{', '.join(given)} and --rig both describe the rig: set "
                 f"{'them' if len(given) > 1 else 'it'} in the rig file's [scanner] table "
-                "(preset; realism and sample in [scanner.sim]) or leave --rig out"
+                "(preset; realism, sample and realtime in [scanner.sim]) or leave --rig out"
             )
         try:
             rig = load_rig_file(args.rig)
@@ -67,6 +72,7 @@ def _serve_settings(args: argparse.Namespace) -> tuple[Settings | None, str | No
         port=args.port,
         viser_port=None if args.no_viser else args.viser_port,
         realism=args.realism or "rig",
+        realtime=bool(args.realtime),
         rig=rig,
         database_url=args.database_url or None,
         store_url=args.store_url or None,
@@ -344,6 +350,7 @@ def _cmd_bench_api(args: argparse.Namespace) -> int:
         rounds=args.load_phases,
         iterations=args.iterations,
         seed=args.seed,
+        realtime=args.realtime,
         progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
     )
     shown = {k: v for k, v in doc.items() if k != "machine"}
@@ -419,6 +426,14 @@ def _add_serve(sub: Any, presets: list[str]) -> None:
     )
     s.add_argument(
         "--sample", default=None, help="without --rig: the simulated sample on the mount (fly)"
+    )
+    s.add_argument(
+        "--realtime",
+        action="store_const",
+        const=True,
+        default=None,
+        help="without --rig: the simulated rig takes its scans' and moves' time in real time "
+        "(a full C-scan 2.37 s), as a real rig does; default: as fast as it renders",
     )
     # A lab: each flag also from the environment (a systemd unit's Environment=); the flag wins.
     env = os.environ.get
@@ -571,6 +586,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="api: then run the job to this many iterations (RSS flat over them?)",
+    )
+    b.add_argument(
+        "--realtime",
+        action="store_true",
+        help="api: the simulated rig takes its scans' and moves' time in real time, as a real "
+        "rig (the loop waits on the rig); default: as fast as the simulator renders",
     )
     b.set_defaults(func=_cmd_bench)
     add_calibrate(sub)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 
 import numpy as np
 import pytest
@@ -125,6 +126,53 @@ def test_a_realtime_move_costs_the_same_rig_time() -> None:
     np.testing.assert_array_equal(slow.q(), fast.q())
     assert slow.clock.now_s() == pytest.approx(fast.clock.now_s())
     assert fast.clock.now_s() == pytest.approx(0.002 + SETTLE_S)
+
+
+def test_a_realtime_rig_scans_in_its_rig_time_and_gives_the_same_volume() -> None:
+    """``realtime``: an acquisition (full pattern, coarse pattern, window) returns no sooner
+    than a real scanner's would, with the same bytes and the same rig clock as without."""
+    from server.devices.presets import grid_window, lateral_pattern
+
+    paced, fast = (
+        SimulatedRig(preset="quarter", sample="fly", seed=3, realtime=flag)
+        for flag in (True, False)
+    )
+    assert paced.scanner.realtime and paced.hexapod.realtime and not fast.scanner.realtime
+    preset = paced.preset
+    window = grid_window(preset, lo_mm=(2.0, 2.5), hi_mm=(5.0, 6.0))
+    for pattern in (preset, lateral_pattern(preset, 2), window):
+        before = time.monotonic()
+        volume = paced.scanner.acquire_pattern(pattern)
+        took_s = time.monotonic() - before
+        expected_s = TELESTO_II.acquisition_s(pattern.shape)
+        assert took_s >= expected_s - 0.002, (pattern.name, took_s, expected_s)
+        np.testing.assert_array_equal(volume.data, fast.scanner.acquire_pattern(pattern).data)
+    assert paced.clock.now_s() == pytest.approx(fast.clock.now_s())
+
+
+def test_serve_realtime_reaches_the_simulated_rig(tmp_path) -> None:
+    """``serve --realtime`` (or ``[scanner.sim] realtime = true``) paces the simulated rig;
+    with ``--rig`` the flag is refused: the file says it."""
+    from server.cli import _serve_settings, build_parser
+    from server.rigs.connect import _simulated_rig
+
+    parser = build_parser()
+    settings, why_not = _serve_settings(
+        parser.parse_args(["serve", "--data-dir", str(tmp_path), "--realtime"])
+    )
+    assert why_not is None and settings is not None and settings.realtime
+    sim = _simulated_rig(settings.rig_config())
+    assert sim.scanner.realtime and sim.hexapod.realtime
+    default, _ = _serve_settings(parser.parse_args(["serve", "--data-dir", str(tmp_path)]))
+    assert default is not None and not _simulated_rig(default.rig_config()).scanner.realtime
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text('[rig]\nid = "bench-1"\n[scanner]\ndriver = "sim"\n')
+    refused, why = _serve_settings(
+        parser.parse_args(
+            ["serve", "--data-dir", str(tmp_path), "--rig", str(rig_file), "--realtime"]
+        )
+    )
+    assert refused is None and why is not None and "--realtime" in why and "[scanner.sim]" in why
 
 
 # --- the loop ----------------------------------------------------------------------------

@@ -50,6 +50,9 @@ class Settings:
     the first simulator."""
     seed: int | None = 0
     """Seed of the simulated rig (scanner noise, hexapod repeatability)."""
+    realtime: bool = False
+    """The simulated rig takes its acquisitions' and moves' time in real time (``serve
+    --realtime``): the loop paced as on a real rig."""
     calibration_error: CalibrationError = DEFAULT_CALIBRATION_ERROR
     """How far the controller's hand-eye estimate is from the simulator's truth."""
     host: str = "127.0.0.1"
@@ -72,8 +75,8 @@ class Settings:
     rig file; a rig file's ``[safety]`` replaces it)."""
     rig: RigConfig | None = None
     """The rig file (``serve --rig FILE``); None: the implicit simulated rig ``sim`` built
-    from ``preset``, ``sample``, ``realism``, ``seed``, ``calibration_error`` and ``safety``
-    above (which a rig file replaces)."""
+    from ``preset``, ``sample``, ``realism``, ``seed``, ``realtime``, ``calibration_error`` and
+    ``safety`` above (which a rig file replaces)."""
 
     def rig_config(self) -> RigConfig:
         """The rig this server drives: its rig file's, or the implicit simulated one."""
@@ -89,6 +92,7 @@ class Settings:
             calibration_error_deg=ce.rotation_deg,
             calibration_error_mm=ce.translation_mm,
             calibration_error_seed=ce.seed,
+            realtime=self.realtime,
             safety=self.safety,
         )
 

@@ -98,6 +98,9 @@ class SimScannerConfig(_Strict):
     there is no ``[calibration]`` table)."""
     calibration_error_mm: float = Field(default=0.2, ge=0, le=10)
     calibration_error_seed: int = 7
+    realtime: bool = False
+    """Acquisitions and moves take their rig time in real time, as a real rig's do (a full
+    C-scan 2.37 s): the loop is paced like one. False: as fast as the computer renders."""
 
 
 class ReplayScannerConfig(_Strict):
@@ -356,6 +359,7 @@ def sim_rig_config(
     calibration_error_deg: float = 1.0,
     calibration_error_mm: float = 0.2,
     calibration_error_seed: int = 7,
+    realtime: bool = False,
     safety: SafetyEnvelope | None = None,
 ) -> RigConfig:
     """The all-simulated rig ``octservo serve`` runs without ``--rig``."""
@@ -373,6 +377,7 @@ def sim_rig_config(
                     "calibration_error_deg": calibration_error_deg,
                     "calibration_error_mm": calibration_error_mm,
                     "calibration_error_seed": calibration_error_seed,
+                    "realtime": realtime,
                 },
             },
             "safety": dataclasses.asdict(env),

@@ -111,6 +111,7 @@ def _simulated_rig(config: RigConfig) -> SimulatedRig:
                 s.calibration_error_deg, s.calibration_error_mm, seed=s.calibration_error_seed
             ),
             realism=s.realism,
+            realtime=s.realtime,
         )
     except (KeyError, ValueError) as exc:
         raise RigConnectError(f"scanner.sim: {exc}") from None

@@ -22,6 +22,7 @@ import dataclasses
 import datetime as dt
 import itertools
 import threading
+import time
 import weakref
 from collections.abc import Sequence
 from typing import Protocol
@@ -110,7 +111,9 @@ class SimulatedOct:
     Same seed and same scene give identical bytes; each successive acquisition draws new
     noise (generators derive from the seed and an acquisition counter); ``seed=None`` draws
     fresh entropy. Each acquisition advances the rig clock ``clock`` (its own unless one is
-    given) by ``timing.acquisition_s`` of the preset's grid."""
+    given) by ``timing.acquisition_s`` of the preset's grid; with ``realtime`` it also takes
+    that long in real time (it returns when a real scanner would have: the rendering's own
+    time counts towards it), as a paced rig for demos and the API benchmark."""
 
     name: str = "simulated"
     simulated: bool = True
@@ -129,10 +132,13 @@ class SimulatedOct:
         clock: RigClock | None = None,
         realism: Realism = "ideal",
         rig_realism: RigRealism = RigRealism(),
+        realtime: bool = False,
     ) -> None:
         if realism not in REALISMS:
             raise ValueError(f"unknown realism {realism!r}; choose one of {', '.join(REALISMS)}")
         self.realism: Realism = realism
+        self.realtime = realtime
+        """An acquisition takes its rig time in real time too (``time.sleep`` for the rest)."""
         self.timing = timing
         self.clock = SimulatedClock() if clock is None else clock
         """The rig clock: each acquisition advances it by ``acquisition_s``."""
@@ -223,6 +229,13 @@ class SimulatedOct:
             return self._acquire_locked()
 
     def _acquire_locked(self) -> Volume:
+        start_s = time.monotonic()
+        volume = self._render_volume()
+        if self.realtime:  # a real scanner's volume is ready after its acquisition time
+            time.sleep(max(0.0, self.acquisition_s - (time.monotonic() - start_s)))
+        return volume
+
+    def _render_volume(self) -> Volume:
         hits, rng, index = self._begin()
         nx, ny, nz = self._preset.shape
         noise_at, speckle_at = self._synth.draw_offsets(rng, nx * ny)
@@ -300,6 +313,7 @@ class SimulatedOct:
                     clock=self.clock,
                     realism=self.realism,
                     rig_realism=self._rig_realism,
+                    realtime=self.realtime,
                 )
                 self._patterns[key] = child
         if not self._connected:

@@ -67,7 +67,10 @@ class CalibrationError:
 
 
 class SimulatedRig:
-    """Scanner + hexapod + sample + placement, with the ground truth kept apart."""
+    """Scanner + hexapod + sample + placement, with the ground truth kept apart.
+
+    ``realtime``: its acquisitions and moves take their rig time in real time as well (the
+    rig clock counts it either way), so that the server's loop is paced as on a real rig."""
 
     def __init__(
         self,
@@ -110,6 +113,7 @@ class SimulatedRig:
             clock=self.clock,
             realism=realism,
             rig_realism=rig_realism,
+            realtime=realtime,
         )
         self._sample: SampleModel = procedural_sample("fly")
         self._sample_body: SimBody = self._body_for(self._sample)
