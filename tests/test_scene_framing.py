@@ -5,6 +5,7 @@ panel show the clouds, not an empty corner)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.api.scene import LiveScene
 
@@ -21,5 +22,16 @@ def test_the_camera_looks_at_the_fov_then_at_the_reference_cloud() -> None:
         np.testing.assert_allclose(camera.look_at, cloud.mean(axis=0))
         distance = np.linalg.norm(camera.position - camera.look_at)
         assert 1.0 < distance < 5.0  # close enough that a 1.5 mm cloud fills the view
+    finally:
+        scene.close()
+
+
+def test_viser_s_own_address_box_is_not_printed(capsys: pytest.CaptureFixture[str]) -> None:
+    """viser prints "HTTP http://127.0.0.1:<port>" in a box; that port answers a browser 403
+    (the console's /viewer/ proxy is the way in), so ``serve`` does not show it."""
+    scene = LiveScene(port=0, fov_mm=(8.0, 9.0, 3.5))
+    try:
+        out = capsys.readouterr().out
+        assert "Websocket" not in out and f":{scene.port}" not in out, out
     finally:
         scene.close()

@@ -9,6 +9,8 @@ calibration and the hexapod's reported pose), never from the simulator's ground 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import threading
 
@@ -60,7 +62,12 @@ class LiveScene:
         host: str = "127.0.0.1",
     ) -> None:
         viser_guard.install()  # viser's port answers only the /viewer/ proxy
-        self.server = viser.ViserServer(host=host, port=port, label="octservo", verbose=False)
+        # viser prints its own "HTTP http://host:port" box whatever ``verbose`` says; that
+        # address answers 403 to a browser (the console's /viewer/ proxy is the way in), so
+        # the box is kept off the terminal and the log says where the 3D view is.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, label="octservo", verbose=False)
+        log.info("3D view on %s:%d, seen through the console's /viewer/", host, self.port)
         try:
             viser_guard.check_guarded(self.port, host=host)
         except (OSError, viser_guard.ViserGuardError):
