@@ -139,6 +139,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except RigConnectError as exc:
         print(f"octservo serve: {exc}", file=sys.stderr)
         return 2
+    from server.servo.kernels import warm_up_in_background
+
+    warm_up_in_background()  # the first reference and repositioning need not compile them
     devices = f"rig {rig.rig_id}: {rig.scanner.name} scanner, {rig.hexapod.name} hexapod"
     if config.path is not None:
         devices += f", from {config.path.name}"

@@ -414,3 +414,17 @@ def test_surface_map_points_fast_is_the_plain(monkeypatch: pytest.MonkeyPatch) -
             for a, b in zip(fast, plain, strict=True):
                 assert a.dtype == b.dtype and a.shape == b.shape
                 np.testing.assert_array_equal(a, b)
+
+
+def test_the_pipeline_kernels_warm_up_in_the_background(caplog: pytest.LogCaptureFixture) -> None:
+    """``serve`` compiles (or loads) the pipeline's kernels on a thread of their own before
+    the first acquisition needs them, and says so in its log."""
+    import logging
+
+    from server.servo import kernels
+
+    with caplog.at_level(logging.INFO, logger="octservo.servo"):
+        thread = kernels.warm_up_in_background()
+        thread.join(timeout=300)
+    assert not thread.is_alive() and thread.daemon
+    assert any("kernels ready in" in r.getMessage() for r in caplog.records), caplog.text
