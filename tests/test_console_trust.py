@@ -259,6 +259,12 @@ def test_records_choose_nothing_search_thumbnails_one_count_and_a_limit_warning(
     page.get_by_role("button", name="PAT-REC-0001").click()
     page.get_by_role("button", name="wing (insect)").click()
     assert page.locator("input[name=reference]:checked").count() == 0  # still the user's pick
+    # Reposition is off until a reference is chosen, and says why in words, not a tooltip.
+    why = page.locator("section.actions .why-not")
+    assert "choose a reference biopsy" in why.inner_text()
+    page.get_by_label(f"reference {ids['biopsy']}").check()
+    page.wait_for_function("() => !document.querySelector('section.actions .why-not').textContent")
+    assert page.get_by_role("button", name="Reposition", exact=True).is_enabled()
     line = page.locator(f".biopsy-line[data-biopsy='{ids['biopsy']}']")
     thumb = line.locator("img.thumb")
     page.wait_for_function("el => el.complete && el.naturalWidth > 0", arg=thumb.element_handle())

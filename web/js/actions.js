@@ -101,12 +101,15 @@ export class ActionsPanel {
           unit ? `${caption} (${unit})` : caption), input, this.hints[name]);
     });
     this.repositionButton = h("button", { type: "submit", class: "primary" }, "Reposition");
+    // Why the button is off, in words beside it (a tooltip alone is missed).
+    this.repositionWhy = h("span", { class: "muted small why-not", "aria-live": "polite" });
     return h("form", { class: "action", onsubmit: (e) => this.reposition(e) },
       h("h3", {}, "Reposition to the reference"),
       h("div", { class: "form-grid" }, field("Pose method", this.method),
         field("Strategy", this.strategy), fields),
       h("p", { class: "muted small" }, "Filled in: the API's defaults (the paper's gains). ",
-        "An empty field takes the default its note gives."), this.repositionButton);
+        "An empty field takes the default its note gives."), this.repositionButton,
+      this.repositionWhy);
   }
 
   /** Fill the reposition form with the API's defaults (OpenAPI: RepositionRequest). */
@@ -199,10 +202,13 @@ export class ActionsPanel {
     gate(this.acquireButton, needs(this.app, "operator") || (!this.sel.sample && "choose a sample")
       || (busy && `the rig is busy: ${busy}`));
     gate(this.placeButton, needs(this.app, "operator") || (busy && `the rig is busy: ${busy}`));
-    gate(this.repositionButton, needs(this.app, "lims") ||
+    const whyNot = needs(this.app, "lims") ||
       (!this.defaultsLoaded && "reading the API's defaults") ||
-      (!this.sel.reference && "choose a reference biopsy") || (busy && `the rig is busy: ${busy}`)
-      || (faulted && "the hexapod is faulted: clear the fault first"));
+      (!this.sel.reference && "choose a reference biopsy (Patients, samples, biopsies)") ||
+      (busy && `the rig is busy: ${busy}`)
+      || (faulted && "the hexapod is faulted: clear the fault first");
+    gate(this.repositionButton, whyNot);
+    this.repositionWhy.textContent = whyNot ? ` Not now: ${whyNot}.` : "";
     this.placement.hidden = !sim;
     this.given.hidden = this.mode.value !== "given";
     this.seedField.hidden = this.mode.value !== "random";

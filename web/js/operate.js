@@ -21,8 +21,8 @@ export function mountConsole(container, app) {
   const devices = new DevicesPanel(left, app);
   let jobView = null;
   const placeholder = h("section", { class: "panel job" }, h("h2", {}, "Servo job"),
-    h("p", { class: "muted" }, "No repositioning yet. Acquire a reference, put the sample ",
-      "back, then press Reposition."));
+    h("p", { class: "muted" }, "No repositioning yet. Acquire a reference, choose it under ",
+      "Biopsies, put the sample back, then press Reposition."));
 
   async function showFollowup(biopsyId) {
     if (!app.allows("lims")) return;
