@@ -31,11 +31,36 @@ def _s(a: Any, b: Any) -> tuple[Any, Any]:
     return np.minimum(a, b), np.maximum(a, b)
 
 
+def _median9(
+    v0: Any, v1: Any, v2: Any, v3: Any, v4: Any, v5: Any, v6: Any, v7: Any, v8: Any
+) -> Any:
+    """The median of nine values: Paeth's 19 exchanges (``segmentation._median9``'s, same
+    window order), on locals so that LLVM vectorises the caller's loop over a row (an array
+    of nine per pixel does not vectorise: measured slower than numpy)."""
+    v1, v2 = _s(v1, v2)
+    v4, v5 = _s(v4, v5)
+    v7, v8 = _s(v7, v8)
+    v0, v1 = _s(v0, v1)
+    v3, v4 = _s(v3, v4)
+    v6, v7 = _s(v6, v7)
+    v1, v2 = _s(v1, v2)
+    v4, v5 = _s(v4, v5)
+    v7, v8 = _s(v7, v8)
+    v0, v3 = _s(v0, v3)
+    v5, v8 = _s(v5, v8)
+    v4, v7 = _s(v4, v7)
+    v3, v6 = _s(v3, v6)
+    v1, v4 = _s(v1, v4)
+    v2, v5 = _s(v2, v5)
+    v4, v7 = _s(v4, v7)
+    v4, v2 = _s(v4, v2)
+    v6, v4 = _s(v6, v4)
+    v4, v2 = _s(v4, v2)
+    return v4
+
+
 def _median3(p: Any, out: Any) -> None:
-    """3x3 median of the edge-padded image ``p`` (nx + 2, ny + 2) into ``out`` (nx, ny): Paeth's
-    19 exchanges (``segmentation._median9``'s, same window order) on nine local values, so
-    that LLVM vectorises the loop over a row (an array of nine per pixel does not vectorise:
-    measured slower than numpy)."""
+    """3x3 median of the edge-padded image ``p`` (nx + 2, ny + 2) into ``out`` (nx, ny)."""
     nx, ny = out.shape
     for i in range(nx):
         r0 = p[i]
@@ -43,29 +68,17 @@ def _median3(p: Any, out: Any) -> None:
         r2 = p[i + 2]
         o = out[i]
         for j in range(ny):
-            v0, v1, v2 = r0[j], r0[j + 1], r0[j + 2]
-            v3, v4, v5 = r1[j], r1[j + 1], r1[j + 2]
-            v6, v7, v8 = r2[j], r2[j + 1], r2[j + 2]
-            v1, v2 = _s(v1, v2)
-            v4, v5 = _s(v4, v5)
-            v7, v8 = _s(v7, v8)
-            v0, v1 = _s(v0, v1)
-            v3, v4 = _s(v3, v4)
-            v6, v7 = _s(v6, v7)
-            v1, v2 = _s(v1, v2)
-            v4, v5 = _s(v4, v5)
-            v7, v8 = _s(v7, v8)
-            v0, v3 = _s(v0, v3)
-            v5, v8 = _s(v5, v8)
-            v4, v7 = _s(v4, v7)
-            v3, v6 = _s(v3, v6)
-            v1, v4 = _s(v1, v4)
-            v2, v5 = _s(v2, v5)
-            v4, v7 = _s(v4, v7)
-            v4, v2 = _s(v4, v2)
-            v6, v4 = _s(v6, v4)
-            v4, v2 = _s(v4, v2)
-            o[j] = v4
+            o[j] = _median9(
+                r0[j],
+                r0[j + 1],
+                r0[j + 2],
+                r1[j],
+                r1[j + 1],
+                r1[j + 2],
+                r2[j],
+                r2[j + 1],
+                r2[j + 2],
+            )
 
 
 def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
@@ -78,30 +91,18 @@ def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
         r1 = p[i + 1]
         r2 = p[i + 2]
         for j in range(ny):
-            v0, v1, v2 = r0[j], r0[j + 1], r0[j + 2]
-            v3, v4, v5 = r1[j], r1[j + 1], r1[j + 2]
-            v6, v7, v8 = r2[j], r2[j + 1], r2[j + 2]
-            centre = v4
-            v1, v2 = _s(v1, v2)
-            v4, v5 = _s(v4, v5)
-            v7, v8 = _s(v7, v8)
-            v0, v1 = _s(v0, v1)
-            v3, v4 = _s(v3, v4)
-            v6, v7 = _s(v6, v7)
-            v1, v2 = _s(v1, v2)
-            v4, v5 = _s(v4, v5)
-            v7, v8 = _s(v7, v8)
-            v0, v3 = _s(v0, v3)
-            v5, v8 = _s(v5, v8)
-            v4, v7 = _s(v4, v7)
-            v3, v6 = _s(v3, v6)
-            v1, v4 = _s(v1, v4)
-            v2, v5 = _s(v2, v5)
-            v4, v7 = _s(v4, v7)
-            v4, v2 = _s(v4, v2)
-            v6, v4 = _s(v6, v4)
-            v4, v2 = _s(v4, v2)
-            out[i, j] = valid[i, j] & (abs(centre - v4) <= tolerance)
+            m = _median9(
+                r0[j],
+                r0[j + 1],
+                r0[j + 2],
+                r1[j],
+                r1[j + 1],
+                r1[j + 2],
+                r2[j],
+                r2[j + 1],
+                r2[j + 2],
+            )
+            out[i, j] = valid[i, j] & (abs(r1[j + 1] - m) <= tolerance)
 
 
 def _depth_image(depth: Any, valid: Any, missing: Any, out: Any) -> None:
@@ -268,6 +269,7 @@ if available:
     count_points = _jit(count_points)
     mask_points = _jit(mask_points)
     _s = _jit(_s, inline=True)
+    _median9 = _jit(_median9, inline=True)
     _median3 = _jit(_median3)
     _median_keep = _jit(_median_keep)
     _depth_image = _jit(_depth_image)
