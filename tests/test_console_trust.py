@@ -402,3 +402,39 @@ def test_a_patient_registered_before_the_list_arrives_stays_listed_and_chosen(
     page.get_by_role("button", name="PAT-SLOW-0001").wait_for()
     assert page.get_by_role("button", name="PAT-SLOW-0002").get_attribute("aria-pressed") == "true"
     assert page.get_by_role("heading", name="Samples of PAT-SLOW-0002").is_visible()
+
+
+def test_a_new_repositioning_sets_the_last_verdict_aside_while_it_starts(
+    server: LiveServer, browser: Browser
+) -> None:
+    """Between Reposition and the API's 202 (held back here), the panel says a job is
+    starting instead of showing the previous job's verdict as if it were the new one's."""
+    ids = prepare_reference(server, external_id="PAT-START-0001")
+    first = run_job(server, ids["biopsy"], NEAR_POSE)
+    assert first["state"] == "converged", first
+    page = browser.page
+    page.goto(server.login_url("operator"))
+    panel = page.locator(f"section.job[data-job-id='{first['id']}']")
+    panel.get_by_text("Converged").first.wait_for()
+    choose_reference(page, patient="PAT-START-0001", biopsy_id=ids["biopsy"])
+    held: list[Any] = []
+    page.route(f"**/api/v1/biopsies/{ids['biopsy']}/reposition", held.append)
+    page.locator("section.actions").get_by_role("button", name="Reposition", exact=True).click()
+    confirm(page, "Reposition")
+    page.get_by_text(f"Starting a repositioning to reference {ids['biopsy']}…").wait_for()
+    assert len(held) == 1 and not panel.is_visible()  # the old verdict is not on the screen
+    held[0].continue_()
+    page.locator("section.job[data-job-id]").first.wait_for()
+    new_id = page.locator("section.job[data-job-id]").first.get_attribute("data-job-id")
+    assert new_id is not None and int(new_id) > first["id"]
+    assert not page.get_by_text("Starting a repositioning").is_visible()
+    # Refused (here a 503 the server did not send): the last job comes back, with the reason.
+    latest = page.locator(f"section.job[data-job-id='{new_id}']")
+    latest.get_by_text("Converged").first.wait_for()
+    page.locator("section.actions").get_by_role("button", name="Reposition", exact=True).click()
+    confirm(page, "Reposition")
+    page.get_by_text(f"Starting a repositioning to reference {ids['biopsy']}…").wait_for()
+    problem = '{"type": "about:blank", "title": "rig unavailable", "status": 503, "detail": "x"}'
+    held[1].fulfill(status=503, content_type="application/problem+json", body=problem)
+    page.get_by_text("Could not start the repositioning").wait_for()
+    assert latest.is_visible() and not page.get_by_text("Starting a repositioning").is_visible()

@@ -31,9 +31,11 @@ function needs(app, role) {
 }
 
 export class ActionsPanel {
-  constructor(parent, app, { onJobStarted, onAcquired }) {
+  constructor(parent, app, { onJobStarted, onAcquired, onJobStarting = () => {}, onJobNotStarted = () => {} }) {
     this.app = app;
     this.onJobStarted = onJobStarted;
+    this.onJobStarting = onJobStarting; // the previous job's verdict off the screen meanwhile
+    this.onJobNotStarted = onJobNotStarted;
     this.onAcquired = onAcquired;
     this.sel = {};
     this.devices = null;
@@ -300,10 +302,12 @@ export class ActionsPanel {
   /** Start a repositioning (the form's, or a failed job's again). */
   startJob(biopsyId, body) {
     return this.busyWith(this.repositionButton, "Starting…", async () => {
+      this.onJobStarting(biopsyId);
       try {
         const job = await post(`biopsies/${biopsyId}/reposition`, body);
         this.onJobStarted(job);
       } catch (exc) {
+        this.onJobNotStarted();
         throw wrapped(`Could not start the repositioning: ${exc.message}`, exc);
       }
     });

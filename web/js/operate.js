@@ -4,7 +4,7 @@
 import { get, post } from "./api.js";
 import { ActionsPanel } from "./actions.js";
 import { DevicesPanel } from "./devices.js";
-import { h } from "./dom.js";
+import { fill, h } from "./dom.js";
 import { TERMINAL } from "./format.js";
 import { JobView } from "./jobview.js";
 import { RecordsPanel } from "./records.js";
@@ -23,6 +23,9 @@ export function mountConsole(container, app) {
   const placeholder = h("section", { class: "panel job" }, h("h2", {}, "Servo job"),
     h("p", { class: "muted" }, "No repositioning yet. Acquire a reference, choose it under ",
       "Biopsies, put the sample back, then press Reposition."));
+
+  const starting = h("section", { class: "panel job starting" }, h("h2", {}, "Servo job"),
+    h("p", { class: "muted", role: "status" }, ""));
 
   async function showFollowup(biopsyId) {
     if (!app.allows("lims")) return;
@@ -58,8 +61,21 @@ export function mountConsole(container, app) {
   const actions = new ActionsPanel(top, app, {
     onAcquired: (biopsy) => records.reloadBiopsies({ reference: biopsy.id }),
     onJobStarted: async (job) => {
+      starting.remove();
       await showFollowup(null);
       showJob(job, { live: true });
+    },
+    // While the POST is on its way the last job's verdict is not the new job's: set aside.
+    onJobStarting: (biopsyId) => {
+      fill(starting.querySelector("p"), `Starting a repositioning to reference ${biopsyId}…`);
+      if (jobView) jobView.root.hidden = true;
+      placeholder.remove();
+      jobSlot.append(starting);
+    },
+    onJobNotStarted: () => {
+      starting.remove();
+      if (jobView) jobView.root.hidden = false;
+      else jobSlot.append(placeholder);
     },
   });
   let scene = null;
