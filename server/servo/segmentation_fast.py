@@ -59,6 +59,14 @@ def _median9(
     return v4
 
 
+def _median_at(r0: Any, r1: Any, r2: Any, j: int) -> Any:
+    """The median of the 3x3 window at column ``j`` of three padded rows (the row views
+    taken once per row by the caller, so that its loop over ``j`` vectorises)."""
+    return _median9(
+        r0[j], r0[j + 1], r0[j + 2], r1[j], r1[j + 1], r1[j + 2], r2[j], r2[j + 1], r2[j + 2]
+    )
+
+
 def _median3(p: Any, out: Any) -> None:
     """3x3 median of the edge-padded image ``p`` (nx + 2, ny + 2) into ``out`` (nx, ny)."""
     nx, ny = out.shape
@@ -68,17 +76,7 @@ def _median3(p: Any, out: Any) -> None:
         r2 = p[i + 2]
         o = out[i]
         for j in range(ny):
-            o[j] = _median9(
-                r0[j],
-                r0[j + 1],
-                r0[j + 2],
-                r1[j],
-                r1[j + 1],
-                r1[j + 2],
-                r2[j],
-                r2[j + 1],
-                r2[j + 2],
-            )
+            o[j] = _median_at(r0, r1, r2, j)
 
 
 def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
@@ -91,17 +89,7 @@ def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
         r1 = p[i + 1]
         r2 = p[i + 2]
         for j in range(ny):
-            m = _median9(
-                r0[j],
-                r0[j + 1],
-                r0[j + 2],
-                r1[j],
-                r1[j + 1],
-                r1[j + 2],
-                r2[j],
-                r2[j + 1],
-                r2[j + 2],
-            )
+            m = _median_at(r0, r1, r2, j)
             out[i, j] = valid[i, j] & (abs(r1[j + 1] - m) <= tolerance)
 
 
@@ -270,6 +258,7 @@ if available:
     mask_points = _jit(mask_points)
     _s = _jit(_s, inline=True)
     _median9 = _jit(_median9, inline=True)
+    _median_at = _jit(_median_at, inline=True)
     _median3 = _jit(_median3)
     _median_keep = _jit(_median_keep)
     _depth_image = _jit(_depth_image)
