@@ -98,12 +98,12 @@ class _PoseScene:
         cls, *, preset: str, sample: str, seed: int, realism: str, icp_params: Any = None
     ) -> _PoseScene:
         from server.devices.sim.rig import CalibrationError, SimulatedRig
-        from server.servo import segmentation_fast, surface_fast
+        from server.servo import kernels
         from server.servo.estimator import make_reference
         from server.servo.loop import platform_plane_hint
         from server.servo.segmentation import SegmentationParams
 
-        jit_s = surface_fast.warm_up() + segmentation_fast.warm_up()
+        jit_s = kernels.warm_up()  # every stage's, ICP's too: none compiles in a timed run
         rig = SimulatedRig(
             preset=preset,
             sample=sample,
