@@ -39,7 +39,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.geometry.pca import pca_frame
-from server.geometry.transforms import FloatArray
+from server.geometry.transforms import FloatArray, apply_T
 from server.servo import icp_fine, icp_normals, icp_scale_fast, nearest
 from server.servo.icp_fine import LatticeTarget
 from server.servo.icp_normals import incidence_cos
@@ -70,7 +70,23 @@ class IcpParams:
     max_iterations: tuple[int, ...] = (30, 30, 50)
     """Iterations per scale."""
     tukey_fraction: float = 0.5
-    """Tukey's k at each scale = this x the scale's correspondence distance."""
+    """Tukey's k at each coarse scale = this x the scale's correspondence distance."""
+    fine_tukey_mm: float = 0.01
+    """Tukey's k at the finest scale, at least; ``fine_tukey_sigmas`` robust sigmas of its
+    residuals where that is more (at most the coarse scales' rule). Where a scan samples the
+    surface between the reference's A-scans, a match on a crease (where the ant's segments
+    meet), an edge or a speckle outlier is off by 2-30 µm at the true pose, always to one
+    side; with k at 40 µm (half the distance, as the coarse scales) those pulled the pose
+    along its weakest direction, the ant's roll: 0.19° rms off over 12 placements within
+    20 µm and 0.3° of its reference (full preset, ``rig``; 0.13° on ideal data); at 10 µm
+    0.057° (0.058° ideal). 5 µm gave 0.10°, 20 µm 0.08°."""
+    fine_tukey_sigmas: float = 4.685
+    """Tukey's k at the finest scale in robust sigmas (1.4826 x the median |residual| of its
+    matches where it starts; 4.685: Tukey's constant, 95 % efficiency under Gaussian noise),
+    where that exceeds ``fine_tukey_mm``: a deformed sample's residuals spread over ±10-20 µm
+    by its deformation, and a 10 µm k fitted the part that moved least (the deformed branch
+    0.84° from the rigid motion of its material, where 40 µm gave 0.2°). An unchanged
+    sample's sigma is ~1 µm at ``rig``: the floor holds. 0: the floor alone."""
     max_incidence_deg: float = 45.0
     """Points whose normal leaves the scanner's axis by more are left out (steep faces, rim)
     unless that would leave fewer than ``min_kept_fraction`` of them."""
@@ -362,14 +378,44 @@ def _icp(
 ) -> tuple[FloatArray, float, float]:
     fitness = rmse = 0.0
     for dist, iters in stages:
+        k = _tukey_k(target, source, T, dist, params)
         if params.fast and params.cycle_chunk > 0:
-            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, params)
+            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, k, params)
         else:
-            T_new, fitness, rmse = _run(target, source, T, dist, iters, params)
+            T_new, fitness, rmse = _run(target, source, T, dist, iters, k, params)
         if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
             break
         T = T_new
     return T, fitness, rmse
+
+
+def _tukey_k(
+    target: Target,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    dist: float,
+    params: IcpParams,
+) -> float:
+    """Tukey's k of a scale that starts at ``T``: the coarse scales' ``tukey_fraction`` of
+    the distance; at the finest, ``fine_tukey_sigmas`` robust sigmas of the point-to-plane
+    residuals of its matches there, between ``fine_tukey_mm`` and the coarse rule."""
+    wide = params.tukey_fraction * dist
+    if dist > params.max_correspondence_mm[-1]:
+        return wide
+    if params.fine_tukey_sigmas <= 0.0:
+        return params.fine_tukey_mm
+    X = apply_T(T, np.asarray(source.points))
+    if isinstance(target, LatticeTarget):
+        r = target.residuals(X, dist_mm=dist)
+    else:
+        Q, N = np.asarray(target.points), np.asarray(target.normals)
+        d, j = cKDTree(Q).query(X, k=1, distance_upper_bound=dist)
+        ok = d < dist  # as Open3D's hybrid search: within the distance, strictly
+        r = np.einsum("ij,ij->i", X[ok] - Q[j[ok]], N[j[ok]])
+    if len(r) < 16:
+        return wide
+    sigma = 1.4826 * float(np.median(np.abs(r)))
+    return min(wide, max(params.fine_tukey_mm, params.fine_tukey_sigmas * sigma))
 
 
 def _run(
@@ -378,11 +424,11 @@ def _run(
     T: FloatArray,
     dist: float,
     iters: int,
+    k: float,
     params: IcpParams,
 ) -> tuple[FloatArray, float, float]:
-    """One Open3D call (or its kernel onto a ``LatticeTarget``): ``iters`` iterations at
-    most, or until the fitness and the residual stop changing (by 1e-9)."""
-    k = params.tukey_fraction * dist
+    """One Open3D call (or its kernel onto a ``LatticeTarget``) with Tukey's ``k``: ``iters``
+    iterations at most, or until the fitness and the residual stop changing (by 1e-9)."""
     if isinstance(target, LatticeTarget):
         return target.register(
             np.asarray(source.points), T, dist_mm=dist, iterations=iters, tukey_k=k
@@ -402,6 +448,7 @@ def _periodic(
     T: FloatArray,
     dist: float,
     iters: int,
+    k: float,
     params: IcpParams,
 ) -> tuple[FloatArray, float, float]:
     """``_run``'s result in fewer iterations where the scale ends periodic (``cycle_chunk``):
@@ -412,12 +459,12 @@ def _periodic(
     converges stops in the first call, as ``_run``, and the second ends where it began."""
     chunk = params.cycle_chunk
     if iters < params.cycle_min_first + chunk:
-        return _run(target, source, T, dist, iters, params)
+        return _run(target, source, T, dist, iters, k, params)
     first = iters - chunk * ((iters - params.cycle_min_first) // chunk)
-    T_a, fitness, rmse = _run(target, source, T, dist, first, params)
+    T_a, fitness, rmse = _run(target, source, T, dist, first, k, params)
     done = first
     while done < iters and fitness > 0.0:
-        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, params)
+        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, k, params)
         angle_deg, moved_mm = disagreement(T_a, T_b)
         # Back within 1e-5° and 10 nm: a cycle's return (to rounding), or a fixed point's
         # creep (Open3D's criteria stop on the fitness and the residual, while another call

@@ -88,6 +88,19 @@ class LatticeTarget:
             lb2.ravel()[order].astype(np.float64),
         )
 
+    def residuals(self, points_mm: npt.ArrayLike, *, dist_mm: float) -> FloatArray:
+        """Point-to-plane residuals of the points that have a match within ``dist_mm`` (the
+        nearest target point, as ``register`` matches): what Tukey's k is scaled by."""
+        X = np.ascontiguousarray(points_mm, dtype=np.float64)
+        off_i, off_j, off_lb2 = self.offsets(dist_mm)
+        corr = np.empty(len(X), np.int64)
+        x0, y0 = self.origin
+        dx, dy = self.step
+        _match(X, self.points, self.node, x0, y0, dx, dy, off_i, off_j, off_lb2, dist_mm**2, corr)
+        ok = corr >= 0
+        q = corr[ok]
+        return np.einsum("ij,ij->i", X[ok] - self.points[q], self.normals[q])
+
     def register(
         self,
         source_mm: npt.ArrayLike,
