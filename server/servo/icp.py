@@ -49,6 +49,9 @@ from server.servo.nearest import CellIndex
 _reg = o3d.pipelines.registration
 _NORMAL_MAX_NN = 30
 """Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
+_SIGMA_POINTS = 1500
+"""Source points (every k-th) the finest scale's residual sigma is measured on: the full
+preset's ~5 500 took 1.3 ms a scan, 3 % of the estimate."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -404,7 +407,8 @@ def _tukey_k(
         return wide
     if params.fine_tukey_sigmas <= 0.0:
         return params.fine_tukey_mm
-    X = apply_T(T, np.asarray(source.points))
+    P = np.asarray(source.points)
+    X = apply_T(T, P[:: max(1, len(P) // _SIGMA_POINTS)])  # a sigma needs no more
     if isinstance(target, LatticeTarget):
         r = target.residuals(X, dist_mm=dist)
     else:
