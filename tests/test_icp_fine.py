@@ -54,7 +54,7 @@ def test_the_kernel_gives_open3ds_registration(
     X[:, 2] += rng.normal(0.0, 0.0015, len(X))  # the scanner's depth noise
     T0 = _start(angle_deg, shift_mm)
     T_o3d, fit_o3d, rmse_o3d = _open3d(reference, X, T0, dist)
-    T, fit, rmse = target.register(X, T0, dist_mm=dist, iterations=30, tukey_k=0.5 * dist)
+    T, fit, rmse, _ = target.register(X, T0, dist_mm=dist, iterations=30, tukey_k=0.5 * dist)
     assert 0.5 < fit_o3d <= 1.0
     assert fit == fit_o3d  # the same correspondences
     assert rmse == pytest.approx(rmse_o3d, rel=1e-9, abs=1e-12)
@@ -70,14 +70,14 @@ def test_points_off_the_grid_or_out_of_reach_match_nothing(reference: ReferenceM
     X = np.vstack([X, far, [[np.nan, 0.0, 0.0]]])
     T0 = np.eye(4)
     T_o3d, fit_o3d, rmse_o3d = _open3d(reference, X[:-1], T0, 0.08)
-    T, fit, rmse = target.register(X[:-1], T0, dist_mm=0.08, iterations=30, tukey_k=0.04)
+    T, fit, rmse, _ = target.register(X[:-1], T0, dist_mm=0.08, iterations=30, tukey_k=0.04)
     assert fit == fit_o3d < 1.0
     assert disagreement(T, T_o3d)[0] < 1e-9
     assert rmse == pytest.approx(rmse_o3d, rel=1e-9)
     # Nothing in reach: no step, Open3D's zeros.
-    T, fit, rmse = target.register(far, T0, dist_mm=0.08, iterations=30, tukey_k=0.04)
+    T, fit, rmse, _ = target.register(far, T0, dist_mm=0.08, iterations=30, tukey_k=0.04)
     assert (fit, rmse) == (0.0, 0.0) and np.array_equal(T, T0)
-    _, fit, _ = target.register(X, T0, dist_mm=0.08, iterations=5, tukey_k=0.04)  # a NaN
+    _, fit, _, _ = target.register(X, T0, dist_mm=0.08, iterations=5, tukey_k=0.04)  # a NaN
     assert 0.5 < fit < 1.0
 
 

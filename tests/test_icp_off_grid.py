@@ -90,21 +90,23 @@ def test_the_ants_roll_at_rig_realism_over_placements_near_its_reference() -> No
 def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
     """Tukey's k at the finest scale follows the spread of its residuals: at the floor for
     residuals of a micrometre, wider (to the coarse rule at most) for a deformed sample's,
-    whose 10 µm k fitted the part that moved least."""
-    from server.servo.icp import IcpParams, _tukey_k
+    whose 10 µm k fitted the part that moved least; the fast path's kernel reads the same k
+    off its first matching as the full path's KD-tree does."""
+    from server.servo.icp import IcpParams, _run, _tukey_rule
 
     rng = np.random.default_rng(0)
     x, y = np.meshgrid(np.arange(60) * 0.02, np.arange(50) * 0.02, indexing="ij")
     Q = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(Q))
     target.normals = o3d.utility.Vector3dVector(np.tile([0.0, 0.0, -1.0], (len(Q), 1)))
+    lattice = LatticeTarget.of(Q, np.asarray(target.normals))
     p = IcpParams()
     for sigma_mm, expected in [(0.001, p.fine_tukey_mm), (0.006, 4.685 * 0.006), (0.05, 0.04)]:
         X = Q + np.column_stack([np.zeros((len(Q), 2)), rng.normal(0.0, sigma_mm, len(Q))])
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
-        k = _tukey_k(target, source, np.eye(4), 0.08, p)
+        rule = _tukey_rule(source, 0.08, p)
+        k = _run(target, source, np.eye(4), 0.08, 1, rule, p)[3]
         assert k == pytest.approx(expected, rel=0.12), (sigma_mm, k)
-        lattice = LatticeTarget.of(Q, np.asarray(target.normals))
-        if lattice is not None:  # the fast path's residuals: the same matches, the same k
-            assert _tukey_k(lattice, source, np.eye(4), 0.08, p) == pytest.approx(k, rel=1e-9)
-    assert _tukey_k(target, source, np.eye(4), 0.2, p) == 0.5 * 0.2  # a coarse scale
+        if lattice is not None:  # numba present: the fast path's kernel
+            assert _run(lattice, source, np.eye(4), 0.08, 1, rule, p)[3] == pytest.approx(k)
+    assert _tukey_rule(source, 0.2, p).k == 0.5 * 0.2 and _tukey_rule(source, 0.2, p).sigmas == 0

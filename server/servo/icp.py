@@ -50,8 +50,7 @@ _reg = o3d.pipelines.registration
 _NORMAL_MAX_NN = 30
 """Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
 _SIGMA_POINTS = 1500
-"""Source points (every k-th) the finest scale's residual sigma is measured on: the full
-preset's ~5 500 took 1.3 ms a scan, 3 % of the estimate."""
+"""Source points (every k-th) the finest scale's residual sigma is measured on."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -381,45 +380,52 @@ def _icp(
 ) -> tuple[FloatArray, float, float]:
     fitness = rmse = 0.0
     for dist, iters in stages:
-        k = _tukey_k(target, source, T, dist, params)
+        rule = _tukey_rule(source, dist, params)
         if params.fast and params.cycle_chunk > 0:
-            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, k, params)
+            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, rule, params)
         else:
-            T_new, fitness, rmse = _run(target, source, T, dist, iters, k, params)
+            T_new, fitness, rmse, _ = _run(target, source, T, dist, iters, rule, params)
         if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
             break
         T = T_new
     return T, fitness, rmse
 
 
-def _tukey_k(
-    target: Target,
-    source: o3d.geometry.PointCloud,
-    T: FloatArray,
-    dist: float,
-    params: IcpParams,
-) -> float:
-    """Tukey's k of a scale that starts at ``T``: the coarse scales' ``tukey_fraction`` of
-    the distance; at the finest, ``fine_tukey_sigmas`` robust sigmas of the point-to-plane
-    residuals of its matches there, between ``fine_tukey_mm`` and the coarse rule."""
+@dataclasses.dataclass(frozen=True)
+class Tukey:
+    """Tukey's k of one ICP scale: ``k``; or, where ``sigmas`` > 0 (the finest scale), that
+    many robust sigmas of its residuals where it starts, within ``floor`` and ``k``."""
+
+    k: float
+    floor: float = 0.0
+    sigmas: float = 0.0
+    stride: int = 1
+    """Every ``stride``-th source point's residual counts (a sigma needs no more)."""
+
+
+def _tukey_rule(source: o3d.geometry.PointCloud, dist: float, params: IcpParams) -> Tukey:
+    """The coarse scales' ``tukey_fraction`` of the distance; at the finest, between
+    ``fine_tukey_mm`` and that, ``fine_tukey_sigmas`` robust sigmas of its residuals."""
     wide = params.tukey_fraction * dist
     if dist > params.max_correspondence_mm[-1]:
-        return wide
+        return Tukey(wide)
     if params.fine_tukey_sigmas <= 0.0:
-        return params.fine_tukey_mm
-    P = np.asarray(source.points)
-    X = apply_T(T, P[:: max(1, len(P) // _SIGMA_POINTS)])  # a sigma needs no more
-    if isinstance(target, LatticeTarget):
-        r = target.residuals(X, dist_mm=dist)
-    else:
-        Q, N = np.asarray(target.points), np.asarray(target.normals)
-        d, j = cKDTree(Q).query(X, k=1, distance_upper_bound=dist)
-        ok = d < dist  # as Open3D's hybrid search: within the distance, strictly
-        r = np.einsum("ij,ij->i", X[ok] - Q[j[ok]], N[j[ok]])
-    if len(r) < 16:
-        return wide
-    sigma = 1.4826 * float(np.median(np.abs(r)))
-    return min(wide, max(params.fine_tukey_mm, params.fine_tukey_sigmas * sigma))
+        return Tukey(params.fine_tukey_mm)
+    stride = max(1, len(source.points) // _SIGMA_POINTS)
+    return Tukey(wide, params.fine_tukey_mm, params.fine_tukey_sigmas, stride)
+
+
+def _sigma_k(target: o3d.geometry.PointCloud, X: FloatArray, rule: Tukey, dist: float) -> float:
+    """``rule``'s k for the points ``X`` (moved by the start) onto an Open3D cloud: the same
+    matches and spread as ``icp_fine``'s kernel takes off its first matching."""
+    Q, N = np.asarray(target.points), np.asarray(target.normals)
+    Y = X[:: rule.stride]
+    d, j = cKDTree(Q).query(Y, k=1, distance_upper_bound=dist)
+    ok = d < dist  # as Open3D's hybrid search: within the distance, strictly
+    if np.count_nonzero(ok) < 16:
+        return rule.k
+    r = np.abs(np.einsum("ij,ij->i", Y[ok] - Q[j[ok]], N[j[ok]]))
+    return min(rule.k, max(rule.floor, rule.sigmas * 1.4826 * float(np.median(r))))
 
 
 def _run(
@@ -428,22 +434,32 @@ def _run(
     T: FloatArray,
     dist: float,
     iters: int,
-    k: float,
+    tukey: Tukey,
     params: IcpParams,
-) -> tuple[FloatArray, float, float]:
-    """One Open3D call (or its kernel onto a ``LatticeTarget``) with Tukey's ``k``: ``iters``
-    iterations at most, or until the fitness and the residual stop changing (by 1e-9)."""
+) -> tuple[FloatArray, float, float, float]:
+    """One Open3D call (or its kernel onto a ``LatticeTarget``) with Tukey's k by ``tukey``:
+    ``iters`` iterations at most, or until the fitness and the residual stop changing (by
+    1e-9); also the k it took."""
+    P = np.asarray(source.points)
     if isinstance(target, LatticeTarget):
         return target.register(
-            np.asarray(source.points), T, dist_mm=dist, iterations=iters, tukey_k=k
+            P,
+            T,
+            dist_mm=dist,
+            iterations=iters,
+            tukey_k=tukey.k,
+            k_sigmas=tukey.sigmas,
+            k_floor=tukey.floor,
+            k_stride=tukey.stride,
         )
+    k = tukey.k if tukey.sigmas <= 0.0 else _sigma_k(target, apply_T(T, P), tukey, dist)
     estimation = _reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=k))
     criteria = _reg.ICPConvergenceCriteria(
         relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
     )
     res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
     T_new = np.asarray(res.transformation, dtype=np.float64).copy()
-    return T_new, float(res.fitness), float(res.inlier_rmse)
+    return T_new, float(res.fitness), float(res.inlier_rmse), k
 
 
 def _periodic(
@@ -452,7 +468,7 @@ def _periodic(
     T: FloatArray,
     dist: float,
     iters: int,
-    k: float,
+    tukey: Tukey,
     params: IcpParams,
 ) -> tuple[FloatArray, float, float]:
     """``_run``'s result in fewer iterations where the scale ends periodic (``cycle_chunk``):
@@ -463,12 +479,13 @@ def _periodic(
     converges stops in the first call, as ``_run``, and the second ends where it began."""
     chunk = params.cycle_chunk
     if iters < params.cycle_min_first + chunk:
-        return _run(target, source, T, dist, iters, k, params)
+        return _run(target, source, T, dist, iters, tukey, params)[:3]
     first = iters - chunk * ((iters - params.cycle_min_first) // chunk)
-    T_a, fitness, rmse = _run(target, source, T, dist, first, k, params)
+    T_a, fitness, rmse, k = _run(target, source, T, dist, first, tukey, params)
+    fixed = Tukey(k)  # the chunks after the first go on with its k
     done = first
     while done < iters and fitness > 0.0:
-        T_b, fit_b, rmse_b = _run(target, source, T_a, dist, chunk, k, params)
+        T_b, fit_b, rmse_b, _ = _run(target, source, T_a, dist, chunk, fixed, params)
         angle_deg, moved_mm = disagreement(T_a, T_b)
         # Back within 1e-5° and 10 nm: a cycle's return (to rounding), or a fixed point's
         # creep (Open3D's criteria stop on the fitness and the residual, while another call

@@ -88,19 +88,6 @@ class LatticeTarget:
             lb2.ravel()[order].astype(np.float64),
         )
 
-    def residuals(self, points_mm: npt.ArrayLike, *, dist_mm: float) -> FloatArray:
-        """Point-to-plane residuals of the points that have a match within ``dist_mm`` (the
-        nearest target point, as ``register`` matches): what Tukey's k is scaled by."""
-        X = np.ascontiguousarray(points_mm, dtype=np.float64)
-        off_i, off_j, off_lb2 = self.offsets(dist_mm)
-        corr = np.empty(len(X), np.int64)
-        x0, y0 = self.origin
-        dx, dy = self.step
-        _match(X, self.points, self.node, x0, y0, dx, dy, off_i, off_j, off_lb2, dist_mm**2, corr)
-        ok = corr >= 0
-        q = corr[ok]
-        return np.einsum("ij,ij->i", X[ok] - self.points[q], self.normals[q])
-
     def register(
         self,
         source_mm: npt.ArrayLike,
@@ -109,15 +96,22 @@ class LatticeTarget:
         dist_mm: float,
         iterations: int,
         tukey_k: float,
+        k_sigmas: float = 0.0,
+        k_floor: float = 0.0,
+        k_stride: int = 1,
         relative_fitness: float = 1e-9,
         relative_rmse: float = 1e-9,
-    ) -> tuple[FloatArray, float, float]:
+    ) -> tuple[FloatArray, float, float, float]:
         """Open3D's ``registration_icp`` of ``source_mm`` onto this target from ``T_init``:
-        (transformation, fitness, inlier rmse)."""
+        (transformation, fitness, inlier rmse, Tukey's k). ``k_sigmas`` > 0: k is that many
+        robust sigmas (1.4826 x the median |point-to-plane residual|) of the matches at the
+        start, of every ``k_stride``-th source point, within ``k_floor`` and ``tukey_k``
+        (``tukey_k`` where fewer than 16 of them match): read off the first matching, which
+        the loop makes anyway."""
         X = np.ascontiguousarray(source_mm, dtype=np.float64)
         T = np.ascontiguousarray(T_init, dtype=np.float64).copy()
         off_i, off_j, off_lb2 = self.offsets(dist_mm)
-        stats = np.zeros(2)
+        stats = np.array([0.0, 0.0, float(k_sigmas), float(k_floor), float(max(1, k_stride))])
         _register(
             X.copy(),  # moved in place, iteration after iteration, as Open3D's copy
             self.points,
@@ -139,7 +133,7 @@ class LatticeTarget:
             np.empty(len(X), np.int64),
             stats,
         )
-        return T, float(stats[0]), float(stats[1])
+        return T, float(stats[0]), float(stats[1]), float(stats[2])
 
 
 def _transform(X: FloatArray, T: FloatArray) -> None:
@@ -259,6 +253,31 @@ def _step(X: FloatArray, Q: FloatArray, N: FloatArray, corr: IntArray, k: float)
     return T
 
 
+def _sigma_k(
+    X: FloatArray,
+    Q: FloatArray,
+    N: FloatArray,
+    corr: IntArray,
+    stride: int,
+    sigmas: float,
+    floor: float,
+    cap: float,
+) -> float:
+    """Tukey's k from the matches' spread: ``sigmas`` x 1.4826 x the median |residual| of
+    every ``stride``-th point's match, within [floor, cap]; ``cap`` for fewer than 16."""
+    r = np.empty((X.shape[0] + stride - 1) // stride)
+    m = 0
+    for p in range(0, X.shape[0], stride):
+        q = corr[p]
+        if q >= 0:
+            e = (X[p, 0] - Q[q, 0]) * N[q, 0] + (X[p, 1] - Q[q, 1]) * N[q, 1]
+            r[m] = abs(e + (X[p, 2] - Q[q, 2]) * N[q, 2])
+            m += 1
+    if m < 16:
+        return cap
+    return min(cap, max(floor, sigmas * 1.4826 * np.median(r[:m])))
+
+
 def _register(
     X: FloatArray,
     Q: FloatArray,
@@ -281,10 +300,12 @@ def _register(
     stats: FloatArray,
 ) -> None:
     """``RegistrationICP``'s loop; ``T`` (the start) becomes the result, ``stats`` its
-    (fitness, inlier rmse)."""
+    (fitness, inlier rmse, k) from (-, -, k's sigmas, floor, stride: ``register``)."""
     n = X.shape[0]
     _transform(X, T)
     count, error2 = _match(X, Q, node, x0, y0, dx, dy, off_i, off_j, off_lb2, r2, corr)
+    if stats[2] > 0.0:
+        k = _sigma_k(X, Q, N, corr, int(stats[4]), stats[2], stats[3], k)
     fitness = count / n if count > 0 else 0.0
     rmse = math.sqrt(error2 / count) if count > 0 else 0.0
     for _ in range(iterations):
@@ -300,6 +321,7 @@ def _register(
             break
     stats[0] = fitness
     stats[1] = rmse
+    stats[2] = k
 
 
 def _jit_nrt(func: Any) -> Any:
@@ -317,6 +339,7 @@ if available:
     _transform = _jit(_transform)
     _match = _jit(_match)
     _step = _jit_nrt(_step)
+    _sigma_k = _jit_nrt(_sigma_k)
     _register = _jit_nrt(_register)
 
 
