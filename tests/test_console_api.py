@@ -38,6 +38,7 @@ CONSOLE_ROUTES: dict[tuple[str, str], str | None] = {
     ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/slices"): "viewer",
     ("GET", "/api/v1/biopsies/{biopsy_id}/comparison/map"): "viewer",
     ("POST", "/api/v1/scene/followup"): "lims",
+    ("GET", "/api/v1/scene/followup"): "viewer",
 }
 
 
@@ -225,6 +226,7 @@ def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
     colors = np.asarray(handle.colors)
     points = np.asarray(handle.points)
     assert colors.shape == points.shape and colors.dtype == np.uint8
+    assert api.get("/api/v1/scene/followup", role="viewer").json() == {"biopsy_id": fu}
     n_points = api.get(f"/api/v1/biopsies/{fu}", role="viewer").json()["n_points"]
     assert len(points) == min(n_points, scene.max_points)
     # Back in place: nearly every point is unchanged, i.e. the dark end of viridis.
@@ -232,6 +234,7 @@ def test_followup_cloud_in_the_scene_by_distance(api: Api) -> None:
     r = api.post("/api/v1/scene/followup", role="lims", json={"biopsy_id": None})
     assert r.status_code == 204
     assert not handle.visible
+    assert api.get("/api/v1/scene/followup", role="viewer").json() == {"biopsy_id": None}
 
 
 def test_an_iterations_point_counts_are_a_biopsys(api: Api) -> None:

@@ -8,7 +8,7 @@ import { fill, h } from "./dom.js";
 import { TERMINAL } from "./format.js";
 import { JobView } from "./jobview.js";
 import { RecordsPanel } from "./records.js";
-import { scenePanel, setFollowupLegend } from "./scene.js";
+import { scenePanel, syncFollowupLegend } from "./scene.js";
 
 export function mountConsole(container, app) {
   const left = h("div", { class: "col-left" });
@@ -31,7 +31,7 @@ export function mountConsole(container, app) {
     if (!app.allows("lims")) return;
     try {
       await post("scene/followup", { biopsy_id: biopsyId });
-      setFollowupLegend(scene, biopsyId ? await get(`biopsies/${biopsyId}/comparison`) : null);
+      await syncFollowupLegend(scene);
     } catch {
       // the 3D view may be off (503): the plots and tables still tell the story
     }

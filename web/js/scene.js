@@ -1,6 +1,7 @@
 // The 3D view: the viser scene, served by the app under /viewer/ (same origin, the session
 // cookie admits it), in an iframe, its camera framed by the server.
 
+import { get } from "./api.js";
 import { h } from "./dom.js";
 import { num } from "./format.js";
 
@@ -23,6 +24,17 @@ export function setFollowupLegend(panel, comparison) {
   li.dataset.scaleUm = String(top);
 }
 
+/** The legend as the server's scene is now: the scene outlives the page, so a console opened
+ * (or reloaded) after a job drew its follow-up asks which one is shown and its scale. */
+export async function syncFollowupLegend(panel) {
+  try {
+    const { biopsy_id: id } = await get("scene/followup");
+    setFollowupLegend(panel, id ? await get(`biopsies/${id}/comparison`) : null);
+  } catch {
+    // no answer: the legend stays as it was (the plots and tables still tell the story)
+  }
+}
+
 /** A panel with the scene. */
 export function scenePanel() {
   // The server frames the camera (on the reference cloud once there is one, else on the
@@ -38,7 +50,7 @@ export function scenePanel() {
       frame.hidden = true;
     }
   });
-  return h("section", { class: "panel scene-panel" }, h("h2", {}, "3D view"), frame,
+  const panel = h("section", { class: "panel scene-panel" }, h("h2", {}, "3D view"), frame,
     h("ul", { class: "legend" }, LEGEND.map(([cls, text], i) =>
       h("li", { dataset: { legend: cls.replace("swatch-", "") }, hidden: i === FOLLOWUP },
         h("span", { class: `swatch ${cls}` }), text))),
@@ -47,4 +59,6 @@ export function scenePanel() {
       "(box), the reference and current sample frames (axes) and the platform. Drag to turn, ",
       "scroll to zoom; Reset View frames the reference."),
     note);
+  syncFollowupLegend(panel);
+  return panel;
 }

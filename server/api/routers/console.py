@@ -43,6 +43,8 @@ FOLLOWUP_NODE = "/followup/cloud"
 FOLLOWUP_POINT_SIZE_MM = 0.045
 """A little larger than the live cloud's points, so that it covers them where they overlap."""
 _followup_handles: weakref.WeakKeyDictionary[LiveScene, Any] = weakref.WeakKeyDictionary()
+#: The follow-up each scene shows: the scene outlives a page, so a reloaded console asks.
+_followup_shown: weakref.WeakKeyDictionary[LiveScene, int] = weakref.WeakKeyDictionary()
 
 
 class Session(schemas.Response):
@@ -187,6 +189,7 @@ async def show_followup(body: FollowupShown, ctx: Ctx, user: Lims) -> Response:
     if body.biopsy_id is None:
         if handle is not None:
             handle.visible = False
+        _followup_shown.pop(scene, None)
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     points, colors = await run_in_threadpool(_coloured_followup, ctx, body.biopsy_id)
     if handle is None:
@@ -198,7 +201,25 @@ async def show_followup(body: FollowupShown, ctx: Ctx, user: Lims) -> Response:
         handle.points = points
         handle.colors = colors
     handle.visible = True
+    _followup_shown[scene] = body.biopsy_id
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+class SceneFollowup(schemas.Response):
+    """What the 3D view shows of the follow-ups."""
+
+    biopsy_id: int | None = Field(
+        description="the follow-up biopsy shown coloured by distance; null: none shown"
+    )
+
+
+@router.get("/scene/followup", response_model=SceneFollowup)
+def get_scene_followup(ctx: Ctx, user: Viewer) -> SceneFollowup:
+    """The follow-up the 3D view shows now (``biopsy_id``), or null: none, or no 3D view on
+    this server. A console opened after the job that showed it reads its legend from here.
+    Role: viewer."""
+    shown = _followup_shown.get(ctx.scene) if ctx.scene is not None else None
+    return SceneFollowup(biopsy_id=shown)
 
 
 def _coloured_followup(ctx: Ctx, biopsy_id: int) -> tuple[np.ndarray, np.ndarray]:
