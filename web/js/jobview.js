@@ -7,16 +7,13 @@ import { COLORS, LineChart, PathChart } from "./charts.js";
 import { h, fill } from "./dom.js";
 import { allows, criterionWords, degrees, meanStdAbs, micrometres, num, stateWords, TERMINAL,
   when } from "./format.js";
-import { confirmMove } from "./dialog.js";
 import { remedyBox } from "./remedy.js";
+import { retriesFor } from "./retry.js";
 
 const AXES = ["x", "y", "z"];
 // One unit per quantity on this screen: errors in µm, positions in mm, angles in °.
 const errorUnit = () => ["µm", 1000];
 const speedUnit = () => ["mm/s", 1];
-/** The fields of a job's params that a new RepositionRequest takes (for "try again"). */
-const REQUEST_FIELDS = ["method", "lambda_t", "lambda_r", "control_step_s", "tol_t_mm", "tol_r_deg",
-  "k_converged", "convergence", "k_diverging", "max_iterations", "min_points", "strategy"];
 const norms = (e) => [Math.hypot(...e.slice(0, 3)), Math.hypot(...e.slice(3, 6))];
 
 function gainWords(name, g) {
@@ -287,26 +284,10 @@ export class JobView {
       fill(this.remedy);
       return;
     }
-    const retry = this.onRetry && allows(this.session.role, "lims") ? {
-      label: "Try again with the same settings",
-      run: async () => {
-        const body = Object.fromEntries(REQUEST_FIELDS.filter((f) => job.params[f] !== undefined &&
-          job.params[f] !== null).map((f) => [f, job.params[f]]));
-        const go = await confirmMove({
-          title: `Reposition to reference ${job.biopsy_id} again?`,
-          lines: [`A new job with job ${job.id}'s settings: the robot moves the sample step by ` +
-            "step toward the reference's pose. The emergency stop (top right) halts it at any time."],
-          pairs: [["Method", String(job.params.method ?? "–")],
-            ["Tolerance", job.params.tol_t_mm == null ? "the method's default"
-              : `${micrometres(job.params.tol_t_mm)}, ${degrees(job.params.tol_r_deg)}`],
-            ["Most iterations", String(job.params.max_iterations ?? "–")]],
-          confirm: "Reposition again",
-        });
-        if (go) this.onRetry(job.biopsy_id, body);
-      },
-    } : null;
+    const retries = this.onRetry && allows(this.session.role, "lims")
+      ? retriesFor(job, this.onRetry) : {};
     fill(this.remedy, remedyBox(this.app, { text: job.reason ?? stateWords(job.state),
-      retry, repeat: false }));
+      retries, params: job.params, repeat: false }));
   }
 
   renderTable() {
