@@ -69,6 +69,7 @@ REQUIRED: dict[tuple[str, str], str | None] = {
     ("DELETE", "/api/v1/session"): None,
     ("GET", "/api/v1/biopsies/{biopsy_id}/grid"): "viewer",
     ("POST", "/api/v1/scene/followup"): "lims",
+    ("GET", "/api/v1/scene/followup"): "viewer",
 }
 PROTECTED = sorted((k, v) for k, v in REQUIRED.items() if v is not None)
 
