@@ -12,6 +12,7 @@ from typing import Annotated, Any
 
 import sqlalchemy as sa
 from fastapi import Depends, Path, Query, Request
+from fastapi.routing import APIRoute
 from sqlalchemy.orm import Session
 
 from server.api.auth import Principal, TokenCache, Viewer
@@ -19,7 +20,7 @@ from server.api.devices import MeshLibrary, Rig
 from server.api.events import Broadcaster
 from server.api.jobs import JobRunner
 from server.api.metrics import Metrics
-from server.api.problems import ProblemError, not_found
+from server.api.problems import FieldError, ProblemError, not_found
 from server.api.scene import LiveScene
 from server.api.settings import Settings
 from server.servo.segmentation import SegmentationParams
@@ -177,10 +178,50 @@ class PageParams:
     limit: int
 
 
+def _query_names(route: APIRoute) -> frozenset[str]:
+    """The query parameters ``route`` declares, its dependencies' included (a walk of a few
+    nodes: not worth a cache, and routes are not hashable)."""
+    names: set[str] = set()
+    todo = [route.dependant]
+    while todo:
+        d = todo.pop()
+        names.update(p.alias for p in d.query_params)
+        todo.extend(d.dependencies)
+    return frozenset(names)
+
+
+def refuse_unknown_query(request: Request) -> None:
+    """A 422 problem naming each query parameter the route does not take: a list filtered
+    by a misspelt or unsupported parameter would otherwise answer everything, unfiltered."""
+    route = request.scope.get("route")
+    if not isinstance(route, APIRoute):
+        return
+    known = _query_names(route)
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        raise ProblemError(
+            422,
+            f"unknown query parameter{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(repr(n) for n in unknown)}; this route takes "
+            f"{', '.join(sorted(known)) or 'none'}",
+            kind="validation",
+            errors=[
+                FieldError(
+                    field=f"query.{n}",
+                    message="not a parameter of this route",
+                    type="extra_forbidden",
+                )
+                for n in unknown
+            ],
+        )
+
+
 async def page_params(  # async: no worker thread for it (see get_ctx)
+    request: Request,
     offset: Annotated[int, Query(ge=0, le=10**9, description="items to skip")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000, description="items per page")] = 100,
 ) -> PageParams:
+    refuse_unknown_query(request)  # every list: an ignored filter would answer all rows
     return PageParams(offset=offset, limit=limit)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import sqlalchemy as sa
 from fastapi import APIRouter, Query, Response, status
 from pydantic import ValidationError
 
@@ -51,12 +52,29 @@ def list_patients(
     user: Lims,
     paging: Paging,
     external_id: Annotated[
-        str | None, Query(max_length=128, description="only the patient with this LIMS id")
+        str | None,
+        Query(
+            max_length=128,
+            description="only the patient with exactly this LIMS id (case-sensitive: the "
+            "idempotent lookup before a registration)",
+        ),
+    ] = None,
+    q: Annotated[
+        str | None,
+        Query(
+            min_length=1,
+            max_length=128,
+            description="search: only patients whose LIMS id contains this text, ignoring "
+            "case ('a1' finds PAT-A1 and pat-0a12)",
+        ),
     ] = None,
 ) -> dict[str, object]:
-    """Patients, newest first (the latest registered first); ``external_id`` finds one.
-    Role: lims."""
+    """Patients, newest first (the latest registered first); ``external_id`` finds one by
+    its exact id, ``q`` searches the ids. An unknown query parameter is refused (422), not
+    ignored. Role: lims."""
     where = [] if external_id is None else [Patient.external_id == external_id]
+    if q is not None:  # autoescape: % and _ in a LIMS id are letters, not wildcards
+        where.append(sa.func.lower(Patient.external_id).contains(q.lower(), autoescape=True))
     return newest_page(session, Patient, *where, paging=paging)
 
 
