@@ -266,7 +266,10 @@ class Biopsy(Response):
         "points a comparison counts): its one point count"
     )
     quality: BiopsyQuality
-    device_settings: dict[str, Any]
+    device_settings: dict[str, Any] = Field(
+        description="the scan's settings (FOV, voxel size, preset, drivers, the pose "
+        "method); its segmentation parameters at GET /biopsies/{id}/segmentation"
+    )
     volume_sha256: str
     cloud_sha256: str
     rig_id: str = Field(description="the rig it was acquired on")
@@ -475,12 +478,23 @@ class Job(Response):
         description="the follow-up biopsy acquired on convergence (None before, or with "
         "acquire_followup false)"
     )
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(
+        description="the request's settings as the job runs them (the defaults in force "
+        "filled in: tolerances, strategy); every internal one at GET /jobs/{id}/settings"
+    )
     created_at: dt.datetime
     started_at: dt.datetime | None
     ended_at: dt.datetime | None
     created_by: str
     rig_id: str = Field(description="the rig that runs it")
+
+
+class JobSettings(Response):
+    job_id: int
+    settings: dict[str, Any] = Field(
+        description="advanced: every setting of the job's loop (ServoParams), the fast "
+        "strategy's tuning under 'fast'"
+    )
 
 
 class TraceRow(Response):

@@ -42,6 +42,7 @@ from server.api.job_records import device_settings
 from server.api.openapi_doc import BINARY, binary_content, negotiated_media_type
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.api.routers.robot import limit_warning
+from server.api.segmentation_schema import SegmentationParamsIn
 from server.api.slices import SliceAxis, SliceCache
 from server.devices.interfaces import DeviceError
 from server.geometry.transforms import T_to_pose
@@ -82,6 +83,11 @@ def quality_out(stored: dict[str, Any]) -> schemas.BiopsyQuality:
     return schemas.BiopsyQuality(n_pca_points=figures.pop("n_points", None), **figures)
 
 
+#: Device settings kept out of a biopsy's answer (GET …/segmentation gives them): pipeline
+#: tuning an integrator neither sets nor needs to read.
+ADVANCED_SETTINGS = frozenset({"segmentation_params"})
+
+
 def biopsy_out(b: Biopsy) -> schemas.Biopsy:
     return schemas.Biopsy(
         id=b.id,
@@ -96,7 +102,9 @@ def biopsy_out(b: Biopsy) -> schemas.Biopsy:
         pose_method=(b.device_settings or {}).get("method"),
         n_points=b.n_points,
         quality=quality_out(b.quality or {}),
-        device_settings=b.device_settings,
+        device_settings={
+            k: v for k, v in (b.device_settings or {}).items() if k not in ADVANCED_SETTINGS
+        },
         volume_sha256=b.volume_sha256,
         cloud_sha256=b.cloud_sha256,
         rig_id=b.rig_id,
@@ -317,6 +325,23 @@ def _bulk_file(
 
 def _attachment(filename: str) -> dict[str, str]:
     return {"Content-Disposition": f'attachment; filename="{filename}"'}
+
+
+@router.get(
+    "/biopsies/{biopsy_id}/segmentation",
+    response_model=SegmentationParamsIn,
+    responses=openapi_problem_responses(404, 409),
+)
+def get_biopsy_segmentation(biopsy_id: Id, session: DbSession, user: Viewer) -> dict[str, object]:
+    """Advanced: the surface segmentation parameters of a biopsy: those a reference was
+    segmented with (kept in its device settings), for a follow-up its reference's (the loop
+    segments every scan with them), else its sample's in force. 409 when the stored set no
+    longer fits the pipeline. Role: viewer."""
+    biopsy = load_biopsy(session, biopsy_id)
+    reference = biopsy
+    if biopsy.reference_biopsy_id is not None:
+        reference = repo.get_biopsy(session, biopsy.reference_biopsy_id) or biopsy
+    return sample_segmentation(biopsy.sample, reference=reference).to_dict()
 
 
 @router.get(

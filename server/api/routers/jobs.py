@@ -46,6 +46,9 @@ TRACE_ROW_BYTES = 4096
 
 
 def job_out(job: ServoJob) -> schemas.Job:
+    # The request's own settings (as the job ran them: defaults filled in); the internal
+    # ones (the fast strategy's tuning, the estimate gate's bounds) at GET …/settings.
+    asked = schemas.RepositionRequest.model_fields
     return schemas.Job(
         id=job.id,
         state=job.state,
@@ -54,7 +57,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         error=job.error,
         biopsy_id=job.reference_biopsy_id,
         followup_biopsy_id=job.followup_biopsy_id,
-        params=job.params,
+        params={k: v for k, v in job.params.items() if k in asked},
         created_at=job.created_at,
         started_at=job.started_at,
         ended_at=job.ended_at,
@@ -187,6 +190,16 @@ async def get_job(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.Job:
     if held is not None:
         return job_out(held.view)
     return job_out(await run_in_threadpool(_read_job, ctx, job_id))
+
+
+@router.get("/jobs/{job_id}/settings", response_model=schemas.JobSettings)
+async def get_job_settings(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.JobSettings:
+    """Advanced: every setting the job's loop ran with, the request's and the internal ones
+    (the fast strategy's tuning, the estimate gate's bounds) that ``params`` leaves out.
+    Role: viewer."""
+    held = ctx.runner.held(job_id)
+    job = held.view if held is not None else await run_in_threadpool(_read_job, ctx, job_id)
+    return schemas.JobSettings(job_id=job.id, settings=job.params)
 
 
 _CSV_AXES = ("x", "y", "z")
