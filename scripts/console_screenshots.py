@@ -109,6 +109,7 @@ def pages(server: LiveServer, ids: dict[str, int], out: Path) -> Iterator[None]:
             page.get_by_role("heading", name="Recent jobs").wait_for()
             shoot(page, out, "monitor", w, h)
             page.locator(".banner-clear").click()
+            page.get_by_role("button", name="Clear the fault").click()  # it asks first
             page.wait_for_selector(".banner[data-state=warn]")
             page.goto(f"{server.url}/#/biopsies/{ids['followup']}")
             page.locator("img.slice-img[data-loaded]").first.wait_for()

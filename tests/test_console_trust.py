@@ -253,7 +253,10 @@ def test_records_choose_nothing_search_thumbnails_one_count_and_a_limit_warning(
     assert page.locator("input[name=reference]:checked").count() == 0
     assert page.get_by_text("Choose a sample.").is_visible()
     page.get_by_label("Find a patient (LIMS id)").fill("rec-0002")
-    assert page.locator("ul[aria-label=patients] button").all_inner_texts() == ["PAT-REC-0002"]
+    shown = page.locator("ul[aria-label=patients] button .choice-id").all_inner_texts()
+    assert shown == ["PAT-REC-0002"]
+    meta = page.locator("ul[aria-label=patients] button .choice-meta").all_inner_texts()
+    assert len(meta) == 1 and meta[0].startswith("registered ")  # when, on the button
     page.get_by_label("Find a patient (LIMS id)").fill("")
 
     page.get_by_role("button", name="PAT-REC-0001").click()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import re
 import threading
 
 import numpy as np
@@ -167,6 +168,9 @@ def test_target_outside_workspace_fails_without_faulting_the_robot() -> None:
     result = make_loop(rig, [4.0, 4.5, 16.0, 0.0, 0.0, 0.0], calib=CalibrationError()).run()
     assert result.state == "failed"
     assert "workspace" in result.reason
+    # The axis beyond its travel in words and units, not an array of six numbers.
+    assert re.search(r"Z would be -?\d+\.\d{3} mm \(limits -?[\d.]+ to [\d.]+ mm\)", result.reason)
+    assert "q = [" not in result.reason, result.reason
     assert rig.hexapod.fault is None  # clipped by the controller, never refused by the robot
     assert rig.hexapod.limits.contains(rig.hexapod.q())
 

@@ -162,6 +162,17 @@ class HexapodLimits:
         qa = np.asarray(q, dtype=np.float64)
         return bool(np.all(qa >= np.asarray(self.q_min)) and np.all(qa <= np.asarray(self.q_max)))
 
+    def beyond_words(self, q: npt.ArrayLike) -> list[str]:
+        """Each axis of ``q`` outside its travel, in words: "W would be 30.3° (limits −30 to
+        30°)"."""
+        qa = np.asarray(q, dtype=np.float64)
+        return [
+            f"{axis} would be {qa[i]:.3f} {unit} (limits {self.q_min[i]:g} to "
+            f"{self.q_max[i]:g} {unit})"
+            for i, (axis, unit) in enumerate(zip("XYZUVW", ("mm",) * 3 + ("°",) * 3, strict=True))
+            if not self.q_min[i] <= qa[i] <= self.q_max[i]
+        ]
+
 
 @runtime_checkable
 class Hexapod(Protocol):

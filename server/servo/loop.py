@@ -544,10 +544,11 @@ class ServoLoop:
                 "the sample is too far from its reference pose for this rig: re-mount it closer "
                 "to where the reference was taken, or home the robot and start again"
             )
+        beyond = self.hexapod.limits.beyond_words(q)
         return (
-            "the next step would leave the hexapod's workspace (an axis is at its travel "
-            f"limit, q = {np.array2string(np.asarray(q), precision=2)}); home the robot, "
-            "re-mount the sample closer to its reference pose and start again"
+            "the next step would leave the hexapod's workspace ("
+            + ("; ".join(beyond) or "an axis at its travel limit")
+            + "); home the robot, re-mount the sample closer to its reference pose and start again"
         )
 
 

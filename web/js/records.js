@@ -113,8 +113,9 @@ export class RecordsPanel {
     fill(this.patientList, shown.length ? shown.slice(0, 60).map((p) =>
       h("li", {}, h("button", { type: "button", class: "choice",
         "aria-pressed": String(p.id === this.sel.patient?.id),
-        title: `registered ${when(p.created_at)}`,
-        onclick: () => this.selectPatient(p) }, p.external_id)))
+        onclick: () => this.selectPatient(p) },
+        h("span", { class: "choice-id" }, p.external_id),
+        h("span", { class: "choice-meta" }, `registered ${when(p.created_at)}`))))
       : h("li", { class: "muted" }, this.patients.length ? `No patient id contains “${q}”.`
         : "No patient registered yet."),
     shown.length > 60 ? h("li", { class: "muted" }, `… and ${shown.length - 60} more: type more of the id.`) : null);

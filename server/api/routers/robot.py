@@ -271,11 +271,7 @@ def jog_robot(body: schemas.JogRequest, ctx: Ctx, user: Operator) -> schemas.Rob
     target = ctx.rig.hexapod.q_after_relative(translation_mm=t, rotation_deg=r)
     limits = ctx.rig.hexapod.limits
     if not limits.contains(target):  # refused here, so the hexapod is not faulted by it
-        beyond = [
-            f"{axis} would be {target[i]:.3f} (limits {limits.q_min[i]:g} to {limits.q_max[i]:g})"
-            for i, axis in enumerate(_AXES)
-            if not limits.q_min[i] <= target[i] <= limits.q_max[i]
-        ]
+        beyond = limits.beyond_words(target)
         raise ProblemError(
             422,
             f"that jog would leave the hexapod's workspace: {', '.join(beyond)}; jog the "
