@@ -92,7 +92,8 @@ def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
     residuals of a micrometre, wider (to the coarse rule at most) for a deformed sample's,
     whose 10 µm k fitted the part that moved least; the fast path's kernel reads the same k
     off its first matching as the full path's KD-tree does."""
-    from server.servo.icp import IcpParams, _run, _tukey_rule
+    from server.servo.icp import IcpParams, _run
+    from server.servo.icp_tukey import Tukey, tukey_rule
 
     rng = np.random.default_rng(0)
     x, y = np.meshgrid(np.arange(60) * 0.02, np.arange(50) * 0.02, indexing="ij")
@@ -104,9 +105,9 @@ def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
     for sigma_mm, expected in [(0.001, p.fine_tukey_mm), (0.006, 4.685 * 0.006), (0.05, 0.04)]:
         X = Q + np.column_stack([np.zeros((len(Q), 2)), rng.normal(0.0, sigma_mm, len(Q))])
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
-        rule = _tukey_rule(source, 0.08, p)
+        rule = tukey_rule(len(Q), 0.08, p)
         k = _run(target, source, np.eye(4), 0.08, 1, rule, p)[3]
         assert k == pytest.approx(expected, rel=0.12), (sigma_mm, k)
         if lattice is not None:  # numba present: the fast path's kernel
             assert _run(lattice, source, np.eye(4), 0.08, 1, rule, p)[3] == pytest.approx(k)
-    assert _tukey_rule(source, 0.2, p).k == 0.5 * 0.2 and _tukey_rule(source, 0.2, p).sigmas == 0
+    assert tukey_rule(len(Q), 0.2, p) == Tukey(0.5 * 0.2)  # a coarse scale: fixed

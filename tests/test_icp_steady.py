@@ -137,9 +137,10 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
     gives the 50th iteration's transform, not a neighbouring phase of the cycle."""
     from server.devices.sim.rig import SimulatedRig
     from server.servo.estimator import PoseEstimator, make_reference
-    from server.servo.icp import _icp, _run, _tukey_rule
+    from server.servo.icp import _icp, _run
     from server.servo.icp_fine import LatticeTarget
     from server.servo.icp_pose import initialisations
+    from server.servo.icp_tukey import tukey_rule
     from server.servo.loop import platform_plane_hint
     from server.servo.segmentation import SegmentationParams
 
@@ -173,7 +174,7 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
                 ends.append(T_cut)
             angle_deg, moved_mm = disagreement(*ends)  # the kernel: Open3D's, to rounding
             assert angle_deg < 1e-9 and moved_mm < 1e-10, (angle_deg, moved_mm)
-            rule = _tukey_rule(src.fine, dist, p)
+            rule = tukey_rule(len(src.fine.points), dist, p)
             T_before, _, _, _ = _run(reference.cloud, src.fine, T0, dist, iters - 1, rule, p)
             cycles += disagreement(T_before, T_one)[0] > 1e-4  # a cycle, not a fixed point
         previous = e.T_oct_sample

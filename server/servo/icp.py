@@ -44,13 +44,12 @@ from server.servo import icp_fine, icp_normals, icp_scale_fast, nearest
 from server.servo.icp_fine import LatticeTarget
 from server.servo.icp_normals import incidence_cos
 from server.servo.icp_scale import ScaleFitParams
+from server.servo.icp_tukey import Tukey, sigma_k, tukey_rule
 from server.servo.nearest import CellIndex
 
 _reg = o3d.pipelines.registration
 _NORMAL_MAX_NN = 30
 """Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
-_SIGMA_POINTS = 1500
-"""Source points (every k-th) the finest scale's residual sigma is measured on."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -380,7 +379,7 @@ def _icp(
 ) -> tuple[FloatArray, float, float]:
     fitness = rmse = 0.0
     for dist, iters in stages:
-        rule = _tukey_rule(source, dist, params)
+        rule = tukey_rule(len(source.points), dist, params)
         if params.fast and params.cycle_chunk > 0:
             T_new, fitness, rmse = _periodic(target, source, T, dist, iters, rule, params)
         else:
@@ -389,43 +388,6 @@ def _icp(
             break
         T = T_new
     return T, fitness, rmse
-
-
-@dataclasses.dataclass(frozen=True)
-class Tukey:
-    """Tukey's k of one ICP scale: ``k``; or, where ``sigmas`` > 0 (the finest scale), that
-    many robust sigmas of its residuals where it starts, within ``floor`` and ``k``."""
-
-    k: float
-    floor: float = 0.0
-    sigmas: float = 0.0
-    stride: int = 1
-    """Every ``stride``-th source point's residual counts (a sigma needs no more)."""
-
-
-def _tukey_rule(source: o3d.geometry.PointCloud, dist: float, params: IcpParams) -> Tukey:
-    """The coarse scales' ``tukey_fraction`` of the distance; at the finest, between
-    ``fine_tukey_mm`` and that, ``fine_tukey_sigmas`` robust sigmas of its residuals."""
-    wide = params.tukey_fraction * dist
-    if dist > params.max_correspondence_mm[-1]:
-        return Tukey(wide)
-    if params.fine_tukey_sigmas <= 0.0:
-        return Tukey(params.fine_tukey_mm)
-    stride = max(1, len(source.points) // _SIGMA_POINTS)
-    return Tukey(wide, params.fine_tukey_mm, params.fine_tukey_sigmas, stride)
-
-
-def _sigma_k(target: o3d.geometry.PointCloud, X: FloatArray, rule: Tukey, dist: float) -> float:
-    """``rule``'s k for the points ``X`` (moved by the start) onto an Open3D cloud: the same
-    matches and spread as ``icp_fine``'s kernel takes off its first matching."""
-    Q, N = np.asarray(target.points), np.asarray(target.normals)
-    Y = X[:: rule.stride]
-    d, j = cKDTree(Q).query(Y, k=1, distance_upper_bound=dist)
-    ok = d < dist  # as Open3D's hybrid search: within the distance, strictly
-    if np.count_nonzero(ok) < 16:
-        return rule.k
-    r = np.abs(np.einsum("ij,ij->i", Y[ok] - Q[j[ok]], N[j[ok]]))
-    return min(rule.k, max(rule.floor, rule.sigmas * 1.4826 * float(np.median(r))))
 
 
 def _run(
@@ -452,7 +414,7 @@ def _run(
             k_floor=tukey.floor,
             k_stride=tukey.stride,
         )
-    k = tukey.k if tukey.sigmas <= 0.0 else _sigma_k(target, apply_T(T, P), tukey, dist)
+    k = tukey.k if tukey.sigmas <= 0.0 else sigma_k(target, apply_T(T, P), tukey, dist)
     estimation = _reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=k))
     criteria = _reg.ICPConvergenceCriteria(
         relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
