@@ -130,3 +130,31 @@ def test_pca_icp_advice_fits_the_job_and_lower_gains_has_its_button(
         page, server, failed, OSCILLATING + remedy("oscillating", method="pca"), method="pca"
     )
     assert "or method PCA + ICP" in box.inner_text()
+
+
+def test_a_fast_jobs_criterion_is_worded_with_its_own_settings(
+    server: LiveServer, failed: dict[str, Any], browser: Browser
+) -> None:
+    """The job's ``params`` leave the fast strategy's tuning to GET /jobs/{id}/settings; the
+    criterion beside the verdict is worded from there (3 scans asked here, not the default
+    2), not from defaults the page would assume."""
+    page = browser.page
+    page.goto(server.login_url("lims"))
+    settings = {"job_id": failed["id"], "settings": {"fast": {"n_verify": 3, "regions": False}}}
+    page.route(
+        f"**/api/v1/jobs/{failed['id']}/settings",
+        lambda r: r.fulfill(content_type="application/json", body=json.dumps(settings)),
+    )
+    show_as(
+        page,
+        server,
+        failed,
+        DIVERGING_FAST,
+        strategy="fast",
+        method="pca+icp",
+        tol_t_mm=0.005,
+        tol_r_deg=0.05,
+    )
+    criterion = page.locator("section.job .criterion")
+    criterion.get_by_text("3 consecutive scans").wait_for()
+    assert "on a window of it" not in criterion.inner_text()  # regions off: no windows

@@ -251,7 +251,18 @@ export class JobView {
   /** The verdict's criterion beside it, and the measured norms it was judged on. */
   renderCriterion() {
     const p = this.job?.params ?? {};
-    const words = criterionWords(p);
+    // The fast strategy's verdict depends on its settings (scans in a row, windows, holds),
+    // which the job's params leave to GET …/settings: read once, then worded with them.
+    if (p.strategy === "fast" && this.job && this.fastFor !== this.job.id) {
+      const id = (this.fastFor = this.job.id);
+      this.fast = null;
+      get(`jobs/${id}/settings`).then((s) => {
+        if (this.fastFor !== id) return; // another job shown meanwhile
+        this.fast = s.settings.fast;
+        this.renderCriterion();
+      }).catch(() => {}); // the defaults' words stay
+    }
+    const words = criterionWords({ ...p, fast: this.fast });
     const k = p.k_converged ?? 1;
     const last = this.rows.slice(-k).map((r) => norms(r.error));
     let measured = "";
