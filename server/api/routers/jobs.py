@@ -182,14 +182,20 @@ def _read_job(ctx: Ctx, job_id: int) -> ServoJob:
         return load_job(s, job_id)
 
 
+async def _current_job(ctx: Ctx, job_id: int) -> ServoJob:
+    """``_read_job`` without a worker thread while the runner holds the job (its memory is
+    read on the event loop), else in one (the store)."""
+    held = ctx.runner.held(job_id)
+    if held is not None:
+        return held.view
+    return await run_in_threadpool(_read_job, ctx, job_id)
+
+
 @router.get("/jobs/{job_id}", response_model=schemas.Job)
 async def get_job(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.Job:
     """A job's state, iteration count and latest error (while it runs, or while the store
     cannot record its end, from the server's memory). Role: viewer."""
-    held = ctx.runner.held(job_id)
-    if held is not None:
-        return job_out(held.view)
-    return job_out(await run_in_threadpool(_read_job, ctx, job_id))
+    return job_out(await _current_job(ctx, job_id))
 
 
 @router.get("/jobs/{job_id}/settings", response_model=schemas.JobSettings)
@@ -197,8 +203,7 @@ async def get_job_settings(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.JobSet
     """Advanced: every setting the job's loop ran with, the request's and the internal ones
     (the fast strategy's tuning, the estimate gate's bounds) that ``params`` leaves out.
     Role: viewer."""
-    held = ctx.runner.held(job_id)
-    job = held.view if held is not None else await run_in_threadpool(_read_job, ctx, job_id)
+    job = await _current_job(ctx, job_id)
     return schemas.JobSettings(job_id=job.id, settings=job.params)
 
 
@@ -356,10 +361,7 @@ async def stop_job(job_id: Id, ctx: Ctx, user: LimsNow) -> schemas.Job:
         ctx.writer.submit(audit, what=f"the stop of job {job_id}", give_up_after_s=600.0)
         await ctx.runner.wait_async(job_id, STOP_WAIT_S)
         # Memory while the runner holds it, else the store, which then has its end.
-        held = ctx.runner.held(job_id)
-        if held is not None:
-            return job_out(held.view)
-        return job_out(await run_in_threadpool(_read_job, ctx, job_id))
+        return job_out(await _current_job(ctx, job_id))
     if held is not None and held.view.state.terminal:
         raise conflict(
             f"job {job_id} has already ended ({held.view.state.value})", kind="job-ended"
