@@ -12,13 +12,14 @@ import pytest
 
 from server.api.comparison import change_map
 from server.devices.presets import PRESETS
+from server.devices.sim.rig import SimulatedRig
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import make_T
 from server.servo.estimator import PoseEstimator
 from server.servo.icp import IcpParams, ReferenceModel
 from server.servo.icp_pose import refine_pose
 from server.servo.segmentation import SegmentationParams, detect_surface
-from server.servo.surface import extract_surface, noise_floor
+from server.servo.surface import extract_surface, noise_floor, noise_threshold
 from tests import synth
 
 HALF = PRESETS["half"].voxel_size_um
@@ -301,6 +302,20 @@ def test_threshold_keeps_still_within_a_series_and_follows_a_real_floor_change()
     assert t_b == t_a
     t_loud = detect_surface(loud.data, HALF, params=PARAMS, previous_threshold=t_a).threshold
     assert t_loud is not None and t_loud > t_a + 20
+
+
+@pytest.mark.parametrize("preset", ["quarter", "half"])
+def test_the_floor_of_a_still_sample_reads_the_same_threshold_scan_to_scan(preset: str) -> None:
+    """A small volume's floor is read off as many samples as a full one's, so that the
+    threshold's jitter over scans of a still sample stays within the hysteresis that holds
+    it for a run: 512 A-scans of the quarter preset's 256 samples moved it by 5 bytes (and
+    the surface's onset with it; an ideal trial's end took 70 scans instead of ~50)."""
+    rig = SimulatedRig(preset=preset, sample="fly", seed=0)
+    rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
+    thresholds = [
+        noise_threshold(rig.scanner.acquire().data, k=PARAMS.noise_threshold_k)[0] for _ in range(8)
+    ]
+    assert max(thresholds) - min(thresholds) < PARAMS.threshold_hysteresis, thresholds
 
 
 def test_a_first_estimate_of_a_cut_fly_is_found_by_global_registration() -> None:

@@ -148,8 +148,10 @@ class NoiseFloor:
     no surface or bulk signal reaches (signal combines with noise upwards)."""
 
 
-#: A-scans sampled for the noise floor (every k-th): ~0.5 M samples on a full volume, ~12 ms.
-_NOISE_ASCANS = 512
+#: Samples of the noise floor's histogram: whole A-scans, every k-th, ~0.5 M samples (512
+#: A-scans of a full volume, ~1 ms). Fewer jitter its mode: with 512 A-scans of the quarter
+#: preset's 256 samples, the threshold moved 5 bytes between two scans of a still sample.
+_NOISE_SAMPLES = 1 << 19
 
 
 def noise_floor(volume_data: npt.NDArray[np.integer]) -> NoiseFloor:
@@ -159,7 +161,8 @@ def noise_floor(volume_data: npt.NDArray[np.integer]) -> NoiseFloor:
     and its clipped end levels (0 and the top) are left out of the mode's search."""
     data = np.asarray(volume_data)
     flat = data.reshape(-1, data.shape[-1])
-    sub = flat[:: max(1, len(flat) // _NOISE_ASCANS)].ravel()
+    n_ascans = max(1, _NOISE_SAMPLES // max(data.shape[-1], 1))
+    sub = flat[:: max(1, len(flat) // n_ascans)].ravel()
     if sub.dtype != np.uint8:
         sub = sub.astype(np.int64)
     counts = np.bincount(sub).astype(np.float64)
