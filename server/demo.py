@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from server.data import TRIAL_SETS, trials_text
 from server.devices.sim.changes import Change, changes_json
+from server.devices.sim.oct import SimulatedOct
 from server.devices.sim.realism import Realism
 from server.devices.sim.rig import CalibrationError, SimulatedRig
 from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural_sample
@@ -211,6 +212,9 @@ class TrialRig:
     """The loop's target (``session.Reference``)."""
     T_ref_true: Any
     """The sample's true pose when the reference was taken (4x4)."""
+    reference_scanner: SimulatedOct
+    """The scanner of the reference's session (closed since; ``rig.scanner`` is the
+    follow-up's)."""
 
     def loop(self, params: ServoParams, *, clock: Any = None) -> ServoLoop:
         """The servo loop that repositions it (``clock``: the loop's, default the rig's)."""
@@ -224,6 +228,10 @@ class TrialRig:
         )
 
 
+#: Added to a trial's seed for its follow-up session's scanner.
+_FOLLOW_UP_SEED = 500
+
+
 def trial_rig(
     trial: Trial,
     *,
@@ -234,7 +242,8 @@ def trial_rig(
     base_dir: Path | None = None,
     realism: Realism = "ideal",
 ) -> TrialRig:
-    """A fresh simulated rig set up for ``trial`` (seeded by ``seed`` and the trial's number)."""
+    """A fresh simulated rig set up for ``trial`` (seeded by ``seed`` and the trial's number):
+    the reference taken in one scanner session, the sample put back in the next."""
     ref_name, rep_name = trial.samples()
     ref_model = _sample(ref_name, base_dir)
     rig = SimulatedRig(
@@ -254,8 +263,13 @@ def trial_rig(
     repositioned = (
         _sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None
     )
+    # The follow-up is another day's session: its own levels, noise and drift (at ``rig``).
+    reference_scanner = rig.scanner
+    rig.new_session(seed=seed + 1000 * trial.test + _FOLLOW_UP_SEED)
     rig.place_sample_at_pose(trial.initial_pose, sample=repositioned, change=trial.change)
-    return TrialRig(rig=rig, reference=reference, T_ref_true=T_ref_true)
+    return TrialRig(
+        rig=rig, reference=reference, T_ref_true=T_ref_true, reference_scanner=reference_scanner
+    )
 
 
 def run_trial(

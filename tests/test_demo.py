@@ -10,7 +10,7 @@ import pytest
 
 from server.cli import main
 from server.data import changed_trials
-from server.demo import Trial, load_trials, run_demo, run_trial
+from server.demo import Trial, load_trials, run_demo, run_trial, trial_rig
 from server.devices.sim.rig import CalibrationError
 
 TRIALS = {t.test: t for t in load_trials()}
@@ -103,6 +103,17 @@ def test_reference_pose_defaults_to_initial_pose_plus_error() -> None:
     )
     assert t.reference() == (1.5, 2, 3, 4, 5, 5)
     assert TRIALS[10].samples() == ("fly", "degraded-fly")
+
+
+def test_a_trial_puts_the_sample_back_in_another_session_than_its_reference() -> None:
+    """The reference is one day's scan, the repositioning another's: at ``rig`` the follow-up's
+    scanner has its own brightness and noise floor."""
+    setup = trial_rig(TRIALS[4], preset="quarter", realism="rig", seed=0)
+    reference, follow_up = setup.reference_scanner, setup.rig.scanner
+    assert reference is not follow_up and not reference.connected
+    assert reference.session is not None and follow_up.session is not None
+    assert reference.session != follow_up.session
+    assert follow_up.optics_entropy == reference.optics_entropy  # the same speckle
 
 
 def test_bench_sim_writes_json(tmp_path) -> None:

@@ -201,6 +201,34 @@ def test_session_levels_within_6_db_constant_in_a_session_and_seen_in_the_image(
     assert np.all(spread > 4.0)  # sessions differ
 
 
+def test_a_new_session_redraws_the_levels_and_keeps_the_speckle() -> None:
+    """Between a reference and its follow-up the scanner is switched off and on: the new
+    session has its own brightness and noise floor, the same sample under the same optics
+    the same speckle (a fresh scanner of another seed has another)."""
+    rig = SimulatedRig(preset=GRID, sample="fly", seed=4, realism="rig", rig_realism=STILL)
+    rig.place_sample_at_pose([0.4, 0.4, 1.0, 0.0, 0.0, 0.0])
+    first = rig.scanner
+    before = surface_peaks(first)
+    second = rig.new_session(seed=5)
+    assert rig.scanner is second and not first.connected
+    assert first.session is not None and second.session is not None
+    assert first.session != second.session
+    assert second.acquire().metadata["seed"] == 5
+    after = surface_peaks(second)
+    other = surface_peaks(SimulatedOct(rig, preset=GRID, seed=5, realism="rig", rig_realism=STILL))
+    seen = np.isfinite(before) & np.isfinite(after) & np.isfinite(other)
+    a, b, c = (np.log(x[seen]) for x in (before, after, other))
+    assert seen.sum() > 200
+    # The log ratio of two independent fully developed speckles spreads by π/√3 ≈ 1.81 (the
+    # sample's own shading cancels in it); of one speckle seen twice, by the noise only.
+    assert np.std(a - b) < 0.5, np.std(a - b)
+    assert np.std(a - c) > 1.5, np.std(a - c)
+    # The brightness moved the surface by the sessions' difference (dB, as 10·log10).
+    shift_db = 10.0 * np.median(b - a) / np.log(10.0)
+    expected_db = second.session.brightness_db - first.session.brightness_db
+    assert shift_db == pytest.approx(expected_db, abs=1.0)
+
+
 def test_focus_gate_is_the_confocal_function() -> None:
     r = RigRealism(focal_depth_mm=1.0, rayleigh_mm=1.0)
     np.testing.assert_allclose(

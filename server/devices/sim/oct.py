@@ -110,10 +110,11 @@ class SimulatedOct:
 
     Same seed and same scene give identical bytes; each successive acquisition draws new
     noise (generators derive from the seed and an acquisition counter); ``seed=None`` draws
-    fresh entropy. Each acquisition advances the rig clock ``clock`` (its own unless one is
-    given) by ``timing.acquisition_s`` of the preset's grid; with ``realtime`` it also takes
-    that long in real time (it returns when a real scanner would have: the rendering's own
-    time counts towards it), as a paced rig for demos and the API benchmark."""
+    fresh entropy; ``optics_seed`` (default ``seed``) seeds what stays from one session to
+    the next (``optics_entropy``). Each acquisition advances the rig clock ``clock`` (its own
+    unless one is given) by ``timing.acquisition_s`` of the preset's grid; with ``realtime``
+    it also takes that long in real time (it returns when a real scanner would have: the
+    rendering's own time counts towards it), as a paced rig for demos and the API benchmark."""
 
     name: str = "simulated"
     simulated: bool = True
@@ -133,6 +134,7 @@ class SimulatedOct:
         realism: Realism = "ideal",
         rig_realism: RigRealism = RigRealism(),
         realtime: bool = False,
+        optics_seed: int | None = None,
     ) -> None:
         if realism not in REALISMS:
             raise ValueError(f"unknown realism {realism!r}; choose one of {', '.join(REALISMS)}")
@@ -147,6 +149,11 @@ class SimulatedOct:
         self._physics = physics
         self._seed = seed
         self._entropy = np.random.SeedSequence(seed).entropy
+        self.optics_entropy: int = (
+            self._entropy if optics_seed is None else np.random.SeedSequence(optics_seed).entropy
+        )
+        """What the scanner's optics and the sample's surface fix across sessions (at ``rig``:
+        the lateral PSF's sub-rays, the speckle's phases); ``optics_seed``, default ``seed``."""
         self._count = 0
         self._lock = threading.Lock()
         self._connected = True
@@ -167,7 +174,11 @@ class SimulatedOct:
         self._rig: RigScan | None = None
         if realism == "rig":
             self._rig = RigScan(
-                entropy=self._entropy, shape=(nx, ny), physics=physics, realism=rig_realism
+                entropy=self._entropy,
+                optics_entropy=self.optics_entropy,
+                shape=(nx, ny),
+                physics=physics,
+                realism=rig_realism,
             )
             physics = self._rig.render_physics  # the session's noise floor
         self._display_physics = physics
@@ -314,6 +325,7 @@ class SimulatedOct:
                     realism=self.realism,
                     rig_realism=self._rig_realism,
                     realtime=self.realtime,
+                    optics_seed=self.optics_entropy,
                 )
                 self._patterns[key] = child
         if not self._connected:

@@ -105,16 +105,15 @@ class SimulatedRig:
         self.realism: Realism = realism
         """``ideal`` or ``rig`` (SPEC §4): the scanner's image model and the rig's vibration
         and drift (``server.devices.sim.realism``)."""
-        self.scanner = SimulatedOct(
-            self,
-            preset=self.preset,
-            physics=physics or OctPhysics(),
-            seed=seed,
-            clock=self.clock,
-            realism=realism,
-            rig_realism=rig_realism,
-            realtime=realtime,
-        )
+        self._scanner_args: dict[str, Any] = {
+            "preset": self.preset,
+            "physics": physics or OctPhysics(),
+            "clock": self.clock,
+            "realism": realism,
+            "rig_realism": rig_realism,
+            "realtime": realtime,
+        }
+        self.scanner = SimulatedOct(self, seed=seed, **self._scanner_args)
         self._sample: SampleModel = procedural_sample("fly")
         self._sample_body: SimBody = self._body_for(self._sample)
         self.T_platform_mesh: FloatArray = np.eye(4)
@@ -130,6 +129,18 @@ class SimulatedRig:
             (self.platform_body, T_oct_platform),
             (self._sample_body, T_oct_platform @ self.T_platform_mesh),
         ]
+
+    def new_session(self, *, seed: int | None) -> SimulatedOct:
+        """The scanner switched off and on again, as between a reference biopsy and its
+        follow-up days or weeks later: a fresh scanner session seeded by ``seed``. At ``rig``
+        realism it has its own brightness and noise floor (each ±6 dB), noise, drift direction
+        and vibration; the optics and the sample's speckle stay (``optics_entropy``), as do the
+        rig clock, the hexapod, the sample, its placement and the calibration. Returns the new
+        scanner (``self.scanner``)."""
+        optics = self.scanner.optics_entropy
+        self.scanner.close()
+        self.scanner = SimulatedOct(self, seed=seed, optics_seed=optics, **self._scanner_args)
+        return self.scanner
 
     # -- the sample and its placement -------------------------------------------------------
     @property

@@ -45,21 +45,25 @@ class RigScan:
         self,
         *,
         entropy: int | tuple[int, ...],
+        optics_entropy: int | tuple[int, ...] | None = None,
         shape: tuple[int, int],
         physics: OctPhysics,
         realism: RigRealism,
     ) -> None:
         self.realism = realism
         self._entropy = entropy
+        # The optics' and the surface's draws (PSF sub-rays, speckle phases) stay across
+        # sessions: the same material under the same optics gives the same speckle.
+        self._optics_entropy = entropy if optics_entropy is None else optics_entropy
         self.session = draw_session(self._rng(0), realism)
         self.render_physics = dataclasses.replace(
             physics, noise_floor_db=physics.noise_floor_db + self.session.noise_floor_db
         )
         """The physics rendered with: the session's noise floor on the display scale."""
-        self.offsets_mm = psf_offsets(self._rng(1), shape, realism)
+        self.offsets_mm = psf_offsets(self._rng(1, entropy=self._optics_entropy), shape, realism)
         d = self._rng(2).normal(size=3)
         self.drift_direction = d / np.linalg.norm(d)
-        self.key = int(self._rng(3).integers(1 << 62))
+        self.key = int(self._rng(3, entropy=self._optics_entropy).integers(1 << 62))
         self.norm = speckle_norm(realism, key=self.key)
         self.reach_mm = float(np.abs(self.offsets_mm).max()) if self.offsets_mm.size else 0.0
         self.last_edge_fraction = 0.0
@@ -83,8 +87,11 @@ class RigScan:
         speed = self.realism.drift_um_per_min / 60.0 / 1000.0
         return speed * rig_time_s * self.drift_direction
 
-    def _rng(self, *key: int) -> np.random.Generator:
-        return np.random.default_rng(np.random.SeedSequence(self._entropy, spawn_key=(3, *key)))
+    def _rng(self, *key: int, entropy: int | tuple[int, ...] | None = None) -> np.random.Generator:
+        seq = np.random.SeedSequence(
+            self._entropy if entropy is None else entropy, spawn_key=(3, *key)
+        )
+        return np.random.default_rng(seq)
 
     def cast(self, scanner: SimulatedOct, *, rig_time_s: float, index: int) -> RayHits:
         """One acquisition's cast: the scene shifted by vibration and drift; each A-scan's
