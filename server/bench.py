@@ -357,11 +357,13 @@ def bench_static_noise(
     poses: dict[str, list[FloatArray]] = {"pca": [], "pca+icp": []}
     offsets: dict[str, list[FloatArray]] = {"pca": [], "pca+icp": []}
     failed = dict.fromkeys(poses, 0)
+    # One estimator per method for the series, as the loop holds one for a run (it holds the
+    # noise floor's threshold while the floor stays put).
+    estimators = {m: PoseEstimator(method=m, params=params, reference=reference) for m in poses}
     for _ in range(volumes):
         volume = rig.scanner.acquire()
         offset_mm = np.array(volume.metadata.get("rigid_offset_um", [0.0] * 3)) / 1000.0
-        for method in poses:
-            estimator = PoseEstimator(method=method, params=params, reference=reference)
+        for method, estimator in estimators.items():
             try:
                 est = estimator.estimate(volume, platform_plane_hint=hint)
             except ValueError:  # too few points, a degenerate cloud: counted, not hidden

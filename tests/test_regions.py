@@ -96,7 +96,10 @@ def test_the_pose_from_a_window_is_the_pose_from_the_full_scan_in_the_oct_frame(
     )
     assert not roi.quality.touches_fov_border and not full.quality.touches_fov_border
     assert abs(len(roi.points_mm) - len(full.points_mm)) < 0.02 * len(full.points_mm)
-    np.testing.assert_allclose(roi.points_mm.mean(axis=0), full.points_mm.mean(axis=0), atol=2e-3)
+    # The window's points in the oct frame (its origin applied; missed, they sit mm off): the
+    # centroids agree within the scan-to-scan jitter of the dim edges the noise-floor
+    # threshold keeps (~1 µm std per scan); the poses within 2 µm.
+    np.testing.assert_allclose(roi.points_mm.mean(axis=0), full.points_mm.mean(axis=0), atol=5e-3)
     dt_mm = np.linalg.norm(roi.T_oct_sample[:3, 3] - full.T_oct_sample[:3, 3])
     R = roi.T_oct_sample[:3, :3].T @ full.T_oct_sample[:3, :3]
     angle_deg = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))

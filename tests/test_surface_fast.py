@@ -154,7 +154,7 @@ def test_simulated_volumes(preset: str, realism: str, sample: str) -> None:
     for params in (
         SegmentationParams(),
         SegmentationParams(surface_depth="crossing", clipped_depth=False),
-        SegmentationParams(adaptive_threshold=True),
+        SegmentationParams(adaptive_threshold=False),  # the fixed byte
     ):
         plain = _detect(volume, params, "plain")
         fast = _detect(volume, params, "fast")

@@ -55,18 +55,21 @@ class SegmentationParams:
 
     threshold: int = 90
     """Surface threshold with ``adaptive_threshold`` off, in the volume's (log-compressed)
-    intensity units: above the noise's upper tail (~60-75), below the weakest surface worth
-    keeping. A fixed byte breaks once the noise floor rises (at 10x the noise power)."""
-    adaptive_threshold: bool = False
+    intensity units: above the noise's upper tail (~60-75) at the nominal floor, below the
+    weakest surface worth keeping. A fixed byte breaks once the noise floor rises (at 10x the
+    noise power), and a session's floor moves it by ±6 dB (mode 15-57 at ``rig``)."""
+    adaptive_threshold: bool = True
     """Set the threshold from each volume's own noise floor: its histogram's mode plus
-    ``noise_threshold_k`` times its lower spread (``surface.noise_threshold``). Off by default
-    for now: within a run it moved between scans enough to lift the quarter preset's rotation
-    noise over its 0.02° tolerance (a repositioning stalled at 0.037°); it needs to be held for
-    a run (issue 9)."""
-    noise_threshold_k: float = 3.5
-    """Spreads above the noise's mode (one spread is ~4.2 dB of speckle-like noise): 3.5 puts
-    the threshold ~15 dB over the floor's mean, where the fixed 90 sits on the simulator, and
-    the noise passes it with a probability of ~1e-13 per sample."""
+    ``noise_threshold_k`` times its lower spread (``surface.noise_threshold``), held within a
+    run by ``threshold_hysteresis``. Measured at ``rig``, the paper's trials over 6 seeds, the
+    follow-up in another session than its reference (half preset, fast): 59/60 converged, 4
+    of them over 0.05° (fixed 90: 58/60, 3), none FALSE either way."""
+    noise_threshold_k: float = 2.5
+    """Spreads above the noise's mode (one spread is ~4.2 dB of speckle-like noise): a sample
+    of noise passes 2.5 with a probability of ~1.4e-5, two in a row (``run_length``) ~2e-10,
+    ~0.03 false surfaces per full volume; at 2.0 they rose to 20-280 per full volume
+    (measured). Higher costs the dim surfaces: at 3.5 (~15 dB over the floor's mean) the
+    ant's estimate jumped in coarse scans (54/60 on the trials above)."""
     threshold_hysteresis: int = 4
     """Within a series of volumes (a servo run), the threshold changes only when the floor's
     moves it by more than this (bytes; ~1 dB, while a session's floor moves by up to ±6 dB)."""
