@@ -22,8 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from server.data import TRIAL_SETS, trials_text
 from server.devices.sim.changes import Change, changes_json
-from server.devices.sim.oct import SimulatedOct
-from server.devices.sim.realism import Realism
+from server.devices.sim.realism import Realism, SessionLevels
 from server.devices.sim.rig import CalibrationError, SimulatedRig
 from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural_sample
 from server.geometry.transforms import pose_error
@@ -212,9 +211,9 @@ class TrialRig:
     """The loop's target (``session.Reference``)."""
     T_ref_true: Any
     """The sample's true pose when the reference was taken (4x4)."""
-    reference_scanner: SimulatedOct
-    """The scanner of the reference's session (closed since; ``rig.scanner`` is the
-    follow-up's)."""
+    reference_session: SessionLevels | None
+    """The scanner's levels when the reference was taken (``rig`` realism; the follow-up's
+    are ``rig.scanner.session``)."""
 
     def loop(self, params: ServoParams, *, clock: Any = None) -> ServoLoop:
         """The servo loop that repositions it (``clock``: the loop's, default the rig's)."""
@@ -226,10 +225,6 @@ class TrialRig:
             params=params,
             clock=clock,
         )
-
-
-#: Added to a trial's seed for its follow-up session's scanner.
-_FOLLOW_UP_SEED = 500
 
 
 def trial_rig(
@@ -264,11 +259,11 @@ def trial_rig(
         _sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None
     )
     # The follow-up is another day's session: its own levels, noise and drift (at ``rig``).
-    reference_scanner = rig.scanner
-    rig.new_session(seed=seed + 1000 * trial.test + _FOLLOW_UP_SEED)
+    reference_session = rig.scanner.session
+    rig.new_session()
     rig.place_sample_at_pose(trial.initial_pose, sample=repositioned, change=trial.change)
     return TrialRig(
-        rig=rig, reference=reference, T_ref_true=T_ref_true, reference_scanner=reference_scanner
+        rig=rig, reference=reference, T_ref_true=T_ref_true, reference_session=reference_session
     )
 
 

@@ -234,3 +234,31 @@ def test_the_placement_route_puts_back_a_changed_sample(tmp_path) -> None:
         assert sim.true_scale_change_pct() == pytest.approx(-3.0, abs=0.1)
         bad = body | {"change": [{"shrink": {"pct": 3}, "cut": {"fraction": 0.2, "side": "+x"}}]}
         assert_problem(api.post("/api/v1/sim/placement", role="operator", json=bad), 422)
+
+
+def test_the_placement_route_puts_the_sample_back_on_another_day(tmp_path) -> None:
+    """A placement starts a new scanner session by default (its levels in the answer), as a
+    follow-up weeks after its reference does; ``new_session: false`` keeps it; a refused
+    placement changes nothing."""
+    from api_testkit import assert_problem, make_settings, running_app
+
+    with running_app(make_settings(tmp_path, realism="rig")) as api:
+        scanner = api.ctx.rig.sim.scanner
+        first = scanner.session
+        body = {"sample": "fly", "translation_mm": [4.0, 4.5, 1.0], "rotation_deg": [0, 0, 10]}
+        r = api.post("/api/v1/sim/placement", role="operator", json=body)
+        assert r.status_code == 200, r.text
+        second = scanner.session
+        assert second != first
+        assert r.json()["session_noise_floor_db"] == second.noise_floor_db
+        assert r.json()["session_brightness_db"] == second.brightness_db
+        kept = api.post(
+            "/api/v1/sim/placement", role="operator", json=body | {"new_session": False}
+        )
+        assert kept.status_code == 200, kept.text
+        assert scanner.session == second
+        away = body | {"translation_mm": [40.0, 4.5, 1.0]}
+        assert_problem(api.post("/api/v1/sim/placement", role="operator", json=away), 422)
+        assert scanner.session == second
+        again = api.post("/api/v1/sim/placement", role="operator", json=body)
+        assert scanner.session not in (first, second), again.text

@@ -109,11 +109,10 @@ def test_a_trial_puts_the_sample_back_in_another_session_than_its_reference() ->
     """The reference is one day's scan, the repositioning another's: at ``rig`` the follow-up's
     scanner has its own brightness and noise floor."""
     setup = trial_rig(TRIALS[4], preset="quarter", realism="rig", seed=0)
-    reference, follow_up = setup.reference_scanner, setup.rig.scanner
-    assert reference is not follow_up and not reference.connected
-    assert reference.session is not None and follow_up.session is not None
-    assert reference.session != follow_up.session
-    assert follow_up.optics_entropy == reference.optics_entropy  # the same speckle
+    reference, follow_up = setup.reference_session, setup.rig.scanner.session
+    assert reference is not None and follow_up is not None
+    assert reference != follow_up
+    assert setup.rig.scanner.acquire().metadata["seed"] != 4000  # not the reference's
 
 
 def test_bench_sim_writes_json(tmp_path) -> None:

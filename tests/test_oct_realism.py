@@ -207,14 +207,15 @@ def test_a_new_session_redraws_the_levels_and_keeps_the_speckle() -> None:
     the same speckle (a fresh scanner of another seed has another)."""
     rig = SimulatedRig(preset=GRID, sample="fly", seed=4, realism="rig", rig_realism=STILL)
     rig.place_sample_at_pose([0.4, 0.4, 1.0, 0.0, 0.0, 0.0])
-    first = rig.scanner
-    before = surface_peaks(first)
-    second = rig.new_session(seed=5)
-    assert rig.scanner is second and not first.connected
-    assert first.session is not None and second.session is not None
-    assert first.session != second.session
-    assert second.acquire().metadata["seed"] == 5
-    after = surface_peaks(second)
+    scanner = rig.scanner
+    first = scanner.session
+    before = surface_peaks(scanner)
+    rig.new_session(seed=5)
+    second = scanner.session  # the same scanner object (the server's references hold)
+    assert rig.scanner is scanner and scanner.connected
+    assert first is not None and second is not None and first != second
+    assert scanner.acquire().metadata["seed"] == 5
+    after = surface_peaks(scanner)
     other = surface_peaks(SimulatedOct(rig, preset=GRID, seed=5, realism="rig", rig_realism=STILL))
     seen = np.isfinite(before) & np.isfinite(after) & np.isfinite(other)
     a, b, c = (np.log(x[seen]) for x in (before, after, other))
@@ -225,7 +226,7 @@ def test_a_new_session_redraws_the_levels_and_keeps_the_speckle() -> None:
     assert np.std(a - c) > 1.5, np.std(a - c)
     # The brightness moved the surface by the sessions' difference (dB, as 10·log10).
     shift_db = 10.0 * np.median(b - a) / np.log(10.0)
-    expected_db = second.session.brightness_db - first.session.brightness_db
+    expected_db = second.brightness_db - first.brightness_db
     assert shift_db == pytest.approx(expected_db, abs=1.0)
 
 

@@ -633,6 +633,12 @@ class PlacementRequest(Request):
         "scale, deform, erode); applied to the reference sample, never on top of an earlier "
         "change",
     )
+    new_session: bool = Field(
+        default=True,
+        description="the sample is put back on another day: the simulated scanner starts a "
+        "new session (at rig realism its brightness and noise floor drawn again, each within "
+        "±6 dB, as between a reference and its follow-up); false keeps the session",
+    )
 
     @model_validator(mode="after")
     def _one_mode(self) -> PlacementRequest:
@@ -664,6 +670,12 @@ class Placement(Response):
     true_scale_change_pct: float | None = Field(
         default=None,
         description="for a changed sample: how much its material grew (> 0) or shrank (< 0)",
+    )
+    session_brightness_db: float | None = Field(
+        default=None, description="the scanner session's brightness, dB from nominal (rig)"
+    )
+    session_noise_floor_db: float | None = Field(
+        default=None, description="the scanner session's noise floor, dB from nominal (rig)"
     )
 
 

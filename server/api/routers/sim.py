@@ -74,8 +74,9 @@ def _model(ctx: Ctx, name: str) -> SampleModel:
 def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> schemas.Placement:
     """A person puts the sample back: its frame at ``translation_mm``/``rotation_deg`` in the
     oct frame (table2.json's pose), or at a random pose (``random``, ``seed``). Answers with
-    the true pose set. 422 when the sample would leave the field of view, 409 while the rig
-    is busy. Role: operator."""
+    the true pose set. It is another day by default (``new_session``): the simulated scanner
+    starts a new session. 422 when the sample would leave the field of view, 409 while the
+    rig is busy. Role: operator."""
     sim = _sim(ctx)
     # With a change and no sample named, the change applies to the current sample's reference.
     chosen = _model(ctx, body.sample) if body.sample is not None else None
@@ -113,9 +114,12 @@ def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> sc
                 f"{' x '.join(f'{v:.2f}' for v in ctx.rig.preset.fov_mm)} mm)",
                 kind="out-of-view",
             )
+        if body.new_session:
+            sim.new_session()
     finally:
         ctx.rig.release()
     pose6 = T_to_pose(T)
+    session = sim.scanner.session
     with ctx.db.session() as s:
         repo.audit(
             s,
@@ -128,6 +132,7 @@ def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> sc
                 "random": body.random,
                 "seed": body.seed,
                 "change": [c.model_dump(exclude_none=True) for c in body.change or []],
+                "new_session": body.new_session,
             },
         )
     return schemas.Placement(
@@ -137,6 +142,8 @@ def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> sc
         T_oct_sample=T.tolist(),
         visible_margin_mm=margin,
         true_scale_change_pct=sim.true_scale_change_pct(),
+        session_brightness_db=None if session is None else session.brightness_db,
+        session_noise_floor_db=None if session is None else session.noise_floor_db,
     )
 
 

@@ -147,47 +147,63 @@ class SimulatedOct:
         self._scene_source = scene
         self._preset = preset
         self._physics = physics
-        self._seed = seed
-        self._entropy = np.random.SeedSequence(seed).entropy
-        self.optics_entropy: int = (
-            self._entropy if optics_seed is None else np.random.SeedSequence(optics_seed).entropy
-        )
+        self._rig_realism = rig_realism
+        self.optics_entropy: int = np.random.SeedSequence(
+            seed if optics_seed is None else optics_seed
+        ).entropy
         """What the scanner's optics and the sample's surface fix across sessions (at ``rig``:
         the lateral PSF's sub-rays, the speckle's phases); ``optics_seed``, default ``seed``."""
-        self._count = 0
         self._lock = threading.Lock()
         self._connected = True
         self._scenes: weakref.WeakKeyDictionary[SimBody, tuple] = weakref.WeakKeyDictionary()
-        self._last_hits: RayHits | None = None
         nx, ny, nz = preset.shape
-        dx, dy, dz = (s / 1000.0 for s in preset.voxel_size_um)
+        dx, dy = (s / 1000.0 for s in preset.voxel_size_um[:2])
         # A-scan (i, j) is row i·ny + j of the volume seen as (nx·ny, nz): its C order.
         self._x_mm = (np.arange(nx) + 0.5) * dx
         self._y_mm = (np.arange(ny) + 0.5) * dy
         self._pitch_mm = np.array([dx, dy])
         self._window = np.zeros(2, dtype=int)
         """The first A-scan's (i, j) on the grid this one is a window of (a region's)."""
+        self._pool = BufferPool((nx * ny, nz), np.uint8)
+        self._start_session(seed)
+
+    def _start_session(self, seed: int | None) -> None:
+        """What one session draws from ``seed``: its noise, and at ``rig`` its levels, drift
+        and vibration (the optics' draws come from ``optics_entropy``)."""
+        self._seed = seed
+        self._entropy = np.random.SeedSequence(seed).entropy
+        self._count = 0
+        self._last_hits: RayHits | None = None
+        self._patterns: dict[str, SimulatedOct] = {}
+        nx, ny, nz = self._preset.shape
+        physics = self._physics
         table_rng = np.random.default_rng(np.random.SeedSequence(self._entropy, spawn_key=(0,)))
         # A table a quarter of the volume's size is plenty (each sample serves ≤ 4 A-scans,
         # at random other depths) and keeps small presets cheap to set up.
         n_table = min(physics.table_length, max(nx * ny * nz // 4, 1 << 18))
         self._rig: RigScan | None = None
-        if realism == "rig":
+        if self.realism == "rig":
             self._rig = RigScan(
                 entropy=self._entropy,
                 optics_entropy=self.optics_entropy,
                 shape=(nx, ny),
                 physics=physics,
-                realism=rig_realism,
+                realism=self._rig_realism,
             )
             physics = self._rig.render_physics  # the session's noise floor
         self._display_physics = physics
+        dz = self._preset.voxel_size_um[2] / 1000.0
         self._synth = AscanSynth(
             nz=nz, dz_mm=dz, physics=physics, rng=table_rng, table_length=n_table
         )
-        self._pool = BufferPool((nx * ny, nz), np.uint8)
-        self._patterns: dict[str, SimulatedOct] = {}
-        self._rig_realism = rig_realism
+
+    def new_session(self, *, seed: int | None) -> None:
+        """The scanner switched off and on again, as between a reference biopsy and its
+        follow-up days or weeks later: the session drawn again from ``seed``. At ``rig``
+        realism it has its own brightness and noise floor (each ±6 dB), noise, drift direction
+        and vibration; the optics and the sample's speckle stay (``optics_entropy``)."""
+        with self._lock:
+            self._start_session(seed)
 
     # --- OctScanner -------------------------------------------------------------------------
 

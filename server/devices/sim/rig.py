@@ -105,15 +105,18 @@ class SimulatedRig:
         self.realism: Realism = realism
         """``ideal`` or ``rig`` (SPEC §4): the scanner's image model and the rig's vibration
         and drift (``server.devices.sim.realism``)."""
-        self._scanner_args: dict[str, Any] = {
-            "preset": self.preset,
-            "physics": physics or OctPhysics(),
-            "clock": self.clock,
-            "realism": realism,
-            "rig_realism": rig_realism,
-            "realtime": realtime,
-        }
-        self.scanner = SimulatedOct(self, seed=seed, **self._scanner_args)
+        self._seed = seed
+        self._sessions = 0
+        self.scanner = SimulatedOct(
+            self,
+            preset=self.preset,
+            physics=physics or OctPhysics(),
+            seed=seed,
+            clock=self.clock,
+            realism=realism,
+            rig_realism=rig_realism,
+            realtime=realtime,
+        )
         self._sample: SampleModel = procedural_sample("fly")
         self._sample_body: SimBody = self._body_for(self._sample)
         self.T_platform_mesh: FloatArray = np.eye(4)
@@ -130,17 +133,18 @@ class SimulatedRig:
             (self._sample_body, T_oct_platform @ self.T_platform_mesh),
         ]
 
-    def new_session(self, *, seed: int | None) -> SimulatedOct:
+    def new_session(self, *, seed: int | None = None) -> None:
         """The scanner switched off and on again, as between a reference biopsy and its
-        follow-up days or weeks later: a fresh scanner session seeded by ``seed``. At ``rig``
-        realism it has its own brightness and noise floor (each ±6 dB), noise, drift direction
-        and vibration; the optics and the sample's speckle stay (``optics_entropy``), as do the
-        rig clock, the hexapod, the sample, its placement and the calibration. Returns the new
-        scanner (``self.scanner``)."""
-        optics = self.scanner.optics_entropy
-        self.scanner.close()
-        self.scanner = SimulatedOct(self, seed=seed, optics_seed=optics, **self._scanner_args)
-        return self.scanner
+        follow-up days or weeks later (``SimulatedOct.new_session``): at ``rig`` realism its
+        own brightness and noise floor (each ±6 dB), noise, drift direction and vibration; the
+        optics and the sample's speckle stay, as do the rig clock, the hexapod, the sample,
+        its placement and the calibration. ``seed``: default, this rig's next session (drawn
+        from the rig's seed, so a seeded rig replays)."""
+        self._sessions += 1
+        if seed is None and self._seed is not None:
+            sequence = np.random.SeedSequence(self._seed, spawn_key=(9, self._sessions))
+            seed = int(sequence.generate_state(1)[0])
+        self.scanner.new_session(seed=seed)
 
     # -- the sample and its placement -------------------------------------------------------
     @property
