@@ -70,6 +70,13 @@ class SegmentationParams:
     ~0.03 false surfaces per full volume; at 2.0 they rose to 20-280 per full volume
     (measured). Higher costs the dim surfaces: at 3.5 (~15 dB over the floor's mean) the
     ant's estimate jumped in coarse scans (54/60 on the trials above)."""
+    crossing_threshold_k: float = 3.5
+    """``noise_threshold_k`` where the depth is the threshold crossing (``surface_depth``
+    ``crossing``, or ``peak`` on a depth grid coarser than ``peak_max_voxel_um``): the crossing
+    is read at the threshold, so it needs the threshold well over the noise (3.5 spreads sit
+    where the fixed 90 does at the nominal floor). Measured at ``ideal``, quarter preset, a
+    still fly: its rotation scattered by 0.020° about z at 2.5 spreads, 0.011° at 3.5, against
+    a 0.02° tolerance. A peak's depth does not move with the threshold."""
     threshold_hysteresis: int = 4
     """Within a series of volumes (a servo run), the threshold changes only when the floor's
     moves it by more than this (bytes; ~1 dB, while a session's floor moves by up to ±6 dB)."""
@@ -201,8 +208,10 @@ def detect_surface(
     threshold that jitters moves the surface's onset with it, scan to scan)."""
     threshold = params.threshold
     strong = params.strong_threshold
+    depth = params.surface_depth if voxel_size_um[2] <= params.peak_max_voxel_um else "crossing"
     if params.adaptive_threshold:
-        threshold, _ = noise_threshold(volume_data, k=params.noise_threshold_k)
+        k = params.noise_threshold_k if depth == "peak" else params.crossing_threshold_k
+        threshold, _ = noise_threshold(volume_data, k=k)
         if (
             previous_threshold is not None
             and abs(threshold - previous_threshold) <= params.threshold_hysteresis
@@ -218,9 +227,7 @@ def detect_surface(
         strong_threshold=strong,
         saturated_samples=params.saturated_samples,
         streak_fraction=params.streak_fraction,
-        depth=(
-            params.surface_depth if voxel_size_um[2] <= params.peak_max_voxel_um else "crossing"
-        ),
+        depth=depth,
         clipped_depth=params.clipped_depth,
     )
 
