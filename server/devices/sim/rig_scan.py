@@ -45,7 +45,7 @@ class RigScan:
         self,
         *,
         entropy: int | tuple[int, ...],
-        optics_entropy: int | tuple[int, ...] | None = None,
+        optics_entropy: int | tuple[int, ...],
         shape: tuple[int, int],
         physics: OctPhysics,
         realism: RigRealism,
@@ -54,7 +54,7 @@ class RigScan:
         self._entropy = entropy
         # The optics' and the surface's draws (PSF sub-rays, speckle phases) stay across
         # sessions: the same material under the same optics gives the same speckle.
-        self._optics_entropy = entropy if optics_entropy is None else optics_entropy
+        self._optics_entropy = optics_entropy
         self.session = draw_session(self._rng(0), realism)
         self.render_physics = dataclasses.replace(
             physics, noise_floor_db=physics.noise_floor_db + self.session.noise_floor_db
