@@ -83,7 +83,8 @@ def test_pca_pose_from_volumes_follows_the_sample() -> None:
     assert dr_deg < 1.5
     assert ea.quality.n_points > 500
     assert not ea.quality.touches_fov_border
-    assert set(ea.timings_s) >= {"surface", "segment", "pca", "icp", "total"}
+    assert set(ea.timings_s) >= {"surface", "segment", "pca", "total"}
+    assert "icp" not in ea.timings_s  # the paper's method has no ICP stage to time
 
 
 def test_disc_is_degenerate_and_blob_is_not() -> None:

@@ -284,7 +284,7 @@ class PoseEstimator:
                 icp_fitness=None,
                 icp_rmse_mm=None,
             )
-            timings.update(pca=0.0, icp=0.0, total=time.perf_counter() - t0)
+            timings.update(pca=0.0, total=time.perf_counter() - t0)
             return PoseEstimate(np.full((4, 4), np.nan), quality, P, self.method, timings)
 
         if prev is not None:
@@ -310,7 +310,8 @@ class PoseEstimator:
             )
             fitness, rmse, init = res.fitness, res.inlier_rmse_mm, res.init
         t3 = time.perf_counter()
-        timings["icp"] = t3 - t2
+        if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
+            timings["icp"] = t3 - t2
         timings["total"] = t3 - t0
         quality = PoseQuality(
             n_points=frame.n_points,
