@@ -173,6 +173,8 @@ class TrialResult:
     true_scale_change_axes_pct: list[float] | None = None
     estimated_scale_change_pct: float | None = None
     """The last estimate's size change against the reference (``pca+icp``'s scale fit)."""
+    estimated_surface_offset_um: float | None = None
+    """The last estimate's surface offset beneath the reference's, µm (a layer lost)."""
     matched_reference_fraction: float | None = None
     """The last estimate's share of the reference surface matched (``pca+icp``)."""
     flagged_changed: bool | None = None
@@ -355,6 +357,7 @@ def _estimate_change(estimate: PoseEstimate | None) -> dict[str, Any]:
     q = estimate.quality
     return {
         "estimated_scale_change_pct": q.scale_change_pct,
+        "estimated_surface_offset_um": q.surface_offset_um,
         "matched_reference_fraction": q.matched_reference_fraction,
         "flagged_changed": q.changed,
     }

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from server.servo import nearest
 from server.servo.icp import ReferenceModel, SourceClouds
-from server.servo.icp_scale import fit_similarity
+from server.servo.icp_scale import ScaleFitParams, fit_similarity
 from server.servo.nearest import CellIndex
 
 pytestmark = pytest.mark.skipif(not nearest.available, reason="numba missing")
@@ -93,8 +93,11 @@ def test_the_scale_fits_one_pass_equations_are_numpys(shrink: float) -> None:
     cur = c + shrink * (cur - c) + np.random.default_rng(5).normal(0.0, 0.0015, cur.shape)
     X = np.asarray(SourceClouds.of(cur, ref.params).coarse.points)
     Q, N = np.asarray(ref.cloud_coarse.points), np.asarray(ref.cloud_coarse.normals)
+    # All eight parameters, whatever the view tells: the arithmetic is what is compared.
+    p = ScaleFitParams(min_offset_sensitivity=0.0, min_scale_beside_offset_mm=0.0)
     plain, fast = (
-        fit_similarity(Q, N, ref.coarse_index, X, T_init=np.eye(4), fast=f) for f in (False, True)
+        fit_similarity(Q, N, ref.coarse_index, X, T_init=np.eye(4), params=p, fast=f)
+        for f in (False, True)
     )
     assert fast.iterations == plain.iterations and fast.overlap_fraction == plain.overlap_fraction
     assert fast.scale_observable == plain.scale_observable
@@ -102,5 +105,8 @@ def test_the_scale_fits_one_pass_equations_are_numpys(shrink: float) -> None:
     np.testing.assert_allclose(fast.T_similarity, plain.T_similarity, rtol=0.0, atol=1e-12)
     assert fast.rmse_mm == pytest.approx(plain.rmse_mm, rel=1e-9)
     assert fast.scale_sensitivity_mm == pytest.approx(plain.scale_sensitivity_mm, rel=1e-9)
+    assert plain.offset_observable and fast.offset_observable
+    assert fast.offset_mm == pytest.approx(plain.offset_mm, abs=1e-12)
     if shrink != 1.0 and plain.scale_observable:
         assert plain.scale_change_pct == pytest.approx(100.0 * (shrink - 1.0), abs=0.5)
+    assert abs(plain.offset_mm) < 0.003  # a shrink is not read as a lost layer

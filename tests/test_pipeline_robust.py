@@ -12,10 +12,12 @@ import pytest
 
 from server.api.comparison import change_map
 from server.devices.presets import PRESETS
+from server.devices.sim.changes import apply_changes
 from server.devices.sim.rig import SimulatedRig
+from server.devices.sim.samples import procedural_sample, visible_surface_points
 from server.geometry.pca import pca_frame
-from server.geometry.transforms import make_T
-from server.servo.estimator import PoseEstimator
+from server.geometry.transforms import invert_T, make_T
+from server.servo.estimator import PoseEstimator, change_words
 from server.servo.icp import IcpParams, ReferenceModel
 from server.servo.icp_pose import refine_pose
 from server.servo.segmentation import SegmentationParams, detect_surface
@@ -196,8 +198,39 @@ def test_an_unchanged_sample_is_not_flagged(
         q = e.quality
         assert not q.changed
         assert abs(q.scale_change_pct or 0.0) < 0.1
+        assert abs(q.surface_offset_um or 0.0) < 1.0
         assert (q.matched_reference_fraction or 0.0) > 0.97
         assert (q.overlap_fraction or 0.0) > 0.9
+
+
+def test_an_eroded_surface_is_read_as_a_lost_layer_not_as_a_tilt() -> None:
+    """The fly with a 10 µm surface layer eroded (its material did not move: the truth is its
+    reference's frame), in the simulator's noise-free top view: a rigid or similarity fit
+    takes the thinner outline for a tilt; the normal offset beside the scale reads the layer
+    and leaves the pose."""
+    fly = procedural_sample("fly")
+    eroded = apply_changes(fly, [{"erode": {"depth_um": 10.0}}])
+    ref_cloud, cur = (
+        visible_surface_points(m.mesh, T_view_mesh=invert_T(m.T_mesh_sample), pitch_mm=0.02)
+        for m in (fly, eroded)
+    )
+    errors = {}
+    for fit_offset in (True, False):
+        p = IcpParams()
+        p = dataclasses.replace(p, scale=dataclasses.replace(p.scale, fit_offset=fit_offset))
+        ref = ReferenceModel(ref_cloud, params=p)
+        e = PoseEstimator(params=PARAMS, reference=ref).estimate_points(
+            cur, previous_T_oct_sample=ref.T_oct_sample
+        )
+        errors[fit_offset] = synth.pose_errors(ref.T_oct_sample, e.T_oct_sample)
+        if fit_offset:
+            assert e.quality.surface_offset_um == pytest.approx(10.0, abs=3.0)
+            assert e.quality.changed  # a lost layer is a change
+            assert "beneath the reference's" in (change_words(e.quality) or "")
+        else:
+            assert e.quality.surface_offset_um is None
+    assert errors[True][0] < 6.0 and errors[True][1] < 0.1, errors
+    assert errors[False][1] > 0.12, errors  # what the offset takes out (0.17° here)
 
 
 def test_a_cut_sample_is_flagged_and_its_pose_stays_right(
@@ -257,6 +290,7 @@ def test_iteration_records_carry_the_registration_into_the_trace() -> None:
         "icp_rmse_mm",
         "overlap_fraction",
         "scale_change_pct",
+        "surface_offset_um",
         "matched_reference_fraction",
         "changed",
     }
@@ -282,11 +316,13 @@ def test_iteration_records_carry_the_registration_into_the_trace() -> None:
         icp_rmse_mm=0.004,
         overlap_fraction=0.9,
         scale_change_pct=-3.0,
+        surface_offset_um=9.5,
         matched_reference_fraction=0.8,
         changed=True,
     )
     extra = trace_values(1, record)["extra"]
     assert extra["scale_change_pct"] == -3.0 and extra["changed"] is True
+    assert extra["surface_offset_um"] == 9.5
     assert extra["matched_reference_fraction"] == 0.8 and extra["overlap_fraction"] == 0.9
 
 

@@ -233,6 +233,12 @@ class BiopsyQuality(Response):
     scale_change_pct: float | None = Field(
         default=None, description="the sample's size change against its reference (%)"
     )
+    surface_offset_um: float | None = Field(
+        default=None,
+        description="how far the sample's surface lies beneath its reference's along the "
+        "normals, µm (> 0: a surface layer lost, < 0: gained; None where the view cannot "
+        "tell)",
+    )
     matched_reference_fraction: float | None = Field(
         default=None, description="share of the reference surface matched"
     )

@@ -35,6 +35,9 @@ Method = Literal["pca", "pca+icp"]
 CHANGED_MIN_MATCHED = 0.9
 #: Beyond this |size change| (%), the sample counts as changed.
 CHANGED_MAX_SCALE_PCT = 1.0
+#: Beyond this |surface offset| (µm: a layer lost or gained), the sample counts as changed
+#: (an unchanged one reads within ±0.5 µm across sessions at ``rig`` realism).
+CHANGED_MAX_OFFSET_UM = 5.0
 PlaneHint = tuple[npt.ArrayLike, npt.ArrayLike]
 
 
@@ -61,11 +64,15 @@ class PoseQuality:
     """Share of the current cloud kept by the scale fit's trimming (None for ``pca``)."""
     scale_change_pct: float | None = None
     """The sample's size against the reference's, % (negative: shrunk; None for ``pca``)."""
+    surface_offset_um: float | None = None
+    """How far its surface lies beneath the reference's along the normals, µm (> 0: a layer
+    lost, say eroded or dried; None for ``pca`` or where the view cannot tell it)."""
     matched_reference_fraction: float | None = None
     """Share of the reference surface found again after the fit (None for ``pca``)."""
     changed: bool = False
     """The sample looks changed since its reference: less than ``CHANGED_MIN_MATCHED`` of the
-    reference surface matched, or a size change beyond ``CHANGED_MAX_SCALE_PCT`` (always
+    reference surface matched, a size change beyond ``CHANGED_MAX_SCALE_PCT`` or a surface
+    offset beyond ``CHANGED_MAX_OFFSET_UM`` (always
     False for ``pca``, which cannot tell). Meaningful once the sample is back in place: early
     in a trial the view itself still differs from the reference's."""
 
@@ -73,17 +80,21 @@ class PoseQuality:
 def change_words(quality: PoseQuality) -> str | None:
     """What a verdict on a sample flagged ``changed`` must say beside it (None when not
     flagged): a changed sample's rigid pose is defined less well than an unchanged one's.
-    Measured at ``rig`` realism (``octservo demo --trials changed``, fast, pca+icp): a cut,
-    shrunk, scaled or eroded sample ended up to 20 µm and 0.23° from the best rigid fit of its
-    material, a sample deformed by 10 µm rms up to 0.7° (the best rigid fits of all its
-    material and of what the OCT sees of it already differ by 0.26°), so a verdict within a
-    tighter tolerance does not place its material as well as it says."""
+    Measured at ``rig`` realism (``octservo demo --trials changed``, fast, pca+icp, half and
+    full presets): a cut, shrunk, scaled or eroded sample ended up to 15 µm and 0.2° from the
+    best rigid fit of its material, a sample deformed by 10 µm rms up to 0.7° (the best rigid
+    fits of all its material and of what the OCT sees of it already differ by 0.26°), so a
+    verdict within a tighter tolerance does not place its material as well as it says."""
     if not quality.changed:
         return None
     what = []
     scale = quality.scale_change_pct
     if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
         what.append(f"its size reads {scale:+.1f} %")
+    offset = quality.surface_offset_um
+    if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
+        where = "beneath" if offset > 0 else "above"
+        what.append(f"its surface lies {abs(offset):.0f} µm {where} the reference's")
     m = quality.matched_reference_fraction
     if m is not None and m < CHANGED_MIN_MATCHED:
         what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
@@ -185,12 +196,16 @@ def _change_quality(res: IcpResult | None) -> dict[str, float | bool | None]:
     if res is None:
         return {}
     matched, scale = res.matched_reference_fraction, res.scale_change_pct
-    changed = (matched is not None and matched < CHANGED_MIN_MATCHED) or (
-        scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT
+    offset = res.surface_offset_um
+    changed = (
+        (matched is not None and matched < CHANGED_MIN_MATCHED)
+        or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
+        or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
     )
     return {
         "overlap_fraction": res.overlap_fraction,
         "scale_change_pct": scale,
+        "surface_offset_um": res.surface_offset_um,
         "matched_reference_fraction": matched,
         "changed": bool(changed),
     }

@@ -198,6 +198,9 @@ class IcpResult:
     scale_change_pct: float | None = None
     """The current sample's size against the reference, % (negative: shrunk); None without
     the scale fit."""
+    surface_offset_um: float | None = None
+    """How far the current surface lies beneath the reference's along its normals, µm (> 0: a
+    surface layer lost); None where the view cannot tell it (``ScaleFitParams.fit_offset``)."""
     T_fit_ref_cur: FloatArray | None = None
     """4x4 the final fit itself (the similarity ``[[s R, t], [0, 1]]``, current → reference),
     which lays the current cloud on the reference for its change map."""

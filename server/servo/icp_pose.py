@@ -41,7 +41,7 @@ from server.servo.icp import (
     disagreement,
     register,
 )
-from server.servo.icp_scale import fit_similarity, matched_fraction
+from server.servo.icp_scale import ScaleFit, fit_similarity, matched_fraction
 
 
 def initialisations(
@@ -254,19 +254,27 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
     )
     T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
     measurable = fit.scale_observable and matched >= sp.min_matched_for_scale
-    if measurable and abs(fit.scale - 1.0) > sp.min_applied_scale_change:
+    layer = fit.offset_observable and matched >= sp.min_matched_for_scale
+    scaled_by = (
+        fit.scale if measurable and abs(fit.scale - 1.0) > sp.min_applied_scale_change else 1.0
+    )
+    offset_mm = fit.offset_mm if layer and abs(fit.offset_mm) > sp.min_applied_offset_mm else 0.0
+    if scaled_by != 1.0 or offset_mm != 0.0:
         c = fit.matched_centroid_mm
-        scaled = o3d.geometry.PointCloud(source.fine)
-        scaled.scale(fit.scale, center=c)
+        X = np.asarray(source.fine.points)
+        X = c + scaled_by * (X - c)
+        if offset_mm != 0.0:
+            X = X + offset_mm * _reference_normals(reference, fit, X)
+        corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
         # x_ref = s R x + t = R (c + s (x - c)) + t - R (1 - s) c: the rigid start for it.
         T0 = fit.T_similarity.copy()
         T0[:3, :3] /= fit.scale
         T0[:3, 3] -= T0[:3, :3] @ ((1.0 - fit.scale) * c)
         stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-        T_fine, f_fine, r_fine = _icp(reference.fine_target, scaled, T0, stage, p)
+        T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, T0, stage, p)
         if f_fine > 0.0:
             T, fitness, rmse = T_fine, f_fine, r_fine
-            S = make_T(fit.scale * np.eye(3), (1.0 - fit.scale) * c)
+            S = make_T(scaled_by * np.eye(3), (1.0 - scaled_by) * c)
     return dataclasses.replace(
         rigid,
         T_ref_cur=T,
@@ -274,6 +282,22 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
         inlier_rmse_mm=rmse,
         T_fit_ref_cur=T @ S,
         scale_change_pct=fit.scale_change_pct if measurable else None,
+        surface_offset_um=1000.0 * fit.offset_mm if layer else None,
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
+
+
+def _reference_normals(reference: ReferenceModel, fit: ScaleFit, X: FloatArray) -> FloatArray:
+    """(n, 3) for each current point (oct frame, now), the unit normal of the reference
+    surface where the similarity fit puts it, in the current frame: the direction in which
+    a lost surface layer is put back (zero where nothing of the reference is near)."""
+    sp = reference.params.scale
+    Y = apply_T(fit.T_similarity, X)
+    d, j = reference.coarse_index.query(Y, k=1, distance_upper_bound=sp.final_distance_mm)
+    near = np.isfinite(d)
+    N_ref = np.asarray(reference.cloud_coarse.normals)
+    out = np.zeros_like(X)
+    R = fit.T_similarity[:3, :3] / fit.scale
+    out[near] = N_ref[j[near]] @ R  # R^T n, row-wise
+    return out

@@ -1,5 +1,5 @@
-"""Scale-aware, trimmed refinement after the rigid ICP (issue 9): tissue that shrank or lost
-parts since its reference.
+"""Scale-aware, trimmed refinement after the rigid ICP (issue 9): tissue that shrank, lost
+parts or lost a surface layer since its reference.
 
 A rigid fit of a shrunk sample cannot match both its ends: its robust kernel locks onto one
 and the centroid slides (3 % over a 3 mm fly is ~20 µm along the long axis). Here the
@@ -12,10 +12,18 @@ change (negative: shrunk); its fixed point is the centroid of the *matched* mate
 scale is about the material seen, never a slide of the whole). ``icp_pose.refine_pose`` then
 scales the current cloud by it about that centroid and runs its finest rigid scale again.
 
-The scale is fitted only where the view can tell it (``min_scale_sensitivity_mm``): measured
-on the simulator's half preset, a unit scale moves the fly's and the ant's points by
-0.12-0.19 mm rms after the best rigid compensation, the branch's (a bent cylinder with steep
-ends) by 0.05 mm, the test blob's by 0.18 mm.
+The scale is fitted only where the view can tell it (``min_scale_sensitivity_mm`` and the
+two after it): measured on the simulator's half preset, a unit scale moves the fly's and the
+ant's points by 0.14-0.19 mm rms after the best rigid compensation, the branch's (a bent
+cylinder with steep ends) by 0.05 mm, the test blob's by 0.18 mm.
+
+A lost or gained surface layer (erosion, a surface that dried) is an 8th parameter beside
+the scale: a uniform offset of the surface along its normals, ``x_ref = s R x + t`` with
+``n . (x_ref - q) + offset = 0``. A rigid or similarity fit takes the eroded outline for a
+tilt (the fly eroded by 10 µm: 0.25° and 0.23° in the noise-free top view); with the offset,
+0.03°, and the offset reads the layer's depth. It is fitted only where the view tells it
+from a shift along the beam and from the scale (``min_offset_sensitivity``,
+``min_scale_beside_offset_mm``): on a cylinder an offset is a radial scale.
 
 Also: the share of the reference surface the current cloud covers after the fit (a cut
 sample leaves part of it unmatched), the basis of the estimate's ``changed`` flag.
@@ -65,11 +73,22 @@ class ScaleFitParams:
     min_scale_sensitivity_mm: float = 0.08
     """The scale is fitted only where it is observable: where a unit scale change, after the
     rigid motion that best compensates it, still moves the points by this much (rms, along
-    their normals; 0.1 mm is 1 µm per 1 %). A flat or cylindrical top view whose ends are
-    steep cannot tell a size change from a shift or a deformation: there the fit is rigid
-    and no scale is reported. 0.08 mm: the branch (0.05 mm) is fitted rigidly, since its
-    scale estimate scatters scan to scan and shook the translation at the quarter preset; the
-    fly (0.10-0.12 mm) and the ant (0.18 mm) keep their scale fit."""
+    their normals; 0.1 mm is 1 µm per 1 %), or by ``weak_scale_sensitivity_mm`` where enough
+    points carry it (``min_scale_information_mm``). A flat top view whose ends are steep
+    cannot tell a size change from a shift: there the fit is rigid and no scale is reported.
+    Measured (half / full / quarter preset): the fly 0.14 / 0.16 / 0.085, the ant 0.19 /
+    0.23 / 0.13, the branch (a bent cylinder with steep ends) 0.048 / 0.059 / 0.03-0.06."""
+    weak_scale_sensitivity_mm: float = 0.04
+    """A view that tells the size less well (the branch) has its scale fitted where ...
+    Rigidly, the branch shrunk by 3 % ended 0.22° and 20 µm off at ``rig`` realism (its
+    robust kernel holds one end); with its scale 0.03-0.09° (half preset) and 0.05-0.06°
+    (full), reading -2.1 to -3.1 % (its steep ends carry the size, and another session's
+    brightness moves where they are detected); unchanged, it reads within ±0.15 %."""
+    min_scale_information_mm: float = 1.1
+    """... its sensitivity times the square root of the matched points reaches this (a 1 µm
+    residual then leaves the scale a standard error under 0.1 %): the branch at the half
+    and full presets (1.3, 1.9), not at the quarter's (at most 1.0, 250 points), where its
+    scale scattered by 1 % scan to scan and shook the pose into an oscillation."""
     min_matched_for_scale: float = 0.9
     """A size is measured only on a sample whose reference surface is found again to at least
     this share (``estimator.CHANGED_MIN_MATCHED``): where a part is missing, the trimmed fit
@@ -77,6 +96,27 @@ class ScaleFitParams:
     rotation re-fitted through it) scattered by 0.2-0.4° in a servo run (the branch and the
     ant cut by 20 %, ``rig`` realism, half preset), where the rigid fit scattered by < 0.1°.
     There the fit stays rigid and no scale is reported."""
+    fit_offset: bool = True
+    """Fit a uniform offset of the surface along its normals too (an 8th parameter): a
+    surface layer lost or gained (erosion, swelling, drying of the surface alone), which a
+    rigid or similarity fit takes for a tilt. Measured on the simulator's dense noise-free
+    views, the fly eroded by 10 µm: the rigid fit is 0.25° off, the similarity 0.23°, with
+    the offset 0.03° (reading 10.0 µm); a fly shrunk by 3 % reads 0.3 µm of offset beside
+    its -3.03 %."""
+    min_offset_sensitivity: float = 0.04
+    """The offset is fitted only beside the scale and where a unit offset, after the rigid
+    motion and the scale that best compensate it, still moves the points by this share of
+    it (rms). Measured (half / full / quarter preset): the fly 0.053 / 0.10 / 0.041, the ant
+    0.083 / 0.14 / 0.084, the branch 0.081 / 0.091 / 0.012."""
+    min_scale_beside_offset_mm: float = 0.08
+    """... and where the scale is still told from an offset: a unit scale change, after the
+    rigid motion and the offset that best compensate it, moves the points by this much (rms;
+    the fly 0.12 / 0.15 / 0.078, the ant 0.18 / 0.22 / 0.12, the branch 0.034 / 0.037 /
+    0.010). On a cylinder (the branch) an offset is a radial scale: fitted together, the
+    branch deformed by 10 µm read +13 % and a 30 µm offset."""
+    min_applied_offset_mm: float = 0.003
+    """A fitted |offset| below this is reported but not applied to the pose (3 µm: an
+    unchanged sample reads ±1 µm across sessions at ``rig`` realism, half preset)."""
     min_applied_scale_change: float = 0.005
     """A fitted |s - 1| below this is reported but not applied to the pose: an unchanged
     sample's scale scatters by ~0.1 % scan to scan, and re-fitting the pose through that
@@ -103,6 +143,11 @@ class ScaleFit:
     """False: the view cannot tell a size change (``min_scale_sensitivity_mm``); s = 1."""
     scale_sensitivity_mm: float = math.nan
     """RMS normal displacement of a unit scale change after the best rigid compensation."""
+    offset_mm: float = 0.0
+    """The current surface lies this far beneath the reference's, along its normals (mm;
+    > 0: a layer lost, < 0: one gained); 0 where not observable."""
+    offset_observable: bool = False
+    """False: the view cannot tell an offset from a shift (``min_offset_sensitivity``)."""
     matched_centroid_mm: FloatArray = dataclasses.field(default_factory=lambda: np.zeros(3))
     """(3,) the centroid of the matched current points (oct frame, now): the scale's fixed
     point, whose image places the rigid pose."""
@@ -135,44 +180,55 @@ def fit_similarity(
     if len(X) > p.max_points:
         X = X[:: math.ceil(len(X) / p.max_points)]
     T0 = np.asarray(T_init, dtype=np.float64)
-    R, t, s = T0[:3, :3].copy(), T0[:3, 3].copy(), 1.0
+    R, t, s, offset = T0[:3, :3].copy(), T0[:3, 3].copy(), 1.0, 0.0
     kept = np.zeros(0, np.intp)  # the last iteration's trimmed correspondences
     rmse = math.nan
-    sensitivity, observable = math.nan, False
+    sens: Sensitivity | None = None
+    cols = list(range(6))  # the parameters fitted: rotation, translation, [scale], [offset]
     dist = p.start_distance_mm
-    n_par = 6
     equations = icp_scale_fast.equations if fast and icp_scale_fast.available else _equations
     it = 0
     for it in range(1, p.max_iterations + 1):
         Y = X @ (s * R).T + t
         d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
-        eq = equations(Y, d, j, Q, N, first=it == 1, n_par=n_par, params=p)
+        eq = equations(Y, d, j, Q, N, first=it == 1, offset=offset, params=p)
         if eq is None:
             break  # fewer than 10 matches
-        if it == 1:  # the scale's observability, decided once from the geometry (untrimmed)
-            sensitivity = eq.sensitivity
-            observable = sensitivity >= p.min_scale_sensitivity_mm
-            n_par = 7 if observable else 6
+        if eq.sensitivity is not None:  # what the view can tell, decided once (untrimmed)
+            sens = eq.sensitivity
+            if sens.scale_observable(p):
+                cols.append(6)
+                if p.fit_offset and (
+                    sens.scale_beside_offset_mm >= p.min_scale_beside_offset_mm
+                    and sens.offset >= p.min_offset_sensitivity
+                ):
+                    cols.append(7)
         kept, rmse = eq.kept, eq.rmse
         if eq.A is None:
             break  # fewer than 10 kept
-        A, b, c = eq.A, eq.b, eq.c
+        A, b, c = eq.A[np.ix_(cols, cols)], eq.b[cols], eq.c
         try:
-            delta = np.zeros(7)
-            delta[:n_par] = np.linalg.solve(A + 1e-12 * np.eye(n_par), b)
+            delta = np.zeros(8)
+            delta[cols] = np.linalg.solve(A + 1e-12 * np.eye(len(cols)), b)
         except np.linalg.LinAlgError:
             break
         omega, v, ds = delta[:3], delta[3:6], float(delta[6])
         R_w = _rotation(omega)
         t = c + (1.0 + ds) * (R_w @ (t - c)) + v
-        R, s = R_w @ R, s * (1.0 + ds)
+        R, s, offset = R_w @ R, s * (1.0 + ds), offset + float(delta[7])
         dist = max(p.final_distance_mm, dist * 0.7)
-        small = np.linalg.norm(omega) < 1e-6 and np.linalg.norm(v) < 1e-5 and abs(ds) < 1e-6
+        small = (
+            np.linalg.norm(omega) < 1e-6
+            and np.linalg.norm(v) < 1e-5
+            and abs(ds) < 1e-6
+            and abs(delta[7]) < 1e-6
+        )
         if small and dist <= p.final_distance_mm:
             break
+    observable, sensitivity = 6 in cols, math.nan if sens is None else sens.scale_mm
     keep = np.zeros(len(X), bool)
     keep[kept] = True
-    if not keep.any() or abs(s - 1.0) > p.max_scale_change:
+    if not keep.any() or abs(s - 1.0) > p.max_scale_change or abs(offset) > p.start_distance_mm:
         share = float(keep.mean()) if len(X) else 0.0
         return ScaleFit(T0.copy(), T0.copy(), 1.0, share, rmse, it, False, sensitivity)
     # The rigid part, placed by the matched material: its centroid maps where the similarity
@@ -189,24 +245,77 @@ def fit_similarity(
         scale_observable=observable,
         scale_sensitivity_mm=sensitivity,
         matched_centroid_mm=c_cur,
+        offset_mm=offset,
+        offset_observable=7 in cols,
     )
 
 
 @dataclasses.dataclass(frozen=True)
+class Sensitivity:
+    """What a view can tell besides a rigid motion: the RMS normal displacement that a unit
+    change leaves once the best compensating motion has taken what it can (the parameter's
+    Schur complement in the unweighted normal equations, per point)."""
+
+    scale_mm: float
+    """A unit scale change (1.0: 100 %), against the rigid motion (mm)."""
+    scale_beside_offset_mm: float
+    """The same against the rigid motion and a normal offset."""
+    offset: float
+    """A unit normal offset, against the rigid motion and the scale (a share of it)."""
+    count: int
+    """The matches it was taken over."""
+
+    def scale_observable(self, p: ScaleFitParams) -> bool:
+        """The scale can be told (``ScaleFitParams.min_scale_sensitivity_mm`` and after)."""
+        if self.scale_mm >= p.min_scale_sensitivity_mm:
+            return True
+        information_mm = self.scale_mm * math.sqrt(self.count)
+        return (
+            self.scale_mm >= p.weak_scale_sensitivity_mm
+            and information_mm >= p.min_scale_information_mm
+        )
+
+    @staticmethod
+    def of(A: FloatArray, count: int) -> Sensitivity:
+        """From the unweighted normal equations' matrix (8x8, J = [u x n, n, u . n, 1]) of
+        ``count`` points."""
+        rigid = list(range(6))
+        return Sensitivity(
+            scale_mm=_schur(A, 6, rigid, count),
+            scale_beside_offset_mm=_schur(A, 6, [*rigid, 7], count),
+            offset=_schur(A, 7, [*rigid, 6], count),
+            count=count,
+        )
+
+
+@dataclasses.dataclass(frozen=True)
 class Equations:
-    """One Gauss-Newton iteration's trimmed correspondences and normal equations."""
+    """One Gauss-Newton iteration's trimmed correspondences and normal equations, of all
+    eight parameters (rotation, translation, scale, offset: ``fit_similarity`` takes those
+    it fits)."""
 
     kept: npt.NDArray[np.intp]
     """Indices of the source points kept by the trimming."""
     rmse: float
     """RMS point-to-plane residual of those (NaN: none)."""
     A: FloatArray | None
-    """(n_par, n_par) the weighted normal equations' matrix; None: fewer than 10 kept."""
+    """(8, 8) the weighted normal equations' matrix; None: fewer than 10 kept."""
     b: FloatArray
     c: FloatArray
     """(3,) the kept points' Tukey-weighted centroid, the rotation's and scale's centre."""
-    sensitivity: float
-    """``_scale_sensitivity`` of the untrimmed matches (first iteration only; else NaN)."""
+    sensitivity: Sensitivity | None
+    """Of the untrimmed matches (first iteration only; else None)."""
+
+
+def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray) -> FloatArray:
+    """(m, 8) rows [u x n, n, u . n, 1] of the residual n . (y - q) + offset, u = y - c."""
+    u = y - c
+    J = np.empty((len(y), 8))
+    J[:, 0:3] = np.cross(u, n)
+    J[:, 3:6] = n
+    J[:, 6] = np.einsum("ij,ij->i", u, n)
+    J[:, 7] = 1.0
+    return J
 
 
 def _equations(
@@ -217,23 +326,23 @@ def _equations(
     N: FloatArray,
     *,
     first: bool,
-    n_par: int,
+    offset: float,
     params: ScaleFitParams,
 ) -> Equations | None:
     """The iteration's equations from the moved source ``Y`` and its nearest target points
     (``d``, ``j``: ``query``'s) in numpy, ``icp_scale_fast``'s oracle; None: fewer than 10
-    matches. ``first``: the scale's observability decides ``n_par`` here."""
+    matches. ``first``: the view's sensitivities too."""
     p = params
     near = np.flatnonzero(np.isfinite(d))
     if len(near) < 10:
         return None
     jn = j[near]
     y, n = Y[near], N[jn]
-    r = np.einsum("ij,ij->i", y - Q[jn], n)
-    sensitivity = math.nan
+    r = np.einsum("ij,ij->i", y - Q[jn], n) + offset
+    sensitivity = None
     if first:
-        sensitivity = _scale_sensitivity(y, n)
-        n_par = 7 if sensitivity >= p.min_scale_sensitivity_mm else 6
+        J0 = _jacobian(y, n, y.mean(axis=0))
+        sensitivity = Sensitivity.of(J0.T @ J0, len(J0))
     abs_r = np.abs(r)
     sigma = max(1.4826 * float(np.median(abs_r)), p.min_sigma_mm)
     ok = np.flatnonzero(abs_r <= p.trim_sigmas * sigma)
@@ -244,31 +353,17 @@ def _equations(
         return Equations(kept, rmse, None, np.zeros(0), np.zeros(3), sensitivity)
     w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2  # Tukey within the trim
     c = (w @ y) / w.sum()
-    u = y - c
-    Jm = np.empty((len(r), 7))  # [u x n, n, u . n]
-    Jm[:, 0] = u[:, 1] * n[:, 2] - u[:, 2] * n[:, 1]
-    Jm[:, 1] = u[:, 2] * n[:, 0] - u[:, 0] * n[:, 2]
-    Jm[:, 2] = u[:, 0] * n[:, 1] - u[:, 1] * n[:, 0]
-    Jm[:, 3:6] = n
-    Jm[:, 6] = np.einsum("ij,ij->i", u, n)
-    Jw = Jm[:, :n_par].T * w
-    return Equations(kept, rmse, Jw @ Jm[:, :n_par], -(Jw @ r), c, sensitivity)
+    Jm = _jacobian(y, n, c)
+    Jw = Jm.T * w
+    return Equations(kept, rmse, Jw @ Jm, -(Jw @ r), c, sensitivity)
 
 
-def _scale_sensitivity(y: FloatArray, n: FloatArray) -> float:
-    """RMS normal displacement (mm) of a unit scale change of points ``y`` (normals ``n``)
-    once the best rigid motion has compensated it: the scale's Schur complement in the
-    unweighted normal equations, per point."""
-    u = y - y.mean(axis=0)
-    J = np.column_stack([np.cross(u, n), n, np.einsum("ij,ij->i", u, n)])
-    return _schur_sensitivity(J.T @ J, len(J))
-
-
-def _schur_sensitivity(A: FloatArray, count: int) -> float:
-    """``_scale_sensitivity`` from the unweighted normal equations' matrix (7x7) of
-    ``count`` points."""
+def _schur(A: FloatArray, k: int, others: list[int], count: int) -> float:
+    """RMS displacement per point that a unit change of parameter ``k`` leaves once the
+    parameters ``others`` have compensated it (its Schur complement in ``A``)."""
     try:
-        schur = A[6, 6] - A[6, :6] @ np.linalg.solve(A[:6, :6], A[:6, 6])
+        B = A[np.ix_(others, others)]
+        schur = A[k, k] - A[k, others] @ np.linalg.solve(B, A[others, k])
     except np.linalg.LinAlgError:
         return 0.0
     return math.sqrt(max(float(schur), 0.0) / max(count, 1))

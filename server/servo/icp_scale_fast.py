@@ -7,7 +7,8 @@ Why: the numpy version (``icp_scale._equations``, the oracle) runs ~30 array ope
 same sums are taken in one loop (the median by numpy's own in numba's ``np.median``); they
 add in another order than numpy's pairwise sums and BLAS, so the fit agrees with the oracle
 to rounding (``tests/test_nearest.py``), which the trimming's flicker leaves well below the
-fit's scan-to-scan scatter. The 6x6 and 7x7 solves stay numpy's (``fit_similarity``).
+fit's scan-to-scan scatter. The small solves (6 to 8 parameters) stay numpy's
+(``fit_similarity``).
 """
 
 from __future__ import annotations
@@ -35,9 +36,11 @@ def _kernel(
     first: bool,
     trim: float,
     min_sigma: float,
+    offset: float,
 ) -> tuple[int, Any, float, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """(matches, kept indices, rmse, A (7x7), b (7), centroid, the untrimmed matches' J^T J
-    for the scale's sensitivity (``first`` only)); matches < 10: nothing else computed."""
+    """(matches, kept indices, rmse, A (8x8), b (8), centroid, the untrimmed matches' J^T J
+    for the sensitivities (``first`` only)); matches < 10: nothing else computed. The
+    residual is n . (y - q) + ``offset``."""
     m = Y.shape[0]
     near = np.empty(m, np.int64)
     cnt = 0
@@ -45,10 +48,10 @@ def _kernel(
         if math.isfinite(d[i]):
             near[cnt] = i
             cnt += 1
-    A = np.zeros((7, 7))
-    b = np.zeros(7)
+    A = np.zeros((8, 8))
+    b = np.zeros(8)
     c = np.zeros(3)
-    S = np.zeros((7, 7))
+    S = np.zeros((8, 8))
     if cnt < 10:
         return cnt, near[:0], math.nan, A, b, c, S
     r = np.empty(cnt)
@@ -59,14 +62,15 @@ def _kernel(
             (Y[i, 0] - Q[q, 0]) * N[q, 0]
             + (Y[i, 1] - Q[q, 1]) * N[q, 1]
             + (Y[i, 2] - Q[q, 2]) * N[q, 2]
+            + offset
         )
-    if first:  # J^T J of [u x n, n, u . n] about the matches' centroid, unweighted
+    if first:  # J^T J of [u x n, n, u . n, 1] about the matches' centroid, unweighted
         g = np.zeros(3)
         for k in range(cnt):
             for a in range(3):
                 g[a] += Y[near[k], a]
         g /= cnt
-        _accumulate(Y, N, j, near, cnt, g, np.ones(cnt), r, S, np.zeros(7))
+        _accumulate(Y, N, j, near, cnt, g, np.ones(cnt), r, S, np.zeros(8))
     sigma = max(1.4826 * np.median(np.abs(r)), min_sigma)
     limit = trim * sigma
     kept = np.empty(cnt, np.int64)
@@ -107,8 +111,9 @@ def _accumulate(
     A: FloatArray,
     b: FloatArray,
 ) -> None:
-    """A += Σ w J J^T, b -= Σ w J r over ``rows[:count]``, J = [u x n, n, u . n], u = y - centre."""
-    J = np.empty(7)
+    """A += Σ w J J^T, b -= Σ w J r over ``rows[:count]``, J = [u x n, n, u . n, 1],
+    u = y - centre."""
+    J = np.empty(8)
     for k in range(count):
         i = rows[k]
         q = j[i]
@@ -121,12 +126,13 @@ def _accumulate(
         J[4] = ny
         J[5] = nz
         J[6] = ux * nx + uy * ny + uz * nz
-        for a in range(7):
+        J[7] = 1.0
+        for a in range(8):
             ja = J[a] * w[k]
-            for e in range(a, 7):
+            for e in range(a, 8):
                 A[a, e] += ja * J[e]
             b[a] -= ja * r[k]
-    for a in range(7):
+    for a in range(8):
         for e in range(a):
             A[a, e] = A[e, a]
 
@@ -146,25 +152,22 @@ def equations(
     N: FloatArray,
     *,
     first: bool,
-    n_par: int,
+    offset: float,
     params: ScaleFitParams,
 ) -> Equations | None:
     """``icp_scale._equations`` in one pass (the same arguments and result, to rounding)."""
-    from server.servo.icp_scale import Equations, _schur_sensitivity
+    from server.servo.icp_scale import Equations, Sensitivity
 
     cnt, kept, rmse, A, b, c, S = _kernel(
         np.ascontiguousarray(Y), d, np.ascontiguousarray(j), Q, N, bool(first),
-        float(params.trim_sigmas), float(params.min_sigma_mm),
+        float(params.trim_sigmas), float(params.min_sigma_mm), float(offset),
     )  # fmt: skip
     if cnt < 10:
         return None
-    sensitivity = math.nan
-    if first:
-        sensitivity = _schur_sensitivity(S, cnt)
-        n_par = 7 if sensitivity >= params.min_scale_sensitivity_mm else 6
+    sensitivity = Sensitivity.of(S, cnt) if first else None
     if len(kept) < 10:
         return Equations(kept, rmse, None, np.zeros(0), np.zeros(3), sensitivity)
-    return Equations(kept, rmse, A[:n_par, :n_par].copy(), b[:n_par].copy(), c, sensitivity)
+    return Equations(kept, rmse, A, b, c, sensitivity)
 
 
 def warm_up() -> float:
@@ -176,5 +179,5 @@ def warm_up() -> float:
         rng = np.random.default_rng(0)
         Y = rng.normal(size=(20, 3))
         N = np.tile([0.0, 0.0, 1.0], (20, 1))
-        _kernel(Y, np.zeros(20), np.arange(20), Y + 0.01, N, True, 3.0, 0.002)
+        _kernel(Y, np.zeros(20), np.arange(20), Y + 0.01, N, True, 3.0, 0.002, 0.0)
     return time.perf_counter() - t0

@@ -107,6 +107,8 @@ class IterationRecord:
     """the share of the current cloud kept by the trimmed scale fit,"""
     scale_change_pct: float | None = None
     """the sample's size change against the reference (%),"""
+    surface_offset_um: float | None = None
+    """how far its surface lies beneath the reference's (µm: a layer lost),"""
     matched_reference_fraction: float | None = None
     """the share of the reference surface matched,"""
     changed: bool = False
@@ -419,6 +421,7 @@ class ServoLoop:
                 icp_rmse_mm=q.icp_rmse_mm,
                 overlap_fraction=q.overlap_fraction,
                 scale_change_pct=q.scale_change_pct,
+                surface_offset_um=q.surface_offset_um,
                 matched_reference_fraction=q.matched_reference_fraction,
                 changed=q.changed,
                 pattern=None if pattern is None else pattern.name,
