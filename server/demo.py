@@ -171,6 +171,10 @@ class TrialResult:
     """For a change that moved material (shrink, scale, deform): the true size change of the
     material's RMS radius, % (negative: shrunk); per sample axis in the next field."""
     true_scale_change_axes_pct: list[float] | None = None
+    visible_fit_error: list[float] | None = None
+    """For a changed sample: [µm, deg] between the best rigid fit of the material the OCT
+    sees from above and the truth (the fit of all of it): where material moved unevenly (a
+    deformation), no estimate from the top view is defined better (``SampleChange``)."""
     estimated_scale_change_pct: float | None = None
     """The last estimate's size change against the reference (``pca+icp``'s scale fit)."""
     estimated_surface_offset_um: float | None = None
@@ -330,6 +334,7 @@ def run_trial(
         repositioned_sample=rep_name if rep_name != ref_name else None,
         change=changes_json(trial.change) if trial.change else None,
         true_scale_change_pct=None if change is None else change.scale_change_pct,
+        visible_fit_error=None if change is None else list(change.visible_fit_error),
         true_scale_change_axes_pct=(
             None
             if change is None or change.scale_change_axes_pct is None
@@ -462,6 +467,12 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
                 if r.true_scale_change_pct is None
                 else f"; true scale change {r.true_scale_change_pct:+.2f} %"
             )
+            seen = r.visible_fit_error
+            if seen is not None and seen[1] >= 0.01:
+                scale += (
+                    f"; the material in view moved {seen[0]:.1f} µm / {seen[1]:.2f}° off the"
+                    " rigid fit of all of it (no top-view estimate is defined better)"
+                )
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
     s = summary
     lines.append(

@@ -140,6 +140,25 @@ def test_deform_has_its_amplitude_is_smooth_and_seeded() -> None:
     assert np.rad2deg(Rotation.from_matrix(err[:3, :3]).magnitude()) < 0.01
 
 
+def test_the_material_in_view_of_a_deformed_sample_moved_off_the_truth() -> None:
+    """A deformation moves the top (what the OCT sees) by its own rigid part, which the fit of
+    all the material does not share: the floor of any top-view estimate. A removal leaves
+    the material where it was, so the floor is 0; a shrink about the material's centroid
+    slides the top (not along a turn)."""
+    fly = procedural_sample("fly")
+    seen = {
+        kind: apply_changes(fly, [spec]).change.visible_fit_error  # type: ignore[union-attr]
+        for kind, spec in {
+            "deform": {"deform": {"amplitude_um": 10.0, "correlation_mm": 1.0, "seed": 2}},
+            "cut": {"cut": {"fraction": 0.2, "side": "+x"}},
+            "shrink": {"shrink": {"pct": 3.0}},
+        }.items()
+    }
+    assert seen["deform"][1] > 0.15  # 0.26° for this seed
+    assert seen["cut"] == (0.0, 0.0)
+    assert seen["shrink"][1] < 0.005 and 3.0 < seen["shrink"][0] < 15.0  # 3 % of ~0.26 mm
+
+
 def test_erode_removes_a_layer_of_the_given_depth() -> None:
     ref = procedural_sample("branch")
     eroded = apply_changes(ref, [{"erode": {"depth_um": 10.0}}])

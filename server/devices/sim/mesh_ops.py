@@ -153,11 +153,12 @@ def centroid(s: MeshState) -> FloatArray:
     return (w[:, None] * s.V).sum(axis=0) / w.sum()
 
 
-def rigid_fit(s: MeshState) -> tuple[FloatArray, float]:
-    """(T, rms): the weighted best rigid motion with V ≈ T · M (Kabsch), and its residual."""
+def rigid_fit(s: MeshState, *, w: FloatArray | None = None) -> tuple[FloatArray, float]:
+    """(T, rms): the weighted best rigid motion with V ≈ T · M (Kabsch), and its residual;
+    weighted by the lumped vertex areas unless ``w`` is given."""
     if np.array_equal(s.V, s.M):
         return np.eye(4), 0.0
-    w = weights(s)
+    w = weights(s) if w is None else w
     cm = (w[:, None] * s.M).sum(axis=0) / w.sum()
     cv = (w[:, None] * s.V).sum(axis=0) / w.sum()
     H = ((s.M - cm) * w[:, None]).T @ (s.V - cv)
