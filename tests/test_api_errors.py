@@ -143,6 +143,8 @@ def test_an_unstable_control_step_is_refused(api: Api) -> None:
         {"translation_mm": [4, 4, 1], "rotation_deg": [0, 0, 400]},
         {"random": True, "seed": -1},
         {"random": True, "sample": "unicorn"},
+        {"random": "yes"},  # a JSON boolean, not a word that reads as one
+        {"random": True, "new_session": 1},
         {"translation_mm": [0.1, 0.1, 1], "rotation_deg": [0, 0, 0]},  # out of the FOV
         {},
     ],

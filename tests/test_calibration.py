@@ -270,6 +270,11 @@ def test_admin_route_applies_a_result_and_refuses_a_busy_rig(tmp_path: Path) -> 
         assert run["rig_file_written"] is False  # the implicit simulated rig has no file
         assert np.allclose(rig.T_oct_base_estimate, run["result"]["T_oct_base"])  # type: ignore[index]
         assert_problem(api.post("/api/v1/admin/calibration", json={"n_motions": 99}), 422)
+        # Adopting a calibration takes a JSON true, not a word that reads as one.
+        words = assert_problem(
+            api.post("/api/v1/admin/calibration", json={"n_motions": 4, "apply": "yes"}), 422
+        )
+        assert "true or false" in str(words), words
 
 
 # -- the target (slow) ----------------------------------------------------------------

@@ -18,6 +18,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    StrictBool,
     StringConstraints,
     Tag,
     model_validator,
@@ -415,16 +416,24 @@ class RepositionRequest(Request):
         description=_tolerance_words("|θu| tolerance (deg)", 1),
         json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
     )
-    k_converged: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_converged
+    k_converged: Annotated[int, Field(ge=1, le=100)] = Field(
+        default=_SERVO_DEFAULTS.k_converged,
+        description="strategy 'paper': the iterations the verdict is judged on (the fast "
+        "strategy's verdict is its own: consecutive scans on the reference's grid)",
+    )
     convergence: Literal["each", "mean"] = Field(
         default=_SERVO_DEFAULTS.convergence,
-        description="each of the last k_converged error norms within tolerance, or their mean "
-        "norm and the last one",
+        description="strategy 'paper': each of the last k_converged error norms within "
+        "tolerance, or their mean norm and the last one",
     )
-    k_diverging: Annotated[int, Field(ge=1, le=100)] = _SERVO_DEFAULTS.k_diverging
+    k_diverging: Annotated[int, Field(ge=1, le=100)] = Field(
+        default=_SERVO_DEFAULTS.k_diverging,
+        description="strategy 'paper': growing error norms in a row that fail the job (the "
+        "fast strategy judges growth per scan pattern itself)",
+    )
     max_iterations: Annotated[int, Field(ge=1, le=1000)] = _SERVO_DEFAULTS.max_iterations
     min_points: Annotated[int, Field(ge=4, le=10_000_000)] = _SERVO_DEFAULTS.min_points
-    acquire_followup: bool = Field(
+    acquire_followup: StrictBool = Field(
         default=True,
         description="on convergence, acquire a follow-up biopsy at the reached pose (the "
         "job's followup_biopsy_id); false ends the job without one (take it later with "
@@ -475,7 +484,10 @@ class Job(Response):
     id: int
     state: JobState
     reason: str | None
-    iteration: int = Field(description="iterations done")
+    iteration: int = Field(
+        description="iterations done, a count: the trace rows and `iteration` events number "
+        "each from 0, so the last of them is iteration − 1"
+    )
     error: list[float] | None = Field(
         description="latest feature error, reference − current pose estimate: t (mm) then θu (deg)"
     )
@@ -630,7 +642,7 @@ class PlacementRequest(Request):
         ]
         | None
     ) = Field(default=None, description="θu of the sample frame in the oct frame")
-    random: bool = False
+    random: StrictBool = False
     seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
     change: Annotated[list[Change], Field(max_length=8)] | None = Field(
         default=None,
@@ -639,7 +651,7 @@ class PlacementRequest(Request):
         "scale, deform, erode); applied to the reference sample, never on top of an earlier "
         "change",
     )
-    new_session: bool = Field(
+    new_session: StrictBool = Field(
         default=True,
         description="the sample is put back on another day: the simulated scanner starts a "
         "new session (at rig realism its brightness and noise floor drawn again, each within "

@@ -16,7 +16,7 @@ import threading
 from typing import Any, Literal
 
 from fastapi import APIRouter, Request, Response, status
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool
 
 from server.api.auth import Admin
 from server.api.deps import Ctx
@@ -40,7 +40,7 @@ class CalibrationRequest(BaseModel):
     step_deg: float = Field(14.0, gt=0.0, le=18.0, description="turn of each motion")
     step_mm: float = Field(0.2, ge=0.0, le=2.0, description="pivot displacement of each")
     method: Literal["park", "tsai", "horaud", "andreff", "daniilidis"] = "park"
-    apply: bool = Field(
+    apply: StrictBool = Field(
         False,
         description="adopt the result as the controller's T_oct_base and write it into the "
         "rig file's [calibration]",
