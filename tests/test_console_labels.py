@@ -81,6 +81,12 @@ def test_tolerance_notes_follow_the_strategy_and_method_in_the_fields_unit(
         assert method in words_t and ("paper's" if strategy == "paper" else "fast") in words_t
         assert float(hint_t.get_attribute("data-default") or 0) == pytest.approx(1000 * t_mm)
         assert "0.002" not in words_t and "(pca)" not in words_t  # no mm from the API's text
+        # The paper's verdict settings do nothing for the fast strategy: off, and said why.
+        for name in ("k_converged", "k_diverging"):
+            off = page.locator(f"#field-{name}").is_disabled()
+            assert off == (strategy == "fast"), (name, strategy)
+            words = page.locator(f"#hint-{name}").inner_text()
+            assert ("paper's strategy only" in words) == (strategy == "fast"), (name, words)
     assert browser.errors_but_the_3d_view_off() == []
 
 

@@ -26,6 +26,9 @@ const REPOSITION_FIELDS = [
   ["max_iterations", "Most iterations", "", { step: "1", min: "1", max: "1000" }],
 ];
 
+// Fields that only the paper's strategy reads (its verdict on k iterations, its divergence).
+const PAPER_ONLY = new Set(["k_converged", "k_diverging"]);
+
 function needs(app, role) {
   return allows(app.session.role, role) ? "" : `needs the ${role} role`;
 }
@@ -148,6 +151,13 @@ export class ActionsPanel {
     const method = this.method.value;
     for (const [name, hint] of Object.entries(this.hints)) {
       const p = props[name] ?? {};
+      // The fast strategy judges its verdict and divergence itself: these two do nothing there.
+      const paperOnly = PAPER_ONLY.has(name);
+      this.inputs[name].disabled = paperOnly && strategy !== "paper";
+      if (paperOnly && strategy !== "paper") {
+        fill(hint, "the paper's strategy only: the fast one judges on its own scans");
+        continue;
+      }
       if (p.default !== null && p.default !== undefined) {
         fill(hint);
         continue;
