@@ -261,10 +261,10 @@ def _with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResul
     offset_mm = fit.offset_mm if layer and abs(fit.offset_mm) > sp.min_applied_offset_mm else 0.0
     if scaled_by != 1.0 or offset_mm != 0.0:
         c = fit.matched_centroid_mm
-        X = np.asarray(source.fine.points)
-        X = c + scaled_by * (X - c)
-        if offset_mm != 0.0:
-            X = X + offset_mm * _reference_normals(reference, fit, X)
+        X0 = np.asarray(source.fine.points)
+        X = c + scaled_by * (X0 - c)
+        if offset_mm != 0.0:  # each point put back out along the surface it lies beneath
+            X = X + offset_mm * _reference_normals(reference, fit, X0)
         corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
         # x_ref = s R x + t = R (c + s (x - c)) + t - R (1 - s) c: the rigid start for it.
         T0 = fit.T_similarity.copy()
