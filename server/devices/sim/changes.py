@@ -44,8 +44,13 @@ from server.devices.sim.mesh_ops import (
     volume,
     weights,
 )
-from server.devices.sim.samples import MIN_VISIBLE_POINTS, SampleModel, visible_surface_points
-from server.geometry.transforms import FloatArray, apply_T, invert_T, pose_error
+from server.devices.sim.samples import (
+    MIN_VISIBLE_POINTS,
+    SampleModel,
+    surface_hits,
+    visible_surface_points,
+)
+from server.geometry.transforms import FloatArray, invert_T, pose_error
 
 Side = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
 
@@ -203,7 +208,6 @@ def apply_changes(reference: SampleModel, changes: Any) -> SampleModel:
             f"visible (fewer than {MIN_VISIBLE_POINTS}): the OCT would have nothing to track; "
             "remove less"
         )
-    T_visible = _visible_fit(mesh, s.M, T_view_mesh=invert_T(T_truth))
     info = SampleChange(
         reference=reference,
         changes=items,
@@ -214,9 +218,16 @@ def apply_changes(reference: SampleModel, changes: Any) -> SampleModel:
         scale_change_axes_pct=axes if moved else None,
         volume_change_pct=100.0 * (volume(s.V, s.F) / volume(V0, _faces(reference)) - 1.0),
         visible_change_pct=100.0 * (n_new / max(n_ref, 1) - 1.0),
-        visible_fit_error=_fit_error(T_visible, T_fit, reference.T_mesh_sample)
-        if moved
-        else (0.0, 0.0),
+        # Removal leaves the material where it was: only a motion moves what is in view.
+        visible_fit_error=(
+            _fit_error(
+                _visible_fit(mesh, s.M, T_view_mesh=invert_T(T_truth)),
+                T_fit,
+                reference.T_mesh_sample,
+            )
+            if moved
+            else (0.0, 0.0)
+        ),
     )
     return dataclasses.replace(
         reference, name=reference.name, mesh=mesh, T_mesh_sample=T_truth, change=info
@@ -229,22 +240,9 @@ def _visible_fit(
     """The best rigid motion (mesh frame) of the material seen from above in this view: the
     first hits of a 10 µm grid of rays, each with its material coordinates (interpolated in
     its triangle), fitted by Kabsch."""
-    V = apply_T(T_view_mesh, np.asarray(mesh.vertices))
-    F = np.asarray(mesh.triangles)
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    pitch_mm = 0.01
-    gx, gy = np.meshgrid(
-        np.arange(lo[0], hi[0], pitch_mm), np.arange(lo[1], hi[1], pitch_mm), indexing="ij"
-    )
-    rays = np.zeros((gx.size, 6), dtype=np.float32)
-    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = gx.ravel(), gy.ravel(), lo[2] - 1.0, 1.0
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    hits = scene.cast_rays(o3d.core.Tensor(rays))
-    hit = np.isfinite(hits["t_hit"].numpy())
-    f = F[hits["primitive_ids"].numpy()[hit]]
-    uv = hits["primitive_uvs"].numpy()[hit].astype(np.float64)
-    b = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])[:, :, None]
+    _, triangles, barycentric = surface_hits(mesh, T_view_mesh=T_view_mesh, pitch_mm=0.01)
+    f = np.asarray(mesh.triangles)[triangles]
+    b = barycentric[:, :, None]
     V_seen = (b * np.asarray(mesh.vertices)[f]).sum(axis=1)
     M_seen = (b * material_mm[f]).sum(axis=1)
     seen = MeshState(V=V_seen, M=M_seen, F=np.zeros((0, 3), np.int64))

@@ -104,13 +104,24 @@ def visible_surface_points(
     """What an OCT would see: (n, 3) first hits of rays cast along +z from above (the -z side),
     one per cell of a regular xy grid in the view frame (cell centres at (i + ½) pitch, as the
     A-scans of a volume whose origin is the view frame's), in view coordinates (mm)."""
+    return surface_hits(mesh, T_view_mesh=T_view_mesh, pitch_mm=pitch_mm)[0]
+
+
+def surface_hits(
+    mesh: o3d.geometry.TriangleMesh,
+    *,
+    T_view_mesh: npt.ArrayLike | None = None,
+    pitch_mm: float = DEFAULT_PITCH_MM,
+) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray]:
+    """``visible_surface_points`` with where each point lies on the mesh: (points (n, 3),
+    their triangles (n,), their barycentric coordinates in them (n, 3))."""
     if not pitch_mm > 0:
         raise ValueError(f"pitch_mm must be positive, got {pitch_mm}")
     T = np.eye(4) if T_view_mesh is None else np.asarray(T_view_mesh, dtype=np.float64)
     V = apply_T(T, np.asarray(mesh.vertices))
     F = np.asarray(mesh.triangles)
     if len(V) == 0 or len(F) == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3))
     lo, hi = V.min(axis=0), V.max(axis=0)
     i0, j0 = np.floor(lo[:2] / pitch_mm - 0.5).astype(int)
     i1, j1 = np.ceil(hi[:2] / pitch_mm - 0.5).astype(int)
@@ -125,9 +136,13 @@ def visible_surface_points(
     rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = gx.ravel(), gy.ravel(), z0, 1.0
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    cast = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = cast["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t_hit)
-    return np.column_stack([gx.ravel()[hit], gy.ravel()[hit], z0 + t_hit[hit]])
+    points = np.column_stack([gx.ravel()[hit], gy.ravel()[hit], z0 + t_hit[hit]])
+    uv = cast["primitive_uvs"].numpy()[hit].astype(np.float64)
+    barycentric = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+    return points, cast["primitive_ids"].numpy()[hit].astype(np.int64), barycentric
 
 
 def visible_margin_mm(
