@@ -20,10 +20,13 @@ def test_bench_pipeline_reports_the_ratio_to_a_numpy_pass(method: str) -> None:
     doc = bench_pipeline(preset="quarter", method=method, runs=2)
     assert doc["realism"] == "rig"  # the hardest level unless asked otherwise
     assert doc["numpy_pass_ms"] > 0 and doc["median_ms"] > 0
-    assert doc["ratio_to_numpy_pass"] == pytest.approx(
-        doc["median_ms"] / doc["numpy_pass_ms"],
-        rel=0.05,  # of the rounded figures
-    )
+    # The figures are rounded to 0.01 ms (a quarter-preset pass is ~0.05 ms): the ratio must
+    # lie within what the rounding of each allows, plus its own rounding to 0.01.
+    half = 0.005
+    median, numpy_pass = doc["median_ms"], doc["numpy_pass_ms"]
+    low = (median - half) / (numpy_pass + half) - half
+    high = (median + half) / max(numpy_pass - half, 1e-9) + half
+    assert low <= doc["ratio_to_numpy_pass"] <= high, (low, doc["ratio_to_numpy_pass"], high)
     assert {"surface", "segment", "pca", "total"} <= set(doc["stages_ms"])
     assert (doc["stages_ms"].get("icp", 0.0) > 0) == (method == "pca+icp")
     assert doc["peak_rss_mb"] > 0 and doc["n_points"] > 50
