@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -278,3 +279,34 @@ def test_workspace_covers_every_initial_error_of_the_paper() -> None:
             assert hexapod.fault is None
             hexapod.move_relative(translation_mm=-t, rotation_deg=-rot)  # and back
             np.testing.assert_allclose(hexapod.q(), np.zeros(6), atol=1e-3)
+
+
+def test_a_realtime_stop_halts_at_its_own_instant_not_when_the_move_wakes() -> None:
+    """The pose a stop reports is where the platform was at the stop, committed by the stop
+    itself: the moving thread, which sleeps in slices, never moves it on afterwards. Before:
+    the thread computed the halt from when it woke (a loaded machine moved it 0.038 mm on
+    after a 200 e-stop)."""
+    hexapod = SimulatedHexapod(realtime=True, slice_s=0.2)  # long slices: a late wake-up
+
+    def move() -> None:
+        with contextlib.suppress(HexapodFaultError):
+            hexapod.move_absolute([20.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    mover = threading.Thread(target=move)
+    t0 = time.monotonic()
+    mover.start()
+    deadline = time.monotonic() + 5.0
+    while not hexapod.moving:
+        assert time.monotonic() < deadline
+        time.sleep(0.001)
+    time.sleep(0.1)
+    t_stop = time.monotonic()
+    report = hexapod.stop()
+    at_stop = hexapod.q()
+    assert report.confirmed and report.q is not None
+    np.testing.assert_array_equal(at_stop, report.q)
+    # 10 mm/s from t0: within the time the thread took to start, and the stop's own call.
+    assert 10.0 * (t_stop - t0) - 0.1 <= at_stop[0] <= 10.0 * (time.monotonic() - t0) + 1e-9
+    mover.join(timeout=5.0)
+    np.testing.assert_array_equal(hexapod.q(), at_stop)  # nothing moved after the stop
+    assert not hexapod.moving

@@ -228,40 +228,125 @@ def test_halt_mid_move(how: str, sim: SimulatedHexapod) -> None:
         pi.close()
 
 
-@pytest.mark.parametrize("how", ["closed", "silent"])
-def test_a_lost_connection_mid_move_is_a_fault_within_the_timeout(
-    how: str, sim: SimulatedHexapod
-) -> None:
+def test_a_lost_link_mid_move_is_answered_by_a_reconnect_and_a_stop(sim: SimulatedHexapod) -> None:
+    """The cable pulled mid-move: a C-887 finishes its move when its host goes away, so the
+    driver reconnects at once, sends #24 as its first byte and reads the motion state. The
+    move's error and the kept fault say so; a later stop does not overwrite the lost link;
+    clear_fault() (the controller reports no motion) lets it move again. Before: the move said
+    'the hexapod's state is unknown', nothing halted it, and a stop was a no-op."""
+    with GcsEmulator(hexapod=sim, time_scale=0.1) as emu:  # 20 mm: 0.2 s of travel
+        pi = PiHexapod(host="127.0.0.1", port=emu.port, timeout_s=0.5)
+        pi.connect()
+        thread, errors, _ = _move_in_thread(pi.move_absolute, [20.0, 0, 0, 0, 0, 0])
+        _wait_until(lambda: emu.moving)
+        t_lost = time.monotonic()
+        sent_before = len(emu.received)
+        emu.drop_connections()  # the cable is pulled
+        thread.join(timeout=10.0)
+        assert not thread.is_alive(), "the move hung"
+        # Measured here: ~0.01 s; generous for a loaded 2-core machine.
+        assert time.monotonic() - t_lost < 2.0
+        assert isinstance(errors[0], PiFaultError)
+        words = str(errors[0])
+        assert "lost the connection" in words and "reconnected and halted it" in words, words
+        assert "#24" in list(emu.received)[sent_before:]  # the stop went out on the new link
+        assert not emu.moving and pi.connected
+        x = pi.q()[0]
+        assert 0.0 < x < 20.0  # halted on the way, and the platform is where it reports
+        assert sim.q()[0] == pytest.approx(x, abs=1e-3)
+        report = pi.stop()  # a later e-stop: confirmed, and the lost link stays named first
+        assert report.confirmed and report.q is not None
+        assert report.q[0] == pytest.approx(x, abs=1e-3)
+        assert pi.fault is not None and pi.fault.startswith("lost the connection")
+        assert "stopped by operator" in pi.fault
+        with pytest.raises(HexapodFaultError, match="lost the connection"):
+            pi.move_absolute(np.zeros(6))
+        pi.clear_fault()
+        assert pi.fault is None and pi.link_fault is None
+        pi.move_absolute(np.zeros(6))
+        np.testing.assert_array_equal(pi.q(), np.zeros(6))
+        pi.close()
+
+
+def test_a_silent_controller_mid_move_is_an_unconfirmed_halt(sim: SimulatedHexapod) -> None:
+    """The controller hangs mid-move (reads commands, answers nothing, acts on none): the
+    move fails within its timeout, the driver cannot confirm any halt and says the hexapod
+    may still be moving (press the controller's button); a stop says the same, never
+    'halted'; clear_fault() refuses until the controller answers again."""
     timeout_s = 0.5
-    with GcsEmulator(hexapod=sim, time_scale=0.1) as emu:
+    with GcsEmulator(hexapod=sim, time_scale=2.5) as emu:  # 20 mm: 5 s of travel
         pi = PiHexapod(host="127.0.0.1", port=emu.port, timeout_s=timeout_s)
         pi.connect()
         thread, errors, _ = _move_in_thread(pi.move_absolute, [20.0, 0, 0, 0, 0, 0])
         _wait_until(lambda: emu.moving)
         t_lost = time.monotonic()
-        if how == "closed":
-            emu.drop_connections()  # the cable is pulled
-        else:
-            emu.freeze()  # the controller hangs: nothing answers
+        emu.freeze()
         thread.join(timeout=10.0)
-        fault_after_s = time.monotonic() - t_lost
         assert not thread.is_alive(), "the move hung"
-        assert isinstance(errors[0], PiFaultError)
-        assert "lost the connection" in str(errors[0]) and "clear_fault() reconnects" in str(
-            errors[0]
-        )
-        # Measured here: ~0.01 s (closed) and ~0.5 s (silent: the read timeout); generous bound
-        # for a loaded 2-core machine.
-        assert fault_after_s < timeout_s + 1.5, fault_after_s
-        assert not pi.connected and pi.fault is not None
+        # The read timeout, a reconnect and the confirmation's own second at most.
+        assert time.monotonic() - t_lost < timeout_s + 3.0
+        words = str(errors[0])
+        assert isinstance(errors[0], PiFaultError) and "lost the connection" in words
+        assert "may still be moving" in words and "own stop button" in words, words
+        assert emu.moving  # nothing halted it: the driver does not claim otherwise
+        report = pi.stop()
+        assert not report.confirmed and "stop button" in report.detail, report
         with pytest.raises(HexapodFaultError):
-            pi.q()
+            pi.clear_fault()
+        assert pi.fault is not None and pi.fault.startswith("lost the connection")
         emu.freeze(False)
-        pi.clear_fault()  # reconnects
+        _wait_until(lambda: not emu.moving, timeout_s=8.0)  # it finished its move meanwhile
+        pi.clear_fault()  # reconnects (#24 first), no motion: cleared
         assert pi.connected and pi.fault is None
-        pi.move_absolute(np.zeros(6))
-        np.testing.assert_array_equal(pi.q(), np.zeros(6))
+        assert pi.q()[0] == pytest.approx(sim.q()[0], abs=1e-3) == pytest.approx(20.0, abs=1e-3)
         pi.close()
+
+
+def test_a_stop_on_an_unreachable_controller_is_unconfirmed(sim: SimulatedHexapod) -> None:
+    """The link is down and nothing answers a reconnect: the stop says it could not reach
+    the controller (never 'halted'), and the lost link is kept as the fault."""
+    emu = GcsEmulator(hexapod=sim, time_scale=FAST)
+    pi = PiHexapod(host="127.0.0.1", port=emu.start(), timeout_s=0.5)
+    pi.connect()
+    emu.stop()  # the controller is gone (its port closed)
+    report = pi.stop()
+    assert not report.confirmed
+    assert "could not reach" in report.detail and "own stop button" in report.detail
+    assert not pi.connected
+    assert pi.fault is not None and "could not reach" in pi.fault
+    with pytest.raises(HexapodFaultError):
+        pi.clear_fault()
+
+
+def test_a_stop_between_the_check_and_the_move_command_halts_it(
+    pi: PiHexapod, emulator: GcsEmulator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stop that arrives after a move passed its fault check but before its MOV went out:
+    the check and the command are one step, so the stop waits for the MOV and halts it.
+    Before: the stop's #24 went first (nothing moving) and the MOV then ran to its target."""
+    pi.move_absolute(np.zeros(6))
+    real_call = pi._call
+    reports: list[object] = []
+
+    def call(fn, *, doing: str):  # type: ignore[no-untyped-def]
+        if doing.startswith("the move"):
+            stopper = threading.Thread(target=lambda: reports.append(pi.stop()))
+            stopper.start()
+            time.sleep(0.05)  # the stop arrives now, between the check and the MOV
+        return real_call(fn, doing=doing)
+
+    monkeypatch.setattr(pi, "_call", call)
+    with pytest.raises(PiFaultError, match="stopped by operator"):
+        pi.move_absolute([20.0, 0, 0, 0, 0, 0])  # 20 mm: 0.4 s at the emulator's pace
+    _wait_until(lambda: bool(reports))
+    monkeypatch.undo()
+    assert reports[0].confirmed  # type: ignore[attr-defined]
+    time.sleep(0.1)
+    assert not emulator.moving
+    assert pi.q()[0] < 2.0  # halted at once, not at the 20 mm target
+    received = list(emulator.received)
+    last_stop = len(received) - 1 - received[::-1].index("#24")
+    assert last_stop > max(i for i, c in enumerate(received) if c.startswith("MOV"))
 
 
 # --- the closed loop through the emulator ----------------------------------------------------

@@ -174,6 +174,21 @@ class HexapodLimits:
         ]
 
 
+@dataclasses.dataclass(frozen=True)
+class HaltReport:
+    """What a stop reached: the controller's own word that nothing moves, or why it has none.
+
+    An operator is told "halted" only when ``confirmed``: a stop sent on a lost link, or to a
+    controller that does not answer, may not have reached the robot."""
+
+    confirmed: bool
+    """True when the controller answered, after the stop, that no axis moves."""
+    detail: str
+    """In words: how the halt was confirmed, or why it could not be (and what to do)."""
+    q: tuple[float, float, float, float, float, float] | None = None
+    """The axis positions the controller reported after the halt (None when unread)."""
+
+
 @runtime_checkable
 class Hexapod(Protocol):
     """A 6-DoF platform. The sample is fixed on its moving platform.
@@ -237,8 +252,15 @@ class Hexapod(Protocol):
         """The axis positions a relative move would reach (no motion); for clipping."""
         ...
 
-    def stop(self) -> None:
-        """Halt now. Any move in progress ends; the hexapod stays faulted until cleared."""
+    def stop(self) -> HaltReport:
+        """Halt now, whatever else is in progress: any move ends and no move starts after it
+        (a move's fault check and its command are one step against a stop); the hexapod
+        stays faulted until cleared. Never raises: the report says whether the controller
+        confirmed that nothing moves (a real adapter reconnects a lost link to send it)."""
         ...
 
-    def clear_fault(self) -> None: ...
+    def clear_fault(self) -> None:
+        """Clear the fault so the hexapod may move again. A driver that lost its link first
+        reconnects, halts and reads the motion state: it raises HexapodFaultError (and stays
+        faulted) while the controller cannot be reached or still reports motion."""
+        ...

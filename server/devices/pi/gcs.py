@@ -46,10 +46,18 @@ class ConnectionLost(ConnectionError):
     """The controller closed the connection (or the socket failed)."""
 
 
+#: PI's "stop all" (#24): a single byte the controller acts on at once, even inside a line or
+#: while it answers another command.
+STOP_ALL = b"\x18"
+
+
 def socket_class() -> type:
     """A ``PISocket`` that waits for data with ``select`` (``pipython``'s reader polls its
     non-blocking socket in a tight loop, a whole core while it waits) and reports a closed
-    connection at once instead of after ``pipython``'s timeout; its connect has a timeout."""
+    connection at once instead of after ``pipython``'s timeout; its connect has a timeout.
+    ``halt_first``: its first byte on the wire is PI's stop (#24), before anything else;
+    ``send_stop()`` sends that byte now, outside ``pipython``'s lock (so a stop never waits
+    behind a query in flight)."""
     try:
         from pipython.pidevice.interfaces.pigateway import PI_CONTROLLER_CODEPAGE
         from pipython.pidevice.interfaces.pisocket import PISocket
@@ -59,10 +67,25 @@ def socket_class() -> type:
     class WaitingPISocket(PISocket):  # type: ignore[misc]
         WAIT_S = 0.02
 
-        def __init__(self, host: str, port: int, *, connect_timeout_s: float) -> None:
+        def __init__(
+            self, host: str, port: int, *, connect_timeout_s: float, halt_first: bool = False
+        ) -> None:
             self._connect_timeout_s = connect_timeout_s
             super().__init__(host=host, port=port, autoconnect=False)
             self.ConnectTCPIP(host, port)
+            if halt_first:
+                self.send_stop()
+
+        def send_stop(self) -> None:
+            """#24 now (raises ConnectionLost when the link is gone)."""
+            sock = self._socket
+            if sock is None or not self._connected:
+                raise ConnectionLost("the connection to the controller is closed")
+            try:
+                if sock.send(STOP_ALL) != 1:
+                    raise ConnectionLost("the stop byte could not be sent")
+            except OSError as exc:
+                raise ConnectionLost(f"sending the stop failed: {exc}") from exc
 
         def ConnectTCPIP(self, ipaddress: str, ipport: int = 50000) -> None:
             self._host, self._port = ipaddress, ipport

@@ -5,22 +5,35 @@ it and never copy it), imported only when a ``PiHexapod`` connects. The connecti
 Python: a ``PISocket`` (TCP, port 50000) given to ``GCSDevice(gateway=...)``; the
 ``ConnectTCPIP`` path of ``GCSDevice`` needs PI's native GCS library, which Linux lacks.
 
-Start-up (``connect()``): ``*IDN?``, servo on for X Y Z U V W (``SVO``), reference if ``FRF?``
+Start-up (``connect()``): the first byte on a new connection is PI's stop (``#24``) and the
+motion state is read (``#5``) before anything else, whatever an earlier host left the
+controller doing; then ``*IDN?``, servo on for X Y Z U V W (``SVO``), reference if ``FRF?``
 says the hexapod is not (``FRF``, then ``#7``/``FRF?`` until done), the pivot (``SPI``, only
 while U = V = W = 0), the system velocity (``VLS``) and the travel limits (``TMN?``/``TMX?``).
 Moves are ``MOV`` to a target computed with ``server.geometry.hexapod_pose`` (a relative move
 of the port is a rotation about the pivot in the base frame, not a sum of axis values), then a
-wait for ``ONT?`` with a timeout. ``stop()`` sends ``#24`` (stop all, acted on at once even
-while the controller is busy); ``halt()`` sends ``HLT`` (smooth); ``move_axes_relative`` is
-``MVR``.
+wait for ``ONT?`` with a timeout; ``move_axes_relative`` is ``MVR``.
+
+Stops tell the truth (``stop()`` returns a ``HaltReport``). ``#24`` goes out at once, outside
+``pipython``'s lock, even while another thread waits on an answer; then the controller is
+asked whether anything still moves (``#5``), and only its "no axis moving" confirms the halt.
+A move's fault check and its ``MOV`` are one step under the driver's gate: a stop either comes
+first (the move is refused) or after the ``MOV`` was sent (and halts it). ``halt()`` sends
+``HLT`` (smooth).
+
+A lost link (closed, or no answer within ``timeout_s``) is a fault of its own: it is kept
+(``fault`` names it first) until ``clear_fault()`` succeeds, and never overwritten by a later
+stop. A real C-887 finishes a commanded move when its host goes away, so the driver answers a
+lost link at once: it reconnects, sends ``#24`` as its first byte and reads the motion state;
+the fault then says whether the hexapod was confirmed halted, or that it may still be moving
+(press the controller's own stop button). ``clear_fault()`` reconnects the same way, and
+clears nothing while the controller cannot be reached or reports motion.
 
 Errors: every GCS error becomes a ``DeviceError`` subclass carrying PI's code and message
 (``code``, ``pi_message``): 7 "Position out of limits", 8 and 9 are ``HexapodLimitError`` (the
 controller refused the whole command: nothing moved); 5, 10 and motion errors are
-``HexapodFaultError``. A lost or silent connection (closed, or no answer within ``timeout_s``)
-is a ``HexapodFaultError`` too, never a hang: the driver closes the connection, and
-``clear_fault()`` reconnects. As the simulator, the driver stays faulted after a refused move
-or a stop until ``clear_fault()``.
+``HexapodFaultError``. As the simulator, the driver stays faulted after a refused move or a
+stop until ``clear_fault()``.
 
 Time: the device's rig clock is ``clock`` (``WallClock`` unless given, e.g. a simulated rig's
 clock when the controller is the bundled emulator); timeouts always run on the wall clock.
@@ -29,6 +42,7 @@ clock when the controller is the bundled emulator); timeouts always run on the w
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -39,6 +53,7 @@ import numpy.typing as npt
 from server.devices.clock import WallClock
 from server.devices.interfaces import (
     DeviceError,
+    HaltReport,
     HexapodLimitError,
     HexapodLimits,
     RigClock,
@@ -63,6 +78,18 @@ if TYPE_CHECKING:
 
 AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
 STOPPED_BY_OPERATOR = "stopped by operator"
+#: How long a stop waits for the controller's word that nothing moves before it reports the
+#: halt unconfirmed (a C-887 answers #5 within milliseconds; #24 stops it at once).
+CONFIRM_S = 1.0
+#: How long a stop waits for a move command in flight (so that no ``MOV`` follows the stop);
+#: past it the stop goes out anyway and the move halts itself after its send.
+GATE_WAIT_S = 0.2
+#: A stop or a lost link reconnects within this (then sends #24 before anything else).
+RECONNECT_S = 1.0
+PRESS_THE_BUTTON = (
+    "the hexapod may still be moving: press the controller's own stop button (or switch it "
+    "off), then check its cable and network"
+)
 
 
 class PiHexapod:
@@ -98,40 +125,87 @@ class PiHexapod:
         self._pivot = self._requested_pivot.copy()
         self._limits: HexapodLimits | None = None
         self._device: GCSDevice | None = None
+        self._gateway: Any = None
+        """The socket under ``_device`` (a stop writes #24 to it directly)."""
         self._fault: str | None = None
-        self._lock = threading.Lock()  # guards _device, _fault
+        self._link_fault: str | None = None
+        """The lost link, kept until ``clear_fault()`` succeeds: no stop overwrites it."""
+        self._link_since = ""
+        self._lock = threading.Lock()  # guards _device, _gateway, _fault, _link_fault
+        self._io = threading.RLock()  # one exchange with the controller at a time
+        self._gate = threading.Lock()  # a move's fault check and its command, against a stop
         self._motion = threading.Lock()  # one move at a time
         self._stop = threading.Event()
 
+    @property
+    def where(self) -> str:
+        return f"{self.host}:{self.port}"
+
     # -- connection -------------------------------------------------------------------------------
     def connect(self) -> None:
-        """Connect, servo on, reference if needed, set pivot and velocity, read the limits.
-        Raises DeviceError (PiDeviceError / PiFaultError with PI's code) if any step fails."""
+        """Connect (#24 and #5 first), then servo on, reference if needed, set pivot and
+        velocity, read the limits; clears every fault. Raises DeviceError (PiDeviceError /
+        PiFaultError with PI's code) if any step fails, or while the controller reports motion
+        after the stop; then the faults are kept."""
         self.close()
+        with self._io:
+            device = self._open(connect_timeout_s=self.timeout_s)
+            try:
+                moving = self._still_moving(device)
+                if moving:
+                    raise pi_error(
+                        PiFaultError,
+                        f"the controller at {self.where} still reports motion of "
+                        f"{', '.join(moving)} after its stop (#24); {PRESS_THE_BUTTON}",
+                    )
+                self._start_up(device)
+            except Exception as exc:
+                self._drop_connection()
+                raise self._translate(
+                    exc, doing=f"start-up of the controller at {self.where}", recover=False
+                ) from exc
+        with self._lock:
+            self._fault = self._link_fault = None
+        self._stop.clear()
+
+    def _open(self, *, connect_timeout_s: float) -> GCSDevice:
+        """A new connection whose first byte is #24; kept as ``_device``. _io held."""
         try:
             from pipython import GCSDevice
         except ImportError as exc:
             raise DeviceError(INSTALL_HINT) from exc
-        where = f"{self.host}:{self.port}"
+        self._drop_connection()
         try:
-            gateway = socket_class()(self.host, self.port, connect_timeout_s=self.timeout_s)
-        except OSError as exc:
+            gateway = socket_class()(
+                self.host, self.port, connect_timeout_s=connect_timeout_s, halt_first=True
+            )
+        except (OSError, ConnectionLost) as exc:
             raise pi_error(
                 PiFaultError,
-                f"cannot connect to the PI controller at {where} ({exc}); check "
-                "that it is on, reachable, and that no other program holds its connection",
+                f"cannot connect to the PI controller at {self.where} ({exc}); check that it "
+                "is on, reachable, and that no other program holds its connection",
             ) from exc
         gateway.settimeout(int(self.timeout_s * 1000))
         try:
             device = GCSDevice(gateway=gateway)
-            self._device = device
-            self._start_up(device)
-        except Exception as exc:
-            self._drop_connection()
-            raise self._translate(exc, doing=f"start-up of the controller at {where}") from exc
+        except Exception:
+            with contextlib.suppress(Exception):
+                gateway.close()
+            raise
         with self._lock:
-            self._fault = None
-        self._stop.clear()
+            self._device, self._gateway = device, gateway
+        return device
+
+    def _still_moving(self, device: GCSDevice) -> list[str]:
+        """The axes the controller reports moving (#5) until none or ``CONFIRM_S``; first
+        clears the error a stop leaves (10), so the next command is not refused by it."""
+        device.qERR()
+        deadline = time.monotonic() + CONFIRM_S
+        while True:
+            moving = [a for a, m in device.IsMoving(list(AXES)).items() if m]
+            if not moving or time.monotonic() > deadline:
+                return moving
+            time.sleep(self.poll_s)
 
     def _start_up(self, device: GCSDevice) -> None:
         self.idn = str(device.qIDN()).strip()
@@ -183,7 +257,7 @@ class PiHexapod:
 
     def _drop_connection(self) -> None:
         with self._lock:
-            device, self._device = self._device, None
+            device, self._device, self._gateway = self._device, None, None
         if device is None:
             return
         # A broken connection may fail to close: it is gone either way.
@@ -208,8 +282,16 @@ class PiHexapod:
 
     @property
     def fault(self) -> str | None:
+        """Why the hexapod is faulted: a lost link first (it is kept), then what came after."""
         with self._lock:
-            return self._fault
+            parts = [p for p in (self._link_fault, self._fault) if p]
+        return "; then ".join(parts) or None
+
+    @property
+    def link_fault(self) -> str | None:
+        """The lost link and what the driver did about it (None while the link has held)."""
+        with self._lock:
+            return self._link_fault
 
     def q(self) -> FloatArray:
         pos = self._call(lambda d: d.qPOS(list(AXES)), doing="reading the position (POS?)")
@@ -274,54 +356,179 @@ class PiHexapod:
             start = self.q()
             self._move_to(start + dqa, start=start, command="MVR", values=dqa)
 
-    def stop(self) -> None:
-        """``#24``: stop all axes now; faulted until ``clear_fault()``. Never raises."""
-        self._halt(smooth=False)
+    # -- stops ------------------------------------------------------------------------------------
+    def stop(self) -> HaltReport:
+        """``#24``: stop all axes now, then the controller's word on motion; faulted until
+        ``clear_fault()``. Never raises."""
+        return self._halt(smooth=False)
 
-    def halt(self) -> None:
-        """``HLT``: halt smoothly; faulted until ``clear_fault()`` as after ``stop()``."""
-        self._halt(smooth=True)
+    def halt(self) -> HaltReport:
+        """``HLT``: halt smoothly (``#24`` when the link is busy or lost); faulted until
+        ``clear_fault()`` as after ``stop()``."""
+        return self._halt(smooth=True)
 
     def clear_fault(self) -> None:
-        """Clear the fault; after a lost connection, reconnect (raises DeviceError if that
-        fails, and stays faulted)."""
+        """Clear the fault. After a lost link: reconnect (#24 first) and start up again; on a
+        live link: the controller must report no motion. Raises HexapodFaultError (PiFaultError)
+        and stays faulted otherwise."""
         if not self.connected:
-            self.connect()
-        with self._lock:
-            self._fault = None
-        self._stop.clear()
-
-    # -- internals --------------------------------------------------------------------------------
-    def _halt(self, *, smooth: bool) -> None:
-        with self._lock:
-            self._fault = STOPPED_BY_OPERATOR
-            device = self._device
-        self._stop.set()
-        if device is None:
+            self.connect()  # clears the faults once it has halted and started up
             return
         try:
-            if smooth:
-                device.HLT(list(AXES), noraise=True)
-            else:
-                device.StopAll(noraise=True)
-        except Exception as exc:  # a stop must not raise; the fault says why
-            err = self._translate(exc, doing="stopping")
-            with self._lock:
-                self._fault = f"{STOPPED_BY_OPERATOR}; {err}"
-
-    def _check_ready(self) -> None:
+            with self._io:
+                device = self._device
+                moving = [] if device is None else self._still_moving(device)
+        except Exception as exc:
+            raise self._translate(exc, doing="reading the motion state (#5)") from exc
+        if device is None:
+            self.connect()
+            return
+        if moving:
+            raise pi_error(
+                PiFaultError,
+                f"the controller reports motion of {', '.join(moving)}: the fault is not "
+                f"cleared; {PRESS_THE_BUTTON}",
+            )
         with self._lock:
-            fault, device = self._fault, self._device
+            self._fault = self._link_fault = None
+        self._stop.clear()
+
+    def _halt(self, *, smooth: bool) -> HaltReport:
+        # No move command after this one: wait (briefly) for a MOV in flight to be sent.
+        gated = self._gate.acquire(timeout=GATE_WAIT_S)
+        try:
+            self._stop.set()
+            with self._lock:
+                if self._fault is None:
+                    self._fault = STOPPED_BY_OPERATOR
+                gateway = self._gateway
+        finally:
+            if gated:
+                self._gate.release()
+        sent = False
+        if gateway is not None and not smooth:
+            with contextlib.suppress(ConnectionLost, OSError):
+                gateway.send_stop()
+                sent = True
+        if smooth and gateway is not None and self._io.acquire(timeout=GATE_WAIT_S):
+            try:
+                device = self._device
+                if device is not None:
+                    device.HLT(list(AXES), noraise=True)
+                    sent = True
+            except Exception:
+                pass  # #24 below
+            finally:
+                self._io.release()
+        if not sent:
+            why = self._reach_with_a_stop(why="a stop found the link to it lost")
+            if why is not None:
+                return HaltReport(confirmed=False, detail=why)
+        report = self._confirm_halt()
+        if not report.confirmed and not self.connected:  # the link broke under the stop
+            why = self._reach_with_a_stop(why=report.detail)
+            if why is not None:
+                return HaltReport(confirmed=False, detail=why)
+            report = self._confirm_halt()
+        return report
+
+    def _reach_with_a_stop(self, *, why: str) -> str | None:
+        """#24 over a live link, else over a new connection; None once sent, else why not
+        (the link fault then says so too)."""
+        if not self._io.acquire(timeout=RECONNECT_S + CONFIRM_S):
+            return (
+                f"the stop could not be sent to the PI controller at {self.where}: its link is "
+                f"busy and does not answer; {PRESS_THE_BUTTON}"
+            )
+        try:
+            with self._lock:
+                gateway = self._gateway
+            if gateway is not None:
+                with contextlib.suppress(ConnectionLost, OSError):
+                    gateway.send_stop()  # another thread reconnected meanwhile
+                    return None
+            try:
+                self._open(connect_timeout_s=RECONNECT_S)  # its first byte is #24
+            except Exception as exc:
+                self._drop_connection()
+                words = (
+                    f"{why}, and the stop could not reach the PI controller at {self.where} "
+                    f"({exc}); {PRESS_THE_BUTTON}"
+                )
+                self._note_link(words)
+                return words
+            return None
+        finally:
+            self._io.release()
+
+    def _confirm_halt(self) -> HaltReport:
+        """The controller's word that nothing moves after a stop (#5, then POS?)."""
+        if not self._io.acquire(timeout=CONFIRM_S):
+            return HaltReport(
+                confirmed=False,
+                detail=(
+                    f"the stop (#24) was sent, but the controller at {self.where} did not "
+                    f"answer within {CONFIRM_S:g} s whether it halted; {PRESS_THE_BUTTON}"
+                ),
+            )
+        try:
+            device = self._device
+            if device is None:
+                return HaltReport(
+                    confirmed=False, detail=f"the link was lost after the stop; {PRESS_THE_BUTTON}"
+                )
+            gateway, timeout_ms = self._gateway, int(self.timeout_s * 1000)
+            try:  # a stop's answer is due within CONFIRM_S, not the link's timeout
+                gateway.settimeout(int(min(CONFIRM_S, self.timeout_s) * 1000))
+                moving = self._still_moving(device)
+                pos = None if moving else device.qPOS(list(AXES))
+            except Exception as exc:
+                err = self._translate(exc, doing="confirming the halt (#5)", recover=False)
+                self._drop_connection()
+                self._note_link(str(err))
+                return HaltReport(confirmed=False, detail=f"{err}; {PRESS_THE_BUTTON}")
+            finally:
+                with contextlib.suppress(Exception):
+                    gateway.settimeout(timeout_ms)
+        finally:
+            self._io.release()
+        if moving:
+            return HaltReport(
+                confirmed=False,
+                detail=(
+                    f"the controller still reports motion of {', '.join(moving)} "
+                    f"{CONFIRM_S:g} s after its stop (#24); {PRESS_THE_BUTTON}"
+                ),
+            )
+        q = tuple(float(pos[a]) for a in AXES)
+        where = ", ".join(f"{a} {v:.4f}" for a, v in zip(AXES, q, strict=True))
+        return HaltReport(
+            confirmed=True,
+            detail=f"the controller reports no axis moving after its stop; halted at {where}",
+            q=q,  # type: ignore[arg-type]
+        )
+
+    # -- internals --------------------------------------------------------------------------------
+    def _check_ready(self) -> None:
+        fault, connected = self.fault, self.connected
         if fault is not None:
             raise pi_error(PiFaultError, f"hexapod is faulted ({fault}); clear_fault() first")
-        if device is None:
+        if not connected:
             raise pi_error(PiFaultError, "the PI hexapod is not connected: call connect() first")
 
     def _refuse(self, why: str, *, code: int = 0, pi_message: str = "") -> None:
         message = f"{why}; the hexapod did not move and is faulted until clear_fault()"
         with self._lock:
-            self._fault = message
+            self._fault = self._fault or message
         raise pi_error(PiLimitError, message, code=code, pi_message=pi_message)
+
+    def _note_link(self, words: str) -> None:
+        """Keep the lost link as the fault: the latest words (each says the whole story: the
+        loss and what came of the last attempt to reach the controller), since when."""
+        with self._lock:
+            if self._link_fault is None:
+                self._link_since = dt.datetime.now(dt.UTC).strftime("%H:%M:%S UTC")
+            self._link_fault = f"{words} (the link was lost at {self._link_since})"
 
     def _move_to(
         self,
@@ -333,75 +540,95 @@ class PiHexapod:
     ) -> None:
         """Send MOV (or MVR ``values``) and wait until on target; motion lock held."""
         sent = target if values is None else values
-        try:
-            self._call(
-                lambda d: getattr(d, command)(list(AXES), [float(v) for v in sent]),
-                doing=f"the move ({command})",
-            )
-        except HexapodLimitError as err:
-            self._refuse(
-                str(err), code=getattr(err, "code", 0), pi_message=getattr(err, "pi_message", "")
-            )
+        with self._gate:  # the check and the command: a stop comes before both or after both
+            self._check_ready()
+            try:
+                self._call(
+                    lambda d: getattr(d, command)(list(AXES), [float(v) for v in sent]),
+                    doing=f"the move ({command})",
+                )
+            except HexapodLimitError as err:
+                self._refuse(
+                    str(err),
+                    code=getattr(err, "code", 0),
+                    pi_message=getattr(err, "pi_message", ""),
+                )
+        if self._stop.is_set():  # a stop that could not wait for the send: halt it now
+            self._halt(smooth=False)
+        self._wait_on_target(target, start=start)
+
+    def _wait_on_target(self, target: FloatArray, *, start: FloatArray) -> None:
         travel_s = float(np.max(np.abs(target - start))) / max(self.limits.max_speed_mm_s, 1e-9)
         deadline = time.monotonic() + travel_s + self.timeout_s
         while True:
             if self._stop.is_set():
-                raise pi_error(
-                    PiFaultError,
-                    f"move interrupted: {STOPPED_BY_OPERATOR}",
-                    code=10,
-                    pi_message="Controller was stopped by command",
-                )
-            ont = self._call(lambda d: d.qONT(list(AXES)), doing="waiting on target (ONT?)")
+                raise self._interrupted()
+            try:
+                ont = self._call(lambda d: d.qONT(list(AXES)), doing="waiting on target (ONT?)")
+            except DeviceError:
+                if self._stop.is_set() and self.link_fault is None:  # the stop's own error 10
+                    raise self._interrupted() from None
+                raise  # a lost link says what came of it
             if all(ont.values()):
                 return
             if time.monotonic() > deadline:
-                self._halt(smooth=False)
+                report = self._halt(smooth=False)
+                message = (
+                    f"the hexapod was not on target within {travel_s:.2f} s of travel + "
+                    f"{self.timeout_s:g} s; it was stopped ({report.detail})"
+                )
                 with self._lock:
-                    self._fault = (
-                        f"the hexapod was not on target within {travel_s:.2f} s of "
-                        f"travel + {self.timeout_s:g} s; it was stopped"
-                    )
-                raise pi_error(PiFaultError, self._fault or "")
+                    self._fault = message
+                raise pi_error(PiFaultError, message)
             time.sleep(self.poll_s)
+
+    @staticmethod
+    def _interrupted() -> PiFaultError:
+        return pi_error(  # type: ignore[no-any-return]
+            PiFaultError,
+            f"move interrupted: {STOPPED_BY_OPERATOR}",
+            code=10,
+            pi_message="Controller was stopped by command",
+        )
 
     def _call(self, fn: Any, *, doing: str) -> Any:
         """Run one pipython call; a GCS or connection error becomes a driver error (and a lost
-        connection a fault: the link is closed, so that no late answer is mistaken for the
-        next one)."""
-        with self._lock:
-            device = self._device
-        if device is None:
-            raise pi_error(
-                PiFaultError,
-                "the PI hexapod is not connected: call connect() or clear_fault() to reconnect",
-            )
-        try:
-            return fn(device)
-        except Exception as exc:
-            raise self._translate(exc, doing=doing) from exc
+        connection a fault of its own, answered by a reconnect and a stop)."""
+        with self._io:
+            with self._lock:
+                device = self._device
+            if device is None:
+                raise pi_error(
+                    PiFaultError,
+                    "the PI hexapod is not connected"
+                    + (f" ({self._link_fault})" if self._link_fault else "")
+                    + ": clear_fault() reconnects",
+                )
+            try:
+                return fn(device)
+            except Exception as exc:
+                raise self._translate(exc, doing=doing) from exc
 
-    def _translate(self, exc: BaseException, *, doing: str) -> DeviceError:
-        """The driver error for a pipython / socket error, recording faults."""
+    def _translate(self, exc: BaseException, *, doing: str, recover: bool = True) -> DeviceError:
+        """The driver error for a pipython / socket error, recording faults; a lost link is
+        answered by a reconnect and a stop (``recover``)."""
         if isinstance(exc, DeviceError):
             return exc
-        where = f"{self.host}:{self.port}"
         code = getattr(exc, "val", None)
         if isinstance(exc, (ConnectionLost, OSError)) or (
             isinstance(code, int) and code in COM_CODES
         ):
-            if isinstance(code, int):
-                why = f"no answer within {self.timeout_s:g} s (PI error {code})"
-            else:
-                why = str(exc)
+            why = (
+                f"no answer within {self.timeout_s:g} s (PI error {code})"
+                if isinstance(code, int)
+                else str(exc)
+            )
             message = (
-                f"lost the connection to the PI controller at {where} during {doing}: "
-                f"{why}; the hexapod's state is unknown: check the controller, then "
-                "clear_fault() reconnects"
+                f"lost the connection to the PI controller at {self.where} during {doing}: {why}"
             )
             self._drop_connection()
-            with self._lock:
-                self._fault = message
+            if recover:
+                message = self._recover(message)
             return pi_error(PiFaultError, message, code=code if isinstance(code, int) else 0)
         if isinstance(code, int):
             from pipython import GCSError
@@ -412,7 +639,23 @@ class PiHexapod:
                 return pi_error(PiLimitError, message, code=code, pi_message=pi_message)
             if code in FAULT_CODES:
                 with self._lock:
-                    self._fault = message
+                    if not self._stop.is_set():  # a stop's own error 10 is not a new fault
+                        self._fault = self._fault or message
                 return pi_error(PiFaultError, message, code=code, pi_message=pi_message)
             return pi_error(PiDeviceError, message, code=code, pi_message=pi_message)
         return pi_error(PiDeviceError, f"the PI driver failed during {doing}: {exc}")
+
+    def _recover(self, lost: str) -> str:
+        """After a lost link: reconnect with #24 first and ask for motion; the fault (kept)
+        and the returned words say what came of it."""
+        self._stop.set()  # no move goes on from here without an operator
+        why = self._reach_with_a_stop(why=lost)
+        if why is not None:
+            return why  # noted as the link fault
+        report = self._confirm_halt()
+        if report.confirmed:
+            words = f"{lost}; reconnected and halted it ({report.detail}); clear_fault() to go on"
+        else:
+            words = f"{lost}; reconnected, but {report.detail}"
+        self._note_link(words)
+        return words

@@ -31,6 +31,7 @@ import numpy.typing as npt
 from server.devices.clock import SimulatedClock
 from server.devices.interfaces import (
     DeviceError,
+    HaltReport,
     HexapodFaultError,
     HexapodLimitError,
     HexapodLimits,
@@ -170,6 +171,8 @@ class SimulatedHexapod:
         self._fault: str | None = None
         self._clock_s = 0.0
         self._moving = False
+        self._travel: _Motion | None = None
+        """The realtime move in progress (a stop commits its pose at the stop's instant)."""
         self._lock = threading.Lock()  # guards the state above
         self._motion = threading.Lock()  # one move at a time
         self._stop = threading.Event()
@@ -258,10 +261,32 @@ class SimulatedHexapod:
         with self._motion:
             self._execute(self._quantised(qa))
 
-    def stop(self) -> None:
+    def stop(self) -> HaltReport:
+        """Halt where the platform is at this instant (a realtime move in progress is cut
+        short here, not where its thread next wakes); faulted until ``clear_fault()``."""
         with self._lock:
-            self._fault = STOPPED_BY_OPERATOR
+            if self._fault is None:
+                self._fault = STOPPED_BY_OPERATOR
             self._stop.set()
+            motion = self._travel
+            if motion is not None:
+                elapsed_s = min(time.monotonic() - motion.t0_s, motion.duration_s)
+                self._counts = motion.at(elapsed_s)
+                self._true_offset = motion.offset
+                self._clock_s += elapsed_s
+                self._travel = None
+                self._moving = False
+                halted_elapsed_s = elapsed_s
+            else:
+                halted_elapsed_s = None
+            q = self._counts * self._res
+        if halted_elapsed_s is not None:
+            self.clock.advance(halted_elapsed_s)  # halted where it was: no target to settle on
+        return HaltReport(
+            confirmed=True,
+            detail="the simulated hexapod halted",
+            q=tuple(float(v) for v in q),  # type: ignore[arg-type]
+        )
 
     def clear_fault(self) -> None:
         with self._lock:
@@ -305,14 +330,15 @@ class SimulatedHexapod:
         raise HexapodLimitError(message)
 
     def _execute(self, target: npt.NDArray[np.int64]) -> None:
-        """Move to ``target`` counts; call with the motion lock held."""
-        with self._lock:
-            if self._fault is not None:
-                raise HexapodFaultError(f"hexapod is faulted ({self._fault}); clear_fault() first")
-            start = self._counts.copy()
+        """Move to ``target`` counts; call with the motion lock held. The fault check and the
+        start of the motion are one step under the state lock, so a stop either comes first
+        (refused) or halts the motion."""
         q_target = target * self._res
         lo, hi = np.asarray(self._limits.q_min), np.asarray(self._limits.q_max)
         outside = [k for k in range(6) if not lo[k] - 1e-9 <= q_target[k] <= hi[k] + 1e-9]
+        with self._lock:
+            self._raise_if_faulted()
+            start = self._counts.copy()
         if outside:
             self._refuse(
                 "; ".join(
@@ -330,35 +356,53 @@ class SimulatedHexapod:
             if self._repeatable_error
             else np.zeros(6)
         )
-        if self.realtime:
-            self._run_realtime(start, target, offset, duration_s)
+        motion = _Motion(start, target, offset, time.monotonic(), duration_s)
         with self._lock:
-            self._counts, self._true_offset = target.copy(), offset
-            self._clock_s += duration_s
+            self._raise_if_faulted()  # a stop since the look above: nothing moves
+            if not self.realtime:
+                self._counts, self._true_offset = target.copy(), offset
+                self._clock_s += duration_s
+            else:
+                self._travel, self._moving = motion, True
+        if self.realtime:
+            self._run_realtime(motion)
         self.clock.advance(duration_s + self.profile.settle_s)  # returns settled
 
-    def _run_realtime(
-        self,
-        start: npt.NDArray[np.int64],
-        target: npt.NDArray[np.int64],
-        offset: FloatArray,
-        duration_s: float,
-    ) -> None:
-        with self._lock:
-            self._moving = True
-        t0 = time.monotonic()
-        try:
-            while (elapsed := time.monotonic() - t0) < duration_s:
-                stopped = self._stop.wait(min(self.slice_s, duration_s - elapsed))
-                elapsed = min(time.monotonic() - t0, duration_s)
-                here = np.rint(start + (target - start) * (elapsed / duration_s)).astype(np.int64)
-                with self._lock:
-                    self._counts, self._true_offset = here, offset
-                    if stopped:
-                        self._clock_s += elapsed
-                if stopped:
-                    self.clock.advance(elapsed)  # halted where it was: no target to settle on
-                    raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
-        finally:
+    def _raise_if_faulted(self) -> None:
+        """Lock held."""
+        if self._fault is not None:
+            raise HexapodFaultError(f"hexapod is faulted ({self._fault}); clear_fault() first")
+
+    def _run_realtime(self, motion: _Motion) -> None:
+        """Let ``motion`` (started under the lock) take its time; a ``stop()`` meanwhile has
+        committed the pose of its own instant, and this raises."""
+        while (left_s := motion.t0_s + motion.duration_s - time.monotonic()) > 0.0:
             with self._lock:
-                self._moving = False
+                if self._travel is not motion:
+                    raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
+                self._counts = motion.at(time.monotonic() - motion.t0_s)
+            self._stop.wait(min(self.slice_s, left_s))
+        with self._lock:
+            if self._travel is not motion:
+                raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
+            self._counts, self._true_offset = motion.target.copy(), motion.offset
+            self._clock_s += motion.duration_s
+            self._travel, self._moving = None, False
+
+
+@dataclasses.dataclass(frozen=True)
+class _Motion:
+    """A realtime move in progress: linear in q from ``start`` to ``target`` counts."""
+
+    start: npt.NDArray[np.int64]
+    target: npt.NDArray[np.int64]
+    offset: FloatArray
+    """The arrival's repeatability error (true minus reported q)."""
+    t0_s: float
+    """Its start on the monotonic clock."""
+    duration_s: float
+
+    def at(self, elapsed_s: float) -> npt.NDArray[np.int64]:
+        """The encoder counts ``elapsed_s`` after the start."""
+        f = 1.0 if self.duration_s <= 0.0 else min(max(elapsed_s / self.duration_s, 0.0), 1.0)
+        return np.rint(self.start + (self.target - self.start) * f).astype(np.int64)
