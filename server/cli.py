@@ -17,6 +17,7 @@ from server.devices.sim.realism import REALISMS
 
 if TYPE_CHECKING:
     from server.api.settings import Settings
+    from server.store.lease import RigLease
 
 METHODS = ("pca", "pca+icp")
 
@@ -134,9 +135,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             raise
         return unwritable(fault.summary)
     config = settings.rig_config()
+    lease = _take_rig_lease(settings, port=args.port)
+    if isinstance(lease, str):
+        print(f"octservo serve: {lease}", file=sys.stderr)
+        return 2
     try:  # before anything listens: a device that cannot be reached is said in one line
         rig = connect_rig(config, data_dir=settings.data_dir)
     except RigConnectError as exc:
+        lease.release()
         print(f"octservo serve: {exc}", file=sys.stderr)
         return 2
     from server.servo.kernels import warm_up_in_background
@@ -158,7 +164,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         )
     try:
         uvicorn.run(
-            create_app(settings, rig=rig),
+            create_app(settings, rig=rig, lease=lease),
             host=args.host,
             port=args.port,
             log_level="info",
@@ -166,7 +172,22 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         )
     finally:
         rig.close()  # idempotent: the app closes it when it stops; here if it never started
+        lease.release()
     return 0
+
+
+def _take_rig_lease(settings: Settings, *, port: int) -> RigLease | str:
+    """The rig's lease, before the rig is connected (a second server must not even connect to
+    the robot's controller: connecting halts it); or why not, in one sentence."""
+    from server.store import open_database
+    from server.store.lease import Holder, RigLeaseHeld, acquire_rig_lease
+
+    db = open_database(settings.data_dir, settings.database_url)
+    holder = Holder.this_process(port=port, data_dir=settings.data_dir)
+    try:
+        return acquire_rig_lease(db, settings.rig_id, holder, owns_db=True)
+    except RigLeaseHeld as exc:
+        return str(exc)
 
 
 #: What one client may make the server hold. h11 rather than httptools: httptools buffers a

@@ -5,6 +5,8 @@ that it stopped a job whose own end came first); ``serve --help`` shows its defa
 
 from __future__ import annotations
 
+import dataclasses
+
 import re
 import subprocess
 import sys
@@ -150,11 +152,13 @@ def test_a_loop_that_had_ended_is_not_said_to_be_stopped() -> None:
     assert loop.state == "converged"
 
 
-def test_an_emergency_stop_that_wins_the_race_ends_the_job_stopped(
-    monkeypatch: pytest.MonkeyPatch,
+@pytest.mark.parametrize("emergency", [True, False])
+def test_a_stop_that_wins_the_race_ends_the_job_stopped_without_a_follow_up(
+    emergency: bool, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The stop comes after the loop's last look at it, before it ends converged: the stop
-    answered that it stopped the job, so the job ends ``stopped``, not ``converged``."""
+    answered that it stopped the job, so the job ends ``stopped``, not ``converged``, and
+    takes no follow-up scan (an orderly stop once let it take one and end converged)."""
     rig = KinematicRig(TRIALS[2]["initial_pose"])
     loop = make_loop(rig, TRIALS[2]["reference_pose"], lambda_t=3.0, lambda_r=0.52)
     reached: list[bool] = []
@@ -162,14 +166,18 @@ def test_an_emergency_stop_that_wins_the_race_ends_the_job_stopped(
 
     def stop_then_words(quality: Any) -> Any:
         if not reached:
-            reached.append(loop.stop("emergency stop by op", emergency=True))
+            reached.append(loop.stop("stopped by op", emergency=emergency))
         return words(quality)
 
     monkeypatch.setattr(loop_module, "change_words", stop_then_words)
+    loop.params = dataclasses.replace(loop.params, acquire_followup=True)
     result = loop.run()
     assert reached == [True]
-    assert (result.state, result.reason) == ("stopped", "emergency stop by op")
-    assert rig.hexapod.fault is not None
+    assert result.state == "stopped"
+    assert result.reason.startswith("stopped by op (as it converged")
+    assert result.followup_volume is None
+    assert rig.acquired == len(result.records)  # no scan after the stop
+    assert (rig.hexapod.fault is not None) == emergency
 
 
 def test_an_emergency_stop_after_the_jobs_end_says_no_job_was_running(

@@ -124,8 +124,11 @@ def test_emergency_stop_without_a_job_still_faults(api: Api) -> None:
         "fault": r.json()["fault"],
         "stopped_job_id": None,
         "message": r.json()["message"],
+        "halt_confirmed": True,  # the simulated hexapod halts where it is, and says so
+        "halted_q": api.get("/api/v1/devices").json()["robot"]["q"],
     }
     assert r.json()["fault"] is not None
+    assert "confirmed" in r.json()["message"]
     assert api.post("/api/v1/robot/clear-fault", role="operator").json()["fault"] is None
 
 

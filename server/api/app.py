@@ -57,10 +57,11 @@ from server.api.storage_faults import install_storage_fault_handlers
 from server.store import repository as repo
 from server.store.archive import attach as attach_archive
 from server.store.archive import open_archive
-from server.store.db import mark_interrupted_jobs, open_database
+from server.store.db import Database, mark_interrupted_jobs, open_database
 from server.store.files import atomic_write_bytes
+from server.store.lease import Holder, RigLease, acquire_rig_lease
 from server.store.models import TokenRole
-from server.store.pending import forget_pending_end, pending_ends
+from server.store.pending import forget_pending_end, pending_ends, replay_pending_audits
 from server.store.space import SpaceReserve
 from server.store.writer import StoreWriter
 
@@ -92,15 +93,46 @@ def bootstrap_admin_token(settings: Settings) -> str | None:
 GIL_SWITCH_INTERVAL_S = 0.0005
 
 
-def _start(settings: Settings, loop: asyncio.AbstractEventLoop, rig: Rig | None) -> AppContext:
+def _start(
+    settings: Settings,
+    loop: asyncio.AbstractEventLoop,
+    rig: Rig | None,
+    lease: RigLease | None,
+) -> AppContext:
     data_dir = Path(settings.data_dir)
     rig_id = rig.rig_id if rig is not None else settings.rig_id
     db = open_database(data_dir, settings.database_url)
+    own_lease = lease is None
+    try:
+        if lease is None:  # ``serve`` takes it before it connects the rig; an app alone, here
+            holder = Holder.this_process(port=settings.port, data_dir=data_dir)
+            lease = acquire_rig_lease(db, rig_id, holder)
+        return _build(settings, loop, rig, lease, db)
+    except BaseException:
+        if own_lease and lease is not None:
+            lease.release()
+        db.close()
+        raise
+
+
+def _build(
+    settings: Settings,
+    loop: asyncio.AbstractEventLoop,
+    rig: Rig | None,
+    lease: RigLease,
+    db: Database,
+) -> AppContext:
+    """The context of a server that holds its rig's lease: only it ends that rig's jobs."""
+    data_dir = Path(settings.data_dir)
+    rig_id = lease.rig_id
     attach_archive(data_dir, open_archive(settings.store_url))
     ended = pending_ends(data_dir)
     with db.session() as session:
         n = mark_interrupted_jobs(session, actor="octservo", ended=ended, rig_id=rig_id)
         sweep = repo.sweep_orphan_files(session, data_dir=data_dir, actor="octservo")
+        replayed = replay_pending_audits(session, data_dir)
+    if replayed:
+        log.warning("wrote %d audit entries kept locally while the database was down", replayed)
     for job_id in ended:
         forget_pending_end(data_dir, job_id)
     if n:
@@ -151,6 +183,7 @@ def _start(settings: Settings, loop: asyncio.AbstractEventLoop, rig: Rig | None)
         writer=writer,
         reserve=reserve,
         scene=scene,
+        lease=lease,
     )
 
 
@@ -167,6 +200,8 @@ def _stop(ctx: AppContext) -> None:
             attach_archive(ctx.settings.data_dir, None)
         finally:
             ctx.rig.close()  # after the job: an emulator outlives the hexapod's last stop
+            if ctx.lease is not None:
+                ctx.lease.release()  # last: the rig is let go of before another may take it
 
 
 DESCRIPTION = """\
@@ -180,17 +215,21 @@ Every list is newest first, paged with `offset` and `limit`. A body that is not 
 sent to a route that takes none, is refused (400, 415 or 422)."""
 
 
-def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, *, rig: Rig | None = None, lease: RigLease | None = None
+) -> FastAPI:
     """The app; ``rig``: an already connected rig to drive (``serve`` connects it first, to
     report a device that cannot be reached before anything starts), which the app closes
-    when it stops; else the lifespan connects ``settings.rig_config()``."""
+    when it stops; else the lifespan connects ``settings.rig_config()``. ``lease``: the rig's
+    lease (``serve`` takes it before connecting the rig), released when the app stops; else
+    the lifespan takes it (``RigLeaseHeld`` when another server holds the rig)."""
     settings = settings or Settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         install_log_redaction()  # after uvicorn configured its loggers
         loop = asyncio.get_running_loop()
-        ctx = await run_in_threadpool(_start, settings, loop, rig)
+        ctx = await run_in_threadpool(_start, settings, loop, rig, lease)
         app.state.ctx = ctx
         # The servo loop's thread holds the GIL between numpy calls; the event loop's thread
         # waits for it a switch interval at a time (5 ms by default), several times a request.

@@ -26,6 +26,7 @@ from server.api.settings import Settings
 from server.servo.segmentation import SegmentationParams
 from server.store import repository as repo
 from server.store.db import Database
+from server.store.lease import RigLease
 from server.store.models import Biopsy, Patient, Sample, ServoJob
 from server.store.space import SpaceReserve, acquisition_bytes, free_bytes, mib
 from server.store.writer import StoreWriter
@@ -117,10 +118,24 @@ class AppContext:
     reserve: SpaceReserve
     bulk: BulkLimiter = dataclasses.field(default_factory=BulkLimiter)
     scene: LiveScene | None = None
+    lease: RigLease | None = None
+    """This server's lease on its rig (one live server per rig id)."""
 
     @property
     def data_dir(self) -> Any:
         return self.settings.data_dir
+
+    def require_lease(self, what: str) -> None:
+        """A 503 problem when this server no longer holds its rig's lease (another server
+        took the rig while the database was down): it must not drive the robot."""
+        lease = self.lease
+        if lease is not None and lease.lost is not None:
+            raise ProblemError(
+                503,
+                f"{what} is refused: this server no longer holds rig {lease.rig_id!r} "
+                f"({lease.lost}); restart it once the other server is stopped",
+                kind="rig-lease-lost",
+            )
 
 
 async def get_ctx(request: Request) -> AppContext:

@@ -19,11 +19,15 @@ held and what is written are in ``server.api.job_records``; this module decides 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import dataclasses
+import functools
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -40,6 +44,7 @@ from server.api.job_records import (
 )
 from server.api.metrics import Metrics
 from server.api.scene import LiveScene
+from server.devices.interfaces import HaltReport
 from server.servo.loop import IterationRecord, Reference, ServoLoop, ServoParams, ServoResult
 from server.servo.session import ObservedEstimator
 from server.store.db import Database
@@ -52,6 +57,20 @@ from server.store.writer import StoreWriter, Write
 
 log = logging.getLogger("octservo.api")
 
+#: The stops' own threads: an emergency or job stop waits for the controller's answer here,
+#: never behind the request thread pool (which a flood of slow requests can fill) and never on
+#: the event loop (a real controller's round trip, a reconnect on a lost link).
+STOP_LANE = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="octservo-stop")
+
+
+async def on_stop_lane(fn: Callable[..., T], /, *args: Any, **kw: Any) -> T:
+    """``fn(*args, **kw)`` on the stop lane, awaited."""
+    return await asyncio.get_running_loop().run_in_executor(
+        STOP_LANE, functools.partial(fn, *args, **kw)
+    )
+
+
+T = TypeVar("T")
 #: A trace write failing this long stops the loop (it retries with backoff meanwhile).
 TRACE_FAILING_AFTER_S = 1.0
 #: … as does a writer so far behind (a database locked by someone else) that the trace lags.
@@ -77,10 +96,16 @@ class ActiveJob:
     """Why the loop was stopped because the store refused its records (the job fails)."""
 
 
+class StartCancelled(RuntimeError):
+    """An emergency stop came between a job's request and its start: it does not run."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EmergencyStop:
-    """What an emergency stop did besides halting the robot."""
+    """What an emergency stop did: the controller's word on the halt, and the job it ended."""
 
+    halt: HaltReport
+    """Whether the controller confirmed that nothing moves (the answer is 2xx only then)."""
     stopped_job_id: int | None = None
     """The job it ended (it was running when the stop reached its loop)."""
     ended_job_id: int | None = None
@@ -118,6 +143,16 @@ class JobRunner:
         self._lock = threading.Lock()
         self._active: ActiveJob | None = None
         self._held: dict[int, HeldJob] = {}
+        self._estops = 0
+        """Emergency stops so far: a job whose request began before the latest one does not
+        start (``start``'s ``estops_seen``)."""
+
+    @property
+    def estops(self) -> int:
+        """How many emergency stops this runner has seen (read it when a job's request
+        begins, and give it to ``start``)."""
+        with self._lock:
+            return self._estops
 
     @property
     def active(self) -> ActiveJob | None:
@@ -158,9 +193,13 @@ class JobRunner:
         reference_points_mm: np.ndarray,
         params: ServoParams,
         actor: str,
+        estops_seen: int | None = None,
     ) -> ActiveJob:
         """Run ``job`` (queued, in the store) in a worker thread. The caller has claimed the
-        rig (``Rig.try_claim``); the worker releases it when the job ends."""
+        rig (``Rig.try_claim``); the worker releases it when the job ends. ``estops_seen``:
+        ``estops`` when the job's request began; StartCancelled when an emergency stop came
+        since (checked under the lock the stop takes, so either the stop sees this job and
+        ends it, or the job sees the stop and does not start)."""
         loop = ServoLoop(
             scanner=self.rig.scanner,
             hexapod=self.rig.hexapod,
@@ -181,6 +220,10 @@ class JobRunner:
         with self._lock:
             if self._active is not None:
                 raise RuntimeError(f"job {self._active.job_id} is still active")
+            if estops_seen is not None and estops_seen != self._estops:
+                raise StartCancelled(
+                    f"an emergency stop came while job {job.id} was starting: it did not run"
+                )
             self._active = active
             self._held[job.id] = held
         self.rig.relabel(f"servo job {job.id}")
@@ -199,26 +242,35 @@ class JobRunner:
         return active
 
     def stop(self, job_id: int, *, reason: str, emergency: bool = False) -> bool:
-        """Ask the running job ``job_id`` to stop (within one control step). False when it is
-        not the one running. Quick and thread-safe: the stop routes call it on the event loop."""
+        """Ask the running job ``job_id`` to stop (within one control step): it begins no
+        scan and no move from here. False when it is not the one running, or had already
+        ended. Thread-safe; it halts the hexapod (a controller round trip on a real one), so
+        the routes call it off the event loop."""
         active = self.active
         if active is None or active.job_id != job_id:
             return False
-        active.loop.stop(reason, emergency=emergency)
-        return True
+        return active.loop.stop(reason, emergency=emergency)
 
     def emergency_stop(self, *, reason: str) -> EmergencyStop:
-        """Halt the robot now and end any running job; the hexapod stays faulted until
-        cleared. Says which job it ended, or which one had ended by itself just before (its
-        loop's end came first; the job is still being recorded). Quick and thread-safe (event
+        """Halt the robot now and end any running or starting job; the hexapod stays faulted
+        until cleared. Says whether the controller confirmed the halt, and which job it ended
+        or which one had ended by itself just before (its loop's end came first; the job is
+        still being recorded). Thread-safe; blocks for the controller's answer (off the event
         loop)."""
-        self.rig.hexapod.stop()
-        active = self.active
-        if active is None:
-            return EmergencyStop()
-        if active.loop.stop(reason, emergency=True):
-            return EmergencyStop(stopped_job_id=active.job_id)
-        return EmergencyStop(ended_job_id=active.job_id, ended_state=active.loop.state)
+        with self._lock:
+            self._estops += 1  # a job still starting sees it and does not run
+            active = self._active
+        stopped = ended = None
+        if active is not None:
+            # The loop's flag first (no scan or move begins after it), then the halt, once.
+            if active.loop.stop(reason, emergency=True, halt=False):
+                stopped = active.job_id
+            else:
+                ended = active.job_id
+        halt = self.rig.hexapod.stop()
+        if ended is not None and active is not None:
+            return EmergencyStop(halt=halt, ended_job_id=ended, ended_state=active.loop.state)
+        return EmergencyStop(halt=halt, stopped_job_id=stopped)
 
     def wait(self, job_id: int, timeout_s: float) -> bool:
         """Block until job ``job_id`` is no longer running here (True) or the timeout."""

@@ -26,7 +26,6 @@ from server.store.errors import (
     ConflictError,
     ImmutableBiopsyError,
     NotFoundError,
-    StoreIntegrityError,
 )
 
 log = logging.getLogger("octservo.api")
@@ -67,6 +66,7 @@ class ProblemError(Exception):
         kind: str | None = None,
         headers: Mapping[str, str] | None = None,
         errors: Sequence[FieldError] | None = None,
+        extra: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(detail)
         self.status = status
@@ -74,6 +74,8 @@ class ProblemError(Exception):
         self.kind = kind
         self.headers = dict(headers or {})
         self.errors = list(errors) if errors is not None else None
+        self.extra = dict(extra or {})
+        """RFC 9457 extension members (JSON values), beside the standard ones."""
 
 
 def not_found(what: str, ident: object) -> ProblemError:
@@ -119,6 +121,7 @@ def problem_response(
     kind: str | None = None,
     headers: Mapping[str, str] | None = None,
     errors: Sequence[FieldError] | None = None,
+    extra: Mapping[str, Any] | None = None,
 ) -> JSONResponse:
     body = Problem(
         type=TYPE_PREFIX + kind if kind else "about:blank",
@@ -128,8 +131,10 @@ def problem_response(
         instance=request_path,
         errors=list(errors) if errors is not None else None,
     )
+    members = body.model_dump(exclude_none=True)
+    members = {k: v for k, v in (extra or {}).items() if k not in members} | members
     return JSONResponse(
-        body.model_dump(exclude_none=True),
+        members,
         status_code=status,
         headers=dict(headers or {}),
         media_type=PROBLEM_JSON,
@@ -158,6 +163,7 @@ async def _on_problem(request: Request, exc: Exception) -> Response:
         kind=exc.kind,
         headers=exc.headers,
         errors=exc.errors,
+        extra=exc.extra,
     )
 
 
@@ -209,17 +215,6 @@ async def _on_conflict(request: Request, exc: Exception) -> Response:
     return problem_response(request.url.path, 409, str(exc), kind="conflict")
 
 
-async def _on_integrity(request: Request, exc: Exception) -> Response:
-    log.error("stored data failed its integrity check: %s", exc)
-    return problem_response(
-        request.url.path,
-        500,
-        "a stored file is missing or does not match its recorded SHA-256; "
-        "the administrator must restore it from a backup",
-        kind="integrity",
-    )
-
-
 def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ProblemError, _on_problem)
     app.add_exception_handler(RequestValidationError, _on_validation)
@@ -227,7 +222,6 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(NotFoundError, _on_not_found)
     app.add_exception_handler(ConflictError, _on_conflict)
     app.add_exception_handler(ImmutableBiopsyError, _on_conflict)
-    app.add_exception_handler(StoreIntegrityError, _on_integrity)
 
 
 class UnhandledErrorMiddleware:

@@ -606,7 +606,10 @@ class Devices(Response):
     scanner: DeviceStatus
     hexapod: DeviceStatus
     grid: ScanGrid
-    robot: RobotPose
+    robot: RobotPose | None = Field(
+        description="the pose the hexapod reports; None while it cannot report one (not "
+        "connected, a lost link: its status says why)"
+    )
     busy: str | None = Field(description="what holds the rig now, if anything")
     sample: str | None = Field(description="simulator only: the sample on the mount")
 
@@ -618,6 +621,16 @@ class RobotStop(Response):
         "(one that had just ended by itself is named in the message, not here)"
     )
     message: str = Field(description="what happened, in words, and what to do next")
+    halt_confirmed: bool | None = Field(
+        default=None,
+        description="an emergency stop: the controller confirmed that no axis moves (a stop "
+        "it could not confirm answers 503 halt-unconfirmed instead)",
+    )
+    halted_q: list[float] | None = Field(
+        default=None,
+        description="an emergency stop: the axes (X, Y, Z mm, U, V, W deg) the controller "
+        "reported after the halt",
+    )
 
 
 class PlacementRequest(Request):

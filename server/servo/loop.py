@@ -198,21 +198,34 @@ class ServoLoop:
         """Call ``callback(record)`` after every iteration (from the loop's thread)."""
         self._subscribers.append(callback)
 
-    def stop(self, reason: str = "stopped by operator", *, emergency: bool = False) -> bool:
-        """Ask the loop to end. The robot halts now (a move in progress is cut short); after
-        an emergency stop the hexapod stays faulted until an operator clears it. An orderly
-        stop of a loop that has already ended leaves the robot alone (the store writer's
-        failure callback can come after the end); an emergency stop always halts it.
-        Returns whether the stop reached the loop before its end (False: the loop had already
-        ended, ``state`` says how; the stop did not end it)."""
+    def stop(
+        self, reason: str = "stopped by operator", *, emergency: bool = False, halt: bool = True
+    ) -> bool:
+        """Ask the loop to end: from here it begins no scan and no move (the checks and the
+        flag are ordered by one lock), and a stop that came before its end ends it
+        ``stopped`` (no follow-up is taken). The robot halts now (a move in progress is cut
+        short) unless ``halt`` is False (the caller halts it itself); after an emergency stop
+        the hexapod stays faulted until an operator clears it. An orderly stop of a loop that
+        has already ended leaves the robot alone (the store writer's failure callback can come
+        after the end); an emergency stop always halts it. Returns whether the stop reached
+        the loop before its end (False: the loop had already ended, ``state`` says how; the
+        stop did not end it)."""
         with self._ending:
             ended = self.state not in ("queued", "running")
-            self._stop_reason = reason
+            if not ended:
+                self._stop_reason = reason
             self._emergency = self._emergency or emergency
             self._stop.set()
-            if emergency or not ended:
+            if halt and (emergency or not ended):
                 self.hexapod.stop()
             return not ended
+
+    def _may_begin(self) -> bool:
+        """Whether the loop may begin a scan or a move: not once a stop has reached it (the
+        same lock as ``stop``, so that no scan or move begins after a stop was told it ended
+        the loop)."""
+        with self._ending:
+            return not self._stop.is_set()
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> ServoResult:
@@ -243,23 +256,30 @@ class ServoLoop:
         estimate: PoseEstimate | None = None
         last_error: FloatArray | None = None
         last_scale = 1.0
-        self._q_start = np.asarray(self.hexapod.q(), dtype=np.float64)
+        try:
+            self._q_start = np.asarray(self.hexapod.q(), dtype=np.float64)
+        except DeviceError as exc:
+            self.state = "failed"
+            return self._unstarted(f"hexapod: {exc}", t0=t0, rig_t0=rig_t0)
         self._patterns, self._own_pattern = self._scan_patterns()
         plan = self._fast_plan(tol_t_mm, tol_r_deg)
 
         def end(state: JobState, reason: str) -> ServoResult:
             with self._ending:
-                if self._emergency and state == "converged":
-                    # An emergency stop reached the loop before this end (between the last
-                    # look at the flag and here): it was told it stopped the job, so it has.
-                    state, reason = "stopped", self._stop_reason
+                if self._stop.is_set() and state == "converged":
+                    # A stop reached the loop before this end (between the last look at the
+                    # flag and here): it was told it stopped the job, so it has; no follow-up.
+                    state, reason = "stopped", f"{self._stop_reason} (as it converged: {reason})"
                 self.state = state
                 if self._stop.is_set() and not self._emergency:
                     # An orderly stop (whatever the loop ended with: it may have come just as
                     # it converged): the move was cut short, the robot may move again.
                     # Cleared here, in the loop's thread, so that it cannot race the halting
                     # move, and under the lock, so that no orderly stop faults it after.
-                    self.hexapod.clear_fault()
+                    try:
+                        self.hexapod.clear_fault()
+                    except DeviceError as exc:  # e.g. a lost link: it stays faulted, and says so
+                        reason = f"{reason}; the hexapod stays faulted: {exc}"
             followup_volume = followup_estimate = None
             if state == "converged" and p.acquire_followup:
                 try:
@@ -282,11 +302,14 @@ class ServoLoop:
             )
 
         for iteration in range(p.max_iterations):
-            if self._stop.is_set():
+            if not self._may_begin():
                 return end("stopped", self._stop_reason)
             timings: dict[str, float] = {}
-            q_before = np.asarray(self.hexapod.q(), dtype=np.float64)
             pattern = None if plan is None else plan.pattern()
+            try:
+                q_before = np.asarray(self.hexapod.q(), dtype=np.float64)
+            except DeviceError as exc:
+                return end("failed", f"hexapod: {exc}")
             try:
                 t_acq = time.perf_counter()
                 if pattern is None or pattern == self._own_pattern:
@@ -387,7 +410,7 @@ class ServoLoop:
             # rig clock's cost): the next acquisition sees a still sample.
             t_move = time.perf_counter()
             fault: str | None = None
-            if not done and scale > 0.0:
+            if not done and scale > 0.0 and self._may_begin():
                 try:
                     self.hexapod.move_relative(translation_mm=move_t, rotation_deg=move_r)
                 except HexapodLimitError as exc:
@@ -450,6 +473,21 @@ class ServoLoop:
         return end("failed", f"not converged after {p.max_iterations} iterations")
 
     # -- pieces -----------------------------------------------------------------------------
+    def _unstarted(self, reason: str, *, t0: float, rig_t0: float) -> ServoResult:
+        """The result of a run that failed before its first scan."""
+        return ServoResult(
+            state="failed",
+            reason=reason,
+            iterations=0,
+            final_error=None,
+            final_estimate=None,
+            followup_volume=None,
+            followup_estimate=None,
+            records=[],
+            wall_s=time.perf_counter() - t0,
+            rig_time_s=self.clock.now_s() - rig_t0,
+        )
+
     def _scan_patterns(self) -> tuple[tuple[ScanPreset, ...], ScanPreset]:
         """The scanner's patterns and its configured grid (the reference's, which the verdict
         needs), looked up once a run: they do not change while it runs."""

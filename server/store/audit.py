@@ -3,6 +3,7 @@ functions share: each one records its audit event and commits in the same transa
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Mapping
 from typing import Any
 
@@ -47,11 +48,13 @@ def add_audit(
     target: str,
     detail: Any = None,
     rig_id: str | None = None,
+    at: dt.datetime | None = None,
 ) -> AuditEvent:
     """Add an audit event to the current transaction (committed with the change it records);
-    ``rig_id``: the rig it happened on, when it happened on one."""
+    ``rig_id``: the rig it happened on, when it happened on one; ``at``: when (now unless
+    given: an entry kept locally and written later keeps its own time)."""
     event = AuditEvent(
-        at=utcnow(),
+        at=utcnow() if at is None else at,
         actor=actor,
         action=action,
         target=target,

@@ -1,4 +1,4 @@
-"""Errors of the sessions store; the API maps them to HTTP problems (404, 409, 500)."""
+"""Errors of the sessions store; the API maps them to HTTP problems (404, 409, 503)."""
 
 from __future__ import annotations
 
@@ -25,3 +25,12 @@ class ImmutableBiopsyError(StoreError, RuntimeError):
 
 class StoreIntegrityError(StoreError, RuntimeError):
     """A stored file is missing or no longer matches the SHA-256 recorded for it."""
+
+
+class FilesNotHereError(StoreIntegrityError):
+    """A biopsy's files are not in this server's data dir (nor in an archive it reads): they
+    are where the server that stored them keeps them."""
+
+    def __init__(self, message: str, *, biopsy_id: int, rig_id: str) -> None:
+        super().__init__(message)
+        self.biopsy_id, self.rig_id = biopsy_id, rig_id

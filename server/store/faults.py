@@ -61,6 +61,7 @@ class StorageFault:
 NO_SPACE = StorageFault("no-space", "the data disk is full")
 READ_ONLY = StorageFault("read-only", "the data store is read-only")
 UNAVAILABLE = StorageFault("unavailable", "the data store cannot be read or written now")
+DATABASE_DOWN = StorageFault("unavailable", "the database does not answer")
 
 
 def _from_message(message: str) -> StorageFault | None:
@@ -85,6 +86,10 @@ def storage_fault(exc: BaseException | None) -> StorageFault | None:
             found = _from_message(str(exc.orig))
             if found is not None:
                 return found
+            if isinstance(exc, (sa_exc.OperationalError, sa_exc.InterfaceError)):
+                return DATABASE_DOWN  # a server gone (psycopg: refused, closed, terminated)
+        if isinstance(exc, sa_exc.DisconnectionError):
+            return DATABASE_DOWN
         if isinstance(exc, OSError) and exc.errno is not None:
             if exc.errno in _NO_SPACE_ERRNOS:
                 return NO_SPACE

@@ -287,3 +287,23 @@ def _refuse_bulk_biopsy_update(state: Any) -> None:
     # ORM-enabled update(Biopsy) statements bypass the mapper event above.
     if state.is_update and state.bind_mapper is not None and state.bind_mapper.class_ is Biopsy:
         raise ImmutableBiopsyError("biopsies are immutable; acquire a new one instead")
+
+
+class RigLeaseRow(Base):
+    """Who serves a rig now: one live server per rig id (``server.store.lease``). The lock
+    itself is the database's (PostgreSQL's advisory lock) or the file system's (a SQLite data
+    dir's lock file); this row says who holds it, for the refusal of a second server."""
+
+    __tablename__ = "rig_lease"
+
+    rig_id: Mapped[str] = mapped_column(sa.String(RIG_ID_LENGTH), primary_key=True)
+    host: Mapped[str] = mapped_column(sa.String(255))
+    """The machine the holder runs on."""
+    port: Mapped[int | None] = mapped_column()
+    """The port its console listens on (None: not serving HTTP, e.g. a calibration)."""
+    pid: Mapped[int] = mapped_column()
+    data_dir: Mapped[str] = mapped_column(sa.String(1000))
+    """Where the holder keeps its biopsies' files."""
+    since: Mapped[dt.datetime] = mapped_column()
+    heartbeat_at: Mapped[dt.datetime] = mapped_column()
+    """Refreshed every few seconds while the holder runs."""

@@ -1,4 +1,12 @@
-"""Job ends the database could not record yet, kept in small files beside it.
+"""What the database could not record yet, kept in small files beside it: job ends, and
+audit entries that must not wait for the database (an emergency stop's).
+
+Audit entries: an emergency stop acts whatever the database does, so its audit entry is
+written to a file of its own first, then handed to the store writer (which removes the file
+once the database has it); the next start replays any file left (``replay_pending_audits``),
+each once: an entry already in the audit (same time, actor and action) is not added again.
+
+Job ends:
 
 When a job ends while the store cannot be written (a full disk, a read-only database), the
 runner keeps retrying the database and also writes the end here (on a full disk through the
@@ -9,17 +17,26 @@ its recorded state is true after the fact.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
+import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from server.store.audit import add_audit, commit
 from server.store.files import atomic_write_bytes
+from server.store.jsonable import to_jsonable
+from server.store.models import AuditEvent, utcnow
 
 log = logging.getLogger("octservo.store")
 
 PENDING_DIR = "pending-job-ends"
+AUDIT_DIR = "pending-audit"
 
 
 def _path(data_dir: Path, job_id: int) -> Path:
@@ -49,3 +66,78 @@ def pending_ends(data_dir: Path) -> dict[int, dict[str, Any]]:
         except (OSError, ValueError):
             log.warning("skipping the unreadable pending job end %s", path.name)
     return ends
+
+
+def audit_entry(
+    *, actor: str, action: str, target: str, detail: Mapping[str, Any], rig_id: str | None
+) -> dict[str, Any]:
+    """An audit entry as a JSON object, stamped now."""
+    return {
+        "at": utcnow().isoformat(),
+        "actor": actor,
+        "action": action,
+        "target": target,
+        "detail": to_jsonable(dict(detail)),
+        "rig_id": rig_id,
+    }
+
+
+def keep_audit_locally(data_dir: Path, entry: Mapping[str, Any]) -> Path | None:
+    """Write ``entry`` to its own file under the data dir; the file, or None when it could
+    not be written (logged: the store writer still has the entry)."""
+    path = Path(data_dir) / AUDIT_DIR / f"audit-{uuid.uuid4().hex}.json"
+    try:
+        atomic_write_bytes(path, json.dumps(dict(entry)).encode())
+    except OSError:
+        log.error("could not keep the audit entry %s locally", entry.get("action"), exc_info=True)
+        return None
+    return path
+
+
+def forget_local_audit(path: Path) -> None:
+    try:
+        Path(path).unlink(missing_ok=True)
+    except OSError:
+        log.warning("could not remove the kept audit entry %s", Path(path).name, exc_info=True)
+
+
+def replay_audit(session: Session, entry: Mapping[str, Any]) -> bool:
+    """Add ``entry`` to the audit with its own time, unless it is there already (a writer
+    that wrote it before the process stopped); commits. Whether it was added."""
+    at = dt.datetime.fromisoformat(str(entry["at"]))
+    found = session.scalar(
+        sa.select(AuditEvent.id).where(
+            AuditEvent.at == at,
+            AuditEvent.actor == entry["actor"],
+            AuditEvent.action == entry["action"],
+        )
+    )
+    if found is not None:
+        return False
+    add_audit(
+        session,
+        actor=str(entry["actor"]),
+        action=str(entry["action"]),
+        target=str(entry["target"]),
+        detail=entry.get("detail") or {},
+        rig_id=entry.get("rig_id"),
+        at=at,
+    )
+    commit(session)
+    return True
+
+
+def replay_pending_audits(session: Session, data_dir: Path) -> int:
+    """Write every kept audit entry to the audit (each once) and remove its file; how many
+    were added. Unreadable files are skipped and logged."""
+    root = Path(data_dir) / AUDIT_DIR
+    added = 0
+    for path in sorted(root.glob("audit-*.json")) if root.is_dir() else ():
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError):
+            log.warning("skipping the unreadable kept audit entry %s", path.name)
+            continue
+        added += replay_audit(session, entry)
+        forget_local_audit(path)
+    return added

@@ -28,7 +28,7 @@ from server.devices.interfaces import Volume
 from server.store.archive import archive_for
 from server.store.audit import add_audit, audit, commit, insert_audited, list_audit, page
 from server.store.clouds import PointCloud, read_ply, write_ply
-from server.store.errors import ConflictError
+from server.store.errors import ConflictError, FilesNotHereError
 from server.store.files import remove_path, verify
 from server.store.jobs import (
     append_trace,
@@ -314,6 +314,12 @@ def biopsy_file(
         folder = Path(rel).parent
         with contextlib.suppress(FileExistsError):  # another request fetched it meanwhile
             archive.fetch(folder.as_posix(), Path(data_dir) / folder)
+    if check and not path.exists():
+        raise FilesNotHereError(
+            f"biopsy {biopsy.id}'s {which} is missing from this server's data dir",
+            biopsy_id=biopsy.id,
+            rig_id=biopsy.rig_id,
+        )
     if check:
         verify(path, sha)
     return path

@@ -30,6 +30,7 @@ from server.api.deps import (
 )
 from server.api.devices import RigBusyError
 from server.api.events import read_stored_events
+from server.api.jobs import StartCancelled, on_stop_lane
 from server.api.openapi_doc import text_content
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.servo.session import build_reference
@@ -87,6 +88,7 @@ def reposition_to_biopsy(
     follow-up biopsy (``followup_biopsy_id``) unless ``acquire_followup`` is false. No body:
     all defaults. 409 while the rig is busy (``Retry-After``) or the hexapod is faulted.
     Role: lims."""
+    estops_seen = ctx.runner.estops  # an emergency stop from here on: the job does not run
     biopsy = load_biopsy(session, biopsy_id)
     if biopsy.role is not BiopsyRole.REFERENCE:
         raise conflict(
@@ -147,7 +149,17 @@ def reposition_to_biopsy(
             reference_points_mm=cloud.points_mm,
             params=params,
             actor=user.actor,
+            estops_seen=estops_seen,
         )
+    except StartCancelled as exc:
+        rig.release()
+        assert job is not None
+        repo.update_job_state(session, job, state=JobState.STOPPED, reason=str(exc))
+        raise conflict(
+            f"{exc} (it ended 'stopped'); clear the hexapod's fault (POST "
+            "/api/v1/robot/clear-fault), then start it again",
+            kind="emergency-stopped",
+        ) from None
     except BaseException:
         rig.release()
         if job is not None:  # stored but never started: it must not stay queued
@@ -352,8 +364,12 @@ async def stop_job(job_id: Id, ctx: Ctx, user: LimsNow) -> schemas.Job:
     lims."""
     reason = f"stopped by {user.actor}"
     held = ctx.runner.held(job_id)
-    # On the event loop: a flag and a halt.
-    if held is not None and not held.view.state.terminal and ctx.runner.stop(job_id, reason=reason):
+    # A flag and a halt, on the stop lane (a real controller's round trip): no worker needed.
+    if (
+        held is not None
+        and not held.view.state.terminal
+        and await on_stop_lane(ctx.runner.stop, job_id, reason=reason)
+    ):
 
         def audit(session: Session) -> None:
             repo.audit(session, actor=user.actor, action="job.stop", target=f"job/{job_id}")

@@ -14,11 +14,18 @@ from server.api import schemas
 from server.api.auth import Operator, OperatorNow, Principal, Viewer
 from server.api.deps import Ctx, DbSession, Id, load_biopsy
 from server.api.devices import Rig, RigBusyError
-from server.api.jobs import EmergencyStop
+from server.api.jobs import EmergencyStop, on_stop_lane
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.devices.interfaces import DeviceError, HexapodLimitError, HexapodLimits
 from server.geometry.transforms import FloatArray
 from server.store import repository as repo
+from server.store.faults import storage_fault
+from server.store.pending import (
+    audit_entry,
+    forget_local_audit,
+    keep_audit_locally,
+    replay_audit,
+)
 
 router = APIRouter(prefix="/api/v1", tags=["robot"], responses=openapi_problem_responses(401, 403))
 #: How long the writer retries a stop's audit (a full disk, a locked database) before it
@@ -53,77 +60,129 @@ def get_devices(ctx: Ctx, user: Viewer) -> schemas.Devices:
             voxel_size_um=scanner.voxel_size_um,
             fov_mm=rig.preset.fov_mm,
         ),
-        robot=robot_pose(rig),
+        robot=robot_pose_or_none(rig),
         busy=rig.holder,
         sample=rig.sim.sample.name if rig.sim is not None else None,
     )
 
 
-@router.post("/robot/stop", response_model=schemas.RobotStop)
+@router.post(
+    "/robot/stop",
+    response_model=schemas.RobotStop,
+    responses=openapi_problem_responses(503),
+)
 async def emergency_stop(ctx: Ctx, user: OperatorNow) -> schemas.RobotStop:
-    """Emergency stop: halts the robot now and ends any servo job (``stopped`` within one
-    control step, the reason says emergency; follow it at ``/api/v1/jobs/{id}/events``). The
-    hexapod stays faulted until ``POST /api/v1/robot/clear-fault``. Answers as soon as the
-    robot is halted, whatever else the server is doing: no database connection and no worker
-    thread stand in its way (the audit is written after). Role: operator."""
-    # On the event loop: quick, thread-safe calls (a flag and the hexapod's halt).
-    done = ctx.runner.emergency_stop(reason=f"emergency stop by {user.actor}")
+    """Emergency stop: halts the robot now and ends any servo job, running or starting
+    (``stopped`` within one control step, the reason says emergency; follow it at
+    ``/api/v1/jobs/{id}/events``). The hexapod stays faulted until ``POST
+    /api/v1/robot/clear-fault``. Answers 200 only once the controller confirmed that no axis
+    moves; 503 ``halt-unconfirmed`` when it could not (a lost link it could not reconnect, a
+    controller that does not answer): then press the controller's own stop button. Whatever
+    else the server is doing, no database connection and no request worker stand in its way
+    (the stop runs on threads of its own; the audit is logged locally first, then written).
+    Role: operator."""
+    done = await on_stop_lane(ctx.runner.emergency_stop, reason=f"emergency stop by {user.actor}")
     fault = ctx.rig.hexapod.fault
     message = _stop_message(done, fault=fault)
-    detail: dict[str, object] = {"stopped_job_id": done.stopped_job_id}
+    detail: dict[str, object] = {
+        "stopped_job_id": done.stopped_job_id,
+        "halt_confirmed": done.halt.confirmed,
+        "halt": done.halt.detail,
+    }
     if done.ended_job_id is not None:
         detail |= {"ended_job_id": done.ended_job_id, "ended_state": done.ended_state}
-
-    def audit(session: Session) -> None:
-        repo.audit(
-            session,
-            actor=user.actor,
-            action="robot.stop",
-            target="rig/0",
-            detail=detail | {"message": message},
-            rig_id=ctx.rig.rig_id,
+    await on_stop_lane(
+        audit_on_the_side,
+        ctx,
+        actor=user.actor,
+        action="robot.stop",
+        detail=detail | {"message": message},
+    )
+    if not done.halt.confirmed:
+        raise ProblemError(
+            503,
+            message,
+            kind="halt-unconfirmed",
+            extra={"fault": fault, "stopped_job_id": done.stopped_job_id, "halt_confirmed": False},
         )
+    return schemas.RobotStop(
+        fault=fault,
+        stopped_job_id=done.stopped_job_id,
+        message=message,
+        halt_confirmed=True,
+        halted_q=list(done.halt.q) if done.halt.q is not None else None,
+    )
 
-    ctx.writer.submit(audit, what="the emergency stop's audit", give_up_after_s=AUDIT_RETRY_S)
-    return schemas.RobotStop(fault=fault, stopped_job_id=done.stopped_job_id, message=message)
+
+def audit_on_the_side(ctx: Ctx, *, actor: str, action: str, detail: dict[str, object]) -> None:
+    """An audit entry that must not wait for (or depend on) the database: kept in a local
+    file first (replayed into the audit at the next start if the database never takes it),
+    then handed to the store writer, which retries and removes the file once written."""
+    entry = audit_entry(
+        actor=actor, action=action, target="rig/0", detail=detail, rig_id=ctx.rig.rig_id
+    )
+    kept = keep_audit_locally(ctx.data_dir, entry)
+
+    def write(session: Session) -> None:
+        replay_audit(session, entry)
+
+    ctx.writer.submit(
+        write,
+        what=f"the audit of {action}",
+        give_up_after_s=AUDIT_RETRY_S,
+        on_written=(lambda: forget_local_audit(kept)) if kept is not None else None,
+    )
 
 
 def _stop_message(done: EmergencyStop, *, fault: str | None) -> str:
     """What an emergency stop did, as it happened: a job whose end won the race is not said
-    to have been stopped by it."""
+    to have been stopped by it, and the robot is said to be halted only when its controller
+    confirmed it."""
+    halted = (
+        "the robot is halted (the controller confirmed it)"
+        if done.halt.confirmed
+        else f"the halt is NOT confirmed: {done.halt.detail}"
+    )
     if done.stopped_job_id is not None:
         what = (
-            f"the robot is halted and job {done.stopped_job_id} stopped (it ends 'stopped' "
-            "within one control step)"
+            f"{halted}; job {done.stopped_job_id} is stopped (it ends 'stopped' within one "
+            "control step and begins no scan or move)"
         )
     elif done.ended_job_id is not None:
-        what = (
-            f"no job was running (job {done.ended_job_id} had just {done.ended_state}); "
-            "the robot is halted"
-        )
+        what = f"no job was running (job {done.ended_job_id} had just {done.ended_state}); {halted}"
     else:
-        what = "no job was running; the robot is halted"
-    if fault is not None:
+        what = f"no job was running; {halted}"
+    if fault is not None and done.halt.confirmed:
         what += "; it stays faulted until an operator clears it (POST /api/v1/robot/clear-fault)"
     return what
 
 
-@router.post("/robot/clear-fault", response_model=schemas.RobotStop)
+@router.post(
+    "/robot/clear-fault",
+    response_model=schemas.RobotStop,
+    responses=openapi_problem_responses(503),
+)
 def clear_robot_fault(ctx: Ctx, user: Operator) -> schemas.RobotStop:
     """Clear the hexapod's fault (after an emergency stop or a limit) so it may move again.
-    Role: operator."""
+    Written to the audit first: with the database down it is refused (503) and the fault
+    stays. A driver that lost its controller link reconnects, halts and reads the motion
+    state first; 503 (the fault stays) while the controller cannot be reached or reports
+    motion. Role: operator."""
     was = ctx.rig.hexapod.fault
-    ctx.rig.hexapod.clear_fault()
-    with ctx.db.session() as s:
-        repo.audit(
-            s,
-            actor=user.actor,
-            action="robot.clear-fault",
-            target="rig/0",
-            detail={"was": was},
-            rig_id=ctx.rig.rig_id,
-        )
+    action = "robot.clear-fault"
+    record_intent(ctx, user, action=action, what="clearing the fault", detail={"was": was})
+    try:
+        ctx.rig.hexapod.clear_fault()
+    except DeviceError as exc:
+        record_outcome(ctx, user, action=action, detail={"was": was, "refused": str(exc)})
+        raise ProblemError(
+            503,
+            f"the fault is not cleared: {exc}",
+            kind="hexapod-fault-kept",
+            headers={"Retry-After": "5"},
+        ) from None
     fault = ctx.rig.hexapod.fault
+    record_outcome(ctx, user, action=action, detail={"was": was, "now": fault})
     message = (
         "the fault is cleared: the robot may move again"
         if fault is None
@@ -193,8 +252,61 @@ def robot_pose(rig: Rig) -> schemas.RobotPose:
     )
 
 
+def robot_pose_or_none(rig: Rig) -> schemas.RobotPose | None:
+    """The pose, or None while the hexapod cannot report it (not connected, a lost link):
+    ``GET /devices`` says so instead of failing."""
+    if not rig.hexapod.connected:
+        return None
+    try:
+        return robot_pose(rig)
+    except DeviceError:
+        return None
+
+
+def record_intent(
+    ctx: Ctx, user: Principal, *, action: str, what: str, detail: dict[str, object]
+) -> None:
+    """Write a robot command to the audit as intended, before it acts: no motion without a
+    record. 503 in words (nothing acts) when the database cannot take it."""
+    try:
+        with ctx.db.session() as s:
+            repo.audit(
+                s,
+                actor=user.actor,
+                action=f"{action}.intended",
+                target="rig/0",
+                detail=detail,
+                rig_id=ctx.rig.rig_id,
+            )
+    except Exception as exc:
+        fault = storage_fault(exc)
+        if fault is None:
+            raise
+        raise ProblemError(
+            503,
+            f"{what} is refused: it could not be written to the audit first ({fault.summary}), "
+            f"and the robot does nothing unrecorded; nothing moved. {fault.advice} (the "
+            "emergency stop still works: POST /api/v1/robot/stop)",
+            kind="audit-unavailable",
+            headers={"Retry-After": "10"},
+        ) from None
+
+
+def record_outcome(ctx: Ctx, user: Principal, *, action: str, detail: dict[str, object]) -> None:
+    """The outcome of a command whose intent was recorded: handed to the store writer, which
+    retries (the command has acted; its answer does not wait for the database)."""
+    rig_id = ctx.rig.rig_id
+
+    def write(session: Session) -> None:
+        repo.audit(
+            session, actor=user.actor, action=action, target="rig/0", detail=detail, rig_id=rig_id
+        )
+
+    ctx.writer.submit(write, what=f"the audit of {action}", give_up_after_s=AUDIT_RETRY_S)
+
+
 def _move(ctx: Ctx, user: Principal, *, what: str, action: str, move: Callable[[], None]) -> None:
-    """Claim the rig, refuse a faulted hexapod, run ``move`` and audit it."""
+    """Claim the rig, refuse a faulted hexapod, record the intent, move, record the outcome."""
     rig = ctx.rig
     if rig.hexapod.fault is not None:
         raise conflict(
@@ -202,14 +314,19 @@ def _move(ctx: Ctx, user: Principal, *, what: str, action: str, move: Callable[[
             "(POST /api/v1/robot/clear-fault)",
             kind="hexapod-fault",
         )
-    q_before = rig.hexapod.q().tolist()
+    try:
+        q_before = rig.hexapod.q().tolist()
+    except DeviceError as exc:
+        raise ProblemError(503, f"{what} is refused: {exc}", kind="device") from None
     try:
         rig.try_claim(what)
     except RigBusyError as exc:
         raise rig_busy(exc) from None
     try:
+        record_intent(ctx, user, action=action, what=what, detail={"from": q_before})
         move()
     except HexapodLimitError as exc:
+        record_outcome(ctx, user, action=action, detail={"from": q_before, "refused": str(exc)})
         raise ProblemError(
             422,
             f"that move would leave the hexapod's workspace ({exc}); jog the other way "
@@ -217,18 +334,16 @@ def _move(ctx: Ctx, user: Principal, *, what: str, action: str, move: Callable[[
             kind="outside-workspace",
         ) from None
     except DeviceError as exc:
-        raise ProblemError(503, f"the hexapod did not move: {exc}", kind="device") from None
+        record_outcome(ctx, user, action=action, detail={"from": q_before, "failed": str(exc)})
+        raise ProblemError(
+            503, f"{what} did not complete: {exc}", kind="device", extra={"from_q": q_before}
+        ) from None
     finally:
         rig.release()
-    with ctx.db.session() as s:
-        repo.audit(
-            s,
-            actor=user.actor,
-            action=action,
-            target="rig/0",
-            detail={"from": q_before, "to": rig.hexapod.q().tolist()},
-            rig_id=rig.rig_id,
-        )
+    pose = robot_pose_or_none(rig)
+    record_outcome(
+        ctx, user, action=action, detail={"from": q_before, "to": pose.q if pose else None}
+    )
 
 
 @router.post(
