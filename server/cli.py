@@ -156,12 +156,30 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             f"{settings.data_dir / ADMIN_TOKEN_FILE}",
             flush=True,
         )
+    from server.api.connections import (
+        DEFAULT_LIMITS,
+        ConnectionLimits,
+        bounded_h11,
+        describe,
+        raise_fd_limit,
+    )
+
+    nofile = raise_fd_limit()
+    limits = ConnectionLimits.for_fd_limit(nofile)
+    if limits != DEFAULT_LIMITS:
+        print(
+            f"octservo serve: the file-descriptor limit (ulimit -n) is {nofile}: "
+            f"{describe(limits)}",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
         uvicorn.run(
-            create_app(settings, rig=rig),
+            create_app(settings, rig=rig, limits=limits),
             host=args.host,
             port=args.port,
             log_level="info",
+            http=bounded_h11(limits),
             **UVICORN_LIMITS,  # type: ignore[arg-type]
         )
     finally:
@@ -169,17 +187,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-#: What one client may make the server hold. h11 rather than httptools: httptools buffers a
-#: request's header block without any limit (a 32 MiB header was read whole), h11 gives up
+#: What one client may make the server hold, besides ``server/api/connections.py`` (the
+#: HTTP protocol ``serve`` runs: a deadline for each request head, connection caps per
+#: address and in all, under the file-descriptor limit it raises to the hard one) and
+#: ``server/api/inflight.py`` (requests in flight per address and in all, 503 past them,
+#: the stop lane exempt). h11 (that protocol's base) rather than httptools: httptools buffers
+#: a request's header block without any limit (a 32 MiB header was read whole), h11 gives up
 #: past ``h11_max_incomplete_event_size`` (400, connection closed); measured no slower here
 #: (a lab console's request rate; the app's own work dominates). The app refuses more than
 #: 100 headers or 32 KiB of them with a 431 (``HeaderLimitMiddleware``) and a body that
-#: stalls for 10 s with a 408 (``BodyLimitMiddleware``). ``limit_concurrency`` answers 503
-#: past that many connections and tasks instead of running out of file descriptors.
+#: stalls for 10 s or trickles with a 408 (``BodyLimitMiddleware``). No ``limit_concurrency``:
+#: it answered 503 to every request past 1000 connections, the e-stop's too (issue 22).
+#: ``timeout_keep_alive``: an idle connection is closed 5 s after its last response.
 UVICORN_LIMITS: dict[str, object] = {
-    "http": "h11",
     "h11_max_incomplete_event_size": 64 * 1024,
-    "limit_concurrency": 1000,
     "timeout_keep_alive": 5,
 }
 

@@ -25,10 +25,12 @@ from starlette.concurrency import run_in_threadpool
 from server.api.auth import TokenCache, install_log_redaction
 from server.api.body_check import check_body
 from server.api.browser import SameOriginMiddleware, SecurityHeadersMiddleware
+from server.api.connections import ConnectionLimits, fd_limit
 from server.api.console import install_console
 from server.api.deps import AppContext
 from server.api.devices import MeshLibrary, Rig, connect_rig
 from server.api.events import Broadcaster
+from server.api.inflight import InFlightLimitMiddleware
 from server.api.job_reads import HeldJobReads
 from server.api.jobs import JobRunner
 from server.api.metrics import Metrics
@@ -180,11 +182,18 @@ Every list is newest first, paged with `offset` and `limit`. A body that is not 
 sent to a route that takes none, is refused (400, 415 or 422)."""
 
 
-def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None,
+    *,
+    rig: Rig | None = None,
+    limits: ConnectionLimits | None = None,
+) -> FastAPI:
     """The app; ``rig``: an already connected rig to drive (``serve`` connects it first, to
     report a device that cannot be reached before anything starts), which the app closes
-    when it stops; else the lifespan connects ``settings.rig_config()``."""
+    when it stops; else the lifespan connects ``settings.rig_config()``. ``limits``: its
+    requests in flight (default: what this process's file-descriptor limit allows)."""
     settings = settings or Settings()
+    limits = limits or ConnectionLimits.for_fd_limit(fd_limit())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -219,9 +228,9 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
     app.state.settings = settings
     install_problem_handlers(app)
     install_storage_fault_handlers(app)
-    # Added innermost first: headers → errors → header limits → same origin → body limit →
-    # idempotency → held jobs' reads (GET /jobs/{id} while the runner holds it) → routes
-    # (whose first dependency checks the body).
+    # Added innermost first: headers → errors → requests in flight (the stop lane aside) →
+    # header limits → same origin → body limit → idempotency → held jobs' reads (GET
+    # /jobs/{id} while the runner holds it) → routes (whose first dependency checks the body).
     app.add_middleware(HeldJobReads)
     app.add_middleware(IdempotencyMiddleware)
     app.add_middleware(
@@ -231,6 +240,11 @@ def create_app(settings: Settings | None = None, *, rig: Rig | None = None) -> F
     )
     app.add_middleware(SameOriginMiddleware, always={system.LOGIN_URL})
     app.add_middleware(HeaderLimitMiddleware)
+    app.add_middleware(
+        InFlightLimitMiddleware,
+        per_peer=limits.per_peer_in_flight,
+        total=limits.total_in_flight,
+    )
     app.add_middleware(UnhandledErrorMiddleware)
     app.add_middleware(SecurityHeadersMiddleware)
     for module in (system, health, robot, patients, biopsies, jobs, sim, admin, calibration):
