@@ -6,7 +6,8 @@ anything reads them (uvicorn bounds the raw header block itself, see ``server/cl
 
 ``BodyLimitMiddleware`` reads a request body whole, up to its route's limit, before any
 route sees it (a huge array or upload is refused before it is parsed), gives up on a body
-that stops arriving (a stalled client must not hold a connection and its buffer), refuses
+that stops arriving or trickles in (a stalled client must not hold a connection and its
+buffer: nothing for 10 s, or less than 16 KiB/s on average after the first 10 s), refuses
 JSON nested deeper than any request of this API (Python's parser would recurse into it),
 and leaves the body in the scope for ``IdempotencyMiddleware``, which needs its hash.
 
@@ -54,6 +55,9 @@ MAX_HEADER_COUNT = 100
 MAX_HEADER_BYTES = 32 * 1024
 #: A body that sends nothing for this long is given up (408).
 BODY_STALL_TIMEOUT_S = 10.0
+#: A body must arrive within ``BODY_STALL_TIMEOUT_S`` plus its size at this rate (408 past
+#: it): one that trickles a byte every 9 s no longer holds its connection for hours.
+MIN_BODY_BYTES_PER_S = 16 * 1024
 #: No request of this API nests deeper than a few levels (a 4x4 matrix is 3).
 MAX_JSON_DEPTH = 32
 _JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
@@ -132,12 +136,14 @@ class BodyLimitMiddleware:
         default_bytes: int,
         limits: dict[str, int] | None = None,
         stall_timeout_s: float = BODY_STALL_TIMEOUT_S,
+        min_bytes_per_s: float = MIN_BODY_BYTES_PER_S,
         max_json_depth: int = MAX_JSON_DEPTH,
     ) -> None:
         self.app = app
         self.default_bytes = default_bytes
         self.limits = dict(limits or {})
         self.stall_timeout_s = stall_timeout_s
+        self.min_bytes_per_s = min_bytes_per_s
         self.max_json_depth = max_json_depth
 
     def _limit(self, path: str) -> int:
@@ -145,6 +151,33 @@ class BodyLimitMiddleware:
             if path.startswith(prefix):
                 return limit
         return self.default_bytes
+
+    async def _read(self, receive: Receive, *, limit: int, expected: int) -> bytes | str | None:
+        """The body (given up past ``limit``: longer than it), why it stopped arriving, or
+        None when the client went away."""
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        deadline = started + self.stall_timeout_s + expected / self.min_bytes_per_s
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            wait_s = min(self.stall_timeout_s, deadline - loop.time())
+            try:
+                message = await asyncio.wait_for(receive(), max(wait_s, 0.0))
+            except TimeoutError:
+                if wait_s >= self.stall_timeout_s:
+                    return f"nothing for {self.stall_timeout_s:g} s after {size} bytes"
+                return (
+                    f"{size} of {expected} bytes in {loop.time() - started:.0f} s (it must "
+                    f"come at {self.min_bytes_per_s / 1024:g} KiB/s or more)"
+                )
+            if message["type"] == "http.disconnect":
+                return None
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            chunks.append(chunk)
+            if size > limit or not message.get("more_body", False):
+                return b"".join(chunks)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] not in METHODS_WITH_BODY:
@@ -162,32 +195,22 @@ class BodyLimitMiddleware:
         if length is not None and length.isdigit() and int(length) > limit:
             await too_large(scope, receive, send)
             return
-        chunks: list[bytes] = []
-        size = 0
-        while True:
-            try:
-                message = await asyncio.wait_for(receive(), self.stall_timeout_s)
-            except TimeoutError:
-                await problem_response(
-                    scope["path"],
-                    408,
-                    f"the request body stopped arriving: nothing for {self.stall_timeout_s:g} s "
-                    f"after {size} bytes; send it again, whole",
-                    kind="body-timeout",
-                    headers={"Connection": "close"},
-                )(scope, receive, send)
-                return
-            if message["type"] == "http.disconnect":
-                return
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > limit:
-                await too_large(scope, receive, send)
-                return
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        body = b"".join(chunks)
+        expected = int(length) if length is not None and length.isdigit() else limit
+        body = await self._read(receive, limit=limit, expected=expected)
+        if body is None:  # the client went away
+            return
+        if isinstance(body, str):
+            await problem_response(
+                scope["path"],
+                408,
+                f"the request body stopped arriving: {body}; send it again, whole",
+                kind="body-timeout",
+                headers={"Connection": "close"},
+            )(scope, receive, send)
+            return
+        if len(body) > limit:
+            await too_large(scope, receive, send)
+            return
         if is_json_content_type(headers.get("content-type", "")):
             depth = json_depth(body)
             if depth > self.max_json_depth:
