@@ -16,6 +16,8 @@ import httpx
 import pytest
 from served import Served, served
 
+from server.api.connections import DEFAULT_LIMITS
+
 pytestmark = pytest.mark.faults
 
 MESHES = "/api/v1/sim/meshes"
@@ -35,9 +37,11 @@ def rss_bytes(pid: int) -> int:
     raise AssertionError("no VmRSS")
 
 
-def healthy(srv: Served) -> bool:
-    with contextlib.suppress(httpx.HTTPError):
-        return httpx.get(f"{srv.api}/health", timeout=10).status_code == 200
+def healthy(srv: Served, *, address: str = "") -> bool:
+    """``GET /health`` answers 200 (from ``address``, another peer than 127.0.0.1, if given)."""
+    transport = httpx.HTTPTransport(local_address=address) if address else None
+    with contextlib.suppress(httpx.HTTPError), httpx.Client(transport=transport) as c:
+        return c.get(f"{srv.api}/health", timeout=10).status_code == 200
     return False
 
 
@@ -141,8 +145,9 @@ def test_huge_and_countless_headers_are_refused(srv: Served) -> None:
 
 
 def test_stalled_bodies_are_released(srv: Served) -> None:
-    """300 POSTs that promise a body and stall: each gets a 408 in about the stall timeout
-    (10 s), and the server answers everyone else meanwhile."""
+    """300 POSTs from one address that promise a body and stall: each of the address's
+    requests in flight (256) gets a 408 in about the stall timeout (10 s), the others a 503
+    at once, and the server answers everyone else (another address) meanwhile."""
     port = int(srv.url.rsplit(":", 1)[1])
     head = (
         "POST /api/v1/patients HTTP/1.1\r\nHost: 127.0.0.1\r\n"
@@ -159,7 +164,7 @@ def test_stalled_bodies_are_released(srv: Served) -> None:
             s.sendall(head)
             sockets.append(s)
         t0 = time.monotonic()
-        assert healthy(srv)
+        assert healthy(srv, address="127.0.0.3")
         health_s = time.monotonic() - t0
         waiting = list(sockets)
         while waiting and time.monotonic() < deadline:
@@ -174,7 +179,9 @@ def test_stalled_bodies_are_released(srv: Served) -> None:
             s.close()
     statuses = [a.split(b" ", 2)[1] if a else b"closed" for a in answers.values()]
     assert len(answers) == 300, f"{300 - len(answers)} still held after {released_s:.0f} s"
-    assert statuses.count(b"408") == 300, set(statuses)
+    in_flight = DEFAULT_LIMITS.per_peer_in_flight
+    assert statuses.count(b"408") == in_flight, set(statuses)
+    assert statuses.count(b"503") == 300 - in_flight, set(statuses)
     assert health_s < 5, health_s
     assert healthy(srv)
 
