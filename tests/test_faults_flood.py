@@ -25,7 +25,7 @@ import httpx
 import pytest
 from api_testkit import NEAR_POSE, prepare_reference
 from faults_kit import wait_for
-from flood_kit import KINDS, FloodKind, flood
+from flood_kit import KINDS, FloodKind, fd_room, flood
 from served import Served, served
 
 from server.api.connections import DEFAULT_LIMITS, HEAD_TIMEOUT_S, ConnectionRegistry, peer_key
@@ -39,11 +39,13 @@ FLOOD = 1000
 ATTACKER = "127.0.0.2"
 #: Where the browser tests check the job from while the console's own address floods.
 BYSTANDER = "127.0.0.3"
-#: The issue's bound, on the median of ``ESTOP_REPEATS`` presses (as test_faults_stop); the
+#: The issue's bound, on the median of ``ESTOP_REPEATS`` presses (as test_faults_stop). The
 #: first press is sent with the flood's last bytes, while the server still answers its burst
-#: (0.2-0.6 s for 1000 requests at once on the 2-core machine): within ``FIRST_BOUND_S``.
+#: (up to 1.2 s for 1000 requests at once beside the job on the 2-core machine): within
+#: ``FIRST_BOUND_S``; a browser's one press, the flood held, within ``BROWSER_BOUND_S``.
 ESTOP_BOUND_S = 0.2
-FIRST_BOUND_S = 2.0
+FIRST_BOUND_S = 3.0
+BROWSER_BOUND_S = 1.0
 ESTOP_REPEATS = 5
 #: The browser tests click once the server has taken in the flood (held, not arriving).
 SETTLE_S = 1.0
@@ -76,10 +78,24 @@ def _client(srv: Served, role: str, *, address: str = "") -> httpx.Client:
     return srv.client(role, transport=transport)
 
 
-def _running_job(srv: Served, biopsy_id: int, *, address: str = "") -> dict[str, Any]:
+@pytest.fixture
+def room() -> None:
+    """Skip (before any job starts) where the flood cannot hold its sockets."""
+    why = fd_room(FLOOD)
+    if why is not None:
+        pytest.skip(why)
+
+
+def _running_job(srv: Served, biopsy_id: int) -> dict[str, Any]:
     """A slow job (0.5 % of the rotation error per iteration), running, on a hexapod without
-    a fault (an earlier test's e-stop left one)."""
-    with _client(srv, "operator", address=address) as c:
+    a fault and a rig without another job (an earlier test's e-stop, or its failure)."""
+    with srv.client("operator") as c:
+        if c.get("/api/v1/jobs", params={"state": "running"}).json()["items"]:
+            assert c.post("/api/v1/robot/stop").status_code == 200
+            wait_for(
+                "the earlier job to end",
+                lambda: not c.get("/api/v1/jobs", params={"state": "running"}).json()["items"],
+            )
         assert c.post("/api/v1/robot/clear-fault").status_code == 200
         place = {"translation_mm": NEAR_POSE[:3], "rotation_deg": NEAR_POSE[3:]}
         assert c.post("/api/v1/sim/placement", json=place).status_code == 200
@@ -120,7 +136,7 @@ def _ended(srv: Served, job_id: int, *, address: str = "") -> dict[str, Any]:
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_the_estop_answers_at_once_under_1000_held_connections(
-    srv: Served, biopsy_id: int, kind: FloodKind, tmp_path: Path
+    srv: Served, biopsy_id: int, kind: FloodKind, tmp_path: Path, room: None
 ) -> None:
     job = _running_job(srv, biopsy_id)
     out = tmp_path / "flood.json"
@@ -187,14 +203,14 @@ def _console_on_job(browser: Any, srv: Served, job_id: int) -> Any:
 
 
 def test_the_consoles_emergency_stop_works_under_a_flood_from_its_own_address(
-    srv: Served, biopsy_id: int, tmp_path: Path
+    srv: Served, biopsy_id: int, tmp_path: Path, room: None
 ) -> None:
     """The worst case for the per-address caps: the flood (1000 idle connections) comes from
     the console's own address; its oldest idle connections, the console's, are closed first."""
     from console_testkit import chromium
 
-    job = _running_job(srv, biopsy_id)
-    with chromium() as browser:
+    with chromium() as browser:  # first: it may skip (no browser here)
+        job = _running_job(srv, biopsy_id)
         page = _console_on_job(browser, srv, job["id"])
         out = tmp_path / "flood.json"
         with flood(srv.url, kind="idle", n=FLOOD, out=out, hold_s=5.0) as f:
@@ -204,25 +220,30 @@ def test_the_consoles_emergency_stop_works_under_a_flood_from_its_own_address(
                 t0 = time.perf_counter()
                 page.locator("#estop").click()
             took_s = time.perf_counter() - t0
-            status = answer.value.status
-            assert status == 200
+            assert answer.value.status == 200
+            # The browser's own measure of the request: from its start to the response's end.
+            answer.value.finished()
+            fetch_s = answer.value.request.timing["responseEnd"] / 1e3
             ended = _ended(srv, job["id"], address=BYSTANDER)
             toast = page.get_by_text(f"Emergency stop: the robot is halted and job {job['id']}")
             toast.wait_for(timeout=5_000)
-    print(f"the console's e-stop under the flood: {took_s * 1e3:.0f} ms from the click")
-    assert took_s < FIRST_BOUND_S
+    print(
+        f"the console's e-stop under the flood: its request {fetch_s * 1e3:.0f} ms, "
+        f"{took_s * 1e3:.0f} ms from the click"
+    )
+    assert fetch_s < BROWSER_BOUND_S
     assert ended["state"] == "stopped" and "emergency" in ended["reason"], ended
 
 
 def test_the_consoles_job_stop_works_under_a_flood_from_its_own_address(
-    srv: Served, biopsy_id: int, tmp_path: Path
+    srv: Served, biopsy_id: int, tmp_path: Path, room: None
 ) -> None:
     """``Stop this job`` (``POST /jobs/{id}/stop``, the other route of the lane) while the
     console's address holds 1000 half-sent header blocks."""
     from console_testkit import chromium
 
-    job = _running_job(srv, biopsy_id)
-    with chromium() as browser:
+    with chromium() as browser:  # first: it may skip (no browser here)
+        job = _running_job(srv, biopsy_id)
         page = _console_on_job(browser, srv, job["id"])
         with flood(srv.url, kind="head", n=FLOOD, out=tmp_path / "flood.json", hold_s=5.0):
             time.sleep(SETTLE_S)
