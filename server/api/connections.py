@@ -43,8 +43,9 @@ A stop that carries a body is an ordinary request (the lane takes none: a body c
 stalled), and so is a stop behind a DB-bound ``Idempotency-Key`` on ``/jobs/{id}/stop``. What
 this cannot bound is the *rate* of new connections or requests: each costs the loop its
 accept and its answer, in the order they came, so a stop sent amid a burst of 1000 requests
-waits for the burst (0.2-0.6 s on the 2-core machine), and a sustained flood of them slows
-everything alike; a hardware e-stop must back the rig against that.
+waits for the burst: 0.2 s on the 2-core machine, 0.5-1.2 s beside a running job (its thread
+takes the GIL each time the loop makes a system call); a sustained flood of them slows
+everything alike. A hardware e-stop must back the rig against that.
 """
 
 from __future__ import annotations
