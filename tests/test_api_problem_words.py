@@ -6,7 +6,6 @@ that it stopped a job whose own end came first); ``serve --help`` shows its defa
 from __future__ import annotations
 
 import dataclasses
-
 import re
 import subprocess
 import sys

@@ -104,9 +104,10 @@ def test_a_cable_cut_mid_move_is_answered_by_a_reconnect_and_a_confirmed_halt(
         _away_from_home(c)
         r, _ = _home_cut_mid_move(srv, emulator, cable.cut)
         problem = assert_problem(r, 503)
-        assert "did not complete" in problem["detail"] and "reconnected and halted" in problem[
-            "detail"
-        ], problem
+        assert (
+            "did not complete" in problem["detail"]
+            and "reconnected and halted" in problem["detail"]
+        ), problem
         assert "did not move" not in problem["detail"]
         # Halted on the way (a C-887 left alone would have gone on to home).
         time.sleep(0.5)
