@@ -59,6 +59,19 @@ class PgServer:
 
     port: int
     user: str
+    ctl: list[str] = dataclasses.field(default_factory=list)
+    """``pg_ctl -D DATA`` as its user, to kill and start this server again."""
+    options: str = ""
+
+    def kill(self) -> None:
+        """Stop it the hard way (``-m immediate``: every connection dropped, as a crash)."""
+        subprocess.run([*self.ctl, "-m", "immediate", "-w", "stop"], check=True, **_QUIET)
+
+    def start(self) -> None:
+        """Start it again (the same data and port) after ``kill``."""
+        subprocess.run(
+            [*self.ctl, "-o", self.options, "-w", "-t", "60", "start"], check=True, **_QUIET
+        )
 
     def url(self, dbname: str = "postgres") -> str:
         return f"postgresql+psycopg://{self.user}@127.0.0.1:{self.port}/{dbname}"
@@ -75,6 +88,9 @@ class PgServer:
         finally:
             engine.dispose()
         return self.url(name)
+
+
+_QUIET = {"capture_output": True, "timeout": 120}
 
 
 @contextlib.contextmanager
@@ -104,7 +120,8 @@ def pg_server(bin_dir: Path) -> Iterator[PgServer]:
              "-o", options, "-w", "-t", "60", "start"],
             **run,
         )  # fmt: skip
-        yield PgServer(port=port, user=user)
+        ctl = [*as_user, str(bin_dir / "pg_ctl"), "-D", str(data), "-l", str(log)]
+        yield PgServer(port=port, user=user, ctl=ctl, options=options)
     finally:
         subprocess.run(
             [*as_user, str(bin_dir / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"],

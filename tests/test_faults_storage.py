@@ -118,7 +118,9 @@ def test_a_full_then_read_only_disk(tmp_path: Path) -> None:
         filler.unlink()
 
         # On a read-only store, a delete changes nothing: 503, the row and the files stay; a
-        # job whose follow-up cannot be stored fails with a reason that names no path.
+        # repositioning, whose follow-up could not be stored, is refused before the robot
+        # moves (before: it moved the robot all the way and then failed), and /readyz says
+        # which folder (no server path).
         bid = second.json()["id"]
         with read_only(folder):
             with srv.client("admin") as c:
@@ -126,13 +128,21 @@ def test_a_full_then_read_only_disk(tmp_path: Path) -> None:
                 assert "read-only" in problem["detail"]
                 assert c.get(f"/api/v1/biopsies/{bid}").status_code == 200
             assert len(list(folder.iterdir())) == 1
-            job = start_job(srv, bid, slow=False)
-            end = _events(srv, job["id"])[-1]["data"]
-            assert end["state"] == "failed"
-            assert (
-                "follow-up biopsy could not be stored: the data store is read-only"
-                in (end["reason"])
-            )
+            with srv.client("operator") as c:
+                ready = c.get("/readyz")
+                assert ready.status_code == 503
+                assert "biopsies/ folder is not writable" in ready.json()["checks"]["store"]
+                assert str(srv.data_dir) not in ready.text
+                q0 = c.get("/api/v1/devices").json()["robot"]["q"]
+                n_jobs = c.get("/api/v1/jobs").json()["total"]
+                place = {"translation_mm": NEAR_POSE[:3], "rotation_deg": NEAR_POSE[3:]}
+                assert c.post("/api/v1/sim/placement", json=place).status_code == 200
+                problem = assert_problem(c.post(f"/api/v1/biopsies/{bid}/reposition"), 503)
+                assert "refused before anything moves" in problem["detail"], problem
+                assert str(srv.data_dir) not in problem["detail"]
+                assert c.get("/api/v1/devices").json()["robot"]["q"] == q0
+                assert c.get("/api/v1/jobs").json()["total"] == n_jobs
+                assert_problem(c.post(f"/api/v1/samples/{ids['sample']}/biopsies"), 503)
             with srv.client("viewer") as c:  # what a viewer reads names no server path
                 listed = json.dumps(c.get("/api/v1/jobs").json())
                 assert str(srv.data_dir) not in listed and "Errno" not in listed

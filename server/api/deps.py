@@ -26,6 +26,8 @@ from server.api.settings import Settings
 from server.servo.segmentation import SegmentationParams
 from server.store import repository as repo
 from server.store.db import Database
+from server.store.faults import WHAT_TO_DO
+from server.store.health import folder_problem
 from server.store.lease import RigLease
 from server.store.models import Biopsy, Patient, Sample, ServoJob
 from server.store.space import SpaceReserve, acquisition_bytes, free_bytes, mib
@@ -177,6 +179,15 @@ def require_acquisition_space(ctx: AppContext, *, what: str, extra_bytes: int = 
     if not ctx.reserve.ensure():
         need += ctx.reserve.size_bytes
     require_space(ctx.data_dir, need, what=what)
+    why = folder_problem(ctx.data_dir, "biopsies")
+    if why is not None:  # before anything moves: its C-scan could not be kept
+        raise ProblemError(
+            503,
+            f"{what} is refused before anything moves: the data dir cannot keep its C-scan "
+            f"({why}); {WHAT_TO_DO['read-only']}",
+            kind="storage-read-only",
+            headers={"Retry-After": "10"},
+        )
 
 
 def get_session(ctx: Ctx) -> Iterator[Session]:

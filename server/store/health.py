@@ -39,11 +39,28 @@ def database_problem(engine: sa.Engine) -> str | None:
     return None
 
 
+#: The folders of the data dir the server writes to (besides its root: the SQLite database):
+#: biopsies, job ends and audit entries kept while the database is down, uploaded meshes.
+WRITTEN_FOLDERS = ("biopsies", "pending-job-ends", "pending-audit", "meshes")
+
+
+def folder_problem(data_dir: Path, folder: str) -> str | None:
+    """None when ``data_dir/folder`` takes a write (created if missing), else why not, with
+    the folder's name relative to the data dir (no server path)."""
+    why = check_writable(Path(data_dir) / folder)
+    return None if why is None else f"its {folder}/ folder is not writable ({why})"
+
+
 def store_problem(data_dir: Path, archive: Archive | None) -> str | None:
-    """None when the data dir, and the archive if any, take a write; else why not."""
+    """None when the data dir, every folder of it the server writes to, and the archive if
+    any take a write; else why not."""
     why = check_writable(Path(data_dir))
     if why is not None:
         return f"the data dir is not writable ({why})"
+    for folder in WRITTEN_FOLDERS:
+        why = folder_problem(data_dir, folder)
+        if why is not None:
+            return f"the data dir is not writable: {why}"
     if archive is not None:
         why = archive.probe()
         if why is not None:

@@ -44,9 +44,8 @@ def _checks(ctx: Any) -> dict[str, str]:
     why = store_problem(ctx.settings.data_dir, archive_for(ctx.settings.data_dir))
     if why is not None:
         log.warning("readiness: %s", why)
-        checks["store"] = (
-            "the archive cannot be written" if "store" in why else "the data dir is not writable"
-        )
+        # The archive's words name its URL; the data dir's only a folder of it (no path).
+        checks["store"] = "the archive cannot be written" if why.startswith("the store") else why
     else:
         checks["store"] = "ok"
     rig = ctx.rig
