@@ -401,3 +401,41 @@ def test_closed_loop_through_the_emulator_converges_like_the_simulator() -> None
     np.testing.assert_allclose(err_pi[:3], err_sim[:3], atol=0.002)  # mm
     np.testing.assert_allclose(err_pi[3:], err_sim[3:], atol=0.01)  # deg
     assert np.linalg.norm(err_pi[:3]) < 0.02 and np.linalg.norm(err_pi[3:]) < 0.2
+
+
+def test_a_job_whose_link_is_lost_fails_in_words_and_the_lost_link_stays_named() -> None:
+    """The closed loop through the emulator, the cable pulled after two iterations: the
+    job ends ``failed`` saying the hexapod lost its link and was halted (before: an
+    uncaught PiFaultError, "internal error", and the runner's stop then overwrote the fault
+    with "stopped by operator", hiding the lost link from /readyz)."""
+    rig = SimulatedRig(preset="quarter", sample="fly", seed=6000)
+    emulator = GcsEmulator(hexapod=rig.hexapod, time_scale=0.01)
+    pi = PiHexapod(host="127.0.0.1", port=emulator.start(), clock=rig.clock, timeout_s=1.0)
+    pi.connect()
+    try:
+        rig.place_sample_at_pose(REFERENCE_POSE)
+        hint = platform_plane_hint(rig.calibration, pi.T_base_platform())
+        reference = build_reference(
+            rig.scanner.acquire(),
+            method="pca+icp",
+            params=SegmentationParams(),
+            platform_plane_hint=hint,
+        )
+        rig.place_sample_at_pose(NEAR_POSE)
+        loop = ServoLoop(
+            scanner=rig.scanner,
+            hexapod=pi,
+            T_oct_base_estimate=rig.calibration,
+            reference=reference,
+            params=ServoParams(acquire_followup=False, max_iterations=200, k_diverging=100),
+        )
+        loop.subscribe(lambda r: emulator.drop_connections() if r.iteration == 1 else None)
+        result = loop.run()
+        assert result.state == "failed", result.reason
+        assert result.reason.startswith("hexapod: lost the connection"), result.reason
+        assert "reconnected and halted it" in result.reason
+        pi.stop()  # what the runner does after a failed job's end: the lost link stays first
+        assert pi.fault is not None and pi.fault.startswith("lost the connection")
+    finally:
+        pi.close()
+        emulator.stop()

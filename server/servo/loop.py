@@ -25,6 +25,7 @@ from server.devices.clock import rig_clock_of
 from server.devices.interfaces import (
     DeviceError,
     Hexapod,
+    HexapodFaultError,
     HexapodLimitError,
     OctScanner,
     RigClock,
@@ -317,9 +318,9 @@ class ServoLoop:
                 else:
                     volume = self.scanner.acquire_pattern(pattern)  # type: ignore[attr-defined]
                 timings["acquire"] = time.perf_counter() - t_acq
-                estimate = self._estimate(volume, previous)
+                estimate = self._estimate(volume, previous)  # the hexapod's pose: its plane
             except DeviceError as exc:
-                return end("failed", f"scanner: {exc}")
+                return end("failed", _device_words(exc))
             timings.update({f"estimate.{k}": v for k, v in estimate.timings_s.items()})
             q = estimate.quality
             need = min_points
@@ -391,7 +392,10 @@ class ServoLoop:
             done = status != "running" or self._stop.is_set() or not verdict.accepted
             move_t, move_r, scale = np.zeros(3), np.zeros(3), 0.0
             if not done and not hold:
-                move_t, move_r, scale = self._step(estimate.T_oct_sample, v_o, omega_o)
+                try:
+                    move_t, move_r, scale = self._step(estimate.T_oct_sample, v_o, omega_o)
+                except DeviceError as exc:  # the hexapod's pose, for the step's limits
+                    return end("failed", _device_words(exc))
             if bringing_in:
                 gate.forget()
             if verdict.accepted and not bringing_in:
@@ -599,6 +603,12 @@ _BRING_IN = GateVerdict(
 )
 #: A window's cloud cut off by the window's border: not used, taken again on the full pattern.
 _RETAKE = dataclasses.replace(_BRING_IN, accepted=False)
+
+
+def _device_words(exc: DeviceError) -> str:
+    """A device error as a job's reason, naming the device it came from."""
+    hexapod = isinstance(exc, (HexapodFaultError, HexapodLimitError))
+    return f"{'hexapod' if hexapod else 'scanner'}: {exc}"
 
 
 def _compute_s(timings: dict[str, float]) -> float:

@@ -14,9 +14,10 @@ Moves are ``MOV`` to a target computed with ``server.geometry.hexapod_pose`` (a 
 of the port is a rotation about the pivot in the base frame, not a sum of axis values), then a
 wait for ``ONT?`` with a timeout; ``move_axes_relative`` is ``MVR``.
 
-Stops tell the truth (``stop()`` returns a ``HaltReport``). ``#24`` goes out at once, outside
-``pipython``'s lock, even while another thread waits on an answer; then the controller is
-asked whether anything still moves (``#5``), and only its "no axis moving" confirms the halt.
+Stops tell the truth (``stop()`` returns a ``HaltReport``; ``server.devices.pi.link`` carries
+them). ``#24`` goes out at once, outside ``pipython``'s lock, even while another thread waits
+on an answer; then the controller is asked whether anything still moves (``#5``), and only its
+"no axis moving" confirms the halt.
 A move's fault check and its ``MOV`` are one step under the driver's gate: a stop either comes
 first (the move is refused) or after the ``MOV`` was sent (and halts it). ``halt()`` sends
 ``HLT`` (smooth).
@@ -41,8 +42,6 @@ clock when the controller is the bundled emulator); timeouts always run on the w
 
 from __future__ import annotations
 
-import contextlib
-import datetime as dt
 import threading
 import time
 from typing import TYPE_CHECKING, Any
@@ -58,38 +57,27 @@ from server.devices.interfaces import (
     HexapodLimits,
     RigClock,
 )
-from server.devices.pi.gcs import (
-    COM_CODES,
-    FAULT_CODES,
-    INSTALL_HINT,
-    LIMIT_CODES,
-    ConnectionLost,
-    PiDeviceError,
-    PiFaultError,
-    PiLimitError,
-    pi_error,
-    socket_class,
-)
+from server.devices.pi.gcs import PiDeviceError, PiFaultError, PiLimitError, pi_error
+from server.devices.pi.link import AXES, PRESS_THE_BUTTON, PiLink
 from server.geometry.hexapod_pose import T_from_q, q_after_pivot_move, twist_displacement, vector3
 from server.geometry.transforms import FloatArray
 
 if TYPE_CHECKING:
     from pipython import GCSDevice
 
-AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
+__all__ = [
+    "AXES",
+    "STOPPED_BY_OPERATOR",
+    "PiDeviceError",
+    "PiFaultError",
+    "PiHexapod",
+    "PiLimitError",
+]
+
 STOPPED_BY_OPERATOR = "stopped by operator"
-#: How long a stop waits for the controller's word that nothing moves before it reports the
-#: halt unconfirmed (a C-887 answers #5 within milliseconds; #24 stops it at once).
-CONFIRM_S = 1.0
 #: How long a stop waits for a move command in flight (so that no ``MOV`` follows the stop);
 #: past it the stop goes out anyway and the move halts itself after its send.
 GATE_WAIT_S = 0.2
-#: A stop or a lost link reconnects within this (then sends #24 before anything else).
-RECONNECT_S = 1.0
-PRESS_THE_BUTTON = (
-    "the hexapod may still be moving: press the controller's own stop button (or switch it "
-    "off), then check its cable and network"
-)
 
 
 class PiHexapod:
@@ -124,22 +112,23 @@ class PiHexapod:
         self._requested_pivot = vector3(pivot_mm, "pivot_mm")
         self._pivot = self._requested_pivot.copy()
         self._limits: HexapodLimits | None = None
-        self._device: GCSDevice | None = None
-        self._gateway: Any = None
-        """The socket under ``_device`` (a stop writes #24 to it directly)."""
         self._fault: str | None = None
-        self._link_fault: str | None = None
-        """The lost link, kept until ``clear_fault()`` succeeds: no stop overwrites it."""
-        self._link_since = ""
-        self._lock = threading.Lock()  # guards _device, _gateway, _fault, _link_fault
-        self._io = threading.RLock()  # one exchange with the controller at a time
+        self._lock = threading.Lock()  # guards _fault
         self._gate = threading.Lock()  # a move's fault check and its command, against a stop
         self._motion = threading.Lock()  # one move at a time
         self._stop = threading.Event()
+        self._link = PiLink(
+            host=host,
+            port=int(port),
+            timeout_s=float(timeout_s),
+            poll_s=float(poll_s),
+            on_refusal=self._refused,
+            on_lost=self._stop.set,
+        )
 
     @property
     def where(self) -> str:
-        return f"{self.host}:{self.port}"
+        return self._link.where
 
     # -- connection -------------------------------------------------------------------------------
     def connect(self) -> None:
@@ -147,11 +136,12 @@ class PiHexapod:
         velocity, read the limits; clears every fault. Raises DeviceError (PiDeviceError /
         PiFaultError with PI's code) if any step fails, or while the controller reports motion
         after the stop; then the faults are kept."""
-        self.close()
-        with self._io:
-            device = self._open(connect_timeout_s=self.timeout_s)
+        link = self._link
+        link.drop()
+        with link.io:
+            device = link.open(connect_timeout_s=self.timeout_s)
             try:
-                moving = self._still_moving(device)
+                moving = link.still_moving(device)
                 if moving:
                     raise pi_error(
                         PiFaultError,
@@ -160,52 +150,14 @@ class PiHexapod:
                     )
                 self._start_up(device)
             except Exception as exc:
-                self._drop_connection()
-                raise self._translate(
+                link.drop()
+                raise link.translate(
                     exc, doing=f"start-up of the controller at {self.where}", recover=False
                 ) from exc
         with self._lock:
-            self._fault = self._link_fault = None
+            self._fault = None
+        link.forget_fault()
         self._stop.clear()
-
-    def _open(self, *, connect_timeout_s: float) -> GCSDevice:
-        """A new connection whose first byte is #24; kept as ``_device``. _io held."""
-        try:
-            from pipython import GCSDevice
-        except ImportError as exc:
-            raise DeviceError(INSTALL_HINT) from exc
-        self._drop_connection()
-        try:
-            gateway = socket_class()(
-                self.host, self.port, connect_timeout_s=connect_timeout_s, halt_first=True
-            )
-        except (OSError, ConnectionLost) as exc:
-            raise pi_error(
-                PiFaultError,
-                f"cannot connect to the PI controller at {self.where} ({exc}); check that it "
-                "is on, reachable, and that no other program holds its connection",
-            ) from exc
-        gateway.settimeout(int(self.timeout_s * 1000))
-        try:
-            device = GCSDevice(gateway=gateway)
-        except Exception:
-            with contextlib.suppress(Exception):
-                gateway.close()
-            raise
-        with self._lock:
-            self._device, self._gateway = device, gateway
-        return device
-
-    def _still_moving(self, device: GCSDevice) -> list[str]:
-        """The axes the controller reports moving (#5) until none or ``CONFIRM_S``; first
-        clears the error a stop leaves (10), so the next command is not refused by it."""
-        device.qERR()
-        deadline = time.monotonic() + CONFIRM_S
-        while True:
-            moving = [a for a, m in device.IsMoving(list(AXES)).items() if m]
-            if not moving or time.monotonic() > deadline:
-                return moving
-            time.sleep(self.poll_s)
 
     def _start_up(self, device: GCSDevice) -> None:
         self.idn = str(device.qIDN()).strip()
@@ -253,21 +205,11 @@ class PiHexapod:
 
     def close(self) -> None:
         """Close the connection (the controller keeps its state; nothing moves)."""
-        self._drop_connection()
-
-    def _drop_connection(self) -> None:
-        with self._lock:
-            device, self._device, self._gateway = self._device, None, None
-        if device is None:
-            return
-        # A broken connection may fail to close: it is gone either way.
-        with contextlib.suppress(Exception):
-            device.__exit__(None, None, None)  # unregisters pipython's callback, closes
+        self._link.drop()
 
     @property
     def connected(self) -> bool:
-        with self._lock:
-            return self._device is not None
+        return self._link.connected
 
     # -- state ------------------------------------------------------------------------------------
     @property
@@ -284,14 +226,14 @@ class PiHexapod:
     def fault(self) -> str | None:
         """Why the hexapod is faulted: a lost link first (it is kept), then what came after."""
         with self._lock:
-            parts = [p for p in (self._link_fault, self._fault) if p]
+            fault = self._fault
+        parts = [p for p in (self._link.fault, fault) if p]
         return "; then ".join(parts) or None
 
     @property
     def link_fault(self) -> str | None:
         """The lost link and what the driver did about it (None while the link has held)."""
-        with self._lock:
-            return self._link_fault
+        return self._link.fault
 
     def q(self) -> FloatArray:
         pos = self._call(lambda d: d.qPOS(list(AXES)), doing="reading the position (POS?)")
@@ -371,15 +313,16 @@ class PiHexapod:
         """Clear the fault. After a lost link: reconnect (#24 first) and start up again; on a
         live link: the controller must report no motion. Raises HexapodFaultError (PiFaultError)
         and stays faulted otherwise."""
-        if not self.connected:
+        link = self._link
+        if not link.connected:
             self.connect()  # clears the faults once it has halted and started up
             return
         try:
-            with self._io:
-                device = self._device
-                moving = [] if device is None else self._still_moving(device)
+            with link.io:
+                device = link.device
+                moving = [] if device is None else link.still_moving(device)
         except Exception as exc:
-            raise self._translate(exc, doing="reading the motion state (#5)") from exc
+            raise link.translate(exc, doing="reading the motion state (#5)") from exc
         if device is None:
             self.connect()
             return
@@ -390,7 +333,8 @@ class PiHexapod:
                 f"cleared; {PRESS_THE_BUTTON}",
             )
         with self._lock:
-            self._fault = self._link_fault = None
+            self._fault = None
+        link.forget_fault()
         self._stop.clear()
 
     def _halt(self, *, smooth: bool) -> HaltReport:
@@ -401,114 +345,22 @@ class PiHexapod:
             with self._lock:
                 if self._fault is None:
                     self._fault = STOPPED_BY_OPERATOR
-                gateway = self._gateway
         finally:
             if gated:
                 self._gate.release()
-        sent = False
-        if gateway is not None and not smooth:
-            with contextlib.suppress(ConnectionLost, OSError):
-                gateway.send_stop()
-                sent = True
-        if smooth and gateway is not None and self._io.acquire(timeout=GATE_WAIT_S):
-            try:
-                device = self._device
-                if device is not None:
-                    device.HLT(list(AXES), noraise=True)
-                    sent = True
-            except Exception:
-                pass  # #24 below
-            finally:
-                self._io.release()
-        if not sent:
-            why = self._reach_with_a_stop(why="a stop found the link to it lost")
-            if why is not None:
-                return HaltReport(confirmed=False, detail=why)
-        report = self._confirm_halt()
-        if not report.confirmed and not self.connected:  # the link broke under the stop
-            why = self._reach_with_a_stop(why=report.detail)
-            if why is not None:
-                return HaltReport(confirmed=False, detail=why)
-            report = self._confirm_halt()
-        return report
-
-    def _reach_with_a_stop(self, *, why: str) -> str | None:
-        """#24 over a live link, else over a new connection; None once sent, else why not
-        (the link fault then says so too)."""
-        if not self._io.acquire(timeout=RECONNECT_S + CONFIRM_S):
-            return (
-                f"the stop could not be sent to the PI controller at {self.where}: its link is "
-                f"busy and does not answer; {PRESS_THE_BUTTON}"
-            )
-        try:
-            with self._lock:
-                gateway = self._gateway
-            if gateway is not None:
-                with contextlib.suppress(ConnectionLost, OSError):
-                    gateway.send_stop()  # another thread reconnected meanwhile
-                    return None
-            try:
-                self._open(connect_timeout_s=RECONNECT_S)  # its first byte is #24
-            except Exception as exc:
-                self._drop_connection()
-                words = (
-                    f"{why}, and the stop could not reach the PI controller at {self.where} "
-                    f"({exc}); {PRESS_THE_BUTTON}"
-                )
-                self._note_link(words)
-                return words
-            return None
-        finally:
-            self._io.release()
-
-    def _confirm_halt(self) -> HaltReport:
-        """The controller's word that nothing moves after a stop (#5, then POS?)."""
-        if not self._io.acquire(timeout=CONFIRM_S):
-            return HaltReport(
-                confirmed=False,
-                detail=(
-                    f"the stop (#24) was sent, but the controller at {self.where} did not "
-                    f"answer within {CONFIRM_S:g} s whether it halted; {PRESS_THE_BUTTON}"
-                ),
-            )
-        try:
-            device = self._device
-            if device is None:
-                return HaltReport(
-                    confirmed=False, detail=f"the link was lost after the stop; {PRESS_THE_BUTTON}"
-                )
-            gateway, timeout_ms = self._gateway, int(self.timeout_s * 1000)
-            try:  # a stop's answer is due within CONFIRM_S, not the link's timeout
-                gateway.settimeout(int(min(CONFIRM_S, self.timeout_s) * 1000))
-                moving = self._still_moving(device)
-                pos = None if moving else device.qPOS(list(AXES))
-            except Exception as exc:
-                err = self._translate(exc, doing="confirming the halt (#5)", recover=False)
-                self._drop_connection()
-                self._note_link(str(err))
-                return HaltReport(confirmed=False, detail=f"{err}; {PRESS_THE_BUTTON}")
-            finally:
-                with contextlib.suppress(Exception):
-                    gateway.settimeout(timeout_ms)
-        finally:
-            self._io.release()
-        if moving:
-            return HaltReport(
-                confirmed=False,
-                detail=(
-                    f"the controller still reports motion of {', '.join(moving)} "
-                    f"{CONFIRM_S:g} s after its stop (#24); {PRESS_THE_BUTTON}"
-                ),
-            )
-        q = tuple(float(pos[a]) for a in AXES)
-        where = ", ".join(f"{a} {v:.4f}" for a, v in zip(AXES, q, strict=True))
-        return HaltReport(
-            confirmed=True,
-            detail=f"the controller reports no axis moving after its stop; halted at {where}",
-            q=q,  # type: ignore[arg-type]
-        )
+        return self._link.halt(smooth=smooth)
 
     # -- internals --------------------------------------------------------------------------------
+    def _refused(self, words: str) -> None:
+        """The controller faulted (PI's words): the first fault is the cause; a stop's own
+        error 10 is not a new one."""
+        with self._lock:
+            if not self._stop.is_set():
+                self._fault = self._fault or words
+
+    def _call(self, fn: Any, *, doing: str) -> Any:
+        return self._link.call(fn, doing=doing)
+
     def _check_ready(self) -> None:
         fault, connected = self.fault, self.connected
         if fault is not None:
@@ -521,14 +373,6 @@ class PiHexapod:
         with self._lock:
             self._fault = self._fault or message
         raise pi_error(PiLimitError, message, code=code, pi_message=pi_message)
-
-    def _note_link(self, words: str) -> None:
-        """Keep the lost link as the fault: the latest words (each says the whole story: the
-        loss and what came of the last attempt to reach the controller), since when."""
-        with self._lock:
-            if self._link_fault is None:
-                self._link_since = dt.datetime.now(dt.UTC).strftime("%H:%M:%S UTC")
-            self._link_fault = f"{words} (the link was lost at {self._link_since})"
 
     def _move_to(
         self,
@@ -590,72 +434,3 @@ class PiHexapod:
             code=10,
             pi_message="Controller was stopped by command",
         )
-
-    def _call(self, fn: Any, *, doing: str) -> Any:
-        """Run one pipython call; a GCS or connection error becomes a driver error (and a lost
-        connection a fault of its own, answered by a reconnect and a stop)."""
-        with self._io:
-            with self._lock:
-                device = self._device
-            if device is None:
-                raise pi_error(
-                    PiFaultError,
-                    "the PI hexapod is not connected"
-                    + (f" ({self._link_fault})" if self._link_fault else "")
-                    + ": clear_fault() reconnects",
-                )
-            try:
-                return fn(device)
-            except Exception as exc:
-                raise self._translate(exc, doing=doing) from exc
-
-    def _translate(self, exc: BaseException, *, doing: str, recover: bool = True) -> DeviceError:
-        """The driver error for a pipython / socket error, recording faults; a lost link is
-        answered by a reconnect and a stop (``recover``)."""
-        if isinstance(exc, DeviceError):
-            return exc
-        code = getattr(exc, "val", None)
-        if isinstance(exc, (ConnectionLost, OSError)) or (
-            isinstance(code, int) and code in COM_CODES
-        ):
-            why = (
-                f"no answer within {self.timeout_s:g} s (PI error {code})"
-                if isinstance(code, int)
-                else str(exc)
-            )
-            message = (
-                f"lost the connection to the PI controller at {self.where} during {doing}: {why}"
-            )
-            self._drop_connection()
-            if recover:
-                message = self._recover(message)
-            return pi_error(PiFaultError, message, code=code if isinstance(code, int) else 0)
-        if isinstance(code, int):
-            from pipython import GCSError
-
-            pi_message = str(GCSError.translate_error(code)).removesuffix(f" {code}")
-            message = f"the PI controller refused {doing}: error {code}, {pi_message!r}"
-            if code in LIMIT_CODES:
-                return pi_error(PiLimitError, message, code=code, pi_message=pi_message)
-            if code in FAULT_CODES:
-                with self._lock:
-                    if not self._stop.is_set():  # a stop's own error 10 is not a new fault
-                        self._fault = self._fault or message
-                return pi_error(PiFaultError, message, code=code, pi_message=pi_message)
-            return pi_error(PiDeviceError, message, code=code, pi_message=pi_message)
-        return pi_error(PiDeviceError, f"the PI driver failed during {doing}: {exc}")
-
-    def _recover(self, lost: str) -> str:
-        """After a lost link: reconnect with #24 first and ask for motion; the fault (kept)
-        and the returned words say what came of it."""
-        self._stop.set()  # no move goes on from here without an operator
-        why = self._reach_with_a_stop(why=lost)
-        if why is not None:
-            return why  # noted as the link fault
-        report = self._confirm_halt()
-        if report.confirmed:
-            words = f"{lost}; reconnected and halted it ({report.detail}); clear_fault() to go on"
-        else:
-            words = f"{lost}; reconnected, but {report.detail}"
-        self._note_link(words)
-        return words
