@@ -223,6 +223,50 @@ def test_an_emergency_stop_after_the_jobs_end_says_no_job_was_running(
         assert entry["detail"]["message"] == stop["message"]
 
 
+def test_an_emergency_stop_while_a_job_starts_keeps_it_from_running(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The e-stop comes while a repositioning is being set up (its request accepted, its loop
+    not started yet): the job does not run (409 in words, stored ``stopped``), and the robot
+    does not move. Before: the stop answered "no job was running" and the job then started
+    (it failed at its first move only because the fault latched)."""
+    from server.api.routers import jobs as jobs_router
+
+    with running_app(make_settings(tmp_path)) as api:
+        ids = register_and_acquire(api)
+        entered, release = threading.Event(), threading.Event()
+        build = jobs_router.build_reference
+
+        def slow_build(*args: Any, **kw: Any) -> Any:
+            entered.set()
+            release.wait(60)
+            return build(*args, **kw)
+
+        monkeypatch.setattr(jobs_router, "build_reference", slow_build)
+        answers: list[Any] = []
+        starter = threading.Thread(
+            target=lambda: answers.append(
+                api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims")
+            )
+        )
+        starter.start()
+        try:
+            assert entered.wait(60)
+            q0 = api.get("/api/v1/devices").json()["robot"]["q"]
+            stop = api.post("/api/v1/robot/stop", role="operator")
+        finally:
+            release.set()
+        starter.join(60)
+        assert stop.status_code == 200, stop.text
+        problem = assert_problem(answers[0], 409)
+        assert problem["type"].endswith("emergency-stopped"), problem
+        assert "did not run" in problem["detail"] and "clear-fault" in problem["detail"]
+        [job] = api.get("/api/v1/jobs").json()["items"]
+        assert job["state"] == "stopped" and job["iteration"] == 0, job
+        assert api.get("/api/v1/devices").json()["robot"]["q"] == q0
+        assert api.ctx.runner.active is None and api.ctx.rig.holder is None
+
+
 def test_an_emergency_stop_without_a_job_says_so(api: Api) -> None:
     r = api.post("/api/v1/robot/stop", role="operator")
     assert r.status_code == 200
