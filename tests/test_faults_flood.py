@@ -223,7 +223,10 @@ def test_the_consoles_emergency_stop_works_under_a_flood_from_its_own_address(
             answer.value.finished()
             fetch_s = answer.value.request.timing["responseEnd"] / 1e3
             ended = _ended(srv, job["id"], address=BYSTANDER)
-            toast = page.get_by_text(f"Emergency stop: the robot is halted and job {job['id']}")
+            toast = page.get_by_text(
+                "Emergency stop: the robot is halted (its controller confirmed it) and job "
+                f"{job['id']}"
+            )
             toast.wait_for(timeout=5_000)
     print(
         f"the console's e-stop under the flood: its request {fetch_s * 1e3:.0f} ms, "

@@ -171,3 +171,32 @@ def test_a_link_that_stays_down_is_never_called_halted(
         audit = srv.client("admin").get("/api/v1/audit?limit=50").json()["items"]
         stops = [e for e in audit if e["action"] == "robot.stop"]
         assert stops and stops[0]["detail"]["halt_confirmed"] is False
+
+
+def test_the_console_says_a_lost_link_and_never_halted(
+    rig: tuple[Served, GcsEmulator, Cable],
+) -> None:
+    """The console in Chromium with the cable unplugged: the banner names the lost link and
+    the hexapod not connected (the devices poll has no pose to show: no script error), and the
+    e-stop says the halt is NOT confirmed, in a notice that stays until dismissed."""
+    from console_testkit import chromium
+
+    srv, _emulator, cable = rig
+    with chromium() as browser:
+        page = browser.page
+        page.goto(f"{srv.url}/?token={srv.tokens['operator']}")
+        page.get_by_text("operator-faults (operator)").wait_for()
+        cable.unplug()
+        banner = page.locator(".banner-line.fault", has_text="HEXAPOD NOT CONNECTED")
+        banner.wait_for(timeout=20_000)
+        fault = page.locator(".banner-line.fault", has_text="HEXAPOD FAULT")
+        assert "could not reach" in fault.inner_text()
+        page.locator("#estop").click()
+        notice = page.get_by_text("THE HALT IS NOT CONFIRMED")
+        notice.wait_for(timeout=10_000)
+        assert "own stop button" in notice.inner_text()
+        page.wait_for_timeout(9_000)  # longer than an ordinary notice stays
+        assert notice.is_visible()
+        assert not [e for e in browser.errors_but_the_3d_view_off() if "503" not in e], (
+            browser.errors
+        )

@@ -41,7 +41,7 @@ export function mountBanner(el, app) {
           "Check its cable and power; an admin restarts octservo if it stays down."));
       }
     }
-    const near = (d?.robot.workspace ?? []).filter((a) => a.near_limit);
+    const near = (d?.robot?.workspace ?? []).filter((a) => a.near_limit);
     if (near.length && !d.hexapod.fault) {
       const blocked = moveBlocked(app, d);
       lines.push(line("warn", "NEAR A TRAVEL LIMIT",

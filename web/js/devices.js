@@ -73,7 +73,7 @@ export class DevicesPanel {
       return;
     }
     this.message.textContent = "";
-    const near = (d.robot.workspace || []).filter((a) => a.near_limit);
+    const near = (d.robot?.workspace || []).filter((a) => a.near_limit);
     fill(this.body,
       facts([
         ["Scanner", deviceLine(d.scanner)],
@@ -85,7 +85,7 @@ export class DevicesPanel {
           `${d.grid.voxel_size_um.map((v) => num(v, 1)).join(" × ")} µm`],
         ["Field of view", `${d.grid.fov_mm.map((v) => num(v, 2)).join(" × ")} mm`],
       ]),
-      workspaceTable(d.robot.workspace || []),
+      workspaceTable(d.robot?.workspace || []),
       h("p", { class: near.length ? "bad room" : "ok room", dataset: { nearLimit: near.length ? "1" : "" } },
         near.length ? `${near.map((a) => a.axis).join(", ")} near a limit: home the robot before the next job`
           : "Every axis has room to move."));

@@ -49,14 +49,14 @@ const app = {
     this.schema.catch(() => { this.schema = null; });
     return this.schema;
   },
-  toast(text, kind = "info") {
+  toast(text, kind = "info", { sticky = false } = {}) {
     // A line in the top bar's notification strip (in the page's flow, over no data); a click
-    // dismisses it.
+    // dismisses it. A sticky one (a halt not confirmed) stays until then.
     const el = h("div", { class: `toast ${kind}`, role: kind === "error" ? "alert" : "status",
       title: "click to dismiss", onclick: () => el.remove() }, text);
     toasts.append(el);
     while (toasts.childElementCount > MAX_TOASTS) toasts.firstElementChild.remove();
-    setTimeout(() => el.remove(), TOAST_MS);
+    if (!sticky) setTimeout(() => el.remove(), TOAST_MS);
   },
 };
 
@@ -162,10 +162,16 @@ function setEstop() {
 estop.addEventListener("click", async () => {
   try {
     const r = await post("robot/stop");
-    app.toast(`Emergency stop: the robot is halted${r.stopped_job_id ? ` and job ${r.stopped_job_id} stopped` : ""}.` +
+    app.toast(`Emergency stop: the robot is halted (its controller confirmed it)${r.stopped_job_id ? ` and job ${r.stopped_job_id} stopped` : ""}.` +
       " The hexapod stays faulted until an operator clears the fault (the banner at the top).", "warn");
   } catch (exc) {
-    app.toast(`The emergency stop failed: ${exc.message}`, "error");
+    // 503 halt-unconfirmed: the stop was sent (or could not be), but the controller did not
+    // confirm that nothing moves. Never "halted": say so, and what to do, until dismissed.
+    const unconfirmed = /halt-unconfirmed/.test(exc.problem?.type ?? "");
+    app.toast(unconfirmed
+      ? `THE HALT IS NOT CONFIRMED — press the controller's own stop button now. ${exc.message}`
+      : `The emergency stop failed: ${exc.message} Press the controller's own stop button.`,
+    "error", { sticky: true });
   }
   app.refreshDevices();
 });

@@ -84,7 +84,7 @@ export class RecordsPanel {
     const blocked = moveBlocked(this.app, d);
     if (blocked === this.blocked && this.workspace) return;
     this.blocked = blocked;
-    this.workspace = d.robot.workspace;
+    this.workspace = d.robot?.workspace ?? [];
     if (this.biopsies.length) this.renderBiopsies();
   }
 
