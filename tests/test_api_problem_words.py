@@ -279,7 +279,8 @@ def test_an_emergency_stop_without_a_job_says_so(api: Api) -> None:
 # -- serve --help ------------------------------------------------------------------------
 
 
-def test_serve_help_shows_the_defaults_the_readme_gives() -> None:
+def test_serve_help_shows_the_defaults_the_docs_give() -> None:
+    """``serve --help`` and the command-line synopsis (docs/deployment.md) agree."""
     out = subprocess.run(
         [sys.executable, "-m", "server.cli", "serve", "--help"],
         cwd=ROOT,
@@ -289,8 +290,8 @@ def test_serve_help_shows_the_defaults_the_readme_gives() -> None:
         check=True,
     ).stdout
     text = " ".join(out.split())
-    readme = (ROOT / "README.md").read_text()
-    synopsis = readme.split("    octservo serve ", 1)[1].split("    octservo token", 1)[0]
+    deployment = (ROOT / "docs" / "deployment.md").read_text()
+    synopsis = deployment.split("    octservo serve ", 1)[1].split("    octservo token", 1)[0]
     for flag, default in (
         ("host", "127.0.0.1"),
         ("port", "8000"),

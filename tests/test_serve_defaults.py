@@ -1,6 +1,6 @@
 """``octservo serve`` on its defaults (issue 9: scanner realism ``rig`` on by default in
 ``serve``, as in the demo and the benchmarks): ``Settings()``, the flags and the implicit rig
-say ``rig``; the README says what the code does; and a repositioning asked the way the console
+say ``rig``; the docs say what the code does; and a repositioning asked the way the console
 asks it (its form's defaults, the fast strategy) converges at ``rig`` near the simulator's
 truth. The other API suites pin ``ideal`` (``api_testkit.make_settings``, ``served``)."""
 
@@ -62,15 +62,17 @@ def test_serve_without_flags_is_half_at_rig(tmp_path: Path) -> None:
     assert "default rig" in " ".join(serve_help.split())
 
 
-def test_the_readme_says_serves_defaults() -> None:
-    """The command-line synopsis's ``serve`` lines name the defaults the code has, and no
-    sentence says ``serve`` starts at ``ideal``."""
-    readme = (ROOT / "README.md").read_text()
-    synopsis = readme.split("    octservo serve ", 1)[1].split("    octservo token", 1)[0]
+def test_the_docs_say_serves_defaults() -> None:
+    """The command-line synopsis's ``serve`` lines (docs/deployment.md) name the defaults the
+    code has, and no sentence of the README or docs/ says ``serve`` starts at ``ideal``."""
+    deployment = (ROOT / "docs" / "deployment.md").read_text()
+    synopsis = deployment.split("    octservo serve ", 1)[1].split("    octservo token", 1)[0]
     said = dict(re.findall(r"\[--(preset|realism) [a-z|]+ \(default ([a-z]+)\)\]", synopsis))
     assert said == {"preset": Settings().preset, "realism": Settings().realism}, synopsis
-    words = " ".join(readme.split())
-    assert not re.search(r"`?serve`? (still )?starts at `?ideal", words)
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    for page in pages:
+        words = " ".join(page.read_text().split())
+        assert not re.search(r"`?serve`? (still )?starts at `?ideal", words), page.name
 
 
 def _console_request(api_or_client: Any, *, method: str | None = None) -> dict[str, Any]:

@@ -49,8 +49,8 @@ def _quarter_copy(tmp_path: Path, name: str, **changes: Any) -> Path:
 
 
 def test_serve_rig_sim_example(tmp_path: Path) -> None:
-    """The example file as the README starts it: its rig id and file in /devices, /metrics, a
-    reference biopsy carrying the id; the console line names the rig."""
+    """The example file as docs/deployment.md starts it: its rig id and file in /devices,
+    /metrics, a reference biopsy carrying the id; the console line names the rig."""
     t0 = time.monotonic()
     with served(tmp_path / "d", rig_file=EXAMPLES / "sim.toml") as server:
         startup_s = time.monotonic() - t0
@@ -250,9 +250,9 @@ def test_a_real_scanner_without_calibration_is_refused_with_what_to_run(
 
 
 @pytest.mark.parametrize("name", ["sim.toml", "emulator.toml", "paper-rig.toml"])
-def test_the_readme_names_each_example(name: str) -> None:
-    readme = (ROOT / "README.md").read_text()
-    assert f"examples/{name}" in readme
+def test_the_deployment_page_names_each_example(name: str) -> None:
+    deployment = (ROOT / "docs" / "deployment.md").read_text()
+    assert f"examples/{name}" in deployment
 
 
 def _repositioning_over_http(client: Any, ids: dict[str, int]) -> dict[str, Any]:
@@ -275,7 +275,7 @@ def _repositioning_over_http(client: Any, ids: dict[str, int]) -> dict[str, Any]
 
 
 def test_serve_rig_emulator_example(tmp_path: Path) -> None:
-    """`octservo serve --rig examples/emulator.toml` as the README says: one command, the
+    """`octservo serve --rig examples/emulator.toml` as docs/deployment.md says: one command, the
     bundled GCS emulator behind PI's own client; a LIMS-style flow converges through it."""
     t0 = time.monotonic()
     with served(tmp_path / "d", rig_file=EXAMPLES / "emulator.toml") as server:
