@@ -1,6 +1,6 @@
 """``octservo bench api`` end to end, small: a quarter-preset job watched by two SSE clients
 and polled at 10 requests/s from another process. Latency is not asserted (a benchmark's
-figure, see the README); what must hold on any machine is asserted: every request answered
+figure, see docs/results.md); what must hold on any machine is asserted: every request answered
 200, no SSE event lost, every phase measured (baseline and load alternating, each load phase
 between two baselines), the report's fields there."""
 

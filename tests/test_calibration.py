@@ -283,7 +283,7 @@ def test_admin_route_applies_a_result_and_refuses_a_busy_rig(tmp_path: Path) -> 
 @pytest.mark.slow
 def test_rig_realism_half_preset_meets_the_issues_target() -> None:
     """Issue 10: at ``rig`` realism the recovered calibration is within 0.1° and 20 µm of the
-    truth, with the CLI's default motions (see the README for the measured spread)."""
+    truth, with the CLI's default motions (docs/deployment.md has the measured spread)."""
     from server.calibration.cli import DEFAULT_MOTIONS, DEFAULT_STEP_DEG, DEFAULT_STEP_MM
 
     rig = _rig(preset="half", realism="rig", seed=2, error_deg=1.0)

@@ -125,7 +125,7 @@ def test_bench_sim_writes_json(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_full_demo_gives_only_earned_verdicts() -> None:
-    """All ten trials of TABLE II at the half preset, both methods (the README's figures):
+    """All ten trials of TABLE II at the half preset, both methods (docs/results.md's figures):
     pca+icp converges wherever its estimate's noise allows (all but the ant's two trials,
     whose roll scatters above 0.02°) and never beyond 3x its tolerance of the truth; every
     trial of both methods lands within the paper's real-rig translation accuracy."""

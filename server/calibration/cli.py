@@ -22,7 +22,7 @@ from server.devices.sim.realism import REALISMS
 #: OpenCV's solvers (``hand_eye.METHODS``; named here so that building the parser does not
 #: import OpenCV).
 HAND_EYE_METHODS = ("andreff", "daniilidis", "horaud", "park", "tsai")
-#: Defaults measured to meet the issue's target (README, "Hand-eye calibration").
+#: Defaults measured to meet the issue's target (docs/deployment.md, "Hand-eye calibration").
 DEFAULT_MOTIONS = 36
 DEFAULT_STEP_DEG = 14.0
 DEFAULT_STEP_MM = 0.2

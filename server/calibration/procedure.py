@@ -15,7 +15,7 @@ from the rotation axes, their translation from ``(R_A - I) t_X = …``), so a po
 (rad): the larger the turn the better, as long as the sample stays in view and ICP still
 matches the views (its bias grows with the change of view). A displacement adds nothing to
 Park's solution and changes the view, so ``step_mm`` stays small; it is there to exercise
-the translation part of the robot's reported pose. See the README ("Hand-eye calibration")
+the translation part of the robot's reported pose. See docs/deployment.md ("Hand-eye calibration")
 for the measured choice.
 
 The platform-plane hint of the segmentation comes from the rig's current estimate of

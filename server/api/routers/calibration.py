@@ -33,7 +33,7 @@ URL = "/api/v1/admin/calibration"
 
 
 class CalibrationRequest(BaseModel):
-    """How to calibrate (the defaults are those the README measured)."""
+    """How to calibrate (the defaults are those docs/deployment.md reports as measured)."""
 
     model_config = ConfigDict(extra="forbid")
     n_motions: int = Field(36, ge=3, le=48, description="motions (poses - 1)")
