@@ -244,6 +244,15 @@ def _secret(headers: Headers) -> str | None:
     return cookie_parser(headers.get("cookie", "")).get(COOKIE_NAME) or None
 
 
+def _exempt(path: str) -> bool:
+    """Routes whose key is not claimed in the database: the token and session routes, and the
+    stops (they act with the database down; a stop is idempotent by itself)."""
+    if path in IDEMPOTENCY_EXEMPT:
+        return True
+    parts = path.split("/")
+    return len(parts) == 6 and parts[1:4] == ["api", "v1", "jobs"] and parts[5] == "stop"
+
+
 class IdempotencyMiddleware:
     """Honours ``Idempotency-Key`` on POST requests (see the module docstring)."""
 
@@ -256,7 +265,7 @@ class IdempotencyMiddleware:
             return
         headers = Headers(scope=scope)
         key = headers.get("idempotency-key")
-        if key is None or scope["path"] in IDEMPOTENCY_EXEMPT:
+        if key is None or _exempt(scope["path"]):
             await self.app(scope, receive, send)
             return
         path = scope["path"]
@@ -333,6 +342,9 @@ class IdempotencyMiddleware:
         status = 0
         kept: list[tuple[str, str]] = []
         body: list[bytes] = []
+        held: list[Message] = []
+        """The response, sent once its key is recorded: a retry that follows the answer at
+        once must find the key complete (it found it 'in progress', a 409)."""
 
         async def capture(message: Message) -> None:
             nonlocal status
@@ -344,7 +356,7 @@ class IdempotencyMiddleware:
                         kept.append((name, v.decode("latin-1")))
             elif message["type"] == "http.response.body":
                 body.append(message.get("body", b""))
-            await send(message)
+            held.append(message)
 
         def finish() -> None:
             with db.session() as session:
@@ -361,3 +373,5 @@ class IdempotencyMiddleware:
             await run_in_threadpool(finish)
             raise
         await run_in_threadpool(finish)
+        for message in held:
+            await send(message)

@@ -293,8 +293,9 @@ def record_intent(
 
 
 def record_outcome(ctx: Ctx, user: Principal, *, action: str, detail: dict[str, object]) -> None:
-    """The outcome of a command whose intent was recorded: handed to the store writer, which
-    retries (the command has acted; its answer does not wait for the database)."""
+    """The outcome of a command whose intent was recorded, written before the answer; if the
+    database went away meanwhile, handed to the store writer, which retries (the command has
+    acted: its answer does not wait for the database)."""
     rig_id = ctx.rig.rig_id
 
     def write(session: Session) -> None:
@@ -302,7 +303,13 @@ def record_outcome(ctx: Ctx, user: Principal, *, action: str, detail: dict[str, 
             session, actor=user.actor, action=action, target="rig/0", detail=detail, rig_id=rig_id
         )
 
-    ctx.writer.submit(write, what=f"the audit of {action}", give_up_after_s=AUDIT_RETRY_S)
+    try:
+        with ctx.db.session() as s:
+            write(s)
+    except Exception as exc:
+        if storage_fault(exc) is None:
+            raise
+        ctx.writer.submit(write, what=f"the audit of {action}", give_up_after_s=AUDIT_RETRY_S)
 
 
 def _move(ctx: Ctx, user: Principal, *, what: str, action: str, move: Callable[[], None]) -> None:
