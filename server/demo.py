@@ -21,6 +21,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from server.data import TRIAL_SETS, trials_text
+from server.devices.interfaces import OctScanner
 from server.devices.sim.changes import Change, changes_json
 from server.devices.sim.realism import Realism, SessionLevels
 from server.devices.sim.rig import CalibrationError, SimulatedRig
@@ -221,10 +222,13 @@ class TrialRig:
     """The scanner's levels when the reference was taken (``rig`` realism; the follow-up's
     are ``rig.scanner.session``)."""
 
-    def loop(self, params: ServoParams, *, clock: Any = None) -> ServoLoop:
-        """The servo loop that repositions it (``clock``: the loop's, default the rig's)."""
+    def loop(
+        self, params: ServoParams, *, clock: Any = None, scanner: OctScanner | None = None
+    ) -> ServoLoop:
+        """The servo loop that repositions it (``clock``: the loop's, default the rig's;
+        ``scanner``: one in place of the rig's, say a test double wrapping it)."""
         return ServoLoop(
-            scanner=self.rig.scanner,
+            scanner=self.rig.scanner if scanner is None else scanner,
             hexapod=self.rig.hexapod,
             T_oct_base_estimate=self.rig.calibration,
             reference=self.reference,

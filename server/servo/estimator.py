@@ -29,6 +29,7 @@ from server.servo.segmentation import (
     detect_surface,
     segment,
 )
+from server.servo.verify import MatchFigures, VerifyParams, match_quality
 
 Method = Literal["pca", "pca+icp"]
 #: Below this share of the reference surface matched, the sample counts as changed.
@@ -75,6 +76,16 @@ class PoseQuality:
     offset beyond ``CHANGED_MAX_OFFSET_UM`` (always
     False for ``pca``, which cannot tell). Meaningful once the sample is back in place: early
     in a trial the view itself still differs from the reference's."""
+    match_share: float | None = None
+    """Share of the cloud on the reference's surface once mapped by this estimate into the
+    reference's frame (``verify``: the same check for both methods; None without a reference
+    model to check against)."""
+    reference_coverage: float | None = None
+    """Share of the reference's surface that the cloud so mapped sees again."""
+    matched: bool = True
+    """False: the cloud matched nothing of the reference (``match_share`` or ICP's fitness
+    under ``VerifyParams.min_share``); ``T_oct_sample`` is then NaN: no pose, a failed scan
+    (never the pose an ICP that matched nothing started from, say the reference's)."""
 
 
 def change_words(quality: PoseQuality) -> str | None:
@@ -117,7 +128,7 @@ class PoseEstimate:
     """The segmented cloud (n, 3), oct frame."""
     method: str
     timings_s: dict[str, float]
-    """Seconds per stage: "surface", "segment", "pca", "icp", "total"."""
+    """Seconds per stage: "surface", "segment", "pca", "icp", "verify", "total"."""
     T_oct_pca: FloatArray | None = None
     """The PCA frame of this cloud (equal to ``T_oct_sample`` for ``method="pca"``)."""
     icp_init: str | None = None
@@ -221,7 +232,9 @@ class PoseEstimator:
         params: SegmentationParams,
         reference: ReferenceModel | None = None,
         min_eigen_ratio: float = DEFAULT_MIN_EIGEN_RATIO,
+        verify: VerifyParams = VerifyParams(),
     ) -> None:
+        """``verify``: the match check's distances and its floor (``matched``)."""
         if method not in ("pca", "pca+icp"):
             raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
         if method == "pca+icp" and reference is None:
@@ -230,6 +243,7 @@ class PoseEstimator:
         self.params = params
         self.reference = reference
         self.min_eigen_ratio = min_eigen_ratio
+        self.verify = verify
         # The last estimate this estimator returned: when the caller passes it back as the
         # previous one, its PCA-to-object offset carries the new PCA frame into the
         # reference's convention, following the motion since (see icp_pose.initialisations).
@@ -327,7 +341,13 @@ class PoseEstimator:
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
-        timings["total"] = t3 - t0
+        match = self._match(cloud, T, fitness)
+        if match is not None and not match.matched:
+            T = np.full((4, 4), np.nan)  # no pose: never the start an ICP that matched nothing kept
+        t4 = time.perf_counter()
+        if match is not None:
+            timings["verify"] = t4 - t3
+        timings["total"] = t4 - t0
         quality = PoseQuality(
             n_points=frame.n_points,
             eigenvalues_mm2=frame.eigenvalues_mm2,
@@ -337,6 +357,9 @@ class PoseEstimator:
             icp_fitness=fitness,
             icp_rmse_mm=rmse,
             **_change_quality(res),
+            match_share=None if match is None else match.match_share,
+            reference_coverage=None if match is None else match.coverage,
+            matched=match is None or match.matched,
         )
         out = PoseEstimate(
             T_oct_sample=T,
@@ -348,8 +371,25 @@ class PoseEstimator:
             icp_init=init,
             T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
         )
-        self._last, self._last_grid = out, self._grid
+        if quality.matched:  # an unmatched one carries nothing over to the next
+            self._last, self._last_grid = out, self._grid
         return out
+
+    def _match(
+        self, cloud: FloatArray, T: FloatArray, fitness: float | None
+    ) -> MatchFigures | None:
+        """The match figures of the estimate ``T`` (None without a reference to match)."""
+        if self.reference is None:
+            return None
+        pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
+        return match_quality(
+            self.reference,
+            cloud,
+            T_oct_sample=T,
+            pitch_mm=pitch_mm,
+            fitness=fitness,
+            params=self.verify,
+        )
 
     def _memory(self, T_pca: FloatArray, prev: FloatArray | None) -> dict[str, FloatArray]:
         """Initialisations from the last estimate, when ``prev`` is that very estimate: the

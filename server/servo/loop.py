@@ -46,6 +46,7 @@ from server.servo.law import (
 from server.servo.params import JobState, Method, ServoParams
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
 from server.servo.strategy import FastPlan, ascans
+from server.servo.verify import border_words, scan_problem
 
 __all__ = [
     "IterationRecord",
@@ -70,7 +71,8 @@ class IterationRecord:
     """Rig seconds since the loop started, at the end of the iteration (its acquisition,
     estimate and control, move and settling included)."""
     T_oct_sample: FloatArray
-    """Estimated sample pose (4x4, mm)."""
+    """Estimated sample pose (4x4, mm); for a scan that matched nothing (``failed_scan``) the
+    cloud's own PCA frame: what it saw, not a pose of the sample."""
     error: FloatArray
     """Feature error with the paper's sign, reference − current (mm x3, deg x3)."""
     v_c: FloatArray
@@ -121,6 +123,14 @@ class IterationRecord:
     brought it in (``fast``), not judged for convergence."""
     n_pca_points: int | None = None
     """Of ``n_points``, those the PCA estimate used (without the detail kept for ICP)."""
+    match_share: float | None = None
+    """The share of the cloud on the reference's surface, mapped by the estimate (``verify``),"""
+    reference_coverage: float | None = None
+    """and the share of the reference seen again."""
+    failed_scan: bool = False
+    """The scan matched nothing of the reference, or too little for a verdict near it (or
+    touching the field of view's border there): not used (no move, not judged), taken again;
+    ``max_rejections`` in a row fail the job."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,6 +249,7 @@ class ServoLoop:
         if self.reference.n_points is not None:
             min_points = max(min_points, int(p.min_point_fraction * self.reference.n_points))
         records: list[IterationRecord] = []
+        failed_scans = 0  # in a row: matched nothing, or too little near the goal
         previous: FloatArray | None = None  # the last accepted estimate
         estimate: PoseEstimate | None = None
         last_error: FloatArray | None = None
@@ -268,6 +279,15 @@ class ServoLoop:
                 except DeviceError as exc:
                     state, reason = "failed", f"follow-up acquisition failed: {exc}"
                     self.state = state
+                else:
+                    words = scan_problem(
+                        followup_estimate.quality,
+                        followup_estimate.points_mm,
+                        grid=self._own_pattern,
+                    )
+                    if words is not None:  # matched nothing: no pose to store, unconfirmed
+                        state, reason = "failed", f"the follow-up scan: {words}"
+                        self.state = state
             return ServoResult(
                 state=state,
                 reason=reason,
@@ -314,13 +334,18 @@ class ServoLoop:
             if n_kept < need and not cut_off:
                 return end("failed", f"too few points: {n_kept} < {need} (sample lost?)")
             bringing_in = retake = False
+            failed = None if cut_off else self._failed_scan(estimate, pattern, plan)
             if cut_off:
                 assert plan is not None
                 retake = True  # the window cut the sample off: the full pattern next, no step
                 plan.window_cut()
+            elif failed is not None:
+                retake = True  # matched nothing, or too little near the goal: taken again
             elif q.touches_fov_border:
                 if plan is None:
-                    return end("failed", "the sample touches the field of view's border")
+                    return end(
+                        "failed", border_words(estimate.points_mm, pattern or self._own_pattern)
+                    )
                 # Far from the reference, a cut-off cloud is brought into view; near it, the
                 # view is the reference's own (whose cloud may touch the border too).
                 offset_mm = estimate.T_oct_sample[:3, 3] - self.reference.T_oct_sample[:3, 3]
@@ -334,8 +359,9 @@ class ServoLoop:
                 if bringing_in
                 else gate.judge(estimate.T_oct_sample)
             )
-            e = feature_error(estimate.T_oct_sample, self.reference.T_oct_sample)
-            error = pose_error(self.reference.T_oct_sample, estimate.T_oct_sample)
+            T_seen = _seen_pose(estimate)
+            e = feature_error(T_seen, self.reference.T_oct_sample)
+            error = pose_error(self.reference.T_oct_sample, T_seen)
             lambda_t, lambda_r = p.lambda_t, p.lambda_r
             if plan is not None:
                 f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.changed)
@@ -399,11 +425,9 @@ class ServoLoop:
                 iteration=iteration,
                 time_s=time.perf_counter() - t0,
                 rig_time_s=self.clock.now_s() - rig_t0,
-                T_oct_sample=estimate.T_oct_sample,
+                T_oct_sample=T_seen,
                 error=error,
-                v_c=_deg(
-                    camera_twist_from_sample_twist(v_o, omega_o, estimate.T_oct_sample[:3, 3])
-                ),
+                v_c=_deg(camera_twist_from_sample_twist(v_o, omega_o, T_seen[:3, 3])),
                 sample_twist=_deg(np.concatenate([v_o, omega_o])),
                 move_translation_mm=move_t,
                 move_rotation_deg=move_r,
@@ -426,6 +450,9 @@ class ServoLoop:
                 changed=q.changed,
                 pattern=None if pattern is None else pattern.name,
                 bringing_in=bringing_in,
+                match_share=q.match_share,
+                reference_coverage=q.reference_coverage,
+                failed_scan=failed is not None,
             )
             records.append(record)
             for callback in self._subscribers:
@@ -434,6 +461,9 @@ class ServoLoop:
                 return end("stopped", self._stop_reason)
             if fault is not None:
                 return end("failed", fault)
+            failed_scans = failed_scans + 1 if failed is not None else 0
+            if failed_scans >= p.max_rejections:
+                return end("failed", f"{failed_scans} scans in a row not used: {failed}")
             if not verdict.accepted:
                 if verdict.hard or verdict.give_up:
                     return end("failed", verdict.words(p.max_rejections))
@@ -477,6 +507,24 @@ class ServoLoop:
         hint = platform_plane_hint(self.T_oct_base, self.hexapod.T_base_platform())
         return self.reference.estimator.estimate(
             volume, platform_plane_hint=hint, previous_T_oct_sample=previous
+        )
+
+    def _failed_scan(
+        self, estimate: PoseEstimate, pattern: ScanPreset | None, plan: FastPlan | None
+    ) -> str | None:
+        """Why this scan cannot be used, in words (None: it can; ``verify.scan_problem``)."""
+        grid = pattern or self._own_pattern
+        on_grid = grid == self._own_pattern or (plan is not None and plan.is_window(pattern))
+        return scan_problem(
+            estimate.quality,
+            estimate.points_mm,
+            T_oct_sample=estimate.T_oct_sample,
+            T_reference=self.reference.T_oct_sample,
+            tolerances=self.params.tolerances(),
+            grid=grid,
+            on_reference_grid=on_grid,
+            used_at_border_within_mm=None if plan is None else plan.params.bring_in_beyond_mm,
+            params=self.params.verify,
         )
 
     def _acquire_and_estimate(self, previous: FloatArray | None) -> tuple[Volume, PoseEstimate]:
@@ -561,6 +609,14 @@ _BRING_IN = GateVerdict(
 )
 #: A window's cloud cut off by the window's border: not used, taken again on the full pattern.
 _RETAKE = dataclasses.replace(_BRING_IN, accepted=False)
+
+
+def _seen_pose(estimate: PoseEstimate) -> FloatArray:
+    """The pose a record shows: the estimate's; for one that matched nothing (no pose), the
+    cloud's own PCA frame, what the scan saw."""
+    if estimate.quality.matched or estimate.T_oct_pca is None:
+        return estimate.T_oct_sample
+    return estimate.T_oct_pca
 
 
 def _compute_s(timings: dict[str, float]) -> float:

@@ -16,6 +16,7 @@ from server.servo.law import (
 )
 from server.servo.safety import SafetyEnvelope
 from server.servo.strategy import FastParams, Strategy
+from server.servo.verify import VerifyParams
 
 __all__ = ["JobState", "Method", "ServoParams"]
 
@@ -73,6 +74,9 @@ class ServoParams:
     verdict from scans on the reference's grid only (``server.servo.strategy``)."""
     fast: FastParams = dataclasses.field(default_factory=FastParams)
     """The ``fast`` strategy's settings."""
+    verify: VerifyParams = dataclasses.field(default_factory=VerifyParams)
+    """What a scan near the goal must match of its reference to be used (``verify``): a
+    verdict comes only from scans that match, for both methods and strategies."""
 
     def tolerances(self) -> tuple[float, float]:
         """(tol_t_mm, tol_r_deg) in force. ``fast`` with ``pca+icp`` judges single scans, not
