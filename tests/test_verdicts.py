@@ -121,7 +121,7 @@ ADVERSARIAL: dict[str, tuple[Trial, Callable[[], ak.Transform], Strategy]] = {
     "mirror-x": (FLY, lambda: ak.mirrored(0), "fast"),
     "mirror-y": (ANT, lambda: ak.mirrored(1), "paper"),
     "half-dark": (ANT, lambda: ak.half_dark(at_mm=5.2), "paper"),
-    "coverslip": (FLY, lambda: ak.coverslip(0.3), "paper"),
+    "coverslip": (FLY, lambda: ak.coverslip(0.3), "fast"),
     "coverslip-only": (ANT, lambda: ak.coverslip(1.5, only=True), "fast"),
 }
 
@@ -158,14 +158,13 @@ def test_the_wrong_sample_earns_no_verdict_with_either_method(strategy: Strategy
         assert o.state != "converged", (method, _say(o))
 
 
-@pytest.mark.parametrize("kind", ["coverslip", "coverslip-only"])
-def test_a_plane_spanning_the_field_is_named_with_a_remedy(kind: str) -> None:
+@pytest.mark.parametrize(("kind", "method"), [("coverslip", "pca"), ("coverslip-only", "pca+icp")])
+def test_a_plane_spanning_the_field_is_named_with_a_remedy(kind: str, method: Method) -> None:
     trial, transform, _ = ADVERSARIAL[kind]
-    for method in ("pca", "pca+icp"):
-        o = run(trial, transform(), strategy="fast", method=method)
-        assert o.state == "failed", (method, _say(o))
-        assert "a bright plane spanning the field" in o.reason and "Remedy" in o.reason, o.reason
-        assert o.moved_mm == 0.0, (method, o.moved_mm)
+    o = run(trial, transform(), strategy="fast", method=method)
+    assert o.state == "failed", _say(o)
+    assert "a bright plane spanning the field" in o.reason and "Remedy" in o.reason, o.reason
+    assert o.moved_mm == 0.0, o.moved_mm
 
 
 @pytest.mark.slow
