@@ -130,3 +130,22 @@ def test_a_good_match_at_the_border_near_the_reference_still_converges() -> None
     rig.border_beyond_mm = (np.asarray(TRIAL["reference_pose"][:3]), -1.0)
     result = _loop(rig, strategy="fast").run()
     assert result.state == "converged", result.reason
+
+
+def test_a_follow_up_scan_that_matched_nothing_is_no_converged_job() -> None:
+    """The follow-up C-scan at the reached pose is stored as a biopsy with its pose: one that
+    matched nothing has none, so the job is not reported converged on it."""
+    state = {"follow_up": False}
+    rig = FiguredRig(TRIAL["initial_pose"], lambda i: NOTHING if state["follow_up"] else GOOD)
+    loop = make_loop(rig, TRIAL["reference_pose"])
+    loop.params = dataclasses.replace(loop.params, acquire_followup=True)
+    acquire_and_estimate = loop._acquire_and_estimate
+
+    def follow_up(previous):
+        state["follow_up"] = True
+        return acquire_and_estimate(previous)
+
+    loop._acquire_and_estimate = follow_up  # type: ignore[method-assign]
+    result = loop.run()
+    assert state["follow_up"] and result.state == "failed" and loop.state == "failed"
+    assert result.reason.startswith("the follow-up scan: the scan matched nothing")
