@@ -235,3 +235,59 @@ def test_cli_bootstraps_the_admin_token_once_and_issues_tokens(
         assert admin.role == "admin"
         assert lims is not None
         assert (lims.name, lims.role) == ("lims-robot", "lims")
+
+
+@pytest.mark.parametrize("given_by", ["flag", "environment"])
+def test_cli_token_goes_to_the_database_serve_uses(
+    tmp_path: Path,
+    database_url: str | None,
+    given_by: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``token create --database-url`` (or ``OCTSERVO_DATABASE_URL``) issues the token where
+    ``serve`` with the same setting reads it: a lab's shared database, not the data dir's
+    SQLite (a SQLite URL outside the data dir stands for it on the sqlite backend)."""
+    from server.cli import _serve_settings, build_parser, main
+    from server.store.db import DB_FILENAME
+
+    url = database_url or f"sqlite:///{(tmp_path / 'lab.db').as_posix()}"
+    data_dir = tmp_path / "rig"
+    flag = ["--database-url", url] if given_by == "flag" else []
+    monkeypatch.delenv("OCTSERVO_DATABASE_URL", raising=False)
+    if given_by == "environment":
+        monkeypatch.setenv("OCTSERVO_DATABASE_URL", url)
+    argv = ["token", "create", "--role", "operator", "--data-dir", str(data_dir), *flag]
+    assert main(argv) == 0
+    secret = capsys.readouterr().out.strip()
+    assert not (data_dir / DB_FILENAME).exists()  # nothing went to a local SQLite
+    settings, why = _serve_settings(
+        build_parser().parse_args(["serve", "--data-dir", str(data_dir), *flag])
+    )
+    assert settings is not None, why
+    assert settings.database_url == url
+    server_settings = make_settings(data_dir, database_url=settings.database_url)
+    with running_app(server_settings, tokens={"operator": secret}) as api:
+        r = api.get("/api/v1/session", role="operator")
+        assert r.status_code == 200, r.text
+        assert r.json()["role"] == "operator"
+
+
+def test_cli_token_says_why_when_the_database_does_not_answer(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import main
+
+    port = _free_port()  # nothing listens there
+    url = f"postgresql+psycopg://octservo:secret-pw@127.0.0.1:{port}/octservo"
+    argv = ["token", "create", "--role", "lims", "--data-dir", str(tmp_path), "--database-url", url]
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""  # no secret printed
+    assert "does not answer" in captured.err and "secret-pw" not in captured.err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
