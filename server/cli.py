@@ -103,6 +103,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from server.api.app import ADMIN_TOKEN_FILE, bootstrap_admin_token, create_app
     from server.rigs import RigConnectError, connect_rig
 
+    os.umask(0o077)  # what the server creates is its user's alone (the store insists too)
     settings, why_not = _serve_settings(args)
     if settings is None:
         print(f"octservo serve: {why_not}", file=sys.stderr)

@@ -119,13 +119,15 @@ def served(
     issue_tokens: bool = True,
     rig_file: Path | None = None,
     database_url: str | None = None,
+    umask: int | None = None,
 ) -> Iterator[Served]:
     """Start ``octservo serve`` on free loopback ports over ``data_dir``; stop it after.
     ``rig_file``: serve that rig (``--rig FILE``, which then says the preset: ``preset`` is
     not passed, nor ``realism``). ``preset``, ``realism``: None leaves ``serve``'s default
     (``half``, ``rig``).
     ``database_url``: the tokens go there (pass ``--database-url`` in
-    ``extra_args`` or ``OCTSERVO_DATABASE_URL`` in ``env`` for the server)."""
+    ``extra_args`` or ``OCTSERVO_DATABASE_URL`` in ``env`` for the server). ``umask``: the
+    one the process starts with (None: this process's)."""
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -160,6 +162,7 @@ def served(
             stdout=log_file,
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            umask=-1 if umask is None else umask,
         )
     try:
         _wait_healthy(url, process, log_path)

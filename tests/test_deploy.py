@@ -1,13 +1,19 @@
 """deploy/: the Grafana dashboard queries only metrics the server exports, the systemd unit's
-command line is one ``octservo serve`` parses, the scrape example is valid YAML-ish config."""
+command line is one ``octservo serve`` parses and its sandbox leaves it the directories it
+writes, the unit is hardened (``systemd-analyze security`` exposure at most 3.0), the scrape
+example is valid YAML-ish config."""
 
 from __future__ import annotations
 
 import json
 import re
 import shlex
-from pathlib import Path
+import shutil
+import subprocess
+from pathlib import Path, PurePosixPath
 from types import SimpleNamespace
+
+import pytest
 
 from server.api.metrics import Metrics
 from server.cli import build_parser
@@ -38,14 +44,61 @@ def test_the_dashboard_uses_only_exported_metrics(tmp_path: Path) -> None:
     assert all('rig=~"$rig"' in e for e in exprs)
 
 
+UNIT = DEPLOY / "octservo.service"
+#: The most ``systemd-analyze security`` may rate the unit (0 safe … 10 exposed; 8.7 before
+#: issue 22's hardening).
+MAX_EXPOSURE = 3.0
+
+
+def _unit_settings() -> dict[str, list[str]]:
+    """Each ``Key=value`` of the unit's [Service] section (continuation lines joined)."""
+    text = UNIT.read_text().replace("\\\n", " ")
+    service = text.split("[Service]", 1)[1].split("\n[", 1)[0]
+    settings: dict[str, list[str]] = {}
+    for line in service.splitlines():
+        if line.strip() and not line.lstrip().startswith("#") and "=" in line:
+            key, value = line.split("=", 1)
+            settings.setdefault(key.strip(), []).append(value.strip())
+    return settings
+
+
 def test_the_systemd_unit_runs_serve_with_its_rig_file() -> None:
-    unit = (DEPLOY / "octservo.service").read_text()
-    line = re.search(r"^ExecStart=(.+?)(?<!\\)$", unit.replace("\\\n", " "), re.M)
-    assert line is not None
-    argv = shlex.split(line.group(1))
+    unit = _unit_settings()
+    (exec_start,) = unit["ExecStart"]
+    argv = shlex.split(exec_start)
     assert argv[0].endswith("/octservo")
     args = build_parser().parse_args(argv[1:])
     assert (args.command, args.rig) == ("serve", "/etc/octservo/rig.toml")
+    # The sandbox leaves writable only the state and cache directories: the data dir must be
+    # in the first, numba's cache in the second (the package under /opt is read-only).
+    assert unit["ProtectSystem"] == ["strict"]
+    (state,) = unit["StateDirectory"]
+    assert PurePosixPath(args.data_dir).is_relative_to(PurePosixPath("/var/lib", state))
+    (cache,) = unit["CacheDirectory"]
+    numba = [e.split("=", 1)[1] for e in unit["Environment"] if e.startswith("NUMBA_CACHE_DIR=")]
+    assert numba and PurePosixPath(numba[0]).is_relative_to(PurePosixPath("/var/cache", cache))
+    assert unit["UMask"] == ["0077"]
+
+
+def test_the_systemd_unit_is_hardened() -> None:
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed (apt-get install systemd)")
+    r = subprocess.run(
+        [tool, "security", "--offline=yes", "--no-pager", str(UNIT)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    found = re.search(r"Overall exposure level for \S+: ([0-9.]+)", r.stdout)
+    assert found is not None, r.stdout + r.stderr
+    exposure = float(found.group(1))
+    assert exposure <= MAX_EXPOSURE, r.stdout
+    # What the product needs stays allowed: TCP (hexapod, API, viser, PostgreSQL, S3) and Unix
+    # sockets; numba's JIT needs memory made executable after it is written.
+    unit = _unit_settings()
+    assert unit["RestrictAddressFamilies"] == ["AF_INET AF_INET6 AF_UNIX"]
+    assert unit.get("MemoryDenyWriteExecute", ["false"]) == ["false"]
 
 
 def test_the_scrape_example_sends_a_bearer_token() -> None:

@@ -18,7 +18,7 @@ from server.devices.sim.samples import (
     procedural_sample,
 )
 from server.rigs import Rig, RigBusyError, connect_rig
-from server.store.files import atomic_write_bytes
+from server.store.files import atomic_write_bytes, private_mkdir
 
 __all__ = ["MESH_KINDS", "MESH_NAME", "MeshLibrary", "Rig", "RigBusyError", "connect_rig"]
 
@@ -90,7 +90,7 @@ class MeshLibrary:
         with self._lock:
             if name in SAMPLE_NAMES or self._file(name) is not None:
                 raise FileExistsError(f"a sample named {name!r} exists")
-            self.directory.mkdir(parents=True, exist_ok=True)
+            private_mkdir(self.directory)
             path = self.directory / f"{name}.{kind}{ext}"
             atomic_write_bytes(path, data)
             try:

@@ -22,6 +22,7 @@ import contextlib
 import dataclasses
 import datetime as dt
 import fcntl
+import os
 import sqlite3
 import threading
 from collections.abc import Iterator, Mapping
@@ -38,6 +39,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.pool import StaticPool
 
 from server.store.audit import add_audit, commit
+from server.store.files import PRIVATE_FILE, create_private, private_mkdir
 from server.store.models import JobState, ServoJob, utcnow
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
@@ -91,10 +93,27 @@ def create_engine(url: str, *, echo: bool = False, **pool: Any) -> sa.Engine:
         kwargs |= {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
     elif parsed.get_backend_name() != "sqlite":
         kwargs["pool_pre_ping"] = True
+    if parsed.get_backend_name() == "sqlite" and not _is_memory_sqlite(parsed):
+        _private_sqlite_files(Path(str(parsed.database)))
     engine = sa.create_engine(parsed, **kwargs)
     if parsed.get_backend_name() == "sqlite":
         sa.event.listen(engine, "connect", _sqlite_on_connect)
     return engine
+
+
+def _private_sqlite_files(path: Path) -> None:
+    """The database file 0600 before SQLite opens it, whatever the umask: SQLite creates a
+    new one 0644 less the umask, and its -wal and -shm files with the database's own mode.
+    Files of an older start are made 0600 too where this user owns them."""
+    if str(path).startswith("file:"):  # a URI filename: SQLite's to open
+        return
+    if not path.exists() and path.parent.is_dir():
+        os.close(create_private(path, exclusive=False))  # an empty file: a new database
+        return
+    for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+        with contextlib.suppress(OSError):  # missing, or another user's
+            if p.stat().st_uid == os.getuid() and p.stat().st_mode & 0o077:
+                os.chmod(p, PRIVATE_FILE)
 
 
 #: PostgreSQL advisory lock key of the migrations ("octservo" in ASCII, as a bigint).
@@ -125,7 +144,8 @@ def _sqlite_migration_lock(engine: sa.Engine) -> Iterator[None]:
         yield
         return
     lock_path = Path(str(engine.url.database) + ".migrate-lock")
-    with open(lock_path, "a+b") as f:
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), PRIVATE_FILE)
+    with os.fdopen(fd, "r+b") as f:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX)
         try:
             yield
@@ -196,7 +216,7 @@ def open_database(data_dir: Path, url: str | None = None, *, echo: bool = False)
 
     ``url`` None means the embedded SQLite file in ``data_dir``."""
     data_dir = Path(data_dir)
-    data_dir.mkdir(parents=True, exist_ok=True)
+    private_mkdir(data_dir)
     return Database(url or default_url(data_dir), data_dir=data_dir, echo=echo)
 
 

@@ -4,6 +4,10 @@ A file (or a directory tree such as an OME-Zarr) is first written under a tempor
 its final directory, flushed and fsync'ed, then renamed into place and the directory fsync'ed:
 after a crash either the whole thing is there or nothing is, never a torn file under the real
 name. Its SHA-256 goes into the database and is checked before the file is served again.
+
+What the store creates is its service user's alone, whatever the process's umask: a file 0600
+(``PRIVATE_FILE``), a directory 0700 (``PRIVATE_DIR``); the biopsies of patients are no other
+local user's to read.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import contextlib
 import hashlib
 import os
 import shutil
+import stat
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +25,53 @@ from typing import BinaryIO
 from server.store.errors import StoreIntegrityError
 
 _BLOCK = 1 << 20
+#: The modes of what the store creates (see the module docstring).
+PRIVATE_FILE = 0o600
+PRIVATE_DIR = 0o700
+
+
+def private_mkdir(path: Path) -> None:
+    """``mkdir -p path``: each directory created here (the missing parents too) is 0700;
+    existing ones are left as they are (the data dir an administrator made, ``/etc``)."""
+    path = Path(path)
+    missing: list[Path] = []
+    for p in (path, *path.parents):
+        if p.exists():
+            break
+        missing.append(p)
+    for p in reversed(missing):
+        try:
+            p.mkdir(mode=PRIVATE_DIR)
+        except FileExistsError:  # made meanwhile by another thread or process: theirs
+            continue
+        os.chmod(p, PRIVATE_DIR)  # exactly, whatever the umask took away or left
+
+
+def create_private(path: Path, *, exclusive: bool = True) -> int:
+    """Open ``path`` for writing, 0600 whatever the umask; returns the file descriptor.
+    ``exclusive``: it must not exist; else it is created or truncated (and made 0600)."""
+    flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0)
+    flags |= os.O_EXCL if exclusive else os.O_TRUNC
+    fd = os.open(path, flags, PRIVATE_FILE)
+    try:
+        os.fchmod(fd, PRIVATE_FILE)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def make_tree_private(root: Path) -> None:
+    """Every directory under ``root`` (itself included) 0700, every file 0600: for a tree a
+    library wrote with the umask's modes (zarr)."""
+    os.chmod(root, PRIVATE_DIR)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames:
+            os.chmod(os.path.join(dirpath, name), PRIVATE_DIR, follow_symlinks=False)
+        for name in filenames:
+            path = os.path.join(dirpath, name)
+            if not os.path.islink(path):
+                os.chmod(path, PRIVATE_FILE)
 
 
 def _tmp_sibling(path: Path) -> Path:
@@ -43,17 +95,20 @@ def _refuse_existing(path: Path, overwrite: bool) -> None:
 
 @contextlib.contextmanager
 def atomic_writer(path: Path, *, overwrite: bool = False) -> Iterator[BinaryIO]:
-    """Open ``path`` for writing so that it appears only complete.
+    """Open ``path`` for writing so that it appears only complete: a new file 0600, a file
+    rewritten (``overwrite``) with the mode it had.
 
     The body writes to a temporary sibling; when it ends normally the file is fsync'ed and
     renamed into place. When it raises, the temporary file is removed and ``path`` is untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private_mkdir(path.parent)
     _refuse_existing(path, overwrite)
     tmp = _tmp_sibling(path)
     try:
-        with open(tmp, "xb") as f:
+        with os.fdopen(create_private(tmp), "wb") as f:
+            with contextlib.suppress(FileNotFoundError):  # a rewritten file keeps its mode
+                os.fchmod(f.fileno(), stat.S_IMODE(os.stat(path).st_mode))
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -78,17 +133,19 @@ def atomic_write_bytes(
 def atomic_write_dir(path: Path, *, overwrite: bool = False) -> Iterator[Path]:
     """Build a directory tree that appears at ``path`` only once complete.
 
-    Yields an empty temporary directory beside ``path``; the body fills it. On normal exit every
-    file and directory in it is fsync'ed and it is renamed to ``path``; on an exception it is
-    deleted and ``path`` is untouched.
+    Yields an empty temporary directory (0700) beside ``path``; the body fills it. On normal
+    exit every file and directory in it is made private (0600, 0700) and fsync'ed and it is
+    renamed to ``path``; on an exception it is deleted and ``path`` is untouched.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    private_mkdir(path.parent)
     _refuse_existing(path, overwrite)
     tmp = _tmp_sibling(path)
-    tmp.mkdir()
+    tmp.mkdir(mode=PRIVATE_DIR)
     try:
+        os.chmod(tmp, PRIVATE_DIR)
         yield tmp
+        make_tree_private(tmp)  # what the body's writer (zarr) made with the umask's modes
         _fsync_tree(tmp)
         if overwrite and path.exists():
             remove_path(path)

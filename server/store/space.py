@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from server.store.faults import NO_SPACE, storage_fault
+from server.store.files import create_private
 
 log = logging.getLogger("octservo.store")
 
@@ -83,7 +84,7 @@ class SpaceReserve:
                     return True
                 if free_bytes(self.path.parent) < 2 * self.size_bytes:
                     return False
-                with open(self.path, "wb") as f:
+                with os.fdopen(create_private(self.path, exclusive=False), "wb") as f:
                     # Real blocks, not a sparse file: freeing it must free space.
                     if hasattr(os, "posix_fallocate"):
                         os.posix_fallocate(f.fileno(), 0, self.size_bytes)
