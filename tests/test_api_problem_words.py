@@ -73,9 +73,10 @@ def test_a_gain_of_the_wrong_type_is_told_both_forms_in_words(api: Api) -> None:
     assert "body.lambda_t: must be a number from 0.001 to 100 (1/s)" in detail, detail
     assert "or an adaptive gain object {lambda_0, lambda_inf, lambda_dot_0}" in detail, detail
     assert "fast" not in detail  # a string is never echoed back
-    # Both forms still work (and a number in a string, as pydantic always took it).
+    # Both forms still work; a number in a string is no number (issue 22: strict types).
+    assert "got the string" in _validation(_reposition(api, {"lambda_t": "2"}))["detail"]
     adaptive = {"lambda_0": 3, "lambda_inf": 1, "lambda_dot_0": 30}
-    for ok in ({"lambda_t": adaptive}, {"lambda_t": "2"}):
+    for ok in ({"lambda_t": adaptive}, {"lambda_t": 2}):
         r = _reposition(api, ok | {"max_iterations": 1, "acquire_followup": False})
         assert r.status_code == 202, r.text
         assert api.ctx.runner.wait(r.json()["id"], 60)

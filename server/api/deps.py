@@ -5,14 +5,17 @@ check of an acquisition."""
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path as FsPath
 from typing import Annotated, Any
 
 import sqlalchemy as sa
 from fastapi import Depends, Path, Query, Request
 from fastapi.routing import APIRoute
+from pydantic import BeforeValidator
+from pydantic_core import PydanticCustomError
 from sqlalchemy.orm import Session
 
 from server.api.auth import Principal, TokenCache, Viewer
@@ -94,6 +97,11 @@ class BulkSlot:
         self._key = key
         self._released = False
         self._lock = threading.Lock()
+        self.kept = False
+        """A response holds it (and releases it once sent): the request is done with it."""
+
+    def keep(self) -> None:
+        self.kept = True
 
     def release(self) -> None:
         with self._lock:
@@ -149,9 +157,17 @@ async def get_ctx(request: Request) -> AppContext:
 Ctx = Annotated[AppContext, Depends(get_ctx)]
 
 
-async def bulk_slot(ctx: Ctx, user: Viewer) -> BulkSlot:
-    """A bulk download's slot, taken on the event loop (a refusal needs no worker thread)."""
-    return ctx.bulk.acquire(user)
+async def bulk_slot(ctx: Ctx, user: Viewer) -> AsyncIterator[BulkSlot]:
+    """A bulk download's slot, taken on the event loop (a refusal needs no worker thread).
+    Given back when the request ends without a response that keeps it: FastAPI takes it
+    before it validates the route's parameters, and a refused id (``/biopsies/true/volume``)
+    held it for good (two of them locked the token out of every download)."""
+    slot = ctx.bulk.acquire(user)
+    try:
+        yield slot
+    finally:
+        if not slot.kept:
+            slot.release()
 
 
 Bulk = Annotated[BulkSlot, Depends(bulk_slot)]
@@ -196,6 +212,32 @@ def get_session(ctx: Ctx) -> Iterator[Session]:
 
 
 DbSession = Annotated[Session, Depends(get_session)]
+
+
+_WHOLE_TEXT = re.compile(r"-?[0-9]+")
+
+
+def _whole_text(value: object) -> object:
+    """A whole number's text as a person writes one: "1.0", " 1", "+1" and "1_0" (which
+    ``int()``, and so pydantic's lax mode, takes for 1 or 10) are refused."""
+    if isinstance(value, str) and not _WHOLE_TEXT.fullmatch(value):
+        raise PydanticCustomError("int_parsing", "Input should be a valid integer")
+    return value
+
+
+def _boolean_text(value: object) -> object:
+    """``true`` or ``false``, as the document's boolean says: not "1", "yes" or "on"."""
+    if isinstance(value, str) and value not in ("true", "false"):
+        raise PydanticCustomError("bool_parsing", "Input should be true or false")
+    return value
+
+
+#: A query's, a path's or a header's whole number, strict (``_whole_text``). After FastAPI's
+#: ``Query()``/``Path()`` in ``Annotated``: before it, FastAPI drops the bounds from the
+#: document (``ge`` instead of ``minimum``).
+WholeText = BeforeValidator(_whole_text)
+#: A query's boolean, strict (``_boolean_text``); after ``Query()`` as ``WholeText``.
+BooleanText = BeforeValidator(_boolean_text)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,8 +286,8 @@ def refuse_unknown_query(request: Request) -> None:
 
 async def page_params(  # async: no worker thread for it (see get_ctx)
     request: Request,
-    offset: Annotated[int, Query(ge=0, le=10**9, description="items to skip")] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000, description="items per page")] = 100,
+    offset: Annotated[int, Query(ge=0, le=10**9, description="items to skip"), WholeText] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000, description="items per page"), WholeText] = 100,
 ) -> PageParams:
     refuse_unknown_query(request)  # every list: an ignored filter would answer all rows
     return PageParams(offset=offset, limit=limit)
@@ -281,7 +323,7 @@ def count(session: Session, model: type[Any], *where: Any) -> int:
     return int(session.scalar(q) or 0)
 
 
-Id = Annotated[int, Path(ge=1, le=2**62, description="a positive id")]
+Id = Annotated[int, Path(ge=1, le=2**62, description="a positive id"), WholeText]
 
 
 def load_patient(session: Session, patient_id: int) -> Patient:

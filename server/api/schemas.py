@@ -2,7 +2,8 @@
 
 Units are in the field names (mm, deg, s, µm). Requests refuse unknown fields and
 NaN/Infinity; ranges are validated here so that a bad request is a 422 that names the field,
-never an error deep in the servo loop.
+never an error deep in the servo loop. Numbers and booleans are taken as JSON says them
+(``Real``, ``Whole``, ``StrictBool``): "1" or true is not a number, 2.0 not a whole number.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pydantic import (
     ConfigDict,
     Discriminator,
     Field,
+    Strict,
     StrictBool,
     StringConstraints,
     Tag,
@@ -32,7 +34,13 @@ from server.store.models import BiopsyRole, JobState, TokenRole
 
 T = TypeVar("T")
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: A number of a request: JSON 1 or 1.5, never "1" or true (pydantic's lax mode took both as
+#: 1). Strict field by field: a model's strict=True would, in the python-mode validation
+#: FastAPI runs, also refuse a JSON list for a tuple and a string for an enum.
+Real = Annotated[float, Strict()]
+#: A whole number of a request: JSON 2, never 2.0, "2" or true.
+Whole = Annotated[int, Strict()]
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 Matrix4 = list[list[float]]
@@ -182,7 +190,7 @@ class BiopsyAcquire(Request):
         "C-scan compared with `reference_biopsy_id` (as a converged repositioning takes "
         "one when its `acquire_followup` is true)",
     )
-    reference_biopsy_id: Annotated[int, Field(ge=1, le=2**62)] | None = Field(
+    reference_biopsy_id: Annotated[Whole, Field(ge=1, le=2**62)] | None = Field(
         default=None, description="for a follow-up (and only then): its reference biopsy"
     )
     method: Literal["pca", "pca+icp"] = Field(
@@ -331,9 +339,9 @@ MIN_CONTROL_STEP_S = 1e-3
 class AdaptiveGainIn(Request):
     """ViSP's adaptive gain λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞."""
 
-    lambda_0: Annotated[float, Field(ge=MIN_GAIN, le=100)]
-    lambda_inf: Annotated[float, Field(ge=MIN_GAIN, le=100)]
-    lambda_dot_0: Annotated[float, Field(ge=MIN_GAIN, le=1e4)]
+    lambda_0: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
+    lambda_inf: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
+    lambda_dot_0: Annotated[Real, Field(ge=MIN_GAIN, le=1e4)]
 
     def to_gain(self) -> AdaptiveGain:
         return AdaptiveGain(self.lambda_0, self.lambda_inf, self.lambda_dot_0)
@@ -344,15 +352,9 @@ def _gain_form(value: Any) -> str | None:
     the one error says both forms, not pydantic's name of each branch)."""
     if isinstance(value, dict | AdaptiveGainIn):
         return "an adaptive gain"
-    if isinstance(value, bool):
+    if isinstance(value, bool):  # true is no number, nor is "3"
         return None
     if isinstance(value, int | float):
-        return "a number"
-    if isinstance(value, str):  # "3": pydantic's lax number parsing, as before
-        try:
-            float(value)
-        except ValueError:
-            return None
         return "a number"
     return None
 
@@ -360,7 +362,7 @@ def _gain_form(value: Any) -> str | None:
 #: The branches' tags (``a number``, ``an adaptive gain``) are not field names: a problem's
 #: ``errors`` leave them out of the field (``server.api.validation_words``).
 Gain = Annotated[
-    Annotated[Annotated[float, Field(ge=MIN_GAIN, le=100)], Tag("a number")]
+    Annotated[Annotated[Real, Field(ge=MIN_GAIN, le=100)], Tag("a number")]
     | Annotated[AdaptiveGainIn, Tag("an adaptive gain")],
     Discriminator(
         _gain_form,
@@ -401,22 +403,22 @@ class RepositionRequest(Request):
     method: Literal["pca", "pca+icp"] = "pca+icp"
     lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
     lambda_r: Gain = Field(default=0.52, description="rotation gain λr (1/s)")
-    control_step_s: Annotated[float, Field(ge=MIN_CONTROL_STEP_S, le=60)] | None = Field(
+    control_step_s: Annotated[Real, Field(ge=MIN_CONTROL_STEP_S, le=60)] | None = Field(
         default=None,
         description="Δt; default 1/max(λt, λr). Needs λΔt below the rig's stability bound "
         "(1.80 for a 2° calibration error bound; 2 would be the bare bound of a perfect one)",
     )
-    tol_t_mm: Annotated[float, Field(ge=0.0002, le=10)] | None = Field(
+    tol_t_mm: Annotated[Real, Field(ge=0.0002, le=10)] | None = Field(
         default=None,
         description=_tolerance_words("|t − t*| tolerance (mm)", 0),
         json_schema_extra={"x-default-by-strategy": _tolerance_defaults(0)},
     )
-    tol_r_deg: Annotated[float, Field(ge=0.0005, le=45)] | None = Field(
+    tol_r_deg: Annotated[Real, Field(ge=0.0005, le=45)] | None = Field(
         default=None,
         description=_tolerance_words("|θu| tolerance (deg)", 1),
         json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
     )
-    k_converged: Annotated[int, Field(ge=1, le=100)] = Field(
+    k_converged: Annotated[Whole, Field(ge=1, le=100)] = Field(
         default=_SERVO_DEFAULTS.k_converged,
         description="strategy 'paper': the iterations the verdict is judged on (the fast "
         "strategy's verdict is its own: consecutive scans on the reference's grid)",
@@ -426,13 +428,13 @@ class RepositionRequest(Request):
         description="strategy 'paper': each of the last k_converged error norms within "
         "tolerance, or their mean norm and the last one",
     )
-    k_diverging: Annotated[int, Field(ge=1, le=100)] = Field(
+    k_diverging: Annotated[Whole, Field(ge=1, le=100)] = Field(
         default=_SERVO_DEFAULTS.k_diverging,
         description="strategy 'paper': growing error norms in a row that fail the job (the "
         "fast strategy judges growth per scan pattern itself)",
     )
-    max_iterations: Annotated[int, Field(ge=1, le=1000)] = _SERVO_DEFAULTS.max_iterations
-    min_points: Annotated[int, Field(ge=4, le=10_000_000)] = _SERVO_DEFAULTS.min_points
+    max_iterations: Annotated[Whole, Field(ge=1, le=1000)] = _SERVO_DEFAULTS.max_iterations
+    min_points: Annotated[Whole, Field(ge=4, le=10_000_000)] = _SERVO_DEFAULTS.min_points
     acquire_followup: StrictBool = Field(
         default=True,
         description="on convergence, acquire a follow-up biopsy at the reached pose (the "
@@ -587,8 +589,8 @@ class RobotPose(Response):
     workspace: list[AxisRoom] = Field(description="each axis's room to its travel limits")
 
 
-_JOG_MM = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
-_JOG_DEG = Annotated[float, Field(ge=-5.0, le=5.0, allow_inf_nan=False)]
+_JOG_MM = Annotated[Real, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
+_JOG_DEG = Annotated[Real, Field(ge=-5.0, le=5.0, allow_inf_nan=False)]
 
 
 class JogRequest(Request):
@@ -641,22 +643,22 @@ class PlacementRequest(Request):
     )
     translation_mm: (
         tuple[
-            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
-            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
-            Annotated[float, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-50, le=50, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
         ]
         | None
     ) = Field(default=None, description="sample frame origin in the oct frame")
     rotation_deg: (
         tuple[
-            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
-            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
-            Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
+            Annotated[Real, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
         ]
         | None
     ) = Field(default=None, description="θu of the sample frame in the oct frame")
     random: StrictBool = False
-    seed: Annotated[int, Field(ge=0, le=2**32 - 1)] | None = None
+    seed: Annotated[Whole, Field(ge=0, le=2**32 - 1)] | None = None
     change: Annotated[list[Change], Field(max_length=8)] | None = Field(
         default=None,
         description="the sample changed since its reference, in order: e.g. "

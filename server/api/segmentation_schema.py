@@ -9,7 +9,16 @@ import types
 import typing
 from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, create_model, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StrictBool,
+    create_model,
+    model_validator,
+)
 
 from server.servo.segmentation import SegmentationParams
 
@@ -58,12 +67,15 @@ def _floor(name: str) -> float:
 
 
 def _constrained(hint: Any, top: float, floor: float) -> Any:
-    """``hint`` (``int``, ``float``, ``X | None``, …) with its numbers limited to 0..top (and
-    a float to 0 or at least ``floor``)."""
+    """``hint`` (``int``, ``float``, ``bool``, ``X | None``, …) with its numbers limited to
+    0..top (and a float to 0 or at least ``floor``), each strict as JSON says it ("1" or
+    true is no number, 2.0 no whole number, 1 no boolean: ``server.api.schemas.Real``)."""
+    if hint is bool:
+        return StrictBool
     if hint is int:
-        return Annotated[int, Field(ge=0, le=int(top))]
+        return Annotated[int, Strict(), Field(ge=0, le=int(top))]
     if hint is float:
-        return Annotated[float, Field(ge=0, le=top), resolution(floor)]
+        return Annotated[float, Strict(), Field(ge=0, le=top), resolution(floor)]
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
         members = [_constrained(a, top, floor) for a in typing.get_args(hint)]
         union = members[0]

@@ -39,9 +39,16 @@ def is_branch_tag(part: object) -> bool:
     return part[0].isupper() and "_" not in part
 
 
+#: Where a parameter is: its name follows as the client sent it (``header.Last-Event-ID``).
+_PARAMETER_PLACES = frozenset({"path", "query", "header", "cookie"})
+
+
 def field_of(loc: Sequence[Any]) -> str:
-    """``body.lambda_t.lambda_0`` for pydantic's ``loc``, without union branch names."""
-    return ".".join(str(p) for p in loc if not is_branch_tag(p)) or "request"
+    """``body.lambda_t.lambda_0`` for pydantic's ``loc``, without union branch names (a
+    parameter's own name is kept whatever it is: ``header.Last-Event-ID``)."""
+    kept = 2 if loc and loc[0] in _PARAMETER_PLACES else 1
+    parts = [*loc[:kept], *(p for p in loc[kept:] if not is_branch_tag(p))]
+    return ".".join(str(p) for p in parts) or "request"
 
 
 def _unit(loc: Sequence[Any]) -> str | None:
@@ -64,8 +71,9 @@ def number(value: float) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-def _got(value: Any) -> str:
-    """What was sent, without echoing a string, a list or an object."""
+def _got(value: Any, *, json_value: bool = False) -> str:
+    """What was sent, without echoing a string, a list or an object (a number's text is
+    echoed; in a JSON body, ``json_value``, marked as the string it is: "1" is no 1)."""
     if value is None:
         return "null"
     if isinstance(value, bool):
@@ -76,7 +84,7 @@ def _got(value: Any) -> str:
         return number(value)
     if isinstance(value, str):
         if _numeric(value):  # a query's or a path's number (a secret is seldom one)
-            return value.strip()
+            return f'the string "{value.strip()}"' if json_value else value.strip()
         return f"a string of {len(value)} characters" if len(value) else "an empty string"
     if isinstance(value, Mapping):
         return "an object"
@@ -126,11 +134,12 @@ def words(error: Mapping[str, Any]) -> str:
     value = error.get("input")
     unit = _unit(loc)
     in_unit = f" ({unit})" if unit else ""
+    in_body = tuple(loc[:1]) == ("body",)
     if kind in _BOUNDS:
         key, sign = _BOUNDS[kind]
         return f"must be {sign} {number(ctx[key])}{in_unit}, got {_got(value)}"
     if kind in _TYPE_WORDS:
-        return f"must be {_TYPE_WORDS[kind]}{in_unit}, got {_got(value)}"
+        return f"must be {_TYPE_WORDS[kind]}{in_unit}, got {_got(value, json_value=in_body)}"
     if kind in ("too_short", "too_long", "string_too_short", "string_too_long"):
         what = "characters" if isinstance(value, str) else "items"
         if kind.endswith("too_short"):
@@ -155,7 +164,7 @@ def words(error: Mapping[str, Any]) -> str:
     if not message[1:2].isupper():  # "Input should…" → "input should…", not "JSON…"
         message = message[:1].lower() + message[1:]
     if kind.endswith("_type"):  # a custom type error (a union's forms): say what was sent
-        return f"{message}, got {_got(value)}"
+        return f"{message}, got {_got(value, json_value=in_body)}"
     return message
 
 

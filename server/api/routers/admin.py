@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query, Response, status
 
 from server.api import schemas
 from server.api.auth import Admin
-from server.api.deps import DbSession, Id, Paging, count, newest_page, page_of
+from server.api.deps import BooleanText, DbSession, Id, Paging, count, newest_page, page_of
 from server.api.problems import not_found, openapi_problem_responses
 from server.store import repository as repo
 from server.store.errors import NotFoundError
@@ -43,7 +43,10 @@ def create_token(
 
 @router.get("/tokens", tags=TOKENS, response_model=schemas.Page[schemas.Token])
 def list_tokens(
-    session: DbSession, user: Admin, paging: Paging, include_revoked: bool = False
+    session: DbSession,
+    user: Admin,
+    paging: Paging,
+    include_revoked: Annotated[bool, Query(), BooleanText] = False,
 ) -> dict[str, object]:
     """Tokens (never their secrets), newest first (the latest issued first). Role: admin."""
     where = [] if include_revoked else [ApiToken.revoked_at.is_(None)]

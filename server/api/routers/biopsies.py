@@ -31,6 +31,7 @@ from server.api.deps import (
     DbSession,
     Id,
     Paging,
+    WholeText,
     load_biopsy,
     load_sample,
     newest_page,
@@ -305,6 +306,7 @@ class _BulkResponse(StreamingResponse):
     def __init__(self, chunks: Iterator[bytes], slot: BulkSlot, **kw: Any) -> None:
         super().__init__(_sent(chunks, slot), **kw)
         self.slot = slot
+        slot.keep()
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
         try:
@@ -403,7 +405,7 @@ def get_biopsy_slice(
     ctx: Ctx,
     user: Viewer,
     axis: SliceAxis = "y",
-    index: Annotated[int | None, Query(ge=0, le=100_000)] = None,
+    index: Annotated[int | None, Query(ge=0, le=100_000), WholeText] = None,
 ) -> Response:
     """A B-scan (``axis=y``: along the fast axis at slow index ``index``; ``axis=x``: along the
     slow axis), the en-face plane at depth ``index`` (``axis=enface``) or the en-face view of

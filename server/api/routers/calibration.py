@@ -16,8 +16,9 @@ import threading
 from typing import Any, Literal
 
 from fastapi import APIRouter, Request, Response, status
-from pydantic import BaseModel, ConfigDict, Field, StrictBool
+from pydantic import BaseModel, Field, StrictBool
 
+from server.api import schemas
 from server.api.auth import Admin
 from server.api.deps import Ctx
 from server.api.devices import RigBusyError
@@ -32,13 +33,12 @@ router = APIRouter(
 URL = "/api/v1/admin/calibration"
 
 
-class CalibrationRequest(BaseModel):
+class CalibrationRequest(schemas.Request):
     """How to calibrate (the defaults are those docs/deployment.md reports as measured)."""
 
-    model_config = ConfigDict(extra="forbid")
-    n_motions: int = Field(36, ge=3, le=48, description="motions (poses - 1)")
-    step_deg: float = Field(14.0, gt=0.0, le=18.0, description="turn of each motion")
-    step_mm: float = Field(0.2, ge=0.0, le=2.0, description="pivot displacement of each")
+    n_motions: schemas.Whole = Field(36, ge=3, le=48, description="motions (poses - 1)")
+    step_deg: schemas.Real = Field(14.0, gt=0.0, le=18.0, description="turn of each motion")
+    step_mm: schemas.Real = Field(0.2, ge=0.0, le=2.0, description="pivot displacement of each")
     method: Literal["park", "tsai", "horaud", "andreff", "daniilidis"] = "park"
     apply: StrictBool = Field(
         False,

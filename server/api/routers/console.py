@@ -20,7 +20,7 @@ from server.api import schemas
 from server.api.aligned import CompareView, T_fu_ref, compare_png, distance_map_png
 from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
 from server.api.comparison import colour_scale_mm, distance_colors
-from server.api.deps import Ctx, DbSession, Id, load_biopsy
+from server.api.deps import Ctx, DbSession, Id, WholeText, load_biopsy
 from server.api.openapi_doc import binary_content, negotiated_media_type
 from server.api.problems import ProblemError, openapi_problem_responses
 from server.api.routers.biopsies import (
@@ -82,7 +82,7 @@ class Grid(schemas.Response):
 
 
 class FollowupShown(schemas.Request):
-    biopsy_id: Annotated[int, Field(ge=1, le=2**62)] | None = Field(
+    biopsy_id: Annotated[schemas.Whole, Field(ge=1, le=2**62)] | None = Field(
         description="a follow-up biopsy to show coloured by distance; null hides it"
     )
 
@@ -243,7 +243,7 @@ def get_comparison_slice(
     ctx: Ctx,
     user: Viewer,
     axis: SliceAxis = "y",
-    index: Annotated[int | None, Query(ge=0, le=100_000)] = None,
+    index: Annotated[int | None, Query(ge=0, le=100_000), WholeText] = None,
     view: CompareView = "overlay",
 ) -> Response:
     """A follow-up on its reference's slice (``axis``, ``index`` as ``…/slices`` of the

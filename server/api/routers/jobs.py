@@ -21,6 +21,7 @@ from server.api.deps import (
     DbSession,
     Id,
     Paging,
+    WholeText,
     count,
     load_biopsy,
     load_job,
@@ -317,6 +318,7 @@ async def stream_job_events(
             le=10**9,
             description="resume after this event id (what an EventSource sends on reconnecting)",
         ),
+        WholeText,
     ] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop

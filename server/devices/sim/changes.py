@@ -24,11 +24,11 @@ Lengths in mm unless a name says ``_um``; axes and sides are in the sample's fra
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, model_validator
 
 from server.devices.sim.mesh_ops import (
     IntArray,
@@ -53,6 +53,10 @@ from server.devices.sim.samples import (
 from server.geometry.transforms import FloatArray, invert_T, pose_error
 
 Side = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
+#: Numbers as JSON says them: "3" or true is not a number, 3.0 not a whole number (the API's
+#: requests take changes: ``server.api.schemas.Real``).
+Real = Annotated[float, Strict()]
+Whole = Annotated[int, Strict()]
 
 
 class _Spec(BaseModel):
@@ -63,27 +67,24 @@ class Cut(_Spec):
     """Remove ``fraction`` of the enclosed volume from one side (``-z`` is the visible top:
     z points down); the cut face is closed."""
 
-    fraction: float = Field(gt=0.0, lt=0.9)
+    fraction: Real = Field(gt=0.0, lt=0.9)
     side: Side
 
 
 class Shrink(_Spec):
     """Isotropic shrinkage about the material's centroid; ``pct`` > 0 makes it smaller."""
 
-    pct: float = Field(gt=-20.0, lt=20.0)
+    pct: Real = Field(gt=-20.0, lt=20.0)
+
+
+_ScalePct = Annotated[Real, Field(gt=-20.0, lt=20.0)]
 
 
 class Scale(_Spec):
     """Anisotropic size change about the material's centroid along the sample frame's x, y, z
     (% each; negative shrinks)."""
 
-    pct: tuple[float, float, float]
-
-    @model_validator(mode="after")
-    def _bounded(self) -> Scale:
-        if not all(-20.0 < p < 20.0 for p in self.pct):
-            raise ValueError("scale pct must each be within (-20, 20) %")
-        return self
+    pct: tuple[_ScalePct, _ScalePct, _ScalePct]
 
 
 class Deform(_Spec):
@@ -91,16 +92,16 @@ class Deform(_Spec):
     its rigid part (mean, best-fit rotation) removed, scaled so that its RMS over the material
     is ``amplitude_um``: the truth stays (to second order) the reference's frame."""
 
-    amplitude_um: float = Field(gt=0.0, le=200.0)
-    correlation_mm: float = Field(default=1.0, ge=0.05, le=20.0)
-    seed: int = 0
+    amplitude_um: Real = Field(gt=0.0, le=200.0)
+    correlation_mm: Real = Field(default=1.0, ge=0.05, le=20.0)
+    seed: Whole = Field(default=0, ge=0, le=2**32 - 1)
 
 
 class Erode(_Spec):
     """Remove a surface layer ``depth_um`` thick (vertices move inward along their normals);
     parts thinner than twice the depth (a fly's 24 µm wings at > 12 µm) go whole."""
 
-    depth_um: float = Field(gt=0.0, le=100.0)
+    depth_um: Real = Field(gt=0.0, le=100.0)
 
 
 class Change(_Spec):
