@@ -265,3 +265,13 @@ def test_a_refused_download_gives_its_slot_back(api: Api) -> None:
     r = api.get("/api/v1/biopsies/1/cloud.ply", role="viewer")
     assert r.status_code == 200, r.text
     assert api.ctx.bulk.in_progress == 0
+
+
+def test_a_parameter_given_twice_is_refused(api: Api) -> None:
+    """No parameter is a list: FastAPI kept the last of two silently."""
+    r = api.get("/api/v1/patients?external_id=PAT-0001&external_id=PAT-0002", role="lims")
+    body = assert_problem(r, 422)
+    assert [e["field"] for e in body["errors"]] == ["query.external_id"], body
+    r = api.get("/api/v1/biopsies/1/slices?axis=x&axis=y", role="viewer")
+    assert [e["field"] for e in assert_problem(r, 422)["errors"]] == ["query.axis"]
+    assert api.get("/api/v1/patients?external_id=PAT-0001", role="lims").json()["total"] == 1

@@ -27,7 +27,7 @@ from server.api.body_check import check_body
 from server.api.browser import SameOriginMiddleware, SecurityHeadersMiddleware
 from server.api.connections import ConnectionLimits, fd_limit
 from server.api.console import install_console
-from server.api.deps import AppContext
+from server.api.deps import AppContext, refuse_repeated_query
 from server.api.devices import MeshLibrary, Rig, connect_rig
 from server.api.events import Broadcaster
 from server.api.inflight import InFlightLimitMiddleware
@@ -214,7 +214,11 @@ optical biopsy (PCA-based visual servoing). Lengths in mm, angles in degrees; po
 operator < admin. POSTs honour `Idempotency-Key`; a 201 or 202 names its resource in
 `Location`; a 409 `rig-busy`, a 429 or a recoverable 503 says when to retry in `Retry-After`.
 Every list is newest first, paged with `offset` and `limit`. A body that is not JSON, or one
-sent to a route that takes none, is refused (400, 415 or 422)."""
+sent to a route that takes none, is refused (400, 415 or 422). Types are strict: a number is
+a JSON number (not "1", not true), a whole number is written without a fraction (2, not 2.0:
+JSON Schema's integer takes both, this API the first), a boolean is true or false; in a
+path or a query, a whole number is its digits and a boolean `true` or `false`. OPTIONS is not
+a method of this same-origin API (a 405 with the path's methods in `Allow`)."""
 
 
 def create_app(
@@ -261,7 +265,7 @@ def create_app(
         lifespan=lifespan,
         openapi_tags=TAGS,
         generate_unique_id_function=operation_id,
-        dependencies=[Depends(check_body)],
+        dependencies=[Depends(check_body), Depends(refuse_repeated_query)],
     )
     app.state.settings = settings
     install_problem_handlers(app)

@@ -17,6 +17,7 @@ from fastapi.routing import APIRoute
 from pydantic import BeforeValidator
 from pydantic_core import PydanticCustomError
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from server.api.auth import Principal, TokenCache, Viewer
 from server.api.devices import MeshLibrary, Rig
@@ -25,6 +26,7 @@ from server.api.jobs import JobRunner
 from server.api.metrics import Metrics
 from server.api.problems import FieldError, ProblemError, not_found
 from server.api.scene import LiveScene
+from server.api.schemas import MAX_ID
 from server.api.settings import Settings
 from server.servo.segmentation import SegmentationParams
 from server.store import repository as repo
@@ -258,7 +260,7 @@ def _query_names(route: APIRoute) -> frozenset[str]:
     return frozenset(names)
 
 
-def refuse_unknown_query(request: Request) -> None:
+def refuse_unknown_query(request: HTTPConnection) -> None:
     """A 422 problem naming each query parameter the route does not take: a list filtered
     by a misspelt or unsupported parameter would otherwise answer everything, unfiltered."""
     route = request.scope.get("route")
@@ -280,6 +282,27 @@ def refuse_unknown_query(request: Request) -> None:
                     type="extra_forbidden",
                 )
                 for n in unknown
+            ],
+        )
+
+
+async def refuse_repeated_query(connection: HTTPConnection) -> None:
+    """An app-wide dependency: a 422 problem naming each query parameter given more than
+    once. No parameter of this API is a list, and FastAPI kept the last of them silently
+    (``?external_id=A&external_id=B`` looked B up)."""
+    if connection.scope["type"] != "http":
+        return
+    names = [name for name, _ in connection.query_params.multi_items()]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ProblemError(
+            422,
+            f"the query parameter{'s' if len(repeated) > 1 else ''} "
+            f"{', '.join(repr(n) for n in repeated)} given more than once; give each once",
+            kind="validation",
+            errors=[
+                FieldError(field=f"query.{n}", message="given more than once", type="repeated")
+                for n in repeated
             ],
         )
 
@@ -323,7 +346,7 @@ def count(session: Session, model: type[Any], *where: Any) -> int:
     return int(session.scalar(q) or 0)
 
 
-Id = Annotated[int, Path(ge=1, le=2**62, description="a positive id"), WholeText]
+Id = Annotated[int, Path(ge=1, le=MAX_ID, description="a positive id"), WholeText]
 
 
 def load_patient(session: Session, patient_id: int) -> Patient:

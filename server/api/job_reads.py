@@ -28,8 +28,9 @@ from server.api import schemas
 from server.api.auth import role_rank
 from server.store.models import ServoJob, TokenRole
 
-#: The route's path with a plain decimal id (``Id``: 1 … 2**62; a longer one goes on).
-_PATH = re.compile(r"/api/v1/jobs/([1-9][0-9]{0,17})")
+#: The route's path with a plain decimal id (``Id``: 1 … 2**53 - 1, 16 digits; a longer one
+#: goes on).
+_PATH = re.compile(r"/api/v1/jobs/([1-9][0-9]{0,15})")
 _JSON = TypeAdapter(schemas.Job)
 _VIEWER = role_rank(TokenRole.VIEWER)
 

@@ -48,6 +48,8 @@ METHODS_WITH_BODY = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _REPLAYED_HEADERS = frozenset({"location", "content-type"})
 IDEMPOTENCY_EXEMPT = frozenset({"/api/v1/tokens", "/api/v1/session", "/api/v1/robot/stop"})
 MAX_KEY_LENGTH = 255
+#: What an Idempotency-Key holds: printable ASCII, the space included (as the check below).
+IDEMPOTENCY_KEY_PATTERN = r"^[\x20-\x7e]+$"
 #: ``Retry-After`` (s) of a 409 for a key whose first request still runs.
 IN_PROGRESS_RETRY_AFTER_S = 2
 #: Request headers: how many and how many bytes (names, values, the target) at most.

@@ -3,8 +3,9 @@ warning is the test, ``tests/test_openapi_client.py``).
 
 FastAPI writes most of it; this module adds what the routes cannot say themselves: readable
 ``operationId``s (the route's function name: ``create_patient``, ``list_jobs``), one tag per
-resource, every 4xx/5xx as ``application/problem+json``, and the headers that middleware
-handles out of the routes' sight (``Idempotency-Key``, ``Location``, ``Retry-After``).
+resource, every 4xx/5xx as ``application/problem+json``, the statuses the middleware and the
+edge checks answer (``openapi_edges``) and the headers they handle out of the routes' sight
+(``Idempotency-Key``, ``Location``, ``Retry-After``).
 
 A binary download names its own media type first and ``application/octet-stream`` beside it
 (the server answers with the latter when a client's ``Accept`` asks for it): generators know
@@ -19,7 +20,8 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.routing import APIRoute
 
-from server.api.middleware import IDEMPOTENCY_EXEMPT, MAX_KEY_LENGTH
+from server.api.middleware import IDEMPOTENCY_EXEMPT, IDEMPOTENCY_KEY_PATTERN, MAX_KEY_LENGTH
+from server.api.openapi_edges import edge_responses, unanswerable
 from server.api.problems import PROBLEM_JSON
 
 __all__ = [
@@ -89,7 +91,12 @@ _IDEMPOTENCY_KEY = {
     "description": "Makes a retry safe: the same key (from the same token, with the same "
     "request) gets the first successful answer again, marked Idempotent-Replayed; the same "
     "key with another request is a 422. Kept for a day.",
-    "schema": {"type": "string", "minLength": 1, "maxLength": MAX_KEY_LENGTH},
+    "schema": {
+        "type": "string",
+        "minLength": 1,
+        "maxLength": MAX_KEY_LENGTH,
+        "pattern": IDEMPOTENCY_KEY_PATTERN,
+    },
 }
 _LOCATION = {"description": "the created resource's URL", "schema": _STRING}
 _REPLAYED = {
@@ -121,6 +128,17 @@ def _add_headers(path: str, method: str, operation: dict[str, Any]) -> None:
             del response["headers"]
 
 
+def _edges(path: str, method: str, operation: dict[str, Any]) -> None:
+    """The statuses the middleware and the edge checks answer (``openapi_edges``); a route's
+    own description of one stays."""
+    responses = operation.setdefault("responses", {})
+    for code in unanswerable(path, method, operation):
+        responses.pop(code, None)
+    for code, why in edge_responses(path, method, operation).items():
+        responses.setdefault(code, {"description": why})
+    operation["responses"] = dict(sorted(responses.items()))
+
+
 def _problems(operation: dict[str, Any]) -> None:
     ref = {"$ref": "#/components/schemas/Problem"}
     for code, response in operation.get("responses", {}).items():
@@ -143,6 +161,7 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
     )
     for path, path_item in schema.get("paths", {}).items():
         for method, operation in path_item.items():
+            _edges(path, method, operation)
             _problems(operation)
             _add_headers(path, method, operation)
     components = schema.get("components", {}).get("schemas", {})

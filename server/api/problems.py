@@ -16,9 +16,11 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.routing import iter_route_contexts
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.api import validation_words
@@ -192,8 +194,13 @@ async def _on_http(request: Request, exc: Exception) -> Response:
     detail = exc.detail if isinstance(exc.detail, str) else _title(exc.status_code)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"there is no resource at {request.url.path}"
-    elif exc.status_code == 405:
-        detail = f"{request.method} is not allowed on {request.url.path}"
+    headers = dict(getattr(exc, "headers", None) or {})
+    if exc.status_code == 405:
+        allowed = allowed_methods(request)
+        headers["Allow"] = ", ".join(allowed)
+        detail = (
+            f"{request.method} is not allowed on {request.url.path}; it takes {', '.join(allowed)}"
+        )
     kind = None
     if exc.status_code == 400 and detail == FASTAPI_BODY_PARSE_ERROR:
         # FastAPI's answer to a body its parser gave up on (not a JSONDecodeError).
@@ -202,9 +209,20 @@ async def _on_http(request: Request, exc: Exception) -> Response:
             "the request body could not be parsed; send JSON (application/json) or the "
             "form fields this route documents"
         )
-    return problem_response(
-        request.url.path, exc.status_code, detail, kind=kind, headers=getattr(exc, "headers", None)
-    )
+    return problem_response(request.url.path, exc.status_code, detail, kind=kind, headers=headers)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method the request's path takes: the ``Allow`` of a 405. Starlette names only
+    the first route that matched the path (``Allow: POST`` for ``/api/v1/patients``, which
+    takes GET too). OPTIONS is not among them: the API is same-origin and grants no CORS
+    preflight, so OPTIONS is a method it does not take, a 405 as any other."""
+    methods: set[str] = set()
+    for route in iter_route_contexts(request.app.routes):
+        methods_of = getattr(route, "methods", None)
+        if methods_of and route.matches(request.scope)[0] is not Match.NONE:
+            methods |= set(methods_of)
+    return sorted(methods)
 
 
 async def _on_not_found(request: Request, exc: Exception) -> Response:

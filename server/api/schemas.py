@@ -26,7 +26,14 @@ from pydantic import (
     model_validator,
 )
 
-from server.api.segmentation_schema import SegmentationParamsIn, resolution
+from server.api.segmentation_schema import SegmentationParamsIn
+from server.api.stated import (
+    INVISIBLE_CATEGORIES,
+    NOTES_PATTERN,
+    Resolution,
+    StatedPattern,
+    label_pattern,
+)
 from server.devices.sim.changes import Change
 from server.servo.law import AdaptiveGain
 from server.servo.loop import ServoParams
@@ -40,16 +47,13 @@ T = TypeVar("T")
 Real = Annotated[float, Strict()]
 #: A whole number of a request: JSON 2, never 2.0, "2" or true.
 Whole = Annotated[int, Strict()]
+#: The largest id: the largest integer a double holds exactly (a JavaScript client, a JSON
+#: Schema validator comparing in doubles: 2**62 + 95 was taken for 2**62 by one).
+MAX_ID = 2**53 - 1
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 Matrix4 = list[list[float]]
-
-#: Unicode categories no label may hold: controls (C0, DEL, C1: NUL, newlines, escapes),
-#: format characters (bidi overrides such as U+202E, zero-width U+200B-U+200F, U+2060,
-#: U+FEFF), surrogates, line and paragraph separators. They hide or reorder what a person
-#: reads in the console, the audit trail or a log line, and break headers.
-INVISIBLE_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
 
 
 def refuse_invisible(value: Any) -> Any:
@@ -71,15 +75,21 @@ def label(*, max_length: int, pattern: str | None = None) -> Any:
     invisible characters (``refuse_invisible``), and, when given, matching ``pattern``.
     Pydantic matches ``pattern`` with the Rust regex engine: ``^``/``$`` anchor at the very
     start and end (``$`` does not accept a trailing newline as Python's ``re`` does), but
-    the match is a search, so a pattern must carry both anchors."""
+    the match is a search, so a pattern must carry both anchors. Without one, the document
+    states what the validators enforce: no invisible character, one that is not a space
+    (``stated.label_pattern``)."""
     if pattern is not None and not (pattern.startswith("^") and pattern.endswith("$")):
         raise ValueError(f"a label pattern needs both anchors: {pattern!r}")
+    constraints = StringConstraints(
+        strip_whitespace=True, min_length=1, max_length=max_length, pattern=pattern
+    )
+    # The constraints first, the validator after (it wraps them, so it still runs first):
+    # the other way round pydantic counted the length before stripping (a label of spaces
+    # was stored as "") and left the pattern out of the document.
+    if pattern is not None:  # it holds neither spaces nor invisible characters itself
+        return Annotated[str, constraints, BeforeValidator(refuse_invisible)]
     return Annotated[
-        str,
-        BeforeValidator(refuse_invisible),
-        StringConstraints(
-            strip_whitespace=True, min_length=1, max_length=max_length, pattern=pattern
-        ),
+        str, constraints, BeforeValidator(refuse_invisible), StatedPattern(label_pattern())
     ]
 
 
@@ -87,7 +97,7 @@ Name = label(max_length=100)
 
 
 #: The finest a placement's translation (mm) or rotation (deg) means anything: 1 nm, 1e-6°.
-_PLACEMENT_RESOLUTION = resolution(1e-6)
+_PLACEMENT_RESOLUTION = Resolution(1e-6)
 
 
 class Request(BaseModel):
@@ -138,8 +148,9 @@ def _refuse_invisible_but_lines(value: Any) -> Any:
 #: bidi or zero-width characters.
 Notes = Annotated[
     str,
+    StringConstraints(strip_whitespace=True, max_length=2000),  # before: see ``label``
     BeforeValidator(_refuse_invisible_but_lines),
-    StringConstraints(strip_whitespace=True, max_length=2000),
+    StatedPattern(NOTES_PATTERN),
 ]
 
 
@@ -182,7 +193,20 @@ class SampleUpdate(Request):
 
 class BiopsyAcquire(Request):
     """What to acquire: a reference (the default, also with no body) or a follow-up of one
-    of the sample's references, at the pose the sample has now (no robot motion)."""
+    of the sample's references, at the pose the sample has now (no robot motion). A
+    follow-up names its reference_biopsy_id; a reference has none."""
+
+    # The model validator's rule, stated (JSON Schema 2020-12, which OpenAPI 3.1 speaks).
+    model_config = ConfigDict(
+        json_schema_extra={
+            "if": {"properties": {"role": {"const": "follow-up"}}, "required": ["role"]},
+            "then": {
+                "required": ["reference_biopsy_id"],
+                "properties": {"reference_biopsy_id": {"type": "integer"}},
+            },
+            "else": {"properties": {"reference_biopsy_id": {"type": "null"}}},
+        }
+    )
 
     role: BiopsyRole = Field(
         default=BiopsyRole.REFERENCE,
@@ -190,7 +214,7 @@ class BiopsyAcquire(Request):
         "C-scan compared with `reference_biopsy_id` (as a converged repositioning takes "
         "one when its `acquire_followup` is true)",
     )
-    reference_biopsy_id: Annotated[Whole, Field(ge=1, le=2**62)] | None = Field(
+    reference_biopsy_id: Annotated[Whole, Field(ge=1, le=MAX_ID)] | None = Field(
         default=None, description="for a follow-up (and only then): its reference biopsy"
     )
     method: Literal["pca", "pca+icp"] = Field(
@@ -337,7 +361,8 @@ MIN_CONTROL_STEP_S = 1e-3
 
 
 class AdaptiveGainIn(Request):
-    """ViSP's adaptive gain λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞."""
+    """ViSP's adaptive gain λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞; lambda_0 must
+    be at least lambda_inf."""
 
     lambda_0: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
     lambda_inf: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
@@ -636,7 +661,25 @@ class RobotStop(Response):
 
 
 class PlacementRequest(Request):
-    """Where a person puts the sample back: a given pose or a random one."""
+    """Where a person puts the sample back: a given pose (translation_mm and rotation_deg,
+    |rotation_deg| under 180°) or a random one (random: true, a seed if wished)."""
+
+    # The model validator's modes, stated (the norm of rotation_deg JSON Schema cannot say).
+    model_config = ConfigDict(
+        json_schema_extra={
+            "if": {"properties": {"random": {"const": True}}, "required": ["random"]},
+            "then": {
+                "properties": {"translation_mm": {"type": "null"}, "rotation_deg": {"type": "null"}}
+            },
+            "else": {
+                "required": ["translation_mm", "rotation_deg"],
+                "properties": {
+                    "translation_mm": {"type": "array"},
+                    "rotation_deg": {"type": "array"},
+                },
+            },
+        }
+    )
 
     sample: label(max_length=64) | None = Field(  # type: ignore[valid-type]
         default=None, description="a procedural sample or an uploaded mesh; default: keep it"
@@ -656,7 +699,10 @@ class PlacementRequest(Request):
             Annotated[Real, Field(ge=-180, le=180, allow_inf_nan=False), _PLACEMENT_RESOLUTION],
         ]
         | None
-    ) = Field(default=None, description="θu of the sample frame in the oct frame")
+    ) = Field(
+        default=None,
+        description="θu of the sample frame in the oct frame; its norm under 180°",
+    )
     random: StrictBool = False
     seed: Annotated[Whole, Field(ge=0, le=2**32 - 1)] | None = None
     change: Annotated[list[Change], Field(max_length=8)] | None = Field(

@@ -20,18 +20,14 @@ from pydantic import (
     model_validator,
 )
 
+from server.api.stated import Resolution
 from server.servo.segmentation import SegmentationParams
 
 
-def resolution(floor: float) -> AfterValidator:
-    """Refuses a number that is not 0 but smaller in size than ``floor``."""
-
-    def check(x: float) -> float:
-        if x != 0 and abs(x) < floor:
-            raise ValueError(f"{x:g} is below the resolution {floor:g}: give 0 or at least that")
-        return x
-
-    return AfterValidator(check)
+def resolution(floor: float) -> Resolution:
+    """Refuses a number that is not 0 but smaller in size than ``floor`` (and says so in the
+    document: ``stated.Resolution``)."""
+    return Resolution(floor)
 
 
 # Upper bounds by the unit in a parameter's name (the pipeline's own checks come on top):
@@ -58,6 +54,27 @@ _FLOORS: tuple[tuple[str, float], ...] = (
 _DEFAULT_FLOOR = 1e-9
 
 
+#: What the pipeline's own checks (``SegmentationParams.__post_init__``) demand of one
+#: parameter beyond 0..bound, here too so that the document states it and the error names
+#: the field (issue 22). The cross-field rule, strong_threshold above threshold, stays the
+#: pipeline's (JSON Schema cannot compare two fields): the model's description says it.
+_LOWER: dict[str, dict[str, float]] = {
+    "median_window_px": {"ge": 1},
+    "run_length": {"ge": 1},
+    "keep_fraction": {"gt": 0},
+    "streak_fraction": {"gt": 0},
+    "noise_threshold_k": {"gt": 0},
+}
+_ODD = frozenset({"median_window_px"})
+_CROSS_FIELD = "strong_threshold, when given, must exceed threshold."
+
+
+def _odd(n: int) -> int:
+    if n % 2 == 0:
+        raise ValueError(f"must be odd, got {n}")
+    return n
+
+
 def _bound(name: str) -> float:
     return next((b for suffix, b in _BOUNDS if name.endswith(suffix)), _DEFAULT_BOUND)
 
@@ -66,18 +83,26 @@ def _floor(name: str) -> float:
     return next((f for suffix, f in _FLOORS if name.endswith(suffix)), _DEFAULT_FLOOR)
 
 
-def _constrained(hint: Any, top: float, floor: float) -> Any:
-    """``hint`` (``int``, ``float``, ``bool``, ``X | None``, …) with its numbers limited to
-    0..top (and a float to 0 or at least ``floor``), each strict as JSON says it ("1" or
-    true is no number, 2.0 no whole number, 1 no boolean: ``server.api.schemas.Real``)."""
+def _constrained(hint: Any, name: str) -> Any:
+    """``hint`` (``int``, ``float``, ``bool``, ``X | None``, …) of the parameter ``name``
+    with its numbers limited to 0..its bound (or ``_LOWER``'s), a float to 0 or at least its
+    floor, each strict as JSON says it ("1" or true is no number, 2.0 no whole number, 1 no
+    boolean: ``server.api.schemas.Real``)."""
+    top, floor = _bound(name), _floor(name)
+    lower = _LOWER.get(name, {"ge": 0})
     if hint is bool:
         return StrictBool
+    if hint is int and name in _ODD:
+        odd = Field(json_schema_extra={"not": {"multipleOf": 2}})
+        return Annotated[int, Strict(), Field(**lower, le=int(top)), AfterValidator(_odd), odd]
     if hint is int:
-        return Annotated[int, Strict(), Field(ge=0, le=int(top))]
+        return Annotated[int, Strict(), Field(**lower, le=int(top))]
+    if hint is float and "gt" in lower:  # above 0: at least its floor, a bound of its own
+        return Annotated[float, Strict(), Field(ge=floor, le=top)]
     if hint is float:
-        return Annotated[float, Strict(), Field(ge=0, le=top), resolution(floor)]
+        return Annotated[float, Strict(), Field(**lower, le=top), resolution(floor)]
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        members = [_constrained(a, top, floor) for a in typing.get_args(hint)]
+        members = [_constrained(a, name) for a in typing.get_args(hint)]
         union = members[0]
         for m in members[1:]:
             union = union | m
@@ -100,11 +125,11 @@ class _Base(BaseModel):
 def _model() -> type[_Base]:
     hints = typing.get_type_hints(SegmentationParams)
     fields: dict[str, Any] = {
-        f.name: (_constrained(hints[f.name], _bound(f.name), _floor(f.name)), f.default)
+        f.name: (_constrained(hints[f.name], f.name), f.default)
         for f in dataclasses.fields(SegmentationParams)
     }
     model = create_model("SegmentationParams", __base__=_Base, **fields)
-    model.__doc__ = SegmentationParams.__doc__
+    model.__doc__ = f"{(SegmentationParams.__doc__ or '').rstrip()}\n\n{_CROSS_FIELD}"
     return model
 
 

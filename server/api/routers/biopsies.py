@@ -41,7 +41,13 @@ from server.api.deps import (
 from server.api.devices import RigBusyError
 from server.api.job_records import device_settings
 from server.api.openapi_doc import BINARY, binary_content, negotiated_media_type
-from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
+from server.api.problems import (
+    FieldError,
+    ProblemError,
+    conflict,
+    openapi_problem_responses,
+    rig_busy,
+)
 from server.api.routers.robot import limit_warning
 from server.api.segmentation_schema import SegmentationParamsIn
 from server.api.slices import SliceAxis, SliceCache
@@ -421,7 +427,13 @@ def get_biopsy_slice(
             load=lambda: repo.open_biopsy_volume(biopsy, ctx.data_dir),
         )
     except ValueError as exc:
-        raise ProblemError(422, str(exc), kind="validation") from None
+        # The volume's own range (GET …/grid): not a bound the document can state.
+        raise ProblemError(
+            422,
+            f"query.index: {exc}",
+            kind="slice-index",
+            errors=[FieldError(field="query.index", message=str(exc), type="slice_index")],
+        ) from None
     # A biopsy never changes: the browser may keep the image.
     return Response(
         png,

@@ -22,7 +22,7 @@ from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
 from server.api.comparison import colour_scale_mm, distance_colors
 from server.api.deps import Ctx, DbSession, Id, WholeText, load_biopsy
 from server.api.openapi_doc import binary_content, negotiated_media_type
-from server.api.problems import ProblemError, openapi_problem_responses
+from server.api.problems import FieldError, ProblemError, openapi_problem_responses
 from server.api.routers.biopsies import (
     SLICES,
     _volume_key,
@@ -82,7 +82,7 @@ class Grid(schemas.Response):
 
 
 class FollowupShown(schemas.Request):
-    biopsy_id: Annotated[schemas.Whole, Field(ge=1, le=2**62)] | None = Field(
+    biopsy_id: Annotated[schemas.Whole, Field(ge=1, le=schemas.MAX_ID)] | None = Field(
         description="a follow-up biopsy to show coloured by distance; null hides it"
     )
 
@@ -275,7 +275,13 @@ def get_comparison_slice(
             ),
         )
     except ValueError as exc:
-        raise ProblemError(422, str(exc), kind="validation") from None
+        # The volume's own range (GET …/grid): not a bound the document can state.
+        raise ProblemError(
+            422,
+            f"query.index: {exc}",
+            kind="slice-index",
+            errors=[FieldError(field="query.index", message=str(exc), type="slice_index")],
+        ) from None
     return Response(
         png,
         media_type=negotiated_media_type(request, "image/png"),

@@ -3,10 +3,10 @@ devices)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 
 from server.api import schemas
 from server.api.auth import Operator, Viewer
@@ -24,8 +24,11 @@ from server.devices.sim.samples import SampleMeshError, SampleModel, visible_mar
 from server.geometry.transforms import T_to_pose, pose_to_T
 from server.store import repository as repo
 
-MeshName = schemas.label(max_length=64, pattern=r"^[a-z0-9][a-z0-9_-]{0,63}$")
+MESH_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+MeshName = schemas.label(max_length=64, pattern=MESH_NAME_PATTERN)
 """An uploaded mesh's name (as ``devices.MESH_NAME``, which the library checks again)."""
+#: A mesh's kind (``devices.MESH_KINDS``, which the library checks again), an enum here.
+MeshKind = Literal[MESH_KINDS]  # type: ignore[valid-type]
 
 router = APIRouter(
     prefix="/api/v1/sim",
@@ -162,15 +165,13 @@ def upload_mesh(
         MeshName,
         Form(description="1-64 lowercase letters, digits, '-' or '_' (its URL and file name)"),
     ],
-    kind: Annotated[
-        schemas.label(max_length=16),  # type: ignore[valid-type]
-        Form(description=f"one of {', '.join(MESH_KINDS)}"),
-    ] = "tissue",
+    kind: Annotated[MeshKind, Form(description=f"one of {', '.join(MESH_KINDS)}")] = "tissue",
 ) -> schemas.Mesh:
-    """Upload a sample mesh (STL, PLY or OBJ, in mm, fitting the 8 x 9 x 3.5 mm field of view)
-    for later placements. Its header is checked before it is parsed: a vertex or face count
-    the file's size cannot hold, or above the limits, is a 422 that says which. 422 with the
-    reason when it cannot be used. Role: operator."""
+    """Upload a sample mesh (STL, PLY or OBJ: a file name ending .stl, .ply or .obj; in mm,
+    fitting the 8 x 9 x 3.5 mm field of view) for later placements. Its header is checked
+    before it is parsed: a vertex or face count the file's size cannot hold, or above the
+    limits, is a 422 that says which. 422 with the reason when it cannot be used. Role:
+    operator."""
     _sim(ctx)
     try:
         schemas.refuse_invisible(file.filename or "")
@@ -211,7 +212,11 @@ def list_meshes(ctx: Ctx, user: Viewer) -> list[schemas.Mesh]:
 
 
 @router.get("/meshes/{name}", response_model=schemas.Mesh)
-def get_mesh(name: str, ctx: Ctx, user: Viewer) -> schemas.Mesh:
+def get_mesh(
+    name: Annotated[str, Path(pattern=MESH_NAME_PATTERN, description="a mesh's name")],
+    ctx: Ctx,
+    user: Viewer,
+) -> schemas.Mesh:
     """One sample model. Role: viewer."""
     _sim(ctx)
     try:

@@ -107,6 +107,8 @@ class Erode(_Spec):
 class Change(_Spec):
     """One change: exactly one of its keys, e.g. ``{"shrink": {"pct": 3}}``."""
 
+    model_config = ConfigDict(json_schema_extra={"minProperties": 1, "maxProperties": 1})
+
     cut: Cut | None = None
     shrink: Shrink | None = None
     scale: Scale | None = None
