@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from server.store.faults import NO_SPACE, storage_fault
-from server.store.files import create_private
+from server.store.files import create_private, private_mkdir
 
 log = logging.getLogger("octservo.store")
 
@@ -127,7 +127,7 @@ def check_writable(data_dir: Path) -> str | None:
     """None when ``data_dir`` can be created and written, else why not (the OS's words)."""
     path = Path(data_dir)
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        private_mkdir(path)  # 0700, as the store makes every folder
         probe = path / f".octservo-probe-{uuid.uuid4().hex[:12]}"
         with open(probe, "xb") as f:
             f.write(b"ok")
