@@ -120,6 +120,7 @@ def served(
     rig_file: Path | None = None,
     database_url: str | None = None,
     umask: int | None = None,
+    wrap: Sequence[str] = (),
 ) -> Iterator[Served]:
     """Start ``octservo serve`` on free loopback ports over ``data_dir``; stop it after.
     ``rig_file``: serve that rig (``--rig FILE``, which then says the preset: ``preset`` is
@@ -127,7 +128,8 @@ def served(
     (``half``, ``rig``).
     ``database_url``: the tokens go there (pass ``--database-url`` in
     ``extra_args`` or ``OCTSERVO_DATABASE_URL`` in ``env`` for the server). ``umask``: the
-    one the process starts with (None: this process's)."""
+    one the process starts with (None: this process's). ``wrap``: a command that execs
+    the server's command line after it (``seccomp_kit.py``)."""
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -146,6 +148,7 @@ def served(
         ]
     )
     args = [
+        *wrap,
         sys.executable, "-m", "server.cli", "serve",
         "--host", "127.0.0.1", "--port", str(port),
         "--data-dir", str(data_dir),

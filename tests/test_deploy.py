@@ -10,10 +10,15 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 from pathlib import Path, PurePosixPath
 from types import SimpleNamespace
 
 import pytest
+import seccomp_kit
+from api_testkit import prepare_reference
+from faults_kit import start_job, wait_for
+from served import served
 
 from server.api.metrics import Metrics
 from server.cli import build_parser
@@ -105,3 +110,44 @@ def test_the_scrape_example_sends_a_bearer_token() -> None:
     text = (DEPLOY / "prometheus.yml").read_text()
     assert "metrics_path: /metrics" in text
     assert "type: Bearer" in text
+
+
+@pytest.mark.faults
+def test_serve_runs_under_the_units_system_call_filter(tmp_path: Path) -> None:
+    """The unit's SystemCallFilter= (seccomp, emulated by ``seccomp_kit``) leaves the server
+    all it needs: a reference, a repositioning that converges, its follow-up's comparison
+    and slices, the downloads, the 3D view, an emergency stop, a clean stop."""
+    why = seccomp_kit.unavailable()
+    if why is not None:
+        pytest.skip(why)
+    wrap = [sys.executable, seccomp_kit.__file__, str(UNIT), "--"]
+    with served(tmp_path / "d", wrap=wrap, viser=True) as srv:
+        status = Path(f"/proc/{srv.process.pid}/status").read_text()
+        assert re.search(r"^Seccomp:\s+2$", status, re.M), status  # the filter is on
+        ids = prepare_reference(srv)
+        job = start_job(srv, ids["biopsy"], slow=False)
+        with srv.client("viewer") as c:
+            done = wait_for(
+                "the job to end",
+                lambda: (
+                    (j := c.get(f"/api/v1/jobs/{job['id']}").json())["state"]
+                    not in ("queued", "running")
+                    and j
+                ),
+                timeout_s=120,
+            )
+            assert done["state"] == "converged", done
+            fu = done["followup_biopsy_id"]
+            for url in (
+                f"/api/v1/biopsies/{fu}/comparison",
+                f"/api/v1/biopsies/{fu}/comparison/slices",
+                f"/api/v1/biopsies/{fu}/comparison/map",
+                f"/api/v1/biopsies/{ids['biopsy']}/volume",
+                f"/api/v1/biopsies/{ids['biopsy']}/cloud.ply",
+                "/metrics",
+            ):
+                assert c.get(url).status_code == 200, url
+        with srv.client("operator") as c:
+            assert c.post("/api/v1/robot/stop").status_code == 200
+    assert srv.process.returncode == 0, srv.log()
+    assert "Traceback" not in srv.log(), srv.log()
