@@ -18,9 +18,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from server.devices.sim.rig import SimulatedRig
-from server.servo.estimator import PoseEstimator
+from server.estimation.estimator import PoseEstimator
+from server.estimation.segmentation import SegmentationParams
 from server.servo.loop import platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 
 # A pose like the paper's trials: centred, tilted a little.
 POSE = [4.0, 4.5, 1.0, 6.0, -4.0, 10.0]

@@ -16,7 +16,7 @@ from server.devices.presets import PRESETS
 from server.devices.sim.realism import REALISMS
 
 if TYPE_CHECKING:
-    from server.api.settings import Settings
+    from server.services.settings import Settings
     from server.store.lease import RigLease
 
 METHODS = ("pca", "pca+icp")
@@ -49,8 +49,8 @@ SIM_FLAGS = {
 
 def _serve_settings(args: argparse.Namespace) -> tuple[Settings | None, str | None]:
     """The server's settings from the flags and ``--rig``; or None and why not."""
-    from server.api.settings import Settings
     from server.rigs import RigFileError, load_rig_file
+    from server.services.settings import Settings
 
     rig = None
     if args.rig is not None:
@@ -146,7 +146,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         lease.release()
         print(f"octservo serve: {exc}", file=sys.stderr)
         return 2
-    from server.servo.kernels import warm_up_in_background
+    from server.estimation.kernels import warm_up_in_background
 
     warm_up_in_background()  # the first reference and repositioning need not compile them
     devices = f"rig {rig.rig_id}: {rig.scanner.name} scanner, {rig.hexapod.name} hexapod"
@@ -255,7 +255,7 @@ def _cmd_token(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from server.demo import load_trials, run_demo, write_json
+    from server.bench.demo import load_trials, run_demo, write_json
     from server.devices.sim.rig import CalibrationError
 
     builtin = args.trials if isinstance(args.trials, str) else "paper"
@@ -353,7 +353,7 @@ def _fraction(spec: str) -> float:
 
 
 def _bad_kinds(spec: str) -> list[str]:
-    from server.bench_verdict import BAD_KINDS
+    from server.bench.verdict import BAD_KINDS
 
     kinds = [k.strip() for k in spec.split(",") if k.strip()]
     unknown = [k for k in kinds if k not in BAD_KINDS]
@@ -365,9 +365,9 @@ def _bad_kinds(spec: str) -> list[str]:
 
 
 def _cmd_soak(args: argparse.Namespace) -> int:
-    from server import bench_soak
-    from server.bench_report import format_table, write_json
-    from server.bench_verdict import BAD_KINDS, SoakRow, error_norms, outcome
+    from server.bench import soak as bench_soak
+    from server.bench.report import format_table, write_json
+    from server.bench.verdict import BAD_KINDS, SoakRow, error_norms, outcome
 
     def progress(row: SoakRow) -> None:
         n = error_norms(row.true_error)
@@ -399,8 +399,8 @@ def _cmd_soak(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_api(args: argparse.Namespace) -> int:
-    from server.bench_api import run_bench_api
-    from server.bench_report import write_json
+    from server.bench.api import run_bench_api
+    from server.bench.report import write_json
 
     doc = run_bench_api(
         preset=args.preset or "full",
@@ -422,7 +422,7 @@ def _cmd_bench_api(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from server import bench
+    from server.bench import pipeline as bench
 
     if args.what == "soak":
         return _cmd_soak(args)

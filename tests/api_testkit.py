@@ -17,8 +17,8 @@ from typing import Any
 from fastapi.testclient import TestClient
 
 from server.api.app import create_app
-from server.api.settings import Settings
-from server.bench_live import parse_sse  # the benchmark's SSE reader serves the tests too
+from server.bench.live import parse_sse  # the benchmark's SSE reader serves the tests too
+from server.services.settings import Settings
 from server.store import open_database
 from server.store import repository as repo
 

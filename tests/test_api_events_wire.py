@@ -8,7 +8,8 @@ import math
 
 from fastapi.sse import format_sse_event
 
-from server.api.events import JobEvent
+from server.api.routers.jobs import _sse
+from server.services.events import JobEvent
 
 
 def test_an_event_is_serialised_once_and_reads_back_as_its_data() -> None:
@@ -21,8 +22,9 @@ def test_an_event_is_serialised_once_and_reads_back_as_its_data() -> None:
         "note": "é",
     }
     ev = JobEvent(id=10, event="iteration", data=data)
-    assert ev.sse is ev.sse  # one object for every client: its data is encoded once
-    wire = format_sse_event(data_str=ev.sse.raw_data, event=ev.sse.event, id=ev.sse.id)
+    assert ev.wire_data is ev.wire_data  # one string for every client: encoded once
+    sse = _sse(ev)
+    wire = format_sse_event(data_str=sse.raw_data, event=sse.event, id=sse.id)
     lines = wire.decode().split("\n")
     assert "event: iteration" in lines and "id: 10" in lines
     (payload,) = [line.removeprefix("data: ") for line in lines if line.startswith("data: ")]

@@ -18,7 +18,7 @@ from api_testkit import (
     running_app,
 )
 
-from server.bench_soak import BAD_KINDS
+from server.bench.soak import BAD_KINDS
 from server.servo.safety import SafetyEnvelope
 
 OSCILLATING, LIMIT_CYCLE = BAD_KINDS["oscillating"], BAD_KINDS["limit-cycle"]  # issue 8's

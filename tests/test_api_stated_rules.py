@@ -17,7 +17,7 @@ from server.api import schemas
 from server.api.middleware import IDEMPOTENCY_KEY_PATTERN
 from server.api.segmentation_schema import SegmentationParamsIn
 from server.api.stated import INVISIBLE_CATEGORIES, NOTES_PATTERN, char_class, label_pattern
-from server.devices.sim.changes import Change
+from server.devices.sim.change_specs import Change
 
 
 def _accepts(validate: Any, value: Any) -> bool:

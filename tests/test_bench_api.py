@@ -6,7 +6,7 @@ between two baselines), the report's fields there."""
 
 from __future__ import annotations
 
-from server.bench_api import run_bench_api
+from server.bench.api import run_bench_api
 
 
 def test_bench_api_reports_latency_drops_and_loop_period() -> None:

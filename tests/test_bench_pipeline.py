@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from server.bench import bench_pipeline
+from server.bench.pipeline import bench_pipeline
 
 ROOT = Path(__file__).resolve().parents[1]
 

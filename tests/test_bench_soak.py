@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from server import bench_soak
-from server.bench_live import Followed
-from server.bench_soak import SoakRow, classify, event_store_mismatch, plan_rounds
+from server.bench import soak as bench_soak
+from server.bench.live import Followed
+from server.bench.soak import SoakRow, classify, event_store_mismatch, plan_rounds
 from server.cli import build_parser, main
 
 TOL_T_MM, TOL_R_DEG = 0.002, 0.02

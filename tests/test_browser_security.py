@@ -12,11 +12,12 @@ import pytest
 from api_testkit import Api, assert_problem, make_settings, running_app
 from pydantic import ValidationError
 
-from server.api import schemas, viser_guard
+from server.api import schemas
 from server.api.auth import COOKIE_NAME
 from server.api.browser import cross_origin_reason, own_origin
 from server.api.middleware import json_depth
-from server.api.scene import LiveScene
+from server.services import viser_guard
+from server.services.scene import LiveScene
 
 OWN = "http://testserver"
 

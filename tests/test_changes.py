@@ -10,7 +10,8 @@ from pydantic import ValidationError
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from server.devices.sim.changes import apply_changes, parse_changes
+from server.devices.sim.change_specs import parse_changes
+from server.devices.sim.changes import apply_changes
 from server.devices.sim.mesh_ops import MeshState, rigid_fit
 from server.devices.sim.rig import SimulatedRig
 from server.devices.sim.samples import (

@@ -10,16 +10,16 @@ import io
 import numpy as np
 from PIL import Image
 
-from server.api.aligned import (
+from server.devices.interfaces import Volume
+from server.geometry.transforms import apply_T, invert_T, pose_to_T
+from server.services.aligned import (
     T_fu_ref,
     aligned_plane,
     compare_png,
     difference_rgb,
     distance_map_png,
 )
-from server.api.slices import render_slice, slice_plane
-from server.devices.interfaces import Volume
-from server.geometry.transforms import apply_T, invert_T, pose_to_T
+from server.services.slices import render_slice, slice_plane
 
 SHAPE = (48, 40, 80)
 VOXEL_UM = (20.0, 20.0, 5.0)

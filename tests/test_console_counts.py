@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 from test_loop import TRIALS, KinematicRig, make_loop
 
-from server.servo.estimator import PoseEstimate
+from server.estimation.estimator import PoseEstimate
 
 KEPT, PCA = 600, 480
 

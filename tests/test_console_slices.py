@@ -149,8 +149,8 @@ def test_slice_cache_reads_a_volume_once_and_forgets_a_deleted_one() -> None:
 
     import numpy as np
 
-    from server.api.slices import SliceCache, render_slice
     from server.devices.interfaces import Volume
+    from server.services.slices import SliceCache, render_slice
 
     volume = Volume(
         np.random.default_rng(0).integers(0, 255, (20, 30, 40), dtype=np.uint8),

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from server.bench.demo import Trial, load_trials, run_demo, run_trial, trial_rig
 from server.cli import main
 from server.data import changed_trials
-from server.demo import Trial, load_trials, run_demo, run_trial, trial_rig
 from server.devices.sim.rig import CalibrationError
 
 TRIALS = {t.test: t for t in load_trials()}
@@ -166,7 +166,7 @@ def test_changed_mesh_file_trial_reports_the_physical_true_error(tmp_path, monke
     own PCA frame (0.33 mm / 7.4° for this cut; the demo reported 95 µm for 0.4 µm before)."""
     import open3d as o3d
 
-    import server.demo as demo
+    import server.bench.demo as demo
     from server.devices.sim.changes import apply_changes
     from server.devices.sim.samples import procedural_sample
     from server.geometry.transforms import pose_error

@@ -20,8 +20,8 @@ from api_testkit import prepare_reference
 from faults_kit import start_job, wait_for
 from served import served
 
-from server.api.metrics import Metrics
 from server.cli import build_parser
+from server.services.metrics import Metrics
 from server.store import open_database
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"

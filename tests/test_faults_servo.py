@@ -15,7 +15,7 @@ import pytest
 from api_testkit import prepare_reference
 from served import Served, served
 
-from server.bench_soak import BAD_KINDS
+from server.bench.soak import BAD_KINDS
 
 pytestmark = pytest.mark.faults
 

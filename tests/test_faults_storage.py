@@ -41,8 +41,8 @@ from faults_kit import (
 )
 from served import cli, served
 
-from server.api import job_records
 from server.api.routers import patients as patients_router
+from server.services import job_records
 from server.store import open_database
 from server.store import repository as repo
 from server.store import repository as repo_module

@@ -11,10 +11,10 @@ import numpy.typing as npt
 import pytest
 import synth  # tests/synth.py (pytest puts tests/ on the path)
 
+from server.estimation.fast import icp_fine
+from server.estimation.fast.icp_fine import LatticeTarget
+from server.estimation.icp import IcpParams, ReferenceModel, _reg, disagreement
 from server.geometry.transforms import make_T
-from server.servo import icp_fine
-from server.servo.icp import IcpParams, ReferenceModel, _reg, disagreement
-from server.servo.icp_fine import LatticeTarget
 
 pytestmark = pytest.mark.skipif(not icp_fine.available, reason="numba missing")
 

@@ -16,9 +16,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from server.demo import load_trials, trial_rig
+from server.bench.demo import load_trials, trial_rig
+from server.estimation.fast.icp_fine import LatticeTarget
 from server.geometry.transforms import pose_error, pose_to_T
-from server.servo.icp_fine import LatticeTarget
 from server.servo.loop import platform_plane_hint
 
 
@@ -92,8 +92,8 @@ def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
     residuals of a micrometre, wider (to the coarse rule at most) for a deformed sample's,
     whose 10 µm k fitted the part that moved least; the fast path's kernel reads the same k
     off its first matching as the full path's KD-tree does."""
-    from server.servo.icp import IcpParams, _run
-    from server.servo.icp_tukey import Tukey, tukey_rule
+    from server.estimation.icp import IcpParams, _run
+    from server.estimation.icp_tukey import Tukey, tukey_rule
 
     rng = np.random.default_rng(0)
     x, y = np.meshgrid(np.arange(60) * 0.02, np.arange(50) * 0.02, indexing="ij")

@@ -11,10 +11,10 @@ import numpy.typing as npt
 import pytest
 import synth  # tests/synth.py (pytest puts tests/ on the path)
 
+from server.estimation.icp import IcpParams, IcpResult, ReferenceModel, disagreement
+from server.estimation.icp_pose import refine_pose
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import invert_T
-from server.servo.icp import IcpParams, IcpResult, ReferenceModel, disagreement
-from server.servo.icp_pose import refine_pose
 
 MAX_UM, MAX_DEG = 0.3, 0.003
 
@@ -102,9 +102,9 @@ def test_the_fast_path_on_the_rigs_scans() -> None:
     """The simulated rig (quarter preset, ``rig`` realism: speckle, blur, vibration): the
     pose estimator's own warm starts, held and stepped, give the same poses on both paths."""
     from server.devices.sim.rig import SimulatedRig
-    from server.servo.estimator import PoseEstimator, make_reference
+    from server.estimation.estimator import PoseEstimator, make_reference
+    from server.estimation.segmentation import SegmentationParams
     from server.servo.loop import platform_plane_hint
-    from server.servo.segmentation import SegmentationParams
 
     rig = SimulatedRig(preset="quarter", sample="fly", seed=3, realism="rig")
     rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
@@ -143,7 +143,7 @@ def test_the_fast_path_on_the_rigs_scans() -> None:
 def test_the_pipeline_bench_reports_compute_per_pattern() -> None:
     """``bench pipeline``'s per-pattern figures: each pattern the fast strategy scans, its
     compute held and stepped against its own acquisition time; the cold estimate apart."""
-    from server.bench import bench_pipeline
+    from server.bench.pipeline import bench_pipeline
 
     doc = bench_pipeline(preset="half", method="pca+icp", runs=1)
     names = [p["pattern"] for p in doc["patterns"]]

@@ -12,11 +12,11 @@ import numpy.typing as npt
 import pytest
 import synth  # tests/synth.py (pytest puts tests/ on the path)
 
+from server.estimation import icp_normals
+from server.estimation.icp import IcpParams, ReferenceModel, SourceClouds, disagreement
+from server.estimation.icp_pose import refine_pose
+from server.estimation.icp_scale import ScaleFitParams, fit_similarity
 from server.geometry.transforms import make_T
-from server.servo import icp_normals
-from server.servo.icp import IcpParams, ReferenceModel, SourceClouds, disagreement
-from server.servo.icp_pose import refine_pose
-from server.servo.icp_scale import ScaleFitParams, fit_similarity
 
 pytestmark = pytest.mark.skipif(not icp_normals.available, reason="the grid path needs numba")
 
@@ -24,7 +24,7 @@ _OPEN3D = IcpParams(source_normals="open3d")
 
 
 def _open3d_cos(points_mm: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    from server.servo.icp import _cloud, _with_normals
+    from server.estimation.icp import _cloud, _with_normals
 
     pc = _with_normals(_cloud(points_mm, voxel_mm=0.0), _OPEN3D)
     return np.abs(np.asarray(pc.normals)[:, 2])
@@ -136,13 +136,13 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
     its match) that Open3D's criteria never stop; stopped once periodic (``_periodic``) it
     gives the 50th iteration's transform, not a neighbouring phase of the cycle."""
     from server.devices.sim.rig import SimulatedRig
-    from server.servo.estimator import PoseEstimator, make_reference
-    from server.servo.icp import _icp, _run
-    from server.servo.icp_fine import LatticeTarget
-    from server.servo.icp_pose import initialisations
-    from server.servo.icp_tukey import tukey_rule
+    from server.estimation.estimator import PoseEstimator, make_reference
+    from server.estimation.fast.icp_fine import LatticeTarget
+    from server.estimation.icp import _icp, _run
+    from server.estimation.icp_pose import initialisations
+    from server.estimation.icp_tukey import tukey_rule
+    from server.estimation.segmentation import SegmentationParams
     from server.servo.loop import platform_plane_hint
-    from server.servo.segmentation import SegmentationParams
 
     rig = SimulatedRig(preset="quarter", sample="fly", seed=3, realism="rig")
     rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])

@@ -15,8 +15,8 @@ from server.data import paper_trials
 from server.devices.interfaces import DeviceError, Volume
 from server.devices.sim.hexapod import SimulatedHexapod
 from server.devices.sim.rig import CalibrationError, default_T_oct_base
+from server.estimation.estimator import PoseEstimate, PoseQuality
 from server.geometry.transforms import invert_T, pose_error, pose_to_T
-from server.servo.estimator import PoseEstimate, PoseQuality
 from server.servo.loop import Reference, ServoLoop, ServoParams
 from server.servo.safety import SafetyEnvelope
 
@@ -197,7 +197,7 @@ def test_a_verdict_on_a_sample_flagged_changed_says_so() -> None:
     """Issue 9: a sample the estimate flags as changed (here: 16 % of the reference's surface
     not found again, a size read 3 % smaller) converges with the change in its reason; an
     unchanged one's reason has none of it."""
-    from server.servo.estimator import change_words
+    from server.estimation.estimator import change_words
 
     class ChangedRig(KinematicRig):
         def estimate(self, volume, **kw):

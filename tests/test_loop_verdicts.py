@@ -2,7 +2,7 @@
 point 3), on the kinematic rig: an estimate that matched nothing is a failed scan (no move,
 taken again, the job failed in words after a few in a row), never a pose; near the goal and
 at the field of view's border near the reference a scan must match to be used. The match
-figures themselves are the estimator's (``server.servo.verify``): here a double sets them."""
+figures themselves are the estimator's (``server.estimation.verify``): here a double sets them."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from server.servo.estimator import PoseEstimate
+from server.estimation.estimator import PoseEstimate
 from server.servo.loop import ServoLoop
 from tests.test_loop import TRIALS, KinematicRig, make_loop
 from tests.test_strategy import QUIET, PatternKinematicRig

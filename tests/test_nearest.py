@@ -9,10 +9,10 @@ import pytest
 import synth  # tests/synth.py (pytest puts tests/ on the path)
 from scipy.spatial import cKDTree
 
-from server.servo import nearest
-from server.servo.icp import ReferenceModel, SourceClouds
-from server.servo.icp_scale import ScaleFitParams, fit_similarity
-from server.servo.nearest import CellIndex
+from server.estimation.fast import nearest
+from server.estimation.fast.nearest import CellIndex
+from server.estimation.icp import ReferenceModel, SourceClouds
+from server.estimation.icp_scale import ScaleFitParams, fit_similarity
 
 pytestmark = pytest.mark.skipif(not nearest.available, reason="numba missing")
 
@@ -69,7 +69,7 @@ def test_the_scale_fit_through_it_is_unchanged() -> None:
 
 
 def test_the_matched_fraction_is_the_kd_trees() -> None:
-    from server.servo.icp_scale import matched_fraction
+    from server.estimation.icp_scale import matched_fraction
 
     rng = np.random.default_rng(3)
     ref = ReferenceModel(synth.blob_cloud())

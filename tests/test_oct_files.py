@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from server.devices.files.octfile import INTENSITY_NAME
+from server.devices.files.omezarr import write_volume
 from server.devices.files.readers import (
     DEFAULT_DB_WINDOW,
     counts_to_db,
@@ -23,7 +24,6 @@ from server.devices.files.readers import (
     write_oct_file,
 )
 from server.devices.interfaces import DeviceError, Volume
-from server.store.volumes import write_volume
 
 NX, NY, NZ = 6, 4, 10
 PITCH_MM = (0.02, 0.025, 0.00346)  # x, y, z

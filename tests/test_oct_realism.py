@@ -318,7 +318,7 @@ def test_the_true_pose_follows_the_drift() -> None:
 
 
 def test_static_noise_bench_reports_both_methods() -> None:
-    from server.bench import bench_static_noise
+    from server.bench.pipeline import bench_static_noise
 
     out = bench_static_noise(preset="quarter", volumes=3, realism="ideal")
     assert out["realism"] == "ideal"

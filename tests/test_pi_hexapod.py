@@ -19,10 +19,10 @@ from server.devices.pi.emulator import GcsEmulator
 from server.devices.pi.hexapod import PiDeviceError, PiFaultError, PiHexapod, PiLimitError
 from server.devices.sim.hexapod import SF3000_BS, HexapodProfile, SimulatedHexapod
 from server.devices.sim.rig import SimulatedRig
+from server.estimation.segmentation import SegmentationParams
 from server.geometry.hexapod_pose import T_from_q
 from server.geometry.transforms import pose_error, theta_u
 from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 from server.servo.session import build_reference
 
 FAST = 0.02  # emulator time scale: a 10 mm move takes 20 ms instead of 1 s

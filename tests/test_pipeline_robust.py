@@ -10,18 +10,18 @@ import math
 import numpy as np
 import pytest
 
-from server.api.comparison import change_map
 from server.devices.presets import PRESETS
 from server.devices.sim.changes import apply_changes
 from server.devices.sim.rig import SimulatedRig
 from server.devices.sim.samples import procedural_sample, visible_surface_points
+from server.estimation.estimator import PoseEstimator, change_words
+from server.estimation.icp import IcpParams, ReferenceModel
+from server.estimation.icp_pose import refine_pose
+from server.estimation.segmentation import SegmentationParams, detect_surface
+from server.estimation.surface import extract_surface, noise_floor, noise_threshold
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import invert_T, make_T
-from server.servo.estimator import PoseEstimator, change_words
-from server.servo.icp import IcpParams, ReferenceModel
-from server.servo.icp_pose import refine_pose
-from server.servo.segmentation import SegmentationParams, detect_surface
-from server.servo.surface import extract_surface, noise_floor, noise_threshold
+from server.services.comparison import change_map
 from tests import synth
 
 HALF = PRESETS["half"].voxel_size_um
@@ -280,7 +280,7 @@ def test_change_map_shows_what_changed_after_the_fit(
 def test_iteration_records_carry_the_registration_into_the_trace() -> None:
     """The loop copies the estimate's registration figures into its record; the trace row
     keeps what is not a column in ``extra``."""
-    from server.servo.estimator import PoseQuality
+    from server.estimation.estimator import PoseQuality
     from server.servo.loop import IterationRecord
     from server.store.jobs import trace_values
 
@@ -359,12 +359,12 @@ def test_a_first_estimate_of_a_cut_fly_is_found_by_global_registration() -> None
     first estimate (no previous one): its PCA frame comes out ~160° and ~0.6 mm off, which
     no sign flip and no coarse scale corrects (fitness 0.58 without the fallback); the
     global start (FPFH + RANSAC) finds it."""
+    from server.bench.demo import Trial
     from server.data import changed_trials
-    from server.demo import Trial
     from server.devices.sim.rig import CalibrationError, SimulatedRig
     from server.devices.sim.samples import procedural_sample
+    from server.estimation.estimator import make_reference
     from server.geometry.transforms import pose_error
-    from server.servo.estimator import make_reference
     from server.servo.loop import platform_plane_hint
 
     trial = Trial.model_validate(next(t for t in changed_trials() if t["test"] == 6))

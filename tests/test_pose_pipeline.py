@@ -15,19 +15,19 @@ import synth  # tests/synth.py (pytest puts tests/ on the path)
 from scipy.spatial.transform import Rotation
 
 from server.devices.presets import PRESETS
-from server.geometry.pca import pca_frame
-from server.geometry.transforms import apply_T, invert_T, make_T
-from server.servo.estimator import PoseEstimator, make_reference
-from server.servo.icp import IcpParams, ReferenceModel, register
-from server.servo.icp_pose import initialisations, refine_pose
-from server.servo.segmentation import (
+from server.estimation.estimator import PoseEstimator, make_reference
+from server.estimation.icp import IcpParams, ReferenceModel, register
+from server.estimation.icp_pose import initialisations, refine_pose
+from server.estimation.segmentation import (
     Plane,
     SegmentationParams,
     binary_opening,
     median_filter,
     segment,
 )
-from server.servo.surface import extract_surface
+from server.estimation.surface import extract_surface
+from server.geometry.pca import pca_frame
+from server.geometry.transforms import apply_T, invert_T, make_T
 
 # The synthetic volumes (tests/synth.py) have a bulk onset and no surface peak: the
 # threshold crossing is their depth (the default, "peak", suits a reflecting surface).

@@ -73,9 +73,9 @@ def test_the_simulator_refuses_a_region_off_its_grid_saying_what_it_takes() -> N
 
 
 def test_the_pose_from_a_window_is_the_pose_from_the_full_scan_in_the_oct_frame() -> None:
-    from server.servo.estimator import PoseEstimator, make_reference
+    from server.estimation.estimator import PoseEstimator, make_reference
+    from server.estimation.segmentation import SegmentationParams
     from server.servo.loop import platform_plane_hint
-    from server.servo.segmentation import SegmentationParams
 
     rig = SimulatedRig(preset="half", realism="rig", seed=4, rig_realism=STILL, sample="fly")
     hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
@@ -214,7 +214,7 @@ def test_no_window_where_it_would_not_pay_or_the_scanner_takes_none() -> None:
 # -- the loop on the simulated rig ------------------------------------------------------------
 def reposition(fast_params, *, test: int = 4):
     """A paper trial's placement at the half preset, ``rig`` realism, fast, pca+icp."""
-    from server.demo import load_trials, trial_rig
+    from server.bench.demo import load_trials, trial_rig
     from server.geometry.transforms import pose_error
     from server.servo.loop import ServoParams
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from server.demo import load_trials
+from server.bench.demo import load_trials
 from server.devices.clock import SimulatedClock
 from server.devices.files.readers import read_volume, write_oct_file
 from server.devices.files.recorder import RecordingScanner
@@ -21,8 +21,8 @@ from server.devices.interfaces import DeviceError, OctScanner, Volume
 from server.devices.presets import PRESETS
 from server.devices.sim.oct_model import TELESTO_II
 from server.devices.sim.rig import SimulatedRig
+from server.estimation.segmentation import SegmentationParams
 from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 from server.servo.session import build_reference
 
 

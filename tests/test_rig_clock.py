@@ -18,15 +18,15 @@ from api_testkit import (
     running_app,
 )
 
-from server.demo import load_trials, run_demo, run_trial
+from server.bench.demo import load_trials, run_demo, run_trial
 from server.devices.clock import SimulatedClock, WallClock, rig_clock_of
 from server.devices.interfaces import HexapodLimitError, RigClock
 from server.devices.presets import PRESETS
 from server.devices.sim.hexapod import SF3000_BS, SimulatedHexapod
 from server.devices.sim.oct import TELESTO_II, SimulatedOct
 from server.devices.sim.rig import CalibrationError, SimulatedRig
+from server.estimation.segmentation import SegmentationParams
 from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 from server.servo.session import build_reference
 
 LINE_S = 1.0 / 76_000.0  # one A-scan period of the Telesto-II

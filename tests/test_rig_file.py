@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import tomli_w
 
-from server.api.settings import Settings
 from server.rigs import (
     RigConfig,
     RigFileError,
@@ -22,6 +21,7 @@ from server.rigs import (
     sim_rig_config,
 )
 from server.rigs.config import rigid_transform_problem
+from server.services.settings import Settings
 from server.servo.safety import SafetyEnvelope
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"

@@ -7,10 +7,10 @@ import dataclasses
 
 import numpy as np
 
-from server.bench import bench_static_noise
+from server.bench.pipeline import bench_static_noise
 from server.devices.sim.rig import CalibrationError, SimulatedRig
+from server.estimation.segmentation import SegmentationParams, detect_surface, segment
 from server.servo.loop import platform_plane_hint
-from server.servo.segmentation import SegmentationParams, detect_surface, segment
 
 POSE = [4.0, 4.5, 1.0, 5.0, -3.0, 10.0]  # the paper's first trial's: the fly's wings face up
 

@@ -133,9 +133,9 @@ def test_degraded_fly_moves_the_pca_frame_the_pipeline_sees() -> None:
     antennae alone moves the PCA frame ~2 µm / 0.2–0.4° (the pipeline filters them); the
     degraded fly's loss moves it ~125 µm / 9° (measured), with the same true frame."""
     from server.devices.sim.rig import SimulatedRig
+    from server.estimation.segmentation import SegmentationParams
     from server.geometry.transforms import pose_error
     from server.servo.loop import platform_plane_hint
-    from server.servo.segmentation import SegmentationParams
     from server.servo.session import build_reference
 
     rig = SimulatedRig(preset="quarter", sample="fly", seed=4)

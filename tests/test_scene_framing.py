@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.api.scene import LiveScene
+from server.services.scene import LiveScene
 
 
 def test_the_camera_looks_at_the_fov_then_at_the_reference_cloud() -> None:

@@ -23,10 +23,10 @@ from api_testkit import (
 )
 from served import ROOT, served
 
-from server.api.settings import Settings
 from server.cli import _serve_settings, build_parser
 from server.geometry.transforms import pose_error
 from server.rigs import sim_rig_config
+from server.services.settings import Settings
 
 #: The console's reposition form sends these fields, filled in from the API's defaults
 #: (web/js/actions.js REPOSITION_FIELDS), with its first strategy option, ``fast``.

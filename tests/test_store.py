@@ -17,6 +17,8 @@ import zarr
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
+from server.core.files import atomic_write_dir, atomic_writer, sha256_tree, verify
+from server.devices.files.omezarr import read_attrs, read_volume, write_volume
 from server.devices.interfaces import Volume
 from server.store import (
     Base,
@@ -31,9 +33,7 @@ from server.store import (
 from server.store import repository as repo
 from server.store.clouds import read_ply, write_ply
 from server.store.db import Database, current_revision, head_revision, mark_interrupted_jobs
-from server.store.files import atomic_write_dir, atomic_writer, sha256_tree, verify
 from server.store.models import ApiToken, AuditEvent, ServoJob
-from server.store.volumes import read_attrs, read_volume, write_volume
 
 VOXEL_UM = (20.0, 25.0, 3.46)
 

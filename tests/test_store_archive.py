@@ -15,11 +15,11 @@ import zarr
 from conftest import S3Server, s3_unavailable
 from test_store import VOXEL_UM, _biopsy, _volume
 
+from server.core.files import sha256_tree
 from server.store import StoreIntegrityError, open_database
 from server.store import repository as repo
 from server.store.archive import MANIFEST_NAME, Archive, attach
 from server.store.db import Database
-from server.store.files import sha256_tree
 
 
 @pytest.fixture(params=["s3", "folder"])

@@ -275,7 +275,7 @@ def test_simulated_patterns_take_their_a_scans_time_and_keep_the_session() -> No
 
 # -- the simulator: samples put back partly outside the field of view -------------------------
 def test_samples_put_back_partly_outside_the_view_are_brought_in_by_fast_only() -> None:
-    from server.demo import load_trials, run_trial
+    from server.bench.demo import load_trials, run_trial
 
     trials = {t.test: t for t in load_trials(builtin="offset")}
     assert len(trials) == 6

@@ -13,23 +13,19 @@ import numpy as np
 import pytest
 
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.servo import (
-    platform_plane,
-    segmentation,
-    segmentation_fast,
-    surface,
-    surface_fast,
-    surface_onset,
-)
-from server.servo.loop import platform_plane_hint
-from server.servo.segmentation import (
+from server.estimation import implementation, platform_plane, segmentation, surface
+from server.estimation.fast import onset as surface_onset
+from server.estimation.fast import segmentation as segmentation_fast
+from server.estimation.fast import surface as surface_fast
+from server.estimation.segmentation import (
     Segmentation,
     SegmentationParams,
     detect_surface,
     median_filter,
     segment,
 )
-from server.servo.surface import SurfaceMap, extract_surface
+from server.estimation.surface import SurfaceMap, extract_surface
+from server.servo.loop import platform_plane_hint
 
 pytestmark = pytest.mark.skipif(not surface_fast.available, reason="numba is not installed")
 
@@ -228,20 +224,20 @@ class _plain_segmentation:
     """Within it, the segmentation's plain implementation."""
 
     def __enter__(self) -> None:
-        self.old = segmentation.DEFAULT_IMPLEMENTATION
-        segmentation.DEFAULT_IMPLEMENTATION = "plain"
+        self.old = implementation.SEGMENTATION
+        implementation.SEGMENTATION = "plain"
 
     def __exit__(self, *exc: object) -> None:
-        segmentation.DEFAULT_IMPLEMENTATION = self.old
+        implementation.SEGMENTATION = self.old
 
 
 def _segment(surface_map: SurfaceMap, impl: str, **kw: Any) -> Segmentation:
-    old = segmentation.DEFAULT_IMPLEMENTATION
-    segmentation.DEFAULT_IMPLEMENTATION = impl  # type: ignore[assignment]
+    old = implementation.SEGMENTATION
+    implementation.SEGMENTATION = impl  # type: ignore[assignment]
     try:
         return segment(surface_map, **kw)
     finally:
-        segmentation.DEFAULT_IMPLEMENTATION = old
+        implementation.SEGMENTATION = old
 
 
 @pytest.mark.parametrize(
@@ -421,7 +417,7 @@ def test_the_pipeline_kernels_warm_up_in_the_background(caplog: pytest.LogCaptur
     the first acquisition needs them, and says so in its log."""
     import logging
 
-    from server.servo import kernels
+    from server.estimation import kernels
 
     with caplog.at_level(logging.INFO, logger="octservo.servo"):
         thread = kernels.warm_up_in_background()

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from server.demo import FALSE_SUCCESS_FACTOR, Trial, load_trials, trial_rig
+from server.bench.demo import FALSE_SUCCESS_FACTOR, Trial, load_trials, trial_rig
 from server.geometry.transforms import pose_error
 from server.servo.loop import ServoParams, platform_plane_hint
 from server.servo.params import Method

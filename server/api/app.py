@@ -28,12 +28,8 @@ from server.api.browser import SameOriginMiddleware, SecurityHeadersMiddleware
 from server.api.connections import ConnectionLimits, fd_limit
 from server.api.console import install_console
 from server.api.deps import AppContext, refuse_repeated_query
-from server.api.devices import MeshLibrary, Rig, connect_rig
-from server.api.events import Broadcaster
 from server.api.inflight import InFlightLimitMiddleware
 from server.api.job_reads import HeldJobReads
-from server.api.jobs import JobRunner
-from server.api.metrics import Metrics
 from server.api.middleware import (
     BodyLimitMiddleware,
     HeaderLimitMiddleware,
@@ -52,15 +48,19 @@ from server.api.routers import (
     sim,
     system,
 )
-from server.api.scene import LiveScene
-from server.api.scene_seed import show_newest_reference
-from server.api.settings import VERSION, Settings
 from server.api.storage_faults import install_storage_fault_handlers
+from server.core.files import atomic_write_bytes
+from server.services.events import Broadcaster
+from server.services.meshes import MeshLibrary, Rig, connect_rig
+from server.services.metrics import Metrics
+from server.services.runner import JobRunner
+from server.services.scene import LiveScene
+from server.services.scene_seed import show_newest_reference
+from server.services.settings import VERSION, Settings
 from server.store import repository as repo
 from server.store.archive import attach as attach_archive
 from server.store.archive import open_archive
 from server.store.db import Database, mark_interrupted_jobs, open_database
-from server.store.files import atomic_write_bytes
 from server.store.lease import Holder, RigLease, acquire_rig_lease
 from server.store.models import TokenRole
 from server.store.pending import forget_pending_end, pending_ends, replay_pending_audits

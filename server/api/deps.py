@@ -20,15 +20,15 @@ from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
 from server.api.auth import Principal, TokenCache, Viewer
-from server.api.devices import MeshLibrary, Rig
-from server.api.events import Broadcaster
-from server.api.jobs import JobRunner
-from server.api.metrics import Metrics
 from server.api.problems import FieldError, ProblemError, not_found
-from server.api.scene import LiveScene
 from server.api.schemas import MAX_ID
-from server.api.settings import Settings
-from server.servo.segmentation import SegmentationParams
+from server.estimation.segmentation import SegmentationParams
+from server.services.events import Broadcaster
+from server.services.meshes import MeshLibrary, Rig
+from server.services.metrics import Metrics
+from server.services.runner import JobRunner
+from server.services.scene import LiveScene
+from server.services.settings import Settings
 from server.store import repository as repo
 from server.store.db import Database
 from server.store.faults import WHAT_TO_DO

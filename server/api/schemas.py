@@ -34,7 +34,7 @@ from server.api.stated import (
     StatedPattern,
     label_pattern,
 )
-from server.devices.sim.changes import Change
+from server.devices.sim.change_specs import Change
 from server.servo.law import AdaptiveGain
 from server.servo.loop import ServoParams
 from server.store.models import BiopsyRole, JobState, TokenRole

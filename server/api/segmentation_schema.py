@@ -21,7 +21,7 @@ from pydantic import (
 )
 
 from server.api.stated import Resolution
-from server.servo.segmentation import SegmentationParams
+from server.estimation.segmentation import SegmentationParams
 
 
 def resolution(floor: float) -> Resolution:

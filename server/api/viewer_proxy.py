@@ -30,7 +30,7 @@ from websockets.typing import Subprotocol
 from server.api.auth import Viewer, authenticate, role_rank
 from server.api.browser import VIEWER_CSP, origin_of, own_origin
 from server.api.problems import ProblemError
-from server.api.scene import LiveScene
+from server.services.scene import LiveScene
 from server.store.models import TokenRole
 
 log = logging.getLogger("octservo.api")

@@ -63,6 +63,7 @@ def _fail(message: str) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from server.calibration.procedure import CalibrationFailed, run_calibration
     from server.calibration.rig_file import write_calibration
+    from server.estimation.segmentation import SegmentationParams
     from server.rigs import (
         RigConnectError,
         RigFileError,
@@ -70,7 +71,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         load_rig_file,
         sim_rig_config,
     )
-    from server.servo.segmentation import SegmentationParams
 
     if args.rig is not None:
         given = [f"--{k}" for k in ("preset", "realism", "sample") if getattr(args, k)]

@@ -45,10 +45,10 @@ from server.calibration.hand_eye import (
 from server.calibration.result import CalibrationMotion, CalibrationResult
 from server.devices.clock import rig_clock_of
 from server.devices.interfaces import DeviceError, Volume
+from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
+from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import FloatArray, invert_T, theta_u
-from server.servo.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
 from server.servo.loop import platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 
 if TYPE_CHECKING:
     from server.rigs.rig import Rig

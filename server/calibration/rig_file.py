@@ -2,7 +2,7 @@
 
 ``tomlkit`` keeps everything else of the file as the lab wrote it (comments, order, layout);
 the table itself is replaced key by key, so a comment on a key that stays is kept too. The new
-file is written beside the old one and renamed over it (``server.store.files``), so a crash
+file is written beside the old one and renamed over it (``server.core.files``), so a crash
 leaves the old file or the new one, never half of either. The result is checked against the
 rig file's own schema before anything is written.
 """
@@ -18,7 +18,7 @@ import tomlkit
 from tomlkit.items import Table
 
 from server.calibration.result import CalibrationResult
-from server.store.files import atomic_write_bytes
+from server.core.files import atomic_write_bytes
 
 #: Keys of ``[calibration]`` this writer owns (the rig file's schema: server.rigs.config).
 CALIBRATION_KEYS = (

@@ -39,8 +39,8 @@ from pydantic import (
 )
 
 from server.devices.sim.realism import Realism
+from server.estimation.segmentation import SegmentationParams
 from server.servo.safety import SafetyEnvelope
-from server.servo.segmentation import SegmentationParams
 
 __all__ = [
     "CalibrationConfig",

@@ -34,9 +34,10 @@ from server.devices.interfaces import (
     takes_regions,
 )
 from server.devices.presets import ScanPreset
+from server.estimation.estimator import PoseEstimate, PoseEstimator, change_words
+from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray, apply_T, pose_error
 from server.servo.convergence import remedy
-from server.servo.estimator import PoseEstimate, PoseEstimator, change_words
 from server.servo.law import (
     ConvergenceTracker,
     camera_twist_from_sample_twist,
@@ -47,7 +48,6 @@ from server.servo.law import (
 from server.servo.params import JobState, Method, ServoParams
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
 from server.servo.strategy import FastPlan, ascans
-from server.servo.verify import border_words, scan_problem
 
 __all__ = [
     "IterationRecord",

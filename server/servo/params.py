@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from server.estimation.verify import VerifyParams
 from server.servo.law import (
     AdaptiveGain,
     Gain,
@@ -16,7 +17,6 @@ from server.servo.law import (
 )
 from server.servo.safety import SafetyEnvelope
 from server.servo.strategy import FastParams, Strategy
-from server.servo.verify import VerifyParams
 
 __all__ = ["JobState", "Method", "ServoParams"]
 

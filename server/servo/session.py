@@ -15,10 +15,10 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.interfaces import Hexapod, OctScanner, Volume
+from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
+from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import FloatArray
-from server.servo.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
 from server.servo.loop import Method, Reference, platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,8 +43,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from server.core.files import atomic_write_dir, sha256_file
 from server.store.errors import StoreIntegrityError
-from server.store.files import atomic_write_dir, sha256_file
 
 log = logging.getLogger("octservo.store")
 

@@ -10,7 +10,7 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from server.store.jsonable import to_jsonable
+from server.core.jsonable import to_jsonable
 from server.store.models import AuditEvent, utcnow
 
 MAX_PAGE = 1000

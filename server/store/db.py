@@ -38,8 +38,8 @@ from sqlalchemy import orm
 from sqlalchemy.orm import Session
 from sqlalchemy.pool import StaticPool
 
+from server.core.files import PRIVATE_FILE, create_private, private_mkdir
 from server.store.audit import add_audit, commit
-from server.store.files import PRIVATE_FILE, create_private, private_mkdir
 from server.store.models import JobState, ServoJob, utcnow
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"

@@ -2,6 +2,18 @@
 
 from __future__ import annotations
 
+from server.core.files import StoreIntegrityError
+
+__all__ = [
+    "ConflictError",
+    "FilesNotHereError",
+    "ImmutableBiopsyError",
+    "JobStateError",
+    "NotFoundError",
+    "StoreError",
+    "StoreIntegrityError",
+]
+
 
 class StoreError(Exception):
     """Base of the store's own errors."""
@@ -21,10 +33,6 @@ class JobStateError(ConflictError):
 
 class ImmutableBiopsyError(StoreError, RuntimeError):
     """Something tried to change a stored biopsy; biopsies are never overwritten."""
-
-
-class StoreIntegrityError(StoreError, RuntimeError):
-    """A stored file is missing or no longer matches the SHA-256 recorded for it."""
 
 
 class FilesNotHereError(StoreIntegrityError):

@@ -12,9 +12,9 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.jsonable import float_list, to_jsonable
 from server.store.audit import add_audit, commit, insert_audited, page
 from server.store.errors import ConflictError, JobStateError, NotFoundError
-from server.store.jsonable import float_list, to_jsonable
 from server.store.models import (
     DEFAULT_RIG_ID,
     Biopsy,

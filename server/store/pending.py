@@ -28,9 +28,9 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from server.core.files import atomic_write_bytes
+from server.core.jsonable import to_jsonable
 from server.store.audit import add_audit, commit
-from server.store.files import atomic_write_bytes
-from server.store.jsonable import to_jsonable
 from server.store.models import AuditEvent, utcnow
 
 log = logging.getLogger("octservo.store")

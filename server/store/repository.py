@@ -24,12 +24,14 @@ import sqlalchemy as sa
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.files import remove_path, verify
+from server.core.jsonable import float_list, to_jsonable
+from server.devices.files.omezarr import read_volume, write_volume
 from server.devices.interfaces import Volume
 from server.store.archive import archive_for
 from server.store.audit import add_audit, audit, commit, insert_audited, list_audit, page
 from server.store.clouds import PointCloud, read_ply, write_ply
 from server.store.errors import ConflictError, FilesNotHereError
-from server.store.files import remove_path, verify
 from server.store.jobs import (
     append_trace,
     create_job,
@@ -38,7 +40,6 @@ from server.store.jobs import (
     list_jobs,
     update_job_state,
 )
-from server.store.jsonable import float_list, to_jsonable
 from server.store.models import (
     DEFAULT_RIG_ID,
     Biopsy,
@@ -57,7 +58,6 @@ from server.store.tokens import (
     new_token_secret,
     revoke_token,
 )
-from server.store.volumes import read_volume, write_volume
 
 # The API imports everything from here; jobs, tokens and audit live in their own modules.
 __all__ = [

@@ -24,8 +24,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TypeVar
 
+from server.core.files import create_private, private_mkdir
 from server.store.faults import NO_SPACE, storage_fault
-from server.store.files import create_private, private_mkdir
 
 log = logging.getLogger("octservo.store")
 

@@ -17,12 +17,6 @@ from starlette.concurrency import iterate_in_threadpool
 
 from server.api import schemas
 from server.api.auth import Admin, Operator, Viewer
-from server.api.comparison import (
-    CloudComparison,
-    colour_scale_mm,
-    compare_clouds,
-    distance_colors,
-)
 from server.api.deps import (
     AppContext,
     Bulk,
@@ -38,8 +32,6 @@ from server.api.deps import (
     require_acquisition_space,
     sample_segmentation,
 )
-from server.api.devices import RigBusyError
-from server.api.job_records import device_settings
 from server.api.openapi_doc import BINARY, binary_content, negotiated_media_type
 from server.api.problems import (
     FieldError,
@@ -50,11 +42,19 @@ from server.api.problems import (
 )
 from server.api.routers.robot import limit_warning
 from server.api.segmentation_schema import SegmentationParamsIn
-from server.api.slices import SliceAxis, SliceCache
 from server.devices.interfaces import DeviceError
+from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import T_to_pose
+from server.services.comparison import (
+    CloudComparison,
+    colour_scale_mm,
+    compare_clouds,
+    distance_colors,
+)
+from server.services.job_records import device_settings
+from server.services.meshes import RigBusyError
+from server.services.slices import SliceAxis, SliceCache
 from server.servo.loop import ServoParams, platform_plane_hint
-from server.servo.segmentation import SegmentationParams
 from server.servo.session import (
     ReferenceAcquisition,
     acquire_reference,

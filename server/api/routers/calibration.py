@@ -21,8 +21,8 @@ from pydantic import BaseModel, Field, StrictBool
 from server.api import schemas
 from server.api.auth import Admin
 from server.api.deps import Ctx
-from server.api.devices import RigBusyError
 from server.api.problems import conflict, not_found, openapi_problem_responses
+from server.services.meshes import RigBusyError
 from server.store import repository as repo
 
 log = logging.getLogger("octservo.api")
@@ -158,7 +158,7 @@ def _work(ctx: Any, runs: _Runs, body: CalibrationRequest) -> None:
     """The worker: calibrate (the rig is claimed by the request), adopt, write, release."""
     from server.calibration.procedure import CalibrationFailed, run_calibration
     from server.calibration.rig_file import write_calibration
-    from server.servo.segmentation import SegmentationParams
+    from server.estimation.segmentation import SegmentationParams
 
     rig = ctx.rig
     applied = written = False

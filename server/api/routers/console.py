@@ -17,9 +17,7 @@ from pydantic import Field
 from starlette.concurrency import run_in_threadpool
 
 from server.api import schemas
-from server.api.aligned import CompareView, T_fu_ref, compare_png, distance_map_png
 from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
-from server.api.comparison import colour_scale_mm, distance_colors
 from server.api.deps import Ctx, DbSession, Id, WholeText, load_biopsy
 from server.api.openapi_doc import binary_content, negotiated_media_type
 from server.api.problems import FieldError, ProblemError, openapi_problem_responses
@@ -30,10 +28,12 @@ from server.api.routers.biopsies import (
     compare_rows,
     followup_rows,
 )
-from server.api.scene import LiveScene, downsample
-from server.api.slices import SliceAxis
+from server.devices.files.omezarr import DATASET_PATH
+from server.services.aligned import CompareView, T_fu_ref, compare_png, distance_map_png
+from server.services.comparison import colour_scale_mm, distance_colors
+from server.services.scene import LiveScene, downsample
+from server.services.slices import SliceAxis
 from server.store import repository as repo
-from server.store.volumes import DATASET_PATH
 
 router = APIRouter(
     prefix="/api/v1", tags=["console"], responses=openapi_problem_responses(401, 403, 422)

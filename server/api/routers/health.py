@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import Ctx
-from server.api.settings import VERSION
+from server.services.settings import VERSION
 from server.store.archive import archive_for
 from server.store.health import database_problem, store_problem
 

@@ -29,11 +29,11 @@ from server.api.deps import (
     require_acquisition_space,
     sample_segmentation,
 )
-from server.api.devices import RigBusyError
-from server.api.events import read_stored_events
-from server.api.jobs import StartCancelled, on_stop_lane
 from server.api.openapi_doc import text_content
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
+from server.services.events import JobEvent, read_stored_events
+from server.services.meshes import RigBusyError
+from server.services.runner import StartCancelled, on_stop_lane
 from server.servo.session import build_reference
 from server.store import repository as repo
 from server.store.models import BiopsyRole, JobState, ServoJob
@@ -338,7 +338,7 @@ async def stream_job_events(
             return
         sent = after
         for ev in stored:
-            yield ev.sse
+            yield _sse(ev)
             sent = ev.id
             if ev.terminal:
                 return
@@ -348,7 +348,7 @@ async def stream_job_events(
             ev = await sub.queue.get()
             if ev.id <= sent:
                 continue
-            yield ev.sse
+            yield _sse(ev)
             sent = ev.id
             if ev.terminal or sub.overflowed:
                 return
@@ -398,3 +398,8 @@ async def stop_job(job_id: Id, ctx: Ctx, user: LimsNow) -> schemas.Job:
             )
 
     return job_out(await run_in_threadpool(end_in_store))
+
+
+def _sse(event: JobEvent) -> ServerSentEvent:
+    """A job's event on the wire (its data serialised once, for every stream)."""
+    return ServerSentEvent(id=str(event.id), event=event.event, raw_data=event.wire_data)

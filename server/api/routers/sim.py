@@ -11,7 +11,6 @@ from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 from server.api import schemas
 from server.api.auth import Operator, Viewer
 from server.api.deps import Ctx
-from server.api.devices import MESH_KINDS, RigBusyError
 from server.api.problems import (
     ProblemError,
     conflict,
@@ -22,6 +21,7 @@ from server.api.problems import (
 from server.devices.sim.rig import SimulatedRig
 from server.devices.sim.samples import SampleMeshError, SampleModel, visible_margin_mm
 from server.geometry.transforms import T_to_pose, pose_to_T
+from server.services.meshes import MESH_KINDS, RigBusyError
 from server.store import repository as repo
 
 MESH_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"

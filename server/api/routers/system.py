@@ -16,10 +16,10 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from server.api import schemas
 from server.api.auth import COOKIE_NAME, Viewer
 from server.api.deps import Ctx
-from server.api.metrics import CONTENT_TYPE
 from server.api.openapi_doc import text_content
 from server.api.problems import ProblemError, openapi_problem_responses
-from server.api.settings import VERSION
+from server.services.metrics import CONTENT_TYPE
+from server.services.settings import VERSION
 from server.store import repository as repo
 
 #: The console's static files (the repository's ``web/`` folder).

@@ -36,9 +36,9 @@ from xml.etree import ElementTree as ET
 import numpy as np
 import numpy.typing as npt
 
+from server.core.files import atomic_writer
+from server.core.jsonable import to_jsonable
 from server.devices.interfaces import DeviceError, Volume
-from server.store.files import atomic_writer
-from server.store.jsonable import to_jsonable
 
 #: dB mapped to count 0 and to the dtype's largest count.
 DEFAULT_DB_WINDOW: tuple[float, float] = (0.0, 70.0)

@@ -11,7 +11,7 @@ Formats (``read_volume`` dispatches on the path):
 - ``.nrrd``/``.nhdr`` (pynrrd, the ``files`` extra): axes in file order (fastest first) are
   x, y, z; spacings from ``space directions`` (axis-aligned only) or ``spacings``, in
   ``space units`` (mm when absent, the NRRD/3D Slicer convention; µm accepted).
-- an OME-Zarr folder written by octservo's store (``server.store.volumes``).
+- an OME-Zarr folder written by octservo's store (``server.devices.files.omezarr``).
 
 uint8/uint16 arrays are taken as counts; float arrays (npy, NRRD) as dB through the same
 window as ``.oct`` files. Every failure is a ``DeviceError`` that names the file, says what
@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from server.devices.files import omezarr as zarr_store
 from server.devices.files.octfile import (
     DEFAULT_DB_WINDOW,
     counts_to_db,
@@ -37,7 +38,6 @@ from server.devices.files.octfile import (
     write_oct_file,
 )
 from server.devices.interfaces import DeviceError, Volume
-from server.store import volumes as zarr_store
 
 __all__ = [
     "DEFAULT_DB_WINDOW",

@@ -13,15 +13,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy import ndimage, special
 
-if TYPE_CHECKING:
-    from server.devices.sim.oct import Material, OctPhysics
+from server.devices.sim.oct_model import Material, OctPhysics
 
 F32 = npt.NDArray[np.float32]
 U8 = npt.NDArray[np.uint8]

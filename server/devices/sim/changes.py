@@ -24,12 +24,21 @@ Lengths in mm unless a name says ``_um``; axes and sides are in the sample's fra
 from __future__ import annotations
 
 import dataclasses
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import open3d as o3d
-from pydantic import BaseModel, ConfigDict, Field, Strict, TypeAdapter, model_validator
 
+from server.devices.sim.change_specs import (
+    MOTION_KINDS,
+    Cut,
+    Deform,
+    Erode,
+    Scale,
+    Shrink,
+    changes_json,
+    parse_changes,
+)
 from server.devices.sim.mesh_ops import (
     IntArray,
     MeshState,
@@ -46,138 +55,12 @@ from server.devices.sim.mesh_ops import (
 )
 from server.devices.sim.samples import (
     MIN_VISIBLE_POINTS,
+    SampleChange,
     SampleModel,
     surface_hits,
     visible_surface_points,
 )
 from server.geometry.transforms import FloatArray, invert_T, pose_error
-
-Side = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
-#: Numbers as JSON says them: "3" or true is not a number, 3.0 not a whole number (the API's
-#: requests take changes: ``server.api.schemas.Real``).
-Real = Annotated[float, Strict()]
-Whole = Annotated[int, Strict()]
-
-
-class _Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Cut(_Spec):
-    """Remove ``fraction`` of the enclosed volume from one side (``-z`` is the visible top:
-    z points down); the cut face is closed."""
-
-    fraction: Real = Field(gt=0.0, lt=0.9)
-    side: Side
-
-
-class Shrink(_Spec):
-    """Isotropic shrinkage about the material's centroid; ``pct`` > 0 makes it smaller."""
-
-    pct: Real = Field(gt=-20.0, lt=20.0)
-
-
-_ScalePct = Annotated[Real, Field(gt=-20.0, lt=20.0)]
-
-
-class Scale(_Spec):
-    """Anisotropic size change about the material's centroid along the sample frame's x, y, z
-    (% each; negative shrinks)."""
-
-    pct: tuple[_ScalePct, _ScalePct, _ScalePct]
-
-
-class Deform(_Spec):
-    """A smooth random displacement field (Gaussian covariance of length ``correlation_mm``),
-    its rigid part (mean, best-fit rotation) removed, scaled so that its RMS over the material
-    is ``amplitude_um``: the truth stays (to second order) the reference's frame."""
-
-    amplitude_um: Real = Field(gt=0.0, le=200.0)
-    correlation_mm: Real = Field(default=1.0, ge=0.05, le=20.0)
-    seed: Whole = Field(default=0, ge=0, le=2**32 - 1)
-
-
-class Erode(_Spec):
-    """Remove a surface layer ``depth_um`` thick (vertices move inward along their normals);
-    parts thinner than twice the depth (a fly's 24 µm wings at > 12 µm) go whole."""
-
-    depth_um: Real = Field(gt=0.0, le=100.0)
-
-
-class Change(_Spec):
-    """One change: exactly one of its keys, e.g. ``{"shrink": {"pct": 3}}``."""
-
-    model_config = ConfigDict(json_schema_extra={"minProperties": 1, "maxProperties": 1})
-
-    cut: Cut | None = None
-    shrink: Shrink | None = None
-    scale: Scale | None = None
-    deform: Deform | None = None
-    erode: Erode | None = None
-
-    @model_validator(mode="after")
-    def _exactly_one(self) -> Change:
-        given = [k for k in KINDS if getattr(self, k) is not None]
-        if len(given) != 1:
-            raise ValueError(
-                f"a change has exactly one of {', '.join(KINDS)} (got {given or 'none'}), "
-                'e.g. {"cut": {"fraction": 0.2, "side": "+x"}}'
-            )
-        return self
-
-    @property
-    def kind(self) -> str:
-        return next(k for k in KINDS if getattr(self, k) is not None)
-
-    @property
-    def spec(self) -> _Spec:
-        return getattr(self, self.kind)  # type: ignore[no-any-return]
-
-
-KINDS: tuple[str, ...] = ("cut", "shrink", "scale", "deform", "erode")
-MOTION_KINDS = frozenset({"shrink", "scale", "deform"})
-_CHANGE_LIST = TypeAdapter(list[Change])
-
-
-def parse_changes(value: Any) -> list[Change]:
-    """A change list from JSON-like data (one change alone is accepted too); raises
-    pydantic's ValidationError with the offending entry and field."""
-    if isinstance(value, dict | Change):
-        value = [value]
-    return _CHANGE_LIST.validate_python(value)
-
-
-def changes_json(changes: list[Change]) -> list[dict[str, Any]]:
-    """The change list as written in a trials file (only the given key of each change)."""
-    return [{c.kind: c.spec.model_dump()} for c in changes]
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SampleChange:
-    """What was done to a sample and what it did to its truth (kept on the changed model)."""
-
-    reference: SampleModel
-    changes: tuple[Change, ...]
-    material_mm: FloatArray
-    """(n, 3): per vertex of the changed mesh, its material coordinates (reference mesh frame)."""
-    T_fit: FloatArray
-    """Rigid motion of the material (mesh frame): changed positions ≈ T_fit · material."""
-    fit_rms_um: float
-    """What the rigid fit leaves unexplained (the non-rigid part of the change)."""
-    scale_change_pct: float | None
-    """RMS radius of the material about its centroid, changed vs reference, in % (-3.0: shrunk
-    by 3 %); None when no material moved (only removals)."""
-    scale_change_axes_pct: tuple[float, float, float] | None
-    """The same along the sample frame's x, y, z."""
-    volume_change_pct: float
-    visible_change_pct: float
-    """Visible surface (A-scans that hit it, truth frame at the identity), changed vs reference."""
-
-    visible_fit_error: tuple[float, float] = (0.0, 0.0)
-    """(µm, deg): how far the best rigid fit of the material the OCT sees (the top view, the
-    truth frame at the identity) lies from the truth (the fit of all of it). Where material
-    moved unevenly (a deformation) a view of the top defines the rigid pose no better than
-    this, whatever the estimator; 0 for a removal, ~0 for a uniform shrink or scale."""
 
 
 def apply_changes(reference: SampleModel, changes: Any) -> SampleModel:

@@ -18,14 +18,11 @@ grid (``ScanTiming``).
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as dt
 import itertools
 import threading
 import time
 import weakref
-from collections.abc import Sequence
-from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +32,16 @@ from server.devices.clock import SimulatedClock
 from server.devices.interfaces import DeviceError, RigClock, Volume
 from server.devices.presets import PRESETS, ScanPreset, lateral_pattern, window_of
 from server.devices.sim.ascan import F32, AscanSynth, BufferPool, compress
-from server.devices.sim.oct_model import MATERIALS, TELESTO_II, Material, OctPhysics, ScanTiming
+from server.devices.sim.oct_model import (
+    MATERIALS,
+    TELESTO_II,
+    Material,
+    OctPhysics,
+    RayHits,
+    ScanTiming,
+    SceneSource,
+    SimBody,
+)
 from server.devices.sim.platform_model import REGION_DUST, REGION_TAPE, platform_mesh
 from server.devices.sim.realism import (
     REALISMS,
@@ -46,6 +52,19 @@ from server.devices.sim.realism import (
 from server.devices.sim.rig_scan import RigScan
 from server.geometry.transforms import FloatArray, apply_T, invert_T
 
+__all__ = [  # the scanner's data types live in oct_model; they are this module's interface too
+    "MATERIALS",
+    "TELESTO_II",
+    "Material",
+    "OctPhysics",
+    "RayHits",
+    "ScanTiming",
+    "SceneSource",
+    "SimBody",
+    "SimulatedOct",
+    "make_platform_body",
+]
+
 #: Sub-grid (i, j slices), hit distance, triangle id and body-frame normal of one body's rays.
 _BodyCast = tuple[
     tuple[slice, slice], npt.NDArray[np.float32], npt.NDArray[np.int64], F32, F32 | None
@@ -55,54 +74,6 @@ MAX_LINEAR_VOXELS = 1 << 26
 #: What 0 dB of a volume's ``db_window`` is: the model's intensities are in units of the noise
 #: floor's mean, which sits at ``noise_floor_db`` (0, moved by a ``rig`` session's floor).
 DB_REFERENCE = "the simulated scanner's nominal noise floor (its mean)"
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SimBody:
-    """A rigid body the scanner can see. Compared and cached by identity."""
-
-    name: str
-    mesh: o3d.geometry.TriangleMesh
-    """Triangle mesh in the body's own frame, mm. Scanners cache its ray-casting scene:
-    make a new body rather than edit the mesh in place."""
-    material: Material
-    """Material of every triangle, unless ``triangle_region`` says otherwise."""
-    region_materials: tuple[Material, ...] = ()
-    """Further materials, for bodies made of several (a platform with dust and tape)."""
-    triangle_region: npt.NDArray[np.int32] | None = None
-    """Per triangle: 0 = ``material``, i ≥ 1 = ``region_materials[i - 1]``."""
-
-    def material_of(self, region: int) -> Material:
-        return self.material if region == 0 else self.region_materials[region - 1]
-
-
-class SceneSource(Protocol):
-    """What the scanner looks at (implemented by the simulated rig)."""
-
-    def bodies_in_oct(self) -> Sequence[tuple[SimBody, npt.NDArray[np.float64]]]:
-        """Each body with its TRUE pose ``T_oct_body`` (4x4, mm)."""
-        ...
-
-
-@dataclasses.dataclass(frozen=True)
-class RayHits:
-    """Ray-casting result of one acquisition (the truth the volume was made from)."""
-
-    depth_mm: FloatArray
-    """(nx, ny) z of the nearest hit in the ``oct`` frame, NaN where the ray hits nothing
-    (it may be outside [0, nz·dz): such surfaces are not in the volume)."""
-    body_index: npt.NDArray[np.int16]
-    """(nx, ny) index into ``body_names`` of the body hit, -1 where none."""
-    body_names: tuple[str, ...]
-    cos_incidence: npt.NDArray[np.float32]
-    """(nx, ny) |cos θ| between the ray (+z) and the surface normal, 0 where no hit."""
-    material_index: npt.NDArray[np.int16]
-    """(nx, ny) index into ``materials``, -1 where no hit."""
-    materials: tuple[Material, ...]
-    points_body_mm: F32 | None = None
-    """(nx, ny, 3) the hit point in the hit body's own frame, when asked for (``rig``)."""
-    normals_oct: F32 | None = None
-    """(nx, ny, 3) the hit surface's normal in the oct frame, when asked for (``rig``)."""
 
 
 class SimulatedOct:

@@ -1,10 +1,17 @@
 """Parameters of the simulated OCT scanner (SPEC §4): the materials' optics, the physics of
-the image model and the scanner's timing. The scanner itself is ``oct_sim.py``."""
+the image model and the scanner's timing. The scanner itself is ``oct.py``; what it
+sees (``SimBody``, ``SceneSource``) and what its rays hit (``RayHits``) are here, beside the
+optics, so that its ``rig`` parts (``rig_scan``, ``ascan``) read them without importing it."""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,3 +107,51 @@ class ScanTiming:
 
 #: The paper's scanner (Thorlabs Telesto-II at 76 kHz).
 TELESTO_II = ScanTiming()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SimBody:
+    """A rigid body the scanner can see. Compared and cached by identity."""
+
+    name: str
+    mesh: o3d.geometry.TriangleMesh
+    """Triangle mesh in the body's own frame, mm. Scanners cache its ray-casting scene:
+    make a new body rather than edit the mesh in place."""
+    material: Material
+    """Material of every triangle, unless ``triangle_region`` says otherwise."""
+    region_materials: tuple[Material, ...] = ()
+    """Further materials, for bodies made of several (a platform with dust and tape)."""
+    triangle_region: npt.NDArray[np.int32] | None = None
+    """Per triangle: 0 = ``material``, i ≥ 1 = ``region_materials[i - 1]``."""
+
+    def material_of(self, region: int) -> Material:
+        return self.material if region == 0 else self.region_materials[region - 1]
+
+
+class SceneSource(Protocol):
+    """What the scanner looks at (implemented by the simulated rig)."""
+
+    def bodies_in_oct(self) -> Sequence[tuple[SimBody, npt.NDArray[np.float64]]]:
+        """Each body with its TRUE pose ``T_oct_body`` (4x4, mm)."""
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class RayHits:
+    """Ray-casting result of one acquisition (the truth the volume was made from)."""
+
+    depth_mm: npt.NDArray[np.float64]
+    """(nx, ny) z of the nearest hit in the ``oct`` frame, NaN where the ray hits nothing
+    (it may be outside [0, nz·dz): such surfaces are not in the volume)."""
+    body_index: npt.NDArray[np.int16]
+    """(nx, ny) index into ``body_names`` of the body hit, -1 where none."""
+    body_names: tuple[str, ...]
+    cos_incidence: npt.NDArray[np.float32]
+    """(nx, ny) |cos θ| between the ray (+z) and the surface normal, 0 where no hit."""
+    material_index: npt.NDArray[np.int16]
+    """(nx, ny) index into ``materials``, -1 where no hit."""
+    materials: tuple[Material, ...]
+    points_body_mm: npt.NDArray[np.float32] | None = None
+    """(nx, ny, 3) the hit point in the hit body's own frame, when asked for (``rig``)."""
+    normals_oct: npt.NDArray[np.float32] | None = None
+    """(nx, ny, 3) the hit surface's normal in the oct frame, when asked for (``rig``)."""

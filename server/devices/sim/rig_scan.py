@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -17,7 +17,7 @@ import open3d as o3d
 from scipy import ndimage
 
 from server.devices.sim.ascan import AscanSynth, compress
-from server.devices.sim.oct_model import Material, OctPhysics
+from server.devices.sim.oct_model import Material, OctPhysics, RayHits, SceneSource, SimBody
 from server.devices.sim.realism import (
     CombinedHits,
     RigRealism,
@@ -32,8 +32,24 @@ from server.devices.sim.realism import (
     speckle_norm,
 )
 
-if TYPE_CHECKING:
-    from server.devices.sim.oct import RayHits, SimBody, SimulatedOct
+
+class CastingScanner(Protocol):
+    """What ``RigScan`` needs of its scanner (``SimulatedOct``): its centre cast, grid, optics,
+    scene and ray-casting scenes."""
+
+    @property
+    def scene_source(self) -> SceneSource: ...
+
+    @property
+    def grid_mm(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+
+    @property
+    def physics(self) -> OctPhysics: ...
+
+    def cast(self, *, shift_mm: npt.ArrayLike | None = None, points: bool = False) -> RayHits: ...
+
+    def raycasting_scene(self, body: SimBody) -> tuple[Any, Any]: ...
+
 
 _FIELDS = ("depth_mm", "cos_incidence", "material_index", "body_index", "points_body_mm")
 
@@ -93,13 +109,11 @@ class RigScan:
         )
         return np.random.default_rng(seq)
 
-    def cast(self, scanner: SimulatedOct, *, rig_time_s: float, index: int) -> RayHits:
+    def cast(self, scanner: CastingScanner, *, rig_time_s: float, index: int) -> RayHits:
         """One acquisition's cast: the scene shifted by vibration and drift; each A-scan's
         sub-rays on its centre hit's tangent plane, or cast for real where a discontinuity
         (an edge, a hole, a miss) lies within the PSF's reach; combined into each A-scan's
         surface (``combine_subrays``)."""
-        from server.devices.sim.oct import RayHits
-
         shift = rigid_offset_mm(
             rng=self._rng(4, index),
             rig_time_s=rig_time_s,
@@ -264,7 +278,7 @@ def tangent_subrays(
 
 
 def cast_points(
-    scanner: SimulatedOct,
+    scanner: CastingScanner,
     bodies: list[tuple[SimBody, npt.NDArray[np.float64]]],
     xy_mm: npt.NDArray[np.float64],
     materials: list[Material],

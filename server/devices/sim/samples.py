@@ -15,12 +15,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 
+from server.devices.sim.change_specs import Change
 from server.devices.sim.mesh_limits import MeshLimitError, check_mesh_file
 from server.devices.sim.shapes import (
     ant,
@@ -32,9 +33,6 @@ from server.devices.sim.shapes import (
 )
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, apply_T, invert_T
-
-if TYPE_CHECKING:
-    from server.devices.sim.changes import SampleChange
 
 SampleName = Literal["branch", "fly", "ant", "degraded-fly"]
 SAMPLE_NAMES: tuple[str, ...] = ("branch", "fly", "ant", "degraded-fly")
@@ -93,6 +91,34 @@ class SampleModel:
         return visible_surface_points(
             self.mesh, T_view_mesh=self.T_frame_mesh(T_view_sample), pitch_mm=pitch_mm
         )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampleChange:
+    """What was done to a sample and what it did to its truth (kept on the changed model)."""
+
+    reference: SampleModel
+    changes: tuple[Change, ...]
+    material_mm: FloatArray
+    """(n, 3): per vertex of the changed mesh, its material coordinates (reference mesh frame)."""
+    T_fit: FloatArray
+    """Rigid motion of the material (mesh frame): changed positions ≈ T_fit · material."""
+    fit_rms_um: float
+    """What the rigid fit leaves unexplained (the non-rigid part of the change)."""
+    scale_change_pct: float | None
+    """RMS radius of the material about its centroid, changed vs reference, in % (-3.0: shrunk
+    by 3 %); None when no material moved (only removals)."""
+    scale_change_axes_pct: tuple[float, float, float] | None
+    """The same along the sample frame's x, y, z."""
+    volume_change_pct: float
+    visible_change_pct: float
+    """Visible surface (A-scans that hit it, truth frame at the identity), changed vs reference."""
+
+    visible_fit_error: tuple[float, float] = (0.0, 0.0)
+    """(µm, deg): how far the best rigid fit of the material the OCT sees (the top view, the
+    truth frame at the identity) lies from the truth (the fit of all of it). Where material
+    moved unevenly (a deformation) a view of the top defines the rigid pose no better than
+    this, whatever the estimator; 0 for a removal, ~0 for a uniform shrink or scale."""
 
 
 def visible_surface_points(

@@ -1,0 +1,377 @@
+"""``octservo bench api``: does the server stay fast while it is watched?
+
+One repositioning runs on the simulated rig (slow gains, so that it keeps iterating), alone
+(baseline phases) and while another process (``server.bench.api_load``) follows it with SSE
+clients and polls ``GET /api/v1/jobs/{id}`` at a fixed rate (load phases). Reported: the
+requests' latency percentiles, SSE events dropped (gaps in the event ids a client received),
+the loop's median period with and without the load, and the server's resident memory (the
+bench process: the app runs in it, on a real uvicorn server on loopback; the load runs in its
+own process).
+
+The loop's period is the wall time between consecutive iterations (their ``time_s``, the
+loop's ``perf_counter``; not the rig clock), of the iterations whose events arrived within a
+phase. Phases alternate, ``B L B L … L B`` (``rounds`` load phases, each between two
+baseline phases), and each load phase is compared with the mean of the two baselines beside
+it: on a shared machine other work comes and goes over a run, and one baseline followed by
+one load phase would measure that drift as much as the load. The change reported is the
+median over the rounds, with each round's figure beside it (their spread is the measure's
+noise). Each load phase is a fresh load process whose SSE clients follow the live events
+(they resume from the newest event id, as a console reconnecting would); the CPU it and the
+server's event loop spent are reported too, and the servo thread's own CPU per iteration,
+so that a slower loop can be told apart: more work in the loop's thread, or waits (for the
+GIL, or for a core taken by the load on a small machine).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from server.bench.live import expect, live_app, machine_info, parse_sse, peak_rss_mb, rss_mb
+from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
+
+#: The issue's targets (issue 11, point 4).
+TARGET_P99_MS = 50.0
+TARGET_PERIOD_CHANGE_PCT = 5.0
+TARGET_PEAK_RSS_MB = 2048.0
+#: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
+OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
+#: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going.
+SLOW_GAINS = {"lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
+
+
+@dataclasses.dataclass(frozen=True)
+class _Row:
+    """An iteration as the monitor saw it."""
+
+    iteration: int
+    time_s: float
+    """The loop's ``time_s`` (its wall clock since it started)."""
+    rss_mb: float
+    arrived: float
+    """``time.monotonic()`` at the event's arrival."""
+    servo_cpu_s: float | None
+    loop_cpu_s: float | None
+
+
+class _Monitor:
+    """Follows the job's events in this process: each iteration's loop time, our RSS and the
+    CPU seconds of the servo loop's thread and of the event loop's at the event's arrival."""
+
+    def __init__(self, url: str, token: str, job_id: int) -> None:
+        self.rows: list[_Row] = []
+        self.last_id = 0
+        """The newest event id received (where a load phase's clients resume)."""
+        self.terminal: dict[str, Any] | None = None
+        self._threads = _thread_id(f"servo-job-{job_id}"), _thread_id("soak-uvicorn")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(url, token, job_id), name="bench-api-monitor", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self, url: str, token: str, job_id: int) -> None:
+        headers = {"Authorization": f"Bearer {token}"}
+        servo, event_loop = self._threads
+        with (
+            httpx.Client(base_url=url, headers=headers, timeout=httpx.Timeout(10, read=60)) as c,
+            c.stream("GET", f"/api/v1/jobs/{job_id}/events") as r,
+        ):
+            for ev in parse_sse(r.iter_lines()):
+                if ev["event"] == "iteration":
+                    d = ev["data"]
+                    row = _Row(
+                        iteration=int(d["iteration"]),
+                        time_s=float(d["time_s"]),
+                        rss_mb=rss_mb(),
+                        arrived=time.monotonic(),
+                        servo_cpu_s=_thread_cpu_s(servo),
+                        loop_cpu_s=_thread_cpu_s(event_loop),
+                    )
+                    self.rows.append(row)
+                elif ev["event"] == "state" and ev["data"].get("state") not in (
+                    "queued",
+                    "running",
+                ):
+                    self.terminal = ev["data"]
+                    return
+                if ev["id"] is not None:
+                    self.last_id = max(self.last_id, int(ev["id"]))
+                if self._stop.is_set():
+                    return
+
+    @property
+    def iterations(self) -> int:
+        return self.rows[-1].iteration if self.rows else 0
+
+    def wait_iterations(self, n: int, *, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.iterations < n:
+            if self.terminal is not None:
+                raise RuntimeError(f"the job ended early: {self.terminal.get('reason')}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the job reached {self.iterations} of {n} iterations")
+            time.sleep(0.05)
+
+    def inside(self, start_mono: float, end_mono: float) -> list[tuple[_Row, _Row]]:
+        """The iterations whose events arrived between the two times, each with the one
+        before it."""
+        by_iteration = {r.iteration: r for r in self.rows}
+        return [
+            (by_iteration[r.iteration - 1], r)
+            for r in self.rows
+            if start_mono <= r.arrived <= end_mono and r.iteration - 1 in by_iteration
+        ]
+
+    def periods_ms(self, start_mono: float, end_mono: float) -> list[float]:
+        """Loop periods of the iterations whose events arrived between the two times."""
+        return [(b.time_s - a.time_s) * 1000.0 for a, b in self.inside(start_mono, end_mono)]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(10.0)
+
+
+def _thread_cpu_s(native_id: int | None) -> float | None:
+    """A thread of this process's CPU seconds (user + system; Linux), else None."""
+    if native_id is None:
+        return None
+    try:
+        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _thread_id(prefix: str) -> int | None:
+    return next((t.native_id for t in threading.enumerate() if t.name.startswith(prefix)), None)
+
+
+@dataclasses.dataclass
+class _Phase:
+    """One phase and its window (monotonic; a load phase's: after its start-up, before its
+    exit)."""
+
+    kind: str
+    start: float
+    end: float
+    load: dict[str, Any] | None = None
+
+
+def _run_phase(kind: str, body: Callable[[], dict[str, Any] | None]) -> _Phase:
+    start = time.monotonic()
+    load = body()
+    end = time.monotonic()
+    if load is not None:
+        start, end = load["started_monotonic"], load["ended_monotonic"]
+    return _Phase(kind, start, end, load)
+
+
+def _load(
+    url: str, token: str, job_id: int, *, sse: int, rps: float, seconds: float, after_id: int
+) -> Any:
+    cmd = [
+        sys.executable, "-m", "server.bench.api_load", "--url", url, "--job-id", str(job_id),
+        "--sse-clients", str(sse), "--rps", str(rps), "--duration-s", str(seconds),
+        "--after-id", str(after_id),
+    ]  # fmt: skip
+    proc = subprocess.run(
+        cmd, input=token + "\n", capture_output=True, text=True, timeout=seconds + 120
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"the load process failed: {proc.stderr[-2000:]}")
+    return json.loads(proc.stdout)
+
+
+def run_bench_api(
+    *,
+    preset: str = "full",
+    sse_clients: int = 20,
+    rps: float = 50.0,
+    baseline_s: float = 20.0,
+    load_s: float = 30.0,
+    rounds: int = 3,
+    iterations: int = 0,
+    seed: int = 0,
+    realtime: bool = False,
+    progress: Callable[[str], None] = lambda _m: None,
+) -> dict[str, Any]:
+    """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
+    alone and under the load in all, in ``rounds + 1`` baseline and ``rounds`` load phases.
+    ``iterations`` > 0 keeps the job running to that many iterations afterwards and reports
+    the RSS growth over them. ``realtime``: the simulated rig takes its scans' and moves' time
+    in real time, as a real rig (its loop then waits on the rig, not on the CPU); else it runs
+    as fast as the simulator renders, which competes with the load for the cores."""
+    if rounds < 1:
+        raise ValueError("rounds must be at least 1")
+    with (
+        tempfile.TemporaryDirectory(prefix="octservo-bench-api-") as tmp,
+        live_app(Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime) as live,
+    ):
+        clients = {r: live.client(r) for r in live.tokens}
+        try:
+            biopsy_id, _ = prepare_reference(live, clients)
+            operator = clients["operator"]
+            pose = np.add(REFERENCE_POSE, OFFSET_POSE)
+            expect(operator.post("/api/v1/sim/placement", json=placement_body(pose)), 200)
+            body = {**SLOW_GAINS, "max_iterations": max(1000, iterations + 10)}
+            r = operator.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
+            job_id = int(expect(r, 202)["id"])
+            monitor = _Monitor(live.url, live.tokens["viewer"], job_id)
+            try:
+                warm = 5
+                monitor.wait_iterations(warm, timeout_s=300)
+                phases: list[_Phase] = []
+                base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
+                token = live.tokens["viewer"]
+
+                def base() -> None:
+                    time.sleep(base_each)
+
+                def load() -> dict[str, Any]:
+                    return _load(
+                        live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_each,
+                        after_id=monitor.last_id,
+                    )  # fmt: skip
+
+                progress(
+                    f"warm after {warm} iterations; {rounds} rounds of {base_each:.1f} s alone "
+                    f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
+                )
+                for i in range(rounds):
+                    phases.append(_run_phase("baseline", base))
+                    progress(f"round {i + 1}: load")
+                    phases.append(_run_phase("load", load))
+                phases.append(_run_phase("baseline", base))
+                if iterations:
+                    monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
+                operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
+            finally:
+                monitor.close()
+        finally:
+            for c in clients.values():
+                c.close()
+    return _report(
+        preset=preset,
+        realtime=realtime,
+        sse_clients=sse_clients,
+        rps=rps,
+        phases=phases,
+        monitor=monitor,
+    )
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def _pct(a: float, b: float) -> float:
+    return (a / b - 1.0) * 100.0
+
+
+def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str, Any]:
+    """The servo thread's CPU per iteration (the mean: the clock ticks are 10 ms) and the event
+    loop's share of a core, over the iterations of the phases of ``kind``."""
+    pairs = [ab for p in phases if p.kind == kind for ab in monitor.inside(p.start, p.end)]
+    servo = [
+        (b.servo_cpu_s - a.servo_cpu_s) * 1000.0
+        for a, b in pairs
+        if a.servo_cpu_s is not None and b.servo_cpu_s is not None
+    ]
+    loop = [
+        (b.loop_cpu_s - a.loop_cpu_s, b.arrived - a.arrived)
+        for a, b in pairs
+        if a.loop_cpu_s is not None and b.loop_cpu_s is not None
+    ]
+    loop_s, seconds = sum(c for c, _ in loop), sum(t for _, t in loop)
+    return {
+        f"servo_cpu_ms_per_iteration_{kind}": round(float(np.mean(servo)), 1) if servo else None,
+        f"event_loop_cpu_pct_{kind}": round(loop_s * 100.0 / seconds, 1) if seconds else None,
+    }
+
+
+def _report(
+    *,
+    preset: str,
+    realtime: bool,
+    sse_clients: int,
+    rps: float,
+    phases: list[_Phase],
+    monitor: _Monitor,
+) -> dict[str, Any]:
+    done = phases
+    rss = [r.rss_mb for r in monitor.rows]
+    loads = [p.load for p in done if p.load is not None]
+    lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
+    pct = {f"p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)}
+    streams = [s for d in loads for s in d["streams"]]
+    dropped = int(sum(s["gaps"] for s in streams))
+    statuses: dict[str, int] = {}
+    for d in loads:
+        for code, k in d["statuses"].items():
+            statuses[code] = statuses.get(code, 0) + k
+    periods = [monitor.periods_ms(p.start, p.end) for p in done]
+    base_ms = [
+        ms for p, per in zip(done, periods, strict=True) if p.kind == "baseline" for ms in per
+    ]
+    loaded_ms = [ms for p, per in zip(done, periods, strict=True) if p.kind == "load" for ms in per]
+    # Each load phase (odd index) against the mean of the baselines on either side.
+    rounds_pct = [
+        _pct(_median(periods[i]), (_median(periods[i - 1]) + _median(periods[i + 1])) / 2.0)
+        for i in range(1, len(done) - 1, 2)
+    ]
+    change = _median(rounds_pct)
+    after_warm = rss[min(50, len(rss) - 1)] if rss else float("nan")
+    load_cpu = sum(d.get("cpu_s", 0.0) for d in loads)
+    load_seconds = sum(d["ended_monotonic"] - d["started_monotonic"] for d in loads)
+    doc: dict[str, Any] = {
+        "bench": "api",
+        "preset": preset,
+        "realtime": realtime,
+        "sse_clients": sse_clients,
+        "requests_per_s": rps,
+        "requests": int(lat.size),
+        "statuses": statuses,
+        **pct,
+        "max_ms": round(float(lat.max()), 2),
+        "sse_events_received": int(sum(s["events"] for s in streams)),
+        "sse_events_dropped": dropped,
+        "sse_reconnects": int(sum(s["reconnects"] for s in streams)),
+        "loop_period_baseline_ms": round(_median(base_ms), 2),
+        "loop_period_loaded_ms": round(_median(loaded_ms), 2),
+        "loop_period_change_pct": round(change, 2),
+        "loop_period_change_pct_rounds": [round(c, 2) for c in rounds_pct],
+        "loop_period_change_pct_pooled": round(_pct(_median(loaded_ms), _median(base_ms)), 2),
+        "loop_period_phases_ms": [
+            {"phase": p.kind, "median_ms": round(_median(per), 1), "iterations": len(per)}
+            for p, per in zip(done, periods, strict=True)
+        ],
+        "loop_iterations_baseline": len(base_ms),
+        "loop_iterations_loaded": len(loaded_ms),
+        **_cpu_fields(done, monitor, "baseline"),
+        **_cpu_fields(done, monitor, "load"),
+        "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
+        "iterations": monitor.iterations,
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "rss_growth_mb": round(rss[-1] - after_warm, 1) if rss else None,
+        "machine": machine_info(),
+    }
+    doc["ok"] = bool(
+        doc["p99_ms"] <= TARGET_P99_MS
+        and dropped == 0
+        and abs(change) <= TARGET_PERIOD_CHANGE_PCT
+        and doc["peak_rss_mb"] <= TARGET_PEAK_RSS_MB
+    )
+    return doc

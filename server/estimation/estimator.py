@@ -1,0 +1,350 @@
+"""Pose of the sample from one C-scan: surface → segmentation → PCA (→ ICP), timed per stage
+(SPEC §2; paper, section II-B).
+
+``method="pca"`` is the paper's: ``T_oct_sample`` is the PCA frame of the segmented cloud
+(eqs. 1-8) with the deterministic axis order and signs of ``pca_frame``; where a sign is
+ill-conditioned, the one closest to the previous estimate (else the reference) wins.
+``method="pca+icp"`` (ours, SPEC §2.5) refines it by ICP of the current cloud onto the
+reference cloud: ``T_oct_sample = inv(T_icp) · T_oct_sample_ref``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from server.devices.interfaces import Volume
+from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
+from server.estimation.icp_pose import refine_pose
+from server.estimation.quality import (
+    CHANGED_MAX_OFFSET_UM,
+    CHANGED_MAX_SCALE_PCT,
+    CHANGED_MIN_MATCHED,
+    PoseQuality,
+    change_words,
+)
+from server.estimation.segmentation import (
+    Segmentation,
+    SegmentationParams,
+    detect_surface,
+    segment,
+)
+from server.estimation.verify import MatchFigures, VerifyParams, match_quality
+from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, pca_frame
+from server.geometry.transforms import FloatArray, invert_T
+
+__all__ = [  # the quality's names are this module's interface too
+    "CHANGED_MAX_OFFSET_UM",
+    "CHANGED_MAX_SCALE_PCT",
+    "CHANGED_MIN_MATCHED",
+    "Method",
+    "PlaneHint",
+    "PoseEstimate",
+    "PoseEstimator",
+    "PoseQuality",
+    "change_words",
+    "make_reference",
+]
+
+Method = Literal["pca", "pca+icp"]
+PlaneHint = tuple[npt.ArrayLike, npt.ArrayLike]
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """The sample's pose in one C-scan."""
+
+    T_oct_sample: FloatArray
+    """4x4 (mm). All NaN when the cloud has fewer than 4 points: check ``quality.n_points``."""
+    quality: PoseQuality
+    points_mm: FloatArray
+    """The segmented cloud (n, 3), oct frame."""
+    method: str
+    timings_s: dict[str, float]
+    """Seconds per stage: "surface", "segment", "pca", "icp", "verify", "total"."""
+    T_oct_pca: FloatArray | None = None
+    """The PCA frame of this cloud (equal to ``T_oct_sample`` for ``method="pca"``)."""
+    icp_init: str | None = None
+    """Which ICP initialisation won ("pca", "previous", "pca-tracked", "pca-flip-x", …)."""
+    T_fit_ref_cur: FloatArray | None = None
+    """4x4 the final registration (a similarity: current → reference) that lays
+    ``points_mm`` on the reference cloud: the change map's (``api.comparison.change_map``)."""
+
+
+def make_reference(
+    volume_or_points: Volume | npt.ArrayLike,
+    *,
+    params: SegmentationParams,
+    platform_plane_hint: PlaneHint | None = None,
+    T_oct_sample: npt.ArrayLike | None = None,
+    icp_params: IcpParams | None = None,
+) -> ReferenceModel:
+    """The reference model from the reference biopsy: its volume (segmented with ``params``)
+    or its already segmented (n, 3) cloud. ``T_oct_sample``: the stored reference pose, if
+    any (default: the cloud's PCA frame); the loop's s* must be this same frame."""
+    core = None
+    if isinstance(volume_or_points, Volume):
+        seg, _ = _segment(volume_or_points, params, platform_plane_hint)
+        points = seg.points_mm if seg.detail_points_mm is None else seg.detail_points_mm
+        core = seg.points_mm
+        if T_oct_sample is None and len(seg.points_mm) >= 4:  # s*: PCA of the opened cloud
+            T_oct_sample = pca_frame(seg.points_mm).T_oct_sample
+    else:
+        points = np.asarray(volume_or_points, dtype=np.float64)
+    return ReferenceModel(points, T_oct_sample=T_oct_sample, params=icp_params, core_points_mm=core)
+
+
+def _segment(
+    volume: Volume,
+    params: SegmentationParams,
+    hint: PlaneHint | None,
+    timings: dict[str, float] | None = None,
+    previous_threshold: int | None = None,
+) -> tuple[Segmentation, int | None]:
+    """Surface extraction then segmentation (durations into ``timings``), and the surface
+    threshold used."""
+    t0 = time.perf_counter()
+    surface = detect_surface(
+        volume.data, volume.voxel_size_um, params=params, previous_threshold=previous_threshold
+    )
+    t1 = time.perf_counter()
+    origin = np.asarray(volume.origin_mm, dtype=np.float64)
+    moved = bool(origin.any())  # a region of interest: its voxels count from its own corner
+    if moved and hint is not None:
+        hint = (np.asarray(hint[0], dtype=np.float64) - origin, hint[1])
+    seg = segment(surface, params=params, platform_plane_hint=hint)
+    if moved:
+        seg = _moved(seg, origin)
+    if timings is not None:
+        timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
+    return seg, surface.threshold
+
+
+def _moved(seg: Segmentation, origin_mm: FloatArray) -> Segmentation:
+    """A region's segmentation in the oct frame: its points and plane moved by the region's
+    corner (its masks and grid indices stay the region's)."""
+    detail = seg.detail_points_mm
+    plane = seg.platform
+    return dataclasses.replace(
+        seg,
+        points_mm=seg.points_mm + origin_mm,
+        detail_points_mm=None if detail is None else detail + origin_mm,
+        platform=None
+        if plane is None
+        else dataclasses.replace(plane, point_mm=plane.point_mm + origin_mm),
+    )
+
+
+def _change_quality(res: IcpResult | None) -> dict[str, float | bool | None]:
+    """The scale fit's figures and the ``changed`` flag of ``PoseQuality``."""
+    if res is None:
+        return {}
+    matched, scale = res.matched_reference_fraction, res.scale_change_pct
+    offset = res.surface_offset_um
+    changed = (
+        (matched is not None and matched < CHANGED_MIN_MATCHED)
+        or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
+        or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
+    )
+    return {
+        "overlap_fraction": res.overlap_fraction,
+        "scale_change_pct": scale,
+        "surface_offset_um": res.surface_offset_um,
+        "matched_reference_fraction": matched,
+        "changed": bool(changed),
+    }
+
+
+class PoseEstimator:
+    """Volume → ``PoseEstimate``. One per reference (it holds the reference model)."""
+
+    def __init__(
+        self,
+        *,
+        method: Method = "pca+icp",
+        params: SegmentationParams,
+        reference: ReferenceModel | None = None,
+        min_eigen_ratio: float = DEFAULT_MIN_EIGEN_RATIO,
+        verify: VerifyParams = VerifyParams(),
+    ) -> None:
+        """``verify``: the match check's distances and its floor (``matched``)."""
+        if method not in ("pca", "pca+icp"):
+            raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
+        if method == "pca+icp" and reference is None:
+            raise ValueError("method 'pca+icp' needs a reference model (make_reference)")
+        self.method: Method = method
+        self.params = params
+        self.reference = reference
+        self.min_eigen_ratio = min_eigen_ratio
+        self.verify = verify
+        # The last estimate this estimator returned: when the caller passes it back as the
+        # previous one, its PCA-to-object offset carries the new PCA frame into the
+        # reference's convention, following the motion since (see icp_pose.initialisations).
+        self._last: PoseEstimate | None = None
+        # The lateral pitch of the grid the last estimate's cloud came off, and this one's:
+        # the PCA-to-object offset holds only between clouds of one grid (the ant's PCA frame
+        # on a 4x coarser grid turned ~1° from the full one's, and carried over, that start
+        # led ICP to a minimum 1.27° off on the first full scan).
+        self._last_grid: tuple[float, float] | None = None
+        self._grid: tuple[float, float] | None = None
+        # The surface threshold of the last volume: kept while the noise floor stays put.
+        self._threshold: int | None = None
+
+    def estimate(
+        self,
+        volume: Volume,
+        *,
+        platform_plane_hint: PlaneHint | None = None,
+        previous_T_oct_sample: npt.ArrayLike | None = None,
+    ) -> PoseEstimate:
+        """The sample's pose in ``volume``. ``platform_plane_hint``: (point, unit normal) of
+        the platform's top in the oct frame, from the hand-eye estimate and the robot's
+        pose; ``previous_T_oct_sample``: the last good estimate (ideally moved forward by
+        the commanded motion), which a disagreeing PCA initialisation cannot override."""
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        self._grid = (volume.voxel_size_um[0], volume.voxel_size_um[1])
+        seg, self._threshold = _segment(
+            volume, self.params, platform_plane_hint, timings, self._threshold
+        )
+        return self.estimate_points(
+            seg.points_mm,
+            icp_points_mm=seg.detail_points_mm,
+            touches_fov_border=seg.touches_fov_border,
+            previous_T_oct_sample=previous_T_oct_sample,
+            timings=timings,
+            t_start=t0,
+        )
+
+    def estimate_points(
+        self,
+        points_mm: npt.ArrayLike,
+        *,
+        icp_points_mm: npt.ArrayLike | None = None,
+        touches_fov_border: bool = False,
+        previous_T_oct_sample: npt.ArrayLike | None = None,
+        timings: dict[str, float] | None = None,
+        t_start: float | None = None,
+    ) -> PoseEstimate:
+        """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages);
+        ``icp_points_mm``: the cloud with its detail for ICP (default: the same)."""
+        t0 = time.perf_counter() if t_start is None else t_start
+        timings = {} if timings is None else timings
+        t1 = time.perf_counter()
+        P = np.asarray(points_mm, dtype=np.float64)
+        # The cloud kept (stored with a biopsy, registered by ICP): with its detail if given.
+        cloud = P if icp_points_mm is None else np.asarray(icp_points_mm, dtype=np.float64)
+        prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
+        if len(P) < 4:
+            nan = np.full(3, np.nan)
+            quality = PoseQuality(
+                n_points=len(P),
+                eigenvalues_mm2=nan,
+                eigen_ratios=nan[:2],
+                degenerate=True,
+                touches_fov_border=touches_fov_border,
+                icp_fitness=None,
+                icp_rmse_mm=None,
+            )
+            timings.update(pca=0.0, total=time.perf_counter() - t0)
+            return PoseEstimate(np.full((4, 4), np.nan), quality, P, self.method, timings)
+
+        if prev is not None:
+            # Tracking: between two iterations the sample turns by a few degrees at most, so
+            # the sign closest to the last estimate is right even where a third moment is
+            # strong but changes sign with the view (the ant's does); the loop's jump check
+            # catches what is left. The moments sign the first estimate and the reference.
+            frame = pca_frame(P, R_reference=prev[:3, :3], min_skewness=math.inf)
+        else:
+            R_ref = None if self.reference is None else self.reference.T_oct_sample[:3, :3]
+            frame = pca_frame(P, R_reference=R_ref)
+        T = frame.T_oct_sample
+        t2 = time.perf_counter()
+        timings["pca"] = t2 - t1
+
+        fitness = rmse = None
+        init = None
+        res = None
+        if self.method == "pca+icp":
+            assert self.reference is not None
+            T, res = refine_pose(
+                self.reference, cloud, T_pca=T, T_previous=prev, **self._memory(T, prev)
+            )
+            fitness, rmse, init = res.fitness, res.inlier_rmse_mm, res.init
+        t3 = time.perf_counter()
+        if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
+            timings["icp"] = t3 - t2
+        match = self._match(cloud, T, fitness)
+        if match is not None and not match.matched:
+            T = np.full((4, 4), np.nan)  # no pose: never the start an ICP that matched nothing kept
+        t4 = time.perf_counter()
+        if match is not None:
+            timings["verify"] = t4 - t3
+        timings["total"] = t4 - t0
+        quality = PoseQuality(
+            n_points=frame.n_points,
+            eigenvalues_mm2=frame.eigenvalues_mm2,
+            eigen_ratios=frame.eigen_ratios,
+            degenerate=frame.degenerate(self.min_eigen_ratio),
+            touches_fov_border=touches_fov_border,
+            icp_fitness=fitness,
+            icp_rmse_mm=rmse,
+            **_change_quality(res),
+            match_share=None if match is None else match.match_share,
+            reference_coverage=None if match is None else match.coverage,
+            matched=match is None or match.matched,
+        )
+        out = PoseEstimate(
+            T_oct_sample=T,
+            quality=quality,
+            points_mm=cloud,
+            method=self.method,
+            timings_s=timings,
+            T_oct_pca=frame.T_oct_sample,
+            icp_init=init,
+            T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
+        )
+        if quality.matched:  # an unmatched one carries nothing over to the next
+            self._last, self._last_grid = out, self._grid
+        return out
+
+    def _match(
+        self, cloud: FloatArray, T: FloatArray, fitness: float | None
+    ) -> MatchFigures | None:
+        """The match figures of the estimate ``T`` (None without a reference to match)."""
+        if self.reference is None:
+            return None
+        pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
+        return match_quality(
+            self.reference,
+            cloud,
+            T_oct_sample=T,
+            pitch_mm=pitch_mm,
+            fitness=fitness,
+            params=self.verify,
+        )
+
+    def _memory(self, T_pca: FloatArray, prev: FloatArray | None) -> dict[str, FloatArray]:
+        """Initialisations from the last estimate, when ``prev`` is that very estimate: the
+        new PCA frame carried into the reference's convention by the last PCA-to-object
+        offset ("T_tracked"), and the previous pose moved by the centroid's displacement
+        ("T_shifted"). Both follow the motion since, which ``prev`` alone does not; neither
+        holds across grids (the PCA frame and centroid of a cloud move with its sampling)."""
+        last = self._last
+        if prev is None or last is None or last.T_oct_pca is None:
+            return {}
+        if self._grid != self._last_grid:
+            return {}
+        if not np.allclose(prev, last.T_oct_sample, atol=1e-9):
+            return {}
+        shifted = prev.copy()
+        shifted[:3, 3] += T_pca[:3, 3] - last.T_oct_pca[:3, 3]
+        return {
+            "T_tracked": T_pca @ (invert_T(last.T_oct_pca) @ last.T_oct_sample),
+            "T_shifted": shifted,
+        }

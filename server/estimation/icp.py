@@ -1,0 +1,405 @@
+"""ICP refinement of the pose against the reference cloud (SPEC §2.5, our addition).
+
+Point-to-plane ICP (Open3D) with a Tukey robust kernel, coarse to fine, of the CURRENT cloud
+(source) onto the REFERENCE cloud (target). That direction matters when the sample has lost
+parts since the reference (the paper's test 10, the degraded fly): every current point still
+has a true match in the reference, not the other way round. The reference's downsampled
+cloud, its normals and a KD-tree are built once (``ReferenceModel``).
+
+``T_ref_cur`` maps current points onto the reference; with the reference's object frame
+``T_oct_sample_ref``, the current pose is ``T_oct_sample = inv(T_ref_cur) · T_oct_sample_ref``.
+
+Accuracy (measured on ray-cast clouds of an asymmetric blob, re-sampled on the grid after
+the motion): the coarse scales run on voxel-downsampled clouds, all points (small clouds
+with partial overlap diverge otherwise); the finest on the current cloud at full density
+(voxel averaging of the source biases the result by ~0.02°), with faces steeper than
+``max_incidence_deg`` left out of both clouds (the rim, where the visible extent and the
+normals differ between two scans, biases it by ~0.05°). A scale that loses every match
+(divergence) is undone.
+
+Steady-state cost (issue 11): the current cloud's normals, which only the steepness filter
+uses, come from its A-scan grid (``icp_normals``, ``IcpParams.source_normals``); the finest
+scale stops once periodic (``_periodic``, ``IcpParams.cycle_chunk``) and runs as a numba
+kernel onto the reference indexed by its A-scan grid (``icp_fine``: Open3D's algorithm
+without its KD-tree rebuilt per call and its radius search per point; Open3D stays the full
+path's and a reference off a grid's).
+
+The pose from the candidates, the global start and the scale fit: ``icp_pose``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from server.estimation import icp_normals
+from server.estimation.fast import icp_fine, nearest
+from server.estimation.fast import icp_scale as icp_scale_fast
+from server.estimation.fast.icp_fine import LatticeTarget
+from server.estimation.fast.nearest import CellIndex
+from server.estimation.icp_normals import incidence_cos
+from server.estimation.icp_params import IcpParams
+from server.estimation.icp_tukey import Tukey, sigma_k, tukey_rule
+from server.geometry.pca import pca_frame
+from server.geometry.transforms import FloatArray, apply_T
+
+_reg = o3d.pipelines.registration
+_NORMAL_MAX_NN = 30
+"""Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class IcpResult:
+    """One ICP registration of the current cloud onto the reference."""
+
+    T_ref_cur: FloatArray
+    """4x4: maps current points (oct frame, now) onto the reference cloud (oct frame, then)."""
+    fitness: float
+    """Share of the current points used with a match within the finest distance."""
+    inlier_rmse_mm: float
+    """RMS point-to-point distance of those matches."""
+    init: str
+    """Which initialisation won: "pca", "previous", "pca-tracked", "pca-flip-x", …"""
+    candidates: int = 1
+    """Initialisations considered."""
+    candidates_run: int = 1
+    """Those whose coarse scales ran (the fast path skips one that starts where an earlier
+    one ended; 0: the finest scale straight from the first, in the steady state)."""
+    scale_change_pct: float | None = None
+    """The current sample's size against the reference, % (negative: shrunk); None without
+    the scale fit."""
+    surface_offset_um: float | None = None
+    """How far the current surface lies beneath the reference's along its normals, µm (> 0: a
+    surface layer lost); None where the view cannot tell it (``ScaleFitParams.fit_offset``)."""
+    T_fit_ref_cur: FloatArray | None = None
+    """4x4 the final fit itself (the similarity ``[[s R, t], [0, 1]]``, current → reference),
+    which lays the current cloud on the reference for its change map."""
+    overlap_fraction: float | None = None
+    """Share of the current (flat-faced) points kept by the scale fit's trimming."""
+    matched_reference_fraction: float | None = None
+    """Share of the reference surface with a fitted current point within the match distance
+    (a cut part, a lost leg leave theirs unmatched; so does a view still far from the
+    reference's: meaningful once the sample is back in place)."""
+
+
+def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_mm, np.float64)))
+    return pc.voxel_down_sample(voxel_mm) if voxel_mm > 0 else pc
+
+
+def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
+    pc.estimate_normals(
+        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+    )
+    # Towards the scanner (-z): not needed by point-to-plane, but by viewers.
+    pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
+    return pc
+
+
+def _not_steep(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
+    """The points (with normals) of faces no steeper than ``max_incidence_deg``."""
+    return pc.select_by_index(_flat_enough(np.abs(np.asarray(pc.normals)[:, 2]), params))
+
+
+def _flat_enough(cos_z: FloatArray, params: IcpParams) -> npt.NDArray[np.intp]:
+    """Indices of the points whose normal's |cos| to the z axis passes ``_not_steep``."""
+    limit = math.cos(math.radians(params.max_incidence_deg))
+    if np.mean(cos_z >= limit) < params.min_kept_fraction:
+        limit = float(np.quantile(cos_z, 1.0 - params.min_kept_fraction))
+    return np.flatnonzero(cos_z >= limit)
+
+
+class ReferenceModel:
+    """The reference biopsy's cloud, prepared once for ICP against it."""
+
+    def __init__(
+        self,
+        points_mm: npt.ArrayLike,
+        *,
+        T_oct_sample: npt.ArrayLike | None = None,
+        params: IcpParams | None = None,
+        core_points_mm: npt.ArrayLike | None = None,
+    ) -> None:
+        """``points_mm``: the segmented reference cloud (oct frame); ``T_oct_sample``: its
+        object frame (the stored reference pose; default: its PCA frame);
+        ``core_points_mm``: its part without the thin detail (the opened cloud; default: all
+        of it), whose share found again tells a changed sample (legs flicker in and out)."""
+        self.params = params or IcpParams()
+        if self.params.source_normals == "grid":
+            icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
+        if self.params.fast:
+            icp_fine.warm_up()
+            nearest.warm_up()
+            icp_scale_fast.warm_up()
+        self.points_mm = np.asarray(points_mm, dtype=np.float64)
+        if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
+            raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
+        self.T_oct_sample = (
+            pca_frame(self.points_mm).T_oct_sample
+            if T_oct_sample is None
+            else np.asarray(T_oct_sample, dtype=np.float64)
+        )
+        self.cloud_coarse = _with_normals(
+            _cloud(self.points_mm, voxel_mm=self.params.voxel_mm), self.params
+        )
+        """The coarse scales' ICP target: downsampled, with normals."""
+        self.cloud = _not_steep(
+            _with_normals(
+                _cloud(self.points_mm, voxel_mm=self.params.fine_target_voxel_mm), self.params
+            ),
+            self.params,
+        )
+        """The finest scale's target: at ``fine_target_voxel_mm`` (all points by default),
+        with normals, steep faces left out."""
+        self.kdtree = cKDTree(np.asarray(self.cloud_coarse.points))
+        self.coarse_index: cKDTree | CellIndex = self.kdtree
+        """The coarse cloud's nearest-point queries (the start residual, the scale fit): the
+        fast path's cell grid (``nearest``, the same answers), else ``kdtree``."""
+        if self.params.fast and nearest.available and self.params.voxel_mm > 0:
+            # Columns of 0.7 voxel: measured fastest of 0.7-2 voxels (a point or so each).
+            self.coarse_index = CellIndex(
+                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True
+            )
+        self._coarse_normals = np.asarray(self.cloud_coarse.normals)
+        self.fine_tree = cKDTree(np.asarray(self.cloud.points))
+        """The finest target's KD-tree (the scale fit's correspondences)."""
+        lattice = (
+            LatticeTarget.of(np.asarray(self.cloud.points), np.asarray(self.cloud.normals))
+            if self.params.fast
+            else None
+        )
+        self.fine_target: o3d.geometry.PointCloud | LatticeTarget = (
+            self.cloud if lattice is None else lattice
+        )
+        """What the finest scale registers onto: the fast path's grid-indexed copy of
+        ``cloud`` (``icp_fine``), else (the full path, a reference off a grid) ``cloud``."""
+        core = self.points_mm if core_points_mm is None else core_points_mm
+        self.core_mm = np.asarray(_cloud(core, voxel_mm=self.params.voxel_mm).points)
+        """The core cloud, downsampled: what ``matched_reference_fraction`` counts."""
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points_mm)
+
+    def start_residual_mm(self, points_mm: FloatArray, *, cap_mm: float = 0.2) -> float:
+        """Median point-to-plane distance of current points (moved by a candidate start) to
+        the downsampled reference, each at most ``cap_mm`` (as is one with no match within
+        it): how far off a start is, across the surface, for one KD-tree query."""
+        index = self.coarse_index
+        d, j = index.query(points_mm, k=1, distance_upper_bound=cap_mm)
+        ok = np.isfinite(d)
+        r = np.full(len(points_mm), cap_mm)
+        X, idx = points_mm[ok], j[ok]
+        r[ok] = np.abs(np.einsum("ij,ij->i", X - index.data[idx], self._coarse_normals[idx]))
+        return float(np.median(r)) if len(r) else cap_mm
+
+    def distances_mm(self, points_mm: npt.ArrayLike) -> FloatArray:
+        """Distance of each point to the nearest point of the downsampled reference."""
+        d, _ = self.kdtree.query(np.asarray(points_mm, dtype=np.float64), k=1)
+        return np.asarray(d, dtype=np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceClouds:
+    """The current cloud prepared for ICP."""
+
+    coarse: o3d.geometry.PointCloud
+    """Downsampled, all of it: the coarse scales need every constraint to stay stable."""
+    fine: o3d.geometry.PointCloud
+    """Full density (up to ``max_fine_points``), steep faces left out: for accuracy. Without
+    normals where they came from the grid (``IcpParams.source_normals``)."""
+
+    @staticmethod
+    def of(points_mm: npt.ArrayLike, params: IcpParams) -> SourceClouds:
+        P = np.asarray(points_mm, dtype=np.float64)
+        fine = (
+            P
+            if len(P) <= params.max_fine_points
+            else P[:: math.ceil(len(P) / params.max_fine_points)]
+        )
+        cos_z = None
+        if params.source_normals == "grid":  # a subsample (every k-th) is on the grid too
+            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+        if cos_z is None:
+            fine_pc = _not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params)
+        else:
+            fine_pc = _cloud(fine[_flat_enough(cos_z, params)], voxel_mm=0.0)
+        return SourceClouds(coarse=_cloud(P, voxel_mm=params.voxel_mm), fine=fine_pc)
+
+
+def disagreement(T_a: npt.ArrayLike, T_b: npt.ArrayLike) -> tuple[float, float]:
+    """(rotation angle in degrees, translation distance in mm) between two poses."""
+    A = np.asarray(T_a, dtype=np.float64)
+    B = np.asarray(T_b, dtype=np.float64)
+    # |θu| of A^T B in closed form: its skew part is 2 sin θ u, its trace 1 + 2 cos θ (exact
+    # at small angles, unlike an arccos; scipy's Rotation was ~0.2 ms a call, ~10 a pose).
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (A[:3, :3].T @ B[:3, :3]).tolist()
+    s = math.sqrt((r21 - r12) ** 2 + (r02 - r20) ** 2 + (r10 - r01) ** 2)
+    angle = math.degrees(math.atan2(s, r00 + r11 + r22 - 1.0))
+    return angle, float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+
+
+Target = o3d.geometry.PointCloud | LatticeTarget
+"""An ICP target: an Open3D cloud with normals, or the grid-indexed reference (``icp_fine``)."""
+
+
+def _icp(
+    target: Target,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    stages: list[tuple[float, int]],
+    params: IcpParams,
+) -> tuple[FloatArray, float, float]:
+    fitness = rmse = 0.0
+    for dist, iters in stages:
+        rule = tukey_rule(len(source.points), dist, params)
+        if params.fast and params.cycle_chunk > 0:
+            T_new, fitness, rmse = _periodic(target, source, T, dist, iters, rule, params)
+        else:
+            T_new, fitness, rmse, _ = _run(target, source, T, dist, iters, rule, params)
+        if fitness <= 0.0:  # no match left: it diverged; keep the last sane transform
+            break
+        T = T_new
+    return T, fitness, rmse
+
+
+def _run(
+    target: Target,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    dist: float,
+    iters: int,
+    tukey: Tukey,
+    params: IcpParams,
+) -> tuple[FloatArray, float, float, float]:
+    """One Open3D call (or its kernel onto a ``LatticeTarget``) with Tukey's k by ``tukey``:
+    ``iters`` iterations at most, or until the fitness and the residual stop changing (by
+    1e-9); also the k it took."""
+    P = np.asarray(source.points)
+    if isinstance(target, LatticeTarget):
+        return target.register(
+            P,
+            T,
+            dist_mm=dist,
+            iterations=iters,
+            tukey_k=tukey.k,
+            k_sigmas=tukey.sigmas,
+            k_floor=tukey.floor,
+            k_stride=tukey.stride,
+        )
+    k = tukey.k if tukey.sigmas <= 0.0 else sigma_k(target, apply_T(T, P), tukey, dist)
+    estimation = _reg.TransformationEstimationPointToPlane(_reg.TukeyLoss(k=k))
+    criteria = _reg.ICPConvergenceCriteria(
+        relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
+    )
+    res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+    T_new = np.asarray(res.transformation, dtype=np.float64).copy()
+    return T_new, float(res.fitness), float(res.inlier_rmse), k
+
+
+def _periodic(
+    target: Target,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    dist: float,
+    iters: int,
+    tukey: Tukey,
+    params: IcpParams,
+) -> tuple[FloatArray, float, float]:
+    """``_run``'s result in fewer iterations where the scale ends periodic (``cycle_chunk``):
+    ICP's state is its transform alone, so once ``cycle_chunk`` more iterations bring it
+    back to where it was (and its fitness and residual), it cycles with a period dividing
+    that, and the transform after ``iters`` is the one it has at any iteration a multiple
+    of that chunk before: the first call's length is such that one is. A scale that
+    converges stops in the first call, as ``_run``, and the second ends where it began."""
+    chunk = params.cycle_chunk
+    if iters < params.cycle_min_first + chunk:
+        return _run(target, source, T, dist, iters, tukey, params)[:3]
+    first = iters - chunk * ((iters - params.cycle_min_first) // chunk)
+    T_a, fitness, rmse, k = _run(target, source, T, dist, first, tukey, params)
+    fixed = Tukey(k)  # the chunks after the first go on with its k
+    done = first
+    while done < iters and fitness > 0.0:
+        T_b, fit_b, rmse_b, _ = _run(target, source, T_a, dist, chunk, fixed, params)
+        angle_deg, moved_mm = disagreement(T_a, T_b)
+        # Back within 1e-5° and 10 nm: a cycle's return (to rounding), or a fixed point's
+        # creep (Open3D's criteria stop on the fitness and the residual, while another call
+        # from there still moves the transform by ~1e-6°, decaying).
+        back = angle_deg < 1e-5 and moved_mm < 1e-5
+        if back and abs(fit_b - fitness) < 1e-9 and abs(rmse_b - rmse) < 1e-9:
+            break  # periodic: T_a is the transform after ``iters``
+        T_a, fitness, rmse, done = T_b, fit_b, rmse_b, done + chunk
+    return T_a, fitness, rmse
+
+
+def _icp_stepped(
+    target: o3d.geometry.PointCloud,
+    source: o3d.geometry.PointCloud,
+    T: FloatArray,
+    stages: list[tuple[float, int]],
+    params: IcpParams,
+    *,
+    step_deg: float,
+    step_mm: float,
+) -> tuple[FloatArray, float, float]:
+    """``_icp``, each scale stopped once a chunk of iterations moves the pose by less than
+    the step tolerance: at 1e-9 Open3D's criteria rarely stop a coarse scale, where one
+    point flickering in and out of the match distance changes the fitness every iteration
+    while the pose has long stopped moving."""
+    fitness = rmse = 0.0
+    for dist, iters in stages:
+        estimation = _reg.TransformationEstimationPointToPlane(
+            _reg.TukeyLoss(k=params.tukey_fraction * dist)
+        )
+        done, chunk = 0, params.step_chunk
+        while done < iters:
+            n = min(chunk, iters - done)
+            chunk *= 2  # few calls where it does not settle (a flipped candidate wanders)
+            criteria = _reg.ICPConvergenceCriteria(
+                relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=n
+            )
+            res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+            fitness, rmse = float(res.fitness), float(res.inlier_rmse)
+            if fitness <= 0.0:  # diverged: keep the last sane transform (as ``_icp``)
+                return T, fitness, rmse
+            T_new = np.asarray(res.transformation, dtype=np.float64).copy()
+            angle_deg, moved_mm = disagreement(T, T_new)
+            T, done = T_new, done + n
+            if angle_deg < step_deg and moved_mm < step_mm:
+                break
+    return T, fitness, rmse
+
+
+def register(
+    reference: ReferenceModel,
+    source: SourceClouds | npt.ArrayLike,
+    *,
+    T_init: npt.ArrayLike,
+    init: str = "given",
+    scales: Literal["all", "coarse", "fine"] = "all",
+) -> IcpResult:
+    """Multi-scale point-to-plane ICP (Tukey kernel) of the current cloud (points, or
+    ``SourceClouds``) onto the reference, from ``T_init`` (current → reference). The
+    coarse scales use the downsampled current cloud, the finest the full-density one."""
+    p = reference.params
+    src = source if isinstance(source, SourceClouds) else SourceClouds.of(source, p)
+    stages = list(zip(p.max_correspondence_mm, p.max_iterations, strict=True))
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    fitness = rmse = 0.0
+    if scales != "fine" and len(stages) > 1:
+        if p.fast:
+            T, fitness, rmse = _icp_stepped(
+                reference.cloud_coarse, src.coarse, T, stages[:-1], p,
+                step_deg=p.coarse_step_deg, step_mm=p.coarse_step_mm,
+            )  # fmt: skip
+        else:
+            T, fitness, rmse = _icp(reference.cloud_coarse, src.coarse, T, stages[:-1], p)
+    if scales != "coarse":
+        T, fitness, rmse = _icp(reference.fine_target, src.fine, T, stages[-1:], p)
+    return IcpResult(T_ref_cur=T, fitness=fitness, inlier_rmse_mm=rmse, init=init)

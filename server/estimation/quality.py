@@ -1,0 +1,92 @@
+"""How far a pose estimate can be trusted (``PoseQuality``) and what a verdict on a changed
+sample must say (``change_words``), in a module of their own: the estimator fills them in,
+the match check (``verify``) and the loop read them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from server.geometry.transforms import FloatArray
+
+#: Below this share of the reference surface matched, the sample counts as changed.
+CHANGED_MIN_MATCHED = 0.9
+#: Beyond this |size change| (%), the sample counts as changed.
+CHANGED_MAX_SCALE_PCT = 1.0
+#: Beyond this |surface offset| (µm: a layer lost or gained), the sample counts as changed
+#: (an unchanged one reads within ±0.5 µm across sessions at ``rig`` realism).
+CHANGED_MAX_OFFSET_UM = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseQuality:
+    """How far a pose estimate can be trusted."""
+
+    n_points: int
+    """Points in the segmented cloud."""
+    eigenvalues_mm2: FloatArray
+    """(3,) covariance eigenvalues, decreasing (NaN when there are too few points)."""
+    eigen_ratios: FloatArray
+    """(λ1/λ2, λ2/λ3)."""
+    degenerate: bool
+    """A near tie of eigenvalues: two PCA axes are unobservable (or too few points)."""
+    touches_fov_border: bool
+    """The cloud is cut off by the field of view (lateral border or top of the depth range):
+    the centroid is biased, the loop must not trust it."""
+    icp_fitness: float | None
+    """Share of the current cloud matched in the reference (None for ``method="pca"``)."""
+    icp_rmse_mm: float | None
+    """RMS distance of the ICP matches."""
+    overlap_fraction: float | None = None
+    """Share of the current cloud kept by the scale fit's trimming (None for ``pca``)."""
+    scale_change_pct: float | None = None
+    """The sample's size against the reference's, % (negative: shrunk; None for ``pca``)."""
+    surface_offset_um: float | None = None
+    """How far its surface lies beneath the reference's along the normals, µm (> 0: a layer
+    lost, say eroded or dried; None for ``pca`` or where the view cannot tell it)."""
+    matched_reference_fraction: float | None = None
+    """Share of the reference surface found again after the fit (None for ``pca``)."""
+    changed: bool = False
+    """The sample looks changed since its reference: less than ``CHANGED_MIN_MATCHED`` of the
+    reference surface matched, a size change beyond ``CHANGED_MAX_SCALE_PCT`` or a surface
+    offset beyond ``CHANGED_MAX_OFFSET_UM`` (always
+    False for ``pca``, which cannot tell). Meaningful once the sample is back in place: early
+    in a trial the view itself still differs from the reference's."""
+    match_share: float | None = None
+    """Share of the cloud on the reference's surface once mapped by this estimate into the
+    reference's frame (``verify``: the same check for both methods; None without a reference
+    model to check against)."""
+    reference_coverage: float | None = None
+    """Share of the reference's surface that the cloud so mapped sees again."""
+    matched: bool = True
+    """False: the cloud matched nothing of the reference (``match_share`` or ICP's fitness
+    under ``VerifyParams.min_share``); ``T_oct_sample`` is then NaN: no pose, a failed scan
+    (never the pose an ICP that matched nothing started from, say the reference's)."""
+
+
+def change_words(quality: PoseQuality) -> str | None:
+    """What a verdict on a sample flagged ``changed`` must say beside it (None when not
+    flagged): a changed sample's rigid pose is defined less well than an unchanged one's.
+    Measured at ``rig`` realism (``octservo demo --trials changed``, fast, pca+icp, half and
+    full presets): a cut, shrunk, scaled or eroded sample ended up to 15 µm and 0.2° from the
+    best rigid fit of its material, a sample deformed by 10 µm rms up to 0.7° (the best rigid
+    fits of all its material and of what the OCT sees of it already differ by 0.26°), so a
+    verdict within a tighter tolerance does not place its material as well as it says."""
+    if not quality.changed:
+        return None
+    what = []
+    scale = quality.scale_change_pct
+    if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
+        what.append(f"its size reads {scale:+.1f} %")
+    offset = quality.surface_offset_um
+    if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
+        where = "beneath" if offset > 0 else "above"
+        what.append(f"its surface lies {abs(offset):.0f} µm {where} the reference's")
+    m = quality.matched_reference_fraction
+    if m is not None and m < CHANGED_MIN_MATCHED:
+        what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
+    return (
+        f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): its "
+        "rigid pose is defined to no better than ~20 µm and ~0.2° (a deformed sample's to "
+        "~0.7°: no rigid pose puts all its material back), whatever the tolerance; compare "
+        "the volumes with that in mind"
+    )

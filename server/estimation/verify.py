@@ -1,0 +1,360 @@
+"""Does an estimate match its reference? A check that does not depend on the method (issue 21,
+point 3): the current cloud mapped by the estimated relative pose into the reference's frame
+(``T_ref · inv(T_cur)``) is laid on the reference surface, and two shares are counted.
+
+- ``match_share``: the share of the current points within ``match_mm`` (point to plane) of
+  the reference surface. An estimate of the right sample has most of its points there, for
+  ``pca`` too (the share measures whether the estimate maps the cloud onto the reference,
+  not how far the estimate is from the truth); a cloud of something else (a bright plane
+  spanning the field, another sample, a mirror image) has few, whatever pose it was given.
+- ``coverage``: the share of the reference's core surface with a mapped current point within
+  ``coverage_mm`` plus half a diagonal of the current grid's pitch: what of the reference
+  was seen again. A sample that lost parts covers less and still matches what it shows.
+
+ICP's fitness is the first share at its own finest distance *after* ICP moved the cloud: it
+says nothing of ``pca``, and a fitness of 0 left ICP's pose where it started (the ant's 988 µm
+case: a bright line at 0.2 mm depth made the whole field "surface", ICP matched nothing, the
+global start was the identity and the estimate was exactly the reference pose).
+
+Two uses. An estimate whose share (or ICP's fitness) is under ``min_share`` matched nothing:
+the estimator gives it no pose, the loop takes it as a failed scan. A scan on the reference's
+grid whose estimate reads within ``verify_within`` tolerances, or that touches the field of
+view's border near the reference, must pass ``verdict_*`` to be used: a verdict comes only
+from scans that match. Measured at ``rig`` realism (``octservo demo``-style runs, seed 0;
+shares at 50 µm, coverage at 50 µm + half a pitch diagonal):
+
+- unchanged samples (the paper's trials, pca+icp and pca, fast and paper strategies, full and
+  half presets; 384 scans within 3x the tolerance on the reference's grid): share >= 0.982,
+  coverage >= 0.852 (pca+icp; pca >= 0.974), ICP fitness >= 0.985; at the quarter preset
+  share >= 0.890 where the truth was within 3x too;
+- changed samples (``--trials changed``, pca+icp, full and half): share >= 0.983, coverage
+  >= 0.705 (a fifth cut off), fitness >= 0.983; put back partly outside the field of view
+  (``--trials offset``): share >= 0.983, coverage >= 0.851;
+- all scans of those runs, far ones included: share >= 0.88 (pca+icp) and >= 0.26 (pca: its
+  frame far from the reference maps the cloud less well), >= 0.13 at the quarter preset;
+- adversarial volumes (``tests/adversarial_kit.py``, half preset): a bright line or plane
+  spanning the field 0.00-0.04; another sample put back 0.19-0.60 (0.21-0.34 near the goal);
+  the field dark beyond the ant's middle: share 0.99-1.00 with coverage 0.55-0.63; a mirror
+  image 0.13-0.99 (the ant is nearly symmetric), which the loop's mirrored steps never bring
+  to a verdict;
+- the quarter preset's false verdicts (pca: 70 µm / 6.7° and 172 µm / 3.7° true error while
+  the estimate read within tolerance): share 0.70-0.79.
+
+With these thresholds no scan of a clean run was refused (the sets above again, both methods,
+both strategies at the half preset, fast at the full), and the quarter preset's two false
+verdicts became failures in words.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from server.devices.presets import ScanPreset
+from server.estimation.icp import ReferenceModel
+from server.estimation.quality import PoseQuality
+from server.geometry.transforms import apply_T, invert_T, pose_error
+
+__all__ = [
+    "MatchFigures",
+    "VerifyParams",
+    "border_words",
+    "field_plane",
+    "match_figures",
+    "match_quality",
+    "scan_problem",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class VerifyParams:
+    """The match check's distances and thresholds (the measurements: the module's docstring)."""
+
+    match_mm: float = 0.05
+    """A current point matches where the reference surface lies this close (point to plane):
+    above ``pca``'s accuracy (~50 µm, 0.4°), which this check must not judge."""
+    neighbour_mm: float = 0.15
+    """… and a reference point lies this close at all (the plane is that point's)."""
+    coverage_mm: float = 0.05
+    """A reference point is seen again where a mapped current point lies this close (plus
+    half a diagonal of the current grid's lateral pitch)."""
+    max_points: int = 20000
+    """The current cloud is subsampled (every k-th point) beyond this."""
+    min_share: float = 0.1
+    """Under this share (or ICP fitness) the estimate matched nothing: no pose, a failed scan.
+    Clean scans read >= 0.13; a plane spanning the field 0.00-0.04."""
+    verdict_share: float = 0.9
+    """A scan near the goal is used only with at least this share (clean >= 0.98 at the half
+    and full presets, 0.89 at the quarter; another sample <= 0.35) …"""
+    verdict_coverage: float = 0.6
+    """… at least this share of the reference seen again (unchanged >= 0.85, a fifth cut off
+    >= 0.70; half the field dark 0.55-0.65) …"""
+    verdict_fitness: float = 0.8
+    """… and, for ``pca+icp``, at least this ICP fitness (clean >= 0.98 near the goal)."""
+    verify_within: float = 3.0
+    """Scans on the reference's grid whose estimate reads within this many tolerances (the
+    larger of the two ratios) are the ones checked against the ``verdict_*`` figures: a
+    verdict needs its last scan within one, so it is always checked."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_share <= self.verdict_share <= 1.0:
+            raise ValueError("need 0 <= min_share <= verdict_share <= 1")
+        if self.verify_within < 1.0:
+            raise ValueError("verify_within must be >= 1: every verdict's scan is checked")
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchFigures:
+    """How an estimate's cloud lies on the reference surface."""
+
+    match_share: float
+    """Share of the current points within ``match_mm`` of the reference surface."""
+    coverage: float
+    """Share of the reference's core surface seen again."""
+    matched: bool = True
+    """Whether the estimate matched anything at all (``match_quality``: the floor)."""
+
+
+def match_figures(
+    reference: ReferenceModel,
+    points_mm: npt.ArrayLike,
+    *,
+    T_oct_sample: npt.ArrayLike,
+    pitch_mm: float,
+    params: VerifyParams = VerifyParams(),
+) -> MatchFigures:
+    """The shares of ``points_mm`` (oct frame, now) mapped by the estimate ``T_oct_sample``
+    onto ``reference``; ``pitch_mm``: the current grid's lateral pitch. A few ms (the current
+    cloud subsampled to ``max_points``, one query each way)."""
+    P = np.asarray(points_mm, dtype=np.float64)
+    T = np.asarray(T_oct_sample, dtype=np.float64)
+    if len(P) == 0 or not np.all(np.isfinite(T)):
+        return MatchFigures(0.0, 0.0)
+    if len(P) > params.max_points:
+        P = P[:: math.ceil(len(P) / params.max_points)]
+    X = apply_T(reference.T_oct_sample @ invert_T(T), P)
+    index = reference.coarse_index
+    d, j = index.query(X, k=1, distance_upper_bound=params.neighbour_mm)
+    near = np.isfinite(d)
+    normals = np.asarray(reference.cloud_coarse.normals)
+    plane = np.abs(np.einsum("ij,ij->i", X[near] - index.data[j[near]], normals[j[near]]))
+    share = float(np.count_nonzero(plane <= params.match_mm)) / len(X)
+    reach = params.coverage_mm + pitch_mm / math.sqrt(2.0)
+    core = reference.core_mm
+    dc, _ = cKDTree(X).query(core, k=1, distance_upper_bound=reach)
+    coverage = float(np.mean(np.isfinite(dc))) if len(core) else 0.0
+    return MatchFigures(match_share=share, coverage=coverage)
+
+
+def match_quality(
+    reference: ReferenceModel,
+    points_mm: npt.ArrayLike,
+    *,
+    T_oct_sample: npt.ArrayLike,
+    pitch_mm: float,
+    fitness: float | None,
+    params: VerifyParams = VerifyParams(),
+) -> MatchFigures:
+    """An estimate's ``match_figures`` and whether it matched anything at all: its share and
+    ICP's ``fitness`` (where there is one) at least ``min_share``."""
+    fig = match_figures(
+        reference, points_mm, T_oct_sample=T_oct_sample, pitch_mm=pitch_mm, params=params
+    )
+    floor = params.min_share
+    matched = fig.match_share >= floor and (fitness is None or fitness >= floor)
+    return dataclasses.replace(fig, matched=matched)
+
+
+def field_plane(
+    points_mm: npt.ArrayLike, *, ascans: int, dz_mm: float
+) -> tuple[float, float] | None:
+    """(depth mm, tilt deg) of a flat surface spanning the field in the cloud, or None: a level
+    one holding at least half of the grid's ``ascans`` and of the cloud within two depth
+    samples of one depth (a line at a fixed depth in every A-scan, a coverslip lying flat: it
+    may leave a sample beneath it some A-scans), or the whole cloud a plane over at least 80 %
+    of them within 20 µm rms (a tilted coverslip). A sample is a few mm across in an 8 x 9 mm
+    field, and curved: neither."""
+    P = np.asarray(points_mm, dtype=np.float64)
+    if ascans <= 0 or len(P) < max(4, ascans // 2):
+        return None
+    z = P[:, 2]
+    width = max(2.0 * dz_mm, 0.005)
+    edges = np.arange(z.min(), z.max() + 2.0 * width, width)
+    counts, edges = np.histogram(z, bins=edges)
+    k = int(np.argmax(counts))
+    level = (z >= edges[k] - width) & (z <= edges[k + 1] + width)
+    if np.count_nonzero(level) >= max(ascans, len(P)) / 2:
+        return float(np.median(z[level])), 0.0
+    if len(P) < 0.8 * ascans:
+        return None
+    sub = P[:: max(1, len(P) // 20000)]
+    centred = sub - sub.mean(axis=0)
+    w, V = np.linalg.eigh(centred.T @ centred / max(len(sub) - 1, 1))
+    if math.sqrt(max(float(w[0]), 0.0)) > 0.02:
+        return None
+    return float(np.median(z)), math.degrees(math.acos(min(1.0, abs(float(V[2, 0])))))
+
+
+def field_plane_words(depth_mm: float, tilt_deg: float) -> str:
+    """What a flat surface spanning the field most likely is, and what to do about it."""
+    if tilt_deg < 0.2:
+        what = (
+            f"a bright plane spanning the field at {depth_mm:.2f} mm depth, level: a line at "
+            "a fixed depth in every A-scan (the scanner's DC or autocorrelation line, "
+            "fixed-pattern noise), or a coverslip, dish bottom or liquid surface lying flat?"
+        )
+    else:
+        what = (
+            f"a bright plane spanning the field at {depth_mm:.2f} mm depth, tilted by "
+            f"{tilt_deg:.1f}°: a coverslip, a dish bottom or a liquid surface?"
+        )
+    return (
+        f"{what} It hides the sample where it lies above it. Remedy: take the scanner's "
+        "background (reference) spectrum again so that fixed lines are subtracted, or set "
+        "the depth range to begin below the line; remove a coverslip or lid, or lift the "
+        "sample off the dish's bottom; then start again"
+    )
+
+
+def _seen(share: float | None, coverage: float | None, fitness: float | None) -> str:
+    parts = []
+    if share is not None:
+        parts.append(f"{100 * share:.0f} % of its points on the reference's surface")
+    if coverage is not None:
+        parts.append(f"{100 * coverage:.0f} % of the reference seen again")
+    if fitness is not None:
+        parts.append(f"ICP fitness {fitness:.2f}")
+    return ", ".join(parts)
+
+
+def unmatched_words(
+    *,
+    share: float | None,
+    coverage: float | None,
+    fitness: float | None,
+    plane: tuple[float, float] | None,
+) -> str:
+    """Why a scan that matched nothing of the reference gives no pose, with a remedy."""
+    seen = f"the scan matched nothing of the reference ({_seen(share, coverage, fitness)})"
+    if plane is not None:
+        return f"{seen}: {field_plane_words(*plane)}"
+    return (
+        f"{seen}: another sample, a mirror image (a scan direction reversed), something else "
+        "hiding the sample, or the sample too far from its reference pose to register? Check "
+        "that the sample on the platform is this reference's, the scanner's scan directions "
+        "and what else is in view, put the sample back closer to its reference pose, and "
+        "start again"
+    )
+
+
+def verdict_problem(
+    *,
+    share: float | None,
+    coverage: float | None,
+    fitness: float | None,
+    params: VerifyParams,
+    plane: Callable[[], tuple[float, float] | None],
+) -> str | None:
+    """Why a scan near the goal cannot be used for a verdict (None: it matches enough);
+    ``plane``: the flat surface spanning the field in its cloud, if any (looked for only
+    when there is a problem to explain)."""
+    low_share = share is not None and share < params.verdict_share
+    low_cover = coverage is not None and coverage < params.verdict_coverage
+    low_fit = fitness is not None and fitness < params.verdict_fitness
+    if not (low_share or low_cover or low_fit):
+        return None
+    need = (
+        f"{100 * params.verdict_share:.0f} %, {100 * params.verdict_coverage:.0f} % and "
+        f"{params.verdict_fitness:.2f} are needed"
+    )
+    seen = (
+        f"the scan matches its reference too little for a verdict "
+        f"({_seen(share, coverage, fitness)}; {need})"
+    )
+    spanning = plane()
+    if spanning is not None:
+        return f"{seen}: {field_plane_words(*spanning)}"
+    if low_cover and not (low_share or low_fit):
+        return (
+            f"{seen}: what is seen matches, but much of the sample is not seen: hidden (by "
+            "something over it, a dark part of the field), out of the field of view, or lost "
+            "since the reference? Check the view and the sample, then start again"
+        )
+    return (
+        f"{seen}: another sample, a mirror image, something else in view, or a pose estimate "
+        "gone wrong? Check that the sample on the platform is this reference's and what else "
+        "is in view, then start again"
+    )
+
+
+def scan_problem(
+    quality: PoseQuality,
+    points_mm: npt.ArrayLike,
+    *,
+    grid: ScanPreset,
+    T_oct_sample: npt.ArrayLike | None = None,
+    T_reference: npt.ArrayLike | None = None,
+    tolerances: tuple[float, float] = (math.inf, math.inf),
+    on_reference_grid: bool = False,
+    used_at_border_within_mm: float | None = None,
+    params: VerifyParams = VerifyParams(),
+) -> str | None:
+    """Why a scan on ``grid`` cannot be used, in words with a remedy (None: it can). It
+    matched nothing of the reference; or, on the reference's grid, its estimate reads near the
+    goal (within ``verify_within`` ``tolerances`` of ``T_reference``) or its cloud touches the
+    field of view's border within ``used_at_border_within_mm`` of it (where the fast strategy
+    uses it as it is: the reference's own cloud may touch it), and it matches too little for a
+    verdict. Farther from the goal the view differs from the reference's: the floor alone is
+    asked. Without figures (no reference model) or poses, only ``matched`` is."""
+
+    def plane() -> tuple[float, float] | None:
+        return field_plane(points_mm, ascans=_ascans(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
+
+    q = quality
+    if not q.matched:
+        return unmatched_words(
+            share=q.match_share, coverage=q.reference_coverage, fitness=q.icp_fitness, plane=plane()
+        )
+    if q.match_share is None or not on_reference_grid or T_oct_sample is None:
+        return None
+    if T_reference is None:  # a pose's figures alone: nothing to be near
+        return None
+    T, T_ref = np.asarray(T_oct_sample, float), np.asarray(T_reference, float)
+    e = pose_error(T_ref, T)
+    near = max(
+        float(np.linalg.norm(e[:3])) / tolerances[0], float(np.linalg.norm(e[3:])) / tolerances[1]
+    )
+    offset_mm = float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3]))
+    border = (
+        q.touches_fov_border
+        and used_at_border_within_mm is not None
+        and offset_mm <= used_at_border_within_mm
+    )
+    if near > params.verify_within and not border:
+        return None
+    problem = verdict_problem(
+        share=q.match_share,
+        coverage=q.reference_coverage,
+        fitness=q.icp_fitness,
+        params=params,
+        plane=plane,
+    )
+    if problem is None or near <= params.verify_within:
+        return problem
+    return f"the sample touches the field of view's border near its reference, and {problem}"
+
+
+def border_words(points_mm: npt.ArrayLike, grid: ScanPreset) -> str:
+    """The sample touches the field of view's border: and what a plane spanning it may be."""
+    words = "the sample touches the field of view's border"
+    plane = field_plane(points_mm, ascans=_ascans(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
+    return words if plane is None else f"{words}: {field_plane_words(*plane)}"
+
+
+def _ascans(grid: ScanPreset) -> int:
+    return grid.shape[0] * grid.shape[1]
