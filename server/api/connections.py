@@ -34,7 +34,8 @@ Why the operator's stop cannot be starved, step by step:
 3. *It reaches its route*: the stop lane is exempt from the in-flight limits; without a body
    ``BodyLimitMiddleware`` has nothing to wait for; ``POST /robot/stop`` skips idempotency.
 4. *The route acts at once*: it authenticates from the in-memory token cache and halts the
-   robot on the event loop, without a database session or a worker thread.
+   robot on threads of its own (the stop lane, ``services.runner.STOP_LANE``), without a
+   database session or a request worker.
 5. *The loop is free to run it*: held connections cost nothing while they wait; what they
    send is bounded (h11's 64 KiB head cap, the body limits), and past the in-flight limits
    they are answered at once and closed.
