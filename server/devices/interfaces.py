@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import enum
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -35,6 +36,28 @@ class HexapodLimitError(DeviceError):
 class HexapodFaultError(DeviceError):
     """The hexapod is in a fault state (after a stop, a limit violation or a hardware error)
     and refuses moves until ``clear_fault()``."""
+
+
+class DeviceState(enum.StrEnum):
+    """Where a device is in its lifecycle, the same for every driver (``server.devices.
+    lifecycle`` keeps it and checks its transitions; ros2_control's hardware components have
+    the same ladder: unconfigured, inactive, active, and an error handler).
+
+    ``disconnected`` → ``connected`` (the link is up) → ``ready`` (configured: it takes
+    commands) ⇄ ``active`` (a move or an acquisition in progress); ``faulted`` from any of
+    them, until cleared. A fault does not hide the link: a faulted device still says whether
+    it is ``connected``."""
+
+    DISCONNECTED = "disconnected"
+    """No link: never connected, closed, or lost (a faulted device may be disconnected too)."""
+    CONNECTED = "connected"
+    """The link is up, the start-up (servo, reference, pivot, patterns…) not done yet."""
+    READY = "ready"
+    """Configured and idle: it takes a move or an acquisition."""
+    ACTIVE = "active"
+    """A move or an acquisition is in progress."""
+    FAULTED = "faulted"
+    """It refuses commands until its fault is cleared (``fault`` says why)."""
 
 
 @runtime_checkable
@@ -200,7 +223,15 @@ class Hexapod(Protocol):
     simulated: bool
 
     @property
-    def connected(self) -> bool: ...
+    def state(self) -> DeviceState:
+        """Its lifecycle state (``active`` while a move is in progress, ``faulted`` until
+        ``clear_fault()``)."""
+        ...
+
+    @property
+    def connected(self) -> bool:
+        """Whether its link is up (a faulted hexapod may still be connected)."""
+        ...
 
     @property
     def limits(self) -> HexapodLimits: ...

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import select
 import socket
+from collections.abc import Callable
 from typing import Any
 
 from server.devices.interfaces import DeviceError, HexapodFaultError, HexapodLimitError
@@ -40,6 +41,16 @@ def pi_error(cls: type[PiErrorMixin], message: str, *, code: int = 0, pi_message
     err = cls(message)  # type: ignore[call-arg]
     err.code, err.pi_message = code, pi_message
     return err
+
+
+def fault_error(words: str) -> PiFaultError:
+    """A refused command (faulted, not connected) as ``PiFaultError`` (no PI code)."""
+    return pi_error(PiFaultError, words)  # type: ignore[no-any-return]
+
+
+def limit_error(code: int = 0, pi_message: str = "") -> Callable[[str], DeviceError]:
+    """A refused move as ``PiLimitError`` carrying PI's ``code`` and ``pi_message``."""
+    return lambda words: pi_error(PiLimitError, words, code=code, pi_message=pi_message)
 
 
 class ConnectionLost(ConnectionError):

@@ -30,6 +30,11 @@ the fault then says whether the hexapod was confirmed halted, or that it may sti
 (press the controller's own stop button). ``clear_fault()`` reconnects the same way, and
 clears nothing while the controller cannot be reached or reports motion.
 
+State: one ``Lifecycle`` (``server.devices.lifecycle``) for the driver and its link:
+``disconnected`` until ``connect()``, ``connected`` during the start-up, then ``ready``,
+``active`` from a ``MOV`` until on target, ``faulted`` until ``clear_fault()``. The move
+checks (and their words) are the simulator's: ``server.devices.hexapod_checks``.
+
 Errors: every GCS error becomes a ``DeviceError`` subclass carrying PI's code and message
 (``code``, ``pi_message``): 7 "Position out of limits", 8 and 9 are ``HexapodLimitError`` (the
 controller refused the whole command: nothing moved); 5, 10 and motion errors are
@@ -49,6 +54,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from server.devices import hexapod_checks as checks
 from server.devices.clock import WallClock
 from server.devices.interfaces import (
     DeviceError,
@@ -57,9 +63,17 @@ from server.devices.interfaces import (
     HexapodLimits,
     RigClock,
 )
-from server.devices.pi.gcs import PiDeviceError, PiFaultError, PiLimitError, pi_error
+from server.devices.lifecycle import STOPPED_BY_OPERATOR, Lifecycle, LifecycleDevice
+from server.devices.pi.gcs import (
+    PiDeviceError,
+    PiFaultError,
+    PiLimitError,
+    fault_error,
+    limit_error,
+    pi_error,
+)
 from server.devices.pi.link import AXES, PRESS_THE_BUTTON, PiLink
-from server.geometry.hexapod_pose import T_from_q, q_after_pivot_move, twist_displacement, vector3
+from server.geometry.hexapod_pose import T_from_q, vector3
 from server.geometry.transforms import FloatArray
 
 if TYPE_CHECKING:
@@ -74,13 +88,12 @@ __all__ = [
     "PiLimitError",
 ]
 
-STOPPED_BY_OPERATOR = "stopped by operator"
 #: How long a stop waits for a move command in flight (so that no ``MOV`` follows the stop);
 #: past it the stop goes out anyway and the move halts itself after its send.
 GATE_WAIT_S = 0.2
 
 
-class PiHexapod:
+class PiHexapod(LifecycleDevice):
     """A PI hexapod behind a GCS controller on ``host:port``. Thread-safe: ``stop()`` may come
     from another thread while a move waits on target."""
 
@@ -112,18 +125,20 @@ class PiHexapod:
         self._requested_pivot = vector3(pivot_mm, "pivot_mm")
         self._pivot = self._requested_pivot.copy()
         self._limits: HexapodLimits | None = None
-        self._fault: str | None = None
-        self._lock = threading.Lock()  # guards _fault
+        self._life = Lifecycle(
+            device="hexapod",
+            not_ready="the PI hexapod is not connected: call connect() first",
+            refuse=fault_error,
+        )
         self._gate = threading.Lock()  # a move's fault check and its command, against a stop
         self._motion = threading.Lock()  # one move at a time
-        self._stop = threading.Event()
         self._link = PiLink(
             host=host,
             port=int(port),
             timeout_s=float(timeout_s),
             poll_s=float(poll_s),
+            life=self._life,
             on_refusal=self._refused,
-            on_lost=self._stop.set,
         )
 
     @property
@@ -140,6 +155,7 @@ class PiHexapod:
         link.drop()
         with link.io:
             device = link.open(connect_timeout_s=self.timeout_s)
+            self._life.configuring()
             try:
                 moving = link.still_moving(device)
                 if moving:
@@ -154,10 +170,7 @@ class PiHexapod:
                 raise link.translate(
                     exc, doing=f"start-up of the controller at {self.where}", recover=False
                 ) from exc
-        with self._lock:
-            self._fault = None
-        link.forget_fault()
-        self._stop.clear()
+            self._life.configured()  # ready, every fault cleared
 
     def _start_up(self, device: GCSDevice) -> None:
         self.idn = str(device.qIDN()).strip()
@@ -207,10 +220,6 @@ class PiHexapod:
         """Close the connection (the controller keeps its state; nothing moves)."""
         self._link.drop()
 
-    @property
-    def connected(self) -> bool:
-        return self._link.connected
-
     # -- state ------------------------------------------------------------------------------------
     @property
     def limits(self) -> HexapodLimits:
@@ -223,17 +232,10 @@ class PiHexapod:
         return self._pivot.copy()
 
     @property
-    def fault(self) -> str | None:
-        """Why the hexapod is faulted: a lost link first (it is kept), then what came after."""
-        with self._lock:
-            fault = self._fault
-        parts = [p for p in (self._link.fault, fault) if p]
-        return "; then ".join(parts) or None
-
-    @property
     def link_fault(self) -> str | None:
-        """The lost link and what the driver did about it (None while the link has held)."""
-        return self._link.fault
+        """The lost link and what the driver did about it (None while the link has held);
+        ``fault`` names it first, then what came after."""
+        return self._life.link_fault
 
     def q(self) -> FloatArray:
         pos = self._call(lambda d: d.qPOS(list(AXES)), doing="reading the position (POS?)")
@@ -249,52 +251,43 @@ class PiHexapod:
     def q_after_relative(
         self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
     ) -> FloatArray:
-        return q_after_pivot_move(
-            self.q(),
-            translation_mm=vector3(translation_mm, "translation_mm"),
-            rotation_deg=vector3(rotation_deg, "rotation_deg"),
-            pivot_mm=self._pivot,
+        return checks.relative_target(
+            self.q(), translation_mm=translation_mm, rotation_deg=rotation_deg, pivot_mm=self._pivot
         )
 
     def move_relative(self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike) -> None:
         t, r = vector3(translation_mm, "translation_mm"), vector3(rotation_deg, "rotation_deg")
         with self._motion:
-            self._check_ready()
+            self._life.check()
             start = self.q()
-            target = q_after_pivot_move(
+            target = checks.relative_target(
                 start, translation_mm=t, rotation_deg=r, pivot_mm=self._pivot
             )
             self._move_to(target, start=start, command="MOV")
 
     def move_twist(self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float) -> None:
-        limits = self.limits
-        t, r, excess = twist_displacement(
+        t, r = checks.twist_step(
+            self._life,
+            self.limits,
             v_mm_s=v_mm_s,
             omega_deg_s=omega_deg_s,
             dt_s=dt_s,
-            max_speed_mm_s=limits.max_speed_mm_s,
-            max_speed_deg_s=limits.max_speed_deg_s,
+            error=limit_error(),
         )
-        if excess is not None:
-            self._refuse(excess)
         self.move_relative(translation_mm=t, rotation_deg=r)
 
     def move_absolute(self, q: npt.ArrayLike) -> None:
-        qa = np.asarray(q, dtype=np.float64)
-        if qa.shape != (6,) or not np.all(np.isfinite(qa)):
-            raise ValueError(f"q must be 6 finite numbers (X, Y, Z mm, U, V, W deg), got {q!r}")
+        qa = checks.axis_values(q)
         with self._motion:
-            self._check_ready()
+            self._life.check()
             self._move_to(qa, start=self.q(), command="MOV")
 
     def move_axes_relative(self, dq: npt.ArrayLike) -> None:
         """``MVR``: add ``dq`` (X, Y, Z mm, U, V, W deg) to the commanded target, axis by axis
         (a jog; unlike ``move_relative`` a rotation here is not about a base-frame axis)."""
-        dqa = np.asarray(dq, dtype=np.float64)
-        if dqa.shape != (6,) or not np.all(np.isfinite(dqa)):
-            raise ValueError(f"dq must be 6 finite numbers, got {dq!r}")
+        dqa = checks.axis_values(dq, "dq")
         with self._motion:
-            self._check_ready()
+            self._life.check()
             start = self.q()
             self._move_to(start + dqa, start=start, command="MVR", values=dqa)
 
@@ -332,19 +325,13 @@ class PiHexapod:
                 f"the controller reports motion of {', '.join(moving)}: the fault is not "
                 f"cleared; {PRESS_THE_BUTTON}",
             )
-        with self._lock:
-            self._fault = None
-        link.forget_fault()
-        self._stop.clear()
+        self._life.clear()
 
     def _halt(self, *, smooth: bool) -> HaltReport:
         # No move command after this one: wait (briefly) for a MOV in flight to be sent.
         gated = self._gate.acquire(timeout=GATE_WAIT_S)
         try:
-            self._stop.set()
-            with self._lock:
-                if self._fault is None:
-                    self._fault = STOPPED_BY_OPERATOR
+            self._life.stop()  # no move begins after this, none is active from here
         finally:
             if gated:
                 self._gate.release()
@@ -354,25 +341,11 @@ class PiHexapod:
     def _refused(self, words: str) -> None:
         """The controller faulted (PI's words): the first fault is the cause; a stop's own
         error 10 is not a new one."""
-        with self._lock:
-            if not self._stop.is_set():
-                self._fault = self._fault or words
+        if not self._life.stop_requested:
+            self._life.fail(words)
 
     def _call(self, fn: Any, *, doing: str) -> Any:
         return self._link.call(fn, doing=doing)
-
-    def _check_ready(self) -> None:
-        fault, connected = self.fault, self.connected
-        if fault is not None:
-            raise pi_error(PiFaultError, f"hexapod is faulted ({fault}); clear_fault() first")
-        if not connected:
-            raise pi_error(PiFaultError, "the PI hexapod is not connected: call connect() first")
-
-    def _refuse(self, why: str, *, code: int = 0, pi_message: str = "") -> None:
-        message = f"{why}; the hexapod did not move and is faulted until clear_fault()"
-        with self._lock:
-            self._fault = self._fault or message
-        raise pi_error(PiLimitError, message, code=code, pi_message=pi_message)
 
     def _move_to(
         self,
@@ -382,35 +355,45 @@ class PiHexapod:
         command: str,
         values: FloatArray | None = None,
     ) -> None:
-        """Send MOV (or MVR ``values``) and wait until on target; motion lock held."""
+        """Send MOV (or MVR ``values``) and wait until on target (``active`` meanwhile);
+        motion lock held."""
         sent = target if values is None else values
         with self._gate:  # the check and the command: a stop comes before both or after both
-            self._check_ready()
+            token = self._life.begin()
             try:
-                self._call(
-                    lambda d: getattr(d, command)(list(AXES), [float(v) for v in sent]),
-                    doing=f"the move ({command})",
-                )
-            except HexapodLimitError as err:
-                self._refuse(
-                    str(err),
-                    code=getattr(err, "code", 0),
-                    pi_message=getattr(err, "pi_message", ""),
-                )
-        if self._stop.is_set():  # a stop that could not wait for the send: halt it now
-            self._halt(smooth=False)
-        self._wait_on_target(target, start=start)
+                self._send(command, sent)
+            except BaseException:
+                self._life.end(token)
+                raise
+        try:
+            if self._life.stop_requested:  # a stop that could not wait for the send: halt it
+                self._halt(smooth=False)
+            self._wait_on_target(target, start=start)
+        finally:
+            self._life.end(token)
+
+    def _send(self, command: str, values: FloatArray) -> None:
+        """``MOV`` / ``MVR``; PI's refusal (error 7, 8 or 9: nothing moved) faults and is
+        worded as the simulator's (``hexapod_checks.refuse``), with PI's code."""
+        try:
+            self._call(
+                lambda d: getattr(d, command)(list(AXES), [float(v) for v in values]),
+                doing=f"the move ({command})",
+            )
+        except HexapodLimitError as err:
+            error = limit_error(getattr(err, "code", 0), getattr(err, "pi_message", ""))
+            checks.refuse(self._life, str(err), error=error)
 
     def _wait_on_target(self, target: FloatArray, *, start: FloatArray) -> None:
         travel_s = float(np.max(np.abs(target - start))) / max(self.limits.max_speed_mm_s, 1e-9)
         deadline = time.monotonic() + travel_s + self.timeout_s
         while True:
-            if self._stop.is_set():
+            if self._life.stop_requested:
                 raise self._interrupted()
             try:
                 ont = self._call(lambda d: d.qONT(list(AXES)), doing="waiting on target (ONT?)")
             except DeviceError:
-                if self._stop.is_set() and self.link_fault is None:  # the stop's own error 10
+                if self._life.stop_requested and self.link_fault is None:  # the stop's own error 10
                     raise self._interrupted() from None
                 raise  # a lost link says what came of it
             if all(ont.values()):
@@ -421,8 +404,7 @@ class PiHexapod:
                     f"the hexapod was not on target within {travel_s:.2f} s of travel + "
                     f"{self.timeout_s:g} s; it was stopped ({report.detail})"
                 )
-                with self._lock:
-                    self._fault = message
+                self._life.fail(message, replace=True)  # the cause, not the stop it needed
                 raise pi_error(PiFaultError, message)
             time.sleep(self.poll_s)
 
@@ -430,7 +412,7 @@ class PiHexapod:
     def _interrupted() -> PiFaultError:
         return pi_error(  # type: ignore[no-any-return]
             PiFaultError,
-            f"move interrupted: {STOPPED_BY_OPERATOR}",
+            checks.INTERRUPTED,
             code=10,
             pi_message="Controller was stopped by command",
         )

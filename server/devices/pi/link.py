@@ -2,6 +2,10 @@
 ``pipython`` over it one exchange at a time, the stop byte outside that, and the lost link
 kept as a fault of its own (``PiHexapod`` drives the moves over it).
 
+The link's state is the driver's ``Lifecycle`` (``server.devices.lifecycle``): opening and
+dropping the connection link and unlink it there, and a lost link is kept there as a fault
+of its own (``Lifecycle.lose_link``), named first.
+
 A stop never waits behind a query in flight: ``#24`` is one byte the controller acts on at
 once, written straight to the socket. The halt is then confirmed by the controller's own
 answer that no axis moves (``#5``, then ``POS?``), within ``CONFIRM_S``.
@@ -15,13 +19,13 @@ was confirmed or that the hexapod may still be moving (press the controller's st
 from __future__ import annotations
 
 import contextlib
-import datetime as dt
 import threading
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from server.devices.interfaces import DeviceError, HaltReport
+from server.devices.lifecycle import Lifecycle
 from server.devices.pi.gcs import (
     COM_CODES,
     FAULT_CODES,
@@ -53,7 +57,8 @@ PRESS_THE_BUTTON = (
 
 
 class PiLink:
-    """The connection to the controller at ``host:port``. Thread-safe."""
+    """The connection to the controller at ``host:port``, its state kept in ``life`` (the
+    driver's lifecycle). Thread-safe."""
 
     def __init__(
         self,
@@ -62,21 +67,18 @@ class PiLink:
         port: int,
         timeout_s: float,
         poll_s: float,
+        life: Lifecycle,
         on_refusal: Callable[[str], None],
-        on_lost: Callable[[], None],
     ) -> None:
         self.host, self.port, self.timeout_s, self.poll_s = host, int(port), timeout_s, poll_s
+        self._life = life
         self._on_refusal = on_refusal
         """Called with PI's words when the controller faults (error 5, 10, motion errors)."""
-        self._on_lost = on_lost
-        """Called when the link is lost, before the reconnect (no move goes on after it)."""
         self.io = threading.RLock()
         """One exchange with the controller at a time (held across a start-up's steps)."""
-        self._lock = threading.Lock()  # guards _device, _gateway, _fault, _since
+        self._lock = threading.Lock()  # guards _device, _gateway
         self._device: GCSDevice | None = None
         self._gateway: Any = None
-        self._fault: str | None = None
-        self._since = ""
 
     @property
     def where(self) -> str:
@@ -95,21 +97,12 @@ class PiLink:
     @property
     def fault(self) -> str | None:
         """The lost link and what came of the last attempt to reach the controller, since
-        when; None while the link has held (or since ``forget_fault``)."""
-        with self._lock:
-            return self._fault
-
-    def forget_fault(self) -> None:
-        with self._lock:
-            self._fault = None
+        when; None while the link has held (or since the fault was cleared)."""
+        return self._life.link_fault
 
     def note(self, words: str) -> None:
-        """Keep the lost link as the fault: the latest words (each says the whole story),
-        since when it was first lost."""
-        with self._lock:
-            if self._fault is None:
-                self._since = dt.datetime.now(dt.UTC).strftime("%H:%M:%S UTC")
-            self._fault = f"{words} (the link was lost at {self._since})"
+        """Keep the lost link as the fault (``Lifecycle.lose_link``)."""
+        self._life.lose_link(words)
 
     # -- connection -------------------------------------------------------------------------------
     def open(self, *, connect_timeout_s: float) -> GCSDevice:
@@ -138,12 +131,14 @@ class PiLink:
             raise
         with self._lock:
             self._device, self._gateway = device, gateway
+            self._life.linked()
         return device
 
     def drop(self) -> None:
         """Close the connection (the controller keeps its state; nothing moves)."""
         with self._lock:
             device, self._device, self._gateway = self._device, None, None
+            self._life.unlinked()
         if device is None:
             return
         # A broken connection may fail to close: it is gone either way.
@@ -335,7 +330,7 @@ class PiLink:
     def recover(self, lost: str) -> str:
         """After a lost link: reconnect with #24 first and ask for motion; the fault (kept)
         and the returned words say what came of it."""
-        self._on_lost()  # no move goes on from here without an operator
+        self._life.interrupt()  # no move goes on from here without an operator
         why = self.reach_with_a_stop(why=lost)
         if why is not None:
             return why  # noted as the link fault

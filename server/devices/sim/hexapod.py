@@ -28,27 +28,29 @@ import time
 import numpy as np
 import numpy.typing as npt
 
+from server.devices import hexapod_checks as checks
 from server.devices.clock import SimulatedClock
+from server.devices.hexapod_checks import AXES
 from server.devices.interfaces import (
     DeviceError,
     HaltReport,
     HexapodFaultError,
-    HexapodLimitError,
     HexapodLimits,
     RigClock,
 )
-from server.geometry.hexapod_pose import (
-    T_from_q,
-    q_after_pivot_move,
-    q_from_T,
-    twist_displacement,
-    vector3,
-)
+from server.devices.lifecycle import STOPPED_BY_OPERATOR, Lifecycle, LifecycleDevice
+from server.geometry.hexapod_pose import T_from_q, q_from_T, vector3
 from server.geometry.transforms import FloatArray
 
-AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
-_UNITS: tuple[str, ...] = ("mm", "mm", "mm", "°", "°", "°")
-STOPPED_BY_OPERATOR = "stopped by operator"
+__all__ = [
+    "AXES",
+    "SF3000_BS",
+    "STOPPED_BY_OPERATOR",
+    "HexapodProfile",
+    "SimulatedHexapod",
+    "T_from_q",
+    "q_from_T",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,9 +132,10 @@ class HexapodProfile:
 SF3000_BS = HexapodProfile()
 
 
-class SimulatedHexapod:
+class SimulatedHexapod(LifecycleDevice):
     """The ``Hexapod`` Protocol in simulation: quantised targets, repeatability error, finite
-    speed, faults on limits and stops. Thread-safe.
+    speed, faults on limits and stops (its state in a ``Lifecycle``: ``ready`` from the
+    start, ``active`` while a realtime move travels). Thread-safe.
 
     With ``realtime=True`` a move takes its duration (it sleeps in slices of ``slice_s`` and
     a ``stop()`` from another thread halts it within one slice, at an interpolated pose);
@@ -168,20 +171,20 @@ class SimulatedHexapod:
         """Encoder counts: the reported q is counts x resolution."""
         self._true_offset = np.zeros(6)
         """True minus reported q (repeatability error of the last arrival)."""
-        self._fault: str | None = None
         self._clock_s = 0.0
-        self._moving = False
         self._travel: _Motion | None = None
         """The realtime move in progress (a stop commits its pose at the stop's instant)."""
         self._lock = threading.Lock()  # guards the state above
         self._motion = threading.Lock()  # one move at a time
-        self._stop = threading.Event()
+        self._life = Lifecycle(
+            device="hexapod",
+            not_ready="the simulated hexapod is not connected",
+            ready=True,
+            refuse=HexapodFaultError,
+        )
+        """Never disconnected: ready, active while a realtime move travels, or faulted."""
 
     # -- state ------------------------------------------------------------------------------
-    @property
-    def connected(self) -> bool:
-        return True
-
     @property
     def limits(self) -> HexapodLimits:
         return self._limits
@@ -192,11 +195,6 @@ class SimulatedHexapod:
             return self._pivot.copy()
 
     @property
-    def fault(self) -> str | None:
-        with self._lock:
-            return self._fault
-
-    @property
     def clock_s(self) -> float:
         """Simulated travel time since construction (s; no settling: see ``clock``)."""
         with self._lock:
@@ -204,8 +202,9 @@ class SimulatedHexapod:
 
     @property
     def moving(self) -> bool:
+        """A realtime move is travelling (a stop ends it at once)."""
         with self._lock:
-            return self._moving
+            return self._travel is not None
 
     def q(self) -> FloatArray:
         with self._lock:
@@ -243,21 +242,13 @@ class SimulatedHexapod:
             self._execute(self._quantised(target))
 
     def move_twist(self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float) -> None:
-        t, r, excess = twist_displacement(
-            v_mm_s=v_mm_s,
-            omega_deg_s=omega_deg_s,
-            dt_s=dt_s,
-            max_speed_mm_s=self.profile.max_speed_mm_s,
-            max_speed_deg_s=self.profile.max_speed_deg_s,
+        t, r = checks.twist_step(
+            self._life, self._limits, v_mm_s=v_mm_s, omega_deg_s=omega_deg_s, dt_s=dt_s
         )
-        if excess is not None:
-            self._refuse(excess)
         self.move_relative(translation_mm=t, rotation_deg=r)
 
     def move_absolute(self, q: npt.ArrayLike) -> None:
-        qa = np.asarray(q, dtype=np.float64)
-        if qa.shape != (6,) or not np.all(np.isfinite(qa)):
-            raise ValueError(f"q must be 6 finite numbers (X, Y, Z mm, U, V, W deg), got {q!r}")
+        qa = checks.axis_values(q)
         with self._motion:
             self._execute(self._quantised(qa))
 
@@ -265,9 +256,7 @@ class SimulatedHexapod:
         """Halt where the platform is at this instant (a realtime move in progress is cut
         short here, not where its thread next wakes); faulted until ``clear_fault()``."""
         with self._lock:
-            if self._fault is None:
-                self._fault = STOPPED_BY_OPERATOR
-            self._stop.set()
+            self._life.stop()  # the travel below ends here: no move starts after it
             motion = self._travel
             if motion is not None:
                 elapsed_s = min(time.monotonic() - motion.t0_s, motion.duration_s)
@@ -275,7 +264,6 @@ class SimulatedHexapod:
                 self._true_offset = motion.offset
                 self._clock_s += elapsed_s
                 self._travel = None
-                self._moving = False
                 halted_elapsed_s = elapsed_s
             else:
                 halted_elapsed_s = None
@@ -289,9 +277,7 @@ class SimulatedHexapod:
         )
 
     def clear_fault(self) -> None:
-        with self._lock:
-            self._fault = None
-            self._stop.clear()
+        self._life.clear()
 
     def set_pivot(self, pivot_mm: npt.ArrayLike) -> None:
         """Move the pivot (platform coordinates). As PI's SPI command, only while U = V = W = 0,
@@ -308,45 +294,25 @@ class SimulatedHexapod:
     def _relative_target(
         self, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
     ) -> FloatArray:
-        """Axis positions after displacing the pivot by t and turning by θu about it (base
-        frame), from the reported pose; call with the lock held."""
-        t = vector3(translation_mm, "translation_mm")
-        theta_u_deg = vector3(rotation_deg, "rotation_deg")
-        return q_after_pivot_move(
+        """The relative move's axis positions from the reported pose; lock held."""
+        return checks.relative_target(
             self._counts * self._res,
-            translation_mm=t,
-            rotation_deg=theta_u_deg,
+            translation_mm=translation_mm,
+            rotation_deg=rotation_deg,
             pivot_mm=self._pivot,
         )
 
     def _quantised(self, q: FloatArray) -> npt.NDArray[np.int64]:
         return np.rint(q / self._res).astype(np.int64)
 
-    def _refuse(self, why: str) -> None:
-        """Fault, then raise HexapodLimitError; the platform has not moved."""
-        message = f"{why}; the hexapod did not move and is faulted until clear_fault()"
-        with self._lock:
-            self._fault = message
-        raise HexapodLimitError(message)
-
     def _execute(self, target: npt.NDArray[np.int64]) -> None:
         """Move to ``target`` counts; call with the motion lock held. The fault check and the
         start of the motion are one step under the state lock, so a stop either comes first
         (refused) or halts the motion."""
-        q_target = target * self._res
-        lo, hi = np.asarray(self._limits.q_min), np.asarray(self._limits.q_max)
-        outside = [k for k in range(6) if not lo[k] - 1e-9 <= q_target[k] <= hi[k] + 1e-9]
         with self._lock:
-            self._raise_if_faulted()
+            self._life.check()
             start = self._counts.copy()
-        if outside:
-            self._refuse(
-                "; ".join(
-                    f"axis {AXES[k]} target {q_target[k]:.4f} {_UNITS[k]} is outside its range "
-                    f"[{lo[k]:g}, {hi[k]:g}] {_UNITS[k]}"
-                    for k in outside
-                )
-            )
+        checks.refuse_outside_travel(self._life, target * self._res, self._limits)
         if np.array_equal(target, start):
             return  # below the resolution: nothing moves
         # The slowest axis sets the duration; all axes arrive together (linear in q).
@@ -356,22 +322,18 @@ class SimulatedHexapod:
             if self._repeatable_error
             else np.zeros(6)
         )
-        motion = _Motion(start, target, offset, time.monotonic(), duration_s)
         with self._lock:
-            self._raise_if_faulted()  # a stop since the look above: nothing moves
+            token = self._life.begin()  # a stop since the look above: nothing moves
+            motion = _Motion(start, target, offset, time.monotonic(), duration_s, token)
             if not self.realtime:
                 self._counts, self._true_offset = target.copy(), offset
                 self._clock_s += duration_s
+                self._life.end(token)
             else:
-                self._travel, self._moving = motion, True
+                self._travel = motion
         if self.realtime:
             self._run_realtime(motion)
         self.clock.advance(duration_s + self.profile.settle_s)  # returns settled
-
-    def _raise_if_faulted(self) -> None:
-        """Lock held."""
-        if self._fault is not None:
-            raise HexapodFaultError(f"hexapod is faulted ({self._fault}); clear_fault() first")
 
     def _run_realtime(self, motion: _Motion) -> None:
         """Let ``motion`` (started under the lock) take its time; a ``stop()`` meanwhile has
@@ -379,15 +341,16 @@ class SimulatedHexapod:
         while (left_s := motion.t0_s + motion.duration_s - time.monotonic()) > 0.0:
             with self._lock:
                 if self._travel is not motion:
-                    raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
+                    raise HexapodFaultError(checks.INTERRUPTED)
                 self._counts = motion.at(time.monotonic() - motion.t0_s)
-            self._stop.wait(min(self.slice_s, left_s))
+            self._life.wait_stop(min(self.slice_s, left_s))
         with self._lock:
             if self._travel is not motion:
-                raise HexapodFaultError(f"move interrupted: {STOPPED_BY_OPERATOR}")
+                raise HexapodFaultError(checks.INTERRUPTED)
             self._counts, self._true_offset = motion.target.copy(), motion.offset
             self._clock_s += motion.duration_s
-            self._travel, self._moving = None, False
+            self._travel = None
+            self._life.end(motion.token)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -401,6 +364,8 @@ class _Motion:
     t0_s: float
     """Its start on the monotonic clock."""
     duration_s: float
+    token: int
+    """Its activity in the hexapod's lifecycle (``active`` until it arrives or stops)."""
 
     def at(self, elapsed_s: float) -> npt.NDArray[np.int64]:
         """The encoder counts ``elapsed_s`` after the start."""
