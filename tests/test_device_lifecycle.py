@@ -6,27 +6,39 @@ simulator overwrote a fault with a later refusal where the PI driver kept the fi
 
 from __future__ import annotations
 
+import datetime as dt
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
+import fake_pyspectralradar as fake
 import numpy as np
 import pytest
 
+from server.devices.files import replay as replay_module
+from server.devices.files.readers import write_oct_file
+from server.devices.files.replay import ReplayScanner
 from server.devices.interfaces import (
     DeviceError,
     DeviceState,
     Hexapod,
     HexapodFaultError,
     HexapodLimitError,
+    OctScanner,
+    Volume,
 )
 from server.devices.lifecycle import STOPPED_BY_OPERATOR, Lifecycle, LifecycleError
 from server.devices.pi.emulator import GcsEmulator
 from server.devices.pi.hexapod import PiHexapod
+from server.devices.presets import lateral_pattern
 from server.devices.sim.hexapod import SimulatedHexapod
+from server.devices.sim.rig import SimulatedRig
+from server.devices.thorlabs.spectralradar import ThorlabsScanner
 
 S = DeviceState
+_NOW = dt.datetime(2024, 1, 2, tzinfo=dt.UTC)
 
 
 def _wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> None:
@@ -185,3 +197,95 @@ def test_a_pi_link_lost_for_good_is_a_fault_without_a_link() -> None:
     with pytest.raises(HexapodFaultError):
         pi.clear_fault()
     assert pi.state is S.FAULTED
+
+
+# --- the scanners: connect, acquire, a failed acquisition, close ------------------------------
+
+
+def _rig_scanner(monkeypatch: pytest.MonkeyPatch, seen: list[DeviceState], *, pattern: bool):
+    rig = SimulatedRig(preset="quarter", seed=1)
+    scanner = rig.scanner
+    bodies = rig.bodies_in_oct
+
+    def spy() -> Any:  # the scanner casts its rays against the scene now
+        seen.append(scanner.state)
+        return bodies()
+
+    monkeypatch.setattr(rig, "bodies_in_oct", spy)
+    coarse = lateral_pattern(scanner.preset, 4)
+    acquire = (lambda: scanner.acquire_pattern(coarse)) if pattern else scanner.acquire
+
+    def fail() -> None:
+        with pytest.raises(ValueError, match="this scanner takes the patterns"):
+            scanner.acquire_pattern(lateral_pattern(scanner.preset, 3))  # not one it takes
+
+    return scanner, acquire, fail
+
+
+def _replay(monkeypatch: pytest.MonkeyPatch, seen: list[DeviceState], tmp_path: Path):
+    for i in range(2):
+        data = np.full((4, 3, 5), 10 * (i + 1), dtype=np.uint8)
+        write_oct_file(tmp_path / f"{i:04d}.oct", Volume(data, (10.0, 10.0, 3.0), _NOW))
+    scanner = ReplayScanner(folder=tmp_path)
+    read = replay_module.read_volume
+
+    def spy(path: Path, **kw: Any) -> Volume:
+        seen.append(scanner.state)
+        return read(path, **kw)
+
+    monkeypatch.setattr(replay_module, "read_volume", spy)
+    scanner.acquire()  # the first volume was read when it opened
+
+    def fail() -> None:
+        with pytest.raises(DeviceError, match="no more recorded volumes"):
+            scanner.acquire()
+
+    return scanner, scanner.acquire, fail
+
+
+def _thorlabs(monkeypatch: pytest.MonkeyPatch, seen: list[DeviceState]):
+    fake.install(monkeypatch)
+    scanner = ThorlabsScanner(fov_mm=(2.0, 1.5, 0.0553), shape=(8, 5, 16))
+    assert (scanner.state, scanner.connected) == (S.DISCONNECTED, False)
+    scanner.connect()
+    get_raw_data = fake._Acquisition.get_raw_data
+
+    def spy(self: Any, buffer: Any) -> None:
+        seen.append(scanner.state)
+        get_raw_data(self, buffer)
+
+    monkeypatch.setattr(fake._Acquisition, "get_raw_data", spy)
+
+    def fail() -> None:
+        fake.STATE["fail_start"] = True
+        with pytest.raises(DeviceError, match="acquisition failed"):
+            scanner.acquire()
+        fake.STATE["fail_start"] = False
+
+    return scanner, scanner.acquire, fail
+
+
+@pytest.mark.parametrize("driver", ["simulated", "simulated pattern", "replay", "thorlabs"])
+def test_each_scanner_reports_the_same_states_through_connect_acquire_fail_close(
+    driver: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    seen: list[DeviceState] = []
+    if driver.startswith("simulated"):
+        scanner, acquire, fail = _rig_scanner(monkeypatch, seen, pattern="pattern" in driver)
+    elif driver == "replay":
+        scanner, acquire, fail = _replay(monkeypatch, seen, tmp_path)
+    else:
+        scanner, acquire, fail = _thorlabs(monkeypatch, seen)
+    assert isinstance(scanner, OctScanner)
+    states = [scanner.state]  # connected and configured
+    acquire()
+    states += [seen[-1], scanner.state]  # during the acquisition, after it
+    fail()  # a failed acquisition is reported, not latched: the next one may succeed
+    states.append(scanner.state)
+    scanner.close()
+    states.append(scanner.state)
+    assert states == [S.READY, S.ACTIVE, S.READY, S.READY, S.DISCONNECTED]
+    assert not scanner.connected and scanner.fault is None
+    if driver != "thorlabs":  # a closed Thorlabs scanner opens again on its next acquisition
+        with pytest.raises(DeviceError, match="closed"):
+            acquire()

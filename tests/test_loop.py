@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from server.data import paper_trials
-from server.devices.interfaces import DeviceError, Volume
+from server.devices.interfaces import DeviceError, DeviceState, Volume
 from server.devices.sim.hexapod import SimulatedHexapod
 from server.devices.sim.rig import CalibrationError, default_T_oct_base
 from server.estimation.estimator import PoseEstimate, PoseQuality
@@ -30,6 +30,7 @@ class KinematicRig:
     name = "kinematic"
     simulated = True
     connected = True
+    state = DeviceState.READY
     shape = (2, 2, 2)
     voxel_size_um = (20.0, 20.0, 3.46)
 

@@ -116,7 +116,14 @@ class OctScanner(Protocol):
     """True for a simulator or replay: the console says so."""
 
     @property
-    def connected(self) -> bool: ...
+    def state(self) -> DeviceState:
+        """Its lifecycle state (``active`` while an acquisition is in progress)."""
+        ...
+
+    @property
+    def connected(self) -> bool:
+        """Whether its link is up (``state`` is not ``disconnected``)."""
+        ...
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -148,16 +155,27 @@ class PatternScanner(OctScanner, Protocol):
         ...
 
 
+@runtime_checkable
+class _TakesPatterns(Protocol):
+    """What ``takes_regions`` and ``scan_patterns`` look for: the pattern members only, so a
+    wrapper or a test double that does not (yet) report a ``state`` keeps its patterns."""
+
+    @property
+    def patterns(self) -> tuple[ScanPreset, ...]: ...
+
+    def acquire_pattern(self, pattern: ScanPreset) -> Volume: ...
+
+
 def takes_regions(scanner: OctScanner) -> bool:
     """Whether ``scanner``'s ``acquire_pattern`` also takes a ``RegionPattern``: a window of
     its configured grid (the simulator), or any region its probe reaches (Thorlabs)."""
-    return isinstance(scanner, PatternScanner) and bool(getattr(scanner, "takes_regions", False))
+    return isinstance(scanner, _TakesPatterns) and bool(getattr(scanner, "takes_regions", False))
 
 
 def scan_patterns(scanner: OctScanner) -> tuple[ScanPreset, ...]:
     """The patterns ``scanner`` can acquire: its own grid only, unless it is a
     ``PatternScanner``."""
-    if isinstance(scanner, PatternScanner):
+    if isinstance(scanner, _TakesPatterns):
         return scanner.patterns
     return ()
 

@@ -10,7 +10,7 @@ import threading
 from pathlib import Path
 
 from server.devices.files.octfile import DEFAULT_DB_WINDOW, write_oct_file
-from server.devices.interfaces import DeviceError, OctScanner, RigClock, Volume
+from server.devices.interfaces import DeviceError, DeviceState, OctScanner, RigClock, Volume
 
 _NUMBERED = re.compile(r"^(\d+)\.oct$")
 
@@ -48,6 +48,10 @@ class RecordingScanner:
     def clock(self) -> RigClock | None:
         """The wrapped scanner's rig clock (so the loop keeps the simulated time it keeps)."""
         return getattr(self.inner, "clock", None)
+
+    @property
+    def state(self) -> DeviceState:
+        return self.inner.state
 
     @property
     def connected(self) -> bool:

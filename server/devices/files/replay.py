@@ -19,14 +19,17 @@ import numpy.typing as npt
 from server.devices.clock import SimulatedClock
 from server.devices.files.readers import is_volume_path, read_volume
 from server.devices.interfaces import DeviceError, RigClock, Volume
+from server.devices.lifecycle import Lifecycle, LifecycleDevice
 from server.devices.sim.oct_model import TELESTO_II, ScanTiming
 
 
-class ReplayScanner:
+class ReplayScanner(LifecycleDevice):
     """Serves the volumes of ``folder`` in sorted order; with ``loop`` it starts over after
     the last, else it raises ``DeviceError`` ("no more recorded volumes in <folder>").
 
-    Every volume must have the grid of the first (the loop's reference depends on it)."""
+    Every volume must have the grid of the first (the loop's reference depends on it). Its
+    ``state``: ``ready`` once the first volume is read, ``active`` while it reads one,
+    ``disconnected`` once closed."""
 
     name: str = "replay"
     simulated: bool = True
@@ -59,15 +62,15 @@ class ReplayScanner:
         self._read_kw = {"db_window": db_window, "dtype": dtype}
         self._lock = threading.Lock()
         self._next = 0
-        self._connected = True
+        self._life = Lifecycle(
+            device="the replay scanner", not_ready="the replay scanner is closed"
+        )
         # The grid comes from the first volume; it is served first, so read it only once.
         self._first: Volume | None = read_volume(self.files[0], **self._read_kw)
         self._shape = self._first.shape
         self._voxel_size_um = self._first.voxel_size_um
-
-    @property
-    def connected(self) -> bool:
-        return self._connected
+        self._life.linked()  # its folder is there and its grid known: nothing to configure
+        self._life.configured()
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -83,13 +86,11 @@ class ReplayScanner:
         return len(self.files) - self._next
 
     def close(self) -> None:
-        self._connected = False
+        self._life.unlinked(forget=True)
 
     def acquire(self) -> Volume:
         """The next recorded volume (its recorded time and metadata, plus ``replayed_from``)."""
-        with self._lock:
-            if not self._connected:
-                raise DeviceError("the replay scanner is closed")
+        with self._lock, self._life.activity():
             if self._next >= len(self.files):
                 if not self.loop:
                     raise DeviceError(f"no more recorded volumes in {self.folder}")

@@ -29,7 +29,8 @@ import numpy.typing as npt
 import open3d as o3d
 
 from server.devices.clock import SimulatedClock
-from server.devices.interfaces import DeviceError, RigClock, Volume
+from server.devices.interfaces import RigClock, Volume
+from server.devices.lifecycle import Lifecycle, LifecycleDevice
 from server.devices.presets import PRESETS, ScanPreset, lateral_pattern, window_of
 from server.devices.sim.ascan import F32, AscanSynth, BufferPool, compress
 from server.devices.sim.oct_model import (
@@ -71,12 +72,14 @@ _BodyCast = tuple[
 ]
 #: Largest linear volume ``acquire_linear`` builds (float32 voxels), to protect memory.
 MAX_LINEAR_VOXELS = 1 << 26
+#: What an acquisition of a closed simulated scanner raises (with DeviceError).
+CLOSED = "simulated OCT is closed"
 #: What 0 dB of a volume's ``db_window`` is: the model's intensities are in units of the noise
 #: floor's mean, which sits at ``noise_floor_db`` (0, moved by a ``rig`` session's floor).
 DB_REFERENCE = "the simulated scanner's nominal noise floor (its mean)"
 
 
-class SimulatedOct:
+class SimulatedOct(LifecycleDevice):
     """``OctScanner`` adapter that renders C-scans of a ``SceneSource``.
 
     Same seed and same scene give identical bytes; each successive acquisition draws new
@@ -85,7 +88,9 @@ class SimulatedOct:
     the next (``optics_entropy``). Each acquisition advances the rig clock ``clock`` (its own
     unless one is given) by ``timing.acquisition_s`` of the preset's grid; with ``realtime``
     it also takes that long in real time (it returns when a real scanner would have: the
-    rendering's own time counts towards it), as a paced rig for demos and the API benchmark."""
+    rendering's own time counts towards it), as a paced rig for demos and the API benchmark.
+    Its ``state``: ``ready`` from the start, ``active`` while it acquires, ``disconnected``
+    once closed."""
 
     name: str = "simulated"
     simulated: bool = True
@@ -125,7 +130,7 @@ class SimulatedOct:
         """What the scanner's optics and the sample's surface fix across sessions (at ``rig``:
         the lateral PSF's sub-rays, the speckle's phases); ``optics_seed``, default ``seed``."""
         self._lock = threading.Lock()
-        self._connected = True
+        self._life = Lifecycle(device="the simulated OCT", not_ready=CLOSED, ready=True)
         self._scenes: weakref.WeakKeyDictionary[SimBody, tuple] = weakref.WeakKeyDictionary()
         nx, ny, nz = preset.shape
         dx, dy = (s / 1000.0 for s in preset.voxel_size_um[:2])
@@ -179,10 +184,6 @@ class SimulatedOct:
     # --- OctScanner -------------------------------------------------------------------------
 
     @property
-    def connected(self) -> bool:
-        return self._connected
-
-    @property
     def shape(self) -> tuple[int, int, int]:
         return self._preset.shape
 
@@ -219,11 +220,11 @@ class SimulatedOct:
         return self.timing.acquisition_s(self._preset.shape)
 
     def close(self) -> None:
-        self._connected = False
+        self._life.unlinked(forget=True)
 
     def acquire(self) -> Volume:
         """Render one C-scan of the scene as it is now (blocking)."""
-        with self._lock:
+        with self._lock, self._life.activity():
             return self._acquire_locked()
 
     def _acquire_locked(self) -> Volume:
@@ -315,18 +316,17 @@ class SimulatedOct:
                     optics_seed=self.optics_entropy,
                 )
                 self._patterns[key] = child
-        if not self._connected:
-            raise DeviceError("simulated OCT is closed")
-        if window is None:
-            return child.acquire()
-        return child._acquire_window(window, self._rig)
+        with self._life.activity():
+            if window is None:
+                return child.acquire()
+            return child._acquire_window(window, self._rig)
 
     def _acquire_window(self, window: tuple[int, int], parent: RigScan | None) -> Volume:
         """One C-scan of this grid placed at A-scan ``window`` of its parent's, whose sub-rays'
         PSF offsets (``parent``'s, the whole grid's) it takes."""
         nx, ny, _ = self._preset.shape
         (i0, j0), (dx, dy) = window, self._pitch_mm
-        with self._lock:
+        with self._lock, self._life.activity():
             self._window = np.array(window, dtype=int)
             self._x_mm = (np.arange(i0, i0 + nx) + 0.5) * dx
             self._y_mm = (np.arange(j0, j0 + ny) + 0.5) * dy
@@ -358,7 +358,7 @@ class SimulatedOct:
             sel = ij[:, 0] * ny + ij[:, 1]
         if len(sel) * nz > MAX_LINEAR_VOXELS:
             raise ValueError(f"{len(sel)} A-scans x {nz} voxels is too large a linear volume")
-        with self._lock:
+        with self._lock, self._life.activity():
             hits, rng, _ = self._begin()
             noise_at, speckle_at = self._synth.draw_offsets(rng, nx * ny)
             rows = np.empty((len(sel), nz), dtype=np.float32)
@@ -424,8 +424,7 @@ class SimulatedOct:
     # --- internals --------------------------------------------------------------------------
 
     def _begin(self) -> tuple[RayHits, np.random.Generator, int]:
-        if not self._connected:
-            raise DeviceError("simulated OCT is closed")
+        """One acquisition's rays and noise draws; lock held, inside an activity."""
         # The whole raster is scanned (a subset of acquire_linear's A-scans included).
         rig_time_s = self.clock.now_s()
         self.clock.advance(self.acquisition_s)

@@ -33,11 +33,13 @@ through the same window as ``.oct`` files (``server.devices.files.octfile``).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import importlib
 import math
 import threading
 import time
+from collections.abc import Iterator
 from types import ModuleType
 from typing import Any
 
@@ -46,6 +48,7 @@ import numpy as np
 from server.devices.clock import WallClock
 from server.devices.files.octfile import DEFAULT_DB_WINDOW, db_to_counts
 from server.devices.interfaces import DeviceError, RigClock, Volume
+from server.devices.lifecycle import Lifecycle, LifecycleDevice
 from server.devices.presets import ScanPreset
 from server.devices.sim.oct_model import ScanTiming
 from server.devices.thorlabs.patterns import (
@@ -73,7 +76,7 @@ def _import_sdk() -> tuple[ModuleType, ModuleType]:
     return sdk, types
 
 
-class ThorlabsScanner:
+class ThorlabsScanner(LifecycleDevice):
     """``PatternScanner`` over ``pyspectralradar`` (see the module docstring; untested on
     hardware).
 
@@ -84,7 +87,9 @@ class ThorlabsScanner:
     only 0 is accepted. ``timing``: None reads the line rate and fly-back from the device at
     connect (``patterns.timing_from_sdk``). Rig time is the wall clock unless ``clock`` says
     otherwise; each acquisition advances it by its pattern's acquisition time (a wall clock
-    has already moved)."""
+    has already moved). Its ``state``: ``disconnected`` until the device opens, ``ready``
+    once its probe, processing and configured pattern are made, ``active`` while it
+    acquires, ``disconnected`` again once closed."""
 
     name: str = "thorlabs-spectralradar"
     simulated: bool = False
@@ -134,12 +139,11 @@ class ThorlabsScanner:
         self._proc: Any = None
         self._sdk_patterns: dict[ScanPreset, Any] = {}
         self._count = 0
+        self._life = Lifecycle(
+            device="Thorlabs OCT", not_ready="Thorlabs OCT: the device is not open"
+        )
 
     # --- OctScanner -------------------------------------------------------------------------
-
-    @property
-    def connected(self) -> bool:
-        return self._dev is not None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -186,6 +190,8 @@ class ThorlabsScanner:
         self.reach_mm = reach_from_sdk(probe, self._own)
         self._system, self._dev, self._probe, self._proc = system, dev, probe, proc
         self._sdk_patterns = {self._own: own}
+        self._life.linked()  # open, and configured: its probe, processing and pattern made
+        self._life.configured()
 
     def _sdk_pattern(self, probe: Any, pattern: ScanPreset) -> Any:
         """``pattern`` as a SpectralRadar volume pattern: its ranges and A-scans, centred on
@@ -213,6 +219,7 @@ class ThorlabsScanner:
         with self._lock:
             self._sdk_patterns = {}
             self._proc = self._probe = self._dev = self._system = None
+            self._life.unlinked(forget=True)
 
     def acquire(self) -> Volume:
         """One volume of the configured grid (blocking): raw spectra of the whole pattern,
@@ -229,9 +236,16 @@ class ThorlabsScanner:
             )
         return self._acquire(pattern)
 
-    def _acquire(self, pattern: ScanPreset) -> Volume:
+    @contextlib.contextmanager
+    def _acquiring(self) -> Iterator[None]:
+        """The lock held, the device open (opened if need be), ``active`` meanwhile."""
         with self._lock:
             self._connect_locked()
+            with self._life.activity():
+                yield
+
+    def _acquire(self, pattern: ScanPreset) -> Volume:
+        with self._acquiring():
             if isinstance(pattern, RegionPattern):
                 why = why_not(pattern, configured=self._own, reach_mm=self.reach_mm)
                 if why is not None:
