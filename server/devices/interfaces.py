@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import enum
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -35,6 +36,28 @@ class HexapodLimitError(DeviceError):
 class HexapodFaultError(DeviceError):
     """The hexapod is in a fault state (after a stop, a limit violation or a hardware error)
     and refuses moves until ``clear_fault()``."""
+
+
+class DeviceState(enum.StrEnum):
+    """Where a device is in its lifecycle, the same for every driver (``server.devices.
+    lifecycle`` keeps it and checks its transitions; ros2_control's hardware components have
+    the same ladder: unconfigured, inactive, active, and an error handler).
+
+    ``disconnected`` → ``connected`` (the link is up) → ``ready`` (configured: it takes
+    commands) ⇄ ``active`` (a move or an acquisition in progress); ``faulted`` from any of
+    them, until cleared. A fault does not hide the link: a faulted device still says whether
+    it is ``connected``."""
+
+    DISCONNECTED = "disconnected"
+    """No link: never connected, closed, or lost (a faulted device may be disconnected too)."""
+    CONNECTED = "connected"
+    """The link is up, the start-up (servo, reference, pivot, patterns…) not done yet."""
+    READY = "ready"
+    """Configured and idle: it takes a move or an acquisition."""
+    ACTIVE = "active"
+    """A move or an acquisition is in progress."""
+    FAULTED = "faulted"
+    """It refuses commands until its fault is cleared (``fault`` says why)."""
 
 
 @runtime_checkable
@@ -93,7 +116,14 @@ class OctScanner(Protocol):
     """True for a simulator or replay: the console says so."""
 
     @property
-    def connected(self) -> bool: ...
+    def state(self) -> DeviceState:
+        """Its lifecycle state (``active`` while an acquisition is in progress)."""
+        ...
+
+    @property
+    def connected(self) -> bool:
+        """Whether its link is up (``state`` is not ``disconnected``)."""
+        ...
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -125,16 +155,27 @@ class PatternScanner(OctScanner, Protocol):
         ...
 
 
+@runtime_checkable
+class _TakesPatterns(Protocol):
+    """What ``takes_regions`` and ``scan_patterns`` look for: the pattern members only, so a
+    wrapper or a test double that does not (yet) report a ``state`` keeps its patterns."""
+
+    @property
+    def patterns(self) -> tuple[ScanPreset, ...]: ...
+
+    def acquire_pattern(self, pattern: ScanPreset) -> Volume: ...
+
+
 def takes_regions(scanner: OctScanner) -> bool:
     """Whether ``scanner``'s ``acquire_pattern`` also takes a ``RegionPattern``: a window of
     its configured grid (the simulator), or any region its probe reaches (Thorlabs)."""
-    return isinstance(scanner, PatternScanner) and bool(getattr(scanner, "takes_regions", False))
+    return isinstance(scanner, _TakesPatterns) and bool(getattr(scanner, "takes_regions", False))
 
 
 def scan_patterns(scanner: OctScanner) -> tuple[ScanPreset, ...]:
     """The patterns ``scanner`` can acquire: its own grid only, unless it is a
     ``PatternScanner``."""
-    if isinstance(scanner, PatternScanner):
+    if isinstance(scanner, _TakesPatterns):
         return scanner.patterns
     return ()
 
@@ -200,7 +241,15 @@ class Hexapod(Protocol):
     simulated: bool
 
     @property
-    def connected(self) -> bool: ...
+    def state(self) -> DeviceState:
+        """Its lifecycle state (``active`` while a move is in progress, ``faulted`` until
+        ``clear_fault()``)."""
+        ...
+
+    @property
+    def connected(self) -> bool:
+        """Whether its link is up (a faulted hexapod may still be connected)."""
+        ...
 
     @property
     def limits(self) -> HexapodLimits: ...
