@@ -36,7 +36,7 @@ from server.api.stated import (
 )
 from server.devices.sim.change_specs import Change
 from server.servo.law import AdaptiveGain
-from server.servo.loop import ServoParams
+from server.servo.params import Method, ServoParams
 from server.store.models import BiopsyRole, JobState, TokenRole
 
 T = TypeVar("T")
@@ -217,7 +217,7 @@ class BiopsyAcquire(Request):
     reference_biopsy_id: Annotated[Whole, Field(ge=1, le=MAX_ID)] | None = Field(
         default=None, description="for a follow-up (and only then): its reference biopsy"
     )
-    method: Literal["pca", "pca+icp"] = Field(
+    method: Method = Field(
         default="pca+icp",
         description="for a follow-up: how its pose is estimated (a reference's is always "
         "PCA's, there being nothing yet to register onto)",
@@ -425,7 +425,7 @@ def _tolerance_words(what: str, which: int) -> str:
 class RepositionRequest(Request):
     """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
 
-    method: Literal["pca", "pca+icp"] = "pca+icp"
+    method: Method = "pca+icp"
     lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
     lambda_r: Gain = Field(default=0.52, description="rotation gain λr (1/s)")
     control_step_s: Annotated[Real, Field(ge=MIN_CONTROL_STEP_S, le=60)] | None = Field(

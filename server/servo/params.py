@@ -8,6 +8,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from server.core.vocabulary import JobState
+from server.estimation.estimator import Method
 from server.estimation.verify import VerifyParams
 from server.servo.law import (
     AdaptiveGain,
@@ -19,9 +21,6 @@ from server.servo.safety import SafetyEnvelope
 from server.servo.strategy import FastParams, Strategy
 
 __all__ = ["JobState", "Method", "ServoParams"]
-
-JobState = Literal["queued", "running", "converged", "failed", "stopped", "interrupted"]
-Method = Literal["pca", "pca+icp"]
 
 
 @dataclasses.dataclass(frozen=True)

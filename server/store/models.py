@@ -18,6 +18,7 @@ import sqlalchemy as sa
 from sqlalchemy import event
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, relationship
 
+from server.core.vocabulary import JobState  # defined once, for the loop and the store
 from server.store.errors import ImmutableBiopsyError
 
 
@@ -64,20 +65,6 @@ def _rig_id_column() -> Mapped[str]:
 class BiopsyRole(enum.StrEnum):
     REFERENCE = "reference"
     FOLLOW_UP = "follow-up"
-
-
-class JobState(enum.StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    CONVERGED = "converged"
-    FAILED = "failed"
-    STOPPED = "stopped"
-    INTERRUPTED = "interrupted"
-
-    @property
-    def terminal(self) -> bool:
-        """The job has ended; its state never changes again."""
-        return self not in (JobState.QUEUED, JobState.RUNNING)
 
 
 class TokenRole(enum.StrEnum):
