@@ -1,6 +1,6 @@
-"""What the routes depend on: the app's context, a database session, pagination, loaders
-that turn an id into its row or a 404 problem, the bulk-download slots and the free-space
-check of an acquisition."""
+"""What the routes depend on: the app's context, a database session, pagination and the
+bulk-download slots. (The loaders of rows by id and the free-space check of an acquisition
+are the use cases': ``server.services.lookups``, ``server.services.space``.)"""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import dataclasses
 import re
 import threading
 from collections.abc import AsyncIterator, Iterator
-from pathlib import Path as FsPath
 from typing import Annotated, Any
 
 import sqlalchemy as sa
@@ -20,22 +19,17 @@ from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
 from server.api.auth import Principal, TokenCache, Viewer
-from server.api.problems import FieldError, ProblemError, not_found
+from server.api.problems import FieldError, ProblemError
 from server.api.schemas import MAX_ID
-from server.estimation.segmentation import SegmentationParams
 from server.services.events import Broadcaster
 from server.services.meshes import MeshLibrary, Rig
 from server.services.metrics import Metrics
 from server.services.runner import JobRunner
 from server.services.scene import LiveScene
 from server.services.settings import Settings
-from server.store import repository as repo
 from server.store.db import Database
-from server.store.faults import WHAT_TO_DO
-from server.store.health import folder_problem
 from server.store.lease import RigLease
-from server.store.models import Biopsy, Patient, Sample, ServoJob
-from server.store.space import SpaceReserve, acquisition_bytes, free_bytes, mib
+from server.store.space import SpaceReserve
 from server.store.writer import StoreWriter
 
 #: Bulk downloads (a volume, a cloud) one token may run at a time, and all tokens together.
@@ -173,39 +167,6 @@ async def bulk_slot(ctx: Ctx, user: Viewer) -> AsyncIterator[BulkSlot]:
 
 
 Bulk = Annotated[BulkSlot, Depends(bulk_slot)]
-
-
-def require_space(data_dir: FsPath, need_bytes: int, *, what: str) -> None:
-    """A 507 problem unless the data disk has ``need_bytes`` free for ``what``."""
-    free = free_bytes(FsPath(data_dir))
-    if free < need_bytes:
-        raise ProblemError(
-            507,
-            f"the data disk has {mib(free)} free; {what} needs about {mib(need_bytes)}. "
-            "Free disk space: an admin can delete old biopsies (DELETE /api/v1/biopsies/{id}) "
-            "or clear other files from the data disk",
-            kind="insufficient-storage",
-        )
-
-
-def require_acquisition_space(ctx: AppContext, *, what: str, extra_bytes: int = 0) -> None:
-    """``require_space`` for one C-scan of the rig's grid, its cloud and ``extra_bytes``."""
-    scanner = ctx.rig.scanner
-    itemsize = int(getattr(scanner, "itemsize", 1))
-    need = acquisition_bytes(tuple(scanner.shape), itemsize=itemsize, extra_bytes=extra_bytes)
-    # The disk reserve (room for a job's end and a delete) is spent: leave room to remake it.
-    if not ctx.reserve.ensure():
-        need += ctx.reserve.size_bytes
-    require_space(ctx.data_dir, need, what=what)
-    why = folder_problem(ctx.data_dir, "biopsies")
-    if why is not None:  # before anything moves: its C-scan could not be kept
-        raise ProblemError(
-            503,
-            f"{what} is refused before anything moves: the data dir cannot keep its C-scan "
-            f"({why}); {WHAT_TO_DO['read-only']}",
-            kind="storage-read-only",
-            headers={"Retry-After": "10"},
-        )
 
 
 def get_session(ctx: Ctx) -> Iterator[Session]:
@@ -347,47 +308,3 @@ def count(session: Session, model: type[Any], *where: Any) -> int:
 
 
 Id = Annotated[int, Path(ge=1, le=MAX_ID, description="a positive id"), WholeText]
-
-
-def load_patient(session: Session, patient_id: int) -> Patient:
-    patient = repo.get_patient(session, patient_id)
-    if patient is None:
-        raise not_found("patient", patient_id)
-    return patient
-
-
-def load_sample(session: Session, sample_id: int) -> Sample:
-    sample = repo.get_sample(session, sample_id)
-    if sample is None:
-        raise not_found("sample", sample_id)
-    return sample
-
-
-def load_biopsy(session: Session, biopsy_id: int) -> Biopsy:
-    biopsy = repo.get_biopsy(session, biopsy_id)
-    if biopsy is None:
-        raise not_found("biopsy", biopsy_id)
-    return biopsy
-
-
-def sample_segmentation(sample: Sample, *, reference: Biopsy | None = None) -> SegmentationParams:
-    """The segmentation parameters to use: those a reference biopsy was segmented with, else
-    the sample's (409 when they no longer fit the pipeline, e.g. a parameter was renamed)."""
-    stored = sample.segmentation_params
-    if reference is not None and "segmentation_params" in reference.device_settings:
-        stored = reference.device_settings["segmentation_params"]
-    try:
-        return SegmentationParams.from_dict(stored)
-    except (TypeError, ValueError) as exc:
-        raise ProblemError(
-            409,
-            f"sample {sample.id}'s stored segmentation parameters are not valid: {exc}",
-            kind="stale-segmentation",
-        ) from None
-
-
-def load_job(session: Session, job_id: int) -> ServoJob:
-    job = repo.get_job(session, job_id)
-    if job is None:
-        raise not_found("servo job", job_id)
-    return job

@@ -24,6 +24,16 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.api import validation_words
+from server.rigs import RigBusyError
+from server.services.errors import (
+    Conflict,
+    DeviceFailure,
+    InsufficientStorage,
+    NotFound,
+    ServiceError,
+    StorageRefused,
+    Unprocessable,
+)
 from server.store.errors import (
     ConflictError,
     ImmutableBiopsyError,
@@ -108,6 +118,25 @@ def unprocessable(detail: str, *, kind: str = "invalid-request") -> ProblemError
     return ProblemError(422, detail, kind=kind)
 
 
+#: The HTTP status of each kind of a use case's refusal (``server.services.errors``).
+SERVICE_STATUS: dict[type[ServiceError], int] = {
+    NotFound: 404,
+    Conflict: 409,
+    Unprocessable: 422,
+    DeviceFailure: 503,
+    StorageRefused: 503,
+    InsufficientStorage: 507,
+}
+
+
+def service_problem(exc: ServiceError) -> ProblemError:
+    """The problem of a use case's refusal: its status by its class, its kind, its words, a
+    ``Retry-After`` when waiting helps, its facts as extension members."""
+    status = next(SERVICE_STATUS[c] for c in type(exc).__mro__ if c in SERVICE_STATUS)
+    headers = {} if exc.retry_after_s is None else {"Retry-After": str(exc.retry_after_s)}
+    return ProblemError(status, exc.detail, kind=exc.kind, headers=headers, extra=exc.extra)
+
+
 def _title(status: int) -> str:
     try:
         return http.HTTPStatus(status).phrase
@@ -167,6 +196,15 @@ async def _on_problem(request: Request, exc: Exception) -> Response:
         errors=exc.errors,
         extra=exc.extra,
     )
+
+
+async def _on_service_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ServiceError)
+    return await _on_problem(request, service_problem(exc))
+
+
+async def _on_rig_busy(request: Request, exc: Exception) -> Response:
+    return await _on_problem(request, rig_busy(exc))
 
 
 async def _on_validation(request: Request, exc: Exception) -> Response:
@@ -235,6 +273,8 @@ async def _on_conflict(request: Request, exc: Exception) -> Response:
 
 def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ProblemError, _on_problem)
+    app.add_exception_handler(ServiceError, _on_service_error)
+    app.add_exception_handler(RigBusyError, _on_rig_busy)
     app.add_exception_handler(RequestValidationError, _on_validation)
     app.add_exception_handler(StarletteHTTPException, _on_http)
     app.add_exception_handler(NotFoundError, _on_not_found)

@@ -26,11 +26,7 @@ from server.api.deps import (
     Id,
     Paging,
     WholeText,
-    load_biopsy,
-    load_sample,
     newest_page,
-    require_acquisition_space,
-    sample_segmentation,
 )
 from server.api.openapi_doc import BINARY, binary_content, negotiated_media_type
 from server.api.problems import (
@@ -52,8 +48,10 @@ from server.services.comparison import (
     distance_colors,
 )
 from server.services.job_records import device_settings
+from server.services.lookups import load_biopsy, load_sample, sample_segmentation
 from server.services.meshes import RigBusyError
 from server.services.slices import SliceAxis, SliceCache
+from server.services.space import require_acquisition_space
 from server.servo.loop import ServoParams, platform_plane_hint
 from server.servo.session import (
     ReferenceAcquisition,

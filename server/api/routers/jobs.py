@@ -16,24 +16,14 @@ from starlette.concurrency import run_in_threadpool
 
 from server.api import schemas
 from server.api.auth import Lims, LimsNow, Viewer
-from server.api.deps import (
-    Ctx,
-    DbSession,
-    Id,
-    Paging,
-    WholeText,
-    count,
-    load_biopsy,
-    load_job,
-    page_of,
-    require_acquisition_space,
-    sample_segmentation,
-)
+from server.api.deps import Ctx, DbSession, Id, Paging, WholeText, count, page_of
 from server.api.openapi_doc import text_content
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.services.events import JobEvent, read_stored_events
+from server.services.lookups import load_biopsy, load_job, sample_segmentation
 from server.services.meshes import RigBusyError
 from server.services.runner import StartCancelled, on_stop_lane
+from server.services.space import require_acquisition_space
 from server.servo.session import build_reference
 from server.store import repository as repo
 from server.store.models import BiopsyRole, JobState, ServoJob

@@ -10,18 +10,10 @@ from pydantic import ValidationError
 
 from server.api import schemas
 from server.api.auth import Lims
-from server.api.deps import (
-    Ctx,
-    DbSession,
-    Id,
-    Paging,
-    load_patient,
-    load_sample,
-    newest_page,
-    sample_segmentation,
-)
+from server.api.deps import Ctx, DbSession, Id, Paging, newest_page
 from server.api.problems import ProblemError, openapi_problem_responses
 from server.api.segmentation_schema import SegmentationParamsIn
+from server.services.lookups import load_patient, load_sample, sample_segmentation
 from server.store import repository as repo
 from server.store.models import Patient, Sample
 

@@ -12,10 +12,11 @@ from sqlalchemy.orm import Session
 
 from server.api import schemas
 from server.api.auth import Operator, OperatorNow, Principal, Viewer
-from server.api.deps import Ctx, DbSession, Id, load_biopsy
+from server.api.deps import Ctx, DbSession, Id
 from server.api.problems import ProblemError, conflict, openapi_problem_responses, rig_busy
 from server.devices.interfaces import DeviceError, HexapodLimitError, HexapodLimits
 from server.geometry.transforms import FloatArray
+from server.services.lookups import load_biopsy
 from server.services.meshes import Rig, RigBusyError
 from server.services.runner import EmergencyStop, on_stop_lane
 from server.store import repository as repo
