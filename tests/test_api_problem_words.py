@@ -231,19 +231,19 @@ def test_an_emergency_stop_while_a_job_starts_keeps_it_from_running(
     not started yet): the job does not run (409 in words, stored ``stopped``), and the robot
     does not move. Before: the stop answered "no job was running" and the job then started
     (it failed at its first move only because the fault latched)."""
-    from server.api.routers import jobs as jobs_router
+    from server.services import repositioning
 
     with running_app(make_settings(tmp_path)) as api:
         ids = register_and_acquire(api)
         entered, release = threading.Event(), threading.Event()
-        build = jobs_router.build_reference
+        build = repositioning.build_reference
 
         def slow_build(*args: Any, **kw: Any) -> Any:
             entered.set()
             release.wait(60)
             return build(*args, **kw)
 
-        monkeypatch.setattr(jobs_router, "build_reference", slow_build)
+        monkeypatch.setattr(repositioning, "build_reference", slow_build)
         answers: list[Any] = []
         starter = threading.Thread(
             target=lambda: answers.append(

@@ -22,6 +22,7 @@ from server.api.auth import Principal, TokenCache, Viewer
 from server.api.problems import FieldError, ProblemError
 from server.api.schemas import MAX_ID
 from server.services.events import Broadcaster
+from server.services.job_reads import JobReads
 from server.services.meshes import MeshLibrary, Rig
 from server.services.metrics import Metrics
 from server.services.runner import JobRunner
@@ -126,6 +127,11 @@ class AppContext:
     scene: LiveScene | None = None
     lease: RigLease | None = None
     """This server's lease on its rig (one live server per rig id)."""
+    jobs: JobReads = dataclasses.field(init=False)
+    """A job's reads: the runner's memory while it holds the job, else the store."""
+
+    def __post_init__(self) -> None:
+        self.jobs = JobReads(runner=self.runner, db=self.db, events=self.events)
 
     @property
     def data_dir(self) -> Any:

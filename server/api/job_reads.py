@@ -66,12 +66,11 @@ class HeldJobReads:
         if ctx is None or not self._known_token(scope, ctx):
             return None
         job_id = int(match.group(1))
-        held = ctx.runner.held(job_id)
-        if held is None:
+        view = ctx.jobs.held_view(job_id)
+        if view is None:
             with self._lock:
                 self._cached.pop(job_id, None)
             return None
-        view = held.view
         with self._lock:
             cached = self._cached.get(job_id)
         if cached is not None and cached[0] is view:
@@ -81,7 +80,9 @@ class HeldJobReads:
         body = _JSON.dump_json(job_out(view), by_alias=True)
         with self._lock:
             # Drop jobs no longer held (their reads go to the store), keep this one's.
-            self._cached = {i: c for i, c in self._cached.items() if ctx.runner.held(i) is not None}
+            self._cached = {
+                i: c for i, c in self._cached.items() if ctx.jobs.held_view(i) is not None
+            }
             self._cached[job_id] = (view, body)
         return body
 

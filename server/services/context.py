@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Protocol
 
 from server.rigs import Rig
+from server.services.job_reads import JobReads
 from server.services.meshes import MeshLibrary
 from server.services.metrics import Metrics
 from server.services.runner import JobRunner
@@ -25,6 +26,8 @@ class Context(Protocol):
     def rig(self) -> Rig: ...
     @property
     def runner(self) -> JobRunner: ...
+    @property
+    def jobs(self) -> JobReads: ...
     @property
     def writer(self) -> StoreWriter: ...
     @property

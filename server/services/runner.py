@@ -45,7 +45,8 @@ from server.services.job_records import (
 from server.services.meshes import Rig
 from server.services.metrics import Metrics
 from server.services.scene import LiveScene
-from server.servo.loop import IterationRecord, Reference, ServoLoop, ServoParams, ServoResult
+from server.servo.loop import IterationRecord, Reference, ServoLoop, ServoResult
+from server.servo.params import ResolvedParams
 from server.servo.session import ObservedEstimator
 from server.store.db import Database
 from server.store.faults import safe_reason, storage_fault
@@ -191,12 +192,13 @@ class JobRunner:
         job: ServoJob,
         reference: Reference,
         reference_points_mm: np.ndarray,
-        params: ServoParams,
+        params: ResolvedParams,
         actor: str,
         estops_seen: int | None = None,
     ) -> ActiveJob:
-        """Run ``job`` (queued, in the store) in a worker thread. The caller has claimed the
-        rig (``Rig.try_claim``); the worker releases it when the job ends. ``estops_seen``:
+        """Run ``job`` (queued, in the store) in a worker thread, with ``params`` resolved
+        against this rig's envelope. The caller has claimed the rig (``Rig.try_claim``); the
+        worker releases it when the job ends. ``estops_seen``:
         ``estops`` when the job's request began; StartCancelled when an emergency stop came
         since (checked under the lock the stop takes, so either the stop sees this job and
         ends it, or the job sees the stop and does not start)."""

@@ -45,7 +45,7 @@ from server.servo.law import (
     limited_pivot_motion,
     sample_twist,
 )
-from server.servo.params import JobState, Method, ServoParams
+from server.servo.params import JobState, Method, ResolvedParams, ServoParams
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
 from server.servo.strategy import FastPlan, ascans
 
@@ -182,7 +182,7 @@ class ServoLoop:
         hexapod: Hexapod,
         T_oct_base_estimate: npt.ArrayLike,
         reference: Reference,
-        params: ServoParams = ServoParams(),
+        params: ServoParams | ResolvedParams = ServoParams(),
         safety: SafetyEnvelope = SafetyEnvelope(),
         clock: RigClock | None = None,
     ) -> None:
@@ -192,9 +192,11 @@ class ServoLoop:
         """The rig clock (the devices', else the wall clock)."""
         self.T_oct_base = np.asarray(T_oct_base_estimate, dtype=np.float64)
         self.reference = reference
-        self.params = params
+        # Resolved once (the server resolves them against ``safety`` when the job starts);
+        # ValueError (in words) for gains the rig can't take.
+        resolved = params if isinstance(params, ResolvedParams) else params.resolve(safety)
+        self.params, self.dt_s = resolved.params, resolved.dt_s
         self.safety = safety
-        self.dt_s = params.dt_s(safety)  # ValueError (in words) for gains the rig can't take
         self._q_start: FloatArray | None = None
         self._stop = threading.Event()
         self._stop_reason = ""

@@ -1,7 +1,10 @@
 """The parameters of one repositioning run (what a request may set), defaults the paper's.
 
 What a request may *not* set — the robot's envelope, its largest step, the calibration bound
-behind the stability margin — is the rig's (``safety.SafetyEnvelope``)."""
+behind the stability margin — is the rig's (``safety.SafetyEnvelope``). What the request
+leaves open against the rig (the tolerances in force, the control step and its stability
+check) is worked out once, by ``ServoParams.resolve``: the job stores, and the loop runs,
+what it returns (``ResolvedParams``)."""
 
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from server.servo.law import (
 from server.servo.safety import SafetyEnvelope
 from server.servo.strategy import FastParams, Strategy
 
-__all__ = ["JobState", "Method", "ServoParams"]
+__all__ = ["JobState", "Method", "ResolvedParams", "ServoParams"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +103,15 @@ class ServoParams:
         check_control_step(lt, lr, dt, max_gain_step=bound)
         return dt
 
+    def resolve(self, safety: SafetyEnvelope | None = None) -> ResolvedParams:
+        """These parameters against a rig's envelope (``safety``; None: a perfectly calibrated
+        rig's bare stability bound): the control step checked (ValueError, in words, for one
+        that makes the discrete loop unstable) and the tolerances in force filled in."""
+        dt_s = self.dt_s(safety)
+        tol_t_mm, tol_r_deg = self.tolerances()
+        filled = dataclasses.replace(self, tol_t_mm=tol_t_mm, tol_r_deg=tol_r_deg)
+        return ResolvedParams(params=filled, dt_s=dt_s)
+
     def contraction(self, dt_s: float) -> tuple[float, float]:
         """The slowest per-step error factor ``|1 - λΔt|`` each gain promises (translation,
         rotation): what the stall test expects."""
@@ -109,3 +121,15 @@ class ServoParams:
             return max(abs(1.0 - float(v) * dt_s) for v in values)
 
         return worst(self.lambda_t), worst(self.lambda_r)
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedParams:
+    """A run's parameters resolved against its rig (``ServoParams.resolve``), once: what the
+    job stores and what its loop runs with."""
+
+    params: ServoParams
+    """The request's, with the tolerances in force filled in (stored as in force, not as
+    "default"); ``control_step_s`` stays as asked (None: the default below)."""
+    dt_s: float
+    """The control step in use, checked against the rig's stability bound."""

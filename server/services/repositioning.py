@@ -1,0 +1,175 @@
+"""Repositioning: start a servo job that puts a sample back at a reference biopsy's pose,
+and stop one.
+
+A start is refused, before anything moves, for a follow-up biopsy, a faulted hexapod, gains
+this rig's calibration bound cannot take, too little room for the follow-up and the trace,
+or a busy rig (``RigBusyError``). An emergency stop that comes while the job is being set up
+keeps it from running (``JobRunner.estops``, read when the request began): it is stored
+``stopped``.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy.orm import Session
+
+from server.services.context import Context
+from server.services.errors import Conflict, Unprocessable
+from server.services.job_reads import in_worker
+from server.services.lookups import load_biopsy, load_job, sample_segmentation
+from server.services.runner import StartCancelled, on_stop_lane
+from server.services.space import require_acquisition_space
+from server.servo.params import ResolvedParams, ServoParams
+from server.servo.safety import SafetyEnvelope
+from server.servo.session import build_reference
+from server.store import repository as repo
+from server.store.models import Biopsy, BiopsyRole, JobState, ServoJob
+
+#: An upper bound of one trace row's bytes in the database (for the free-space check).
+TRACE_ROW_BYTES = 4096
+#: How long a stop waits for the loop to end (one control step is at most ~2 s).
+STOP_WAIT_S = 30.0
+#: How long the writer retries a stop's audit before it gives up (the stop has happened).
+STOP_AUDIT_RETRY_S = 600.0
+
+
+def start_repositioning(
+    ctx: Context, session: Session, *, biopsy_id: int, params: ServoParams, actor: str
+) -> ServoJob:
+    """Start a servo job to biopsy ``biopsy_id``'s pose with ``params``, in ``actor``'s name:
+    the job, queued (its loop runs in the runner's worker thread). Conflict, Unprocessable,
+    InsufficientStorage, StorageRefused or RigBusyError, in words, when it cannot start."""
+    estops_seen = ctx.runner.estops  # an emergency stop from here on: the job does not run
+    biopsy = load_biopsy(session, biopsy_id)
+    if biopsy.role is not BiopsyRole.REFERENCE:
+        raise Conflict(
+            f"biopsy {biopsy.id} is a follow-up; reposition to its reference "
+            f"{biopsy.reference_biopsy_id}",
+            kind="not-a-reference",
+        )
+    rig = ctx.rig
+    fault = rig.hexapod.fault
+    if fault is not None:
+        raise Conflict(
+            f"the hexapod is faulted ({fault}); an operator must clear the fault first "
+            "(POST /api/v1/robot/clear-fault)",
+            kind="hexapod-fault",
+        )
+    resolved = resolve(params, rig.safety)
+    # The follow-up C-scan and the trace (a few kB an iteration) are stored as the job goes.
+    require_acquisition_space(
+        ctx,
+        what="a repositioning (its follow-up biopsy and trace)",
+        extra_bytes=TRACE_ROW_BYTES * params.max_iterations,
+    )
+    rig.try_claim("a servo job (starting)")
+    return _start(ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen)
+
+
+def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
+    """``params`` against the rig's envelope; Unprocessable for gains it cannot take."""
+    try:
+        return params.resolve(safety)  # the stability margin of this rig's calibration bound
+    except ValueError as exc:
+        raise Unprocessable(
+            f"{exc}. This rig's hand-eye calibration may be off by up to "
+            f"{safety.calibration_error_deg:g}°, so λΔt must stay below "
+            f"{safety.max_gain_step:.3g}: use smaller gains or a shorter control_step_s",
+            kind="unstable-gains",
+        ) from None
+
+
+def _start(
+    ctx: Context,
+    session: Session,
+    biopsy: Biopsy,
+    resolved: ResolvedParams,
+    *,
+    actor: str,
+    estops_seen: int,
+) -> ServoJob:
+    """The job stored and handed to the runner, once the rig is claimed (released here
+    unless the runner took it)."""
+    rig = ctx.rig
+    job: ServoJob | None = None
+    try:
+        cloud = repo.open_biopsy_cloud(biopsy, ctx.data_dir)
+        reference = build_reference(
+            cloud.points_mm,
+            method=resolved.params.method,
+            params=sample_segmentation(biopsy.sample, reference=biopsy),
+            T_oct_sample=biopsy.T_oct_sample,
+        )
+        job = repo.create_job(
+            session,
+            reference_biopsy=biopsy,
+            params=resolved.params,
+            created_by=actor,
+            rig_id=rig.rig_id,
+        )
+        ctx.runner.start(
+            job=job,
+            reference=reference,
+            reference_points_mm=cloud.points_mm,
+            params=resolved,
+            actor=actor,
+            estops_seen=estops_seen,
+        )
+    except StartCancelled as exc:
+        rig.release()
+        assert job is not None
+        repo.update_job_state(session, job, state=JobState.STOPPED, reason=str(exc))
+        raise Conflict(
+            f"{exc} (it ended 'stopped'); clear the hexapod's fault (POST "
+            "/api/v1/robot/clear-fault), then start it again",
+            kind="emergency-stopped",
+        ) from None
+    except BaseException:
+        rig.release()
+        if job is not None:  # stored but never started: it must not stay queued
+            repo.update_job_state(
+                session, job, state=JobState.FAILED, reason="the job could not be started"
+            )
+        raise
+    return job
+
+
+async def stop_job(ctx: Context, job_id: int, *, actor: str) -> ServoJob:
+    """Stop a running job: the robot halts within one control step and the job ends
+    ``stopped``; returns it once it has (Conflict ``job-ended`` when it had ended). The job
+    this rig runs is stopped on the stop lane, without waiting for the database (the audit
+    is written after); one the store has queued or running with no loop here is ended in
+    the store."""
+    reason = f"stopped by {actor}"
+    held = ctx.runner.held(job_id)
+    # A flag and a halt, on the stop lane (a real controller's round trip): no worker needed.
+    if (
+        held is not None
+        and not held.view.state.terminal
+        and await on_stop_lane(ctx.runner.stop, job_id, reason=reason)
+    ):
+
+        def audit(s: Session) -> None:
+            repo.audit(s, actor=actor, action="job.stop", target=f"job/{job_id}")
+
+        ctx.writer.submit(
+            audit, what=f"the stop of job {job_id}", give_up_after_s=STOP_AUDIT_RETRY_S
+        )
+        await ctx.runner.wait_async(job_id, STOP_WAIT_S)
+        # Memory while the runner holds it, else the store, which then has its end.
+        return await ctx.jobs.view_async(job_id)
+    if held is not None and held.view.state.terminal:
+        raise Conflict(
+            f"job {job_id} has already ended ({held.view.state.value})", kind="job-ended"
+        )
+
+    def end_in_store() -> ServoJob:
+        # Queued or running in the store, but no loop runs it here: end it in the store.
+        with ctx.db.session() as s:
+            job = load_job(s, job_id)
+            if job.state.terminal:
+                raise Conflict(
+                    f"job {job_id} has already ended ({job.state.value})", kind="job-ended"
+                )
+            return repo.update_job_state(s, job, state=JobState.STOPPED, reason=reason, actor=actor)
+
+    return await in_worker(end_in_store)
