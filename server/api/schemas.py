@@ -35,6 +35,7 @@ from server.api.stated import (
     label_pattern,
 )
 from server.devices.sim.change_specs import Change
+from server.services.robot import Axis
 from server.servo.law import AdaptiveGain
 from server.servo.params import Method, ServoParams
 from server.store.models import BiopsyRole, JobState, TokenRole
@@ -596,7 +597,7 @@ class ScanGrid(Response):
 class AxisRoom(Response):
     """How close one hexapod axis is to its travel limits."""
 
-    axis: Literal["X", "Y", "Z", "U", "V", "W"]
+    axis: Axis
     unit: Literal["mm", "deg"]
     position: float
     min: float

@@ -36,7 +36,6 @@ from server.api.problems import (
     openapi_problem_responses,
     rig_busy,
 )
-from server.api.routers.robot import limit_warning
 from server.api.segmentation_schema import SegmentationParamsIn
 from server.devices.interfaces import DeviceError
 from server.estimation.segmentation import SegmentationParams
@@ -50,6 +49,7 @@ from server.services.comparison import (
 from server.services.job_records import device_settings
 from server.services.lookups import load_biopsy, load_sample, sample_segmentation
 from server.services.meshes import RigBusyError
+from server.services.robot import limit_warning
 from server.services.slices import SliceAxis, SliceCache
 from server.services.space import require_acquisition_space
 from server.servo.loop import ServoParams, platform_plane_hint
