@@ -3,22 +3,17 @@
 from __future__ import annotations
 
 import contextlib
-import io
-import zipfile
 from collections.abc import AsyncIterator, Iterator
-from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Body, Query, Request, Response, status
 from fastapi.responses import StreamingResponse
-from sqlalchemy.orm import Session
 from starlette.concurrency import iterate_in_threadpool
 
 from server.api import schemas
 from server.api.auth import Admin, Operator, Viewer
 from server.api.deps import (
-    AppContext,
     Bulk,
     BulkSlot,
     Ctx,
@@ -29,56 +24,27 @@ from server.api.deps import (
     newest_page,
 )
 from server.api.openapi_doc import BINARY, binary_content, negotiated_media_type
-from server.api.problems import (
-    FieldError,
-    ProblemError,
-    conflict,
-    openapi_problem_responses,
-    rig_busy,
-)
+from server.api.problems import FieldError, ProblemError, openapi_problem_responses
 from server.api.segmentation_schema import SegmentationParamsIn
-from server.devices.interfaces import DeviceError
-from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import T_to_pose
-from server.services.comparison import (
-    CloudComparison,
-    colour_scale_mm,
-    compare_clouds,
-    distance_colors,
-)
-from server.services.job_records import device_settings
+from server.services import biopsies, downloads
+from server.services.biopsies import compare_rows, followup_rows
+from server.services.comparison import colour_scale_mm, distance_colors
 from server.services.lookups import load_biopsy, load_sample, sample_segmentation
-from server.services.meshes import RigBusyError
-from server.services.robot import limit_warning
 from server.services.slices import SliceAxis, SliceCache
-from server.services.space import require_acquisition_space
-from server.servo.loop import ServoParams, platform_plane_hint
-from server.servo.session import (
-    ReferenceAcquisition,
-    acquire_reference,
-    build_reference,
-    reference_problem,
-)
 from server.store import repository as repo
-from server.store.clouds import PointCloud, encode_ply
+from server.store.clouds import encode_ply
 from server.store.models import Biopsy, BiopsyRole
 
 router = APIRouter(
     prefix="/api/v1", tags=["biopsies"], responses=openapi_problem_responses(401, 403, 404, 422)
 )
-#: Fewest segmented points a reference must have: four times the loop's floor, so that its
-#: "fewer than 25 % of the reference's points" rule has room.
-MIN_REFERENCE_POINTS = 4 * ServoParams().min_points
 #: Rendered slices (biopsies are immutable, so entries never go stale).
 SLICES = SliceCache()
 
 
 def _volume_key(data_dir: object, biopsy: Biopsy) -> tuple[str, int, str | None]:
     return (str(data_dir), biopsy.id, biopsy.volume_sha256)
-
-
-#: Bytes read from a stored file at a time for a download.
-CHUNK_BYTES = 1 << 20
 
 
 def quality_out(stored: dict[str, Any]) -> schemas.BiopsyQuality:
@@ -139,94 +105,18 @@ def acquire_biopsy(
     repositioning takes one itself unless its ``acquire_followup`` is false. 201 with the
     biopsy's ``Location``; 409 while the rig is busy (``Retry-After``) or when the sample is
     not fully in view. Role: operator."""
-    sample = load_sample(session, sample_id)
-    reference = None
-    if body.role is BiopsyRole.FOLLOW_UP:
-        assert body.reference_biopsy_id is not None  # the request model insists
-        reference = load_biopsy(session, body.reference_biopsy_id)
-        if reference.role is not BiopsyRole.REFERENCE or reference.sample_id != sample.id:
-            raise conflict(
-                f"biopsy {reference.id} is not a reference of sample {sample.id}; give one "
-                f"of its references (GET /api/v1/samples/{sample.id}/biopsies?role=reference)",
-                kind="not-a-reference",
-            )
-    params = sample_segmentation(sample, reference=reference)
-    what = "a follow-up acquisition" if reference is not None else "a reference acquisition"
-    require_acquisition_space(ctx, what=what)
-    rig = ctx.rig
-    try:
-        rig.try_claim(what)
-    except RigBusyError as exc:
-        raise rig_busy(exc) from None
-    try:
-        if reference is None:
-            acq = acquire_reference(
-                scanner=rig.scanner,
-                hexapod=rig.hexapod,
-                T_oct_base_estimate=rig.T_oct_base_estimate,
-                params=params,
-            )
-        else:
-            acq = _acquire_followup(ctx, reference, params=params, method=body.method)
-    except DeviceError as exc:
-        raise ProblemError(
-            503,
-            f"the scanner failed: {exc}; check it (GET /api/v1/devices), then retry",
-            kind="device",
-        ) from None
-    except ValueError as exc:
-        raise ProblemError(
-            422, f"the sample's segmentation parameters do not work here: {exc}", kind="segment"
-        ) from None
-    finally:
-        rig.release()
-    why = reference_problem(acq.estimate, min_points=MIN_REFERENCE_POINTS)
-    if why is not None:
-        raise conflict(why, kind="sample-not-in-view")
-    biopsy = repo.create_biopsy(
+    acquired = biopsies.acquire_biopsy(
+        ctx,
         session,
-        sample=sample,
+        sample_id=sample_id,
         role=body.role,
-        volume=acq.volume,
-        cloud_points=acq.estimate.points_mm,
-        T_oct_sample=acq.estimate.T_oct_sample,
-        robot_q=acq.robot_q,
-        quality=acq.estimate.quality,
-        device_settings=device_settings(
-            rig, method=acq.estimate.method, segmentation_params=params.to_dict()
-        ),
-        acquired_by=user.actor,
-        data_dir=ctx.data_dir,
-        reference_biopsy=reference,
-        rig_id=rig.rig_id,
+        reference_biopsy_id=body.reference_biopsy_id,
+        method=body.method,
+        actor=user.actor,
     )
-    ctx.metrics.acquisitions.inc()
-    if ctx.scene is not None and reference is None:
-        ctx.scene.show_reference(acq.estimate.points_mm, acq.estimate.T_oct_sample)
-    response.headers["Location"] = f"/api/v1/biopsies/{biopsy.id}"
-    # A reference near a limit leaves little room to reposition to it: say so, with the room.
-    warning = limit_warning(acq.robot_q, rig.hexapod.limits) if reference is None else None
-    return biopsy_out(biopsy).model_copy(update={"workspace_warning": warning})
-
-
-def _acquire_followup(
-    ctx: AppContext, reference: Biopsy, *, params: SegmentationParams, method: str
-) -> ReferenceAcquisition:
-    """A C-scan now, its pose estimated against ``reference`` as a servo job's follow-up is
-    (the same estimator; no previous pose: the reference's axes sign the PCA frame)."""
-    rig = ctx.rig
-    cloud = repo.open_biopsy_cloud(reference, ctx.data_dir)
-    target = build_reference(
-        cloud.points_mm,
-        method=method,  # type: ignore[arg-type]
-        params=params,
-        T_oct_sample=reference.T_oct_sample,
-    )
-    q = np.asarray(rig.hexapod.q(), dtype=np.float64)
-    hint = platform_plane_hint(rig.T_oct_base_estimate, rig.hexapod.T_base_platform())
-    volume = rig.scanner.acquire()
-    estimate = target.estimator.estimate(volume, platform_plane_hint=hint)
-    return ReferenceAcquisition(volume=volume, estimate=estimate, robot_q=q)
+    response.headers["Location"] = f"/api/v1/biopsies/{acquired.biopsy.id}"
+    out = biopsy_out(acquired.biopsy)
+    return out.model_copy(update={"workspace_warning": acquired.workspace_warning})
 
 
 @router.get("/samples/{sample_id}/biopsies", response_model=schemas.Page[schemas.Biopsy])
@@ -249,48 +139,6 @@ def list_biopsies(
 def get_biopsy(biopsy_id: Id, session: DbSession, user: Viewer) -> schemas.Biopsy:
     """A biopsy's metadata. Role: viewer."""
     return biopsy_out(load_biopsy(session, biopsy_id))
-
-
-class _Sink(io.RawIOBase):
-    """A write-only, unseekable file that hands on what zipfile writes into it."""
-
-    def __init__(self) -> None:
-        self._parts: list[bytes] = []
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, b: Any) -> int:
-        self._parts.append(bytes(b))
-        return len(b)
-
-    def take(self) -> bytes:
-        data, self._parts = b"".join(self._parts), []
-        return data
-
-
-def _zip_chunks(root: Path) -> Iterator[bytes]:
-    """The tree under ``root`` as a zip archive, built as it is sent (no temporary file):
-    stored, not deflated (the chunks are Blosc-compressed already)."""
-    sink = _Sink()
-    with zipfile.ZipFile(sink, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
-        for path in sorted(root.rglob("*")):
-            if not path.is_file():
-                continue
-            info = zipfile.ZipInfo.from_file(path, path.relative_to(root).as_posix())
-            info.compress_type = zipfile.ZIP_STORED
-            with open(path, "rb") as src, z.open(info, "w", force_zip64=True) as dst:
-                while block := src.read(CHUNK_BYTES):
-                    dst.write(block)
-                    yield sink.take()
-            yield sink.take()
-    yield sink.take()
-
-
-def _file_chunks(path: Path) -> Iterator[bytes]:
-    with open(path, "rb") as f:
-        while block := f.read(CHUNK_BYTES):
-            yield block
 
 
 async def _sent(chunks: Iterator[bytes], slot: BulkSlot) -> AsyncIterator[bytes]:
@@ -317,16 +165,6 @@ class _BulkResponse(StreamingResponse):
             await super().__call__(scope, receive, send)
         finally:
             self.slot.release()
-
-
-def _bulk_file(
-    ctx: AppContext, biopsy_id: int, which: Literal["volume", "cloud"]
-) -> tuple[int, Path]:
-    """The biopsy's id and its checked file; the row is read in a short session, closed
-    before the (long) checksum and download."""
-    with ctx.db.session() as session:
-        biopsy = load_biopsy(session, biopsy_id)
-    return biopsy.id, repo.biopsy_file(biopsy, ctx.data_dir, which)
 
 
 def _attachment(filename: str) -> dict[str, str]:
@@ -366,9 +204,9 @@ def download_biopsy_volume(
     size is in the multiscales metadata). Streamed as it is zipped; at most 2 downloads per
     token and 8 in all at a time (429 with ``Retry-After`` beyond). Role: viewer."""
     try:
-        bid, root = _bulk_file(ctx, biopsy_id, "volume")
+        bid, root = downloads.biopsy_file(ctx.db, ctx.data_dir, biopsy_id, "volume")
         return _BulkResponse(
-            _zip_chunks(root),
+            downloads.zip_chunks(root),
             slot,
             media_type=negotiated_media_type(request, "application/zip"),
             headers=_attachment(f"biopsy-{bid}.ome.zarr.zip"),
@@ -390,9 +228,9 @@ def download_biopsy_cloud(biopsy_id: Id, ctx: Ctx, user: Viewer, slot: Bulk) -> 
     """The segmented surface cloud as binary PLY (mm, oct frame); bounded like the volume's
     download. Role: viewer."""
     try:
-        bid, path = _bulk_file(ctx, biopsy_id, "cloud")
+        bid, path = downloads.biopsy_file(ctx.db, ctx.data_dir, biopsy_id, "cloud")
         headers = _attachment(f"biopsy-{bid}.ply") | {"Content-Length": str(path.stat().st_size)}
-        return _BulkResponse(_file_chunks(path), slot, media_type=BINARY, headers=headers)
+        return _BulkResponse(downloads.file_chunks(path), slot, media_type=BINARY, headers=headers)
     except BaseException:
         slot.release()
         raise
@@ -438,44 +276,6 @@ def get_biopsy_slice(
         media_type=negotiated_media_type(request, "image/png"),
         headers={"Cache-Control": "private, max-age=86400"},
     )
-
-
-def compare_followup(
-    session: Session, data_dir: Path, biopsy_id: int
-) -> tuple[Biopsy, Biopsy, PointCloud, CloudComparison]:
-    """(follow-up, its reference, the follow-up's cloud, their comparison); 409 problems for a
-    reference biopsy or an empty cloud. Shared by the comparison route and the 3D view."""
-    biopsy, reference = followup_rows(session, biopsy_id)
-    return compare_rows(data_dir, biopsy, reference)
-
-
-def followup_rows(session: Session, biopsy_id: int) -> tuple[Biopsy, Biopsy]:
-    """(follow-up, its reference); 409 for a reference biopsy."""
-    biopsy = load_biopsy(session, biopsy_id)
-    if biopsy.role is not BiopsyRole.FOLLOW_UP or biopsy.reference_biopsy_id is None:
-        raise conflict(
-            f"biopsy {biopsy.id} is a reference; compare one of its follow-ups instead",
-            kind="not-a-follow-up",
-        )
-    return biopsy, load_biopsy(session, biopsy.reference_biopsy_id)
-
-
-def compare_rows(
-    data_dir: Path, biopsy: Biopsy, reference: Biopsy
-) -> tuple[Biopsy, Biopsy, PointCloud, CloudComparison]:
-    """``compare_followup`` once the rows are read (no session needed)."""
-    fu_cloud = repo.open_biopsy_cloud(biopsy, data_dir)
-    ref_cloud = repo.open_biopsy_cloud(reference, data_dir)
-    try:
-        result = compare_clouds(
-            followup_points_mm=fu_cloud.points_mm,
-            reference_points_mm=ref_cloud.points_mm,
-            T_oct_followup=biopsy.T_oct_sample,
-            T_oct_reference=reference.T_oct_sample,
-        )
-    except ValueError as exc:
-        raise conflict(f"cannot compare: {exc}", kind="empty-cloud") from None
-    return biopsy, reference, fu_cloud, result
 
 
 @router.get(

@@ -21,15 +21,10 @@ from server.api.auth import COOKIE_NAME, Lims, Viewer, _bearer
 from server.api.deps import Ctx, DbSession, Id, WholeText
 from server.api.openapi_doc import binary_content, negotiated_media_type
 from server.api.problems import FieldError, ProblemError, openapi_problem_responses
-from server.api.routers.biopsies import (
-    SLICES,
-    _volume_key,
-    compare_followup,
-    compare_rows,
-    followup_rows,
-)
+from server.api.routers.biopsies import SLICES, _volume_key
 from server.devices.files.omezarr import DATASET_PATH
 from server.services.aligned import CompareView, T_fu_ref, compare_png, distance_map_png
+from server.services.biopsies import compare_followup, compare_rows, followup_rows
 from server.services.comparison import colour_scale_mm, distance_colors
 from server.services.lookups import load_biopsy
 from server.services.scene import LiveScene, downsample
