@@ -5,24 +5,15 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-import numpy as np
 from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 
 from server.api import schemas
 from server.api.auth import Operator, Viewer
 from server.api.deps import Ctx
-from server.api.problems import (
-    ProblemError,
-    conflict,
-    not_found,
-    openapi_problem_responses,
-    rig_busy,
-)
-from server.devices.sim.rig import SimulatedRig
-from server.devices.sim.samples import SampleMeshError, SampleModel, visible_margin_mm
-from server.geometry.transforms import T_to_pose, pose_to_T
-from server.services.meshes import MESH_KINDS, RigBusyError
-from server.store import repository as repo
+from server.api.problems import ProblemError, not_found, openapi_problem_responses
+from server.devices.sim.samples import SampleMeshError, SampleModel
+from server.services import placement
+from server.services.meshes import MESH_KINDS
 
 MESH_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 MeshName = schemas.label(max_length=64, pattern=MESH_NAME_PATTERN)
@@ -37,38 +28,15 @@ router = APIRouter(
 )
 
 
-def _sim(ctx: Ctx) -> SimulatedRig:
-    if ctx.rig.sim is None:
-        raise ProblemError(
-            404, "the rig runs real devices: there is no simulator to control", kind="no-simulator"
-        )
-    return ctx.rig.sim
-
-
 def _mesh_out(model: SampleModel, *, procedural: bool) -> schemas.Mesh:
-    V = np.asarray(model.mesh.vertices)
     return schemas.Mesh(
         name=model.name,
         kind=model.kind,
         procedural=procedural,
-        n_vertices=len(V),
+        n_vertices=len(model.mesh.vertices),
         n_triangles=len(model.mesh.triangles),
-        extent_mm=(V.max(axis=0) - V.min(axis=0)).tolist() if len(V) else [0.0, 0.0, 0.0],
+        extent_mm=placement.mesh_extent_mm(model),
     )
-
-
-def _model(ctx: Ctx, name: str) -> SampleModel:
-    try:
-        return ctx.meshes.get(name)
-    except KeyError:
-        raise ProblemError(
-            422,
-            f"unknown sample {name!r}; choose one of {', '.join(ctx.meshes.names())} "
-            "or upload a mesh (POST /api/v1/sim/meshes)",
-            kind="unknown-sample",
-        ) from None
-    except SampleMeshError as exc:
-        raise ProblemError(422, str(exc), kind="bad-mesh") from None
 
 
 @router.post(
@@ -80,73 +48,26 @@ def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> sc
     the true pose set. It is another day by default (``new_session``): the simulated scanner
     starts a new session. 422 when the sample would leave the field of view, 409 while the
     rig is busy. Role: operator."""
-    sim = _sim(ctx)
-    # With a change and no sample named, the change applies to the current sample's reference.
-    chosen = _model(ctx, body.sample) if body.sample is not None else None
-    try:
-        ctx.rig.try_claim("a sample placement")
-    except RigBusyError as exc:
-        raise rig_busy(exc) from None
-    try:
-        previous = (sim.sample, sim.T_platform_mesh.copy())
-        try:
-            if body.random:
-                T = sim.place_sample_randomly(seed=body.seed, sample=chosen, change=body.change)
-            else:
-                assert body.translation_mm is not None
-                assert body.rotation_deg is not None
-                pose = [*body.translation_mm, *body.rotation_deg]
-                T = sim.place_sample(
-                    T_oct_sample=pose_to_T(pose), sample=chosen, change=body.change
-                )
-        except ValueError as exc:  # a change that leaves too little of the sample
-            sim.set_sample(previous[0])
-            sim.T_platform_mesh = previous[1]
-            raise ProblemError(
-                422, f"the change cannot be applied: {exc}; ask for less", kind="bad-change"
-            ) from None
-        model = sim.sample  # the changed one, if changed
-        margin = visible_margin_mm(model, T_oct_sample=T, fov_mm=ctx.rig.preset.fov_mm)
-        if margin < 0:
-            sim.set_sample(previous[0])
-            sim.T_platform_mesh = previous[1]
-            raise ProblemError(
-                422,
-                f"the sample would leave the field of view by {-margin:.3f} mm; "
-                "choose a pose closer to the middle (the FOV is "
-                f"{' x '.join(f'{v:.2f}' for v in ctx.rig.preset.fov_mm)} mm)",
-                kind="out-of-view",
-            )
-        if body.new_session:
-            sim.new_session()
-    finally:
-        ctx.rig.release()
-    pose6 = T_to_pose(T)
-    session = sim.scanner.session
-    with ctx.db.session() as s:
-        repo.audit(
-            s,
-            actor=user.actor,
-            action="sim.placement",
-            target="rig/0",
-            detail={
-                "sample": model.name,
-                "pose": pose6,
-                "random": body.random,
-                "seed": body.seed,
-                "change": [c.model_dump(exclude_none=True) for c in body.change or []],
-                "new_session": body.new_session,
-            },
-        )
+    pose = None if body.random else [*(body.translation_mm or ()), *(body.rotation_deg or ())]
+    placed = placement.place_sample(
+        ctx,
+        actor=user.actor,
+        pose=pose,
+        seed=body.seed,
+        sample=body.sample,
+        change=body.change,
+        new_session=body.new_session,
+    )
+    pose6 = placed.pose
     return schemas.Placement(
-        sample=model.name,
+        sample=placed.sample,
         translation_mm=pose6[:3].tolist(),
         rotation_deg=pose6[3:].tolist(),
-        T_oct_sample=T.tolist(),
-        visible_margin_mm=margin,
-        true_scale_change_pct=sim.true_scale_change_pct(),
-        session_brightness_db=None if session is None else session.brightness_db,
-        session_noise_floor_db=None if session is None else session.noise_floor_db,
+        T_oct_sample=placed.T_oct_sample.tolist(),
+        visible_margin_mm=placed.visible_margin_mm,
+        true_scale_change_pct=placed.true_scale_change_pct,
+        session_brightness_db=placed.session_brightness_db,
+        session_noise_floor_db=placed.session_noise_floor_db,
     )
 
 
@@ -172,26 +93,19 @@ def upload_mesh(
     before it is parsed: a vertex or face count the file's size cannot hold, or above the
     limits, is a 422 that says which. 422 with the reason when it cannot be used. Role:
     operator."""
-    _sim(ctx)
+    placement.simulator(ctx.rig)
     try:
         schemas.refuse_invisible(file.filename or "")
     except ValueError as exc:
         raise ProblemError(422, f"the file name {exc}", kind="bad-mesh") from None
-    data = file.file.read()
-    try:
-        model = ctx.meshes.add(name=name, filename=file.filename or "", data=data, kind=kind)
-    except FileExistsError as exc:
-        raise conflict(str(exc), kind="mesh-exists") from None
-    except (SampleMeshError, ValueError) as exc:
-        raise ProblemError(422, str(exc), kind="bad-mesh") from None
-    with ctx.db.session() as s:
-        repo.audit(
-            s,
-            actor=user.actor,
-            action="sim.mesh.upload",
-            target=f"mesh/{model.name}",
-            detail={"filename": file.filename, "bytes": len(data), "kind": kind},
-        )
+    model = placement.add_mesh(
+        ctx,
+        actor=user.actor,
+        name=name,
+        filename=file.filename,
+        data=file.file.read(),
+        kind=kind,
+    )
     response.headers["Location"] = f"/api/v1/sim/meshes/{model.name}"
     return _mesh_out(model, procedural=False)
 
@@ -200,7 +114,7 @@ def upload_mesh(
 def list_meshes(ctx: Ctx, user: Viewer) -> list[schemas.Mesh]:
     """The samples a placement can use: the procedural ones and the uploaded meshes.
     Role: viewer."""
-    _sim(ctx)
+    placement.simulator(ctx.rig)
     out = []
     for name in ctx.meshes.names():
         try:
@@ -218,7 +132,7 @@ def get_mesh(
     user: Viewer,
 ) -> schemas.Mesh:
     """One sample model. Role: viewer."""
-    _sim(ctx)
+    placement.simulator(ctx.rig)
     try:
         model = ctx.meshes.get(name)
     except (KeyError, SampleMeshError):
