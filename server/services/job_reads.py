@@ -9,7 +9,7 @@ event loop); those the store answers block, and run in a worker thread when awai
 from __future__ import annotations
 
 import functools
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncGenerator, Callable
 from typing import TypeVar
 
 import anyio.to_thread
@@ -90,7 +90,7 @@ class JobReads:
             job = load_job(session, job_id)
             return job, repo.get_trace(session, job)
 
-    async def follow(self, job_id: int, *, after: int = 0) -> AsyncIterator[JobEvent]:
+    async def follow(self, job_id: int, *, after: int = 0) -> AsyncGenerator[JobEvent, None]:
         """The job's events with id > ``after``: those already published, then the live
         ones, until its terminal state (or a client that fell too far behind: it resumes by
         id). NotFound (before any event) when there is no such job. Close it (``aclosing``)
