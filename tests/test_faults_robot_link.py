@@ -118,6 +118,7 @@ def test_a_cable_cut_mid_move_is_answered_by_a_reconnect_and_a_confirmed_halt(
         assert devices.status_code == 200, devices.text
         hexapod = devices.json()["hexapod"]
         assert hexapod["connected"] and hexapod["fault"].startswith("lost the connection")
+        assert hexapod["state"] == "faulted"
         assert devices.json()["robot"]["q"][0] == pytest.approx(x, abs=1e-3)
         ready = c.get("/readyz").json()
         assert ready["hexapod_fault"].startswith("lost the connection")
@@ -148,6 +149,7 @@ def test_a_link_that_stays_down_is_never_called_halted(
         assert devices.status_code == 200, devices.text
         hexapod = devices.json()["hexapod"]
         assert not hexapod["connected"] and devices.json()["robot"] is None
+        assert hexapod["state"] == "faulted"
         assert "could not reach" in hexapod["fault"]
         ready = c.get("/readyz")
         assert ready.status_code == 503
@@ -168,6 +170,7 @@ def test_a_link_that_stays_down_is_never_called_halted(
         assert cleared.status_code == 200, cleared.text
         assert cleared.json()["fault"] is None
         assert c.get("/api/v1/devices").json()["hexapod"]["connected"]
+        assert c.get("/api/v1/devices").json()["hexapod"]["state"] == "ready"
         audit = srv.client("admin").get("/api/v1/audit?limit=50").json()["items"]
         stops = [e for e in audit if e["action"] == "robot.stop"]
         assert stops and stops[0]["detail"]["halt_confirmed"] is False

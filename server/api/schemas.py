@@ -585,6 +585,12 @@ class DeviceStatus(Response):
     simulated: bool
     connected: bool
     fault: str | None
+    state: Literal["disconnected", "connected", "ready", "active", "faulted"] = Field(
+        description="where the driver is in its lifecycle: disconnected (no link), connected "
+        "(link up, start-up under way), ready, active (a move or an acquisition in progress), "
+        "faulted (it refuses commands until the fault is cleared; whether it is connected "
+        "is still said above)"
+    )
 
 
 class ScanGrid(Response):

@@ -32,12 +32,14 @@ def get_devices(ctx: Ctx, user: Viewer) -> schemas.Devices:
             simulated=scanner.simulated,
             connected=scanner.connected,
             fault=None,
+            state=scanner.state.value,
         ),
         hexapod=schemas.DeviceStatus(
             name=hexapod.name,
             simulated=hexapod.simulated,
             connected=hexapod.connected,
             fault=hexapod.fault,
+            state=hexapod.state.value,
         ),
         grid=schemas.ScanGrid(
             preset=rig.preset.name,
