@@ -1,0 +1,108 @@
+"""The servo loop's ``judge`` step: whether a scan is used, and how (the points it kept, the
+window's cut, the verify checks, the field of view's border, then the estimate gate)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from server.devices.presets import ScanPreset
+from server.estimation.estimator import PoseEstimate
+from server.estimation.verify import border_words, scan_problem
+from server.geometry.transforms import FloatArray
+from server.servo.params import ServoParams
+from server.servo.safety import GateVerdict
+from server.servo.steps import JobEnds, Judged, RunState, Seen
+from server.servo.strategy import ascans
+
+__all__ = ["BRING_IN", "RETAKE", "failed_scan", "judge", "points_needed"]
+
+#: The verdict of an estimate taken to bring the sample into view: not judged by the gate.
+BRING_IN = GateVerdict(
+    accepted=True, innovation_mm=0.0, innovation_deg=0.0, bound_mm=math.inf, bound_deg=math.inf
+)
+#: A window's cloud cut off by the window's border: not used, taken again on the full pattern.
+RETAKE = dataclasses.replace(BRING_IN, accepted=False)
+
+
+def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatArray) -> Judged:
+    """judge: whether the scan is used. Too few points end the job (the sample lost); a
+    window that cut the sample off, or a scan that matched nothing or too little near the
+    goal, is taken again; a cloud at the border is brought in from afar (the fast plan;
+    without it the job fails: raises JobEnds); any other goes to the gate."""
+    plan, estimate = run.plan, seen.estimate
+    q = estimate.quality
+    window = plan is not None and plan.is_window(seen.pattern)
+    need = points_needed(run, seen.pattern, floor=params.min_points, window=window)
+    # Like with like: the reference's n_points counts its kept cloud (with the detail
+    # for ICP), so the current scan's kept cloud is what is compared, not its PCA share.
+    n_kept = len(estimate.points_mm)
+    # A window that cut the sample off or missed it: its fault, not the sample's (the
+    # full pattern, next, tells).
+    cut_off = window and (q.touches_fov_border or n_kept < need)
+    if n_kept < need and not cut_off:
+        raise JobEnds("failed", f"too few points: {n_kept} < {need} (sample lost?)")
+    bringing_in = retake = False
+    failed = (
+        None
+        if cut_off
+        else failed_scan(run, estimate, seen.pattern, params=params, T_reference=T_reference)
+    )
+    if cut_off and plan is not None:  # (a window is always the plan's)
+        retake = True  # the window cut the sample off: the full pattern next, no step
+        plan.window_cut()
+    elif failed is not None:
+        retake = True  # matched nothing, or too little near the goal: taken again
+    elif q.touches_fov_border:
+        if plan is None:
+            grid = seen.pattern or run.own_pattern
+            raise JobEnds("failed", border_words(estimate.points_mm, grid))
+        # Far from the reference, a cut-off cloud is brought into view; near it, the
+        # view is the reference's own (whose cloud may touch the border too).
+        offset_mm = estimate.T_oct_sample[:3, 3] - T_reference[:3, 3]
+        bringing_in = float(np.linalg.norm(offset_mm)) > plan.params.bring_in_beyond_mm
+    t_ctl = time.perf_counter()  # the control's time begins with the verdict
+    verdict = (
+        RETAKE if retake else BRING_IN if bringing_in else run.gate.judge(estimate.T_oct_sample)
+    )
+    return Judged(
+        verdict=verdict, failed=failed, bringing_in=bringing_in, n_kept=n_kept, control_t0_s=t_ctl
+    )
+
+
+def points_needed(run: RunState, pattern: ScanPreset | None, *, floor: int, window: bool) -> int:
+    """Fewest points a scan on ``pattern`` must keep: the reference's share, on a grid with
+    fewer A-scans as many fewer, never under ``floor`` (a window is a piece of the
+    reference's grid)."""
+    if pattern is None or pattern == run.own_pattern or window:
+        return run.min_points
+    share = ascans(pattern) / ascans(run.own_pattern)
+    return max(floor, int(run.min_points * share))
+
+
+def failed_scan(
+    run: RunState,
+    estimate: PoseEstimate,
+    pattern: ScanPreset | None,
+    *,
+    params: ServoParams,
+    T_reference: FloatArray,
+) -> str | None:
+    """Why this scan cannot be used, in words (None: it can; ``verify.scan_problem``)."""
+    plan = run.plan
+    grid = pattern or run.own_pattern
+    on_grid = grid == run.own_pattern or (plan is not None and plan.is_window(pattern))
+    return scan_problem(
+        estimate.quality,
+        estimate.points_mm,
+        T_oct_sample=estimate.T_oct_sample,
+        T_reference=T_reference,
+        tolerances=params.tolerances(),
+        grid=grid,
+        on_reference_grid=on_grid,
+        used_at_border_within_mm=None if plan is None else plan.params.bring_in_beyond_mm,
+        params=params.verify,
+    )

@@ -1,0 +1,100 @@
+"""The robot's step for a sample twist, within the hexapod's workspace and the rig's safety
+envelope (the servo loop's ``command``), and why none is left when none is."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from server.devices.interfaces import Hexapod
+from server.geometry.transforms import FloatArray, apply_T
+from server.servo.law import limited_pivot_motion
+from server.servo.safety import SafetyEnvelope
+
+__all__ = ["Move", "MoveLimiter"]
+
+#: A robot step: pivot translation (mm, base), rotation about the pivot (θu deg, base), and
+#: the factor (≤ 1) the twist was scaled by to fit the limits.
+Move = tuple[FloatArray, FloatArray, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class MoveLimiter:
+    """The robot's step for a sample twist: to the base frame about the pivot, saturated to
+    the velocity limits and to the rig's largest step (per step, whatever Δt), then shortened
+    until the target is inside both the workspace and the safety envelope around the start
+    pose. All of it scales the twist, not the pivot step, so the centroid stays on its
+    straight line."""
+
+    hexapod: Hexapod
+    safety: SafetyEnvelope
+    T_oct_base: FloatArray
+    """The controller's hand-eye estimate."""
+    dt_s: float
+    """The control step."""
+    q_start: FloatArray
+    """The hexapod's axes when the run began: the safety envelope is around them."""
+
+    def step(self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray) -> Move:
+        """The largest step along the twist inside the limits (zero: none is)."""
+        pivot_oct = apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0]
+        limits, safety = self.hexapod.limits, self.safety
+
+        def step(f: float) -> Move:
+            t, r, s = limited_pivot_motion(
+                v_o=f * v_o,
+                omega_o=f * omega_o,
+                dt_s=self.dt_s,
+                centroid_oct_mm=T_oct_sample[:3, 3],
+                pivot_oct_mm=pivot_oct,
+                R_oct_base=self.T_oct_base[:3, :3],
+                max_speed_mm_s=min(limits.max_speed_mm_s, safety.max_step_mm / self.dt_s),
+                max_speed_deg_s=min(limits.max_speed_deg_s, safety.max_step_deg / self.dt_s),
+            )
+            return t, r, f * s  # the twist's whole factor
+
+        move = step(1.0)
+        if self._allowed(move):
+            return move
+        lo, hi = 0.0, 1.0  # bisection on the twist's factor: the largest step inside
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self._allowed(step(mid)) else (lo, mid)
+        if lo < 1e-3:
+            return np.zeros(3), np.zeros(3), 0.0
+        return step(lo)
+
+    def blocked_words(self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray) -> str:
+        """Why no step could be taken, and what to do, in words."""
+        move = limited_pivot_motion(
+            v_o=v_o * 1e-3,  # the direction of the step is what is blocked
+            omega_o=omega_o * 1e-3,
+            dt_s=self.dt_s,
+            centroid_oct_mm=T_oct_sample[:3, 3],
+            pivot_oct_mm=apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0],
+            R_oct_base=self.T_oct_base[:3, :3],
+            max_speed_mm_s=self.hexapod.limits.max_speed_mm_s,
+            max_speed_deg_s=self.hexapod.limits.max_speed_deg_s,
+        )
+        q = self._target(move)
+        if not self.safety.contains(q, self.q_start):
+            return (
+                "the next step would leave the safety envelope "
+                f"({self.safety.describe()}: {self.safety.outside_words(q, self.q_start)}); "
+                "the sample is too far from its reference pose for this rig: re-mount it closer "
+                "to where the reference was taken, or home the robot and start again"
+            )
+        beyond = self.hexapod.limits.beyond_words(q)
+        return (
+            "the next step would leave the hexapod's workspace ("
+            + ("; ".join(beyond) or "an axis at its travel limit")
+            + "); home the robot, re-mount the sample closer to its reference pose and start again"
+        )
+
+    def _target(self, move: Move) -> FloatArray:
+        return self.hexapod.q_after_relative(translation_mm=move[0], rotation_deg=move[1])
+
+    def _allowed(self, move: Move) -> bool:
+        q = self._target(move)
+        return self.hexapod.limits.contains(q) and self.safety.contains(q, self.q_start)

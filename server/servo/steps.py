@@ -1,0 +1,312 @@
+"""What the servo loop's steps (``ServoLoop``: observe → judge → command → move → record)
+carry: the run's state, what each step hands the next, how a run starts, the command's law
+and convergence, and the conversions the records need."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from server.devices.interfaces import (
+    DeviceError,
+    HexapodFaultError,
+    HexapodLimitError,
+    OctScanner,
+    scan_patterns,
+    takes_regions,
+)
+from server.devices.presets import ScanPreset
+from server.estimation.estimator import PoseEstimate
+from server.geometry.transforms import FloatArray, pose_error
+from server.servo.convergence import ConvergenceTracker, ServoStatus
+from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error
+from server.servo.moves import Move, MoveLimiter
+from server.servo.params import JobState, ServoParams
+from server.servo.records import IterationRecord
+from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
+from server.servo.strategy import FastPlan
+
+
+class JobEnds(Exception):
+    """A step ends the job: how, and why in words (``ServoLoop`` ends it so)."""
+
+    def __init__(self, state: JobState, reason: str) -> None:
+        super().__init__(reason)
+        self.state: JobState = state
+        self.reason = reason
+
+
+@dataclasses.dataclass
+class RunState:
+    """One run's state, carried from step to step: what it began with, and what each
+    iteration leaves for the next."""
+
+    t0_s: float
+    """The compute wall clock (``perf_counter``) when the run began."""
+    rig_t0_s: float
+    """The rig clock when it began."""
+    own_pattern: ScanPreset
+    """The scanner's configured grid (the reference's, which the verdicts need)."""
+    min_points: int
+    """Fewest points a scan on that grid must keep (the sample not lost)."""
+    tracker: ConvergenceTracker
+    """The paper strategy's convergence verdict."""
+    gate: EstimateGate
+    """Judges each estimate against the prediction of the last step."""
+    plan: FastPlan | None
+    """The fast strategy's patterns, holds and verdict (None: the paper strategy)."""
+    limiter: MoveLimiter
+    """The robot's step within the workspace and the safety envelope."""
+    records: list[IterationRecord] = dataclasses.field(default_factory=list)
+    failed_scans: int = 0
+    """Scans not used in a row: matched nothing, or too little near the goal."""
+    previous: FloatArray | None = None
+    """The last accepted estimate (the next estimate's warm start, the follow-up's)."""
+    estimate: PoseEstimate | None = None
+    """The last estimate, accepted or not (the result's ``final_estimate``)."""
+    last_error: FloatArray | None = None
+    """The last accepted estimate's pose error (the result's ``final_error``)."""
+    last_scale: float = 1.0
+    """The factor of the last accepted estimate's step (its convergence counts it)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Seen:
+    """observe: what this iteration's scan saw."""
+
+    iteration: int
+    pattern: ScanPreset | None
+    """The plan's pattern (None: the scanner's configured grid, the paper strategy)."""
+    q_before: FloatArray
+    """Hexapod axes before the move (X Y Z mm, U V W deg)."""
+    estimate: PoseEstimate
+    timings_s: dict[str, float]
+    """``acquire`` and ``estimate.<stage>``; command and move add theirs."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Judged:
+    """judge: whether the scan is used, and how."""
+
+    verdict: GateVerdict
+    failed: str | None
+    """Why the scan cannot be used, in words (None: it can)."""
+    bringing_in: bool
+    """The sample touches the border far from the reference: translated in, not judged."""
+    n_kept: int
+    """Points kept from the scan (its cloud with the detail for ICP)."""
+    control_t0_s: float
+    """When the control's time (``timings_s["control"]``) began: at the verdict."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """command: the law's twist, the convergence verdict, and the robot's step."""
+
+    T_seen: FloatArray
+    """The pose the record shows (``seen_pose``)."""
+    error: FloatArray
+    """Pose error with the paper's sign, reference − current (mm x3, deg x3)."""
+    v_o: FloatArray
+    omega_o: FloatArray
+    """The commanded sample twist (mm/s, rad/s, oct frame) before saturation."""
+    status: ServoStatus
+    hold: bool
+    """The fast plan's verification: the platform stays still for a scan."""
+    done: bool
+    """No step: the verdict is in, a stop came, or the estimate was not accepted."""
+    move: Move
+
+
+# -- a run's start --------------------------------------------------------------------------
+def judges(
+    params: ServoParams, *, safety: SafetyEnvelope, dt_s: float
+) -> tuple[ConvergenceTracker, EstimateGate]:
+    """The paper strategy's convergence verdict, and the gate on each estimate."""
+    tol_t_mm, tol_r_deg = params.tolerances()
+    tracker = ConvergenceTracker(
+        tol_t_mm=tol_t_mm,
+        tol_r_deg=tol_r_deg,
+        k=params.k_converged,
+        k_grow=params.k_diverging,
+        criterion=params.convergence,
+        contraction=params.contraction(dt_s),
+    )
+    gate = EstimateGate(
+        envelope=safety,
+        hard_mm=params.max_jump_mm,
+        hard_deg=params.max_jump_deg,
+        max_rejections=params.max_rejections,
+    )
+    return tracker, gate
+
+
+def min_points(params: ServoParams, reference_points: int | None) -> int:
+    """Fewest points a scan on the reference's grid must keep (the sample not lost)."""
+    if reference_points is None:
+        return params.min_points
+    return max(params.min_points, int(params.min_point_fraction * reference_points))
+
+
+def scan_grids(scanner: OctScanner) -> tuple[tuple[ScanPreset, ...], ScanPreset]:
+    """The scanner's patterns and its configured grid (the reference's, which the verdict
+    needs), looked up once a run: they do not change while it runs."""
+    patterns = scan_patterns(scanner)
+    own = (
+        patterns[0] if patterns else ScanPreset("configured", scanner.shape, scanner.voxel_size_um)
+    )
+    return patterns or (own,), own
+
+
+def fast_plan(
+    params: ServoParams,
+    *,
+    scanner: OctScanner,
+    patterns: tuple[ScanPreset, ...],
+    own_pattern: ScanPreset,
+) -> FastPlan | None:
+    """The fast strategy's plan (None: the paper strategy)."""
+    if params.strategy != "fast":
+        return None
+    tol_t_mm, tol_r_deg = params.tolerances()
+    return FastPlan(
+        patterns=patterns,
+        reference_pattern=own_pattern,
+        tol_t_mm=tol_t_mm,
+        tol_r_deg=tol_r_deg,
+        params=params.fast,
+        regions=takes_regions(scanner),
+    )
+
+
+# -- the command's law and convergence ----------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Law:
+    """What the control law makes of an estimate."""
+
+    T_seen: FloatArray
+    """The pose the scan saw (``seen_pose``)."""
+    e: FloatArray
+    """The law's feature error (mm, rad; translation only while bringing the sample in)."""
+    error: FloatArray
+    """Pose error with the paper's sign, reference − current (mm x3, deg x3)."""
+    lambda_t: Gain
+    lambda_r: Gain
+    """The gains (the fast plan's step fraction f as λΔt = f)."""
+
+
+def law(
+    estimate: PoseEstimate,
+    *,
+    run: RunState,
+    params: ServoParams,
+    T_reference: FloatArray,
+    dt_s: float,
+    bringing_in: bool,
+) -> Law:
+    """The law's error and gains for ``estimate``."""
+    plan = run.plan
+    T_seen = seen_pose(estimate)
+    e = feature_error(T_seen, T_reference)
+    error = pose_error(T_reference, T_seen)
+    lambda_t, lambda_r = params.lambda_t, params.lambda_r
+    if plan is not None:
+        q = estimate.quality
+        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.changed)
+        if bringing_in:
+            # A cut-off cloud's rotation is not to be trusted, its centroid lies
+            # inward: translate toward the reference until the sample is all in view.
+            e = np.concatenate([e[:3], np.zeros(3)])
+            f = plan.params.step_fraction
+        if f is not None:
+            lambda_t = lambda_r = f / dt_s  # λΔt = f
+    return Law(T_seen=T_seen, e=e, error=error, lambda_t=lambda_t, lambda_r=lambda_r)
+
+
+def converge(run: RunState, seen: Seen, *, aim: Law) -> tuple[ServoStatus, bool, FloatArray | None]:
+    """An accepted estimate's convergence: the status, whether the fast plan holds the
+    platform still for its next scan, and the held scans' mean error to step by (a hold
+    just ended; else None)."""
+    plan = run.plan
+    if plan is None:
+        return run.tracker.update(aim.e, step_scale=run.last_scale), False, None
+    plan.see(seen.estimate.points_mm)  # where the next window goes
+    status = plan.update(
+        aim.error,
+        pattern=seen.pattern or run.own_pattern,
+        step_scale=run.last_scale,
+        feature_error=aim.e,
+    )
+    return status, plan.hold, plan.held_mean_error()
+
+
+# -- the record ---------------------------------------------------------------------------
+def iteration_record(
+    seen: Seen, judged: Judged, command: Command, *, time_s: float, rig_time_s: float
+) -> IterationRecord:
+    """record: the iteration's trace row (``time_s``, ``rig_time_s``: since the run began)."""
+    q, T_seen = seen.estimate.quality, command.T_seen
+    v_o, omega_o = command.v_o, command.omega_o
+    verdict = judged.verdict
+    return IterationRecord(
+        iteration=seen.iteration,
+        time_s=time_s,
+        rig_time_s=rig_time_s,
+        T_oct_sample=T_seen,
+        error=command.error,
+        v_c=deg(camera_twist_from_sample_twist(v_o, omega_o, T_seen[:3, 3])),
+        sample_twist=deg(np.concatenate([v_o, omega_o])),
+        move_translation_mm=command.move[0],
+        move_rotation_deg=command.move[1],
+        step_scale=command.move[2],
+        robot_q=seen.q_before,
+        n_points=judged.n_kept,
+        n_pca_points=q.n_points,
+        touches_fov_border=q.touches_fov_border,
+        timings_s=seen.timings_s,
+        innovation_mm=verdict.innovation_mm,
+        innovation_deg=verdict.innovation_deg,
+        rejected=not verdict.accepted,
+        reanchored=verdict.reanchored,
+        icp_fitness=q.icp_fitness,
+        icp_rmse_mm=q.icp_rmse_mm,
+        overlap_fraction=q.overlap_fraction,
+        scale_change_pct=q.scale_change_pct,
+        surface_offset_um=q.surface_offset_um,
+        matched_reference_fraction=q.matched_reference_fraction,
+        changed=q.changed,
+        pattern=None if seen.pattern is None else seen.pattern.name,
+        bringing_in=judged.bringing_in,
+        match_share=q.match_share,
+        reference_coverage=q.reference_coverage,
+        failed_scan=judged.failed is not None,
+    )
+
+
+# -- conversions -------------------------------------------------------------------------
+def device_words(exc: DeviceError) -> str:
+    """A device error as a job's reason, naming the device it came from."""
+    hexapod = isinstance(exc, (HexapodFaultError, HexapodLimitError))
+    return f"{'hexapod' if hexapod else 'scanner'}: {exc}"
+
+
+def seen_pose(estimate: PoseEstimate) -> FloatArray:
+    """The pose a record shows: the estimate's; for one that matched nothing (no pose), the
+    cloud's own PCA frame, what the scan saw."""
+    if estimate.quality.matched or estimate.T_oct_pca is None:
+        return estimate.T_oct_sample
+    return estimate.T_oct_pca
+
+
+def compute_s(timings: dict[str, float]) -> float:
+    """The pose estimate's and the control's seconds in an iteration's ``timings`` (estimate
+    stages as ``estimate.total`` or bare ``total``); not the acquisition, which on a simulated
+    rig is rendering, not the scanner's time."""
+    estimate = timings.get("estimate.total", timings.get("total", 0.0))
+    return max(float(estimate), 0.0) + max(float(timings.get("control", 0.0)), 0.0)
+
+
+def deg(twist: FloatArray) -> FloatArray:
+    """A twist (mm/s, rad/s) with its angular part in deg/s, for records and reports."""
+    return np.concatenate([twist[:3], np.rad2deg(twist[3:])])
