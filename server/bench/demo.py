@@ -29,7 +29,8 @@ from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural
 from server.estimation.estimator import PoseEstimate
 from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import pose_error
-from server.servo.loop import Method, ServoLoop, ServoParams, platform_plane_hint
+from server.servo.loop import Method, ServoLoop, ServoParams
+from server.servo.observe import acquire
 from server.servo.session import build_reference
 from server.servo.strategy import Strategy
 
@@ -259,11 +260,10 @@ def trial_rig(
         realism=realism,
     )
     rig.place_sample_at_pose(trial.reference())
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference_volume = rig.scanner.acquire()
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
     T_ref_true = rig.true_T_oct_sample()
     reference = build_reference(
-        reference_volume, method=method, params=SegmentationParams(), platform_plane_hint=hint
+        scan.volume, method=method, params=SegmentationParams(), platform_plane_hint=scan.hint
     )
     repositioned = (
         _sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None

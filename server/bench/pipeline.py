@@ -101,7 +101,7 @@ class _PoseScene:
         from server.estimation import kernels
         from server.estimation.estimator import make_reference
         from server.estimation.segmentation import SegmentationParams
-        from server.servo.loop import platform_plane_hint
+        from server.servo.observe import acquire
 
         jit_s = kernels.warm_up()  # every stage's, ICP's too: none compiles in a timed run
         rig = SimulatedRig(
@@ -114,12 +114,14 @@ class _PoseScene:
         params = SegmentationParams()
         pose = np.array([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
         rig.place_sample_at_pose(pose + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 2.0]))
-        hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+        scan = acquire(
+            scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration
+        )
         reference = make_reference(
-            rig.scanner.acquire(), params=params, platform_plane_hint=hint, icp_params=icp_params
+            scan.volume, params=params, platform_plane_hint=scan.hint, icp_params=icp_params
         )
         rig.place_sample_at_pose(pose)
-        return cls(rig=rig, params=params, hint=hint, reference=reference, jit_s=jit_s)
+        return cls(rig=rig, params=params, hint=scan.hint, reference=reference, jit_s=jit_s)
 
 
 def bench_pose(
@@ -258,6 +260,7 @@ def _pattern_compute(scene: _PoseScene, *, method: str, runs: int) -> list[dict[
     (±0.2 mm, ±1°, alternately, the previous estimate one move old as in the loop), against
     the pattern's acquisition time."""
     from server.estimation.estimator import PoseEstimator
+    from server.servo.observe import observe
     from server.servo.strategy import FastPlan
 
     rig, scanner = scene.rig, scene.rig.scanner
@@ -282,12 +285,15 @@ def _pattern_compute(scene: _PoseScene, *, method: str, runs: int) -> list[dict[
                 if case == "moving" and i > 0:
                     sign = 1.0 if sign <= 0.0 else -1.0
                     _step(rig, sign)
-                volume = scanner.acquire_pattern(pattern)
-                est = estimator.estimate(
-                    volume, platform_plane_hint=_plane_hint(rig), previous_T_oct_sample=previous
-                )
+                est = observe(
+                    scanner=scanner,
+                    hexapod=rig.hexapod,
+                    T_oct_base_estimate=rig.calibration,
+                    estimator=estimator,
+                    pattern=pattern,
+                    previous=previous,
+                ).estimate  # the volume released, as the loop does
                 previous = est.T_oct_sample
-                del volume
                 if i > 0:
                     times.append(est.timings_s["total"])
             if sign > 0.0:
@@ -316,12 +322,6 @@ def _step(rig: Any, sign: float) -> None:
     rig.hexapod.move_relative(translation_mm=[0.2 * sign, 0.0, 0.0], rotation_deg=[0, 0, sign])
 
 
-def _plane_hint(rig: Any) -> Any:
-    from server.servo.loop import platform_plane_hint
-
-    return platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-
-
 def bench_static_noise(
     *,
     preset: str = "half",
@@ -340,7 +340,7 @@ def bench_static_noise(
     from server.estimation.estimator import PoseEstimator, make_reference
     from server.estimation.segmentation import SegmentationParams
     from server.geometry.transforms import T_to_pose
-    from server.servo.loop import platform_plane_hint
+    from server.servo.observe import acquire
 
     rig = SimulatedRig(
         preset=preset,
@@ -352,8 +352,10 @@ def bench_static_noise(
     )
     params = SegmentationParams()
     rig.place_sample_at_pose([4.0, 4.5, 1.0, 5.0, -3.0, 10.0])
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference = make_reference(rig.scanner.acquire(), params=params, platform_plane_hint=hint)
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
+    hint = scan.hint
+    reference = make_reference(scan.volume, params=params, platform_plane_hint=hint)
+    del scan
     poses: dict[str, list[FloatArray]] = {"pca": [], "pca+icp": []}
     offsets: dict[str, list[FloatArray]] = {"pca": [], "pca+icp": []}
     failed = dict.fromkeys(poses, 0)

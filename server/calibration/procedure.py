@@ -48,7 +48,7 @@ from server.devices.interfaces import DeviceError, Volume
 from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
 from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import FloatArray, invert_T, theta_u
-from server.servo.loop import platform_plane_hint
+from server.servo.observe import acquire
 
 if TYPE_CHECKING:
     from server.rigs.rig import Rig
@@ -186,10 +186,11 @@ def _run(
         for i in range(total):
             if i > 0:
                 hexapod.move_absolute(targets[i - 1])
-            T_base_platform = np.asarray(hexapod.T_base_platform(), dtype=np.float64)
             q = np.asarray(hexapod.q(), dtype=np.float64)
-            hint = platform_plane_hint(rig.T_oct_base_estimate, T_base_platform)
-            volume = scanner.acquire()
+            scan = acquire(
+                scanner=scanner, hexapod=hexapod, T_oct_base_estimate=rig.T_oct_base_estimate
+            )
+            volume, T_base_platform, hint = scan.volume, scan.T_base_platform, scan.hint
             t0 = time.perf_counter()
             if estimator is None:  # the first scan: the reference every other one registers on
                 try:
@@ -213,7 +214,7 @@ def _run(
                 i=i,
             )
             compute_s += time.perf_counter() - t0
-            del volume
+            del volume, scan
             t_mm, r_deg = (np.zeros(3), np.zeros(3)) if i == 0 else motions[i - 1]
             poses_T.append(T_base_platform)
             samples_T.append(est.T_oct_sample)

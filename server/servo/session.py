@@ -18,7 +18,9 @@ from server.devices.interfaces import Hexapod, OctScanner, Volume
 from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
 from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import FloatArray
-from server.servo.loop import Method, Reference, platform_plane_hint
+from server.servo.observe import observe
+from server.servo.params import Method
+from server.servo.records import Reference
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +44,13 @@ def acquire_reference(
     """Acquire a C-scan now and estimate the sample's pose in it (PCA, eqs. 1-8). The platform
     plane hint comes from the controller's hand-eye estimate, never the simulator's truth."""
     q = np.asarray(hexapod.q(), dtype=np.float64)
-    hint = platform_plane_hint(T_oct_base_estimate, hexapod.T_base_platform())
-    volume = scanner.acquire()
-    estimate = PoseEstimator(method="pca", params=params).estimate(volume, platform_plane_hint=hint)
-    return ReferenceAcquisition(volume=volume, estimate=estimate, robot_q=q)
+    seen = observe(
+        scanner=scanner,
+        hexapod=hexapod,
+        T_oct_base_estimate=T_oct_base_estimate,
+        estimator=PoseEstimator(method="pca", params=params),
+    )
+    return ReferenceAcquisition(volume=seen.volume, estimate=seen.estimate, robot_q=q)
 
 
 def reference_problem(estimate: PoseEstimate, *, min_points: int) -> str | None:
