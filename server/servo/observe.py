@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from server.devices.interfaces import Hexapod, OctScanner, PatternScanner, Volume
+from server.devices.interfaces import Hexapod, OctScanner, Volume
 from server.devices.presets import ScanPreset
 from server.estimation.estimator import PlaneHint, PoseEstimate
 from server.geometry.transforms import FloatArray
@@ -42,6 +42,14 @@ class Estimates(Protocol):
         platform_plane_hint: PlaneHint | None = None,
         previous_T_oct_sample: npt.ArrayLike | None = None,
     ) -> PoseEstimate: ...
+
+
+@runtime_checkable
+class _AcquiresPatterns(Protocol):
+    """The one member a pattern needs (``PatternScanner`` asks for the whole port: a wrapper
+    or a test double whose patterns the loop takes need not report all of it)."""
+
+    def acquire_pattern(self, pattern: ScanPreset) -> Volume: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +96,7 @@ def acquire(
     t0 = time.perf_counter()
     if pattern is None:
         volume = scanner.acquire()
-    elif isinstance(scanner, PatternScanner):
+    elif isinstance(scanner, _AcquiresPatterns):
         volume = scanner.acquire_pattern(pattern)
     else:  # the loop asks for a pattern only of a scanner that lists patterns
         raise ValueError(f"the scanner {scanner.name!r} takes no scan pattern ({pattern.name})")
