@@ -27,7 +27,7 @@ from server.services.job_records import device_settings
 from server.services.lookups import load_biopsy, load_sample, sample_segmentation
 from server.services.robot import limit_warning
 from server.services.space import require_acquisition_space
-from server.servo.loop import platform_plane_hint
+from server.servo.observe import observe
 from server.servo.params import ServoParams
 from server.servo.session import (
     ReferenceAcquisition,
@@ -155,12 +155,15 @@ def _acquire_followup(
     target = build_reference(
         cloud.points_mm, method=method, params=params, T_oct_sample=reference.T_oct_sample
     )
-    # The steps of ``acquire_reference``, with this estimator instead of the bare PCA.
+    # As ``acquire_reference`` does, with this estimator instead of the bare PCA.
     q = np.asarray(rig.hexapod.q(), dtype=np.float64)
-    hint = platform_plane_hint(rig.T_oct_base_estimate, rig.hexapod.T_base_platform())
-    volume = rig.scanner.acquire()
-    estimate = target.estimator.estimate(volume, platform_plane_hint=hint)
-    return ReferenceAcquisition(volume=volume, estimate=estimate, robot_q=q)
+    seen = observe(
+        scanner=rig.scanner,
+        hexapod=rig.hexapod,
+        T_oct_base_estimate=rig.T_oct_base_estimate,
+        estimator=target.estimator,
+    )
+    return ReferenceAcquisition(volume=seen.volume, estimate=seen.estimate, robot_q=q)
 
 
 # -- a follow-up on its reference -----------------------------------------------------------
