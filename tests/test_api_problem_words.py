@@ -10,6 +10,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -301,3 +302,60 @@ def test_serve_help_shows_the_defaults_the_docs_give() -> None:
     ):
         assert re.search(rf"--{flag} [A-Z_]+ .*?\(default: {re.escape(default)}\b", text), flag
         assert re.search(rf"\[--{flag} \w \(default {re.escape(default)}\)", synopsis), flag
+
+
+def test_a_stream_opened_as_the_job_ends_still_gets_its_end(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The job's state turns terminal in memory a moment before its terminal event is
+    published (its end waits for the store first): a stream opened in that moment waits for
+    the event. Before: it closed at once without any terminal event (seen under load in CI)."""
+    from api_testkit import follow_events
+
+    with running_app(make_settings(tmp_path)) as api:
+        ids = register_and_acquire(api)
+        runner = api.ctx.runner
+        flushing, release = threading.Event(), threading.Event()
+        flush = runner.writer.flush
+
+        def held_flush(timeout_s: float) -> bool:
+            flushing.set()
+            release.wait(60)
+            return flush(timeout_s)
+
+        monkeypatch.setattr(runner.writer, "flush", held_flush)
+        # The store takes the end only after the release too: the runner holds the job.
+        from server.services import runner as runner_module
+
+        end_write = runner_module.end_write
+
+        def held_end_write(*args: Any, **kw: Any) -> Any:
+            write = end_write(*args, **kw)
+
+            def blocked(session: Any) -> None:
+                release.wait(60)
+                write(session)
+
+            return blocked
+
+        monkeypatch.setattr(runner_module, "end_write", held_end_write)
+        body = {"method": "pca", "max_iterations": 1, "acquire_followup": False}
+        r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        got: list[list[dict[str, Any]]] = []
+        assert flushing.wait(60)
+        assert runner.held(job_id) is not None and runner.held(job_id).view.state.terminal
+        reader = threading.Thread(target=lambda: got.append(follow_events(api, job_id)))
+        reader.start()
+        deadline = time.monotonic() + 30
+        while api.ctx.events.subscriber_count(job_id) == 0 and not got:  # the stream opens
+            assert time.monotonic() < deadline, "the stream did not open"
+            time.sleep(0.005)
+        time.sleep(0.2)  # it has read the runner's buffer
+        assert not got, f"the stream closed before the job's end: {got[0][-1]}"
+        release.set()
+        reader.join(30)
+        assert got, "the stream never ended"
+        assert got[0][-1]["event"] == "state", got[0][-1]
+        assert got[0][-1]["data"]["state"] == "failed"  # one iteration: not converged

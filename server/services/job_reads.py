@@ -99,6 +99,7 @@ class JobReads:
         try:
             # The runner's buffer while it holds the job, else the store (which then has all).
             found = self.runner.events_after(job_id, after)
+            from_store = found is None
             if found is None:
                 try:
                     found = await in_worker(read_stored_events, self.db, job_id, after=after)
@@ -111,7 +112,10 @@ class JobReads:
                 sent = ev.id
                 if ev.terminal:
                     return
-            if job.state.terminal:
+            # The store's events end with the terminal one (it was sent above, or lies before
+            # ``after``). The runner's view turns terminal a moment before it publishes that
+            # event (the end waits for the store first): then it is still to come, below.
+            if job.state.terminal and (from_store or self.runner.ended_published(job_id)):
                 return
             while True:
                 ev = await sub.queue.get()

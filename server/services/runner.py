@@ -171,12 +171,22 @@ class JobRunner:
             return {job_id: h.view for job_id, h in self._held.items()}
 
     def events_after(self, job_id: int, after: int) -> tuple[ServoJob, list[JobEvent]] | None:
-        """A held job's state and its events with id > ``after``; None when not held."""
+        """A held job's state and its events with id > ``after``; None when not held. The
+        state turns terminal a moment before the terminal event is published (its end waits
+        for the store first): ``ended_published`` tells."""
         held = self.held(job_id)
         if held is None:
             return None
         with held.lock:
             return held.view, [e for e in held.events if e.id > after]
+
+    def ended_published(self, job_id: int) -> bool:
+        """Whether a held job's terminal event is published (False when not held)."""
+        held = self.held(job_id)
+        if held is None:
+            return False
+        with held.lock:
+            return bool(held.events) and held.events[-1].terminal
 
     def trace(self, job_id: int) -> list[TraceRow] | None:
         """A held job's trace rows (detached), else None."""
