@@ -19,7 +19,7 @@ import uuid
 from collections.abc import Iterator
 
 import pytest
-from pg_server import PgServer, find_bin_dir, pg_server
+from kits.pg_server import PgServer, find_bin_dir, pg_server
 
 BACKENDS = ("sqlite", "postgresql")
 

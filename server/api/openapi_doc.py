@@ -1,5 +1,5 @@
 """The OpenAPI document as a client generator reads it (``openapi-python-client`` without a
-warning is the test, ``tests/test_openapi_client.py``).
+warning is the test, ``tests/api/test_openapi_client.py``).
 
 FastAPI writes most of it; this module adds what the routes cannot say themselves: readable
 ``operationId``s (the route's function name: ``create_patient``, ``list_jobs``), one tag per

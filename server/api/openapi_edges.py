@@ -5,7 +5,7 @@ can answer and why; ``build_openapi`` merges them in (a route's own description 
 status wins) and drops what it cannot answer (a 401 where no token is taken, a 422 where
 nothing is validated).
 
-What answers what (``tests/test_api_contract.py`` holds the document to it, schemathesis's
+What answers what (``tests/api/test_api_contract.py`` holds the document to it, schemathesis's
 status-code conformance to the live answers):
 
 - every request: 431 (``HeaderLimitMiddleware``), 503 (a store that cannot be read or

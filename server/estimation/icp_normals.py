@@ -9,7 +9,7 @@ search does (the ``max_nn`` nearest in 3D within ``radius_mm``), walking the gri
 by planar distance, which bounds the 3D one from below, and takes |n_z| of the smallest
 eigenvector of their covariance in closed form: one numba pass, ~1 ms. A cloud off a grid
 (or numba missing) gets None, and the caller Open3D's normals (``IcpParams.source_normals``
-picks the oracle: ``tests/test_icp_steady.py`` compares the kept points and the poses).
+picks the oracle: ``tests/estimation/test_icp_steady.py`` compares the kept points and the poses).
 """
 
 from __future__ import annotations

@@ -80,9 +80,9 @@ class IcpParams:
     scale: ScaleFitParams = dataclasses.field(default_factory=ScaleFitParams)
     fast: bool = True
     """The fast path (issue 11). The same pose as the full path: identical on the clouds of
-    tests/test_icp_speed.py; on the rig's scans of the fly (full preset, 64 estimates held
-    and stepped) within 0.06 µm and 0.004° (a coarse scan's: 0.2 µm, 0.014°), under their
-    scan-to-scan noise (0.007°; 0.03°): the finest scale started elsewhere can stop at a
+    tests/estimation/test_icp_speed.py; on the rig's scans of the fly (full preset, 64
+    estimates held and stepped) within 0.06 µm and 0.004° (a coarse scan's: 0.2 µm, 0.014°),
+    under their scan-to-scan noise (0.007°; 0.03°): the finest scale started elsewhere can stop at a
     neighbouring minimum. In the steady state, the finest scale straight from the warm
     start (``fine_first_*``); else a coarse scale stops once its iterations stop moving the
     pose (``coarse_step_*``), and a candidate that starts within ``same_basin_*`` of an

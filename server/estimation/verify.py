@@ -32,7 +32,7 @@ shares at 50 µm, coverage at 50 µm + half a pitch diagonal):
   (``--trials offset``): share >= 0.983, coverage >= 0.851;
 - all scans of those runs, far ones included: share >= 0.88 (pca+icp) and >= 0.26 (pca: its
   frame far from the reference maps the cloud less well), >= 0.13 at the quarter preset;
-- adversarial volumes (``tests/adversarial_kit.py``, half preset): a bright line or plane
+- adversarial volumes (``tests/kits/adversarial_kit.py``, half preset): a bright line or plane
   spanning the field 0.00-0.04; another sample put back 0.19-0.60 (0.21-0.34 near the goal);
   the field dark beyond the ant's middle: share 0.99-1.00 with coverage 0.55-0.63; a mirror
   image 0.13-0.99 (the ant is nearly symmetric), which the loop's mirrored steps never bring

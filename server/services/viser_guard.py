@@ -12,7 +12,7 @@ real module. Anything else is a 403 before viser sees the request.
 This reaches into viser's internals (its ``_infra`` calls ``websockets.asyncio.server.serve``
 through the module attribute): ``check_guarded`` proves the guard works on a live server, so
 an upgrade of viser that routes around it stops ``LiveScene`` from starting instead of
-silently opening the port (and tests/test_faults_web.py fails).
+silently opening the port (and tests/faults/test_faults_web.py fails).
 """
 
 from __future__ import annotations

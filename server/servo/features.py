@@ -3,7 +3,7 @@
 ViSP's vpFeature role: the feature owns its error and its interaction matrix; ``law.py``
 composes them into a control law. Inside: mm, rad, s.
 
-Conventions (SPEC §3), settled numerically in ``tests/test_law.py``:
+Conventions (SPEC §3), settled numerically in ``tests/servo/test_law.py``:
 
 - ``t`` is the sample's centroid in the ``oct`` frame, ``θu`` the rotation vector of
   ``R R*ᵀ`` (``R = R_oct_sample`` now, ``R*`` at the reference): the rotation, in the

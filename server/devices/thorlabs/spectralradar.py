@@ -5,7 +5,7 @@ region of interest / wider field as ``patterns.RegionPattern``; see ``patterns.p
 
 UNTESTED ON HARDWARE. ``pyspectralradar`` ships with ThorImage OCT (5.x and later, Windows;
 it is not on PyPI) and is imported only when this driver is built; the tests run it against
-a fake module with the same API surface (``tests/fake_pyspectralradar.py``). The calls are the
+a fake module with the same API surface (``tests/kits/fake_pyspectralradar.py``). The calls are the
 ones Thorlabs' SDK examples make for a volume:
 
     system = OCTSystem(); dev = system.dev

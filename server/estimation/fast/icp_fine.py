@@ -21,7 +21,7 @@ Rz·Ry·Rx of its angles, the source moved by it, the correspondences again, and
 the fitness and the residual both change by less than the criteria. Not bit-identical:
 Open3D sums the normal equations over its OpenMP threads in the order they finish (so it
 is not even reproducible itself), and it solves by LDLT where this solves by LU; the poses
-agree to rounding (``tests/test_icp_fine.py``), and Open3D stays the path for
+agree to rounding (``tests/estimation/test_icp_fine.py``), and Open3D stays the path for
 ``IcpParams(fast=False)`` and for a reference off a grid.
 """
 

@@ -6,8 +6,8 @@ Why: the numpy version (``icp_scale._equations``, the oracle) runs ~30 array ope
 4 ms of the 6 the fit took with its nearest-point queries already on a cell grid. Here the
 same sums are taken in one loop (the median by numpy's own in numba's ``np.median``); they
 add in another order than numpy's pairwise sums and BLAS, so the fit agrees with the oracle
-to rounding (``tests/test_nearest.py``), which the trimming's flicker leaves well below the
-fit's scan-to-scan scatter. The small solves (6 to 8 parameters) stay numpy's
+to rounding (``tests/estimation/test_nearest.py``), which the trimming's flicker leaves
+well below the fit's scan-to-scan scatter. The small solves (6 to 8 parameters) stay numpy's
 (``fit_similarity``).
 """
 

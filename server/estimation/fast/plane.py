@@ -2,8 +2,9 @@
 pixel above a plane, the points of a band around it (regularly subsampled), and the trimmed
 total-least-squares fit's sums, each in one or two passes without full-grid temporaries.
 
-The plain versions (numpy) are in ``platform_plane``; ``tests/test_surface_fast.py`` holds
-the heights bit for bit and the band's points equal, and the refined plane within 1e-12.
+The plain versions (numpy) are in ``platform_plane``;
+``tests/estimation/test_surface_fast.py`` holds the heights bit for bit and the band's
+points equal, and the refined plane within 1e-12.
 Caching as ``surface_fast``.
 """
 

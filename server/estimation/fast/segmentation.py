@@ -5,7 +5,8 @@ kernels over the grid; the platform plane's in ``plane_fast``.
 
 The plain versions in ``segmentation`` (numpy: the median's sorting network runs 19
 exchanges over nine shifted copies of the image, two passes each; scipy's iterated
-dilation) stay as the oracle: ``tests/test_surface_fast.py`` asserts the same segmentation.
+dilation) stay as the oracle: ``tests/estimation/test_surface_fast.py`` asserts the same
+segmentation.
 The median is the same network per pixel (np.minimum / np.maximum, so NaNs propagate
 alike), the mask exact booleans. Loops are branch-free where they can be (a short-circuit
 ``and`` per pixel keeps LLVM from vectorising: 4x slower, measured). Caching as

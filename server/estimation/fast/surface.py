@@ -8,7 +8,7 @@ arrays. This kernel reads each A-scan once, front to back, and stops where the p
 verdict is settled: the first sample above the threshold (found 32 samples at a time with a
 branch-free max that LLVM vectorises), the run / strong test from there, the peak's
 parabola in bytes, the clipped-peak run and the saturation and streak tests, exactly as the
-plain code decides them (it stays the oracle: ``tests/test_surface_fast.py``).
+plain code decides them (it stays the oracle: ``tests/estimation/test_surface_fast.py``).
 
 The onset search itself, and the numba decoration all the servo's kernels share:
 ``surface_onset``.

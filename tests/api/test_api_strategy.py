@@ -1,0 +1,44 @@
+"""The fast strategy through the API: asked for, stored with the job, its patterns in the
+trace, its verdict in words; the paper's stays the API's default."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from kits.api_testkit import NEAR_POSE, follow_events, make_settings, place, register_and_acquire
+from kits.api_testkit import running_app as running
+
+
+def test_a_fast_repositioning_converges_on_the_references_pattern(tmp_path: Path) -> None:
+    with running(make_settings(tmp_path / "d", preset="half")) as api:
+        ids = register_and_acquire(api)
+        place(api, NEAR_POSE)
+        r = api.post(
+            f"/api/v1/biopsies/{ids['biopsy']}/reposition",
+            role="operator",
+            json={"strategy": "fast"},
+        )
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        events = follow_events(api, job_id)
+        final = events[-1]["data"]
+        assert final["state"] == "converged", final
+        # The simulator takes windows: the one before the verdict's full scan was one.
+        assert (
+            "consecutive scans on the reference's pattern (half; the one before on a window of it)"
+            in final["reason"]
+        )
+        job = api.get(f"/api/v1/jobs/{job_id}", role="viewer").json()
+        assert job["params"]["strategy"] == "fast"
+        assert (job["params"]["tol_t_mm"], job["params"]["tol_r_deg"]) == (0.005, 0.05)
+        trace = api.get(f"/api/v1/jobs/{job_id}/trace", role="viewer").json()["rows"]
+        patterns = [row["extra"]["pattern"] for row in trace]
+        assert patterns[0] == "half/2" and patterns[-1] == "half"
+        assert patterns[-2].startswith("half@")  # a window of the half grid: "half@i0,j0"
+
+
+def test_the_api_default_stays_the_papers(tmp_path: Path) -> None:
+    with running(make_settings(tmp_path / "d")) as api:
+        schema = api.get("/openapi.json", role=None).json()
+        body = schema["components"]["schemas"]["RepositionRequest"]["properties"]["strategy"]
+        assert body["default"] == "paper" and set(body["enum"]) == {"paper", "fast"}

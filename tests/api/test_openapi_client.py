@@ -1,0 +1,181 @@
+"""An integrator's view of the API (issue 12): a client generated with
+``openapi-python-client`` from a running server's ``/openapi.json`` alone, without one warning,
+then a LIMS flow written against that generated client on a real ``octservo serve``:
+register a patient and a sample, acquire a reference, place the sample near it (simulator),
+reposition, poll the job until it converged, download the follow-up's volume and a slice
+through the generated binary endpoints.
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import subprocess
+import sys
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import httpx
+import pytest
+from kits.api_testkit import NEAR_POSE, REFERENCE_POSE
+from kits.served import Served, served
+
+PACKAGE = "octservo_client"
+#: The generator's own config: no post-hooks (they format the code with ruff, a matter of
+#: this machine's PATH, not of the document).
+GENERATOR_CONFIG = "post_hooks: []\n"
+JOB_TIMEOUT_S = 120.0
+TERMINAL = {"converged", "failed", "stopped", "interrupted"}
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    with served(tmp_path_factory.mktemp("client") / "d") as s:
+        yield s
+
+
+def generate(spec: bytes, out_dir: Path) -> str:
+    """The generator's output (stdout and stderr) for ``spec``; the package in ``out_dir``."""
+    spec_path = out_dir / "openapi.json"
+    spec_path.write_bytes(spec)
+    config = out_dir / "generator.yaml"
+    config.write_text(GENERATOR_CONFIG)
+    done = subprocess.run(
+        [
+            sys.executable, "-m", "openapi_python_client", "generate",
+            "--path", str(spec_path), "--output-path", str(out_dir / PACKAGE),
+            "--meta", "none", "--config", str(config), "--overwrite",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )  # fmt: skip
+    output = done.stdout + done.stderr
+    assert done.returncode == 0, output
+    return output
+
+
+@pytest.fixture(scope="module")
+def client_pkg(server: Served, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleType]:
+    out_dir = tmp_path_factory.mktemp("generated")
+    spec = httpx.get(f"{server.url}/openapi.json", timeout=30).content
+    output = generate(spec, out_dir)
+    # Any warning means a part of the API the client lacks (or a response it cannot parse).
+    assert "warning" not in output.lower(), output
+    assert "error" not in output.lower(), output
+    sys.path.insert(0, str(out_dir))
+    try:
+        yield importlib.import_module(PACKAGE)
+    finally:
+        sys.path.remove(str(out_dir))
+        for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:
+            del sys.modules[name]
+
+
+def _mod(name: str) -> Any:
+    return importlib.import_module(f"{PACKAGE}.{name}")
+
+
+def test_generated_client_runs_a_lims_flow(server: Served, client_pkg: ModuleType) -> None:
+    models = _mod("models")
+    api = {
+        name: _mod(f"api.{tag}.{name}")
+        for tag, names in {
+            "patients": ["create_patient", "list_patients"],
+            "samples": ["create_sample", "get_sample_segmentation"],
+            "biopsies": [
+                "acquire_biopsy",
+                "get_biopsy",
+                "download_biopsy_volume",
+                "get_biopsy_slice",
+                "get_biopsy_comparison",
+            ],
+            "jobs": ["reposition_to_biopsy", "get_job"],
+            "simulator": ["place_sample"],
+        }.items()
+        for name in names
+    }
+
+    def client(role: str) -> Any:
+        return client_pkg.AuthenticatedClient(
+            base_url=server.url, token=server.tokens[role], timeout=httpx.Timeout(60.0)
+        )
+
+    lims, operator = client("lims"), client("operator")
+
+    # The LIMS registers a patient, safely retried with the same Idempotency-Key.
+    body = models.PatientCreate(external_id="LIMS-0042")
+    first = api["create_patient"].sync_detailed(client=lims, body=body, idempotency_key="k-42")
+    again = api["create_patient"].sync_detailed(client=lims, body=body, idempotency_key="k-42")
+    assert first.status_code == 201, first.content
+    patient = first.parsed
+    assert isinstance(patient, models.Patient)
+    assert first.headers["location"] == f"/api/v1/patients/{patient.id}"
+    assert again.status_code == 201
+    assert again.headers["idempotent-replayed"] == "true"
+    assert again.parsed.id == patient.id
+    listed = api["list_patients"].sync(client=lims, external_id="LIMS-0042")
+    assert [p.id for p in listed.items] == [patient.id]
+
+    sample = api["create_sample"].sync(
+        client=lims,
+        patient_id=patient.id,
+        body=models.SampleCreate(label="fly, left wing", kind="insect"),
+    )
+    assert isinstance(sample, models.Sample)
+    seg = api["get_sample_segmentation"].sync(client=lims, sample_id=sample.id)
+    assert seg is not None and seg.to_dict()  # the advanced set, typed, not in the sample
+
+    def place(pose: tuple[float, ...]) -> None:
+        placed = api["place_sample"].sync(
+            client=operator,
+            body=models.PlacementRequest(
+                translation_mm=list(pose[:3]), rotation_deg=list(pose[3:])
+            ),
+        )
+        assert isinstance(placed, models.Placement), placed
+
+    place(REFERENCE_POSE)
+    ref = api["acquire_biopsy"].sync(client=operator, sample_id=sample.id)
+    assert isinstance(ref, models.Biopsy), ref
+    assert ref.role == models.BiopsyRole.REFERENCE
+    assert ref.n_points > 0
+    assert ref.quality.n_pca_points is not None and 0 < ref.quality.n_pca_points <= ref.n_points
+
+    place(NEAR_POSE)
+    started = api["reposition_to_biopsy"].sync_detailed(
+        client=lims, biopsy_id=ref.id, body=models.RepositionRequest(acquire_followup=True)
+    )
+    assert started.status_code == 202, started.content
+    job = started.parsed
+    assert started.headers["location"] == f"/api/v1/jobs/{job.id}"
+    deadline = time.monotonic() + JOB_TIMEOUT_S
+    while job.state.value not in TERMINAL and time.monotonic() < deadline:
+        time.sleep(0.25)
+        job = api["get_job"].sync(client=lims, job_id=job.id)
+    assert job.state == models.JobState.CONVERGED, (job.state, job.reason)
+    followup_id = job.followup_biopsy_id
+    assert isinstance(followup_id, int)
+
+    followup = api["get_biopsy"].sync(client=lims, biopsy_id=followup_id)
+    assert followup.role == models.BiopsyRole.FOLLOW_UP
+    assert followup.reference_biopsy_id == ref.id
+    comparison = api["get_biopsy_comparison"].sync(client=lims, biopsy_id=followup_id)
+    assert isinstance(comparison, models.Comparison), comparison
+    assert comparison.distances.n_points == followup.n_points  # one count per cloud
+
+    volume = api["download_biopsy_volume"].sync(client=lims, biopsy_id=followup_id)
+    assert volume is not None and not isinstance(volume, models.Problem), volume
+    with zipfile.ZipFile(io.BytesIO(volume.payload.read())) as z:
+        assert "zarr.json" in z.namelist() or ".zattrs" in z.namelist(), z.namelist()[:5]
+    png = api["get_biopsy_slice"].sync(client=lims, biopsy_id=followup_id)
+    assert png is not None and png.payload.read().startswith(b"\x89PNG\r\n\x1a\n")
+
+    # Errors come back typed, as problems.
+    missing = api["get_biopsy"].sync(client=lims, biopsy_id=10**6)
+    assert isinstance(missing, models.Problem)
+    assert missing.status == 404
