@@ -13,6 +13,10 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 
+#: A seed as numpy's ``SeedSequence`` takes it and gives its entropy back: an int, or a
+#: sequence of ints (a session's entropy, which its coarser patterns and windows share).
+Seed = int | Sequence[int]
+
 
 @dataclasses.dataclass(frozen=True)
 class Material:

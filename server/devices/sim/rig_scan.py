@@ -17,7 +17,14 @@ import open3d as o3d
 from scipy import ndimage
 
 from server.devices.sim.ascan import AscanSynth, compress
-from server.devices.sim.oct_model import Material, OctPhysics, RayHits, SceneSource, SimBody
+from server.devices.sim.oct_model import (
+    Material,
+    OctPhysics,
+    RayHits,
+    SceneSource,
+    Seed,
+    SimBody,
+)
 from server.devices.sim.realism import (
     CombinedHits,
     RigRealism,
@@ -60,8 +67,8 @@ class RigScan:
     def __init__(
         self,
         *,
-        entropy: int | tuple[int, ...],
-        optics_entropy: int | tuple[int, ...],
+        entropy: Seed,
+        optics_entropy: Seed,
         shape: tuple[int, int],
         physics: OctPhysics,
         realism: RigRealism,
@@ -103,7 +110,7 @@ class RigScan:
         speed = self.realism.drift_um_per_min / 60.0 / 1000.0
         return speed * rig_time_s * self.drift_direction
 
-    def _rng(self, *key: int, entropy: int | tuple[int, ...] | None = None) -> np.random.Generator:
+    def _rng(self, *key: int, entropy: Seed | None = None) -> np.random.Generator:
         seq = np.random.SeedSequence(
             self._entropy if entropy is None else entropy, spawn_key=(3, *key)
         )
