@@ -9,8 +9,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from server.bench.demo import FALSE_SUCCESS_FACTOR
 from server.bench.live import TERMINAL, Followed
+from server.bench.trial_result import FALSE_SUCCESS_FACTOR
 
 #: Deliberately bad requests, by name (issue 8's cases); each is chosen in turn.
 BAD_KINDS: dict[str, dict[str, Any]] = {

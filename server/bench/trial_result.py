@@ -1,0 +1,208 @@
+"""What one trial of ``octservo demo`` came to (``TrialResult``), and the report of a set of
+them: the paper's summary (mean ± std of the per-trial means) and a table in TABLE II's form."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from server.devices.sim.realism import Realism
+from server.servo.strategy import Strategy
+
+#: A ``converged`` whose true error exceeds this many tolerances counts as a failure.
+FALSE_SUCCESS_FACTOR = 3.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialResult:
+    test: int
+    sample: str
+    method: str
+    converged: bool
+    state: str
+    reason: str
+    iterations: int
+    initial_error: list[float]
+    """Feature error at the first iteration (paper's sign: reference − current; mm, deg)."""
+    final_feature_error: list[float]
+    """Last feature error, as the OCT measures it (what the paper reports)."""
+    final_true_error: list[float]
+    """Ground truth: reference pose − reached pose of the sample's true frame."""
+    paper_initial_error: list[float] | None
+    wall_s: float
+    """Compute wall seconds of the loop (here, rendering the volumes included)."""
+    tolerances: tuple[float, float] = (math.nan, math.nan)
+    """(tol_t_mm, tol_r_deg) the run was judged with."""
+    rig_time_s: float = math.nan
+    """Rig seconds of the loop, on the simulated rig's clock: acquisitions, compute, moves
+    and settling (the reference scan before it not included)."""
+    repositioned_sample: str | None = None
+    """The sample put back, when it is not the reference's."""
+    change: list[dict[str, Any]] | None = None
+    """The trial's change spec, as given."""
+    true_scale_change_pct: float | None = None
+    """For a change that moved material (shrink, scale, deform): the true size change of the
+    material's RMS radius, % (negative: shrunk); per sample axis in the next field."""
+    true_scale_change_axes_pct: list[float] | None = None
+    visible_fit_error: list[float] | None = None
+    """For a changed sample: [µm, deg] between the best rigid fit of the material the OCT
+    sees from above and the truth (the fit of all of it): where material moved unevenly (a
+    deformation), no estimate from the top view is defined better (``SampleChange``)."""
+    estimated_scale_change_pct: float | None = None
+    """The last estimate's size change against the reference (``pca+icp``'s scale fit)."""
+    estimated_surface_offset_um: float | None = None
+    """The last estimate's surface offset beneath the reference's, µm (a layer lost)."""
+    matched_reference_fraction: float | None = None
+    """The last estimate's share of the reference surface matched (``pca+icp``)."""
+    flagged_changed: bool | None = None
+    """The last estimate flagged the sample as changed (``PoseQuality.changed``)."""
+    realism: Realism = "ideal"
+    """The simulated scanner's realism level (SPEC §4) the trial ran at."""
+    strategy: Strategy = "paper"
+    """``paper`` (its law and gains, a full scan every iteration) or ``fast``."""
+    patterns: dict[str, int] | None = None
+    """Scans per pattern (``fast``: coarse ones while far, the reference's to verify)."""
+
+    @property
+    def false_converged(self) -> bool:
+        """``converged`` with a true error norm above 3x a tolerance: a failure in every table
+        (the estimate was within tolerance, the sample was not)."""
+        if not self.converged:
+            return False
+        e = np.asarray(self.final_true_error, dtype=np.float64)
+        tol_t, tol_r = self.tolerances
+        return bool(
+            np.linalg.norm(e[:3]) > FALSE_SUCCESS_FACTOR * tol_t
+            or np.linalg.norm(e[3:]) > FALSE_SUCCESS_FACTOR * tol_r
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self) | {"false_converged": self.false_converged}
+
+
+def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """Overall mean ± std of the per-trial means of absolute components (as the paper)."""
+
+    def per_trial(key: str, part: slice) -> np.ndarray:
+        return np.array([np.mean(np.abs(getattr(r, key)[part])) for r in results])
+
+    t_true, r_true = (
+        per_trial("final_true_error", slice(0, 3)),
+        per_trial("final_true_error", slice(3, 6)),
+    )
+    t_feat, r_feat = (
+        per_trial("final_feature_error", slice(0, 3)),
+        per_trial("final_feature_error", slice(3, 6)),
+    )
+    return {
+        "true_t_mean_mm": float(np.mean(t_true)),
+        "true_t_std_mm": float(np.std(t_true)),
+        "true_r_mean_deg": float(np.mean(r_true)),
+        "true_r_std_deg": float(np.std(r_true)),
+        "feature_t_mean_mm": float(np.mean(t_feat)),
+        "feature_r_mean_deg": float(np.mean(r_feat)),
+        "converged": int(sum(r.converged for r in results)),
+        "false_converged": int(sum(r.false_converged for r in results)),
+        "converged_within_3x_tolerance": int(
+            sum(r.converged and not r.false_converged for r in results)
+        ),
+        "trials": len(results),
+        # The worst true error of a converged trial: the figure an accuracy bound is read off.
+        "converged_max_true_t_um": _stat(
+            np.max,
+            [1000 * float(np.linalg.norm(r.final_true_error[:3])) for r in results if r.converged],
+        ),
+        "converged_max_true_r_deg": _stat(
+            np.max, [float(np.linalg.norm(r.final_true_error[3:])) for r in results if r.converged]
+        ),
+        "max_iterations": int(max((r.iterations for r in results), default=0)),
+        "median_rig_time_s": _stat(np.median, [r.rig_time_s for r in results]),
+        "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),
+        "max_rig_time_s": _stat(np.max, [r.rig_time_s for r in results]),
+        "total_compute_s": float(sum(r.wall_s for r in results)),
+    }
+
+
+def _stat(f: Callable[[np.ndarray], Any], values: Sequence[float]) -> float:
+    return float(f(np.asarray(values, dtype=np.float64))) if len(values) else math.nan
+
+
+def _fmt6(v: Sequence[float]) -> str:
+    t = " ".join(f"{x:8.4f}" for x in v[:3])
+    r = " ".join(f"{x:7.3f}" for x in v[3:])
+    return f"{t} | {r}"
+
+
+def change_label(change: dict[str, Any]) -> str:
+    """One change of a trial in words: ``cut 20 % from +x``, ``shrink 3 %``..."""
+    ((kind, p),) = change.items()
+    if kind == "cut":
+        return f"cut {100 * p['fraction']:g} % from {p['side']}"
+    if kind == "shrink":
+        return f"shrink {p['pct']:g} %"
+    if kind == "scale":
+        return "scale " + "/".join(f"{v:+g}" for v in p["pct"]) + " % (x/y/z)"
+    if kind == "deform":
+        return f"deform {p['amplitude_um']:g} µm rms over {p['correlation_mm']:g} mm"
+    return f"erode {p['depth_um']:g} µm"
+
+
+def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str:
+    """A table in the form of TABLE II, feature and true errors side by side."""
+    lines = [
+        "test sample        method   rows: t_x t_y t_z (mm) | θu_x θu_y θu_z (deg)"
+        "            |t| mean    |θu| mean  it compute    rig  result",
+    ]
+    for r in results:
+        for label, vec in (
+            ("initial error", r.initial_error),
+            ("final feature error", r.final_feature_error),
+            ("final TRUE error", r.final_true_error),
+        ):
+            tm = np.mean(np.abs(vec[:3]))
+            rm = np.mean(np.abs(vec[3:]))
+            tail = ""
+            if label == "final TRUE error":
+                tail = f" {r.iterations:3d} {r.wall_s:6.1f}s {r.rig_time_s:6.1f}s  {r.state}"
+                if r.false_converged:
+                    tail += " (FALSE: true error above 3x the tolerance; counts as a failure)"
+                elif not r.converged:
+                    tail += f" ({r.reason})"
+            lines.append(
+                f"{r.test:4d} {r.sample:13s} {r.method:8s} {label:20s} {_fmt6(vec)}"
+                f"  {tm:9.4f} mm {rm:8.3f}°{tail}"
+            )
+        if r.change or r.repositioned_sample:
+            what = [r.repositioned_sample] if r.repositioned_sample else []
+            what += [change_label(c) for c in r.change or []]
+            scale = (
+                ""
+                if r.true_scale_change_pct is None
+                else f"; true scale change {r.true_scale_change_pct:+.2f} %"
+            )
+            seen = r.visible_fit_error
+            if seen is not None and seen[1] >= 0.01:
+                scale += (
+                    f"; the material in view moved {seen[0]:.1f} µm / {seen[1]:.2f}° off the"
+                    " rigid fit of all of it (no top-view estimate is defined better)"
+                )
+            lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
+    s = summary
+    lines.append(
+        f"mean ± std of {s['trials']} trials: TRUE {s['true_t_mean_mm']:.4f} ± "
+        f"{s['true_t_std_mm']:.4f} mm, {s['true_r_mean_deg']:.3f} ± {s['true_r_std_deg']:.3f}°;"
+        f" feature {s['feature_t_mean_mm']:.4f} mm, {s['feature_r_mean_deg']:.3f}°;"
+        f" converged {s['converged_within_3x_tolerance']}/{s['trials']} within 3x tolerance of"
+        f" the truth ({s['false_converged']} more reported converged beyond it)"
+        " (paper: 0.0516 ± 0.03 mm, 0.406 ± 0.162°)"
+    )
+    lines.append(
+        f"rig time per trial: median {s['median_rig_time_s']:.1f} s"
+        f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"
+        f" moves and settling); compute {s['total_compute_s']:.1f} s in all"
+    )
+    return "\n".join(lines)

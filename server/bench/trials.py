@@ -1,0 +1,120 @@
+"""The trials of ``octservo demo`` (TABLE II's rows): a trials file's schema (table2.json's),
+the built-in sets, and the samples a trial names (procedural ones or mesh files)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from server.data import TRIAL_SETS, trials_text
+from server.devices.sim.change_specs import Change
+from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural_sample
+
+Six = tuple[float, float, float, float, float, float]
+
+
+class Trial(BaseModel):
+    """One row of a trials file (table2.json's schema)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    test: int
+    sample: str = Field(description="a procedural sample name or a mesh file (mm)")
+    repositioned_sample: str | None = Field(
+        default=None,
+        description="the sample put back, when it changed since the reference: a procedural "
+        "name or a mesh file in the REFERENCE mesh's coordinates (a material point keeps its "
+        "coordinates)",
+    )
+    change: list[Change] | None = Field(
+        default=None,
+        description='how the sample put back changed, applied in order, e.g. [{"cut": '
+        '{"fraction": 0.2, "side": "+x"}}, {"shrink": {"pct": 3}}] (server/devices/sim/changes.py)',
+    )
+    lambda_t: float = Field(gt=0)
+    lambda_r: float = Field(gt=0)
+    initial_pose: Six
+    reference_pose: Six | None = None
+    initial_error: Six | None = None
+    final_error: Six | None = None
+    tol_t_mm: float | None = Field(
+        default=None,
+        gt=0,
+        description="this trial's |t| tolerance (mm; default: the method's; --tol-t-mm wins)",
+    )
+    tol_r_deg: float | None = Field(
+        default=None,
+        gt=0,
+        description="this trial's |θu| tolerance (deg; default: the method's; --tol-r-deg wins)",
+    )
+
+    @field_validator("change", mode="before")
+    @classmethod
+    def _one_or_many(cls, v: Any) -> Any:
+        return [v] if isinstance(v, dict) else v
+
+    @field_validator("initial_pose", "reference_pose", "initial_error", "final_error")
+    @classmethod
+    def _finite(cls, v: Six | None) -> Six | None:
+        if v is not None and not all(math.isfinite(x) for x in v):
+            raise ValueError("poses must be finite numbers")
+        return v
+
+    def reference(self) -> Six:
+        """Where the reference was taken: given, or initial_pose + initial_error (as printed)."""
+        if self.reference_pose is not None:
+            return self.reference_pose
+        if self.initial_error is None:
+            raise ValueError(f"trial {self.test}: give reference_pose or initial_error")
+        t_x, t_y, t_z, r_x, r_y, r_z = (
+            a + b for a, b in zip(self.initial_pose, self.initial_error, strict=True)
+        )
+        return t_x, t_y, t_z, r_x, r_y, r_z
+
+    def samples(self) -> tuple[str, str]:
+        """(reference sample, repositioned sample). The paper's test 10 ("degraded fly")
+        compares an intact fly's reference with the degraded fly put back."""
+        if self.repositioned_sample is not None:
+            return self.sample, self.repositioned_sample
+        if self.sample.replace(" ", "-") == "degraded-fly":
+            return "fly", "degraded-fly"
+        return self.sample, self.sample
+
+
+class TrialsFile(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+    trials: list[Trial]
+
+
+def load_trials(path: str | Path | None = None, *, builtin: str = "paper") -> list[Trial]:
+    """Trials from a file of table2.json's schema; when path is None, a built-in set: the
+    paper's own (``paper``) or the changed samples (``changed``)."""
+    if path is None:
+        text = trials_text(builtin)
+        source = TRIAL_SETS[builtin]
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise ValueError(f"cannot read trials file {p}: {exc.strerror}") from None
+        source = str(p)
+    try:
+        return TrialsFile.model_validate_json(text).trials
+    except ValidationError as exc:
+        raise ValueError(f"{source} is not a valid trials file:\n{exc}") from None
+
+
+def trial_sample(
+    name: str, base_dir: Path | None, *, reference: SampleModel | None = None
+) -> SampleModel:
+    """A procedural sample or a mesh file; with ``reference``, the sample put back: a mesh
+    file is then in the reference's coordinates and keeps the reference's true frame."""
+    key = name.replace(" ", "-")
+    if Path(name).suffix.lower() in {".stl", ".ply", ".obj"}:
+        path = Path(name) if base_dir is None or Path(name).is_absolute() else base_dir / name
+        return load_sample_mesh(path, name=path.stem, reference=reference)
+    return procedural_sample(key)
