@@ -24,6 +24,9 @@ time). A move is committed to it when the travel ends (``move_absolute``, which 
 draws the arrival error and advances the rig clock by the travel and the settling); during the
 travel ``POS?`` reports the interpolated path. A stop commits the pose reached so far.
 
+Its words (identity, lists, answers, argument parsing) are ``emulator_protocol``; its sockets
+and threads a ``line_server.LineServer``.
+
 Test hooks: ``drop_connections()`` (the cable is pulled: the client sees the connection close)
 and ``freeze()`` (the controller hangs: commands are read and never answered); ``received``
 holds the commands it got, for tracing what a client sends.
@@ -32,67 +35,43 @@ holds the commands it got, for tracing what a client sends.
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
-import socket
 import threading
 import time
+from collections.abc import Callable
 from types import TracebackType
 
 import numpy as np
 
 from server.devices.interfaces import DeviceError, HexapodLimitError
+from server.devices.pi.emulator_protocol import (
+    AXES,
+    CODEPAGE,
+    FIXED_ANSWERS,
+    PIVOT_AXES,
+    GcsError,
+    axis_index,
+    axis_indices,
+    lines,
+    number,
+    pairs,
+    pivot_index,
+)
+from server.devices.pi.line_server import LineServer
 from server.devices.sim.hexapod import SimulatedHexapod
 from server.geometry.transforms import FloatArray
 
-AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
-PIVOT_AXES: tuple[str, ...] = ("R", "S", "T")
-IDN = "octservo GCS emulator, C-887, EMU-0001, 0.1.0"
-_CODEPAGE = "cp1252"  # PI controllers' character set (#7 answers 0xB1 / 0xB0 in it)
-_COMMANDS_HELP = (  # what HLP? lists (pipython derives its Has...() from it)
-    "#5 Request Motion Status",
-    "#7 Request Controller Ready Status",
-    "#8 Query Macro Running",
-    "#24 Stop All Axes",
-    "*IDN? Get Device Identification",
-    "CST? Get Assignment Of Stages",
-    "CSV? Get Current Syntax Version",
-    "ERR? Get Error Number",
-    "FRF [{<AxisID>}] Reference",
-    "FRF? [{<AxisID>}] Get Referencing Result",
-    "HLP? Get List Of Available Commands",
-    "HLT [{<AxisID>}] Halt Motion Smoothly",
-    "HPA? Get List Of Available Parameters",
-    "MOV {<AxisID> <Position>} Set Target Position",
-    "MOV? [{<AxisID>}] Get Target Position",
-    "MVR {<AxisID> <Distance>} Move Relative",
-    "ONT? [{<AxisID>}] Get On Target State",
-    "POS? [{<AxisID>}] Get Real Position",
-    "SAI? [ALL] Get List Of Current Axis Identifiers",
-    "SPI {<PivotCoord> <Position>} Set Pivot Point",
-    "SPI? [{<PivotCoord>}] Get Pivot Point",
-    "STP Stop All Axes",
-    "SVO {<AxisID> <ServoState>} Set Servo Mode",
-    "SVO? [{<AxisID>}] Get Servo Mode",
-    "TMN? [{<AxisID>}] Get Minimum Commandable Position",
-    "TMX? [{<AxisID>}] Get Maximum Commandable Position",
-    "VER? Get Versions",
-    "VLS <SystemVelocity> Set System Velocity",
-    "VLS? Get System Velocity",
-)
-_PARAMETERS = (  # HPA?: id = item count, type, group, name (enough for pipython's paramconv)
-    "0x19001500=\t1\t1\tFLOAT\tgeometry\tDefault pivot point R",
-    "0x19001501=\t1\t1\tFLOAT\tgeometry\tDefault pivot point S",
-    "0x19001502=\t1\t1\tFLOAT\tgeometry\tDefault pivot point T",
-)
 
+@dataclasses.dataclass(frozen=True)
+class _Moment:
+    """What a command sees of the motion when it arrives."""
 
-class _GcsError(Exception):
-    """A refused command: its GCS error code goes to ERR?."""
-
-    def __init__(self, code: int) -> None:
-        super().__init__(code)
-        self.code = code
+    s: float
+    """``time.monotonic()`` then."""
+    settled: bool
+    """No motion, or the last one ended and settled (``ONT?`` says 1)."""
+    referencing: bool
+    """An ``FRF`` travel is under way (moves are refused: error 1005)."""
 
 
 @dataclasses.dataclass
@@ -127,8 +106,6 @@ class GcsEmulator:
             raise ValueError(f"time_scale must be a finite number >= 0, got {time_scale}")
         self.hexapod = SimulatedHexapod() if hexapod is None else hexapod
         self.host, self.time_scale = host, float(time_scale)
-        self._requested_port = port
-        self._port: int | None = None
         profile = self.hexapod.profile
         self._max_velocity = float(min(profile.max_speed_mm_s, profile.max_speed_deg_s))
         self._velocity = self._max_velocity
@@ -140,44 +117,47 @@ class GcsEmulator:
         self._frozen = False
         self._lock = threading.Condition()  # guards the state above; wakes the motor thread
         self._running = False
-        self._listener: socket.socket | None = None
-        self._clients: set[socket.socket] = set()
-        self._threads: list[threading.Thread] = []
+        self._server = LineServer(
+            host=host,
+            port=port,
+            on_line=self._handle_line,
+            on_byte=self._handle_byte,
+            codepage=CODEPAGE,
+            name="gcs-emulator",
+        )
+        self._motor: threading.Thread | None = None
         self.received: collections.deque[str] = collections.deque(maxlen=5000)
         """The commands received, oldest first (single bytes as ``#N``)."""
 
     # -- lifecycle ------------------------------------------------------------------------------
     @property
     def port(self) -> int:
-        if self._port is None:
+        port = self._server.port
+        if port is None:
             raise RuntimeError("the emulator is not started")
-        return self._port
+        return port
 
     def start(self) -> int:
         """Listen on ``host:port`` (0: a free port) and serve; returns the bound port."""
         if self._running:
             return self.port
-        listener = socket.create_server((self.host, self._requested_port))
-        listener.settimeout(0.1)  # so that stop() ends the accept loop promptly
-        self._listener, self._port, self._running = listener, listener.getsockname()[1], True
-        for target in (self._accept_loop, self._motor_loop):
-            thread = threading.Thread(target=target, name=f"gcs-emulator-{target.__name__}")
-            thread.daemon = True
-            thread.start()
-            self._threads.append(thread)
-        return self._port
+        port = self._server.start()
+        self._running = True
+        motor = threading.Thread(target=self._motor_loop, name="gcs-emulator-_motor_loop")
+        motor.daemon = True
+        motor.start()
+        self._motor = motor
+        return port
 
     def stop(self) -> None:
         """Stop serving: close the listener and every connection, end the threads."""
         with self._lock:
             self._running = False
             self._lock.notify_all()
-        if self._listener is not None:
-            self._listener.close()
-        self.drop_connections()
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        self._threads.clear()
+        self._server.stop()
+        if self._motor is not None:
+            self._motor.join(timeout=2.0)
+            self._motor = None
 
     def __enter__(self) -> GcsEmulator:
         self.start()
@@ -194,12 +174,7 @@ class GcsEmulator:
     # -- test hooks -------------------------------------------------------------------------------
     def drop_connections(self) -> None:
         """Close every client connection now (a pulled cable, a controller reboot)."""
-        with self._lock:
-            clients, self._clients = list(self._clients), set()
-        for conn in clients:
-            with contextlib.suppress(OSError):
-                conn.shutdown(socket.SHUT_RDWR)
-            conn.close()
+        self._server.drop_connections()
 
     def freeze(self, frozen: bool = True) -> None:
         """Hang (or recover): commands are read but neither executed nor answered."""
@@ -210,54 +185,6 @@ class GcsEmulator:
     def moving(self) -> bool:
         with self._lock:
             return self._motion is not None and not self._motion.committed
-
-    # -- network ----------------------------------------------------------------------------------
-    def _accept_loop(self) -> None:
-        assert self._listener is not None
-        while self._running:
-            try:
-                conn, _ = self._listener.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return  # the listener was closed
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn.settimeout(0.1)
-            with self._lock:
-                self._clients.add(conn)
-            thread = threading.Thread(target=self._serve, args=(conn,), name="gcs-emulator-client")
-            thread.daemon = True
-            thread.start()
-
-    def _serve(self, conn: socket.socket) -> None:
-        line = bytearray()
-        try:
-            while self._running:
-                try:
-                    data = conn.recv(4096)
-                except TimeoutError:
-                    continue
-                if not data:
-                    return
-                for byte in data:
-                    if byte == 0x0A:
-                        self._reply(conn, self._handle_line(line.decode(_CODEPAGE).strip()))
-                        line.clear()
-                    elif byte < 0x20 and byte != 0x0D:  # a single-byte command acts at once
-                        self._reply(conn, self._handle_byte(byte))
-                    else:
-                        line.append(byte)
-        except OSError:
-            return  # the connection is gone
-        finally:
-            with self._lock:
-                self._clients.discard(conn)
-            conn.close()
-
-    @staticmethod
-    def _reply(conn: socket.socket, answer: str | None) -> None:
-        if answer is not None:
-            conn.sendall(answer.encode(_CODEPAGE))
 
     # -- the motor: commits a travel when it ends -------------------------------------------------
     def _motor_loop(self) -> None:
@@ -362,139 +289,112 @@ class GcsEmulator:
                 return f"{code}\n"
             try:
                 return self._dispatch(command, args)
-            except _GcsError as exc:
+            except GcsError as exc:
                 self._error = exc.code
                 return None
 
     def _dispatch(self, command: str, args: list[str]) -> str | None:
-        now_s = time.monotonic()
+        """One command (lock held): its answer, None for a command that answers nothing;
+        a refused one raises ``GcsError`` (its code goes to ``ERR?``)."""
+        now = self._moment(time.monotonic())
+        if command in FIXED_ANSWERS:
+            return FIXED_ANSWERS[command]
+        axis_queries = self._axis_queries(now)
+        if command in axis_queries:
+            ks = axis_indices(args)
+            return lines([f"{AXES[k]}={axis_queries[command](k)}" for k in ks])
+        handlers: dict[str, Callable[[list[str], _Moment], str | None]] = {
+            "VLS?": lambda _args, _now: f"{self._velocity:.6f}\n",
+            "SPI?": self._query_pivot,
+            "STP": self._stop,
+            "HLT": self._stop_axes,
+            "SVO": self._set_servo,
+            "FRF": self._reference,
+            "MOV": lambda args, now: self._move(args, now, relative=False),
+            "MVR": lambda args, now: self._move(args, now, relative=True),
+            "VLS": self._set_velocity,
+            "SPI": self._set_pivot,
+        }
+        if command not in handlers:
+            raise GcsError(2)
+        return handlers[command](args, now)
+
+    def _moment(self, now_s: float) -> _Moment:
         motion = self._motion
         settled = motion is None or (motion.committed and now_s >= motion.settled_s)
         referencing = motion is not None and motion.referencing and not settled
-        queries = {
-            "*IDN?": lambda: IDN + "\n",
-            "CSV?": lambda: "2.0\n",
-            "VER?": lambda: "emulator: octservo GCS emulator 0.1.0\n",
-            "HLP?": lambda: _lines(
-                ["The following commands are available:", *_COMMANDS_HELP, "end of help"]
-            ),
-            "HPA?": lambda: _lines(
-                ["The following parameters are valid:", *_PARAMETERS, "end of help"]
-            ),
-            "SAI?": lambda: _lines(list(AXES)),
-            "VLS?": lambda: f"{self._velocity:.6f}\n",
-        }
-        if command in queries:
-            return queries[command]()
-        axis_queries = {
-            "POS?": lambda k: f"{self._position(now_s)[k]:.6f}",
+        return _Moment(now_s, settled=settled, referencing=referencing)
+
+    def _axis_queries(self, now: _Moment) -> dict[str, Callable[[int], str]]:
+        """The queries answered axis by axis (``POS? X Y``: ``X=… \\n Y=…``)."""
+        return {
+            "POS?": lambda k: f"{self._position(now.s)[k]:.6f}",
             "MOV?": lambda k: f"{self._target_q[k]:.6f}",
-            "ONT?": lambda k: "1" if settled else "0",
+            "ONT?": lambda k: "1" if now.settled else "0",
             "SVO?": lambda k: "1" if self._servo[AXES[k]] else "0",
             "FRF?": lambda k: "1" if self._referenced else "0",
             "TMN?": lambda k: f"{self.hexapod.limits.q_min[k]:.6f}",
             "TMX?": lambda k: f"{self.hexapod.limits.q_max[k]:.6f}",
             "CST?": lambda k: "HEXAPOD",
         }
-        if command in axis_queries:
-            ks = _axis_indices(args)
-            return _lines([f"{AXES[k]}={axis_queries[command](k)}" for k in ks])
-        if command == "SPI?":
-            pivot = self.hexapod.pivot_mm
-            names = [a.upper() for a in args] or list(PIVOT_AXES)
-            return _lines([f"{n}={pivot[_pivot_index(n)]:.6f}" for n in names])
-        if command in ("STP", "HLT"):
-            if command == "HLT":
-                _axis_indices(args)  # validates the axes; a hexapod halts as a whole
-            self._halt()
-            return None
-        if command == "SVO":
-            for name, value in _pairs(args):
-                k = _axis_index(name)
-                if value not in ("0", "1"):
-                    raise _GcsError(1)
-                self._servo[AXES[k]] = value == "1"
-            return None
-        if command == "FRF":
-            _axis_indices(args)
-            if referencing:
-                raise _GcsError(1005)
-            self._referenced = False
-            self._start_motion(np.zeros(6), referencing=True)
-            return None
-        if command in ("MOV", "MVR"):
-            if referencing:
-                raise _GcsError(1005)
-            target = self._target_q.copy()
-            for name, value in _pairs(args):
-                k = _axis_index(name)
-                target[k] = _number(value) + (target[k] if command == "MVR" else 0.0)
-            moved = [k for k in range(6) if target[k] != self._target_q[k]] or list(range(6))
-            if not self._referenced or not all(self._servo[AXES[k]] for k in moved):
-                raise _GcsError(5)
-            lo, hi = np.asarray(self.hexapod.limits.q_min), np.asarray(self.hexapod.limits.q_max)
-            if np.any(target < lo - 1e-9) or np.any(target > hi + 1e-9):
-                raise _GcsError(7)
-            self._start_motion(target)
-            return None
-        if command == "VLS":
-            if len(args) != 1:
-                raise _GcsError(1)
-            velocity = _number(args[0])
-            if not 0.0 < velocity <= self._max_velocity:
-                raise _GcsError(17)
-            self._velocity = velocity
-            return None
-        if command == "SPI":
-            pivot = self.hexapod.pivot_mm
-            for name, value in _pairs(args):
-                pivot[_pivot_index(name)] = _number(value)
-            if not settled or np.any(self._position(now_s)[3:] != 0.0):
-                raise _GcsError(9)
-            try:
-                self.hexapod.set_pivot(pivot)
-            except DeviceError:
-                raise _GcsError(9) from None
-            return None
-        raise _GcsError(2)
 
+    def _query_pivot(self, args: list[str], now: _Moment) -> str:
+        pivot = self.hexapod.pivot_mm
+        names = [a.upper() for a in args] or list(PIVOT_AXES)
+        return lines([f"{n}={pivot[pivot_index(n)]:.6f}" for n in names])
 
-def _lines(items: list[str]) -> str:
-    """A GCS answer: lines joined by ' \\n', ended by a bare LF."""
-    return " \n".join(items) + "\n"
+    def _stop(self, args: list[str], now: _Moment) -> None:
+        self._halt()
 
+    def _stop_axes(self, args: list[str], now: _Moment) -> None:
+        axis_indices(args)  # validates the axes; a hexapod halts as a whole
+        self._halt()
 
-def _axis_index(name: str) -> int:
-    try:
-        return AXES.index(name.upper())
-    except ValueError:
-        raise _GcsError(15) from None
+    def _set_servo(self, args: list[str], now: _Moment) -> None:
+        for name, value in pairs(args):
+            k = axis_index(name)
+            if value not in ("0", "1"):
+                raise GcsError(1)
+            self._servo[AXES[k]] = value == "1"
 
+    def _reference(self, args: list[str], now: _Moment) -> None:
+        axis_indices(args)
+        if now.referencing:
+            raise GcsError(1005)
+        self._referenced = False
+        self._start_motion(np.zeros(6), referencing=True)
 
-def _axis_indices(args: list[str]) -> list[int]:
-    return [_axis_index(a) for a in args] if args else list(range(6))
+    def _move(self, args: list[str], now: _Moment, *, relative: bool) -> None:
+        """``MOV`` (``relative``: ``MVR``, added to the commanded target)."""
+        if now.referencing:
+            raise GcsError(1005)
+        target = self._target_q.copy()
+        for name, value in pairs(args):
+            k = axis_index(name)
+            target[k] = number(value) + (target[k] if relative else 0.0)
+        moved = [k for k in range(6) if target[k] != self._target_q[k]] or list(range(6))
+        if not self._referenced or not all(self._servo[AXES[k]] for k in moved):
+            raise GcsError(5)
+        lo, hi = np.asarray(self.hexapod.limits.q_min), np.asarray(self.hexapod.limits.q_max)
+        if np.any(target < lo - 1e-9) or np.any(target > hi + 1e-9):
+            raise GcsError(7)
+        self._start_motion(target)
 
+    def _set_velocity(self, args: list[str], now: _Moment) -> None:
+        if len(args) != 1:
+            raise GcsError(1)
+        velocity = number(args[0])
+        if not 0.0 < velocity <= self._max_velocity:
+            raise GcsError(17)
+        self._velocity = velocity
 
-def _pivot_index(name: str) -> int:
-    n = name.upper()
-    if n in PIVOT_AXES:
-        return PIVOT_AXES.index(n)
-    if n in AXES[:3]:  # older firmware names the pivot coordinates X, Y, Z
-        return AXES.index(n)
-    raise _GcsError(15)
-
-
-def _pairs(args: list[str]) -> list[tuple[str, str]]:
-    if not args or len(args) % 2:
-        raise _GcsError(1)
-    return list(zip(args[::2], args[1::2], strict=True))
-
-
-def _number(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise _GcsError(1) from None
-    if not np.isfinite(value):
-        raise _GcsError(1)
-    return value
+    def _set_pivot(self, args: list[str], now: _Moment) -> None:
+        pivot = self.hexapod.pivot_mm
+        for name, value in pairs(args):
+            pivot[pivot_index(name)] = number(value)
+        if not now.settled or np.any(self._position(now.s)[3:] != 0.0):
+            raise GcsError(9)
+        try:
+            self.hexapod.set_pivot(pivot)
+        except DeviceError:
+            raise GcsError(9) from None
