@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import enum
+from collections.abc import Iterable
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -103,7 +104,8 @@ class Volume:
     @property
     def fov_mm(self) -> tuple[float, float, float]:
         """Field of view (extent of the grid) in mm."""
-        return tuple(n * s / 1000.0 for n, s in zip(self.shape, self.voxel_size_um, strict=True))  # type: ignore[return-value]
+        (nx, ny, nz), (sx, sy, sz) = self.shape, self.voxel_size_um
+        return nx * sx / 1000.0, ny * sy / 1000.0, nz * sz / 1000.0
 
 
 @runtime_checkable
@@ -181,6 +183,14 @@ def scan_patterns(scanner: OctScanner) -> tuple[ScanPreset, ...]:
 
 
 AxisName = Literal["X", "Y", "Z", "U", "V", "W"]
+#: Six axis values ``q = (X, Y, Z, U, V, W)``: mm, mm, mm, deg, deg, deg.
+AxisTuple = tuple[float, float, float, float, float, float]
+
+
+def axis_tuple(values: Iterable[float]) -> AxisTuple:
+    """Six numbers (an array, a controller's answers) as an ``AxisTuple`` of floats."""
+    x, y, z, u, v, w = (float(a) for a in values)
+    return x, y, z, u, v, w
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,9 +199,9 @@ class HexapodLimits:
 
     ``q = (X, Y, Z, U, V, W)``: X, Y, Z in mm, U, V, W in degrees (PI's GCS axes)."""
 
-    q_min: tuple[float, float, float, float, float, float]
+    q_min: AxisTuple
     """Lower travel limit per axis (mm, mm, mm, deg, deg, deg)."""
-    q_max: tuple[float, float, float, float, float, float]
+    q_max: AxisTuple
     """Upper travel limit per axis."""
     max_speed_mm_s: float
     """Largest linear speed of the pivot point."""
@@ -226,7 +236,7 @@ class HaltReport:
     """True when the controller answered, after the stop, that no axis moves."""
     detail: str
     """In words: how the halt was confirmed, or why it could not be (and what to do)."""
-    q: tuple[float, float, float, float, float, float] | None = None
+    q: AxisTuple | None = None
     """The axis positions the controller reported after the halt (None when unread)."""
 
 

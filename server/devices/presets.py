@@ -22,7 +22,8 @@ class ScanPreset:
 
     @property
     def fov_mm(self) -> tuple[float, float, float]:
-        return tuple(n * s / 1000.0 for n, s in zip(self.shape, self.voxel_size_um, strict=True))  # type: ignore[return-value]
+        (nx, ny, nz), (sx, sy, sz) = self.shape, self.voxel_size_um
+        return nx * sx / 1000.0, ny * sy / 1000.0, nz * sz / 1000.0
 
 
 PRESETS: dict[str, ScanPreset] = {

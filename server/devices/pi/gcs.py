@@ -7,7 +7,7 @@ import contextlib
 import select
 import socket
 from collections.abc import Callable
-from typing import Any
+from typing import TypeVar
 
 from server.devices.interfaces import DeviceError, HexapodFaultError, HexapodLimitError
 
@@ -36,16 +36,19 @@ class PiFaultError(PiErrorMixin, HexapodFaultError):
     """The controller (or the connection to it) is in a fault state."""
 
 
-def pi_error(cls: type[PiErrorMixin], message: str, *, code: int = 0, pi_message: str = "") -> Any:
+_PiError = TypeVar("_PiError", PiDeviceError, PiLimitError, PiFaultError)
+
+
+def pi_error(cls: type[_PiError], message: str, *, code: int = 0, pi_message: str = "") -> _PiError:
     """An error of class ``cls`` carrying PI's ``code`` and ``pi_message``."""
-    err = cls(message)  # type: ignore[call-arg]
+    err = cls(message)
     err.code, err.pi_message = code, pi_message
     return err
 
 
 def fault_error(words: str) -> PiFaultError:
     """A refused command (faulted, not connected) as ``PiFaultError`` (no PI code)."""
-    return pi_error(PiFaultError, words)  # type: ignore[no-any-return]
+    return pi_error(PiFaultError, words)
 
 
 def limit_error(code: int = 0, pi_message: str = "") -> Callable[[str], DeviceError]:
@@ -75,8 +78,9 @@ def socket_class() -> type:
     except ImportError as exc:
         raise DeviceError(INSTALL_HINT) from exc
 
-    class WaitingPISocket(PISocket):  # type: ignore[misc]
+    class WaitingPISocket(PISocket):
         WAIT_S = 0.02
+        _socket: socket.socket | None  # PISocket's own: None until it connects
 
         def __init__(
             self, host: str, port: int, *, connect_timeout_s: float, halt_first: bool = False

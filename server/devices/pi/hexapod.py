@@ -9,7 +9,8 @@ Start-up (``connect()``): the first byte on a new connection is PI's stop (``#24
 motion state is read (``#5``) before anything else, whatever an earlier host left the
 controller doing; then ``*IDN?``, servo on for X Y Z U V W (``SVO``), reference if ``FRF?``
 says the hexapod is not (``FRF``, then ``#7``/``FRF?`` until done), the pivot (``SPI``, only
-while U = V = W = 0), the system velocity (``VLS``) and the travel limits (``TMN?``/``TMX?``).
+while U = V = W = 0), the system velocity (``VLS``) and the travel limits (``TMN?``/``TMX?``)
+(those steps: ``startup.py``).
 Moves are ``MOV`` to a target computed with ``server.geometry.hexapod_pose`` (a relative move
 of the port is a rotation about the pivot in the base frame, not a sum of axis values), then a
 wait for ``ONT?`` with a timeout; ``move_axes_relative`` is ``MVR``.
@@ -64,6 +65,7 @@ from server.devices.interfaces import (
     RigClock,
 )
 from server.devices.lifecycle import STOPPED_BY_OPERATOR, Lifecycle, LifecycleDevice
+from server.devices.pi import startup
 from server.devices.pi.gcs import (
     PiDeviceError,
     PiFaultError,
@@ -173,48 +175,18 @@ class PiHexapod(LifecycleDevice):
             self._life.configured()  # ready, every fault cleared
 
     def _start_up(self, device: GCSDevice) -> None:
+        """The start-up's steps (``startup.py``), each one's result kept as it comes."""
         self.idn = str(device.qIDN()).strip()
         self.simulated = "emulator" in self.idn.lower()
-        missing = [a for a in AXES if a not in device.axes]
-        if missing:
-            raise pi_error(PiDeviceError, f"the controller ({self.idn}) has no axes {missing}")
-        device.SVO(list(AXES), [True] * 6)
-        if not all(device.qFRF(list(AXES)).values()):
-            if not self.reference:
-                raise pi_error(
-                    PiFaultError,
-                    "the hexapod is not referenced: connect with reference=True "
-                    "(FRF moves it to its reference position) or reference it in PIMikroMove",
-                )
-            device.FRF(list(AXES))
-            self._wait_referenced(device)
-        pivot = device.qSPI()
-        current = np.array([float(v) for v in pivot.values()][:3])
-        if not np.allclose(current, self._requested_pivot, atol=1e-6):
-            device.SPI(list(pivot)[:3], [float(v) for v in self._requested_pivot])
-            current = np.array([float(v) for v in device.qSPI().values()][:3])
-        self._pivot = current
-        if self.velocity_mm_s is not None:
-            device.VLS(float(self.velocity_mm_s))
-        velocity = float(device.qVLS())
-        q_min, q_max = device.qTMN(list(AXES)), device.qTMX(list(AXES))
-        self._limits = HexapodLimits(
-            q_min=tuple(float(q_min[a]) for a in AXES),  # type: ignore[arg-type]
-            q_max=tuple(float(q_max[a]) for a in AXES),  # type: ignore[arg-type]
-            # VLS is the system velocity: of the pivot in mm/s, of a rotation in deg/s.
-            max_speed_mm_s=velocity,
-            max_speed_deg_s=velocity,
+        startup.check_axes(device, idn=self.idn)
+        startup.servo_on_and_reference(
+            device,
+            reference=self.reference,
+            poll_s=self.poll_s,
+            timeout_s=self.reference_timeout_s,
         )
-
-    def _wait_referenced(self, device: GCSDevice) -> None:
-        deadline = time.monotonic() + self.reference_timeout_s
-        while not (device.IsControllerReady() and all(device.qFRF(list(AXES)).values())):
-            if time.monotonic() > deadline:
-                raise pi_error(
-                    PiFaultError,
-                    f"the hexapod did not finish referencing within {self.reference_timeout_s:g} s",
-                )
-            time.sleep(self.poll_s)
+        self._pivot = startup.set_pivot(device, self._requested_pivot)
+        self._limits = startup.read_limits(device, velocity_mm_s=self.velocity_mm_s)
 
     def close(self) -> None:
         """Close the connection (the controller keeps its state; nothing moves)."""
@@ -410,7 +382,7 @@ class PiHexapod(LifecycleDevice):
 
     @staticmethod
     def _interrupted() -> PiFaultError:
-        return pi_error(  # type: ignore[no-any-return]
+        return pi_error(
             PiFaultError,
             checks.INTERRUPTED,
             code=10,

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from server.devices.interfaces import DeviceError, HaltReport
+from server.devices.interfaces import DeviceError, HaltReport, axis_tuple
 from server.devices.lifecycle import Lifecycle
 from server.devices.pi.gcs import (
     COM_CODES,
@@ -319,12 +319,13 @@ class PiLink:
                     f"{CONFIRM_S:g} s after its stop (#24); {PRESS_THE_BUTTON}"
                 ),
             )
-        q = tuple(float(pos[a]) for a in AXES)
+        assert pos is not None  # read once nothing moved
+        q = axis_tuple(pos[a] for a in AXES)
         where = ", ".join(f"{a} {v:.4f}" for a, v in zip(AXES, q, strict=True))
         return HaltReport(
             confirmed=True,
             detail=f"the controller reports no axis moving after its stop; halted at {where}",
-            q=q,  # type: ignore[arg-type]
+            q=q,
         )
 
     def recover(self, lost: str) -> str:

@@ -37,6 +37,7 @@ from server.devices.interfaces import (
     HexapodFaultError,
     HexapodLimits,
     RigClock,
+    axis_tuple,
 )
 from server.devices.lifecycle import STOPPED_BY_OPERATOR, Lifecycle, LifecycleDevice
 from server.geometry.hexapod_pose import T_from_q, q_from_T, vector3
@@ -107,8 +108,8 @@ class HexapodProfile:
     def limits(self) -> HexapodLimits:
         half = np.concatenate([self.travel_mm, self.rotation_range_deg]) / 2.0
         return HexapodLimits(
-            q_min=tuple(float(v) for v in -half),  # type: ignore[arg-type]
-            q_max=tuple(float(v) for v in half),  # type: ignore[arg-type]
+            q_min=axis_tuple(-half),
+            q_max=axis_tuple(half),
             max_speed_mm_s=self.max_speed_mm_s,
             max_speed_deg_s=self.max_speed_deg_s,
         )
@@ -273,7 +274,7 @@ class SimulatedHexapod(LifecycleDevice):
         return HaltReport(
             confirmed=True,
             detail="the simulated hexapod halted",
-            q=tuple(float(v) for v in q),  # type: ignore[arg-type]
+            q=axis_tuple(q),
         )
 
     def clear_fault(self) -> None:
