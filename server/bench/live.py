@@ -225,4 +225,4 @@ def expect(r: httpx.Response, status: int) -> dict[str, Any]:
         raise ApiError(
             f"{r.request.method} {r.request.url.path}: {r.status_code} {problem_detail(r)}"
         )
-    return r.json()  # type: ignore[no-any-return]
+    return r.json()

@@ -83,7 +83,7 @@ class RigHeldError(SoakError):
     """The rig stays claimed: no later round can run either."""
 
 
-def placement_body(pose: Sequence[float]) -> dict[str, Any]:
+def placement_body(pose: FloatArray | Sequence[float]) -> dict[str, Any]:
     return {
         "translation_mm": list(map(float, pose[:3])),
         "rotation_deg": list(map(float, pose[3:])),
@@ -134,7 +134,7 @@ def _home(s: _Session) -> str | None:
         r = operator.post("/api/v1/robot/home")
         if r.status_code != 409:
             expect(r, 200)
-            return fault  # type: ignore[no-any-return]
+            return fault
         if time.monotonic() > deadline:
             raise RigHeldError(f"the rig stayed busy {RIG_FREE_TIMEOUT_S:.0f} s: {r.text}")
         time.sleep(0.05)
