@@ -26,9 +26,11 @@ device's noise floor near count 36, where the simulator puts its own (10 dB abov
 from __future__ import annotations
 
 import datetime as dt
+import io
 import json
 import math
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree as ET
@@ -46,7 +48,10 @@ HEADER_NAME = "Header.xml"
 INTENSITY_NAME = "data/Intensity.data"
 OCTSERVO_NAME = "octservo.json"
 FORMAT_VERSION = 1
-_COUNT_DTYPES = {"uint8": np.dtype(np.uint8), "uint16": np.dtype(np.uint16)}
+_COUNT_DTYPES: dict[str, np.dtype[np.unsignedinteger]] = {
+    "uint8": np.dtype(np.uint8),
+    "uint16": np.dtype(np.uint16),
+}
 _F32 = np.dtype("<f4")
 _MAX_SIZE = 1 << 16  # per axis: far beyond any scanner, small enough to refuse nonsense early
 _AXES = ("X", "Y", "Z")
@@ -63,7 +68,7 @@ def _count_dtype(dtype: npt.DTypeLike | None) -> np.dtype:
     return d
 
 
-def _check_window(window: tuple[float, float]) -> tuple[float, float]:
+def _check_window(window: Sequence[float]) -> tuple[float, float]:
     lo, hi = (float(w) for w in window)
     if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
         raise ValueError(f"a dB window is (lo, hi) with lo < hi, got {window}")
@@ -233,7 +238,7 @@ def _read_open(
             ours = json.loads(zf.read(ours_info).decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise _fail(path, f"octservo.json is damaged ({exc})", "re-record the file") from None
-    window = _check_window(db_window or tuple(ours.get("db_window") or DEFAULT_DB_WINDOW))  # type: ignore[arg-type]
+    window = _check_window(db_window or tuple(ours.get("db_window") or DEFAULT_DB_WINDOW))
     d = _count_dtype(dtype or _COUNT_DTYPES.get(str(ours.get("dtype")), np.dtype(np.uint8)))
     nx, ny, nz = header["shape_xyz"]
     info = _member(zf, header["data_name"])
@@ -252,8 +257,9 @@ def _read_open(
         )
     data = np.empty((nx, ny, nz), dtype=d)
     bscan = np.empty((nx, nz), dtype=_F32)  # one B-scan at a time: bounded memory
-    view = memoryview(bscan).cast("B")
+    view = bscan.data.cast("B")
     with zf.open(info) as f:
+        assert isinstance(f, io.BufferedIOBase)  # a ZipExtFile (typeshed says IO[bytes])
         for j in range(ny):
             got = 0
             while got < len(view):
@@ -309,7 +315,7 @@ def _header_xml(volume: Volume, *, scan_time_s: float | None) -> bytes:
         ("SizeReal", {a: repr(pitch_mm[a] * sizes[a]) for a in order}, "mm"),
         ("PixelSpacing", {a: repr(pitch_mm[a]) for a in order}, "mm"),
     ):
-        el = ET.SubElement(image, tag, **({"Unit": unit} if unit else {}))
+        el = ET.SubElement(image, tag, {"Unit": unit} if unit else {})
         for a in order:
             ET.SubElement(el, f"Size{a}").text = values[a]
     files = ET.SubElement(root, "DataFiles")
@@ -335,7 +341,7 @@ def write_oct_file(
     overwrites). Counts become dB through ``db_window`` (exactly invertible, see the module
     docstring). ``compress``: deflate the members (ThorImage reads both; stored is several
     times faster to read back, and speckle leaves little to gain)."""
-    data = np.asarray(volume.data)
+    data: npt.NDArray[np.unsignedinteger] = np.asarray(volume.data)
     _count_dtype(data.dtype)
     if data.ndim != 3:
         raise ValueError(f"a C-scan is a 3D array, not {data.shape}")

@@ -43,7 +43,8 @@ _DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16))
 
 def default_chunks(shape_zyx: tuple[int, int, int]) -> tuple[int, int, int]:
     """Chunks of at most 256 x 128 x 128 (z, y, x): 4 MB of uint8, whole B-scan tiles."""
-    return tuple(min(n, c) for n, c in zip(shape_zyx, (256, 128, 128), strict=True))  # type: ignore[return-value]
+    nz, ny, nx = shape_zyx
+    return min(nz, 256), min(ny, 128), min(nx, 128)
 
 
 def _swap_xz(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
@@ -153,6 +154,8 @@ def read_volume(path: Path) -> Volume:
     if not isinstance(ours, dict) or ours.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path} is not an octservo OME-Zarr (format {FORMAT_VERSION})")
     arr = group[DATASET_PATH]
+    if not isinstance(arr, zarr.Array):
+        raise ValueError(f"{path}: {DATASET_PATH} is a group, not the volume's array")
     nz, ny, nx = arr.shape
     if [nx, ny, nz] != list(ours["shape_xyz"]):
         raise ValueError(f"{path}: array shape {arr.shape} != recorded {ours['shape_xyz']} (xyz)")

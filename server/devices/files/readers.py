@@ -128,7 +128,7 @@ def _voxel_size(path: Path, value: Any, where: str) -> tuple[float, float, float
             f"{path.name}: {where} must be three positive voxel pitches in µm [x, y, z], "
             f"got {value!r}"
         )
-    return sizes  # type: ignore[return-value]
+    return sizes
 
 
 def _mtime(path: Path) -> dt.datetime:

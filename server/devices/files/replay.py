@@ -59,14 +59,15 @@ class ReplayScanner(LifecycleDevice):
         self.loop = loop
         self.timing = timing
         self.clock: RigClock = SimulatedClock() if clock is None else clock
-        self._read_kw = {"db_window": db_window, "dtype": dtype}
+        self._db_window, self._dtype = db_window, dtype
+        """How a file's dB become counts (None: as it records, else ``read_volume``'s)."""
         self._lock = threading.Lock()
         self._next = 0
         self._life = Lifecycle(
             device="the replay scanner", not_ready="the replay scanner is closed"
         )
         # The grid comes from the first volume; it is served first, so read it only once.
-        self._first: Volume | None = read_volume(self.files[0], **self._read_kw)
+        self._first: Volume | None = self._read(self.files[0])
         self._shape = self._first.shape
         self._voxel_size_um = self._first.voxel_size_um
         self._life.linked()  # its folder is there and its grid known: nothing to configure
@@ -100,7 +101,7 @@ class ReplayScanner(LifecycleDevice):
             if self._first is not None and path == self.files[0]:
                 volume, self._first = self._first, None
             else:
-                volume = read_volume(path, **self._read_kw)
+                volume = self._read(path)
         if volume.shape != self._shape or volume.voxel_size_um != self._voxel_size_um:
             raise DeviceError(
                 f"{path.name} is a {volume.shape} grid of {volume.voxel_size_um} µm, but the "
@@ -120,6 +121,9 @@ class ReplayScanner(LifecycleDevice):
                 "replayed_from": path.name,
             },
         )
+
+    def _read(self, path: Path) -> Volume:
+        return read_volume(path, db_window=self._db_window, dtype=self._dtype)
 
     def _acquisition_s(self, volume: Volume) -> float:
         recorded = volume.metadata.get("acquisition_s")

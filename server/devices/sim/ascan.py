@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -86,7 +87,7 @@ class BufferPool:
     buffer). A buffer is free when no array, view or memoryview refers to it: every path to
     its memory holds a reference, so its reference count says so."""
 
-    def __init__(self, shape: tuple[int, ...], dtype: type, *, keep: int = 2) -> None:
+    def __init__(self, shape: tuple[int, ...], dtype: npt.DTypeLike, *, keep: int = 2) -> None:
         self._shape, self._dtype, self._keep = shape, dtype, keep
         self._buffers: list[npt.NDArray] = [np.empty(0)]
         self._free_count = self._refs(0)  # the count of a buffer held by the pool alone
@@ -99,7 +100,7 @@ class BufferPool:
         for i in range(len(self._buffers)):
             if self._refs(i) <= self._free_count:
                 return self._buffers[i]
-        buffer = np.empty(self._shape, dtype=self._dtype)
+        buffer: npt.NDArray[Any] = np.empty(self._shape, dtype=self._dtype)
         if len(self._buffers) < self._keep:
             self._buffers.append(buffer)
         return buffer

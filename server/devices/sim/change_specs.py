@@ -87,7 +87,7 @@ class Change(_Spec):
 
     @property
     def spec(self) -> _Spec:
-        return getattr(self, self.kind)  # type: ignore[no-any-return]
+        return getattr(self, self.kind)
 
 
 KINDS: tuple[str, ...] = ("cut", "shrink", "scale", "deform", "erode")

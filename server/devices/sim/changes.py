@@ -24,6 +24,7 @@ Lengths in mm unless a name says ``_um``; axes and sides are in the sample's fra
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -208,7 +209,14 @@ def _erode(s: MeshState, spec: Erode, T_cur: FloatArray) -> None:
     # coordinates are offset alike (on the material surface; equal to V when nothing moved).
     s.V = s.V - depth * vertex_normals(s.V, s.F)
     s.M = s.M - depth * vertex_normals(s.M, s.F)
-    keep_faces(s, keep_vertex[s.F].all(axis=1))
+    keep_faces(s, np.asarray(keep_vertex[s.F].all(axis=1)))  # F is 2-D: an array
 
 
-_APPLY = {"cut": _cut, "shrink": _shrink, "scale": _scale, "deform": _deform, "erode": _erode}
+#: Each kind's change, taking the spec of that kind (``Change.spec``).
+_APPLY: dict[str, Callable[[MeshState, Any, FloatArray], None]] = {
+    "cut": _cut,
+    "shrink": _shrink,
+    "scale": _scale,
+    "deform": _deform,
+    "erode": _erode,
+}

@@ -68,7 +68,7 @@ def clip_state(s: MeshState, d: FloatArray) -> None:
             new_faces.append((a, pab, pac))
             boundary.append((pab, pac))
     Vn, Mn = np.concatenate(V), np.concatenate(M)
-    cap = []
+    cap: list[tuple[FloatArray, FloatArray]] = []  # each loop's centre: (V, M)
     for loop in _loops(boundary):
         centre = len(Vn) + len(cap)
         members = sorted({u for u, _ in loop})

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -161,14 +161,19 @@ def surface_hits(
     rays = np.zeros((gx.size, 6), dtype=np.float32)
     rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = gx.ravel(), gy.ravel(), z0, 1.0
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    cast = scene.cast_rays(o3d.core.Tensor(rays))
+    scene.add_triangles(_tensor(V.astype(np.float32)), _tensor(F.astype(np.uint32)))
+    cast = scene.cast_rays(_tensor(rays))
     t_hit = cast["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t_hit)
     points = np.column_stack([gx.ravel()[hit], gy.ravel()[hit], z0 + t_hit[hit]])
     uv = cast["primitive_uvs"].numpy()[hit].astype(np.float64)
     barycentric = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
     return points, cast["primitive_ids"].numpy()[hit].astype(np.int64), barycentric
+
+
+def _tensor(a: npt.NDArray[Any]) -> o3d.core.Tensor:
+    """A copy of ``a`` as an Open3D tensor (its dtype, on the CPU)."""
+    return o3d.core.Tensor(a)  # type: ignore[call-overload]  # stubs drop dtype/device=None
 
 
 def visible_margin_mm(
@@ -240,7 +245,7 @@ def load_sample_mesh(
     except MeshLimitError as exc:
         raise SampleMeshError(f"{p.name}: {exc}") from None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(p))
+        mesh = o3d.io.read_triangle_mesh(p)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     # Open3D returns an empty mesh rather than raising on a file it cannot parse.
     if len(V) == 0:

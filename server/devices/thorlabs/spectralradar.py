@@ -119,18 +119,18 @@ class ThorlabsScanner(LifecycleDevice):
                 "this machine; use 0"
             )
         self._sdk, self._types = _import_sdk()
-        self.fov_mm: tuple[float, float, float] = fov  # type: ignore[assignment]
-        self._shape: tuple[int, int, int] = dims  # type: ignore[assignment]
+        self.fov_mm: tuple[float, float, float] = fov
+        self._shape: tuple[int, int, int] = dims
         self.device_index = device_index
         self.clock: RigClock = WallClock() if clock is None else clock
         self.db_window = db_window
-        self._own = ScanPreset(pattern_name, dims, self.voxel_size_um)  # type: ignore[arg-type]
+        self._own = ScanPreset(pattern_name, dims, self.voxel_size_um)
         self._patterns = loop_patterns(self._own)
         self._given_timing = timing
         self.timing: ScanTiming = timing or ScanTiming()
         """A-scan rate and fly-back (the device's once connected, unless given)."""
         self.timing_source = "given" if timing is not None else "default (Telesto-II)"
-        self.reach_mm: tuple[float, float] = self._own.fov_mm[:2]  # type: ignore[assignment]
+        self.reach_mm: tuple[float, float] = self._own.fov_mm[:2]
         """The probe's scan range along x, y (mm), read at connect."""
         self._lock = threading.Lock()
         self._system: Any = None
@@ -151,7 +151,8 @@ class ThorlabsScanner(LifecycleDevice):
 
     @property
     def voxel_size_um(self) -> tuple[float, float, float]:
-        return tuple(f * 1000.0 / n for f, n in zip(self.fov_mm, self._shape, strict=True))  # type: ignore[return-value]
+        (fx, fy, fz), (nx, ny, nz) = self.fov_mm, self._shape
+        return fx * 1000.0 / nx, fy * 1000.0 / ny, fz * 1000.0 / nz
 
     @property
     def patterns(self) -> tuple[ScanPreset, ...]:
@@ -290,11 +291,12 @@ class ThorlabsScanner(LifecycleDevice):
             )
         if not np.isfinite(db).all():
             raise DeviceError("Thorlabs OCT delivered NaN/infinite intensities; retry")
-        data = db_to_counts(np.moveaxis(db, 0, 2), window=self.db_window)  # [z,x,y] → [x,y,z]
+        # [z,x,y] → [x,y,z]; db_to_counts fills a new array, C-ordered (the volume's order)
+        data = db_to_counts(np.moveaxis(db, 0, 2), window=self.db_window)
         region = isinstance(pattern, RegionPattern)
-        origin = pattern.origin_mm if region else (0.0, 0.0)  # type: ignore[attr-defined]
+        origin = pattern.origin_mm if isinstance(pattern, RegionPattern) else (0.0, 0.0)
         return Volume(
-            data=np.ascontiguousarray(data),
+            data=data,
             voxel_size_um=pattern.voxel_size_um,
             acquired_at=dt.datetime.now(dt.UTC),
             origin_mm=(origin[0], origin[1], 0.0),
