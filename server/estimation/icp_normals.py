@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from server.estimation.fast.jit import available, jit
 from server.estimation.lattice import grid_nodes
-from server.estimation.surface import _pool, default_workers
+from server.estimation.threads import default_workers, shared_pool
 
 _MIN_PARALLEL = 2000
 """Points below which one thread does it (a thread's start costs more)."""
@@ -74,7 +74,7 @@ def incidence_cos(
         # the parts left instead of waiting for its half (each point's answer is its own).
         n_parts = min(4 * workers, len(P) // (_MIN_PARALLEL // 4))
         bounds = np.linspace(0, len(P), n_parts + 1).astype(int)
-        futures = [_pool(workers).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
+        futures = [shared_pool(workers).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
         for f in futures:
             f.result()
     return out

@@ -1,6 +1,6 @@
 """One memory pass per A-scan for ``surface.extract_surface`` (issue 11 point 3).
 
-The plain implementation (``surface._extract_surface_plain``) is vectorised numpy: a
+The plain implementation (``surface_plain``) is vectorised numpy: a
 comparison pass, an ``argmax`` pass and then window gathers, a retry of the A-scans whose
 first candidate was an isolated bright voxel over their whole depth, and the peak's
 refinement over temporaries — about 10 passes over the volume or over large per-A-scan
@@ -80,7 +80,7 @@ def _crossing(row: Any, k: int, threshold: int) -> float:
 def _peak(
     flat1: Any, a: int, nz: int, k: int, moved: bool, chunk_end: int, top: int, reach: int, w: Any
 ) -> float:
-    """``surface._peak_position`` for one A-scan ``a`` (detection k > 0) from its window of
+    """``surface_plain._peak_position`` for one A-scan ``a`` (detection k > 0) from its window of
     samples k-1 .. k+W-2 (W = len(w)) as the plain code reads it: zero past the A-scan's end
     where the detection moved (a retried A-scan, ``_gather``), else the chunk-wide gather's
     samples there (the next A-scans', clipped at ``chunk_end``, the flat index where the
@@ -137,7 +137,7 @@ def _streak(row: Any, probes: Any, i: int, threshold: int, limit: float) -> bool
 
 
 def _clipped_run(row: Any, top: int, min_run: int, window: int, start: int) -> tuple[int, float]:
-    """``surface._clipped_peak`` for one A-scan: the first run of ``min_run`` samples at
+    """``surface_plain._clipped_peak`` for one A-scan: the first run of ``min_run`` samples at
     ``top`` (-1: none) and its centre, the run counted over at most ``window`` samples; none
     starts before ``start`` (the first sample above the threshold, where the top is above it:
     every sample before is below the top)."""

@@ -1,0 +1,39 @@
+"""The pose pipeline's one thread pool: the surface stage's A-scan slices (both
+implementations) and ICP's normals (``icp_normals``) run on it, never at once within one
+estimate, so one pool of the usable cores serves them all."""
+
+from __future__ import annotations
+
+import atexit
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
+
+
+def shared_pool(workers: int) -> ThreadPoolExecutor:
+    """A module-wide pool, grown when a caller asks for more threads."""
+    global _POOL, _POOL_SIZE
+    if _POOL is None or workers > _POOL_SIZE:
+        if _POOL is not None:
+            _POOL.shutdown(wait=False)
+        else:
+            atexit.register(_shutdown)
+        _POOL, _POOL_SIZE = ThreadPoolExecutor(workers, thread_name_prefix="surface"), workers
+    return _POOL
+
+
+def _shutdown() -> None:
+    """At the interpreter's exit: let the pool's threads go (without waiting for them)."""
+    if _POOL is not None:
+        _POOL.shutdown(wait=False)
+
+
+def default_workers() -> int:
+    """Threads for surface extraction: the usable cores, at most 4 (memory-bound beyond)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
