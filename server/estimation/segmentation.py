@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -27,139 +26,24 @@ from scipy import ndimage
 
 from server.estimation import implementation
 from server.estimation.fast import segmentation as segmentation_fast
-from server.estimation.platform_plane import (  # Plane: part of this module's interface
-    DepthGrid,
-    Plane,
-    fit_platform_plane,
-    refine_plane,
-)
-from server.estimation.surface import (
-    DepthMode,
-    SurfaceMap,
-    extract_surface,
-    noise_threshold,
-)
+from server.estimation.platform_plane import DepthGrid, Plane, fit_platform_plane, refine_plane
+from server.estimation.segmentation_params import SegmentationParams
+from server.estimation.surface import SurfaceMap, extract_surface, noise_threshold
 from server.geometry.transforms import FloatArray
+
+__all__ = [  # Plane and SegmentationParams: part of this module's interface
+    "Plane",
+    "Segmentation",
+    "SegmentationParams",
+    "binary_opening",
+    "detect_surface",
+    "median_filter",
+    "segment",
+]
 
 BoolArray = npt.NDArray[np.bool_]
 #: Depth given to missing pixels in the median: a window mostly over holes is an outlier.
 _MISSING_DEPTH_MM = 1.0e6
-
-
-@dataclasses.dataclass(frozen=True)
-class SegmentationParams:
-    """Surface and segmentation parameters of one sample type, stored with the reference."""
-
-    threshold: int = 90
-    """Surface threshold with ``adaptive_threshold`` off, in the volume's (log-compressed)
-    intensity units: above the noise's upper tail (~60-75) at the nominal floor, below the
-    weakest surface worth keeping. A fixed byte breaks once the noise floor rises (at 10x the
-    noise power), and a session's floor moves it by ±6 dB (mode 15-57 at ``rig``)."""
-    adaptive_threshold: bool = True
-    """Set the threshold from each volume's own noise floor: its histogram's mode plus
-    ``noise_threshold_k`` times its lower spread (``surface.noise_threshold``), held within a
-    run by ``threshold_hysteresis``. Measured at ``rig``, the paper's trials over 6 seeds, the
-    follow-up in another session than its reference (half preset, fast): 59/60 converged, 4
-    of them over 0.05° (fixed 90: 58/60, 3), none FALSE either way."""
-    noise_threshold_k: float = 2.5
-    """Spreads above the noise's mode (one spread is ~4.2 dB of speckle-like noise): a sample
-    of noise passes 2.5 with a probability of ~1.4e-5, two in a row (``run_length``) ~2e-10,
-    ~0.03 false surfaces per full volume; at 2.0 they rose to 20-280 per full volume
-    (measured). Higher costs the dim surfaces: at 3.5 (~15 dB over the floor's mean) the
-    ant's estimate jumped in coarse scans (54/60 on the trials above)."""
-    crossing_threshold_k: float = 3.5
-    """``noise_threshold_k`` where the depth is the threshold crossing (``surface_depth``
-    ``crossing``, or ``peak`` on a depth grid coarser than ``peak_max_voxel_um``): the crossing
-    is read at the threshold, so it needs the threshold well over the noise (3.5 spreads sit
-    where the fixed 90 does at the nominal floor). Measured at ``ideal``, quarter preset, a
-    still fly: its rotation scattered by 0.020° about z at 2.5 spreads, 0.011° at 3.5, against
-    a 0.02° tolerance. A peak's depth does not move with the threshold."""
-    threshold_hysteresis: int = 4
-    """Within a series of volumes (a servo run), the threshold changes only when the floor's
-    moves it by more than this (bytes; ~1 dB, while a session's floor moves by up to ±6 dB)."""
-    saturated_samples: int = 2
-    """An A-scan with this many saturated samples in its surface peak gives no point (a
-    specular reflection: its depth is unreliable, streaks go with it); 0 keeps them."""
-    streak_fraction: float | None = 0.5
-    """An A-scan above the threshold over more than this share of its depth is a vertical
-    streak (SD-OCT's specular artefact) and gives no point; None keeps them."""
-    surface_depth: DepthMode = "peak"
-    """``peak``: each A-scan's depth is its surface peak's (a parabola through the peak in
-    the log-compressed bytes), which neither the surface's speckled brightness nor the
-    threshold moves; ``crossing``: the threshold crossing (the paper's threshold tool), which
-    sits 1-2 PSF widths above the peak by an amount that follows both (at ``rig`` realism the
-    two differ by 0.8 µm rms per A-scan on the fly, and the crossing's offset moves with the
-    session's brightness and the threshold)."""
-    peak_max_voxel_um: float = 8.0
-    """``peak`` needs the axial PSF sampled (the half and full presets' 6.9 and 3.5 µm): on a
-    coarser depth grid (the quarter preset's 13.8 µm) a peak's neighbours lie 20 dB down, in
-    the bulk's speckle, and the crossing is used (measured: the branch's rotation estimate at
-    the quarter preset scattered by 0.03° with the peak, converged within 0.02° with it)."""
-    clipped_depth: bool = True
-    """A saturated A-scan (a smooth surface facing the beam: its streak rejected as a surface)
-    keeps its point at the centre of its clipped surface peak's run of top values. Without
-    it, the fly's wings (flat chitin, ~37 % of its visible surface at the paper's first pose)
-    give no points at all and the cloud shrinks to the body (measured at ``rig``, half
-    preset: 358 points instead of 1388)."""
-    run_length: int = 2
-    """Consecutive samples above ``threshold`` that make a surface (speckle robustness; a
-    thin return such as the platform's spans only ~2 samples at the coarse presets)."""
-    strong_threshold: int | None = 200
-    """One sample above this is a surface too (thin, strong returns such as the platform)."""
-    median_window_px: int = 3
-    """Window of the outlier median filter (odd; 3 uses the fast sorting network)."""
-    outlier_tolerance_mm: float = 0.05
-    """A pixel whose depth leaves its local median by more is a speckle outlier."""
-    platform_margin_mm: float = 0.1
-    """Points less than this above the platform's plane (and all below it) are removed: the
-    plate, dust and fibres lying on it, tape (~60 µm proud of it)."""
-    plane_search_mm: float = 0.5
-    """Half-width of the band around the hinted plane whose points refine it."""
-    plane_tolerance_mm: float = 0.02
-    """Smallest trimming band of the plane fit, and RANSAC's inlier distance."""
-    plane_min_fraction: float = 0.2
-    """Without a hint: a plane is the holder only if it holds this share of the points."""
-    opening_um: float = 160.0
-    """Structures of the kept mask narrower than about this go (a binary opening by a square
-    of this side, in whole pixels): fibres, bridges, and thin parts such as an insect's legs,
-    whose visibility changes from scan to scan and would bias the PCA (~3° on the fly)."""
-    close_holes_px: int = 1
-    """Closings (3x3) of the mask before the opening judges its shape: pin-holes of one or
-    two A-scans (a dark speckle at ``rig`` realism) no longer split a body (the ant's head,
-    thorax and abdomen came and went from scan to scan: its static pose scattered by 2°)."""
-    min_component_mm2: float = 0.01
-    """Components smaller than this are debris."""
-    keep_fraction: float = 0.2
-    """Components of at least this fraction of the largest are kept (a sample in parts)."""
-    top_margin_vox: int = 1
-    """A kept surface this close to the top of the depth range counts as cut off there."""
-
-    def __post_init__(self) -> None:
-        if self.median_window_px < 1 or self.median_window_px % 2 == 0:
-            raise ValueError("median_window_px must be an odd number >= 1")
-        if self.run_length < 1:
-            raise ValueError("run_length must be >= 1")
-        if self.strong_threshold is not None and self.strong_threshold <= self.threshold:
-            raise ValueError("strong_threshold must exceed threshold")
-        if not 0.0 < self.keep_fraction <= 1.0:
-            raise ValueError("keep_fraction must be in (0, 1]")
-        if self.streak_fraction is not None and not 0.0 < self.streak_fraction <= 1.0:
-            raise ValueError("streak_fraction must be in (0, 1]")
-        if self.noise_threshold_k <= 0.0:
-            raise ValueError("noise_threshold_k must be positive")
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable form (stored with the reference biopsy)."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> SegmentationParams:
-        """Inverse of ``to_dict``; unknown keys are an error (a typo would go unnoticed)."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown segmentation parameters: {', '.join(sorted(unknown))}")
-        return cls(**data)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,9 +124,49 @@ def segment(
     timings: dict[str, float] = {}
     t = time.perf_counter()
     fast = implementation.segmentation_is_fast()
-    valid = surface_map.valid
-    dx_mm, dy_mm = (s / 1000.0 for s in surface_map.voxel_size_um[:2])
+    depth, keep = _without_outliers(surface_map, params, fast=fast)
+    t = _lap(timings, "median", t)
+
     x_mm, y_mm = surface_map.xy_mm()
+    grid = DepthGrid(x_mm, y_mm, depth)
+    plane = _platform(grid, keep, params, hint=platform_plane_hint)
+    if plane is not None:
+        keep &= grid.height(plane) >= params.platform_margin_mm
+    t = _lap(timings, "platform", t)
+
+    iterations = _opening_iterations(surface_map.voxel_size_um, params)
+    before_opening = keep
+    keep, n_kept = _components_kept(
+        _opened(keep, iterations, params), surface_map.voxel_size_um, params, fast=fast
+    )
+    t = _lap(timings, "components", t)
+
+    points, ij = surface_map.points(keep)
+    detail_mask, detail_points = keep, points
+    if iterations > 0:  # reconstruction within the opening's reach of what was kept
+        detail_mask = before_opening & _dilated(keep, iterations + 1, fast=fast)
+        detail_points, _ = surface_map.points(detail_mask)
+    cut_off = _cut_off(keep, surface_map.k_index, top_margin_vox=params.top_margin_vox)
+    _lap(timings, "points", t)
+    return Segmentation(
+        mask=keep,
+        points_mm=points,
+        ij=ij,
+        platform=plane,
+        touches_fov_border=cut_off,
+        n_components=n_kept,
+        timings_s=timings,
+        detail_mask=detail_mask,
+        detail_points_mm=detail_points,
+    )
+
+
+def _without_outliers(
+    surface_map: SurfaceMap, params: SegmentationParams, *, fast: bool
+) -> tuple[npt.NDArray[np.float32], BoolArray]:
+    """Step 1, the speckle outliers: the depth image (float32; missing pixels far off) and
+    the A-scans kept, those whose depth stays within the tolerance of its local median."""
+    valid = surface_map.valid
     # float32 is plenty for a depth (nm) and halves the filter's memory traffic.
     if fast:
         depth = segmentation_fast.depth_image(surface_map.depth_mm, valid, _MISSING_DEPTH_MM)
@@ -254,78 +178,94 @@ def segment(
     else:
         med = median_filter(depth, params.median_window_px)
         keep = valid & (np.abs(depth - med) <= params.outlier_tolerance_mm)
-    t = _lap(timings, "median", t)
+    return depth, keep
 
-    grid = DepthGrid(x_mm, y_mm, depth)
-    plane: Plane | None = None
-    if platform_plane_hint is not None:
-        plane = refine_plane(
+
+def _platform(
+    grid: DepthGrid,
+    keep: BoolArray,
+    params: SegmentationParams,
+    *,
+    hint: tuple[npt.ArrayLike, npt.ArrayLike] | None,
+) -> Plane | None:
+    """Step 2, the sample holder: the hinted plane refined, or without a hint the plane
+    RANSAC finds (None: none found, or too few points)."""
+    if hint is not None:
+        return refine_plane(
             grid,
             keep,
-            Plane.oriented(*platform_plane_hint),
+            Plane.oriented(*hint),
             search_mm=params.plane_search_mm,
             min_band_mm=params.plane_tolerance_mm,
         )
-    elif keep.sum() >= 3:
-        plane = fit_platform_plane(
+    if keep.sum() >= 3:
+        return fit_platform_plane(
             grid,
             keep,
             tolerance_mm=params.plane_tolerance_mm,
             min_fraction=params.plane_min_fraction,
         )
-    if plane is not None:
-        keep &= grid.height(plane) >= params.platform_margin_mm
-    t = _lap(timings, "platform", t)
+    return None
 
-    pitch_um = 500.0 * (dx_mm + dy_mm)
-    opening_iterations = max(0, round((params.opening_um / pitch_um - 1.0) / 2.0))
-    before_opening = keep
-    if opening_iterations > 0:
-        # The opening judges the mask's shape with its pin-holes closed (A-scans a dark
-        # speckle or the median left without a point): open, they erode a body into parts
-        # that come and go from scan to scan. Only A-scans with a point are kept.
-        shape = keep
-        for _ in range(params.close_holes_px):
-            shape = _box3(_box3(shape, erode=False), erode=True)
-        keep = binary_opening(shape | keep, opening_iterations) & keep
+
+def _opening_iterations(
+    voxel_size_um: tuple[float, float, float], params: SegmentationParams
+) -> int:
+    """The opening's 3x3 steps that remove structures narrower than ``opening_um``."""
+    pitch_um = 500.0 * (voxel_size_um[0] / 1000.0 + voxel_size_um[1] / 1000.0)
+    return max(0, round((params.opening_um / pitch_um - 1.0) / 2.0))
+
+
+def _opened(keep: BoolArray, iterations: int, params: SegmentationParams) -> BoolArray:
+    """Step 3a, the thin structures: the mask opened ``iterations`` times, judged by its
+    shape with its pin-holes closed (A-scans a dark speckle or the median left without a
+    point: open, they erode a body into parts that come and go from scan to scan). Only
+    A-scans with a point are kept."""
+    if iterations <= 0:
+        return keep
+    shape = keep
+    for _ in range(params.close_holes_px):
+        shape = _box3(_box3(shape, erode=False), erode=True)
+    return binary_opening(shape | keep, iterations) & keep
+
+
+def _components_kept(
+    keep: BoolArray,
+    voxel_size_um: tuple[float, float, float],
+    params: SegmentationParams,
+    *,
+    fast: bool,
+) -> tuple[BoolArray, int]:
+    """Step 3b, the debris: the mask's 8-connected components of at least
+    ``min_component_mm2`` and ``keep_fraction`` of the largest, and how many there are."""
     if fast:  # the sizes counted while labelling, the selection without a fancy index
         labels, all_sizes = segmentation_fast.label8_sizes(keep)
         n = len(all_sizes) - 1
     else:
         labels, n = ndimage.label(keep, structure=np.ones((3, 3), bool))
         all_sizes = np.bincount(labels.ravel(), minlength=n + 1)
-    n_kept = 0
-    if n > 0:
-        sizes = all_sizes[1:]
-        min_px = max(params.min_component_mm2 / (dx_mm * dy_mm), params.keep_fraction * sizes.max())
-        good = np.concatenate([[False], sizes >= min_px])
-        keep = segmentation_fast.select_labels(labels, good) if fast else good[labels]
-        n_kept = int(good.sum())
-    t = _lap(timings, "components", t)
+    if n <= 0:
+        return keep, 0
+    dx_mm, dy_mm = voxel_size_um[0] / 1000.0, voxel_size_um[1] / 1000.0
+    sizes = all_sizes[1:]
+    min_px = max(params.min_component_mm2 / (dx_mm * dy_mm), params.keep_fraction * sizes.max())
+    good = np.concatenate([[False], sizes >= min_px])
+    kept = segmentation_fast.select_labels(labels, good) if fast else good[labels]
+    return kept, int(good.sum())
 
-    points, ij = surface_map.points(keep)
-    detail_mask, detail_points = keep, points
-    if opening_iterations > 0:  # reconstruction within the opening's reach of what was kept
-        if fast:
-            reach = segmentation_fast.dilate_cross(keep, opening_iterations + 1)
-        else:
-            reach = ndimage.binary_dilation(keep, iterations=opening_iterations + 1)
-        detail_mask = before_opening & reach
-        detail_points, _ = surface_map.points(detail_mask)
+
+def _dilated(mask: BoolArray, iterations: int, *, fast: bool) -> BoolArray:
+    """The mask dilated by a cross ``iterations`` times (scipy's default structure)."""
+    if fast:
+        return segmentation_fast.dilate_cross(mask, iterations)
+    return ndimage.binary_dilation(mask, iterations=iterations)
+
+
+def _cut_off(keep: BoolArray, k_index: npt.NDArray[np.int32], *, top_margin_vox: int) -> bool:
+    """The kept mask touches the grid's border or the top of the depth range."""
     border = bool(keep[0].any() or keep[-1].any() or keep[:, 0].any() or keep[:, -1].any())
-    top = bool(np.any(surface_map.k_index[keep] <= params.top_margin_vox))
-    _lap(timings, "points", t)
-    return Segmentation(
-        mask=keep,
-        points_mm=points,
-        ij=ij,
-        platform=plane,
-        touches_fov_border=border or top,
-        n_components=n_kept,
-        timings_s=timings,
-        detail_mask=detail_mask,
-        detail_points_mm=detail_points,
-    )
+    top = bool(np.any(k_index[keep] <= top_margin_vox))
+    return border or top
 
 
 def _lap(timings: dict[str, float], name: str, t0: float) -> float:
