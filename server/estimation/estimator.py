@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Literal
+from typing import Literal, TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +35,7 @@ from server.estimation.segmentation import (
     segment,
 )
 from server.estimation.verify import MatchFigures, VerifyParams, match_quality
-from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, pca_frame
+from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, PcaFrame, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
 
 __all__ = [  # the quality's names are this module's interface too
@@ -140,7 +140,17 @@ def _moved(seg: Segmentation, origin_mm: FloatArray) -> Segmentation:
     )
 
 
-def _change_quality(res: IcpResult | None) -> dict[str, float | bool | None]:
+class _ChangeFigures(TypedDict, total=False):
+    """``PoseQuality``'s figures of the scale fit (none for ``method="pca"``)."""
+
+    overlap_fraction: float | None
+    scale_change_pct: float | None
+    surface_offset_um: float | None
+    matched_reference_fraction: float | None
+    changed: bool
+
+
+def _change_quality(res: IcpResult | None) -> _ChangeFigures:
     """The scale fit's figures and the ``changed`` flag of ``PoseQuality``."""
     if res is None:
         return {}
@@ -158,6 +168,46 @@ def _change_quality(res: IcpResult | None) -> dict[str, float | bool | None]:
         "matched_reference_fraction": matched,
         "changed": bool(changed),
     }
+
+
+def _no_pose(points_mm: FloatArray, *, touches_fov_border: bool) -> tuple[FloatArray, PoseQuality]:
+    """The pose (all NaN) and quality of a cloud of fewer than 4 points: no PCA frame."""
+    nan = np.full(3, np.nan)
+    quality = PoseQuality(
+        n_points=len(points_mm),
+        eigenvalues_mm2=nan,
+        eigen_ratios=nan[:2],
+        degenerate=True,
+        touches_fov_border=touches_fov_border,
+        icp_fitness=None,
+        icp_rmse_mm=None,
+    )
+    return np.full((4, 4), np.nan), quality
+
+
+def _pose_quality(
+    frame: PcaFrame,
+    *,
+    degenerate: bool,
+    touches_fov_border: bool,
+    res: IcpResult | None,
+    match: MatchFigures | None,
+) -> PoseQuality:
+    """How far the estimate can be trusted: the PCA frame's conditioning, ICP's fit and its
+    scale fit's figures (``pca+icp``), and the match check's (with a reference)."""
+    return PoseQuality(
+        n_points=frame.n_points,
+        eigenvalues_mm2=frame.eigenvalues_mm2,
+        eigen_ratios=frame.eigen_ratios,
+        degenerate=degenerate,
+        touches_fov_border=touches_fov_border,
+        icp_fitness=None if res is None else res.fitness,
+        icp_rmse_mm=None if res is None else res.inlier_rmse_mm,
+        **_change_quality(res),
+        match_share=None if match is None else match.match_share,
+        reference_coverage=None if match is None else match.coverage,
+        matched=match is None or match.matched,
+    )
 
 
 class PoseEstimator:
@@ -241,77 +291,59 @@ class PoseEstimator:
         cloud = P if icp_points_mm is None else np.asarray(icp_points_mm, dtype=np.float64)
         prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
         if len(P) < 4:
-            nan = np.full(3, np.nan)
-            quality = PoseQuality(
-                n_points=len(P),
-                eigenvalues_mm2=nan,
-                eigen_ratios=nan[:2],
-                degenerate=True,
-                touches_fov_border=touches_fov_border,
-                icp_fitness=None,
-                icp_rmse_mm=None,
-            )
+            T_none, quality = _no_pose(P, touches_fov_border=touches_fov_border)
             timings.update(pca=0.0, total=time.perf_counter() - t0)
-            return PoseEstimate(np.full((4, 4), np.nan), quality, P, self.method, timings)
+            return PoseEstimate(T_none, quality, P, self.method, timings)
 
-        if prev is not None:
-            # Tracking: between two iterations the sample turns by a few degrees at most, so
-            # the sign closest to the last estimate is right even where a third moment is
-            # strong but changes sign with the view (the ant's does); the loop's jump check
-            # catches what is left. The moments sign the first estimate and the reference.
-            frame = pca_frame(P, R_reference=prev[:3, :3], min_skewness=math.inf)
-        else:
-            R_ref = None if self.reference is None else self.reference.T_oct_sample[:3, :3]
-            frame = pca_frame(P, R_reference=R_ref)
-        T = frame.T_oct_sample
+        frame = self._pca(P, prev)
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
-
-        fitness = rmse = None
-        init = None
-        res = None
+        T, res = frame.T_oct_sample, None
         if self.method == "pca+icp":
-            assert self.reference is not None
+            assert self.reference is not None  # the constructor's check
             T, res = refine_pose(
                 self.reference, cloud, T_pca=T, T_previous=prev, **self._memory(T, prev)
             )
-            fitness, rmse, init = res.fitness, res.inlier_rmse_mm, res.init
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
-        match = self._match(cloud, T, fitness)
+        match = self._match(cloud, T, None if res is None else res.fitness)
         if match is not None and not match.matched:
             T = np.full((4, 4), np.nan)  # no pose: never the start an ICP that matched nothing kept
         t4 = time.perf_counter()
         if match is not None:
             timings["verify"] = t4 - t3
         timings["total"] = t4 - t0
-        quality = PoseQuality(
-            n_points=frame.n_points,
-            eigenvalues_mm2=frame.eigenvalues_mm2,
-            eigen_ratios=frame.eigen_ratios,
-            degenerate=frame.degenerate(self.min_eigen_ratio),
-            touches_fov_border=touches_fov_border,
-            icp_fitness=fitness,
-            icp_rmse_mm=rmse,
-            **_change_quality(res),
-            match_share=None if match is None else match.match_share,
-            reference_coverage=None if match is None else match.coverage,
-            matched=match is None or match.matched,
-        )
         out = PoseEstimate(
             T_oct_sample=T,
-            quality=quality,
+            quality=_pose_quality(
+                frame,
+                degenerate=frame.degenerate(self.min_eigen_ratio),
+                touches_fov_border=touches_fov_border,
+                res=res,
+                match=match,
+            ),
             points_mm=cloud,
             method=self.method,
             timings_s=timings,
             T_oct_pca=frame.T_oct_sample,
-            icp_init=init,
+            icp_init=None if res is None else res.init,
             T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
         )
-        if quality.matched:  # an unmatched one carries nothing over to the next
+        if out.quality.matched:  # an unmatched one carries nothing over to the next
             self._last, self._last_grid = out, self._grid
         return out
+
+    def _pca(self, P: FloatArray, prev: FloatArray | None) -> PcaFrame:
+        """The cloud's PCA frame, its signs from the previous estimate where there is one."""
+        if prev is not None:
+            # Tracking: between two iterations the sample turns by a few degrees at most, so
+            # the sign closest to the last estimate is right even where a third moment is
+            # strong but changes sign with the view (the ant's does); the loop's jump check
+            # catches what is left. The moments sign the first estimate and the reference.
+            return pca_frame(P, R_reference=prev[:3, :3], min_skewness=math.inf)
+        R_ref = None if self.reference is None else self.reference.T_oct_sample[:3, :3]
+        return pca_frame(P, R_reference=R_ref)
 
     def _match(
         self, cloud: FloatArray, T: FloatArray, fitness: float | None
