@@ -101,57 +101,103 @@ def fit_similarity(
     if len(X) > p.max_points:
         X = X[:: math.ceil(len(X) / p.max_points)]
     T0 = np.asarray(T_init, dtype=np.float64)
-    R, t, s, offset = T0[:3, :3].copy(), T0[:3, 3].copy(), 1.0, 0.0
-    kept = np.zeros(0, np.intp)  # the last iteration's trimmed correspondences
-    rmse = math.nan
-    sens: Sensitivity | None = None
-    cols = list(range(6))  # the parameters fitted: rotation, translation, [scale], [offset]
+    fit = _Fit(R=T0[:3, :3].copy(), t=T0[:3, 3].copy())
     dist = p.start_distance_mm
     equations = icp_scale_fast.equations if fast and icp_scale_fast.available else _equations
-    it = 0
     for it in range(1, p.max_iterations + 1):
-        Y = X @ (s * R).T + t
+        fit.iterations = it
+        Y = X @ (fit.s * fit.R).T + fit.t
         d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
-        eq = equations(Y, d, j, Q, N, first=it == 1, offset=offset, params=p)
+        eq = equations(Y, d, j, Q, N, first=it == 1, offset=fit.offset, params=p)
         if eq is None:
             break  # fewer than 10 matches
         if eq.sensitivity is not None:  # what the view can tell, decided once (untrimmed)
-            sens = eq.sensitivity
-            if sens.scale_observable(p):
-                cols.append(6)
-                if p.fit_offset and (
-                    sens.scale_beside_offset_mm >= p.min_scale_beside_offset_mm
-                    and sens.offset >= p.min_offset_sensitivity
-                ):
-                    cols.append(7)
-        kept, rmse = eq.kept, eq.rmse
-        if eq.A is None:
-            break  # fewer than 10 kept
-        A, b, c = eq.A[np.ix_(cols, cols)], eq.b[cols], eq.c
-        try:
-            delta = np.zeros(8)
-            delta[cols] = np.linalg.solve(A + 1e-12 * np.eye(len(cols)), b)
-        except np.linalg.LinAlgError:
+            fit.choose_parameters(eq.sensitivity, p)
+        fit.kept, fit.rmse = eq.kept, eq.rmse
+        delta = _gauss_newton_step(eq, fit.cols)
+        if delta is None:
+            break  # fewer than 10 kept, or singular equations
+        fit.move(delta, centre=eq.c)
+        dist = max(p.final_distance_mm, dist * 0.7)
+        if _settled(delta) and dist <= p.final_distance_mm:
             break
+    return _result(fit, X, T0, p)
+
+
+@dataclasses.dataclass
+class _Fit:
+    """The Gauss-Newton iteration's state: the similarity ``x_ref = s R x + t`` and the
+    surface offset so far, and what the last iteration kept."""
+
+    R: FloatArray
+    t: FloatArray
+    s: float = 1.0
+    offset: float = 0.0
+    cols: list[int] = dataclasses.field(default_factory=lambda: list(range(6)))
+    """The parameters fitted: rotation, translation, [scale (6)], [offset (7)]."""
+    sensitivity: Sensitivity | None = None
+    """What the view can tell (from the first iteration's untrimmed matches)."""
+    kept: npt.NDArray[np.intp] = dataclasses.field(default_factory=lambda: np.zeros(0, np.intp))
+    """The last iteration's trimmed correspondences (indices of the source points)."""
+    rmse: float = math.nan
+    iterations: int = 0
+
+    def choose_parameters(self, sensitivity: Sensitivity, p: ScaleFitParams) -> None:
+        """The scale, and the offset beside it, where the view can tell them."""
+        self.sensitivity = sensitivity
+        if sensitivity.scale_observable(p):
+            self.cols.append(6)
+            if p.fit_offset and (
+                sensitivity.scale_beside_offset_mm >= p.min_scale_beside_offset_mm
+                and sensitivity.offset >= p.min_offset_sensitivity
+            ):
+                self.cols.append(7)
+
+    def move(self, delta: FloatArray, *, centre: FloatArray) -> None:
+        """Apply a step (rotation vector, translation, scale change about ``centre``, offset)."""
         omega, v, ds = delta[:3], delta[3:6], float(delta[6])
         R_w = _rotation(omega)
-        t = c + (1.0 + ds) * (R_w @ (t - c)) + v
-        R, s, offset = R_w @ R, s * (1.0 + ds), offset + float(delta[7])
-        dist = max(p.final_distance_mm, dist * 0.7)
-        small = (
-            np.linalg.norm(omega) < 1e-6
-            and np.linalg.norm(v) < 1e-5
-            and abs(ds) < 1e-6
-            and abs(delta[7]) < 1e-6
-        )
-        if small and dist <= p.final_distance_mm:
-            break
-    observable, sensitivity = 6 in cols, math.nan if sens is None else sens.scale_mm
+        self.t = centre + (1.0 + ds) * (R_w @ (self.t - centre)) + v
+        self.R, self.s = R_w @ self.R, self.s * (1.0 + ds)
+        self.offset = self.offset + float(delta[7])
+
+
+def _gauss_newton_step(eq: Equations, cols: list[int]) -> FloatArray | None:
+    """The step of all eight parameters (0 for those not fitted) from the normal equations
+    restricted to ``cols``; None: fewer than 10 kept, or the equations singular."""
+    if eq.A is None:
+        return None
+    A, b = eq.A[np.ix_(cols, cols)], eq.b[cols]
+    delta = np.zeros(8)
+    try:
+        delta[cols] = np.linalg.solve(A + 1e-12 * np.eye(len(cols)), b)
+    except np.linalg.LinAlgError:
+        return None
+    return delta
+
+
+def _settled(delta: FloatArray) -> bool:
+    """A step too small to matter (rotation, translation, scale, offset)."""
+    return bool(
+        np.linalg.norm(delta[:3]) < 1e-6
+        and np.linalg.norm(delta[3:6]) < 1e-5
+        and abs(float(delta[6])) < 1e-6
+        and abs(delta[7]) < 1e-6
+    )
+
+
+def _result(fit: _Fit, X: FloatArray, T0: FloatArray, p: ScaleFitParams) -> ScaleFit:
+    """The fit as reported: its rigid part placed by the matched material; the start (s = 1,
+    not observable) where nothing was kept or the scale or offset ran beyond their bounds."""
+    sensitivity = math.nan if fit.sensitivity is None else fit.sensitivity.scale_mm
     keep = np.zeros(len(X), bool)
-    keep[kept] = True
+    keep[fit.kept] = True
+    s, R, t, offset = fit.s, fit.R, fit.t, fit.offset
     if not keep.any() or abs(s - 1.0) > p.max_scale_change or abs(offset) > p.start_distance_mm:
         share = float(keep.mean()) if len(X) else 0.0
-        return ScaleFit(T0.copy(), T0.copy(), 1.0, share, rmse, it, False, sensitivity)
+        return ScaleFit(
+            T0.copy(), T0.copy(), 1.0, share, fit.rmse, fit.iterations, False, sensitivity
+        )
     # The rigid part, placed by the matched material: its centroid maps where the similarity
     # maps it, so a shrinkage about it moves neither it nor the pose.
     c_cur = X[keep].mean(axis=0)
@@ -161,13 +207,13 @@ def fit_similarity(
         T_similarity=make_T(s * R, t),
         scale=s,
         overlap_fraction=float(keep.mean()),
-        rmse_mm=rmse,
-        iterations=it,
-        scale_observable=observable,
+        rmse_mm=fit.rmse,
+        iterations=fit.iterations,
+        scale_observable=6 in fit.cols,
         scale_sensitivity_mm=sensitivity,
         matched_centroid_mm=c_cur,
         offset_mm=offset,
-        offset_observable=7 in cols,
+        offset_observable=7 in fit.cols,
     )
 
 
