@@ -39,7 +39,6 @@ verdict's ``n_verify`` scans on the reference pattern are what guard against a l
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Literal
 
@@ -48,104 +47,12 @@ import numpy.typing as npt
 
 from server.devices.presets import RegionPattern, ScanPreset, grid_window, window_of
 from server.geometry.transforms import FloatArray
+from server.servo.fast_params import FastParams
+
+__all__ = ["FastParams", "FastPlan", "FastStatus", "Strategy", "ascans"]  # FastParams: its settings
 
 Strategy = Literal["paper", "fast"]
 FastStatus = Literal["running", "converged", "stalled", "diverging"]
-
-
-@dataclasses.dataclass(frozen=True)
-class FastParams:
-    """The ``fast`` strategy's settings (the defaults are the product's)."""
-
-    step_fraction: float = 1.0
-    """λΔt while the estimate is trusted (1: dead-beat; ≤ 1 keeps the rig's margin)."""
-    changed_step_fraction: float = 0.5
-    """λΔt while the sample is flagged changed (and the fit good): a damped step, which
-    averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
-    0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
-    ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
-    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled"."""
-    near_step_fraction: float = 0.5
-    """λΔt for the step after a scan on the reference's grid within ``near_within``
-    tolerances (the next scan's error is then mostly its noise): a damped step averages the
-    estimate's scatter over the last scans (its variance x f/(2-f): a third at 0.5) instead
-    of passing it on whole, as dead-beat does. Measured on the ants (full preset, ``rig``,
-    fast, tests 8 and 9, five seeds each): 7/10 converged (9/10 in a variant that also
-    damped after a near coarse scan), none beyond 3x the tolerance, against 3/10
-    dead-beat; the branch and flies (tests 1, 4, 10, three seeds) 9/9 either way. Farther
-    from the goal dead-beat stays: it contracts a real error 28x a step. 0.3 was worse
-    (6/10: the damped steps used up the verification's scans)."""
-    near_within: float = 3.0
-    """Tolerances (the larger of the two ratios) within which ``near_step_fraction`` holds."""
-    coarse_t_mm: float = 0.01
-    """The coarse pattern while the translation error norm is above this …"""
-    coarse_r_deg: float = 0.1
-    """… or the rotation error norm above this; then the reference's pattern. Twice the fast
-    tolerance: the coarse pattern's estimate is good to about 0.01–0.02° (pca+icp, rig
-    realism, 80 µm pitch), so the first full scan usually starts the verdict's series."""
-    n_verify: int = 2
-    """Reference-pattern estimates that make the verdict: with ``hold_to_verify``, at least
-    this many scans of the platform at rest whose mean error is within tolerance; without,
-    this many consecutive ones each within it."""
-    hold_to_verify: bool = False
-    """Near the goal, hold the platform still between reference-pattern scans (up to
-    ``max_held``) and judge and step by their mean: scans of one still pose measure the same
-    error, their mean has 1/√k of one scan's noise. In a model with the ant's roll scatter
-    (0.07° a scan, half preset) it raised the runs that earn a 0.05° verdict within eight
-    scans from 0.47 to 0.89. Measured, it did not pay: the paper's trials at ``rig``, fast,
-    pca+icp, 9/10 with it and without at both presets (the ant that fails scatters by ~0.1°
-    a scan at rest in the loop, beyond what three scans average away), the changed set 11/12
-    against 12/12 (half), and at the full preset its verdicts came at poses 0.003-0.036° off
-    against 0.001-0.009° without, median rig time 13.9 s against 12.2 s: holding keeps the
-    pose the coarse scans left, while a dead-beat step after each full scan corrects it
-    with the full pattern's estimate. Off by default; a request may ask for it."""
-    max_held: int = 3
-    """Scans at rest after which the platform steps by their mean (when they did not earn
-    the verdict)."""
-    hold_within: float = 3.0
-    """A scan beyond this many tolerances is not held: the platform steps by it at once
-    (the error is real, or the scan an outlier that the mean must not absorb)."""
-    max_verify: int = 8
-    """Reference-pattern scans near the goal (within the coarse thresholds) without a verdict
-    after which the job fails."""
-    k_grow: int = 4
-    """Scans in a row on one pattern with a growing error norm, to 3x where the growth began,
-    that fail the job (diverging)."""
-    min_fitness: float = 0.8
-    """ICP fitness under which the estimate is not trusted with a dead-beat step."""
-    coarse_patience: int = 3
-    """Coarse scans after a whole (unshortened) step that do not halve the best coarse error,
-    after which the reference's pattern is taken anyway (the coarse estimate has reached its
-    noise floor)."""
-    bring_in_beyond_mm: float = 0.1
-    """A cloud that touches the field of view's border farther than this from the reference's
-    centroid is brought into view by a translation; nearer, the view is the reference's own
-    (whose cloud may touch the border as well) and the estimate is used as it is."""
-    regions: bool = True
-    """Within 10x the coarse thresholds, scan windows of the reference's grid around the
-    sample where the scanner takes regions (``interfaces.takes_regions``); the verdict's last
-    scan stays a full one."""
-    region_margin_mm: float = 0.4
-    """A window covers the last cloud's lateral extent and this much around it: three times
-    the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
-    the centre is 26 µm), room for a part the last cloud missed to show."""
-    max_window_cuts: int = 2
-    """Windows whose cloud touched their border after which the run takes none again."""
-    region_max_share: float = 0.5
-    """A window with more than this share of the full pattern's A-scans is not worth it: the
-    full pattern is scanned."""
-    max_coarse_pitch_um: float = 85.0
-    """The coarse pattern is the one with the fewest A-scans whose lateral pitch stays within
-    this (the segmentation's opening and the ICP's matches need a few A-scans per feature)."""
-
-    def __post_init__(self) -> None:
-        for name in ("step_fraction", "changed_step_fraction", "near_step_fraction"):
-            if not 0.0 < getattr(self, name) <= 1.0:
-                raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
-        if self.n_verify < 1 or self.max_verify < self.n_verify:
-            raise ValueError("need 1 <= n_verify <= max_verify")
-        if self.hold_to_verify and not self.n_verify <= self.max_held <= self.max_verify:
-            raise ValueError("need n_verify <= max_held <= max_verify")
 
 
 def ascans(pattern: ScanPreset) -> int:
@@ -289,15 +196,7 @@ class FastPlan:
         far = t_mm > self.params.coarse_t_mm or r_deg > self.params.coarse_r_deg
         # One resolution, one series: a window and the full pattern are the reference's grid.
         grid = self.reference_pattern.name if on_reference else pattern.name
-        if self._last is not None and self._last[0] == grid and norm > self._last[1]:
-            self._grow += 1
-        else:
-            self._grow, self._grow_from = 0, norm
-        self._last = (grid, norm)
-        # Growing for k scans in a row *and* to 3x where the growth began: noise alone grows
-        # four times in a row once in 120 runs, and hardly triples a settled error; a real
-        # divergence (|1 - λΔt e^{iδ}| > 1) grows geometrically.
-        if self._grow >= self.params.k_grow and norm > 3.0 * self._grow_from:
+        if self._diverging(grid, norm):
             self.why = (
                 f"the error grew {self._grow} scans in a row on the {grid} pattern "
                 f"({t_mm * 1000:.1f} µm, {r_deg:.3f}° now)"
@@ -306,46 +205,9 @@ class FastPlan:
         if on_reference and self._verifying:
             self._near_seen = self._near_seen or not far
             self._verify_scans += 1 if self._near_seen else 0
-            if self.params.hold_to_verify:
-                status = self._judge_held(e, e_feature, norm, pattern)
-                if status is not None:
-                    return status
-            else:
-                self._within = self._within + 1 if norm <= 1.0 else 0
-                if self._within >= self.params.n_verify and full:
-                    windows = self._windows_in_series
-                    self.why = (
-                        f"{self._within} consecutive scans on the reference's pattern "
-                        f"({pattern.name}"
-                        + (
-                            ""
-                            if not windows
-                            else "; the one before on a window of it"
-                            if windows == 1
-                            else f"; the {windows} before on windows of it"
-                        )
-                        + f") within {self.tol[0] * 1000:g} µm and "
-                        f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
-                    )
-                    return "converged"
-                self._windows_in_series = (
-                    self._windows_in_series + (not full) if self._within else 0
-                )
-            if self._verify_scans >= self.params.max_verify:
-                criterion = (
-                    f"a mean of {self.params.n_verify}-{self.params.max_held} scans at rest"
-                    if self.params.hold_to_verify
-                    else f"{self.params.n_verify} in a row"
-                )
-                scanned = "grid (full scans and windows)" if self._regions else "pattern"
-                self.why = (
-                    f"{self._verify_scans} scans on the reference's {scanned} without "
-                    f"{criterion} within {self.tol[0] * 1000:g} µm and "
-                    f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
-                    "at this pattern is noisier than the tolerance"
-                )
-                self.hold = False
-                return "stalled"
+            status = self._verdict(e, e_feature, pattern, full=full, errors=(t_mm, r_deg, norm))
+            if status is not None:
+                return status
         else:
             self._within = self._windows_in_series = 0  # a coarse scan breaks the series
             self._held.clear()
@@ -354,11 +216,85 @@ class FastPlan:
                 self._coarse_best, self._coarse_idle = norm, 0
             elif step_scale >= 1.0:
                 self._coarse_idle += 1
-        # Beyond 10x the coarse thresholds the sample is far: coarse scans (again, if it moved
-        # on the mount). Within them a window of the reference's grid takes over from the
-        # coarse pattern at once, where there is one: it costs about as little, and its full
-        # resolution ends the coarse estimate's scatter (the ant's: 0.5-1° on 80 µm A-scans,
-        # which dead-beat steps passed on whole); its 0.4 mm margin holds the steps from there.
+        self._choose_phase(t_mm=t_mm, r_deg=r_deg, far=far)
+        self._next = self._next_pattern()
+        return "running"
+
+    def _diverging(self, grid: str, norm: float) -> bool:
+        """Whether the error norm has grown ``k_grow`` scans in a row on one grid *and* to 3x
+        where the growth began: noise alone grows four times in a row once in 120 runs, and
+        hardly triples a settled error; a real divergence (|1 - λΔt e^{iδ}| > 1) grows
+        geometrically."""
+        if self._last is not None and self._last[0] == grid and norm > self._last[1]:
+            self._grow += 1
+        else:
+            self._grow, self._grow_from = 0, norm
+        self._last = (grid, norm)
+        return self._grow >= self.params.k_grow and norm > 3.0 * self._grow_from
+
+    def _verdict(
+        self,
+        e: FloatArray,
+        e_feature: FloatArray,
+        pattern: ScanPreset,
+        *,
+        full: bool,
+        errors: tuple[float, float, float],
+    ) -> FastStatus | None:
+        """A scan on the reference's grid while verifying: converged when the series earns
+        it (each scan within tolerance, the last a full one; or the held scans' mean), stalled
+        once ``max_verify`` scans did not; None: neither yet. ``errors``: ``_norms``'s."""
+        t_mm, r_deg, norm = errors
+        if self.params.hold_to_verify:
+            status = self._judge_held(e, e_feature, norm, pattern)
+            if status is not None:
+                return status
+        else:
+            self._within = self._within + 1 if norm <= 1.0 else 0
+            if self._within >= self.params.n_verify and full:
+                self.why = self._series_words(pattern, t_mm=t_mm, r_deg=r_deg)
+                return "converged"
+            self._windows_in_series = self._windows_in_series + (not full) if self._within else 0
+        if self._verify_scans >= self.params.max_verify:
+            criterion = (
+                f"a mean of {self.params.n_verify}-{self.params.max_held} scans at rest"
+                if self.params.hold_to_verify
+                else f"{self.params.n_verify} in a row"
+            )
+            scanned = "grid (full scans and windows)" if self._regions else "pattern"
+            self.why = (
+                f"{self._verify_scans} scans on the reference's {scanned} without "
+                f"{criterion} within {self.tol[0] * 1000:g} µm and "
+                f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
+                "at this pattern is noisier than the tolerance"
+            )
+            self.hold = False
+            return "stalled"
+        return None
+
+    def _series_words(self, pattern: ScanPreset, *, t_mm: float, r_deg: float) -> str:
+        """Why the series of scans each within tolerance converged."""
+        windows = self._windows_in_series
+        on_windows = (
+            ""
+            if not windows
+            else "; the one before on a window of it"
+            if windows == 1
+            else f"; the {windows} before on windows of it"
+        )
+        return (
+            f"{self._within} consecutive scans on the reference's pattern "
+            f"({pattern.name}{on_windows}) within {self.tol[0] * 1000:g} µm and "
+            f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
+        )
+
+    def _choose_phase(self, *, t_mm: float, r_deg: float, far: bool) -> None:
+        """Coarse scans or the reference's grid next. Beyond 10x the coarse thresholds the
+        sample is far: coarse scans (again, if it moved on the mount). Within them a window
+        of the reference's grid takes over from the coarse pattern at once, where there is
+        one: it costs about as little, and its full resolution ends the coarse estimate's
+        scatter (the ant's: 0.5-1° on 80 µm A-scans, which dead-beat steps passed on whole);
+        its 0.4 mm margin holds the steps from there."""
         lost = t_mm > 10 * self.params.coarse_t_mm or r_deg > 10 * self.params.coarse_r_deg
         if self._verifying:
             if lost and self.coarse is not None:
@@ -367,14 +303,12 @@ class FastPlan:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
             windowed = self._window is not None and not lost
             self._verifying = not far or self.coarse is None or coarse_done or windowed
-        self._next = self._next_pattern()
-        return "running"
 
     def _next_pattern(self) -> ScanPreset:
         """The coarse pattern while far; near the goal the reference's, as a window while the
         verdict's series still needs more than its last (full) scan."""
-        if not self._verifying:
-            return self.coarse  # type: ignore[return-value]
+        if not self._verifying and self.coarse is not None:  # (never verifying without one)
+            return self.coarse
         last_of_series = self._within >= self.params.n_verify - 1
         if self._window is None or last_of_series:
             return self.reference_pattern

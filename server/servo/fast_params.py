@@ -1,0 +1,102 @@
+"""The ``fast`` strategy's settings (``strategy.FastPlan`` runs them; the module docstring of
+``strategy`` says what the strategy does), in a module of their own: a run's parameters
+(``params.ServoParams``) carry them, and the plan reads them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class FastParams:
+    """The ``fast`` strategy's settings (the defaults are the product's)."""
+
+    step_fraction: float = 1.0
+    """λΔt while the estimate is trusted (1: dead-beat; ≤ 1 keeps the rig's margin)."""
+    changed_step_fraction: float = 0.5
+    """λΔt while the sample is flagged changed (and the fit good): a damped step, which
+    averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
+    0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
+    ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
+    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled"."""
+    near_step_fraction: float = 0.5
+    """λΔt for the step after a scan on the reference's grid within ``near_within``
+    tolerances (the next scan's error is then mostly its noise): a damped step averages the
+    estimate's scatter over the last scans (its variance x f/(2-f): a third at 0.5) instead
+    of passing it on whole, as dead-beat does. Measured on the ants (full preset, ``rig``,
+    fast, tests 8 and 9, five seeds each): 7/10 converged (9/10 in a variant that also
+    damped after a near coarse scan), none beyond 3x the tolerance, against 3/10
+    dead-beat; the branch and flies (tests 1, 4, 10, three seeds) 9/9 either way. Farther
+    from the goal dead-beat stays: it contracts a real error 28x a step. 0.3 was worse
+    (6/10: the damped steps used up the verification's scans)."""
+    near_within: float = 3.0
+    """Tolerances (the larger of the two ratios) within which ``near_step_fraction`` holds."""
+    coarse_t_mm: float = 0.01
+    """The coarse pattern while the translation error norm is above this …"""
+    coarse_r_deg: float = 0.1
+    """… or the rotation error norm above this; then the reference's pattern. Twice the fast
+    tolerance: the coarse pattern's estimate is good to about 0.01–0.02° (pca+icp, rig
+    realism, 80 µm pitch), so the first full scan usually starts the verdict's series."""
+    n_verify: int = 2
+    """Reference-pattern estimates that make the verdict: with ``hold_to_verify``, at least
+    this many scans of the platform at rest whose mean error is within tolerance; without,
+    this many consecutive ones each within it."""
+    hold_to_verify: bool = False
+    """Near the goal, hold the platform still between reference-pattern scans (up to
+    ``max_held``) and judge and step by their mean: scans of one still pose measure the same
+    error, their mean has 1/√k of one scan's noise. In a model with the ant's roll scatter
+    (0.07° a scan, half preset) it raised the runs that earn a 0.05° verdict within eight
+    scans from 0.47 to 0.89. Measured, it did not pay: the paper's trials at ``rig``, fast,
+    pca+icp, 9/10 with it and without at both presets (the ant that fails scatters by ~0.1°
+    a scan at rest in the loop, beyond what three scans average away), the changed set 11/12
+    against 12/12 (half), and at the full preset its verdicts came at poses 0.003-0.036° off
+    against 0.001-0.009° without, median rig time 13.9 s against 12.2 s: holding keeps the
+    pose the coarse scans left, while a dead-beat step after each full scan corrects it
+    with the full pattern's estimate. Off by default; a request may ask for it."""
+    max_held: int = 3
+    """Scans at rest after which the platform steps by their mean (when they did not earn
+    the verdict)."""
+    hold_within: float = 3.0
+    """A scan beyond this many tolerances is not held: the platform steps by it at once
+    (the error is real, or the scan an outlier that the mean must not absorb)."""
+    max_verify: int = 8
+    """Reference-pattern scans near the goal (within the coarse thresholds) without a verdict
+    after which the job fails."""
+    k_grow: int = 4
+    """Scans in a row on one pattern with a growing error norm, to 3x where the growth began,
+    that fail the job (diverging)."""
+    min_fitness: float = 0.8
+    """ICP fitness under which the estimate is not trusted with a dead-beat step."""
+    coarse_patience: int = 3
+    """Coarse scans after a whole (unshortened) step that do not halve the best coarse error,
+    after which the reference's pattern is taken anyway (the coarse estimate has reached its
+    noise floor)."""
+    bring_in_beyond_mm: float = 0.1
+    """A cloud that touches the field of view's border farther than this from the reference's
+    centroid is brought into view by a translation; nearer, the view is the reference's own
+    (whose cloud may touch the border as well) and the estimate is used as it is."""
+    regions: bool = True
+    """Within 10x the coarse thresholds, scan windows of the reference's grid around the
+    sample where the scanner takes regions (``interfaces.takes_regions``); the verdict's last
+    scan stays a full one."""
+    region_margin_mm: float = 0.4
+    """A window covers the last cloud's lateral extent and this much around it: three times
+    the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
+    the centre is 26 µm), room for a part the last cloud missed to show."""
+    max_window_cuts: int = 2
+    """Windows whose cloud touched their border after which the run takes none again."""
+    region_max_share: float = 0.5
+    """A window with more than this share of the full pattern's A-scans is not worth it: the
+    full pattern is scanned."""
+    max_coarse_pitch_um: float = 85.0
+    """The coarse pattern is the one with the fewest A-scans whose lateral pitch stays within
+    this (the segmentation's opening and the ICP's matches need a few A-scans per feature)."""
+
+    def __post_init__(self) -> None:
+        for name in ("step_fraction", "changed_step_fraction", "near_step_fraction"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
+        if self.n_verify < 1 or self.max_verify < self.n_verify:
+            raise ValueError("need 1 <= n_verify <= max_verify")
+        if self.hold_to_verify and not self.n_verify <= self.max_held <= self.max_verify:
+            raise ValueError("need n_verify <= max_held <= max_verify")
