@@ -42,7 +42,8 @@ from server.calibration.hand_eye import (
     solve_eye_to_hand,
     transform_error,
 )
-from server.calibration.result import CalibrationMotion, CalibrationResult
+from server.calibration.motions import plan_motions, reachable_targets
+from server.calibration.result import CalibrationFailed, CalibrationMotion, CalibrationResult
 from server.devices.clock import rig_clock_of
 from server.devices.interfaces import DeviceError, Volume
 from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
@@ -53,8 +54,16 @@ from server.servo.observe import acquire
 if TYPE_CHECKING:
     from server.rigs.rig import Rig
 
-#: The golden angle: consecutive points of a Fibonacci lattice never line up.
-_GOLDEN_RAD = math.pi * (3.0 - math.sqrt(5.0))
+__all__ = [  # what a run returns and raises, and its plan: part of this module's interface
+    "ANGLE_TOLERANCE_DEG",
+    "MIN_POINTS",
+    "CalibrationFailed",
+    "CalibrationResult",
+    "Progress",
+    "plan_motions",
+    "run_calibration",
+]
+
 #: Least points in a scan's segmented cloud for a usable registration.
 MIN_POINTS = 100
 #: Largest difference between the platform's and the sample's turn between two poses (both
@@ -63,52 +72,6 @@ ANGLE_TOLERANCE_DEG = 1.0
 
 Progress = Callable[[int, int, str], None]
 """``progress(done, total, what)``: called after each pose and at the solve."""
-
-
-class CalibrationFailed(RuntimeError):
-    """The procedure could not calibrate; the message says why and what to do. The hexapod
-    was sent back to where it started."""
-
-
-def motion_axes(n: int) -> FloatArray:
-    """``n`` unit rotation axes (base frame) spread evenly over the directions (a Fibonacci
-    lattice on the upper half sphere: an axis and its opposite are one direction), each one
-    distinct: a repeated pose adds no information, a static sample showing the same speckle."""
-    k = np.arange(n) + 0.5
-    z = 1.0 - k / n  # heights in (0, 1): from near the pole (z) to near the equator (x, y)
-    r = np.sqrt(1.0 - z * z)
-    phi = k * _GOLDEN_RAD
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
-def plan_motions(
-    *, n_motions: int, step_mm: float, step_deg: float
-) -> list[tuple[FloatArray, FloatArray]]:
-    """``n_motions`` (translation mm, θu deg) displacements from the start, base frame: a turn
-    of ``step_deg`` about each of ``motion_axes`` (alternating in sign, so the poses stay
-    around the start and a bias common to all tilts cancels between opposite ones) and a
-    ``step_mm`` displacement across that axis."""
-    if n_motions < 2:
-        raise ValueError("a hand-eye calibration needs at least 2 motions (3 poses)")
-    if not (0.0 < step_deg <= 30.0) or not (0.0 <= step_mm <= 5.0):
-        raise ValueError("step_deg must be in (0, 30] and step_mm in [0, 5]")
-    out = []
-    for k, axis in enumerate(motion_axes(n_motions)):
-        sign = 1.0 if k % 2 == 0 else -1.0
-        helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        across = np.cross(axis, helper)
-        across /= np.linalg.norm(across)
-        out.append((sign * step_mm * across, sign * step_deg * axis))
-    return out
-
-
-def _workspace_problem(rig: Rig, q: FloatArray, q_start: FloatArray) -> str | None:
-    limits = rig.hexapod.limits
-    if not limits.contains(q):
-        return "it would leave the hexapod's travel"
-    if not rig.safety.contains(q, q_start):
-        return "it would leave the rig's safety envelope"
-    return None
 
 
 def run_calibration(
@@ -155,83 +118,20 @@ def _run(
     progress: Progress | None,
     include_reference: bool,
 ) -> CalibrationResult:
-    hexapod, scanner = rig.hexapod, rig.scanner
+    """Plan the poses, scan and register each, back to the start, solve ``AX = XB``."""
+    hexapod = rig.hexapod
     if hexapod.fault is not None:
         raise CalibrationFailed(
             f"the hexapod is faulted ({hexapod.fault}): clear the fault or home it first"
         )
-    clock = rig_clock_of((scanner, hexapod))
+    clock = rig_clock_of((rig.scanner, hexapod))
     t_wall0, rig_t0 = time.perf_counter(), clock.now_s()
     q_start = np.asarray(hexapod.q(), dtype=np.float64)
-    targets = []
-    for i, (t_mm, r_deg) in enumerate(motions, start=1):
-        q = np.asarray(hexapod.q_after_relative(translation_mm=t_mm, rotation_deg=r_deg), float)
-        why = _workspace_problem(rig, q, q_start)
-        if why is not None:
-            raise CalibrationFailed(
-                f"motion {i} ({np.linalg.norm(r_deg):.1f}° about "
-                f"{np.round(r_deg / np.linalg.norm(r_deg), 2).tolist()}) cannot be made: {why}; "
-                "home the hexapod (or move it towards the middle of its travel) and try again, "
-                "or use smaller steps"
-            )
-        targets.append(q)
-
-    total = len(motions) + 1
-    compute_s = 0.0
-    estimator: PoseEstimator | None = None
-    poses_T: list[FloatArray] = []
-    samples_T: list[FloatArray] = []
-    records: list[CalibrationMotion] = []
+    targets = reachable_targets(rig, motions, q_start)
     try:
-        for i in range(total):
-            if i > 0:
-                hexapod.move_absolute(targets[i - 1])
-            q = np.asarray(hexapod.q(), dtype=np.float64)
-            scan = acquire(
-                scanner=scanner, hexapod=hexapod, T_oct_base_estimate=rig.T_oct_base_estimate
-            )
-            volume, T_base_platform, hint = scan.volume, scan.T_base_platform, scan.hint
-            t0 = time.perf_counter()
-            if estimator is None:  # the first scan: the reference every other one registers on
-                try:
-                    model = make_reference(
-                        volume, params=params, platform_plane_hint=hint if plane_hint else None
-                    )
-                except ValueError:  # (almost) nothing segmented
-                    raise CalibrationFailed(
-                        "the first scan shows no sample: put a sample with some relief in the "
-                        "middle of the field of view and check its segmentation threshold"
-                    ) from None
-                estimator = PoseEstimator(method="pca+icp", params=params, reference=model)
-            est = _estimate(
-                estimator,
-                volume,
-                hint=hint if plane_hint else None,
-                predicted=None
-                if i == 0
-                else _predicted(rig, poses_T[0], T_base_platform, samples_T[0]),
-                expected_deg=None if i == 0 else _angle_deg(poses_T[0], T_base_platform),
-                i=i,
-            )
-            compute_s += time.perf_counter() - t0
-            del volume, scan
-            t_mm, r_deg = (np.zeros(3), np.zeros(3)) if i == 0 else motions[i - 1]
-            poses_T.append(T_base_platform)
-            samples_T.append(est.T_oct_sample)
-            records.append(
-                CalibrationMotion(
-                    translation_mm=_tuple3(t_mm),
-                    rotation_deg=_tuple3(r_deg),
-                    q=tuple(float(v) for v in q),  # type: ignore[arg-type]
-                    n_points=est.quality.n_points,
-                    icp_fitness=est.quality.icp_fitness,
-                    icp_rmse_um=None
-                    if est.quality.icp_rmse_mm is None
-                    else 1000.0 * est.quality.icp_rmse_mm,
-                )
-            )
-            if progress is not None:
-                progress(i + 1, total + 1, f"pose {i + 1} of {total} scanned")
+        scans = _scan_poses(
+            rig, motions, targets, params=params, plane_hint=plane_hint, progress=progress
+        )
     finally:
         # Back to where it started, whatever happened (unless the hexapod itself failed).
         _return_to(hexapod, q_start)
@@ -240,13 +140,121 @@ def _run(
     t0 = time.perf_counter()
     skip = 0 if include_reference else 1
     try:
-        solution = solve_eye_to_hand(poses_T[skip:], samples_T[skip:], method=method)
+        solution = solve_eye_to_hand(scans.poses_T[skip:], scans.samples_T[skip:], method=method)
     except ValueError as exc:  # DegenerateMotionError included
         raise CalibrationFailed(f"the hand-eye solve failed: {exc}") from None
-    compute_s += time.perf_counter() - t0
+    scans.compute_s += time.perf_counter() - t0
     if progress is not None:
+        total = len(motions) + 1
         progress(total + 1, total + 1, "solved")
-    return _result(rig, solution, records, motions, rig_time_s, compute_s, t_wall0)
+    return _result(rig, solution, scans.records, motions, rig_time_s, scans.compute_s, t_wall0)
+
+
+@dataclasses.dataclass
+class _Scans:
+    """The poses scanned so far, and the sample's pose registered in each."""
+
+    poses_T: list[FloatArray] = dataclasses.field(default_factory=list)
+    """The hexapod's reported ``T_base_platform`` at each pose."""
+    samples_T: list[FloatArray] = dataclasses.field(default_factory=list)
+    """The sample's ``T_oct_sample`` at each pose (in the first scan's sample frame)."""
+    records: list[CalibrationMotion] = dataclasses.field(default_factory=list)
+    compute_s: float = 0.0
+    """Seconds of segmentation and registration (and, once solved, of the solve)."""
+    estimator: PoseEstimator | None = None
+    """ICP onto the first scan's cloud (None before the first scan)."""
+
+
+def _scan_poses(
+    rig: Rig,
+    motions: list[tuple[FloatArray, FloatArray]],
+    targets: list[FloatArray],
+    *,
+    params: SegmentationParams,
+    plane_hint: bool,
+    progress: Progress | None,
+) -> _Scans:
+    """At the start and at each target: a C-scan, the sample's pose registered on the first
+    scan's, and the motion's record. Raises CalibrationFailed (the caller moves back)."""
+    hexapod = rig.hexapod
+    total = len(motions) + 1
+    scans = _Scans()
+    for i in range(total):
+        if i > 0:
+            hexapod.move_absolute(targets[i - 1])
+        q = np.asarray(hexapod.q(), dtype=np.float64)
+        scan = acquire(
+            scanner=rig.scanner, hexapod=hexapod, T_oct_base_estimate=rig.T_oct_base_estimate
+        )
+        T_base_platform = scan.T_base_platform
+        t0 = time.perf_counter()
+        est = _register(
+            rig,
+            scans,
+            scan.volume,
+            T_base_platform,
+            hint=scan.hint if plane_hint else None,
+            params=params,
+            i=i,
+        )
+        scans.compute_s += time.perf_counter() - t0
+        del scan  # its volume: one at a time in memory
+        t_mm, r_deg = (np.zeros(3), np.zeros(3)) if i == 0 else motions[i - 1]
+        scans.poses_T.append(T_base_platform)
+        scans.samples_T.append(est.T_oct_sample)
+        scans.records.append(_motion_record(t_mm, r_deg, q, est))
+        if progress is not None:
+            progress(i + 1, total + 1, f"pose {i + 1} of {total} scanned")
+    return scans
+
+
+def _register(
+    rig: Rig,
+    scans: _Scans,
+    volume: Volume,
+    T_base_platform: FloatArray,
+    *,
+    hint: PlaneHint | None,
+    params: SegmentationParams,
+    i: int,
+) -> PoseEstimate:
+    """The sample's pose in the scan at pose ``i``: the first scan's makes the reference every
+    other one registers on (``_estimate``, checked against the hexapod's turn)."""
+    if scans.estimator is None:  # the first scan: the reference every other one registers on
+        try:
+            model = make_reference(volume, params=params, platform_plane_hint=hint)
+        except ValueError:  # (almost) nothing segmented
+            raise CalibrationFailed(
+                "the first scan shows no sample: put a sample with some relief in the "
+                "middle of the field of view and check its segmentation threshold"
+            ) from None
+        scans.estimator = PoseEstimator(method="pca+icp", params=params, reference=model)
+    first = i == 0
+    return _estimate(
+        scans.estimator,
+        volume,
+        hint=hint,
+        predicted=None
+        if first
+        else _predicted(rig, scans.poses_T[0], T_base_platform, scans.samples_T[0]),
+        expected_deg=None if first else _angle_deg(scans.poses_T[0], T_base_platform),
+        i=i,
+    )
+
+
+def _motion_record(
+    t_mm: FloatArray, r_deg: FloatArray, q: FloatArray, est: PoseEstimate
+) -> CalibrationMotion:
+    """One pose's record: its motion from the start, the hexapod's axes, the registration."""
+    rmse_mm = est.quality.icp_rmse_mm
+    return CalibrationMotion(
+        translation_mm=_tuple3(t_mm),
+        rotation_deg=_tuple3(r_deg),
+        q=(float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(q[4]), float(q[5])),
+        n_points=est.quality.n_points,
+        icp_fitness=est.quality.icp_fitness,
+        icp_rmse_um=None if rmse_mm is None else 1000.0 * rmse_mm,
+    )
 
 
 def _angle_deg(T_a: FloatArray, T_b: FloatArray) -> float:

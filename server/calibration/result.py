@@ -1,4 +1,5 @@
-"""What a hand-eye calibration run returns (``procedure.run_calibration``)."""
+"""What a hand-eye calibration run returns (``procedure.run_calibration``), or raises when it
+cannot calibrate (``CalibrationFailed``: the procedure's steps raise it, ``motions`` too)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,11 @@ import math
 from typing import Any
 
 from server.geometry.transforms import FloatArray
+
+
+class CalibrationFailed(RuntimeError):
+    """The procedure could not calibrate; the message says why and what to do. The hexapod
+    was sent back to where it started."""
 
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:
