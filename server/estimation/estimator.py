@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Literal, TypedDict
+from typing import Literal, Required, TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -42,6 +42,7 @@ __all__ = [  # the quality's names are this module's interface too
     "CHANGED_MAX_OFFSET_UM",
     "CHANGED_MAX_SCALE_PCT",
     "CHANGED_MIN_MATCHED",
+    "EstimatorOptions",
     "Method",
     "PlaneHint",
     "PoseEstimate",
@@ -208,6 +209,17 @@ def _pose_quality(
         reference_coverage=None if match is None else match.coverage,
         matched=match is None or match.matched,
     )
+
+
+class EstimatorOptions(TypedDict, total=False):
+    """``PoseEstimator``'s keyword arguments, for a subclass that passes them on
+    (``servo.session.ObservedEstimator``)."""
+
+    method: Method
+    params: Required[SegmentationParams]
+    reference: ReferenceModel | None
+    min_eigen_ratio: float
+    verify: VerifyParams
 
 
 class PoseEstimator:

@@ -104,7 +104,8 @@ def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometr
 
 def _not_steep(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
     """The points (with normals) of faces no steeper than ``max_incidence_deg``."""
-    return pc.select_by_index(_flat_enough(np.abs(np.asarray(pc.normals)[:, 2]), params))
+    keep = _flat_enough(np.abs(np.asarray(pc.normals)[:, 2]), params)
+    return pc.select_by_index(keep)  # type: ignore[arg-type]  # Open3D's stub wants a Sequence; pybind11 takes the index array
 
 
 def _flat_enough(cos_z: FloatArray, params: IcpParams) -> npt.NDArray[np.intp]:

@@ -106,7 +106,8 @@ def global_init(reference: ReferenceModel, source: SourceClouds) -> FloatArray:
         if not pc.has_normals():
             pc = _with_normals(pc, p)
         pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))  # the beam's
-        clouds.append((pc, _reg.compute_fpfh_feature(pc, search)))
+        features = _reg.compute_fpfh_feature(pc, search)  # type: ignore[call-arg]  # Open3D's stub drops indices' default (none: all points)
+        clouds.append((pc, features))
     (src, f_src), (dst, f_dst) = clouds
     distance_mm = 2.0 * p.voxel_mm
     result = _reg.registration_ransac_based_on_feature_matching(

@@ -13,7 +13,7 @@ from server.devices.presets import ScanPreset
 from server.estimation.estimator import PoseEstimate
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
-from server.servo.params import ServoParams
+from server.servo.params import JobState, ServoParams
 from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
 from server.servo.strategy import ascans
@@ -44,7 +44,7 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     # full pattern, next, tells).
     cut_off = window and (q.touches_fov_border or n_kept < need)
     if n_kept < need and not cut_off:
-        raise JobEnds("failed", f"too few points: {n_kept} < {need} (sample lost?)")
+        raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} (sample lost?)")
     bringing_in = retake = False
     failed = (
         None
@@ -59,7 +59,7 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     elif q.touches_fov_border:
         if plan is None:
             grid = seen.pattern or run.own_pattern
-            raise JobEnds("failed", border_words(estimate.points_mm, grid))
+            raise JobEnds(JobState.FAILED, border_words(estimate.points_mm, grid))
         # Far from the reference, a cut-off cloud is brought into view; near it, the
         # view is the reference's own (whose cloud may touch the border too).
         offset_mm = estimate.T_oct_sample[:3, 3] - T_reference[:3, 3]

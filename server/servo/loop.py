@@ -101,7 +101,7 @@ class ServoLoop:
         """Orders ``stop()`` against the loop's end: an orderly stop that arrives after the
         end must not fault a robot no loop will clear."""
         self._subscribers: list[Callable[[IterationRecord], None]] = []
-        self.state: JobState = "queued"
+        self.state: JobState = JobState.QUEUED
 
     def subscribe(self, callback: Callable[[IterationRecord], None]) -> None:
         """Call ``callback(record)`` after every iteration (from the loop's thread)."""
@@ -120,7 +120,7 @@ class ServoLoop:
         the loop before its end (False: the loop had already ended, ``state`` says how; the
         stop did not end it)."""
         with self._ending:
-            ended = self.state not in ("queued", "running")
+            ended = self.state.terminal
             if not ended:
                 self._stop_reason = reason
             self._emergency = self._emergency or emergency
@@ -142,12 +142,12 @@ class ServoLoop:
         verdict, a stop, a fault or ``max_iterations``; then the follow-up scan of a converged
         run (``acquire_followup``)."""
         t0_s, rig_t0_s = time.perf_counter(), self.clock.now_s()
-        self.state = "running"
+        self.state = JobState.RUNNING
         tracker, gate = judges(self.params, safety=self.safety, dt_s=self.dt_s)
         try:
             q_start = np.asarray(self.hexapod.q(), dtype=np.float64)
         except DeviceError as exc:
-            self.state = "failed"
+            self.state = JobState.FAILED
             return self._unstarted(f"hexapod: {exc}", t0=t0_s, rig_t0=rig_t0_s)
         patterns, own_pattern = scan_grids(self.scanner)
         run = RunState(
@@ -185,18 +185,18 @@ class ServoLoop:
                 self._conclude(run, seen, judged, command, fault)
             except JobEnds as end:
                 return end.state, end.reason
-        return "failed", f"not converged after {self.params.max_iterations} iterations"
+        return JobState.FAILED, f"not converged after {self.params.max_iterations} iterations"
 
     def _observe(self, run: RunState, iteration: int) -> Seen:
         """observe: unless a stop has reached the loop, the hexapod's axes and a C-scan on the
         plan's pattern, its pose estimated (warm-started from the last accepted one)."""
         if not self._may_begin():
-            raise JobEnds("stopped", self._stop_reason)
+            raise JobEnds(JobState.STOPPED, self._stop_reason)
         pattern = None if run.plan is None else run.plan.pattern()
         try:
             q_before = np.asarray(self.hexapod.q(), dtype=np.float64)
         except DeviceError as exc:
-            raise JobEnds("failed", f"hexapod: {exc}") from exc
+            raise JobEnds(JobState.FAILED, f"hexapod: {exc}") from exc
         try:
             obs = observe(
                 scanner=self.scanner,
@@ -207,7 +207,7 @@ class ServoLoop:
                 previous=run.previous,
             )
         except DeviceError as exc:
-            raise JobEnds("failed", device_words(exc)) from exc
+            raise JobEnds(JobState.FAILED, device_words(exc)) from exc
         run.estimate = obs.estimate
         return Seen(
             iteration=iteration,
@@ -244,7 +244,7 @@ class ServoLoop:
             try:
                 move = run.limiter.step(estimate.T_oct_sample, v_o, omega_o)
             except DeviceError as exc:  # the hexapod's pose, for the step's limits
-                raise JobEnds("failed", device_words(exc)) from exc
+                raise JobEnds(JobState.FAILED, device_words(exc)) from exc
         if judged.bringing_in:
             run.gate.forget()
         if used:
@@ -305,15 +305,17 @@ class ServoLoop:
         too many scans not used, the gate's refusal, the convergence verdict, no step left."""
         p = self.params
         if self._stop.is_set():
-            raise JobEnds("stopped", self._stop_reason)
+            raise JobEnds(JobState.STOPPED, self._stop_reason)
         if fault is not None:
-            raise JobEnds("failed", fault)
+            raise JobEnds(JobState.FAILED, fault)
         run.failed_scans = run.failed_scans + 1 if judged.failed is not None else 0
         if run.failed_scans >= p.max_rejections:
-            raise JobEnds("failed", f"{run.failed_scans} scans in a row not used: {judged.failed}")
+            raise JobEnds(
+                JobState.FAILED, f"{run.failed_scans} scans in a row not used: {judged.failed}"
+            )
         if not judged.verdict.accepted:
             if judged.verdict.hard or judged.verdict.give_up:
-                raise JobEnds("failed", judged.verdict.words(p.max_rejections))
+                raise JobEnds(JobState.FAILED, judged.verdict.words(p.max_rejections))
             return
         if command.status != "running":
             why = run.tracker.why if run.plan is None else run.plan.why
@@ -321,10 +323,11 @@ class ServoLoop:
                 why = f"{why}; {remedy(command.status, method=p.method)}"
             changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
             why = why if changed is None else f"{why}; {changed}"
-            raise JobEnds("converged" if command.status == "converged" else "failed", why)
+            ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
+            raise JobEnds(ended, why)
         if command.move[2] == 0.0 and not command.hold:
             T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o
-            raise JobEnds("failed", run.limiter.blocked_words(T_oct_sample, v_o, omega_o))
+            raise JobEnds(JobState.FAILED, run.limiter.blocked_words(T_oct_sample, v_o, omega_o))
 
     # -- the end ----------------------------------------------------------------------------
     def _end(self, run: RunState, state: JobState, reason: str) -> ServoResult:
@@ -333,19 +336,19 @@ class ServoLoop:
         state, reason = self._settle(state, reason)
         followup_volume: Volume | None = None
         followup_estimate: PoseEstimate | None = None
-        if state == "converged" and self.params.acquire_followup:
+        if state == JobState.CONVERGED and self.params.acquire_followup:
             try:
                 followup_volume, followup_estimate = self._acquire_and_estimate(run.previous)
                 self.clock.advance(compute_s(followup_estimate.timings_s))
             except DeviceError as exc:
-                state, reason = "failed", f"follow-up acquisition failed: {exc}"
+                state, reason = JobState.FAILED, f"follow-up acquisition failed: {exc}"
                 self.state = state
             else:
                 words = scan_problem(
                     followup_estimate.quality, followup_estimate.points_mm, grid=run.own_pattern
                 )
                 if words is not None:  # matched nothing: no pose to store, unconfirmed
-                    state, reason = "failed", f"the follow-up scan: {words}"
+                    state, reason = JobState.FAILED, f"the follow-up scan: {words}"
                     self.state = state
         return ServoResult(
             state=state,
@@ -364,10 +367,10 @@ class ServoLoop:
         """The end, under the lock ``stop`` takes: ``state`` is set, so that a stop after it
         knows it came too late (and a stop before it has ended the job)."""
         with self._ending:
-            if self._stop.is_set() and state == "converged":
+            if self._stop.is_set() and state == JobState.CONVERGED:
                 # A stop reached the loop before this end (between the last look at the
                 # flag and here): it was told it stopped the job, so it has; no follow-up.
-                state, reason = "stopped", f"{self._stop_reason} (as it converged: {reason})"
+                state, reason = JobState.STOPPED, f"{self._stop_reason} (as it converged: {reason})"
             self.state = state
             if self._stop.is_set() and not self._emergency:
                 # An orderly stop (whatever the loop ended with: it may have come just as
@@ -384,7 +387,7 @@ class ServoLoop:
     def _unstarted(self, reason: str, *, t0: float, rig_t0: float) -> ServoResult:
         """The result of a run that failed before its first scan."""
         return ServoResult(
-            state="failed",
+            state=JobState.FAILED,
             reason=reason,
             iterations=0,
             final_error=None,

@@ -10,12 +10,19 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Unpack
 
 import numpy as np
 import numpy.typing as npt
 
 from server.devices.interfaces import Hexapod, OctScanner, Volume
-from server.estimation.estimator import PlaneHint, PoseEstimate, PoseEstimator, make_reference
+from server.estimation.estimator import (
+    EstimatorOptions,
+    PlaneHint,
+    PoseEstimate,
+    PoseEstimator,
+    make_reference,
+)
 from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import FloatArray
 from server.servo.observe import observe
@@ -72,9 +79,12 @@ class ObservedEstimator(PoseEstimator):
     the cloud of the iteration the loop reports (its records carry no points)."""
 
     def __init__(
-        self, *, on_estimate: Callable[[PoseEstimate], None] | None = None, **kwargs: object
+        self,
+        *,
+        on_estimate: Callable[[PoseEstimate], None] | None = None,
+        **kwargs: Unpack[EstimatorOptions],
     ) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)
         self.on_estimate = on_estimate
         self.last: PoseEstimate | None = None
 

@@ -5,14 +5,14 @@ unless a broken install lacks it: then the plain implementations run)."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a core dependency
-    numba = None
-
-available = numba is not None
+    available = False
+else:
+    available = True
 
 
 def jit(func: Callable[..., Any], *, inline: bool = False) -> Any:
@@ -24,19 +24,19 @@ def jit(func: Callable[..., Any], *, inline: bool = False) -> Any:
     helper that other kernels call is inlined into them in numba's IR (a call per A-scan
     passes each array view's whole struct: the surface kernel took 11 % more CPU time with
     its helpers called, measured on a full rig volume, one thread)."""
-    if numba is None:
+    if not available:
         raise RuntimeError("numba is not installed: the plain implementations run instead")
-    how = "always" if inline else "never"
+    how: Literal["always", "never"] = "always" if inline else "never"
     try:
-        return numba.njit(nogil=True, cache=True, _nrt=False, inline=how)(func)
+        return numba.njit(nogil=True, cache=True, _nrt=False, inline=how)(func)  # type: ignore[call-overload]  # _nrt: numba's private option, not in its stubs
     except RuntimeError:  # no writable cache location: compile per process
-        return numba.njit(nogil=True, _nrt=False, inline=how)(func)
+        return numba.njit(nogil=True, _nrt=False, inline=how)(func)  # type: ignore[call-overload]  # _nrt: as above
 
 
 def jit_nrt(func: Callable[..., Any]) -> Any:
     """``jit`` with numba's reference counting on: for a kernel that allocates its small
     arrays or calls LAPACK (ICP's step)."""
-    if numba is None:
+    if not available:
         raise RuntimeError("numba is not installed: the plain implementations run instead")
     try:
         return numba.njit(nogil=True, cache=True)(func)

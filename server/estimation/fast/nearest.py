@@ -67,7 +67,9 @@ class CellIndex:
         if got is None:
             r = math.ceil(bound_mm / self.cell_mm) + 1
             rz = 0 if self.columns else r
-            o = np.stack(np.mgrid[-r : r + 1, -r : r + 1, -rz : rz + 1], axis=-1).reshape(-1, 3)
+            o = np.stack(tuple(np.mgrid[-r : r + 1, -r : r + 1, -rz : rz + 1]), axis=-1).reshape(
+                -1, 3
+            )
             lb2 = ((np.maximum(np.abs(o) - 1, 0) * self.cell_mm) ** 2).sum(axis=1)
             keep = np.argsort(lb2, kind="stable")
             keep = keep[lb2[keep] < bound_mm**2]

@@ -82,7 +82,7 @@ def _first_above_words(row: Any, words: Any, threshold: int, add: Any, high: boo
             for q in range(p >> 3, (p + _BLOCK) >> 3):
                 m = _above_mask(words[q], add, high)
                 if m != 0:
-                    return 8 * q + int(trailing_zeros(m)) // 8
+                    return 8 * q + int(trailing_zeros(m)) // 8  # type: ignore[call-arg]  # an intrinsic: its stub has the typing signature (typingctx, src)
         p += _BLOCK
     return _first_above(row, p, threshold)  # the tail, shorter than a block
 
