@@ -160,6 +160,12 @@ def _clipped_run(row: Any, top: int, min_run: int, window: int, start: int) -> t
     return -1, 0.0
 
 
+# One function of ~85 lines on purpose (issue 25): split into inlined helpers (the artefact
+# tests, the run's peak, the chunk's end; numba's IR inlining, ``jit(inline=True)``) it gave
+# the same surface bit for bit but took ~2 % more CPU time. Measured on a full rig volume,
+# one thread, 10 alternating processes of 60 calls each (median of their minima / medians):
+# as it is 9.13 / 9.33 ms (an identical copy 9.13 / 9.29), split 9.34 / 9.58, the artefact
+# tests left in place 9.29 / 9.51. A third of its lines is its signature (28 flat arguments).
 def _kernel(
     flat: Any,
     flat1: Any,
