@@ -8,7 +8,7 @@ HTTP layer (``BoundedH11Protocol``, uvicorn's h11 protocol with four additions):
 - **A deadline for the request head**: ``head_timeout_s`` from the connection, or from the
   end of the previous response, until the header block is complete; past it the connection
   is closed (a 408 problem first when part of a head came). Idle connections close sooner
-  after a response: uvicorn's keep-alive timeout (5 s, ``server/cli.py``).
+  after a response: uvicorn's keep-alive timeout (5 s, ``server/cli/serve.py``).
 - **Connection caps per address and in all**, enforced by closing the *oldest* connection
   that has no request in flight (idle, or its head still incomplete) of that address, or of
   the address holding the most connections, when a new one arrives over a cap; never by

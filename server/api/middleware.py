@@ -2,7 +2,7 @@
 stalls (408), JSON nesting (400) and Idempotency-Key on POSTs.
 
 ``HeaderLimitMiddleware`` refuses a request with too many or too large headers before
-anything reads them (uvicorn bounds the raw header block itself, see ``server/cli.py``).
+anything reads them (uvicorn bounds the raw header block itself, see ``server/cli/serve.py``).
 
 ``BodyLimitMiddleware`` reads a request body whole, up to its route's limit, before any
 route sees it (a huge array or upload is refused before it is parsed), gives up on a body

@@ -1,0 +1,162 @@
+"""``octservo demo``: the paper's trials (TABLE II) in simulation, a table per method and
+strategy, exit status 1 unless every trial converged within 3x its tolerance of the truth."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from server.devices.sim.realism import REALISMS
+
+if TYPE_CHECKING:
+    from server.bench.demo import Trial, TrialResult
+    from server.cli.subparsers import Subparsers
+    from server.servo.params import Method
+    from server.servo.strategy import Strategy
+
+METHODS: tuple[Method, ...] = ("pca", "pca+icp")
+STRATEGIES: tuple[Strategy, ...] = ("paper", "fast")
+
+
+def parse_trials(spec: str) -> list[int] | str:
+    """A built-in set's name (``paper``, ``changed``) or test numbers of the trials file."""
+    from server.data import TRIAL_SETS
+
+    if spec in TRIAL_SETS:
+        return spec
+    try:
+        return [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--trials takes {' or '.join(map(repr, TRIAL_SETS))} or test numbers like "
+            f"1,2,10, not {spec!r}"
+        ) from None
+
+
+def add_demo(sub: Subparsers, presets: list[str]) -> None:
+    d = sub.add_parser("demo", help="run the paper's trials (TABLE II) in simulation")
+    d.add_argument(
+        "--trials",
+        type=parse_trials,
+        default="paper",
+        help="'paper' (TABLE II, all), 'changed' (samples that changed since their reference,"
+        " server/data/changed.json), 'offset' (put back partly outside the field of view,"
+        " server/data/offset.json) or test numbers of the trials file: 1,2,10",
+    )
+    d.add_argument("--trials-file", default=None, help="a file of table2.json's schema")
+    d.add_argument("--method", choices=[*METHODS, "both"], default="pca+icp")
+    d.add_argument("--preset", choices=presets, default="half")
+    d.add_argument("--calib-error-deg", type=float, default=1.0)
+    d.add_argument("--calib-error-mm", type=float, default=0.2)
+    d.add_argument(
+        "--tol-t-mm", type=float, default=None, help="|t| tolerance (default: the method's)"
+    )
+    d.add_argument(
+        "--tol-r-deg", type=float, default=None, help="|θu| tolerance (default: the method's)"
+    )
+    d.add_argument(
+        "--realism",
+        choices=list(REALISMS),
+        default="rig",
+        help="the simulated scanner: rig (the default, the hardest: lateral PSF, speckle,"
+        " focus gate, saturation, session levels, vibration and drift) or ideal (the first"
+        " model)",
+    )
+    d.add_argument(
+        "--strategy",
+        choices=[*STRATEGIES, "both"],
+        default="paper",
+        help="paper: its law and gains, a full scan every iteration; fast: coarse scans while"
+        " far, dead-beat steps, a verdict from full scans (both: one after the other)",
+    )
+    d.add_argument("--json", default=None, metavar="PATH")
+    d.set_defaults(func=run_demo_command)
+
+
+def _chosen_trials(args: argparse.Namespace) -> list[Trial] | str:
+    """The trials ``--trials`` and ``--trials-file`` name; or why not, in one sentence."""
+    from server.bench.demo import load_trials
+
+    builtin = args.trials if isinstance(args.trials, str) else "paper"
+    if args.trials_file and builtin != "paper":
+        return (
+            f"--trials {builtin} is a built-in set; with --trials-file give "
+            "test numbers (or leave --trials out)"
+        )
+    try:
+        trials = load_trials(args.trials_file, builtin=builtin)
+    except ValueError as exc:
+        return str(exc)
+    wanted = None if isinstance(args.trials, str) else args.trials
+    if wanted is None:
+        return trials
+    known = {t.test for t in trials}
+    missing = sorted(set(wanted) - known)
+    if missing:
+        return f"no trial {missing} in the file (it has {sorted(known)})"
+    return [t for t in trials if t.test in wanted]
+
+
+def _progress(r: TrialResult) -> None:
+    print(
+        f"  test {r.test:2d} {r.method:8s} {r.state:9s} {r.iterations:3d} it"
+        f" {r.wall_s:6.1f} s compute {r.rig_time_s:6.1f} s rig"
+        f" ({r.strategy})",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    from server.bench.demo import run_demo, write_json
+    from server.devices.sim.rig import CalibrationError
+
+    trials = _chosen_trials(args)
+    if isinstance(trials, str):
+        print(f"octservo demo: {trials}", file=sys.stderr)
+        return 2
+    # "both" is each of them, in their order; else the one argparse's choices let through.
+    methods = [m for m in METHODS if args.method in (m, "both")]
+    strategies = [s for s in STRATEGIES if args.strategy in (s, "both")]
+    docs = {
+        strategy: run_demo(
+            trials=trials,
+            methods=methods,
+            preset=args.preset,
+            calibration_error=CalibrationError(args.calib_error_deg, args.calib_error_mm, seed=7),
+            base_dir=Path(args.trials_file).parent if args.trials_file else None,
+            progress=_progress,
+            tol_t_mm=args.tol_t_mm,
+            tol_r_deg=args.tol_r_deg,
+            realism=args.realism,
+            strategy=strategy,
+        )
+        for strategy in strategies
+    }
+    _print_tables(docs, methods=methods, preset=args.preset, realism=args.realism)
+    doc = (
+        docs[strategies[0]]
+        if len(strategies) == 1
+        else {"preset": args.preset, "realism": args.realism, "strategies": docs}
+    )
+    if args.json:
+        write_json(args.json, doc)
+    all_converged = all(  # a converged beyond 3x its tolerance of the truth is a failure
+        m["summary"]["converged_within_3x_tolerance"] == m["summary"]["trials"]
+        for one in docs.values()
+        for m in one["methods"].values()
+    )
+    return 0 if all_converged else 1
+
+
+def _print_tables(
+    docs: dict[Strategy, dict[str, Any]], *, methods: list[Method], preset: str, realism: str
+) -> None:
+    for strategy, one in docs.items():
+        for method in methods:
+            print(
+                f"\n== method {method}, strategy {strategy}, preset {preset}, realism {realism} =="
+            )
+            print(one["methods"][method]["table"])
