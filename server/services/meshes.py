@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 import threading
 from pathlib import Path
+from typing import Literal, get_args
 
 from server.core.files import atomic_write_bytes, private_mkdir
 from server.devices.sim.samples import (
@@ -20,13 +21,23 @@ from server.devices.sim.samples import (
 )
 from server.rigs import Rig, RigBusyError, connect_rig
 
-__all__ = ["MESH_KINDS", "MESH_NAME", "MeshLibrary", "Rig", "RigBusyError", "connect_rig"]
+__all__ = [
+    "MESH_KINDS",
+    "MESH_NAME",
+    "MeshKind",
+    "MeshLibrary",
+    "Rig",
+    "RigBusyError",
+    "connect_rig",
+]
 
 
 #: An uploaded mesh's name (its file name too): matched whole (``\A…\Z``, ``fullmatch``), since
 #: ``$`` would let a trailing newline through into a file name and a Location header.
 MESH_NAME = re.compile(r"\A[a-z0-9][a-z0-9_-]{0,63}\Z")
-MESH_KINDS = ("tissue", "chitin", "plant")
+#: A mesh's optical kind: the OCT simulator maps it to a material (``SampleModel.kind``).
+MeshKind = Literal["tissue", "chitin", "plant"]
+MESH_KINDS: tuple[MeshKind, ...] = get_args(MeshKind)
 
 
 class MeshLibrary:

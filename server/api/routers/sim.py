@@ -3,7 +3,7 @@ devices)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
 
@@ -13,13 +13,12 @@ from server.api.deps import Ctx
 from server.api.problems import ProblemError, not_found, openapi_problem_responses
 from server.devices.sim.samples import SampleMeshError, SampleModel
 from server.services import placement
-from server.services.meshes import MESH_KINDS
+from server.services.meshes import MESH_KINDS, MeshKind
 
 MESH_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
-MeshName = schemas.label(max_length=64, pattern=MESH_NAME_PATTERN)
+MeshName = Annotated[str, schemas.Label(64, pattern=MESH_NAME_PATTERN)]
 """An uploaded mesh's name (as ``devices.MESH_NAME``, which the library checks again)."""
-#: A mesh's kind (``devices.MESH_KINDS``, which the library checks again), an enum here.
-MeshKind = Literal[MESH_KINDS]  # type: ignore[valid-type]
+# A mesh's kind: ``MeshKind`` (``MESH_KINDS``, which the library checks again), an enum here.
 
 router = APIRouter(
     prefix="/api/v1/sim",

@@ -1,0 +1,235 @@
+"""Servo jobs: a repositioning's request (gains, tolerances, strategy), the job, its
+settings and its trace."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from pydantic import Discriminator, Field, StrictBool, Tag, model_validator
+
+from server.api.schemas.base import Matrix4, Real, Request, Response, Whole
+from server.servo.law import AdaptiveGain
+from server.servo.params import Method, ServoParams
+from server.store.models import JobState
+
+#: Smallest gain (1/s) and control step (s) a request may give: below them a run could not
+#: move in any time anyone would wait (1e-320 was accepted once).
+MIN_GAIN = 1e-3
+MIN_CONTROL_STEP_S = 1e-3
+
+
+class AdaptiveGainIn(Request):
+    """ViSP's adaptive gain λ(x) = (λ0 - λ∞) exp(-λ'0 x / (λ0 - λ∞)) + λ∞; lambda_0 must
+    be at least lambda_inf."""
+
+    lambda_0: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
+    lambda_inf: Annotated[Real, Field(ge=MIN_GAIN, le=100)]
+    lambda_dot_0: Annotated[Real, Field(ge=MIN_GAIN, le=1e4)]
+
+    def to_gain(self) -> AdaptiveGain:
+        return AdaptiveGain(self.lambda_0, self.lambda_inf, self.lambda_dot_0)
+
+
+def _gain_form(value: Any) -> str | None:
+    """Which form of a gain ``value`` is: a number, an adaptive gain object, or neither (then
+    the one error says both forms, not pydantic's name of each branch)."""
+    if isinstance(value, dict | AdaptiveGainIn):
+        return "an adaptive gain"
+    if isinstance(value, bool):  # true is no number, nor is "3"
+        return None
+    if isinstance(value, int | float):
+        return "a number"
+    return None
+
+
+#: The branches' tags (``a number``, ``an adaptive gain``) are not field names: a problem's
+#: ``errors`` leave them out of the field (``server.api.validation_words``).
+Gain = Annotated[
+    Annotated[Annotated[Real, Field(ge=MIN_GAIN, le=100)], Tag("a number")]
+    | Annotated[AdaptiveGainIn, Tag("an adaptive gain")],
+    Discriminator(
+        _gain_form,
+        custom_error_type="gain_type",
+        custom_error_message=f"must be a number from {MIN_GAIN:g} to 100 (1/s), or an adaptive "
+        "gain object {lambda_0, lambda_inf, lambda_dot_0}",
+    ),
+]
+
+
+_SERVO_DEFAULTS = ServoParams()
+
+
+def _tolerance_defaults(which: int) -> dict[str, dict[str, float]]:
+    """The tolerance a null ``tol_t_mm`` (0) or ``tol_r_deg`` (1) takes, by strategy then
+    method: ``ServoParams.tolerances()``'s own, so the document (and the console's hints,
+    which read it) never drift from what a job runs with."""
+    return {
+        strategy: {
+            method: ServoParams(method=method, strategy=strategy).tolerances()[which]
+            for method in ("pca+icp", "pca")
+        }
+        for strategy in ("paper", "fast")
+    }
+
+
+def _tolerance_words(what: str, which: int) -> str:
+    by = "; ".join(
+        f"{strategy}: {', '.join(f'{v:g} ({m})' for m, v in methods.items())}"
+        for strategy, methods in _tolerance_defaults(which).items()
+    )
+    return f"{what}; null: the strategy's and method's default ({by}; x-default-by-strategy)"
+
+
+class RepositionRequest(Request):
+    """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
+
+    method: Method = "pca+icp"
+    lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
+    lambda_r: Gain = Field(default=0.52, description="rotation gain λr (1/s)")
+    control_step_s: Annotated[Real, Field(ge=MIN_CONTROL_STEP_S, le=60)] | None = Field(
+        default=None,
+        description="Δt; default 1/max(λt, λr). Needs λΔt below the rig's stability bound "
+        "(1.80 for a 2° calibration error bound; 2 would be the bare bound of a perfect one)",
+    )
+    tol_t_mm: Annotated[Real, Field(ge=0.0002, le=10)] | None = Field(
+        default=None,
+        description=_tolerance_words("|t − t*| tolerance (mm)", 0),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(0)},
+    )
+    tol_r_deg: Annotated[Real, Field(ge=0.0005, le=45)] | None = Field(
+        default=None,
+        description=_tolerance_words("|θu| tolerance (deg)", 1),
+        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
+    )
+    k_converged: Annotated[Whole, Field(ge=1, le=100)] = Field(
+        default=_SERVO_DEFAULTS.k_converged,
+        description="strategy 'paper': the iterations the verdict is judged on (the fast "
+        "strategy's verdict is its own: consecutive scans on the reference's grid)",
+    )
+    convergence: Literal["each", "mean"] = Field(
+        default=_SERVO_DEFAULTS.convergence,
+        description="strategy 'paper': each of the last k_converged error norms within "
+        "tolerance, or their mean norm and the last one",
+    )
+    k_diverging: Annotated[Whole, Field(ge=1, le=100)] = Field(
+        default=_SERVO_DEFAULTS.k_diverging,
+        description="strategy 'paper': growing error norms in a row that fail the job (the "
+        "fast strategy judges growth per scan pattern itself)",
+    )
+    max_iterations: Annotated[Whole, Field(ge=1, le=1000)] = _SERVO_DEFAULTS.max_iterations
+    min_points: Annotated[Whole, Field(ge=4, le=10_000_000)] = _SERVO_DEFAULTS.min_points
+    acquire_followup: StrictBool = Field(
+        default=True,
+        description="on convergence, acquire a follow-up biopsy at the reached pose (the "
+        "job's followup_biopsy_id); false ends the job without one (take it later with "
+        "POST /samples/{sample_id}/biopsies, role 'follow-up')",
+    )
+    strategy: Literal["paper", "fast"] = Field(
+        default="paper",
+        description="paper: the paper's law and gains, a scan of the reference's grid every "
+        "iteration, the verdict on the mean of the last k_converged norms; fast: coarse scans "
+        "while far, dead-beat steps while the estimate is trusted, the verdict from two "
+        "consecutive scans on the reference's grid (pca+icp's default tolerance 5 µm / 0.05°; "
+        "the gains serve only while the estimate is not trusted): several times less rig "
+        "time. The console asks for fast",
+    )
+
+    @model_validator(mode="after")
+    def _stable(self) -> RepositionRequest:
+        for name in ("lambda_t", "lambda_r"):
+            g = getattr(self, name)
+            if isinstance(g, AdaptiveGainIn) and not g.lambda_0 >= g.lambda_inf:
+                raise ValueError(f"{name}: an adaptive gain needs lambda_0 >= lambda_inf")
+        # λΔt is checked by the route against the rig's stability bound (``unstable-gains``):
+        # a bare bound of 2 here would answer the same mistake with a different number.
+        return self
+
+    def to_params(self) -> ServoParams:
+        def gain(g: float | AdaptiveGainIn) -> Any:
+            return g.to_gain() if isinstance(g, AdaptiveGainIn) else float(g)
+
+        return ServoParams(
+            method=self.method,
+            lambda_t=gain(self.lambda_t),
+            lambda_r=gain(self.lambda_r),
+            control_step_s=self.control_step_s,
+            tol_t_mm=self.tol_t_mm,
+            tol_r_deg=self.tol_r_deg,
+            k_converged=self.k_converged,
+            convergence=self.convergence,
+            k_diverging=self.k_diverging,
+            max_iterations=self.max_iterations,
+            min_points=self.min_points,
+            acquire_followup=self.acquire_followup,
+            strategy=self.strategy,
+        )
+
+
+class Job(Response):
+    id: int
+    state: JobState
+    reason: str | None
+    iteration: int = Field(
+        description="iterations done, a count: the trace rows and `iteration` events number "
+        "each from 0, so the last of them is iteration − 1"
+    )
+    error: list[float] | None = Field(
+        description="latest feature error, reference − current pose estimate: t (mm) then θu (deg)"
+    )
+    biopsy_id: int = Field(description="the reference biopsy it repositions to")
+    followup_biopsy_id: int | None = Field(
+        description="the follow-up biopsy acquired on convergence (None before, or with "
+        "acquire_followup false)"
+    )
+    params: dict[str, Any] = Field(
+        description="the request's settings as the job runs them (the defaults in force "
+        "filled in: tolerances, strategy); every internal one at GET /jobs/{id}/settings"
+    )
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    ended_at: dt.datetime | None
+    created_by: str
+    rig_id: str = Field(description="the rig that runs it")
+
+
+class JobSettings(Response):
+    job_id: int
+    settings: dict[str, Any] = Field(
+        description="advanced: every setting of the job's loop (ServoParams), the fast "
+        "strategy's tuning under 'fast'"
+    )
+
+
+class TraceRow(Response):
+    iteration: int
+    time_s: float = Field(description="compute wall seconds since the job's loop started")
+    rig_time_s: float | None = Field(
+        default=None, description="rig seconds since the loop started (None: not recorded)"
+    )
+    T_oct_sample: Matrix4 = Field(description="the iteration's estimated sample pose, 4x4, mm")
+    error: list[float]
+    v_c: list[float] = Field(description="equivalent scanner twist: mm/s then deg/s")
+    robot_q: list[float]
+    n_points: int = Field(
+        description="surface points kept from the iteration's C-scan: the same count as a "
+        "biopsy's n_points (the cloud it stores)"
+    )
+    n_pca_points: int | None = Field(
+        default=None,
+        description="of n_points, those the PCA estimate used (the detail kept for ICP left "
+        "out), as a biopsy's quality.n_pca_points; None: a trace stored before this was "
+        "recorded, whose n_points is then this PCA count",
+    )
+    timings_s: dict[str, float]
+    extra: dict[str, Any] = Field(
+        description="the iteration's other figures (ICP fitness, overlap, scale change, …); "
+        "'pattern' (fast strategy) names the scan's pattern: the reference's grid ('full'), a "
+        "coarser one ('full/4': 4x fewer A-scans per axis) or a window of the grid around the "
+        "sample ('full@i0,j0': from A-scan i0, j0)"
+    )
+
+
+class Trace(Response):
+    job_id: int
+    rows: list[TraceRow]
