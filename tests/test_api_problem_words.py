@@ -325,9 +325,9 @@ def test_a_stream_opened_as_the_job_ends_still_gets_its_end(
 
         monkeypatch.setattr(runner.writer, "flush", held_flush)
         # The store takes the end only after the release too: the runner holds the job.
-        from server.services import runner as runner_module
+        from server.services import job_worker as worker_module
 
-        end_write = runner_module.end_write
+        end_write = worker_module.end_write
 
         def held_end_write(*args: Any, **kw: Any) -> Any:
             write = end_write(*args, **kw)
@@ -338,7 +338,7 @@ def test_a_stream_opened_as_the_job_ends_still_gets_its_end(
 
             return blocked
 
-        monkeypatch.setattr(runner_module, "end_write", held_end_write)
+        monkeypatch.setattr(worker_module, "end_write", held_end_write)
         body = {"method": "pca", "max_iterations": 1, "acquire_followup": False}
         r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         assert r.status_code == 202, r.text
