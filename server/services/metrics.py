@@ -17,14 +17,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import sqlalchemy as sa
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, generate_latest
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
 from server.servo.loop import IterationRecord
@@ -75,6 +75,22 @@ class Metrics:
         self.rig = Info("octservo_rig", "The rig this server drives", registry=r)
         # The file's name only: /metrics is no place for a server path.
         self.rig.info({"rig": rig_id, "rig_file": rig_file.name if rig_file else ""})
+        # In this order on /metrics: the servo loop's, the jobs', the estimates', the store's.
+        self._add_servo_metrics(r)
+        self._add_job_metrics(r)
+        self._add_estimate_metrics(r)
+        r.register(_JobStates(db, rig_id))
+        self._rig_id = rig_id
+        self._faults = _Faults()
+        r.register(self._faults)
+        self._labelled = _RigLabelled(r, rig_id)
+        self._started_at: float | None = None
+        self._last_time_s: float | None = None
+        self._last_rig_time_s = 0.0
+        self._iterations_of_job = 0
+
+    def _add_servo_metrics(self, r: CollectorRegistry) -> None:
+        """Each iteration's periods and stages, and the current feature error (NaN: none yet)."""
         self.iteration_period = Histogram(
             "octservo_servo_iteration_period_seconds",
             "Compute wall time between two servo iterations (acquire, estimate, control, move)",
@@ -107,6 +123,13 @@ class Metrics:
         self.error_r = Gauge(
             "octservo_servo_rotation_error_deg", "Norm of the rotation error |θu|", registry=r
         )
+        for c in _COMPONENTS:
+            self.error.labels(component=c).set(math.nan)
+        self.error_t.set(math.nan)
+        self.error_r.set(math.nan)
+
+    def _add_job_metrics(self, r: CollectorRegistry) -> None:
+        """The jobs this process ran: running now, their ends, what a convergence took."""
         self.job_running = Gauge(
             "octservo_job_running", "1 while a servo job runs on this rig", registry=r
         )
@@ -134,6 +157,10 @@ class Metrics:
             buckets=_ITERATION_BUCKETS,
             registry=r,
         )
+
+    def _add_estimate_metrics(self, r: CollectorRegistry) -> None:
+        """The estimates' noise: innovations against the prediction, rejections, ICP's
+        residual (NaN: none yet)."""
         self.innovation_mm = Histogram(
             "octservo_estimate_innovation_mm",
             "Estimate noise: distance of each estimated centroid from its prediction",
@@ -155,19 +182,6 @@ class Metrics:
             "octservo_estimate_icp_rmse_mm", "ICP residual of the latest estimate", registry=r
         )
         self.icp_rmse.set(math.nan)
-        r.register(_JobStates(db, rig_id))
-        self._rig_id = rig_id
-        self._faults = _Faults()
-        r.register(self._faults)
-        self._labelled = _RigLabelled(r, rig_id)
-        self._started_at: float | None = None
-        for c in _COMPONENTS:
-            self.error.labels(component=c).set(math.nan)
-        self.error_t.set(math.nan)
-        self.error_r.set(math.nan)
-        self._last_time_s: float | None = None
-        self._last_rig_time_s = 0.0
-        self._iterations_of_job = 0
 
     def job_started(self) -> None:
         self.job_running.set(1)
@@ -218,7 +232,7 @@ class Metrics:
         self.error_r.set(float(np.linalg.norm(e[3:])))
 
     def render(self) -> bytes:
-        return generate_latest(self._labelled)  # type: ignore[arg-type]
+        return generate_latest(self._labelled)
 
 
 class _Faults(Collector):
@@ -229,7 +243,7 @@ class _Faults(Collector):
         self.scanner: Any = None
         self.writer: Any = None
 
-    def collect(self) -> Iterator[Any]:
+    def collect(self) -> Iterator[Metric]:
         faulted = GaugeMetricFamily(
             "octservo_hexapod_faulted", "1 while the hexapod is faulted (refuses moves)"
         )
@@ -274,7 +288,7 @@ class _RigLabelled:
         self._registry = registry
         self._rig_id = rig_id
 
-    def collect(self) -> Iterable[Any]:
+    def collect(self) -> Iterator[Metric]:
         for family in self._registry.collect():
             family.samples = [
                 s._replace(labels={"rig": self._rig_id, **s.labels}) for s in family.samples
