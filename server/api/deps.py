@@ -153,7 +153,7 @@ class AppContext:
 async def get_ctx(request: Request) -> AppContext:
     # async: FastAPI runs a plain ``def`` dependency in a worker thread, a hop (and a GIL
     # hand-over) on every request for an attribute read.
-    return request.app.state.ctx  # type: ignore[no-any-return]
+    return request.app.state.ctx
 
 
 Ctx = Annotated[AppContext, Depends(get_ctx)]

@@ -229,7 +229,8 @@ async def _on_validation(request: Request, exc: Exception) -> Response:
 
 async def _on_http(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StarletteHTTPException)
-    detail = exc.detail if isinstance(exc.detail, str) else _title(exc.status_code)
+    given: object = exc.detail  # typed str, but FastAPI's HTTPException takes any detail
+    detail = given if isinstance(given, str) else _title(exc.status_code)
     if exc.status_code == 404 and detail == "Not Found":
         detail = f"there is no resource at {request.url.path}"
     headers = dict(getattr(exc, "headers", None) or {})

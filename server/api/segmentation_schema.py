@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, TypedDict
 
 from pydantic import (
     AfterValidator,
@@ -58,7 +58,14 @@ _DEFAULT_FLOOR = 1e-9
 #: parameter beyond 0..bound, here too so that the document states it and the error names
 #: the field (issue 22). The cross-field rule, strong_threshold above threshold, stays the
 #: pipeline's (JSON Schema cannot compare two fields): the model's description says it.
-_LOWER: dict[str, dict[str, float]] = {
+class _Lower(TypedDict, total=False):
+    """A parameter's lower bound, as ``Field`` takes it."""
+
+    ge: float
+    gt: float
+
+
+_LOWER: dict[str, _Lower] = {
     "median_window_px": {"ge": 1},
     "run_length": {"ge": 1},
     "keep_fraction": {"gt": 0},
@@ -89,7 +96,7 @@ def _constrained(hint: Any, name: str) -> Any:
     floor, each strict as JSON says it ("1" or true is no number, 2.0 no whole number, 1 no
     boolean: ``server.api.schemas.Real``)."""
     top, floor = _bound(name), _floor(name)
-    lower = _LOWER.get(name, {"ge": 0})
+    lower: _Lower = _LOWER.get(name, {"ge": 0})
     if hint is bool:
         return StrictBool
     if hint is int and name in _ODD:
@@ -133,4 +140,10 @@ def _model() -> type[_Base]:
     return model
 
 
-SegmentationParamsIn = _model()
+if TYPE_CHECKING:  # its fields are made at run time: the type checker sees the base
+
+    class SegmentationParamsIn(_Base):
+        """A sample's segmentation parameters, any of ``SegmentationParams``'s fields."""
+
+else:
+    SegmentationParamsIn = _model()

@@ -64,8 +64,9 @@ def _unit(loc: Sequence[Any]) -> str | None:
     return None
 
 
-def number(value: float) -> str:
-    """``10`` for 10.0, ``0.0002``, ``1e+07``: a bound as a person writes it."""
+def number(value: int | float) -> str:
+    """``10`` for 10.0, ``0.0002``, ``1e+07``: a bound as a person writes it (an int as it
+    is)."""
     if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
         return str(int(value))
     return f"{value:g}" if isinstance(value, float) else str(value)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response, status
@@ -15,7 +16,7 @@ from server.store.errors import NotFoundError
 from server.store.models import ApiToken, AuditEvent
 
 router = APIRouter(prefix="/api/v1", responses=openapi_problem_responses(401, 403, 422))
-TOKENS = ["tokens"]
+TOKENS: list[str | Enum] = ["tokens"]
 
 
 @router.post(

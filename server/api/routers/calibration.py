@@ -36,12 +36,14 @@ URL = "/api/v1/admin/calibration"
 class CalibrationRequest(schemas.Request):
     """How to calibrate (the defaults are those docs/deployment.md reports as measured)."""
 
-    n_motions: schemas.Whole = Field(36, ge=3, le=48, description="motions (poses - 1)")
-    step_deg: schemas.Real = Field(14.0, gt=0.0, le=18.0, description="turn of each motion")
-    step_mm: schemas.Real = Field(0.2, ge=0.0, le=2.0, description="pivot displacement of each")
+    n_motions: schemas.Whole = Field(default=36, ge=3, le=48, description="motions (poses - 1)")
+    step_deg: schemas.Real = Field(default=14.0, gt=0.0, le=18.0, description="turn of each motion")
+    step_mm: schemas.Real = Field(
+        default=0.2, ge=0.0, le=2.0, description="pivot displacement of each"
+    )
     method: Literal["park", "tsai", "horaud", "andreff", "daniilidis"] = "park"
     apply: StrictBool = Field(
-        False,
+        default=False,
         description="adopt the result as the controller's T_oct_base and write it into the "
         "rig file's [calibration]",
     )
@@ -61,7 +63,7 @@ class CalibrationRun(BaseModel):
     applied: bool = False
     rig_file_written: bool = False
     result: dict[str, Any] | None = Field(
-        None,
+        default=None,
         description="T_oct_base, residual_um, rotation_residual_deg, the motions, rig time; "
         "rotation_error_deg / translation_error_um against a simulator's truth (null on a "
         "real rig)",
@@ -75,10 +77,10 @@ class _Runs:
 
 
 def _runs(request: Request) -> _Runs:
-    runs = getattr(request.app.state, "calibration_runs", None)
+    runs: _Runs | None = getattr(request.app.state, "calibration_runs", None)
     if runs is None:
         runs = request.app.state.calibration_runs = _Runs()
-    return runs  # type: ignore[no-any-return]
+    return runs
 
 
 def _now() -> dt.datetime:

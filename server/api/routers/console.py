@@ -7,7 +7,7 @@ distance to the reference."""
 from __future__ import annotations
 
 import weakref
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import numpy as np
 import zarr
@@ -125,15 +125,17 @@ def get_biopsy_grid(biopsy_id: Id, ctx: Ctx, session: DbSession, user: Viewer) -
     biopsy = load_biopsy(session, biopsy_id)
     path = repo.biopsy_file(biopsy, ctx.data_dir, "volume", check=False)
     group = zarr.open_group(path, mode="r", zarr_format=2)
-    attrs = dict(group.attrs)["octservo"]
-    shape = tuple(int(v) for v in attrs["shape_xyz"])
-    voxel = tuple(float(v) for v in attrs["voxel_size_um"])
-    fov = tuple(n * s / 1000.0 for n, s in zip(shape, voxel, strict=True))
-    max_count = int(np.iinfo(group[DATASET_PATH].dtype).max)  # the array's header only
+    # Our own block, as ``write_volume`` wrote it (zarr types an attribute as any JSON).
+    attrs = cast(dict[str, Any], dict(group.attrs)["octservo"])
+    nx, ny, nz = (int(v) for v in attrs["shape_xyz"])
+    vx, vy, vz = (float(v) for v in attrs["voxel_size_um"])
+    data = group[DATASET_PATH]
+    assert isinstance(data, zarr.Array)  # the array write_volume wrote there, not a group
+    max_count = int(np.iinfo(data.dtype).max)  # the array's header only
     return Grid(
-        shape=shape,  # type: ignore[arg-type]
-        voxel_size_um=voxel,  # type: ignore[arg-type]
-        fov_mm=fov,  # type: ignore[arg-type]
+        shape=(nx, ny, nz),
+        voxel_size_um=(vx, vy, vz),
+        fov_mm=(nx * vx / 1000.0, ny * vy / 1000.0, nz * vz / 1000.0),
         intensity=intensity_scale(attrs.get("metadata") or {}, max_count=max_count),
     )
 
@@ -143,8 +145,10 @@ def intensity_scale(metadata: dict[str, Any], *, max_count: int) -> IntensitySca
     the simulator names its noise floor; a Thorlabs device or file its SDK's dB scale); None
     where it recorded none (no number is made up)."""
     window = metadata.get("db_window")
+    if window is None:
+        return None
     try:
-        lo, hi = (float(v) for v in window)  # type: ignore[union-attr]
+        lo, hi = (float(v) for v in window)
     except (TypeError, ValueError):
         return None
     if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
@@ -309,8 +313,8 @@ def get_distance_map(biopsy_id: Id, request: Request, ctx: Ctx, user: Viewer) ->
             cloud.points_mm,
             d,
             followup=v[key],
-            shape_xyz=tuple(settings["shape_xyz"]),  # type: ignore[arg-type]
-            voxel_size_um=tuple(settings["voxel_size_um"]),  # type: ignore[arg-type]
+            shape_xyz=tuple(settings["shape_xyz"]),
+            voxel_size_um=tuple(settings["voxel_size_um"]),
             colors=distance_colors(d, scale_mm=colour_scale_mm(d)),
         ),
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Annotated
 
 import sqlalchemy as sa
@@ -18,8 +19,8 @@ from server.store import repository as repo
 from server.store.models import Patient, Sample
 
 router = APIRouter(prefix="/api/v1", responses=openapi_problem_responses(401, 403, 422))
-PATIENTS = ["patients"]
-SAMPLES = ["samples"]
+PATIENTS: list[str | Enum] = ["patients"]
+SAMPLES: list[str | Enum] = ["samples"]
 
 
 @router.post(

@@ -7,6 +7,7 @@ import datetime as dt
 from typing import Annotated, Any, Literal
 
 from pydantic import Discriminator, Field, StrictBool, Tag, model_validator
+from pydantic.config import JsonDict
 
 from server.api.schemas.base import Matrix4, Real, Request, Response, Whole
 from server.servo.law import AdaptiveGain
@@ -73,6 +74,14 @@ def _tolerance_defaults(which: int) -> dict[str, dict[str, float]]:
     }
 
 
+def _tolerance_schema(which: int) -> JsonDict:
+    """The field's JSON Schema extra: ``_tolerance_defaults`` as ``x-default-by-strategy``."""
+    by: JsonDict = {
+        strategy: dict(methods) for strategy, methods in _tolerance_defaults(which).items()
+    }
+    return {"x-default-by-strategy": by}
+
+
 def _tolerance_words(what: str, which: int) -> str:
     by = "; ".join(
         f"{strategy}: {', '.join(f'{v:g} ({m})' for m, v in methods.items())}"
@@ -95,12 +104,12 @@ class RepositionRequest(Request):
     tol_t_mm: Annotated[Real, Field(ge=0.0002, le=10)] | None = Field(
         default=None,
         description=_tolerance_words("|t − t*| tolerance (mm)", 0),
-        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(0)},
+        json_schema_extra=_tolerance_schema(0),
     )
     tol_r_deg: Annotated[Real, Field(ge=0.0005, le=45)] | None = Field(
         default=None,
         description=_tolerance_words("|θu| tolerance (deg)", 1),
-        json_schema_extra={"x-default-by-strategy": _tolerance_defaults(1)},
+        json_schema_extra=_tolerance_schema(1),
     )
     k_converged: Annotated[Whole, Field(ge=1, le=100)] = Field(
         default=_SERVO_DEFAULTS.k_converged,

@@ -32,7 +32,7 @@ class SampleCreate(Request):
         description="free text kept with the sample (what it is, how it was prepared, what to "
         "look at); up to 2000 characters, line breaks allowed",
     )
-    segmentation_params: SegmentationParamsIn | None = Field(  # type: ignore[valid-type]
+    segmentation_params: SegmentationParamsIn | None = Field(
         default=None,
         description="advanced, usually omitted: the surface segmentation's tuning (the "
         "defaults suit the simulator and the paper's scanner); read the set in force at GET "
