@@ -73,7 +73,7 @@ def aligned_plane(
     T_fu_ref: npt.ArrayLike,
     axis: SliceAxis,
     index: int | None = None,
-) -> np.ndarray:
+) -> npt.NDArray[np.float32]:
     """The follow-up on the reference's slice (``axis``, ``index``: as ``render_slice``), the
     tissue of each reference pixel found through ``T_fu_ref``: (rows, cols) float counts,
     0 where it falls outside the follow-up's volume."""
@@ -112,10 +112,10 @@ def compare_png(
     """The PNG of ``view`` (see the module docstring) for one reference slice."""
     index = slice_index(reference.shape, axis, index)
     ref_plane, row_mm, col_mm = slice_plane(reference, axis, index)
-    top = float(np.iinfo(np.asarray(reference.data).dtype).max)
+    top = float(np.iinfo(reference.data.dtype).max)
     ref = np.asarray(ref_plane, dtype=np.float32)
     fu = aligned_plane(followup, reference, T_fu_ref=T_fu_ref, axis=axis, index=index)
-    fu *= np.float32(top / float(np.iinfo(np.asarray(followup.data).dtype).max))
+    fu *= np.float32(top / float(np.iinfo(followup.data.dtype).max))
     if view == "followup":
         image = to_uint8(np.clip(np.rint(fu), 0, top).astype(np.asarray(reference.data).dtype))
     elif view == "overlay":

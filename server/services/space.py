@@ -32,7 +32,8 @@ def require_acquisition_space(ctx: Context, *, what: str, extra_bytes: int = 0) 
     StorageRefused when the biopsies folder takes no write."""
     scanner = ctx.rig.scanner
     itemsize = int(getattr(scanner, "itemsize", 1))
-    need = acquisition_bytes(tuple(scanner.shape), itemsize=itemsize, extra_bytes=extra_bytes)
+    nx, ny, nz = scanner.shape
+    need = acquisition_bytes((nx, ny, nz), itemsize=itemsize, extra_bytes=extra_bytes)
     # The disk reserve (room for a job's end and a delete) is spent: leave room to remake it.
     if not ctx.reserve.ensure():
         need += ctx.reserve.size_bytes

@@ -90,7 +90,7 @@ def install() -> None:
     if not isinstance(_infra.websockets, _Delegate):
         if _infra.websockets is not websockets:
             raise ViserGuardError("viser's _infra no longer imports websockets as expected")
-        _infra.websockets = _shim()  # type: ignore[assignment]
+        _infra.websockets = _shim()
 
 
 def check_guarded(port: int, *, host: str = "127.0.0.1", timeout_s: float = 5.0) -> None:
