@@ -293,5 +293,5 @@ def create_app(
         app.include_router(module.router)
     app.mount(system.SWAGGER_URL, StaticFiles(directory=system.SWAGGER_DIR), name="swagger-ui")
     install_console(app)
-    app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
+    app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to extend its document
     return app

@@ -26,6 +26,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.api import schemas
 from server.api.auth import role_rank
+from server.api.deps import AppContext
 from server.store.models import ServoJob, TokenRole
 
 #: The route's path with a plain decimal id (``Id``: 1 … 2**53 - 1, 16 digits; a longer one
@@ -87,7 +88,7 @@ class HeldJobReads:
         return body
 
     @staticmethod
-    def _known_token(scope: Scope, ctx: object) -> bool:
+    def _known_token(scope: Scope, ctx: AppContext) -> bool:
         """A bearer token the cache holds, of a role that may read a job (viewer and up)."""
         authorization = None
         for name, value in scope["headers"]:
@@ -99,5 +100,5 @@ class HeldJobReads:
         scheme, secret = get_authorization_scheme_param(authorization)
         if scheme.lower() != "bearer" or not secret:
             return False
-        principal = ctx.tokens.get(secret)  # type: ignore[attr-defined]
+        principal = ctx.tokens.get(secret)
         return principal is not None and role_rank(principal.role) >= _VIEWER

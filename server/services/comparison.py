@@ -15,6 +15,7 @@ sample's points land on the reference's, so what is left is what changed beyond 
 from __future__ import annotations
 
 import dataclasses
+from typing import TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -34,6 +35,21 @@ _VIRIDIS = np.array(
 )
 
 
+class DistanceSummary(TypedDict):
+    """The follow-up points' distances to the reference, summed up (the API's
+    ``DistanceStats``)."""
+
+    n_points: int
+    mean_mm: float
+    median_mm: float
+    p95_mm: float
+    max_mm: float
+    within_20um_fraction: float
+    """Share of the points within ``UNCHANGED_MM``."""
+    histogram_edges_mm: list[float]
+    histogram_counts: list[int]
+
+
 @dataclasses.dataclass(frozen=True)
 class CloudComparison:
     residual_error: FloatArray
@@ -41,7 +57,7 @@ class CloudComparison:
     distances_mm: FloatArray
     """(n,) nearest-reference distance of each follow-up point."""
 
-    def stats(self) -> dict[str, object]:
+    def stats(self) -> DistanceSummary:
         d = self.distances_mm
         if len(d) == 0:
             raise ValueError("the follow-up cloud is empty")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import io
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Generator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,7 +46,7 @@ class _Sink(io.RawIOBase):
         return data
 
 
-def zip_chunks(root: Path) -> Iterator[bytes]:
+def zip_chunks(root: Path) -> Generator[bytes, None, None]:
     """The tree under ``root`` as a zip archive, built as it is sent (no temporary file):
     stored, not deflated (the chunks are Blosc-compressed already)."""
     sink = _Sink()
@@ -64,7 +64,7 @@ def zip_chunks(root: Path) -> Iterator[bytes]:
     yield sink.take()
 
 
-def file_chunks(path: Path) -> Iterator[bytes]:
+def file_chunks(path: Path) -> Generator[bytes, None, None]:
     with open(path, "rb") as f:
         while block := f.read(CHUNK_BYTES):
             yield block

@@ -16,12 +16,15 @@ import io
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from server.devices.interfaces import Volume
+
+K = TypeVar("K", bound=Hashable)
+V = TypeVar("V")
 
 SliceAxis = Literal["x", "y", "enface", "surface"]
 MAX_SIDE_PX = 1600
@@ -114,13 +117,13 @@ class SliceCache:
     immutable, so an entry never goes stale; ``forget`` drops a deleted one at once."""
 
     def __init__(self, *, max_images: int = 512, max_volumes: int = 2) -> None:
-        self._images: OrderedDict[Hashable, bytes] = OrderedDict()
+        self._images: OrderedDict[tuple[Hashable, ...], bytes] = OrderedDict()
         self._volumes: OrderedDict[Hashable, Volume] = OrderedDict()
         self._max = (max_images, max_volumes)
         self._lock = threading.Lock()
 
     @staticmethod
-    def _get(store: OrderedDict, key: Hashable, limit: int, make: Callable[[], object]) -> object:
+    def _get(store: OrderedDict[K, V], key: K, limit: int, make: Callable[[], V]) -> V:
         if key in store:
             store.move_to_end(key)
             return store[key]
@@ -159,15 +162,10 @@ class SliceCache:
                 self._images.move_to_end(key)
                 return self._images[key]
             loaded = {k: self._get(self._volumes, k, self._max[1], f) for k, f in volumes.items()}
-            return self._get(  # type: ignore[return-value]
-                self._images,
-                key,
-                self._max[0],
-                lambda: render(loaded),  # type: ignore[arg-type]
-            )
+            return self._get(self._images, key, self._max[0], lambda: render(loaded))
 
     def forget(self, volume_key: Hashable) -> None:
         with self._lock:
             self._volumes.pop(volume_key, None)
-            for key in [k for k in self._images if k[0] == volume_key]:  # type: ignore[index]
+            for key in [k for k in self._images if k[0] == volume_key]:
                 del self._images[key]

@@ -15,6 +15,7 @@ import hashlib
 from typing import Any
 
 import sqlalchemy as sa
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Mapped, Session, mapped_column
 
@@ -82,7 +83,8 @@ def purge_expired(session: Session, *, ttl_s: float) -> int:
         sa.delete(IdempotencyRecord).where(IdempotencyRecord.created_at < cutoff)
     )
     commit(session)
-    return int(result.rowcount or 0)  # type: ignore[attr-defined]
+    assert isinstance(result, CursorResult)  # a DML statement's result (typed as any Result)
+    return int(result.rowcount or 0)
 
 
 def claim_key(

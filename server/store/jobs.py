@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy.typing as npt
 import sqlalchemy as sa
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -142,7 +143,8 @@ def update_job_state(
         .values(**values)
         .execution_options(synchronize_session=False)
     )
-    if result.rowcount != 1:  # type: ignore[attr-defined]
+    assert isinstance(result, CursorResult)  # a DML statement's result (typed as any Result)
+    if result.rowcount != 1:
         session.rollback()
         raise JobStateError(f"job {job.id} changed state concurrently; it is no longer {current}")
     add_audit(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Generator
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -141,7 +141,7 @@ def get_biopsy(biopsy_id: Id, session: DbSession, user: Viewer) -> schemas.Biops
     return biopsy_out(load_biopsy(session, biopsy_id))
 
 
-async def _sent(chunks: Iterator[bytes], slot: BulkSlot) -> AsyncIterator[bytes]:
+async def _sent(chunks: Generator[bytes, None, None], slot: BulkSlot) -> AsyncIterator[bytes]:
     try:
         async for chunk in iterate_in_threadpool(chunks):
             if chunk:
@@ -149,13 +149,13 @@ async def _sent(chunks: Iterator[bytes], slot: BulkSlot) -> AsyncIterator[bytes]
     finally:
         slot.release()
         with contextlib.suppress(ValueError):  # a worker still inside it: it ends by itself
-            chunks.close()  # type: ignore[attr-defined]
+            chunks.close()
 
 
 class _BulkResponse(StreamingResponse):
     """A streamed download that gives its slot back however it ends (even unsent)."""
 
-    def __init__(self, chunks: Iterator[bytes], slot: BulkSlot, **kw: Any) -> None:
+    def __init__(self, chunks: Generator[bytes, None, None], slot: BulkSlot, **kw: Any) -> None:
         super().__init__(_sent(chunks, slot), **kw)
         self.slot = slot
         slot.keep()
@@ -324,7 +324,7 @@ def get_biopsy_comparison(
         residual_error=e.tolist(),
         residual_translation_mm=float(np.linalg.norm(e[:3])),
         residual_rotation_deg=float(np.linalg.norm(e[3:])),
-        distances=schemas.DistanceStats(**stats),  # type: ignore[arg-type]
+        distances=schemas.DistanceStats(**stats),
         colour_scale_mm=colour_scale_mm(result.distances_mm),
         cloud_url=f"/api/v1/biopsies/{biopsy.id}/comparison?format=ply",
     )
