@@ -14,8 +14,8 @@ import asyncio
 import logging
 import os
 import sys
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from pathlib import Path
 
 from fastapi import Depends, FastAPI
@@ -126,23 +126,8 @@ def _build(
 ) -> AppContext:
     """The context of a server that holds its rig's lease: only it ends that rig's jobs."""
     data_dir = Path(settings.data_dir)
-    rig_id = lease.rig_id
     attach_archive(data_dir, open_archive(settings.store_url))
-    ended = pending_ends(data_dir)
-    with db.session() as session:
-        n = mark_interrupted_jobs(session, actor="octservo", ended=ended, rig_id=rig_id)
-        sweep = repo.sweep_orphan_files(session, data_dir=data_dir, actor="octservo")
-        replayed = replay_pending_audits(session, data_dir)
-    if replayed:
-        log.warning("wrote %d audit entries kept locally while the database was down", replayed)
-    for job_id in ended:
-        forget_pending_end(data_dir, job_id)
-    if n:
-        log.warning(
-            "%d servo job(s) of rig %s left running by an earlier process are now ended", n, rig_id
-        )
-    if sweep.count:
-        log.warning("removed %d leftover file(s) of %d bytes", sweep.count, sweep.n_bytes)
+    _recover(db, data_dir, rig_id=lease.rig_id)
     reserve = SpaceReserve(data_dir)
     reserve.ensure()
     tokens = TokenCache(db)
@@ -150,16 +135,8 @@ def _build(
     writer = StoreWriter(db.private_sessionmaker(), reserve=reserve)
     if rig is None:
         rig = connect_rig(settings.rig_config(), data_dir=data_dir)
-    scene = None
-    if settings.viser_port is not None:
-        scene = LiveScene(
-            port=settings.viser_port,
-            fov_mm=rig.preset.fov_mm,
-            max_points=settings.max_scene_points,
-        )
-        scene.show_platform(rig.T_oct_base_estimate @ rig.hexapod.T_base_platform())
-        # A cloud before the first acquisition: the rig's newest reference, framed.
-        show_newest_reference(scene, db=db, data_dir=data_dir, rig_id=rig.rig_id)
+    port = settings.viser_port
+    scene = None if port is None else _live_scene(settings, port=port, rig=rig, db=db)
     events = Broadcaster(loop)
     metrics = Metrics(db, rig_id=rig.rig_id, rig_file=rig.config_path)
     metrics.watch(hexapod=rig.hexapod, scanner=rig.scanner, writer=writer)
@@ -187,6 +164,40 @@ def _build(
         scene=scene,
         lease=lease,
     )
+
+
+def _recover(db: Database, data_dir: Path, *, rig_id: str) -> None:
+    """What an earlier process left: its jobs' ends (kept in files while the database was
+    down, else the jobs marked interrupted), its audit entries kept locally, files no row
+    references."""
+    ended = pending_ends(data_dir)
+    with db.session() as session:
+        n = mark_interrupted_jobs(session, actor="octservo", ended=ended, rig_id=rig_id)
+        sweep = repo.sweep_orphan_files(session, data_dir=data_dir, actor="octservo")
+        replayed = replay_pending_audits(session, data_dir)
+    if replayed:
+        log.warning("wrote %d audit entries kept locally while the database was down", replayed)
+    for job_id in ended:
+        forget_pending_end(data_dir, job_id)
+    if n:
+        log.warning(
+            "%d servo job(s) of rig %s left running by an earlier process are now ended", n, rig_id
+        )
+    if sweep.count:
+        log.warning("removed %d leftover file(s) of %d bytes", sweep.count, sweep.n_bytes)
+
+
+def _live_scene(settings: Settings, *, port: int, rig: Rig, db: Database) -> LiveScene:
+    """The 3D view on ``port``: the platform, and a cloud before the first acquisition (the
+    rig's newest reference, framed)."""
+    scene = LiveScene(
+        port=port,
+        fov_mm=rig.preset.fov_mm,
+        max_points=settings.max_scene_points,
+    )
+    scene.show_platform(rig.T_oct_base_estimate @ rig.hexapod.T_base_platform())
+    show_newest_reference(scene, db=db, data_dir=Path(settings.data_dir), rig_id=rig.rig_id)
+    return scene
 
 
 def _stop(ctx: AppContext) -> None:
@@ -221,21 +232,10 @@ path or a query, a whole number is its digits and a boolean `true` or `false`. O
 a method of this same-origin API (a 405 with the path's methods in `Allow`)."""
 
 
-def create_app(
-    settings: Settings | None = None,
-    *,
-    rig: Rig | None = None,
-    lease: RigLease | None = None,
-    limits: ConnectionLimits | None = None,
-) -> FastAPI:
-    """The app; ``rig``: an already connected rig to drive (``serve`` connects it first, to
-    report a device that cannot be reached before anything starts), which the app closes
-    when it stops; else the lifespan connects ``settings.rig_config()``. ``lease``: the rig's
-    lease (``serve`` takes it before connecting the rig), released when the app stops; else
-    the lifespan takes it (``RigLeaseHeld`` when another server holds the rig). ``limits``:
-    its requests in flight (default: what this process's file-descriptor limit allows)."""
-    settings = settings or Settings()
-    limits = limits or ConnectionLimits.for_fd_limit(fd_limit())
+def _lifespan(
+    settings: Settings, *, rig: Rig | None, lease: RigLease | None
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """The app's lifespan: its context started (``_start``) before it serves, stopped after."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -256,20 +256,11 @@ def create_app(
             sys.setswitchinterval(interval)
             await asyncio.to_thread(_stop, ctx)
 
-    app = FastAPI(
-        title="octservo",
-        version=VERSION,
-        description=DESCRIPTION,
-        docs_url=None,
-        redoc_url=None,
-        lifespan=lifespan,
-        openapi_tags=TAGS,
-        generate_unique_id_function=operation_id,
-        dependencies=[Depends(check_body), Depends(refuse_repeated_query)],
-    )
-    app.state.settings = settings
-    install_problem_handlers(app)
-    install_storage_fault_handlers(app)
+    return lifespan
+
+
+def _add_middleware(app: FastAPI, settings: Settings, limits: ConnectionLimits) -> None:
+    """The request guards around the routes (``middleware``, ``inflight``, ``job_reads``)."""
     # Added innermost first: headers → errors → requests in flight (the stop lane aside) →
     # header limits → same origin → body limit → idempotency → held jobs' reads (GET
     # /jobs/{id} while the runner holds it) → routes (whose first dependency checks the body).
@@ -289,6 +280,38 @@ def create_app(
     )
     app.add_middleware(UnhandledErrorMiddleware)
     app.add_middleware(SecurityHeadersMiddleware)
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    rig: Rig | None = None,
+    lease: RigLease | None = None,
+    limits: ConnectionLimits | None = None,
+) -> FastAPI:
+    """The app; ``rig``: an already connected rig to drive (``serve`` connects it first, to
+    report a device that cannot be reached before anything starts), which the app closes
+    when it stops; else the lifespan connects ``settings.rig_config()``. ``lease``: the rig's
+    lease (``serve`` takes it before connecting the rig), released when the app stops; else
+    the lifespan takes it (``RigLeaseHeld`` when another server holds the rig). ``limits``:
+    its requests in flight (default: what this process's file-descriptor limit allows)."""
+    settings = settings or Settings()
+    limits = limits or ConnectionLimits.for_fd_limit(fd_limit())
+    app = FastAPI(
+        title="octservo",
+        version=VERSION,
+        description=DESCRIPTION,
+        docs_url=None,
+        redoc_url=None,
+        lifespan=_lifespan(settings, rig=rig, lease=lease),
+        openapi_tags=TAGS,
+        generate_unique_id_function=operation_id,
+        dependencies=[Depends(check_body), Depends(refuse_repeated_query)],
+    )
+    app.state.settings = settings
+    install_problem_handlers(app)
+    install_storage_fault_handlers(app)
+    _add_middleware(app, settings, limits)
     for module in (system, health, robot, patients, biopsies, jobs, sim, admin, calibration):
         app.include_router(module.router)
     app.mount(system.SWAGGER_URL, StaticFiles(directory=system.SWAGGER_DIR), name="swagger-ui")
