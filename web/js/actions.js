@@ -1,30 +1,42 @@
-// Actions on the rig: acquire a reference biopsy, (simulator) put the sample back at a
-// random or given pose, reposition to the chosen reference with gains and tolerances (the
-// API's own defaults, read from its OpenAPI schema, filled in).
+// Step 2 of the console: take a reference of the chosen sample, or reposition it to the
+// chosen reference — one button, the API's own defaults (read from its OpenAPI schema,
+// never copied here). Every engineering setting (method, strategy, gains, Δt, tolerances,
+// iterations) is behind the Advanced disclosure, bounded as the API bounds it, and a value
+// out of range is refused before a request in the form's own words.
 
 import { post } from "./api.js";
 import { confirmMove } from "./dialog.js";
 import { field, fill, h } from "./dom.js";
+import { bound, inFormWords, outOfRange } from "./fields.js";
 import { allows, num } from "./format.js";
 import { remedyBox } from "./remedy.js";
 
-const POSE_CAPTIONS = ["t x (mm)", "t y (mm)", "t z (mm)", "θu x (°)", "θu y (°)", "θu z (°)"];
 const poseWords = (t, r, dt = 3, dr = 2) => `t = (${t.map((v) => num(v, dt)).join(", ")}) mm, ` +
   `θu = (${r.map((v) => num(v, dr)).join(", ")})°`;
 
 // The reposition form: [name, caption, unit, input attributes, shown per API unit, digits];
-// defaults come from the API. The translation tolerance is shown in µm, as every error on
-// the page.
+// defaults and bounds come from the API. The translation tolerance is shown in µm, as every
+// error on the page.
 const REPOSITION_FIELDS = [
-  ["lambda_t", "Translation gain λt", "1/s", { step: "any", min: "0.001", max: "100" }],
-  ["lambda_r", "Rotation gain λr", "1/s", { step: "any", min: "0.001", max: "100" }],
-  ["control_step_s", "Control step Δt", "s", { step: "any", min: "0.001" }],
-  ["tol_t_mm", "Translation tolerance", "µm", { step: "any", min: "0.2", max: "10000" }, 1000, 1],
-  ["tol_r_deg", "Rotation tolerance", "°", { step: "any", min: "0.0001", max: "45" }, 1, 3],
-  ["k_converged", "Iterations within tolerance", "", { step: "1", min: "1", max: "100" }],
-  ["k_diverging", "Growing iterations to fail", "", { step: "1", min: "1", max: "100" }],
-  ["max_iterations", "Most iterations", "", { step: "1", min: "1", max: "1000" }],
+  ["lambda_t", "Translation gain λt", "1/s", { step: "any" }],
+  ["lambda_r", "Rotation gain λr", "1/s", { step: "any" }],
+  ["control_step_s", "Control step Δt", "s", { step: "any" }],
+  ["tol_t_mm", "Translation tolerance", "µm", { step: "any" }, 1000, 1],
+  ["tol_r_deg", "Rotation tolerance", "°", { step: "any" }, 1, 3],
+  ["k_converged", "Iterations within tolerance", "", { step: "1" }],
+  ["k_diverging", "Growing iterations to fail", "", { step: "1" }],
+  ["max_iterations", "Most iterations", "", { step: "1" }],
 ];
+/** The API's field names in the form's words (its errors name the fields so). */
+export const REPOSITION_LABELS = {
+  lambda_t: "λt", lambda_r: "λr", control_step_s: "Δt", tol_t_mm: "Translation tolerance",
+  tol_r_deg: "Rotation tolerance", k_converged: "Iterations within tolerance",
+  k_diverging: "Growing iterations to fail", max_iterations: "Most iterations",
+  method: "Pose method", strategy: "Strategy", lambda_0: "λ0", lambda_inf: "λ∞", dt: "Δt",
+};
+const METHOD_WORDS = { "pca+icp": "PCA + ICP refinement", pca: "PCA (the paper's method)" };
+const STRATEGY_WORDS = { fast: "Fast: coarse scans while far, verdict on full scans",
+  paper: "The paper's: its gains, a full scan every step" };
 
 // Fields that only the paper's strategy reads (its verdict on k iterations, its divergence).
 const PAPER_ONLY = new Set(["k_converged", "k_diverging"]);
@@ -45,57 +57,27 @@ export class ActionsPanel {
     this.context = h("p", { class: "context" }, "Choose a sample.");
     this.message = h("div", { class: "action-message" });
     this.warning = h("div", { class: "action-warning" });
-    this.acquireButton = h("button", { class: "primary", onclick: () => this.acquire() },
+    this.acquireButton = h("button", { type: "button", class: "acquire", onclick: () => this.acquire() },
       "Acquire reference");
-    this.root = h("section", { class: "panel actions" }, h("h2", {}, "Actions"), this.context,
-      h("div", { class: "action" }, h("h3", {}, "Reference biopsy"),
-        h("p", { class: "muted" }, "A C-scan of the sample where it lies now, kept as the pose to return to."),
-        this.acquireButton, this.warning),
-      this.placementForm(), this.repositionForm(), this.message);
+    this.root = h("section", { class: "panel actions step step-2", dataset: { step: "2" } },
+      h("h2", {}, h("span", { class: "step-no" }, "2"), "Take a reference or reposition"),
+      this.context, this.repositionForm(), this.warning, this.message);
     parent.append(this.root);
     this.update();
   }
 
-  placementForm() {
-    this.mode = h("select", { name: "mode", onchange: () => this.update() },
-      h("option", { value: "random" }, "at a random pose"),
-      h("option", { value: "given" }, "at a given pose"));
-    this.seed = h("input", { name: "seed", type: "number", min: "0", step: "1",
-      placeholder: "any" });
-    this.poseInputs = ["tx", "ty", "tz", "rx", "ry", "rz"].map((n) => h("input", {
-      name: n, type: "number", step: "any", oninput: (e) => { e.target.dataset.touched = "1"; } }));
-    // Six labelled fields on two rows of three (t then θu): they never wrap one by one.
-    this.given = h("div", { class: "pose-inputs" },
-      this.poseInputs.map((input, i) => field(POSE_CAPTIONS[i], input)));
-    this.seedField = field("Seed", this.seed, "a number repeats a pose");
-    this.placeButton = h("button", { type: "submit" }, "Put the sample back");
-    this.placement = h("form", { class: "action", onsubmit: (e) => this.place(e) },
-      h("h3", {}, "Simulator: put the sample back"),
-      h("p", { class: "muted" }, "As a person would after taking the sample away: the true ",
-        "placement of its frame in the OCT frame, which only the simulator knows (the controller ",
-        "sees its own estimate)."),
-      h("div", { class: "row" }, field("Where", this.mode), this.seedField), this.given,
-      this.placeButton);
-    return this.placement;
-  }
-
   repositionForm() {
     this.inputs = {};
-    this.method = h("select", { name: "method", onchange: () => this.renderHints() },
-      h("option", { value: "pca+icp" }, "PCA + ICP refinement"),
-      h("option", { value: "pca" }, "PCA (the paper's method)"));
-    // The console asks for the fast strategy (issue 11): coarse scans while far, dead-beat
-    // steps, the verdict from full scans; the paper's stays one choice away.
-    this.strategy = h("select", { name: "strategy", onchange: () => this.renderHints() },
-      h("option", { value: "fast" }, "Fast: coarse scans while far, verdict on full scans"),
-      h("option", { value: "paper" }, "The paper's: its gains, a full scan every step"));
+    this.method = h("select", { name: "method", onchange: () => this.renderHints() });
+    this.strategy = h("select", { name: "strategy", onchange: () => this.renderHints() });
     this.hints = {};
     this.scales = Object.fromEntries(REPOSITION_FIELDS.map(([name, , , , k]) => [name, k ?? 1]));
     this.units = Object.fromEntries(REPOSITION_FIELDS.map(([name, , unit, , , d]) =>
       [name, [unit, d ?? 3]]));
+    this.captions = Object.fromEntries(REPOSITION_FIELDS.map(([name, caption]) => [name, caption]));
     const fields = REPOSITION_FIELDS.map(([name, caption, unit, attrs]) => {
       const input = h("input", { name, type: "number", ...attrs,
-        oninput: (e) => { e.target.dataset.touched = "1"; } });
+        oninput: (e) => { e.target.dataset.touched = "1"; e.target.removeAttribute("aria-invalid"); } });
       this.inputs[name] = input;
       // The note describes the field (aria-describedby), it is not part of its name.
       this.hints[name] = h("span", { class: "hint", id: `hint-${name}` });
@@ -105,31 +87,53 @@ export class ActionsPanel {
         h("label", { class: "caption", for: `field-${name}` },
           unit ? `${caption} (${unit})` : caption), input, this.hints[name]);
     });
-    this.repositionButton = h("button", { type: "submit", class: "primary" }, "Reposition");
+    this.repositionButton = h("button", { type: "submit", class: "primary reposition" }, "Reposition");
     // Why the button is off, in words beside it (a tooltip alone is missed).
     this.repositionWhy = h("span", { class: "muted small why-not", "aria-live": "polite" });
-    return h("form", { class: "action", onsubmit: (e) => this.reposition(e) },
-      h("h3", {}, "Reposition to the reference"),
+    this.advanced = h("details", { class: "advanced reposition-advanced" },
+      h("summary", {}, "Advanced: pose method, strategy, gains, Δt, tolerances, iterations"),
       h("div", { class: "form-grid" }, field("Pose method", this.method),
         field("Strategy", this.strategy), fields),
-      h("p", { class: "muted small" }, "Filled in: the API's defaults (the paper's gains). ",
-        "An empty field takes the default its note gives."), this.repositionButton,
-      this.repositionWhy);
+      h("p", { class: "muted small" }, "Filled in: the API's defaults, read from it. ",
+        "Only what you change is sent; an empty field takes the default its note gives."));
+    // novalidate: an out-of-range value is refused by this form, in its own words and
+    // units, not by the browser's bubble.
+    this.form = h("form", { class: "action reposition-form", novalidate: true,
+      onsubmit: (e) => this.reposition(e) },
+    h("div", { class: "row main-buttons" }, this.acquireButton, this.repositionButton),
+    this.repositionWhy,
+    h("p", { class: "muted small step-help" }, "A reference is a scan of the sample where it lies now, ",
+      "kept as the pose to return to. Reposition moves the sample back to the chosen reference ",
+      "with the product's defaults."),
+    this.advanced);
+    return this.form;
   }
 
-  /** Fill the reposition form with the API's defaults (OpenAPI: RepositionRequest). */
+  /** Fill the reposition form with the API's defaults and bounds (OpenAPI: RepositionRequest). */
   async loadDefaults() {
     try {
       const props = await this.app.repositionSchema();
       this.props = props;
+      const options = (select, prop, words) => {
+        const keep = select.dataset.touched ? select.value : null;
+        fill(select, (prop?.enum ?? Object.keys(words)).map((v) =>
+          h("option", { value: v }, words[v] ?? v)));
+        select.value = keep ?? prop?.default ?? select.value;
+        select.dataset.apiDefault = prop?.default ?? "";
+        select.onchange = () => { select.dataset.touched = "1"; this.renderHints(); };
+      };
+      // The API's default strategy and method are the form's: read, never assumed.
+      options(this.method, props.method, METHOD_WORDS);
+      options(this.strategy, props.strategy, STRATEGY_WORDS);
       for (const [name, input] of Object.entries(this.inputs)) {
+        bound(input, props[name], { scale: this.scales[name] });
         const d = props[name]?.default;
         if (input.dataset.touched) continue; // never overwrite what the user typed
         const none = d === null || d === undefined;
         input.value = none ? "" : String(d * this.scales[name]);
+        input.dataset.apiDefault = input.value;
         input.placeholder = none ? "default" : "";
       }
-      if (props.method?.default) this.method.value = props.method.default;
       this.renderHints();
       this.defaultsLoaded = true;
       this.root.dataset.ready = "1";
@@ -182,30 +186,17 @@ export class ActionsPanel {
     if (sel.patient) parts.push(`patient ${sel.patient.external_id}`);
     if (sel.sample) parts.push(`sample “${sel.sample.label}”`);
     if (sel.reference) parts.push(`reference biopsy ${sel.reference.id}`);
-    fill(this.context, parts.length ? `For ${parts.join(" › ")}.` : "Choose a sample.");
-    if (sel.reference) { // a given pose starts near the reference: a small offset from it
-      this.poseInputs.forEach((input, i) => {
-        if (!input.dataset.touched) input.value = num(sel.reference.pose[i] + (i < 3 ? 0.3 : 2), 3);
-      });
-    }
+    fill(this.context, parts.length ? `For ${parts.join(" › ")}.` : "Choose a sample (step 1).");
     this.update();
   }
 
   setDevices(devices) {
-    const first = !this.devices;
     this.devices = devices;
-    if (first && !this.sel.reference) { // a given pose starts in the middle of the view
-      const [fx, fy, fz] = devices.grid.fov_mm;
-      this.poseInputs.forEach((input, i) => {
-        if (!input.dataset.touched) input.value = num([fx / 2, fy / 2, fz / 3, 0, 0, 0][i], 3);
-      });
-    }
     this.update();
   }
 
   update() {
     const busy = this.devices?.busy ?? null;
-    const sim = this.devices ? this.devices.scanner.simulated : true;
     const faulted = Boolean(this.devices?.hexapod.fault);
     const gate = (button, why) => {
       button.disabled = Boolean(why);
@@ -213,30 +204,33 @@ export class ActionsPanel {
     };
     gate(this.acquireButton, needs(this.app, "operator") || (!this.sel.sample && "choose a sample")
       || (busy && `the rig is busy: ${busy}`));
-    gate(this.placeButton, needs(this.app, "operator") || (busy && `the rig is busy: ${busy}`));
     const whyNot = needs(this.app, "lims") ||
       (!this.defaultsLoaded && "reading the API's defaults") ||
-      (!this.sel.reference && "choose a reference biopsy (Patients, samples, biopsies)") ||
+      (!this.sel.reference && "choose a reference biopsy (step 1), or acquire one") ||
       (busy && `the rig is busy: ${busy}`)
       || (faulted && "the hexapod is faulted: clear the fault first");
     gate(this.repositionButton, whyNot);
     this.repositionWhy.textContent = whyNot ? ` Not now: ${whyNot}.` : "";
-    this.placement.hidden = !sim;
-    this.given.hidden = this.mode.value !== "given";
-    this.seedField.hidden = this.mode.value !== "random";
+    // The one button to press next is the primary one: a reference first, then reposition.
+    const refFirst = !this.sel.reference;
+    this.acquireButton.classList.toggle("primary", refFirst);
+    this.repositionButton.classList.toggle("primary", !refFirst);
   }
 
-  async busyWith(button, text, work, retry = null) {
+  async busyWith(button, text, work, retry = null, key = null) {
     const label = button.textContent;
     button.disabled = true;
+    button.dataset.busy = "1";
     button.textContent = text;
-    fill(this.message);
+    fill(this.message); // the last try's error goes with the new try
+    if (key) this.app.dismiss(key);
     try {
       await work();
     } catch (exc) {
       fill(this.message, remedyBox(this.app, { text: exc.message, kind: exc.kind ?? "",
         retry, heading: "Failed" }));
     } finally {
+      delete button.dataset.busy;
       button.textContent = label;
       this.app.refreshDevices();
       this.update();
@@ -248,65 +242,91 @@ export class ActionsPanel {
     return this.busyWith(this.acquireButton, "Acquiring…", async () => {
       try {
         const b = await post(`samples/${this.sel.sample.id}/biopsies`);
-        this.app.toast(`Reference biopsy ${b.id} acquired: ${b.n_points} surface points.`, "ok");
+        this.app.toast(`Reference biopsy ${b.id} acquired: ${b.n_points} surface points.`, "ok",
+          { key: "acquire" });
+        this.showQuality(b);
         if (b.workspace_warning) {
-          this.app.toast(`Reference ${b.id}: taken near a travel limit (see Actions).`, "warn");
-          fill(this.warning, remedyBox(this.app, { text: b.workspace_warning,
+          fill(this.warning, this.warning.firstChild, remedyBox(this.app, { text: b.workspace_warning,
             kind: "outside-workspace", heading: `Reference ${b.id} was taken near a limit` }));
-          this.warning.firstChild.dataset.warning = "near-limit";
+          this.warning.lastChild.dataset.warning = "near-limit";
         }
         await this.onAcquired(b);
       } catch (exc) {
         throw wrapped(`Could not acquire a reference: ${exc.message}`, exc);
       }
-    });
+    }, null, "acquire");
   }
 
-  async place(e) {
-    e.preventDefault();
-    const random = this.mode.value === "random";
-    const body = random
-      ? { random: true, ...(this.seed.value !== "" ? { seed: Number(this.seed.value) } : {}) }
-      : { translation_mm: this.poseInputs.slice(0, 3).map((i) => Number(i.value)),
-        rotation_deg: this.poseInputs.slice(3).map((i) => Number(i.value)) };
-    const go = await confirmMove({
-      title: "Put the sample back?",
-      lines: ["The simulator takes the sample off the mount and puts it back, as a person would: " +
-        "the sample moves (the robot does not)."],
-      pairs: [["True placement", random ? "a random pose" + (body.seed !== undefined ? ` (seed ${body.seed})` : "")
-        : poseWords(body.translation_mm, body.rotation_deg)]],
-      confirm: "Put the sample back",
-    });
-    if (!go) return null;
-    return this.busyWith(this.placeButton, "Placing…", async () => {
-      try {
-        const p = await post("sim/placement", body);
-        this.app.toast(`Sample put back. True placement (simulator only): ` +
-          `${poseWords(p.translation_mm, p.rotation_deg)}.`, "ok");
-      } catch (exc) {
-        throw wrapped(`Could not put the sample back: ${exc.message}`, exc);
-      }
-    });
+  /** A reference the server found poor (few points, cut in fragments, less of the sample
+   * than it showed before): its warning, and the offer to take it again. */
+  showQuality(b) {
+    const q = b.quality ?? {};
+    if (q.ok !== false && !q.warning) return;
+    const facts = [Number.isFinite(q.surface_points) ? `${q.surface_points} surface points` : null,
+      Number.isFinite(q.coverage_ratio) ? `${Math.round(100 * q.coverage_ratio)} % of what this ` +
+        "sample showed before" : null,
+      Number.isFinite(q.fragments) && q.fragments > 1 ? `in ${q.fragments} pieces` : null]
+      .filter(Boolean).join(", ");
+    fill(this.warning, h("div", { class: "remedy quality-warning", role: "alert",
+      dataset: { warning: "quality" } },
+    h("p", {}, h("strong", {}, `Reference ${b.id} may be poor: `), q.warning ?? "the scan found " +
+      "less of the sample than expected", facts ? ` (${facts}).` : "."),
+    h("p", {}, "Check that the sample lies in the field of view and is lit, then take it again; " +
+      "a job to a poor reference may fail."),
+    h("div", { class: "row" }, h("button", { type: "button", class: "primary retake",
+      onclick: () => this.acquire() }, "Take it again"))));
   }
 
   async reposition(e) {
     e.preventDefault();
-    const body = { method: this.method.value, strategy: this.strategy.value };
+    // Refused here, in the form's words, before a request: what the API would refuse.
+    const wrong = [];
     for (const [name, input] of Object.entries(this.inputs)) {
-      if (input.value !== "") body[name] = Number(input.value) / this.scales[name];
+      const why = outOfRange(input, this.captions[name], this.units[name][0]);
+      input.toggleAttribute("aria-invalid", Boolean(why));
+      if (why) wrong.push(why);
     }
+    if (wrong.length) {
+      this.advanced.open = true;
+      fill(this.message, h("div", { class: "remedy form-refused", role: "alert" },
+        h("p", {}, h("strong", {}, "Not sent: "), `${wrong.join("; ")}.`)));
+      return null;
+    }
+    const body = this.requestBody();
     const ref = this.sel.reference;
+    const changed = Object.keys(body);
     const go = await confirmMove({
       title: `Reposition the sample to reference ${ref.id}?`,
       lines: ["The robot moves the sample step by step until it lies where the reference was " +
         "taken. The emergency stop (top right) halts it at any time."],
-      pairs: [["Reference pose (estimate)", poseWords(ref.pose.slice(0, 3), ref.pose.slice(3))],
-        ["Method", this.method.selectedOptions[0]?.textContent ?? body.method],
-        ["Strategy", this.strategy.selectedOptions[0]?.textContent ?? body.strategy]],
+      pairs: [["For", this.context.textContent.replace(/^For /, "").replace(/\.$/, "")],
+        ["Settings", changed.length ? `the API's defaults, but ${changed.map((n) =>
+          `${REPOSITION_LABELS[n] ?? n} ${this.shown(n, body[n])}`).join(", ")}`
+          : "the product's defaults"]],
       confirm: "Reposition",
     });
     if (!go) return null;
     return this.startJob(ref.id, body);
+  }
+
+  /** What the form sends: only what differs from the API's defaults (so an empty body is
+   * the API's own default run, whatever the server makes it). */
+  requestBody() {
+    const body = {};
+    for (const select of [this.method, this.strategy]) {
+      if (select.value && select.value !== select.dataset.apiDefault) body[select.name] = select.value;
+    }
+    for (const [name, input] of Object.entries(this.inputs)) {
+      if (input.disabled || input.value === "" || input.value === input.dataset.apiDefault) continue;
+      body[name] = Number(input.value) / this.scales[name];
+    }
+    return body;
+  }
+
+  shown(name, value) {
+    if (typeof value !== "number") return String(value);
+    const [unit] = this.units[name] ?? [""];
+    return `${String(Number((value * (this.scales[name] ?? 1)).toPrecision(4)))}${unit ? ` ${unit}` : ""}`;
   }
 
   /** Start a repositioning (the form's, or a failed job's again). */
@@ -318,9 +338,9 @@ export class ActionsPanel {
         this.onJobStarted(job);
       } catch (exc) {
         this.onJobNotStarted();
-        throw wrapped(`Could not start the repositioning: ${exc.message}`, exc);
+        throw wrapped(`Could not start the repositioning: ${inFormWords(exc.message, REPOSITION_LABELS)}`, exc);
       }
-    });
+    }, null, "reposition");
   }
 
   dispose() {

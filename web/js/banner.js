@@ -25,8 +25,12 @@ export function mountBanner(el, app) {
     if (!app.session) return fill(el);
     const lines = [];
     if (err) {
-      lines.push(line("fault", "NO CONNECTION", `The server did not answer: ${err.message}.`,
-        "Check that octservo is running; the page retries by itself."));
+      // One sentence of what happened, one of what to do: the request's own words ("the
+      // server does not answer; check that octservo is running") would say both twice.
+      const silent = !(err.status > 0);
+      lines.push(line("fault", "NO CONNECTION", silent ? "The server does not answer."
+        : `The devices could not be read: ${sentence(err.message)}`,
+      "Check that octservo is running; the page retries by itself."));
     }
     if (d?.hexapod.fault) {
       const why = app.allows("operator") ? "" : "needs the operator role (an operator or admin may)";

@@ -4,6 +4,7 @@
 // A fault and its Clear button are in the banner at the top of every page, not here.
 
 import { facts, fill, h } from "./dom.js";
+import { bound, outOfRange } from "./fields.js";
 import { num } from "./format.js";
 import { homeRobot, jog, moveBlocked } from "./robot.js";
 
@@ -46,25 +47,45 @@ export class DevicesPanel {
       this.controls, this.message);
     parent.append(this.root);
     this.off = app.onDevices((d, err) => this.update(d, err));
+    this.boundJog();
   }
 
   robotControls() {
     this.homeButton = h("button", { type: "button", class: "home-robot", onclick: () => homeRobot(this.app) },
       "Home the robot");
-    this.jogDof = h("select", { name: "jog_dof", "aria-label": "jog along" },
+    this.jogDof = h("select", { name: "jog_dof", "aria-label": "jog along", onchange: () => this.boundJog() },
       ["t x (mm)", "t y (mm)", "t z (mm)", "θu x (°)", "θu y (°)", "θu z (°)"].map((t, k) =>
         h("option", { value: String(k) }, t)));
-    this.jogStep = h("input", { name: "jog_step", type: "number", step: "any", min: "0.001", max: "5",
-      value: "0.1", "aria-label": "jog step" });
-    const jogBy = (sign) => jog(this.app, Number(this.jogDof.value), sign * Number(this.jogStep.value));
+    this.jogStep = h("input", { name: "jog_step", type: "number", step: "any", value: "0.1",
+      "aria-label": "jog step", oninput: () => this.jogStep.removeAttribute("aria-invalid") });
+    this.jogWhy = h("p", { class: "error jog-why", role: "alert" });
+    const jogBy = (sign) => {
+      // Refused here in the form's words (the API bounds a jog: the field says so first).
+      const k = Number(this.jogDof.value);
+      const why = outOfRange(this.jogStep, "Jog step", k < 3 ? "mm" : "°");
+      this.jogStep.toggleAttribute("aria-invalid", Boolean(why));
+      this.jogWhy.textContent = why ? `${why}.` : "";
+      if (!why) jog(this.app, k, sign * Number(this.jogStep.value));
+    };
     this.jogMinus = h("button", { type: "button", class: "jog", onclick: () => jogBy(-1) }, "Jog −");
     this.jogPlus = h("button", { type: "button", class: "jog", onclick: () => jogBy(1) }, "Jog +");
     return h("div", { class: "robot-controls" },
       h("div", { class: "row" }, this.homeButton),
       h("div", { class: "row jog-row" },
         h("label", { class: "field" }, h("span", { class: "caption" }, "Jog along"), this.jogDof),
-        h("label", { class: "field" }, h("span", { class: "caption" }, "Step (mm or °)"), this.jogStep),
-        this.jogMinus, this.jogPlus));
+        h("label", { class: "field" }, h("span", { class: "caption" }, "Jog step (mm or °)"), this.jogStep),
+        this.jogMinus, this.jogPlus), this.jogWhy);
+  }
+
+  /** The jog step bounded as the API's JogRequest bounds the chosen DoF (mm or °). */
+  async boundJog() {
+    try {
+      this.jogProps ??= (await this.app.openapi()).components.schemas.JogRequest.properties;
+    } catch {
+      return; // unbounded here: the API still refuses, in words
+    }
+    const k = Number(this.jogDof.value);
+    bound(this.jogStep, this.jogProps[k < 3 ? "translation_mm" : "rotation_deg"], { symmetric: true });
   }
 
   update(d, err) {

@@ -71,7 +71,10 @@ export function when(iso) {
     `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
 }
 
-export const TERMINAL = new Set(["converged", "failed", "stopped", "interrupted"]);
+/** The states a job is live in; every other state, one this console does not know too
+ * (the server may add one), is an end: shown neutrally, never followed for ever. */
+export const LIVE = new Set(["queued", "running"]);
+export const TERMINAL = { has: (state) => typeof state === "string" && !LIVE.has(state) };
 
 /** A job's state (and the reason it ended) as a sentence. */
 export function stateWords(state, reason) {
@@ -83,7 +86,8 @@ export function stateWords(state, reason) {
     case "failed": return `Failed${tail}`;
     case "stopped": return `Stopped${tail}`;
     case "interrupted": return `Interrupted${tail || ": the server restarted while it ran"}`;
-    default: return state ?? "–";
+    case "settled": return `Settled${tail || ": back within its 95 % bound, above the tolerance asked for"}`;
+    default: return state ? `${sentence(state).replace(/\.$/, "")}${tail}` : "–";
   }
 }
 
@@ -113,4 +117,28 @@ export function qualityWords(b) {
   }
   if (q.touches_fov_border) parts.push("warning: touches the field of view's border");
   return parts.join(" · ");
+}
+
+/** An angle in °, with the digits its size needs (3° and 0.02°, not 3.000° and 0.020°). */
+export function angle(deg) {
+  if (!Number.isFinite(deg)) return "–";
+  const a = Math.abs(deg);
+  return `${a >= 10 ? a.toFixed(0) : a >= 1 ? a.toFixed(1) : a >= 0.1 ? a.toFixed(2) : a.toFixed(3)}°`;
+}
+
+/** A distance in mm in the unit a person reads: "0.8 mm", "12 µm", "1.3 µm". */
+export function distance(mm) {
+  if (!Number.isFinite(mm)) return "–";
+  const a = Math.abs(mm);
+  if (a >= 1) return `${a.toFixed(1)} mm`;
+  if (a >= 0.1) return `${a.toFixed(2)} mm`;
+  const um = a * 1000;
+  return `${um >= 10 ? um.toFixed(0) : um.toFixed(1)} µm`;
+}
+
+/** A duration in s as "8 s", "1 min 20 s". */
+export function duration(s) {
+  if (!Number.isFinite(s)) return "–";
+  const r = Math.max(0, Math.round(s));
+  return r < 60 ? `${r} s` : `${Math.floor(r / 60)} min${r % 60 ? ` ${r % 60} s` : ""}`;
 }

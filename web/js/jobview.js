@@ -5,8 +5,9 @@
 import { followEvents, get, post } from "./api.js";
 import { COLORS, LineChart, PathChart } from "./charts.js";
 import { h, fill } from "./dom.js";
-import { allows, criterionWords, degrees, meanStdAbs, micrometres, num, stateWords, TERMINAL,
-  when } from "./format.js";
+import { allows, criterionWords, degrees, meanStdAbs, micrometres, num, sentence, stateWords,
+  TERMINAL, when } from "./format.js";
+import { namesOf, namesWords } from "./names.js";
 import { replaceBox } from "./replace.js";
 import { remedyBox } from "./remedy.js";
 import { retriesFor } from "./retry.js";
@@ -32,12 +33,16 @@ export class JobView {
    * @param onEnd called with the job once it has ended (and the follow-up is stored)
    * @param onRetry called with (biopsy id, request body) to try a failed job again
    */
-  constructor(parent, { app, onEnd = () => {}, onRetry = null, readOnly = false }) {
+  constructor(parent, { app, onEnd = () => {}, onRetry = null, readOnly = false, status = null,
+    advancedOpen = false }) {
     this.app = app;
     this.session = app.session;
     this.onRetry = onRetry;
     this.onEnd = onEnd;
     this.readOnly = readOnly;
+    this.status = status; // step 3's large status, told of every change (or none)
+    this.advancedOpen = advancedOpen;
+    this.names = null; // "Patient PAT-1 · sample “wing”", once read
     this.abort = new AbortController();
     this.job = null;
     this.rows = [];
@@ -58,23 +63,29 @@ export class JobView {
     this.links = h("span", { class: "links" });
     this.message = h("p", { class: "error", role: "alert" });
     this.stream = h("div", { class: "stream-state", role: "status" });
-    const head = h("div", { class: "job-head" }, this.title, this.stateEl, this.criterion,
+    // The engineering (the criterion, the loop's iterations and compute time, TABLE II) is
+    // behind one disclosure: a pathologist reads the state and the large status above.
+    this.advanced = h("details", { class: "advanced job-advanced", open: this.advancedOpen },
+      h("summary", {}, "Advanced: the criterion, the iterations and the errors in the form of TABLE II"),
+      this.criterion, this.progress);
+    const head = h("div", { class: "job-head" }, this.title, this.stateEl, this.advanced,
       this.remedy, this.stream,
       h("div", { class: "row" }, this.readOnly ? null : this.stopButton, this.links),
-      this.progress, this.message);
+      this.message);
     const fig8 = h("div", { class: "grid-2" });
     const fig9 = h("div", { class: "grid-2" });
     const fig7 = h("div");
+    this.tables = h("figure", { class: "fig table2" }, h("figcaption", {},
+      "Poses and errors in the form of the paper's TABLE II"),
+    this.poseTable = h("table", { class: "table2 poses" }),
+    this.table = h("table", { class: "table2 errors" }));
+    this.advanced.append(this.tables);
     this.root.append(head,
       h("figure", { class: "fig fig8" }, this.fig8Caption = h("figcaption", {}), fig8),
       h("figure", { class: "fig fig9" }, h("figcaption", {},
         "Scanner-frame velocities v and ω (Fig. 9)"), fig9),
       h("figure", { class: "fig fig7" }, h("figcaption", {},
-        "Path of the sample's centroid (Fig. 7)"), fig7),
-      h("figure", { class: "fig table2" }, h("figcaption", {},
-        "Poses and errors in the form of the paper's TABLE II"),
-      this.poseTable = h("table", { class: "table2 poses" }),
-      this.table = h("table", { class: "table2 errors" })));
+        "Path of the sample's centroid (Fig. 7)"), fig7));
     // Rows tx|θux, ty|θuy, tz|θuz: translations left, rotations right, as the paper's Fig. 8.
     this.errorCharts = [0, 3, 1, 4, 2, 5].map((k) => {
       const t = k < 3;
@@ -101,7 +112,7 @@ export class JobView {
     this.job = job;
     this.rows = [];
     this.charts.forEach((c) => c.clear());
-    this.title.textContent = `Servo job ${job.id}`;
+    this.title.textContent = `Repositioning ${job.id}`;
     this.root.dataset.jobId = String(job.id);
     const bands = [job.params.tol_t_mm, job.params.tol_r_deg];
     this.errorCharts.forEach(([k, c]) => { c.band = bands[k < 3 ? 0 : 1] ?? null; });
@@ -110,8 +121,10 @@ export class JobView {
     this.setState(job.state, job.reason);
     this.renderTable();
     this.renderCriterion();
+    this.tell();
     try {
       this.reference = await get(`biopsies/${job.biopsy_id}`, { signal: this.abort.signal });
+      await this.readNames(job);
       const T = this.reference.T_oct_sample;
       this.path.setTarget([T[0][3], T[1][3], T[2][3]]);
       if (TERMINAL.has(job.state)) {
@@ -123,6 +136,25 @@ export class JobView {
       }
     } catch (exc) {
       if (exc.name !== "AbortError") this.message.textContent = exc.message;
+    }
+  }
+
+  /** Step 3's status, told of the job as it is now. */
+  tell() {
+    this.status?.update({ job: this.job, rows: this.rows, names: this.names });
+  }
+
+  /** Whose sample this is: the patient's LIMS id and the sample's label (the Job carries
+   * their ids; the reference biopsy its sample where an older server's Job does not). */
+  async readNames(job) {
+    try {
+      const { patient, sample } = await namesOf(job, { signal: this.abort.signal });
+      this.names = namesWords({ patient, sample });
+      this.title.textContent = `${patient.external_id} · ${sample.label} — repositioning ${job.id}`;
+      this.root.dataset.patient = patient.external_id;
+      this.tell();
+    } catch (exc) {
+      if (exc.name === "AbortError") throw exc; // else the id stays the title
     }
   }
 
@@ -197,6 +229,7 @@ export class JobView {
       `this iteration's C-scan: ${r.n_points} surface points` +
       (r.n_pca_points != null ? ` (${r.n_pca_points} of them for the PCA)` : "");
     this.progress.dataset.iteration = String(r.iteration);
+    this.tell();
     this.root.dataset.iterations = String(this.rows.length);
     if (!this.tablePending) { // the table follows the run, once per frame at most
       this.tablePending = true;
@@ -209,9 +242,13 @@ export class JobView {
   }
 
   setState(state, reason) {
-    this.stateEl.textContent = stateWords(state, reason);
+    // A convergence's reason is its criterion in the loop's words: in the Advanced part
+    // (renderCriterion); a failure's or a stop's reason is what a person acts on: shown.
+    this.stateEl.textContent = state === "converged" ? "Converged: back at the reference, within the tolerance"
+      : stateWords(state, reason);
     this.stateEl.dataset.state = state;
     this.root.dataset.state = state;
+    this.tell();
     const live = !TERMINAL.has(state);
     this.stopButton.disabled = !live || !allows(this.session.role, "lims");
     this.stopButton.title = allows(this.session.role, "lims") ? "" : "needs the lims role";
@@ -278,7 +315,9 @@ export class JobView {
           `|θu| = ${degrees(mean(1))}`;
       }
     }
-    fill(this.criterion, words ? [h("strong", {}, "Criterion: "), `converged means ${words}`,
+    const verdict = this.job?.state === "converged" && this.job.reason
+      ? [h("strong", {}, "Verdict: "), sentence(this.job.reason), h("br")] : null;
+    fill(this.criterion, verdict, words ? [h("strong", {}, "Criterion: "), `converged means ${words}`,
       p.method ? ` (method ${p.method}).` : ".", measured ? [h("br"), h("strong", {}, "Measured: "),
         measured, "."] : null] : "");
     this.criterion.dataset.criterion = p.convergence ?? "";
@@ -322,8 +361,10 @@ export class JobView {
       ["reached pose (estimate)", done ? minus(ref, final) : null],
     ];
     fill(this.poseTable,
-      h("caption", {}, "Poses of the sample in the OCT frame as the controller estimates them " +
-        "from the C-scans: positions in mm, angles in °."),
+      h("caption", {}, "Poses of the sample's PCA frame (its principal axes) in the OCT frame, " +
+        "as the controller estimates them from the C-scans: positions in mm, angles in °. The " +
+        "simulator's “true placement” is of the sample model's own frame, a fixed offset from " +
+        "its PCA frame: compare the two by their differences (the errors), not pose by pose."),
       h("thead", {}, h("tr", {}, h("th", {}, "pose"), AXES.map((a) => h("th", {}, `t${a} (mm)`)),
         AXES.map((a) => h("th", {}, `θu${a} (°)`)))),
       h("tbody", {}, poses.map(([name, v]) => h("tr", { dataset: { row: name.split(" (")[0] } },

@@ -2,15 +2,18 @@
 // the header, the always-visible emergency stop, the devices poll and the page routes:
 //   #/              operate the rig (lims and up)     #/monitor        watch (any role)
 //   #/jobs/ID       one servo job                     #/biopsies/ID    the biopsy viewer
+//   #/calibration   the hand-eye calibration (admin)
 
 import { ApiError, del, get, logIn, onUnauthorized, post } from "./api.js";
 import { mountBanner } from "./banner.js";
 import { mountBiopsy } from "./biopsy.js";
+import { mountCalibration } from "./calibration.js";
 import { fill, h } from "./dom.js";
 import { allows } from "./format.js";
 import { JobView } from "./jobview.js";
 import { mountMonitor } from "./monitor.js";
 import { mountConsole } from "./operate.js";
+import { StatusPanel } from "./status.js";
 
 const DEVICES_POLL_MS = 2500;
 const TOAST_MS = 6000;
@@ -43,20 +46,36 @@ const app = {
       this.listeners.forEach((fn) => fn(null, exc));
     }
   },
-  /** The properties of the API's RepositionRequest (defaults, descriptions), read once. */
-  repositionSchema() {
-    this.schema ??= get("/openapi.json").then((s) => s.components.schemas.RepositionRequest.properties);
-    this.schema.catch(() => { this.schema = null; });
-    return this.schema;
+  /** The API's OpenAPI document (defaults, bounds, routes), read once. */
+  openapi() {
+    this.api ??= get("/openapi.json");
+    this.api.catch(() => { this.api = null; });
+    return this.api;
   },
-  toast(text, kind = "info", { sticky = false } = {}) {
-    // A line in the top bar's notification strip (in the page's flow, over no data); a click
-    // dismisses it. A sticky one (a halt not confirmed) stays until then.
+  /** The properties of the API's RepositionRequest (defaults, bounds, descriptions). */
+  async repositionSchema() {
+    return (await this.openapi()).components.schemas.RepositionRequest.properties;
+  },
+  /**
+   * A line in the top bar's notification strip (in the page's flow, over no data); a click
+   * dismisses it. One line per `key` (what it is about: "hexapod-fault", "reposition"): a
+   * new state of the same thing replaces the old line, never stacks beside it, and the same
+   * words are never shown twice. A sticky one (a halt not confirmed) stays until dismissed.
+   */
+  toast(text, kind = "info", { sticky = false, key = null } = {}) {
+    const k = key ?? text;
+    for (const old of [...toasts.children]) {
+      if (old.dataset.key === k || old.textContent === text) old.remove();
+    }
     const el = h("div", { class: `toast ${kind}`, role: kind === "error" ? "alert" : "status",
-      title: "click to dismiss", onclick: () => el.remove() }, text);
+      title: "click to dismiss", dataset: { key: k }, onclick: () => el.remove() }, text);
     toasts.append(el);
     while (toasts.childElementCount > MAX_TOASTS) toasts.firstElementChild.remove();
     if (!sticky) setTimeout(() => el.remove(), TOAST_MS);
+  },
+  /** Take down the line about `key` (a new try of the same action: its old error goes). */
+  dismiss(key) {
+    for (const old of [...toasts.children]) if (old.dataset.key === key) old.remove();
   },
 };
 
@@ -64,7 +83,11 @@ let unmount = null;
 let poll = null;
 
 function mountJob(container, _app, { id }) {
-  const view = new JobView(container, { app, onRetry: async (biopsyId, body) => {
+  // The job's own page: its status in words on top, its detail (the Advanced part) open.
+  const top = h("section", { class: "panel step result job-page-status" });
+  container.append(top);
+  const status = new StatusPanel(top, app);
+  const view = new JobView(container, { app, status, advancedOpen: true, onRetry: async (biopsyId, body) => {
     try {
       const job = await post(`biopsies/${biopsyId}/reposition`, body);
       location.hash = `#/jobs/${job.id}`;
@@ -84,6 +107,7 @@ function route() {
   let m;
   if ((m = hash.match(/^\/jobs\/(\d+)$/))) unmount = mountJob(main, app, { id: Number(m[1]) });
   else if ((m = hash.match(/^\/biopsies\/(\d+)$/))) unmount = mountBiopsy(main, app, { id: Number(m[1]) });
+  else if (hash === "/calibration" && app.allows("admin")) unmount = mountCalibration(main, app);
   else if (hash === "/monitor" || !app.allows("lims")) unmount = mountMonitor(main, app);
   else unmount = mountConsole(main, app);
   document.querySelectorAll("nav a").forEach((a) => {
@@ -97,7 +121,9 @@ function renderHeader() {
     h("div", { class: "brand" }, h("strong", {}, "octservo"),
       h("span", { class: "muted" }, " · OCT sample repositioning")),
     h("nav", {}, app.allows("lims") ? h("a", { href: "#/" }, "Console") : null,
-      h("a", { href: "#/monitor" }, "Monitor"), h("a", { href: "/docs" }, "API docs")),
+      h("a", { href: "#/monitor" }, "Monitor"),
+      app.allows("admin") ? h("a", { href: "#/calibration" }, "Calibration") : null,
+      h("a", { href: "/docs" }, "API docs")),
     h("div", { class: "who" }, h("span", { class: "rig-kind", id: "rig-kind" }),
       h("span", {}, `${s.name} (${s.role})`),
       h("button", { class: "quiet", onclick: signOut }, "Sign out")));
@@ -163,7 +189,8 @@ estop.addEventListener("click", async () => {
   try {
     const r = await post("robot/stop");
     app.toast(`Emergency stop: the robot is halted (its controller confirmed it)${r.stopped_job_id ? ` and job ${r.stopped_job_id} stopped` : ""}.` +
-      " The hexapod stays faulted until an operator clears the fault (the banner at the top).", "warn");
+      " The hexapod stays faulted until an operator clears the fault (the banner at the top).", "warn",
+    { key: "hexapod-fault" });
   } catch (exc) {
     // 503 halt-unconfirmed: the stop was sent (or could not be), but the controller did not
     // confirm that nothing moves. Never "halted": say so, and what to do, until dismissed.
@@ -171,7 +198,7 @@ estop.addEventListener("click", async () => {
     app.toast(unconfirmed
       ? `THE HALT IS NOT CONFIRMED — press the controller's own stop button now. ${exc.message}`
       : `The emergency stop failed: ${exc.message} Press the controller's own stop button.`,
-    "error", { sticky: true });
+    "error", { sticky: true, key: "hexapod-fault" });
   }
   app.refreshDevices();
 });

@@ -6,9 +6,18 @@ import { DevicesPanel } from "./devices.js";
 import { fill, h } from "./dom.js";
 import { degrees, micrometres, stateWords, TERMINAL, when } from "./format.js";
 import { JobView } from "./jobview.js";
+import { namesOf } from "./names.js";
 import { scenePanel } from "./scene.js";
 
 const POLL_MS = 3000;
+
+/** The job's patient and sample, filled in once read (cached per id). */
+function nameCell(job) {
+  const td = h("td", { class: "who-cell" }, "…");
+  namesOf(job).then(({ patient, sample }) => fill(td, `${patient.external_id} · ${sample.label}`))
+    .catch(() => fill(td, `reference ${job.biopsy_id}`));
+  return td;
+}
 
 export function mountMonitor(container, app) {
   const left = h("div", { class: "col-left" });
@@ -18,7 +27,7 @@ export function mountMonitor(container, app) {
   const recentBody = h("tbody");
   const recent = h("section", { class: "panel recent" }, h("h2", {}, "Recent jobs"),
     h("table", { class: "jobs" }, h("thead", {}, h("tr", {},
-      ["job", "state", "iterations", "final |t| (µm)", "final |θu| (°)", "started", "by"].map((c) =>
+      ["job", "patient · sample", "state", "iterations", "final |t| (µm)", "final |θu| (°)", "started", "by"].map((c) =>
         h("th", {}, c)))), recentBody));
   const current = h("div", { class: "job-slot" });
   const status = h("p", { class: "panel now", dataset: { live: "" } }, "Reading the rig's jobs…");
@@ -41,7 +50,7 @@ export function mountMonitor(container, app) {
     if (job.id === viewedId) return;
     viewedId = job.id;
     view?.dispose();
-    view = new JobView(current, { app, readOnly: true });
+    view = new JobView(current, { app, readOnly: true, advancedOpen: true });
     view.show(job);
   }
 
@@ -53,12 +62,13 @@ export function mountMonitor(container, app) {
         const norm = (a) => Math.hypot(...a);
         return h("tr", { dataset: { state: j.state } },
           h("td", {}, h("a", { href: `#/jobs/${j.id}` }, `#${j.id}`)),
+          nameCell(j),
           h("td", {}, stateWords(j.state, j.reason)),
           h("td", {}, String(j.iteration)),
           h("td", {}, e ? micrometres(norm(e.slice(0, 3))).replace(" µm", "") : "–"),
           h("td", {}, e ? degrees(norm(e.slice(3))).replace("°", "") : "–"),
           h("td", {}, when(j.started_at)), h("td", {}, j.created_by));
-      }) : h("tr", {}, h("td", { colspan: "7", class: "muted" }, "No job yet.")));
+      }) : h("tr", {}, h("td", { colspan: "8", class: "muted" }, "No job yet.")));
       const live = jobs.find((j) => !TERMINAL.has(j.state));
       if (live) watch(live, true);
       else if (jobs.length) watch(jobs[0], false);

@@ -63,8 +63,8 @@ export class RecordsPanel {
       onsubmit: (e) => this.saveNotes(e) },
       field("Sample notes", this.notesInput),
       h("button", { type: "submit", disabled: !lims }, "Save the notes"), this.notesSaved);
-    this.root = h("section", { class: "panel records" },
-      h("h2", {}, "Patients, samples, biopsies"),
+    this.root = h("section", { class: "panel records step step-1", dataset: { step: "1" } },
+      h("h2", {}, h("span", { class: "step-no" }, "1"), "Patients, samples, biopsies"),
       h("h3", {}, "Patients"), field("Find a patient (LIMS id)", this.search), this.patientList,
       h("form", { class: "inline", onsubmit: (e) => this.createPatient(e) },
         field("LIMS patient id", this.patientInput),
@@ -226,7 +226,7 @@ export class RecordsPanel {
     const refs = this.biopsies.filter((b) => b.role === "reference");
     if (!refs.length) {
       fill(this.biopsyList, h("li", { class: "muted" },
-        "No reference biopsy yet: acquire one (Actions)."));
+        "No reference biopsy yet: acquire one (step 2)."));
       return;
     }
     fill(this.biopsyList, !this.sel.reference ? h("li", { class: "muted pick-hint" },

@@ -4,6 +4,7 @@
 
 import { post } from "./api.js";
 import { confirmMove } from "./dialog.js";
+import { inFormWords } from "./fields.js";
 import { num, sentence } from "./format.js";
 
 export const AXES = ["X", "Y", "Z", "U", "V", "W"];
@@ -19,13 +20,14 @@ export function moveBlocked(app, d) {
   return "";
 }
 
-async function act(app, work, ok, failed) {
+async function act(app, work, ok, failed, key, labels = {}) {
+  app.dismiss(key); // a new try: the last one's words go
   try {
     const r = await work();
-    app.toast(ok, "ok");
+    app.toast(ok, "ok", { key });
     return r ?? true;
   } catch (exc) {
-    app.toast(`${failed}: ${exc.message}`, "error");
+    app.toast(`${failed}: ${inFormWords(exc.message, labels)}`, "error", { key });
     return null;
   } finally {
     app.refreshDevices();
@@ -44,7 +46,8 @@ export async function clearFault(app) {
   });
   if (!go) return null;
   return act(app, () => post("robot/clear-fault"),
-    "The hexapod fault is cleared: it may move again.", "Could not clear the fault");
+    "The hexapod fault is cleared: it may move again.", "Could not clear the fault",
+  "hexapod-fault");
 }
 
 export async function homeRobot(app) {
@@ -57,7 +60,8 @@ export async function homeRobot(app) {
   });
   if (!go) return null;
   return act(app, () => post("robot/home"),
-    "The robot is home: put the sample back or take a new reference.", "Could not home the robot");
+    "The robot is home: put the sample back or take a new reference.", "Could not home the robot",
+  "robot-move");
 }
 
 export async function goToBiopsy(app, biopsy) {
@@ -70,7 +74,7 @@ export async function goToBiopsy(app, biopsy) {
   });
   if (!go) return null;
   return act(app, () => post(`robot/go-to-biopsy/${biopsy.id}`),
-    `The robot is at biopsy ${biopsy.id}'s pose.`, "Could not move the robot");
+    `The robot is at biopsy ${biopsy.id}'s pose.`, "Could not move the robot", "robot-move");
 }
 
 /** A jog of one degree of freedom: k in 0..5 (t x/y/z mm, θu x/y/z °), by `step`. */
@@ -87,5 +91,6 @@ export async function jog(app, k, step) {
   const r = [0, 0, 0];
   (k < 3 ? t : r)[k % 3] = step;
   return act(app, () => post("robot/jog", { translation_mm: t, rotation_deg: r }),
-    `Jogged ${name} by ${step} ${unit}.`, "Could not jog the robot");
+    `Jogged ${name} by ${step} ${unit}.`, "Could not jog the robot", "robot-move",
+  { translation_mm: "Jog step", rotation_deg: "Jog step" });
 }

@@ -1,0 +1,273 @@
+"""The console for a pathologist (issue 26), in headless Chromium at both window sizes the
+console is laid out for (1366x768 and 1920x1080):
+
+- the main flow's three steps (the patient and sample; a reference or a repositioning; the
+  result) are in sight without scrolling: their headings and main controls inside the window;
+- a large status says in plain words how far the sample is from its reference ("… from its
+  reference — moving", "Back at its reference: within …") with its rig time, a progress bar
+  and why rig time may run ahead of the clock in simulation;
+- the engineering (criterion, λt, Δt, θu, TABLE II's "mean ± std") is behind an "Advanced"
+  disclosure, closed by default;
+- a notification about one thing is replaced when its state changes (the emergency stop's
+  "stays faulted" goes when the fault is cleared), never stacked, and NO CONNECTION says
+  "check that octservo is running" once;
+- a field bounded as the API bounds it (read from the OpenAPI schema) refuses a value out of
+  range before any request, in the form's labels and units; the API's own refusals come back
+  in those labels ("Δt", "λt"), not its field names; a new try takes the old error down;
+- no JavaScript error on the way.
+
+The 3D view is off here (viser's software WebGL costs the loaded test machine seconds)."""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from kits.api_testkit import NEAR_POSE, prepare_reference
+from kits.console_testkit import (
+    Browser,
+    LiveServer,
+    chromium,
+    choose_reference,
+    live_server,
+    run_job,
+    start_slow_job,
+)
+
+pytestmark = pytest.mark.faults
+
+SIZES = [(1366, 768), (1920, 1080)]
+#: Words of the loop's engineering, kept behind the Advanced disclosures.
+ENGINEERING = ("Criterion", "λt", "λr", "Δt", "θu", "mean ± std", "TABLE II", "Most iterations",
+               "consecutive scans", "Strategy")
+#: The text a person sees in the three steps and the job's head (what a pathologist reads
+#: first): the text nodes whose element is rendered (a closed <details>' content is not),
+#: less the disclosures' own summaries (which name what they hold).
+SHOWN = """() => [...document.querySelectorAll('.flow, section.job .job-head')].map(root => {
+  const walk = document.createTreeWalker(root, NodeFilter.SHOW_TEXT);
+  const out = [];
+  for (let n = walk.nextNode(); n; n = walk.nextNode()) {
+    const el = n.parentElement;
+    if (el.closest('summary') || !el.checkVisibility()) continue;
+    out.push(n.textContent);
+  }
+  return out.join('');
+}).join('\\n')"""
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    with live_server(tmp_path_factory.mktemp("pathologist"), viser_port=None) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def reference(server: LiveServer) -> dict[str, int]:
+    return prepare_reference(server, external_id="PAT-PATH-0001")
+
+
+@pytest.fixture
+def converged(server: LiveServer, reference: dict[str, int]) -> dict[str, Any]:
+    """The rig's latest job a converged one (the console shows the latest job)."""
+    job = run_job(server, reference["biopsy"], NEAR_POSE, strategy="fast")
+    assert job["state"] == "converged", job
+    return {"ids": reference, "job": job}
+
+
+@pytest.fixture(params=SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def browser(request: pytest.FixtureRequest) -> Iterator[Browser]:
+    width, height = request.param
+    with chromium(width=width, height=height) as b:
+        yield b
+        shown = b.page.evaluate(
+            "() => [...document.querySelectorAll('.toast, .big-status, .action-message')]"
+            ".map(e => e.innerText)"
+        )
+        print("page said:", shown, "errors:", b.errors)
+
+
+def open_console(page: Any, server: LiveServer, ids: dict[str, int]) -> None:
+    page.goto(server.login_url("operator"))
+    page.wait_for_selector("section.actions[data-ready='1']")
+    choose_reference(page, patient="PAT-PATH-0001", biopsy_id=ids["biopsy"], sample="wing (insect)")
+
+
+def in_window(page: Any, locator: Any) -> bool:
+    box = locator.bounding_box()
+    size = page.viewport_size
+    return (
+        box is not None
+        and box["x"] >= 0
+        and box["y"] >= 0
+        and box["x"] + box["width"] <= size["width"]
+        and box["y"] + box["height"] <= size["height"]
+    )
+
+
+def test_the_three_steps_are_in_sight_with_the_status_in_words(
+    server: LiveServer, converged: dict[str, Any], browser: Browser
+) -> None:
+    page = browser.page
+    ids, job = converged["ids"], converged["job"]
+    open_console(page, server, ids)
+    status = page.locator(".step-3 .big-status")
+    page.wait_for_function(
+        "() => document.querySelector('.step-3 .big-status')?.dataset.state === 'converged'"
+    )
+    # Each step's heading and its main control, without scrolling the page or the card.
+    page.evaluate("() => document.querySelectorAll('.flow > .step').forEach(s => s.scrollTop = 0)")
+    for locator in (
+        page.locator(".step-1 h2"),
+        page.get_by_label("Find a patient (LIMS id)"),
+        page.get_by_role("button", name="Register the patient"),
+        page.locator(".step-2 h2"),
+        page.get_by_role("button", name="Acquire reference"),
+        page.locator("section.actions").get_by_role("button", name="Reposition", exact=True),
+        page.locator(".step-3 h2"),
+        status,
+        page.locator(".step-3 progress.rig-progress"),
+    ):
+        assert in_window(page, locator), (locator, locator.bounding_box(), page.viewport_size)
+    # In plain words, in the units a person reads, from the job's own numbers.
+    text = status.inner_text()
+    m = re.fullmatch(r"Back at its reference: within ([\d.]+) µm and ([\d.]+)°", text)
+    assert m, text
+    assert abs(float(m.group(1)) - job["error_named"]["t_norm_um"]) <= 0.06
+    assert abs(float(m.group(2)) - job["error_named"]["rotation_deg"]) <= 0.0006
+    assert "Patient PAT-PATH-0001 · sample “wing”" in page.locator(".step-3 .status-who").inner_text()
+    took = page.locator(".step-3 .status-time").inner_text()
+    assert re.fullmatch(r"Took \d+ s of rig time\.", took), took
+    assert "run ahead of the clock" in page.locator(".step-3 .rig-time-note").inner_text()
+    # The job's own panel names the patient and the sample, not "Servo job N".
+    assert page.locator("section.job h2").inner_text() == (
+        f"PAT-PATH-0001 · wing — repositioning {job['id']}"
+    )
+
+    # A running job: how far, moving, and its rig time with the time left (or that it is
+    # being estimated while the error has not yet shown its rate).
+    slow = start_slow_job(server, ids["biopsy"])
+    try:
+        page.wait_for_function(
+            "() => document.querySelector('.step-3 .big-status')?.dataset.state === 'running'"
+            " && Number(document.querySelector('section.job')?.dataset.iterations) >= 5",
+            timeout=60_000,
+        )
+        live = status.inner_text()
+        assert re.fullmatch(r"[\d.]+ (mm|µm) and [\d.]+° from its reference — moving", live), live
+        left = page.locator(".step-3 .status-time").inner_text()
+        assert re.fullmatch(r"Rig time .+ · (about .+ left|time left: estimating…)", left), left
+    finally:
+        with server.client("operator") as c:
+            c.post(f"/api/v1/jobs/{slow['id']}/stop")
+            for _ in range(200):
+                if c.get(f"/api/v1/jobs/{slow['id']}").json()["state"] not in ("queued", "running"):
+                    break
+                time.sleep(0.05)
+    page.wait_for_function(
+        "() => document.querySelector('.step-3 .big-status')?.dataset.state === 'stopped'"
+    )
+    assert status.inner_text().startswith("Not back at its reference: ")
+    assert browser.errors_but_the_3d_view_off() == []
+
+
+def test_the_engineering_is_behind_advanced(
+    server: LiveServer, converged: dict[str, Any], browser: Browser
+) -> None:
+    page = browser.page
+    open_console(page, server, converged["ids"])
+    page.locator("section.job .criterion").wait_for(state="attached")
+    page.wait_for_function("() => document.querySelector('section.job')?.dataset.state === 'converged'")
+    shown = page.evaluate(SHOWN)
+    assert [w for w in ENGINEERING if w in shown] == [], shown
+    # Opened, the form's own labels and units, and the job's criterion and TABLE II.
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
+    page.locator("section.job summary").click()
+    shown = page.evaluate(SHOWN)
+    for words in ("Translation gain λt (1/s)", "Control step Δt (s)", "Translation tolerance (µm)",
+                  "Criterion: converged means", "mean ± std of |tx|, |ty|, |tz| (µm)"):
+        assert words in shown, words
+    assert browser.errors_but_the_3d_view_off() == []
+
+
+def test_a_notification_is_replaced_when_its_state_changes(
+    server: LiveServer, converged: dict[str, Any], browser: Browser
+) -> None:
+    page = browser.page
+    open_console(page, server, converged["ids"])
+    page.locator("#estop").click()
+    page.locator(".toast", has_text="stays faulted").wait_for()
+    page.locator(".banner-clear").click()
+    page.locator("dialog.confirm[open]").get_by_role("button", name="Clear the fault").click()
+    page.locator(".toast", has_text="The hexapod fault is cleared").wait_for()
+    # One line about the fault: its new state, not the old one beside it.
+    assert page.locator(".toast", has_text="stays faulted").count() == 0
+    assert page.locator(".toast[data-key='hexapod-fault']").count() == 1
+    page.wait_for_selector(".banner[data-state=clear]", state="attached")
+
+    # The server not answering: said once, with what to do once.
+    page.route("**/api/v1/devices", lambda route: route.abort())
+    line = page.locator("[data-banner=fault]", has_text="NO CONNECTION")
+    line.wait_for(timeout=15_000)
+    words = line.inner_text().lower()
+    assert words.count("check that octservo is running") == 1, words
+    assert words.count("does not answer") == 1, words
+    page.unroute("**/api/v1/devices")
+    page.wait_for_selector(".banner[data-state=clear]", state="attached", timeout=15_000)
+    errors = [e for e in browser.errors_but_the_3d_view_off() if "/api/v1/devices" not in e
+              and "ERR_FAILED" not in e]
+    assert errors == []
+
+
+def test_a_bounded_field_refuses_out_of_range_in_the_forms_words(
+    server: LiveServer, converged: dict[str, Any], browser: Browser
+) -> None:
+    page = browser.page
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    open_console(page, server, converged["ids"])
+    with server.client("viewer") as c:
+        api = c.get("/openapi.json").json()["components"]["schemas"]
+    gain = next(b for b in api["RepositionRequest"]["properties"]["lambda_t"]["oneOf"]
+                if b.get("type") == "number")
+    jog_max = api["JogRequest"]["properties"]["translation_mm"]["prefixItems"][0]["maximum"]
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
+    lam = page.locator("input[name=lambda_t]")
+    # The API's bounds, read from its schema (none were written in the page before).
+    assert float(lam.get_attribute("min")) == gain["minimum"]
+    assert float(lam.get_attribute("max")) == gain["maximum"]
+    lam.fill(str(gain["maximum"] * 10))
+    page.locator("section.actions").get_by_role("button", name="Reposition", exact=True).click()
+    refused = page.locator("section.actions .action-message")
+    refused.get_by_text("Not sent:").wait_for()
+    text = refused.inner_text()
+    assert "Translation gain λt must be between 0.001 1/s and 100 1/s" in text, text
+    assert "body." not in text and "lambda_t" not in text
+    assert page.locator("dialog.confirm[open]").count() == 0
+    assert not any(u.endswith("/reposition") for u in posts)
+
+    # The API's own refusal (λt Δt too large for the rig) in the form's labels.
+    lam.fill("3")
+    page.locator("input[name=control_step_s]").fill("1")
+    page.locator("section.actions").get_by_role("button", name="Reposition", exact=True).click()
+    page.locator("dialog.confirm[open]").get_by_role("button", name="Reposition").click()
+    error = page.locator("section.actions .action-message .remedy")
+    error.get_by_text("Could not start the repositioning").wait_for()
+    text = error.inner_text()
+    assert "Not sent" not in text  # the old error went with the new try
+    assert "λt · Δt" in text and "control_step_s" not in text and "lambda_t" not in text, text
+
+    # The jog step: bounded as the API's JogRequest, refused before the confirmation.
+    step = page.locator(".devices").get_by_label("jog step")
+    assert float(step.get_attribute("max")) == jog_max
+    step.fill(str(jog_max * 5))
+    page.locator(".devices").get_by_role("button", name="Jog +").click()
+    why = page.locator(".devices .jog-why")
+    why.get_by_text("Jog step must be").wait_for()
+    assert "body." not in why.inner_text()
+    assert page.locator("dialog.confirm[open]").count() == 0
+    assert not any(u.endswith("/robot/jog") for u in posts)
+    errors = [e for e in browser.errors_but_the_3d_view_off() if "422" not in e]
+    assert errors == []
