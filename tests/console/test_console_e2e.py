@@ -145,12 +145,12 @@ def test_operator_repositions_and_stops_in_the_browser(
         page.wait_for_selector("section.job[data-state=converged]", timeout=60_000)
     assert shown.value.status == 204
     state = page.locator("section.job .state")
-    # The console asks for the fast strategy: the verdict from full scans in a row.
-    assert state.inner_text().startswith("Converged: 2 consecutive scans on the reference's")
-    assert (
-        "Criterion: converged means 2 consecutive scans"
-        in page.locator("section.job .criterion").inner_text()
-    )
+    # The console sends the API's defaults (an empty body): its verdict in plain words above,
+    # the criterion the API's default strategy judged by behind Advanced.
+    assert state.inner_text().startswith("Converged")
+    assert page.locator(".step-3 .big-status").inner_text().startswith("Back at its reference")
+    page.locator("section.job summary").click()
+    assert "Criterion: converged means" in page.locator("section.job .criterion").inner_text()
     n = int(job_attr(page, "iterations") or 0)
     assert n >= 3
     points = chart_points(page)
@@ -190,6 +190,7 @@ def test_operator_repositions_and_stops_in_the_browser(
     page.wait_for_selector("section.actions[data-ready='1']")
     page.get_by_text("› reference biopsy 1.").wait_for()  # the form starts from its pose
     place_sample_back(page)
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
     page.get_by_label("Strategy").select_option("paper")  # the gains serve only there
     for name, value in SLOW_RUN.items():
         page.locator(f"input[name={name}]").fill(value)

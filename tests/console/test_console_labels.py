@@ -67,9 +67,13 @@ def test_tolerance_notes_follow_the_strategy_and_method_in_the_fields_unit(
     page.wait_for_selector("section.actions[data-ready='1']")
     hint_t = page.locator("#hint-tol_t_mm")
     hint_r = page.locator("#hint-tol_r_deg")
-    # What the console asks for (fast, pca+icp): 5 µm and 0.05°, not the paper's 2 µm.
-    assert page.locator("select[name=strategy]").input_value() == "fast"
-    assert page.locator("select[name=method]").input_value() == "pca+icp"
+    # What the API runs for an empty body, read from its schema (one set of defaults).
+    with server.client("viewer") as c:
+        props = c.get("/openapi.json").json()["components"]["schemas"]["RepositionRequest"]
+    props = props["properties"]
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
+    assert page.locator("select[name=strategy]").input_value() == props["strategy"]["default"]
+    assert page.locator("select[name=method]").input_value() == props["method"]["default"]
     cases = [("fast", "pca+icp"), ("paper", "pca+icp"), ("paper", "pca"), ("fast", "pca")]
     for strategy, method in cases:
         page.locator("select[name=strategy]").select_option(strategy)
@@ -185,13 +189,13 @@ def test_notifications_cover_no_chart_and_no_3d_panel(server: LiveServer, browse
     scene.wait_for()
     # Wide enough for viser's desktop layout (below 576 px its panel opens over the cloud).
     assert (scene.bounding_box() or {}).get("width", 0) >= 600
-    for i in range(3):  # three notifications at once, as a busy minute gives
+    for _ in range(3):  # three placements: one line about them, replaced (issue 26)
         name = "Put the sample back"
         page.locator("form.action").get_by_role("button", name=name).click()
         page.locator("dialog.confirm[open]").get_by_role("button", name=name).click()
-        page.wait_for_function(f"() => document.querySelectorAll('#toasts .toast').length > {i}")
+        page.wait_for_function("() => document.querySelectorAll('#toasts .toast').length > 0")
     toasts = page.locator("#toasts .toast")
-    assert toasts.count() >= 2  # (each lasts 6 s: on a loaded machine the first may be gone)
+    assert toasts.count() == 1
     main = page.locator("#main").bounding_box()
     assert main is not None
     charts = page.locator("canvas.chart")

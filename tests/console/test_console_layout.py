@@ -50,6 +50,7 @@ def test_no_horizontal_overflow_with_a_job_shown(
         page = b.page
         page.goto(server.login_url("operator"))
         panel = page.locator(f"section.job[data-job-id='{job['id']}']")
+        panel.locator("summary").click()  # the criterion and TABLE II: behind Advanced
         panel.locator(".criterion").get_by_text("Measured:").wait_for()
         page.locator("canvas.chart[data-points]").first.wait_for(state="attached")
         assert_fits(page, f"console at {width}")

@@ -30,19 +30,27 @@ from kits.api_testkit import NEAR_POSE, prepare_reference
 from kits.console_testkit import (
     Browser,
     LiveServer,
-    chromium,
     choose_reference,
+    chromium,
     live_server,
     run_job,
     start_slow_job,
 )
 
-pytestmark = pytest.mark.faults
-
 SIZES = [(1366, 768), (1920, 1080)]
 #: Words of the loop's engineering, kept behind the Advanced disclosures.
-ENGINEERING = ("Criterion", "λt", "λr", "Δt", "θu", "mean ± std", "TABLE II", "Most iterations",
-               "consecutive scans", "Strategy")
+ENGINEERING = (
+    "Criterion",
+    "λt",
+    "λr",
+    "Δt",
+    "θu",
+    "mean ± std",
+    "TABLE II",
+    "Most iterations",
+    "consecutive scans",
+    "Strategy",
+)
 #: The text a person sees in the three steps and the job's head (what a pathologist reads
 #: first): the text nodes whose element is rendered (a closed <details>' content is not),
 #: less the disclosures' own summaries (which name what they hold).
@@ -107,7 +115,7 @@ def in_window(page: Any, locator: Any) -> bool:
     )
 
 
-def test_the_three_steps_are_in_sight_with_the_status_in_words(
+def test_the_three_steps_in_sight_the_status_in_words_the_engineering_behind_advanced(
     server: LiveServer, converged: dict[str, Any], browser: Browser
 ) -> None:
     page = browser.page
@@ -137,10 +145,30 @@ def test_the_three_steps_are_in_sight_with_the_status_in_words(
     assert m, text
     assert abs(float(m.group(1)) - job["error_named"]["t_norm_um"]) <= 0.06
     assert abs(float(m.group(2)) - job["error_named"]["rotation_deg"]) <= 0.0006
-    assert "Patient PAT-PATH-0001 · sample “wing”" in page.locator(".step-3 .status-who").inner_text()
+    assert (
+        "Patient PAT-PATH-0001 · sample “wing”" in page.locator(".step-3 .status-who").inner_text()
+    )
     took = page.locator(".step-3 .status-time").inner_text()
     assert re.fullmatch(r"Took \d+ s of rig time\.", took), took
     assert "run ahead of the clock" in page.locator(".step-3 .rig-time-note").inner_text()
+    # The engineering is behind the Advanced disclosures: opened, in the form's own labels
+    # and units, with the job's criterion and TABLE II.
+    page.wait_for_function(
+        "() => document.querySelector('section.job')?.dataset.state === 'converged'"
+    )
+    shown = page.evaluate(SHOWN)
+    assert [w for w in ENGINEERING if w in shown] == [], shown
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
+    page.locator("section.job summary").click()
+    shown = page.evaluate(SHOWN)
+    for words in (
+        "Translation gain λt (1/s)",
+        "Control step Δt (s)",
+        "Translation tolerance (µm)",
+        "Criterion: converged means",
+        "mean ± std of |tx|, |ty|, |tz| (µm)",
+    ):
+        assert words in shown, words
     # The job's own panel names the patient and the sample, not "Servo job N".
     assert page.locator("section.job h2").inner_text() == (
         f"PAT-PATH-0001 · wing — repositioning {job['id']}"
@@ -173,25 +201,6 @@ def test_the_three_steps_are_in_sight_with_the_status_in_words(
     assert browser.errors_but_the_3d_view_off() == []
 
 
-def test_the_engineering_is_behind_advanced(
-    server: LiveServer, converged: dict[str, Any], browser: Browser
-) -> None:
-    page = browser.page
-    open_console(page, server, converged["ids"])
-    page.locator("section.job .criterion").wait_for(state="attached")
-    page.wait_for_function("() => document.querySelector('section.job')?.dataset.state === 'converged'")
-    shown = page.evaluate(SHOWN)
-    assert [w for w in ENGINEERING if w in shown] == [], shown
-    # Opened, the form's own labels and units, and the job's criterion and TABLE II.
-    page.get_by_text("Advanced: pose method, strategy, gains").click()
-    page.locator("section.job summary").click()
-    shown = page.evaluate(SHOWN)
-    for words in ("Translation gain λt (1/s)", "Control step Δt (s)", "Translation tolerance (µm)",
-                  "Criterion: converged means", "mean ± std of |tx|, |ty|, |tz| (µm)"):
-        assert words in shown, words
-    assert browser.errors_but_the_3d_view_off() == []
-
-
 def test_a_notification_is_replaced_when_its_state_changes(
     server: LiveServer, converged: dict[str, Any], browser: Browser
 ) -> None:
@@ -216,8 +225,11 @@ def test_a_notification_is_replaced_when_its_state_changes(
     assert words.count("does not answer") == 1, words
     page.unroute("**/api/v1/devices")
     page.wait_for_selector(".banner[data-state=clear]", state="attached", timeout=15_000)
-    errors = [e for e in browser.errors_but_the_3d_view_off() if "/api/v1/devices" not in e
-              and "ERR_FAILED" not in e]
+    errors = [
+        e
+        for e in browser.errors_but_the_3d_view_off()
+        if "/api/v1/devices" not in e and "ERR_FAILED" not in e
+    ]
     assert errors == []
 
 
@@ -230,8 +242,11 @@ def test_a_bounded_field_refuses_out_of_range_in_the_forms_words(
     open_console(page, server, converged["ids"])
     with server.client("viewer") as c:
         api = c.get("/openapi.json").json()["components"]["schemas"]
-    gain = next(b for b in api["RepositionRequest"]["properties"]["lambda_t"]["oneOf"]
-                if b.get("type") == "number")
+    gain = next(
+        b
+        for b in api["RepositionRequest"]["properties"]["lambda_t"]["oneOf"]
+        if b.get("type") == "number"
+    )
     jog_max = api["JogRequest"]["properties"]["translation_mm"]["prefixItems"][0]["maximum"]
     page.get_by_text("Advanced: pose method, strategy, gains").click()
     lam = page.locator("input[name=lambda_t]")
@@ -271,3 +286,114 @@ def test_a_bounded_field_refuses_out_of_range_in_the_forms_words(
     assert not any(u.endswith("/robot/jog") for u in posts)
     errors = [e for e in browser.errors_but_the_3d_view_off() if "422" not in e]
     assert errors == []
+
+
+def _rewrite(page: Any, pattern: str, change: Any, method: str = "GET") -> None:
+    """Answer the page's ``method`` requests to ``pattern`` with the server's JSON changed by
+    ``change`` (what the server-side helpers add: a reference's quality, a job's warnings, a
+    state); other requests go through as they are."""
+
+    def handle(route: Any) -> None:
+        if route.request.method != method:
+            route.continue_()
+            return
+        response = route.fetch()
+        data = response.json()
+        route.fulfill(response=response, json=change(data))
+
+    page.route(pattern, handle)
+
+
+@pytest.mark.parametrize(
+    ("state", "reason", "shown"),
+    [
+        ("settled", "back within its 95 % bound, above 5 µm", "settled"),
+        ("paused_for_service", None, "other"),
+    ],
+)
+def test_a_settled_or_unknown_end_is_shown_as_such(
+    server: LiveServer,
+    converged: dict[str, Any],
+    browser: Browser,
+    state: str,
+    reason: str | None,
+    shown: str,
+) -> None:
+    """A job state the server adds: ``settled`` in amber with its reason; one this console
+    does not know said neutrally, as the API words it, and never followed as if live."""
+    page = browser.page
+    job_id = converged["job"]["id"]
+
+    def as_state(data: Any) -> Any:
+        for job in data.get("items", [data]):
+            if job.get("id") == job_id:
+                job.update(state=state, reason=reason)
+        return data
+
+    _rewrite(page, "**/api/v1/jobs?*", as_state)
+    _rewrite(page, f"**/api/v1/jobs/{job_id}", as_state)
+    open_console(page, server, converged["ids"])
+    status = page.locator(".step-3 .big-status")
+    page.wait_for_function(
+        "s => document.querySelector('.step-3 .big-status')?.dataset.state === s", arg=shown
+    )
+    text = status.inner_text()
+    if state == "settled":
+        assert text.startswith("Settled near its reference: "), text
+        assert "95 % bound" in page.locator(".step-3 .status-reason").inner_text()
+        colour = status.evaluate("e => getComputedStyle(e).backgroundColor")
+        assert colour == "rgb(255, 241, 204)"  # amber, as a stop: not the green of converged
+    else:
+        assert text.startswith("Paused_for_service: "), text
+        assert "Back at" not in text and "moving" not in text
+    assert page.locator("section.job").get_attribute("data-state") == state
+    assert browser.errors_but_the_3d_view_off() == []
+
+
+def test_a_poor_reference_and_a_jobs_warnings_are_said(
+    server: LiveServer, converged: dict[str, Any], browser: Browser
+) -> None:
+    """The Biopsy's ``quality`` (its warning, "Take it again") after an acquisition and the
+    job's ``warnings`` at its start, as the server-side contract words them."""
+    page = browser.page
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    poor = {
+        "ok": False,
+        "surface_points": 316,
+        "coverage_ratio": 0.42,
+        "fragments": 3,
+        "warning": "the scan segmented 42 % of what this sample showed before",
+    }
+    _rewrite(
+        page, "**/api/v1/samples/*/biopsies", lambda b: {**b, "quality": {**b["quality"], **poor}}
+    )
+    near = "the robot is 0.4 mm from its X travel limit"
+    _rewrite(page, "**/api/v1/biopsies/*/reposition", lambda j: {**j, "warnings": [near]}, "POST")
+    open_console(page, server, converged["ids"])
+    page.get_by_role("button", name="Acquire reference").click()
+    box = page.locator(".action-warning [data-warning=quality]")
+    box.wait_for(timeout=60_000)
+    text = box.inner_text()
+    assert "42 % of what this sample showed before" in text and "in 3 pieces" in text, text
+    n = sum(u.endswith("/biopsies") for u in posts)
+    with page.expect_response(
+        lambda r: r.url.endswith("/biopsies") and r.request.method == "POST", timeout=60_000
+    ):
+        box.get_by_role("button", name="Take it again").click()
+    page.locator(".action-warning [data-warning=quality]").wait_for(timeout=60_000)
+    assert sum(u.endswith("/biopsies") for u in posts) == n + 1
+
+    with server.client("operator") as c:
+        place = {"translation_mm": list(NEAR_POSE[:3]), "rotation_deg": list(NEAR_POSE[3:])}
+        assert c.post("/api/v1/sim/placement", json=place).status_code == 200
+    page.locator("section.actions").get_by_role("button", name="Reposition", exact=True).click()
+    page.locator("dialog.confirm[open]").get_by_role("button", name="Reposition").click()
+    page.locator(".step-3 .status-warnings li", has_text="X travel limit").wait_for()
+    page.locator(".toast", has_text="X travel limit").wait_for()
+    page.wait_for_function(
+        "() => !['running', 'queued']"
+        ".includes(document.querySelector('section.job')?.dataset.state)",
+        timeout=60_000,
+    )
+    assert browser.errors_but_the_3d_view_off() == []

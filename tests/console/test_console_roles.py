@@ -130,6 +130,7 @@ def test_an_api_refusal_is_shown_in_words(server: LiveServer, browser: Browser) 
     page.wait_for_selector("section.actions[data-ready='1']")
     choose_reference(page, patient="PAT-REFUSED", biopsy_id=ids["biopsy"])
     assert page.get_by_role("button", name="Acquire reference").is_disabled()  # operator's
+    page.get_by_text("Advanced: pose method, strategy, gains").click()
     page.locator("input[name=control_step_s]").fill("1")  # λt Δt = 3
     page.get_by_role("button", name="Reposition", exact=True).click()
     page.locator("dialog.confirm[open]").get_by_role("button", name="Reposition").click()

@@ -152,7 +152,10 @@ def test_verdict_with_its_criterion_in_one_unit_per_quantity(
     assert "|t| ≤ 20.0 µm and |θu| ≤ 0.300°" in text and "and the last one too" in text
     assert "mean of the last 5" in text
     state_box = page.locator("section.job .state").bounding_box()
-    assert 0 <= criterion.bounding_box()["y"] - (state_box["y"] + state_box["height"]) < 40
+    # Right under the verdict, in its Advanced part (open on a job's page) under its summary.
+    summary = page.locator("section.job .job-advanced summary").bounding_box()
+    assert 0 <= summary["y"] - (state_box["y"] + state_box["height"]) < 40
+    assert 0 <= criterion.bounding_box()["y"] - (summary["y"] + summary["height"]) < 40
     # Errors in µm, poses in mm, each pose labelled an estimate.
     errors = page.locator("table.table2.errors thead").inner_text()
     poses = page.locator("table.table2.poses thead").inner_text()

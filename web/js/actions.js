@@ -186,7 +186,7 @@ export class ActionsPanel {
     if (sel.patient) parts.push(`patient ${sel.patient.external_id}`);
     if (sel.sample) parts.push(`sample “${sel.sample.label}”`);
     if (sel.reference) parts.push(`reference biopsy ${sel.reference.id}`);
-    fill(this.context, parts.length ? `For ${parts.join(" › ")}.` : "Choose a sample (step 1).");
+    fill(this.context, parts.length ? `For ${parts.join(" › ")}.` : "Choose a sample.");
     this.update();
   }
 
@@ -300,6 +300,10 @@ export class ActionsPanel {
       lines: ["The robot moves the sample step by step until it lies where the reference was " +
         "taken. The emergency stop (top right) halts it at any time."],
       pairs: [["For", this.context.textContent.replace(/^For /, "").replace(/\.$/, "")],
+        // The one pose a person sees here, its frame named: the sample's PCA frame (the
+        // simulator's placements are of the model's own frame, a fixed offset from it).
+        ["Reference pose (estimate)", `${poseWords(ref.pose.slice(0, 3), ref.pose.slice(3))}, ` +
+          "of the sample's PCA frame in the OCT frame"],
         ["Settings", changed.length ? `the API's defaults, but ${changed.map((n) =>
           `${REPOSITION_LABELS[n] ?? n} ${this.shown(n, body[n])}`).join(", ")}`
           : "the product's defaults"]],

@@ -147,6 +147,7 @@ export class JobView {
   /** Whose sample this is: the patient's LIMS id and the sample's label (the Job carries
    * their ids; the reference biopsy its sample where an older server's Job does not). */
   async readNames(job) {
+    if (!this.app.allows("lims")) return; // a viewer reads no patient records: the id stays
     try {
       const { patient, sample } = await namesOf(job, { signal: this.abort.signal });
       this.names = namesWords({ patient, sample });

@@ -31,6 +31,7 @@ export function mountConsole(container, app) {
     h("h2", {}, h("span", { class: "step-no" }, "3"), "Result and comparison"));
   const status = new StatusPanel(result, app);
   status.idle(NO_JOB);
+  status.onRemedy = () => jobView?.remedy.scrollIntoView({ block: "center", behavior: "smooth" });
 
   let jobView = null;
   const placeholder = h("section", { class: "panel job" }, h("h2", {}, "Repositioning"),
@@ -90,7 +91,7 @@ export function mountConsole(container, app) {
     // While the POST is on its way the last job's verdict is not the new job's: set aside.
     onJobStarting: (biopsyId) => {
       fill(starting.querySelector("p"), `Starting a repositioning to reference ${biopsyId}…`);
-      status.starting(`Starting a repositioning to reference ${biopsyId}…`);
+      status.starting(`Starting: the robot is about to move the sample to reference ${biopsyId}…`);
       if (jobView) jobView.root.hidden = true;
       placeholder.remove();
       jobSlot.append(starting);
@@ -103,6 +104,7 @@ export function mountConsole(container, app) {
       } else {
         jobSlot.append(placeholder);
         status.idle(NO_JOB);
+  status.onRemedy = () => jobView?.remedy.scrollIntoView({ block: "center", behavior: "smooth" });
       }
     },
   });

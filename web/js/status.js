@@ -109,8 +109,13 @@ export class StatusPanel {
     fill(this.reason, !live && job.reason && job.state !== "converged" ? sentence(job.reason) : "");
     this.renderTime(job, rows, live);
     fill(this.warnings, (job.warnings ?? []).map((w) => h("li", { class: "warn-line" }, sentence(w))));
+    const failed = ["failed", "interrupted"].includes(job.state) || (job.state === "stopped" &&
+      /emergency stop/i.test(job.reason ?? ""));
     fill(this.links, !live && job.followup_biopsy_id ? h("a", { href: `#/biopsies/${job.followup_biopsy_id}`,
-      class: "open-followup primary-link" }, "Compare the follow-up with its reference →") : null);
+      class: "open-followup primary-link" }, "Compare the follow-up with its reference →") : null,
+    // What to do about a failure is the job's remedy, below with its buttons: one click away.
+    failed && this.onRemedy ? h("button", { type: "button", class: "to-remedy",
+      onclick: () => this.onRemedy() }, "What to do ↓") : null);
   }
 
   renderTime(job, rows, live) {
