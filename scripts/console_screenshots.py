@@ -181,7 +181,7 @@ def pages(server: LiveServer, ids: dict[str, int], out: Path) -> Iterator[None]:
             shoot(page, out, "monitor", w, h)
             page.locator(".banner-clear").click()
             page.get_by_role("button", name="Clear the fault").click()  # it asks first
-            page.wait_for_selector(".banner[data-state=warn]")
+            page.wait_for_selector(".banner:not([data-state=fault])", state="attached")
             page.goto(f"{server.url}/#/biopsies/{ids['followup']}")
             page.locator("img.slice-img[data-loaded]").first.wait_for()
             shoot(page, out, "viewer", w, h)
@@ -191,9 +191,16 @@ def pages(server: LiveServer, ids: dict[str, int], out: Path) -> Iterator[None]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    ap.add_argument(
+        "--no-3d",
+        action="store_true",
+        help="serve without the viser scene (its software WebGL can starve a loaded machine's "
+        "headless page; the three steps are above it anyway)",
+    )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp, live_server(Path(tmp) / "d") as server:
+    extra = {"viser_port": None} if args.no_3d else {}
+    with tempfile.TemporaryDirectory() as tmp, live_server(Path(tmp) / "d", **extra) as server:
         ids = prepare(server)
         for _ in pages(server, ids, args.out):
             pass

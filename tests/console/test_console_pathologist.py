@@ -79,7 +79,10 @@ def reference(server: LiveServer) -> dict[str, int]:
 
 @pytest.fixture
 def converged(server: LiveServer, reference: dict[str, int]) -> dict[str, Any]:
-    """The rig's latest job a converged one (the console shows the latest job)."""
+    """The rig's latest job a converged one (the console shows the latest job), from the
+    robot's home (each job leaves the robot where it ended: their corrections add up)."""
+    with server.client("operator") as c:
+        assert c.post("/api/v1/robot/home").status_code == 200
     job = run_job(server, reference["biopsy"], NEAR_POSE, strategy="fast")
     assert job["state"] == "converged", job
     return {"ids": reference, "job": job}
@@ -97,10 +100,12 @@ def browser(request: pytest.FixtureRequest) -> Iterator[Browser]:
         print("page said:", shown, "errors:", b.errors)
 
 
-def open_console(page: Any, server: LiveServer, ids: dict[str, int]) -> None:
+def open_console(
+    page: Any, server: LiveServer, ids: dict[str, int], *, patient: str = "PAT-PATH-0001"
+) -> None:
     page.goto(server.login_url("operator"))
     page.wait_for_selector("section.actions[data-ready='1']")
-    choose_reference(page, patient="PAT-PATH-0001", biopsy_id=ids["biopsy"], sample="wing (insect)")
+    choose_reference(page, patient=patient, biopsy_id=ids["biopsy"], sample="wing (insect)")
 
 
 def in_window(page: Any, locator: Any) -> bool:
@@ -366,11 +371,17 @@ def test_a_poor_reference_and_a_jobs_warnings_are_said(
         "warning": "the scan segmented 42 % of what this sample showed before",
     }
     _rewrite(
-        page, "**/api/v1/samples/*/biopsies", lambda b: {**b, "quality": {**b["quality"], **poor}}
+        page,
+        "**/api/v1/samples/*/biopsies",
+        lambda b: {**b, "quality": {**b["quality"], **poor}},
+        "POST",
     )
     near = "the robot is 0.4 mm from its X travel limit"
     _rewrite(page, "**/api/v1/biopsies/*/reposition", lambda j: {**j, "warnings": [near]}, "POST")
-    open_console(page, server, converged["ids"])
+    # A patient of its own: the references taken again here stay out of the others' lists.
+    patient = f"PAT-POOR-{page.viewport_size['width']}"
+    ids = prepare_reference(server, external_id=patient)
+    open_console(page, server, ids, patient=patient)
     page.get_by_role("button", name="Acquire reference").click()
     box = page.locator(".action-warning [data-warning=quality]")
     box.wait_for(timeout=60_000)
@@ -396,4 +407,6 @@ def test_a_poor_reference_and_a_jobs_warnings_are_said(
         ".includes(document.querySelector('section.job')?.dataset.state)",
         timeout=60_000,
     )
-    assert browser.errors_but_the_3d_view_off() == []
+    # The 3D view is off here: the console's follow-up for it answers 409 ("no-scene").
+    off = ("/api/v1/scene/followup", "409 (Conflict)")
+    assert [e for e in browser.errors_but_the_3d_view_off() if not any(o in e for o in off)] == []

@@ -11,9 +11,11 @@ import { scenePanel } from "./scene.js";
 
 const POLL_MS = 3000;
 
-/** The job's patient and sample, filled in once read (cached per id). */
-function nameCell(job) {
+/** The job's patient and sample, filled in once read (cached per id); a viewer, who reads no
+ * patient records, sees the reference biopsy it went back to. */
+function nameCell(app, job) {
   const td = h("td", { class: "who-cell" }, "…");
+  if (!app.allows("lims")) return fill(td, `reference ${job.biopsy_id}`);
   namesOf(job).then(({ patient, sample }) => fill(td, `${patient.external_id} · ${sample.label}`))
     .catch(() => fill(td, `reference ${job.biopsy_id}`));
   return td;
@@ -62,7 +64,7 @@ export function mountMonitor(container, app) {
         const norm = (a) => Math.hypot(...a);
         return h("tr", { dataset: { state: j.state } },
           h("td", {}, h("a", { href: `#/jobs/${j.id}` }, `#${j.id}`)),
-          nameCell(j),
+          nameCell(app, j),
           h("td", {}, stateWords(j.state, j.reason)),
           h("td", {}, String(j.iteration)),
           h("td", {}, e ? micrometres(norm(e.slice(0, 3))).replace(" µm", "") : "–"),
