@@ -25,8 +25,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
-from api_testkit import NEAR_POSE, REFERENCE_POSE  # noqa: E402
-from console_testkit import LiveServer, chromium, live_server  # noqa: E402
+from kits.api_testkit import NEAR_POSE, REFERENCE_POSE  # noqa: E402
+from kits.console_testkit import LiveServer, chromium, live_server  # noqa: E402
 
 SIZES = ((1366, 768), (1920, 1080))
 

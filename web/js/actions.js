@@ -35,8 +35,8 @@ export const REPOSITION_LABELS = {
   method: "Pose method", strategy: "Strategy", lambda_0: "λ0", lambda_inf: "λ∞", dt: "Δt",
 };
 const METHOD_WORDS = { "pca+icp": "PCA + ICP refinement", pca: "PCA (the paper's method)" };
-const STRATEGY_WORDS = { fast: "Fast: coarse scans while far, verdict on full scans",
-  paper: "The paper's: its gains, a full scan every step" };
+const STRATEGY_WORDS = { fast: "Fast (coarse scans while far)",
+  paper: "The paper's (a full scan every step)" };
 
 // Fields that only the paper's strategy reads (its verdict on k iterations, its divergence).
 const PAPER_ONLY = new Set(["k_converged", "k_diverging"]);
@@ -77,7 +77,12 @@ export class ActionsPanel {
     this.captions = Object.fromEntries(REPOSITION_FIELDS.map(([name, caption]) => [name, caption]));
     const fields = REPOSITION_FIELDS.map(([name, caption, unit, attrs]) => {
       const input = h("input", { name, type: "number", ...attrs,
-        oninput: (e) => { e.target.dataset.touched = "1"; e.target.removeAttribute("aria-invalid"); } });
+        oninput: (e) => {
+          e.target.dataset.touched = "1";
+          e.target.removeAttribute("aria-invalid");
+          // A refusal of the form's values goes once they are changed: it is not about them now.
+          if (this.message.querySelector(".form-refused")) fill(this.message);
+        } });
       this.inputs[name] = input;
       // The note describes the field (aria-describedby), it is not part of its name.
       this.hints[name] = h("span", { class: "hint", id: `hint-${name}` });
