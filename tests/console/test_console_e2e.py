@@ -162,7 +162,9 @@ def test_operator_repositions_and_stops_in_the_browser(
     screenshot(page, shots, "console_converged.png")
 
     # The follow-up beside its reference: one slider moves both.
-    page.get_by_role("link", name="compare the follow-up with its reference").click()
+    page.locator(".step-3").get_by_role(
+        "link", name="Compare the follow-up with its reference"
+    ).click()
     ref = page.locator("img.slice-img[data-role=reference]")
     fu = page.locator("img.slice-img[data-role=follow-up]")
     for img in (ref, fu):
