@@ -11,7 +11,8 @@ point 2), in order:
    liquid surface) its A-scans are detected again beneath it and the depths corrected for its
    refraction; under it (a glass dish's bottom, above the platform's predicted plane) it
    becomes the platform the segmentation removes;
-4. the motion during the scan (``motion``): corrected per B-scan, or a rescan asked for.
+4. the motion during the scan (``motion``): read, a rescan asked for a knock; ``pca+icp``
+   corrects it per B-scan against the registered reference (``motion_fit``).
 
 What was found goes into an ``ArtefactReport``. A clean volume pays for the lines' subsample
 (~0.3 ms on a full volume), the interface's pre-check and the motion's profile (~0.5 ms).
@@ -116,9 +117,13 @@ def defend(
         surface = _without(surface, fold)
         mirror_share = float(fold.mean())
     surface, found, floor = _interfaces(surface, volume_data, settings, lines, db_count, hint)
-    seen, off = motion.measure(surface)
-    if off is not None:
-        surface = motion.corrected(surface, off)
+    # The motion is only read here (a rescan for a knock, ``pca``'s report): the surface's
+    # own reading confounds the sample's shape with motion where the sample fills the
+    # B-scans; ``pca+icp`` reads it again against the reference and takes it off there
+    # (``motion_fit``).
+    seen, _ = motion.measure(surface)
+    if seen is not None:
+        seen = dataclasses.replace(seen, corrected=False)
     report = ArtefactReport(
         lines=tuple((ln.depth_mm, ln.db) for ln in lines),
         masked_um=k0 * dz_um,

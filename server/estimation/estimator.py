@@ -23,6 +23,7 @@ from server.estimation.artefacts import ArtefactReport
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
 from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
+from server.estimation.motion_fit import corrected, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.quality import (
@@ -251,15 +252,15 @@ class PoseEstimator:
         seg, self._threshold, report = segment_volume(
             volume, self.params, platform_plane_hint, timings, self._threshold
         )
-        out = self.estimate_points(
+        return self.estimate_points(
             seg.points_mm,
             icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
             previous_T_oct_sample=previous_T_oct_sample,
             timings=timings,
             t_start=t0,
+            artefacts=report,
         )
-        return out if report is None else dataclasses.replace(out, artefacts=report)
 
     def estimate_points(
         self,
@@ -270,9 +271,12 @@ class PoseEstimator:
         previous_T_oct_sample: npt.ArrayLike | None = None,
         timings: dict[str, float] | None = None,
         t_start: float | None = None,
+        artefacts: ArtefactReport | None = None,
     ) -> PoseEstimate:
         """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages);
-        ``icp_points_mm``: the cloud with its detail for ICP (default: the same)."""
+        ``icp_points_mm``: the cloud with its detail for ICP (default: the same);
+        ``artefacts``: the volume's defences' report (its motion read again here against
+        the reference, and taken off, for ``pca+icp``)."""
         t0 = time.perf_counter() if t_start is None else t_start
         timings = {} if timings is None else timings
         t1 = time.perf_counter()
@@ -283,12 +287,19 @@ class PoseEstimator:
         if len(P) < 4:
             T_none, quality = _no_pose(P, touches_fov_border=touches_fov_border)
             timings.update(pca=0.0, total=time.perf_counter() - t0)
-            return PoseEstimate(T_none, quality, P, self.method, timings)
+            return PoseEstimate(T_none, quality, P, self.method, timings, artefacts=artefacts)
 
         frame = self._pca(P, prev)
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
+        if res is not None and artefacts is not None and self._grid is not None:
+            assert self.reference is not None
+            fix = corrected(
+                self.reference, cloud, T_oct_sample=T, res=res, dy_mm=self._grid[1] / 1000.0
+            )
+            cloud, T, res = fix.points_mm, fix.T_oct_sample, fix.res
+            artefacts = reported(artefacts, fix.motion)
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
@@ -325,6 +336,7 @@ class PoseEstimator:
             T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
             hypotheses=choice,
             free=free,
+            artefacts=artefacts,
         )
         if out.quality.matched:  # an unmatched one carries nothing over to the next
             self._last, self._last_grid = out, self._grid

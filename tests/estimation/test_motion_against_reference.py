@@ -1,0 +1,63 @@
+"""In-scan motion read against the registered reference (issue 21, point 2;
+``server/estimation/motion_fit.py``): where the sample fills the B-scans and the hexapod has
+tilted the platform, the surface's own B-scan consistency took the branch's shape for motion
+and its correction put the estimate 0.1-0.24° off (full scans and windows on opposite sides:
+the fast verdict never earned, the artefacts set's test 12 failed at 0.22°)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.devices.presets import PRESETS, grid_window
+from server.devices.sim.rig import SimulatedRig
+from server.estimation.estimator import PoseEstimator, make_reference
+from server.estimation.segmentation import SegmentationParams
+from server.geometry.transforms import pose_error
+from server.servo.loop import platform_plane_hint
+
+POSE = [4.5, 4.0, 0.9, -3.0, 4.0, 25.0]
+
+
+@pytest.fixture(scope="module")
+def tilted() -> tuple[SimulatedRig, PoseEstimator, np.ndarray]:
+    """The branch's reference with the hexapod at home; then the hexapod turned by 12° and
+    8° (its platform tilted under the sample) and the sample put back at its reference pose
+    on it, vibrating as the artefacts set's test 12 does (0.8 µm rms at 25 Hz)."""
+    rig = SimulatedRig(preset="full", sample="branch", seed=3, realism="rig")
+    rig.place_sample_at_pose(POSE)
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference = make_reference(
+        rig.scanner.acquire(), params=SegmentationParams(), platform_plane_hint=hint
+    )
+    T_ref_true = rig.true_T_oct_sample()
+    rig.hexapod.move_relative(translation_mm=[0.0, 0.0, 0.0], rotation_deg=[12.0, -8.0, 0.0])
+    rig.place_sample(T_oct_sample=T_ref_true)
+    rig.set_artefacts({"motion": {"vibration_um": 0.8, "vibration_hz": 25.0}})
+    estimator = PoseEstimator(method="pca+icp", params=SegmentationParams(), reference=reference)
+    return rig, estimator, reference.T_oct_sample
+
+
+def _rotation_off_deg(
+    rig: SimulatedRig, estimator: PoseEstimator, T_ref: np.ndarray, pattern
+) -> float:
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    est = estimator.estimate(rig.scanner.acquire_pattern(pattern), platform_plane_hint=hint)
+    assert est.quality.matched, est.quality
+    return float(np.linalg.norm(pose_error(est.T_oct_sample, T_ref)[3:]))
+
+
+def test_a_still_sample_on_a_tilted_platform_reads_its_reference_pose(tilted) -> None:
+    """Full scans and windows of the still branch all read its reference pose within 0.03°
+    (the motion corrected against the reference: 0.002-0.011° measured at the full preset;
+    the surface's own correction: 0.09-0.13° on full scans, 0.10-0.24° on windows)."""
+    rig, estimator, T_ref = tilted
+    preset = PRESETS["full"]
+    full = [_rotation_off_deg(rig, estimator, T_ref, preset) for _ in range(2)]
+    # The window the fast strategy takes: the sample's box and 0.4 mm around it.
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    P = estimator.estimate(rig.scanner.acquire_pattern(preset), platform_plane_hint=hint).points_mm
+    lo, hi = P[:, :2].min(axis=0) - 0.4, P[:, :2].max(axis=0) + 0.4
+    window = grid_window(preset, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
+    windows = [_rotation_off_deg(rig, estimator, T_ref, window) for _ in range(2)]
+    assert max(full + windows) < 0.03, (full, windows)
