@@ -1,9 +1,9 @@
 """Prometheus metrics of one server (one rig): servo iteration period (compute and rig time),
-stage timings, current error, estimate noise (the innovation of each estimate against its
-prediction, rejected estimates, ICP's residual), convergence time and iterations, faults
-(the hexapod's, the devices' connection, failed store writes), and the rig's job counts by
-state (read from the store at each scrape, so they survive a restart; on a database several
-rigs share, only this rig's jobs).
+stage timings, current error (its norms; each degree of freedom while a job runs), estimate
+noise (the innovation of each estimate against its prediction, rejected estimates, ICP's
+residual), convergence time and iterations, faults (the hexapod's, the devices' connection,
+failed store writes), and the rig's job counts by state (read from the store at each scrape,
+so they survive a restart; on a database several rigs share, only this rig's jobs).
 
 Every sample carries a ``rig`` label (``Settings``/the rig file's id, ``sim`` by default), so
 that one Prometheus scraping a lab's servers, and ``deploy/grafana/octservo.json``, tell
@@ -40,6 +40,9 @@ _ITERATION_BUCKETS = (5, 10, 20, 30, 50, 75, 100, 150, 200, 300, 500)
 _INNOVATION_MM_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0)
 _INNOVATION_DEG_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0)
 _COMPONENTS = ("t_x_mm", "t_y_mm", "t_z_mm", "theta_u_x_deg", "theta_u_y_deg", "theta_u_z_deg")
+#: The ``dof`` labels of the per-DoF error: translations (in µm), then θu's components (in °).
+DOFS_T = ("tx", "ty", "tz")
+DOFS_R = ("rx", "ry", "rz")
 
 
 class _JobStates(Collector):
@@ -123,6 +126,22 @@ class Metrics:
         self.error_r = Gauge(
             "octservo_servo_rotation_error_deg", "Norm of the rotation error |θu|", registry=r
         )
+        # In display units, one unit per family: a repositioning ends a few µm off, which
+        # reads 0.004 in mm; a series only while a job runs (no stale error between jobs).
+        self.dof_error_um = Gauge(
+            "octservo_servo_dof_error_um",
+            "Current translation error per degree of freedom, reference - current, while a "
+            "job runs",
+            ["dof"],
+            registry=r,
+        )
+        self.dof_error_deg = Gauge(
+            "octservo_servo_dof_error_deg",
+            "Current rotation error (θu) per degree of freedom, reference - current, while a "
+            "job runs",
+            ["dof"],
+            registry=r,
+        )
         for c in _COMPONENTS:
             self.error.labels(component=c).set(math.nan)
         self.error_t.set(math.nan)
@@ -139,6 +158,11 @@ class Metrics:
         self.jobs_ended = Counter(
             "octservo_jobs_ended", "Servo jobs that ended in this process", ["state"], registry=r
         )
+        # Each end state at 0 from the start: a series whose first sample is already 1 has
+        # no increase for Prometheus, so the first job of a state would never show.
+        for state in JobState:
+            if state.terminal:
+                self.jobs_ended.labels(state=state.value)
         self.convergence_rig = Histogram(
             "octservo_job_convergence_rig_seconds",
             "Rig time a converged job took (acquisitions, moves, settling)",
@@ -192,6 +216,8 @@ class Metrics:
 
     def job_ended(self, state: str) -> None:
         self.job_running.set(0)
+        self.dof_error_um.clear()
+        self.dof_error_deg.clear()
         self.jobs_ended.labels(state=state).inc()
         if state == "converged" and self._started_at is not None:
             self.convergence_wall.observe(time.monotonic() - self._started_at)
@@ -228,6 +254,10 @@ class Metrics:
         e = np.asarray(record.error, dtype=np.float64)
         for c, v in zip(_COMPONENTS, e, strict=True):
             self.error.labels(component=c).set(float(v))
+        for dof, v in zip(DOFS_T, e[:3], strict=True):
+            self.dof_error_um.labels(dof=dof).set(float(v) * 1000.0)
+        for dof, v in zip(DOFS_R, e[3:], strict=True):
+            self.dof_error_deg.labels(dof=dof).set(float(v))
         self.error_t.set(float(np.linalg.norm(e[:3])))
         self.error_r.set(float(np.linalg.norm(e[3:])))
 
