@@ -36,12 +36,15 @@ def test_the_dashboard_uses_only_exported_metrics(tmp_path: Path) -> None:
         metrics.watch(hexapod=device, scanner=device, writer=writer)
         metrics.jobs_ended.labels(state="converged")
         metrics.stage.labels(stage="acquire")
+        # A job running: the per-DoF error exists only then.
+        metrics.dof_error_um.labels(dof="tx").set(1.0)
+        metrics.dof_error_deg.labels(dof="rx").set(0.1)
         text = metrics.render().decode()
     exported = {line.split("{")[0].split()[0] for line in text.splitlines() if line[:1] != "#"}
     assert exported, text
     assert all('rig="rig-7"' in line for line in text.splitlines() if line[:1] not in "#")
     dash = json.loads((DEPLOY / "grafana" / "octservo.json").read_text())
-    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
+    exprs = [t["expr"] for p in dash["panels"] for t in p.get("targets", [])]  # a row has none
     used = set(re.findall(r"octservo_[a-z_]+", " ".join(exprs)))
     histograms = {n.removesuffix("_bucket") for n in exported if n.endswith("_bucket")}
     missing = [n for n in used if n not in exported and n not in histograms]
