@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs octservo into ./.venv on a fresh Debian machine (12 "bookworm", Python 3.11).
 #   scripts/install.sh          the console and its CLI
-#   scripts/install.sh --test   the same plus the test tools (and Debian's chromium and
-#                               postgresql: the store tests run on PostgreSQL too)
+#   scripts/install.sh --test   the same plus the test tools (and Debian's chromium,
+#                               postgresql: the store tests run on PostgreSQL too, and
+#                               prometheus: the dashboard's queries are run through it)
 # Native libraries: the Open3D wheel links libGL, libEGL, libX11, libudev, libusb-1.0, libidn2
 # and libgomp; a fresh Debian lacks at least libusb-1.0-0 (then `import open3d` fails).
 set -euo pipefail
@@ -15,6 +16,9 @@ if [[ "${1:-}" == "--test" ]]; then
   apt_packages+=(chromium)  # the console's end-to-end tests drive Debian's headless Chromium
   # The store tests start a throwaway PostgreSQL server of their own (initdb, pg_ctl).
   apt_packages+=(postgresql)
+  # tests/monitoring/test_prometheus.py runs every dashboard query through Debian's Prometheus
+  # (its own, on a free port: the service the package may start is not used).
+  apt_packages+=(prometheus)
 fi
 python_bin="${PYTHON:-python3}"
 if ! "$python_bin" -c 'import ensurepip, venv' >/dev/null 2>&1; then
