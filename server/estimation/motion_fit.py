@@ -41,9 +41,11 @@ __all__ = [
 
 #: The offsets' smooth part over the B-scans a registration cannot tell from a tilt.
 DEGREE = 1
-#: Corrected from this rms up (µm): a still sample reads 0.4 µm (the speckle and the
-#: default 0.3 µm of vibration in both the scan and the reference).
-MIN_RMS_UM = 0.5
+#: Corrected from this rms up (µm): a still sample reads 0.3-0.8 µm (the speckle off the
+#: reference's A-scans, the default 0.3 µm of vibration in the scan and in the reference),
+#: and a correction from there took out some of the ant's roll with it (0.063-0.088° rms
+#: over 12 placements against 0.061° uncorrected).
+MIN_RMS_UM = 1.0
 #: … and up to this (µm): beyond it (and short of a rescan) what the residuals show per
 #: B-scan is not a rigid motion of the view the correction could undo (the ant under a
 #: liquid, 1 µm of vibration: 3.7-5.3 µm rms, 13-23 µm jumps read on its windows, and
