@@ -73,14 +73,17 @@ def test_reposition_converges_and_stores_the_follow_up(flow: dict) -> None:
     final = events[-1]["data"]
     assert final["followup_biopsy_id"] is not None
 
+    # An empty body runs the console's defaults: the fast strategy at 5 µm / 0.05°.
+    r = api.get(f"/api/v1/jobs/{job['id']}", role="viewer")
+    done = r.json()
+    assert done["params"]["strategy"] == "fast"
+    assert (done["params"]["tol_t_mm"], done["params"]["tol_r_deg"]) == (0.005, 0.05)
     # The first iteration saw the placement's error; the last is within tolerance.
     e0, e_last = np.array(iterations[0]["error"]), np.array(iterations[-1]["error"])
     assert np.linalg.norm(e0[:3]) > 0.1
-    assert np.linalg.norm(e_last[:3]) < 0.002
-    assert np.linalg.norm(e_last[3:]) < 0.02
+    assert np.linalg.norm(e_last[:3]) < 0.005
+    assert np.linalg.norm(e_last[3:]) < 0.05
 
-    r = api.get(f"/api/v1/jobs/{job['id']}", role="viewer")
-    done = r.json()
     assert done["state"] == "converged"
     assert done["iteration"] == len(iterations)
     assert done["followup_biopsy_id"] == final["followup_biopsy_id"]

@@ -1,5 +1,5 @@
 """The fast strategy through the API: asked for, stored with the job, its patterns in the
-trace, its verdict in words; the paper's stays the API's default."""
+trace, its verdict in words; the API's default (the console's), the paper's a choice away."""
 
 from __future__ import annotations
 
@@ -37,8 +37,23 @@ def test_a_fast_repositioning_converges_on_the_references_pattern(tmp_path: Path
         assert patterns[-2].startswith("half@")  # a window of the half grid: "half@i0,j0"
 
 
-def test_the_api_default_stays_the_papers(tmp_path: Path) -> None:
+def test_the_api_default_is_the_consoles(tmp_path: Path) -> None:
+    """One set of defaults (issue 26): the document's defaults, which the console fills its
+    form from, are the fast strategy's, and an empty body runs them."""
     with running(make_settings(tmp_path / "d")) as api:
         schema = api.get("/openapi.json", role=None).json()
-        body = schema["components"]["schemas"]["RepositionRequest"]["properties"]["strategy"]
-        assert body["default"] == "paper" and set(body["enum"]) == {"paper", "fast"}
+        props = schema["components"]["schemas"]["RepositionRequest"]["properties"]
+        assert props["strategy"]["default"] == "fast"
+        assert set(props["strategy"]["enum"]) == {"paper", "fast"}
+        fast = (
+            props["tol_t_mm"]["x-default-by-strategy"]["fast"]["pca+icp"],
+            props["tol_r_deg"]["x-default-by-strategy"]["fast"]["pca+icp"],
+        )
+        assert fast == (0.005, 0.05)
+        ids = register_and_acquire(api)
+        r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims")
+        assert r.status_code == 202, r.text
+        params = r.json()["params"]
+        assert params["strategy"] == "fast" and params["method"] == "pca+icp"
+        assert (params["tol_t_mm"], params["tol_r_deg"]) == fast
+        follow_events(api, r.json()["id"])

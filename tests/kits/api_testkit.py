@@ -1,10 +1,11 @@
 """Helpers of the API tests: an app on a quarter-preset simulated rig over a real SQLite file,
 a token per role, the LIMS steps, and a Server-Sent Events reader.
 
-The rig is at ``ideal`` realism, not ``serve``'s default ``rig``: these tests drive the paper's
-strategy at its default tolerances (0.02°), tuned on the ideal scanner, at the quarter grid,
-where at ``rig`` its loop stalls above them (0.07° measured). A test of the product's default
-passes ``realism="rig"`` (test_serve_defaults.py)."""
+The rig is at ``ideal`` realism, not ``serve``'s default ``rig``: these tests were tuned on the
+ideal scanner at the quarter grid, where at ``rig`` the paper's strategy stalls above its
+0.02° (0.07° measured). An empty repositioning body runs the API's default, the fast strategy
+(5 µm / 0.05°); a test of the paper's asks for ``strategy: "paper"``. A test of the product's
+default passes ``realism="rig"`` (test_serve_defaults.py)."""
 
 from __future__ import annotations
 

@@ -93,7 +93,9 @@ def _tolerance_words(what: str, which: int) -> str:
 
 
 class RepositionRequest(Request):
-    """Parameters of a repositioning; the defaults are the paper's (TABLE II)."""
+    """Parameters of a repositioning. An empty body runs what the console runs: the fast
+    strategy at its tolerances (5 µm / 0.05° for pca+icp), the paper's gains (TABLE II) for
+    the steps the fast strategy leaves to them; ``strategy: "paper"`` is the paper's run."""
 
     method: Method = "pca+icp"
     lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
@@ -137,13 +139,13 @@ class RepositionRequest(Request):
         "POST /samples/{sample_id}/biopsies, role 'follow-up')",
     )
     strategy: Literal["paper", "fast"] = Field(
-        default="paper",
+        default="fast",
         description="paper: the paper's law and gains, a scan of the reference's grid every "
         "iteration, the verdict on the mean of the last k_converged norms; fast: coarse scans "
         "while far, dead-beat steps while the estimate is trusted, the verdict from two "
         "consecutive scans on the reference's grid (pca+icp's default tolerance 5 µm / 0.05°; "
         "the gains serve only while the estimate is not trusted): several times less rig "
-        "time. The console asks for fast",
+        "time. The default, and what the console asks for",
     )
 
     @model_validator(mode="after")
