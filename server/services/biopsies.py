@@ -15,8 +15,10 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from server.core.jsonable import to_jsonable
 from server.devices.interfaces import DeviceError
 from server.estimation.estimator import Method
 from server.estimation.segmentation import SegmentationParams
@@ -25,6 +27,7 @@ from server.services.context import Context
 from server.services.errors import Conflict, DeviceFailure, Unprocessable
 from server.services.job_records import device_settings
 from server.services.lookups import load_biopsy, load_sample, sample_segmentation
+from server.services.reference_check import ReferenceCheck, check_reference, fragments
 from server.services.robot import limit_warning
 from server.services.space import require_acquisition_space
 from server.servo.observe import observe
@@ -36,7 +39,7 @@ from server.servo.session import (
 )
 from server.store import repository as repo
 from server.store.clouds import PointCloud
-from server.store.models import Biopsy, BiopsyRole
+from server.store.models import Biopsy, BiopsyRole, Sample
 
 #: Fewest segmented points a reference must have: four times the loop's floor, so that its
 #: "fewer than 25 % of the reference's points" rule has room.
@@ -50,6 +53,23 @@ class Acquired:
     workspace_warning: str | None
     """For a reference taken with an axis near its travel limit: how little room a
     repositioning to it has, in words (``limit_warning``)."""
+
+    @property
+    def reference_check(self) -> ReferenceCheck | None:
+        """A reference's surface against the sample's previous reference (None: a
+        follow-up, or a biopsy stored before the check)."""
+        return stored_reference_check(self.biopsy)
+
+
+#: The key of a reference's check in its stored quality figures (computed once, at
+#: acquisition: ``reference_check``).
+REFERENCE_CHECK_KEY = "reference_check"
+
+
+def stored_reference_check(biopsy: Biopsy) -> ReferenceCheck | None:
+    """The check stored with a reference at acquisition (None: a follow-up, or older)."""
+    stored = (biopsy.quality or {}).get(REFERENCE_CHECK_KEY)
+    return None if not isinstance(stored, dict) else ReferenceCheck(**stored)
 
 
 def acquire_biopsy(
@@ -85,6 +105,10 @@ def acquire_biopsy(
     if why is not None:
         raise Conflict(why, kind="sample-not-in-view")
     rig = ctx.rig
+    quality = to_jsonable(acq.estimate.quality)
+    if reference is None:
+        check = _check_reference(ctx, session, sample, acq)
+        quality[REFERENCE_CHECK_KEY] = dataclasses.asdict(check)
     biopsy = repo.create_biopsy(
         session,
         sample=sample,
@@ -93,7 +117,7 @@ def acquire_biopsy(
         cloud_points=acq.estimate.points_mm,
         T_oct_sample=acq.estimate.T_oct_sample,
         robot_q=acq.robot_q,
-        quality=acq.estimate.quality,
+        quality=quality,
         device_settings=device_settings(
             rig, method=acq.estimate.method, segmentation_params=params.to_dict()
         ),
@@ -108,6 +132,48 @@ def acquire_biopsy(
     # A reference near a limit leaves little room to reposition to it: say so, with the room.
     warning = limit_warning(acq.robot_q, rig.hexapod.limits) if reference is None else None
     return Acquired(biopsy=biopsy, workspace_warning=warning)
+
+
+def _check_reference(
+    ctx: Context, session: Session, sample: Sample, acq: ReferenceAcquisition
+) -> ReferenceCheck:
+    """A new reference's surface against the sample's latest reference not warned of (else
+    its latest; any rig): its point
+    count and its pieces seen from above (the previous one's as stored with it, else counted
+    from its stored cloud on this scan's grid)."""
+    volume = acq.volume
+
+    def pieces(points_mm: np.ndarray) -> int:  # on this scan's grid
+        shape_xy = (volume.shape[0], volume.shape[1])
+        return fragments(
+            points_mm,
+            shape_xy=shape_xy,
+            voxel_size_um=volume.voxel_size_um,
+            origin_mm=volume.origin_mm,
+        )
+
+    rows = session.scalars(
+        select(Biopsy)
+        .where(Biopsy.sample_id == sample.id, Biopsy.role == BiopsyRole.REFERENCE)
+        .order_by(Biopsy.acquired_at.desc(), Biopsy.id.desc())
+    ).all()
+    checks = [stored_reference_check(row) for row in rows]
+    # The latest reference not itself warned of (a second dim one is no baseline), else the
+    # latest.
+    kept = [i for i, c in enumerate(checks) if c is None or c.ok] or [0]
+    previous = rows[kept[0]] if rows else None
+    before = checks[kept[0]] if rows else None
+    previous_fragments = None if before is None else before.fragments
+    if previous is not None and previous_fragments is None:
+        cloud = repo.open_biopsy_cloud(previous, ctx.data_dir)
+        previous_fragments = pieces(cloud.points_mm)
+    return check_reference(
+        surface_points=len(acq.estimate.points_mm),
+        fragments_now=pieces(acq.estimate.points_mm),
+        previous_id=None if previous is None else previous.id,
+        previous_points=None if previous is None else previous.n_points,
+        previous_fragments=previous_fragments,
+    )
 
 
 def _scan(

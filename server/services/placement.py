@@ -1,5 +1,6 @@
 """The simulator's controls: a person puts the sample back (at a pose, or at a random one,
-changed or not), and the sample meshes users upload for it. Real devices have no simulator
+changed or not), the scanner switched off and on again (a new session), and the sample meshes
+users upload for it. Real devices have no simulator
 (NotFound ``no-simulator``)."""
 
 from __future__ import annotations
@@ -128,6 +129,43 @@ def place_sample(
         session_noise_floor_db=None if session is None else session.noise_floor_db,
         artefacts=sim.artefacts.as_given(),
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class NewSession:
+    """The simulated scanner's new session: what it shows (rig realism; None at ideal)."""
+
+    brightness_db: float | None
+    """Signal brightness, dB from nominal."""
+    noise_floor_db: float | None
+    """Noise floor, dB from nominal."""
+
+
+def new_session(ctx: Context, *, actor: str, seed: int | None = None) -> NewSession:
+    """The scanner switched off and on again, the sample where it lies (as a placement's
+    ``new_session`` does, without moving it): at ``rig`` realism its brightness and noise
+    floor drawn again (``seed``; default the rig's next session). RigBusyError while the rig
+    is busy. Audited."""
+    sim = simulator(ctx.rig)
+    ctx.rig.try_claim("a new scanner session")
+    try:
+        sim.new_session(seed=seed)
+    finally:
+        ctx.rig.release()
+    levels = sim.scanner.session
+    out = NewSession(
+        brightness_db=None if levels is None else levels.brightness_db,
+        noise_floor_db=None if levels is None else levels.noise_floor_db,
+    )
+    with ctx.db.session() as s:
+        repo.audit(
+            s,
+            actor=actor,
+            action="sim.new_session",
+            target="rig/0",
+            detail={"seed": seed},
+        )
+    return out
 
 
 def _put(

@@ -57,6 +57,7 @@ REQUIRED: dict[tuple[str, str], str | None] = {
     ("POST", "/api/v1/robot/go-to-biopsy/{biopsy_id}"): "operator",
     ("PATCH", "/api/v1/samples/{sample_id}"): "lims",
     ("POST", "/api/v1/sim/placement"): "operator",
+    ("POST", "/api/v1/sim/new-session"): "operator",
     ("POST", "/api/v1/sim/meshes"): "operator",
     ("GET", "/api/v1/sim/meshes"): "viewer",
     ("GET", "/api/v1/sim/meshes/{name}"): "viewer",

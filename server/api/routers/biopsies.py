@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import AsyncIterator, Generator
 from typing import Annotated, Any, Literal
 
@@ -28,7 +29,12 @@ from server.api.problems import FieldError, ProblemError, openapi_problem_respon
 from server.api.segmentation_schema import SegmentationParamsIn
 from server.geometry.transforms import T_to_pose
 from server.services import biopsies, downloads
-from server.services.biopsies import compare_rows, followup_rows
+from server.services.biopsies import (
+    REFERENCE_CHECK_KEY,
+    compare_rows,
+    followup_rows,
+    stored_reference_check,
+)
 from server.services.comparison import colour_scale_mm, distance_colors
 from server.services.file_names import attachment, biopsy_file_name, biopsy_stem
 from server.services.lookups import load_biopsy, load_sample, sample_segmentation
@@ -52,12 +58,18 @@ def quality_out(stored: dict[str, Any]) -> schemas.BiopsyQuality:
     """A biopsy's stored quality figures; their ``n_points`` (the PCA's) is named for what it
     counts, so that the biopsy's ``n_points`` is its only point count."""
     figures = dict(stored)
+    figures.pop(REFERENCE_CHECK_KEY, None)  # the biopsy's reference_quality
     return schemas.BiopsyQuality(n_pca_points=figures.pop("n_points", None), **figures)
 
 
 #: Device settings kept out of a biopsy's answer (GET …/segmentation gives them): pipeline
 #: tuning an integrator neither sets nor needs to read.
 ADVANCED_SETTINGS = frozenset({"segmentation_params"})
+
+
+def _reference_quality(b: Biopsy) -> schemas.ReferenceQuality | None:
+    check = stored_reference_check(b)
+    return None if check is None else schemas.ReferenceQuality(**dataclasses.asdict(check))
 
 
 def biopsy_out(b: Biopsy) -> schemas.Biopsy:
@@ -74,6 +86,7 @@ def biopsy_out(b: Biopsy) -> schemas.Biopsy:
         pose_method=(b.device_settings or {}).get("method"),
         n_points=b.n_points,
         quality=quality_out(b.quality or {}),
+        reference_quality=_reference_quality(b),
         device_settings={
             k: v for k, v in (b.device_settings or {}).items() if k not in ADVANCED_SETTINGS
         },

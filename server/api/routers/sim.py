@@ -1,11 +1,11 @@
-"""Simulator controls: put the sample back at a pose, upload sample meshes (404 on real
-devices)."""
+"""Simulator controls: put the sample back at a pose, start a new scanner session, upload
+sample meshes (404 on real devices)."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, Path, Response, UploadFile, status
+from fastapi import APIRouter, Body, File, Form, Path, Response, UploadFile, status
 
 from server.api import schemas
 from server.api.auth import Operator, Viewer
@@ -69,6 +69,28 @@ def place_sample(body: schemas.PlacementRequest, ctx: Ctx, user: Operator) -> sc
         session_brightness_db=placed.session_brightness_db,
         session_noise_floor_db=placed.session_noise_floor_db,
         artefacts=placed.artefacts,
+    )
+
+
+@router.post(
+    "/new-session", response_model=schemas.SimSession, responses=openapi_problem_responses(409)
+)
+def new_session(
+    ctx: Ctx,
+    user: Operator,
+    # Optional, and never null in the document (generators send nothing for "no body").
+    body: Annotated[schemas.NewSessionRequest, Body(default_factory=schemas.NewSessionRequest)],
+) -> schemas.SimSession:
+    """The simulated scanner switched off and on again, the sample left where it lies (a
+    placement does this too unless its ``new_session`` is false): another day, as between a
+    reference and its follow-up. At rig realism the session's brightness and noise floor are
+    drawn again (each within ±6 dB), with its noise, drift and vibration; the optics, the
+    sample's speckle, the robot and the calibration stay. Answers with the new session's
+    levels. 409 while the rig is busy. Role: operator."""
+    started = placement.new_session(ctx, actor=user.actor, seed=body.seed)
+    return schemas.SimSession(
+        session_brightness_db=started.brightness_db,
+        session_noise_floor_db=started.noise_floor_db,
     )
 
 

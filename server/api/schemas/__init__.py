@@ -27,6 +27,7 @@ from server.api.schemas.biopsies import (
     BiopsyQuality,
     Comparison,
     DistanceStats,
+    ReferenceQuality,
 )
 from server.api.schemas.jobs import (
     MIN_CONTROL_STEP_S,
@@ -48,11 +49,13 @@ from server.api.schemas.rig import (
     DeviceStatus,
     JogRequest,
     Mesh,
+    NewSessionRequest,
     Placement,
     PlacementRequest,
     RobotPose,
     RobotStop,
     ScanGrid,
+    SimSession,
 )
 from server.api.schemas.text import Label, Name, Notes, label, refuse_invisible
 from server.api.schemas.tokens import AuditEvent, Token, TokenCreate, TokenCreated
@@ -82,6 +85,7 @@ __all__ = [
     "Matrix4",
     "Mesh",
     "Name",
+    "NewSessionRequest",
     "Notes",
     "Page",
     "Patient",
@@ -89,6 +93,7 @@ __all__ = [
     "Placement",
     "PlacementRequest",
     "Real",
+    "ReferenceQuality",
     "Remedy",
     "RepositionRequest",
     "Request",
@@ -99,6 +104,7 @@ __all__ = [
     "SampleCreate",
     "SampleUpdate",
     "ScanGrid",
+    "SimSession",
     "Token",
     "TokenCreate",
     "TokenCreated",

@@ -102,6 +102,28 @@ class BiopsyQuality(Response):
     )
 
 
+class ReferenceQuality(Response):
+    """A reference's surface against the sample's previous reference, checked once when it
+    was acquired: far fewer points, or its surface in more pieces, than before is a warning
+    (a dimmer session, the sample partly out of view) with a re-take offered."""
+
+    ok: bool = Field(description="no warning (always true for the sample's first reference)")
+    surface_points: int = Field(description="points in its surface cloud (n_points)")
+    coverage_ratio: float | None = Field(
+        description="surface_points over the previous reference's (under 0.7 is warned of); "
+        "None for the sample's first reference"
+    )
+    fragments: int = Field(
+        description="connected pieces of its surface seen from above (8-connected A-scans "
+        "of the en-face mask, at least 4 each); 2 more than the previous reference's is "
+        "warned of"
+    )
+    previous_biopsy_id: int | None = Field(
+        description="the reference it was compared with (None: the sample's first)"
+    )
+    warning: str | None = Field(description="in words, with what to do; None when ok")
+
+
 class Biopsy(Response):
     id: int
     sample_id: int
@@ -130,6 +152,11 @@ class Biopsy(Response):
     device_settings: dict[str, Any] = Field(
         description="the scan's settings (FOV, voxel size, preset, drivers, the pose "
         "method); its segmentation parameters at GET /biopsies/{id}/segmentation"
+    )
+    reference_quality: ReferenceQuality | None = Field(
+        default=None,
+        description="a reference's surface against the sample's previous reference, checked "
+        "at acquisition (None: a follow-up, or a reference stored before the check)",
     )
     volume_sha256: str
     cloud_sha256: str

@@ -214,6 +214,28 @@ class Placement(Response):
     )
 
 
+class NewSessionRequest(Request):
+    """A new session of the simulated scanner (optional body: no body draws the rig's next)."""
+
+    seed: Annotated[Whole, Field(ge=0, le=2**32 - 1)] | None = Field(
+        default=None,
+        description="the session's draws (its brightness, noise floor, noise, drift); "
+        "default: the rig's next session (a seeded rig replays its sessions)",
+    )
+
+
+class SimSession(Response):
+    """The simulated scanner's session now: what its volumes show of the day's levels."""
+
+    session_brightness_db: float | None = Field(
+        description="the session's brightness, dB from nominal (rig realism; None at ideal, "
+        "whose scanner has no session levels)"
+    )
+    session_noise_floor_db: float | None = Field(
+        description="the session's noise floor, dB from nominal (rig realism; None at ideal)"
+    )
+
+
 class Mesh(Response):
     name: str
     kind: str
