@@ -48,8 +48,9 @@ TARGET_PERIOD_CHANGE_PCT = 5.0
 TARGET_PEAK_RSS_MB = 2048.0
 #: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
 OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
-#: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going.
-SLOW_GAINS = {"lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
+#: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
+#: (the paper's strategy: the fast one steps dead-beat whatever the gains).
+SLOW_GAINS = {"strategy": "paper", "lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,11 +14,14 @@ from server.bench.trial_result import FALSE_SUCCESS_FACTOR
 
 #: Deliberately bad requests, by name (issue 8's cases); each is chosen in turn.
 BAD_KINDS: dict[str, dict[str, Any]] = {
+    # The paper's law: the fast strategy steps dead-beat whatever the gains (the API's default).
     "oscillating": {
-        "method": "pca", "lambda_t": 1.5, "lambda_r": 1.5, "control_step_s": 1.3,
-        "k_diverging": 100, "max_iterations": 1000,
+        "strategy": "paper", "method": "pca", "lambda_t": 1.5, "lambda_r": 1.5,
+        "control_step_s": 1.3, "k_diverging": 100, "max_iterations": 1000,
     },
-    "limit-cycle": {"lambda_t": 0.033, "lambda_r": 0.033, "control_step_s": 60},
+    "limit-cycle": {
+        "strategy": "paper", "lambda_t": 0.033, "lambda_r": 0.033, "control_step_s": 60,
+    },
     "tiny-tolerance": {"tol_t_mm": 0.0001, "tol_r_deg": 0.001, "max_iterations": 8},
     "pca": {"method": "pca"},
     "unstable": {"lambda_t": 3.0, "lambda_r": 0.52, "control_step_s": 0.7},  # λΔt = 2.1

@@ -12,10 +12,12 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
+from server.core.jsonable import to_jsonable
 from server.services.context import Context
 from server.services.errors import Conflict, Unprocessable
 from server.services.job_reads import in_worker
 from server.services.lookups import load_biopsy, load_job, sample_segmentation
+from server.services.robot import start_warnings
 from server.services.runner import StartCancelled, on_stop_lane
 from server.services.space import require_acquisition_space
 from server.servo.params import ResolvedParams, ServoParams
@@ -24,6 +26,9 @@ from server.servo.session import build_reference
 from server.store import repository as repo
 from server.store.models import Biopsy, BiopsyRole, JobState, ServoJob
 
+#: Where a job's start warnings are kept in its stored params (``job_warnings``): words for
+#: its start, not a setting of its loop.
+START_WARNINGS_KEY = "start_warnings"
 #: An upper bound of one trace row's bytes in the database (for the free-space check).
 TRACE_ROW_BYTES = 4096
 #: How long a stop waits for the loop to end (one control step is at most ~2 s).
@@ -62,7 +67,16 @@ def start_repositioning(
         extra_bytes=TRACE_ROW_BYTES * params.max_iterations,
     )
     rig.try_claim("a servo job (starting)")
-    return _start(ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen)
+    warnings = start_warnings(rig.hexapod.q(), rig.hexapod.limits)
+    return _start(
+        ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen, warnings=warnings
+    )
+
+
+def job_warnings(job: ServoJob) -> list[str]:
+    """What a person should know at the job's start, in words (the robot near a travel
+    limit); stored with it."""
+    return list((job.params or {}).get(START_WARNINGS_KEY) or [])
 
 
 def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
@@ -86,9 +100,10 @@ def _start(
     *,
     actor: str,
     estops_seen: int,
+    warnings: list[str],
 ) -> ServoJob:
-    """The job stored and handed to the runner, once the rig is claimed (released here
-    unless the runner took it)."""
+    """The job stored (with its start ``warnings``) and handed to the runner, once the rig is
+    claimed (released here unless the runner took it)."""
     rig = ctx.rig
     job: ServoJob | None = None
     try:
@@ -102,7 +117,7 @@ def _start(
         job = repo.create_job(
             session,
             reference_biopsy=biopsy,
-            params=resolved.params,
+            params=to_jsonable(resolved.params) | {START_WARNINGS_KEY: warnings},
             created_by=actor,
             rig_id=rig.rig_id,
         )

@@ -89,6 +89,23 @@ def limit_warning(q: FloatArray, limits: HexapodLimits) -> str | None:
     )
 
 
+def start_warnings(q: FloatArray, limits: HexapodLimits) -> list[str]:
+    """Words for a job started with an axis near its travel limit (``near_limit``), one per
+    axis: the correction may need room the robot lacks that way (the job would then end on
+    the ``home_robot`` remedy)."""
+    out = []
+    for a in workspace_room(q, limits):
+        if a.near_limit:
+            unit = " mm" if a.unit == "mm" else "°"
+            limit = a.min if a.position - a.min < a.max - a.position else a.max
+            out.append(
+                f"the hexapod is {max(a.room, 0.0):.2f}{unit} from its {a.axis} travel limit "
+                f"({limit:+g}{unit}; {a.axis} = {a.position:.2f}{unit}): the correction may "
+                "need room it lacks; home the robot first (POST /api/v1/robot/home)"
+            )
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class RobotPose:
     """The robot's pose as the hexapod reports it."""

@@ -290,7 +290,12 @@ def test_one_job_per_rig(tmp_path: Path) -> None:
         ids = register_and_acquire(api)
         place(api, NEAR_POSE)
         first_iteration = threading.Event()
-        body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}  # slow, steady
+        body = {
+            "strategy": "paper",
+            "control_step_s": 0.01,
+            "max_iterations": 1000,
+            "k_diverging": 100,
+        }  # slow, steady
         r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         assert r.status_code == 202
         job_id = r.json()["id"]

@@ -23,7 +23,7 @@ from kits.api_testkit import (
 from server.api.job_reads import HeldJobReads
 
 #: Slow and steady: the job keeps running while the test reads it.
-SLOW = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
+SLOW = {"strategy": "paper", "control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
 
 
 def _answered(monkeypatch: pytest.MonkeyPatch) -> list[bool]:

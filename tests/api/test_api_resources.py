@@ -90,7 +90,12 @@ def test_a_retried_reposition_starts_one_job(api: Api) -> None:
 def test_emergency_stop_ends_the_job_and_faults_the_robot(api: Api) -> None:
     ids = register_and_acquire(api, external_id="PAT-ESTOP")
     place(api, NEAR_POSE)
-    body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}  # slow, steady
+    body = {
+        "strategy": "paper",
+        "control_step_s": 0.01,
+        "max_iterations": 1000,
+        "k_diverging": 100,
+    }  # slow, steady
     url = f"/api/v1/biopsies/{ids['biopsy']}/reposition"
     job_id = api.post(url, role="lims", json=body).json()["id"]
     started = threading.Event()

@@ -96,7 +96,12 @@ def test_shutdown_stops_a_running_job_cleanly(tmp_path: Path) -> None:
     with running_app(settings, tokens) as api:
         ids = register_and_acquire(api)
         place(api, NEAR_POSE)
-        body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}  # slow, steady
+        body = {
+            "strategy": "paper",
+            "control_step_s": 0.01,
+            "max_iterations": 1000,
+            "k_diverging": 100,
+        }  # slow, steady
         job = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         job_id = job.json()["id"]
         started = threading.Event()

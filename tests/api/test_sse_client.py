@@ -18,7 +18,7 @@ from kits.served import Served, served
 pytestmark = pytest.mark.faults
 
 #: Slow and steady: hundreds of iterations (λΔt = 0.03), so the job runs while it is read.
-SLOW = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
+SLOW = {"strategy": "paper", "control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
 
 
 @pytest.fixture(scope="module")

@@ -97,7 +97,12 @@ def _running_job(srv: Served, biopsy_id: int) -> dict[str, Any]:
         assert c.post("/api/v1/robot/clear-fault").status_code == 200
         place = {"translation_mm": NEAR_POSE[:3], "rotation_deg": NEAR_POSE[3:]}
         assert c.post("/api/v1/sim/placement", json=place).status_code == 200
-        body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
+        body = {
+            "strategy": "paper",
+            "control_step_s": 0.01,
+            "max_iterations": 1000,
+            "k_diverging": 100,
+        }
         r = c.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]

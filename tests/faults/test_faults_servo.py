@@ -74,7 +74,9 @@ def test_every_verdict_is_earned_by_the_stored_errors(
     s, biopsy = server
     with s.client("operator") as c:
         assert c.post("/api/v1/sim/placement", json=PUT_BACK).status_code == 200
-        r = c.post(f"/api/v1/biopsies/{biopsy}/reposition", json={"method": method})
+        # The paper's verdict (the mean of k) is what assert_verdict_earned recomputes.
+        body = {"method": method, "strategy": "paper"}
+        r = c.post(f"/api/v1/biopsies/{biopsy}/reposition", json=body)
         assert r.status_code == 202, r.text
         job = _follow(c, r.json()["id"])
         assert job["state"] in ("converged", "failed"), job

@@ -226,7 +226,12 @@ def test_a_job_whose_records_cannot_be_written_still_ends(
         place(api, NEAR_POSE)
         monkeypatch.setattr(job_records, "insert_trace", _enospc)
         monkeypatch.setattr(job_records.repo, "update_job_state", _enospc)
-        body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
+        body = {
+            "strategy": "paper",
+            "control_step_s": 0.01,
+            "max_iterations": 1000,
+            "k_diverging": 100,
+        }
         job_id = api.post(
             f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body
         ).json()["id"]

@@ -26,7 +26,16 @@ def start_job(srv: Served, biopsy_id: int, *, slow: bool = True) -> dict[str, An
     with srv.client("operator") as c:
         place = {"translation_mm": NEAR_POSE[:3], "rotation_deg": NEAR_POSE[3:]}
         assert c.post("/api/v1/sim/placement", json=place).status_code == 200
-        body = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100} if slow else {}
+        body = (
+            {
+                "strategy": "paper",
+                "control_step_s": 0.01,
+                "max_iterations": 1000,
+                "k_diverging": 100,
+            }
+            if slow
+            else {}
+        )
         r = c.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
         assert r.status_code == 202, r.text
         return r.json()  # type: ignore[no-any-return]

@@ -17,7 +17,7 @@ from kits.served import cli, served
 pytestmark = pytest.mark.faults
 
 #: Slow and steady: the job keeps writing trace rows while the backup is taken.
-SLOW = {"control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
+SLOW = {"strategy": "paper", "control_step_s": 0.01, "max_iterations": 1000, "k_diverging": 100}
 JOB_TIMEOUT_S = 120.0
 
 

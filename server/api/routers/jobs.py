@@ -52,6 +52,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         ended_at=job.ended_at,
         created_by=job.created_by,
         rig_id=job.rig_id,
+        warnings=repositioning.job_warnings(job),
     )
 
 
@@ -105,7 +106,8 @@ async def get_job_settings(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.JobSet
     (the fast strategy's tuning, the estimate gate's bounds) that ``params`` leaves out.
     Role: viewer."""
     job = await ctx.jobs.view_async(job_id)
-    return schemas.JobSettings(job_id=job.id, settings=job.params)
+    settings = {k: v for k, v in job.params.items() if k != repositioning.START_WARNINGS_KEY}
+    return schemas.JobSettings(job_id=job.id, settings=settings)
 
 
 _CSV_AXES = ("x", "y", "z")

@@ -268,6 +268,12 @@ class Job(Response):
     ended_at: dt.datetime | None
     created_by: str
     rig_id: str = Field(description="the rig that runs it")
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="what a person should know of its start, in words: e.g. the robot within "
+        "10 % of an axis's range of its travel limit (the correction may need room it lacks; "
+        "home the robot first); [] when none",
+    )
 
 
 class JobSettings(Response):
