@@ -15,7 +15,9 @@ Images (PNG at physical aspect with a scale bar, on the reference's pixels):
 - ``overlay``: reference in magenta, aligned follow-up in green: grey where both agree;
 - ``difference``: aligned follow-up − reference in dB (counts where the scanner gave no dB
   scale), green where the follow-up is brighter, magenta where the reference is, black
-  where they agree; both smoothed over ~3 voxels first, so speckle does not swamp it;
+  where they agree; both smoothed over ~3 voxels first, so speckle does not swamp it, and
+  each laid on its own session's levels first (``session_levels``: its noise floor and its
+  surface's brightness), so that a follow-up on a dimmer or noisier day is not a change;
 - ``followup``: the aligned follow-up alone (grey, as a slice);
 - ``distance_map``: the follow-up's surface points seen from above, coloured by their
   distance to the reference (viridis from 0 to the colour scale), over its surface view.
@@ -23,7 +25,8 @@ Images (PNG at physical aspect with a scale bar, on the reference's pixels):
 
 from __future__ import annotations
 
-from typing import Literal
+import dataclasses
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -39,6 +42,45 @@ DIFFERENCE_RANGE_DB = 20.0
 DIFFERENCE_RANGE_COUNTS = 64.0
 #: Gaussian σ (voxels) both slices are smoothed by before their difference.
 DIFFERENCE_SMOOTHING_VOXELS = 1.0
+#: A volume's surface level: this percentile of its A-scans' brightest samples (above the
+#: background's A-scans, below a few specular ones).
+SURFACE_PERCENTILE = 95.0
+#: A volume whose surface stands less than this many counts above its floor has no levels
+#: worth normalising by (an empty field of view).
+MIN_LEVEL_SPAN_COUNTS = 4.0
+
+
+@dataclasses.dataclass(frozen=True)
+class VolumeLevels:
+    """What a volume's session shows, in its counts (log-scaled: a level shift in dB is a
+    shift in counts): the difference image lays each volume on these before it subtracts."""
+
+    floor: float
+    """The background: the median of the volume (most voxels hold no tissue), subsampled."""
+    surface: float
+    """The surface's brightness: ``SURFACE_PERCENTILE`` of the A-scans' brightest samples."""
+
+
+def session_levels(volume: Volume) -> VolumeLevels | None:
+    """``volume``'s noise floor and surface brightness (None when its surface does not stand
+    above its floor: nothing to normalise by)."""
+    data: npt.NDArray[np.integer[Any]] = np.asarray(volume.data)
+    floor = float(np.median(data[::4, ::4, ::2]))  # ~1/32 of the voxels: the same median
+    surface = float(np.percentile(data.max(axis=2), SURFACE_PERCENTILE))
+    if not surface - floor >= MIN_LEVEL_SPAN_COUNTS:
+        return None
+    return VolumeLevels(floor=floor, surface=surface)
+
+
+def on_levels(
+    plane: npt.NDArray[np.float32], own: VolumeLevels, target: VolumeLevels
+) -> npt.NDArray[np.float32]:
+    """``plane`` (counts on ``own``'s levels) mapped onto ``target``'s: its floor onto the
+    target's floor, its surface onto the target's surface (linear in counts, so in dB)."""
+    gain = (target.surface - target.floor) / (own.surface - own.floor)
+    return ((plane - np.float32(own.floor)) * np.float32(gain) + np.float32(target.floor)).astype(
+        np.float32
+    )
 
 
 def T_fu_ref(T_oct_followup: npt.ArrayLike, T_oct_reference: npt.ArrayLike) -> np.ndarray:
@@ -123,8 +165,39 @@ def compare_png(
         f8 = to_uint8(np.clip(np.rint(fu), 0, top).astype(np.asarray(reference.data).dtype))
         image = np.stack([r8, f8, r8], axis=-1)  # R and B: reference; G: follow-up
     else:
+        fu = _on_reference_levels(fu, followup, reference)
         image = difference_rgb(ref, fu, db_per_count=db_per_count)
     return plane_png(image, row_mm=row_mm, col_mm=col_mm)
+
+
+def difference_plane(
+    followup: Volume,
+    reference: Volume,
+    *,
+    T_fu_ref: npt.ArrayLike,
+    axis: SliceAxis,
+    index: int | None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """(reference, aligned follow-up) of one reference slice, in the reference's counts,
+    the follow-up on the reference's session levels: what ``difference`` subtracts."""
+    index = slice_index(reference.shape, axis, index)
+    ref_plane, _, _ = slice_plane(reference, axis, index)
+    fu = aligned_plane(followup, reference, T_fu_ref=T_fu_ref, axis=axis, index=index)
+    fu *= np.float32(np.iinfo(reference.data.dtype).max / np.iinfo(followup.data.dtype).max)
+    return np.asarray(ref_plane, dtype=np.float32), _on_reference_levels(fu, followup, reference)
+
+
+def _on_reference_levels(
+    fu: npt.NDArray[np.float32], followup: Volume, reference: Volume
+) -> npt.NDArray[np.float32]:
+    """The aligned follow-up plane (in the reference's counts) on the reference's session
+    levels; as it is where either volume has none."""
+    ref_levels, fu_levels = session_levels(reference), session_levels(followup)
+    if ref_levels is None or fu_levels is None:
+        return fu
+    k = float(np.iinfo(reference.data.dtype).max) / float(np.iinfo(followup.data.dtype).max)
+    own = VolumeLevels(floor=fu_levels.floor * k, surface=fu_levels.surface * k)
+    return on_levels(fu, own, ref_levels)
 
 
 def difference_rgb(

@@ -252,7 +252,8 @@ def get_comparison_slice(
     error, as ``…/comparison`` states it) so that each pixel shows the same tissue in both:
     ``view=overlay`` (reference magenta, follow-up green, grey where they agree),
     ``difference`` (follow-up − reference, ±20 dB: green brighter now, magenta dimmer; both
-    smoothed over ~3 voxels) or ``followup`` (the aligned follow-up alone). PNG at physical
+    smoothed over ~3 voxels, the follow-up first laid on the reference's session levels, its
+    noise floor and surface brightness, so that another day's scanner is no change) or ``followup`` (the aligned follow-up alone). PNG at physical
     aspect with a scale bar. 409 for a reference biopsy. Role: viewer."""
     with ctx.db.session() as session:
         biopsy, reference = followup_rows(session, biopsy_id)
