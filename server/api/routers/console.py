@@ -253,8 +253,9 @@ def get_comparison_slice(
     ``view=overlay`` (reference magenta, follow-up green, grey where they agree),
     ``difference`` (follow-up − reference, ±20 dB: green brighter now, magenta dimmer; both
     smoothed over ~3 voxels, the follow-up first laid on the reference's session levels, its
-    noise floor and surface brightness, so that another day's scanner is no change) or ``followup`` (the aligned follow-up alone). PNG at physical
-    aspect with a scale bar. 409 for a reference biopsy. Role: viewer."""
+    noise floor and surface brightness, so that another day's scanner is no change) or
+    ``followup`` (the aligned follow-up alone). PNG at physical aspect with a scale bar. 409
+    for a reference biopsy. Role: viewer."""
     with ctx.db.session() as session:
         biopsy, reference = followup_rows(session, biopsy_id)
     T = T_fu_ref(biopsy.T_oct_sample, reference.T_oct_sample)
