@@ -17,7 +17,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import iter_route_contexts
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Match
@@ -54,6 +54,17 @@ class FieldError(BaseModel):
     field: str = Field(description="where: 'body.translation_mm.0', 'query.limit', …")
     message: str
     type: str = Field(description="pydantic's error type, e.g. 'greater_than'")
+    label: str | None = Field(
+        default=None,
+        description="the console form's label of the field ('Translation gain λt', 'Control "
+        "step Δt'), where a form has it",
+    )
+
+    @model_validator(mode="after")
+    def _labelled(self) -> FieldError:
+        if self.label is None:
+            self.label = validation_words.label_of(self.field)
+        return self
 
 
 class Problem(BaseModel):

@@ -39,6 +39,28 @@ def is_branch_tag(part: object) -> bool:
     return part[0].isupper() and "_" not in part
 
 
+#: The console's words for a request's fields (its forms' labels, web/js/actions.js): a
+#: problem's ``errors`` name them beside the field, so that a form can say which of its own
+#: fields to change.
+FORM_LABELS: dict[str, str] = {
+    "lambda_t": "Translation gain λt",
+    "lambda_r": "Rotation gain λr",
+    "control_step_s": "Control step Δt",
+    "tol_t_mm": "Translation tolerance",
+    "tol_r_deg": "Rotation tolerance",
+    "k_converged": "Iterations within tolerance",
+    "k_diverging": "Growing iterations to fail",
+    "max_iterations": "Most iterations",
+}
+
+
+def label_of(field: str) -> str | None:
+    """The form's label of a problem's field (``body.lambda_t.lambda_0``: the gain's), None
+    where no form names it."""
+    parts = field.split(".")
+    return FORM_LABELS.get(parts[1]) if len(parts) > 1 and parts[0] == "body" else None
+
+
 #: Where a parameter is: its name follows as the client sent it (``header.Last-Event-ID``).
 _PARAMETER_PLACES = frozenset({"path", "query", "header", "cookie"})
 

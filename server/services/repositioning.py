@@ -10,6 +10,8 @@ keeps it from running (``JobRunner.estops``, read when the request began): it is
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from sqlalchemy.orm import Session
 
 from server.core.jsonable import to_jsonable
@@ -20,6 +22,7 @@ from server.services.lookups import load_biopsy, load_job, sample_segmentation
 from server.services.robot import start_warnings
 from server.services.runner import StartCancelled, on_stop_lane
 from server.services.space import require_acquisition_space
+from server.servo.law import UnstableStepError
 from server.servo.params import ResolvedParams, ServoParams
 from server.servo.safety import SafetyEnvelope
 from server.servo.session import build_reference
@@ -38,11 +41,18 @@ STOP_AUDIT_RETRY_S = 600.0
 
 
 def start_repositioning(
-    ctx: Context, session: Session, *, biopsy_id: int, params: ServoParams, actor: str
+    ctx: Context,
+    session: Session,
+    *,
+    biopsy_id: int,
+    params: ServoParams,
+    actor: str,
+    notes: Sequence[str] = (),
 ) -> ServoJob:
     """Start a servo job to biopsy ``biopsy_id``'s pose with ``params``, in ``actor``'s name:
     the job, queued (its loop runs in the runner's worker thread). Conflict, Unprocessable,
-    InsufficientStorage, StorageRefused or RigBusyError, in words, when it cannot start."""
+    InsufficientStorage, StorageRefused or RigBusyError, in words, when it cannot start.
+    ``notes``: words on the request itself, kept with the job's start warnings."""
     estops_seen = ctx.runner.estops  # an emergency stop from here on: the job does not run
     biopsy = load_biopsy(session, biopsy_id)
     if biopsy.role is not BiopsyRole.REFERENCE:
@@ -67,7 +77,7 @@ def start_repositioning(
         extra_bytes=TRACE_ROW_BYTES * params.max_iterations,
     )
     rig.try_claim("a servo job (starting)")
-    warnings = start_warnings(rig.hexapod.q(), rig.hexapod.limits)
+    warnings = [*start_warnings(rig.hexapod.q(), rig.hexapod.limits), *notes]
     return _start(
         ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen, warnings=warnings
     )
@@ -79,17 +89,35 @@ def job_warnings(job: ServoJob) -> list[str]:
     return list((job.params or {}).get(START_WARNINGS_KEY) or [])
 
 
+class UnstableGains(Unprocessable):
+    """Gains and a control step this rig's stability bound cannot take (``unstable-gains``),
+    with the offending gain's field and the control steps that would do."""
+
+    def __init__(self, detail: str, *, cause: UnstableStepError, bound: float) -> None:
+        super().__init__(detail, kind="unstable-gains")
+        self.gain = cause.gain
+        """``lambda_t`` or ``lambda_r``."""
+        self.most_s = cause.most_s
+        self.dead_beat_s = cause.dead_beat_s
+        self.bound = bound
+        """This rig's largest λΔt."""
+
+
 def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
-    """``params`` against the rig's envelope; Unprocessable for gains it cannot take."""
+    """``params`` against the rig's envelope; Unprocessable (``UnstableGains``) for gains it
+    cannot take."""
     try:
         return params.resolve(safety)  # the stability margin of this rig's calibration bound
-    except ValueError as exc:
-        raise Unprocessable(
+    except UnstableStepError as exc:
+        raise UnstableGains(
             f"{exc}. This rig's hand-eye calibration may be off by up to "
             f"{safety.calibration_error_deg:g}°, so λΔt must stay below "
             f"{safety.max_gain_step:.3g}: use smaller gains or a shorter control_step_s",
-            kind="unstable-gains",
+            cause=exc,
+            bound=safety.max_gain_step,
         ) from None
+    except ValueError as exc:
+        raise Unprocessable(str(exc), kind="unstable-gains") from None
 
 
 def _start(

@@ -239,6 +239,20 @@ def default_control_step_s(lambda_t: Gain, lambda_r: Gain) -> float:
     return 1.0 / max(max_gain(lambda_t), max_gain(lambda_r))
 
 
+class UnstableStepError(ValueError):
+    """A gain and control step beyond the stability bound (``check_control_step``), with the
+    request's words for what to change."""
+
+    def __init__(self, message: str, *, gain: str, most_s: float, dead_beat_s: float) -> None:
+        super().__init__(message)
+        self.gain = gain
+        """The gain's request field: ``lambda_t`` or ``lambda_r``."""
+        self.most_s = most_s
+        """The control step (s) at which this gain reaches the bound: use one below it."""
+        self.dead_beat_s = dead_beat_s
+        """The control step (s) of a dead-beat step for this gain (λΔt = 1)."""
+
+
 def check_control_step(
     lambda_t: Gain, lambda_r: Gain, dt_s: float, *, max_gain_step: float = 2.0
 ) -> None:
@@ -257,8 +271,11 @@ def check_control_step(
                 else "the most this rig allows for its hand-eye calibration error; beyond it "
                 "the loop oscillates or runs away"
             )
-            raise ValueError(
-                f"unstable control step: {name} · dt = {max_gain(gain):g} x {dt_s:g} s = "
-                f"{product:g} >= {max_gain_step:.3g} ({why}); use "
-                f"control_step_s <= {1.0 / max_gain(gain):g} s for no overshoot"
+            raise UnstableStepError(
+                f"unstable control step: {name} · control_step_s = {max_gain(gain):g} x "
+                f"{dt_s:g} s = {product:g} >= {max_gain_step:.3g} ({why}); use "
+                f"control_step_s <= {1.0 / max_gain(gain):g} s for no overshoot",
+                gain=name,
+                most_s=max_gain_step / max_gain(gain),
+                dead_beat_s=1.0 / max_gain(gain),
             )

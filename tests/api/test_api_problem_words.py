@@ -198,7 +198,7 @@ def test_an_emergency_stop_after_the_jobs_end_says_no_job_was_running(
             return finish(active, result)
 
         monkeypatch.setattr(runner, "_finish", held_finish)
-        body = {"method": "pca", "k_converged": 1, "acquire_followup": False}
+        body = {"method": "pca", "strategy": "paper", "k_converged": 1, "acquire_followup": False}
         r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]

@@ -16,12 +16,13 @@ from server.api import schemas
 from server.api.auth import Lims, LimsNow, Viewer
 from server.api.deps import Ctx, DbSession, Id, Paging, WholeText, page_of
 from server.api.openapi_doc import text_content
-from server.api.problems import openapi_problem_responses
+from server.api.problems import FieldError, ProblemError, openapi_problem_responses
 from server.services import repositioning
 from server.services.errors import NotFound
 from server.services.events import JobEvent
 from server.services.file_names import attachment, job_file_name
 from server.services.lookups import load_biopsy
+from server.servo.law import max_gain
 from server.store.models import JobState, ServoJob
 
 router = APIRouter(
@@ -77,11 +78,47 @@ def reposition_to_biopsy(
     follow-up biopsy (``followup_biopsy_id``) unless ``acquire_followup`` is false. No body:
     all defaults. 409 while the rig is busy (``Retry-After``) or the hexapod is faulted.
     Role: lims."""
-    job = repositioning.start_repositioning(
-        ctx, session, biopsy_id=biopsy_id, params=body.to_params(), actor=user.actor
-    )
+    try:
+        job = repositioning.start_repositioning(
+            ctx,
+            session,
+            biopsy_id=biopsy_id,
+            params=body.to_params(),
+            actor=user.actor,
+            notes=body.gain_notes(),
+        )
+    except repositioning.UnstableGains as exc:
+        raise _unstable_problem(exc, body) from None
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
     return job_out(job)
+
+
+def _unstable_problem(
+    exc: repositioning.UnstableGains, body: schemas.RepositionRequest
+) -> ProblemError:
+    """The 422 ``unstable-gains`` with its two fields in ``errors``, in the form's words (λt
+    or λr, and Δt): what each must be for the other as sent."""
+    symbol = "λt" if exc.gain == "lambda_t" else "λr"
+    g = max_gain(getattr(body.to_params(), exc.gain))
+    # Only a Δt sent can be unstable: the default one is dead-beat for the larger gain.
+    dt = body.control_step_s if body.control_step_s is not None else exc.dead_beat_s
+    bound = f"{exc.bound:.3g}"
+    errors = [
+        FieldError(
+            field=f"body.{exc.gain}",
+            message=f"{symbol}·Δt = {g:g} x {dt:g} s = {g * dt:.3g}: must stay below {bound} "
+            f"on this rig (its hand-eye calibration error bound): {symbol} below "
+            f"{exc.bound / dt:.3g} (1/s) with Δt = {dt:g} s",
+            type="unstable_gain",
+        ),
+        FieldError(
+            field="body.control_step_s",
+            message=f"must be below {exc.most_s:.3g} s with {symbol} = {g:g} ({symbol}·Δt "
+            f"below {bound}); {exc.dead_beat_s:.3g} s is a dead-beat step",
+            type="unstable_gain",
+        ),
+    ]
+    return ProblemError(422, exc.detail, kind=exc.kind, errors=errors)
 
 
 @router.get("/jobs", response_model=schemas.Page[schemas.Job])

@@ -11,7 +11,7 @@ from pydantic import Discriminator, Field, StrictBool, Tag, model_validator
 from pydantic.config import JsonDict
 
 from server.api.schemas.base import Matrix4, Real, Request, Response, Whole
-from server.servo.law import AdaptiveGain
+from server.servo.law import AdaptiveGain, default_control_step_s, max_gain
 from server.servo.params import Method, ServoParams
 from server.servo.reach import RemedyKind
 from server.store.models import JobState
@@ -98,12 +98,21 @@ class RepositionRequest(Request):
     the steps the fast strategy leaves to them; ``strategy: "paper"`` is the paper's run."""
 
     method: Method = "pca+icp"
-    lambda_t: Gain = Field(default=3.0, description="translation gain λt (1/s)")
-    lambda_r: Gain = Field(default=0.52, description="rotation gain λr (1/s)")
+    lambda_t: Gain = Field(
+        default=3.0,
+        description="translation gain λt (1/s): a step corrects λt·Δt of the translation "
+        "error (1: dead-beat). With Δt left to its default the larger gain's step is "
+        "dead-beat whatever its value: only λr/λt and an explicit Δt change the steps",
+    )
+    lambda_r: Gain = Field(
+        default=0.52, description="rotation gain λr (1/s): a step corrects λr·Δt of the rotation"
+    )
     control_step_s: Annotated[Real, Field(ge=MIN_CONTROL_STEP_S, le=60)] | None = Field(
         default=None,
-        description="Δt; default 1/max(λt, λr). Needs λΔt below the rig's stability bound "
-        "(1.80 for a 2° calibration error bound; 2 would be the bare bound of a perfect one)",
+        description="Δt; default 1/max(λt, λr) (the larger gain's step dead-beat, so scaling "
+        "both gains changes nothing). λΔt = 1 is a dead-beat step, above 1 each step "
+        "overshoots; λΔt must stay below the rig's stability bound (1.80 for a 2° "
+        "calibration error bound; 2 would be the bare bound of a perfect one)",
     )
     tol_t_mm: Annotated[Real, Field(ge=0.0002, le=10)] | None = Field(
         default=None,
@@ -157,6 +166,44 @@ class RepositionRequest(Request):
         # λΔt is checked by the route against the rig's stability bound (``unstable-gains``):
         # a bare bound of 2 here would answer the same mistake with a different number.
         return self
+
+    def gain_notes(self) -> list[str]:
+        """Words on gains and a Δt sent that set the steps otherwise than their values
+        suggest (a job's ``warnings``): scaled gains with Δt left to its default, a step
+        beyond dead-beat, the fast strategy's own steps. None for the defaults."""
+        fields = type(self).model_fields
+        gains_sent = any(
+            n in self.model_fields_set and getattr(self, n) != fields[n].default
+            for n in ("lambda_t", "lambda_r")
+        )
+        params = self.to_params()
+        lt, lr = max_gain(params.lambda_t), max_gain(params.lambda_r)
+        notes = []
+        if self.control_step_s is None:
+            dt = default_control_step_s(params.lambda_t, params.lambda_r)
+            if gains_sent:
+                notes.append(
+                    f"λt = {lt:g} and λr = {lr:g} with Δt left to its default, 1/max(λt, "
+                    f"λr) = {dt:.3g} s: λt·Δt = {lt * dt:.3g} and λr·Δt = {lr * dt:.3g}, the "
+                    "same steps for any gains of this ratio; set Δt (control_step_s) for the "
+                    "gains to count"
+                )
+        else:
+            dt = self.control_step_s
+        for symbol, g in (("λt", lt), ("λr", lr)):
+            if g * dt > 1.0 + 1e-9:
+                notes.append(
+                    f"{symbol}·Δt = {g * dt:.3g}: each step overshoots the goal by "
+                    f"{100 * (g * dt - 1):.0f} % of the error (1 is a dead-beat step, the "
+                    f"fastest without overshoot: Δt = {1 / g:.3g} s for {symbol} = {g:g})"
+                )
+        if self.strategy == "fast" and (gains_sent or self.control_step_s is not None):
+            notes.append(
+                "the fast strategy steps dead-beat while the pose estimate is trusted: λt, "
+                "λr and Δt set the steps only while it is not (strategy 'paper' uses them on "
+                "every step)"
+            )
+        return notes
 
     def to_params(self) -> ServoParams:
         def gain(g: float | AdaptiveGainIn) -> Any:
