@@ -103,7 +103,7 @@ def test_generated_client_runs_a_lims_flow(server: Served, client_pkg: ModuleTyp
                 "download_biopsy_comparison_ply",
             ],
             "jobs": ["reposition_to_biopsy", "get_job", "get_job_trace", "download_job_trace_csv"],
-            "simulator": ["place_sample"],
+            "simulator": ["place_sample", "new_session"],
         }.items()
         for name in names
     }
@@ -148,8 +148,13 @@ def test_generated_client_runs_a_lims_flow(server: Served, client_pkg: ModuleTyp
         assert isinstance(placed, models.Placement), placed
 
     place(REFERENCE_POSE)
+    session = api["new_session"].sync(client=operator, body=models.NewSessionRequest(seed=4))
+    assert isinstance(session, models.SimSession), session
     ref = api["acquire_biopsy"].sync(client=operator, sample_id=sample.id)
     assert isinstance(ref, models.Biopsy), ref
+    # The sample's first reference: checked, nothing to compare with.
+    assert isinstance(ref.reference_quality, models.ReferenceQuality), ref.reference_quality
+    assert ref.reference_quality.ok and ref.reference_quality.coverage_ratio is None
     assert ref.role == models.BiopsyRole.REFERENCE
     assert ref.n_points > 0
     assert ref.quality.n_pca_points is not None and 0 < ref.quality.n_pca_points <= ref.n_points
@@ -161,6 +166,8 @@ def test_generated_client_runs_a_lims_flow(server: Served, client_pkg: ModuleTyp
     assert started.status_code == 202, started.content
     job = started.parsed
     assert started.headers["location"] == f"/api/v1/jobs/{job.id}"
+    assert job.warnings == []  # from home, with the defaults
+    assert models.RepositionRequest().strategy == models.RepositionRequestStrategy.FAST
     deadline = time.monotonic() + JOB_TIMEOUT_S
     while job.state.value not in TERMINAL and time.monotonic() < deadline:
         time.sleep(0.25)
