@@ -54,12 +54,6 @@ class Acquired:
     """For a reference taken with an axis near its travel limit: how little room a
     repositioning to it has, in words (``limit_warning``)."""
 
-    @property
-    def reference_check(self) -> ReferenceCheck | None:
-        """A reference's surface against the sample's previous reference (None: a
-        follow-up, or a biopsy stored before the check)."""
-        return stored_reference_check(self.biopsy)
-
 
 #: The key of a reference's check in its stored quality figures (computed once, at
 #: acquisition: ``reference_check``).
