@@ -23,11 +23,13 @@ from server.bench.operator import Operator
 from server.bench.trial_result import (
     FALSE_SUCCESS_FACTOR,
     TrialResult,
+    breakdown_json,
     change_label,
     format_table,
     summarize,
 )
 from server.bench.trials import Six, Trial, TrialsFile, load_trials, trial_sample
+from server.devices.clock import RigTimeLedger
 from server.devices.interfaces import OctScanner
 from server.devices.sim.change_specs import changes_json
 from server.devices.sim.realism import Realism, SessionLevels
@@ -177,7 +179,7 @@ def run_trial(
         )
     except ReferenceUnusable as exc:  # this trial fails in words; the run goes on
         return _unusable_reference(trial, str(exc), servo=servo, realism=realism)
-    rig_t0_s = setup.rig.clock.now_s()
+    rig_t0_s, ledger_t0 = setup.rig.clock.now_s(), setup.rig.clock.ledger()
     first = result = setup.loop(servo).run()
     rng = np.random.default_rng(seed + 1000 * trial.test + 7)
     hands = 0
@@ -198,6 +200,7 @@ def run_trial(
         first=first,
         hand_replacements=hands,
         rig_time_s=setup.rig.clock.now_s() - rig_t0_s,
+        spent=setup.rig.clock.ledger().since(ledger_t0),
     )
 
 
@@ -237,9 +240,11 @@ def _trial_result(
     first: ServoResult | None = None,
     hand_replacements: int = 0,
     rig_time_s: float | None = None,
+    spent: RigTimeLedger | None = None,
 ) -> TrialResult:
     """What the loop came to against the truth of the rig it ran on (``first``: the trial's
-    first run, where a person put the sample back since; ``rig_time_s``: all of it)."""
+    first run, where a person put the sample back since; ``rig_time_s``: all of it,
+    ``spent``: where it went)."""
     first = result if first is None else first
     rig = setup.rig
     ref_name, rep_name = trial.samples()
@@ -277,6 +282,7 @@ def _trial_result(
         realism=realism,
         strategy=servo.strategy,
         patterns=_pattern_counts(result.records),
+        **({} if spent is None else breakdown_json(spent)),
         **_undetermined(setup, result.final_estimate),
     )
 

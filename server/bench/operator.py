@@ -46,4 +46,4 @@ class Operator:
         moved[:3, :3] = rotation_from_theta_u(np.deg2rad(turn_deg)) @ T[:3, :3]
         moved[:3, 3] = T[:3, 3] + shift_mm
         rig.place_sample(T_oct_sample=moved)
-        rig.clock.advance(self.seconds)
+        rig.clock.advance(self.seconds, cause="idle")  # the rig waits for the person

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from server.devices.clock import RIG_TIME_CAUSES, RigTimeLedger
 from server.devices.sim.realism import Realism
 from server.servo.strategy import Strategy
 
@@ -41,6 +42,12 @@ class TrialResult:
     rig_time_s: float = math.nan
     """Rig seconds of the loop, on the simulated rig's clock: acquisitions, compute, moves
     and settling (the reference scan before it not included)."""
+    rig_time_breakdown_s: dict[str, float] | None = None
+    """Where ``rig_time_s`` went, each part booked by the device or the loop that spent it
+    (``clock.RigTimeCause``): acquisition, move (travel), settle (the wait after each move),
+    compute (estimate and control) and idle (an operator's hands); they sum to it."""
+    acquisitions: dict[str, dict[str, float]] | None = None
+    """Per acquisition pattern kind (full grid, window, coarse): ``count`` and ``seconds``."""
     hand_replacements: int = 0
     """Times the simulated operator put the sample back by hand, following a job's remedy
     (beyond the robot's reach), each 30 s of rig time (``rig_time_s`` counts them)."""
@@ -101,6 +108,55 @@ class TrialResult:
         return dataclasses.asdict(self) | {"false_converged": self.false_converged}
 
 
+def breakdown_json(spent: RigTimeLedger) -> dict[str, Any]:
+    """A trial's ``rig_time_breakdown_s`` and ``acquisitions`` from its clock's ledger."""
+    return {
+        "rig_time_breakdown_s": {c: float(spent.seconds[c]) for c in RIG_TIME_CAUSES},
+        "acquisitions": {
+            kind: {"count": int(n), "seconds": float(s)}
+            for kind, (n, s) in sorted(spent.acquisitions.items())
+        },
+    }
+
+
+def _median_breakdown(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """Per cause, and per acquisition kind its count and seconds, the set's medians (a trial
+    without a kind counts 0 of it); empty where no trial has a breakdown."""
+    rows = [r for r in results if r.rig_time_breakdown_s is not None]
+    if not rows:
+        return {}
+    kinds = sorted({k for r in rows for k in r.acquisitions or {}})
+
+    def of(r: TrialResult, kind: str, key: str) -> float:
+        return float((r.acquisitions or {}).get(kind, {}).get(key, 0.0))
+
+    return {
+        "median_rig_time_breakdown_s": {
+            c: _stat(np.median, [(r.rig_time_breakdown_s or {})[c] for r in rows])
+            for c in RIG_TIME_CAUSES
+        },
+        "median_acquisitions": {
+            k: {
+                "count": _stat(np.median, [of(r, k, "count") for r in rows]),
+                "seconds": _stat(np.median, [of(r, k, "seconds") for r in rows]),
+            }
+            for k in kinds
+        },
+    }
+
+
+def _breakdown_line(s: dict[str, Any]) -> str | None:
+    """The report's line of the set's median breakdown (None without one)."""
+    parts = s.get("median_rig_time_breakdown_s")
+    if not parts:
+        return None
+    causes = ", ".join(f"{c} {v:.2f} s" for c, v in parts.items())
+    kinds = "; ".join(
+        f"{k} {a['count']:g} x, {a['seconds']:.2f} s" for k, a in s["median_acquisitions"].items()
+    )
+    return f"rig time per trial, median of each part: {causes} (acquisitions: {kinds})"
+
+
 def _bound_words(u: dict[str, Any]) -> str:
     """An undetermined DoF's bound against the truth, for the table."""
     holds = "holds" if u["holds"] else "BROKEN"
@@ -147,6 +203,7 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
         "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),
         "max_rig_time_s": _stat(np.max, [r.rig_time_s for r in results]),
         "total_compute_s": float(sum(r.wall_s for r in results)),
+        **_median_breakdown(results),
     }
 
 
@@ -232,4 +289,7 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"
         f" moves and settling); compute {s['total_compute_s']:.1f} s in all"
     )
+    breakdown = _breakdown_line(s)
+    if breakdown is not None:
+        lines.append(breakdown)
     return "\n".join(lines)

@@ -61,6 +61,15 @@ class DeviceState(enum.StrEnum):
     """It refuses commands until its fault is cleared (``fault`` says why)."""
 
 
+RigTimeCause = Literal["acquisition", "move", "settle", "compute", "idle"]
+"""What a rig clock's time went to: a scan's A-scans, a move's travel, the settling wait
+after it, the computer's work the rig waits for, or nothing the rig does (an operator's
+hands, a test's wait: time that passes all the same)."""
+
+AcquisitionKind = Literal["full", "window", "coarse"]
+"""An acquisition's pattern: the scanner's own grid, a window of it, or a coarser grid."""
+
+
 @runtime_checkable
 class RigClock(Protocol):
     """The rig's time, in seconds from an arbitrary origin (differences are what count).
@@ -72,10 +81,17 @@ class RigClock(Protocol):
         """Seconds on this clock now."""
         ...
 
-    def advance(self, seconds: float) -> None:
+    def advance(
+        self,
+        seconds: float,
+        *,
+        cause: RigTimeCause = "idle",
+        pattern: AcquisitionKind | None = None,
+    ) -> None:
         """Account for ``seconds`` the rig spent that the clock cannot see by itself (a
-        simulated acquisition, move or the computer's work): a simulated clock moves on by
-        them; a wall clock ignores the call, since that time has already passed."""
+        simulated acquisition, move or the computer's work) on ``cause`` (an acquisition on
+        its ``pattern``'s kind): a simulated clock moves on by them and books them to it; a
+        wall clock ignores the call, since that time has already passed."""
         ...
 
 

@@ -270,7 +270,7 @@ class ServoLoop:
             )
         seen.timings_s["control"] = time.perf_counter() - judged.control_t0_s
         # The rig waits for the computer (a simulated clock counts it; a wall clock has).
-        self.clock.advance(compute_s(seen.timings_s))
+        self.clock.advance(compute_s(seen.timings_s), cause="compute")
         return Command(
             T_seen=aim.T_seen,
             error=aim.error,
@@ -354,7 +354,7 @@ class ServoLoop:
         if state == JobState.CONVERGED and self.params.acquire_followup:
             try:
                 followup_volume, followup_estimate = self._acquire_and_estimate(run.previous)
-                self.clock.advance(compute_s(followup_estimate.timings_s))
+                self.clock.advance(compute_s(followup_estimate.timings_s), cause="compute")
             except DeviceError as exc:
                 state, reason = JobState.FAILED, f"follow-up acquisition failed: {exc}"
                 self.state = state

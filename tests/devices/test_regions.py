@@ -235,8 +235,8 @@ class FixedCompute:
     def now_s(self) -> float:
         return self.clock.now_s()
 
-    def advance(self, seconds: float) -> None:
-        self.clock.advance(0.03)
+    def advance(self, seconds: float, **cause: object) -> None:
+        self.clock.advance(0.03, **cause)
 
 
 def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time() -> None:

@@ -108,7 +108,7 @@ class ReplayScanner(LifecycleDevice):
                 f"replay started with {self._shape} of {self._voxel_size_um} µm; record one "
                 "session per folder"
             )
-        self.clock.advance(self._acquisition_s(volume))
+        self.clock.advance(self._acquisition_s(volume), cause="acquisition")
         return Volume(
             data=volume.data,
             voxel_size_um=volume.voxel_size_um,

@@ -273,7 +273,8 @@ class SimulatedHexapod(LifecycleDevice):
                 halted_elapsed_s = None
             q = self._counts * self._res
         if halted_elapsed_s is not None:
-            self.clock.advance(halted_elapsed_s)  # halted where it was: no target to settle on
+            # halted where it was: no target to settle on
+            self.clock.advance(halted_elapsed_s, cause="move")
         return HaltReport(
             confirmed=True,
             detail="the simulated hexapod halted",
@@ -339,7 +340,8 @@ class SimulatedHexapod(LifecycleDevice):
             self._run_realtime(motion)
         end_s = self.clock.now_s() + duration_s
         self.last_move = CompletedMove(end_s, start * self._res, target * self._res, self._pivot)
-        self.clock.advance(duration_s + self.profile.settle_s)  # returns settled
+        self.clock.advance(duration_s, cause="move")
+        self.clock.advance(self.profile.settle_s, cause="settle")  # returns settled
 
     def _run_realtime(self, motion: _Motion) -> None:
         """Let ``motion`` (started under the lock) take its time; a ``stop()`` meanwhile has

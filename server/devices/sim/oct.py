@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.clock import SimulatedClock
-from server.devices.interfaces import RigClock, Volume
+from server.devices.interfaces import AcquisitionKind, RigClock, Volume
 from server.devices.lifecycle import Lifecycle, LifecycleDevice
 from server.devices.presets import PRESETS, ScanPreset, lateral_pattern, window_of
 from server.devices.sim.artefacts import NO_ARTEFACTS, Artefacts
@@ -113,6 +113,7 @@ class SimulatedOct(LifecycleDevice):
         rig_realism: RigRealism = RigRealism(),
         realtime: bool = False,
         optics_seed: Seed | None = None,
+        pattern_kind: AcquisitionKind = "full",
     ) -> None:
         if realism not in REALISMS:
             raise ValueError(f"unknown realism {realism!r}; choose one of {', '.join(REALISMS)}")
@@ -122,6 +123,9 @@ class SimulatedOct(LifecycleDevice):
         self.timing = timing
         self.clock = SimulatedClock() if clock is None else clock
         """The rig clock: each acquisition advances it by ``acquisition_s``."""
+        self.pattern_kind: AcquisitionKind = pattern_kind
+        """What its grid is to the scanner that made it (``acquire_pattern``'s children: a
+        window or a coarser grid), booked with each acquisition's time."""
         self._scene_source = scene
         self._preset = preset
         self._physics = physics
@@ -336,6 +340,7 @@ class SimulatedOct(LifecycleDevice):
                     rig_realism=self._rig_realism,
                     realtime=self.realtime,
                     optics_seed=self.optics_entropy,
+                    pattern_kind="coarse" if window is None else "window",
                 )
                 child.set_motion(self._motion)
                 child.set_artefacts(self._artefacts)
@@ -408,7 +413,7 @@ class SimulatedOct(LifecycleDevice):
         """One acquisition's rays and noise draws; lock held, inside an activity."""
         # The whole raster is scanned (a subset of acquire_linear's A-scans included).
         rig_time_s = self.clock.now_s()
-        self.clock.advance(self.acquisition_s)
+        self.clock.advance(self.acquisition_s, cause="acquisition", pattern=self.pattern_kind)
         index = self._session.count
         if self._rig is None:
             hits = self.cast()

@@ -47,7 +47,7 @@ import numpy as np
 
 from server.devices.clock import WallClock
 from server.devices.files.octfile import DEFAULT_DB_WINDOW, db_to_counts
-from server.devices.interfaces import DeviceError, RigClock, Volume
+from server.devices.interfaces import AcquisitionKind, DeviceError, RigClock, Volume
 from server.devices.lifecycle import Lifecycle, LifecycleDevice
 from server.devices.presets import ScanPreset
 from server.devices.sim.oct_model import ScanTiming
@@ -281,7 +281,14 @@ class ThorlabsScanner(LifecycleDevice):
             self._count += 1
             index = self._count
             expected_s = self.acquisition_s(pattern)
-            self.clock.advance(expected_s)
+            kind: AcquisitionKind = (
+                "window"
+                if isinstance(pattern, RegionPattern)
+                else "full"
+                if pattern == self._own
+                else "coarse"
+            )
+            self.clock.advance(expected_s, cause="acquisition", pattern=kind)
         if db.shape != (nz, nx, ny):
             raise DeviceError(
                 f"Thorlabs OCT delivered a {db.shape} (z, x, y) volume, expected {(nz, nx, ny)}; "
