@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation import surface_plain
+from server.estimation.fast import histogram as histogram_fast
 from server.estimation.fast import segmentation as segmentation_fast
 from server.estimation.fast import surface as surface_fast
 from server.estimation.threads import default_workers, shared_pool
@@ -170,10 +171,14 @@ def noise_floor(volume_data: npt.NDArray[np.integer]) -> NoiseFloor:
     data = np.asarray(volume_data)
     flat = data.reshape(-1, data.shape[-1])
     n_ascans = max(1, _NOISE_SAMPLES // max(data.shape[-1], 1))
-    sub = flat[:: max(1, len(flat) // n_ascans)].ravel()
-    if sub.dtype != np.uint8:
-        sub = sub.astype(np.int64)
-    counts = np.bincount(sub).astype(np.float64)
+    step = max(1, len(flat) // n_ascans)
+    if _chosen(None) == "fast" and flat.dtype == np.uint8 and flat.flags.c_contiguous:
+        counts = histogram_fast.row_level_counts(flat, step).astype(np.float64)  # no copy
+    else:
+        sub = flat[::step].ravel()
+        if sub.dtype != np.uint8:
+            sub = sub.astype(np.int64)
+        counts = np.bincount(sub).astype(np.float64)
     # The clipped ends (the log compression's floor, saturation) are no mode: zero them.
     ends = counts.copy()
     ends[0] = ends[-1] = 0.0
