@@ -57,6 +57,8 @@ from scipy.spatial import cKDTree
 
 from server.devices.presets import ScanPreset
 from server.estimation.artefacts import ArtefactReport
+from server.estimation.fast import nearest
+from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp import ReferenceModel
 from server.estimation.quality import PoseQuality
 from server.estimation.uncertainty import pose_std
@@ -163,7 +165,9 @@ def match_figures(
         )
     reach = params.coverage_mm + pitch_mm / math.sqrt(2.0)
     core = reference.core_mm
-    dc, _ = cKDTree(X).query(core, k=1, distance_upper_bound=reach)
+    # A cell grid (``fast.nearest``): cKDTree's answer in about half its time (issue 27).
+    index_X = CellIndex(X, reach / 2.0, columns=True) if nearest.available else cKDTree(X)
+    dc, _ = index_X.query(core, k=1, distance_upper_bound=reach)
     coverage = float(np.mean(np.isfinite(dc))) if len(core) else 0.0
     return MatchFigures(match_share=share, coverage=coverage, pose_std=std)
 
