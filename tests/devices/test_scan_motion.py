@@ -163,7 +163,8 @@ def test_the_ring_starts_at_the_end_of_the_rigs_last_move_along_it() -> None:
     move = rig.last_move_oct()
     assert move is not None
     assert move.end_s == pytest.approx(start_s + 0.2 / 10.0)
-    assert rig.clock.now_s() == pytest.approx(move.end_s + rig.hexapod.profile.settle_s)
+    # The controller's wait: the 4 µm ring decayed to the ±0.5 µm window (72 ms·ln 8).
+    assert rig.clock.now_s() == pytest.approx(move.end_s + 0.072 * math.log(8.0))
     # Base x is oct x (the scanner looks down: 180° about x), up to the mounting error.
     assert move.displacement_oct_mm == pytest.approx([0.2, 0.0, 0.0], abs=0.01)
     meta = rig.scanner.acquire().metadata
@@ -171,6 +172,32 @@ def test_the_ring_starts_at_the_end_of_the_rigs_last_move_along_it() -> None:
     # The ring's rms over a 0.15 s quarter scan starting at 0.5 µm and decaying: 0.1-0.4 µm.
     assert 0.1 < rms_x < 0.4, rms_x
     assert meta["motion_rms_um"][1] < 0.05 and meta["motion_rms_um"][2] < 0.05
+
+
+@pytest.mark.parametrize("length_um", [0.3, 1.0, 2.0, 3.0, 200.0])
+def test_the_settling_wait_is_the_time_the_ring_takes_into_the_on_target_window(
+    length_um: float,
+) -> None:
+    """At ``rig`` the controller waits until the ring (at most the move's length at the
+    sample) is within ±0.5 µm, no longer than the fixed 0.15 s (issue 27): a move of a few µm
+    settles in tens of ms, one under the window at once; a C-scan after any of them sees
+    the ring's rest within the window. At ``ideal`` (no ring) the wait stays 0.15 s."""
+    rig = SimulatedRig(preset="quarter", sample="fly", seed=0, realism="rig")
+    rig.scanner.set_motion(STILL.with_overrides({"settle_um": 4.0}))
+    before = rig.clock.ledger()
+    rig.hexapod.move_relative(translation_mm=[length_um / 1000.0, 0, 0], rotation_deg=[0, 0, 0])
+    move = rig.last_move_oct()
+    assert move is not None
+    ring_um = min(4.0, 1000.0 * float(np.linalg.norm(move.displacement_oct_mm)))
+    wait_s = rig.clock.ledger().since(before).seconds["settle"]
+    expected_s = min(0.15, 0.072 * math.log(ring_um / 0.5)) if ring_um > 0.5 else 0.0
+    assert wait_s == pytest.approx(expected_s, abs=1e-9)
+    assert wait_s < 0.15 if length_um < 3.5 else wait_s == pytest.approx(0.072 * math.log(8))
+    left_um = ring_um * math.exp(-wait_s / 0.072)  # the envelope as the next scan starts
+    assert left_um <= 0.5 + 1e-9
+    ideal = SimulatedRig(preset="quarter", sample="fly", seed=0)
+    ideal.hexapod.move_relative(translation_mm=[length_um / 1000.0, 0, 0], rotation_deg=[0, 0, 0])
+    assert ideal.clock.ledger().seconds["settle"] == pytest.approx(0.15)
 
 
 @pytest.mark.parametrize("on", [True, False])

@@ -15,8 +15,9 @@ quantised to the resolution. The TRUE pose (``true_q()``, ``true_T_base_platform
 simulator's ground truth only) adds a repeatability error drawn at each arrival.
 
 Time: a move spends its travel (the slowest axis at its top speed) plus a settling time on
-the rig clock (``clock``, shared with the rig's scanner) and returns settled; with
-``realtime=True`` it also sleeps its travel (the clock is independent of that).
+the rig clock (``clock``, shared with the rig's scanner; the profile's fixed ``settle_s``
+unless a ``settle`` wait is given: a simulated rig's measures its ring) and returns settled;
+with ``realtime=True`` it also sleeps its travel (the clock is independent of that).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -156,10 +158,14 @@ class SimulatedHexapod(LifecycleDevice):
         slice_s: float = 0.01,
         name: str = "simulated",
         clock: RigClock | None = None,
+        settle: Callable[[CompletedMove], float] | None = None,
     ) -> None:
         self.name = name
         self.clock = SimulatedClock() if clock is None else clock
         """The rig clock: each move advances it by its travel and settling time."""
+        self._settle = settle
+        """The settling wait of a move that arrived (the controller's on-target state); None:
+        the profile's fixed ``settle_s``. A simulated rig measures it on its ringing."""
         self.profile = profile
         self.realtime = realtime
         self.slice_s = slice_s
@@ -339,9 +345,11 @@ class SimulatedHexapod(LifecycleDevice):
         if self.realtime:
             self._run_realtime(motion)
         end_s = self.clock.now_s() + duration_s
-        self.last_move = CompletedMove(end_s, start * self._res, target * self._res, self._pivot)
+        move = CompletedMove(end_s, start * self._res, target * self._res, self._pivot)
+        self.last_move = move
         self.clock.advance(duration_s, cause="move")
-        self.clock.advance(self.profile.settle_s, cause="settle")  # returns settled
+        settle_s = self.profile.settle_s if self._settle is None else self._settle(move)
+        self.clock.advance(settle_s, cause="settle")  # returns settled
 
     def _run_realtime(self, motion: _Motion) -> None:
         """Let ``motion`` (started under the lock) take its time; a ``stop()`` meanwhile has

@@ -14,9 +14,10 @@ that time.
 - **Hexapod settling**: after each move, the platform rings as a damped sinusoid along the
   move's direction at the sample, ``settle_um`` at the end of the travel (never more than the
   move itself: a second-order system's step response overshoots less than the step),
-  ``settle_hz`` and decay time ``settle_tau_s``. The controller's settling wait (the hexapod
-  profile's ``settle_s``, 0.15 s) is its own choice and still passes on the rig clock: the
-  default decay is the one that brings 4 µm down to the ±0.5 µm on-target window in it.
+  ``settle_hz`` and decay time ``settle_tau_s``. The controller waits until the ring is
+  within its ±0.5 µm on-target window (``SimulatedRig``'s settling wait, on the rig clock:
+  a move of a few µm settles in tens of ms), at most the hexapod profile's ``settle_s``,
+  0.15 s, the time the default decay takes from 4 µm into the window.
 - **Creep**: the slow drift of the sample relative to the scanner (thermal drift of the rig,
   creep of the mount), ``creep_um_per_min`` along a direction drawn per session, now taken at
   each A-scan's time (a C-scan sees its slope).

@@ -172,6 +172,11 @@ class SimulatedOct(LifecycleDevice):
         with self._lock:
             self._start_session(seed)
 
+    @property
+    def motion(self) -> ScanMotion:
+        """The motion within its C-scans at ``rig`` (``set_motion``)."""
+        return self._motion
+
     def set_motion(self, motion: ScanMotion) -> None:
         """The motion within C-scans (``sim.motion``) from the next one on, in this and later
         sessions, on its patterns and windows too; no effect at ``ideal``."""

@@ -17,6 +17,7 @@ platform shows up as clutter below it, or not at all when it is out of the depth
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -28,7 +29,7 @@ from server.devices.clock import SimulatedClock
 from server.devices.presets import PRESETS, ScanPreset, get_preset
 from server.devices.sim.artefacts import NO_ARTEFACTS, Artefacts, parse_artefacts
 from server.devices.sim.changes import apply_changes
-from server.devices.sim.hexapod import SimulatedHexapod, T_from_q
+from server.devices.sim.hexapod import CompletedMove, SimulatedHexapod, T_from_q
 from server.devices.sim.motion import MoveEnd, ScanMotion
 from server.devices.sim.oct import MATERIALS, OctPhysics, SimBody, SimulatedOct, make_platform_body
 from server.devices.sim.realism import Realism, RigRealism
@@ -104,6 +105,7 @@ class SimulatedRig:
             repeatability=repeatability,
             realtime=realtime,
             clock=self.clock,
+            settle=self._settle_wait,
         )
         self.platform_body = make_platform_body(seed=0 if seed is None else seed)
         self.realism: Realism = realism
@@ -152,8 +154,27 @@ class SimulatedRig:
         """The hexapod's last move as the scanner sees it (``sim.motion.MotionSource``): the
         end of its travel on the rig clock and how far it took the sample's centre."""
         move = self.hexapod.last_move
-        if move is None:
-            return None
+        return None if move is None else self._move_oct(move)
+
+    def _settle_wait(self, move: CompletedMove) -> float:
+        """The controller's settling wait after ``move`` (the hexapod's ``settle``): at
+        ``rig`` the time its ringing (``sim.motion.settle_mm``: the smaller of ``settle_um``
+        and the move's length at the sample, decaying by ``settle_tau_s``) takes to fall
+        within the on-target window (the repeatability, ±0.5 µm), at most the profile's
+        fixed ``settle_s``, which the default decay takes from 4 µm; at ``ideal``, which has
+        no ringing, that fixed wait."""
+        profile = self.hexapod.profile
+        if self.realism != "rig":
+            return profile.settle_s
+        motion = self.scanner.motion
+        length_mm = float(np.linalg.norm(self._move_oct(move).displacement_oct_mm))
+        amp_mm = min(motion.settle_um / 1000.0, length_mm)
+        window_mm = profile.repeatability_mm
+        if amp_mm <= window_mm or motion.settle_tau_s <= 0.0:
+            return 0.0
+        return min(profile.settle_s, motion.settle_tau_s * math.log(amp_mm / window_mm))
+
+    def _move_oct(self, move: CompletedMove) -> MoveEnd:
         centre = self.T_platform_mesh @ self._sample.T_mesh_sample[:, 3]
         ends = [
             (self.T_oct_base_true @ T_from_q(q, pivot_mm=move.pivot_mm) @ centre)[:3]
