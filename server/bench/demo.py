@@ -314,6 +314,10 @@ def _estimate_change(estimate: PoseEstimate | None) -> dict[str, Any]:
     q = estimate.quality
     return {
         "estimated_scale_change_pct": q.scale_change_pct,
+        "estimated_scale_change_axes_pct": (
+            None if q.scale_change_axes_pct is None else list(q.scale_change_axes_pct)
+        ),
+        "estimated_scale_held": q.scale_held,
         "estimated_surface_offset_um": q.surface_offset_um,
         "matched_reference_fraction": q.matched_reference_fraction,
         "flagged_changed": q.changed,

@@ -60,6 +60,10 @@ class TrialResult:
     deformation), no estimate from the top view is defined better (``SampleChange``)."""
     estimated_scale_change_pct: float | None = None
     """The last estimate's size change against the reference (``pca+icp``'s scale fit)."""
+    estimated_scale_change_axes_pct: list[float] | None = None
+    """... per axis of the reference's sample frame (e1, e2, e3), % (the anisotropic fit)."""
+    estimated_scale_held: str | None = None
+    """Which axes' change the last estimate's view could not tell (held), in words."""
     estimated_surface_offset_um: float | None = None
     """The last estimate's surface offset beneath the reference's, µm (a layer lost)."""
     matched_reference_fraction: float | None = None

@@ -47,7 +47,8 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         " re-places it as the job's remedy says, server/data/turned.json), 'artefacts' (fixed"
         " lines, covers, the mirror, motion, alone and combined, server/data/artefacts.json),"
         " 'shapes' (tissue slabs and biopsy cores, put back within reach or turned over end to"
-        " end, server/data/shapes.json) or test numbers of the trials file: 1,2,10",
+        " end, server/data/shapes.json), 'combined' (cut, shrunk, flattened and eroded at once,"
+        " server/data/combined.json) or test numbers of the trials file: 1,2,10",
     )
     d.add_argument("--trials-file", default=None, help="a file of table2.json's schema")
     d.add_argument(

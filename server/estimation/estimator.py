@@ -114,6 +114,8 @@ class _ChangeFigures(TypedDict, total=False):
 
     overlap_fraction: float | None
     scale_change_pct: float | None
+    scale_change_axes_pct: tuple[float, float, float] | None
+    scale_held: str | None
     surface_offset_um: float | None
     matched_reference_fraction: float | None
     changed: bool
@@ -124,15 +126,18 @@ def _change_quality(res: IcpResult | None) -> _ChangeFigures:
     if res is None:
         return {}
     matched, scale = res.matched_reference_fraction, res.scale_change_pct
-    offset = res.surface_offset_um
+    offset, axes = res.surface_offset_um, res.scale_change_axes_pct
     changed = (
         (matched is not None and matched < CHANGED_MIN_MATCHED)
         or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
+        or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
         or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
     )
     return {
         "overlap_fraction": res.overlap_fraction,
         "scale_change_pct": scale,
+        "scale_change_axes_pct": axes,
+        "scale_held": res.scale_held,
         "surface_offset_um": res.surface_offset_um,
         "matched_reference_fraction": matched,
         "changed": bool(changed),

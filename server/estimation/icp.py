@@ -74,6 +74,11 @@ class IcpResult:
     scale_change_pct: float | None = None
     """The current sample's size against the reference, % (negative: shrunk); None without
     the scale fit."""
+    scale_change_axes_pct: tuple[float, float, float] | None = None
+    """The size change per axis of the reference's sample frame (e1, e2, e3), % (the
+    anisotropic fit, ``icp_aniso``; None without it or where no size is measured)."""
+    scale_held: str | None = None
+    """Which axes' change the view cannot tell (held at the told ones'), in words."""
     surface_offset_um: float | None = None
     """How far the current surface lies beneath the reference's along its normals, µm (> 0: a
     surface layer lost); None where the view cannot tell it (``ScaleFitParams.fit_offset``)."""

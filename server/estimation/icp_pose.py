@@ -40,6 +40,7 @@ from server.estimation.icp import (
     disagreement,
     register,
 )
+from server.estimation.icp_aniso import fit_anisotropic
 from server.estimation.icp_scale import ScaleFit, fit_similarity, matched_fraction
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
@@ -236,9 +237,12 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
     tell a size, the finest rigid scale again on the current cloud scaled by it about its
     matched material's centroid (which that scaling leaves in place, so the rigid result is
     the pose of that material). Also its size change, overlap and the share of the
-    reference's core matched after it."""
+    reference's core matched after it. With ``ScaleFitParams.anisotropic``, the size per axis
+    (``with_anisotropy``)."""
     p = reference.params
     sp = p.scale
+    if sp.anisotropic:
+        return with_anisotropy(reference, source, rigid)
     fit = fit_similarity(
         np.asarray(reference.cloud_coarse.points),
         np.asarray(reference.cloud_coarse.normals),
@@ -287,6 +291,83 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
+
+
+def with_anisotropy(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> IcpResult:
+    """``with_scale`` with a size per axis of the reference's sample frame (``icp_aniso``),
+    measured on a cut sample too (on what still matches, while ``min_matched_for_cut_scale``
+    of the reference is found again); then the finest rigid scale again on the current cloud
+    corrected by it about its matched material's centroid."""
+    p = reference.params
+    sp = p.scale
+    coarse = _with_normals(o3d.geometry.PointCloud(source.coarse), p)
+    X_coarse = np.asarray(coarse.points)
+    fit = fit_anisotropic(
+        np.asarray(reference.cloud_coarse.points),
+        np.asarray(reference.cloud_coarse.normals),
+        reference.coarse_index,
+        X_coarse,
+        source_normals=np.asarray(coarse.normals),
+        axes=reference.T_oct_sample[:3, :3],
+        T_init=rigid.T_ref_cur,
+        params=sp,
+    )
+    matched = matched_fraction(
+        reference.core_mm, apply_T(fit.T_affine, X_coarse), match_distance_mm=sp.match_distance_mm
+    )
+    enough = matched >= sp.min_matched_for_cut_scale
+    measurable, layer = fit.scale_observable and enough, fit.offset_observable and enough
+    T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
+    scaled = measurable and bool(
+        np.max(np.abs(fit.strain - np.eye(3))) > sp.min_applied_scale_change
+    )
+    offset_mm = fit.offset_mm if layer and abs(fit.offset_mm) > sp.min_applied_offset_mm else 0.0
+    if scaled or offset_mm != 0.0:
+        c = fit.matched_centroid_mm
+        R = fit.T_ref_cur[:3, :3]
+        # x_ref = S R x + t = R (c + Rᵀ S R (x − c)) + (c_ref − R c): the rigid start for it.
+        A = R.T @ fit.strain @ R if scaled else np.eye(3)
+        X0 = np.asarray(source.fine.points)
+        X = c + (X0 - c) @ A.T
+        if offset_mm != 0.0:  # each point put back out along the surface it lies beneath
+            X = X + offset_mm * _normals_at(reference, fit.T_affine, X0)
+        corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
+        stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
+        T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, fit.T_ref_cur, stage, p)
+        if f_fine > 0.0:
+            T, fitness, rmse = T_fine, f_fine, r_fine
+            S = make_T(A, c - A @ c)
+    return dataclasses.replace(
+        rigid,
+        T_ref_cur=T,
+        fitness=fitness,
+        inlier_rmse_mm=rmse,
+        T_fit_ref_cur=T @ S,
+        scale_change_pct=fit.scale_change_pct if measurable else None,
+        scale_change_axes_pct=_three(fit.axis_change_pct) if measurable else None,
+        scale_held=fit.held_words() if measurable else None,
+        surface_offset_um=1000.0 * fit.offset_mm if layer else None,
+        overlap_fraction=fit.overlap_fraction,
+        matched_reference_fraction=matched,
+    )
+
+
+def _three(v: FloatArray) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def _normals_at(reference: ReferenceModel, T_affine: FloatArray, X: FloatArray) -> FloatArray:
+    """(n, 3) for each current point, the unit normal of the reference surface where the
+    affine fit puts it, in the current frame (zero where nothing of the reference is near)."""
+    sp = reference.params.scale
+    d, j = reference.coarse_index.query(
+        apply_T(T_affine, X), k=1, distance_upper_bound=sp.final_distance_mm
+    )
+    near = np.isfinite(d)
+    out = np.zeros_like(X)
+    U, _, Vt = np.linalg.svd(T_affine[:3, :3])
+    out[near] = np.asarray(reference.cloud_coarse.normals)[j[near]] @ (U @ Vt)
+    return out
 
 
 def _reference_normals(reference: ReferenceModel, fit: ScaleFit, X: FloatArray) -> FloatArray:

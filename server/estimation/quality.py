@@ -40,6 +40,11 @@ class PoseQuality:
     """Share of the current cloud kept by the scale fit's trimming (None for ``pca``)."""
     scale_change_pct: float | None = None
     """The sample's size against the reference's, % (negative: shrunk; None for ``pca``)."""
+    scale_change_axes_pct: tuple[float, float, float] | None = None
+    """Its size change per axis of the reference's sample frame (e1, e2, e3), % (None: not
+    measured per axis)."""
+    scale_held: str | None = None
+    """Which axes' change the view cannot tell, in words (None: all told, or none measured)."""
     surface_offset_um: float | None = None
     """How far its surface lies beneath the reference's along the normals, µm (> 0: a layer
     lost, say eroded or dried; None for ``pca`` or where the view cannot tell it)."""

@@ -84,6 +84,27 @@ class ScaleFitParams:
     the fly 0.12 / 0.15 / 0.078, the ant 0.18 / 0.22 / 0.12, the branch 0.034 / 0.037 /
     0.010). On a cylinder (the branch) an offset is a radial scale: fitted together, the
     branch deformed by 10 µm read +13 % and a 30 µm offset."""
+    anisotropic: bool = True
+    """Fit the size per axis of the reference's sample frame (``icp_aniso``: a flattening,
+    one axis shrinking) where the view tells each, else one isotropic scale (``icp_scale``)."""
+    min_axis_sensitivity_mm: float = 0.04
+    """An axis's scale is fitted where a unit change of it, after the rigid motion, the
+    other axes and the offset took theirs, still moves the points by this much (rms along
+    their normals; 0.04 mm is 0.4 µm per 1 %); else it is held (``icp_aniso``). Measured
+    at the half preset, ``rig`` (e1, e2, e3): the fly 0.08-0.12, 0.032, 0.065-0.075; the
+    ant 0.19, 0.050, 0.060; the slab 0.026, 0.049, 0.010; the branch 0.032-0.035,
+    0.038-0.039, 0.025-0.026 (at 0.03 its deformed trial read +7 % and ended 55 µm off)."""
+    fit_shear: bool = False
+    """Fit the three symmetric shears between told axes too (a strain not aligned with the
+    reference's axes). Off: on the fly cut by 20 % and shrunk by 3 % at its reference pose
+    (half preset, ``rig``) they traded with the rotation, 0.33-0.40° off against 0.05-0.06°
+    without them."""
+    max_normal_deg: float = 45.0
+    """The anisotropic fit drops a current point whose normal turns more than this from the
+    reference's where it lands (a cut face lying where the reference had its top)."""
+    min_matched_for_cut_scale: float = 0.6
+    """With the anisotropic fit, a size is measured on a cut sample too while at least this
+    share of the reference surface is found again (what is left carries it)."""
     min_applied_offset_mm: float = 0.003
     """A fitted |offset| below this is reported but not applied to the pose (3 µm: an
     unchanged sample reads ±1 µm across sessions at ``rig`` realism, half preset)."""

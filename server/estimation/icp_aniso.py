@@ -1,0 +1,365 @@
+"""An anisotropic size change fitted where the view tells it (issue 24, point 3): tissue that
+sagged on its mount (flattened along its normal), dried along one axis, or shrank and lost a
+part at once.
+
+The similarity fit (``icp_scale``) has one scale for all three axes: a sample flattened by 5 %
+and shrunk by 3 % is not one, and a rigid or isotropic fit takes the flatter top for a tilt
+(the fly cut, shrunk and flattened: 0.53° and 25 µm off at its reference pose, half preset,
+``rig``). Here the scale is a diagonal ``D`` in the **reference's sample frame** (its PCA axes
+``E``: e1 the long axis, e3 along the beam, into the sample), ``x_ref = E D Eᵀ (R x + t − c) +
+c``, about the matched material's centroid ``c``: 10 parameters with the rotation, the
+translation and the surface offset, by trimmed, Tukey-weighted Gauss-Newton point to plane
+as the similarity fit.
+
+Each axis's scale is fitted only where the view tells it: where a unit change of it, after
+the rigid motion, the other axes and the offset have taken what they can (its Schur
+complement in the unweighted normal equations, per point), still moves the points by
+``min_axis_sensitivity_mm`` (rms along their normals). An axis the view cannot tell (a flat
+slab's thickness: its top looks the same thicker, only deeper) is **held**: it follows the told ones
+(a held lateral axis the other lateral one, the thickness the lateral ones: a shrinkage is
+isotropic, a sag flattens along the beam alone) and is reported as such. A lone isotropic
+scale where no single axis is told but their sum is (the similarity fit's rule), else none.
+
+The rigid part is that of the matched material: its centroid maps where the affine fit maps
+it. Where that material's centroid lies beneath the top is not seen; a scale along the beam
+about the material's own centroid moves the top it shows by the scale change times that
+depth, which no view from above tells from a move along the beam (reported in words:
+``Anisotropy.depth_words``).
+
+A cut sample has its size fitted too, on the material that still matches: the cut face and
+what lies beyond the reference's surface go by the trimming and a normal test (a current
+point whose own surface normal turns more than ``max_normal_deg`` from the reference's where
+it lands has no true match: the cut face of a flat top).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from server.estimation.fast.nearest import CellIndex
+from server.estimation.scale_fit import ScaleFitParams, Sensitivity
+from server.geometry.transforms import FloatArray, make_T
+
+AXIS_NAMES: tuple[str, str, str] = ("length (e1)", "width (e2)", "thickness (e3)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Anisotropy:
+    """The affine fit of the current cloud onto the reference."""
+
+    T_ref_cur: FloatArray
+    """4x4 rigid (current → reference): the matched material's motion."""
+    T_affine: FloatArray
+    """4x4 ``[[E D Eᵀ R, t], [0, 1]]``: the fit itself (current → reference)."""
+    strain: FloatArray
+    """(3, 3) S of the fit's ``L = S R`` (symmetric, reference's oct frame; identity: none)."""
+    axis_scale: FloatArray
+    """(3,) D: reference size over current size along the reference's e1, e2, e3."""
+    axis_told: tuple[bool, bool, bool]
+    """Per axis, whether the view told its scale (else held: ``_sources``)."""
+    scale_observable: bool
+    """Any size fitted at all (an isotropic one at least)."""
+    offset_mm: float
+    """The current surface lies this far beneath the reference's along its normals."""
+    offset_observable: bool
+    overlap_fraction: float
+    """Share of the current points kept by the trimming and the normal test."""
+    rmse_mm: float
+    iterations: int
+    matched_centroid_mm: FloatArray
+    """(3,) the matched current points' centroid (oct frame, now): the scale's fixed point."""
+    axis_sensitivity_mm: FloatArray
+    """(3,) RMS normal displacement of a unit scale of each axis after the rest took theirs."""
+
+    @property
+    def axis_change_pct(self) -> FloatArray:
+        """(3,) the size change per axis, % (negative: shrunk)."""
+        return (1.0 / self.axis_scale - 1.0) * 100.0
+
+    @property
+    def scale_change_pct(self) -> float:
+        """The isotropic part: the change of the geometric mean size, %."""
+        return float((np.prod(1.0 / self.axis_scale) ** (1.0 / 3.0) - 1.0) * 100.0)
+
+    def held_words(self) -> str | None:
+        """What the view cannot tell (None: every axis told, or no size fitted at all)."""
+        held = [AXIS_NAMES[k] for k in range(3) if not self.axis_told[k]]
+        if not self.scale_observable or not held:
+            return None
+        return (
+            f"the view cannot tell the {' or '.join(held)} change: taken as the change of "
+            "the axes it tells"
+        )
+
+
+def fit_anisotropic(
+    target_points_mm: npt.ArrayLike,
+    target_normals: npt.ArrayLike,
+    target_tree: cKDTree | CellIndex,
+    source_points_mm: npt.ArrayLike,
+    *,
+    source_normals: npt.ArrayLike | None,
+    axes: npt.ArrayLike,
+    T_init: npt.ArrayLike,
+    params: ScaleFitParams | None = None,
+) -> Anisotropy:
+    """Trimmed point-to-plane fit of ``source_points_mm`` (current, oct frame) onto the
+    target (reference points, unit normals, index) by a rigid motion, a diagonal scale in
+    ``axes`` (3x3, columns: the reference's sample axes, oct frame) and a surface offset,
+    from the rigid ``T_init``. ``source_normals``: the current points' unit normals (the
+    normal test; None: none)."""
+    p = params or ScaleFitParams()
+    Q = np.asarray(target_points_mm, dtype=np.float64)
+    N = np.asarray(target_normals, dtype=np.float64)
+    X = np.asarray(source_points_mm, dtype=np.float64)
+    Ns = None if source_normals is None else np.asarray(source_normals, dtype=np.float64)
+    if len(X) > p.max_points:
+        step = math.ceil(len(X) / p.max_points)
+        X, Ns = X[::step], None if Ns is None else Ns[::step]
+    E = np.asarray(axes, dtype=np.float64)
+    T0 = np.asarray(T_init, dtype=np.float64)
+    L, t = T0[:3, :3].copy(), T0[:3, 3].copy()
+    offset, dist = 0.0, p.start_distance_mm
+    mix: FloatArray | None = None  # (k, 3): the fitted scale parameters' per-axis increments
+    use_offset, told = False, (False, False, False)
+    sens_axes = np.zeros(3)
+    kept, rmse, iterations = np.zeros(0, np.intp), math.nan, 0
+    cos_max = math.cos(math.radians(p.max_normal_deg))
+    for it in range(1, p.max_iterations + 1):
+        iterations = it
+        Y = X @ L.T + t
+        d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
+        near = np.flatnonzero(np.isfinite(d))
+        if Ns is not None and len(near):  # the normal test: a cut face has no true match
+            cos = np.abs(np.einsum("ij,ij->i", Ns[near] @ L.T, N[j[near]]))
+            near = near[cos >= cos_max]
+        if len(near) < 10:
+            break
+        jn = j[near]
+        y, n = Y[near], N[jn]
+        r = np.einsum("ij,ij->i", y - Q[jn], n) + offset
+        if it == 1:  # what the view can tell, decided once (untrimmed)
+            J0 = _jacobian(y, n, y.mean(axis=0), E)
+            mix, use_offset, told, sens_axes = _choose(J0.T @ J0, len(J0), p)
+        sigma = max(1.4826 * float(np.median(np.abs(r))), p.min_sigma_mm)
+        ok = np.abs(r) <= p.trim_sigmas * sigma
+        kept, y, n, r = near[ok], y[ok], n[ok], r[ok]
+        rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
+        if len(r) < 10:
+            break
+        w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2
+        c = (w @ y) / w.sum()
+        J = _columns(_jacobian(y, n, c, E), mix, use_offset)
+        Jw = J.T * w
+        try:
+            delta = np.linalg.solve(Jw @ J + 1e-12 * np.eye(J.shape[1]), -(Jw @ r))
+        except np.linalg.LinAlgError:
+            break
+        R_w = _rotation(delta[:3])
+        ds = np.zeros(6) if mix is None else delta[6 : 6 + len(mix)] @ mix
+        M = np.eye(3) + _strain(ds, E)
+        L = M @ R_w @ L
+        t = c + M @ (R_w @ (t - c)) + delta[3:6]
+        if use_offset:
+            offset += float(delta[-1])
+        dist = max(p.final_distance_mm, dist * 0.7)
+        if _settled(delta) and dist <= p.final_distance_mm:
+            break
+    return _result(
+        X, T0, E, L, t, offset, kept, rmse, iterations, mix, use_offset, told, sens_axes, p
+    )
+
+
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+#: The strain's columns in ``_jacobian``: the three axes' scales, then the three shears.
+_STRAIN = [6, 7, 8, 10, 11, 12]
+
+
+def _strain(ds: FloatArray, E: FloatArray) -> FloatArray:
+    """The symmetric strain of increments ``ds`` (3 axes, 3 shears), oct frame."""
+    S = np.diag(ds[:3])
+    for k, (a, b) in enumerate(_PAIRS):
+        S[a, b] = S[b, a] = ds[3 + k]
+    return E @ S @ E.T
+
+
+def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray, E: FloatArray) -> FloatArray:
+    """(m, 13) rows [u x n, n, (n . e_k)(e_k . u) for k = 1..3, 1, the symmetric shears
+    (n . e_i)(e_j . u) + (n . e_j)(e_i . u) for (i, j) in ``_PAIRS``], u = y - c."""
+    u = y - c
+    ne, ue = n @ E, u @ E
+    J = np.empty((len(y), 13))
+    J[:, 0:3] = np.cross(u, n)
+    J[:, 3:6] = n
+    J[:, 6:9] = ne * ue
+    J[:, 9] = 1.0
+    for k, (a, b) in enumerate(_PAIRS):
+        J[:, 10 + k] = ne[:, a] * ue[:, b] + ne[:, b] * ue[:, a]
+    return J
+
+
+def _columns(J: FloatArray, mix: FloatArray | None, use_offset: bool) -> FloatArray:
+    """The fitted columns: rigid, the scale parameters (``mix``), the offset."""
+    parts = [J[:, :6]]
+    if mix is not None:
+        parts.append(J[:, _STRAIN] @ mix.T)
+    if use_offset:
+        parts.append(J[:, 9:10])
+    return np.hstack(parts)
+
+
+def _choose(
+    A: FloatArray, count: int, p: ScaleFitParams
+) -> tuple[FloatArray | None, bool, tuple[bool, bool, bool], FloatArray]:
+    """The scale parameters (a (k, 6) mix of the strain's increments, 3 axes and 3 shears: a
+    told axis its own, a held one follows told ones, ``_sources``), whether the offset is
+    fitted, which axes are told, and each axis's sensitivity, from the unweighted 13x13
+    normal equations of ``count`` points."""
+    iso = np.zeros(3)
+    # The similarity fit's rule for the isotropic scale and the offset beside it.
+    T8 = np.zeros((13, 8))
+    T8[:6, :6] = np.eye(6)
+    T8[6:9, 6] = 1.0
+    T8[9, 7] = 1.0
+    s = Sensitivity.of(T8.T @ A @ T8, count)
+    if not s.scale_observable(p):
+        return None, False, (False, False, False), iso
+    use_offset = p.fit_offset and (
+        s.scale_beside_offset_mm >= p.min_scale_beside_offset_mm
+        and s.offset >= p.min_offset_sensitivity
+    )
+    others = [*range(6), *([9] if use_offset else [])]
+    sens = np.array(
+        [_schur(A, 6 + k, [*others, *(6 + i for i in range(3) if i != k)], count) for k in range(3)]
+    )
+    told = tuple(bool(v >= p.min_axis_sensitivity_mm) for v in sens)
+    fitted = [k for k in range(3) if told[k]]
+    if not p.anisotropic or not fitted:
+        return np.array([[1.0, 1.0, 1.0, 0.0, 0.0, 0.0]]), use_offset, (False,) * 3, sens
+    rows = {k: np.zeros(6) for k in fitted}
+    for k in fitted:
+        rows[k][k] = 1.0
+    for h in (k for k in range(3) if not told[k]):
+        for f in (sources := _sources(h, told)):
+            rows[f][h] = 1.0 / len(sources)
+    strain = list(rows.values())
+    diagonal = [*others, 6, 7, 8]
+    for k, (a, b) in enumerate(_PAIRS):  # a shear between two told axes, where it is told
+        if (
+            p.fit_shear
+            and told[a]
+            and told[b]
+            and _schur(A, 10 + k, diagonal, count) >= p.min_axis_sensitivity_mm
+        ):
+            row = np.zeros(6)
+            row[3 + k] = 1.0
+            strain.append(row)
+    mix = np.array(strain)
+    if use_offset:  # and where the offset is still told beside the strain so fitted
+        T = np.zeros((13, 7 + len(mix)))
+        T[:6, :6] = np.eye(6)
+        T[_STRAIN, 6 : 6 + len(mix)] = mix.T
+        T[9, -1] = 1.0
+        B = T.T @ A @ T
+        k = B.shape[0] - 1
+        use_offset = _schur(B, k, list(range(k)), count) >= p.min_offset_sensitivity
+    return mix, use_offset, (told[0], told[1], told[2]), sens
+
+
+def _sources(held: int, told: tuple[bool, ...]) -> list[int]:
+    """The told axes a held one follows: a lateral axis the other lateral one (a shrinkage
+    is isotropic, a flattening along the beam alone), the thickness the told lateral ones,
+    else every told axis."""
+    if held < 2 and told[1 - held]:
+        return [1 - held]
+    lateral = [k for k in (0, 1) if told[k]]
+    if held == 2 and lateral:
+        return lateral
+    return [k for k in range(3) if told[k]]
+
+
+def _schur(A: FloatArray, k: int, others: list[int], count: int) -> float:
+    try:
+        B = A[np.ix_(others, others)]
+        schur = A[k, k] - A[k, others] @ np.linalg.solve(B, A[others, k])
+    except np.linalg.LinAlgError:
+        return 0.0
+    return math.sqrt(max(float(schur), 0.0) / max(count, 1))
+
+
+def _settled(delta: FloatArray) -> bool:
+    return bool(
+        np.linalg.norm(delta[:3]) < 1e-6
+        and np.linalg.norm(delta[3:6]) < 1e-5
+        and np.all(np.abs(delta[6:]) < 1e-6)
+    )
+
+
+def _result(
+    X: FloatArray,
+    T0: FloatArray,
+    E: FloatArray,
+    L: FloatArray,
+    t: FloatArray,
+    offset: float,
+    kept: npt.NDArray[np.intp],
+    rmse: float,
+    iterations: int,
+    mix: FloatArray | None,
+    use_offset: bool,
+    told: tuple[bool, bool, bool],
+    sens: FloatArray,
+    p: ScaleFitParams,
+) -> Anisotropy:
+    """The fit as reported: L = S R split (polar), D the diagonal of S in the axes, its
+    rigid part placed by the matched material; the start where nothing was kept or the scale or
+    offset ran beyond their bounds."""
+    keep = np.zeros(len(X), bool)
+    keep[kept] = True
+    share = float(keep.mean()) if len(X) else 0.0
+    # The polar decomposition L = S R (S symmetric): R the material's rotation.
+    U, sv, Vt = np.linalg.svd(L)
+    R = U @ Vt
+    D = np.diag(E.T @ (U @ np.diag(sv) @ U.T) @ E).copy()
+    if (
+        not keep.any()
+        or mix is None
+        or np.any(np.abs(D - 1.0) > p.max_scale_change)
+        or abs(offset) > p.start_distance_mm
+    ):
+        c_cur = X[keep].mean(axis=0) if keep.any() else np.zeros(3)
+        return Anisotropy(
+            T0.copy(), T0.copy(), np.eye(3), np.ones(3), (False, False, False), False, 0.0, False,
+            share, rmse, iterations, c_cur, sens,
+        )  # fmt: skip
+    c_cur = X[keep].mean(axis=0)
+    c_ref = L @ c_cur + t
+    return Anisotropy(
+        T_ref_cur=make_T(R, c_ref - R @ c_cur),
+        T_affine=make_T(L, t),
+        strain=L @ R.T,
+        axis_scale=D,
+        axis_told=told,
+        scale_observable=True,
+        offset_mm=offset if use_offset else 0.0,
+        offset_observable=use_offset,
+        overlap_fraction=share,
+        rmse_mm=rmse,
+        iterations=iterations,
+        matched_centroid_mm=c_cur,
+        axis_sensitivity_mm=sens,
+    )
+
+
+def _rotation(omega: FloatArray) -> FloatArray:
+    angle = float(np.linalg.norm(omega))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = omega / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
