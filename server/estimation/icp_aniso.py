@@ -91,6 +91,8 @@ class Anisotropy:
         held = [AXIS_NAMES[k] for k in range(3) if not self.axis_told[k]]
         if not self.scale_observable or not held:
             return None
+        if len(held) == 3:
+            return "the view tells the size only as a whole: no axis's change on its own"
         return (
             f"the view cannot tell the {' or '.join(held)} change: taken as the change of "
             "the axes it tells"

@@ -241,8 +241,8 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
     (``with_anisotropy``)."""
     p = reference.params
     sp = p.scale
-    if sp.anisotropic:
-        return with_anisotropy(reference, source, rigid)
+    if sp.anisotropic and (res := with_anisotropy(reference, source, rigid)) is not None:
+        return res
     fit = fit_similarity(
         np.asarray(reference.cloud_coarse.points),
         np.asarray(reference.cloud_coarse.normals),
@@ -315,6 +315,8 @@ def with_anisotropy(reference: ReferenceModel, source: SourceClouds, rigid: IcpR
     matched = matched_fraction(
         reference.core_mm, apply_T(fit.T_affine, X_coarse), match_distance_mm=sp.match_distance_mm
     )
+    if not any(fit.axis_told) and matched >= sp.min_matched_for_scale:
+        return None
     enough = matched >= sp.min_matched_for_cut_scale
     measurable, layer = fit.scale_observable and enough, fit.offset_observable and enough
     T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)

@@ -83,9 +83,16 @@ def change_words(quality: PoseQuality) -> str | None:
     if not quality.changed:
         return None
     what = []
-    scale = quality.scale_change_pct
-    if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
+    scale, axes = quality.scale_change_pct, quality.scale_change_axes_pct
+    if axes is not None and max(axes) - min(axes) > CHANGED_MAX_SCALE_PCT:
+        what.append(
+            "its size reads {:+.1f} % along its length, {:+.1f} % across, {:+.1f} % in "
+            "thickness".format(*axes)
+        )
+    elif scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
         what.append(f"its size reads {scale:+.1f} %")
+    if quality.scale_held is not None and what:
+        what.append(quality.scale_held)
     offset = quality.surface_offset_um
     if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
         where = "beneath" if offset > 0 else "above"

@@ -65,7 +65,10 @@ class ScaleFitParams:
     trades the cut's edge against a scale, and applied scan after scan its scale (and the
     rotation re-fitted through it) scattered by 0.2-0.4° in a servo run (the branch and the
     ant cut by 20 %, ``rig`` realism, half preset), where the rigid fit scattered by < 0.1°.
-    There the fit stays rigid and no scale is reported."""
+    There the fit stays rigid and no scale is reported. With ``anisotropic`` (the default)
+    the affine fit measures it on a cut sample too (``min_matched_for_cut_scale``): its
+    normal test drops the cut face that the trimming traded against a scale; a whole
+    sample whose view tells no axis on its own keeps this fit."""
     fit_offset: bool = True
     """Fit a uniform offset of the surface along its normals too (an 8th parameter): a
     surface layer lost or gained (erosion, swelling, drying of the surface alone), which a

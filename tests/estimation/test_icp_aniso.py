@@ -109,3 +109,25 @@ def test_a_cut_shrunk_sample_has_its_size_measured() -> None:
     c_ref, c_cur = kept.mean(axis=0), cur.mean(axis=0)
     T_est_material = T @ invert_T(reference.T_oct_sample)
     assert np.linalg.norm(apply_T(T_est_material, c_ref[None])[0] - c_cur) < 0.005
+
+
+def test_a_verdict_says_the_size_per_axis_and_what_the_view_cannot_tell() -> None:
+    from server.estimation.quality import PoseQuality, change_words
+
+    q = PoseQuality(
+        n_points=1000,
+        eigenvalues_mm2=np.ones(3),
+        eigen_ratios=np.ones(2),
+        degenerate=False,
+        touches_fov_border=False,
+        icp_fitness=1.0,
+        icp_rmse_mm=0.005,
+        scale_change_pct=-4.4,
+        scale_change_axes_pct=(-2.9, -2.9, -7.4),
+        scale_held="the view cannot tell the width (e2) change: taken as the change of the "
+        "axes it tells",
+        changed=True,
+    )
+    words = change_words(q) or ""
+    assert "-2.9 % along its length" in words and "-7.4 % in thickness" in words
+    assert "cannot tell the width (e2) change" in words
