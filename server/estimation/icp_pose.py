@@ -293,11 +293,17 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
     )
 
 
-def with_anisotropy(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> IcpResult:
+def with_anisotropy(
+    reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
+) -> IcpResult | None:
     """``with_scale`` with a size per axis of the reference's sample frame (``icp_aniso``),
     measured on a cut sample too (on what still matches, while ``min_matched_for_cut_scale``
     of the reference is found again); then the finest rigid scale again on the current cloud
-    corrected by it about its matched material's centroid."""
+    corrected by it about its matched material's centroid. None where the view tells no axis
+    on its own and the sample is whole (``min_matched_for_scale``): the similarity fit's, as
+    before (its rules were tuned on such views, the branch's; the deformed branch read +4.2 %
+    by the affine fit's isotropic scale and ended 39 µm off at the half preset, where main's
+    similarity fit ended 38 µm off the same day)."""
     p = reference.params
     sp = p.scale
     coarse = _with_normals(o3d.geometry.PointCloud(source.coarse), p)
