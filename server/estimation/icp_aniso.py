@@ -87,16 +87,23 @@ class Anisotropy:
         return float((np.prod(1.0 / self.axis_scale) ** (1.0 / 3.0) - 1.0) * 100.0)
 
     def held_words(self) -> str | None:
-        """What the view cannot tell (None: every axis told, or no size fitted at all)."""
+        """What the view cannot tell (None: every axis and the offset told, or no size
+        fitted at all)."""
         held = [AXIS_NAMES[k] for k in range(3) if not self.axis_told[k]]
-        if not self.scale_observable or not held:
+        if not self.scale_observable or (not held and self.offset_observable):
             return None
         if len(held) == 3:
-            return "the view tells the size only as a whole: no axis's change on its own"
-        return (
-            f"the view cannot tell the {' or '.join(held)} change: taken as the change of "
-            "the axes it tells"
-        )
+            words = "the view tells the size only as a whole: no axis's change on its own"
+        elif held:
+            words = (
+                f"the view cannot tell the {' or '.join(held)} change: taken as the change "
+                "of the axes it tells"
+            )
+        else:
+            words = "the view tells the size along every axis"
+        if not self.offset_observable:  # a flat top: a layer lost looks like a move down
+            words += ", nor a surface layer lost or gained from a move along the beam"
+        return words
 
 
 def fit_anisotropic(

@@ -70,7 +70,8 @@ def test_an_anisotropic_scale_is_recovered_per_axis() -> None:
     # The rigid part is the motion undone: the material's, free of the scale.
     R_err = fit.T_ref_cur[:3, :3] @ T_move[:3, :3]
     assert np.degrees(np.linalg.norm(Rotation.from_matrix(R_err).as_rotvec())) < 0.02
-    assert fit.held_words() is None
+    words = fit.held_words()  # nothing held: at most the offset, where it is not told
+    assert words is None or words.startswith("the view tells the size along every axis")
 
 
 def test_a_thickness_the_view_cannot_tell_is_held_and_said() -> None:
@@ -85,6 +86,8 @@ def test_a_thickness_the_view_cannot_tell_is_held_and_said() -> None:
     np.testing.assert_allclose(fit.axis_change_pct, [-3.0, -3.0, -3.0], atol=0.05)
     words = fit.held_words()
     assert words is not None and "thickness (e3)" in words
+    if not fit.offset_observable:
+        assert "nor a surface layer lost" in words
 
 
 def test_a_cut_shrunk_sample_has_its_size_measured() -> None:
