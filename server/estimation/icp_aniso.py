@@ -180,8 +180,9 @@ def fit_anisotropic(
         if _settled(delta) and dist <= p.final_distance_mm:
             break
     return _result(
-        X, T0, E, L, t, offset, kept, rmse, iterations, mix, use_offset, told, sens_axes, p
-    )
+        X, T0, E, L, t, offset=offset, kept=kept, rmse=rmse, iterations=iterations, mix=mix,
+        use_offset=use_offset, told=told, sens=sens_axes, p=p,
+    )  # fmt: skip
 
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -315,6 +316,7 @@ def _result(
     E: FloatArray,
     L: FloatArray,
     t: FloatArray,
+    *,
     offset: float,
     kept: npt.NDArray[np.intp],
     rmse: float,
