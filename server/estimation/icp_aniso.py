@@ -27,9 +27,11 @@ depth, which no view from above tells from a move along the beam (reported in wo
 ``Anisotropy.depth_words``).
 
 A cut sample has its size fitted too, on the material that still matches: the cut face and
-what lies beyond the reference's surface go by the trimming and a normal test (a current
-point whose own surface normal turns more than ``max_normal_deg`` from the reference's where
-it lands has no true match: the cut face of a flat top).
+what lies beyond the reference's surface go by the trimming (3 robust sigmas, Tukey weights
+within). A normal test is offered beside it (``source_normals``: a current point whose own
+normal turns more than ``max_normal_deg`` from the reference's where it lands has no true
+match); on the simulator's fly and slab cut by 20 % and shrunk by 3 % it changed the pose by
+under 0.2 µm and 0.005°, so the pipeline (``icp_pose.with_anisotropy``) spares its normals.
 """
 
 from __future__ import annotations

@@ -306,14 +306,16 @@ def with_anisotropy(
     similarity fit ended 38 µm off the same day)."""
     p = reference.params
     sp = p.scale
-    coarse = _with_normals(o3d.geometry.PointCloud(source.coarse), p)
-    X_coarse = np.asarray(coarse.points)
+    X_coarse = np.asarray(source.coarse.points)
+    # No normal test: on the simulator's cut fly and slab (half preset, rig) it moved nothing
+    # (the trimming drops the cut face already), and the current cloud's normals cost ~1/3
+    # of the fit's time.
     fit = fit_anisotropic(
         np.asarray(reference.cloud_coarse.points),
         np.asarray(reference.cloud_coarse.normals),
         reference.coarse_index,
         X_coarse,
-        source_normals=np.asarray(coarse.normals),
+        source_normals=None,
         axes=reference.T_oct_sample[:3, :3],
         T_init=rigid.T_ref_cur,
         params=sp,

@@ -66,9 +66,10 @@ class ScaleFitParams:
     rotation re-fitted through it) scattered by 0.2-0.4° in a servo run (the branch and the
     ant cut by 20 %, ``rig`` realism, half preset), where the rigid fit scattered by < 0.1°.
     There the fit stays rigid and no scale is reported. With ``anisotropic`` (the default)
-    the affine fit measures it on a cut sample too (``min_matched_for_cut_scale``): its
-    normal test drops the cut face that the trimming traded against a scale; a whole
-    sample whose view tells no axis on its own keeps this fit."""
+    the affine fit measures it on a cut sample too (``min_matched_for_cut_scale``): the
+    cut branch, fly and ant of ``--trials changed`` converged within 0.02-0.10° with it (half
+    preset, ``rig``), the slab cut and shrunk within 5.5 µm / 0.07° (``--trials combined``); a
+    whole sample whose view tells no axis on its own keeps this fit."""
     fit_offset: bool = True
     """Fit a uniform offset of the surface along its normals too (an 8th parameter): a
     surface layer lost or gained (erosion, swelling, drying of the surface alone), which a
@@ -103,8 +104,9 @@ class ScaleFitParams:
     (half preset, ``rig``) they traded with the rotation, 0.33-0.40° off against 0.05-0.06°
     without them."""
     max_normal_deg: float = 45.0
-    """The anisotropic fit drops a current point whose normal turns more than this from the
-    reference's where it lands (a cut face lying where the reference had its top)."""
+    """The anisotropic fit's normal test, where it is given the current points' normals,
+    drops a current point whose normal turns more than this from the reference's where it
+    lands (a cut face lying where the reference had its top)."""
     min_matched_for_cut_scale: float = 0.6
     """With the anisotropic fit, a size is measured on a cut sample too while at least this
     share of the reference surface is found again (what is left carries it)."""
