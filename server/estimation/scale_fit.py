@@ -65,7 +65,11 @@ class ScaleFitParams:
     trades the cut's edge against a scale, and applied scan after scan its scale (and the
     rotation re-fitted through it) scattered by 0.2-0.4° in a servo run (the branch and the
     ant cut by 20 %, ``rig`` realism, half preset), where the rigid fit scattered by < 0.1°.
-    There the fit stays rigid and no scale is reported."""
+    There the fit stays rigid and no scale is reported. With ``anisotropic`` (the default)
+    the affine fit measures it on a cut sample too (``min_matched_for_cut_scale``): the
+    cut branch, fly and ant of ``--trials changed`` converged within 0.02-0.10° with it (half
+    preset, ``rig``), the slab cut and shrunk within 5.5 µm / 0.07° (``--trials combined``); a
+    whole sample whose view tells no axis on its own keeps this fit."""
     fit_offset: bool = True
     """Fit a uniform offset of the surface along its normals too (an 8th parameter): a
     surface layer lost or gained (erosion, swelling, drying of the surface alone), which a
@@ -84,6 +88,28 @@ class ScaleFitParams:
     the fly 0.12 / 0.15 / 0.078, the ant 0.18 / 0.22 / 0.12, the branch 0.034 / 0.037 /
     0.010). On a cylinder (the branch) an offset is a radial scale: fitted together, the
     branch deformed by 10 µm read +13 % and a 30 µm offset."""
+    anisotropic: bool = True
+    """Fit the size per axis of the reference's sample frame (``icp_aniso``: a flattening,
+    one axis shrinking) where the view tells each, else one isotropic scale (``icp_scale``)."""
+    min_axis_sensitivity_mm: float = 0.04
+    """An axis's scale is fitted where a unit change of it, after the rigid motion, the
+    other axes and the offset took theirs, still moves the points by this much (rms along
+    their normals; 0.04 mm is 0.4 µm per 1 %); else it is held (``icp_aniso``). Measured
+    at the half preset, ``rig`` (e1, e2, e3): the fly 0.08-0.12, 0.032, 0.065-0.075; the
+    ant 0.19, 0.050, 0.060; the slab 0.026, 0.049, 0.010; the branch 0.032-0.035,
+    0.038-0.039, 0.025-0.026 (at 0.03 its deformed trial read +7 % and ended 55 µm off)."""
+    fit_shear: bool = False
+    """Fit the three symmetric shears between told axes too (a strain not aligned with the
+    reference's axes). Off: on the fly cut by 20 % and shrunk by 3 % at its reference pose
+    (half preset, ``rig``) they traded with the rotation, 0.33-0.40° off against 0.05-0.06°
+    without them."""
+    max_normal_deg: float = 45.0
+    """The anisotropic fit's normal test, where it is given the current points' normals,
+    drops a current point whose normal turns more than this from the reference's where it
+    lands (a cut face lying where the reference had its top)."""
+    min_matched_for_cut_scale: float = 0.6
+    """With the anisotropic fit, a size is measured on a cut sample too while at least this
+    share of the reference surface is found again (what is left carries it)."""
     min_applied_offset_mm: float = 0.003
     """A fitted |offset| below this is reported but not applied to the pose (3 µm: an
     unchanged sample reads ±1 µm across sessions at ``rig`` realism, half preset)."""
