@@ -18,7 +18,7 @@ from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
 from server.servo.strategy import ascans
 
-__all__ = ["BRING_IN", "RETAKE", "failed_scan", "judge", "points_needed"]
+__all__ = ["BRING_IN", "RETAKE", "cover_problem", "failed_scan", "judge", "points_needed"]
 
 #: The verdict of an estimate taken to bring the sample into view: not judged by the gate.
 BRING_IN = GateVerdict(
@@ -85,6 +85,35 @@ def points_needed(run: RunState, pattern: ScanPreset | None, *, floor: int, wind
     return max(floor, int(run.min_points * share))
 
 
+def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: bool) -> str | None:
+    """Why a scan on the reference's grid that does not see the cover this run saw over the
+    sample cannot be used (None: it can). Its refraction is then uncorrected: a coverslip
+    shifts what lies beneath it by (n - 1)·t = 78 µm along the beam, a liquid by a third of
+    its depth, and the estimate reads within tolerance while that far off (the soak's ant
+    under a coverslip tilted 1.8°: seen on its first scans, not once the hexapod had turned
+    it further, 'converged' 78 µm off). Remembers the cover where it is seen."""
+    report = estimate.artefacts
+    over = [
+        i
+        for i in (report.interfaces if report is not None else ())
+        if i.corrected and i.kind in ("coverslip", "liquid")
+    ]
+    if over:
+        run.cover = run.cover or over[0]
+        return None
+    if run.cover is None or not on_reference_grid or not estimate.quality.matched:
+        return None
+    c = run.cover
+    return (
+        f"a {c.kind} over the sample, seen earlier in this run at {c.depth_mm:.2f} mm depth, is "
+        "not seen in this scan: the depths beneath it would go uncorrected for its refraction "
+        "and the estimate would be off along the beam by as much. Remedy: remove it for the "
+        "best accuracy, or keep the same cover for the reference and every follow-up, set so "
+        "that its faces show in every scan (a face within ~2° of facing the beam blanks the "
+        "A-scans beneath it; one tilted further may not show at all)"
+    )
+
+
 def failed_scan(
     run: RunState,
     estimate: PoseEstimate,
@@ -97,6 +126,9 @@ def failed_scan(
     plan = run.plan
     grid = pattern or run.own_pattern
     on_grid = grid == run.own_pattern or (plan is not None and plan.is_window(pattern))
+    lost_cover = cover_problem(run, estimate, on_reference_grid=on_grid)
+    if lost_cover is not None:
+        return lost_cover
     return scan_problem(
         estimate.quality,
         estimate.points_mm,

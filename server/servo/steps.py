@@ -18,6 +18,7 @@ from server.devices.interfaces import (
     takes_regions,
 )
 from server.devices.presets import ScanPreset
+from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ConvergenceTracker, ServoStatus, remedy
@@ -75,6 +76,9 @@ class RunState:
     """The last accepted estimate's pose error (the result's ``final_error``)."""
     last_scale: float = 1.0
     """The factor of the last accepted estimate's step (its convergence counts it)."""
+    cover: Interface | None = None
+    """A cover over the sample (a coverslip, a liquid) this run has seen and looked beneath:
+    a later scan near the goal that does not see it is not used (``judge.cover_problem``)."""
     reach_checked: bool = False
     """Whether the whole correction was checked against the robot's limits (once, at the
     first accepted estimate, before any motion)."""

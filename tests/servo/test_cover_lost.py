@@ -1,0 +1,50 @@
+"""A cover over the sample seen earlier in a run and not in a scan near the goal (issue 21,
+point 3): that scan is not used, in words (its refraction would go uncorrected: the soak's
+ant under a coverslip tilted 1.8° 'converged' 78 µm off once its faces no longer showed)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from server.estimation.artefacts import ArtefactReport, Interface
+from server.servo.judge import cover_problem
+
+COVERSLIP = Interface(
+    kind="coverslip",
+    depth_mm=1.09,
+    tilt_deg=2.1,
+    share=1.0,
+    refractive_index=1.52,
+    thickness_mm=0.15,
+    corrected=True,
+)
+DISH = Interface(kind="dish", depth_mm=2.8, tilt_deg=0.3, share=0.9)
+
+
+def _estimate(*interfaces: Interface, matched: bool = True) -> SimpleNamespace:
+    return SimpleNamespace(
+        artefacts=ArtefactReport(interfaces=tuple(interfaces)),
+        quality=SimpleNamespace(matched=matched),
+    )
+
+
+def test_a_cover_seen_then_not_seen_near_the_goal_is_a_scan_not_used() -> None:
+    run = SimpleNamespace(cover=None)
+    assert cover_problem(run, _estimate(COVERSLIP), on_reference_grid=False) is None
+    assert run.cover == COVERSLIP
+    # a coarse scan that misses it is not judged by it; one on the reference's grid is
+    assert cover_problem(run, _estimate(), on_reference_grid=False) is None
+    words = cover_problem(run, _estimate(), on_reference_grid=True)
+    assert words is not None and "coverslip" in words and "1.09 mm" in words
+    assert "uncorrected" in words and "Remedy" in words
+    # seen again: used again
+    assert cover_problem(run, _estimate(COVERSLIP), on_reference_grid=True) is None
+
+
+def test_a_run_without_a_cover_over_the_sample_is_not_judged_by_one() -> None:
+    """A glass dish is under the sample (no refraction above it), and a run that never saw a
+    cover has nothing to miss."""
+    run = SimpleNamespace(cover=None)
+    assert cover_problem(run, _estimate(DISH), on_reference_grid=True) is None
+    assert run.cover is None
+    assert cover_problem(run, _estimate(), on_reference_grid=True) is None
