@@ -325,7 +325,9 @@ def with_anisotropy(
     )
     if not any(fit.axis_told) and matched >= sp.min_matched_for_scale:
         return None
-    enough = matched >= sp.min_matched_for_cut_scale
+    whole = matched >= sp.min_matched_for_scale
+    dense = len(X_coarse) >= sp.min_points_for_cut_scale
+    enough = matched >= sp.min_matched_for_cut_scale and (whole or dense)
     measurable, layer = fit.scale_observable and enough, fit.offset_observable and enough
     T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
     scaled = measurable and bool(

@@ -110,6 +110,10 @@ class ScaleFitParams:
     min_matched_for_cut_scale: float = 0.6
     """With the anisotropic fit, a size is measured on a cut sample too while at least this
     share of the reference surface is found again (what is left carries it)."""
+    min_points_for_cut_scale: int = 600
+    """… and while the current cloud (coarse) has at least this many points: the quarter
+    preset's fly (~330) cut by 20 % read +1.4 % and a 10 µm layer where nothing had changed
+    in size, and its pose oscillated by ±10 µm (the half preset's ~1050 carry it)."""
     min_applied_offset_mm: float = 0.003
     """A fitted |offset| below this is reported but not applied to the pose (3 µm: an
     unchanged sample reads ±1 µm across sessions at ``rig`` realism, half preset)."""
