@@ -278,7 +278,21 @@ def _trial_result(
         strategy=servo.strategy,
         patterns=_pattern_counts(result.records),
         **_undetermined(setup, result.final_estimate),
+        **_bound(result),
     )
+
+
+def _bound(result: ServoResult) -> dict[str, Any]:
+    """The job's final error estimate and 95 % bound (nothing without one)."""
+    b = result.bound
+    if b is None:
+        return {}
+    return {
+        "final_estimate_t_um": 1000.0 * b.t_mm,
+        "final_estimate_r_deg": b.r_deg,
+        "bound95_t_um": 1000.0 * b.bound_t_mm,
+        "bound95_r_deg": b.bound_r_deg,
+    }
 
 
 def _undetermined(setup: TrialRig, estimate: PoseEstimate | None) -> dict[str, Any]:

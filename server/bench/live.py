@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 
 ROLES = ("viewer", "lims", "operator")
-TERMINAL = frozenset({"converged", "failed", "stopped", "interrupted"})
+TERMINAL = frozenset({"converged", "settled", "failed", "stopped", "interrupted"})
 #: A running job sends an event per iteration: this long without one, the stream is reopened.
 SSE_READ_TIMEOUT_S = 30.0
 

@@ -62,7 +62,7 @@ def format_table(doc: dict[str, Any]) -> str:
     """The human summary: one line per kind of request, the flagged rounds, memory."""
     jobs = doc["jobs"]
     kinds = ["default", *(k for k in BAD_KINDS if any(j["kind"] == k for j in jobs))]
-    cols = ("converged", "failed", "stopped", "refused", "lost")
+    cols = ("converged", "settled", "failed", "stopped", "refused", "lost")
     lines = [
         f"soak: {doc['rounds']} rounds, preset {doc['preset']}, seed {doc['seed']}, "
         f"{doc['wall_s']:.0f} s",

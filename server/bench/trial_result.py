@@ -78,6 +78,32 @@ class TrialResult:
     undetermined: list[dict[str, Any]] | None = None
     """Per undetermined DoF: its words, the bound the last estimate gave (deg, or mm for a
     slide), the truth's part along it and whether the bound holds."""
+    final_estimate_t_um: float | None = None
+    """The job's final error estimate from its last scans (``servo.bound``): |t| (µm),"""
+    final_estimate_r_deg: float | None = None
+    """and the angle (deg); None: too few scans to say."""
+    bound95_t_um: float | None = None
+    """Its 95 % bound on the true |t| at the end (µm),"""
+    bound95_r_deg: float | None = None
+    """and on the true angle (deg)."""
+
+    @property
+    def bound_holds(self) -> bool | None:
+        """Whether the true error (without the undetermined DoF) lay within the reported 95 %
+        bound, both parts (None: no bound)."""
+        if self.bound95_t_um is None or self.bound95_r_deg is None:
+            return None
+        e = np.asarray(self._judged_error(), dtype=np.float64)
+        if not np.all(np.isfinite(e)):
+            return None
+        t_um, r_deg = 1000.0 * float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+        return t_um <= self.bound95_t_um and r_deg <= self.bound95_r_deg
+
+    def _judged_error(self) -> list[float]:
+        """The true error a verdict is judged by: without the undetermined DoF, if any."""
+        if self.true_determined_error is not None:
+            return self.true_determined_error
+        return self.final_true_error
 
     @property
     def false_converged(self) -> bool:
@@ -87,10 +113,7 @@ class TrialResult:
             return False
         if self.undetermined and not all(u["holds"] for u in self.undetermined):
             return True  # a bound that the truth breaks is a false verdict too
-        judged = self.final_true_error
-        if self.true_determined_error is not None:
-            judged = self.true_determined_error
-        e = np.asarray(judged, dtype=np.float64)
+        e = np.asarray(self._judged_error(), dtype=np.float64)
         tol_t, tol_r = self.tolerances
         return bool(
             np.linalg.norm(e[:3]) > FALSE_SUCCESS_FACTOR * tol_t
@@ -98,13 +121,24 @@ class TrialResult:
         )
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {"false_converged": self.false_converged}
+        return dataclasses.asdict(self) | {
+            "false_converged": self.false_converged,
+            "bound_holds": self.bound_holds,
+        }
 
 
 def _bound_words(u: dict[str, Any]) -> str:
     """An undetermined DoF's bound against the truth, for the table."""
     holds = "holds" if u["holds"] else "BROKEN"
     return f"{u['dof']}: ± {u['bound']:.2f}, truth {u['true']:+.2f}: {holds}"
+
+
+def _bound_tail(r: TrialResult) -> str:
+    """A trial's 95 % bound against the truth, for the table."""
+    if r.bound95_t_um is None or r.bound95_r_deg is None:
+        return ""
+    holds = "holds" if r.bound_holds else "BROKEN"
+    return f" [95 % bound ±{r.bound95_t_um:.1f} µm ±{r.bound95_r_deg:.3f}°: {holds}]"
 
 
 def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
@@ -129,6 +163,8 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
         "feature_t_mean_mm": float(np.mean(t_feat)),
         "feature_r_mean_deg": float(np.mean(r_feat)),
         "converged": int(sum(r.converged for r in results)),
+        "settled": int(sum(r.state == "settled" for r in results)),
+        "bound_coverage": bound_coverage(results),
         "false_converged": int(sum(r.false_converged for r in results)),
         "converged_within_3x_tolerance": int(
             sum(r.converged and not r.false_converged for r in results)
@@ -147,6 +183,17 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
         "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),
         "max_rig_time_s": _stat(np.max, [r.rig_time_s for r in results]),
         "total_compute_s": float(sum(r.wall_s for r in results)),
+    }
+
+
+def bound_coverage(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """How often the truth lay within the reported 95 % bound: trials with a bound, those
+    where it held, and their share (None: no trial had one)."""
+    held = [r.bound_holds for r in results if r.bound_holds is not None]
+    return {
+        "trials_with_bound": len(held),
+        "held": int(sum(held)),
+        "share": sum(held) / len(held) if held else None,
     }
 
 
@@ -191,6 +238,7 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             tail = ""
             if label == "final TRUE error":
                 tail = f" {r.iterations:3d} {r.wall_s:6.1f}s {r.rig_time_s:6.1f}s  {r.state}"
+                tail += _bound_tail(r)
                 if r.false_converged:
                     tail += " (FALSE: true error above 3x the tolerance; counts as a failure)"
                 elif r.undetermined:
@@ -226,6 +274,12 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f" converged {s['converged_within_3x_tolerance']}/{s['trials']} within 3x tolerance of"
         f" the truth ({s['false_converged']} more reported converged beyond it)"
         " (paper: 0.0516 ± 0.03 mm, 0.406 ± 0.162°)"
+    )
+    c = s["bound_coverage"]
+    share = "-" if c["share"] is None else f"{100 * c['share']:.0f} %"
+    lines.append(
+        f"95 % bound: the truth within it in {c['held']}/{c['trials_with_bound']} trials with "
+        f"one ({share}); {s['settled']} settled (back within their bound, above tolerance)"
     )
     lines.append(
         f"rig time per trial: median {s['median_rig_time_s']:.1f} s"

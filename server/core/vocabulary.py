@@ -16,6 +16,7 @@ class JobState(enum.StrEnum):
     QUEUED = "queued"
     RUNNING = "running"
     CONVERGED = "converged"
+    SETTLED = "settled"
     FAILED = "failed"
     STOPPED = "stopped"
     INTERRUPTED = "interrupted"
@@ -24,3 +25,9 @@ class JobState(enum.StrEnum):
     def terminal(self) -> bool:
         """The job has ended; its state never changes again."""
         return self not in (JobState.QUEUED, JobState.RUNNING)
+
+    @property
+    def reached(self) -> bool:
+        """The sample is back: within tolerance (``converged``), or as close as the method
+        can measure, with a 95 % bound (``settled``). Both take the follow-up biopsy."""
+        return self in (JobState.CONVERGED, JobState.SETTLED)

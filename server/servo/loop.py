@@ -56,6 +56,7 @@ from server.servo.steps import (
     law,
     min_points,
     reach_check,
+    run_bound,
     scan_grids,
     with_artefacts,
 )
@@ -351,7 +352,7 @@ class ServoLoop:
         reason = with_artefacts(state, reason, run.estimate)
         followup_volume: Volume | None = None
         followup_estimate: PoseEstimate | None = None
-        if state == JobState.CONVERGED and self.params.acquire_followup:
+        if state.reached and self.params.acquire_followup:  # settled too: marked so
             try:
                 followup_volume, followup_estimate = self._acquire_and_estimate(run.previous)
                 self.clock.advance(compute_s(followup_estimate.timings_s))
@@ -377,16 +378,20 @@ class ServoLoop:
             wall_s=time.perf_counter() - run.t0_s,
             rig_time_s=self.clock.now_s() - run.rig_t0_s,
             replacement=replacement if state == JobState.FAILED else None,
+            bound=run_bound(run),
         )
 
     def _settle(self, state: JobState, reason: str) -> tuple[JobState, str]:
         """The end, under the lock ``stop`` takes: ``state`` is set, so that a stop after it
         knows it came too late (and a stop before it has ended the job)."""
         with self._ending:
-            if self._stop.is_set() and state == JobState.CONVERGED:
+            if self._stop.is_set() and state.reached:
                 # A stop reached the loop before this end (between the last look at the
                 # flag and here): it was told it stopped the job, so it has; no follow-up.
-                state, reason = JobState.STOPPED, f"{self._stop_reason} (as it converged: {reason})"
+                state, reason = (
+                    JobState.STOPPED,
+                    f"{self._stop_reason} (as it {state.value}: {reason})",
+                )
             self.state = state
             if self._stop.is_set() and not self._emergency:
                 # An orderly stop (whatever the loop ended with: it may have come just as

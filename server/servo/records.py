@@ -9,6 +9,7 @@ from typing import Any
 from server.devices.interfaces import Volume
 from server.estimation.estimator import PoseEstimate, PoseEstimator
 from server.geometry.transforms import FloatArray
+from server.servo.bound import EndBound
 from server.servo.params import JobState
 from server.servo.reach import Replacement
 
@@ -117,6 +118,9 @@ class ServoResult:
     """Rig seconds of the whole run, the follow-up acquisition included."""
     replacement: Replacement | None = None
     """A failed run's sample beyond the robot's reach: what a person should do to it."""
+    bound: EndBound | None = None
+    """The final error estimate and its 95 % bound from the last scans (``settle``; None:
+    too few scans to say)."""
 
     @classmethod
     def unstarted(cls, reason: str, *, wall_s: float, rig_time_s: float) -> ServoResult:

@@ -27,6 +27,7 @@ from server.servo.params import JobState, Method, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
+from server.servo.settle import EndBound, records_bound, settled_words, unsettled
 from server.servo.strategy import FastPlan
 
 
@@ -335,6 +336,14 @@ def deg(twist: FloatArray) -> FloatArray:
 
 
 # -- the robot's reach ----------------------------------------------------------------------
+def run_bound(run: RunState) -> EndBound | None:
+    """The run's final error estimate and 95 % bound from its last scans (``settle``)."""
+    free = None if run.estimate is None else run.estimate.free
+    return records_bound(
+        run.records, dt_s=run.limiter.dt_s, own_pattern=run.own_pattern.name, free=free
+    )
+
+
 def reach_check(run: RunState, aim: Law, *, dt_s: float) -> Replacement | None:
     """At the first accepted estimate, before any motion: the whole correction checked
     against the workspace and the envelope (``reach``); what a person should do where it
@@ -363,11 +372,18 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
-        if command.status != "converged":
+        ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
+        if command.status == "stalled":  # at the estimate's floor? how close, not failed
+            bound, tol = run_bound(run), (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
+            settled = settled_words(bound, tol=tol, method=method)
+            if settled is not None:
+                ended, why = JobState.SETTLED, f"{settled} ({why})"
+            else:
+                why = f"{why} ({unsettled(bound, tol=tol)})"
+        if ended == JobState.FAILED:
             why = f"{why}; {remedy(command.status, method=method)}"
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
-        ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
         return JobEnds(ended, why)
     if command.move[2] == 0.0 and not command.hold:
         T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o

@@ -33,7 +33,13 @@ _NEXT_STATES: dict[JobState, frozenset[JobState]] = {
         {JobState.RUNNING, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
     ),
     JobState.RUNNING: frozenset(
-        {JobState.CONVERGED, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
+        {
+            JobState.CONVERGED,
+            JobState.SETTLED,
+            JobState.FAILED,
+            JobState.STOPPED,
+            JobState.INTERRUPTED,
+        }
     ),
 }
 

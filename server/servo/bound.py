@@ -1,0 +1,163 @@
+"""How close a job ended (issue 23, point 2): the final error estimate from its last scans and
+a 95 % bound on the true error, and whether the series was still changing.
+
+Each scan i of the last n gives its pose error e_i (mm x3, deg x3, the paper's sign). The
+platform moved after it by the steps the loop commanded; with Δ_i the change those steps make
+to the error up to the end (the sum of −twist·Δt·scale after scan i), y_i = e_i + Δ_i is scan
+i's estimate of the *final* error: y_i = x_end + n_i with n_i the scan's noise, whatever the
+loop did in between (a dead-beat step passes a scan's noise into the pose; this takes it
+back out). So the last scans need not be taken at rest.
+
+- **Estimate**: the mean ȳ of the y_i.
+- **Its uncertainty per axis**: u² = s²/n + σ², s² the scatter of the y_i (n − 1 normalised)
+  and σ² the mean of the estimator's own variance per scan (``pose_std``, pca+icp), which is
+  *not* divided by n: scans of a still sample share its speckle and its segmentation, so what
+  the residuals say of one scan need not average away over several.
+- **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
+  Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
+  (the scatter is estimated from n scans: few scans give a wider radius); 2 scans at least
+  where the estimator gives no σ of its own (``pca``).
+- **The bound**: |ȳ| + radius + what the scatter cannot see but can be measured: the
+  realised steps differ from the commanded ones by the hand-eye calibration's rotation error
+  (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|.
+- **Still changing**: the means of the series' first and second halves differ by more than
+  their scatter explains (Welch's t per axis, Bonferroni over the 6 axes at 5 %): a drift, a
+  jump, a robot that does not follow. Such a series is no floor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+from server.geometry.transforms import FloatArray
+
+__all__ = ["CALIBRATION_DEG", "EndBound", "end_bound", "still_changing"]
+
+#: The hand-eye calibration's rotation error the rig is built for (``SafetyEnvelope``'s
+#: bound): a commanded step is realised turned by up to this.
+CALIBRATION_DEG = 2.0
+#: The bound's level, and the false alarm rate of the still-changing test (over all axes).
+LEVEL = 0.95
+CHANGE_ALPHA = 0.05
+_PARTS = (slice(0, 3), slice(3, 6))
+
+
+@dataclasses.dataclass(frozen=True)
+class EndBound:
+    """A job's final error estimate and its 95 % bound, from its last scans."""
+
+    estimate: FloatArray
+    """(6,) the final error estimate: t (mm x3) and θu (deg x3), reference − current."""
+    bound_t_mm: float
+    """95 % bound on the true |t* − t| at the end (mm)."""
+    bound_r_deg: float
+    """95 % bound on the true rotation angle at the end (deg)."""
+    radius_t_mm: float
+    """The estimate's own 95 % radius (mm): the bound less |estimate| and the unseen part."""
+    radius_r_deg: float
+    """(deg)"""
+    n_scans: int
+    """Scans it was made from."""
+    changing: str | None = None
+    """Why the series was still changing, in words (None: it was not, or too short to tell)."""
+
+    @property
+    def t_mm(self) -> float:
+        return float(np.linalg.norm(self.estimate[:3]))
+
+    @property
+    def r_deg(self) -> float:
+        return float(np.linalg.norm(self.estimate[3:]))
+
+    def to_json(self) -> dict[str, Any]:
+        """The job's and the demo's form (µm and deg)."""
+        return {
+            "final_error_estimate": {"t_um": 1000.0 * self.t_mm, "r_deg": self.r_deg},
+            "bound95": {"t_um": 1000.0 * self.bound_t_mm, "r_deg": self.bound_r_deg},
+            "n_scans": self.n_scans,
+            "changing": self.changing,
+        }
+
+
+def _radius(u2: FloatArray, dof: float) -> float:
+    """95 % quantile of |Σ u_k z_k e_k| (z standard normal, variances ``u2``) with the
+    variances estimated on ``dof`` degrees of freedom (inf: known)."""
+    total, fourth = float(np.sum(u2)), float(np.sum(u2**2))
+    if total <= 0.0:
+        return 0.0
+    g, h = fourth / total, total**2 / fourth
+    q = h * stats.f.ppf(LEVEL, h, dof) if math.isfinite(dof) else stats.chi2.ppf(LEVEL, h)
+    return math.sqrt(g * float(q))
+
+
+def still_changing(y: FloatArray) -> str | None:
+    """Words when the first and second halves of ``y`` (n, 6) differ beyond their scatter
+    (None: they do not, or fewer than 4 scans)."""
+    n = len(y)
+    if n < 4:
+        return None
+    a, b = y[: n // 2], y[n // 2 :]
+    se = np.sqrt(a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b))
+    dof = min(len(a), len(b)) - 1
+    limit = float(stats.t.ppf(1.0 - CHANGE_ALPHA / 12.0, dof))
+    step = b.mean(axis=0) - a.mean(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(se > 0.0, np.abs(step) / se, 0.0)
+    worst = int(np.argmax(t))
+    if t[worst] <= limit:
+        return None
+    name = ("t_x", "t_y", "t_z", "θu_x", "θu_y", "θu_z")[worst]
+    size = f"{1000 * step[worst]:+.1f} µm" if worst < 3 else f"{step[worst]:+.3f}°"
+    return (
+        f"the last {n} scans were still changing ({name} moved {size} from their first half "
+        "to their second, beyond their scatter): a drift, a jump or a robot not following"
+    )
+
+
+def end_bound(
+    finals: npt.ArrayLike,
+    *,
+    moved: npt.ArrayLike,
+    stds: npt.ArrayLike | None = None,
+    calibration_deg: float = CALIBRATION_DEG,
+) -> EndBound | None:
+    """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
+    y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
+    made to the error up to the end, and ``stds`` (n, 6): each estimate's own std (None: the
+    estimator gives none). None where nothing can be said: no scan, or one scan without its
+    own std."""
+    y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
+    d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
+    n = len(y)
+    sigma2 = np.zeros(6)
+    if stds is not None:
+        s = np.asarray(stds, dtype=np.float64).reshape(-1, 6)
+        sigma2 = np.mean(s**2, axis=0) if len(s) else sigma2
+    if n == 0 or (n < 2 and not np.any(sigma2 > 0.0)):
+        return None
+    mean = y.mean(axis=0)
+    scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
+    u2 = scatter2 / n + sigma2
+    dof = float(n - 1) if n >= 2 else math.inf
+    unseen = math.sin(math.radians(calibration_deg))
+    radii, bounds = [], []
+    for part in _PARTS:
+        r = _radius(u2[part], dof)
+        radii.append(r)
+        realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
+        bounds.append(float(np.linalg.norm(mean[part])) + r + realised)
+    return EndBound(
+        estimate=mean,
+        bound_t_mm=bounds[0],
+        bound_r_deg=bounds[1],
+        radius_t_mm=radii[0],
+        radius_r_deg=radii[1],
+        n_scans=n,
+        changing=still_changing(y),
+    )

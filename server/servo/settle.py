@@ -1,0 +1,124 @@
+"""A job's end, how close (issue 23, point 2): the 95 % bound of its last scans from its trace
+(``bound.end_bound``), and the ``settled`` verdict: where a run stopped at its estimate's noise
+floor above the requested tolerance, the bound says how close the sample is.
+
+``settled`` replaces a ``stalled`` failure only where all of these hold, else the job fails
+as before: at least ``MIN_SCANS`` accepted scans on the reference's grid; the series was not
+still changing (``bound.still_changing``: no drift, no jump, no robot that does not follow:
+its commanded steps, not made, would show as a drift); and the bound within
+``MAX_BOUND_TOLERANCES`` tolerances (beyond, "back within" says nothing a person could use).
+An estimate that is not zero at the end is no reason to fail: a dead-beat step passes the
+last scan's noise into the pose, and the bound covers it. A diverging or
+oscillating run, a run whose scans matched nothing, never reaches this test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from server.estimation.observability import FreeReading
+from server.geometry.transforms import FloatArray
+from server.servo.bound import EndBound, end_bound
+from server.servo.records import IterationRecord
+
+__all__ = [
+    "MAX_BOUND_TOLERANCES",
+    "MAX_SCANS",
+    "MIN_SCANS",
+    "EndBound",
+    "records_bound",
+    "settled_words",
+]
+
+#: The last scans the bound is made from, at most (the stall test's recent window).
+MAX_SCANS = 10
+#: Fewest for a ``settled`` verdict: the still-changing test needs two halves of two.
+MIN_SCANS = 4
+#: A bound beyond this many tolerances is no verdict a person can use: the job fails.
+MAX_BOUND_TOLERANCES = 10.0
+
+
+def _used(record: IterationRecord) -> bool:
+    """An estimate the loop servoed by (accepted, matched, not bringing the sample in)."""
+    return not (record.rejected or record.failed_scan or record.bringing_in)
+
+
+def _on_grid(pattern: str | None, own: str) -> bool:
+    """A scan on the reference's grid: its pattern or a window of it (``full@i0,j0``)."""
+    return pattern is None or pattern.split("@")[0] == own
+
+
+def records_bound(
+    records: Sequence[IterationRecord],
+    *,
+    dt_s: float,
+    own_pattern: str,
+    free: FreeReading | None = None,
+) -> EndBound | None:
+    """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
+    reference's grid (back to the last coarse one), each moved to the end by the steps
+    commanded after it (−twist·Δt·scale: the error's change). ``free``: the last estimate's
+    DoF its reference's shape leaves undetermined: left out (``Observability.split``), as
+    the tolerances leave them out."""
+    moved = np.zeros(6)
+    finals: list[FloatArray] = []
+    moveds: list[FloatArray] = []
+    stds: list[FloatArray] = []
+    for r in reversed(records):
+        if not _on_grid(r.pattern, own_pattern):
+            break  # a coarse scan: before the verification began
+        moved = moved - np.asarray(r.sample_twist, dtype=np.float64) * dt_s * r.step_scale
+        if not _used(r):
+            continue
+        y = np.asarray(r.error, dtype=np.float64) + moved
+        finals.append(y if free is None else free.observability.split(y)[0])
+        moveds.append(moved.copy())
+        if r.pose_std is not None:
+            stds.append(np.asarray(r.pose_std, dtype=np.float64))
+        if len(finals) >= MAX_SCANS:
+            break
+    if not finals:
+        return None
+    all_std = len(stds) == len(finals)
+    return end_bound(finals[::-1], moved=moveds[::-1], stds=stds[::-1] if all_std else None)
+
+
+def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
+    """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module)."""
+    if bound is None or bound.n_scans < MIN_SCANS:
+        n = 0 if bound is None else bound.n_scans
+        return f"{n} scans on the reference's grid to bound it: too few to say how close"
+    said = (
+        f"the 95 % bound of the last {bound.n_scans} scans: ±{1000 * bound.bound_t_mm:.0f} µm "
+        f"and ±{bound.bound_r_deg:.2f}°"
+    )
+    if bound.changing is not None:
+        return f"{said}, but {bound.changing}"
+    bounds = (bound.bound_t_mm, bound.bound_r_deg)
+    if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True)):
+        return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x the tolerance"
+    return None
+
+
+def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: str) -> str | None:
+    """The reason of a ``settled`` end, where ``bound`` earns one (see the module); None: the
+    job fails as before (``unsettled`` says why)."""
+    if bound is None or unsettled(bound, tol=tol) is not None:
+        return None
+    bounds = (bound.bound_t_mm, bound.bound_r_deg)
+    within = (
+        f"back within ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm (the "
+        f"95 % bound of the last {bound.n_scans} scans"
+    )
+    above = [
+        f"{1000 * tol[0]:g} µm" if i == 0 else f"{tol[1]:g}°" for i in (0, 1) if bounds[i] > tol[i]
+    ]
+    if not above:
+        return f"{within}, within the tolerance, though no series of scans earned converged)"
+    better = " — pca+icp would" if method == "pca" else ""
+    return (
+        f"{within}: the estimate's floor with {method} on this sample); the tolerance "
+        f"{' and '.join(above)} is below what it can measure{better}"
+    )
