@@ -100,6 +100,7 @@ def state_event(job: ServoJob, state: JobState, *, n_iterations: int) -> JobEven
             "reason": job.reason if final else None,
             "iteration": n_iterations if final else 0,
             "error": job.error if final else None,
+            "bound": job.bound if final else None,
             "biopsy_id": job.reference_biopsy_id,
             "followup_biopsy_id": job.followup_biopsy_id if final else None,
         },

@@ -37,6 +37,7 @@ _JOB_COLUMNS = (
     "state",
     "reason",
     "remedy",
+    "bound",
     "iteration",
     "error",
     "rig_time_s",
@@ -104,6 +105,7 @@ def end_values(final: ServoJob) -> dict[str, Any]:
         "state": final.state.value,
         "reason": final.reason,
         "remedy": final.remedy,
+        "bound": final.bound,
         "iteration": final.iteration,
         "error": final.error,
         "ended_at": final.ended_at.isoformat() if final.ended_at else None,
@@ -142,6 +144,7 @@ def end_write(
                 state=final.state,
                 reason=final.reason,
                 remedy=final.remedy,
+                bound=final.bound,
                 error=final.error,
                 iteration=final.iteration,
                 followup_biopsy=followup,
@@ -163,8 +166,9 @@ def store_followup(
     result: ServoResult,
     data_dir: Path,
 ) -> int:
-    """Store a converged job's follow-up C-scan as a ``follow-up`` biopsy linked to its
-    reference and to the job; returns its id."""
+    """Store a converged or settled job's follow-up C-scan as a ``follow-up`` biopsy linked
+    to its reference and to the job (its ``device_settings.servo_state`` says which, with
+    the job's 95 % bound where it settled); returns its id."""
     estimate = result.followup_estimate
     volume = result.followup_volume
     assert estimate is not None
@@ -183,7 +187,13 @@ def store_followup(
             T_oct_sample=estimate.T_oct_sample,
             robot_q=rig.hexapod.q(),
             quality=estimate.quality,
-            device_settings=device_settings(rig, method=estimate.method, servo_job_id=job_id),
+            device_settings=device_settings(
+                rig,
+                method=estimate.method,
+                servo_job_id=job_id,
+                servo_state=result.state.value,
+                **({} if result.bound is None else {"servo_bound": result.bound.to_json()}),
+            ),
             acquired_by=actor,
             data_dir=data_dir,
             reference_biopsy=reference,

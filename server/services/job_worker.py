@@ -192,7 +192,7 @@ class JobWorker:
         if active.storage_failure is not None:
             state, reason = JobState.FAILED, active.storage_failure
         followup_id: int | None = None
-        if state is JobState.CONVERGED and result.followup_volume is not None:
+        if state.reached and result.followup_volume is not None:  # settled too, marked so
             try:
                 followup_id = store_followup(
                     self._sessions,
@@ -205,8 +205,10 @@ class JobWorker:
                 )
             except Exception as exc:
                 log.exception("job %s: storing the follow-up biopsy failed", active.job_id)
+                reason = safe_reason(
+                    f"{state.value}, but the follow-up biopsy could not be stored", exc
+                )
                 state = JobState.FAILED
-                reason = safe_reason("converged, but the follow-up biopsy could not be stored", exc)
         error = active.held.view.error
         if result.final_error is not None:
             error = [float(v) for v in result.final_error]
@@ -220,6 +222,7 @@ class JobWorker:
                 else None
             ),
             error=error,
+            bound=None if result.bound is None else result.bound.to_json(),
             iteration=result.iterations,
             followup_biopsy_id=followup_id,
             ended_at=utcnow(),

@@ -139,6 +139,9 @@ class Metrics:
         self.jobs_ended = Counter(
             "octservo_jobs_ended", "Servo jobs that ended in this process", ["state"], registry=r
         )
+        for state in JobState:  # every end a series from the start (settled too), at 0
+            if state.terminal:
+                self.jobs_ended.labels(state=state.value)
         self.convergence_rig = Histogram(
             "octservo_job_convergence_rig_seconds",
             "Rig time a converged job took (acquisitions, moves, settling)",

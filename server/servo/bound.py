@@ -9,20 +9,27 @@ loop did in between (a dead-beat step passes a scan's noise into the pose; this 
 back out). So the last scans need not be taken at rest.
 
 - **Estimate**: the mean ȳ of the y_i.
-- **Its uncertainty per axis**: u² = s²/n + σ², s² the scatter of the y_i (n − 1 normalised)
-  and σ² the mean of the estimator's own variance per scan (``pose_std``, pca+icp), which is
-  *not* divided by n: scans of a still sample share its speckle and its segmentation, so what
-  the residuals say of one scan need not average away over several.
+- **Its uncertainty per axis**: u² = s²(1/n + 1) + σ², s² the scatter of the y_i (n − 1
+  normalised) and σ² the mean of the estimator's own variance per scan (``pose_std``,
+  pca+icp). Two parts average over no number of scans: the *reference's* own error (it is one
+  scan too, of the same kind, and every estimate is taken against it: the loop drives the
+  mean estimate to zero, which puts the truth at minus that error; one scan's scatter, s², is
+  what it measures: a prediction interval's 1 + 1/n), and σ² (scans of a still sample share
+  its speckle and its segmentation, so what the residuals say of one scan need not average
+  away over several).
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
   Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
   (the scatter is estimated from n scans: few scans give a wider radius); 2 scans at least
   where the estimator gives no σ of its own (``pca``).
 - **The bound**: |ȳ| + radius + what the scatter cannot see but can be measured: the
   realised steps differ from the commanded ones by the hand-eye calibration's rotation error
-  (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|.
-- **Still changing**: the means of the series' first and second halves differ by more than
-  their scatter explains (Welch's t per axis, Bonferroni over the 6 axes at 5 %): a drift, a
-  jump, a robot that does not follow. Such a series is no floor.
+  (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|; and a method's error against the
+  truth that repeats from scan to scan (``bias``: measured where a truth is known, the
+  simulator's; ``settle.UNSEEN_BIAS``).
+- **Still changing**: the series' slope, or the means of its first and second halves,
+  differ from none by more than its scatter explains (t-tests per axis, Bonferroni over both
+  and the 6 axes at 5 %): a drift, a jump, a robot that does not follow. Such a series is
+  no floor.
 """
 
 from __future__ import annotations
@@ -97,18 +104,26 @@ def _radius(u2: FloatArray, dof: float) -> float:
 
 
 def still_changing(y: FloatArray) -> str | None:
-    """Words when the first and second halves of ``y`` (n, 6) differ beyond their scatter
-    (None: they do not, or fewer than 4 scans)."""
+    """Words when ``y`` (n, 6) drifts (its least-squares slope) or jumps (its halves' means)
+    beyond its scatter on any axis: each a t-test on n − 2 degrees of freedom, Bonferroni
+    over the two tests and six axes (None: neither, or fewer than 4 scans)."""
     n = len(y)
     if n < 4:
         return None
+    limit = float(stats.t.ppf(1.0 - CHANGE_ALPHA / 24.0, n - 2))
+    i = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
+    slope = i @ (y - y.mean(axis=0)) / float(i @ i)
+    residual = y - y.mean(axis=0) - np.outer(i, slope)
+    se_slope = np.sqrt(np.sum(residual**2, axis=0) / (n - 2) / float(i @ i))
     a, b = y[: n // 2], y[n // 2 :]
-    se = np.sqrt(a.var(axis=0, ddof=1) / len(a) + b.var(axis=0, ddof=1) / len(b))
-    dof = min(len(a), len(b)) - 1
-    limit = float(stats.t.ppf(1.0 - CHANGE_ALPHA / 12.0, dof))
+    pooled = np.sum((a - a.mean(axis=0)) ** 2, axis=0) + np.sum((b - b.mean(axis=0)) ** 2, axis=0)
+    se_step = np.sqrt(pooled / (n - 2) * (1.0 / len(a) + 1.0 / len(b)))
     step = b.mean(axis=0) - a.mean(axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(se > 0.0, np.abs(step) / se, 0.0)
+        t = np.maximum(
+            np.where(se_slope > 0.0, np.abs(slope) / se_slope, 0.0),
+            np.where(se_step > 0.0, np.abs(step) / se_step, 0.0),
+        )
     worst = int(np.argmax(t))
     if t[worst] <= limit:
         return None
@@ -125,13 +140,15 @@ def end_bound(
     *,
     moved: npt.ArrayLike,
     stds: npt.ArrayLike | None = None,
+    bias: tuple[float, float] = (0.0, 0.0),
     calibration_deg: float = CALIBRATION_DEG,
 ) -> EndBound | None:
     """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
     made to the error up to the end, and ``stds`` (n, 6): each estimate's own std (None: the
-    estimator gives none). None where nothing can be said: no scan, or one scan without its
-    own std."""
+    estimator gives none); ``bias``: (mm, deg) the method's error that no scatter shows, as
+    measured against a truth, added to the bound. None where nothing can be said: no scan,
+    or one scan without its own std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
     d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
     n = len(y)
@@ -143,15 +160,15 @@ def end_bound(
         return None
     mean = y.mean(axis=0)
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
-    u2 = scatter2 / n + sigma2
+    u2 = scatter2 * (1.0 / n + 1.0) + sigma2  # the mean's, the reference's, the unaveraged
     dof = float(n - 1) if n >= 2 else math.inf
     unseen = math.sin(math.radians(calibration_deg))
     radii, bounds = [], []
-    for part in _PARTS:
+    for part, floor in zip(_PARTS, bias, strict=True):
         r = _radius(u2[part], dof)
         radii.append(r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
-        bounds.append(float(np.linalg.norm(mean[part])) + r + realised)
+        bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor)
     return EndBound(
         estimate=mean,
         bound_t_mm=bounds[0],

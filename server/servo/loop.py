@@ -378,7 +378,7 @@ class ServoLoop:
             wall_s=time.perf_counter() - run.t0_s,
             rig_time_s=self.clock.now_s() - run.rig_t0_s,
             replacement=replacement if state == JobState.FAILED else None,
-            bound=run_bound(run),
+            bound=run_bound(run, method=self.params.method),
         )
 
     def _settle(self, state: JobState, reason: str) -> tuple[JobState, str]:

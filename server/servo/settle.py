@@ -27,6 +27,7 @@ __all__ = [
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
+    "UNSEEN_BIAS",
     "EndBound",
     "records_bound",
     "settled_words",
@@ -38,6 +39,14 @@ MAX_SCANS = 10
 MIN_SCANS = 4
 #: A bound beyond this many tolerances is no verdict a person can use: the job fails.
 MAX_BOUND_TOLERANCES = 10.0
+#: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
+#: it, added to the bound. ``pca``: measured at ``rig`` realism, half preset, the paper's
+#: trials with the paper's strategy (``octservo demo --trials paper --method pca``): the
+#: truth lay up to 23 µm and 0.32° beyond the bound without it (the PCA frame of the put-back
+#: sample's segmented cloud sits off its reference's by up to 40 µm while its scans scatter
+#: by 5-8 µm; the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ± 0.16° per component, has
+#: the same size). ``pca+icp``: its estimates' own std (``pose_std``) carries it.
+UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.35), "pca+icp": (0.0, 0.0)}
 
 
 def _used(record: IterationRecord) -> bool:
@@ -56,12 +65,13 @@ def records_bound(
     dt_s: float,
     own_pattern: str,
     free: FreeReading | None = None,
+    method: str = "pca+icp",
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
     commanded after it (−twist·Δt·scale: the error's change). ``free``: the last estimate's
     DoF its reference's shape leaves undetermined: left out (``Observability.split``), as
-    the tolerances leave them out."""
+    the tolerances leave them out. ``method``: the estimator's, for its ``UNSEEN_BIAS``."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -82,7 +92,12 @@ def records_bound(
     if not finals:
         return None
     all_std = len(stds) == len(finals)
-    return end_bound(finals[::-1], moved=moveds[::-1], stds=stds[::-1] if all_std else None)
+    return end_bound(
+        finals[::-1],
+        moved=moveds[::-1],
+        stds=stds[::-1] if all_std else None,
+        bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
+    )
 
 
 def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:

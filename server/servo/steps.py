@@ -336,11 +336,15 @@ def deg(twist: FloatArray) -> FloatArray:
 
 
 # -- the robot's reach ----------------------------------------------------------------------
-def run_bound(run: RunState) -> EndBound | None:
+def run_bound(run: RunState, *, method: Method) -> EndBound | None:
     """The run's final error estimate and 95 % bound from its last scans (``settle``)."""
     free = None if run.estimate is None else run.estimate.free
     return records_bound(
-        run.records, dt_s=run.limiter.dt_s, own_pattern=run.own_pattern.name, free=free
+        run.records,
+        dt_s=run.limiter.dt_s,
+        own_pattern=run.own_pattern.name,
+        free=free,
+        method=method,
     )
 
 
@@ -374,7 +378,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         why = run.tracker.why if run.plan is None else run.plan.why
         ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
         if command.status == "stalled":  # at the estimate's floor? how close, not failed
-            bound, tol = run_bound(run), (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
+            bound = run_bound(run, method=method)
+            tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
             settled = settled_words(bound, tol=tol, method=method)
             if settled is not None:
                 ended, why = JobState.SETTLED, f"{settled} ({why})"

@@ -246,6 +246,7 @@ def mark_interrupted_jobs(
             job.iteration = max(job.iteration, int(end.get("iteration") or 0))
             job.error = end.get("error") or job.error
             job.remedy = end.get("remedy") or job.remedy
+            job.bound = end.get("bound") or job.bound
             at = end.get("ended_at")
             job.ended_at = dt.datetime.fromisoformat(at) if at else now
             action = f"job.{job.state.value}"

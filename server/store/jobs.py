@@ -114,13 +114,15 @@ def update_job_state(
     state: JobState | str,
     reason: str | None = None,
     remedy: dict[str, Any] | None = None,
+    bound: dict[str, Any] | None = None,
     error: npt.ArrayLike | None = None,
     iteration: int | None = None,
     followup_biopsy: Biopsy | None = None,
     actor: str = "system",
     at: dt.datetime | None = None,
 ) -> ServoJob:
-    """Move ``job`` to ``state`` (queued → running → converged/failed/stopped/interrupted).
+    """Move ``job`` to ``state`` (queued → running → converged/settled/failed/stopped/
+    interrupted).
 
     The change is a compare-and-set on the state read from the database, so two writers (the
     loop ending a job, a request stopping it) cannot both win: the loser gets JobStateError.
@@ -142,6 +144,8 @@ def update_job_state(
         values["reason"] = reason
     if remedy is not None:
         values["remedy"] = remedy
+    if bound is not None:
+        values["bound"] = bound
     if error is not None:
         values["error"] = float_list(error, shape=(6,), name="error")
     if iteration is not None:

@@ -194,6 +194,9 @@ class ServoJob(Base):
     reason: Mapped[str | None] = mapped_column(sa.Text)
     remedy: Mapped[dict[str, Any] | None]
     """A failed job's remedy a person can follow (``reach.Replacement.to_json``), or None."""
+    bound: Mapped[dict[str, Any] | None]
+    """An ended job's final error estimate and 95 % bound (``servo.bound.EndBound.to_json``:
+    µm and deg), or None (too few scans, or ended before migration 0008)."""
     iteration: Mapped[int] = mapped_column(default=0)
     """Iterations done so far."""
     error: Mapped[list[Any] | None]

@@ -35,7 +35,7 @@ PACKAGE = "octservo_client"
 #: this machine's PATH, not of the document).
 GENERATOR_CONFIG = "post_hooks: []\n"
 JOB_TIMEOUT_S = 120.0
-TERMINAL = {"converged", "failed", "stopped", "interrupted"}
+TERMINAL = {"converged", "settled", "failed", "stopped", "interrupted"}
 
 
 @pytest.fixture(scope="module")

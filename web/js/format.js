@@ -71,7 +71,7 @@ export function when(iso) {
     `${p(d.getHours())}:${p(d.getMinutes())}:${p(d.getSeconds())}`;
 }
 
-export const TERMINAL = new Set(["converged", "failed", "stopped", "interrupted"]);
+export const TERMINAL = new Set(["converged", "settled", "failed", "stopped", "interrupted"]);
 
 /** A job's state (and the reason it ended) as a sentence. */
 export function stateWords(state, reason) {
@@ -80,6 +80,8 @@ export function stateWords(state, reason) {
     case "queued": return "Queued: waiting to start";
     case "running": return "Running: repositioning the sample";
     case "converged": return `Converged${tail || ": within tolerance"}`;
+    // As close as the method can measure, above the tolerance: the reason says within what.
+    case "settled": return `Settled${tail || ": back within its 95 % bound, above the tolerance"}`;
     case "failed": return `Failed${tail}`;
     case "stopped": return `Stopped${tail}`;
     case "interrupted": return `Interrupted${tail || ": the server restarted while it ran"}`;

@@ -46,10 +46,11 @@ export function mountConsole(container, app) {
       onEnd: async (ended) => {
         app.refreshDevices();
         await records.reloadBiopsies();
-        if (live && ended.state === "converged" && ended.followup_biopsy_id) {
+        const back = ended.state === "converged" || ended.state === "settled";
+        if (live && back && ended.followup_biopsy_id) {
           await showFollowup(ended.followup_biopsy_id);
         }
-        if (live) app.toast(`Job ${ended.id}: ${ended.state}.`, ended.state === "converged" ? "ok" : "warn");
+        if (live) app.toast(`Job ${ended.id}: ${ended.state}.`, back ? "ok" : "warn");
       },
     });
     jobView.show(job);

@@ -42,6 +42,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         error=job.error,
         error_named=schemas.FeatureError.of(job.error),
         rig_time_s=job.rig_time_s,
+        **_closeness(job.bound),
         biopsy_id=job.reference_biopsy_id,
         sample_id=job.sample_id,
         patient_id=job.patient_id,
@@ -53,6 +54,17 @@ def job_out(job: ServoJob) -> schemas.Job:
         created_by=job.created_by,
         rig_id=job.rig_id,
     )
+
+
+def _closeness(bound: dict[str, Any] | None) -> dict[str, Any]:
+    """The job's stored bound (``EndBound.to_json``) as its response fields."""
+    if not bound:
+        return {}
+    return {
+        "final_error_estimate": schemas.Closeness.model_validate(bound["final_error_estimate"]),
+        "bound95": schemas.Closeness.model_validate(bound["bound95"]),
+        "bound_scans": bound.get("n_scans"),
+    }
 
 
 @router.post(

@@ -223,9 +223,20 @@ class FeatureError(Response):
         )
 
 
+class Closeness(Response):
+    """How close a part of the pose is: translation (µm) and rotation (deg)."""
+
+    t_um: float = Field(description="translation, |t* − t| (µm)")
+    r_deg: float = Field(description="rotation angle, |θu| (deg)")
+
+
 class Job(Response):
     id: int
-    state: JobState
+    state: JobState = Field(
+        description="queued, running, then one end: converged (within tolerance), settled "
+        "(stopped at the estimate's noise floor above the tolerance: back within bound95, "
+        "which the reason says), failed, stopped or interrupted"
+    )
     reason: str | None
     remedy: Remedy | None = Field(
         default=None,
@@ -250,12 +261,28 @@ class Job(Response):
         "A simulated rig counts the real rig's time (scans, moves) however fast it renders, "
         "so it may run ahead of the wall clock"
     )
+    final_error_estimate: Closeness | None = Field(
+        default=None,
+        description="an ended job's final error from its last scans on the reference's grid "
+        "(each moved to the end by the steps commanded after it, then averaged); None while "
+        "running or with too few scans",
+    )
+    bound95: Closeness | None = Field(
+        default=None,
+        description="95 % bound on the true error at the end: the estimate plus the 95 % "
+        "radius of its scatter over the last scans (t-based for their number) and of each "
+        "estimate's own uncertainty, plus the steps' calibration error; what a settled job "
+        "says it is back within",
+    )
+    bound_scans: int | None = Field(
+        default=None, description="the scans final_error_estimate and bound95 came from"
+    )
     biopsy_id: int = Field(description="the reference biopsy it repositions to")
     sample_id: int = Field(description="the reference biopsy's sample")
     patient_id: int = Field(description="that sample's patient")
     followup_biopsy_id: int | None = Field(
-        description="the follow-up biopsy acquired on convergence (None before, or with "
-        "acquire_followup false)"
+        description="the follow-up biopsy acquired on convergence or once settled (None "
+        "before, or with acquire_followup false); its device_settings.servo_state says which"
     )
     params: dict[str, Any] = Field(
         description="the request's settings as the job runs them (the defaults in force "
