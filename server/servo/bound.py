@@ -9,18 +9,18 @@ loop did in between (a dead-beat step passes a scan's noise into the pose; this 
 back out). So the last scans need not be taken at rest.
 
 - **Estimate**: the mean ȳ of the y_i.
-- **Its uncertainty per axis**: u² = s²(1/n + 1) + σ², s² the scatter of the y_i (n − 1
-  normalised) and σ² the mean of the estimator's own variance per scan (``pose_std``,
-  pca+icp). Two parts average over no number of scans: the *reference's* own error (it is one
-  scan too, of the same kind, and every estimate is taken against it: the loop drives the
-  mean estimate to zero, which puts the truth at minus that error; one scan's scatter, s², is
-  what it measures: a prediction interval's 1 + 1/n), and σ² (scans of a still sample share
-  its speckle and its segmentation, so what the residuals say of one scan need not average
-  away over several).
+- **Its uncertainty per axis**: u² = v (1/n + ρ), with v one scan's variance: the larger of
+  the scatter s² of the y_i (n − 1 normalised) and the mean of the estimator's own variance
+  per scan σ² (``pose_std``, pca+icp: what the residuals say, which a few scans' scatter can
+  miss). ρ: the *reference's* own error, which no number of scans averages away where it
+  enters whole (``pca``: every PCA frame is compared with the reference's PCA frame, one scan
+  of the same kind; the loop drives the mean estimate to zero, which puts the truth at minus
+  that error: a prediction interval's 1 + 1/n). ICP registers the cloud on the reference's
+  points, whose noise its residuals already count: ρ = 0.
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
   Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
-  (the scatter is estimated from n scans: few scans give a wider radius); 2 scans at least
-  where the estimator gives no σ of its own (``pca``).
+  where the scatter is the larger (estimated from n scans: few scans give a wider radius);
+  2 scans at least where the estimator gives no σ of its own (``pca``).
 - **The bound**: |ȳ| + radius + what the scatter cannot see but can be measured: the
   realised steps differ from the commanded ones by the hand-eye calibration's rotation error
   (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|; and a method's error against the
@@ -141,14 +141,17 @@ def end_bound(
     moved: npt.ArrayLike,
     stds: npt.ArrayLike | None = None,
     bias: tuple[float, float] = (0.0, 0.0),
+    reference_share: float = 0.0,
     calibration_deg: float = CALIBRATION_DEG,
 ) -> EndBound | None:
     """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
     made to the error up to the end, and ``stds`` (n, 6): each estimate's own std (None: the
     estimator gives none); ``bias``: (mm, deg) the method's error that no scatter shows, as
-    measured against a truth, added to the bound. None where nothing can be said: no scan,
-    or one scan without its own std."""
+    measured against a truth, added to the bound; ``reference_share``: how much of one scan's
+    variance the reference's own estimate adds that no averaging removes (1: a frame against
+    a frame, ``pca``). None where nothing can be said: no scan, or one scan without its own
+    std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
     d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
     n = len(y)
@@ -160,12 +163,15 @@ def end_bound(
         return None
     mean = y.mean(axis=0)
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
-    u2 = scatter2 * (1.0 / n + 1.0) + sigma2  # the mean's, the reference's, the unaveraged
-    dof = float(n - 1) if n >= 2 else math.inf
+    per_scan = np.maximum(scatter2, sigma2)
+    # The mean's variance, and the reference's own error where it enters whole (one scan's).
+    u2 = per_scan * (1.0 / n + reference_share)
     unseen = math.sin(math.radians(calibration_deg))
     radii, bounds = [], []
     for part, floor in zip(_PARTS, bias, strict=True):
-        r = _radius(u2[part], dof)
+        # Estimated from the scatter (n − 1 degrees of freedom) where it is the larger.
+        scattered = n >= 2 and float(np.sum(scatter2[part])) >= float(np.sum(sigma2[part]))
+        r = _radius(u2[part], float(n - 1) if scattered else math.inf)
         radii.append(r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
         bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor)

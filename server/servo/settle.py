@@ -21,14 +21,18 @@ import numpy as np
 from server.estimation.observability import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound, end_bound
+from server.servo.convergence import ServoStatus, remedy
+from server.servo.params import JobState
 from server.servo.records import IterationRecord
 
 __all__ = [
+    "CONVERGED_BOUND_TOLERANCES",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
     "UNSEEN_BIAS",
     "EndBound",
+    "end_state",
     "records_bound",
     "settled_words",
 ]
@@ -37,16 +41,27 @@ __all__ = [
 MAX_SCANS = 10
 #: Fewest for a ``settled`` verdict: the still-changing test needs two halves of two.
 MIN_SCANS = 4
+#: A scan whose correction since (the steps after it) is beyond this many tolerances is left
+#: out, and those before it: what it tells of the end is mostly how well the robot followed
+#: (a 1° calibration error turns a 0.5 mm correction 9 µm off), not the estimate's floor.
+MAX_STEP_TOLERANCES = 5.0
 #: A bound beyond this many tolerances is no verdict a person can use: the job fails.
 MAX_BOUND_TOLERANCES = 10.0
+#: A ``converged`` whose own 95 % bound lies beyond this many tolerances would claim what it
+#: cannot vouch for (the bench counts a converged beyond 3x as a false success): it ends
+#: ``settled`` with its bound instead (``pca``'s PCA frames, with their unseen bias).
+CONVERGED_BOUND_TOLERANCES = 3.0
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound. ``pca``: measured at ``rig`` realism, half preset, the paper's
 #: trials with the paper's strategy (``octservo demo --trials paper --method pca``): the
 #: truth lay up to 23 µm and 0.32° beyond the bound without it (the PCA frame of the put-back
 #: sample's segmented cloud sits off its reference's by up to 40 µm while its scans scatter
 #: by 5-8 µm; the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ± 0.16° per component, has
-#: the same size). ``pca+icp``: its estimates' own std (``pose_std``) carries it.
-UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.35), "pca+icp": (0.0, 0.0)}
+#: the same size). ``pca+icp``: measured at the full preset, the paper's trials with the
+#: fast strategy: up to 2.3 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
+#: 0.004° beyond the bound without it: the reference cloud's own noise, the same in every
+#: registration against it.
+UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.35), "pca+icp": (0.003, 0.01)}
 
 
 def _used(record: IterationRecord) -> bool:
@@ -64,6 +79,7 @@ def records_bound(
     *,
     dt_s: float,
     own_pattern: str,
+    tol: tuple[float, float] | None = None,
     free: FreeReading | None = None,
     method: str = "pca+icp",
 ) -> EndBound | None:
@@ -71,7 +87,8 @@ def records_bound(
     reference's grid (back to the last coarse one), each moved to the end by the steps
     commanded after it (−twist·Δt·scale: the error's change). ``free``: the last estimate's
     DoF its reference's shape leaves undetermined: left out (``Observability.split``), as
-    the tolerances leave them out. ``method``: the estimator's, for its ``UNSEEN_BIAS``."""
+    the tolerances leave them out. ``tol``: the tolerances (mm, deg), for
+    ``MAX_STEP_TOLERANCES``. ``method``: the estimator's, for its ``UNSEEN_BIAS``."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -80,6 +97,11 @@ def records_bound(
         if not _on_grid(r.pattern, own_pattern):
             break  # a coarse scan: before the verification began
         moved = moved - np.asarray(r.sample_twist, dtype=np.float64) * dt_s * r.step_scale
+        if tol is not None and (
+            float(np.linalg.norm(moved[:3])) > MAX_STEP_TOLERANCES * tol[0]
+            or float(np.linalg.norm(moved[3:])) > MAX_STEP_TOLERANCES * tol[1]
+        ):
+            break  # the approach: the robot's following, not the floor
         if not _used(r):
             continue
         y = np.asarray(r.error, dtype=np.float64) + moved
@@ -97,6 +119,7 @@ def records_bound(
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
         bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
+        reference_share=1.0 if method == "pca" else 0.0,  # a frame against a frame
     )
 
 
@@ -137,3 +160,37 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
         f"{within}: the estimate's floor with {method} on this sample); the tolerance "
         f"{' and '.join(above)} is below what it can measure{better}"
     )
+
+
+def end_state(
+    status: ServoStatus,
+    why: str,
+    *,
+    bound: EndBound | None,
+    tol: tuple[float, float],
+    method: str,
+) -> tuple[JobState, str]:
+    """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
+    ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
+    stall is the estimate's floor, or where a converged estimate's bound lies beyond
+    ``CONVERGED_BOUND_TOLERANCES`` (and earns ``settled``); a failure with its remedy
+    otherwise."""
+    settled = settled_words(bound, tol=tol, method=method)
+    if status == "converged":
+        if settled is None or bound is None or not _overclaims(bound, tol):
+            return JobState.CONVERGED, why
+        return JobState.SETTLED, (
+            f"{settled} (its estimates met the tolerance: {why}; but its own 95 % bound lies "
+            f"beyond {CONVERGED_BOUND_TOLERANCES:g}x it)"
+        )
+    if status == "stalled":
+        if settled is not None:
+            return JobState.SETTLED, f"{settled} ({why})"
+        why = f"{why} ({unsettled(bound, tol=tol)})"
+    return JobState.FAILED, f"{why}; {remedy(status, method=method)}"
+
+
+def _overclaims(bound: EndBound, tol: tuple[float, float]) -> bool:
+    """Whether ``bound`` lies beyond ``CONVERGED_BOUND_TOLERANCES`` on either part."""
+    f = CONVERGED_BOUND_TOLERANCES
+    return bound.bound_t_mm > f * tol[0] or bound.bound_r_deg > f * tol[1]

@@ -20,14 +20,14 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.estimation.estimator import PoseEstimate, change_words
 from server.geometry.transforms import FloatArray, pose_error
-from server.servo.convergence import ConvergenceTracker, ServoStatus, remedy
+from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
 from server.servo.moves import Move, MoveLimiter
 from server.servo.params import JobState, Method, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
-from server.servo.settle import EndBound, records_bound, settled_words, unsettled
+from server.servo.settle import EndBound, end_state, records_bound
 from server.servo.strategy import FastPlan
 
 
@@ -343,6 +343,7 @@ def run_bound(run: RunState, *, method: Method) -> EndBound | None:
         run.records,
         dt_s=run.limiter.dt_s,
         own_pattern=run.own_pattern.name,
+        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
         free=free,
         method=method,
     )
@@ -376,17 +377,13 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
-        ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
-        if command.status == "stalled":  # at the estimate's floor? how close, not failed
-            bound = run_bound(run, method=method)
-            tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
-            settled = settled_words(bound, tol=tol, method=method)
-            if settled is not None:
-                ended, why = JobState.SETTLED, f"{settled} ({why})"
-            else:
-                why = f"{why} ({unsettled(bound, tol=tol)})"
-        if ended == JobState.FAILED:
-            why = f"{why}; {remedy(command.status, method=method)}"
+        ended, why = end_state(
+            command.status,
+            why,
+            bound=run_bound(run, method=method),
+            tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+            method=method,
+        )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why)
