@@ -99,6 +99,15 @@ class TrialResult:
         t_um, r_deg = 1000.0 * float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
         return t_um <= self.bound95_t_um and r_deg <= self.bound95_r_deg
 
+    @property
+    def rigid_truth(self) -> bool:
+        """Whether the sample has one rigid truth to bound: not where its material moved
+        (a shrink, a scale, a deformation: issue 23's decision, judged at a site instead);
+        a cut or an erosion removes material and leaves the rest rigid."""
+        moved = self.visible_fit_error is not None and max(self.visible_fit_error) > 0.0
+        scaled = bool(self.true_scale_change_pct)
+        return not (moved or scaled)
+
     def _judged_error(self) -> list[float]:
         """The true error a verdict is judged by: without the undetermined DoF, if any."""
         if self.true_determined_error is not None:
@@ -187,13 +196,17 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
 
 
 def bound_coverage(results: Sequence[TrialResult]) -> dict[str, Any]:
-    """How often the truth lay within the reported 95 % bound: trials with a bound, those
-    where it held, and their share (None: no trial had one)."""
-    held = [r.bound_holds for r in results if r.bound_holds is not None]
+    """How often the truth lay within the reported 95 % bound: trials with a bound and a
+    rigid truth, those where it held, and their share (None: no trial had one); apart, the
+    trials whose material moved (no rigid truth: ``rigid_truth``) and where it held there."""
+    held = [r.bound_holds for r in results if r.bound_holds is not None and r.rigid_truth]
+    moved = [r.bound_holds for r in results if r.bound_holds is not None and not r.rigid_truth]
     return {
         "trials_with_bound": len(held),
         "held": int(sum(held)),
         "share": sum(held) / len(held) if held else None,
+        "moved_material_trials": len(moved),
+        "moved_material_held": int(sum(moved)),
     }
 
 
@@ -277,9 +290,16 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
     )
     c = s["bound_coverage"]
     share = "-" if c["share"] is None else f"{100 * c['share']:.0f} %"
+    moved = (
+        f"; apart, {c['moved_material_held']}/{c['moved_material_trials']} whose material "
+        "moved (no rigid truth)"
+        if c["moved_material_trials"]
+        else ""
+    )
     lines.append(
         f"95 % bound: the truth within it in {c['held']}/{c['trials_with_bound']} trials with "
-        f"one ({share}); {s['settled']} settled (back within their bound, above tolerance)"
+        f"one ({share}){moved}; {s['settled']} settled (back within their bound, above "
+        "tolerance)"
     )
     lines.append(
         f"rig time per trial: median {s['median_rig_time_s']:.1f} s"

@@ -27,6 +27,7 @@ from server.servo.records import IterationRecord
 
 __all__ = [
     "CONVERGED_BOUND_TOLERANCES",
+    "FREE_DOF_BIAS_MM",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
@@ -62,6 +63,11 @@ CONVERGED_BOUND_TOLERANCES = 3.0
 #: 0.004° beyond the bound without it: the reference cloud's own noise, the same in every
 #: registration against it.
 UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.35), "pca+icp": (0.003, 0.01)}
+#: Added to the translation's where the reference's shape leaves a DoF free: the error on the
+#: determined DoF holds the free one at the reference's, and a roll axis read off by a little
+#: moves the centroid (the standing core, shapes test 14: 8.5 µm off where its scans said
+#: 1-5 µm, 4.9 µm beyond the bound without it; half preset, fast strategy).
+FREE_DOF_BIAS_MM = 0.005
 
 
 def _used(record: IterationRecord) -> bool:
@@ -118,7 +124,7 @@ def records_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
+        bias=_bias(method, free),
         reference_share=1.0 if method == "pca" else 0.0,  # a frame against a frame
     )
 
@@ -138,6 +144,14 @@ def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None
     if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True)):
         return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x the tolerance"
     return None
+
+
+def _bias(method: str, free: FreeReading | None) -> tuple[float, float]:
+    """The unseen bias (mm, deg) of ``method``'s estimates, with ``free`` DoF's share."""
+    t_mm, r_deg = UNSEEN_BIAS.get(method, (0.0, 0.0))
+    if free is not None and free.observability.free:
+        t_mm += FREE_DOF_BIAS_MM
+    return t_mm, r_deg
 
 
 def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: str) -> str | None:
