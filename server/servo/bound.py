@@ -165,7 +165,7 @@ def end_bound(
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
     per_scan = np.maximum(scatter2, sigma2)
     # The mean's variance, and the reference's own error where it enters whole (one scan's).
-    u2 = per_scan * (1.0 / n + reference_share)
+    u2 = per_scan / n + reference_share * scatter2
     unseen = math.sin(math.radians(calibration_deg))
     radii, bounds = [], []
     for part, floor in zip(_PARTS, bias, strict=True):

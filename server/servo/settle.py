@@ -48,9 +48,10 @@ MIN_SCANS = 4
 MAX_STEP_TOLERANCES = 5.0
 #: A bound beyond this many tolerances is no verdict a person can use: the job fails.
 MAX_BOUND_TOLERANCES = 10.0
-#: A ``converged`` whose own 95 % bound lies beyond this many tolerances would claim what it
-#: cannot vouch for (the bench counts a converged beyond 3x as a false success): it ends
-#: ``settled`` with its bound instead (``pca``'s PCA frames, with their unseen bias).
+#: A ``converged`` by a method whose unseen bias alone exceeds the tolerance, and whose own
+#: 95 % bound lies beyond this many tolerances, would claim what it cannot vouch for (the
+#: bench counts a converged beyond 3x as a false success): it ends ``settled`` with its bound
+#: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.35° bias no scatter shows).
 CONVERGED_BOUND_TOLERANCES = 3.0
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound. ``pca``: measured at ``rig`` realism, half preset, the paper's
@@ -125,7 +126,7 @@ def records_bound(
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
         bias=_bias(method, free),
-        reference_share=1.0 if method == "pca" else 0.0,  # a frame against a frame
+        reference_share=1.0,
     )
 
 
@@ -191,7 +192,7 @@ def end_state(
     otherwise."""
     settled = settled_words(bound, tol=tol, method=method)
     if status == "converged":
-        if settled is None or bound is None or not _overclaims(bound, tol):
+        if settled is None or bound is None or not _overclaims(bound, tol, method=method):
             return JobState.CONVERGED, why
         return JobState.SETTLED, (
             f"{settled} (its estimates met the tolerance: {why}; but its own 95 % bound lies "
@@ -204,7 +205,11 @@ def end_state(
     return JobState.FAILED, f"{why}; {remedy(status, method=method)}"
 
 
-def _overclaims(bound: EndBound, tol: tuple[float, float]) -> bool:
-    """Whether ``bound`` lies beyond ``CONVERGED_BOUND_TOLERANCES`` on either part."""
-    f = CONVERGED_BOUND_TOLERANCES
-    return bound.bound_t_mm > f * tol[0] or bound.bound_r_deg > f * tol[1]
+def _overclaims(bound: EndBound, tol: tuple[float, float], *, method: str) -> bool:
+    """Whether a converged verdict claims what ``method`` cannot measure: on a part whose
+    unseen bias alone exceeds its tolerance, ``bound`` beyond ``CONVERGED_BOUND_TOLERANCES``
+    of it (a few scans' scatter within tolerance by chance says nothing of a bias they
+    share)."""
+    bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
+    bounds = (bound.bound_t_mm, bound.bound_r_deg)
+    return any(bias[i] > tol[i] and bounds[i] > CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
