@@ -32,10 +32,13 @@ def test_the_papers_method_earns_no_verdict_its_data_does_not() -> None:
     tenths of a degree, near its default tolerance (0.3°). Whatever the run ends with, no
     verdict the truth does not earn: converged only within 3x the tolerance of the truth (it
     used to call cancelling signed errors converged, 87 µm / 3.2° off), else failed with the
-    remedy."""
+    remedy, or settled within a 95 % bound that holds, naming the better method."""
     r = run_trial(TRIALS[3], method="pca", preset="quarter")
     if r.state == "converged":
         assert not r.false_converged, (r.final_true_error, r.reason)
+    elif r.state == "settled":
+        assert r.bound_holds, (r.final_true_error, r.bound95_t_um, r.bound95_r_deg)
+        assert "pca+icp would" in r.reason
     else:
         assert r.state == "failed" and "too noisy" in r.reason and "pca+icp" in r.reason
 

@@ -238,7 +238,9 @@ async def stream_job_events(
     ] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop
-    iteration, with increasing ids; send ``Last-Event-ID`` to resume after one. The stream of
+    iteration, with increasing ids (the terminal ``state`` carries the job's ``bound``:
+    ``final_error_estimate`` and ``bound95`` in µm and deg, ``n_scans``); send
+    ``Last-Event-ID`` to resume after one. The stream of
     an ended job replays and ends. A generated client reads a response whole, so its call
     returns when the job ends: follow it as it runs with a streaming HTTP client (Python:
     ``examples/octservo_sse.py``, httpx). Role: viewer."""
