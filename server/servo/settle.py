@@ -27,7 +27,6 @@ from server.servo.records import IterationRecord
 
 __all__ = [
     "CONVERGED_BOUND_TOLERANCES",
-    "FREE_DOF_BIAS_MM",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
@@ -54,21 +53,15 @@ MAX_BOUND_TOLERANCES = 10.0
 #: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.35° bias no scatter shows).
 CONVERGED_BOUND_TOLERANCES = 3.0
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
-#: it, added to the bound. ``pca``: measured at ``rig`` realism, half preset, the paper's
-#: trials with the paper's strategy (``octservo demo --trials paper --method pca``): the
-#: truth lay up to 23 µm and 0.32° beyond the bound without it (the PCA frame of the put-back
-#: sample's segmented cloud sits off its reference's by up to 40 µm while its scans scatter
-#: by 5-8 µm; the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ± 0.16° per component, has
-#: the same size). ``pca+icp``: measured at the full preset, the paper's trials with the
-#: fast strategy: up to 2.3 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
-#: 0.004° beyond the bound without it: the reference cloud's own noise, the same in every
-#: registration against it.
-UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.35), "pca+icp": (0.003, 0.01)}
-#: Added to the translation's where the reference's shape leaves a DoF free: the error on the
-#: determined DoF holds the free one at the reference's, and a roll axis read off by a little
-#: moves the centroid (the standing core, shapes test 14: 8.5 µm off where its scans said
-#: 1-5 µm, 4.9 µm beyond the bound without it; half preset, fast strategy).
-FREE_DOF_BIAS_MM = 0.005
+#: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
+#: largest excess of the true error over the bound without it. ``pca``: the paper's trials
+#: with the paper's strategy, half preset, two runs: 22.5 µm and 0.41° (the branch's roll
+#: about its long axis; the put-back sample's PCA frame sits up to 40 µm off its
+#: reference's while its scans scatter by 5-8 µm; the paper's own PCA accuracy, 52 ± 30 µm
+#: and 0.41 ± 0.16° per component, has the same size). ``pca+icp``: the paper's trials, fast
+#: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
+#: none in rotation; 0.2 µm on the six built-in sets' others.
+UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (0.003, 0.01)}
 
 
 def _used(record: IterationRecord) -> bool:
@@ -125,7 +118,7 @@ def records_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=_bias(method, free),
+        bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
         reference_share=1.0,
     )
 
@@ -145,14 +138,6 @@ def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None
     if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True)):
         return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x the tolerance"
     return None
-
-
-def _bias(method: str, free: FreeReading | None) -> tuple[float, float]:
-    """The unseen bias (mm, deg) of ``method``'s estimates, with ``free`` DoF's share."""
-    t_mm, r_deg = UNSEEN_BIAS.get(method, (0.0, 0.0))
-    if free is not None and free.observability.free:
-        t_mm += FREE_DOF_BIAS_MM
-    return t_mm, r_deg
 
 
 def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: str) -> str | None:
