@@ -41,6 +41,7 @@ def test_a_tolerance_below_the_estimates_floor_ends_settled_with_its_bound(
         assert r.status_code == 202, r.text
         events = follow_events(api, r.json()["id"])
         job = api.get(f"/api/v1/jobs/{r.json()['id']}").json()
+        metrics = api.get("/metrics", role="viewer").text
     assert job["state"] == "settled", job["reason"]
     bound, estimate = job["bound95"], job["final_error_estimate"]
     assert bound["t_um"] > 1.0  # above the tolerance asked for (pca+icp's unseen 3 µm)
@@ -49,6 +50,10 @@ def test_a_tolerance_below_the_estimates_floor_ends_settled_with_its_bound(
     assert f"back within ±{bound['r_deg']:.2f}° and ±{bound['t_um']:.0f} µm" in job["reason"]
     end = [e for e in events if e["event"] == "state"][-1]["data"]
     assert end["state"] == "settled" and end["bound"]["bound95"] == bound
+    # Its own state in the metrics, beside the other ends (each counted from zero).
+    assert 'octservo_jobs{rig="sim",state="settled"} 1.0' in metrics
+    assert 'octservo_jobs_ended_total{rig="sim",state="settled"} 1.0' in metrics
+    assert 'octservo_jobs_ended_total{rig="sim",state="converged"} 0.0' in metrics
     assert job["followup_biopsy_id"] is not None  # settled acquires it too, marked so
     with running_app(make_settings(tmp_path)) as api:
         followup = api.get(f"/api/v1/biopsies/{job['followup_biopsy_id']}").json()
