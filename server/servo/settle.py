@@ -9,7 +9,9 @@ its commanded steps, not made, would show as a drift); and the bound within
 ``MAX_BOUND_TOLERANCES`` tolerances (beyond, "back within" says nothing a person could use).
 An estimate that is not zero at the end is no reason to fail: a dead-beat step passes the
 last scan's noise into the pose, and the bound covers it. A diverging or
-oscillating run, a run whose scans matched nothing, never reaches this test.
+oscillating run, a run whose scans matched nothing, never reaches this test. A
+``converged`` ends ``settled`` too where it claims what its method cannot measure
+(``CONVERGED_BOUND_TOLERANCES``).
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ MAX_BOUND_TOLERANCES = 10.0
 #: A ``converged`` by a method whose unseen bias alone exceeds the tolerance, and whose own
 #: 95 % bound lies beyond this many tolerances, would claim what it cannot vouch for (the
 #: bench counts a converged beyond 3x as a false success): it ends ``settled`` with its bound
-#: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.35° bias no scatter shows).
+#: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.5° bias no scatter shows).
 CONVERGED_BOUND_TOLERANCES = 3.0
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
