@@ -43,6 +43,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         error=job.error,
         error_named=schemas.FeatureError.of(job.error),
         rig_time_s=job.rig_time_s,
+        **_closeness(job.bound),
         biopsy_id=job.reference_biopsy_id,
         sample_id=job.sample_id,
         patient_id=job.patient_id,
@@ -55,6 +56,17 @@ def job_out(job: ServoJob) -> schemas.Job:
         rig_id=job.rig_id,
         warnings=repositioning.job_warnings(job),
     )
+
+
+def _closeness(bound: dict[str, Any] | None) -> dict[str, Any]:
+    """The job's stored bound (``EndBound.to_json``) as its response fields."""
+    if not bound:
+        return {}
+    return {
+        "final_error_estimate": schemas.Closeness.model_validate(bound["final_error_estimate"]),
+        "bound95": schemas.Closeness.model_validate(bound["bound95"]),
+        "bound_scans": bound.get("n_scans"),
+    }
 
 
 @router.post(
@@ -265,7 +277,9 @@ async def stream_job_events(
     ] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop
-    iteration, with increasing ids; send ``Last-Event-ID`` to resume after one. The stream of
+    iteration, with increasing ids (the terminal ``state`` carries the job's ``bound``:
+    ``final_error_estimate`` and ``bound95`` in µm and deg, ``n_scans``); send
+    ``Last-Event-ID`` to resume after one. The stream of
     an ended job replays and ends. A generated client reads a response whole, so its call
     returns when the job ends: follow it as it runs with a streaming HTTP client (Python:
     ``examples/octservo_sse.py``, httpx). Role: viewer."""
