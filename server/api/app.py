@@ -46,6 +46,7 @@ from server.api.routers import (
     patients,
     robot,
     sim,
+    sites,
     system,
 )
 from server.api.storage_faults import install_storage_fault_handlers
@@ -313,7 +314,7 @@ def create_app(
     install_problem_handlers(app)
     install_storage_fault_handlers(app)
     _add_middleware(app, settings, limits)
-    for module in (system, health, robot, patients, biopsies, jobs, sim, admin, calibration):
+    for module in (system, health, robot, patients, biopsies, sites, jobs, sim, admin, calibration):
         app.include_router(module.router)
     app.mount(system.SWAGGER_URL, StaticFiles(directory=system.SWAGGER_DIR), name="swagger-ui")
     install_console(app)

@@ -35,6 +35,7 @@ from server.estimation.quality import (
 from server.estimation.segmentation import (
     SegmentationParams,
 )
+from server.estimation.site import SiteParams, SiteRegion, refine_at_site, site_tre_at
 from server.estimation.verify import MatchFigures, VerifyParams, match_quality
 from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, PcaFrame, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
@@ -189,6 +190,8 @@ class EstimatorOptions(TypedDict, total=False):
     reference: ReferenceModel | None
     min_eigen_ratio: float
     verify: VerifyParams
+    site: SiteRegion | None
+    site_params: SiteParams
 
 
 class PoseEstimator:
@@ -202,8 +205,12 @@ class PoseEstimator:
         reference: ReferenceModel | None = None,
         min_eigen_ratio: float = DEFAULT_MIN_EIGEN_RATIO,
         verify: VerifyParams = VerifyParams(),
+        site: SiteRegion | None = None,
+        site_params: SiteParams = SiteParams(),
     ) -> None:
-        """``verify``: the match check's distances and its floor (``matched``)."""
+        """``verify``: the match check's distances and its floor (``matched``); ``site``: a
+        marked site of the reference, whose estimated TRE each ``pca+icp`` estimate reports
+        and, where ``site.weighted``, to which its registration is weighted (``site``)."""
         if method not in ("pca", "pca+icp"):
             raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
         if method == "pca+icp" and reference is None:
@@ -213,6 +220,8 @@ class PoseEstimator:
         self.reference = reference
         self.min_eigen_ratio = min_eigen_ratio
         self.verify = verify
+        self.site = site
+        self.site_params = site_params
         # The last estimate this estimator returned: when the caller passes it back as the
         # previous one, its PCA-to-object offset carries the new PCA frame into the
         # reference's convention, following the motion since (see icp_pose.initialisations).
@@ -289,6 +298,7 @@ class PoseEstimator:
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
+        T, site_tre_um = self._at_site(cloud, T, res)
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
@@ -308,15 +318,16 @@ class PoseEstimator:
         if match is not None:
             timings["verify"] = t4 - t3
         timings["total"] = t4 - t0
+        quality = _pose_quality(
+            frame,
+            degenerate=frame.degenerate(self.min_eigen_ratio),
+            touches_fov_border=touches_fov_border,
+            res=res,
+            match=match,
+        )
         out = PoseEstimate(
             T_oct_sample=T,
-            quality=_pose_quality(
-                frame,
-                degenerate=frame.degenerate(self.min_eigen_ratio),
-                touches_fov_border=touches_fov_border,
-                res=res,
-                match=match,
-            ),
+            quality=dataclasses.replace(quality, site_tre_estimate_um=site_tre_um),
             points_mm=cloud,
             method=self.method,
             timings_s=timings,
@@ -359,6 +370,24 @@ class PoseEstimator:
         elif prev is not None:
             T = closest(frame, prev)
         return T, res, choice
+
+    def _at_site(
+        self, cloud: FloatArray, T: FloatArray, res: IcpResult | None
+    ) -> tuple[FloatArray, float | None]:
+        """With a marked site and a registration: the pose weighted to the site (where
+        ``site.weighted``) and the site's estimated TRE (µm); else ``T`` and None."""
+        site, reference = self.site, self.reference
+        if site is None or res is None or reference is None or not np.all(np.isfinite(T)):
+            return T, None
+        T_ref_cur = reference.T_oct_sample @ invert_T(T)
+        if not site.weighted:
+            return T, site_tre_at(
+                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+            )
+        fit = refine_at_site(
+            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+        )
+        return invert_T(fit.T_ref_cur) @ reference.T_oct_sample, fit.tre_std_um
 
     def _pca(self, P: FloatArray, prev: FloatArray | None) -> PcaFrame:
         """The cloud's PCA frame, its signs from the previous estimate where there is one."""

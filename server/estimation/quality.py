@@ -65,6 +65,9 @@ class PoseQuality:
     """(6,) the estimate's std per axis: translation (mm x3) and rotation (θu, deg x3) in the
     ``oct`` frame, from the registration's information matrix and residuals
     (``uncertainty``; ``pca+icp`` only, None for ``pca`` and without a reference)."""
+    site_tre_estimate_um: float | None = None
+    """With a marked site (``site``): the estimate's predicted rms error at the site's
+    reference points, µm, its pose covariance carried to them (``pca+icp`` only)."""
 
 
 def change_words(quality: PoseQuality) -> str | None:

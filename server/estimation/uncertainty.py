@@ -26,7 +26,14 @@ import numpy.typing as npt
 
 from server.geometry.transforms import FloatArray
 
-__all__ = ["CELL_MM", "INFLATION", "VIBRATION_FLOOR_MM", "pose_std"]
+__all__ = [
+    "CELL_MM",
+    "INFLATION",
+    "VIBRATION_FLOOR_MM",
+    "points_rms_std_mm",
+    "pose_covariance",
+    "pose_std",
+]
 
 #: The information matrix's std times this is the estimate's rotation std: measured at
 #: ``rig`` realism, half preset, 10 scans of a still sample, the scatter against the truth
@@ -59,18 +66,20 @@ def _design_effect(X: FloatArray, r: FloatArray) -> float:
     return max(1.0, float(np.sum(sums**2)) / len(r) / var)
 
 
-def pose_std(
+def pose_covariance(
     X: FloatArray,
     q: FloatArray,
     normals: FloatArray,
     *,
     origin: npt.ArrayLike,
-    R_oct_ref: npt.ArrayLike,
+    weights: FloatArray | None = None,
 ) -> FloatArray | None:
-    """(6,) the per-axis std (mm x3, deg x3) of a registration that laid ``X`` (n, 3, the
-    reference's frame) on the reference points ``q`` with ``normals``; ``origin``: the
-    sample frame's origin there; ``R_oct_ref``: the rotation from there to the current
-    ``oct`` frame. None with fewer than 12 points or an ill-posed fit."""
+    """(6, 6) the covariance of a small rigid correction (δt mm, δω rad about ``origin``, in
+    the reference's frame) of a registration that laid ``X`` on ``q`` with ``normals``, its
+    rotation block inflated by ``INFLATION``² (the translation's floor is added where points
+    are read: ``pose_std``, ``points_rms_std_mm``). ``weights``: how the fit weighted each
+    match (a weighted fit's sandwich, H⁻¹ (Σ w² JᵀJ σ²) H⁻¹); None: equal. None with fewer
+    than 12 points or an ill-posed fit."""
     if len(X) < 12:
         return None
     r = np.einsum("ij,ij->i", X - q, normals)
@@ -83,15 +92,56 @@ def pose_std(
         return None
     X, normals, r = X[keep], normals[keep], r[keep]
     J = np.hstack([normals, np.cross(X - np.asarray(origin, dtype=np.float64), normals)])
-    H = J.T @ J
     sigma2 = float(np.var(r)) * _design_effect(X, r)
     try:
-        cov = np.linalg.inv(H) * sigma2
+        if weights is None:
+            cov = np.linalg.inv(J.T @ J) * sigma2
+        else:
+            w = np.asarray(weights, dtype=np.float64)[keep]
+            H_inv = np.linalg.inv((J * w[:, None]).T @ J)
+            cov = H_inv @ ((J * (w**2)[:, None]).T @ J) @ H_inv * sigma2
     except np.linalg.LinAlgError:
+        return None
+    if not (math.isfinite(sigma2) and np.all(np.isfinite(cov))):
+        return None
+    D = np.diag([1.0, 1.0, 1.0, INFLATION, INFLATION, INFLATION])
+    return np.asarray(D @ cov @ D)
+
+
+def points_rms_std_mm(cov: FloatArray, points_mm: npt.ArrayLike, *, origin: npt.ArrayLike) -> float:
+    """The rms over ``points_mm`` of the predicted displacement's std (mm) that the pose
+    covariance ``cov`` (``pose_covariance``, about ``origin``) gives each point, δp = δt +
+    δω × (p − o), with the vibration floor on each axis."""
+    P = np.asarray(points_mm, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    J = np.zeros((len(P), 3, 6))
+    J[:, :, :3] = np.eye(3)
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    # −[p]×: δω × p = −p × δω.
+    J[:, 0, 4], J[:, 0, 5] = z, -y
+    J[:, 1, 3], J[:, 1, 5] = -z, x
+    J[:, 2, 3], J[:, 2, 4] = y, -x
+    var = np.einsum("nij,jk,nik->n", J, cov, J) + 3.0 * VIBRATION_FLOOR_MM**2
+    return float(np.sqrt(np.mean(np.maximum(var, 0.0))))
+
+
+def pose_std(
+    X: FloatArray,
+    q: FloatArray,
+    normals: FloatArray,
+    *,
+    origin: npt.ArrayLike,
+    R_oct_ref: npt.ArrayLike,
+) -> FloatArray | None:
+    """(6,) the per-axis std (mm x3, deg x3) of a registration that laid ``X`` (n, 3, the
+    reference's frame) on the reference points ``q`` with ``normals``; ``origin``: the
+    sample frame's origin there; ``R_oct_ref``: the rotation from there to the current
+    ``oct`` frame. None with fewer than 12 points or an ill-posed fit."""
+    cov = pose_covariance(X, q, normals, origin=origin)
+    if cov is None:
         return None
     R = np.asarray(R_oct_ref, dtype=np.float64)
     t = np.sqrt(np.maximum(np.diag(R @ cov[:3, :3] @ R.T), 0.0) + VIBRATION_FLOOR_MM**2)
-    w = INFLATION * np.sqrt(np.maximum(np.diag(R @ cov[3:, 3:] @ R.T), 0.0))
+    w = np.sqrt(np.maximum(np.diag(R @ cov[3:, 3:] @ R.T), 0.0))
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(w))):
         return None
-    return np.concatenate([t, np.degrees(w)]) if math.isfinite(sigma2) else None
+    return np.concatenate([t, np.degrees(w)])

@@ -33,6 +33,7 @@ from server.store.models import (
     Patient,
     Sample,
     ServoJob,
+    Site,
     TokenRole,
     TraceRow,
 )
@@ -52,6 +53,7 @@ __all__ = [
     "Patient",
     "Sample",
     "ServoJob",
+    "Site",
     "StoreError",
     "StoreIntegrityError",
     "TokenRole",

@@ -174,6 +174,33 @@ class Biopsy(Base):
     reference_biopsy: Mapped[Biopsy | None] = relationship(remote_side=[id])
 
 
+#: Longest site label (characters).
+SITE_LABEL_MAX_CHARS = 200
+
+
+class Site(Base):
+    """A site a pathologist marked on a reference biopsy: a disc on its en-face view, where
+    a repositioning naming it must bring the tissue back best (issue 23). Kept with the
+    biopsy (deleted with it); a site itself is added or removed, never changed."""
+
+    __tablename__ = "site"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    biopsy_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("biopsy.id", ondelete="CASCADE"), index=True
+    )
+    label: Mapped[str] = mapped_column(sa.String(SITE_LABEL_MAX_CHARS))
+    center_x_mm: Mapped[float]
+    """Centre, x (fast axis) in the scanner (``oct``) frame at the reference, mm."""
+    center_y_mm: Mapped[float]
+    """Centre, y (slow axis) in the same frame, mm."""
+    radius_mm: Mapped[float]
+    """The disc's radius, mm (lateral: the site is every depth beneath the disc)."""
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    created_by: Mapped[str] = mapped_column(sa.String(100))
+    """Token (user) name that marked it."""
+
+
 class ServoJob(Base):
     __tablename__ = "servo_job"
 

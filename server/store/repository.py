@@ -41,7 +41,15 @@ from server.store.jobs import (
     list_jobs,
     update_job_state,
 )
-from server.store.models import DEFAULT_RIG_ID, Biopsy, BiopsyRole, Sample, ServoJob, utcnow
+from server.store.models import (
+    DEFAULT_RIG_ID,
+    Biopsy,
+    BiopsyRole,
+    Sample,
+    ServoJob,
+    Site,
+    utcnow,
+)
 from server.store.patients import (
     create_patient,
     create_sample,
@@ -50,6 +58,7 @@ from server.store.patients import (
     list_patients,
     set_sample_notes,
 )
+from server.store.sites import create_site, delete_site, get_site, list_sites
 from server.store.space import SpaceReserve
 from server.store.tokens import (
     create_token,
@@ -70,18 +79,22 @@ __all__ = [
     "create_job",
     "create_patient",
     "create_sample",
+    "create_site",
     "create_token",
     "delete_biopsy",
+    "delete_site",
     "get_biopsy",
     "get_job",
     "get_patient",
     "get_sample",
+    "get_site",
     "get_trace",
     "hash_token",
     "list_audit",
     "list_biopsies",
     "list_jobs",
     "list_patients",
+    "list_sites",
     "list_tokens",
     "lookup_token",
     "new_token_secret",
@@ -261,6 +274,8 @@ def _delete_rows(session: Session, *, biopsy_id: int, sample_id: int, actor: str
         raise ConflictError(f"servo jobs {live} on biopsy {biopsy_id} have not ended")
     for job in jobs:
         session.delete(job)
+    # Its sites go with it (the foreign key cascades too; said here for every backend).
+    sites = session.execute(sa.delete(Site).where(Site.biopsy_id == biopsy_id)).rowcount
     session.execute(
         sa.update(ServoJob)
         .where(ServoJob.followup_biopsy_id == biopsy_id)
@@ -271,7 +286,11 @@ def _delete_rows(session: Session, *, biopsy_id: int, sample_id: int, actor: str
         actor=actor,
         action="biopsy.delete",
         target=f"biopsy/{biopsy_id}",
-        detail={"deleted_jobs": [j.id for j in jobs], "sample_id": sample_id},
+        detail={
+            "deleted_jobs": [j.id for j in jobs],
+            "deleted_sites": sites,
+            "sample_id": sample_id,
+        },
     )
     row = session.get(Biopsy, biopsy_id)
     if row is not None:

@@ -24,6 +24,7 @@ from server.store.archive import MANIFEST_NAME as MANIFEST_NAME_ARCHIVE
 from server.store.archive import Archive, attach
 from server.store.backup import backup
 from server.store.backup_manifest import MANIFEST_NAME, BackupError
+from server.store.db import head_revision
 from server.store.restore import restore
 
 
@@ -37,6 +38,9 @@ def _data_dir(root: Path, database_url: str | None) -> tuple[Path, int, int]:
         repo.update_job_state(s, job, state="running")
         repo.update_job_state(s, job, state="converged", followup_biopsy=followup)
         repo.create_token(s, name="lims", role="lims")
+        repo.create_site(
+            s, biopsy=ref, label="margin", center_mm=(4.0, 4.5), radius_mm=0.5, actor="op"
+        )
     (db.data_dir / "admin-token").write_text("secret\n")
     db.close()
     return root / "d", ref.id, job.id
@@ -55,7 +59,7 @@ def test_a_backup_restores_every_row_and_file(
     done = backup(data_dir=data_dir, to=tmp_path / "b", database_url=database_url)
     assert (done.n_biopsies, done.archived) == (2, False)
     manifest = json.loads((tmp_path / "b" / MANIFEST_NAME).read_text())
-    assert manifest["database"]["alembic_revision"] == "0007"
+    assert manifest["database"]["alembic_revision"] == head_revision()
     assert all(len(e["sha256"]) == 64 for e in manifest["files"].values())
     assert "data/admin-token" in manifest["files"]
     target_url = request.getfixturevalue("pg").new_database() if database_url else None
@@ -68,6 +72,8 @@ def test_a_backup_restores_every_row_and_file(
         assert (job.state, job.followup_biopsy_id) == ("converged", ref_id + 1)
         assert repo.lookup_token(s, "nope") is None
         assert s.scalar(sa.text("SELECT count(*) FROM api_token")) == 1
+        (site,) = repo.list_sites(s, ref_id)  # the sites' table too (issue 23)
+        assert (site.label, site.center_x_mm, site.radius_mm) == ("margin", 4.0, 0.5)
     np.testing.assert_array_equal(repo.open_biopsy_volume(ref, db.data_dir).data, _volume().data)
     assert (db.data_dir / "admin-token").read_text() == "secret\n"
     assert (db.data_dir / "admin-token").stat().st_mode & 0o777 == 0o600

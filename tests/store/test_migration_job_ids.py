@@ -12,7 +12,7 @@ from kits.store_kit import _biopsy
 
 from server.store import open_database
 from server.store import repository as repo
-from server.store.db import alembic_config, current_revision, upgrade
+from server.store.db import alembic_config, current_revision, head_revision, upgrade
 
 
 def _row(i: int, rig_time_s: float | None) -> dict[str, object]:
@@ -51,7 +51,7 @@ def test_older_jobs_get_their_sample_patient_and_rig_time(
     upgrade(db.engine)
     with db.engine.connect() as conn:  # a table rebuild on SQLite would cascade to them
         assert conn.scalar(sa.text("SELECT count(*) FROM trace_row")) == 2
-    assert current_revision(db.engine) == "0007"
+    assert current_revision(db.engine) == head_revision()
     with db.session() as s:
         for job_id, rig_time_s in ((traced.id, 4.75), (untraced.id, None)):
             job = repo.get_job(s, job_id)

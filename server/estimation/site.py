@@ -1,0 +1,230 @@
+"""A marked site (issue 23): the disc of the reference a repositioning must bring back best,
+and the registration weighted to it.
+
+A deformed, shrunk or cut sample has no rigid pose that lays all of it on its reference; the
+pathologist cares about one site. ``refine_at_site`` refines the pipeline's registration
+(current → reference) by point-to-plane least squares whose correspondences are weighted by
+a smooth kernel of the reference point's lateral distance ρ to the site's centre, in the
+reference (``oct`` frame then):
+
+    w(ρ) = floor + (1 − floor) · exp(−ρ² / (2 σ²)),   σ = ``sigma_radii`` · radius
+
+so that the site's material decides the pose while the rest, at the floor weight, still
+pins down what the site alone cannot (a flat site's lateral shifts and turn about z). It
+runs on the current cloud as seen (not the scale fit's corrected one): a shrinkage about the
+sample's centroid moves an off-centre site, and the site's own pose is what is wanted.
+
+Pure: numpy arrays and the ``ReferenceModel`` in, a 4x4 out.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.transform import Rotation
+
+from server.estimation.icp import ReferenceModel
+from server.estimation.uncertainty import points_rms_std_mm, pose_covariance
+from server.geometry.transforms import FloatArray, apply_T, make_T
+
+#: A site's radius bounds (mm): a few A-scans of the paper's 20 µm pitch at least, at most a
+#: quarter of its 8 mm field (a site is a part of the sample, not most of it).
+MIN_SITE_RADIUS_MM = 0.05
+MAX_SITE_RADIUS_MM = 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SiteRegion:
+    """A disc in the reference's ``oct`` frame (every depth beneath it)."""
+
+    center_mm: tuple[float, float]
+    """x, y of its centre in the scanner frame at the reference, mm."""
+    radius_mm: float
+    """Its lateral radius, mm."""
+    weighted: bool = True
+    """Weight the registration to it (False: only report its estimated TRE)."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.center_mm[0]) and math.isfinite(self.center_mm[1])):
+            raise ValueError("a site's centre must be finite")
+        if not MIN_SITE_RADIUS_MM <= self.radius_mm <= MAX_SITE_RADIUS_MM:
+            raise ValueError(
+                f"a site's radius must be {MIN_SITE_RADIUS_MM:g}-{MAX_SITE_RADIUS_MM:g} mm, "
+                f"not {self.radius_mm:g}"
+            )
+
+    def lateral_mm(self, points_mm: npt.ArrayLike) -> FloatArray:
+        """(n,) each point's lateral (x, y) distance to the centre, mm."""
+        P = np.asarray(points_mm, dtype=np.float64)
+        return np.asarray(np.hypot(P[:, 0] - self.center_mm[0], P[:, 1] - self.center_mm[1]))
+
+    def inside(self, points_mm: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """(n,) which points lie within the disc (laterally)."""
+        return self.lateral_mm(points_mm) <= self.radius_mm
+
+
+@dataclasses.dataclass(frozen=True)
+class SiteParams:
+    """How the registration is weighted to a site."""
+
+    sigma_radii: float = 1.0
+    """The kernel's σ in site radii (1: the disc's rim weighs 0.61)."""
+    floor: float = 0.02
+    """The weight far from the site (relative to its centre's 1)."""
+    max_distance_mm: float = 0.08
+    """Correspondences farther than this (the finest ICP scale's) are left out."""
+    iterations: int = 30
+    """Gauss-Newton steps at most …"""
+    step_mm: float = 1e-5
+    """… stopping once one moves the site by less than this (mm) …"""
+    step_rad: float = 1e-6
+    """… and turns by less than this (rad)."""
+    near_radii: float = 4.0
+    """Current points within this many σ of the site (laterally) are all used; the rest are
+    thinned to ``max_far_points`` (each weighted by the thinning)."""
+    max_far_points: int = 8000
+
+    def weights(self, site: SiteRegion, reference_points_mm: FloatArray) -> FloatArray:
+        """(n,) the kernel's weight of each reference point."""
+        rho = site.lateral_mm(reference_points_mm)
+        sigma = self.sigma_radii * site.radius_mm
+        return self.floor + (1.0 - self.floor) * np.exp(-0.5 * (rho / sigma) ** 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class SiteFit:
+    """The registration weighted to a site."""
+
+    T_ref_cur: FloatArray
+    """4x4 current → reference."""
+    iterations: int
+    n_site_matches: int
+    """Matched current points whose reference point lies within the disc."""
+    tre_std_um: float | None
+    """The fit's predicted rms error of the site's reference points (µm), from its weighted
+    covariance (``uncertainty``); None where the fit is ill-posed."""
+
+
+def _sources(
+    site: SiteRegion, points_mm: FloatArray, T_ref_cur: FloatArray, params: SiteParams
+) -> tuple[FloatArray, FloatArray]:
+    """(points, multiplicity): every current point near the site, the rest thinned."""
+    X = apply_T(T_ref_cur, points_mm)
+    near = site.lateral_mm(X) <= params.near_radii * params.sigma_radii * site.radius_mm
+    far = np.flatnonzero(~near)
+    stride = max(1, math.ceil(len(far) / params.max_far_points))
+    far = far[::stride]
+    P = np.concatenate([points_mm[near], points_mm[far]])
+    m = np.concatenate([np.ones(int(near.sum())), np.full(len(far), float(stride))])
+    return P, m
+
+
+def refine_at_site(
+    reference: ReferenceModel,
+    points_mm: npt.ArrayLike,
+    *,
+    T_ref_cur: npt.ArrayLike,
+    site: SiteRegion,
+    params: SiteParams = SiteParams(),
+) -> SiteFit:
+    """The registration ``T_ref_cur`` (current → reference) refined with the correspondences
+    weighted to ``site`` (see the module's docstring), onto the reference's finest ICP target
+    (its points and normals, steep faces left out)."""
+    T = np.asarray(T_ref_cur, dtype=np.float64).copy()
+    P, mult = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params)
+    Q = np.asarray(reference.cloud.points)
+    N = np.asarray(reference.cloud.normals)
+    wq = params.weights(site, Q)
+    tree = reference.fine_tree
+    done = 0
+    last: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+    while done < params.iterations:
+        done += 1
+        X = apply_T(T, P)
+        d, j = tree.query(X, k=1, distance_upper_bound=params.max_distance_mm)
+        ok = np.isfinite(d)
+        if np.count_nonzero(ok) < 12:
+            break
+        Xo, q, n = X[ok], Q[j[ok]], N[j[ok]]
+        r = np.einsum("ij,ij->i", Xo - q, n)
+        w = wq[j[ok]] * mult[ok] * _tukey(r)
+        c = np.array([*site.center_mm, float(np.average(q[:, 2], weights=w))])
+        J = np.hstack([n, np.cross(Xo - c, n)])
+        H = (J * w[:, None]).T @ J
+        try:
+            delta = np.linalg.solve(H + 1e-12 * np.eye(6), -(J * w[:, None]).T @ r)
+        except np.linalg.LinAlgError:
+            break
+        R = Rotation.from_rotvec(delta[3:]).as_matrix()
+        T = make_T(R, c + delta[:3] - R @ c) @ T
+        last = (Xo, q, n, wq[j[ok]])
+        if (
+            np.linalg.norm(delta[:3]) < params.step_mm
+            and np.linalg.norm(delta[3:]) < params.step_rad
+        ):
+            break
+    n_site, tre = 0, None
+    if last is not None:
+        Xo, q, n, w_site = last
+        n_site = int(np.count_nonzero(site.inside(q)))
+        tre = site_tre_std_um(reference, site, Xo, q, n, weights=w_site)
+    return SiteFit(T_ref_cur=T, iterations=done, n_site_matches=n_site, tre_std_um=tre)
+
+
+def site_tre_at(
+    reference: ReferenceModel,
+    points_mm: npt.ArrayLike,
+    *,
+    T_ref_cur: npt.ArrayLike,
+    site: SiteRegion,
+    params: SiteParams = SiteParams(),
+) -> float | None:
+    """The predicted rms error (µm) at the site of an unweighted registration ``T_ref_cur``
+    (``site_tre_std_um`` of its matches, equally weighted)."""
+    T = np.asarray(T_ref_cur, dtype=np.float64)
+    P, _ = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params)
+    X = apply_T(T, P)
+    d, j = reference.fine_tree.query(X, k=1, distance_upper_bound=params.max_distance_mm)
+    ok = np.isfinite(d)
+    Q, N = np.asarray(reference.cloud.points), np.asarray(reference.cloud.normals)
+    return site_tre_std_um(reference, site, X[ok], Q[j[ok]], N[j[ok]])
+
+
+def _tukey(r: FloatArray) -> FloatArray:
+    """Tukey's biweight of the residuals, k = 4.685 robust sigmas (at least 5 µm): a part the
+    fit does not explain (a cut face, a fold) weighs nothing."""
+    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    k = max(4.685 * sigma, 0.005)
+    u = np.clip(r / k, -1.0, 1.0)
+    return np.asarray((1.0 - u**2) ** 2)
+
+
+def site_points(reference: ReferenceModel, site: SiteRegion) -> FloatArray:
+    """The reference cloud's points within the site (oct frame then)."""
+    return reference.points_mm[site.inside(reference.points_mm)]
+
+
+def site_tre_std_um(
+    reference: ReferenceModel,
+    site: SiteRegion,
+    X: FloatArray,
+    q: FloatArray,
+    normals: FloatArray,
+    *,
+    weights: FloatArray | None = None,
+) -> float | None:
+    """The predicted rms error (µm) at the site's reference points of a registration that
+    laid ``X`` on ``q`` (reference frame), with ``weights`` as it weighted them: the pose
+    covariance (``uncertainty.pose_covariance``) carried to each point. It says how well the
+    matches pin the site down, not how far the tissue moved non-rigidly there."""
+    targets = site_points(reference, site)
+    if len(targets) == 0:
+        return None
+    origin = np.array([*site.center_mm, float(np.mean(targets[:, 2]))])
+    cov = pose_covariance(X, q, normals, origin=origin, weights=weights)
+    if cov is None:
+        return None
+    return 1000.0 * points_rms_std_mm(cov, targets, origin=origin)

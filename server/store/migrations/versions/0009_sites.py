@@ -1,0 +1,45 @@
+"""Marked sites: discs a pathologist marks on a reference biopsy's en-face view (issue 23).
+
+Revision ID: 0009
+Revises: 0007
+Create Date: 2026-12-24
+
+A new table, deleted with its biopsy (ON DELETE CASCADE). Self-contained, like 0001: a
+frozen snapshot of the table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "0009"
+down_revision: str | Sequence[str] | None = "0007"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+
+def upgrade() -> None:
+    op.create_table(
+        "site",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("biopsy_id", sa.Integer(), nullable=False),
+        sa.Column("label", sa.String(length=200), nullable=False),
+        sa.Column("center_x_mm", sa.Double(), nullable=False),
+        sa.Column("center_y_mm", sa.Double(), nullable=False),
+        sa.Column("radius_mm", sa.Double(), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("created_by", sa.String(length=100), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["biopsy_id"], ["biopsy.id"], name="fk_site_biopsy_id_biopsy", ondelete="CASCADE"
+        ),
+        sa.PrimaryKeyConstraint("id", name="pk_site"),
+    )
+    op.create_index("ix_site_biopsy_id", "site", ["biopsy_id"])
+
+
+def downgrade() -> None:
+    op.drop_index("ix_site_biopsy_id", table_name="site")
+    op.drop_table("site")
