@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from server.bench.operator import Operator
+from server.bench.site_result import reference_site, site_fields, trial_site
 from server.bench.trial_result import (
     FALSE_SUCCESS_FACTOR,
     TrialResult,
@@ -71,6 +72,10 @@ class TrialRig:
     reference_session: SessionLevels | None
     """The scanner's levels when the reference was taken (``rig`` realism; the follow-up's
     are ``rig.scanner.session``)."""
+    site: Any = None
+    """The trial's marked site's material at the reference (``site_truth.SiteMaterial``)."""
+    site_region: Any = None
+    """The estimator's view of that site (``estimation.site.SiteRegion``)."""
 
     def loop(
         self, params: ServoParams, *, clock: Any = None, scanner: OctScanner | None = None
@@ -97,10 +102,12 @@ def trial_rig(
     base_dir: Path | None = None,
     realism: Realism = "ideal",
     params: SegmentationParams | None = None,
+    site_weighting: bool = True,
 ) -> TrialRig:
     """A fresh simulated rig set up for ``trial`` (seeded by ``seed`` and the trial's number):
     the reference taken in one scanner session, the sample put back in the next;
-    ``params``: the sample type's segmentation (default ``SegmentationParams()``)."""
+    ``params``: the sample type's segmentation (default ``SegmentationParams()``);
+    ``site_weighting``: weight the registration to the trial's site, if it has one."""
     ref_name, rep_name = trial.samples()
     ref_model = trial_sample(ref_name, base_dir)
     rig = SimulatedRig(
@@ -113,11 +120,13 @@ def trial_rig(
     rig.place_sample_at_pose(trial.reference())
     scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
     T_ref_true = rig.true_T_oct_sample()
+    region = trial_site(trial, weighted=site_weighting)
     reference = build_reference(
         scan.volume,
         method=method,
         params=SegmentationParams() if params is None else params,
         platform_plane_hint=scan.hint,
+        site=region,
     )
     repositioned = (
         trial_sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None
@@ -133,7 +142,12 @@ def trial_rig(
             )
         rig.set_artefacts(trial.artefacts)
     return TrialRig(
-        rig=rig, reference=reference, T_ref_true=T_ref_true, reference_session=reference_session
+        rig=rig,
+        reference=reference,
+        T_ref_true=T_ref_true,
+        reference_session=reference_session,
+        site=reference_site(trial, ref_model, T_ref_true),
+        site_region=region,
     )
 
 
@@ -151,6 +165,7 @@ def run_trial(
     realism: Realism = "ideal",
     strategy: Strategy = "paper",
     operator: Operator = Operator(),
+    site_weighting: bool = True,
 ) -> TrialResult:
     """One trial in a fresh simulated rig (tolerances None: the method's defaults) at the
     scanner realism ``realism``, with the servo ``strategy``; where a run ends with the
@@ -174,6 +189,7 @@ def run_trial(
             seed=seed,
             base_dir=base_dir,
             realism=realism,
+            site_weighting=site_weighting,
         )
     except ReferenceUnusable as exc:  # this trial fails in words; the run goes on
         return _unusable_reference(trial, str(exc), servo=servo, realism=realism)
@@ -278,6 +294,7 @@ def _trial_result(
         strategy=servo.strategy,
         patterns=_pattern_counts(result.records),
         **_undetermined(setup, result.final_estimate),
+        **site_fields(setup.site, setup.site_region, rig, result.final_estimate),
     )
 
 
@@ -332,6 +349,7 @@ def run_demo(
     tol_r_deg: float | None = None,
     realism: Realism = "ideal",
     strategy: Strategy = "paper",
+    site_weighting: bool = True,
 ) -> dict[str, Any]:
     """Runs every trial with every method; returns the JSON document of ``--json``."""
     out: dict[str, Any] = {
@@ -353,6 +371,7 @@ def run_demo(
                 tol_r_deg=tol_r_deg,
                 realism=realism,
                 strategy=strategy,
+                site_weighting=site_weighting,
             )
             results.append(r)
             if progress is not None:

@@ -78,6 +78,22 @@ class TrialResult:
     undetermined: list[dict[str, Any]] | None = None
     """Per undetermined DoF: its words, the bound the last estimate gave (deg, or mm for a
     slide), the truth's part along it and whether the bound holds."""
+    site_n_points: int | None = None
+    """A trial with a marked site (issue 23): the site's material points (its visible
+    surface at the reference on a 10 µm grid; those cut away since left out) …"""
+    site_tre_rms_um: float | None = None
+    """… the true TRE there where the sample ended (rms of each point's position now minus
+    at the reference, oct frame, µm) …"""
+    site_tre_p95_um: float | None = None
+    site_tre_lateral_um: float | None = None
+    site_tre_depth_um: float | None = None
+    site_tre_floor_um: float | None = None
+    """… and what the best rigid motion of the site's own material leaves (µm): the floor
+    no rigid estimate can beat (``devices.sim.site_truth``)."""
+    site_tre_estimate_um: float | None = None
+    """The last estimate's predicted TRE at the site (its pose covariance, µm)."""
+    site_weighted: bool | None = None
+    """Whether the registration was weighted to the site."""
 
     @property
     def false_converged(self) -> bool:

@@ -20,8 +20,29 @@ from server.data import TRIAL_SETS, trials_text
 from server.devices.sim.artefacts import Artefacts
 from server.devices.sim.change_specs import Change
 from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural_sample
+from server.estimation.site import MAX_SITE_RADIUS_MM, MIN_SITE_RADIUS_MM, SiteRegion
 
 Six = tuple[float, float, float, float, float, float]
+
+
+class TrialSite(BaseModel):
+    """A marked site of the trial's reference (issue 23): a disc in the scanner frame at the
+    reference, which the registration is weighted to and whose TRE the trial reports."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    center_mm: tuple[float, float] = Field(description="x, y in the oct frame at the reference")
+    radius_mm: float = Field(ge=MIN_SITE_RADIUS_MM, le=MAX_SITE_RADIUS_MM)
+
+    @field_validator("center_mm")
+    @classmethod
+    def _finite_centre(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(math.isfinite(x) for x in v):
+            raise ValueError("a site's centre must be finite")
+        return v
+
+    def region(self, *, weighted: bool = True) -> SiteRegion:
+        return SiteRegion(center_mm=self.center_mm, radius_mm=self.radius_mm, weighted=weighted)
 
 
 class Trial(BaseModel):
@@ -64,6 +85,11 @@ class Trial(BaseModel):
         description='the put-back session\'s artefacts, e.g. {"fixed_lines": [{"depth_mm": 0.2, '
         '"db": 12.0}], "cover": {"kind": "coverslip", "z_mm": 1.5}, "mirror": true} '
         "(server/devices/sim/artefacts.py); the reference session stays without them",
+    )
+    site: TrialSite | None = Field(
+        default=None,
+        description='a marked site, {"center_mm": [x, y], "radius_mm": r} (oct frame at the '
+        "reference): the registration is weighted to it and the trial reports its TRE",
     )
     # What the built-in files say for people, read and kept (not used by the run).
     reached_pose: Six | None = Field(default=None, description="the paper's reached pose")

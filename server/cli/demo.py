@@ -47,7 +47,9 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         " re-places it as the job's remedy says, server/data/turned.json), 'artefacts' (fixed"
         " lines, covers, the mirror, motion, alone and combined, server/data/artefacts.json),"
         " 'shapes' (tissue slabs and biopsy cores, put back within reach or turned over end to"
-        " end, server/data/shapes.json) or test numbers of the trials file: 1,2,10",
+        " end, server/data/shapes.json), 'sites' (deformed, shrunk and cut samples with a"
+        " marked site, judged by the TRE there, server/data/sites.json) or test numbers of"
+        " the trials file: 1,2,10",
     )
     d.add_argument("--trials-file", default=None, help="a file of table2.json's schema")
     d.add_argument(
@@ -84,6 +86,13 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         default="paper",
         help="paper: its law and gains, a full scan every iteration; fast: coarse scans while"
         " far, dead-beat steps, a verdict from full scans (both: one after the other)",
+    )
+    d.add_argument(
+        "--site-weighting",
+        choices=["on", "off"],
+        default="on",
+        help="for trials with a marked site: weight the registration to it (on, the default)"
+        " or only report its TRE (off)",
     )
     d.add_argument("--json", default=None, metavar="PATH")
     d.set_defaults(func=run_demo_command)
@@ -152,6 +161,7 @@ def run_demo_command(args: argparse.Namespace) -> int:
             tol_r_deg=args.tol_r_deg,
             realism=args.realism,
             strategy=strategy,
+            site_weighting=args.site_weighting == "on",
         )
         for strategy in strategies
     }

@@ -2,7 +2,8 @@
 trials (issue 9) as ``changed.json`` and samples put back partly outside the field of view
 (issue 11) as ``offset.json``, samples put back turned 25–35° about z (issue 24) as
 ``turned.json``, each situational artefact alone and combined (issue 21) as ``artefacts.json``,
-tissue slabs and biopsy cores (issue 24, point 1) as ``shapes.json``, all of the schema
+tissue slabs and biopsy cores (issue 24, point 1) as ``shapes.json``, changed samples with a
+marked site (issue 23) as ``sites.json``, all of the schema
 ``octservo demo --trials-file`` reads."""
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ TRIAL_SETS: dict[str, str] = {
     "turned": "turned.json",
     "artefacts": "artefacts.json",
     "shapes": "shapes.json",
+    "sites": "sites.json",
 }
 
 

@@ -76,16 +76,18 @@ class SiteParams:
     """The weight far from the site (relative to its centre's 1)."""
     max_distance_mm: float = 0.08
     """Correspondences farther than this (the finest ICP scale's) are left out."""
-    iterations: int = 30
+    iterations: int = 20
     """Gauss-Newton steps at most …"""
     step_mm: float = 1e-5
     """… stopping once one moves the site by less than this (mm) …"""
     step_rad: float = 1e-6
     """… and turns by less than this (rad)."""
     near_radii: float = 4.0
-    """Current points within this many σ of the site (laterally) are all used; the rest are
-    thinned to ``max_far_points`` (each weighted by the thinning)."""
-    max_far_points: int = 8000
+    """Current points within this many σ of the site (laterally) are thinned to
+    ``max_near_points``, the rest to ``max_far_points``, each weighted by its thinning (a
+    C-scan's cloud is far denser than the pose needs)."""
+    max_near_points: int = 5000
+    max_far_points: int = 2500
 
     def weights(self, site: SiteRegion, reference_points_mm: FloatArray) -> FloatArray:
         """(n,) the kernel's weight of each reference point."""
@@ -113,12 +115,14 @@ def _sources(
 ) -> tuple[FloatArray, FloatArray]:
     """(points, multiplicity): every current point near the site, the rest thinned."""
     X = apply_T(T_ref_cur, points_mm)
-    near = site.lateral_mm(X) <= params.near_radii * params.sigma_radii * site.radius_mm
-    far = np.flatnonzero(~near)
-    stride = max(1, math.ceil(len(far) / params.max_far_points))
-    far = far[::stride]
-    P = np.concatenate([points_mm[near], points_mm[far]])
-    m = np.concatenate([np.ones(int(near.sum())), np.full(len(far), float(stride))])
+    is_near = site.lateral_mm(X) <= params.near_radii * params.sigma_radii * site.radius_mm
+    parts = []
+    for which, most in ((is_near, params.max_near_points), (~is_near, params.max_far_points)):
+        idx = np.flatnonzero(which)
+        stride = max(1, math.ceil(len(idx) / most))
+        parts.append((idx[::stride], float(stride)))
+    P = np.concatenate([points_mm[idx] for idx, _ in parts])
+    m = np.concatenate([np.full(len(idx), stride) for idx, stride in parts])
     return P, m
 
 

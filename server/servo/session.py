@@ -24,6 +24,7 @@ from server.estimation.estimator import (
     make_reference,
 )
 from server.estimation.segmentation import SegmentationParams
+from server.estimation.site import SiteRegion
 from server.geometry.transforms import FloatArray
 from server.servo.observe import observe
 from server.servo.params import Method, ServoParams
@@ -132,11 +133,13 @@ def build_reference(
     platform_plane_hint: PlaneHint | None = None,
     T_oct_sample: npt.ArrayLike | None = None,
     on_estimate: Callable[[PoseEstimate], None] | None = None,
+    site: SiteRegion | None = None,
 ) -> Reference:
     """The loop's target from a reference: its volume (segmented with ``params``) or its stored
     (n, 3) cloud, and its stored pose (default: the cloud's PCA frame). ``ReferenceUnusable``
     for a volume that segments too few points to servo to (a stored cloud was checked when it
-    was acquired, ``reference_problem``)."""
+    was acquired, ``reference_problem``). ``site``: a marked site of the reference (its oct
+    frame), to which the estimator's registration is weighted (``estimation.site``)."""
     is_volume = isinstance(reference, Volume)
     try:
         model = make_reference(
@@ -152,7 +155,7 @@ def build_reference(
     if is_volume and (why := too_few_points(len(model.points_mm))) is not None:
         raise ReferenceUnusable(f"the reference cannot be used: {why}")
     estimator = ObservedEstimator(
-        method=method, params=params, reference=model, on_estimate=on_estimate
+        method=method, params=params, reference=model, on_estimate=on_estimate, site=site
     )
     return Reference(
         T_oct_sample=model.T_oct_sample, estimator=estimator, n_points=len(model.points_mm)
