@@ -40,6 +40,7 @@ _JOB_COLUMNS = (
     "iteration",
     "error",
     "rig_time_s",
+    "site_tre_estimate_um",
     "created_at",
     "started_at",
     "ended_at",

@@ -40,7 +40,7 @@ from server.services.scene import LiveScene
 from server.servo.loop import IterationRecord, ServoLoop, ServoResult
 from server.servo.session import ObservedEstimator
 from server.store.faults import safe_reason, storage_fault
-from server.store.jobs import rig_time_of, trace_values
+from server.store.jobs import rig_time_of, site_tre_of, trace_values
 from server.store.models import JobState, ServoJob, TraceRow, utcnow
 from server.store.pending import forget_pending_end, save_pending_end
 from server.store.space import SpaceReserve
@@ -165,6 +165,7 @@ class JobWorker:
             iteration=active.iterations,
             error=values["error"],
             rig_time_s=rig_time_of(values["extra"]),
+            site_tre_estimate_um=site_tre_of(values["extra"]),
         )
         with active.held.lock:
             active.held.rows.append(values)

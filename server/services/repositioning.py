@@ -12,11 +12,13 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
+from server.estimation.site import SiteRegion
 from server.services.context import Context
 from server.services.errors import Conflict, Unprocessable
 from server.services.job_reads import in_worker
 from server.services.lookups import load_biopsy, load_job, sample_segmentation
 from server.services.runner import StartCancelled, on_stop_lane
+from server.services.sites import site_region
 from server.services.space import require_acquisition_space
 from server.servo.params import ResolvedParams, ServoParams
 from server.servo.safety import SafetyEnvelope
@@ -55,6 +57,7 @@ def start_repositioning(
             kind="hexapod-fault",
         )
     resolved = resolve(params, rig.safety)
+    site = job_site(session, biopsy, params)
     # The follow-up C-scan and the trace (a few kB an iteration) are stored as the job goes.
     require_acquisition_space(
         ctx,
@@ -62,7 +65,28 @@ def start_repositioning(
         extra_bytes=TRACE_ROW_BYTES * params.max_iterations,
     )
     rig.try_claim("a servo job (starting)")
-    return _start(ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen)
+    return _start(ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen, site=site)
+
+
+def job_site(session: Session, biopsy: Biopsy, params: ServoParams) -> SiteRegion | None:
+    """The site a repositioning names (``params.site_id``), for its estimator; Unprocessable
+    for a site of another biopsy, or with ``pca`` (which registers nothing it could weight)."""
+    if params.site_id is None:
+        return None
+    if params.method != "pca+icp":
+        raise Unprocessable(
+            "a site weights the registration, and method 'pca' registers nothing: use method "
+            "'pca+icp' with site_id, or leave site_id out",
+            kind="site-needs-icp",
+        )
+    site = repo.get_site(session, biopsy.id, params.site_id)
+    if site is None:
+        raise Unprocessable(
+            f"biopsy {biopsy.id} has no site {params.site_id}: name one of its sites (GET "
+            f"/api/v1/biopsies/{biopsy.id}/sites) or mark one there first",
+            kind="unknown-site",
+        )
+    return site_region(site)
 
 
 def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
@@ -86,6 +110,7 @@ def _start(
     *,
     actor: str,
     estops_seen: int,
+    site: SiteRegion | None = None,
 ) -> ServoJob:
     """The job stored and handed to the runner, once the rig is claimed (released here
     unless the runner took it)."""
@@ -98,6 +123,7 @@ def _start(
             method=resolved.params.method,
             params=sample_segmentation(biopsy.sample, reference=biopsy),
             T_oct_sample=biopsy.T_oct_sample,
+            site=site,
         )
         job = repo.create_job(
             session,

@@ -70,6 +70,9 @@ class ServoParams:
     re-anchored on when they agree, failed when they do not."""
     acquire_followup: bool = True
     """After convergence, acquire the follow-up C-scan at the reached pose."""
+    site_id: int | None = None
+    """A marked site of the reference (issue 23) the registration is weighted to; the site
+    itself reaches the estimator with the reference (``session.build_reference``)."""
     strategy: Strategy = "paper"
     """``"paper"``: the paper's law, gains and a scan of the reference's grid every iteration;
     ``"fast"``: coarse scans while far, dead-beat steps while the estimate is trusted and a

@@ -92,6 +92,8 @@ class IterationRecord:
     artefacts: dict[str, Any] | None = None
     """What the C-scan showed besides the sample and what was done (``ArtefactReport``'s
     fields, with its ``words``; None: nothing but the zero-delay mask)."""
+    site_tre_estimate_um: float | None = None
+    """With a marked site: the estimate's predicted TRE there, µm (``PoseQuality``)."""
 
 
 @dataclasses.dataclass(frozen=True)

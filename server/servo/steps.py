@@ -295,6 +295,7 @@ def iteration_record(
         failed_scan=judged.failed is not None,
         pose_std=q.pose_std,
         artefacts=artefact_fields(seen.estimate),
+        site_tre_estimate_um=q.site_tre_estimate_um,
     )
 
 

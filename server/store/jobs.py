@@ -234,6 +234,7 @@ def insert_trace(
                 iteration=last.iteration + 1,
                 error=last.error,
                 rig_time_s=rig_time_of(last.extra),
+                site_tre_estimate_um=site_tre_of(last.extra),
             )
             .execution_options(synchronize_session=False)
         )
@@ -247,6 +248,13 @@ def insert_trace(
 def rig_time_of(extra: Mapping[str, Any] | None) -> float | None:
     """A trace row's rig time (``extra.rig_time_s``), or None where it was not recorded."""
     value = (extra or {}).get("rig_time_s")
+    return float(value) if isinstance(value, int | float) else None
+
+
+def site_tre_of(extra: Mapping[str, Any] | None) -> float | None:
+    """A trace row's estimated TRE at the job's site (``extra.site_tre_estimate_um``), or
+    None."""
+    value = (extra or {}).get("site_tre_estimate_um")
     return float(value) if isinstance(value, int | float) else None
 
 

@@ -228,6 +228,9 @@ class ServoJob(Base):
     rig_time_s: Mapped[float | None]
     """Rig seconds since the loop started, at the latest iteration (its trace row's
     ``extra.rig_time_s``); None before the first."""
+    site_tre_estimate_um: Mapped[float | None]
+    """For a job naming a marked site: its latest estimate's predicted TRE there, µm (the
+    trace row's ``extra.site_tre_estimate_um``); None without a site."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     started_at: Mapped[dt.datetime | None]
     ended_at: Mapped[dt.datetime | None]

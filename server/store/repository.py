@@ -275,7 +275,8 @@ def _delete_rows(session: Session, *, biopsy_id: int, sample_id: int, actor: str
     for job in jobs:
         session.delete(job)
     # Its sites go with it (the foreign key cascades too; said here for every backend).
-    sites = session.execute(sa.delete(Site).where(Site.biopsy_id == biopsy_id)).rowcount
+    sites = len(session.scalars(sa.select(Site.id).where(Site.biopsy_id == biopsy_id)).all())
+    session.execute(sa.delete(Site).where(Site.biopsy_id == biopsy_id))
     session.execute(
         sa.update(ServoJob)
         .where(ServoJob.followup_biopsy_id == biopsy_id)

@@ -8,7 +8,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from kits.api_testkit import assert_problem, make_settings, register_and_acquire, running_app
+from kits.api_testkit import (
+    NEAR_POSE,
+    assert_problem,
+    follow_events,
+    make_settings,
+    place,
+    register_and_acquire,
+    running_app,
+)
 
 from server.store import repository as repo
 
@@ -109,3 +117,42 @@ def test_sites_are_refused_in_words(tmp_path: Path) -> None:
             409,
         )
         assert f"reference {ids['biopsy']}" in problem["detail"]
+
+
+def test_a_repositioning_to_a_site_reports_its_estimated_tre(tmp_path: Path) -> None:
+    with running_app(make_settings(tmp_path)) as api:
+        ids = register_and_acquire(api)
+        centre = _centre_on_sample(api, ids["biopsy"])
+        r = api.post(
+            f"/api/v1/biopsies/{ids['biopsy']}/sites",
+            role="operator",
+            json={"label": "s", "center_mm": centre, "radius_mm": 0.5},
+        )
+        assert r.status_code == 201, r.text
+        site_id = r.json()["id"]
+        path = f"/api/v1/biopsies/{ids['biopsy']}/reposition"
+        problem = assert_problem(api.post(path, role="lims", json={"site_id": 999}), 422)
+        assert "has no site 999" in problem["detail"]
+        problem = assert_problem(
+            api.post(path, role="lims", json={"site_id": site_id, "method": "pca"}), 422
+        )
+        assert "pca+icp" in problem["detail"]
+
+        place(api, NEAR_POSE)
+        r = api.post(path, role="lims", json={"site_id": site_id, "strategy": "fast"})
+        assert r.status_code == 202, r.text
+        assert r.json()["params"]["site_id"] == site_id
+        follow_events(api, r.json()["id"])
+        job = api.get(f"/api/v1/jobs/{r.json()['id']}", role="viewer").json()
+        assert job["state"] == "converged", job["reason"]
+        # The ideal scanner's unchanged sample: well under a micrometre or two, never 0.
+        assert 0.0 < job["site_tre_estimate_um"] < 5.0
+        trace = api.get(f"/api/v1/jobs/{job['id']}/trace", role="viewer").json()
+        assert trace["rows"][-1]["extra"]["site_tre_estimate_um"] == job["site_tre_estimate_um"]
+        follow_up = api.get(f"/api/v1/biopsies/{job['followup_biopsy_id']}", role="viewer").json()
+        assert 0.0 < follow_up["quality"]["site_tre_estimate_um"] < 5.0
+
+        plain = api.post(path, role="lims", json={"strategy": "fast", "acquire_followup": False})
+        assert plain.status_code == 202, plain.text
+        follow_events(api, plain.json()["id"])
+        assert api.get(f"/api/v1/jobs/{plain.json()['id']}").json()["site_tre_estimate_um"] is None

@@ -42,6 +42,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         error=job.error,
         error_named=schemas.FeatureError.of(job.error),
         rig_time_s=job.rig_time_s,
+        site_tre_estimate_um=job.site_tre_estimate_um,
         biopsy_id=job.reference_biopsy_id,
         sample_id=job.sample_id,
         patient_id=job.patient_id,

@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Discriminator, Field, StrictBool, Tag, model_validator
 from pydantic.config import JsonDict
 
-from server.api.schemas.base import Matrix4, Real, Request, Response, Whole
+from server.api.schemas.base import MAX_ID, Matrix4, Real, Request, Response, Whole
 from server.servo.law import AdaptiveGain
 from server.servo.params import Method, ServoParams
 from server.servo.reach import RemedyKind
@@ -136,6 +136,13 @@ class RepositionRequest(Request):
         "job's followup_biopsy_id); false ends the job without one (take it later with "
         "POST /samples/{sample_id}/biopsies, role 'follow-up')",
     )
+    site_id: Annotated[Whole, Field(ge=1, le=MAX_ID)] | None = Field(
+        default=None,
+        description="a site marked on this reference biopsy (POST /biopsies/{id}/sites): the "
+        "registration is weighted to it, so that the site comes back best where the tissue "
+        "changed elsewhere, and the job reports its estimated TRE there "
+        "(site_tre_estimate_um); needs method pca+icp",
+    )
     strategy: Literal["paper", "fast"] = Field(
         default="paper",
         description="paper: the paper's law and gains, a scan of the reference's grid every "
@@ -173,6 +180,7 @@ class RepositionRequest(Request):
             max_iterations=self.max_iterations,
             min_points=self.min_points,
             acquire_followup=self.acquire_followup,
+            site_id=self.site_id,
             strategy=self.strategy,
         )
 
@@ -249,6 +257,13 @@ class Job(Response):
         "(the last trace row's rig_time_s; its final one once ended); None before the first. "
         "A simulated rig counts the real rig's time (scans, moves) however fast it renders, "
         "so it may run ahead of the wall clock"
+    )
+    site_tre_estimate_um: float | None = Field(
+        default=None,
+        description="for a job naming a site (site_id): its latest estimate's predicted TRE at "
+        "the site's reference points, µm (the pose covariance carried to them: how well the "
+        "scan pins the site down, not how far the tissue moved non-rigidly there); the final "
+        "one once ended. None without a site",
     )
     biopsy_id: int = Field(description="the reference biopsy it repositions to")
     sample_id: int = Field(description="the reference biopsy's sample")

@@ -4,8 +4,9 @@ Revision ID: 0009
 Revises: 0007
 Create Date: 2026-12-24
 
-A new table, deleted with its biopsy (ON DELETE CASCADE). Self-contained, like 0001: a
-frozen snapshot of the table.
+A new table, deleted with its biopsy (ON DELETE CASCADE), and a job's estimated TRE at the
+site it names (``servo_job.site_tre_estimate_um``, none for older jobs). Self-contained,
+like 0001: a frozen snapshot of the table.
 """
 
 from __future__ import annotations
@@ -38,8 +39,11 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("id", name="pk_site"),
     )
     op.create_index("ix_site_biopsy_id", "site", ["biopsy_id"])
+    # Plain ADD COLUMN, not a batch (a rebuild of servo_job cascades to its trace: 0007).
+    op.add_column("servo_job", sa.Column("site_tre_estimate_um", sa.Double(), nullable=True))
 
 
 def downgrade() -> None:
+    op.drop_column("servo_job", "site_tre_estimate_um")
     op.drop_index("ix_site_biopsy_id", table_name="site")
     op.drop_table("site")
