@@ -7,10 +7,15 @@ pathologist cares about one site. ``refine_at_site`` refines the pipeline's regi
 a smooth kernel of the reference point's lateral distance ρ to the site's centre, in the
 reference (``oct`` frame then):
 
-    w(ρ) = floor + (1 − floor) · exp(−ρ² / (2 σ²)),   σ = ``sigma_radii`` · radius
+    w(ρ) = exp(−ρ² / (2 σ²)) + w_floor,   σ = ``sigma_radii`` · radius,
 
-so that the site's material decides the pose while the rest, at the floor weight, still
-pins down what the site alone cannot (a flat site's lateral shifts and turn about z). It
+with the floor ``w_floor`` such that all the matches together weigh ``floor_share`` of what the
+kernel gives them (a share, not a per-point weight: a small site among 50 times as many points
+elsewhere would otherwise be outvoted by them), so that the site's material decides the pose
+while the rest still pins down what the site alone cannot (a flat site's lateral shifts and
+its turn about z). Measured on synthetic clouds of a bumpy surface bent in depth by 20 µm rms,
+a 0.4 mm site: a per-point floor of 0.02 let the far points pull the site 28 µm sideways;
+this share of 0.1 brings it to the floor. It
 runs on the current cloud as seen (not the scale fit's corrected one): a shrinkage about the
 sample's centroid moves an off-centre site, and the site's own pose is what is wanted.
 
@@ -30,6 +35,10 @@ from server.estimation.icp import ReferenceModel
 from server.estimation.uncertainty import points_rms_std_mm, pose_covariance
 from server.geometry.transforms import FloatArray, apply_T, make_T
 
+#: The robust kernel's scale at least (mm). Measured at the half preset: 15 µm kept the shrunk
+#: fly's 0.75 mm site within 0.4 µm of its floor where 30 µm left it 4.6 µm and 50 µm 8.6 µm
+#: off it (the far points a shrink moves 20-45 µm then pulled), the deformed fly unchanged.
+_TUKEY_MIN_K_MM = 0.015
 #: A site's radius bounds (mm): a few A-scans of the paper's 20 µm pitch at least, at most a
 #: quarter of its 8 mm field (a site is a part of the sample, not most of it).
 MIN_SITE_RADIUS_MM = 0.05
@@ -72,8 +81,8 @@ class SiteParams:
 
     sigma_radii: float = 1.0
     """The kernel's σ in site radii (1: the disc's rim weighs 0.61)."""
-    floor: float = 0.02
-    """The weight far from the site (relative to its centre's 1)."""
+    floor_share: float = 0.1
+    """What all the matches weigh at the floor, as a share of the kernel's total weight."""
     max_distance_mm: float = 0.08
     """Correspondences farther than this (the finest ICP scale's) are left out."""
     iterations: int = 20
@@ -82,18 +91,26 @@ class SiteParams:
     """… stopping once one moves the site by less than this (mm) …"""
     step_rad: float = 1e-6
     """… and turns by less than this (rad)."""
-    near_radii: float = 4.0
+    site_radii: float = 1.5
     """Current points within this many σ of the site (laterally) are thinned to
-    ``max_near_points``, the rest to ``max_far_points``, each weighted by its thinning (a
-    C-scan's cloud is far denser than the pose needs)."""
-    max_near_points: int = 5000
+    ``max_site_points``, those within ``near_radii`` σ to ``max_near_points``, the rest to
+    ``max_far_points``, each weighted by its thinning (a C-scan's cloud is far denser than the
+    pose needs, but the site's own points are what pins it down)."""
+    max_site_points: int = 12000
+    near_radii: float = 4.0
+    max_near_points: int = 4000
     max_far_points: int = 2500
 
-    def weights(self, site: SiteRegion, reference_points_mm: FloatArray) -> FloatArray:
-        """(n,) the kernel's weight of each reference point."""
+    def kernel(self, site: SiteRegion, reference_points_mm: FloatArray) -> FloatArray:
+        """(n,) the kernel's weight of each reference point (1 at the centre), no floor."""
         rho = site.lateral_mm(reference_points_mm)
         sigma = self.sigma_radii * site.radius_mm
-        return self.floor + (1.0 - self.floor) * np.exp(-0.5 * (rho / sigma) ** 2)
+        return np.asarray(np.exp(-0.5 * (rho / sigma) ** 2))
+
+    def with_floor(self, kernel: FloatArray, multiplicity: FloatArray) -> FloatArray:
+        """(n,) the matches' weights: ``kernel`` plus the floor (``floor_share``)."""
+        total = float(np.sum(kernel * multiplicity))
+        return kernel + self.floor_share * total / max(float(np.sum(multiplicity)), 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,9 +132,14 @@ def _sources(
 ) -> tuple[FloatArray, FloatArray]:
     """(points, multiplicity): every current point near the site, the rest thinned."""
     X = apply_T(T_ref_cur, points_mm)
-    is_near = site.lateral_mm(X) <= params.near_radii * params.sigma_radii * site.radius_mm
+    rho = site.lateral_mm(X) / (params.sigma_radii * site.radius_mm)
+    tiers = (
+        (rho <= params.site_radii, params.max_site_points),
+        ((rho > params.site_radii) & (rho <= params.near_radii), params.max_near_points),
+        (rho > params.near_radii, params.max_far_points),
+    )
     parts = []
-    for which, most in ((is_near, params.max_near_points), (~is_near, params.max_far_points)):
+    for which, most in tiers:
         idx = np.flatnonzero(which)
         stride = max(1, math.ceil(len(idx) / most))
         parts.append((idx[::stride], float(stride)))
@@ -141,7 +163,7 @@ def refine_at_site(
     P, mult = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params)
     Q = np.asarray(reference.cloud.points)
     N = np.asarray(reference.cloud.normals)
-    wq = params.weights(site, Q)
+    kq = params.kernel(site, Q)
     tree = reference.fine_tree
     done = 0
     last: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
@@ -154,7 +176,8 @@ def refine_at_site(
             break
         Xo, q, n = X[ok], Q[j[ok]], N[j[ok]]
         r = np.einsum("ij,ij->i", Xo - q, n)
-        w = wq[j[ok]] * mult[ok] * _tukey(r)
+        w_site = params.with_floor(kq[j[ok]], mult[ok])
+        w = w_site * mult[ok] * _tukey(r, w_site * mult[ok])
         c = np.array([*site.center_mm, float(np.average(q[:, 2], weights=w))])
         J = np.hstack([n, np.cross(Xo - c, n)])
         H = (J * w[:, None]).T @ J
@@ -164,7 +187,7 @@ def refine_at_site(
             break
         R = Rotation.from_rotvec(delta[3:]).as_matrix()
         T = make_T(R, c + delta[:3] - R @ c) @ T
-        last = (Xo, q, n, wq[j[ok]])
+        last = (Xo, q, n, w_site)
         if (
             np.linalg.norm(delta[:3]) < params.step_mm
             and np.linalg.norm(delta[3:]) < params.step_rad
@@ -197,13 +220,24 @@ def site_tre_at(
     return site_tre_std_um(reference, site, X[ok], Q[j[ok]], N[j[ok]])
 
 
-def _tukey(r: FloatArray) -> FloatArray:
-    """Tukey's biweight of the residuals, k = 4.685 robust sigmas (at least 5 µm): a part the
-    fit does not explain (a cut face, a fold) weighs nothing."""
-    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r))))
-    k = max(4.685 * sigma, 0.005)
-    u = np.clip(r / k, -1.0, 1.0)
+def _tukey(r: FloatArray, w: FloatArray) -> FloatArray:
+    """Tukey's biweight of the residuals about their weighted median, k = 4.685 weighted
+    robust sigmas, at least ``_TUKEY_MIN_K_MM``: a part the fit does not explain (a cut face,
+    a fold, tissue that moved elsewhere) weighs nothing. Weighted, about the site's median:
+    at the start the site is off by what the plain fit left there (10-20 µm on a deformed
+    sample), which a scale and centre set by the well-fitted rest cut off, leaving the site
+    out of its own fit (the synthetic bent surface's site then slid 28 µm sideways)."""
+    m = _weighted_median(r, w)
+    sigma = 1.4826 * _weighted_median(np.abs(r - m), w)
+    k = max(4.685 * sigma, _TUKEY_MIN_K_MM)
+    u = np.clip((r - m) / k, -1.0, 1.0)
     return np.asarray((1.0 - u**2) ** 2)
+
+
+def _weighted_median(x: FloatArray, w: FloatArray) -> float:
+    order = np.argsort(x)
+    c = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(c, 0.5 * c[-1])])
 
 
 def site_points(reference: ReferenceModel, site: SiteRegion) -> FloatArray:
