@@ -7,6 +7,7 @@ import { confirmMove } from "./dialog.js";
 import { field, fill, h } from "./dom.js";
 import { allows, num } from "./format.js";
 import { remedyBox } from "./remedy.js";
+import { siteSelect } from "./sites.js";
 
 const POSE_CAPTIONS = ["t x (mm)", "t y (mm)", "t z (mm)", "θu x (°)", "θu y (°)", "θu z (°)"];
 const poseWords = (t, r, dt = 3, dr = 2) => `t = (${t.map((v) => num(v, dt)).join(", ")}) mm, ` +
@@ -81,6 +82,7 @@ export class ActionsPanel {
 
   repositionForm() {
     this.inputs = {};
+    this.site = siteSelect(); // a marked site of the reference (sites.js), or none
     this.method = h("select", { name: "method", onchange: () => this.renderHints() },
       h("option", { value: "pca+icp" }, "PCA + ICP refinement"),
       h("option", { value: "pca" }, "PCA (the paper's method)"));
@@ -111,7 +113,7 @@ export class ActionsPanel {
     return h("form", { class: "action", onsubmit: (e) => this.reposition(e) },
       h("h3", {}, "Reposition to the reference"),
       h("div", { class: "form-grid" }, field("Pose method", this.method),
-        field("Strategy", this.strategy), fields),
+        field("Strategy", this.strategy), field("Marked site", this.site.el), fields),
       h("p", { class: "muted small" }, "Filled in: the API's defaults (the paper's gains). ",
         "An empty field takes the default its note gives."), this.repositionButton,
       this.repositionWhy);
@@ -178,6 +180,7 @@ export class ActionsPanel {
 
   setSelection(sel) {
     this.sel = sel;
+    this.site?.load(sel.reference);
     const parts = [];
     if (sel.patient) parts.push(`patient ${sel.patient.external_id}`);
     if (sel.sample) parts.push(`sample “${sel.sample.label}”`);
@@ -292,6 +295,7 @@ export class ActionsPanel {
   async reposition(e) {
     e.preventDefault();
     const body = { method: this.method.value, strategy: this.strategy.value };
+    if (this.site.value() !== null) body.site_id = this.site.value();
     for (const [name, input] of Object.entries(this.inputs)) {
       if (input.value !== "") body[name] = Number(input.value) / this.scales[name];
     }

@@ -7,6 +7,7 @@
 import { get } from "./api.js";
 import { facts, field, fill, h } from "./dom.js";
 import { degrees, micrometres, num, qualityWords, when } from "./format.js";
+import { mountSites } from "./sites.js";
 
 // axis (the API's): what it shows, the axis it steps along (index into shape, null: no
 // slider), its name, and whether depth runs down the image (then a depth axis in mm).
@@ -70,6 +71,8 @@ export function mountBiopsy(container, app, { id }) {
         `follow-up ${b.id} (${when(b.acquired_at)})`)) : h("option", {}, "no follow-up yet"));
     if (followup) pick.value = String(followup.id);
     const figRef = figure("Reference", reference, refGrid);
+    const sites = mountSites(figRef, reference, refGrid, { canMark: app.allows("operator"),
+      onError: (m) => { message.textContent = m; } });
     const figFu = followup ? figure("Follow-up", followup, await gridOf(followup)) : null;
     const empty = h("figure", { class: "slice" }, h("figcaption", {}, "Follow-up"),
       h("p", { class: "muted" }, "No follow-up of this reference yet: reposition to it first."));
@@ -88,7 +91,7 @@ export function mountBiopsy(container, app, { id }) {
     fill(root, heading,
       h("div", { class: "row controls" }, field("View", axis), field("Follow-up", pick),
         h("label", { class: "field grow" }, h("span", { class: "caption" }, "Position"), slider, where)),
-      pair, h("div", { class: "pair compare-pair" }, overlay.el, distance.el), stats, message);
+      pair, sites.el, h("div", { class: "pair compare-pair" }, overlay.el, distance.el), stats, message);
     overlay.onChange(() => show());
     let fuView = figFu;
 
@@ -109,6 +112,7 @@ export function mountBiopsy(container, app, { id }) {
 
     async function showSlices() {
       const v = VIEWS[axis.value];
+      sites.setView(axis.value);
       const depth = v.depth ? refGrid.fov_mm[2] : null;
       figRef.setDepth(depth);
       fuView?.setDepth(depth);
