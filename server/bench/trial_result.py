@@ -16,6 +16,8 @@ from server.servo.strategy import Strategy
 
 #: A ``converged`` whose true error exceeds this many tolerances counts as a failure.
 FALSE_SUCCESS_FACTOR = 3.0
+#: A trial with a marked site passes with its TRE there within this of its floor (µm).
+SITE_TRE_MARGIN_UM = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,11 +98,20 @@ class TrialResult:
     """Whether the registration was weighted to the site."""
 
     @property
+    def site_within_floor(self) -> bool:
+        """A trial with a marked site: its TRE there within ``SITE_TRE_MARGIN_UM`` of the floor
+        of the site's own rigid fit (a deformed sample has no rigid truth worth bounding)."""
+        rms, floor = self.site_tre_rms_um, self.site_tre_floor_um
+        return rms is not None and floor is not None and rms <= floor + SITE_TRE_MARGIN_UM
+
+    @property
     def false_converged(self) -> bool:
         """``converged`` with a true error norm above 3x a tolerance: a failure in every table
         (the estimate was within tolerance, the sample was not)."""
         if not self.converged:
             return False
+        if self.site_tre_rms_um is not None:  # a site's trial is judged at its site (issue 23)
+            return not self.site_within_floor
         if self.undetermined and not all(u["holds"] for u in self.undetermined):
             return True  # a bound that the truth breaks is a false verdict too
         judged = self.final_true_error
@@ -114,7 +125,10 @@ class TrialResult:
         )
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {"false_converged": self.false_converged}
+        out = dataclasses.asdict(self) | {"false_converged": self.false_converged}
+        if self.site_tre_rms_um is not None:
+            out["site_within_floor"] = self.site_within_floor
+        return out
 
 
 def _bound_words(u: dict[str, Any]) -> str:
@@ -190,6 +204,19 @@ def change_label(change: dict[str, Any]) -> str:
     return f"erode {p['depth_um']:g} µm"
 
 
+def _site_words(r: TrialResult) -> str:
+    """A site trial's TRE line for the table."""
+    ok = "within" if r.site_within_floor else "BEYOND"
+    weighted = "weighted to it" if r.site_weighted else "not weighted"
+    est = "" if r.site_tre_estimate_um is None else f", estimated {r.site_tre_estimate_um:.1f}"
+    return (
+        f"{'':4s} site TRE ({weighted}): {r.site_tre_rms_um:.1f} µm rms, p95"
+        f" {r.site_tre_p95_um:.1f}, lateral {r.site_tre_lateral_um:.1f}, depth"
+        f" {r.site_tre_depth_um:.1f}{est}; floor {r.site_tre_floor_um:.1f}: {ok} floor +"
+        f" {SITE_TRE_MARGIN_UM:g} µm"
+    )
+
+
 def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str:
     """A table in the form of TABLE II, feature and true errors side by side."""
     lines = [
@@ -234,6 +261,8 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
+        if r.site_tre_rms_um is not None:
+            lines.append(_site_words(r))
     s = summary
     lines.append(
         f"mean ± std of {s['trials']} trials: TRUE {s['true_t_mean_mm']:.4f} ± "
