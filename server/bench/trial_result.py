@@ -17,6 +17,8 @@ from server.servo.strategy import Strategy
 
 #: A ``converged`` whose true error exceeds this many tolerances counts as a failure.
 FALSE_SUCCESS_FACTOR = 3.0
+#: A trial with a marked site passes with its TRE there within this of its floor (µm).
+SITE_TRE_MARGIN_UM = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,12 +127,38 @@ class TrialResult:
             return self.true_determined_error
         return self.final_true_error
 
+    site_n_points: int | None = None
+    """A trial with a marked site (issue 23): the site's material points (its visible
+    surface at the reference on a 10 µm grid; those cut away since left out) …"""
+    site_tre_rms_um: float | None = None
+    """… the true TRE there where the sample ended (rms of each point's position now minus
+    at the reference, oct frame, µm) …"""
+    site_tre_p95_um: float | None = None
+    site_tre_lateral_um: float | None = None
+    site_tre_depth_um: float | None = None
+    site_tre_floor_um: float | None = None
+    """… and what the best rigid motion of the site's own material leaves (µm): the floor
+    no rigid estimate can beat (``devices.sim.site_truth``)."""
+    site_tre_estimate_um: float | None = None
+    """The last estimate's predicted TRE at the site (its pose covariance, µm)."""
+    site_weighted: bool | None = None
+    """Whether the registration was weighted to the site."""
+
+    @property
+    def site_within_floor(self) -> bool:
+        """A trial with a marked site: its TRE there within ``SITE_TRE_MARGIN_UM`` of the floor
+        of the site's own rigid fit (a deformed sample has no rigid truth worth bounding)."""
+        rms, floor = self.site_tre_rms_um, self.site_tre_floor_um
+        return rms is not None and floor is not None and rms <= floor + SITE_TRE_MARGIN_UM
+
     @property
     def false_converged(self) -> bool:
         """``converged`` with a true error norm above 3x a tolerance: a failure in every table
         (the estimate was within tolerance, the sample was not)."""
         if not self.converged:
             return False
+        if self.site_tre_rms_um is not None:  # a site's trial is judged at its site (issue 23)
+            return not self.site_within_floor
         if self.undetermined and not all(u["holds"] for u in self.undetermined):
             return True  # a bound that the truth breaks is a false verdict too
         e = np.asarray(self._judged_error(), dtype=np.float64)
@@ -141,10 +169,13 @@ class TrialResult:
         )
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {
+        out = dataclasses.asdict(self) | {
             "false_converged": self.false_converged,
             "bound_holds": self.bound_holds,
         }
+        if self.site_tre_rms_um is not None:
+            out["site_within_floor"] = self.site_within_floor
+        return out
 
 
 def breakdown_json(spent: RigTimeLedger) -> dict[str, Any]:
@@ -295,6 +326,19 @@ def change_label(change: dict[str, Any]) -> str:
     return f"erode {p['depth_um']:g} µm"
 
 
+def _site_words(r: TrialResult) -> str:
+    """A site trial's TRE line for the table."""
+    ok = "within" if r.site_within_floor else "BEYOND"
+    weighted = "weighted to it" if r.site_weighted else "not weighted"
+    est = "" if r.site_tre_estimate_um is None else f", estimated {r.site_tre_estimate_um:.1f}"
+    return (
+        f"{'':4s} site TRE ({weighted}): {r.site_tre_rms_um:.1f} µm rms, p95"
+        f" {r.site_tre_p95_um:.1f}, lateral {r.site_tre_lateral_um:.1f}, depth"
+        f" {r.site_tre_depth_um:.1f}{est}; floor {r.site_tre_floor_um:.1f}: {ok} floor +"
+        f" {SITE_TRE_MARGIN_UM:g} µm"
+    )
+
+
 def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str:
     """A table in the form of TABLE II, feature and true errors side by side."""
     lines = [
@@ -340,6 +384,8 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
+        if r.site_tre_rms_um is not None:
+            lines.append(_site_words(r))
     s = summary
     lines.append(
         f"mean ± std of {s['trials']} trials: TRUE {s['true_t_mean_mm']:.4f} ± "

@@ -15,12 +15,14 @@ from collections.abc import Sequence
 from sqlalchemy.orm import Session
 
 from server.core.jsonable import to_jsonable
+from server.estimation.site import SiteRegion
 from server.services.context import Context
 from server.services.errors import Conflict, Unprocessable
 from server.services.job_reads import in_worker
 from server.services.lookups import load_biopsy, load_job, sample_segmentation
 from server.services.robot import start_warnings
 from server.services.runner import StartCancelled, on_stop_lane
+from server.services.sites import site_region
 from server.services.space import require_acquisition_space
 from server.servo.law import UnstableStepError
 from server.servo.params import ResolvedParams, ServoParams
@@ -70,6 +72,7 @@ def start_repositioning(
             kind="hexapod-fault",
         )
     resolved = resolve(params, rig.safety)
+    site = job_site(session, biopsy, params)
     # The follow-up C-scan and the trace (a few kB an iteration) are stored as the job goes.
     require_acquisition_space(
         ctx,
@@ -79,7 +82,14 @@ def start_repositioning(
     rig.try_claim("a servo job (starting)")
     warnings = [*start_warnings(rig.hexapod.q(), rig.hexapod.limits), *notes]
     return _start(
-        ctx, session, biopsy, resolved, actor=actor, estops_seen=estops_seen, warnings=warnings
+        ctx,
+        session,
+        biopsy,
+        resolved,
+        actor=actor,
+        estops_seen=estops_seen,
+        warnings=warnings,
+        site=site,
     )
 
 
@@ -101,6 +111,27 @@ class UnstableGains(Unprocessable):
         self.dead_beat_s = cause.dead_beat_s
         self.bound = bound
         """This rig's largest λΔt."""
+
+
+def job_site(session: Session, biopsy: Biopsy, params: ServoParams) -> SiteRegion | None:
+    """The site a repositioning names (``params.site_id``), for its estimator; Unprocessable
+    for a site of another biopsy, or with ``pca`` (which registers nothing it could weight)."""
+    if params.site_id is None:
+        return None
+    if params.method != "pca+icp":
+        raise Unprocessable(
+            "a site weights the registration, and method 'pca' registers nothing: use method "
+            "'pca+icp' with site_id, or leave site_id out",
+            kind="site-needs-icp",
+        )
+    site = repo.get_site(session, biopsy.id, params.site_id)
+    if site is None:
+        raise Unprocessable(
+            f"biopsy {biopsy.id} has no site {params.site_id}: name one of its sites (GET "
+            f"/api/v1/biopsies/{biopsy.id}/sites) or mark one there first",
+            kind="unknown-site",
+        )
+    return site_region(site)
 
 
 def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
@@ -129,6 +160,7 @@ def _start(
     actor: str,
     estops_seen: int,
     warnings: list[str],
+    site: SiteRegion | None = None,
 ) -> ServoJob:
     """The job stored (with its start ``warnings``) and handed to the runner, once the rig is
     claimed (released here unless the runner took it)."""
@@ -141,6 +173,7 @@ def _start(
             method=resolved.params.method,
             params=sample_segmentation(biopsy.sample, reference=biopsy),
             T_oct_sample=biopsy.T_oct_sample,
+            site=site,
         )
         job = repo.create_job(
             session,

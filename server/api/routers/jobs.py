@@ -44,6 +44,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         error_named=schemas.FeatureError.of(job.error),
         rig_time_s=job.rig_time_s,
         **_closeness(job.bound),
+        site_tre_estimate_um=job.site_tre_estimate_um,
         biopsy_id=job.reference_biopsy_id,
         sample_id=job.sample_id,
         patient_id=job.patient_id,
