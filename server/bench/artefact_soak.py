@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from server.bench.putbacks import put_back_trial
 from server.bench.trials import Trial, load_trials
 from server.devices.sim.artefacts import Artefacts
 
@@ -64,19 +65,15 @@ def random_artefact_trials(n: int, *, seed: int = 0) -> list[Trial]:
         ref = np.asarray(base.reference(), dtype=np.float64)
         tilt = rng.normal(size=2)
         turn = np.r_[tilt / np.linalg.norm(tilt) * rng.uniform(0, 5), rng.uniform(-15, 15)]
-        R = Rotation.from_rotvec(np.deg2rad(turn)) * Rotation.from_rotvec(np.deg2rad(ref[3:]))
-        t = ref[:3] + np.r_[rng.uniform(-2, 2, size=2), rng.uniform(-0.3, 0.3)]
-        initial = [round(float(v), 4) for v in (*t, *np.rad2deg(R.as_rotvec()))]
+        shift_mm = np.r_[rng.uniform(-2, 2, size=2), rng.uniform(-0.3, 0.3)]
         trials.append(
-            base.model_copy(
-                update={
-                    "test": i + 1,
-                    "reference_pose": tuple(float(v) for v in ref),
-                    "initial_pose": tuple(initial),
-                    "initial_error": None,
-                    "final_error": None,
-                    "artefacts": Artefacts.model_validate(random_artefacts(rng)),
-                }
+            put_back_trial(
+                base,
+                test=i + 1,
+                reference=ref,
+                turn=Rotation.from_rotvec(np.deg2rad(turn)),
+                shift_mm=shift_mm,
+                artefacts=Artefacts.model_validate(random_artefacts(rng)),
             )
         )
     return trials

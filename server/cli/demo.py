@@ -59,6 +59,32 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         " each session with random artefacts (fixed lines, a cover, the mirror, motion;"
         " issue 21's soak), drawn from --seed",
     )
+    d.add_argument(
+        "--random-putbacks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="instead of --trials: N random put-backs within the robot's reach (up to 3 mm,"
+        " 10° of tilt, 25° about z; the reference anywhere in the central field) over the"
+        " --shapes in turn, drawn from --seed, with the share within 10 µm / 0.1° per shape"
+        " and every failure's reason (issue 24's domain run)",
+    )
+    d.add_argument(
+        "--shapes",
+        type=lambda v: [s.strip() for s in v.split(",") if s.strip()],
+        default=None,
+        metavar="NAMES",
+        help="with --random-putbacks: the procedural shapes, comma-separated (default: fly,"
+        " ant, branch and the slabs and cores: slab, square-slab, round-slab, core,"
+        " standing-core)",
+    )
+    d.add_argument(
+        "--turned",
+        action="store_true",
+        help="with --random-putbacks: put back turned 25-35° about z instead (beyond reach"
+        " for most: the simulated operator re-places it as the job's remedy says, twice at"
+        " most)",
+    )
     d.add_argument("--seed", type=int, default=0, help="the random draws' seed (default 0)")
     d.add_argument("--method", choices=[*METHODS, "both"], default="pca+icp")
     d.add_argument("--preset", choices=presets, default="half")
@@ -93,6 +119,10 @@ def _chosen_trials(args: argparse.Namespace) -> list[Trial] | str:
     """The trials ``--trials`` and ``--trials-file`` name; or why not, in one sentence."""
     from server.bench.demo import load_trials
 
+    if args.random_putbacks is not None:
+        return _random_putbacks(args)
+    if (args.shapes or args.turned) and args.random_putbacks is None:
+        return "--shapes and --turned go with --random-putbacks N"
     if args.random_artefacts is not None:
         from server.bench.artefact_soak import random_artefact_trials
 
@@ -117,6 +147,25 @@ def _chosen_trials(args: argparse.Namespace) -> list[Trial] | str:
     if missing:
         return f"no trial {missing} in the file (it has {sorted(known)})"
     return [t for t in trials if t.test in wanted]
+
+
+def _random_putbacks(args: argparse.Namespace) -> list[Trial] | str:
+    from server.bench.putbacks import DOMAIN_SHAPES, TURNED, Reach, random_putback_trials
+
+    if args.random_putbacks < 1 or args.trials_file or args.random_artefacts is not None:
+        return (
+            "--random-putbacks takes a count of 1 or more, and no --trials-file or"
+            " --random-artefacts"
+        )
+    try:
+        return random_putback_trials(
+            args.random_putbacks,
+            seed=args.seed,
+            shapes=args.shapes or DOMAIN_SHAPES,
+            reach=TURNED if args.turned else Reach(),
+        )
+    except ValueError as exc:
+        return str(exc)
 
 
 def _progress(r: TrialResult) -> None:
@@ -156,6 +205,8 @@ def run_demo_command(args: argparse.Namespace) -> int:
         for strategy in strategies
     }
     _print_tables(docs, methods=methods, preset=args.preset, realism=args.realism)
+    if args.random_putbacks is not None:
+        _add_domain_summaries(docs)
     doc = (
         docs[strategies[0]]
         if len(strategies) == 1
@@ -169,6 +220,19 @@ def run_demo_command(args: argparse.Namespace) -> int:
         for m in one["methods"].values()
     )
     return 0 if all_converged else 1
+
+
+def _add_domain_summaries(docs: dict[Strategy, dict[str, Any]]) -> None:
+    """Each method's domain summary, printed and kept in its JSON (``domain``)."""
+    from server.bench.domain import domain_summary, format_domain
+
+    for strategy, one in docs.items():
+        for method, m in one["methods"].items():
+            m["domain"] = domain_summary(m["trials"])
+            print(f"\n== domain run: method {method}, strategy {strategy} ==")
+            print(format_domain(m["domain"]))
+        if "summary" in one:  # the flat form of a single method
+            one["domain"] = next(iter(one["methods"].values()))["domain"]
 
 
 def _print_tables(
