@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from server.bench.trials import Six, Trial
@@ -32,7 +33,7 @@ _CENTRAL_HI_MM = (5.0, 5.5, 1.2)
 #: A draw is kept only where the whole visible surface lies this far inside the field.
 _IN_VIEW_MARGIN_MM = 0.1
 #: The paper's gains (TABLE II's tests 1-5, 7-9); the fast strategy steps dead-beat anyway.
-_GAINS = {"lambda_t": 3.0, "lambda_r": 0.52}
+_LAMBDA_T, _LAMBDA_R = 3.0, 0.52
 _ZERO: Six = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
@@ -60,9 +61,9 @@ def put_back_trial(
     base: Trial,
     *,
     test: int,
-    reference: Sequence[float],
+    reference: npt.ArrayLike,
     turn: Rotation,
-    shift_mm: Sequence[float],
+    shift_mm: npt.ArrayLike,
     **update: Any,
 ) -> Trial:
     """``base`` with its reference at ``reference`` and the sample put back turned by
@@ -140,7 +141,14 @@ def random_putback_trials(
     trials = []
     for i in range(n):
         shape = shapes[i % len(shapes)]
-        base = Trial(test=i + 1, sample=shape, initial_pose=_ZERO, reference_pose=_ZERO, **_GAINS)
+        base = Trial(
+            test=i + 1,
+            sample=shape,
+            lambda_t=_LAMBDA_T,
+            lambda_r=_LAMBDA_R,
+            initial_pose=_ZERO,
+            reference_pose=_ZERO,
+        )
         while True:
             reference = _reference(rng)
             turn, shift, words = _put_back(rng, reach)
