@@ -135,17 +135,15 @@ class Observability:
 #: The offsets (deg for a roll, mm for a slide) at which ``read_free`` probes the fit.
 _ROLL_STEPS_DEG = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 180.0)
 _SLIDE_STEPS_MM = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-#: A probed offset matches as well where the median point-to-plane distance of the cloud to
-#: the reference stays within this factor of the best probed. Measured on first estimates
-#: (``rig``, half preset): the round slab's median rose from 1.27 µm at its best to 1.41 at
-#: 2° and 1.66 at 4° (its bumps tell the turn: read 0.06-0.21° off the truth); the lying
-#: core's and the standing core's wandered by ±5 % over ±8° (their reads 0.9° and 34° off).
-SAME_FIT = 1.05
-#: A free DoF counts as told by its fit (steered by its reading, its width ``SAME_FIT``'s)
-#: only where the median rises beyond this factor within ``RESOLVED_*`` of the best on both
-#: sides: a clear valley, which the ±5 % wander of a flat profile never makes (the round
-#: slab: 1.31x at 4°; the cores: 1.08x at 8°). Elsewhere the DoF is held at the reference's
-#: and its width is how far the fit stays within this factor (a flat one's: ≥ 8°).
+#: Measured on first estimates (``rig``, half preset): the round slab's median distance of
+#: the cloud to the reference rose from 1.27 µm at its best to 1.41 at 2° and 1.66 at 4° (its
+#: bumps tell the turn: read 0.06-0.21° off the truth); the lying core's and the standing
+#: core's wandered by ±5 % over ±8° (their reads 0.9° and 34° off). A free DoF counts as told
+#: by its fit (steered by its reading) only where the median rises beyond this factor within
+#: ``RESOLVED_*`` of the best on both sides: a clear valley, which the ±5 % wander of a flat
+#: profile never makes (the round slab: 1.31x at 4°; the cores: 1.08x at 8°). Elsewhere the
+#: DoF is held at the reference's. Either way its width is how far the fit stays within this
+#: factor (a flat one's: ≥ 8°; a told one's: ≤ ``RESOLVED_*``, at least the finest step).
 VALLEY = 1.2
 RESOLVED_DEG = 4.0
 RESOLVED_MM = 0.02
@@ -161,8 +159,8 @@ class FreeReading:
     """The estimate's free parts as the fit reads them (``split``'s units: deg, mm): ICP's
     result moved to the best probed offset."""
     widths: FloatArray
-    """How far each could move and fit the reference as well (``SAME_FIT``): 180° where the
-    fit never tells (a surface of revolution)."""
+    """How far each could move and fit the reference nearly as well (``VALLEY``): 180° where
+    the fit never tells (a surface of revolution)."""
     resolved: tuple[bool, ...] = ()
     """Per DoF: its width within ``RESOLVED_*``: the estimate keeps the reading (else it is
     held at the reference's)."""
@@ -220,7 +218,7 @@ def read_free(
     """An estimate's free DoF. On a run's first estimate (``first`` None) each is read off
     the fit itself: the cloud mapped onto the reference with the free part moved by
     ±``_*_STEPS``; told where the median distance rises beyond ``VALLEY`` within
-    ``RESOLVED_*`` of its best (its width then ``SAME_FIT``'s), else untold (its width
+    ``RESOLVED_*`` of its best, else untold (either way its width
     ``VALLEY``'s). Only the first is probed: near the goal the scan samples the surface where
     the reference did, and every DoF then fits best at the reference's (the standing core's
     turn showed a valley 1.4° wide there, 23° from its truth). Later estimates keep ICP's
@@ -269,8 +267,10 @@ def _probe(
         best = float(offsets[int(np.argmin(fit))])
         valley = float(np.max(np.abs(offsets[fit <= VALLEY * fit.min()] - best)))
         told = valley <= (RESOLVED_DEG if dof.rotation else RESOLVED_MM)
-        same = float(np.max(np.abs(offsets[fit <= SAME_FIT * fit.min()] - best)))
-        widths[k] = same if told else valley
+        # The bound's width is the valley's, never under the probe's finest step: ICP's
+        # reading near the goal lies anywhere in it (the width within 5 % of the best, 0-0.5°, was broken
+        # by 0.3-2.4° in the domain run: the round slab's turn, the lying core's roll).
+        widths[k] = max(valley, steps[0])
         if not told:
             sizes[k] += best  # the fit's best read; a told one keeps ICP's
         resolved.append(bool(told))
