@@ -268,8 +268,9 @@ def _probe(
         valley = float(np.max(np.abs(offsets[fit <= VALLEY * fit.min()] - best)))
         told = valley <= (RESOLVED_DEG if dof.rotation else RESOLVED_MM)
         # The bound's width is the valley's, never under the probe's finest step: ICP's
-        # reading near the goal lies anywhere in it (the width within 5 % of the best, 0-0.5°, was broken
-        # by 0.3-2.4° in the domain run: the round slab's turn, the lying core's roll).
+        # reading near the goal lies anywhere in it (the width within 5 % of the best,
+        # 0-0.5°, was broken by 0.3-2.4° in the domain run: the round slab's turn, the lying
+        # core's roll).
         widths[k] = max(valley, steps[0])
         if not told:
             sizes[k] += best  # the fit's best read; a told one keeps ICP's
