@@ -85,15 +85,6 @@ class VerifyParams:
     coverage_mm: float = 0.05
     """A reference point is seen again where a mapped current point lies this close (plus
     half a diagonal of the current grid's lateral pitch)."""
-    flank_mm: float = 0.3
-    """A mapped point with no reference surface near it lies on a flank the reference did not
-    see where a sloping reference point lies this close across the beam, above it and uphill
-    of it …"""
-    sloping_normal_z: float = 0.85
-    """… sloping: its normal over 32° from the beam (``_unseen_flanks``) …"""
-    max_unseen: float = 0.2
-    """… and none are left out of the share where they would be more than this share of the
-    cloud (another sample's points often lie beneath the reference's surface)."""
     max_points: int = 20000
     """The current cloud is subsampled (every k-th point) beyond this."""
     min_share: float = 0.1
@@ -160,8 +151,7 @@ def match_figures(
     q, nq = index.data[j[near]], normals[j[near]]
     plane = np.abs(np.einsum("ij,ij->i", X[near] - q, nq))
     on = plane <= params.match_mm
-    unseen = _unseen_flanks(reference, X[~near], n_points=len(X), params=params)
-    share = float(np.count_nonzero(on)) / max(len(X) - unseen, 1)
+    share = float(np.count_nonzero(on)) / len(X)
     std = None
     if with_std:  # the registration's (``pca+icp``): a PCA frame is not this fit's minimiser
         std = pose_std(
@@ -176,37 +166,6 @@ def match_figures(
     dc, _ = cKDTree(X).query(core, k=1, distance_upper_bound=reach)
     coverage = float(np.mean(np.isfinite(dc))) if len(core) else 0.0
     return MatchFigures(match_share=share, coverage=coverage, pose_std=std)
-
-
-def _unseen_flanks(
-    reference: ReferenceModel, far_mm: FloatArray, *, n_points: int, params: VerifyParams
-) -> int:
-    """How many of the mapped points with no reference surface near them continue a sloping
-    flank of the reference outward and down, beyond where the reference saw it: within
-    ``flank_mm`` across the beam of a sloping reference point, deeper than it and on its
-    downhill side. A reference taken in a dimmer session loses its steepest flanks (their
-    signal falls with the incidence: the lying core's sides beyond ~55°, 0.11-0.20 mm across
-    and 0.12-0.31 mm deeper than its last points); a brighter put-back sees them, and they
-    matched nothing (the lying core 12 %, the standing core 9 % of a clean scan at its truth,
-    under ``verdict_share``). None are left out where they would be over ``max_unseen`` of
-    the points: then the scan is not the reference's."""
-    if len(far_mm) == 0:
-        return 0
-    ref = np.asarray(reference.cloud_coarse.points)
-    normals = np.asarray(reference.cloud_coarse.normals)
-    normals = normals * np.where(normals[:, 2] > 0, -1.0, 1.0)[:, None]  # up, to the beam
-    sloping = np.abs(normals[:, 2]) < params.sloping_normal_z
-    if not np.any(sloping):
-        return 0
-    rim, downhill = ref[sloping], normals[sloping, :2]
-    found = cKDTree(rim[:, :2]).query_ball_point(far_mm[:, :2], r=params.flank_mm)
-    beneath = 0
-    for idx, x in zip(found, far_mm, strict=True):
-        if not idx:
-            continue
-        out = np.einsum("ij,ij->i", x[:2] - rim[idx, :2], downhill[idx]) > 0.0
-        beneath += bool(np.any(out & (rim[idx, 2] < x[2])))
-    return beneath if beneath <= params.max_unseen * n_points else 0
 
 
 def match_quality(
