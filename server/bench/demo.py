@@ -20,14 +20,17 @@ from typing import Any
 import numpy as np
 
 from server.bench.operator import Operator
+from server.bench.site_result import reference_site, site_fields, trial_site
 from server.bench.trial_result import (
     FALSE_SUCCESS_FACTOR,
     TrialResult,
+    breakdown_json,
     change_label,
     format_table,
     summarize,
 )
 from server.bench.trials import Six, Trial, TrialsFile, load_trials, trial_sample
+from server.devices.clock import RigTimeLedger
 from server.devices.interfaces import OctScanner
 from server.devices.sim.change_specs import changes_json
 from server.devices.sim.realism import Realism, SessionLevels
@@ -71,6 +74,10 @@ class TrialRig:
     reference_session: SessionLevels | None
     """The scanner's levels when the reference was taken (``rig`` realism; the follow-up's
     are ``rig.scanner.session``)."""
+    site: Any = None
+    """The trial's marked site's material at the reference (``site_truth.SiteMaterial``)."""
+    site_region: Any = None
+    """The estimator's view of that site (``estimation.site.SiteRegion``)."""
 
     def loop(
         self, params: ServoParams, *, clock: Any = None, scanner: OctScanner | None = None
@@ -97,10 +104,12 @@ def trial_rig(
     base_dir: Path | None = None,
     realism: Realism = "ideal",
     params: SegmentationParams | None = None,
+    site_weighting: bool = True,
 ) -> TrialRig:
     """A fresh simulated rig set up for ``trial`` (seeded by ``seed`` and the trial's number):
     the reference taken in one scanner session, the sample put back in the next;
-    ``params``: the sample type's segmentation (default ``SegmentationParams()``)."""
+    ``params``: the sample type's segmentation (default ``SegmentationParams()``);
+    ``site_weighting``: weight the registration to the trial's site, if it has one."""
     ref_name, rep_name = trial.samples()
     ref_model = trial_sample(ref_name, base_dir)
     rig = SimulatedRig(
@@ -113,11 +122,13 @@ def trial_rig(
     rig.place_sample_at_pose(trial.reference())
     scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
     T_ref_true = rig.true_T_oct_sample()
+    region = trial_site(trial, weighted=site_weighting)
     reference = build_reference(
         scan.volume,
         method=method,
         params=SegmentationParams() if params is None else params,
         platform_plane_hint=scan.hint,
+        site=region,
     )
     repositioned = (
         trial_sample(rep_name, base_dir, reference=ref_model) if rep_name != ref_name else None
@@ -133,7 +144,12 @@ def trial_rig(
             )
         rig.set_artefacts(trial.artefacts)
     return TrialRig(
-        rig=rig, reference=reference, T_ref_true=T_ref_true, reference_session=reference_session
+        rig=rig,
+        reference=reference,
+        T_ref_true=T_ref_true,
+        reference_session=reference_session,
+        site=reference_site(trial, ref_model, T_ref_true),
+        site_region=region,
     )
 
 
@@ -151,6 +167,7 @@ def run_trial(
     realism: Realism = "ideal",
     strategy: Strategy = "paper",
     operator: Operator = Operator(),
+    site_weighting: bool = True,
 ) -> TrialResult:
     """One trial in a fresh simulated rig (tolerances None: the method's defaults) at the
     scanner realism ``realism``, with the servo ``strategy``; where a run ends with the
@@ -174,10 +191,11 @@ def run_trial(
             seed=seed,
             base_dir=base_dir,
             realism=realism,
+            site_weighting=site_weighting,
         )
     except ReferenceUnusable as exc:  # this trial fails in words; the run goes on
         return _unusable_reference(trial, str(exc), servo=servo, realism=realism)
-    rig_t0_s = setup.rig.clock.now_s()
+    rig_t0_s, ledger_t0 = setup.rig.clock.now_s(), setup.rig.clock.ledger()
     first = result = setup.loop(servo).run()
     rng = np.random.default_rng(seed + 1000 * trial.test + 7)
     hands = 0
@@ -198,6 +216,7 @@ def run_trial(
         first=first,
         hand_replacements=hands,
         rig_time_s=setup.rig.clock.now_s() - rig_t0_s,
+        spent=setup.rig.clock.ledger().since(ledger_t0),
     )
 
 
@@ -237,9 +256,11 @@ def _trial_result(
     first: ServoResult | None = None,
     hand_replacements: int = 0,
     rig_time_s: float | None = None,
+    spent: RigTimeLedger | None = None,
 ) -> TrialResult:
     """What the loop came to against the truth of the rig it ran on (``first``: the trial's
-    first run, where a person put the sample back since; ``rig_time_s``: all of it)."""
+    first run, where a person put the sample back since; ``rig_time_s``: all of it,
+    ``spent``: where it went)."""
     first = result if first is None else first
     rig = setup.rig
     ref_name, rep_name = trial.samples()
@@ -277,8 +298,24 @@ def _trial_result(
         realism=realism,
         strategy=servo.strategy,
         patterns=_pattern_counts(result.records),
+        **({} if spent is None else breakdown_json(spent)),
         **_undetermined(setup, result.final_estimate),
+        **_bound(result),
+        **site_fields(setup.site, setup.site_region, rig, result.final_estimate),
     )
+
+
+def _bound(result: ServoResult) -> dict[str, Any]:
+    """The job's final error estimate and 95 % bound (nothing without one)."""
+    b = result.bound
+    if b is None:
+        return {}
+    return {
+        "final_estimate_t_um": 1000.0 * b.t_mm,
+        "final_estimate_r_deg": b.r_deg,
+        "bound95_t_um": 1000.0 * b.bound_t_mm,
+        "bound95_r_deg": b.bound_r_deg,
+    }
 
 
 def _undetermined(setup: TrialRig, estimate: PoseEstimate | None) -> dict[str, Any]:
@@ -314,6 +351,10 @@ def _estimate_change(estimate: PoseEstimate | None) -> dict[str, Any]:
     q = estimate.quality
     return {
         "estimated_scale_change_pct": q.scale_change_pct,
+        "estimated_scale_change_axes_pct": (
+            None if q.scale_change_axes_pct is None else list(q.scale_change_axes_pct)
+        ),
+        "estimated_scale_held": q.scale_held,
         "estimated_surface_offset_um": q.surface_offset_um,
         "matched_reference_fraction": q.matched_reference_fraction,
         "flagged_changed": q.changed,
@@ -332,6 +373,7 @@ def run_demo(
     tol_r_deg: float | None = None,
     realism: Realism = "ideal",
     strategy: Strategy = "paper",
+    site_weighting: bool = True,
 ) -> dict[str, Any]:
     """Runs every trial with every method; returns the JSON document of ``--json``."""
     out: dict[str, Any] = {
@@ -353,6 +395,7 @@ def run_demo(
                 tol_r_deg=tol_r_deg,
                 realism=realism,
                 strategy=strategy,
+                site_weighting=site_weighting,
             )
             results.append(r)
             if progress is not None:

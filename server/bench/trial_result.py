@@ -11,11 +11,14 @@ from typing import Any
 
 import numpy as np
 
+from server.devices.clock import RIG_TIME_CAUSES, RigTimeLedger
 from server.devices.sim.realism import Realism
 from server.servo.strategy import Strategy
 
 #: A ``converged`` whose true error exceeds this many tolerances counts as a failure.
 FALSE_SUCCESS_FACTOR = 3.0
+#: A trial with a marked site passes with its TRE there within this of its floor (µm).
+SITE_TRE_MARGIN_UM = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +44,12 @@ class TrialResult:
     rig_time_s: float = math.nan
     """Rig seconds of the loop, on the simulated rig's clock: acquisitions, compute, moves
     and settling (the reference scan before it not included)."""
+    rig_time_breakdown_s: dict[str, float] | None = None
+    """Where ``rig_time_s`` went, each part booked by the device or the loop that spent it
+    (``clock.RigTimeCause``): acquisition, move (travel), settle (the wait after each move),
+    compute (estimate and control) and idle (an operator's hands); they sum to it."""
+    acquisitions: dict[str, dict[str, float]] | None = None
+    """Per acquisition pattern kind (full grid, window, coarse): ``count`` and ``seconds``."""
     hand_replacements: int = 0
     """Times the simulated operator put the sample back by hand, following a job's remedy
     (beyond the robot's reach), each 30 s of rig time (``rig_time_s`` counts them)."""
@@ -60,6 +69,10 @@ class TrialResult:
     deformation), no estimate from the top view is defined better (``SampleChange``)."""
     estimated_scale_change_pct: float | None = None
     """The last estimate's size change against the reference (``pca+icp``'s scale fit)."""
+    estimated_scale_change_axes_pct: list[float] | None = None
+    """... per axis of the reference's sample frame (e1, e2, e3), % (the anisotropic fit)."""
+    estimated_scale_held: str | None = None
+    """Which axes' change the last estimate's view could not tell (held), in words."""
     estimated_surface_offset_um: float | None = None
     """The last estimate's surface offset beneath the reference's, µm (a layer lost)."""
     matched_reference_fraction: float | None = None
@@ -78,6 +91,65 @@ class TrialResult:
     undetermined: list[dict[str, Any]] | None = None
     """Per undetermined DoF: its words, the bound the last estimate gave (deg, or mm for a
     slide), the truth's part along it and whether the bound holds."""
+    final_estimate_t_um: float | None = None
+    """The job's final error estimate from its last scans (``servo.bound``): |t| (µm),"""
+    final_estimate_r_deg: float | None = None
+    """and the angle (deg); None: too few scans to say."""
+    bound95_t_um: float | None = None
+    """Its 95 % bound on the true |t| at the end (µm),"""
+    bound95_r_deg: float | None = None
+    """and on the true angle (deg)."""
+
+    @property
+    def bound_holds(self) -> bool | None:
+        """Whether the true error (without the undetermined DoF) lay within the reported 95 %
+        bound, both parts (None: no bound)."""
+        if self.bound95_t_um is None or self.bound95_r_deg is None:
+            return None
+        e = np.asarray(self._judged_error(), dtype=np.float64)
+        if not np.all(np.isfinite(e)):
+            return None
+        t_um, r_deg = 1000.0 * float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]))
+        return t_um <= self.bound95_t_um and r_deg <= self.bound95_r_deg
+
+    @property
+    def rigid_truth(self) -> bool:
+        """Whether the sample has one rigid truth to bound: not where its material moved
+        (a shrink, a scale, a deformation: issue 23's decision, judged at a site instead);
+        a cut or an erosion removes material and leaves the rest rigid."""
+        moved = self.visible_fit_error is not None and max(self.visible_fit_error) > 0.0
+        scaled = bool(self.true_scale_change_pct)
+        return not (moved or scaled)
+
+    def _judged_error(self) -> list[float]:
+        """The true error a verdict is judged by: without the undetermined DoF, if any."""
+        if self.true_determined_error is not None:
+            return self.true_determined_error
+        return self.final_true_error
+
+    site_n_points: int | None = None
+    """A trial with a marked site (issue 23): the site's material points (its visible
+    surface at the reference on a 10 µm grid; those cut away since left out) …"""
+    site_tre_rms_um: float | None = None
+    """… the true TRE there where the sample ended (rms of each point's position now minus
+    at the reference, oct frame, µm) …"""
+    site_tre_p95_um: float | None = None
+    site_tre_lateral_um: float | None = None
+    site_tre_depth_um: float | None = None
+    site_tre_floor_um: float | None = None
+    """… and what the best rigid motion of the site's own material leaves (µm): the floor
+    no rigid estimate can beat (``devices.sim.site_truth``)."""
+    site_tre_estimate_um: float | None = None
+    """The last estimate's predicted TRE at the site (its pose covariance, µm)."""
+    site_weighted: bool | None = None
+    """Whether the registration was weighted to the site."""
+
+    @property
+    def site_within_floor(self) -> bool:
+        """A trial with a marked site: its TRE there within ``SITE_TRE_MARGIN_UM`` of the floor
+        of the site's own rigid fit (a deformed sample has no rigid truth worth bounding)."""
+        rms, floor = self.site_tre_rms_um, self.site_tre_floor_um
+        return rms is not None and floor is not None and rms <= floor + SITE_TRE_MARGIN_UM
 
     @property
     def false_converged(self) -> bool:
@@ -85,12 +157,11 @@ class TrialResult:
         (the estimate was within tolerance, the sample was not)."""
         if not self.converged:
             return False
+        if self.site_tre_rms_um is not None:  # a site's trial is judged at its site (issue 23)
+            return not self.site_within_floor
         if self.undetermined and not all(u["holds"] for u in self.undetermined):
             return True  # a bound that the truth breaks is a false verdict too
-        judged = self.final_true_error
-        if self.true_determined_error is not None:
-            judged = self.true_determined_error
-        e = np.asarray(judged, dtype=np.float64)
+        e = np.asarray(self._judged_error(), dtype=np.float64)
         tol_t, tol_r = self.tolerances
         return bool(
             np.linalg.norm(e[:3]) > FALSE_SUCCESS_FACTOR * tol_t
@@ -98,13 +169,76 @@ class TrialResult:
         )
 
     def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {"false_converged": self.false_converged}
+        out = dataclasses.asdict(self) | {
+            "false_converged": self.false_converged,
+            "bound_holds": self.bound_holds,
+        }
+        if self.site_tre_rms_um is not None:
+            out["site_within_floor"] = self.site_within_floor
+        return out
+
+
+def breakdown_json(spent: RigTimeLedger) -> dict[str, Any]:
+    """A trial's ``rig_time_breakdown_s`` and ``acquisitions`` from its clock's ledger."""
+    return {
+        "rig_time_breakdown_s": {c: float(spent.seconds[c]) for c in RIG_TIME_CAUSES},
+        "acquisitions": {
+            kind: {"count": int(n), "seconds": float(s)}
+            for kind, (n, s) in sorted(spent.acquisitions.items())
+        },
+    }
+
+
+def _median_breakdown(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """Per cause, and per acquisition kind its count and seconds, the set's medians (a trial
+    without a kind counts 0 of it); empty where no trial has a breakdown."""
+    rows = [r for r in results if r.rig_time_breakdown_s is not None]
+    if not rows:
+        return {}
+    kinds = sorted({k for r in rows for k in r.acquisitions or {}})
+
+    def of(r: TrialResult, kind: str, key: str) -> float:
+        return float((r.acquisitions or {}).get(kind, {}).get(key, 0.0))
+
+    return {
+        "median_rig_time_breakdown_s": {
+            c: _stat(np.median, [(r.rig_time_breakdown_s or {})[c] for r in rows])
+            for c in RIG_TIME_CAUSES
+        },
+        "median_acquisitions": {
+            k: {
+                "count": _stat(np.median, [of(r, k, "count") for r in rows]),
+                "seconds": _stat(np.median, [of(r, k, "seconds") for r in rows]),
+            }
+            for k in kinds
+        },
+    }
+
+
+def _breakdown_line(s: dict[str, Any]) -> str | None:
+    """The report's line of the set's median breakdown (None without one)."""
+    parts = s.get("median_rig_time_breakdown_s")
+    if not parts:
+        return None
+    causes = ", ".join(f"{c} {v:.2f} s" for c, v in parts.items())
+    kinds = "; ".join(
+        f"{k} {a['count']:g} x, {a['seconds']:.2f} s" for k, a in s["median_acquisitions"].items()
+    )
+    return f"rig time per trial, median of each part: {causes} (acquisitions: {kinds})"
 
 
 def _bound_words(u: dict[str, Any]) -> str:
     """An undetermined DoF's bound against the truth, for the table."""
     holds = "holds" if u["holds"] else "BROKEN"
     return f"{u['dof']}: ± {u['bound']:.2f}, truth {u['true']:+.2f}: {holds}"
+
+
+def _bound_tail(r: TrialResult) -> str:
+    """A trial's 95 % bound against the truth, for the table."""
+    if r.bound95_t_um is None or r.bound95_r_deg is None:
+        return ""
+    holds = "holds" if r.bound_holds else "BROKEN"
+    return f" [95 % bound ±{r.bound95_t_um:.1f} µm ±{r.bound95_r_deg:.3f}°: {holds}]"
 
 
 def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
@@ -129,6 +263,8 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
         "feature_t_mean_mm": float(np.mean(t_feat)),
         "feature_r_mean_deg": float(np.mean(r_feat)),
         "converged": int(sum(r.converged for r in results)),
+        "settled": int(sum(r.state == "settled" for r in results)),
+        "bound_coverage": bound_coverage(results),
         "false_converged": int(sum(r.false_converged for r in results)),
         "converged_within_3x_tolerance": int(
             sum(r.converged and not r.false_converged for r in results)
@@ -147,6 +283,22 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
         "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),
         "max_rig_time_s": _stat(np.max, [r.rig_time_s for r in results]),
         "total_compute_s": float(sum(r.wall_s for r in results)),
+        **_median_breakdown(results),
+    }
+
+
+def bound_coverage(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """How often the truth lay within the reported 95 % bound: trials with a bound and a
+    rigid truth, those where it held, and their share (None: no trial had one); apart, the
+    trials whose material moved (no rigid truth: ``rigid_truth``) and where it held there."""
+    held = [r.bound_holds for r in results if r.bound_holds is not None and r.rigid_truth]
+    moved = [r.bound_holds for r in results if r.bound_holds is not None and not r.rigid_truth]
+    return {
+        "trials_with_bound": len(held),
+        "held": int(sum(held)),
+        "share": sum(held) / len(held) if held else None,
+        "moved_material_trials": len(moved),
+        "moved_material_held": int(sum(moved)),
     }
 
 
@@ -174,6 +326,19 @@ def change_label(change: dict[str, Any]) -> str:
     return f"erode {p['depth_um']:g} µm"
 
 
+def _site_words(r: TrialResult) -> str:
+    """A site trial's TRE line for the table."""
+    ok = "within" if r.site_within_floor else "BEYOND"
+    weighted = "weighted to it" if r.site_weighted else "not weighted"
+    est = "" if r.site_tre_estimate_um is None else f", estimated {r.site_tre_estimate_um:.1f}"
+    return (
+        f"{'':4s} site TRE ({weighted}): {r.site_tre_rms_um:.1f} µm rms, p95"
+        f" {r.site_tre_p95_um:.1f}, lateral {r.site_tre_lateral_um:.1f}, depth"
+        f" {r.site_tre_depth_um:.1f}{est}; floor {r.site_tre_floor_um:.1f}: {ok} floor +"
+        f" {SITE_TRE_MARGIN_UM:g} µm"
+    )
+
+
 def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str:
     """A table in the form of TABLE II, feature and true errors side by side."""
     lines = [
@@ -191,6 +356,7 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             tail = ""
             if label == "final TRUE error":
                 tail = f" {r.iterations:3d} {r.wall_s:6.1f}s {r.rig_time_s:6.1f}s  {r.state}"
+                tail += _bound_tail(r)
                 if r.false_converged:
                     tail += " (FALSE: true error above 3x the tolerance; counts as a failure)"
                 elif r.undetermined:
@@ -218,6 +384,8 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
+        if r.site_tre_rms_um is not None:
+            lines.append(_site_words(r))
     s = summary
     lines.append(
         f"mean ± std of {s['trials']} trials: TRUE {s['true_t_mean_mm']:.4f} ± "
@@ -227,9 +395,25 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f" the truth ({s['false_converged']} more reported converged beyond it)"
         " (paper: 0.0516 ± 0.03 mm, 0.406 ± 0.162°)"
     )
+    c = s["bound_coverage"]
+    share = "-" if c["share"] is None else f"{100 * c['share']:.0f} %"
+    moved = (
+        f"; apart, {c['moved_material_held']}/{c['moved_material_trials']} whose material "
+        "moved (no rigid truth)"
+        if c["moved_material_trials"]
+        else ""
+    )
+    lines.append(
+        f"95 % bound: the truth within it in {c['held']}/{c['trials_with_bound']} trials with "
+        f"one ({share}){moved}; {s['settled']} settled (back within their bound, above "
+        "tolerance)"
+    )
     lines.append(
         f"rig time per trial: median {s['median_rig_time_s']:.1f} s"
         f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"
         f" moves and settling); compute {s['total_compute_s']:.1f} s in all"
     )
+    breakdown = _breakdown_line(s)
+    if breakdown is not None:
+        lines.append(breakdown)
     return "\n".join(lines)

@@ -23,6 +23,7 @@ from server.estimation.artefacts import ArtefactReport
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
 from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
+from server.estimation.motion_fit import corrected, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.quality import (
@@ -35,6 +36,7 @@ from server.estimation.quality import (
 from server.estimation.segmentation import (
     SegmentationParams,
 )
+from server.estimation.site import SiteParams, SiteRegion, refine_at_site, site_tre_at
 from server.estimation.verify import MatchFigures, VerifyParams, match_quality
 from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, PcaFrame, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
@@ -114,6 +116,8 @@ class _ChangeFigures(TypedDict, total=False):
 
     overlap_fraction: float | None
     scale_change_pct: float | None
+    scale_change_axes_pct: tuple[float, float, float] | None
+    scale_held: str | None
     surface_offset_um: float | None
     matched_reference_fraction: float | None
     changed: bool
@@ -124,15 +128,18 @@ def _change_quality(res: IcpResult | None) -> _ChangeFigures:
     if res is None:
         return {}
     matched, scale = res.matched_reference_fraction, res.scale_change_pct
-    offset = res.surface_offset_um
+    offset, axes = res.surface_offset_um, res.scale_change_axes_pct
     changed = (
         (matched is not None and matched < CHANGED_MIN_MATCHED)
         or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
+        or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
         or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
     )
     return {
         "overlap_fraction": res.overlap_fraction,
         "scale_change_pct": scale,
+        "scale_change_axes_pct": axes,
+        "scale_held": res.scale_held,
         "surface_offset_um": res.surface_offset_um,
         "matched_reference_fraction": matched,
         "changed": bool(changed),
@@ -189,6 +196,8 @@ class EstimatorOptions(TypedDict, total=False):
     reference: ReferenceModel | None
     min_eigen_ratio: float
     verify: VerifyParams
+    site: SiteRegion | None
+    site_params: SiteParams
 
 
 class PoseEstimator:
@@ -202,8 +211,12 @@ class PoseEstimator:
         reference: ReferenceModel | None = None,
         min_eigen_ratio: float = DEFAULT_MIN_EIGEN_RATIO,
         verify: VerifyParams = VerifyParams(),
+        site: SiteRegion | None = None,
+        site_params: SiteParams = SiteParams(),
     ) -> None:
-        """``verify``: the match check's distances and its floor (``matched``)."""
+        """``verify``: the match check's distances and its floor (``matched``); ``site``: a
+        marked site of the reference, whose estimated TRE each ``pca+icp`` estimate reports
+        and, where ``site.weighted``, to which its registration is weighted (``site``)."""
         if method not in ("pca", "pca+icp"):
             raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
         if method == "pca+icp" and reference is None:
@@ -213,6 +226,8 @@ class PoseEstimator:
         self.reference = reference
         self.min_eigen_ratio = min_eigen_ratio
         self.verify = verify
+        self.site = site
+        self.site_params = site_params
         # The last estimate this estimator returned: when the caller passes it back as the
         # previous one, its PCA-to-object offset carries the new PCA frame into the
         # reference's convention, following the motion since (see icp_pose.initialisations).
@@ -251,15 +266,15 @@ class PoseEstimator:
         seg, self._threshold, report = segment_volume(
             volume, self.params, platform_plane_hint, timings, self._threshold
         )
-        out = self.estimate_points(
+        return self.estimate_points(
             seg.points_mm,
             icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
             previous_T_oct_sample=previous_T_oct_sample,
             timings=timings,
             t_start=t0,
+            artefacts=report,
         )
-        return out if report is None else dataclasses.replace(out, artefacts=report)
 
     def estimate_points(
         self,
@@ -270,9 +285,12 @@ class PoseEstimator:
         previous_T_oct_sample: npt.ArrayLike | None = None,
         timings: dict[str, float] | None = None,
         t_start: float | None = None,
+        artefacts: ArtefactReport | None = None,
     ) -> PoseEstimate:
         """The pose of an already segmented (n, 3) cloud (the PCA and ICP stages);
-        ``icp_points_mm``: the cloud with its detail for ICP (default: the same)."""
+        ``icp_points_mm``: the cloud with its detail for ICP (default: the same);
+        ``artefacts``: the volume's defences' report (its motion read again here against
+        the reference, and taken off, for ``pca+icp``)."""
         t0 = time.perf_counter() if t_start is None else t_start
         timings = {} if timings is None else timings
         t1 = time.perf_counter()
@@ -283,12 +301,20 @@ class PoseEstimator:
         if len(P) < 4:
             T_none, quality = _no_pose(P, touches_fov_border=touches_fov_border)
             timings.update(pca=0.0, total=time.perf_counter() - t0)
-            return PoseEstimate(T_none, quality, P, self.method, timings)
+            return PoseEstimate(T_none, quality, P, self.method, timings, artefacts=artefacts)
 
         frame = self._pca(P, prev)
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
+        if res is not None and artefacts is not None and self._grid is not None:
+            assert self.reference is not None
+            fix = corrected(
+                self.reference, cloud, T_oct_sample=T, res=res, dy_mm=self._grid[1] / 1000.0
+            )
+            cloud, T, res = fix.points_mm, fix.T_oct_sample, fix.res
+            artefacts = reported(artefacts, fix.motion)
+        T, site_tre_um = self._at_site(cloud, T, res)
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
@@ -308,15 +334,16 @@ class PoseEstimator:
         if match is not None:
             timings["verify"] = t4 - t3
         timings["total"] = t4 - t0
+        quality = _pose_quality(
+            frame,
+            degenerate=frame.degenerate(self.min_eigen_ratio),
+            touches_fov_border=touches_fov_border,
+            res=res,
+            match=match,
+        )
         out = PoseEstimate(
             T_oct_sample=T,
-            quality=_pose_quality(
-                frame,
-                degenerate=frame.degenerate(self.min_eigen_ratio),
-                touches_fov_border=touches_fov_border,
-                res=res,
-                match=match,
-            ),
+            quality=dataclasses.replace(quality, site_tre_estimate_um=site_tre_um),
             points_mm=cloud,
             method=self.method,
             timings_s=timings,
@@ -325,6 +352,7 @@ class PoseEstimator:
             T_fit_ref_cur=None if res is None else res.T_fit_ref_cur,
             hypotheses=choice,
             free=free,
+            artefacts=artefacts,
         )
         if out.quality.matched:  # an unmatched one carries nothing over to the next
             self._last, self._last_grid = out, self._grid
@@ -359,6 +387,24 @@ class PoseEstimator:
         elif prev is not None:
             T = closest(frame, prev)
         return T, res, choice
+
+    def _at_site(
+        self, cloud: FloatArray, T: FloatArray, res: IcpResult | None
+    ) -> tuple[FloatArray, float | None]:
+        """With a marked site and a registration: the pose weighted to the site (where
+        ``site.weighted``) and the site's estimated TRE (µm); else ``T`` and None."""
+        site, reference = self.site, self.reference
+        if site is None or res is None or reference is None or not np.all(np.isfinite(T)):
+            return T, None
+        T_ref_cur = reference.T_oct_sample @ invert_T(T)
+        if not site.weighted:
+            return T, site_tre_at(
+                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+            )
+        fit = refine_at_site(
+            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+        )
+        return invert_T(fit.T_ref_cur) @ reference.T_oct_sample, fit.tre_std_um
 
     def _pca(self, P: FloatArray, prev: FloatArray | None) -> PcaFrame:
         """The cloud's PCA frame, its signs from the previous estimate where there is one."""

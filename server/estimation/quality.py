@@ -40,6 +40,11 @@ class PoseQuality:
     """Share of the current cloud kept by the scale fit's trimming (None for ``pca``)."""
     scale_change_pct: float | None = None
     """The sample's size against the reference's, % (negative: shrunk; None for ``pca``)."""
+    scale_change_axes_pct: tuple[float, float, float] | None = None
+    """Its size change per axis of the reference's sample frame (e1, e2, e3), % (None: not
+    measured per axis)."""
+    scale_held: str | None = None
+    """Which axes' change the view cannot tell, in words (None: all told, or none measured)."""
     surface_offset_um: float | None = None
     """How far its surface lies beneath the reference's along the normals, µm (> 0: a layer
     lost, say eroded or dried; None for ``pca`` or where the view cannot tell it)."""
@@ -65,6 +70,9 @@ class PoseQuality:
     """(6,) the estimate's std per axis: translation (mm x3) and rotation (θu, deg x3) in the
     ``oct`` frame, from the registration's information matrix and residuals
     (``uncertainty``; ``pca+icp`` only, None for ``pca`` and without a reference)."""
+    site_tre_estimate_um: float | None = None
+    """With a marked site (``site``): the estimate's predicted rms error at the site's
+    reference points, µm, its pose covariance carried to them (``pca+icp`` only)."""
 
 
 def change_words(quality: PoseQuality) -> str | None:
@@ -78,9 +86,16 @@ def change_words(quality: PoseQuality) -> str | None:
     if not quality.changed:
         return None
     what = []
-    scale = quality.scale_change_pct
-    if scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
+    scale, axes = quality.scale_change_pct, quality.scale_change_axes_pct
+    if axes is not None and max(axes) - min(axes) > CHANGED_MAX_SCALE_PCT:
+        what.append(
+            "its size reads {:+.1f} % along its length, {:+.1f} % across, {:+.1f} % in "
+            "thickness".format(*axes)
+        )
+    elif scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
         what.append(f"its size reads {scale:+.1f} %")
+    if quality.scale_held is not None and what:
+        what.append(quality.scale_held)
     offset = quality.surface_offset_um
     if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
         where = "beneath" if offset > 0 else "above"

@@ -40,7 +40,7 @@ from server.services.scene import LiveScene
 from server.servo.loop import IterationRecord, ServoLoop, ServoResult
 from server.servo.session import ObservedEstimator
 from server.store.faults import safe_reason, storage_fault
-from server.store.jobs import rig_time_of, trace_values
+from server.store.jobs import rig_time_of, site_tre_of, trace_values
 from server.store.models import JobState, ServoJob, TraceRow, utcnow
 from server.store.pending import forget_pending_end, save_pending_end
 from server.store.space import SpaceReserve
@@ -165,6 +165,7 @@ class JobWorker:
             iteration=active.iterations,
             error=values["error"],
             rig_time_s=rig_time_of(values["extra"]),
+            site_tre_estimate_um=site_tre_of(values["extra"]),
         )
         with active.held.lock:
             active.held.rows.append(values)
@@ -192,7 +193,7 @@ class JobWorker:
         if active.storage_failure is not None:
             state, reason = JobState.FAILED, active.storage_failure
         followup_id: int | None = None
-        if state is JobState.CONVERGED and result.followup_volume is not None:
+        if state.reached and result.followup_volume is not None:  # settled too, marked so
             try:
                 followup_id = store_followup(
                     self._sessions,
@@ -205,8 +206,10 @@ class JobWorker:
                 )
             except Exception as exc:
                 log.exception("job %s: storing the follow-up biopsy failed", active.job_id)
+                reason = safe_reason(
+                    f"{state.value}, but the follow-up biopsy could not be stored", exc
+                )
                 state = JobState.FAILED
-                reason = safe_reason("converged, but the follow-up biopsy could not be stored", exc)
         error = active.held.view.error
         if result.final_error is not None:
             error = [float(v) for v in result.final_error]
@@ -220,6 +223,7 @@ class JobWorker:
                 else None
             ),
             error=error,
+            bound=None if result.bound is None else result.bound.to_json(),
             iteration=result.iterations,
             followup_biopsy_id=followup_id,
             ended_at=utcnow(),

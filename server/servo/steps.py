@@ -18,15 +18,17 @@ from server.devices.interfaces import (
     takes_regions,
 )
 from server.devices.presets import ScanPreset
+from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
 from server.geometry.transforms import FloatArray, pose_error
-from server.servo.convergence import ConvergenceTracker, ServoStatus, remedy
+from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
 from server.servo.moves import Move, MoveLimiter
 from server.servo.params import JobState, Method, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
+from server.servo.settle import EndBound, end_state, records_bound
 from server.servo.strategy import FastPlan
 
 
@@ -75,6 +77,9 @@ class RunState:
     """The last accepted estimate's pose error (the result's ``final_error``)."""
     last_scale: float = 1.0
     """The factor of the last accepted estimate's step (its convergence counts it)."""
+    cover: Interface | None = None
+    """A cover over the sample (a coverslip, a liquid) this run has seen and looked beneath:
+    a later scan near the goal that does not see it is not used (``judge.cover_problem``)."""
     reach_checked: bool = False
     """Whether the whole correction was checked against the robot's limits (once, at the
     first accepted estimate, before any motion)."""
@@ -295,6 +300,7 @@ def iteration_record(
         failed_scan=judged.failed is not None,
         pose_std=q.pose_std,
         artefacts=artefact_fields(seen.estimate),
+        site_tre_estimate_um=q.site_tre_estimate_um,
     )
 
 
@@ -335,6 +341,19 @@ def deg(twist: FloatArray) -> FloatArray:
 
 
 # -- the robot's reach ----------------------------------------------------------------------
+def run_bound(run: RunState, *, method: Method) -> EndBound | None:
+    """The run's final error estimate and 95 % bound from its last scans (``settle``)."""
+    free = None if run.estimate is None else run.estimate.free
+    return records_bound(
+        run.records,
+        dt_s=run.limiter.dt_s,
+        own_pattern=run.own_pattern.name,
+        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+        free=free,
+        method=method,
+    )
+
+
 def reach_check(run: RunState, aim: Law, *, dt_s: float) -> Replacement | None:
     """At the first accepted estimate, before any motion: the whole correction checked
     against the workspace and the envelope (``reach``); what a person should do where it
@@ -363,11 +382,15 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
-        if command.status != "converged":
-            why = f"{why}; {remedy(command.status, method=method)}"
+        ended, why = end_state(
+            command.status,
+            why,
+            bound=run_bound(run, method=method),
+            tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+            method=method,
+        )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
-        ended = JobState.CONVERGED if command.status == "converged" else JobState.FAILED
         return JobEnds(ended, why)
     if command.move[2] == 0.0 and not command.hold:
         T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o

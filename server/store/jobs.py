@@ -33,7 +33,13 @@ _NEXT_STATES: dict[JobState, frozenset[JobState]] = {
         {JobState.RUNNING, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
     ),
     JobState.RUNNING: frozenset(
-        {JobState.CONVERGED, JobState.FAILED, JobState.STOPPED, JobState.INTERRUPTED}
+        {
+            JobState.CONVERGED,
+            JobState.SETTLED,
+            JobState.FAILED,
+            JobState.STOPPED,
+            JobState.INTERRUPTED,
+        }
     ),
 }
 
@@ -108,13 +114,15 @@ def update_job_state(
     state: JobState | str,
     reason: str | None = None,
     remedy: dict[str, Any] | None = None,
+    bound: dict[str, Any] | None = None,
     error: npt.ArrayLike | None = None,
     iteration: int | None = None,
     followup_biopsy: Biopsy | None = None,
     actor: str = "system",
     at: dt.datetime | None = None,
 ) -> ServoJob:
-    """Move ``job`` to ``state`` (queued → running → converged/failed/stopped/interrupted).
+    """Move ``job`` to ``state`` (queued → running → converged/settled/failed/stopped/
+    interrupted).
 
     The change is a compare-and-set on the state read from the database, so two writers (the
     loop ending a job, a request stopping it) cannot both win: the loser gets JobStateError.
@@ -136,6 +144,8 @@ def update_job_state(
         values["reason"] = reason
     if remedy is not None:
         values["remedy"] = remedy
+    if bound is not None:
+        values["bound"] = bound
     if error is not None:
         values["error"] = float_list(error, shape=(6,), name="error")
     if iteration is not None:
@@ -234,6 +244,7 @@ def insert_trace(
                 iteration=last.iteration + 1,
                 error=last.error,
                 rig_time_s=rig_time_of(last.extra),
+                site_tre_estimate_um=site_tre_of(last.extra),
             )
             .execution_options(synchronize_session=False)
         )
@@ -247,6 +258,13 @@ def insert_trace(
 def rig_time_of(extra: Mapping[str, Any] | None) -> float | None:
     """A trace row's rig time (``extra.rig_time_s``), or None where it was not recorded."""
     value = (extra or {}).get("rig_time_s")
+    return float(value) if isinstance(value, int | float) else None
+
+
+def site_tre_of(extra: Mapping[str, Any] | None) -> float | None:
+    """A trace row's estimated TRE at the job's site (``extra.site_tre_estimate_um``), or
+    None."""
+    value = (extra or {}).get("site_tre_estimate_um")
     return float(value) if isinstance(value, int | float) else None
 
 

@@ -174,6 +174,33 @@ class Biopsy(Base):
     reference_biopsy: Mapped[Biopsy | None] = relationship(remote_side=[id])
 
 
+#: Longest site label (characters).
+SITE_LABEL_MAX_CHARS = 200
+
+
+class Site(Base):
+    """A site a pathologist marked on a reference biopsy: a disc on its en-face view, where
+    a repositioning naming it must bring the tissue back best (issue 23). Kept with the
+    biopsy (deleted with it); a site itself is added or removed, never changed."""
+
+    __tablename__ = "site"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    biopsy_id: Mapped[int] = mapped_column(
+        sa.ForeignKey("biopsy.id", ondelete="CASCADE"), index=True
+    )
+    label: Mapped[str] = mapped_column(sa.String(SITE_LABEL_MAX_CHARS))
+    center_x_mm: Mapped[float]
+    """Centre, x (fast axis) in the scanner (``oct``) frame at the reference, mm."""
+    center_y_mm: Mapped[float]
+    """Centre, y (slow axis) in the same frame, mm."""
+    radius_mm: Mapped[float]
+    """The disc's radius, mm (lateral: the site is every depth beneath the disc)."""
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    created_by: Mapped[str] = mapped_column(sa.String(100))
+    """Token (user) name that marked it."""
+
+
 class ServoJob(Base):
     __tablename__ = "servo_job"
 
@@ -194,6 +221,9 @@ class ServoJob(Base):
     reason: Mapped[str | None] = mapped_column(sa.Text)
     remedy: Mapped[dict[str, Any] | None]
     """A failed job's remedy a person can follow (``reach.Replacement.to_json``), or None."""
+    bound: Mapped[dict[str, Any] | None]
+    """An ended job's final error estimate and 95 % bound (``servo.bound.EndBound.to_json``:
+    µm and deg), or None (too few scans, or ended before migration 0008)."""
     iteration: Mapped[int] = mapped_column(default=0)
     """Iterations done so far."""
     error: Mapped[list[Any] | None]
@@ -201,6 +231,9 @@ class ServoJob(Base):
     rig_time_s: Mapped[float | None]
     """Rig seconds since the loop started, at the latest iteration (its trace row's
     ``extra.rig_time_s``); None before the first."""
+    site_tre_estimate_um: Mapped[float | None]
+    """For a job naming a marked site: its latest estimate's predicted TRE there, µm (the
+    trace row's ``extra.site_tre_estimate_um``); None without a site."""
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     started_at: Mapped[dt.datetime | None]
     ended_at: Mapped[dt.datetime | None]

@@ -10,6 +10,7 @@ import { field, fill, h } from "./dom.js";
 import { bound, inFormWords, outOfRange } from "./fields.js";
 import { allows, num } from "./format.js";
 import { remedyBox } from "./remedy.js";
+import { siteSelect } from "./sites.js";
 
 const poseWords = (t, r, dt = 3, dr = 2) => `t = (${t.map((v) => num(v, dt)).join(", ")}) mm, ` +
   `θu = (${r.map((v) => num(v, dr)).join(", ")})°`;
@@ -68,6 +69,7 @@ export class ActionsPanel {
 
   repositionForm() {
     this.inputs = {};
+    this.site = siteSelect(); // a marked site of the reference (sites.js), or none
     this.method = h("select", { name: "method", onchange: () => this.renderHints() });
     this.strategy = h("select", { name: "strategy", onchange: () => this.renderHints() });
     this.hints = {};
@@ -98,7 +100,7 @@ export class ActionsPanel {
     this.advanced = h("details", { class: "advanced reposition-advanced" },
       h("summary", {}, "Advanced: pose method, strategy, gains, Δt, tolerances, iterations"),
       h("div", { class: "form-grid" }, field("Pose method", this.method),
-        field("Strategy", this.strategy), fields),
+        field("Strategy", this.strategy), field("Marked site", this.site.el), fields),
       h("p", { class: "muted small" }, "Filled in: the API's defaults, read from it. ",
         "Only what you change is sent; an empty field takes the default its note gives."));
     // novalidate: an out-of-range value is refused by this form, in its own words and
@@ -187,6 +189,7 @@ export class ActionsPanel {
 
   setSelection(sel) {
     this.sel = sel;
+    this.site?.load(sel.reference);
     const parts = [];
     if (sel.patient) parts.push(`patient ${sel.patient.external_id}`);
     if (sel.sample) parts.push(`sample “${sel.sample.label}”`);
@@ -322,6 +325,7 @@ export class ActionsPanel {
    * the API's own default run, whatever the server makes it). */
   requestBody() {
     const body = {};
+    if (this.site?.value() != null) body.site_id = this.site.value(); // a marked site chosen
     for (const select of [this.method, this.strategy]) {
       if (select.value && select.value !== select.dataset.apiDefault) body[select.name] = select.value;
     }

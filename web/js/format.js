@@ -83,10 +83,11 @@ export function stateWords(state, reason) {
     case "queued": return "Queued: waiting to start";
     case "running": return "Running: repositioning the sample";
     case "converged": return `Converged${tail || ": within tolerance"}`;
+    // As close as the method can measure, above the tolerance: the reason says within what.
+    case "settled": return `Settled${tail || ": back within its 95 % bound, above the tolerance"}`;
     case "failed": return `Failed${tail}`;
     case "stopped": return `Stopped${tail}`;
     case "interrupted": return `Interrupted${tail || ": the server restarted while it ran"}`;
-    case "settled": return `Settled${tail || ": back within its 95 % bound, above the tolerance asked for"}`;
     default: return state ? `${sentence(state).replace(/\.$/, "")}${tail}` : "–";
   }
 }

@@ -16,12 +16,13 @@ from server.api import schemas
 from server.api.auth import Lims, LimsNow, Viewer
 from server.api.deps import Ctx, DbSession, Id, Paging, WholeText, page_of
 from server.api.openapi_doc import text_content
-from server.api.problems import openapi_problem_responses
+from server.api.problems import FieldError, ProblemError, openapi_problem_responses
 from server.services import repositioning
 from server.services.errors import NotFound
 from server.services.events import JobEvent
 from server.services.file_names import attachment, job_file_name
 from server.services.lookups import load_biopsy
+from server.servo.law import max_gain
 from server.store.models import JobState, ServoJob
 
 router = APIRouter(
@@ -42,6 +43,8 @@ def job_out(job: ServoJob) -> schemas.Job:
         error=job.error,
         error_named=schemas.FeatureError.of(job.error),
         rig_time_s=job.rig_time_s,
+        **_closeness(job.bound),
+        site_tre_estimate_um=job.site_tre_estimate_um,
         biopsy_id=job.reference_biopsy_id,
         sample_id=job.sample_id,
         patient_id=job.patient_id,
@@ -52,7 +55,19 @@ def job_out(job: ServoJob) -> schemas.Job:
         ended_at=job.ended_at,
         created_by=job.created_by,
         rig_id=job.rig_id,
+        warnings=repositioning.job_warnings(job),
     )
+
+
+def _closeness(bound: dict[str, Any] | None) -> dict[str, Any]:
+    """The job's stored bound (``EndBound.to_json``) as its response fields."""
+    if not bound:
+        return {}
+    return {
+        "final_error_estimate": schemas.Closeness.model_validate(bound["final_error_estimate"]),
+        "bound95": schemas.Closeness.model_validate(bound["bound95"]),
+        "bound_scans": bound.get("n_scans"),
+    }
 
 
 @router.post(
@@ -76,11 +91,47 @@ def reposition_to_biopsy(
     follow-up biopsy (``followup_biopsy_id``) unless ``acquire_followup`` is false. No body:
     all defaults. 409 while the rig is busy (``Retry-After``) or the hexapod is faulted.
     Role: lims."""
-    job = repositioning.start_repositioning(
-        ctx, session, biopsy_id=biopsy_id, params=body.to_params(), actor=user.actor
-    )
+    try:
+        job = repositioning.start_repositioning(
+            ctx,
+            session,
+            biopsy_id=biopsy_id,
+            params=body.to_params(),
+            actor=user.actor,
+            notes=body.gain_notes(),
+        )
+    except repositioning.UnstableGains as exc:
+        raise _unstable_problem(exc, body) from None
     response.headers["Location"] = f"/api/v1/jobs/{job.id}"
     return job_out(job)
+
+
+def _unstable_problem(
+    exc: repositioning.UnstableGains, body: schemas.RepositionRequest
+) -> ProblemError:
+    """The 422 ``unstable-gains`` with its two fields in ``errors``, in the form's words (λt
+    or λr, and Δt): what each must be for the other as sent."""
+    symbol = "λt" if exc.gain == "lambda_t" else "λr"
+    g = max_gain(getattr(body.to_params(), exc.gain))
+    # Only a Δt sent can be unstable: the default one is dead-beat for the larger gain.
+    dt = body.control_step_s if body.control_step_s is not None else exc.dead_beat_s
+    bound = f"{exc.bound:.3g}"
+    errors = [
+        FieldError(
+            field=f"body.{exc.gain}",
+            message=f"{symbol}·Δt = {g:g} x {dt:g} s = {g * dt:.3g}: must stay below {bound} "
+            f"on this rig (its hand-eye calibration error bound): {symbol} below "
+            f"{exc.bound / dt:.3g} (1/s) with Δt = {dt:g} s",
+            type="unstable_gain",
+        ),
+        FieldError(
+            field="body.control_step_s",
+            message=f"must be below {exc.most_s:.3g} s with {symbol} = {g:g} ({symbol}·Δt "
+            f"below {bound}); {exc.dead_beat_s:.3g} s is a dead-beat step",
+            type="unstable_gain",
+        ),
+    ]
+    return ProblemError(422, exc.detail, kind=exc.kind, errors=errors)
 
 
 @router.get("/jobs", response_model=schemas.Page[schemas.Job])
@@ -105,7 +156,8 @@ async def get_job_settings(job_id: Id, ctx: Ctx, user: Viewer) -> schemas.JobSet
     (the fast strategy's tuning, the estimate gate's bounds) that ``params`` leaves out.
     Role: viewer."""
     job = await ctx.jobs.view_async(job_id)
-    return schemas.JobSettings(job_id=job.id, settings=job.params)
+    settings = {k: v for k, v in job.params.items() if k != repositioning.START_WARNINGS_KEY}
+    return schemas.JobSettings(job_id=job.id, settings=settings)
 
 
 _CSV_AXES = ("x", "y", "z")
@@ -226,7 +278,9 @@ async def stream_job_events(
     ] = None,
 ) -> AsyncIterator[ServerSentEvent]:
     """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop
-    iteration, with increasing ids; send ``Last-Event-ID`` to resume after one. The stream of
+    iteration, with increasing ids (the terminal ``state`` carries the job's ``bound``:
+    ``final_error_estimate`` and ``bound95`` in µm and deg, ``n_scans``); send
+    ``Last-Event-ID`` to resume after one. The stream of
     an ended job replays and ends. A generated client reads a response whole, so its call
     returns when the job ends: follow it as it runs with a streaming HTTP client (Python:
     ``examples/octservo_sse.py``, httpx). Role: viewer."""
