@@ -139,7 +139,7 @@ def test_verdict_with_its_criterion_in_one_unit_per_quantity(
     server: LiveServer, browser: Browser
 ) -> None:
     ids = prepare_reference(server, external_id="PAT-VERDICT")
-    job = run_job(server, ids["biopsy"], NEAR_POSE, method="pca")
+    job = run_job(server, ids["biopsy"], NEAR_POSE, method="pca", strategy="paper")
     page = browser.page
     page.goto(server.login_url("viewer"))
     page.get_by_role("heading", name="Recent jobs").wait_for()
