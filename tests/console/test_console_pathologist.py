@@ -358,7 +358,7 @@ def test_a_settled_or_unknown_end_is_shown_as_such(
 def test_a_poor_reference_and_a_jobs_warnings_are_said(
     server: LiveServer, converged: dict[str, Any], browser: Browser
 ) -> None:
-    """The Biopsy's ``quality`` (its warning, "Take it again") after an acquisition and the
+    """The Biopsy's ``reference_quality`` (its warning, "Take it again") after an acquisition and the
     job's ``warnings`` at its start, as the server-side contract words them."""
     page = browser.page
     posts: list[str] = []
@@ -373,7 +373,7 @@ def test_a_poor_reference_and_a_jobs_warnings_are_said(
     _rewrite(
         page,
         "**/api/v1/samples/*/biopsies",
-        lambda b: {**b, "quality": {**b["quality"], **poor}},
+        lambda b: {**b, "reference_quality": {**(b.get("reference_quality") or {}), **poor}},
         "POST",
     )
     near = "the robot is 0.4 mm from its X travel limit"

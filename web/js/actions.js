@@ -268,7 +268,7 @@ export class ActionsPanel {
   /** A reference the server found poor (few points, cut in fragments, less of the sample
    * than it showed before): its warning, and the offer to take it again. */
   showQuality(b) {
-    const q = b.quality ?? {};
+    const q = b.reference_quality ?? {}; // the reference check's (not the pose's figures)
     if (q.ok !== false && !q.warning) return;
     const facts = [Number.isFinite(q.surface_points) ? `${q.surface_points} surface points` : null,
       Number.isFinite(q.coverage_ratio) ? `${Math.round(100 * q.coverage_ratio)} % of what this ` +

@@ -11,7 +11,7 @@ import { allows, num } from "./format.js";
 import { remedyBox } from "./remedy.js";
 
 const POSE_CAPTIONS = ["t x (mm)", "t y (mm)", "t z (mm)", "θu x (°)", "θu y (°)", "θu z (°)"];
-const NEW_SESSION_ROUTE = "/api/v1/sim/new_session";
+const NEW_SESSION_ROUTE = "/api/v1/sim/new-session";
 const LABELS = { translation_mm: "t (mm)", rotation_deg: "θu (°)", seed: "Seed",
   new_session: "Another day" };
 const poseWords = (t, r) => `t = (${t.map((v) => num(v, 3)).join(", ")}) mm, ` +
