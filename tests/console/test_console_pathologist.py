@@ -358,8 +358,8 @@ def test_a_settled_or_unknown_end_is_shown_as_such(
 def test_a_poor_reference_and_a_jobs_warnings_are_said(
     server: LiveServer, converged: dict[str, Any], browser: Browser
 ) -> None:
-    """The Biopsy's ``reference_quality`` (its warning, "Take it again") after an acquisition and the
-    job's ``warnings`` at its start, as the server-side contract words them."""
+    """The Biopsy's ``reference_quality`` (its warning, "Take it again") after an acquisition
+    and the job's ``warnings`` at its start, as the server words them."""
     page = browser.page
     posts: list[str] = []
     page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
