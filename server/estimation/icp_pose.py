@@ -323,9 +323,10 @@ def with_anisotropy(
     matched = matched_fraction(
         reference.core_mm, apply_T(fit.T_affine, X_coarse), match_distance_mm=sp.match_distance_mm
     )
-    if not any(fit.axis_told) and matched >= sp.min_matched_for_scale:
-        return None
     whole = matched >= sp.min_matched_for_scale
+    spread_pct = float(np.ptp(fit.axis_change_pct))
+    if whole and (not any(fit.axis_told) or spread_pct < sp.min_anisotropy_pct):
+        return None
     dense = len(X_coarse) >= sp.min_points_for_cut_scale
     enough = matched >= sp.min_matched_for_cut_scale and (whole or dense)
     measurable, layer = fit.scale_observable and enough, fit.offset_observable and enough

@@ -110,6 +110,11 @@ class ScaleFitParams:
     min_matched_for_cut_scale: float = 0.6
     """With the anisotropic fit, a size is measured on a cut sample too while at least this
     share of the reference surface is found again (what is left carries it)."""
+    min_anisotropy_pct: float = 1.5
+    """A whole sample keeps the similarity fit unless its axes' sizes read at least this far
+    apart (%): the anisotropic fit on the unchanged ant scattered its roll (0.073° rms over
+    placements near its reference on ideal data, 0.090° at ``rig``, against 0.061-0.063° with
+    the similarity fit); a flattening of 5 % reads 5.5 % apart, one axis shrunk by 3 % 3.7-4.7."""
     min_points_for_cut_scale: int = 600
     """… and while the current cloud (coarse) has at least this many points: the quarter
     preset's fly (~330) cut by 20 % read +1.4 % and a 10 µm layer where nothing had changed
