@@ -30,6 +30,7 @@ from server.geometry.transforms import FloatArray, apply_T, invert_T
 
 __all__ = [
     "DEGREE",
+    "MIN_EXPLAINED",
     "MIN_RMS_UM",
     "ROUNDS",
     "Corrected",
@@ -51,6 +52,11 @@ MIN_RMS_UM = 1.0
 #: liquid, 1 µm of vibration: 3.7-5.3 µm rms, 13-23 µm jumps read on its windows, and
 #: taking them off left it 1.6° off where the registration alone was 0.18° off).
 MAX_RMS_UM = 3.0
+#: … and where the offsets take at least this share of the residuals' spread away: 3 µm and
+#: 1.5 µm of vibration on the fly 0.93 and 0.74; a deformed fly's or branch's B-scans (a
+#: shape the reference does not have, read as 1.2-3.2 µm) 0.01-0.31, whose "correction"
+#: moved a marked site's TRE by ~0.5 µm.
+MIN_EXPLAINED = 0.5
 #: Offset readings and registrations at most.
 ROUNDS = 3
 #: A B-scan's offset needs this many matched points.
@@ -76,6 +82,10 @@ class MotionReading:
     B-scan had too few matched points)."""
     bscan: npt.NDArray[np.int64]
     """(n,) each point's index into ``offsets_um``."""
+    explained: float = 1.0
+    """The share of the points' axial residuals' spread (robust) the offsets take away: a
+    motion moves every point of a B-scan alike; a deformation, a shape the reference does
+    not have, moves them each its own way and its B-scans' medians take little of it."""
 
     @property
     def rms_um(self) -> float:
@@ -120,7 +130,15 @@ def read_motion(
     k = np.arange(nb, dtype=np.float64)
     coef = np.polynomial.polynomial.polyfit(k[good], offsets[good], DEGREE)
     offsets = np.where(good, offsets - np.polynomial.polynomial.polyval(k, coef), 0.0)
-    return MotionReading(offsets_um=offsets, bscan=bscan_all)
+    before = _spread(dz)
+    after = _spread(dz - offsets[b])
+    explained = 1.0 - (after / before) ** 2 if before > 0.0 else 0.0
+    return MotionReading(offsets_um=offsets, bscan=bscan_all, explained=explained)
+
+
+def _spread(v: FloatArray) -> float:
+    """A robust sigma (1.4826 median absolute deviation)."""
+    return 1.4826 * float(np.median(np.abs(v - np.median(v)))) if len(v) else 0.0
 
 
 def _medians(b: npt.NDArray[np.int64], v: FloatArray, nb: int) -> FloatArray:
@@ -165,7 +183,9 @@ def corrected(
     if first is None:
         return Corrected(points_mm, T_oct_sample, res, None)
     rescan = first.rms_um > RESCAN_RMS_UM or first.max_jump_um > RESCAN_JUMP_UM
-    fix = MIN_RMS_UM <= first.rms_um <= MAX_RMS_UM and not rescan
+    fix = (
+        MIN_RMS_UM <= first.rms_um <= MAX_RMS_UM and first.explained >= MIN_EXPLAINED and not rescan
+    )
     seen = ScanMotion(first.rms_um, first.max_jump_um, corrected=fix, rescan=rescan)
     if not fix:
         return Corrected(points_mm, T_oct_sample, res, seen)

@@ -61,3 +61,27 @@ def test_a_still_sample_on_a_tilted_platform_reads_its_reference_pose(tilted) ->
     window = grid_window(preset, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
     windows = [_rotation_off_deg(rig, estimator, T_ref, window) for _ in range(2)]
     assert max(full + windows) < 0.03, (full, windows)
+
+
+def test_a_deformation_is_not_taken_for_motion() -> None:
+    """A shape the reference does not have (a 10 µm rms deformation) reads as per-B-scan
+    offsets too, but they take little of the residuals' spread away (0.01-0.31 measured on
+    the deformed fly and branch, against 0.74-0.93 for 1.5-3 µm of vibration): not corrected."""
+    from server.devices.sim.changes import apply_changes
+    from server.estimation.motion_fit import MIN_EXPLAINED, MIN_RMS_UM, read_motion
+
+    rig = SimulatedRig(preset="half", sample="fly", seed=2, realism="rig")
+    rig.place_sample_at_pose(POSE)
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    reference = make_reference(
+        rig.scanner.acquire(), params=SegmentationParams(), platform_plane_hint=hint
+    )
+    deformed = apply_changes(rig.sample, [{"deform": {"amplitude_um": 10.0}}])
+    rig.place_sample_at_pose(POSE, sample=deformed)
+    estimator = PoseEstimator(method="pca+icp", params=SegmentationParams(), reference=reference)
+    est = estimator.estimate(rig.scanner.acquire(), platform_plane_hint=hint)
+    dy_mm = PRESETS["half"].voxel_size_um[1] / 1000.0
+    reading = read_motion(reference, est.points_mm, T_oct_sample=est.T_oct_sample, dy_mm=dy_mm)
+    assert reading is not None and reading.explained < MIN_EXPLAINED, reading
+    m = est.artefacts.motion if est.artefacts is not None else None
+    assert m is None or not m.corrected or m.rms_um < MIN_RMS_UM, m
