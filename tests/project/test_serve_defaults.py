@@ -89,7 +89,8 @@ def _console_request(api_or_client: Any, *, method: str | None = None) -> dict[s
 
 def test_the_default_rig_repositions_as_the_console_asks(tmp_path: Path) -> None:
     """In-process, ``serve``'s settings (half grid, ``rig``; only the 3D view off): the
-    console's request converges within 3x its tolerance of the truth. (Not the quarter grid:
+    console's request converges (or settles, within the bound it says) within 3x its
+    tolerance of the truth. (Not the quarter grid:
     there the fast verdict's 0.05° is at ``rig``'s estimate noise, and about half the runs
     end "without 2 in a row".)"""
     settings = Settings(data_dir=tmp_path / "d", viser_port=None)
@@ -105,12 +106,19 @@ def test_the_default_rig_repositions_as_the_console_asks(tmp_path: Path) -> None
         r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         assert r.status_code == 202, r.text
         events = follow_events(api, r.json()["id"])
-        assert events[-1]["data"]["state"] == "converged", events[-1]
+        end = events[-1]["data"]
+        # converged, or settled at the estimate's floor with the 95 % bound it says it is
+        # back within (about one run in several at the half grid: 2 scans in a row within
+        # 0.05° is near its scatter there)
+        assert end["state"] in ("converged", "settled"), events[-1]
         true_error = pose_error(reference_truth, rig.sim.true_T_oct_sample())
     t_um, r_deg = np.linalg.norm(true_error[:3]) * 1000, np.linalg.norm(true_error[3:])
     iterations = sum(e["event"] == "iteration" for e in events)
     print(f"half, rig, fast: {iterations} iterations, true error {t_um:.1f} µm {r_deg:.3f}°")
     assert t_um < 15.0 and r_deg < 0.15  # 3x the fast strategy's 5 µm, 0.05°
+    if end["state"] == "settled":
+        bound = end["bound"]["bound95"]
+        assert t_um <= bound["t_um"] and r_deg <= bound["r_deg"], (t_um, r_deg, bound)
 
 
 @pytest.mark.slow
