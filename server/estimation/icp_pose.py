@@ -270,15 +270,13 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         X = c + scaled_by * (X0 - c)
         if offset_mm != 0.0:  # each point put back out along the surface it lies beneath
             X = X + offset_mm * _reference_normals(reference, fit, X0)
-        corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
         # x_ref = s R x + t = R (c + s (x - c)) + t - R (1 - s) c: the rigid start for it.
         T0 = fit.T_similarity.copy()
         T0[:3, :3] /= fit.scale
         T0[:3, 3] -= T0[:3, :3] @ ((1.0 - fit.scale) * c)
-        stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-        T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, T0, stage, p)
-        if f_fine > 0.0:
-            T, fitness, rmse = T_fine, f_fine, r_fine
+        fine = _finest_again(reference, X, T0)
+        if fine is not None:
+            T, fitness, rmse = fine
             S = make_T(scaled_by * np.eye(3), (1.0 - scaled_by) * c)
     return dataclasses.replace(
         rigid,
@@ -344,11 +342,9 @@ def with_anisotropy(
         X = c + (X0 - c) @ A.T
         if offset_mm != 0.0:  # each point put back out along the surface it lies beneath
             X = X + offset_mm * _normals_at(reference, fit.T_affine, X0)
-        corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
-        stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-        T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, fit.T_ref_cur, stage, p)
-        if f_fine > 0.0:
-            T, fitness, rmse = T_fine, f_fine, r_fine
+        fine = _finest_again(reference, X, fit.T_ref_cur)
+        if fine is not None:
+            T, fitness, rmse = fine
             S = make_T(A, c - A @ c)
     return dataclasses.replace(
         rigid,
@@ -363,6 +359,18 @@ def with_anisotropy(
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
+
+
+def _finest_again(
+    reference: ReferenceModel, X_mm: FloatArray, T_start: FloatArray
+) -> tuple[FloatArray, float, float] | None:
+    """The finest rigid scale again on the current cloud ``X_mm`` corrected by a size fit,
+    from ``T_start``: (T_ref_cur, fitness, rmse), or None where it matched nothing."""
+    p = reference.params
+    corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X_mm))
+    stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
+    T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, T_start, stage, p)
+    return (T_fine, f_fine, r_fine) if f_fine > 0.0 else None
 
 
 def _three(v: FloatArray) -> tuple[float, float, float]:
