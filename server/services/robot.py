@@ -70,15 +70,11 @@ def workspace_room(q: Sequence[float] | FloatArray, limits: HexapodLimits) -> li
 def limit_warning(q: FloatArray, limits: HexapodLimits) -> str | None:
     """Words for a reference taken with an axis near its travel limit (None when every axis
     has room): a repositioning to it can only correct that far the other way."""
-    near = []
-    for a in workspace_room(q, limits):
-        if a.near_limit:
-            unit = " mm" if a.unit == "mm" else "°"
-            limit = a.min if a.position - a.min < a.max - a.position else a.max
-            near.append(
-                f"{a.axis} = {a.position:.2f}{unit} is {max(a.room, 0.0):.2f}{unit} from its "
-                f"limit {limit:g}{unit}"
-            )
+    near = [
+        f"{a.axis} = {a.position:.2f}{unit} is {max(a.room, 0.0):.2f}{unit} from its "
+        f"limit {limit:g}{unit}"
+        for a, unit, limit in _near_limits(q, limits)
+    ]
     if not near:
         return None
     return (
@@ -93,16 +89,22 @@ def start_warnings(q: FloatArray, limits: HexapodLimits) -> list[str]:
     """Words for a job started with an axis near its travel limit (``near_limit``), one per
     axis: the correction may need room the robot lacks that way (the job would then end on
     the ``home_robot`` remedy)."""
+    return [
+        f"the hexapod is {max(a.room, 0.0):.2f}{unit} from its {a.axis} travel limit "
+        f"({limit:+g}{unit}; {a.axis} = {a.position:.2f}{unit}): the correction may "
+        "need room it lacks; home the robot first (POST /api/v1/robot/home)"
+        for a, unit, limit in _near_limits(q, limits)
+    ]
+
+
+def _near_limits(q: FloatArray, limits: HexapodLimits) -> list[tuple[AxisRoom, str, float]]:
+    """Each axis near its travel limit (``near_limit``): its room, its unit in words and the
+    nearer limit."""
     out = []
     for a in workspace_room(q, limits):
         if a.near_limit:
             unit = " mm" if a.unit == "mm" else "°"
-            limit = a.min if a.position - a.min < a.max - a.position else a.max
-            out.append(
-                f"the hexapod is {max(a.room, 0.0):.2f}{unit} from its {a.axis} travel limit "
-                f"({limit:+g}{unit}; {a.axis} = {a.position:.2f}{unit}): the correction may "
-                "need room it lacks; home the robot first (POST /api/v1/robot/home)"
-            )
+            out.append((a, unit, a.min if a.position - a.min < a.max - a.position else a.max))
     return out
 
 
