@@ -44,6 +44,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from server.estimation.fast.nearest import CellIndex
+from server.estimation.icp_scale import rotation_of
 from server.estimation.scale_fit import ScaleFitParams, Sensitivity
 from server.geometry.transforms import FloatArray, make_T
 
@@ -171,7 +172,7 @@ def fit_anisotropic(
             delta = np.linalg.solve(Jw @ J + 1e-12 * np.eye(J.shape[1]), -(Jw @ r))
         except np.linalg.LinAlgError:
             break
-        R_w = _rotation(delta[:3])
+        R_w = rotation_of(delta[:3])
         ds = np.zeros(6) if mix is None else delta[6 : 6 + len(mix)] @ mix
         M = np.eye(3) + _strain(ds, E)
         L = M @ R_w @ L
@@ -367,12 +368,3 @@ def _result(
         matched_centroid_mm=c_cur,
         axis_sensitivity_mm=sens,
     )
-
-
-def _rotation(omega: FloatArray) -> FloatArray:
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = omega / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)

@@ -156,7 +156,7 @@ class _Fit:
     def move(self, delta: FloatArray, *, centre: FloatArray) -> None:
         """Apply a step (rotation vector, translation, scale change about ``centre``, offset)."""
         omega, v, ds = delta[:3], delta[3:6], float(delta[6])
-        R_w = _rotation(omega)
+        R_w = rotation_of(omega)
         self.t = centre + (1.0 + ds) * (R_w @ (self.t - centre)) + v
         self.R, self.s = R_w @ self.R, self.s * (1.0 + ds)
         self.offset = self.offset + float(delta[7])
@@ -289,7 +289,7 @@ def matched_fraction(
     return float(np.mean(np.isfinite(d)))
 
 
-def _rotation(omega: FloatArray) -> FloatArray:
+def rotation_of(omega: FloatArray) -> FloatArray:
     """Rotation matrix of the rotation vector ``omega`` (rad), Rodrigues."""
     angle = float(np.linalg.norm(omega))
     if angle < 1e-12:
