@@ -28,19 +28,6 @@ from server.geometry.transforms import pose_error
 from server.rigs import sim_rig_config
 from server.services.settings import Settings
 
-#: The console's reposition form sends these fields, filled in from the API's defaults
-#: (web/js/actions.js REPOSITION_FIELDS), with its first strategy option, ``fast``.
-CONSOLE_FIELDS = (
-    "lambda_t",
-    "lambda_r",
-    "control_step_s",
-    "tol_t_mm",
-    "tol_r_deg",
-    "k_converged",
-    "k_diverging",
-    "max_iterations",
-)
-
 
 def test_settings_and_the_implicit_rig_default_to_rig() -> None:
     assert Settings().realism == "rig"
@@ -75,16 +62,15 @@ def test_the_docs_say_serves_defaults() -> None:
         assert not re.search(r"`?serve`? (still )?starts at `?ideal", words), page.name
 
 
-def _console_request(api_or_client: Any, *, method: str | None = None) -> dict[str, Any]:
-    """The body the console's form sends: the API's defaults for its fields, strategy fast."""
+def _console_request(api_or_client: Any) -> dict[str, Any]:
+    """The body the console's form sends untouched: only what differs from the API's
+    defaults (web/js/actions.js ``requestBody``), so nothing; checked here to be the run the
+    console offers, pca+icp with the fast strategy."""
     r = api_or_client.get("/openapi.json")
     assert r.status_code == 200, r.text
     props = r.json()["components"]["schemas"]["RepositionRequest"]["properties"]
-    body: dict[str, Any] = {"method": method or props["method"]["default"], "strategy": "fast"}
-    for name in CONSOLE_FIELDS:
-        if props[name].get("default") is not None:
-            body[name] = props[name]["default"]
-    return body
+    assert (props["method"]["default"], props["strategy"]["default"]) == ("pca+icp", "fast")
+    return {}
 
 
 def test_the_default_rig_repositions_as_the_console_asks(tmp_path: Path) -> None:
@@ -102,7 +88,6 @@ def test_the_default_rig_repositions_as_the_console_asks(tmp_path: Path) -> None
         reference_truth = rig.sim.true_T_oct_sample()
         place(api, NEAR_POSE)
         body = _console_request(api)
-        assert body["method"] == "pca+icp"
         r = api.post(f"/api/v1/biopsies/{ids['biopsy']}/reposition", role="lims", json=body)
         assert r.status_code == 202, r.text
         events = follow_events(api, r.json()["id"])
