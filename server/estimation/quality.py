@@ -15,6 +15,22 @@ CHANGED_MAX_SCALE_PCT = 1.0
 #: Beyond this |surface offset| (µm: a layer lost or gained), the sample counts as changed
 #: (an unchanged one reads within ±0.5 µm across sessions at ``rig`` realism).
 CHANGED_MAX_OFFSET_UM = 5.0
+#: How far (deg per % of anisotropy: the spread of the per-axis size changes) the rigid fit
+#: of ALL a sample's material (the truth) turns away from what the view reads, where its
+#: size changed unevenly (issue 24, point 3). An uneven change turns the best rigid fit of a
+#: body whose material is not symmetric about the change's axes, by an amount set by the
+#: whole body, underside included, which no view from above shows: measured on the
+#: simulator's samples (``changes.apply_changes``' T_fit), the fly, the ant and the slabs
+#: whole turn 0.021-0.023°/% (the fly 3 % shorter: 0.063°; the ant 3 % narrower: 0.065°),
+#: and a cut sample up to 0.059°/% (the fly cut 20 %, shrunk 3 % and flattened 5 %: 0.26°
+#: for 4.5 %, where the rigid fit of its visible material alone turns 0.05°). With a margin:
+#: (a whole sample, a cut one).
+ANISOTROPY_TURN_DEG_PER_PCT: tuple[float, float] = (0.03, 0.07)
+#: Under this share of the reference surface matched, an uneven change is taken as on a cut
+#: sample (``ANISOTROPY_TURN_DEG_PER_PCT``): the fly cut 20 % off +x matches 0.91-0.95 of its
+#: reference (changed 7: 0.945; combined 2: 0.909), a whole sample 1.0 unless eroded too
+#: (combined 3, the fly 3 % shorter and eroded: 0.895, taken as cut: the safe side).
+CUT_MAX_MATCHED = 0.95
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +91,36 @@ class PoseQuality:
     reference points, µm, its pose covariance carried to them (``pca+icp`` only)."""
 
 
+def anisotropy_pct(quality: PoseQuality) -> float:
+    """The spread of the per-axis size changes the fit read, % (0: none read per axis)."""
+    axes = quality.scale_change_axes_pct
+    return 0.0 if axes is None else float(max(axes) - min(axes))
+
+
+def rotation_defined_deg(quality: PoseQuality) -> float:
+    """To how many degrees the estimate's rotation defines the rigid fit of all the sample's
+    material, where its size reads uneven (``ANISOTROPY_TURN_DEG_PER_PCT``; 0: an even or
+    no size change, whose rigid fit no unseen part turns)."""
+    spread = anisotropy_pct(quality)
+    if not quality.changed or spread <= CHANGED_MAX_SCALE_PCT:
+        return 0.0
+    m = quality.matched_reference_fraction
+    cut = m is not None and m < CUT_MAX_MATCHED
+    return ANISOTROPY_TURN_DEG_PER_PCT[1 if cut else 0] * spread
+
+
+def turn_words(quality: PoseQuality) -> str | None:
+    """Which part of an uneven size change the view cannot tell, in words (None: none)."""
+    turn = rotation_defined_deg(quality)
+    if turn <= 0.0:
+        return None
+    return (
+        f"its size changed unevenly ({anisotropy_pct(quality):.1f} % between its axes): how "
+        f"all its material turned with it is defined only to ±{turn:.2f}°, since the rigid fit "
+        "of the whole sample turns with its unseen underside, which no view from above tells"
+    )
+
+
 def change_words(quality: PoseQuality) -> str | None:
     """What a verdict on a sample flagged ``changed`` must say beside it (None when not
     flagged): a changed sample's rigid pose is defined less well than an unchanged one's.
@@ -94,8 +140,8 @@ def change_words(quality: PoseQuality) -> str | None:
         )
     elif scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT:
         what.append(f"its size reads {scale:+.1f} %")
-    if quality.scale_held is not None and what:
-        what.append(quality.scale_held)
+    if quality.scale_held is not None:  # what the view cannot tell, said even where the
+        what.append(quality.scale_held)  # size it tells reads unchanged (a cut slab's)
     offset = quality.surface_offset_um
     if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
         where = "beneath" if offset > 0 else "above"
@@ -103,6 +149,8 @@ def change_words(quality: PoseQuality) -> str | None:
     m = quality.matched_reference_fraction
     if m is not None and m < CHANGED_MIN_MATCHED:
         what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
+    if (turn := turn_words(quality)) is not None:
+        what.append(turn)
     return (
         f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): its "
         "rigid pose is defined to no better than ~20 µm and ~0.2° (a deformed sample's to "

@@ -29,6 +29,7 @@ from server.devices.interfaces import (
     Volume,
 )
 from server.estimation.estimator import PoseEstimate
+from server.estimation.quality import rotation_defined_deg
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.convergence import ServoStatus
@@ -378,7 +379,13 @@ class ServoLoop:
             wall_s=time.perf_counter() - run.t0_s,
             rig_time_s=self.clock.now_s() - run.rig_t0_s,
             replacement=replacement if state == JobState.FAILED else None,
-            bound=run_bound(run, method=self.params.method),
+            bound=run_bound(
+                run,
+                method=self.params.method,
+                defined_deg=0.0
+                if run.estimate is None
+                else rotation_defined_deg(run.estimate.quality),
+            ),
         )
 
     def _settle(self, state: JobState, reason: str) -> tuple[JobState, str]:

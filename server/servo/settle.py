@@ -84,13 +84,17 @@ def records_bound(
     tol: tuple[float, float] | None = None,
     free: FreeReading | None = None,
     method: str = "pca+icp",
+    defined_deg: float = 0.0,
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
     commanded after it (−twist·Δt·scale: the error's change). ``free``: the last estimate's
     DoF its reference's shape leaves undetermined: left out (``Observability.split``), as
     the tolerances leave them out. ``tol``: the tolerances (mm, deg), for
-    ``MAX_STEP_TOLERANCES``. ``method``: the estimator's, for its ``UNSEEN_BIAS``."""
+    ``MAX_STEP_TOLERANCES``. ``method``: the estimator's, for its ``UNSEEN_BIAS``.
+    ``defined_deg``: how far the last estimate's own change reading says its rotation may
+    sit from the rigid fit of all the material (``quality.rotation_defined_deg``), added
+    to the rotation's bias."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -115,12 +119,13 @@ def records_bound(
             break
     if not finals:
         return None
+    bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
     all_std = len(stds) == len(finals)
     return end_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
+        bias=(bias[0], bias[1] + defined_deg),
         reference_share=1.0,
     )
 
@@ -171,13 +176,17 @@ def end_state(
     bound: EndBound | None,
     tol: tuple[float, float],
     method: str,
+    defined_deg: float = 0.0,
 ) -> tuple[JobState, str]:
     """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
     ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
     stall is the estimate's floor, or where a converged estimate's bound lies beyond
     ``CONVERGED_BOUND_TOLERANCES`` (and earns ``settled``); a failure with its remedy
-    otherwise."""
+    otherwise. ``defined_deg``: the rotation the estimate's change reading cannot define
+    (``records_bound``): beyond the rotation's tolerance, no converged claims it."""
     settled = settled_words(bound, tol=tol, method=method)
+    if status == "converged" and defined_deg > tol[1]:
+        return _undefined(bound, why, defined_deg=defined_deg, tol=tol)
     if status == "converged":
         if settled is None or bound is None or not _overclaims(bound, tol, method=method):
             return JobState.CONVERGED, why
@@ -190,6 +199,32 @@ def end_state(
             return JobState.SETTLED, f"{settled} ({why})"
         why = f"{why} ({unsettled(bound, tol=tol)})"
     return JobState.FAILED, f"{why}; {remedy(status, method=method)}"
+
+
+def _undefined(
+    bound: EndBound | None, why: str, *, defined_deg: float, tol: tuple[float, float]
+) -> tuple[JobState, str]:
+    """A converged verdict on a sample whose change leaves its rotation defined only to
+    ``defined_deg``, beyond the tolerance (issue 24, point 3): ``settled`` with its bound,
+    which carries that (its scans met the tolerance in a row: no ``MIN_SCANS`` needed to
+    show they settled), else a failure (no bound a person could use)."""
+    said = (
+        f"its estimates met the tolerance ({why}), but its change leaves the rotation "
+        f"defined only to ±{defined_deg:.2f}°, beyond the tolerance {tol[1]:g}°"
+    )
+    bounds = None if bound is None else (bound.bound_t_mm, bound.bound_r_deg)
+    if (
+        bound is None
+        or bounds is None
+        or bound.changing is not None
+        or any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True))
+    ):
+        more = "" if bound is None or bound.changing is None else f" ({bound.changing})"
+        return JobState.FAILED, f"{said}, and its last scans give no bound to settle on{more}"
+    return JobState.SETTLED, (
+        f"back within ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm (the "
+        f"95 % bound of the last {bound.n_scans} scans, with that rotation): {said}"
+    )
 
 
 def _overclaims(bound: EndBound, tol: tuple[float, float], *, method: str) -> bool:

@@ -20,6 +20,7 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
+from server.estimation.quality import rotation_defined_deg
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
@@ -341,8 +342,9 @@ def deg(twist: FloatArray) -> FloatArray:
 
 
 # -- the robot's reach ----------------------------------------------------------------------
-def run_bound(run: RunState, *, method: Method) -> EndBound | None:
-    """The run's final error estimate and 95 % bound from its last scans (``settle``)."""
+def run_bound(run: RunState, *, method: Method, defined_deg: float = 0.0) -> EndBound | None:
+    """The run's final error estimate and 95 % bound from its last scans (``settle``);
+    ``defined_deg``: the rotation the last estimate's change reading cannot define."""
     free = None if run.estimate is None else run.estimate.free
     return records_bound(
         run.records,
@@ -351,6 +353,7 @@ def run_bound(run: RunState, *, method: Method) -> EndBound | None:
         tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
         free=free,
         method=method,
+        defined_deg=defined_deg,
     )
 
 
@@ -382,12 +385,14 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
+        defined_deg = rotation_defined_deg(seen.estimate.quality)
         ended, why = end_state(
             command.status,
             why,
-            bound=run_bound(run, method=method),
+            bound=run_bound(run, method=method, defined_deg=defined_deg),
             tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
             method=method,
+            defined_deg=defined_deg,
         )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
