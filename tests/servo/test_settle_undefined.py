@@ -1,0 +1,52 @@
+"""A converged verdict its own change reading cannot define (issue 24, point 3): where the
+sample's size changed unevenly, the rigid fit of all its material turns with its unseen
+underside, so a job whose estimates met a rotation tolerance tighter than that ends
+``settled`` with a bound that carries it, never ``converged``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.servo.bound import EndBound
+from server.servo.params import JobState
+from server.servo.settle import end_state
+
+TOL = (0.010, 0.1)
+
+
+def _bound(*, r_deg: float = 0.08, n: int = 3, changing: str | None = None) -> EndBound:
+    return EndBound(
+        estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
+        bound_t_mm=0.006,
+        bound_r_deg=r_deg,
+        radius_t_mm=0.004,
+        radius_r_deg=0.05,
+        n_scans=n,
+        changing=changing,
+    )
+
+
+def test_a_converged_whose_rotation_its_change_cannot_define_ends_settled() -> None:
+    # Three scans only (a converged of 2 in a row): still a bound to settle on.
+    state, why = end_state(
+        "converged", "2 in a row", bound=_bound(r_deg=0.6), tol=TOL, method="pca+icp",
+        defined_deg=0.42,
+    )  # fmt: skip
+    assert state == JobState.SETTLED, why
+    assert "±0.60°" in why and "defined only to ±0.42°" in why
+
+
+def test_a_rotation_defined_within_the_tolerance_still_converges() -> None:
+    state, why = end_state(
+        "converged", "2 in a row", bound=_bound(), tol=TOL, method="pca+icp", defined_deg=0.05
+    )
+    assert state == JobState.CONVERGED and why == "2 in a row"
+
+
+def test_without_a_bound_to_settle_on_it_fails_in_words() -> None:
+    for bound in (None, _bound(r_deg=1.5), _bound(n=6, changing="the last 6 scans drifted")):
+        state, why = end_state(
+            "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp", defined_deg=0.3
+        )
+        assert state == JobState.FAILED, why
+        assert "defined only to ±0.30°" in why
