@@ -65,11 +65,14 @@ class IcpParams:
     translation test: a flip never moves the centroid, the robot's steps do."""
     flip_candidates: bool = True
     """Without a previous estimate, also try the PCA frame's sign flips (180° about each axis)."""
-    min_init_fitness: float = 0.8
+    min_init_fitness: float = 0.9
     """Without a previous estimate, a fine fit below this fitness also tries a global
     registration (``global_init``): a sample that lost a part moves its PCA frame beyond what
     the coarse scales correct (the fly cut at its abdomen's end: its PCA frame came out 162°
-    and 0.6 mm off, no sign flip fitted better than 0.58; the global start fits 0.999)."""
+    and 0.6 mm off, no sign flip fitted better than 0.58; the global start fits 0.999). 0.9,
+    not 0.8: the branch cut 20 % and shrunk 3 %, put back 15° off, fitted 0.82 at a wrong
+    minimum 2.2 mm and 11.8° off, and its next (right) estimate was refused as a jump; the
+    global start fits 1.0 there (combined 5, half preset, ``rig``)."""
     fpfh_radius_mm: float = 0.4
     """Neighbourhood radius of the FPFH features the global registration matches."""
     scale_fit: bool = True
