@@ -16,15 +16,16 @@ CHANGED_MAX_SCALE_PCT = 1.0
 #: (an unchanged one reads within ±0.5 µm across sessions at ``rig`` realism).
 CHANGED_MAX_OFFSET_UM = 5.0
 #: How far (deg per % of anisotropy: the spread of the per-axis size changes) the rigid fit
-#: of ALL a sample's material (the truth) turns away from what the view reads, where its
+#: of ALL a sample's material (the truth) may turn away from what the view reads, where its
 #: size changed unevenly (issue 24, point 3). An uneven change turns the best rigid fit of a
 #: body whose material is not symmetric about the change's axes, by an amount set by the
-#: whole body, underside included, which no view from above shows: measured on the
-#: simulator's samples (``changes.apply_changes``' T_fit), the fly, the ant and the slabs
-#: whole turn 0.021-0.023°/% (the fly 3 % shorter: 0.063°; the ant 3 % narrower: 0.065°),
-#: and a cut sample up to 0.059°/% (the fly cut 20 %, shrunk 3 % and flattened 5 %: 0.26°
-#: for 4.5 %, where the rigid fit of its visible material alone turns 0.05°). With a margin:
-#: (a whole sample, a cut one).
+#: whole body, underside included, which no view from above shows. Measured on the
+#: simulator's samples (the whole mesh's rigid fit, ``changes.apply_changes``' T_fit): whole,
+#: the fly 3 % shorter turns 0.063°, the ant 3 % narrower 0.065° (0.021-0.023°/%), the
+#: square slab 3 % shorter 0.001°; cut, the fly cut 20 %, shrunk 3 % and flattened 5 %
+#: turns 0.26° for 4.5 % (0.059°/%; the rigid fit of its visible material alone turns
+#: 0.05°, so no view-based fit finds it), the slabs cut and flattened 0.001-0.007°. With a
+#: margin: (a whole sample, a cut one).
 ANISOTROPY_TURN_DEG_PER_PCT: tuple[float, float] = (0.03, 0.07)
 #: Under this share of the reference surface matched, an uneven change is taken as on a cut
 #: sample (``ANISOTROPY_TURN_DEG_PER_PCT``): the fly cut 20 % off +x matches 0.91-0.95 of its
