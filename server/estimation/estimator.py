@@ -397,12 +397,14 @@ class PoseEstimator:
         if site is None or res is None or reference is None or not np.all(np.isfinite(T)):
             return T, None
         T_ref_cur = reference.T_oct_sample @ invert_T(T)
+        pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
+        params = self.site_params
         if not site.weighted:
             return T, site_tre_at(
-                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=params, pitch_mm=pitch_mm
             )
         fit = refine_at_site(
-            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=params, pitch_mm=pitch_mm
         )
         return invert_T(fit.T_ref_cur) @ reference.T_oct_sample, fit.tre_std_um
 

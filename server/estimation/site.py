@@ -80,7 +80,13 @@ class SiteParams:
     """How the registration is weighted to a site."""
 
     sigma_radii: float = 1.0
-    """The kernel's σ in site radii (1: the disc's rim weighs 0.61)."""
+    """The kernel's σ in site radii (1: the disc's rim weighs 0.61) …"""
+    min_sigma_pitches: float = 10.0
+    """… and at least this many of the scan's lateral pitches: a small site on a coarse grid
+    holds too few A-scans to pin itself down. Measured on the deformed fly's 0.25 mm site at
+    the half preset (40 µm, σ = 6 pitches), sample put back 10-30 µm off along y: its
+    estimate slid 7-17 µm along the site's ridge, 1-7 µm at σ = 0.4 mm (10 pitches); at the
+    full preset's 20 µm (12.5 pitches) and for the 0.5 mm sites nothing changes."""
     floor_share: float = 0.1
     """What all the matches weigh at the floor, as a share of the kernel's total weight."""
     max_distance_mm: float = 0.08
@@ -101,11 +107,16 @@ class SiteParams:
     max_near_points: int = 4000
     max_far_points: int = 2500
 
-    def kernel(self, site: SiteRegion, reference_points_mm: FloatArray) -> FloatArray:
+    def sigma_mm(self, site: SiteRegion, pitch_mm: float) -> float:
+        """The kernel's σ (mm) for ``site`` on a scan of lateral pitch ``pitch_mm``."""
+        return max(self.sigma_radii * site.radius_mm, self.min_sigma_pitches * pitch_mm)
+
+    def kernel(
+        self, site: SiteRegion, reference_points_mm: FloatArray, pitch_mm: float = 0.0
+    ) -> FloatArray:
         """(n,) the kernel's weight of each reference point (1 at the centre), no floor."""
         rho = site.lateral_mm(reference_points_mm)
-        sigma = self.sigma_radii * site.radius_mm
-        return np.asarray(np.exp(-0.5 * (rho / sigma) ** 2))
+        return np.asarray(np.exp(-0.5 * (rho / self.sigma_mm(site, pitch_mm)) ** 2))
 
     def with_floor(self, kernel: FloatArray, multiplicity: FloatArray) -> FloatArray:
         """(n,) the matches' weights: ``kernel`` plus the floor (``floor_share``)."""
@@ -128,11 +139,15 @@ class SiteFit:
 
 
 def _sources(
-    site: SiteRegion, points_mm: FloatArray, T_ref_cur: FloatArray, params: SiteParams
+    site: SiteRegion,
+    points_mm: FloatArray,
+    T_ref_cur: FloatArray,
+    params: SiteParams,
+    pitch_mm: float,
 ) -> tuple[FloatArray, FloatArray]:
     """(points, multiplicity): every current point near the site, the rest thinned."""
     X = apply_T(T_ref_cur, points_mm)
-    rho = site.lateral_mm(X) / (params.sigma_radii * site.radius_mm)
+    rho = site.lateral_mm(X) / params.sigma_mm(site, pitch_mm)
     tiers = (
         (rho <= params.site_radii, params.max_site_points),
         ((rho > params.site_radii) & (rho <= params.near_radii), params.max_near_points),
@@ -155,15 +170,17 @@ def refine_at_site(
     T_ref_cur: npt.ArrayLike,
     site: SiteRegion,
     params: SiteParams = SiteParams(),
+    pitch_mm: float = 0.0,
 ) -> SiteFit:
     """The registration ``T_ref_cur`` (current → reference) refined with the correspondences
     weighted to ``site`` (see the module's docstring), onto the reference's finest ICP target
-    (its points and normals, steep faces left out)."""
+    (its points and normals, steep faces left out); ``pitch_mm``: the current scan's lateral
+    pitch (``SiteParams.min_sigma_pitches``)."""
     T = np.asarray(T_ref_cur, dtype=np.float64).copy()
-    P, mult = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params)
+    P, mult = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params, pitch_mm)
     Q = np.asarray(reference.cloud.points)
     N = np.asarray(reference.cloud.normals)
-    kq = params.kernel(site, Q)
+    kq = params.kernel(site, Q, pitch_mm)
     tree = reference.fine_tree
     done = 0
     last: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
@@ -208,11 +225,12 @@ def site_tre_at(
     T_ref_cur: npt.ArrayLike,
     site: SiteRegion,
     params: SiteParams = SiteParams(),
+    pitch_mm: float = 0.0,
 ) -> float | None:
     """The predicted rms error (µm) at the site of an unweighted registration ``T_ref_cur``
     (``site_tre_std_um`` of its matches, equally weighted)."""
     T = np.asarray(T_ref_cur, dtype=np.float64)
-    P, _ = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params)
+    P, _ = _sources(site, np.asarray(points_mm, dtype=np.float64), T, params, pitch_mm)
     X = apply_T(T, P)
     d, j = reference.fine_tree.query(X, k=1, distance_upper_bound=params.max_distance_mm)
     ok = np.isfinite(d)
