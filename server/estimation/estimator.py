@@ -25,6 +25,7 @@ from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
+from server.estimation.pca_support import shared_support_pose
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
@@ -307,6 +308,14 @@ class PoseEstimator:
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
+        if self.method == "pca" and self.reference is not None and self._grid is not None:
+            T = shared_support_pose(  # the frames of the material both clouds hold
+                self.reference.core_points_mm,
+                self.reference.T_oct_sample,
+                P,
+                T,
+                pitch_mm=max(self._grid) / 1000.0,
+            )
         if res is not None and artefacts is not None and self._grid is not None:
             assert self.reference is not None
             fix = corrected(

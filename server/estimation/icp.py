@@ -186,6 +186,8 @@ class ReferenceModel:
         """What the finest scale registers onto: the fast path's grid-indexed copy of
         ``cloud`` (``icp_fine``), else (the full path, a reference off a grid) ``cloud``."""
         core = self.points_mm if core_points_mm is None else core_points_mm
+        self.core_points_mm = np.asarray(core, dtype=np.float64)
+        """The core cloud as segmented: what the ``pca`` method's frames are of."""
         self.core_mm = np.asarray(_cloud(core, voxel_mm=self.params.voxel_mm).points)
         """The core cloud, downsampled: what ``matched_reference_fraction`` counts."""
 

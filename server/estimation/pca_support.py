@@ -1,0 +1,139 @@
+"""The ``pca`` method's frames on the support the reference and the current cloud share.
+
+The paper's pose is the PCA frame of the segmented surface cloud. Between the reference's
+session and a put-back's, the same material at the same pose segments differently: the
+session's levels move the detection threshold 10-15 dB against the sample's return, so the
+rim of steep sides grows or shrinks by an A-scan, thin parts (legs) come and go, a degraded
+sample lost material, a put-back far from the reference is cut by the field elsewhere. Each
+moves the centroid and turns the axes: measured on the paper's trials at ``rig`` (half
+preset), the sample exactly at its reference pose, 0.2-2° and up to 50 µm (8° for the
+degraded fly), while the frames of the part both clouds cover agree to 0.01-0.09° and 1 µm.
+
+So both frames are taken of the shared part, found by laying the current cloud on the
+reference by the current estimate (the reference's frame times the current frame's inverse;
+the lateral footprints on the scan's grid in the reference's frame):
+
+1. **Trim** (``trim_pitches``): each cloud's points farther than a few pitches from the other
+   cloud's footprint are left out (parts only one of them has); three rounds.
+2. **Shared** (``shared_erosion``): each cloud's points within both footprints, each eroded by
+   an A-scan (the rim, which one session may see and the other not); two rounds.
+
+The pose is the current subset's frame carried onto the reference's own (F_cur_sub ·
+F_ref_sub⁻¹ · ``T_ref``), still the paper's PCA frames, of the same material. Within a
+shared support a cloud's lateral position and turn about the view are the support's own, so
+the second stage keeps those of the first (the outline, trimmed); it sets the tilts and the
+depth, which the rim had moved most.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from server.geometry.pca import pca_frame
+from server.geometry.transforms import FloatArray, apply_T, invert_T
+
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclasses.dataclass(frozen=True)
+class SupportParams:
+    """How the shared support is found."""
+
+    trim_pitches: int = 2
+    """Stage 1: points farther than this many A-scans from the other footprint are left out."""
+    trim_rounds: int = 3
+    shared_erosion: int = 1
+    """Stage 2: the footprints are eroded by this many A-scans before they are intersected."""
+    shared_rounds: int = 2
+    min_share: float = 0.5
+    """Either subset under this share of its cloud: the clouds do not overlap as laid (the
+    estimate is far off): the full cloud's frame is kept."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Grid:
+    lo_mm: FloatArray
+    pitch_mm: float
+    shape: tuple[int, int]
+
+    def cells(self, points_mm: FloatArray) -> tuple[npt.NDArray[np.intp], BoolArray]:
+        ij = np.floor((points_mm[:, :2] - self.lo_mm) / self.pitch_mm).astype(np.intp)
+        ok = (ij >= 0).all(axis=1) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] < self.shape[1])
+        return ij, ok
+
+    def footprint(self, points_mm: FloatArray) -> BoolArray:
+        ij, ok = self.cells(points_mm)
+        mask = np.zeros(self.shape, dtype=bool)
+        mask[ij[ok, 0], ij[ok, 1]] = True
+        return mask
+
+    def within(self, points_mm: FloatArray, mask: BoolArray) -> BoolArray:
+        ij, ok = self.cells(points_mm)
+        out = np.zeros(len(points_mm), dtype=bool)
+        out[ok] = mask[ij[ok, 0], ij[ok, 1]]
+        return out
+
+
+def shared_support_pose(
+    reference_points_mm: npt.ArrayLike,
+    T_ref: npt.ArrayLike,
+    points_mm: npt.ArrayLike,
+    T_start: npt.ArrayLike,
+    *,
+    pitch_mm: float,
+    params: SupportParams = SupportParams(),
+) -> FloatArray:
+    """The pose of ``points_mm`` from the PCA frames of the part it shares with the reference
+    cloud (module docstring): ``T_ref`` the reference's pose (its full cloud's PCA frame),
+    ``T_start`` the current cloud's (its full frame, signed), ``pitch_mm`` the scan's lateral
+    pitch. ``T_start`` where the clouds, laid by it, share too little."""
+    R = np.asarray(reference_points_mm, dtype=np.float64)
+    P = np.asarray(points_mm, dtype=np.float64)
+    T_r = np.asarray(T_ref, dtype=np.float64)
+    T = np.asarray(T_start, dtype=np.float64)
+    if pitch_mm <= 0.0 or not np.all(np.isfinite(T)) or len(R) < 8 or len(P) < 8:
+        return T
+    margin = 1.0  # mm: room for the current cloud laid off the reference's extent
+    # A grid whose cells have the reference's A-scans at their centres (not on their edges,
+    # where rounding would scatter a row of them over two cells).
+    lo = R[:, :2].min(axis=0) - margin - 0.5 * pitch_mm
+    shape = np.ceil((R[:, :2].max(axis=0) + margin - lo) / pitch_mm).astype(int) + 1
+    grid = _Grid(lo, pitch_mm, (int(shape[0]), int(shape[1])))
+    ref_mask = grid.footprint(R)
+    ref_near = ndimage.binary_dilation(ref_mask, iterations=params.trim_pitches)
+    ref_core = _eroded(ndimage.binary_closing(ref_mask), params.shared_erosion)
+    rounds = [("trim", params.trim_rounds), ("shared", params.shared_rounds)]
+    for stage, n in rounds:
+        for _ in range(n):
+            laid = apply_T(T_r @ invert_T(T), P)
+            cur_mask = grid.footprint(laid)
+            if stage == "trim":
+                in_ref = grid.within(
+                    R, ndimage.binary_dilation(cur_mask, iterations=params.trim_pitches)
+                )
+                in_cur = grid.within(laid, ref_near)
+            else:
+                both = ref_core & _eroded(ndimage.binary_closing(cur_mask), params.shared_erosion)
+                in_ref, in_cur = grid.within(R, both), grid.within(laid, both)
+            if min(in_ref.mean(), in_cur.mean()) < params.min_share:
+                return np.asarray(T_start, dtype=np.float64)
+            T = _carried(R[in_ref], P[in_cur], T_r, T)
+    return T
+
+
+def _eroded(mask: BoolArray, n: int) -> BoolArray:
+    return mask if n <= 0 else np.asarray(ndimage.binary_erosion(mask, iterations=n))
+
+
+def _carried(R_sub: FloatArray, P_sub: FloatArray, T_ref: FloatArray, T: FloatArray) -> FloatArray:
+    """The current subset's frame carried onto the reference's: F_cur · F_ref⁻¹ · T_ref,
+    each subset's axes signed as the reference's (and as the estimate ``T`` expects them)."""
+    F_ref = pca_frame(R_sub, R_reference=T_ref[:3, :3], min_skewness=math.inf).T_oct_sample
+    expected = (T @ invert_T(T_ref) @ F_ref)[:3, :3]
+    F_cur = pca_frame(P_sub, R_reference=expected, min_skewness=math.inf).T_oct_sample
+    return np.asarray(F_cur @ invert_T(F_ref) @ T_ref)

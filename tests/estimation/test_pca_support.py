@@ -1,0 +1,65 @@
+"""The ``pca`` method's frames on the support both clouds share (``pca_support``): a session
+that sees more of a sample's steep rim on one side, or a part the other did not see, moves
+the full cloud's PCA frame; the frames of the shared part do not."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from server.estimation.pca_support import shared_support_pose
+from server.geometry.pca import pca_frame
+from server.geometry.transforms import FloatArray, invert_T, make_T, pose_error
+
+PITCH_MM = 0.04
+
+
+def _cap(T_move: FloatArray, *, rim_mm: float, extra_side: bool, leg: bool) -> FloatArray:
+    """An elliptic cap (3 x 1.6 mm, 0.5 mm high, tilted by 4° about x) moved by ``T_move``
+    (a turn about z and a shift), seen on the scanner's 40 µm grid down to ``rim_mm`` above
+    its base, or down to 0 on its +x side (``extra_side``: a session that sees the steep rim
+    there); ``leg``: a thin flat part off its −y side that only this session sees."""
+    g = np.arange(0.0, 8.0, PITCH_MM) + 0.5 * PITCH_MM
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    inv = invert_T(T_move)
+    u = inv[0, 0] * X + inv[0, 1] * Y + inv[0, 3] - 4.0  # the cap's own frame
+    v = inv[1, 0] * X + inv[1, 1] * Y + inv[1, 3] - 4.0
+    s = 1.0 - (u / 1.5) ** 2 - (v / 0.8) ** 2
+    h = 0.5 * np.sqrt(np.clip(s, 0.0, None))
+    z = 1.0 + h + math.tan(math.radians(4.0)) * v
+    seen = (s > 0) & ((h > rim_mm) | (extra_side & (u > 0.5)))
+    if leg:  # a leg 0.12 mm wide, 0.8 mm long, at the base's height
+        seen_leg = (np.abs(u + 0.3) < 0.06) & (v < -0.8) & (v > -1.6)
+        z = np.where(seen_leg, 1.0 + math.tan(math.radians(4.0)) * v + 0.02, z)
+        seen |= seen_leg
+    return np.c_[X[seen], Y[seen], z[seen]]
+
+
+@pytest.mark.parametrize("moved", [False, True])
+def test_the_shared_parts_frame_is_the_references(moved: bool) -> None:
+    ref = _cap(np.eye(4), rim_mm=0.08, extra_side=False, leg=False)
+    T_ref = pca_frame(ref).T_oct_sample
+    c, s = math.cos(math.radians(6.0)), math.sin(math.radians(6.0))
+    T_move = make_T(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), [0.3, -0.2, 0.0])
+    T_move = T_move if moved else np.eye(4)
+    cur = _cap(T_move, rim_mm=0.08, extra_side=True, leg=True)
+    # The truth: the sample moved by T_move, so its frame is T_move · T_ref.
+    truth = T_move @ T_ref
+    full = pca_frame(cur, R_reference=truth[:3, :3], min_skewness=math.inf).T_oct_sample
+    e_full = pose_error(full, truth)
+    shared = shared_support_pose(ref, T_ref, cur, full, pitch_mm=PITCH_MM)
+    e = pose_error(shared, truth)
+    # The full frame is off by the rim and the leg: tens of µm and more than a degree.
+    assert np.linalg.norm(e_full[:3]) > 0.03 and np.linalg.norm(e_full[3:]) > 1.0
+    assert np.linalg.norm(e[3:]) < 0.25 * np.linalg.norm(e_full[3:])
+    assert np.linalg.norm(e[:3]) < 0.5 * np.linalg.norm(e_full[:3])
+
+
+def test_clouds_that_do_not_overlap_keep_the_full_frame() -> None:
+    ref = _cap(np.eye(4), rim_mm=0.08, extra_side=False, leg=False)
+    T_ref = pca_frame(ref).T_oct_sample
+    cur = ref + np.array([0.0, 0.0, 0.1])
+    far = make_T(np.eye(3), [3.0, 0.0, 0.0]) @ T_ref  # laid 3 mm off: nothing shared
+    assert np.array_equal(shared_support_pose(ref, T_ref, cur, far, pitch_mm=PITCH_MM), far)
