@@ -15,8 +15,11 @@ the lateral footprints on the scan's grid in the reference's frame):
 
 1. **Trim** (``trim_pitches``): each cloud's points farther than a few pitches from the other
    cloud's footprint are left out (parts only one of them has); three rounds.
-2. **Shared** (``shared_erosion``): each cloud's points within both footprints, each eroded by
-   an A-scan (the rim, which one session may see and the other not); two rounds.
+2. **Shared** (``taper_pitches``): every point weighted by how far inside both footprints it
+   lies, from 0 at either edge (the rim, which one session may see and the other not) to 1 a
+   few A-scans in; two rounds. Smoothly: hard edges flip whole rows in and out as the
+   estimate moves by a fraction of a pitch, and the frame jittered with them in the loop
+   (the demo's paper trials: 2 of 10 converged falsely, 4 failed noisier than 1°).
 
 The pose is the current subset's frame carried onto the reference's own (F_cur_sub ·
 F_ref_sub⁻¹ · ``T_ref``), still the paper's PCA frames, of the same material. Within a
@@ -35,7 +38,7 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from server.geometry.pca import pca_frame
-from server.geometry.transforms import FloatArray, apply_T, invert_T
+from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
 BoolArray = npt.NDArray[np.bool_]
 
@@ -47,8 +50,10 @@ class SupportParams:
     trim_pitches: int = 2
     """Stage 1: points farther than this many A-scans from the other footprint are left out."""
     trim_rounds: int = 3
-    shared_erosion: int = 1
-    """Stage 2: the footprints are eroded by this many A-scans before they are intersected."""
+    taper_pitches: float = 3.0
+    """Stage 2: a point's weight rises from 0 at the edge of either footprint to 1 this many
+    A-scans inside both (smoothly: a hard edge flips whole rows in and out as the estimate
+    moves by a fraction of a pitch, and the frame jitters with them)."""
     shared_rounds: int = 2
     min_share: float = 0.5
     """Either subset under this share of its cloud: the clouds do not overlap as laid (the
@@ -71,6 +76,15 @@ class _Grid:
         mask = np.zeros(self.shape, dtype=bool)
         mask[ij[ok, 0], ij[ok, 1]] = True
         return mask
+
+    def weights(
+        self, points_mm: FloatArray, depth: FloatArray, params: SupportParams
+    ) -> FloatArray:
+        """Each point's weight: its depth inside the footprints (A-scans, interpolated at
+        where it lies), half an A-scan in at the edge, tapered to 1."""
+        u = (points_mm[:, :2] - self.lo_mm) / self.pitch_mm - 0.5  # cell centres at integers
+        d = ndimage.map_coordinates(depth, [u[:, 0], u[:, 1]], order=1, mode="constant")
+        return np.asarray(np.clip((d - 0.5) / params.taper_pitches, 0.0, 1.0))
 
     def within(self, points_mm: FloatArray, mask: BoolArray) -> BoolArray:
         ij, ok = self.cells(points_mm)
@@ -106,34 +120,52 @@ def shared_support_pose(
     grid = _Grid(lo, pitch_mm, (int(shape[0]), int(shape[1])))
     ref_mask = grid.footprint(R)
     ref_near = ndimage.binary_dilation(ref_mask, iterations=params.trim_pitches)
-    ref_core = _eroded(ndimage.binary_closing(ref_mask), params.shared_erosion)
-    rounds = [("trim", params.trim_rounds), ("shared", params.shared_rounds)]
-    for stage, n in rounds:
-        for _ in range(n):
-            laid = apply_T(T_r @ invert_T(T), P)
-            cur_mask = grid.footprint(laid)
-            if stage == "trim":
-                in_ref = grid.within(
-                    R, ndimage.binary_dilation(cur_mask, iterations=params.trim_pitches)
-                )
-                in_cur = grid.within(laid, ref_near)
-            else:
-                both = ref_core & _eroded(ndimage.binary_closing(cur_mask), params.shared_erosion)
-                in_ref, in_cur = grid.within(R, both), grid.within(laid, both)
-            if min(in_ref.mean(), in_cur.mean()) < params.min_share:
-                return np.asarray(T_start, dtype=np.float64)
-            T = _carried(R[in_ref], P[in_cur], T_r, T)
+    for _ in range(params.trim_rounds):  # 1: the parts only one cloud has left out
+        laid = apply_T(T_r @ invert_T(T), P)
+        cur_near = ndimage.binary_dilation(grid.footprint(laid), iterations=params.trim_pitches)
+        in_ref, in_cur = grid.within(R, cur_near), grid.within(laid, ref_near)
+        if min(in_ref.mean(), in_cur.mean()) < params.min_share:
+            return np.asarray(T_start, dtype=np.float64)
+        T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
+    ref_depth = ndimage.distance_transform_edt(ndimage.binary_closing(ref_mask))
+    for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
+        laid = apply_T(T_r @ invert_T(T), P)
+        depth = np.minimum(
+            ref_depth, ndimage.distance_transform_edt(ndimage.binary_closing(grid.footprint(laid)))
+        )
+        w_ref, w_cur = grid.weights(R, depth, params), grid.weights(laid, depth, params)
+        if min(np.mean(w_ref > 0), np.mean(w_cur > 0)) < params.min_share:
+            return np.asarray(T_start, dtype=np.float64)
+        T = _carried(R, P, T_r, T, w_ref, w_cur)
     return T
 
 
-def _eroded(mask: BoolArray, n: int) -> BoolArray:
-    return mask if n <= 0 else np.asarray(ndimage.binary_erosion(mask, iterations=n))
-
-
-def _carried(R_sub: FloatArray, P_sub: FloatArray, T_ref: FloatArray, T: FloatArray) -> FloatArray:
-    """The current subset's frame carried onto the reference's: F_cur · F_ref⁻¹ · T_ref,
-    each subset's axes signed as the reference's (and as the estimate ``T`` expects them)."""
-    F_ref = pca_frame(R_sub, R_reference=T_ref[:3, :3], min_skewness=math.inf).T_oct_sample
-    expected = (T @ invert_T(T_ref) @ F_ref)[:3, :3]
-    F_cur = pca_frame(P_sub, R_reference=expected, min_skewness=math.inf).T_oct_sample
+def _carried(
+    R: FloatArray,
+    P: FloatArray,
+    T_ref: FloatArray,
+    T: FloatArray,
+    w_ref: FloatArray | None,
+    w_cur: FloatArray | None,
+) -> FloatArray:
+    """The current (weighted) cloud's frame carried onto the reference's: F_cur · F_ref⁻¹ ·
+    T_ref, each frame's axes signed as the reference's (and as the estimate ``T`` expects)."""
+    F_ref = _frame(R, w_ref, T_ref[:3, :3])
+    F_cur = _frame(P, w_cur, (T @ invert_T(T_ref) @ F_ref)[:3, :3])
     return np.asarray(F_cur @ invert_T(F_ref) @ T_ref)
+
+
+def _frame(P: FloatArray, w: FloatArray | None, R_sign: FloatArray) -> FloatArray:
+    """The PCA frame (eqs. 1-8) of ``P``, its moments weighted by ``w``, signed closest to
+    ``R_sign``."""
+    if w is None:
+        return pca_frame(P, R_reference=R_sign, min_skewness=math.inf).T_oct_sample
+    c = (w[:, None] * P).sum(axis=0) / w.sum()
+    Q = P - c
+    _, V = np.linalg.eigh((Q * w[:, None]).T @ Q / w.sum())
+    V = V[:, ::-1].copy()
+    for k in range(2):
+        if V[:, k] @ R_sign[:, k] < 0:
+            V[:, k] *= -1.0
+    V[:, 2] = np.cross(V[:, 0], V[:, 1])
+    return make_T(V, c)
