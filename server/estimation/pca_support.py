@@ -26,6 +26,13 @@ F_ref_sub⁻¹ · ``T_ref``), still the paper's PCA frames, of the same material
 shared support a cloud's lateral position and turn about the view are the support's own, so
 the second stage keeps those of the first (the outline, trimmed); it sets the tilts and the
 depth, which the rim had moved most.
+
+Measured, ``demo --trials paper --method pca --strategy paper`` (half, ``rig``; two runs):
+7 and 8 of 10 ended converged or settled within the paper's 52 µm / 0.41° (its per-component
+figure), 0 converged beyond 3x its tolerance, the mean true error 12-14 µm / 0.28° (the full
+clouds' frames: 4/10, 30 µm / 0.64°). What is left: the degraded fly's lost rim turns the
+trimmed outline by ~1° about the view, which no frame of a shared support can see; the ant,
+20 A-scans wide, scatters by ±1-2° from pose to pose as its rim rows come and go.
 """
 
 from __future__ import annotations
