@@ -7,7 +7,8 @@ pathologist cares about one site. ``refine_at_site`` refines the pipeline's regi
 a smooth kernel of the reference point's lateral distance ρ to the site's centre, in the
 reference (``oct`` frame then):
 
-    w(ρ) = exp(−ρ² / (2 σ²)) + w_floor,   σ = ``sigma_radii`` · radius,
+    w(ρ) = exp(−ρ² / (2 σ²)) + w_floor,   σ = max(``sigma_radii`` · radius,
+                                              ``min_sigma_pitches`` · the scan's pitch),
 
 with the floor ``w_floor`` such that all the matches together weigh ``floor_share`` of what the
 kernel gives them (a share, not a per-point weight: a small site among 50 times as many points
