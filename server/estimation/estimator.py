@@ -25,6 +25,7 @@ from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
+from server.estimation.pca_support import shared_support_pose
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
@@ -307,6 +308,14 @@ class PoseEstimator:
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
+        if self.method == "pca" and self.reference is not None and self._grid is not None:
+            T = shared_support_pose(  # the frames of the material both clouds hold
+                self.reference.core_points_mm,
+                self.reference.T_oct_sample,
+                P,
+                T,
+                pitch_mm=max(self._grid) / 1000.0,
+            )
         if res is not None and artefacts is not None and self._grid is not None:
             assert self.reference is not None
             fix = corrected(
@@ -397,12 +406,14 @@ class PoseEstimator:
         if site is None or res is None or reference is None or not np.all(np.isfinite(T)):
             return T, None
         T_ref_cur = reference.T_oct_sample @ invert_T(T)
+        pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
+        params = self.site_params
         if not site.weighted:
             return T, site_tre_at(
-                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+                reference, cloud, T_ref_cur=T_ref_cur, site=site, params=params, pitch_mm=pitch_mm
             )
         fit = refine_at_site(
-            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=self.site_params
+            reference, cloud, T_ref_cur=T_ref_cur, site=site, params=params, pitch_mm=pitch_mm
         )
         return invert_T(fit.T_ref_cur) @ reference.T_oct_sample, fit.tre_std_um
 

@@ -1,0 +1,35 @@
+"""The paper's method (``pca``) at ``rig`` realism, the sample put back exactly at its
+reference pose in a later session (issue 23's paper Show): the session's levels let it see
+more or less of the sample's rim than the reference did, and the degraded fly lost material,
+which moved the full cloud's PCA frame 0.69° (branch, trial 1) and 8.4° / 105 µm (degraded
+fly, trial 10) off the reference's; the frames of the part both clouds share
+(``pca_support``) read 0.39° and 1.0° / 15 µm (half preset)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.bench.demo import trial_rig
+from server.bench.trials import load_trials
+from server.geometry.transforms import pose_error
+from server.servo.loop import platform_plane_hint
+
+
+@pytest.mark.parametrize(("test", "max_deg", "max_um"), [(1, 0.5, 45.0), (10, 3.0, 50.0)])
+def test_pca_at_the_reference_pose_reads_the_reference(
+    test: int, max_deg: float, max_um: float
+) -> None:
+    trial = next(t for t in load_trials() if t.test == test)
+    setup = trial_rig(trial, preset="half", realism="rig", method="pca")
+    rig, reference = setup.rig, setup.reference
+    rig.place_sample_at_pose(trial.reference())  # back where the reference was taken
+    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+    e = reference.estimator.estimate(
+        rig.scanner.acquire(),
+        platform_plane_hint=hint,
+        previous_T_oct_sample=reference.T_oct_sample,
+    )
+    err = pose_error(e.T_oct_sample, reference.T_oct_sample)
+    assert np.linalg.norm(err[3:]) < max_deg, err
+    assert 1000.0 * np.linalg.norm(err[:3]) < max_um, err
