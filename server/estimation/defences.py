@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from server.estimation import background, implementation, interfaces, motion
+from server.estimation import background, glass_floor, implementation, interfaces, motion
 from server.estimation.artefacts import ArtefactReport, Interface
 from server.estimation.fast import segmentation as segmentation_fast
 from server.estimation.platform_plane import Plane
@@ -248,7 +248,12 @@ def _interfaces(
 ) -> tuple[SurfaceMap, tuple[Interface, ...], Plane | None]:
     """Step 3: a cover looked beneath and corrected, or a floor found (module docstring)."""
     if hint is not None and _high_share(surface, hint) < 0.5:
-        return surface, (), None  # nothing spans the field above the platform: the clean path
+        # Nothing spans the field above the platform: the clean path, or a glass floor that
+        # does not face the beam (its top's weak return in part of the field).
+        floor = glass_floor.find_floor(surface, hint)
+        if floor is None:
+            return surface, (), None
+        return surface, (floor.interface(surface),), floor.top
     fit = interfaces.find_plane(surface)
     if fit is None:
         return surface, (), None

@@ -26,6 +26,7 @@ from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
 from server.estimation.pipeline import PlaneHint, segment_volume
+from server.estimation.platform_shift import platform_shift_um
 from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
     CHANGED_MAX_SCALE_PCT,
@@ -95,20 +96,31 @@ def make_reference(
     platform_plane_hint: PlaneHint | None = None,
     T_oct_sample: npt.ArrayLike | None = None,
     icp_params: IcpParams | None = None,
+    platform_offset_um: float | None = None,
 ) -> ReferenceModel:
     """The reference model from the reference biopsy: its volume (segmented with ``params``)
     or its already segmented (n, 3) cloud. ``T_oct_sample``: the stored reference pose, if
-    any (default: the cloud's PCA frame); the loop's s* must be this same frame."""
+    any (default: the cloud's PCA frame); the loop's s* must be this same frame.
+    ``platform_offset_um``: a stored cloud's platform offset (``platform_shift``; a volume's
+    is measured here)."""
     core = None
     if isinstance(volume_or_points, Volume):
-        seg, _, _ = segment_volume(volume_or_points, params, platform_plane_hint)
+        seg, _, _, platform_offset_um = segment_volume(
+            volume_or_points, params, platform_plane_hint
+        )
         points = seg.points_mm if seg.detail_points_mm is None else seg.detail_points_mm
         core = seg.points_mm
         if T_oct_sample is None and len(seg.points_mm) >= 4:  # s*: PCA of the opened cloud
             T_oct_sample = pca_frame(seg.points_mm).T_oct_sample
     else:
         points = np.asarray(volume_or_points, dtype=np.float64)
-    return ReferenceModel(points, T_oct_sample=T_oct_sample, params=icp_params, core_points_mm=core)
+    return ReferenceModel(
+        points,
+        T_oct_sample=T_oct_sample,
+        params=icp_params,
+        core_points_mm=core,
+        platform_offset_um=platform_offset_um,
+    )
 
 
 class _ChangeFigures(TypedDict, total=False):
@@ -263,10 +275,10 @@ class PoseEstimator:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         self._grid = (volume.voxel_size_um[0], volume.voxel_size_um[1])
-        seg, self._threshold, report = segment_volume(
+        seg, self._threshold, report, offset = segment_volume(
             volume, self.params, platform_plane_hint, timings, self._threshold
         )
-        return self.estimate_points(
+        out = self.estimate_points(
             seg.points_mm,
             icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
@@ -275,6 +287,15 @@ class PoseEstimator:
             t_start=t0,
             artefacts=report,
         )
+        # The platform against the robot's prediction, and against the reference's: an
+        # optical layer that no face shows (``platform_shift``).
+        ref = None if self.reference is None else self.reference.platform_offset_um
+        quality = dataclasses.replace(
+            out.quality,
+            platform_offset_um=offset,
+            platform_shift_um=platform_shift_um(offset, ref),
+        )
+        return dataclasses.replace(out, quality=quality)
 
     def estimate_points(
         self,

@@ -131,12 +131,16 @@ class ReferenceModel:
         T_oct_sample: npt.ArrayLike | None = None,
         params: IcpParams | None = None,
         core_points_mm: npt.ArrayLike | None = None,
+        platform_offset_um: float | None = None,
     ) -> None:
         """``points_mm``: the segmented reference cloud (oct frame); ``T_oct_sample``: its
         object frame (the stored reference pose; default: its PCA frame);
         ``core_points_mm``: its part without the thin detail (the opened cloud; default: all
-        of it), whose share found again tells a changed sample (legs flicker in and out)."""
+        of it), whose share found again tells a changed sample (legs flicker in and out);
+        ``platform_offset_um``: the reference scan's platform against the robot's prediction
+        (``platform_shift``; None: not known)."""
         self.params = params or IcpParams()
+        self.platform_offset_um = platform_offset_um
         if self.params.source_normals == "grid":
             icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
         if self.params.fast:

@@ -10,10 +10,12 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.interfaces import Volume
+from server.estimation import glass_floor
 from server.estimation.artefacts import ArtefactReport
 from server.estimation.background import db_per_count
 from server.estimation.defences import defend
 from server.estimation.platform_plane import Plane
+from server.estimation.platform_shift import platform_offset_um
 from server.estimation.segmentation import (
     Segmentation,
     SegmentationParams,
@@ -36,9 +38,10 @@ def segment_volume(
     hint: PlaneHint | None,
     timings: dict[str, float] | None = None,
     previous_threshold: int | None = None,
-) -> tuple[Segmentation, int | None, ArtefactReport | None]:
+) -> tuple[Segmentation, int | None, ArtefactReport | None, float | None]:
     """Surface extraction, the artefacts dealt with (``defences``), then segmentation
-    (durations into ``timings``); the surface threshold used and what was found."""
+    (durations into ``timings``); the surface threshold used, what was found, and how much
+    deeper the platform lay than ``hint`` puts it (µm, ``platform_shift``)."""
     t0 = time.perf_counter()
     settings = surface_settings(
         volume.data, volume.voxel_size_um, params=params, previous_threshold=previous_threshold
@@ -59,6 +62,7 @@ def segment_volume(
         )
         surface, report = defended.surface, defended.report
         if defended.floor is not None:  # a glass floor: the platform the sample rests on
+            surface = glass_floor.above(surface, defended.floor)
             hint = (defended.floor.point_mm, defended.floor.normal)
     t1 = time.perf_counter()
     seg = segment(surface, params=params, platform_plane_hint=hint)
@@ -67,11 +71,12 @@ def segment_volume(
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,
         # are the segmentation's business: its opening drops them).
         seg = dataclasses.replace(seg, touches_fov_border=True)
+    offset_um = platform_offset_um(surface, seg.platform, hint, seg.points_mm, report)
     if moved:
         seg = _moved(seg, origin)
     if timings is not None:
         timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
-    return seg, surface.threshold, report
+    return seg, surface.threshold, report, offset_um
 
 
 def _moved(seg: Segmentation, origin_mm: FloatArray) -> Segmentation:

@@ -151,6 +151,13 @@ def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
         raise Unprocessable(str(exc), kind="unstable-gains") from None
 
 
+def _platform_offset_um(biopsy: Biopsy) -> float | None:
+    """The reference scan's platform against the robot's prediction, stored with its quality
+    figures (None: an older reference, or none found): what tells an unseen cover."""
+    value = (biopsy.quality or {}).get("platform_offset_um")
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
+
+
 def _start(
     ctx: Context,
     session: Session,
@@ -174,6 +181,7 @@ def _start(
             params=sample_segmentation(biopsy.sample, reference=biopsy),
             T_oct_sample=biopsy.T_oct_sample,
             site=site,
+            platform_offset_um=_platform_offset_um(biopsy),
         )
         job = repo.create_job(
             session,

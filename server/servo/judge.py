@@ -11,6 +11,7 @@ import numpy as np
 
 from server.devices.presets import ScanPreset
 from server.estimation.estimator import PoseEstimate
+from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, ServoParams
@@ -18,7 +19,15 @@ from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
 from server.servo.strategy import ascans
 
-__all__ = ["BRING_IN", "RETAKE", "cover_problem", "failed_scan", "judge", "points_needed"]
+__all__ = [
+    "BRING_IN",
+    "RETAKE",
+    "cover_problem",
+    "failed_scan",
+    "judge",
+    "points_needed",
+    "unseen_layer",
+]
 
 #: The verdict of an estimate taken to bring the sample into view: not judged by the gate.
 BRING_IN = GateVerdict(
@@ -93,16 +102,16 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
     under a coverslip tilted 1.8°: seen on its first scans, not once the hexapod had turned
     it further, 'converged' 78 µm off). Remembers the cover where it is seen."""
     report = estimate.artefacts
-    over = [
-        i
-        for i in (report.interfaces if report is not None else ())
-        if i.corrected and i.kind in ("coverslip", "liquid")
-    ]
+    found = report.interfaces if report is not None else ()
+    over = [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
+    run.floor = run.floor or next((i for i in found if i.kind == "dish"), None)
     if over:
         run.cover = run.cover or over[0]
         return None
-    if run.cover is None or not on_reference_grid or not estimate.quality.matched:
+    if not on_reference_grid or not estimate.quality.matched:
         return None
+    if run.cover is None:
+        return None if run.floor is not None else unseen_layer(estimate.quality.platform_shift_um)
     c = run.cover
     return (
         f"a {c.kind} over the sample, seen earlier in this run at {c.depth_mm:.2f} mm depth, is "
@@ -111,6 +120,25 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
         "best accuracy, or keep the same cover for the reference and every follow-up, set so "
         "that its faces show in every scan (a face within ~2° of facing the beam blanks the "
         "A-scans beneath it; one tilted further may not show at all)"
+    )
+
+
+def unseen_layer(shift_um: float | None) -> str | None:
+    """Why a scan whose platform lies ``shift_um`` deeper than at the reference (both against
+    the robot's prediction) cannot be used, where no cover shows (None: it can): an unseen
+    optical layer delays the sample by as much (``estimation.platform_shift``)."""
+    if shift_um is None or shift_um <= UNSEEN_LAYER_UM:
+        return None
+    return (
+        f"the platform lies {shift_um:.0f} µm deeper than at the reference, against where the "
+        "robot's pose puts it, and no cover's face shows: an optical layer the reference did "
+        "not have lies over the sample (a coverslip or a lid tilted beyond ~3°, whose faces "
+        "reflect past the scanner; a liquid; a window), and it delays the sample beneath it "
+        "by as much (a 0.15 mm coverslip: 78 µm), so the estimate would be that far off along "
+        "the beam. Remedy: take the cover away, or keep the same cover for the reference and "
+        "every follow-up, tilted by 2-3° so that its faces show (level, it blanks the A-scans "
+        "beneath it); if there is none, check the scanner's reference arm and the hand-eye "
+        "calibration"
     )
 
 

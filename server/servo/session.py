@@ -134,12 +134,15 @@ def build_reference(
     T_oct_sample: npt.ArrayLike | None = None,
     on_estimate: Callable[[PoseEstimate], None] | None = None,
     site: SiteRegion | None = None,
+    platform_offset_um: float | None = None,
 ) -> Reference:
     """The loop's target from a reference: its volume (segmented with ``params``) or its stored
     (n, 3) cloud, and its stored pose (default: the cloud's PCA frame). ``ReferenceUnusable``
     for a volume that segments too few points to servo to (a stored cloud was checked when it
     was acquired, ``reference_problem``). ``site``: a marked site of the reference (its oct
-    frame), to which the estimator's registration is weighted (``estimation.site``)."""
+    frame), to which the estimator's registration is weighted (``estimation.site``).
+    ``platform_offset_um``: a stored cloud's platform against the robot's prediction, stored
+    with it (``PoseQuality.platform_offset_um``; a volume's is measured)."""
     is_volume = isinstance(reference, Volume)
     try:
         model = make_reference(
@@ -147,6 +150,7 @@ def build_reference(
             params=params,
             platform_plane_hint=platform_plane_hint,
             T_oct_sample=T_oct_sample,
+            platform_offset_um=platform_offset_um,
         )
     except ValueError as exc:  # under 4 points: no cloud at all
         if not is_volume:

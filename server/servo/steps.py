@@ -80,6 +80,10 @@ class RunState:
     cover: Interface | None = None
     """A cover over the sample (a coverslip, a liquid) this run has seen and looked beneath:
     a later scan near the goal that does not see it is not used (``judge.cover_problem``)."""
+    floor: Interface | None = None
+    """A glass floor under the sample (a dish's bottom) this run has seen: the platform
+    beneath it reads deeper through its glass, which says nothing of a cover over the sample
+    (``judge.unseen_layer``)."""
     reach_checked: bool = False
     """Whether the whole correction was checked against the robot's limits (once, at the
     first accepted estimate, before any motion)."""

@@ -1,0 +1,159 @@
+"""A glass floor the platform carries (a glass-bottom dish, a slide) that its own reflection
+does not give away (issue 21): tilted by more than ~2° its faces no longer send the beam back,
+and what shows of it is a weak diffuse return from its top face in part of the A-scans and,
+elsewhere, the platform seen through the glass, n·t deeper (0.26 mm beneath a 0.17 mm dish
+bottom, as seen). Neither holds the ``interfaces.MIN_SHARE`` of the field that ``find_plane``
+asks of an interface, and the platform's fit then takes the platform seen through the glass:
+the glass top's returns, 0.26 mm above it, pass for the sample (the artefacts set's branch on
+a dish matched its reference at 40 %) and the platform reads 88 µm deeper than it is (an
+unseen cover's sign, ``platform_shift``).
+
+Found here as two parallel planes near the platform's predicted plane, ``GAP_MM`` apart, the
+upper one (the glass top) reaching the field's borders (a flat-topped sample on the platform
+is an island in it). The top one is the floor the segmentation removes the sample from, as
+for a dish seen (``defences``). Not found: a glass thicker than ``GAP_MM`` allows (a 1 mm slide).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from server.estimation import interfaces
+from server.estimation.artefacts import Interface
+from server.estimation.platform_plane import Plane
+from server.estimation.surface import SurfaceMap
+
+__all__ = ["GAP_MM", "Floor", "above", "dominant_plane", "find_floor"]
+
+#: The glass's faces as seen (n·t): a #1 coverslip's 0.13 mm to a 0.4 mm plate.
+GAP_MM = (0.15, 0.6)
+#: The band about the predicted plane searched (its error, ~0.2-0.3 mm, and the gap).
+SEARCH_MM = 0.9
+#: Each plane holds at least this share of the grid's A-scans (the branch's dish at 16°:
+#: its top face in 8 %, the platform beneath in 48 %, the tape beneath in 20 %),
+MIN_SHARE = 0.04
+#: and the top one spreads over this share of the field along x or y.
+MIN_EXTENT = 0.3
+_SAMPLE = 3000
+_HYPOTHESES = 48
+
+
+@dataclasses.dataclass(frozen=True)
+class Floor:
+    """A glass floor: its top face and what is seen beneath it."""
+
+    top: Plane
+    beneath: Plane
+    top_share: float
+    """The share of the grid's A-scans on the top face."""
+
+    def interface(self, surface: SurfaceMap) -> Interface:
+        """Its report (a dish's: the floor the sample rests on)."""
+        x, y = surface.xy_mm()
+        n = self.top.normal
+        return Interface(
+            kind="dish",
+            depth_mm=float(interfaces.plane_depth_mm(self.top, x.mean(), y.mean())),
+            tilt_deg=math.degrees(math.acos(min(1.0, abs(float(n[2]))))),
+            share=self.top_share,
+        )
+
+
+def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | None:
+    """The glass floor near the predicted platform ``hint`` (None: none; module docstring):
+    the plane most returns near it lie on, and a second one parallel to it ``GAP_MM`` away
+    (not the tape's 60 µm); the upper of the two must reach the field's border (a glass
+    spans it: a flat-topped sample on the platform is an island in it)."""
+    nx, ny = surface.shape
+    zp = interfaces.depth_map(surface, hint)
+    near = surface.valid & (np.abs(surface.depth_mm - zp) <= SEARCH_MM)
+    idx = np.flatnonzero(near)
+    if len(idx) < 2 * MIN_SHARE * nx * ny:
+        return None
+    rng = np.random.default_rng(seed)
+    pick = idx[rng.choice(len(idx), size=min(_SAMPLE, len(idx)), replace=False)]
+    P = _points(surface, pick)
+    scale = len(idx) / len(pick) / (nx * ny)  # a subsample point's share of the grid
+    first = dominant_plane(P, rng)
+    if first is None:
+        return None
+    h = first.height(P)
+    off = np.abs(h) >= GAP_MM[0] - interfaces.TOLERANCE_MM
+    # The glass top may be a small part of what lies off the first plane (the sample's
+    # returns near the platform): more hypotheses for it.
+    enough = np.count_nonzero(off) * scale >= MIN_SHARE
+    second = dominant_plane(P[off], rng, hypotheses=4 * _HYPOTHESES) if enough else None
+    if second is None or not interfaces.parallel(first, second):
+        return None
+    c = P.mean(axis=0)
+    da, db = (float(interfaces.plane_depth_mm(p, c[0], c[1])) for p in (first, second))
+    if not GAP_MM[0] <= abs(da - db) <= GAP_MM[1]:
+        return None
+    top, beneath = (first, second) if da < db else (second, first)
+    on_top = np.abs(top.height(P)) <= interfaces.TOLERANCE_MM
+    on_beneath = np.abs(beneath.height(P)) <= interfaces.TOLERANCE_MM
+    if min(np.count_nonzero(on_top), np.count_nonzero(on_beneath)) * scale < MIN_SHARE:
+        return None
+    if not _reaches_border(pick[on_top], surface):
+        return None
+    return Floor(top=top, beneath=beneath, top_share=float(np.count_nonzero(on_top)) * scale)
+
+
+def above(surface: SurfaceMap, floor: Plane) -> SurfaceMap:
+    """``surface`` without the returns beneath a glass ``floor`` (the platform and its tape
+    seen through the glass: nothing of a sample resting on it), so that the platform's fit
+    refines the floor, not what lies beneath it."""
+    beneath = surface.valid & (
+        surface.depth_mm > interfaces.depth_map(surface, floor) + 3 * interfaces.TOLERANCE_MM
+    )
+    if not beneath.any():
+        return surface
+    k = np.where(beneath, -1, surface.k_index).astype(surface.k_index.dtype)
+    depth = np.where(beneath, np.nan, surface.depth_mm)
+    return dataclasses.replace(surface, k_index=k, depth_mm=depth)
+
+
+def dominant_plane(
+    P: npt.NDArray[np.float64], rng: np.random.Generator, *, hypotheses: int = _HYPOTHESES
+) -> Plane | None:
+    """The plane most of ``P`` lies on within ``interfaces.TOLERANCE_MM`` (RANSAC, then the
+    total least squares of its inliers)."""
+    if len(P) < 3:
+        return None
+    tri = P[rng.integers(0, len(P), size=(hypotheses, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(nrm, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        return None
+    tri, nrm = tri[ok], nrm[ok] / norm[ok, None]
+    h = P @ nrm.T - np.einsum("hk,hk->h", nrm, tri[:, 0])
+    best = int(np.argmax((np.abs(h) <= interfaces.TOLERANCE_MM).sum(axis=0)))
+    inl = P[np.abs(h[:, best]) <= interfaces.TOLERANCE_MM]
+    if len(inl) < 3:
+        return None
+    c = inl.mean(axis=0)
+    return Plane.oriented(c, np.linalg.eigh((inl - c).T @ (inl - c))[1][:, 0])
+
+
+def _reaches_border(flat_index: npt.NDArray[np.intp], surface: SurfaceMap) -> bool:
+    """A-scans that reach two of the field's borders and spread over ``MIN_EXTENT`` of it
+    along x or y (a glass's part that shows: a band where it comes nearer the focus)."""
+    nx, ny = surface.shape
+    if len(flat_index) < 10:
+        return False
+    i, j = np.divmod(flat_index, ny)
+    edge_i, edge_j = max(1, nx // 50), max(1, ny // 50)
+    sides = (i.min() < edge_i, i.max() >= nx - edge_i, j.min() < edge_j, j.max() >= ny - edge_j)
+    spread = max(np.ptp(i) / nx, np.ptp(j) / ny)
+    return sum(sides) >= 2 and spread >= MIN_EXTENT
+
+
+def _points(surface: SurfaceMap, flat_index: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
+    x, y = surface.xy_mm()
+    i, j = np.divmod(flat_index, surface.shape[1])
+    return np.column_stack([x[i], y[j], surface.depth_mm.reshape(-1)[flat_index]])

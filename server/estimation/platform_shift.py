@@ -1,0 +1,113 @@
+"""Where the platform lies against where the robot says it is, scan to scan (issue 21): an
+optical layer the beam passes that no face shows.
+
+A cover over the sample whose faces do not show (a coverslip tilted beyond ~3° sends its
+reflection past the fibre; a liquid's surface likewise) still delays everything beneath it:
+(n − 1)·t = 78 µm under a 0.15 mm coverslip, a third of the depth under a liquid. The sample
+then reads that much deeper, and the loop puts it back that far off, with nothing in the
+volume to say so but one thing: the platform, beneath the same layer, reads as much deeper
+than the hexapod's pose predicts.
+
+The prediction (the hand-eye estimate and the robot's reported pose) is itself off by up to a
+few tenths of a mm, but by nearly the same amount scan to scan: the platform's **offset**
+(measured minus predicted, along the normal, under the cloud's centroid) at the reference is
+taken off the current one. What remains, the **shift**, is the layer: measured on the
+artefacts set and a soak at ``rig`` (``CalibrationError(1.0, 0.2)``), −30 to +23 µm without a
+cover, whatever the hexapod did in between (its 0.2° hand-eye error times the moves); +70
+to +75 µm under an unseen coverslip (``UNSEEN_LAYER_UM`` between).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from server.estimation.artefacts import ArtefactReport
+from server.estimation.glass_floor import dominant_plane
+from server.estimation.interfaces import TOLERANCE_MM, parallel
+from server.estimation.platform_plane import Plane
+from server.estimation.surface import SurfaceMap
+
+__all__ = ["UNSEEN_LAYER_UM", "platform_offset_um", "platform_shift_um"]
+
+#: The returns about the platform's fit searched for its plate (the tape 60 µm, dust), mm,
+_BAND_MM = 0.1
+#: a plane beneath the one most lie on, with this share of its returns, is the plate,
+_BENEATH_SHARE = 0.2
+#: out of a regular subsample of the grid's A-scans of this many,
+_SAMPLE = 8192
+#: of which at least this many there.
+_MIN_POINTS = 30
+#: A platform this much deeper than at the reference (against the robot's prediction both
+#: times) lies under an optical layer the reference did not have (module docstring).
+UNSEEN_LAYER_UM = 50.0
+
+
+def platform_offset_um(
+    surface: SurfaceMap,
+    platform: Plane | None,
+    hint: tuple[npt.ArrayLike, npt.ArrayLike] | None,
+    points_mm: npt.ArrayLike,
+    report: ArtefactReport | None,
+) -> float | None:
+    """How much deeper the platform's plate lies in ``surface`` than the predicted one
+    (``hint``) under the cloud's centroid, µm (> 0: deeper, farther from the scanner). The
+    plate is found again among the returns about the segmented ``platform``: that fit mixes
+    in the tape, 60 µm proud, and tilts to it (a reference's fit read 33 µm above the plate
+    where its tape showed in a third of the returns, the next session's in a tenth on it).
+    None where it says nothing: no hint or no cloud, the platform not found (the refinement
+    kept the hint itself) or a glass floor taken for it (a dish's top, not the plate the
+    robot moves)."""
+    P = np.asarray(points_mm, dtype=np.float64)
+    if platform is None or hint is None or len(P) == 0:
+        return None
+    if report is not None and any(i.kind == "dish" for i in report.interfaces):
+        return None
+    predicted = Plane.oriented(*hint)
+    if np.allclose(platform.point_mm, predicted.point_mm, rtol=0.0, atol=1e-9) and np.allclose(
+        platform.normal, predicted.normal, rtol=0.0, atol=1e-12
+    ):
+        return None  # the hint itself (a region's, moved back into the oct frame)
+    plate = _plate(surface, platform)
+    if plate is None:
+        return None
+    c = P.mean(axis=0)[None]
+    return float(plate.height(c)[0] - predicted.height(c)[0]) * 1000.0
+
+
+def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
+    """The plate about the segmented ``platform`` (None: too few returns there): the plane
+    most returns within ``_BAND_MM`` of it lie on, or a parallel one beneath it holding at
+    least ``_BENEATH_SHARE`` as many (the plate where the tape holds more of the field)."""
+    nx, ny = surface.shape
+    step = max(1, (nx * ny) // _SAMPLE)
+    flat = np.arange(0, nx * ny, step)
+    depth = surface.depth_mm.reshape(-1)[flat]
+    ok = np.isfinite(depth)
+    x, y = surface.xy_mm()
+    i, j = np.divmod(flat[ok], ny)
+    P = np.column_stack([x[i], y[j], depth[ok]])
+    P = P[np.abs(platform.height(P)) <= _BAND_MM]
+    if len(P) < _MIN_POINTS:
+        return None
+    rng = np.random.default_rng(0)
+    best = dominant_plane(P, rng)
+    if best is None:
+        return None
+    h = best.height(P)
+    n_on = np.count_nonzero(np.abs(h) <= TOLERANCE_MM)
+    below = P[h < -2 * TOLERANCE_MM]
+    if len(below) >= max(_MIN_POINTS, _BENEATH_SHARE * n_on):
+        deeper = dominant_plane(below, rng)
+        if deeper is not None and parallel(deeper, best):
+            on = np.count_nonzero(np.abs(deeper.height(below)) <= TOLERANCE_MM)
+            if on >= _BENEATH_SHARE * n_on:
+                return deeper
+    return best
+
+
+def platform_shift_um(offset_um: float | None, reference_offset_um: float | None) -> float | None:
+    """The platform's offset against the reference's (None where either is unknown)."""
+    if offset_um is None or reference_offset_um is None:
+        return None
+    return offset_um - reference_offset_um

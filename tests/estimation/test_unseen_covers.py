@@ -1,0 +1,83 @@
+"""Covers the volume does not give away (issue 21), on the simulator's own volumes at ``rig``
+realism, with the demo's calibration error (``trial_rig``):
+
+- a coverslip tilted 5° over the ant shows no face (its reflection misses the fibre), yet
+  delays the sample by (n − 1)·t = 78 µm: the platform beneath it reads as much deeper than
+  at the reference against the robot's prediction, and the judge does not use the scan;
+- a glass dish tilted 16° by the hexapod (the artefacts set's branch at its end pose) shows
+  its top face in part of the field only: found as a glass floor, the sample segmented above
+  it (before: the glass top's returns passed for the sample, 40 % of the cloud matched)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from server.bench.demo import trial_rig
+from server.bench.trials import Trial, load_trials
+from server.estimation.estimator import PoseEstimate
+from server.estimation.platform_shift import UNSEEN_LAYER_UM
+from server.servo.judge import cover_problem
+from server.servo.observe import acquire
+
+#: Where the hexapod ended the artefacts set's test 6 (the branch on a dish) at the full grid.
+DISH_END_Q = [0.908, 0.741, 0.134, -8.518, 13.448, -6.27]
+
+
+def _trial(test: int, artefacts: dict | None) -> Trial:
+    trial = next(t for t in load_trials(builtin="artefacts") if t.test == test)
+    data = trial.model_dump(exclude={"artefacts"}, exclude_none=True)
+    return Trial.model_validate(data if artefacts is None else {**data, "artefacts": artefacts})
+
+
+def _at_reference(artefacts: dict | None) -> PoseEstimate:
+    """The ant (test 5's) put back exactly at its reference pose in a new session."""
+    setup = trial_rig(_trial(5, artefacts), preset="half", realism="rig")
+    rig = setup.rig
+    rig.place_sample(T_oct_sample=setup.T_ref_true)
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
+    return setup.reference.estimator.estimate(scan.volume, platform_plane_hint=scan.hint)
+
+
+def _judged(estimate: PoseEstimate) -> str | None:
+    run = SimpleNamespace(cover=None, floor=None)
+    return cover_problem(run, estimate, on_reference_grid=True)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_an_unseen_coverslip_is_told_by_the_platform_beneath_it() -> None:
+    clean = _at_reference(None)
+    assert clean.quality.platform_offset_um is not None
+    shift = clean.quality.platform_shift_um
+    assert shift is not None and abs(shift) < UNSEEN_LAYER_UM / 2, shift
+    assert _judged(clean) is None
+    covered = _at_reference({"cover": {"kind": "coverslip", "z_mm": 2.2, "tilt_deg": 5.0}})
+    report = covered.artefacts
+    assert report is not None and not report.interfaces, report  # no face shows
+    shift = covered.quality.platform_shift_um
+    assert shift is not None and 55.0 < shift < 100.0, shift  # 78 µm of glass delay
+    words = _judged(covered)
+    assert words is not None and "deeper than at the reference" in words, words
+    assert "coverslip" in words and "Remedy" in words
+
+
+@pytest.mark.slow
+def test_a_dish_the_hexapod_tilted_is_a_floor_the_sample_rests_above() -> None:
+    # The full grid, as the set runs it: at the half grid's threshold its top shows nowhere.
+    setup = trial_rig(_trial(6, {"cover": {"kind": "dish"}}), preset="full", realism="rig")
+    rig = setup.rig
+    rig.hexapod.move_absolute(DISH_END_Q)
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
+    estimate = setup.reference.estimator.estimate(scan.volume, platform_plane_hint=scan.hint)
+    report = estimate.artefacts
+    assert report is not None and [i.kind for i in report.interfaces] == ["dish"], report
+    share = estimate.quality.match_share
+    assert share is not None and share > 0.9, share
+    assert estimate.quality.platform_offset_um is None  # the glass's top, not the platform
+    true_top = rig.true_T_oct_platform()
+    normal, origin = true_top[:3, 2], true_top[:3, 3]
+    # above the glass (0.17 mm over the platform) by the branch's 1.1 mm at least
+    height = -(estimate.points_mm - origin) @ normal
+    assert np.percentile(np.abs(height), 1) > 0.8, np.percentile(np.abs(height), [0, 1, 5])
