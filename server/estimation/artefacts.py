@@ -37,6 +37,17 @@ class Interface:
     """A coverslip's glass (geometric: its faces' optical distance over the index)."""
     corrected: bool = False
     """The depths beneath it were corrected for its refraction."""
+    saturated: float = 0.0
+    """The share of its A-scans whose face clipped the camera (its reflection facing the beam)."""
+    blanked: float = 0.0
+    """The share of its A-scans with nothing found beneath it: a saturated face's streak
+    covers what lies beneath (the ant under a level coverslip: its surface 0.3 dB over the
+    streak's median, 10 dB under its 99th percentile; 26 dB over the floor without it)."""
+
+    @property
+    def blanks(self) -> bool:
+        """Its reflection saturates the camera and blanks most of the A-scans beneath it."""
+        return self.saturated >= 0.5 and self.blanked >= 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,9 +134,27 @@ _TILT = (
 )
 
 
+#: What takes a face's reflection off the fibre (3° takes 32 dB off it: ``RigRealism``).
+_UNBLANK = {
+    "coverslip": "tilt the coverslip by 2-3° (its reflection then misses the fibre) or lift it",
+    "liquid": "tilt the scan head by 2-3° against the liquid's surface (a liquid stays level "
+    "whatever holds it), or lay a coverslip tilted so on it",
+}
+
+
 def _interface_words(i: Interface) -> str:
     tilt = f", tilted by {i.tilt_deg:.1f}°" if i.tilt_deg >= 0.1 else ""
     at = f"a bright plane spanning the field at {i.depth_mm:.2f} mm depth{tilt}"
+    if i.blanks and i.kind in ("coverslip", "liquid"):
+        what = "a coverslip or glass lid" if i.kind == "coverslip" else "a liquid surface"
+        return (
+            f"{at}: {what} over the sample whose reflection saturates the camera (in "
+            f"{100 * i.saturated:.0f} % of its A-scans) and blanks what lies beneath it "
+            f"(nothing found beneath in {100 * i.blanked:.0f} %): a face within ~2° of facing "
+            "the beam clips the spectrum, and its streak buries the sample's surface on any "
+            f"SD-OCT. Remedy: {_UNBLANK[i.kind]}, and keep it so for the reference and every "
+            "follow-up"
+        )
     if i.kind == "coverslip":
         thick = "" if i.thickness_mm is None else f", {1000 * i.thickness_mm:.0f} µm of glass"
         fixed = "its refraction corrected" if i.corrected else "its refraction not corrected"

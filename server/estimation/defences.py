@@ -291,10 +291,28 @@ def _interfaces(
                 thickness_mm=apart / interfaces.N_GLASS,
                 corrected=True,
             )
-            return fixed, (face,), None
+            return fixed, (_blanking(face, surface, fixed, fit, data),), None
     fixed = interfaces.corrected_depths(under, kind="liquid", first=fit.plane)
     face = fit.interface(surface, "liquid", refractive_index=interfaces.N_WATER, corrected=True)
-    return fixed, (face,), None
+    return fixed, (_blanking(face, surface, fixed, fit, data),), None
+
+
+def _blanking(
+    face: Interface,
+    surface: SurfaceMap,
+    beneath: SurfaceMap,
+    fit: interfaces.PlaneFit,
+    data: Samples,
+) -> Interface:
+    """``face`` with the share of its A-scans whose face clipped the camera and of those with
+    nothing found ``beneath`` it."""
+    ascans, _ = interfaces.beneath(surface, fit)
+    if len(ascans) == 0:
+        return face
+    top = np.iinfo(data.dtype).max
+    saturated = float(np.mean(surface.intensity.reshape(-1)[ascans] >= top))
+    blanked = float(np.mean(beneath.k_index.reshape(-1)[ascans] < 0))
+    return dataclasses.replace(face, saturated=saturated, blanked=blanked)
 
 
 def _without_ghost(

@@ -53,7 +53,10 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     # full pattern, next, tells).
     cut_off = window and (q.touches_fov_border or n_kept < need)
     if n_kept < need and not cut_off:
-        raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} (sample lost?)")
+        report = estimate.artefacts
+        blanked = report is not None and any(i.blanks for i in report.interfaces)
+        why = "a cover's reflection blanks the sample" if blanked else "sample lost?"
+        raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} ({why})")
     bringing_in = retake = False
     failed = (
         None

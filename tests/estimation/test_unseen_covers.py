@@ -81,3 +81,25 @@ def test_a_dish_the_hexapod_tilted_is_a_floor_the_sample_rests_above() -> None:
     # above the glass (0.17 mm over the platform) by the branch's 1.1 mm at least
     height = -(estimate.points_mm - origin) @ normal
     assert np.percentile(np.abs(height), 1) > 0.8, np.percentile(np.abs(height), [0, 1, 5])
+
+
+@pytest.mark.slow
+def test_a_level_coverslip_blanks_the_sample_and_says_how_to_undo_it() -> None:
+    """Facing the beam, a coverslip's reflection (66 dB over the floor) clips the camera in
+    every A-scan: the streak buries the ant's surface (measured at the full grid: 0.3 dB over
+    the streak's median, 26 dB over the floor without the cover). No point can be had, and
+    the words say why and what to do (tests 5 and 8 of the artefacts set)."""
+    setup = trial_rig(_trial(5, None), preset="half", realism="rig")
+    rig = setup.rig
+    rig.set_artefacts({"cover": {"kind": "coverslip", "z_mm": 2.2, "tilt_deg": 0.0}})
+    rig.place_sample(T_oct_sample=setup.T_ref_true)
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
+    estimate = setup.reference.estimator.estimate(scan.volume, platform_plane_hint=scan.hint)
+    assert len(estimate.points_mm) < 50
+    report = estimate.artefacts
+    assert report is not None and len(report.interfaces) == 1, report
+    face = report.interfaces[0]
+    assert face.kind == "coverslip" and face.blanks, face
+    words = report.words()
+    assert words is not None and "saturates the camera" in words, words
+    assert "tilt the coverslip by 2-3°" in words and "lift it" in words
