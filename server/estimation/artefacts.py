@@ -172,6 +172,13 @@ def _interface_words(i: Interface) -> str:
             "level the same for the reference and every follow-up, or take the sample out of "
             f"it; {_TILT}"
         )
+    if i.share == 0.0:  # too weak for any A-scan's threshold: seen in their mean
+        return (
+            f"a faint plane at {i.depth_mm:.2f} mm depth over the platform, in the mean A-scan "
+            "only: a glass dish's bottom (or a slide) under the sample, through which the "
+            "platform reads deeper. Remedy: none needed; keep the dish for the reference and "
+            "every follow-up"
+        )
     return (
         f"{at} under the sample: a glass dish's bottom (or a slide), taken as the platform "
         "the sample rests on. Remedy: none needed; keep the dish for the reference and every "

@@ -27,7 +27,7 @@ from server.estimation.artefacts import Interface
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
-__all__ = ["GAP_MM", "Floor", "above", "dominant_plane", "find_floor"]
+__all__ = ["GAP_MM", "Floor", "above", "dominant_plane", "find_floor", "glass_above"]
 
 #: The glass's faces as seen (n·t): a #1 coverslip's 0.13 mm to a 0.4 mm plate.
 GAP_MM = (0.15, 0.6)
@@ -38,6 +38,9 @@ SEARCH_MM = 0.9
 MIN_SHARE = 0.04
 #: and the top one spreads over this share of the field along x or y.
 MIN_EXTENT = 0.3
+#: A glass top too weak for the threshold: its peak in the mean A-scan above the plate, dB
+#: (residual fixed-pattern lines: up to 3 dB, ``RigRealism.fpn_db``).
+PEAK_DB = 4.0
 _SAMPLE = 3000
 _HYPOTHESES = 48
 
@@ -157,3 +160,62 @@ def _points(surface: SurfaceMap, flat_index: npt.NDArray[np.intp]) -> npt.NDArra
     x, y = surface.xy_mm()
     i, j = np.divmod(flat_index, surface.shape[1])
     return np.column_stack([x[i], y[j], surface.depth_mm.reshape(-1)[flat_index]])
+
+
+def profile_above(
+    data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16],
+    surface: SurfaceMap,
+    plate: Plane,
+    *,
+    max_ascans: int = 3000,
+) -> npt.NDArray[np.float64] | None:
+    """The mean A-scan above the plate, over the A-scans whose first return lies on it
+    (counts; index o: o samples above the plate's sample), out to ``GAP_MM[1]``; None with
+    too few such A-scans. A glass top too weak for any one A-scan's threshold shows in it."""
+    dz_mm = surface.voxel_size_um[2] / 1000.0
+    on = surface.valid & (
+        np.abs(surface.depth_mm - interfaces.depth_map(surface, plate)) <= interfaces.TOLERANCE_MM
+    )
+    idx = np.flatnonzero(on)
+    reach = math.ceil(GAP_MM[1] / dz_mm) + 1
+    k = surface.k_index.reshape(-1)[idx]
+    idx, k = idx[k - reach >= surface.first_sample], k[k - reach >= surface.first_sample]
+    if len(idx) < 100:
+        return None
+    step = max(1, len(idx) // max_ascans)
+    idx, k = idx[::step], k[::step]
+    rows = data.reshape(-1, data.shape[2])[idx]
+    at = k[:, None] - np.arange(reach)[None, :]
+    return np.asarray(np.take_along_axis(rows, at, axis=1), np.float64).mean(axis=0)
+
+
+def glass_above(
+    data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16],
+    surface: SurfaceMap,
+    plate: Plane,
+    *,
+    db_count: float | None,
+    line_depths_mm: tuple[float, ...] = (),
+) -> Interface | None:
+    """A glass top over the plate that no A-scan's threshold catches (None: none), as a
+    dish's report (its share: none of the A-scans' first returns): a peak of ``PEAK_DB`` in
+    the mean A-scan above the plate (``profile_above``) within ``GAP_MM``, not at a fixed
+    line's depth. Measured at the half
+    grid: +7.5 dB at 0.25 mm above the plate under the soak's dish tilted by the hexapod,
+    ±0.1 dB elsewhere, a weak coverslip's far above (≥ 1 mm)."""
+    profile = profile_above(data, surface, plate)
+    if profile is None or db_count is None:
+        return None
+    dz_mm = surface.voxel_size_um[2] / 1000.0
+    lo = math.floor(GAP_MM[0] / dz_mm)
+    base = float(np.median(profile[lo:]))
+    o = lo + int(np.argmax(profile[lo:]))
+    if (profile[o] - base) * db_count < PEAK_DB:
+        return None
+    x, y = surface.xy_mm()
+    at_mm = float(interfaces.plane_depth_mm(plate, x.mean(), y.mean())) - o * dz_mm
+    if any(abs(at_mm - d) <= 3 * dz_mm for d in line_depths_mm):
+        return None  # a fixed line where the plate lies level
+    n = plate.normal
+    tilt = math.degrees(math.acos(min(1.0, abs(float(n[2])))))
+    return Interface(kind="dish", depth_mm=at_mm, tilt_deg=tilt, share=0.0)

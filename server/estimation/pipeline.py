@@ -71,7 +71,17 @@ def segment_volume(
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,
         # are the segmentation's business: its opening drops them).
         seg = dataclasses.replace(seg, touches_fov_border=True)
-    offset_um = platform_offset_um(surface, seg.platform, hint, seg.points_mm, report)
+    offset_um, glass = platform_offset_um(
+        surface,
+        seg.platform,
+        hint,
+        seg.points_mm,
+        report,
+        data=volume.data,
+        db_count=db_per_count(volume.metadata, volume.data.dtype),
+    )
+    if glass is not None and report is not None:  # a glass floor too weak to be an interface
+        report = dataclasses.replace(report, interfaces=(*report.interfaces, glass))
     if moved:
         seg = _moved(seg, origin)
     if timings is not None:

@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from server.estimation.artefacts import ArtefactReport
-from server.estimation.glass_floor import dominant_plane
+from server.estimation.artefacts import ArtefactReport, Interface
+from server.estimation.glass_floor import dominant_plane, glass_above
 from server.estimation.interfaces import TOLERANCE_MM, parallel
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
@@ -49,7 +49,10 @@ def platform_offset_um(
     hint: tuple[npt.ArrayLike, npt.ArrayLike] | None,
     points_mm: npt.ArrayLike,
     report: ArtefactReport | None,
-) -> float | None:
+    *,
+    data: npt.NDArray[np.uint8] | npt.NDArray[np.uint16] | None = None,
+    db_count: float | None = None,
+) -> tuple[float | None, Interface | None]:
     """How much deeper the platform's plate lies in ``surface`` than the predicted one
     (``hint``) under the cloud's centroid, µm (> 0: deeper, farther from the scanner). The
     plate is found again among the returns about the segmented ``platform``: that fit mixes
@@ -57,22 +60,28 @@ def platform_offset_um(
     where its tape showed in a third of the returns, the next session's in a tenth on it).
     None where it says nothing: no hint or no cloud, the platform not found (the refinement
     kept the hint itself) or a glass floor taken for it (a dish's top, not the plate the
-    robot moves)."""
+    robot moves), or a glass floor over the plate too weak for the threshold (``data``, the
+    volume's samples: ``glass_floor.glass_above``, returned second)."""
     P = np.asarray(points_mm, dtype=np.float64)
     if platform is None or hint is None or len(P) == 0:
-        return None
+        return None, None
     if report is not None and any(i.kind == "dish" for i in report.interfaces):
-        return None
+        return None, None
     predicted = Plane.oriented(*hint)
     if np.allclose(platform.point_mm, predicted.point_mm, rtol=0.0, atol=1e-9) and np.allclose(
         platform.normal, predicted.normal, rtol=0.0, atol=1e-12
     ):
-        return None  # the hint itself (a region's, moved back into the oct frame)
+        return None, None  # the hint itself (a region's, moved back into the oct frame)
     plate = _plate(surface, platform)
     if plate is None:
-        return None
+        return None, None
+    if data is not None:
+        lines = () if report is None else tuple(d for d, _ in report.lines)
+        glass = glass_above(data, surface, plate, db_count=db_count, line_depths_mm=lines)
+        if glass is not None:
+            return None, glass  # seen through a glass floor: deeper by its refraction
     c = P.mean(axis=0)[None]
-    return float(plate.height(c)[0] - predicted.height(c)[0]) * 1000.0
+    return float(plate.height(c)[0] - predicted.height(c)[0]) * 1000.0, None
 
 
 def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:

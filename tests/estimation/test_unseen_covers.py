@@ -103,3 +103,22 @@ def test_a_level_coverslip_blanks_the_sample_and_says_how_to_undo_it() -> None:
     words = report.words()
     assert words is not None and "saturates the camera" in words, words
     assert "tilt the coverslip by 2-3°" in words and "lift it" in words
+
+
+@pytest.mark.slow
+def test_a_dish_too_faint_for_the_threshold_shows_in_the_mean_a_scan() -> None:
+    """At the half grid the tilted dish's top crosses no A-scan's threshold: only the plate,
+    seen 88 µm deeper through the glass, which would read as an unseen cover over the sample.
+    The mean A-scan above the plate shows the glass top (+7.5 dB at 0.25 mm over it in the
+    soak's dish), so the platform's shift is not read and the dish is reported."""
+    setup = trial_rig(_trial(6, {"cover": {"kind": "dish"}}), preset="half", realism="rig")
+    rig = setup.rig
+    rig.hexapod.move_absolute(DISH_END_Q)
+    scan = acquire(scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration)
+    estimate = setup.reference.estimator.estimate(scan.volume, platform_plane_hint=scan.hint)
+    report = estimate.artefacts
+    assert report is not None and [i.kind for i in report.interfaces] == ["dish"], report
+    assert report.interfaces[0].share == 0.0  # in no A-scan's first return
+    assert estimate.quality.platform_shift_um is None
+    words = report.words()
+    assert words is not None and "mean A-scan" in words, words
