@@ -26,7 +26,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from server.estimation import background, implementation, interfaces, motion
+from server.estimation import background, glass_floor, implementation, interfaces, motion
 from server.estimation.artefacts import ArtefactReport, Interface
 from server.estimation.fast import segmentation as segmentation_fast
 from server.estimation.platform_plane import Plane
@@ -248,7 +248,12 @@ def _interfaces(
 ) -> tuple[SurfaceMap, tuple[Interface, ...], Plane | None]:
     """Step 3: a cover looked beneath and corrected, or a floor found (module docstring)."""
     if hint is not None and _high_share(surface, hint) < 0.5:
-        return surface, (), None  # nothing spans the field above the platform: the clean path
+        # Nothing spans the field above the platform: the clean path, or a glass floor that
+        # does not face the beam (its top's weak return in part of the field).
+        floor = glass_floor.find_floor(surface, hint)
+        if floor is None:
+            return surface, (), None
+        return surface, (floor.interface(surface),), floor.top
     fit = interfaces.find_plane(surface)
     if fit is None:
         return surface, (), None
@@ -286,10 +291,28 @@ def _interfaces(
                 thickness_mm=apart / interfaces.N_GLASS,
                 corrected=True,
             )
-            return fixed, (face,), None
+            return fixed, (_blanking(face, surface, fixed, fit, data),), None
     fixed = interfaces.corrected_depths(under, kind="liquid", first=fit.plane)
     face = fit.interface(surface, "liquid", refractive_index=interfaces.N_WATER, corrected=True)
-    return fixed, (face,), None
+    return fixed, (_blanking(face, surface, fixed, fit, data),), None
+
+
+def _blanking(
+    face: Interface,
+    surface: SurfaceMap,
+    beneath: SurfaceMap,
+    fit: interfaces.PlaneFit,
+    data: Samples,
+) -> Interface:
+    """``face`` with the share of its A-scans whose face clipped the camera and of those with
+    nothing found ``beneath`` it."""
+    ascans, _ = interfaces.beneath(surface, fit)
+    if len(ascans) == 0:
+        return face
+    top = np.iinfo(data.dtype).max
+    saturated = float(np.mean(surface.intensity.reshape(-1)[ascans] >= top))
+    blanked = float(np.mean(beneath.k_index.reshape(-1)[ascans] < 0))
+    return dataclasses.replace(face, saturated=saturated, blanked=blanked)
 
 
 def _without_ghost(
