@@ -171,6 +171,7 @@ class ServoLoop:
                 T_oct_base=self.T_oct_base,
                 dt_s=self.dt_s,
                 q_start=q_start,
+                paced=self.params.strategy != "fast",
             ),
         )
         end = self._servo(run)

@@ -46,11 +46,18 @@ class MoveLimiter:
     """The control step."""
     q_start: FloatArray
     """The hexapod's axes when the run began: the safety envelope is around them."""
+    paced: bool = True
+    """The step is the twist applied for Δt, at most at the hexapod's top speed (the paper's
+    law at its fixed period). False (the ``fast`` strategy): a move takes its own travel
+    time at top speed, so only the rig's largest step bounds it (at Δt = 1/3 s the speed
+    bound cut a rotation to 3.3° a step, two more scans and moves for the flies' 22°)."""
 
     def step(self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray) -> Move:
         """The largest step along the twist inside the limits (zero: none is)."""
         pivot_oct = apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0]
         limits, safety = self.hexapod.limits, self.safety
+        speed_mm_s = limits.max_speed_mm_s if self.paced else np.inf
+        speed_deg_s = limits.max_speed_deg_s if self.paced else np.inf
 
         def step(f: float) -> Move:
             t, r, s = limited_pivot_motion(
@@ -60,8 +67,8 @@ class MoveLimiter:
                 centroid_oct_mm=T_oct_sample[:3, 3],
                 pivot_oct_mm=pivot_oct,
                 R_oct_base=self.T_oct_base[:3, :3],
-                max_speed_mm_s=min(limits.max_speed_mm_s, safety.max_step_mm / self.dt_s),
-                max_speed_deg_s=min(limits.max_speed_deg_s, safety.max_step_deg / self.dt_s),
+                max_speed_mm_s=min(speed_mm_s, safety.max_step_mm / self.dt_s),
+                max_speed_deg_s=min(speed_deg_s, safety.max_step_deg / self.dt_s),
             )
             return t, r, f * s  # the twist's whole factor
 
