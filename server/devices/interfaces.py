@@ -339,3 +339,23 @@ class Hexapod(Protocol):
         reconnects, halts and reads the motion state: it raises HexapodFaultError (and stays
         faulted) while the controller cannot be reached or still reports motion."""
         ...
+
+
+@runtime_checkable
+class UnsettledMover(Protocol):
+    """A hexapod that can also return at the end of a move's travel, before the on-target
+    wait (the platform still rings): for a look that only steers the next move, taken while
+    the ringing dies down, never for a scan a verdict is judged on."""
+
+    def move_relative_unsettled(
+        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> None:
+        """As ``Hexapod.move_relative``, but returns when the travel ends, without waiting
+        for the platform to settle on target (the next C-scan sees its ringing)."""
+        ...
+
+
+def unsettled_mover(hexapod: Hexapod) -> UnsettledMover | None:
+    """``hexapod`` where it takes unsettled moves (``UnsettledMover``), else None: a move
+    through the port always returns settled."""
+    return hexapod if isinstance(hexapod, UnsettledMover) else None

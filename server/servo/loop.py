@@ -27,6 +27,7 @@ from server.devices.interfaces import (
     OctScanner,
     RigClock,
     Volume,
+    unsettled_mover,
 )
 from server.estimation.estimator import PoseEstimate
 from server.estimation.verify import scan_problem
@@ -283,18 +284,29 @@ class ServoLoop:
             done=done,
             move=move,
             out_of_reach=out_of_reach,
+            settled=run.plan is None or not run.plan.steers_next(),
         )
 
     def _move(self, command: Command, timings_s: dict[str, float]) -> str | None:
         """move: the step, unless none is due or a stop has reached the loop. It returns once
         the platform has settled (the port's contract, and the rig clock's cost): the next
-        acquisition sees a still sample. Why the hexapod did not make it, in words."""
+        acquisition sees a still sample; before a look that only steers (``command.settled``
+        False) it returns at the end of the travel where the hexapod can (the look sees the
+        ringing: it is not judged). Why the hexapod did not make it, in words."""
         t_move = time.perf_counter()
         fault: str | None = None
         translation_mm, rotation_deg, scale = command.move
+        unsettled = None if command.settled else unsettled_mover(self.hexapod)
         if not command.done and scale > 0.0 and self._may_begin():
             try:
-                self.hexapod.move_relative(translation_mm=translation_mm, rotation_deg=rotation_deg)
+                if unsettled is not None:
+                    unsettled.move_relative_unsettled(
+                        translation_mm=translation_mm, rotation_deg=rotation_deg
+                    )
+                else:
+                    self.hexapod.move_relative(
+                        translation_mm=translation_mm, rotation_deg=rotation_deg
+                    )
             except HexapodLimitError as exc:
                 fault = f"hexapod limit: {exc}"
             except DeviceError as exc:

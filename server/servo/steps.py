@@ -133,6 +133,9 @@ class Command:
     move: Move
     out_of_reach: Replacement | None = None
     """The whole correction is beyond the robot's limits: what a person should do (no step)."""
+    settled: bool = True
+    """The move waits for the platform to settle: False only before a look that steers and
+    never judges (``FastPlan.steers_next``), on a hexapod that takes unsettled moves."""
 
 
 # -- a run's start --------------------------------------------------------------------------

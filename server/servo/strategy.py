@@ -120,6 +120,12 @@ class FastPlan:
         """The pattern of the next acquisition."""
         return self._next
 
+    def steers_next(self) -> bool:
+        """Whether the next scan only steers: a coarse look, which never enters the verdict's
+        series (nor a window's placement), so that it may be taken while the platform still
+        rings from the move before it; a scan on the reference's grid is taken settled."""
+        return self.coarse is not None and self._next == self.coarse
+
     def see(self, points_mm: npt.ArrayLike) -> None:
         """The cloud of the last accepted estimate (oct frame): where the next window goes."""
         if not self._regions:

@@ -251,6 +251,17 @@ class SimulatedHexapod(LifecycleDevice):
                 target = self._relative_target(translation_mm, rotation_deg)
             self._execute(self._quantised(target))
 
+    def move_relative_unsettled(
+        self, *, translation_mm: npt.ArrayLike, rotation_deg: npt.ArrayLike
+    ) -> None:
+        """``move_relative`` without the settling wait (``interfaces.UnsettledMover``): the
+        clock books the travel only, and a simulated rig's next scan shows the ringing from
+        the end of the travel (``sim.motion.settle_mm``)."""
+        with self._motion:
+            with self._lock:
+                target = self._relative_target(translation_mm, rotation_deg)
+            self._execute(self._quantised(target), settle=False)
+
     def move_twist(self, *, v_mm_s: npt.ArrayLike, omega_deg_s: npt.ArrayLike, dt_s: float) -> None:
         t, r = checks.twist_step(
             self._life, self._limits, v_mm_s=v_mm_s, omega_deg_s=omega_deg_s, dt_s=dt_s
@@ -316,8 +327,9 @@ class SimulatedHexapod(LifecycleDevice):
     def _quantised(self, q: FloatArray) -> npt.NDArray[np.int64]:
         return np.rint(q / self._res).astype(np.int64)
 
-    def _execute(self, target: npt.NDArray[np.int64]) -> None:
-        """Move to ``target`` counts; call with the motion lock held. The fault check and the
+    def _execute(self, target: npt.NDArray[np.int64], *, settle: bool = True) -> None:
+        """Move to ``target`` counts (``settle``: then wait for the platform to settle, as
+        the port's moves do); call with the motion lock held. The fault check and the
         start of the motion are one step under the state lock, so a stop either comes first
         (refused) or halts the motion."""
         with self._lock:
@@ -348,8 +360,9 @@ class SimulatedHexapod(LifecycleDevice):
         move = CompletedMove(end_s, start * self._res, target * self._res, self._pivot)
         self.last_move = move
         self.clock.advance(duration_s, cause="move")
-        settle_s = self.profile.settle_s if self._settle is None else self._settle(move)
-        self.clock.advance(settle_s, cause="settle")  # returns settled
+        if settle:
+            settle_s = self.profile.settle_s if self._settle is None else self._settle(move)
+            self.clock.advance(settle_s, cause="settle")  # returns settled
 
     def _run_realtime(self, motion: _Motion) -> None:
         """Let ``motion`` (started under the lock) take its time; a ``stop()`` meanwhile has
