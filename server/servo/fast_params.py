@@ -83,6 +83,14 @@ class FastParams:
     """A window covers the last cloud's lateral extent and this much around it: three times
     the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
     the centre is 26 µm), room for a part the last cloud missed to show."""
+    reach_after_whole_step: float = 50.0
+    """A coarse look within this many coarse thresholds (0.5 mm, 5°) whose step is whole
+    (dead-beat and not shortened) is followed by a window, placed where the step takes the
+    look's cloud, not by a second coarse look: the step leaves about 2 sin(δ/2) of the error
+    (0.035 at the rig's 2° bound: 18 µm and 0.18°, and the hand-eye offset of 0.2 mm times
+    the turn: 17 µm) plus the look's scatter, within the
+    window's reach. A step that is shortened or damped, or a window not worth it, keeps the
+    coarse look."""
     max_window_cuts: int = 2
     """Windows whose cloud touched their border after which the run takes none again."""
     region_max_share: float = 0.5

@@ -56,9 +56,11 @@ from server.servo.steps import (
     judges,
     law,
     min_points,
+    moved_cloud,
     reach_check,
     run_bound,
     scan_grids,
+    whole_step,
     with_artefacts,
 )
 
@@ -262,6 +264,11 @@ class ServoLoop:
                 move = run.limiter.step(estimate.T_oct_sample, v_o, omega_o)
             except DeviceError as exc:  # the hexapod's pose, for the step's limits
                 raise JobEnds(JobState.FAILED, device_words(exc)) from exc
+        if used and run.plan is not None and not done and not hold:
+            run.plan.stepped(
+                whole=whole_step(aim, move, dt_s=self.dt_s),
+                points_after_mm=moved_cloud(estimate, move, v_o, omega_o, dt_s=self.dt_s),
+            )
         if judged.bringing_in:
             run.gate.forget()
         if used:

@@ -109,6 +109,9 @@ class FastPlan:
         self._window: RegionPattern | None = None
         """The window around the last cloud (None: none worth it, or the last one cut it)."""
         self._step: FloatArray | None = None
+        self._reaching = False
+        """The next window is chosen from a coarse look beyond 10x the coarse thresholds, if
+        its step is whole (``stepped`` confirms it or takes the coarse look again)."""
         self._free: FreeReading | None = None
         """The last judged estimate's undetermined DoF (issue 24): left out of the tolerance
         test, named in the verdict with their bound."""
@@ -125,6 +128,19 @@ class FastPlan:
         series (nor a window's placement), so that it may be taken while the platform still
         rings from the move before it; a scan on the reference's grid is taken settled."""
         return self.coarse is not None and self._next == self.coarse
+
+    def stepped(self, *, whole: bool, points_after_mm: npt.ArrayLike) -> None:
+        """The step after the last ``update`` is known: ``whole`` (dead-beat, not shortened)
+        or not, and where it takes the judged cloud (``points_after_mm``, oct frame). The
+        next window goes there; a window chosen from a look beyond 10x the coarse
+        thresholds (``reach_after_whole_step``) stands only after a whole step, and only
+        where one is worth it: else the coarse look again."""
+        reaching, self._reaching = self._reaching, False
+        if self.is_window(self._next):
+            self.see(points_after_mm)
+            self._next = self._window or self.reference_pattern
+        if reaching and (not whole or self._window is None) and self.coarse is not None:
+            self._verifying, self._next = False, self.coarse
 
     def see(self, points_mm: npt.ArrayLike) -> None:
         """The cloud of the last accepted estimate (oct frame): where the next window goes."""
@@ -312,13 +328,17 @@ class FastPlan:
         scatter (the ant's: 0.5-1° on 80 µm A-scans, which dead-beat steps passed on whole);
         its 0.4 mm margin holds the steps from there."""
         lost = t_mm > 10 * self.params.coarse_t_mm or r_deg > 10 * self.params.coarse_r_deg
+        self._reaching = False
+        reach = self.params.reach_after_whole_step
+        beyond = t_mm > reach * self.params.coarse_t_mm or r_deg > reach * self.params.coarse_r_deg
         if self._verifying:
             if lost and self.coarse is not None:
                 self._verifying, self._coarse_best, self._coarse_idle = False, math.inf, 0
         else:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
-            windowed = self._window is not None and not lost
+            windowed = self._window is not None and not beyond
             self._verifying = not far or self.coarse is None or coarse_done or windowed
+            self._reaching = lost and windowed and not (coarse_done or not far)
 
     def _next_pattern(self) -> ScanPreset:
         """The coarse pattern while far; near the goal the reference's, as a window while the

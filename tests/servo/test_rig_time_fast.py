@@ -10,11 +10,12 @@ import math
 
 import numpy as np
 import pytest
-from kits.kinematic import KinematicRig
+from kits.kinematic import COARSE, FULL, KinematicRig
 
 from server.bench.demo import load_trials
 from server.devices.clock import RigTimeLedger
 from server.devices.interfaces import unsettled_mover
+from server.devices.presets import RegionPattern, lateral_pattern
 from server.devices.sim.hexapod import SF3000_BS
 from server.devices.sim.motion import settle_mm
 from server.devices.sim.rig import SimulatedRig
@@ -24,6 +25,7 @@ from server.servo.moves import MoveLimiter
 from server.servo.records import IterationRecord
 from server.servo.safety import SafetyEnvelope
 from server.servo.session import build_reference
+from server.servo.strategy import FastParams, FastPlan
 
 
 def test_a_fast_run_waits_for_the_settling_only_before_a_scan_it_judges() -> None:
@@ -126,3 +128,43 @@ def test_a_fast_step_is_bounded_by_the_rigs_largest_step_not_by_speed_times_dt(
     largest_deg = SF3000_BS.max_speed_deg_s * dt_s if paced else safety.max_step_deg
     assert float(np.linalg.norm(rotation_deg)) == pytest.approx(largest_deg, rel=1e-3)
     assert scale == pytest.approx(largest_deg / 20.0, rel=1e-3)
+
+
+def _look(*, error: list[float], whole: bool, shift_mm: float) -> tuple[FastPlan, np.ndarray]:
+    """A plan after one coarse look with ``error`` whose step moves its cloud (a 1.6 x 1.2 mm
+    patch about (4, 4.5) mm) by ``shift_mm`` along x, ``whole`` or not."""
+    p = FastPlan(
+        patterns=(FULL, lateral_pattern(FULL, 2), COARSE),
+        reference_pattern=FULL,
+        tol_t_mm=0.005,
+        tol_r_deg=0.05,
+        regions=True,
+    )
+    xy = np.stack(np.meshgrid(np.linspace(3.2, 4.8, 9), np.linspace(3.9, 5.1, 7)), -1)
+    cloud = np.column_stack([xy.reshape(-1, 2), np.full(63, 1.0)])
+    assert p.pattern() == COARSE
+    p.see(cloud)
+    assert p.update(error, pattern=COARSE) == "running"
+    moved = cloud + np.array([shift_mm, 0.0, 0.0])
+    p.stepped(whole=whole, points_after_mm=moved)
+    return p, moved
+
+
+def test_a_whole_step_from_a_look_within_reach_is_followed_by_a_window_where_it_goes() -> None:
+    """A coarse look 0.3 mm and 3° off (beyond 10x the coarse thresholds, within 50x): after
+    a whole step the next scan is a window of the full grid around where the step took the
+    cloud, with the margin all round; after a shortened or damped one, or from 1 mm and 6°,
+    the coarse look again (issue 27: one coarse look fewer where the step lands within the
+    window's reach)."""
+    p, moved = _look(error=[0.3, 0, 0, 0, 0, 3.0], whole=True, shift_mm=0.3)
+    window = p.pattern()
+    assert isinstance(window, RegionPattern) and p.is_window(window)
+    margin = FastParams().region_margin_mm
+    lo, hi = moved[:, :2].min(axis=0) - margin, moved[:, :2].max(axis=0) + margin
+    ends = np.add(window.origin_mm, np.array(window.shape[:2]) * FULL.voxel_size_um[0] / 1000)
+    assert np.all(np.asarray(window.origin_mm) <= lo + 1e-9) and np.all(ends >= hi - 1e-9)
+    assert window.origin_mm[0] > 3.2 - margin + 0.25  # placed after the step, not before
+    assert not p.steers_next()  # a window is taken settled
+    for error, whole in (([0.3, 0, 0, 0, 0, 3.0], False), ([1.0, 0, 0, 0, 0, 6.0], True)):
+        p, _ = _look(error=error, whole=whole, shift_mm=0.3)
+        assert p.pattern() == COARSE and p.steers_next()
