@@ -35,7 +35,7 @@ from server.geometry.transforms import FloatArray
 from server.servo.convergence import ServoStatus
 from server.servo.judge import judge
 from server.servo.law import sample_twist
-from server.servo.moves import Move, MoveLimiter
+from server.servo.moves import Move, MoveLimiter, moved_cloud, whole_step
 from server.servo.observe import observe, platform_plane_hint
 from server.servo.params import JobState, Method, ResolvedParams, ServoParams
 from server.servo.reach import Replacement
@@ -56,11 +56,9 @@ from server.servo.steps import (
     judges,
     law,
     min_points,
-    moved_cloud,
     reach_check,
     run_bound,
     scan_grids,
-    whole_step,
     with_artefacts,
 )
 
@@ -266,7 +264,7 @@ class ServoLoop:
                 raise JobEnds(JobState.FAILED, device_words(exc)) from exc
         if used and run.plan is not None and not done and not hold:
             run.plan.stepped(
-                whole=whole_step(aim, move, dt_s=self.dt_s),
+                whole=whole_step(aim.lambda_t, aim.lambda_r, move, dt_s=self.dt_s),
                 points_after_mm=moved_cloud(estimate, move, v_o, omega_o, dt_s=self.dt_s),
             )
         if judged.bringing_in:
@@ -304,16 +302,12 @@ class ServoLoop:
         fault: str | None = None
         translation_mm, rotation_deg, scale = command.move
         unsettled = None if command.settled else unsettled_mover(self.hexapod)
+        mover = (
+            self.hexapod.move_relative if unsettled is None else unsettled.move_relative_unsettled
+        )
         if not command.done and scale > 0.0 and self._may_begin():
             try:
-                if unsettled is not None:
-                    unsettled.move_relative_unsettled(
-                        translation_mm=translation_mm, rotation_deg=rotation_deg
-                    )
-                else:
-                    self.hexapod.move_relative(
-                        translation_mm=translation_mm, rotation_deg=rotation_deg
-                    )
+                mover(translation_mm=translation_mm, rotation_deg=rotation_deg)
             except HexapodLimitError as exc:
                 fault = f"hexapod limit: {exc}"
             except DeviceError as exc:

@@ -8,11 +8,12 @@ import dataclasses
 import numpy as np
 
 from server.devices.interfaces import Hexapod
-from server.geometry.transforms import FloatArray, apply_T
-from server.servo.law import limited_pivot_motion
+from server.estimation.estimator import PoseEstimate
+from server.geometry.transforms import FloatArray, apply_T, rotation_from_theta_u
+from server.servo.law import Gain, limited_pivot_motion
 from server.servo.safety import SafetyEnvelope
 
-__all__ = ["Blocked", "Move", "MoveLimiter"]
+__all__ = ["Blocked", "Move", "MoveLimiter", "moved_cloud", "whole_step"]
 
 #: A robot step: pivot translation (mm, base), rotation about the pivot (θu deg, base), and
 #: the factor (≤ 1) the twist was scaled by to fit the limits.
@@ -146,3 +147,22 @@ class MoveLimiter:
     def _allowed(self, move: Move) -> bool:
         q = self._target(move)
         return self.hexapod.limits.contains(q) and self.safety.contains(q, self.q_start)
+
+
+def whole_step(lambda_t: Gain, lambda_r: Gain, move: Move, *, dt_s: float) -> bool:
+    """Whether a step is dead-beat on both components (λΔt = 1) and not shortened."""
+    dead_beat = all(
+        isinstance(g, float) and abs(g * dt_s - 1.0) < 1e-9 for g in (lambda_t, lambda_r)
+    )
+    return dead_beat and move[2] >= 1.0
+
+
+def moved_cloud(
+    estimate: PoseEstimate, move: Move, v_o: FloatArray, omega_o: FloatArray, *, dt_s: float
+) -> FloatArray:
+    """Where the step takes the estimate's cloud (oct frame): turned about the centroid and
+    displaced with it by the twist's share ``move[2]`` over Δt (the gate's prediction)."""
+    P = np.asarray(estimate.points_mm, dtype=np.float64)
+    c = estimate.T_oct_sample[:3, 3]
+    R = rotation_from_theta_u(move[2] * omega_o * dt_s)
+    return (P - c) @ R.T + c + move[2] * v_o * dt_s

@@ -20,7 +20,7 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
-from server.geometry.transforms import FloatArray, pose_error, rotation_from_theta_u
+from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
 from server.servo.moves import Move, MoveLimiter
@@ -259,24 +259,6 @@ def converge(run: RunState, seen: Seen, *, aim: Law) -> tuple[ServoStatus, bool,
         free=seen.estimate.free,
     )
     return status, plan.hold, plan.held_mean_error()
-
-
-def whole_step(aim: Law, move: Move, *, dt_s: float) -> bool:
-    """Whether the step is dead-beat on both components (λΔt = 1) and not shortened."""
-    gains = (aim.lambda_t, aim.lambda_r)
-    dead_beat = all(isinstance(g, float) and abs(g * dt_s - 1.0) < 1e-9 for g in gains)
-    return dead_beat and move[2] >= 1.0
-
-
-def moved_cloud(
-    estimate: PoseEstimate, move: Move, v_o: FloatArray, omega_o: FloatArray, *, dt_s: float
-) -> FloatArray:
-    """Where the step takes the estimate's cloud (oct frame): turned about the centroid and
-    displaced with it by the twist's share ``move[2]`` over Δt (the gate's prediction)."""
-    P = np.asarray(estimate.points_mm, dtype=np.float64)
-    c = estimate.T_oct_sample[:3, 3]
-    R = rotation_from_theta_u(move[2] * omega_o * dt_s)
-    return (P - c) @ R.T + c + move[2] * v_o * dt_s
 
 
 # -- the record ---------------------------------------------------------------------------

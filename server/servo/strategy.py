@@ -10,15 +10,19 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    reference's pattern. The pose of a coarser cloud is estimated against the same reference
    (PCA frames and ICP on physical points do not depend on the grid). Where the scanner
    takes regions (``regions``), the reference's pattern is scanned as a *window* of its own
-   grid around the last cloud (``region_margin_mm``: the same A-scans over the sample, a
-   fraction of the full scan's time), and windows take over from the coarse pattern as soon
-   as the error is within 10x the coarse thresholds (0.1 mm, 1°): a window costs about what
-   a coarse scan does, at the reference's resolution.
+   grid around where the step takes the last cloud (``region_margin_mm``: the same A-scans
+   over the sample, a fraction of the full scan's time), and windows take over from the
+   coarse pattern as soon as the error is within 10x the coarse thresholds (0.1 mm, 1°), or
+   within 50x after a whole dead-beat step (``reach_after_whole_step``): a window costs
+   about what a coarse scan does, at the reference's resolution. A coarse look only steers,
+   so it is taken as the travel ends, the platform still ringing (``steers_next``); a scan
+   on the reference's grid is taken settled.
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
    ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
-   otherwise the request's gains. The step
-   is still saturated by the hexapod's speed, the rig's largest step and the envelope.
+   otherwise the request's gains. The step is still saturated by the rig's largest step
+   and the envelope, not by the hexapod's speed times Δt (``MoveLimiter.paced``: a move
+   takes its own travel time).
 3. **Verdict.** Converged only when ``n_verify`` consecutive accepted estimates *on the
    reference's grid* have error norms within tolerance (each, not a mean), **the last one a
    full scan of the reference's pattern**: a coarse scan never earns a verdict, nor do
