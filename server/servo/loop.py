@@ -27,6 +27,7 @@ from server.devices.interfaces import (
     OctScanner,
     RigClock,
     Volume,
+    unsettled_mover,
 )
 from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import rotation_defined_deg
@@ -35,7 +36,7 @@ from server.geometry.transforms import FloatArray
 from server.servo.convergence import ServoStatus
 from server.servo.judge import judge
 from server.servo.law import sample_twist
-from server.servo.moves import Move, MoveLimiter
+from server.servo.moves import Move, MoveLimiter, moved_cloud, whole_step
 from server.servo.observe import observe, platform_plane_hint
 from server.servo.params import JobState, Method, ResolvedParams, ServoParams
 from server.servo.reach import Replacement
@@ -172,6 +173,7 @@ class ServoLoop:
                 T_oct_base=self.T_oct_base,
                 dt_s=self.dt_s,
                 q_start=q_start,
+                paced=self.params.strategy != "fast",
             ),
         )
         end = self._servo(run)
@@ -261,6 +263,11 @@ class ServoLoop:
                 move = run.limiter.step(estimate.T_oct_sample, v_o, omega_o)
             except DeviceError as exc:  # the hexapod's pose, for the step's limits
                 raise JobEnds(JobState.FAILED, device_words(exc)) from exc
+        if used and run.plan is not None and not done and not hold:
+            run.plan.stepped(
+                whole=whole_step(aim.lambda_t, aim.lambda_r, move, dt_s=self.dt_s),
+                points_after_mm=moved_cloud(estimate, move, v_o, omega_o, dt_s=self.dt_s),
+            )
         if judged.bringing_in:
             run.gate.forget()
         if used:
@@ -283,18 +290,25 @@ class ServoLoop:
             done=done,
             move=move,
             out_of_reach=out_of_reach,
+            settled=run.plan is None or not run.plan.steers_next(),
         )
 
     def _move(self, command: Command, timings_s: dict[str, float]) -> str | None:
         """move: the step, unless none is due or a stop has reached the loop. It returns once
         the platform has settled (the port's contract, and the rig clock's cost): the next
-        acquisition sees a still sample. Why the hexapod did not make it, in words."""
+        acquisition sees a still sample; before a look that only steers (``command.settled``
+        False) it returns at the end of the travel where the hexapod can (the look sees the
+        ringing: it is not judged). Why the hexapod did not make it, in words."""
         t_move = time.perf_counter()
         fault: str | None = None
         translation_mm, rotation_deg, scale = command.move
+        unsettled = None if command.settled else unsettled_mover(self.hexapod)
+        mover = (
+            self.hexapod.move_relative if unsettled is None else unsettled.move_relative_unsettled
+        )
         if not command.done and scale > 0.0 and self._may_begin():
             try:
-                self.hexapod.move_relative(translation_mm=translation_mm, rotation_deg=rotation_deg)
+                mover(translation_mm=translation_mm, rotation_deg=rotation_deg)
             except HexapodLimitError as exc:
                 fault = f"hexapod limit: {exc}"
             except DeviceError as exc:

@@ -8,11 +8,12 @@ import dataclasses
 import numpy as np
 
 from server.devices.interfaces import Hexapod
-from server.geometry.transforms import FloatArray, apply_T
-from server.servo.law import limited_pivot_motion
+from server.estimation.estimator import PoseEstimate
+from server.geometry.transforms import FloatArray, apply_T, rotation_from_theta_u
+from server.servo.law import Gain, limited_pivot_motion
 from server.servo.safety import SafetyEnvelope
 
-__all__ = ["Blocked", "Move", "MoveLimiter"]
+__all__ = ["Blocked", "Move", "MoveLimiter", "moved_cloud", "whole_step"]
 
 #: A robot step: pivot translation (mm, base), rotation about the pivot (θu deg, base), and
 #: the factor (≤ 1) the twist was scaled by to fit the limits.
@@ -46,11 +47,18 @@ class MoveLimiter:
     """The control step."""
     q_start: FloatArray
     """The hexapod's axes when the run began: the safety envelope is around them."""
+    paced: bool = True
+    """The step is the twist applied for Δt, at most at the hexapod's top speed (the paper's
+    law at its fixed period). False (the ``fast`` strategy): a move takes its own travel
+    time at top speed, so only the rig's largest step bounds it (at Δt = 1/3 s the speed
+    bound cut a rotation to 3.3° a step, two more scans and moves for the flies' 22°)."""
 
     def step(self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray) -> Move:
         """The largest step along the twist inside the limits (zero: none is)."""
         pivot_oct = apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0]
         limits, safety = self.hexapod.limits, self.safety
+        speed_mm_s = limits.max_speed_mm_s if self.paced else np.inf
+        speed_deg_s = limits.max_speed_deg_s if self.paced else np.inf
 
         def step(f: float) -> Move:
             t, r, s = limited_pivot_motion(
@@ -60,8 +68,8 @@ class MoveLimiter:
                 centroid_oct_mm=T_oct_sample[:3, 3],
                 pivot_oct_mm=pivot_oct,
                 R_oct_base=self.T_oct_base[:3, :3],
-                max_speed_mm_s=min(limits.max_speed_mm_s, safety.max_step_mm / self.dt_s),
-                max_speed_deg_s=min(limits.max_speed_deg_s, safety.max_step_deg / self.dt_s),
+                max_speed_mm_s=min(speed_mm_s, safety.max_step_mm / self.dt_s),
+                max_speed_deg_s=min(speed_deg_s, safety.max_step_deg / self.dt_s),
             )
             return t, r, f * s  # the twist's whole factor
 
@@ -139,3 +147,22 @@ class MoveLimiter:
     def _allowed(self, move: Move) -> bool:
         q = self._target(move)
         return self.hexapod.limits.contains(q) and self.safety.contains(q, self.q_start)
+
+
+def whole_step(lambda_t: Gain, lambda_r: Gain, move: Move, *, dt_s: float) -> bool:
+    """Whether a step is dead-beat on both components (λΔt = 1) and not shortened."""
+    dead_beat = all(
+        isinstance(g, float) and abs(g * dt_s - 1.0) < 1e-9 for g in (lambda_t, lambda_r)
+    )
+    return dead_beat and move[2] >= 1.0
+
+
+def moved_cloud(
+    estimate: PoseEstimate, move: Move, v_o: FloatArray, omega_o: FloatArray, *, dt_s: float
+) -> FloatArray:
+    """Where the step takes the estimate's cloud (oct frame): turned about the centroid and
+    displaced with it by the twist's share ``move[2]`` over Δt (the gate's prediction)."""
+    P = np.asarray(estimate.points_mm, dtype=np.float64)
+    c = estimate.T_oct_sample[:3, 3]
+    R = rotation_from_theta_u(move[2] * omega_o * dt_s)
+    return (P - c) @ R.T + c + move[2] * v_o * dt_s

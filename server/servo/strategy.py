@@ -10,15 +10,19 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    reference's pattern. The pose of a coarser cloud is estimated against the same reference
    (PCA frames and ICP on physical points do not depend on the grid). Where the scanner
    takes regions (``regions``), the reference's pattern is scanned as a *window* of its own
-   grid around the last cloud (``region_margin_mm``: the same A-scans over the sample, a
-   fraction of the full scan's time), and windows take over from the coarse pattern as soon
-   as the error is within 10x the coarse thresholds (0.1 mm, 1°): a window costs about what
-   a coarse scan does, at the reference's resolution.
+   grid around where the step takes the last cloud (``region_margin_mm``: the same A-scans
+   over the sample, a fraction of the full scan's time), and windows take over from the
+   coarse pattern as soon as the error is within 10x the coarse thresholds (0.1 mm, 1°), or
+   within 50x after a whole dead-beat step (``reach_after_whole_step``): a window costs
+   about what a coarse scan does, at the reference's resolution. A coarse look only steers,
+   so it is taken as the travel ends, the platform still ringing (``steers_next``); a scan
+   on the reference's grid is taken settled.
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
    ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
-   otherwise the request's gains. The step
-   is still saturated by the hexapod's speed, the rig's largest step and the envelope.
+   otherwise the request's gains. The step is still saturated by the rig's largest step
+   and the envelope, not by the hexapod's speed times Δt (``MoveLimiter.paced``: a move
+   takes its own travel time).
 3. **Verdict.** Converged only when ``n_verify`` consecutive accepted estimates *on the
    reference's grid* have error norms within tolerance (each, not a mean), **the last one a
    full scan of the reference's pattern**: a coarse scan never earns a verdict, nor do
@@ -109,6 +113,9 @@ class FastPlan:
         self._window: RegionPattern | None = None
         """The window around the last cloud (None: none worth it, or the last one cut it)."""
         self._step: FloatArray | None = None
+        self._reaching = False
+        """The next window is chosen from a coarse look beyond 10x the coarse thresholds, if
+        its step is whole (``stepped`` confirms it or takes the coarse look again)."""
         self._free: FreeReading | None = None
         """The last judged estimate's undetermined DoF (issue 24): left out of the tolerance
         test, named in the verdict with their bound."""
@@ -119,6 +126,25 @@ class FastPlan:
     def pattern(self) -> ScanPreset:
         """The pattern of the next acquisition."""
         return self._next
+
+    def steers_next(self) -> bool:
+        """Whether the next scan only steers: a coarse look, which never enters the verdict's
+        series (nor a window's placement), so that it may be taken while the platform still
+        rings from the move before it; a scan on the reference's grid is taken settled."""
+        return self.coarse is not None and self._next == self.coarse
+
+    def stepped(self, *, whole: bool, points_after_mm: npt.ArrayLike) -> None:
+        """The step after the last ``update`` is known: ``whole`` (dead-beat, not shortened)
+        or not, and where it takes the judged cloud (``points_after_mm``, oct frame). The
+        next window goes there; a window chosen from a look beyond 10x the coarse
+        thresholds (``reach_after_whole_step``) stands only after a whole step, and only
+        where one is worth it: else the coarse look again."""
+        reaching, self._reaching = self._reaching, False
+        if self.is_window(self._next):
+            self.see(points_after_mm)
+            self._next = self._window or self.reference_pattern
+        if reaching and (not whole or self._window is None) and self.coarse is not None:
+            self._verifying, self._next = False, self.coarse
 
     def see(self, points_mm: npt.ArrayLike) -> None:
         """The cloud of the last accepted estimate (oct frame): where the next window goes."""
@@ -306,13 +332,17 @@ class FastPlan:
         scatter (the ant's: 0.5-1° on 80 µm A-scans, which dead-beat steps passed on whole);
         its 0.4 mm margin holds the steps from there."""
         lost = t_mm > 10 * self.params.coarse_t_mm or r_deg > 10 * self.params.coarse_r_deg
+        self._reaching = False
+        reach = self.params.reach_after_whole_step
+        beyond = t_mm > reach * self.params.coarse_t_mm or r_deg > reach * self.params.coarse_r_deg
         if self._verifying:
             if lost and self.coarse is not None:
                 self._verifying, self._coarse_best, self._coarse_idle = False, math.inf, 0
         else:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
-            windowed = self._window is not None and not lost
+            windowed = self._window is not None and not beyond
             self._verifying = not far or self.coarse is None or coarse_done or windowed
+            self._reaching = lost and windowed and not (coarse_done or not far)
 
     def _next_pattern(self) -> ScanPreset:
         """The coarse pattern while far; near the goal the reference's, as a window while the
