@@ -19,11 +19,12 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.interfaces import Volume
-from server.estimation.artefacts import ArtefactReport
+from server.estimation.artefacts import ArtefactReport, ScanMotion
+from server.estimation.extent import beyond_extent
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
 from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
-from server.estimation.motion_fit import corrected, reported
+from server.estimation.motion_fit import corrected, repeated, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.quality import (
@@ -242,6 +243,8 @@ class PoseEstimator:
         self._threshold: int | None = None
         self._observability: Observability | None = None
         self._first_free: FreeReading | None = None
+        # The last scan's motion (and its offsets) where it asked for a rescan (``_knocked``).
+        self._knock: tuple[ScanMotion, FloatArray | None] | None = None
 
     def observability(self) -> Observability | None:
         """Which DoF the reference's shape leaves undetermined (None without a reference)."""
@@ -313,12 +316,13 @@ class PoseEstimator:
                 self.reference, cloud, T_oct_sample=T, res=res, dy_mm=self._grid[1] / 1000.0
             )
             cloud, T, res = fix.points_mm, fix.T_oct_sample, fix.res
-            artefacts = reported(artefacts, fix.motion)
-        T, site_tre_um = self._at_site(cloud, T, res)
+            artefacts = self._knocked(reported(artefacts, fix.motion), fix.offsets_um)
+        T, res, fitted = self._in_extent(cloud, T, res, prev)
+        T, site_tre_um = self._at_site(fitted, T, res)
         t3 = time.perf_counter()
         if self.method == "pca+icp":  # pca alone has no ICP stage, not one of a few µs
             timings["icp"] = t3 - t2
-        match = self._match(cloud, T, None if res is None else res.fitness)
+        match = self._match(fitted, T, None if res is None else res.fitness)
         free = None
         if match is not None and not match.matched:
             T = np.full((4, 4), np.nan)  # no pose: never the start an ICP that matched nothing kept
@@ -326,7 +330,7 @@ class PoseEstimator:
             assert self.reference is not None and self._observability is not None
             first = None if prev is None else self._first_free
             T, free = read_free(
-                self.reference, self._observability, cloud, T_oct_sample=T, first=first
+                self.reference, self._observability, fitted, T_oct_sample=T, first=first
             )
             if prev is None:  # a run's first estimate: how far its shape tells its free DoF
                 self._first_free = free
@@ -387,6 +391,35 @@ class PoseEstimator:
         elif prev is not None:
             T = closest(frame, prev)
         return T, res, choice
+
+    def _knocked(
+        self, artefacts: ArtefactReport | None, offsets_um: FloatArray | None
+    ) -> ArtefactReport | None:
+        """``artefacts`` with its rescan taken back where its motion repeats the last scan's
+        rescan (``motion_fit.repeated``): the view's own shape, not a knock."""
+        if artefacts is None or artefacts.motion is None or not artefacts.rescan:
+            self._knock = None
+            return artefacts
+        last, self._knock = self._knock, (artefacts.motion, offsets_um)
+        if last is None or not repeated(artefacts.motion, offsets_um, last):
+            return artefacts
+        still = dataclasses.replace(artefacts.motion, rescan=False)
+        return dataclasses.replace(artefacts, motion=still)
+
+    def _in_extent(
+        self, cloud: FloatArray, T: FloatArray, res: IcpResult | None, prev: FloatArray | None
+    ) -> tuple[FloatArray, IcpResult | None, FloatArray]:
+        """A later estimate registered again without its points beyond the reference's
+        extent, where they are a small part (``extent``), and the cloud it was registered
+        with (the whole of it otherwise: a run's first estimate, ``pca``)."""
+        if res is None or prev is None or self.reference is None:
+            return T, res, cloud
+        beyond = beyond_extent(self.reference, cloud, T_oct_sample=T)
+        if beyond is None:
+            return T, res, cloud
+        kept = cloud[~beyond]
+        T_kept, res_kept = refine_pose(self.reference, kept, T_pca=T, T_previous=T)
+        return T_kept, res_kept, kept
 
     def _at_site(
         self, cloud: FloatArray, T: FloatArray, res: IcpResult | None

@@ -37,6 +37,7 @@ __all__ = [
     "MotionReading",
     "corrected",
     "read_motion",
+    "repeated",
     "reported",
 ]
 
@@ -71,6 +72,14 @@ RESCAN_RMS_UM = 15.0
 RESCAN_JUMP_UM = 25.0
 #: The surface's reading of a knock is taken where this one reads at least this rms (µm).
 CONFIRM_RMS_UM = 2.5
+#: A rescan whose offsets correlate with the last rescan's this much is the view's shape, not
+#: a knock (``repeated``): the domain run's ant put back 2.3 mm off read (its surface's own
+#: reading: the reference's read too few B-scans) 54.63, 54.71 and 54.63 µm jumps and
+#: 6.12-6.13 µm rms on three scans in a row, and its job failed with the sample unmoved.
+REPEAT_CORRELATION = 0.9
+#: … or, read without offsets, whose rms and largest jump lie within this share of the last's
+#: (those three: 0.3 % and 0.15 %; a vibration's largest jump changes by ~10 % scan to scan).
+REPEAT_SHARE = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +175,9 @@ class Corrected:
     res: IcpResult
     motion: ScanMotion | None
     """What was seen (None: too few B-scans read)."""
+    offsets_um: FloatArray | None = None
+    """The first reading's per-B-scan offsets (µm; None: too few B-scans read): what
+    ``repeated`` compares."""
 
 
 def corrected(
@@ -188,7 +200,7 @@ def corrected(
     )
     seen = ScanMotion(first.rms_um, first.max_jump_um, corrected=fix, rescan=rescan)
     if not fix:
-        return Corrected(points_mm, T_oct_sample, res, seen)
+        return Corrected(points_mm, T_oct_sample, res, seen, first.offsets_um)
     T, total, P = T_oct_sample, first, points_mm
     for round_ in range(ROUNDS):
         P = total.take_off(points_mm)
@@ -199,7 +211,29 @@ def corrected(
         if step is None or step.rms_um < 0.1 * MIN_RMS_UM:
             break
         total = dataclasses.replace(total, offsets_um=total.offsets_um + step.offsets_um)
-    return Corrected(P, T, res, seen)
+    return Corrected(P, T, res, seen, first.offsets_um)
+
+
+def repeated(
+    motion: ScanMotion, offsets_um: FloatArray | None, last: tuple[ScanMotion, FloatArray | None]
+) -> bool:
+    """Whether a scan's motion repeats the last scan's (both asked for a rescan, the sample not
+    moved since): its per-B-scan offsets correlated by at least ``REPEAT_CORRELATION`` where
+    both have them, else its rms and largest jump within ``REPEAT_SHARE`` of the last's (the
+    surface's own reading: the reference's reads too few B-scans far from the goal). Motion
+    never repeats itself; a still view's own shape, read as motion, does."""
+    last_motion, last_um = last
+    if offsets_um is not None and last_um is not None and len(offsets_um) == len(last_um):
+        a, b = offsets_um - offsets_um.mean(), last_um - last_um.mean()
+        norm = float(np.linalg.norm(a) * np.linalg.norm(b))
+        return norm > 0.0 and float(a @ b) / norm >= REPEAT_CORRELATION
+    return all(
+        abs(x - y) <= REPEAT_SHARE * max(abs(y), 1e-9)
+        for x, y in (
+            (motion.rms_um, last_motion.rms_um),
+            (motion.max_jump_um, last_motion.max_jump_um),
+        )
+    )
 
 
 def reported(report: ArtefactReport | None, motion: ScanMotion | None) -> ArtefactReport | None:
