@@ -29,6 +29,7 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from server.estimation.icp import ReferenceModel
+from server.estimation.roll_axis import refined_axis
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, pose_error
 
 __all__ = [
@@ -307,11 +308,16 @@ def observability(
         if ratios[k] >= (min_roll_ratio if rotation else min_ratio):
             continue
         point = np.zeros(3)
-        if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
-            omega = v[3:] / length
-            point = R.T @ (np.cross(omega, v[:3]) / float(omega @ omega))
         part = v[3:] if rotation else v[:3]
         axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
+        if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
+            omega = v[3:] / length
+            a, p = refined_axis(
+                reference,
+                axis=part / np.linalg.norm(part),
+                point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
+            )
+            axis, point = R.T @ a, R.T @ (p - c)
         free.append(
             FreeDof(
                 direction=v.copy(),

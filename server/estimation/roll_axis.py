@@ -1,0 +1,99 @@
+"""A free roll's axis line refined on the reference itself (issue 24's domain run).
+
+The information matrix's weakest eigenvector (``observability``) gives a roll's axis only as
+well as the reference's normals tell it: the standing cores' came out 0.30-0.40° off their
+true axis (and its line 11-24 µm off), the lying core's 1.4°. A sample turned by ψ about its
+true axis and held at the reference's about that estimate is then tilted by ~2 sin(ψ/2) δ:
+the domain run's standing cores turned 26-28° converged 0.155° and 0.185° off (FALSE), and
+those turned up to 25° carried 0.1-0.2° of it.
+
+The shape itself is what tells the axis: a surface of revolution turned about its own axis
+lies on itself. So the reference's coarse cloud is turned by ± one of ``TURNS_DEG`` about
+a candidate line and laid on itself (point to plane, robust), and the line (its direction's
+two tilts, its point's two offsets) is moved to where it lies best, from the eigenvector's.
+~0.1-0.3 s, once per reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from server.estimation.icp import ReferenceModel
+from server.geometry.transforms import FloatArray
+
+__all__ = ["MIN_OVERLAP", "TURNS_DEG", "refined_axis"]
+
+#: The turns (±, deg) the cloud may be laid on itself by, the largest first: the largest at
+#: which ``MIN_OVERLAP`` of the turned cloud still finds the reference near is taken. An axis
+#: δ off moves the cloud by ~2 sin(turn/2) δ r; a roll about the beam (a standing core's)
+#: keeps its seen top seen at any turn (60°: its axis within 0.07-0.15° of the truth, 0.13-0.17°
+#: at 30°), one about a horizontal axis turns a half-seen side away (the lying core's: 0.18-0.24°
+#: at 30°, 0.38-0.44° at 60°).
+TURNS_DEG = (60.0, 45.0, 30.0, 15.0)
+MIN_OVERLAP = 0.8
+#: Residuals are robust beyond this (mm): a point turned off the seen part of the surface.
+_SCALE_MM = 0.01
+#: Residuals capped here (mm), as where no reference point lies within ``_NEAR_MM``.
+_CAP_MM = 0.05
+_NEAR_MM = 0.15
+#: Points used at most (every k-th of the coarse cloud).
+_MAX_POINTS = 2500
+#: How far the fit may move the line from the eigenvector's (rad of tilt, mm of offset).
+_MAX_TILT_RAD = np.deg2rad(5.0)
+_MAX_SHIFT_MM = 0.2
+
+
+def refined_axis(
+    reference: ReferenceModel, *, axis: FloatArray, point_mm: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(unit axis, a point of its line), both in the oct frame, of the roll about which the
+    reference's coarse cloud lies best on itself turned by ± one of ``TURNS_DEG``, from ``axis`` and
+    ``point_mm`` (the eigenvector's line, oct frame)."""
+    pc = reference.cloud_coarse
+    P = np.asarray(pc.points)[:: max(1, len(pc.points) // _MAX_POINTS)]
+    index, N = reference.coarse_index, np.asarray(pc.normals)
+    a0 = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    u = np.cross(a0, [1.0, 0.0, 0.0] if abs(a0[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a0, u)
+    p0 = np.asarray(point_mm, dtype=np.float64)
+
+    def line(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        a = a0 + x[0] * u + x[1] * w
+        return a / np.linalg.norm(a), p0 + x[2] * u + x[3] * w
+
+    def turned(turn_deg: float, a: FloatArray, p: FloatArray) -> FloatArray:
+        R = Rotation.from_rotvec(np.deg2rad(turn_deg) * a).as_matrix()
+        return (P - p) @ R.T + p
+
+    def overlap(turn_deg: float) -> float:
+        d, _ = index.query(turned(turn_deg, a0, p0), k=1, distance_upper_bound=_NEAR_MM)
+        return float(np.mean(np.isfinite(d)))
+
+    turn = next((t for t in TURNS_DEG if overlap(t) >= MIN_OVERLAP), TURNS_DEG[-1])
+
+    def residuals(x: FloatArray) -> FloatArray:
+        a, p = line(x)
+        out = []
+        for sign in (1.0, -1.0):
+            X = turned(sign * turn, a, p)
+            d, j = index.query(X, k=1, distance_upper_bound=_NEAR_MM)
+            ok = np.isfinite(d)
+            r = np.full(len(X), _CAP_MM)
+            r[ok] = np.einsum("ij,ij->i", X[ok] - index.data[j[ok]], N[j[ok]])
+            out.append(np.clip(r, -_CAP_MM, _CAP_MM))
+        return np.concatenate(out)
+
+    bound = np.array([_MAX_TILT_RAD, _MAX_TILT_RAD, _MAX_SHIFT_MM, _MAX_SHIFT_MM])
+    fit = least_squares(
+        residuals,
+        np.zeros(4),
+        bounds=(-bound, bound),
+        loss="soft_l1",
+        f_scale=_SCALE_MM,
+        diff_step=np.array([1e-3, 1e-3, 2e-3, 2e-3]),
+        max_nfev=200,
+    )
+    return line(fit.x)
