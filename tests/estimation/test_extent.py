@@ -36,8 +36,9 @@ def test_points_beyond_the_references_extent_neither_pull_the_pose_nor_fail_the_
 ) -> None:
     """Later estimates (a previous one given, as in the loop) of the core back at its
     reference: on the code before, its cloud's 12 % beyond the reference pulled the estimate
-    13-15 µm off its truth and made a match share of 0.85, under the verdict's 0.9 (the trial
-    failed "the scan matches its reference too little" with the sample back within 2 µm);
+    9-12 µm off its truth and made a match share of 0.85, under the verdict's 0.9 (the domain
+    run's trials 7, 24 and 48 failed "the scan matches its reference too little", the
+    standing cores within 3 µm / 0.05° of their goal);
     now registered without them: within 10 µm of the truth, and a share the verdict takes."""
     setup = lying_core
     estimator = setup.reference.estimator
