@@ -8,7 +8,7 @@ reference point within 0.15 mm. Registered with them, the lying core's estimate 
 from its truth (ICP pairs them with the reference's last points of that side, whose
 neighbourhood is one-sided); without them 5.6-7.0 µm, the angle alike (0.035-0.058° against
 0.052-0.062°). And the match check counted them as points off the reference's surface: a
-share of 0.85-0.89, under the verdict's 0.9, on scans of the right sample within 2 µm and
+share of 0.85-0.89, under the verdict's 0.9, on scans of the right sample within 4 µm and
 0.05° of its goal (the standing core's, twice in 60).
 
 So where such points are a small part of the cloud (``MIN_SHARE`` to ``MAX_SHARE``) the

@@ -148,6 +148,8 @@ _SLIDE_STEPS_MM = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 VALLEY = 1.2
 RESOLVED_DEG = 4.0
 RESOLVED_MM = 0.02
+#: An untold roll's width: any angle (``FreeReading.words``: "any angle" from 180° up).
+UNTOLD_ROLL_DEG = 180.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,8 +162,8 @@ class FreeReading:
     """The estimate's free parts as the fit reads them (``split``'s units: deg, mm): ICP's
     result moved to the best probed offset."""
     widths: FloatArray
-    """How far each could move and fit the reference nearly as well (``VALLEY``): 180° where
-    the fit never tells (a surface of revolution)."""
+    """How far each could move and fit the reference nearly as well (``VALLEY``); an untold
+    roll's ``UNTOLD_ROLL_DEG`` (any angle): the shape does not tell it."""
     resolved: tuple[bool, ...] = ()
     """Per DoF: its width within ``RESOLVED_*``: the estimate keeps the reading (else it is
     held at the reference's)."""
@@ -271,8 +273,10 @@ def _probe(
         # The bound's width is the valley's, never under the probe's finest step: ICP's
         # reading near the goal lies anywhere in it (the width within 5 % of the best,
         # 0-0.5°, was broken by 0.3-2.4° in the domain run: the round slab's turn, the lying
-        # core's roll).
-        widths[k] = max(valley, steps[0])
+        # core's roll). An untold roll's is any angle: a valley wider than ``RESOLVED_DEG``
+        # is the first view's difference from the reference's, not the shape telling it
+        # (the turned domain run's standing core 40: a valley of ±16°, its truth 28° off).
+        widths[k] = UNTOLD_ROLL_DEG if dof.rotation and not told else max(valley, steps[0])
         if not told:
             sizes[k] += best  # the fit's best read; a told one keeps ICP's
         resolved.append(bool(told))

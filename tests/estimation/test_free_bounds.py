@@ -12,6 +12,7 @@ import pytest
 
 from server.estimation.observability import (
     _ROLL_STEPS_DEG,
+    UNTOLD_ROLL_DEG,
     VALLEY,
     FreeDof,
     Observability,
@@ -76,3 +77,17 @@ def test_an_untold_dofs_width_stays_its_valleys() -> None:
     )  # type: ignore[arg-type]
     assert reading.resolved == (False,)
     assert reading.widths[0] >= 128.0 and VALLEY > 1.05
+
+
+def test_an_untold_rolls_bound_is_any_angle_whatever_its_valley() -> None:
+    """A valley wider than ``RESOLVED_DEG`` but not flat (the fit within 1.2x to ±16°, beyond
+    it 1.3x: the turned domain run's standing core 40, its first view 3 mm and 28° off the
+    reference's) is untold, and its bound any angle: on the code before ±16° plus the read,
+    and the truth 28° off broke it (a FALSE verdict)."""
+    valley = lambda a: 1e-3 * (1.0 + 0.3 * (abs(a) >= 32.0))  # noqa: E731
+    reading = _probe(
+        _Profile(valley), _turn_about_e3(), np.zeros((10, 3)), T=np.eye(4), sizes=np.zeros(1)
+    )  # type: ignore[arg-type]
+    assert reading.resolved == (False,)
+    assert reading.widths[0] == UNTOLD_ROLL_DEG
+    assert reading.bounds()[0] >= 180.0 and "any angle" in reading.words()
