@@ -29,6 +29,7 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from server.estimation.icp import ReferenceModel
+from server.estimation.roll_axis import refined_axis
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, pose_error
 
 __all__ = [
@@ -147,6 +148,8 @@ _SLIDE_STEPS_MM = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 VALLEY = 1.2
 RESOLVED_DEG = 4.0
 RESOLVED_MM = 0.02
+#: An untold roll's width: any angle (``FreeReading.words``: "any angle" from 180° up).
+UNTOLD_ROLL_DEG = 180.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,8 +162,8 @@ class FreeReading:
     """The estimate's free parts as the fit reads them (``split``'s units: deg, mm): ICP's
     result moved to the best probed offset."""
     widths: FloatArray
-    """How far each could move and fit the reference nearly as well (``VALLEY``): 180° where
-    the fit never tells (a surface of revolution)."""
+    """How far each could move and fit the reference nearly as well (``VALLEY``); an untold
+    roll's ``UNTOLD_ROLL_DEG`` (any angle): the shape does not tell it."""
     resolved: tuple[bool, ...] = ()
     """Per DoF: its width within ``RESOLVED_*``: the estimate keeps the reading (else it is
     held at the reference's)."""
@@ -270,8 +273,10 @@ def _probe(
         # The bound's width is the valley's, never under the probe's finest step: ICP's
         # reading near the goal lies anywhere in it (the width within 5 % of the best,
         # 0-0.5°, was broken by 0.3-2.4° in the domain run: the round slab's turn, the lying
-        # core's roll).
-        widths[k] = max(valley, steps[0])
+        # core's roll). An untold roll's is any angle: a valley wider than ``RESOLVED_DEG``
+        # is the first view's difference from the reference's, not the shape telling it
+        # (the turned domain run's standing core 40: a valley of ±16°, its truth 28° off).
+        widths[k] = UNTOLD_ROLL_DEG if dof.rotation and not told else max(valley, steps[0])
         if not told:
             sizes[k] += best  # the fit's best read; a told one keeps ICP's
         resolved.append(bool(told))
@@ -307,11 +312,16 @@ def observability(
         if ratios[k] >= (min_roll_ratio if rotation else min_ratio):
             continue
         point = np.zeros(3)
-        if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
-            omega = v[3:] / length
-            point = R.T @ (np.cross(omega, v[:3]) / float(omega @ omega))
         part = v[3:] if rotation else v[:3]
         axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
+        if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
+            omega = v[3:] / length
+            a, p = refined_axis(
+                reference,
+                axis=part / np.linalg.norm(part),
+                point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
+            )
+            axis, point = R.T @ a, R.T @ (p - c)
         free.append(
             FreeDof(
                 direction=v.copy(),
