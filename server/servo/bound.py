@@ -103,6 +103,20 @@ def _radius(u2: FloatArray, dof: float) -> float:
     return math.sqrt(g * float(q))
 
 
+def _pooled(
+    scatter2: FloatArray, sigma2: FloatArray, *, n: int, prior: tuple[float, float] | None
+) -> tuple[FloatArray, float] | None:
+    """One scan's variance per axis and its degrees of freedom, where the estimator's own σ
+    is calibrated (``prior``: (k², ν₀), one scan's variance k²σ² as measured over many runs,
+    worth ν₀ degrees of freedom): pooled with this series' scatter on its n − 1 (a
+    scaled-χ² prior's posterior). None: no prior, or no σ to scale."""
+    if prior is None or not np.any(sigma2 > 0.0):
+        return None
+    scale2, dof0 = prior
+    dof = dof0 + max(n - 1, 0)
+    return (dof0 * scale2 * sigma2 + max(n - 1, 0) * scatter2) / dof, dof
+
+
 def still_changing(y: FloatArray) -> str | None:
     """Words when ``y`` (n, 6) drifts (its least-squares slope) or jumps (its halves' means)
     beyond its scatter on any axis: each a t-test on n − 2 degrees of freedom, Bonferroni
@@ -143,6 +157,7 @@ def end_bound(
     bias: tuple[float, float] = (0.0, 0.0),
     reference_share: float = 0.0,
     calibration_deg: float = CALIBRATION_DEG,
+    prior: tuple[float, float] | None = None,
 ) -> EndBound | None:
     """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
@@ -163,15 +178,19 @@ def end_bound(
         return None
     mean = y.mean(axis=0)
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
-    per_scan = np.maximum(scatter2, sigma2)
-    # The mean's variance, and the reference's own error where it enters whole (one scan's).
-    u2 = per_scan / n + reference_share * scatter2
+    pooled = _pooled(scatter2, sigma2, n=n, prior=prior)
     unseen = math.sin(math.radians(calibration_deg))
     radii, bounds = [], []
     for part, floor in zip(_PARTS, bias, strict=True):
-        # Estimated from the scatter (n − 1 degrees of freedom) where it is the larger.
-        scattered = n >= 2 and float(np.sum(scatter2[part])) >= float(np.sum(sigma2[part]))
-        r = _radius(u2[part], float(n - 1) if scattered else math.inf)
+        if pooled is not None:
+            u2, dof = pooled[0] * (1.0 / n + reference_share), pooled[1]
+        else:  # from the scatter (n − 1 degrees of freedom) where it is the larger
+            per_scan = np.maximum(scatter2, sigma2)
+            # The mean's variance, and the reference's own error where it enters whole.
+            u2 = per_scan / n + reference_share * scatter2
+            scattered = n >= 2 and float(np.sum(scatter2[part])) >= float(np.sum(sigma2[part]))
+            dof = float(n - 1) if scattered else math.inf
+        r = _radius(u2[part], dof)
         radii.append(r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
         bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor)

@@ -29,6 +29,7 @@ from server.servo.records import IterationRecord
 
 __all__ = [
     "CONVERGED_BOUND_TOLERANCES",
+    "EXTRA_SCANS",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
@@ -37,6 +38,7 @@ __all__ = [
     "end_state",
     "records_bound",
     "settled_words",
+    "vouches",
 ]
 
 #: The last scans the bound is made from, at most (the stall test's recent window).
@@ -49,11 +51,16 @@ MIN_SCANS = 4
 MAX_STEP_TOLERANCES = 5.0
 #: A bound beyond this many tolerances is no verdict a person can use: the job fails.
 MAX_BOUND_TOLERANCES = 10.0
-#: A ``converged`` by a method whose unseen bias alone exceeds the tolerance, and whose own
-#: 95 % bound lies beyond this many tolerances, would claim what it cannot vouch for (the
-#: bench counts a converged beyond 3x as a false success): it ends ``settled`` with its bound
-#: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.5° bias no scatter shows).
+#: A ``converged`` whose own 95 % bound lies beyond this many tolerances would claim what it
+#: cannot vouch for (the bench counts a converged beyond 3x as a false success): the loop
+#: takes up to ``EXTRA_SCANS`` more scans at rest (the bound narrows with them), and if it
+#: still lies beyond, the job ends ``settled`` with its bound (or fails where the bound earns
+#: no settled). Any method: ``pca`` at its 0.3° tolerance (PCA frames share a 0.5° bias no
+#: scatter shows), ``pca+icp`` under vibration (a branch at 0.95 µm, 28.6 Hz converged truly
+#: 0.171° off, its bound ±0.29°).
 CONVERGED_BOUND_TOLERANCES = 3.0
+#: Scans at rest a converged verdict may take for its bound to vouch for it.
+EXTRA_SCANS = 2
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
 #: largest excess of the true error over the bound without it. ``pca``: the paper's trials
@@ -64,6 +71,21 @@ CONVERGED_BOUND_TOLERANCES = 3.0
 #: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
 #: none in rotation; 0.2 µm on the six built-in sets' others.
 UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (0.003, 0.01)}
+
+
+#: Per method, one scan's variance as k² times its estimator's own σ² and the degrees of
+#: freedom that calibration is worth (``bound._pooled``: pooled with the series' own scatter;
+#: none: the scatter alone, on its n − 1, which at the fast strategy's 2-5 scans on the
+#: reference's grid gave a bound 4x the true error in median). ``pca+icp``: the artefact soak
+#: (200 trials, half preset, fast; 149 with a bound), the scatter of each run's estimates of
+#: its end over its σ² (``pose_std``, the residuals'), pooled within runs: 4.9, 5.3, 2.4 for
+#: t, 22, 4.2, 3.8 for θu (θu_x: the ant's roll, loosely held): k² = 5, worth 8 degrees.
+SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (5.0, 8.0)}
+#: Per method, the share of one scan's variance that the reference's own error adds to the
+#: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
+#: scan's whole). ``pca+icp``: the same soak, the run's mean estimate against the truth,
+#: beyond what its scatter over n explains: 0.24-0.56 of one scan's variance per axis: 0.3.
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.3}
 
 
 def _used(record: IterationRecord) -> bool:
@@ -121,7 +143,8 @@ def records_bound(
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
         bias=UNSEEN_BIAS.get(method, (0.0, 0.0)),
-        reference_share=1.0,
+        reference_share=REFERENCE_SHARE.get(method, 1.0),
+        prior=SCATTER_PRIOR.get(method) if all_std else None,
     )
 
 
@@ -179,11 +202,17 @@ def end_state(
     otherwise."""
     settled = settled_words(bound, tol=tol, method=method)
     if status == "converged":
-        if settled is None or bound is None or not _overclaims(bound, tol, method=method):
+        if vouches(bound, tol=tol):
             return JobState.CONVERGED, why
-        return JobState.SETTLED, (
-            f"{settled} (its estimates met the tolerance: {why}; but its own 95 % bound lies "
-            f"beyond {CONVERGED_BOUND_TOLERANCES:g}x it)"
+        claim = (
+            f"its estimates met the tolerance: {why}; but its own 95 % bound lies beyond "
+            f"{CONVERGED_BOUND_TOLERANCES:g}x it"
+        )
+        if settled is not None:
+            return JobState.SETTLED, f"{settled} ({claim})"
+        return (
+            JobState.FAILED,
+            f"{claim} ({unsettled(bound, tol=tol)}); {remedy('stalled', method=method)}",
         )
     if status == "stalled":
         if settled is not None:
@@ -192,11 +221,12 @@ def end_state(
     return JobState.FAILED, f"{why}; {remedy(status, method=method)}"
 
 
-def _overclaims(bound: EndBound, tol: tuple[float, float], *, method: str) -> bool:
-    """Whether a converged verdict claims what ``method`` cannot measure: on a part whose
-    unseen bias alone exceeds its tolerance, ``bound`` beyond ``CONVERGED_BOUND_TOLERANCES``
-    of it (a few scans' scatter within tolerance by chance says nothing of a bias they
-    share)."""
-    bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
+def vouches(bound: EndBound | None, *, tol: tuple[float, float]) -> bool:
+    """Whether ``bound`` vouches for a converged verdict: each part within
+    ``CONVERGED_BOUND_TOLERANCES`` of its tolerance (a few scans within tolerance by chance
+    say nothing of a bias they share, or of a vibration they saw). None: a run with no bound
+    to tell (no scan on the reference's grid near the end) keeps its verdict."""
+    if bound is None:
+        return True
     bounds = (bound.bound_t_mm, bound.bound_r_deg)
-    return any(bias[i] > tol[i] and bounds[i] > CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
+    return all(bounds[i] <= CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))

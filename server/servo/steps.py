@@ -28,7 +28,7 @@ from server.servo.params import JobState, Method, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
-from server.servo.settle import EndBound, end_state, records_bound
+from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.strategy import FastPlan
 
 
@@ -83,6 +83,9 @@ class RunState:
     reach_checked: bool = False
     """Whether the whole correction was checked against the robot's limits (once, at the
     first accepted estimate, before any motion)."""
+    extra_scans: int = 0
+    """Scans taken at rest after a ``converged`` verdict that its bound did not vouch for
+    (``settle.EXTRA_SCANS`` at most: the bound narrows with the scans)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -382,13 +385,12 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
-        ended, why = end_state(
-            command.status,
-            why,
-            bound=run_bound(run, method=method),
-            tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
-            method=method,
-        )
+        bound, tol = run_bound(run, method=method), (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
+        unvouched = command.status == "converged" and not vouches(bound, tol=tol)
+        if unvouched and run.extra_scans < EXTRA_SCANS:  # no step was made: a scan at rest
+            run.extra_scans += 1
+            return None
+        ended, why = end_state(command.status, why, bound=bound, tol=tol, method=method)
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why)
