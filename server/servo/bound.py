@@ -9,17 +9,19 @@ loop did in between (a dead-beat step passes a scan's noise into the pose; this 
 back out). So the last scans need not be taken at rest.
 
 - **Estimate**: the mean ȳ of the y_i.
-- **Its uncertainty per axis**: u² = v (1/n + ρ), with v one scan's variance: the larger of
-  the scatter s² of the y_i (n − 1 normalised) and the mean of the estimator's own variance
-  per scan σ² (``pose_std``, pca+icp: what the residuals say, which a few scans' scatter can
-  miss). ρ: the *reference's* own error, which no number of scans averages away where it
-  enters whole (``pca``: every PCA frame is compared with the reference's PCA frame, one scan
-  of the same kind; the loop drives the mean estimate to zero, which puts the truth at minus
-  that error: a prediction interval's 1 + 1/n). ICP registers the cloud on the reference's
-  points, whose noise its residuals already count: ρ = 0.
+- **Its uncertainty per axis**: u² = v (1/n + ρ), with v one scan's variance. Where the
+  estimator's own σ (``pose_std``, pca+icp: what the residuals say) is calibrated over many
+  runs (``prior`` (k², ν₀): one scan's variance k²σ², worth ν₀ degrees of freedom), v pools
+  k²σ² with the scatter s² of the y_i on their n − 1 (a scaled-χ² prior's posterior, on
+  ν₀ + n − 1 degrees): the fast strategy's 2-5 scans on the reference's grid alone say
+  little of their variance, a vibrating run's wide scatter still widens it. Else v is the
+  larger of s² (n − 1 normalised) and σ². ρ: the *reference's* own error, which no number
+  of scans averages away (``pca``: every PCA frame is compared with the reference's PCA
+  frame, one scan of the same kind, ρ = 1 of the scatter: a prediction interval's 1 + 1/n;
+  pca+icp: the share measured against a truth, ``settle.REFERENCE_SHARE``).
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
   Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
-  where the scatter is the larger (estimated from n scans: few scans give a wider radius);
+  on the degrees of freedom v was estimated on (few scans give a wider radius);
   2 scans at least where the estimator gives no σ of its own (``pca``).
 - **The bound**: |ȳ| + radius + what the scatter cannot see but can be measured: the
   realised steps differ from the commanded ones by the hand-eye calibration's rotation error
@@ -165,8 +167,9 @@ def end_bound(
     estimator gives none); ``bias``: (mm, deg) the method's error that no scatter shows, as
     measured against a truth, added to the bound; ``reference_share``: how much of one scan's
     variance the reference's own estimate adds that no averaging removes (1: a frame against
-    a frame, ``pca``). None where nothing can be said: no scan, or one scan without its own
-    std."""
+    a frame, ``pca``); ``prior``: (k², ν₀), one scan's variance as k² times its own std²,
+    worth ν₀ degrees of freedom (None: the scatter or the std, the larger). None where
+    nothing can be said: no scan, or one scan without its own std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
     d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
     n = len(y)

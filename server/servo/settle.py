@@ -9,9 +9,13 @@ its commanded steps, not made, would show as a drift); and the bound within
 ``MAX_BOUND_TOLERANCES`` tolerances (beyond, "back within" says nothing a person could use).
 An estimate that is not zero at the end is no reason to fail: a dead-beat step passes the
 last scan's noise into the pose, and the bound covers it. A diverging or
-oscillating run, a run whose scans matched nothing, never reaches this test. A
-``converged`` ends ``settled`` too where it claims what its method cannot measure
-(``CONVERGED_BOUND_TOLERANCES``).
+oscillating run, a run whose scans matched nothing, never reaches this test.
+
+A ``converged`` must be vouched for by its own bound (``vouches``: within
+``CONVERGED_BOUND_TOLERANCES`` tolerances, whatever the method): else the loop takes up to
+``EXTRA_SCANS`` more scans at rest (the bound narrows with them; a scan beyond the tolerance
+breaks the series, which goes on), and a bound still beyond ends the job ``settled`` with it,
+or failed where it earns no settled.
 """
 
 from __future__ import annotations
@@ -76,11 +80,14 @@ UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (
 #: Per method, one scan's variance as k² times its estimator's own σ² and the degrees of
 #: freedom that calibration is worth (``bound._pooled``: pooled with the series' own scatter;
 #: none: the scatter alone, on its n − 1, which at the fast strategy's 2-5 scans on the
-#: reference's grid gave a bound 4x the true error in median). ``pca+icp``: the artefact soak
-#: (200 trials, half preset, fast; 149 with a bound), the scatter of each run's estimates of
-#: its end over its σ² (``pose_std``, the residuals'), pooled within runs: 4.9, 5.3, 2.4 for
-#: t, 22, 4.2, 3.8 for θu (θu_x: the ant's roll, loosely held): k² = 5, worth 8 degrees.
-SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (5.0, 8.0)}
+#: reference's grid gave a bound 4x the true error in median). ``pca+icp``: the scatter of
+#: each run's estimates of its end over its σ² (``pose_std``, the residuals'): ~1 at
+#: ``ideal`` (the branch at the quarter grid: 0.02° against 0.021°), 1.3-27 per sample and
+#: axis at ``rig`` (two artefact soaks, 296 runs with a bound; vibration and the fly's pitch
+#: show as a floor of 0.01-0.04° no σ counts): k² = 2, worth 2 degrees, the series' own
+#: scatter the rest (k² = 5 on 8 held 99 % of the soaks but put the quiet branch at ±0.066°,
+#: beyond 3x its 0.02°; k² = 1 on 4 held 94 %).
+SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (2.0, 2.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
 #: scan's whole). ``pca+icp``: the same soak, the run's mean estimate against the truth,

@@ -77,3 +77,61 @@ def test_a_still_series_is_not_changing_a_drift_or_a_jump_is() -> None:
     jump = rng.normal(0, 1, (10, 6)) * sigma + np.outer(np.arange(10) >= 5, [0.06, 0, 0, 0, 0, 0])
     words = still_changing(jump)
     assert words is not None and "t_x" in words
+
+
+def _calibrated_draws(*, n: int, scatter: float, draws: int, seed: int, prior) -> list:
+    """(truth, bound) per draw from an estimator that states σ while its scans scatter by
+    ``scatter`` x σ, about a reference that erred by 0.3 of one scan's variance."""
+    rng = np.random.default_rng(seed)
+    sigma = np.array([0.0005] * 3 + [0.02] * 3)  # pca+icp's σ at rig (mm, deg)
+    sd = scatter * sigma
+    out = []
+    for _ in range(draws):
+        x = rng.normal(0.0, 1.0, 6) * sd
+        reference = rng.normal(0.0, 1.0, 6) * sd * np.sqrt(0.3)
+        y = x + reference + rng.normal(0.0, 1.0, (n, 6)) * sd
+        b = end_bound(
+            y,
+            moved=np.zeros((n, 6)),
+            stds=np.tile(sigma, (n, 1)),
+            reference_share=0.3,
+            prior=prior,
+        )
+        assert b is not None
+        out.append((x, b))
+    return out
+
+
+def _held(draws: list) -> float:
+    return float(
+        np.mean(
+            [
+                np.linalg.norm(x[:3]) <= b.bound_t_mm and np.linalg.norm(x[3:]) <= b.bound_r_deg
+                for x, b in draws
+            ]
+        )
+    )
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_a_calibrated_std_narrows_few_scans_bound_and_it_still_holds(n: int) -> None:
+    # Scans scattering by sqrt(5) σ, as the calibration says: the pooled bound holds in 95 %
+    # and is narrower than the few scans' scatter alone on their n − 1 degrees of freedom.
+    pooled = _calibrated_draws(n=n, scatter=np.sqrt(5.0), draws=400, seed=n, prior=(5.0, 8.0))
+    alone = _calibrated_draws(n=n, scatter=np.sqrt(5.0), draws=400, seed=n, prior=None)
+    assert _held(pooled) >= 0.95
+    assert np.median([b.radius_r_deg for _, b in pooled]) < 0.8 * np.median(
+        [b.radius_r_deg for _, b in alone]
+    )
+
+
+def test_a_scatter_beyond_the_calibration_still_widens_the_bound() -> None:
+    # A vibrating run: scans 3x as scattered as the calibration says; its own scatter widens
+    # the pooled bound (and at 5 scans it still holds for most draws).
+    calm = _calibrated_draws(n=5, scatter=np.sqrt(5.0), draws=300, seed=7, prior=(5.0, 8.0))
+    shaken = _calibrated_draws(n=5, scatter=3 * np.sqrt(5.0), draws=300, seed=7, prior=(5.0, 8.0))
+    ratio = np.median([b.radius_r_deg for _, b in shaken]) / np.median(
+        [b.radius_r_deg for _, b in calm]
+    )
+    assert ratio > 1.8
+    assert _held(shaken) >= 0.8
