@@ -84,15 +84,16 @@ UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (
 #: each run's estimates of its end over its σ² (``pose_std``, the residuals'): ~1 at
 #: ``ideal`` (the branch at the quarter grid: 0.02° against 0.021°), 1.3-27 per sample and
 #: axis at ``rig`` (two artefact soaks, 296 runs with a bound; vibration and the fly's pitch
-#: show as a floor of 0.01-0.04° no σ counts): k² = 2, worth 2 degrees, the series' own
-#: scatter the rest (k² = 5 on 8 held 99 % of the soaks but put the quiet branch at ±0.066°,
-#: beyond 3x its 0.02°; k² = 1 on 4 held 94 %).
-SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (2.0, 2.0)}
+#: show as a floor of 0.01-0.04° no σ counts): k² = 3, worth 4 degrees, the series' own
+#: scatter the rest, with ``REFERENCE_SHARE`` 0.4: on the soaks' traces 292 of 296 held
+#: (k² = 5 on 8 held 294 but put the quiet branch at ±0.066°, beyond 3x its 0.02°; k² = 2 on
+#: 2 held 287 and left the soak's one FALSE converged, an ant 0.157° off, at ±0.143°).
+SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (3.0, 4.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
-#: scan's whole). ``pca+icp``: the same soak, the run's mean estimate against the truth,
-#: beyond what its scatter over n explains: 0.24-0.56 of one scan's variance per axis: 0.3.
-REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.3}
+#: scan's whole). ``pca+icp``: the soak, the run's mean estimate against the truth, beyond
+#: what its scatter over n explains: 0.24-0.56 of one scan's variance per axis: 0.4.
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.4}
 
 
 def _used(record: IterationRecord) -> bool:
