@@ -84,16 +84,19 @@ UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (
 #: each run's estimates of its end over its σ² (``pose_std``, the residuals'): ~1 at
 #: ``ideal`` (the branch at the quarter grid: 0.02° against 0.021°), 1.3-27 per sample and
 #: axis at ``rig`` (two artefact soaks, 296 runs with a bound; vibration and the fly's pitch
-#: show as a floor of 0.01-0.04° no σ counts): k² = 3, worth 4 degrees, the series' own
-#: scatter the rest, with ``REFERENCE_SHARE`` 0.4: on the soaks' traces 292 of 296 held
-#: (k² = 5 on 8 held 294 but put the quiet branch at ±0.066°, beyond 3x its 0.02°; k² = 2 on
-#: 2 held 287 and left the soak's one FALSE converged, an ant 0.157° off, at ±0.143°).
-SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (3.0, 4.0)}
+#: show as a floor of 0.01-0.04° no σ counts, the branch's and the fly's ratio 4-6): k² = 6,
+#: worth 4 degrees, the series' own scatter the rest. On the soaks' traces 288 of 296 held
+#: (k² = 3 on 4 with a reference share of 0.4 held 292 but put the quiet branch of
+#: tests/bench at ±0.06°, 3x its 0.02°; k² = 2 on 2 held 287 and left the soak's one FALSE
+#: converged, an ant 0.157° off, at ±0.143°: now ±0.168°).
+SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (6.0, 4.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
-#: scan's whole). ``pca+icp``: the soak, the run's mean estimate against the truth, beyond
-#: what its scatter over n explains: 0.24-0.56 of one scan's variance per axis: 0.4.
-REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.4}
+#: scan's whole). ``pca+icp``: 0, ICP registers the cloud on the reference's points, whose
+#: noise its residuals count, and ``UNSEEN_BIAS`` holds what repeats (the soak's runs' mean
+#: against the truth, beyond their scatter over n: 0.24-0.56 of one scan's variance, which
+#: k² = 6 holds; a share of 0.4 on top widened the paper strategy's 10 scans at rest 1.4x).
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.0}
 
 
 def _used(record: IterationRecord) -> bool:
