@@ -143,7 +143,8 @@ def records_bound(
         finals.append(y if free is None else free.observability.split(y)[0])
         moveds.append(moved.copy())
         if r.pose_std is not None:
-            stds.append(np.asarray(r.pose_std, dtype=np.float64))
+            std = np.asarray(r.pose_std, dtype=np.float64)
+            stds.append(std if free is None else _held_std(free, y, std))
         if len(finals) >= MAX_SCANS:
             break
     if not finals:
@@ -157,6 +158,22 @@ def records_bound(
         reference_share=REFERENCE_SHARE.get(method, 1.0),
         prior=SCATTER_PRIOR.get(method) if all_std else None,
     )
+
+
+def _held_std(free: FreeReading, y: FloatArray, std: FloatArray) -> FloatArray:
+    """A scan's std (6,) without the DoF its reference leaves free, as the estimate is
+    (``Observability.split``, linearised at ``y``): a core's roll, loosely held by its
+    residuals, says nothing of the parts its shape tells."""
+    split = free.observability.split
+    base = split(y)[0]
+    columns = []
+    for k in range(6):
+        h = max(float(std[k]), 1e-6)
+        step = np.zeros(6)
+        step[k] = h
+        columns.append((split(y + step)[0] - base) / h)
+    jac = np.stack(columns, axis=1)
+    return np.asarray(np.sqrt((jac**2) @ (std**2)), dtype=np.float64)
 
 
 def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
