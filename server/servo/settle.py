@@ -9,9 +9,13 @@ its commanded steps, not made, would show as a drift); and the bound within
 ``MAX_BOUND_TOLERANCES`` tolerances (beyond, "back within" says nothing a person could use).
 An estimate that is not zero at the end is no reason to fail: a dead-beat step passes the
 last scan's noise into the pose, and the bound covers it. A diverging or
-oscillating run, a run whose scans matched nothing, never reaches this test. A
-``converged`` ends ``settled`` too where it claims what its method cannot measure
-(``CONVERGED_BOUND_TOLERANCES``).
+oscillating run, a run whose scans matched nothing, never reaches this test.
+
+A ``converged`` must be vouched for by its own bound (``vouches``: within
+``CONVERGED_BOUND_TOLERANCES`` tolerances, whatever the method): else the loop takes up to
+``EXTRA_SCANS`` more scans at rest (the bound narrows with them; a scan beyond the tolerance
+breaks the series, which goes on), and a bound still beyond ends the job ``settled`` with it,
+or failed where it earns no settled.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from server.servo.records import IterationRecord
 
 __all__ = [
     "CONVERGED_BOUND_TOLERANCES",
+    "EXTRA_SCANS",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
@@ -37,6 +42,7 @@ __all__ = [
     "end_state",
     "records_bound",
     "settled_words",
+    "vouches",
 ]
 
 #: The last scans the bound is made from, at most (the stall test's recent window).
@@ -49,11 +55,16 @@ MIN_SCANS = 4
 MAX_STEP_TOLERANCES = 5.0
 #: A bound beyond this many tolerances is no verdict a person can use: the job fails.
 MAX_BOUND_TOLERANCES = 10.0
-#: A ``converged`` by a method whose unseen bias alone exceeds the tolerance, and whose own
-#: 95 % bound lies beyond this many tolerances, would claim what it cannot vouch for (the
-#: bench counts a converged beyond 3x as a false success): it ends ``settled`` with its bound
-#: instead (``pca`` at its 0.3° tolerance: PCA frames share a 0.5° bias no scatter shows).
+#: A ``converged`` whose own 95 % bound lies beyond this many tolerances would claim what it
+#: cannot vouch for (the bench counts a converged beyond 3x as a false success): the loop
+#: takes up to ``EXTRA_SCANS`` more scans at rest (the bound narrows with them), and if it
+#: still lies beyond, the job ends ``settled`` with its bound (or fails where the bound earns
+#: no settled). Any method: ``pca`` at its 0.3° tolerance (PCA frames share a 0.5° bias no
+#: scatter shows), ``pca+icp`` under vibration (a branch at 0.95 µm, 28.6 Hz converged truly
+#: 0.171° off, its bound ±0.29°).
 CONVERGED_BOUND_TOLERANCES = 3.0
+#: Scans at rest a converged verdict may take for its bound to vouch for it.
+EXTRA_SCANS = 2
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
 #: largest excess of the true error over the bound without it. ``pca``: the paper's trials
@@ -64,6 +75,28 @@ CONVERGED_BOUND_TOLERANCES = 3.0
 #: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
 #: none in rotation; 0.2 µm on the six built-in sets' others.
 UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (0.003, 0.01)}
+
+
+#: Per method, one scan's variance as k² times its estimator's own σ² and the degrees of
+#: freedom that calibration is worth (``bound._pooled``: pooled with the series' own scatter;
+#: none: the scatter alone, on its n − 1, which at the fast strategy's 2-5 scans on the
+#: reference's grid gave a bound 4x the true error in median). ``pca+icp``: the scatter of
+#: each run's estimates of its end over its σ² (``pose_std``, the residuals'): ~1 at
+#: ``ideal`` (the branch at the quarter grid: 0.02° against 0.021°), 1.3-27 per sample and
+#: axis at ``rig`` (two artefact soaks, 296 runs with a bound; vibration and the fly's pitch
+#: show as a floor of 0.01-0.04° no σ counts, the branch's and the fly's ratio 4-6): k² = 6,
+#: worth 4 degrees, the series' own scatter the rest. On the soaks' traces 288 of 296 held
+#: (k² = 3 on 4 with a reference share of 0.4 held 292 but put the quiet branch of
+#: tests/bench at ±0.06°, 3x its 0.02°; k² = 2 on 2 held 287 and left the soak's one FALSE
+#: converged, an ant 0.157° off, at ±0.143°: now ±0.168°).
+SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (6.0, 4.0)}
+#: Per method, the share of one scan's variance that the reference's own error adds to the
+#: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
+#: scan's whole). ``pca+icp``: 0, ICP registers the cloud on the reference's points, whose
+#: noise its residuals count, and ``UNSEEN_BIAS`` holds what repeats (the soak's runs' mean
+#: against the truth, beyond their scatter over n: 0.24-0.56 of one scan's variance, which
+#: k² = 6 holds; a share of 0.4 on top widened the paper strategy's 10 scans at rest 1.4x).
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.0}
 
 
 def _used(record: IterationRecord) -> bool:
@@ -114,7 +147,8 @@ def records_bound(
         finals.append(y if free is None else free.observability.split(y)[0])
         moveds.append(moved.copy())
         if r.pose_std is not None:
-            stds.append(np.asarray(r.pose_std, dtype=np.float64))
+            std = np.asarray(r.pose_std, dtype=np.float64)
+            stds.append(std if free is None else _held_std(free, y, std))
         if len(finals) >= MAX_SCANS:
             break
     if not finals:
@@ -126,8 +160,25 @@ def records_bound(
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
         bias=(bias[0], bias[1] + defined_deg),
-        reference_share=1.0,
+        reference_share=REFERENCE_SHARE.get(method, 1.0),
+        prior=SCATTER_PRIOR.get(method) if all_std else None,
     )
+
+
+def _held_std(free: FreeReading, y: FloatArray, std: FloatArray) -> FloatArray:
+    """A scan's std (6,) without the DoF its reference leaves free, as the estimate is
+    (``Observability.split``, linearised at ``y``): a core's roll, loosely held by its
+    residuals, says nothing of the parts its shape tells."""
+    split = free.observability.split
+    base = split(y)[0]
+    columns = []
+    for k in range(6):
+        h = max(float(std[k]), 1e-6)
+        step = np.zeros(6)
+        step[k] = h
+        columns.append((split(y + step)[0] - base) / h)
+    jac = np.stack(columns, axis=1)
+    return np.asarray(np.sqrt((jac**2) @ (std**2)), dtype=np.float64)
 
 
 def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
@@ -188,11 +239,17 @@ def end_state(
     if status == "converged" and defined_deg > tol[1]:
         return _undefined(bound, why, defined_deg=defined_deg, tol=tol)
     if status == "converged":
-        if settled is None or bound is None or not _overclaims(bound, tol, method=method):
+        if vouches(bound, tol=tol):
             return JobState.CONVERGED, why
-        return JobState.SETTLED, (
-            f"{settled} (its estimates met the tolerance: {why}; but its own 95 % bound lies "
-            f"beyond {CONVERGED_BOUND_TOLERANCES:g}x it)"
+        claim = (
+            f"its estimates met the tolerance: {why}; but its own 95 % bound lies beyond "
+            f"{CONVERGED_BOUND_TOLERANCES:g}x it"
+        )
+        if settled is not None:
+            return JobState.SETTLED, f"{settled} ({claim})"
+        return (
+            JobState.FAILED,
+            f"{claim} ({unsettled(bound, tol=tol)}); {remedy('stalled', method=method)}",
         )
     if status == "stalled":
         if settled is not None:
@@ -227,11 +284,12 @@ def _undefined(
     )
 
 
-def _overclaims(bound: EndBound, tol: tuple[float, float], *, method: str) -> bool:
-    """Whether a converged verdict claims what ``method`` cannot measure: on a part whose
-    unseen bias alone exceeds its tolerance, ``bound`` beyond ``CONVERGED_BOUND_TOLERANCES``
-    of it (a few scans' scatter within tolerance by chance says nothing of a bias they
-    share)."""
-    bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
+def vouches(bound: EndBound | None, *, tol: tuple[float, float]) -> bool:
+    """Whether ``bound`` vouches for a converged verdict: each part within
+    ``CONVERGED_BOUND_TOLERANCES`` of its tolerance (a few scans within tolerance by chance
+    say nothing of a bias they share, or of a vibration they saw). None: a run with no bound
+    to tell (no scan on the reference's grid near the end) keeps its verdict."""
+    if bound is None:
+        return True
     bounds = (bound.bound_t_mm, bound.bound_r_deg)
-    return any(bias[i] > tol[i] and bounds[i] > CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
+    return all(bounds[i] <= CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
