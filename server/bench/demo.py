@@ -356,6 +356,7 @@ def _estimate_change(estimate: PoseEstimate | None) -> dict[str, Any]:
         ),
         "estimated_scale_held": q.scale_held,
         "estimated_surface_offset_um": q.surface_offset_um,
+        "estimated_deformation_um": q.deformation_um,
         "matched_reference_fraction": q.matched_reference_fraction,
         "flagged_changed": q.changed,
     }

@@ -75,6 +75,8 @@ class TrialResult:
     """Which axes' change the last estimate's view could not tell (held), in words."""
     estimated_surface_offset_um: float | None = None
     """The last estimate's surface offset beneath the reference's, µm (a layer lost)."""
+    estimated_deformation_um: float | None = None
+    """The last estimate's smooth residual beyond a rigid fit, µm rms (``deformation``)."""
     matched_reference_fraction: float | None = None
     """The last estimate's share of the reference surface matched (``pca+icp``)."""
     flagged_changed: bool | None = None

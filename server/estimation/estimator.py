@@ -30,6 +30,7 @@ from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
     CHANGED_MAX_SCALE_PCT,
     CHANGED_MIN_MATCHED,
+    DEFORMED_MIN_UM,
     PoseQuality,
     change_words,
 )
@@ -120,6 +121,7 @@ class _ChangeFigures(TypedDict, total=False):
     scale_held: str | None
     surface_offset_um: float | None
     matched_reference_fraction: float | None
+    deformation_um: float | None
     changed: bool
 
 
@@ -134,6 +136,7 @@ def _change_quality(res: IcpResult | None) -> _ChangeFigures:
         or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
         or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
         or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
+        or (res.deformation_um is not None and res.deformation_um > DEFORMED_MIN_UM)
     )
     return {
         "overlap_fraction": res.overlap_fraction,
@@ -142,6 +145,7 @@ def _change_quality(res: IcpResult | None) -> _ChangeFigures:
         "scale_held": res.scale_held,
         "surface_offset_um": res.surface_offset_um,
         "matched_reference_fraction": matched,
+        "deformation_um": res.deformation_um,
         "changed": bool(changed),
     }
 

@@ -91,6 +91,9 @@ class IcpResult:
     """Share of the reference surface with a fitted current point within the match distance
     (a cut part, a lost leg leave theirs unmatched; so does a view still far from the
     reference's: meaningful once the sample is back in place)."""
+    deformation_um: float | None = None
+    """The smooth part of the final fit's residual map, µm rms (``deformation``; None: not
+    read)."""
 
 
 def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCloud:

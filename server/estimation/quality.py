@@ -32,6 +32,18 @@ ANISOTROPY_TURN_DEG_PER_PCT: tuple[float, float] = (0.03, 0.07)
 #: reference (changed 7: 0.945; combined 2: 0.909), a whole sample 1.0 unless eroded too
 #: (combined 3, the fly 3 % shorter and eroded: 0.895, taken as cut: the safe side).
 CUT_MAX_MATCHED = 0.95
+#: Beyond this smooth residual (µm rms, ``deformation.correlated_residual_um``), the sample
+#: counts as deformed (issue 23): its surface moved against itself, which no rigid fit, size
+#: or layer takes out. Measured at ``rig`` realism, half preset, each changed trial's sample
+#: put at its reference pose: deformed 10 µm rms over 1 mm, the branch 4.4, the fly 2.3;
+#: cut 0.0-0.3, shrunk or scaled 0.2, eroded 10 µm 1.0; unchanged (paper's) 0.0-0.2.
+DEFORMED_MIN_UM = 1.5
+#: How far (deg, mm) the rigid fit of ALL a deformed sample's material (the truth) may lie
+#: from the rigid fit of what the view sees: no rigid pose puts its material back, and how
+#: its unseen part moved no view from above tells. Measured (the changed set, half, fast:
+#: the pipeline's end against the truth) on the fly deformed 10 µm rms: 0.72° and 6 µm;
+#: the branch: 0.26-0.34° and up to 38 µm. With a margin.
+DEFORMED_UNDEFINED: tuple[float, float] = (0.05, 0.9)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +99,9 @@ class PoseQuality:
     """(6,) the estimate's std per axis: translation (mm x3) and rotation (θu, deg x3) in the
     ``oct`` frame, from the registration's information matrix and residuals
     (``uncertainty``; ``pca+icp`` only, None for ``pca`` and without a reference)."""
+    deformation_um: float | None = None
+    """The smooth part of the fit's residual map, µm rms: beyond ``DEFORMED_MIN_UM`` the
+    sample deformed (``pca+icp`` only; None: not read)."""
     site_tre_estimate_um: float | None = None
     """With a marked site (``site``): the estimate's predicted rms error at the site's
     reference points, µm, its pose covariance carried to them (``pca+icp`` only)."""
@@ -98,16 +113,42 @@ def anisotropy_pct(quality: PoseQuality) -> float:
     return 0.0 if axes is None else float(max(axes) - min(axes))
 
 
+def deformed(quality: PoseQuality) -> bool:
+    """Whether the fit's residual map says the sample deformed (``DEFORMED_MIN_UM``)."""
+    d = quality.deformation_um
+    return d is not None and d > DEFORMED_MIN_UM
+
+
 def rotation_defined_deg(quality: PoseQuality) -> float:
     """To how many degrees the estimate's rotation defines the rigid fit of all the sample's
-    material, where its size reads uneven (``ANISOTROPY_TURN_DEG_PER_PCT``; 0: an even or
-    no size change, whose rigid fit no unseen part turns)."""
+    material: where its size reads uneven (``ANISOTROPY_TURN_DEG_PER_PCT``) or it deformed
+    (``DEFORMED_UNDEFINED``); 0: an even or no size change, whose rigid fit no unseen part
+    turns."""
+    turn = DEFORMED_UNDEFINED[1] if deformed(quality) else 0.0
     spread = anisotropy_pct(quality)
     if not quality.changed or spread <= CHANGED_MAX_SCALE_PCT:
-        return 0.0
+        return turn
     m = quality.matched_reference_fraction
     cut = m is not None and m < CUT_MAX_MATCHED
-    return ANISOTROPY_TURN_DEG_PER_PCT[1 if cut else 0] * spread
+    return max(turn, ANISOTROPY_TURN_DEG_PER_PCT[1 if cut else 0] * spread)
+
+
+def translation_defined_mm(quality: PoseQuality) -> float:
+    """To how many mm the estimate's translation defines the rigid fit of all the sample's
+    material (``DEFORMED_UNDEFINED``: a deformed sample's; 0 otherwise)."""
+    return DEFORMED_UNDEFINED[0] if deformed(quality) else 0.0
+
+
+def deformed_words(quality: PoseQuality) -> str | None:
+    """What a deformed sample's verdict must say (None: not deformed)."""
+    if not deformed(quality) or quality.deformation_um is None:
+        return None
+    t_um, r_deg = 1000.0 * DEFORMED_UNDEFINED[0], DEFORMED_UNDEFINED[1]
+    return (
+        f"its surface deformed ({quality.deformation_um:.1f} µm rms that no rigid fit takes "
+        f"out): no rigid pose puts all its material back, so it is defined only to "
+        f"±{t_um:.0f} µm and ±{r_deg:.1f}°; mark a site to be judged where it matters"
+    )
 
 
 def turn_words(quality: PoseQuality) -> str | None:
@@ -150,8 +191,10 @@ def change_words(quality: PoseQuality) -> str | None:
     m = quality.matched_reference_fraction
     if m is not None and m < CHANGED_MIN_MATCHED:
         what.append(f"{100.0 * (1.0 - m):.0f} % of the reference's surface is not found again")
-    if (turn := turn_words(quality)) is not None:
+    if (turn := turn_words(quality)) is not None and not deformed(quality):
         what.append(turn)
+    if (bent := deformed_words(quality)) is not None:
+        what.append(bent)
     return (
         f"the sample changed since its reference ({' and '.join(what) or 'it differs'}): its "
         "rigid pose is defined to no better than ~20 µm and ~0.2° (a deformed sample's to "

@@ -29,7 +29,7 @@ from server.devices.interfaces import (
     Volume,
 )
 from server.estimation.estimator import PoseEstimate
-from server.estimation.quality import rotation_defined_deg
+from server.estimation.quality import rotation_defined_deg, translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.convergence import ServoStatus
@@ -385,6 +385,9 @@ class ServoLoop:
                 defined_deg=0.0
                 if run.estimate is None
                 else rotation_defined_deg(run.estimate.quality),
+                defined_mm=0.0
+                if run.estimate is None
+                else translation_defined_mm(run.estimate.quality),
             ),
         )
 

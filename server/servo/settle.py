@@ -85,6 +85,7 @@ def records_bound(
     free: FreeReading | None = None,
     method: str = "pca+icp",
     defined_deg: float = 0.0,
+    defined_mm: float = 0.0,
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
@@ -94,7 +95,8 @@ def records_bound(
     ``MAX_STEP_TOLERANCES``. ``method``: the estimator's, for its ``UNSEEN_BIAS``.
     ``defined_deg``: how far the last estimate's own change reading says its rotation may
     sit from the rigid fit of all the material (``quality.rotation_defined_deg``), added
-    to the rotation's bias."""
+    to the rotation's bias; ``defined_mm``: the same for its translation (a deformed
+    sample's, ``quality.translation_defined_mm``)."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -125,7 +127,7 @@ def records_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=(bias[0], bias[1] + defined_deg),
+        bias=(bias[0] + defined_mm, bias[1] + defined_deg),
         reference_share=1.0,
     )
 
@@ -177,16 +179,18 @@ def end_state(
     tol: tuple[float, float],
     method: str,
     defined_deg: float = 0.0,
+    defined_mm: float = 0.0,
 ) -> tuple[JobState, str]:
     """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
     ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
     stall is the estimate's floor, or where a converged estimate's bound lies beyond
     ``CONVERGED_BOUND_TOLERANCES`` (and earns ``settled``); a failure with its remedy
     otherwise. ``defined_deg``: the rotation the estimate's change reading cannot define
-    (``records_bound``): beyond the rotation's tolerance, no converged claims it."""
+    (``records_bound``): beyond the rotation's tolerance, no converged claims it;
+    ``defined_mm``: the same for the translation."""
     settled = settled_words(bound, tol=tol, method=method)
-    if status == "converged" and defined_deg > tol[1]:
-        return _undefined(bound, why, defined_deg=defined_deg, tol=tol)
+    if status == "converged" and (defined_deg > tol[1] or defined_mm > tol[0]):
+        return _undefined(bound, why, defined=(defined_mm, defined_deg), tol=tol)
     if status == "converged":
         if settled is None or bound is None or not _overclaims(bound, tol, method=method):
             return JobState.CONVERGED, why
@@ -202,28 +206,43 @@ def end_state(
 
 
 def _undefined(
-    bound: EndBound | None, why: str, *, defined_deg: float, tol: tuple[float, float]
+    bound: EndBound | None,
+    why: str,
+    *,
+    defined: tuple[float, float],
+    tol: tuple[float, float],
 ) -> tuple[JobState, str]:
-    """A converged verdict on a sample whose change leaves its rotation defined only to
-    ``defined_deg``, beyond the tolerance (issue 24, point 3): ``settled`` with its bound,
-    which carries that (its scans met the tolerance in a row: no ``MIN_SCANS`` needed to
-    show they settled), else a failure (no bound a person could use)."""
-    said = (
-        f"its estimates met the tolerance ({why}), but its change leaves the rotation "
-        f"defined only to ±{defined_deg:.2f}°, beyond the tolerance {tol[1]:g}°"
+    """A converged verdict on a sample whose change leaves its pose defined only to
+    ``defined`` (mm, deg), beyond a tolerance (issue 24, point 3: an uneven size change's
+    turn; issue 23: a deformed sample's): ``settled`` with its bound, which carries that
+    (its scans met the tolerance in a row: no ``MIN_SCANS`` needed to show they settled),
+    else a failure (no bound a person could use)."""
+    defined_mm, defined_deg = defined
+    what = (
+        f"the rotation defined only to ±{defined_deg:.2f}°"
+        if defined_mm <= tol[0]
+        else f"its pose defined only to ±{1000 * defined_mm:.0f} µm and ±{defined_deg:.2f}°"
+    )
+    said = f"its estimates met the tolerance ({why}), but its change leaves {what}, beyond " + (
+        f"the tolerance {tol[1]:g}°"
+        if defined_mm <= tol[0]
+        else f"the tolerances {1000 * tol[0]:g} µm and {tol[1]:g}°"
     )
     bounds = None if bound is None else (bound.bound_t_mm, bound.bound_r_deg)
     if (
         bound is None
         or bounds is None
         or bound.changing is not None
-        or any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True))
+        # the scatter judged, not the figure the change leaves undefined (carried whole)
+        or bounds[0] > MAX_BOUND_TOLERANCES * tol[0] + defined_mm
+        or bounds[1] > MAX_BOUND_TOLERANCES * tol[1] + defined_deg
     ):
         more = "" if bound is None or bound.changing is None else f" ({bound.changing})"
         return JobState.FAILED, f"{said}, and its last scans give no bound to settle on{more}"
     return JobState.SETTLED, (
         f"back within ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm (the "
-        f"95 % bound of the last {bound.n_scans} scans, with that rotation): {said}"
+        f"95 % bound of the last {bound.n_scans} scans, with what its change leaves "
+        f"undefined): {said}"
     )
 
 

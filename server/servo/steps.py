@@ -20,7 +20,7 @@ from server.devices.interfaces import (
 from server.devices.presets import ScanPreset
 from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
-from server.estimation.quality import rotation_defined_deg
+from server.estimation.quality import rotation_defined_deg, translation_defined_mm
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
@@ -342,9 +342,12 @@ def deg(twist: FloatArray) -> FloatArray:
 
 
 # -- the robot's reach ----------------------------------------------------------------------
-def run_bound(run: RunState, *, method: Method, defined_deg: float = 0.0) -> EndBound | None:
+def run_bound(
+    run: RunState, *, method: Method, defined_deg: float = 0.0, defined_mm: float = 0.0
+) -> EndBound | None:
     """The run's final error estimate and 95 % bound from its last scans (``settle``);
-    ``defined_deg``: the rotation the last estimate's change reading cannot define."""
+    ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
+    reading cannot define."""
     free = None if run.estimate is None else run.estimate.free
     return records_bound(
         run.records,
@@ -354,6 +357,7 @@ def run_bound(run: RunState, *, method: Method, defined_deg: float = 0.0) -> End
         free=free,
         method=method,
         defined_deg=defined_deg,
+        defined_mm=defined_mm,
     )
 
 
@@ -386,13 +390,15 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
         defined_deg = rotation_defined_deg(seen.estimate.quality)
+        defined_mm = translation_defined_mm(seen.estimate.quality)
         ended, why = end_state(
             command.status,
             why,
-            bound=run_bound(run, method=method, defined_deg=defined_deg),
+            bound=run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm),
             tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
             method=method,
             defined_deg=defined_deg,
+            defined_mm=defined_mm,
         )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"

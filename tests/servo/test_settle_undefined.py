@@ -50,3 +50,21 @@ def test_without_a_bound_to_settle_on_it_fails_in_words() -> None:
         )
         assert state == JobState.FAILED, why
         assert "defined only to ±0.30°" in why
+
+
+def test_a_deformed_sample_settles_with_its_translation_and_rotation_carried() -> None:
+    # issue 23: a deformed fly's bound carries ±50 µm and ±0.9° beyond its scatter's.
+    bound = EndBound(
+        estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
+        bound_t_mm=0.060,
+        bound_r_deg=1.2,
+        radius_t_mm=0.004,
+        radius_r_deg=0.05,
+        n_scans=3,
+    )
+    state, why = end_state(
+        "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp",
+        defined_deg=0.9, defined_mm=0.05,
+    )  # fmt: skip
+    assert state == JobState.SETTLED, why
+    assert "±1.20°" in why and "±60 µm" in why and "±50 µm and ±0.90°" in why
