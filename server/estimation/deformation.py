@@ -24,8 +24,11 @@ class DeformationParams:
     """The neighbourhood of a local mean: well below a tissue deformation's correlation
     length (~1 mm), well above the A-scan spacing (tens of µm), so that it holds enough
     points to average the noise out."""
-    max_centres: int = 400
+    max_centres: int = 200
     """Neighbourhoods sampled (evenly over the matched points)."""
+    max_points: int = 1500
+    """Matched points read at most (evenly: a dense view's are many more than the noise
+    needs averaging over; the cost grows with their count times each neighbourhood's)."""
     min_neighbours: int = 12
     """Fewer matched points in a neighbourhood: left out (an edge, a cut face)."""
     max_distance_mm: float = 0.1
@@ -73,16 +76,23 @@ def correlated_residual_um(
     sigma = 1.4826 * float(np.median(np.abs(r)))
     keep = np.abs(r) <= p.trim_sigmas * max(sigma, 1e-6)
     Y, r = Y_mm[keep], r[keep] - float(np.mean(r[keep]))
+    if len(r) > p.max_points:
+        every = np.linspace(0, len(r) - 1, p.max_points).astype(int)
+        Y, r = Y[every], r[every]
     if len(r) < 4 * p.min_neighbours:
         return None
-    tree = cKDTree(Y)
     centres = Y[np.linspace(0, len(Y) - 1, min(p.max_centres, len(Y))).astype(int)]
-    signal: list[float] = []
-    for nb in tree.query_ball_point(centres, r=p.radius_mm):
-        if len(nb) < p.min_neighbours:
-            continue
-        v = r[nb]
-        signal.append(float(np.mean(v)) ** 2 - float(np.var(v, ddof=1)) / len(v))
-    if not signal:
+    # All (centre, point) pairs within the radius at once (C, no loop per centre).
+    pairs = cKDTree(centres).sparse_distance_matrix(cKDTree(Y), p.radius_mm, output_type="ndarray")
+    i, v = pairs["i"], r[pairs["j"]]
+    n = np.bincount(i, minlength=len(centres)).astype(np.float64)
+    s1 = np.bincount(i, weights=v, minlength=len(centres))
+    s2 = np.bincount(i, weights=v * v, minlength=len(centres))
+    ok = n >= p.min_neighbours
+    if not np.any(ok):
         return None
-    return 1000.0 * math.sqrt(max(float(np.mean(signal)), 0.0))
+    n, s1, s2 = n[ok], s1[ok], s2[ok]
+    mean = s1 / n
+    var = (s2 - n * mean**2) / (n - 1.0)  # the neighbourhood's sample variance
+    signal = float(np.mean(mean**2 - var / n))
+    return 1000.0 * math.sqrt(max(signal, 0.0))
