@@ -13,7 +13,8 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from server.geometry.transforms import FloatArray
+from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds
+from server.geometry.transforms import FloatArray, apply_T
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,3 +97,15 @@ def correlated_residual_um(
     var = (s2 - n * mean**2) / (n - 1.0)  # the neighbourhood's sample variance
     signal = float(np.mean(mean**2 - var / n))
     return 1000.0 * math.sqrt(max(signal, 0.0))
+
+
+def with_deformation(reference: ReferenceModel, source: SourceClouds, res: IcpResult) -> IcpResult:
+    """``res`` with the smooth part of its fit's residual map (``deformation``): what a
+    deformation leaves that no rigid fit, size or layer takes out."""
+    T = res.T_ref_cur if res.T_fit_ref_cur is None else res.T_fit_ref_cur
+    Y = apply_T(T, np.asarray(source.fine.points))
+    ref = reference.cloud_coarse
+    deformation = surface_deformation_um(
+        Y, np.asarray(ref.points), np.asarray(ref.normals), reference.kdtree
+    )
+    return dataclasses.replace(res, deformation_um=deformation)

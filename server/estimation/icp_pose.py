@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 
-from server.estimation.deformation import surface_deformation_um
+from server.estimation.deformation import with_deformation
 from server.estimation.icp import (
     IcpParams,
     IcpResult,
@@ -243,7 +243,7 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
     p = reference.params
     sp = p.scale
     if sp.anisotropic and (res := with_anisotropy(reference, source, rigid)) is not None:
-        return _with_deformation(reference, source, res)
+        return with_deformation(reference, source, res)
     fit = fit_similarity(
         np.asarray(reference.cloud_coarse.points),
         np.asarray(reference.cloud_coarse.normals),
@@ -290,19 +290,7 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
-    return _with_deformation(reference, source, res)
-
-
-def _with_deformation(reference: ReferenceModel, source: SourceClouds, res: IcpResult) -> IcpResult:
-    """``res`` with the smooth part of its fit's residual map (``deformation``): what a
-    deformation leaves that no rigid fit, size or layer takes out."""
-    T = res.T_ref_cur if res.T_fit_ref_cur is None else res.T_fit_ref_cur
-    Y = apply_T(T, np.asarray(source.fine.points))
-    ref = reference.cloud_coarse
-    deformation = surface_deformation_um(
-        Y, np.asarray(ref.points), np.asarray(ref.normals), reference.kdtree
-    )
-    return dataclasses.replace(res, deformation_um=deformation)
+    return with_deformation(reference, source, res)
 
 
 def with_anisotropy(
