@@ -229,10 +229,14 @@ def _undefined(
         else f"the tolerances {1000 * tol[0]:g} µm and {tol[1]:g}°"
     )
     bounds = None if bound is None else (bound.bound_t_mm, bound.bound_r_deg)
+    # A drift its scans show, beyond their scatter but within the tolerances its last ones
+    # met, says nothing of a bound that carries CONVERGED_BOUND_TOLERANCES of each more (a
+    # deformed sample's: the fly's last 6 scans drifted 0.037° within its ±0.9°).
+    carried = all(d >= CONVERGED_BOUND_TOLERANCES * t for d, t in zip(defined, tol, strict=True))
     if (
         bound is None
         or bounds is None
-        or bound.changing is not None
+        or (bound.changing is not None and not carried)
         # the scatter judged, not the figure the change leaves undefined (carried whole)
         or bounds[0] > MAX_BOUND_TOLERANCES * tol[0] + defined_mm
         or bounds[1] > MAX_BOUND_TOLERANCES * tol[1] + defined_deg

@@ -68,3 +68,27 @@ def test_a_deformed_sample_settles_with_its_translation_and_rotation_carried() -
     )  # fmt: skip
     assert state == JobState.SETTLED, why
     assert "±1.20°" in why and "±60 µm" in why and "±50 µm and ±0.90°" in why
+
+
+def test_a_deformed_samples_drift_within_what_its_bound_carries_still_settles() -> None:
+    # The deformed fly's last 6 scans drifted 0.037° (beyond their scatter, within the
+    # tolerance its last two met): its bound carries ±50 µm and ±0.9° beyond that.
+    bound = EndBound(
+        estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
+        bound_t_mm=0.060,
+        bound_r_deg=1.2,
+        radius_t_mm=0.004,
+        radius_r_deg=0.05,
+        n_scans=6,
+        changing="the last 6 scans were still changing (θu_y moved +0.037°)",
+    )
+    state, why = end_state(
+        "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp",
+        defined_deg=0.9, defined_mm=0.05,
+    )  # fmt: skip
+    assert state == JobState.SETTLED, why
+    # An uneven size change's turn alone (no translation carried) still needs a still bound.
+    state, why = end_state(
+        "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp", defined_deg=0.9
+    )
+    assert state == JobState.FAILED and "still changing" in why
