@@ -20,9 +20,10 @@ import numpy.typing as npt
 
 from server.devices.interfaces import Volume
 from server.estimation.artefacts import ArtefactReport, ScanMotion
+from server.estimation.estimate_quality import no_pose, pose_quality
 from server.estimation.extent import beyond_extent
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
-from server.estimation.icp import IcpParams, IcpResult, ReferenceModel
+from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, repeated, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
@@ -33,10 +34,10 @@ from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
     CHANGED_MAX_SCALE_PCT,
     CHANGED_MIN_MATCHED,
-    DEFORMED_MIN_UM,
     PoseQuality,
     change_words,
 )
+from server.estimation.reference import make_reference
 from server.estimation.segmentation import (
     SegmentationParams,
 )
@@ -90,119 +91,6 @@ class PoseEstimate:
     hypotheses: HypothesisChoice | None = None
     """A run's first estimate (no previous one, with a reference): which PCA frame hypothesis
     was kept and how clearly (``hypotheses``); None otherwise."""
-
-
-def make_reference(
-    volume_or_points: Volume | npt.ArrayLike,
-    *,
-    params: SegmentationParams,
-    platform_plane_hint: PlaneHint | None = None,
-    T_oct_sample: npt.ArrayLike | None = None,
-    icp_params: IcpParams | None = None,
-    platform_offset_um: float | None = None,
-) -> ReferenceModel:
-    """The reference model from the reference biopsy: its volume (segmented with ``params``)
-    or its already segmented (n, 3) cloud. ``T_oct_sample``: the stored reference pose, if
-    any (default: the cloud's PCA frame); the loop's s* must be this same frame.
-    ``platform_offset_um``: a stored cloud's platform offset (``platform_shift``; a volume's
-    is measured here)."""
-    core = None
-    if isinstance(volume_or_points, Volume):
-        seg, _, _, platform_offset_um = segment_volume(
-            volume_or_points, params, platform_plane_hint
-        )
-        points = seg.points_mm if seg.detail_points_mm is None else seg.detail_points_mm
-        core = seg.points_mm
-        if T_oct_sample is None and len(seg.points_mm) >= 4:  # s*: PCA of the opened cloud
-            T_oct_sample = pca_frame(seg.points_mm).T_oct_sample
-    else:
-        points = np.asarray(volume_or_points, dtype=np.float64)
-    return ReferenceModel(
-        points,
-        T_oct_sample=T_oct_sample,
-        params=icp_params,
-        core_points_mm=core,
-        platform_offset_um=platform_offset_um,
-    )
-
-
-class _ChangeFigures(TypedDict, total=False):
-    """``PoseQuality``'s figures of the scale fit (none for ``method="pca"``)."""
-
-    overlap_fraction: float | None
-    scale_change_pct: float | None
-    scale_change_axes_pct: tuple[float, float, float] | None
-    scale_held: str | None
-    surface_offset_um: float | None
-    matched_reference_fraction: float | None
-    deformation_um: float | None
-    changed: bool
-
-
-def _change_quality(res: IcpResult | None) -> _ChangeFigures:
-    """The scale fit's figures and the ``changed`` flag of ``PoseQuality``."""
-    if res is None:
-        return {}
-    matched, scale = res.matched_reference_fraction, res.scale_change_pct
-    offset, axes = res.surface_offset_um, res.scale_change_axes_pct
-    changed = (
-        (matched is not None and matched < CHANGED_MIN_MATCHED)
-        or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
-        or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
-        or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
-        or (res.deformation_um is not None and res.deformation_um > DEFORMED_MIN_UM)
-    )
-    return {
-        "overlap_fraction": res.overlap_fraction,
-        "scale_change_pct": scale,
-        "scale_change_axes_pct": axes,
-        "scale_held": res.scale_held,
-        "surface_offset_um": res.surface_offset_um,
-        "matched_reference_fraction": matched,
-        "deformation_um": res.deformation_um,
-        "changed": bool(changed),
-    }
-
-
-def _no_pose(points_mm: FloatArray, *, touches_fov_border: bool) -> tuple[FloatArray, PoseQuality]:
-    """The pose (all NaN) and quality of a cloud of fewer than 4 points: no PCA frame."""
-    nan = np.full(3, np.nan)
-    quality = PoseQuality(
-        n_points=len(points_mm),
-        eigenvalues_mm2=nan,
-        eigen_ratios=nan[:2],
-        degenerate=True,
-        touches_fov_border=touches_fov_border,
-        icp_fitness=None,
-        icp_rmse_mm=None,
-    )
-    return np.full((4, 4), np.nan), quality
-
-
-def _pose_quality(
-    frame: PcaFrame,
-    *,
-    degenerate: bool,
-    touches_fov_border: bool,
-    res: IcpResult | None,
-    match: MatchFigures | None,
-) -> PoseQuality:
-    """How far the estimate can be trusted: the PCA frame's conditioning, ICP's fit and its
-    scale fit's figures (``pca+icp``), and the match check's (with a reference)."""
-    return PoseQuality(
-        n_points=frame.n_points,
-        eigenvalues_mm2=frame.eigenvalues_mm2,
-        eigen_ratios=frame.eigen_ratios,
-        degenerate=degenerate,
-        touches_fov_border=touches_fov_border,
-        icp_fitness=None if res is None else res.fitness,
-        icp_rmse_mm=None if res is None else res.inlier_rmse_mm,
-        **_change_quality(res),
-        match_share=None if match is None else match.match_share,
-        reference_coverage=None if match is None else match.coverage,
-        matched=match is None or match.matched,
-        pose_std=None if match is None or res is None else match.pose_std,
-    )
 
 
 class EstimatorOptions(TypedDict, total=False):
@@ -328,7 +216,7 @@ class PoseEstimator:
         cloud = P if icp_points_mm is None else np.asarray(icp_points_mm, dtype=np.float64)
         prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
         if len(P) < 4:
-            T_none, quality = _no_pose(P, touches_fov_border=touches_fov_border)
+            T_none, quality = no_pose(P, touches_fov_border=touches_fov_border)
             timings.update(pca=0.0, total=time.perf_counter() - t0)
             return PoseEstimate(T_none, quality, P, self.method, timings, artefacts=artefacts)
 
@@ -372,7 +260,7 @@ class PoseEstimator:
         if match is not None:
             timings["verify"] = t4 - t3
         timings["total"] = t4 - t0
-        quality = _pose_quality(
+        quality = pose_quality(
             frame,
             degenerate=frame.degenerate(self.min_eigen_ratio),
             touches_fov_border=touches_fov_border,
