@@ -24,7 +24,7 @@ The rigid part is that of the matched material: its centroid maps where the affi
 it. Where that material's centroid lies beneath the top is not seen; a scale along the beam
 about the material's own centroid moves the top it shows by the scale change times that
 depth, which no view from above tells from a move along the beam (reported in words:
-``Anisotropy.depth_words``).
+``Anisotropy.held_words``).
 
 A cut sample has its size fitted too, on the material that still matches: the cut face and
 what lies beyond the reference's surface go by the trimming (3 robust sigmas, Tukey weights
