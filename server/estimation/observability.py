@@ -33,8 +33,10 @@ from server.estimation.roll_axis import refined_axis
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, pose_error
 
 __all__ = [
+    "MAX_REVOLUTION_GROWTH",
     "MIN_INFO_RATIO",
     "MIN_ROLL_RATIO",
+    "SURE_ROLL_RATIO",
     "FreeDof",
     "FreeReading",
     "Observability",
@@ -47,6 +49,17 @@ MIN_INFO_RATIO = 0.003
 #: ... and under which a roll is: the lying core's roll read 0.0010-0.0040 over its trials'
 #: references (at 0.0040 it failed as "noisier than the tolerance", 0.5° off), the ant's 0.010.
 MIN_ROLL_RATIO = 0.006
+#: A roll between this and ``MIN_ROLL_RATIO`` is free only where the shape is a surface of
+#: revolution about it (``MAX_REVOLUTION_GROWTH``): the domain run's ant 115 (half grid) read
+#: 0.0040 and was held, its truth 4° off, a FALSE converged. Under it (a scatter ≳ 2.2x the
+#: ant's 0.06° rms at 0.010) the roll is free whatever the shape: the round slab's turn
+#: (0.0003-0.0007), whose bumps tell it only to the fit's probe (``read_free``).
+SURE_ROLL_RATIO = 0.002
+#: The reference turned about the roll's axis and laid on itself (``RollAxis.growth``: its
+#: median residual over the 5° turn's, its own noise at its pitch): the standing cores
+#: 0.9-1.6, the lying cores 1.4-1.7 (half and full grid), the ants 2.25-2.8 (half; 115: 2.7,
+#: 3.1 on the full grid), the round slabs 4.1-4.8 (their bumps).
+MAX_REVOLUTION_GROWTH = 2.0
 _AXIS_WORDS = ("long axis (e1)", "middle axis (e2)", "axis along the beam (e3)")
 
 
@@ -316,12 +329,14 @@ def observability(
         axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
         if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
             omega = v[3:] / length
-            a, p = refined_axis(
+            line = refined_axis(
                 reference,
                 axis=part / np.linalg.norm(part),
                 point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
             )
-            axis, point = R.T @ a, R.T @ (p - c)
+            if ratios[k] >= SURE_ROLL_RATIO and line.growth() > MAX_REVOLUTION_GROWTH:
+                continue  # weak, but the shape tells it: ICP reads it as any other DoF
+            axis, point = R.T @ line.axis, R.T @ (line.point_mm - c)
         free.append(
             FreeDof(
                 direction=v.copy(),

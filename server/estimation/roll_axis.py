@@ -16,6 +16,8 @@ two tilts, its point's two offsets) is moved to where it lies best, from the eig
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -23,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from server.estimation.icp import ReferenceModel
 from server.geometry.transforms import FloatArray
 
-__all__ = ["MIN_OVERLAP", "TURNS_DEG", "refined_axis"]
+__all__ = ["FLOOR_TURN_DEG", "MIN_OVERLAP", "TURNS_DEG", "RollAxis", "refined_axis"]
 
 #: The turns (±, deg) the cloud may be laid on itself by, the largest first: the largest at
 #: which ``MIN_OVERLAP`` of the turned cloud still finds the reference near is taken. An axis
@@ -33,6 +35,10 @@ __all__ = ["MIN_OVERLAP", "TURNS_DEG", "refined_axis"]
 #: at 30°, 0.38-0.44° at 60°).
 TURNS_DEG = (60.0, 45.0, 30.0, 15.0)
 MIN_OVERLAP = 0.8
+#: The small turn (deg) whose self-fit is the reference's resampling floor (``RollAxis``): a
+#: point 0.5 mm off the axis moves 44 µm, beyond the half grid's pitch, so it lands anywhere
+#: between samples, while a shape not of revolution has hardly moved off itself.
+FLOOR_TURN_DEG = 5.0
 #: Residuals are robust beyond this (mm): a point turned off the seen part of the surface.
 _SCALE_MM = 0.01
 #: Residuals capped here (mm), as where no reference point lies within ``_NEAR_MM``.
@@ -45,12 +51,34 @@ _MAX_TILT_RAD = np.deg2rad(5.0)
 _MAX_SHIFT_MM = 0.2
 
 
-def refined_axis(
-    reference: ReferenceModel, *, axis: FloatArray, point_mm: FloatArray
-) -> tuple[FloatArray, FloatArray]:
-    """(unit axis, a point of its line), both in the oct frame, of the roll about which the
-    reference's coarse cloud lies best on itself turned by ± one of ``TURNS_DEG``, from ``axis`` and
-    ``point_mm`` (the eigenvector's line, oct frame)."""
+@dataclasses.dataclass(frozen=True)
+class RollAxis:
+    """A roll's axis line found by laying the reference on itself turned about it."""
+
+    axis: FloatArray
+    """(3,) unit: the axis, oct frame."""
+    point_mm: FloatArray
+    """(3,) a point of its line, oct frame."""
+    turn_deg: float
+    """The turn (±) the cloud was laid on itself by (one of ``TURNS_DEG``)."""
+    self_fit_mm: float
+    """The median |point-to-plane distance| of the cloud turned by ± ``turn_deg`` about the
+    line to the reference (its points that find the reference within ``_NEAR_MM``)."""
+    floor_mm: float
+    """The same turned by ± ``FLOOR_TURN_DEG`` only: the points land between the reference's
+    samples, so this is its noise at its pitch, the floor a surface of revolution's
+    ``self_fit_mm`` stays near at any turn."""
+
+    def growth(self) -> float:
+        """``self_fit_mm`` over ``floor_mm``: how much more a large turn moves the surface
+        off itself than the resampling does."""
+        return self.self_fit_mm / max(self.floor_mm, 1e-9)
+
+
+def refined_axis(reference: ReferenceModel, *, axis: FloatArray, point_mm: FloatArray) -> RollAxis:
+    """The line (oct frame) of the roll about which the reference's coarse cloud lies best on
+    itself turned by ± one of ``TURNS_DEG``, from ``axis`` and ``point_mm`` (the
+    eigenvector's line, oct frame), and how well it lies there."""
     pc = reference.cloud_coarse
     P = np.asarray(pc.points)[:: max(1, len(pc.points) // _MAX_POINTS)]
     index, N = reference.coarse_index, np.asarray(pc.normals)
@@ -74,7 +102,7 @@ def refined_axis(
 
     turn = next((t for t in TURNS_DEG if overlap(t) >= MIN_OVERLAP), TURNS_DEG[-1])
 
-    def residuals(x: FloatArray) -> FloatArray:
+    def residuals(x: FloatArray, *, turn: float = turn) -> FloatArray:
         a, p = line(x)
         out = []
         for sign in (1.0, -1.0):
@@ -96,4 +124,17 @@ def refined_axis(
         diff_step=np.array([1e-3, 1e-3, 2e-3, 2e-3]),
         max_nfev=200,
     )
-    return line(fit.x)
+    a, p = line(fit.x)
+    return RollAxis(
+        axis=a,
+        point_mm=p,
+        turn_deg=turn,
+        self_fit_mm=_median_matched(fit.fun),
+        floor_mm=_median_matched(residuals(fit.x, turn=FLOOR_TURN_DEG)),
+    )
+
+
+def _median_matched(r: FloatArray) -> float:
+    """The median |residual| of the points that found the reference (not capped)."""
+    matched = np.abs(r[np.abs(r) < _CAP_MM])
+    return float(np.median(matched)) if len(matched) else _CAP_MM
