@@ -10,10 +10,11 @@ combination is told: a motion along an eigenvector of eigenvalue λ moves the re
 bumps) leaves the rotation about its axis with λ ≈ 0: the scan looks the same rolled.
 
 A DoF counts as **undetermined** where ``λ / λ_max`` is under ``MIN_ROLL_RATIO`` (0.006) for a
-roll, ``MIN_INFO_RATIO`` (0.003) for a slide: an estimate's scatter along an eigenvector grows
-as ``1/√λ``, and the ant's roll, the weakest DoF the paper's trials converge on (ratio 0.010 at
-the half preset, ``rig``; its roll scatters by 0.06° rms at the full preset,
-``IcpParams.fine_tukey_mm``), sets the scale. Measured on the half preset's references
+roll (from ``SURE_ROLL_RATIO`` up only where the shape lies on itself turned about the roll's
+axis: a surface of revolution), ``MIN_INFO_RATIO`` (0.003) for a slide: an estimate's scatter
+along an eigenvector grows as ``1/√λ``, and the ant's roll, the weakest DoF the paper's trials
+converge on (ratio 0.010 at the half preset, ``rig``; its roll scatters by 0.06° rms at the
+full preset, ``IcpParams.fine_tukey_mm``), sets the scale. Measured on the half preset's references
 (``rig``): fly 0.024, degraded fly 0.024, branch 0.016, ant 0.010 (a roll), the slabs
 0.005-0.008 (their in-plane slide, told by the rim: first estimates within 1-4 µm), against
 the lying core's roll 0.0010-0.0040 (0.5° off and "noisier than the tolerance" at 0.0040),
@@ -56,9 +57,10 @@ MIN_ROLL_RATIO = 0.006
 #: (0.0003-0.0007), whose bumps tell it only to the fit's probe (``read_free``).
 SURE_ROLL_RATIO = 0.002
 #: The reference turned about the roll's axis and laid on itself (``RollAxis.growth``: its
-#: median residual over the 5° turn's, its own noise at its pitch): the standing cores
-#: 0.9-1.6, the lying cores 1.4-1.7 (half and full grid), the ants 2.25-2.8 (half; 115: 2.7,
-#: 3.1 on the full grid), the round slabs 4.1-4.8 (their bumps).
+#: median residual over the 5° turn's, its own noise at its pitch), over the domain run's
+#: references (seed 1; half grid, 25 of each, and the turned run's; full grid, 8 of each):
+#: the standing cores 1.10-1.61, the lying cores 1.41-1.83, the round slabs 3.4-5.1 (their
+#: bumps; free by their ratio), the ants 2.25-2.8 (half; 115: 2.68, 3.1 on the full grid).
 MAX_REVOLUTION_GROWTH = 2.0
 _AXIS_WORDS = ("long axis (e1)", "middle axis (e2)", "axis along the beam (e3)")
 

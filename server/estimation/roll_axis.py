@@ -11,7 +11,8 @@ The shape itself is what tells the axis: a surface of revolution turned about it
 lies on itself. So the reference's coarse cloud is turned by ± one of ``TURNS_DEG`` about
 a candidate line and laid on itself (point to plane, robust), and the line (its direction's
 two tilts, its point's two offsets) is moved to where it lies best, from the eigenvector's.
-~0.1-0.3 s, once per reference.
+~0.1-0.3 s, once per reference. How well it lies there (``RollAxis.growth``, against a 5°
+turn's) tells whether the shape is a surface of revolution at all (``observability``).
 """
 
 from __future__ import annotations
