@@ -10,10 +10,11 @@ combination is told: a motion along an eigenvector of eigenvalue λ moves the re
 bumps) leaves the rotation about its axis with λ ≈ 0: the scan looks the same rolled.
 
 A DoF counts as **undetermined** where ``λ / λ_max`` is under ``MIN_ROLL_RATIO`` (0.006) for a
-roll, ``MIN_INFO_RATIO`` (0.003) for a slide: an estimate's scatter along an eigenvector grows
-as ``1/√λ``, and the ant's roll, the weakest DoF the paper's trials converge on (ratio 0.010 at
-the half preset, ``rig``; its roll scatters by 0.06° rms at the full preset,
-``IcpParams.fine_tukey_mm``), sets the scale. Measured on the half preset's references
+roll (from ``SURE_ROLL_RATIO`` up only where the shape lies on itself turned about the roll's
+axis: a surface of revolution), ``MIN_INFO_RATIO`` (0.003) for a slide: an estimate's scatter
+along an eigenvector grows as ``1/√λ``, and the ant's roll, the weakest DoF the paper's trials
+converge on (ratio 0.010 at the half preset, ``rig``; its roll scatters by 0.06° rms at the
+full preset, ``IcpParams.fine_tukey_mm``), sets the scale. Measured on the half preset's references
 (``rig``): fly 0.024, degraded fly 0.024, branch 0.016, ant 0.010 (a roll), the slabs
 0.005-0.008 (their in-plane slide, told by the rim: first estimates within 1-4 µm), against
 the lying core's roll 0.0010-0.0040 (0.5° off and "noisier than the tolerance" at 0.0040),
@@ -33,8 +34,10 @@ from server.estimation.roll_axis import refined_axis
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, pose_error
 
 __all__ = [
+    "MAX_REVOLUTION_GROWTH",
     "MIN_INFO_RATIO",
     "MIN_ROLL_RATIO",
+    "SURE_ROLL_RATIO",
     "FreeDof",
     "FreeReading",
     "Observability",
@@ -47,6 +50,18 @@ MIN_INFO_RATIO = 0.003
 #: ... and under which a roll is: the lying core's roll read 0.0010-0.0040 over its trials'
 #: references (at 0.0040 it failed as "noisier than the tolerance", 0.5° off), the ant's 0.010.
 MIN_ROLL_RATIO = 0.006
+#: A roll between this and ``MIN_ROLL_RATIO`` is free only where the shape is a surface of
+#: revolution about it (``MAX_REVOLUTION_GROWTH``): the domain run's ant 115 (half grid) read
+#: 0.0040 and was held, its truth 4° off, a FALSE converged. Under it (a scatter ≳ 2.2x the
+#: ant's 0.06° rms at 0.010) the roll is free whatever the shape: the round slab's turn
+#: (0.0003-0.0007), whose bumps tell it only to the fit's probe (``read_free``).
+SURE_ROLL_RATIO = 0.002
+#: The reference turned about the roll's axis and laid on itself (``RollAxis.growth``: its
+#: median residual over the 5° turn's, its own noise at its pitch), over the domain run's
+#: references (seed 1; half grid, 25 of each, and the turned run's; full grid, 8 of each):
+#: the standing cores 1.10-1.61, the lying cores 1.41-1.83, the round slabs 3.4-5.1 (their
+#: bumps; free by their ratio), the ants 2.25-2.8 (half; 115: 2.68, 3.1 on the full grid).
+MAX_REVOLUTION_GROWTH = 2.0
 _AXIS_WORDS = ("long axis (e1)", "middle axis (e2)", "axis along the beam (e3)")
 
 
@@ -316,12 +331,14 @@ def observability(
         axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
         if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
             omega = v[3:] / length
-            a, p = refined_axis(
+            line = refined_axis(
                 reference,
                 axis=part / np.linalg.norm(part),
                 point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
             )
-            axis, point = R.T @ a, R.T @ (p - c)
+            if ratios[k] >= SURE_ROLL_RATIO and line.growth() > MAX_REVOLUTION_GROWTH:
+                continue  # weak, but the shape tells it: ICP reads it as any other DoF
+            axis, point = R.T @ line.axis, R.T @ (line.point_mm - c)
         free.append(
             FreeDof(
                 direction=v.copy(),
