@@ -406,7 +406,7 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         defined = defined_deg <= tol[1] and defined_mm <= tol[0]
         unvouched = command.status == "converged" and not vouches(bound, tol=tol)
         if unvouched and defined and run.extra_scans < EXTRA_SCANS:
-            run.extra_scans += 1  # no step was made: a scan at rest narrows the bound
+            run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
             return None
         ended, why = end_state(
             command.status,
