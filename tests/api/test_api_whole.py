@@ -91,7 +91,15 @@ def test_the_trace_csv_and_its_old_form(flow: dict) -> None:
     lines = r.text.strip().splitlines()
     assert len(lines) == job["iteration"] + 1
     old = api.get(f"/api/v1/jobs/{job['id']}/trace?format=csv", role="viewer")
-    assert old.status_code == 200 and old.text == r.text
+    assert old.status_code == 200 and old.text == r.text  # through the redirect
+    # The old form's 200 is documented JSON only: the CSV is one hop away (307), where the
+    # fuzzer found a text/csv 200 the contract did not name.
+    hop = api.get(
+        f"/api/v1/jobs/{job['id']}/trace?format=csv", role="viewer", follow_redirects=False
+    )
+    assert hop.status_code == 307
+    assert hop.headers["location"] == f"/api/v1/jobs/{job['id']}/trace.csv"
+    assert_problem(api.get("/api/v1/jobs/999/trace?format=csv", role="viewer"), 404)
     assert_problem(api.get("/api/v1/jobs/999/trace.csv", role="viewer"), 404)
 
 

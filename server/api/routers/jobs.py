@@ -10,6 +10,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Body, Depends, Header, Query, Response, status
+from fastapi.responses import RedirectResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from server.api import schemas
@@ -190,14 +191,24 @@ def _csv(rows: list[Any]) -> str:
 
 
 #: The old ``?format=`` switch (one 200 with two content types: a generated client parsed
-#: the CSV as JSON); kept working for existing clients, documented as deprecated.
+#: the CSV as JSON); kept working for existing clients that follow redirects, documented as
+#: deprecated: the 200 stays JSON only.
 _FORMAT_CSV_DEPRECATED = (
-    "deprecated: 'csv' answers the CSV that GET /jobs/{job_id}/trace.csv gives (use that "
-    "route: one content type per route)"
+    "deprecated: 'csv' redirects (307) to GET /jobs/{job_id}/trace.csv, which answers the CSV "
+    "(use that route: one content type per route)"
 )
 
 
-@router.get("/jobs/{job_id}/trace", response_model=schemas.Trace)
+@router.get(
+    "/jobs/{job_id}/trace",
+    response_model=schemas.Trace,
+    responses={
+        307: {
+            "description": "``format=csv`` (deprecated): the CSV is at ``Location``",
+            "headers": {"Location": {"schema": {"type": "string"}}},
+        }
+    },
+)
 def get_job_trace(
     job_id: Id,
     ctx: Ctx,
@@ -209,7 +220,8 @@ def get_job_trace(
     """The per-iteration trace (compute and rig time, pose, error, v_c, robot pose, points,
     stage timings); as CSV at ``…/trace.csv``. Role: viewer."""
     if format == "csv":
-        return _trace_csv(job_id, ctx)
+        ctx.jobs.require(job_id)  # a job that does not exist answers 404 here, not after a hop
+        return RedirectResponse(f"/api/v1/jobs/{job_id}/trace.csv", status_code=307)
     job, rows = ctx.jobs.trace(job_id)
     return schemas.Trace(
         job_id=job.id,
