@@ -130,7 +130,8 @@ def test_bench_sim_writes_json(tmp_path) -> None:
 def test_full_demo_gives_only_earned_verdicts() -> None:
     """All ten trials of TABLE II at the half preset, both methods (docs/results.md's figures):
     pca+icp converges wherever its estimate's noise allows (all but the ant's two trials,
-    whose roll scatters above 0.02°) and never beyond 3x its tolerance of the truth; every
+    whose roll scatters above 0.02°: those settle with a bound the truth is within, or fail
+    in words) and never beyond 3x its tolerance of the truth; every
     trial of both methods lands within the paper's real-rig translation accuracy."""
     doc = run_demo(
         trials=list(TRIALS.values()),
@@ -148,7 +149,9 @@ def test_full_demo_gives_only_earned_verdicts() -> None:
     assert ours["max_iterations"] <= 80
     assert ours["true_t_mean_mm"] <= 0.005 and ours["true_r_mean_deg"] <= 0.05
     for t in doc["methods"]["pca+icp"]["trials"]:
-        if not t["converged"]:  # failed in words, never at max_iterations in silence
+        if t["state"] == "settled":  # at the estimate's floor: how close, and truly so
+            assert "back within" in t["reason"] and t["bound_holds"], t
+        elif not t["converged"]:  # failed in words, never at max_iterations in silence
             # The ant's estimate either scatters ("too noisy") or, with the surface read at
             # its peak, alternates between two solutions a few µm apart ("oscillates ... the
             # pose estimate alternates"): both are the estimate's limit, said with a remedy.
