@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from kits.put_back import fly_put_back
 
 from server.bench.demo import load_trials, run_demo
 from server.bench.operator import Operator
@@ -18,9 +19,6 @@ from server.devices.presets import grid_window, lateral_pattern
 from server.devices.sim.hexapod import SF3000_BS, SimulatedHexapod
 from server.devices.sim.oct import TELESTO_II
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.estimation.segmentation import SegmentationParams
-from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-from server.servo.session import build_reference
 
 SETTLE_S = SF3000_BS.settle_s
 
@@ -99,26 +97,9 @@ def test_the_loop_books_its_compute_and_each_part_adds_up_to_the_rig_time() -> N
     acquisitions are the scanner's (one per record plus the follow-up, each its grid's time),
     the travel and the settling the hexapod's (one settling per move), the compute the
     loop's (each record's estimate and control); the parts sum to the run's rig time."""
-    trial = {t.test: t for t in load_trials()}[6]
     clock = RecordingClock()
-    rig = SimulatedRig(preset="quarter", sample="fly", seed=6000)
-    rig.clock = rig.scanner.clock = rig.hexapod.clock = clock
-    rig.place_sample_at_pose(trial.reference())
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference = build_reference(
-        rig.scanner.acquire(),
-        method="pca+icp",
-        params=SegmentationParams(),
-        platform_plane_hint=hint,
-    )
-    rig.place_sample_at_pose(trial.initial_pose)
-    loop = ServoLoop(
-        scanner=rig.scanner,
-        hexapod=rig.hexapod,
-        T_oct_base_estimate=rig.calibration,
-        reference=reference,
-        params=ServoParams(lambda_t=trial.lambda_t, lambda_r=trial.lambda_r),
-    )
+    put_back = fly_put_back(preset="quarter", clock=clock)
+    rig, loop = put_back.rig, put_back.loop()
     assert loop.clock is clock
     clock.calls.clear()
     before = clock.ledger()

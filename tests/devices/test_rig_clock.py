@@ -17,6 +17,7 @@ from kits.api_testkit import (
     register_and_acquire,
     running_app,
 )
+from kits.put_back import fly_put_back
 
 from server.bench.demo import load_trials, run_demo, run_trial
 from server.devices.clock import SimulatedClock, WallClock, rig_clock_of
@@ -25,9 +26,6 @@ from server.devices.presets import PRESETS
 from server.devices.sim.hexapod import SF3000_BS, SimulatedHexapod
 from server.devices.sim.oct import TELESTO_II, SimulatedOct
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.estimation.segmentation import SegmentationParams
-from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
-from server.servo.session import build_reference
 
 LINE_S = 1.0 / 76_000.0  # one A-scan period of the Telesto-II
 SETTLE_S = SF3000_BS.settle_s
@@ -181,24 +179,9 @@ def test_serve_realtime_reaches_the_simulated_rig(tmp_path) -> None:
 def test_loop_records_carry_rig_time_that_adds_up_the_costs() -> None:
     """Quarter preset, real pipeline: each iteration's rig time is its acquisition, its
     compute (estimate and control) and its move with settling; the run adds the follow-up."""
-    trial = {t.test: t for t in load_trials()}[6]
-    rig = SimulatedRig(preset="quarter", sample="fly", seed=6000)
-    rig.place_sample_at_pose(trial.reference())
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference = build_reference(
-        rig.scanner.acquire(),
-        method="pca+icp",
-        params=SegmentationParams(),
-        platform_plane_hint=hint,
-    )
-    rig.place_sample_at_pose(trial.initial_pose)
-    loop = ServoLoop(
-        scanner=rig.scanner,
-        hexapod=rig.hexapod,
-        T_oct_base_estimate=rig.calibration,
-        reference=reference,
-        params=ServoParams(lambda_t=trial.lambda_t, lambda_r=trial.lambda_r),
-    )
+    put_back = fly_put_back(preset="quarter")
+    rig = put_back.rig
+    loop = put_back.loop()
     assert loop.clock is rig.clock
     start = rig.clock.now_s()
     result = loop.run()

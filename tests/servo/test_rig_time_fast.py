@@ -11,20 +11,17 @@ import math
 import numpy as np
 import pytest
 from kits.kinematic import COARSE, FULL, KinematicRig
+from kits.put_back import fly_put_back
 
-from server.bench.demo import load_trials
 from server.devices.clock import RigTimeLedger
 from server.devices.interfaces import unsettled_mover
 from server.devices.presets import RegionPattern, lateral_pattern
 from server.devices.sim.hexapod import SF3000_BS
 from server.devices.sim.motion import settle_mm
 from server.devices.sim.rig import SimulatedRig
-from server.estimation.segmentation import SegmentationParams
-from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
 from server.servo.moves import MoveLimiter
 from server.servo.records import IterationRecord
 from server.servo.safety import SafetyEnvelope
-from server.servo.session import build_reference
 from server.servo.strategy import FastParams, FastPlan
 
 
@@ -33,29 +30,9 @@ def test_a_fast_run_waits_for_the_settling_only_before_a_scan_it_judges() -> Non
     move before a coarse look books no settling (the look sees the ring: it only steers),
     each move before a window or the full pattern books the whole wait (ideal realism: the
     fixed 0.15 s); the run's parts still add up to its rig time."""
-    trial = {t.test: t for t in load_trials()}[6]
-    rig = SimulatedRig(preset="half", sample="fly", seed=6000)
-    rig.place_sample_at_pose(trial.reference())
-    hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-    reference = build_reference(
-        rig.scanner.acquire(),
-        method="pca+icp",
-        params=SegmentationParams(),
-        platform_plane_hint=hint,
-    )
-    rig.place_sample_at_pose(trial.initial_pose)
-    loop = ServoLoop(
-        scanner=rig.scanner,
-        hexapod=rig.hexapod,
-        T_oct_base_estimate=rig.calibration,
-        reference=reference,
-        params=ServoParams(
-            lambda_t=trial.lambda_t,
-            lambda_r=trial.lambda_r,
-            strategy="fast",
-            acquire_followup=False,
-        ),
-    )
+    put_back = fly_put_back(preset="half")
+    rig = put_back.rig
+    loop = put_back.loop(strategy="fast", acquire_followup=False)
     per_iteration: list[tuple[IterationRecord, RigTimeLedger]] = []
     last = [rig.clock.ledger()]
 
