@@ -27,7 +27,7 @@ from server.estimation.artefacts import Interface
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
-__all__ = ["GAP_MM", "Floor", "above", "dominant_plane", "find_floor", "glass_above"]
+__all__ = ["GAP_MM", "Floor", "above", "find_floor", "glass_above"]
 
 #: The glass's faces as seen (n·t): a #1 coverslip's 0.13 mm to a 0.4 mm plate.
 GAP_MM = (0.15, 0.6)
@@ -56,12 +56,10 @@ class Floor:
 
     def interface(self, surface: SurfaceMap) -> Interface:
         """Its report (a dish's: the floor the sample rests on)."""
-        x, y = surface.xy_mm()
-        n = self.top.normal
         return Interface(
             kind="dish",
-            depth_mm=float(interfaces.plane_depth_mm(self.top, x.mean(), y.mean())),
-            tilt_deg=math.degrees(math.acos(min(1.0, abs(float(n[2]))))),
+            depth_mm=interfaces.centre_depth_mm(self.top, surface),
+            tilt_deg=interfaces.tilt_deg(self.top),
             share=self.top_share,
         )
 
@@ -79,9 +77,9 @@ def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | No
         return None
     rng = np.random.default_rng(seed)
     pick = idx[rng.choice(len(idx), size=min(_SAMPLE, len(idx)), replace=False)]
-    P = _points(surface, pick)
+    P = interfaces.points_at(surface, pick)
     scale = len(idx) / len(pick) / (nx * ny)  # a subsample point's share of the grid
-    first = dominant_plane(P, rng)
+    first = interfaces.dominant_plane(P, rng, hypotheses=_HYPOTHESES)
     if first is None:
         return None
     h = first.height(P)
@@ -89,7 +87,7 @@ def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | No
     # The glass top may be a small part of what lies off the first plane (the sample's
     # returns near the platform): more hypotheses for it.
     enough = np.count_nonzero(off) * scale >= MIN_SHARE
-    second = dominant_plane(P[off], rng, hypotheses=4 * _HYPOTHESES) if enough else None
+    second = interfaces.dominant_plane(P[off], rng, hypotheses=4 * _HYPOTHESES) if enough else None
     if second is None or not interfaces.parallel(first, second):
         return None
     c = P.mean(axis=0)
@@ -120,29 +118,6 @@ def above(surface: SurfaceMap, floor: Plane) -> SurfaceMap:
     return dataclasses.replace(surface, k_index=k, depth_mm=depth)
 
 
-def dominant_plane(
-    P: npt.NDArray[np.float64], rng: np.random.Generator, *, hypotheses: int = _HYPOTHESES
-) -> Plane | None:
-    """The plane most of ``P`` lies on within ``interfaces.TOLERANCE_MM`` (RANSAC, then the
-    total least squares of its inliers)."""
-    if len(P) < 3:
-        return None
-    tri = P[rng.integers(0, len(P), size=(hypotheses, 3))]
-    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(nrm, axis=1)
-    ok = norm > 1e-12
-    if not ok.any():
-        return None
-    tri, nrm = tri[ok], nrm[ok] / norm[ok, None]
-    h = P @ nrm.T - np.einsum("hk,hk->h", nrm, tri[:, 0])
-    best = int(np.argmax((np.abs(h) <= interfaces.TOLERANCE_MM).sum(axis=0)))
-    inl = P[np.abs(h[:, best]) <= interfaces.TOLERANCE_MM]
-    if len(inl) < 3:
-        return None
-    c = inl.mean(axis=0)
-    return Plane.oriented(c, np.linalg.eigh((inl - c).T @ (inl - c))[1][:, 0])
-
-
 def _reaches_border(flat_index: npt.NDArray[np.intp], surface: SurfaceMap) -> bool:
     """A-scans that reach two of the field's borders and spread over ``MIN_EXTENT`` of it
     along x or y (a glass's part that shows: a band where it comes nearer the focus)."""
@@ -154,12 +129,6 @@ def _reaches_border(flat_index: npt.NDArray[np.intp], surface: SurfaceMap) -> bo
     sides = (i.min() < edge_i, i.max() >= nx - edge_i, j.min() < edge_j, j.max() >= ny - edge_j)
     spread = max(np.ptp(i) / nx, np.ptp(j) / ny)
     return sum(sides) >= 2 and spread >= MIN_EXTENT
-
-
-def _points(surface: SurfaceMap, flat_index: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-    x, y = surface.xy_mm()
-    i, j = np.divmod(flat_index, surface.shape[1])
-    return np.column_stack([x[i], y[j], surface.depth_mm.reshape(-1)[flat_index]])
 
 
 def profile_above(
@@ -212,10 +181,7 @@ def glass_above(
     o = lo + int(np.argmax(profile[lo:]))
     if (profile[o] - base) * db_count < PEAK_DB:
         return None
-    x, y = surface.xy_mm()
-    at_mm = float(interfaces.plane_depth_mm(plate, x.mean(), y.mean())) - o * dz_mm
+    at_mm = interfaces.centre_depth_mm(plate, surface) - o * dz_mm
     if any(abs(at_mm - d) <= 3 * dz_mm for d in line_depths_mm):
         return None  # a fixed line where the plate lies level
-    n = plate.normal
-    tilt = math.degrees(math.acos(min(1.0, abs(float(n[2])))))
-    return Interface(kind="dish", depth_mm=at_mm, tilt_deg=tilt, share=0.0)
+    return Interface(kind="dish", depth_mm=at_mm, tilt_deg=interfaces.tilt_deg(plate), share=0.0)

@@ -44,9 +44,13 @@ __all__ = [
     "N_WATER",
     "PlaneFit",
     "beneath",
+    "centre_depth_mm",
     "corrected_depths",
+    "dominant_plane",
     "find_plane",
     "plane_depth_mm",
+    "points_at",
+    "tilt_deg",
 ]
 
 #: Group indices assumed (at ~1300 nm).
@@ -83,12 +87,11 @@ class PlaneFit:
     """A-scans above it (nearer the scanner) by more than 3 tolerances, of the same."""
 
     def depth_at_centre_mm(self, surface: SurfaceMap) -> float:
-        x, y = surface.xy_mm()
-        return float(plane_depth_mm(self.plane, x.mean(), y.mean()))
+        return centre_depth_mm(self.plane, surface)
 
     @property
     def tilt_deg(self) -> float:
-        return math.degrees(math.acos(min(1.0, abs(float(self.plane.normal[2])))))
+        return tilt_deg(self.plane)
 
     def interface(
         self,
@@ -109,6 +112,17 @@ class PlaneFit:
             thickness_mm=thickness_mm,
             corrected=corrected,
         )
+
+
+def centre_depth_mm(plane: Plane, surface: SurfaceMap) -> float:
+    """The plane's depth under the field's centre."""
+    x, y = surface.xy_mm()
+    return float(plane_depth_mm(plane, x.mean(), y.mean()))
+
+
+def tilt_deg(plane: Plane) -> float:
+    """The plane's tilt from facing the beam (deg)."""
+    return math.degrees(math.acos(min(1.0, abs(float(plane.normal[2])))))
 
 
 def plane_depth_mm(plane: Plane, x_mm: npt.ArrayLike, y_mm: npt.ArrayLike) -> FloatArray:
@@ -141,23 +155,10 @@ def find_plane(
         return None
     rng = np.random.default_rng(seed)
     pick = idx[rng.choice(len(idx), size=min(_SAMPLE, len(idx)), replace=False)]
-    P = _points(surface, pick)
-    tri = P[rng.integers(0, len(P), size=(_HYPOTHESES, 3))]
-    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(nrm, axis=1)
-    ok = norm > 1e-12
-    if not ok.any():
+    P = points_at(surface, pick)
+    plane = dominant_plane(P, rng, hypotheses=_HYPOTHESES)
+    if plane is None:
         return None
-    tri, nrm = tri[ok], nrm[ok] / norm[ok, None]
-    nrm[nrm[:, 2] > 0] *= -1  # towards the scanner
-    h = P @ nrm.T - np.einsum("hk,hk->h", nrm, tri[:, 0])
-    best = int(np.argmax((np.abs(h) <= TOLERANCE_MM).sum(axis=0)))
-    inl = P[np.abs(h[:, best]) <= TOLERANCE_MM]
-    if len(inl) < 3:
-        return None
-    c = inl.mean(axis=0)
-    normal = np.linalg.eigh((inl - c).T @ (inl - c))[1][:, 0]
-    plane = Plane.oriented(c, normal)
     hh = plane.height(P)  # the subsample's shares, scaled to the grid's A-scans
     share = float(np.count_nonzero(np.abs(hh) <= TOLERANCE_MM)) / len(pick) * len(idx) / n_seen
     above = float(np.count_nonzero(hh > 3 * TOLERANCE_MM)) / len(pick) * len(idx) / n_seen
@@ -166,7 +167,29 @@ def find_plane(
     return PlaneFit(plane=plane, share=share, above=above)
 
 
-def _points(surface: SurfaceMap, flat_index: npt.NDArray[np.intp]) -> FloatArray:
+def dominant_plane(P: FloatArray, rng: np.random.Generator, *, hypotheses: int) -> Plane | None:
+    """The plane most of ``P`` lies on within ``TOLERANCE_MM`` (RANSAC on ``hypotheses``
+    triples, then the total least squares of its inliers)."""
+    if len(P) < 3:
+        return None
+    tri = P[rng.integers(0, len(P), size=(hypotheses, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(nrm, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        return None
+    tri, nrm = tri[ok], nrm[ok] / norm[ok, None]
+    h = P @ nrm.T - np.einsum("hk,hk->h", nrm, tri[:, 0])
+    best = int(np.argmax((np.abs(h) <= TOLERANCE_MM).sum(axis=0)))
+    inl = P[np.abs(h[:, best]) <= TOLERANCE_MM]
+    if len(inl) < 3:
+        return None
+    c = inl.mean(axis=0)
+    return Plane.oriented(c, np.linalg.eigh((inl - c).T @ (inl - c))[1][:, 0])
+
+
+def points_at(surface: SurfaceMap, flat_index: npt.NDArray[np.intp]) -> FloatArray:
+    """(n, 3) the surface's points at the A-scans ``flat_index`` (oct frame, mm)."""
     x, y = surface.xy_mm()
     i, j = np.divmod(flat_index, surface.shape[1])
     return np.column_stack([x[i], y[j], surface.depth_mm.reshape(-1)[flat_index]])

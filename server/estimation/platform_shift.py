@@ -23,8 +23,8 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import ArtefactReport, Interface
-from server.estimation.glass_floor import dominant_plane, glass_above
-from server.estimation.interfaces import TOLERANCE_MM, parallel
+from server.estimation.glass_floor import glass_above
+from server.estimation.interfaces import TOLERANCE_MM, dominant_plane, parallel
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
@@ -36,8 +36,9 @@ _BAND_MM = 0.1
 _BENEATH_SHARE = 0.2
 #: out of a regular subsample of the grid's A-scans of this many,
 _SAMPLE = 8192
-#: of which at least this many there.
+#: of which at least this many there; its RANSAC's hypotheses.
 _MIN_POINTS = 30
+_HYPOTHESES = 48
 #: A platform this much deeper than at the reference (against the robot's prediction both
 #: times) lies under an optical layer the reference did not have (module docstring).
 UNSEEN_LAYER_UM = 50.0
@@ -100,14 +101,14 @@ def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
     if len(P) < _MIN_POINTS:
         return None
     rng = np.random.default_rng(0)
-    best = dominant_plane(P, rng)
+    best = dominant_plane(P, rng, hypotheses=_HYPOTHESES)
     if best is None:
         return None
     h = best.height(P)
     n_on = np.count_nonzero(np.abs(h) <= TOLERANCE_MM)
     below = P[h < -2 * TOLERANCE_MM]
     if len(below) >= max(_MIN_POINTS, _BENEATH_SHARE * n_on):
-        deeper = dominant_plane(below, rng)
+        deeper = dominant_plane(below, rng, hypotheses=_HYPOTHESES)
         if deeper is not None and parallel(deeper, best):
             on = np.count_nonzero(np.abs(deeper.height(below)) <= TOLERANCE_MM)
             if on >= _BENEATH_SHARE * n_on:
