@@ -15,7 +15,9 @@ from server.estimation.quality import (
 )
 
 
-def _quality(axes: tuple[float, float, float] | None, *, matched: float, changed: bool = True):
+def _quality(
+    axes: tuple[float, float, float] | None, *, matched: float, changed: bool = True, **extra
+):
     return PoseQuality(
         n_points=1000,
         eigenvalues_mm2=np.ones(3),
@@ -28,6 +30,7 @@ def _quality(axes: tuple[float, float, float] | None, *, matched: float, changed
         scale_change_axes_pct=axes,
         matched_reference_fraction=matched,
         changed=changed,
+        **extra,
     )
 
 
@@ -54,20 +57,11 @@ def test_a_whole_sample_turns_less_and_an_even_change_none() -> None:
 def test_what_the_view_cannot_tell_is_said_where_the_size_reads_unchanged() -> None:
     # A cut slab that flattened and eroded: the size it tells reads even and small, but the
     # layer lost and the thickness are what it cannot tell, and the verdict says so.
-    q = PoseQuality(
-        n_points=1000,
-        eigenvalues_mm2=np.ones(3),
-        eigen_ratios=np.ones(2),
-        degenerate=False,
-        touches_fov_border=False,
-        icp_fitness=1.0,
-        icp_rmse_mm=0.005,
-        scale_change_pct=0.7,
-        scale_change_axes_pct=(0.7, 0.7, 0.7),
+    q = _quality(
+        (0.7, 0.7, 0.7),
+        matched=0.81,
         scale_held="the view cannot tell the thickness (e3) change: taken as the change of the "
         "axes it tells, nor a surface layer lost or gained from a move along the beam",
-        matched_reference_fraction=0.81,
-        changed=True,
     )
     words = change_words(q) or ""
     assert "nor a surface layer lost or gained from a move along the beam" in words

@@ -14,10 +14,12 @@ from server.servo.settle import end_state
 TOL = (0.010, 0.1)
 
 
-def _bound(*, r_deg: float = 0.08, n: int = 3, changing: str | None = None) -> EndBound:
+def _bound(
+    *, t_mm: float = 0.006, r_deg: float = 0.08, n: int = 3, changing: str | None = None
+) -> EndBound:
     return EndBound(
         estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
-        bound_t_mm=0.006,
+        bound_t_mm=t_mm,
         bound_r_deg=r_deg,
         radius_t_mm=0.004,
         radius_r_deg=0.05,
@@ -54,14 +56,7 @@ def test_without_a_bound_to_settle_on_it_fails_in_words() -> None:
 
 def test_a_deformed_sample_settles_with_its_translation_and_rotation_carried() -> None:
     # issue 23: a deformed fly's bound carries ±50 µm and ±0.9° beyond its scatter's.
-    bound = EndBound(
-        estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
-        bound_t_mm=0.060,
-        bound_r_deg=1.2,
-        radius_t_mm=0.004,
-        radius_r_deg=0.05,
-        n_scans=3,
-    )
+    bound = _bound(t_mm=0.060, r_deg=1.2)
     state, why = end_state(
         "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp",
         defined_deg=0.9, defined_mm=0.05,
@@ -73,13 +68,10 @@ def test_a_deformed_sample_settles_with_its_translation_and_rotation_carried() -
 def test_a_deformed_samples_drift_within_what_its_bound_carries_still_settles() -> None:
     # The deformed fly's last 6 scans drifted 0.037° (beyond their scatter, within the
     # tolerance its last two met): its bound carries ±50 µm and ±0.9° beyond that.
-    bound = EndBound(
-        estimate=np.array([0.002, 0.0, 0.001, 0.02, -0.03, 0.0]),
-        bound_t_mm=0.060,
-        bound_r_deg=1.2,
-        radius_t_mm=0.004,
-        radius_r_deg=0.05,
-        n_scans=6,
+    bound = _bound(
+        t_mm=0.060,
+        r_deg=1.2,
+        n=6,
         changing="the last 6 scans were still changing (θu_y moved +0.037°)",
     )
     state, why = end_state(
