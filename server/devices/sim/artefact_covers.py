@@ -2,10 +2,15 @@
 liquid surface), fixed to the platform: its faces' depths per A-scan, the refraction it
 brings to what lies below it and the lines its faces draw (SPEC §4, issue 21).
 
-- **Geometry**: planes in the platform's frame (its top at z = 0, +z up), the top face at
-  ``z_mm``, tilted by ``tilt_deg`` about the platform's y; a glass has a parallel bottom face
-  ``thickness_mm`` below. Carried into the oct frame by the platform's true pose, so it
-  tilts with the hexapod.
+- **Geometry**: a glass (coverslip, dish) is a plane in the platform's frame (its top at
+  z = 0, +z up), the top face at ``z_mm``, tilted by ``tilt_deg`` about the platform's y, with
+  a parallel bottom face ``thickness_mm`` below; carried into the oct frame by the platform's
+  true pose, so it tilts with the hexapod. A **liquid's** free surface stays level under
+  gravity whatever the platform's tilt: its normal is the hexapod base's up (the base stands
+  level: its z is gravity's up, ``LevelSource``), tilted by ``tilt_deg`` about the base's y
+  for a base not mounted level; only its height follows the dish, the surface passing through
+  the point ``z_mm`` up the platform's normal from its centre (a cylindrical dish about that
+  axis keeps its volume under any plane through it).
 - **Refraction** (``refract``): the beam's optical path through the layer is n times its
   geometric path, so everything below the top face appears deeper by (n - 1)·path: a
   coverslip shifts what is under it by (1.52 - 1)·0.15 = 78 µm, a liquid by (1.33 - 1)·h,
@@ -17,14 +22,15 @@ brings to what lies below it and the lines its faces draw (SPEC §4, issue 21).
   double bounce inside the glass (R² weaker: -27 dB) a further n·thickness down.
 
 Not modelled: the beam's lateral refraction at a tilted face (≤ 10 µm under a coverslip at
-10°; tan-law under a liquid), a liquid surface staying level while the platform tilts, its
-meniscus, dispersion's blur, and a layer's own scattering.
+10°; tan-law under a liquid), a liquid's meniscus and its sloshing after a move,
+dispersion's blur, and a layer's own scattering.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -36,6 +42,15 @@ from server.devices.sim.realism import RigRealism
 F64 = npt.NDArray[np.float64]
 #: Where the platform's top is when no platform body is in the scene (the rig's home, mm).
 HOME_PLATFORM_DEPTH_MM = 3.0
+
+
+@runtime_checkable
+class LevelSource(Protocol):
+    """A scene that knows which way is level (the simulated rig: its base stands level)."""
+
+    def R_oct_level(self) -> F64:
+        """The rotation of a level frame (its z gravity's up) in the oct frame."""
+        ...
 
 
 def fresnel(n: float) -> float:
@@ -63,24 +78,38 @@ def default_T_oct_platform() -> F64:
     return T
 
 
-def cover_faces(cover: Cover, *, T_oct_platform: F64, x_mm: F64, y_mm: F64) -> CoverFaces:
-    """The depth of each face under every A-scan (x_mm, y_mm: the grid's centres)."""
+def cover_faces(
+    cover: Cover,
+    *,
+    T_oct_platform: F64,
+    x_mm: F64,
+    y_mm: F64,
+    R_oct_level: F64 | None = None,
+) -> CoverFaces:
+    """The depth of each face under every A-scan (x_mm, y_mm: the grid's centres).
+    ``R_oct_level``: a level frame's rotation (its z gravity's up; None: the platform at the
+    rig's home, whose frame is the base's), which a liquid's surface keeps."""
     t = math.radians(cover.tilt_deg)
-    n_p = np.array([math.sin(t), 0.0, math.cos(t)])
+    n_tilted = np.array([math.sin(t), 0.0, math.cos(t)])
     R, p0 = T_oct_platform[:3, :3], T_oct_platform[:3, 3]
-    n_o = R @ n_p
+    if cover.kind == "liquid":
+        level = default_T_oct_platform()[:3, :3] if R_oct_level is None else R_oct_level
+        n_o = level @ n_tilted
+    else:
+        n_o = R @ n_tilted
     X, Y = np.meshgrid(np.asarray(x_mm, float), np.asarray(y_mm, float), indexing="ij")
     nz = n_o[2] if abs(n_o[2]) > 1e-9 else 1e-9
 
-    def depth(height_mm: float) -> F64:
-        p = p0 + R @ (height_mm * n_p)  # a point of the face, oct frame
+    def depth(p: F64) -> F64:
+        """The plane through ``p`` (oct frame) with normal ``n_o``, under each A-scan."""
         return p[2] - (n_o[0] * (X - p[0]) + n_o[1] * (Y - p[1])) / nz
 
-    top = depth(cover.top_mm)
-    if cover.kind == "liquid":
+    if cover.kind == "liquid":  # level, through the dish's axis at its height
+        top = depth(p0 + R[:, 2] * cover.top_mm)
         bottom = np.full_like(top, np.inf)
     else:
-        bottom = depth(cover.top_mm - cover.thickness_mm)
+        top = depth(p0 + R @ (cover.top_mm * n_tilted))
+        bottom = depth(p0 + R @ ((cover.top_mm - cover.thickness_mm) * n_tilted))
     angle = math.degrees(math.acos(min(1.0, abs(float(n_o[2])))))
     return CoverFaces(top_mm=top, bottom_mm=bottom, tilt_deg=np.full_like(top, angle))
 

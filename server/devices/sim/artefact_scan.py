@@ -109,9 +109,11 @@ class ArtefactScan:
         bodies: Sequence[tuple[SimBody, F64]],
         grid_mm: tuple[F64, F64],
         index: int,
+        R_oct_level: F64 | None = None,
     ) -> tuple[CombinedHits, F64]:
         """The cast's hits as the beam sees them through the cover (optically deeper) and
-        the signal change (dB) of each; unchanged without a cover."""
+        the signal change (dB) of each; unchanged without a cover. ``R_oct_level``: which way
+        is level (a liquid's surface keeps it; ``covers.cover_faces``)."""
         self._index, self._n_ascans = index, c.depth_mm.size
         cover = self.artefacts.cover
         if cover is None:
@@ -119,7 +121,11 @@ class ArtefactScan:
             return c, np.zeros(c.depth_mm.shape)
         T = next((T for b, T in bodies if b.name == "platform"), covers.default_T_oct_platform())
         self.faces = covers.cover_faces(
-            cover, T_oct_platform=np.asarray(T), x_mm=grid_mm[0], y_mm=grid_mm[1]
+            cover,
+            T_oct_platform=np.asarray(T),
+            x_mm=grid_mm[0],
+            y_mm=grid_mm[1],
+            R_oct_level=R_oct_level,
         )
         depth, loss_db = covers.refract(c.depth_mm, self.faces, cover, self.realism)
         return dataclasses.replace(c, depth_mm=depth), loss_db

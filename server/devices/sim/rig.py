@@ -141,6 +141,11 @@ class SimulatedRig:
             (self._sample_body, T_oct_platform @ self.T_platform_mesh),
         ]
 
+    def R_oct_level(self) -> FloatArray:
+        """Which way is level, in the oct frame: the base's frame (it stands level, z up),
+        which a liquid's free surface keeps whatever the platform's tilt."""
+        return np.asarray(self.T_oct_base_true[:3, :3], dtype=np.float64)
+
     def set_motion(self, overrides: Mapping[str, Any] | None) -> ScanMotion:
         """The motion within the scanner's C-scans from now on: the rig's defaults
         (``RigRealism.motion``) with a trial's ``artefacts.motion`` keys (``vibration_um``,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from server.devices.sim import artefact_covers as covers
 from server.devices.sim.artefact_scan import ArtefactScan, RenderContext
 from server.devices.sim.artefacts import Artefacts
 from server.devices.sim.ascan import AscanSynth, compress
@@ -176,8 +177,10 @@ class RigScan:
             casts.append(sub)
         c = combine_subrays(casts, realism=self.realism)
         # The cover's refraction moves what lies under it deeper (artefact_covers).
+        source = scanner.scene_source
+        level = source.R_oct_level() if isinstance(source, covers.LevelSource) else None
         c, cover_db = self.extra.through_cover(
-            c, bodies=bodies, grid_mm=scanner.grid_mm, index=index
+            c, bodies=bodies, grid_mm=scanner.grid_mm, index=index, R_oct_level=level
         )
         self.last_combined = c
         self.last_edge_fraction = float(edge.mean())
