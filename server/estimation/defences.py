@@ -53,6 +53,11 @@ _MIRROR_MARGIN_PX = 2
 #: no interface is looked for.
 PRECHECK_ABOVE_MM = 0.25
 
+#: A floor (a glass dish's bottom, a 1 mm slide) lies at most this far above the platform's
+#: predicted plane (the hint is off by ~0.2 mm): a plane higher with the sample above it in
+#: places is a liquid's surface the sample breaks through.
+FLOOR_MAX_MM = 1.2
+
 #: A cover has returns beneath it in at least this share of its A-scans (the sample, a few %
 #: of the field; noise alone ~1e-7): the deepest surface (the platform) has none.
 _MIN_BENEATH = 0.005
@@ -259,7 +264,10 @@ def _interfaces(
         return surface, (), None
     if hint is not None and _height_above(fit.plane, hint, surface) < PRECHECK_ABOVE_MM:
         return surface, (), None  # the platform itself
-    if fit.above > interfaces.MAX_ABOVE:  # the sample above it: a floor
+    # The sample above it: a floor, unless it lies too high over the platform for one: then a
+    # liquid's surface the sample breaks through (a fly immersed to 2 mm reaches 2.6 mm up).
+    pierced = fit.above > interfaces.MAX_ABOVE
+    if pierced and (hint is None or _height_above(fit.plane, hint, surface) < FLOOR_MAX_MM):
         return surface, (fit.interface(surface, "dish"),), fit.plane
     # Above the platform's predicted plane it is a cover whatever lies beneath (its faces,
     # facing the beam, may saturate and streak the A-scans there: no point, not the face).
@@ -271,13 +279,19 @@ def _interfaces(
     apart = (
         None if second is None else second.depth_at_centre_mm(under) - fit.depth_at_centre_mm(under)
     )
-    if (
+    if second is not None and apart is not None and _harmonic(fit, apart, under):
+        # The face's harmonic ghost (its clipped fringes) at twice its depth, not a glass's
+        # second face: what lies beneath it there is found again; one face, a liquid's.
+        under = _beneath(under, data, second, settings, lines, db_count, required=False) or under
+    elif (
         second is not None
         and apart is not None
         and 0.0 < apart <= interfaces.PLATE_MAX_MM
         and interfaces.parallel(fit.plane, second.plane)
         and second.above <= fit.share  # nothing between the faces but glass
     ):
+        if pierced:  # no sample breaks through glass: the floor it was taken for so far
+            return surface, (fit.interface(surface, "dish"),), fit.plane
         under2 = _beneath(under, data, second, settings, lines, db_count, required=False)
         if under2 is not None:
             under2 = _without_ghost(under2, data, second, apart, settings, lines, db_count)
@@ -336,6 +350,15 @@ def _without_ghost(
         return surface
     under = _beneath(surface, data, ghost, settings, lines, db_count, required=False)
     return surface if under is None else under
+
+
+def _harmonic(first: interfaces.PlaneFit, apart_mm: float, surface: SurfaceMap) -> bool:
+    """A plane ``apart_mm`` beneath ``first`` lies at twice its depth from zero delay: the
+    harmonic ghost of a face that clipped the camera (``artefact_glare`` in the simulator;
+    the fly under a level liquid 0.926 mm down: the ghost 0.926 mm beneath it, to 0.3 µm). A
+    glass's bottom face lies 1.52 x its thickness beneath the top, wherever the top is: within
+    one tolerance of this only by chance (a 0.15 mm coverslip 0.23 mm down)."""
+    return abs(apart_mm - first.depth_at_centre_mm(surface)) <= interfaces.TOLERANCE_MM
 
 
 def _height_above(plane: Plane, hint: Plane, surface: SurfaceMap) -> float:
