@@ -31,7 +31,8 @@ def test_a_fly_through_a_level_liquid_is_looked_beneath_not_taken_for_a_floor() 
     assert got.artefacts is not None
     (face,) = got.artefacts.interfaces
     assert face.kind == "liquid" and face.corrected, face
-    assert got.quality.matched and got.quality.match_share >= 0.9, got.quality
+    share = got.quality.match_share
+    assert got.quality.matched and share is not None and share >= 0.9, got.quality
     e = pose_error(got.T_oct_sample, clean.T_oct_sample)
     # Half the voxel pitch of the half grid, and the artefacts set's 0.05°.
     assert np.linalg.norm(e[:3]) < 0.005 and np.linalg.norm(e[3:]) < 0.05, e
