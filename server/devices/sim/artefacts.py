@@ -84,7 +84,8 @@ class Cover(_Spec):
     """A flat specular interface spanning the field, fixed to the platform: ``coverslip`` (a
     0.15 mm glass slab over the sample, top face at ``z_mm``), ``dish`` (a 0.17 mm glass
     bottom the platform is made of: its top face at ``z_mm``, default 0.17, its bottom on the
-    platform's metal), ``liquid`` (a liquid surface at ``z_mm`` over an immersed sample)."""
+    platform's metal), ``liquid`` (a liquid surface at ``z_mm`` over an immersed sample; it
+    stays level under gravity, only its height follows the platform: ``artefact_covers``)."""
 
     _what: ClassVar[str] = "the cover"
 
@@ -99,7 +100,8 @@ class Cover(_Spec):
         default=0.0,
         ge=-MAX_TILT_DEG,
         le=MAX_TILT_DEG,
-        description="tilt about the platform's y axis, deg",
+        description="tilt about the platform's y axis, deg (a liquid stays level as the "
+        "platform tilts: its surface's tilt about the hexapod base's y, a base not set level)",
     )
 
     @model_validator(mode="after")
