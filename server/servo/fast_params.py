@@ -91,6 +91,11 @@ class FastParams:
     the turn: 17 µm) plus the look's scatter, within the
     window's reach. A step that is shortened or damped, or a window not worth it, keeps the
     coarse look."""
+    window_verdict: bool = True
+    """The verdict's last scan may be a window instead of the full pattern where the window
+    carries the full scan's evidence (``whole_view``: the whole sample inside it, the run's
+    last full-field look showing nothing beyond it and the sample not moved on its mount,
+    the platform's plate read): 0.3 s instead of the full scan's 2.37 s (paper, full)."""
     max_window_cuts: int = 2
     """Windows whose cloud touched their border after which the run takes none again."""
     region_max_share: float = 0.5

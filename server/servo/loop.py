@@ -164,6 +164,8 @@ class ServoLoop:
             min_points=min_points(self.params, self.reference.n_points),
             tracker=tracker,
             gate=gate,
+            # (a test's stand-in estimator may have none: then no window ends a series)
+            reference_model=getattr(self.reference.estimator, "reference", None),
             plan=fast_plan(
                 self.params, scanner=self.scanner, patterns=patterns, own_pattern=own_pattern
             ),
@@ -205,6 +207,7 @@ class ServoLoop:
         pattern = None if run.plan is None else run.plan.pattern()
         try:
             q_before = np.asarray(self.hexapod.q(), dtype=np.float64)
+            T_oct_platform = self._platform_pose()
         except DeviceError as exc:
             raise JobEnds(JobState.FAILED, f"hexapod: {exc}") from exc
         try:
@@ -225,6 +228,7 @@ class ServoLoop:
             q_before=q_before,
             estimate=obs.estimate,
             timings_s=obs.timings_s,
+            T_oct_platform=T_oct_platform,
         )
 
     def _command(self, run: RunState, seen: Seen, judged: Judged) -> Command:
@@ -433,6 +437,12 @@ class ServoLoop:
         """The result of a run that failed before its first scan."""
         wall_s, rig_time_s = time.perf_counter() - t0, self.clock.now_s() - rig_t0
         return ServoResult.unstarted(reason, wall_s=wall_s, rig_time_s=rig_time_s)
+
+    def _platform_pose(self) -> FloatArray | None:
+        """The platform's pose in the oct frame by the hand-eye estimate and the hexapod's
+        reported pose (None: a hexapod that does not say it, as some test stand-ins)."""
+        pose = getattr(self.hexapod, "T_base_platform", None)
+        return None if pose is None else self.T_oct_base @ np.asarray(pose(), dtype=np.float64)
 
     def _acquire_and_estimate(self, previous: FloatArray | None) -> tuple[Volume, PoseEstimate]:
         """A C-scan on the configured grid, estimated (the follow-up)."""

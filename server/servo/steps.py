@@ -17,9 +17,10 @@ from server.devices.interfaces import (
     scan_patterns,
     takes_regions,
 )
-from server.devices.presets import ScanPreset
+from server.devices.presets import RegionPattern, ScanPreset
 from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate, change_words
+from server.estimation.icp import ReferenceModel
 from server.estimation.quality import rotation_defined_deg, translation_defined_mm
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ConvergenceTracker, ServoStatus
@@ -31,6 +32,7 @@ from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.strategy import FastPlan
+from server.servo.whole_view import FieldLook, field_look, window_problem
 
 
 class JobEnds(Exception):
@@ -88,6 +90,13 @@ class RunState:
     reach_checked: bool = False
     """Whether the whole correction was checked against the robot's limits (once, at the
     first accepted estimate, before any motion)."""
+    reference_model: ReferenceModel | None = None
+    """The reference's cloud (``whole_view``: is the whole sample inside a window?)."""
+    field: FieldLook | None = None
+    """The last used full-field scan (coarse or full pattern): what a window's verdict needs
+    of the field beyond it (``whole_view``)."""
+    window_words: str | None = None
+    """Why the last window could not stand for a full scan (None: it could, or none yet)."""
     extra_scans: int = 0
     """Scans taken at rest after a ``converged`` verdict that its bound did not vouch for
     (``settle.EXTRA_SCANS`` at most: the bound narrows with the scans)."""
@@ -105,6 +114,9 @@ class Seen:
     estimate: PoseEstimate
     timings_s: dict[str, float]
     """``acquire`` and ``estimate.<stage>``; command and move add theirs."""
+    T_oct_platform: FloatArray | None = None
+    """The platform's pose before the scan (the hand-eye estimate times the hexapod's
+    reported pose; None: not known): the sample's pose on it (``whole_view``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,14 +271,36 @@ def converge(run: RunState, seen: Seen, *, aim: Law) -> tuple[ServoStatus, bool,
     if plan is None:
         return run.tracker.update(aim.e, step_scale=run.last_scale), False, None
     plan.see(seen.estimate.points_mm)  # where the next window goes
+    whole = _whole_view(run, seen)
     status = plan.update(
         aim.error,
         pattern=seen.pattern or run.own_pattern,
         step_scale=run.last_scale,
         feature_error=aim.e,
         free=seen.estimate.free,
+        whole_view=whole,
     )
     return status, plan.hold, plan.held_mean_error()
+
+
+def _whole_view(run: RunState, seen: Seen) -> bool:
+    """Whether this used scan is a window that carries a full scan's evidence; a full-field
+    scan is kept for the windows after it (``whole_view``)."""
+    plan, pattern = run.plan, seen.pattern
+    if plan is None:
+        return False
+    if not plan.is_window(pattern):
+        run.field = field_look(seen.estimate, T_oct_platform=seen.T_oct_platform)
+        return False
+    assert isinstance(pattern, RegionPattern)  # (is_window says so)
+    run.window_words = window_problem(
+        seen.estimate,
+        window=pattern,
+        reference=run.reference_model,
+        field=run.field,
+        T_oct_platform=seen.T_oct_platform,
+    )
+    return run.window_words is None
 
 
 # -- the record ---------------------------------------------------------------------------

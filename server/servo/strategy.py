@@ -25,9 +25,12 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    takes its own travel time).
 3. **Verdict.** Converged only when ``n_verify`` consecutive accepted estimates *on the
    reference's grid* have error norms within tolerance (each, not a mean), **the last one a
-   full scan of the reference's pattern**: a coarse scan never earns a verdict, nor do
-   windows alone (the full field shows what a window would not: a sample that moved on its
-   mount, a part beyond the window). Failed when the reference's grid has been scanned
+   full scan of the reference's pattern** or a window that carries its evidence: a coarse
+   scan never earns a verdict, nor do windows alone (the full field shows what a window
+   would not: a sample that moved on its mount, a part beyond the window), except a window
+   with the whole sample as the reference saw it inside, the run's last full-field look
+   showing nothing beyond it and the sample not moved on its mount (``whole_view``,
+   ``window_verdict``). Failed when the reference's grid has been scanned
    ``max_verify`` times without that (the estimate noise at that resolution exceeds the
    tolerance), or when the error norm grows ``k_grow`` scans in a row on one pattern, to 3x.
 
@@ -116,6 +119,8 @@ class FastPlan:
         self._reaching = False
         """The next window is chosen from a coarse look beyond 10x the coarse thresholds, if
         its step is whole (``stepped`` confirms it or takes the coarse look again)."""
+        self._whole = False
+        """The last scan was a window that carries a full scan's evidence (``whole_view``)."""
         self._free: FreeReading | None = None
         """The last judged estimate's undetermined DoF (issue 24): left out of the tolerance
         test, named in the verdict with their bound."""
@@ -210,6 +215,7 @@ class FastPlan:
         step_scale: float = 1.0,
         feature_error: npt.ArrayLike | None = None,
         free: FreeReading | None = None,
+        whole_view: bool = False,
     ) -> FastStatus:
         """Judge an accepted estimate's error (t mm x3, θu deg x3) taken on ``pattern``, and
         choose the next pattern and whether to hold (``hold``). ``step_scale``: the factor the
@@ -218,7 +224,8 @@ class FastPlan:
         ``feature_error``: the control's error of the same scan (the law's e), averaged with
         the pose error over the scans held at rest. ``free``: the estimate's DoF its
         reference's shape leaves undetermined (``observability``): the tolerances judge the
-        rest, and a verdict names them with their bound."""
+        rest, and a verdict names them with their bound. ``whole_view``: a window that carries
+        the evidence of a full scan (``whole_view.window_problem``): it may end the series."""
         self._free = free
         e = np.asarray(error, dtype=np.float64)
         e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
@@ -226,6 +233,7 @@ class FastPlan:
         t_mm, r_deg, norm = self._norms(e)
         full = pattern == self.reference_pattern
         on_reference = full or self.is_window(pattern)  # the reference's grid
+        self._whole = self.params.window_verdict and whole_view and self.is_window(pattern)
         self._near = on_reference and self._verifying and norm <= self.params.near_within
         far = t_mm > self.params.coarse_t_mm or r_deg > self.params.coarse_r_deg
         # One resolution, one series: a window and the full pattern are the reference's grid.
@@ -285,7 +293,7 @@ class FastPlan:
                 return status
         else:
             self._within = self._within + 1 if norm <= 1.0 else 0
-            if self._within >= self.params.n_verify and full:
+            if self._within >= self.params.n_verify and (full or self._whole):
                 self.why = self._series_words(pattern, t_mm=t_mm, r_deg=r_deg)
                 if self._free is not None:
                     self.why += f" on the DoF the shape tells; {self._free.words()}"
@@ -318,6 +326,18 @@ class FastPlan:
             if windows == 1
             else f"; the {windows} before on windows of it"
         )
+        if self._whole:  # the last one a window that carries a full scan's evidence
+            on_windows = (
+                "; the last on a window of it with the whole sample inside and the full "
+                "field's look showing nothing beyond it"
+                + (
+                    ""
+                    if not windows
+                    else ", the one before on a window too"
+                    if windows == 1
+                    else f", the {windows} before on windows too"
+                )
+            )
         return (
             f"{self._within} consecutive scans on the reference's pattern "
             f"({pattern.name}{on_windows}) within {self.tol[0] * 1000:g} µm and "
@@ -350,7 +370,9 @@ class FastPlan:
         if not self._verifying and self.coarse is not None:  # (never verifying without one)
             return self.coarse
         last_of_series = self._within >= self.params.n_verify - 1
-        if self._window is None or last_of_series:
+        # The series' last scan is a window again only where the last window carried a full
+        # scan's evidence (``whole_view``); else the full pattern.
+        if self._window is None or (last_of_series and not self._whole):
             return self.reference_pattern
         return self._window
 

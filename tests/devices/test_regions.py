@@ -242,7 +242,9 @@ class FixedCompute:
 def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time() -> None:
     from server.servo.strategy import FastParams
 
-    result, true = reposition(FastParams())
+    # (the verdict on a full scan: a window may end the series where it carries a full
+    # scan's evidence, tests/servo/test_window_verdict.py)
+    result, true = reposition(FastParams(window_verdict=False))
     assert result.state == "converged", result.reason
     assert np.linalg.norm(true[:3]) < 0.015 and np.linalg.norm(true[3:]) < 0.15  # 3x tol
     patterns = [r.pattern for r in result.records]
@@ -250,7 +252,7 @@ def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time()
     windows = [r for r in result.records if r.pattern.startswith("half@")]
     assert all(r.n_points > 0.9 * result.records[-1].n_points for r in windows)
     # Without windows the same run takes the full pattern where it took windows.
-    plain, _ = reposition(FastParams(regions=False))
+    plain, _ = reposition(FastParams(regions=False, window_verdict=False))
     assert plain.state == "converged", plain.reason
     assert all(r.pattern in ("half", "half/2", "half/4") for r in plain.records)
     assert result.rig_time_s < plain.rig_time_s
