@@ -93,8 +93,8 @@ class FastParams:
     the turn: 17 µm) plus the look's scatter, within the
     window's reach; from 1 mm, 35 µm and the hand-eye's 0.2 mm times 5°: 17 µm, within the
     window's 0.4 mm margin too (was 50: the branch's last step from 0.58 mm was followed by a
-    second coarse look, 0.3 s). A step that is shortened or damped, or a window not worth it, keeps the
-    coarse look."""
+    second coarse look, 0.3 s). A step that is shortened or damped, or a window not worth
+    it, keeps the coarse look."""
     window_verdict: bool = True
     """The verdict's last scan may be a window instead of the full pattern where the window
     carries the full scan's evidence (``whole_view``: the whole sample inside it, the run's

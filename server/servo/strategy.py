@@ -335,13 +335,6 @@ class FastPlan:
             on_windows = (
                 "; the last on a window of it with the whole sample inside and the full "
                 "field's look showing nothing beyond it"
-                + (
-                    ""
-                    if not windows
-                    else ", the one before on a window too"
-                    if windows == 1
-                    else f", the {windows} before on windows too"
-                )
             )
         return (
             f"{self._within} consecutive scans on the reference's pattern "
