@@ -14,8 +14,7 @@ class FastParams:
     step_fraction: float = 1.0
     """λΔt while the estimate is trusted (1: dead-beat; ≤ 1 keeps the rig's margin)."""
     changed_step_fraction: float = 0.5
-    """λΔt while the sample is flagged changed (and the fit good) on the reference's grid (a
-    coarse look's step stays dead-beat: it only steers): a damped step, which
+    """λΔt while the sample is flagged changed (and the fit good): a damped step, which
     averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
     0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
     ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
@@ -84,17 +83,14 @@ class FastParams:
     """A window covers the last cloud's lateral extent and this much around it: three times
     the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
     the centre is 26 µm), room for a part the last cloud missed to show."""
-    reach_after_whole_step: float = 100.0
-    """A coarse look within this many coarse thresholds (1 mm, 10°: every step the rig's
-    largest, 1 mm and 5°, leaves whole) whose step is whole
+    reach_after_whole_step: float = 50.0
+    """A coarse look within this many coarse thresholds (0.5 mm, 5°) whose step is whole
     (dead-beat and not shortened) is followed by a window, placed where the step takes the
     look's cloud, not by a second coarse look: the step leaves about 2 sin(δ/2) of the error
     (0.035 at the rig's 2° bound: 18 µm and 0.18°, and the hand-eye offset of 0.2 mm times
     the turn: 17 µm) plus the look's scatter, within the
-    window's reach; from 1 mm, 35 µm and the hand-eye's 0.2 mm times 5°: 17 µm, within the
-    window's 0.4 mm margin too (was 50: the branch's last step from 0.58 mm was followed by a
-    second coarse look, 0.3 s). A step that is shortened or damped, or a window not worth
-    it, keeps the coarse look."""
+    window's reach. A step that is shortened or damped, or a window not worth it, keeps the
+    coarse look."""
     window_verdict: bool = True
     """The verdict's last scan may be a window instead of the full pattern where the window
     carries the full scan's evidence (``whole_view``: the whole sample inside it, the run's

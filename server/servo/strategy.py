@@ -13,7 +13,7 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    grid around where the step takes the last cloud (``region_margin_mm``: the same A-scans
    over the sample, a fraction of the full scan's time), and windows take over from the
    coarse pattern as soon as the error is within 10x the coarse thresholds (0.1 mm, 1°), or
-   within 100x after a whole dead-beat step (``reach_after_whole_step``): a window costs
+   within 50x after a whole dead-beat step (``reach_after_whole_step``): a window costs
    about what a coarse scan does, at the reference's resolution. A coarse look only steers,
    so it is taken as the travel ends, the platform still ringing (``steers_next``); a scan
    on the reference's grid is taken settled.
@@ -197,12 +197,7 @@ class FastPlan:
         own gains: a poor fit)."""
         if icp_fitness is not None and icp_fitness < self.params.min_fitness:
             return None
-        # A coarse look's "changed" is not damped: it only steers, and its reading (80 µm
-        # A-scans, the platform still ringing) flickers on unchanged flies; a damped step
-        # from it is not whole, so another coarse look followed where a window would have.
-        steering = self.coarse is not None and self._next == self.coarse
-        damped = changed and not steering
-        f = self.params.changed_step_fraction if damped else self.params.step_fraction
+        f = self.params.changed_step_fraction if changed else self.params.step_fraction
         if self._near:
             f = min(f, self.params.near_step_fraction)
         return f
