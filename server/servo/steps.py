@@ -289,10 +289,9 @@ def _whole_view(run: RunState, seen: Seen) -> bool:
     plan, pattern = run.plan, seen.pattern
     if plan is None:
         return False
-    if not plan.is_window(pattern):
+    if not isinstance(pattern, RegionPattern) or not plan.is_window(pattern):
         run.field = field_look(seen.estimate, T_oct_platform=seen.T_oct_platform)
         return False
-    assert isinstance(pattern, RegionPattern)  # (is_window says so)
     run.window_words = window_problem(
         seen.estimate,
         window=pattern,
