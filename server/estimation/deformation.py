@@ -13,6 +13,7 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds
 from server.geometry.transforms import FloatArray, apply_T
 
@@ -40,7 +41,7 @@ class DeformationParams:
 
 
 def point_residuals_mm(
-    Y_mm: FloatArray, ref_points_mm: FloatArray, ref_normals: FloatArray, index: cKDTree
+    Y_mm: FloatArray, ref_points_mm: FloatArray, ref_normals: FloatArray, index: cKDTree | CellIndex
 ) -> tuple[FloatArray, FloatArray]:
     """(kept points, their point-to-plane residuals) of the fitted points ``Y_mm`` (in the
     reference's frame) against the nearest reference point's tangent plane; points with no
@@ -54,7 +55,7 @@ def point_residuals_mm(
 
 
 def surface_deformation_um(
-    Y_mm: FloatArray, ref_points_mm: FloatArray, ref_normals: FloatArray, index: cKDTree
+    Y_mm: FloatArray, ref_points_mm: FloatArray, ref_normals: FloatArray, index: cKDTree | CellIndex
 ) -> float | None:
     """The smooth part of the residual map of the fitted points ``Y_mm`` (the reference's
     frame) against the reference surface, µm rms (``correlated_residual_um``)."""
@@ -105,7 +106,9 @@ def with_deformation(reference: ReferenceModel, source: SourceClouds, res: IcpRe
     T = res.T_ref_cur if res.T_fit_ref_cur is None else res.T_fit_ref_cur
     Y = apply_T(T, np.asarray(source.fine.points))
     ref = reference.cloud_coarse
+    # The cell grid of the coarse cloud (``nearest``: the same nearest points as its KD-tree,
+    # in about a third of the time on the fly's 5 500 fine points).
     deformation = surface_deformation_um(
-        Y, np.asarray(ref.points), np.asarray(ref.normals), reference.kdtree
+        Y, np.asarray(ref.points), np.asarray(ref.normals), reference.coarse_index
     )
     return dataclasses.replace(res, deformation_um=deformation)

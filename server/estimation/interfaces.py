@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import Interface, InterfaceKind
+from server.estimation.fast import plane as plane_fast
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
@@ -167,9 +168,14 @@ def find_plane(
     return PlaneFit(plane=plane, share=share, above=above)
 
 
-def dominant_plane(P: FloatArray, rng: np.random.Generator, *, hypotheses: int) -> Plane | None:
+def dominant_plane(
+    P: FloatArray, rng: np.random.Generator, *, hypotheses: int, plain: bool = False
+) -> Plane | None:
     """The plane most of ``P`` lies on within ``TOLERANCE_MM`` (RANSAC on ``hypotheses``
-    triples, then the total least squares of its inliers)."""
+    triples, then the total least squares of its inliers). ``plain``: the hypotheses' counts
+    from numpy's (n, h) matrix of heights (the oracle) instead of the numba kernel
+    (``fast.plane.inlier_counts``: one pass, no BLAS threads; the matrix product took 2 to
+    20 ms for 8 192 points on a shared 2-core machine, the kernel ~0.3 ms)."""
     if len(P) < 3:
         return None
     tri = P[rng.integers(0, len(P), size=(hypotheses, 3))]
@@ -179,9 +185,16 @@ def dominant_plane(P: FloatArray, rng: np.random.Generator, *, hypotheses: int) 
     if not ok.any():
         return None
     tri, nrm = tri[ok], nrm[ok] / norm[ok, None]
-    h = P @ nrm.T - np.einsum("hk,hk->h", nrm, tri[:, 0])
-    best = int(np.argmax((np.abs(h) <= TOLERANCE_MM).sum(axis=0)))
-    inl = P[np.abs(h[:, best]) <= TOLERANCE_MM]
+    offset = np.einsum("hk,hk->h", nrm, tri[:, 0])
+    if plain or not plane_fast.available:
+        h = P @ nrm.T - offset
+        best = int(np.argmax((np.abs(h) <= TOLERANCE_MM).sum(axis=0)))
+        h_best = h[:, best]
+    else:
+        best = int(np.argmax(plane_fast.inlier_counts(P, nrm, offset, TOLERANCE_MM)))
+        n0, n1, n2 = nrm[best]  # elementwise: no BLAS threads for one column either
+        h_best = P[:, 0] * n0 + P[:, 1] * n1 + P[:, 2] * n2 - offset[best]
+    inl = P[np.abs(h_best) <= TOLERANCE_MM]
     if len(inl) < 3:
         return None
     c = inl.mean(axis=0)

@@ -129,7 +129,19 @@ def _abs_heights(P: Any, p: Any, nrm: Any, band: float, p_new: Any, n_new: Any, 
     return m
 
 
+def _inlier_counts(P: Any, nrm: Any, offset: Any, tol: float, out: Any) -> None:
+    """Per hypothesis h, the points within ``tol`` of the plane ``P · nrm[h] = offset[h]``
+    (``interfaces.dominant_plane``'s RANSAC count, without its (n, h) matrix of heights)."""
+    for h in range(nrm.shape[0]):
+        a, b, c, d = nrm[h, 0], nrm[h, 1], nrm[h, 2], offset[h]
+        count = 0
+        for k in range(P.shape[0]):  # branch-free: the loop vectorises
+            count += abs(P[k, 0] * a + P[k, 1] * b + P[k, 2] * c - d) <= tol
+        out[h] = count
+
+
 if available:
+    _inlier_counts = jit(_inlier_counts)
     _plane_height = jit(_plane_height)
     _band_height = jit(_band_height, inline=True)
     _point_height = jit(_point_height, inline=True)
@@ -214,6 +226,24 @@ def abs_heights(
     return out[:got]
 
 
+def inlier_counts(
+    points: npt.NDArray[np.float64],
+    normals: npt.NDArray[np.float64],
+    offsets: npt.NDArray[np.float64],
+    tol_mm: float,
+) -> npt.NDArray[np.int64]:
+    """(h,) for each plane ``x · normals[h] = offsets[h]``, the ``points`` within ``tol_mm``."""
+    out = np.empty(len(normals), np.int64)
+    _inlier_counts(
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ascontiguousarray(normals, dtype=np.float64),
+        np.ascontiguousarray(offsets, dtype=np.float64),
+        float(tol_mm),
+        out,
+    )
+    return out
+
+
 def warm_up() -> float:
     """Compile (or load) the kernels for float32 depth maps; seconds."""
     t0 = time.perf_counter()
@@ -227,4 +257,5 @@ def warm_up() -> float:
         )  # fmt: skip
         n, c, _ = trimmed_plane(P, z, up, 1.0)
         abs_heights(P, z, up, 1.0, c, up, n)
+        inlier_counts(P, up[None], z[:1], 1.0)
     return time.perf_counter() - t0

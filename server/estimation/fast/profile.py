@@ -1,0 +1,50 @@
+"""The mean A-scan above the plate (``glass_floor.profile_above``) summed where its samples lie
+(issue 27): the plain code gathers each window through an (n, reach) index array (4 MB for
+3000 A-scans of 175 samples, a fresh allocation and its page faults every scan); this kernel
+adds the same bytes into one int64 count per offset, the exact integers of the plain sum
+(``tests/estimation/test_speed_oracles.py`` holds it to that oracle)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from server.estimation.fast.jit import available, jit
+
+
+def _window_sums(flat: Any, starts: Any, reach: int, out: Any) -> None:
+    """``out[o]`` += ``flat[s - o]`` for each start s and offset o < ``reach``."""
+    for o in range(reach):
+        out[o] = 0
+    for a in range(starts.shape[0]):
+        s = starts[a]
+        for o in range(reach):
+            out[o] += flat[s - o]
+
+
+if available:
+    _window_sums = jit(_window_sums)
+
+
+def window_sums(
+    flat: npt.NDArray[np.integer[Any]],
+    starts: npt.NDArray[np.intp],
+    reach: int,
+) -> npt.NDArray[np.int64]:
+    """(reach,) the sum over ``starts`` of ``flat[s - o]`` for o in 0 .. reach - 1 (each
+    s - reach + 1 >= 0: the caller's windows lie within the array)."""
+    out = np.empty(reach, np.int64)
+    _window_sums(flat, np.ascontiguousarray(starts, dtype=np.int64), int(reach), out)
+    return out
+
+
+def warm_up() -> float:
+    """Compile (or load) the kernel for uint8 and uint16 volumes; seconds."""
+    t0 = time.perf_counter()
+    if available:
+        for dtype in (np.uint8, np.uint16):
+            window_sums(np.arange(8, dtype=dtype), np.array([5, 7]), 3)
+    return time.perf_counter() - t0
