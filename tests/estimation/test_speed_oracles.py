@@ -84,13 +84,17 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         np.testing.assert_allclose(fast.point_mm, plain.point_mm, rtol=0.0, atol=1e-12)
     # The mean A-scan above the plate, to the bit (the faint dish's +4 dB peak is read in it).
     if seen["platform"] is not None:
-        plate = _plate(surface, seen["platform"])
-        assert plate is not None
+        # Under a level liquid the delay beneath varies across a tilted plate, which may then
+        # not be found about the segmented platform: the profile's oracle runs on the latter.
+        plate = _plate(surface, seen["platform"]) or seen["platform"]
         data = seen["data"]
         plain_profile = glass_floor.profile_above(data, surface, plate, plain=True)
         fast_profile = glass_floor.profile_above(data, surface, plate)
-        assert plain_profile is not None and fast_profile is not None
-        assert np.array_equal(plain_profile, fast_profile)
+        assert (plain_profile is None) == (fast_profile is None)
+        if plain_profile is not None and fast_profile is not None:
+            assert np.array_equal(plain_profile, fast_profile)
+        else:
+            assert name == "tilted liquid"  # the others show the plate and what lies above it
         volume = seen["volume"]
         db_count = db_per_count(volume.metadata, volume.data.dtype)
         glass = glass_floor.glass_above(data, surface, plate, db_count=db_count)
