@@ -31,7 +31,9 @@ back out). So the last scans need not be taken at rest.
 - **Still changing**: the series' slope, or the means of its first and second halves,
   differ from none by more than its scatter explains (t-tests per axis, Bonferroni over both
   and the 6 axes at 5 %): a drift, a jump, a robot that does not follow. Such a series is
-  no floor.
+  no floor, unless its change lies within ``DRIFT_SHARE`` of the bound's own radius in each
+  part: then the bound carries it (``pca``'s frames move with the pose, so its scans are not
+  independent and a drift of a few hundredths of a degree in a ±1° bound reads significant).
 """
 
 from __future__ import annotations
@@ -54,6 +56,9 @@ CALIBRATION_DEG = 2.0
 #: The bound's level, and the false alarm rate of the still-changing test (over all axes).
 LEVEL = 0.95
 CHANGE_ALPHA = 0.05
+#: A change within this share of the bound's own radius (each part) is carried by the bound,
+#: not taken for a series with no floor (``_drift_carried``).
+DRIFT_SHARE = 0.5
 _PARTS = (slice(0, 3), slice(3, 6))
 
 
@@ -123,6 +128,13 @@ def still_changing(y: FloatArray) -> str | None:
     """Words when ``y`` (n, 6) drifts (its least-squares slope) or jumps (its halves' means)
     beyond its scatter on any axis: each a t-test on n − 2 degrees of freedom, Bonferroni
     over the two tests and six axes (None: neither, or fewer than 4 scans)."""
+    change = _change(y)
+    return None if change is None else change[0]
+
+
+def _change(y: FloatArray) -> tuple[str, FloatArray] | None:
+    """``still_changing``'s words and, per axis, how far the series moved over its span (the
+    larger of its slope's and its halves' reading); None: it did not, beyond its scatter."""
     n = len(y)
     if n < 4:
         return None
@@ -145,10 +157,11 @@ def still_changing(y: FloatArray) -> str | None:
         return None
     name = ("t_x", "t_y", "t_z", "θu_x", "θu_y", "θu_z")[worst]
     size = f"{1000 * step[worst]:+.1f} µm" if worst < 3 else f"{step[worst]:+.3f}°"
-    return (
+    words = (
         f"the last {n} scans were still changing ({name} moved {size} from their first half "
         "to their second, beyond their scatter): a drift, a jump or a robot not following"
     )
+    return words, np.maximum(np.abs(slope) * (n - 1), np.abs(step))
 
 
 def end_bound(
@@ -197,6 +210,7 @@ def end_bound(
         radii.append(r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
         bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor)
+    changing, bounds = _drift_carried(_change(y), bounds=bounds, radii=radii)
     return EndBound(
         estimate=mean,
         bound_t_mm=bounds[0],
@@ -204,5 +218,23 @@ def end_bound(
         radius_t_mm=radii[0],
         radius_r_deg=radii[1],
         n_scans=n,
-        changing=still_changing(y),
+        changing=changing,
     )
+
+
+def _drift_carried(
+    change: tuple[str, FloatArray] | None, *, bounds: list[float], radii: list[float]
+) -> tuple[str | None, list[float]]:
+    """A change its scans show, beyond their scatter but within ``DRIFT_SHARE`` of the
+    bound's own radius in each part, is carried by the bound (the end may sit that far from
+    the series' mean) rather than taken for no floor: a scan-to-scan correlated estimate
+    (``pca``'s frames, which move with the pose) drifts by a little of its wide scatter, and
+    the t-test, which takes its scans for independent, calls that significant (the paper's
+    branch at ``rig``: 0.033° within a ±1.12° bound, the job failed while 0.23° off)."""
+    if change is None:
+        return None, bounds
+    words, moved_by = change
+    drift = [float(np.linalg.norm(moved_by[part])) for part in _PARTS]
+    if all(m <= DRIFT_SHARE * r for m, r in zip(drift, radii, strict=True)):
+        return None, [b + m for b, m in zip(bounds, drift, strict=True)]
+    return words, bounds

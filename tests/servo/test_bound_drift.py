@@ -1,0 +1,39 @@
+"""A drift its scans show beyond their scatter, but a small part of the bound's own radius, is
+carried by the bound rather than taken for a series with no floor (issue 23: the paper's
+branch with ``pca`` failed "still changing" for 0.033° within a ±1.12° bound while truly
+0.23° off); a drift the size of the radius still is no floor."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.servo.bound import end_bound, still_changing
+
+
+def _series(drift_deg: float) -> np.ndarray:
+    """10 scans: ``pca``-like, the turn about the view scattering by 0.8°, the tilts quiet
+    (0.005°), one tilt drifting by ``drift_deg`` over the series."""
+    rng = np.random.default_rng(5)
+    sigma = np.array([0.01, 0.01, 0.002, 0.005, 0.005, 0.8])
+    y = rng.normal(0.0, 1.0, (10, 6)) * sigma
+    y[:, 4] += np.linspace(0.0, drift_deg, 10)
+    return y
+
+
+def test_a_small_drift_within_a_wide_bound_is_carried_not_a_missing_floor() -> None:
+    y = _series(0.04)
+    assert still_changing(y) is not None  # the t-test sees it: the tilt's scatter is tiny
+    b = end_bound(y, moved=np.zeros_like(y), reference_share=1.0)
+    quiet = end_bound(_series(0.0), moved=np.zeros_like(y), reference_share=1.0)
+    assert b is not None and quiet is not None
+    assert b.changing is None
+    # carried: the end may sit the drift away from the series' mean
+    assert b.bound_r_deg >= b.radius_r_deg + 0.04
+    assert b.bound_r_deg > quiet.bound_r_deg
+
+
+def test_a_drift_the_size_of_the_bound_is_still_no_floor() -> None:
+    y = _series(1.5)
+    b = end_bound(y, moved=np.zeros_like(y), reference_share=1.0)
+    assert b is not None
+    assert b.changing is not None and "θu_y" in b.changing
