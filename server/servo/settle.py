@@ -92,11 +92,17 @@ UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (
 SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (6.0, 4.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
-#: scan's whole). ``pca+icp``: 0, ICP registers the cloud on the reference's points, whose
-#: noise its residuals count, and ``UNSEEN_BIAS`` holds what repeats (the soak's runs' mean
-#: against the truth, beyond their scatter over n: 0.24-0.56 of one scan's variance, which
-#: k² = 6 holds; a share of 0.4 on top widened the paper strategy's 10 scans at rest 1.4x).
-REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.0}
+#: scan's whole). ``pca+icp``: 1/k², the reference's own σ² in the calibrated k²σ²: it is one
+#: scan of the same kind, registered once, and every estimate of the job is taken against
+#: that one draw, so that no scatter shows it and no number of scans averages it away. At 0,
+#: the six built-in sets (half, fast) missed where the scans agreed: the branch's roll about
+#: its long axis, the DoF with the largest σ (0.014-0.038° against 0.004°), truly 0.093°
+#: (turned 3: bound 0.080°) and 0.104° (offset 3: 0.106°) off where its scans said 0.003°
+#: and 0.023°; with it, 51 of 51 held on those traces. What it costs: 5 of 50 converged
+#: verdicts there lay beyond 3x their tolerance before their extra scans at rest (the
+#: soak's runs' mean against the truth, beyond their scatter over n, was 0.24-0.56 of one
+#: scan's variance; 0.4 widened the paper strategy's 10 scans at rest 1.4x).
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 1.0 / SCATTER_PRIOR["pca+icp"][0]}
 
 
 def _used(record: IterationRecord) -> bool:
