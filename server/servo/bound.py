@@ -133,8 +133,9 @@ def still_changing(y: FloatArray) -> str | None:
 
 
 def _change(y: FloatArray) -> tuple[str, FloatArray] | None:
-    """``still_changing``'s words and, per axis, how far the series moved over its span (the
-    larger of its slope's and its halves' reading); None: it did not, beyond its scatter."""
+    """``still_changing``'s words and, per axis that changed beyond its scatter, how far the
+    series moved over its span (the larger of its slope's and its halves' reading; 0 on the
+    others); None: none did."""
     n = len(y)
     if n < 4:
         return None
@@ -161,7 +162,8 @@ def _change(y: FloatArray) -> tuple[str, FloatArray] | None:
         f"the last {n} scans were still changing ({name} moved {size} from their first half "
         "to their second, beyond their scatter): a drift, a jump or a robot not following"
     )
-    return words, np.maximum(np.abs(slope) * (n - 1), np.abs(step))
+    # Only the axes that changed beyond their scatter: the others' is in the radius already.
+    return words, np.where(t > limit, np.maximum(np.abs(slope) * (n - 1), np.abs(step)), 0.0)
 
 
 def end_bound(

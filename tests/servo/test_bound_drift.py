@@ -37,3 +37,15 @@ def test_a_drift_the_size_of_the_bound_is_still_no_floor() -> None:
     b = end_bound(y, moved=np.zeros_like(y), reference_share=1.0)
     assert b is not None
     assert b.changing is not None and "θu_y" in b.changing
+
+
+def test_a_small_drift_on_one_axis_is_carried_beside_axes_that_scatter_widely() -> None:
+    """The paper's branch again (full preset): t_z moved 1 µm within a ±39 µm bound while
+    t_x and t_y scattered by 10-20 µm; their noisy slopes are no change of the series."""
+    rng = np.random.default_rng(9)
+    sigma = np.array([0.02, 0.02, 0.0002, 0.3, 0.3, 0.8])
+    y = rng.normal(0.0, 1.0, (10, 6)) * sigma
+    y[:, 2] += np.linspace(0.0, 0.002, 10)
+    assert still_changing(y) is not None
+    b = end_bound(y, moved=np.zeros_like(y), reference_share=1.0)
+    assert b is not None and b.changing is None
