@@ -68,13 +68,16 @@ EXTRA_SCANS = 2
 #: Per method, the error (mm, deg) that repeats from scan to scan, so that no scatter shows
 #: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
 #: largest excess of the true error over the bound without it. ``pca``: the paper's trials
-#: with the paper's strategy, half preset, two runs: 22.5 µm and 0.41° (the branch's roll
-#: about its long axis; the put-back sample's PCA frame sits up to 40 µm off its
-#: reference's while its scans scatter by 5-8 µm; the paper's own PCA accuracy, 52 ± 30 µm
-#: and 0.41 ± 0.16° per component, has the same size). ``pca+icp``: the paper's trials, fast
+#: with the paper's strategy, half preset: 45 µm (the flies, tests 4 and 7: 49 and 64 µm
+#: off within ±38 and ±44 µm; 22.5 µm in the two runs before) and 0.41° (the branch's roll
+#: about its long axis). The translation's is the rim one session sees and the other not,
+#: about a lateral pitch: the fly and the branch exactly at their reference pose read 33-41
+#: µm off along their long axis at the half preset's 40 µm pitch, 7-18 µm at the full's 20
+#: (the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ± 0.16° per component, has the same
+#: size). ``pca+icp``: the paper's trials, fast
 #: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
 #: none in rotation; 0.2 µm on the six built-in sets' others.
-UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (0.003, 0.01)}
+UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.045, 0.5), "pca+icp": (0.003, 0.01)}
 
 
 #: Per method, one scan's variance as k² times its estimator's own σ² and the degrees of
