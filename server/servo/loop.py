@@ -33,10 +33,10 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import rotation_defined_deg, translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
-from server.servo.convergence import ServoStatus
+from server.servo.command import command as command_step
+from server.servo.ending import command_end, run_bound, with_artefacts
 from server.servo.judge import judge
-from server.servo.law import sample_twist
-from server.servo.moves import Move, MoveLimiter, moved_cloud, whole_step
+from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
 from server.servo.params import JobState, Method, ResolvedParams, ServoParams
 from server.servo.reach import Replacement
@@ -48,19 +48,13 @@ from server.servo.steps import (
     Judged,
     RunState,
     Seen,
-    command_end,
     compute_s,
-    converge,
     device_words,
     fast_plan,
     iteration_record,
     judges,
-    law,
     min_points,
-    reach_check,
-    run_bound,
     scan_grids,
-    with_artefacts,
 )
 
 __all__ = [
@@ -232,70 +226,20 @@ class ServoLoop:
         )
 
     def _command(self, run: RunState, seen: Seen, judged: Judged) -> Command:
-        """command: the law's twist toward the reference, the convergence verdict of an
-        accepted estimate, the robot's step within the limits, and from it the gate's
-        prediction of the next estimate."""
-        estimate, used = seen.estimate, judged.verdict.accepted and not judged.bringing_in
-        aim = law(
-            estimate,
-            run=run,
+        """command (``command.command``: the law's twist, the verdict, the robot's step), and
+        the rig's wait for the computer's time so far."""
+        out = command_step(
+            run,
+            seen,
+            judged,
             params=self.params,
             T_reference=self.reference.T_oct_sample,
             dt_s=self.dt_s,
-            bringing_in=judged.bringing_in,
+            stopped=self._stop.is_set,
         )
-        v_o, omega_o = sample_twist(aim.e, lambda_t=aim.lambda_t, lambda_r=aim.lambda_r)
-        status: ServoStatus = "running"
-        hold = False  # the fast plan's verification: the platform stays still for a scan
-        if used:
-            run.last_error = aim.error
-            status, hold, e_held = converge(run, seen, aim=aim)
-            if e_held is not None:  # a hold ended: step by the held scans' mean
-                v_o, omega_o = sample_twist(e_held, lambda_t=aim.lambda_t, lambda_r=aim.lambda_r)
-        out_of_reach = (
-            reach_check(run, aim, dt_s=self.dt_s) if used and status == "running" else None
-        )
-        done = (
-            status != "running"
-            or self._stop.is_set()
-            or not judged.verdict.accepted
-            or out_of_reach is not None
-        )
-        move: Move = (np.zeros(3), np.zeros(3), 0.0)
-        if not done and not hold:
-            try:
-                move = run.limiter.step(estimate.T_oct_sample, v_o, omega_o)
-            except DeviceError as exc:  # the hexapod's pose, for the step's limits
-                raise JobEnds(JobState.FAILED, device_words(exc)) from exc
-        if used and run.plan is not None and not done and not hold:
-            run.plan.stepped(
-                whole=whole_step(aim.lambda_t, aim.lambda_r, move, dt_s=self.dt_s),
-                points_after_mm=moved_cloud(estimate, move, v_o, omega_o, dt_s=self.dt_s),
-            )
-        if judged.bringing_in:
-            run.gate.forget()
-        if used:
-            run.previous, run.last_scale = estimate.T_oct_sample, move[2]
-            run.gate.predict(
-                run.previous,
-                centroid_step_mm=move[2] * v_o * self.dt_s,
-                rotation_step_rad=move[2] * omega_o * self.dt_s,
-            )
-        seen.timings_s["control"] = time.perf_counter() - judged.control_t0_s
         # The rig waits for the computer (a simulated clock counts it; a wall clock has).
         self.clock.advance(compute_s(seen.timings_s), cause="compute")
-        return Command(
-            T_seen=aim.T_seen,
-            error=aim.error,
-            v_o=v_o,
-            omega_o=omega_o,
-            status=status,
-            hold=hold,
-            done=done,
-            move=move,
-            out_of_reach=out_of_reach,
-            settled=run.plan is None or not run.plan.steers_next(),
-        )
+        return out
 
     def _move(self, command: Command, timings_s: dict[str, float]) -> str | None:
         """move: the step, unless none is due or a stop has reached the loop. It returns once

@@ -1,6 +1,7 @@
 """What the servo loop's steps (``ServoLoop``: observe → judge → command → move → record)
-carry: the run's state, what each step hands the next, how a run starts, the command's law
-and convergence, and the conversions the records need."""
+carry: the run's state, what each step hands the next, how a run starts, the iteration's
+record and the conversions it needs (the command step is ``command``, a run's end
+``ending``)."""
 
 from __future__ import annotations
 
@@ -17,22 +18,20 @@ from server.devices.interfaces import (
     scan_patterns,
     takes_regions,
 )
-from server.devices.presets import RegionPattern, ScanPreset
+from server.devices.presets import ScanPreset
 from server.estimation.artefacts import Interface
-from server.estimation.estimator import PoseEstimate, change_words
+from server.estimation.estimator import PoseEstimate
 from server.estimation.icp import ReferenceModel
-from server.estimation.quality import rotation_defined_deg, translation_defined_mm
-from server.geometry.transforms import FloatArray, pose_error
+from server.geometry.transforms import FloatArray
 from server.servo.convergence import ConvergenceTracker, ServoStatus
-from server.servo.law import Gain, camera_twist_from_sample_twist, feature_error, sample_twist
+from server.servo.law import camera_twist_from_sample_twist
 from server.servo.moves import Move, MoveLimiter
-from server.servo.params import JobState, Method, ServoParams
-from server.servo.reach import RemedyKind, Replacement
+from server.servo.params import JobState, ServoParams
+from server.servo.reach import Replacement
 from server.servo.records import IterationRecord
 from server.servo.safety import EstimateGate, GateVerdict, SafetyEnvelope
-from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.strategy import FastPlan
-from server.servo.whole_view import FieldLook, field_look, window_problem
+from server.servo.whole_view import FieldLook
 
 
 class JobEnds(Exception):
@@ -219,89 +218,6 @@ def fast_plan(
     )
 
 
-# -- the command's law and convergence ----------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Law:
-    """What the control law makes of an estimate."""
-
-    T_seen: FloatArray
-    """The pose the scan saw (``seen_pose``)."""
-    e: FloatArray
-    """The law's feature error (mm, rad; translation only while bringing the sample in)."""
-    error: FloatArray
-    """Pose error with the paper's sign, reference − current (mm x3, deg x3)."""
-    lambda_t: Gain
-    lambda_r: Gain
-    """The gains (the fast plan's step fraction f as λΔt = f)."""
-
-
-def law(
-    estimate: PoseEstimate,
-    *,
-    run: RunState,
-    params: ServoParams,
-    T_reference: FloatArray,
-    dt_s: float,
-    bringing_in: bool,
-) -> Law:
-    """The law's error and gains for ``estimate``."""
-    plan = run.plan
-    T_seen = seen_pose(estimate)
-    e = feature_error(T_seen, T_reference)
-    error = pose_error(T_reference, T_seen)
-    lambda_t, lambda_r = params.lambda_t, params.lambda_r
-    if plan is not None:
-        q = estimate.quality
-        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.changed)
-        if bringing_in:
-            # A cut-off cloud's rotation is not to be trusted, its centroid lies
-            # inward: translate toward the reference until the sample is all in view.
-            e = np.concatenate([e[:3], np.zeros(3)])
-            f = plan.params.step_fraction
-        if f is not None:
-            lambda_t = lambda_r = f / dt_s  # λΔt = f
-    return Law(T_seen=T_seen, e=e, error=error, lambda_t=lambda_t, lambda_r=lambda_r)
-
-
-def converge(run: RunState, seen: Seen, *, aim: Law) -> tuple[ServoStatus, bool, FloatArray | None]:
-    """An accepted estimate's convergence: the status, whether the fast plan holds the
-    platform still for its next scan, and the held scans' mean error to step by (a hold
-    just ended; else None)."""
-    plan = run.plan
-    if plan is None:
-        return run.tracker.update(aim.e, step_scale=run.last_scale), False, None
-    plan.see(seen.estimate.points_mm)  # where the next window goes
-    whole = _whole_view(run, seen)
-    status = plan.update(
-        aim.error,
-        pattern=seen.pattern or run.own_pattern,
-        step_scale=run.last_scale,
-        feature_error=aim.e,
-        free=seen.estimate.free,
-        whole_view=whole,
-    )
-    return status, plan.hold, plan.held_mean_error()
-
-
-def _whole_view(run: RunState, seen: Seen) -> bool:
-    """Whether this used scan is a window that carries a full scan's evidence; a full-field
-    scan is kept for the windows after it (``whole_view``)."""
-    plan, pattern = run.plan, seen.pattern
-    if plan is None:
-        return False
-    if not isinstance(pattern, RegionPattern) or not plan.is_window(pattern):
-        run.field = field_look(seen.estimate, T_oct_platform=seen.T_oct_platform)
-        return False
-    run.window_words = window_problem(
-        seen.estimate,
-        window=pattern,
-        reference=run.reference_model,
-        field=run.field,
-        T_oct_platform=seen.T_oct_platform,
-    )
-    return run.window_words is None
-
-
 # -- the record ---------------------------------------------------------------------------
 def iteration_record(
     seen: Seen, judged: Judged, command: Command, *, time_s: float, rig_time_s: float
@@ -382,94 +298,3 @@ def compute_s(timings: dict[str, float]) -> float:
 def deg(twist: FloatArray) -> FloatArray:
     """A twist (mm/s, rad/s) with its angular part in deg/s, for records and reports."""
     return np.concatenate([twist[:3], np.rad2deg(twist[3:])])
-
-
-# -- the robot's reach ----------------------------------------------------------------------
-def run_bound(
-    run: RunState, *, method: Method, defined_deg: float = 0.0, defined_mm: float = 0.0
-) -> EndBound | None:
-    """The run's final error estimate and 95 % bound from its last scans (``settle``);
-    ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
-    reading cannot define."""
-    free = None if run.estimate is None else run.estimate.free
-    return records_bound(
-        run.records,
-        dt_s=run.limiter.dt_s,
-        own_pattern=run.own_pattern.name,
-        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
-        free=free,
-        method=method,
-        defined_deg=defined_deg,
-        defined_mm=defined_mm,
-    )
-
-
-def reach_check(run: RunState, aim: Law, *, dt_s: float) -> Replacement | None:
-    """At the first accepted estimate, before any motion: the whole correction checked
-    against the workspace and the envelope (``reach``); what a person should do where it
-    ends beyond them."""
-    if run.reach_checked:
-        return None
-    run.reach_checked = True
-    whole = 1.0 / dt_s  # λΔt = 1 on both: the whole error in one step
-    v_o, omega_o = sample_twist(aim.e, lambda_t=whole, lambda_r=whole)
-    try:
-        blocked = run.limiter.correction_blocked(aim.T_seen, v_o, omega_o)
-    except DeviceError as exc:
-        raise JobEnds(JobState.FAILED, device_words(exc)) from exc
-    if blocked is None:
-        return None
-    kind: RemedyKind = "home_robot" if blocked.from_home else "replace_sample"
-    return Replacement.from_error(aim.error, why=blocked.words, kind=kind)
-
-
-def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
-    """How an accepted estimate's command ends the job, if it does: beyond the robot's reach,
-    the convergence verdict (in words, with its remedy and a changed sample's words), or no
-    step left on the way (the limits crossed mid-path: the same remedy as out of reach)."""
-    if command.out_of_reach is not None:
-        hand = command.out_of_reach
-        return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
-    if command.status != "running":
-        why = run.tracker.why if run.plan is None else run.plan.why
-        defined_deg = rotation_defined_deg(seen.estimate.quality)
-        defined_mm = translation_defined_mm(seen.estimate.quality)
-        bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
-        tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
-        defined = defined_deg <= tol[1] and defined_mm <= tol[0]
-        unvouched = command.status == "converged" and not vouches(bound, tol=tol)
-        if unvouched and defined and run.extra_scans < EXTRA_SCANS:
-            run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
-            return None
-        ended, why = end_state(
-            command.status,
-            why,
-            bound=bound,
-            tol=tol,
-            method=method,
-            defined_deg=defined_deg,
-            defined_mm=defined_mm,
-        )
-        changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
-        why = why if changed is None else f"{why}; {changed}"
-        return JobEnds(ended, why)
-    if command.move[2] == 0.0 and not command.hold:
-        T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o
-        limiter = run.limiter
-        why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
-        return JobEnds(
-            JobState.FAILED,
-            limiter.blocked_words(T_oct_sample, v_o, omega_o),
-            replacement=Replacement.from_error(command.error, why=why),
-        )
-    return None
-
-
-def with_artefacts(state: JobState, reason: str, estimate: PoseEstimate | None) -> str:
-    """A failed job's reason with what its last scan showed besides the sample (issue 21,
-    point 4: the artefact named, with its remedy), unless the reason says it already."""
-    report = None if estimate is None else estimate.artefacts
-    words = None if report is None else report.words()
-    if state != JobState.FAILED or words is None or words in reason:
-        return reason
-    return f"{reason}; the last scan showed {words}"

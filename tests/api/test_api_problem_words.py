@@ -19,7 +19,7 @@ import pytest
 from kits.api_testkit import Api, assert_problem, make_settings, register_and_acquire, running_app
 from kits.kinematic import TRIALS, KinematicRig, make_loop
 
-from server.servo import steps as steps_module
+from server.servo import ending as ending_module
 
 ROOT = Path(__file__).resolve().parents[2]
 #: What pydantic calls things that a request's author never wrote.
@@ -163,14 +163,14 @@ def test_a_stop_that_wins_the_race_ends_the_job_stopped_without_a_follow_up(
     rig = KinematicRig(TRIALS[2]["initial_pose"])
     loop = make_loop(rig, TRIALS[2]["reference_pose"], lambda_t=3.0, lambda_r=0.52)
     reached: list[bool] = []
-    words = steps_module.change_words  # called between the stop check and the converged end
+    words = ending_module.change_words  # called between the stop check and the converged end
 
     def stop_then_words(quality: Any) -> Any:
         if not reached:
             reached.append(loop.stop("stopped by op", emergency=emergency))
         return words(quality)
 
-    monkeypatch.setattr(steps_module, "change_words", stop_then_words)
+    monkeypatch.setattr(ending_module, "change_words", stop_then_words)
     loop.params = dataclasses.replace(loop.params, acquire_followup=True)
     result = loop.run()
     assert reached == [True]

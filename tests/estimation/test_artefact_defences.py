@@ -22,9 +22,9 @@ from server.estimation.estimator import PoseEstimate, PoseEstimator, make_refere
 from server.estimation.segmentation import SegmentationParams
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import invert_T, pose_error
+from server.servo.ending import with_artefacts
 from server.servo.loop import platform_plane_hint
 from server.servo.params import JobState
-from server.servo.steps import with_artefacts
 
 POSE = [4.0, 4.5, 1.0, 5.0, -3.0, 10.0]
 PARAMS = SegmentationParams()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from kits.put_back import fly_put_back
 
-import server.servo.steps as steps
+import server.servo.command as command
 from server.geometry.transforms import make_T, pose_error, pose_to_T
 from server.servo.strategy import FastParams
 from server.servo.whole_view import FieldLook, window_problem
@@ -26,13 +26,13 @@ def _run(monkeypatch: pytest.MonkeyPatch, **fast: Any) -> tuple[Any, Any, list[d
     """Trial 6 (the fly, 18° about z) at the half preset: the result, its true error and the
     arguments of every window's check."""
     calls: list[dict[str, Any]] = []
-    checked = steps.window_problem
+    checked = command.window_problem
 
     def spy(estimate: Any, **kw: Any) -> str | None:
         calls.append({"estimate": estimate, **kw})
         return checked(estimate, **kw)
 
-    monkeypatch.setattr(steps, "window_problem", spy)
+    monkeypatch.setattr(command, "window_problem", spy)
     put_back = fly_put_back(preset="half")
     result = put_back.loop(strategy="fast", acquire_followup=False, fast=FastParams(**fast)).run()
     T_ref = pose_to_T(put_back.trial.reference())
@@ -152,14 +152,14 @@ def test_the_loop_takes_the_full_scan_where_the_field_look_saw_material_beyond(
 ) -> None:
     """The loop's wiring: with every full-field look seeing a fleck far beyond any window, no
     window ends the series: the verdict's last scan is the full pattern, as before."""
-    looked = steps.field_look
+    looked = command.field_look
 
     def with_fleck(estimate: Any, **kw: Any) -> FieldLook:
         look = looked(estimate, **kw)
         far = look.cloud_sample_mm.mean(axis=0) + np.array([2.5, 0.0, 0.0])
         return dataclasses.replace(look, cloud_sample_mm=np.vstack([look.cloud_sample_mm, far]))
 
-    monkeypatch.setattr(steps, "field_look", with_fleck)
+    monkeypatch.setattr(command, "field_look", with_fleck)
     result, true, calls = _run(monkeypatch)
     assert result.state == "converged", result.reason
     assert result.records[-1].pattern == "half"

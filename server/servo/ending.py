@@ -1,0 +1,84 @@
+"""How a run ends: how an accepted estimate's command ends the job (``command_end``: beyond
+the robot's reach, the convergence verdict with its bound, or no step left), the run's final
+error bound (``run_bound``, ``settle``), and a failed job's reason with what its last scan
+showed (``with_artefacts``)."""
+
+from __future__ import annotations
+
+from server.estimation.estimator import PoseEstimate, change_words
+from server.estimation.quality import rotation_defined_deg, translation_defined_mm
+from server.servo.params import JobState, Method
+from server.servo.reach import Replacement
+from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
+from server.servo.steps import Command, JobEnds, RunState, Seen
+
+
+def run_bound(
+    run: RunState, *, method: Method, defined_deg: float = 0.0, defined_mm: float = 0.0
+) -> EndBound | None:
+    """The run's final error estimate and 95 % bound from its last scans (``settle``);
+    ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
+    reading cannot define."""
+    free = None if run.estimate is None else run.estimate.free
+    return records_bound(
+        run.records,
+        dt_s=run.limiter.dt_s,
+        own_pattern=run.own_pattern.name,
+        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+        free=free,
+        method=method,
+        defined_deg=defined_deg,
+        defined_mm=defined_mm,
+    )
+
+
+def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
+    """How an accepted estimate's command ends the job, if it does: beyond the robot's reach,
+    the convergence verdict (in words, with its remedy and a changed sample's words), or no
+    step left on the way (the limits crossed mid-path: the same remedy as out of reach)."""
+    if command.out_of_reach is not None:
+        hand = command.out_of_reach
+        return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
+    if command.status != "running":
+        why = run.tracker.why if run.plan is None else run.plan.why
+        defined_deg = rotation_defined_deg(seen.estimate.quality)
+        defined_mm = translation_defined_mm(seen.estimate.quality)
+        bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
+        tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
+        defined = defined_deg <= tol[1] and defined_mm <= tol[0]
+        unvouched = command.status == "converged" and not vouches(bound, tol=tol)
+        if unvouched and defined and run.extra_scans < EXTRA_SCANS:
+            run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
+            return None
+        ended, why = end_state(
+            command.status,
+            why,
+            bound=bound,
+            tol=tol,
+            method=method,
+            defined_deg=defined_deg,
+            defined_mm=defined_mm,
+        )
+        changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
+        why = why if changed is None else f"{why}; {changed}"
+        return JobEnds(ended, why)
+    if command.move[2] == 0.0 and not command.hold:
+        T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o
+        limiter = run.limiter
+        why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
+        return JobEnds(
+            JobState.FAILED,
+            limiter.blocked_words(T_oct_sample, v_o, omega_o),
+            replacement=Replacement.from_error(command.error, why=why),
+        )
+    return None
+
+
+def with_artefacts(state: JobState, reason: str, estimate: PoseEstimate | None) -> str:
+    """A failed job's reason with what its last scan showed besides the sample (issue 21,
+    point 4: the artefact named, with its remedy), unless the reason says it already."""
+    report = None if estimate is None else estimate.artefacts
+    words = None if report is None else report.words()
+    if state != JobState.FAILED or words is None or words in reason:
+        return reason
+    return f"{reason}; the last scan showed {words}"
