@@ -99,4 +99,5 @@ def pose_quality(
         reference_coverage=None if match is None else match.coverage,
         matched=match is None or match.matched,
         pose_std=None if match is None or res is None else match.pose_std,
+        pose_cov=None if match is None or res is None else match.pose_cov,
     )

@@ -82,6 +82,11 @@ class FreeDof:
     the origin for a slide)."""
     sample_axis: int
     """The sample frame's axis it lies closest to (0: e1, 1: e2, 2: e3)."""
+    axis_rms_deg: float = 0.0
+    """A roll's: how far its axis may lie off the true one, rms (``RollAxis.tilt_rms_deg``):
+    holding the roll about an axis δ off the truth's tilts the rest by ~2 sin(ψ/2) δ."""
+    line_rms_mm: float = 0.0
+    """A roll's: how far its axis line may lie off the true one across it, rms (mm)."""
 
     def words(self) -> str:
         """'roll about the sample's long axis (e1)', 'translation along …'."""
@@ -327,6 +332,7 @@ def observability(
         if ratios[k] >= (min_roll_ratio if rotation else min_ratio):
             continue
         point = np.zeros(3)
+        spread = (0.0, 0.0)
         part = v[3:] if rotation else v[:3]
         axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
         if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
@@ -339,6 +345,7 @@ def observability(
             if ratios[k] >= SURE_ROLL_RATIO and line.growth() > MAX_REVOLUTION_GROWTH:
                 continue  # weak, but the shape tells it: ICP reads it as any other DoF
             axis, point = R.T @ line.axis, R.T @ (line.point_mm - c)
+            spread = (line.tilt_rms_deg, line.offset_rms_mm)
         free.append(
             FreeDof(
                 direction=v.copy(),
@@ -347,6 +354,8 @@ def observability(
                 axis=axis,
                 point_mm=point,
                 sample_axis=int(np.argmax(np.abs(axis))),
+                axis_rms_deg=spread[0],
+                line_rms_mm=spread[1],
             )
         )
     return Observability(

@@ -99,6 +99,8 @@ class PoseQuality:
     """(6,) the estimate's std per axis: translation (mm x3) and rotation (θu, deg x3) in the
     ``oct`` frame, from the registration's information matrix and residuals
     (``uncertainty``; ``pca+icp`` only, None for ``pca`` and without a reference)."""
+    pose_cov: FloatArray | None = None
+    """(6, 6) its whole covariance in the same units and frame (``pose_std``² its diagonal)."""
     deformation_um: float | None = None
     """The smooth part of the fit's residual map, µm rms: beyond ``DEFORMED_MIN_UM`` the
     sample deformed (``pca+icp`` only; None: not read)."""

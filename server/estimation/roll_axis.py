@@ -50,6 +50,9 @@ _MAX_POINTS = 2500
 #: How far the fit may move the line from the eigenvector's (rad of tilt, mm of offset).
 _MAX_TILT_RAD = np.deg2rad(5.0)
 _MAX_SHIFT_MM = 0.2
+#: The fit's own covariance times this² is the line's: its residuals are far from
+#: independent (neighbours share the reference's sampling; measured below).
+AXIS_INFLATION = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +72,11 @@ class RollAxis:
     """The same turned by ± ``FLOOR_TURN_DEG`` only: the points land between the reference's
     samples, so this is its noise at its pitch, the floor a surface of revolution's
     ``self_fit_mm`` stays near at any turn."""
+    tilt_rms_deg: float = 0.0
+    """The rms of how far the line's direction may lie off the fit's (its two tilts'
+    covariance from the fit's Jacobian and residuals, ``_spread``)."""
+    offset_rms_mm: float = 0.0
+    """The same for the line's offset across it."""
 
     def growth(self) -> float:
         """``self_fit_mm`` over ``floor_mm``: how much more a large turn moves the surface
@@ -126,13 +134,35 @@ def refined_axis(reference: ReferenceModel, *, axis: FloatArray, point_mm: Float
         max_nfev=200,
     )
     a, p = line(fit.x)
+    tilt_rms_rad, offset_rms_mm = _spread(fit.jac, fit.fun)
     return RollAxis(
         axis=a,
         point_mm=p,
         turn_deg=turn,
         self_fit_mm=_median_matched(fit.fun),
         floor_mm=_median_matched(residuals(fit.x, turn=FLOOR_TURN_DEG)),
+        tilt_rms_deg=float(np.rad2deg(tilt_rms_rad)),
+        offset_rms_mm=offset_rms_mm,
     )
+
+
+def _spread(jac: FloatArray, fun: FloatArray) -> tuple[float, float]:
+    """The rms (rad, mm) of the line's two tilts and two offsets: the Gauss-Newton covariance
+    (JᵀJ)⁻¹ s² of the robust fit, s² over the matched residuals (the capped ones, turned off
+    the seen surface, tell nothing), inflated by ``AXIS_INFLATION``."""
+    J = np.asarray(jac, dtype=np.float64)
+    r = np.asarray(fun, dtype=np.float64)
+    matched = np.abs(r) < _CAP_MM
+    if np.count_nonzero(matched) <= 4:
+        return float(_MAX_TILT_RAD), float(_MAX_SHIFT_MM)
+    s2 = float(np.mean(r[matched] ** 2)) * len(r) / max(len(r) - 4, 1)
+    try:
+        cov = np.linalg.inv(J.T @ J) * s2
+    except np.linalg.LinAlgError:
+        return float(_MAX_TILT_RAD), float(_MAX_SHIFT_MM)
+    tilt = AXIS_INFLATION * float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
+    offset = AXIS_INFLATION * float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0.0)))
+    return min(tilt, float(_MAX_TILT_RAD)), min(offset, float(_MAX_SHIFT_MM))
 
 
 def _median_matched(r: FloatArray) -> float:

@@ -24,15 +24,17 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from server.geometry.transforms import FloatArray
+from server.geometry.transforms import FloatArray, invert_T, make_T, pose_error
 
 __all__ = [
     "CELL_MM",
     "INFLATION",
     "VIBRATION_FLOOR_MM",
+    "error_covariance",
     "points_rms_std_mm",
     "pose_covariance",
     "pose_std",
+    "pose_uncertainty",
 ]
 
 #: The information matrix's std times this is the estimate's rotation std: measured at
@@ -137,11 +139,78 @@ def pose_std(
     sample frame's origin there; ``R_oct_ref``: the rotation from there to the current
     ``oct`` frame. None with fewer than 12 points or an ill-posed fit."""
     cov = pose_covariance(X, q, normals, origin=origin)
-    if cov is None:
-        return None
+    return None if cov is None else _std_of(cov, R_oct_ref)
+
+
+def _std_of(cov: FloatArray, R_oct_ref: npt.ArrayLike) -> FloatArray | None:
     R = np.asarray(R_oct_ref, dtype=np.float64)
     t = np.sqrt(np.maximum(np.diag(R @ cov[:3, :3] @ R.T), 0.0) + VIBRATION_FLOOR_MM**2)
     w = np.sqrt(np.maximum(np.diag(R @ cov[3:, 3:] @ R.T), 0.0))
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(w))):
         return None
     return np.concatenate([t, np.degrees(w)])
+
+
+def pose_uncertainty(
+    X: FloatArray,
+    q: FloatArray,
+    normals: FloatArray,
+    *,
+    origin: npt.ArrayLike,
+    T_oct_ref: npt.ArrayLike,
+    T_oct_cur: npt.ArrayLike,
+) -> tuple[FloatArray, FloatArray] | None:
+    """``pose_std`` (6,) and the whole covariance (6, 6) of the estimate ``T_oct_cur``'s
+    ``pose_error`` from ``T_oct_ref`` (mm, deg; ``error_covariance``): its off-diagonal
+    terms tell how a loosely held DoF (a core's roll) lies across the axes, which each
+    axis's std alone spreads over the parts beside it. None as ``pose_std``."""
+    cov = pose_covariance(X, q, normals, origin=origin)
+    if cov is None:
+        return None
+    T_ref = np.asarray(T_oct_ref, dtype=np.float64)
+    T_cur = np.asarray(T_oct_cur, dtype=np.float64)
+    std = _std_of(cov, (T_cur @ invert_T(T_ref))[:3, :3])
+    full = error_covariance(cov, origin=origin, T_oct_ref=T_ref, T_oct_cur=T_cur)
+    if std is None or not np.all(np.isfinite(full)):
+        return None
+    return std, full
+
+
+def error_covariance(
+    cov: FloatArray,
+    *,
+    origin: npt.ArrayLike,
+    T_oct_ref: FloatArray,
+    T_oct_cur: FloatArray,
+) -> FloatArray:
+    """(6, 6) ``cov`` (``pose_covariance``: a correction (δt mm, δω rad) about ``origin`` of
+    the cloud in the reference's frame) carried to ``pose_error(T_oct_ref, T_oct_cur)``'s
+    units (mm x3, deg x3, oct frame) through its Jacobian (central differences), with the
+    vibration floor on each translation."""
+    o = np.asarray(origin, dtype=np.float64)
+    G = np.zeros((6, 6))
+    for k in range(6):
+        h = 1e-4 if k < 3 else 1e-6
+        cols = []
+        for sign in (1.0, -1.0):
+            d = np.zeros(6)
+            d[k] = sign * h
+            R = _rotation(d[3:])
+            D = make_T(R, o + d[:3] - R @ o)
+            # The cloud moved by D in the reference's frame is the estimate changed thus.
+            T_eps = T_oct_cur @ invert_T(T_oct_ref) @ invert_T(D) @ T_oct_ref
+            cols.append(pose_error(T_oct_ref, T_eps))
+        G[:, k] = (cols[0] - cols[1]) / (2.0 * h)
+    out = G @ cov @ G.T
+    out[:3, :3] += np.eye(3) * VIBRATION_FLOOR_MM**2
+    return np.asarray(out)
+
+
+def _rotation(w: FloatArray) -> FloatArray:
+    """The rotation matrix of the rotation vector ``w`` (rad), Rodrigues."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)

@@ -61,7 +61,7 @@ from server.estimation.fast import nearest
 from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp import ReferenceModel
 from server.estimation.quality import PoseQuality
-from server.estimation.uncertainty import pose_std
+from server.estimation.uncertainty import pose_uncertainty
 from server.geometry.transforms import FloatArray, apply_T, invert_T, pose_error
 
 __all__ = [
@@ -125,6 +125,8 @@ class MatchFigures:
     pose_std: FloatArray | None = None
     """(6,) the estimate's std per axis, mm x3 and deg x3 in the ``oct`` frame, from the
     matched points' information matrix and residuals (``uncertainty``)."""
+    pose_cov: FloatArray | None = None
+    """(6, 6) the estimate's whole covariance in the same units (``pose_uncertainty``)."""
 
 
 def match_figures(
@@ -154,14 +156,15 @@ def match_figures(
     plane = np.abs(np.einsum("ij,ij->i", X[near] - q, nq))
     on = plane <= params.match_mm
     share = float(np.count_nonzero(on)) / len(X)
-    std = None
+    uncertainty = None
     if with_std:  # the registration's (``pca+icp``): a PCA frame is not this fit's minimiser
-        std = pose_std(
+        uncertainty = pose_uncertainty(
             X[near][on],
             q[on],
             nq[on],
             origin=reference.T_oct_sample[:3, 3],
-            R_oct_ref=(T @ invert_T(reference.T_oct_sample))[:3, :3],
+            T_oct_ref=reference.T_oct_sample,
+            T_oct_cur=T,
         )
     reach = params.coverage_mm + pitch_mm / math.sqrt(2.0)
     core = reference.core_mm
@@ -169,7 +172,12 @@ def match_figures(
     index_X = CellIndex(X, reach / 2.0, columns=True) if nearest.available else cKDTree(X)
     dc, _ = index_X.query(core, k=1, distance_upper_bound=reach)
     coverage = float(np.mean(np.isfinite(dc))) if len(core) else 0.0
-    return MatchFigures(match_share=share, coverage=coverage, pose_std=std)
+    return MatchFigures(
+        match_share=share,
+        coverage=coverage,
+        pose_std=None if uncertainty is None else uncertainty[0],
+        pose_cov=None if uncertainty is None else uncertainty[1],
+    )
 
 
 def match_quality(

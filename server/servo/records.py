@@ -90,6 +90,8 @@ class IterationRecord:
     pose_std: FloatArray | None = None
     """(6,) the estimate's std per axis: translation (mm x3) and rotation (θu, deg x3), oct
     frame (``PoseQuality.pose_std``; None for ``pca``)."""
+    pose_cov: FloatArray | None = None
+    """(6, 6) its whole covariance (``PoseQuality.pose_cov``): the bound's held parts."""
     artefacts: dict[str, Any] | None = None
     """What the C-scan showed besides the sample and what was done (``ArtefactReport``'s
     fields, with its ``words``; None: nothing but the zero-delay mask)."""

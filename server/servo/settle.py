@@ -20,6 +20,7 @@ or failed where it earns no settled.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -32,14 +33,17 @@ from server.servo.params import JobState
 from server.servo.records import IterationRecord
 
 __all__ = [
+    "AXIS_COVERAGE",
     "CONVERGED_BOUND_TOLERANCES",
     "EXTRA_SCANS",
+    "HELD_ROLL_BIAS_DEG",
     "MAX_BOUND_TOLERANCES",
     "MAX_SCANS",
     "MIN_SCANS",
     "UNSEEN_BIAS",
     "EndBound",
     "end_state",
+    "held_bias",
     "records_bound",
     "settled_words",
     "vouches",
@@ -75,6 +79,18 @@ EXTRA_SCANS = 2
 #: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
 #: none in rotation; 0.2 µm on the six built-in sets' others.
 UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.025, 0.5), "pca+icp": (0.003, 0.01)}
+#: The roll axis fit's rms (``FreeDof.axis_rms_deg``) times this is its 95 % bound against
+#: the truth (``held_bias``): on the domain run's 16 core references (seed 1, half grid) the
+#: refined axis lay 0.02-0.32° off the mesh's, 0.2-3.1x its rms (one lying core 1.09°, 11x).
+AXIS_COVERAGE = 3.0
+#: An untold roll held at the reference's (a core's about its axis): the error of the rest
+#: that repeats from scan to scan, no scatter shows and the whole covariance carried through
+#: the hold (``_held_std``) does not hold, (deg) along the beam and, added by how far the
+#: axis lies across it, across: measured on the domain run's cores (seed 1, half, fast, with
+#: the whole covariance): the lying cores' true error beyond that bound by up to 0.042°
+#: (about z: the half-seen side turns with the roll), the standing ones' by 0.005° (turned
+#: 26-30°: holding about an axis 0.045° off the mesh's tilts the rest by ~0.02°).
+HELD_ROLL_BIAS_DEG = (0.01, 0.04)
 
 
 #: Per method, one scan's variance as k² times its estimator's own σ² and the degrees of
@@ -150,27 +166,58 @@ def records_bound(
         moveds.append(moved.copy())
         if r.pose_std is not None:
             std = np.asarray(r.pose_std, dtype=np.float64)
-            stds.append(std if free is None else _held_std(free, y, std))
+            cov = None if r.pose_cov is None else np.asarray(r.pose_cov, dtype=np.float64)
+            stds.append(std if free is None else _held_std(free, y, std, cov))
         if len(finals) >= MAX_SCANS:
             break
     if not finals:
         return None
     bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
+    held = (0.0, 0.0) if free is None else held_bias(free)
     all_std = len(stds) == len(finals)
     return end_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=(bias[0] + defined_mm, bias[1] + defined_deg),
+        bias=(bias[0] + defined_mm + held[0], bias[1] + defined_deg + held[1]),
         reference_share=REFERENCE_SHARE.get(method, 1.0),
         prior=SCATTER_PRIOR.get(method) if all_std else None,
     )
 
 
-def _held_std(free: FreeReading, y: FloatArray, std: FloatArray) -> FloatArray:
+def held_bias(free: FreeReading) -> tuple[float, float]:
+    """What holding or reading each free roll may tilt (deg) and shift (mm) the rest, beyond
+    any scatter. A roll the fit tells (read, ±``FreeReading.widths``): about an axis δ off
+    the truth's (its line d off), a reading ψ off turns the rest by 2 sin(ψ/2) δ and moves
+    it by 2 sin(ψ/2) d; δ, d: the axis fit's own rms (``FreeDof.axis_rms_deg``,
+    ``line_rms_mm``) times ``AXIS_COVERAGE``. An untold roll, held at the reference's:
+    ``HELD_ROLL_BIAS_DEG``, by how far its axis lies across the beam (see there)."""
+    mm = deg = 0.0
+    told = free.resolved or (False,) * len(free.widths)
+    R = free.observability.T_reference[:3, :3]
+    for dof, width, fit in zip(free.observability.free, free.widths, told, strict=True):
+        if not dof.rotation:
+            continue
+        if fit:
+            chord = 2.0 * math.sin(math.radians(float(width)) / 2.0) * AXIS_COVERAGE
+            deg += chord * dof.axis_rms_deg
+            mm += chord * dof.line_rms_mm
+            continue
+        across = float(np.linalg.norm(np.cross(R @ dof.axis, [0.0, 0.0, 1.0])))
+        along_deg, across_deg = HELD_ROLL_BIAS_DEG
+        deg += along_deg + across_deg * min(across, 1.0)
+    return mm, deg
+
+
+def _held_std(
+    free: FreeReading, y: FloatArray, std: FloatArray, cov: FloatArray | None = None
+) -> FloatArray:
     """A scan's std (6,) without the DoF its reference leaves free, as the estimate is
     (``Observability.split``, linearised at ``y``): a core's roll, loosely held by its
-    residuals, says nothing of the parts its shape tells."""
+    residuals, says nothing of the parts its shape tells. With the scan's whole covariance
+    ``cov`` (6, 6), carried whole: the roll's variance lies along the free direction, which
+    the split takes out (the axes' std alone spread it over the tilts beside it: a core's
+    ±0.15-0.47° bound, truly 0.03-0.1° off)."""
     split = free.observability.split
     base = split(y)[0]
     columns = []
@@ -180,6 +227,8 @@ def _held_std(free: FreeReading, y: FloatArray, std: FloatArray) -> FloatArray:
         step[k] = h
         columns.append((split(y + step)[0] - base) / h)
     jac = np.stack(columns, axis=1)
+    if cov is not None and cov.shape == (6, 6) and np.all(np.isfinite(cov)):
+        return np.asarray(np.sqrt(np.maximum(np.diag(jac @ cov @ jac.T), 0.0)), dtype=np.float64)
     return np.asarray(np.sqrt((jac**2) @ (std**2)), dtype=np.float64)
 
 

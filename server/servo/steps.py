@@ -310,6 +310,7 @@ def iteration_record(
         reference_coverage=q.reference_coverage,
         failed_scan=judged.failed is not None,
         pose_std=q.pose_std,
+        pose_cov=q.pose_cov,
         artefacts=artefact_fields(seen.estimate),
         site_tre_estimate_um=q.site_tre_estimate_um,
     )
