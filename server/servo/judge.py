@@ -80,7 +80,11 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
         bringing_in = float(np.linalg.norm(offset_mm)) > plan.params.bring_in_beyond_mm
     t_ctl = time.perf_counter()  # the control's time begins with the verdict
     verdict = (
-        RETAKE if retake else BRING_IN if bringing_in else run.gate.judge(estimate.T_oct_sample)
+        RETAKE
+        if retake
+        else BRING_IN
+        if bringing_in
+        else run.gate.judge(estimate.T_oct_sample, cov=q.pose_cov)
     )
     return Judged(
         verdict=verdict, failed=failed, bringing_in=bringing_in, n_kept=n_kept, control_t0_s=t_ctl

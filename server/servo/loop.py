@@ -276,6 +276,7 @@ class ServoLoop:
                 run.previous,
                 centroid_step_mm=move[2] * v_o * self.dt_s,
                 rotation_step_rad=move[2] * omega_o * self.dt_s,
+                cov=estimate.quality.pose_cov,
             )
         seen.timings_s["control"] = time.perf_counter() - judged.control_t0_s
         # The rig waits for the computer (a simulated clock counts it; a wall clock has).

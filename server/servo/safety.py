@@ -98,6 +98,12 @@ class SafetyEnvelope:
         )
 
 
+#: A give-up whose estimates' own σ along the jump's rotation is at least this (deg) blames
+#: the shape's weak DoF, not the segmentation (``GateVerdict.words``): a well told rotation's
+#: σ is 0.01-0.05°, the ant's roll from its first views 0.95°.
+WEAK_JUMP_DEG = 0.25
+
+
 def max_gain_step(calibration_error_deg: float, max_contraction: float) -> float:
     """``x_max = cos δ + sqrt(ρ² - sin² δ)``: the largest λΔt for which every error mode
     shrinks by at least ``ρ`` per step under a calibration rotation error up to ``δ``."""
@@ -128,6 +134,9 @@ class GateVerdict:
     moved on the platform, or the earlier estimate was the glitch)."""
     give_up: bool = False
     """``max_rejections`` rejected estimates in a row that disagree with each other too."""
+    own_deg: float = 0.0
+    """The estimates' own σ along the jump's rotation (their covariance, ``pose_cov``: the
+    last accepted one's and this one's): large where the shape tells that DoF weakly."""
 
     def words(self, rejections: int) -> str:
         """Why the loop gives up after ``rejections`` rejected estimates in a row."""
@@ -142,6 +151,14 @@ class GateVerdict:
                 f"{what}: a frame flip, a different sample, or a robot that does not move as "
                 "its hand-eye calibration says; not guessing. Check the sample on the platform, "
                 "that it is the one of this reference, and the calibration"
+            )
+        if self.own_deg >= WEAK_JUMP_DEG:
+            return (
+                f"{what}, {rejections} times in a row, and these estimates disagree with each "
+                f"other as well: they scatter along a rotation the sample's shape tells only "
+                f"weakly from this view (their own σ along it: {self.own_deg:.2f}°); not "
+                "guessing. Put the sample back nearer its reference pose, or take the "
+                "reference on a finer grid"
             )
         return (
             f"{what}, {rejections} times in a row, and these estimates disagree with each other "
@@ -185,9 +202,15 @@ class EstimateGate:
     """Innovations the noise scale is measured over."""
     max_rejections: int = 3
     """Rejected estimates in a row after which they are judged among themselves."""
+    own_sigmas: float = 4.0
+    """How many of the estimates' own σ along the jump (their covariance's, the last
+    accepted one's and this one's) an innovation may exceed the motion's part by: a weakly
+    told DoF (the ant's roll, σ 0.95° from its first view, 3° off) scatters by it, where
+    the run's measured noise and ``floor_deg`` allow ~1.2°."""
     _excess: deque[tuple[float, float]] = dataclasses.field(init=False, repr=False)
     _rejected: list[FloatArray] = dataclasses.field(default_factory=list, init=False, repr=False)
     _predicted: FloatArray | None = dataclasses.field(default=None, init=False, repr=False)
+    _predicted_cov: FloatArray | None = dataclasses.field(default=None, init=False, repr=False)
     _motion: tuple[float, float] = dataclasses.field(default=(0.0, 0.0), init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -201,12 +224,14 @@ class EstimateGate:
         a = np.array(self._excess)
         return float(1.4826 * np.median(a[:, 0])), float(1.4826 * np.median(a[:, 1]))
 
-    def judge(self, T_oct_sample: npt.ArrayLike) -> GateVerdict:
-        """Compare an estimate with the prediction (accepted when there is none yet)."""
+    def judge(self, T_oct_sample: npt.ArrayLike, *, cov: FloatArray | None = None) -> GateVerdict:
+        """Compare an estimate with the prediction (accepted when there is none yet).
+        ``cov``: its covariance (6, 6; mm, deg: ``PoseQuality.pose_cov``), if it has one."""
         T = np.asarray(T_oct_sample, dtype=np.float64)
         if self._predicted is None:
             return GateVerdict(True, 0.0, 0.0, math.inf, math.inf)
         d_mm, d_deg = _distance(self._predicted, T)
+        own_mm, own_deg = _own_std(self._predicted, T, self._predicted_cov, cov)
         env = self.envelope
         move_mm, move_deg = self._motion
         # A step lands off by the calibration's rotation error (+5 % for the rest), and a turn
@@ -216,13 +241,17 @@ class EstimateGate:
         explained_mm = rel * move_mm + lever_mm * math.radians(move_deg)
         explained_deg = (rel + self.view_fraction) * move_deg
         s_mm, s_deg = self.sigma()
-        bound_mm = explained_mm + max(self.k_sigma * s_mm, self.floor_mm)
-        bound_deg = explained_deg + max(self.k_sigma * s_deg, self.floor_deg)
+        bound_mm = explained_mm + max(self.k_sigma * s_mm, self.floor_mm, self.own_sigmas * own_mm)
+        bound_deg = explained_deg + max(
+            self.k_sigma * s_deg, self.floor_deg, self.own_sigmas * own_deg
+        )
         hard = d_mm > explained_mm + self.hard_mm or d_deg > explained_deg + self.hard_deg
         accepted = not hard and d_mm <= bound_mm and d_deg <= bound_deg
         if not hard:  # every innovation informs the (median) noise scale
             self._excess.append((max(d_mm - explained_mm, 0.0), max(d_deg - explained_deg, 0.0)))
-        verdict = GateVerdict(accepted, d_mm, d_deg, bound_mm, bound_deg, hard=hard)
+        verdict = GateVerdict(
+            accepted, d_mm, d_deg, bound_mm, bound_deg, hard=hard, own_deg=own_deg
+        )
         if accepted or hard:
             self._rejected.clear()
             return verdict
@@ -244,6 +273,7 @@ class EstimateGate:
         from an estimate the gate did not judge (a cut-off cloud at the field of view's border,
         brought into view)."""
         self._predicted = None
+        self._predicted_cov = None
         self._rejected.clear()
 
     def predict(
@@ -252,10 +282,13 @@ class EstimateGate:
         *,
         centroid_step_mm: npt.ArrayLike,
         rotation_step_rad: npt.ArrayLike,
+        cov: FloatArray | None = None,
     ) -> None:
         """After a commanded step from the accepted estimate ``T_oct_sample``: the centroid
         moves by ``centroid_step_mm`` and the body turns by ``rotation_step_rad`` (θu, oct
-        frame) about it. Pass zeros when nothing moves."""
+        frame) about it. Pass zeros when nothing moves. ``cov``: that estimate's covariance
+        (6, 6; mm, deg), carried to the prediction (the step adds its own, ``explained``)."""
+        self._predicted_cov = None if cov is None else np.asarray(cov, dtype=np.float64)
         T = np.array(T_oct_sample, dtype=np.float64)
         w = np.asarray(rotation_step_rad, dtype=np.float64)
         P = T.copy()
@@ -266,6 +299,26 @@ class EstimateGate:
             float(np.linalg.norm(centroid_step_mm)),
             math.degrees(float(np.linalg.norm(w))),
         )
+
+
+def _own_std(
+    T_a: FloatArray, T_b: FloatArray, cov_a: FloatArray | None, cov_b: FloatArray | None
+) -> tuple[float, float]:
+    """The σ (mm, deg) of two estimates' difference along its own direction, from their
+    covariances (6, 6; mm, deg; 0 where either has none): where the shape tells a DoF
+    weakly, its estimates' jumps lie along it and are what they say."""
+    if cov_a is None or cov_b is None or cov_a.shape != (6, 6) or cov_b.shape != (6, 6):
+        return 0.0, 0.0
+    C = cov_a + cov_b
+    if not np.all(np.isfinite(C)):
+        return 0.0, 0.0
+    dt = T_b[:3, 3] - T_a[:3, 3]
+    dw = np.degrees(theta_u(T_b[:3, :3] @ T_a[:3, :3].T))
+    out = []
+    for v, block in ((dt, C[:3, :3]), (dw, C[3:, 3:])):
+        n = float(np.linalg.norm(v))
+        out.append(0.0 if n <= 0.0 else math.sqrt(max(float(v @ block @ v) / n**2, 0.0)))
+    return out[0], out[1]
 
 
 def _distance(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
