@@ -78,6 +78,7 @@ def command(
             run.previous,
             centroid_step_mm=move[2] * v_o * dt_s,
             rotation_step_rad=move[2] * omega_o * dt_s,
+            cov=estimate.quality.pose_cov,
         )
     seen.timings_s["control"] = time.perf_counter() - judged.control_t0_s
     return Command(
