@@ -42,8 +42,9 @@ import numpy as np
 from server.bench.live import expect, live_app, machine_info, parse_sse, peak_rss_mb, rss_mb
 from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
 
-#: The issue's targets (issue 11, point 4).
-TARGET_P99_MS = 50.0
+#: The targets: issue 27's p99 (issue 11 asked 50 ms at 20 streams and 50 GET/s), issue 11's
+#: loop period and memory.
+TARGET_P99_MS = 20.0
 TARGET_PERIOD_CHANGE_PCT = 5.0
 TARGET_PEAK_RSS_MB = 2048.0
 #: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
@@ -181,12 +182,20 @@ def _run_phase(kind: str, body: Callable[[], dict[str, Any] | None]) -> _Phase:
 
 
 def _load(
-    url: str, token: str, job_id: int, *, sse: int, rps: float, seconds: float, after_id: int
+    url: str,
+    token: str,
+    job_id: int,
+    *,
+    sse: int,
+    rps: float,
+    seconds: float,
+    after_id: int,
+    client: str,
 ) -> Any:
     cmd = [
         sys.executable, "-m", "server.bench.api_load", "--url", url, "--job-id", str(job_id),
         "--sse-clients", str(sse), "--rps", str(rps), "--duration-s", str(seconds),
-        "--after-id", str(after_id),
+        "--after-id", str(after_id), "--client", client,
     ]  # fmt: skip
     proc = subprocess.run(
         cmd, input=token + "\n", capture_output=True, text=True, timeout=seconds + 120
@@ -207,6 +216,7 @@ def run_bench_api(
     iterations: int = 0,
     seed: int = 0,
     realtime: bool = False,
+    client: str = "raw",
     progress: Callable[[str], None] = lambda _m: None,
 ) -> dict[str, Any]:
     """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
@@ -214,7 +224,8 @@ def run_bench_api(
     ``iterations`` > 0 keeps the job running to that many iterations afterwards and reports
     the RSS growth over them. ``realtime``: the simulated rig takes its scans' and moves' time
     in real time, as a real rig (its loop then waits on the rig, not on the CPU); else it runs
-    as fast as the simulator renders, which competes with the load for the cores."""
+    as fast as the simulator renders, which competes with the load for the cores. ``client``:
+    the load's client (``server.bench.api_load``: ``raw`` or ``threads``)."""
     if rounds < 1:
         raise ValueError("rounds must be at least 1")
     with (
@@ -244,7 +255,7 @@ def run_bench_api(
                 def load() -> dict[str, Any]:
                     return _load(
                         live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_each,
-                        after_id=monitor.last_id,
+                        after_id=monitor.last_id, client=client,
                     )  # fmt: skip
 
                 progress(
@@ -267,6 +278,7 @@ def run_bench_api(
     return _report(
         preset=preset,
         realtime=realtime,
+        client=client,
         sse_clients=sse_clients,
         rps=rps,
         phases=phases,
@@ -303,10 +315,19 @@ def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str,
     }
 
 
+def _percentiles(values: list[float], prefix: str = "") -> dict[str, float | None]:
+    a = np.asarray(values, dtype=float)
+    return {
+        f"{prefix}p{q}_ms": round(float(np.percentile(a, q)), 2) if a.size else None
+        for q in (50, 90, 95, 99)
+    }
+
+
 def _report(
     *,
     preset: str,
     realtime: bool,
+    client: str,
     sse_clients: int,
     rps: float,
     phases: list[_Phase],
@@ -316,7 +337,9 @@ def _report(
     rss = [r.rss_mb for r in monitor.rows]
     loads = [p.load for p in done if p.load is not None]
     lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
-    pct = {f"p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)}
+    pct = _percentiles(list(lat))
+    # How late the load sent its GETs (the raw client says): its own share of the latency.
+    late = [ms for d in loads for ms in d.get("send_late_ms", [])]
     streams = [s for d in loads for s in d["streams"]]
     dropped = int(sum(s["gaps"] for s in streams))
     statuses: dict[str, int] = {}
@@ -341,12 +364,15 @@ def _report(
         "bench": "api",
         "preset": preset,
         "realtime": realtime,
+        "load_client": client,
         "sse_clients": sse_clients,
         "requests_per_s": rps,
         "requests": int(lat.size),
         "statuses": statuses,
         **pct,
         "max_ms": round(float(lat.max()), 2),
+        "latency_phases_ms": [_percentiles(d["latencies_ms"]) for d in loads],
+        **(_percentiles(late, "send_late_") if late else {}),
         "sse_events_received": int(sum(s["events"] for s in streams)),
         "sse_events_dropped": dropped,
         "sse_reconnects": int(sum(s["reconnects"] for s in streams)),
@@ -374,5 +400,39 @@ def _report(
         and dropped == 0
         and abs(change) <= TARGET_PERIOD_CHANGE_PCT
         and doc["peak_rss_mb"] <= TARGET_PEAK_RSS_MB
+        and set(statuses) == {"200"}
     )
     return doc
+
+
+def summary(doc: dict[str, Any]) -> str:
+    """The report in a few lines: the latency per load phase, the events, the loop's period
+    and what ran it (the client, the machine's load)."""
+    ms = "p50 {p50_ms} / p95 {p95_ms} / p99 {p99_ms} ms"
+    lines = [
+        f"bench api: {doc['sse_clients']} SSE clients, {doc['requests_per_s']:g} GET/s, "
+        f"client {doc['load_client']}, realtime {doc['realtime']}, preset {doc['preset']}",
+        *(
+            f"  load phase {i + 1}: " + ms.format(**p)
+            for i, p in enumerate(doc["latency_phases_ms"])
+        ),
+        f"  all GETs ({doc['requests']}, {doc['statuses']}): "
+        + ms.format(**doc)
+        + f", max {doc['max_ms']} ms (target p99 <= {TARGET_P99_MS:g} ms)",
+    ]
+    if "send_late_p99_ms" in doc:
+        lines.append(
+            f"  the client's own lateness (sent after due): p50 {doc['send_late_p50_ms']} / "
+            f"p99 {doc['send_late_p99_ms']} ms; load process CPU {doc['load_process_cpu_pct']} %"
+        )
+    lines += [
+        f"  SSE: {doc['sse_events_received']} events received, {doc['sse_events_dropped']} "
+        f"dropped, {doc['sse_reconnects']} reconnects",
+        f"  loop period: {doc['loop_period_baseline_ms']} ms alone, "
+        f"{doc['loop_period_loaded_ms']} ms loaded: {doc['loop_period_change_pct']:+} % "
+        f"(rounds {doc['loop_period_change_pct_rounds']}; target within "
+        f"{TARGET_PERIOD_CHANGE_PCT:g} %)",
+        f"  peak RSS {doc['peak_rss_mb']} MB; load average {doc['machine'].get('loadavg')}; "
+        f"ok {doc['ok']}",
+    ]
+    return "\n".join(lines)

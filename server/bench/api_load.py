@@ -2,6 +2,11 @@
 so that it does not share the server's interpreter: SSE clients following one job and a paced
 stream of ``GET /api/v1/jobs/{id}`` requests. It prints one JSON document on stdout.
 
+Two clients: ``raw`` (the default, ``server.bench.api_load_raw``: raw asyncio streams, the SSE
+readers in a process of their own) and ``threads`` (below: httpx, a thread per SSE stream and
+16 for the GETs), kept as a second opinion from another HTTP stack; at 100 streams and
+200 GET/s on 2 cores the threads starve and their GETs go out late (counted as latency).
+
 Each SSE client counts the events it got and the gaps in their ids (ids of one job are
 consecutive: see ``server.services.events``); it starts after ``--after-id`` (0: from the job's
 first event) and a reconnect resumes with ``Last-Event-ID`` and counts too. The GETs are
@@ -23,7 +28,11 @@ from typing import Any
 
 import httpx
 
+from server.bench.api_load_raw import run_raw_load
 from server.bench.live import parse_sse
+
+#: The load clients (``--client``).
+CLIENTS = ("raw", "threads")
 
 
 def _sse_client(
@@ -128,6 +137,7 @@ def run_load(
         t.join(15.0)
     client.close()
     return {
+        "client": "threads",
         "requests": len(latencies_ms),
         "sent_s": round(sent_s, 3),
         "started_monotonic": started_mono,
@@ -147,9 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rps", type=float, default=50.0)
     p.add_argument("--duration-s", type=float, default=30.0)
     p.add_argument("--after-id", type=int, default=0, help="SSE: resume after this event id")
+    p.add_argument("--client", choices=CLIENTS, default="raw", help="see the module docstring")
     args = p.parse_args(argv)
     token = sys.stdin.readline().strip()  # not on the command line: ps shows that to everyone
-    doc = run_load(
+    doc = (run_raw_load if args.client == "raw" else run_load)(
         url=args.url,
         token=token,
         job_id=args.job_id,

@@ -131,6 +131,13 @@ def _add_api_flags(b: argparse.ArgumentParser) -> None:
         help="api: the simulated rig takes its scans' and moves' time in real time, as a real "
         "rig (the loop waits on the rig); default: as fast as the simulator renders",
     )
+    b.add_argument(
+        "--client",
+        choices=("raw", "threads"),
+        default="raw",
+        help="api: the load's client: raw asyncio streams, the SSE readers in a process of "
+        "their own (default); threads: httpx, a thread per stream (a second opinion)",
+    )
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -192,7 +199,7 @@ def _run_soak(args: argparse.Namespace) -> int:
 
 
 def _run_bench_api(args: argparse.Namespace) -> int:
-    from server.bench.api import run_bench_api
+    from server.bench.api import run_bench_api, summary
     from server.bench.report import write_json
 
     doc = run_bench_api(
@@ -205,10 +212,12 @@ def _run_bench_api(args: argparse.Namespace) -> int:
         iterations=args.iterations,
         seed=args.seed,
         realtime=args.realtime,
+        client=args.client,
         progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
     )
     shown = {k: v for k, v in doc.items() if k != "machine"}
     print(json.dumps(shown, indent=1))
+    print(summary(doc))
     if args.json:
         write_json(args.json, doc)
     return 0 if doc["ok"] else 1

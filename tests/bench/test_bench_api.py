@@ -12,6 +12,9 @@ from server.bench.api import run_bench_api
 def test_bench_api_reports_latency_drops_and_loop_period() -> None:
     doc = run_bench_api(preset="quarter", sse_clients=2, rps=10.0, baseline_s=2.0, load_s=3.0)
     assert doc["requests"] == 30 and doc["statuses"] == {"200": 30}
+    assert doc["load_client"] == "raw"  # the lean client is the default, and the JSON says so
+    assert len(doc["latency_phases_ms"]) == 3
+    assert 0 <= doc["send_late_p50_ms"] <= doc["send_late_p99_ms"]
     assert doc["sse_events_dropped"] == 0
     # Each client saw about the iterations that ran while it listened (an event per iteration).
     assert doc["sse_events_received"] >= 2 * doc["loop_iterations_loaded"]
