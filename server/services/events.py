@@ -60,6 +60,12 @@ class JobEvent:
         numbers are sent as null, as FastAPI sends them."""
         return pydantic_core.to_json(self.data, inf_nan_mode="null").decode()
 
+    @functools.cached_property
+    def wire_frame(self) -> bytes:
+        """The whole SSE frame, built once for every stream: the bytes FastAPI's
+        ``format_sse_event`` makes of it (``wire_data`` is one line: JSON escapes newlines)."""
+        return f"event: {self.event}\ndata: {self.wire_data}\nid: {self.id}\n\n".encode()
+
 
 def iteration_event(row: TraceRow) -> JobEvent:
     return JobEvent(

@@ -1,5 +1,5 @@
-"""A job event on the wire: serialised once for all the streams that send it, with the bytes
-FastAPI's SSE encoder would have sent (non-finite numbers as null)."""
+"""A job event on the wire: serialised once for all the streams that send it, frame and all,
+with the bytes FastAPI's SSE encoder would have sent (non-finite numbers as null)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import math
 
 from fastapi.sse import format_sse_event
 
-from server.api.routers.jobs import _sse
 from server.services.events import JobEvent
 
 
@@ -22,9 +21,9 @@ def test_an_event_is_serialised_once_and_reads_back_as_its_data() -> None:
         "note": "é",
     }
     ev = JobEvent(id=10, event="iteration", data=data)
-    assert ev.wire_data is ev.wire_data  # one string for every client: encoded once
-    sse = _sse(ev)
-    wire = format_sse_event(data_str=sse.raw_data, event=sse.event, id=sse.id)
+    assert ev.wire_frame is ev.wire_frame  # one frame for every client: encoded once
+    wire = ev.wire_frame
+    assert wire == format_sse_event(data_str=ev.wire_data, event="iteration", id="10")
     lines = wire.decode().split("\n")
     assert "event: iteration" in lines and "id: 10" in lines
     (payload,) = [line.removeprefix("data: ") for line in lines if line.startswith("data: ")]

@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
-from collections.abc import AsyncIterator
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Body, Depends, Header, Query, Response, status
 from fastapi.responses import RedirectResponse
-from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from server.api import schemas
 from server.api.auth import Lims, LimsNow, Viewer
 from server.api.deps import Ctx, DbSession, Id, Paging, WholeText, page_of
+from server.api.event_stream import JobEventStream
 from server.api.openapi_doc import text_content
 from server.api.problems import FieldError, ProblemError, openapi_problem_responses
 from server.services import repositioning
-from server.services.errors import NotFound
-from server.services.events import JobEvent
 from server.services.file_names import attachment, job_file_name
 from server.services.lookups import load_biopsy
 from server.servo.law import max_gain
@@ -265,14 +261,28 @@ def _trace_csv(job_id: int, ctx: Ctx) -> Response:
     return Response(_csv(rows), media_type="text/csv", headers=attachment(filename))
 
 
+#: The stream's documentation: FastAPI's for its own SSE responses (``itemSchema``: an event's
+#: fields), which this route's ``JobEventStream`` answers the same bytes as.
+SSE_CONTENT = text_content("text/event-stream", "Server-Sent Events")
+SSE_CONTENT["content"]["text/event-stream"]["itemSchema"] = {
+    "type": "object",
+    "properties": {
+        "data": {"type": "string"},
+        "event": {"type": "string"},
+        "id": {"type": "string"},
+        "retry": {"type": "integer", "minimum": 0},
+    },
+}
+
+
 def _existing_job(job_id: Id, ctx: Ctx) -> int:
     return ctx.jobs.require(job_id)
 
 
 @router.get(
     "/jobs/{job_id}/events",
-    response_class=EventSourceResponse,
-    responses={200: text_content("text/event-stream", "Server-Sent Events")},
+    response_class=JobEventStream,
+    responses={200: SSE_CONTENT},
 )
 async def stream_job_events(
     user: Viewer,  # first: authentication before the job lookup (no probing of ids)
@@ -288,7 +298,7 @@ async def stream_job_events(
         ),
         WholeText,
     ] = None,
-) -> AsyncIterator[ServerSentEvent]:
+) -> JobEventStream:
     """Server-Sent Events: ``state`` on every state change and ``iteration`` on every loop
     iteration, with increasing ids (the terminal ``state`` carries the job's ``bound``:
     ``final_error_estimate`` and ``bound95`` in µm and deg, ``n_scans``); send
@@ -296,12 +306,8 @@ async def stream_job_events(
     an ended job replays and ends. A generated client reads a response whole, so its call
     returns when the job ends: follow it as it runs with a streaming HTTP client (Python:
     ``examples/octservo_sse.py``, httpx). Role: viewer."""
-    try:
-        async with contextlib.aclosing(ctx.jobs.follow(job_id, after=last_event_id or 0)) as events:
-            async for event in events:
-                yield _sse(event)
-    except NotFound:
-        yield ServerSentEvent(event="error", data={"detail": f"there is no job {job_id}"})
+    # Each event's frame is built once for every stream (``server.api.event_stream``).
+    return JobEventStream(ctx.jobs.follow(job_id, after=last_event_id or 0), job_id=job_id)
 
 
 @router.post(
@@ -313,8 +319,3 @@ async def stop_job(job_id: Id, ctx: Ctx, user: LimsNow) -> schemas.Job:
     runs is stopped without waiting for the database (the audit is written after). Role:
     lims."""
     return job_out(await repositioning.stop_job(ctx, job_id, actor=user.actor))
-
-
-def _sse(event: JobEvent) -> ServerSentEvent:
-    """A job's event on the wire (its data serialised once, for every stream)."""
-    return ServerSentEvent(id=str(event.id), event=event.event, raw_data=event.wire_data)
