@@ -24,22 +24,19 @@ GIL, or for a core taken by the load on a small machine).
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 
-from server.bench.live import expect, live_app, machine_info, parse_sse, peak_rss_mb, rss_mb
+from server.bench.api_monitor import LoopLag, Monitor, Phase, run_phase
+from server.bench.live import expect, live_app, machine_info, peak_rss_mb
 from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
 
 #: The targets: issue 27's p99 (issue 11 asked 50 ms at 20 streams and 50 GET/s), issue 11's
@@ -52,133 +49,6 @@ OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 #: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
 #: (the paper's strategy: the fast one steps dead-beat whatever the gains).
 SLOW_GAINS = {"strategy": "paper", "lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
-
-
-@dataclasses.dataclass(frozen=True)
-class _Row:
-    """An iteration as the monitor saw it."""
-
-    iteration: int
-    time_s: float
-    """The loop's ``time_s`` (its wall clock since it started)."""
-    rss_mb: float
-    arrived: float
-    """``time.monotonic()`` at the event's arrival."""
-    servo_cpu_s: float | None
-    loop_cpu_s: float | None
-
-
-class _Monitor:
-    """Follows the job's events in this process: each iteration's loop time, our RSS and the
-    CPU seconds of the servo loop's thread and of the event loop's at the event's arrival."""
-
-    def __init__(self, url: str, token: str, job_id: int) -> None:
-        self.rows: list[_Row] = []
-        self.last_id = 0
-        """The newest event id received (where a load phase's clients resume)."""
-        self.terminal: dict[str, Any] | None = None
-        self._threads = _thread_id(f"servo-job-{job_id}"), _thread_id("soak-uvicorn")
-        self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, args=(url, token, job_id), name="bench-api-monitor", daemon=True
-        )
-        self._thread.start()
-
-    def _run(self, url: str, token: str, job_id: int) -> None:
-        headers = {"Authorization": f"Bearer {token}"}
-        servo, event_loop = self._threads
-        with (
-            httpx.Client(base_url=url, headers=headers, timeout=httpx.Timeout(10, read=60)) as c,
-            c.stream("GET", f"/api/v1/jobs/{job_id}/events") as r,
-        ):
-            for ev in parse_sse(r.iter_lines()):
-                if ev["event"] == "iteration":
-                    d = ev["data"]
-                    row = _Row(
-                        iteration=int(d["iteration"]),
-                        time_s=float(d["time_s"]),
-                        rss_mb=rss_mb(),
-                        arrived=time.monotonic(),
-                        servo_cpu_s=_thread_cpu_s(servo),
-                        loop_cpu_s=_thread_cpu_s(event_loop),
-                    )
-                    self.rows.append(row)
-                elif ev["event"] == "state" and ev["data"].get("state") not in (
-                    "queued",
-                    "running",
-                ):
-                    self.terminal = ev["data"]
-                    return
-                if ev["id"] is not None:
-                    self.last_id = max(self.last_id, int(ev["id"]))
-                if self._stop.is_set():
-                    return
-
-    @property
-    def iterations(self) -> int:
-        return self.rows[-1].iteration if self.rows else 0
-
-    def wait_iterations(self, n: int, *, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while self.iterations < n:
-            if self.terminal is not None:
-                raise RuntimeError(f"the job ended early: {self.terminal.get('reason')}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the job reached {self.iterations} of {n} iterations")
-            time.sleep(0.05)
-
-    def inside(self, start_mono: float, end_mono: float) -> list[tuple[_Row, _Row]]:
-        """The iterations whose events arrived between the two times, each with the one
-        before it."""
-        by_iteration = {r.iteration: r for r in self.rows}
-        return [
-            (by_iteration[r.iteration - 1], r)
-            for r in self.rows
-            if start_mono <= r.arrived <= end_mono and r.iteration - 1 in by_iteration
-        ]
-
-    def periods_ms(self, start_mono: float, end_mono: float) -> list[float]:
-        """Loop periods of the iterations whose events arrived between the two times."""
-        return [(b.time_s - a.time_s) * 1000.0 for a, b in self.inside(start_mono, end_mono)]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(10.0)
-
-
-def _thread_cpu_s(native_id: int | None) -> float | None:
-    """A thread of this process's CPU seconds (user + system; Linux), else None."""
-    if native_id is None:
-        return None
-    try:
-        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def _thread_id(prefix: str) -> int | None:
-    return next((t.native_id for t in threading.enumerate() if t.name.startswith(prefix)), None)
-
-
-@dataclasses.dataclass
-class _Phase:
-    """One phase and its window (monotonic; a load phase's: after its start-up, before its
-    exit)."""
-
-    kind: str
-    start: float
-    end: float
-    load: dict[str, Any] | None = None
-
-
-def _run_phase(kind: str, body: Callable[[], dict[str, Any] | None]) -> _Phase:
-    start = time.monotonic()
-    load = body()
-    end = time.monotonic()
-    if load is not None:
-        start, end = load["started_monotonic"], load["ended_monotonic"]
-    return _Phase(kind, start, end, load)
 
 
 def _load(
@@ -241,11 +111,12 @@ def run_bench_api(
             body = {**SLOW_GAINS, "max_iterations": max(1000, iterations + 10)}
             r = operator.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
             job_id = int(expect(r, 202)["id"])
-            monitor = _Monitor(live.url, live.tokens["viewer"], job_id)
+            monitor = Monitor(live.url, live.tokens["viewer"], job_id)
+            lag = LoopLag(live.app.state.ctx.events.loop)
             try:
                 warm = 5
                 monitor.wait_iterations(warm, timeout_s=300)
-                phases: list[_Phase] = []
+                phases: list[Phase] = []
                 base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
                 token = live.tokens["viewer"]
 
@@ -263,15 +134,16 @@ def run_bench_api(
                     f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
                 )
                 for i in range(rounds):
-                    phases.append(_run_phase("baseline", base))
+                    phases.append(run_phase("baseline", base))
                     progress(f"round {i + 1}: load")
-                    phases.append(_run_phase("load", load))
-                phases.append(_run_phase("baseline", base))
+                    phases.append(run_phase("load", load))
+                phases.append(run_phase("baseline", base))
                 if iterations:
                     monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
                 operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
             finally:
                 monitor.close()
+                lag.close()
         finally:
             for c in clients.values():
                 c.close()
@@ -283,6 +155,7 @@ def run_bench_api(
         rps=rps,
         phases=phases,
         monitor=monitor,
+        lag=lag,
     )
 
 
@@ -294,7 +167,7 @@ def _pct(a: float, b: float) -> float:
     return (a / b - 1.0) * 100.0
 
 
-def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str, Any]:
+def _cpu_fields(phases: list[Phase], monitor: Monitor, kind: str) -> dict[str, Any]:
     """The servo thread's CPU per iteration (the mean: the clock ticks are 10 ms) and the event
     loop's share of a core, over the iterations of the phases of ``kind``."""
     pairs = [ab for p in phases if p.kind == kind for ab in monitor.inside(p.start, p.end)]
@@ -315,6 +188,11 @@ def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str,
     }
 
 
+def _lag(phases: Iterable[Phase], lag: LoopLag) -> dict[str, float | None]:
+    ms = [v for p in phases for v in lag.inside(p.start, p.end)]
+    return {**_percentiles(ms), "max_ms": round(max(ms), 2) if ms else None}
+
+
 def _percentiles(values: list[float], prefix: str = "") -> dict[str, float | None]:
     a = np.asarray(values, dtype=float)
     return {
@@ -330,8 +208,9 @@ def _report(
     client: str,
     sse_clients: int,
     rps: float,
-    phases: list[_Phase],
-    monitor: _Monitor,
+    phases: list[Phase],
+    monitor: Monitor,
+    lag: LoopLag,
 ) -> dict[str, Any]:
     done = phases
     rss = [r.rss_mb for r in monitor.rows]
@@ -389,6 +268,9 @@ def _report(
         "loop_iterations_loaded": len(loaded_ms),
         **_cpu_fields(done, monitor, "baseline"),
         **_cpu_fields(done, monitor, "load"),
+        "event_loop_lag_ms": {
+            kind: _lag((p for p in done if p.kind == kind), lag) for kind in ("baseline", "load")
+        },
         "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
         "iterations": monitor.iterations,
         "peak_rss_mb": round(peak_rss_mb(), 1),
@@ -425,6 +307,11 @@ def summary(doc: dict[str, Any]) -> str:
             f"  the client's own lateness (sent after due): p50 {doc['send_late_p50_ms']} / "
             f"p99 {doc['send_late_p99_ms']} ms; load process CPU {doc['load_process_cpu_pct']} %"
         )
+    lag = doc["event_loop_lag_ms"]
+    lines.append(
+        f"  the server's event loop, late from a 5 ms sleep: p99 {lag['load']['p99_ms']}, max "
+        f"{lag['load']['max_ms']} ms under the load; p99 {lag['baseline']['p99_ms']} ms alone"
+    )
     lines += [
         f"  SSE: {doc['sse_events_received']} events received, {doc['sse_events_dropped']} "
         f"dropped, {doc['sse_reconnects']} reconnects",

@@ -153,6 +153,11 @@ class Broadcaster:
         self._loop = loop
         self._subscribers: dict[int, set[Subscription]] = defaultdict(set)
 
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        """The event loop the streams run on (where ``publish`` delivers)."""
+        return self._loop
+
     def subscribe(self, job_id: int) -> Subscription:
         sub = Subscription()
         self._subscribers[job_id].add(sub)

@@ -25,5 +25,8 @@ def test_bench_api_reports_latency_drops_and_loop_period() -> None:
     assert len(doc["loop_period_change_pct_rounds"]) == 3
     assert doc["load_process_cpu_pct"] > 0
     assert 0 < doc["p50_ms"] <= doc["p90_ms"] <= doc["p99_ms"] <= doc["max_ms"]
+    lag = doc["event_loop_lag_ms"]  # the server's loop was sampled in both kinds of phase
+    assert lag["baseline"]["p50_ms"] is not None and lag["load"]["p50_ms"] is not None
+    assert 0 <= lag["load"]["p50_ms"] <= lag["load"]["p99_ms"] <= lag["load"]["max_ms"]
     for key in ("p99_ms", "loop_period_change_pct", "peak_rss_mb", "ok"):
         assert key in doc
