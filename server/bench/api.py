@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from server.bench.api_monitor import LoopLag, Monitor, Phase, run_phase
-from server.bench.live import expect, live_app, machine_info, peak_rss_mb
+from server.bench.live import HttpStack, expect, live_app, machine_info, peak_rss_mb
 from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
 
 #: The targets: issue 27's p99 (issue 11 asked 50 ms at 20 streams and 50 GET/s), issue 11's
@@ -87,6 +87,7 @@ def run_bench_api(
     seed: int = 0,
     realtime: bool = False,
     client: str = "raw",
+    http: HttpStack = "httptools",
     progress: Callable[[str], None] = lambda _m: None,
 ) -> dict[str, Any]:
     """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
@@ -95,12 +96,15 @@ def run_bench_api(
     the RSS growth over them. ``realtime``: the simulated rig takes its scans' and moves' time
     in real time, as a real rig (its loop then waits on the rig, not on the CPU); else it runs
     as fast as the simulator renders, which competes with the load for the cores. ``client``:
-    the load's client (``server.bench.api_load``: ``raw`` or ``threads``)."""
+    the load's client (``server.bench.api_load``: ``raw`` or ``threads``). ``http``: the
+    server's HTTP stack (``live_app``: uvicorn's httptools, or ``serve``'s own)."""
     if rounds < 1:
         raise ValueError("rounds must be at least 1")
     with (
         tempfile.TemporaryDirectory(prefix="octservo-bench-api-") as tmp,
-        live_app(Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime) as live,
+        live_app(
+            Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime, http=http
+        ) as live,
     ):
         clients = {r: live.client(r) for r in live.tokens}
         try:
@@ -151,6 +155,7 @@ def run_bench_api(
         preset=preset,
         realtime=realtime,
         client=client,
+        http=http,
         sse_clients=sse_clients,
         rps=rps,
         phases=phases,
@@ -206,6 +211,7 @@ def _report(
     preset: str,
     realtime: bool,
     client: str,
+    http: str,
     sse_clients: int,
     rps: float,
     phases: list[Phase],
@@ -244,6 +250,7 @@ def _report(
         "preset": preset,
         "realtime": realtime,
         "load_client": client,
+        "server_http": http,
         "sse_clients": sse_clients,
         "requests_per_s": rps,
         "requests": int(lat.size),
@@ -293,7 +300,8 @@ def summary(doc: dict[str, Any]) -> str:
     ms = "p50 {p50_ms} / p95 {p95_ms} / p99 {p99_ms} ms"
     lines = [
         f"bench api: {doc['sse_clients']} SSE clients, {doc['requests_per_s']:g} GET/s, "
-        f"client {doc['load_client']}, realtime {doc['realtime']}, preset {doc['preset']}",
+        f"client {doc['load_client']}, server HTTP {doc['server_http']}, "
+        f"realtime {doc['realtime']}, preset {doc['preset']}",
         *(
             f"  load phase {i + 1}: " + ms.format(**p)
             for i, p in enumerate(doc["latency_phases_ms"])

@@ -15,12 +15,16 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 
 ROLES = ("viewer", "lims", "operator")
 TERMINAL = frozenset({"converged", "settled", "failed", "stopped", "interrupted"})
+#: The HTTP stacks a live app may run on (``live_app``'s ``http``).
+HttpStack = Literal["httptools", "serve"]
+#: ``octservo serve``'s uvicorn keywords (``server.cli.serve.UVICORN_LIMITS``; a layer above).
+SERVE_UVICORN = {"h11_max_incomplete_event_size": 64 * 1024, "timeout_keep_alive": 5}
 #: A running job sends an event per iteration: this long without one, the stream is reopened.
 SSE_READ_TIMEOUT_S = 30.0
 
@@ -97,7 +101,13 @@ class LiveApp:
 
 @contextlib.contextmanager
 def live_app(
-    data_dir: Path, *, preset: str, seed: int, realism: str = "ideal", realtime: bool = False
+    data_dir: Path,
+    *,
+    preset: str,
+    seed: int,
+    realism: str = "ideal",
+    realtime: bool = False,
+    http: HttpStack = "httptools",
 ) -> Iterator[LiveApp]:
     """``create_app`` over ``data_dir`` (simulated rig, no viser) on a free loopback port,
     served by uvicorn in a thread, with a token per role issued in the store first (as
@@ -105,10 +115,13 @@ def live_app(
     ``ideal``, where the soak's verdicts and the API benchmark's figures were measured (the
     soak repositions with the paper's defaults, which at ``rig`` stall above their 0.02°
     on the quarter grid), not ``serve``'s default ``rig``. ``realtime``: the simulated rig
-    paced as a real one (``Settings.realtime``)."""
+    paced as a real one (``Settings.realtime``). ``http``: ``httptools`` (uvicorn's default
+    where it is installed), or ``serve``: the protocol and limits ``octservo serve`` runs
+    (``BoundedH11Protocol`` over h11, its connection caps and keep-alive)."""
     import uvicorn
 
     from server.api.app import create_app
+    from server.api.connections import DEFAULT_LIMITS, bounded_h11
     from server.services.settings import Settings
     from server.store import open_database
     from server.store import repository as repo
@@ -129,8 +142,12 @@ def live_app(
         tokens = {
             r: repo.create_token(s, name=f"soak-{r}", role=r, actor="octservo-bench") for r in ROLES
         }
-    app = create_app(settings)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    if http == "serve":
+        app = create_app(settings, limits=DEFAULT_LIMITS)
+        protocol: dict[str, Any] = {"http": bounded_h11(DEFAULT_LIMITS), **SERVE_UVICORN}
+    else:
+        app, protocol = create_app(settings), {"http": "httptools"}
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", **protocol))
     thread = threading.Thread(
         target=server.run, kwargs={"sockets": [sock]}, name="soak-uvicorn", daemon=True
     )

@@ -138,6 +138,13 @@ def _add_api_flags(b: argparse.ArgumentParser) -> None:
         help="api: the load's client: raw asyncio streams, the SSE readers in a process of "
         "their own (default); threads: httpx, a thread per stream (a second opinion)",
     )
+    b.add_argument(
+        "--http",
+        choices=("httptools", "serve"),
+        default="httptools",
+        help="api: the server's HTTP stack: uvicorn's httptools (default), or serve: the "
+        "protocol and limits octservo serve runs (h11 with its connection caps)",
+    )
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -213,6 +220,7 @@ def _run_bench_api(args: argparse.Namespace) -> int:
         seed=args.seed,
         realtime=args.realtime,
         client=args.client,
+        http=args.http,
         progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
     )
     shown = {k: v for k, v in doc.items() if k != "machine"}

@@ -30,3 +30,11 @@ def test_bench_api_reports_latency_drops_and_loop_period() -> None:
     assert 0 <= lag["load"]["p50_ms"] <= lag["load"]["p99_ms"] <= lag["load"]["max_ms"]
     for key in ("p99_ms", "loop_period_change_pct", "peak_rss_mb", "ok"):
         assert key in doc
+
+
+def test_the_serve_stack_is_serves() -> None:
+    """``--http serve`` runs serve's uvicorn keywords (the bench may not import the CLI)."""
+    from server.bench.live import SERVE_UVICORN
+    from server.cli.serve import UVICORN_LIMITS
+
+    assert dict(UVICORN_LIMITS) == SERVE_UVICORN
