@@ -56,7 +56,9 @@ class JobEventStream(Response):
         listen = asyncio.ensure_future(receive())
         try:
             while not pump.done():
-                await asyncio.wait({pump, listen}, timeout=PING_S, return_when="FIRST_COMPLETED")
+                await asyncio.wait(
+                    {pump, listen}, timeout=PING_S, return_when=asyncio.FIRST_COMPLETED
+                )
                 if listen.done():
                     if listen.result()["type"] == "http.disconnect":
                         return  # the client went away: the pump is cancelled below

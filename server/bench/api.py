@@ -47,8 +47,16 @@ TARGET_PEAK_RSS_MB = 2048.0
 #: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
 OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 #: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
-#: (the paper's strategy: the fast one steps dead-beat whatever the gains).
-SLOW_GAINS = {"strategy": "paper", "lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
+#: (the paper's strategy: the fast one steps dead-beat whatever the gains). A step that small
+#: is within the estimates' scatter at the full grid: five growing error norms in a row (the
+#: default ``k_diverging``) failed the job after ~14 iterations, mid-bench; 100 never comes.
+SLOW_GAINS = {
+    "strategy": "paper",
+    "lambda_t": 0.1,
+    "lambda_r": 0.1,
+    "control_step_s": 0.05,
+    "k_diverging": 100,
+}
 
 
 def _load(
@@ -141,7 +149,9 @@ def run_bench_api(
                     phases.append(run_phase("baseline", base))
                     progress(f"round {i + 1}: load")
                     phases.append(run_phase("load", load))
+                    _still_running(monitor)
                 phases.append(run_phase("baseline", base))
+                _still_running(monitor)
                 if iterations:
                     monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
                 operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
@@ -162,6 +172,17 @@ def run_bench_api(
         monitor=monitor,
         lag=lag,
     )
+
+
+def _still_running(monitor: Monitor) -> None:
+    """The phases measure a running job: one that ended would stream nothing (its clients
+    replay it and reconnect), and its figures would be of something else."""
+    if monitor.terminal is not None:
+        end = monitor.terminal
+        raise RuntimeError(
+            f"the job ended ({end.get('state')}: {end.get('reason')}) before the bench's "
+            "phases did; shorten them (--baseline-s, --load-s)"
+        )
 
 
 def _median(values: list[float]) -> float:

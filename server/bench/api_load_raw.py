@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import multiprocessing as mp
 import resource
 import time
@@ -30,8 +31,14 @@ from multiprocessing.connection import Connection
 from typing import Any
 from urllib.parse import urlsplit
 
+#: A job's terminal states (``server.store.models.JobState``; this process imports no server).
+TERMINAL = frozenset({"converged", "settled", "failed", "stopped", "interrupted"})
 #: Keep-alive connections the GETs may hold at once (past it a due request waits for one).
 MAX_GET_CONNECTIONS = 64
+#: An idle connection older than this is closed rather than reused: the server closes its
+#: idle ones after 5 s (uvicorn's keep-alive, serve's too), and a request sent as it does
+#: would fail for the race, not for the server.
+IDLE_REUSE_S = 4.0
 #: How long the SSE readers may take to connect before the load starts without them.
 SSE_READY_TIMEOUT_S = 30.0
 
@@ -54,6 +61,7 @@ class _Conn:
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.reader, self.writer = reader, writer
+        self.idle_since = time.monotonic()
 
     @classmethod
     async def open(cls, host: str, port: int) -> _Conn:
@@ -110,8 +118,17 @@ class _Getter:
         self.latencies_ms.append(ms)
         self.statuses[code] = self.statuses.get(code, 0) + 1
 
+    def _take_idle(self) -> _Conn | None:
+        """The most recently used idle connection young enough to reuse (older ones close)."""
+        while self.idle:
+            conn = self.idle.pop()
+            if time.monotonic() - conn.idle_since < IDLE_REUSE_S:
+                return conn
+            conn.close()
+        return None
+
     async def _exchange(self) -> str:
-        conn = self.idle.pop() if self.idle else None
+        conn = self._take_idle()
         try:
             if conn is None:
                 conn = await _Conn.open(self.host, self.port)
@@ -126,6 +143,7 @@ class _Getter:
         if fields.get(b"connection", b"").lower() == b"close":
             conn.close()
         else:
+            conn.idle_since = time.monotonic()
             self.idle.append(conn)
         return str(status)
 
@@ -161,6 +179,8 @@ class _Stream:
         self.last_id = after_id
         self.events = self.gaps = self.reconnects = self.errors = 0
         self.buffer = b""
+        self.ended = False
+        """The job's terminal state came: its stream ends and is not reopened."""
 
     def feed(self, data: bytes) -> None:
         """Count the events of a chunk of the stream (split anywhere) and their ids' gaps."""
@@ -170,13 +190,17 @@ class _Stream:
             if not block or block.startswith(b":"):  # a keep-alive comment is no event
                 continue
             self.events += 1
-            for line in block.split(b"\n"):
+            lines = block.split(b"\n")
+            for line in lines:
                 if line.startswith(b"id:"):
                     eid = int(line[3:])
                     if self.last_id and eid > self.last_id + 1:
                         self.gaps += eid - self.last_id - 1
                     self.last_id = max(self.last_id, eid)
                     break
+            if b"event: state" in lines:  # rare: its data is read
+                data = next(x for x in lines if x.startswith(b"data:"))
+                self.ended |= json.loads(data[5:]).get("state") in TERMINAL
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -192,7 +216,7 @@ async def _follow(
 ) -> None:
     """One SSE reader, until cancelled."""
     first = True
-    while True:
+    while not s.ended:
         if not first:
             s.reconnects += 1
             await asyncio.sleep(0.05)

@@ -64,3 +64,20 @@ def test_gets_count_a_stall_from_when_each_was_due() -> None:
     assert lat[0] >= 250.0
     assert lat[14] >= 100.0  # those due in the stall's first 0.2 s waited ≥ 0.1 s
     assert np.median(lat) < 100.0  # those due after it were quick
+
+
+def test_sse_reader_stops_at_the_jobs_end() -> None:
+    """A stream that ended with the job's terminal state is not reopened (it would replay the
+    whole job, over and over, and load the server with what no console does)."""
+    s = _Stream(after_id=0)
+    s.feed(b'event: state\ndata: {"job_id": 1, "state": "running"}\nid: 2\n\n')
+    assert not s.ended
+    s.feed(b'event: state\ndata: {"job_id": 1, "state": "failed"}\nid: 9\n\n')
+    assert s.ended and s.events == 2
+
+
+def test_the_terminal_states_are_the_stores() -> None:
+    from server.bench.api_load_raw import TERMINAL
+    from server.store.models import JobState
+
+    assert {s.value for s in JobState if s.terminal} == TERMINAL
