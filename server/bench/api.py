@@ -48,8 +48,8 @@ TARGET_PEAK_RSS_MB = 2048.0
 OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 #: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
 #: (the paper's strategy: the fast one steps dead-beat whatever the gains). A step that small
-#: is within the estimates' scatter at the full grid: five growing error norms in a row (the
-#: default ``k_diverging``) failed the job after ~14 iterations, mid-bench; 100 never comes.
+#: is within the estimates' scatter, so growing error norms in a row are noise here: 100 of
+#: them (as tests/api/test_sse_client.py's slow job), not the default 5, fail the job.
 SLOW_GAINS = {
     "strategy": "paper",
     "lambda_t": 0.1,
