@@ -24,169 +24,56 @@ GIL, or for a core taken by the load on a small machine).
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
 import subprocess
 import sys
 import tempfile
-import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 
-from server.bench.live import expect, live_app, machine_info, parse_sse, peak_rss_mb, rss_mb
+from server.bench.api_monitor import LoopLag, Monitor, Phase, run_phase
+from server.bench.live import HttpStack, expect, live_app, machine_info, peak_rss_mb
 from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
 
-#: The issue's targets (issue 11, point 4).
-TARGET_P99_MS = 50.0
+#: The targets: issue 27's p99 (issue 11 asked 50 ms at 20 streams and 50 GET/s), issue 11's
+#: loop period and memory.
+TARGET_P99_MS = 20.0
 TARGET_PERIOD_CHANGE_PCT = 5.0
 TARGET_PEAK_RSS_MB = 2048.0
 #: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
 OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 #: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
-#: (the paper's strategy: the fast one steps dead-beat whatever the gains).
-SLOW_GAINS = {"strategy": "paper", "lambda_t": 0.1, "lambda_r": 0.1, "control_step_s": 0.05}
-
-
-@dataclasses.dataclass(frozen=True)
-class _Row:
-    """An iteration as the monitor saw it."""
-
-    iteration: int
-    time_s: float
-    """The loop's ``time_s`` (its wall clock since it started)."""
-    rss_mb: float
-    arrived: float
-    """``time.monotonic()`` at the event's arrival."""
-    servo_cpu_s: float | None
-    loop_cpu_s: float | None
-
-
-class _Monitor:
-    """Follows the job's events in this process: each iteration's loop time, our RSS and the
-    CPU seconds of the servo loop's thread and of the event loop's at the event's arrival."""
-
-    def __init__(self, url: str, token: str, job_id: int) -> None:
-        self.rows: list[_Row] = []
-        self.last_id = 0
-        """The newest event id received (where a load phase's clients resume)."""
-        self.terminal: dict[str, Any] | None = None
-        self._threads = _thread_id(f"servo-job-{job_id}"), _thread_id("soak-uvicorn")
-        self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, args=(url, token, job_id), name="bench-api-monitor", daemon=True
-        )
-        self._thread.start()
-
-    def _run(self, url: str, token: str, job_id: int) -> None:
-        headers = {"Authorization": f"Bearer {token}"}
-        servo, event_loop = self._threads
-        with (
-            httpx.Client(base_url=url, headers=headers, timeout=httpx.Timeout(10, read=60)) as c,
-            c.stream("GET", f"/api/v1/jobs/{job_id}/events") as r,
-        ):
-            for ev in parse_sse(r.iter_lines()):
-                if ev["event"] == "iteration":
-                    d = ev["data"]
-                    row = _Row(
-                        iteration=int(d["iteration"]),
-                        time_s=float(d["time_s"]),
-                        rss_mb=rss_mb(),
-                        arrived=time.monotonic(),
-                        servo_cpu_s=_thread_cpu_s(servo),
-                        loop_cpu_s=_thread_cpu_s(event_loop),
-                    )
-                    self.rows.append(row)
-                elif ev["event"] == "state" and ev["data"].get("state") not in (
-                    "queued",
-                    "running",
-                ):
-                    self.terminal = ev["data"]
-                    return
-                if ev["id"] is not None:
-                    self.last_id = max(self.last_id, int(ev["id"]))
-                if self._stop.is_set():
-                    return
-
-    @property
-    def iterations(self) -> int:
-        return self.rows[-1].iteration if self.rows else 0
-
-    def wait_iterations(self, n: int, *, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while self.iterations < n:
-            if self.terminal is not None:
-                raise RuntimeError(f"the job ended early: {self.terminal.get('reason')}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the job reached {self.iterations} of {n} iterations")
-            time.sleep(0.05)
-
-    def inside(self, start_mono: float, end_mono: float) -> list[tuple[_Row, _Row]]:
-        """The iterations whose events arrived between the two times, each with the one
-        before it."""
-        by_iteration = {r.iteration: r for r in self.rows}
-        return [
-            (by_iteration[r.iteration - 1], r)
-            for r in self.rows
-            if start_mono <= r.arrived <= end_mono and r.iteration - 1 in by_iteration
-        ]
-
-    def periods_ms(self, start_mono: float, end_mono: float) -> list[float]:
-        """Loop periods of the iterations whose events arrived between the two times."""
-        return [(b.time_s - a.time_s) * 1000.0 for a, b in self.inside(start_mono, end_mono)]
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(10.0)
-
-
-def _thread_cpu_s(native_id: int | None) -> float | None:
-    """A thread of this process's CPU seconds (user + system; Linux), else None."""
-    if native_id is None:
-        return None
-    try:
-        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
-def _thread_id(prefix: str) -> int | None:
-    return next((t.native_id for t in threading.enumerate() if t.name.startswith(prefix)), None)
-
-
-@dataclasses.dataclass
-class _Phase:
-    """One phase and its window (monotonic; a load phase's: after its start-up, before its
-    exit)."""
-
-    kind: str
-    start: float
-    end: float
-    load: dict[str, Any] | None = None
-
-
-def _run_phase(kind: str, body: Callable[[], dict[str, Any] | None]) -> _Phase:
-    start = time.monotonic()
-    load = body()
-    end = time.monotonic()
-    if load is not None:
-        start, end = load["started_monotonic"], load["ended_monotonic"]
-    return _Phase(kind, start, end, load)
+#: (the paper's strategy: the fast one steps dead-beat whatever the gains). A step that small
+#: is within the estimates' scatter, so growing error norms in a row are noise here: 100 of
+#: them (as tests/api/test_sse_client.py's slow job), not the default 5, fail the job.
+SLOW_GAINS = {
+    "strategy": "paper",
+    "lambda_t": 0.1,
+    "lambda_r": 0.1,
+    "control_step_s": 0.05,
+    "k_diverging": 100,
+}
 
 
 def _load(
-    url: str, token: str, job_id: int, *, sse: int, rps: float, seconds: float, after_id: int
+    url: str,
+    token: str,
+    job_id: int,
+    *,
+    sse: int,
+    rps: float,
+    seconds: float,
+    after_id: int,
+    client: str,
 ) -> Any:
     cmd = [
         sys.executable, "-m", "server.bench.api_load", "--url", url, "--job-id", str(job_id),
         "--sse-clients", str(sse), "--rps", str(rps), "--duration-s", str(seconds),
-        "--after-id", str(after_id),
+        "--after-id", str(after_id), "--client", client,
     ]  # fmt: skip
     proc = subprocess.run(
         cmd, input=token + "\n", capture_output=True, text=True, timeout=seconds + 120
@@ -207,6 +94,8 @@ def run_bench_api(
     iterations: int = 0,
     seed: int = 0,
     realtime: bool = False,
+    client: str = "raw",
+    http: HttpStack = "httptools",
     progress: Callable[[str], None] = lambda _m: None,
 ) -> dict[str, Any]:
     """Run the benchmark; see the module docstring. ``baseline_s`` and ``load_s``: the job
@@ -214,12 +103,16 @@ def run_bench_api(
     ``iterations`` > 0 keeps the job running to that many iterations afterwards and reports
     the RSS growth over them. ``realtime``: the simulated rig takes its scans' and moves' time
     in real time, as a real rig (its loop then waits on the rig, not on the CPU); else it runs
-    as fast as the simulator renders, which competes with the load for the cores."""
+    as fast as the simulator renders, which competes with the load for the cores. ``client``:
+    the load's client (``server.bench.api_load``: ``raw`` or ``threads``). ``http``: the
+    server's HTTP stack (``live_app``: uvicorn's httptools, or ``serve``'s own)."""
     if rounds < 1:
         raise ValueError("rounds must be at least 1")
     with (
         tempfile.TemporaryDirectory(prefix="octservo-bench-api-") as tmp,
-        live_app(Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime) as live,
+        live_app(
+            Path(tmp) / "data", preset=preset, seed=seed, realtime=realtime, http=http
+        ) as live,
     ):
         clients = {r: live.client(r) for r in live.tokens}
         try:
@@ -230,11 +123,12 @@ def run_bench_api(
             body = {**SLOW_GAINS, "max_iterations": max(1000, iterations + 10)}
             r = operator.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
             job_id = int(expect(r, 202)["id"])
-            monitor = _Monitor(live.url, live.tokens["viewer"], job_id)
+            monitor = Monitor(live.url, live.tokens["viewer"], job_id)
+            lag = LoopLag(live.app.state.ctx.events.loop)
             try:
                 warm = 5
                 monitor.wait_iterations(warm, timeout_s=300)
-                phases: list[_Phase] = []
+                phases: list[Phase] = []
                 base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
                 token = live.tokens["viewer"]
 
@@ -244,7 +138,7 @@ def run_bench_api(
                 def load() -> dict[str, Any]:
                     return _load(
                         live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_each,
-                        after_id=monitor.last_id,
+                        after_id=monitor.last_id, client=client,
                     )  # fmt: skip
 
                 progress(
@@ -252,26 +146,43 @@ def run_bench_api(
                     f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
                 )
                 for i in range(rounds):
-                    phases.append(_run_phase("baseline", base))
+                    phases.append(run_phase("baseline", base))
                     progress(f"round {i + 1}: load")
-                    phases.append(_run_phase("load", load))
-                phases.append(_run_phase("baseline", base))
+                    phases.append(run_phase("load", load))
+                    _still_running(monitor)
+                phases.append(run_phase("baseline", base))
+                _still_running(monitor)
                 if iterations:
                     monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
                 operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
             finally:
                 monitor.close()
+                lag.close()
         finally:
             for c in clients.values():
                 c.close()
     return _report(
         preset=preset,
         realtime=realtime,
+        client=client,
+        http=http,
         sse_clients=sse_clients,
         rps=rps,
         phases=phases,
         monitor=monitor,
+        lag=lag,
     )
+
+
+def _still_running(monitor: Monitor) -> None:
+    """The phases measure a running job: one that ended would stream nothing (its clients
+    replay it and reconnect), and its figures would be of something else."""
+    if monitor.terminal is not None:
+        end = monitor.terminal
+        raise RuntimeError(
+            f"the job ended ({end.get('state')}: {end.get('reason')}) before the bench's "
+            "phases did; shorten them (--baseline-s, --load-s)"
+        )
 
 
 def _median(values: list[float]) -> float:
@@ -282,7 +193,7 @@ def _pct(a: float, b: float) -> float:
     return (a / b - 1.0) * 100.0
 
 
-def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str, Any]:
+def _cpu_fields(phases: list[Phase], monitor: Monitor, kind: str) -> dict[str, Any]:
     """The servo thread's CPU per iteration (the mean: the clock ticks are 10 ms) and the event
     loop's share of a core, over the iterations of the phases of ``kind``."""
     pairs = [ab for p in phases if p.kind == kind for ab in monitor.inside(p.start, p.end)]
@@ -303,20 +214,38 @@ def _cpu_fields(phases: list[_Phase], monitor: _Monitor, kind: str) -> dict[str,
     }
 
 
+def _lag(phases: Iterable[Phase], lag: LoopLag) -> dict[str, float | None]:
+    ms = [v for p in phases for v in lag.inside(p.start, p.end)]
+    return {**_percentiles(ms), "max_ms": round(max(ms), 2) if ms else None}
+
+
+def _percentiles(values: list[float], prefix: str = "") -> dict[str, float | None]:
+    a = np.asarray(values, dtype=float)
+    return {
+        f"{prefix}p{q}_ms": round(float(np.percentile(a, q)), 2) if a.size else None
+        for q in (50, 90, 95, 99)
+    }
+
+
 def _report(
     *,
     preset: str,
     realtime: bool,
+    client: str,
+    http: str,
     sse_clients: int,
     rps: float,
-    phases: list[_Phase],
-    monitor: _Monitor,
+    phases: list[Phase],
+    monitor: Monitor,
+    lag: LoopLag,
 ) -> dict[str, Any]:
     done = phases
     rss = [r.rss_mb for r in monitor.rows]
     loads = [p.load for p in done if p.load is not None]
     lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
-    pct = {f"p{q}_ms": round(float(np.percentile(lat, q)), 2) for q in (50, 90, 99)}
+    pct = _percentiles(list(lat))
+    # How late the load sent its GETs (the raw client says): its own share of the latency.
+    late = [ms for d in loads for ms in d.get("send_late_ms", [])]
     streams = [s for d in loads for s in d["streams"]]
     dropped = int(sum(s["gaps"] for s in streams))
     statuses: dict[str, int] = {}
@@ -341,12 +270,16 @@ def _report(
         "bench": "api",
         "preset": preset,
         "realtime": realtime,
+        "load_client": client,
+        "server_http": http,
         "sse_clients": sse_clients,
         "requests_per_s": rps,
         "requests": int(lat.size),
         "statuses": statuses,
         **pct,
         "max_ms": round(float(lat.max()), 2),
+        "latency_phases_ms": [_percentiles(d["latencies_ms"]) for d in loads],
+        **(_percentiles(late, "send_late_") if late else {}),
         "sse_events_received": int(sum(s["events"] for s in streams)),
         "sse_events_dropped": dropped,
         "sse_reconnects": int(sum(s["reconnects"] for s in streams)),
@@ -363,6 +296,9 @@ def _report(
         "loop_iterations_loaded": len(loaded_ms),
         **_cpu_fields(done, monitor, "baseline"),
         **_cpu_fields(done, monitor, "load"),
+        "event_loop_lag_ms": {
+            kind: _lag((p for p in done if p.kind == kind), lag) for kind in ("baseline", "load")
+        },
         "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
         "iterations": monitor.iterations,
         "peak_rss_mb": round(peak_rss_mb(), 1),
@@ -374,5 +310,45 @@ def _report(
         and dropped == 0
         and abs(change) <= TARGET_PERIOD_CHANGE_PCT
         and doc["peak_rss_mb"] <= TARGET_PEAK_RSS_MB
+        and set(statuses) == {"200"}
     )
     return doc
+
+
+def summary(doc: dict[str, Any]) -> str:
+    """The report in a few lines: the latency per load phase, the events, the loop's period
+    and what ran it (the client, the machine's load)."""
+    ms = "p50 {p50_ms} / p95 {p95_ms} / p99 {p99_ms} ms"
+    lines = [
+        f"bench api: {doc['sse_clients']} SSE clients, {doc['requests_per_s']:g} GET/s, "
+        f"client {doc['load_client']}, server HTTP {doc['server_http']}, "
+        f"realtime {doc['realtime']}, preset {doc['preset']}",
+        *(
+            f"  load phase {i + 1}: " + ms.format(**p)
+            for i, p in enumerate(doc["latency_phases_ms"])
+        ),
+        f"  all GETs ({doc['requests']}, {doc['statuses']}): "
+        + ms.format(**doc)
+        + f", max {doc['max_ms']} ms (target p99 <= {TARGET_P99_MS:g} ms)",
+    ]
+    if "send_late_p99_ms" in doc:
+        lines.append(
+            f"  the client's own lateness (sent after due): p50 {doc['send_late_p50_ms']} / "
+            f"p99 {doc['send_late_p99_ms']} ms; load process CPU {doc['load_process_cpu_pct']} %"
+        )
+    lag = doc["event_loop_lag_ms"]
+    lines.append(
+        f"  the server's event loop, late from a 5 ms sleep: p99 {lag['load']['p99_ms']}, max "
+        f"{lag['load']['max_ms']} ms under the load; p99 {lag['baseline']['p99_ms']} ms alone"
+    )
+    lines += [
+        f"  SSE: {doc['sse_events_received']} events received, {doc['sse_events_dropped']} "
+        f"dropped, {doc['sse_reconnects']} reconnects",
+        f"  loop period: {doc['loop_period_baseline_ms']} ms alone, "
+        f"{doc['loop_period_loaded_ms']} ms loaded: {doc['loop_period_change_pct']:+} % "
+        f"(rounds {doc['loop_period_change_pct_rounds']}; target within "
+        f"{TARGET_PERIOD_CHANGE_PCT:g} %)",
+        f"  peak RSS {doc['peak_rss_mb']} MB; load average {doc['machine'].get('loadavg')}; "
+        f"ok {doc['ok']}",
+    ]
+    return "\n".join(lines)

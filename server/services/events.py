@@ -60,6 +60,12 @@ class JobEvent:
         numbers are sent as null, as FastAPI sends them."""
         return pydantic_core.to_json(self.data, inf_nan_mode="null").decode()
 
+    @functools.cached_property
+    def wire_frame(self) -> bytes:
+        """The whole SSE frame, built once for every stream: the bytes FastAPI's
+        ``format_sse_event`` makes of it (``wire_data`` is one line: JSON escapes newlines)."""
+        return f"event: {self.event}\ndata: {self.wire_data}\nid: {self.id}\n\n".encode()
+
 
 def iteration_event(row: TraceRow) -> JobEvent:
     return JobEvent(
@@ -146,6 +152,11 @@ class Broadcaster:
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
         self._subscribers: dict[int, set[Subscription]] = defaultdict(set)
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        """The event loop the streams run on (where ``publish`` delivers)."""
+        return self._loop
 
     def subscribe(self, job_id: int) -> Subscription:
         sub = Subscription()
