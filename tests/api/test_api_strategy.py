@@ -23,18 +23,19 @@ def test_a_fast_repositioning_converges_on_the_references_pattern(tmp_path: Path
         events = follow_events(api, job_id)
         final = events[-1]["data"]
         assert final["state"] == "converged", final
-        # The simulator takes windows: the one before the verdict's full scan was one.
+        # The simulator takes windows: the verdict's last scan is one that holds the whole
+        # sample, the run's full-field look showing nothing beyond it (issue 27).
         assert (
-            "consecutive scans on the reference's pattern (half; the one before on a window of it)"
-            in final["reason"]
-        )
+            "the last on a window of it with the whole sample inside and the full field's look"
+            " showing nothing beyond it" in final["reason"]
+        ), final["reason"]
         job = api.get(f"/api/v1/jobs/{job_id}", role="viewer").json()
         assert job["params"]["strategy"] == "fast"
         assert (job["params"]["tol_t_mm"], job["params"]["tol_r_deg"]) == (0.005, 0.05)
         trace = api.get(f"/api/v1/jobs/{job_id}/trace", role="viewer").json()["rows"]
         patterns = [row["extra"]["pattern"] for row in trace]
-        assert patterns[0] == "half/2" and patterns[-1] == "half"
-        assert patterns[-2].startswith("half@")  # a window of the half grid: "half@i0,j0"
+        assert patterns[0] == "half/2"
+        assert patterns[-1].startswith("half@")  # a window of the half grid: "half@i0,j0"
 
 
 def test_the_api_default_is_the_consoles(tmp_path: Path) -> None:
