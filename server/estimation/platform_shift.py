@@ -27,6 +27,7 @@ from server.estimation.glass_floor import glass_above
 from server.estimation.interfaces import TOLERANCE_MM, dominant_plane, parallel
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
+from server.geometry.transforms import FloatArray
 
 __all__ = ["UNSEEN_LAYER_UM", "platform_offset_um", "platform_shift_um"]
 
@@ -39,6 +40,9 @@ _SAMPLE = 8192
 #: of which at least this many there; its RANSAC's hypotheses.
 _MIN_POINTS = 30
 _HYPOTHESES = 48
+#: The plate beneath the tape for the offset: this quantile of the band's depths about their
+#: plane (the plate holds two thirds to nine tenths of the field; the deepest of its returns).
+_DEEP_QUANTILE = 0.9
 #: A platform this much deeper than at the reference (against the robot's prediction both
 #: times) lies under an optical layer the reference did not have (module docstring).
 UNSEEN_LAYER_UM = 50.0
@@ -81,14 +85,21 @@ def platform_offset_um(
         glass = glass_above(data, surface, plate, db_count=db_count, line_depths_mm=lines)
         if glass is not None:
             return None, glass  # seen through a glass floor: deeper by its refraction
-    c = P.mean(axis=0)[None]
-    return float(plate.height(c)[0] - predicted.height(c)[0]) * 1000.0, None
+    # The plate's depth from all the returns about it, not ``plate``'s RANSAC pick: that
+    # flips scan to scan between the tape, the plate and a plane tilted across both, 20-56 µm
+    # apart; and at a point fixed in the oct frame, not under the cloud, which moves with the
+    # sample while the measured and predicted plates lie at an angle (the hand-eye error,
+    # ~1.3° on the simulated rig: 22 µm per mm). Both read as an unseen cover on the API
+    # bench's job, which has none (the platform "56 µm deeper" after 14 scans).
+    deepest = _deepest(surface, platform)
+    if deepest is None:
+        return None, None
+    c = _field_centre(surface, P)
+    return float(deepest.height(c)[0] - predicted.height(c)[0]) * 1000.0, None
 
 
-def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
-    """The plate about the segmented ``platform`` (None: too few returns there): the plane
-    most returns within ``_BAND_MM`` of it lie on, or a parallel one beneath it holding at
-    least ``_BENEATH_SHARE`` as many (the plate where the tape holds more of the field)."""
+def _band(surface: SurfaceMap, platform: Plane) -> FloatArray:
+    """(n, 3) a regular subsample of the returns within ``_BAND_MM`` of ``platform``."""
     nx, ny = surface.shape
     step = max(1, (nx * ny) // _SAMPLE)
     flat = np.arange(0, nx * ny, step)
@@ -97,7 +108,50 @@ def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
     x, y = surface.xy_mm()
     i, j = np.divmod(flat[ok], ny)
     P = np.column_stack([x[i], y[j], depth[ok]])
-    P = P[np.abs(platform.height(P)) <= _BAND_MM]
+    return P[np.abs(platform.height(P)) <= _BAND_MM]
+
+
+def _deepest(surface: SurfaceMap, platform: Plane) -> Plane | None:
+    """The plate beneath the tape (None: too few returns about ``platform``): oriented by the
+    least squares of the deeper half of the band's returns (the tape, proud, mostly in the
+    other half), through the ``_DEEP_QUANTILE`` of their depths about it. Measured on the API
+    bench's job (no cover, 16 scans, the sample moved 1.8 mm): the plate's depth at the
+    field's centre within 1.2 µm, where ``_plate``'s spanned 12 µm and flipped by 25-56."""
+    P = _band(surface, platform)
+    if len(P) < _MIN_POINTS:
+        return None
+    coef = _depth_plane(P)
+    r = P[:, 2] - _depth_at(coef, P)
+    coef = _depth_plane(P[r >= np.median(r)])
+    r = P[:, 2] - _depth_at(coef, P)
+    dz = float(np.quantile(r, _DEEP_QUANTILE))
+    normal = np.array([coef[0], coef[1], -1.0])
+    point = np.array([0.0, 0.0, coef[2] + dz])
+    return Plane.oriented(point, normal / np.linalg.norm(normal))
+
+
+def _depth_plane(P: FloatArray) -> FloatArray:
+    """(3,) a, b, c of the least-squares depth z = a·x + b·y + c of ``P``."""
+    A = np.column_stack([P[:, 0], P[:, 1], np.ones(len(P))])
+    return np.asarray(np.linalg.lstsq(A, P[:, 2], rcond=None)[0], dtype=np.float64)
+
+
+def _depth_at(coef: FloatArray, P: FloatArray) -> FloatArray:
+    return np.asarray(coef[0] * P[:, 0] + coef[1] * P[:, 1] + coef[2], dtype=np.float64)
+
+
+def _field_centre(surface: SurfaceMap, points_mm: FloatArray) -> FloatArray:
+    """(1, 3) the centre of the scan's field, at the cloud's mean depth."""
+    x, y = surface.xy_mm()
+    depth = float(points_mm[:, 2].mean())
+    return np.array([[0.5 * (x[0] + x[-1]), 0.5 * (y[0] + y[-1]), depth]])
+
+
+def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
+    """The plate about the segmented ``platform`` (None: too few returns there): the plane
+    most returns within ``_BAND_MM`` of it lie on, or a parallel one beneath it holding at
+    least ``_BENEATH_SHARE`` as many (the plate where the tape holds more of the field)."""
+    P = _band(surface, platform)
     if len(P) < _MIN_POINTS:
         return None
     rng = np.random.default_rng(0)
