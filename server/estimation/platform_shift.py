@@ -10,11 +10,11 @@ than the hexapod's pose predicts.
 
 The prediction (the hand-eye estimate and the robot's reported pose) is itself off by up to a
 few tenths of a mm, but by nearly the same amount scan to scan: the platform's **offset**
-(measured minus predicted, along the normal, under the cloud's centroid) at the reference is
-taken off the current one. What remains, the **shift**, is the layer: measured on the
-artefacts set and a soak at ``rig`` (``CalibrationError(1.0, 0.2)``), −30 to +23 µm without a
-cover, whatever the hexapod did in between (its 0.2° hand-eye error times the moves); +70
-to +75 µm under an unseen coverslip (``UNSEEN_LAYER_UM`` between).
+(measured minus predicted, along the normal, at the field's centre) at the reference is
+taken off the current one. What remains, the **shift**, is the layer: with no cover within
+±3 µm (the API bench's job over 25 scans, and the fly 3.6 mm and 15° off its reference, at
+``CalibrationError(1.0, 0.2)``; −30 to +77 µm when the plate was a RANSAC pick read under
+the cloud, ``_deepest``), +76 µm under an unseen coverslip (``UNSEEN_LAYER_UM`` between).
 """
 
 from __future__ import annotations
@@ -29,7 +29,13 @@ from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 from server.geometry.transforms import FloatArray
 
-__all__ = ["UNSEEN_LAYER_UM", "platform_offset_um", "platform_shift_um"]
+__all__ = [
+    "OFFSET_METHOD",
+    "OFFSET_METHOD_KEY",
+    "UNSEEN_LAYER_UM",
+    "platform_offset_um",
+    "platform_shift_um",
+]
 
 #: The returns about the platform's fit searched for its plate (the tape 60 µm, dust), mm,
 _BAND_MM = 0.1
@@ -46,6 +52,12 @@ _DEEP_QUANTILE = 0.9
 #: A platform this much deeper than at the reference (against the robot's prediction both
 #: times) lies under an optical layer the reference did not have (module docstring).
 UNSEEN_LAYER_UM = 50.0
+#: How ``platform_offset_um`` reads the offset, stored beside a reference's (an offset read
+#: another way, under the cloud's centroid from a RANSAC plate before, differs from today's
+#: by up to tens of µm: it cannot be compared).
+OFFSET_METHOD = "plate-quantile-at-field-centre"
+#: Its key in a biopsy's stored quality figures.
+OFFSET_METHOD_KEY = "platform_offset_method"
 
 
 def platform_offset_um(
@@ -59,7 +71,7 @@ def platform_offset_um(
     db_count: float | None = None,
 ) -> tuple[float | None, Interface | None]:
     """How much deeper the platform's plate lies in ``surface`` than the predicted one
-    (``hint``) under the cloud's centroid, µm (> 0: deeper, farther from the scanner). The
+    (``hint``) at the field's centre, µm (> 0: deeper, farther from the scanner). The
     plate is found again among the returns about the segmented ``platform``: that fit mixes
     in the tape, 60 µm proud, and tilts to it (a reference's fit read 33 µm above the plate
     where its tape showed in a third of the returns, the next session's in a tenth on it).

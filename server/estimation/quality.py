@@ -108,8 +108,8 @@ class PoseQuality:
     """With a marked site (``site``): the estimate's predicted rms error at the site's
     reference points, µm, its pose covariance carried to them (``pca+icp`` only)."""
     platform_offset_um: float | None = None
-    """How much deeper the platform lay than the robot's pose predicts, under the cloud's
-    centroid, µm (``platform_shift``; None: the platform not found, or a glass floor)."""
+    """How much deeper the platform lay than the robot's pose predicts, at the field's
+    centre, µm (``platform_shift``; None: the platform not found, or a glass floor)."""
     platform_shift_um: float | None = None
     """That offset against the reference's, µm: > ``UNSEEN_LAYER_UM``, an optical layer
     over the platform (and the sample) that the reference did not have (None: unknown)."""

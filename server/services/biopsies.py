@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 from server.core.jsonable import to_jsonable
 from server.devices.interfaces import DeviceError
 from server.estimation.estimator import Method
+from server.estimation.platform_shift import OFFSET_METHOD, OFFSET_METHOD_KEY
 from server.estimation.segmentation import SegmentationParams
 from server.services.comparison import CloudComparison, compare_clouds
 from server.services.context import Context
@@ -100,6 +101,7 @@ def acquire_biopsy(
         raise Conflict(why, kind="sample-not-in-view")
     rig = ctx.rig
     quality = to_jsonable(acq.estimate.quality)
+    quality[OFFSET_METHOD_KEY] = OFFSET_METHOD  # what the stored platform offset compares with
     if reference is None:
         check = _check_reference(ctx, session, sample, acq)
         quality[REFERENCE_CHECK_KEY] = dataclasses.asdict(check)

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from sqlalchemy.orm import Session
 
 from server.core.jsonable import to_jsonable
+from server.estimation.platform_shift import OFFSET_METHOD, OFFSET_METHOD_KEY
 from server.estimation.site import SiteRegion
 from server.services.context import Context
 from server.services.errors import Conflict, Unprocessable
@@ -153,8 +154,12 @@ def resolve(params: ServoParams, safety: SafetyEnvelope) -> ResolvedParams:
 
 def _platform_offset_um(biopsy: Biopsy) -> float | None:
     """The reference scan's platform against the robot's prediction, stored with its quality
-    figures (None: an older reference, or none found): what tells an unseen cover."""
-    value = (biopsy.quality or {}).get("platform_offset_um")
+    figures (None: an older reference, one read another way (``OFFSET_METHOD``), or none
+    found): what tells an unseen cover."""
+    quality = biopsy.quality or {}
+    if quality.get(OFFSET_METHOD_KEY) != OFFSET_METHOD:
+        return None
+    value = quality.get("platform_offset_um")
     return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
 
 
