@@ -6,11 +6,37 @@ showed (``with_artefacts``)."""
 from __future__ import annotations
 
 from server.estimation.estimator import PoseEstimate, change_words
-from server.estimation.quality import rotation_defined_deg, translation_defined_mm
+from server.estimation.quality import (
+    CHANGED_MIN_MATCHED,
+    rotation_defined_deg,
+    translation_defined_mm,
+)
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
+
+#: The rotation a converged estimate cannot define where a cover it looked beneath (a liquid, a
+#: coverslip) hid part of the reference's surface (matched under ``CHANGED_MIN_MATCHED``): the
+#: fit of what is left turns about the beam unseen by any scatter (artefacts test 7, the fly
+#: piercing a liquid tilted 0.5°, 22 % of it not found again: its estimates within 0.03° three
+#: scans in a row while truly 0.18° off about z; its bound ±0.15° without this).
+HIDDEN_UNDEFINED_DEG = 0.2
+
+
+def defined_rotation_deg(estimate: PoseEstimate) -> float:
+    """To how many degrees ``estimate``'s rotation defines the sample's: its change reading's
+    (``quality.rotation_defined_deg``), or ``HIDDEN_UNDEFINED_DEG`` where a cover looked
+    beneath hid part of the reference's surface."""
+    defined = rotation_defined_deg(estimate.quality)
+    matched = estimate.quality.matched_reference_fraction
+    report = estimate.artefacts
+    covered = report is not None and any(
+        i.kind in ("liquid", "coverslip") for i in report.interfaces
+    )
+    if covered and matched is not None and matched < CHANGED_MIN_MATCHED:
+        return max(defined, HIDDEN_UNDEFINED_DEG)
+    return defined
 
 
 def run_bound(
@@ -41,7 +67,7 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
-        defined_deg = rotation_defined_deg(seen.estimate.quality)
+        defined_deg = defined_rotation_deg(seen.estimate)
         defined_mm = translation_defined_mm(seen.estimate.quality)
         bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
         tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)

@@ -30,11 +30,11 @@ from server.devices.interfaces import (
     unsettled_mover,
 )
 from server.estimation.estimator import PoseEstimate
-from server.estimation.quality import rotation_defined_deg, translation_defined_mm
+from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
-from server.servo.ending import command_end, run_bound, with_artefacts
+from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
 from server.servo.judge import judge
 from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
@@ -344,9 +344,7 @@ class ServoLoop:
             bound=run_bound(
                 run,
                 method=self.params.method,
-                defined_deg=0.0
-                if run.estimate is None
-                else rotation_defined_deg(run.estimate.quality),
+                defined_deg=0.0 if run.estimate is None else defined_rotation_deg(run.estimate),
                 defined_mm=0.0
                 if run.estimate is None
                 else translation_defined_mm(run.estimate.quality),
