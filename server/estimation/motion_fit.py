@@ -43,22 +43,11 @@ __all__ = [
 
 #: The offsets' smooth part over the B-scans a registration cannot tell from a tilt.
 DEGREE = 1
-#: Reported as corrected (and held to ``MIN_EXPLAINED``) from this rms up (µm). Below it (a
-#: still lab: the default 0.3 µm of vibration reads 0.17-0.5 µm, 1 µm 0.5-0.85 µm) the
-#: offsets are taken off quietly (``ScanMotion.corrected`` stays False: nothing to tell the
-#: user), whatever share they explain: they are mostly real (both scans' vibration, the
-#: reference's baked into its shape) and the ant's roll about its long axis, weakly held by
-#: its rounded back, slides 3-4x what a rigid fit of them gives (0.05° each way per scan
-#: against 0.017°). Still scans of the artefacts set's test 14 (full, 6 each), about x:
-#: 0.3 µm -0.124 to 0.003° before, -0.024 to 0.004° after; 1 µm -0.283 to 0.160° before,
-#: -0.077 to 0.131° after; a still scan under a shaken reference -0.063 to -0.049° before,
-#: -0.030 to 0.015° after. Under ``MIN_RMS_UM`` a deformation's "correction" moves its
-#: B-scans by under 1 µm.
+#: Corrected from this rms up (µm): a still sample reads 0.3-0.8 µm (the speckle off the
+#: reference's A-scans, the default 0.3 µm of vibration in the scan and in the reference),
+#: and a correction from there took out some of the ant's roll with it (0.063-0.088° rms
+#: over 12 placements against 0.061° uncorrected).
 MIN_RMS_UM = 1.0
-#: A loud correction's later reading under this (µm) ends it: the first took it all. A quiet
-#: one runs every round: its registrations still move the ant's weakly held roll (the test-14
-#: scans above: 0.049-0.060° after one round, 0.004-0.024° after three).
-_STEP_UM = 0.1
 #: … and up to this (µm): beyond it (and short of a rescan) what the residuals show per
 #: B-scan is not a rigid motion of the view the correction could undo (the ant under a
 #: liquid, 1 µm of vibration: 3.7-5.3 µm rms, 13-23 µm jumps read on its windows, and
@@ -200,19 +189,17 @@ def corrected(
     dy_mm: float,
 ) -> Corrected:
     """The registration ``T_oct_sample`` (``res``) of ``points_mm`` with the scan's motion
-    read against ``reference``, taken off and registered again (``ROUNDS`` at most): quietly
-    under ``MIN_RMS_UM``, from it up where the offsets explain ``MIN_EXPLAINED``; a scan moved
-    beyond a correction is left as it was, for a rescan."""
+    read against ``reference`` and, from ``MIN_RMS_UM`` up, taken off and registered again
+    (``ROUNDS`` at most); a scan moved beyond a correction is left as it was, for a rescan."""
     first = read_motion(reference, points_mm, T_oct_sample=T_oct_sample, dy_mm=dy_mm)
     if first is None:
         return Corrected(points_mm, T_oct_sample, res, None)
     rescan = first.rms_um > RESCAN_RMS_UM or first.max_jump_um > RESCAN_JUMP_UM
-    quiet = first.rms_um < MIN_RMS_UM and not rescan
     fix = (
         MIN_RMS_UM <= first.rms_um <= MAX_RMS_UM and first.explained >= MIN_EXPLAINED and not rescan
     )
     seen = ScanMotion(first.rms_um, first.max_jump_um, corrected=fix, rescan=rescan)
-    if not (fix or quiet):
+    if not fix:
         return Corrected(points_mm, T_oct_sample, res, seen, first.offsets_um)
     T, total, P = T_oct_sample, first, points_mm
     for round_ in range(ROUNDS):
@@ -221,7 +208,7 @@ def corrected(
         if round_ == ROUNDS - 1:
             break
         step = read_motion(reference, P, T_oct_sample=T, dy_mm=dy_mm)
-        if step is None or (fix and step.rms_um < _STEP_UM):
+        if step is None or step.rms_um < 0.1 * MIN_RMS_UM:
             break
         total = dataclasses.replace(total, offsets_um=total.offsets_um + step.offsets_um)
     return Corrected(P, T, res, seen, first.offsets_um)

@@ -5,6 +5,7 @@ scans at the artefacts set's test 14 reference pose, its reference and each scan
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.bench.demo import trial_rig
 from server.bench.trials import load_trials
@@ -13,12 +14,18 @@ from server.geometry.transforms import pose_error
 from server.servo.loop import platform_plane_hint
 
 
+@pytest.mark.slow  # ~20-30 s of full scans
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (issues 21/24/27): the per-B-scan correction that fixes it (motion_fit under "
+    "1 µm, every round) gave a FALSE converged verdict on the artefacts set's test 7",
+)
 def test_a_still_ant_under_the_default_vibration_reads_its_reference_pose() -> None:
     """Full scans' B-scans see a cycle of the vibration every 0.38 mm, under the ant's 0.8 mm
     width: its roll about its long axis, weakly held by its rounded back, slid 0.11-0.12° in
     half the scans (3-4x what a rigid fit of the true offsets gives) while the readings
-    (0.17-0.5 µm rms) stayed under the correction's threshold; taken off quietly against the
-    reference, 0.004-0.024°."""
+    (0.17-0.5 µm rms) stayed under the correction's threshold (main: 0.131, 0.008, 0.017,
+    0.119°). Taken off against the reference under 1 µm too, every round: 0.004-0.024°."""
     trial = next(t for t in load_trials(builtin="artefacts") if t.test == 14)
     assert trial.artefacts is not None and trial.artefacts.motion is not None
     motion = trial.artefacts.motion.model_copy(update={"vibration_um": 0.3})
