@@ -4,13 +4,16 @@ should do: the turn and the shift in words and as a picture on the en-face view'
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 from kits.api_testkit import REFERENCE_POSE, prepare_reference
 from kits.console_testkit import chromium, live_server, run_job
 
-DOCS = Path(__file__).resolve().parents[2] / "docs"
+#: Where the picture goes (``OCTSERVO_SCREENSHOTS``, e.g. ``docs``), or nowhere: a test run
+#: must not rewrite a tracked file.
+SHOTS = os.environ.get("OCTSERVO_SCREENSHOTS")
 
 
 @pytest.mark.parametrize("size", [(1366, 768), (1920, 1080)])
@@ -39,5 +42,5 @@ def test_the_job_page_shows_the_hand_remedy_and_its_picture(
             bounds = picture.bounding_box()
             assert bounds is not None and bounds["width"] > 150 and bounds["height"] > 100
             assert b.errors_but_the_3d_view_off() == []
-            if size == (1366, 768):
-                box.screenshot(path=str(DOCS / "console_replace.png"))
+            if size == (1366, 768) and SHOTS:
+                box.screenshot(path=str(Path(SHOTS) / "console_replace.png"))
