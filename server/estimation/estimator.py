@@ -299,7 +299,7 @@ class PoseEstimator:
                     self.reference, cloud, frame=frame, pitch_mm=pitch_mm, verify=self.verify
                 )
             if self._free():  # from the last estimate alone: PCA frames turn along it
-                memory = self._memory(T, prev)
+                memory = self._memory(T, prev, across_grids=True)
                 memory.pop("T_tracked", None)
                 T, res = refine_pose(self.reference, cloud, T_pca=prev, T_previous=prev, **memory)
             else:
@@ -394,21 +394,31 @@ class PoseEstimator:
             params=self.verify,
         )
 
-    def _memory(self, T_pca: FloatArray, prev: FloatArray | None) -> dict[str, FloatArray]:
+    def _memory(
+        self, T_pca: FloatArray, prev: FloatArray | None, *, across_grids: bool = False
+    ) -> dict[str, FloatArray]:
         """Initialisations from the last estimate, when ``prev`` is that very estimate: the
         new PCA frame carried into the reference's convention by the last PCA-to-object
         offset ("T_tracked"), and the previous pose moved by the centroid's displacement
         ("T_shifted"). Both follow the motion since, which ``prev`` alone does not; neither
-        holds across grids (the PCA frame and centroid of a cloud move with its sampling)."""
+        holds across grids (the PCA frame and centroid of a cloud move with its sampling),
+        except the shifted one with ``across_grids``: for a shape with a free DoF, whose
+        only other start is ``prev`` from before the step. The first window after a whole
+        step from a coarse look began ICP ~0.4 mm off a standing core, which then matched
+        nothing (issue 24, the domain run's trial 176); the centroid's sampling bias across
+        grids is tens of µm, well inside ICP's reach, and the fit still chooses."""
         last = self._last
         if prev is None or last is None or last.T_oct_pca is None:
             return {}
-        if self._grid != self._last_grid:
+        same_grid = self._grid == self._last_grid
+        if not (same_grid or across_grids):
             return {}
         if not np.allclose(prev, last.T_oct_sample, atol=1e-9):
             return {}
         shifted = prev.copy()
         shifted[:3, 3] += T_pca[:3, 3] - last.T_oct_pca[:3, 3]
+        if not same_grid:
+            return {"T_shifted": shifted}
         return {
             "T_tracked": T_pca @ (invert_T(last.T_oct_pca) @ last.T_oct_sample),
             "T_shifted": shifted,
