@@ -79,11 +79,13 @@ def test_every_verdict_is_earned_by_the_stored_errors(
         r = c.post(f"/api/v1/biopsies/{biopsy}/reposition", json=body)
         assert r.status_code == 202, r.text
         job = _follow(c, r.json()["id"])
-        assert job["state"] in ("converged", "failed"), job
+        assert job["state"] in ("converged", "settled", "failed"), job
         assert job["reason"]
         assert_verdict_earned(c, job)
         if job["state"] == "failed":  # the paper's method: its noise exceeds the tolerance
             assert any(w in job["reason"] for w in ("too noisy", "oscillat", "not converged"))
+        elif job["state"] == "settled":  # its norms met the tolerance, its own bound did not
+            assert job["reason"].startswith("back within ±"), job["reason"]
         else:
             assert "error norms" in job["reason"]
         assert math.isfinite(job["iteration"])
