@@ -18,7 +18,7 @@ back out). So the last scans need not be taken at rest.
   larger of s² (n − 1 normalised) and σ². ρ: the *reference's* own error, which no number
   of scans averages away (``pca``: every PCA frame is compared with the reference's PCA
   frame, one scan of the same kind, ρ = 1 of the scatter: a prediction interval's 1 + 1/n;
-  pca+icp: 1/k², the reference's own σ², ``settle.REFERENCE_SHARE``).
+  pca+icp: the share measured against a truth, ``settle.REFERENCE_SHARE``).
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
   Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
   on the degrees of freedom v was estimated on (few scans give a wider radius);

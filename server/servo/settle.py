@@ -111,17 +111,15 @@ HELD_ROLL_BIAS_DEG = (0.01, 0.04)
 SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (6.0, 4.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
-#: scan's whole). ``pca+icp``: 1/k², the reference's own σ² in the calibrated k²σ²: it is one
-#: scan of the same kind, registered once, and every estimate of the job is taken against
-#: that one draw, so that no scatter shows it and no number of scans averages it away. At 0,
-#: the six built-in sets (half, fast) missed where the scans agreed: the branch's roll about
-#: its long axis, the DoF with the largest σ (0.014-0.038° against 0.004°), truly 0.093°
-#: (turned 3: bound 0.080°) and 0.104° (offset 3: 0.106°) off where its scans said 0.003°
-#: and 0.023°; with it, 51 of 51 held on those traces. What it costs: 5 of 50 converged
-#: verdicts there lay beyond 3x their tolerance before their extra scans at rest (the
-#: soak's runs' mean against the truth, beyond their scatter over n, was 0.24-0.56 of one
-#: scan's variance; 0.4 widened the paper strategy's 10 scans at rest 1.4x).
-REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 1.0 / SCATTER_PRIOR["pca+icp"][0]}
+#: scan's whole). ``pca+icp``: 0, ICP registers the cloud on the reference's points, whose
+#: noise its residuals count, and ``UNSEEN_BIAS`` holds what repeats. 1/k² (the reference's
+#: own σ², one draw every estimate of the job shares) held 51 of 51 bounds on the six built-in
+#: sets' traces (half, fast; at 0 the branch's roll about its long axis, truly 0.093°, lay
+#: beyond its 0.080°), but at the paper strategy's 2 µm / 0.02° it widened a job truly 0.2 µm /
+#: 0.008° off to ±0.07° and, with a 0.4 µm drift read as significant, ended it `failed`
+#: (tests/devices/test_pi_hexapod.py's closed loop): not carried until that rule is mended
+#: (tests/servo/test_bound_reference.py, a strict xfail, pins the miss).
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.0}
 
 
 def _used(record: IterationRecord) -> bool:

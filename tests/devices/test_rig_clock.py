@@ -239,7 +239,9 @@ def test_job_events_trace_and_metrics_carry_rig_time(tmp_path) -> None:
         rig = [e["rig_time_s"] for e in events]
         acq = TELESTO_II.acquisition_s(PRESETS["quarter"].shape)
         assert len(rig) >= 3 and rig[0] >= acq
-        assert all(b - a >= acq for a, b in itertools.pairwise(rig))
+        # Each iteration costs at least its scan: the coarsest the fast plan takes has 4x fewer
+        # A-scans per axis (16x less time), a window of the grid lies between that and acq.
+        assert all(b - a >= acq / 16 for a, b in itertools.pairwise(rig))
         assert rig[-1] > events[-1]["time_s"]  # rig seconds, not compute seconds
 
         rows = api.get(f"/api/v1/jobs/{jid}/trace", role="viewer").json()["rows"]

@@ -7,6 +7,8 @@ largest σ, while the truth was 0.093° off; without the reference's share the b
 
 from __future__ import annotations
 
+import pytest
+
 from server.servo.bound import end_bound
 from server.servo.settle import (
     CONVERGED_BOUND_TOLERANCES,
@@ -38,6 +40,11 @@ _TRUE_T_MM, _TRUE_R_DEG = 0.0004, 0.0928
 _TOL = (0.005, 0.05)  # the fast strategy's
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="the reference's own error is not carried (settle.REFERENCE_SHARE): at the paper "
+    "strategy's 2 µm / 0.02° it turned a job truly within into `failed` (issue 23)",
+)
 def test_the_branch_roll_the_scans_agreed_on_lies_within_the_bound() -> None:
     b = end_bound(
         _FINALS,
