@@ -27,7 +27,7 @@ from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, repeated, reported
 from server.estimation.observability import FreeReading, Observability, observability, read_free
-from server.estimation.pca_support import shared_support_pose
+from server.estimation.pca_support import SharedSupport
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.platform_shift import platform_shift_um
 from server.estimation.quality import (
@@ -150,6 +150,7 @@ class PoseEstimator:
         self._first_free: FreeReading | None = None
         # The last scan's motion (and its offsets) where it asked for a rescan (``_knocked``).
         self._knock: tuple[ScanMotion, FloatArray | None] | None = None
+        self._support = SharedSupport()  # ``pca``'s: the reference's half kept
 
     def observability(self) -> Observability | None:
         """Which DoF the reference's shape leaves undetermined (None without a reference)."""
@@ -225,7 +226,7 @@ class PoseEstimator:
         timings["pca"] = t2 - t1
         T, res, choice = self._register(frame, cloud, prev)
         if self.method == "pca" and self.reference is not None and self._grid is not None:
-            T = shared_support_pose(  # the frames of the material both clouds hold
+            T = self._support.pose(  # the frames of the material both clouds hold
                 self.reference.core_points_mm,
                 self.reference.T_oct_sample,
                 P,

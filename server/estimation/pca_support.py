@@ -38,13 +38,11 @@ trimmed outline by ~1° about the view, which no frame of a shared support can s
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
 BoolArray = npt.NDArray[np.bool_]
@@ -73,31 +71,143 @@ class _Grid:
     pitch_mm: float
     shape: tuple[int, int]
 
-    def cells(self, points_mm: FloatArray) -> tuple[npt.NDArray[np.intp], BoolArray]:
-        ij = np.floor((points_mm[:, :2] - self.lo_mm) / self.pitch_mm).astype(np.intp)
+    def cells(self, points_mm: FloatArray) -> tuple[FloatArray, npt.NDArray[np.intp], BoolArray]:
+        """The points' grid coordinates (cell units), their cells, and which lie on the grid."""
+        g = (points_mm[:, :2] - self.lo_mm) / self.pitch_mm
+        ij = np.floor(g).astype(np.intp)
         ok = (ij >= 0).all(axis=1) & (ij[:, 0] < self.shape[0]) & (ij[:, 1] < self.shape[1])
-        return ij, ok
+        return g, ij, ok
 
-    def footprint(self, points_mm: FloatArray) -> BoolArray:
-        ij, ok = self.cells(points_mm)
-        mask = np.zeros(self.shape, dtype=bool)
+
+@dataclasses.dataclass(frozen=True)
+class SupportReference:
+    """What the shared support takes of the reference cloud alone: prepared once per
+    reference and pitch (``prepare``; the estimator keeps it), not on every estimate."""
+
+    points_mm: FloatArray
+    """The reference cloud (n, 3) it was prepared of."""
+    pitch_mm: float
+    params: SupportParams
+    grid: _Grid
+    """Cells with the reference's A-scans at their centres, 1 mm beyond its extent."""
+    flat: npt.NDArray[np.intp]
+    """The reference points' cells (flat indices) where ``inside``."""
+    inside: BoolArray
+    near: BoolArray
+    """Its footprint dilated by ``trim_pitches``."""
+    depth: FloatArray
+    """How far inside its (closed) footprint each cell lies (A-scans)."""
+    coords: FloatArray
+    """(2, n) the reference points on the grid, cell centres at integers (its weights')."""
+
+    @classmethod
+    def prepare(
+        cls, points_mm: FloatArray, *, pitch_mm: float, params: SupportParams
+    ) -> SupportReference:
+        R = points_mm
+        margin = 1.0  # mm: room for the current cloud laid off the reference's extent
+        # A grid whose cells have the reference's A-scans at their centres (not on their
+        # edges, where rounding would scatter a row of them over two cells).
+        lo = R[:, :2].min(axis=0) - margin - 0.5 * pitch_mm
+        shape = np.ceil((R[:, :2].max(axis=0) + margin - lo) / pitch_mm).astype(int) + 1
+        grid = _Grid(lo, pitch_mm, (int(shape[0]), int(shape[1])))
+        g, ij, ok = grid.cells(R)
+        mask = np.zeros(grid.shape, dtype=bool)
         mask[ij[ok, 0], ij[ok, 1]] = True
-        return mask
+        u = g - 0.5  # cell centres at integers
+        return cls(
+            points_mm=R,
+            pitch_mm=pitch_mm,
+            params=params,
+            grid=grid,
+            flat=ij[ok, 0] * grid.shape[1] + ij[ok, 1],
+            inside=ok,
+            near=ndimage.binary_dilation(mask, iterations=params.trim_pitches),
+            depth=ndimage.distance_transform_edt(ndimage.binary_closing(mask)),
+            coords=np.array([u[:, 0], u[:, 1]]),
+        )
 
-    def weights(
-        self, points_mm: FloatArray, depth: FloatArray, params: SupportParams
-    ) -> FloatArray:
-        """Each point's weight: its depth inside the footprints (A-scans, interpolated at
-        where it lies), half an A-scan in at the edge, tapered to 1."""
-        u = (points_mm[:, :2] - self.lo_mm) / self.pitch_mm - 0.5  # cell centres at integers
-        d = ndimage.map_coordinates(depth, [u[:, 0], u[:, 1]], order=1, mode="constant")
-        return np.asarray(np.clip((d - 0.5) / params.taper_pitches, 0.0, 1.0))
+    def fits(self, points_mm: FloatArray, *, pitch_mm: float, params: SupportParams) -> bool:
+        """Whether it was prepared of this cloud, pitch and parameters."""
+        same = points_mm is self.points_mm or np.array_equal(points_mm, self.points_mm)
+        return same and pitch_mm == self.pitch_mm and params == self.params
 
-    def within(self, points_mm: FloatArray, mask: BoolArray) -> BoolArray:
-        ij, ok = self.cells(points_mm)
-        out = np.zeros(len(points_mm), dtype=bool)
-        out[ok] = mask[ij[ok, 0], ij[ok, 1]]
+    def within(self, mask: BoolArray) -> BoolArray:
+        """Which reference points lie in ``mask``'s cells (on the grid)."""
+        out = np.zeros(len(self.points_mm), dtype=bool)
+        out[self.inside] = mask.reshape(-1)[self.flat]
         return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Laid:
+    """The current cloud laid on the reference by an estimate: its cells, and the part of
+    the grid its footprint can reach (the grid's work is done there only)."""
+
+    points_mm: FloatArray
+    coords: FloatArray
+    ij: npt.NDArray[np.intp]
+    ok: BoolArray
+
+    @classmethod
+    def of(cls, grid: _Grid, points_mm: FloatArray) -> _Laid:
+        g, ij, ok = grid.cells(points_mm)
+        return cls(points_mm, g, ij, ok)
+
+    def footprint(self, grid: _Grid, margin: int) -> tuple[BoolArray, tuple[slice, slice]]:
+        """Its footprint on the box of its cells widened by ``margin`` (within the grid), and
+        that box. A dilation or closing by less than ``margin``, and the distance transform
+        of such a mask (a ring of empty cells about it), are the whole grid's there, and the
+        grid's are empty beyond (the clamp of a cell beyond the box to its edge is nearer)."""
+        ij = self.ij[self.ok]
+        lo = np.maximum(ij.min(axis=0) - margin, 0)
+        hi = np.minimum(ij.max(axis=0) + margin + 1, grid.shape)
+        box = (slice(int(lo[0]), int(hi[0])), slice(int(lo[1]), int(hi[1])))
+        mask = np.zeros((int(hi[0] - lo[0]), int(hi[1] - lo[1])), dtype=bool)
+        mask[ij[:, 0] - lo[0], ij[:, 1] - lo[1]] = True
+        return mask, box
+
+    def within(self, mask: BoolArray) -> BoolArray:
+        out = np.zeros(len(self.points_mm), dtype=bool)
+        out[self.ok] = mask[self.ij[self.ok, 0], self.ij[self.ok, 1]]
+        return out
+
+
+class SharedSupport:
+    """``shared_support_pose`` with the reference's half (``SupportReference``) kept between
+    calls, one per grid pitch: an estimator's, whose reference stays and whose loop scans a
+    few grids (coarse looks, full scans and their windows)."""
+
+    def __init__(self) -> None:
+        self._prepared: dict[float, SupportReference] = {}
+
+    def pose(
+        self,
+        reference_points_mm: npt.ArrayLike,
+        T_ref: npt.ArrayLike,
+        points_mm: npt.ArrayLike,
+        T_start: npt.ArrayLike,
+        *,
+        pitch_mm: float,
+        params: SupportParams = SupportParams(),
+    ) -> FloatArray:
+        """``shared_support_pose``'s pose."""
+        R = np.asarray(reference_points_mm, dtype=np.float64)
+        ref = self._prepared.get(pitch_mm)
+        stale = ref is None or not ref.fits(R, pitch_mm=pitch_mm, params=params)
+        if stale and pitch_mm > 0.0 and len(R) >= 8:
+            if len(self._prepared) >= _KEPT:
+                self._prepared.clear()
+            ref = self._prepared[pitch_mm] = SupportReference.prepare(
+                R, pitch_mm=pitch_mm, params=params
+            )
+        return shared_support_pose(
+            R, T_ref, points_mm, T_start, pitch_mm=pitch_mm, params=params, prepared=ref
+        )
+
+
+#: ``SharedSupport`` keeps this many grids' preparations (the fast strategy scans 2-3 grids).
+_KEPT = 4
 
 
 def shared_support_pose(
@@ -108,43 +218,59 @@ def shared_support_pose(
     *,
     pitch_mm: float,
     params: SupportParams = SupportParams(),
+    prepared: SupportReference | None = None,
 ) -> FloatArray:
     """The pose of ``points_mm`` from the PCA frames of the part it shares with the reference
     cloud (module docstring): ``T_ref`` the reference's pose (its full cloud's PCA frame),
     ``T_start`` the current cloud's (its full frame, signed), ``pitch_mm`` the scan's lateral
-    pitch. ``T_start`` where the clouds, laid by it, share too little."""
+    pitch. ``T_start`` where the clouds, laid by it, share too little. ``prepared``: the
+    reference's half (``SupportReference.prepare``), kept by the caller between estimates;
+    prepared here when None or when it is of another cloud, pitch or parameters."""
     R = np.asarray(reference_points_mm, dtype=np.float64)
     P = np.asarray(points_mm, dtype=np.float64)
     T_r = np.asarray(T_ref, dtype=np.float64)
     T = np.asarray(T_start, dtype=np.float64)
     if pitch_mm <= 0.0 or not np.all(np.isfinite(T)) or len(R) < 8 or len(P) < 8:
         return T
-    margin = 1.0  # mm: room for the current cloud laid off the reference's extent
-    # A grid whose cells have the reference's A-scans at their centres (not on their edges,
-    # where rounding would scatter a row of them over two cells).
-    lo = R[:, :2].min(axis=0) - margin - 0.5 * pitch_mm
-    shape = np.ceil((R[:, :2].max(axis=0) + margin - lo) / pitch_mm).astype(int) + 1
-    grid = _Grid(lo, pitch_mm, (int(shape[0]), int(shape[1])))
-    ref_mask = grid.footprint(R)
-    ref_near = ndimage.binary_dilation(ref_mask, iterations=params.trim_pitches)
+    ref = prepared
+    if ref is None or not ref.fits(R, pitch_mm=pitch_mm, params=params):
+        ref = SupportReference.prepare(R, pitch_mm=pitch_mm, params=params)
+    grid = ref.grid
+    near = np.zeros(grid.shape, dtype=bool)
     for _ in range(params.trim_rounds):  # 1: the parts only one cloud has left out
-        laid = apply_T(T_r @ invert_T(T), P)
-        cur_near = ndimage.binary_dilation(grid.footprint(laid), iterations=params.trim_pitches)
-        in_ref, in_cur = grid.within(R, cur_near), grid.within(laid, ref_near)
+        laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
+        if not laid.ok.any():
+            return np.asarray(T_start, dtype=np.float64)
+        mask, box = laid.footprint(grid, params.trim_pitches + 1)
+        near[:] = False
+        near[box] = ndimage.binary_dilation(mask, iterations=params.trim_pitches)
+        in_ref, in_cur = ref.within(near), laid.within(ref.near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
         T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
-    ref_depth = ndimage.distance_transform_edt(ndimage.binary_closing(ref_mask))
+    cur_depth = np.zeros(grid.shape)
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
-        laid = apply_T(T_r @ invert_T(T), P)
-        depth = np.minimum(
-            ref_depth, ndimage.distance_transform_edt(ndimage.binary_closing(grid.footprint(laid)))
-        )
-        w_ref, w_cur = grid.weights(R, depth, params), grid.weights(laid, depth, params)
+        laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
+        if not laid.ok.any():
+            return np.asarray(T_start, dtype=np.float64)
+        mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
+        cur_depth[:] = 0.0
+        cur_depth[box] = ndimage.distance_transform_edt(ndimage.binary_closing(mask))
+        depth = np.minimum(ref.depth, cur_depth)
+        w_ref = _weights(ref.coords, depth, params)
+        u = laid.coords - 0.5
+        w_cur = _weights(np.array([u[:, 0], u[:, 1]]), depth, params)
         if min(np.mean(w_ref > 0), np.mean(w_cur > 0)) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
         T = _carried(R, P, T_r, T, w_ref, w_cur)
     return T
+
+
+def _weights(coords: FloatArray, depth: FloatArray, params: SupportParams) -> FloatArray:
+    """Each point's weight: its depth inside the footprints (A-scans, interpolated at where
+    it lies: ``coords``, cell centres at integers), half an A-scan in at the edge, tapered."""
+    d = ndimage.map_coordinates(depth, coords, order=1, mode="constant")
+    return np.asarray(np.clip((d - 0.5) / params.taper_pitches, 0.0, 1.0))
 
 
 def _carried(
@@ -164,15 +290,21 @@ def _carried(
 
 def _frame(P: FloatArray, w: FloatArray | None, R_sign: FloatArray) -> FloatArray:
     """The PCA frame (eqs. 1-8) of ``P``, its moments weighted by ``w``, signed closest to
-    ``R_sign``."""
+    ``R_sign``: ``pca_frame``'s (to the bit) where unweighted, without its third moments,
+    which a frame signed by another never reads."""
     if w is None:
-        return pca_frame(P, R_reference=R_sign, min_skewness=math.inf).T_oct_sample
-    c = (w[:, None] * P).sum(axis=0) / w.sum()
-    Q = P - c
-    _, V = np.linalg.eigh((Q * w[:, None]).T @ Q / w.sum())
-    V = V[:, ::-1].copy()
+        c = P.mean(axis=0)
+        Q = P - c
+        eigenvalues, V = np.linalg.eigh((Q.T @ Q) / (len(P) - 1))
+        V = V[:, np.argsort(eigenvalues)[::-1]]
+    else:
+        c = (w[:, None] * P).sum(axis=0) / w.sum()
+        Q = P - c
+        _, V = np.linalg.eigh((Q * w[:, None]).T @ Q / w.sum())
+        V = V[:, ::-1].copy()
     for k in range(2):
         if V[:, k] @ R_sign[:, k] < 0:
             V[:, k] *= -1.0
-    V[:, 2] = np.cross(V[:, 0], V[:, 1])
+    a, b = V[:, 0], V[:, 1]  # np.cross's products, in its order, without its set-up
+    V[:, 2] = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
     return make_T(V, c)
