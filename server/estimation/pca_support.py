@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
+from server.estimation.fast import support as support_fast
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
 BoolArray = npt.NDArray[np.bool_]
@@ -141,33 +142,53 @@ class SupportReference:
 
 @dataclasses.dataclass(frozen=True)
 class _Laid:
-    """The current cloud laid on the reference by an estimate: its cells, and the part of
-    the grid its footprint can reach (the grid's work is done there only)."""
+    """The current cloud laid on the reference by an estimate: its cells, and the box of the
+    grid they cover (the grid's work is done about it only)."""
 
     points_mm: FloatArray
     coords: FloatArray
     ij: npt.NDArray[np.intp]
     ok: BoolArray
+    box: tuple[int, int, int, int]
+    """(i0, i1, j0, j1) inclusive, of its cells on the grid; i0 > i1 where none is."""
 
     @classmethod
     def of(cls, grid: _Grid, points_mm: FloatArray) -> _Laid:
+        if support_fast.available:
+            g, ij, ok, box = support_fast.cells(points_mm, grid.lo_mm, grid.pitch_mm, grid.shape)
+            return cls(points_mm, g, ij, ok, box)
         g, ij, ok = grid.cells(points_mm)
-        return cls(points_mm, g, ij, ok)
+        on = ij[ok]
+        if len(on) == 0:
+            return cls(points_mm, g, ij, ok, (0, -1, 0, -1))
+        lo, hi = on.min(axis=0), on.max(axis=0)
+        return cls(points_mm, g, ij, ok, (int(lo[0]), int(hi[0]), int(lo[1]), int(hi[1])))
+
+    @property
+    def empty(self) -> bool:
+        """None of it lies on the grid."""
+        return self.box[0] > self.box[1]
 
     def footprint(self, grid: _Grid, margin: int) -> tuple[BoolArray, tuple[slice, slice]]:
-        """Its footprint on the box of its cells widened by ``margin`` (within the grid), and
-        that box. A dilation or closing by less than ``margin``, and the distance transform
-        of such a mask (a ring of empty cells about it), are the whole grid's there, and the
-        grid's are empty beyond (the clamp of a cell beyond the box to its edge is nearer)."""
-        ij = self.ij[self.ok]
-        lo = np.maximum(ij.min(axis=0) - margin, 0)
-        hi = np.minimum(ij.max(axis=0) + margin + 1, grid.shape)
-        box = (slice(int(lo[0]), int(hi[0])), slice(int(lo[1]), int(hi[1])))
-        mask = np.zeros((int(hi[0] - lo[0]), int(hi[1] - lo[1])), dtype=bool)
-        mask[ij[:, 0] - lo[0], ij[:, 1] - lo[1]] = True
-        return mask, box
+        """Its footprint on its box widened by ``margin`` (within the grid), and that box. A
+        dilation or closing by less than ``margin``, and the distance transform of such a
+        mask (a ring of empty cells about it), are the whole grid's there, and the grid's
+        are empty beyond (the clamp of a cell beyond the box to its edge is nearer)."""
+        i0, i1, j0, j1 = self.box
+        lo = (max(i0 - margin, 0), max(j0 - margin, 0))
+        hi = (min(i1 + margin + 1, grid.shape[0]), min(j1 + margin + 1, grid.shape[1]))
+        mask = np.zeros((hi[0] - lo[0], hi[1] - lo[1]), dtype=bool)
+        if support_fast.available:
+            support_fast.mark(self.ij, self.ok, lo[0], lo[1], mask)
+        else:
+            on = self.ij[self.ok]
+            mask[on[:, 0] - lo[0], on[:, 1] - lo[1]] = True
+        return mask, (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
 
     def within(self, mask: BoolArray) -> BoolArray:
+        """Which of its points lie in ``mask``'s cells (the whole grid's)."""
+        if support_fast.available:
+            return support_fast.lookup(self.ij, self.ok, mask)
         out = np.zeros(len(self.points_mm), dtype=bool)
         out[self.ok] = mask[self.ij[self.ok, 0], self.ij[self.ok, 1]]
         return out
@@ -239,7 +260,7 @@ def shared_support_pose(
     near = np.zeros(grid.shape, dtype=bool)
     for _ in range(params.trim_rounds):  # 1: the parts only one cloud has left out
         laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
-        if not laid.ok.any():
+        if laid.empty:
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, params.trim_pitches + 1)
         near[:] = False
@@ -251,7 +272,7 @@ def shared_support_pose(
     cur_depth = np.zeros(grid.shape)
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
         laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
-        if not laid.ok.any():
+        if laid.empty:
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
         cur_depth[:] = 0.0

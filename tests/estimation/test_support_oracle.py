@@ -3,7 +3,8 @@
 by the estimator, the grid's work cropped to the current cloud's footprint, the frames without
 ``pca_frame``'s third moments. The same poses to the bit, on the simulator's clouds of a fly
 and an ant and on a synthetic cap, laid by estimates from on the spot to well off the grid
-(the crop then meets the grid's edge, or nothing is shared)."""
+(the crop then meets the grid's edge, or nothing is shared). The cells by numba's kernels
+(``fast.support``) or by numpy, alike."""
 
 from __future__ import annotations
 
@@ -50,8 +51,12 @@ def _starts(T: FloatArray, n: int) -> list[FloatArray]:
     return out
 
 
-@pytest.mark.parametrize("sample", ["fly", "ant"])
-def test_the_shared_support_gives_the_plain_poses(sample: str) -> None:
+@pytest.mark.parametrize(("sample", "kernels"), [("fly", True), ("ant", True), ("fly", False)])
+def test_the_shared_support_gives_the_plain_poses(
+    sample: str, kernels: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both ways: the grid's cells by the numba kernels (``fast.support``), and by numpy."""
+    monkeypatch.setattr(pca_support.support_fast, "available", kernels)
     ref, cur = _clouds(sample)
     T_ref = pca_frame(ref).T_oct_sample
     T_cur = pca_frame(cur, R_reference=T_ref[:3, :3], min_skewness=math.inf).T_oct_sample
