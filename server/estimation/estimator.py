@@ -233,6 +233,7 @@ class PoseEstimator:
                 T,
                 pitch_mm=max(self._grid) / 1000.0,
             )
+            timings["pca"] = time.perf_counter() - t1  # the frames of the shared part too
         if res is not None and artefacts is not None and self._grid is not None:
             assert self.reference is not None
             fix = corrected(

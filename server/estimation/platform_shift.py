@@ -89,7 +89,8 @@ def platform_offset_um(
         platform.normal, predicted.normal, rtol=0.0, atol=1e-12
     ):
         return None, None  # the hint itself (a region's, moved back into the oct frame)
-    plate = _plate(surface, platform)
+    band = _band(surface, platform)  # the plate's and the deepest plane's returns alike
+    plate = _plate(band)
     if plate is None:
         return None, None
     if data is not None:
@@ -103,7 +104,7 @@ def platform_offset_um(
     # sample while the measured and predicted plates lie at an angle (the hand-eye error,
     # ~1.3° on the simulated rig: 22 µm per mm). Both read as an unseen cover on the API
     # bench's job, which has none (the platform "56 µm deeper" after 14 scans).
-    deepest = _deepest(surface, platform)
+    deepest = _deepest(band)
     if deepest is None:
         return None, None
     c = _field_centre(surface, P)
@@ -123,13 +124,12 @@ def _band(surface: SurfaceMap, platform: Plane) -> FloatArray:
     return P[np.abs(platform.height(P)) <= _BAND_MM]
 
 
-def _deepest(surface: SurfaceMap, platform: Plane) -> Plane | None:
-    """The plate beneath the tape (None: too few returns about ``platform``): oriented by the
+def _deepest(P: FloatArray) -> Plane | None:
+    """The plate beneath the tape (None: too few returns in the ``_band`` ``P``): oriented by the
     least squares of the deeper half of the band's returns (the tape, proud, mostly in the
     other half), through the ``_DEEP_QUANTILE`` of their depths about it. Measured on the API
     bench's job (no cover, 16 scans, the sample moved 1.8 mm): the plate's depth at the
     field's centre within 1.2 µm, where ``_plate``'s spanned 12 µm and flipped by 25-56."""
-    P = _band(surface, platform)
     if len(P) < _MIN_POINTS:
         return None
     coef = _depth_plane(P)
@@ -159,11 +159,10 @@ def _field_centre(surface: SurfaceMap, points_mm: FloatArray) -> FloatArray:
     return np.array([[0.5 * (x[0] + x[-1]), 0.5 * (y[0] + y[-1]), depth]])
 
 
-def _plate(surface: SurfaceMap, platform: Plane) -> Plane | None:
-    """The plate about the segmented ``platform`` (None: too few returns there): the plane
-    most returns within ``_BAND_MM`` of it lie on, or a parallel one beneath it holding at
+def _plate(P: FloatArray) -> Plane | None:
+    """The plate about the segmented platform (None: too few returns there) from its
+    ``_band`` ``P``: the plane most of them lie on, or a parallel one beneath it holding at
     least ``_BENEATH_SHARE`` as many (the plate where the tape holds more of the field)."""
-    P = _band(surface, platform)
     if len(P) < _MIN_POINTS:
         return None
     rng = np.random.default_rng(0)

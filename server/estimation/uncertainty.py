@@ -24,7 +24,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from server.geometry.transforms import FloatArray, invert_T, make_T, pose_error
+from server.geometry.transforms import FloatArray, invert_T, make_T, pose_errors
 
 __all__ = [
     "CELL_MM",
@@ -188,19 +188,20 @@ def error_covariance(
     units (mm x3, deg x3, oct frame) through its Jacobian (central differences), with the
     vibration floor on each translation."""
     o = np.asarray(origin, dtype=np.float64)
-    G = np.zeros((6, 6))
-    for k in range(6):
-        h = 1e-4 if k < 3 else 1e-6
-        cols = []
+    steps = (1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6)  # mm, rad
+    moved = []
+    for k, h in enumerate(steps):
         for sign in (1.0, -1.0):
             d = np.zeros(6)
             d[k] = sign * h
             R = _rotation(d[3:])
             D = make_T(R, o + d[:3] - R @ o)
             # The cloud moved by D in the reference's frame is the estimate changed thus.
-            T_eps = T_oct_cur @ invert_T(T_oct_ref) @ invert_T(D) @ T_oct_ref
-            cols.append(pose_error(T_oct_ref, T_eps))
-        G[:, k] = (cols[0] - cols[1]) / (2.0 * h)
+            moved.append(T_oct_cur @ invert_T(T_oct_ref) @ invert_T(D) @ T_oct_ref)
+    e = pose_errors(T_oct_ref, np.array(moved))  # (+h, -h) for each k in turn
+    G = np.zeros((6, 6))
+    for k, h in enumerate(steps):
+        G[:, k] = (e[2 * k] - e[2 * k + 1]) / (2.0 * h)
     out = G @ cov @ G.T
     out[:3, :3] += np.eye(3) * VIBRATION_FLOOR_MM**2
     return np.asarray(out)

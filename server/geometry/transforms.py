@@ -78,6 +78,18 @@ def pose_error(T_oct_ref: npt.ArrayLike, T_oct_cur: npt.ArrayLike) -> FloatArray
     return np.concatenate([dt, dr])
 
 
+def pose_errors(T_oct_ref: npt.ArrayLike, T_oct_curs: npt.ArrayLike) -> FloatArray:
+    """(m, 6) ``pose_error`` of each of the (m, 4, 4) ``T_oct_curs``, the same numbers: each
+    rotation's product as there, their θu in one call (scipy's Rotation costs ~0.1 ms a
+    call however many rotations it holds)."""
+    A = np.asarray(T_oct_ref, dtype=np.float64)
+    Bs = np.asarray(T_oct_curs, dtype=np.float64)
+    dt = A[:3, 3] - Bs[:, :3, 3]
+    rel = np.array([A[:3, :3] @ B[:3, :3].T for B in Bs])
+    dr = np.rad2deg(Rotation.from_matrix(rel).as_rotvec())
+    return np.concatenate([dt, dr], axis=1)
+
+
 def is_rotation(R: npt.ArrayLike, *, atol: float = 1e-6) -> bool:
     """True for a proper rotation matrix (orthonormal, det = +1)."""
     R = np.asarray(R, dtype=np.float64)

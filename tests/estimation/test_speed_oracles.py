@@ -17,7 +17,7 @@ from server.devices.sim.rig import CalibrationError, SimulatedRig
 from server.estimation import glass_floor, interfaces, pipeline
 from server.estimation.background import db_per_count
 from server.estimation.deformation import surface_deformation_um
-from server.estimation.platform_shift import _plate
+from server.estimation.platform_shift import _band, _plate
 from server.estimation.reference import make_reference
 from server.estimation.segmentation import SegmentationParams
 from server.servo.observe import acquire
@@ -86,7 +86,7 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
     if seen["platform"] is not None:
         # Under a level liquid the delay beneath varies across a tilted plate, which may then
         # not be found about the segmented platform: the profile's oracle runs on the latter.
-        plate = _plate(surface, seen["platform"]) or seen["platform"]
+        plate = _plate(_band(surface, seen["platform"])) or seen["platform"]
         data = seen["data"]
         plain_profile = glass_floor.profile_above(data, surface, plate, plain=True)
         fast_profile = glass_floor.profile_above(data, surface, plate)
