@@ -33,6 +33,13 @@ figure), 0 converged beyond 3x its tolerance, the mean true error 12-14 µm / 0.
 clouds' frames: 4/10, 30 µm / 0.64°). What is left: the degraded fly's lost rim turns the
 trimmed outline by ~1° about the view, which no frame of a shared support can see; the ant,
 20 A-scans wide, scatters by ±1-2° from pose to pose as its rim rows come and go.
+
+Speed (issue 27): what depends on the reference alone (its grid, footprint, trimming mask and
+depth map) is prepared once per grid pitch (``SharedSupport``, which the estimator keeps); each
+round's morphology and distance transform run on the box the laid cloud covers (a ring of
+empty cells about it makes them the whole grid's there); the cells by numba (``fast.support``).
+The same poses to the bit as the plain code (``tests/kits/support_plain.py``, the oracle): 17.8
+-> 6.7 ms CPU an estimate on the pipeline bench's full fly.
 """
 
 from __future__ import annotations
