@@ -18,7 +18,9 @@ back out). So the last scans need not be taken at rest.
   larger of s² (n − 1 normalised) and σ². ρ: the *reference's* own error, which no number
   of scans averages away (``pca``: every PCA frame is compared with the reference's PCA
   frame, one scan of the same kind, ρ = 1 of the scatter: a prediction interval's 1 + 1/n;
-  pca+icp: the share measured against a truth, ``settle.REFERENCE_SHARE``).
+  pca+icp: 1/k², the reference's own σ², ``settle.REFERENCE_SHARE``). Where it is one draw
+  every scan shares (ICP's one reference cloud, ``shared_draw``) it is in the bound but
+  not in what the verdicts weigh (``EndBound.judged``): it is the same in every scan.
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
   Satterthwaite's match (g χ²_h, g = Σu⁴/Σu², h = (Σu²)²/Σu⁴), with h·F(h, n − 1) for χ²_h
   on the degrees of freedom v was estimated on (few scans give a wider radius);
@@ -31,8 +33,8 @@ back out). So the last scans need not be taken at rest.
 - **Still changing**: the series' slope, or the means of its first and second halves,
   differ from none by more than its scatter explains (t-tests per axis, Bonferroni over both
   and the 6 axes at 5 %): a drift, a jump, a robot that does not follow. Such a series is
-  no floor, unless its change lies within ``DRIFT_SHARE`` of the bound's own radius in each
-  part: then the bound carries it (``pca``'s frames move with the pose, so its scans are not
+  no floor, unless its change lies within ``DRIFT_SHARE`` of the estimate's own floor in
+  each part (its scan-to-scan radius and the method's bias): then the bound carries it (``pca``'s frames move with the pose, so its scans are not
   independent and a drift of a few hundredths of a degree in a ±1° bound reads significant).
 """
 
@@ -80,6 +82,11 @@ class EndBound:
     """Scans it was made from."""
     changing: str | None = None
     """Why the series was still changing, in words (None: it was not, or too short to tell)."""
+    reference_t_mm: float = 0.0
+    """What the reference's own error, one draw every scan of the job shares, adds to
+    ``bound_t_mm`` (mm): in the bound, left out of the verdicts (``judged``)."""
+    reference_r_deg: float = 0.0
+    """(deg)"""
 
     @property
     def t_mm(self) -> float:
@@ -88,6 +95,13 @@ class EndBound:
     @property
     def r_deg(self) -> float:
         return float(np.linalg.norm(self.estimate[3:]))
+
+    @property
+    def judged(self) -> tuple[float, float]:
+        """The bound (mm, deg) the verdicts weigh: less the reference's shared draw, which
+        is the same in every scan, so no more scans, no other end and no drift change it
+        (the reported bound carries it)."""
+        return self.bound_t_mm - self.reference_t_mm, self.bound_r_deg - self.reference_r_deg
 
     def to_json(self) -> dict[str, Any]:
         """The job's and the demo's form (µm and deg)."""
@@ -172,7 +186,9 @@ def end_bound(
     moved: npt.ArrayLike,
     stds: npt.ArrayLike | None = None,
     bias: tuple[float, float] = (0.0, 0.0),
+    defined: tuple[float, float] = (0.0, 0.0),
     reference_share: float = 0.0,
+    shared_draw: bool = False,
     calibration_deg: float = CALIBRATION_DEG,
     prior: tuple[float, float] | None = None,
 ) -> EndBound | None:
@@ -180,9 +196,13 @@ def end_bound(
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
     made to the error up to the end, and ``stds`` (n, 6): each estimate's own std (None: the
     estimator gives none); ``bias``: (mm, deg) the method's error that no scatter shows, as
-    measured against a truth, added to the bound; ``reference_share``: how much of one scan's
+    measured against a truth, added to the bound; ``defined``: (mm, deg) how far a changed
+    sample's pose is defined, added to the bound but no floor a drift may hide in
+    (``_drift_carried``); ``reference_share``: how much of one scan's
     variance the reference's own estimate adds that no averaging removes (1: a frame against
-    a frame, ``pca``); ``prior``: (k², ν₀), one scan's variance as k² times its own std²,
+    a frame, ``pca``); ``shared_draw``: that share is one draw every scan shares (ICP's
+    reference cloud), so the verdicts leave it out (``EndBound.judged``, and the drift is
+    weighed without it); ``prior``: (k², ν₀), one scan's variance as k² times its own std²,
     worth ν₀ degrees of freedom (None: the scatter or the std, the larger). None where
     nothing can be said: no scan, or one scan without its own std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
@@ -198,21 +218,23 @@ def end_bound(
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
     pooled = _pooled(scatter2, sigma2, n=n, prior=prior)
     unseen = math.sin(math.radians(calibration_deg))
-    radii, bounds = [], []
-    for part, floor in zip(_PARTS, bias, strict=True):
+    radii, own, bounds, floors = [], [], [], []
+    for part, floor, loose in zip(_PARTS, bias, defined, strict=True):
         if pooled is not None:
-            u2, dof = pooled[0] * (1.0 / n + reference_share), pooled[1]
+            u2, shared, dof = pooled[0] / n, pooled[0] * reference_share, pooled[1]
         else:  # from the scatter (n − 1 degrees of freedom) where it is the larger
-            per_scan = np.maximum(scatter2, sigma2)
             # The mean's variance, and the reference's own error where it enters whole.
-            u2 = per_scan / n + reference_share * scatter2
+            u2, shared = np.maximum(scatter2, sigma2) / n, reference_share * scatter2
             scattered = n >= 2 and float(np.sum(scatter2[part])) >= float(np.sum(sigma2[part]))
             dof = float(n - 1) if scattered else math.inf
-        r = _radius(u2[part], dof)
+        r = _radius((u2 + shared)[part], dof)
         radii.append(r)
+        # The radius the verdicts weigh: a shared draw is the same in every scan.
+        own.append(_radius(u2[part], dof) if shared_draw else r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
-        bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor)
-    changing, bounds = _drift_carried(_change(y), bounds=bounds, radii=radii)
+        bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor + loose)
+        floors.append(floor)
+    changing, bounds = _drift_carried(_change(y), bounds=bounds, floors=own, bias=floors)
     return EndBound(
         estimate=mean,
         bound_t_mm=bounds[0],
@@ -221,22 +243,32 @@ def end_bound(
         radius_r_deg=radii[1],
         n_scans=n,
         changing=changing,
+        reference_t_mm=radii[0] - own[0],
+        reference_r_deg=radii[1] - own[1],
     )
 
 
 def _drift_carried(
-    change: tuple[str, FloatArray] | None, *, bounds: list[float], radii: list[float]
+    change: tuple[str, FloatArray] | None,
+    *,
+    bounds: list[float],
+    floors: list[float],
+    bias: list[float],
 ) -> tuple[str | None, list[float]]:
     """A change its scans show, beyond their scatter but within ``DRIFT_SHARE`` of the
-    bound's own radius in each part, is carried by the bound (the end may sit that far from
+    estimate's own floor in each part (its scan-to-scan radius ``floors`` and the method's
+    ``bias``, which no scan resolves), is carried by the bound (the end may sit that far from
     the series' mean) rather than taken for no floor: a scan-to-scan correlated estimate
     (``pca``'s frames, which move with the pose) drifts by a little of its wide scatter, and
     the t-test, which takes its scans for independent, calls that significant (the paper's
-    branch at ``rig``: 0.033° within a ±1.12° bound, the job failed while 0.23° off)."""
+    branch at ``rig``: 0.033° within a ±1.12° bound, the job failed while 0.23° off; the fly
+    3.4 µm within ±52 µm, of which its radius 5 µm, truly 10 µm off). The reference's shared
+    draw is no part of that floor: it does not change between scans."""
     if change is None:
         return None, bounds
     words, moved_by = change
     drift = [float(np.linalg.norm(moved_by[part])) for part in _PARTS]
-    if all(m <= DRIFT_SHARE * r for m, r in zip(drift, radii, strict=True)):
+    scale = [f + b for f, b in zip(floors, bias, strict=True)]
+    if all(m <= DRIFT_SHARE * s for m, s in zip(drift, scale, strict=True)):
         return None, [b + m for b, m in zip(bounds, drift, strict=True)]
     return words, bounds

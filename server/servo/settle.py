@@ -111,15 +111,24 @@ HELD_ROLL_BIAS_DEG = (0.01, 0.04)
 SCATTER_PRIOR: dict[str, tuple[float, float]] = {"pca+icp": (6.0, 4.0)}
 #: Per method, the share of one scan's variance that the reference's own error adds to the
 #: mean's, which no averaging removes. ``pca``: a PCA frame against the reference's (1: one
-#: scan's whole). ``pca+icp``: 0, ICP registers the cloud on the reference's points, whose
-#: noise its residuals count, and ``UNSEEN_BIAS`` holds what repeats. 1/k² (the reference's
-#: own σ², one draw every estimate of the job shares) held 51 of 51 bounds on the six built-in
-#: sets' traces (half, fast; at 0 the branch's roll about its long axis, truly 0.093°, lay
-#: beyond its 0.080°), but at the paper strategy's 2 µm / 0.02° it widened a job truly 0.2 µm /
-#: 0.008° off to ±0.07° and, with a 0.4 µm drift read as significant, ended it `failed`
-#: (tests/devices/test_pi_hexapod.py's closed loop): not carried until that rule is mended
-#: (tests/servo/test_bound_reference.py, a strict xfail, pins the miss).
-REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 0.0}
+#: scan's whole). ``pca+icp``: 1/k², the reference's own σ² in the calibrated k²σ²: it is one
+#: scan of the same kind, registered once, and every estimate of the job is taken against
+#: that one draw, so that no scatter shows it and no number of scans averages it away. At 0,
+#: the six built-in sets (half, fast) missed where the scans agreed: the branch's roll about
+#: its long axis, the DoF with the largest σ, truly 0.093° (turned 3: bound 0.080°) and
+#: 0.104° (offset 3: 0.106°) off where its scans said 0.003° and 0.023°; with it, 51 of 51
+#: held on those traces (tests/servo/test_bound_reference.py).
+REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 1.0 / SCATTER_PRIOR["pca+icp"][0]}
+#: Methods whose reference share is one draw every scan of the job shares (ICP registers every
+#: scan on the one reference cloud): it widens the bound reported, but no verdict weighs it
+#: (``EndBound.judged``): it is the same in every scan, so more scans at rest do not narrow
+#: it, it cannot make a drift significant, and it says nothing of whether the series
+#: settled. Weighed, it widened the paper strategy's 2 µm / 0.02° job, truly 0.2 µm / 0.008°
+#: off, to ±0.07° beyond its 3x and a 0.4 µm drift then ended it failed
+#: (tests/devices/test_pi_hexapod.py's closed loop). ``pca`` is not one: its frames move with
+#: the pose, so its reference's frame error is no constant draw, and its verdicts (and
+#: ``UNSEEN_BIAS``) were measured with that share weighed.
+SHARED_DRAW: frozenset[str] = frozenset({"pca+icp"})
 
 
 def _used(record: IterationRecord) -> bool:
@@ -186,8 +195,10 @@ def records_bound(
         finals[::-1],
         moved=moveds[::-1],
         stds=stds[::-1] if all_std else None,
-        bias=(bias[0] + defined_mm + held[0], bias[1] + defined_deg + held[1]),
+        bias=(bias[0] + held[0], bias[1] + held[1]),
+        defined=(defined_mm, defined_deg),
         reference_share=REFERENCE_SHARE.get(method, 1.0),
+        shared_draw=method in SHARED_DRAW,
         prior=SCATTER_PRIOR.get(method) if all_std else None,
     )
 
@@ -250,8 +261,7 @@ def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None
     )
     if bound.changing is not None:
         return f"{said}, but {bound.changing}"
-    bounds = (bound.bound_t_mm, bound.bound_r_deg)
-    if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bounds, tol, strict=True)):
+    if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bound.judged, tol, strict=True)):
         return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x the tolerance"
     return None
 
@@ -341,7 +351,7 @@ def _undefined(
         if defined_mm <= tol[0]
         else f"the tolerances {1000 * tol[0]:g} µm and {tol[1]:g}°"
     )
-    bounds = None if bound is None else (bound.bound_t_mm, bound.bound_r_deg)
+    bounds = None if bound is None else bound.judged
     # A drift its scans show, beyond their scatter but within the tolerances its last ones
     # met, says nothing of a bound that carries CONVERGED_BOUND_TOLERANCES of each more (a
     # deformed sample's: the fly's last 6 scans drifted 0.037° within its ±0.9°).
@@ -370,5 +380,5 @@ def vouches(bound: EndBound | None, *, tol: tuple[float, float]) -> bool:
     to tell (no scan on the reference's grid near the end) keeps its verdict."""
     if bound is None:
         return True
-    bounds = (bound.bound_t_mm, bound.bound_r_deg)
+    bounds = bound.judged
     return all(bounds[i] <= CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
