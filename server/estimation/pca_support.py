@@ -56,7 +56,11 @@ class SupportParams:
 
     trim_pitches: int = 2
     """Stage 1: points farther than this many A-scans from the other footprint are left out."""
-    trim_rounds: int = 3
+    trim_rounds: int = 10
+    """Stage 1's rounds at most: it stops once the kept sets no longer change (each lays the
+    cloud by the last round's pose). A sample that lost material needs them: the degraded
+    fly, started from its full cloud's frame 7.6° off about the view, was still 2.1° off
+    after 3 (the kept part of its reference still growing), 0.4° after 10."""
     taper_pitches: float = 3.0
     """Stage 2: a point's weight rises from 0 at the edge of either footprint to 1 this many
     A-scans inside both (smoothly: a hard edge flips whole rows in and out as the estimate
@@ -127,12 +131,16 @@ def shared_support_pose(
     grid = _Grid(lo, pitch_mm, (int(shape[0]), int(shape[1])))
     ref_mask = grid.footprint(R)
     ref_near = ndimage.binary_dilation(ref_mask, iterations=params.trim_pitches)
+    kept: tuple[BoolArray, BoolArray] | None = None
     for _ in range(params.trim_rounds):  # 1: the parts only one cloud has left out
         laid = apply_T(T_r @ invert_T(T), P)
         cur_near = ndimage.binary_dilation(grid.footprint(laid), iterations=params.trim_pitches)
         in_ref, in_cur = grid.within(R, cur_near), grid.within(laid, ref_near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
+        if kept is not None and np.array_equal(kept[0], in_ref) and np.array_equal(kept[1], in_cur):
+            break  # the same parts: the same frames
+        kept = in_ref, in_cur
         T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
     ref_depth = ndimage.distance_transform_edt(ndimage.binary_closing(ref_mask))
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie

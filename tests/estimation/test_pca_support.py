@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from server.estimation.pca_support import shared_support_pose
+from server.estimation.pca_support import SupportParams, shared_support_pose
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, invert_T, make_T, pose_error
 
@@ -63,3 +63,25 @@ def test_clouds_that_do_not_overlap_keep_the_full_frame() -> None:
     cur = ref + np.array([0.0, 0.0, 0.1])
     far = make_T(np.eye(3), [3.0, 0.0, 0.0]) @ T_ref  # laid 3 mm off: nothing shared
     assert np.array_equal(shared_support_pose(ref, T_ref, cur, far, pitch_mm=PITCH_MM), far)
+
+
+def test_the_trim_runs_until_its_kept_parts_stop_changing() -> None:
+    """A put-back that lost a part (the cap's −x, −y quarter, as the degraded fly lost its
+    abdomen's end): its full frame is turned 7.6° about the view. Each trim round lays the
+    cloud by the last round's pose, so the part of the reference kept grows round by round
+    (the degraded fly at the full preset: still 2.1° off after 3 rounds, 0.4° once they stop
+    changing); a trim cut short ends where its next round would still move it."""
+    ref = _cap(np.eye(4), rim_mm=0.08, extra_side=False, leg=False)
+    T_ref = pca_frame(ref).T_oct_sample
+    T_move = make_T(np.eye(3), [0.3, -0.2, 0.0])
+    cur = _cap(T_move, rim_mm=0.08, extra_side=False, leg=False)
+    u, v = cur[:, 0] - 4.3, cur[:, 1] - 3.8  # the cap's own frame
+    cur = cur[~((u < -0.6) & (v < 0.0))]
+    truth = T_move @ T_ref
+    full = pca_frame(cur, R_reference=truth[:3, :3], min_skewness=math.inf).T_oct_sample
+    trim_only = SupportParams(shared_rounds=0)
+    once = shared_support_pose(ref, T_ref, cur, full, pitch_mm=PITCH_MM, params=trim_only)
+    again = shared_support_pose(ref, T_ref, cur, once, pitch_mm=PITCH_MM, params=trim_only)
+    assert np.linalg.norm(pose_error(again, once)[3:]) < 0.01  # its kept parts settled
+    e_full, e = pose_error(full, truth)[5], pose_error(once, truth)[5]
+    assert abs(e_full) > 5.0 and abs(e) < 0.5 * abs(e_full)
