@@ -49,3 +49,20 @@ def test_a_small_drift_on_one_axis_is_carried_beside_axes_that_scatter_widely() 
     assert still_changing(y) is not None
     b = end_bound(y, moved=np.zeros_like(y), reference_share=1.0)
     assert b is not None and b.changing is None
+
+
+def test_a_drift_far_inside_the_methods_own_floor_is_carried() -> None:
+    """The paper's fly with ``pca`` (test 6, full preset): t_y moved 3.4 µm over its last 10
+    scans, beyond their scatter, while the method's error no scatter shows is 45 µm and its
+    bound ±52 µm: the job failed "still changing" while truly 10 µm / 0.36° off. A change far
+    inside what the estimate can resolve is no missing floor: the bound carries it."""
+    rng = np.random.default_rng(11)
+    sigma = np.array([0.002, 0.0003, 0.0003, 0.05, 0.05, 0.15])
+    y = rng.normal(0.0, 1.0, (10, 6)) * sigma
+    y[:, 1] += np.linspace(0.0, -0.0034, 10)
+    assert still_changing(y) is not None and "t_y" in still_changing(y)
+    b = end_bound(y, moved=np.zeros_like(y), bias=(0.045, 0.5), reference_share=1.0)
+    assert b is not None
+    assert b.radius_t_mm < 2 * 0.0034  # the drift is beyond half the radius alone
+    assert b.changing is None
+    assert b.bound_t_mm >= 0.045 + b.radius_t_mm + 0.003  # carried: the drift is in it
