@@ -34,8 +34,9 @@ back out). So the last scans need not be taken at rest.
   differ from none by more than its scatter explains (t-tests per axis, Bonferroni over both
   and the 6 axes at 5 %): a drift, a jump, a robot that does not follow. Such a series is
   no floor, unless its change lies within ``DRIFT_SHARE`` of the estimate's own floor in
-  each part (its scan-to-scan radius and the method's bias): then the bound carries it (``pca``'s frames move with the pose, so its scans are not
-  independent and a drift of a few hundredths of a degree in a ±1° bound reads significant).
+  each part (its scan-to-scan radius and the method's bias): then the bound carries it
+  (``pca``'s frames move with the pose, so its scans are not independent and a drift of a
+  few hundredths of a degree in a ±1° bound reads significant).
 """
 
 from __future__ import annotations
