@@ -60,7 +60,8 @@ def test_a_drift_far_inside_the_methods_own_floor_is_carried() -> None:
     sigma = np.array([0.002, 0.0003, 0.0003, 0.05, 0.05, 0.15])
     y = rng.normal(0.0, 1.0, (10, 6)) * sigma
     y[:, 1] += np.linspace(0.0, -0.0034, 10)
-    assert still_changing(y) is not None and "t_y" in still_changing(y)
+    words = still_changing(y)
+    assert words is not None and "t_y" in words
     b = end_bound(y, moved=np.zeros_like(y), bias=(0.045, 0.5), reference_share=1.0)
     assert b is not None
     assert b.radius_t_mm < 2 * 0.0034  # the drift is beyond half the radius alone
