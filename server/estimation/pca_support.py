@@ -62,7 +62,11 @@ class SupportParams:
 
     trim_pitches: int = 2
     """Stage 1: points farther than this many A-scans from the other footprint are left out."""
-    trim_rounds: int = 3
+    trim_rounds: int = 10
+    """Stage 1's rounds at most: it stops once the kept sets no longer change (each lays the
+    cloud by the last round's pose). A sample that lost material needs them: the degraded
+    fly, started from its full cloud's frame 7.6° off about the view, was still 2.1° off
+    after 3 (the kept part of its reference still growing), 0.4° after 10."""
     taper_pitches: float = 3.0
     """Stage 2: a point's weight rises from 0 at the edge of either footprint to 1 this many
     A-scans inside both (smoothly: a hard edge flips whole rows in and out as the estimate
@@ -265,6 +269,7 @@ def shared_support_pose(
         ref = SupportReference.prepare(R, pitch_mm=pitch_mm, params=params)
     grid = ref.grid
     near = np.zeros(grid.shape, dtype=bool)
+    kept: tuple[BoolArray, BoolArray] | None = None
     for _ in range(params.trim_rounds):  # 1: the parts only one cloud has left out
         laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
         if laid.empty:
@@ -275,6 +280,9 @@ def shared_support_pose(
         in_ref, in_cur = ref.within(near), laid.within(ref.near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
+        if kept is not None and np.array_equal(kept[0], in_ref) and np.array_equal(kept[1], in_cur):
+            break  # the same parts: the same frames
+        kept = in_ref, in_cur
         T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
     cur_depth = np.zeros(grid.shape)
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
