@@ -72,7 +72,10 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
         tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
         defined = defined_deg <= tol[1] and defined_mm <= tol[0]
-        unvouched = command.status == "converged" and not vouches(bound, tol=tol)
+        changed_since = seen.estimate.quality.changed
+        unvouched = command.status == "converged" and not vouches(
+            bound, tol=tol, changed=changed_since
+        )
         if unvouched and defined and run.extra_scans < EXTRA_SCANS:
             run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
             return None
@@ -84,6 +87,7 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
             method=method,
             defined_deg=defined_deg,
             defined_mm=defined_mm,
+            changed=changed_since,
         )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"

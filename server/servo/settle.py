@@ -297,6 +297,7 @@ def end_state(
     method: str,
     defined_deg: float = 0.0,
     defined_mm: float = 0.0,
+    changed: bool = False,
 ) -> tuple[JobState, str]:
     """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
     ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
@@ -304,12 +305,13 @@ def end_state(
     ``CONVERGED_BOUND_TOLERANCES`` (and earns ``settled``); a failure with its remedy
     otherwise. ``defined_deg``: the rotation the estimate's change reading cannot define
     (``records_bound``): beyond the rotation's tolerance, no converged claims it;
-    ``defined_mm``: the same for the translation."""
+    ``defined_mm``: the same for the translation; ``changed``: the sample changed since its
+    reference (``vouches``)."""
     settled = settled_words(bound, tol=tol, method=method)
     if status == "converged" and (defined_deg > tol[1] or defined_mm > tol[0]):
         return _undefined(bound, why, defined=(defined_mm, defined_deg), tol=tol)
     if status == "converged":
-        if vouches(bound, tol=tol):
+        if vouches(bound, tol=tol, changed=changed):
             return JobState.CONVERGED, why
         claim = (
             f"its estimates met the tolerance: {why}; but its own 95 % bound lies beyond "
@@ -373,12 +375,16 @@ def _undefined(
     )
 
 
-def vouches(bound: EndBound | None, *, tol: tuple[float, float]) -> bool:
+def vouches(bound: EndBound | None, *, tol: tuple[float, float], changed: bool = False) -> bool:
     """Whether ``bound`` vouches for a converged verdict: each part within
     ``CONVERGED_BOUND_TOLERANCES`` of its tolerance (a few scans within tolerance by chance
     say nothing of a bias they share, or of a vibration they saw). None: a run with no bound
-    to tell (no scan on the reference's grid near the end) keeps its verdict."""
+    to tell (no scan on the reference's grid near the end) keeps its verdict. A ``changed``
+    sample is weighed on the whole bound, the reference's shared draw in it: its reference
+    no longer matches its surface, so that draw is no calibration's small term (combined
+    test 1, cut, shrunk and flattened: ±0.275° without it vouched a 0.1° verdict truly
+    0.345° off; the whole ±0.361° held)."""
     if bound is None:
         return True
-    bounds = bound.judged
+    bounds = (bound.bound_t_mm, bound.bound_r_deg) if changed else bound.judged
     return all(bounds[i] <= CONVERGED_BOUND_TOLERANCES * tol[i] for i in (0, 1))
