@@ -14,6 +14,7 @@ from server.estimation import glass_floor
 from server.estimation.artefacts import ArtefactReport
 from server.estimation.background import db_per_count
 from server.estimation.defences import defend
+from server.estimation.plate_motion import read_plate_motion, shifted, shifted_segmentation
 from server.estimation.platform_plane import Plane
 from server.estimation.platform_shift import platform_offset_um
 from server.estimation.segmentation import (
@@ -30,6 +31,8 @@ __all__ = ["PlaneHint", "segment_volume"]
 PlaneHint = tuple[npt.ArrayLike, npt.ArrayLike]
 #: A fold (``defences``) this large against the cloud kept cuts the cloud off at the top.
 _FOLD_CUTS_OFF = 0.2
+#: Take the table's axial motion off each B-scan, read from the plate (``plate_motion``).
+PLATE_MOTION = True
 
 
 def segment_volume(
@@ -66,6 +69,11 @@ def segment_volume(
             hint = (defended.floor.point_mm, defended.floor.normal)
     t1 = time.perf_counter()
     seg = segment(surface, params=params, platform_plane_hint=hint)
+    if PLATE_MOTION and (plate := read_plate_motion(surface, seg.platform)) is not None:
+        # The table's motion read off the plate, taken off every B-scan (``plate_motion``):
+        # sub-µm, so the segmentation's choices stand and only its depths move.
+        surface = shifted(surface, plate)
+        seg = shifted_segmentation(seg, surface, plate)
     if report is not None and report.mirror_share > _FOLD_CUTS_OFF * max(seg.mask.mean(), 1e-9):
         # A fold as large as a fifth of the cloud kept: the sample is cut off by the top of
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,

@@ -1,0 +1,211 @@
+"""The table's axial motion during the C-scan read from the platform's plate alone (issues
+21, 24): the plate is flat and rigid and seen in every B-scan beside the sample, so its
+depth per B-scan, beyond the plane fitted to all of them, is how far the whole view moved
+along the beam while that B-scan was taken (5 ms of a 2.4 s C-scan).
+
+Unlike the surface's B-scan-to-B-scan steps (``motion``, a sum whose noise walks) or the
+residuals to the registered reference (``motion_fit``, which a registration partly absorbs
+and which shares the reference's own shake), each B-scan's reading here is independent and
+needs neither the sample's shape nor its pose: the median of a few hundred plate A-scans
+(~0.05-0.1 µm of noise against the default vibration's 0.3 µm rms). It is taken off the
+reference as well as every scan, so the reference's own shake no longer biases every
+put-back that aims at it (the ant's weakly held roll: -0.06° on test 14's reference).
+
+What no single volume tells from a tilt is kept: the offsets' linear part over the B-scans
+(the plane's slope along y absorbs it). What the plate does not see: lateral motion (the
+plate is flat), and a B-scan without enough plate beside the sample (a sample filling the
+field, a cover or liquid hiding the plate): those are left as they are and counted in
+``PlateMotion.covered``; under ``MIN_COVERED`` of the B-scans no correction at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import numpy.typing as npt
+
+from server.estimation.platform_plane import Plane
+from server.estimation.segmentation import Segmentation
+from server.estimation.surface import SurfaceMap
+
+__all__ = ["MIN_COVERED", "PlateMotion", "read_plate_motion", "shifted", "shifted_segmentation"]
+
+F64 = npt.NDArray[np.float64]
+
+#: A plate A-scan lies within this of the segmentation's platform plane (mm): the motion
+#: is a few µm at most, the plate's speckle ~1 µm, the sample's lowest edge 0.1 mm above.
+_BAND_MM = 0.04
+#: A-scans per B-scan read.
+_ROWS = 100
+#: A B-scan is read where at least this many of its A-scans see the plate.
+_MIN_PLATE_ASCANS = 8
+#: … and the correction is made where this share of the B-scans are read.
+MIN_COVERED = 0.8
+#: A plate A-scan whose residual is this far from its B-scan's median is left out (mm).
+_REFINE_MM = 0.004
+#: The plate's flat levels lie below this height above the segmentation's plane (mm: its
+#: platform margin; a strip of tape is ~0.06 mm thick) …
+_LEVELS_MM = 0.1
+#: … each at least this share of the low A-scans' heights
+_MIN_LEVEL_SHARE = 0.05
+#: and this thick either side (mm); the heights' histogram in bins of ``_BIN_MM``.
+_LEVEL_HALF_MM = 0.004
+_BIN_MM = 0.002
+#: The plate's plane: this many tries of three heights of a subsample of this many.
+_RANSAC_TRIES = 200
+_RANSAC_POINTS = 4000
+
+
+@dataclasses.dataclass(frozen=True)
+class PlateMotion:
+    """Each B-scan's axial offset read from the plate."""
+
+    offsets_mm: F64
+    """(ny,) how much deeper than the plate's plane each B-scan lay (0 where not read)."""
+    sigma_mm: F64
+    """(ny,) the reading's own standard error (inf where not read)."""
+    covered: float
+    """Share of the B-scans read."""
+
+    @property
+    def rms_um(self) -> float:
+        read = np.isfinite(self.sigma_mm)
+        return float(np.sqrt(np.mean(self.offsets_mm[read] ** 2)) * 1000.0) if read.any() else 0.0
+
+
+def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion | None:
+    """Each B-scan's offset from the plate's own plane: None where no plane is known or too
+    few B-scans see it. The plate's flat levels (the plate itself, a strip of tape on it:
+    each flat and rigid) are found from the heights above ``plane`` and each read from its
+    own level; the rest (the sample's foot, dust) is left out."""
+    if plane is None:
+        return None
+    # ~100 A-scans of each B-scan: their plate's depths scatter by ~0.1-0.2 µm, so a B-scan's
+    # mean is read to ~0.02 µm, at a quarter of the time of all 400 of a full scan's.
+    step = max(1, surface.shape[0] // _ROWS)
+    mask = np.zeros(surface.shape, np.bool_)
+    mask[::step] = True
+    pts, ij = surface.points(mask)
+    if len(pts) == 0:
+        return None
+    h = plane.height(pts)
+    low = (h > -_BAND_MM) & (h < _LEVELS_MM)
+    pts, ij = pts[low], ij[low]
+    ny = surface.shape[1]
+    if len(pts) < MIN_COVERED * ny * _MIN_PLATE_ASCANS:  # too little plate to read
+        return None
+    # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam), from the
+    # plate's own plane: the segmentation's may lean by ~10 µm across the field.
+    r = _flattened(-h[low] / max(abs(float(plane.normal[2])), 0.5), pts)
+    level = _levels(r)
+    if level is None:
+        return None
+    on = np.isfinite(level)
+    r, ij = r[on] - level[on], ij[on]
+    if np.mean(np.bincount(ij[:, 1], minlength=ny) >= _MIN_PLATE_ASCANS) < MIN_COVERED:
+        return None
+    offsets, sigma = _per_bscan(r, ij[:, 1], ny)
+    read = np.isfinite(sigma)
+    if read.mean() < MIN_COVERED:
+        return None
+    offsets = _without_linear(offsets, read)
+    return PlateMotion(offsets_mm=offsets, sigma_mm=sigma, covered=float(read.mean()))
+
+
+def _flattened(r: F64, pts: F64) -> F64:
+    """``r`` less the plate's plane: the plane through most of the heights within
+    ``_LEVEL_HALF_MM`` (a few hundred tries on a subsample: the segmentation's plane may lean by
+    ~50 µm across the field, and a strip of tape 60 µm proud overlaps the plate's heights
+    there), refitted by least squares to its inliers."""
+    A = np.column_stack([np.ones(len(r)), pts[:, 0], pts[:, 1]])
+    rng = np.random.default_rng(0)  # deterministic: the same volume, the same reading
+    sub = rng.choice(len(r), size=min(len(r), _RANSAC_POINTS), replace=False)
+    As, rs = A[sub], r[sub]
+    best, best_n = None, -1
+    for tri in rng.integers(0, len(sub), size=(_RANSAC_TRIES, 3)):
+        try:
+            coef = np.linalg.solve(As[tri], rs[tri])
+        except np.linalg.LinAlgError:
+            continue
+        n = int(np.count_nonzero(np.abs(rs - As @ coef) < _LEVEL_HALF_MM))
+        if n > best_n:
+            best, best_n = coef, n
+    if best is None:
+        return r
+    for _ in range(2):
+        sel = np.abs(r - A @ best) < _LEVEL_HALF_MM
+        best, *_ = np.linalg.lstsq(A[sel], r[sel], rcond=None)
+    return r - A @ best
+
+
+def _levels(h: F64) -> F64 | None:
+    """(n,) the flat level each height belongs to (NaN: none): the histogram's peaks of at
+    least ``_MIN_LEVEL_SHARE`` of the heights, each height within ``_LEVEL_HALF_MM`` of one."""
+    if len(h) < _MIN_PLATE_ASCANS:
+        return None
+    edges = np.arange(h.min(), h.max() + _BIN_MM, _BIN_MM)
+    counts, _ = np.histogram(h, bins=edges)
+    out = np.full(len(h), np.nan)
+    done = np.zeros(len(h), np.bool_)
+    for b in np.argsort(counts)[::-1]:
+        if counts[b] < _MIN_LEVEL_SHARE * len(h):
+            break
+        centre = 0.5 * (edges[b] + edges[b + 1])
+        near = ~done & (np.abs(h - centre) < _LEVEL_HALF_MM)
+        if near.sum() < _MIN_LEVEL_SHARE * len(h):
+            continue
+        m = float(np.median(h[near]))
+        near = ~done & (np.abs(h - m) < _LEVEL_HALF_MM)
+        out[near], done[near] = m, True
+    return out if done.any() else None
+
+
+def shifted(surface: SurfaceMap, motion: PlateMotion) -> SurfaceMap:
+    """``surface`` with each B-scan's depths moved back by its offset."""
+    depth = surface.depth_mm - motion.offsets_mm[None, :]
+    return dataclasses.replace(surface, depth_mm=depth)
+
+
+def shifted_segmentation(
+    seg: Segmentation, surface: SurfaceMap, motion: PlateMotion
+) -> Segmentation:
+    """``seg``'s points with each B-scan's depths moved back by its offset (``surface``: the
+    map it was segmented from; its masks and plane stay)."""
+    off = motion.offsets_mm
+    points = seg.points_mm.copy()
+    points[:, 2] -= off[seg.ij[:, 1]]
+    detail = seg.detail_points_mm
+    if detail is not None and seg.detail_mask is not None:
+        # ``SurfaceMap.points``' row-major order of the valid A-scans of the mask.
+        j = np.nonzero(seg.detail_mask & surface.valid)[1]
+        detail = detail.copy()
+        detail[:, 2] -= off[j]
+    return dataclasses.replace(seg, points_mm=points, detail_points_mm=detail)
+
+
+def _per_bscan(r: F64, j: npt.NDArray[np.intp], ny: int) -> tuple[F64, F64]:
+    """(ny,) each B-scan's mean residual (twice: the second of those within ``_REFINE_MM`` of
+    the first) and its standard error, inf where under ``_MIN_PLATE_ASCANS`` are left."""
+    offsets = np.zeros(ny)
+    keep = np.ones(len(r), np.bool_)
+    for _ in range(2):
+        n = np.bincount(j[keep], minlength=ny).astype(np.float64)
+        s1 = np.bincount(j[keep], weights=r[keep], minlength=ny)
+        s2 = np.bincount(j[keep], weights=r[keep] ** 2, minlength=ny)
+        mean = s1 / np.maximum(n, 1.0)
+        keep = np.abs(r - mean[j]) < _REFINE_MM
+        offsets = mean
+    var = np.maximum(s2 / np.maximum(n, 1.0) - mean**2, 0.0)
+    sigma = np.where(n >= _MIN_PLATE_ASCANS, np.sqrt(var / np.maximum(n, 1.0)), np.inf)
+    return np.where(np.isfinite(sigma), offsets, 0.0), sigma
+
+
+def _without_linear(offsets: F64, read: npt.NDArray[np.bool_]) -> F64:
+    """The offsets less their linear part over the B-scans read (a tilt's), 0 where unread."""
+    b = np.flatnonzero(read).astype(np.float64)
+    A = np.column_stack([np.ones_like(b), b])
+    coef, *_ = np.linalg.lstsq(A, offsets[read], rcond=None)
+    out = np.zeros_like(offsets)
+    out[read] = offsets[read] - A @ coef
+    return out
