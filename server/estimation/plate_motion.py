@@ -36,8 +36,10 @@ F64 = npt.NDArray[np.float64]
 #: A plate A-scan lies within this of the segmentation's platform plane (mm): the motion
 #: is a few µm at most, the plate's speckle ~1 µm, the sample's lowest edge 0.1 mm above.
 _BAND_MM = 0.04
+#: Gaps of up to this many unread B-scans are bridged.
+_BRIDGE = 3
 #: A-scans per B-scan read.
-_ROWS = 100
+_ROWS = 200
 #: A B-scan is read where at least this many of its A-scans see the plate.
 _MIN_PLATE_ASCANS = 8
 #: … and the correction is made where this share of the B-scans are read.
@@ -48,13 +50,13 @@ _REFINE_MM = 0.004
 #: platform margin; a strip of tape is ~0.06 mm thick) …
 _LEVELS_MM = 0.1
 #: … each at least this share of the low A-scans' heights
-_MIN_LEVEL_SHARE = 0.05
+_MIN_LEVEL_SHARE = 0.02
 #: and this thick either side (mm); the heights' histogram in bins of ``_BIN_MM``.
 _LEVEL_HALF_MM = 0.004
 _BIN_MM = 0.002
 #: The plate's plane: this many tries of three heights of a subsample of this many.
-_RANSAC_TRIES = 200
-_RANSAC_POINTS = 4000
+_RANSAC_TRIES = 100
+_RANSAC_POINTS = 1000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,8 +83,9 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
     own level; the rest (the sample's foot, dust) is left out."""
     if plane is None:
         return None
-    # ~100 A-scans of each B-scan: their plate's depths scatter by ~0.1-0.2 µm, so a B-scan's
-    # mean is read to ~0.02 µm, at a quarter of the time of all 400 of a full scan's.
+    # ~200 A-scans of each B-scan: their plate's depths scatter by ~0.1-0.2 µm, so a B-scan's
+    # mean is read to ~0.02 µm, at half the time of all 400 of a full scan's (a strip of
+    # tape returns from 5-10 % of its A-scans at the half preset: all of them are read).
     step = max(1, surface.shape[0] // _ROWS)
     mask = np.zeros(surface.shape, np.bool_)
     mask[::step] = True
@@ -109,7 +112,7 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
     read = np.isfinite(sigma)
     if read.mean() < MIN_COVERED:
         return None
-    offsets = _without_linear(offsets, read)
+    offsets = _bridged(_without_linear(offsets, read), read)
     return PlateMotion(offsets_mm=offsets, sigma_mm=sigma, covered=float(read.mean()))
 
 
@@ -122,20 +125,18 @@ def _flattened(r: F64, pts: F64) -> F64:
     rng = np.random.default_rng(0)  # deterministic: the same volume, the same reading
     sub = rng.choice(len(r), size=min(len(r), _RANSAC_POINTS), replace=False)
     As, rs = A[sub], r[sub]
-    best, best_n = None, -1
-    for tri in rng.integers(0, len(sub), size=(_RANSAC_TRIES, 3)):
-        try:
-            coef = np.linalg.solve(As[tri], rs[tri])
-        except np.linalg.LinAlgError:
-            continue
-        n = int(np.count_nonzero(np.abs(rs - As @ coef) < _LEVEL_HALF_MM))
-        if n > best_n:
-            best, best_n = coef, n
-    if best is None:
+    tri = rng.integers(0, len(sub), size=(_RANSAC_TRIES, 3))
+    M = As[tri]  # (tries, 3, 3): each try's three heights' plane, all at once
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    if not ok.any():
         return r
-    for _ in range(2):
+    coefs = np.linalg.solve(M[ok], rs[tri[ok]][..., None])[..., 0]
+    inliers = np.count_nonzero(np.abs(rs[:, None] - As @ coefs.T) < _LEVEL_HALF_MM, axis=0)
+    best = coefs[int(np.argmax(inliers))]
+    for _ in range(2):  # least squares on the inliers (normal equations: 3 unknowns)
         sel = np.abs(r - A @ best) < _LEVEL_HALF_MM
-        best, *_ = np.linalg.lstsq(A[sel], r[sel], rcond=None)
+        As = A[sel]
+        best = np.linalg.solve(As.T @ As, As.T @ r[sel])
     return r - A @ best
 
 
@@ -199,6 +200,17 @@ def _per_bscan(r: F64, j: npt.NDArray[np.intp], ny: int) -> tuple[F64, F64]:
     var = np.maximum(s2 / np.maximum(n, 1.0) - mean**2, 0.0)
     sigma = np.where(n >= _MIN_PLATE_ASCANS, np.sqrt(var / np.maximum(n, 1.0)), np.inf)
     return np.where(np.isfinite(sigma), offsets, 0.0), sigma
+
+
+def _bridged(offsets: F64, read: npt.NDArray[np.bool_]) -> F64:
+    """``offsets`` with gaps of up to ``_BRIDGE`` unread B-scans interpolated from their
+    neighbours (a 10 Hz line spans ~19 B-scans a cycle); longer gaps and the ends left at 0."""
+    b = np.arange(len(offsets))
+    filled = np.interp(b, b[read], offsets[read])
+    last = np.maximum.accumulate(np.where(read, b, -1))
+    nxt = np.minimum.accumulate(np.where(read, b, len(b))[::-1])[::-1]
+    short = (last >= 0) & (nxt < len(b)) & (nxt - last - 1 <= _BRIDGE)
+    return np.where(read | short, filled, 0.0)
 
 
 def _without_linear(offsets: F64, read: npt.NDArray[np.bool_]) -> F64:
