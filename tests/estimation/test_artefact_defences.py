@@ -17,6 +17,7 @@ from kits import artefact_inject as ai
 from server.devices.interfaces import Volume
 from server.devices.presets import PRESETS
 from server.devices.sim.rig import SimulatedRig
+from server.estimation import pipeline
 from server.estimation.artefacts import ArtefactReport, Interface, ScanMotion
 from server.estimation.estimator import PoseEstimate, PoseEstimator, make_reference
 from server.estimation.segmentation import SegmentationParams
@@ -99,12 +100,16 @@ def test_a_fixed_line_at_0_2_mm_is_subtracted_not_taken_for_the_surface(scene: S
 
 @pytest.mark.parametrize("kind", ["coverslip", "liquid"])
 def test_a_cover_over_the_sample_is_looked_beneath_and_its_refraction_corrected(
-    scene: Scene, kind: str
+    scene: Scene, kind: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A coverslip (two glass faces) or a liquid surface over the fly, tilted by 1°: the fly is
     found beneath it, its depths corrected for the refraction ((n - 1)·t = 88 µm beneath the
     coverslip; 1.33 x the depth beneath the water), the pose within the tolerance of the clean
-    one's; the interface reported (kind, depth, tilt)."""
+    one's; the interface reported (kind, depth, tilt). Both without the table's motion read
+    off the plate (``plate_motion``): beneath the water the plate lies beyond the depth range,
+    and the clean volume's correction alone moved the clean pose by 0.047°."""
+    monkeypatch.setattr(pipeline, "PLATE_MOTION", False)
+    clean = _estimate(scene, scene.clean)
     dz_mm = PRESETS["half"].voxel_size_um[2] / 1000.0
     # The coverslip's shift a whole number of samples (13): the injection then moves the
     # bytes exactly (a fractional shift by interpolation moved the fly's peaks unevenly).
@@ -112,7 +117,7 @@ def test_a_cover_over_the_sample_is_looked_beneath_and_its_refraction_corrected(
     volume = ai.cover(kind, depth_mm=0.3, tilt_deg=1.0, thickness_mm=thickness_mm)(scene.clean)  # type: ignore[arg-type]
     got = _estimate(scene, volume)
     assert got.quality.matched, got.quality
-    t_mm, r_deg = _off(scene.clean_estimate, got)
+    t_mm, r_deg = _off(clean, got)
     assert t_mm < TOL_MM and r_deg < TOL_DEG, (t_mm, r_deg, got.artefacts)
     assert got.artefacts is not None and len(got.artefacts.interfaces) == 1
     face = got.artefacts.interfaces[0]
