@@ -19,10 +19,18 @@ from pydantic import (
 from server.data import TRIAL_SETS, trials_text
 from server.devices.sim.artefacts import Artefacts
 from server.devices.sim.change_specs import Change
-from server.devices.sim.samples import SampleModel, load_sample_mesh, procedural_sample
+from server.devices.sim.samples import (
+    SAMPLE_NAMES,
+    SampleMeshError,
+    SampleModel,
+    load_sample_mesh,
+    procedural_sample,
+)
 from server.estimation.site import MAX_SITE_RADIUS_MM, MIN_SITE_RADIUS_MM, SiteRegion
 
 Six = tuple[float, float, float, float, float, float]
+#: The mesh files a trial's sample may name (load_sample_mesh reads them).
+_MESH_SUFFIXES = frozenset({".stl", ".ply", ".obj"})
 
 
 class TrialSite(BaseModel):
@@ -114,6 +122,18 @@ class Trial(BaseModel):
                 )
         return data
 
+    @field_validator("sample", "repositioned_sample")
+    @classmethod
+    def _known_sample(cls, v: str | None) -> str | None:
+        # Refused when the file is read: at run time the unknown name was a traceback after
+        # the earlier trials had run.
+        if v is None or _is_mesh(v) or v.replace(" ", "-") in SAMPLE_NAMES:
+            return v
+        raise ValueError(
+            f"unknown sample {v!r}; name one of {', '.join(SAMPLE_NAMES)} or a mesh file "
+            "(.stl, .ply, .obj)"
+        )
+
     @field_validator("change", mode="before")
     @classmethod
     def _one_or_many(cls, v: Any) -> Any:
@@ -175,9 +195,37 @@ def load_trials(path: str | Path | None = None, *, builtin: str = "paper") -> li
             raise ValueError(f"cannot read trials file {p}: {exc.strerror}") from None
         source = str(p)
     try:
-        return TrialsFile.model_validate_json(text).trials
+        trials = TrialsFile.model_validate_json(text).trials
     except ValidationError as exc:
         raise ValueError(f"{source} is not a valid trials file:\n{_error_lines(exc)}") from None
+    if not trials:
+        raise ValueError(f'{source} has no trials: its "trials" list is empty')
+    if path is not None:
+        _meshes_exist(trials, base_dir=Path(path).parent, source=source)
+    return trials
+
+
+def _is_mesh(name: str) -> bool:
+    return Path(name).suffix.lower() in _MESH_SUFFIXES
+
+
+def _meshes_exist(trials: list[Trial], *, base_dir: Path, source: str) -> None:
+    """Every mesh a trial names is a file that reads as a sample (as ``trial_sample``
+    resolves it), checked before any trial runs: at run time it was a traceback."""
+    for t in trials:
+        for name in sorted({n for n in (t.sample, t.repositioned_sample) if n and _is_mesh(n)}):
+            mesh = Path(name) if Path(name).is_absolute() else base_dir / name
+            if not mesh.is_file():
+                raise ValueError(
+                    f"{source}: trial {t.test}'s sample {name!r} is not a file ({mesh}); "
+                    "a relative mesh path is read from the trials file's folder"
+                )
+            try:
+                load_sample_mesh(mesh, name=mesh.stem)
+            except SampleMeshError as exc:
+                raise ValueError(
+                    f"{source}: trial {t.test}'s sample {name!r} cannot be used: {exc}"
+                ) from None
 
 
 def _error_lines(exc: ValidationError) -> str:
@@ -196,7 +244,7 @@ def trial_sample(
     """A procedural sample or a mesh file; with ``reference``, the sample put back: a mesh
     file is then in the reference's coordinates and keeps the reference's true frame."""
     key = name.replace(" ", "-")
-    if Path(name).suffix.lower() in {".stl", ".ply", ".obj"}:
+    if _is_mesh(name):
         path = Path(name) if base_dir is None or Path(name).is_absolute() else base_dir / name
         return load_sample_mesh(path, name=path.stem, reference=reference)
     return procedural_sample(key)
