@@ -200,6 +200,13 @@ def load_trials(path: str | Path | None = None, *, builtin: str = "paper") -> li
         raise ValueError(f"{source} is not a valid trials file:\n{_error_lines(exc)}") from None
     if not trials:
         raise ValueError(f'{source} has no trials: its "trials" list is empty')
+    seen = [t.test for t in trials]
+    twice = sorted({n for n in seen if seen.count(n) > 1})
+    if twice:
+        raise ValueError(
+            f"{source}: test number{'s' if len(twice) > 1 else ''} {twice} used more than once;"
+            " each trial needs its own (the results and --trials name trials by it)"
+        )
     if path is not None:
         _meshes_exist(trials, base_dir=Path(path).parent, source=source)
     return trials

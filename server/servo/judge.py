@@ -55,7 +55,12 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     if n_kept < need and not cut_off:
         report = estimate.artefacts
         blanked = report is not None and any(i.blanks for i in report.interfaces)
-        why = "a cover's reflection blanks the sample" if blanked else "sample lost?"
+        why = (
+            "a cover's reflection blanks the sample"
+            if blanked
+            else "the sample is not in view, or too little of it: put it back under the scanner"
+            " near its reference pose and start again"
+        )
         raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} ({why})")
     bringing_in = retake = False
     failed = (

@@ -56,3 +56,20 @@ def test_a_degraded_fly_with_a_space_is_still_a_known_sample(tmp_path, capsys) -
     path = tmp_path / "trials.json"
     path.write_text(json.dumps({"trials": [_TRIAL | {"sample": "degraded fly"}]}))
     assert load_trials(path)[0].samples() == ("fly", "degraded-fly")
+
+
+def test_a_test_number_used_twice_is_refused(tmp_path, capsys) -> None:
+    code, err = _demo(tmp_path, [_TRIAL, _TRIAL | {"sample": "ant"}], capsys)
+    assert code == 2 and "test number [1] used more than once" in err
+
+
+def test_a_sample_put_back_out_of_view_fails_with_a_remedy() -> None:
+    """Put back 35 mm off, out of the field: the job fails on its first scan and says what to
+    do (it said "sample lost?")."""
+    from server.bench.demo import run_trial
+    from server.bench.trials import Trial
+
+    trial = Trial.model_validate(_TRIAL | {"initial_pose": [40.0, 4.0, 0.6, -5.0, 1.0, -4.0]})
+    r = run_trial(trial, preset="half", realism="rig", strategy="fast")
+    assert r.state == "failed" and r.iterations == 0
+    assert "not in view" in r.reason and "put it back" in r.reason
