@@ -77,7 +77,8 @@ def too_few_points(n_points: int, *, min_points: int = MIN_REFERENCE_POINTS) -> 
     return (
         f"only {n_points} surface points were segmented (at least {min_points} are "
         "needed): check that the sample is in the field of view and the segmentation "
-        "threshold suits it"
+        "threshold suits it, or take the reference on a finer grid (a coarse one sees few "
+        "points of a small, flat or steep sample)"
     )
 
 

@@ -73,3 +73,13 @@ def test_a_sample_put_back_out_of_view_fails_with_a_remedy() -> None:
     r = run_trial(trial, preset="half", realism="rig", strategy="fast")
     assert r.state == "failed" and r.iterations == 0
     assert "not in view" in r.reason and "put it back" in r.reason
+
+
+def test_a_reference_with_too_few_points_names_the_finer_grid() -> None:
+    """At the quarter grid a core's or the fly's reference in the middle of the field segments
+    0-189 points (under 200) where the half grid has plenty: the remedy names the grid."""
+    from server.servo.session import MIN_REFERENCE_POINTS, too_few_points
+
+    why = too_few_points(MIN_REFERENCE_POINTS - 1)
+    assert why is not None and "finer grid" in why
+    assert too_few_points(MIN_REFERENCE_POINTS) is None
