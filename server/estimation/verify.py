@@ -407,7 +407,11 @@ def border_words(
     if found is not None:
         words = f"{words}; the scan showed {found}"
     plane = field_plane(points_mm, ascans=_ascans(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
-    return words if plane is None else f"{words}: {field_plane_words(*plane)}"
+    if plane is not None:
+        return f"{words}: {field_plane_words(*plane)}"
+    if found is None:  # nothing else to blame: say what a person does
+        words += ": put it back nearer the middle of the field, near its reference pose"
+    return words
 
 
 def _ascans(grid: ScanPreset) -> int:
