@@ -195,8 +195,17 @@ class ReferenceModel:
         core = self.points_mm if core_points_mm is None else core_points_mm
         self.core_points_mm = np.asarray(core, dtype=np.float64)
         """The core cloud as segmented: what the ``pca`` method's frames are of."""
-        self.core_mm = np.asarray(_cloud(core, voxel_mm=self.params.voxel_mm).points)
-        """The core cloud, downsampled: what ``matched_reference_fraction`` counts."""
+        core_pc = _with_normals(_cloud(core, voxel_mm=self.params.voxel_mm), self.params)
+        self.core_mm = np.asarray(core_pc.points)
+        """The core cloud, downsampled."""
+        self.core_found_mm = self.core_mm[
+            _flat_enough(np.abs(np.asarray(core_pc.normals)[:, 2]), self.params)
+        ]
+        """Its faces no steeper than ``max_incidence_deg``: what ``matched_reference_fraction``
+        counts. A steep wall, seen at grazing incidence, returns on one scan and not on the
+        next: a standing core tilted 15° at its reference showed its wall (65-75° from the
+        beam) on none of an unchanged put-back's scans, so 22 % of its core read "not found
+        again" and the verdict said it changed (issue 24)."""
 
     @property
     def n_points(self) -> int:

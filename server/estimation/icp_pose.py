@@ -254,7 +254,7 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         fast=p.fast,
     )
     matched = matched_fraction(
-        reference.core_mm,
+        reference.core_found_mm,
         apply_T(fit.T_similarity, np.asarray(source.coarse.points)),
         match_distance_mm=sp.match_distance_mm,
     )
@@ -321,7 +321,9 @@ def with_anisotropy(
         params=sp,
     )
     matched = matched_fraction(
-        reference.core_mm, apply_T(fit.T_affine, X_coarse), match_distance_mm=sp.match_distance_mm
+        reference.core_found_mm,
+        apply_T(fit.T_affine, X_coarse),
+        match_distance_mm=sp.match_distance_mm,
     )
     whole = matched >= sp.min_matched_for_scale
     spread_pct = float(np.ptp(fit.axis_change_pct))
