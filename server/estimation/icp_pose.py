@@ -254,7 +254,7 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         fast=p.fast,
     )
     matched = matched_fraction(
-        reference.core_mm,
+        reference.core_found_mm,
         apply_T(fit.T_similarity, np.asarray(source.coarse.points)),
         match_distance_mm=sp.match_distance_mm,
     )
@@ -287,6 +287,9 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         T_fit_ref_cur=T @ S,
         scale_change_pct=fit.scale_change_pct if measurable else None,
         surface_offset_um=1000.0 * fit.offset_mm if layer else None,
+        surface_offset_std_um=(
+            1000.0 * fit.offset_std_mm if layer and np.isfinite(fit.offset_std_mm) else None
+        ),
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
@@ -321,7 +324,9 @@ def with_anisotropy(
         params=sp,
     )
     matched = matched_fraction(
-        reference.core_mm, apply_T(fit.T_affine, X_coarse), match_distance_mm=sp.match_distance_mm
+        reference.core_found_mm,
+        apply_T(fit.T_affine, X_coarse),
+        match_distance_mm=sp.match_distance_mm,
     )
     whole = matched >= sp.min_matched_for_scale
     spread_pct = float(np.ptp(fit.axis_change_pct))
