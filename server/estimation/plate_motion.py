@@ -38,8 +38,10 @@ F64 = npt.NDArray[np.float64]
 _BAND_MM = 0.04
 #: Gaps of up to this many unread B-scans are bridged.
 _BRIDGE = 3
-#: A-scans per B-scan read.
+#: A-scans per B-scan read, and at most this many in all (a full scan's 450 B-scans read
+#: at 100 each: ~0.02 µm a B-scan still, at half the time of 200 each).
 _ROWS = 200
+_MAX_READ = 45_000
 #: A B-scan is read where at least this many of its A-scans see the plate.
 _MIN_PLATE_ASCANS = 8
 #: … and the correction is made where this share of the B-scans are read.
@@ -83,10 +85,12 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
     own level; the rest (the sample's foot, dust) is left out."""
     if plane is None:
         return None
-    # ~200 A-scans of each B-scan: their plate's depths scatter by ~0.1-0.2 µm, so a B-scan's
-    # mean is read to ~0.02 µm, at half the time of all 400 of a full scan's (a strip of
-    # tape returns from 5-10 % of its A-scans at the half preset: all of them are read).
-    step = max(1, surface.shape[0] // _ROWS)
+    # ~200 A-scans of each B-scan, ~100 of a full scan's 450: their plate's depths scatter by
+    # ~0.1-0.2 µm, so a B-scan's mean is read to ~0.02 µm (two readings of one full volume,
+    # 100 against 200 A-scans a B-scan: 0.02 µm rms apart, 7.8 against 15-22 ms); a strip of
+    # tape returns from 5-10 % of its A-scans at the half preset: all of them are read.
+    rows = max(1, min(_ROWS, _MAX_READ // max(surface.shape[1], 1)))
+    step = max(1, surface.shape[0] // rows)
     mask = np.zeros(surface.shape, np.bool_)
     mask[::step] = True
     pts, ij = surface.points(mask)
