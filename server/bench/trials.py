@@ -31,6 +31,8 @@ from server.estimation.site import MAX_SITE_RADIUS_MM, MIN_SITE_RADIUS_MM, SiteR
 Six = tuple[float, float, float, float, float, float]
 #: The mesh files a trial's sample may name (load_sample_mesh reads them).
 _MESH_SUFFIXES = frozenset({".stl", ".ply", ".obj"})
+#: A trial's poses lie within this of the oct frame's origin (mm, the placement API's bound).
+_PLACEABLE_MM = 50.0
 
 
 class TrialSite(BaseModel):
@@ -144,6 +146,19 @@ class Trial(BaseModel):
     def _finite(cls, v: Six | None) -> Six | None:
         if v is not None and not all(math.isfinite(x) for x in v):
             raise ValueError("poses must be finite numbers")
+        return v
+
+    @field_validator("initial_pose", "reference_pose")
+    @classmethod
+    def _placeable(cls, v: Six | None) -> Six | None:
+        """A pose the simulator can place, as ``POST /api/v1/sim/placement`` bounds it (a
+        rotation of 400° would run as 40° and the trial report another put-back)."""
+        if v is None:
+            return v
+        if any(abs(x) > _PLACEABLE_MM for x in v[:3]):
+            raise ValueError(f"a pose's x, y, z must lie within ±{_PLACEABLE_MM:g} mm")
+        if math.hypot(*v[3:]) >= 180.0:
+            raise ValueError("a pose's rotation θu must be under 180° (its norm)")
         return v
 
     @model_validator(mode="after")
