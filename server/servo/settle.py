@@ -73,15 +73,16 @@ EXTRA_SCANS = 2
 #: it, added to the bound: measured against the simulator's truth at ``rig`` realism, the
 #: largest excess of the true error over the bound without it. ``pca``: the paper's trials
 #: with the paper's strategy, half preset: 45 µm (the flies, tests 4 and 7: 49 and 64 µm
-#: off within ±38 and ±44 µm; 22.5 µm in the two runs before) and 0.41° (the branch's roll
-#: about its long axis). The translation's is the rim one session sees and the other not,
-#: about a lateral pitch: the fly and the branch exactly at their reference pose read 33-41
-#: µm off along their long axis at the half preset's 40 µm pitch, 7-18 µm at the full's 20
-#: (the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ± 0.16° per component, has the same
-#: size). ``pca+icp``: the paper's trials, fast
-#: strategy, full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and
-#: none in rotation; 0.2 µm on the six built-in sets' others.
-UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.045, 0.5), "pca+icp": (0.003, 0.01)}
+#: off within ±38 and ±44 µm; 22.5 µm in the two runs before) and 0.52° (the ant's roll,
+#: test 9 at the full preset: 0.936° off within ±0.42° without it, the fifth session; the
+#: branch's roll about its long axis 0.41° before). The translation's is the rim one
+#: session sees and the other not, about a lateral pitch: the fly and the branch exactly at
+#: their reference pose read 33-41 µm off along their long axis at the half preset's 40 µm
+#: pitch, 7-18 µm at the full's 20 (the paper's own PCA accuracy, 52 ± 30 µm and 0.41 ±
+#: 0.16° per component, has the same size). ``pca+icp``: the paper's trials, fast strategy,
+#: full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and none in
+#: rotation; 0.2 µm on the six built-in sets' others.
+UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.045, 0.52), "pca+icp": (0.003, 0.01)}
 #: The roll axis fit's rms (``FreeDof.axis_rms_deg``) times this is its 95 % bound against
 #: the truth (``held_bias``): on the domain run's 16 core references (seed 1, half grid) the
 #: refined axis lay 0.02-0.32° off the mesh's, 0.2-3.1x its rms (one lying core 1.09°, 11x).
