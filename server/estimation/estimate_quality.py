@@ -10,11 +10,11 @@ import numpy as np
 
 from server.estimation.icp import IcpResult
 from server.estimation.quality import (
+    CHANGED_MAX_OFFSET_UM,
     CHANGED_MAX_SCALE_PCT,
     CHANGED_MIN_MATCHED,
     DEFORMED_MIN_UM,
     PoseQuality,
-    offset_changed,
 )
 from server.estimation.verify import MatchFigures
 from server.geometry.pca import PcaFrame
@@ -31,7 +31,6 @@ class ChangeFigures(TypedDict, total=False):
     scale_change_axes_pct: tuple[float, float, float] | None
     scale_held: str | None
     surface_offset_um: float | None
-    surface_offset_std_um: float | None
     matched_reference_fraction: float | None
     deformation_um: float | None
     changed: bool
@@ -47,7 +46,7 @@ def change_figures(res: IcpResult | None) -> ChangeFigures:
         (matched is not None and matched < CHANGED_MIN_MATCHED)
         or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
         or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
-        or offset_changed(offset, res.surface_offset_std_um)
+        or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
         or (res.deformation_um is not None and res.deformation_um > DEFORMED_MIN_UM)
     )
     return {
@@ -56,7 +55,6 @@ def change_figures(res: IcpResult | None) -> ChangeFigures:
         "scale_change_axes_pct": axes,
         "scale_held": res.scale_held,
         "surface_offset_um": res.surface_offset_um,
-        "surface_offset_std_um": res.surface_offset_std_um,
         "matched_reference_fraction": matched,
         "deformation_um": res.deformation_um,
         "changed": bool(changed),
