@@ -55,6 +55,7 @@ def run_bound(
         method=method,
         defined_deg=defined_deg,
         defined_mm=defined_mm,
+        pitch_um=float(run.own_pattern.voxel_size_um[0]),
     )
 
 

@@ -83,6 +83,10 @@ EXTRA_SCANS = 2
 #: full preset: 2.0 µm (the branch: 3.6 µm off where its scans said 0.3 µm) and none in
 #: rotation; 0.2 µm on the six built-in sets' others.
 UNSEEN_BIAS: dict[str, tuple[float, float]] = {"pca": (0.045, 0.52), "pca+icp": (0.003, 0.01)}
+#: ``pca``'s grows with the lateral pitch beyond the half preset's, where it was measured
+#: (its rim error is about a pitch): the quarter grid's 80 µm, twice (the branch of TABLE II
+#: test 3 there, 1.55° off within a bound of ±1.05° at the half's figure).
+PCA_BIAS_PITCH_UM = 40.0
 #: The roll axis fit's rms (``FreeDof.axis_rms_deg``) times this is its 95 % bound against
 #: the truth (``held_bias``): on the domain run's 16 core references (seed 1, half grid) the
 #: refined axis lay 0.02-0.32° off the mesh's, 0.2-3.1x its rms (one lying core 1.09°, 11x).
@@ -152,6 +156,7 @@ def records_bound(
     method: str = "pca+icp",
     defined_deg: float = 0.0,
     defined_mm: float = 0.0,
+    pitch_um: float | None = None,
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
@@ -162,7 +167,8 @@ def records_bound(
     ``defined_deg``: how far the last estimate's own change reading says its rotation may
     sit from the rigid fit of all the material (``quality.rotation_defined_deg``), added
     to the rotation's bias; ``defined_mm``: the same for its translation (a deformed
-    sample's, ``quality.translation_defined_mm``)."""
+    sample's, ``quality.translation_defined_mm``); ``pitch_um``: the reference grid's lateral
+    pitch (``PCA_BIAS_PITCH_UM``)."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -190,6 +196,9 @@ def records_bound(
     if not finals:
         return None
     bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
+    if method == "pca" and pitch_um is not None:
+        k = max(1.0, pitch_um / PCA_BIAS_PITCH_UM)
+        bias = (k * bias[0], k * bias[1])
     held = (0.0, 0.0) if free is None else held_bias(free)
     all_std = len(stds) == len(finals)
     return end_bound(
