@@ -151,14 +151,12 @@ class Trial(BaseModel):
     @field_validator("initial_pose", "reference_pose")
     @classmethod
     def _placeable(cls, v: Six | None) -> Six | None:
-        """A pose the simulator can place, as ``POST /api/v1/sim/placement`` bounds it (a
-        rotation of 400° would run as 40° and the trial report another put-back)."""
-        if v is None:
-            return v
-        if any(abs(x) > _PLACEABLE_MM for x in v[:3]):
+        """A pose the simulator can place, its translation bounded as ``POST
+        /api/v1/sim/placement`` bounds it. A rotation θu of any norm is a rotation (a slab
+        turned over end to end is written 208.85° about z, the same as 151.15° the other
+        way), so only its finiteness is checked (``_finite``)."""
+        if v is not None and any(abs(x) > _PLACEABLE_MM for x in v[:3]):
             raise ValueError(f"a pose's x, y, z must lie within ±{_PLACEABLE_MM:g} mm")
-        if math.hypot(*v[3:]) >= 180.0:
-            raise ValueError("a pose's rotation θu must be under 180° (its norm)")
         return v
 
     @model_validator(mode="after")

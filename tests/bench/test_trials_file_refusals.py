@@ -58,16 +58,10 @@ def test_a_degraded_fly_with_a_space_is_still_a_known_sample(tmp_path, capsys) -
     assert load_trials(path)[0].samples() == ("fly", "degraded-fly")
 
 
-@pytest.mark.parametrize(
-    ("pose", "said"),
-    [
-        ([40.0, 60.0, 0.6, -5.0, 1.0, -4.0], "within ±50 mm"),
-        ([5.0, 4.0, 0.6, 0.0, 0.0, 400.0], "under 180°"),
-    ],
-)
-def test_a_pose_the_simulator_cannot_place_is_refused(tmp_path, capsys, pose, said) -> None:
+def test_a_pose_the_simulator_cannot_place_is_refused(tmp_path, capsys) -> None:
+    pose = [40.0, 60.0, 0.6, -5.0, 1.0, -4.0]
     code, err = _demo(tmp_path, [_TRIAL | {"initial_pose": pose}], capsys)
-    assert code == 2 and "trials.0.initial_pose" in err and said in err
+    assert code == 2 and "trials.0.initial_pose" in err and "within ±50 mm" in err
 
 
 def test_a_test_number_used_twice_is_refused(tmp_path, capsys) -> None:
