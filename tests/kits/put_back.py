@@ -7,10 +7,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from server.bench.demo import load_trials
+import numpy as np
+
+from server.bench.demo import load_trials, trial_rig
 from server.bench.trials import Trial
+from server.devices.presets import PRESETS
+from server.devices.sim.artefacts import Motion
 from server.devices.sim.rig import SimulatedRig
 from server.estimation.segmentation import SegmentationParams
+from server.geometry.transforms import pose_error
 from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
 from server.servo.session import Reference, build_reference
 
@@ -53,3 +58,28 @@ def fly_put_back(*, preset: str, clock: Any = None) -> PutBack:
     )
     rig.place_sample_at_pose(trial.initial_pose)
     return PutBack(trial=trial, rig=rig, reference=reference)
+
+
+def still_rolls_deg(test: int, *, vibration_um: float, scans: int) -> list[float]:
+    """Each still full scan's rotation off the reference pose (deg) at the artefacts set's
+    trial ``test`` (its pose, its artefacts): the reference under the reference session's
+    default vibration, the scans under ``vibration_um``."""
+    trial = next(t for t in load_trials(builtin="artefacts") if t.test == test)
+    assert trial.artefacts is not None
+    motion = (trial.artefacts.motion or Motion()).model_copy(update={"vibration_um": vibration_um})
+    trial = trial.model_copy(
+        update={"artefacts": trial.artefacts.model_copy(update={"motion": motion})}
+    )
+    setup = trial_rig(trial, preset="full", realism="rig")
+    rig, estimator = setup.rig, setup.reference.estimator
+    rig.place_sample_at_pose(list(trial.reference()))
+    off = []
+    for _ in range(scans):
+        hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+        est = estimator.estimate(
+            rig.scanner.acquire_pattern(PRESETS["full"]), platform_plane_hint=hint
+        )
+        assert est.quality.matched, est.quality
+        err = pose_error(est.T_oct_sample, setup.reference.T_oct_sample)
+        off.append(float(np.linalg.norm(err[3:])))
+    return off
