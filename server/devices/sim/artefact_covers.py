@@ -11,6 +11,13 @@ brings to what lies below it and the lines its faces draw (SPEC §4, issue 21).
   for a base not mounted level; only its height follows the dish, the surface passing through
   the point ``z_mm`` up the platform's normal from its centre (a cylindrical dish about that
   axis keeps its volume under any plane through it).
+- **Motion within a C-scan** (``offsets_mm``: vibration, ringing, creep; ``motion.py``): a
+  cover rides on the platform, so each A-scan sees its faces moved as the sample is at that
+  A-scan's time. A liquid too: a dish of water on a table shaken by a few µm at 10-25 Hz
+  moves as one body with it (the acceleration, (2π·10 Hz)²·1.4 µm = 5.5 mm/s², is 0.06 % of
+  g, far under the Faraday threshold of surface waves, and a 35 mm dish's lowest sloshing
+  mode lies near 2 Hz, its node at the centre); only its surface's height moves, it stays
+  level.
 - **Refraction** (``refract``): the beam's optical path through the layer is n times its
   geometric path, so everything below the top face appears deeper by (n - 1)·path: a
   coverslip shifts what is under it by (1.52 - 1)·0.15 = 78 µm, a liquid by (1.33 - 1)·h,
@@ -85,10 +92,13 @@ def cover_faces(
     x_mm: F64,
     y_mm: F64,
     R_oct_level: F64 | None = None,
+    offsets_mm: F64 | None = None,
 ) -> CoverFaces:
     """The depth of each face under every A-scan (x_mm, y_mm: the grid's centres).
     ``R_oct_level``: a level frame's rotation (its z gravity's up; None: the platform at the
-    rig's home, whose frame is the base's), which a liquid's surface keeps."""
+    rig's home, whose frame is the base's), which a liquid's surface keeps; ``offsets_mm``:
+    (nx, ny, 3) how far the scene stood moved at each A-scan's time beyond
+    ``T_oct_platform`` (oct frame; None: not at all), which the faces follow."""
     t = math.radians(cover.tilt_deg)
     n_tilted = np.array([math.sin(t), 0.0, math.cos(t)])
     R, p0 = T_oct_platform[:3, :3], T_oct_platform[:3, 3]
@@ -100,9 +110,14 @@ def cover_faces(
     X, Y = np.meshgrid(np.asarray(x_mm, float), np.asarray(y_mm, float), indexing="ij")
     nz = n_o[2] if abs(n_o[2]) > 1e-9 else 1e-9
 
+    moved: F64 | float = 0.0
+    if offsets_mm is not None:  # each A-scan's plane through p moved by its own offset
+        o = np.asarray(offsets_mm, dtype=np.float64)
+        moved = o[..., 2] + (n_o[0] * o[..., 0] + n_o[1] * o[..., 1]) / nz
+
     def depth(p: F64) -> F64:
         """The plane through ``p`` (oct frame) with normal ``n_o``, under each A-scan."""
-        return p[2] - (n_o[0] * (X - p[0]) + n_o[1] * (Y - p[1])) / nz
+        return p[2] - (n_o[0] * (X - p[0]) + n_o[1] * (Y - p[1])) / nz + moved
 
     if cover.kind == "liquid":  # level, through the dish's axis at its height
         top = depth(p0 + R[:, 2] * cover.top_mm)

@@ -110,10 +110,12 @@ class ArtefactScan:
         grid_mm: tuple[F64, F64],
         index: int,
         R_oct_level: F64 | None = None,
+        offsets_mm: F64 | None = None,
     ) -> tuple[CombinedHits, F64]:
         """The cast's hits as the beam sees them through the cover (optically deeper) and
         the signal change (dB) of each; unchanged without a cover. ``R_oct_level``: which way
-        is level (a liquid's surface keeps it; ``covers.cover_faces``)."""
+        is level (a liquid's surface keeps it); ``offsets_mm``: each A-scan's motion beyond
+        ``bodies``' poses, which the cover follows as the sample does (``covers.cover_faces``)."""
         self._index, self._n_ascans = index, c.depth_mm.size
         cover = self.artefacts.cover
         if cover is None:
@@ -126,6 +128,7 @@ class ArtefactScan:
             x_mm=grid_mm[0],
             y_mm=grid_mm[1],
             R_oct_level=R_oct_level,
+            offsets_mm=offsets_mm,
         )
         depth, loss_db = covers.refract(c.depth_mm, self.faces, cover, self.realism)
         return dataclasses.replace(c, depth_mm=depth), loss_db

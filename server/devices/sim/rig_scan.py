@@ -180,7 +180,12 @@ class RigScan:
         source = scanner.scene_source
         level = source.R_oct_level() if isinstance(source, covers.LevelSource) else None
         c, cover_db = self.extra.through_cover(
-            c, bodies=bodies, grid_mm=scanner.grid_mm, index=index, R_oct_level=level
+            c,
+            bodies=bodies,
+            grid_mm=scanner.grid_mm,
+            index=index,
+            R_oct_level=level,
+            offsets_mm=offsets - shift,  # the cover rides on the platform as the sample does
         )
         self.last_combined = c
         self.last_edge_fraction = float(edge.mean())
