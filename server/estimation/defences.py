@@ -73,6 +73,9 @@ class Defended:
     report: ArtefactReport
     floor: Plane | None = None
     """A glass floor under the sample, for the segmentation's platform (None: the hint)."""
+    faced: SurfaceMap | None = None
+    """The first returns the interfaces were looked for on (a cover's face where one was
+    found: ``cover_motion`` reads the table's motion off it)."""
 
 
 def defend(
@@ -121,6 +124,7 @@ def defend(
     if fold is not None:
         surface = _without(surface, fold)
         mirror_share = float(fold.mean())
+    faced = surface
     surface, found, floor = _interfaces(surface, volume_data, settings, lines, db_count, hint)
     # The motion is only read here (a rescan for a knock, ``pca``'s report): the surface's
     # own reading confounds the sample's shape with motion where the sample fills the
@@ -136,7 +140,7 @@ def defend(
         mirror_share=mirror_share,
         motion=seen,
     )
-    return Defended(surface=surface, report=report, floor=floor)
+    return Defended(surface=surface, report=report, floor=floor, faced=faced)
 
 
 def _in_mask(

@@ -13,6 +13,7 @@ from server.devices.interfaces import Volume
 from server.estimation import glass_floor
 from server.estimation.artefacts import ArtefactReport
 from server.estimation.background import db_per_count
+from server.estimation.cover_motion import read_cover_motion, shifted_by_cover
 from server.estimation.defences import defend
 from server.estimation.plate_motion import read_plate_motion, shifted, shifted_segmentation
 from server.estimation.platform_plane import Plane
@@ -55,6 +56,7 @@ def segment_volume(
     if moved and hint is not None:
         hint = (np.asarray(hint[0], dtype=np.float64) - origin, hint[1])
     report = None
+    faced = None
     if params.artefact_defences:
         defended = defend(
             surface,
@@ -63,7 +65,7 @@ def segment_volume(
             db_count=db_per_count(volume.metadata, volume.data.dtype),
             hint=None if hint is None else Plane.oriented(*hint),
         )
-        surface, report = defended.surface, defended.report
+        surface, report, faced = defended.surface, defended.report, defended.faced
         if defended.floor is not None:  # a glass floor: the platform the sample rests on
             surface = glass_floor.above(surface, defended.floor)
             hint = (defended.floor.point_mm, defended.floor.normal)
@@ -74,6 +76,10 @@ def segment_volume(
         # sub-µm, so the segmentation's choices stand and only its depths move.
         surface = shifted(surface, plate)
         seg = shifted_segmentation(seg, surface, plate)
+    elif PLATE_MOTION and (cover := read_cover_motion(faced, report)) is not None:
+        # No plate seen (under a liquid its delay puts it beyond the range): the motion read
+        # off the cover's face instead (``cover_motion``).
+        surface, seg = shifted_by_cover(seg, surface, cover)
     if report is not None and report.mirror_share > _FOLD_CUTS_OFF * max(seg.mask.mean(), 1e-9):
         # A fold as large as a fifth of the cloud kept: the sample is cut off by the top of
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 import pytest
-from test_scan_motion import GRID, STILL, TIMING, Scene, scanner
+from test_scan_motion import GRID, STILL, Scene, scanner
 
 from server.devices.sim.artefacts import Artefacts, Cover
 from server.devices.sim.motion import ScanMotion
