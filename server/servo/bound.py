@@ -29,7 +29,9 @@ back out). So the last scans need not be taken at rest.
   realised steps differ from the commanded ones by the hand-eye calibration's rotation error
   (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|; and a method's error against the
   truth that repeats from scan to scan (``bias``: measured where a truth is known, the
-  simulator's; ``settle.UNSEEN_BIAS``).
+  simulator's; ``settle.UNSEEN_BIAS``); and, in quadrature with the radius, ``pca``'s frame
+  error that repeats at one pose about the axes its sample's shape holds weakly
+  (``pca_frame``: an elongated sample's roll about its long axis).
 - **Still changing**: the series' slope, or the means of its first and second halves,
   differ from none by more than its scatter explains (t-tests per axis, Bonferroni over both
   and the 6 axes at 5 %): a drift, a jump, a robot that does not follow. Such a series is
@@ -192,6 +194,7 @@ def end_bound(
     shared_draw: bool = False,
     calibration_deg: float = CALIBRATION_DEG,
     prior: tuple[float, float] | None = None,
+    repeat_deg2: npt.ArrayLike | None = None,
 ) -> EndBound | None:
     """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
@@ -204,8 +207,12 @@ def end_bound(
     a frame, ``pca``); ``shared_draw``: that share is one draw every scan shares (ICP's
     reference cloud), so the verdicts leave it out (``EndBound.judged``, and the drift is
     weighed without it); ``prior``: (k², ν₀), one scan's variance as k² times its own std²,
-    worth ν₀ degrees of freedom (None: the scatter or the std, the larger). None where
-    nothing can be said: no scan, or one scan without its own std."""
+    worth ν₀ degrees of freedom (None: the scatter or the std, the larger);
+    ``repeat_deg2``: (3,) known variances (deg²) of a rotation error that repeats at one pose
+    and changes with it (``pca_frame``: ``pca``'s frame about its weakly held axes), its
+    95 % radius added to the rotation's in quadrature, in what the verdicts weigh too but no
+    floor a drift may hide in. None where nothing can be said: no scan, or one scan without
+    its own std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
     d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
     n = len(y)
@@ -218,6 +225,7 @@ def end_bound(
     mean = y.mean(axis=0)
     scatter2 = y.var(axis=0, ddof=1) if n >= 2 else np.zeros(6)
     pooled = _pooled(scatter2, sigma2, n=n, prior=prior)
+    repeat = None if repeat_deg2 is None else np.asarray(repeat_deg2, dtype=np.float64)
     unseen = math.sin(math.radians(calibration_deg))
     radii, own, bounds, floors = [], [], [], []
     for part, floor, loose in zip(_PARTS, bias, defined, strict=True):
@@ -233,6 +241,8 @@ def end_bound(
         # The radius the verdicts weigh: a shared draw is the same in every scan.
         own.append(_radius(u2[part], dof) if shared_draw else r)
         realised = unseen * float(np.linalg.norm(d[:, part].mean(axis=0)))
+        if part.start == 3 and repeat is not None:  # independent of the scans' scatter
+            r = math.hypot(r, _radius(repeat, math.inf))
         bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor + loose)
         floors.append(floor)
     changing, bounds = _drift_carried(_change(y), bounds=bounds, floors=own, bias=floors)

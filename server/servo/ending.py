@@ -11,7 +11,9 @@ from server.estimation.quality import (
     rotation_defined_deg,
     translation_defined_mm,
 )
+from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, Method
+from server.servo.pca_frame import frame_repeat_deg2
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
@@ -45,7 +47,8 @@ def run_bound(
     """The run's final error estimate and 95 % bound from its last scans (``settle``);
     ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
     reading cannot define."""
-    free = None if run.estimate is None else run.estimate.free
+    estimate = run.estimate
+    free = None if estimate is None else estimate.free
     return records_bound(
         run.records,
         dt_s=run.limiter.dt_s,
@@ -56,6 +59,18 @@ def run_bound(
         defined_deg=defined_deg,
         defined_mm=defined_mm,
         pitch_um=float(run.own_pattern.voxel_size_um[0]),
+        frame_deg2=None if method != "pca" or estimate is None else pca_repeat_deg2(estimate),
+    )
+
+
+def pca_repeat_deg2(estimate: PoseEstimate) -> FloatArray | None:
+    """``pca``'s frame error that repeats at one pose, from the last estimate's cloud
+    (``pca_frame``): its eigenvalues, its count and its frame's axes against the beam."""
+    T = estimate.T_oct_sample if estimate.T_oct_pca is None else estimate.T_oct_pca
+    return frame_repeat_deg2(
+        estimate.quality.eigenvalues_mm2,
+        n_points=estimate.quality.n_points,
+        R_oct_frame=T[:3, :3],
     )
 
 

@@ -157,6 +157,7 @@ def records_bound(
     defined_deg: float = 0.0,
     defined_mm: float = 0.0,
     pitch_um: float | None = None,
+    frame_deg2: FloatArray | None = None,
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
@@ -168,7 +169,8 @@ def records_bound(
     sit from the rigid fit of all the material (``quality.rotation_defined_deg``), added
     to the rotation's bias; ``defined_mm``: the same for its translation (a deformed
     sample's, ``quality.translation_defined_mm``); ``pitch_um``: the reference grid's lateral
-    pitch (``PCA_BIAS_PITCH_UM``)."""
+    pitch (``PCA_BIAS_PITCH_UM``); ``frame_deg2``: ``pca``'s frame error that repeats at one
+    pose (``pca_frame.frame_repeat_deg2``)."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -210,6 +212,7 @@ def records_bound(
         reference_share=REFERENCE_SHARE.get(method, 1.0),
         shared_draw=method in SHARED_DRAW,
         prior=SCATTER_PRIOR.get(method) if all_std else None,
+        repeat_deg2=frame_deg2,
     )
 
 
