@@ -13,7 +13,7 @@ from server.estimation.quality import (
 )
 from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, Method
-from server.servo.pca_frame import frame_repeat_deg2
+from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
@@ -47,8 +47,7 @@ def run_bound(
     """The run's final error estimate and 95 % bound from its last scans (``settle``);
     ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
     reading cannot define."""
-    estimate = run.estimate
-    free = None if estimate is None else estimate.free
+    free = None if run.estimate is None else run.estimate.free
     return records_bound(
         run.records,
         dt_s=run.limiter.dt_s,
@@ -59,13 +58,20 @@ def run_bound(
         defined_deg=defined_deg,
         defined_mm=defined_mm,
         pitch_um=float(run.own_pattern.voxel_size_um[0]),
-        frame_deg2=None if method != "pca" or estimate is None else pca_repeat_deg2(estimate),
+        frame_deg2=pca_repeat_deg2(run) if method == "pca" else None,
     )
 
 
-def pca_repeat_deg2(estimate: PoseEstimate) -> FloatArray | None:
-    """``pca``'s frame error that repeats at one pose, from the last estimate's cloud
-    (``pca_frame``): its eigenvalues, its count and its frame's axes against the beam."""
+def pca_repeat_deg2(run: RunState) -> FloatArray | None:
+    """``pca``'s frame error that repeats at one pose (``pca_frame``), from the reference's
+    cloud (its opened part, whose PCA frame the loop servoes to; the end's cloud is the same
+    sample at about the same pose), else the last estimate's eigenvalues and frame (an
+    estimator with no reference model)."""
+    if run.reference_model is not None:
+        return cloud_repeat_deg2(run.reference_model.core_points_mm)
+    estimate = run.estimate
+    if estimate is None:
+        return None
     T = estimate.T_oct_sample if estimate.T_oct_pca is None else estimate.T_oct_pca
     return frame_repeat_deg2(
         estimate.quality.eigenvalues_mm2,

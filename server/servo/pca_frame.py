@@ -17,7 +17,8 @@ an elongated sample's (the ant's: λ ≈ 0.50, 0.029, 0.004 mm² at the full pre
 branch's and 3.7x a fly's; the turn about the beam (k = 3) has no such part (its in-plane
 error, the rim's, is ``settle.UNSEEN_BIAS``). The reference's frame carries one such draw and
 the job's end another: the bound adds the 95 % radius of their difference (variances 2 σ_k²)
-to its scatter's in quadrature (``bound.end_bound``'s ``repeat_deg2``).
+to its scatter's in quadrature (``bound.end_bound``'s ``repeat_deg2``), from the reference's
+cloud (the end's is the same sample at about the same pose; ``servo.ending``).
 """
 
 from __future__ import annotations
@@ -29,16 +30,21 @@ import numpy.typing as npt
 
 from server.geometry.transforms import FloatArray
 
-__all__ = ["PCA_DEPTH_ERROR_MM", "frame_repeat_deg2", "frame_std_deg"]
+__all__ = ["PCA_DEPTH_ERROR_MM", "cloud_repeat_deg2", "frame_repeat_deg2", "frame_std_deg"]
 
 #: σ_ε: the per-point depth error of a ``pca`` cloud that repeats at one pose and changes with
-#: it (mm). Measured at ``rig`` realism, each paper trial's sample put 12 times at random
-#: within ±30 µm and ±0.5° per axis of its reference pose: the frame's error against the
-#: truth about its out-of-plane axes e1, e2 over ``frame_std_deg``'s √(…)/(λ_i − λ_j) read
-#: 35-52 µm on the ants (tests 8, 9) and ~47 µm on the branch at the full preset, 37 µm on
-#: the ant at the half (its four scans at one pose scattered 0.03-0.07° about e1, the means
-#: of three poses −0.20 to +0.44°: a draw per pose, not per scan).
-PCA_DEPTH_ERROR_MM = 0.05
+#: it (mm). Measured at ``rig`` realism, each sample put 12 times at random within ±30 µm and
+#: ±0.5° per axis of its paper trial's reference pose: the rms of its frame's error against
+#: the truth (the reference's draw against each pose's) about e1 over √2 ``frame_std_deg``'s
+#: √(…)/(λ_i − λ_j) read 25-35 µm on the ants (tests 8, 9), 25-37 µm on the branch (1, 2),
+#: 21 and 13 µm on the fly and the degraded fly (4, 10) at the full preset, 27, 34 and 9 µm
+#: (ant, branch, fly) at the half; about e2 9-37 µm but the flies' 78-112 µm and the half
+#: ant's 74 µm (there the frame turns about its short axis for what is no depth:
+#: ``settle.UNSEEN_BIAS``'s 0.52° covers it, every such bound held). Upper figures: each rms
+#: holds the scans' own noise too, which their scatter shows (the ant's four scans at one
+#: pose scattered 0.03-0.07° about e1 where the means of three poses lay −0.20 to +0.44°:
+#: a draw per pose, not per scan).
+PCA_DEPTH_ERROR_MM = 0.04
 #: One axis's std at most (deg): a near tie of two eigenvalues sets no finite figure (the
 #: bound is then beyond any tolerance: no ``settled``).
 MAX_STD_DEG = 30.0
@@ -88,3 +94,18 @@ def frame_repeat_deg2(
         depth_error_mm=depth_error_mm,
     )
     return None if std is None else 2.0 * std**2
+
+
+def cloud_repeat_deg2(
+    points_mm: npt.ArrayLike, *, depth_error_mm: float = PCA_DEPTH_ERROR_MM
+) -> FloatArray | None:
+    """``frame_repeat_deg2`` of the (n, 3) cloud ``points_mm`` (oct frame): its covariance's
+    eigenvalues and eigenvectors (the frame's axes up to their signs, which no σ² depends
+    on). None under 4 points."""
+    P = np.asarray(points_mm, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(P) < 4:
+        return None
+    lam, V = np.linalg.eigh(np.cov(P.T))
+    return frame_repeat_deg2(
+        lam[::-1], n_points=len(P), R_oct_frame=V[:, ::-1], depth_error_mm=depth_error_mm
+    )

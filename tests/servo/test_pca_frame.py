@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 from kits.kinematic import TRIALS, PatternKinematicRig, make_loop
 
+from server.bench.demo import trial_rig
+from server.bench.trials import load_trials
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import pose_error, pose_to_T, theta_u
 from server.servo import ending
 from server.servo.loop import JobState
-from server.servo.pca_frame import PCA_DEPTH_ERROR_MM, frame_std_deg
+from server.servo.pca_frame import PCA_DEPTH_ERROR_MM, cloud_repeat_deg2, frame_std_deg
 
 #: The ant's and a fly's clouds at the full preset (paper trials 9 and 4, ``rig``): their
 #: covariance eigenvalues (mm²) and point counts.
@@ -60,6 +62,23 @@ def test_an_elongated_sample_holds_its_roll_weakly() -> None:
     assert ant[0] > 0.3 and ant[0] > 3.0 * fly[0], (ant, fly)
     assert frame_std_deg([0.5, 0.5, 0.5], n_points=ANT[1], beam=BEAM) is not None
     assert frame_std_deg([np.nan] * 3, n_points=3, beam=BEAM) is None
+
+
+def _reference_term(test: int) -> np.ndarray:
+    """The term's variances (deg²) from paper trial ``test``'s reference cloud (``rig``, half
+    preset), as ``servo.ending`` takes them."""
+    trial = next(t for t in load_trials() if t.test == test)
+    setup = trial_rig(trial, preset="half", realism="rig", method="pca")
+    v = cloud_repeat_deg2(setup.reference.estimator.reference.core_points_mm)
+    assert v is not None
+    return v
+
+
+def test_the_ants_reference_cloud_holds_its_roll_weakly() -> None:
+    """From the simulated scans themselves: the ant's (trial 9) roll about its long axis
+    several times a fly's (trial 4), and most of the ant's term."""
+    ant, fly = np.sqrt(_reference_term(9)), np.sqrt(_reference_term(4))
+    assert ant[0] > 3.0 * fly[0] and ant[0] > 4.0 * max(ant[1], ant[2]), (ant, fly)
 
 
 class FrameRig(PatternKinematicRig):
@@ -114,7 +133,7 @@ def test_the_term_widens_the_ants_bound_not_a_round_samples(
     """The same end with no repeating frame error, the term on and off: the ant's rotation
     bound widens by ~1°, a fly's by a fifth of that at most."""
     on, _ = _end(cloud, bias_deg=0.0, seed=0)
-    monkeypatch.setattr(ending, "pca_repeat_deg2", lambda estimate: None)
+    monkeypatch.setattr(ending, "pca_repeat_deg2", lambda run: None)
     off, _ = _end(cloud, bias_deg=0.0, seed=0)
     assert on.bound is not None and off.bound is not None
     wider = on.bound.bound_r_deg - off.bound.bound_r_deg
