@@ -13,12 +13,13 @@ that error ε along the beam b (unit, in the frame's axes) of std σ_ε per poin
     σ_k = σ_ε √((λ_i b_j² + λ_j b_i²) / N) / (λ_i − λ_j).
 
 For a flat-lying sample (b ≈ e3) the roll about its long axis e1 goes with √λ2 / (λ2 − λ3):
-an elongated sample's (the ant's: λ ≈ 0.50, 0.029, 0.004 mm² at the full preset) is 2.3x a
-branch's and 3.7x a fly's; the turn about the beam (k = 3) has no such part (its in-plane
-error, the rim's, is ``settle.UNSEEN_BIAS``). The reference's frame carries one such draw and
-the job's end another: the bound adds the 95 % radius of their difference (variances 2 σ_k²)
-to its scatter's in quadrature (``bound.end_bound``'s ``repeat_deg2``), from the reference's
-cloud (the end's is the same sample at about the same pose; ``servo.ending``).
+an elongated sample's (the ant's: λ ≈ 0.50, 0.029, 0.004 mm² at the full preset) is 2.1x a
+branch's and 3.6x a fly's (their reference clouds, both presets); the turn about the beam
+(k = 3) has no such part (its in-plane error, the rim's, is ``settle.UNSEEN_BIAS``). The
+reference's frame carries one such draw and the job's end another: the bound adds the 95 %
+radius of their difference (variances 2 σ_k²) to its scatter's in quadrature
+(``bound.end_bound``'s ``repeat_deg2``), from the reference's cloud (the end's is the same
+sample at about the same pose; ``servo.ending``).
 """
 
 from __future__ import annotations
