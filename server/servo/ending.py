@@ -11,7 +11,9 @@ from server.estimation.quality import (
     rotation_defined_deg,
     translation_defined_mm,
 )
+from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, Method
+from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
@@ -56,6 +58,25 @@ def run_bound(
         defined_deg=defined_deg,
         defined_mm=defined_mm,
         pitch_um=float(run.own_pattern.voxel_size_um[0]),
+        frame_deg2=pca_repeat_deg2(run) if method == "pca" else None,
+    )
+
+
+def pca_repeat_deg2(run: RunState) -> FloatArray | None:
+    """``pca``'s frame error that repeats at one pose (``pca_frame``), from the reference's
+    cloud (its opened part, whose PCA frame the loop servoes to; the end's cloud is the same
+    sample at about the same pose), else the last estimate's eigenvalues and frame (an
+    estimator with no reference model)."""
+    if run.reference_model is not None:
+        return cloud_repeat_deg2(run.reference_model.core_points_mm)
+    estimate = run.estimate
+    if estimate is None:
+        return None
+    T = estimate.T_oct_sample if estimate.T_oct_pca is None else estimate.T_oct_pca
+    return frame_repeat_deg2(
+        estimate.quality.eigenvalues_mm2,
+        n_points=estimate.quality.n_points,
+        R_oct_frame=T[:3, :3],
     )
 
 
