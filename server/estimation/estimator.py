@@ -156,6 +156,8 @@ class PoseEstimator:
         """Which DoF the reference's shape leaves undetermined (None without a reference)."""
         if self._observability is None and self.reference is not None:
             self._observability = observability(self.reference)
+            if any(dof.rotation for dof in self._observability.free):
+                self.reference.size_per_axis = False  # a strain across it reads the roll
         return self._observability
 
     def estimate(
@@ -296,6 +298,7 @@ class PoseEstimator:
         pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
         if self.method == "pca+icp":
             assert self.reference is not None  # the constructor's check
+            self.observability()  # before any size fit: ``ReferenceModel.size_per_axis``
             if prev is None:  # every frame hypothesis (issue 24)
                 return first_pose(
                     self.reference, cloud, frame=frame, pitch_mm=pitch_mm, verify=self.verify

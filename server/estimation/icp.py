@@ -144,6 +144,11 @@ class ReferenceModel:
         (``platform_shift``; None: not known)."""
         self.params = params or IcpParams()
         self.platform_offset_um = platform_offset_um
+        self.size_per_axis = True
+        """False: a size change is fitted as one scale, never per axis
+        (``icp_pose.with_anisotropy``): ``PoseEstimator`` sets it where the shape leaves a
+        roll free (``observability``), whose held roll puts the shape's small asymmetries
+        where the reference had others, which a per-axis fit reads as a strain."""
         if self.params.source_normals == "grid":
             icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
         if self.params.fast:

@@ -305,7 +305,11 @@ def with_anisotropy(
     by the affine fit's isotropic scale and ended 39 µm off at the half preset, where main's
     similarity fit ended 38 µm off the same day)."""
     p = reference.params
-    sp = p.scale
+    # A shape with a free roll: one scale only (``ReferenceModel.size_per_axis``). The standing
+    # cores' thickness read +4-11 % on unchanged put-backs rolled 8-20° from their reference
+    # (half grid, ``rig``), and the axis e3 lies ~13° off the core's own, so that strain tilted
+    # the top disk by 0.15-0.35° (rigid alone: 0.02-0.03°).
+    sp = p.scale if reference.size_per_axis else dataclasses.replace(p.scale, anisotropic=False)
     X_coarse = np.asarray(source.coarse.points)
     # No normal test: on the simulator's cut fly and slab (half preset, rig) it moved nothing
     # (the trimming drops the cut face already), and the current cloud's normals cost ~1/3
