@@ -50,7 +50,7 @@ from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, apply_T
 
 _reg = o3d.pipelines.registration
-_NORMAL_MAX_NN = 30
+NORMAL_MAX_NN = 30
 """Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
 
 
@@ -103,7 +103,7 @@ def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCl
 
 def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
     pc.estimate_normals(
-        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=NORMAL_MAX_NN)
     )
     # Towards the scanner (-z): not needed by point-to-plane, but by viewers.
     pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
@@ -254,7 +254,7 @@ class SourceClouds:
         )
         cos_z = None
         if params.source_normals == "grid":  # a subsample (every k-th) is on the grid too
-            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=NORMAL_MAX_NN)
         if cos_z is None:
             fine_pc = _not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params)
         else:

@@ -59,7 +59,8 @@ from server.devices.presets import ScanPreset
 from server.estimation.artefacts import ArtefactReport
 from server.estimation.fast import nearest
 from server.estimation.fast.nearest import CellIndex
-from server.estimation.icp import ReferenceModel
+from server.estimation.icp import NORMAL_MAX_NN, ReferenceModel
+from server.estimation.icp_normals import incidence_cos
 from server.estimation.quality import PoseQuality
 from server.estimation.uncertainty import pose_uncertainty
 from server.geometry.transforms import FloatArray, apply_T, invert_T, pose_error
@@ -117,7 +118,8 @@ class MatchFigures:
     """How an estimate's cloud lies on the reference surface."""
 
     match_share: float
-    """Share of the current points within ``match_mm`` of the reference surface."""
+    """Share of the current points within ``match_mm`` of the reference surface (a minority
+    of steep ones with none of it near left out: ``MAX_UNSEEN_STEEP``)."""
     coverage: float
     """Share of the reference's core surface seen again."""
     matched: bool = True
@@ -155,7 +157,7 @@ def match_figures(
     q, nq = index.data[j[near]], normals[j[near]]
     plane = np.abs(np.einsum("ij,ij->i", X[near] - q, nq))
     on = plane <= params.match_mm
-    share = float(np.count_nonzero(on)) / len(X)
+    share = float(np.count_nonzero(on)) / _counted(reference, P, near)
     uncertainty = None
     if with_std:  # the registration's (``pca+icp``): a PCA frame is not this fit's minimiser
         uncertainty = pose_uncertainty(
@@ -178,6 +180,28 @@ def match_figures(
         pose_std=None if uncertainty is None else uncertainty[0],
         pose_cov=None if uncertainty is None else uncertainty[1],
     )
+
+
+#: A minority of steep points (faces beyond ``IcpParams.max_incidence_deg`` of the beam, none
+#: of the reference's surface near) are left out of ``match_share``: a wall seen at grazing
+#: incidence returns in one session and not in another. A standing core put back (issue 24,
+#: the standing-core subset, seed 2, trial 4; half) showed a wall its reference had not:
+#: 28 % of its points steep, 22 % of those on the reference's surface, the flat ones all,
+#: so its share read 0.78 on every scan near the goal and the job failed "matches its
+#: reference too little for a verdict". More than this share of the cloud so seen is a view
+#: mostly of faces the reference never showed: all of it counts then.
+MAX_UNSEEN_STEEP = 1.0 / 3.0
+
+
+def _counted(reference: ReferenceModel, P: FloatArray, near: npt.NDArray[np.bool_]) -> int:
+    """How many of the current points ``P`` (oct frame, now) ``match_share`` counts: all but
+    a minority of steep ones with no reference point near (``MAX_UNSEEN_STEEP``)."""
+    p = reference.params
+    cos_z = incidence_cos(P, radius_mm=p.normal_radius_mm, max_nn=NORMAL_MAX_NN)
+    if cos_z is None:  # off a grid: all of them
+        return len(P)
+    unseen = int(np.count_nonzero(~near & (cos_z < math.cos(math.radians(p.max_incidence_deg)))))
+    return len(P) - unseen if unseen <= MAX_UNSEEN_STEEP * len(P) else len(P)
 
 
 def match_quality(
