@@ -15,6 +15,7 @@ from server.estimation.quality import (
     CHANGED_MIN_MATCHED,
     DEFORMED_MIN_UM,
     PoseQuality,
+    offset_changed,
 )
 from server.estimation.verify import MatchFigures
 from server.geometry.pca import PcaFrame
@@ -31,9 +32,11 @@ class ChangeFigures(TypedDict, total=False):
     scale_change_axes_pct: tuple[float, float, float] | None
     scale_held: str | None
     surface_offset_um: float | None
+    surface_offset_std_um: float | None
     matched_reference_fraction: float | None
     deformation_um: float | None
     changed: bool
+    fits_change: bool
 
 
 def change_figures(res: IcpResult | None) -> ChangeFigures:
@@ -42,22 +45,27 @@ def change_figures(res: IcpResult | None) -> ChangeFigures:
         return {}
     matched, scale = res.matched_reference_fraction, res.scale_change_pct
     offset, axes = res.surface_offset_um, res.scale_change_axes_pct
-    changed = (
+    others = (
         (matched is not None and matched < CHANGED_MIN_MATCHED)
         or (scale is not None and abs(scale) > CHANGED_MAX_SCALE_PCT)
         or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
-        or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
         or (res.deformation_um is not None and res.deformation_um > DEFORMED_MIN_UM)
     )
+    changed = others or offset_changed(offset, res.surface_offset_std_um)
+    # The steps' damping: a fit that moves the pose with change terms beyond their sizes,
+    # significant or not (its scatter then rides on the estimate), never the words' rule.
+    fits_change = others or (offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM)
     return {
         "overlap_fraction": res.overlap_fraction,
         "scale_change_pct": scale,
         "scale_change_axes_pct": axes,
         "scale_held": res.scale_held,
         "surface_offset_um": res.surface_offset_um,
+        "surface_offset_std_um": res.surface_offset_std_um,
         "matched_reference_fraction": matched,
         "deformation_um": res.deformation_um,
         "changed": bool(changed),
+        "fits_change": bool(fits_change),
     }
 
 

@@ -82,6 +82,8 @@ class IcpResult:
     surface_offset_um: float | None = None
     """How far the current surface lies beneath the reference's along its normals, µm (> 0: a
     surface layer lost); None where the view cannot tell it (``ScaleFitParams.fit_offset``)."""
+    surface_offset_std_um: float | None = None
+    """Its standard error, µm (the similarity fit's; None: not estimated)."""
     T_fit_ref_cur: FloatArray | None = None
     """4x4 the final fit itself (the similarity ``[[s R, t], [0, 1]]``, current → reference),
     which lays the current cloud on the reference for its change map."""

@@ -287,6 +287,9 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
         T_fit_ref_cur=T @ S,
         scale_change_pct=fit.scale_change_pct if measurable else None,
         surface_offset_um=1000.0 * fit.offset_mm if layer else None,
+        surface_offset_std_um=(
+            1000.0 * fit.offset_std_mm if layer and np.isfinite(fit.offset_std_mm) else None
+        ),
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )

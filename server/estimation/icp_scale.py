@@ -69,6 +69,9 @@ class ScaleFit:
     > 0: a layer lost, < 0: one gained); 0 where not observable."""
     offset_observable: bool = False
     """False: the view cannot tell an offset from a shift (``min_offset_sensitivity``)."""
+    offset_std_mm: float = math.nan
+    """The offset's standard error: the kept residuals' rms through the last iteration's
+    normal equations (NaN where not fitted)."""
     matched_centroid_mm: FloatArray = dataclasses.field(default_factory=lambda: np.zeros(3))
     """(3,) the centroid of the matched current points (oct frame, now): the scale's fixed
     point, whose image places the rigid pose."""
@@ -114,6 +117,7 @@ def fit_similarity(
         if eq.sensitivity is not None:  # what the view can tell, decided once (untrimmed)
             fit.choose_parameters(eq.sensitivity, p)
         fit.kept, fit.rmse = eq.kept, eq.rmse
+        fit.offset_std = _offset_std(eq, fit.cols)
         delta = _gauss_newton_step(eq, fit.cols)
         if delta is None:
             break  # fewer than 10 kept, or singular equations
@@ -141,6 +145,8 @@ class _Fit:
     """The last iteration's trimmed correspondences (indices of the source points)."""
     rmse: float = math.nan
     iterations: int = 0
+    offset_std: float = math.nan
+    """The offset's standard error at the last iteration (``_offset_std``)."""
 
     def choose_parameters(self, sensitivity: Sensitivity, p: ScaleFitParams) -> None:
         """The scale, and the offset beside it, where the view can tell them."""
@@ -214,7 +220,22 @@ def _result(fit: _Fit, X: FloatArray, T0: FloatArray, p: ScaleFitParams) -> Scal
         matched_centroid_mm=c_cur,
         offset_mm=offset,
         offset_observable=7 in fit.cols,
+        offset_std_mm=fit.offset_std if 7 in fit.cols else math.nan,
     )
+
+
+def _offset_std(eq: Equations, cols: list[int]) -> float:
+    """The offset's standard error, rmse·√(A⁻¹)₇₇ over the fitted parameters (NaN where it
+    is not fitted or the equations are singular): measured at the half preset, ``rig``, a
+    standing core's (told mostly by its steep walls) 2.2-3.0 µm, the eroded fly's 1.4-1.8."""
+    if eq.A is None or 7 not in cols or not math.isfinite(eq.rmse):
+        return math.nan
+    try:
+        inv = np.linalg.inv(eq.A[np.ix_(cols, cols)])
+    except np.linalg.LinAlgError:
+        return math.nan
+    k = cols.index(7)
+    return float(eq.rmse * math.sqrt(max(float(inv[k, k]), 0.0)))
 
 
 def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray) -> FloatArray:

@@ -15,6 +15,11 @@ CHANGED_MAX_SCALE_PCT = 1.0
 #: Beyond this |surface offset| (µm: a layer lost or gained), the sample counts as changed
 #: (an unchanged one reads within ±0.5 µm across sessions at ``rig`` realism).
 CHANGED_MAX_OFFSET_UM = 5.0
+#: ... and beyond this many of its standard errors (``offset_changed``): a standing core's
+#: offset is told mostly by its steep walls and read 5.8 µm ± 3.0 on an unchanged put-back
+#: (issue 24; the domain's cores, seed 1), where the fly eroded 10 µm (``--trials changed``,
+#: test 11, half) reads 17.7 µm ± 1.5.
+CHANGED_OFFSET_SIGMAS = 3.0
 #: How far (deg per % of anisotropy: the spread of the per-axis size changes) the rigid fit
 #: of ALL a sample's material (the truth) may turn away from what the view reads, where its
 #: size changed unevenly (issue 24, point 3). An uneven change turns the best rigid fit of a
@@ -77,14 +82,23 @@ class PoseQuality:
     surface_offset_um: float | None = None
     """How far its surface lies beneath the reference's along the normals, µm (> 0: a layer
     lost, say eroded or dried; None for ``pca`` or where the view cannot tell it)."""
+    surface_offset_std_um: float | None = None
+    """Its standard error, µm (None: not estimated)."""
     matched_reference_fraction: float | None = None
     """Share of the reference surface found again after the fit (None for ``pca``)."""
     changed: bool = False
     """The sample looks changed since its reference: less than ``CHANGED_MIN_MATCHED`` of the
     reference surface matched, a size change beyond ``CHANGED_MAX_SCALE_PCT`` or a surface
-    offset beyond ``CHANGED_MAX_OFFSET_UM`` (always
+    offset beyond ``CHANGED_MAX_OFFSET_UM`` and its noise (``offset_changed``; always
     False for ``pca``, which cannot tell). Meaningful once the sample is back in place: early
-    in a trial the view itself still differs from the reference's."""
+    in a trial the view itself still differs from the reference's. What the verdict, its
+    words and its vouching weigh."""
+    fits_change: bool = False
+    """The fit moves the pose by change terms read beyond their sizes (as ``changed``, but an
+    offset beyond ``CHANGED_MAX_OFFSET_UM`` whatever its noise): their scatter rides on the
+    estimate, so the fast plan damps its steps (``FastParams.changed_step_fraction``). Apart
+    from ``changed`` since an offset within its noise is no change claimed: the words and the
+    steps had shared one flag, and clearing it changed other jobs' trajectories."""
     match_share: float | None = None
     """Share of the cloud on the reference's surface once mapped by this estimate into the
     reference's frame (``verify``: the same check for both methods; None without a reference
@@ -113,6 +127,15 @@ class PoseQuality:
     platform_shift_um: float | None = None
     """That offset against the reference's, µm: > ``UNSEEN_LAYER_UM``, an optical layer
     over the platform (and the sample) that the reference did not have (None: unknown)."""
+
+
+def offset_changed(offset_um: float | None, std_um: float | None) -> bool:
+    """Whether a surface offset reads as a layer lost or gained: beyond
+    ``CHANGED_MAX_OFFSET_UM`` and, where its standard error is known, beyond
+    ``CHANGED_OFFSET_SIGMAS`` of it (an offset within its own noise is not claimed)."""
+    if offset_um is None or abs(offset_um) <= CHANGED_MAX_OFFSET_UM:
+        return False
+    return std_um is None or abs(offset_um) > CHANGED_OFFSET_SIGMAS * std_um
 
 
 def anisotropy_pct(quality: PoseQuality) -> float:
@@ -193,7 +216,7 @@ def change_words(quality: PoseQuality) -> str | None:
     if quality.scale_held is not None:  # what the view cannot tell, said even where the
         what.append(quality.scale_held)  # size it tells reads unchanged (a cut slab's)
     offset = quality.surface_offset_um
-    if offset is not None and abs(offset) > CHANGED_MAX_OFFSET_UM:
+    if offset is not None and offset_changed(offset, quality.surface_offset_std_um):
         where = "beneath" if offset > 0 else "above"
         what.append(f"its surface lies {abs(offset):.0f} µm {where} the reference's")
     m = quality.matched_reference_fraction

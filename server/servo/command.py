@@ -128,7 +128,7 @@ def law(
     lambda_t, lambda_r = params.lambda_t, params.lambda_r
     if plan is not None:
         q = estimate.quality
-        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.changed)
+        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.fits_change)
         if bringing_in:
             # A cut-off cloud's rotation is not to be trusted, its centroid lies
             # inward: translate toward the reference until the sample is all in view.
