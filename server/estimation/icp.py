@@ -50,7 +50,7 @@ from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, apply_T
 
 _reg = o3d.pipelines.registration
-_NORMAL_MAX_NN = 30
+NORMAL_MAX_NN = 30
 """Neighbours of a normal at most (within ``IcpParams.normal_radius_mm``)."""
 
 
@@ -82,6 +82,8 @@ class IcpResult:
     surface_offset_um: float | None = None
     """How far the current surface lies beneath the reference's along its normals, µm (> 0: a
     surface layer lost); None where the view cannot tell it (``ScaleFitParams.fit_offset``)."""
+    surface_offset_std_um: float | None = None
+    """Its standard error, µm (the similarity fit's; None: not estimated)."""
     T_fit_ref_cur: FloatArray | None = None
     """4x4 the final fit itself (the similarity ``[[s R, t], [0, 1]]``, current → reference),
     which lays the current cloud on the reference for its change map."""
@@ -103,7 +105,7 @@ def _cloud(points_mm: npt.ArrayLike, *, voxel_mm: float) -> o3d.geometry.PointCl
 
 def _with_normals(pc: o3d.geometry.PointCloud, params: IcpParams) -> o3d.geometry.PointCloud:
     pc.estimate_normals(
-        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+        o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius_mm, max_nn=NORMAL_MAX_NN)
     )
     # Towards the scanner (-z): not needed by point-to-plane, but by viewers.
     pc.orient_normals_to_align_with_direction(np.array([0.0, 0.0, -1.0]))
@@ -144,6 +146,11 @@ class ReferenceModel:
         (``platform_shift``; None: not known)."""
         self.params = params or IcpParams()
         self.platform_offset_um = platform_offset_um
+        self.size_per_axis = True
+        """False: a size change is fitted as one scale, never per axis
+        (``icp_pose.with_anisotropy``): ``PoseEstimator`` sets it where the shape leaves a
+        roll free (``observability``), whose held roll puts the shape's small asymmetries
+        where the reference had others, which a per-axis fit reads as a strain."""
         if self.params.source_normals == "grid":
             icp_normals.warm_up()  # compiled (or loaded) here, not in the loop's first estimate
         if self.params.fast:
@@ -249,7 +256,7 @@ class SourceClouds:
         )
         cos_z = None
         if params.source_normals == "grid":  # a subsample (every k-th) is on the grid too
-            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=_NORMAL_MAX_NN)
+            cos_z = incidence_cos(fine, radius_mm=params.normal_radius_mm, max_nn=NORMAL_MAX_NN)
         if cos_z is None:
             fine_pc = _not_steep(_with_normals(_cloud(fine, voxel_mm=0.0), params), params)
         else:
