@@ -83,6 +83,15 @@ class FastParams:
     """A window covers the last cloud's lateral extent and this much around it: three times
     the largest step a window is taken after (from within 0.1 mm and 1°: 1° at 1.5 mm from
     the centre is 26 µm), room for a part the last cloud missed to show."""
+    region_plate_margin_mm: float = 0.2
+    """Along the B-scans (x) a window reaches this much farther still, so that each B-scan
+    holds a strip of the platform's plate beside the sample: the table's axial motion is
+    read off it per B-scan and taken off (``estimation.plate_motion``: a window with under
+    80 % of its B-scans holding 8 plate A-scans is not corrected at all). A platform tilted
+    13° to hold the ant's put-back (paper test 8) leaves the plate out of the depth range on
+    one side: at 0.4 mm 65 % of the window's B-scans read it, none was corrected and the
+    ant's roll scattered by 0.057° (std, 8 still windows); at 0.6 mm all read it, 0.016°
+    (full scans: 0.005°). Along x, not y: 12 % more A-scans a B-scan, not more B-scans."""
     reach_after_whole_step: float = 50.0
     """A coarse look within this many coarse thresholds (0.5 mm, 5°) whose step is whole
     (dead-beat and not shortened) is followed by a window, placed where the step takes the

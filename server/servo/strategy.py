@@ -10,7 +10,8 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    reference's pattern. The pose of a coarser cloud is estimated against the same reference
    (PCA frames and ICP on physical points do not depend on the grid). Where the scanner
    takes regions (``regions``), the reference's pattern is scanned as a *window* of its own
-   grid around where the step takes the last cloud (``region_margin_mm``: the same A-scans
+   grid around where the step takes the last cloud (``region_margin_mm``, along x with a
+   strip of plate, ``region_plate_margin_mm``: the same A-scans
    over the sample, a fraction of the full scan's time), and windows take over from the
    coarse pattern as soon as the error is within 10x the coarse thresholds (0.1 mm, 1°), or
    within 50x after a whole dead-beat step (``reach_after_whole_step``): a window costs
@@ -159,7 +160,8 @@ class FastPlan:
         if len(P) == 0:
             self._window = None
             return
-        m = self.params.region_margin_mm
+        m = self.params.region_margin_mm  # the plate's strip along the B-scans (x) beside it
+        m = np.array([m + self.params.region_plate_margin_mm, m])
         lo, hi = P[:, :2].min(axis=0) - m, P[:, :2].max(axis=0) + m
         w = grid_window(self.reference_pattern, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
         worth = ascans(w) <= self.params.region_max_share * ascans(self.reference_pattern)

@@ -261,7 +261,9 @@ def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time()
 def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() -> None:
     from server.servo.strategy import FastParams
 
-    result, _ = reposition(FastParams(region_margin_mm=-0.15))  # inside the cloud: a cut
+    result, _ = reposition(
+        FastParams(region_margin_mm=-0.15, region_plate_margin_mm=0.0)
+    )  # inside the cloud: a cut
     cut = [r for r in result.records if r.pattern.startswith("half@")]
     assert len(cut) == 2  # then no window again (max_window_cuts)
     for r in cut:
@@ -272,7 +274,7 @@ def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() 
     assert after and all(r.pattern == "half" for r in after)
     assert result.state == "converged", result.reason
     # Windows that hold a sliver of the sample (too few points for it): taken again too.
-    sliver, _ = reposition(FastParams(region_margin_mm=-0.7))
+    sliver, _ = reposition(FastParams(region_margin_mm=-0.7, region_plate_margin_mm=0.0))
     assert sliver.state == "converged", sliver.reason
     cut = [r for r in sliver.records if r.pattern.startswith("half@")]
     assert len(cut) == 2 and all(r.rejected for r in cut)
