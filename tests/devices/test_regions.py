@@ -138,8 +138,9 @@ def test_near_the_goal_the_plan_scans_windows_and_the_verdicts_last_scan_is_full
     assert p.update(NEAR, pattern=COARSE) == "running"
     w = p.pattern()
     assert p.is_window(w) and not p.is_window(FULL) and not p.is_window(COARSE)
-    assert w.origin_mm == pytest.approx((2.6, 3.6))  # the cloud and 0.4 mm around it
-    assert w.shape[:2] == (100, 85)  # 2.0 x 1.7 mm of 20 µm A-scans: 5 % of the full grid's
+    # The cloud and 0.4 mm around it, 0.6 mm along the B-scans (x: a strip of plate in each).
+    assert w.origin_mm == pytest.approx((2.4, 3.6))
+    assert w.shape[:2] == (120, 85)  # 2.4 x 1.7 mm of 20 µm A-scans: 6 % of the full grid's
     p.see(SAMPLE)
     assert p.update(NEAR, pattern=w) == "running"
     assert p.pattern() == FULL  # the series' last scan: the full pattern

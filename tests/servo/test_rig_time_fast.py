@@ -136,11 +136,12 @@ def test_a_whole_step_from_a_look_within_reach_is_followed_by_a_window_where_it_
     p, moved = _look(error=[0.3, 0, 0, 0, 0, 3.0], whole=True, shift_mm=0.3)
     window = p.pattern()
     assert isinstance(window, RegionPattern) and p.is_window(window)
-    margin = FastParams().region_margin_mm
+    fp = FastParams()  # along the B-scans (x) a strip of plate farther
+    margin = np.array([fp.region_margin_mm + fp.region_plate_margin_mm, fp.region_margin_mm])
     lo, hi = moved[:, :2].min(axis=0) - margin, moved[:, :2].max(axis=0) + margin
     ends = np.add(window.origin_mm, np.array(window.shape[:2]) * FULL.voxel_size_um[0] / 1000)
     assert np.all(np.asarray(window.origin_mm) <= lo + 1e-9) and np.all(ends >= hi - 1e-9)
-    assert window.origin_mm[0] > 3.2 - margin + 0.25  # placed after the step, not before
+    assert window.origin_mm[0] > 3.2 - margin[0] + 0.25  # placed after the step, not before
     assert not p.steers_next()  # a window is taken settled
     for error, whole in (([0.3, 0, 0, 0, 0, 3.0], False), ([1.0, 0, 0, 0, 0, 6.0], True)):
         p, _ = _look(error=error, whole=whole, shift_mm=0.3)
