@@ -161,8 +161,8 @@ class FastPlan:
             self._window = None
             return
         m = self.params.region_margin_mm  # the plate's strip along the B-scans (x) beside it
-        m = np.array([m + self.params.region_plate_margin_mm, m])
-        lo, hi = P[:, :2].min(axis=0) - m, P[:, :2].max(axis=0) + m
+        margin = np.array([m + self.params.region_plate_margin_mm, m])
+        lo, hi = P[:, :2].min(axis=0) - margin, P[:, :2].max(axis=0) + margin
         w = grid_window(self.reference_pattern, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
         worth = ascans(w) <= self.params.region_max_share * ascans(self.reference_pattern)
         self._window = w if worth else None
