@@ -138,8 +138,9 @@ def test_near_the_goal_the_plan_scans_windows_and_the_verdicts_last_scan_is_full
     assert p.update(NEAR, pattern=COARSE) == "running"
     w = p.pattern()
     assert p.is_window(w) and not p.is_window(FULL) and not p.is_window(COARSE)
-    assert w.origin_mm == pytest.approx((2.6, 3.6))  # the cloud and 0.4 mm around it
-    assert w.shape[:2] == (100, 85)  # 2.0 x 1.7 mm of 20 µm A-scans: 5 % of the full grid's
+    # The cloud and 0.4 mm around it, 0.6 mm along the B-scans (x: a strip of plate in each).
+    assert w.origin_mm == pytest.approx((2.4, 3.6))
+    assert w.shape[:2] == (120, 85)  # 2.4 x 1.7 mm of 20 µm A-scans: 6 % of the full grid's
     p.see(SAMPLE)
     assert p.update(NEAR, pattern=w) == "running"
     assert p.pattern() == FULL  # the series' last scan: the full pattern
@@ -261,7 +262,9 @@ def test_the_loop_verifies_on_windows_and_ends_on_a_full_scan_in_less_rig_time()
 def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() -> None:
     from server.servo.strategy import FastParams
 
-    result, _ = reposition(FastParams(region_margin_mm=-0.15))  # inside the cloud: a cut
+    result, _ = reposition(
+        FastParams(region_margin_mm=-0.15, region_plate_margin_mm=0.0)
+    )  # inside the cloud: a cut
     cut = [r for r in result.records if r.pattern.startswith("half@")]
     assert len(cut) == 2  # then no window again (max_window_cuts)
     for r in cut:
@@ -272,7 +275,7 @@ def test_a_window_that_cuts_the_sample_off_is_taken_again_on_the_full_pattern() 
     assert after and all(r.pattern == "half" for r in after)
     assert result.state == "converged", result.reason
     # Windows that hold a sliver of the sample (too few points for it): taken again too.
-    sliver, _ = reposition(FastParams(region_margin_mm=-0.7))
+    sliver, _ = reposition(FastParams(region_margin_mm=-0.7, region_plate_margin_mm=0.0))
     assert sliver.state == "converged", sliver.reason
     cut = [r for r in sliver.records if r.pattern.startswith("half@")]
     assert len(cut) == 2 and all(r.rejected for r in cut)
