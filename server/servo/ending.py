@@ -14,6 +14,7 @@ from server.estimation.quality import (
 from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
+from server.servo.pca_rim import rim_error_mm
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
@@ -59,7 +60,16 @@ def run_bound(
         defined_mm=defined_mm,
         pitch_um=float(run.own_pattern.voxel_size_um[0]),
         frame_deg2=pca_repeat_deg2(run) if method == "pca" else None,
+        rim_mm=pca_rim_mm(run) if method == "pca" else None,
     )
+
+
+def pca_rim_mm(run: RunState) -> float | None:
+    """``pca``'s centroid error from the rim one session sees and the other not, measured on
+    the last estimate's cloud against the reference's (``pca_rim``); None without both."""
+    if run.reference_model is None or run.estimate is None:
+        return None
+    return rim_error_mm(run.reference_model, run.estimate)
 
 
 def pca_repeat_deg2(run: RunState) -> FloatArray | None:

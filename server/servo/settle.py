@@ -158,6 +158,7 @@ def records_bound(
     defined_mm: float = 0.0,
     pitch_um: float | None = None,
     frame_deg2: FloatArray | None = None,
+    rim_mm: float | None = None,
 ) -> EndBound | None:
     """The bound of a run's end from its trace: the last ``MAX_SCANS`` used scans on the
     reference's grid (back to the last coarse one), each moved to the end by the steps
@@ -170,7 +171,9 @@ def records_bound(
     to the rotation's bias; ``defined_mm``: the same for its translation (a deformed
     sample's, ``quality.translation_defined_mm``); ``pitch_um``: the reference grid's lateral
     pitch (``PCA_BIAS_PITCH_UM``); ``frame_deg2``: ``pca``'s frame error that repeats at one
-    pose (``pca_frame.frame_repeat_deg2``)."""
+    pose (``pca_frame.frame_repeat_deg2``); ``rim_mm``: ``pca``'s centroid error from the rim
+    its sessions see differently, as a registration measured it at the end
+    (``pca_rim.rim_error_mm``): the translation's bias where it exceeds the prior for it."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -201,6 +204,8 @@ def records_bound(
     if method == "pca" and pitch_um is not None:
         k = max(1.0, pitch_um / PCA_BIAS_PITCH_UM)
         bias = (k * bias[0], k * bias[1])
+    if method == "pca" and rim_mm is not None:  # plus the registration's own unseen error
+        bias = (max(bias[0], rim_mm + UNSEEN_BIAS["pca+icp"][0]), bias[1])
     held = (0.0, 0.0) if free is None else held_bias(free)
     all_std = len(stds) == len(finals)
     return end_bound(
