@@ -43,7 +43,12 @@ def rim_error_mm(reference: ReferenceModel, estimate: PoseEstimate) -> float | N
     if points.ndim != 2 or len(points) < 4:
         return None
     T_pca = np.asarray(estimate.T_oct_sample, dtype=np.float64)
-    T_icp, res = refine_pose(reference, points, T_pca=T_pca, T_previous=T_pca)
-    if not res.fitness >= RIM_MIN_FITNESS:
+    if not np.all(np.isfinite(T_pca)):
+        return None
+    try:
+        T_icp, res = refine_pose(reference, points, T_pca=T_pca, T_previous=T_pca)
+    except (np.linalg.LinAlgError, ValueError):  # a cloud with no frame (a plane, a line)
+        return None
+    if not res.fitness >= RIM_MIN_FITNESS or not np.all(np.isfinite(T_icp)):
         return None
     return float(np.linalg.norm(T_icp[:3, 3] - T_pca[:3, 3]))
