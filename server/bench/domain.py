@@ -47,7 +47,10 @@ def failure_group(trial: dict[str, Any]) -> str:
     if trial["state"] == "converged":
         t_um, r_deg = _judged_norms(trial)
         what = "FALSE converged" if trial["false_converged"] else "converged"
-        return f"{what}, truly {t_um:.1f} µm / {r_deg:.3f}° off: beyond the bound"
+        return (
+            f"{what}, truly {t_um:.1f} µm / {r_deg:.3f}° off: beyond the domain's "
+            f"{1000.0 * BOUND_T_MM:.0f} µm / {BOUND_R_DEG:g}°"
+        )
     return f"{trial['state']}: " + _NUMBER.sub("#", trial["reason"])
 
 

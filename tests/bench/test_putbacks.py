@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from server.bench.domain import domain_summary, format_domain, within_bound
+from server.bench.domain import domain_summary, failure_group, format_domain, within_bound
 from server.bench.putbacks import DOMAIN_SHAPES, TURNED, random_putback_trials
 
 
@@ -114,6 +114,8 @@ def test_the_summary_counts_a_trial_within_bound_only_as_its_rule_says() -> None
     assert s["shapes"]["core"]["within_bound"] == 1 and s["shapes"]["core"]["false_converged"] == 1
     assert s["shapes"]["core"]["hand_replacements"] == {"0": 1, "1": 1}
     assert s["shapes"]["fly"]["median_rig_time_s"] == 10.0
+    # A converged trial beyond the domain's bound names that bound, not the 95 % bound it held.
+    assert failure_group(trials[1]).endswith("beyond the domain's 10 µm / 0.1°")
     # The two "without 2 in a row" failures differ in their numbers only: one group.
     (group,) = [g for w, g in s["failures"].items() if w.startswith("failed: # scans")]
     assert group["count"] == 2 and group["tests"] == [3, 6] and group["shapes"] == {"fly": 2}
