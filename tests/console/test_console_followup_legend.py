@@ -12,7 +12,7 @@ from collections.abc import Iterator
 
 import pytest
 from kits.api_testkit import NEAR_POSE, prepare_reference
-from kits.console_testkit import LiveServer, chromium, live_server, run_job
+from kits.console_testkit import LiveServer, chromium, converged_job, live_server
 
 STUB = "<!doctype html><div id=root></div>"
 
@@ -25,8 +25,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
 
 def test_the_followup_legend_survives_a_reload(server: LiveServer) -> None:
     ids = prepare_reference(server, external_id="PAT-LEGEND")
-    job = run_job(server, ids["biopsy"], NEAR_POSE, tol_t_mm=0.005, tol_r_deg=0.05)
-    assert job["state"] == "converged", job["reason"]
+    job = converged_job(server, ids["biopsy"], NEAR_POSE, tol_t_mm=0.005, tol_r_deg=0.05)
     fu = job["followup_biopsy_id"]
     # What the console does once a job it watched converged: the follow-up in the 3D view.
     with server.client("lims") as c:

@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 from kits.api_testkit import NEAR_POSE, prepare_reference
-from kits.console_testkit import Browser, LiveServer, chromium, live_server, run_job
+from kits.console_testkit import Browser, LiveServer, chromium, converged_job, live_server, run_job
 
 from server.servo.loop import ServoParams
 
@@ -96,8 +96,7 @@ def test_tolerance_notes_follow_the_strategy_and_method_in_the_fields_unit(
 
 def test_a_jobs_numbers_say_what_they_are(server: LiveServer, browser: Browser) -> None:
     ids = prepare_reference(server, external_id="PAT-LABELS")
-    job = run_job(server, ids["biopsy"], NEAR_POSE, strategy="fast")
-    assert job["state"] == "converged", job["reason"]
+    job = converged_job(server, ids["biopsy"], NEAR_POSE, strategy="fast")
     with server.client("viewer") as c:
         rows = c.get(f"/api/v1/jobs/{job['id']}/trace").json()["rows"]
         fu = job["followup_biopsy_id"]

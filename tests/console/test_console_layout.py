@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from kits.api_testkit import NEAR_POSE, prepare_reference
-from kits.console_testkit import LiveServer, chromium, live_server, run_job
+from kits.console_testkit import LiveServer, chromium, converged_job, live_server
 
 #: What overflows: the page, the main area (it scrolls by itself, so the page alone would
 #: not show it), and the job panel's right edge against the window's.
@@ -29,8 +29,7 @@ def server_and_job(
 ) -> Iterator[tuple[LiveServer, dict[str, Any]]]:
     with live_server(tmp_path_factory.mktemp("layout"), viser_port=None) as s:
         ids = prepare_reference(s, external_id="PAT-LAYOUT")
-        job = run_job(s, ids["biopsy"], NEAR_POSE)
-        assert job["state"] == "converged", job
+        job = converged_job(s, ids["biopsy"], NEAR_POSE)
         yield s, job
 
 

@@ -32,8 +32,8 @@ from kits.console_testkit import (
     LiveServer,
     choose_reference,
     chromium,
+    converged_job,
     live_server,
-    run_job,
     start_slow_job,
 )
 
@@ -83,8 +83,7 @@ def converged(server: LiveServer, reference: dict[str, int]) -> dict[str, Any]:
     robot's home (each job leaves the robot where it ended: their corrections add up)."""
     with server.client("operator") as c:
         assert c.post("/api/v1/robot/home").status_code == 200
-    job = run_job(server, reference["biopsy"], NEAR_POSE, strategy="fast")
-    assert job["state"] == "converged", job
+    job = converged_job(server, reference["biopsy"], NEAR_POSE, strategy="fast")
     return {"ids": reference, "job": job}
 
 

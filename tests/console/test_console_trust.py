@@ -27,6 +27,7 @@ from kits.console_testkit import (
     LiveServer,
     choose_reference,
     chromium,
+    converged_job,
     live_server,
     run_job,
 )
@@ -317,8 +318,7 @@ def test_viewer_opens_on_the_surface_with_a_depth_axis_and_an_overlay(
 ) -> None:
     ids = prepare_reference(server, external_id="PAT-VIEWER")
     # Tolerances the estimate's noise cannot miss: the follow-up is what this test is about.
-    job = run_job(server, ids["biopsy"], NEAR_POSE, tol_t_mm=0.005, tol_r_deg=0.05)
-    assert job["state"] == "converged", job["reason"]
+    job = converged_job(server, ids["biopsy"], NEAR_POSE, tol_t_mm=0.005, tol_r_deg=0.05)
     page = browser.page
     page.goto(server.login_url("viewer"))
     page.get_by_role("heading", name="Recent jobs").wait_for()

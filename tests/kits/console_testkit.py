@@ -219,3 +219,22 @@ def run_job(server: LiveServer, biopsy_id: int, pose: tuple[float, ...], **body:
                 return job  # type: ignore[no-any-return]
             time.sleep(0.05)
     raise AssertionError("the job did not end")
+
+
+def converged_job(
+    server: LiveServer, biopsy_id: int, pose: tuple[float, ...], *, tries: int = 3, **body: Any
+) -> dict:
+    """``run_job`` until a job ends ``converged`` (the robot homed before each retry), for
+    tests whose subject is how the console shows a converged job: a live server's jobs share
+    the scanner's noise draws with whatever else acquired meanwhile, so under a loaded
+    machine one may end ``settled`` (honestly: its bound beyond 3x the tolerance)."""
+    ended = []
+    for attempt in range(tries):
+        if attempt:
+            with server.client("operator") as c:
+                assert c.post("/api/v1/robot/home").status_code == 200
+        job = run_job(server, biopsy_id, pose, **body)
+        if job["state"] == "converged":
+            return job
+        ended.append((job["state"], job["reason"]))
+    raise AssertionError(f"no converged job in {tries} tries: {ended}")
