@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kits.put_back import loop_estimates
 
 from server.bench.demo import TrialRig, trial_rig
 from server.bench.trials import Trial
-from server.devices.presets import PRESETS
 from server.geometry.transforms import FloatArray, invert_T, pose_error, rotation_from_theta_u
-from server.servo.loop import platform_plane_hint
 
 
 @pytest.fixture(scope="module")
@@ -57,20 +56,11 @@ def test_a_rolled_unchanged_core_reads_its_tilt_and_no_strain(standing_core: Tri
     T_ref = setup.reference.T_oct_sample
     truth, parts = obs.split(pose_error(T_ref, _truth_now(setup)))
     assert abs(parts[0]) > 15.0  # rolled well away from the reference's
-    prev = None
     errors, axes = [], []
-    for _ in range(6):
-        hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-        est = estimator.estimate(
-            rig.scanner.acquire_pattern(PRESETS["half"]),
-            platform_plane_hint=hint,
-            previous_T_oct_sample=prev,
-        )
-        assert est.quality.matched, est.quality
-        if prev is not None:  # the first estimate has no previous one: the loop's look
-            determined, _ = obs.split(pose_error(T_ref, est.T_oct_sample))
-            errors.append(float(np.linalg.norm(determined[3:] - truth[3:])))
-            axes.append(est.quality.scale_change_axes_pct)
-        prev = est.T_oct_sample
+    # The first estimate has no previous one (the loop's look): judged from the second on.
+    for est in loop_estimates(setup, scans=6)[1:]:
+        determined, _ = obs.split(pose_error(T_ref, est.T_oct_sample))
+        errors.append(float(np.linalg.norm(determined[3:] - truth[3:])))
+        axes.append(est.quality.scale_change_axes_pct)
     assert max(errors) < 0.06, errors
     assert axes == [None] * len(axes), axes

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kits.put_back import loop_estimates
 
 from server.bench.demo import TrialRig, trial_rig
 from server.bench.trials import Trial
-from server.devices.presets import PRESETS
 from server.estimation.verify import VerifyParams
 from server.geometry.transforms import rotation_from_theta_u
-from server.servo.loop import platform_plane_hint
 
 
 @pytest.fixture(scope="module")
@@ -40,20 +39,9 @@ def test_a_rolled_cores_grazing_wall_does_not_fail_the_match(standing_core: Tria
     from the last estimate (as the loop does) matches at the verdict's share at least (the
     code before: 0.76-0.79)."""
     setup = standing_core
-    rig, estimator = setup.rig, setup.reference.estimator
+    rig = setup.rig
     T = setup.T_ref_true.copy()
     T[:3, :3] = rotation_from_theta_u(np.deg2rad([0.0, 0.0, 15.0])) @ T[:3, :3]
     rig.place_sample(T_oct_sample=T)
-    prev = None
-    shares = []
-    for _ in range(3):
-        hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
-        est = estimator.estimate(
-            rig.scanner.acquire_pattern(PRESETS["half"]),
-            platform_plane_hint=hint,
-            previous_T_oct_sample=prev,
-        )
-        assert est.quality.matched, est.quality
-        shares.append(est.quality.match_share)
-        prev = est.T_oct_sample
+    shares = [est.quality.match_share for est in loop_estimates(setup, scans=3)]
     assert min(shares[1:]) >= VerifyParams().verdict_share, shares

@@ -9,11 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from server.bench.demo import load_trials, trial_rig
+from server.bench.demo import TrialRig, load_trials, trial_rig
 from server.bench.trials import Trial
 from server.devices.presets import PRESETS
 from server.devices.sim.artefacts import Motion
 from server.devices.sim.rig import SimulatedRig
+from server.estimation.estimator import PoseEstimate
 from server.estimation.segmentation import SegmentationParams
 from server.geometry.transforms import pose_error
 from server.servo.loop import ServoLoop, ServoParams, platform_plane_hint
@@ -83,3 +84,23 @@ def still_rolls_deg(test: int, *, vibration_um: float, scans: int) -> list[float
         err = pose_error(est.T_oct_sample, setup.reference.T_oct_sample)
         off.append(float(np.linalg.norm(err[3:])))
     return off
+
+
+def loop_estimates(setup: TrialRig, *, scans: int, preset: str = "half") -> list[PoseEstimate]:
+    """``scans`` scans of the sample where it lies, each estimated as the loop does: from the
+    last estimate, with the platform's plane predicted from the hexapod's pose; every one
+    matched."""
+    rig, estimator = setup.rig, setup.reference.estimator
+    prev = None
+    out = []
+    for _ in range(scans):
+        hint = platform_plane_hint(rig.calibration, rig.hexapod.T_base_platform())
+        est = estimator.estimate(
+            rig.scanner.acquire_pattern(PRESETS[preset]),
+            platform_plane_hint=hint,
+            previous_T_oct_sample=prev,
+        )
+        assert est.quality.matched, est.quality
+        out.append(est)
+        prev = est.T_oct_sample
+    return out

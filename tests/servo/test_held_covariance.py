@@ -8,6 +8,7 @@ covariance through the hold, only what the shape tells is left; the held roll's 
 from __future__ import annotations
 
 import numpy as np
+from kits.records_kit import still_record
 
 from server.estimation.observability import FreeDof, FreeReading, Observability
 from server.servo.records import IterationRecord
@@ -43,24 +44,7 @@ def _records(n: int, *, with_cov: bool) -> list[IterationRecord]:
         error = np.concatenate([1e-3 * rng.normal(size=3), TILT_STD_DEG * rng.normal(size=3)])
         error[3:] += ROLL_STD_DEG * rng.normal() * AXIS  # where the roll lies, the hold looks past
         out.append(
-            IterationRecord(
-                iteration=i,
-                time_s=0.1 * i,
-                rig_time_s=0.5 * i,
-                T_oct_sample=np.eye(4),
-                error=error,
-                v_c=np.zeros(6),
-                sample_twist=np.zeros(6),
-                move_translation_mm=np.zeros(3),
-                move_rotation_deg=np.zeros(3),
-                step_scale=1.0,
-                robot_q=np.zeros(6),
-                n_points=1000,
-                touches_fov_border=False,
-                timings_s={},
-                pose_std=np.sqrt(np.diag(C)),
-                pose_cov=C if with_cov else None,
-            )
+            still_record(i, error, pose_std=np.sqrt(np.diag(C)), pose_cov=C if with_cov else None)
         )
     return out
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kits.records_kit import still_record
 
 from server.bench.demo import trial_rig
 from server.bench.trials import load_trials
@@ -49,22 +50,7 @@ def test_a_registration_reads_pcas_rim_error(test: int) -> None:
 def _records(n: int) -> list[IterationRecord]:
     rng = np.random.default_rng(4)
     return [
-        IterationRecord(
-            iteration=i,
-            time_s=0.1 * i,
-            rig_time_s=0.5 * i,
-            T_oct_sample=np.eye(4),
-            error=np.concatenate([0.002 * rng.normal(size=3), 0.02 * rng.normal(size=3)]),
-            v_c=np.zeros(6),
-            sample_twist=np.zeros(6),
-            move_translation_mm=np.zeros(3),
-            move_rotation_deg=np.zeros(3),
-            step_scale=1.0,
-            robot_q=np.zeros(6),
-            n_points=1000,
-            touches_fov_border=False,
-            timings_s={},
-        )
+        still_record(i, np.concatenate([0.002 * rng.normal(size=3), 0.02 * rng.normal(size=3)]))
         for i in range(n)
     ]
 
