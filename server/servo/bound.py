@@ -38,7 +38,9 @@ back out). So the last scans need not be taken at rest.
   no floor, unless its change lies within ``DRIFT_SHARE`` of the estimate's own floor in
   each part (its scan-to-scan radius and the method's bias): then the bound carries it
   (``pca``'s frames move with the pose, so its scans are not independent and a drift of a
-  few hundredths of a degree in a ±1° bound reads significant).
+  few hundredths of a degree in a ±1° bound reads significant), or within the job's
+  tolerance in each part (a sample that moved by less than the tolerance over its last
+  scans: the bound says so, the verdict need not fail).
 """
 
 from __future__ import annotations
@@ -195,6 +197,7 @@ def end_bound(
     calibration_deg: float = CALIBRATION_DEG,
     prior: tuple[float, float] | None = None,
     repeat_deg2: npt.ArrayLike | None = None,
+    tol: tuple[float, float] | None = None,
 ) -> EndBound | None:
     """The bound from the last scans' estimates of the final error ``finals`` (n, 6; mm, deg:
     y_i = e_i + Δ_i), ``moved`` (n, 6): Δ_i, the change the commanded steps after each scan
@@ -211,8 +214,9 @@ def end_bound(
     ``repeat_deg2``: (3,) known variances (deg²) of a rotation error that repeats at one pose
     and changes with it (``pca_frame``: ``pca``'s frame about its weakly held axes), its
     95 % radius added to the rotation's in quadrature, in what the verdicts weigh too but no
-    floor a drift may hide in. None where nothing can be said: no scan, or one scan without
-    its own std."""
+    floor a drift may hide in; ``tol``: the job's tolerances (mm, deg): a drift within them
+    in each part is carried too (``_drift_carried``). None where nothing can be said: no
+    scan, or one scan without its own std."""
     y = np.asarray(finals, dtype=np.float64).reshape(-1, 6)
     d = np.asarray(moved, dtype=np.float64).reshape(-1, 6)
     n = len(y)
@@ -245,7 +249,7 @@ def end_bound(
             r = math.hypot(r, _radius(repeat, math.inf))
         bounds.append(float(np.linalg.norm(mean[part])) + r + realised + floor + loose)
         floors.append(floor)
-    changing, bounds = _drift_carried(_change(y), bounds=bounds, floors=own, bias=floors)
+    changing, bounds = _drift_carried(_change(y), bounds=bounds, floors=own, bias=floors, tol=tol)
     return EndBound(
         estimate=mean,
         bound_t_mm=bounds[0],
@@ -265,6 +269,7 @@ def _drift_carried(
     bounds: list[float],
     floors: list[float],
     bias: list[float],
+    tol: tuple[float, float] | None = None,
 ) -> tuple[str | None, list[float]]:
     """A change its scans show, beyond their scatter but within ``DRIFT_SHARE`` of the
     estimate's own floor in each part (its scan-to-scan radius ``floors`` and the method's
@@ -274,12 +279,20 @@ def _drift_carried(
     the t-test, which takes its scans for independent, calls that significant (the paper's
     branch at ``rig``: 0.033° within a ±1.12° bound, the job failed while 0.23° off; the fly
     3.4 µm within ±52 µm, of which its radius 5 µm, truly 10 µm off). The reference's shared
-    draw is no part of that floor: it does not change between scans."""
+    draw is no part of that floor: it does not change between scans.
+
+    A change within the job's tolerance ``tol`` in each part is carried as well: what the
+    scans saw is a sample that moved by less than the tolerance over them, which the bound
+    can say, not a series with no floor (changed test 4, the branch shrunk 3 %: t_x moved
+    3.1 µm over its last 5 scans at a 10 µm tolerance, and the job failed "still changing"
+    while truly 5.1 µm / 0.067° off)."""
     if change is None:
         return None, bounds
     words, moved_by = change
     drift = [float(np.linalg.norm(moved_by[part])) for part in _PARTS]
     scale = [f + b for f, b in zip(floors, bias, strict=True)]
+    if tol is not None:
+        scale = [max(s, t / DRIFT_SHARE) for s, t in zip(scale, tol, strict=True)]
     if all(m <= DRIFT_SHARE * s for m, s in zip(drift, scale, strict=True)):
         return None, [b + m for b, m in zip(bounds, drift, strict=True)]
     return words, bounds

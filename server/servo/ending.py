@@ -15,6 +15,7 @@ from server.geometry.transforms import FloatArray
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.pca_rim import rim_error_mm
+from server.servo.pooled import pooled_words
 from server.servo.reach import Replacement
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
@@ -47,7 +48,21 @@ def run_bound(
 ) -> EndBound | None:
     """The run's final error estimate and 95 % bound from its last scans (``settle``);
     ``defined_deg``, ``defined_mm``: the rotation and translation the last estimate's change
-    reading cannot define."""
+    reading cannot define. Made once for the same scans and estimate (``RunState.bound``):
+    the job's verdict and its result ask for the same bound, and ``pca``'s registers its cloud
+    on the reference's (10-60 ms)."""
+    key = (len(run.records), id(run.estimate), method, defined_deg, defined_mm)
+    if run.bound is not None and run.bound[0] == key:
+        return run.bound[1]
+    bound = _records_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
+    run.bound = (key, bound)
+    return bound
+
+
+def _records_bound(
+    run: RunState, *, method: Method, defined_deg: float, defined_mm: float
+) -> EndBound | None:
+    """``run_bound``'s bound, made."""
     free = None if run.estimate is None else run.estimate.free
     return records_bound(
         run.records,
@@ -111,16 +126,22 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         if unvouched and defined and run.extra_scans < EXTRA_SCANS:
             run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
             return None
-        ended, why = end_state(
-            command.status,
-            why,
-            bound=bound,
-            tol=tol,
-            method=method,
-            defined_deg=defined_deg,
-            defined_mm=defined_mm,
-            changed=changed_since,
-        )
+        pooled = None
+        if command.status == "stalled" and run.plan is not None and defined:
+            pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
+        if pooled is not None:  # the still scans' mean earns what none alone did
+            ended, why = JobState.CONVERGED, pooled
+        else:
+            ended, why = end_state(
+                command.status,
+                why,
+                bound=bound,
+                tol=tol,
+                method=method,
+                defined_deg=defined_deg,
+                defined_mm=defined_mm,
+                changed=changed_since,
+            )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why)

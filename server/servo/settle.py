@@ -218,6 +218,7 @@ def records_bound(
         shared_draw=method in SHARED_DRAW,
         prior=SCATTER_PRIOR.get(method) if all_std else None,
         repeat_deg2=frame_deg2,
+        tol=tol,
     )
 
 

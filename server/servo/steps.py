@@ -23,6 +23,7 @@ from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate
 from server.estimation.icp import ReferenceModel
 from server.geometry.transforms import FloatArray
+from server.servo.bound import EndBound
 from server.servo.convergence import ConvergenceTracker, ServoStatus
 from server.servo.law import camera_twist_from_sample_twist
 from server.servo.moves import Move, MoveLimiter
@@ -99,6 +100,9 @@ class RunState:
     extra_scans: int = 0
     """Scans taken at rest after a ``converged`` verdict that its bound did not vouch for
     (``settle.EXTRA_SCANS`` at most: the bound narrows with the scans)."""
+    bound: tuple[tuple[object, ...], EndBound | None] | None = None
+    """The last bound made of the run's scans and what it was made of (``ending.run_bound``:
+    the job's end makes it once, for its verdict and its result)."""
 
 
 @dataclasses.dataclass(frozen=True)
