@@ -1,13 +1,18 @@
 """A drift its scans show beyond their scatter, but a small part of the bound's own radius, is
 carried by the bound rather than taken for a series with no floor (issue 23: the paper's
 branch with ``pca`` failed "still changing" for 0.033° within a ±1.12° bound while truly
-0.23° off); a drift the size of the radius still is no floor."""
+0.23° off); a drift the size of the radius still is no floor. A drift within the job's
+tolerance is carried too (issue 24: changed test 4 failed on 3.1 µm at 10 µm); beyond it,
+none."""
 
 from __future__ import annotations
 
 import numpy as np
+from kits.records_kit import still_record
 
 from server.servo.bound import end_bound, still_changing
+from server.servo.params import JobState
+from server.servo.settle import end_state, records_bound
 
 
 def _series(drift_deg: float) -> np.ndarray:
@@ -67,3 +72,41 @@ def test_a_drift_far_inside_the_methods_own_floor_is_carried() -> None:
     assert b.radius_t_mm < 2 * 0.0034  # the drift is beyond half the radius alone
     assert b.changing is None
     assert b.bound_t_mm >= 0.045 + b.radius_t_mm + 0.003  # carried: the drift is in it
+
+
+def _drifting_records(drift_mm: float) -> list:
+    """Five still scans (pca+icp, each ±0.3 µm and ±0.01°) whose t_x walks ``drift_mm``."""
+    rng = np.random.default_rng(3)
+    std = np.array([0.0003] * 3 + [0.01] * 3)
+    errors = [
+        np.concatenate(
+            [[0.002 + drift_mm * i / 4], rng.normal(0, 0.0002, 2), rng.normal(0, 0.01, 3)]
+        )
+        for i in range(5)
+    ]
+    return [still_record(i, e, pose_std=std) for i, e in enumerate(errors)]
+
+
+def test_a_drift_within_the_tolerance_is_carried_and_the_job_settles() -> None:
+    """Changed test 4 (the branch shrunk 3 %, 10 µm / 0.1°): its last 5 scans met the
+    tolerance, t_x moved 3.1 µm over them, beyond their scatter, and the job failed "still
+    changing" while truly 5.1 µm / 0.067° off. A sample that moved by less than the
+    tolerance over its last scans has a floor the bound can carry."""
+    tol = (0.010, 0.1)
+    records = _drifting_records(0.0031)
+    assert still_changing(np.array([r.error for r in records])) is not None  # the t-test sees it
+    b = records_bound(records, dt_s=0.5, own_pattern="full", tol=tol, method="pca+icp")
+    assert b is not None and b.changing is None
+    assert b.bound_t_mm >= b.t_mm + b.radius_t_mm + 0.003  # the drift, carried
+    state, why = end_state("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    assert state == JobState.SETTLED, why
+
+
+def test_a_drift_beyond_the_tolerance_is_still_no_floor() -> None:
+    tol = (0.010, 0.1)
+    b = records_bound(
+        _drifting_records(0.015), dt_s=0.5, own_pattern="full", tol=tol, method="pca+icp"
+    )
+    assert b is not None and b.changing is not None and "t_x" in b.changing
+    state, why = end_state("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    assert state == JobState.FAILED and "still changing" in why
