@@ -130,7 +130,9 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         if command.status == "stalled" and run.plan is not None and defined:
             pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
         if pooled is not None:  # the still scans' mean earns what none alone did
-            ended, why = JobState.CONVERGED, pooled
+            free = seen.estimate.free  # named with their bound, as a series' converged does
+            tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
+            ended, why = JobState.CONVERGED, pooled + tail
         else:
             ended, why = end_state(
                 command.status,
