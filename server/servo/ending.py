@@ -129,6 +129,12 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         pooled = None
         if command.status == "stalled" and run.plan is not None and defined:
             pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
+            if pooled is not None and not _evidence(run, seen):
+                if run.extra_scans < EXTRA_SCANS:  # one full scan at rest, then judged again
+                    run.extra_scans += 1
+                    run.plan.take_full()
+                    return None
+                pooled = None
         if pooled is not None:  # the still scans' mean earns what none alone did
             free = seen.estimate.free  # named with their bound, as a series' converged does
             tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
@@ -157,6 +163,16 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
             replacement=Replacement.from_error(command.error, why=why),
         )
     return None
+
+
+def _evidence(run: RunState, seen: Seen) -> bool:
+    """Whether the last scan may end a verdict, as a fast series' last one must: a full scan
+    of the reference's pattern, or a window that carries its evidence (``whole_view``: the
+    whole sample inside, the last full-field look showing nothing beyond it)."""
+    plan, pattern = run.plan, seen.pattern or run.own_pattern
+    if plan is None or not plan.is_window(pattern):
+        return pattern == run.own_pattern
+    return plan.params.window_verdict and run.window_words is None
 
 
 def with_artefacts(state: JobState, reason: str, estimate: PoseEstimate | None) -> str:

@@ -133,6 +133,11 @@ class FastPlan:
         """The pattern of the next acquisition."""
         return self._next
 
+    def take_full(self) -> None:
+        """The next scan is the reference's full pattern (a verdict's evidence: a series'
+        last scan, or the one a still series' mean ends with, ``servo.pooled``)."""
+        self._next = self.reference_pattern
+
     def steers_next(self) -> bool:
         """Whether the next scan only steers: a coarse look, which never enters the verdict's
         series (nor a window's placement), so that it may be taken while the platform still
