@@ -7,14 +7,19 @@ last scans lies within it and its own 95 % bound vouches for it, the job ends ``
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
-from kits.kinematic import TRIALS, PatternKinematicRig, make_loop
+from kits.kinematic import COARSE, FULL, TRIALS, PatternKinematicRig, make_loop
 from kits.records_kit import still_record
 
+from server.devices.presets import grid_window
 from server.geometry.transforms import pose_error, pose_to_T
+from server.servo.ending import _evidence
 from server.servo.loop import JobState
 from server.servo.pooled import pooled_words
 from server.servo.settle import records_bound
+from server.servo.strategy import FastPlan
 
 TRIAL = TRIALS[0]
 TOL = (0.005, 0.05)  # pca+icp's tolerances (mm, deg)
@@ -108,3 +113,24 @@ def test_a_drifting_series_earns_no_pooled_converged() -> None:
     assert b is not None and b.changing is not None
     why = "8 scans without 2 in a row"
     assert pooled_words(b, tol=TOL, method="pca+icp", why=why) is None
+
+
+def test_the_mean_ends_on_a_scan_that_carries_a_full_scans_evidence() -> None:
+    """As a series' last scan must (``strategy``): a full scan, or a window with the whole
+    sample inside and nothing beyond it (``whole_view``); a window without that evidence
+    ends no converged: one full scan at rest is taken first (``ending.command_end``)."""
+    plan = FastPlan(
+        patterns=(FULL, COARSE),
+        reference_pattern=FULL,
+        tol_t_mm=TOL[0],
+        tol_r_deg=TOL[1],
+        regions=True,
+    )
+    window = grid_window(FULL, lo_mm=(3.0, 3.0), hi_mm=(5.0, 5.0))
+    run = SimpleNamespace(plan=plan, own_pattern=FULL, window_words=None)
+    assert _evidence(run, SimpleNamespace(pattern=FULL))
+    assert _evidence(run, SimpleNamespace(pattern=window))  # it carries the evidence
+    run.window_words = "the sample reaches beyond the window"
+    assert not _evidence(run, SimpleNamespace(pattern=window))
+    plan.take_full()
+    assert plan.pattern() == FULL
