@@ -17,7 +17,7 @@ from server.estimation.estimator import PoseEstimate
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ServoStatus
 from server.servo.law import Gain, feature_error, sample_twist
-from server.servo.moves import Move, moved_cloud, whole_step
+from server.servo.moves import Move, moved_cloud, step_shares, whole_step
 from server.servo.params import JobState, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.steps import Command, JobEnds, Judged, RunState, Seen, device_words, seen_pose
@@ -69,6 +69,7 @@ def command(
         run.plan.stepped(
             whole=whole_step(aim.lambda_t, aim.lambda_r, move, dt_s=dt_s),
             points_after_mm=moved_cloud(estimate, move, v_o, omega_o, dt_s=dt_s),
+            shares=step_shares(aim.lambda_t, aim.lambda_r, move, dt_s=dt_s),
         )
     if judged.bringing_in:
         run.gate.forget()

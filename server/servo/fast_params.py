@@ -59,6 +59,19 @@ class FastParams:
     hold_within: float = 3.0
     """A scan beyond this many tolerances is not held: the platform steps by it at once
     (the error is real, or the scan an outlier that the mean must not absorb)."""
+    step_credit: bool = True
+    """A scan on the reference's grid beyond tolerance (within ``near_within``) whose step
+    leaves its error within it at the rig's calibration bound (``step_credit``: 0.035 of it
+    for a dead-beat step at 2°, plus the turn times the pivot's 0.5 mm and the hexapod's
+    repeatability) starts the verdict's series: with ``n_verify`` 2 the next scan ends it
+    where it is within tolerance itself. Two independent full-resolution estimates then
+    place the final pose within tolerance, as two scans each within it do, without the
+    scan that only confirms what the step did (issue 27: one window fewer, ~0.4 s, in the
+    paper's branch and flies at the full preset, whose first window reads 1.2-1.9
+    tolerances off)."""
+    repeatability_mm: float = 0.0005
+    """The hexapod's repeatability (SF-3000 BS: ±0.5 µm), what any step may leave
+    (``step_credit``)."""
     max_verify: int = 8
     """Reference-pattern scans near the goal (within the coarse thresholds) without a verdict
     after which the job fails."""
@@ -92,14 +105,17 @@ class FastParams:
     one side: at 0.4 mm 65 % of the window's B-scans read it, none was corrected and the
     ant's roll scattered by 0.057° (std, 8 still windows); at 0.6 mm all read it, 0.016°
     (full scans: 0.005°). Along x, not y: 12 % more A-scans a B-scan, not more B-scans."""
-    reach_after_whole_step: float = 50.0
-    """A coarse look within this many coarse thresholds (0.5 mm, 5°) whose step is whole
-    (dead-beat and not shortened) is followed by a window, placed where the step takes the
-    look's cloud, not by a second coarse look: the step leaves about 2 sin(δ/2) of the error
-    (0.035 at the rig's 2° bound: 18 µm and 0.18°, and the hand-eye offset of 0.2 mm times
-    the turn: 17 µm) plus the look's scatter, within the
-    window's reach. A step that is shortened or damped, or a window not worth it, keeps the
-    coarse look."""
+    reach_after_whole_step: float = 100.0
+    """A coarse look within this many coarse thresholds (1 mm, 10°: every whole step within
+    the rig's default largest step, 1 mm and 5°) whose step is whole (dead-beat and not
+    shortened) is followed by a window, placed where the step takes the look's cloud, not by
+    a second coarse look: the step leaves about 2 sin(δ/2) of the error (0.035 at the rig's
+    2° bound: 35 µm and 0.35° from 1 mm and 10°, and the hand-eye offset of 0.5 mm times the
+    turn: 44 µm at 5°) plus the look's scatter, well within the window's 0.4 mm margin. At
+    50x (0.5 mm, 5°) the paper's branch and flies (tests 1, 3, 4, 7, full preset) took a
+    second coarse look after a whole step of 0.53-0.88 mm, which left them 10-14 µm off: a
+    look, its compute and a settled move more than needed (issue 27). A step that is
+    shortened or damped, or a window not worth it, keeps the coarse look."""
     window_verdict: bool = True
     """The verdict's last scan may be a window instead of the full pattern where the window
     carries the full scan's evidence (``whole_view``: the whole sample inside it, the run's

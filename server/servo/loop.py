@@ -161,7 +161,11 @@ class ServoLoop:
             # (a test's stand-in estimator may have none: then no window ends a series)
             reference_model=getattr(self.reference.estimator, "reference", None),
             plan=fast_plan(
-                self.params, scanner=self.scanner, patterns=patterns, own_pattern=own_pattern
+                self.params,
+                scanner=self.scanner,
+                patterns=patterns,
+                own_pattern=own_pattern,
+                safety=self.safety,
             ),
             limiter=MoveLimiter(
                 hexapod=self.hexapod,

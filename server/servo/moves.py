@@ -13,7 +13,7 @@ from server.geometry.transforms import FloatArray, apply_T, rotation_from_theta_
 from server.servo.law import Gain, limited_pivot_motion
 from server.servo.safety import SafetyEnvelope
 
-__all__ = ["Blocked", "Move", "MoveLimiter", "moved_cloud", "whole_step"]
+__all__ = ["Blocked", "Move", "MoveLimiter", "moved_cloud", "step_shares", "whole_step"]
 
 #: A robot step: pivot translation (mm, base), rotation about the pivot (θu deg, base), and
 #: the factor (≤ 1) the twist was scaled by to fit the limits.
@@ -155,6 +155,16 @@ def whole_step(lambda_t: Gain, lambda_r: Gain, move: Move, *, dt_s: float) -> bo
         isinstance(g, float) and abs(g * dt_s - 1.0) < 1e-9 for g in (lambda_t, lambda_r)
     )
     return dead_beat and move[2] >= 1.0
+
+
+def step_shares(
+    lambda_t: Gain, lambda_r: Gain, move: Move, *, dt_s: float
+) -> tuple[float, float] | None:
+    """The share of the error a step corrects (translation, rotation): λΔt times its
+    saturation factor; None for a gain that is no constant (an adaptive one)."""
+    if not (isinstance(lambda_t, float) and isinstance(lambda_r, float)):
+        return None
+    return lambda_t * dt_s * move[2], lambda_r * dt_s * move[2]
 
 
 def moved_cloud(

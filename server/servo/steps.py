@@ -203,8 +203,10 @@ def fast_plan(
     scanner: OctScanner,
     patterns: tuple[ScanPreset, ...],
     own_pattern: ScanPreset,
+    safety: SafetyEnvelope = SafetyEnvelope(),
 ) -> FastPlan | None:
-    """The fast strategy's plan (None: the paper strategy)."""
+    """The fast strategy's plan (None: the paper strategy); ``safety``: the rig's bound on
+    its calibration (what a step may leave of an error)."""
     if params.strategy != "fast":
         return None
     tol_t_mm, tol_r_deg = params.tolerances()
@@ -215,6 +217,7 @@ def fast_plan(
         tol_r_deg=tol_r_deg,
         params=params.fast,
         regions=takes_regions(scanner),
+        calibration=(safety.calibration_error_deg, safety.calibration_error_mm),
     )
 
 

@@ -14,10 +14,10 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    strip of plate, ``region_plate_margin_mm``: the same A-scans
    over the sample, a fraction of the full scan's time), and windows take over from the
    coarse pattern as soon as the error is within 10x the coarse thresholds (0.1 mm, 1°), or
-   within 50x after a whole dead-beat step (``reach_after_whole_step``): a window costs
-   about what a coarse scan does, at the reference's resolution. A coarse look only steers,
-   so it is taken as the travel ends, the platform still ringing (``steers_next``); a scan
-   on the reference's grid is taken settled.
+   within 100x (1 mm, 10°) after a whole dead-beat step (``reach_after_whole_step``): a
+   window costs about what a coarse scan does, at the reference's resolution. A coarse look
+   only steers, so it is taken as the travel ends, the platform still ringing
+   (``steers_next``); a scan on the reference's grid is taken settled.
 2. **Gain.** λΔt = ``step_fraction`` (default 1: dead-beat) on both components while the
    estimate is trusted (for ``pca+icp``: the registration's fitness at least
    ``min_fitness``), ``changed_step_fraction`` (0.5) while the sample is flagged changed;
@@ -31,7 +31,10 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    would not: a sample that moved on its mount, a part beyond the window), except a window
    with the whole sample as the reference saw it inside, the run's last full-field look
    showing nothing beyond it and the sample not moved on its mount (``whole_view``,
-   ``window_verdict``). Failed when the reference's grid has been scanned
+   ``window_verdict``). The series' first scan may be one beyond tolerance (within
+   ``near_within``) whose step leaves its error within it at the rig's calibration bound
+   (``step_credit``): the scan after it, at the pose the step made, is the independent
+   check. Failed when the reference's grid has been scanned
    ``max_verify`` times without that (the estimate noise at that resolution exceeds the
    tolerance), or when the error norm grows ``k_grow`` scans in a row on one pattern, to 3x.
 
@@ -57,6 +60,7 @@ from server.devices.presets import RegionPattern, ScanPreset, grid_window, windo
 from server.estimation.observability import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.fast_params import FastParams
+from server.servo.step_credit import StepLeft, step_left
 
 __all__ = ["FastParams", "FastPlan", "FastStatus", "Strategy", "ascans"]  # FastParams: its settings
 
@@ -81,8 +85,11 @@ class FastPlan:
         tol_r_deg: float,
         params: FastParams = FastParams(),
         regions: bool = False,
+        calibration: tuple[float, float] = (2.0, 0.5),
     ) -> None:
-        """``regions``: the scanner takes windows of the reference's grid (``RegionPattern``)."""
+        """``regions``: the scanner takes windows of the reference's grid (``RegionPattern``);
+        ``calibration``: the rig's bound on its hand-eye estimate's error (deg, mm), what a
+        step may leave of the error it corrects (``step_credit``)."""
         others = [
             p
             for p in patterns
@@ -127,6 +134,13 @@ class FastPlan:
         test, named in the verdict with their bound."""
         self.hold = False
         """After the last ``update``: keep the platform still for the next scan."""
+        self._calibration = calibration
+        self._credit: tuple[float, float, bool] | None = None
+        """(|t| mm, |θu| deg, full) of the last judged scan, beyond tolerance and within
+        ``near_within``: its step may start the verdict's series (``stepped``)."""
+        self._left: StepLeft | None = None
+        """What the step of the scan that started the series left of its error (None: the
+        series' first scan was within tolerance itself)."""
         self.why = ""
 
     def pattern(self) -> ScanPreset:
@@ -139,13 +153,37 @@ class FastPlan:
         rings from the move before it; a scan on the reference's grid is taken settled."""
         return self.coarse is not None and self._next == self.coarse
 
-    def stepped(self, *, whole: bool, points_after_mm: npt.ArrayLike) -> None:
+    def stepped(
+        self,
+        *,
+        whole: bool,
+        points_after_mm: npt.ArrayLike,
+        shares: tuple[float, float] | None = None,
+    ) -> None:
         """The step after the last ``update`` is known: ``whole`` (dead-beat, not shortened)
-        or not, and where it takes the judged cloud (``points_after_mm``, oct frame). The
-        next window goes there; a window chosen from a look beyond 10x the coarse
-        thresholds (``reach_after_whole_step``) stands only after a whole step, and only
-        where one is worth it: else the coarse look again."""
+        or not, the share of the error it corrects (``shares``: translation, rotation; None:
+        gains that are not a share, as an adaptive one's), and where it takes the judged
+        cloud (``points_after_mm``, oct frame). The next window goes there; a window chosen
+        from a look beyond 10x the coarse thresholds (``reach_after_whole_step``) stands only
+        after a whole step, and only where one is worth it: else the coarse look again. A
+        scan on the reference's grid beyond tolerance whose step leaves its error within it
+        at the rig's calibration bound (``step_credit``) starts the verdict's series: the
+        next scan, an independent one at the pose the step made, may end it."""
         reaching, self._reaching = self._reaching, False
+        credit, self._credit = self._credit, None
+        if credit is not None and shares is not None:
+            left = step_left(
+                credit[0],
+                credit[1],
+                share_t=shares[0],
+                share_r=shares[1],
+                calibration_deg=self._calibration[0],
+                calibration_mm=self._calibration[1],
+                repeatability_mm=self.params.repeatability_mm,
+            )
+            if max(left.left_t_mm / self.tol[0], left.left_r_deg / self.tol[1]) <= 1.0:
+                self._within, self._windows_in_series, self._left = 1, int(not credit[2]), left
+                self._next = self._next_pattern()
         if self.is_window(self._next):
             self.see(points_after_mm)
             self._next = self._window or self.reference_pattern
@@ -228,7 +266,7 @@ class FastPlan:
         reference's shape leaves undetermined (``observability``): the tolerances judge the
         rest, and a verdict names them with their bound. ``whole_view``: a window that carries
         the evidence of a full scan (``whole_view.window_problem``): it may end the series."""
-        self._free = free
+        self._free, self._credit = free, None
         e = np.asarray(error, dtype=np.float64)
         e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
         self.hold, self._step = False, None
@@ -254,6 +292,7 @@ class FastPlan:
                 return status
         else:
             self._within = self._windows_in_series = 0  # a coarse scan breaks the series
+            self._left = None
             self._held.clear()
         if pattern == self.coarse:
             if norm < 0.5 * self._coarse_best:
@@ -301,6 +340,10 @@ class FastPlan:
                     self.why += f" on the DoF the shape tells; {self._free.words()}"
                 return "converged"
             self._windows_in_series = self._windows_in_series + (not full) if self._within else 0
+            if not self._within:
+                self._left = None
+                if self.params.step_credit and norm <= self.params.near_within:
+                    self._credit = (t_mm, r_deg, full)  # its step may start the series
         if self._verify_scans >= self.params.max_verify:
             criterion = (
                 f"a mean of {self.params.n_verify}-{self.params.max_held} scans at rest"
@@ -333,10 +376,18 @@ class FastPlan:
                 "; the last on a window of it with the whole sample inside and the full "
                 "field's look showing nothing beyond it"
             )
-        return (
+        within = (
             f"{self._within} consecutive scans on the reference's pattern "
             f"({pattern.name}{on_windows}) within {self.tol[0] * 1000:g} µm and "
             f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
+        )
+        if self._left is None:
+            return within
+        # The series' first scan by what its step left (``stepped``): the count is of the rest.
+        n = self._within - 1
+        scans = f"{n} scan{'s' if n > 1 else ''}"
+        return within.replace(f"{self._within} consecutive scans", scans, 1) + (
+            f" after {self._left.words()}"
         )
 
     def _choose_phase(self, *, t_mm: float, r_deg: float, far: bool) -> None:

@@ -128,11 +128,11 @@ def _look(*, error: list[float], whole: bool, shift_mm: float) -> tuple[FastPlan
 
 
 def test_a_whole_step_from_a_look_within_reach_is_followed_by_a_window_where_it_goes() -> None:
-    """A coarse look 0.3 mm and 3° off (beyond 10x the coarse thresholds, within 50x): after
+    """A coarse look 0.3 mm and 3° off (beyond 10x the coarse thresholds, within 100x): after
     a whole step the next scan is a window of the full grid around where the step took the
-    cloud, with the margin all round; after a shortened or damped one, or from 1 mm and 6°,
-    the coarse look again (issue 27: one coarse look fewer where the step lands within the
-    window's reach)."""
+    cloud, with the margin all round; after a shortened or damped one, or from 1.5 mm and
+    12° (beyond 100x), the coarse look again (issue 27: one coarse look fewer where the step
+    lands within the window's reach)."""
     p, moved = _look(error=[0.3, 0, 0, 0, 0, 3.0], whole=True, shift_mm=0.3)
     window = p.pattern()
     assert isinstance(window, RegionPattern) and p.is_window(window)
@@ -143,6 +143,21 @@ def test_a_whole_step_from_a_look_within_reach_is_followed_by_a_window_where_it_
     assert np.all(np.asarray(window.origin_mm) <= lo + 1e-9) and np.all(ends >= hi - 1e-9)
     assert window.origin_mm[0] > 3.2 - margin[0] + 0.25  # placed after the step, not before
     assert not p.steers_next()  # a window is taken settled
-    for error, whole in (([0.3, 0, 0, 0, 0, 3.0], False), ([1.0, 0, 0, 0, 0, 6.0], True)):
+    for error, whole in (([0.3, 0, 0, 0, 0, 3.0], False), ([1.5, 0, 0, 0, 0, 12.0], True)):
         p, _ = _look(error=error, whole=whole, shift_mm=0.3)
         assert p.pattern() == COARSE and p.steers_next()
+
+
+@pytest.mark.parametrize("error", [[0.9, 0, 0, 0, 0, 3.5], [0.6, 0.3, 0, 0, 0, 5.0]])
+def test_a_whole_step_within_the_rigs_largest_step_is_followed_by_a_window(
+    error: list[float],
+) -> None:
+    """A coarse look 0.9 mm and 3.5° off, or 0.67 mm and 5° (the paper's branch and flies
+    after their capped steps: beyond 50x the coarse thresholds, within the rig's largest step
+    of 1 mm and 5°): a whole step leaves at most 2 sin(δ/2) of it, 35 µm and 0.18° at the
+    rig's 2° bound, within the window's 0.4 mm margin, so the next scan is a window where
+    the step took the cloud, not a second coarse look (issue 27)."""
+    p, _ = _look(error=error, whole=True, shift_mm=0.9)
+    window = p.pattern()
+    assert isinstance(window, RegionPattern) and p.is_window(window)
+    assert not p.steers_next()
