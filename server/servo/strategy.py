@@ -182,8 +182,11 @@ class FastPlan:
                 repeatability_mm=self.params.repeatability_mm,
             )
             if max(left.left_t_mm / self.tol[0], left.left_r_deg / self.tol[1]) <= 1.0:
+                # The next scan stays the one ``update`` chose (a window where there is one,
+                # even after a window that could not stand for a full scan: that one was
+                # placed from a coarse cloud, the next from its own); only a window that
+                # carries a full scan's evidence, or the full pattern, ends the series.
                 self._within, self._windows_in_series, self._left = 1, int(not credit[2]), left
-                self._next = self._next_pattern()
         if self.is_window(self._next):
             self.see(points_after_mm)
             self._next = self._window or self.reference_pattern
@@ -229,15 +232,19 @@ class FastPlan:
         if self._next != self.coarse:
             self._next = self.reference_pattern
 
-    def step_fraction(self, *, icp_fitness: float | None, changed: bool) -> float | None:
+    def step_fraction(
+        self, *, icp_fitness: float | None, changed: bool, coarse: bool = False
+    ) -> float | None:
         """λΔt for the step after the scan about to be judged: the strategy's while the
-        estimate is trusted, a damped one for a sample flagged changed or near the goal (the
-        scan before within ``near_within`` tolerances on the reference's grid: then this
-        scan's error, however large it reads, is mostly its noise), else None (the request's
-        own gains: a poor fit)."""
+        estimate is trusted, a damped one for a sample flagged changed (on the reference's
+        grid: a ``coarse`` look only steers, and the window after it re-measures at full
+        resolution) or near the goal (the scan before within ``near_within`` tolerances on
+        the reference's grid: then this scan's error, however large it reads, is mostly its
+        noise), else None (the request's own gains: a poor fit)."""
         if icp_fitness is not None and icp_fitness < self.params.min_fitness:
             return None
-        f = self.params.changed_step_fraction if changed else self.params.step_fraction
+        damped = changed and not coarse
+        f = self.params.changed_step_fraction if damped else self.params.step_fraction
         if self._near:
             f = min(f, self.params.near_step_fraction)
         return f

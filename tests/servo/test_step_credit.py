@@ -120,3 +120,33 @@ def test_what_a_step_leaves_at_the_calibration_bound() -> None:
         repeatability_mm=0.0,
     )
     assert half.left_t_mm == pytest.approx(0.01 * math.sqrt(1.25 - math.cos(math.radians(2.0))))
+
+
+def test_after_a_credited_window_that_cannot_stand_for_a_full_scan_the_next_is_a_window() -> None:
+    """The first window after a coarse look is placed from the coarse cloud (thin parts
+    missed: the paper's fly reaches into its margin, so it cannot stand for a full scan): a
+    credit from it keeps a window next, placed from its own cloud, not the 2.37 s full scan
+    (that one is taken only after a window within tolerance that still cannot stand for it)."""
+    p = FastPlan(
+        patterns=(FULL, lateral_pattern(FULL, 2), COARSE),
+        reference_pattern=FULL,
+        tol_t_mm=TOL[0],
+        tol_r_deg=TOL[1],
+        regions=True,
+    )
+    xy = np.stack(np.meshgrid(np.linspace(3.2, 4.8, 9), np.linspace(3.9, 5.1, 7)), -1)
+    cloud = np.column_stack([xy.reshape(-1, 2), np.full(63, 1.0)])
+    p.see(cloud)
+    p.update([0.004, 0, 0, 0, 0, 0.03], pattern=COARSE)
+    p.stepped(whole=True, points_after_mm=cloud, shares=(1.0, 1.0))
+    window = p.pattern()
+    assert p.is_window(window)
+    p.see(cloud)
+    assert p.update([0.0052, 0, 0, 0, 0, 0.078], pattern=window, whole_view=False) == "running"
+    p.stepped(whole=True, points_after_mm=cloud, shares=(1.0, 1.0))
+    assert p.is_window(p.pattern())
+    p.see(cloud)  # within tolerance, but again not standing for a full scan: the full next
+    assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=p.pattern(), whole_view=False) == "running"
+    p.stepped(whole=True, points_after_mm=cloud, shares=(1.0, 1.0))
+    assert p.pattern() == FULL
+    assert p.update([0.001, 0, 0, 0, 0, 0.01], pattern=FULL) == "converged"
