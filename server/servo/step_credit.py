@@ -31,6 +31,10 @@ class StepLeft:
     left_r_deg: float
     """|θu| its step leaves at most."""
 
+    def within(self, tol: tuple[float, float]) -> bool:
+        """Whether what the step leaves is within the tolerances (mm, deg)."""
+        return max(self.left_t_mm / tol[0], self.left_r_deg / tol[1]) <= 1.0
+
     def words(self) -> str:
         return (
             f"one {self.t_mm * 1000:.1f} µm, {self.r_deg:.3f}° off whose step left at most "
@@ -43,20 +47,18 @@ def step_left(
     t_mm: float,
     r_deg: float,
     *,
-    share_t: float,
-    share_r: float,
-    calibration_deg: float,
-    calibration_mm: float,
+    shares: tuple[float, float],
+    calibration: tuple[float, float],
     repeatability_mm: float,
 ) -> StepLeft:
-    """What a step of ``share_t``/``share_r`` of a measured error (``t_mm``, ``r_deg``)
-    leaves at most through a calibration off by up to ``calibration_deg`` and
-    ``calibration_mm``, on a hexapod repeating to ``repeatability_mm``."""
-    c = math.cos(math.radians(calibration_deg))
+    """What a step of ``shares`` (translation, rotation) of a measured error (``t_mm``,
+    ``r_deg``) leaves at most through a calibration off by up to ``calibration`` (deg, mm),
+    on a hexapod repeating to ``repeatability_mm``."""
+    c = math.cos(math.radians(calibration[0]))
 
     def kept(s: float) -> float:  # |1 − s e^{iδ}|
         return math.sqrt(max(1.0 - 2.0 * s * c + s * s, 0.0))
 
-    turn_rad = share_r * math.radians(r_deg)
-    left_t = kept(share_t) * t_mm + turn_rad * calibration_mm + repeatability_mm
-    return StepLeft(t_mm=t_mm, r_deg=r_deg, left_t_mm=left_t, left_r_deg=kept(share_r) * r_deg)
+    turn_rad = shares[1] * math.radians(r_deg)
+    left_t = kept(shares[0]) * t_mm + turn_rad * calibration[1] + repeatability_mm
+    return StepLeft(t_mm=t_mm, r_deg=r_deg, left_t_mm=left_t, left_r_deg=kept(shares[1]) * r_deg)

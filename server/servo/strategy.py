@@ -60,6 +60,7 @@ from server.devices.presets import RegionPattern, ScanPreset, grid_window, windo
 from server.estimation.observability import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.fast_params import FastParams
+from server.servo.fast_words import series_words, stalled_words
 from server.servo.step_credit import StepLeft, step_left
 
 __all__ = ["FastParams", "FastPlan", "FastStatus", "Strategy", "ascans"]  # FastParams: its settings
@@ -168,24 +169,20 @@ class FastPlan:
         after a whole step, and only where one is worth it: else the coarse look again. A
         scan on the reference's grid beyond tolerance whose step leaves its error within it
         at the rig's calibration bound (``step_credit``) starts the verdict's series: the
-        next scan, an independent one at the pose the step made, may end it."""
+        next scan, an independent one at the pose the step made, may end it. That scan stays
+        the one ``update`` chose, a window where there is one, even after a window that could
+        not stand for a full scan (placed from a coarse cloud, where the next is placed from
+        its own); only one that can, or the full pattern, ends the series."""
         reaching, self._reaching = self._reaching, False
         credit, self._credit = self._credit, None
         if credit is not None and shares is not None:
             left = step_left(
-                credit[0],
-                credit[1],
-                share_t=shares[0],
-                share_r=shares[1],
-                calibration_deg=self._calibration[0],
-                calibration_mm=self._calibration[1],
+                *credit[:2],
+                shares=shares,
+                calibration=self._calibration,
                 repeatability_mm=self.params.repeatability_mm,
             )
-            if max(left.left_t_mm / self.tol[0], left.left_r_deg / self.tol[1]) <= 1.0:
-                # The next scan stays the one ``update`` chose (a window where there is one,
-                # even after a window that could not stand for a full scan: that one was
-                # placed from a coarse cloud, the next from its own); only a window that
-                # carries a full scan's evidence, or the full pattern, ends the series.
+            if left.within(self.tol):
                 self._within, self._windows_in_series, self._left = 1, int(not credit[2]), left
         if self.is_window(self._next):
             self.see(points_after_mm)
@@ -342,7 +339,15 @@ class FastPlan:
         else:
             self._within = self._within + 1 if norm <= 1.0 else 0
             if self._within >= self.params.n_verify and (full or self._whole):
-                self.why = self._series_words(pattern, t_mm=t_mm, r_deg=r_deg)
+                self.why = series_words(
+                    pattern_name=pattern.name,
+                    within=self._within,
+                    windows=self._windows_in_series,
+                    whole=self._whole,
+                    left=self._left,
+                    tol=self.tol,
+                    last=(t_mm, r_deg),
+                )
                 if self._free is not None:
                     self.why += f" on the DoF the shape tells; {self._free.words()}"
                 return "converged"
@@ -357,45 +362,16 @@ class FastPlan:
                 if self.params.hold_to_verify
                 else f"{self.params.n_verify} in a row"
             )
-            scanned = "grid (full scans and windows)" if self._regions else "pattern"
-            self.why = (
-                f"{self._verify_scans} scans on the reference's {scanned} without "
-                f"{criterion} within {self.tol[0] * 1000:g} µm and "
-                f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°): the estimate "
-                "at this pattern is noisier than the tolerance"
+            self.why = stalled_words(
+                scans=self._verify_scans,
+                criterion=criterion,
+                regions=self._regions,
+                tol=self.tol,
+                last=(t_mm, r_deg),
             )
             self.hold = False
             return "stalled"
         return None
-
-    def _series_words(self, pattern: ScanPreset, *, t_mm: float, r_deg: float) -> str:
-        """Why the series of scans each within tolerance converged."""
-        windows = self._windows_in_series
-        on_windows = (
-            ""
-            if not windows
-            else "; the one before on a window of it"
-            if windows == 1
-            else f"; the {windows} before on windows of it"
-        )
-        if self._whole:  # the last one a window that carries a full scan's evidence
-            on_windows = (
-                "; the last on a window of it with the whole sample inside and the full "
-                "field's look showing nothing beyond it"
-            )
-        within = (
-            f"{self._within} consecutive scans on the reference's pattern "
-            f"({pattern.name}{on_windows}) within {self.tol[0] * 1000:g} µm and "
-            f"{self.tol[1]:g}° (last: {t_mm * 1000:.1f} µm, {r_deg:.3f}°)"
-        )
-        if self._left is None:
-            return within
-        # The series' first scan by what its step left (``stepped``): the count is of the rest.
-        n = self._within - 1
-        scans = f"{n} scan{'s' if n > 1 else ''}"
-        return within.replace(f"{self._within} consecutive scans", scans, 1) + (
-            f" after {self._left.words()}"
-        )
 
     def _choose_phase(self, *, t_mm: float, r_deg: float, far: bool) -> None:
         """Coarse scans or the reference's grid next. Beyond 10x the coarse thresholds the

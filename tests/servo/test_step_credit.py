@@ -97,28 +97,12 @@ def test_no_credit_when_switched_off() -> None:
 def test_what_a_step_leaves_at_the_calibration_bound() -> None:
     """|1 − s e^{iδ}| of the error: 2 sin(δ/2) = 0.0349 for a dead-beat step at δ = 2°,
     0.5004 for a half step; the turn times the pivot's offset and the repeatability on top."""
-    left = step_left(
-        0.01,
-        0.1,
-        share_t=1.0,
-        share_r=1.0,
-        calibration_deg=2.0,
-        calibration_mm=0.5,
-        repeatability_mm=0.0005,
-    )
+    left = step_left(0.01, 0.1, shares=(1.0, 1.0), calibration=(2.0, 0.5), repeatability_mm=0.0005)
     dead_beat = 2 * math.sin(math.radians(1.0))
     assert left.left_r_deg == pytest.approx(dead_beat * 0.1)
     turn_mm = math.radians(0.1) * 0.5
     assert left.left_t_mm == pytest.approx(dead_beat * 0.01 + turn_mm + 0.0005)
-    half = step_left(
-        0.01,
-        0.1,
-        share_t=0.5,
-        share_r=0.5,
-        calibration_deg=2.0,
-        calibration_mm=0.0,
-        repeatability_mm=0.0,
-    )
+    half = step_left(0.01, 0.1, shares=(0.5, 0.5), calibration=(2.0, 0.0), repeatability_mm=0.0)
     assert half.left_t_mm == pytest.approx(0.01 * math.sqrt(1.25 - math.cos(math.radians(2.0))))
 
 
