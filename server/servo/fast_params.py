@@ -63,15 +63,21 @@ class FastParams:
     """A scan beyond this many tolerances is not held: the platform steps by it at once
     (the error is real, or the scan an outlier that the mean must not absorb)."""
     step_credit: bool = True
-    """A scan on the reference's grid beyond tolerance (within ``near_within``) whose step
-    leaves its error within it at the rig's calibration bound (``step_credit``: 0.035 of it
-    for a dead-beat step at 2°, plus the turn times the pivot's 0.5 mm and the hexapod's
-    repeatability) starts the verdict's series: with ``n_verify`` 2 the next scan ends it
-    where it is within tolerance itself. Two independent full-resolution estimates then
-    place the final pose within tolerance, as two scans each within it do, without the
-    scan that only confirms what the step did (issue 27: one window fewer, ~0.4 s, in the
-    paper's branch and flies at the full preset, whose first window reads 1.2-1.9
+    """A scan on the reference's grid beyond tolerance (within ``near_within``) whose step leaves
+    its error within ``step_credit_share`` of it at the rig's calibration bound
+    (``step_credit``: 0.035 of it for a dead-beat step at 2°, plus the turn times the pivot's
+    0.5 mm and the hexapod's repeatability) starts the verdict's series: with ``n_verify`` 2 the
+    next scan ends it where it is within tolerance itself. Two independent full-resolution
+    estimates then place the final pose within tolerance, as two scans each within it do,
+    without the scan that only confirms what the step did (issue 27: one window fewer, ~0.4 s,
+    in the paper's branch and flies at the full preset, whose first window reads 1.2-1.9
     tolerances off)."""
+    step_credit_share: float = 0.5
+    """What the step leaves must be within this share of the tolerance for ``step_credit``:
+    the credited scan's own estimate error is not in it (the next scan checks it), so it
+    keeps a margin for it. A damped step leaves half the error: from 1.2 tolerances it would
+    start a series that ended 3.3 µm off (the paper's fly 4, full preset, tolerance 5 µm);
+    a dead-beat one from the first window leaves 0.2-0.35 of it."""
     repeatability_mm: float = 0.0005
     """The hexapod's repeatability (SF-3000 BS: ±0.5 µm), what any step may leave
     (``step_credit``)."""
@@ -137,6 +143,8 @@ class FastParams:
         for name in ("step_fraction", "changed_step_fraction", "near_step_fraction"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
+        if not 0.0 < self.step_credit_share <= 1.0:
+            raise ValueError(f"step_credit_share must be in (0, 1], not {self.step_credit_share}")
         if self.n_verify < 1 or self.max_verify < self.n_verify:
             raise ValueError("need 1 <= n_verify <= max_verify")
         if self.hold_to_verify and not self.n_verify <= self.max_held <= self.max_verify:

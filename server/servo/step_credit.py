@@ -1,6 +1,7 @@
 """What a step leaves of the error a scan on the reference's grid measured (issue 27): the
 ``fast`` plan's verdict may count that scan as the first of its series where what its step
-leaves, at the rig's calibration bound, is within tolerance (``FastPlan.stepped``).
+leaves, at the rig's calibration bound, is within half the tolerance (``FastPlan.stepped``,
+``FastParams.step_credit_share``).
 
 A step of share ``s`` of the error (λΔt times its saturation factor) through a hand-eye
 estimate off by up to ``δ`` maps the error to ``(I − s R_δ) e``, whose norm is at most
@@ -31,9 +32,9 @@ class StepLeft:
     left_r_deg: float
     """|θu| its step leaves at most."""
 
-    def within(self, tol: tuple[float, float]) -> bool:
-        """Whether what the step leaves is within the tolerances (mm, deg)."""
-        return max(self.left_t_mm / tol[0], self.left_r_deg / tol[1]) <= 1.0
+    def within(self, tol: tuple[float, float], *, share: float = 1.0) -> bool:
+        """Whether what the step leaves is within ``share`` of the tolerances (mm, deg)."""
+        return max(self.left_t_mm / tol[0], self.left_r_deg / tol[1]) <= share
 
     def words(self) -> str:
         return (

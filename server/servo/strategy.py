@@ -32,8 +32,8 @@ keeps the law's form (eq. 12, ``v = λ L⁻¹ e``), its frames and its safety bo
    with the whole sample as the reference saw it inside, the run's last full-field look
    showing nothing beyond it and the sample not moved on its mount (``whole_view``,
    ``window_verdict``). The series' first scan may be one beyond tolerance (within
-   ``near_within``) whose step leaves its error within it at the rig's calibration bound
-   (``step_credit``): the scan after it, at the pose the step made, is the independent
+   ``near_within``) whose step leaves its error within half of it at the rig's calibration
+   bound (``step_credit``): the scan after it, at the pose the step made, is the independent
    check. Failed when the reference's grid has been scanned
    ``max_verify`` times without that (the estimate noise at that resolution exceeds the
    tolerance), or when the error norm grows ``k_grow`` scans in a row on one pattern, to 3x.
@@ -161,18 +161,18 @@ class FastPlan:
         points_after_mm: npt.ArrayLike,
         shares: tuple[float, float] | None = None,
     ) -> None:
-        """The step after the last ``update`` is known: ``whole`` (dead-beat, not shortened)
-        or not, the share of the error it corrects (``shares``: translation, rotation; None:
-        gains that are not a share, as an adaptive one's), and where it takes the judged
-        cloud (``points_after_mm``, oct frame). The next window goes there; a window chosen
-        from a look beyond 10x the coarse thresholds (``reach_after_whole_step``) stands only
-        after a whole step, and only where one is worth it: else the coarse look again. A
-        scan on the reference's grid beyond tolerance whose step leaves its error within it
-        at the rig's calibration bound (``step_credit``) starts the verdict's series: the
-        next scan, an independent one at the pose the step made, may end it. That scan stays
-        the one ``update`` chose, a window where there is one, even after a window that could
-        not stand for a full scan (placed from a coarse cloud, where the next is placed from
-        its own); only one that can, or the full pattern, ends the series."""
+        """The step after the last ``update`` is known: ``whole`` (dead-beat, not shortened) or
+        not, the share of the error it corrects (``shares``: translation, rotation; None: gains
+        that are not a share, as an adaptive one's), and where it takes the judged cloud
+        (``points_after_mm``, oct frame). The next window goes there; a window chosen from a
+        look beyond 10x the coarse thresholds (``reach_after_whole_step``) stands only after a
+        whole step, and only where one is worth it: else the coarse look again. A scan on the
+        reference's grid beyond tolerance whose step leaves its error within
+        ``step_credit_share`` of it at the rig's calibration bound (``step_credit``) starts the
+        verdict's series: the next scan, an independent one at the pose the step made, may end
+        it. That scan stays the one ``update`` chose, a window where there is one, even after a
+        window that could not stand for a full scan (placed from a coarse cloud, where the next
+        is placed from its own); only one that can, or the full pattern, ends the series."""
         reaching, self._reaching = self._reaching, False
         credit, self._credit = self._credit, None
         if credit is not None and shares is not None:
@@ -182,7 +182,7 @@ class FastPlan:
                 calibration=self._calibration,
                 repeatability_mm=self.params.repeatability_mm,
             )
-            if left.within(self.tol):
+            if left.within(self.tol, share=self.params.step_credit_share):
                 self._within, self._windows_in_series, self._left = 1, int(not credit[2]), left
         if self.is_window(self._next):
             self.see(points_after_mm)

@@ -1,7 +1,8 @@
 """The verdict's series may start from a scan beyond tolerance whose step leaves its error
-within it at the rig's calibration bound (issue 27: ``FastParams.step_credit``): the next
-scan on the reference's grid, within tolerance itself, ends it; a step that leaves more (a
-damped one, a scan farther off, a poor fit's own gains) or a coarse look starts none."""
+within half the tolerance at the rig's calibration bound (issue 27:
+``FastParams.step_credit``): the next scan on the reference's grid, within tolerance itself,
+ends it; a step that leaves more (a damped one, as the paper's fly 4 took from 6.2 µm at a
+5 µm tolerance; a scan farther off; a poor fit's own gains) or a coarse look starts none."""
 
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ def test_a_dead_beat_step_from_a_scan_near_tolerance_starts_the_series() -> None
 @pytest.mark.parametrize(
     ("error", "shares", "why"),
     [
-        ([0.012, 0, 0, 0, 0, 0.09], (0.5, 0.5), "a damped step leaves half of it"),
+        ([0.0062, 0, 0, 0, 0, 0.049], (0.5, 0.5), "a damped step leaves 0.76 of a tolerance"),
         ([0.016, 0, 0, 0, 0, 0.02], (1.0, 1.0), "beyond near_within (3.2 tolerances)"),
         ([0.0084, 0, 0, 0, 0, 0.067], None, "gains that are no share (adaptive)"),
     ],
