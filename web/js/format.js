@@ -39,9 +39,11 @@ export function criterionWords(p) {
     if (p.fast?.hold_to_verify !== true) {
       const windows = p.fast?.regions === false ? "" : ", those before it on the full " +
         "pattern or on a window of it around the sample (where the scanner takes one)";
+      const credit = p.fast?.step_credit === false ? "" : "; the first may be one beyond " +
+        "it whose step leaves at most half of it at the rig's calibration bound";
       return `${n} consecutive scans at the reference's resolution with error norms within ` +
-        `${tol}, the last a full scan of its pattern${windows} (coarse scans while far never ` +
-        "count)";
+        `${tol}, the last a full scan of its pattern${windows}${credit} (coarse scans while ` +
+        "far never count)";
     }
     const m = p.fast?.max_held ?? 3;
     return `the mean error of ${n}–${m} scans on the reference's full pattern, the platform ` +
