@@ -18,7 +18,10 @@ class FastParams:
     averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
     0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
     ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
-    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled"."""
+    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled". Not after
+    a coarse look, which only steers (the window after it re-measures at full resolution):
+    the flag flickers on 80 µm A-scans (the paper's flies and ant, full preset, 0.26-0.53 mm
+    and 1.5-3.8° off), and a half step there cost a coarse look more (issue 27)."""
     near_step_fraction: float = 0.5
     """λΔt for the step after a scan on the reference's grid within ``near_within``
     tolerances (the next scan's error is then mostly its noise): a damped step averages the
@@ -59,6 +62,25 @@ class FastParams:
     hold_within: float = 3.0
     """A scan beyond this many tolerances is not held: the platform steps by it at once
     (the error is real, or the scan an outlier that the mean must not absorb)."""
+    step_credit: bool = True
+    """A scan on the reference's grid beyond tolerance (within ``near_within``) whose step leaves
+    its error within ``step_credit_share`` of it at the rig's calibration bound
+    (``step_credit``: 0.035 of it for a dead-beat step at 2°, plus the turn times the pivot's
+    0.5 mm and the hexapod's repeatability) starts the verdict's series: with ``n_verify`` 2 the
+    next scan ends it where it is within tolerance itself. Two independent full-resolution
+    estimates then place the final pose within tolerance, as two scans each within it do,
+    without the scan that only confirms what the step did (issue 27: one window fewer, ~0.4 s,
+    in the paper's branch and flies at the full preset, whose first window reads 1.2-1.9
+    tolerances off)."""
+    step_credit_share: float = 0.5
+    """What the step leaves must be within this share of the tolerance for ``step_credit``:
+    the credited scan's own estimate error is not in it (the next scan checks it), so it
+    keeps a margin for it. A damped step leaves half the error: from 1.2 tolerances it would
+    start a series that ended 3.3 µm off (the paper's fly 4, full preset, tolerance 5 µm);
+    a dead-beat one from the first window leaves 0.2-0.35 of it."""
+    repeatability_mm: float = 0.0005
+    """The hexapod's repeatability (SF-3000 BS: ±0.5 µm), what any step may leave
+    (``step_credit``)."""
     max_verify: int = 8
     """Reference-pattern scans near the goal (within the coarse thresholds) without a verdict
     after which the job fails."""
@@ -92,14 +114,17 @@ class FastParams:
     one side: at 0.4 mm 65 % of the window's B-scans read it, none was corrected and the
     ant's roll scattered by 0.057° (std, 8 still windows); at 0.6 mm all read it, 0.016°
     (full scans: 0.005°). Along x, not y: 12 % more A-scans a B-scan, not more B-scans."""
-    reach_after_whole_step: float = 50.0
-    """A coarse look within this many coarse thresholds (0.5 mm, 5°) whose step is whole
-    (dead-beat and not shortened) is followed by a window, placed where the step takes the
-    look's cloud, not by a second coarse look: the step leaves about 2 sin(δ/2) of the error
-    (0.035 at the rig's 2° bound: 18 µm and 0.18°, and the hand-eye offset of 0.2 mm times
-    the turn: 17 µm) plus the look's scatter, within the
-    window's reach. A step that is shortened or damped, or a window not worth it, keeps the
-    coarse look."""
+    reach_after_whole_step: float = 100.0
+    """A coarse look within this many coarse thresholds (1 mm, 10°: every whole step within
+    the rig's default largest step, 1 mm and 5°) whose step is whole (dead-beat and not
+    shortened) is followed by a window, placed where the step takes the look's cloud, not by
+    a second coarse look: the step leaves about 2 sin(δ/2) of the error (0.035 at the rig's
+    2° bound: 35 µm and 0.35° from 1 mm and 10°, and the hand-eye offset of 0.5 mm times the
+    turn: 44 µm at 5°) plus the look's scatter, well within the window's 0.4 mm margin. At
+    50x (0.5 mm, 5°) the paper's branch and flies (tests 1, 3, 4, 7, full preset) took a
+    second coarse look after a whole step of 0.53-0.88 mm, which left them 10-14 µm off: a
+    look, its compute and a settled move more than needed (issue 27). A step that is
+    shortened or damped, or a window not worth it, keeps the coarse look."""
     window_verdict: bool = True
     """The verdict's last scan may be a window instead of the full pattern where the window
     carries the full scan's evidence (``whole_view``: the whole sample inside it, the run's
@@ -118,6 +143,8 @@ class FastParams:
         for name in ("step_fraction", "changed_step_fraction", "near_step_fraction"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1], not {getattr(self, name)}")
+        if not 0.0 < self.step_credit_share <= 1.0:
+            raise ValueError(f"step_credit_share must be in (0, 1], not {self.step_credit_share}")
         if self.n_verify < 1 or self.max_verify < self.n_verify:
             raise ValueError("need 1 <= n_verify <= max_verify")
         if self.hold_to_verify and not self.n_verify <= self.max_held <= self.max_verify:
