@@ -46,7 +46,6 @@ def command(
         T_reference=T_reference,
         dt_s=dt_s,
         bringing_in=judged.bringing_in,
-        coarse=run.plan is not None and seen.pattern == run.plan.coarse,
     )
     v_o, omega_o = sample_twist(aim.e, lambda_t=aim.lambda_t, lambda_r=aim.lambda_r)
     status: ServoStatus = "running"
@@ -121,9 +120,8 @@ def law(
     T_reference: FloatArray,
     dt_s: float,
     bringing_in: bool,
-    coarse: bool = False,
 ) -> Law:
-    """The law's error and gains for ``estimate`` (``coarse``: it is a coarse look's)."""
+    """The law's error and gains for ``estimate``."""
     plan = run.plan
     T_seen = seen_pose(estimate)
     e = feature_error(T_seen, T_reference)
@@ -131,7 +129,7 @@ def law(
     lambda_t, lambda_r = params.lambda_t, params.lambda_r
     if plan is not None:
         q = estimate.quality
-        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.fits_change, coarse=coarse)
+        f = plan.step_fraction(icp_fitness=q.icp_fitness, changed=q.fits_change)
         if bringing_in:
             # A cut-off cloud's rotation is not to be trusted, its centroid lies
             # inward: translate toward the reference until the sample is all in view.

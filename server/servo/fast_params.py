@@ -18,10 +18,9 @@ class FastParams:
     averages the estimate's scatter over the last scans (its variance x f/(2-f): a third at
     0.5) instead of passing it on whole. Not the request's gains: with the paper's λr Δt of
     ~0.17 the rotation of a sample flagged changed from its first scan (cut by 20 %) was
-    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled". Not after
-    a coarse look, which only steers (the window after it re-measures at full resolution):
-    the flag flickers on 80 µm A-scans (the paper's flies and ant, full preset, 0.26-0.53 mm
-    and 1.5-3.8° off), and a half step there cost a coarse look more (issue 27)."""
+    still 0.2-0.36° off after the verdict's 8 scans and the job failed as "stalled". Also
+    after a coarse look: a whole step there saved a coarse look on the paper's flies but took
+    the artefacts set's ant (test 11) to a pose it reads 0.06° low, converged 0.08° off."""
     near_step_fraction: float = 0.5
     """λΔt for the step after a scan on the reference's grid within ``near_within``
     tolerances (the next scan's error is then mostly its noise): a damped step averages the

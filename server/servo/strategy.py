@@ -234,19 +234,15 @@ class FastPlan:
         if self._next != self.coarse:
             self._next = self.reference_pattern
 
-    def step_fraction(
-        self, *, icp_fitness: float | None, changed: bool, coarse: bool = False
-    ) -> float | None:
+    def step_fraction(self, *, icp_fitness: float | None, changed: bool) -> float | None:
         """λΔt for the step after the scan about to be judged: the strategy's while the
-        estimate is trusted, a damped one for a sample flagged changed (on the reference's
-        grid: a ``coarse`` look only steers, and the window after it re-measures at full
-        resolution) or near the goal (the scan before within ``near_within`` tolerances on
-        the reference's grid: then this scan's error, however large it reads, is mostly its
-        noise), else None (the request's own gains: a poor fit)."""
+        estimate is trusted, a damped one for a sample flagged changed or near the goal (the
+        scan before within ``near_within`` tolerances on the reference's grid: then this
+        scan's error, however large it reads, is mostly its noise), else None (the request's
+        own gains: a poor fit)."""
         if icp_fitness is not None and icp_fitness < self.params.min_fitness:
             return None
-        damped = changed and not coarse
-        f = self.params.changed_step_fraction if damped else self.params.step_fraction
+        f = self.params.changed_step_fraction if changed else self.params.step_fraction
         if self._near:
             f = min(f, self.params.near_step_fraction)
         return f

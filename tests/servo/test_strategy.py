@@ -108,17 +108,6 @@ def test_untrusted_estimates_take_the_requests_gains_and_changed_samples_a_dampe
     assert p.step_fraction(icp_fitness=0.5, changed=True) is None
 
 
-def test_a_coarse_look_of_a_sample_flagged_changed_takes_a_whole_step() -> None:
-    """A coarse look only steers (the window after it re-measures at full resolution), so a
-    change flag on it does not damp its step: the paper's flies and ant at the full preset,
-    flagged on 80 µm A-scans 0.26-0.53 mm and 1.5-3.8° off, took a half step and one more
-    coarse look each (issue 27); on the reference's grid the changed damping stays."""
-    p = plan(min_fitness=0.8)
-    assert p.step_fraction(icp_fitness=0.95, changed=True, coarse=True) == 1.0
-    assert p.step_fraction(icp_fitness=0.95, changed=True, coarse=False) == 0.5
-    assert p.step_fraction(icp_fitness=0.5, changed=True, coarse=True) is None
-
-
 def test_near_the_goal_the_step_is_damped_far_from_it_dead_beat() -> None:
     """After a scan on the reference's grid within 3 tolerances (2 µm / 0.02° here: 6 µm,
     0.06°) the next step is damped, whatever that scan reads; otherwise dead-beat."""
