@@ -22,6 +22,7 @@ from server.devices.interfaces import Volume
 from server.estimation.artefacts import ArtefactReport, ScanMotion
 from server.estimation.estimate_quality import no_pose, pose_quality
 from server.estimation.extent import beyond_extent
+from server.estimation.heap import keep_freed_memory
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
 from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
@@ -127,6 +128,7 @@ class PoseEstimator:
             raise ValueError(f"unknown method {method!r}; choose 'pca' or 'pca+icp'")
         if method == "pca+icp" and reference is None:
             raise ValueError("method 'pca+icp' needs a reference model (make_reference)")
+        keep_freed_memory()  # a temporary's pages reused, not faulted in again (``heap``)
         self.method: Method = method
         self.params = params
         self.reference = reference

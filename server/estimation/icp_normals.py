@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 
 import numpy as np
 import numpy.typing as npt
@@ -29,17 +30,61 @@ _MIN_PARALLEL = 2000
 
 FloatArray = npt.NDArray[np.float64]
 
+_last_lock = threading.Lock()
+_last: tuple[FloatArray, float, int, FloatArray | None] | None = None
+"""The last call's cloud, radius, ``max_nn`` and answer: the verify check asks again for the
+very cloud ICP's source was made of (``verify._counted``, ``icp.SourceClouds.of``; 3-4 ms on
+the full preset's fly, issue 27)."""
+
 
 def incidence_cos(
-    points_mm: FloatArray, *, radius_mm: float, max_nn: int, workers: int | None = None
+    points_mm: FloatArray,
+    *,
+    radius_mm: float,
+    max_nn: int,
+    workers: int | None = None,
+    at: npt.NDArray[np.intp] | None = None,
 ) -> FloatArray | None:
     """|cos| of the angle between each point's normal (its ``max_nn`` nearest neighbours
     within ``radius_mm``, itself included, as Open3D's ``KDTreeSearchParamHybrid``) and the z
     axis; 1 where fewer than three neighbours leave it undefined (Open3D's default normal).
     None where the points are not one per node of a regular (x, y) grid, or without numba.
-    ``workers``: threads (default: the surface stage's)."""
-    workers = default_workers() if workers is None else workers
+    ``workers``: threads (default: the surface stage's). ``at``: only these points' (their
+    neighbours still all the cloud's: the same values as the whole answer's there). The same
+    cloud asked again (equal to the last whole call's) gets that answer again (a copy)."""
+    global _last
     P = np.ascontiguousarray(points_mm, dtype=np.float64)
+    kept = _kept(P, radius_mm, max_nn)
+    if kept is not None:
+        whole = kept[0]
+        return None if whole is None else (whole.copy() if at is None else whole[at])
+    out = _incidence_cos(P, radius_mm=radius_mm, max_nn=max_nn, workers=workers, at=at)
+    if at is None:
+        with _last_lock:
+            _last = (P.copy(), radius_mm, max_nn, None if out is None else out.copy())
+    return out
+
+
+def _kept(P: FloatArray, radius_mm: float, max_nn: int) -> tuple[FloatArray | None] | None:
+    """The last whole answer (in a tuple: it may be None) where ``P`` and the settings are
+    the last call's; None otherwise."""
+    with _last_lock:
+        last = _last
+    if last is None or last[1] != radius_mm or last[2] != max_nn or last[0].shape != P.shape:
+        return None
+    return (last[3],) if np.array_equal(last[0], P) else None
+
+
+def _incidence_cos(
+    P: FloatArray,
+    *,
+    radius_mm: float,
+    max_nn: int,
+    workers: int | None,
+    at: npt.NDArray[np.intp] | None,
+) -> FloatArray | None:
+    """``incidence_cos`` computed."""
+    workers = default_workers() if workers is None else workers
     if not available or len(P) < 3 or max_nn < 1:
         return None
     grid = grid_nodes(P)
@@ -52,7 +97,8 @@ def incidence_cos(
     order = np.argsort(d2, axis=None, kind="stable")
     within = d2.ravel()[order] <= radius_mm**2 * (1.0 + 1e-9)
     order = order[within]
-    out = np.empty(len(P))
+    sel = np.arange(len(P), dtype=np.int64) if at is None else np.asarray(at, np.int64)
+    out = np.empty(len(sel))
     args = (
         P,
         i.astype(np.int64),
@@ -65,15 +111,15 @@ def incidence_cos(
     )
 
     def part(lo: int, hi: int) -> None:
-        _incidence(*args, np.empty(max_nn), np.empty(max_nn, np.int64), out, lo, hi)
+        _incidence(*args, np.empty(max_nn), np.empty(max_nn, np.int64), sel, out, lo, hi)
 
-    if workers <= 1 or len(P) < _MIN_PARALLEL:
-        part(0, len(P))
+    if workers <= 1 or len(sel) < _MIN_PARALLEL:
+        part(0, len(sel))
     else:  # nogil: the parts run side by side on the surface stage's pool
         # A few parts per thread: where another process holds a core, the free thread takes
         # the parts left instead of waiting for its half (each point's answer is its own).
-        n_parts = min(4 * workers, len(P) // (_MIN_PARALLEL // 4))
-        bounds = np.linspace(0, len(P), n_parts + 1).astype(int)
+        n_parts = min(4 * workers, len(sel) // (_MIN_PARALLEL // 4))
+        bounds = np.linspace(0, len(sel), n_parts + 1).astype(int)
         futures = [shared_pool(workers).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
         for f in futures:
             f.result()
@@ -91,14 +137,17 @@ def _incidence(
     r2: float,
     best_d2: FloatArray,
     best_q: npt.NDArray[np.int64],
+    sel: npt.NDArray[np.int64],
     out: FloatArray,
     lo: int,
     hi: int,
 ) -> None:
+    """``out[t]`` for the points ``sel[t]``, t in ``lo`` .. ``hi`` - 1."""
     nx, ny = node.shape
     k_max = len(best_d2)
     n_off = len(off_d2)
-    for p in range(lo, hi):
+    for t in range(lo, hi):
+        p = sel[t]
         x, y, z = P[p, 0], P[p, 1], P[p, 2]
         ip, jp = i[p], j[p]
         cnt = 0
@@ -129,7 +178,7 @@ def _incidence(
                 cnt += 1
             if cnt == k_max:
                 worst = best_d2[k_max - 1]
-        out[p] = _cos_z(P, best_q, cnt)
+        out[t] = _cos_z(P, best_q, cnt)
 
 
 def _cos_z(P: FloatArray, idx: npt.NDArray[np.int64], cnt: int) -> float:

@@ -197,10 +197,14 @@ def _counted(reference: ReferenceModel, P: FloatArray, near: npt.NDArray[np.bool
     """How many of the current points ``P`` (oct frame, now) ``match_share`` counts: all but
     a minority of steep ones with no reference point near (``MAX_UNSEEN_STEEP``)."""
     p = reference.params
-    cos_z = incidence_cos(P, radius_mm=p.normal_radius_mm, max_nn=NORMAL_MAX_NN)
+    far = np.flatnonzero(~near)
+    if len(far) == 0:  # every point has the reference near: none is left out, no normal asked
+        return len(P)
+    # The normals of the far points only (their neighbours all of the cloud's: the same values).
+    cos_z = incidence_cos(P, radius_mm=p.normal_radius_mm, max_nn=NORMAL_MAX_NN, at=far)
     if cos_z is None:  # off a grid: all of them
         return len(P)
-    unseen = int(np.count_nonzero(~near & (cos_z < math.cos(math.radians(p.max_incidence_deg)))))
+    unseen = int(np.count_nonzero(cos_z < math.cos(math.radians(p.max_incidence_deg))))
     return len(P) - unseen if unseen <= MAX_UNSEEN_STEEP * len(P) else len(P)
 
 
