@@ -238,6 +238,9 @@ class SharedSupport:
         )
 
 
+#: scipy's default structure for both (``generate_binary_structure(2, 1)``), made once: made
+#: per call it was ~0.3 ms of each (issue 27).
+_CROSS = ndimage.generate_binary_structure(2, 1)
 #: ``SharedSupport`` keeps this many grids' preparations (the fast strategy scans 2-3 grids).
 _KEPT = 4
 
@@ -276,7 +279,7 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, params.trim_pitches + 1)
         near[:] = False
-        near[box] = ndimage.binary_dilation(mask, iterations=params.trim_pitches)
+        near[box] = ndimage.binary_dilation(mask, _CROSS, iterations=params.trim_pitches)
         in_ref, in_cur = ref.within(near), laid.within(ref.near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
@@ -291,7 +294,7 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
         cur_depth[:] = 0.0
-        cur_depth[box] = ndimage.distance_transform_edt(ndimage.binary_closing(mask))
+        cur_depth[box] = ndimage.distance_transform_edt(ndimage.binary_closing(mask, _CROSS))
         depth = np.minimum(ref.depth, cur_depth)
         w_ref = _weights(ref.coords, depth, params)
         u = laid.coords - 0.5
