@@ -46,6 +46,7 @@ from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp_normals import incidence_cos
 from server.estimation.icp_params import IcpParams
 from server.estimation.icp_tukey import Tukey, sigma_k, tukey_rule
+from server.estimation.o3d_threads import one_thread
 from server.geometry.pca import pca_frame
 from server.geometry.transforms import FloatArray, apply_T
 
@@ -329,7 +330,8 @@ def _run(
     criteria = _reg.ICPConvergenceCriteria(
         relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iters
     )
-    res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+    with one_thread():  # the same clouds, the same pose (``o3d_threads``)
+        res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
     T_new = np.asarray(res.transformation, dtype=np.float64).copy()
     return T_new, float(res.fitness), float(res.inlier_rmse), k
 
@@ -395,7 +397,8 @@ def _icp_stepped(
             criteria = _reg.ICPConvergenceCriteria(
                 relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=n
             )
-            res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
+            with one_thread():  # (``o3d_threads``)
+                res = _reg.registration_icp(source, target, dist, T, estimation, criteria)
             fitness, rmse = float(res.fitness), float(res.inlier_rmse)
             if fitness <= 0.0:  # diverged: keep the last sane transform (as ``_icp``)
                 return T, fitness, rmse

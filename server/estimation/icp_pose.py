@@ -43,6 +43,7 @@ from server.estimation.icp import (
 )
 from server.estimation.icp_aniso import fit_anisotropic
 from server.estimation.icp_scale import ScaleFit, fit_similarity, matched_fraction
+from server.estimation.o3d_threads import one_thread
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
 
@@ -112,21 +113,22 @@ def global_init(reference: ReferenceModel, source: SourceClouds) -> FloatArray:
         clouds.append((pc, features))
     (src, f_src), (dst, f_dst) = clouds
     distance_mm = 2.0 * p.voxel_mm
-    result = _reg.registration_ransac_based_on_feature_matching(
-        src,
-        dst,
-        f_src,
-        f_dst,
-        True,
-        distance_mm,
-        _reg.TransformationEstimationPointToPoint(False),
-        3,
-        [
-            _reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-            _reg.CorrespondenceCheckerBasedOnDistance(distance_mm),
-        ],
-        _reg.RANSACConvergenceCriteria(100000, 0.999),
-    )
+    with one_thread():  # seeded and on one thread: the same start (``o3d_threads``)
+        result = _reg.registration_ransac_based_on_feature_matching(
+            src,
+            dst,
+            f_src,
+            f_dst,
+            True,
+            distance_mm,
+            _reg.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                _reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                _reg.CorrespondenceCheckerBasedOnDistance(distance_mm),
+            ],
+            _reg.RANSACConvergenceCriteria(100000, 0.999),
+        )
     return np.asarray(result.transformation, dtype=np.float64)
 
 
