@@ -166,11 +166,13 @@ class PoseEstimator:
         *,
         platform_plane_hint: PlaneHint | None = None,
         previous_T_oct_sample: npt.ArrayLike | None = None,
+        predicted_T_oct_sample: npt.ArrayLike | None = None,
     ) -> PoseEstimate:
         """The sample's pose in ``volume``. ``platform_plane_hint``: (point, unit normal) of
         the platform's top in the oct frame, from the hand-eye estimate and the robot's
-        pose; ``previous_T_oct_sample``: the last good estimate (ideally moved forward by
-        the commanded motion), which a disagreeing PCA initialisation cannot override."""
+        pose; ``previous_T_oct_sample``: the last good estimate, which a disagreeing PCA
+        initialisation cannot override; ``predicted_T_oct_sample``: it moved by the step
+        the robot was commanded since (ICP's first start, ``icp_pose.initialisations``)."""
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         self._grid = (volume.voxel_size_um[0], volume.voxel_size_um[1])
@@ -182,6 +184,7 @@ class PoseEstimator:
             icp_points_mm=seg.detail_points_mm,
             touches_fov_border=seg.touches_fov_border,
             previous_T_oct_sample=previous_T_oct_sample,
+            predicted_T_oct_sample=predicted_T_oct_sample,
             timings=timings,
             t_start=t0,
             artefacts=report,
@@ -203,6 +206,7 @@ class PoseEstimator:
         icp_points_mm: npt.ArrayLike | None = None,
         touches_fov_border: bool = False,
         previous_T_oct_sample: npt.ArrayLike | None = None,
+        predicted_T_oct_sample: npt.ArrayLike | None = None,
         timings: dict[str, float] | None = None,
         t_start: float | None = None,
         artefacts: ArtefactReport | None = None,
@@ -218,6 +222,9 @@ class PoseEstimator:
         # The cloud kept (stored with a biopsy, registered by ICP): with its detail if given.
         cloud = P if icp_points_mm is None else np.asarray(icp_points_mm, dtype=np.float64)
         prev = None if previous_T_oct_sample is None else np.asarray(previous_T_oct_sample, float)
+        ahead = (
+            None if predicted_T_oct_sample is None else np.asarray(predicted_T_oct_sample, float)
+        )
         if len(P) < 4:
             T_none, quality = no_pose(P, touches_fov_border=touches_fov_border)
             timings.update(pca=0.0, total=time.perf_counter() - t0)
@@ -226,7 +233,7 @@ class PoseEstimator:
         frame = self._pca(P, prev)
         t2 = time.perf_counter()
         timings["pca"] = t2 - t1
-        T, res, choice = self._register(frame, cloud, prev)
+        T, res, choice = self._register(frame, cloud, prev, ahead)
         if self.method == "pca" and self.reference is not None and self._grid is not None:
             T = self._support.pose(  # the frames of the material both clouds hold
                 self.reference.core_points_mm,
@@ -289,11 +296,16 @@ class PoseEstimator:
         return out
 
     def _register(
-        self, frame: PcaFrame, cloud: FloatArray, prev: FloatArray | None
+        self,
+        frame: PcaFrame,
+        cloud: FloatArray,
+        prev: FloatArray | None,
+        ahead: FloatArray | None = None,
     ) -> tuple[FloatArray, IcpResult | None, HypothesisChoice | None]:
         """The pose from the PCA frame: ICP onto the reference (``pca+icp``; a run's first
-        estimate tries every frame hypothesis, issue 24), or the frame itself, signed by the
-        reference's best match (first) or the last estimate (``pca``)."""
+        estimate tries every frame hypothesis, issue 24; a later one starts first from
+        ``ahead``, the prediction), or the frame itself, signed by the reference's best
+        match (first) or the last estimate (``pca``)."""
         T, res, choice = frame.T_oct_sample, None, None
         pitch_mm = 0.0 if self._grid is None else max(self._grid) / 1000.0
         if self.method == "pca+icp":
@@ -306,10 +318,13 @@ class PoseEstimator:
             if self._free():  # from the last estimate alone: PCA frames turn along it
                 memory = self._memory(T, prev, across_grids=True)
                 memory.pop("T_tracked", None)
-                T, res = refine_pose(self.reference, cloud, T_pca=prev, T_previous=prev, **memory)
-            else:
                 T, res = refine_pose(
-                    self.reference, cloud, T_pca=T, T_previous=prev, **self._memory(T, prev)
+                    self.reference, cloud, T_pca=prev, T_previous=prev, T_predicted=ahead, **memory
+                )
+            else:
+                memory = self._memory(T, prev)
+                T, res = refine_pose(
+                    self.reference, cloud, T_pca=T, T_previous=prev, T_predicted=ahead, **memory
                 )
         elif prev is None and self.reference is not None:
             T, choice = choose_pca(

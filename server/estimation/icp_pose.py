@@ -54,6 +54,7 @@ def initialisations(
     T_previous: npt.ArrayLike | None = None,
     T_tracked: npt.ArrayLike | None = None,
     T_shifted: npt.ArrayLike | None = None,
+    T_predicted: npt.ArrayLike | None = None,
 ) -> list[tuple[str, FloatArray]]:
     """Candidate ``T_init`` (current → reference), most trusted first; ICP's fit decides.
 
@@ -61,7 +62,10 @@ def initialisations(
     one: it; ``T_shifted`` (it, moved by the centroid's displacement since); and the PCA
     frame and ``T_tracked`` (the PCA frame carried into the reference's convention by the
     last iteration's offset, so it follows the motion) only where their rotation agrees
-    with the previous estimate's: a flipped PCA frame is rejected."""
+    with the previous estimate's: a flipped PCA frame is rejected. ``T_predicted`` (the
+    previous estimate moved by the step the robot was commanded since) comes first: after a
+    whole step the previous estimate is a millimetre off where the sample went, and the
+    shifted one follows the centroid but not the turn."""
     p = reference.params
     T_ref = reference.T_oct_sample
 
@@ -80,6 +84,8 @@ def initialisations(
     T_prev = np.asarray(T_previous, dtype=np.float64)
     out = []
     # Most trusted first (a tie in fit goes to the earlier): those that follow the motion.
+    if T_predicted is not None:
+        out.append(("predicted", init(T_predicted)))
     if T_tracked is not None and disagreement(T_tracked, T_prev)[0] <= p.max_init_disagreement_deg:
         out.append(("pca-tracked", init(T_tracked)))
     if T_shifted is not None:
@@ -158,13 +164,19 @@ def refine_pose(
     T_previous: npt.ArrayLike | None = None,
     T_tracked: npt.ArrayLike | None = None,
     T_shifted: npt.ArrayLike | None = None,
+    T_predicted: npt.ArrayLike | None = None,
 ) -> tuple[FloatArray, IcpResult]:
     """The current pose ``T_oct_sample`` by ICP onto the reference, from the best of the
     initialisations (see ``initialisations``) after the coarse scales; also the winning
     ICP result."""
     source = SourceClouds.of(points_mm, reference.params)
     candidates = initialisations(
-        reference, T_pca=T_pca, T_previous=T_previous, T_tracked=T_tracked, T_shifted=T_shifted
+        reference,
+        T_pca=T_pca,
+        T_previous=T_previous,
+        T_tracked=T_tracked,
+        T_shifted=T_shifted,
+        T_predicted=T_predicted,
     )
     p = reference.params
     coarse: dict[str, IcpResult] = {}

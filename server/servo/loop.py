@@ -212,6 +212,7 @@ class ServoLoop:
                 estimator=self.reference.estimator,
                 pattern=None if pattern == run.own_pattern else pattern,
                 previous=run.previous,
+                predicted=run.gate.predicted,  # where the commanded step took it
             )
         except DeviceError as exc:
             raise JobEnds(JobState.FAILED, device_words(exc)) from exc

@@ -41,6 +41,7 @@ class Estimates(Protocol):
         *,
         platform_plane_hint: PlaneHint | None = None,
         previous_T_oct_sample: npt.ArrayLike | None = None,
+        predicted_T_oct_sample: npt.ArrayLike | None = None,
     ) -> PoseEstimate: ...
 
 
@@ -118,14 +119,19 @@ def observe(
     estimator: Estimates,
     pattern: ScanPreset | None = None,
     previous: npt.ArrayLike | None = None,
+    predicted: npt.ArrayLike | None = None,
 ) -> Observation:
     """Acquire a C-scan now (``acquire``) and estimate the sample's pose in it, warm-started
-    from ``previous`` (the last accepted ``T_oct_sample``, if any). Raises the devices'
-    DeviceError and the estimator's ValueError."""
+    from ``previous`` (the last accepted ``T_oct_sample``, if any) and ``predicted`` (it
+    moved by the step commanded since, if any). Raises the devices' DeviceError and the
+    estimator's ValueError."""
     acq = acquire(
         scanner=scanner, hexapod=hexapod, T_oct_base_estimate=T_oct_base_estimate, pattern=pattern
     )
     estimate = estimator.estimate(
-        acq.volume, platform_plane_hint=acq.hint, previous_T_oct_sample=previous
+        acq.volume,
+        platform_plane_hint=acq.hint,
+        previous_T_oct_sample=previous,
+        predicted_T_oct_sample=predicted,
     )
     return Observation(acquisition=acq, estimate=estimate)

@@ -268,6 +268,11 @@ class EstimateGate:
         self._rejected.clear()
         return dataclasses.replace(verdict, accepted=agree, reanchored=agree, give_up=not agree)
 
+    @property
+    def predicted(self) -> FloatArray | None:
+        """Where the next estimate should find the sample (``predict``; None: no prediction)."""
+        return None if self._predicted is None else self._predicted.copy()
+
     def forget(self) -> None:
         """No prediction for the next estimate (judged like a first one): after a step taken
         from an estimate the gate did not judge (a cut-off cloud at the field of view's border,

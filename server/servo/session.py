@@ -114,11 +114,13 @@ class ObservedEstimator(PoseEstimator):
         *,
         platform_plane_hint: PlaneHint | None = None,
         previous_T_oct_sample: npt.ArrayLike | None = None,
+        predicted_T_oct_sample: npt.ArrayLike | None = None,
     ) -> PoseEstimate:
         out = super().estimate(
             volume,
             platform_plane_hint=platform_plane_hint,
             previous_T_oct_sample=previous_T_oct_sample,
+            predicted_T_oct_sample=predicted_T_oct_sample,
         )
         self.last = out
         if self.on_estimate is not None:

@@ -52,7 +52,7 @@ class KinematicRig:
         return Volume(np.zeros(self.shape, np.uint8), self.voxel_size_um, dt.datetime.now(dt.UTC))
 
     # the estimator's interface
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         quality = PoseQuality(
             n_points=self.n_points,
             eigenvalues_mm2=np.array([3.0, 1.0, 0.1]),
@@ -115,7 +115,7 @@ class PatternKinematicRig(KinematicRig):
         self.scans.append(pattern.name)
         return super().acquire()
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         sigma_mm, sigma_deg = self.noise[self.scans[-1]]
         pose = T_to_pose(est.T_oct_sample)

@@ -51,7 +51,7 @@ class UnsureRig(PatternKinematicRig):
         super().__init__(initial_pose, noise=QUIET)
         self.std = std
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         q = est.quality.__class__(**{**est.quality.__dict__, "pose_std": self.std})
         return est.__class__(**{**est.__dict__, "quality": q})

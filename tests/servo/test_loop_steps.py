@@ -73,7 +73,12 @@ class _Estimator:
         self.seen: dict[str, Any] = {}
 
     def estimate(
-        self, volume: Volume, *, platform_plane_hint: Any = None, previous_T_oct_sample: Any = None
+        self,
+        volume: Volume,
+        *,
+        platform_plane_hint: Any = None,
+        previous_T_oct_sample: Any = None,
+        predicted_T_oct_sample: Any = None,
     ) -> PoseEstimate:
         self.log.calls.append("estimate")
         self.seen = {

@@ -39,7 +39,7 @@ class FiguredRig(KinematicRig):
         self.figures = figures
         self.scans = 0
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         self.scans += 1
         return _with(est, self.figures(self.scans - 1))
@@ -105,7 +105,7 @@ class FiguredPatternRig(PatternKinematicRig):
         self.figures = figures
         self.count = 0
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         self.count += 1
         return _with(est, self.figures(self.count - 1))

@@ -92,7 +92,7 @@ class FrameRig(PatternKinematicRig):
         self.lam, self.n_points = cloud
         self.turn = pose_to_T([0.0, 0.0, 0.0, bias_deg, 0.0, 0.0])
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         q = est.quality.__class__(
             **{

@@ -26,7 +26,7 @@ class DriftingRig(PatternKinematicRig):
         self.rng = np.random.default_rng(seed)
         self.offset = offset
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None, **_):
         est = super().estimate(volume)
         pose = T_to_pose(est.T_oct_sample) + self.offset(len(self.scans))
         return est.__class__(**{**est.__dict__, "T_oct_sample": pose_to_T(pose)})
