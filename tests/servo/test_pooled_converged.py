@@ -34,7 +34,14 @@ class NoisyRollRig(PatternKinematicRig):
     def __init__(self, initial_pose, *, sigma_deg: float) -> None:
         super().__init__(initial_pose, noise={"full": (0.0005, sigma_deg), "full/4": (0.005, 0.05)})
 
-    def estimate(self, volume, *, platform_plane_hint=None, previous_T_oct_sample=None):
+    def estimate(
+        self,
+        volume,
+        *,
+        platform_plane_hint=None,
+        previous_T_oct_sample=None,
+        predicted_T_oct_sample=None,
+    ):
         est = super().estimate(volume)
         q = est.quality.__class__(**{**est.quality.__dict__, "pose_std": STD, "icp_fitness": 0.95})
         return est.__class__(**{**est.__dict__, "quality": q})
