@@ -199,14 +199,27 @@ def run_trial(
     first = result = setup.loop(servo).run()
     rng = np.random.default_rng(seed + 1000 * trial.test + 7)
     hands = 0
-    while (
-        result.replacement is not None
-        and result.replacement.kind == "replace_sample"
-        and hands < operator.max_replacements
-    ):
-        operator.replace(setup.rig, result.replacement, rng=rng)  # the person, then again
-        hands += 1
+    tilts: list[dict[str, Any]] = []
+    while True:  # the person follows the end's remedy, then the robot goes on
+        tilt = None
+        if (
+            result.replacement is not None
+            and result.replacement.kind == "replace_sample"
+            and hands < operator.max_replacements
+        ):
+            operator.replace(setup.rig, result.replacement, rng=rng)
+            hands += 1
+        elif result.cover_tilt is not None and len(tilts) < operator.max_cover_tilts:
+            tilt = operator.tilt_cover(setup.rig, result.cover_tilt, rng=rng)
+            if tilt is None:
+                break
+            tilts.append(tilt)
+        else:
+            break
         result = setup.loop(servo).run()
+        first = first if first.records else result  # a blanked first run saw no pose
+        if tilt is not None:
+            tilt["then"] = result.state
     return _trial_result(
         trial,
         setup,
@@ -215,6 +228,7 @@ def run_trial(
         realism=realism,
         first=first,
         hand_replacements=hands,
+        cover_tilts=tilts or None,
         rig_time_s=setup.rig.clock.now_s() - rig_t0_s,
         spent=setup.rig.clock.ledger().since(ledger_t0),
     )
@@ -255,6 +269,7 @@ def _trial_result(
     realism: Realism,
     first: ServoResult | None = None,
     hand_replacements: int = 0,
+    cover_tilts: list[dict[str, Any]] | None = None,
     rig_time_s: float | None = None,
     spent: RigTimeLedger | None = None,
 ) -> TrialResult:
@@ -284,6 +299,7 @@ def _trial_result(
         tolerances=servo.tolerances(),
         rig_time_s=result.rig_time_s if rig_time_s is None else rig_time_s,
         hand_replacements=hand_replacements,
+        cover_tilts=cover_tilts,
         repositioned_sample=rep_name if rep_name != ref_name else None,
         change=changes_json(trial.change) if trial.change else None,
         artefacts=None if trial.artefacts is None else trial.artefacts.as_given(),

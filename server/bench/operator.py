@@ -1,15 +1,19 @@
 """The demo's simulated operator: where a job ends because the sample lies beyond the robot's
 reach, a person follows its remedy by hand (turns and shifts the sample on its mount), with a
-hand's error, and the trial goes on (issue 24, point 2)."""
+hand's error, and the trial goes on (issue 24, point 2); where it ends because a cover's
+reflection blanks the sample, they tilt the cover as its remedy says (issue 21)."""
 
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 
+from server.devices.sim.artefacts import MAX_TILT_DEG
 from server.devices.sim.rig import SimulatedRig
 from server.geometry.transforms import FloatArray, rotation_from_theta_u
+from server.servo.cover_tilt import CoverTilt
 from server.servo.reach import Replacement
 
 __all__ = ["Operator"]
@@ -27,6 +31,11 @@ class Operator:
     """Rig time one re-placement costs (the pathologist's wait)."""
     max_replacements: int = 2
     """A trial's re-placements at most; then its job's end stands."""
+    hand_tilt_deg: float = 0.5
+    """Error of a hand's tilt of a cover, uniform within ± this (deg): a shim's thickness
+    (0.2 mm under a 22 mm coverslip's edge is 0.5°)."""
+    max_cover_tilts: int = 2
+    """A trial's cover tilts at most; then its job's end stands."""
 
     def replace(self, rig: SimulatedRig, remedy: Replacement, *, rng: np.random.Generator) -> None:
         """The sample turned and shifted on its mount as ``remedy`` says, with a hand's
@@ -47,3 +56,29 @@ class Operator:
         moved[:3, 3] = T[:3, 3] + shift_mm
         rig.place_sample(T_oct_sample=moved)
         rig.clock.advance(self.seconds, cause="idle")  # the rig waits for the person
+
+    def tilt_cover(
+        self, rig: SimulatedRig, remedy: CoverTilt, *, rng: np.random.Generator
+    ) -> dict[str, Any] | None:
+        """The rig's cover tilted by ``remedy.tilt_deg`` with a hand's error, either way
+        (the simulator tilts a glass about the platform's y, a liquid's surface about the
+        base's y: the rig under it tilted); what was done, for the trial's ``cover_tilts``
+        (None: the rig has no cover to tilt). The rig clock counts the person's time."""
+        cover = rig.artefacts.cover
+        if cover is None:
+            return None
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        by_deg = remedy.tilt_deg + rng.uniform(-self.hand_tilt_deg, self.hand_tilt_deg)
+        to_deg = float(np.clip(sign * by_deg, -MAX_TILT_DEG, MAX_TILT_DEG))
+        given = rig.artefacts.model_dump(mode="json", exclude_unset=True)
+        given["cover"] = {**cover.model_dump(mode="json", exclude_unset=True), "tilt_deg": to_deg}
+        rig.set_artefacts(given)  # the same cover, tilted (as given stays the trial's)
+        rig.clock.advance(self.seconds, cause="idle")  # the rig waits for the person
+        return {
+            "cover": cover.kind,
+            "seen": remedy.cover,
+            "asked_tilt_deg": remedy.tilt_deg,
+            "from_tilt_deg": float(cover.tilt_deg),
+            "to_tilt_deg": round(to_deg, 3),
+            "seconds": self.seconds,
+        }

@@ -53,6 +53,13 @@ class TrialResult:
     hand_replacements: int = 0
     """Times the simulated operator put the sample back by hand, following a job's remedy
     (beyond the robot's reach), each 30 s of rig time (``rig_time_s`` counts them)."""
+    cover_tilts: list[dict[str, Any]] | None = None
+    """Each time the simulated operator tilted the cover, following a job's ``tilt_cover``
+    remedy (its reflection blanked the sample), 30 s of rig time each: the cover's kind in
+    the simulator and as the scan saw it (``seen``), the tilt asked (deg), its tilt before
+    and after (the simulator's ``tilt_deg``: about the platform's y, a liquid's about the
+    base's), the seconds and how the run after it ended (``then``). ``artefacts`` stays as
+    the trial gave it (None: never tilted)."""
     repositioned_sample: str | None = None
     """The sample put back, when it is not the reference's."""
     change: list[dict[str, Any]] | None = None

@@ -11,9 +11,17 @@ measured and corrected per B-scan, or a rescan asked for.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Literal
 
-__all__ = ["ArtefactReport", "Interface", "InterfaceKind", "ScanMotion"]
+__all__ = [
+    "UNBLANK_TILT_DEG",
+    "ArtefactReport",
+    "Interface",
+    "InterfaceKind",
+    "ScanMotion",
+    "unblank_words",
+]
 
 InterfaceKind = Literal["coverslip", "liquid", "dish"]
 
@@ -134,12 +142,30 @@ _TILT = (
 )
 
 
-#: What takes a face's reflection off the fibre (3° takes 32 dB off it: ``RigRealism``).
-_UNBLANK = {
-    "coverslip": "tilt the coverslip by 2-3° (its reflection then misses the fibre) or lift it",
-    "liquid": "tilt the scan head by 2-3° against the liquid's surface (a liquid stays level "
-    "whatever holds it), or lay a coverslip tilted so on it",
-}
+#: The tilt against the beam that takes a face's reflection off the fibre and still shows
+#: it: coupled back as exp(-(2θ/2.2°)²) (``RigRealism``), a glass face clips the camera
+#: within ~1.3° and fades into its diffuse return beyond ~3.5° (then its refraction goes
+#: uncorrected); 2.5° takes 23 dB off it.
+UNBLANK_TILT_DEG = 2.5
+
+
+def unblank_words(kind: Literal["coverslip", "liquid"], *, tilt_deg: float) -> str:
+    """What takes a blanking face's reflection off the fibre, for a person (a remedy)."""
+    by = f"{tilt_deg - 0.5:.0f}-{tilt_deg + 0.5:.0f}°"  # 2.5: "2-3°"
+    if kind == "coverslip":
+        # 22 mm, a common coverslip's side: tan(2.5°) x 22 mm = 1.0 mm under one edge.
+        shim_mm = 22.0 * math.tan(math.radians(tilt_deg))
+        return (
+            f"tilt the coverslip by {by} against the beam (a shim of about {shim_mm:.1f} mm "
+            "under one edge of a 22 mm coverslip: its reflection then misses the fibre and its "
+            "faces still show) or lift it off"
+        )
+    return (
+        f"tilt the liquid's surface by {by} against the beam: a liquid stays level whatever "
+        "holds it, so tilt the rig it stands on (the scan head and the hexapod together, a "
+        "shim under one side: the hand-eye calibration holds), or lay a coverslip on the "
+        "liquid tilted so"
+    )
 
 
 def _interface_words(i: Interface) -> str:
@@ -147,13 +173,14 @@ def _interface_words(i: Interface) -> str:
     at = f"a bright plane spanning the field at {i.depth_mm:.2f} mm depth{tilt}"
     if i.blanks and i.kind in ("coverslip", "liquid"):
         what = "a coverslip or glass lid" if i.kind == "coverslip" else "a liquid surface"
+        cover: Literal["coverslip", "liquid"] = "coverslip" if i.kind == "coverslip" else "liquid"
         return (
             f"{at}: {what} over the sample whose reflection saturates the camera (in "
             f"{100 * i.saturated:.0f} % of its A-scans) and blanks what lies beneath it "
             f"(nothing found beneath in {100 * i.blanked:.0f} %): a face within ~2° of facing "
             "the beam clips the spectrum, and its streak buries the sample's surface on any "
-            f"SD-OCT. Remedy: {_UNBLANK[i.kind]}, and keep it so for the reference and every "
-            "follow-up"
+            f"SD-OCT. Remedy: {unblank_words(cover, tilt_deg=UNBLANK_TILT_DEG)}, and keep it "
+            "so for the reference and every follow-up"
         )
     if i.kind == "coverslip":
         thick = "" if i.thickness_mm is None else f", {1000 * i.thickness_mm:.0f} µm of glass"

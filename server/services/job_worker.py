@@ -20,6 +20,7 @@ import dataclasses
 import logging
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sqlalchemy import orm
@@ -217,11 +218,7 @@ class JobWorker:
             active.held.view,
             state=state,
             reason=reason,
-            remedy=(
-                result.replacement.to_json()
-                if result.replacement is not None and state is JobState(result.state)
-                else None
-            ),
+            remedy=_remedy(result) if state is JobState(result.state) else None,
             error=error,
             bound=None if result.bound is None else result.bound.to_json(),
             iteration=result.iterations,
@@ -266,3 +263,11 @@ class JobWorker:
             on_failing=keep_in_a_file,
             on_written=written,
         )
+
+
+def _remedy(result: ServoResult) -> dict[str, Any] | None:
+    """A failed run's remedy a person can follow, as the job stores it (``Job.remedy``): the
+    sample put back by hand or the robot homed (``Replacement``), or the cover that blanks
+    the sample tilted (``CoverTilt``)."""
+    remedy = result.replacement or result.cover_tilt
+    return None if remedy is None else remedy.to_json()

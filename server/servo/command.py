@@ -123,6 +123,11 @@ def law(
     """The law's error and gains for ``estimate``."""
     plan = run.plan
     T_seen = seen_pose(estimate)
+    if run.previous is not None and not np.all(np.isfinite(T_seen)):
+        # A window that found no point (retaken on the full pattern: ``judge``) has no pose:
+        # its record keeps the last one used (θu of a NaN matrix raises: the ant under a
+        # coverslip tilted 3° once had a window with none, and the demo stopped).
+        T_seen = run.previous
     e = feature_error(T_seen, T_reference)
     error = pose_error(T_reference, T_seen)
     lambda_t, lambda_r = params.lambda_t, params.lambda_r

@@ -14,6 +14,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
+from server.servo.cover_tilt import cover_tilt
 from server.servo.params import JobState, ServoParams
 from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
@@ -53,15 +54,17 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     # full pattern, next, tells).
     cut_off = window and (q.touches_fov_border or n_kept < need)
     if n_kept < need and not cut_off:
-        report = estimate.artefacts
-        blanked = report is not None and any(i.blanks for i in report.interfaces)
+        # A cover over the sample that blanks it: the person tilts it (``cover_tilt``).
+        tilt = cover_tilt(estimate)
         why = (
-            "a cover's reflection blanks the sample"
-            if blanked
+            tilt.reason()
+            if tilt is not None
             else "the sample is not in view, or too little of it: put it back under the scanner"
             " near its reference pose and start again"
         )
-        raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} ({why})")
+        raise JobEnds(
+            JobState.FAILED, f"too few points: {n_kept} < {need} ({why})", cover_tilt=tilt
+        )
     bringing_in = retake = False
     failed = (
         None

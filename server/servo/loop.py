@@ -34,6 +34,7 @@ from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
+from server.servo.cover_tilt import CoverTilt
 from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
 from server.servo.judge import judge
 from server.servo.moves import MoveLimiter
@@ -173,7 +174,9 @@ class ServoLoop:
             ),
         )
         end = self._servo(run)
-        return self._end(run, end.state, end.reason, replacement=end.replacement)
+        return self._end(
+            run, end.state, end.reason, replacement=end.replacement, cover_tilt=end.cover_tilt
+        )
 
     def _servo(self, run: RunState) -> JobEnds:
         """The iterations, until one ends the job: how it ends, and why."""
@@ -308,6 +311,7 @@ class ServoLoop:
         reason: str,
         *,
         replacement: Replacement | None = None,
+        cover_tilt: CoverTilt | None = None,
     ) -> ServoResult:
         """The run's result: its end settled against a stop (``_settle``), then for a
         converged run the follow-up scan (``acquire_followup``)."""
@@ -341,6 +345,7 @@ class ServoLoop:
             wall_s=time.perf_counter() - run.t0_s,
             rig_time_s=self.clock.now_s() - run.rig_t0_s,
             replacement=replacement if state == JobState.FAILED else None,
+            cover_tilt=cover_tilt if state == JobState.FAILED else None,
             bound=run_bound(
                 run,
                 method=self.params.method,

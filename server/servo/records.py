@@ -10,6 +10,7 @@ from server.devices.interfaces import Volume
 from server.estimation.estimator import PoseEstimate, PoseEstimator
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound
+from server.servo.cover_tilt import CoverTilt
 from server.servo.params import JobState
 from server.servo.reach import Replacement
 
@@ -122,6 +123,8 @@ class ServoResult:
     """Rig seconds of the whole run, the follow-up acquisition included."""
     replacement: Replacement | None = None
     """A failed run's sample beyond the robot's reach: what a person should do to it."""
+    cover_tilt: CoverTilt | None = None
+    """A failed run whose sample a cover's reflection blanked: how a person tilts the cover."""
     bound: EndBound | None = None
     """The final error estimate and its 95 % bound from the last scans (``settle``; None:
     too few scans to say)."""

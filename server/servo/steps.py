@@ -24,6 +24,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.icp import ReferenceModel
 from server.geometry.transforms import FloatArray
 from server.servo.convergence import ConvergenceTracker, ServoStatus
+from server.servo.cover_tilt import CoverTilt
 from server.servo.law import camera_twist_from_sample_twist
 from server.servo.moves import Move, MoveLimiter
 from server.servo.params import JobState, ServoParams
@@ -36,15 +37,22 @@ from server.servo.whole_view import FieldLook
 
 class JobEnds(Exception):
     """A step ends the job: how, and why in words (``ServoLoop`` ends it so); with what a
-    person should do to the sample where the robot cannot correct it."""
+    person should do to the sample where the robot cannot correct it, or to the cover whose
+    reflection blanks it."""
 
     def __init__(
-        self, state: JobState, reason: str, *, replacement: Replacement | None = None
+        self,
+        state: JobState,
+        reason: str,
+        *,
+        replacement: Replacement | None = None,
+        cover_tilt: CoverTilt | None = None,
     ) -> None:
         super().__init__(reason)
         self.state: JobState = state
         self.reason = reason
         self.replacement = replacement
+        self.cover_tilt = cover_tilt
 
 
 @dataclasses.dataclass

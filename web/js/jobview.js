@@ -8,7 +8,7 @@ import { h, fill } from "./dom.js";
 import { allows, criterionWords, degrees, meanStdAbs, micrometres, num, sentence, stateWords,
   TERMINAL, when } from "./format.js";
 import { namesOf, namesWords } from "./names.js";
-import { replaceBox } from "./replace.js";
+import { replaceBox, tiltBox } from "./replace.js";
 import { remedyBox } from "./remedy.js";
 import { retriesFor } from "./retry.js";
 
@@ -340,6 +340,10 @@ export class JobView {
       ? retriesFor(job, this.onRetry) : {};
     if (job.remedy?.kind === "replace_sample") { // beyond the robot's reach: a hand's job
       fill(this.remedy, replaceBox(job.remedy));
+      return;
+    }
+    if (job.remedy?.kind === "tilt_cover") { // a cover blanks the sample: a hand tilts it
+      fill(this.remedy, tiltBox(job.remedy));
       return;
     }
     fill(this.remedy, remedyBox(this.app, { text: job.reason ?? stateWords(job.state),

@@ -1,7 +1,8 @@
 // A job that ended with the sample beyond the robot's reach carries a remedy a person can
 // follow (job.remedy: kind "replace_sample", the turn and shift in the scanner's frame, the
 // words): shown as the words and a picture on the en-face view's axes (x right, y down, so a
-// positive turn about z is clockwise on screen, as SVG's rotate() is).
+// positive turn about z is clockwise on screen, as SVG's rotate() is). A job whose sample a
+// cover's reflection blanked carries one too (kind "tilt_cover": tilt the cover, in words).
 
 import { h } from "./dom.js";
 
@@ -48,4 +49,12 @@ export function replaceBox(remedy) {
     h("p", { class: "muted" }, `The robot cannot correct this from here: its motion would ` +
       `leave ${remedy.why}. Then start the repositioning again; the robot does the rest.`),
     replacePicture(remedy));
+}
+
+/** A cover's reflection blanks the sample: what the cover does, and how a hand tilts it. */
+export function tiltBox(remedy) {
+  return h("div", { class: "remedy replace", role: "alert", dataset: { remedy: "tilt-cover" } },
+    h("p", {}, h("strong", {}, "Tilt the cover: "), `${remedy.words}.`),
+    h("p", { class: "muted" }, `The scanner cannot see the sample: ${remedy.why}. Keep the ` +
+      "cover so for every follow-up; the robot does the rest."));
 }

@@ -9,6 +9,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import APIRouter, Body, Depends, Header, Query, Response, status
 from fastapi.responses import RedirectResponse
+from pydantic import TypeAdapter
 
 from server.api import schemas
 from server.api.auth import Lims, LimsNow, Viewer
@@ -27,6 +28,10 @@ router = APIRouter(
 )
 
 
+#: A stored remedy (``Replacement.to_json``, ``CoverTilt.to_json``) as its response model.
+_REMEDY: TypeAdapter[schemas.Remedy | schemas.CoverRemedy] = TypeAdapter(schemas.AnyRemedy)
+
+
 def job_out(job: ServoJob) -> schemas.Job:
     # The request's own settings (as the job ran them: defaults filled in); the internal
     # ones (the fast strategy's tuning, the estimate gate's bounds) at GET …/settings.
@@ -35,7 +40,7 @@ def job_out(job: ServoJob) -> schemas.Job:
         id=job.id,
         state=job.state,
         reason=job.reason,
-        remedy=None if job.remedy is None else schemas.Remedy.model_validate(job.remedy),
+        remedy=None if job.remedy is None else _REMEDY.validate_python(job.remedy),
         iteration=job.iteration,
         error=job.error,
         error_named=schemas.FeatureError.of(job.error),

@@ -255,6 +255,35 @@ class Remedy(Response):
     words: str = Field(description="the instruction in words")
 
 
+class CoverRemedy(Response):
+    """What a person should do where a cover's reflection blanks the sample: tilt the cover
+    (a coverslip, a liquid's surface) so that its reflection misses the fibre, then start
+    again."""
+
+    kind: Literal["tilt_cover"] = Field(
+        description="tilt_cover: a cover over the sample within ~1.3° of facing the beam "
+        "clips the camera and blanks the A-scans beneath it; tilt it by tilt_deg"
+    )
+    cover: Literal["coverslip", "liquid"] = Field(
+        description="what the scan saw over the sample: a coverslip (or a glass lid), or a "
+        "liquid's surface (a liquid stays level: the rig it stands on is tilted)"
+    )
+    tilt_deg: float = Field(
+        description="the tilt to give it against the beam (deg, any direction): its "
+        "reflection then misses the fibre and its faces still show"
+    )
+    seen_tilt_deg: float = Field(description="its tilt as the scan saw it (deg)")
+    depth_mm: float = Field(description="its face's depth at the field's centre (mm)")
+    saturated: float = Field(description="the share of its A-scans whose face clipped the camera")
+    blanked: float = Field(description="the share of its A-scans with nothing found beneath it")
+    why: str = Field(description="what the cover does, in words")
+    words: str = Field(description="the instruction in words")
+
+
+#: A failed job's remedy, told apart by its kind.
+AnyRemedy = Annotated[Remedy | CoverRemedy, Field(discriminator="kind")]
+
+
 class FeatureError(Response):
     """The feature error with its units named (the same values as the job's ``error``
     6-vector): reference − current pose estimate, the paper's sign."""
@@ -295,10 +324,11 @@ class Job(Response):
         "which the reason says), failed, stopped or interrupted"
     )
     reason: str | None
-    remedy: Remedy | None = Field(
+    remedy: AnyRemedy | None = Field(
         default=None,
         description="a failed job's remedy a person can follow: set where the sample lies "
-        "beyond the robot's reach (its travel or the rig's safety envelope)",
+        "beyond the robot's reach (its travel or the rig's safety envelope: replace_sample, "
+        "home_robot), or where a cover's reflection blanks it (tilt_cover)",
     )
     iteration: int = Field(
         description="iterations done, a count: the trace rows and `iteration` events number "
