@@ -69,7 +69,7 @@ class Operator:
             return None
         sign = 1.0 if rng.random() < 0.5 else -1.0
         by_deg = remedy.tilt_deg + rng.uniform(-self.hand_tilt_deg, self.hand_tilt_deg)
-        to_deg = float(np.clip(sign * by_deg, -MAX_TILT_DEG, MAX_TILT_DEG))
+        to_deg = round(float(np.clip(sign * by_deg, -MAX_TILT_DEG, MAX_TILT_DEG)), 3)
         given = rig.artefacts.model_dump(mode="json", exclude_unset=True)
         given["cover"] = {**cover.model_dump(mode="json", exclude_unset=True), "tilt_deg": to_deg}
         rig.set_artefacts(given)  # the same cover, tilted (as given stays the trial's)
@@ -79,6 +79,6 @@ class Operator:
             "seen": remedy.cover,
             "asked_tilt_deg": remedy.tilt_deg,
             "from_tilt_deg": float(cover.tilt_deg),
-            "to_tilt_deg": round(to_deg, 3),
+            "to_tilt_deg": to_deg,
             "seconds": self.seconds,
         }

@@ -279,6 +279,11 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
             sum(r.converged and not r.false_converged for r in results)
         ),
         "trials": len(results),
+        # Trials whose cover the operator tilted (a tilt_cover remedy followed), and how they ended.
+        "cover_tilted": {
+            s: int(sum(bool(r.cover_tilts) and r.state == s for r in results))
+            for s in ("converged", "settled", "failed")
+        },
         # The worst true error of a converged trial: the figure an accuracy bound is read off.
         "converged_max_true_t_um": _stat(
             np.max,
@@ -393,6 +398,11 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
+        for t in r.cover_tilts or []:  # the operator followed a tilt_cover remedy
+            lines.append(
+                f"{'':4s} the operator tilted the {t['cover']} from {t['from_tilt_deg']:+.1f}° to"
+                f" {t['to_tilt_deg']:+.1f}° (asked {t['asked_tilt_deg']:.1f}°), then {t['then']}"
+            )
         if r.site_tre_rms_um is not None:
             lines.append(_site_words(r))
     s = summary
@@ -417,6 +427,12 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f"one ({share}){moved}; {s['settled']} settled (back within their bound, above "
         "tolerance)"
     )
+    tilted = s.get("cover_tilted", {})
+    if sum(tilted.values()):
+        lines.append(
+            f"cover tilted by the operator (a tilt_cover remedy) in {sum(tilted.values())} "
+            "trials: " + ", ".join(f"{n} {state}" for state, n in tilted.items())
+        )
     lines.append(
         f"rig time per trial: median {s['median_rig_time_s']:.1f} s"
         f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"

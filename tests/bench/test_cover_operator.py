@@ -1,0 +1,76 @@
+"""A cover whose reflection blanks the sample (issue 21): its remedy names the cover and the
+tilt a hand gives it, no other blank gets one, and the demo's simulated operator follows it
+(tilts the simulator's cover, 30 s of rig time) so that the trial goes on to its end."""
+
+from __future__ import annotations
+
+import types
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server.bench.demo import load_trials, run_trial
+from server.bench.operator import Operator
+from server.devices.sim.rig import SimulatedRig
+from server.estimation.artefacts import ArtefactReport, Interface
+from server.servo.cover_tilt import CoverTilt, cover_tilt
+
+#: A face that clips the camera in every A-scan, nothing found beneath it.
+_BLANKING = {"depth_mm": 1.4, "tilt_deg": 0.2, "share": 1.0, "saturated": 1.0, "blanked": 1.0}
+
+
+def _estimate(*interfaces: Interface) -> Any:
+    """What ``cover_tilt`` reads of an estimate: its artefact report."""
+    return types.SimpleNamespace(artefacts=ArtefactReport(interfaces=interfaces))
+
+
+def test_a_blanking_coverslip_or_liquid_gets_a_tilt_and_nothing_else_does() -> None:
+    tilt = cover_tilt(_estimate(Interface(kind="liquid", **_BLANKING)))
+    assert isinstance(tilt, CoverTilt) and tilt.cover == "liquid"
+    assert 2.0 <= tilt.tilt_deg <= 3.0
+    out = tilt.to_json()
+    assert out["kind"] == "tilt_cover" and out["words"] == tilt.words()
+    assert "tilt the liquid's surface by 2-3°" in out["words"] and "1.40 mm deep" in out["why"]
+    # A dish's floor lies beneath the sample; a face that does not clip; no report at all.
+    assert cover_tilt(_estimate(Interface(kind="dish", **_BLANKING))) is None
+    clear = dict(_BLANKING, saturated=0.0, blanked=0.0)
+    assert cover_tilt(_estimate(Interface(kind="coverslip", **clear))) is None
+    assert cover_tilt(types.SimpleNamespace(artefacts=None)) is None  # type: ignore[arg-type]
+
+
+def test_the_operator_tilts_the_cover_as_asked_with_a_hands_error() -> None:
+    rig = SimulatedRig(
+        realism="rig", artefacts={"cover": {"kind": "coverslip", "z_mm": 2.2}, "mirror": True}
+    )
+    remedy = cover_tilt(_estimate(Interface(kind="coverslip", **_BLANKING)))
+    assert remedy is not None
+    t0_s = rig.clock.now_s()
+    done = Operator().tilt_cover(rig, remedy, rng=np.random.default_rng(3))
+    assert done is not None and done["cover"] == "coverslip" and done["from_tilt_deg"] == 0.0
+    cover = rig.artefacts.cover
+    assert cover is not None and cover.tilt_deg == done["to_tilt_deg"]
+    assert 2.0 <= abs(cover.tilt_deg) <= 3.0  # 2.5° ± 0.5°, either way
+    assert cover.top_mm == 2.2 and rig.artefacts.mirror  # the rest as it was
+    assert rig.clock.now_s() - t0_s == pytest.approx(Operator().seconds)
+    bare = SimulatedRig(realism="rig")
+    assert Operator().tilt_cover(bare, remedy, rng=np.random.default_rng(3)) is None
+
+
+def test_the_operator_tilts_a_level_liquid_and_the_trial_ends_within_tolerance() -> None:
+    """The artefacts set's test 8 (the ant under 1.6 mm of level liquid) at the half grid:
+    the first run ends at its first scan, blanked, with a tilt_cover remedy; the operator
+    tilts the liquid's surface (the rig under it) by 2-3°; the next run converges within
+    5 µm / 0.05° of the truth. The artefacts recorded stay as the trial gave them."""
+    trial = {t.test: t for t in load_trials(builtin="artefacts")}[8]
+    r = run_trial(trial, method="pca+icp", preset="half", realism="rig", strategy="fast")
+    assert r.cover_tilts is not None and len(r.cover_tilts) == 1, r.reason
+    (tilt,) = r.cover_tilts
+    assert tilt["cover"] == tilt["seen"] == "liquid" and tilt["then"] == "converged"
+    assert 2.0 <= abs(tilt["to_tilt_deg"]) <= 3.0
+    assert r.artefacts == {"cover": {"kind": "liquid", "z_mm": 1.6}}  # as given
+    assert r.state == "converged" and not r.false_converged, r.reason
+    e = np.asarray(r.final_true_error)
+    assert 1000 * np.linalg.norm(e[:3]) <= 5.0 and np.linalg.norm(e[3:]) <= 0.05, e
+    assert np.all(np.isfinite(r.initial_error))  # from the run that saw the sample
+    assert r.rig_time_s > Operator().seconds and r.hand_replacements == 0
