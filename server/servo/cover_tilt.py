@@ -61,9 +61,13 @@ class CoverTilt:
         return f"{unblank_words(self.cover, tilt_deg=self.tilt_deg)}, then start again"
 
     def reason(self) -> str:
-        """Why the job ends, and what a person does, short: the words the ``too few points``
-        end gives in brackets (what the scan showed follows it: ``with_artefacts``)."""
-        return f"a cover's reflection blanks the sample: {self.words()}"
+        """Why the job ends, short: the words the ``too few points`` end gives in brackets
+        (what the scan showed follows, with the instruction: ``with_artefacts``)."""
+        what = "coverslip" if self.cover == "coverslip" else "liquid's surface"
+        return (
+            f"a cover's reflection blanks the sample: tilt the {what} by "
+            f"{self.tilt_deg - 0.5:.0f}-{self.tilt_deg + 0.5:.0f}°, as the remedy says"
+        )
 
     def to_json(self) -> dict[str, Any]:
         return {

@@ -55,7 +55,7 @@ def test_a_level_coverslip_ends_the_job_with_a_tilt_remedy(api: tuple[Api, int])
     assert remedy["saturated"] >= 0.5 and remedy["blanked"] >= 0.5
     assert remedy["depth_mm"] > 0.0
     assert "tilt the coverslip by 2-3°" in remedy["words"]
-    assert remedy["words"] in job["reason"]  # the same words in the reason
+    assert remedy["words"].removesuffix(", then start again") in job["reason"]  # the same
     assert "clips the camera" in remedy["why"]
 
 
