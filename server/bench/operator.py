@@ -68,8 +68,12 @@ class Operator:
         if cover is None:
             return None
         sign = 1.0 if rng.random() < 0.5 else -1.0
-        by_deg = remedy.tilt_deg + rng.uniform(-self.hand_tilt_deg, self.hand_tilt_deg)
-        to_deg = round(float(np.clip(sign * by_deg, -MAX_TILT_DEG, MAX_TILT_DEG)), 3)
+        hand_deg = rng.uniform(-self.hand_tilt_deg, self.hand_tilt_deg)
+        if remedy.further_tilt_deg is not None:  # further against the platform, about its y
+            aim_deg = float(cover.tilt_deg) + remedy.further_tilt_deg + hand_deg
+        else:  # by so much against the beam, either way
+            aim_deg = sign * (remedy.tilt_deg + hand_deg)
+        to_deg = round(float(np.clip(aim_deg, -MAX_TILT_DEG, MAX_TILT_DEG)), 3)
         given = rig.artefacts.model_dump(mode="json", exclude_unset=True)
         given["cover"] = {**cover.model_dump(mode="json", exclude_unset=True), "tilt_deg": to_deg}
         rig.set_artefacts(given)  # the same cover, tilted (as given stays the trial's)
@@ -78,6 +82,7 @@ class Operator:
             "cover": cover.kind,
             "seen": remedy.cover,
             "asked_tilt_deg": remedy.tilt_deg,
+            "asked_further_tilt_deg": remedy.further_tilt_deg,
             "from_tilt_deg": float(cover.tilt_deg),
             "to_tilt_deg": to_deg,
             "seconds": self.seconds,

@@ -399,9 +399,15 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
         for t in r.cover_tilts or []:  # the operator followed a tilt_cover remedy
+            further = t.get("asked_further_tilt_deg")
+            asked = (
+                f"{t['asked_tilt_deg']:.1f}°"
+                if further is None
+                else f"{further:+.1f}° further on the platform"
+            )
             lines.append(
                 f"{'':4s} the operator tilted the {t['cover']} from {t['from_tilt_deg']:+.1f}° to"
-                f" {t['to_tilt_deg']:+.1f}° (asked {t['asked_tilt_deg']:.1f}°), then {t['then']}"
+                f" {t['to_tilt_deg']:+.1f}° (asked {asked}), then {t['then']}"
             )
         if r.site_tre_rms_um is not None:
             lines.append(_site_words(r))

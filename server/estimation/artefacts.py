@@ -45,6 +45,8 @@ class Interface:
     """A coverslip's glass (geometric: its faces' optical distance over the index)."""
     corrected: bool = False
     """The depths beneath it were corrected for its refraction."""
+    normal: tuple[float, float, float] | None = None
+    """Its face's unit normal in the oct frame as seen (None: not said), to the scanner's side."""
     saturated: float = 0.0
     """The share of its A-scans whose face clipped the camera (its reflection facing the beam)."""
     blanked: float = 0.0

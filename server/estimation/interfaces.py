@@ -112,6 +112,11 @@ class PlaneFit:
             refractive_index=refractive_index,
             thickness_mm=thickness_mm,
             corrected=corrected,
+            normal=(
+                float(self.plane.normal[0]),
+                float(self.plane.normal[1]),
+                float(self.plane.normal[2]),
+            ),
         )
 
 

@@ -17,10 +17,16 @@ import dataclasses
 import math
 from typing import Any, Literal
 
+import numpy as np
+
 from server.estimation.artefacts import UNBLANK_TILT_DEG, Interface, unblank_words
 from server.estimation.estimator import PoseEstimate
+from server.geometry.transforms import FloatArray
 
-__all__ = ["CoverKind", "CoverTilt", "cover_tilt"]
+__all__ = ["MAX_FURTHER_TILT_DEG", "CoverKind", "CoverTilt", "cover_tilt", "tilt_for_reference"]
+
+#: The largest further tilt against the platform a remedy asks of a coverslip (deg).
+MAX_FURTHER_TILT_DEG = 25.0
 
 #: The covers over the sample whose face can blank it (a dish's bottom lies beneath it).
 CoverKind = Literal["coverslip", "liquid"]
@@ -44,11 +50,27 @@ class CoverTilt:
     """The share of its A-scans with nothing found beneath it."""
     kind: Literal["tilt_cover"] = "tilt_cover"
     """What the remedy is (beside ``replace_sample`` and ``home_robot``)."""
+    further_tilt_deg: float | None = None
+    """Where a coverslip rides on a platform the robot turns: the tilt to give it further
+    against the platform's top, about the platform's y axis (deg, right-handed, the hexapod's
+    frame), that leaves it ``tilt_deg`` off the beam at the reference pose, where the scans
+    that carry the verdict are taken (None: tilt it by ``tilt_deg`` against the beam, in any
+    direction)."""
+    reference_beam_deg: float | None = None
+    """The coverslip's angle to the beam at the reference pose once set so (deg, predicted by
+    the hand-eye estimate and the pose still to go)."""
 
     @property
     def why(self) -> str:
         """What the cover does, in words."""
         what = "a coverslip or glass lid" if self.cover == "coverslip" else "a liquid's surface"
+        if self.further_tilt_deg is not None:
+            return (
+                f"{what} over the sample, seen earlier at {self.depth_mm:.2f} mm depth, no longer "
+                "shows as the robot turns the sample toward its reference pose (beyond ~3.5° "
+                "off the beam its faces reflect past the scanner), so near the reference the "
+                "depths beneath it would go uncorrected for its refraction"
+            )
         return (
             f"{what} over the sample, {self.depth_mm:.2f} mm deep and within "
             f"{max(self.seen_tilt_deg, 0.1):.1f}° of facing the beam, clips the camera in "
@@ -58,12 +80,28 @@ class CoverTilt:
 
     def words(self) -> str:
         """The person's instruction, one sentence."""
+        if self.further_tilt_deg is not None:
+            p = self.further_tilt_deg
+            shim_mm = 22.0 * math.tan(math.radians(abs(p)))
+            return (
+                f"tilt the coverslip a further {p:+.1f}° against the platform's top, about the "
+                f"platform's y axis (its {'-' if p > 0 else '+'}x edge about {shim_mm:.1f} mm "
+                "higher, for a 22 mm coverslip), so that it lies "
+                f"{self.reference_beam_deg or self.tilt_deg:.1f}° off the beam where the robot "
+                "takes the sample (its faces then show in the scans that carry the verdict), "
+                "then start again"
+            )
         return f"{unblank_words(self.cover, tilt_deg=self.tilt_deg)}, then start again"
 
     def reason(self) -> str:
         """Why the job ends, short: the words the ``too few points`` end gives in brackets
         (what the scan showed follows, with the instruction: ``with_artefacts``)."""
         what = "coverslip" if self.cover == "coverslip" else "liquid's surface"
+        if self.further_tilt_deg is not None:
+            return (
+                f"tilt the coverslip a further {self.further_tilt_deg:+.1f}° against the "
+                "platform, as the remedy says"
+            )
         return (
             f"a cover's reflection blanks the sample: tilt the {what} by "
             f"{self.tilt_deg - 0.5:.0f}-{self.tilt_deg + 0.5:.0f}°, as the remedy says"
@@ -78,6 +116,12 @@ class CoverTilt:
             "depth_mm": round(self.depth_mm, 4),
             "saturated": round(self.saturated, 3),
             "blanked": round(self.blanked, 3),
+            "further_tilt_deg": None
+            if self.further_tilt_deg is None
+            else round(self.further_tilt_deg, 2),
+            "reference_beam_deg": None
+            if self.reference_beam_deg is None
+            else round(self.reference_beam_deg, 2),
             "why": self.why,
             "words": self.words(),
         }
@@ -101,4 +145,50 @@ def cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
         depth_mm=float(i.depth_mm),
         saturated=float(i.saturated),
         blanked=float(i.blanked),
+    )
+
+
+def tilt_for_reference(
+    cover: Interface,
+    *,
+    R_seen: FloatArray,
+    T_oct_platform: FloatArray,
+    T_oct_sample: FloatArray,
+    T_reference: FloatArray,
+) -> CoverTilt | None:
+    """The remedy for a coverslip lost as the robot turned the sample (``judge.cover_problem``):
+    the further tilt against the platform, about its y axis, that leaves it
+    ``UNBLANK_TILT_DEG`` off the beam (or as near as a tilt about that axis comes) at the
+    reference pose. The coverslip rides on the platform with the sample: its normal as seen
+    (``cover.normal``, the sample's rotation then ``R_seen``) is carried to the current pose
+    (``T_oct_sample``), turned about the platform's y (``T_oct_platform``, the hand-eye
+    estimate: its error turns the axis only) and carried on by what is still to go, to
+    ``T_reference``. None: not a coverslip (a liquid stays level) or its normal not known."""
+    if cover.kind != "coverslip" or cover.normal is None:
+        return None
+    R_now = np.asarray(T_oct_sample, dtype=np.float64)[:3, :3]
+    n_now = R_now @ np.asarray(R_seen, dtype=np.float64).T @ np.asarray(cover.normal)
+    R_go = np.asarray(T_reference, dtype=np.float64)[:3, :3] @ R_now.T
+    axis = np.asarray(T_oct_platform, dtype=np.float64)[:3, 1]
+    if not (np.all(np.isfinite(n_now)) and np.all(np.isfinite(R_go)) and np.all(np.isfinite(axis))):
+        return None
+    axis = axis / np.linalg.norm(axis)
+    t = np.radians(np.arange(-MAX_FURTHER_TILT_DEG, MAX_FURTHER_TILT_DEG + 1e-9, 0.05))
+    # Rodrigues: n_now turned by each t about the axis, then carried to the reference.
+    turned = (
+        np.outer(n_now, np.cos(t))
+        + np.outer(np.cross(axis, n_now), np.sin(t))
+        + np.outer(axis * float(axis @ n_now), 1.0 - np.cos(t))
+    )
+    beam_deg = np.degrees(np.arccos(np.clip(np.abs((R_go @ turned)[2]), 0.0, 1.0)))
+    best = int(np.argmin(np.abs(beam_deg - UNBLANK_TILT_DEG) + 1e-6 * np.abs(t)))
+    return CoverTilt(
+        cover="coverslip",
+        tilt_deg=UNBLANK_TILT_DEG,
+        seen_tilt_deg=float(cover.tilt_deg) if math.isfinite(cover.tilt_deg) else 0.0,
+        depth_mm=float(cover.depth_mm),
+        saturated=float(cover.saturated),
+        blanked=float(cover.blanked),
+        further_tilt_deg=round(float(np.degrees(t[best])), 2),
+        reference_beam_deg=round(float(beam_deg[best]), 2),
     )

@@ -115,13 +115,16 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
     shifts what lies beneath it by (n - 1)·t = 78 µm along the beam, a liquid by a third of
     its depth, and the estimate reads within tolerance while that far off (the soak's ant
     under a coverslip tilted 1.8°: seen on its first scans, not once the hexapod had turned
-    it further, 'converged' 78 µm off). Remembers the cover where it is seen."""
+    it further, 'converged' 78 µm off). Remembers the cover where it is seen, and the
+    sample's rotation then (``cover_tilt.tilt_for_reference``)."""
     report = estimate.artefacts
     found = report.interfaces if report is not None else ()
     over = [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
     run.floor = run.floor or next((i for i in found if i.kind == "dish"), None)
     if over:
-        run.cover = run.cover or over[0]
+        if run.cover is None:
+            run.cover = over[0]
+            run.cover_R_oct_sample = np.asarray(estimate.T_oct_sample, dtype=np.float64)[:3, :3]
         return None
     if not on_reference_grid or not estimate.quality.matched:
         return None

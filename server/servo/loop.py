@@ -34,7 +34,7 @@ from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
-from server.servo.cover_tilt import CoverTilt
+from server.servo.cover_tilt import CoverTilt, tilt_for_reference
 from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
 from server.servo.judge import judge
 from server.servo.moves import MoveLimiter
@@ -292,8 +292,12 @@ class ServoLoop:
             raise JobEnds(JobState.FAILED, fault)
         run.failed_scans = run.failed_scans + 1 if judged.failed is not None else 0
         if run.failed_scans >= p.max_rejections:
+            tilt = self._lost_cover_tilt(run, seen)
+            also = "" if tilt is None else f" ({tilt.reason()})"
             raise JobEnds(
-                JobState.FAILED, f"{run.failed_scans} scans in a row not used: {judged.failed}"
+                JobState.FAILED,
+                f"{run.failed_scans} scans in a row not used: {judged.failed}{also}",
+                cover_tilt=tilt,
             )
         if not judged.verdict.accepted:
             if judged.verdict.hard or judged.verdict.give_up:
@@ -384,6 +388,24 @@ class ServoLoop:
         """The result of a run that failed before its first scan."""
         wall_s, rig_time_s = time.perf_counter() - t0, self.clock.now_s() - rig_t0
         return ServoResult.unstarted(reason, wall_s=wall_s, rig_time_s=rig_time_s)
+
+    def _lost_cover_tilt(self, run: RunState, seen: Seen) -> CoverTilt | None:
+        """Where the scans were refused because a coverslip seen earlier is not seen near the
+        reference: the tilt against the platform that shows it there (``tilt_for_reference``)."""
+        found = () if seen.estimate.artefacts is None else seen.estimate.artefacts.interfaces
+        if run.cover is None or seen.T_oct_platform is None or not seen.estimate.quality.matched:
+            return None
+        if any(i.corrected for i in found):
+            return None
+        if run.cover_R_oct_sample is None:
+            return None
+        return tilt_for_reference(
+            run.cover,
+            R_seen=run.cover_R_oct_sample,
+            T_oct_platform=seen.T_oct_platform,
+            T_oct_sample=seen.estimate.T_oct_sample,
+            T_reference=self.reference.T_oct_sample,
+        )
 
     def _platform_pose(self) -> FloatArray | None:
         """The platform's pose in the oct frame by the hand-eye estimate and the hexapod's

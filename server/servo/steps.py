@@ -90,6 +90,9 @@ class RunState:
     cover: Interface | None = None
     """A cover over the sample (a coverslip, a liquid) this run has seen and looked beneath:
     a later scan near the goal that does not see it is not used (``judge.cover_problem``)."""
+    cover_R_oct_sample: FloatArray | None = None
+    """The sample's rotation (oct frame) as estimated where ``cover`` was seen: the cover's
+    normal in the sample's frame, which it keeps as it rides on the platform."""
     floor: Interface | None = None
     """A glass floor under the sample (a dish's bottom) this run has seen: the platform
     beneath it reads deeper through its glass, which says nothing of a cover over the sample

@@ -74,3 +74,46 @@ def test_the_operator_tilts_a_level_liquid_and_the_trial_ends_within_tolerance()
     assert 1000 * np.linalg.norm(e[:3]) <= 5.0 and np.linalg.norm(e[3:]) <= 0.05, e
     assert np.all(np.isfinite(r.initial_error))  # from the run that saw the sample
     assert r.rig_time_s > Operator().seconds and r.hand_replacements == 0
+
+
+def test_the_operator_tilts_a_lost_coverslip_further_against_the_platform() -> None:
+    """A coverslip lost as the robot turned the sample: its remedy asks a further tilt about
+    the platform's y (``tilt_for_reference``); the operator adds it to the coverslip's tilt on
+    the platform, ±0.5° by hand, beyond the 10° a blind tilt would ever need."""
+    rig = SimulatedRig(
+        realism="rig", artefacts={"cover": {"kind": "coverslip", "z_mm": 2.2, "tilt_deg": -2.0}}
+    )
+    remedy = CoverTilt(
+        cover="coverslip",
+        tilt_deg=2.5,
+        seen_tilt_deg=2.9,
+        depth_mm=0.8,
+        saturated=0.0,
+        blanked=0.0,
+        further_tilt_deg=-10.75,
+        reference_beam_deg=2.6,
+    )
+    done = Operator().tilt_cover(rig, remedy, rng=np.random.default_rng(3))
+    assert done is not None and done["asked_further_tilt_deg"] == -10.75
+    cover = rig.artefacts.cover
+    assert cover is not None and abs(cover.tilt_deg - (-12.75)) <= 0.5
+    assert "a further -10.8° against the platform" in remedy.words()
+    assert remedy.to_json()["further_tilt_deg"] == -10.75 and "no longer shows" in remedy.why
+
+
+@pytest.mark.slow
+def test_a_level_coverslip_on_the_turned_ant_ends_within_tolerance_after_two_tilts() -> None:
+    """The artefacts set's test 5 (the ant under a level coverslip, turned 14° from its
+    reference) at the half grid: blanked, then tilted 2-3° the coverslip shows but is lost
+    as the robot turns the ant (an end that had no remedy: failed); its remedy now asks the
+    further tilt against the platform that shows it at the reference, and the run after it
+    converges within 5 µm / 0.05° of the truth."""
+    trial = {t.test: t for t in load_trials(builtin="artefacts")}[5]
+    r = run_trial(trial, method="pca+icp", preset="half", realism="rig", strategy="fast")
+    assert r.cover_tilts is not None and len(r.cover_tilts) == 2, r.reason
+    first, second = r.cover_tilts
+    assert first["asked_further_tilt_deg"] is None and first["then"] == "failed"
+    assert second["asked_further_tilt_deg"] is not None and abs(second["to_tilt_deg"]) > 5.0
+    assert r.state == "converged" and not r.false_converged, r.reason
+    e = np.asarray(r.final_true_error)
+    assert 1000 * np.linalg.norm(e[:3]) <= 5.0 and np.linalg.norm(e[3:]) <= 0.05, e

@@ -254,8 +254,8 @@ def test_artefacts_are_refused_at_ideal_and_a_wrong_key_in_words() -> None:
         parse_artefacts({"motion": {"vibration": 1.0}})
     with pytest.raises(ValidationError, match="greater than or equal to 0"):
         parse_artefacts({"motion": {"settle_um": -1.0}})
-    with pytest.raises(ValidationError, match="less than or equal to 10"):
-        parse_artefacts({"cover": {"kind": "coverslip", "z_mm": 1.0, "tilt_deg": 12.0}})
+    with pytest.raises(ValidationError, match="less than or equal to 15"):
+        parse_artefacts({"cover": {"kind": "coverslip", "z_mm": 1.0, "tilt_deg": 16.0}})
     motion = parse_artefacts({"motion": {"vibration_um": 1.0, "vibration_hz": 10.0}}).motion
     rig = SimulatedRig(preset="quarter", realism="rig")
     rig.set_artefacts({"motion": {"vibration_um": 1.0, "vibration_hz": 10.0}})

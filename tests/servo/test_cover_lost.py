@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import numpy as np
+
 from server.estimation.artefacts import ArtefactReport, Interface
 from server.servo.judge import cover_problem
 
@@ -25,13 +27,14 @@ def _estimate(
     *interfaces: Interface, matched: bool = True, shift_um: float | None = None
 ) -> SimpleNamespace:
     return SimpleNamespace(
+        T_oct_sample=np.eye(4),
         artefacts=ArtefactReport(interfaces=tuple(interfaces)),
         quality=SimpleNamespace(matched=matched, platform_shift_um=shift_um),
     )
 
 
 def test_a_cover_seen_then_not_seen_near_the_goal_is_a_scan_not_used() -> None:
-    run = SimpleNamespace(cover=None, floor=None)
+    run = SimpleNamespace(cover=None, floor=None, cover_R_oct_sample=None)
     assert cover_problem(run, _estimate(COVERSLIP), on_reference_grid=False) is None
     assert run.cover == COVERSLIP
     # a coarse scan that misses it is not judged by it; one on the reference's grid is
@@ -46,7 +49,7 @@ def test_a_cover_seen_then_not_seen_near_the_goal_is_a_scan_not_used() -> None:
 def test_a_run_without_a_cover_over_the_sample_is_not_judged_by_one() -> None:
     """A glass dish is under the sample (no refraction above it), and a run that never saw a
     cover has nothing to miss."""
-    run = SimpleNamespace(cover=None, floor=None)
+    run = SimpleNamespace(cover=None, floor=None, cover_R_oct_sample=None)
     assert cover_problem(run, _estimate(DISH), on_reference_grid=True) is None
     assert run.cover is None
     assert cover_problem(run, _estimate(), on_reference_grid=True) is None
@@ -57,7 +60,7 @@ def test_a_platform_deeper_than_at_the_reference_with_no_cover_seen_is_a_scan_no
     layer (+70-75 µm under a coverslip tilted 5°, −30 to +26 µm without a cover: the
     artefacts set and a soak at ``rig``); a dish seen in the run explains it (the platform
     seen through its glass)."""
-    run = SimpleNamespace(cover=None, floor=None)
+    run = SimpleNamespace(cover=None, floor=None, cover_R_oct_sample=None)
     assert cover_problem(run, _estimate(shift_um=20.0), on_reference_grid=True) is None
     assert cover_problem(run, _estimate(shift_um=-40.0), on_reference_grid=True) is None
     assert cover_problem(run, _estimate(shift_um=74.0), on_reference_grid=False) is None
@@ -67,7 +70,7 @@ def test_a_platform_deeper_than_at_the_reference_with_no_cover_seen_is_a_scan_no
     assert (
         cover_problem(run, _estimate(shift_um=74.0, matched=False), on_reference_grid=True) is None
     )
-    run = SimpleNamespace(cover=None, floor=None)
+    run = SimpleNamespace(cover=None, floor=None, cover_R_oct_sample=None)
     assert cover_problem(run, _estimate(DISH), on_reference_grid=False) is None
     assert run.floor == DISH
     assert cover_problem(run, _estimate(shift_um=89.0), on_reference_grid=True) is None

@@ -276,6 +276,15 @@ class CoverRemedy(Response):
     depth_mm: float = Field(description="its face's depth at the field's centre (mm)")
     saturated: float = Field(description="the share of its A-scans whose face clipped the camera")
     blanked: float = Field(description="the share of its A-scans with nothing found beneath it")
+    further_tilt_deg: float | None = Field(
+        default=None,
+        description="a coverslip lost as the robot turned the sample: the tilt to give it "
+        "further against the platform, about the platform's y axis (deg), that leaves it "
+        "tilt_deg off the beam at the reference pose (null: tilt it by tilt_deg, any direction)",
+    )
+    reference_beam_deg: float | None = Field(
+        default=None, description="its predicted angle to the beam at the reference pose (deg)"
+    )
     why: str = Field(description="what the cover does, in words")
     words: str = Field(description="the instruction in words")
 

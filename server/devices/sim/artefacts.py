@@ -41,7 +41,8 @@ DISH_GLASS_MM = 0.17
 #: 1.52) and water (1.32 phase, 1.34 group; the issue's 1.33).
 N_GLASS = 1.52
 N_WATER = 1.33
-MAX_TILT_DEG = 10.0
+#: A glass's tilt against the platform at most (a 5.9 mm shim under a 22 mm coverslip).
+MAX_TILT_DEG = 15.0
 
 
 class _Spec(BaseModel):
