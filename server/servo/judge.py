@@ -22,6 +22,7 @@ from server.servo.strategy import ascans
 
 __all__ = [
     "BRING_IN",
+    "LOST_COVER",
     "RETAKE",
     "cover_problem",
     "failed_scan",
@@ -109,6 +110,10 @@ def points_needed(run: RunState, pattern: ScanPreset | None, *, floor: int, wind
     return max(floor, int(run.min_points * share))
 
 
+#: What ``cover_problem``'s words say of a cover seen earlier and lost (the loop's remedy).
+LOST_COVER = "seen earlier in this run"
+
+
 def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: bool) -> str | None:
     """Why a scan on the reference's grid that does not see the cover this run saw over the
     sample cannot be used (None: it can). Its refraction is then uncorrected: a coverslip
@@ -132,7 +137,7 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
         return None if run.floor is not None else unseen_layer(estimate.quality.platform_shift_um)
     c = run.cover
     return (
-        f"a {c.kind} over the sample, seen earlier in this run at {c.depth_mm:.2f} mm depth, is "
+        f"a {c.kind} over the sample, {LOST_COVER} at {c.depth_mm:.2f} mm depth, is "
         "not seen in this scan: the depths beneath it would go uncorrected for its refraction "
         "and the estimate would be off along the beam by as much. Remedy: remove it for the "
         "best accuracy, or keep the same cover for the reference and every follow-up, set so "

@@ -36,7 +36,7 @@ from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
 from server.servo.cover_tilt import CoverTilt, tilt_for_reference
 from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
-from server.servo.judge import judge
+from server.servo.judge import LOST_COVER, judge
 from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
 from server.servo.params import JobState, Method, ResolvedParams, ServoParams
@@ -292,7 +292,7 @@ class ServoLoop:
             raise JobEnds(JobState.FAILED, fault)
         run.failed_scans = run.failed_scans + 1 if judged.failed is not None else 0
         if run.failed_scans >= p.max_rejections:
-            tilt = self._lost_cover_tilt(run, seen)
+            tilt = self._lost_cover_tilt(run, seen, judged.failed)
             also = "" if tilt is None else f" ({tilt.reason()})"
             raise JobEnds(
                 JobState.FAILED,
@@ -389,9 +389,12 @@ class ServoLoop:
         wall_s, rig_time_s = time.perf_counter() - t0, self.clock.now_s() - rig_t0
         return ServoResult.unstarted(reason, wall_s=wall_s, rig_time_s=rig_time_s)
 
-    def _lost_cover_tilt(self, run: RunState, seen: Seen) -> CoverTilt | None:
+    def _lost_cover_tilt(self, run: RunState, seen: Seen, failed: str | None) -> CoverTilt | None:
         """Where the scans were refused because a coverslip seen earlier is not seen near the
-        reference: the tilt against the platform that shows it there (``tilt_for_reference``)."""
+        reference (``judge.cover_problem``'s words): the tilt against the platform that shows
+        it there (``tilt_for_reference``)."""
+        if failed is None or LOST_COVER not in failed:
+            return None
         found = () if seen.estimate.artefacts is None else seen.estimate.artefacts.interfaces
         if run.cover is None or seen.T_oct_platform is None or not seen.estimate.quality.matched:
             return None
