@@ -23,10 +23,20 @@ from server.estimation.artefacts import UNBLANK_TILT_DEG, Interface, unblank_wor
 from server.estimation.estimator import PoseEstimate
 from server.geometry.transforms import FloatArray
 
-__all__ = ["MAX_FURTHER_TILT_DEG", "CoverKind", "CoverTilt", "cover_tilt", "tilt_for_reference"]
+__all__ = [
+    "MAX_FURTHER_TILT_DEG",
+    "MIN_FURTHER_TILT_DEG",
+    "CoverKind",
+    "CoverTilt",
+    "cover_tilt",
+    "tilt_for_reference",
+]
 
 #: The largest further tilt against the platform a remedy asks of a coverslip (deg).
 MAX_FURTHER_TILT_DEG = 25.0
+#: A further tilt under this (deg, twice a hand's error) is not asked: the coverslip is set
+#: for the reference already, and was lost where the run took the sample away from it.
+MIN_FURTHER_TILT_DEG = 1.0
 
 #: The covers over the sample whose face can blank it (a dish's bottom lies beneath it).
 CoverKind = Literal["coverslip", "liquid"]
@@ -163,7 +173,8 @@ def tilt_for_reference(
     (``cover.normal``, the sample's rotation then ``R_seen``) is carried to the current pose
     (``T_oct_sample``), turned about the platform's y (``T_oct_platform``, the hand-eye
     estimate: its error turns the axis only) and carried on by what is still to go, to
-    ``T_reference``. None: not a coverslip (a liquid stays level) or its normal not known."""
+    ``T_reference``. None: not a coverslip (a liquid stays level), its normal not known, or
+    set for the reference already (under ``MIN_FURTHER_TILT_DEG`` to go)."""
     if cover.kind != "coverslip" or cover.normal is None:
         return None
     R_now = np.asarray(T_oct_sample, dtype=np.float64)[:3, :3]
@@ -182,6 +193,8 @@ def tilt_for_reference(
     )
     beam_deg = np.degrees(np.arccos(np.clip(np.abs((R_go @ turned)[2]), 0.0, 1.0)))
     best = int(np.argmin(np.abs(beam_deg - UNBLANK_TILT_DEG) + 1e-6 * np.abs(t)))
+    if abs(math.degrees(float(t[best]))) < MIN_FURTHER_TILT_DEG:
+        return None
     return CoverTilt(
         cover="coverslip",
         tilt_deg=UNBLANK_TILT_DEG,

@@ -73,9 +73,14 @@ def test_the_tilt_leaves_the_coverslip_2_to_3_degrees_off_the_beam_at_the_refere
         < 0.05
     )
     assert "against the platform" in remedy.words() and "start again" in remedy.words()
+    # set so already (the run lost it elsewhere): no further tilt is asked
+    t_set = np.radians(FIRST_TILT_DEG + remedy.further_tilt_deg)
+    n_set = T_platform[:3, :3] @ np.array([np.sin(t_set), 0.0, np.cos(t_set)])
+    set_so = dataclasses.replace(seen, normal=(float(n_set[0]), float(n_set[1]), float(n_set[2])))
     # a liquid's surface stays level whatever the platform: no such remedy
     liquid = dataclasses.replace(seen, kind="liquid")
     kw = {"R_seen": T_now[:3, :3], "T_oct_platform": T_platform, "T_oct_sample": T_now}
+    assert tilt_for_reference(set_so, T_reference=T_ref, **kw) is None
     assert tilt_for_reference(liquid, T_reference=T_ref, **kw) is None
     # a cover whose normal the scan did not say: none either
     assert (
