@@ -53,6 +53,13 @@ class TrialResult:
     hand_replacements: int = 0
     """Times the simulated operator put the sample back by hand, following a job's remedy
     (beyond the robot's reach), each 30 s of rig time (``rig_time_s`` counts them)."""
+    cover_tilts: list[dict[str, Any]] | None = None
+    """Each time the simulated operator tilted the cover, following a job's ``tilt_cover``
+    remedy (its reflection blanked the sample), 30 s of rig time each: the cover's kind in
+    the simulator and as the scan saw it (``seen``), the tilt asked (deg), its tilt before
+    and after (the simulator's ``tilt_deg``: about the platform's y, a liquid's about the
+    base's), the seconds and how the run after it ended (``then``). ``artefacts`` stays as
+    the trial gave it (None: never tilted)."""
     repositioned_sample: str | None = None
     """The sample put back, when it is not the reference's."""
     change: list[dict[str, Any]] | None = None
@@ -272,6 +279,11 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
             sum(r.converged and not r.false_converged for r in results)
         ),
         "trials": len(results),
+        # Trials whose cover the operator tilted (a tilt_cover remedy followed), and how they ended.
+        "cover_tilted": {
+            s: int(sum(bool(r.cover_tilts) and r.state == s for r in results))
+            for s in ("converged", "settled", "failed")
+        },
         # The worst true error of a converged trial: the figure an accuracy bound is read off.
         "converged_max_true_t_um": _stat(
             np.max,
@@ -386,6 +398,17 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
             lines.append(f"{'':4s} put back changed: {', '.join(what)}{scale}")
         if r.artefacts:
             lines.append(f"{'':4s} put back with artefacts: {json.dumps(r.artefacts)}")
+        for t in r.cover_tilts or []:  # the operator followed a tilt_cover remedy
+            further = t.get("asked_further_tilt_deg")
+            asked = (
+                f"{t['asked_tilt_deg']:.1f}°"
+                if further is None
+                else f"{further:+.1f}° further on the platform"
+            )
+            lines.append(
+                f"{'':4s} the operator tilted the {t['cover']} from {t['from_tilt_deg']:+.1f}° to"
+                f" {t['to_tilt_deg']:+.1f}° (asked {asked}), then {t['then']}"
+            )
         if r.site_tre_rms_um is not None:
             lines.append(_site_words(r))
     s = summary
@@ -410,6 +433,12 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f"one ({share}){moved}; {s['settled']} settled (back within their bound, above "
         "tolerance)"
     )
+    tilted = s.get("cover_tilted", {})
+    if sum(tilted.values()):
+        lines.append(
+            f"cover tilted by the operator (a tilt_cover remedy) in {sum(tilted.values())} "
+            "trials: " + ", ".join(f"{n} {state}" for state, n in tilted.items())
+        )
     lines.append(
         f"rig time per trial: median {s['median_rig_time_s']:.1f} s"
         f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"

@@ -14,6 +14,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
+from server.servo.cover_tilt import cover_tilt
 from server.servo.params import JobState, ServoParams
 from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
@@ -21,6 +22,7 @@ from server.servo.strategy import ascans
 
 __all__ = [
     "BRING_IN",
+    "LOST_COVER",
     "RETAKE",
     "cover_problem",
     "failed_scan",
@@ -53,15 +55,17 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     # full pattern, next, tells).
     cut_off = window and (q.touches_fov_border or n_kept < need)
     if n_kept < need and not cut_off:
-        report = estimate.artefacts
-        blanked = report is not None and any(i.blanks for i in report.interfaces)
+        # A cover over the sample that blanks it: the person tilts it (``cover_tilt``).
+        tilt = cover_tilt(estimate)
         why = (
-            "a cover's reflection blanks the sample"
-            if blanked
+            tilt.reason()
+            if tilt is not None
             else "the sample is not in view, or too little of it: put it back under the scanner"
             " near its reference pose and start again"
         )
-        raise JobEnds(JobState.FAILED, f"too few points: {n_kept} < {need} ({why})")
+        raise JobEnds(
+            JobState.FAILED, f"too few points: {n_kept} < {need} ({why})", cover_tilt=tilt
+        )
     bringing_in = retake = False
     failed = (
         None
@@ -106,19 +110,26 @@ def points_needed(run: RunState, pattern: ScanPreset | None, *, floor: int, wind
     return max(floor, int(run.min_points * share))
 
 
+#: What ``cover_problem``'s words say of a cover seen earlier and lost (the loop's remedy).
+LOST_COVER = "seen earlier in this run"
+
+
 def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: bool) -> str | None:
     """Why a scan on the reference's grid that does not see the cover this run saw over the
     sample cannot be used (None: it can). Its refraction is then uncorrected: a coverslip
     shifts what lies beneath it by (n - 1)·t = 78 µm along the beam, a liquid by a third of
     its depth, and the estimate reads within tolerance while that far off (the soak's ant
     under a coverslip tilted 1.8°: seen on its first scans, not once the hexapod had turned
-    it further, 'converged' 78 µm off). Remembers the cover where it is seen."""
+    it further, 'converged' 78 µm off). Remembers the cover where it is seen, and the
+    sample's rotation then (``cover_tilt.tilt_for_reference``)."""
     report = estimate.artefacts
     found = report.interfaces if report is not None else ()
     over = [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
     run.floor = run.floor or next((i for i in found if i.kind == "dish"), None)
     if over:
-        run.cover = run.cover or over[0]
+        if run.cover is None:
+            run.cover = over[0]
+            run.cover_R_oct_sample = np.asarray(estimate.T_oct_sample, dtype=np.float64)[:3, :3]
         return None
     if not on_reference_grid or not estimate.quality.matched:
         return None
@@ -126,7 +137,7 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
         return None if run.floor is not None else unseen_layer(estimate.quality.platform_shift_um)
     c = run.cover
     return (
-        f"a {c.kind} over the sample, seen earlier in this run at {c.depth_mm:.2f} mm depth, is "
+        f"a {c.kind} over the sample, {LOST_COVER} at {c.depth_mm:.2f} mm depth, is "
         "not seen in this scan: the depths beneath it would go uncorrected for its refraction "
         "and the estimate would be off along the beam by as much. Remedy: remove it for the "
         "best accuracy, or keep the same cover for the reference and every follow-up, set so "

@@ -25,6 +25,7 @@ from server.estimation.icp import ReferenceModel
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound
 from server.servo.convergence import ConvergenceTracker, ServoStatus
+from server.servo.cover_tilt import CoverTilt
 from server.servo.law import camera_twist_from_sample_twist
 from server.servo.moves import Move, MoveLimiter
 from server.servo.params import JobState, ServoParams
@@ -37,15 +38,22 @@ from server.servo.whole_view import FieldLook
 
 class JobEnds(Exception):
     """A step ends the job: how, and why in words (``ServoLoop`` ends it so); with what a
-    person should do to the sample where the robot cannot correct it."""
+    person should do to the sample where the robot cannot correct it, or to the cover whose
+    reflection blanks it."""
 
     def __init__(
-        self, state: JobState, reason: str, *, replacement: Replacement | None = None
+        self,
+        state: JobState,
+        reason: str,
+        *,
+        replacement: Replacement | None = None,
+        cover_tilt: CoverTilt | None = None,
     ) -> None:
         super().__init__(reason)
         self.state: JobState = state
         self.reason = reason
         self.replacement = replacement
+        self.cover_tilt = cover_tilt
 
 
 @dataclasses.dataclass
@@ -83,6 +91,9 @@ class RunState:
     cover: Interface | None = None
     """A cover over the sample (a coverslip, a liquid) this run has seen and looked beneath:
     a later scan near the goal that does not see it is not used (``judge.cover_problem``)."""
+    cover_R_oct_sample: FloatArray | None = None
+    """The sample's rotation (oct frame) as estimated where ``cover`` was seen: the cover's
+    normal in the sample's frame, which it keeps as it rides on the platform."""
     floor: Interface | None = None
     """A glass floor under the sample (a dish's bottom) this run has seen: the platform
     beneath it reads deeper through its glass, which says nothing of a cover over the sample
