@@ -29,6 +29,7 @@ __all__ = [
     "CoverKind",
     "CoverTilt",
     "cover_tilt",
+    "lost_cover_tilt",
     "tilt_for_reference",
 ]
 
@@ -204,4 +205,29 @@ def tilt_for_reference(
         blanked=float(cover.blanked),
         further_tilt_deg=round(float(np.degrees(t[best])), 2),
         reference_beam_deg=round(float(beam_deg[best]), 2),
+    )
+
+
+def lost_cover_tilt(
+    cover: Interface | None,
+    *,
+    R_seen: FloatArray | None,
+    estimate: PoseEstimate,
+    T_oct_platform: FloatArray | None,
+    T_reference: FloatArray,
+) -> CoverTilt | None:
+    """``tilt_for_reference`` for a scan refused because the coverslip seen earlier (``cover``,
+    the sample's rotation then ``R_seen``) is not seen now: None where the scan did not match,
+    where its cover was corrected after all, or where the run never knew where the cover was."""
+    found = () if estimate.artefacts is None else estimate.artefacts.interfaces
+    if cover is None or R_seen is None or T_oct_platform is None or not estimate.quality.matched:
+        return None
+    if any(i.corrected for i in found):
+        return None
+    return tilt_for_reference(
+        cover,
+        R_seen=R_seen,
+        T_oct_platform=T_oct_platform,
+        T_oct_sample=estimate.T_oct_sample,
+        T_reference=T_reference,
     )

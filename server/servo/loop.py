@@ -34,7 +34,7 @@ from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
-from server.servo.cover_tilt import CoverTilt, tilt_for_reference
+from server.servo.cover_tilt import CoverTilt, lost_cover_tilt
 from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
 from server.servo.judge import LOST_COVER, judge
 from server.servo.moves import MoveLimiter
@@ -397,21 +397,14 @@ class ServoLoop:
     def _lost_cover_tilt(self, run: RunState, seen: Seen, failed: str | None) -> CoverTilt | None:
         """Where the scans were refused because a coverslip seen earlier is not seen near the
         reference (``judge.cover_problem``'s words): the tilt against the platform that shows
-        it there (``tilt_for_reference``)."""
+        it there (``cover_tilt.lost_cover_tilt``)."""
         if failed is None or LOST_COVER not in failed:
             return None
-        found = () if seen.estimate.artefacts is None else seen.estimate.artefacts.interfaces
-        if run.cover is None or seen.T_oct_platform is None or not seen.estimate.quality.matched:
-            return None
-        if any(i.corrected for i in found):
-            return None
-        if run.cover_R_oct_sample is None:
-            return None
-        return tilt_for_reference(
+        return lost_cover_tilt(
             run.cover,
             R_seen=run.cover_R_oct_sample,
+            estimate=seen.estimate,
             T_oct_platform=seen.T_oct_platform,
-            T_oct_sample=seen.estimate.T_oct_sample,
             T_reference=self.reference.T_oct_sample,
         )
 

@@ -33,19 +33,17 @@ from server.api.schemas.jobs import (
     MIN_CONTROL_STEP_S,
     MIN_GAIN,
     AdaptiveGainIn,
-    AnyRemedy,
     Closeness,
-    CoverRemedy,
     FeatureError,
     Gain,
     Job,
     JobSettings,
-    Remedy,
     RepositionRequest,
     Trace,
     TraceRow,
 )
 from server.api.schemas.patients import Patient, PatientCreate, Sample, SampleCreate, SampleUpdate
+from server.api.schemas.remedies import AnyRemedy, CoverRemedy, Remedy
 from server.api.schemas.rig import (
     AxisRoom,
     Devices,
