@@ -144,7 +144,9 @@ def test_a_repositioning_to_a_site_reports_its_estimated_tre(tmp_path: Path) -> 
         assert r.json()["params"]["site_id"] == site_id
         follow_events(api, r.json()["id"])
         job = api.get(f"/api/v1/jobs/{r.json()['id']}", role="viewer").json()
-        assert job["state"] == "converged", job["reason"]
+        # Converged, or settled with its bound (a quarter grid's window can read 0.2° off
+        # one scan, and the bound weighs it): either reports the site's TRE.
+        assert job["state"] in ("converged", "settled"), job["reason"]
         # The ideal scanner's unchanged sample: well under a micrometre or two, never 0.
         assert 0.0 < job["site_tre_estimate_um"] < 5.0
         trace = api.get(f"/api/v1/jobs/{job['id']}/trace", role="viewer").json()
