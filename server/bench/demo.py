@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 
 from server.bench.operator import Operator
+from server.bench.rig_breakdown import breakdown_json
 from server.bench.site_result import reference_site, site_fields, trial_site
 from server.bench.trial_result import (
     FALSE_SUCCESS_FACTOR,
     TrialResult,
-    breakdown_json,
     change_label,
     format_table,
     summarize,

@@ -6,12 +6,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from server.devices.clock import RIG_TIME_CAUSES, RigTimeLedger
+from server.bench.rig_breakdown import breakdown_line, median_breakdown, stat
 from server.devices.sim.realism import Realism
 from server.servo.strategy import Strategy
 
@@ -187,55 +187,6 @@ class TrialResult:
         return out
 
 
-def breakdown_json(spent: RigTimeLedger) -> dict[str, Any]:
-    """A trial's ``rig_time_breakdown_s`` and ``acquisitions`` from its clock's ledger."""
-    return {
-        "rig_time_breakdown_s": {c: float(spent.seconds[c]) for c in RIG_TIME_CAUSES},
-        "acquisitions": {
-            kind: {"count": int(n), "seconds": float(s)}
-            for kind, (n, s) in sorted(spent.acquisitions.items())
-        },
-    }
-
-
-def _median_breakdown(results: Sequence[TrialResult]) -> dict[str, Any]:
-    """Per cause, and per acquisition kind its count and seconds, the set's medians (a trial
-    without a kind counts 0 of it); empty where no trial has a breakdown."""
-    rows = [r for r in results if r.rig_time_breakdown_s is not None]
-    if not rows:
-        return {}
-    kinds = sorted({k for r in rows for k in r.acquisitions or {}})
-
-    def of(r: TrialResult, kind: str, key: str) -> float:
-        return float((r.acquisitions or {}).get(kind, {}).get(key, 0.0))
-
-    return {
-        "median_rig_time_breakdown_s": {
-            c: _stat(np.median, [(r.rig_time_breakdown_s or {})[c] for r in rows])
-            for c in RIG_TIME_CAUSES
-        },
-        "median_acquisitions": {
-            k: {
-                "count": _stat(np.median, [of(r, k, "count") for r in rows]),
-                "seconds": _stat(np.median, [of(r, k, "seconds") for r in rows]),
-            }
-            for k in kinds
-        },
-    }
-
-
-def _breakdown_line(s: dict[str, Any]) -> str | None:
-    """The report's line of the set's median breakdown (None without one)."""
-    parts = s.get("median_rig_time_breakdown_s")
-    if not parts:
-        return None
-    causes = ", ".join(f"{c} {v:.2f} s" for c, v in parts.items())
-    kinds = "; ".join(
-        f"{k} {a['count']:g} x, {a['seconds']:.2f} s" for k, a in s["median_acquisitions"].items()
-    )
-    return f"rig time per trial, median of each part: {causes} (acquisitions: {kinds})"
-
-
 def _bound_words(u: dict[str, Any]) -> str:
     """An undetermined DoF's bound against the truth, for the table."""
     holds = "holds" if u["holds"] else "BROKEN"
@@ -285,19 +236,19 @@ def summarize(results: Sequence[TrialResult]) -> dict[str, Any]:
             for s in ("converged", "settled", "failed")
         },
         # The worst true error of a converged trial: the figure an accuracy bound is read off.
-        "converged_max_true_t_um": _stat(
+        "converged_max_true_t_um": stat(
             np.max,
             [1000 * float(np.linalg.norm(r.final_true_error[:3])) for r in results if r.converged],
         ),
-        "converged_max_true_r_deg": _stat(
+        "converged_max_true_r_deg": stat(
             np.max, [float(np.linalg.norm(r.final_true_error[3:])) for r in results if r.converged]
         ),
         "max_iterations": int(max((r.iterations for r in results), default=0)),
-        "median_rig_time_s": _stat(np.median, [r.rig_time_s for r in results]),
-        "min_rig_time_s": _stat(np.min, [r.rig_time_s for r in results]),
-        "max_rig_time_s": _stat(np.max, [r.rig_time_s for r in results]),
+        "median_rig_time_s": stat(np.median, [r.rig_time_s for r in results]),
+        "min_rig_time_s": stat(np.min, [r.rig_time_s for r in results]),
+        "max_rig_time_s": stat(np.max, [r.rig_time_s for r in results]),
         "total_compute_s": float(sum(r.wall_s for r in results)),
-        **_median_breakdown(results),
+        **median_breakdown(results),
     }
 
 
@@ -314,10 +265,6 @@ def bound_coverage(results: Sequence[TrialResult]) -> dict[str, Any]:
         "moved_material_trials": len(moved),
         "moved_material_held": int(sum(moved)),
     }
-
-
-def _stat(f: Callable[[np.ndarray], Any], values: Sequence[float]) -> float:
-    return float(f(np.asarray(values, dtype=np.float64))) if len(values) else math.nan
 
 
 def _fmt6(v: Sequence[float]) -> str:
@@ -444,7 +391,7 @@ def format_table(results: Sequence[TrialResult], summary: dict[str, Any]) -> str
         f" ({s['min_rig_time_s']:.1f}–{s['max_rig_time_s']:.1f} s; acquisitions, compute,"
         f" moves and settling); compute {s['total_compute_s']:.1f} s in all"
     )
-    breakdown = _breakdown_line(s)
+    breakdown = breakdown_line(s)
     if breakdown is not None:
         lines.append(breakdown)
     return "\n".join(lines)
