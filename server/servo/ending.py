@@ -55,7 +55,7 @@ def run_bound(
     if run.bound is not None and run.bound[0] == key:
         return run.bound[1]
     bound = _records_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
-    run.bound = (key, bound)
+    run.bound = (key, bound, run.estimate)  # the estimate held: its id is not reused meanwhile
     return bound
 
 

@@ -111,9 +111,10 @@ class RunState:
     extra_scans: int = 0
     """Scans taken at rest after a ``converged`` verdict that its bound did not vouch for
     (``settle.EXTRA_SCANS`` at most: the bound narrows with the scans)."""
-    bound: tuple[tuple[object, ...], EndBound | None] | None = None
-    """The last bound made of the run's scans and what it was made of (``ending.run_bound``:
-    the job's end makes it once, for its verdict and its result)."""
+    bound: tuple[tuple[object, ...], EndBound | None, object] | None = None
+    """The last bound made of the run's scans, what it was made of and the estimate it was
+    made with (``ending.run_bound``: the job's end makes it once, for its verdict and its
+    result; the estimate kept so that the key's ``id`` of it stays its own)."""
 
 
 @dataclasses.dataclass(frozen=True)
