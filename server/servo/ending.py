@@ -5,6 +5,9 @@ showed (``with_artefacts``)."""
 
 from __future__ import annotations
 
+import numpy as np
+
+from server.devices.interfaces import DeviceError
 from server.estimation.estimator import PoseEstimate, change_words
 from server.estimation.quality import (
     CHANGED_MIN_MATCHED,
@@ -12,6 +15,7 @@ from server.estimation.quality import (
     translation_defined_mm,
 )
 from server.geometry.transforms import FloatArray
+from server.servo.limit_cut import centring, cut_end
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.pca_rim import rim_error_mm
@@ -135,7 +139,10 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
                     run.plan.take_full()
                     return None
                 pooled = None
-        if pooled is not None:  # the still scans' mean earns what none alone did
+        cut = None if pooled is not None else _stall_cut(run, seen, command, bound=bound, tol=tol)
+        if cut is not None:  # the robot's limits stopped it, not the estimate's floor
+            ended, why, hand = JobState.FAILED, cut[0], cut[1]
+        elif pooled is not None:  # the still scans' mean earns what none alone did
             free = seen.estimate.free  # named with their bound, as a series' converged does
             tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
             ended, why = JobState.CONVERGED, pooled + tail
@@ -152,17 +159,87 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
             )
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         why = why if changed is None else f"{why}; {changed}"
-        return JobEnds(ended, why)
+        return JobEnds(ended, why, replacement=None if cut is None else hand)
     if command.move[2] == 0.0 and not command.hold:
-        T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o
-        limiter = run.limiter
-        why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
-        return JobEnds(
-            JobState.FAILED,
-            limiter.blocked_words(T_oct_sample, v_o, omega_o),
-            replacement=Replacement.from_error(command.error, why=why),
-        )
+        return _blocked(run, seen, command)
     return None
+
+
+def _blocked(run: RunState, seen: Seen, command: Command) -> JobEnds:
+    """No step left on the way (the limits crossed mid-path): failed, with the remedy that
+    re-places the sample nearer the centre of the robot's range (``limit_cut.centring``:
+    turned by what is left of its correction alone, the robot would stand at the same
+    limit), or, the hexapod's pose unread, by what is left."""
+    T_oct_sample, v_o, omega_o = seen.estimate.T_oct_sample, command.v_o, command.omega_o
+    limiter = run.limiter
+    why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
+    try:
+        hand = centring(limiter, T_oct_sample=T_oct_sample, error=command.error, why=why)
+    except DeviceError:
+        words = limiter.blocked_words(T_oct_sample, v_o, omega_o)
+        return JobEnds(
+            JobState.FAILED, words, replacement=Replacement.from_error(command.error, why=why)
+        )
+    words = (
+        f"the next step would leave {why}; re-mount the sample by hand nearer the centre of "
+        f"the robot's range ({hand.words()}), then start again"
+    )
+    return JobEnds(JobState.FAILED, words, replacement=hand)
+
+
+def _stall_cut(
+    run: RunState,
+    seen: Seen,
+    command: Command,
+    *,
+    bound: EndBound | None,
+    tol: tuple[float, float],
+) -> tuple[str, Replacement] | None:
+    """A stall whose steps the robot's limits cut, with the sample beyond the tolerance
+    (``limit_cut``): its reason and the remedy that re-places the sample nearer the centre
+    of the robot's range; None: the stall is the estimate's (``settle``)."""
+    if command.status != "stalled":
+        return None
+    return cut_end(
+        run.records,
+        run.limiter,
+        T_oct_sample=seen.estimate.T_oct_sample,
+        v_o=command.v_o,
+        omega_o=command.omega_o,
+        error=command.error,
+        last_made=False,  # the verdict's own step is not made
+        why=run.tracker.why if run.plan is None else run.plan.why,
+        bound=bound,
+        tol=tol,
+    )
+
+
+def iterations_end(run: RunState, *, method: Method, max_iterations: int) -> JobEnds:
+    """A run that reached ``max_iterations`` without a verdict: failed, in the words of a
+    stall the robot's limits cut where they did (``limit_cut``: the paper strategy judges no
+    window of shortened steps, so such a run ends here), with the remedy that re-places the
+    sample nearer the centre of the robot's range."""
+    why = f"not converged after {max_iterations} iterations"
+    used = [r for r in run.records if not (r.rejected or r.failed_scan or r.bringing_in)]
+    if not used:
+        return JobEnds(JobState.FAILED, why)
+    last = used[-1]
+    twist = np.asarray(last.sample_twist, dtype=np.float64)  # (mm/s, deg/s)
+    cut = cut_end(
+        run.records,
+        run.limiter,
+        T_oct_sample=last.T_oct_sample,
+        v_o=twist[:3],
+        omega_o=np.deg2rad(twist[3:]),
+        error=last.error,
+        last_made=True,
+        why=why,
+        bound=run_bound(run, method=method),
+        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+    )
+    if cut is None:
+        return JobEnds(JobState.FAILED, why)
+    return JobEnds(JobState.FAILED, cut[0], replacement=cut[1])
 
 
 def _evidence(run: RunState, seen: Seen) -> bool:

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 from server.servo.step_credit import StepLeft
 
+#: What ``stalled_words`` blames the stall on: the estimate's noise at the reference's grid
+#: (``limit_cut`` says otherwise where the robot's limits cut the stall's steps).
+NOISIER_WORDS = ": the estimate at this pattern is noisier than the tolerance"
+
 
 def series_words(
     *,
@@ -56,5 +60,5 @@ def stalled_words(
     return (
         f"{scans} scans on the reference's {scanned} without {criterion} within "
         f"{tol[0] * 1000:g} µm and {tol[1]:g}° (last: {last[0] * 1000:.1f} µm, "
-        f"{last[1]:.3f}°): the estimate at this pattern is noisier than the tolerance"
+        f"{last[1]:.3f}°){NOISIER_WORDS}"
     )

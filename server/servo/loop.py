@@ -35,7 +35,13 @@ from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
 from server.servo.cover_tilt import CoverTilt, lost_cover_tilt
-from server.servo.ending import command_end, defined_rotation_deg, run_bound, with_artefacts
+from server.servo.ending import (
+    command_end,
+    defined_rotation_deg,
+    iterations_end,
+    run_bound,
+    with_artefacts,
+)
 from server.servo.judge import LOST_COVER, judge
 from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
@@ -196,8 +202,8 @@ class ServoLoop:
                 self._conclude(run, seen, judged, command, fault)
             except JobEnds as end:
                 return end
-        return JobEnds(
-            JobState.FAILED, f"not converged after {self.params.max_iterations} iterations"
+        return iterations_end(
+            run, method=self.params.method, max_iterations=self.params.max_iterations
         )
 
     def _observe(self, run: RunState, iteration: int) -> Seen:

@@ -56,22 +56,9 @@ class MoveLimiter:
     def step(self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray) -> Move:
         """The largest step along the twist inside the limits (zero: none is)."""
         pivot_oct = apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0]
-        limits, safety = self.hexapod.limits, self.safety
-        speed_mm_s = limits.max_speed_mm_s if self.paced else np.inf
-        speed_deg_s = limits.max_speed_deg_s if self.paced else np.inf
 
         def step(f: float) -> Move:
-            t, r, s = limited_pivot_motion(
-                v_o=f * v_o,
-                omega_o=f * omega_o,
-                dt_s=self.dt_s,
-                centroid_oct_mm=T_oct_sample[:3, 3],
-                pivot_oct_mm=pivot_oct,
-                R_oct_base=self.T_oct_base[:3, :3],
-                max_speed_mm_s=min(speed_mm_s, safety.max_step_mm / self.dt_s),
-                max_speed_deg_s=min(speed_deg_s, safety.max_step_deg / self.dt_s),
-            )
-            return t, r, f * s  # the twist's whole factor
+            return self._saturated(T_oct_sample, f * v_o, f * omega_o, pivot_oct_mm=pivot_oct, f=f)
 
         move = step(1.0)
         if self._allowed(move):
@@ -83,6 +70,42 @@ class MoveLimiter:
         if lo < 1e-3:
             return np.zeros(3), np.zeros(3), 0.0
         return step(lo)
+
+    def crossed_words(
+        self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray
+    ) -> str | None:
+        """The limits the step along the twist crosses before ``step`` shortens it to fit
+        them (the workspace, the safety envelope), in words; None: it fits them (a step
+        shortened, if at all, only by the speed or the rig's largest step)."""
+        pivot_oct = apply_T(self.T_oct_base, self.hexapod.pivot_in_base_mm()[None])[0]
+        move = self._saturated(T_oct_sample, v_o, omega_o, pivot_oct_mm=pivot_oct)
+        return None if self._allowed(move) else self._limit_words(self._target(move), remedy=False)
+
+    def _saturated(
+        self,
+        T_oct_sample: FloatArray,
+        v_o: FloatArray,
+        omega_o: FloatArray,
+        *,
+        pivot_oct_mm: FloatArray,
+        f: float = 1.0,
+    ) -> Move:
+        """The twist's step saturated to the speed and the rig's largest step (not yet to
+        the workspace or the envelope); its factor times ``f``, the twist's own."""
+        limits, safety = self.hexapod.limits, self.safety
+        speed_mm_s = limits.max_speed_mm_s if self.paced else np.inf
+        speed_deg_s = limits.max_speed_deg_s if self.paced else np.inf
+        t, r, s = limited_pivot_motion(
+            v_o=v_o,
+            omega_o=omega_o,
+            dt_s=self.dt_s,
+            centroid_oct_mm=T_oct_sample[:3, 3],
+            pivot_oct_mm=pivot_oct_mm,
+            R_oct_base=self.T_oct_base[:3, :3],
+            max_speed_mm_s=min(speed_mm_s, safety.max_step_mm / self.dt_s),
+            max_speed_deg_s=min(speed_deg_s, safety.max_step_deg / self.dt_s),
+        )
+        return t, r, f * s  # the twist's whole factor
 
     def blocked_words(
         self, T_oct_sample: FloatArray, v_o: FloatArray, omega_o: FloatArray, *, remedy: bool = True
