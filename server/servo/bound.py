@@ -18,7 +18,7 @@ back out). So the last scans need not be taken at rest.
   larger of s² (n − 1 normalised) and σ². ρ: the *reference's* own error, which no number
   of scans averages away (``pca``: every PCA frame is compared with the reference's PCA
   frame, one scan of the same kind, ρ = 1 of the scatter: a prediction interval's 1 + 1/n;
-  pca+icp: 1/k², the reference's own σ², ``settle.REFERENCE_SHARE``). Where it is one draw
+  pca+icp: 1/k², the reference's own σ², ``trace_bound.REFERENCE_SHARE``). Where it is one draw
   every scan shares (ICP's one reference cloud, ``shared_draw``) it is in the bound but
   not in what the verdicts weigh (``EndBound.judged``): it is the same in every scan.
 - **The 95 % radius** of a part (translation, rotation): the 95 % quantile of Σ u_k² z_k² by
@@ -29,7 +29,7 @@ back out). So the last scans need not be taken at rest.
   realised steps differ from the commanded ones by the hand-eye calibration's rotation error
   (``CALIBRATION_DEG``: the rig's bound), sin δ · |mean Δ|; and a method's error against the
   truth that repeats from scan to scan (``bias``: measured where a truth is known, the
-  simulator's; ``settle.UNSEEN_BIAS``); and, in quadrature with the radius, ``pca``'s frame
+  simulator's; ``trace_bound.UNSEEN_BIAS``); and, in quadrature with the radius, ``pca``'s frame
   error that repeats at one pose about the axes its sample's shape holds weakly
   (``pca_frame``: an elongated sample's roll about its long axis).
 - **Still changing**: the series' slope, or the means of its first and second halves,

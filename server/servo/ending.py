@@ -21,8 +21,9 @@ from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.pca_rim import rim_error_mm
 from server.servo.pooled import pooled_words
 from server.servo.reach import Replacement
-from server.servo.settle import EXTRA_SCANS, EndBound, end_state, records_bound, vouches
+from server.servo.settle import EXTRA_SCANS, EndBound, end_state, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
+from server.servo.trace_bound import records_bound
 
 #: The rotation a converged estimate cannot define where a cover it looked beneath (a liquid, a
 #: coverslip) hid part of the reference's surface (matched under ``CHANGED_MIN_MATCHED``): the

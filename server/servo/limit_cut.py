@@ -4,7 +4,7 @@ travel of ±30°; every step after it was cut to 0.7-0.8 % of the commanded, and
 ``settled`` in words that blamed "the estimate's floor").
 
 Where the steps of a stall were mostly cut by the workspace or the safety envelope
-(``limit_cut``: at least ``CUT_SHARE`` of the last ``settle.MAX_SCANS`` used scans' steps
+(``limit_cut``: at least ``CUT_SHARE`` of the last ``trace_bound.MAX_SCANS`` used scans' steps
 left under ``CUT_SCALE`` of the commanded, and the next step still crossing them) and its
 scans put the sample beyond the tolerance, the estimate's floor is not what stopped it: the
 job fails in those words (which limit, how much of the steps was left, how close its scans
@@ -41,7 +41,7 @@ from server.servo.fast_words import NOISIER_WORDS
 from server.servo.moves import MoveLimiter
 from server.servo.reach import Replacement
 from server.servo.records import IterationRecord
-from server.servo.settle import MAX_SCANS
+from server.servo.trace_bound import MAX_SCANS
 
 __all__ = ["CENTRING", "CUT_SCALE", "CUT_SHARE", "LimitCut", "centring", "cut_end", "limit_cut"]
 

@@ -15,7 +15,7 @@ that error ε along the beam b (unit, in the frame's axes) of std σ_ε per poin
 For a flat-lying sample (b ≈ e3) the roll about its long axis e1 goes with √λ2 / (λ2 − λ3):
 an elongated sample's (the ant's: λ ≈ 0.50, 0.029, 0.004 mm² at the full preset) is 2.1x a
 branch's and 3.6x a fly's (their reference clouds, both presets); the turn about the beam
-(k = 3) has no such part (its in-plane error, the rim's, is ``settle.UNSEEN_BIAS``). The
+(k = 3) has no such part (its in-plane error, the rim's, is ``trace_bound.UNSEEN_BIAS``). The
 reference's frame carries one such draw and the job's end another: the bound adds the 95 %
 radius of their difference (variances 2 σ_k²) to its scatter's in quadrature
 (``bound.end_bound``'s ``repeat_deg2``), from the reference's cloud (the end's is the same
@@ -41,7 +41,7 @@ __all__ = ["PCA_DEPTH_ERROR_MM", "cloud_repeat_deg2", "frame_repeat_deg2", "fram
 #: 21 and 13 µm on the fly and the degraded fly (4, 10) at the full preset, 27, 34 and 9 µm
 #: (ant, branch, fly) at the half; about e2 9-37 µm but the flies' 78-112 µm and the half
 #: ant's 74 µm (there the frame turns about its short axis for what is no depth:
-#: ``settle.UNSEEN_BIAS``'s 0.52° covers it, every such bound held). Upper figures: each rms
+#: ``trace_bound.UNSEEN_BIAS``'s 0.52° covers it, every such bound held). Upper figures: each rms
 #: holds the scans' own noise too, which their scatter shows (the ant's four scans at one
 #: pose scattered 0.03-0.07° about e1 where the means of three poses lay −0.20 to +0.44°:
 #: a draw per pose, not per scan).

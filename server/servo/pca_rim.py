@@ -15,8 +15,8 @@ the fly's 47 where they differ by 70). A registration sees it: ICP of the end's 
 the reference's matches the material both sessions saw, and its pose differs from the PCA
 pose by the centroid's error (measured on the paper trials at half, at and ±60 µm, ±0.5°
 about their reference pose: |pca − icp| within 0-4 µm of |pca − truth|, in 10-60 ms).
-``settle.records_bound`` takes it, plus the registration's own error, where it exceeds
-``settle.UNSEEN_BIAS``'s prior for it.
+``trace_bound.records_bound`` takes it, plus the registration's own error, where it exceeds
+``trace_bound.UNSEEN_BIAS``'s prior for it.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from server.estimation.icp_pose import refine_pose
 __all__ = ["RIM_MIN_FITNESS", "rim_error_mm"]
 
 #: A registration that matched under this share of the end's points says nothing of the rim
-#: (another sample, a cut, a cover): the bound keeps ``settle.UNSEEN_BIAS``'s prior alone.
+#: (another sample, a cut, a cover): the bound keeps ``trace_bound.UNSEEN_BIAS``'s prior alone.
 RIM_MIN_FITNESS = 0.5
 
 

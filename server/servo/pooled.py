@@ -9,7 +9,7 @@ fraction of one scan's noise. ``pooled_words`` gives ``converged`` where all of 
 else the verdict stays what ``settle.end_state`` says:
 
 - the method's scans are independent enough for a mean (``POOLED_METHODS``: ``pca+icp``,
-  whose per-scan variance is calibrated, ``settle.SCATTER_PRIOR``; not ``pca``, whose frames
+  whose per-scan variance is calibrated, ``trace_bound.SCATTER_PRIOR``; not ``pca``, whose frames
   move with the pose and repeat an error at one pose that no mean removes);
 - at least ``settle.MIN_SCANS`` scans, not still changing (a drift or a jump: no floor);
 - the mean itself within the tolerance in each part (the error norm the verdict asks for,

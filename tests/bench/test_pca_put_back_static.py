@@ -14,7 +14,7 @@ from server.bench.demo import trial_rig
 from server.bench.trials import load_trials
 from server.geometry.transforms import pose_error
 from server.servo.loop import platform_plane_hint
-from server.servo.settle import UNSEEN_BIAS
+from server.servo.trace_bound import UNSEEN_BIAS
 
 
 def _error_at_reference(test: int) -> np.ndarray:
@@ -45,7 +45,7 @@ def test_pca_at_the_reference_pose_reads_the_reference(
 @pytest.mark.parametrize("test", [1, 4])
 def test_pca_at_the_reference_pose_is_within_its_unseen_bias(test: int) -> None:
     """The ``pca`` bound's allowance for what repeats from scan to scan
-    (``settle.UNSEEN_BIAS``) covers the paper's method's own error where no scatter shows it:
+    (``trace_bound.UNSEEN_BIAS``) covers the paper's method's own error where no scatter shows it:
     the rim one session sees and the other not moves the shared support's frame by about a
     lateral pitch (40 µm) along the sample's long axis, the same at every scan of the job."""
     err = _error_at_reference(test)

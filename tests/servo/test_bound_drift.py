@@ -12,7 +12,8 @@ from kits.records_kit import still_record
 
 from server.servo.bound import end_bound, still_changing
 from server.servo.params import JobState
-from server.servo.settle import end_state, records_bound
+from server.servo.settle import end_state
+from server.servo.trace_bound import records_bound
 
 
 def _series(drift_deg: float) -> np.ndarray:

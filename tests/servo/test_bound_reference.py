@@ -9,15 +9,8 @@ from __future__ import annotations
 
 from server.servo.bound import end_bound
 from server.servo.params import JobState
-from server.servo.settle import (
-    CONVERGED_BOUND_TOLERANCES,
-    REFERENCE_SHARE,
-    SCATTER_PRIOR,
-    SHARED_DRAW,
-    UNSEEN_BIAS,
-    end_state,
-    vouches,
-)
+from server.servo.settle import CONVERGED_BOUND_TOLERANCES, end_state, vouches
+from server.servo.trace_bound import REFERENCE_SHARE, SCATTER_PRIOR, SHARED_DRAW, UNSEEN_BIAS
 
 # The last 4 scans' estimates of the end (mm x3, deg x3), the steps after each, their σ.
 _FINALS = [

@@ -12,7 +12,7 @@ from kits.records_kit import still_record
 
 from server.estimation.observability import FreeDof, FreeReading, Observability
 from server.servo.records import IterationRecord
-from server.servo.settle import HELD_ROLL_BIAS_DEG, UNSEEN_BIAS, records_bound
+from server.servo.trace_bound import HELD_ROLL_BIAS_DEG, UNSEEN_BIAS, records_bound
 
 AXIS = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)  # a lying core's axis, 45° in the plane
 ROLL_STD_DEG, TILT_STD_DEG = 0.8, 0.01

@@ -17,7 +17,7 @@ from server.geometry.transforms import pose_error
 from server.servo.loop import platform_plane_hint
 from server.servo.pca_rim import rim_error_mm
 from server.servo.records import IterationRecord
-from server.servo.settle import UNSEEN_BIAS, records_bound
+from server.servo.trace_bound import UNSEEN_BIAS, records_bound
 
 
 def _at_reference(test: int) -> tuple[float, float | None]:

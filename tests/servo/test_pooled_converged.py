@@ -18,8 +18,8 @@ from server.geometry.transforms import pose_error, pose_to_T
 from server.servo.ending import _evidence
 from server.servo.loop import JobState
 from server.servo.pooled import pooled_words
-from server.servo.settle import records_bound
 from server.servo.strategy import FastPlan
+from server.servo.trace_bound import records_bound
 
 TRIAL = TRIALS[0]
 TOL = (0.005, 0.05)  # pca+icp's tolerances (mm, deg)
