@@ -26,22 +26,13 @@ from server.devices.interfaces import (
     HexapodLimitError,
     OctScanner,
     RigClock,
-    Volume,
     unsettled_mover,
 )
-from server.estimation.estimator import PoseEstimate
-from server.estimation.quality import translation_defined_mm
-from server.estimation.verify import scan_problem
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
 from server.servo.cover_tilt import CoverTilt, lost_cover_tilt
-from server.servo.ending import (
-    command_end,
-    defined_rotation_deg,
-    iterations_end,
-    run_bound,
-    with_artefacts,
-)
+from server.servo.ending import command_end, iterations_end, with_artefacts
+from server.servo.followup import Followup, run_result, take_followup
 from server.servo.judge import LOST_COVER, judge
 from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
@@ -329,46 +320,29 @@ class ServoLoop:
         cover_tilt: CoverTilt | None = None,
     ) -> ServoResult:
         """The run's result: its end settled against a stop (``_settle``), then for a
-        converged run the follow-up scan (``acquire_followup``)."""
+        converged run the follow-up scan (``acquire_followup``; ``followup``)."""
         state, reason = self._settle(state, reason)
-        reason = with_artefacts(state, reason, run.estimate)
-        followup_volume: Volume | None = None
-        followup_estimate: PoseEstimate | None = None
+        end = Followup(state, with_artefacts(state, reason, run.estimate))
         if state.reached and self.params.acquire_followup:  # settled too: marked so
-            try:
-                followup_volume, followup_estimate = self._acquire_and_estimate(run.previous)
-                self.clock.advance(compute_s(followup_estimate.timings_s), cause="compute")
-            except DeviceError as exc:
-                state, reason = JobState.FAILED, f"follow-up acquisition failed: {exc}"
-                self.state = state
-            else:
-                words = scan_problem(
-                    followup_estimate.quality, followup_estimate.points_mm, grid=run.own_pattern
-                )
-                if words is not None:  # matched nothing: no pose to store, unconfirmed
-                    state, reason = JobState.FAILED, f"the follow-up scan: {words}"
-                    self.state = state
-        return ServoResult(
-            state=state,
-            reason=reason,
-            iterations=len(run.records),
-            final_error=run.last_error,
-            final_estimate=run.estimate,
-            followup_volume=followup_volume,
-            followup_estimate=followup_estimate,
-            records=run.records,
-            wall_s=time.perf_counter() - run.t0_s,
-            rig_time_s=self.clock.now_s() - run.rig_t0_s,
-            replacement=replacement if state == JobState.FAILED else None,
-            cover_tilt=cover_tilt if state == JobState.FAILED else None,
-            bound=run_bound(
+            end = take_followup(
                 run,
-                method=self.params.method,
-                defined_deg=0.0 if run.estimate is None else defined_rotation_deg(run.estimate),
-                defined_mm=0.0
-                if run.estimate is None
-                else translation_defined_mm(run.estimate.quality),
-            ),
+                end.state,
+                end.reason,
+                scanner=self.scanner,
+                hexapod=self.hexapod,
+                T_oct_base=self.T_oct_base,
+                reference=self.reference,
+            )
+            if end.estimate is not None:
+                self.clock.advance(compute_s(end.estimate.timings_s), cause="compute")
+            self.state = end.state
+        return run_result(
+            run,
+            end,
+            clock=self.clock,
+            method=self.params.method,
+            replacement=replacement,
+            cover_tilt=cover_tilt,
         )
 
     def _settle(self, state: JobState, reason: str) -> tuple[JobState, str]:
@@ -419,14 +393,3 @@ class ServoLoop:
         reported pose (None: a hexapod that does not say it, as some test stand-ins)."""
         pose = getattr(self.hexapod, "T_base_platform", None)
         return None if pose is None else self.T_oct_base @ np.asarray(pose(), dtype=np.float64)
-
-    def _acquire_and_estimate(self, previous: FloatArray | None) -> tuple[Volume, PoseEstimate]:
-        """A C-scan on the configured grid, estimated (the follow-up)."""
-        obs = observe(
-            scanner=self.scanner,
-            hexapod=self.hexapod,
-            T_oct_base_estimate=self.T_oct_base,
-            estimator=self.reference.estimator,
-            previous=previous,
-        )
-        return obs.volume, obs.estimate

@@ -13,6 +13,7 @@ import pytest
 from kits.kinematic import QUIET, TRIALS, KinematicRig, PatternKinematicRig, make_loop
 
 from server.estimation.estimator import PoseEstimate
+from server.servo import followup
 from server.servo.loop import ServoLoop
 
 TRIAL = TRIALS[2]
@@ -131,20 +132,22 @@ def test_a_good_match_at_the_border_near_the_reference_still_converges() -> None
     assert result.state == "converged", result.reason
 
 
-def test_a_follow_up_scan_that_matched_nothing_is_no_converged_job() -> None:
+def test_a_follow_up_scan_that_matched_nothing_is_no_converged_job(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     """The follow-up C-scan at the reached pose is stored as a biopsy with its pose: one that
     matched nothing has none, so the job is not reported converged on it."""
     state = {"follow_up": False}
     rig = FiguredRig(TRIAL["initial_pose"], lambda i: NOTHING if state["follow_up"] else GOOD)
     loop = make_loop(rig, TRIAL["reference_pose"])
     loop.params = dataclasses.replace(loop.params, acquire_followup=True)
-    acquire_and_estimate = loop._acquire_and_estimate
+    observe = followup.observe
 
-    def follow_up(previous):
+    def follow_up(**kw):  # type: ignore[no-untyped-def]
         state["follow_up"] = True
-        return acquire_and_estimate(previous)
+        return observe(**kw)
 
-    loop._acquire_and_estimate = follow_up  # type: ignore[method-assign]
+    monkeypatch.setattr(followup, "observe", follow_up)
     result = loop.run()
     assert state["follow_up"] and result.state == "failed" and loop.state == "failed"
     assert result.reason.startswith("the follow-up scan: the scan matched nothing")

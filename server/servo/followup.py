@@ -1,0 +1,100 @@
+"""A run's result (``ServoLoop``'s end): the follow-up scan of a run that reached the
+reference (``acquire_followup``: a C-scan on the configured grid, estimated, its pose the one
+a biopsy stores; a scan that matched nothing fails the job unconfirmed) and the
+``ServoResult`` from the run's state, with its final error bound (``ending.run_bound``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from server.devices.interfaces import DeviceError, Hexapod, OctScanner, RigClock, Volume
+from server.estimation.estimator import PoseEstimate
+from server.estimation.quality import translation_defined_mm
+from server.estimation.verify import scan_problem
+from server.servo.cover_tilt import CoverTilt
+from server.servo.ending import defined_rotation_deg, run_bound
+from server.servo.observe import observe
+from server.servo.params import JobState, Method
+from server.servo.reach import Replacement
+from server.servo.records import Reference, ServoResult
+from server.servo.steps import RunState
+
+__all__ = ["Followup", "run_result", "take_followup"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Followup:
+    """The run's end after its follow-up scan: the state and reason (failed where the scan
+    was not taken or matched nothing), and the scan and its estimate (None: none taken)."""
+
+    state: JobState
+    reason: str
+    volume: Volume | None = None
+    estimate: PoseEstimate | None = None
+
+
+def take_followup(
+    run: RunState,
+    state: JobState,
+    reason: str,
+    *,
+    scanner: OctScanner,
+    hexapod: Hexapod,
+    T_oct_base: np.ndarray,
+    reference: Reference,
+) -> Followup:
+    """The follow-up C-scan on the configured grid, estimated from the run's last accepted
+    pose, for a run that ended ``state`` with ``reason`` (the loop books its compute)."""
+    try:
+        obs = observe(
+            scanner=scanner,
+            hexapod=hexapod,
+            T_oct_base_estimate=T_oct_base,
+            estimator=reference.estimator,
+            previous=run.previous,
+        )
+    except DeviceError as exc:
+        return Followup(JobState.FAILED, f"follow-up acquisition failed: {exc}")
+    estimate = obs.estimate
+    words = scan_problem(estimate.quality, estimate.points_mm, grid=run.own_pattern)
+    if words is not None:  # matched nothing: no pose to store, unconfirmed
+        return Followup(JobState.FAILED, f"the follow-up scan: {words}", obs.volume, estimate)
+    return Followup(state, reason, obs.volume, estimate)
+
+
+def run_result(
+    run: RunState,
+    end: Followup,
+    *,
+    clock: RigClock,
+    method: Method,
+    replacement: Replacement | None = None,
+    cover_tilt: CoverTilt | None = None,
+) -> ServoResult:
+    """The run's ``ServoResult`` as it ended (``end``): a failed run's remedy kept, its
+    bound made from its last scans (the verdict's, where the verdict made it)."""
+    failed = end.state == JobState.FAILED
+    estimate = run.estimate
+    return ServoResult(
+        state=end.state,
+        reason=end.reason,
+        iterations=len(run.records),
+        final_error=run.last_error,
+        final_estimate=estimate,
+        followup_volume=end.volume,
+        followup_estimate=end.estimate,
+        records=run.records,
+        wall_s=time.perf_counter() - run.t0_s,
+        rig_time_s=clock.now_s() - run.rig_t0_s,
+        replacement=replacement if failed else None,
+        cover_tilt=cover_tilt if failed else None,
+        bound=run_bound(
+            run,
+            method=method,
+            defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
+            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
+        ),
+    )
