@@ -46,6 +46,7 @@ margin (``SafetyEnvelope.max_gain_step``, λΔt ≤ cos δ + √(ρ² − sin² 
 Saturation only shortens a step along its own direction (a factor in (0, 1]): still within
 the margin. Noise: dead-beat passes one estimate's noise into the pose (no averaging); the
 verdict's ``n_verify`` scans on the reference pattern are what guard against a lucky one.
+The windows' placement is ``fast_windows``'s, the held scans' verdict ``fast_held``'s.
 """
 
 from __future__ import annotations
@@ -56,10 +57,12 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from server.devices.presets import RegionPattern, ScanPreset, grid_window, window_of
+from server.devices.presets import RegionPattern, ScanPreset
 from server.estimation.observability import FreeReading
 from server.geometry.transforms import FloatArray
+from server.servo.fast_held import HeldScans
 from server.servo.fast_params import FastParams
+from server.servo.fast_windows import Windows, ascans
 from server.servo.fast_words import series_words, stalled_words
 from server.servo.step_credit import StepLeft, step_left
 
@@ -67,11 +70,6 @@ __all__ = ["FastParams", "FastPlan", "FastStatus", "Strategy", "ascans"]  # Fast
 
 Strategy = Literal["paper", "fast"]
 FastStatus = Literal["running", "converged", "stalled", "diverging"]
-
-
-def ascans(pattern: ScanPreset) -> int:
-    """A-scans of a pattern's grid: what its acquisition time is made of."""
-    return pattern.shape[0] * pattern.shape[1]
 
 
 class FastPlan:
@@ -118,13 +116,12 @@ class FastPlan:
         self._coarse_best = math.inf
         self._grow_from = math.inf
         self._coarse_idle = 0
-        self._held: list[tuple[FloatArray, FloatArray]] = []
-        """(pose error, feature error) of the scans since the platform last moved."""
-        self._regions = regions and params.regions and not params.hold_to_verify
-        self._cuts = 0
-        self._window: RegionPattern | None = None
-        """The window around the last cloud (None: none worth it, or the last one cut it)."""
-        self._step: FloatArray | None = None
+        self._held = HeldScans(params=params, tol=self.tol)
+        self._windows = Windows(
+            reference_pattern=reference_pattern,
+            params=params,
+            enabled=regions and params.regions and not params.hold_to_verify,
+        )
         self._reaching = False
         """The next window is chosen from a coarse look beyond 10x the coarse thresholds, if
         its step is whole (``stepped`` confirms it or takes the coarse look again)."""
@@ -191,36 +188,22 @@ class FastPlan:
                 self._within, self._windows_in_series, self._left = 1, int(not credit[2]), left
         if self.is_window(self._next):
             self.see(points_after_mm)
-            self._next = self._window or self.reference_pattern
-        if reaching and (not whole or self._window is None) and self.coarse is not None:
+            self._next = self._windows.next or self.reference_pattern
+        if reaching and (not whole or self._windows.next is None) and self.coarse is not None:
             self._verifying, self._next = False, self.coarse
 
     def see(self, points_mm: npt.ArrayLike) -> None:
         """The cloud of the last accepted estimate (oct frame): where the next window goes."""
-        if not self._regions:
-            return
-        P = np.asarray(points_mm, dtype=np.float64)
-        if len(P) == 0:
-            self._window = None
-            return
-        m = self.params.region_margin_mm  # the plate's strip along the B-scans (x) beside it
-        margin = np.array([m + self.params.region_plate_margin_mm, m])
-        lo, hi = P[:, :2].min(axis=0) - margin, P[:, :2].max(axis=0) + margin
-        w = grid_window(self.reference_pattern, lo_mm=(lo[0], lo[1]), hi_mm=(hi[0], hi[1]))
-        worth = ascans(w) <= self.params.region_max_share * ascans(self.reference_pattern)
-        self._window = w if worth else None
+        self._windows.see(points_mm)
 
     @property
     def window(self) -> RegionPattern | None:
         """The window the plan takes next near the goal (None: the full pattern)."""
-        return self._window if self._regions else None
+        return self._windows.next if self._windows.enabled else None
 
     def is_window(self, pattern: ScanPreset | None) -> bool:
         """Whether ``pattern`` is a window of the reference's grid (not the grid itself)."""
-        return (
-            isinstance(pattern, RegionPattern)
-            and window_of(pattern, self.reference_pattern) is not None
-        )
+        return self._windows.is_window(pattern)
 
     def window_cut(self) -> None:
         """The last window's cloud touched its border (the sample reaches beyond it): its
@@ -228,9 +211,7 @@ class FastPlan:
         is the full pattern, whose cloud, all of the sample at its resolution, places the
         next window (a coarse cloud misses thin parts: the degraded fly's window from one
         was cut). After ``max_window_cuts`` no window is taken again in the run."""
-        self._window = None
-        self._cuts += 1
-        self._regions = self._regions and self._cuts < self.params.max_window_cuts
+        self._windows.cut()
         if self._next != self.coarse:
             self._next = self.reference_pattern
 
@@ -250,7 +231,7 @@ class FastPlan:
     def held_mean_error(self) -> FloatArray | None:
         """The feature error the step after the last ``update`` follows when that update ended
         a hold: the mean over the scans held at rest; None: the scan's own."""
-        return self._step
+        return self._held.step
 
     def update(
         self,
@@ -274,7 +255,7 @@ class FastPlan:
         self._free, self._credit = free, None
         e = np.asarray(error, dtype=np.float64)
         e_feature = e if feature_error is None else np.asarray(feature_error, dtype=np.float64)
-        self.hold, self._step = False, None
+        self.hold, self._held.step = False, None
         t_mm, r_deg, norm = self._norms(e)
         full = pattern == self.reference_pattern
         on_reference = full or self.is_window(pattern)  # the reference's grid
@@ -334,9 +315,12 @@ class FastPlan:
         once ``max_verify`` scans did not; None: neither yet. ``errors``: ``_norms``'s."""
         t_mm, r_deg, norm = errors
         if self.params.hold_to_verify:
-            status = self._judge_held(e, e_feature, norm, pattern)
-            if status is not None:
-                return status
+            why, self.hold = self._held.judge(
+                e, e_feature, norm=norm, pattern=pattern, norms=self._norms
+            )
+            if why is not None:
+                self.why = why
+                return "converged"
         else:
             self._within = self._within + 1 if norm <= 1.0 else 0
             if self._within >= self.params.n_verify and (full or self._whole):
@@ -366,7 +350,7 @@ class FastPlan:
             self.why = stalled_words(
                 scans=self._verify_scans,
                 criterion=criterion,
-                regions=self._regions,
+                regions=self._windows.enabled,
                 tol=self.tol,
                 last=(t_mm, r_deg),
             )
@@ -390,7 +374,7 @@ class FastPlan:
                 self._verifying, self._coarse_best, self._coarse_idle = False, math.inf, 0
         else:
             coarse_done = self._coarse_idle >= self.params.coarse_patience
-            windowed = self._window is not None and not beyond
+            windowed = self._windows.next is not None and not beyond
             self._verifying = not far or self.coarse is None or coarse_done or windowed
             self._reaching = lost and windowed and not (coarse_done or not far)
 
@@ -402,9 +386,9 @@ class FastPlan:
         last_of_series = self._within >= self.params.n_verify - 1
         # The series' last scan is a window again only where the last window carried a full
         # scan's evidence (``whole_view``); else the full pattern.
-        if self._window is None or (last_of_series and not self._whole):
+        if self._windows.next is None or (last_of_series and not self._whole):
             return self.reference_pattern
-        return self._window
+        return self._windows.next
 
     def _norms(self, error: FloatArray) -> tuple[float, float, float]:
         """(|t| mm, |θu| deg, the larger of the two in tolerances) of a pose error, without
@@ -413,29 +397,3 @@ class FastPlan:
             error, _ = self._free.observability.split(error)
         t_mm, r_deg = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
         return t_mm, r_deg, max(t_mm / self.tol[0], r_deg / self.tol[1])
-
-    def _judge_held(
-        self, e: FloatArray, e_feature: FloatArray, norm: float, pattern: ScanPreset
-    ) -> FastStatus | None:
-        """The verdict from the scans held at rest (this one added), and whether to hold on;
-        None: not converged yet."""
-        if norm > self.params.hold_within:
-            self._held.clear()  # far: step by this scan at once
-            return None
-        self._held.append((e, e_feature))
-        t_mm, r_deg, mean_norm = self._norms(np.mean([h[0] for h in self._held], axis=0))
-        n = len(self._held)
-        if n >= self.params.n_verify and mean_norm <= 1.0:
-            self.why = (
-                f"the mean of {n} scans on the reference's pattern ({pattern.name}) with the "
-                f"platform at rest within {self.tol[0] * 1000:g} µm and {self.tol[1]:g}° "
-                f"({t_mm * 1000:.1f} µm, {r_deg:.3f}°; each within "
-                f"{self.params.hold_within:g}x the tolerance)"
-            )
-            return "converged"
-        if n >= self.params.max_held:
-            self._step = np.mean([h[1] for h in self._held], axis=0)
-            self._held.clear()
-        else:
-            self.hold = True
-        return None
