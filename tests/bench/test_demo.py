@@ -172,7 +172,7 @@ def test_changed_mesh_file_trial_reports_the_physical_true_error(tmp_path, monke
     own PCA frame (0.33 mm / 7.4° for this cut; the demo reported 95 µm for 0.4 µm before)."""
     import open3d as o3d
 
-    import server.bench.demo as demo
+    import server.bench.trial_rig as rig_module
     from server.devices.sim.changes import apply_changes
     from server.devices.sim.samples import procedural_sample
     from server.geometry.transforms import pose_error
@@ -183,14 +183,14 @@ def test_changed_mesh_file_trial_reports_the_physical_true_error(tmp_path, monke
     assert o3d.io.write_triangle_mesh(str(tmp_path / "fly-cut.ply"), cut.mesh)
     placed: list = []  # (rig, T_oct_file) at each placement: file coordinates -> oct
 
-    class Recording(demo.SimulatedRig):
+    class Recording(rig_module.SimulatedRig):
         def place_sample(self, **kwargs):  # type: ignore[no-untyped-def]
             T = super().place_sample(**kwargs)
             T_oct_mesh = self.true_T_oct_platform() @ self.T_platform_mesh
             placed.append((self, T_oct_mesh @ self.sample.T_mesh_file))
             return T
 
-    monkeypatch.setattr(demo, "SimulatedRig", Recording)
+    monkeypatch.setattr(rig_module, "SimulatedRig", Recording)
     trial = Trial.model_validate(
         TRIALS[4].model_dump() | {"sample": "fly.ply", "repositioned_sample": "fly-cut.ply"}
     )
