@@ -31,12 +31,15 @@ _ONES = np.uint64(0x0101010101010101)
 
 
 def _block_max(row: Any, p: int, size: int) -> Any:
-    """The largest of samples p .. p+size-1 (a counted loop over a slice: LLVM vectorises it,
-    which it does not for a loop with an early exit, nor for an index that may be negative)."""
-    blk = row[p : p + size]
-    m = blk[0]
-    for q in range(blk.shape[0]):
-        m = max(m, blk[q])
+    """The largest of samples p .. p+size-1 (the caller's p + size <= nz). A counted loop:
+    LLVM vectorises it, which it does not for a loop with an early exit, nor for an index
+    that may be negative; and with ``size`` a constant once inlined (``_BLOCK``,
+    ``_SUB_BLOCK``) it unrolls into whole-register maxima (AVX-512: two loads a block), where
+    a slice's run-time length took the vector loop's 16-byte remainder path for 128 samples
+    (issue 27: the onset search on a full rig volume, one thread, 11.3 -> 7.3 ms)."""
+    m = row[p]
+    for q in range(size):
+        m = max(m, row[p + q])
     return m
 
 

@@ -24,7 +24,9 @@ reference), and the pool honours ``workers``.
 
 Cache: ``cache=True`` stores the compiled kernels next to this module, or, where the package
 is read-only, in numba's user-wide cache (``NUMBA_CACHE_DIR``, else ``~/.cache/numba``); where
-neither is writable it compiles in memory, every process. ``warm_up()`` compiles (or loads)
+neither is writable it compiles in memory, every process. The cache knows a kernel by its own
+file's stamp only: a change to a helper it inlines from another module (``onset``) is not
+seen by a cached ``_kernel`` until this file changes too (edit both). ``warm_up()`` compiles (or loads)
 the kernels and says how long it took, so that a benchmark keeps it out of its runs.
 """
 
