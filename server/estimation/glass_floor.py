@@ -89,7 +89,8 @@ def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | No
     # The glass top may be a small part of what lies off the first plane (the sample's
     # returns near the platform): more hypotheses for it.
     enough = np.count_nonzero(off) * scale >= MIN_SHARE
-    second = interfaces.dominant_plane(P[off], rng, hypotheses=4 * _HYPOTHESES) if enough else None
+    rest = np.compress(off, P, axis=0)  # = P[off], faster
+    second = interfaces.dominant_plane(rest, rng, hypotheses=4 * _HYPOTHESES) if enough else None
     if second is None or not interfaces.parallel(first, second):
         return None
     c = P.mean(axis=0)

@@ -199,7 +199,8 @@ def dominant_plane(
         best = int(np.argmax(plane_fast.inlier_counts(P, nrm, offset, TOLERANCE_MM)))
         n0, n1, n2 = nrm[best]  # elementwise: no BLAS threads for one column either
         h_best = P[:, 0] * n0 + P[:, 1] * n1 + P[:, 2] * n2 - offset[best]
-    inl = P[np.abs(h_best) <= TOLERANCE_MM]
+    # ``compress``: the rows ``P[mask]`` gives, without its element-wise walk (8x slower).
+    inl = np.compress(np.abs(h_best) <= TOLERANCE_MM, P, axis=0)
     if len(inl) < 3:
         return None
     c = inl.mean(axis=0)

@@ -121,7 +121,7 @@ def _band(surface: SurfaceMap, platform: Plane) -> FloatArray:
     x, y = surface.xy_mm()
     i, j = np.divmod(flat[ok], ny)
     P = np.column_stack([x[i], y[j], depth[ok]])
-    return P[np.abs(platform.height(P)) <= _BAND_MM]
+    return np.compress(np.abs(platform.height(P)) <= _BAND_MM, P, axis=0)  # = P[mask], faster
 
 
 def _deepest(P: FloatArray) -> Plane | None:
@@ -134,7 +134,7 @@ def _deepest(P: FloatArray) -> Plane | None:
         return None
     coef = _depth_plane(P)
     r = P[:, 2] - _depth_at(coef, P)
-    coef = _depth_plane(P[r >= np.median(r)])
+    coef = _depth_plane(np.compress(r >= np.median(r), P, axis=0))
     r = P[:, 2] - _depth_at(coef, P)
     dz = float(np.quantile(r, _DEEP_QUANTILE))
     normal = np.array([coef[0], coef[1], -1.0])
@@ -171,7 +171,7 @@ def _plate(P: FloatArray) -> Plane | None:
         return None
     h = best.height(P)
     n_on = np.count_nonzero(np.abs(h) <= TOLERANCE_MM)
-    below = P[h < -2 * TOLERANCE_MM]
+    below = np.compress(h < -2 * TOLERANCE_MM, P, axis=0)
     if len(below) >= max(_MIN_POINTS, _BENEATH_SHARE * n_on):
         deeper = dominant_plane(below, rng, hypotheses=_HYPOTHESES)
         if deeper is not None and parallel(deeper, best):

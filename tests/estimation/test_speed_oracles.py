@@ -2,11 +2,13 @@
 volumes at ``rig`` realism (a clean scan, a coverslip no face of which shows, the faint
 glass dish the hexapod tilted, fixed lines): the RANSAC plane's counts by the numba kernel
 (``interfaces.dominant_plane``), the mean A-scan above the plate summed where it lies
-(``glass_floor.profile_above``), the deformation's residual map queried on the coarse
+(``glass_floor.profile_above``), the plate's per-B-scan sums by weights instead of masked
+copies (``plate_motion.read_plate_motion``), the deformation's residual map queried on the coarse
 cloud's cell grid instead of its KD-tree (``deformation.with_deformation``)."""
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -14,7 +16,7 @@ import pytest
 
 from server.bench.trials import load_trials, trial_sample
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.estimation import glass_floor, interfaces, pipeline
+from server.estimation import glass_floor, interfaces, pipeline, plate_motion
 from server.estimation.background import db_per_count
 from server.estimation.deformation import surface_deformation_um
 from server.estimation.platform_shift import _band, _plate
@@ -99,6 +101,15 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         db_count = db_per_count(volume.metadata, volume.data.dtype)
         glass = glass_floor.glass_above(data, surface, plate, db_count=db_count)
         assert (glass is not None) == (name == "faint dish"), glass  # what the profile tells
+        # The table's motion read off the plate: the same offsets and errors, to the bit.
+        fast_motion = plate_motion.read_plate_motion(surface, seen["platform"])
+        plain_sums = functools.partial(plate_motion._per_bscan, plain=True)
+        monkeypatch.setattr(plate_motion, "_per_bscan", plain_sums)
+        plain_motion = plate_motion.read_plate_motion(surface, seen["platform"])
+        assert (fast_motion is None) == (plain_motion is None)
+        if fast_motion is not None and plain_motion is not None:
+            assert np.array_equal(fast_motion.offsets_mm, plain_motion.offsets_mm)
+            assert np.array_equal(fast_motion.sigma_mm, plain_motion.sigma_mm)
 
 
 def test_the_deformation_reads_the_same_on_the_cell_grid() -> None:
