@@ -25,6 +25,8 @@ import dataclasses
 import numpy as np
 import numpy.typing as npt
 
+from server.estimation.fast import plate as plate_fast
+from server.estimation.implementation import segmentation_is_fast
 from server.estimation.platform_plane import Plane
 from server.estimation.segmentation import Segmentation
 from server.estimation.surface import SurfaceMap
@@ -78,11 +80,16 @@ class PlateMotion:
         return float(np.sqrt(np.mean(self.offsets_mm[read] ** 2)) * 1000.0) if read.any() else 0.0
 
 
-def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion | None:
+def read_plate_motion(
+    surface: SurfaceMap, plane: Plane | None, *, plain: bool | None = None
+) -> PlateMotion | None:
     """Each B-scan's offset from the plate's own plane: None where no plane is known or too
     few B-scans see it. The plate's flat levels (the plate itself, a strip of tape on it:
     each flat and rigid) are found from the heights above ``plane`` and each read from its
-    own level; the rest (the sample's foot, dust) is left out."""
+    own level; the rest (the sample's foot, dust) is left out. ``plain``: numpy's sums (the
+    oracle) instead of the kernels (``fast.plate``); default: ``implementation``'s switch."""
+    if plain is None:
+        plain = not segmentation_is_fast()
     if plane is None:
         return None
     # ~200 A-scans of each B-scan, ~100 of a full scan's 450: their plate's depths scatter by
@@ -106,7 +113,7 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
         return None
     # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam), from the
     # plate's own plane: the segmentation's may lean by ~10 µm across the field.
-    r = _flattened(-h[low] / max(abs(float(plane.normal[2])), 0.5), pts)
+    r = _flattened(-h[low] / max(abs(float(plane.normal[2])), 0.5), pts, plain=plain)
     level = _levels(r)
     if level is None:
         return None
@@ -114,7 +121,7 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
     r, j = r[on] - level[on], np.compress(on, ij[:, 1])
     if np.mean(np.bincount(j, minlength=ny) >= _MIN_PLATE_ASCANS) < MIN_COVERED:
         return None
-    offsets, sigma = _per_bscan(r, j, ny)
+    offsets, sigma = _per_bscan(r, j, ny, plain=plain)
     read = np.isfinite(sigma)
     if read.mean() < MIN_COVERED:
         return None
@@ -122,7 +129,7 @@ def read_plate_motion(surface: SurfaceMap, plane: Plane | None) -> PlateMotion |
     return PlateMotion(offsets_mm=offsets, sigma_mm=sigma, covered=float(read.mean()))
 
 
-def _flattened(r: F64, pts: F64) -> F64:
+def _flattened(r: F64, pts: F64, *, plain: bool) -> F64:
     """``r`` less the plate's plane: the plane through most of the heights within
     ``_LEVEL_HALF_MM`` (a few hundred tries on a subsample: the segmentation's plane may lean by
     ~50 µm across the field, and a strip of tape 60 µm proud overlaps the plate's heights
@@ -140,9 +147,13 @@ def _flattened(r: F64, pts: F64) -> F64:
     inliers = np.count_nonzero(np.abs(rs[:, None] - As @ coefs.T) < _LEVEL_HALF_MM, axis=0)
     best = coefs[int(np.argmax(inliers))]
     for _ in range(2):  # least squares on the inliers (normal equations: 3 unknowns)
-        sel = np.abs(r - A @ best) < _LEVEL_HALF_MM
-        As = np.compress(sel, A, axis=0)
-        best = np.linalg.solve(As.T @ As, As.T @ r[sel])
+        if plain:
+            sel = np.abs(r - A @ best) < _LEVEL_HALF_MM
+            As = np.compress(sel, A, axis=0)
+            best = np.linalg.solve(As.T @ As, As.T @ r[sel])
+        else:
+            G, v, _ = plate_fast.normal_equations(pts[:, 0], pts[:, 1], r, best, _LEVEL_HALF_MM)
+            best = np.linalg.solve(G, v)
     return r - A @ best
 
 
@@ -192,33 +203,31 @@ def shifted_segmentation(
 
 
 def _per_bscan(
-    r: F64, j: npt.NDArray[np.intp], ny: int, *, plain: bool = False
+    r: F64, j: npt.NDArray[np.intp], ny: int, *, plain: bool
 ) -> tuple[F64, F64]:
     """(ny,) each B-scan's mean residual (twice: the second of those within ``_REFINE_MM`` of
     the first) and its standard error, inf where under ``_MIN_PLATE_ASCANS`` are left.
-    ``plain``: the sums over masked copies (the oracle) instead of weights of 0 and 1."""
-    offsets = np.zeros(ny)
+    ``plain``: numpy's sums over masked copies (the oracle) instead of the kernel's one pass
+    a round (0.48 -> ~0.05 ms; the same sums to the bit: bincount adds in index order too)."""
+    if not plain:
+        n, s1, s2 = plate_fast.bscan_sums(r, j, ny, _REFINE_MM)
+        return _with_sigma(s1 / np.maximum(n, 1.0), n, s2)
     keep = np.ones(len(r), np.bool_)
-    r2 = r**2
     for _ in range(2):
-        if plain:
-            n = np.bincount(j[keep], minlength=ny).astype(np.float64)
-            s1 = np.bincount(j[keep], weights=r[keep], minlength=ny)
-            s2 = np.bincount(j[keep], weights=r2[keep], minlength=ny)
-        else:
-            # The kept residuals as weights of 0 and 1, no masked copies: bincount adds in
-            # index order either way and a dropped one adds 0.0, which leaves a sum as it
-            # was (the residuals are finite): the same sums to the bit.
-            w = keep.astype(np.float64)
-            n = np.bincount(j, weights=w, minlength=ny)
-            s1 = np.bincount(j, weights=r * w, minlength=ny)
-            s2 = np.bincount(j, weights=r2 * w, minlength=ny)
+        n = np.bincount(j[keep], minlength=ny).astype(np.float64)
+        s1 = np.bincount(j[keep], weights=r[keep], minlength=ny)
+        s2 = np.bincount(j[keep], weights=r[keep] ** 2, minlength=ny)
         mean = s1 / np.maximum(n, 1.0)
         keep = np.abs(r - mean[j]) < _REFINE_MM
-        offsets = mean
+    return _with_sigma(mean, n, s2)
+
+
+def _with_sigma(mean: F64, n: F64, s2: F64) -> tuple[F64, F64]:
+    """The means where at least ``_MIN_PLATE_ASCANS`` are left (0 elsewhere) and their
+    standard errors (inf elsewhere)."""
     var = np.maximum(s2 / np.maximum(n, 1.0) - mean**2, 0.0)
     sigma = np.where(n >= _MIN_PLATE_ASCANS, np.sqrt(var / np.maximum(n, 1.0)), np.inf)
-    return np.where(np.isfinite(sigma), offsets, 0.0), sigma
+    return np.where(np.isfinite(sigma), mean, 0.0), sigma
 
 
 def _bridged(offsets: F64, read: npt.NDArray[np.bool_]) -> F64:

@@ -8,7 +8,6 @@ cloud's cell grid instead of its KD-tree (``deformation.with_deformation``)."""
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import numpy as np
@@ -101,15 +100,20 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         db_count = db_per_count(volume.metadata, volume.data.dtype)
         glass = glass_floor.glass_above(data, surface, plate, db_count=db_count)
         assert (glass is not None) == (name == "faint dish"), glass  # what the profile tells
-        # The table's motion read off the plate: the same offsets and errors, to the bit.
+        # The table's motion read off the plate: the per-B-scan sums to the bit, the plate's
+        # refit by sums in another order than BLAS's (float rounding: 1e-12 mm is 1e-9 µm).
         fast_motion = plate_motion.read_plate_motion(surface, seen["platform"])
-        plain_sums = functools.partial(plate_motion._per_bscan, plain=True)
-        monkeypatch.setattr(plate_motion, "_per_bscan", plain_sums)
-        plain_motion = plate_motion.read_plate_motion(surface, seen["platform"])
+        plain_motion = plate_motion.read_plate_motion(surface, seen["platform"], plain=True)
         assert (fast_motion is None) == (plain_motion is None)
         if fast_motion is not None and plain_motion is not None:
-            assert np.array_equal(fast_motion.offsets_mm, plain_motion.offsets_mm)
-            assert np.array_equal(fast_motion.sigma_mm, plain_motion.sigma_mm)
+            np.testing.assert_allclose(fast_motion.offsets_mm, plain_motion.offsets_mm, atol=1e-12)
+            np.testing.assert_allclose(fast_motion.sigma_mm, plain_motion.sigma_mm, atol=1e-12)
+            assert fast_motion.covered == plain_motion.covered
+        r = np.random.default_rng(0).normal(0.0, 0.002, 20_000)
+        j = np.random.default_rng(1).integers(0, 300, len(r))
+        fast_sums = plate_motion._per_bscan(r, j, 300, plain=False)
+        plain_sums = plate_motion._per_bscan(r, j, 300, plain=True)
+        assert all(np.array_equal(a, b) for a, b in zip(fast_sums, plain_sums, strict=True))
 
 
 def test_the_deformation_reads_the_same_on_the_cell_grid() -> None:
