@@ -72,9 +72,7 @@ def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | No
     (not the tape's 60 µm); the upper of the two must reach the field's border (a glass
     spans it: a flat-topped sample on the platform is an island in it)."""
     nx, ny = surface.shape
-    zp = interfaces.depth_map(surface, hint)
-    near = surface.valid & (np.abs(surface.depth_mm - zp) <= SEARCH_MM)
-    idx = np.flatnonzero(near)
+    idx = interfaces.near_plane(surface, hint, SEARCH_MM)
     if len(idx) < 2 * MIN_SHARE * nx * ny:
         return None
     rng = np.random.default_rng(seed)
@@ -147,10 +145,7 @@ def profile_above(
     too few such A-scans. A glass top too weak for any one A-scan's threshold shows in it.
     ``plain``: numpy's gather (the oracle) instead of the kernel (``fast.profile``)."""
     dz_mm = surface.voxel_size_um[2] / 1000.0
-    on = surface.valid & (
-        np.abs(surface.depth_mm - interfaces.depth_map(surface, plate)) <= interfaces.TOLERANCE_MM
-    )
-    idx = np.flatnonzero(on)
+    idx = interfaces.near_plane(surface, plate, interfaces.TOLERANCE_MM)
     reach = math.ceil(GAP_MM[1] / dz_mm) + 1
     k = surface.k_index.reshape(-1)[idx]
     idx, k = idx[k - reach >= surface.first_sample], k[k - reach >= surface.first_sample]

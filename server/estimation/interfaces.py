@@ -33,7 +33,9 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import Interface, InterfaceKind
+from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import plane as plane_fast
+from server.estimation.implementation import segmentation_is_fast
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
@@ -49,6 +51,7 @@ __all__ = [
     "corrected_depths",
     "dominant_plane",
     "find_plane",
+    "near_plane",
     "plane_depth_mm",
     "points_at",
     "tilt_deg",
@@ -218,6 +221,24 @@ def depth_map(surface: SurfaceMap, plane: Plane) -> FloatArray:
     """(nx, ny) the plane's depth at each A-scan."""
     x, y = surface.xy_mm()
     return plane_depth_mm(plane, x[:, None], y[None, :])
+
+
+def near_plane(
+    surface: SurfaceMap, plane: Plane, half_mm: float, *, plain: bool | None = None
+) -> npt.NDArray[np.intp]:
+    """The A-scans (flat indices, ascending) whose first return lies within ``half_mm`` of
+    ``plane``'s depth. ``plain``: through the depth map and a mask (the oracle) instead of
+    the kernel's one pass (``fast.near_plane``: the same indices); default: the
+    segmentation's switch (``implementation``)."""
+    if plain is None:
+        plain = not segmentation_is_fast()
+    if plain:
+        zp = depth_map(surface, plane)
+        return np.flatnonzero(surface.valid & (np.abs(surface.depth_mm - zp) <= half_mm))
+    x, y = surface.xy_mm()
+    return near_plane_fast.near(
+        surface.depth_mm, surface.k_index, x, y, plane.point_mm, plane.normal, half_mm
+    )
 
 
 def beneath(surface: SurfaceMap, fit: PlaneFit) -> tuple[npt.NDArray[np.intp], FloatArray]:

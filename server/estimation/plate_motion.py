@@ -202,9 +202,7 @@ def shifted_segmentation(
     return dataclasses.replace(seg, points_mm=points, detail_points_mm=detail)
 
 
-def _per_bscan(
-    r: F64, j: npt.NDArray[np.intp], ny: int, *, plain: bool
-) -> tuple[F64, F64]:
+def _per_bscan(r: F64, j: npt.NDArray[np.intp], ny: int, *, plain: bool) -> tuple[F64, F64]:
     """(ny,) each B-scan's mean residual (twice: the second of those within ``_REFINE_MM`` of
     the first) and its standard error, inf where under ``_MIN_PLATE_ASCANS`` are left.
     ``plain``: numpy's sums over masked copies (the oracle) instead of the kernel's one pass

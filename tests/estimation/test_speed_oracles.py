@@ -2,7 +2,8 @@
 volumes at ``rig`` realism (a clean scan, a coverslip no face of which shows, the faint
 glass dish the hexapod tilted, fixed lines): the RANSAC plane's counts by the numba kernel
 (``interfaces.dominant_plane``), the mean A-scan above the plate summed where it lies
-(``glass_floor.profile_above``), the plate's per-B-scan sums by weights instead of masked
+(``glass_floor.profile_above``), the A-scans about a plane in one pass
+(``interfaces.near_plane``), the plate's per-B-scan sums by weights instead of masked
 copies (``plate_motion.read_plate_motion``), the deformation's residual map queried on the coarse
 cloud's cell grid instead of its KD-tree (``deformation.with_deformation``)."""
 
@@ -83,6 +84,14 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         assert plain is not None and fast is not None
         np.testing.assert_allclose(fast.normal, plain.normal, rtol=0.0, atol=1e-12)
         np.testing.assert_allclose(fast.point_mm, plain.point_mm, rtol=0.0, atol=1e-12)
+    # The A-scans about a plane: the kernel's one pass, the depth map's mask's indices.
+    planes = [interfaces.dominant_plane(P, np.random.default_rng(0), hypotheses=48)]
+    planes.append(seen["platform"])
+    for plane in (p for p in planes if p is not None):
+        for half_mm in (0.0005, interfaces.TOLERANCE_MM, 0.9):
+            fast_idx = interfaces.near_plane(surface, plane, half_mm)
+            plain_idx = interfaces.near_plane(surface, plane, half_mm, plain=True)
+            assert np.array_equal(fast_idx, plain_idx), (plane, half_mm)
     # The mean A-scan above the plate, to the bit (the faint dish's +4 dB peak is read in it).
     if seen["platform"] is not None:
         # Under a level liquid the delay beneath varies across a tilted plate, which may then

@@ -19,9 +19,7 @@ from server.estimation.fast.jit import available, jit
 F64 = npt.NDArray[np.float64]
 
 
-def _bscan_sums(
-    r: Any, j: Any, refine_mm: float, n: Any, s1: Any, s2: Any, mean: Any
-) -> None:
+def _bscan_sums(r: Any, j: Any, refine_mm: float, n: Any, s1: Any, s2: Any, mean: Any) -> None:
     """``plate_motion._per_bscan``'s two rounds: per B-scan the count, sum and sum of squares
     of its residuals, the second round's of those within ``refine_mm`` of the first's
     ``mean`` (scratch: the kernels allocate nothing, ``jit``)."""
@@ -67,9 +65,7 @@ if available:
     _normal_equations = jit(_normal_equations)
 
 
-def bscan_sums(
-    r: F64, j: npt.NDArray[np.intp], ny: int, refine_mm: float
-) -> tuple[F64, F64, F64]:
+def bscan_sums(r: F64, j: npt.NDArray[np.intp], ny: int, refine_mm: float) -> tuple[F64, F64, F64]:
     """(ny,) each B-scan's count, sum and sum of squares after the second round."""
     n, s1, s2, mean = np.empty(ny), np.empty(ny), np.empty(ny), np.zeros(ny)
     r = np.ascontiguousarray(r, np.float64)
@@ -77,9 +73,7 @@ def bscan_sums(
     return n, s1, s2
 
 
-def normal_equations(
-    x: F64, y: F64, r: F64, best: F64, half_mm: float
-) -> tuple[F64, F64, int]:
+def normal_equations(x: F64, y: F64, r: F64, best: F64, half_mm: float) -> tuple[F64, F64, int]:
     """AᵀA, Aᵀr of the points within ``half_mm`` of ``best`` (A's rows: 1, x, y), and their
     count."""
     G, v = np.empty((3, 3)), np.empty(3)

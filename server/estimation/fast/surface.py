@@ -26,8 +26,9 @@ Cache: ``cache=True`` stores the compiled kernels next to this module, or, where
 is read-only, in numba's user-wide cache (``NUMBA_CACHE_DIR``, else ``~/.cache/numba``); where
 neither is writable it compiles in memory, every process. The cache knows a kernel by its own
 file's stamp only: a change to a helper it inlines from another module (``onset``) is not
-seen by a cached ``_kernel`` until this file changes too (edit both). ``warm_up()`` compiles (or loads)
-the kernels and says how long it took, so that a benchmark keeps it out of its runs.
+seen by a cached ``_kernel`` until this file changes too (edit both). ``warm_up()`` compiles
+(or loads) the kernels and says how long it took, so that a benchmark keeps it out of its
+runs.
 """
 
 from __future__ import annotations
