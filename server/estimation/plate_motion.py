@@ -196,7 +196,9 @@ def shifted_segmentation(
     detail = seg.detail_points_mm
     if detail is not None and seg.detail_mask is not None:
         # ``SurfaceMap.points``' row-major order of the valid A-scans of the mask.
-        j = np.nonzero(seg.detail_mask & surface.valid)[1]
+        # The columns of the flat indices: the same as ``np.nonzero``'s second array, without
+        # its row array (0.2 ms on the full grid).
+        j = np.flatnonzero(seg.detail_mask & surface.valid) % surface.shape[1]
         detail = detail.copy()
         detail[:, 2] -= off[j]
     return dataclasses.replace(seg, points_mm=points, detail_points_mm=detail)
