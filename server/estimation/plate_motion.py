@@ -215,8 +215,8 @@ def _per_bscan(r: F64, j: npt.NDArray[np.intp], ny: int, *, plain: bool) -> tupl
     keep = np.ones(len(r), np.bool_)
     for _ in range(2):
         n = np.bincount(j[keep], minlength=ny).astype(np.float64)
-        s1 = np.bincount(j[keep], weights=r[keep], minlength=ny)
-        s2 = np.bincount(j[keep], weights=r[keep] ** 2, minlength=ny)
+        s1 = np.asarray(np.bincount(j[keep], weights=r[keep], minlength=ny), np.float64)
+        s2 = np.asarray(np.bincount(j[keep], weights=r[keep] ** 2, minlength=ny), np.float64)
         mean = s1 / np.maximum(n, 1.0)
         keep = np.abs(r - mean[j]) < _REFINE_MM
     return _with_sigma(mean, n, s2)
