@@ -144,7 +144,9 @@ def _flattened(r: F64, pts: F64, *, plain: bool) -> F64:
     if not ok.any():
         return r
     coefs = np.linalg.solve(M[ok], rs[tri[ok]][..., None])[..., 0]
-    inliers = np.count_nonzero(np.abs(rs[:, None] - As @ coefs.T) < _LEVEL_HALF_MM, axis=0)
+    resid = As @ coefs.T  # (points, tries), in place from here: one temporary, not three
+    np.abs(np.subtract(rs[:, None], resid, out=resid), out=resid)
+    inliers = np.count_nonzero(resid < _LEVEL_HALF_MM, axis=0)
     best = coefs[int(np.argmax(inliers))]
     for _ in range(2):  # least squares on the inliers (normal equations: 3 unknowns)
         if plain:
