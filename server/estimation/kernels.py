@@ -23,6 +23,7 @@ def warm_up() -> float:
     from server.estimation.fast import (
         histogram,
         icp_fine,
+        levels,
         near_plane,
         nearest,
         plate,
@@ -35,7 +36,7 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
-    for module in (*kernels, icp_scale_fast, near_plane, plate, profile, support):
+    for module in (*kernels, icp_scale_fast, levels, near_plane, plate, profile, support):
         module.warm_up()
     return time.perf_counter() - t0
 

@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 import numpy.typing as npt
 
+from server.estimation.fast import levels as levels_fast
 from server.estimation.fast import plate as plate_fast
 from server.estimation.implementation import segmentation_is_fast
 from server.estimation.platform_plane import Plane
@@ -114,7 +115,7 @@ def read_plate_motion(
     # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam), from the
     # plate's own plane: the segmentation's may lean by ~10 µm across the field.
     r = _flattened(-h[low] / max(abs(float(plane.normal[2])), 0.5), pts, plain=plain)
-    level = _levels(r)
+    level = _levels(r, plain=plain)
     if level is None:
         return None
     on = np.isfinite(level)
@@ -159,12 +160,18 @@ def _flattened(r: F64, pts: F64, *, plain: bool) -> F64:
     return r - A @ best
 
 
-def _levels(h: F64) -> F64 | None:
+def _levels(h: F64, *, plain: bool) -> F64 | None:
     """(n,) the flat level each height belongs to (NaN: none): the histogram's peaks of at
-    least ``_MIN_LEVEL_SHARE`` of the heights, each height within ``_LEVEL_HALF_MM`` of one."""
+    least ``_MIN_LEVEL_SHARE`` of the heights, each height within ``_LEVEL_HALF_MM`` of one.
+    ``plain``: numpy's histogram, masks and medians (the oracle) instead of ``fast.levels``
+    (0.7 -> ~0.15 ms on the full preset; the same levels to the bit)."""
     if len(h) < _MIN_PLATE_ASCANS:
         return None
     edges = np.arange(h.min(), h.max() + _BIN_MM, _BIN_MM)
+    if not plain:
+        counts = levels_fast.histogram(h, edges, _BIN_MM)
+        out, done = levels_fast.assign(h, edges, counts, _MIN_LEVEL_SHARE * len(h), _LEVEL_HALF_MM)
+        return out if done else None
     counts, _ = np.histogram(h, bins=edges)
     out = np.full(len(h), np.nan)
     done = np.zeros(len(h), np.bool_)

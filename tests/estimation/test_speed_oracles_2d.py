@@ -1,0 +1,49 @@
+"""The 2-D steps after the surface pass (issue 27): each fast version against the plain code
+it replaced, kept as its oracle (``test_speed_oracles`` holds the scenes' whole readings)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.estimation import plate_motion
+from server.estimation.fast import levels as levels_fast
+
+
+def _heights(seed: int) -> np.ndarray:
+    """Heights about one to three flat levels (a plate, a strip of tape), some rounded to
+    land on the histogram's edges and tie, some spread like the sample's foot or dust."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(8, 4000))
+    lv = rng.uniform(-0.03, 0.08, int(rng.integers(1, 4)))
+    h = lv[rng.integers(0, len(lv), n)] + rng.normal(0.0, rng.uniform(1e-4, 3e-3), n)
+    if seed % 3 == 0:
+        h = np.round(h, 4)
+    if seed % 7 == 0:
+        h[: n // 3] = rng.uniform(-0.04, 0.1, n // 3)
+    return h
+
+
+@pytest.mark.parametrize("block", range(4))
+def test_the_plate_levels_are_the_plain_ones_to_the_bit(block: int) -> None:
+    for seed in range(250 * block, 250 * (block + 1)):
+        h = _heights(seed)
+        edges = np.arange(h.min(), h.max() + plate_motion._BIN_MM, plate_motion._BIN_MM)
+        counts = levels_fast.histogram(h, edges, plate_motion._BIN_MM)
+        assert np.array_equal(counts, np.histogram(h, bins=edges)[0]), seed
+        plain = plate_motion._levels(h, plain=True)
+        fast = plate_motion._levels(h, plain=False)
+        assert (plain is None) == (fast is None), seed
+        if plain is not None and fast is not None:
+            assert np.array_equal(plain, fast, equal_nan=True), seed
+
+
+def test_a_levels_median_is_numpys_for_odd_and_even_counts() -> None:
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 4, 5, 100, 101, 4096, 4097):
+        for spread in (1e-6, 4e-4, 0.0):  # a bucket holding all of them, ties
+            h = 0.01 + rng.normal(0.0, spread, n) if spread else np.full(n, 0.01)
+            edges = np.array([0.01 - 0.001, 0.01 + 0.001])
+            out, done = levels_fast.assign(h, edges, np.array([n]), 0.5, 0.004)
+            assert done == n
+            assert out[0] == np.median(h), (n, spread)
