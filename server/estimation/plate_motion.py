@@ -155,7 +155,7 @@ def _flattened(r: F64, pts: F64, *, plain: bool) -> F64:
             As = np.compress(sel, A, axis=0)
             best = np.linalg.solve(As.T @ As, As.T @ r[sel])
         else:
-            G, v, _ = plate_fast.normal_equations(pts[:, 0], pts[:, 1], r, best, _LEVEL_HALF_MM)
+            G, v, _ = plate_fast.normal_equations(pts, r, best, _LEVEL_HALF_MM)
             best = np.linalg.solve(G, v)
     return r - A @ best
 

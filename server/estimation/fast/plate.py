@@ -39,10 +39,12 @@ def _bscan_sums(r: Any, j: Any, refine_mm: float, n: Any, s1: Any, s2: Any, mean
             mean[b] = s1[b] / max(n[b], 1.0)
 
 
-def _normal_equations(x: Any, y: Any, r: Any, best: Any, half_mm: float, G: Any, v: Any) -> None:
+def _normal_equations(P: Any, r: Any, best: Any, half_mm: float, G: Any, v: Any) -> None:
     """The sums of the least squares of r = c0 + c1·x + c2·y over the points within
-    ``half_mm`` of ``best``'s plane: ``G`` (3, 3) = AᵀA and ``v`` (3,) = Aᵀr."""
+    ``half_mm`` of ``best``'s plane (x, y: ``P``'s first two columns, read where they lie):
+    ``G`` (3, 3) = AᵀA and ``v`` (3,) = Aᵀr."""
     n = sx = sy = sxx = sxy = syy = sr = sxr = syr = 0.0
+    x, y = P[:, 0], P[:, 1]
     for i in range(r.shape[0]):
         if abs(r[i] - (best[0] + x[i] * best[1] + y[i] * best[2])) < half_mm:
             n += 1.0
@@ -73,13 +75,13 @@ def bscan_sums(r: F64, j: npt.NDArray[np.intp], ny: int, refine_mm: float) -> tu
     return n, s1, s2
 
 
-def normal_equations(x: F64, y: F64, r: F64, best: F64, half_mm: float) -> tuple[F64, F64, int]:
-    """AᵀA, Aᵀr of the points within ``half_mm`` of ``best`` (A's rows: 1, x, y), and their
-    count."""
+def normal_equations(P: F64, r: F64, best: F64, half_mm: float) -> tuple[F64, F64, int]:
+    """AᵀA, Aᵀr of the points within ``half_mm`` of ``best`` (A's rows: 1, x, y; x, y: the
+    first two columns of ``P``, (n, >= 2), not copied out: 4 copies of 30 000 a plate), and
+    their count."""
     G, v = np.empty((3, 3)), np.empty(3)
     _normal_equations(
-        np.ascontiguousarray(x, np.float64),
-        np.ascontiguousarray(y, np.float64),
+        np.ascontiguousarray(P, np.float64),
         np.ascontiguousarray(r, np.float64),
         np.ascontiguousarray(best, np.float64),
         half_mm,
@@ -95,5 +97,5 @@ def warm_up() -> float:
     if available:
         r = np.array([0.0, 0.001, 0.002, 0.0])
         bscan_sums(r, np.array([0, 1, 1, 0]), 2, 0.004)
-        normal_equations(r, r[::-1].copy(), r, np.zeros(3), 0.004)
+        normal_equations(np.column_stack([r, r[::-1]]), r, np.zeros(3), 0.004)
     return time.perf_counter() - t0
