@@ -21,6 +21,7 @@ def warm_up() -> float:
     """Compile or load every kernel of the surface, segmentation and ICP stages; seconds."""
     from server.estimation import icp_normals
     from server.estimation.fast import (
+        depth_plane,
         histogram,
         icp_fine,
         levels,
@@ -36,7 +37,16 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
-    for module in (*kernels, icp_scale_fast, levels, near_plane, plate, profile, support):
+    for module in (
+        *kernels,
+        depth_plane,
+        icp_scale_fast,
+        levels,
+        near_plane,
+        plate,
+        profile,
+        support,
+    ):
         module.warm_up()
     return time.perf_counter() - t0
 

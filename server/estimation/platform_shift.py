@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import ArtefactReport, Interface
+from server.estimation.fast import depth_plane as depth_plane_fast
 from server.estimation.glass_floor import glass_above
 from server.estimation.interfaces import TOLERANCE_MM, dominant_plane, parallel
 from server.estimation.platform_plane import Plane
@@ -124,17 +125,23 @@ def _band(surface: SurfaceMap, platform: Plane) -> FloatArray:
     return np.compress(np.abs(platform.height(P)) <= _BAND_MM, P, axis=0)  # = P[mask], faster
 
 
-def _deepest(P: FloatArray) -> Plane | None:
+def _deepest(P: FloatArray, *, plain: bool = False) -> Plane | None:
     """The plate beneath the tape (None: too few returns in the ``_band`` ``P``): oriented by the
     least squares of the deeper half of the band's returns (the tape, proud, mostly in the
     other half), through the ``_DEEP_QUANTILE`` of their depths about it. Measured on the API
     bench's job (no cover, 16 scans, the sample moved 1.8 mm): the plate's depth at the
-    field's centre within 1.2 µm, where ``_plate``'s spanned 12 µm and flipped by 25-56."""
+    field's centre within 1.2 µm, where ``_plate``'s spanned 12 µm and flipped by 25-56.
+    ``plain``: ``np.linalg.lstsq`` (the oracle) instead of the sums (``fast.depth_plane``:
+    the same planes to float rounding)."""
     if len(P) < _MIN_POINTS:
         return None
-    coef = _depth_plane(P)
+    fast = not plain and depth_plane_fast.available
+    coef = depth_plane_fast.depth_plane(P) if fast else _depth_plane(P)
     r = P[:, 2] - _depth_at(coef, P)
-    coef = _depth_plane(np.compress(r >= np.median(r), P, axis=0))
+    if fast:  # the deeper half's sums where they lie, no masked copy
+        coef = depth_plane_fast.depth_plane(P, r, float(np.median(r)))
+    else:
+        coef = _depth_plane(np.compress(r >= np.median(r), P, axis=0))
     r = P[:, 2] - _depth_at(coef, P)
     dz = float(np.quantile(r, _DEEP_QUANTILE))
     normal = np.array([coef[0], coef[1], -1.0])

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.estimation import plate_motion
+from server.estimation import plate_motion, platform_shift
 from server.estimation.fast import levels as levels_fast
 
 
@@ -47,3 +47,18 @@ def test_a_levels_median_is_numpys_for_odd_and_even_counts() -> None:
             out, done = levels_fast.assign(h, edges, np.array([n]), 0.5, 0.004)
             assert done == n
             assert out[0] == np.median(h), (n, spread)
+
+
+def test_the_deepest_plate_by_sums_is_lstsqs_to_float_rounding() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        n = int(rng.integers(platform_shift._MIN_POINTS, 9000))
+        xy = rng.uniform(-5.0, 5.0, (n, 2)) + rng.uniform(-3.0, 3.0, 2)
+        z = 2.5 + 0.02 * xy[:, 0] - 0.03 * xy[:, 1] + rng.normal(0.0, 0.001, n)
+        tape = rng.random(n) < rng.uniform(0.0, 0.4)  # 60 µm proud, toward the scanner
+        P = np.column_stack([xy, z - 0.06 * tape])
+        plain = platform_shift._deepest(P, plain=True)
+        fast = platform_shift._deepest(P)
+        assert plain is not None and fast is not None
+        np.testing.assert_allclose(fast.normal, plain.normal, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(fast.point_mm, plain.point_mm, rtol=0.0, atol=1e-12)
