@@ -170,8 +170,10 @@ def _levels(h: F64, *, plain: bool) -> F64 | None:
     edges = np.arange(h.min(), h.max() + _BIN_MM, _BIN_MM)
     if not plain:
         counts = levels_fast.histogram(h, edges, _BIN_MM)
-        out, done = levels_fast.assign(h, edges, counts, _MIN_LEVEL_SHARE * len(h), _LEVEL_HALF_MM)
-        return out if done else None
+        out, n_done = levels_fast.assign(
+            h, edges, counts, _MIN_LEVEL_SHARE * len(h), _LEVEL_HALF_MM
+        )
+        return out if n_done else None
     counts, _ = np.histogram(h, bins=edges)
     out = np.full(len(h), np.nan)
     done = np.zeros(len(h), np.bool_)
