@@ -41,12 +41,15 @@ Why the operator's stop cannot be starved, step by step:
    they are answered at once and closed.
 
 A stop that carries a body is an ordinary request (the lane takes none: a body could be
-stalled), and so is a stop behind a DB-bound ``Idempotency-Key`` on ``/jobs/{id}/stop``. What
-this cannot bound is the *rate* of new connections or requests: each costs the loop its
+stalled), and so is a stop behind a DB-bound ``Idempotency-Key`` on ``/jobs/{id}/stop``.
+What this cannot bound is the *rate* of new connections or requests: each costs the loop its
 accept and its answer, in the order they came, so a stop sent amid a burst of 1000 requests
-waits for the burst: 0.2 s on the 2-core machine, 0.5-1.2 s beside a running job (its thread
-takes the GIL each time the loop makes a system call); a sustained flood of them slows
-everything alike. A hardware e-stop must back the rig against that.
+waited for the burst (0.45-1.2 s beside a running job on the 2-core machine). Over plain
+HTTP ``serve`` therefore lets the stop door accept the port (``server/api/stop_door.py``,
+issue 27): a thread of its own looks at each new connection's first bytes and answers a
+stop lane's request there, the event loop's queue aside; every other connection comes here
+untouched. A sustained flood still slows everything else alike; a hardware e-stop must back
+the rig against a machine out of CPU.
 """
 
 from __future__ import annotations

@@ -117,11 +117,13 @@ def live_app(
     on the quarter grid), not ``serve``'s default ``rig``. ``realtime``: the simulated rig
     paced as a real one (``Settings.realtime``). ``http``: ``httptools`` (uvicorn's default
     where it is installed), or ``serve``: the protocol and limits ``octservo serve`` runs
-    (``BoundedH11Protocol`` over h11, its connection caps and keep-alive)."""
+    (``BoundedH11Protocol`` over h11, its connection caps and keep-alive, the stop door
+    accepting the port: ``server/api/stop_door.py``)."""
     import uvicorn
 
     from server.api.app import create_app
     from server.api.connections import DEFAULT_LIMITS, bounded_h11
+    from server.api.door_server import DoorServer
     from server.services.settings import Settings
     from server.store import open_database
     from server.store import repository as repo
@@ -147,7 +149,8 @@ def live_app(
         protocol: dict[str, Any] = {"http": bounded_h11(DEFAULT_LIMITS), **SERVE_UVICORN}
     else:
         app, protocol = create_app(settings), {"http": "httptools"}
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", **protocol))
+    config = uvicorn.Config(app, log_level="warning", lifespan="on", **protocol)
+    server = DoorServer(config, app=app) if http == "serve" else uvicorn.Server(config)
     thread = threading.Thread(
         target=server.run, kwargs={"sockets": [sock]}, name="soak-uvicorn", daemon=True
     )

@@ -7,7 +7,7 @@ import argparse
 import os
 import ssl
 import sys
-from typing import TYPE_CHECKING, TypedDict
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from server.cli.serve_settings import serve_settings
 from server.devices.sim.realism import REALISMS
@@ -207,9 +207,11 @@ def _refuse(why: str) -> int:
 def run_serve(args: argparse.Namespace) -> int:
     """The checks (settings, store, rig lease, devices), then the server until it stops."""
     import uvicorn
+    from uvicorn.server import STARTUP_FAILURE
 
     from server.api.app import create_app
     from server.api.connections import bounded_h11
+    from server.api.door_server import DoorServer
     from server.rigs import RigConnectError, connect_rig
 
     os.umask(0o077)  # what the server creates is its user's alone (the store insists too)
@@ -240,15 +242,15 @@ def run_serve(args: argparse.Namespace) -> int:
     )
     limits = _connection_limits()
     try:
-        uvicorn.run(
-            create_app(settings, rig=rig, lease=lease, limits=limits),
-            host=args.host,
-            port=args.port,
-            log_level="info",
-            http=bounded_h11(limits),
-            **UVICORN_LIMITS,
-            **tls,
-        )
+        app = create_app(settings, rig=rig, lease=lease, limits=limits)
+        kw: dict[str, Any] = {"log_level": "info", "http": bounded_h11(limits)}
+        served = uvicorn.Config(app, host=args.host, port=args.port, **kw, **UVICORN_LIMITS, **tls)
+        # Over plain HTTP the stop door accepts the port (server/api/stop_door.py); over
+        # HTTPS the bytes are TLS: uvicorn's own accept, the event loop's stop lane.
+        server = uvicorn.Server(served) if tls else DoorServer(served, app=app)
+        server.run()
+        if not server.started:
+            return STARTUP_FAILURE
     finally:
         rig.close()  # idempotent: the app closes it when it stops; here if it never started
         lease.release()

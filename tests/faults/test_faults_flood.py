@@ -9,7 +9,9 @@ a request head has a deadline, an address and the server in all hold a bounded n
 connections (the oldest idle one is closed for a new one) and of requests in flight (503 past
 it), and the stops' lane is neither counted nor refused: the stop answers at once, the job
 ends ``stopped`` and the flood's connections are closed within the bounds. The console's
-stop buttons work in real Chromium while its own address floods the server.
+stop buttons work in real Chromium while its own address floods the server. Issue 27: the
+first press, sent as the burst arrives, no longer waits for the event loop to take in the
+burst (``server/api/stop_door.py`` accepts the port and answers the stop apart).
 """
 
 from __future__ import annotations
@@ -38,11 +40,13 @@ ATTACKER = "127.0.0.2"
 #: Where the browser tests check the job from while the console's own address floods.
 BYSTANDER = "127.0.0.3"
 #: The issue's bound, on the median of ``ESTOP_REPEATS`` presses (as test_faults_stop). The
-#: first press is sent with the flood's last bytes, while the server still answers its burst
-#: (up to 1.2 s for 1000 requests at once beside the job on the 2-core machine): within
-#: ``FIRST_BOUND_S``; a browser's one press, the flood held, within ``BROWSER_BOUND_S``.
+#: first press is sent with the flood's last bytes, while the server still takes in its burst
+#: of 1000 connections beside the job: within ``FIRST_BOUND_S`` (issue 27: it waited for the
+#: event loop to accept and answer the burst, 0.45-1.2 s on the 2-core machine; the stop door
+#: answers it apart, p99 in docs/results.md: this bound leaves a loaded CI machine room); a
+#: browser's one press, the flood held, within ``BROWSER_BOUND_S``.
 ESTOP_BOUND_S = 0.2
-FIRST_BOUND_S = 3.0
+FIRST_BOUND_S = 0.25
 BROWSER_BOUND_S = 1.0
 ESTOP_REPEATS = 5
 #: The browser tests click once the server has taken in the flood (held, not arriving).

@@ -1,0 +1,106 @@
+"""uvicorn's server with the stop door (``server/api/stop_door.py``) accepting its port: what
+``octservo serve`` runs over plain HTTP (and ``octservo bench api --http serve``)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import socket
+import sys
+from typing import Any
+
+import uvicorn
+from uvicorn.server import STARTUP_FAILURE
+
+from server.api.stop_answer import cached_stopper
+from server.api.stop_door import StopDoor
+
+__all__ = ["DoorServer"]
+
+log = logging.getLogger("uvicorn.error")
+
+
+class DoorServer(uvicorn.Server):
+    """``uvicorn.Server`` whose listening socket the stop door accepts on; the connections it
+    passes are served by uvicorn's protocol on the event loop as ever. ``app``: the app
+    whose ``state.ctx.tokens`` the door checks a stop's token in (not TLS: see the door)."""
+
+    def __init__(self, config: uvicorn.Config, *, app: Any) -> None:
+        super().__init__(config)
+        self._fastapi = app
+        self.door: StopDoor | None = None
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        if self.config.is_ssl:
+            raise ValueError("the stop door reads plain HTTP: serve HTTPS with uvicorn.Server")
+        await self.lifespan.startup()
+        if self.lifespan.should_exit:
+            sys.exit(STARTUP_FAILURE)
+        config = self.config
+        try:
+            listener = sockets[0] if sockets else self._bind()
+            listener.listen(config.backlog)
+        except OSError as exc:
+            log.error(exc)
+            await self.lifespan.shutdown()
+            sys.exit(STARTUP_FAILURE)
+        loop = asyncio.get_running_loop()
+
+        def create_protocol() -> asyncio.Protocol:
+            return config.http_protocol_class(  # type: ignore[call-arg]
+                config=config, server_state=self.server_state, app_state=self.lifespan.state
+            )
+
+        def adopt_here(batch: list[int]) -> None:
+            for fd in batch:
+                sock = socket.socket(fileno=fd)
+                task = loop.create_task(loop.connect_accepted_socket(create_protocol, sock))
+                task.add_done_callback(_closed_if_failed(sock))
+
+        def adopt(batch: list[int]) -> None:  # from the door's thread
+            try:
+                loop.call_soon_threadsafe(adopt_here, batch)
+            except RuntimeError:  # the loop has closed: nobody to serve them
+                for fd in batch:
+                    os.close(fd)
+
+        self.servers = []
+        self.door = StopDoor(
+            listener=listener,
+            app=config.loaded_app,
+            admits=cached_stopper(
+                lambda: getattr(self._fastapi.state, "ctx", None) and self._fastapi.state.ctx.tokens
+            ),
+            adopt=adopt,
+            default_headers=lambda: self.server_state.default_headers,
+            root_path=config.root_path,
+        )
+        self.door.start()
+        if not sockets:
+            self._log_started_message([listener])
+        self.started = True
+
+    def _tokens(self) -> Any:
+        """The app's token cache, None before its lifespan made it."""
+        ctx = getattr(self._fastapi.state, "ctx", None)
+        return None if ctx is None else ctx.tokens
+
+    def _bind(self) -> socket.socket:
+        host = self.config.host
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        return socket.create_server((host, self.config.port), family=family)
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        if self.door is not None:  # no new connection, then uvicorn's own shutdown
+            await asyncio.to_thread(self.door.close)
+        await super().shutdown(sockets=sockets)
+
+
+def _closed_if_failed(sock: socket.socket) -> Any:
+    def done(task: asyncio.Task[Any]) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            log.warning("a connection could not be served: %s", task.exception())
+            sock.close()
+
+    return done

@@ -1,0 +1,316 @@
+"""The stop door: the port's connections accepted on a thread of their own, and the stop lane
+answered there, off the event loop (issue 27).
+
+Why: the event loop accepts the port's connections in the order they came and sets each one
+up (its transport, ``connection_made``, its first read) before it reads the next one's
+request; a stop sent with a burst of 1000 new connections waited 0.45-1.2 s for the loop to
+reach it (measured: the stop's ``connection_made`` came 465 ms after it was sent, its head
+was read 1.3 ms later, its answer 25 ms after that), whatever the stop lane did after.
+
+So the loop does not accept: ``StopDoor``'s thread does, and looks at each new connection's
+first bytes without taking them (``MSG_PEEK``). A connection whose request head is a stop
+lane's request (``server.api.inflight.in_stop_lane``: ``POST /api/v1/robot/stop`` or
+``/jobs/{id}/stop``, no body) with a token the in-memory cache knows for a role that may
+stop (operator; lims for a job) is answered by the same ASGI app (every middleware, the
+route's own auth, its halt, its audit, its answer), run on the door's own event loop in a
+thread of its own, and then closed. Every other connection (no bytes within
+``LOOK_S``, another request, a stop with a body, an unknown token, the oldest of more
+than ``MAX_LOOKING`` connections being looked at) is handed to the event loop untouched, its
+bytes still unread, where it is served exactly as before (its caps, its deadlines, its 401).
+
+What it does not cover: HTTPS (the bytes are TLS: ``serve --ssl-certfile`` serves as before,
+without the door), a stop whose head comes more than ``LOOK_S`` after its connection or on
+a connection that already carried a request (a kept-alive one): those take the event loop's
+stop lane, as before. A hardware e-stop must still back the rig: this bounds what one
+process can, not a machine out of CPU.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import re
+import selectors
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import h11
+
+from server.api.door_calls import door_calls
+from server.api.stop_answer import answer_stop, stop_scope
+
+__all__ = ["LOOK_S", "MAX_HEAD_BYTES", "MAX_LOOKING", "StopDoor", "Triage", "triage"]
+
+log = logging.getLogger("octservo.api")
+
+#: How long a new connection's first bytes are waited for before it goes to the event loop.
+LOOK_S = 0.2
+#: Connections looked at at once (past it the oldest goes to the event loop): half of what
+#: the connection caps leave spare of the descriptors (``connections.FD_RESERVE``).
+MAX_LOOKING = 256
+#: How long accepting pauses when it fails (out of descriptors), as asyncio's accept does.
+ACCEPT_PAUSE_S = 1.0
+#: Partial stop heads looked at again each round (past it, passed), and how often.
+MAX_PARTIAL = 32
+PARTIAL_EVERY_S = 0.005
+#: A stop's request head is far shorter (a token, a cookie, a browser's headers).
+MAX_HEAD_BYTES = 16 * 1024
+#: The GIL's switch interval while a stop is answered (see ``StopDoor._switch_fast``).
+STOP_SWITCH_INTERVAL_S = 5e-5
+#: What a stop lane's request starts with (``server.api.inflight.STOP_LANE``).
+STOP_PREFIX = b"POST /api/v1/"
+
+#: A stop lane's request line (``server.api.inflight.STOP_LANE``), the query aside.
+_STOP_LINE = re.compile(
+    rb"POST /api/v1/(?:robot/stop|jobs/[0-9]+/stop)(?:\?[^ ]*)? HTTP/1\.[01]\r?\n"
+)
+#: A header that declares a body (what ``in_stop_lane`` refuses), in a lowercased head.
+_BODY_HEADER = re.compile(rb"\n(?:transfer-encoding:|content-length:[ \t]*0*[1-9])")
+
+
+def _could_stop(data: bytes) -> bool:
+    """A cheap first look: a stop lane's request line, no header that declares a body in
+    what came of the head (h11 and ``in_stop_lane`` decide on what passes it)."""
+    end = data.find(b"\r\n\r\n")
+    head = (data if end < 0 else data[:end]).lower()
+    return _STOP_LINE.match(data) is not None and _BODY_HEADER.search(head) is None
+
+
+Triage = tuple[str, dict[str, Any] | None, h11.Connection | None, int]
+"""``("wait" | "pass" | "stop", scope, its h11 connection, bytes of its head)``."""
+
+
+def triage(data: bytes, *, admits: Callable[[dict[str, Any]], bool], peer: Any) -> Triage:
+    """What to do with a new connection whose first bytes are ``data``: ``wait`` for more,
+    ``pass`` it to the event loop, or answer the ``stop`` whose scope it returns."""
+    head = data[: len(STOP_PREFIX)]
+    if not STOP_PREFIX.startswith(head):
+        return "pass", None, None, 0
+    if b"\n" in data and not _could_stop(data):
+        return "pass", None, None, 0  # a flood's own POSTs, at a few µs each (no h11)
+    conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
+    try:
+        conn.receive_data(data)
+        event = conn.next_event()
+    except h11.RemoteProtocolError:
+        return "pass", None, None, 0  # the event loop answers it as ever (a 400)
+    if event is h11.NEED_DATA:
+        return ("wait" if len(data) < MAX_HEAD_BYTES else "pass"), None, None, 0
+    if not isinstance(event, h11.Request):
+        return "pass", None, None, 0
+    scope = stop_scope(event, peer=peer)
+    if scope is None or not admits(scope):
+        return "pass", None, None, 0
+    return "stop", scope, conn, len(data) - len(conn.trailing_data[0])
+
+
+class StopDoor:
+    """The accepting thread and the stop lane's own event loop (see the module docstring).
+    ``adopt`` takes the connections' descriptors for the event loop (from the door's thread);
+    ``app`` is the ASGI app as uvicorn runs it; ``admits`` the token check of ``triage``;
+    ``default_headers`` uvicorn's ``date`` and ``server`` headers, read at each answer."""
+
+    def __init__(
+        self,
+        *,
+        listener: socket.socket,
+        app: Any,
+        admits: Callable[[dict[str, Any]], bool],
+        adopt: Callable[[list[int]], None],
+        default_headers: Callable[[], list[tuple[bytes, bytes]]],
+        root_path: str = "",
+    ) -> None:
+        self.listener = listener
+        self.app = app
+        self.admits = admits
+        self.adopt = adopt
+        self.default_headers = default_headers
+        self.root_path = root_path
+        self.answered = 0
+        self.calls = door_calls()
+        self._looking: dict[int, tuple[float, Any]] = {}  # descriptor → (deadline, peer)
+        self._partial: dict[int, None] = {}  # the watched ones with part of a stop's head
+        self._paused_until = 0.0  # accepting paused (out of descriptors) until then
+        self._selector = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._closed = threading.Event()
+        self._switching = threading.Lock()
+        self._stopping = 0
+        self._interval_s = sys.getswitchinterval()
+        self.loop = asyncio.new_event_loop()
+        self._threads = [
+            threading.Thread(target=self._accepting, name="octservo-stop-door", daemon=True),
+            threading.Thread(target=self.loop.run_forever, name="octservo-stop-loop", daemon=True),
+        ]
+
+    def start(self) -> None:
+        self.listener.setblocking(False)
+        self._selector.register(self.listener, selectors.EVENT_READ)
+        self._selector.register(self._wake_r, selectors.EVENT_READ)
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        """Stop accepting (the listener closed); the connections being looked at go to the
+        event loop; the stops being answered get ``timeout_s`` to end."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")
+        self._threads[0].join(5.0)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._threads[1].join(5.0)
+
+    def _switch_fast(self) -> None:
+        """A stop is being answered: the GIL changes hands every ``STOP_SWITCH_INTERVAL_S``
+        until it is (its threads wait for the GIL at each hand-over: the event loop and a
+        job's thread run Python all the time under a flood)."""
+        with self._switching:
+            self._stopping += 1
+            if self._stopping == 1:
+                self._interval_s = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._interval_s, STOP_SWITCH_INTERVAL_S))
+
+    def _switch_back(self) -> None:
+        with self._switching:
+            self._stopping -= 1
+            if self._stopping == 0:
+                sys.setswitchinterval(self._interval_s)
+
+    # -- the door's thread ------------------------------------------------------------------
+    def _accepting(self) -> None:
+        try:
+            while not self._closed.is_set():
+                passed: list[int] = []
+                for key, _ in self._selector.select(self._wait_s()):
+                    if key.fileobj is self.listener:
+                        self._accept(passed)
+                    elif key.fileobj is not self._wake_r:
+                        self._selector.unregister(key.fd)  # its bytes stay readable: peeked
+                        self._look(key.fd, passed)
+                for fd in list(self._partial):
+                    self._look(fd, passed)
+                if self._paused_until and time.monotonic() >= self._paused_until:
+                    self._paused_until = 0.0
+                    self._selector.register(self.listener, selectors.EVENT_READ)
+                self._expire(passed)
+                if passed:
+                    self.adopt(passed)
+        except Exception:  # never silently: the port would stop answering
+            log.exception("the stop door failed; new connections are no longer accepted")
+        finally:
+            self._close_all()
+
+    def _wait_s(self) -> float:
+        """Until the first deadline, or the next look at a partial stop head."""
+        now = time.monotonic()
+        first = next(iter(self._looking.values()))[0] if self._looking else now + 1.0
+        if self._paused_until:
+            first = min(first, self._paused_until)
+        wait_s = first - now if not self._partial else min(first - now, PARTIAL_EVERY_S)
+        return max(0.0, wait_s)
+
+    def _expire(self, passed: list[int]) -> None:
+        """Hand over the connections past their ``LOOK_S`` (in the order they came, which
+        is their deadlines' order)."""
+        now = time.monotonic()
+        while self._looking:
+            fd, (deadline_s, _) = next(iter(self._looking.items()))
+            if deadline_s > now:
+                return
+            self._forget(fd)
+            passed.append(fd)
+
+    def _forget(self, fd: int) -> None:
+        self._looking.pop(fd, None)
+        if self._partial.pop(fd, None) is None:
+            with contextlib.suppress(KeyError):
+                self._selector.unregister(fd)
+
+    def _close_all(self) -> None:
+        rest = list(self._looking)
+        for fd in rest:
+            self._forget(fd)
+        if rest:
+            self.adopt(rest)
+        self._selector.close()
+        self.listener.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def _accept(self, passed: list[int]) -> None:
+        """Every connection waiting: looked at at once (a client sends its request with its
+        connection: under a burst, its bytes are there), else watched for ``LOOK_S``."""
+        while True:
+            try:
+                got = self.calls.accept(self.listener)
+            except OSError as exc:  # e.g. out of descriptors: a pause, as asyncio's own accept
+                log.warning("the stop door could not accept a connection: %s", exc)
+                self._selector.unregister(self.listener)
+                self._paused_until = time.monotonic() + ACCEPT_PAUSE_S
+                return
+            if got is None:
+                return
+            fd, peer = got
+            if len(self._looking) >= MAX_LOOKING:  # the oldest one's turn is up: the newest
+                oldest = next(iter(self._looking))  # is looked at (the registry's rule too)
+                self._forget(oldest)
+                passed.append(oldest)
+            self._looking[fd] = (time.monotonic() + LOOK_S, peer)
+            self._look(fd, passed)
+
+    def _look(self, fd: int, passed: list[int]) -> None:
+        """Decide on ``fd`` (watched, not in the selector) from its first bytes: passed, its
+        stop answered, or watched again (nothing yet: in the selector; part of a stop's head:
+        looked at again each round, at most ``MAX_PARTIAL`` of them)."""
+        data = self.calls.peek(fd, MAX_HEAD_BYTES)
+        verdict, scope, conn, head_bytes = ("pass", None, None, 0)
+        if data is None:
+            verdict = "none yet"
+        elif data:
+            peer = self._looking[fd][1]
+            verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=peer)
+        self._partial.pop(fd, None)
+        if verdict == "none yet":
+            self._selector.register(fd, selectors.EVENT_READ)
+        elif verdict == "wait" and len(self._partial) < MAX_PARTIAL:
+            self._partial[fd] = None
+        elif verdict == "stop" and scope is not None and conn is not None:
+            self._looking.pop(fd)
+            self._take(fd, scope, conn, head_bytes)
+        else:
+            self._looking.pop(fd)
+            passed.append(fd)
+
+    def _take(self, fd: int, scope: dict[str, Any], conn: h11.Connection, head_bytes: int) -> None:
+        """Read the stop's head off ``fd`` (peeked: all there) and answer it on the door's
+        event loop."""
+        sock = socket.socket(fileno=fd)
+        try:
+            scope["server"] = tuple(sock.getsockname()[:2])
+            taken = sock.recv(head_bytes)
+        except OSError:
+            taken = b""
+        if len(taken) != head_bytes:
+            sock.close()  # the client is gone with its request: nothing to answer
+            return
+        scope["root_path"] = self.root_path
+        self._switch_fast()
+        asyncio.run_coroutine_threadsafe(self._answer(sock, conn, scope), self.loop)
+
+    async def _answer(
+        self, sock: socket.socket, conn: h11.Connection, scope: dict[str, Any]
+    ) -> None:
+        self.answered += 1
+        try:
+            await answer_stop(
+                self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
+            )
+        finally:
+            self._switch_back()
