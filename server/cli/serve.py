@@ -4,6 +4,7 @@ ones without ``--rig``), after the checks that end in one line rather than a tra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import ssl
 import sys
@@ -248,7 +249,8 @@ def run_serve(args: argparse.Namespace) -> int:
         # Over plain HTTP the stop door accepts the port (server/api/stop_door.py); over
         # HTTPS the bytes are TLS: uvicorn's own accept, the event loop's stop lane.
         server = uvicorn.Server(served) if tls else DoorServer(served, app=app)
-        server.run()
+        with contextlib.suppress(KeyboardInterrupt):  # SIGINT, raised again after shutdown
+            server.run()
         if not server.started:
             return STARTUP_FAILURE
     finally:
