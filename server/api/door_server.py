@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import logging
 import os
 import socket
@@ -76,6 +77,12 @@ class DoorServer(uvicorn.Server):
             default_headers=lambda: self.server_state.default_headers,
             root_path=config.root_path,
         )
+        # What startup made (the app, its rig, the imported libraries: ~300 000 objects)
+        # lives for good: out of the cyclic collector's way. A full collection walked it all,
+        # 430-580 ms with every thread stopped (measured under a flood, a job running), the
+        # e-stop's answer with them; with it frozen, 110-155 ms (what came after startup).
+        gc.collect()
+        gc.freeze()
         self.door.start()
         if not sockets:
             self._log_started_message([listener])
