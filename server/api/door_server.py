@@ -25,11 +25,13 @@ log = logging.getLogger("uvicorn.error")
 class DoorServer(uvicorn.Server):
     """``uvicorn.Server`` whose listening socket the stop door accepts on; the connections it
     passes are served by uvicorn's protocol on the event loop as ever. ``app``: the app
-    whose ``state.ctx.tokens`` the door checks a stop's token in (not TLS: see the door)."""
+    whose ``state.ctx.tokens`` the door checks a stop's token in (not TLS: see the door);
+    ``freeze``: what startup made frozen out of the cyclic collector's way (``gc.freeze``)."""
 
-    def __init__(self, config: uvicorn.Config, *, app: Any) -> None:
+    def __init__(self, config: uvicorn.Config, *, app: Any, freeze: bool = False) -> None:
         super().__init__(config)
         self._fastapi = app
+        self._freeze = freeze
         self.door: StopDoor | None = None
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
@@ -81,8 +83,9 @@ class DoorServer(uvicorn.Server):
         # lives for good: out of the cyclic collector's way. A full collection walked it all,
         # 430-580 ms with every thread stopped (measured under a flood, a job running), the
         # e-stop's answer with them; with it frozen, 110-155 ms (what came after startup).
-        gc.collect()
-        gc.freeze()
+        if self._freeze:  # the server's own process (a test's is not frozen for good)
+            gc.collect()
+            gc.freeze()
         self.door.start()
         if not sockets:
             self._log_started_message([listener])

@@ -150,7 +150,7 @@ def live_app(
     else:
         app, protocol = create_app(settings), {"http": "httptools"}
     config = uvicorn.Config(app, log_level="warning", lifespan="on", **protocol)
-    server = DoorServer(config, app=app) if http == "serve" else uvicorn.Server(config)
+    server = DoorServer(config, app=app, freeze=True) if http == "serve" else uvicorn.Server(config)
     thread = threading.Thread(
         target=server.run, kwargs={"sockets": [sock]}, name="soak-uvicorn", daemon=True
     )

@@ -248,7 +248,7 @@ def run_serve(args: argparse.Namespace) -> int:
         served = uvicorn.Config(app, host=args.host, port=args.port, **kw, **UVICORN_LIMITS, **tls)
         # Over plain HTTP the stop door accepts the port (server/api/stop_door.py); over
         # HTTPS the bytes are TLS: uvicorn's own accept, the event loop's stop lane.
-        server = uvicorn.Server(served) if tls else DoorServer(served, app=app)
+        server = uvicorn.Server(served) if tls else DoorServer(served, app=app, freeze=True)
         with contextlib.suppress(KeyboardInterrupt):  # SIGINT, raised again after shutdown
             server.run()
         if not server.started:
