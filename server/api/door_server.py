@@ -68,6 +68,15 @@ class DoorServer(uvicorn.Server):
                 for fd in batch:
                     os.close(fd)
 
+        def take_over(sock: socket.socket) -> None:  # from the door's thread, if it failed
+            async def serve_here() -> None:
+                server = await loop.create_server(
+                    create_protocol, sock=sock, backlog=config.backlog
+                )
+                self.servers.append(server)
+
+            asyncio.run_coroutine_threadsafe(serve_here(), loop)
+
         self.servers = []
         self.door = StopDoor(
             listener=listener,
@@ -76,6 +85,7 @@ class DoorServer(uvicorn.Server):
                 lambda: getattr(self._fastapi.state, "ctx", None) and self._fastapi.state.ctx.tokens
             ),
             adopt=adopt,
+            take_over=take_over,
             default_headers=lambda: self.server_state.default_headers,
             root_path=config.root_path,
         )

@@ -113,7 +113,8 @@ class StopDoor:
     """The accepting thread and the stop lane's own event loop (see the module docstring).
     ``adopt`` takes the connections' descriptors for the event loop (from the door's thread);
     ``app`` is the ASGI app as uvicorn runs it; ``admits`` the token check of ``triage``;
-    ``default_headers`` uvicorn's ``date`` and ``server`` headers, read at each answer."""
+    ``default_headers`` uvicorn's ``date`` and ``server`` headers, read at each answer;
+    ``take_over`` gives the listener to the event loop if the door's thread ever fails."""
 
     def __init__(
         self,
@@ -123,9 +124,12 @@ class StopDoor:
         admits: Callable[[dict[str, Any]], bool],
         adopt: Callable[[list[int]], None],
         default_headers: Callable[[], list[tuple[bytes, bytes]]],
+        take_over: Callable[[socket.socket], None],
         root_path: str = "",
     ) -> None:
         self.listener = listener
+        self.take_over = take_over
+        self._failed = False
         self.app = app
         self.admits = admits
         self.adopt = adopt
@@ -202,8 +206,9 @@ class StopDoor:
                 self._expire(passed)
                 if passed:
                     self.adopt(passed)
-        except Exception:  # never silently: the port would stop answering
-            log.exception("the stop door failed; new connections are no longer accepted")
+        except Exception:  # a bug here must not close the port: the event loop takes it
+            log.exception("the stop door failed; the event loop accepts the port from now on")
+            self._failed = True
         finally:
             self._close_all()
 
@@ -240,7 +245,10 @@ class StopDoor:
         if rest:
             self.adopt(rest)
         self._selector.close()
-        self.listener.close()
+        if self._failed and not self._closed.is_set():
+            self.take_over(self.listener)
+        else:
+            self.listener.close()
         self._wake_r.close()
         self._wake_w.close()
 
@@ -274,8 +282,11 @@ class StopDoor:
         if data is None:
             verdict = "none yet"
         elif data:
-            peer = self._looking[fd][1]
-            verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=peer)
+            try:
+                peer = self._looking[fd][1]
+                verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=peer)
+            except Exception:  # the event loop answers what the door could not read
+                log.exception("the stop door could not read a request head; passed on")
         self._partial.pop(fd, None)
         if verdict == "none yet":
             self._selector.register(fd, selectors.EVENT_READ)

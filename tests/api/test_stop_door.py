@@ -169,12 +169,24 @@ def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() 
         first, second = _exchange(port, get, then=stop)
         assert first.startswith(b"HTTP/1.1 200 ") and second.startswith(b"HTTP/1.1 200 ")
         assert server.door is not None and server.door.answered == 2
-        door = [path for path, name in ran if name == "octservo-stop-loop"]
-        assert door == ["/api/v1/robot/stop", "/api/v1/jobs/3/stop"], ran
+        at_door = [path for path, name in ran if name == "octservo-stop-loop"]
+        assert at_door == ["/api/v1/robot/stop", "/api/v1/jobs/3/stop"], ran
         assert len(ran) == 7
         # a connection that sends nothing is handed over after LOOK_S, its deadline there
         with socket.create_connection(("127.0.0.1", port)):
             wait_for("the loop to hold it", lambda: protocol.registry.count == 1, timeout_s=5)
+        # a door that fails gives the port to the event loop: it answers on, stops too
+        door = server.door
+
+        def broken() -> float:
+            raise RuntimeError("a bug in the door")
+
+        door._wait_s = broken  # type: ignore[method-assign]
+        door._wake_w.send(b"x")
+        wait_for("the loop to take the port", lambda: bool(server.servers), timeout_s=5)
+        assert _exchange(port, get)[0].startswith(b"HTTP/1.1 200 ")
+        assert _exchange(port, stop)[0].startswith(b"HTTP/1.1 200 ")
+        assert door.answered == 2 and ran[-1] == ("/api/v1/robot/stop", thread.name)
     finally:
         server.should_exit = True
         thread.join(10)
