@@ -33,7 +33,6 @@ import logging
 import re
 import selectors
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -60,8 +59,6 @@ MAX_PARTIAL = 32
 PARTIAL_EVERY_S = 0.005
 #: A stop's request head is far shorter (a token, a cookie, a browser's headers).
 MAX_HEAD_BYTES = 16 * 1024
-#: The GIL's switch interval while a stop is answered (see ``StopDoor._switch_fast``).
-STOP_SWITCH_INTERVAL_S = 5e-5
 #: What a stop lane's request starts with (``server.api.inflight.STOP_LANE``).
 STOP_PREFIX = b"POST /api/v1/"
 
@@ -143,9 +140,6 @@ class StopDoor:
         self._selector = selectors.DefaultSelector()
         self._wake_r, self._wake_w = socket.socketpair()
         self._closed = threading.Event()
-        self._switching = threading.Lock()
-        self._stopping = 0
-        self._interval_s = sys.getswitchinterval()
         self.loop = asyncio.new_event_loop()
         self._threads = [
             threading.Thread(target=self._accepting, name="octservo-stop-door", daemon=True),
@@ -170,22 +164,6 @@ class StopDoor:
         self._threads[0].join(5.0)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._threads[1].join(5.0)
-
-    def _switch_fast(self) -> None:
-        """A stop is being answered: the GIL changes hands every ``STOP_SWITCH_INTERVAL_S``
-        until it is (its threads wait for the GIL at each hand-over: the event loop and a
-        job's thread run Python all the time under a flood)."""
-        with self._switching:
-            self._stopping += 1
-            if self._stopping == 1:
-                self._interval_s = sys.getswitchinterval()
-                sys.setswitchinterval(min(self._interval_s, STOP_SWITCH_INTERVAL_S))
-
-    def _switch_back(self) -> None:
-        with self._switching:
-            self._stopping -= 1
-            if self._stopping == 0:
-                sys.setswitchinterval(self._interval_s)
 
     # -- the door's thread ------------------------------------------------------------------
     def _accepting(self) -> None:
@@ -312,16 +290,12 @@ class StopDoor:
             sock.close()  # the client is gone with its request: nothing to answer
             return
         scope["root_path"] = self.root_path
-        self._switch_fast()
         asyncio.run_coroutine_threadsafe(self._answer(sock, conn, scope), self.loop)
 
     async def _answer(
         self, sock: socket.socket, conn: h11.Connection, scope: dict[str, Any]
     ) -> None:
         self.answered += 1
-        try:
-            await answer_stop(
-                self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
-            )
-        finally:
-            self._switch_back()
+        await answer_stop(
+            self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
+        )
