@@ -246,9 +246,11 @@ def run_serve(args: argparse.Namespace) -> int:
         app = create_app(settings, rig=rig, lease=lease, limits=limits)
         kw: dict[str, Any] = {"log_level": "info", "http": bounded_h11(limits)}
         served = uvicorn.Config(app, host=args.host, port=args.port, **kw, **UVICORN_LIMITS, **tls)
-        # Over plain HTTP the stop door accepts the port (server/api/stop_door.py); over
-        # HTTPS the bytes are TLS: uvicorn's own accept, the event loop's stop lane.
-        server = uvicorn.Server(served) if tls else DoorServer(served, app=app, freeze=True)
+        # Over plain HTTP on an address the stop door accepts the port (one socket: see
+        # server/api/stop_door.py); over HTTPS the bytes are TLS, and a host name may mean
+        # several sockets: uvicorn's own accept there, the event loop's stop lane.
+        door = not tls and _an_address(args.host)
+        server = DoorServer(served, app=app, freeze=True) if door else uvicorn.Server(served)
         with contextlib.suppress(KeyboardInterrupt):  # SIGINT, raised again after shutdown
             server.run()
         if not server.started:
@@ -257,6 +259,17 @@ def run_serve(args: argparse.Namespace) -> int:
         rig.close()  # idempotent: the app closes it when it stops; here if it never started
         lease.release()
     return 0
+
+
+def _an_address(host: str) -> bool:
+    """``host`` is an IP address (not a name that may stand for several)."""
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def _open_store(settings: Settings) -> tuple[str | None, str | None]:
