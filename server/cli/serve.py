@@ -4,10 +4,11 @@ ones without ``--rig``), after the checks that end in one line rather than a tra
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import ssl
 import sys
-from typing import TYPE_CHECKING, TypedDict
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from server.cli.serve_settings import serve_settings
 from server.devices.sim.realism import REALISMS
@@ -207,9 +208,11 @@ def _refuse(why: str) -> int:
 def run_serve(args: argparse.Namespace) -> int:
     """The checks (settings, store, rig lease, devices), then the server until it stops."""
     import uvicorn
+    from uvicorn.server import STARTUP_FAILURE
 
     from server.api.app import create_app
     from server.api.connections import bounded_h11
+    from server.api.door_server import DoorServer
     from server.rigs import RigConnectError, connect_rig
 
     os.umask(0o077)  # what the server creates is its user's alone (the store insists too)
@@ -240,19 +243,33 @@ def run_serve(args: argparse.Namespace) -> int:
     )
     limits = _connection_limits()
     try:
-        uvicorn.run(
-            create_app(settings, rig=rig, lease=lease, limits=limits),
-            host=args.host,
-            port=args.port,
-            log_level="info",
-            http=bounded_h11(limits),
-            **UVICORN_LIMITS,
-            **tls,
-        )
+        app = create_app(settings, rig=rig, lease=lease, limits=limits)
+        kw: dict[str, Any] = {"log_level": "info", "http": bounded_h11(limits)}
+        served = uvicorn.Config(app, host=args.host, port=args.port, **kw, **UVICORN_LIMITS, **tls)
+        # Over plain HTTP on an address the stop door accepts the port (one socket: see
+        # server/api/stop_door.py); over HTTPS the bytes are TLS, and a host name may mean
+        # several sockets: uvicorn's own accept there, the event loop's stop lane.
+        door = not tls and _an_address(args.host)
+        server = DoorServer(served, app=app, freeze=True) if door else uvicorn.Server(served)
+        with contextlib.suppress(KeyboardInterrupt):  # SIGINT, raised again after shutdown
+            server.run()
+        if not server.started:
+            return STARTUP_FAILURE
     finally:
         rig.close()  # idempotent: the app closes it when it stops; here if it never started
         lease.release()
     return 0
+
+
+def _an_address(host: str) -> bool:
+    """``host`` is an IP address (not a name that may stand for several)."""
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    return True
 
 
 def _open_store(settings: Settings) -> tuple[str | None, str | None]:
