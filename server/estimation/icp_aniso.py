@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from server.estimation.fast import icp_aniso as aniso_fast
 from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp_scale import rotation_of
 from server.estimation.scale_fit import ScaleFitParams, Sensitivity
@@ -119,12 +120,14 @@ def fit_anisotropic(
     axes: npt.ArrayLike,
     T_init: npt.ArrayLike,
     params: ScaleFitParams | None = None,
+    fast: bool = True,
 ) -> Anisotropy:
     """Trimmed point-to-plane fit of ``source_points_mm`` (current, oct frame) onto the
     target (reference points, unit normals, index) by a rigid motion, a diagonal scale in
     ``axes`` (3x3, columns: the reference's sample axes, oct frame) and a surface offset,
     from the rigid ``T_init``. ``source_normals``: the current points' unit normals (the
-    normal test; None: none)."""
+    normal test; None: none). ``fast``: each iteration's equations in one numba pass
+    (``aniso_fast``; the same fit to rounding; not with the normal test), else numpy's."""
     p = params or ScaleFitParams()
     Q = np.asarray(target_points_mm, dtype=np.float64)
     N = np.asarray(target_normals, dtype=np.float64)
@@ -139,37 +142,31 @@ def fit_anisotropic(
     offset, dist = 0.0, p.start_distance_mm
     mix: FloatArray | None = None  # (k, 3): the fitted scale parameters' per-axis increments
     use_offset, told = False, (False, False, False)
-    sens_axes = np.zeros(3)
+    sens_axes, cols = np.zeros(3), np.eye(13)[:, :6]
     kept, rmse, iterations = np.zeros(0, np.intp), math.nan, 0
-    cos_max = math.cos(math.radians(p.max_normal_deg))
+    one_pass = fast and Ns is None and aniso_fast.available
     for it in range(1, p.max_iterations + 1):
         iterations = it
         Y = X @ L.T + t
         d, j = target_tree.query(Y, k=1, distance_upper_bound=dist)
-        near = np.flatnonzero(np.isfinite(d))
-        if Ns is not None and len(near):  # the normal test: a cut face has no true match
-            cos = np.abs(np.einsum("ij,ij->i", Ns[near] @ L.T, N[j[near]]))
-            near = near[cos >= cos_max]
-        if len(near) < 10:
+        if one_pass:
+            eq = aniso_fast.equations(
+                Y, d, j, Q, N, E, first=it == 1, offset=offset, trim_sigmas=p.trim_sigmas,
+                min_sigma_mm=p.min_sigma_mm,
+            )  # fmt: skip
+        else:
+            eq = _equations(Y, d, j, Q, N, E, first=it == 1, offset=offset, p=p, Ns=Ns, L=L)
+        matches, kept_it, rmse_it, A, b, c, A0 = eq
+        if matches < 10:
             break
-        jn = j[near]
-        y, n = Y[near], N[jn]
-        r = np.einsum("ij,ij->i", y - Q[jn], n) + offset
-        if it == 1:  # what the view can tell, decided once (untrimmed)
-            J0 = _jacobian(y, n, y.mean(axis=0), E)
-            mix, use_offset, told, sens_axes = _choose(J0.T @ J0, len(J0), p)
-        sigma = max(1.4826 * float(np.median(np.abs(r))), p.min_sigma_mm)
-        ok = np.abs(r) <= p.trim_sigmas * sigma
-        kept, y, n, r = near[ok], y[ok], n[ok], r[ok]
-        rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
-        if len(r) < 10:
+        if A0 is not None:  # what the view can tell, decided once (untrimmed)
+            mix, use_offset, told, sens_axes = _choose(A0, matches, p)
+            cols = _projection(mix, use_offset)
+        kept, rmse = kept_it, rmse_it
+        if A is None:
             break
-        w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2
-        c = (w @ y) / w.sum()
-        J = _columns(_jacobian(y, n, c, E), mix, use_offset)
-        Jw = J.T * w
         try:
-            delta = np.linalg.solve(Jw @ J + 1e-12 * np.eye(J.shape[1]), -(Jw @ r))
+            delta = np.linalg.solve(cols.T @ A @ cols + 1e-12 * np.eye(cols.shape[1]), cols.T @ b)
         except np.linalg.LinAlgError:
             break
         R_w = rotation_of(delta[:3])
@@ -186,6 +183,69 @@ def fit_anisotropic(
         X, T0, E, L, t, offset=offset, kept=kept, rmse=rmse, iterations=iterations, mix=mix,
         use_offset=use_offset, told=told, sens=sens_axes, p=p,
     )  # fmt: skip
+
+
+_Equations = tuple[
+    int, npt.NDArray[np.intp], float, FloatArray | None, FloatArray, FloatArray, FloatArray | None
+]
+"""An iteration's (matches, kept source indices, their rmse, A = Σ w J Jᵀ (13x13; None: fewer
+than 10 kept), b = −Σ w J r, the weighted centroid, the untrimmed matches' JᵀJ about their
+mean (the first iteration only: ``_choose``'s)), J ``_jacobian``'s rows."""
+
+
+def _equations(
+    Y: FloatArray,
+    d: FloatArray,
+    j: npt.NDArray[np.intp],
+    Q: FloatArray,
+    N: FloatArray,
+    E: FloatArray,
+    *,
+    first: bool,
+    offset: float,
+    p: ScaleFitParams,
+    Ns: FloatArray | None,
+    L: FloatArray,
+) -> _Equations:
+    """An iteration's equations from the moved source ``Y`` and its nearest target points
+    (``d``, ``j``) in numpy (``aniso_fast``'s oracle), with the normal test where ``Ns``."""
+    near = np.flatnonzero(np.isfinite(d))
+    if Ns is not None and len(near):  # the normal test: a cut face has no true match
+        cos = np.abs(np.einsum("ij,ij->i", Ns[near] @ L.T, N[j[near]]))
+        near = near[cos >= math.cos(math.radians(p.max_normal_deg))]
+    none = np.zeros(0, np.intp)
+    if len(near) < 10:
+        return len(near), none, math.nan, None, np.zeros(13), np.zeros(3), None
+    jn = j[near]
+    y, n = Y[near], N[jn]
+    r = np.einsum("ij,ij->i", y - Q[jn], n) + offset
+    A0 = None
+    if first:
+        J0 = _jacobian(y, n, y.mean(axis=0), E)
+        A0 = J0.T @ J0
+    sigma = max(1.4826 * float(np.median(np.abs(r))), p.min_sigma_mm)
+    ok = np.abs(r) <= p.trim_sigmas * sigma
+    kept, y, n, r = near[ok], y[ok], n[ok], r[ok]
+    rmse = float(np.sqrt(np.mean(r**2))) if len(r) else math.nan
+    if len(r) < 10:
+        return len(near), kept, rmse, None, np.zeros(13), np.zeros(3), A0
+    w = (1.0 - (r / (p.trim_sigmas * sigma)) ** 2) ** 2
+    c = (w @ y) / w.sum()
+    J = _jacobian(y, n, c, E)
+    Jw = J.T * w
+    return len(near), kept, rmse, Jw @ J, -(Jw @ r), c, A0
+
+
+def _projection(mix: FloatArray | None, use_offset: bool) -> FloatArray:
+    """(13, k) the fitted parameters' columns in ``_jacobian``'s: rigid, the scale parameters
+    (``mix``), the offset: the fitted Jacobian is ``_jacobian``'s times it."""
+    T = np.zeros((13, 6 + (0 if mix is None else len(mix)) + int(use_offset)))
+    T[:6, :6] = np.eye(6)
+    if mix is not None:
+        T[_STRAIN, 6 : 6 + len(mix)] = mix.T
+    if use_offset:
+        T[9, -1] = 1.0
+    return T
 
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))
@@ -214,16 +274,6 @@ def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray, E: FloatArray) -> Flo
     for k, (a, b) in enumerate(_PAIRS):
         J[:, 10 + k] = ne[:, a] * ue[:, b] + ne[:, b] * ue[:, a]
     return J
-
-
-def _columns(J: FloatArray, mix: FloatArray | None, use_offset: bool) -> FloatArray:
-    """The fitted columns: rigid, the scale parameters (``mix``), the offset."""
-    parts = [J[:, :6]]
-    if mix is not None:
-        parts.append(J[:, _STRAIN] @ mix.T)
-    if use_offset:
-        parts.append(J[:, 9:10])
-    return np.hstack(parts)
 
 
 def _choose(

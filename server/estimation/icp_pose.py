@@ -340,6 +340,7 @@ def with_anisotropy(
         axes=reference.T_oct_sample[:3, :3],
         T_init=rigid.T_ref_cur,
         params=sp,
+        fast=p.fast,
     )
     matched = matched_fraction(
         reference.core_found_mm,

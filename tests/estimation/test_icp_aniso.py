@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import numpy.typing as npt
+import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -134,3 +135,41 @@ def test_a_verdict_says_the_size_per_axis_and_what_the_view_cannot_tell() -> Non
     words = change_words(q) or ""
     assert "-2.9 % along its length" in words and "-7.4 % in thickness" in words
     assert "cannot tell the width (e2) change" in words
+
+
+@pytest.mark.parametrize("pct", [(-3.0, -1.0, -5.0), (0.0, 0.0, 0.0)])
+def test_the_anisotropic_fits_one_pass_equations_are_numpys(
+    pct: tuple[float, float, float],
+) -> None:
+    """``aniso_fast`` against ``icp_aniso._equations`` (numpy), through the whole fit: the
+    same fit to rounding (their sums add in other orders), a flattened mesa and an unchanged
+    one, moved."""
+    ref = _mesa(1.6, 1.0, dome_mm=0.3, wall_mm=0.3)
+    E = pca_frame(ref).T_oct_sample[:3, :3]
+    rng = np.random.default_rng(1)
+    cur = _scaled(ref, E, pct) + rng.normal(scale=0.002, size=ref.shape)
+    T_move = make_T(
+        Rotation.from_euler("xyz", [1.0, -0.5, 3.0], degrees=True).as_matrix(), [0.05, -0.03, 0.02]
+    )
+    cur = apply_T(T_move, cur)
+    fits = [
+        fit_anisotropic(
+            ref,
+            _normals(ref),
+            cKDTree(ref),
+            cur,
+            source_normals=None,
+            axes=E,
+            T_init=invert_T(T_move),
+            fast=fast,
+        )
+        for fast in (False, True)
+    ]
+    plain, fast = fits
+    assert plain.axis_told == fast.axis_told and plain.iterations == fast.iterations
+    assert plain.offset_observable == fast.offset_observable
+    np.testing.assert_allclose(fast.T_affine, plain.T_affine, atol=1e-9)
+    np.testing.assert_allclose(fast.T_ref_cur, plain.T_ref_cur, atol=1e-9)
+    np.testing.assert_allclose(fast.axis_sensitivity_mm, plain.axis_sensitivity_mm, rtol=1e-9)
+    assert fast.overlap_fraction == plain.overlap_fraction
+    assert abs(fast.rmse_mm - plain.rmse_mm) < 1e-12
