@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from server.estimation.fast.nearest import CellIndex
+from server.estimation.fast.neighbourhood import neighbour_sums
 from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds
 from server.geometry.transforms import FloatArray, apply_T
 
@@ -84,12 +85,8 @@ def correlated_residual_um(
     if len(r) < 4 * p.min_neighbours:
         return None
     centres = Y[np.linspace(0, len(Y) - 1, min(p.max_centres, len(Y))).astype(int)]
-    # All (centre, point) pairs within the radius at once (C, no loop per centre).
-    pairs = cKDTree(centres).sparse_distance_matrix(cKDTree(Y), p.radius_mm, output_type="ndarray")
-    i, v = pairs["i"], r[pairs["j"]]
-    n = np.bincount(i, minlength=len(centres)).astype(np.float64)
-    s1 = np.bincount(i, weights=v, minlength=len(centres))
-    s2 = np.bincount(i, weights=v * v, minlength=len(centres))
+    # Each centre's neighbours' count and sums in one pass (``fast.neighbourhood``).
+    n, s1, s2 = neighbour_sums(centres, Y, r, radius_mm=p.radius_mm)
     ok = n >= p.min_neighbours
     if not np.any(ok):
         return None

@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 
 from server.estimation import icp_normals
 from server.estimation.fast import icp_aniso as aniso_fast
-from server.estimation.fast import icp_fine, nearest
+from server.estimation.fast import icp_fine, nearest, neighbourhood
 from server.estimation.fast import icp_scale as icp_scale_fast
 from server.estimation.fast.icp_fine import LatticeTarget
 from server.estimation.fast.nearest import CellIndex
@@ -160,6 +160,7 @@ class ReferenceModel:
             nearest.warm_up()
             icp_scale_fast.warm_up()
             aniso_fast.warm_up()
+            neighbourhood.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")

@@ -75,3 +75,19 @@ def test_a_deformed_reading_leaves_its_pose_undefined_and_says_so() -> None:
     flat = _quality(0.9)  # the eroded fly's reading
     assert rotation_defined_deg(flat) == 0.0 and translation_defined_mm(flat) == 0.0
     assert "deformed (" not in (change_words(flat) or "")
+
+
+def test_the_neighbour_sums_one_pass_is_the_kd_trees() -> None:
+    """``fast.neighbourhood``'s double loop against two KD-trees' pairs: the same counts, the
+    sums to rounding (a surface's points, a residual map on them)."""
+    from server.estimation.fast.neighbourhood import neighbour_sums, neighbour_sums_plain
+
+    rng = np.random.default_rng(3)
+    Y = np.column_stack([rng.uniform(0.0, 3.0, (1500, 2)), rng.normal(0.0, 0.05, 1500)])
+    v = rng.normal(0.0, 0.004, 1500)
+    centres = Y[np.linspace(0, len(Y) - 1, 200).astype(int)]
+    fast = neighbour_sums(centres, Y, v, radius_mm=0.3)
+    plain = neighbour_sums_plain(centres, Y, v, radius_mm=0.3)
+    np.testing.assert_array_equal(fast[0], plain[0])
+    np.testing.assert_allclose(fast[1], plain[1], rtol=0.0, atol=1e-15)
+    np.testing.assert_allclose(fast[2], plain[2], rtol=1e-12, atol=0.0)
