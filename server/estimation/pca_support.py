@@ -285,8 +285,10 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         if kept is not None and np.array_equal(kept[0], in_ref) and np.array_equal(kept[1], in_cur):
             break  # the same parts: the same frames
+        if kept is None or not np.array_equal(kept[0], in_ref):  # else the same F_ref
+            F_ref = _frame(R[in_ref], None, T_r[:3, :3])
         kept = in_ref, in_cur
-        T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
+        T = _carried(F_ref, P[in_cur], T_r, T, None)
     cur_depth = np.zeros(grid.shape)
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
         laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
@@ -301,7 +303,7 @@ def shared_support_pose(
         w_cur = _weights(np.array([u[:, 0], u[:, 1]]), depth, params)
         if min(np.mean(w_ref > 0), np.mean(w_cur > 0)) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
-        T = _carried(R, P, T_r, T, w_ref, w_cur)
+        T = _carried(_frame(R, w_ref, T_r[:3, :3]), P, T_r, T, w_cur)
     return T
 
 
@@ -313,16 +315,12 @@ def _weights(coords: FloatArray, depth: FloatArray, params: SupportParams) -> Fl
 
 
 def _carried(
-    R: FloatArray,
-    P: FloatArray,
-    T_ref: FloatArray,
-    T: FloatArray,
-    w_ref: FloatArray | None,
-    w_cur: FloatArray | None,
+    F_ref: FloatArray, P: FloatArray, T_ref: FloatArray, T: FloatArray, w_cur: FloatArray | None
 ) -> FloatArray:
-    """The current (weighted) cloud's frame carried onto the reference's: F_cur · F_ref⁻¹ ·
-    T_ref, each frame's axes signed as the reference's (and as the estimate ``T`` expects)."""
-    F_ref = _frame(R, w_ref, T_ref[:3, :3])
+    """The current (weighted) cloud's frame carried onto the reference's (``F_ref``, signed by
+    ``T_ref``'s axes: ``_frame``): F_cur · F_ref⁻¹ · T_ref, the current frame's axes signed
+    as the reference's (and as the estimate ``T`` expects). (The reference's frame is the
+    caller's: a trimming round that keeps the same reference points keeps it.)"""
     F_cur = _frame(P, w_cur, (T @ invert_T(T_ref) @ F_ref)[:3, :3])
     return np.asarray(F_cur @ invert_T(F_ref) @ T_ref)
 
