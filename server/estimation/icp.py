@@ -187,8 +187,10 @@ class ReferenceModel:
         fast path's cell grid (``nearest``, the same answers), else ``kdtree``."""
         if self.params.fast and nearest.available and self.params.voxel_mm > 0:
             # Columns of 0.7 voxel: measured fastest of 0.7-2 voxels (a point or so each).
+            # It remembers its last queries: the motion reading, the extent and the match
+            # check ask for the same cloud's matches at the same pose (``motion_fit``).
             self.coarse_index = CellIndex(
-                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True
+                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True, remember=4
             )
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))

@@ -67,6 +67,11 @@ MIN_POINTS = 6
 _MIN_AXIAL = 0.5
 #: Residuals beyond this are not the surface's (mm): the match check's neighbourhood.
 _NEAR_MM = 0.05
+#: The query's bound: the extent's and the match check's (``extent.BEYOND_MM``,
+#: ``VerifyParams.neighbour_mm``), whose queries of the same cloud at the same pose the
+#: reference's index then answers from this one (``CellIndex``'s ``remember``): the same
+#: nearest points, ~0.5 ms each on the full preset's fly (issue 27).
+_ASKED_MM = 0.15
 #: Rescan beyond this rms or this jump between B-scans (µm): ``motion``'s figures.
 RESCAN_RMS_UM = 15.0
 RESCAN_JUMP_UM = 25.0
@@ -122,8 +127,9 @@ def read_motion(
         return None
     T_ref_oct = reference.T_oct_sample @ invert_T(T_oct_sample)
     X = apply_T(T_ref_oct, P)
-    d, j = reference.coarse_index.query(X, k=1, distance_upper_bound=_NEAR_MM)
-    near = np.flatnonzero(np.isfinite(d))
+    # Asked within the extent's and the match check's bound (``_ASKED_MM``), cut at its own.
+    d, j = reference.coarse_index.query(X, k=1, distance_upper_bound=_ASKED_MM)
+    near = np.flatnonzero(d < _NEAR_MM)
     normals = np.asarray(reference.cloud_coarse.normals)[j[near]]
     r = np.einsum("ij,ij->i", X[near] - reference.coarse_index.data[j[near]], normals)
     along = normals @ (T_ref_oct[:3, :3] @ np.array([0.0, 0.0, 1.0]))  # the beam, ref frame

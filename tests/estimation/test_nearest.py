@@ -110,3 +110,42 @@ def test_the_scale_fits_one_pass_equations_are_numpys(shrink: float) -> None:
     if shrink != 1.0 and plain.scale_observable:
         assert plain.scale_change_pct == pytest.approx(100.0 * (shrink - 1.0), abs=0.5)
     assert abs(plain.offset_mm) < 0.003  # a shrink is not read as a lost layer
+
+
+def test_a_remembered_query_is_a_fresh_ones() -> None:
+    """``remember``: the same points asked again within the same or a smaller bound get a
+    fresh query's answer (copies: the caller may change them), other points or a wider bound
+    a query of their own."""
+    rng = np.random.default_rng(5)
+    ref = ReferenceModel(synth.blob_cloud())
+    P = np.asarray(ref.cloud_coarse.points)
+    Y = P + rng.normal(0.0, 0.04, P.shape)
+    plain = CellIndex(P, 0.035, columns=True)
+    kept = CellIndex(P, 0.035, columns=True, remember=2)
+    d0, _ = kept.query(Y, distance_upper_bound=0.15)
+    d0[:] = -1.0  # the caller's copy
+    for bound in (0.15, 0.05, 0.02):
+        want = plain.query(Y, distance_upper_bound=bound)
+        got = kept.query(Y.copy(), distance_upper_bound=bound)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    wider = kept.query(Y, distance_upper_bound=0.3)  # beyond what it remembers: asked
+    assert np.array_equal(wider[1], plain.query(Y, distance_upper_bound=0.3)[1])
+    calls = []
+    original = nearest._query
+    try:
+        nearest._query = lambda *a: calls.append(1) or original(*a)  # type: ignore[assignment]
+        kept.query(Y, distance_upper_bound=0.1)  # remembered (0.3's)
+        kept.query(Y + 1e-9, distance_upper_bound=0.1)  # other points
+    finally:
+        nearest._query = original
+    assert calls == [1]
+
+
+def test_the_motion_readings_query_is_the_widest_of_a_clouds() -> None:
+    """The motion reading asks first, for what the extent and the match check ask next of the
+    same cloud at the same pose: the reference's index answers them from it."""
+    from server.estimation import extent, motion_fit
+    from server.estimation.verify import VerifyParams
+
+    assert max(extent.BEYOND_MM, VerifyParams().neighbour_mm) <= motion_fit._ASKED_MM
+    assert motion_fit._ASKED_MM >= motion_fit._NEAR_MM

@@ -18,6 +18,7 @@ aside (squared distances rounded alike or not; neither happens on measured cloud
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import numpy.typing as npt
@@ -35,9 +36,13 @@ class CellIndex:
     ``query(points, k=1, distance_upper_bound=...)`` and ``data``). ``columns``: by (x, y)
     columns of every depth instead, for a surface seen from above (a point or two a column):
     9 columns visited where 27 cells were, the planar distance bounding the 3D one (twice as
-    fast on the ICP stage's clouds, measured)."""
+    fast on the ICP stage's clouds, measured). ``remember``: the last so many queries' answers
+    kept, and given again to a query of the very same points within the same or a smaller
+    bound (a reference's index: its pipeline asks the same of a cloud 2-3 times, issue 27)."""
 
-    def __init__(self, points_mm: npt.ArrayLike, cell_mm: float, *, columns: bool = False) -> None:
+    def __init__(
+        self, points_mm: npt.ArrayLike, cell_mm: float, *, columns: bool = False, remember: int = 0
+    ) -> None:
         self.data = np.ascontiguousarray(points_mm, dtype=np.float64)
         if self.data.ndim != 2 or self.data.shape[1] != 3 or len(self.data) == 0:
             raise ValueError(f"a cloud is (n >= 1, 3), got {self.data.shape}")
@@ -58,6 +63,9 @@ class CellIndex:
         counts = np.bincount(cid, minlength=int(np.prod(self.dims)))
         self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._offsets: dict[float, tuple[IntArray, FloatArray]] = {}
+        self._remember = remember
+        self._memo: list[tuple[FloatArray, float, FloatArray, IntArray]] = []
+        self._memo_lock = threading.Lock()
 
     def _offsets_for(self, bound_mm: float) -> tuple[IntArray, FloatArray]:
         """Cell offsets (o, 3) that can hold a point within ``bound_mm`` of a query, by the
@@ -85,6 +93,8 @@ class CellIndex:
         if k != 1 or not math.isfinite(distance_upper_bound):
             raise ValueError("k=1 and a finite distance_upper_bound only")
         Y = np.ascontiguousarray(points_mm, dtype=np.float64)
+        if self._remember and (got := self._recall(Y, float(distance_upper_bound))) is not None:
+            return got
         offsets, lb2 = self._offsets_for(float(distance_upper_bound))
         d = np.empty(len(Y))
         j = np.empty(len(Y), np.int64)
@@ -92,7 +102,26 @@ class CellIndex:
             Y, self.data, self.order, self.starts, self.origin, self.dims, self.cell_mm,
             offsets, lb2, float(distance_upper_bound) ** 2, self.columns, d, j,
         )  # fmt: skip
+        if self._remember:
+            with self._memo_lock:
+                entry = (Y.copy(), float(distance_upper_bound), d.copy(), j.copy())
+                self._memo = [*self._memo, entry][-self._remember :]
         return d, j
+
+    def _recall(self, Y: FloatArray, bound_mm: float) -> tuple[FloatArray, IntArray] | None:
+        """A remembered query's answer for these very points (``remember``), asked within the
+        same or a larger bound (the same nearest point, cut at this bound: the cells are
+        walked in the same order and the walk stops at the same one); None where none is."""
+        with self._memo_lock:
+            memo = list(self._memo)
+        for X, bound, d, j in reversed(memo):
+            same = X.shape == Y.shape and (len(Y) == 0 or bool((X[0] == Y[0]).all()))
+            if bound >= bound_mm and same and np.array_equal(X, Y):  # the first row: most misses
+                if bound == bound_mm:
+                    return d.copy(), j.copy()
+                far = ~(d < bound_mm)
+                return np.where(far, math.inf, d), np.where(far, len(self.data), j)
+        return None
 
 
 def _query(
