@@ -39,8 +39,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.estimation import icp_normals
+from server.estimation.fast import groups, icp_fine, nearest, neighbourhood
 from server.estimation.fast import icp_aniso as aniso_fast
-from server.estimation.fast import icp_fine, nearest, neighbourhood
 from server.estimation.fast import icp_scale as icp_scale_fast
 from server.estimation.fast.icp_fine import LatticeTarget
 from server.estimation.fast.nearest import CellIndex
@@ -161,6 +161,7 @@ class ReferenceModel:
             icp_scale_fast.warm_up()
             aniso_fast.warm_up()
             neighbourhood.warm_up()
+            groups.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")

@@ -20,7 +20,15 @@ log = logging.getLogger("octservo.servo")
 def warm_up() -> float:
     """Compile or load every kernel of the surface, segmentation and ICP stages; seconds."""
     from server.estimation import icp_normals
-    from server.estimation.fast import histogram, icp_fine, nearest, neighbourhood, profile, support
+    from server.estimation.fast import (
+        groups,
+        histogram,
+        icp_fine,
+        nearest,
+        neighbourhood,
+        profile,
+        support,
+    )
     from server.estimation.fast import icp_aniso as icp_aniso_fast
     from server.estimation.fast import icp_scale as icp_scale_fast
     from server.estimation.fast import segmentation as segmentation_fast
@@ -28,7 +36,8 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
-    for module in (*kernels, icp_scale_fast, icp_aniso_fast, neighbourhood, profile, support):
+    icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
+    for module in (*kernels, *icp_kernels, profile, support):
         module.warm_up()
     return time.perf_counter() - t0
 

@@ -24,6 +24,8 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import ArtefactReport, ScanMotion
+from server.estimation.fast import groups
+from server.estimation.fast.groups import bin_medians
 from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.geometry.transforms import FloatArray, apply_T, invert_T
@@ -138,7 +140,9 @@ def read_motion(
     bscan_all -= bscan_all.min()
     b, dz = bscan_all[near[axial]], r[axial] / along[axial] * 1000.0
     nb = int(bscan_all.max()) + 1
-    offsets = _medians(b, dz, nb)
+    offsets = (
+        bin_medians(b, dz, nb, min_count=MIN_POINTS) if groups.available else _medians(b, dz, nb)
+    )
     good = np.isfinite(offsets)
     if np.count_nonzero(good) < 3 * (DEGREE + 2):
         return None
@@ -157,7 +161,8 @@ def _spread(v: FloatArray) -> float:
 
 
 def _medians(b: npt.NDArray[np.int64], v: FloatArray, nb: int) -> FloatArray:
-    """(nb,) the median of ``v`` per bin ``b`` (NaN with under ``MIN_POINTS``)."""
+    """(nb,) the median of ``v`` per bin ``b`` (NaN with under ``MIN_POINTS``): the plain
+    version of ``fast.groups.bin_medians`` (the same to the bit), its oracle."""
     out = np.full(nb, np.nan)
     if len(b) == 0:
         return out

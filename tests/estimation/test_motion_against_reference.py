@@ -85,3 +85,23 @@ def test_a_deformation_is_not_taken_for_motion() -> None:
     assert reading is not None and reading.explained < MIN_EXPLAINED, reading
     m = est.artefacts.motion if est.artefacts is not None else None
     assert m is None or not m.corrected or m.rms_um < MIN_RMS_UM, m
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_per_bscan_medians_are_the_plain_ones(seed: int) -> None:
+    """``fast.groups.bin_medians`` against ``motion_fit._medians`` (a lexsort): the same to the
+    bit, bins with too few points NaN, an empty bin and a missing last bin included."""
+    from server.estimation import motion_fit
+    from server.estimation.fast.groups import bin_medians
+
+    rng = np.random.default_rng(seed)
+    b = rng.integers(0, 80, 5000)
+    b = b[(b != 7) & (b != 79)]  # an empty bin, the last one too
+    b[:3] = 11  # and a lone bin's few among the many
+    b[b == 11] = np.where(rng.random((b == 11).sum()) < 0.9, 12, 11)
+    v = np.round(rng.normal(0.0, 2.0, len(b)), 1)  # ties too
+    want = motion_fit._medians(b, v, 81)
+    got = bin_medians(b, v, 81, min_count=motion_fit.MIN_POINTS)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert np.array_equal(got[~np.isnan(got)], want[~np.isnan(want)])
+    assert np.isnan(want[[7, 79, 80]]).all()
