@@ -21,6 +21,7 @@ def warm_up() -> float:
     """Compile or load every kernel of the surface, segmentation and ICP stages; seconds."""
     from server.estimation import icp_normals
     from server.estimation.fast import (
+        edt,
         groups,
         histogram,
         icp_fine,
@@ -37,7 +38,7 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
     icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
-    for module in (*kernels, *icp_kernels, profile, support):
+    for module in (*kernels, *icp_kernels, profile, support, edt):
         module.warm_up()
     return time.perf_counter() - t0
 

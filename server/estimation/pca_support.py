@@ -50,6 +50,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
+from server.estimation.fast import edt as edt_fast
 from server.estimation.fast import support as support_fast
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
@@ -296,7 +297,7 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
         cur_depth[:] = 0.0
-        cur_depth[box] = ndimage.distance_transform_edt(ndimage.binary_closing(mask, _CROSS))
+        cur_depth[box] = _edt(ndimage.binary_closing(mask, _CROSS))
         depth = np.minimum(ref.depth, cur_depth)
         w_ref = _weights(ref.coords, depth, params)
         u = laid.coords - 0.5
@@ -305,6 +306,14 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         T = _carried(_frame(R, w_ref, T_r[:3, :3]), P, T_r, T, w_cur)
     return T
+
+
+def _edt(mask: BoolArray) -> FloatArray:
+    """scipy's ``distance_transform_edt(mask)``, by numba where it is (``fast.edt``: the same
+    to the bit, a quarter of the time; the box's ring of empty cells has one to measure to)."""
+    if edt_fast.available and not mask.all():
+        return edt_fast.distance_transform(mask)
+    return np.asarray(ndimage.distance_transform_edt(mask), dtype=np.float64)
 
 
 def _weights(coords: FloatArray, depth: FloatArray, params: SupportParams) -> FloatArray:

@@ -85,3 +85,22 @@ def test_the_trim_runs_until_its_kept_parts_stop_changing() -> None:
     assert np.linalg.norm(pose_error(again, once)[3:]) < 0.01  # its kept parts settled
     e_full, e = pose_error(full, truth)[5], pose_error(once, truth)[5]
     assert abs(e_full) > 5.0 and abs(e) < 0.5 * abs(e_full)
+
+
+def test_the_distance_transform_is_scipys_to_the_bit() -> None:
+    """``fast.edt`` against ``ndimage.distance_transform_edt``: random masks, closed ones (a
+    footprint's), thin lines and a single empty cell."""
+    from scipy import ndimage
+
+    from server.estimation.fast.edt import distance_transform
+
+    rng = np.random.default_rng(4)
+    masks = [np.ones((9, 13), bool), np.ones((1, 40), bool), np.ones((40, 1), bool)]
+    masks[0][4, 6] = masks[1][0, 39] = masks[2][0, 0] = False
+    for k in range(200):
+        nx, ny = rng.integers(1, 70, 2)
+        m = rng.random((nx, ny)) < rng.uniform(0.3, 0.995)
+        masks.append(ndimage.binary_closing(m) if k % 2 else m)
+    for m in masks:
+        if not m.all():
+            assert np.array_equal(distance_transform(m), ndimage.distance_transform_edt(m))
