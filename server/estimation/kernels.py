@@ -25,6 +25,7 @@ def warm_up() -> float:
         groups,
         histogram,
         icp_fine,
+        morphology,
         nearest,
         neighbourhood,
         profile,
@@ -38,7 +39,7 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
     icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
-    for module in (*kernels, *icp_kernels, profile, support, edt):
+    for module in (*kernels, *icp_kernels, profile, support, edt, morphology):
         module.warm_up()
     return time.perf_counter() - t0
 

@@ -51,6 +51,7 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from server.estimation.fast import edt as edt_fast
+from server.estimation.fast import morphology as morphology_fast
 from server.estimation.fast import support as support_fast
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
@@ -280,7 +281,7 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, params.trim_pitches + 1)
         near[:] = False
-        near[box] = ndimage.binary_dilation(mask, _CROSS, iterations=params.trim_pitches)
+        near[box] = _dilated(mask, params.trim_pitches)
         in_ref, in_cur = ref.within(near), laid.within(ref.near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
@@ -297,7 +298,7 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
         cur_depth[:] = 0.0
-        cur_depth[box] = _edt(ndimage.binary_closing(mask, _CROSS))
+        cur_depth[box] = _edt(_closed(mask))
         depth = np.minimum(ref.depth, cur_depth)
         w_ref = _weights(ref.coords, depth, params)
         u = laid.coords - 0.5
@@ -306,6 +307,22 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         T = _carried(_frame(R, w_ref, T_r[:3, :3]), P, T_r, T, w_cur)
     return T
+
+
+def _dilated(mask: BoolArray, iterations: int) -> BoolArray:
+    """scipy's ``binary_dilation(mask, _CROSS, iterations=iterations)``, by numba where it is
+    (``fast.morphology``: the same to the bit, a tenth of the time; scipy's below one, which
+    it repeats until nothing changes)."""
+    if morphology_fast.available and iterations >= 1:
+        return morphology_fast.dilate(mask, iterations=iterations)
+    return np.asarray(ndimage.binary_dilation(mask, _CROSS, iterations=iterations))
+
+
+def _closed(mask: BoolArray) -> BoolArray:
+    """scipy's ``binary_closing(mask, _CROSS)``, by numba where it is (as ``_dilated``)."""
+    if morphology_fast.available:
+        return morphology_fast.close(mask)
+    return np.asarray(ndimage.binary_closing(mask, _CROSS))
 
 
 def _edt(mask: BoolArray) -> FloatArray:

@@ -104,3 +104,23 @@ def test_the_distance_transform_is_scipys_to_the_bit() -> None:
     for m in masks:
         if not m.all():
             assert np.array_equal(distance_transform(m), ndimage.distance_transform_edt(m))
+
+
+def test_the_dilation_and_closing_are_scipys_to_the_bit() -> None:
+    """``fast.morphology`` against ``ndimage``'s, by the cross: random masks of every density,
+    one to three dilations, the caller's mask left as it was."""
+    from scipy import ndimage
+
+    from server.estimation.fast import morphology
+
+    cross = ndimage.generate_binary_structure(2, 1)
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        nx, ny = rng.integers(1, 50, 2)
+        m = rng.random((nx, ny)) < rng.uniform(0.01, 0.99)
+        before = m.copy()
+        for k in (1, 2, 3):
+            want = ndimage.binary_dilation(m, cross, iterations=k)
+            assert np.array_equal(morphology.dilate(m, iterations=k), want)
+        assert np.array_equal(morphology.close(m), ndimage.binary_closing(m, cross))
+        assert np.array_equal(m, before)
