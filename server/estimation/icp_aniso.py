@@ -166,9 +166,10 @@ def fit_anisotropic(
         if A is None:
             break
         try:
-            delta = np.linalg.solve(cols.T @ A @ cols + 1e-12 * np.eye(cols.shape[1]), cols.T @ b)
+            solved = np.linalg.solve(cols.T @ A @ cols + 1e-12 * np.eye(cols.shape[1]), cols.T @ b)
         except np.linalg.LinAlgError:
             break
+        delta: FloatArray = np.asarray(solved, dtype=np.float64)
         R_w = rotation_of(delta[:3])
         ds = np.zeros(6) if mix is None else delta[6 : 6 + len(mix)] @ mix
         M = np.eye(3) + _strain(ds, E)

@@ -65,7 +65,8 @@ def neighbour_sums_plain(
     i, v = pairs["i"], values[pairs["j"]]
     m = len(centres_mm)
     n = np.bincount(i, minlength=m).astype(np.float64)
-    return n, np.bincount(i, weights=v, minlength=m), np.bincount(i, weights=v * v, minlength=m)
+    s1 = np.bincount(i, weights=v, minlength=m).astype(np.float64)
+    return n, s1, np.bincount(i, weights=v * v, minlength=m).astype(np.float64)
 
 
 def warm_up() -> float:
