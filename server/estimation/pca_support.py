@@ -39,7 +39,11 @@ depth map) is prepared once per grid pitch (``SharedSupport``, which the estimat
 round's morphology and distance transform run on the box the laid cloud covers (a ring of
 empty cells about it makes them the whole grid's there); the cells by numba (``fast.support``).
 The same poses to the bit as the plain code (``tests/kits/support_plain.py``, the oracle): 17.8
--> 6.7 ms CPU an estimate on the pipeline bench's full fly.
+-> 6.7 ms CPU an estimate on the pipeline bench's full fly. Then (the eighth session) a trimming
+round that keeps the same reference points keeps its frame, and the footprint's dilation and
+closing and its distance transform run by numba (``fast.morphology``, ``fast.edt``: scipy's
+to the bit): the ``pca`` stage 3.8 -> 3.1 ms (the fastest of 40 estimates, base and branch
+alternated on the shared machine).
 """
 
 from __future__ import annotations
