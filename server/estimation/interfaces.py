@@ -33,7 +33,9 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import Interface, InterfaceKind
+from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import plane as plane_fast
+from server.estimation.implementation import segmentation_is_fast
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
 
@@ -49,6 +51,7 @@ __all__ = [
     "corrected_depths",
     "dominant_plane",
     "find_plane",
+    "near_plane",
     "plane_depth_mm",
     "points_at",
     "tilt_deg",
@@ -199,7 +202,8 @@ def dominant_plane(
         best = int(np.argmax(plane_fast.inlier_counts(P, nrm, offset, TOLERANCE_MM)))
         n0, n1, n2 = nrm[best]  # elementwise: no BLAS threads for one column either
         h_best = P[:, 0] * n0 + P[:, 1] * n1 + P[:, 2] * n2 - offset[best]
-    inl = P[np.abs(h_best) <= TOLERANCE_MM]
+    # ``compress``: the rows ``P[mask]`` gives, without its element-wise walk (8x slower).
+    inl = np.compress(np.abs(h_best) <= TOLERANCE_MM, P, axis=0)
     if len(inl) < 3:
         return None
     c = inl.mean(axis=0)
@@ -217,6 +221,24 @@ def depth_map(surface: SurfaceMap, plane: Plane) -> FloatArray:
     """(nx, ny) the plane's depth at each A-scan."""
     x, y = surface.xy_mm()
     return plane_depth_mm(plane, x[:, None], y[None, :])
+
+
+def near_plane(
+    surface: SurfaceMap, plane: Plane, half_mm: float, *, plain: bool | None = None
+) -> npt.NDArray[np.intp]:
+    """The A-scans (flat indices, ascending) whose first return lies within ``half_mm`` of
+    ``plane``'s depth. ``plain``: through the depth map and a mask (the oracle) instead of
+    the kernel's one pass (``fast.near_plane``: the same indices); default: the
+    segmentation's switch (``implementation``)."""
+    if plain is None:
+        plain = not segmentation_is_fast()
+    if plain:
+        zp = depth_map(surface, plane)
+        return np.flatnonzero(surface.valid & (np.abs(surface.depth_mm - zp) <= half_mm))
+    x, y = surface.xy_mm()
+    return near_plane_fast.near(
+        surface.depth_mm, surface.k_index, x, y, plane.point_mm, plane.normal, half_mm
+    )
 
 
 def beneath(surface: SurfaceMap, fit: PlaneFit) -> tuple[npt.NDArray[np.intp], FloatArray]:

@@ -26,8 +26,10 @@ def warm_up() -> float:
         histogram,
         icp_fine,
         morphology,
+        near_plane,
         nearest,
         neighbourhood,
+        plate,
         profile,
         support,
     )
@@ -39,7 +41,7 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
     icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
-    for module in (*kernels, *icp_kernels, profile, support, edt, morphology):
+    for module in (*kernels, *icp_kernels, near_plane, plate, profile, support, edt, morphology):
         module.warm_up()
     return time.perf_counter() - t0
 

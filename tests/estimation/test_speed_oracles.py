@@ -2,7 +2,9 @@
 volumes at ``rig`` realism (a clean scan, a coverslip no face of which shows, the faint
 glass dish the hexapod tilted, fixed lines): the RANSAC plane's counts by the numba kernel
 (``interfaces.dominant_plane``), the mean A-scan above the plate summed where it lies
-(``glass_floor.profile_above``), the deformation's residual map queried on the coarse
+(``glass_floor.profile_above``), the A-scans about a plane in one pass
+(``interfaces.near_plane``), the plate's per-B-scan sums by weights instead of masked
+copies (``plate_motion.read_plate_motion``), the deformation's residual map queried on the coarse
 cloud's cell grid instead of its KD-tree (``deformation.with_deformation``)."""
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import pytest
 
 from server.bench.trials import load_trials, trial_sample
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.estimation import glass_floor, interfaces, pipeline
+from server.estimation import glass_floor, interfaces, pipeline, plate_motion
 from server.estimation.background import db_per_count
 from server.estimation.deformation import surface_deformation_um
 from server.estimation.platform_shift import _band, _plate
@@ -82,6 +84,14 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         assert plain is not None and fast is not None
         np.testing.assert_allclose(fast.normal, plain.normal, rtol=0.0, atol=1e-12)
         np.testing.assert_allclose(fast.point_mm, plain.point_mm, rtol=0.0, atol=1e-12)
+    # The A-scans about a plane: the kernel's one pass, the depth map's mask's indices.
+    planes = [interfaces.dominant_plane(P, np.random.default_rng(0), hypotheses=48)]
+    planes.append(seen["platform"])
+    for plane in (p for p in planes if p is not None):
+        for half_mm in (0.0005, interfaces.TOLERANCE_MM, 0.9):
+            fast_idx = interfaces.near_plane(surface, plane, half_mm)
+            plain_idx = interfaces.near_plane(surface, plane, half_mm, plain=True)
+            assert np.array_equal(fast_idx, plain_idx), (plane, half_mm)
     # The mean A-scan above the plate, to the bit (the faint dish's +4 dB peak is read in it).
     if seen["platform"] is not None:
         # Under a level liquid the delay beneath varies across a tilted plate, which may then
@@ -99,6 +109,20 @@ def test_fast_paths_give_the_plain_answers(name: str, monkeypatch: pytest.Monkey
         db_count = db_per_count(volume.metadata, volume.data.dtype)
         glass = glass_floor.glass_above(data, surface, plate, db_count=db_count)
         assert (glass is not None) == (name == "faint dish"), glass  # what the profile tells
+        # The table's motion read off the plate: the per-B-scan sums to the bit, the plate's
+        # refit by sums in another order than BLAS's (float rounding: 1e-12 mm is 1e-9 µm).
+        fast_motion = plate_motion.read_plate_motion(surface, seen["platform"])
+        plain_motion = plate_motion.read_plate_motion(surface, seen["platform"], plain=True)
+        assert (fast_motion is None) == (plain_motion is None)
+        if fast_motion is not None and plain_motion is not None:
+            np.testing.assert_allclose(fast_motion.offsets_mm, plain_motion.offsets_mm, atol=1e-12)
+            np.testing.assert_allclose(fast_motion.sigma_mm, plain_motion.sigma_mm, atol=1e-12)
+            assert fast_motion.covered == plain_motion.covered
+        r = np.random.default_rng(0).normal(0.0, 0.002, 20_000)
+        j = np.random.default_rng(1).integers(0, 300, len(r))
+        fast_sums = plate_motion._per_bscan(r, j, 300, plain=False)
+        plain_sums = plate_motion._per_bscan(r, j, 300, plain=True)
+        assert all(np.array_equal(a, b) for a, b in zip(fast_sums, plain_sums, strict=True))
 
 
 def test_the_deformation_reads_the_same_on_the_cell_grid() -> None:
