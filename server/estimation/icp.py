@@ -39,7 +39,8 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.estimation import icp_normals
-from server.estimation.fast import icp_fine, nearest
+from server.estimation.fast import groups, icp_fine, nearest, neighbourhood
+from server.estimation.fast import icp_aniso as aniso_fast
 from server.estimation.fast import icp_scale as icp_scale_fast
 from server.estimation.fast.icp_fine import LatticeTarget
 from server.estimation.fast.nearest import CellIndex
@@ -158,6 +159,9 @@ class ReferenceModel:
             icp_fine.warm_up()
             nearest.warm_up()
             icp_scale_fast.warm_up()
+            aniso_fast.warm_up()
+            neighbourhood.warm_up()
+            groups.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)
         if self.points_mm.ndim != 2 or self.points_mm.shape[1] != 3 or len(self.points_mm) < 4:
             raise ValueError(f"a reference cloud is (n >= 4, 3), got {self.points_mm.shape}")
@@ -184,8 +188,10 @@ class ReferenceModel:
         fast path's cell grid (``nearest``, the same answers), else ``kdtree``."""
         if self.params.fast and nearest.available and self.params.voxel_mm > 0:
             # Columns of 0.7 voxel: measured fastest of 0.7-2 voxels (a point or so each).
+            # It remembers its last queries: the motion reading, the extent and the match
+            # check ask for the same cloud's matches at the same pose (``motion_fit``).
             self.coarse_index = CellIndex(
-                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True
+                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True, remember=4
             )
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))

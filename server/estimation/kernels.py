@@ -22,31 +22,29 @@ def warm_up() -> float:
     from server.estimation import icp_normals
     from server.estimation.fast import (
         depth_plane,
+        edt,
+        groups,
         histogram,
         icp_fine,
         levels,
+        morphology,
         near_plane,
         nearest,
+        neighbourhood,
         plate,
         profile,
         support,
     )
+    from server.estimation.fast import icp_aniso as icp_aniso_fast
     from server.estimation.fast import icp_scale as icp_scale_fast
     from server.estimation.fast import segmentation as segmentation_fast
     from server.estimation.fast import surface as surface_fast
 
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
-    for module in (
-        *kernels,
-        depth_plane,
-        icp_scale_fast,
-        levels,
-        near_plane,
-        plate,
-        profile,
-        support,
-    ):
+    icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
+    plane_kernels = (depth_plane, levels, near_plane, plate, profile)
+    for module in (*kernels, *icp_kernels, *plane_kernels, support, edt, morphology):
         module.warm_up()
     return time.perf_counter() - t0
 

@@ -24,6 +24,8 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import ArtefactReport, ScanMotion
+from server.estimation.fast import groups
+from server.estimation.fast.groups import bin_medians
 from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.geometry.transforms import FloatArray, apply_T, invert_T
@@ -67,6 +69,11 @@ MIN_POINTS = 6
 _MIN_AXIAL = 0.5
 #: Residuals beyond this are not the surface's (mm): the match check's neighbourhood.
 _NEAR_MM = 0.05
+#: The query's bound: the extent's and the match check's (``extent.BEYOND_MM``,
+#: ``VerifyParams.neighbour_mm``), whose queries of the same cloud at the same pose the
+#: reference's index then answers from this one (``CellIndex``'s ``remember``): the same
+#: nearest points, ~0.5 ms each on the full preset's fly (issue 27).
+_ASKED_MM = 0.15
 #: Rescan beyond this rms or this jump between B-scans (µm): ``motion``'s figures.
 RESCAN_RMS_UM = 15.0
 RESCAN_JUMP_UM = 25.0
@@ -122,8 +129,9 @@ def read_motion(
         return None
     T_ref_oct = reference.T_oct_sample @ invert_T(T_oct_sample)
     X = apply_T(T_ref_oct, P)
-    d, j = reference.coarse_index.query(X, k=1, distance_upper_bound=_NEAR_MM)
-    near = np.flatnonzero(np.isfinite(d))
+    # Asked within the extent's and the match check's bound (``_ASKED_MM``), cut at its own.
+    d, j = reference.coarse_index.query(X, k=1, distance_upper_bound=_ASKED_MM)
+    near = np.flatnonzero(d < _NEAR_MM)
     normals = np.asarray(reference.cloud_coarse.normals)[j[near]]
     r = np.einsum("ij,ij->i", X[near] - reference.coarse_index.data[j[near]], normals)
     along = normals @ (T_ref_oct[:3, :3] @ np.array([0.0, 0.0, 1.0]))  # the beam, ref frame
@@ -132,7 +140,9 @@ def read_motion(
     bscan_all -= bscan_all.min()
     b, dz = bscan_all[near[axial]], r[axial] / along[axial] * 1000.0
     nb = int(bscan_all.max()) + 1
-    offsets = _medians(b, dz, nb)
+    offsets = (
+        bin_medians(b, dz, nb, min_count=MIN_POINTS) if groups.available else _medians(b, dz, nb)
+    )
     good = np.isfinite(offsets)
     if np.count_nonzero(good) < 3 * (DEGREE + 2):
         return None
@@ -151,7 +161,8 @@ def _spread(v: FloatArray) -> float:
 
 
 def _medians(b: npt.NDArray[np.int64], v: FloatArray, nb: int) -> FloatArray:
-    """(nb,) the median of ``v`` per bin ``b`` (NaN with under ``MIN_POINTS``)."""
+    """(nb,) the median of ``v`` per bin ``b`` (NaN with under ``MIN_POINTS``): the plain
+    version of ``fast.groups.bin_medians`` (the same to the bit), its oracle."""
     out = np.full(nb, np.nan)
     if len(b) == 0:
         return out

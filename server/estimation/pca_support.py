@@ -39,7 +39,11 @@ depth map) is prepared once per grid pitch (``SharedSupport``, which the estimat
 round's morphology and distance transform run on the box the laid cloud covers (a ring of
 empty cells about it makes them the whole grid's there); the cells by numba (``fast.support``).
 The same poses to the bit as the plain code (``tests/kits/support_plain.py``, the oracle): 17.8
--> 6.7 ms CPU an estimate on the pipeline bench's full fly.
+-> 6.7 ms CPU an estimate on the pipeline bench's full fly. Then (the eighth session) a trimming
+round that keeps the same reference points keeps its frame, and the footprint's dilation and
+closing and its distance transform run by numba (``fast.morphology``, ``fast.edt``: scipy's
+to the bit): the ``pca`` stage 3.8 -> 3.1 ms (the fastest of 40 estimates, base and branch
+alternated on the shared machine).
 """
 
 from __future__ import annotations
@@ -50,6 +54,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
+from server.estimation.fast import edt as edt_fast
+from server.estimation.fast import morphology as morphology_fast
 from server.estimation.fast import support as support_fast
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
 
@@ -279,14 +285,16 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, params.trim_pitches + 1)
         near[:] = False
-        near[box] = ndimage.binary_dilation(mask, _CROSS, iterations=params.trim_pitches)
+        near[box] = _dilated(mask, params.trim_pitches)
         in_ref, in_cur = ref.within(near), laid.within(ref.near)
         if min(in_ref.mean(), in_cur.mean()) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
         if kept is not None and np.array_equal(kept[0], in_ref) and np.array_equal(kept[1], in_cur):
             break  # the same parts: the same frames
+        if kept is None or not np.array_equal(kept[0], in_ref):  # else the same F_ref
+            F_ref = _frame(R[in_ref], None, T_r[:3, :3])
         kept = in_ref, in_cur
-        T = _carried(R[in_ref], P[in_cur], T_r, T, None, None)
+        T = _carried(F_ref, P[in_cur], T_r, T, None)
     cur_depth = np.zeros(grid.shape)
     for _ in range(params.shared_rounds):  # 2: both weighted by how far inside both they lie
         laid = _Laid.of(grid, apply_T(T_r @ invert_T(T), P))
@@ -294,15 +302,39 @@ def shared_support_pose(
             return np.asarray(T_start, dtype=np.float64)
         mask, box = laid.footprint(grid, 3)  # the closing's 1 and a ring of empty cells
         cur_depth[:] = 0.0
-        cur_depth[box] = ndimage.distance_transform_edt(ndimage.binary_closing(mask, _CROSS))
+        cur_depth[box] = _edt(_closed(mask))
         depth = np.minimum(ref.depth, cur_depth)
         w_ref = _weights(ref.coords, depth, params)
         u = laid.coords - 0.5
         w_cur = _weights(np.array([u[:, 0], u[:, 1]]), depth, params)
         if min(np.mean(w_ref > 0), np.mean(w_cur > 0)) < params.min_share:
             return np.asarray(T_start, dtype=np.float64)
-        T = _carried(R, P, T_r, T, w_ref, w_cur)
+        T = _carried(_frame(R, w_ref, T_r[:3, :3]), P, T_r, T, w_cur)
     return T
+
+
+def _dilated(mask: BoolArray, iterations: int) -> BoolArray:
+    """scipy's ``binary_dilation(mask, _CROSS, iterations=iterations)``, by numba where it is
+    (``fast.morphology``: the same to the bit, a tenth of the time; scipy's below one, which
+    it repeats until nothing changes)."""
+    if morphology_fast.available and iterations >= 1:
+        return morphology_fast.dilate(mask, iterations=iterations)
+    return np.asarray(ndimage.binary_dilation(mask, _CROSS, iterations=iterations))
+
+
+def _closed(mask: BoolArray) -> BoolArray:
+    """scipy's ``binary_closing(mask, _CROSS)``, by numba where it is (as ``_dilated``)."""
+    if morphology_fast.available:
+        return morphology_fast.close(mask)
+    return np.asarray(ndimage.binary_closing(mask, _CROSS))
+
+
+def _edt(mask: BoolArray) -> FloatArray:
+    """scipy's ``distance_transform_edt(mask)``, by numba where it is (``fast.edt``: the same
+    to the bit, a quarter of the time; the box's ring of empty cells has one to measure to)."""
+    if edt_fast.available and not mask.all():
+        return edt_fast.distance_transform(mask)
+    return np.asarray(ndimage.distance_transform_edt(mask), dtype=np.float64)
 
 
 def _weights(coords: FloatArray, depth: FloatArray, params: SupportParams) -> FloatArray:
@@ -313,16 +345,12 @@ def _weights(coords: FloatArray, depth: FloatArray, params: SupportParams) -> Fl
 
 
 def _carried(
-    R: FloatArray,
-    P: FloatArray,
-    T_ref: FloatArray,
-    T: FloatArray,
-    w_ref: FloatArray | None,
-    w_cur: FloatArray | None,
+    F_ref: FloatArray, P: FloatArray, T_ref: FloatArray, T: FloatArray, w_cur: FloatArray | None
 ) -> FloatArray:
-    """The current (weighted) cloud's frame carried onto the reference's: F_cur · F_ref⁻¹ ·
-    T_ref, each frame's axes signed as the reference's (and as the estimate ``T`` expects)."""
-    F_ref = _frame(R, w_ref, T_ref[:3, :3])
+    """The current (weighted) cloud's frame carried onto the reference's (``F_ref``, signed by
+    ``T_ref``'s axes: ``_frame``): F_cur · F_ref⁻¹ · T_ref, the current frame's axes signed
+    as the reference's (and as the estimate ``T`` expects). (The reference's frame is the
+    caller's: a trimming round that keeps the same reference points keeps it.)"""
     F_cur = _frame(P, w_cur, (T @ invert_T(T_ref) @ F_ref)[:3, :3])
     return np.asarray(F_cur @ invert_T(F_ref) @ T_ref)
 

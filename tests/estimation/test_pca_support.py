@@ -85,3 +85,42 @@ def test_the_trim_runs_until_its_kept_parts_stop_changing() -> None:
     assert np.linalg.norm(pose_error(again, once)[3:]) < 0.01  # its kept parts settled
     e_full, e = pose_error(full, truth)[5], pose_error(once, truth)[5]
     assert abs(e_full) > 5.0 and abs(e) < 0.5 * abs(e_full)
+
+
+def test_the_distance_transform_is_scipys_to_the_bit() -> None:
+    """``fast.edt`` against ``ndimage.distance_transform_edt``: random masks, closed ones (a
+    footprint's), thin lines and a single empty cell."""
+    from scipy import ndimage
+
+    from server.estimation.fast.edt import distance_transform
+
+    rng = np.random.default_rng(4)
+    masks = [np.ones((9, 13), bool), np.ones((1, 40), bool), np.ones((40, 1), bool)]
+    masks[0][4, 6] = masks[1][0, 39] = masks[2][0, 0] = False
+    for k in range(200):
+        nx, ny = rng.integers(1, 70, 2)
+        m = rng.random((nx, ny)) < rng.uniform(0.3, 0.995)
+        masks.append(ndimage.binary_closing(m) if k % 2 else m)
+    for m in masks:
+        if not m.all():
+            assert np.array_equal(distance_transform(m), ndimage.distance_transform_edt(m))
+
+
+def test_the_dilation_and_closing_are_scipys_to_the_bit() -> None:
+    """``fast.morphology`` against ``ndimage``'s, by the cross: random masks of every density,
+    one to three dilations, the caller's mask left as it was."""
+    from scipy import ndimage
+
+    from server.estimation.fast import morphology
+
+    cross = ndimage.generate_binary_structure(2, 1)
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        nx, ny = rng.integers(1, 50, 2)
+        m = rng.random((nx, ny)) < rng.uniform(0.01, 0.99)
+        before = m.copy()
+        for k in (1, 2, 3):
+            want = ndimage.binary_dilation(m, cross, iterations=k)
+            assert np.array_equal(morphology.dilate(m, iterations=k), want)
+        assert np.array_equal(morphology.close(m), ndimage.binary_closing(m, cross))
+        assert np.array_equal(m, before)
