@@ -14,6 +14,8 @@ from typing import Any
 import h11
 from starlette.datastructures import Headers
 from starlette.requests import cookie_parser
+from uvicorn.protocols.http.h11_impl import STATUS_PHRASES
+from uvicorn.protocols.utils import get_client_addr, get_path_with_query_string
 
 from server.api.auth import COOKIE_NAME, role_rank
 from server.api.inflight import in_stop_lane
@@ -130,15 +132,16 @@ async def answer_stop(
         ]
         if b"content-length" not in names:
             headers.append((b"content-length", str(len(body)).encode()))
-        out = conn.send(h11.Response(status_code=status, headers=headers)) or b""
+        # uvicorn's status line and access line, word for word (its reason phrase, the query)
+        response = h11.Response(status_code=status, headers=headers, reason=STATUS_PHRASES[status])
+        out = conn.send(response) or b""
         out += (conn.send(h11.Data(data=body)) or b"") + (conn.send(h11.EndOfMessage()) or b"")
         await asyncio.wait_for(loop.sock_sendall(sock, out), SEND_TIMEOUT_S)
-        client = scope["client"]
         access_log.info(
             '%s - "%s %s HTTP/%s" %d',
-            f"{client[0]}:{client[1]}" if client else "-",
+            get_client_addr(scope),  # type: ignore[arg-type]
             scope["method"],
-            scope["path"],
+            get_path_with_query_string(scope),  # type: ignore[arg-type]
             scope["http_version"],
             status,
             extra={"status_code": status},

@@ -6,7 +6,9 @@ thread) and which it hands to the event loop untouched. The latency under a floo
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
+import logging
 import socket
 import threading
 import time
@@ -22,7 +24,7 @@ from server.api.connections import ConnectionLimits, bounded_h11
 from server.api.door_calls import DoorCalls, door_calls
 from server.api.door_server import DoorServer
 from server.api.inflight import in_stop_lane
-from server.api.stop_answer import stop_scope
+from server.api.stop_answer import answer_stop, stop_scope
 from server.api.stop_door import _could_stop, triage
 from server.store.models import TokenRole
 
@@ -191,3 +193,45 @@ def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() 
         server.should_exit = True
         thread.join(10)
     assert not thread.is_alive()
+
+
+class _Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def test_the_doors_answer_reads_as_uvicorns_status_line_and_access_line() -> None:
+    """The status line with its reason phrase, the access line with the query (as uvicorn's
+    h11 protocol writes them for the same request on the event loop)."""
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        head = [(b"content-length", b"2")]
+        await send({"type": "http.response.start", "status": 404, "headers": head})
+        await send({"type": "http.response.body", "body": b"no"})
+
+    conn = h11.Connection(h11.SERVER)
+    conn.receive_data(b"POST /api/v1/jobs/7/stop?why=x HTTP/1.1\r\nHost: x\r\n\r\n")
+    scope = stop_scope(conn.next_event(), peer=("127.0.0.1", 5123))
+    assert scope is not None
+    access = logging.getLogger("uvicorn.access")
+    lines, level = _Lines(), access.level
+    access.addHandler(lines)
+    access.setLevel(logging.INFO)
+    ours, theirs = socket.socketpair()
+    ours.setblocking(False)
+    loop = asyncio.new_event_loop()
+    try:
+        answer = answer_stop(app, ours, conn, scope, default_headers=[], loop=loop)
+        loop.run_until_complete(answer)
+        got = theirs.recv(65536)
+    finally:
+        loop.close()
+        theirs.close()
+        access.removeHandler(lines)
+        access.setLevel(level)
+    assert got.startswith(b"HTTP/1.1 404 Not Found\r\n") and got.endswith(b"\r\n\r\nno")
+    assert lines.lines == ['127.0.0.1:5123 - "POST /api/v1/jobs/7/stop?why=x HTTP/1.1" 404']
