@@ -36,8 +36,10 @@ export class SimulatorPanel {
 
   placementForm() {
     this.mode = h("select", { name: "mode", onchange: () => this.update() },
-      h("option", { value: "random" }, "at a random pose"),
-      h("option", { value: "given" }, "at a given pose"));
+      // Near the chosen reference first, as a person puts a sample back (setReference): a
+      // random pose anywhere in view is often beyond the robot's reach from it.
+      h("option", { value: "given" }, "at a given pose (near the reference)"),
+      h("option", { value: "random" }, "at a random pose (may be out of the robot's reach)"));
     this.seed = h("input", { name: "seed", type: "number", min: "0", step: "1", placeholder: "any" });
     this.poseInputs = ["tx", "ty", "tz", "rx", "ry", "rz"].map((n) => h("input", {
       name: n, type: "number", step: "any", oninput: (e) => { e.target.dataset.touched = "1"; } }));
