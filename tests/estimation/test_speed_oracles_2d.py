@@ -3,6 +3,12 @@ it replaced, kept as its oracle (``test_speed_oracles`` holds the scenes' whole 
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -38,6 +44,22 @@ def test_the_plate_levels_are_the_plain_ones_to_the_bit(block: int) -> None:
             assert np.array_equal(plain, fast, equal_nan=True), seed
 
 
+@pytest.mark.parametrize("spread_mm", [0.0, 1e-27, 0.0019])
+def test_heights_within_one_bin_give_no_bin_as_numpy_does(spread_mm: float) -> None:
+    # A plate lying exactly on its plane (a coverslip-only volume: heights ~1e-28 mm) leaves
+    # one edge and no bin; the kernel once counted such a height in bin -1, before its
+    # array, and the heap's corruption aborted a later run (caught with NUMBA_BOUNDSCHECK=1).
+    h = np.linspace(-spread_mm / 2, spread_mm / 2, 11200) + 7.57e-28
+    edges = np.arange(h.min(), h.max() + plate_motion._BIN_MM, plate_motion._BIN_MM)
+    counts = levels_fast.histogram(h, edges, plate_motion._BIN_MM)
+    assert np.array_equal(counts, np.histogram(h, bins=edges)[0])
+    plain = plate_motion._levels(h, plain=True)
+    fast = plate_motion._levels(h, plain=False)
+    assert (plain is None) == (fast is None)
+    if plain is not None and fast is not None:
+        assert np.array_equal(plain, fast, equal_nan=True)
+
+
 def test_a_levels_median_is_numpys_for_odd_and_even_counts() -> None:
     rng = np.random.default_rng(3)
     for n in (1, 2, 3, 4, 5, 100, 101, 4096, 4097):
@@ -62,3 +84,25 @@ def test_the_deepest_plate_by_sums_is_lstsqs_to_float_rounding() -> None:
         assert plain is not None and fast is not None
         np.testing.assert_allclose(fast.normal, plain.normal, rtol=0.0, atol=1e-12)
         np.testing.assert_allclose(fast.point_mm, plain.point_mm, rtol=0.0, atol=1e-12)
+
+
+def test_no_level_kernel_indexes_outside_its_arrays(tmp_path: Path) -> None:
+    # numba checks no bounds: a write outside an array corrupts the heap silently (a later
+    # free aborts the process). Compiled with NUMBA_BOUNDSCHECK=1 in a process of its own,
+    # an index out of bounds raises instead: the one-bin heights and a few random sets.
+    code = textwrap.dedent(
+        """
+        import numpy as np
+        from server.estimation import plate_motion
+        rng = np.random.default_rng(0)
+        sets = [np.full(11200, 7.57e-28), np.linspace(0.0, 0.0019, 500)]
+        sets += [rng.normal(0.0, 1e-3, int(rng.integers(8, 3000))) for _ in range(20)]
+        for h in sets:
+            plate_motion._levels(h, plain=False)
+        """
+    )
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path)}
+    run = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert run.returncode == 0, run.stderr[-2000:]

@@ -30,6 +30,8 @@ def _histogram(h: Any, edges: Any, bin_mm: float, counts: Any) -> None:
     nb = counts.shape[0]
     for b in range(nb):
         counts[b] = 0
+    if nb == 0:  # one edge (every height within a bin's width of the lowest): no bin at all
+        return  # (a bin index of nb - 1 = -1 wrapped and wrote before ``counts``: the heap)
     e0, e1, inv = edges[0], edges[nb], 1.0 / bin_mm
     for i in range(h.shape[0]):
         x = h[i]
