@@ -50,10 +50,14 @@ class DoorServer(uvicorn.Server):
             sys.exit(STARTUP_FAILURE)
         loop = asyncio.get_running_loop()
 
+        # uvicorn types its protocol class as a bare asyncio.Protocol; it takes these three.
+        protocol_class: Any = config.http_protocol_class
+
         def create_protocol() -> asyncio.Protocol:
-            return config.http_protocol_class(  # type: ignore[call-arg]
+            protocol: asyncio.Protocol = protocol_class(
                 config=config, server_state=self.server_state, app_state=self.lifespan.state
             )
+            return protocol
 
         def adopt_here(batch: list[int]) -> None:
             for fd in batch:

@@ -137,11 +137,12 @@ async def answer_stop(
         out = conn.send(response) or b""
         out += (conn.send(h11.Data(data=body)) or b"") + (conn.send(h11.EndOfMessage()) or b"")
         await asyncio.wait_for(loop.sock_sendall(sock, out), SEND_TIMEOUT_S)
+        http_scope: Any = scope  # uvicorn's HTTPScope TypedDict: this scope is one, as a dict
         access_log.info(
             '%s - "%s %s HTTP/%s" %d',
-            get_client_addr(scope),  # type: ignore[arg-type]
+            get_client_addr(http_scope),
             scope["method"],
-            get_path_with_query_string(scope),  # type: ignore[arg-type]
+            get_path_with_query_string(http_scope),
             scope["http_version"],
             status,
             extra={"status_code": status},

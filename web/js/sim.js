@@ -38,8 +38,8 @@ export class SimulatorPanel {
     this.mode = h("select", { name: "mode", onchange: () => this.update() },
       // Near the chosen reference first, as a person puts a sample back (setReference): a
       // random pose anywhere in view is often beyond the robot's reach from it.
-      h("option", { value: "given" }, "at a given pose (near the reference)"),
-      h("option", { value: "random" }, "at a random pose (may be out of the robot's reach)"));
+      h("option", { value: "given" }, "at a given pose"),
+      h("option", { value: "random" }, "at a random pose"));
     this.seed = h("input", { name: "seed", type: "number", min: "0", step: "1", placeholder: "any" });
     this.poseInputs = ["tx", "ty", "tz", "rx", "ry", "rz"].map((n) => h("input", {
       name: n, type: "number", step: "any", oninput: (e) => { e.target.dataset.touched = "1"; } }));
