@@ -52,7 +52,7 @@ _MAX_TILT_RAD = np.deg2rad(5.0)
 _MAX_SHIFT_MM = 0.2
 #: The fit's own covariance times this² is the line's. Left at 1: against the mesh's axis
 #: (the domain run's 16 core references, seed 1, half grid) the refined axis lay 0.2-3.1x
-#: its rms off (one lying core 11x), which ``settle.AXIS_COVERAGE`` takes up; its line 2-56x
+#: its rms off (one lying core 11x), which ``trace_bound.AXIS_COVERAGE`` takes up; its line 2-56x
 #: (the core's 15 µm bow puts the mesh's centre line ~10 µm off the line the shape turns
 #: about: that reading is no truth to calibrate by).
 AXIS_INFLATION = 1.0
