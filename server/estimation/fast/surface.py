@@ -43,6 +43,10 @@ import numpy.typing as npt
 from server.estimation.fast.jit import available, jit
 from server.estimation.fast.onset import _first_above, _first_above_words, words_of
 
+#: The peak window's samples as ``surface._PEAK_WINDOW`` sets them (``window``): a constant
+#: count for the saturation's loop (a run-time one took ~4 % more CPU time on a full rig
+#: volume; another window takes the general loop).
+_WINDOW = 8
 #: Fewest A-scans per slice handed to a thread (a call costs a few microseconds).
 _MIN_SLICE = 2048
 
@@ -80,6 +84,37 @@ def _crossing(row: Any, k: int, threshold: int) -> float:
     return k - 0.5 + min(max(num / den, 0.0), 1.0)
 
 
+def _peak_within(flat1: Any, start: int, k: int, width: int, top: int, reach: int) -> float:
+    """``_peak`` for a window of samples ``start`` .. ``start + width - 1`` of ``flat1`` that
+    lies within the A-scan: the same comparisons on the samples themselves (integers, as the
+    window's floats hold them exactly) and the same float arithmetic on its three samples,
+    without the window's copy."""
+    last = min(reach + 1, width - 2)
+    j = last
+    for c in range(1, last + 1):
+        if flat1[start + c] >= flat1[start + c + 1]:
+            j = c
+            break
+    for c in range(1, width):
+        if flat1[start + c] >= top:
+            j = c
+            break
+    lo = float(flat1[start + j - 1])
+    mid = float(flat1[start + j])
+    hi = float(flat1[start + j + 1]) if j + 1 < width else mid
+    den = lo - 2.0 * mid + hi
+    delta = 0.5 * (lo - hi) / den if den < 0.0 else 0.0
+    run = 0
+    for c in range(j, width):
+        if flat1[start + c] >= top:
+            run += 1
+        else:
+            break
+    if run >= 2:  # a clipped peak: the centre of its run of top values
+        return (k + j - 1) + run / 2.0
+    return (k + j - 1) + 0.5 + min(max(delta, -0.5), 0.5)
+
+
 def _peak(
     flat1: Any, a: int, nz: int, k: int, moved: bool, chunk_end: int, top: int, reach: int, w: Any
 ) -> float:
@@ -89,6 +124,8 @@ def _peak(
     samples there (the next A-scans', clipped at ``chunk_end``, the flat index where the
     plain code's chunk ends)."""
     width = w.shape[0]
+    if k - 1 + width <= nz:  # the window within the A-scan: both gathers read its samples
+        return _peak_within(flat1, a * nz + k - 1, k, width, top, reach)
     start = a * nz + k - 1
     for c in range(width):
         if moved:
@@ -223,9 +260,12 @@ def _kernel(
         rej = False
         if saturated_samples > 0:
             ns = 0
-            for q in range(kf, min(kf + window, nz)):
-                if row[q] >= top:
-                    ns += 1
+            if kf + _WINDOW <= nz and window == _WINDOW:  # a constant count: unrolled, vectorised
+                for q in range(kf, kf + _WINDOW):
+                    ns += row[q] >= top
+            else:
+                for q in range(kf, min(kf + window, nz)):
+                    ns += row[q] >= top
             rej = ns >= saturated_samples
         if streak_limit >= 0.0 and not rej:
             rej = _streak(row, probes, probe_from[kf], threshold, streak_limit)
@@ -260,6 +300,7 @@ def _kernel(
 if available:
     _detection = jit(_detection, inline=True)
     _crossing = jit(_crossing, inline=True)
+    _peak_within = jit(_peak_within, inline=True)
     _peak = jit(_peak, inline=True)
     _streak = jit(_streak, inline=True)
     _clipped_run = jit(_clipped_run, inline=True)
