@@ -117,13 +117,13 @@ def defend(
             lines=lines,
             db_count=db_count,
         )
-    if masked.mean() >= background.LINE_MIN_SHARE:  # a line there: nothing is seen in it
+    if _share(masked) >= background.LINE_MIN_SHARE:  # a line there: nothing is seen in it
         surface = dataclasses.replace(surface, first_sample=k0)
     mirror_share = 0.0
     fold = _fold(patches, surface, volume_data, db_count=db_count)
     if fold is not None:
         surface = _without(surface, fold)
-        mirror_share = float(fold.mean())
+        mirror_share = _share(fold)
     faced = surface
     surface, found, floor = _interfaces(surface, volume_data, settings, lines, db_count, hint)
     # The motion is only read here (a rescan for a knock, ``pca``'s report): the surface's
@@ -143,6 +143,12 @@ def defend(
     return Defended(surface=surface, report=report, floor=floor, faced=faced)
 
 
+def _share(mask: npt.NDArray[np.bool_]) -> float:
+    """The share of ``mask`` that is True: ``mask.mean()``'s value (the same division of the
+    same count) without its float sum (~50 µs on a full grid, against ~4)."""
+    return np.count_nonzero(mask) / max(mask.size, 1)
+
+
 def _in_mask(
     in_mask: npt.NDArray[np.bool_], surface: SurfaceMap
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
@@ -150,7 +156,7 @@ def _in_mask(
     ``MIRROR_MIN_MM2`` (structure) and the rest (a line's); all of them a line's where they
     span ``LINE_MIN_SHARE`` of the field."""
     none = np.zeros_like(in_mask)
-    share = float(in_mask.mean())
+    share = _share(in_mask)
     if share == 0.0 or share >= background.LINE_MIN_SHARE:
         return none, in_mask
     px_mm2 = surface.voxel_size_um[0] * surface.voxel_size_um[1] / 1e6
