@@ -33,7 +33,9 @@ runs.
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -373,9 +375,36 @@ def detect(
         # A few slices per thread: A-scans without a surface are read to their end, so
         # equal slices of the grid are not equal work.
         step = max(_MIN_SLICE, -(-n // (4 * workers)))
-        for f in [pool.submit(part, lo, min(lo + step, n)) for lo in range(0, n, step)]:
-            f.result()
+        _shared([(lo, min(lo + step, n)) for lo in range(0, n, step)], part, workers, pool)
     return k, depth, peak_value, rejected
+
+
+def _shared(
+    slices: list[tuple[int, int]],
+    part: Callable[[int, int], None],
+    workers: int,
+    pool: ThreadPoolExecutor,
+) -> None:
+    """``part`` of every slice, taken in turn by the calling thread and ``workers`` - 1 of the
+    pool's: the caller works instead of waiting (one thread fewer to wake, and where the
+    pool's threads find no free core, it does the slices they do not reach)."""
+    queue = iter(slices)
+    lock = threading.Lock()
+
+    def drain() -> None:
+        while True:
+            with lock:
+                nxt = next(queue, None)
+            if nxt is None:
+                return
+            part(*nxt)
+
+    helpers = [pool.submit(drain) for _ in range(workers - 1)]
+    try:
+        drain()
+    finally:
+        for f in helpers:
+            f.result()
 
 
 def warm_up() -> float:
