@@ -424,3 +424,32 @@ def test_the_pipeline_kernels_warm_up_in_the_background(caplog: pytest.LogCaptur
         thread.join(timeout=300)
     assert not thread.is_alive() and thread.daemon
     assert any("kernels ready in" in r.getMessage() for r in caplog.records), caplog.text
+
+
+def test_the_slices_are_shared_with_the_caller_and_a_busy_pool_is_no_deadlock() -> None:
+    """The calling thread takes slices too (``surface_fast._shared``): every slice done once,
+    on both threads where the pool's is free; where the pool's only thread is busy (with a
+    caller's own task, say), the caller does them all and does not wait for it."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    slices = [(lo, lo + 1) for lo in range(40)]
+    with ThreadPoolExecutor(1) as pool:
+        done: list[tuple[int, str]] = []
+        surface_fast._shared(
+            slices, lambda lo, hi: done.append((lo, threading.current_thread().name)), 2, pool
+        )
+        assert sorted(lo for lo, _ in done) == list(range(40))
+        release = threading.Event()
+        busy = pool.submit(release.wait, 60)
+        done.clear()
+        surface_fast._shared(slices, lambda lo, hi: done.append((lo, "")), 2, pool)
+        assert sorted(lo for lo, _ in done) == list(range(40)) and not busy.done()
+        release.set()
+    # And the volume's detection through it: as on one thread.
+    rng = np.random.default_rng(5)
+    data = random_volume(rng, (80, 60, 40), np.uint8)
+    kw: dict[str, Any] = dict(threshold=90, run_length=2, saturated_samples=2, depth="peak")
+    one = extract_surface(data, (20.0, 20.0, 3.46), workers=1, **kw)
+    assert surface_fast._MIN_SLICE * 2 <= 80 * 60
+    assert_same(extract_surface(data, (20.0, 20.0, 3.46), workers=2, **kw), one)

@@ -387,7 +387,8 @@ def _shared(
 ) -> None:
     """``part`` of every slice, taken in turn by the calling thread and ``workers`` - 1 of the
     pool's: the caller works instead of waiting (one thread fewer to wake, and where the
-    pool's threads find no free core, it does the slices they do not reach)."""
+    pool's threads find no free core, it does the slices they do not reach; no deadlock where
+    the pool's threads are all busy, a caller among them)."""
     queue = iter(slices)
     lock = threading.Lock()
 
@@ -404,7 +405,10 @@ def _shared(
         drain()
     finally:
         for f in helpers:
-            f.result()
+            # One not started yet has nothing left to do: called off, not waited for (a
+            # pool thread that a loaded machine had not woken yet, or none free at all).
+            if not f.cancel():
+                f.result()
 
 
 def warm_up() -> float:
