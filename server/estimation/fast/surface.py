@@ -20,7 +20,9 @@ only express as whole-volume masks and gathers; a loop per A-scan touches each b
 Threads: ``nogil`` kernels over slices of A-scans on the surface module's thread pool, not
 ``parallel=True``: numba's default (workqueue) threading layer aborts the process when two
 Python threads launch parallel kernels at once (the server's loop and a request making a
-reference), and the pool honours ``workers``.
+reference), and the pool honours ``workers``. The calling thread takes slices as well
+(``_shared``). The slices are even work on the bench scene (22 500 A-scans each: 0.9-1.1 ms
+on one thread, with or without the sample).
 
 Cache: ``cache=True`` stores the compiled kernels next to this module, or, where the package
 is read-only, in numba's user-wide cache (``NUMBA_CACHE_DIR``, else ``~/.cache/numba``); where
