@@ -98,7 +98,8 @@ def acquire_biopsy(
     acq = _scan(ctx, reference, params=params, method=method, what=what)
     why = reference_problem(acq.estimate)
     if why is not None:
-        raise Conflict(why, kind="sample-not-in-view")
+        blanked = cover_tilt(acq.estimate) is not None
+        raise Conflict(why, kind="cover-blanks-sample" if blanked else "sample-not-in-view")
     rig = ctx.rig
     quality = to_jsonable(acq.estimate.quality)
     quality[OFFSET_METHOD_KEY] = OFFSET_METHOD  # what the stored platform offset compares with

@@ -26,6 +26,8 @@ from server.estimation.estimator import (
 from server.estimation.segmentation import SegmentationParams
 from server.estimation.site import SiteRegion
 from server.geometry.transforms import FloatArray
+from server.estimation.artefacts import unblank_words
+from server.servo.cover_tilt import cover_tilt
 from server.servo.observe import observe
 from server.servo.params import Method, ServoParams
 from server.servo.records import Reference
@@ -87,6 +89,15 @@ def reference_problem(
 ) -> str | None:
     """Why a C-scan cannot serve as a reference (a sentence for the operator), or None."""
     q = estimate.quality
+    if (tilt := cover_tilt(estimate)) is not None:
+        # Its reflection blanks the sample: the reference would hold only the part of it
+        # left to see (or too little, for reasons that are not the segmentation's), and
+        # every follow-up would servo to that part (a fly put back 7° off read as 65°).
+        return (
+            f"{tilt.why}, so this scan holds only part of the sample's surface ({q.n_points} "
+            f"points): {unblank_words(tilt.cover, tilt_deg=tilt.tilt_deg)}, keep it so for "
+            "every follow-up, and take the reference again"
+        )
     if (why := too_few_points(q.n_points, min_points=min_points)) is not None:
         return why
     if q.touches_fov_border:
