@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from sqlalchemy.orm import Session
 
 from server.core.jsonable import to_jsonable
+from server.devices.presets import PRESETS, ScanPreset
 from server.estimation.platform_shift import OFFSET_METHOD, OFFSET_METHOD_KEY
 from server.estimation.site import SiteRegion
 from server.services.context import Context
@@ -65,6 +66,8 @@ def start_repositioning(
             kind="not-a-reference",
         )
     rig = ctx.rig
+    if (why := grid_problem(biopsy, rig.preset)) is not None:
+        raise Conflict(why, kind="reference-grid")
     fault = rig.hexapod.fault
     if fault is not None:
         raise Conflict(
@@ -91,6 +94,31 @@ def start_repositioning(
         estops_seen=estops_seen,
         warnings=warnings,
         site=site,
+    )
+
+
+def grid_problem(biopsy: Biopsy, grid: ScanPreset) -> str | None:
+    """Why a job to ``biopsy`` cannot run on a scanner of ``grid``: the reference was taken
+    on another of the named grids (None: the same, or a grid this cannot tell, say a replay's).
+    A job compares its scans with the reference's on the reference's own grid (the points it
+    must keep, the verdict's pattern): on another, a fly in view ended "too few points (the
+    sample is not in view)" (full reference, half rig), or converged "within 0.05°" 0.079° off
+    (half reference, full rig)."""
+    name = (biopsy.device_settings or {}).get("preset")
+    taken = PRESETS.get(name) if isinstance(name, str) else None
+    if taken is None or (taken.shape, taken.voxel_size_um) == (grid.shape, grid.voxel_size_um):
+        return None
+
+    def said(p: ScanPreset) -> str:
+        (nx, ny, _), (sx, sy, _) = p.shape, p.voxel_size_um
+        return f"the {p.name} grid ({nx} x {ny} A-scans, {sx:g} x {sy:g} µm)"
+
+    return (
+        f"biopsy {biopsy.id} was taken on {said(taken)} and this rig scans {said(grid)}: a "
+        "job compares its scans with the reference on the reference's own grid, so it cannot "
+        f"run here. Reposition on a rig that scans the {taken.name} grid (octservo serve "
+        f"--preset {taken.name}, or the rig file's [scanner] preset), or take a new reference "
+        "on this one"
     )
 
 
