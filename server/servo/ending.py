@@ -15,6 +15,7 @@ from server.estimation.quality import (
     translation_defined_mm,
 )
 from server.geometry.transforms import FloatArray
+from server.servo.cover_tilt import CoverTilt, cover_tilt
 from server.servo.limit_cut import centring, cut_end
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
@@ -110,12 +111,25 @@ def pca_repeat_deg2(run: RunState) -> FloatArray | None:
     )
 
 
+def blanked_reach_words(tilt: CoverTilt, hand: Replacement) -> str:
+    """A put-back read beyond the robot's reach from a scan whose sample a cover's reflection
+    blanks: what is left to see of it gives no pose to re-mount it by (the fly put back 7°
+    off under a coverslip read as turned over, 175°, and a person turned it so), so the
+    cover first, and the reach is checked again on the next run's first scan."""
+    return (
+        f"{tilt.why}, so the pose this scan read (beyond the robot's reach: its correction "
+        f"would leave {hand.why}) is not one to re-mount the sample by: {tilt.words()}"
+    )
+
+
 def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
     """How an accepted estimate's command ends the job, if it does: beyond the robot's reach,
     the convergence verdict (in words, with its remedy and a changed sample's words), or no
     step left on the way (the limits crossed mid-path: the same remedy as out of reach)."""
     if command.out_of_reach is not None:
         hand = command.out_of_reach
+        if (tilt := cover_tilt(seen.estimate)) is not None:
+            return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
