@@ -220,6 +220,21 @@ def open_database(data_dir: Path, url: str | None = None, *, echo: bool = False)
     return Database(url or default_url(data_dir), data_dir=data_dir, echo=echo)
 
 
+def interrupted_words(was: JobState, *, reference_biopsy_id: int) -> str:
+    """Why a job that the server's stop cut short ended, and what to do (a job that was not
+    yet running never moved the robot)."""
+    again = (
+        f"start the repositioning again (POST /api/v1/biopsies/{reference_biopsy_id}/reposition)"
+    )
+    if was is not JobState.RUNNING:
+        return f"the server stopped while the job was {was.value}, before it moved: {again}"
+    return (
+        f"the server stopped while the job was {was.value}: the robot may be anywhere on its "
+        f"way (GET /api/v1/devices says where it is now); {again}: it measures the sample "
+        "where it is"
+    )
+
+
 def mark_interrupted_jobs(
     session: Session,
     *,
@@ -252,7 +267,7 @@ def mark_interrupted_jobs(
             action = f"job.{job.state.value}"
         else:
             job.state = JobState.INTERRUPTED
-            job.reason = f"the server stopped while the job was {was.value}"
+            job.reason = interrupted_words(was, reference_biopsy_id=job.reference_biopsy_id)
             job.ended_at = now
             action = "job.interrupt"
         add_audit(

@@ -356,6 +356,10 @@ def test_mark_interrupted_jobs(db: Database) -> None:
             state, reason = states[job.id]
             assert state == "interrupted"
             assert "server stopped" in reason
+            # what to do, in words (it said only what happened)
+            assert f"POST /api/v1/biopsies/{biopsy.id}/reposition" in reason
+        assert "GET /api/v1/devices" in states[running.id][1]
+        assert "before it moved" in states[queued.id][1]
         assert repo.get_job(s, running.id).ended_at is not None
         assert mark_interrupted_jobs(s) == 0
 
