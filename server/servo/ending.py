@@ -14,6 +14,7 @@ from server.estimation.quality import (
     rotation_defined_deg,
     translation_defined_mm,
 )
+from server.estimation.verify import VerifyParams
 from server.geometry.transforms import FloatArray
 from server.servo.cover_tilt import CoverTilt, cover_tilt
 from server.servo.limit_cut import centring, cut_end
@@ -26,6 +27,9 @@ from server.servo.settle import EXTRA_SCANS, EndBound, end_state, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
 from server.servo.trace_bound import records_bound
 
+#: The least share of the reference a scan must see again for its pose to say how to put the
+#: sample back by hand (``unseen_reach_words``): what a verdict needs of a scan.
+HAND_MIN_SEEN = VerifyParams().verdict_coverage
 #: The rotation a converged estimate cannot define where a cover it looked beneath (a liquid, a
 #: coverslip) hid part of the reference's surface (matched under ``CHANGED_MIN_MATCHED``): the
 #: fit of what is left turns about the beam unseen by any scatter (artefacts test 7, the fly
@@ -122,6 +126,25 @@ def blanked_reach_words(tilt: CoverTilt, hand: Replacement) -> str:
     )
 
 
+def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
+    """Why a put-back read beyond the robot's reach gets no hand remedy: its scan saw less
+    of the reference again than a verdict needs (``VerifyParams.verdict_coverage``), so its
+    pose is no turn to ask of a person (a dim session's fly, 7° off, read "tilted 178°", and
+    a person turned it over); None: it saw enough, or there is no match to tell (``pca``)."""
+    seen = estimate.quality.matched_reference_fraction
+    if seen is None or seen >= HAND_MIN_SEEN:
+        return None
+    return (
+        f"the first scan sees only {100 * seen:.0f} % of the reference's surface again "
+        f"({estimate.quality.n_points} points), too little to say how to put the sample back "
+        f"by hand: the pose it read is beyond the robot's reach (its correction would leave "
+        f"{hand.why}), which a wrong reading would say too. Check that the sample on the "
+        "platform is this reference's, right side up, that nothing covers it and the scan "
+        "shows it as clearly as the reference's (the scanner's focus and light source), put it "
+        "back near its reference pose by eye, and start again"
+    )
+
+
 def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
     """How an accepted estimate's command ends the job, if it does: beyond the robot's reach,
     the convergence verdict (in words, with its remedy and a changed sample's words), or no
@@ -130,6 +153,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         hand = command.out_of_reach
         if (tilt := cover_tilt(seen.estimate)) is not None:
             return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
+        if (why := unseen_reach_words(seen.estimate, hand)) is not None:
+            return JobEnds(JobState.FAILED, why)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
         why = run.tracker.why if run.plan is None else run.plan.why
