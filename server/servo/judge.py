@@ -60,8 +60,10 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
         why = (
             tilt.reason()
             if tilt is not None
-            else "the sample is not in view, or too little of it: put it back under the scanner"
-            " near its reference pose and start again"
+            else "the sample is not in view, or too little of it shows: put it back under the "
+            "scanner near its reference pose, check that the scan shows it as clearly as the "
+            "reference's (a scan far dimmer than it, its focus or light source off, keeps "
+            "too few points) and start again"
         )
         raise JobEnds(
             JobState.FAILED, f"too few points: {n_kept} < {need} ({why})", cover_tilt=tilt
