@@ -137,12 +137,20 @@ def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
     return (
         f"the first scan sees only {100 * seen:.0f} % of the reference's surface again "
         f"({estimate.quality.n_points} points), too little to say how to put the sample back "
-        f"by hand: the pose it read is beyond the robot's reach (its correction would leave "
-        f"{hand.why}), which a wrong reading would say too. Check that the sample on the "
+        f"by hand: the pose it read is beyond the robot's reach ({_turn_words(hand)}), which a "
+        "wrong reading would say too. Check that the sample on the "
         "platform is this reference's, right side up, that nothing covers it and the scan "
         "shows it as clearly as the reference's (the scanner's focus and light source), put it "
         "back near its reference pose by eye, and start again"
     )
+
+
+def _turn_words(hand: Replacement) -> str:
+    """How far off the reading puts the sample, without the limit's own words (a console
+    reads those as "home the robot", no remedy for a reading not to be trusted)."""
+    turn = float(np.linalg.norm(hand.rotation_deg))
+    shift = float(np.linalg.norm(hand.translation_mm))
+    return f"{turn:.0f}° and {shift:.1f} mm off its reference"
 
 
 def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
