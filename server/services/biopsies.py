@@ -31,6 +31,7 @@ from server.services.lookups import load_biopsy, load_sample, sample_segmentatio
 from server.services.reference_check import ReferenceCheck, check_reference, fragments
 from server.services.robot import limit_warning
 from server.services.space import require_acquisition_space
+from server.servo.cover_tilt import cover_tilt
 from server.servo.observe import observe
 from server.servo.session import (
     ReferenceAcquisition,

@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.interfaces import Hexapod, OctScanner, Volume
+from server.estimation.artefacts import unblank_words
 from server.estimation.estimator import (
     EstimatorOptions,
     PlaneHint,
@@ -26,7 +27,6 @@ from server.estimation.estimator import (
 from server.estimation.segmentation import SegmentationParams
 from server.estimation.site import SiteRegion
 from server.geometry.transforms import FloatArray
-from server.estimation.artefacts import unblank_words
 from server.servo.cover_tilt import cover_tilt
 from server.servo.observe import observe
 from server.servo.params import Method, ServoParams
