@@ -216,6 +216,16 @@ def _start(
             site=site,
             platform_offset_um=_platform_offset_um(biopsy),
         )
+        if reference.n_points is not None and resolved.params.min_points > reference.n_points:
+            # No scan keeps more than its reference: the job would end "too few points (the
+            # sample is not in view)" with the sample in view.
+            raise Unprocessable(
+                f"min_points {resolved.params.min_points} is more than biopsy {biopsy.id}'s "
+                f"own {reference.n_points} points: no scan of this sample can keep that many; "
+                f"give at most {reference.n_points}, or leave it out (the default, "
+                f"{ServoParams().min_points})",
+                kind="min-points",
+            )
         job = repo.create_job(
             session,
             reference_biopsy=biopsy,
