@@ -31,6 +31,7 @@ from server.services.lookups import load_biopsy, load_sample, sample_segmentatio
 from server.services.reference_check import ReferenceCheck, check_reference, fragments
 from server.services.robot import limit_warning
 from server.services.space import require_acquisition_space
+from server.servo.cover_tilt import cover_tilt
 from server.servo.observe import observe
 from server.servo.session import (
     ReferenceAcquisition,
@@ -98,7 +99,8 @@ def acquire_biopsy(
     acq = _scan(ctx, reference, params=params, method=method, what=what)
     why = reference_problem(acq.estimate)
     if why is not None:
-        raise Conflict(why, kind="sample-not-in-view")
+        blanked = cover_tilt(acq.estimate) is not None
+        raise Conflict(why, kind="cover-blanks-sample" if blanked else "sample-not-in-view")
     rig = ctx.rig
     quality = to_jsonable(acq.estimate.quality)
     quality[OFFSET_METHOD_KEY] = OFFSET_METHOD  # what the stored platform offset compares with
