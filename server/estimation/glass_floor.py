@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from server.estimation import interfaces
 from server.estimation.artefacts import Interface
+from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import profile as profile_fast
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap
@@ -143,19 +144,34 @@ def profile_above(
     """The mean A-scan above the plate, over the A-scans whose first return lies on it
     (counts; index o: o samples above the plate's sample), out to ``GAP_MM[1]``; None with
     too few such A-scans. A glass top too weak for any one A-scan's threshold shows in it.
-    ``plain``: numpy's gather (the oracle) instead of the kernel (``fast.profile``)."""
+    ``plain``: the A-scans' filter and numpy's gather (the oracle) instead of the kernels
+    (``fast.near_plane`` with the windows' reach, ``fast.profile``)."""
     dz_mm = surface.voxel_size_um[2] / 1000.0
-    idx = interfaces.near_plane(surface, plate, interfaces.TOLERANCE_MM)
     reach = math.ceil(GAP_MM[1] / dz_mm) + 1
-    k = surface.k_index.reshape(-1)[idx]
-    idx, k = idx[k - reach >= surface.first_sample], k[k - reach >= surface.first_sample]
+    plain = plain or not profile_fast.available
+    if plain:
+        idx = interfaces.near_plane(surface, plate, interfaces.TOLERANCE_MM)
+        k = surface.k_index.reshape(-1)[idx]
+        idx = idx[k - reach >= surface.first_sample]
+    else:  # the windows' reach tested in the same pass (the same A-scans)
+        x, y = surface.xy_mm()
+        idx = near_plane_fast.near(
+            surface.depth_mm,
+            surface.k_index,
+            x,
+            y,
+            plate.point_mm,
+            plate.normal,
+            interfaces.TOLERANCE_MM,
+            min_k=surface.first_sample + reach,
+        )
     if len(idx) < 100:
         return None
-    step = max(1, len(idx) // max_ascans)
-    idx, k = idx[::step], k[::step]
+    idx = idx[:: max(1, len(idx) // max_ascans)]
+    k = surface.k_index.reshape(-1)[idx]
     flat: npt.NDArray[np.integer[Any]] = np.ascontiguousarray(data).reshape(-1)  # type: ignore[assignment]  # numpy's stub loses the dtype in reshape
     starts = idx.astype(np.intp) * data.shape[2] + k
-    if plain or not profile_fast.available:
+    if plain:
         at = starts[:, None] - np.arange(reach)[None, :]
         return np.asarray(flat[at], np.float64).mean(axis=0)
     # Summed where the samples lie (the plain gather copied whole A-scans first: 9 ms on the

@@ -99,9 +99,12 @@ def read_plate_motion(
     # tape returns from 5-10 % of its A-scans at the half preset: all of them are read.
     rows = max(1, min(_ROWS, _MAX_READ // max(surface.shape[1], 1)))
     step = max(1, surface.shape[0] // rows)
-    mask = np.zeros(surface.shape, np.bool_)
-    mask[::step] = True
-    pts, ij = surface.points(mask)
+    if plain:
+        mask = np.zeros(surface.shape, np.bool_)
+        mask[::step] = True
+        pts, ij = surface.points(mask)
+    else:  # those rows walked where they lie: the same points, not the whole grid twice
+        pts, ij = plate_fast.row_points(surface.k_index, surface.depth_mm, *surface.xy_mm(), step)
     if len(pts) == 0:
         return None
     h = plane.height(pts)

@@ -3,7 +3,9 @@ its plate residuals in one pass a round, no masked copies (the plain code's ``np
 adds in index order, as the loop does: the same sums to the bit); and the plate plane's
 least-squares refit by its normal equations' sums in one pass (numpy's BLAS took ~0.35 ms
 for each 3 x 3 product of 30 000 points; the sums in another order: the same plane within
-float rounding, ``tests/estimation/test_speed_oracles.py`` holds the offsets to 1e-12 mm).
+float rounding, ``tests/estimation/test_speed_oracles.py`` holds the offsets to 1e-12 mm);
+and the points of the B-scans' rows read, walked where they lie (``SurfaceMap.points`` of a
+mask of them walked the whole grid twice: the same points in the same order).
 Caching as ``surface_fast``."""
 
 from __future__ import annotations
@@ -62,7 +64,24 @@ def _normal_equations(P: Any, r: Any, best: Any, half_mm: float, G: Any, v: Any)
     v[0], v[1], v[2] = sr, sxr, syr
 
 
+def _row_points(k: Any, depth: Any, x: Any, y: Any, step: int, pts: Any, ij: Any) -> int:
+    """``SurfaceMap.points`` of every ``step``-th row: (x, y, depth) and (i, j) of the
+    A-scans with a surface (``k`` >= 0) into ``pts``, ``ij``, row-major; how many."""
+    n = 0
+    for i in range(0, k.shape[0], step):
+        for j in range(k.shape[1]):
+            if k[i, j] >= 0:
+                pts[n, 0] = x[i]
+                pts[n, 1] = y[j]
+                pts[n, 2] = depth[i, j]
+                ij[n, 0] = i
+                ij[n, 1] = j
+                n += 1
+    return n
+
+
 if available:
+    _row_points = jit(_row_points)
     _bscan_sums = jit(_bscan_sums)
     _normal_equations = jit(_normal_equations)
 
@@ -91,6 +110,30 @@ def normal_equations(P: F64, r: F64, best: F64, half_mm: float) -> tuple[F64, F6
     return G, v, int(G[0, 0])
 
 
+def row_points(
+    k_index: npt.NDArray[np.int32],
+    depth_mm: npt.NDArray[np.float64],
+    x_mm: F64,
+    y_mm: F64,
+    step: int,
+) -> tuple[F64, npt.NDArray[np.intp]]:
+    """(n, 3) the surface's points of rows 0, ``step``, 2·``step`` … and their (n, 2) grid
+    indices, row-major (``SurfaceMap.points`` of a mask of those rows)."""
+    nx, ny = k_index.shape
+    size = -(-nx // step) * ny
+    pts, ij = np.empty((size, 3), np.float64), np.empty((size, 2), np.intp)
+    n = _row_points(
+        np.ascontiguousarray(k_index),
+        np.ascontiguousarray(depth_mm, np.float64),
+        np.ascontiguousarray(x_mm, np.float64),
+        np.ascontiguousarray(y_mm, np.float64),
+        int(step),
+        pts,
+        ij,
+    )
+    return pts[:n], ij[:n]
+
+
 def warm_up() -> float:
     """Compile (or load) the kernels; seconds."""
     t0 = time.perf_counter()
@@ -98,4 +141,5 @@ def warm_up() -> float:
         r = np.array([0.0, 0.001, 0.002, 0.0])
         bscan_sums(r, np.array([0, 1, 1, 0]), 2, 0.004)
         normal_equations(np.column_stack([r, r[::-1]]), r, np.zeros(3), 0.004)
+        row_points(np.zeros((3, 2), np.int32), np.zeros((3, 2)), np.zeros(3), np.zeros(2), 2)
     return time.perf_counter() - t0
