@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import Future
 
 import numpy as np
 import numpy.typing as npt
@@ -15,7 +16,12 @@ from server.estimation.artefacts import ArtefactReport
 from server.estimation.background import db_per_count
 from server.estimation.cover_motion import read_cover_motion, shifted_by_cover
 from server.estimation.defences import defend
-from server.estimation.plate_motion import read_plate_motion, shifted, shifted_segmentation
+from server.estimation.plate_motion import (
+    PlateMotion,
+    read_plate_motion,
+    shifted,
+    shifted_segmentation,
+)
 from server.estimation.platform_plane import Plane
 from server.estimation.platform_shift import platform_offset_um
 from server.estimation.segmentation import (
@@ -24,7 +30,8 @@ from server.estimation.segmentation import (
     segment,
     surface_settings,
 )
-from server.estimation.surface import extract_surface
+from server.estimation.surface import SurfaceMap, extract_surface
+from server.estimation.threads import beside
 from server.geometry.transforms import FloatArray
 
 __all__ = ["PlaneHint", "segment_volume"]
@@ -70,8 +77,14 @@ def segment_volume(
             surface = glass_floor.above(surface, defended.floor)
             hint = (defended.floor.point_mm, defended.floor.normal)
     t1 = time.perf_counter()
-    seg = segment(surface, params=params, platform_plane_hint=hint)
-    if PLATE_MOTION and (plate := read_plate_motion(surface, seg.platform)) is not None:
+    reading: list[Future[PlateMotion | None]] = []
+    seg = segment(
+        surface,
+        params=params,
+        platform_plane_hint=hint,
+        on_platform=lambda plane: reading.append(_read_beside(surface, plane)),
+    )
+    if PLATE_MOTION and (plate := reading[0].result()) is not None:
         # The table's motion read off the plate, taken off every B-scan (``plate_motion``):
         # sub-µm, so the segmentation's choices stand and only its depths move.
         surface = shifted(surface, plate)
@@ -101,6 +114,14 @@ def segment_volume(
     if timings is not None:
         timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
     return seg, surface.threshold, report, offset_um
+
+
+def _read_beside(surface: SurfaceMap, plane: Plane | None) -> Future[PlateMotion | None]:
+    """The plate's motion (``plate_motion``) read on the pool while the segmentation's debris
+    steps run (a kernel's ~0.7 ms; the reading needs only the surface and the platform)."""
+    if not PLATE_MOTION:
+        return beside(lambda: None)
+    return beside(lambda: read_plate_motion(surface, plane))
 
 
 def _moved(seg: Segmentation, origin_mm: FloatArray) -> Segmentation:

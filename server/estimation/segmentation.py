@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -138,9 +139,12 @@ def segment(
     *,
     params: SegmentationParams,
     platform_plane_hint: tuple[npt.ArrayLike, npt.ArrayLike] | None = None,
+    on_platform: Callable[[Plane | None], object] | None = None,
 ) -> Segmentation:
     """Keep the sample's surface points. ``platform_plane_hint``: (a point, a unit normal)
-    of the platform's top in the ``oct`` frame, either sign of the normal."""
+    of the platform's top in the ``oct`` frame, either sign of the normal. ``on_platform``:
+    called with the platform (``Segmentation.platform``) as soon as it is known, before the
+    debris' steps (the pipeline starts the plate's reading beside them)."""
     timings: dict[str, float] = {}
     t = time.perf_counter()
     fast = implementation.segmentation_is_fast()
@@ -152,6 +156,8 @@ def segment(
     plane = _platform(grid, keep, params, hint=platform_plane_hint)
     if plane is not None:
         keep &= grid.height(plane) >= params.platform_margin_mm
+    if on_platform is not None:
+        on_platform(plane)
     t = _lap(timings, "platform", t)
 
     iterations = _opening_iterations(surface_map.voxel_size_um, params)

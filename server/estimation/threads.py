@@ -1,12 +1,17 @@
 """The pose pipeline's one thread pool: the surface stage's A-scan slices (both
-implementations) and ICP's normals (``icp_normals``) run on it, never at once within one
-estimate, so one pool of the usable cores serves them all."""
+implementations), the plate's motion read beside the segmentation's components (``beside``)
+and ICP's normals (``icp_normals``) run on it, never at once within one estimate, so one pool
+of the usable cores serves them all."""
 
 from __future__ import annotations
 
 import atexit
 import os
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TypeVar
+
+_T = TypeVar("_T")
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -37,3 +42,16 @@ def default_workers() -> int:
     except AttributeError:  # not on Linux
         n = os.cpu_count() or 1
     return max(1, min(4, n))
+
+
+def beside(func: Callable[[], _T]) -> Future[_T]:
+    """``func`` started on the pool, to run beside the caller's next step (on one usable
+    core: run now, its result or exception held in the future all the same)."""
+    if default_workers() > 1:
+        return shared_pool(default_workers()).submit(func)
+    done: Future[_T] = Future()
+    try:
+        done.set_result(func())
+    except Exception as exc:  # handed to the caller's ``result()``, as the pool's would be
+        done.set_exception(exc)
+    return done
