@@ -103,15 +103,16 @@ def read_plate_motion(
         mask = np.zeros(surface.shape, np.bool_)
         mask[::step] = True
         pts, ij = surface.points(mask)
+        col = ij[:, 1]
     else:  # those rows walked where they lie: the same points, not the whole grid twice
-        pts, ij = plate_fast.row_points(surface.k_index, surface.depth_mm, *surface.xy_mm(), step)
+        pts, col = plate_fast.row_points(surface.k_index, surface.depth_mm, *surface.xy_mm(), step)
     if len(pts) == 0:
         return None
     h = plane.height(pts)
     low = (h > -_BAND_MM) & (h < _LEVELS_MM)
     # ``compress``, not ``pts[low]``: numpy's boolean index of a 2-D array walks it element
     # by element (0.67 against 0.08 ms for 45 000 points), the same rows either way.
-    pts, ij = np.compress(low, pts, axis=0), np.compress(low, ij, axis=0)
+    pts, col = np.compress(low, pts, axis=0), np.compress(low, col)
     ny = surface.shape[1]
     if len(pts) < MIN_COVERED * ny * _MIN_PLATE_ASCANS:  # too little plate to read
         return None
@@ -122,7 +123,7 @@ def read_plate_motion(
     if level is None:
         return None
     on = np.isfinite(level)
-    r, j = r[on] - level[on], np.compress(on, ij[:, 1])
+    r, j = r[on] - level[on], np.compress(on, col)
     if np.mean(np.bincount(j, minlength=ny) >= _MIN_PLATE_ASCANS) < MIN_COVERED:
         return None
     offsets, sigma = _per_bscan(r, j, ny, plain=plain)

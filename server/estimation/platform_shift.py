@@ -86,8 +86,8 @@ def platform_offset_um(
     if report is not None and any(i.kind == "dish" for i in report.interfaces):
         return None, None
     predicted = Plane.oriented(*hint)
-    if np.allclose(platform.point_mm, predicted.point_mm, rtol=0.0, atol=1e-9) and np.allclose(
-        platform.normal, predicted.normal, rtol=0.0, atol=1e-12
+    if _within(platform.point_mm, predicted.point_mm, 1e-9) and _within(
+        platform.normal, predicted.normal, 1e-12
     ):
         return None, None  # the hint itself (a region's, moved back into the oct frame)
     band = _band(surface, platform)  # the plate's and the deepest plane's returns alike
@@ -110,6 +110,12 @@ def platform_offset_um(
         return None, None
     c = _field_centre(surface, P)
     return float(deepest.height(c)[0] - predicted.height(c)[0]) * 1000.0, None
+
+
+def _within(a: FloatArray, b: FloatArray, atol: float) -> bool:
+    """``np.allclose(a, b, rtol=0.0, atol=atol)`` (equal infinities close, NaN never) without
+    its ~25 µs of checks for two 3-vectors (Python's floats: no warning for inf - inf)."""
+    return all(abs(x - y) <= atol or x == y for x, y in zip(a.tolist(), b.tolist(), strict=True))
 
 
 def _band(surface: SurfaceMap, platform: Plane) -> FloatArray:

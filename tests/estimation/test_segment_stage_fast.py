@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from server.devices.sim.rig import CalibrationError, SimulatedRig
-from server.estimation import pipeline, threads
+from server.estimation import pipeline, platform_shift, threads
 from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import plate as plate_fast
 from server.estimation.fast import profile as profile_fast
@@ -76,12 +76,12 @@ def test_the_plates_rows_are_the_masks_points() -> None:
         k = np.where(rng.random((nx, ny)) < 0.3, -1, 3).astype(np.int32)
         depth = np.where(k >= 0, rng.uniform(1.0, 3.0, (nx, ny)), np.nan)
         x, y = (np.arange(nx) + 0.5) * 0.02, (np.arange(ny) + 0.5) * 0.01
-        pts, ij = plate_fast.row_points(k, depth, x, y, step)
+        pts, col = plate_fast.row_points(k, depth, x, y, step)
         mask = np.zeros((nx, ny), np.bool_)
         mask[::step] = True
         ij_plain = np.argwhere(mask & (k >= 0))
         pts_plain = np.column_stack([x[ij_plain[:, 0]], y[ij_plain[:, 1]], depth[mask & (k >= 0)]])
-        assert np.array_equal(ij, ij_plain) and np.array_equal(pts, pts_plain)
+        assert np.array_equal(col, ij_plain[:, 1]) and np.array_equal(pts, pts_plain)
 
 
 def test_the_plate_read_beside_segments_as_read_after(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -142,3 +142,17 @@ def test_no_segment_stage_kernel_indexes_outside_its_arrays(tmp_path: Path) -> N
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
     )
     assert run.returncode == 0, run.stderr[-2000:]
+
+
+def test_the_hints_own_plane_is_told_as_allclose_tells_it() -> None:
+    rng = np.random.default_rng(3)
+    steps = np.array([0.0, 1e-13, 1e-12, 1e-10, 1e-9, 2e-9, np.inf, np.nan])
+    for _ in range(3000):
+        a = rng.normal(size=3)
+        b = a + rng.choice(steps, 3) * rng.choice([-1.0, 1.0], 3)
+        if rng.random() < 0.1:
+            a[0] = b[0] = np.inf  # equal infinities: close
+        for atol in (1e-9, 1e-12):
+            with np.errstate(invalid="ignore"):
+                expected = np.allclose(a, b, rtol=0.0, atol=atol)
+            assert platform_shift._within(a, b, atol) == expected, (a, b, atol)

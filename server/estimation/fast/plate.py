@@ -64,9 +64,9 @@ def _normal_equations(P: Any, r: Any, best: Any, half_mm: float, G: Any, v: Any)
     v[0], v[1], v[2] = sr, sxr, syr
 
 
-def _row_points(k: Any, depth: Any, x: Any, y: Any, step: int, pts: Any, ij: Any) -> int:
-    """``SurfaceMap.points`` of every ``step``-th row: (x, y, depth) and (i, j) of the
-    A-scans with a surface (``k`` >= 0) into ``pts``, ``ij``, row-major; how many."""
+def _row_points(k: Any, depth: Any, x: Any, y: Any, step: int, pts: Any, col: Any) -> int:
+    """``SurfaceMap.points`` of every ``step``-th row: (x, y, depth) and the column j of the
+    A-scans with a surface (``k`` >= 0) into ``pts``, ``col``, row-major; how many."""
     n = 0
     for i in range(0, k.shape[0], step):
         for j in range(k.shape[1]):
@@ -74,8 +74,7 @@ def _row_points(k: Any, depth: Any, x: Any, y: Any, step: int, pts: Any, ij: Any
                 pts[n, 0] = x[i]
                 pts[n, 1] = y[j]
                 pts[n, 2] = depth[i, j]
-                ij[n, 0] = i
-                ij[n, 1] = j
+                col[n] = j
                 n += 1
     return n
 
@@ -117,11 +116,11 @@ def row_points(
     y_mm: F64,
     step: int,
 ) -> tuple[F64, npt.NDArray[np.intp]]:
-    """(n, 3) the surface's points of rows 0, ``step``, 2·``step`` … and their (n, 2) grid
-    indices, row-major (``SurfaceMap.points`` of a mask of those rows)."""
+    """(n, 3) the surface's points of rows 0, ``step``, 2·``step`` … and their (n,) columns
+    (the B-scans), row-major (``SurfaceMap.points`` of a mask of those rows)."""
     nx, ny = k_index.shape
     size = -(-nx // step) * ny
-    pts, ij = np.empty((size, 3), np.float64), np.empty((size, 2), np.intp)
+    pts, col = np.empty((size, 3), np.float64), np.empty(size, np.intp)
     n = _row_points(
         np.ascontiguousarray(k_index),
         np.ascontiguousarray(depth_mm, np.float64),
@@ -129,9 +128,9 @@ def row_points(
         np.ascontiguousarray(y_mm, np.float64),
         int(step),
         pts,
-        ij,
+        col,
     )
-    return pts[:n], ij[:n]
+    return pts[:n], col[:n]
 
 
 def warm_up() -> float:
