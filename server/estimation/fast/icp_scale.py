@@ -20,6 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.fast.jit import available
+from server.estimation.fast.trim import centroid, matches, trimmed
 from server.estimation.scale_fit import Equations, ScaleFitParams, Sensitivity
 
 FloatArray = npt.NDArray[np.float64]
@@ -39,60 +40,18 @@ def _kernel(
     """(matches, kept indices, rmse, A (8x8), b (8), centroid, the untrimmed matches' J^T J
     for the sensitivities (``first`` only)); matches < 10: nothing else computed. The
     residual is n . (y - q) + ``offset``."""
-    m = Y.shape[0]
-    near = np.empty(m, np.int64)
-    cnt = 0
-    for i in range(m):
-        if math.isfinite(d[i]):
-            near[cnt] = i
-            cnt += 1
+    near, cnt, r = matches(Y, d, j, Q, N, offset)
     A = np.zeros((8, 8))
     b = np.zeros(8)
-    c = np.zeros(3)
     S = np.zeros((8, 8))
     if cnt < 10:
-        return cnt, near[:0], math.nan, A, b, c, S
-    r = np.empty(cnt)
-    for k in range(cnt):
-        i = near[k]
-        q = j[i]
-        r[k] = (
-            (Y[i, 0] - Q[q, 0]) * N[q, 0]
-            + (Y[i, 1] - Q[q, 1]) * N[q, 1]
-            + (Y[i, 2] - Q[q, 2]) * N[q, 2]
-            + offset
-        )
+        return cnt, near[:0], math.nan, A, b, np.zeros(3), S
     if first:  # J^T J of [u x n, n, u . n, 1] about the matches' centroid, unweighted
-        g = np.zeros(3)
-        for k in range(cnt):
-            for a in range(3):
-                g[a] += Y[near[k], a]
-        g /= cnt
+        g = centroid(Y, near, cnt)
         _accumulate(Y, N, j, near, cnt, g, np.ones(cnt), r, S, np.zeros(8))
-    sigma = max(1.4826 * np.median(np.abs(r)), min_sigma)
-    limit = trim * sigma
-    kept = np.empty(cnt, np.int64)
-    rk = np.empty(cnt)
-    nk = 0
-    sq = 0.0
-    for k in range(cnt):
-        if abs(r[k]) <= limit:
-            kept[nk] = near[k]
-            rk[nk] = r[k]
-            sq += r[k] * r[k]
-            nk += 1
-    rmse = math.sqrt(sq / nk) if nk > 0 else math.nan
+    kept, rk, w, nk, rmse, c = trimmed(Y, near, r, cnt, trim, min_sigma)
     if nk < 10:
         return cnt, kept[:nk], rmse, A, b, c, S
-    w = np.empty(nk)
-    wsum = 0.0
-    for k in range(nk):
-        e = rk[k] / limit
-        w[k] = (1.0 - e * e) ** 2  # Tukey within the trim
-        wsum += w[k]
-        for a in range(3):
-            c[a] += w[k] * Y[kept[k], a]
-    c /= wsum
     _accumulate(Y, N, j, kept, nk, c, w, rk, A, b)
     return cnt, kept[:nk], rmse, A, b, c, S
 
