@@ -30,7 +30,8 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds, disagreement, register
-from server.estimation.icp_pose import global_init, with_scale
+from server.estimation.icp_pose import global_init
+from server.estimation.icp_size import with_scale
 from server.estimation.verify import VerifyParams, match_figures
 from server.geometry.pca import PcaFrame
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T

@@ -24,7 +24,8 @@ kernel onto the reference indexed by its A-scan grid (``icp_fine``: Open3D's alg
 without its KD-tree rebuilt per call and its radius search per point; Open3D stays the full
 path's and a reference off a grid's).
 
-The pose from the candidates, the global start and the scale fit: ``icp_pose``.
+The pose from the candidates and the global start: ``icp_pose``; the size fits after it:
+``icp_size``.
 """
 
 from __future__ import annotations
@@ -150,7 +151,7 @@ class ReferenceModel:
         self.platform_offset_um = platform_offset_um
         self.size_per_axis = True
         """False: a size change is fitted as one scale, never per axis
-        (``icp_pose.with_anisotropy``): ``PoseEstimator`` sets it where the shape leaves a
+        (``icp_size.with_anisotropy``): ``PoseEstimator`` sets it where the shape leaves a
         roll free (``observability``), whose held roll puts the shape's small asymmetries
         where the reference had others, which a per-axis fit reads as a strain."""
         if self.params.source_normals == "grid":

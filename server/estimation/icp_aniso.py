@@ -31,7 +31,7 @@ what lies beyond the reference's surface go by the trimming (3 robust sigmas, Tu
 within). A normal test is offered beside it (``source_normals``: a current point whose own
 normal turns more than ``max_normal_deg`` from the reference's where it lands has no true
 match); on the simulator's fly and slab cut by 20 % and shrunk by 3 % it changed the pose by
-under 0.2 µm and 0.005°, so the pipeline (``icp_pose.with_anisotropy``) spares its normals.
+under 0.2 µm and 0.005°, so the pipeline (``icp_size.with_anisotropy``) spares its normals.
 """
 
 from __future__ import annotations

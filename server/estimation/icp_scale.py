@@ -9,7 +9,7 @@ matched points' centroid), with its correspondences trimmed to those within 3 ro
 of the fit (overlap-adaptive: a cut part, a cut face or a new bump has no true match and
 goes, whatever its share) and Tukey weights within them. The scale is reported as a size
 change (negative: shrunk); its fixed point is the centroid of the *matched* material (the
-scale is about the material seen, never a slide of the whole). ``icp_pose.refine_pose`` then
+scale is about the material seen, never a slide of the whole). ``icp_size.with_scale`` then
 scales the current cloud by it about that centroid and runs its finest rigid scale again.
 
 The scale is fitted only where the view can tell it (``min_scale_sensitivity_mm`` and the
