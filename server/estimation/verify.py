@@ -42,7 +42,7 @@ shares at 50 µm, coverage at 50 µm + half a pitch diagonal):
 
 With these thresholds no scan of a clean run was refused (the sets above again, both methods,
 both strategies at the half preset, fast at the full), and the quarter preset's two false
-verdicts became failures in words.
+verdicts became failures in words (``verify_words``: what such a scan shows, and a remedy).
 """
 
 from __future__ import annotations
@@ -63,6 +63,14 @@ from server.estimation.icp import NORMAL_MAX_NN, ReferenceModel
 from server.estimation.icp_normals import incidence_cos
 from server.estimation.quality import PoseQuality
 from server.estimation.uncertainty import pose_uncertainty
+from server.estimation.verify_words import (
+    ascans_of,
+    border_words,
+    field_plane,
+    field_plane_words,
+    seen_words,
+    unmatched_words,
+)
 from server.geometry.transforms import FloatArray, apply_T, invert_T, pose_error
 
 __all__ = [
@@ -233,93 +241,6 @@ def match_quality(
     return dataclasses.replace(fig, matched=matched)
 
 
-def field_plane(
-    points_mm: npt.ArrayLike, *, ascans: int, dz_mm: float
-) -> tuple[float, float] | None:
-    """(depth mm, tilt deg) of a flat surface spanning the field in the cloud, or None: a level
-    one holding at least half of the grid's ``ascans`` and of the cloud within two depth
-    samples of one depth (a line at a fixed depth in every A-scan, a coverslip lying flat: it
-    may leave a sample beneath it some A-scans), or the whole cloud a plane over at least 80 %
-    of them within 20 µm rms (a tilted coverslip). A sample is a few mm across in an 8 x 9 mm
-    field, and curved: neither."""
-    P = np.asarray(points_mm, dtype=np.float64)
-    if ascans <= 0 or len(P) < max(4, ascans // 2):
-        return None
-    z = P[:, 2]
-    width = max(2.0 * dz_mm, 0.005)
-    edges = np.arange(z.min(), z.max() + 2.0 * width, width)
-    counts, edges = np.histogram(z, bins=edges)
-    k = int(np.argmax(counts))
-    level = (z >= edges[k] - width) & (z <= edges[k + 1] + width)
-    if np.count_nonzero(level) >= max(ascans, len(P)) / 2:
-        return float(np.median(z[level])), 0.0
-    if len(P) < 0.8 * ascans:
-        return None
-    sub = P[:: max(1, len(P) // 20000)]
-    centred = sub - sub.mean(axis=0)
-    w, V = np.linalg.eigh(centred.T @ centred / max(len(sub) - 1, 1))
-    if math.sqrt(max(float(w[0]), 0.0)) > 0.02:
-        return None
-    return float(np.median(z)), math.degrees(math.acos(min(1.0, abs(float(V[2, 0])))))
-
-
-def field_plane_words(depth_mm: float, tilt_deg: float) -> str:
-    """What a flat surface spanning the field most likely is, and what to do about it."""
-    if tilt_deg < 0.2:
-        what = (
-            f"a bright plane spanning the field at {depth_mm:.2f} mm depth, level: a line at "
-            "a fixed depth in every A-scan (the scanner's DC or autocorrelation line, "
-            "fixed-pattern noise), or a coverslip, dish bottom or liquid surface lying flat?"
-        )
-    else:
-        what = (
-            f"a bright plane spanning the field at {depth_mm:.2f} mm depth, tilted by "
-            f"{tilt_deg:.1f}°: a coverslip, a dish bottom or a liquid surface?"
-        )
-    return (
-        f"{what} It hides the sample where it lies above it. Remedy: take the scanner's "
-        "background (reference) spectrum again so that fixed lines are subtracted, or set "
-        "the depth range to begin below the line; remove a coverslip or lid, or lift the "
-        "sample off the dish's bottom; then start again"
-    )
-
-
-def _seen(share: float | None, coverage: float | None, fitness: float | None) -> str:
-    parts = []
-    if share is not None:
-        parts.append(f"{100 * share:.0f} % of its points on the reference's surface")
-    if coverage is not None:
-        parts.append(f"{100 * coverage:.0f} % of the reference seen again")
-    if fitness is not None:
-        parts.append(f"ICP fitness {fitness:.2f}")
-    return ", ".join(parts)
-
-
-def unmatched_words(
-    *,
-    share: float | None,
-    coverage: float | None,
-    fitness: float | None,
-    plane: tuple[float, float] | None,
-    artefacts: ArtefactReport | None = None,
-) -> str:
-    """Why a scan that matched nothing of the reference gives no pose, with a remedy; what
-    the pipeline's defences found in it (``artefacts``) is said first."""
-    seen = f"the scan matched nothing of the reference ({_seen(share, coverage, fitness)})"
-    found = None if artefacts is None else artefacts.words()
-    if found is not None:
-        seen = f"{seen}; the scan showed {found}"
-    if plane is not None:
-        return f"{seen}: {field_plane_words(*plane)}"
-    return (
-        f"{seen}: another sample, a mirror image (a scan direction reversed), something else "
-        "hiding the sample, or the sample too far from its reference pose to register? Check "
-        "that the sample on the platform is this reference's, the scanner's scan directions "
-        "and what else is in view, put the sample back closer to its reference pose, and "
-        "start again"
-    )
-
-
 def verdict_problem(
     *,
     share: float | None,
@@ -342,7 +263,7 @@ def verdict_problem(
     )
     seen = (
         f"the scan matches its reference too little for a verdict "
-        f"({_seen(share, coverage, fitness)}; {need})"
+        f"({seen_words(share, coverage, fitness)}; {need})"
     )
     spanning = plane()
     if spanning is not None:
@@ -383,7 +304,7 @@ def scan_problem(
     asked. Without figures (no reference model) or poses, only ``matched`` is."""
 
     def plane() -> tuple[float, float] | None:
-        return field_plane(points_mm, ascans=_ascans(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
+        return field_plane(points_mm, ascans=ascans_of(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
 
     q = quality
     if artefacts is not None and artefacts.rescan:
@@ -423,24 +344,3 @@ def scan_problem(
     if problem is None or near <= params.verify_within:
         return problem
     return f"the sample touches the field of view's border near its reference, and {problem}"
-
-
-def border_words(
-    points_mm: npt.ArrayLike, grid: ScanPreset, artefacts: ArtefactReport | None = None
-) -> str:
-    """The sample touches the field of view's border: and what a plane spanning it may be,
-    or what the defences found (a mirror image: the sample above the top of the range)."""
-    words = "the sample touches the field of view's border"
-    found = None if artefacts is None else artefacts.words()
-    if found is not None:
-        words = f"{words}; the scan showed {found}"
-    plane = field_plane(points_mm, ascans=_ascans(grid), dz_mm=grid.voxel_size_um[2] / 1000.0)
-    if plane is not None:
-        return f"{words}: {field_plane_words(*plane)}"
-    if found is None:  # nothing else to blame: say what a person does
-        words += ": put it back nearer the middle of the field, near its reference pose"
-    return words
-
-
-def _ascans(grid: ScanPreset) -> int:
-    return grid.shape[0] * grid.shape[1]
