@@ -92,11 +92,11 @@ class IcpParams:
     earlier one's coarse result is not run. False: the full path (every scale to its
     iteration count or Open3D's 1e-9 criteria, every candidate): the oracle."""
     cycle_chunk: int = 6
-    """The fast path's scales run by ``_icp`` (the finest) stop once they are periodic with a
-    period dividing this (``_periodic``): on the rig's scans the finest scale reaches a fixed
-    point or a cycle of 2 or 3 iterations (a point flickering in and out of its match) by its
-    7th-12th iteration, which Open3D's criteria stop only for a fixed point, so half the
-    estimates ran all 50. 0: one Open3D call per scale."""
+    """The fast path's scales run by ``icp_run.icp_scales`` (the finest) stop once they are
+    periodic with a period dividing this (``icp_run._periodic``): on the rig's scans the
+    finest scale reaches a fixed point or a cycle of 2 or 3 iterations (a point flickering in
+    and out of its match) by its 7th-12th iteration, which Open3D's criteria stop only for a
+    fixed point, so half the estimates ran all 50. 0: one Open3D call per scale."""
     cycle_min_first: int = 12
     """The first call's iterations at least (all fixed points and cycles above began by it)."""
     step_chunk: int = 3

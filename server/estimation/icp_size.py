@@ -25,8 +25,9 @@ import numpy as np
 import open3d as o3d
 
 from server.estimation.deformation import with_deformation
-from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds, _icp
+from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds
 from server.estimation.icp_aniso import fit_anisotropic
+from server.estimation.icp_run import icp_scales
 from server.estimation.icp_scale import ScaleFit, fit_similarity, matched_fraction
 from server.estimation.threads import default_workers, shared_pool
 from server.geometry.transforms import FloatArray, apply_T, make_T
@@ -264,7 +265,7 @@ def _finest_again(
     p = reference.params
     corrected = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X_mm))
     stage = [(p.max_correspondence_mm[-1], p.max_iterations[-1])]
-    T_fine, f_fine, r_fine = _icp(reference.fine_target, corrected, T_start, stage, p)
+    T_fine, f_fine, r_fine = icp_scales(reference.fine_target, corrected, T_start, stage, p)
     return (T_fine, f_fine, r_fine) if f_fine > 0.0 else None
 
 

@@ -92,7 +92,8 @@ def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
     residuals of a micrometre, wider (to the coarse rule at most) for a deformed sample's,
     whose 10 µm k fitted the part that moved least; the fast path's kernel reads the same k
     off its first matching as the full path's KD-tree does."""
-    from server.estimation.icp import IcpParams, _run
+    from server.estimation.icp import IcpParams
+    from server.estimation.icp_run import icp_call
     from server.estimation.icp_tukey import Tukey, tukey_rule
 
     rng = np.random.default_rng(0)
@@ -106,8 +107,8 @@ def test_a_deformed_samples_finest_scale_widens_its_kernel() -> None:
         X = Q + np.column_stack([np.zeros((len(Q), 2)), rng.normal(0.0, sigma_mm, len(Q))])
         source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
         rule = tukey_rule(len(Q), 0.08, p)
-        k = _run(target, source, np.eye(4), 0.08, 1, rule, p)[3]
+        k = icp_call(target, source, np.eye(4), 0.08, 1, rule, p)[3]
         assert k == pytest.approx(expected, rel=0.12), (sigma_mm, k)
         if lattice is not None:  # numba present: the fast path's kernel
-            assert _run(lattice, source, np.eye(4), 0.08, 1, rule, p)[3] == pytest.approx(k)
+            assert icp_call(lattice, source, np.eye(4), 0.08, 1, rule, p)[3] == pytest.approx(k)
     assert tukey_rule(len(Q), 0.2, p) == Tukey(0.5 * 0.2)  # a coarse scale: fixed

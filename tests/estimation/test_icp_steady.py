@@ -133,13 +133,14 @@ def test_the_scale_fits_cap_reports_the_longer_fits_scale(pct: float) -> None:
 def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> None:
     """The simulated rig's scans (quarter preset, ``rig`` realism), held: the finest scale
     from the warm start ends in a cycle of a few iterations (a point flickering in and out of
-    its match) that Open3D's criteria never stop; stopped once periodic (``_periodic``) it
-    gives the 50th iteration's transform, not a neighbouring phase of the cycle."""
+    its match) that Open3D's criteria never stop; stopped once periodic
+    (``icp_run._periodic``) it gives the 50th iteration's transform, not a neighbouring phase
+    of the cycle."""
     from server.devices.sim.rig import SimulatedRig
     from server.estimation.estimator import PoseEstimator, make_reference
     from server.estimation.fast.icp_fine import LatticeTarget
-    from server.estimation.icp import _icp, _run
     from server.estimation.icp_pose import initialisations
+    from server.estimation.icp_run import icp_call, icp_scales
     from server.estimation.icp_tukey import tukey_rule
     from server.estimation.segmentation import SegmentationParams
     from server.servo.loop import platform_plane_hint
@@ -169,15 +170,15 @@ def test_the_finest_scale_stops_once_periodic_at_the_phase_it_would_end_on() -> 
             ends = []
             # Open3D's cloud, and the fast path's kernel onto the grid (``icp_fine``).
             for target in (reference.cloud, reference.fine_target):
-                T_one, _, _ = _icp(target, src.fine, T0, [(dist, iters)], single)
-                T_cut, _, _ = _icp(target, src.fine, T0, [(dist, iters)], p)
+                T_one, _, _ = icp_scales(target, src.fine, T0, [(dist, iters)], single)
+                T_cut, _, _ = icp_scales(target, src.fine, T0, [(dist, iters)], p)
                 angle_deg, moved_mm = disagreement(T_one, T_cut)
                 assert angle_deg < 1e-5 and moved_mm < 1e-5, (angle_deg, moved_mm)
                 ends.append(T_cut)
             angle_deg, moved_mm = disagreement(*ends)  # the kernel: Open3D's, to rounding
             assert angle_deg < 1e-9 and moved_mm < 1e-10, (angle_deg, moved_mm)
             rule = tukey_rule(len(src.fine.points), dist, p)
-            T_before, _, _, _ = _run(reference.cloud, src.fine, T0, dist, iters - 1, rule, p)
+            T_before, _, _, _ = icp_call(reference.cloud, src.fine, T0, dist, iters - 1, rule, p)
             cycles += disagreement(T_before, T_one)[0] > 1e-4  # a cycle, not a fixed point
         previous = e.T_oct_sample
     assert cycles >= 1  # the test saw a cycle's phase matter
