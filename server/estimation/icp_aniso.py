@@ -45,8 +45,9 @@ from scipy.spatial import cKDTree
 
 from server.estimation.fast import icp_aniso as aniso_fast
 from server.estimation.fast.nearest import CellIndex
+from server.estimation.icp_aniso_told import PAIRS, STRAIN, choose_scales
 from server.estimation.icp_scale import rotation_of
-from server.estimation.scale_fit import ScaleFitParams, Sensitivity
+from server.estimation.scale_fit import ScaleFitParams
 from server.geometry.transforms import FloatArray, make_T
 
 AXIS_NAMES: tuple[str, str, str] = ("length (e1)", "width (e2)", "thickness (e3)")
@@ -65,7 +66,7 @@ class Anisotropy:
     axis_scale: FloatArray
     """(3,) D: reference size over current size along the reference's e1, e2, e3."""
     axis_told: tuple[bool, bool, bool]
-    """Per axis, whether the view told its scale (else held: ``_sources``)."""
+    """Per axis, whether the view told its scale (else held: ``icp_aniso_told``)."""
     scale_observable: bool
     """Any size fitted at all (an isotropic one at least)."""
     offset_mm: float
@@ -160,7 +161,7 @@ def fit_anisotropic(
         if matches < 10:
             break
         if A0 is not None:  # what the view can tell, decided once (untrimmed)
-            mix, use_offset, told, sens_axes = _choose(A0, matches, p)
+            mix, use_offset, told, sens_axes = choose_scales(A0, matches, p)
             cols = _projection(mix, use_offset)
         kept, rmse = kept_it, rmse_it
         if A is None:
@@ -191,7 +192,7 @@ _Equations = tuple[
 ]
 """An iteration's (matches, kept source indices, their rmse, A = Σ w J Jᵀ (13x13; None: fewer
 than 10 kept), b = −Σ w J r, the weighted centroid, the untrimmed matches' JᵀJ about their
-mean (the first iteration only: ``_choose``'s)), J ``_jacobian``'s rows."""
+mean (the first iteration only: ``choose_scales``'s)), J ``_jacobian``'s rows."""
 
 
 def _equations(
@@ -243,28 +244,23 @@ def _projection(mix: FloatArray | None, use_offset: bool) -> FloatArray:
     T = np.zeros((13, 6 + (0 if mix is None else len(mix)) + int(use_offset)))
     T[:6, :6] = np.eye(6)
     if mix is not None:
-        T[_STRAIN, 6 : 6 + len(mix)] = mix.T
+        T[STRAIN, 6 : 6 + len(mix)] = mix.T
     if use_offset:
         T[9, -1] = 1.0
     return T
 
 
-_PAIRS = ((0, 1), (0, 2), (1, 2))
-#: The strain's columns in ``_jacobian``: the three axes' scales, then the three shears.
-_STRAIN = [6, 7, 8, 10, 11, 12]
-
-
 def _strain(ds: FloatArray, E: FloatArray) -> FloatArray:
     """The symmetric strain of increments ``ds`` (3 axes, 3 shears), oct frame."""
     S = np.diag(ds[:3])
-    for k, (a, b) in enumerate(_PAIRS):
+    for k, (a, b) in enumerate(PAIRS):
         S[a, b] = S[b, a] = ds[3 + k]
     return E @ S @ E.T
 
 
 def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray, E: FloatArray) -> FloatArray:
     """(m, 13) rows [u x n, n, (n . e_k)(e_k . u) for k = 1..3, 1, the symmetric shears
-    (n . e_i)(e_j . u) + (n . e_j)(e_i . u) for (i, j) in ``_PAIRS``], u = y - c."""
+    (n . e_i)(e_j . u) + (n . e_j)(e_i . u) for (i, j) in ``PAIRS``], u = y - c."""
     u = y - c
     ne, ue = n @ E, u @ E
     J = np.empty((len(y), 13))
@@ -272,88 +268,9 @@ def _jacobian(y: FloatArray, n: FloatArray, c: FloatArray, E: FloatArray) -> Flo
     J[:, 3:6] = n
     J[:, 6:9] = ne * ue
     J[:, 9] = 1.0
-    for k, (a, b) in enumerate(_PAIRS):
+    for k, (a, b) in enumerate(PAIRS):
         J[:, 10 + k] = ne[:, a] * ue[:, b] + ne[:, b] * ue[:, a]
     return J
-
-
-def _choose(
-    A: FloatArray, count: int, p: ScaleFitParams
-) -> tuple[FloatArray | None, bool, tuple[bool, bool, bool], FloatArray]:
-    """The scale parameters (a (k, 6) mix of the strain's increments, 3 axes and 3 shears: a
-    told axis its own, a held one follows told ones, ``_sources``), whether the offset is
-    fitted, which axes are told, and each axis's sensitivity, from the unweighted 13x13
-    normal equations of ``count`` points."""
-    iso = np.zeros(3)
-    # The similarity fit's rule for the isotropic scale and the offset beside it.
-    T8 = np.zeros((13, 8))
-    T8[:6, :6] = np.eye(6)
-    T8[6:9, 6] = 1.0
-    T8[9, 7] = 1.0
-    s = Sensitivity.of(T8.T @ A @ T8, count)
-    if not s.scale_observable(p):
-        return None, False, (False, False, False), iso
-    use_offset = p.fit_offset and (
-        s.scale_beside_offset_mm >= p.min_scale_beside_offset_mm
-        and s.offset >= p.min_offset_sensitivity
-    )
-    others = [*range(6), *([9] if use_offset else [])]
-    sens = np.array(
-        [_schur(A, 6 + k, [*others, *(6 + i for i in range(3) if i != k)], count) for k in range(3)]
-    )
-    told = tuple(bool(v >= p.min_axis_sensitivity_mm) for v in sens)
-    fitted = [k for k in range(3) if told[k]]
-    if not p.anisotropic or not fitted:
-        return np.array([[1.0, 1.0, 1.0, 0.0, 0.0, 0.0]]), use_offset, (False,) * 3, sens
-    rows = {k: np.zeros(6) for k in fitted}
-    for k in fitted:
-        rows[k][k] = 1.0
-    for h in (k for k in range(3) if not told[k]):
-        for f in (sources := _sources(h, told)):
-            rows[f][h] = 1.0 / len(sources)
-    strain = list(rows.values())
-    diagonal = [*others, 6, 7, 8]
-    for k, (a, b) in enumerate(_PAIRS):  # a shear between two told axes, where it is told
-        if (
-            p.fit_shear
-            and told[a]
-            and told[b]
-            and _schur(A, 10 + k, diagonal, count) >= p.min_axis_sensitivity_mm
-        ):
-            row = np.zeros(6)
-            row[3 + k] = 1.0
-            strain.append(row)
-    mix = np.array(strain)
-    if use_offset:  # and where the offset is still told beside the strain so fitted
-        T = np.zeros((13, 7 + len(mix)))
-        T[:6, :6] = np.eye(6)
-        T[_STRAIN, 6 : 6 + len(mix)] = mix.T
-        T[9, -1] = 1.0
-        B = T.T @ A @ T
-        k = B.shape[0] - 1
-        use_offset = _schur(B, k, list(range(k)), count) >= p.min_offset_sensitivity
-    return mix, use_offset, (told[0], told[1], told[2]), sens
-
-
-def _sources(held: int, told: tuple[bool, ...]) -> list[int]:
-    """The told axes a held one follows: a lateral axis the other lateral one (a shrinkage
-    is isotropic, a flattening along the beam alone), the thickness the told lateral ones,
-    else every told axis."""
-    if held < 2 and told[1 - held]:
-        return [1 - held]
-    lateral = [k for k in (0, 1) if told[k]]
-    if held == 2 and lateral:
-        return lateral
-    return [k for k in range(3) if told[k]]
-
-
-def _schur(A: FloatArray, k: int, others: list[int], count: int) -> float:
-    try:
-        B = A[np.ix_(others, others)]
-        schur = A[k, k] - A[k, others] @ np.linalg.solve(B, A[others, k])
-    except np.linalg.LinAlgError:
-        return 0.0
-    return math.sqrt(max(float(schur), 0.0) / max(count, 1))
 
 
 def _settled(delta: FloatArray) -> bool:

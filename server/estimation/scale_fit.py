@@ -160,9 +160,9 @@ class Sensitivity:
         ``count`` points."""
         rigid = list(range(6))
         return Sensitivity(
-            scale_mm=_schur(A, 6, rigid, count),
-            scale_beside_offset_mm=_schur(A, 6, [*rigid, 7], count),
-            offset=_schur(A, 7, [*rigid, 6], count),
+            scale_mm=schur(A, 6, rigid, count),
+            scale_beside_offset_mm=schur(A, 6, [*rigid, 7], count),
+            offset=schur(A, 7, [*rigid, 6], count),
             count=count,
         )
 
@@ -186,7 +186,7 @@ class Equations:
     """Of the untrimmed matches (first iteration only; else None)."""
 
 
-def _schur(A: FloatArray, k: int, others: list[int], count: int) -> float:
+def schur(A: FloatArray, k: int, others: list[int], count: int) -> float:
     """RMS displacement per point that a unit change of parameter ``k`` leaves once the
     parameters ``others`` have compensated it (its Schur complement in ``A``)."""
     try:
