@@ -99,13 +99,17 @@ def _incidence_cos(
     order = order[within]
     sel = np.arange(len(P), dtype=np.int64) if at is None else np.asarray(at, np.int64)
     out = np.empty(len(sel))
+    # The node image bordered by the offsets' reach (no node there): each neighbour one
+    # lookup at the point's flat index plus the offset's, never a bounds test.
+    nx, ny = node.shape
+    padded = np.full((nx + 2 * ri, ny + 2 * rj), -1, np.int64)
+    padded[ri : ri + nx, rj : rj + ny] = node
+    width = ny + 2 * rj
     args = (
         P,
-        i.astype(np.int64),
-        j.astype(np.int64),
-        node,
-        di.ravel()[order].astype(np.int64),
-        dj.ravel()[order].astype(np.int64),
+        (i.astype(np.int64) + ri) * width + (j.astype(np.int64) + rj),
+        padded.ravel(),
+        (di.ravel()[order] * width + dj.ravel()[order]).astype(np.int64),
         d2.ravel()[order].astype(np.float64),
         radius_mm**2,
     )
@@ -128,11 +132,9 @@ def _incidence_cos(
 
 def _incidence(
     P: FloatArray,
-    i: npt.NDArray[np.int64],
-    j: npt.NDArray[np.int64],
+    at_node: npt.NDArray[np.int64],
     node: npt.NDArray[np.int64],
-    off_i: npt.NDArray[np.int64],
-    off_j: npt.NDArray[np.int64],
+    off: npt.NDArray[np.int64],
     off_d2: FloatArray,
     r2: float,
     best_d2: FloatArray,
@@ -142,25 +144,22 @@ def _incidence(
     lo: int,
     hi: int,
 ) -> None:
-    """``out[t]`` for the points ``sel[t]``, t in ``lo`` .. ``hi`` - 1."""
-    nx, ny = node.shape
+    """``out[t]`` for the points ``sel[t]``, t in ``lo`` .. ``hi`` - 1: ``node`` the bordered
+    image of point indices (flat; -1: none), ``at_node`` each point's flat index in it,
+    ``off`` the offsets' (by planar distance, squared ``off_d2``)."""
     k_max = len(best_d2)
     n_off = len(off_d2)
     for t in range(lo, hi):
         p = sel[t]
         x, y, z = P[p, 0], P[p, 1], P[p, 2]
-        ip, jp = i[p], j[p]
+        at = at_node[p]
         cnt = 0
         worst = r2  # the k-th nearest's squared distance once there are k, else the radius's
         for o in range(n_off):
             # The planar distance bounds the 3D one from below: past the k-th, nothing nearer.
             if off_d2[o] > worst * (1.0 + 1e-9):
                 break
-            a = ip + off_i[o]
-            b = jp + off_j[o]
-            if a < 0 or b < 0 or a >= nx or b >= ny:
-                continue
-            q = node[a, b]
+            q = node[at + off[o]]
             if q < 0:
                 continue
             ex, ey, ez = P[q, 0] - x, P[q, 1] - y, P[q, 2] - z
