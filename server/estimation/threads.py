@@ -1,13 +1,17 @@
 """The pose pipeline's one thread pool: the surface stage's A-scan slices (both
-implementations), ICP's normals (``icp_normals``) and the size fit's steps begun beside the
-anisotropic fit (``icp_size``) run on it, never at once within one estimate, so one pool of
-the usable cores serves them all."""
+implementations), ICP's normals (``icp_normals``), the size fit's steps begun beside the
+anisotropic fit (``icp_size``) and the match check's uncertainty (``verify``) run on it, never
+at once within one estimate, so one pool of the usable cores serves them all."""
 
 from __future__ import annotations
 
 import atexit
 import os
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
+
+_R = TypeVar("_R")
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -38,3 +42,15 @@ def default_workers() -> int:
     except AttributeError:  # not on Linux
         n = os.cpu_count() or 1
     return max(1, min(4, n))
+
+
+def begun(f: Callable[..., _R], *args: Any, **kwargs: Any) -> Future[_R]:
+    """``f(*args, **kwargs)`` begun on the pool where it has another thread (this one goes on
+    beside it), else done here: a future either way. Never from a task on the pool itself
+    (one waiting on another could hold every thread)."""
+    workers = default_workers()
+    if workers >= 2:
+        return shared_pool(workers).submit(f, *args, **kwargs)
+    done: Future[_R] = Future()
+    done.set_result(f(*args, **kwargs))
+    return done
