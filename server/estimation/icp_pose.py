@@ -1,4 +1,5 @@
-"""The current pose by ICP onto the reference: candidates, the global start, the scale fit.
+"""The current pose by ICP onto the reference: candidates, the global start (the size fits after
+the rigid result: ``icp_size``).
 
 The registration itself (clouds, scales, ``register``) is ``icp``; this module chooses where
 it starts and what its result means (SPEC §2.5, issues 9 and 11).
