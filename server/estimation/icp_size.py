@@ -4,22 +4,17 @@ trimmed similarity fit, ``icp_scale``) or, where the view tells a size per axis,
 scale again on the current cloud corrected by it; then the residual map's smooth part
 (``deformation``). ``icp_pose.refine_pose`` calls it on its rigid result.
 
-Speed (issue 27, ``IcpParams.fast``): the similarity fit and the residual map at the rigid
-pose need only the rigid result, so they run on the pose pipeline's other thread
-(``threads.shared_pool``) while the anisotropic fit runs on this one; each is used only
-where the serial path would have computed it from the very same inputs (the similarity
-fit where the anisotropic one returns None, the map where the final fit is the rigid
-pose itself), so the estimate is the same to the bit. Their kernels release the GIL
-(``fast.nearest``, ``fast.icp_scale``, ``fast.neighbourhood``); the numpy between them holds
-it, so the two overlap only in part (measured: the bench's numbers in the report).
+Tried in issue 27 and taken back: the similarity fit and the residual map at the rigid pose
+begun on the pool's other thread beside the anisotropic fit (the same estimate to the bit).
+The main thread's CPU fell by ~3 ms an estimate, the stage's wall time did not (the bench's
+full preset on the shared 2-core machine, quiet: ICP 12.5-12.8 ms before, 12.8-13.4 after;
+alternating in one process at load 4-5: 30.0 ms without, 31.7 with): the numpy between the
+kernels holds the GIL, and a hand-off waits for a core.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
-from concurrent.futures import Future
-from typing import TypeVar
 
 import numpy as np
 import open3d as o3d
@@ -29,49 +24,7 @@ from server.estimation.icp import IcpResult, ReferenceModel, SourceClouds
 from server.estimation.icp_aniso import fit_anisotropic
 from server.estimation.icp_run import icp_scales
 from server.estimation.icp_scale import ScaleFit, fit_similarity, matched_fraction
-from server.estimation.threads import default_workers, shared_pool
 from server.geometry.transforms import FloatArray, apply_T, make_T
-
-_R = TypeVar("_R")
-
-
-@dataclasses.dataclass(frozen=True)
-class _Ahead:
-    """``with_scale``'s steps from the rigid result alone, begun on the pool: the
-    similarity fit with its matched share, and the rigid result with its residual map."""
-
-    similarity: Future[tuple[ScaleFit, float]]
-    deformed: Future[IcpResult]
-
-    @staticmethod
-    def start(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> _Ahead | None:
-        """Begun on the pool's other thread (one task: the two in turn, beside this thread's
-        anisotropic fit); None off the fast path or on one core."""
-        workers = default_workers()
-        if not reference.params.fast or workers < 2:
-            return None
-        similarity: Future[tuple[ScaleFit, float]] = Future()
-        deformed: Future[IcpResult] = Future()
-
-        def run() -> None:
-            _settle(similarity, lambda: _similarity(reference, source, rigid))
-            _settle(deformed, lambda: with_deformation(reference, source, rigid))
-
-        shared_pool(workers).submit(run)
-        return _Ahead(similarity, deformed)
-
-    def wait(self) -> None:
-        """Both done (nothing left running past the stage, whichever was used)."""
-        for f in (self.similarity, self.deformed):
-            f.exception()
-
-
-def _settle(out: Future[_R], step: Callable[[], _R]) -> None:
-    """``out`` given ``step``'s result, or what it raised (to whoever asks for it)."""
-    try:
-        out.set_result(step())
-    except BaseException as error:
-        out.set_exception(error)
 
 
 def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult) -> IcpResult:
@@ -82,25 +35,11 @@ def with_scale(reference: ReferenceModel, source: SourceClouds, rigid: IcpResult
     the pose of that material). Also its size change, overlap and the share of the
     reference's core matched after it. With ``ScaleFitParams.anisotropic``, the size per axis
     (``with_anisotropy``)."""
-    ahead = _Ahead.start(reference, source, rigid)
-    try:
-        return _with_scale(reference, source, rigid, ahead)
-    finally:
-        if ahead is not None:
-            ahead.wait()
-
-
-def _with_scale(
-    reference: ReferenceModel, source: SourceClouds, rigid: IcpResult, ahead: _Ahead | None
-) -> IcpResult:
-    """``with_scale``, its steps from the rigid result taken from ``ahead`` where begun."""
     p = reference.params
     sp = p.scale
     if sp.anisotropic and (res := with_anisotropy(reference, source, rigid)) is not None:
-        return _deformed(reference, source, rigid, res, ahead)
-    fit, matched = (
-        _similarity(reference, source, rigid) if ahead is None else ahead.similarity.result()
-    )
+        return with_deformation(reference, source, res)
+    fit, matched = _similarity(reference, source, rigid)
     T, fitness, rmse, S = rigid.T_ref_cur, rigid.fitness, rigid.inlier_rmse_mm, np.eye(4)
     measurable = fit.scale_observable and matched >= sp.min_matched_for_scale
     layer = fit.offset_observable and matched >= sp.min_matched_for_scale
@@ -136,7 +75,7 @@ def _with_scale(
         overlap_fraction=fit.overlap_fraction,
         matched_reference_fraction=matched,
     )
-    return _deformed(reference, source, rigid, res, ahead)
+    return with_deformation(reference, source, res)
 
 
 def _similarity(
@@ -161,23 +100,6 @@ def _similarity(
         match_distance_mm=p.scale.match_distance_mm,
     )
     return fit, matched
-
-
-def _deformed(
-    reference: ReferenceModel,
-    source: SourceClouds,
-    rigid: IcpResult,
-    res: IcpResult,
-    ahead: _Ahead | None,
-) -> IcpResult:
-    """``with_deformation(res)``: the one begun at the rigid result's fit where ``res``'s fit
-    is that very transform (no size or layer applied: the same map)."""
-    if ahead is not None:
-        T_rigid = rigid.T_ref_cur if rigid.T_fit_ref_cur is None else rigid.T_fit_ref_cur
-        T = res.T_ref_cur if res.T_fit_ref_cur is None else res.T_fit_ref_cur
-        if np.array_equal(T, T_rigid):
-            return dataclasses.replace(res, deformation_um=ahead.deformed.result().deformation_um)
-    return with_deformation(reference, source, res)
 
 
 def with_anisotropy(

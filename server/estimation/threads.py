@@ -1,7 +1,7 @@
 """The pose pipeline's one thread pool: the surface stage's A-scan slices (both
-implementations), ICP's normals (``icp_normals``), the size fit's steps begun beside the
-anisotropic fit (``icp_size``) and the match check's uncertainty (``verify``) run on it, never
-at once within one estimate, so one pool of the usable cores serves them all."""
+implementations), ICP's normals (``icp_normals``) and the match check's uncertainty
+(``verify``) run on it, never at once within one estimate, so one pool of the usable cores
+serves them all."""
 
 from __future__ import annotations
 
