@@ -1,7 +1,7 @@
 """The pose pipeline's one thread pool: the surface stage's A-scan slices (both
-implementations), ICP's normals (``icp_normals``) and the match check's uncertainty
-(``verify``) run on it, never at once within one estimate, so one pool of the usable cores
-serves them all."""
+implementations), the plate's motion read beside the segmentation's components (``beside``)
+and ICP's normals (``icp_normals``) run on it, never at once within one estimate, so one pool
+of the usable cores serves them all."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import atexit
 import os
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any, TypeVar
+from typing import TypeVar
 
-_R = TypeVar("_R")
+_T = TypeVar("_T")
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
@@ -44,13 +44,14 @@ def default_workers() -> int:
     return max(1, min(4, n))
 
 
-def begun(f: Callable[..., _R], *args: Any, **kwargs: Any) -> Future[_R]:
-    """``f(*args, **kwargs)`` begun on the pool where it has another thread (this one goes on
-    beside it), else done here: a future either way. Never from a task on the pool itself
-    (one waiting on another could hold every thread)."""
-    workers = default_workers()
-    if workers >= 2:
-        return shared_pool(workers).submit(f, *args, **kwargs)
-    done: Future[_R] = Future()
-    done.set_result(f(*args, **kwargs))
+def beside(func: Callable[[], _T]) -> Future[_T]:
+    """``func`` started on the pool, to run beside the caller's next step (on one usable
+    core: run now, its result or exception held in the future all the same)."""
+    if default_workers() > 1:
+        return shared_pool(default_workers()).submit(func)
+    done: Future[_T] = Future()
+    try:
+        done.set_result(func())
+    except Exception as exc:  # handed to the caller's ``result()``, as the pool's would be
+        done.set_exception(exc)
     return done

@@ -50,7 +50,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from concurrent.futures import Future
 
 import numpy as np
 import numpy.typing as npt
@@ -63,7 +62,6 @@ from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp import NORMAL_MAX_NN, ReferenceModel
 from server.estimation.icp_normals import incidence_cos
 from server.estimation.quality import PoseQuality
-from server.estimation.threads import begun
 from server.estimation.uncertainty import pose_uncertainty
 from server.estimation.verify_words import (
     ascans_of,
@@ -168,11 +166,9 @@ def match_figures(
     plane = np.abs(np.einsum("ij,ij->i", X[near] - q, nq))
     on = plane <= params.match_mm
     share = float(np.count_nonzero(on)) / _counted(reference, P, near)
-    uncertainty: Future[tuple[FloatArray, FloatArray] | None] | None = None
+    uncertainty = None
     if with_std:  # the registration's (``pca+icp``): a PCA frame is not this fit's minimiser
-        # On the pool's other thread beside the coverage (issue 27): the same figures.
-        uncertainty = begun(
-            pose_uncertainty,
+        uncertainty = pose_uncertainty(
             X[near][on],
             q[on],
             nq[on],
@@ -186,12 +182,11 @@ def match_figures(
     index_X = CellIndex(X, reach / 2.0, columns=True) if nearest.available else cKDTree(X)
     dc, _ = index_X.query(core, k=1, distance_upper_bound=reach)
     coverage = float(np.mean(np.isfinite(dc))) if len(core) else 0.0
-    std = None if uncertainty is None else uncertainty.result()
     return MatchFigures(
         match_share=share,
         coverage=coverage,
-        pose_std=None if std is None else std[0],
-        pose_cov=None if std is None else std[1],
+        pose_std=None if uncertainty is None else uncertainty[0],
+        pose_cov=None if uncertainty is None else uncertainty[1],
     )
 
 

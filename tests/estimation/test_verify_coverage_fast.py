@@ -57,38 +57,3 @@ def test_the_coverage_through_the_cell_grid_is_the_kd_trees(
             assert fast.match_share == plain.match_share
             np.testing.assert_array_equal(fast.pose_std, plain.pose_std)
     rig.set_artefacts({})
-
-
-def test_the_uncertainty_begun_on_the_pool_is_the_one_done_here(
-    scene: tuple, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """``match_figures`` takes the pose's uncertainty on the pool's other thread beside the
-    coverage (``threads.begun``, issue 27): the same figures as on one thread, to the bit."""
-    from server.estimation import threads
-
-    rig, hint, reference, params = scene
-    estimate = PoseEstimator(method="pca+icp", params=params, reference=reference).estimate(
-        rig.scanner.acquire(), platform_plane_hint=hint
-    )
-    figures, begun_on = [], []
-    submit = threads.ThreadPoolExecutor.submit
-    for workers in (1, 2):
-        monkeypatch.setattr(threads, "default_workers", lambda w=workers: w)
-        with monkeypatch.context() as m:
-            m.setattr(
-                threads.ThreadPoolExecutor,
-                "submit",
-                lambda self, f, *a, **k: begun_on.append(f) or submit(self, f, *a, **k),
-            )
-            figures.append(
-                verify.match_figures(
-                    reference, estimate.points_mm, T_oct_sample=estimate.T_oct_sample, pitch_mm=0.02
-                )
-            )
-        begun_on.append(workers)
-    one, two = figures
-    assert begun_on == [1, verify.pose_uncertainty, 2]
-    assert one.pose_std is not None and one.pose_cov is not None
-    np.testing.assert_array_equal(one.pose_std, two.pose_std)
-    np.testing.assert_array_equal(one.pose_cov, two.pose_cov)
-    assert (one.coverage, one.match_share) == (two.coverage, two.match_share)
