@@ -120,7 +120,9 @@ class ServoLoop:
         stop did not end it)."""
         with self._ending:
             ended = self.state.terminal
-            if not ended:
+            # The first stop's words stand (an e-stop's are not overwritten by a later
+            # orderly stop's), save that an emergency replaces an orderly stop's.
+            if not ended and (not self._stop.is_set() or (emergency and not self._emergency)):
                 self._stop_reason = reason
             self._emergency = self._emergency or emergency
             self._stop.set()

@@ -67,6 +67,47 @@ def test_emergency_stop_leaves_hexapod_faulted() -> None:
     assert rig.hexapod.fault is not None
 
 
+@pytest.mark.parametrize("emergency_first", [True, False])
+def test_an_emergency_stops_words_stand_whatever_stop_follows(emergency_first: bool) -> None:
+    """An e-stop then a job's stop 50 ms later ended 'stopped by admin#1': the emergency's
+    reason was overwritten (an outside tester's case). The emergency's words stand, in
+    either order; an orderly stop's own words stand against a later orderly one."""
+    trial = TRIALS[0]
+    rig = KinematicRig(trial["initial_pose"])
+    loop = make_loop(rig, trial["reference_pose"])
+
+    def on_record(record) -> None:
+        if record.iteration != 1:
+            return
+        if emergency_first:
+            loop.stop("emergency stop by admin#1", emergency=True)
+            loop.stop("stopped by admin#1")
+        else:
+            loop.stop("stopped by admin#1")
+            loop.stop("stopped by lims#2")
+            loop.stop("emergency stop by admin#1", emergency=True)
+
+    loop.subscribe(on_record)
+    result = loop.run()
+    assert result.state == "stopped"
+    assert result.reason == "emergency stop by admin#1"
+    assert rig.hexapod.fault is not None
+
+
+def test_the_first_orderly_stops_words_stand() -> None:
+    trial = TRIALS[0]
+    rig = KinematicRig(trial["initial_pose"])
+    loop = make_loop(rig, trial["reference_pose"])
+    loop.subscribe(
+        lambda r: (
+            r.iteration == 1 and (loop.stop("stopped by admin#1"), loop.stop("stopped by lims#2"))
+        )
+    )
+    result = loop.run()
+    assert result.reason == "stopped by admin#1"
+    assert rig.hexapod.fault is None
+
+
 @pytest.mark.parametrize(
     ("setup", "reason"),
     [
