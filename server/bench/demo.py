@@ -250,8 +250,15 @@ def _undetermined(setup: TrialRig, estimate: PoseEstimate | None) -> dict[str, A
     X = invert_T(setup.T_ref_true) @ T_ref
     true_error = pose_error(T_ref, setup.rig.true_T_oct_sample() @ X)
     determined, parts = free.observability.split(true_error)
+    # An untold slide quotes no bound (``UNTOLD_SLIDE_MM``: "not measured"): None, and no
+    # figure is false.
     rows = [
-        {"dof": dof.words(), "bound": float(b), "true": float(t), "holds": bool(abs(t) <= b)}
+        {
+            "dof": dof.words(),
+            "bound": float(b) if np.isfinite(b) else None,
+            "true": float(t),
+            "holds": bool(abs(t) <= b),
+        }
         for dof, b, t in zip(free.observability.free, free.bounds(), parts, strict=True)
     ]
     return {"true_determined_error": determined.tolist(), "undetermined": rows}

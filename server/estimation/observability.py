@@ -24,6 +24,7 @@ the standing core's and the round slab's turn about their axis 0.0003-0.0010.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +39,7 @@ __all__ = [
     "MIN_INFO_RATIO",
     "MIN_ROLL_RATIO",
     "SURE_ROLL_RATIO",
+    "UNTOLD_SLIDE_MM",
     "FreeDof",
     "FreeReading",
     "Observability",
@@ -170,6 +172,14 @@ RESOLVED_DEG = 4.0
 RESOLVED_MM = 0.02
 #: An untold roll's width: any angle (``FreeReading.words``: "any angle" from 180° up).
 UNTOLD_ROLL_DEG = 180.0
+#: An untold slide's width: not measured. The probe's fit is point-to-plane: a flat top
+#: whose walls the beam does not see fits as well slid anywhere its cloud stays on the top,
+#: so its valley is that plateau, cut by the probe's coarse steps (0.5 mm, then 1 mm) and
+#: read about a best that is noise on it. The tilted box put back 0.5 mm off (hard cases,
+#: full preset) read ±377 µm along e1 with its truth 639 µm off: a FALSE bound. Nothing the
+#: cloud tells bounds such a slide (the sample may be larger than the field of view), so no
+#: figure is quoted (``FreeReading.words``: "not measured").
+UNTOLD_SLIDE_MM = float("inf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +193,8 @@ class FreeReading:
     result moved to the best probed offset."""
     widths: FloatArray
     """How far each could move and fit the reference nearly as well (``VALLEY``); an untold
-    roll's ``UNTOLD_ROLL_DEG`` (any angle): the shape does not tell it."""
+    roll's ``UNTOLD_ROLL_DEG`` (any angle), an untold slide's ``UNTOLD_SLIDE_MM`` (infinite:
+    not measured): the shape does not tell it."""
     resolved: tuple[bool, ...] = ()
     """Per DoF: its width within ``RESOLVED_*``: the estimate keeps the reading (else it is
     held at the reference's)."""
@@ -199,11 +210,10 @@ class FreeReading:
         for dof, b, w, fit in zip(
             self.observability.free, self.bounds(), self.widths, told, strict=True
         ):
-            size = (
-                ("any angle" if b >= 180.0 else f"± {b:.2f}°")
-                if dof.rotation
-                else f"± {1000 * b:.0f} µm"
-            )
+            if dof.rotation:
+                size = "any angle" if b >= 180.0 else f"± {b:.2f}°"
+            else:  # an untold slide's bound is not measured (``UNTOLD_SLIDE_MM``): no figure
+                size = f"± {1000 * b:.0f} µm" if np.isfinite(b) else "not measured"
             if fit:  # steered by its reading, which only the fit's residual tells
                 parts.append(
                     f"{dof.words()} weakly determined ({size}): the shape tells it to within "
@@ -295,8 +305,10 @@ def _probe(
         # 0-0.5°, was broken by 0.3-2.4° in the domain run: the round slab's turn, the lying
         # core's roll). An untold roll's is any angle: a valley wider than ``RESOLVED_DEG``
         # is the first view's difference from the reference's, not the shape telling it
-        # (the turned domain run's standing core 40: a valley of ±16°, its truth 28° off).
-        widths[k] = UNTOLD_ROLL_DEG if dof.rotation and not told else max(valley, steps[0])
+        # (the turned domain run's standing core 40: a valley of ±16°, its truth 28° off);
+        # an untold slide's is not measured (``UNTOLD_SLIDE_MM``: a plateau, not a valley).
+        untold = UNTOLD_ROLL_DEG if dof.rotation else UNTOLD_SLIDE_MM
+        widths[k] = max(valley, steps[0]) if told else untold
         if not told:
             sizes[k] += best  # the fit's best read; a told one keeps ICP's
         resolved.append(bool(told))
@@ -359,5 +371,40 @@ def observability(
             )
         )
     return Observability(
-        ratios=ratios, length_mm=length, free=tuple(free), T_reference=reference.T_oct_sample
+        ratios=ratios,
+        length_mm=length,
+        free=_aligned_slides(tuple(free)),
+        T_reference=reference.T_oct_sample,
     )
+
+
+def _aligned_slides(free: tuple[FreeDof, ...]) -> tuple[FreeDof, ...]:
+    """Two or more free slides span a plane (or space) in which their eigenvectors' slide
+    parts lie anywhere, not orthogonal, and may all lie nearest one axis: the tilted box at
+    the full preset named "e1" twice, and ``sizes`` split its slide by a skewed pair. Within
+    their span, each is put along the sample axis it holds most of (the rest orthogonal):
+    an orthonormal pair, one name each. One slide keeps its own axis."""
+    slides = [k for k, dof in enumerate(free) if not dof.rotation]
+    if len(slides) < 2:
+        return free
+    A = np.stack([free[k].axis for k in slides])
+    basis = np.linalg.svd(A, full_matrices=False)[2]  # rows: an orthonormal span
+    axes = []
+    for _ in slides:  # the sample axis most inside what is left of the span, then deflate
+        proj = basis.T @ basis
+        j = int(np.argmax(np.linalg.norm(proj, axis=0)))
+        a = proj[:, j] / np.linalg.norm(proj[:, j])
+        axes.append(a)
+        basis = basis - np.outer(basis @ a, a)
+        basis = np.linalg.svd(basis, full_matrices=False)[2][: len(basis) - 1]
+    # Each slide takes the new axis nearest its own (at most three: all pairings).
+    near = np.abs(np.stack([free[k].axis for k in slides]) @ np.stack(axes).T)
+    best = max(
+        itertools.permutations(range(len(slides))),
+        key=lambda order: sum(near[n, i] for n, i in enumerate(order)),
+    )
+    out = list(free)
+    for k, i in zip(slides, best, strict=True):
+        axis = axes[i] * (1.0 if float(free[k].axis @ axes[i]) >= 0.0 else -1.0)
+        out[k] = dataclasses.replace(free[k], axis=axis, sample_axis=int(np.argmax(np.abs(axis))))
+    return tuple(out)
