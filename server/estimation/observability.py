@@ -126,11 +126,19 @@ class Observability:
     T_reference: FloatArray = dataclasses.field(default_factory=lambda: np.eye(4))
     """The reference's pose (s*): the errors are ``pose_error(T_reference, ·)``."""
 
+    def _order(self) -> list[int]:
+        """The free DoF's indices, rolls first: a roll about an axis line off the centroid
+        moves it too, and free slides after it take that part along with the rest (the
+        tilted box's turn about the beam, slides first, left 80-140 µm in the plane, which
+        the shape does not tell, in the "determined" error)."""
+        return sorted(range(len(self.free)), key=lambda k: not self.free[k].rotation)
+
     def held(self, T_oct_sample: npt.ArrayLike, sizes: npt.ArrayLike | None = None) -> FloatArray:
         """The pose with its free parts set to ``sizes`` (default 0: the reference's)."""
         T = np.asarray(T_oct_sample, dtype=np.float64)
         D = invert_T(self.T_reference) @ T
-        for k, dof in enumerate(self.free):
+        for k in self._order():
+            dof = self.free[k]
             target = 0.0 if sizes is None else float(np.asarray(sizes)[k])
             D = D @ invert_T(dof.motion(dof.size_of(D))) @ dof.motion(target)
         return self.T_reference @ D
@@ -138,12 +146,11 @@ class Observability:
     def sizes(self, T_oct_sample: npt.ArrayLike) -> FloatArray:
         """The pose's free parts (deg for a roll, mm for a slide) from the reference."""
         D = invert_T(self.T_reference) @ np.asarray(T_oct_sample, dtype=np.float64)
-        out = []
-        for dof in self.free:
-            size = dof.size_of(D)
-            out.append(size)
-            D = D @ invert_T(dof.motion(size))
-        return np.array(out)
+        out = np.zeros(len(self.free))
+        for k in self._order():
+            out[k] = self.free[k].size_of(D)
+            D = D @ invert_T(self.free[k].motion(out[k]))
+        return out
 
     def split(self, error: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
         """A pose error (t mm x3, θu deg x3; ``pose_error(T_reference, ·)``'s) without its

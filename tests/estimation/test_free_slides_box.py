@@ -6,6 +6,7 @@ lay anywhere in the plane), and the probe's point-to-plane plateau quoted "e1 un
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from server.estimation.observability import (
     Observability,
     _probe,
 )
+from server.geometry.transforms import make_T, pose_error
 
 REFERENCE_POSE = [4.0, 4.5, 1.0, 6.0, 4.0, 5.0]
 PUT_BACK = [4.4, 4.2, 1.1, 8.0, 3.0, 12.0]
@@ -87,6 +89,37 @@ def test_an_untold_slides_bound_is_not_quoted() -> None:
     assert "not measured" in words and "µm" not in words, words
 
 
+def _slide(axis: int) -> FreeDof:
+    e = np.eye(3)[axis]
+    return FreeDof(
+        direction=np.r_[e, 0.0, 0, 0], ratio=1e-5, rotation=False, axis=e,
+        point_mm=np.zeros(3), sample_axis=axis,
+    )  # fmt: skip
+
+
+def test_a_turn_about_any_upright_line_is_all_free_with_both_slides() -> None:
+    """A flat top's turn about the beam is free about any upright line (with both slides
+    free): the axis line the shape gives (here 1 mm off the centroid) is one of many. Held
+    slides first, its lever arm stayed in the "determined" error (the tilted box: 83-137 µm
+    judged off after a converged); rolls first, the slides take it."""
+    roll = FreeDof(
+        direction=np.r_[0.0, 0, 0, 0, 0, 1],
+        ratio=2e-5,
+        rotation=True,
+        axis=np.array([0.0, 0.0, 1.0]),
+        point_mm=np.array([1.0, 0.0, 0.0]),
+        sample_axis=2,
+    )
+    obs = Observability(
+        ratios=np.linspace(1e-5, 1, 6), length_mm=1.0, free=(_slide(0), _slide(1), roll)
+    )
+    turn = FreeDof.motion(dataclasses.replace(roll, point_mm=np.array([0.3, -0.5, 0.0])), 7.0)
+    T = turn @ make_T(np.eye(3), np.array([0.2, 0.1, 0.0]))
+    determined, sizes = obs.split(pose_error(np.eye(4), T))
+    np.testing.assert_allclose(determined, np.zeros(6), atol=1e-9)
+    assert sizes[2] == pytest.approx(7.0)  # the turn, whichever line it was about
+
+
 @pytest.mark.slow
 def test_the_put_back_box_quotes_no_false_bound(tmp_path: Path) -> None:
     """The tester's case end to end (full preset, ``rig``, fast): every bound quoted holds,
@@ -97,5 +130,6 @@ def test_the_put_back_box_quotes_no_false_bound(tmp_path: Path) -> None:
     rows = result["undetermined"]
     assert rows and all(row["holds"] for row in rows), rows
     assert "µm): the shape does not tell it" not in result["reason"], result["reason"]
+    assert not result["false_converged"]  # on the code before: 83-137 µm "determined" off
     names = [row["dof"] for row in rows]
     assert len(set(names)) == len(names)
