@@ -1,5 +1,6 @@
-"""The stop door's non-blocking ``accept`` and ``recv(MSG_PEEK)``, made without letting go
-of the GIL (libc through ``ctypes.PyDLL``, on Linux).
+"""The stop door's non-blocking ``accept`` and ``recv(MSG_PEEK)``, and the event loop's
+``dup`` and wake-up of the door, made without letting go of the GIL (libc through
+``ctypes.PyDLL``, on Linux).
 
 Why: a call that lets go of the GIL must wait to get it back while another thread runs
 Python, up to a switch interval (0.5 ms in the app: ``server.api.app.GIL_SWITCH_INTERVAL_S``).
@@ -7,13 +8,18 @@ During a burst of 1000 connections the event loop runs Python all the time; a do
 let go of the GIL at each of its 2-3 calls per connection took 0.6-0.8 s to reach the stop
 at the end of the accept queue (measured). Both calls never block (a non-blocking socket,
 ``MSG_DONTWAIT``): holding the GIL through them costs microseconds, and the door lets go of
-it once per round, in its ``select``. Elsewhere (no ``accept4``): Python's own calls.
+it once per round, in its ``select``. The event loop's thread asks the door to watch each
+kept-alive connection as it goes idle (a copy of its descriptor, and a byte to wake the door):
+through Python's calls that would be two waits for the GIL per response. Elsewhere (no
+``accept4``): Python's own calls.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
+import os
 import socket
 import sys
 from typing import Any
@@ -21,7 +27,8 @@ from typing import Any
 __all__ = ["DoorCalls", "door_calls"]
 
 _AGAIN = (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR)
-_PEEK = socket.MSG_PEEK | getattr(socket, "MSG_DONTWAIT", 0)
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+_PEEK = socket.MSG_PEEK | _DONTWAIT
 
 
 def _address(raw: bytes) -> tuple[str, int] | None:
@@ -57,6 +64,19 @@ class DoorCalls:
         finally:
             sock.detach()
 
+    def dup(self, fd: int) -> int:
+        """A copy of ``fd`` (not inherited; the same socket, its flags shared)."""
+        return os.dup(fd)
+
+    def wake(self, fd: int) -> None:
+        """One byte to the socket ``fd``, never blocking (a full one: the door is awake)."""
+        sock = socket.socket(fileno=fd)
+        try:
+            with contextlib.suppress(OSError):
+                sock.send(b"x", _DONTWAIT)
+        finally:
+            sock.detach()
+
 
 class _LibcCalls(DoorCalls):
     """The same calls through libc, the GIL held (see the module docstring)."""
@@ -73,6 +93,15 @@ class _LibcCalls(DoorCalls):
         self._addr = ctypes.create_string_buffer(128)
         self._addr_len = ctypes.c_uint32()
         self._buf = ctypes.create_string_buffer(64 * 1024)
+        import fcntl  # Linux's: not on every platform
+
+        self._dupfd = fcntl.F_DUPFD_CLOEXEC
+        self._fcntl = libc.fcntl
+        self._fcntl.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int]
+        self._fcntl.restype = ctypes.c_int
+        self._send = libc.send
+        self._send.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_size_t, ctypes.c_int]
+        self._send.restype = ctypes.c_ssize_t
 
     def accept(self, listener: socket.socket) -> tuple[int, Any] | None:
         self._addr_len.value = len(self._addr)
@@ -92,6 +121,16 @@ class _LibcCalls(DoorCalls):
                 return None
             return b""  # a reset connection: the event loop sees it for itself
         return ctypes.string_at(self._buf, got)
+
+    def dup(self, fd: int) -> int:
+        got = self._fcntl(fd, self._dupfd, 0)
+        if got < 0:
+            code = ctypes.get_errno()
+            raise OSError(code, f"dup: {errno.errorcode.get(code, code)}")
+        return int(got)
+
+    def wake(self, fd: int) -> None:
+        self._send(fd, b"x", 1, _DONTWAIT)  # a full socket buffer: the door is awake already
 
 
 def door_calls() -> DoorCalls:

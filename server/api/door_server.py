@@ -9,13 +9,17 @@ import logging
 import os
 import socket
 import sys
+from collections.abc import Callable
 from typing import Any
 
+import h11
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.server import STARTUP_FAILURE
 
+from server.api.quiet_gc import QuietCollector
 from server.api.stop_answer import cached_stopper
-from server.api.stop_door import StopDoor
+from server.api.stop_door import StopDoor, Watch
 
 __all__ = ["DoorServer"]
 
@@ -26,13 +30,15 @@ class DoorServer(uvicorn.Server):
     """``uvicorn.Server`` whose listening socket the stop door accepts on; the connections it
     passes are served by uvicorn's protocol on the event loop as ever. ``app``: the app
     whose ``state.ctx.tokens`` the door checks a stop's token in (not TLS: see the door);
-    ``freeze``: what startup made frozen out of the cyclic collector's way (``gc.freeze``)."""
+    ``freeze``: what startup made frozen out of the cyclic collector's way (``gc.freeze``),
+    and the full collections moved off floods (``server.api.quiet_gc``)."""
 
     def __init__(self, config: uvicorn.Config, *, app: Any, freeze: bool = False) -> None:
         super().__init__(config)
         self._fastapi = app
         self._freeze = freeze
         self.door: StopDoor | None = None
+        self.full_gc: QuietCollector | None = None
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         if self.config.is_ssl:
@@ -51,7 +57,7 @@ class DoorServer(uvicorn.Server):
         loop = asyncio.get_running_loop()
 
         # uvicorn types its protocol class as a bare asyncio.Protocol; it takes these three.
-        protocol_class: Any = config.http_protocol_class
+        protocol_class: Any = watched_protocol(config.http_protocol_class, lambda: self.door)
 
         def create_protocol() -> asyncio.Protocol:
             protocol: asyncio.Protocol = protocol_class(
@@ -100,6 +106,9 @@ class DoorServer(uvicorn.Server):
         if self._freeze:  # the server's own process (a test's is not frozen for good)
             gc.collect()
             gc.freeze()
+            door = self.door
+            self.full_gc = QuietCollector(accepted=lambda: door.accepted)
+            self.full_gc.start()
         self.door.start()
         if not sockets:
             self._log_started_message([listener])
@@ -118,7 +127,50 @@ class DoorServer(uvicorn.Server):
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         if self.door is not None:  # no new connection, then uvicorn's own shutdown
             await asyncio.to_thread(self.door.close)
+        if self.full_gc is not None:
+            await asyncio.to_thread(self.full_gc.close)
         await super().shutdown(sockets=sockets)
+
+
+def watched_protocol(base: Any, door: Callable[[], StopDoor | None]) -> Any:
+    """``base`` (uvicorn's h11 protocol) whose idle kept-alive connections ``door()`` watches
+    for a stop (``StopDoor.watch``): from each response's end until the loop reads the next
+    request or the connection closes. Other protocols (httptools) are left as they are."""
+    if not issubclass(base, H11Protocol):
+        return base
+
+    class Watched(base):
+        _watch: Watch | None = None
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            conn, d = self.conn, door()
+            idle = conn.our_state is h11.IDLE and conn.their_state is h11.IDLE
+            idle = idle and not conn.trailing_data[0] and not self.transport.is_closing()
+            if d is not None and idle and self._watch is None:
+                fd = self.transport.get_extra_info("socket").fileno()
+                self._watch = d.watch(fd, self.client)
+
+        def handle_events(self) -> None:
+            if self._watch is not None:  # the loop reads the next request itself
+                self._unwatch()
+            super().handle_events()
+
+        def handle_websocket_upgrade(self, event: h11.Request) -> None:
+            self._unwatch()
+            super().handle_websocket_upgrade(event)
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._unwatch()
+            super().connection_lost(exc)
+
+        def _unwatch(self) -> None:
+            watch, self._watch, d = self._watch, None, door()
+            if watch is not None and d is not None:
+                d.unwatch(watch)
+
+    Watched.__name__ = Watched.__qualname__ = f"Watched{base.__name__}"
+    return Watched
 
 
 def _closed_if_failed(sock: socket.socket) -> Any:

@@ -18,32 +18,51 @@ thread of its own, and then closed. Every other connection (no bytes within
 than ``MAX_LOOKING`` connections being looked at) is handed to the event loop untouched, its
 bytes still unread, where it is served exactly as before (its caps, its deadlines, its 401).
 
+A kept-alive connection (a console's, a LIMS's pooled one: a browser's ``fetch`` and an
+HTTP client's pool send the stop on the idle connection they hold) is the event loop's, but
+``watch`` lets the door see its next request first: as its response completes, the loop's
+protocol (``server.api.door_server``) hands the door a copy of its descriptor (``dup``); the
+door peeks when bytes come and answers a stop there as above (the loop then finds nothing to
+read; its keep-alive timeout or the client's close ends its side), and drops the copy for
+anything else, at once, its bytes left to the loop (a stop with the loop kept the stops of
+this connection on the loop: 0.2-0.58 s under a burst, measured). At most ``MAX_WATCHED``
+(the newest); the loop's ``unwatch`` when it reads a request or closes the connection.
+
 What it does not cover: HTTPS (the bytes are TLS: ``serve --ssl-certfile`` serves as before,
-without the door), a stop whose head comes more than ``LOOK_S`` after its connection or on
-a connection that already carried a request (a kept-alive one): those take the event loop's
-stop lane, as before. A hardware e-stop must still back the rig: this bounds what one
-process can, not a machine out of CPU.
+without the door), a stop whose head comes more than ``LOOK_S`` after its connection, in
+more than one piece on a kept-alive one, or right behind a response (before the door
+watches): those take the event loop's stop lane, as before. A hardware e-stop must still back
+the rig: this bounds what one process can, not a machine out of CPU.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
-import re
+import os
 import selectors
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 import h11
 
 from server.api.door_calls import door_calls
-from server.api.stop_answer import answer_stop, stop_scope
+from server.api.stop_answer import answer_stop
+from server.api.stop_triage import MAX_HEAD_BYTES, triage
 
-__all__ = ["LOOK_S", "MAX_HEAD_BYTES", "MAX_LOOKING", "StopDoor", "Triage", "triage"]
+__all__ = [
+    "LOOK_S",
+    "MAX_LOOKING",
+    "MAX_WATCHED",
+    "StopDoor",
+    "Watch",
+]
 
 log = logging.getLogger("octservo.api")
 
@@ -52,58 +71,24 @@ LOOK_S = 0.2
 #: Connections looked at at once (past it the oldest goes to the event loop): half of what
 #: the connection caps leave spare of the descriptors (``connections.FD_RESERVE``).
 MAX_LOOKING = 256
+#: Idle kept-alive connections watched at once (past it the oldest is dropped: the loop's
+#: alone): the other half of what ``connections.FD_RESERVE`` leaves spare.
+MAX_WATCHED = 256
 #: How long accepting pauses when it fails (out of descriptors), as asyncio's accept does.
 ACCEPT_PAUSE_S = 1.0
 #: Partial stop heads looked at again each round (past it, passed), and how often.
 MAX_PARTIAL = 32
 PARTIAL_EVERY_S = 0.005
-#: A stop's request head is far shorter (a token, a cookie, a browser's headers).
-MAX_HEAD_BYTES = 16 * 1024
-#: What a stop lane's request starts with (``server.api.inflight.STOP_LANE``).
-STOP_PREFIX = b"POST /api/v1/"
-
-#: A stop lane's request line (``server.api.inflight.STOP_LANE``), the query aside.
-_STOP_LINE = re.compile(
-    rb"POST /api/v1/(?:robot/stop|jobs/[0-9]+/stop)(?:\?[^ ]*)? HTTP/1\.[01]\r?\n"
-)
-#: A header that declares a body (what ``in_stop_lane`` refuses), in a lowercased head.
-_BODY_HEADER = re.compile(rb"\n(?:transfer-encoding:|content-length:[ \t]*0*[1-9])")
 
 
-def _could_stop(data: bytes) -> bool:
-    """A cheap first look: a stop lane's request line, no header that declares a body in
-    what came of the head (h11 and ``in_stop_lane`` decide on what passes it)."""
-    end = data.find(b"\r\n\r\n")
-    head = (data if end < 0 else data[:end]).lower()
-    return _STOP_LINE.match(data) is not None and _BODY_HEADER.search(head) is None
+@dataclasses.dataclass(eq=False)
+class Watch:
+    """An idle kept-alive connection of the event loop's, watched on a copy of its descriptor
+    (``fd``, the door's to close); ``open`` until the door drops or takes it."""
 
-
-Triage = tuple[str, dict[str, Any] | None, h11.Connection | None, int]
-"""``("wait" | "pass" | "stop", scope, its h11 connection, bytes of its head)``."""
-
-
-def triage(data: bytes, *, admits: Callable[[dict[str, Any]], bool], peer: Any) -> Triage:
-    """What to do with a new connection whose first bytes are ``data``: ``wait`` for more,
-    ``pass`` it to the event loop, or answer the ``stop`` whose scope it returns."""
-    head = data[: len(STOP_PREFIX)]
-    if not STOP_PREFIX.startswith(head):
-        return "pass", None, None, 0
-    if b"\n" in data and not _could_stop(data):
-        return "pass", None, None, 0  # a flood's own POSTs, at a few µs each (no h11)
-    conn = h11.Connection(h11.SERVER, max_incomplete_event_size=MAX_HEAD_BYTES)
-    try:
-        conn.receive_data(data)
-        event = conn.next_event()
-    except h11.RemoteProtocolError:
-        return "pass", None, None, 0  # the event loop answers it as ever (a 400)
-    if event is h11.NEED_DATA:
-        return ("wait" if len(data) < MAX_HEAD_BYTES else "pass"), None, None, 0
-    if not isinstance(event, h11.Request):
-        return "pass", None, None, 0
-    scope = stop_scope(event, peer=peer)
-    if scope is None or not admits(scope):
-        return "pass", None, None, 0
-    return "stop", scope, conn, len(data) - len(conn.trailing_data[0])
+    fd: int
+    peer: Any
+    open: bool = True
 
 
 class StopDoor:
@@ -133,12 +118,20 @@ class StopDoor:
         self.default_headers = default_headers
         self.root_path = root_path
         self.answered = 0
+        self.accepted = 0  # connections accepted so far (the port's business)
         self.calls = door_calls()
         self._looking: dict[int, tuple[float, Any]] = {}  # descriptor → (deadline, peer)
         self._partial: dict[int, None] = {}  # the watched ones with part of a stop's head
+        self._watched: dict[int, Watch] = {}  # the loop's idle ones: descriptor's copy → it
+        self._asks: deque[tuple[bool, Watch]] = deque()  # from the loop: (watch?, which)
+        self._asking = threading.Lock()
+        self._gone = False  # the door's thread has ended: no watching
+        self._woken = False  # a wake-up is on its way to the door's thread
         self._paused_until = 0.0  # accepting paused (out of descriptors) until then
         self._selector = selectors.DefaultSelector()
         self._wake_r, self._wake_w = socket.socketpair()
+        for end in (self._wake_r, self._wake_w):
+            end.setblocking(False)
         self._closed = threading.Event()
         self.loop = asyncio.new_event_loop()
         self._threads = [
@@ -165,6 +158,31 @@ class StopDoor:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._threads[1].join(5.0)
 
+    def watch(self, fd: int, peer: Any) -> Watch | None:
+        """From the event loop's thread: watch its idle connection ``fd`` for a stop (see the
+        module docstring); None when the door is closed or no descriptor is left."""
+        with self._asking:
+            if self._gone:
+                return None
+            try:
+                watch = Watch(fd=self.calls.dup(fd), peer=peer)
+            except OSError:
+                return None
+            self._ask(True, watch)
+        return watch
+
+    def unwatch(self, watch: Watch) -> None:
+        """From the event loop's thread: the loop reads ``watch``'s connection or closed it."""
+        with self._asking:
+            if not self._gone:
+                self._ask(False, watch)
+
+    def _ask(self, watch: bool, which: Watch) -> None:
+        self._asks.append((watch, which))
+        if not self._woken:  # once until the door looks (it clears it, then reads the asks)
+            self._woken = True
+            self.calls.wake(self._wake_w.fileno())
+
     # -- the door's thread ------------------------------------------------------------------
     def _accepting(self) -> None:
         try:
@@ -173,9 +191,15 @@ class StopDoor:
                 for key, _ in self._selector.select(self._wait_s()):
                     if key.fileobj is self.listener:
                         self._accept(passed)
-                    elif key.fileobj is not self._wake_r:
+                    elif key.data is not None:
+                        self._look_watched(key.data)
+                    elif key.fileobj is self._wake_r:
+                        with contextlib.suppress(OSError):
+                            self._wake_r.recv(4096)
+                    else:
                         self._selector.unregister(key.fd)  # its bytes stay readable: peeked
                         self._look(key.fd, passed)
+                self._answer_asks()
                 for fd in list(self._partial):
                     self._look(fd, passed)
                 if self._paused_until and time.monotonic() >= self._paused_until:
@@ -217,6 +241,11 @@ class StopDoor:
                 self._selector.unregister(fd)
 
     def _close_all(self) -> None:
+        with self._asking:  # no more asks; those made are answered here
+            self._gone = True
+        self._answer_asks()
+        for watch in list(self._watched.values()):
+            self._drop(watch)
         rest = list(self._looking)
         for fd in rest:
             self._forget(fd)
@@ -244,6 +273,7 @@ class StopDoor:
             if got is None:
                 return
             fd, peer = got
+            self.accepted += 1
             if len(self._looking) >= MAX_LOOKING:  # the oldest one's turn is up: the newest
                 oldest = next(iter(self._looking))  # is looked at (the registry's rule too)
                 self._forget(oldest)
@@ -276,6 +306,50 @@ class StopDoor:
         else:
             self._looking.pop(fd)
             passed.append(fd)
+
+    def _answer_asks(self) -> None:
+        """The loop's asks, in its order: watch its idle connections, or no longer."""
+        self._woken = False
+        while self._asks:
+            watch, which = self._asks.popleft()
+            if not watch:
+                self._drop(which)
+            elif self._gone:
+                which.open = False
+                os.close(which.fd)
+            else:
+                if len(self._watched) >= MAX_WATCHED:
+                    self._drop(next(iter(self._watched.values())))
+                self._watched[which.fd] = which
+                self._selector.register(which.fd, selectors.EVENT_READ, which)
+
+    def _drop(self, watch: Watch) -> None:
+        """No longer watch it: its copy closed (the loop's descriptor serves on)."""
+        if watch.open:
+            watch.open = False
+            del self._watched[watch.fd]
+            self._selector.unregister(watch.fd)
+            os.close(watch.fd)
+
+    def _look_watched(self, watch: Watch) -> None:
+        """Bytes (or its end) on an idle connection of the loop's: its stop answered here, or
+        the connection left to the loop."""
+        data = self.calls.peek(watch.fd, MAX_HEAD_BYTES)
+        if data is None:
+            return  # the loop read them first
+        verdict, scope, conn, head_bytes = ("pass", None, None, 0)
+        if data:
+            try:
+                verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=watch.peer)
+            except Exception:
+                log.exception("the stop door could not read a request head; passed on")
+        if verdict != "stop" or scope is None or conn is None:
+            self._drop(watch)
+            return
+        watch.open = False
+        del self._watched[watch.fd]
+        self._selector.unregister(watch.fd)
+        self._take(watch.fd, scope, conn, head_bytes)
 
     def _take(self, fd: int, scope: dict[str, Any], conn: h11.Connection, head_bytes: int) -> None:
         """Read the stop's head off ``fd`` (peeked: all there) and answer it on the door's

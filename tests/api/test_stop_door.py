@@ -25,7 +25,7 @@ from server.api.door_calls import DoorCalls, door_calls
 from server.api.door_server import DoorServer
 from server.api.inflight import in_stop_lane
 from server.api.stop_answer import answer_stop, stop_scope
-from server.api.stop_door import _could_stop, triage
+from server.api.stop_triage import could_stop, triage
 from server.store.models import TokenRole
 
 HEADS = [
@@ -59,7 +59,7 @@ def _oracle(data: bytes) -> bool:
 def test_the_first_look_never_turns_away_what_h11_reads_as_a_stop(head: bytes) -> None:
     stop = _oracle(head)
     if stop:
-        assert _could_stop(head), head
+        assert could_stop(head), head
     verdict = triage(head, admits=lambda scope: True, peer=("10.0.0.1", 5))
     assert verdict[0] == ("stop" if stop else "pass"), (head, verdict[:1])
     if stop:
@@ -115,11 +115,14 @@ class _Tokens:
         )
 
 
-def _exchange(port: int, request: bytes, *, then: bytes = b"") -> list[bytes]:
-    """The answers to ``request`` (and ``then``, on the same connection), each whole."""
+def _exchange(port: int, request: bytes, *, then: bytes = b"", between: Any = None) -> list[bytes]:
+    """The answers to ``request`` (and ``then``, on the same connection, after ``between()``
+    if given), each whole."""
     with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
         out = []
-        for r in (request, then) if then else (request,):
+        for i, r in enumerate((request, then) if then else (request,)):
+            if i == 1 and between is not None:
+                between()
             s.sendall(r)
             got = b""
             while b"\r\n\r\n" not in got or not got.endswith(b"ok"):
@@ -133,11 +136,13 @@ def _exchange(port: int, request: bytes, *, then: bytes = b"") -> list[bytes]:
 
 def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() -> None:
     ran: list[tuple[str, str]] = []
+    loops: dict[str, asyncio.AbstractEventLoop] = {}
 
     async def app(scope: Any, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
             return
         ran.append((scope["path"], threading.current_thread().name))
+        loops[threading.current_thread().name] = asyncio.get_running_loop()
         await receive()
         head = [(b"content-length", b"2"), (b"x-app", b"yes")]
         await send({"type": "http.response.start", "status": 200, "headers": head})
@@ -162,23 +167,53 @@ def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() 
         assert b"connection: close" in answer.lower() and b"date: " in answer.lower()
         assert _exchange(port, job_stop)[0].startswith(b"HTTP/1.1 200 ")
         # the event loop's: another route, a stop with a body, a token that may not stop, a
-        # stop on a connection that carried a request already
+        # request on a kept-alive connection (the door watched it, then let it be)
         get = b"GET /api/v1/devices HTTP/1.1\r\nHost: x\r\n\r\n"
         assert _exchange(port, get)[0].startswith(b"HTTP/1.1 200 ")
         body = b"POST /api/v1/robot/stop HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n{}"
         _exchange(port, body)
         _exchange(port, stop.replace(b"Bearer op", b"Bearer lims"))
-        first, second = _exchange(port, get, then=stop)
+        door = server.door
+        assert door is not None
+
+        def watched() -> None:
+            wait_for("the door to watch it", lambda: door._watched, timeout_s=10)
+
+        first, second = _exchange(port, get, then=get, between=watched)
         assert first.startswith(b"HTTP/1.1 200 ") and second.startswith(b"HTTP/1.1 200 ")
-        assert server.door is not None and server.door.answered == 2
+        assert door.answered == 2
+
+        # a stop on a kept-alive connection (a console's, a LIMS's pool): the door's, even
+        # while the event loop is busy
+        def busy_loop() -> None:
+            watched()
+            loops[thread.name].call_soon_threadsafe(time.sleep, 0.5)
+
+        first, second = _exchange(port, get, then=stop, between=busy_loop)
+        assert first.startswith(b"HTTP/1.1 200 ") and second.startswith(b"HTTP/1.1 200 ")
+        assert b"connection: close" in second.lower() and door.answered == 3
         at_door = [path for path, name in ran if name == "octservo-stop-loop"]
-        assert at_door == ["/api/v1/robot/stop", "/api/v1/jobs/3/stop"], ran
-        assert len(ran) == 7
+        assert at_door == ["/api/v1/robot/stop", "/api/v1/jobs/3/stop", "/api/v1/robot/stop"]
+        assert len(ran) == 9, ran
+        # a watched connection the event loop closes is closed (the door's copy with it)
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(get)
+            watched()
+
+            def close_all() -> None:
+                for protocol_conn in list(protocol.registry.where):
+                    protocol_conn.transport.close()
+
+            loops[thread.name].call_soon_threadsafe(close_all)
+            got = b""
+            while chunk := s.recv(4096):
+                got += chunk
+            assert got.startswith(b"HTTP/1.1 200 ")  # then its end: closed
+        wait_for("the door to let it go", lambda: not door._watched, timeout_s=10)
         # a connection that sends nothing is handed over after LOOK_S, its deadline there
         with socket.create_connection(("127.0.0.1", port)):
             wait_for("the loop to hold it", lambda: protocol.registry.count == 1, timeout_s=5)
         # a door that fails gives the port to the event loop: it answers on, stops too
-        door = server.door
 
         def broken() -> float:
             raise RuntimeError("a bug in the door")
@@ -188,7 +223,7 @@ def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() 
         wait_for("the loop to take the port", lambda: bool(server.servers), timeout_s=5)
         assert _exchange(port, get)[0].startswith(b"HTTP/1.1 200 ")
         assert _exchange(port, stop)[0].startswith(b"HTTP/1.1 200 ")
-        assert door.answered == 2 and ran[-1] == ("/api/v1/robot/stop", thread.name)
+        assert door.answered == 3 and ran[-1] == ("/api/v1/robot/stop", thread.name)
     finally:
         server.should_exit = True
         thread.join(10)
