@@ -36,8 +36,8 @@ NEVER = 1 << 30
 
 class QuietCollector:
     """Full collections on a thread of its own, when ``accepted()`` (the connections accepted
-    so far) says the port is quiet (see the module docstring); ``close`` gives the collector
-    its own thresholds back."""
+    so far) says the port is quiet (at most ``quiet_per_s`` new ones per ``tick_s``; see the
+    module docstring); ``close`` gives the collector its own thresholds back."""
 
     def __init__(
         self,
@@ -46,11 +46,13 @@ class QuietCollector:
         every_s: float = EVERY_S,
         latest_s: float = LATEST_S,
         quiet_per_s: int = QUIET_PER_S,
+        tick_s: float = 1.0,
     ) -> None:
         self.accepted = accepted
         self.every_s = every_s
         self.latest_s = latest_s
         self.quiet_per_s = quiet_per_s
+        self.tick_s = tick_s
         self.collections = 0
         self._thresholds = gc.get_threshold()
         self._stop = threading.Event()
@@ -70,7 +72,7 @@ class QuietCollector:
     def _run(self) -> None:
         last_s = time.monotonic()
         seen = self.accepted()
-        while not self._stop.wait(1.0):
+        while not self._stop.wait(self.tick_s):
             now_s, count = time.monotonic(), self.accepted()
             came, seen = count - seen, count
             waited_s = now_s - last_s

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import os
 import socket
 import threading
 import time
@@ -97,6 +98,15 @@ def test_the_libc_calls_give_what_pythons_give() -> None:
                 data = calls.peek(fd, 100)
             assert data == b"POST /api/v1/robot/stop"
             assert calls.peek(fd, 4) == b"POST"  # peeked: still there
+            copy = calls.dup(fd)  # the same socket: its bytes, peeked through either
+            assert copy != fd and calls.peek(copy, 100) == b"POST /api/v1/robot/stop"
+            os.close(copy)
+            ours, theirs = socket.socketpair()
+            ours.setblocking(False)
+            calls.wake(ours.fileno())
+            assert theirs.recv(10) == b"x"
+            ours.close()
+            theirs.close()
             client.close()
             time.sleep(0.05)
             assert calls.peek(fd, 100) == b"POST /api/v1/robot/stop"  # then its end
@@ -189,12 +199,16 @@ def test_the_door_answers_the_stop_lane_on_its_thread_and_hands_the_rest_over() 
             watched()
             loops[thread.name].call_soon_threadsafe(time.sleep, 0.5)
 
-        first, second = _exchange(port, get, then=stop, between=busy_loop)
-        assert first.startswith(b"HTTP/1.1 200 ") and second.startswith(b"HTTP/1.1 200 ")
+        # (the loop, woken by its read, may still read it first: then it answers it)
+        tries = 0
+        while door.answered == 2 and tries < 5:
+            tries += 1
+            first, second = _exchange(port, get, then=stop, between=busy_loop)
+            assert first.startswith(b"HTTP/1.1 200 ") and second.startswith(b"HTTP/1.1 200 ")
         assert b"connection: close" in second.lower() and door.answered == 3
         at_door = [path for path, name in ran if name == "octservo-stop-loop"]
         assert at_door == ["/api/v1/robot/stop", "/api/v1/jobs/3/stop", "/api/v1/robot/stop"]
-        assert len(ran) == 9, ran
+        assert len(ran) == 7 + 2 * tries, ran
         # a watched connection the event loop closes is closed (the door's copy with it)
         with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
             s.sendall(get)
