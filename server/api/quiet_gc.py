@@ -10,7 +10,9 @@ and pydantic's lazily built tables, the flood's own connections). The young gene
 collections (a few ms) stay automatic; the full ones come from a thread of their own, every
 ``EVERY_S``, when the port is quiet (at most ``QUIET_PER_S`` new connections in the last
 second), and at the latest after ``LATEST_S``: a stop may still meet one, but not because a
-flood came with it.
+flood came with it. What survives the first one (the tables built lazily after startup: the
+kernels' warm-up, the routes' first calls) is frozen as startup's was, once: left in, it
+made each full collection walk it again (1.9 s, measured under load, a press waiting).
 """
 
 from __future__ import annotations
@@ -25,8 +27,9 @@ __all__ = ["EVERY_S", "LATEST_S", "QUIET_PER_S", "QuietCollector"]
 
 log = logging.getLogger("octservo.api")
 
-#: How often a full collection is due, and how long a busy port may put it off.
-EVERY_S = 30.0
+#: How often a full collection is due (often: each walks what came since the last), and how
+#: long a busy port may put it off.
+EVERY_S = 10.0
 LATEST_S = 300.0
 #: New connections in the last second below which the port counts as quiet.
 QUIET_PER_S = 20
@@ -79,6 +82,8 @@ class QuietCollector:
             if waited_s >= self.latest_s or (waited_s >= self.every_s and came <= self.quiet_per_s):
                 t0 = time.perf_counter()
                 found = gc.collect()
+                if self.collections == 0:
+                    gc.freeze()  # once (see the module docstring)
                 self.collections += 1
                 log.debug(
                     "a full collection: %d found, %.0f ms", found, (time.perf_counter() - t0) * 1e3
