@@ -10,9 +10,10 @@ and pydantic's lazily built tables, the flood's own connections). The young gene
 collections (a few ms) stay automatic; the full ones come from a thread of their own, every
 ``EVERY_S``, when the port is quiet (at most ``QUIET_PER_S`` new connections in the last
 second), and at the latest after ``LATEST_S``: a stop may still meet one, but not because a
-flood came with it. What survives the first one (the tables built lazily after startup: the
-kernels' warm-up, the routes' first calls) is frozen as startup's was, once: left in, it
-made each full collection walk it again (1.9 s, measured under load, a press waiting).
+flood came with it. The first one instead freezes what came since startup (the tables built
+lazily: the kernels' warm-up, the routes' first calls), once, without walking it: walked, it
+took 0.4-1.9 s under load, a press waiting (measured); the cyclic garbage among it then
+stays, once.
 """
 
 from __future__ import annotations
@@ -81,9 +82,11 @@ class QuietCollector:
             waited_s = now_s - last_s
             if waited_s >= self.latest_s or (waited_s >= self.every_s and came <= self.quiet_per_s):
                 t0 = time.perf_counter()
-                found = gc.collect()
-                if self.collections == 0:
-                    gc.freeze()  # once (see the module docstring)
+                found = 0
+                if self.collections:
+                    found = gc.collect()
+                else:  # the first time: what came since startup frozen, not walked (above)
+                    gc.freeze()
                 self.collections += 1
                 log.debug(
                     "a full collection: %d found, %.0f ms", found, (time.perf_counter() - t0) * 1e3

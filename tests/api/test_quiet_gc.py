@@ -1,7 +1,7 @@
 """The full collections moved off floods (``server/api/quiet_gc.py``, issue 27): never
-automatic while it runs, made when the port is quiet, put off while it is busy, at the latest
-after ``latest_s``; the collector's own thresholds back after. The pauses it avoids are
-measured under a real flood (docs/results.md), not here."""
+automatic while it runs, made when the port is quiet (the first a freeze), put off while it
+is busy, at the latest after ``latest_s``; the collector's own thresholds back after. The
+pauses it avoids are measured under a real flood (docs/results.md), not here."""
 
 from __future__ import annotations
 
@@ -29,9 +29,10 @@ def test_full_collections_wait_for_a_quiet_port_and_never_come_by_themselves() -
         time.sleep(0.3)  # ~15 ticks, each busy: put off (latest_s is far)
         assert quiet.collections == 0
         busy = False
-        wait_for("a collection once quiet", lambda: quiet.collections >= 1, timeout_s=10)
+        wait_for("a collection once quiet", lambda: quiet.collections >= 2, timeout_s=10)
     finally:
         quiet.close()
+        gc.unfreeze()  # its first one froze this process's objects (serve's: for good)
     assert gc.get_threshold() == before
 
 
@@ -45,3 +46,4 @@ def test_a_busy_port_puts_a_full_collection_off_only_until_latest_s() -> None:
         wait_for("a collection, busy or not", lambda: quiet.collections >= 1, timeout_s=10)
     finally:
         quiet.close()
+        gc.unfreeze()
