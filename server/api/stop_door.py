@@ -74,8 +74,6 @@ MAX_LOOKING = 256
 #: Idle kept-alive connections watched at once (past it the oldest is dropped: the loop's
 #: alone): the other half of what ``connections.FD_RESERVE`` leaves spare.
 MAX_WATCHED = 256
-#: Connections accepted in a round (a burst's, between looks at the watched ones).
-ACCEPT_BATCH = 64
 #: How long accepting pauses when it fails (out of descriptors), as asyncio's accept does.
 ACCEPT_PAUSE_S = 1.0
 #: Partial stop heads looked at again each round (past it, passed), and how often.
@@ -190,8 +188,9 @@ class StopDoor:
         try:
             while not self._closed.is_set():
                 passed: list[int] = []
-                # the watched kept-alive ones first, the listener last: under a burst the
-                # loop reads a kept-alive stop itself once it turns, ~a batch of adoptions on
+                # the watched kept-alive ones first, the listener last: the loop reads a
+                # kept-alive stop itself once it turns (accepting in batches lost the first
+                # new stop behind the loop's adoptions: 0.3-0.8 s in the flood fault test)
                 ready = sorted(self._selector.select(self._wait_s()), key=self._turn)
                 for key, _ in ready:
                     if key.fileobj is self.listener:
@@ -269,10 +268,9 @@ class StopDoor:
         return 0 if key.data is not None else 2 if key.fileobj is self.listener else 1
 
     def _accept(self, passed: list[int]) -> None:
-        """The connections waiting, ``ACCEPT_BATCH`` at most (the rest next round, the
-        watched ones seen between): looked at at once (a client sends its request with its
+        """Every connection waiting: looked at at once (a client sends its request with its
         connection: under a burst, its bytes are there), else watched for ``LOOK_S``."""
-        for _ in range(ACCEPT_BATCH):
+        while True:
             try:
                 got = self.calls.accept(self.listener)
             except OSError as exc:  # e.g. out of descriptors: a pause, as asyncio's own accept
