@@ -14,13 +14,15 @@ import numpy as np
 from server.devices.interfaces import DeviceError
 from server.devices.presets import RegionPattern
 from server.estimation.estimator import PoseEstimate
+from server.estimation.observability import FreeReading
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ServoStatus
 from server.servo.law import Gain, feature_error, sample_twist
-from server.servo.moves import Move, moved_cloud, step_shares, whole_step
+from server.servo.moves import Blocked, Move, moved_cloud, step_shares, whole_step
 from server.servo.params import JobState, ServoParams
 from server.servo.reach import RemedyKind, Replacement
 from server.servo.steps import Command, JobEnds, Judged, RunState, Seen, device_words, seen_pose
+from server.servo.told import told_error, told_feature, untold_reach_words
 from server.servo.whole_view import field_look, window_problem
 
 
@@ -55,7 +57,10 @@ def command(
         status, hold, e_held = converge(run, seen, aim=aim)
         if e_held is not None:  # a hold ended: step by the held scans' mean
             v_o, omega_o = sample_twist(e_held, lambda_t=aim.lambda_t, lambda_r=aim.lambda_r)
-    out_of_reach = reach_check(run, aim, dt_s=dt_s) if used and status == "running" else None
+    free = estimate.free
+    out_of_reach = (
+        reach_check(run, aim, dt_s=dt_s, free=free) if used and status == "running" else None
+    )
     done = (
         status != "running" or stopped() or not judged.verdict.accepted or out_of_reach is not None
     )
@@ -94,6 +99,17 @@ def command(
         out_of_reach=out_of_reach,
         settled=run.plan is None or not run.plan.steers_next(),
     )
+
+
+def _blocked_by(
+    run: RunState, T_seen: FloatArray, e: FloatArray, *, whole: float
+) -> Blocked | None:
+    """The limits the correction ``e`` (the law's feature error) in one step crosses."""
+    v_o, omega_o = sample_twist(e, lambda_t=whole, lambda_r=whole)
+    try:
+        return run.limiter.correction_blocked(T_seen, v_o, omega_o)
+    except DeviceError as exc:
+        raise JobEnds(JobState.FAILED, device_words(exc)) from exc
 
 
 # -- the law and convergence --------------------------------------------------------------
@@ -184,20 +200,28 @@ def _whole_view(run: RunState, seen: Seen) -> bool:
     return run.window_words is None
 
 
-def reach_check(run: RunState, aim: Law, *, dt_s: float) -> Replacement | None:
+def reach_check(
+    run: RunState, aim: Law, *, dt_s: float, free: FreeReading | None = None
+) -> Replacement | None:
     """At the first accepted estimate, before any motion: the whole correction checked
     against the workspace and the envelope (``reach``); what a person should do where it
-    ends beyond them."""
+    ends beyond them, on the DoF the reference's shape tells (``told``: the job ends with
+    no hand remedy where only the untold part crosses the limits)."""
     if run.reach_checked:
         return None
     run.reach_checked = True
     whole = 1.0 / dt_s  # λΔt = 1 on both: the whole error in one step
-    v_o, omega_o = sample_twist(aim.e, lambda_t=whole, lambda_r=whole)
-    try:
-        blocked = run.limiter.correction_blocked(aim.T_seen, v_o, omega_o)
-    except DeviceError as exc:
-        raise JobEnds(JobState.FAILED, device_words(exc)) from exc
+    blocked = _blocked_by(run, aim.T_seen, aim.e, whole=whole)
     if blocked is None:
         return None
     kind: RemedyKind = "home_robot" if blocked.from_home else "replace_sample"
+    if free is not None and kind == "replace_sample":
+        hand = Replacement.from_error(told_error(aim.error, free), why=blocked.words)
+        told = told_feature(aim.e, free)
+        if hand.asks_nothing() or _blocked_by(run, aim.T_seen, told, whole=whole) is None:
+            turn = float(np.linalg.norm(aim.error[3:]))
+            shift = float(np.linalg.norm(aim.error[:3]))
+            words = untold_reach_words(free, turn_deg=turn, shift_mm=shift)
+            raise JobEnds(JobState.FAILED, words)
+        return hand
     return Replacement.from_error(aim.error, why=blocked.words, kind=kind)

@@ -222,7 +222,13 @@ def _blocked(run: RunState, seen: Seen, command: Command) -> JobEnds:
     limiter = run.limiter
     why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
     try:
-        hand = centring(limiter, T_oct_sample=T_oct_sample, error=command.error, why=why)
+        hand = centring(
+            limiter,
+            T_oct_sample=T_oct_sample,
+            error=command.error,
+            why=why,
+            free=seen.estimate.free,
+        )
     except DeviceError:
         words = limiter.blocked_words(T_oct_sample, v_o, omega_o)
         return JobEnds(
@@ -259,6 +265,7 @@ def _stall_cut(
         why=run.tracker.why if run.plan is None else run.plan.why,
         bound=bound,
         tol=tol,
+        free=seen.estimate.free,
     )
 
 
@@ -284,6 +291,7 @@ def iterations_end(run: RunState, *, method: Method, max_iterations: int) -> Job
         why=why,
         bound=run_bound(run, method=method),
         tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+        free=None if run.estimate is None else run.estimate.free,
     )
     if cut is None:
         return JobEnds(JobState.FAILED, why)

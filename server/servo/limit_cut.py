@@ -28,6 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from server.devices.interfaces import DeviceError
+from server.estimation.observability import FreeReading
 from server.geometry.hexapod_pose import T_from_q
 from server.geometry.transforms import (
     FloatArray,
@@ -41,6 +42,7 @@ from server.servo.fast_words import NOISIER_WORDS
 from server.servo.moves import MoveLimiter
 from server.servo.reach import Replacement
 from server.servo.records import IterationRecord
+from server.servo.told import told_error
 from server.servo.trace_bound import MAX_SCANS
 
 __all__ = ["CENTRING", "CUT_SCALE", "CUT_SHARE", "LimitCut", "centring", "cut_end", "limit_cut"]
@@ -90,6 +92,7 @@ def cut_end(
     why: str,
     bound: EndBound | None,
     tol: tuple[float, float],
+    free: FreeReading | None = None,
 ) -> tuple[str, Replacement] | None:
     """A stall the robot's limits made (``limit_cut``; ``why``: the verdict's own words)
     with its scans beyond the tolerance (``short_of``): the job's reason and the remedy that
@@ -108,7 +111,7 @@ def cut_end(
         )
         if cut is None:
             return None
-        hand = centring(limiter, T_oct_sample=T_oct_sample, error=error, why=cut.crossed)
+        hand = centring(limiter, T_oct_sample=T_oct_sample, error=error, why=cut.crossed, free=free)
     except DeviceError:
         return None
     return cut_words(cut, why=why, bound=bound, error=error, tol=tol, hand=hand), hand
@@ -149,14 +152,21 @@ def short_of(bound: EndBound | None, error: FloatArray, *, tol: tuple[float, flo
 
 
 def centring(
-    limiter: MoveLimiter, *, T_oct_sample: FloatArray, error: FloatArray, why: str
+    limiter: MoveLimiter,
+    *,
+    T_oct_sample: FloatArray,
+    error: FloatArray,
+    why: str,
+    free: FreeReading | None = None,
 ) -> Replacement:
     """The re-placement by hand after which the robot finishes the correction ``error``
     (reference − current, mm x3, deg x3) from ``T_oct_sample`` with its axes ``CENTRING`` of
     the way back to the centre of their range: the sample turned on its mount by what is
     left of its correction and by the robot's own turn from there to here, about the scanner's
     z, and shifted across by the same (a hand does not tilt it or lift it: the robot keeps
-    those). Through the controller's hand-eye estimate: a hand's 5° and 0.5 mm are coarser."""
+    those). Through the controller's hand-eye estimate: a hand's 5° and 0.5 mm are coarser.
+    ``free``: the estimate's DoF its reference's shape leaves undetermined, which a hand is
+    never asked to turn or shift (``told``)."""
     hexapod = limiter.hexapod
     q = np.asarray(hexapod.q(), dtype=np.float64)
     limits = hexapod.limits
@@ -166,7 +176,7 @@ def centring(
     # The platform's motion from q_aim to q (base frame), in the scanner's frame.
     B_base = T_from_q(q, pivot_mm=pivot) @ invert_T(T_from_q(q_aim, pivot_mm=pivot))
     B = limiter.T_oct_base @ B_base @ invert_T(limiter.T_oct_base)
-    e = np.asarray(error, dtype=np.float64)
+    e = told_error(error, free)
     R = np.asarray(T_oct_sample, dtype=np.float64)[:3, :3]
     T_reference = make_T(rotation_from_theta_u(np.deg2rad(e[3:])) @ R, T_oct_sample[:3, 3] + e[:3])
     # Placed at B·T_reference, the robot's move from q to q_aim (B⁻¹) takes it to the reference.

@@ -21,7 +21,7 @@ import numpy as np
 
 from server.geometry.transforms import FloatArray
 
-__all__ = ["RemedyKind", "Replacement", "replacement_words"]
+__all__ = ["NOTHING_WORDS", "RemedyKind", "Replacement", "replacement_words"]
 
 #: What a person does: put the sample back by hand (its correction is beyond the envelope or
 #: the travel from anywhere), or home the robot (it stands too near a limit for it).
@@ -32,6 +32,8 @@ _HAND_DEG = 1.0
 _HAND_MM = 0.1
 #: A tilt the robot can correct is left to it; a hand only re-seats a sample tilted more.
 _HAND_TILT_DEG = 5.0
+#: The words of a re-placement that asks no component of a hand.
+NOTHING_WORDS = "put the sample back as it was when the reference was taken"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +62,10 @@ class Replacement:
     def asks_to_reseat(self) -> bool:
         """Whether the words ask to re-seat a tilted sample (else only a turn and a shift)."""
         return float(np.hypot(self.rotation_deg[0], self.rotation_deg[1])) >= _HAND_TILT_DEG
+
+    def asks_nothing(self) -> bool:
+        """Whether no component is worth a hand (each under what a hand can do)."""
+        return self.kind == "replace_sample" and self.words() == NOTHING_WORDS
 
     def reason(self) -> str:
         """The job's end in words: what the robot cannot do, and what a person does."""
@@ -113,5 +119,5 @@ def replacement_words(rotation_deg: FloatArray, translation_mm: FloatArray) -> s
     if abs(t[2]) >= 10 * _HAND_MM:
         parts.append(f"its height differs by {abs(t[2]):.1f} mm: check the mount")
     if not parts:
-        return "put the sample back as it was when the reference was taken"
+        return NOTHING_WORDS
     return ", ".join(parts[:-1]) + (" and " if len(parts) > 1 else "") + parts[-1]
