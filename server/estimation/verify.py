@@ -281,6 +281,19 @@ def verdict_problem(
     )
 
 
+def _fit_failed(q: PoseQuality, params: VerifyParams) -> bool:
+    """An unmatched estimate whose cloud matches as a verdict's would, ICP's fitness alone
+    under the floor: the registration failed, not the sample."""
+    share, cover, fit = q.match_share, q.reference_coverage, q.icp_fitness
+    if share is None or cover is None or fit is None:
+        return False
+    return (
+        share >= params.verdict_share
+        and cover >= params.verdict_coverage
+        and fit < params.min_share
+    )
+
+
 def scan_problem(
     quality: PoseQuality,
     points_mm: npt.ArrayLike,
@@ -316,6 +329,7 @@ def scan_problem(
             fitness=q.icp_fitness,
             plane=plane(),
             artefacts=artefacts,
+            registration_failed=_fit_failed(q, params),
         )
     if q.match_share is None or not on_reference_grid or T_oct_sample is None:
         return None

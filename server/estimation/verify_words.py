@@ -83,21 +83,35 @@ def unmatched_words(
     fitness: float | None,
     plane: tuple[float, float] | None,
     artefacts: ArtefactReport | None = None,
+    registration_failed: bool = False,
 ) -> str:
     """Why a scan that matched nothing of the reference gives no pose, with a remedy; what
-    the pipeline's defences found in it (``artefacts``) is said first."""
+    the pipeline's defences found in it (``artefacts``) is its own sentence after the
+    causes (an outside tester's case: fixed lines' "so that the system removes it" ran on
+    into "another sample, a mirror image …"). ``registration_failed``: the cloud lies on
+    the reference's surface and covers it, only ICP's fitness failed (an outside tester's
+    box near its reference: 100 % on the surface, 100 % seen again, fitness 0.00): a fit
+    that failed, not another sample."""
     seen = f"the scan matched nothing of the reference ({seen_words(share, coverage, fitness)})"
     found = None if artefacts is None else artefacts.words()
-    if found is not None:
-        seen = f"{seen}; the scan showed {found}"
+    also = "" if found is None else f" The scan also showed {found.rstrip('.')}."
     if plane is not None:
-        return f"{seen}: {field_plane_words(*plane)}"
+        found_first = seen if found is None else f"{seen}; the scan showed {found}"
+        return f"{found_first}: {field_plane_words(*plane)}"
+    if registration_failed:
+        return (
+            f"{seen}: its points lie on the reference's surface and cover it again, so the "
+            "sample is this reference's and near its pose, but ICP's registration found no "
+            "fit: the fit failed, not the sample (a shape of few flat faces gives it little "
+            "to hold on). Start again (the first estimate is drawn again); if it fails again, "
+            f"start with method PCA, and report the scan.{also}"
+        )
     return (
         f"{seen}: another sample, a mirror image (a scan direction reversed), something else "
         "hiding the sample, or the sample too far from its reference pose to register? Check "
         "that the sample on the platform is this reference's, the scanner's scan directions "
         "and what else is in view, put the sample back closer to its reference pose, and "
-        "start again"
+        f"start again.{also}"
     )
 
 
