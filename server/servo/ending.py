@@ -145,6 +145,27 @@ def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
     )
 
 
+#: A hand remedy turning the sample beyond this (deg) is no re-mount to ask by the reading: a
+#: sample put back that far off is upside down or another one (an outside tester's cases: an
+#: ant's reference with a fly put back read "tilted 152°", and a person was asked to re-seat it).
+MAX_HAND_TURN_DEG = 90.0
+
+
+def flipped_reach_words(hand: Replacement) -> str | None:
+    """Why a put-back read beyond the robot's reach by a turn over ``MAX_HAND_TURN_DEG``
+    gets no hand remedy, but a check; None: a turn a hand may make."""
+    if hand.kind != "replace_sample":
+        return None
+    if float(np.linalg.norm(hand.rotation_deg)) <= MAX_HAND_TURN_DEG:
+        return None
+    return (
+        f"the first scan reads the sample {_turn_words(hand)}, beyond the robot's reach: a "
+        "turn that large is no re-mount to make by this reading. It may lie upside down or "
+        "be another sample: check that it is this reference's and right side up, put it back "
+        "near its reference pose by eye, and start again"
+    )
+
+
 def _turn_words(hand: Replacement) -> str:
     """How far off the reading puts the sample, without the limit's own words (a console
     reads those as "home the robot", no remedy for a reading not to be trusted)."""
@@ -162,6 +183,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         if (tilt := cover_tilt(seen.estimate)) is not None:
             return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
         if (why := unseen_reach_words(seen.estimate, hand)) is not None:
+            return JobEnds(JobState.FAILED, why)
+        if (why := flipped_reach_words(hand)) is not None:
             return JobEnds(JobState.FAILED, why)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":

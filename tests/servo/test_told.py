@@ -14,7 +14,9 @@ from server.bench.trial_rig import trial_rig
 from server.bench.trials import Trial
 from server.estimation.observability import FreeDof, FreeReading, Observability
 from server.geometry.transforms import make_T
+from server.servo.ending import flipped_reach_words
 from server.servo.loop import ServoParams
+from server.servo.reach import Replacement
 from server.servo.told import told_error, told_feature
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -109,3 +111,33 @@ def test_a_sphere_beyond_reach_by_its_untold_turn_gets_no_hand_remedy(tmp_path: 
     assert result.replacement is None, reason
     assert "re-mount" not in reason and "re-seat" not in reason
     assert "does not tell" in reason
+
+
+def test_a_turn_beyond_a_quarter_is_a_check_not_a_re_mount() -> None:
+    big = Replacement.from_error([0.6, 0.0, 0.0, -152.0, 0.0, 9.0], why="the hexapod's workspace")
+    words = flipped_reach_words(big) or ""
+    assert "upside down or be another sample" in words
+    assert "re-seat" not in words and "hexapod's workspace" not in words  # no "home the robot"
+    small = Replacement.from_error([0.6, 0.0, 0.0, -20.0, 0.0, 9.0], why="the hexapod's workspace")
+    assert flipped_reach_words(small) is None
+
+
+@pytest.mark.slow
+def test_another_sample_read_turned_over_is_checked_not_re_seated() -> None:
+    trial = Trial(
+        test=1,
+        sample="ant",
+        repositioned_sample="fly",
+        lambda_t=3,
+        lambda_r=0.52,
+        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
+        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
+    )
+    setup = trial_rig(trial, preset="half", realism="rig", seed=0)
+    params = ServoParams(
+        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
+    )
+    result = setup.loop(params).run()
+    reason = result.reason or ""
+    assert result.replacement is None, reason
+    assert "re-seat" not in reason and "another sample" in reason
