@@ -103,8 +103,8 @@ def unmatched_words(
             f"{seen}: its points lie on the reference's surface and cover it again, so the "
             "sample is this reference's and near its pose, but ICP's registration found no "
             "fit: the fit failed, not the sample (a shape of few flat faces gives it little "
-            "to hold on). Start again (the first estimate is drawn again); if it fails again, "
-            f"start with method PCA, and report the scan.{also}"
+            "to hold on). Start again with method PCA (no registration to fail), and report "
+            f"the scan.{also}"
         )
     return (
         f"{seen}: another sample, a mirror image (a scan direction reversed), something else "

@@ -145,23 +145,26 @@ def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
     )
 
 
-#: A hand remedy turning the sample beyond this (deg) is no re-mount to ask by the reading: a
-#: sample put back that far off is upside down or another one (an outside tester's cases: an
-#: ant's reference with a fly put back read "tilted 152°", and a person was asked to re-seat it).
-MAX_HAND_TURN_DEG = 90.0
+#: A hand remedy that tilts the sample beyond this (deg) is no re-mount to ask by the
+#: reading: a sample put back tilted that far lies upside down or is another one (an outside
+#: tester's case: an ant's reference with a fly put back read "tilted 152°", and a person was
+#: asked to re-seat it). A turn on the en-face view is not judged so: a slab put back turned
+#: 178° about the beam (the shapes set's) is turned back by hand and converges.
+MAX_HAND_TILT_DEG = 90.0
 
 
 def flipped_reach_words(hand: Replacement) -> str | None:
-    """Why a put-back read beyond the robot's reach by a turn over ``MAX_HAND_TURN_DEG``
-    gets no hand remedy, but a check; None: a turn a hand may make."""
+    """Why a put-back read beyond the robot's reach with a tilt over ``MAX_HAND_TILT_DEG``
+    gets no hand remedy, but a check; None: a re-mount a hand may make."""
     if hand.kind != "replace_sample":
         return None
-    if float(np.linalg.norm(hand.rotation_deg)) <= MAX_HAND_TURN_DEG:
+    if float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])) <= MAX_HAND_TILT_DEG:
         return None
     return (
-        f"the first scan reads the sample {_turn_words(hand)}, beyond the robot's reach: a "
-        "turn that large is no re-mount to make by this reading. It may lie upside down or "
-        "be another sample: check that it is this reference's and right side up, put it back "
+        f"the first scan reads the sample {_turn_words(hand)}, tilted "
+        f"{float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])):.0f}°, beyond the "
+        "robot's reach: no re-mount to make by this reading. It may lie upside down or be "
+        "another sample: check that it is this reference's and right side up, put it back "
         "near its reference pose by eye, and start again"
     )
 

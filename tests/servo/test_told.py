@@ -113,13 +113,16 @@ def test_a_sphere_beyond_reach_by_its_untold_turn_gets_no_hand_remedy(tmp_path: 
     assert "does not tell" in reason
 
 
-def test_a_turn_beyond_a_quarter_is_a_check_not_a_re_mount() -> None:
+def test_a_tilt_beyond_a_quarter_is_a_check_not_a_re_mount() -> None:
     big = Replacement.from_error([0.6, 0.0, 0.0, -152.0, 0.0, 9.0], why="the hexapod's workspace")
     words = flipped_reach_words(big) or ""
     assert "upside down or be another sample" in words
     assert "re-seat" not in words and "hexapod's workspace" not in words  # no "home the robot"
     small = Replacement.from_error([0.6, 0.0, 0.0, -20.0, 0.0, 9.0], why="the hexapod's workspace")
     assert flipped_reach_words(small) is None
+    # A slab turned 178° on the en-face view is turned back by hand (the shapes set's).
+    turned = Replacement.from_error([0.5, -1.0, 0.0, -5.9, -9.5, -177.7], why="the envelope")
+    assert flipped_reach_words(turned) is None
 
 
 @pytest.mark.slow
