@@ -145,6 +145,30 @@ def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
     )
 
 
+#: A hand remedy that tilts the sample beyond this (deg) is no re-mount to ask by the
+#: reading: a sample put back tilted that far lies upside down or is another one (an outside
+#: tester's case: an ant's reference with a fly put back read "tilted 152°", and a person was
+#: asked to re-seat it). A turn on the en-face view is not judged so: a slab put back turned
+#: 178° about the beam (the shapes set's) is turned back by hand and converges.
+MAX_HAND_TILT_DEG = 90.0
+
+
+def flipped_reach_words(hand: Replacement) -> str | None:
+    """Why a put-back read beyond the robot's reach with a tilt over ``MAX_HAND_TILT_DEG``
+    gets no hand remedy, but a check; None: a re-mount a hand may make."""
+    if hand.kind != "replace_sample":
+        return None
+    if float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])) <= MAX_HAND_TILT_DEG:
+        return None
+    return (
+        f"the first scan reads the sample {_turn_words(hand)}, tilted "
+        f"{float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])):.0f}°, beyond the "
+        "robot's reach: no re-mount to make by this reading. It may lie upside down or be "
+        "another sample: check that it is this reference's and right side up, put it back "
+        "near its reference pose by eye, and start again"
+    )
+
+
 def _turn_words(hand: Replacement) -> str:
     """How far off the reading puts the sample, without the limit's own words (a console
     reads those as "home the robot", no remedy for a reading not to be trusted)."""
@@ -162,6 +186,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         if (tilt := cover_tilt(seen.estimate)) is not None:
             return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
         if (why := unseen_reach_words(seen.estimate, hand)) is not None:
+            return JobEnds(JobState.FAILED, why)
+        if (why := flipped_reach_words(hand)) is not None:
             return JobEnds(JobState.FAILED, why)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
@@ -222,7 +248,13 @@ def _blocked(run: RunState, seen: Seen, command: Command) -> JobEnds:
     limiter = run.limiter
     why = limiter.blocked_words(T_oct_sample, v_o, omega_o, remedy=False)
     try:
-        hand = centring(limiter, T_oct_sample=T_oct_sample, error=command.error, why=why)
+        hand = centring(
+            limiter,
+            T_oct_sample=T_oct_sample,
+            error=command.error,
+            why=why,
+            free=seen.estimate.free,
+        )
     except DeviceError:
         words = limiter.blocked_words(T_oct_sample, v_o, omega_o)
         return JobEnds(
@@ -259,6 +291,7 @@ def _stall_cut(
         why=run.tracker.why if run.plan is None else run.plan.why,
         bound=bound,
         tol=tol,
+        free=seen.estimate.free,
     )
 
 
@@ -284,6 +317,7 @@ def iterations_end(run: RunState, *, method: Method, max_iterations: int) -> Job
         why=why,
         bound=run_bound(run, method=method),
         tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+        free=None if run.estimate is None else run.estimate.free,
     )
     if cut is None:
         return JobEnds(JobState.FAILED, why)
