@@ -32,7 +32,7 @@ import numpy.typing as npt
 from server.devices.clock import SimulatedClock
 from server.devices.interfaces import AcquisitionKind, RigClock, Volume
 from server.devices.lifecycle import Lifecycle, LifecycleDevice
-from server.devices.presets import PRESETS, ScanPreset, lateral_pattern, window_of
+from server.devices.presets import PRESETS, ScanPreset
 from server.devices.sim.artefacts import NO_ARTEFACTS, Artefacts
 from server.devices.sim.ascan import BufferPool, compress
 from server.devices.sim.motion import ScanMotion
@@ -47,8 +47,9 @@ from server.devices.sim.oct_model import (
     Seed,
     SimBody,
 )
+from server.devices.sim.oct_patterns import PatternScanning
 from server.devices.sim.oct_session import OctSession, seed_entropy
-from server.devices.sim.platform_model import REGION_DUST, REGION_TAPE, platform_mesh
+from server.devices.sim.platform_model import make_platform_body
 from server.devices.sim.raycast import CastingScene, RayGrid
 from server.devices.sim.realism import (
     REALISMS,
@@ -56,7 +57,6 @@ from server.devices.sim.realism import (
     RigRealism,
     SessionLevels,
 )
-from server.devices.sim.rig_scan import RigScan
 from server.geometry.transforms import FloatArray
 
 __all__ = [  # the scanner's data types live in oct_model; they are this module's interface too
@@ -81,7 +81,7 @@ CLOSED = "simulated OCT is closed"
 DB_REFERENCE = "the simulated scanner's nominal noise floor (its mean)"
 
 
-class SimulatedOct(LifecycleDevice):
+class SimulatedOct(PatternScanning, LifecycleDevice):
     """``OctScanner`` adapter that renders C-scans of a ``SceneSource``.
 
     Same seed and same scene give identical bytes; each successive acquisition draws new
@@ -160,7 +160,7 @@ class SimulatedOct(LifecycleDevice):
         if self._rig is not None:
             self._rig.set_motion(self._motion)
         self._last_hits: RayHits | None = None
-        self._patterns: dict[str, SimulatedOct] = {}
+        self._patterns: dict[str, PatternScanning] = {}
         if self._rig is not None:
             self._rig.set_artefacts(self._artefacts)
 
@@ -301,71 +301,26 @@ class SimulatedOct(LifecycleDevice):
             },
         )
 
-    # --- PatternScanner ---------------------------------------------------------------------
+    # --- PatternScanner (``oct_patterns``) ----------------------------------------------------
 
-    @property
-    def patterns(self) -> tuple[ScanPreset, ...]:
-        """Its own grid and the same field of view with 2x and 4x fewer A-scans per axis (the
-        spectrometer's depth sampling stays: a real scanner's line rate does not depend on
-        the lateral grid, so only the A-scan count sets the time)."""
-        return (self._preset, *(lateral_pattern(self._preset, k) for k in (2, 4)))
-
-    def acquire_pattern(self, pattern: ScanPreset) -> Volume:
-        """One C-scan on a coarser grid, or on a window of its own (a ``RegionPattern`` from
-        ``presets.grid_window``): the same scene, the same rig clock (advanced by that grid's
-        acquisition time), the same session (noise floor, brightness, drift: the same seed),
-        its own noise draws. A window's A-scans are the grid's own, with their own PSF (so a
-        still sample shows the same speckle in both)."""
-        if pattern == self._preset:
-            return self.acquire()
-        window = window_of(pattern, self._preset)
-        if window is None and pattern not in self.patterns:
-            names = ", ".join(p.name for p in self.patterns)
-            raise ValueError(
-                f"this scanner takes the patterns {names} or a window of {self._preset.name} "
-                f"(presets.grid_window), not {pattern.name!r}"
-            )
-        key = pattern.name if window is None else f"window {pattern.shape[0]}x{pattern.shape[1]}"
-        with self._lock:
-            child = self._patterns.get(key)
-            if child is None:
-                grid = (
-                    pattern
-                    if window is None
-                    else ScanPreset(key, pattern.shape, pattern.voxel_size_um)
-                )
-                child = SimulatedOct(
-                    self._scene_source,
-                    preset=grid,
-                    physics=self._physics,
-                    seed=self._session.entropy,  # the same session (its draws derive from it)
-                    timing=self.timing,
-                    clock=self.clock,
-                    realism=self.realism,
-                    rig_realism=self._rig_realism,
-                    realtime=self.realtime,
-                    optics_seed=self.optics_entropy,
-                    pattern_kind="coarse" if window is None else "window",
-                )
-                child.set_motion(self._motion)
-                child.set_artefacts(self._artefacts)
-                self._patterns[key] = child
-        with self._life.activity():
-            if window is None:
-                return child.acquire()
-            return child._acquire_window(window, self._rig)
-
-    def _acquire_window(self, window: tuple[int, int], parent: RigScan | None) -> Volume:
-        """One C-scan of this grid placed at A-scan ``window`` of its parent's, whose sub-rays'
-        PSF offsets (``parent``'s, the whole grid's) it takes."""
-        nx, ny, _ = self._preset.shape
-        i0, j0 = window
-        with self._lock, self._life.activity():
-            self._grid.place(window)
-            if self._rig is not None and parent is not None:
-                cut = parent.offsets_mm[:, i0 : i0 + nx, j0 : j0 + ny]
-                self._rig.use_offsets(cut, reach_mm=parent.reach_mm)
-            return self._acquire_locked()
+    def _new_child(self, grid: ScanPreset, *, kind: AcquisitionKind) -> PatternScanning:
+        """A scanner of ``grid`` in this one's session, with its motion and artefacts."""
+        child = SimulatedOct(
+            self._scene_source,
+            preset=grid,
+            physics=self._physics,
+            seed=self._session.entropy,  # the same session (its draws derive from it)
+            timing=self.timing,
+            clock=self.clock,
+            realism=self.realism,
+            rig_realism=self._rig_realism,
+            realtime=self.realtime,
+            optics_seed=self.optics_entropy,
+            pattern_kind=kind,
+        )
+        child.set_motion(self._motion)
+        child.set_artefacts(self._artefacts)
+        return child
 
     # --- for tests and benchmarks -----------------------------------------------------------
 
@@ -440,18 +395,3 @@ class SimulatedOct(LifecycleDevice):
     def raycasting_scene(self, body: SimBody) -> CastingScene:
         """The body's scene (built once per body) and its bounding box corners (8, 3)."""
         return self._grid.raycasting_scene(body)
-
-
-def make_platform_body(*, seed: int = 0) -> SimBody:
-    """The hexapod's moving platform top as seen from above: an anodised plate whose top is
-    the plane z = 0 of its frame (+z up), with M3 tapped holes, dust, fibres and a strip of
-    tape (``platform_model.platform_mesh``). Deterministic from the seed."""
-    mesh, region = platform_mesh(seed=seed)
-    extra = {REGION_DUST: MATERIALS["dust"], REGION_TAPE: MATERIALS["tape"]}
-    return SimBody(
-        name="platform",
-        mesh=mesh,
-        material=MATERIALS["platform"],
-        region_materials=tuple(extra[r] for r in sorted(extra)),
-        triangle_region=region,
-    )

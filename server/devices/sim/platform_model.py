@@ -4,6 +4,7 @@ An anodised plate whose top surface is the plane z = 0 of its frame (+z up), wit
 clutter a segmentation must cope with: a grid of M3 tapped through-holes (rays fall into
 them and return nothing within the depth range), dust particles and fibres of tens of µm
 lying on it, and a strip of tape (a slightly raised region). Deterministic from a seed.
+``make_platform_body``: the mesh as the simulated scanner's body (its materials per region).
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 from scipy.spatial.transform import Rotation
+
+from server.devices.sim.oct_model import MATERIALS, SimBody
 
 #: Triangle regions of the platform mesh (``SimBody.triangle_region``).
 REGION_PLATE, REGION_DUST, REGION_TAPE = 0, 1, 2
@@ -190,3 +193,18 @@ def _dust(
         v += [*rng.uniform(-half + 1.0, half - 1.0, 2), radius]
         out.append((v, np.asarray(cyl.triangles, dtype=np.int64)))
     return out
+
+
+def make_platform_body(*, seed: int = 0) -> SimBody:
+    """The hexapod's moving platform top as seen from above: an anodised plate whose top is
+    the plane z = 0 of its frame (+z up), with M3 tapped holes, dust, fibres and a strip of
+    tape (``platform_model.platform_mesh``). Deterministic from the seed."""
+    mesh, region = platform_mesh(seed=seed)
+    extra = {REGION_DUST: MATERIALS["dust"], REGION_TAPE: MATERIALS["tape"]}
+    return SimBody(
+        name="platform",
+        mesh=mesh,
+        material=MATERIALS["platform"],
+        region_materials=tuple(extra[r] for r in sorted(extra)),
+        triangle_region=region,
+    )
