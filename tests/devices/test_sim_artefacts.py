@@ -18,6 +18,7 @@ import pytest
 from pydantic import ValidationError
 
 from server.devices.presets import ScanPreset
+from server.devices.sim import artefact_covers
 from server.devices.sim.artefacts import N_GLASS, N_WATER, parse_artefacts
 from server.devices.sim.oct import MATERIALS, Material, SimBody, SimulatedOct
 from server.devices.sim.realism import RigRealism
@@ -300,3 +301,45 @@ def test_the_numba_loops_match_their_numpy_oracles(monkeypatch: pytest.MonkeyPat
     assert lines._kernel is None  # the numpy run did run without numba
     assert np.abs(out["numba"] - out["numpy"]).max() <= 1  # float32 against float64 rounding
     assert (out["numba"] != rows0).mean() > 0.05
+
+
+def test_a_coverslip_rests_on_a_sample_taller_than_its_spacers() -> None:
+    """Glass does not pass through a sample: a coverslip given a height below a body's top
+    lies on the body's highest vertex within the field, tilted as given; one clear of it, a
+    dish and a liquid are as given. In a volume its bottom face then lies above the box."""
+    box = o3d.geometry.TriangleMesh.create_box(0.4, 0.4, 1.0)  # 1 mm tall, within the field
+    body = SimBody("box", box, MATERIALS["tissue"])
+    T_box = make_T(np.eye(3), [0.2, 0.2, 0.8])  # its top 2.2 mm over the home platform
+    T_platform = artefact_covers.default_T_oct_platform()
+    x_mm = y_mm = grid_x_mm()
+    bodies = [(body, T_box)]
+    low = parse_artefacts({"cover": {"kind": "coverslip", "z_mm": 1.5, "tilt_deg": 2.0}}).cover
+    assert low is not None
+    rested = artefact_covers.resting_cover(
+        low, T_oct_platform=T_platform, bodies=bodies, x_mm=x_mm, y_mm=y_mm
+    )
+    # the box's top corners in the platform frame (its x the oct frame's), along the tilted
+    # normal, plus the glass's thickness
+    t = math.radians(2.0)
+    corners_x = np.array([0.2, 0.6])
+    highest = float(np.max(corners_x * math.sin(t) + 2.2 * math.cos(t)))
+    assert rested.top_mm == pytest.approx(highest + 0.15, abs=1e-9)
+    assert rested.tilt_deg == 2.0
+    for clear in (
+        {"kind": "coverslip", "z_mm": 2.5, "tilt_deg": 2.0},
+        {"kind": "liquid", "z_mm": 1.5, "tilt_deg": 2.0},
+        {"kind": "dish"},
+    ):
+        cover = parse_artefacts({"cover": clear}).cover
+        assert cover is not None
+        same = artefact_covers.resting_cover(
+            cover, T_oct_platform=T_platform, bodies=bodies, x_mm=x_mm, y_mm=y_mm
+        )
+        assert same is cover
+    # rendered: the glass's bottom face (n·t under its top) lies above the box's top
+    scanner = SimulatedOct(Scene(*bodies), preset=GRID, seed=1, realism="rig", rig_realism=QUIET)
+    scanner.set_artefacts(parse_artefacts({"cover": low.model_dump(exclude_unset=True)}))
+    volume = scanner.acquire_linear()
+    top = centroid_mm(volume, 0.3, 0.75)  # the first face, ~0.63 mm down
+    expected = face_depth(grid_x_mm()[:, None], height_mm=rested.top_mm, tilt_deg=2.0)
+    assert np.abs(top - expected).max() < DZ_MM

@@ -27,6 +27,12 @@ brings to what lies below it and the lines its faces draw (SPEC §4, issue 21).
   water/air 2.0 %), coupled back as exp(-(2θ/θ_d)²) for a tilt θ (``RigRealism``), plus a
   weak diffuse return; a glass's bottom face appears at n·thickness under its top; its
   double bounce inside the glass (R² weaker: -27 dB) a further n·thickness down.
+- **A coverslip rests on the sample** (``resting_cover``): glass cannot pass through it, so
+  where the spec's ``z_mm`` (on spacers, tilted as given) would put the glass's bottom face
+  below the sample's highest point, the glass lies on that point instead, lifted along its
+  normal, its tilt kept (the soak's coverslips at 1.8-2.8 mm cut up to 1 mm into the 2.6-2.8
+  mm fly and branch: the parts above the face were seen undelayed, those inside it partly,
+  a shape no sample under a glass has).
 
 Not modelled: the beam's lateral refraction at a tilted face (≤ 10 µm under a coverslip at
 10°; tan-law under a liquid), a liquid's meniscus and its sloshing after a move,
@@ -37,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -44,6 +51,7 @@ import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from server.devices.sim.artefacts import Cover
+from server.devices.sim.oct_model import SimBody
 from server.devices.sim.realism import RigRealism
 
 F64 = npt.NDArray[np.float64]
@@ -127,6 +135,39 @@ def cover_faces(
         bottom = depth(p0 + R @ ((cover.top_mm - cover.thickness_mm) * n_tilted))
     angle = math.degrees(math.acos(min(1.0, abs(float(n_o[2])))))
     return CoverFaces(top_mm=top, bottom_mm=bottom, tilt_deg=np.full_like(top, angle))
+
+
+def resting_cover(
+    cover: Cover,
+    *,
+    T_oct_platform: F64,
+    bodies: Sequence[tuple[SimBody, F64]],
+    x_mm: F64,
+    y_mm: F64,
+) -> Cover:
+    """``cover`` as it lies over the sample: a coverslip whose bottom face would cut into a
+    body on the platform (``bodies``' meshes at their oct poses, the platform's own excluded;
+    their vertices within the field, ``x_mm`` and ``y_mm`` the grid's centres, which the glass
+    spans) raised along its normal to rest on the highest of them; anything else as given."""
+    if cover.kind != "coverslip":
+        return cover
+    t = math.radians(cover.tilt_deg)
+    n_tilted = np.array([math.sin(t), 0.0, math.cos(t)])
+    T_platform_oct = np.linalg.inv(np.asarray(T_oct_platform, dtype=np.float64))
+    x, y = np.asarray(x_mm, dtype=np.float64), np.asarray(y_mm, dtype=np.float64)
+    top = cover.top_mm
+    for body, T_oct_body in bodies:
+        if body.name == "platform":
+            continue
+        T = np.asarray(T_oct_body, dtype=np.float64)
+        V = np.asarray(body.mesh.vertices, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+        inside = (V[:, 0] >= x.min()) & (V[:, 0] <= x.max())
+        inside &= (V[:, 1] >= y.min()) & (V[:, 1] <= y.max())
+        if not inside.any():
+            continue
+        V = V[inside] @ T_platform_oct[:3, :3].T + T_platform_oct[:3, 3]
+        top = max(top, float(np.max(V @ n_tilted)) + cover.thickness_mm)
+    return cover if top == cover.top_mm else cover.model_copy(update={"z_mm": top})
 
 
 def refract(depth_mm: F64, faces: CoverFaces, cover: Cover, realism: RigRealism) -> tuple[F64, F64]:

@@ -122,6 +122,9 @@ class ArtefactScan:
             self.faces = None
             return c, np.zeros(c.depth_mm.shape)
         T = next((T for b, T in bodies if b.name == "platform"), covers.default_T_oct_platform())
+        cover = covers.resting_cover(
+            cover, T_oct_platform=np.asarray(T), bodies=bodies, x_mm=grid_mm[0], y_mm=grid_mm[1]
+        )
         self.faces = covers.cover_faces(
             cover,
             T_oct_platform=np.asarray(T),
