@@ -110,7 +110,7 @@ class ArtefactReport:
 
     def words(self) -> str | None:
         """What was seen, each with a remedy (None: nothing but the mask)."""
-        parts = [_interface_words(i) for i in self.interfaces]
+        parts = [_interface_words(i) + _near_top_words(i) for i in self.interfaces]
         if self.lines:
             where = ", ".join(f"{d:.2f} mm (+{db:.0f} dB)" for d, db in self.lines)
             parts.append(
@@ -167,6 +167,26 @@ def unblank_words(kind: Literal["coverslip", "liquid"], *, tilt_deg: float) -> s
         "holds it, so tilt the rig it stands on (the scan head and the hexapod together, a "
         "shim under one side: the hand-eye calibration holds), or lay a coverslip on the "
         "liquid tilted so"
+    )
+
+
+#: A cover's face this near the top of the depth range (mm) is misread: a coverslip resting
+#: on a sample 2.6-2.8 mm tall over a platform 3 mm deep has its top face at 0.0-0.2 mm, its
+#: faces folding about zero delay or merging with the sample's top (the soak's: taken for a
+#: liquid's one face, the scan matching nothing).
+NEAR_TOP_MM = 0.35
+
+
+def _near_top_words(i: Interface) -> str:
+    """What a cover's face near the top of the range adds to its words ("" where none)."""
+    if i.kind not in ("coverslip", "liquid") or i.depth_mm >= NEAR_TOP_MM:
+        return ""
+    return (
+        f". It lies within {NEAR_TOP_MM:.2f} mm of the top of the depth range, where a glass's "
+        "faces fold about zero delay or merge with the sample it rests on, and what it is may "
+        "be misread (a coverslip taken for a liquid's surface). Remedy first: lower the sample "
+        "(or move the reference arm) so that the cover lies at least "
+        f"{NEAR_TOP_MM:.2f} mm within the range, or lift a coverslip off a sample this tall"
     )
 
 

@@ -43,6 +43,7 @@ from server.estimation.segmentation import (
     SegmentationParams,
 )
 from server.estimation.site import SiteParams, SiteRegion, refine_at_site, site_tre_at
+from server.estimation.unseen_layer import SeenGlass, glass_layer_um, seen_glass, without_layer
 from server.estimation.verify import MatchFigures, VerifyParams, match_quality
 from server.geometry.pca import DEFAULT_MIN_EIGEN_RATIO, PcaFrame, pca_frame
 from server.geometry.transforms import FloatArray, invert_T
@@ -153,6 +154,7 @@ class PoseEstimator:
         # The last scan's motion (and its offsets) where it asked for a rescan (``_knocked``).
         self._knock: tuple[ScanMotion, FloatArray | None] | None = None
         self._support = SharedSupport()  # ``pca``'s: the reference's half kept
+        self._glass: SeenGlass | None = None  # the last coverslip seen (``unseen_layer``)
 
     def observability(self) -> Observability | None:
         """Which DoF the reference's shape leaves undetermined (None without a reference)."""
@@ -194,12 +196,16 @@ class PoseEstimator:
         # The platform against the robot's prediction, and against the reference's: an
         # optical layer that no face shows (``platform_shift``).
         ref = None if self.reference is None else self.reference.platform_offset_um
+        shift = platform_shift_um(offset, ref)
         quality = dataclasses.replace(
-            out.quality,
-            platform_offset_um=offset,
-            platform_shift_um=platform_shift_um(offset, ref),
+            out.quality, platform_offset_um=offset, platform_shift_um=shift
         )
-        return dataclasses.replace(out, quality=quality)
+        out = dataclasses.replace(out, quality=quality)
+        # A coverslip seen is remembered; unseen, its delay is taken off where the platform
+        # tells it (``unseen_layer``).
+        self._glass = seen_glass(report, out.T_oct_sample) or self._glass
+        layer = glass_layer_um(report, shift, self._glass, out.T_oct_sample)
+        return out if layer is None else dataclasses.replace(out, **without_layer(out, layer))
 
     def estimate_points(
         self,

@@ -127,6 +127,10 @@ class PoseQuality:
     platform_shift_um: float | None = None
     """That offset against the reference's, µm: > ``UNSEEN_LAYER_UM``, an optical layer
     over the platform (and the sample) that the reference did not have (None: unknown)."""
+    unseen_layer_um: float | None = None
+    """The delay of an unseen coverslip taken off the pose and the cloud along the beam, µm:
+    the glass seen earlier at its angle now, which the platform's shift agrees with
+    (``unseen_layer``; None: none)."""
 
 
 def offset_changed(offset_um: float | None, std_um: float | None) -> bool:

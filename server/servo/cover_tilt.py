@@ -231,3 +231,47 @@ def lost_cover_tilt(
         T_oct_sample=estimate.T_oct_sample,
         T_reference=T_reference,
     )
+
+
+#: A lost coverslip's delay as its seen thickness and its angle now predict it, against the
+#: platform's shift taken off (``unseen_layer``), agree within this (µm: the shift's few µm
+#: far from the reference, the thickness's from a 3.5 µm depth grid).
+GLASS_AGREES_UM = 10.0
+
+
+def lost_glass_disagrees(
+    cover: Interface, layer_um: float, *, estimate: PoseEstimate, R_seen: FloatArray | None
+) -> str | None:
+    """Why a scan whose unseen glass's delay ``layer_um`` was taken off (the platform's shift)
+    cannot be used where the run saw ``cover`` earlier (the sample's rotation then ``R_seen``):
+    None where that cover is a coverslip whose delay, (n - 1)·t / cos θ from its seen
+    thickness t and its angle θ to the beam now, agrees with ``layer_um`` (or is not known),
+    else the two figures in words."""
+    if cover.kind != "coverslip":
+        return (
+            f"a {cover.kind} over the sample, seen earlier in this run at {cover.depth_mm:.2f} mm "
+            f"depth, is not seen in this scan, and the platform lies {layer_um:.0f} µm deeper "
+            "than at the reference: only a glass's delay is taken off the estimate (a liquid "
+            "delays the sample less than the platform beneath it). Remedy: keep the liquid's "
+            "surface within ~3° of level, so that it shows in every scan"
+        )
+    if cover.thickness_mm is None or cover.normal is None or R_seen is None:
+        return None
+    R_now = np.asarray(estimate.T_oct_sample, dtype=np.float64)[:3, :3]
+    n_now = R_now @ np.asarray(R_seen, dtype=np.float64).T @ np.asarray(cover.normal)
+    cos_beam = abs(float(n_now[2])) / float(np.linalg.norm(n_now))
+    if not math.isfinite(cos_beam) or cos_beam <= 0.0:
+        return None
+    index = cover.refractive_index or 1.52
+    expected_um = (index - 1.0) * cover.thickness_mm * 1000.0 / cos_beam
+    if abs(expected_um - layer_um) <= GLASS_AGREES_UM:
+        return None
+    off_deg = math.degrees(math.acos(min(1.0, cos_beam)))
+    return (
+        f"the coverslip seen earlier in this run at {cover.depth_mm:.2f} mm depth is not seen "
+        f"in this scan, and the platform lies {layer_um:.0f} µm deeper than at the reference "
+        f"where that glass ({1000 * cover.thickness_mm:.0f} µm, {off_deg:.1f}° off the beam "
+        f"now) delays it by {expected_um:.0f} µm: the delay cannot be taken off "
+        "(another layer, or the platform read wrong). Remedy: tilt the coverslip so that its "
+        "faces show in every scan (2-3° off the beam at the reference pose), or take it away"
+    )

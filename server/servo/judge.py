@@ -14,7 +14,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
-from server.servo.cover_tilt import cover_tilt
+from server.servo.cover_tilt import cover_tilt, lost_glass_disagrees
 from server.servo.params import JobState, ServoParams
 from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
@@ -120,8 +120,10 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
     shifts what lies beneath it by (n - 1)·t = 78 µm along the beam, a liquid by a third of
     its depth, and the estimate reads within tolerance while that far off (the soak's ant
     under a coverslip tilted 1.8°: seen on its first scans, not once the hexapod had turned
-    it further, 'converged' 78 µm off). Remembers the cover where it is seen, and the
-    sample's rotation then (``cover_tilt.tilt_for_reference``)."""
+    it further, 'converged' 78 µm off), unless the estimator took an unseen glass's delay
+    off, measured by the platform beneath it (``estimation.unseen_layer``), and a coverslip
+    seen earlier would delay it as much (``cover_tilt.lost_glass_disagrees``). Remembers the
+    cover where it is seen, and the sample's rotation then (``cover_tilt.tilt_for_reference``)."""
     report = estimate.artefacts
     found = report.interfaces if report is not None else ()
     over = [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
@@ -133,9 +135,14 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
         return None
     if not on_reference_grid or not estimate.quality.matched:
         return None
+    layer_um = estimate.quality.unseen_layer_um  # an unseen glass's delay taken off already
     if run.cover is None:
-        return None if run.floor is not None else unseen_layer(estimate.quality.platform_shift_um)
+        if run.floor is not None or layer_um is not None:
+            return None
+        return unseen_layer(estimate.quality.platform_shift_um)
     c = run.cover
+    if layer_um is not None:
+        return lost_glass_disagrees(c, layer_um, estimate=estimate, R_seen=run.cover_R_oct_sample)
     return (
         f"a {c.kind} over the sample, {LOST_COVER} at {c.depth_mm:.2f} mm depth, is "
         "not seen in this scan: the depths beneath it would go uncorrected for its refraction "
@@ -148,16 +155,19 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
 
 def unseen_layer(shift_um: float | None) -> str | None:
     """Why a scan whose platform lies ``shift_um`` deeper than at the reference (both against
-    the robot's prediction) cannot be used, where no cover shows (None: it can): an unseen
-    optical layer delays the sample by as much (``estimation.platform_shift``)."""
+    the robot's prediction) cannot be used, where no cover shows and no glass's delay was
+    taken off (None: it can): an unseen optical layer delays the sample by as much
+    (``estimation.platform_shift``; a coverslip seen earlier is taken off:
+    ``estimation.unseen_layer``)."""
     if shift_um is None or shift_um <= UNSEEN_LAYER_UM:
         return None
     return (
         f"the platform lies {shift_um:.0f} µm deeper than at the reference, against where the "
         "robot's pose puts it, and no cover's face shows: an optical layer the reference did "
         "not have lies over the sample (a coverslip or a lid tilted beyond ~3°, whose faces "
-        "reflect past the scanner; a liquid; a window), and it delays the sample beneath it "
-        "by as much (a 0.15 mm coverslip: 78 µm), so the estimate would be that far off along "
+        "reflect past the scanner, not seen earlier to know its thickness; a liquid, which "
+        "delays the sample less than the platform beneath it; a window), and it delays the "
+        "sample beneath it (a 0.15 mm coverslip: 78 µm), so the estimate would be off along "
         "the beam. Remedy: take the cover away, or keep the same cover for the reference and "
         "every follow-up, tilted by 2-3° so that its faces show (level, it blanks the A-scans "
         "beneath it); if there is none, check the scanner's reference arm and the hand-eye "

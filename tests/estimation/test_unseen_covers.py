@@ -122,3 +122,36 @@ def test_a_dish_too_faint_for_the_threshold_shows_in_the_mean_a_scan() -> None:
     assert estimate.quality.platform_shift_um is None
     words = report.words()
     assert words is not None and "mean A-scan" in words, words
+
+
+@pytest.mark.slow
+def test_a_coverslip_seen_then_tilted_out_of_view_has_its_delay_taken_off() -> None:
+    """The same coverslip as above, first tilted 2.5° (its faces show: its thickness read
+    and remembered), then 5° (no face): the estimator takes the glass's 78 µm off along the
+    beam, the platform's shift agreeing, and the pose lies where the clean scan's does."""
+    setup = trial_rig(_trial(5, None), preset="half", realism="rig")
+    rig = setup.rig
+    rig.place_sample(T_oct_sample=setup.T_ref_true)
+    estimator = setup.reference.estimator
+
+    def estimate(tilt_deg: float | None) -> PoseEstimate:
+        cover = {} if tilt_deg is None else {"cover": {"kind": "coverslip", "z_mm": 2.2}}
+        if tilt_deg is not None:
+            cover["cover"]["tilt_deg"] = tilt_deg
+        rig.set_artefacts(cover)
+        scan = acquire(
+            scanner=rig.scanner, hexapod=rig.hexapod, T_oct_base_estimate=rig.calibration
+        )
+        return estimator.estimate(scan.volume, platform_plane_hint=scan.hint)
+
+    clean = estimate(None)
+    seen = estimate(2.5)
+    assert seen.artefacts is not None and seen.artefacts.interfaces[0].corrected
+    assert seen.quality.unseen_layer_um is None
+    unseen = estimate(5.0)
+    assert unseen.artefacts is not None and not unseen.artefacts.interfaces
+    layer = unseen.quality.unseen_layer_um
+    assert layer is not None and layer == pytest.approx(78.0 / np.cos(np.radians(5.0)), abs=2.0)
+    dz_um = (unseen.T_oct_sample[2, 3] - clean.T_oct_sample[2, 3]) * 1000.0
+    assert abs(dz_um) < 3.0, dz_um
+    assert _judged(unseen) is None
