@@ -20,7 +20,9 @@ only express as whole-volume masks and gathers; a loop per A-scan touches each b
 Threads: ``nogil`` kernels over slices of A-scans on the surface module's thread pool, not
 ``parallel=True``: numba's default (workqueue) threading layer aborts the process when two
 Python threads launch parallel kernels at once (the server's loop and a request making a
-reference), and the pool honours ``workers``.
+reference), and the pool honours ``workers``. The calling thread takes slices as well
+(``_shared``). The slices are even work on the bench scene (22 500 A-scans each: 0.9-1.1 ms
+on one thread, with or without the sample).
 
 Cache: ``cache=True`` stores the compiled kernels next to this module, or, where the package
 is read-only, in numba's user-wide cache (``NUMBA_CACHE_DIR``, else ``~/.cache/numba``); where
@@ -33,7 +35,9 @@ runs.
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -43,6 +47,10 @@ import numpy.typing as npt
 from server.estimation.fast.jit import available, jit
 from server.estimation.fast.onset import _first_above, _first_above_words, words_of
 
+#: The peak window's samples as ``surface._PEAK_WINDOW`` sets them (``window``): a constant
+#: count for the saturation's loop (a run-time one took ~4 % more CPU time on a full rig
+#: volume; another window takes the general loop).
+_WINDOW = 8
 #: Fewest A-scans per slice handed to a thread (a call costs a few microseconds).
 _MIN_SLICE = 2048
 
@@ -80,6 +88,37 @@ def _crossing(row: Any, k: int, threshold: int) -> float:
     return k - 0.5 + min(max(num / den, 0.0), 1.0)
 
 
+def _peak_within(flat1: Any, start: int, k: int, width: int, top: int, reach: int) -> float:
+    """``_peak`` for a window of samples ``start`` .. ``start + width - 1`` of ``flat1`` that
+    lies within the A-scan: the same comparisons on the samples themselves (integers, as the
+    window's floats hold them exactly) and the same float arithmetic on its three samples,
+    without the window's copy."""
+    last = min(reach + 1, width - 2)
+    j = last
+    for c in range(1, last + 1):
+        if flat1[start + c] >= flat1[start + c + 1]:
+            j = c
+            break
+    for c in range(1, width):
+        if flat1[start + c] >= top:
+            j = c
+            break
+    lo = float(flat1[start + j - 1])
+    mid = float(flat1[start + j])
+    hi = float(flat1[start + j + 1]) if j + 1 < width else mid
+    den = lo - 2.0 * mid + hi
+    delta = 0.5 * (lo - hi) / den if den < 0.0 else 0.0
+    run = 0
+    for c in range(j, width):
+        if flat1[start + c] >= top:
+            run += 1
+        else:
+            break
+    if run >= 2:  # a clipped peak: the centre of its run of top values
+        return (k + j - 1) + run / 2.0
+    return (k + j - 1) + 0.5 + min(max(delta, -0.5), 0.5)
+
+
 def _peak(
     flat1: Any, a: int, nz: int, k: int, moved: bool, chunk_end: int, top: int, reach: int, w: Any
 ) -> float:
@@ -89,6 +128,8 @@ def _peak(
     samples there (the next A-scans', clipped at ``chunk_end``, the flat index where the
     plain code's chunk ends)."""
     width = w.shape[0]
+    if k - 1 + width <= nz:  # the window within the A-scan: both gathers read its samples
+        return _peak_within(flat1, a * nz + k - 1, k, width, top, reach)
     start = a * nz + k - 1
     for c in range(width):
         if moved:
@@ -223,9 +264,12 @@ def _kernel(
         rej = False
         if saturated_samples > 0:
             ns = 0
-            for q in range(kf, min(kf + window, nz)):
-                if row[q] >= top:
-                    ns += 1
+            if kf + _WINDOW <= nz and window == _WINDOW:  # a constant count: unrolled, vectorised
+                for q in range(kf, kf + _WINDOW):
+                    ns += row[q] >= top
+            else:
+                for q in range(kf, min(kf + window, nz)):
+                    ns += row[q] >= top
             rej = ns >= saturated_samples
         if streak_limit >= 0.0 and not rej:
             rej = _streak(row, probes, probe_from[kf], threshold, streak_limit)
@@ -260,6 +304,7 @@ def _kernel(
 if available:
     _detection = jit(_detection, inline=True)
     _crossing = jit(_crossing, inline=True)
+    _peak_within = jit(_peak_within, inline=True)
     _peak = jit(_peak, inline=True)
     _streak = jit(_streak, inline=True)
     _clipped_run = jit(_clipped_run, inline=True)
@@ -332,9 +377,40 @@ def detect(
         # A few slices per thread: A-scans without a surface are read to their end, so
         # equal slices of the grid are not equal work.
         step = max(_MIN_SLICE, -(-n // (4 * workers)))
-        for f in [pool.submit(part, lo, min(lo + step, n)) for lo in range(0, n, step)]:
-            f.result()
+        _shared([(lo, min(lo + step, n)) for lo in range(0, n, step)], part, workers, pool)
     return k, depth, peak_value, rejected
+
+
+def _shared(
+    slices: list[tuple[int, int]],
+    part: Callable[[int, int], None],
+    workers: int,
+    pool: ThreadPoolExecutor,
+) -> None:
+    """``part`` of every slice, taken in turn by the calling thread and ``workers`` - 1 of the
+    pool's: the caller works instead of waiting (one thread fewer to wake, and where the
+    pool's threads find no free core, it does the slices they do not reach; no deadlock where
+    the pool's threads are all busy, a caller among them)."""
+    queue = iter(slices)
+    lock = threading.Lock()
+
+    def drain() -> None:
+        while True:
+            with lock:
+                nxt = next(queue, None)
+            if nxt is None:
+                return
+            part(*nxt)
+
+    helpers = [pool.submit(drain) for _ in range(workers - 1)]
+    try:
+        drain()
+    finally:
+        for f in helpers:
+            # One not started yet has nothing left to do: called off, not waited for (a
+            # pool thread that a loaded machine had not woken yet, or none free at all).
+            if not f.cancel():
+                f.result()
 
 
 def warm_up() -> float:
