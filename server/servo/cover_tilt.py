@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from server.estimation.artefacts import UNBLANK_TILT_DEG, Interface, unblank_words
+from server.estimation.artefacts import NEAR_TOP_MM, UNBLANK_TILT_DEG, Interface, unblank_words
 from server.estimation.estimator import PoseEstimate
 from server.geometry.transforms import FloatArray
 
@@ -28,6 +28,7 @@ __all__ = [
     "MIN_FURTHER_TILT_DEG",
     "CoverKind",
     "CoverTilt",
+    "buried_words",
     "cover_tilt",
     "lost_cover_tilt",
     "tilt_for_reference",
@@ -156,6 +157,43 @@ def cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
         depth_mm=float(i.depth_mm),
         saturated=float(i.saturated),
         blanked=float(i.blanked),
+    )
+
+
+def buried_words(estimate: PoseEstimate) -> str | None:
+    """Why a scan kept too few points where a cover over the sample leaves nothing found
+    beneath most of its A-scans without clipping the camera (so no ``cover_tilt``): what the
+    cover does and what to do, or None where no cover does that. A coverslip resting on a
+    sample near the top of the range (its face within ``NEAR_TOP_MM``): its faces merge with
+    the sample's surface beneath (the ant under glass at 0.26 mm: nothing found beneath it in
+    all of its A-scans, none clipped). The sample is in view: not the out-of-view words."""
+    report = estimate.artefacts
+    found = () if report is None else report.interfaces
+    over = [
+        i for i in found if i.kind in ("coverslip", "liquid") and i.blanked >= 0.5 and not i.blanks
+    ]
+    if not over:
+        return None
+    i = max(over, key=lambda i: i.blanked)
+    kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
+    what = "a coverslip or glass lid" if kind == "coverslip" else "a liquid's surface"
+    lift = "lift the coverslip off the sample" if kind == "coverslip" else "lower the liquid"
+    blank = (
+        f"leaves nothing found beneath it in {100 * i.blanked:.0f} % of its A-scans and clips "
+        f"the camera in only {100 * i.saturated:.0f} %"
+    )
+    if i.depth_mm < NEAR_TOP_MM:
+        return (
+            f"{what} over the sample, its face at {i.depth_mm:.2f} mm depth (within "
+            f"{NEAR_TOP_MM:.2f} mm of the top of the depth range), {blank}: there a cover's "
+            "faces merge with the surface of a sample just beneath it. Remedy: lower the "
+            f"sample (or move the reference arm) so that the cover lies at least {NEAR_TOP_MM:.2f}"
+            f" mm within the range, or {lift} (clear of it, on spacers), then start again"
+        )
+    return (
+        f"{what} over the sample, its face at {i.depth_mm:.2f} mm depth, {blank}: it buries the "
+        f"sample's surface. Remedy: {lift} (clear of it, on spacers), or "
+        f"{unblank_words(kind, tilt_deg=UNBLANK_TILT_DEG)}, then start again"
     )
 
 

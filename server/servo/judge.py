@@ -14,7 +14,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
 from server.geometry.transforms import FloatArray
-from server.servo.cover_tilt import cover_tilt, lost_glass_disagrees
+from server.servo.cover_tilt import buried_words, cover_tilt, lost_glass_disagrees
 from server.servo.params import JobState, ServoParams
 from server.servo.safety import GateVerdict
 from server.servo.steps import JobEnds, Judged, RunState, Seen
@@ -57,9 +57,13 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
     if n_kept < need and not cut_off:
         # A cover over the sample that blanks it: the person tilts it (``cover_tilt``).
         tilt = cover_tilt(estimate)
+        # A cover that buries the sample without clipping: in view, the cover's words.
+        buried = None if tilt is not None else buried_words(estimate)
         why = (
             tilt.reason()
             if tilt is not None
+            else buried
+            if buried is not None
             else "the sample is not in view, or too little of it shows: put it back under the "
             "scanner near its reference pose, check that the scan shows it as clearly as the "
             "reference's (a scan far dimmer than it, its focus or light source off, keeps "
