@@ -91,3 +91,42 @@ def test_the_random_artefact_trials_stay_within_reach_and_draw_every_family() ->
         assert t.artefacts is not None
         families |= {k for k, v in t.artefacts.model_dump(exclude_none=True).items() if v}
     assert families == {"fixed_lines", "cover", "mirror", "motion"}
+
+
+def test_the_random_coverslips_clear_the_sample_within_the_range() -> None:
+    # The soak drew coverslips 1.8-2.8 mm over the platform, through the 2.4-2.6 mm fly put
+    # back: a coverslip is now its clearance over the sample, the sample lowered (reference
+    # and put-back alike) where the glass would lie near or above the top of the range.
+    from server.bench.artefact_soak import (
+        COVERSLIP_CLEARANCE_MM,
+        FACE_WITHIN_MM,
+        random_artefact_trials,
+    )
+    from server.bench.trials import trial_sample
+    from server.devices.sim import artefact_covers as covers
+    from server.devices.sim.rig import SimulatedRig
+
+    rig = SimulatedRig(preset="half", sample="fly", seed=1, realism="rig")
+    x_mm, y_mm = rig.scanner.grid_mm
+    seen = 0
+    for t in random_artefact_trials(120, seed=1):
+        cover = None if t.artefacts is None else t.artefacts.cover
+        if cover is None or cover.kind != "coverslip":
+            continue
+        seen += 1
+        rig.place_sample_at_pose(t.initial_pose, sample=trial_sample(t.sample, None))
+        bodies = rig.bodies_in_oct()
+        T_p = bodies[0][1]
+        rests = covers.resting_cover(cover, T_oct_platform=T_p, bodies=bodies, x_mm=x_mm, y_mm=y_mm)
+        assert rests.top_mm == pytest.approx(cover.top_mm, abs=1e-3)  # clear of the sample
+        faces = covers.cover_faces(cover, T_oct_platform=T_p, x_mm=x_mm, y_mm=y_mm)
+        assert faces.top_mm.min() >= FACE_WITHIN_MM - 0.01  # within the range, not near its top
+        # The clearance as drawn: the glass no higher over the sample than its upper bound.
+        lifted = cover.model_copy(update={"z_mm": cover.top_mm - COVERSLIP_CLEARANCE_MM[1] - 0.01})
+        assert (
+            covers.resting_cover(
+                lifted, T_oct_platform=T_p, bodies=bodies, x_mm=x_mm, y_mm=y_mm
+            ).top_mm
+            > lifted.top_mm
+        )
+    assert seen >= 5
