@@ -107,18 +107,31 @@ def test_the_operator_tilts_a_lost_coverslip_further_against_the_platform() -> N
 @pytest.mark.slow
 def test_a_level_coverslip_on_the_turned_ant_is_tilted_to_show_at_the_reference() -> None:
     """The artefacts set's test 5 (the ant under a level coverslip, turned 14° from its
-    reference) at the half grid: blanked, then tilted 2-3° the coverslip shows but is lost
-    as the robot turns the ant (an end that had no remedy: failed); its remedy now asks the
-    further tilt against the platform that leaves it 1.3-3.5° off the beam at the reference
-    pose (the simulator's geometry says so), and the run after it ends honestly: converged
-    (within 5 µm / 0.05° of the truth in most runs at half and at full; its draws follow the
-    load), or failed where the coarse scans' noise took the ant far enough from the
-    reference to lose it."""
+    reference) at the half grid: blanked, the coverslip is tilted 2-3°; where it is then lost
+    as the robot turns the ant, its remedy asks the further tilt against the platform that
+    leaves it 1.3-3.5° off the beam at the reference pose (the simulator's geometry says
+    so); the run ends honestly: converged (within 3x the tolerance of the truth), settled
+    within its bound, or failed. Since the glass lies over the ant, clear of it (0.15 mm
+    over it as put back, the ant 0.8 mm deeper than the paper's so that the glass lies
+    within the range; at first it was given through the ant), the runs at half go either
+    way after the first tilt (lost and tilted further, or on to the goal: at half the ant
+    keeps ~50 points, the floor, and some runs end there, "too few points"), so the further
+    tilt is checked where it is asked (``tilt_for_reference`` has its own tests)."""
     trial = {t.test: t for t in load_trials(builtin="artefacts")}[5]
     r = run_trial(trial, method="pca+icp", preset="half", realism="rig", strategy="fast")
-    assert r.cover_tilts is not None and len(r.cover_tilts) == 2, r.reason
-    first, second = r.cover_tilts
-    assert first["asked_further_tilt_deg"] is None and first["then"] == "failed"
+    assert r.cover_tilts is not None and 1 <= len(r.cover_tilts) <= 2, r.reason
+    first = r.cover_tilts[0]
+    assert first["asked_further_tilt_deg"] is None and first["asked_tilt_deg"] == 2.5
+    assert r.state in ("converged", "settled", "failed") and not r.false_converged, r.reason
+    if r.state == "settled":
+        assert r.bound_holds, r.reason
+    if r.state == "converged":
+        e = np.asarray(r.final_true_error)
+        assert 1000 * np.linalg.norm(e[:3]) <= 3 * 5.0 and np.linalg.norm(e[3:]) <= 3 * 0.05, e
+    if len(r.cover_tilts) == 1:
+        return
+    second = r.cover_tilts[1]
+    assert first["then"] == "failed"
     assert second["asked_further_tilt_deg"] is not None and abs(second["to_tilt_deg"]) > 5.0
     # where the robot takes the platform: turned by the reference against the put-back
     R_go = rotation_from_theta_u(np.radians(trial.reference_pose[3:])) @ (
@@ -126,15 +139,11 @@ def test_a_level_coverslip_on_the_turned_ant_is_tilted_to_show_at_the_reference(
     )
     T_end = default_T_oct_platform()
     T_end[:3, :3] = R_go @ T_end[:3, :3]
+    assert trial.artefacts is not None and trial.artefacts.cover is not None
+    z_mm = trial.artefacts.cover.top_mm  # over the ant's top, clear of it (not through it)
     cover = parse_artefacts(
-        {"cover": {"kind": "coverslip", "z_mm": 2.2, "tilt_deg": second["to_tilt_deg"]}}
+        {"cover": {"kind": "coverslip", "z_mm": z_mm, "tilt_deg": second["to_tilt_deg"]}}
     ).cover
     assert cover is not None
     faces = cover_faces(cover, T_oct_platform=T_end, x_mm=np.zeros(1), y_mm=np.zeros(1))
     assert 1.3 < float(faces.tilt_deg[0, 0]) < 3.5
-    # honest (the project's bar: converged within 3x the tolerance of the truth; the runs
-    # so far: 0.6-1.1 µm, 0.02-0.07°), or failed in words
-    assert r.state in ("converged", "failed") and not r.false_converged, r.reason
-    if r.state == "converged":
-        e = np.asarray(r.final_true_error)
-        assert 1000 * np.linalg.norm(e[:3]) <= 3 * 5.0 and np.linalg.norm(e[3:]) <= 3 * 0.05, e
