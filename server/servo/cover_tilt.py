@@ -29,6 +29,7 @@ __all__ = [
     "CoverKind",
     "CoverTilt",
     "buried_words",
+    "clipping_cover_tilt",
     "cover_tilt",
     "lost_cover_tilt",
     "tilt_for_reference",
@@ -149,6 +150,29 @@ def cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
     if not over:
         return None
     i: Interface = max(over, key=lambda i: i.blanked)
+    kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
+    return CoverTilt(
+        cover=kind,
+        tilt_deg=UNBLANK_TILT_DEG,
+        seen_tilt_deg=float(i.tilt_deg) if math.isfinite(i.tilt_deg) else 0.0,
+        depth_mm=float(i.depth_mm),
+        saturated=float(i.saturated),
+        blanked=float(i.blanked),
+    )
+
+
+def clipping_cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
+    """The tilt for a cover whose face clips the camera in most of its A-scans, where scans
+    under it were not used (matched nothing, say) though it blanks too few to end the job by
+    itself (``cover_tilt``): its streak corrupts the surface found beneath it (the fly under a
+    coverslip 0.9° off the beam: every A-scan beneath clipped, 26 % blank, three scans
+    matching nothing). None: no such cover."""
+    report = estimate.artefacts
+    found = () if report is None else report.interfaces
+    over = [i for i in found if i.kind in ("coverslip", "liquid") and i.saturated >= 0.5]
+    if not over:
+        return None
+    i = max(over, key=lambda i: i.saturated)
     kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
     return CoverTilt(
         cover=kind,

@@ -30,7 +30,7 @@ from server.devices.interfaces import (
 )
 from server.geometry.transforms import FloatArray
 from server.servo.command import command as command_step
-from server.servo.cover_tilt import CoverTilt, lost_cover_tilt
+from server.servo.cover_tilt import CoverTilt, clipping_cover_tilt, lost_cover_tilt
 from server.servo.ending import command_end, iterations_end, with_artefacts
 from server.servo.followup import Followup, run_result, take_followup
 from server.servo.judge import LOST_COVER, judge
@@ -295,6 +295,7 @@ class ServoLoop:
         run.failed_scans = run.failed_scans + 1 if judged.failed is not None else 0
         if run.failed_scans >= p.max_rejections:
             tilt = self._lost_cover_tilt(run, seen, judged.failed)
+            tilt = tilt or clipping_cover_tilt(seen.estimate)  # its streak hid the sample
             also = "" if tilt is None else f" ({tilt.reason()})"
             raise JobEnds(
                 JobState.FAILED,

@@ -15,7 +15,7 @@ from server.bench.demo import run_trial
 from server.bench.trials import Trial
 from server.devices.sim.artefacts import Artefacts
 from server.estimation.artefacts import NEAR_TOP_MM, ArtefactReport, Interface
-from server.servo.cover_tilt import buried_words, cover_tilt
+from server.servo.cover_tilt import buried_words, clipping_cover_tilt, cover_tilt
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
@@ -84,3 +84,15 @@ def test_the_ant_under_glass_resting_on_it_near_the_top_fails_in_the_covers_word
     head = r.reason.split("; the last scan showed")[0]
     assert "not in view" not in head
     assert "lower the sample" in head and "lift the coverslip off" in head
+
+
+def test_a_cover_clipping_the_camera_gets_the_tilt_where_its_scans_were_not_used() -> None:
+    # The fly under a coverslip 0.9° off the beam (the artefacts set's test 13 in some runs):
+    # every A-scan beneath it clipped, 26 % blank (too few to end the job by itself), three
+    # scans matching nothing; the end's remedy: tilt the cover.
+    est = _estimate(_glass(depth_mm=1.04, tilt_deg=0.9, saturated=1.0, blanked=0.26))
+    assert cover_tilt(est) is None
+    tilt = clipping_cover_tilt(est)
+    assert tilt is not None and tilt.kind == "tilt_cover" and tilt.tilt_deg == 2.5
+    assert "clips the camera in 100 %" in tilt.why and "tilt the coverslip by 2-3°" in tilt.words()
+    assert clipping_cover_tilt(_estimate(_glass(saturated=0.2, blanked=0.26))) is None
