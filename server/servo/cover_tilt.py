@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from server.estimation.artefacts import UNBLANK_TILT_DEG, Interface, unblank_words
+from server.estimation.artefacts import NEAR_TOP_MM, UNBLANK_TILT_DEG, Interface, unblank_words
 from server.estimation.estimator import PoseEstimate
 from server.geometry.transforms import FloatArray
 
@@ -28,6 +28,8 @@ __all__ = [
     "MIN_FURTHER_TILT_DEG",
     "CoverKind",
     "CoverTilt",
+    "buried_words",
+    "clipping_cover_tilt",
     "cover_tilt",
     "lost_cover_tilt",
     "tilt_for_reference",
@@ -159,6 +161,66 @@ def cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
     )
 
 
+def clipping_cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
+    """The tilt for a cover whose face clips the camera in most of its A-scans, where scans
+    under it were not used (matched nothing, say) though it blanks too few to end the job by
+    itself (``cover_tilt``): its streak corrupts the surface found beneath it (the fly under a
+    coverslip 0.9° off the beam: every A-scan beneath clipped, 26 % blank, three scans
+    matching nothing). None: no such cover."""
+    report = estimate.artefacts
+    found = () if report is None else report.interfaces
+    over = [i for i in found if i.kind in ("coverslip", "liquid") and i.saturated >= 0.5]
+    if not over:
+        return None
+    i = max(over, key=lambda i: i.saturated)
+    kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
+    return CoverTilt(
+        cover=kind,
+        tilt_deg=UNBLANK_TILT_DEG,
+        seen_tilt_deg=float(i.tilt_deg) if math.isfinite(i.tilt_deg) else 0.0,
+        depth_mm=float(i.depth_mm),
+        saturated=float(i.saturated),
+        blanked=float(i.blanked),
+    )
+
+
+def buried_words(estimate: PoseEstimate) -> str | None:
+    """Why a scan kept too few points where a cover over the sample leaves nothing found
+    beneath most of its A-scans without clipping the camera (so no ``cover_tilt``): what the
+    cover does and what to do, or None where no cover does that. A coverslip resting on a
+    sample near the top of the range (its face within ``NEAR_TOP_MM``): its faces merge with
+    the sample's surface beneath (the ant under glass at 0.26 mm: nothing found beneath it in
+    all of its A-scans, none clipped). The sample is in view: not the out-of-view words."""
+    report = estimate.artefacts
+    found = () if report is None else report.interfaces
+    over = [
+        i for i in found if i.kind in ("coverslip", "liquid") and i.blanked >= 0.5 and not i.blanks
+    ]
+    if not over:
+        return None
+    i = max(over, key=lambda i: i.blanked)
+    kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
+    what = "a coverslip or glass lid" if kind == "coverslip" else "a liquid's surface"
+    lift = "lift the coverslip off the sample" if kind == "coverslip" else "lower the liquid"
+    blank = (
+        f"leaves nothing found beneath it in {100 * i.blanked:.0f} % of its A-scans and clips "
+        f"the camera in only {100 * i.saturated:.0f} %"
+    )
+    if i.depth_mm < NEAR_TOP_MM:
+        return (
+            f"{what} over the sample, its face at {i.depth_mm:.2f} mm depth (within "
+            f"{NEAR_TOP_MM:.2f} mm of the top of the depth range), {blank}: there a cover's "
+            "faces merge with the surface of a sample just beneath it. Remedy: lower the "
+            f"sample (or move the reference arm) so that the cover lies at least {NEAR_TOP_MM:.2f}"
+            f" mm within the range, or {lift} (clear of it, on spacers), then start again"
+        )
+    return (
+        f"{what} over the sample, its face at {i.depth_mm:.2f} mm depth, {blank}: it buries the "
+        f"sample's surface. Remedy: {lift} (clear of it, on spacers), or "
+        f"{unblank_words(kind, tilt_deg=UNBLANK_TILT_DEG)}, then start again"
+    )
+
+
 def tilt_for_reference(
     cover: Interface,
     *,
@@ -230,4 +292,48 @@ def lost_cover_tilt(
         T_oct_platform=T_oct_platform,
         T_oct_sample=estimate.T_oct_sample,
         T_reference=T_reference,
+    )
+
+
+#: A lost coverslip's delay as its seen thickness and its angle now predict it, against the
+#: platform's shift taken off (``unseen_layer``), agree within this (µm: the shift's few µm
+#: far from the reference, the thickness's from a 3.5 µm depth grid).
+GLASS_AGREES_UM = 10.0
+
+
+def lost_glass_disagrees(
+    cover: Interface, layer_um: float, *, estimate: PoseEstimate, R_seen: FloatArray | None
+) -> str | None:
+    """Why a scan whose unseen glass's delay ``layer_um`` was taken off (the platform's shift)
+    cannot be used where the run saw ``cover`` earlier (the sample's rotation then ``R_seen``):
+    None where that cover is a coverslip whose delay, (n - 1)·t / cos θ from its seen
+    thickness t and its angle θ to the beam now, agrees with ``layer_um`` (or is not known),
+    else the two figures in words."""
+    if cover.kind != "coverslip":
+        return (
+            f"a {cover.kind} over the sample, seen earlier in this run at {cover.depth_mm:.2f} mm "
+            f"depth, is not seen in this scan, and the platform lies {layer_um:.0f} µm deeper "
+            "than at the reference: only a glass's delay is taken off the estimate (a liquid "
+            "delays the sample less than the platform beneath it). Remedy: keep the liquid's "
+            "surface within ~3° of level, so that it shows in every scan"
+        )
+    if cover.thickness_mm is None or cover.normal is None or R_seen is None:
+        return None
+    R_now = np.asarray(estimate.T_oct_sample, dtype=np.float64)[:3, :3]
+    n_now = R_now @ np.asarray(R_seen, dtype=np.float64).T @ np.asarray(cover.normal)
+    cos_beam = abs(float(n_now[2])) / float(np.linalg.norm(n_now))
+    if not math.isfinite(cos_beam) or cos_beam <= 0.0:
+        return None
+    index = cover.refractive_index or 1.52
+    expected_um = (index - 1.0) * cover.thickness_mm * 1000.0 / cos_beam
+    if abs(expected_um - layer_um) <= GLASS_AGREES_UM:
+        return None
+    off_deg = math.degrees(math.acos(min(1.0, cos_beam)))
+    return (
+        f"the coverslip seen earlier in this run at {cover.depth_mm:.2f} mm depth is not seen "
+        f"in this scan, and the platform lies {layer_um:.0f} µm deeper than at the reference "
+        f"where that glass ({1000 * cover.thickness_mm:.0f} µm, {off_deg:.1f}° off the beam "
+        f"now) delays it by {expected_um:.0f} µm: the delay cannot be taken off "
+        "(another layer, or the platform read wrong). Remedy: tilt the coverslip so that its "
+        "faces show in every scan (2-3° off the beam at the reference pose), or take it away"
     )
