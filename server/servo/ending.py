@@ -17,6 +17,7 @@ from server.estimation.quality import (
 from server.estimation.verify import VerifyParams
 from server.geometry.transforms import FloatArray
 from server.servo.cover_tilt import CoverTilt, cover_tilt
+from server.servo.dim import dim_end, dimness, unmatched_only
 from server.servo.limit_cut import centring, cut_end
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
@@ -165,12 +166,16 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
             return JobEnds(JobState.FAILED, why)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
-        why = run.tracker.why if run.plan is None else run.plan.why
+        why = series = run.tracker.why if run.plan is None else run.plan.why
         defined_deg = defined_rotation_deg(seen.estimate)
         defined_mm = translation_defined_mm(seen.estimate.quality)
         bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
         tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
         defined = defined_deg <= tol[1] and defined_mm <= tol[0]
+        dim = dimness(
+            run.records, reference_points=run.reference_points, own_pattern=run.own_pattern.name
+        )
+        dim = dim if dim is not None and dim.dim else None
         changed_since = seen.estimate.quality.changed
         unvouched = command.status == "converged" and not vouches(
             bound, tol=tol, changed=changed_since
@@ -181,6 +186,7 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         pooled = None
         if command.status == "stalled" and run.plan is not None and defined:
             pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
+            pooled = None if dim is not None else pooled  # its mean shares the dim bias
             if pooled is not None and not _evidence(run, seen):
                 if run.extra_scans < EXTRA_SCANS:  # one full scan at rest, then judged again
                     run.extra_scans += 1
@@ -205,7 +211,11 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
                 defined_mm=defined_mm,
                 changed=changed_since,
             )
+        if cut is None:
+            ended, why = dim_end(dim, ended, why, series=series)
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
+        if dim is not None and unmatched_only(seen.estimate.quality):
+            changed = None  # the unmatched share is the dim session's (``dim``), said
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why, replacement=None if cut is None else hand)
     if command.move[2] == 0.0 and not command.hold:

@@ -15,6 +15,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.servo.cover_tilt import CoverTilt
+from server.servo.dim import scan_dimness
 from server.servo.ending import defined_rotation_deg, run_bound
 from server.servo.observe import observe
 from server.servo.params import JobState, Method
@@ -62,6 +63,13 @@ def take_followup(
     words = scan_problem(estimate.quality, estimate.points_mm, grid=run.own_pattern)
     if words is not None:  # matched nothing: no pose to store, unconfirmed
         return Followup(JobState.FAILED, f"the follow-up scan: {words}", obs.volume, estimate)
+    # As a reference is checked at acquisition (``reference_check``): words, not a refusal
+    # (its pose is the servoed one's; what it shows is for the person to weigh).
+    dim = scan_dimness(estimate, reference_points=reference.n_points)
+    if dim is not None and dim.dim and "far dimmer than the reference" not in reason:
+        reason = (
+            f"{reason}; {dim.words()}: compare the volumes with that in mind, or {dim.remedy()}"
+        )
     return Followup(state, reason, obs.volume, estimate)
 
 

@@ -156,6 +156,7 @@ class ServoLoop:
             rig_t0_s=rig_t0_s,
             own_pattern=own_pattern,
             min_points=min_points(self.params, self.reference.n_points),
+            reference_points=self.reference.n_points,
             tracker=tracker,
             gate=gate,
             # (a test's stand-in estimator may have none: then no window ends a series)

@@ -108,6 +108,9 @@ class RunState:
     of the field beyond it (``whole_view``)."""
     window_words: str | None = None
     """Why the last window could not stand for a full scan (None: it could, or none yet)."""
+    reference_points: int | None = None
+    """Points of the reference's kept cloud (``Reference.n_points``): what a scan's kept
+    cloud is weighed against to tell a dim session (``dim``)."""
     extra_scans: int = 0
     """Scans taken at rest after a ``converged`` verdict that its bound did not vouch for
     (``settle.EXTRA_SCANS`` at most: the bound narrows with the scans)."""
