@@ -1,7 +1,8 @@
 """A run's result (``ServoLoop``'s end): the follow-up scan of a run that reached the
 reference (``acquire_followup``: a C-scan on the configured grid, estimated, its pose the one
 a biopsy stores; a scan that matched nothing fails the job unconfirmed) and the
-``ServoResult`` from the run's state, with its final error bound (``ending.run_bound``)."""
+``ServoResult`` from the run's state, with its final error bound (``ending.run_bound``; none
+where its last scans are far dimmer than the reference's: ``dim``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.servo.cover_tilt import CoverTilt
-from server.servo.dim import scan_dimness
+from server.servo.dim import dimness, scan_dimness
 from server.servo.ending import defined_rotation_deg, run_bound
 from server.servo.observe import observe
 from server.servo.params import JobState, Method
@@ -86,6 +87,20 @@ def run_result(
     bound made from its last scans (the verdict's, where the verdict made it)."""
     failed = end.state == JobState.FAILED
     estimate = run.estimate
+    dim = dimness(
+        run.records, reference_points=run.reference_points, own_pattern=run.own_pattern.name
+    )
+    # Scans far dimmer than the reference's earn no bound (``dim``): none is reported.
+    bound = (
+        None
+        if dim is not None and dim.dim
+        else run_bound(
+            run,
+            method=method,
+            defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
+            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
+        )
+    )
     return ServoResult(
         state=end.state,
         reason=end.reason,
@@ -99,10 +114,5 @@ def run_result(
         rig_time_s=clock.now_s() - run.rig_t0_s,
         replacement=replacement if failed else None,
         cover_tilt=cover_tilt if failed else None,
-        bound=run_bound(
-            run,
-            method=method,
-            defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
-            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
-        ),
+        bound=bound,
     )

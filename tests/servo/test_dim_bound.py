@@ -151,5 +151,6 @@ def test_the_testers_dim_session_ends_without_a_false_bound(
     assert "far dimmer than the reference" in reason, reason
     assert "the sample changed since its reference" not in reason, reason
     assert result.state != JobState.SETTLED and "back within" not in reason, reason
+    assert result.bound is None  # none reported either (the job's bound95)
     if result.state == JobState.CONVERGED:  # its scans met the tolerance: it must hold
         assert _angle_deg(T_ref_true, rig.true_T_oct_sample()) < 3 * 0.05
