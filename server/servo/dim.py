@@ -47,8 +47,12 @@ __all__ = [
 #: 0.85x or more of the points with the surface found again, the tester's -18 dB 0.4x with
 #: 0.7 of it found again (0.59).
 DIM_DENSITY = 0.75
-#: The last used scans on the reference's grid weighed (``trace_bound.MAX_SCANS``'s share).
+#: The last used scans on the reference's grid weighed for a bound (``trace_bound.MAX_SCANS``).
 DIM_SCANS = 10
+#: For a converged verdict, the scans it rests on (2 in a row; its bound's others before):
+#: at -15 dB the fast plan's windows keep 0.6x the points (density 0.7) where its last, full
+#: scan keeps 1.09x with all of the surface found (truly 0.015° off): that one is not dim.
+VERDICT_SCANS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,11 +90,15 @@ class Dimness:
 
 
 def dimness(
-    records: Sequence[IterationRecord], *, reference_points: int | None, own_pattern: str
+    records: Sequence[IterationRecord],
+    *,
+    reference_points: int | None,
+    own_pattern: str,
+    last: int = DIM_SCANS,
 ) -> Dimness | None:
     """The last used scans on the reference's grid (full or a window of it: both the
     reference's pitch) against the reference's kept cloud; None: no reference count, or no
-    such scan with a match to weigh (``pca``)."""
+    such scan with a match to weigh (``pca``). ``last``: how many (the latest)."""
     if reference_points is None or reference_points <= 0:
         return None
     ratios: list[float] = []
@@ -104,7 +112,7 @@ def dimness(
             continue
         ratios.append(r.n_points / reference_points)
         matched.append(r.matched_reference_fraction)
-        if len(ratios) >= DIM_SCANS:
+        if len(ratios) >= last:
             break
     if not ratios:
         return None
@@ -137,8 +145,7 @@ def unmatched_only(quality: PoseQuality) -> bool:
         or (axes is not None and max(abs(a) for a in axes) > CHANGED_MAX_SCALE_PCT)
         or (d is not None and d > DEFORMED_MIN_UM)
         or offset_changed(quality.surface_offset_um, quality.surface_offset_std_um)
-        or quality.scale_held is not None
-    )
+    )  # (``scale_held``: what the view cannot tell of a change, no reading of one)
 
 
 def dim_end(dim: Dimness | None, state: JobState, why: str, *, series: str) -> tuple[JobState, str]:
@@ -151,9 +158,9 @@ def dim_end(dim: Dimness | None, state: JobState, why: str, *, series: str) -> t
         return state, why
     if state == JobState.SETTLED:
         return JobState.FAILED, (
-            f"{series}; {dim.words()}: their estimates agree with each other but share the "
-            "bias of a sparse, dim cloud that no scatter shows, so no bound on how close the "
-            f"sample is can be quoted; {dim.remedy()}"
+            f"{series}; {dim.words()}: their estimates share the bias of a sparse, dim cloud "
+            "that no scan-to-scan scatter shows, so no bound on how close the sample is can be "
+            f"quoted; {dim.remedy()}"
         )
     if state == JobState.CONVERGED:
         return state, f"{why}; but {dim.words()}: compare the volumes with that in mind"

@@ -17,7 +17,7 @@ from server.estimation.quality import (
 from server.estimation.verify import VerifyParams
 from server.geometry.transforms import FloatArray
 from server.servo.cover_tilt import CoverTilt, cover_tilt
-from server.servo.dim import dim_end, dimness, unmatched_only
+from server.servo.dim import DIM_SCANS, VERDICT_SCANS, Dimness, dim_end, dimness, unmatched_only
 from server.servo.limit_cut import centring, cut_end
 from server.servo.params import JobState, Method
 from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
@@ -172,10 +172,7 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
         tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
         defined = defined_deg <= tol[1] and defined_mm <= tol[0]
-        dim = dimness(
-            run.records, reference_points=run.reference_points, own_pattern=run.own_pattern.name
-        )
-        dim = dim if dim is not None and dim.dim else None
+        dim = dim_scans(run, last=DIM_SCANS)  # the bound's: the series is dim
         changed_since = seen.estimate.quality.changed
         unvouched = command.status == "converged" and not vouches(
             bound, tol=tol, changed=changed_since
@@ -211,7 +208,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
                 defined_mm=defined_mm,
                 changed=changed_since,
             )
-        if cut is None:
+        if cut is None:  # a series' verdict rests on its last scans
+            dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
             ended, why = dim_end(dim, ended, why, series=series)
         changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
         if dim is not None and unmatched_only(seen.estimate.quality):
@@ -221,6 +219,18 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
     if command.move[2] == 0.0 and not command.hold:
         return _blocked(run, seen, command)
     return None
+
+
+def dim_scans(run: RunState, *, last: int) -> Dimness | None:
+    """The ``last`` used scans on the reference's grid where they are far dimmer than the
+    reference's (``dim``); None: they are not, or nothing tells."""
+    dim = dimness(
+        run.records,
+        reference_points=run.reference_points,
+        own_pattern=run.own_pattern.name,
+        last=last,
+    )
+    return dim if dim is not None and dim.dim else None
 
 
 def _blocked(run: RunState, seen: Seen, command: Command) -> JobEnds:

@@ -16,8 +16,8 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.servo.cover_tilt import CoverTilt
-from server.servo.dim import dimness, scan_dimness
-from server.servo.ending import defined_rotation_deg, run_bound
+from server.servo.dim import DIM_SCANS, scan_dimness
+from server.servo.ending import defined_rotation_deg, dim_scans, run_bound
 from server.servo.observe import observe
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
@@ -87,13 +87,13 @@ def run_result(
     bound made from its last scans (the verdict's, where the verdict made it)."""
     failed = end.state == JobState.FAILED
     estimate = run.estimate
-    dim = dimness(
-        run.records, reference_points=run.reference_points, own_pattern=run.own_pattern.name
-    )
-    # Scans far dimmer than the reference's earn no bound (``dim``): none is reported.
+    # A bound of scans far dimmer than the reference's is none (``dim``): a job whose verdict
+    # it refused for that reports none either (a converged one keeps its: its scans met the
+    # tolerance, and its words say where they were far dimmer).
+    dim = end.state != JobState.CONVERGED and dim_scans(run, last=DIM_SCANS) is not None
     bound = (
         None
-        if dim is not None and dim.dim
+        if dim
         else run_bound(
             run,
             method=method,

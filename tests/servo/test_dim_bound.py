@@ -18,7 +18,7 @@ from server.devices.sim.realism import SessionLevels
 from server.devices.sim.rig import CalibrationError, SimulatedRig
 from server.estimation.quality import PoseQuality
 from server.estimation.segmentation import SegmentationParams
-from server.servo.dim import DIM_DENSITY, dim_end, dimness, unmatched_only
+from server.servo.dim import DIM_DENSITY, VERDICT_SCANS, dim_end, dimness, unmatched_only
 from server.servo.loop import ServoLoop, ServoParams
 from server.servo.observe import acquire
 from server.servo.params import JobState
@@ -61,6 +61,18 @@ def test_a_usual_session_or_a_cut_sample_is_not_dim(n_points: int, matched: floa
     assert dim is not None and not dim.dim
 
 
+def test_a_verdict_on_a_full_scan_that_is_not_dim_is_not_called_dim() -> None:
+    # -15 dB at the half preset: the fast plan's windows keep 0.6x the points, 0.87 of the
+    # surface found (density 0.7), its last full scan 1.09x with all of it (truly 0.015° off).
+    records = _records(820, 0.87) + _records(1487, 1.0, n=1, pattern="half")
+    series = dimness(records, reference_points=REFERENCE_POINTS, own_pattern="half")
+    assert series is not None and series.dim  # a bound of these scans is one of dim windows
+    verdict = dimness(
+        records, reference_points=REFERENCE_POINTS, own_pattern="half", last=VERDICT_SCANS
+    )
+    assert verdict is not None and not verdict.dim and "last 2 scans" in verdict.words()
+
+
 def test_coarse_scans_and_unmatched_estimates_are_not_weighed() -> None:
     coarse = _records(170, 0.70, pattern="half/2")  # a quarter of the A-scans: fewer points
     assert dimness(coarse, reference_points=REFERENCE_POINTS, own_pattern="half") is None
@@ -97,6 +109,7 @@ def _quality(**extra: Any) -> PoseQuality:
 
 def test_only_an_unmatched_share_is_what_a_dim_session_explains() -> None:
     assert unmatched_only(_quality())
+    assert unmatched_only(_quality(scale_held="the view cannot tell the width (e2) change"))
     assert not unmatched_only(_quality(scale_change_pct=-3.0))
     assert not unmatched_only(_quality(scale_change_axes_pct=(0.2, 0.1, -4.0)))
     assert not unmatched_only(_quality(deformation_um=5.0))
