@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -16,9 +17,17 @@ import pytest
 import server.devices.sim.rig_scan as rig_scan
 from server.devices.sim.realism import SessionLevels
 from server.devices.sim.rig import CalibrationError, SimulatedRig
+from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import PoseQuality
 from server.estimation.segmentation import SegmentationParams
-from server.servo.dim import DIM_DENSITY, VERDICT_SCANS, dim_end, dimness, unmatched_only
+from server.servo.dim import (
+    DIM_DENSITY,
+    VERDICT_SCANS,
+    dim_end,
+    dimness,
+    scan_dimness,
+    unmatched_only,
+)
 from server.servo.loop import ServoLoop, ServoParams
 from server.servo.observe import acquire
 from server.servo.params import JobState
@@ -114,6 +123,22 @@ def test_only_an_unmatched_share_is_what_a_dim_session_explains() -> None:
     assert not unmatched_only(_quality(scale_change_axes_pct=(0.2, 0.1, -4.0)))
     assert not unmatched_only(_quality(deformation_um=5.0))
     assert not unmatched_only(_quality(matched_reference_fraction=0.95, changed=False))
+
+
+def test_a_dim_follow_up_is_named_as_a_reference_is() -> None:
+    # The follow-up's kept cloud against the reference's, as ``reference_check`` weighs a
+    # new reference against the last: words for the person, not a refusal.
+    def scan(n_points: int, matched: float) -> PoseEstimate:
+        quality = _quality(matched_reference_fraction=matched)
+        return cast(
+            PoseEstimate, SimpleNamespace(quality=quality, points_mm=np.zeros((n_points, 3)))
+        )
+
+    dim = scan_dimness(scan(560, 0.69), reference_points=REFERENCE_POINTS)
+    assert dim is not None and dim.dim and dim.words().startswith("the follow-up scan is far")
+    bright = scan_dimness(scan(1400, 1.0), reference_points=REFERENCE_POINTS)
+    assert bright is not None and not bright.dim
+    assert scan_dimness(scan(560, 0.69), reference_points=None) is None
 
 
 def _angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
