@@ -8,11 +8,12 @@ surface not found again) where only the session had.
 The data tells it: a dim scan keeps fewer points per area of the surface it finds again
 than its reference did (``density``: its kept points over the reference's, per share of
 the reference found again). A cut or eroded sample loses points with the surface it lost
-(its density stays ~1); between sessions of the simulator at ``rig`` realism (±6 dB) the
-points vary by 0.85-1.05x with the surface all found again. Such scans earn no bound
-(``settle``: no ``settled`` verdict on them), a converged verdict on them says so, and the
-surface they do not find again is not called a change of the sample where nothing else
-reads changed (``unmatched_only``).
+(its density stays ~1); between sessions of the simulator at ``rig`` realism (±6 dB) it
+stays above 0.9 (``DIM_DENSITY``). Such scans earn no bound (``dim_end``: no ``settled``
+verdict on them, and none reported), a converged verdict resting on them says so, a dim
+follow-up scan is named (``scan_dimness``, as ``reference_check`` names a dim reference),
+and the surface they do not find again is not called a change of the sample where nothing
+else reads changed (``unmatched_only``).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from server.servo.records import IterationRecord
 __all__ = [
     "DIM_DENSITY",
     "DIM_SCANS",
+    "VERDICT_SCANS",
     "Dimness",
     "dim_end",
     "dimness",
@@ -43,9 +45,14 @@ __all__ = [
 ]
 
 #: A scan whose density (its kept points per share of the reference found again, over the
-#: reference's points) is below this is far dimmer than its reference: ±6 dB sessions keep
-#: 0.85x or more of the points with the surface found again, the tester's -18 dB 0.4x with
-#: 0.7 of it found again (0.59).
+#: reference's points) is below this is far dimmer than its reference. Measured on the
+#: tester's fly (half preset, fast, pca+icp, the session's noise floor +6 dB), the fast
+#: plan's windows: 0.92-0.94 at -6 dB (the simulator's widest session draw), 0.79-0.80 at
+#: -12 dB (converged, truly 0.006° off), 0.68-0.71 at -15 dB, 0.59 at -18 dB (settled
+#: "±0.20°" truly 0.40° off); its full scans 1.07-1.09 at all of these. A cut sample's
+#: stays ~1 (its points lost with its surface); no trial of the domain (half), paper (full)
+#: or changed (half) sets came under it. At the full preset the -18 dB session's windows
+#: read 0.75, its full scan 1.04 (converged, truly 0.02° off): ``VERDICT_SCANS``.
 DIM_DENSITY = 0.75
 #: The last used scans on the reference's grid weighed for a bound (``trace_bound.MAX_SCANS``).
 DIM_SCANS = 10
