@@ -1,7 +1,8 @@
 """A run's result (``ServoLoop``'s end): the follow-up scan of a run that reached the
 reference (``acquire_followup``: a C-scan on the configured grid, estimated, its pose the one
 a biopsy stores; a scan that matched nothing fails the job unconfirmed) and the
-``ServoResult`` from the run's state, with its final error bound (``ending.run_bound``)."""
+``ServoResult`` from the run's state, with its final error bound (``ending.run_bound``; none
+where its last scans are far dimmer than the reference's: ``dim``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,8 @@ from server.estimation.estimator import PoseEstimate
 from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.servo.cover_tilt import CoverTilt
-from server.servo.ending import defined_rotation_deg, run_bound
+from server.servo.dim import DIM_SCANS, scan_dimness
+from server.servo.ending import defined_rotation_deg, dim_scans, run_bound
 from server.servo.observe import observe
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
@@ -62,6 +64,13 @@ def take_followup(
     words = scan_problem(estimate.quality, estimate.points_mm, grid=run.own_pattern)
     if words is not None:  # matched nothing: no pose to store, unconfirmed
         return Followup(JobState.FAILED, f"the follow-up scan: {words}", obs.volume, estimate)
+    # As a reference is checked at acquisition (``reference_check``): words, not a refusal
+    # (its pose is the servoed one's; what it shows is for the person to weigh).
+    dim = scan_dimness(estimate, reference_points=reference.n_points)
+    if dim is not None and dim.dim and "far dimmer than the reference" not in reason:
+        reason = (
+            f"{reason}; {dim.words()}: compare the volumes with that in mind, or {dim.remedy()}"
+        )
     return Followup(state, reason, obs.volume, estimate)
 
 
@@ -78,6 +87,20 @@ def run_result(
     bound made from its last scans (the verdict's, where the verdict made it)."""
     failed = end.state == JobState.FAILED
     estimate = run.estimate
+    # A bound of scans far dimmer than the reference's is none (``dim``): a job whose verdict
+    # it refused for that reports none either (a converged one keeps its: its scans met the
+    # tolerance, and its words say where they were far dimmer).
+    dim = end.state != JobState.CONVERGED and dim_scans(run, last=DIM_SCANS) is not None
+    bound = (
+        None
+        if dim
+        else run_bound(
+            run,
+            method=method,
+            defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
+            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
+        )
+    )
     return ServoResult(
         state=end.state,
         reason=end.reason,
@@ -91,10 +114,5 @@ def run_result(
         rig_time_s=clock.now_s() - run.rig_t0_s,
         replacement=replacement if failed else None,
         cover_tilt=cover_tilt if failed else None,
-        bound=run_bound(
-            run,
-            method=method,
-            defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
-            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
-        ),
+        bound=bound,
     )
