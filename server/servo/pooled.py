@@ -14,10 +14,10 @@ else the verdict stays what ``settle.end_state`` says:
 - at least ``settle.MIN_SCANS`` scans, not still changing (a drift or a jump: no floor);
 - the mean itself within the tolerance in each part (the error norm the verdict asks for,
   from the best estimate the scans give of it);
-- and its own 95 % bound vouching for it (``settle.vouches``: within
-  ``CONVERGED_BOUND_TOLERANCES`` of the tolerance, as every converged must be), the
-  reference's shared draw, the speckle fixed to the material and the method's unseen bias
-  in it: scans at about one pose share their speckle, so their scatter alone would
+- and its own whole 95 % bound vouching for it (``settle.vouches`` as for a changed
+  sample: within ``CONVERGED_BOUND_TOLERANCES`` of the tolerance), the reference's shared
+  draw (which no mean of scans removes), the speckle fixed to the material and the method's
+  unseen bias in it: scans at about one pose share their speckle, so their scatter alone would
   understate the mean's error (the bound's variance is pooled with the calibrated k²σ² and
   carries the reference's share whole).
 
@@ -49,7 +49,10 @@ def pooled_words(
         return None
     if bound.changing is not None or bound.t_mm > tol[0] or bound.r_deg > tol[1]:
         return None
-    if not vouches(bound, tol=tol, changed=changed):
+    # A mean takes off the scans' own noise, not the reference's draw they all share: its
+    # whole bound vouches, that draw in it (artefact soak seed 1, test 13, an ant: ±0.14°
+    # judged less the draw vouched a mean truly 0.164° off; the whole ±0.165° did not).
+    if not vouches(bound, tol=tol, changed=True):
         return None
     return (
         f"the mean of the last {bound.n_scans} scans on the reference's grid within "

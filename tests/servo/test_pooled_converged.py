@@ -7,6 +7,7 @@ last scans lies within it and its own 95 % bound vouches for it, the job ends ``
 
 from __future__ import annotations
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -111,6 +112,23 @@ def test_the_rule_on_still_records() -> None:
     assert pooled_words(b_wide, tol=TOL, method="pca+icp", why=why) is None
     # Nor too few scans.
     assert pooled_words(_bound(ALTERNATING[:3]), tol=TOL, method="pca+icp", why=why) is None
+
+
+def test_the_references_draw_counts_against_a_mean() -> None:
+    """The soak's ant (seed 1, test 13) ended `converged` on the mean of 6 scans quoting
+    "±0.17°, within 3x the tolerance", truly 0.164° off: the bound less the reference's shared
+    draw (the verdicts' ``judged``) was within 0.15°, the whole one not. A mean removes each
+    scan's noise, not that draw: the whole bound must vouch."""
+    why = "8 scans on the reference's grid without 2 in a row within 5 µm and 0.05°"
+    b = _bound(ALTERNATING)
+    assert b is not None and pooled_words(b, tol=TOL, method="pca+icp", why=why) is not None
+    # The same scans with a reference whose own draw takes the whole bound past 3x.
+    extra = 3 * TOL[1] - b.bound_r_deg + 0.015
+    drawn = dataclasses.replace(
+        b, bound_r_deg=b.bound_r_deg + extra, reference_r_deg=b.reference_r_deg + extra
+    )
+    assert drawn.judged[1] <= 3 * TOL[1] < drawn.bound_r_deg
+    assert pooled_words(drawn, tol=TOL, method="pca+icp", why=why) is None
 
 
 def test_a_drifting_series_earns_no_pooled_converged() -> None:
