@@ -21,6 +21,13 @@ from kits.api_testkit import (
 
 #: A coverslip facing the beam (the artefacts set's test 5): it clips the camera everywhere.
 LEVEL_COVERSLIP = {"cover": {"kind": "coverslip", "z_mm": 2.2, "tilt_deg": 0.0}}
+#: The kit's poses 0.8 mm deeper, as the artefacts set's test 5 lays them: at the kit's depth
+#: the ant's top lies ~0.4 mm under the top of the range, so a glass resting over it (the
+#: simulator no longer lets a coverslip pass through the sample) would face the beam at the
+#: range's top, where a cover is misread.
+DEEPER_MM = 0.8
+REFERENCE_DEEP = (*REFERENCE_POSE[:2], REFERENCE_POSE[2] + DEEPER_MM, *REFERENCE_POSE[3:])
+NEAR_DEEP = (*NEAR_POSE[:2], NEAR_POSE[2] + DEEPER_MM, *NEAR_POSE[3:])
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +36,7 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Api, int]]:
     (the fly's brighter surface shows through a level coverslip's streak at this grid)."""
     settings = make_settings(tmp_path_factory.mktemp("cover"), realism="rig", preset="half")
     with running_app(settings) as api:
-        place(api, REFERENCE_POSE, sample="ant")
+        place(api, REFERENCE_DEEP, sample="ant")
         yield api, register_and_acquire(api)["biopsy"]
 
 
@@ -44,7 +51,7 @@ def _reposition(api: Api, biopsy: int) -> dict:
 
 def test_a_level_coverslip_ends_the_job_with_a_tilt_remedy(api: tuple[Api, int]) -> None:
     client, biopsy = api
-    place(client, NEAR_POSE, artefacts=LEVEL_COVERSLIP)
+    place(client, NEAR_DEEP, artefacts=LEVEL_COVERSLIP)
     job = _reposition(client, biopsy)
     assert job["state"] == "failed" and "too few points" in job["reason"], job
     remedy = job["remedy"]
@@ -63,7 +70,7 @@ def test_a_sample_blank_for_another_reason_gets_no_tilt(api: tuple[Api, int]) ->
     """Nothing under the beam (no cover; the platform jogged 9 mm aside, the ant with it, out
     of the 8 mm field): the job fails as before, "not in view", with no tilt to follow."""
     client, biopsy = api
-    place(client, NEAR_POSE, artefacts={})
+    place(client, NEAR_DEEP, artefacts={})
     for _ in range(9):
         r = client.post("/api/v1/robot/jog", role="operator", json={"translation_mm": [1, 0, 0]})
         assert r.status_code == 200, r.text
