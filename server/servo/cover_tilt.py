@@ -149,16 +149,7 @@ def cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
     over = [i for i in found if i.blanks and i.kind in ("coverslip", "liquid")]
     if not over:
         return None
-    i: Interface = max(over, key=lambda i: i.blanked)
-    kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
-    return CoverTilt(
-        cover=kind,
-        tilt_deg=UNBLANK_TILT_DEG,
-        seen_tilt_deg=float(i.tilt_deg) if math.isfinite(i.tilt_deg) else 0.0,
-        depth_mm=float(i.depth_mm),
-        saturated=float(i.saturated),
-        blanked=float(i.blanked),
-    )
+    return _tilt_for(max(over, key=lambda i: i.blanked))
 
 
 def clipping_cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
@@ -172,7 +163,11 @@ def clipping_cover_tilt(estimate: PoseEstimate) -> CoverTilt | None:
     over = [i for i in found if i.kind in ("coverslip", "liquid") and i.saturated >= 0.5]
     if not over:
         return None
-    i = max(over, key=lambda i: i.saturated)
+    return _tilt_for(max(over, key=lambda i: i.saturated))
+
+
+def _tilt_for(i: Interface) -> CoverTilt:
+    """The tilt off the beam for the cover ``i`` (a coverslip's or a liquid's face)."""
     kind: CoverKind = "coverslip" if i.kind == "coverslip" else "liquid"
     return CoverTilt(
         cover=kind,
