@@ -72,6 +72,9 @@ class Dimness:
     """The share of the reference's surface they find again."""
     what: str
     """Which scans, in words (``the last 8 scans``)."""
+    cover: str | None = None
+    """The cover they saw over the sample, in words (``the coverslip``; ``covered``): what
+    dims them then is the cover, not the scanner (None: none seen)."""
 
     @property
     def density(self) -> float:
@@ -83,6 +86,13 @@ class Dimness:
 
     def words(self) -> str:
         """What the scans show, in words."""
+        if self.cover is not None:
+            return (
+                f"{self.what} far dimmer than the reference's beneath {self.cover} over the "
+                f"sample (keeping {100 * self.points_ratio:.0f} % of its points where "
+                f"{100 * self.matched:.0f} % of its surface is found again: what the cover dims "
+                "and hides, no sign that the sample changed nor of the scanner's focus)"
+            )
         return (
             f"{self.what} far dimmer than the reference's (keeping {100 * self.points_ratio:.0f} "
             f"% of its points where {100 * self.matched:.0f} % of its surface is found again: a "
@@ -90,6 +100,12 @@ class Dimness:
         )
 
     def remedy(self) -> str:
+        if self.cover is not None:
+            lift = "lower the liquid" if "liquid" in self.cover else "lift it off the sample"
+            return (
+                f"{lift} and take the scans again, or take a new reference with the same "
+                "cover over the sample, tilted 2-3° off the beam so that its faces show"
+            )
         return (
             "check the scanner's focus and light source (and that the sample is not drying) "
             "and take the scans again, or take a new reference in this session"

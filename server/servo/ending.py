@@ -5,6 +5,8 @@ showed (``with_artefacts``)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from server.devices.interfaces import DeviceError
@@ -14,9 +16,9 @@ from server.estimation.quality import (
     rotation_defined_deg,
     translation_defined_mm,
 )
-from server.estimation.verify import VerifyParams
 from server.geometry.transforms import FloatArray
-from server.servo.cover_tilt import CoverTilt, cover_tilt
+from server.servo.cover_tilt import cover_tilt
+from server.servo.covered import cover_name, cover_over, hidden_words
 from server.servo.dim import DIM_SCANS, VERDICT_SCANS, Dimness, dim_end, dimness, unmatched_only
 from server.servo.limit_cut import centring, cut_end
 from server.servo.params import JobState, Method
@@ -24,19 +26,24 @@ from server.servo.pca_frame import cloud_repeat_deg2, frame_repeat_deg2
 from server.servo.pca_rim import rim_error_mm
 from server.servo.pooled import pooled_words
 from server.servo.reach import Replacement
+from server.servo.reach_words import (
+    blanked_reach_words,
+    flipped_reach_words,
+    unmatched_tilt_words,
+    unseen_reach_words,
+)
 from server.servo.settle import EXTRA_SCANS, EndBound, end_state, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
 from server.servo.trace_bound import records_bound
 
-#: The least share of the reference a scan must see again for its pose to say how to put the
-#: sample back by hand (``unseen_reach_words``): what a verdict needs of a scan.
-HAND_MIN_SEEN = VerifyParams().verdict_coverage
 #: The rotation a converged estimate cannot define where a cover it looked beneath (a liquid, a
 #: coverslip) hid part of the reference's surface (matched under ``CHANGED_MIN_MATCHED``): the
 #: fit of what is left turns about the beam unseen by any scatter (artefacts test 7, the fly
 #: piercing a liquid tilted 0.5°, 22 % of it not found again: its estimates within 0.03° three
 #: scans in a row while truly 0.18° off about z; its bound ±0.15° without this).
 HIDDEN_UNDEFINED_DEG = 0.2
+#: What leaves it undefined, in a verdict's words (``settle.end_state``'s ``cause``).
+HIDDEN_CAUSE = "the surface the cover hides"
 
 
 def defined_rotation_deg(estimate: PoseEstimate) -> float:
@@ -45,10 +52,7 @@ def defined_rotation_deg(estimate: PoseEstimate) -> float:
     beneath hid part of the reference's surface."""
     defined = rotation_defined_deg(estimate.quality)
     matched = estimate.quality.matched_reference_fraction
-    report = estimate.artefacts
-    covered = report is not None and any(
-        i.kind in ("liquid", "coverslip") for i in report.interfaces
-    )
+    covered = cover_over(estimate) is not None  # seen, or a coverslip tilted out of view
     if covered and matched is not None and matched < CHANGED_MIN_MATCHED:
         return max(defined, HIDDEN_UNDEFINED_DEG)
     return defined
@@ -116,68 +120,6 @@ def pca_repeat_deg2(run: RunState) -> FloatArray | None:
     )
 
 
-def blanked_reach_words(tilt: CoverTilt, hand: Replacement) -> str:
-    """A put-back read beyond the robot's reach from a scan whose sample a cover's reflection
-    blanks: what is left to see of it gives no pose to re-mount it by (the fly put back 7°
-    off under a coverslip read as turned over, 175°, and a person turned it so), so the
-    cover first, and the reach is checked again on the next run's first scan."""
-    return (
-        f"{tilt.why}, so the pose this scan read (beyond the robot's reach: its correction "
-        f"would leave {hand.why}) is not one to re-mount the sample by: {tilt.words()}"
-    )
-
-
-def unseen_reach_words(estimate: PoseEstimate, hand: Replacement) -> str | None:
-    """Why a put-back read beyond the robot's reach gets no hand remedy: its scan saw less
-    of the reference again than a verdict needs (``VerifyParams.verdict_coverage``), so its
-    pose is no turn to ask of a person (a dim session's fly, 7° off, read "tilted 178°", and
-    a person turned it over); None: it saw enough, or there is no match to tell (``pca``)."""
-    seen = estimate.quality.matched_reference_fraction
-    if seen is None or seen >= HAND_MIN_SEEN:
-        return None
-    return (
-        f"the first scan sees only {100 * seen:.0f} % of the reference's surface again "
-        f"({estimate.quality.n_points} points), too little to say how to put the sample back "
-        f"by hand: the pose it read is beyond the robot's reach ({_turn_words(hand)}), which a "
-        "wrong reading would say too. Check that the sample on the "
-        "platform is this reference's, right side up, that nothing covers it and the scan "
-        "shows it as clearly as the reference's (the scanner's focus and light source), put it "
-        "back near its reference pose by eye, and start again"
-    )
-
-
-#: A hand remedy that tilts the sample beyond this (deg) is no re-mount to ask by the
-#: reading: a sample put back tilted that far lies upside down or is another one (an outside
-#: tester's case: an ant's reference with a fly put back read "tilted 152°", and a person was
-#: asked to re-seat it). A turn on the en-face view is not judged so: a slab put back turned
-#: 178° about the beam (the shapes set's) is turned back by hand and converges.
-MAX_HAND_TILT_DEG = 90.0
-
-
-def flipped_reach_words(hand: Replacement) -> str | None:
-    """Why a put-back read beyond the robot's reach with a tilt over ``MAX_HAND_TILT_DEG``
-    gets no hand remedy, but a check; None: a re-mount a hand may make."""
-    if hand.kind != "replace_sample":
-        return None
-    if float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])) <= MAX_HAND_TILT_DEG:
-        return None
-    return (
-        f"the first scan reads the sample {_turn_words(hand)}, tilted "
-        f"{float(np.hypot(hand.rotation_deg[0], hand.rotation_deg[1])):.0f}°, beyond the "
-        "robot's reach: no re-mount to make by this reading. It may lie upside down or be "
-        "another sample: check that it is this reference's and right side up, put it back "
-        "near its reference pose by eye, and start again"
-    )
-
-
-def _turn_words(hand: Replacement) -> str:
-    """How far off the reading puts the sample, without the limit's own words (a console
-    reads those as "home the robot", no remedy for a reading not to be trusted)."""
-    turn = float(np.linalg.norm(hand.rotation_deg))
-    shift = float(np.linalg.norm(hand.translation_mm))
-    return f"{turn:.0f}° and {shift:.1f} mm off its reference"
-
-
 def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
     """How an accepted estimate's command ends the job, if it does: beyond the robot's reach,
     the convergence verdict (in words, with its remedy and a changed sample's words), or no
@@ -189,6 +131,8 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
         if (why := unseen_reach_words(seen.estimate, hand)) is not None:
             return JobEnds(JobState.FAILED, why)
         if (why := flipped_reach_words(hand)) is not None:
+            return JobEnds(JobState.FAILED, why)
+        if (why := unmatched_tilt_words(seen.estimate, hand)) is not None:
             return JobEnds(JobState.FAILED, why)
         return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
     if command.status != "running":
@@ -233,13 +177,12 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
                 defined_deg=defined_deg,
                 defined_mm=defined_mm,
                 changed=changed_since,
+                cause=None if hidden_words(seen.estimate) is None else HIDDEN_CAUSE,
             )
         if cut is None:  # a series' verdict rests on its last scans
             dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
             ended, why = dim_end(dim, ended, why, series=series)
-        changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
-        if dim is not None and unmatched_only(seen.estimate.quality):
-            changed = None  # the unmatched share is the dim session's (``dim``), said
+        changed = change_said(seen.estimate, dim=dim)
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why, replacement=None if cut is None else hand)
     if command.move[2] == 0.0 and not command.hold:
@@ -247,16 +190,32 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
     return None
 
 
+def change_said(estimate: PoseEstimate, *, dim: Dimness | None) -> str | None:
+    """What a verdict says of the sample's change beside it: a changed sample's words
+    (``change_words``), none where its unmatched share alone reads changed and a dim session
+    (``dim``, said) or a cover seen over it (``covered.hidden_words``) explains that share."""
+    if unmatched_only(estimate.quality):
+        if dim is not None:
+            return None  # the unmatched share is the dim session's (``dim``), said
+        if (hidden := hidden_words(estimate)) is not None:
+            return hidden
+    return change_words(estimate.quality)
+
+
 def dim_scans(run: RunState, *, last: int) -> Dimness | None:
     """The ``last`` used scans on the reference's grid where they are far dimmer than the
-    reference's (``dim``); None: they are not, or nothing tells."""
+    reference's (``dim``), naming the cover the last scan saw over the sample (what dims
+    them then); None: they are not, or nothing tells."""
     dim = dimness(
         run.records,
         reference_points=run.reference_points,
         own_pattern=run.own_pattern.name,
         last=last,
     )
-    return dim if dim is not None and dim.dim else None
+    if dim is None or not dim.dim:
+        return None
+    cover = cover_over(run.estimate)
+    return dim if cover is None else dataclasses.replace(dim, cover=cover_name(cover))
 
 
 def _blocked(run: RunState, seen: Seen, command: Command) -> JobEnds:

@@ -101,6 +101,7 @@ def end_state(
     defined_deg: float = 0.0,
     defined_mm: float = 0.0,
     changed: bool = False,
+    cause: str | None = None,
 ) -> tuple[JobState, str]:
     """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
     ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
@@ -109,10 +110,13 @@ def end_state(
     otherwise. ``defined_deg``: the rotation the estimate's change reading cannot define
     (``trace_bound.records_bound``): beyond the rotation's tolerance, no converged claims it;
     ``defined_mm``: the same for the translation; ``changed``: the sample changed since its
-    reference (``vouches``)."""
+    reference (``vouches``); ``cause``: what leaves them undefined, in words (None: "its
+    change"; ``ending.HIDDEN_CAUSE``: a cover's)."""
     settled = settled_words(bound, tol=tol, method=method)
     if status == "converged" and (defined_deg > tol[1] or defined_mm > tol[0]):
-        return _undefined(bound, why, defined=(defined_mm, defined_deg), tol=tol)
+        return _undefined(
+            bound, why, defined=(defined_mm, defined_deg), tol=tol, cause=cause or "its change"
+        )
     if status == "converged":
         if vouches(bound, tol=tol, changed=changed):
             return JobState.CONVERGED, why
@@ -139,6 +143,7 @@ def _undefined(
     *,
     defined: tuple[float, float],
     tol: tuple[float, float],
+    cause: str,
 ) -> tuple[JobState, str]:
     """A converged verdict on a sample whose change leaves its pose defined only to
     ``defined`` (mm, deg), beyond a tolerance (issue 24, point 3: an uneven size change's
@@ -151,7 +156,7 @@ def _undefined(
         if defined_mm <= tol[0]
         else f"its pose defined only to ±{1000 * defined_mm:.0f} µm and ±{defined_deg:.2f}°"
     )
-    said = f"its estimates met the tolerance ({why}), but its change leaves {what}, beyond " + (
+    said = f"its estimates met the tolerance ({why}), but {cause} leaves {what}, beyond " + (
         f"the tolerance {tol[1]:g}°"
         if defined_mm <= tol[0]
         else f"the tolerances {1000 * tol[0]:g} µm and {tol[1]:g}°"
@@ -173,7 +178,7 @@ def _undefined(
         return JobState.FAILED, f"{said}, and its last scans give no bound to settle on{more}"
     return JobState.SETTLED, (
         f"back within ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm (the "
-        f"95 % bound of the last {bound.n_scans} scans, with what its change leaves "
+        f"95 % bound of the last {bound.n_scans} scans, with what {cause} leaves "
         f"undefined): {said}"
     )
 
