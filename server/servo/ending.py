@@ -17,6 +17,7 @@ from server.estimation.quality import (
     translation_defined_mm,
 )
 from server.geometry.transforms import FloatArray
+from server.servo.convergence import remedy
 from server.servo.cover_tilt import cover_tilt
 from server.servo.covered import cover_name, cover_over, hidden_words
 from server.servo.dim import DIM_SCANS, VERDICT_SCANS, Dimness, dim_end, dimness, unmatched_only
@@ -44,6 +45,16 @@ from server.servo.trace_bound import records_bound
 HIDDEN_UNDEFINED_DEG = 0.2
 #: What leaves it undefined, in a verdict's words (``settle.end_state``'s ``cause``).
 HIDDEN_CAUSE = "the surface the cover hides"
+#: A failed stall's remedy where its sample reads changed (said after it), in place of "a
+#: larger tolerance, or check the rig" (an outside tester's case: the branch's reference with
+#: a fly put back stalled 63 µm and 1.3° off, truly 324 µm and 12.9°, reading 18 % unmatched
+#: and 12.5 µm rms deformed, and was told to start again with a larger tolerance).
+CHANGED_STALL_REMEDY = (
+    "its estimates do not settle on a sample that reads changed since its reference (below): "
+    "check that the sample on the platform is this reference's (another sample reads changed "
+    "too); if it is, start again with a tolerance no tighter than what a changed sample's pose "
+    "is defined to, or take a new reference of it as it is now"
+)
 
 
 def defined_rotation_deg(estimate: PoseEstimate) -> float:
@@ -183,6 +194,10 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
             dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
             ended, why = dim_end(dim, ended, why, series=series)
         changed = change_said(seen.estimate, dim=dim)
+        said_change = changed is not None and changed == change_words(seen.estimate.quality)
+        if ended == JobState.FAILED and said_change:
+            # a change read (not a cover's hiding): the stall's remedy doubts the sample first
+            why = why.replace(remedy("stalled", method=method), CHANGED_STALL_REMEDY)
         why = why if changed is None else f"{why}; {changed}"
         return JobEnds(ended, why, replacement=None if cut is None else hand)
     if command.move[2] == 0.0 and not command.hold:

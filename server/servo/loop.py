@@ -307,7 +307,8 @@ class ServoLoop:
             )
         if not judged.verdict.accepted:
             if judged.verdict.hard or judged.verdict.give_up:
-                raise JobEnds(JobState.FAILED, judged.verdict.words(p.max_rejections))
+                m = seen.estimate.quality.matched_reference_fraction
+                raise JobEnds(JobState.FAILED, judged.verdict.words(p.max_rejections, matched=m))
             return
         ends = command_end(run, seen, command, method=p.method)
         if ends is not None:

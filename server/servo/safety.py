@@ -102,6 +102,11 @@ class SafetyEnvelope:
 #: the shape's weak DoF, not the segmentation (``GateVerdict.words``): a well told rotation's
 #: σ is 0.01-0.05°, the ant's roll from its first views 0.95°.
 WEAK_JUMP_DEG = 0.25
+#: ... unless the last of them finds less than this share of the reference's surface again
+#: (``VerifyParams.verdict_coverage``: what a verdict needs): then the sample itself is in
+#: doubt (an outside tester's case: the fly's reference with an ant put back, 28 % found
+#: again, was told to "take the reference on a finer grid"), the weak DoF said beside it.
+WEAK_MIN_MATCHED = 0.6
 
 
 def max_gain_step(calibration_error_deg: float, max_contraction: float) -> float:
@@ -138,8 +143,9 @@ class GateVerdict:
     """The estimates' own σ along the jump's rotation (their covariance, ``pose_cov``: the
     last accepted one's and this one's): large where the shape tells that DoF weakly."""
 
-    def words(self, rejections: int) -> str:
-        """Why the loop gives up after ``rejections`` rejected estimates in a row."""
+    def words(self, rejections: int, *, matched: float | None = None) -> str:
+        """Why the loop gives up after ``rejections`` rejected estimates in a row; ``matched``:
+        the share of the reference's surface the last one found again (None: not told)."""
         what = (
             f"the pose estimate jumped {self.innovation_mm * 1000:.0f} µm and "
             f"{self.innovation_deg:.2f}° from where the last step should have put it (the step "
@@ -153,12 +159,22 @@ class GateVerdict:
                 "that it is the one of this reference, and the calibration"
             )
         if self.own_deg >= WEAK_JUMP_DEG:
-            return (
+            weak = (
                 f"{what}, {rejections} times in a row, and these estimates disagree with each "
                 f"other as well: they scatter along a rotation the sample's shape tells only "
-                f"weakly from this view (their own σ along it: {self.own_deg:.2f}°); not "
-                "guessing. Put the sample back nearer its reference pose, or take the "
-                "reference on a finer grid"
+                f"weakly from this view (their own σ along it: {self.own_deg:.2f}°)"
+            )
+            if matched is not None and matched < WEAK_MIN_MATCHED:
+                return (
+                    f"{weak}, and the last finds only {100 * matched:.0f} % of the reference's "
+                    "surface again: the sample on the platform may be another one, turned "
+                    "over, changed or partly hidden; not guessing. Check that it is this "
+                    "reference's, right side up and uncovered, put it back nearer its "
+                    "reference pose, and start again"
+                )
+            return (
+                f"{weak}; not guessing. Put the sample back nearer its reference pose, or take "
+                "the reference on a finer grid"
             )
         return (
             f"{what}, {rejections} times in a row, and these estimates disagree with each other "

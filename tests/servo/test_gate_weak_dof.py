@@ -53,3 +53,17 @@ def test_a_give_up_along_a_weak_roll_blames_the_shape_not_the_segmentation() -> 
     plain = _gate(None)
     verdicts = [plain.judge(_rolled(d)) for d in (12.0, -12.0, 24.0)]
     assert verdicts[-1].give_up and "segmentation is unreliable" in verdicts[-1].words(3)
+
+
+def test_a_give_up_on_a_scan_that_finds_little_of_its_reference_doubts_the_sample() -> None:
+    # An outside tester's case: the fly's reference with an ant put back, its estimates
+    # scattering 3.2° along a weak rotation, the last finding 28 % of the reference's surface
+    # again, was told to "take the reference on a finer grid".
+    weak = _cov(0.95)
+    gate = _gate(weak)
+    verdicts = [gate.judge(_rolled(d), cov=weak) for d in (12.0, -12.0, 24.0)]
+    words = verdicts[-1].words(3, matched=0.28)
+    assert "tells only weakly" in words and "28 % of the reference's surface" in words
+    assert "another one" in words and "finer grid" not in words
+    # most of it found again: the weak DoF's own remedy
+    assert "finer grid" in verdicts[-1].words(3, matched=0.85)

@@ -1,0 +1,41 @@
+"""A stall on a sample that reads changed doubts the sample before the tolerance (an outside
+tester's case: the branch's reference with a fly put back stalled 63 µm and 1.3° off, truly
+324 µm and 12.9°, reading 18 % of its reference unmatched and 12.5 µm rms deformed, and was
+told "the pose estimate is too noisy for this tolerance …: start again with a larger
+tolerance, or check the rig")."""
+
+from __future__ import annotations
+
+import pytest
+
+from server.bench.trial_rig import trial_rig
+from server.bench.trials import Trial
+from server.servo.convergence import remedy
+from server.servo.ending import CHANGED_STALL_REMEDY
+from server.servo.loop import ServoParams
+
+pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
+
+
+def test_a_swapped_sample_that_stalls_is_not_told_to_loosen_the_tolerance() -> None:
+    trial = Trial(
+        test=1,
+        sample="branch",
+        repositioned_sample="fly",
+        lambda_t=3,
+        lambda_r=0.52,
+        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
+        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
+    )
+    setup = trial_rig(trial, preset="half", realism="rig", seed=0)
+    params = ServoParams(
+        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
+    )
+    result = setup.loop(params).run()
+    reason = result.reason or ""
+    assert result.state == "failed", reason
+    assert remedy("stalled", method="pca+icp") not in reason, reason
+    if "sample changed since its reference" in reason:  # a stall's end: the sample in doubt
+        assert CHANGED_STALL_REMEDY in reason, reason
+    else:  # another end (a jump, a refusal) names the sample itself
+        assert "this reference" in reason, reason
