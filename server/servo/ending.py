@@ -45,15 +45,17 @@ from server.servo.trace_bound import records_bound
 HIDDEN_UNDEFINED_DEG = 0.2
 #: What leaves it undefined, in a verdict's words (``settle.end_state``'s ``cause``).
 HIDDEN_CAUSE = "the surface the cover hides"
-#: A failed stall's remedy where its sample reads changed (said after it), in place of "a
-#: larger tolerance, or check the rig" (an outside tester's case: the branch's reference with
-#: a fly put back stalled 63 µm and 1.3° off, truly 324 µm and 12.9°, reading 18 % unmatched
-#: and 12.5 µm rms deformed, and was told to start again with a larger tolerance).
+#: A failed stall's remedy where its sample reads changed (said after it): the sample's own
+#: doubt beside "a larger tolerance, or check the rig" (an outside tester's case: the branch's
+#: reference with a fly put back stalled 63 µm and 1.3° off, truly 324 µm and 12.9°, reading
+#: 18 % unmatched and 12.5 µm rms deformed, and was told only to start again with a larger
+#: tolerance; a fly under 3 µm of table vibration reads changed too, and there the tolerance
+#: and the rig are the remedy).
 CHANGED_STALL_REMEDY = (
-    "its estimates do not settle on a sample that reads changed since its reference (below): "
-    "check that the sample on the platform is this reference's (another sample reads changed "
-    "too); if it is, start again with a tolerance no tighter than what a changed sample's pose "
-    "is defined to, or take a new reference of it as it is now"
+    "the pose estimate is too noisy for this tolerance, the robot does not follow the "
+    "commands, or the sample on the platform is not this reference's (it reads changed since "
+    "its reference, below, as another sample does): check that it is this reference's, then "
+    "start again with a larger tolerance, or check the rig"
 )
 
 

@@ -24,6 +24,8 @@ def test_the_fly_piercing_a_tilted_liquid_ends_with_a_bound_that_holds() -> None
     t_um = 1000.0 * math.sqrt(sum(x * x for x in err[:3]))
     r_deg = math.sqrt(sum(x * x for x in err[3:]))
     assert not r.false_converged, (r.state, t_um, r_deg, r.reason)
+    # Nothing of the fly changed: what the liquid hides is said as the liquid's (``covered``).
+    assert "the sample changed since its reference" not in r.reason, r.reason
     # The liquid hid part of it: its rotation defined only to ~0.2°, whatever the tolerance.
     assert r.state != "converged" or r_deg <= 0.05, (r.state, r_deg, r.reason)
     if r.state == "settled":

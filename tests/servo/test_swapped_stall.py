@@ -2,7 +2,7 @@
 tester's case: the branch's reference with a fly put back stalled 63 µm and 1.3° off, truly
 324 µm and 12.9°, reading 18 % of its reference unmatched and 12.5 µm rms deformed, and was
 told "the pose estimate is too noisy for this tolerance …: start again with a larger
-tolerance, or check the rig")."""
+tolerance, or check the rig", nothing of the sample in doubt)."""
 
 from __future__ import annotations
 
@@ -36,6 +36,6 @@ def test_a_swapped_sample_that_stalls_is_not_told_to_loosen_the_tolerance() -> N
     assert result.state == "failed", reason
     assert remedy("stalled", method="pca+icp") not in reason, reason
     if "sample changed since its reference" in reason:  # a stall's end: the sample in doubt
-        assert CHANGED_STALL_REMEDY in reason, reason
+        assert CHANGED_STALL_REMEDY in reason and "not this reference's" in reason, reason
     else:  # another end (a jump, a refusal) names the sample itself
         assert "this reference" in reason, reason
