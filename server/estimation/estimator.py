@@ -22,12 +22,13 @@ from server.devices.interfaces import Volume
 from server.estimation.artefacts import ArtefactReport, ScanMotion
 from server.estimation.estimate_quality import no_pose, pose_quality
 from server.estimation.extent import beyond_extent
+from server.estimation.free_reading import FreeReading, read_free
 from server.estimation.heap import keep_freed_memory
 from server.estimation.hypotheses import HypothesisChoice, choose_pca, closest, first_pose
 from server.estimation.icp import IcpResult, ReferenceModel
 from server.estimation.icp_pose import refine_pose
 from server.estimation.motion_fit import corrected, repeated, reported
-from server.estimation.observability import FreeReading, Observability, observability, read_free
+from server.estimation.observability import Observability, observability
 from server.estimation.pca_support import SharedSupport
 from server.estimation.pipeline import PlaneHint, segment_volume
 from server.estimation.platform_shift import platform_shift_um
@@ -89,7 +90,7 @@ class PoseEstimate:
     None: an estimate of points, or the defences off)."""
     free: FreeReading | None = None
     """The DoF the reference's shape leaves undetermined, as this estimate read them (the
-    pose is held along them: ``observability.read_free``); None where there are none."""
+    pose is held along them: ``free_reading.read_free``); None where there are none."""
     hypotheses: HypothesisChoice | None = None
     """A run's first estimate (no previous one, with a reference): which PCA frame hypothesis
     was kept and how clearly (``hypotheses``); None otherwise."""

@@ -32,19 +32,16 @@ from scipy.spatial.transform import Rotation
 
 from server.estimation.icp import ReferenceModel
 from server.estimation.roll_axis import refined_axis
-from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T, pose_error
+from server.geometry.transforms import FloatArray, invert_T, make_T, pose_error
 
 __all__ = [
     "MAX_REVOLUTION_GROWTH",
     "MIN_INFO_RATIO",
     "MIN_ROLL_RATIO",
     "SURE_ROLL_RATIO",
-    "UNTOLD_SLIDE_MM",
     "FreeDof",
-    "FreeReading",
     "Observability",
     "observability",
-    "read_free",
 ]
 
 #: Eigenvalue ratio (to the largest) under which a slide is undetermined (module docstring) ...
@@ -56,7 +53,7 @@ MIN_ROLL_RATIO = 0.006
 #: revolution about it (``MAX_REVOLUTION_GROWTH``): the domain run's ant 115 (half grid) read
 #: 0.0040 and was held, its truth 4° off, a FALSE converged. Under it (a scatter ≳ 2.2x the
 #: ant's 0.06° rms at 0.010) the roll is free whatever the shape: the round slab's turn
-#: (0.0003-0.0007), whose bumps tell it only to the fit's probe (``read_free``).
+#: (0.0003-0.0007), whose bumps tell it only to the fit's probe (``free_reading.read_free``).
 SURE_ROLL_RATIO = 0.002
 #: The reference turned about the roll's axis and laid on itself (``RollAxis.growth``: its
 #: median residual over the 5° turn's, its own noise at its pitch), over the domain run's
@@ -162,164 +159,10 @@ class Observability:
         return pose_error(self.T_reference, self.held(T)), self.sizes(T)
 
 
-#: The offsets (deg for a roll, mm for a slide) at which ``read_free`` probes the fit.
-_ROLL_STEPS_DEG = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 180.0)
-_SLIDE_STEPS_MM = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-#: Measured on first estimates (``rig``, half preset): the round slab's median distance of
-#: the cloud to the reference rose from 1.27 µm at its best to 1.41 at 2° and 1.66 at 4° (its
-#: bumps tell the turn: read 0.06-0.21° off the truth); the lying core's and the standing
-#: core's wandered by ±5 % over ±8° (their reads 0.9° and 34° off). A free DoF counts as told
-#: by its fit (steered by its reading) only where the median rises beyond this factor within
-#: ``RESOLVED_*`` of the best on both sides: a clear valley, which the ±5 % wander of a flat
-#: profile never makes (the round slab: 1.31x at 4°; the cores: 1.08x at 8°). Elsewhere the
-#: DoF is held at the reference's. Either way its width is how far the fit stays within this
-#: factor (a flat one's: ≥ 8°; a told one's: ≤ ``RESOLVED_*``, at least the finest step).
-VALLEY = 1.2
-RESOLVED_DEG = 4.0
-RESOLVED_MM = 0.02
-#: An untold roll's width: any angle (``FreeReading.words``: "any angle" from 180° up).
-UNTOLD_ROLL_DEG = 180.0
-#: An untold slide's width: not measured. The probe's fit is point-to-plane: a flat top
-#: whose walls the beam does not see fits as well slid anywhere its cloud stays on the top,
-#: so its valley is that plateau, cut by the probe's coarse steps (0.5 mm, then 1 mm) and
-#: read about a best that is noise on it. The tilted box put back 0.5 mm off (hard cases,
-#: full preset) read ±377 µm along e1 with its truth 639 µm off: a FALSE bound. Nothing the
-#: cloud tells bounds such a slide (the sample may be larger than the field of view), so no
-#: figure is quoted (``FreeReading.words``: "not measured").
-UNTOLD_SLIDE_MM = float("inf")
-
-
-@dataclasses.dataclass(frozen=True)
-class FreeReading:
-    """An estimate's free DoF: how far it read each from the reference and how far off it
-    could be and fit as well."""
-
-    observability: Observability
-    sizes: FloatArray
-    """The estimate's free parts as the fit reads them (``split``'s units: deg, mm): ICP's
-    result moved to the best probed offset."""
-    widths: FloatArray
-    """How far each could move and fit the reference nearly as well (``VALLEY``); an untold
-    roll's ``UNTOLD_ROLL_DEG`` (any angle), an untold slide's ``UNTOLD_SLIDE_MM`` (infinite:
-    not measured): the shape does not tell it."""
-    resolved: tuple[bool, ...] = ()
-    """Per DoF: its width within ``RESOLVED_*``: the estimate keeps the reading (else it is
-    held at the reference's)."""
-
-    def bounds(self) -> FloatArray:
-        """How far the sample may lie from its reference along each (|read| + width)."""
-        return np.abs(self.sizes) + self.widths
-
-    def words(self) -> str:
-        """'roll about the sample's long axis (e1) undetermined (± 2.1°): …' per DoF."""
-        parts = []
-        told = self.resolved or (False,) * len(self.widths)
-        for dof, b, w, fit in zip(
-            self.observability.free, self.bounds(), self.widths, told, strict=True
-        ):
-            if dof.rotation:
-                size = "any angle" if b >= 180.0 else f"± {b:.2f}°"
-            else:  # an untold slide's bound is not measured (``UNTOLD_SLIDE_MM``): no figure
-                size = f"± {1000 * b:.0f} µm" if np.isfinite(b) else "not measured"
-            if fit:  # steered by its reading, which only the fit's residual tells
-                parts.append(
-                    f"{dof.words()} weakly determined ({size}): the shape tells it to within "
-                    f"{w:g}{'°' if dof.rotation else ' mm'} only, outside the tolerance test"
-                )
-            else:
-                parts.append(f"{dof.words()} undetermined ({size}): the shape does not tell it")
-        return "; ".join(parts)
-
-
 def _T_of_error(T_reference: FloatArray, error: FloatArray) -> FloatArray:
     """The pose whose ``pose_error`` from ``T_reference`` is ``error``."""
     R = Rotation.from_rotvec(np.deg2rad(error[3:])).as_matrix()
     return make_T(R.T @ T_reference[:3, :3], T_reference[:3, 3] - error[:3])
-
-
-def _mean_square_mm2(reference: ReferenceModel, X: FloatArray, *, cap_mm: float = 0.05) -> float:
-    index = reference.coarse_index
-    d, j = index.query(X, k=1, distance_upper_bound=0.15)
-    ok = np.isfinite(d)
-    r = np.full(len(X), cap_mm)
-    N = np.asarray(reference.cloud_coarse.normals)
-    r[ok] = np.abs(np.einsum("ij,ij->i", X[ok] - index.data[j[ok]], N[j[ok]]))
-    return float(np.mean(np.minimum(r, cap_mm) ** 2)) if len(r) else cap_mm**2
-
-
-def read_free(
-    reference: ReferenceModel,
-    obs: Observability,
-    points_mm: npt.ArrayLike,
-    *,
-    T_oct_sample: npt.ArrayLike,
-    first: FreeReading | None = None,
-) -> tuple[FloatArray, FreeReading]:
-    """An estimate's free DoF. On a run's first estimate (``first`` None) each is read off
-    the fit itself: the cloud mapped onto the reference with the free part moved by
-    ±``_*_STEPS``; told where the median distance rises beyond ``VALLEY`` within
-    ``RESOLVED_*`` of its best, else untold (either way its width
-    ``VALLEY``'s). Only the first is probed: near the goal the scan samples the surface where
-    the reference did, and every DoF then fits best at the reference's (the standing core's
-    turn showed a valley 1.4° wide there, 23° from its truth). Later estimates keep ICP's
-    reading of a told DoF and are **held** at the reference's along an untold one, so the
-    loop never steers by what the shape does not tell (the standing core steered by its read,
-    34° off its truth, ended 39° off); the bound of an untold one is then the first read's
-    size plus its width, since nothing moved it. ~25 ms on the first estimate."""
-    T = np.asarray(T_oct_sample, dtype=np.float64)
-    sizes = obs.sizes(T)
-    if first is None:
-        first = _probe(reference, obs, points_mm, T=T, sizes=sizes)
-        sizes = first.sizes
-    told = np.array(first.resolved, dtype=bool)
-    shown = np.where(told, sizes, first.sizes)
-    reading = FreeReading(
-        observability=obs, sizes=shown, widths=first.widths, resolved=first.resolved
-    )
-    return obs.held(T, np.where(told, sizes, 0.0)), reading
-
-
-def _probe(
-    reference: ReferenceModel,
-    obs: Observability,
-    points_mm: npt.ArrayLike,
-    *,
-    T: FloatArray,
-    sizes: FloatArray,
-) -> FreeReading:
-    """``read_free``'s probe of the fit along each free DoF (the first estimate's)."""
-    T_ref = reference.T_oct_sample
-    P = np.asarray(points_mm, dtype=np.float64)
-    P = P[:: max(1, len(P) // 3000)]
-    sizes = sizes.copy()
-    widths = np.zeros(len(sizes))
-    resolved = []
-    for k, dof in enumerate(obs.free):
-        steps = _ROLL_STEPS_DEG if dof.rotation else _SLIDE_STEPS_MM
-        offsets = np.array([0.0, *steps, *(-s for s in steps)])
-        fits = []
-        for off in offsets:
-            probe = sizes.copy()
-            probe[k] += off
-            T_probe = obs.held(T, probe)
-            fits.append(reference.start_residual_mm(apply_T(T_ref @ invert_T(T_probe), P)))
-        fit = np.array(fits)
-        best = float(offsets[int(np.argmin(fit))])
-        valley = float(np.max(np.abs(offsets[fit <= VALLEY * fit.min()] - best)))
-        told = valley <= (RESOLVED_DEG if dof.rotation else RESOLVED_MM)
-        # The bound's width is the valley's, never under the probe's finest step: ICP's
-        # reading near the goal lies anywhere in it (the width within 5 % of the best,
-        # 0-0.5°, was broken by 0.3-2.4° in the domain run: the round slab's turn, the lying
-        # core's roll). An untold roll's is any angle: a valley wider than ``RESOLVED_DEG``
-        # is the first view's difference from the reference's, not the shape telling it
-        # (the turned domain run's standing core 40: a valley of ±16°, its truth 28° off);
-        # an untold slide's is not measured (``UNTOLD_SLIDE_MM``: a plateau, not a valley).
-        untold = UNTOLD_ROLL_DEG if dof.rotation else UNTOLD_SLIDE_MM
-        widths[k] = max(valley, steps[0]) if told else untold
-        if not told:
-            sizes[k] += best  # the fit's best read; a told one keeps ICP's
-        resolved.append(bool(told))
-    return FreeReading(observability=obs, sizes=sizes, widths=widths, resolved=tuple(resolved))
 
 
 def observability(
@@ -339,49 +182,71 @@ def observability(
     J = np.hstack([N, np.cross(Q, N) / max(length, 1e-6)])
     w, V = np.linalg.eigh(J.T @ J / max(len(P), 1))
     ratios = w / max(float(w[-1]), 1e-300)
-    R = reference.T_oct_sample[:3, :3]
     free = []
     for k in np.flatnonzero(ratios < max(min_ratio, min_roll_ratio)):
-        v = V[:, k]
-        # A roll about an axis off the centroid couples a slide: |rotation part| is
-        # 1/√(1 + (d/L)²) for an axis at d from it. The lying core's lies ~0.9 L beneath its
-        # top's centroid (0.75); a roll counts where d ≤ 1.33 L (0.6): the nearly square
-        # slab's weakest mode, a slide with a turn (0.50, ratio 0.0054), is not one.
-        rotation = bool(np.linalg.norm(v[3:]) >= 0.6)
-        if ratios[k] >= (min_roll_ratio if rotation else min_ratio):
-            continue
-        point = np.zeros(3)
-        spread = (0.0, 0.0)
-        part = v[3:] if rotation else v[:3]
-        axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
-        if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
-            omega = v[3:] / length
-            line = refined_axis(
-                reference,
-                axis=part / np.linalg.norm(part),
-                point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
-            )
-            if ratios[k] >= SURE_ROLL_RATIO and line.growth() > MAX_REVOLUTION_GROWTH:
-                continue  # weak, but the shape tells it: ICP reads it as any other DoF
-            axis, point = R.T @ line.axis, R.T @ (line.point_mm - c)
-            spread = (line.tilt_rms_deg, line.offset_rms_mm)
-        free.append(
-            FreeDof(
-                direction=v.copy(),
-                ratio=float(ratios[k]),
-                rotation=rotation,
-                axis=axis,
-                point_mm=point,
-                sample_axis=int(np.argmax(np.abs(axis))),
-                axis_rms_deg=spread[0],
-                line_rms_mm=spread[1],
-            )
+        dof = _free_dof(
+            reference,
+            V[:, k],
+            ratio=float(ratios[k]),
+            length_mm=length,
+            min_ratio=min_ratio,
+            min_roll_ratio=min_roll_ratio,
         )
+        if dof is not None:
+            free.append(dof)
     return Observability(
         ratios=ratios,
         length_mm=length,
         free=_aligned_slides(tuple(free)),
         T_reference=reference.T_oct_sample,
+    )
+
+
+def _free_dof(
+    reference: ReferenceModel,
+    v: FloatArray,
+    *,
+    ratio: float,
+    length_mm: float,
+    min_ratio: float,
+    min_roll_ratio: float,
+) -> FreeDof | None:
+    """The information matrix's eigenvector ``v`` (of eigenvalue ratio ``ratio``) as a free
+    DoF: a roll with its axis line refined on the reference, or a slide; None where it is
+    told after all (over its kind's ratio, or a weak roll the shape tells)."""
+    c = reference.T_oct_sample[:3, 3]
+    R = reference.T_oct_sample[:3, :3]
+    # A roll about an axis off the centroid couples a slide: |rotation part| is
+    # 1/√(1 + (d/L)²) for an axis at d from it. The lying core's lies ~0.9 L beneath its
+    # top's centroid (0.75); a roll counts where d ≤ 1.33 L (0.6): the nearly square
+    # slab's weakest mode, a slide with a turn (0.50, ratio 0.0054), is not one.
+    rotation = bool(np.linalg.norm(v[3:]) >= 0.6)
+    if ratio >= (min_roll_ratio if rotation else min_ratio):
+        return None
+    point = np.zeros(3)
+    spread = (0.0, 0.0)
+    part = v[3:] if rotation else v[:3]
+    axis = R.T @ (part / np.linalg.norm(part))  # in the body frame
+    if rotation:  # the velocity at the centroid is ω x (c - p): p = c + ω x v / |ω|²
+        omega = v[3:] / length_mm
+        line = refined_axis(
+            reference,
+            axis=part / np.linalg.norm(part),
+            point_mm=c + np.cross(omega, v[:3]) / float(omega @ omega),
+        )
+        if ratio >= SURE_ROLL_RATIO and line.growth() > MAX_REVOLUTION_GROWTH:
+            return None  # weak, but the shape tells it: ICP reads it as any other DoF
+        axis, point = R.T @ line.axis, R.T @ (line.point_mm - c)
+        spread = (line.tilt_rms_deg, line.offset_rms_mm)
+    return FreeDof(
+        direction=v.copy(),
+        ratio=ratio,
+        rotation=rotation,
+        axis=axis,
+        point_mm=point,
+        sample_axis=int(np.argmax(np.abs(axis))),
+        axis_rms_deg=spread[0],
+        line_rms_mm=spread[1],
     )
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from server.devices.interfaces import DeviceError
 from server.devices.presets import RegionPattern
 from server.estimation.estimator import PoseEstimate
-from server.estimation.observability import FreeReading
+from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray, pose_error
 from server.servo.convergence import ServoStatus
 from server.servo.law import Gain, feature_error, sample_twist

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from server.devices.interfaces import DeviceError
-from server.estimation.observability import FreeReading
+from server.estimation.free_reading import FreeReading
 from server.geometry.hexapod_pose import T_from_q
 from server.geometry.transforms import (
     FloatArray,

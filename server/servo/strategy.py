@@ -58,7 +58,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.devices.presets import RegionPattern, ScanPreset
-from server.estimation.observability import FreeReading
+from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.fast_held import HeldScans
 from server.servo.fast_params import FastParams

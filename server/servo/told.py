@@ -3,7 +3,7 @@ sphere put back 7° off read a correction beyond the hexapod's reach; the job as
 to "turn it 24° and re-seat it, tilted 28°", then again, and ended 89° off: its turn is
 nothing the scan can measure).
 
-An estimate's untold DoF (``observability.FreeReading``: rolls and slides whose fit has no
+An estimate's untold DoF (``free_reading.FreeReading``: rolls and slides whose fit has no
 valley) are held at the reference's, one after the other, which leaves large readings mixed
 into the rest (the sphere's two rolls, held, still left 28° of tilt). A person's turn and
 shift are coarse (5°, 0.5 mm), so here the correction is taken, to first order, out of
@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from server.estimation.observability import FreeReading
+from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray
 
 __all__ = ["MEET_SHARE", "told_error", "told_feature", "untold_directions", "untold_reach_words"]

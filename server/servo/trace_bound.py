@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from server.estimation.observability import FreeReading
+from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound, end_bound
 from server.servo.records import IterationRecord

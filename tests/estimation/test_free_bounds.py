@@ -10,14 +10,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.estimation.observability import (
+from server.estimation.free_reading import (
     _ROLL_STEPS_DEG,
     UNTOLD_ROLL_DEG,
     VALLEY,
-    FreeDof,
-    Observability,
     _probe,
 )
+from server.estimation.observability import FreeDof, Observability
 
 
 class _Profile:

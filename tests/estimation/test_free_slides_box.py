@@ -15,13 +15,12 @@ import trimesh
 
 from server.bench.demo import run_trial, trial_rig
 from server.bench.trials import Trial
-from server.estimation.observability import (
+from server.estimation.free_reading import (
     _SLIDE_STEPS_MM,
     UNTOLD_SLIDE_MM,
-    FreeDof,
-    Observability,
     _probe,
 )
+from server.estimation.observability import FreeDof, Observability
 from server.geometry.transforms import make_T, pose_error
 
 REFERENCE_POSE = [4.0, 4.5, 1.0, 6.0, 4.0, 5.0]

@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 from kits.records_kit import still_record
 
-from server.estimation.observability import FreeDof, FreeReading, Observability
+from server.estimation.free_reading import FreeReading
+from server.estimation.observability import FreeDof, Observability
 from server.servo.records import IterationRecord
 from server.servo.trace_bound import HELD_ROLL_BIAS_DEG, UNSEEN_BIAS, records_bound
 

@@ -12,7 +12,8 @@ import pytest
 
 from server.bench.trial_rig import trial_rig
 from server.bench.trials import Trial
-from server.estimation.observability import FreeDof, FreeReading, Observability
+from server.estimation.free_reading import FreeReading
+from server.estimation.observability import FreeDof, Observability
 from server.geometry.transforms import make_T
 from server.servo.ending import flipped_reach_words
 from server.servo.loop import ServoParams
