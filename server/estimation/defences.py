@@ -7,7 +7,7 @@ point 2), in order:
 2. the mirror image of structure above zero delay rejected: A-scans that still had a return
    inside the mask after the lines (a coherent patch, not a line across the field: the sample
    reaches above the top of the range) give no point, and the cloud counts as cut off there;
-3. a flat interface spanning the field (``interfaces``): over the sample (a coverslip, a
+3. a flat interface spanning the field (``interface_step``): over the sample (a coverslip, a
    liquid surface) its A-scans are detected again beneath it and the depths corrected for its
    refraction; under it (a glass dish's bottom, above the platform's predicted plane) it
    becomes the platform the segmentation removes;
@@ -26,13 +26,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from server.estimation import background, glass_floor, implementation, interfaces, motion
-from server.estimation.artefacts import ArtefactReport, Interface
+from server.estimation import background, implementation, motion
+from server.estimation.artefacts import ArtefactReport
+from server.estimation.background import Samples
 from server.estimation.fast import segmentation as segmentation_fast
+from server.estimation.interface_step import defend_interfaces
 from server.estimation.platform_plane import Plane
 from server.estimation.surface import SurfaceMap, SurfaceSettings
 
-__all__ = ["MIRROR_MIN_MM2", "PRECHECK_ABOVE_MM", "Defended", "defend"]
+__all__ = ["MIRROR_MIN_MM2", "Defended", "defend"]
 
 #: A patch of returns inside the zero-delay mask of at least this area is a fold (smaller:
 #: a weak line's or the noise's chance crossings).
@@ -48,21 +50,6 @@ FOLD_REACH_UM = 300.0
 FOLD_MIN_SHARE = 0.3
 #: A-scans next to a fold are rejected with it (its edge, where the folded bulk fades).
 _MIRROR_MARGIN_PX = 2
-#: An interface over the sample lies this far above the platform's predicted plane at least
-#: (the hint is off by ~0.2 mm): under ``interfaces.MIN_SHARE`` of the A-scans that high,
-#: no interface is looked for.
-PRECHECK_ABOVE_MM = 0.25
-
-#: A floor (a glass dish's bottom, a 1 mm slide) lies at most this far above the platform's
-#: predicted plane (the hint is off by ~0.2 mm): a plane higher with the sample above it in
-#: places is a liquid's surface the sample breaks through.
-FLOOR_MAX_MM = 1.2
-
-#: A cover has returns beneath it in at least this share of its A-scans (the sample, a few %
-#: of the field; noise alone ~1e-7): the deepest surface (the platform) has none.
-_MIN_BENEATH = 0.005
-
-Samples = npt.NDArray[np.uint8] | npt.NDArray[np.uint16]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,6 +84,47 @@ def defend(
         db_count=db_count,
         first_sample=k0,
     )
+    surface, patches = _beneath_lines(
+        surface, volume_data, settings=settings, lines=lines, db_count=db_count, k0=k0
+    )
+    mirror_share = 0.0
+    fold = _fold(patches, surface, volume_data, db_count=db_count)
+    if fold is not None:
+        surface = _without(surface, fold)
+        mirror_share = _share(fold)
+    faced = surface
+    surface, found, floor = defend_interfaces(
+        surface, volume_data, settings=settings, lines=lines, db_count=db_count, hint=hint
+    )
+    # The motion is only read here (a rescan for a knock, ``pca``'s report): the surface's
+    # own reading confounds the sample's shape with motion where the sample fills the
+    # B-scans; ``pca+icp`` reads it again against the reference and takes it off there
+    # (``motion_fit``).
+    seen, _ = motion.measure(surface)
+    if seen is not None:
+        seen = dataclasses.replace(seen, corrected=False)
+    report = ArtefactReport(
+        lines=tuple((ln.depth_mm, ln.db) for ln in lines),
+        masked_um=k0 * dz_um,
+        interfaces=found,
+        mirror_share=mirror_share,
+        motion=seen,
+    )
+    return Defended(surface=surface, report=report, floor=floor, faced=faced)
+
+
+def _beneath_lines(
+    surface: SurfaceMap,
+    volume_data: Samples,
+    *,
+    settings: SurfaceSettings,
+    lines: list[background.FixedLine],
+    db_count: float | None,
+    k0: int,
+) -> tuple[SurfaceMap, npt.NDArray[np.bool_]]:
+    """Step 1: the A-scans whose first return lay inside the zero-delay mask (its first
+    ``k0`` samples) or on a fixed line detected again beneath it, with the coherent patches
+    of structure inside the mask (left as they were: ``_fold`` looks at them)."""
     k = surface.k_index
     in_mask = (k >= 0) & (k < k0)
     patches, scattered = _in_mask(in_mask, surface)
@@ -119,28 +147,7 @@ def defend(
         )
     if _share(masked) >= background.LINE_MIN_SHARE:  # a line there: nothing is seen in it
         surface = dataclasses.replace(surface, first_sample=k0)
-    mirror_share = 0.0
-    fold = _fold(patches, surface, volume_data, db_count=db_count)
-    if fold is not None:
-        surface = _without(surface, fold)
-        mirror_share = _share(fold)
-    faced = surface
-    surface, found, floor = _interfaces(surface, volume_data, settings, lines, db_count, hint)
-    # The motion is only read here (a rescan for a knock, ``pca``'s report): the surface's
-    # own reading confounds the sample's shape with motion where the sample fills the
-    # B-scans; ``pca+icp`` reads it again against the reference and takes it off there
-    # (``motion_fit``).
-    seen, _ = motion.measure(surface)
-    if seen is not None:
-        seen = dataclasses.replace(seen, corrected=False)
-    report = ArtefactReport(
-        lines=tuple((ln.depth_mm, ln.db) for ln in lines),
-        masked_um=k0 * dz_um,
-        interfaces=found,
-        mirror_share=mirror_share,
-        motion=seen,
-    )
-    return Defended(surface=surface, report=report, floor=floor, faced=faced)
+    return surface, patches
 
 
 def _share(mask: npt.NDArray[np.bool_]) -> float:
@@ -238,166 +245,3 @@ def _without(surface: SurfaceMap, ascans: npt.NDArray[np.bool_]) -> SurfaceMap:
     depth[ascans] = np.nan
     rej |= ascans
     return dataclasses.replace(surface, k_index=k, depth_mm=depth, rejected=rej)
-
-
-def _high_share(surface: SurfaceMap, hint: Plane) -> float:
-    """The share of the grid's A-scans whose return lies ``PRECHECK_ABOVE_MM`` above the
-    hinted platform (a regular subsample)."""
-    nx, ny = surface.shape
-    step = max(1, (nx * ny) // 4096)
-    flat = np.arange(0, nx * ny, step)
-    depth = surface.depth_mm.reshape(-1)[flat]
-    x, y = surface.xy_mm()
-    i, j = np.divmod(flat, ny)
-    zp = interfaces.plane_depth_mm(hint, x[i], y[j])
-    return float(np.count_nonzero(depth < zp - PRECHECK_ABOVE_MM)) / len(flat)
-
-
-def _interfaces(
-    surface: SurfaceMap,
-    data: Samples,
-    settings: SurfaceSettings,
-    lines: list[background.FixedLine],
-    db_count: float | None,
-    hint: Plane | None,
-) -> tuple[SurfaceMap, tuple[Interface, ...], Plane | None]:
-    """Step 3: a cover looked beneath and corrected, or a floor found (module docstring)."""
-    if hint is not None and _high_share(surface, hint) < 0.5:
-        # Nothing spans the field above the platform: the clean path, or a glass floor that
-        # does not face the beam (its top's weak return in part of the field).
-        floor = glass_floor.find_floor(surface, hint)
-        if floor is None:
-            return surface, (), None
-        return surface, (floor.interface(surface),), floor.top
-    fit = interfaces.find_plane(surface)
-    if fit is None:
-        return surface, (), None
-    if hint is not None and _height_above(fit.plane, hint, surface) < PRECHECK_ABOVE_MM:
-        return surface, (), None  # the platform itself
-    # The sample above it: a floor, unless it lies too high over the platform for one: then a
-    # liquid's surface the sample breaks through (a fly immersed to 2 mm reaches 2.6 mm up).
-    pierced = fit.above > interfaces.MAX_ABOVE
-    if pierced and (hint is None or _height_above(fit.plane, hint, surface) < FLOOR_MAX_MM):
-        return surface, (fit.interface(surface, "dish"),), fit.plane
-    # Above the platform's predicted plane it is a cover whatever lies beneath (its faces,
-    # facing the beam, may saturate and streak the A-scans there: no point, not the face).
-    under = _beneath(surface, data, fit, settings, lines, db_count, required=hint is None)
-    if under is None:
-        return surface, (), None  # nothing beneath: the deepest surface, not a cover
-    # (Beneath a liquid the platform may lie beyond the range: 1.33 x its depth below it.)
-    second = interfaces.find_plane(under, below_mm=interfaces.depth_map(under, fit.plane))
-    apart = (
-        None if second is None else second.depth_at_centre_mm(under) - fit.depth_at_centre_mm(under)
-    )
-    if second is not None and apart is not None and _harmonic(fit, apart, under):
-        # The face's harmonic ghost (its clipped fringes) at twice its depth, not a glass's
-        # second face: what lies beneath it there is found again; one face, a liquid's.
-        under = _beneath(under, data, second, settings, lines, db_count, required=False) or under
-    elif (
-        second is not None
-        and apart is not None
-        and 0.0 < apart <= interfaces.PLATE_MAX_MM
-        and interfaces.parallel(fit.plane, second.plane)
-        and second.above <= fit.share  # nothing between the faces but glass
-    ):
-        if pierced:  # no sample breaks through glass: the floor it was taken for so far
-            return surface, (fit.interface(surface, "dish"),), fit.plane
-        under2 = _beneath(under, data, second, settings, lines, db_count, required=False)
-        if under2 is not None:
-            under2 = _without_ghost(under2, data, second, apart, settings, lines, db_count)
-            fixed = interfaces.corrected_depths(
-                under2, kind="coverslip", first=fit.plane, second=second.plane
-            )
-            face = fit.interface(
-                surface,
-                "coverslip",
-                refractive_index=interfaces.N_GLASS,
-                thickness_mm=apart / interfaces.N_GLASS,
-                corrected=True,
-            )
-            return fixed, (_blanking(face, surface, fixed, fit, data),), None
-    fixed = interfaces.corrected_depths(under, kind="liquid", first=fit.plane)
-    face = fit.interface(surface, "liquid", refractive_index=interfaces.N_WATER, corrected=True)
-    return fixed, (_blanking(face, surface, fixed, fit, data),), None
-
-
-def _blanking(
-    face: Interface,
-    surface: SurfaceMap,
-    beneath: SurfaceMap,
-    fit: interfaces.PlaneFit,
-    data: Samples,
-) -> Interface:
-    """``face`` with the share of its A-scans whose face clipped the camera and of those with
-    nothing found ``beneath`` it."""
-    ascans, _ = interfaces.beneath(surface, fit)
-    if len(ascans) == 0:
-        return face
-    top = np.iinfo(data.dtype).max
-    saturated = float(np.mean(surface.intensity.reshape(-1)[ascans] >= top))
-    blanked = float(np.mean(beneath.k_index.reshape(-1)[ascans] < 0))
-    return dataclasses.replace(face, saturated=saturated, blanked=blanked)
-
-
-def _without_ghost(
-    surface: SurfaceMap,
-    data: Samples,
-    bottom: interfaces.PlaneFit,
-    apart_mm: float,
-    settings: SurfaceSettings,
-    lines: list[background.FixedLine],
-    db_count: float | None,
-) -> SurfaceMap:
-    """Beneath a glass plate's bottom face, its double bounce (the light reflected twice
-    inside the glass, R² weaker: 39 dB over the floor for glass): a third face parallel to
-    the others, as far (as seen) beneath the bottom face as that one lies beneath the top.
-    Its A-scans are detected again beneath it (the sample lies under it there)."""
-    ghost = interfaces.find_plane(surface, below_mm=interfaces.depth_map(surface, bottom.plane))
-    if ghost is None or not interfaces.parallel(ghost.plane, bottom.plane):
-        return surface
-    spacing = ghost.depth_at_centre_mm(surface) - bottom.depth_at_centre_mm(surface)
-    if abs(spacing - apart_mm) > 3 * interfaces.TOLERANCE_MM:
-        return surface
-    under = _beneath(surface, data, ghost, settings, lines, db_count, required=False)
-    return surface if under is None else under
-
-
-def _harmonic(first: interfaces.PlaneFit, apart_mm: float, surface: SurfaceMap) -> bool:
-    """A plane ``apart_mm`` beneath ``first`` lies at twice its depth from zero delay: the
-    harmonic ghost of a face that clipped the camera (``artefact_glare`` in the simulator;
-    the fly under a level liquid 0.926 mm down: the ghost 0.926 mm beneath it, to 0.3 µm). A
-    glass's bottom face lies 1.52 x its thickness beneath the top, wherever the top is: within
-    one tolerance of this only by chance (a 0.15 mm coverslip 0.23 mm down)."""
-    return abs(apart_mm - first.depth_at_centre_mm(surface)) <= interfaces.TOLERANCE_MM
-
-
-def _height_above(plane: Plane, hint: Plane, surface: SurfaceMap) -> float:
-    """How far ``plane`` lies above ``hint`` at the field's centre (mm)."""
-    x, y = surface.xy_mm()
-    xc, yc = float(x.mean()), float(y.mean())
-    return float(interfaces.plane_depth_mm(hint, xc, yc) - interfaces.plane_depth_mm(plane, xc, yc))
-
-
-def _beneath(
-    surface: SurfaceMap,
-    data: Samples,
-    fit: interfaces.PlaneFit,
-    settings: SurfaceSettings,
-    lines: list[background.FixedLine],
-    db_count: float | None,
-    *,
-    required: bool = True,
-) -> SurfaceMap | None:
-    """The A-scans on the plane detected again beneath it (None: ``required`` and nearly
-    none finds anything there: the deepest surface, not a face)."""
-    ascans, start_mm = interfaces.beneath(surface, fit)
-    if len(ascans) == 0:
-        return None
-    dz_mm = surface.voxel_size_um[2] / 1000.0
-    start = np.ceil(start_mm.reshape(-1)[ascans] / dz_mm).astype(np.intp)
-    start = np.clip(start, surface.first_sample, surface.n_depth)
-    under = background.redetect(
-        surface, data, ascans, settings=settings, start=start, lines=lines, db_count=db_count
-    )
-    found = np.count_nonzero(under.k_index.reshape(-1)[ascans] >= 0)
-    return under if found >= _MIN_BENEATH * len(ascans) or not required else None
