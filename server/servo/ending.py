@@ -183,68 +183,84 @@ def command_end(run: RunState, seen: Seen, command: Command, *, method: Method) 
     the convergence verdict (in words, with its remedy and a changed sample's words), or no
     step left on the way (the limits crossed mid-path: the same remedy as out of reach)."""
     if command.out_of_reach is not None:
-        hand = command.out_of_reach
-        if (tilt := cover_tilt(seen.estimate)) is not None:
-            return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
-        if (why := unseen_reach_words(seen.estimate, hand)) is not None:
-            return JobEnds(JobState.FAILED, why)
-        if (why := flipped_reach_words(hand)) is not None:
-            return JobEnds(JobState.FAILED, why)
-        return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
+        return _reach_end(seen, command.out_of_reach)
     if command.status != "running":
-        why = series = run.tracker.why if run.plan is None else run.plan.why
-        defined_deg = defined_rotation_deg(seen.estimate)
-        defined_mm = translation_defined_mm(seen.estimate.quality)
-        bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
-        tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
-        defined = defined_deg <= tol[1] and defined_mm <= tol[0]
-        dim = dim_scans(run, last=DIM_SCANS)  # the bound's: the series is dim
-        changed_since = seen.estimate.quality.changed
-        unvouched = command.status == "converged" and not vouches(
-            bound, tol=tol, changed=changed_since
-        )
-        if unvouched and defined and run.extra_scans < EXTRA_SCANS:
-            run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
-            return None
-        pooled = None
-        if command.status == "stalled" and run.plan is not None and defined:
-            pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
-            pooled = None if dim is not None else pooled  # its mean shares the dim bias
-            if pooled is not None and not _evidence(run, seen):
-                if run.extra_scans < EXTRA_SCANS:  # one full scan at rest, then judged again
-                    run.extra_scans += 1
-                    run.plan.take_full()
-                    return None
-                pooled = None
-        cut = None if pooled is not None else _stall_cut(run, seen, command, bound=bound, tol=tol)
-        if cut is not None:  # the robot's limits stopped it, not the estimate's floor
-            ended, why, hand = JobState.FAILED, cut[0], cut[1]
-        elif pooled is not None:  # the still scans' mean earns what none alone did
-            free = seen.estimate.free  # named with their bound, as a series' converged does
-            tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
-            ended, why = JobState.CONVERGED, pooled + tail
-        else:
-            ended, why = end_state(
-                command.status,
-                why,
-                bound=bound,
-                tol=tol,
-                method=method,
-                defined_deg=defined_deg,
-                defined_mm=defined_mm,
-                changed=changed_since,
-            )
-        if cut is None:  # a series' verdict rests on its last scans
-            dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
-            ended, why = dim_end(dim, ended, why, series=series)
-        changed = change_words(seen.estimate.quality)  # a changed sample's verdict says so
-        if dim is not None and unmatched_only(seen.estimate.quality):
-            changed = None  # the unmatched share is the dim session's (``dim``), said
-        why = why if changed is None else f"{why}; {changed}"
-        return JobEnds(ended, why, replacement=None if cut is None else hand)
+        return _verdict_end(run, seen, command, method=method)
     if command.move[2] == 0.0 and not command.hold:
         return _blocked(run, seen, command)
     return None
+
+
+def _reach_end(seen: Seen, hand: Replacement) -> JobEnds:
+    """A put-back beyond the robot's reach: failed, with the hand remedy where the scan's
+    reading is one to re-mount the sample by (else why not: a cover's blanking, too little
+    seen, a tilt a hand would not make)."""
+    if (tilt := cover_tilt(seen.estimate)) is not None:
+        return JobEnds(JobState.FAILED, blanked_reach_words(tilt, hand), cover_tilt=tilt)
+    if (why := unseen_reach_words(seen.estimate, hand)) is not None:
+        return JobEnds(JobState.FAILED, why)
+    if (why := flipped_reach_words(hand)) is not None:
+        return JobEnds(JobState.FAILED, why)
+    return JobEnds(JobState.FAILED, hand.reason(), replacement=hand)
+
+
+def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method) -> JobEnds | None:
+    """The convergence verdict of a command no longer running, in words with its remedy and a
+    changed sample's words; None: another scan first (an unvouched bound, a pooled mean
+    without the last scan's evidence)."""
+    why = series = run.tracker.why if run.plan is None else run.plan.why
+    defined_deg = defined_rotation_deg(seen.estimate)
+    defined_mm = translation_defined_mm(seen.estimate.quality)
+    bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
+    tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
+    defined = defined_deg <= tol[1] and defined_mm <= tol[0]
+    dim = dim_scans(run, last=DIM_SCANS)  # the bound's: the series is dim
+    changed_since = seen.estimate.quality.changed
+    unvouched = command.status == "converged" and not vouches(bound, tol=tol, changed=changed_since)
+    if unvouched and defined and run.extra_scans < EXTRA_SCANS:
+        run.extra_scans += 1  # another scan narrows the bound (the steps since are in it)
+        return None
+    pooled = None
+    if command.status == "stalled" and run.plan is not None and defined:
+        pooled = pooled_words(bound, tol=tol, method=method, why=why, changed=changed_since)
+        pooled = None if dim is not None else pooled  # its mean shares the dim bias
+        if pooled is not None and not _evidence(run, seen):
+            if run.extra_scans < EXTRA_SCANS:  # one full scan at rest, then judged again
+                run.extra_scans += 1
+                run.plan.take_full()
+                return None
+            pooled = None
+    cut = None if pooled is not None else _stall_cut(run, seen, command, bound=bound, tol=tol)
+    if cut is not None:  # the robot's limits stopped it, not the estimate's floor
+        return JobEnds(JobState.FAILED, _with_changed(cut[0], seen, dim), replacement=cut[1])
+    if pooled is not None:  # the still scans' mean earns what none alone did
+        free = seen.estimate.free  # named with their bound, as a series' converged does
+        tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
+        ended, why = JobState.CONVERGED, pooled + tail
+    else:
+        ended, why = end_state(
+            command.status,
+            why,
+            bound=bound,
+            tol=tol,
+            method=method,
+            defined_deg=defined_deg,
+            defined_mm=defined_mm,
+            changed=changed_since,
+        )
+    # A series' verdict rests on its last scans.
+    dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
+    ended, why = dim_end(dim, ended, why, series=series)
+    return JobEnds(ended, _with_changed(why, seen, dim))
+
+
+def _with_changed(why: str, seen: Seen, dim: Dimness | None) -> str:
+    """``why`` with a changed sample's words: its verdict says so (unless the unmatched share
+    is the dim session's, ``dim``, said already)."""
+    changed = change_words(seen.estimate.quality)
+    if dim is not None and unmatched_only(seen.estimate.quality):
+        changed = None
+    return why if changed is None else f"{why}; {changed}"
 
 
 def dim_scans(run: RunState, *, last: int) -> Dimness | None:
