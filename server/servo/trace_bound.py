@@ -141,6 +141,39 @@ def records_bound(
     pose (``pca_frame.frame_repeat_deg2``); ``rim_mm``: ``pca``'s centroid error from the rim
     its sessions see differently, as a registration measured it at the end
     (``pca_rim.rim_error_mm``): the translation's bias where it exceeds the prior for it."""
+    finals, moveds, stds = _last_scans(
+        records, dt_s=dt_s, own_pattern=own_pattern, tol=tol, free=free
+    )
+    if not finals:
+        return None
+    bias = _method_bias(method, pitch_um=pitch_um, rim_mm=rim_mm)
+    held = (0.0, 0.0) if free is None else held_bias(free)
+    all_std = len(stds) == len(finals)
+    return end_bound(
+        finals,
+        moved=moveds,
+        stds=stds if all_std else None,
+        bias=(bias[0] + held[0], bias[1] + held[1]),
+        defined=(defined_mm, defined_deg),
+        reference_share=REFERENCE_SHARE.get(method, 1.0),
+        shared_draw=method in SHARED_DRAW,
+        prior=SCATTER_PRIOR.get(method) if all_std else None,
+        repeat_deg2=frame_deg2,
+        tol=tol,
+    )
+
+
+def _last_scans(
+    records: Sequence[IterationRecord],
+    *,
+    dt_s: float,
+    own_pattern: str,
+    tol: tuple[float, float] | None,
+    free: FreeReading | None,
+) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
+    """``records_bound``'s scans, oldest first: each used one's error moved to the end
+    (without its free parts), the move, and its own std (where it has one), back to the
+    last coarse scan, the approach's steps or ``MAX_SCANS``."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -165,28 +198,21 @@ def records_bound(
             stds.append(std if free is None else _held_std(free, y, std, cov))
         if len(finals) >= MAX_SCANS:
             break
-    if not finals:
-        return None
+    return finals[::-1], moveds[::-1], stds[::-1]
+
+
+def _method_bias(
+    method: str, *, pitch_um: float | None, rim_mm: float | None
+) -> tuple[float, float]:
+    """The method's error no scatter shows (mm, deg: ``UNSEEN_BIAS``), ``pca``'s grown with
+    the grid's pitch and by the rim its sessions see differently."""
     bias = UNSEEN_BIAS.get(method, (0.0, 0.0))
     if method == "pca" and pitch_um is not None:
         k = max(1.0, pitch_um / PCA_BIAS_PITCH_UM)
         bias = (k * bias[0], k * bias[1])
     if method == "pca" and rim_mm is not None:  # plus the registration's own unseen error
         bias = (max(bias[0], rim_mm + UNSEEN_BIAS["pca+icp"][0]), bias[1])
-    held = (0.0, 0.0) if free is None else held_bias(free)
-    all_std = len(stds) == len(finals)
-    return end_bound(
-        finals[::-1],
-        moved=moveds[::-1],
-        stds=stds[::-1] if all_std else None,
-        bias=(bias[0] + held[0], bias[1] + held[1]),
-        defined=(defined_mm, defined_deg),
-        reference_share=REFERENCE_SHARE.get(method, 1.0),
-        shared_draw=method in SHARED_DRAW,
-        prior=SCATTER_PRIOR.get(method) if all_std else None,
-        repeat_deg2=frame_deg2,
-        tol=tol,
-    )
+    return bias
 
 
 def held_bias(free: FreeReading) -> tuple[float, float]:
