@@ -24,26 +24,24 @@ GIL, or for a core taken by the load on a small machine).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 
 from server.bench.api_monitor import LoopLag, Monitor, Phase, run_phase
-from server.bench.live import HttpStack, expect, live_app, machine_info, peak_rss_mb
+from server.bench.api_report import report_doc
+from server.bench.live import HttpStack, LiveApp, expect, live_app
 from server.bench.soak import REFERENCE_POSE, placement_body, prepare_reference
 
-#: The targets: issue 27's p99 (issue 11 asked 50 ms at 20 streams and 50 GET/s), issue 11's
-#: loop period and memory.
-TARGET_P99_MS = 20.0
-TARGET_PERIOD_CHANGE_PCT = 5.0
-TARGET_PEAK_RSS_MB = 2048.0
 #: Where the sample is put back: 1.5 mm and 8° from the reference, so a slow job has far to go.
 OFFSET_POSE = (1.5, -1.0, 0.0, 0.0, 0.0, 8.0)
 #: λΔt = 0.005: 0.5 % of the error a step (a halving in ~139 steps), so the job keeps going
@@ -116,52 +114,24 @@ def run_bench_api(
     ):
         clients = {r: live.client(r) for r in live.tokens}
         try:
-            biopsy_id, _ = prepare_reference(live, clients)
-            operator = clients["operator"]
-            pose = np.add(REFERENCE_POSE, OFFSET_POSE)
-            expect(operator.post("/api/v1/sim/placement", json=placement_body(pose)), 200)
-            body = {**SLOW_GAINS, "max_iterations": max(1000, iterations + 10)}
-            r = operator.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
-            job_id = int(expect(r, 202)["id"])
-            monitor = Monitor(live.url, live.tokens["viewer"], job_id)
-            lag = LoopLag(live.app.state.ctx.events.loop)
-            try:
-                warm = 5
-                monitor.wait_iterations(warm, timeout_s=300)
-                phases: list[Phase] = []
-                base_each, load_each = baseline_s / (rounds + 1), load_s / rounds
-                token = live.tokens["viewer"]
-
-                def base() -> None:
-                    time.sleep(base_each)
-
-                def load() -> dict[str, Any]:
-                    return _load(
-                        live.url, token, job_id, sse=sse_clients, rps=rps, seconds=load_each,
-                        after_id=monitor.last_id, client=client,
-                    )  # fmt: skip
-
-                progress(
-                    f"warm after {warm} iterations; {rounds} rounds of {base_each:.1f} s alone "
-                    f"and {load_each:.1f} s under the load, then {base_each:.1f} s alone"
-                )
-                for i in range(rounds):
-                    phases.append(run_phase("baseline", base))
-                    progress(f"round {i + 1}: load")
-                    phases.append(run_phase("load", load))
-                    _still_running(monitor)
-                phases.append(run_phase("baseline", base))
-                _still_running(monitor)
-                if iterations:
-                    monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
-                operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
-            finally:
-                monitor.close()
-                lag.close()
+            phases, monitor, lag = _watched_job(
+                live,
+                clients,
+                phases=_Phases(
+                    sse_clients=sse_clients,
+                    rps=rps,
+                    base_s=baseline_s / (rounds + 1),
+                    load_s=load_s / rounds,
+                    rounds=rounds,
+                    client=client,
+                ),
+                iterations=iterations,
+                progress=progress,
+            )
         finally:
             for c in clients.values():
                 c.close()
-    return _report(
+    return report_doc(
         preset=preset,
         realtime=realtime,
         client=client,
@@ -174,6 +144,88 @@ def run_bench_api(
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _Phases:
+    """How the phases run: ``rounds`` load phases of ``load_s`` each (``sse_clients``
+    streams, ``rps`` GETs/s by ``client``), each between two baseline phases of ``base_s``."""
+
+    sse_clients: int
+    rps: float
+    base_s: float
+    load_s: float
+    rounds: int
+    client: str
+
+
+def _watched_job(
+    live: LiveApp,
+    clients: dict[str, httpx.Client],
+    *,
+    phases: _Phases,
+    iterations: int,
+    progress: Callable[[str], None],
+) -> tuple[list[Phase], Monitor, LoopLag]:
+    """The slow job started on the sample put back ``OFFSET_POSE`` off its reference, its
+    phases run while the monitor follows it (then it runs on to ``iterations``, if any, and
+    is stopped): the phases, the monitor and the event loop's lag."""
+    biopsy_id, _ = prepare_reference(live, clients)
+    operator = clients["operator"]
+    pose = np.add(REFERENCE_POSE, OFFSET_POSE)
+    expect(operator.post("/api/v1/sim/placement", json=placement_body(pose)), 200)
+    body = {**SLOW_GAINS, "max_iterations": max(1000, iterations + 10)}
+    r = operator.post(f"/api/v1/biopsies/{biopsy_id}/reposition", json=body)
+    job_id = int(expect(r, 202)["id"])
+    monitor = Monitor(live.url, live.tokens["viewer"], job_id)
+    lag = LoopLag(live.app.state.ctx.events.loop)
+    try:
+        done = _run_phases(live, monitor, job_id, phases=phases, progress=progress)
+        if iterations:
+            monitor.wait_iterations(iterations, timeout_s=iterations * 10.0)
+        operator.post(f"/api/v1/jobs/{job_id}/stop", json={})
+    finally:
+        monitor.close()
+        lag.close()
+    return done, monitor, lag
+
+
+def _run_phases(
+    live: LiveApp,
+    monitor: Monitor,
+    job_id: int,
+    *,
+    phases: _Phases,
+    progress: Callable[[str], None],
+) -> list[Phase]:
+    """After a few iterations' warm-up, the phases ``B L B L … L B`` (module docstring), each
+    load phase a fresh load process."""
+    warm = 5
+    monitor.wait_iterations(warm, timeout_s=300)
+    done: list[Phase] = []
+    token = live.tokens["viewer"]
+
+    def base() -> None:
+        time.sleep(phases.base_s)
+
+    def load() -> dict[str, Any]:
+        return _load(
+            live.url, token, job_id, sse=phases.sse_clients, rps=phases.rps,
+            seconds=phases.load_s, after_id=monitor.last_id, client=phases.client,
+        )  # fmt: skip
+
+    progress(
+        f"warm after {warm} iterations; {phases.rounds} rounds of {phases.base_s:.1f} s alone "
+        f"and {phases.load_s:.1f} s under the load, then {phases.base_s:.1f} s alone"
+    )
+    for i in range(phases.rounds):
+        done.append(run_phase("baseline", base))
+        progress(f"round {i + 1}: load")
+        done.append(run_phase("load", load))
+        _still_running(monitor)
+    done.append(run_phase("baseline", base))
+    _still_running(monitor)
+    return done
+
+
 def _still_running(monitor: Monitor) -> None:
     """The phases measure a running job: one that ended would stream nothing (its clients
     replay it and reconnect), and its figures would be of something else."""
@@ -183,172 +235,3 @@ def _still_running(monitor: Monitor) -> None:
             f"the job ended ({end.get('state')}: {end.get('reason')}) before the bench's "
             "phases did; shorten them (--baseline-s, --load-s)"
         )
-
-
-def _median(values: list[float]) -> float:
-    return float(np.median(values)) if values else float("nan")
-
-
-def _pct(a: float, b: float) -> float:
-    return (a / b - 1.0) * 100.0
-
-
-def _cpu_fields(phases: list[Phase], monitor: Monitor, kind: str) -> dict[str, Any]:
-    """The servo thread's CPU per iteration (the mean: the clock ticks are 10 ms) and the event
-    loop's share of a core, over the iterations of the phases of ``kind``."""
-    pairs = [ab for p in phases if p.kind == kind for ab in monitor.inside(p.start, p.end)]
-    servo = [
-        (b.servo_cpu_s - a.servo_cpu_s) * 1000.0
-        for a, b in pairs
-        if a.servo_cpu_s is not None and b.servo_cpu_s is not None
-    ]
-    loop = [
-        (b.loop_cpu_s - a.loop_cpu_s, b.arrived - a.arrived)
-        for a, b in pairs
-        if a.loop_cpu_s is not None and b.loop_cpu_s is not None
-    ]
-    loop_s, seconds = sum(c for c, _ in loop), sum(t for _, t in loop)
-    return {
-        f"servo_cpu_ms_per_iteration_{kind}": round(float(np.mean(servo)), 1) if servo else None,
-        f"event_loop_cpu_pct_{kind}": round(loop_s * 100.0 / seconds, 1) if seconds else None,
-    }
-
-
-def _lag(phases: Iterable[Phase], lag: LoopLag) -> dict[str, float | None]:
-    ms = [v for p in phases for v in lag.inside(p.start, p.end)]
-    return {**_percentiles(ms), "max_ms": round(max(ms), 2) if ms else None}
-
-
-def _percentiles(values: list[float], prefix: str = "") -> dict[str, float | None]:
-    a = np.asarray(values, dtype=float)
-    return {
-        f"{prefix}p{q}_ms": round(float(np.percentile(a, q)), 2) if a.size else None
-        for q in (50, 90, 95, 99)
-    }
-
-
-def _report(
-    *,
-    preset: str,
-    realtime: bool,
-    client: str,
-    http: str,
-    sse_clients: int,
-    rps: float,
-    phases: list[Phase],
-    monitor: Monitor,
-    lag: LoopLag,
-) -> dict[str, Any]:
-    done = phases
-    rss = [r.rss_mb for r in monitor.rows]
-    loads = [p.load for p in done if p.load is not None]
-    lat = np.asarray([ms for d in loads for ms in d["latencies_ms"]], dtype=float)
-    pct = _percentiles(list(lat))
-    # How late the load sent its GETs (the raw client says): its own share of the latency.
-    late = [ms for d in loads for ms in d.get("send_late_ms", [])]
-    streams = [s for d in loads for s in d["streams"]]
-    dropped = int(sum(s["gaps"] for s in streams))
-    statuses: dict[str, int] = {}
-    for d in loads:
-        for code, k in d["statuses"].items():
-            statuses[code] = statuses.get(code, 0) + k
-    periods = [monitor.periods_ms(p.start, p.end) for p in done]
-    base_ms = [
-        ms for p, per in zip(done, periods, strict=True) if p.kind == "baseline" for ms in per
-    ]
-    loaded_ms = [ms for p, per in zip(done, periods, strict=True) if p.kind == "load" for ms in per]
-    # Each load phase (odd index) against the mean of the baselines on either side.
-    rounds_pct = [
-        _pct(_median(periods[i]), (_median(periods[i - 1]) + _median(periods[i + 1])) / 2.0)
-        for i in range(1, len(done) - 1, 2)
-    ]
-    change = _median(rounds_pct)
-    after_warm = rss[min(50, len(rss) - 1)] if rss else float("nan")
-    load_cpu = sum(d.get("cpu_s", 0.0) for d in loads)
-    load_seconds = sum(d["ended_monotonic"] - d["started_monotonic"] for d in loads)
-    doc: dict[str, Any] = {
-        "bench": "api",
-        "preset": preset,
-        "realtime": realtime,
-        "load_client": client,
-        "server_http": http,
-        "sse_clients": sse_clients,
-        "requests_per_s": rps,
-        "requests": int(lat.size),
-        "statuses": statuses,
-        **pct,
-        "max_ms": round(float(lat.max()), 2),
-        "latency_phases_ms": [_percentiles(d["latencies_ms"]) for d in loads],
-        **(_percentiles(late, "send_late_") if late else {}),
-        "sse_events_received": int(sum(s["events"] for s in streams)),
-        "sse_events_dropped": dropped,
-        "sse_reconnects": int(sum(s["reconnects"] for s in streams)),
-        "loop_period_baseline_ms": round(_median(base_ms), 2),
-        "loop_period_loaded_ms": round(_median(loaded_ms), 2),
-        "loop_period_change_pct": round(change, 2),
-        "loop_period_change_pct_rounds": [round(c, 2) for c in rounds_pct],
-        "loop_period_change_pct_pooled": round(_pct(_median(loaded_ms), _median(base_ms)), 2),
-        "loop_period_phases_ms": [
-            {"phase": p.kind, "median_ms": round(_median(per), 1), "iterations": len(per)}
-            for p, per in zip(done, periods, strict=True)
-        ],
-        "loop_iterations_baseline": len(base_ms),
-        "loop_iterations_loaded": len(loaded_ms),
-        **_cpu_fields(done, monitor, "baseline"),
-        **_cpu_fields(done, monitor, "load"),
-        "event_loop_lag_ms": {
-            kind: _lag((p for p in done if p.kind == kind), lag) for kind in ("baseline", "load")
-        },
-        "load_process_cpu_pct": round(load_cpu * 100.0 / load_seconds, 1) if loads else None,
-        "iterations": monitor.iterations,
-        "peak_rss_mb": round(peak_rss_mb(), 1),
-        "rss_growth_mb": round(rss[-1] - after_warm, 1) if rss else None,
-        "machine": machine_info(),
-    }
-    doc["ok"] = bool(
-        doc["p99_ms"] <= TARGET_P99_MS
-        and dropped == 0
-        and abs(change) <= TARGET_PERIOD_CHANGE_PCT
-        and doc["peak_rss_mb"] <= TARGET_PEAK_RSS_MB
-        and set(statuses) == {"200"}
-    )
-    return doc
-
-
-def summary(doc: dict[str, Any]) -> str:
-    """The report in a few lines: the latency per load phase, the events, the loop's period
-    and what ran it (the client, the machine's load)."""
-    ms = "p50 {p50_ms} / p95 {p95_ms} / p99 {p99_ms} ms"
-    lines = [
-        f"bench api: {doc['sse_clients']} SSE clients, {doc['requests_per_s']:g} GET/s, "
-        f"client {doc['load_client']}, server HTTP {doc['server_http']}, "
-        f"realtime {doc['realtime']}, preset {doc['preset']}",
-        *(
-            f"  load phase {i + 1}: " + ms.format(**p)
-            for i, p in enumerate(doc["latency_phases_ms"])
-        ),
-        f"  all GETs ({doc['requests']}, {doc['statuses']}): "
-        + ms.format(**doc)
-        + f", max {doc['max_ms']} ms (target p99 <= {TARGET_P99_MS:g} ms)",
-    ]
-    if "send_late_p99_ms" in doc:
-        lines.append(
-            f"  the client's own lateness (sent after due): p50 {doc['send_late_p50_ms']} / "
-            f"p99 {doc['send_late_p99_ms']} ms; load process CPU {doc['load_process_cpu_pct']} %"
-        )
-    lag = doc["event_loop_lag_ms"]
-    lines.append(
-        f"  the server's event loop, late from a 5 ms sleep: p99 {lag['load']['p99_ms']}, max "
-        f"{lag['load']['max_ms']} ms under the load; p99 {lag['baseline']['p99_ms']} ms alone"
-    )
-    lines += [
-        f"  SSE: {doc['sse_events_received']} events received, {doc['sse_events_dropped']} "
-        f"dropped, {doc['sse_reconnects']} reconnects",
-        f"  loop period: {doc['loop_period_baseline_ms']} ms alone, "
-        f"{doc['loop_period_loaded_ms']} ms loaded: {doc['loop_period_change_pct']:+} % "
-        f"(rounds {doc['loop_period_change_pct_rounds']}; target within "
-        f"{TARGET_PERIOD_CHANGE_PCT:g} %)",
-        f"  peak RSS {doc['peak_rss_mb']} MB; load average {doc['machine'].get('loadavg')}; "
-        f"ok {doc['ok']}",
-    ]
-    return "\n".join(lines)

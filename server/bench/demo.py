@@ -21,14 +21,9 @@ import numpy as np
 from server.bench.operator import Operator
 from server.bench.rig_breakdown import breakdown_json
 from server.bench.site_result import site_fields
-from server.bench.trial_result import (
-    FALSE_SUCCESS_FACTOR,
-    TrialResult,
-    change_label,
-    format_table,
-    summarize,
-)
+from server.bench.trial_result import FALSE_SUCCESS_FACTOR, TrialResult, summarize
 from server.bench.trial_rig import TrialRig, trial_rig
+from server.bench.trial_table import change_label, format_table
 from server.bench.trials import Six, Trial, TrialsFile, load_trials
 from server.devices.clock import RigTimeLedger
 from server.devices.sim.change_specs import changes_json

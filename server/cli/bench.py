@@ -206,7 +206,8 @@ def _run_soak(args: argparse.Namespace) -> int:
 
 
 def _run_bench_api(args: argparse.Namespace) -> int:
-    from server.bench.api import run_bench_api, summary
+    from server.bench.api import run_bench_api
+    from server.bench.api_report import summary
     from server.bench.report import write_json
 
     doc = run_bench_api(

@@ -37,6 +37,15 @@ def parse_trials(spec: str) -> list[int] | str:
 
 def add_demo(sub: Subparsers, presets: list[str]) -> None:
     d = sub.add_parser("demo", help="run the paper's trials (TABLE II) in simulation")
+    _add_trial_sets(d)
+    _add_random_runs(d)
+    _add_settings(d, presets)
+    d.add_argument("--json", default=None, metavar="PATH")
+    d.set_defaults(func=run_demo_command)
+
+
+def _add_trial_sets(d: argparse.ArgumentParser) -> None:
+    """``--trials`` and ``--trials-file``: which trials of a file run."""
     d.add_argument(
         "--trials",
         type=parse_trials,
@@ -53,6 +62,10 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         " file: 1,2,10",
     )
     d.add_argument("--trials-file", default=None, help="a file of table2.json's schema")
+
+
+def _add_random_runs(d: argparse.ArgumentParser) -> None:
+    """The random runs instead of a file's trials, and their draws' seed."""
     d.add_argument(
         "--random-artefacts",
         type=int,
@@ -89,6 +102,11 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         " most)",
     )
     d.add_argument("--seed", type=int, default=0, help="the random draws' seed (default 0)")
+
+
+def _add_settings(d: argparse.ArgumentParser, presets: list[str]) -> None:
+    """How each trial runs: the method, the grid, the calibration's error, the tolerances,
+    the simulated scanner, the strategy and the site's weighting."""
     d.add_argument("--method", choices=[*METHODS, "both"], default="pca+icp")
     d.add_argument("--preset", choices=presets, default="half")
     d.add_argument("--calib-error-deg", type=float, default=1.0)
@@ -121,8 +139,6 @@ def add_demo(sub: Subparsers, presets: list[str]) -> None:
         help="for trials with a marked site: weight the registration to it (on, the default)"
         " or only report its TRE (off)",
     )
-    d.add_argument("--json", default=None, metavar="PATH")
-    d.set_defaults(func=run_demo_command)
 
 
 def _chosen_trials(args: argparse.Namespace) -> list[Trial] | str:
