@@ -129,33 +129,18 @@ def update_job_state(
     Sets ``started_at`` on running and ``ended_at`` on a terminal state (to ``at``, when it
     happened before it could be recorded, else now). Commits."""
     new = JobState(state)
-    # Re-read: the caller's object may be stale or belong to another session (the loop's).
-    job_id = job.id
-    fresh = session.get(ServoJob, job_id, populate_existing=True)
-    if fresh is None:
-        raise NotFoundError(f"no job {job_id}")
-    job = fresh
+    job = _fresh(session, job, new=new)
     current = job.state
-    if new not in _NEXT_STATES.get(current, frozenset()):
-        raise JobStateError(f"job {job.id} is {current.value}; it cannot become {new.value}")
-    now = at or utcnow()
-    values: dict[str, Any] = {"state": new}
-    if reason is not None:
-        values["reason"] = reason
-    if remedy is not None:
-        values["remedy"] = remedy
-    if bound is not None:
-        values["bound"] = bound
-    if error is not None:
-        values["error"] = float_list(error, shape=(6,), name="error")
-    if iteration is not None:
-        values["iteration"] = int(iteration)
-    if followup_biopsy is not None:
-        values["followup_biopsy_id"] = followup_biopsy.id
-    if new is JobState.RUNNING:
-        values["started_at"] = now
-    if new.terminal:
-        values["ended_at"] = now
+    values = _changed_values(
+        new,
+        at=at or utcnow(),
+        reason=reason,
+        remedy=remedy,
+        bound=bound,
+        error=error,
+        iteration=iteration,
+        followup_biopsy=followup_biopsy,
+    )
     result = session.execute(
         sa.update(ServoJob)
         .where(ServoJob.id == job.id, ServoJob.state == current)
@@ -177,6 +162,53 @@ def update_job_state(
     commit(session)
     session.refresh(job)
     return job
+
+
+def _fresh(session: Session, job: ServoJob, *, new: JobState) -> ServoJob:
+    """``job`` read again from the database, where it may become ``new`` (else
+    JobStateError): the caller's object may be stale or belong to another session (the
+    loop's)."""
+    job_id = job.id
+    fresh = session.get(ServoJob, job_id, populate_existing=True)
+    if fresh is None:
+        raise NotFoundError(f"no job {job_id}")
+    current = fresh.state
+    if new not in _NEXT_STATES.get(current, frozenset()):
+        raise JobStateError(f"job {fresh.id} is {current.value}; it cannot become {new.value}")
+    return fresh
+
+
+def _changed_values(
+    new: JobState,
+    *,
+    at: dt.datetime,
+    reason: str | None,
+    remedy: dict[str, Any] | None,
+    bound: dict[str, Any] | None,
+    error: npt.ArrayLike | None,
+    iteration: int | None,
+    followup_biopsy: Biopsy | None,
+) -> dict[str, Any]:
+    """``update_job_state``'s columns: the state, the fields given, and its start or end
+    time (``at``)."""
+    values: dict[str, Any] = {"state": new}
+    if reason is not None:
+        values["reason"] = reason
+    if remedy is not None:
+        values["remedy"] = remedy
+    if bound is not None:
+        values["bound"] = bound
+    if error is not None:
+        values["error"] = float_list(error, shape=(6,), name="error")
+    if iteration is not None:
+        values["iteration"] = int(iteration)
+    if followup_biopsy is not None:
+        values["followup_biopsy_id"] = followup_biopsy.id
+    if new is JobState.RUNNING:
+        values["started_at"] = at
+    if new.terminal:
+        values["ended_at"] = at
+    return values
 
 
 _TRACE_COLUMNS = ("iteration", "time_s", "T_oct_sample", "error", "v_c", "robot_q", "n_points")
