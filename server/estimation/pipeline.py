@@ -30,7 +30,7 @@ from server.estimation.segmentation import (
     segment,
     surface_settings,
 )
-from server.estimation.surface import SurfaceMap, extract_surface
+from server.estimation.surface import SurfaceMap, SurfaceSettings, extract_surface
 from server.estimation.threads import beside
 from server.geometry.transforms import FloatArray
 
@@ -65,17 +65,7 @@ def segment_volume(
     report = None
     faced = None
     if params.artefact_defences:
-        defended = defend(
-            surface,
-            volume.data,
-            settings=settings,
-            db_count=db_per_count(volume.metadata, volume.data.dtype),
-            hint=None if hint is None else Plane.oriented(*hint),
-        )
-        surface, report, faced = defended.surface, defended.report, defended.faced
-        if defended.floor is not None:  # a glass floor: the platform the sample rests on
-            surface = glass_floor.above(surface, defended.floor)
-            hint = (defended.floor.point_mm, defended.floor.normal)
+        surface, report, faced, hint = _defended(surface, volume, settings=settings, hint=hint)
     t1 = time.perf_counter()
     reading: list[Future[PlateMotion | None]] = []
     seg = segment(
@@ -84,15 +74,8 @@ def segment_volume(
         platform_plane_hint=hint,
         on_platform=lambda plane: reading.append(_read_beside(surface, plane)),
     )
-    if PLATE_MOTION and (plate := reading[0].result()) is not None:
-        # The table's motion read off the plate, taken off every B-scan (``plate_motion``):
-        # sub-µm, so the segmentation's choices stand and only its depths move.
-        surface = shifted(surface, plate)
-        seg = shifted_segmentation(seg, surface, plate)
-    elif PLATE_MOTION and (cover := read_cover_motion(faced, report)) is not None:
-        # No plate seen (under a liquid its delay puts it beyond the range): the motion read
-        # off the cover's face instead (``cover_motion``).
-        surface, seg = shifted_by_cover(seg, surface, cover)
+    if PLATE_MOTION:
+        surface, seg = _motion_taken_off(surface, seg, reading[0], faced=faced, report=report)
     if report is not None and report.mirror_share > _FOLD_CUTS_OFF * max(seg.mask.mean(), 1e-9):
         # A fold as large as a fifth of the cloud kept: the sample is cut off by the top of
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,
@@ -114,6 +97,49 @@ def segment_volume(
     if timings is not None:
         timings.update(surface=t1 - t0, segment=time.perf_counter() - t1)
     return seg, surface.threshold, report, offset_um
+
+
+def _defended(
+    surface: SurfaceMap, volume: Volume, *, settings: SurfaceSettings, hint: PlaneHint | None
+) -> tuple[SurfaceMap, ArtefactReport, SurfaceMap | None, PlaneHint | None]:
+    """``segment_volume``'s defences (``defences.defend``): the surface with the artefacts
+    dealt with, what was found, the first returns a cover was looked for on, and the
+    platform's hint (a glass floor's, where one was found: the platform the sample rests
+    on)."""
+    defended = defend(
+        surface,
+        volume.data,
+        settings=settings,
+        db_count=db_per_count(volume.metadata, volume.data.dtype),
+        hint=None if hint is None else Plane.oriented(*hint),
+    )
+    surface = defended.surface
+    if defended.floor is not None:
+        surface = glass_floor.above(surface, defended.floor)
+        hint = (defended.floor.point_mm, defended.floor.normal)
+    return surface, defended.report, defended.faced, hint
+
+
+def _motion_taken_off(
+    surface: SurfaceMap,
+    seg: Segmentation,
+    reading: Future[PlateMotion | None],
+    *,
+    faced: SurfaceMap | None,
+    report: ArtefactReport | None,
+) -> tuple[SurfaceMap, Segmentation]:
+    """The surface and segmentation with the table's motion taken off every B-scan, read off
+    the plate (``reading``) or else off a cover's face; as they were where neither tells."""
+    if (plate := reading.result()) is not None:
+        # The table's motion read off the plate, taken off every B-scan (``plate_motion``):
+        # sub-µm, so the segmentation's choices stand and only its depths move.
+        surface = shifted(surface, plate)
+        return surface, shifted_segmentation(seg, surface, plate)
+    if (cover := read_cover_motion(faced, report)) is not None:
+        # No plate seen (under a liquid its delay puts it beyond the range): the motion read
+        # off the cover's face instead (``cover_motion``).
+        return shifted_by_cover(seg, surface, cover)
+    return surface, seg
 
 
 def _read_beside(surface: SurfaceMap, plane: Plane | None) -> Future[PlateMotion | None]:
