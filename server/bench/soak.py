@@ -252,24 +252,7 @@ def run_soak(
             min_margin_mm=min_margin_mm,
         )
         rig = _rig_info(live, clients["viewer"])
-        aborted: str | None = None
-        for plan in plans:
-            if aborted is not None:
-                row = SoakRow(round=plan.round, kind=plan.kind, body=plan.body)
-                row.mismatch = f"not run: {aborted}"
-            else:
-                try:
-                    row = run_round(session, plan, np.random.default_rng([seed, 2, plan.round]))
-                except (SoakError, ApiError, httpx.HTTPError) as exc:
-                    row = SoakRow(round=plan.round, kind=plan.kind, body=plan.body)
-                    row.mismatch = f"the round could not run: {exc}"
-                    if isinstance(exc, RigHeldError):
-                        aborted = str(exc)
-            row.rss_mb = rss_mb()
-            row.verdict, row.why = classify(row)
-            rows.append(row)
-            if progress is not None:
-                progress(row)
+        _run_rounds(session, plans, rows=rows, seed=seed, progress=progress)
     doc = summarize(rows, warmup=warmup, max_growth_mb=max_growth_mb, rss_start_mb=rss_start)
     return {
         "rounds": rounds,
@@ -284,6 +267,36 @@ def run_soak(
         "machine": machine_info(),
         "jobs": [r.to_json() for r in rows],
     }
+
+
+def _run_rounds(
+    session: _Session,
+    plans: Sequence[RoundPlan],
+    *,
+    rows: list[SoakRow],
+    seed: int,
+    progress: Callable[[SoakRow], None] | None,
+) -> None:
+    """Each planned round run and classified into ``rows``: one that cannot run is a row with
+    its reason, and after a held rig (``RigHeldError``) the rest are not run."""
+    aborted: str | None = None
+    for plan in plans:
+        if aborted is not None:
+            row = SoakRow(round=plan.round, kind=plan.kind, body=plan.body)
+            row.mismatch = f"not run: {aborted}"
+        else:
+            try:
+                row = run_round(session, plan, np.random.default_rng([seed, 2, plan.round]))
+            except (SoakError, ApiError, httpx.HTTPError) as exc:
+                row = SoakRow(round=plan.round, kind=plan.kind, body=plan.body)
+                row.mismatch = f"the round could not run: {exc}"
+                if isinstance(exc, RigHeldError):
+                    aborted = str(exc)
+        row.rss_mb = rss_mb()
+        row.verdict, row.why = classify(row)
+        rows.append(row)
+        if progress is not None:
+            progress(row)
 
 
 def _rig_info(live: LiveApp, viewer: httpx.Client) -> dict[str, Any]:
