@@ -190,9 +190,13 @@ class ReferenceModel:
         if self.params.fast and nearest.available and self.params.voxel_mm > 0:
             # Columns of 0.7 voxel: measured fastest of 0.7-2 voxels (a point or so each).
             # It remembers its last queries: the motion reading, the extent and the match
-            # check ask for the same cloud's matches at the same pose (``motion_fit``).
+            # check ask for the same cloud's matches at the same pose (``motion_fit``), and
+            # the similarity fit's first matching is the anisotropic fit's (the same points
+            # from the same rigid pose, within the same distance: ``icp_size.with_scale``),
+            # asked after that fit's other iterations' (up to ``max_iterations`` - 1).
+            remember = max(4, self.params.scale.max_iterations + 2)
             self.coarse_index = CellIndex(
-                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True, remember=4
+                self.kdtree.data, 0.7 * self.params.voxel_mm, columns=True, remember=remember
             )
         self._coarse_normals = np.asarray(self.cloud_coarse.normals)
         self.fine_tree = cKDTree(np.asarray(self.cloud.points))

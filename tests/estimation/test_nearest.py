@@ -149,3 +149,34 @@ def test_the_motion_readings_query_is_the_widest_of_a_clouds() -> None:
 
     assert max(extent.BEYOND_MM, VerifyParams().neighbour_mm) <= motion_fit._ASKED_MM
     assert motion_fit._ASKED_MM >= motion_fit._NEAR_MM
+
+
+def test_the_similarity_fits_first_matching_is_the_anisotropic_fits() -> None:
+    """``icp_size.with_scale`` fits the similarity after the anisotropic fit, from the same
+    rigid pose: the reference's index still remembers that fit's first matching, through
+    its other iterations' (issue 27), and the fit is the one a fresh index gives."""
+    from server.estimation.icp_aniso import fit_anisotropic
+
+    ref = ReferenceModel(synth.blob_cloud())
+    a = np.radians(0.5)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    X = np.asarray(SourceClouds.of(synth.blob_cloud(T) * 0.98, ref.params).coarse.points)
+    Q, N = np.asarray(ref.cloud_coarse.points), np.asarray(ref.cloud_coarse.normals)
+    fresh = fit_similarity(Q, N, CellIndex(Q, 0.035, columns=True), X, T_init=np.eye(4))
+    calls: list[int] = []
+    original = nearest._query
+    try:
+        nearest._query = lambda *a: calls.append(1) or original(*a)  # type: ignore[assignment]
+        aniso = fit_anisotropic(
+            Q, N, ref.coarse_index, X, source_normals=None, axes=np.eye(3), T_init=np.eye(4),
+            params=ref.params.scale,
+        )  # fmt: skip
+        asked = len(calls)
+        fit = fit_similarity(Q, N, ref.coarse_index, X, T_init=np.eye(4), params=ref.params.scale)
+    finally:
+        nearest._query = original
+    assert asked == aniso.iterations == ref.params.scale.max_iterations  # all of them asked
+    assert len(calls) - asked == fit.iterations - 1  # its first remembered
+    assert np.array_equal(fit.T_similarity, fresh.T_similarity)
+    assert fit.iterations == fresh.iterations and fit.rmse_mm == fresh.rmse_mm
