@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.fast.jit import available, jit
+from server.estimation.fast.surface import _shared
 from server.estimation.lattice import grid_nodes
 from server.estimation.threads import default_workers, shared_pool
 
@@ -119,14 +120,16 @@ def _incidence_cos(
 
     if workers <= 1 or len(sel) < _MIN_PARALLEL:
         part(0, len(sel))
-    else:  # nogil: the parts run side by side on the surface stage's pool
+    else:  # nogil: the parts run side by side, the caller's thread and the surface stage's pool
         # A few parts per thread: where another process holds a core, the free thread takes
         # the parts left instead of waiting for its half (each point's answer is its own).
+        # The caller takes parts too (``surface._shared``) instead of waiting for the pool's
+        # threads: none to wake where they are busy (a reference made on another thread) or
+        # slow to get a core. Measured small: 5.6 -> 5.3 ms wall on the bench's fly at load 5-7.
         n_parts = min(4 * workers, len(sel) // (_MIN_PARALLEL // 4))
         bounds = np.linspace(0, len(sel), n_parts + 1).astype(int)
-        futures = [shared_pool(workers).submit(part, a, b) for a, b in itertools.pairwise(bounds)]
-        for f in futures:
-            f.result()
+        slices = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+        _shared(slices, part, workers, shared_pool(workers))
     return out
 
 

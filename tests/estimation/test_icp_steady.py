@@ -61,6 +61,43 @@ def test_the_grids_normals_keep_open3ds_points(seed: int, pitch_mm: float) -> No
     assert one is not None and np.array_equal(one, ours)  # threads change nothing
 
 
+def test_the_caller_takes_the_parts_the_pools_busy_threads_do_not() -> None:
+    """The caller's thread works through the parts beside the pool's (issue 27): with every
+    thread of the pool busy, the answer comes all the same, before any of them is free (the
+    caller waited for the pool's threads before), and it is the one thread's."""
+    import threading
+
+    from server.estimation.threads import shared_pool
+
+    x, y = np.meshgrid(0.02 * np.arange(80), 0.02 * np.arange(60), indexing="ij")
+    z = 0.3 * np.sin(4.0 * x) * np.cos(3.0 * y)
+    z += np.random.default_rng(4).normal(0.0, 0.002, z.shape)
+    P = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
+    assert len(P) >= 2 * icp_normals._MIN_PARALLEL
+    pool = shared_pool(2)
+    size = pool._max_workers
+    started, release = threading.Barrier(size + 1), threading.Event()
+    done: list[int] = []
+
+    def busy() -> None:
+        started.wait()
+        release.wait(30.0)
+        done.append(1)
+
+    blockers = [pool.submit(busy) for _ in range(size)]
+    try:
+        started.wait(10.0)  # every thread of the pool is in ``busy``
+        got = icp_normals.incidence_cos(P, radius_mm=0.15, max_nn=30, workers=2)
+        assert not done  # it did not wait for them
+    finally:
+        release.set()
+        for f in blockers:
+            f.result()
+    # Computed again, on one thread (not the last call's answer kept: ``incidence_cos``).
+    one = icp_normals._incidence_cos(P, radius_mm=0.15, max_nn=30, workers=1, at=None)
+    assert got is not None and one is not None and np.array_equal(got, one)
+
+
 def test_a_cloud_off_a_grid_falls_back_to_open3d() -> None:
     P = _height_map(3, pitch_mm=0.02)
     rng = np.random.default_rng(3)
