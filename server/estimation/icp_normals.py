@@ -125,7 +125,8 @@ def _incidence_cos(
         # the parts left instead of waiting for its half (each point's answer is its own).
         # The caller takes parts too (``surface._shared``) instead of waiting for the pool's
         # threads: none to wake where they are busy (a reference made on another thread) or
-        # slow to get a core. Measured small: 5.6 -> 5.3 ms wall on the bench's fly at load 5-7.
+        # slow to get a core. No wall gain measured on the bench's fly otherwise (5.6 -> 5.3
+        # and 5.4 -> 5.8 ms, load 3-7): it is for the busy pool.
         n_parts = min(4 * workers, len(sel) // (_MIN_PARALLEL // 4))
         bounds = np.linspace(0, len(sel), n_parts + 1).astype(int)
         slices = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
