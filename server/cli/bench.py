@@ -51,10 +51,11 @@ def add_bench(sub: Subparsers, presets: list[str]) -> None:
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument(
         "what",
-        choices=["sim", "pose", "pipeline", "soak", "api"],
+        choices=["sim", "pose", "pipeline", "soak", "api", "estop"],
         help="sim: the OCT simulator; pose: the pipeline; pipeline: its compute against one "
         "numpy pass; soak: repositionings through the API; "
-        "api: the server's latency while a job runs and is watched",
+        "api: the server's latency while a job runs and is watched; estop: the e-stop's "
+        "answer and halt under connection floods (a real serve)",
     )
     b.add_argument(
         "--preset",
@@ -76,6 +77,7 @@ def add_bench(sub: Subparsers, presets: list[str]) -> None:
     b.add_argument("--json", default=None, metavar="PATH")
     _add_soak_flags(b)
     _add_api_flags(b)
+    _add_estop_flags(b)
     b.set_defaults(func=run_bench)
 
 
@@ -147,6 +149,18 @@ def _add_api_flags(b: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_estop_flags(b: argparse.ArgumentParser) -> None:
+    b.add_argument(
+        "--floods", type=_positive_int, default=3, help="estop: floods of each kind (a job each)"
+    )
+    b.add_argument(
+        "--presses", type=_positive_int, default=6, help="estop: stops pressed under each flood"
+    )
+    b.add_argument(
+        "--flood-connections", type=_positive_int, default=1000, help="estop: each flood's"
+    )
+
+
 def run_bench(args: argparse.Namespace) -> int:
     from server.bench import pipeline as bench
 
@@ -154,6 +168,8 @@ def run_bench(args: argparse.Namespace) -> int:
         return _run_soak(args)
     if args.what == "api":
         return _run_bench_api(args)
+    if args.what == "estop":
+        return _run_bench_estop(args)
     preset = args.preset or "full"
     if args.what == "sim":
         result = bench.bench_sim(preset=preset, runs=args.runs, seed=0, realism=args.realism)
@@ -229,3 +245,19 @@ def _run_bench_api(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, doc)
     return 0 if doc["ok"] else 1
+
+
+def _run_bench_estop(args: argparse.Namespace) -> int:
+    from server.bench.estop import run_bench_estop, summary
+    from server.bench.report import write_json
+
+    doc = run_bench_estop(
+        rounds=args.floods,
+        presses=args.presses,
+        flood_n=args.flood_connections,
+        progress=lambda m: print(f"  {m}", file=sys.stderr, flush=True),
+    )
+    print(summary(doc))
+    if args.json:
+        write_json(args.json, doc)
+    return 0 if doc["all_answered_200"] and doc["every_job_stopped"] else 1
