@@ -141,7 +141,24 @@ def watched_protocol(base: Any, door: Callable[[], StopDoor | None]) -> Any:
             idle = idle and not conn.trailing_data[0] and not self.transport.is_closing()
             if d is not None and idle and self._watch is None:
                 fd = self.transport.get_extra_info("socket").fileno()
-                self._watch = d.watch(fd, self.client)
+                self._watch = d.watch(fd, self.client, give_back=self._given, close=self._taken)
+                if self._watch is not None:  # the door reads its next request first
+                    self.flow.pause_reading()
+
+        def _given(self) -> None:  # from the door's thread: the next request is the loop's
+            self.loop.call_soon_threadsafe(self._read_again)
+
+        def _read_again(self) -> None:
+            self._watch = None
+            self.flow.resume_reading()
+
+        def _taken(self) -> None:  # from the door's loop: it answered a stop here, "close"
+            self.loop.call_soon_threadsafe(self._closed_by_door)
+
+        def _closed_by_door(self) -> None:
+            self._watch = None
+            if not self.transport.is_closing():  # no request after the stop is read (RFC
+                self.transport.close()  # 9112 9.6: none is processed after a "close")
 
         def handle_events(self) -> None:
             if self._watch is not None:  # the loop reads the next request itself

@@ -21,12 +21,14 @@ bytes still unread, where it is served exactly as before (its caps, its deadline
 A kept-alive connection (a console's, a LIMS's pooled one: a browser's ``fetch`` and an
 HTTP client's pool send the stop on the idle connection they hold) is the event loop's, but
 ``watch`` lets the door see its next request first: as its response completes, the loop's
-protocol (``server.api.door_server``) hands the door a copy of its descriptor (``dup``); the
-door peeks when bytes come and answers a stop there as above (the loop then finds nothing to
-read; its keep-alive timeout or the client's close ends its side), and drops the copy for
-anything else, at once, its bytes left to the loop (a stop with the loop kept the stops of
-this connection on the loop: 0.2-0.58 s under a burst, measured). At most ``MAX_WATCHED``
-(the newest); the loop's ``unwatch`` when it reads a request or closes the connection.
+protocol (``server.api.door_server``) hands the door a copy of its descriptor (``dup``) and
+pauses its own reading; the door peeks when bytes come and answers a stop there as above,
+then has the loop close its side (the answer says ``Connection: close``: a request pipelined
+behind the stop is not processed, RFC 9112 9.6; before, the loop read on beside the door and
+ran it, its answer lost, or took the stop itself), and drops the copy for anything else, at
+once, the loop's reading given back with the bytes unread (a stop with the loop kept the
+stops of this connection on the loop: 0.2-0.58 s under a burst, measured). At most
+``MAX_WATCHED`` (the newest); the loop's ``unwatch`` when it closes the connection.
 
 What it does not cover: HTTPS (the bytes are TLS: ``serve --ssl-certfile`` serves as before,
 without the door), a stop whose head comes more than ``LOOK_S`` after its connection, in
@@ -81,14 +83,23 @@ MAX_PARTIAL = 32
 PARTIAL_EVERY_S = 0.005
 
 
+def _nothing() -> None:
+    return None
+
+
 @dataclasses.dataclass(eq=False)
 class Watch:
     """An idle kept-alive connection of the event loop's, watched on a copy of its descriptor
-    (``fd``, the door's to close); ``open`` until the door drops or takes it."""
+    (``fd``, the door's to close); ``open`` until the door drops or takes it. The loop does
+    not read it meanwhile (its reading paused): ``give_back`` (from the door's thread) lets
+    it read again when the door leaves it the next request; ``close`` closes the loop's side
+    after the door answered a stop on it (``Connection: close``: nothing more is read)."""
 
     fd: int
     peer: Any
     open: bool = True
+    give_back: Callable[[], None] = _nothing
+    close: Callable[[], None] = _nothing
 
 
 class StopDoor:
@@ -158,14 +169,22 @@ class StopDoor:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._threads[1].join(5.0)
 
-    def watch(self, fd: int, peer: Any) -> Watch | None:
+    def watch(
+        self,
+        fd: int,
+        peer: Any,
+        *,
+        give_back: Callable[[], None] = _nothing,
+        close: Callable[[], None] = _nothing,
+    ) -> Watch | None:
         """From the event loop's thread: watch its idle connection ``fd`` for a stop (see the
-        module docstring); None when the door is closed or no descriptor is left."""
+        module docstring and ``Watch``); None when the door is closed or no descriptor is
+        left (then ``give_back`` is not called: the loop reads on)."""
         with self._asking:
             if self._gone:
                 return None
             try:
-                watch = Watch(fd=self.calls.dup(fd), peer=peer)
+                watch = Watch(fd=self.calls.dup(fd), peer=peer, give_back=give_back, close=close)
             except OSError:
                 return None
             self._ask(True, watch)
@@ -325,6 +344,7 @@ class StopDoor:
             elif self._gone:
                 which.open = False
                 os.close(which.fd)
+                which.give_back()
             else:
                 if len(self._watched) >= MAX_WATCHED:
                     self._drop(next(iter(self._watched.values())))
@@ -332,12 +352,14 @@ class StopDoor:
                 self._selector.register(which.fd, selectors.EVENT_READ, which)
 
     def _drop(self, watch: Watch) -> None:
-        """No longer watch it: its copy closed (the loop's descriptor serves on)."""
+        """No longer watch it: its copy closed, the loop's to read again (its descriptor
+        serves on)."""
         if watch.open:
             watch.open = False
             del self._watched[watch.fd]
             self._selector.unregister(watch.fd)
             os.close(watch.fd)
+            watch.give_back()
 
     def _look_watched(self, watch: Watch) -> None:
         """Bytes (or its end) on an idle connection of the loop's: its stop answered here, or
@@ -357,11 +379,19 @@ class StopDoor:
         watch.open = False
         del self._watched[watch.fd]
         self._selector.unregister(watch.fd)
-        self._take(watch.fd, scope, conn, head_bytes)
+        self._take(watch.fd, scope, conn, head_bytes, then=watch.close)
 
-    def _take(self, fd: int, scope: dict[str, Any], conn: h11.Connection, head_bytes: int) -> None:
+    def _take(
+        self,
+        fd: int,
+        scope: dict[str, Any],
+        conn: h11.Connection,
+        head_bytes: int,
+        *,
+        then: Callable[[], None] = _nothing,
+    ) -> None:
         """Read the stop's head off ``fd`` (peeked: all there) and answer it on the door's
-        event loop."""
+        event loop; ``then()`` once it is answered (a watched one: the loop's side closed)."""
         sock = socket.socket(fileno=fd)
         try:
             scope["server"] = tuple(sock.getsockname()[:2])
@@ -370,14 +400,22 @@ class StopDoor:
             taken = b""
         if len(taken) != head_bytes:
             sock.close()  # the client is gone with its request: nothing to answer
+            then()
             return
         scope["root_path"] = self.root_path
-        asyncio.run_coroutine_threadsafe(self._answer(sock, conn, scope), self.loop)
+        asyncio.run_coroutine_threadsafe(self._answer(sock, conn, scope, then), self.loop)
 
     async def _answer(
-        self, sock: socket.socket, conn: h11.Connection, scope: dict[str, Any]
+        self,
+        sock: socket.socket,
+        conn: h11.Connection,
+        scope: dict[str, Any],
+        then: Callable[[], None],
     ) -> None:
         self.answered += 1
-        await answer_stop(
-            self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
-        )
+        try:
+            await answer_stop(
+                self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
+            )
+        finally:
+            then()

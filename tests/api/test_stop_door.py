@@ -284,3 +284,79 @@ def test_the_doors_answer_reads_as_uvicorns_status_line_and_access_line() -> Non
         access.setLevel(level)
     assert got.startswith(b"HTTP/1.1 404 Not Found\r\n") and got.endswith(b"\r\n\r\nno")
     assert lines.lines == ['127.0.0.1:5123 - "POST /api/v1/jobs/7/stop?why=x HTTP/1.1" 404']
+
+
+def _read_to_end(s: socket.socket) -> tuple[bytes, str]:
+    got = b""
+    try:
+        while chunk := s.recv(4096):
+            got += chunk
+    except OSError as exc:  # a reset, or no end within the socket's timeout
+        return got, repr(exc)
+    return got, "end"
+
+
+def test_a_request_pipelined_behind_a_stop_the_door_answered_is_not_processed() -> None:
+    """A client that pipelines a request behind a stop gets the stop's answer, saying
+    ``Connection: close``, then the connection's end, and the request behind it is NOT
+    processed (RFC 9112 9.6: a server that sent "close" processes no further request; the
+    client retries it on a new connection). Before: on a kept-alive connection, the event
+    loop read on beside the door: it ran the request behind the stop, its answer lost after
+    the door's end of the connection (or written before the stop's), or took the stop itself
+    (the door lost the race, a hop on a busy loop)."""
+    ran: list[tuple[str, str]] = []
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return
+        ran.append((scope["path"], threading.current_thread().name))
+        await receive()
+        head = [(b"content-length", b"2")]
+        await send({"type": "http.response.start", "status": 200, "headers": head})
+        await send({"type": "http.response.body", "body": b"ok"})
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    protocol = bounded_h11(ConnectionLimits(head_timeout_s=5))
+    config = uvicorn.Config(app, port=port, http=protocol, lifespan="off", log_level="warning")
+    fake = SimpleNamespace(state=SimpleNamespace(ctx=SimpleNamespace(tokens=_Tokens())))
+    server = DoorServer(config, app=fake)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for("the server", lambda: server.started, timeout_s=10)
+    stop = b"POST /api/v1/robot/stop HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer op\r\n\r\n"
+    behind = b"POST /api/v1/patients HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\n{}"
+    get = b"GET /api/v1/devices HTTP/1.1\r\nHost: x\r\n\r\n"
+    try:
+        door = server.door
+        assert door is not None
+        for kept_alive in (False, True, True, True):
+            ran.clear()
+            with socket.create_connection(("127.0.0.1", port), timeout=10) as c:
+                if kept_alive:
+                    c.sendall(get)
+                    got = b""
+                    while not got.endswith(b"ok"):
+                        got += c.recv(4096)
+                    wait_for("the door to watch it", lambda: door._watched, timeout_s=10)
+                    ran.clear()
+                c.sendall(stop + behind)
+                answer, end = _read_to_end(c)
+            assert answer.startswith(b"HTTP/1.1 200 ") and answer.count(b"HTTP/1.1 ") == 1
+            assert b"connection: close" in answer.lower() and end == "end", (answer, end)
+            time.sleep(0.2)  # what the loop would have run behind it, had it read it
+            assert ran == [("/api/v1/robot/stop", "octservo-stop-loop")], (kept_alive, ran)
+        # a kept-alive connection the door leaves to the loop is read on (its reading given
+        # back), many times over
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as c:
+            for _ in range(3):
+                c.sendall(get)
+                got = b""
+                while not got.endswith(b"ok"):
+                    got += c.recv(4096)
+                wait_for("the door to watch it", lambda: door._watched, timeout_s=10)
+    finally:
+        server.should_exit = True
+        thread.join(10)
+    assert not thread.is_alive()
