@@ -243,19 +243,13 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 
 
 def _groups(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Answer and halt times per kind and connection, per kind, per connection, in all."""
-    keys: list[tuple[str, Callable[[dict[str, Any]], bool]]] = [("all", lambda r: True)]
-    for conn in ("fresh", "kept-alive"):
-        keys.append((conn, lambda r, c=conn: r["connection"] == c))
-    for kind in KINDS:
-        keys.append((kind, lambda r, k=kind: r["kind"] == k))
-        for conn in ("fresh", "kept-alive"):
-            keys.append(
-                (f"{kind}/{conn}", lambda r, k=kind, c=conn: (r["kind"], r["connection"]) == (k, c))
-            )
+    """Answer and halt times in all, per connection, per kind, per kind and connection."""
+    conns: tuple[str | None, ...] = (None, "fresh", "kept-alive")
+    picks = [(None, c) for c in conns] + [(k, c) for k in KINDS for c in conns]
     out = {}
-    for name, pick in keys:
-        sel = [r for r in rows if pick(r)]
+    for kind, conn in picks:
+        sel = [r for r in rows if kind in (None, r["kind"]) and conn in (None, r["connection"])]
+        name = "/".join(x for x in (kind, conn) if x is not None) or "all"
         out[name] = {
             "answer_ms": _quantiles([r["answer_ms"] for r in sel]),
             "halt_ms": _quantiles([r["halt_ms"] for r in sel if r["halt_ms"] is not None]),

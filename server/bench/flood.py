@@ -128,7 +128,8 @@ class Flood:
         """Wait for the flood's end (its connections closed or its time up); its results."""
         self.process.wait(timeout_s)
         assert self.process.returncode == 0, self.process.returncode
-        return json.loads(self.out.read_text())  # type: ignore[no-any-return]
+        doc: dict[str, Any] = json.loads(self.out.read_text())
+        return doc
 
 
 @contextlib.contextmanager
