@@ -26,7 +26,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import httpx
 
@@ -43,6 +43,9 @@ STARTUP_TIMEOUT_S = 60.0
 #: Between two presses (a console's operator does not press every millisecond).
 PRESS_GAP_S = 0.1
 SERVE_BOOT = "from server.bench.estop_trace import main; main()"
+#: The loads pressed under: no flood (the job alone: a full collection may still come), then
+#: each flood kind.
+LOADS: tuple[str, ...] = ("quiet", *KINDS)
 
 
 @dataclasses.dataclass
@@ -164,9 +167,10 @@ def _press(c: httpx.Client, *, kept_alive: bool) -> dict[str, Any]:
 
 
 def _flood_presses(
-    srv: _Serve, c: httpx.Client, *, kind: FloodKind, round_: int, presses: int, flood_n: int
+    srv: _Serve, c: httpx.Client, *, kind: str, round_: int, presses: int, flood_n: int
 ) -> dict[str, Any]:
-    """A job, a flood of ``kind``, ``presses`` stops under it; the job's end."""
+    """A job, a flood of ``kind`` (``quiet``: none), ``presses`` stops under it; the job's
+    end."""
     job_id = _running_job(c, srv.biopsy_id)
     kept = [srv.client() for _ in range(presses)]
     fresh = [srv.client() for _ in range(presses)]
@@ -177,12 +181,19 @@ def _flood_presses(
     out = srv.trace_path.parent / f"flood-{round_}-{kind}.json"
     try:
         path = "/api/v1/robot/stop"  # the body kind's POSTs: to the stop's own path
-        with flood(srv.url, kind=kind, n=flood_n, out=out, source=ATTACKER, path=path) as f:
+        flooded = (
+            flood(
+                srv.url, kind=cast(FloodKind, kind), n=flood_n, out=out, source=ATTACKER, path=path
+            )
+            if kind != "quiet"
+            else contextlib.nullcontext(None)
+        )
+        with flooded as f:
             for i in range(presses):
                 kept_alive = (i + round_) % 2 == 1
                 done.append(_press((kept if kept_alive else fresh)[i], kept_alive=kept_alive))
                 time.sleep(PRESS_GAP_S)
-            opened = f.opened
+            opened = f.opened if f is not None else 0
     finally:
         for x in (*kept, *fresh):
             x.close()
@@ -245,7 +256,7 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 def _groups(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Answer and halt times in all, per connection, per kind, per kind and connection."""
     conns: tuple[str | None, ...] = (None, "fresh", "kept-alive")
-    picks = [(None, c) for c in conns] + [(k, c) for k in KINDS for c in conns]
+    picks = [(None, c) for c in conns] + [(k, c) for k in LOADS for c in conns]
     out = {}
     for kind, conn in picks:
         sel = [r for r in rows if kind in (None, r["kind"]) and conn in (None, r["connection"])]
@@ -261,7 +272,8 @@ def _groups(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def run_bench_estop(
     *, rounds: int, presses: int, flood_n: int, progress: Callable[[str], None] = print
 ) -> dict[str, Any]:
-    """``rounds`` times each flood kind, ``presses`` stops under each (see the module)."""
+    """``rounds`` times each load (none, each flood kind), ``presses`` stops under each (see
+    the module)."""
     machine_before = machine_info()
     floods: list[dict[str, Any]] = []
     with (
@@ -271,7 +283,7 @@ def run_bench_estop(
         with srv.client() as c:
             srv.biopsy_id = _reference(c)
             for r in range(rounds):
-                for kind in KINDS:
+                for kind in LOADS:
                     got = _flood_presses(
                         srv, c, kind=kind, round_=r, presses=presses, flood_n=flood_n
                     )
