@@ -17,6 +17,7 @@ import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.server import STARTUP_FAILURE
 
+from server.api.quiet_gc import QuietCollector
 from server.api.stop_answer import cached_stopper
 from server.api.stop_door import StopDoor, Watch
 
@@ -29,13 +30,15 @@ class DoorServer(uvicorn.Server):
     """``uvicorn.Server`` whose listening socket the stop door accepts on; the connections it
     passes are served by uvicorn's protocol on the event loop as ever. ``app``: the app
     whose ``state.ctx.tokens`` the door checks a stop's token in (not TLS: see the door);
-    ``freeze``: what startup made frozen out of the cyclic collector's way (``gc.freeze``)."""
+    ``freeze``: what startup made frozen out of the cyclic collector's way (``gc.freeze``),
+    and the full collections moved off floods (``server.api.quiet_gc``)."""
 
     def __init__(self, config: uvicorn.Config, *, app: Any, freeze: bool = False) -> None:
         super().__init__(config)
         self._fastapi = app
         self._freeze = freeze
         self.door: StopDoor | None = None
+        self.full_gc: QuietCollector | None = None
 
     async def startup(self, sockets: list[socket.socket] | None = None) -> None:
         if self.config.is_ssl:
@@ -103,6 +106,11 @@ class DoorServer(uvicorn.Server):
         if self._freeze:  # the server's own process (a test's is not frozen for good)
             gc.collect()
             gc.freeze()
+            # and no full collection in a flood (server/api/quiet_gc.py): the slowest 5 % of
+            # the presses under `octservo bench estop` had one (a 158 ms median pause)
+            door = self.door
+            self.full_gc = QuietCollector(accepted=lambda: door.accepted)
+            self.full_gc.start()
         self.door.start()
         if not sockets:
             self._log_started_message([listener])
@@ -121,6 +129,8 @@ class DoorServer(uvicorn.Server):
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         if self.door is not None:  # no new connection, then uvicorn's own shutdown
             await asyncio.to_thread(self.door.close)
+        if self.full_gc is not None:
+            await asyncio.to_thread(self.full_gc.close)
         await super().shutdown(sockets=sockets)
 
 
