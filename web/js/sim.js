@@ -96,7 +96,8 @@ export class SimulatorPanel {
     this.update();
   }
 
-  /** A given pose starts near the chosen reference: a small offset from its estimate. */
+  /** A given pose starts near the chosen reference: its estimate plus 0.3 mm and 2° on each
+   * axis, taken as the sample model's true placement (another frame: ~0.4 mm, ~5° off). */
   setReference(ref) {
     if (!ref) return;
     this.poseInputs.forEach((input, i) => {
