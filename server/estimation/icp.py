@@ -40,7 +40,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from server.estimation import icp_normals
-from server.estimation.fast import groups, icp_fine, nearest, neighbourhood
+from server.estimation.fast import groups, icp_fine, nearest, neighbourhood, scale_loops
 from server.estimation.fast import icp_aniso as aniso_fast
 from server.estimation.fast import icp_scale as icp_scale_fast
 from server.estimation.fast.icp_fine import LatticeTarget
@@ -161,6 +161,7 @@ class ReferenceModel:
             nearest.warm_up()
             icp_scale_fast.warm_up()
             aniso_fast.warm_up()
+            scale_loops.warm_up()
             neighbourhood.warm_up()
             groups.warm_up()
         self.points_mm = np.asarray(points_mm, dtype=np.float64)

@@ -44,6 +44,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from server.estimation.fast import icp_aniso as aniso_fast
+from server.estimation.fast import scale_loops as loops
 from server.estimation.fast.nearest import CellIndex
 from server.estimation.icp_aniso_told import PAIRS, STRAIN, choose_scales
 from server.estimation.icp_scale import rotation_of
@@ -181,10 +182,49 @@ def fit_anisotropic(
         dist = max(p.final_distance_mm, dist * 0.7)
         if _settled(delta) and dist <= p.final_distance_mm:
             break
+        if it == 1 and one_pass and isinstance(target_tree, CellIndex) and loops.available:
+            L, t, offset, iterations, got = _rest_in_one(
+                X, Q, N, E, target_tree, L, t, offset=offset, cols=cols, mix=mix,
+                use_offset=use_offset, dist=dist, p=p,
+            )  # fmt: skip
+            if got is not None:
+                kept, rmse = got
+            break
     return _result(
         X, T0, E, L, t, offset=offset, kept=kept, rmse=rmse, iterations=iterations, mix=mix,
         use_offset=use_offset, told=told, sens=sens_axes, p=p,
     )  # fmt: skip
+
+
+def _rest_in_one(
+    X: FloatArray,
+    Q: FloatArray,
+    N: FloatArray,
+    E: FloatArray,
+    index: CellIndex,
+    L: FloatArray,
+    t: FloatArray,
+    *,
+    offset: float,
+    cols: FloatArray,
+    mix: FloatArray | None,
+    use_offset: bool,
+    dist: float,
+    p: ScaleFitParams,
+) -> tuple[FloatArray, FloatArray, float, int, tuple[npt.NDArray[np.intp], float] | None]:
+    """``fit_anisotropic``'s iterations after the first in one numba call
+    (``fast.scale_loops``; its loop is the oracle, to rounding): (L, t, offset, iterations,
+    the last kept and rmse, None where no iteration reached its equations)."""
+    bounds = loops.bounds_from(dist, final_mm=p.final_distance_mm, count=p.max_iterations)
+    mix_k = np.zeros((0, 6)) if mix is None else np.ascontiguousarray(mix, np.float64)
+    L, t, offset, iterations, reached, kept, rmse = loops.anisotropic(
+        np.ascontiguousarray(X), Q, N, np.ascontiguousarray(E), loops.pack(index, bounds),
+        L, t, float(offset), np.ascontiguousarray(cols), mix_k, bool(use_offset), 2,
+        p.max_iterations, float(p.final_distance_mm), float(p.trim_sigmas),
+        float(p.min_sigma_mm),
+    )  # fmt: skip
+    got = (kept, float(rmse)) if reached else None
+    return L, t, float(offset), int(iterations), got
 
 
 _Equations = tuple[

@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 
 from server.estimation.fast import icp_scale as icp_scale_fast
 from server.estimation.fast import nearest
+from server.estimation.fast import scale_loops as loops
 from server.estimation.fast.nearest import CellIndex
 from server.estimation.scale_fit import Equations, ScaleFitParams, Sensitivity
 from server.geometry.transforms import FloatArray, make_T
@@ -125,7 +126,38 @@ def fit_similarity(
         dist = max(p.final_distance_mm, dist * 0.7)
         if _settled(delta) and dist <= p.final_distance_mm:
             break
+        if it == 1 and fast and isinstance(target_tree, CellIndex) and loops.available:
+            _rest_in_one(fit, X, Q, N, target_tree, dist=dist, p=p)
+            break
     return _result(fit, X, T0, p)
+
+
+def _rest_in_one(
+    fit: _Fit,
+    X: FloatArray,
+    Q: FloatArray,
+    N: FloatArray,
+    index: CellIndex,
+    *,
+    dist: float,
+    p: ScaleFitParams,
+) -> None:
+    """``fit_similarity``'s iterations after the first in one numba call
+    (``fast.scale_loops``; the loop above is its oracle, to rounding)."""
+    if p.max_iterations < 2:
+        return
+    count = p.max_iterations - 1
+    bounds = loops.bounds_from(dist, final_mm=p.final_distance_mm, count=count + 1)
+    R, t, s, offset, it, reached, kept, rmse, A, has_A = loops.similarity(
+        np.ascontiguousarray(X), Q, N, loops.pack(index, bounds), fit.R, fit.t, float(fit.s),
+        float(fit.offset), np.asarray(fit.cols, np.int64), 2, p.max_iterations,
+        float(p.final_distance_mm), float(p.trim_sigmas), float(p.min_sigma_mm),
+    )  # fmt: skip
+    fit.R, fit.t, fit.s, fit.offset, fit.iterations = R, t, float(s), float(offset), int(it)
+    if reached:
+        fit.kept, fit.rmse = kept, float(rmse)
+        eq = Equations(kept, float(rmse), A if has_A else None, np.zeros(8), np.zeros(3), None)
+        fit.offset_std = _offset_std(eq, fit.cols)
 
 
 @dataclasses.dataclass

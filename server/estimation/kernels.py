@@ -33,6 +33,7 @@ def warm_up() -> float:
         neighbourhood,
         plate,
         profile,
+        scale_loops,
         support,
     )
     from server.estimation.fast import icp_aniso as icp_aniso_fast
@@ -42,7 +43,7 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
-    icp_kernels = (icp_scale_fast, icp_aniso_fast, neighbourhood, groups)
+    icp_kernels = (icp_scale_fast, icp_aniso_fast, scale_loops, neighbourhood, groups)
     plane_kernels = (depth_plane, levels, near_plane, plate, profile)
     for module in (*kernels, *icp_kernels, *plane_kernels, support, edt, morphology):
         module.warm_up()

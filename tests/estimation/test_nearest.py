@@ -4,6 +4,8 @@ for queries on, near and far off the cloud; and the scale fit through it unchang
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from kits import synth  # tests/kits/synth.py (pytest puts tests/ on the path)
@@ -51,6 +53,16 @@ def test_a_wide_cloud_gets_larger_cells() -> None:
     assert j[0] == 2 and d[0] == pytest.approx(1.0)
 
 
+class _Plain:
+    """A ``CellIndex`` that is none: the fits run their Python loops on its answers."""
+
+    def __init__(self, index: CellIndex) -> None:
+        self.index, self.data = index, index.data
+
+    def query(self, *args: Any, **kwargs: Any) -> Any:
+        return self.index.query(*args, **kwargs)
+
+
 def test_the_scale_fit_through_it_is_unchanged() -> None:
     ref = ReferenceModel(synth.blob_cloud())
     assert isinstance(ref.coarse_index, CellIndex)
@@ -61,8 +73,11 @@ def test_the_scale_fit_through_it_is_unchanged() -> None:
     src = SourceClouds.of(cur, ref.params)
     Q, N = np.asarray(ref.cloud_coarse.points), np.asarray(ref.cloud_coarse.normals)
     X = np.asarray(src.coarse.points)
+    # The index behind a duck: the fit's Python loop on it (``fast.scale_loops``, its own
+    # loop, is compared with that in test_scale_loops.py).
     fits = [
-        fit_similarity(Q, N, index, X, T_init=np.eye(4)) for index in (ref.kdtree, ref.coarse_index)
+        fit_similarity(Q, N, index, X, T_init=np.eye(4))
+        for index in (ref.kdtree, _Plain(ref.coarse_index))
     ]
     assert np.array_equal(fits[0].T_similarity, fits[1].T_similarity)
     assert fits[0].scale == fits[1].scale and fits[0].overlap_fraction == fits[1].overlap_fraction
@@ -176,7 +191,8 @@ def test_the_similarity_fits_first_matching_is_the_anisotropic_fits() -> None:
         fit = fit_similarity(Q, N, ref.coarse_index, X, T_init=np.eye(4), params=ref.params.scale)
     finally:
         nearest._query = original
-    assert asked == aniso.iterations == ref.params.scale.max_iterations  # all of them asked
-    assert len(calls) - asked == fit.iterations - 1  # its first remembered
+    # Python asks the first iteration's alone, the rest are asked in numba (``scale_loops``).
+    assert asked == 1 and aniso.iterations == ref.params.scale.max_iterations
+    assert len(calls) == asked  # its first remembered
     assert np.array_equal(fit.T_similarity, fresh.T_similarity)
     assert fit.iterations == fresh.iterations and fit.rmse_mm == fresh.rmse_mm
