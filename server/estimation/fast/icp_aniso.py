@@ -8,7 +8,9 @@ overhead on a small array, plus the first iteration's untrimmed products: ~0.6 m
 iteration, over half of the fit's ~9 ms on the full preset's fly (with_anisotropy was a third
 of the ICP stage). Here the same sums are taken in one loop; they add in another order than
 numpy's pairwise sums and BLAS, so the fit agrees with the oracle to rounding
-(``tests/estimation/test_icp_aniso.py``). The small solves stay numpy's.
+(``tests/estimation/test_icp_aniso.py``). The first iteration's small solve stays numpy's;
+the later iterations run whole in ``scale_loops`` (issue 27), which calls this pass: a change
+here must touch that file too.
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ Why: the numpy version (``icp_scale._equations``, the oracle) runs ~30 array ope
 same sums are taken in one loop (the median by numpy's own in numba's ``np.median``); they
 add in another order than numpy's pairwise sums and BLAS, so the fit agrees with the oracle
 to rounding (``tests/estimation/test_nearest.py``), which the trimming's flicker leaves
-well below the fit's scan-to-scan scatter. The small solves (6 to 8 parameters) stay numpy's
-(``fit_similarity``).
+well below the fit's scan-to-scan scatter. The small solves (6 to 8 parameters) of the first
+iteration stay numpy's (``fit_similarity``); the later iterations run whole in
+``scale_loops`` (issue 27), which calls this pass: a change here must touch that file too.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ them can have from the query and stops once that passes the nearest found.
 The same answer as ``cKDTree``: the nearest point with a distance below the bound (its index,
 the distance; ``inf`` and ``n`` where none), exact, ties and a distance equal to the bound
 aside (squared distances rounded alike or not; neither happens on measured clouds).
+``scale_loops`` calls ``_query`` from its kernels: a change to it must touch that file too.
 """
 
 from __future__ import annotations

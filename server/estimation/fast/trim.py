@@ -5,7 +5,8 @@ Tukey-weighted pass after them: as their numpy oracles (``icp_scale._equations``
 weighted by Tukey's biweight within it.
 
 Numba's cache knows a kernel by its own file's stamp: a change here must touch both kernels'
-files too, or their cached builds keep the old code (the project's brief)."""
+files too, and ``scale_loops``'s, or their cached builds keep the old code (the project's
+brief)."""
 
 from __future__ import annotations
 
