@@ -89,6 +89,11 @@ class ArtefactReport:
     delay (the sample too high: it reaches above the top of the range)."""
     motion: ScanMotion | None = None
     """The motion during the scan (None: not measured, too few B-scans with a surface)."""
+    table_um: float | None = None
+    """The table's axial motion over the scan read off the plate, per B-scan beyond the
+    plate's plane (rms, µm; ``plate_motion``), taken off already: what it leaves is its
+    part no volume tells from a tilt, and the lateral motion the plate cannot see, each as
+    large as it (``trace_bound.TABLE_FLOOR``). None: no plate read."""
 
     @property
     def rescan(self) -> bool:

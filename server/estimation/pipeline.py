@@ -75,7 +75,11 @@ def segment_volume(
         on_platform=lambda plane: reading.append(_read_beside(surface, plane)),
     )
     if PLATE_MOTION:
-        surface, seg = _motion_taken_off(surface, seg, reading[0], faced=faced, report=report)
+        surface, seg, table_um = _motion_taken_off(
+            surface, seg, reading[0], faced=faced, report=report
+        )
+        if report is not None and table_um is not None:  # what the bound weighs it by
+            report = dataclasses.replace(report, table_um=table_um)
     if report is not None and report.mirror_share > _FOLD_CUTS_OFF * max(seg.mask.mean(), 1e-9):
         # A fold as large as a fifth of the cloud kept: the sample is cut off by the top of
         # the range (a few A-scans that reach it, the branch's tip at the quarter preset,
@@ -127,19 +131,20 @@ def _motion_taken_off(
     *,
     faced: SurfaceMap | None,
     report: ArtefactReport | None,
-) -> tuple[SurfaceMap, Segmentation]:
+) -> tuple[SurfaceMap, Segmentation, float | None]:
     """The surface and segmentation with the table's motion taken off every B-scan, read off
-    the plate (``reading``) or else off a cover's face; as they were where neither tells."""
+    the plate (``reading``) or else off a cover's face; as they were where neither tells;
+    and the plate's reading's rms (µm; None: no plate read)."""
     if (plate := reading.result()) is not None:
         # The table's motion read off the plate, taken off every B-scan (``plate_motion``):
         # sub-µm, so the segmentation's choices stand and only its depths move.
         surface = shifted(surface, plate)
-        return surface, shifted_segmentation(seg, surface, plate)
+        return surface, shifted_segmentation(seg, surface, plate), plate.rms_um
     if (cover := read_cover_motion(faced, report)) is not None:
         # No plate seen (under a liquid its delay puts it beyond the range): the motion read
         # off the cover's face instead (``cover_motion``).
-        return shifted_by_cover(seg, surface, cover)
-    return surface, seg
+        return (*shifted_by_cover(seg, surface, cover), None)
+    return surface, seg, None
 
 
 def _read_beside(surface: SurfaceMap, plane: Plane | None) -> Future[PlateMotion | None]:

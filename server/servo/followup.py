@@ -22,6 +22,7 @@ from server.servo.observe import observe
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
 from server.servo.records import Reference, ServoResult
+from server.servo.settle import TOO_FEW
 from server.servo.steps import RunState
 
 __all__ = ["Followup", "run_result", "take_followup"]
@@ -91,9 +92,13 @@ def run_result(
     # it refused for that reports none either (a converged one keeps its: its scans met the
     # tolerance, and its words say where they were far dimmer).
     dim = end.state != JobState.CONVERGED and dim_scans(run, last=DIM_SCANS) is not None
+    # Nor one whose words say its scans were too few to say how close (an outside tester's
+    # branch under a nearly level coverslip: failed "too few", truly 77 µm off, its bound95
+    # reported ±9.8 µm).
+    disowned = failed and TOO_FEW in end.reason
     bound = (
         None
-        if dim
+        if dim or disowned
         else run_bound(
             run,
             method=method,

@@ -98,6 +98,9 @@ class IterationRecord:
     fields, with its ``words``; None: nothing but the zero-delay mask)."""
     site_tre_estimate_um: float | None = None
     """With a marked site: the estimate's predicted TRE there, µm (``PoseQuality``)."""
+    table_um: float | None = None
+    """The table's axial motion the scan's plate showed (rms µm, ``ArtefactReport.table_um``;
+    None: no plate read): the bound's floor for what it leaves (``trace_bound``)."""
 
 
 @dataclasses.dataclass(frozen=True)

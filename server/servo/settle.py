@@ -30,6 +30,7 @@ __all__ = [
     "EXTRA_SCANS",
     "MAX_BOUND_TOLERANCES",
     "MIN_SCANS",
+    "TOO_FEW",
     "EndBound",
     "end_state",
     "settled_words",
@@ -51,13 +52,16 @@ MAX_BOUND_TOLERANCES = 10.0
 CONVERGED_BOUND_TOLERANCES = 3.0
 #: Scans at rest a converged verdict may take for its bound to vouch for it.
 EXTRA_SCANS = 2
+#: What ``unsettled`` says of a bound of fewer than ``MIN_SCANS`` scans: a job whose words say
+#: so reports no bound figure either (``followup.run_result``).
+TOO_FEW = "too few to say how close"
 
 
 def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
     """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module)."""
     if bound is None or bound.n_scans < MIN_SCANS:
         n = 0 if bound is None else bound.n_scans
-        return f"{n} scans on the reference's grid to bound it: too few to say how close"
+        return f"{n} scans on the reference's grid to bound it: {TOO_FEW}"
     said = (
         f"the 95 % bound of the last {bound.n_scans} scans: ±{1000 * bound.bound_t_mm:.0f} µm "
         f"and ±{bound.bound_r_deg:.2f}°"

@@ -284,6 +284,7 @@ def iteration_record(
         pose_cov=q.pose_cov,
         artefacts=artefact_fields(seen.estimate),
         site_tre_estimate_um=q.site_tre_estimate_um,
+        table_um=None if seen.estimate.artefacts is None else seen.estimate.artefacts.table_um,
     )
 
 

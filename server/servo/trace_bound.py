@@ -25,9 +25,12 @@ __all__ = [
     "REFERENCE_SHARE",
     "SCATTER_PRIOR",
     "SHARED_DRAW",
+    "TABLE_FLOOR",
+    "TABLE_STILL_UM",
     "UNSEEN_BIAS",
     "held_bias",
     "records_bound",
+    "table_floor",
 ]
 
 #: The last scans the bound is made from, at most (the stall test's recent window).
@@ -101,6 +104,22 @@ REFERENCE_SHARE: dict[str, float] = {"pca": 1.0, "pca+icp": 1.0 / SCATTER_PRIOR[
 #: the pose, so its reference's frame error is no constant draw, and its verdicts (and
 #: ``UNSEEN_BIAS``) were measured with that share weighed.
 SHARED_DRAW: frozenset[str] = frozenset({"pca+icp"})
+#: The table's motion a scan's plate showed (``IterationRecord.table_um``) beyond what a
+#: still table reads (``TABLE_STILL_UM``) leaves each estimate off by this much per axis and
+#: per µm (mm, deg), beyond its residuals' σ: the plate takes the axial motion off every
+#: B-scan but not its part over the scan that no volume tells from a tilt, nor the lateral
+#: motion it cannot see. Measured at ``rig`` realism, the fly on the half preset's windows
+#: (fast, 10 Hz table vibration of 1, 3 and 5 µm rms): the plate read 0.33-1.0, 1.0-2.0 and
+#: 1.35-1.85 µm, and each estimate lay 0.02-0.11°, 0.04-0.29° and 0.1-0.48° (0.5-1.8, 2.5-6.2
+#: and 3-9.4 µm) off the truth where its σ said 0.005-0.05° (~0.3 µm): the prior's k²σ² on
+#: its 4 degrees made a bound of 2-3 scans ±0.08° of a converged truly 0.21-0.26° off (an
+#: outside tester's fly under 3 µm and 60 µm/min of creep, 4 FALSE of 30 at load 3-5).
+#: Added to the prior's per-scan variance (``_with_table``), so that a scan that shows the
+#: table moving needs as many scans to show the series settled.
+TABLE_FLOOR: tuple[float, float] = (0.0025, 0.12)
+#: A still table's plate reads up to this (µm rms: 0.1-0.37 at the rig's default 0.3 µm of
+#: vibration; the reading's own noise ~0.05-0.1): only the excess (in quadrature) counts.
+TABLE_STILL_UM = 0.5
 
 
 def _used(record: IterationRecord) -> bool:
@@ -142,7 +161,12 @@ def records_bound(
     its sessions see differently, as a registration measured it at the end
     (``pca_rim.rim_error_mm``): the translation's bias where it exceeds the prior for it."""
     finals, moveds, stds = _last_scans(
-        records, dt_s=dt_s, own_pattern=own_pattern, tol=tol, free=free
+        records,
+        dt_s=dt_s,
+        own_pattern=own_pattern,
+        tol=tol,
+        free=free,
+        prior=SCATTER_PRIOR.get(method),
     )
     if not finals:
         return None
@@ -170,10 +194,12 @@ def _last_scans(
     own_pattern: str,
     tol: tuple[float, float] | None,
     free: FreeReading | None,
+    prior: tuple[float, float] | None = None,
 ) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
     """``records_bound``'s scans, oldest first: each used one's error moved to the end
-    (without its free parts), the move, and its own std (where it has one), back to the
-    last coarse scan, the approach's steps or ``MAX_SCANS``."""
+    (without its free parts), the move, and its own std (where it has one, with the table's
+    motion its plate showed: ``_with_table``), back to the last coarse scan, the approach's
+    steps or ``MAX_SCANS``."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
@@ -195,10 +221,35 @@ def _last_scans(
         if r.pose_std is not None:
             std = np.asarray(r.pose_std, dtype=np.float64)
             cov = None if r.pose_cov is None else np.asarray(r.pose_cov, dtype=np.float64)
-            stds.append(std if free is None else _held_std(free, y, std, cov))
+            std = std if free is None else _held_std(free, y, std, cov)
+            stds.append(_with_table(std, r.table_um, prior=prior))
         if len(finals) >= MAX_SCANS:
             break
     return finals[::-1], moveds[::-1], stds[::-1]
+
+
+def table_floor(table_um: float | None) -> FloatArray:
+    """(6,) the std per axis (mm x3, deg x3) the table's motion a scan's plate showed
+    (``table_um``, rms µm; None: none read) leaves beyond its residuals' σ
+    (``TABLE_FLOOR``): zero on a still table."""
+    if table_um is None or not math.isfinite(table_um):
+        return np.zeros(6)
+    excess = math.sqrt(max(table_um**2 - TABLE_STILL_UM**2, 0.0))
+    t, r = TABLE_FLOOR
+    return np.array([t, t, t, r, r, r]) * excess
+
+
+def _with_table(
+    std: FloatArray, table_um: float | None, *, prior: tuple[float, float] | None
+) -> FloatArray:
+    """A scan's std with the table's motion its plate showed (``table_floor``) in quadrature:
+    where the bound's prior scales σ² by k², the floor comes in as f²/k², so that the prior's
+    per-scan variance is k²σ² + f² (the floor is measured against the truth, not a σ)."""
+    f = table_floor(table_um)
+    if not np.any(f > 0.0):
+        return std
+    k2 = 1.0 if prior is None else prior[0]
+    return np.asarray(np.sqrt(std**2 + f**2 / k2), dtype=np.float64)
 
 
 def _method_bias(
