@@ -128,7 +128,8 @@ def test_the_testers_vibrating_fly_is_not_called_converged_beyond_3x(
     setup = TrialRig(rig=rig, reference=reference, T_ref_true=T_ref_true, reference_session=None)
     result = setup.loop(servo).run()
     true_r_deg = float(np.linalg.norm(pose_error(T_ref_true, rig.true_T_oct_sample())[3:]))
-    assert result.state != JobState.CONVERGED or true_r_deg <= 3.0 * servo.tol_r_deg, (
+    tol_r_deg = servo.tolerances()[1]
+    assert result.state != JobState.CONVERGED or true_r_deg <= 3.0 * tol_r_deg, (
         result.reason,
         true_r_deg,
     )
