@@ -4,7 +4,8 @@ console is laid out for (1366x768 and 1920x1080):
 - the main flow's three steps (the patient and sample; a reference or a repositioning; the
   result) are in sight without scrolling: their headings and main controls inside the window;
 - a large status says in plain words how far the sample is from its reference ("… from its
-  reference — moving", "Back at its reference: within …") with its rig time, a progress bar
+  reference — moving", "Back at its reference, within its tolerance (…): the last scan reads
+  …") with its rig time, a progress bar
   and why rig time may run ahead of the clock in simulation;
 - the engineering (criterion, λt, Δt, θu, TABLE II's "mean ± std") is behind an "Advanced"
   disclosure, closed by default;
@@ -145,10 +146,17 @@ def test_the_three_steps_in_sight_the_status_in_words_the_engineering_behind_adv
         assert in_window(page, locator), (locator, locator.bounding_box(), page.viewport_size)
     # In plain words, in the units a person reads, from the job's own numbers.
     text = status.inner_text()
-    m = re.fullmatch(r"Back at its reference: within ([\d.]+) µm and ([\d.]+)°", text)
+    # The tolerance the verdict met, then what the last scan read: not one scan as a bound.
+    m = re.fullmatch(
+        r"Back at its reference, within its tolerance \(([\d.]+) µm and ([\d.]+)°\): "
+        r"the last scan reads ([\d.]+) µm and ([\d.]+)°",
+        text,
+    )
     assert m, text
-    assert abs(float(m.group(1)) - job["error_named"]["t_norm_um"]) <= 0.06
-    assert abs(float(m.group(2)) - job["error_named"]["rotation_deg"]) <= 0.0006
+    assert float(m.group(1)) == pytest.approx(job["params"]["tol_t_mm"] * 1000.0)
+    assert float(m.group(2)) == pytest.approx(job["params"]["tol_r_deg"])
+    assert abs(float(m.group(3)) - job["error_named"]["t_norm_um"]) <= 0.06
+    assert abs(float(m.group(4)) - job["error_named"]["rotation_deg"]) <= 0.0006
     assert (
         "Patient PAT-PATH-0001 · sample “wing”" in page.locator(".step-3 .status-who").inner_text()
     )

@@ -1,5 +1,6 @@
 // Step 3's large status: in plain words how far the sample is from its reference ("0.8 mm
-// and 3° from its reference — moving", "Back at its reference: within 1.3 µm and 0.012°"),
+// and 3° from its reference — moving", "Back at its reference, within its tolerance (5.0 µm and
+// 0.050°): the last scan reads 1.3 µm and 0.012°"),
 // whose sample it is, a progress bar on rig time with an estimate of the time left, and why
 // rig time may run ahead of the wall clock in simulation. The engineering (criterion,
 // gains, TABLE II) stays in the job's Advanced disclosure below.
@@ -93,7 +94,13 @@ export class StatusPanel {
     let words;
     let state = job.state;
     if (live) words = far ? `${far} from its reference — moving` : "Starting: taking the first scan…";
-    else if (job.state === "converged") words = far ? `Back at its reference: within ${far}` : "Back at its reference";
+    // A verdict rests on the series and its bound, not on one scan: the headline says the
+    // tolerance it met and, apart, what the last scan read (a new user took "within" for a bound).
+    else if (job.state === "converged") {
+      const tol = [job.params?.tol_t_mm ?? FALLBACK_TOL[0], job.params?.tol_r_deg ?? FALLBACK_TOL[1]];
+      const met = `within its tolerance (${distance(tol[0])} and ${angle(tol[1])})`;
+      words = far ? `Back at its reference, ${met}: the last scan reads ${far}` : `Back at its reference, ${met}`;
+    }
     else if (job.state === "settled") words = `Settled near its reference${far ? `: ${far} from it` : ""}`;
     else if (KNOWN_ENDS.has(job.state)) {
       words = `Not back at its reference${far ? `: ${far} from it` : ""} — ${job.state}`;
