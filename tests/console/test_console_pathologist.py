@@ -321,6 +321,7 @@ def _rewrite(page: Any, pattern: str, change: Any, method: str = "GET") -> None:
     [
         ("settled", "back within its 95 % bound, above 5 µm", "settled"),
         ("paused_for_service", None, "other"),
+        ("stopped", "stopped by operator#1", "stopped"),
     ],
 )
 def test_a_settled_or_unknown_end_is_shown_as_such(
@@ -331,8 +332,9 @@ def test_a_settled_or_unknown_end_is_shown_as_such(
     reason: str | None,
     shown: str,
 ) -> None:
-    """A job state the server adds: ``settled`` in amber with its reason; one this console
-    does not know said neutrally, as the API words it, and never followed as if live."""
+    """A job state the server adds: ``settled`` in amber with its reason; an orderly stop
+    with how to go on; one this console does not know said neutrally, as the API words it,
+    and never followed as if live."""
     page = browser.page
     job_id = converged["job"]["id"]
 
@@ -355,6 +357,10 @@ def test_a_settled_or_unknown_end_is_shown_as_such(
         assert "95 % bound" in page.locator(".step-3 .status-reason").inner_text()
         colour = status.evaluate("e => getComputedStyle(e).backgroundColor")
         assert colour == "rgb(255, 241, 204)"  # amber, as a stop: not the green of converged
+    elif state == "stopped":  # an orderly stop says how to go on
+        assert text.startswith("Not back at its reference: "), text
+        said = page.locator(".step-3 .status-reason").inner_text()
+        assert said.startswith("Stopped by operator#1.") and "press Reposition again" in said, said
     else:
         assert text.startswith("Paused_for_service: "), text
         assert "Back at" not in text and "moving" not in text

@@ -12,6 +12,9 @@ const norms = (e) => [Math.hypot(...e.slice(0, 3)), Math.hypot(...e.slice(3, 6))
 /** Tolerances when a job's params leave them to the server (the fast strategy's). */
 const FALLBACK_TOL = [0.005, 0.05];
 const KNOWN_ENDS = new Set(["converged", "settled", "failed", "stopped", "interrupted"]);
+const EMERGENCY = /emergency stop/i;
+/** What a person does after an orderly stop (an emergency stop has its remedy instead). */
+const GO_ON = "To go on, press Reposition again: a new job starts from where the robot is now.";
 
 /** The error a job ended with: its named fields where the API gives them, else the vector. */
 function finalNorms(job, rows) {
@@ -113,11 +116,12 @@ export class StatusPanel {
     fill(this.who, names ? `${names}` : `Reference biopsy ${job.biopsy_id}`, ` · repositioning ${job.id}`);
     // Why it ended, where a person acts on it (a failure, a stop, a settled job's bound);
     // a convergence's reason is its criterion: in the job's Advanced part.
-    fill(this.reason, !live && job.reason && job.state !== "converged" ? sentence(job.reason) : "");
+    fill(this.reason, !live && job.reason && job.state !== "converged" ? sentence(job.reason) : "",
+      !live && job.state === "stopped" && !EMERGENCY.test(job.reason ?? "") ? " " + GO_ON : "");
     this.renderTime(job, rows, live);
     fill(this.warnings, (job.warnings ?? []).map((w) => h("li", { class: "warn-line" }, sentence(w))));
     const failed = ["failed", "interrupted"].includes(job.state) || (job.state === "stopped" &&
-      /emergency stop/i.test(job.reason ?? ""));
+      EMERGENCY.test(job.reason ?? ""));
     fill(this.links, !live && job.followup_biopsy_id ? h("a", { href: `#/biopsies/${job.followup_biopsy_id}`,
       class: "open-followup primary-link" }, "Compare the follow-up with its reference →") : null,
     // What to do about a failure is the job's remedy, below with its buttons: one click away.
