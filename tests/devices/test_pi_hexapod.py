@@ -318,12 +318,25 @@ def test_a_stop_on_an_unreachable_controller_is_unconfirmed(sim: SimulatedHexapo
         pi.clear_fault()
 
 
+@pytest.fixture
+def slow_pi(sim: SimulatedHexapod) -> Iterator[tuple[PiHexapod, GcsEmulator]]:
+    """A controller at a quarter of the real pace (20 mm: 0.5 s of travel): the 2 mm a
+    halt "at once" may travel is 50 ms of the stop's round trip, not the 4 ms ``FAST``
+    leaves (a loaded CI machine's thread switch took longer: 2.07 mm)."""
+    with GcsEmulator(hexapod=sim, time_scale=0.25) as emu:
+        pi = PiHexapod(host="127.0.0.1", port=emu.port, timeout_s=1.0)
+        pi.connect()
+        yield pi, emu
+        pi.close()
+
+
 def test_a_stop_between_the_check_and_the_move_command_halts_it(
-    pi: PiHexapod, emulator: GcsEmulator, monkeypatch: pytest.MonkeyPatch
+    slow_pi: tuple[PiHexapod, GcsEmulator], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A stop that arrives after a move passed its fault check but before its MOV went out:
     the check and the command are one step, so the stop waits for the MOV and halts it.
     Before: the stop's #24 went first (nothing moving) and the MOV then ran to its target."""
+    pi, emulator = slow_pi
     pi.move_absolute(np.zeros(6))
     real_call = pi._call
     reports: list[object] = []
@@ -337,7 +350,7 @@ def test_a_stop_between_the_check_and_the_move_command_halts_it(
 
     monkeypatch.setattr(pi, "_call", call)
     with pytest.raises(PiFaultError, match="stopped by operator"):
-        pi.move_absolute([20.0, 0, 0, 0, 0, 0])  # 20 mm: 0.4 s at the emulator's pace
+        pi.move_absolute([20.0, 0, 0, 0, 0, 0])  # 20 mm: 0.5 s at this emulator's pace
     _wait_until(lambda: bool(reports))
     monkeypatch.undo()
     assert reports[0].confirmed  # type: ignore[attr-defined]
