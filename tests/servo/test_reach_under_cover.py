@@ -16,13 +16,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from kits.near_trial import near_trial, run_near
 
-from server.bench.trial_rig import trial_rig
-from server.bench.trials import Trial
 from server.estimation.artefacts import ArtefactReport, Interface
 from server.geometry.transforms import pose_error
 from server.servo.ending import command_end
-from server.servo.loop import ServoParams
 from server.servo.reach import Replacement
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -56,20 +54,10 @@ def test_a_blanked_scan_beyond_reach_asks_for_the_cover_not_a_re_mount() -> None
 
 
 def test_the_fly_under_glass_resting_on_it_ends_honestly() -> None:
-    trial = Trial(
-        test=1,
-        sample="fly",
-        lambda_t=3,
-        lambda_r=0.52,
-        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
-        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
-        artefacts={"cover": {"kind": "coverslip", "z_mm": 2.0, "tilt_deg": 1.0}},
+    trial = near_trial(
+        sample="fly", artefacts={"cover": {"kind": "coverslip", "z_mm": 2.0, "tilt_deg": 1.0}}
     )
-    setup = trial_rig(trial, preset="half", realism="rig", seed=1)
-    params = ServoParams(
-        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
-    )
-    result = setup.loop(params).run()
+    setup, result = run_near(trial, seed=1)
     error = pose_error(setup.T_ref_true, setup.rig.true_T_oct_sample())
     true_deg = math.hypot(*error[3:])  # θu, deg
     assert true_deg < 10.0  # the sample is 7° off, within the robot's reach

@@ -7,31 +7,16 @@ tolerance, or check the rig", nothing of the sample in doubt)."""
 from __future__ import annotations
 
 import pytest
+from kits.near_trial import near_trial, run_near
 
-from server.bench.trial_rig import trial_rig
-from server.bench.trials import Trial
 from server.servo.convergence import remedy
 from server.servo.ending import CHANGED_STALL_REMEDY
-from server.servo.loop import ServoParams
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
 
 def test_a_swapped_sample_that_stalls_is_not_told_to_loosen_the_tolerance() -> None:
-    trial = Trial(
-        test=1,
-        sample="branch",
-        repositioned_sample="fly",
-        lambda_t=3,
-        lambda_r=0.52,
-        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
-        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
-    )
-    setup = trial_rig(trial, preset="half", realism="rig", seed=0)
-    params = ServoParams(
-        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
-    )
-    result = setup.loop(params).run()
+    _, result = run_near(near_trial(sample="branch", repositioned_sample="fly"))
     reason = result.reason or ""
     assert result.state == "failed", reason
     assert remedy("stalled", method="pca+icp") not in reason, reason

@@ -9,14 +9,12 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from kits.near_trial import near_trial, run_near
 
-from server.bench.trial_rig import trial_rig
-from server.bench.trials import Trial
 from server.estimation.free_reading import FreeReading
 from server.estimation.observability import FreeDof, Observability
 from server.geometry.transforms import make_T
 from server.servo.ending import flipped_reach_words
-from server.servo.loop import ServoParams
 from server.servo.reach import Replacement
 from server.servo.told import told_error, told_feature
 
@@ -95,19 +93,7 @@ def test_a_sphere_beyond_reach_by_its_untold_turn_gets_no_hand_remedy(tmp_path: 
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=60)
     path = tmp_path / "sphere.ply"
     o3d.io.write_triangle_mesh(str(path), mesh)
-    trial = Trial(
-        test=1,
-        sample=str(path),
-        lambda_t=3,
-        lambda_r=0.52,
-        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
-        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
-    )
-    setup = trial_rig(trial, preset="half", realism="rig", seed=0)
-    params = ServoParams(
-        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
-    )
-    result = setup.loop(params).run()
+    _, result = run_near(near_trial(sample=str(path)))
     reason = result.reason or ""
     assert result.replacement is None, reason
     assert "re-mount" not in reason and "re-seat" not in reason
@@ -128,20 +114,7 @@ def test_a_tilt_beyond_a_quarter_is_a_check_not_a_re_mount() -> None:
 
 @pytest.mark.slow
 def test_another_sample_read_turned_over_is_checked_not_re_seated() -> None:
-    trial = Trial(
-        test=1,
-        sample="ant",
-        repositioned_sample="fly",
-        lambda_t=3,
-        lambda_r=0.52,
-        reference_pose=[4.0, 4.5, 1.0, 0.0, 0.0, 5.0],
-        initial_pose=[4.4, 4.2, 1.1, 2.0, -1.0, 12.0],
-    )
-    setup = trial_rig(trial, preset="half", realism="rig", seed=0)
-    params = ServoParams(
-        lambda_t=3, lambda_r=0.52, strategy="fast", method="pca+icp", acquire_followup=False
-    )
-    result = setup.loop(params).run()
+    _, result = run_near(near_trial(sample="ant", repositioned_sample="fly"))
     reason = result.reason or ""
     assert result.replacement is None, reason
     assert "re-seat" not in reason and "another sample" in reason
