@@ -33,7 +33,7 @@ from server.servo.reach_words import (
     unmatched_tilt_words,
     unseen_reach_words,
 )
-from server.servo.settle import EXTRA_SCANS, EndBound, end_state, vouches
+from server.servo.settle import EXTRA_SCANS, EndBound, Ended, end_verdict, vouches
 from server.servo.steps import Command, JobEnds, RunState, Seen
 from server.servo.trace_bound import records_bound
 
@@ -193,9 +193,9 @@ def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method)
     if pooled is not None:  # the still scans' mean earns what none alone did
         free = seen.estimate.free  # named with their bound, as a series' converged does
         tail = "" if free is None else f" on the DoF the shape tells; {free.words()}"
-        ended, why = JobState.CONVERGED, pooled + tail
+        verdict = Ended(JobState.CONVERGED, pooled + tail)
     else:
-        ended, why = end_state(
+        verdict = end_verdict(
             command.status,
             why,
             bound=bound,
@@ -207,9 +207,14 @@ def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method)
             cause=None if hidden_words(seen.estimate) is None else HIDDEN_CAUSE,
         )
     # A series' verdict rests on its last scans.
-    dim = dim if ended != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
-    ended, why = dim_end(dim, ended, why, series=series)
-    return JobEnds(ended, _with_changed(why, seen, dim, failed=ended == JobState.FAILED))
+    dim = dim if verdict.state != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
+    ended, why = dim_end(dim, verdict.state, verdict.why, series=series)
+    failed = ended == JobState.FAILED
+    return JobEnds(
+        ended,
+        _with_changed(why, seen, dim, failed=failed),
+        unbounded=failed and verdict.unbounded,
+    )
 
 
 def _with_changed(why: str, seen: Seen, dim: Dimness | None, *, failed: bool = False) -> str:

@@ -22,7 +22,6 @@ from server.servo.observe import observe
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
 from server.servo.records import Reference, ServoResult
-from server.servo.settle import TOO_FEW
 from server.servo.steps import RunState
 
 __all__ = ["Followup", "run_result", "take_followup"]
@@ -83,19 +82,21 @@ def run_result(
     method: Method,
     replacement: Replacement | None = None,
     cover_tilt: CoverTilt | None = None,
+    unbounded: bool = False,
 ) -> ServoResult:
     """The run's ``ServoResult`` as it ended (``end``): a failed run's remedy kept, its
-    bound made from its last scans (the verdict's, where the verdict made it)."""
+    bound made from its last scans (the verdict's, where the verdict made it); none where
+    the verdict found them too few to say how close (``unbounded``, ``settle.Ended``)."""
     failed = end.state == JobState.FAILED
     estimate = run.estimate
     # A bound of scans far dimmer than the reference's is none (``dim``): a job whose verdict
     # it refused for that reports none either (a converged one keeps its: its scans met the
     # tolerance, and its words say where they were far dimmer).
     dim = end.state != JobState.CONVERGED and dim_scans(run, last=DIM_SCANS) is not None
-    # Nor one whose words say its scans were too few to say how close (an outside tester's
-    # branch under a nearly level coverslip: failed "too few", truly 77 µm off, its bound95
-    # reported ±9.8 µm).
-    disowned = failed and TOO_FEW in end.reason
+    # Nor one whose verdict found its scans too few to say how close, and said so (an outside
+    # tester's branch under a nearly level coverslip: failed "too few", truly 77 µm off, its
+    # bound95 reported ±9.8 µm).
+    disowned = failed and unbounded
     bound = (
         None
         if dim or disowned

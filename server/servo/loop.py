@@ -37,7 +37,6 @@ from server.servo.judge import LOST_COVER, judge
 from server.servo.moves import MoveLimiter
 from server.servo.observe import observe, platform_plane_hint
 from server.servo.params import JobState, Method, ResolvedParams, ServoParams
-from server.servo.reach import Replacement
 from server.servo.records import IterationRecord, Reference, ServoResult
 from server.servo.safety import SafetyEnvelope
 from server.servo.steps import (
@@ -178,9 +177,7 @@ class ServoLoop:
             ),
         )
         end = self._servo(run)
-        return self._end(
-            run, end.state, end.reason, replacement=end.replacement, cover_tilt=end.cover_tilt
-        )
+        return self._end(run, end)
 
     def _servo(self, run: RunState) -> JobEnds:
         """The iterations, until one ends the job: how it ends, and why."""
@@ -315,18 +312,11 @@ class ServoLoop:
             raise ends
 
     # -- the end ----------------------------------------------------------------------------
-    def _end(
-        self,
-        run: RunState,
-        state: JobState,
-        reason: str,
-        *,
-        replacement: Replacement | None = None,
-        cover_tilt: CoverTilt | None = None,
-    ) -> ServoResult:
-        """The run's result: its end settled against a stop (``_settle``), then for a
-        converged run the follow-up scan (``acquire_followup``; ``followup``)."""
-        state, reason = self._settle(state, reason)
+    def _end(self, run: RunState, ends: JobEnds) -> ServoResult:
+        """The run's result as ``ends`` ends it: settled against a stop (``_settle``), then for
+        a converged run the follow-up scan (``acquire_followup``; ``followup``), with its
+        remedy and whether its verdict found too few scans to say how close."""
+        state, reason = self._settle(ends.state, ends.reason)
         end = Followup(state, with_artefacts(state, reason, run.estimate))
         if state.reached and self.params.acquire_followup:  # settled too: marked so
             end = take_followup(
@@ -346,8 +336,9 @@ class ServoLoop:
             end,
             clock=self.clock,
             method=self.params.method,
-            replacement=replacement,
-            cover_tilt=cover_tilt,
+            replacement=ends.replacement,
+            cover_tilt=ends.cover_tilt,
+            unbounded=ends.unbounded,
         )
 
     def _settle(self, state: JobState, reason: str) -> tuple[JobState, str]:

@@ -21,6 +21,8 @@ or failed where it earns no settled.
 
 from __future__ import annotations
 
+import dataclasses
+
 from server.servo.bound import EndBound
 from server.servo.convergence import ServoStatus, remedy
 from server.servo.params import JobState
@@ -30,10 +32,12 @@ __all__ = [
     "EXTRA_SCANS",
     "MAX_BOUND_TOLERANCES",
     "MIN_SCANS",
-    "TOO_FEW",
     "EndBound",
+    "Ended",
     "end_state",
+    "end_verdict",
     "settled_words",
+    "too_few",
     "unsettled",
     "vouches",
 ]
@@ -52,16 +56,29 @@ MAX_BOUND_TOLERANCES = 10.0
 CONVERGED_BOUND_TOLERANCES = 3.0
 #: Scans at rest a converged verdict may take for its bound to vouch for it.
 EXTRA_SCANS = 2
-#: What ``unsettled`` says of a bound of fewer than ``MIN_SCANS`` scans: a job whose words say
-#: so reports no bound figure either (``followup.run_result``).
-TOO_FEW = "too few to say how close"
+
+
+@dataclasses.dataclass(frozen=True)
+class Ended:
+    """A verdict's end: the job's state and its words, and whether the words say its scans
+    were too few to say how close (``unbounded``: the job then reports no bound figure either,
+    ``followup.run_result``; a flag, not a phrase looked for in the words)."""
+
+    state: JobState
+    why: str
+    unbounded: bool = False
+
+
+def too_few(bound: EndBound | None) -> bool:
+    """Whether ``bound`` rests on too few scans to say how close (under ``MIN_SCANS``)."""
+    return bound is None or bound.n_scans < MIN_SCANS
 
 
 def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
     """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module)."""
-    if bound is None or bound.n_scans < MIN_SCANS:
+    if bound is None or too_few(bound):
         n = 0 if bound is None else bound.n_scans
-        return f"{n} scans on the reference's grid to bound it: {TOO_FEW}"
+        return f"{n} scans on the reference's grid to bound it: too few to say how close"
     said = (
         f"the 95 % bound of the last {bound.n_scans} scans: ±{1000 * bound.bound_t_mm:.0f} µm "
         f"and ±{bound.bound_r_deg:.2f}°"
@@ -107,6 +124,33 @@ def end_state(
     changed: bool = False,
     cause: str | None = None,
 ) -> tuple[JobState, str]:
+    """``end_verdict``'s state and words."""
+    ended = end_verdict(
+        status,
+        why,
+        bound=bound,
+        tol=tol,
+        method=method,
+        defined_deg=defined_deg,
+        defined_mm=defined_mm,
+        changed=changed,
+        cause=cause,
+    )
+    return ended.state, ended.why
+
+
+def end_verdict(
+    status: ServoStatus,
+    why: str,
+    *,
+    bound: EndBound | None,
+    tol: tuple[float, float],
+    method: str,
+    defined_deg: float = 0.0,
+    defined_mm: float = 0.0,
+    changed: bool = False,
+    cause: str | None = None,
+) -> Ended:
     """The job's end for a verdict ``status`` (``converged``, ``stalled``, ``diverging``,
     ``oscillating``) with its words ``why`` and the run's ``bound``: ``settled`` where a
     stall is the estimate's floor, or where a converged estimate's bound lies beyond
@@ -115,30 +159,34 @@ def end_state(
     (``trace_bound.records_bound``): beyond the rotation's tolerance, no converged claims it;
     ``defined_mm``: the same for the translation; ``changed``: the sample changed since its
     reference (``vouches``); ``cause``: what leaves them undefined, in words (None: "its
-    change"; ``ending.HIDDEN_CAUSE``: a cover's)."""
+    change"; ``ending.HIDDEN_CAUSE``: a cover's). A failure whose words say its scans were too few
+    to say how close is ``unbounded``."""
     settled = settled_words(bound, tol=tol, method=method)
     if status == "converged" and (defined_deg > tol[1] or defined_mm > tol[0]):
-        return _undefined(
+        state, said = _undefined(
             bound, why, defined=(defined_mm, defined_deg), tol=tol, cause=cause or "its change"
         )
+        return Ended(state, said, unbounded=state == JobState.FAILED and bound is None)
     if status == "converged":
         if vouches(bound, tol=tol, changed=changed):
-            return JobState.CONVERGED, why
+            return Ended(JobState.CONVERGED, why)
         claim = (
             f"its estimates met the tolerance: {why}; but its own 95 % bound lies beyond "
             f"{CONVERGED_BOUND_TOLERANCES:g}x it"
         )
         if settled is not None:
-            return JobState.SETTLED, f"{settled} ({claim})"
-        return (
+            return Ended(JobState.SETTLED, f"{settled} ({claim})")
+        return Ended(
             JobState.FAILED,
             f"{claim} ({unsettled(bound, tol=tol)}); {remedy('stalled', method=method)}",
+            unbounded=too_few(bound),
         )
     if status == "stalled":
         if settled is not None:
-            return JobState.SETTLED, f"{settled} ({why})"
+            return Ended(JobState.SETTLED, f"{settled} ({why})")
         why = f"{why} ({unsettled(bound, tol=tol)})"
-    return JobState.FAILED, f"{why}; {remedy(status, method=method)}"
+        return Ended(JobState.FAILED, f"{why}; {remedy(status, method=method)}", too_few(bound))
+    return Ended(JobState.FAILED, f"{why}; {remedy(status, method=method)}")
 
 
 def _undefined(

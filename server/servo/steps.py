@@ -39,7 +39,8 @@ from server.servo.whole_view import FieldLook
 class JobEnds(Exception):
     """A step ends the job: how, and why in words (``ServoLoop`` ends it so); with what a
     person should do to the sample where the robot cannot correct it, or to the cover whose
-    reflection blanks it."""
+    reflection blanks it; ``unbounded``: a failed verdict whose scans were too few to say how
+    close (``settle.Ended``)."""
 
     def __init__(
         self,
@@ -48,12 +49,15 @@ class JobEnds(Exception):
         *,
         replacement: Replacement | None = None,
         cover_tilt: CoverTilt | None = None,
+        unbounded: bool = False,
     ) -> None:
         super().__init__(reason)
         self.state: JobState = state
         self.reason = reason
         self.replacement = replacement
         self.cover_tilt = cover_tilt
+        self.unbounded = unbounded
+        """The verdict found too few scans to say how close: the result reports no bound."""
 
 
 @dataclasses.dataclass
