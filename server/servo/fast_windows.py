@@ -54,9 +54,10 @@ class Windows:
             and window_of(pattern, self.reference_pattern) is not None
         )
 
-    def cut(self) -> None:
+    def cut(self, *, for_good: bool = False) -> None:
         """The last window's cloud touched its border: no window until a cloud places the
-        next; after ``max_window_cuts`` none again in the run."""
+        next; after ``max_window_cuts`` none again in the run (at once ``for_good``: a window
+        that cannot read what the run needs, ``judge.layer_unread``)."""
         self.next = None
         self.cuts += 1
-        self.enabled = self.enabled and self.cuts < self.params.max_window_cuts
+        self.enabled = self.enabled and self.cuts < self.params.max_window_cuts and not for_good

@@ -27,7 +27,9 @@ __all__ = [
     "cover_problem",
     "failed_scan",
     "judge",
+    "layer_unread",
     "points_needed",
+    "unread_layer",
     "unseen_layer",
 ]
 
@@ -83,6 +85,8 @@ def judge(run: RunState, seen: Seen, *, params: ServoParams, T_reference: FloatA
         plan.window_cut()
     elif failed is not None:
         retake = True  # matched nothing, or too little near the goal: taken again
+        if window and plan is not None and layer_unread(run, estimate):
+            plan.window_cut(for_good=True)  # the full pattern reads the platform
     elif q.touches_fov_border:
         if plan is None:
             grid = seen.pattern or run.own_pattern
@@ -139,10 +143,13 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
             run.cover = over[0]
             run.cover_R_oct_sample = np.asarray(estimate.T_oct_sample, dtype=np.float64)[:3, :3]
         return None
+    layer_um = estimate.quality.unseen_layer_um  # an unseen glass's delay taken off already
+    run.layer_um = run.layer_um if layer_um is None else layer_um
     if not on_reference_grid or not estimate.quality.matched:
         return None
-    layer_um = estimate.quality.unseen_layer_um  # an unseen glass's delay taken off already
     if run.cover is None:
+        if layer_unread(run, estimate):
+            return unread_layer(run.layer_um)
         if run.floor is not None or layer_um is not None:
             return None
         return unseen_layer(estimate.quality.platform_shift_um)
@@ -156,6 +163,29 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
         "best accuracy, or keep the same cover for the reference and every follow-up, set so "
         "that its faces show in every scan (a face within ~2° of facing the beam blanks the "
         "A-scans beneath it; one tilted further may not show at all)"
+    )
+
+
+def layer_unread(run: RunState, estimate: PoseEstimate) -> bool:
+    """Whether ``estimate`` reads no platform to take off the unseen glass's delay this run's
+    scans that read it took off (``RunState.layer_um``; none over it seen): a window beside
+    too little plate (soak seed 5, test 14: the branch under a coverslip the operator tilted to
+    8°, its faces past the scanner; the full and coarse scans took 78 µm off, the windows
+    nothing, and the job servoed to the windows, failed 39-77 µm off, its words blaming the
+    estimate's noise)."""
+    q = estimate.quality
+    return run.layer_um is not None and q.unseen_layer_um is None and q.platform_shift_um is None
+
+
+def unread_layer(layer_um: float | None) -> str:
+    """Why a scan that reads no platform cannot be used where this run's scans took an unseen
+    glass's ``layer_um`` off (``layer_unread``), in words with the remedy."""
+    return (
+        f"an unseen glass over the sample (a coverslip whose faces reflect past the scanner) "
+        f"delays it by {layer_um or 0.0:.0f} µm, taken off the scans that read the platform "
+        "beneath it, and this scan reads no platform to take it off: its estimate would be off "
+        "along the beam by as much. Remedy: tilt the coverslip so that its faces show in every "
+        "scan (2-3° off the beam at the reference pose), or take it away"
     )
 
 

@@ -98,6 +98,10 @@ class RunState:
     cover_R_oct_sample: FloatArray | None = None
     """The sample's rotation (oct frame) as estimated where ``cover`` was seen: the cover's
     normal in the sample's frame, which it keeps as it rides on the platform."""
+    layer_um: float | None = None
+    """An unseen glass's delay (µm) the estimator took off a scan of this run, read by the
+    platform beneath it (``PoseQuality.unseen_layer_um``): a later scan on the reference's grid
+    that reads no platform cannot take it off, and is not used (``judge.cover_problem``)."""
     floor: Interface | None = None
     """A glass floor under the sample (a dish's bottom) this run has seen: the platform
     beneath it reads deeper through its glass, which says nothing of a cover over the sample

@@ -205,13 +205,13 @@ class FastPlan:
         """Whether ``pattern`` is a window of the reference's grid (not the grid itself)."""
         return self._windows.is_window(pattern)
 
-    def window_cut(self) -> None:
+    def window_cut(self, *, for_good: bool = False) -> None:
         """The last window's cloud touched its border (the sample reaches beyond it): its
         estimate is not used (no measurement: the verdict's series goes on) and the next scan
         is the full pattern, whose cloud, all of the sample at its resolution, places the
         next window (a coarse cloud misses thin parts: the degraded fly's window from one
-        was cut). After ``max_window_cuts`` no window is taken again in the run."""
-        self._windows.cut()
+        was cut). After ``max_window_cuts`` (or one ``for_good``) no window is taken again."""
+        self._windows.cut(for_good=for_good)
         if self._next != self.coarse:
             self._next = self.reference_pattern
 
