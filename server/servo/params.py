@@ -23,7 +23,12 @@ from server.servo.law import (
 from server.servo.safety import SafetyEnvelope
 from server.servo.strategy import FastParams, Strategy
 
-__all__ = ["JobState", "Method", "ResolvedParams", "ServoParams"]
+__all__ = ["PROMISED", "JobState", "Method", "ResolvedParams", "ServoParams"]
+
+#: What each method promises (tol_t_mm, tol_r_deg): its default tolerances with the ``fast``
+#: strategy, which judges single scans. A bound a tolerance tighter than this cannot reach is
+#: judged against this (``settle.unsettled``): what the method can measure, not a failure.
+PROMISED: dict[Method, tuple[float, float]] = {"pca+icp": (0.005, 0.05), "pca": (0.02, 0.3)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,9 +94,11 @@ class ServoParams:
         reference pattern's estimate noise (≈ 0.5 µm, 0.01° per axis at rig realism, full
         preset) earns with two scans in a row."""
         if self.method == "pca+icp":
-            t_default, r_default = (0.005, 0.05) if self.strategy == "fast" else (0.002, 0.02)
+            t_default, r_default = (
+                PROMISED[self.method] if self.strategy == "fast" else (0.002, 0.02)
+            )
         else:
-            t_default, r_default = (0.02, 0.3)
+            t_default, r_default = PROMISED[self.method]
         return (
             t_default if self.tol_t_mm is None else self.tol_t_mm,
             r_default if self.tol_r_deg is None else self.tol_r_deg,

@@ -25,7 +25,7 @@ import dataclasses
 
 from server.servo.bound import EndBound
 from server.servo.convergence import ServoStatus, remedy
-from server.servo.params import JobState
+from server.servo.params import PROMISED, JobState
 
 __all__ = [
     "CONVERGED_BOUND_TOLERANCES",
@@ -74,8 +74,14 @@ def too_few(bound: EndBound | None) -> bool:
     return bound is None or bound.n_scans < MIN_SCANS
 
 
-def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None:
-    """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module)."""
+def unsettled(
+    bound: EndBound | None, *, tol: tuple[float, float], method: str | None = None
+) -> str | None:
+    """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module). A
+    tolerance tighter than ``method`` promises (``params.PROMISED``) is no reason: the bound
+    is judged against the promise then (an outside tester's fly at 0.5 µm / 0.005°, truly
+    1.2 µm and 0.01° off, its bound ±5.4 µm and ±0.04°: failed "beyond 10x the tolerance",
+    where ±4.9 µm on another run had settled)."""
     if bound is None or too_few(bound):
         n = 0 if bound is None else bound.n_scans
         return f"{n} scans on the reference's grid to bound it: too few to say how close"
@@ -85,15 +91,18 @@ def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None
     )
     if bound.changing is not None:
         return f"{said}, but {bound.changing}"
-    if any(b > MAX_BOUND_TOLERANCES * t for b, t in zip(bound.judged, tol, strict=True)):
-        return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x the tolerance"
+    promised = next((p for m, p in PROMISED.items() if m == method), tol)
+    usable = [max(t, p) for t, p in zip(tol, promised, strict=True)]
+    if any(b > MAX_BOUND_TOLERANCES * u for b, u in zip(bound.judged, usable, strict=True)):
+        what = "the tolerance" if usable == list(tol) else f"what {method} promises"
+        return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x {what}"
     return None
 
 
 def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: str) -> str | None:
     """The reason of a ``settled`` end, where ``bound`` earns one (see the module); None: the
     job fails as before (``unsettled`` says why)."""
-    if bound is None or unsettled(bound, tol=tol) is not None:
+    if bound is None or unsettled(bound, tol=tol, method=method) is not None:
         return None
     bounds = (bound.bound_t_mm, bound.bound_r_deg)
     within = (
@@ -178,13 +187,14 @@ def end_verdict(
             return Ended(JobState.SETTLED, f"{settled} ({claim})")
         return Ended(
             JobState.FAILED,
-            f"{claim} ({unsettled(bound, tol=tol)}); {remedy('stalled', method=method)}",
+            f"{claim} ({unsettled(bound, tol=tol, method=method)}); "
+            f"{remedy('stalled', method=method)}",
             unbounded=too_few(bound),
         )
     if status == "stalled":
         if settled is not None:
             return Ended(JobState.SETTLED, f"{settled} ({why})")
-        why = f"{why} ({unsettled(bound, tol=tol)})"
+        why = f"{why} ({unsettled(bound, tol=tol, method=method)})"
         return Ended(JobState.FAILED, f"{why}; {remedy(status, method=method)}", too_few(bound))
     return Ended(JobState.FAILED, f"{why}; {remedy(status, method=method)}")
 
