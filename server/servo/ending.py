@@ -6,13 +6,13 @@ showed (``with_artefacts``)."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
 from server.devices.interfaces import DeviceError
 from server.estimation.estimator import PoseEstimate, change_words
 from server.estimation.quality import (
-    CHANGED_MIN_MATCHED,
     rotation_defined_deg,
     translation_defined_mm,
 )
@@ -38,11 +38,18 @@ from server.servo.steps import Command, JobEnds, RunState, Seen
 from server.servo.trace_bound import records_bound
 
 #: The rotation a converged estimate cannot define where a cover it looked beneath (a liquid, a
-#: coverslip) hid part of the reference's surface (matched under ``CHANGED_MIN_MATCHED``): the
+#: coverslip) hid part of the reference's surface (matched under ``HIDDEN_MIN_MATCHED``): the
 #: fit of what is left turns about the beam unseen by any scatter (artefacts test 7, the fly
 #: piercing a liquid tilted 0.5°, 22 % of it not found again: its estimates within 0.03° three
 #: scans in a row while truly 0.18° off about z; its bound ±0.15° without this).
 HIDDEN_UNDEFINED_DEG = 0.2
+#: A cover hid part of the reference's surface where less than this share of it is found
+#: again: a sample in the clear, or under a cover that hides none of it, finds 99-100 % (the
+#: artefacts set's covered trials that converge: 100 %); the square slab under a coverslip
+#: resting on it found 90.4-91 %, just above ``CHANGED_MIN_MATCHED`` (0.9, the bar this once
+#: was), and its fit of what is left lay truly 8.6 µm and 0.23° off (full preset), its bound
+#: ±8.2 µm and ±0.25° not holding.
+HIDDEN_MIN_MATCHED = 0.95
 #: What leaves it undefined, in a verdict's words (``settle.end_state``'s ``cause``).
 HIDDEN_CAUSE = "the surface the cover hides"
 #: A failed stall's remedy where its sample reads changed (said after it): the sample's own
@@ -59,16 +66,34 @@ CHANGED_STALL_REMEDY = (
 )
 
 
+def hidden_cover(estimate: PoseEstimate) -> bool:
+    """Whether a cover ``estimate`` looked beneath (a liquid, a coverslip: seen, or tilted out
+    of view) hid part of the reference's surface: found again under ``HIDDEN_MIN_MATCHED``."""
+    matched = estimate.quality.matched_reference_fraction
+    covered = cover_over(estimate) is not None
+    return covered and matched is not None and matched < HIDDEN_MIN_MATCHED
+
+
 def defined_rotation_deg(estimate: PoseEstimate) -> float:
     """To how many degrees ``estimate``'s rotation defines the sample's: its change reading's
     (``quality.rotation_defined_deg``), or ``HIDDEN_UNDEFINED_DEG`` where a cover looked
-    beneath hid part of the reference's surface."""
+    beneath hid part of the reference's surface (``hidden_cover``)."""
     defined = rotation_defined_deg(estimate.quality)
-    matched = estimate.quality.matched_reference_fraction
-    covered = cover_over(estimate) is not None  # seen, or a coverslip tilted out of view
-    if covered and matched is not None and matched < CHANGED_MIN_MATCHED:
-        return max(defined, HIDDEN_UNDEFINED_DEG)
-    return defined
+    return max(defined, HIDDEN_UNDEFINED_DEG) if hidden_cover(estimate) else defined
+
+
+def defined_translation_mm(estimate: PoseEstimate) -> float:
+    """To how many mm ``estimate``'s translation defines the sample's: its change reading's
+    (``quality.translation_defined_mm``), or where a cover hid part of the reference's surface
+    (``hidden_cover``) what the rotation it leaves undefined moves the centroid by, turning
+    about an axis as far as the cloud's half-length (√(3 λ1): a uniform extent's), whichever
+    is larger (the square slab under a coverslip resting on it, 9-10 % hidden, full preset:
+    truly 8.6 µm and 0.23° off, its bound ±8.2 µm and ±0.25° without this)."""
+    defined = translation_defined_mm(estimate.quality)
+    if not hidden_cover(estimate):
+        return defined
+    lever_mm = math.sqrt(3.0 * float(np.max(estimate.quality.eigenvalues_mm2)))
+    return max(defined, math.radians(HIDDEN_UNDEFINED_DEG) * lever_mm)
 
 
 def run_bound(
@@ -167,7 +192,7 @@ def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method)
     without the last scan's evidence)."""
     why = series = run.tracker.why if run.plan is None else run.plan.why
     defined_deg = defined_rotation_deg(seen.estimate)
-    defined_mm = translation_defined_mm(seen.estimate.quality)
+    defined_mm = defined_translation_mm(seen.estimate)
     bound = run_bound(run, method=method, defined_deg=defined_deg, defined_mm=defined_mm)
     tol = (run.tracker.tol_t_mm, run.tracker.tol_r_deg)
     defined = defined_deg <= tol[1] and defined_mm <= tol[0]
@@ -204,7 +229,7 @@ def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method)
             defined_deg=defined_deg,
             defined_mm=defined_mm,
             changed=changed_since,
-            cause=None if hidden_words(seen.estimate) is None else HIDDEN_CAUSE,
+            cause=HIDDEN_CAUSE if _hidden_by_cover(seen.estimate) else None,
         )
     # A series' verdict rests on its last scans.
     dim = dim if verdict.state != JobState.CONVERGED else dim_scans(run, last=VERDICT_SCANS)
@@ -215,6 +240,13 @@ def _verdict_end(run: RunState, seen: Seen, command: Command, *, method: Method)
         _with_changed(why, seen, dim, failed=failed),
         unbounded=failed and verdict.unbounded,
     )
+
+
+def _hidden_by_cover(estimate: PoseEstimate) -> bool:
+    """Whether what leaves the pose undefined is the surface a cover hides: its words say so
+    (``hidden_words``), or it hid part with nothing else read changed."""
+    hidden = hidden_cover(estimate) and not estimate.quality.changed
+    return hidden or hidden_words(estimate) is not None
 
 
 def _with_changed(why: str, seen: Seen, dim: Dimness | None, *, failed: bool = False) -> str:

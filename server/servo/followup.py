@@ -13,11 +13,15 @@ import numpy as np
 
 from server.devices.interfaces import DeviceError, Hexapod, OctScanner, RigClock, Volume
 from server.estimation.estimator import PoseEstimate
-from server.estimation.quality import translation_defined_mm
 from server.estimation.verify import scan_problem
 from server.servo.cover_tilt import CoverTilt
 from server.servo.dim import DIM_SCANS, scan_dimness
-from server.servo.ending import defined_rotation_deg, dim_scans, run_bound
+from server.servo.ending import (
+    defined_rotation_deg,
+    defined_translation_mm,
+    dim_scans,
+    run_bound,
+)
 from server.servo.observe import observe
 from server.servo.params import JobState, Method
 from server.servo.reach import Replacement
@@ -104,7 +108,7 @@ def run_result(
             run,
             method=method,
             defined_deg=0.0 if estimate is None else defined_rotation_deg(estimate),
-            defined_mm=0.0 if estimate is None else translation_defined_mm(estimate.quality),
+            defined_mm=0.0 if estimate is None else defined_translation_mm(estimate),
         )
     )
     return ServoResult(
