@@ -33,7 +33,14 @@ from server.servo.reach_words import (
     unmatched_tilt_words,
     unseen_reach_words,
 )
-from server.servo.settle import EXTRA_SCANS, EndBound, Ended, end_verdict, vouches
+from server.servo.settle import (
+    EXTRA_SCANS,
+    EndBound,
+    Ended,
+    end_verdict,
+    usable_tolerances,
+    vouches,
+)
 from server.servo.steps import Command, JobEnds, RunState, Seen
 from server.servo.trace_bound import records_bound
 
@@ -121,7 +128,9 @@ def _records_bound(
         run.records,
         dt_s=run.limiter.dt_s,
         own_pattern=run.own_pattern.name,
-        tol=(run.tracker.tol_t_mm, run.tracker.tol_r_deg),
+        # a tolerance tighter than the method promises cuts no more of the series: its
+        # steps are the noise's, their calibration error far below the floor
+        tol=usable_tolerances((run.tracker.tol_t_mm, run.tracker.tol_r_deg), method=method),
         free=free,
         method=method,
         defined_deg=defined_deg,

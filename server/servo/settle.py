@@ -39,6 +39,7 @@ __all__ = [
     "settled_words",
     "too_few",
     "unsettled",
+    "usable_tolerances",
     "vouches",
 ]
 
@@ -74,6 +75,13 @@ def too_few(bound: EndBound | None) -> bool:
     return bound is None or bound.n_scans < MIN_SCANS
 
 
+def usable_tolerances(tol: tuple[float, float], *, method: str | None) -> tuple[float, float]:
+    """The tolerances a bound is weighed against: each the larger of the job's and what
+    ``method`` promises (``params.PROMISED``; the job's own where none is named)."""
+    promised = next((p for m, p in PROMISED.items() if m == method), tol)
+    return (max(tol[0], promised[0]), max(tol[1], promised[1]))
+
+
 def unsettled(
     bound: EndBound | None, *, tol: tuple[float, float], method: str | None = None
 ) -> str | None:
@@ -91,10 +99,9 @@ def unsettled(
     )
     if bound.changing is not None:
         return f"{said}, but {bound.changing}"
-    promised = next((p for m, p in PROMISED.items() if m == method), tol)
-    usable = [max(t, p) for t, p in zip(tol, promised, strict=True)]
+    usable = usable_tolerances(tol, method=method)
     if any(b > MAX_BOUND_TOLERANCES * u for b, u in zip(bound.judged, usable, strict=True)):
-        what = "the tolerance" if usable == list(tol) else f"what {method} promises"
+        what = "the tolerance" if usable == tol else f"what {method} promises"
         return f"{said}, beyond {MAX_BOUND_TOLERANCES:g}x {what}"
     return None
 

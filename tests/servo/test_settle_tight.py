@@ -6,6 +6,8 @@ failed "beyond 10x the tolerance"; another run's ±4.9 µm had settled)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from server.servo.bound import EndBound
@@ -56,3 +58,43 @@ def test_at_or_above_the_promised_tolerance_the_rule_is_the_tolerances() -> None
     assert unsettled(_bound(150.0, 2.0), tol=(0.005, 0.05), method="pca") is None
     # no method named: the tolerance itself, as before
     assert unsettled(_bound(5.4, 0.04), tol=(0.0005, 0.005)) is not None
+
+
+def test_a_tight_tolerance_cuts_no_more_of_the_bounds_series_than_the_promise() -> None:
+    """The bound leaves out scans whose correction since lies beyond ``MAX_STEP_TOLERANCES``
+    tolerances (the robot's following, not the floor); at 0.5 µm the noise's own 1-2 µm steps
+    cut the series to 1-3 scans, "too few to say how close" (the same fly failed so 4 runs in
+    4): the cut is weighed against what the method promises (``usable_tolerances``)."""
+    from types import SimpleNamespace
+    from typing import Any, cast
+
+    from kits.records_kit import still_record
+
+    from server.servo.ending import run_bound
+    from server.servo.settle import MIN_SCANS, usable_tolerances
+
+    assert usable_tolerances((0.0005, 0.005), method="pca+icp") == PROMISED["pca+icp"]
+    assert usable_tolerances((0.01, 0.1), method="pca+icp") == (0.01, 0.1)
+    std = np.array([0.0003, 0.0003, 0.0003, 0.01, 0.01, 0.01])
+    step = np.array([0.015, 0.0, 0.0, 0.0, 0.0, 0.0])  # 1.5 µm a step at Δt = 0.1 s
+    # each scan's error the next step takes off (dead-beat), plus its noise: the same end
+    noise = np.random.default_rng(3).normal(scale=0.0003, size=10)
+    records = [
+        dataclasses.replace(
+            still_record(i, np.array([0.0015 * (10 - i) + noise[i], 0, 0, 0, 0, 0]), pose_std=std),
+            sample_twist=step,
+        )
+        for i in range(10)
+    ]
+    run = SimpleNamespace(
+        records=records,
+        estimate=None,
+        bound=None,
+        limiter=SimpleNamespace(dt_s=0.1),
+        own_pattern=SimpleNamespace(name="half", voxel_size_um=(40.0, 40.0, 3.5)),
+        tracker=SimpleNamespace(tol_t_mm=0.0005, tol_r_deg=0.005),
+        reference_model=None,
+    )
+    bound = run_bound(cast(Any, run), method="pca+icp")
+    assert bound is not None and bound.n_scans >= MIN_SCANS, bound
+    assert bound.changing is None, bound.changing
