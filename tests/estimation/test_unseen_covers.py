@@ -42,7 +42,7 @@ def _at_reference(artefacts: dict | None) -> PoseEstimate:
 
 
 def _judged(estimate: PoseEstimate) -> str | None:
-    run = SimpleNamespace(cover=None, floor=None)
+    run = SimpleNamespace(cover=None, floor=None, layer_um=None)
     return cover_problem(run, estimate, on_reference_grid=True)  # type: ignore[arg-type]
 
 
