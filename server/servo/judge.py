@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from server.devices.presets import ScanPreset
+from server.estimation.artefacts import Interface
 from server.estimation.estimator import PoseEstimate
 from server.estimation.platform_shift import UNSEEN_LAYER_UM
 from server.estimation.verify import border_words, scan_problem
@@ -136,7 +137,7 @@ def cover_problem(run: RunState, estimate: PoseEstimate, *, on_reference_grid: b
     cover where it is seen, and the sample's rotation then (``cover_tilt.tilt_for_reference``)."""
     report = estimate.artefacts
     found = report.interfaces if report is not None else ()
-    over = [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
+    over = _covers_over(estimate)
     run.floor = run.floor or next((i for i in found if i.kind == "dish"), None)
     if over:
         if run.cover is None:
@@ -174,7 +175,16 @@ def layer_unread(run: RunState, estimate: PoseEstimate) -> bool:
     nothing, and the job servoed to the windows, failed 39-77 µm off, its words blaming the
     estimate's noise)."""
     q = estimate.quality
-    return run.layer_um is not None and q.unseen_layer_um is None and q.platform_shift_um is None
+    if run.layer_um is None or q.unseen_layer_um is not None or q.platform_shift_um is not None:
+        return False
+    return not _covers_over(estimate)  # a cover seen is corrected for itself
+
+
+def _covers_over(estimate: PoseEstimate) -> list[Interface]:
+    """The covers over the sample (a coverslip, a liquid) the scan saw and looked beneath."""
+    report = estimate.artefacts
+    found = report.interfaces if report is not None else ()
+    return [i for i in found if i.corrected and i.kind in ("coverslip", "liquid")]
 
 
 def unread_layer(layer_um: float | None) -> str:

@@ -134,6 +134,8 @@ def test_a_scan_reading_no_platform_after_an_unseen_glass_was_taken_off_is_not_u
     assert cover_problem(run, coarse, on_reference_grid=False) is None  # used, remembered
     assert run.layer_um == 78.3
     assert layer_unread(run, window)  # type: ignore[arg-type]
+    # a scan that sees the cover's faces is corrected for them: nothing unread
+    assert not layer_unread(run, _estimate(COVERSLIP))  # type: ignore[arg-type]
     words = cover_problem(run, window, on_reference_grid=True)
     assert words is not None and "78 µm" in words and "coverslip" in words
     assert "reads no platform" in words and "Remedy" in words and "2-3°" in words
