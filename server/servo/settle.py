@@ -243,8 +243,14 @@ def _undefined(
         or bounds[0] > MAX_BOUND_TOLERANCES * tol[0] + defined_mm
         or bounds[1] > MAX_BOUND_TOLERANCES * tol[1] + defined_deg
     ):
-        more = "" if bound is None or bound.changing is None else f" ({bound.changing})"
-        return JobState.FAILED, f"{said}, and its last scans give no bound to settle on{more}"
+        if bound is None or bound.changing is not None:
+            more = "" if bound is None else f" ({bound.changing})"
+            return JobState.FAILED, f"{said}, and its last scans give no bound to settle on{more}"
+        return JobState.FAILED, (  # a bound, reported: too wide to settle on, said so
+            f"{said}, and the 95 % bound of its last {bound.n_scans} scans with what {cause} "
+            f"leaves undefined, ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm, "
+            f"lies beyond {MAX_BOUND_TOLERANCES:g}x the tolerance and it: too wide to settle on"
+        )
     return JobState.SETTLED, (
         f"back within ±{bound.bound_r_deg:.2f}° and ±{1000 * bound.bound_t_mm:.0f} µm (the "
         f"95 % bound of the last {bound.n_scans} scans, with what {cause} leaves "

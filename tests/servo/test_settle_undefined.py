@@ -84,3 +84,15 @@ def test_a_deformed_samples_drift_within_what_its_bound_carries_still_settles() 
         "converged", "2 in a row", bound=bound, tol=TOL, method="pca+icp", defined_deg=0.9
     )
     assert state == JobState.FAILED and "still changing" in why
+
+
+def test_a_bound_too_wide_to_settle_on_is_quoted_not_denied() -> None:
+    """A failure whose bound is reported (``bound95``) says it is too wide, with its figure,
+    not that its scans gave none (an outside tester's square slab under a coverslip: failed
+    "its last scans give no bound to settle on" beside a reported ±20.6 µm and ±0.84°)."""
+    state, why = end_state(
+        "converged", "2 in a row", bound=_bound(r_deg=1.5), tol=TOL, method="pca+icp",
+        defined_deg=0.3,
+    )  # fmt: skip
+    assert state == JobState.FAILED, why
+    assert "no bound" not in why and "±1.50° and ±6 µm" in why and "too wide" in why
