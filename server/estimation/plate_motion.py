@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 import numpy.typing as npt
 
+from server.estimation import plate_swing
 from server.estimation.fast import levels as levels_fast
 from server.estimation.fast import plate as plate_fast
 from server.estimation.implementation import segmentation_is_fast
@@ -116,9 +117,37 @@ def read_plate_motion(
     ny = surface.shape[1]
     if len(pts) < MIN_COVERED * ny * _MIN_PLATE_ASCANS:  # too little plate to read
         return None
-    # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam), from the
-    # plate's own plane: the segmentation's may lean by ~10 µm across the field.
-    r = _flattened(-h[low] / max(abs(float(plane.normal[2])), 0.5), pts, plain=plain)
+    # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam).
+    r = -h[low] / max(abs(float(plane.normal[2])), 0.5)
+    first = _read(r, pts, col, ny, plain=plain)
+    # A table swinging beyond a level's half-thickness (``plate_swing``): read from its steps.
+    row = np.rint(pts[:, 0] / (surface.voxel_size_um[0] / 1000.0) - 0.5).astype(np.intp) // step
+    read = plate_swing.swung(
+        r,
+        row,
+        col,
+        ny,
+        first=first,
+        read=lambda shift: _read(r - shift[col], pts, col, ny, plain=plain),
+        spread_um=lambda reading: _spread_um(r, pts, col, reading, plain=plain),
+        rms_um=lambda off: _rms_um(off, np.zeros_like(off)),
+    )
+    if read is None:
+        return None
+    offsets, sigma = read
+    read_ = np.isfinite(sigma)
+    offsets = _bridged(_without_linear(offsets, read_), read_)
+    return PlateMotion(offsets_mm=offsets, sigma_mm=sigma, covered=float(read_.mean()))
+
+
+def _read(
+    r: F64, pts: F64, col: npt.NDArray[np.intp], ny: int, *, plain: bool
+) -> tuple[F64, F64] | None:
+    """One reading of the heights ``r`` (deeper > 0) of the plate's A-scans ``pts`` in
+    B-scans ``col``: each B-scan's offset from the plate's own plane (the segmentation's may
+    lean by ~10 µm across the field) and its level, and its standard error (inf: unread);
+    None where under ``MIN_COVERED`` of the B-scans are read."""
+    r = _flattened(r, pts, plain=plain)
     level = _levels(r, plain=plain)
     if level is None:
         return None
@@ -127,11 +156,31 @@ def read_plate_motion(
     if np.mean(np.bincount(j, minlength=ny) >= _MIN_PLATE_ASCANS) < MIN_COVERED:
         return None
     offsets, sigma = _per_bscan(r, j, ny, plain=plain)
-    read = np.isfinite(sigma)
-    if read.mean() < MIN_COVERED:
+    if np.isfinite(sigma).mean() < MIN_COVERED:
         return None
-    offsets = _bridged(_without_linear(offsets, read), read)
-    return PlateMotion(offsets_mm=offsets, sigma_mm=sigma, covered=float(read.mean()))
+    return offsets, sigma
+
+
+def _spread_um(
+    r: F64, pts: F64, col: npt.NDArray[np.intp], read: tuple[F64, F64], *, plain: bool
+) -> float:
+    """How far the plate's A-scans (heights ``r``) lie from their levels (rms, µm) once each
+    B-scan is moved back by ``read``'s offset: a reading that split a swing into levels of
+    its own leaves it spread over them, one that read it leaves the plate's speckle."""
+    flat = _flattened(r - read[0][col], pts, plain=plain)
+    level = _levels(flat, plain=plain)
+    if level is None:
+        return float("inf")
+    on = np.isfinite(level)
+    return float(np.sqrt(np.mean((flat[on] - level[on]) ** 2)) * 1000.0) if on.any() else 0.0
+
+
+def _rms_um(offsets: F64, sigma: F64) -> float:
+    """The rms of the read B-scans' ``offsets`` less their linear part (µm)."""
+    read = np.isfinite(sigma)
+    if not read.any():
+        return 0.0
+    return float(np.sqrt(np.mean(_without_linear(offsets, read)[read] ** 2)) * 1000.0)
 
 
 def _flattened(r: F64, pts: F64, *, plain: bool) -> F64:

@@ -99,3 +99,20 @@ def test_the_correction_moves_each_bscans_points_and_keeps_the_rest() -> None:
 
 def _plane_hint() -> tuple[list[float], list[float]]:
     return [2.0, 2.25, 2.9], [0.0, 0.0, -1.0]
+
+
+@pytest.mark.parametrize("rms_um", [1.0, 3.0, 5.0, 8.0])
+def test_a_strongly_vibrating_table_is_read_whole(rms_um: float) -> None:
+    """A table swinging beyond a level's ±4 µm spread its plate's heights over several
+    histogram peaks, each read as a level of its own, so that each B-scan was read from the
+    nearest: 3 and 8 µm rms read 2.4 and 2.9 µm here (1.1-1.6 and 0.7-1.5 on the simulator's
+    fly), and the bound's table floor (``trace_bound.TABLE_FLOOR``) and the correction took a
+    fraction of it. What is left: the tape's B-scans, read on the tape's level alone, lose
+    their mean motion to it (~6 % of the rms here, as at 0.3 µm)."""
+    truth = _motion_um() * (rms_um / 0.3)
+    read = read_plate_motion(_surface(truth), _plane())
+    assert read is not None
+    assert read.covered > 0.95
+    err_um = read.offsets_mm * 1000.0 - truth
+    assert np.sqrt(np.mean(err_um**2)) < 0.1, np.sqrt(np.mean(err_um**2))
+    assert read.rms_um == pytest.approx(float(np.sqrt(np.mean(truth**2))), rel=0.02)
