@@ -15,6 +15,8 @@ import math
 from typing import Any, Literal
 
 __all__ = [
+    "TABLE_MOVING_UM",
+    "TABLE_STILL_UM",
     "UNBLANK_TILT_DEG",
     "ArtefactReport",
     "Interface",
@@ -24,6 +26,13 @@ __all__ = [
 ]
 
 InterfaceKind = Literal["coverslip", "liquid", "dish"]
+
+#: A still table's plate reads up to this (µm rms: 0.1-0.37 at the rig's default 0.3 µm of
+#: vibration; the reading's own noise ~0.05-0.1).
+TABLE_STILL_UM = 0.5
+#: A plate reading from this up is said (µm rms): twice a still table's, where what the
+#: motion leaves (``trace_bound.TABLE_FLOOR``) reaches the fast strategy's 0.05°.
+TABLE_MOVING_UM = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +112,18 @@ class ArtefactReport:
     @property
     def found(self) -> bool:
         """Anything beyond the always-on mask."""
-        return bool(self.lines or self.interfaces or self.mirror_share > 0 or self.motion_seen)
+        return bool(
+            self.lines
+            or self.interfaces
+            or self.mirror_share > 0
+            or self.motion_seen
+            or self.table_moving
+        )
+
+    @property
+    def table_moving(self) -> bool:
+        """The plate read the table moving well beyond a still one (``TABLE_MOVING_UM``)."""
+        return self.table_um is not None and self.table_um >= TABLE_MOVING_UM
 
     @property
     def motion_seen(self) -> bool:
@@ -139,7 +159,27 @@ class ArtefactReport:
                 "isolation from vibration, let the hexapod settle longer after a move, and "
                 "secure the sample on its mount"
             )
+        if self.table_moving:
+            parts.append(_table_words(self.table_um, remedy=not (m and (m.corrected or m.rescan))))
         return "; ".join(parts) if parts else None
+
+
+def _table_words(table_um: float | None, *, remedy: bool) -> str:
+    """The table's motion the plate read, for a person (``remedy``: with its own; else the
+    scan's motion words say it)."""
+    said = (
+        f"the table moving along the beam during the scan (the platform read {table_um:.1f} "
+        f"µm rms between B-scans, a still table under {TABLE_STILL_UM:g} µm), taken off each "
+        "B-scan; what the platform cannot show (the motion sideways, and its part over the "
+        "whole scan, which looks like a tilt) is left in each estimate"
+    )
+    if not remedy:
+        return said
+    return (
+        f"{said}. Remedy: check the table's isolation from vibration (its air supply or "
+        "damping, nothing resting against it, no pump, fan or centrifuge on it), then start "
+        "again"
+    )
 
 
 #: A face facing the beam saturates the camera and blanks the A-scans beneath it.

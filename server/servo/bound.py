@@ -92,6 +92,9 @@ class EndBound:
     ``bound_t_mm`` (mm): in the bound, left out of the verdicts (``judged``)."""
     reference_r_deg: float = 0.0
     """(deg)"""
+    table_um: float | None = None
+    """The most table motion its scans' plates read (µm rms; None: none read): the words say
+    what a moving table leaves (``settle.settled_words``)."""
 
     @property
     def t_mm(self) -> float:

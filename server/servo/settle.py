@@ -21,6 +21,7 @@ or failed where it earns no settled.
 
 from __future__ import annotations
 
+from server.estimation.artefacts import TABLE_MOVING_UM, TABLE_STILL_UM
 from server.servo.bound import EndBound
 from server.servo.convergence import ServoStatus, remedy
 from server.servo.params import JobState
@@ -61,7 +62,7 @@ def unsettled(bound: EndBound | None, *, tol: tuple[float, float]) -> str | None
     """Why ``bound`` earns no ``settled`` end, in words (None: it does; see the module)."""
     if bound is None or bound.n_scans < MIN_SCANS:
         n = 0 if bound is None else bound.n_scans
-        return f"{n} scans on the reference's grid to bound it: {TOO_FEW}"
+        return f"{n} scan{'' if n == 1 else 's'} on the reference's grid to bound it: {TOO_FEW}"
     said = (
         f"the 95 % bound of the last {bound.n_scans} scans: ±{1000 * bound.bound_t_mm:.0f} µm "
         f"and ±{bound.bound_r_deg:.2f}°"
@@ -89,6 +90,15 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
     if not above:
         return f"{within}, within the tolerance, though no series of scans earned converged)"
     better = " — pca+icp would" if method == "pca" else ""
+    if (table := bound.table_um) is not None and table >= TABLE_MOVING_UM:
+        # The table's motion, not the method, sets it: isolating the table is the remedy.
+        return (
+            f"{within}: what the table's motion leaves the estimate with {method}: the "
+            f"platform read it moving {table:.1f} µm rms, a still table under "
+            f"{TABLE_STILL_UM:g}); the tolerance {' and '.join(above)} is below what it can "
+            "measure on this table: check the table's isolation from vibration to measure "
+            "closer"
+        )
     return (
         f"{within}: the estimate's floor with {method} on this sample); the tolerance "
         f"{' and '.join(above)} is below what it can measure{better}"

@@ -6,11 +6,13 @@ roll's ``held_bias``) and how its per-scan variance is calibrated (``SCATTER_PRI
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
 import numpy as np
 
+from server.estimation.artefacts import TABLE_STILL_UM
 from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound, end_bound
@@ -115,11 +117,12 @@ SHARED_DRAW: frozenset[str] = frozenset({"pca+icp"})
 #: its 4 degrees made a bound of 2-3 scans ±0.08° of a converged truly 0.21-0.26° off (an
 #: outside tester's fly under 3 µm and 60 µm/min of creep, 4 FALSE of 30 at load 3-5).
 #: Added to the prior's per-scan variance (``_with_table``), so that a scan that shows the
-#: table moving needs as many scans to show the series settled.
+#: table moving needs as many scans to show the series settled; only a reading's excess over
+#: a still table's (``artefacts.TABLE_STILL_UM``, in quadrature) counts. Since the plate
+#: reads a swing beyond its levels whole (``plate_swing``: 3 and 5 µm now read 2.98 and
+#: 4.97) the same scans lie 0.014-0.031° and 0.022-0.055° rms per axis off (static, full
+#: half-grid scans), so the floor is kept, now well on the safe side at 10 Hz.
 TABLE_FLOOR: tuple[float, float] = (0.0025, 0.12)
-#: A still table's plate reads up to this (µm rms: 0.1-0.37 at the rig's default 0.3 µm of
-#: vibration; the reading's own noise ~0.05-0.1): only the excess (in quadrature) counts.
-TABLE_STILL_UM = 0.5
 
 
 def _used(record: IterationRecord) -> bool:
@@ -160,7 +163,7 @@ def records_bound(
     pose (``pca_frame.frame_repeat_deg2``); ``rim_mm``: ``pca``'s centroid error from the rim
     its sessions see differently, as a registration measured it at the end
     (``pca_rim.rim_error_mm``): the translation's bias where it exceeds the prior for it."""
-    finals, moveds, stds = _last_scans(
+    finals, moveds, stds, tables = _last_scans(
         records,
         dt_s=dt_s,
         own_pattern=own_pattern,
@@ -173,7 +176,7 @@ def records_bound(
     bias = _method_bias(method, pitch_um=pitch_um, rim_mm=rim_mm)
     held = (0.0, 0.0) if free is None else held_bias(free)
     all_std = len(stds) == len(finals)
-    return end_bound(
+    bound = end_bound(
         finals,
         moved=moveds,
         stds=stds if all_std else None,
@@ -185,6 +188,9 @@ def records_bound(
         repeat_deg2=frame_deg2,
         tol=tol,
     )
+    if bound is None or not tables:
+        return bound
+    return dataclasses.replace(bound, table_um=max(tables))
 
 
 def _last_scans(
@@ -195,15 +201,16 @@ def _last_scans(
     tol: tuple[float, float] | None,
     free: FreeReading | None,
     prior: tuple[float, float] | None = None,
-) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray]]:
+) -> tuple[list[FloatArray], list[FloatArray], list[FloatArray], list[float]]:
     """``records_bound``'s scans, oldest first: each used one's error moved to the end
     (without its free parts), the move, and its own std (where it has one, with the table's
     motion its plate showed: ``_with_table``), back to the last coarse scan, the approach's
-    steps or ``MAX_SCANS``."""
+    steps or ``MAX_SCANS``; and the table's motion their plates read (µm rms, those read)."""
     moved = np.zeros(6)
     finals: list[FloatArray] = []
     moveds: list[FloatArray] = []
     stds: list[FloatArray] = []
+    tables: list[float] = []
     for r in reversed(records):
         if not _on_grid(r.pattern, own_pattern):
             break  # a coarse scan: before the verification began
@@ -218,6 +225,8 @@ def _last_scans(
         y = np.asarray(r.error, dtype=np.float64) + moved
         finals.append(y if free is None else free.observability.split(y)[0])
         moveds.append(moved.copy())
+        if r.table_um is not None and math.isfinite(r.table_um):
+            tables.append(float(r.table_um))
         if r.pose_std is not None:
             std = np.asarray(r.pose_std, dtype=np.float64)
             cov = None if r.pose_cov is None else np.asarray(r.pose_cov, dtype=np.float64)
@@ -225,7 +234,7 @@ def _last_scans(
             stds.append(_with_table(std, r.table_um, prior=prior))
         if len(finals) >= MAX_SCANS:
             break
-    return finals[::-1], moveds[::-1], stds[::-1]
+    return finals[::-1], moveds[::-1], stds[::-1], tables
 
 
 def table_floor(table_um: float | None) -> FloatArray:

@@ -133,3 +133,6 @@ def test_the_testers_vibrating_fly_is_not_called_converged_beyond_3x(
         result.reason,
         true_r_deg,
     )
+    # What limits it named (the plate read the table moving on its last scan), not only
+    # "too noisy for this tolerance" (the eleventh session's outside case).
+    assert result.state == JobState.CONVERGED or "table moving along the beam" in result.reason
