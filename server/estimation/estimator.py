@@ -286,6 +286,7 @@ class PoseEstimator:
             touches_fov_border=touches_fov_border,
             res=res,
             match=match,
+            table_um=None if artefacts is None else artefacts.table_um,
         )
         out = PoseEstimate(
             T_oct_sample=T,

@@ -60,3 +60,27 @@ def test_a_settled_end_on_a_moving_table_blames_the_table_not_the_sample() -> No
     calm = settled_words(still, tol=_TOL, method="pca+icp")
     assert calm is not None and "floor with pca+icp on this sample" in calm
     assert TABLE_MOVING_UM > 0.3
+
+
+def test_a_surface_offset_within_what_a_moving_table_blurs_is_not_called_a_change() -> None:
+    """A fly under 8 µm rms of table vibration read its surface 5-8 µm above or beneath the
+    reference's, ±1 µm by its fit's residuals, and its stall was told "the sample changed
+    since its reference" and may not be this reference's. The table's motion beyond a still
+    table's now counts in the offset's standard error; on a still table it reads changed."""
+    from server.estimation.estimate_quality import change_figures
+    from server.estimation.icp import IcpResult
+
+    res = IcpResult(
+        T_ref_cur=np.eye(4),
+        fitness=0.9,
+        inlier_rmse_mm=0.002,
+        init="previous",
+        surface_offset_um=7.0,
+        surface_offset_std_um=1.0,
+        matched_reference_fraction=0.97,
+    )
+    assert change_figures(res, table_um=0.3)["changed"]
+    assert change_figures(res, table_um=None)["changed"]
+    shaken = change_figures(res, table_um=8.0)
+    assert not shaken["changed"]
+    assert shaken["surface_offset_std_um"] is not None and shaken["surface_offset_std_um"] > 7.0
