@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from server.estimation.artefacts import TABLE_MOVING_UM, TABLE_STILL_UM
 from server.servo.bound import EndBound
 from server.servo.convergence import ServoStatus, remedy
 from server.servo.params import PROMISED, JobState
@@ -92,7 +93,8 @@ def unsettled(
     where ±4.9 µm on another run had settled)."""
     if bound is None or too_few(bound):
         n = 0 if bound is None else bound.n_scans
-        return f"{n} scans on the reference's grid to bound it: too few to say how close"
+        scans = "scan" if n == 1 else "scans"
+        return f"{n} {scans} on the reference's grid to bound it: too few to say how close"
     said = (
         f"the 95 % bound of the last {bound.n_scans} scans: ±{1000 * bound.bound_t_mm:.0f} µm "
         f"and ±{bound.bound_r_deg:.2f}°"
@@ -122,6 +124,15 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
     if not above:
         return f"{within}, within the tolerance, though no series of scans earned converged)"
     better = " — pca+icp would" if method == "pca" else ""
+    if (table := bound.table_um) is not None and table >= TABLE_MOVING_UM:
+        # The table's motion, not the method, sets it: isolating the table is the remedy.
+        return (
+            f"{within}: what the table's motion leaves the estimate with {method}: the "
+            f"platform read it moving {table:.1f} µm rms, a still table under "
+            f"{TABLE_STILL_UM:g}); the tolerance {' and '.join(above)} is below what it can "
+            "measure on this table: check the table's isolation from vibration to measure "
+            "closer"
+        )
     return (
         f"{within}: the estimate's floor with {method} on this sample); the tolerance "
         f"{' and '.join(above)} is below what it can measure{better}"
