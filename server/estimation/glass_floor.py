@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from server.estimation import interfaces
 from server.estimation.artefacts import Interface
+from server.estimation.fast import moments as moments_fast
 from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import profile as profile_fast
 from server.estimation.platform_plane import Plane
@@ -92,7 +93,7 @@ def find_floor(surface: SurfaceMap, hint: Plane, *, seed: int = 0) -> Floor | No
     second = interfaces.dominant_plane(rest, rng, hypotheses=4 * _HYPOTHESES) if enough else None
     if second is None or not interfaces.parallel(first, second):
         return None
-    c = P.mean(axis=0)
+    c = moments_fast.mean_rows(P)  # P.mean(axis=0)'s floats
     da, db = (float(interfaces.plane_depth_mm(p, c[0], c[1])) for p in (first, second))
     if not GAP_MM[0] <= abs(da - db) <= GAP_MM[1]:
         return None

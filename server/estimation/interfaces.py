@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import Interface, InterfaceKind
+from server.estimation.fast import moments as moments_fast
 from server.estimation.fast import near_plane as near_plane_fast
 from server.estimation.fast import plane as plane_fast
 from server.estimation.implementation import segmentation_is_fast
@@ -206,7 +207,7 @@ def dominant_plane(
     inl = np.compress(np.abs(h_best) <= TOLERANCE_MM, P, axis=0)
     if len(inl) < 3:
         return None
-    c = inl.mean(axis=0)
+    c = inl.mean(axis=0) if plain else moments_fast.mean_rows(inl)  # the same floats
     return Plane.oriented(c, np.linalg.eigh((inl - c).T @ (inl - c))[1][:, 0])
 
 

@@ -55,6 +55,7 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from server.estimation.fast import edt as edt_fast
+from server.estimation.fast import moments as moments_fast
 from server.estimation.fast import morphology as morphology_fast
 from server.estimation.fast import support as support_fast
 from server.geometry.transforms import FloatArray, apply_T, invert_T, make_T
@@ -360,14 +361,15 @@ def _frame(P: FloatArray, w: FloatArray | None, R_sign: FloatArray) -> FloatArra
     ``R_sign``: ``pca_frame``'s (to the bit) where unweighted, without its third moments,
     which a frame signed by another never reads."""
     if w is None:
-        c = P.mean(axis=0)
+        c = moments_fast.mean_rows(P)  # P.mean(axis=0)'s floats, a quarter of its time
         Q = P - c
         eigenvalues, V = np.linalg.eigh((Q.T @ Q) / (len(P) - 1))
         V = V[:, np.argsort(eigenvalues)[::-1]]
     else:
-        c = (w[:, None] * P).sum(axis=0) / w.sum()
+        w_sum = w.sum()
+        c = moments_fast.weighted_sum_rows(P, w) / w_sum  # (w[:, None] * P).sum(axis=0)'s
         Q = P - c
-        _, V = np.linalg.eigh((Q * w[:, None]).T @ Q / w.sum())
+        _, V = np.linalg.eigh((Q * w[:, None]).T @ Q / w_sum)
         V = V[:, ::-1].copy()
     for k in range(2):
         if V[:, k] @ R_sign[:, k] < 0:
