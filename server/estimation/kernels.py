@@ -27,6 +27,7 @@ def warm_up() -> float:
         histogram,
         icp_fine,
         levels,
+        moments,
         morphology,
         near_plane,
         nearest,
@@ -34,6 +35,7 @@ def warm_up() -> float:
         plate,
         profile,
         scale_loops,
+        steps,
         support,
     )
     from server.estimation.fast import icp_aniso as icp_aniso_fast
@@ -44,7 +46,7 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     kernels = (surface_fast, segmentation_fast, histogram, icp_normals, icp_fine, nearest)
     icp_kernels = (icp_scale_fast, icp_aniso_fast, scale_loops, neighbourhood, groups)
-    plane_kernels = (depth_plane, levels, near_plane, plate, profile)
+    plane_kernels = (depth_plane, levels, near_plane, plate, profile, moments, steps)
     for module in (*kernels, *icp_kernels, *plane_kernels, support, edt, morphology):
         module.warm_up()
     return time.perf_counter() - t0

@@ -26,6 +26,8 @@ import numpy as np
 import numpy.typing as npt
 
 from server.estimation.artefacts import ScanMotion
+from server.estimation.fast import steps as steps_fast
+from server.estimation.implementation import segmentation_is_fast
 from server.estimation.surface import SurfaceMap
 from server.geometry.transforms import FloatArray
 
@@ -65,21 +67,19 @@ def offsets_um(surface: SurfaceMap) -> npt.NDArray[np.float64] | None:
     # Every k-th A-scan of each B-scan, ~128: the median's noise ~0.2 µm, a fifth of the
     # time of all 400 (2 ms on a full volume).
     step = max(1, surface.shape[0] // _ROWS)
-    # float32: 0.1 nm at these depths, and half the partitions' memory (0.55 -> 0.4 ms).
-    depth = surface.depth_mm[::step].astype(np.float32)
-    valid = surface.k_index[::step] >= 0
-    nx, ny = depth.shape
+    nx, ny = len(range(0, surface.shape[0], step)), surface.shape[1]
     if ny < 3 * (DEGREE + 1):
         return None
-    d = depth[:, 1:] - depth[:, :-1]
-    ok = valid[:, 1:] & valid[:, :-1] & (np.abs(d) < STEP_MAX_MM)
-    counts = ok.sum(axis=0)
-    steps = _column_medians(d, ok)
-    # Again, of the A-scans near that first median only: the view's flat majority, not the
-    # sample's slopes (they moved the median by a fraction of a µm from pair to pair).
-    near = ok & (np.abs(d - steps[None, :]) < _REFINE_MM)
-    counts = near.sum(axis=0)
-    steps = _column_medians(d, near)
+    if segmentation_is_fast():  # one pass per pair of B-scans (``fast.steps``): the same steps
+        steps, counts = steps_fast.bscan_steps(
+            surface.depth_mm,
+            surface.k_index,
+            step=step,
+            max_step_mm=STEP_MAX_MM,
+            refine_mm=_REFINE_MM,
+        )
+    else:
+        steps, counts = _steps(surface, step)
     good = counts >= max(8, _MIN_PAIR_SHARE * nx)
     if good.sum() < 3 * (DEGREE + 1):
         return None
@@ -99,6 +99,21 @@ def offsets_um(surface: SurfaceMap) -> npt.NDArray[np.float64] | None:
     residual = profile - np.polynomial.polynomial.polyval(t, coef)
     residual[~has] = 0.0
     return 1000.0 * residual
+
+
+def _steps(surface: SurfaceMap, step: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.intp]]:
+    """(ny - 1,) each pair of B-scans' median depth step over every ``step``-th A-scan, and
+    how many A-scans it is the median of (numpy: ``fast.steps``' oracle)."""
+    # float32: 0.1 nm at these depths, and half the partitions' memory (0.55 -> 0.4 ms).
+    depth = surface.depth_mm[::step].astype(np.float32)
+    valid = surface.k_index[::step] >= 0
+    d = depth[:, 1:] - depth[:, :-1]
+    ok = valid[:, 1:] & valid[:, :-1] & (np.abs(d) < STEP_MAX_MM)
+    steps = _column_medians(d, ok)
+    # Again, of the A-scans near that first median only: the view's flat majority, not the
+    # sample's slopes (they moved the median by a fraction of a µm from pair to pair).
+    near = ok & (np.abs(d - steps[None, :]) < _REFINE_MM)
+    return _column_medians(d, near), near.sum(axis=0)
 
 
 def measure(surface: SurfaceMap) -> tuple[ScanMotion | None, npt.NDArray[np.float64] | None]:
