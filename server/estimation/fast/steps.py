@@ -1,10 +1,12 @@
-"""The B-scan-to-B-scan steps of the surface (``motion.offsets_um``) in one pass per pair of
-B-scans (issue 27): numpy's version builds the float32 depth map, the differences, three
-masks, a filled copy and its transpose, twice, and partitions each (~0.6 ms on the full
-grid, every scan). Here each pair's column is filled and its median selected in a small
-buffer. The same float32 operations (the thresholds compared as float32, as numpy compares a
-float32 array with a Python float) and the same order statistic: the same steps and counts
-to the bit (``tests/estimation/test_steps_fast.py`` holds them to ``motion``'s numpy code)."""
+"""The B-scan-to-B-scan steps of the surface (``motion.offsets_um``) in one pass a round
+(issue 27): numpy's version builds the float32 depth map, the differences, three masks, a
+filled copy and its transpose, twice (~0.6 ms on the full grid, every scan, with the two
+partitions). Here one pass a round writes the filled steps where numpy's partition reads
+them (its SIMD selection: a scalar selection per pair in numba took 3 us a pair, 2.5 ms in
+all, against numpy's 0.15 ms for the whole grid); ~0.25-0.4 ms in all. The same float32
+operations (the thresholds compared as float32, as numpy compares a float32 array with a
+Python float) and the same partitions of the same values: the same steps and counts to the
+bit (``tests/estimation/test_steps_fast.py`` holds them to ``motion``'s numpy code)."""
 
 from __future__ import annotations
 
@@ -20,71 +22,39 @@ from server.estimation.fast.jit import available, jit
 _BIG = np.float32(1e3)
 
 
-def _select(a: Any, n: int, k: int) -> Any:
-    """The k-th smallest of ``a[:n]`` (reordering it; no NaN): Wirth's selection."""
-    lo, hi = 0, n - 1
-    while lo < hi:
-        x = a[k]
-        i, j = lo, hi
-        while True:
-            while a[i] < x:
-                i += 1
-            while x < a[j]:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-            if i > j:
-                break
-        if j < k:
-            lo = i
-        if k < i:
-            hi = j
-    return a[k]
-
-
-def _steps(
-    depth: Any,
-    k_index: Any,
-    step: int,
-    max_step: Any,
-    refine: Any,
-    big: Any,
-    d: Any,
-    ok: Any,
-    buf: Any,
-    steps: Any,
-    counts: Any,
+def _first(
+    depth: Any, k_index: Any, step: int, max_step: Any, big: Any, d: Any, ok: Any, filled: Any
 ) -> None:
-    """Per pair (j, j + 1) of B-scans, over every ``step``-th A-scan: the median of the depth
-    steps under ``max_step`` (the missing ones filled alternately with +-``big``), then the
-    median and count of those within ``refine`` of it."""
-    nx, ny = depth.shape
-    n = d.shape[0]
-    half = n // 2
-    for j in range(ny - 1):
-        for r, i in enumerate(range(0, nx, step)):
+    """Per pair (j, j + 1) of B-scans (row j of the outputs), over every ``step``-th A-scan
+    r: the depth step ``d``, whether it counts (both valid, under ``max_step``) and the step
+    filled where not (+``big`` on even r, -``big`` on odd: ``motion``'s fill)."""
+    n = d.shape[1]
+    for j in range(d.shape[0]):
+        for r in range(n):
+            i = r * step
             v = np.float32(depth[i, j + 1]) - np.float32(depth[i, j])
             good = (k_index[i, j + 1] >= 0) & (k_index[i, j] >= 0) & (abs(v) < max_step)
-            d[r] = v
-            ok[r] = good
-            fill = big if r % 2 == 0 else -big
-            buf[r] = v if good else fill
-        first = _select(buf, n, half)
+            d[j, r] = v
+            ok[j, r] = good
+            filled[j, r] = v if good else (big if r % 2 == 0 else -big)
+
+
+def _refined(d: Any, ok: Any, first: Any, refine: Any, big: Any, filled: Any, counts: Any) -> None:
+    """The steps within ``refine`` of each pair's ``first`` median, filled as ``_first``'s,
+    and how many there are."""
+    n = d.shape[1]
+    for j in range(d.shape[0]):
         c = 0
-        for q in range(n):
-            near = ok[q] & (abs(d[q] - first) < refine)
+        for r in range(n):
+            near = ok[j, r] & (abs(d[j, r] - first[j]) < refine)
             c += near
-            fill = big if q % 2 == 0 else -big
-            buf[q] = d[q] if near else fill
-        steps[j] = _select(buf, n, half)
+            filled[j, r] = d[j, r] if near else (big if r % 2 == 0 else -big)
         counts[j] = c
 
 
 if available:
-    _select = jit(_select, inline=True)
-    _steps = jit(_steps)
+    _first = jit(_first)
+    _refined = jit(_refined)
 
 
 def bscan_steps(
@@ -101,22 +71,17 @@ def bscan_steps(
     k = np.ascontiguousarray(k_index)
     nx, ny = depth.shape
     n = len(range(0, nx, step))
-    steps = np.empty(max(ny - 1, 0), np.float32)
-    counts = np.empty(max(ny - 1, 0), np.int64)
-    _steps(
-        depth,
-        k,
-        int(step),
-        np.float32(max_step_mm),
-        np.float32(refine_mm),
-        _BIG,
-        np.empty(n, np.float32),
-        np.empty(n, np.bool_),
-        np.empty(n, np.float32),
-        steps,
-        counts,
+    shape = (max(ny - 1, 0), n)
+    d, ok, filled = (
+        np.empty(shape, np.float32),
+        np.empty(shape, np.bool_),
+        np.empty(shape, np.float32),
     )
-    return steps, counts
+    _first(depth, k, int(step), np.float32(max_step_mm), _BIG, d, ok, filled)
+    first = np.partition(filled, n // 2, axis=1)[:, n // 2]
+    counts = np.empty(shape[0], np.int64)
+    _refined(d, ok, first, np.float32(refine_mm), _BIG, filled, counts)
+    return np.partition(filled, n // 2, axis=1)[:, n // 2], counts
 
 
 def warm_up() -> float:
