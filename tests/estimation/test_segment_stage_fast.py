@@ -33,7 +33,7 @@ def _plain_sums(flat: np.ndarray, starts: np.ndarray, reach: int) -> np.ndarray:
 def test_the_window_sums_are_the_gathers_sums(dtype: type) -> None:
     rng = np.random.default_rng(0)
     top = int(np.iinfo(dtype).max)
-    for n in (0, 1, 2, 3, 4, 5, 7, 8, 9, 3001):  # the four-at-a-time loop and its tail
+    for n in (0, 1, 2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 3001):  # the eight-at-a-time loop, its tail
         for reach in (1, 2, 5, 176):
             flat = rng.integers(0, top + 1, 50_000).astype(dtype)
             flat[:100] = top  # the largest samples: no narrow type's overflow

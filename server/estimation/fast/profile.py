@@ -16,24 +16,29 @@ from server.estimation.fast.jit import available, jit
 
 
 def _window_sums(flat: Any, starts: Any, reach: int, out: Any) -> None:
-    """``out[o]`` += ``flat[s - o]`` for each start s and offset o < ``reach``. Four windows at
+    """``out[o]`` += ``flat[s - o]`` for each start s and offset o < ``reach``. Eight windows at
     a time, each read forward: the A-scans lie far apart in a volume just read through (out
     of the caches), and one window read backwards at a time left one or two cache misses in
-    flight (0.68 ms for 3000 windows of 176 bytes on the full grid, this way 0.22 ms). The
+    flight (0.68 ms for 3000 windows of 176 bytes on the full grid; four at a time 0.22 ms
+    on a quiet machine, eight ~15 % less than four, measured cold: 0.37 against 0.43 ms). The
     sums are integers: any order gives the same ones."""
     for o in range(reach):
         out[o] = 0
     n = starts.shape[0]
     last = reach - 1
     a = 0
-    while a + 4 <= n:
+    while a + 8 <= n:
         s0, s1 = starts[a] - last, starts[a + 1] - last
         s2, s3 = starts[a + 2] - last, starts[a + 3] - last
+        s4, s5 = starts[a + 4] - last, starts[a + 5] - last
+        s6, s7 = starts[a + 6] - last, starts[a + 7] - last
         for q in range(reach):
             v = np.int64(flat[s0 + q]) + np.int64(flat[s1 + q])
             v += np.int64(flat[s2 + q]) + np.int64(flat[s3 + q])
+            v += np.int64(flat[s4 + q]) + np.int64(flat[s5 + q])
+            v += np.int64(flat[s6 + q]) + np.int64(flat[s7 + q])
             out[last - q] += v
-        a += 4
+        a += 8
     for b in range(a, n):
         s = starts[b] - last
         for q in range(reach):
