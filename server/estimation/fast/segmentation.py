@@ -8,9 +8,10 @@ exchanges over nine shifted copies of the image, two passes each; scipy's iterat
 dilation) stay as the oracle: ``tests/estimation/test_surface_fast.py`` asserts the same
 segmentation.
 The median is the same network per pixel (np.minimum / np.maximum, so NaNs propagate
-alike), the mask exact booleans. Loops are branch-free where they can be (a short-circuit
-``and`` per pixel keeps LLVM from vectorising: 4x slower, measured). Caching as
-``surface_fast``.
+alike), the mask exact booleans; the keep mask's median by sorted columns (the same value
+where the image holds no NaN, the network where it does: ``test_median_keep_fast.py``).
+Loops are branch-free where they can be (a short-circuit ``and`` per pixel keeps LLVM from
+vectorising: 4x slower, measured). Caching as ``surface_fast``.
 """
 
 from __future__ import annotations
@@ -92,6 +93,37 @@ def _median_keep(p: Any, valid: Any, tolerance: Any, out: Any) -> None:
         for j in range(ny):
             m = _median_at(r0, r1, r2, j)
             out[i, j] = valid[i, j] & (abs(r1[j + 1] - m) <= tolerance)
+
+
+def _median_keep_columns(p: Any, valid: Any, tolerance: Any, out: Any, cols: Any) -> bool:
+    """``_median_keep``'s mask by sorted columns: each padded column's three values of a row
+    sorted once (``cols``: low, middle, high), a window's median the median of its columns'
+    largest low, median middle and smallest high (the nine values' median: the same value,
+    the network's 38 min / max a pixel down to ~12; 0.55 -> 0.07 ms on the full grid).
+    False, the mask unfinished, at a NaN: the network's np.minimum rules decide there."""
+    nx, ny = out.shape
+    lo, mid, hi = cols[0], cols[1], cols[2]
+    for i in range(nx):
+        r0 = p[i]
+        r1 = p[i + 1]
+        r2 = p[i + 2]
+        seen_nan = False
+        for c in range(ny + 2):
+            a, b, d = r0[c], r1[c], r2[c]
+            seen_nan |= (a != a) | (b != b) | (d != d)
+            x, y = min(a, b), max(a, b)
+            y, z = min(y, d), max(y, d)
+            lo[c], mid[c], hi[c] = min(x, y), max(x, y), z
+        if seen_nan:
+            return False
+        for j in range(ny):
+            low = max(max(lo[j], lo[j + 1]), lo[j + 2])
+            high = min(min(hi[j], hi[j + 1]), hi[j + 2])
+            a, b, d = mid[j], mid[j + 1], mid[j + 2]
+            m = max(min(a, b), min(max(a, b), d))
+            m = max(min(low, m), min(max(low, m), high))
+            out[i, j] = valid[i, j] & (abs(r1[j + 1] - m) <= tolerance)
+    return True
 
 
 def _depth_image(depth: Any, valid: Any, missing: Any, out: Any) -> None:
@@ -262,6 +294,7 @@ if available:
     _median_at = jit(_median_at, inline=True)
     _median3 = jit(_median3)
     _median_keep = jit(_median_keep)
+    _median_keep_columns = jit(_median_keep_columns)
     _depth_image = jit(_depth_image)
     _select_labels = jit(_select_labels)
     _dilate_cross = jit(_dilate_cross)
@@ -291,7 +324,9 @@ def median_keep(image: npt.NDArray[np.floating], valid: BoolArray, tolerance: fl
     """``valid & (np.abs(image - median3(image)) <= tolerance)`` in one pass."""
     out = np.empty(image.shape, np.bool_)
     tol = image.dtype.type(tolerance)  # numpy compares a float32 image with a float32 scalar
-    _median_keep(np.pad(image, 1, mode="edge"), np.ascontiguousarray(valid), tol, out)
+    p, v = np.pad(image, 1, mode="edge"), np.ascontiguousarray(valid)
+    if not _median_keep_columns(p, v, tol, out, np.empty((3, p.shape[1]), p.dtype)):
+        _median_keep(p, v, tol, out)  # a NaN: the network's own rules for it
     return out
 
 
