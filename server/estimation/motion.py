@@ -21,6 +21,7 @@ too, and laterally, which no axial shift undoes).
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -70,6 +71,8 @@ def offsets_um(surface: SurfaceMap) -> npt.NDArray[np.float64] | None:
     nx, ny = len(range(0, surface.shape[0], step)), surface.shape[1]
     if ny < 3 * (DEGREE + 1):
         return None
+    steps: npt.NDArray[np.floating[Any]]
+    counts: npt.NDArray[np.integer[Any]]
     if segmentation_is_fast():  # one pass per pair of B-scans (``fast.steps``): the same steps
         steps, counts = steps_fast.bscan_steps(
             surface.depth_mm,
@@ -87,8 +90,8 @@ def offsets_um(surface: SurfaceMap) -> npt.NDArray[np.float64] | None:
     # was a kink in the profile wherever the view is tilted (a coarse scan of a platform
     # tilted by 3°: 5 µm per B-scan, read as 20 µm jumps).
     idx = np.arange(ny - 1)
-    steps = np.interp(idx, idx[good], steps[good].astype(np.float64))
-    profile = np.concatenate([[0.0], np.cumsum(steps)])
+    filled = np.interp(idx, idx[good], steps[good].astype(np.float64))
+    profile = np.concatenate([[0.0], np.cumsum(filled)])
     # The B-scans the measured steps reach: beyond the first and last, nothing is known.
     first, last = int(idx[good][0]), int(idx[good][-1]) + 1
     has = np.zeros(ny, np.bool_)
@@ -101,7 +104,9 @@ def offsets_um(surface: SurfaceMap) -> npt.NDArray[np.float64] | None:
     return 1000.0 * residual
 
 
-def _steps(surface: SurfaceMap, step: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.intp]]:
+def _steps(
+    surface: SurfaceMap, step: int
+) -> tuple[npt.NDArray[np.floating[Any]], npt.NDArray[np.integer[Any]]]:
     """(ny - 1,) each pair of B-scans' median depth step over every ``step``-th A-scan, and
     how many A-scans it is the median of (numpy: ``fast.steps``' oracle)."""
     # float32: 0.1 nm at these depths, and half the partitions' memory (0.55 -> 0.4 ms).
