@@ -65,8 +65,15 @@ from server.store.archive import open_archive
 from server.store.db import Database, mark_interrupted_jobs, open_database
 from server.store.lease import Holder, RigLease, acquire_rig_lease
 from server.store.models import TokenRole
-from server.store.pending import forget_pending_end, pending_ends, replay_pending_audits
+from server.store.pending import (
+    AUDIT_DIR,
+    forget_pending_end,
+    pending_ends,
+    replay_pending_audits,
+)
 from server.store.space import SpaceReserve
+from server.store.stop_journal import StopJournal, journal_for
+from server.store.stop_journal import attach as attach_stop_journal
 from server.store.writer import StoreWriter
 
 __all__ = ["ADMIN_TOKEN_FILE", "Settings", "bootstrap_admin_token", "create_app"]
@@ -130,6 +137,7 @@ def _build(
     data_dir = Path(settings.data_dir)
     attach_archive(data_dir, open_archive(settings.store_url))
     _recover(db, data_dir, rig_id=lease.rig_id)
+    attach_stop_journal(data_dir, _stop_journal(data_dir))
     reserve = SpaceReserve(data_dir)
     reserve.ensure()
     tokens = TokenCache(db)
@@ -189,6 +197,16 @@ def _recover(db: Database, data_dir: Path, *, rig_id: str) -> None:
         log.warning("removed %d leftover file(s) of %d bytes", sweep.count, sweep.n_bytes)
 
 
+def _stop_journal(data_dir: Path) -> StopJournal | None:
+    """The stops' audit journal, made before the first stop (None: the stops' entries take
+    files of their own, as the disk allows)."""
+    try:
+        return StopJournal(data_dir, folder=AUDIT_DIR)
+    except OSError:
+        log.error("could not make the stop journal; stops keep their audit in files", exc_info=True)
+        return None
+
+
 def _live_scene(settings: Settings, *, port: int, rig: Rig, db: Database) -> LiveScene:
     """The 3D view on ``port``: the platform, and a cloud before the first acquisition (the
     rig's newest reference, framed)."""
@@ -213,6 +231,10 @@ def _stop(ctx: AppContext) -> None:
                 ctx.scene.close()
             ctx.db.close()
             attach_archive(ctx.settings.data_dir, None)
+            journal = journal_for(ctx.settings.data_dir)
+            attach_stop_journal(ctx.settings.data_dir, None)
+            if journal is not None:
+                journal.close()
         finally:
             ctx.rig.close()  # after the job: an emulator outlives the hexapod's last stop
             if ctx.lease is not None:

@@ -79,7 +79,7 @@ def install(path: str) -> None:
 
     gc.callbacks.append(_gc_hook())
     _timed(hexapod.SimulatedHexapod, "stop", "halt")
-    _timed(robot_audit, "keep_audit_locally", "audit")
+    _timed(robot_audit, "keep_stop_audit", "audit")
     threading.Thread(target=_dump, args=(path,), name="estop-trace", daemon=True).start()
 
 

@@ -290,23 +290,7 @@ async def emergency_stop(ctx: Context, *, actor: str) -> Halted:
     """Halt the robot now and end any job, running or starting; audited on the side. Returns
     only once the controller confirmed the halt; DeviceFailure ``halt-unconfirmed`` (what to
     do in words) when it could not."""
-    done = await on_stop_lane(ctx.runner.emergency_stop, reason=f"emergency stop by {actor}")
-    fault = ctx.rig.hexapod.fault
-    message = stop_message(done, fault=fault)
-    detail: dict[str, object] = {
-        "stopped_job_id": done.stopped_job_id,
-        "halt_confirmed": done.halt.confirmed,
-        "halt": done.halt.detail,
-    }
-    if done.ended_job_id is not None:
-        detail |= {"ended_job_id": done.ended_job_id, "ended_state": done.ended_state}
-    await on_stop_lane(
-        audit_on_the_side,
-        ctx,
-        actor=actor,
-        action="robot.stop",
-        detail=detail | {"message": message},
-    )
+    done, fault, message = await on_stop_lane(_halt_and_audit, ctx, actor=actor)
     if not done.halt.confirmed:
         raise DeviceFailure(
             message,
@@ -317,6 +301,23 @@ async def emergency_stop(ctx: Context, *, actor: str) -> Halted:
     return Halted(
         fault=fault, stopped_job_id=done.stopped_job_id, message=message, halted_q=halted_q
     )
+
+
+def _halt_and_audit(ctx: Context, *, actor: str) -> tuple[EmergencyStop, str | None, str]:
+    """The halt, then its audit entry on disk, in one trip to the stop lane (under a flood
+    each trip back to the event loop waits for the GIL): what it did, the fault, in words."""
+    done = ctx.runner.emergency_stop(reason=f"emergency stop by {actor}")
+    fault = ctx.rig.hexapod.fault
+    message = stop_message(done, fault=fault)
+    detail: dict[str, object] = {
+        "stopped_job_id": done.stopped_job_id,
+        "halt_confirmed": done.halt.confirmed,
+        "halt": done.halt.detail,
+    }
+    if done.ended_job_id is not None:
+        detail |= {"ended_job_id": done.ended_job_id, "ended_state": done.ended_state}
+    audit_on_the_side(ctx, actor=actor, action="robot.stop", detail=detail | {"message": message})
+    return done, fault, message
 
 
 def stop_message(done: EmergencyStop, *, fault: str | None) -> str:

@@ -1,7 +1,7 @@
 """The robot commands' audit: a command that moves is written as intended before it acts (no
 motion without a record: refused, ``StorageRefused``, when the database cannot take it), then
-its outcome; the emergency stop's is kept in a local file first and written on the side, so
-that it never waits for the database."""
+its outcome; the emergency stop's is kept on disk first (the stop journal) and written on the
+side, so that it never waits for the database."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from server.services.context import Context
 from server.services.errors import StorageRefused
 from server.store import repository as repo
 from server.store.faults import storage_fault
-from server.store.pending import audit_entry, forget_local_audit, keep_audit_locally, replay_audit
+from server.store.pending import audit_entry, keep_stop_audit, replay_audit
 
 #: How long the writer retries an audit (a full disk, a locked database) before it gives up
 #: (the command has acted; the log keeps it).
@@ -21,13 +21,14 @@ AUDIT_RETRY_AFTER_S = 10
 
 
 def audit_on_the_side(ctx: Context, *, actor: str, action: str, detail: dict[str, object]) -> None:
-    """An audit entry that must not wait for (or depend on) the database: kept in a local
-    file first (replayed into the audit at the next start if the database never takes it),
-    then handed to the store writer, which retries and removes the file once written."""
+    """An audit entry that must not wait for (or depend on) the database: on disk when this
+    returns (the server's stop journal, else a file of its own; replayed into the audit at
+    the next start if the database never takes it), then handed to the store writer, which
+    retries and marks it written."""
     entry = audit_entry(
         actor=actor, action=action, target="rig/0", detail=detail, rig_id=ctx.rig.rig_id
     )
-    kept = keep_audit_locally(ctx.data_dir, entry)
+    written = keep_stop_audit(ctx.data_dir, entry)
 
     def write(session: Session) -> None:
         replay_audit(session, entry)
@@ -36,7 +37,7 @@ def audit_on_the_side(ctx: Context, *, actor: str, action: str, detail: dict[str
         write,
         what=f"the audit of {action}",
         give_up_after_s=AUDIT_RETRY_S,
-        on_written=(lambda: forget_local_audit(kept)) if kept is not None else None,
+        on_written=written,
     )
 
 

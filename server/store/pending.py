@@ -2,9 +2,11 @@
 audit entries that must not wait for the database (an emergency stop's).
 
 Audit entries: an emergency stop acts whatever the database does, so its audit entry is
-written to a file of its own first, then handed to the store writer (which removes the file
-once the database has it); the next start replays any file left (``replay_pending_audits``),
-each once: an entry already in the audit (same time, actor and action) is not added again.
+kept on disk first (``keep_stop_audit``: a slot of the server's stop journal,
+``server.store.stop_journal``, else a file of its own), then handed to the store writer
+(which marks the slot or removes the file once the database has it); the next start replays
+whatever is left (``replay_pending_audits``), each once: an entry already in the audit (same
+time, actor and action) is not added again.
 
 Job ends:
 
@@ -21,7 +23,7 @@ import datetime as dt
 import json
 import logging
 import uuid
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +34,8 @@ from server.core.files import atomic_write_bytes
 from server.core.jsonable import to_jsonable
 from server.store.audit import add_audit, commit
 from server.store.models import AuditEvent, utcnow
+from server.store.stop_journal import JOURNAL_GLOB, claimed, journal_for, read_journal
+from server.store.stop_journal import KEPT as SLOT_KEPT
 
 log = logging.getLogger("octservo.store")
 
@@ -94,6 +98,34 @@ def keep_audit_locally(data_dir: Path, entry: Mapping[str, Any]) -> Path | None:
     return path
 
 
+def keep_stop_audit(data_dir: Path, entry: Mapping[str, Any]) -> Callable[[], None] | None:
+    """``entry`` on disk when this returns: in ``data_dir``'s stop journal where its server
+    attached one (one write), else in a file of its own; what to call once the database has
+    it, or None when it could not be kept (logged: the store writer still has the entry)."""
+    journal = journal_for(data_dir)
+    if journal is not None:
+        try:
+            slot = journal.keep(entry)
+        except OSError:
+            log.error("could not keep the audit entry %s", entry.get("action"), exc_info=True)
+            slot = None
+        if slot is not None:
+            return lambda: journal.written(slot)
+    kept = keep_audit_locally(data_dir, entry)
+    return None if kept is None else lambda: forget_local_audit(kept)
+
+
+def kept_audits(data_dir: Path) -> int:
+    """How many kept audit entries the database does not have yet (files and journal slots)."""
+    root = Path(data_dir) / AUDIT_DIR
+    if not root.is_dir():
+        return 0
+    n = len(list(root.glob("audit-*.json")))
+    for path in root.glob(JOURNAL_GLOB):
+        n += sum(1 for state, _ in read_journal(path) if state == SLOT_KEPT)
+    return n
+
+
 def forget_local_audit(path: Path) -> None:
     try:
         Path(path).unlink(missing_ok=True)
@@ -140,4 +172,15 @@ def replay_pending_audits(session: Session, data_dir: Path) -> int:
             continue
         added += replay_audit(session, entry)
         forget_local_audit(path)
+    for path in sorted(root.glob(JOURNAL_GLOB)) if root.is_dir() else ():
+        with claimed(path) as mine:
+            if not mine:  # a live server's (the same data dir): its writer has them
+                continue
+            try:
+                slots = list(read_journal(path))
+            except OSError:
+                log.warning("skipping the unreadable stop journal %s", path.name)
+                continue
+            added += sum(replay_audit(session, e) for state, e in slots if state == SLOT_KEPT)
+            forget_local_audit(path)
     return added

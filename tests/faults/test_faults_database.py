@@ -5,22 +5,27 @@ Before: with PostgreSQL killed, ``clear-fault`` answered 500 and cleared the fau
 ``jog`` answered 500 and moved 0.5 mm, ``home`` answered 500 and homed (the audit was written
 after the motion). Now every robot command is written to the audit as intended before it acts:
 with the database down each is refused in words (503) and nothing moves; the e-stop still
-works, is kept in a local file and written to the audit once the database is back.
+works, is kept on disk (the stop journal) and written to the audit once the database is back,
+or by the next start when the server is killed before.
 """
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import sqlalchemy as sa
 from conftest import missing_or_skip, postgres_unavailable
 from kits.api_testkit import assert_problem, prepare_reference
 from kits.faults_kit import start_job, wait_for, wait_iterations
 from kits.pg_server import PgServer, find_bin_dir, pg_server
 from kits.served import served
 
-from server.store.pending import AUDIT_DIR
+from server.store import open_database
+from server.store.models import AuditEvent
+from server.store.pending import kept_audits
 
 pytestmark = pytest.mark.faults
 
@@ -77,8 +82,7 @@ def test_with_the_database_killed_no_robot_command_acts_unrecorded(
             stop = c.post("/api/v1/robot/stop")
             assert stop.status_code == 200, stop.text
             assert stop.json()["halt_confirmed"] is True
-            kept = list((data / AUDIT_DIR).glob("audit-*.json"))
-            assert len(kept) == 1
+            assert kept_audits(data) == 1
             # Clearing the fault is a robot command too: refused, and the fault stays.
             problem = assert_problem(c.post("/api/v1/robot/clear-fault"), 503)
             assert problem["type"].endswith("audit-unavailable")
@@ -86,7 +90,7 @@ def test_with_the_database_killed_no_robot_command_acts_unrecorded(
         own_pg.start()
         wait_for(
             "the e-stop's audit to reach the database",
-            lambda: not list((data / AUDIT_DIR).glob("audit-*.json")),
+            lambda: kept_audits(data) == 0,
             timeout_s=30.0,
         )
         with srv.client("admin") as c:
@@ -97,3 +101,29 @@ def test_with_the_database_killed_no_robot_command_acts_unrecorded(
         assert not {"robot.jog", "robot.home", "robot.jog.intended", "robot.home.intended"} & set(
             actions
         )
+
+
+def test_an_e_stop_answered_then_the_server_killed_is_audited_by_the_next_start(
+    tmp_path: Path, own_pg: PgServer
+) -> None:
+    """The answer comes once the stop's entry is on disk (the stop journal): the database
+    down (the writer cannot take it) and the server SIGKILLed right after the answer, the
+    next start writes it to the audit."""
+    url = own_pg.new_database()
+    data = tmp_path / "data"
+    with served(data, database_url=url, extra_args=["--database-url", url]) as srv:
+        with srv.client("operator") as c:
+            assert c.get("/api/v1/devices").status_code == 200  # its token cached
+            own_pg.kill()
+            stop = c.post("/api/v1/robot/stop")
+            assert stop.status_code == 200, stop.text
+            assert stop.json()["halt_confirmed"] is True
+        srv.process.send_signal(signal.SIGKILL)
+        srv.process.wait(10)
+    assert kept_audits(data) == 1
+    own_pg.start()
+    with served(data, database_url=url, extra_args=["--database-url", url], issue_tokens=False):
+        assert kept_audits(data) == 0
+    with open_database(data, url) as db, db.session() as s:
+        stops = s.scalars(sa.select(AuditEvent).where(AuditEvent.action == "robot.stop")).all()
+        assert [e.detail["halt_confirmed"] for e in stops] == [True]
