@@ -21,7 +21,7 @@ from server.api.auth import COOKIE_NAME, role_rank
 from server.api.inflight import in_stop_lane
 from server.store.models import TokenRole
 
-__all__ = ["answer_stop", "cached_stopper", "stop_scope"]
+__all__ = ["answer_stop", "cached_stopper", "stop_scope", "take_stop"]
 
 access_log = logging.getLogger("uvicorn.access")
 log = logging.getLogger("octservo.api")
@@ -153,3 +153,38 @@ async def answer_stop(
         log.exception("the stop door could not answer a stop")
     finally:
         sock.close()
+
+
+def take_stop(
+    app: Any,
+    fd: int,
+    conn: h11.Connection,
+    scope: dict[str, Any],
+    *,
+    head_bytes: int,
+    default_headers: Callable[[], list[tuple[bytes, bytes]]],
+    loop: asyncio.AbstractEventLoop,
+    then: Callable[[], None],
+) -> bool:
+    """Read the stop's head off ``fd`` (peeked: all there; the socket is this call's) and
+    answer it on ``loop`` (another thread's), then ``then()``; False when the client went with
+    its request (nothing to answer: closed, ``then()`` called)."""
+    sock = socket.socket(fileno=fd)
+    try:
+        scope["server"] = tuple(sock.getsockname()[:2])
+        taken = sock.recv(head_bytes)
+    except OSError:
+        taken = b""
+    if len(taken) != head_bytes:
+        sock.close()
+        then()
+        return False
+
+    async def answer() -> None:
+        try:
+            await answer_stop(app, sock, conn, scope, default_headers=default_headers(), loop=loop)
+        finally:
+            then()
+
+    asyncio.run_coroutine_threadsafe(answer(), loop)
+    return True

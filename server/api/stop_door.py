@@ -4,8 +4,7 @@ answered there, off the event loop (issue 27).
 Why: the event loop accepts the port's connections in the order they came and sets each one
 up (its transport, ``connection_made``, its first read) before it reads the next one's
 request; a stop sent with a burst of 1000 new connections waited 0.45-1.2 s for the loop to
-reach it (measured: the stop's ``connection_made`` came 465 ms after it was sent, its head
-was read 1.3 ms later, its answer 25 ms after that), whatever the stop lane did after.
+reach it (measured), whatever the stop lane did after.
 
 So the loop does not accept: ``StopDoor``'s thread does, and looks at each new connection's
 first bytes without taking them (``MSG_PEEK``). A connection whose request head is a stop
@@ -13,22 +12,20 @@ lane's request (``server.api.inflight.in_stop_lane``: ``POST /api/v1/robot/stop`
 ``/jobs/{id}/stop``, no body) with a token the in-memory cache knows for a role that may
 stop (operator; lims for a job) is answered by the same ASGI app (every middleware, the
 route's own auth, its halt, its audit, its answer), run on the door's own event loop in a
-thread of its own, and then closed. Every other connection (no bytes within
-``LOOK_S``, another request, a stop with a body, an unknown token, the oldest of more
-than ``MAX_LOOKING`` connections being looked at) is handed to the event loop untouched, its
-bytes still unread, where it is served exactly as before (its caps, its deadlines, its 401).
+thread of its own, and then closed. Every other connection (no bytes within ``LOOK_S``,
+another request, a stop with a body, an unknown token, the oldest of more than
+``MAX_LOOKING`` being looked at) is handed to the event loop untouched, its bytes unread,
+where it is served exactly as before (its caps, its deadlines, its 401).
 
 A kept-alive connection (a console's, a LIMS's pooled one: a browser's ``fetch`` and an
 HTTP client's pool send the stop on the idle connection they hold) is the event loop's, but
 ``watch`` lets the door see its next request first: as its response completes, the loop's
 protocol (``server.api.door_server``) hands the door a copy of its descriptor (``dup``) and
 pauses its own reading; the door peeks when bytes come and answers a stop there as above,
-then has the loop close its side (the answer says ``Connection: close``: a request pipelined
-behind the stop is not processed, RFC 9112 9.6; before, the loop read on beside the door and
-ran it, its answer lost, or took the stop itself), and drops the copy for anything else, at
-once, the loop's reading given back with the bytes unread (a stop with the loop kept the
-stops of this connection on the loop: 0.2-0.58 s under a burst, measured). At most
-``MAX_WATCHED`` (the newest); the loop's ``unwatch`` when it closes the connection.
+then has the loop close its side (``Connection: close``: a request pipelined behind the stop
+is not processed, RFC 9112 9.6), and drops the copy for anything else at once, the loop's
+reading given back with the bytes unread. At most ``MAX_WATCHED`` (the newest); the loop's
+``unwatch`` when it closes the connection. The answer itself: ``stop_answer.take_stop``.
 
 What it does not cover: HTTPS (the bytes are TLS: ``serve --ssl-certfile`` serves as before,
 without the door), a stop whose head comes more than ``LOOK_S`` after its connection, in
@@ -55,8 +52,8 @@ from typing import Any
 import h11
 
 from server.api.door_calls import door_calls
-from server.api.stop_answer import answer_stop
-from server.api.stop_triage import MAX_HEAD_BYTES, triage
+from server.api.stop_answer import take_stop
+from server.api.stop_triage import MAX_HEAD_BYTES, Triage, triage
 
 __all__ = [
     "LOOK_S",
@@ -313,15 +310,10 @@ class StopDoor:
         stop answered, or watched again (nothing yet: in the selector; part of a stop's head:
         looked at again each round, at most ``MAX_PARTIAL`` of them)."""
         data = self.calls.peek(fd, MAX_HEAD_BYTES)
-        verdict, scope, conn, head_bytes = ("pass", None, None, 0)
         if data is None:
-            verdict = "none yet"
-        elif data:
-            try:
-                peer = self._looking[fd][1]
-                verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=peer)
-            except Exception:  # the event loop answers what the door could not read
-                log.exception("the stop door could not read a request head; passed on")
+            verdict, scope, conn, head_bytes = ("none yet", None, None, 0)
+        else:
+            verdict, scope, conn, head_bytes = self._triage(data, peer=self._looking[fd][1])
         self._partial.pop(fd, None)
         if verdict == "none yet":
             self._selector.register(fd, selectors.EVENT_READ)
@@ -333,6 +325,15 @@ class StopDoor:
         else:
             self._looking.pop(fd)
             passed.append(fd)
+
+    def _triage(self, data: bytes, *, peer: Any) -> Triage:
+        """``triage`` of a head's first bytes (none: the connection's end, passed)."""
+        if data:
+            try:
+                return triage(data, admits=self.admits, peer=peer)
+            except Exception:  # the event loop answers what the door could not read
+                log.exception("the stop door could not read a request head; passed on")
+        return ("pass", None, None, 0)
 
     def _answer_asks(self) -> None:
         """The loop's asks, in its order: watch its idle connections, or no longer."""
@@ -352,8 +353,7 @@ class StopDoor:
                 self._selector.register(which.fd, selectors.EVENT_READ, which)
 
     def _drop(self, watch: Watch) -> None:
-        """No longer watch it: its copy closed, the loop's to read again (its descriptor
-        serves on)."""
+        """No longer watch it: its copy closed, the loop's to read again."""
         if watch.open:
             watch.open = False
             del self._watched[watch.fd]
@@ -362,17 +362,11 @@ class StopDoor:
             watch.give_back()
 
     def _look_watched(self, watch: Watch) -> None:
-        """Bytes (or its end) on an idle connection of the loop's: its stop answered here, or
-        the connection left to the loop."""
+        """Bytes (or its end) on an idle connection of the loop's: a stop answered here."""
         data = self.calls.peek(watch.fd, MAX_HEAD_BYTES)
         if data is None:
             return  # the loop read them first
-        verdict, scope, conn, head_bytes = ("pass", None, None, 0)
-        if data:
-            try:
-                verdict, scope, conn, head_bytes = triage(data, admits=self.admits, peer=watch.peer)
-            except Exception:
-                log.exception("the stop door could not read a request head; passed on")
+        verdict, scope, conn, head_bytes = self._triage(data, peer=watch.peer)
         if verdict != "stop" or scope is None or conn is None:
             self._drop(watch)
             return
@@ -390,32 +384,17 @@ class StopDoor:
         *,
         then: Callable[[], None] = _nothing,
     ) -> None:
-        """Read the stop's head off ``fd`` (peeked: all there) and answer it on the door's
-        event loop; ``then()`` once it is answered (a watched one: the loop's side closed)."""
-        sock = socket.socket(fileno=fd)
-        try:
-            scope["server"] = tuple(sock.getsockname()[:2])
-            taken = sock.recv(head_bytes)
-        except OSError:
-            taken = b""
-        if len(taken) != head_bytes:
-            sock.close()  # the client is gone with its request: nothing to answer
-            then()
-            return
+        """Answer the stop peeked on ``fd`` on the door's event loop (``take_stop``); ``then()``
+        once it is answered (a watched one: the loop's side closed)."""
         scope["root_path"] = self.root_path
-        asyncio.run_coroutine_threadsafe(self._answer(sock, conn, scope, then), self.loop)
-
-    async def _answer(
-        self,
-        sock: socket.socket,
-        conn: h11.Connection,
-        scope: dict[str, Any],
-        then: Callable[[], None],
-    ) -> None:
-        self.answered += 1
-        try:
-            await answer_stop(
-                self.app, sock, conn, scope, default_headers=self.default_headers(), loop=self.loop
-            )
-        finally:
-            then()
+        if take_stop(
+            self.app,
+            fd,
+            conn,
+            scope,
+            head_bytes=head_bytes,
+            default_headers=self.default_headers,
+            loop=self.loop,
+            then=then,
+        ):
+            self.answered += 1
