@@ -225,6 +225,11 @@ def _traced(p: dict[str, Any], events: list[list[Any]]) -> dict[str, Any]:
     within = [e for e in events if t0 <= e[0] <= t1]
     halts = [e[0] for e in within if e[1] == "halt"]
     gcs = [e for e in events if e[1] == "gc" and e[0] <= t1 and e[0] + e[3]["ms"] / 1e3 >= t0]
+
+    def first_ms(what: str, *, end: bool = False) -> float | None:
+        got = [e[0] + (e[3]["ms"] / 1e3 if end else 0.0) for e in within if e[1] == what]
+        return (got[0] - t0) * 1e3 if got else None
+
     return {
         "kind": p["kind"],
         "round": p["round"],
@@ -233,6 +238,11 @@ def _traced(p: dict[str, Any], events: list[list[Any]]) -> dict[str, Any]:
         "answer_ms": (t1 - t0) * 1e3,
         "halt_ms": (halts[0] - t0) * 1e3 if halts else None,
         "audit_ms": sum(e[3]["ms"] for e in within if e[1] == "audit"),
+        # the stages, from the request sent: the door read its head (None: the event loop's
+        # stop lane answered it), the audit entry on disk, the door's answer made by the app
+        "door_ms": first_ms("take"),
+        "audit_done_ms": first_ms("audit", end=True),
+        "answered_ms": first_ms("answered"),
         "gc_ms": sum(e[3]["ms"] for e in gcs),
         "gc_generations": [e[3]["gen"] for e in gcs],
         "load_1min": p["load_1min"],
@@ -266,6 +276,25 @@ def _groups(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "halt_ms": _quantiles([r["halt_ms"] for r in sel if r["halt_ms"] is not None]),
             "with_full_gc": sum(1 for r in sel if 2 in r["gc_generations"]),
         }
+    return out
+
+
+#: The stages of a press (``_traced``), each from one instant to the next.
+STAGES = (
+    ("sent → door", None, "door_ms"),
+    ("door → halt", "door_ms", "halt_ms"),
+    ("halt → audit on disk", "halt_ms", "audit_done_ms"),
+    ("audit → answer made", "audit_done_ms", "answered_ms"),
+    ("made → read", "answered_ms", "answer_ms"),
+)
+
+
+def _stages(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each stage's length over the presses that have both its ends (through the door)."""
+    out = {}
+    for name, a, b in STAGES:
+        ends = [(r[a] if a else 0.0, r[b]) for r in rows]
+        out[name] = _quantiles([t1 - t0 for t0, t1 in ends if t0 is not None and t1 is not None])
     return out
 
 
@@ -309,6 +338,7 @@ def run_bench_estop(
             f["job_state"] == "stopped" and f["first_stopped_job"] for f in floods
         ),
         "groups": _groups(rows),
+        "stages_ms": _stages(rows),
         "full_collections_ms": [round(x, 1) for x in full_gc],
         "presses": rows,
         "machine": machine_before,
@@ -328,6 +358,13 @@ def summary(doc: dict[str, Any]) -> str:
             )
 
         lines.append(f"{name:22s} {a['n']:3d}  {four(a):28s} {four(h):26s} {g['with_full_gc']}")
+    stages = doc.get("stages_ms", {})
+    lines.append(
+        "stages ms p50/p99/max: "
+        + "; ".join(
+            f"{k} {v['p50']:.0f}/{v['p99']:.0f}/{v['max']:.0f}" for k, v in stages.items() if v["n"]
+        )
+    )
     lines.append(
         f"all 200: {doc['all_answered_200']}; every job stopped: {doc['every_job_stopped']}; "
         f"full collections {doc['full_collections_ms']} ms; load average before "

@@ -1,5 +1,6 @@
 """Trace points in an ``octservo serve`` process, for ``octservo bench estop``: when the
-simulated hexapod was told to halt, how long each audit write took, and every cyclic
+stop door took a stop, when the simulated hexapod was told to halt, when and how long each
+audit write took, when the app made the door's answer, and every cyclic
 collection over ``GC_SHOWN_S`` (``gc.callbacks``), as ``CLOCK_MONOTONIC`` instants (one
 clock for every process of the host: the bench compares them with its own). A thread writes
 them to a JSON-lines file every ``FLUSH_S``; the hooks themselves only append to a list.
@@ -72,14 +73,34 @@ def _dump(path: str) -> None:
             f.flush()
 
 
+def _answered(owner: Any, name: str) -> None:
+    """``owner.name`` (a coroutine function: the app run for the door's stop) traced as
+    ``answered`` when it returns (the answer made, to be written to the socket)."""
+    inner = getattr(owner, name)
+
+    @functools.wraps(inner)
+    async def traced(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.monotonic()
+        try:
+            return await inner(*args, **kwargs)
+        finally:
+            _event("answered", time.monotonic(), ms=(time.monotonic() - t0) * 1e3)
+
+    setattr(owner, name, traced)
+
+
 def install(path: str) -> None:
-    """The hooks, and the thread that writes them to ``path``."""
+    """The hooks, and the thread that writes them to ``path``: the door's take of a stop
+    (its head read), the halt, the audit kept on disk, the door's answer made."""
+    from server.api import stop_answer, stop_door
     from server.devices.sim import hexapod
     from server.services import robot_audit
 
     gc.callbacks.append(_gc_hook())
+    _timed(stop_door.StopDoor, "_take", "take")
     _timed(hexapod.SimulatedHexapod, "stop", "halt")
     _timed(robot_audit, "keep_stop_audit", "audit")
+    _answered(stop_answer, "_run_app")
     threading.Thread(target=_dump, args=(path,), name="estop-trace", daemon=True).start()
 
 
