@@ -121,8 +121,9 @@ class StopJournal:
             return None
         with self._lock:
             if self._now.used >= SLOTS:  # rare: a new file on this stop's path
+                fresh = _Journal(self._folder)  # OSError: this one stays full
                 self._full.append(self._now)
-                self._now = _Journal(self._folder)
+                self._now = fresh
             journal = self._now
             index = journal.used
             journal.used += 1

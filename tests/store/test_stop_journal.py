@@ -161,3 +161,27 @@ def test_an_entry_larger_than_a_slot_takes_a_file_of_its_own(db: Database, tmp_p
     with db.session() as s:
         assert replay_pending_audits(s, data) == 1
     assert _stops(db) == ["op-2"]
+
+
+def test_a_full_journal_whose_successor_cannot_be_made_leaves_the_stop_to_a_file(
+    db: Database, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = tmp_path / "data"
+    monkeypatch.setattr(sj, "SLOTS", 1)
+    journal = sj.StopJournal(data, folder=AUDIT_DIR)
+    sj.attach(data, journal)
+    try:
+        assert keep_stop_audit(data, _entry(1)) is not None
+
+        def refused(self: object, folder: Path) -> None:
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(sj._Journal, "__init__", refused)
+        for i in (2, 3):  # each kept in a file of its own; the full journal kept once
+            assert keep_stop_audit(data, _entry(i)) is not None
+        assert journal._full == [] and kept_audits(data) == 3
+    finally:
+        sj.attach(data, None)
+        journal._now.close(remove=False)
+    with db.session() as s:
+        assert replay_pending_audits(s, data) == 3
