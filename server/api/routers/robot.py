@@ -66,7 +66,8 @@ async def emergency_stop(ctx: Ctx, user: OperatorNow) -> schemas.RobotStop:
     moves; 503 ``halt-unconfirmed`` when it could not (a lost link it could not reconnect, a
     controller that does not answer): then press the controller's own stop button. Whatever
     else the server is doing, no database connection and no request worker stand in its way
-    (the stop runs on threads of its own; the audit is logged locally first, then written).
+    (the stop runs on threads of its own; its audit entry is on this server's disk before the
+    answer, unless the disk refuses it, which is logged, then written to the database).
     Role: operator."""
     halted = await robot.emergency_stop(ctx, actor=user.actor)
     return schemas.RobotStop(
