@@ -54,6 +54,7 @@ import h11
 from server.api.door_calls import door_calls
 from server.api.stop_answer import take_stop
 from server.api.stop_triage import MAX_HEAD_BYTES, Triage, triage
+from server.services.runner import serves_stops_only
 
 __all__ = [
     "LOOK_S",
@@ -142,6 +143,7 @@ class StopDoor:
             end.setblocking(False)
         self._closed = threading.Event()
         self.loop = asyncio.new_event_loop()
+        serves_stops_only(self.loop)
         self._threads = [
             threading.Thread(target=self._accepting, name="octservo-stop-door", daemon=True),
             threading.Thread(target=self.loop.run_forever, name="octservo-stop-loop", daemon=True),

@@ -16,6 +16,7 @@ import functools
 import logging
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -45,11 +46,24 @@ T = TypeVar("T")
 STOP_LANE = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="octservo-stop")
 
 
+#: Event loops that serve stops only (the stop door's, ``server.api.stop_door``): a stop
+#: there runs on that loop's own thread, not handed to ``STOP_LANE`` and back (under a
+#: flood each hand-off waits for the GIL); nothing but other stops waits behind it.
+_STOP_LOOPS: weakref.WeakSet[asyncio.AbstractEventLoop] = weakref.WeakSet()
+
+
+def serves_stops_only(loop: asyncio.AbstractEventLoop) -> None:
+    """``loop`` runs the stop lane itself (see ``_STOP_LOOPS``)."""
+    _STOP_LOOPS.add(loop)
+
+
 async def on_stop_lane(fn: Callable[..., T], /, *args: Any, **kw: Any) -> T:
-    """``fn(*args, **kw)`` on the stop lane, awaited."""
-    return await asyncio.get_running_loop().run_in_executor(
-        STOP_LANE, functools.partial(fn, *args, **kw)
-    )
+    """``fn(*args, **kw)`` on the stop lane, awaited (on a loop that serves stops only, run
+    there)."""
+    loop = asyncio.get_running_loop()
+    if loop in _STOP_LOOPS:
+        return fn(*args, **kw)
+    return await loop.run_in_executor(STOP_LANE, functools.partial(fn, *args, **kw))
 
 
 class StartCancelled(RuntimeError):
