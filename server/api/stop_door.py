@@ -143,7 +143,7 @@ class StopDoor:
             end.setblocking(False)
         self._closed = threading.Event()
         self.loop = asyncio.new_event_loop()
-        serves_stops_only(self.loop)
+        serves_stops_only(self.loop)  # its stops halt on its own thread
         self._threads = [
             threading.Thread(target=self._accepting, name="octservo-stop-door", daemon=True),
             threading.Thread(target=self.loop.run_forever, name="octservo-stop-loop", daemon=True),
@@ -206,9 +206,8 @@ class StopDoor:
         try:
             while not self._closed.is_set():
                 passed: list[int] = []
-                # the watched kept-alive ones first, the listener last: the loop reads a
-                # kept-alive stop itself once it turns (accepting in batches lost the first
-                # new stop behind the loop's adoptions: 0.3-0.8 s in the flood fault test)
+                # the watched kept-alive ones first (the loop reads them once it turns), the
+                # listener last (accepting in batches lost a new stop behind the adoptions)
                 ready = sorted(self._selector.select(self._wait_s()), key=self._turn)
                 for key, _ in ready:
                     if key.fileobj is self.listener:
@@ -365,8 +364,7 @@ class StopDoor:
 
     def _look_watched(self, watch: Watch) -> None:
         """Bytes (or its end) on an idle connection of the loop's: a stop answered here."""
-        data = self.calls.peek(watch.fd, MAX_HEAD_BYTES)
-        if data is None:
+        if (data := self.calls.peek(watch.fd, MAX_HEAD_BYTES)) is None:
             return  # the loop read them first
         verdict, scope, conn, head_bytes = self._triage(data, peer=watch.peer)
         if verdict != "stop" or scope is None or conn is None:
