@@ -196,3 +196,24 @@ def test_the_similarity_fits_first_matching_is_the_anisotropic_fits() -> None:
     assert len(calls) == asked  # its first remembered
     assert np.array_equal(fit.T_similarity, fresh.T_similarity)
     assert fit.iterations == fresh.iterations and fit.rmse_mm == fresh.rmse_mm
+
+
+@pytest.mark.parametrize("columns", [False, True])
+def test_the_buckets_are_numpys(columns: bool) -> None:
+    """``nearest._bucket`` (a counting sort in numba) against ``_bucket_plain`` (numpy's
+    stable argsort by cell), its oracle: the same order, cell starts and points, on points
+    on the cells' borders too (a grid of the cell's size) and in a cloud with empty cells."""
+    rng = np.random.default_rng(11)
+    grid = np.stack(np.meshgrid(*[np.arange(6) * 0.05] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for P in (
+        rng.uniform(-1.0, 1.0, (1300, 3)) * [2.0, 1.0, 0.3],
+        grid,
+        np.vstack([grid, grid[::-1], rng.normal(0.0, 0.4, (50, 3))]),
+    ):
+        index = CellIndex(P, 0.05, columns=columns)
+        lo, dims = index.origin, index.dims
+        want = nearest._bucket_plain(index.data, lo, index.cell_mm, dims)
+        got = nearest._bucket(index.data, lo, index.cell_mm, dims)
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert np.array_equal(index.order, want[0]) and np.array_equal(index._by_cell, want[2])

@@ -18,13 +18,14 @@ aside (squared distances rounded alike or not; neither happens on measured cloud
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 
 import numpy as np
 import numpy.typing as npt
 
-from server.estimation.fast.jit import available, jit
+from server.estimation.fast.jit import available, jit, jit_nrt
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -58,15 +59,12 @@ class CellIndex:
         self.cell_mm = cell
         self.origin = lo
         self.dims = (np.floor(extent / cell) + 1.0).astype(np.int64)
-        ijk = np.minimum(np.floor((self.data - lo) / cell).astype(np.int64), self.dims - 1)
-        cid = (ijk[:, 0] * self.dims[1] + ijk[:, 1]) * self.dims[2] + ijk[:, 2]
-        self.order = np.argsort(cid, kind="stable").astype(np.int64)
         # The points in cell order, contiguous: a query reads a cell's points in a row, not
         # through ``order`` (the same points in the same order: the same answers; ~12 % less
         # of the kernel's time on the ICP stage's queries, measured).
-        self._by_cell = np.ascontiguousarray(self.data[self.order])
-        counts = np.bincount(cid, minlength=int(np.prod(self.dims)))
-        self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.order, self.starts, self._by_cell = (_bucket if available else _bucket_plain)(
+            self.data, lo, cell, self.dims
+        )
         self._offsets: dict[float, tuple[IntArray, FloatArray]] = {}
         self._remember = remember
         self._memo: list[tuple[FloatArray, float, FloatArray, IntArray]] = []
@@ -78,15 +76,7 @@ class CellIndex:
         own cell: (|o| - 1) cells per axis), ascending."""
         got = self._offsets.get(bound_mm)
         if got is None:
-            r = math.ceil(bound_mm / self.cell_mm) + 1
-            rz = 0 if self.columns else r
-            o = np.stack(tuple(np.mgrid[-r : r + 1, -r : r + 1, -rz : rz + 1]), axis=-1).reshape(
-                -1, 3
-            )
-            lb2 = ((np.maximum(np.abs(o) - 1, 0) * self.cell_mm) ** 2).sum(axis=1)
-            keep = np.argsort(lb2, kind="stable")
-            keep = keep[lb2[keep] < bound_mm**2]
-            got = (np.ascontiguousarray(o[keep], dtype=np.int64), lb2[keep].astype(np.float64))
+            got = _offsets(self.cell_mm, bound_mm, self.columns)
             self._offsets[bound_mm] = got
         return got
 
@@ -127,6 +117,65 @@ class CellIndex:
                 far = ~(d < bound_mm)
                 return np.where(far, math.inf, d), np.where(far, len(self.data), j)
         return None
+
+
+@functools.lru_cache(maxsize=64)
+def _offsets(cell_mm: float, bound_mm: float, columns: bool) -> tuple[IntArray, FloatArray]:
+    """``CellIndex._offsets_for``'s, the same for every index of these cells: kept across
+    them (a matched fraction's and the match check's index are built anew for each cloud,
+    their offsets from the same cell and bound; never written)."""
+    r = math.ceil(bound_mm / cell_mm) + 1
+    rz = 0 if columns else r
+    o = np.stack(tuple(np.mgrid[-r : r + 1, -r : r + 1, -rz : rz + 1]), axis=-1).reshape(-1, 3)
+    lb2 = ((np.maximum(np.abs(o) - 1, 0) * cell_mm) ** 2).sum(axis=1)
+    keep = np.argsort(lb2, kind="stable")
+    keep = keep[lb2[keep] < bound_mm**2]
+    # Not flagged read-only: numba would compile ``_query`` again for such arrays.
+    return np.ascontiguousarray(o[keep], dtype=np.int64), lb2[keep].astype(np.float64)
+
+
+def _bucket_plain(
+    P: FloatArray, lo: FloatArray, cell: float, dims: IntArray
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """(order, starts, the points in cell order) of ``P`` in cells of ``cell`` from ``lo``
+    (``dims`` of them per axis): a stable sort by cell, ``_bucket``'s oracle."""
+    ijk = np.minimum(np.floor((P - lo) / cell).astype(np.int64), dims - 1)
+    cid = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(cid, kind="stable").astype(np.int64)
+    counts = np.bincount(cid, minlength=int(np.prod(dims)))
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return order, starts, np.ascontiguousarray(P[order])
+
+
+def _bucket(
+    P: FloatArray, lo: FloatArray, cell: float, dims: IntArray
+) -> tuple[IntArray, IntArray, FloatArray]:
+    """``_bucket_plain`` by a counting sort in one kernel (the same cells from the same
+    floats, the same stable order: the same arrays; a fifth of its time on a matched
+    fraction's 1 300 points, where the numpy calls' set-up was most of it, issue 27)."""
+    n = P.shape[0]
+    d0, d1, d2 = dims[0], dims[1], dims[2]
+    cid = np.empty(n, np.int64)
+    starts = np.zeros(d0 * d1 * d2 + 1, np.int64)
+    for p in range(n):
+        a = min(np.int64(math.floor((P[p, 0] - lo[0]) / cell)), d0 - 1)
+        b = min(np.int64(math.floor((P[p, 1] - lo[1]) / cell)), d1 - 1)
+        c = min(np.int64(math.floor((P[p, 2] - lo[2]) / cell)), d2 - 1)
+        cid[p] = (a * d1 + b) * d2 + c
+        starts[cid[p] + 1] += 1
+    for k in range(1, starts.shape[0]):
+        starts[k] += starts[k - 1]
+    fill = starts[:-1].copy()
+    order = np.empty(n, np.int64)
+    by_cell = np.empty((n, 3))
+    for p in range(n):
+        s = fill[cid[p]]
+        fill[cid[p]] = s + 1
+        order[s] = p
+        by_cell[s, 0] = P[p, 0]
+        by_cell[s, 1] = P[p, 1]
+        by_cell[s, 2] = P[p, 2]
+    return order, starts, by_cell
 
 
 def _query(
@@ -186,6 +235,7 @@ def _query(
 
 if available:
     _query = jit(_query)
+    _bucket = jit_nrt(_bucket)
 
 
 def warm_up() -> float:
