@@ -117,8 +117,7 @@ def fit_similarity(
             break  # fewer than 10 matches
         if eq.sensitivity is not None:  # what the view can tell, decided once (untrimmed)
             fit.choose_parameters(eq.sensitivity, p)
-        fit.kept, fit.rmse = eq.kept, eq.rmse
-        fit.offset_std = _offset_std(eq, fit.cols)
+        fit.kept, fit.rmse, fit.last = eq.kept, eq.rmse, eq
         delta = _gauss_newton_step(eq, fit.cols)
         if delta is None:
             break  # fewer than 10 kept, or singular equations
@@ -156,8 +155,9 @@ def _rest_in_one(
     fit.R, fit.t, fit.s, fit.offset, fit.iterations = R, t, float(s), float(offset), int(it)
     if reached:
         fit.kept, fit.rmse = kept, float(rmse)
-        eq = Equations(kept, float(rmse), A if has_A else None, np.zeros(8), np.zeros(3), None)
-        fit.offset_std = _offset_std(eq, fit.cols)
+        fit.last = Equations(
+            kept, float(rmse), A if has_A else None, np.zeros(8), np.zeros(3), None
+        )
 
 
 @dataclasses.dataclass
@@ -177,8 +177,10 @@ class _Fit:
     """The last iteration's trimmed correspondences (indices of the source points)."""
     rmse: float = math.nan
     iterations: int = 0
-    offset_std: float = math.nan
-    """The offset's standard error at the last iteration (``_offset_std``)."""
+    last: Equations | None = None
+    """The last iteration's equations that reached the trimming: the offset's standard error
+    is theirs (``_offset_std``, once at the end: the parameters fitted are chosen in the
+    first iteration, so each iteration's would be the same function of its own)."""
 
     def choose_parameters(self, sensitivity: Sensitivity, p: ScaleFitParams) -> None:
         """The scale, and the offset beside it, where the view can tell them."""
@@ -252,7 +254,9 @@ def _result(fit: _Fit, X: FloatArray, T0: FloatArray, p: ScaleFitParams) -> Scal
         matched_centroid_mm=c_cur,
         offset_mm=offset,
         offset_observable=7 in fit.cols,
-        offset_std_mm=fit.offset_std if 7 in fit.cols else math.nan,
+        offset_std_mm=(
+            _offset_std(fit.last, fit.cols) if 7 in fit.cols and fit.last is not None else math.nan
+        ),
     )
 
 
