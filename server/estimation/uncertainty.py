@@ -190,6 +190,9 @@ def error_covariance(
     o = np.asarray(origin, dtype=np.float64)
     steps = (1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6)  # mm, rad
     moved = []
+    # ``T_oct_cur @ invert_T(T_oct_ref) @ …`` groups from the left: its first product, the
+    # same for every step, taken once (the same numbers).
+    T_cur_ref = T_oct_cur @ invert_T(T_oct_ref)
     for k, h in enumerate(steps):
         for sign in (1.0, -1.0):
             d = np.zeros(6)
@@ -197,7 +200,7 @@ def error_covariance(
             R = _rotation(d[3:])
             D = make_T(R, o + d[:3] - R @ o)
             # The cloud moved by D in the reference's frame is the estimate changed thus.
-            moved.append(T_oct_cur @ invert_T(T_oct_ref) @ invert_T(D) @ T_oct_ref)
+            moved.append(T_cur_ref @ invert_T(D) @ T_oct_ref)
     e = pose_errors(T_oct_ref, np.array(moved))  # (+h, -h) for each k in turn
     G = np.zeros((6, 6))
     for k, h in enumerate(steps):
