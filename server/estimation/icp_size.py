@@ -9,7 +9,13 @@ begun on the pool's other thread beside the anisotropic fit (the same estimate t
 The main thread's CPU fell by ~3 ms an estimate, the stage's wall time did not (the bench's
 full preset on the shared 2-core machine, quiet: ICP 12.5-12.8 ms before, 12.8-13.4 after;
 alternating in one process at load 4-5: 30.0 ms without, 31.7 with): the numpy between the
-kernels holds the GIL, and a hand-off waits for a core.
+kernels holds the GIL, and a hand-off waits for a core. Tried again in session 11 with the
+similarity fit's later iterations alone beside (one numba call holding no GIL, its first
+iteration before the anisotropic fit on the caller's thread; the same estimates to the bit):
+the main thread's CPU fell by 0.8-1.0 ms, ``with_scale``'s wall did not (alternating in one
+process at load 4-6: 4.37 -> 4.58 ms with OpenBLAS on one thread, 4.47 -> 5.04 without; the
+ICP stage 11.87 -> 11.81, 14.35 -> 16.15): the other core is seldom free on this machine
+(notes s11/pipe-icp3, its patch there).
 """
 
 from __future__ import annotations
