@@ -1,7 +1,8 @@
 """A table that swings by more than a plate level's half-thickness (``plate_motion``): its
 plate's heights spread over the swing, peak at its two ends, and the levels split there, each
 B-scan read from the nearest level and the swing lost (3, 5 and 8 µm rms read 1.1-1.6,
-0.9-1.5 and 0.7-1.5 µm on the simulator's fly, the first reading's rms no guide to it).
+0.9-1.5 and 0.7-1.5 µm on the simulator's fly: low, and no measure of the swing, but never
+as low as a still table's, which is what ``SUSPECT_UM`` asks of it).
 
 The swing is read first from the plate's B-scan-to-B-scan steps (each A-scan row's plate
 height in one B-scan less the last's: the plate is flat, so a step is the table's motion
@@ -83,9 +84,8 @@ def swung(
     """The reading of a swinging table, or ``first`` (the usual one) where it reads a still
     table (``SUSPECT_UM``), the steps show no swing, or the passes leave the plate's A-scans
     not clearly closer to their levels than it does (``spread_um``: their rms once each
-    B-scan is moved back by a reading). ``read``: a
-    reading in the usual levels of the heights less a (ny,) offset; ``rms_um``: an offset's
-    rms less its linear part."""
+    B-scan is moved back by a reading). ``read``: a reading in the usual levels of the heights
+    less a (ny,) offset; ``rms_um``: an offset's rms less its linear part."""
     if first is not None and rms_um(first[0]) <= SUSPECT_UM:
         return first  # a still table's: the steps (~1 ms on the full grid) not read
     shift = step_offsets(r, row, col, ny)

@@ -129,7 +129,7 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
         return (
             f"{within}: what the table's motion leaves the estimate with {method}: the "
             f"platform read it moving {table:.1f} µm rms, a still table under "
-            f"{TABLE_STILL_UM:g}); the tolerance {' and '.join(above)} is below what it can "
+            f"{TABLE_STILL_UM:g} µm); the tolerance {' and '.join(above)} is below what it can "
             "measure on this table: check the table's isolation from vibration to measure "
             "closer"
         )
