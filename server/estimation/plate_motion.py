@@ -119,19 +119,21 @@ def read_plate_motion(
         return None
     # Deeper > 0, in depth (the plane's normal is within a few degrees of the beam).
     r = -h[low] / max(abs(float(plane.normal[2])), 0.5)
-    first = _read(r, pts, col, ny, plain=plain)
-    # A table swinging beyond a level's half-thickness (``plate_swing``): read from its steps.
-    row = np.rint(pts[:, 0] / (surface.voxel_size_um[0] / 1000.0) - 0.5).astype(np.intp) // step
-    read = plate_swing.swung(
-        r,
-        row,
-        col,
-        ny,
-        first=first,
-        read=lambda shift: _read(r - shift[col], pts, col, ny, plain=plain),
-        spread_um=lambda reading: _spread_um(r, pts, col, reading, plain=plain),
-        rms_um=lambda off: _rms_um(off, np.zeros_like(off)),
-    )
+    read = _read(r, pts, col, ny, plain=plain)
+    if read is None or _rms_um(read[0]) > plate_swing.SUSPECT_UM:
+        # Not a still table's: one swinging beyond a level's half-thickness
+        # (``plate_swing``), read from its steps (their rows only here: ~1 ms on the full grid).
+        row = np.rint(pts[:, 0] / (surface.voxel_size_um[0] / 1000.0) - 0.5).astype(np.intp)
+        read = plate_swing.swung(
+            r,
+            row // step,
+            col,
+            ny,
+            first=read,
+            read=lambda shift: _read(r - shift[col], pts, col, ny, plain=plain),
+            spread_um=lambda reading: _spread_um(r, pts, col, reading, plain=plain),
+            rms_um=_rms_um,
+        )
     if read is None:
         return None
     offsets, sigma = read
@@ -175,9 +177,10 @@ def _spread_um(
     return float(np.sqrt(np.mean((flat[on] - level[on]) ** 2)) * 1000.0) if on.any() else 0.0
 
 
-def _rms_um(offsets: F64, sigma: F64) -> float:
-    """The rms of the read B-scans' ``offsets`` less their linear part (µm)."""
-    read = np.isfinite(sigma)
+def _rms_um(offsets: F64, sigma: F64 | None = None) -> float:
+    """The rms of the read B-scans' ``offsets`` (``sigma`` finite; None: every B-scan) less
+    their linear part (µm)."""
+    read = np.ones(len(offsets), np.bool_) if sigma is None else np.isfinite(sigma)
     if not read.any():
         return 0.0
     return float(np.sqrt(np.mean(_without_linear(offsets, read)[read] ** 2)) * 1000.0)

@@ -24,9 +24,9 @@ F64 = npt.NDArray[np.float64]
 Reading = tuple[F64, F64]
 """Each B-scan's offset (mm) and its standard error (inf: unread)."""
 
-#: The steps are read where the usual reading reads beyond this (µm rms): a still table's
-#: 0.1-0.4; a swing beyond the levels, split into levels of its own, 0.65-1.8 (2-8 µm rms on
-#: the fly and the slab, the half grid).
+#: The steps are read where the usual reading reads beyond this (µm rms; ``plate_motion``
+#: asks it): a still table's 0.1-0.4; a swing beyond the levels, split into levels of its
+#: own, 0.65-1.8 (2-8 µm rms on the fly and the slab, the half grid).
 SUSPECT_UM = 0.5
 #: A swing read from the steps beyond this rms (µm, less its linear part) is read again: a
 #: still table's read 0.3-0.4 µm on the half grid, 0.45-0.62 on the full (their steps' noise
@@ -81,13 +81,12 @@ def swung(
     spread_um: Callable[[Reading], float],
     rms_um: Callable[[F64], float],
 ) -> Reading | None:
-    """The reading of a swinging table, or ``first`` (the usual one) where it reads a still
-    table (``SUSPECT_UM``), the steps show no swing, or the passes leave the plate's A-scans
-    not clearly closer to their levels than it does (``spread_um``: their rms once each
-    B-scan is moved back by a reading). ``read``: a reading in the usual levels of the heights
-    less a (ny,) offset; ``rms_um``: an offset's rms less its linear part."""
-    if first is not None and rms_um(first[0]) <= SUSPECT_UM:
-        return first  # a still table's: the steps (~1 ms on the full grid) not read
+    """The reading of a swinging table, or ``first`` (the usual one, which the caller found
+    beyond a still table's ``SUSPECT_UM``, or None) where the steps show no swing, or the
+    passes leave the plate's A-scans not clearly closer to their levels than it does
+    (``spread_um``: their rms once each B-scan is moved back by a reading). ``read``: a
+    reading in the usual levels of the heights less a (ny,) offset; ``rms_um``: an offset's
+    rms less its linear part."""
     shift = step_offsets(r, row, col, ny)
     if rms_um(shift) <= REREAD_UM:
         return first
