@@ -22,6 +22,8 @@ __all__ = [
     "Interface",
     "InterfaceKind",
     "ScanMotion",
+    "table_excess_um",
+    "table_moving",
     "unblank_words",
 ]
 
@@ -33,6 +35,19 @@ TABLE_STILL_UM = 0.5
 #: A plate reading from this up is said (µm rms): twice a still table's, where what the
 #: motion leaves (``trace_bound.TABLE_FLOOR``) reaches the fast strategy's 0.05°.
 TABLE_MOVING_UM = 1.0
+
+
+def table_excess_um(table_um: float | None) -> float:
+    """The table's motion a plate read (rms µm; None: none read) beyond a still table's, in
+    quadrature: what a scan carries of it (0 on a still table)."""
+    if table_um is None or not math.isfinite(table_um):
+        return 0.0
+    return math.sqrt(max(table_um**2 - TABLE_STILL_UM**2, 0.0))
+
+
+def table_moving(table_um: float | None) -> bool:
+    """A plate reading that says the table moved (``TABLE_MOVING_UM``)."""
+    return table_um is not None and table_um >= TABLE_MOVING_UM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +138,7 @@ class ArtefactReport:
     @property
     def table_moving(self) -> bool:
         """The plate read the table moving well beyond a still one (``TABLE_MOVING_UM``)."""
-        return self.table_um is not None and self.table_um >= TABLE_MOVING_UM
+        return table_moving(self.table_um)
 
     @property
     def motion_seen(self) -> bool:

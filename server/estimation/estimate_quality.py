@@ -9,7 +9,7 @@ from typing import TypedDict
 
 import numpy as np
 
-from server.estimation.artefacts import TABLE_STILL_UM
+from server.estimation.artefacts import table_excess_um
 from server.estimation.icp import IcpResult
 from server.estimation.quality import (
     CHANGED_MAX_OFFSET_UM,
@@ -95,10 +95,8 @@ def _offset_std_um(std_um: float | None, table_um: float | None) -> float | None
     whole scan and the motion sideways, as large as it, blur the surface along its normals
     (a fly under 8 µm rms of table vibration read its surface 5-8 µm above or beneath the
     reference's, ±1 µm by its fit's residuals, and was called changed)."""
-    if std_um is None or table_um is None or not math.isfinite(table_um):
-        return std_um
-    excess = math.sqrt(max(table_um**2 - TABLE_STILL_UM**2, 0.0))
-    return math.hypot(std_um, excess) if excess > 0.0 else std_um
+    excess = table_excess_um(table_um)
+    return std_um if std_um is None or excess <= 0.0 else math.hypot(std_um, excess)
 
 
 def pose_quality(

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from server.estimation.artefacts import TABLE_MOVING_UM, TABLE_STILL_UM
+from server.estimation.artefacts import TABLE_STILL_UM, table_moving
 from server.servo.bound import EndBound
 from server.servo.convergence import ServoStatus, remedy
 from server.servo.params import PROMISED, JobState
@@ -124,7 +124,7 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
     if not above:
         return f"{within}, within the tolerance, though no series of scans earned converged)"
     better = " — pca+icp would" if method == "pca" else ""
-    if (table := bound.table_um) is not None and table >= TABLE_MOVING_UM:
+    if (table := bound.table_um) is not None and table_moving(table):
         # The table's motion, not the method, sets it: isolating the table is the remedy.
         return (
             f"{within}: what the table's motion leaves the estimate with {method}: the "

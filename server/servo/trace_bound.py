@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from server.estimation.artefacts import TABLE_STILL_UM
+from server.estimation.artefacts import TABLE_STILL_UM, table_excess_um
 from server.estimation.free_reading import FreeReading
 from server.geometry.transforms import FloatArray
 from server.servo.bound import EndBound, end_bound
@@ -241,9 +241,7 @@ def table_floor(table_um: float | None) -> FloatArray:
     """(6,) the std per axis (mm x3, deg x3) the table's motion a scan's plate showed
     (``table_um``, rms µm; None: none read) leaves beyond its residuals' σ
     (``TABLE_FLOOR``): zero on a still table."""
-    if table_um is None or not math.isfinite(table_um):
-        return np.zeros(6)
-    excess = math.sqrt(max(table_um**2 - TABLE_STILL_UM**2, 0.0))
+    excess = table_excess_um(table_um)
     t, r = TABLE_FLOOR
     return np.array([t, t, t, r, r, r]) * excess
 
