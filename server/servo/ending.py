@@ -57,7 +57,7 @@ HIDDEN_UNDEFINED_DEG = 0.2
 #: was), and its fit of what is left lay truly 8.6 µm and 0.23° off (full preset), its bound
 #: ±8.2 µm and ±0.25° not holding.
 HIDDEN_MIN_MATCHED = 0.95
-#: What leaves it undefined, in a verdict's words (``settle.end_state``'s ``cause``).
+#: What leaves it undefined, in a verdict's words (``settle.end_verdict``'s ``cause``).
 HIDDEN_CAUSE = "the surface the cover hides"
 #: A failed stall's remedy where its sample reads changed (said after it): the sample's own
 #: doubt beside "a larger tolerance, or check the rig" (an outside tester's case: the branch's

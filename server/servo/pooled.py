@@ -6,7 +6,7 @@ Each scan on the reference's grid estimates the final error (``bound``: y_i = e_
 scan's noise near the tolerance (the ant's roll: 0.04-0.08° a scan against 0.05°, the
 standing core's tilt) lets two in a row within it be a coin's toss, while their mean has a
 fraction of one scan's noise. ``pooled_words`` gives ``converged`` where all of these hold,
-else the verdict stays what ``settle.end_state`` says:
+else the verdict stays what ``settle.end_verdict`` says:
 
 - the method's scans are independent enough for a mean (``POOLED_METHODS``: ``pca+icp``,
   whose per-scan variance is calibrated, ``trace_bound.SCATTER_PRIOR``; not ``pca``, whose frames

@@ -35,7 +35,6 @@ __all__ = [
     "MIN_SCANS",
     "EndBound",
     "Ended",
-    "end_state",
     "end_verdict",
     "settled_words",
     "too_few",
@@ -137,33 +136,6 @@ def settled_words(bound: EndBound | None, *, tol: tuple[float, float], method: s
         f"{within}: the estimate's floor with {method} on this sample); the tolerance "
         f"{' and '.join(above)} is below what it can measure{better}"
     )
-
-
-def end_state(
-    status: ServoStatus,
-    why: str,
-    *,
-    bound: EndBound | None,
-    tol: tuple[float, float],
-    method: str,
-    defined_deg: float = 0.0,
-    defined_mm: float = 0.0,
-    changed: bool = False,
-    cause: str | None = None,
-) -> tuple[JobState, str]:
-    """``end_verdict``'s state and words."""
-    ended = end_verdict(
-        status,
-        why,
-        bound=bound,
-        tol=tol,
-        method=method,
-        defined_deg=defined_deg,
-        defined_mm=defined_mm,
-        changed=changed,
-        cause=cause,
-    )
-    return ended.state, ended.why
 
 
 def end_verdict(

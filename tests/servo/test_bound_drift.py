@@ -12,7 +12,7 @@ from kits.records_kit import still_record
 
 from server.servo.bound import end_bound, still_changing
 from server.servo.params import JobState
-from server.servo.settle import end_state
+from server.servo.settle import end_verdict
 from server.servo.trace_bound import records_bound
 
 
@@ -99,7 +99,8 @@ def test_a_drift_within_the_tolerance_is_carried_and_the_job_settles() -> None:
     b = records_bound(records, dt_s=0.5, own_pattern="full", tol=tol, method="pca+icp")
     assert b is not None and b.changing is None
     assert b.bound_t_mm >= b.t_mm + b.radius_t_mm + 0.003  # the drift, carried
-    state, why = end_state("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    ended = end_verdict("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    state, why = ended.state, ended.why
     assert state == JobState.SETTLED, why
 
 
@@ -109,5 +110,6 @@ def test_a_drift_beyond_the_tolerance_is_still_no_floor() -> None:
         _drifting_records(0.015), dt_s=0.5, own_pattern="full", tol=tol, method="pca+icp"
     )
     assert b is not None and b.changing is not None and "t_x" in b.changing
-    state, why = end_state("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    ended = end_verdict("stalled", "stopped", bound=b, tol=tol, method="pca+icp")
+    state, why = ended.state, ended.why
     assert state == JobState.FAILED and "still changing" in why

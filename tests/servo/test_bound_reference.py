@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from server.servo.bound import end_bound
 from server.servo.params import JobState
-from server.servo.settle import CONVERGED_BOUND_TOLERANCES, end_state, vouches
+from server.servo.settle import CONVERGED_BOUND_TOLERANCES, end_verdict, vouches
 from server.servo.trace_bound import REFERENCE_SHARE, SCATTER_PRIOR, SHARED_DRAW, UNSEEN_BIAS
 
 # The last 4 scans' estimates of the end (mm x3, deg x3), the steps after each, their σ.
@@ -115,8 +115,10 @@ def test_the_shared_reference_draw_widens_the_bound_but_fails_no_converged_job()
     # the bound reported carries the shared draw; the verdicts weigh the rest
     assert b.bound_r_deg > judged_r_deg + 0.005 and b.bound_t_mm > judged_t_mm
     assert b.bound_r_deg > CONVERGED_BOUND_TOLERANCES * _PI_TOL[1]
-    state, why = end_state("converged", "met", bound=b, tol=_PI_TOL, method="pca+icp")
+    ended = end_verdict("converged", "met", bound=b, tol=_PI_TOL, method="pca+icp")
+    state, why = ended.state, ended.why
     assert state == JobState.CONVERGED, why
     # and a stall on the same series settles (its 0.4 µm change within its own floor)
-    state, why = end_state("stalled", "stopped decreasing", bound=b, tol=_PI_TOL, method="pca+icp")
+    ended = end_verdict("stalled", "stopped decreasing", bound=b, tol=_PI_TOL, method="pca+icp")
+    state, why = ended.state, ended.why
     assert state == JobState.SETTLED, why

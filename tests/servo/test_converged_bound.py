@@ -10,7 +10,7 @@ from kits.kinematic import QUIET, TRIALS, PatternKinematicRig, make_loop
 
 from server.servo.bound import EndBound
 from server.servo.loop import JobState, ServoParams
-from server.servo.settle import CONVERGED_BOUND_TOLERANCES, EXTRA_SCANS, end_state, vouches
+from server.servo.settle import CONVERGED_BOUND_TOLERANCES, EXTRA_SCANS, end_verdict, vouches
 
 TRIAL = TRIALS[0]
 TOL = (0.005, 0.05)  # pca+icp's tolerances (mm, deg)
@@ -31,14 +31,16 @@ def test_the_vibrating_branch_is_not_converged_on_a_bound_of_0_29_degrees() -> N
     # The soak's branch under 0.95 µm of vibration at 28.6 Hz: its scans met the tolerance,
     # its own bound said ±0.29°, and it was truly 0.171° off (a FALSE converged).
     wide = _bound(t_mm=0.004, r_deg=0.29)
-    state, why = end_state("converged", "2 scans within", bound=wide, tol=TOL, method="pca+icp")
+    ended = end_verdict("converged", "2 scans within", bound=wide, tol=TOL, method="pca+icp")
+    state, why = ended.state, ended.why
     assert state != JobState.CONVERGED
     assert state == JobState.SETTLED and "±0.29°" in why and "beyond 3x" in why
     # A bound within 3x the tolerance vouches for it; so does one at exactly 3x.
     for r_deg in (0.1, CONVERGED_BOUND_TOLERANCES * TOL[1]):
         narrow = _bound(t_mm=0.004, r_deg=r_deg)
         assert vouches(narrow, tol=TOL)
-        state, _ = end_state("converged", "within", bound=narrow, tol=TOL, method="pca+icp")
+        ended = end_verdict("converged", "within", bound=narrow, tol=TOL, method="pca+icp")
+        state, _ = ended.state, ended.why
         assert state == JobState.CONVERGED
     # The translation counts as much as the rotation.
     assert not vouches(_bound(t_mm=0.016, r_deg=0.01), tol=TOL)

@@ -26,7 +26,7 @@ from server.servo.ending import (
     defined_rotation_deg,
 )
 from server.servo.params import JobState
-from server.servo.settle import end_state
+from server.servo.settle import end_verdict
 
 
 def _quality(**extra: Any) -> PoseQuality:
@@ -93,7 +93,7 @@ def test_a_verdict_left_undefined_by_a_cover_names_the_cover_not_a_change() -> N
         radius_r_deg=0.05,
         n_scans=4,
     )
-    state, why = end_state(
+    ended = end_verdict(
         "converged",
         "2 consecutive scans within 5 µm and 0.05°",
         bound=bound,
@@ -102,6 +102,7 @@ def test_a_verdict_left_undefined_by_a_cover_names_the_cover_not_a_change() -> N
         defined_deg=HIDDEN_UNDEFINED_DEG,
         cause=HIDDEN_CAUSE,
     )
+    state, why = ended.state, ended.why
     assert state == JobState.SETTLED, why
     assert "the surface the cover hides leaves the rotation defined only to ±0.20°" in why
     assert "its change" not in why, why

@@ -15,7 +15,7 @@ from server.estimation.estimator import PoseEstimate
 from server.servo.bound import EndBound
 from server.servo.ending import HIDDEN_UNDEFINED_DEG, defined_rotation_deg
 from server.servo.params import JobState
-from server.servo.settle import end_state
+from server.servo.settle import end_verdict
 
 TOL = (0.005, 0.05)
 LIQUID = Interface(
@@ -62,8 +62,9 @@ def test_the_trials_converged_ends_settled_with_a_bound_that_carries_it() -> Non
         changing=None,
     )
     defined = defined_rotation_deg(_estimate(matched=0.78, interfaces=(LIQUID,)))
-    state, why = end_state(
+    ended = end_verdict(
         "converged", "3 in a row", bound=bound, tol=TOL, method="pca+icp", defined_deg=defined
     )
+    state, why = ended.state, ended.why
     assert state == JobState.SETTLED, why
     assert bound.bound_r_deg >= 0.182 and "defined only to ±0.20°" in why

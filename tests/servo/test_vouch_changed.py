@@ -9,7 +9,7 @@ import numpy as np
 
 from server.servo.bound import EndBound
 from server.servo.params import JobState
-from server.servo.settle import end_state, vouches
+from server.servo.settle import end_verdict, vouches
 
 TOL = (0.010, 0.1)  # mm, deg: the combined set's
 
@@ -34,8 +34,9 @@ def test_an_unchanged_sample_is_weighed_without_the_shared_draw() -> None:
 
 def test_a_changed_sample_is_weighed_on_its_whole_bound() -> None:
     assert not vouches(_bound(), tol=TOL, changed=True)
-    state, why = end_state(
+    ended = end_verdict(
         "converged", "4 scans within", bound=_bound(), tol=TOL, method="pca+icp", changed=True
     )
+    state, why = ended.state, ended.why
     assert state != JobState.CONVERGED, why
     assert "0.36°" in why
